@@ -1,0 +1,322 @@
+"""The batched simulator: R independent copies × N agents, stepped together in numpy.
+
+This module is the only place where the physics lives (dynamics, arrivals, step cost, observations,
+counters); every interface of the package is a thin layer over :class:`ConsensusCore`. It imports no RL API.
+
+Time line of one step ``k`` (decision instants are ``k·dt``):
+
+1. the observation of step ``k`` is what each agent knows at ``k·dt``, after the packets due at ``k·dt`` have
+   arrived;
+2. agents choose actions; the channel admits starts (TDMA refuses, slotted ALOHA defers) and decides their
+   loss; a started packet carries the sender's state at ``k·dt`` (after that instant's arrivals);
+3. every transmission start is known to all agents at once (Assumption 4), so each agent's noise-since-
+   the-last-start ``e`` restarts from 0 in every copy where something started;
+4. the noise over ``[k·dt, (k+1)·dt)`` is drawn exactly (Gaussian increments of variance ``dt``) and the
+   step cost ∫ xᵀLx dt is the Brownian-bridge expectation given the step's end points (unbiased for any dt);
+5. at ``(k+1)·dt`` the packets started at step ``k + 1 − τ/dt`` arrive, unless lost: a packet from agent ``j``
+   started at ``s`` makes every agent ``i ≠ j`` jump by ``x_j(s) − x_i(s)`` (the paper's eq. (3); simultaneous
+   arrivals add up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cnet_env.channels import Channel, make_channel
+from cnet_env.config import ConsensusConfig
+from cnet_env.streams import BlockStream, SeedLike, spawn_generators
+
+#: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
+OBS_NAMES: tuple[str, ...] = (
+    "noise_since_start",
+    "noise_at_step_start",
+    "time_since_start",
+    "channel_busy",
+    "time_since_arrival",
+    "own_in_flight",
+    "access_wait",
+    "can_start",
+    "pending",
+)
+OBS_DIM = len(OBS_NAMES)
+(
+    OBS_E,
+    OBS_E_STEP_START,
+    OBS_TIME_SINCE_START,
+    OBS_BUSY,
+    OBS_TIME_SINCE_ARRIVAL,
+    OBS_OWN_IN_FLIGHT,
+    OBS_ACCESS_WAIT,
+    OBS_CAN_START,
+    OBS_PENDING,
+) = range(OBS_DIM)
+
+#: Meaning of each observation entry (index: name, meaning, bounds).
+OBS_DOC: dict[str, str] = {
+    "noise_since_start": "e_i: noise the agent collected since the last transmission start by anyone (or the "
+    "episode start); control jumps excluded; the paper's trigger measures |e_i| >= Δ. (-inf, inf)",
+    "noise_at_step_start": "e_i at the start of the step just completed (0 if a start happened then); with "
+    "e_i it gives the end points of the last step's path, for a Brownian-bridge crossing test. (-inf, inf)",
+    "time_since_start": "time since the last transmission start by anyone (or episode start). [0, inf)",
+    "channel_busy": "1 if a transmission started less than τ ago still occupies the channel. {0, 1}",
+    "time_since_arrival": "time since the last packet arrived (or episode start). [0, inf)",
+    "own_in_flight": "1 if a packet of this agent is still in transmission. {0, 1}",
+    "access_wait": "time until this agent's next start opportunity: its own slot under TDMA, the next slot "
+    "under slotted ALOHA, 0 elsewhere. [0, N·slot]",
+    "can_start": "1 if a start at this step is possible for this agent (own slot start under TDMA, slot start "
+    "under slotted ALOHA, always on the other channels). {0, 1}",
+    "pending": "1 if an earlier request of this agent waits for the next slot (slotted ALOHA only). {0, 1}",
+}
+
+
+@dataclass
+class StepResult:
+    """What one batched step produced; all arrays have a leading copy axis of length R.
+
+    Per-copy counts (``(R,)`` int) are for the whole group in this step; per-agent masks are ``(R, N)`` bool.
+    """
+
+    cost: np.ndarray
+    """(R,) float: ∫ xᵀLx dt over the step (unpenalised)."""
+    reward: np.ndarray
+    """(R,) float: −cost − λ·starts."""
+    attempts: np.ndarray
+    """(R,) agents that asked to transmit."""
+    starts: np.ndarray
+    """(R,) transmissions that started."""
+    refusals: np.ndarray
+    """(R,) requests refused by the MAC (TDMA)."""
+    deliveries: np.ndarray
+    """(R,) packets that arrived at the end of the step."""
+    losses: np.ndarray
+    """(R,) packets that were due at the end of the step and did not arrive."""
+    collisions: np.ndarray
+    """(R,) the losses that were caused by overlapping packets."""
+    started: np.ndarray
+    """(R, N) which agents started a transmission."""
+    refused: np.ndarray
+    """(R, N) which agents' requests were refused."""
+    delivered: np.ndarray
+    """(R, N) whose packet arrived at the end of the step."""
+    lost: np.ndarray
+    """(R, N) whose packet was due at the end of the step and was lost."""
+
+
+class ConsensusCore:
+    """R independent copies of N single-integrator agents reaching consensus over a shared channel.
+
+    :param config: the system (validated)
+    :param n_copies: number of independent copies R >= 1
+    """
+
+    def __init__(self, config: ConsensusConfig, n_copies: int = 1) -> None:
+        if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)):
+            raise TypeError(f"n_copies must be an int, got {type(n_copies).__name__}")
+        if n_copies < 1:
+            raise ValueError(f"n_copies must be >= 1, got {n_copies}")
+        self.config = config
+        self.n_copies = int(n_copies)
+        self.n_agents = config.n_agents
+        self.dt = config.dt
+        self.tau_steps = config.tau_steps
+        self.channel: Channel = make_channel(config)
+        n, r = self.n_agents, self.n_copies
+        # cost of the bridge fluctuation around the straight line: E ∫ ξᵀLξ = tr(L)·dt²/6, tr(L) = N(N−1)
+        self._bridge_cost = n * (n - 1) * self.dt**2 / 6.0
+        self._sqrt_dt = np.sqrt(self.dt)
+        self._obs = np.zeros((r, n, OBS_DIM), dtype=np.float32)
+        self._all_copies = np.arange(r)
+        self.step_count = -1  # not reset yet
+
+    # ------------------------------------------------------------------ episode control
+    def reset(self, seed: SeedLike = None) -> np.ndarray:
+        """Start a new episode in every copy: x(0) = 0, nothing in flight.
+
+        :param seed: seed of the run; copy ``i`` draws from the ``i``-th spawned child of this seed
+        :return: the first observations, ``(R, N, OBS_DIM)`` float32
+        """
+        r, n, q = self.n_copies, self.n_agents, self.tau_steps
+        noise_gens, channel_gens = spawn_generators(seed, r, 2)
+        self._noise = BlockStream(noise_gens, n, "normal")
+        self._uniforms = BlockStream(channel_gens, n, "uniform") if self.channel.needs_uniforms else None
+        self.x = np.zeros((r, n))
+        self.e = np.zeros((r, n))
+        self.e_step_start = np.zeros((r, n))
+        self.last_increment = np.zeros((r, n))
+        # packets in flight, indexed by start step mod τ/dt: sender masks, state snapshots, loss flags
+        self._ring_sent = np.zeros((q, r, n), dtype=bool)
+        self._ring_lost = np.zeros((q, r, n), dtype=bool)
+        self._ring_snap = np.zeros((q, r, n))
+        self._ring_any = np.zeros(q, dtype=bool)
+        self.in_flight = np.zeros(r, dtype=np.int64)
+        self.own_in_flight = np.zeros((r, n), dtype=np.int64)
+        self.last_start_step = np.zeros(r, dtype=np.int64)
+        self.last_arrival_step = np.zeros(r, dtype=np.int64)
+        self.channel.reset(r)
+        self.step_count = 0
+        return self.observe()
+
+    @property
+    def time(self) -> float:
+        """Current time k·dt."""
+        return self.step_count * self.dt
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every copy by one decision period.
+
+        :param actions: ``(R, N)`` array of 0 (silent) / 1 (transmit); bool or integer dtype
+        :return: the step's costs, rewards and counters
+        """
+        if self.step_count < 0:
+            raise RuntimeError("step() called before reset()")
+        want = self._check_actions(actions)
+        k = self.step_count
+        q = self.tau_steps
+
+        started, refused = self.channel.admit(want, k)
+        n_started = started.sum(axis=1)
+        any_start = n_started > 0
+        uniforms = self._uniforms.draw() if self._uniforms is not None else None
+        lost_new, spoil = self.channel.lose(started, n_started, self.in_flight, uniforms)
+        if spoil is not None and spoil.any():
+            self._ring_lost[:, spoil, :] = True
+
+        slot = k % q
+        if any_start.any():
+            self._ring_sent[slot] = started
+            if lost_new is None:
+                self._ring_lost[slot] = False
+            else:
+                self._ring_lost[slot] = lost_new
+            np.copyto(self._ring_snap[slot], self.x)
+            self._ring_any[slot] = True
+            self.in_flight += n_started
+            self.own_in_flight += started
+            self.e[any_start] = 0.0
+            self.last_start_step[any_start] = k
+        np.copyto(self.e_step_start, self.e)
+
+        # exact noise over the step and the bridge expectation of ∫ xᵀLx given the end points
+        dw = self._noise.draw() * self._sqrt_dt
+        x0 = self.x
+        x1 = x0 + dw
+        self.e += dw
+        self.last_increment = dw
+        cost = self._step_cost(x0, x1)
+        self.x = x1
+        self.step_count = k + 1
+
+        delivered, lost = self._arrivals((k + 1) % q)
+        n_delivered = delivered.sum(axis=1)
+        n_lost = lost.sum(axis=1)
+        reward = -cost
+        if self.config.comm_cost:
+            reward = reward - self.config.comm_cost * n_started
+        return StepResult(
+            cost=cost,
+            reward=reward,
+            attempts=want.sum(axis=1),
+            starts=n_started,
+            refusals=np.zeros(self.n_copies, dtype=np.int64) if refused is None else refused.sum(axis=1),
+            deliveries=n_delivered,
+            losses=n_lost,
+            collisions=n_lost if self.channel.collides else np.zeros_like(n_lost),
+            started=started,
+            refused=np.zeros_like(want) if refused is None else refused,
+            delivered=delivered,
+            lost=lost,
+        )
+
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        actions = np.asarray(actions)
+        if actions.shape != (self.n_copies, self.n_agents):
+            raise ValueError(f"actions must have shape {(self.n_copies, self.n_agents)}, got {actions.shape}")
+        if actions.dtype == bool:
+            return actions
+        if not np.issubdtype(actions.dtype, np.number):
+            raise TypeError(f"actions must be 0/1 numbers or bools, got dtype {actions.dtype}")
+        want = actions == 1
+        if not (want | (actions == 0)).all():
+            bad = actions[~(want | (actions == 0))]
+            raise ValueError(f"actions must be 0 (silent) or 1 (transmit), got {bad.ravel()[:5]}")
+        return want
+
+    def _step_cost(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        # aᵀLb = N·(a − ā)·(b − b̄); E∫₀ʰ xᵀLx = h/3·(aᵀLa + aᵀLb + bᵀLb) + tr(L)·h²/6 for a Brownian bridge
+        c0 = x0 - x0.mean(axis=1, keepdims=True)
+        c1 = x1 - x1.mean(axis=1, keepdims=True)
+        quad = np.einsum("ij,ij->i", c0, c0 + c1) + np.einsum("ij,ij->i", c1, c1)
+        return (self.n_agents * self.dt / 3.0) * quad + self._bridge_cost
+
+    def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """Deliver (or drop) the packets due now: those in ring ``slot``. Returns ``(delivered, lost)``."""
+        if not self._ring_any[slot]:
+            no = np.zeros((self.n_copies, self.n_agents), dtype=bool)
+            return no, no
+        sent = self._ring_sent[slot]
+        lost = sent & self._ring_lost[slot]
+        delivered = sent & ~lost
+        copies = np.flatnonzero(delivered.any(axis=1))
+        if copies.size:
+            snap = self._ring_snap[slot, copies]
+            d = delivered[copies].astype(float)
+            # Σ_{j delivered, j≠i} (x_j(s) − x_i(s)) = Σ_j d_j x_j(s) − (Σ_j d_j)·x_i(s)
+            jump = (d * snap).sum(axis=1, keepdims=True) - d.sum(axis=1, keepdims=True) * snap
+            self.x[copies] += jump
+            self.last_arrival_step[copies] = self.step_count
+        n_due = sent.sum(axis=1)
+        self.in_flight -= n_due
+        self.own_in_flight -= sent
+        self._ring_sent[slot] = False
+        self._ring_lost[slot] = False
+        self._ring_any[slot] = False
+        return delivered, lost
+
+    # ------------------------------------------------------------------ what agents know
+    def observe(self) -> np.ndarray:
+        """Per-agent observations at the current instant, ``(R, N, OBS_DIM)`` float32 (a fresh array).
+
+        See :data:`OBS_NAMES` and :data:`OBS_DOC`.
+        """
+        obs = self._obs
+        k = self.step_count
+        obs[:, :, OBS_E] = self.e
+        obs[:, :, OBS_E_STEP_START] = self.e_step_start
+        obs[:, :, OBS_TIME_SINCE_START] = ((k - self.last_start_step) * self.dt)[:, None]
+        obs[:, :, OBS_BUSY] = (self.in_flight > 0)[:, None]
+        obs[:, :, OBS_TIME_SINCE_ARRIVAL] = ((k - self.last_arrival_step) * self.dt)[:, None]
+        obs[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
+        wait, can_start = self.channel.access(k)
+        obs[:, :, OBS_ACCESS_WAIT] = wait
+        obs[:, :, OBS_CAN_START] = can_start
+        pending = self.channel.pending()
+        obs[:, :, OBS_PENDING] = 0.0 if pending is None else pending
+        return obs.copy()
+
+    def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""
+        inf = np.inf
+        cfg = self.config
+        wait_high = cfg.n_agents * cfg.slot if cfg.mac == "tdma" else cfg.tau
+        low = np.array([-inf, -inf, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
+        high = np.array([inf, inf, inf, 1, inf, 1, wait_high, 1, 1], dtype=np.float32)
+        return low, high
+
+    def state(self) -> np.ndarray:
+        """Global state for a centralised critic, ``(R, N + N·OBS_DIM)`` float32.
+
+        The states centred on their mean (the consensus value itself does not enter the cost), then every
+        agent's observation, agent by agent.
+        """
+        centred = self.x - self.x.mean(axis=1, keepdims=True)
+        return np.concatenate([centred.astype(np.float32), self.observe().reshape(self.n_copies, -1)], axis=1)
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of :meth:`state`."""
+        low, high = self.obs_bounds()
+        n = self.n_agents
+        inf = np.full(n, np.inf, dtype=np.float32)
+        return np.concatenate([-inf, np.tile(low, n)]), np.concatenate([inf, np.tile(high, n)])

@@ -1,0 +1,254 @@
+"""PettingZoo faces of the simulator: the parallel env (the core with one copy) and its AEC form."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import OBS_BUSY, OBS_DIM, ConsensusCore, StepResult
+from cnet_env.render import History, ansi_line, rgb_frame
+from cnet_env.streams import EpisodeSeeds
+
+#: keys of every agent's info dict that count events of the whole group in the step
+GROUP_INFO_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals")
+
+
+def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, dict[str, Any]]:
+    """Build PettingZoo-style per-agent info dicts for one copy of a batched step.
+
+    :param result: the batched step
+    :param copy: which copy
+    :param agents: agent names, in index order
+    :return: ``{agent: info}``; each info has the unpenalised ``cost``, the group counts of
+        :data:`GROUP_INFO_KEYS`, and what the agent itself did (``started``, ``refused``, ``delivered``, ``lost``)
+    """
+    group = {"cost": float(result.cost[copy])}
+    for key in GROUP_INFO_KEYS:
+        group[key] = int(getattr(result, key)[copy])
+    started, refused = result.started[copy], result.refused[copy]
+    delivered, lost = result.delivered[copy], result.lost[copy]
+    return {
+        agent: {
+            **group,
+            "started": bool(started[i]),
+            "refused": bool(refused[i]),
+            "delivered": bool(delivered[i]),
+            "lost": bool(lost[i]),
+        }
+        for i, agent in enumerate(agents)
+    }
+
+
+def parse_action(agent: str, action: Any) -> bool:
+    """Validate one agent's action (0 = silent, 1 = transmit) and return it as a bool."""
+    value = np.asarray(action)
+    if value.shape != () or not (np.issubdtype(value.dtype, np.number) or value.dtype == bool):
+        raise TypeError(f"action of {agent} must be a scalar 0 or 1, got {action!r}")
+    if value not in (0, 1):
+        raise ValueError(f"action of {agent} must be 0 (silent) or 1 (transmit), got {action!r}")
+    return bool(value)
+
+
+class ConsensusParallelEnv(ParallelEnv):
+    """Consensus of N single integrators over a shared channel: when should agents talk?
+
+    ## Description
+    N agents with dynamics dxᵢ = uᵢ dt + dvᵢ (vᵢ independent standard Brownian motions, x(0) = 0) decide every
+    ``dt`` whether to broadcast their state. A packet takes τ to arrive; when a packet agent j started at s
+    arrives, every other agent jumps by xⱼ(s) − xᵢ(s). The channel (``mac``) decides what starts and what is
+    lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss) or ``ideal``. Every agent
+    learns at once that a transmission started (the paper's one-bit side channel), but not whether it collided.
+    See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time- versus Event-Triggered
+    Consensus of a Single-Integrator Multi-Agent System".
+
+    ## Agents
+    ``agent_0 … agent_{N-1}``, all alive for the whole episode.
+
+    ## Action space
+    ``Discrete(2)`` per agent: 0 stay silent, 1 transmit (a request: TDMA refuses it outside the agent's slot
+    start, slotted ALOHA defers it to the next slot start).
+
+    ## Observation space
+    ``Box(9,)`` float32 per agent, local knowledge only:
+
+    | index | name                | meaning                                                        | bounds      |
+    |-------|---------------------|----------------------------------------------------------------|-------------|
+    | 0     | noise_since_start   | eᵢ, own noise since the last transmission start by anyone      | (−inf, inf) |
+    | 1     | noise_at_step_start | eᵢ at the start of the last step (after any reset then)        | (−inf, inf) |
+    | 2     | time_since_start    | time since the last transmission start (or episode start)      | [0, inf)    |
+    | 3     | channel_busy        | 1 while a transmission occupies the channel                    | {0, 1}      |
+    | 4     | time_since_arrival  | time since the last packet arrived (or episode start)          | [0, inf)    |
+    | 5     | own_in_flight       | 1 while a packet of this agent is in transmission              | {0, 1}      |
+    | 6     | access_wait         | time to own next start chance (TDMA own slot, slotted ALOHA)   | [0, N·slot] |
+    | 7     | can_start           | 1 if a start now is possible (always 1 on aloha/bernoulli/ideal) | {0, 1}    |
+    | 8     | pending             | 1 if a deferred request waits for the next slot (slotted ALOHA) | {0, 1}     |
+
+    ``state()`` (``state_space``: ``Box(N + 9N,)``) is the states centred on their mean followed by every
+    agent's observation.
+
+    ## Rewards
+    Team reward, the same for every agent: −∫ xᵀLx dt over the step − ``comm_cost`` · (transmissions started in
+    the step), L = N·I − 11ᵀ. The integral is the Brownian-bridge expectation given the step's end points, so
+    its time average is an unbiased estimate of the paper's cost J for any dt.
+
+    ## Info
+    Every agent's info has ``cost`` (unpenalised step cost), group counts ``attempts``, ``starts``,
+    ``deliveries``, ``losses``, ``collisions``, ``refusals``, and its own ``started``, ``refused``,
+    ``delivered``, ``lost``.
+
+    ## Starting state
+    x = 0 (consensus), nothing in flight, time 0.
+
+    ## Episode end
+    Truncation after ``max_cycles`` steps; never termination (the task is continuing).
+
+    ## Arguments
+    ``n_agents`` (int ≥ 2, default 3), ``mac`` (default ``"aloha"``), ``tau`` (> 0, whole steps, default 0.1),
+    ``dt`` (> 0, default 0.01), ``slot`` (TDMA slot ≥ τ, whole steps, default τ), ``loss_prob`` (bernoulli,
+    [0, 1), default 0.1), ``comm_cost`` (λ ≥ 0, default 0), ``max_cycles`` (≥ 1, default 1000),
+    ``render_mode`` (``None``, ``"human"``, ``"ansi"``, ``"rgb_array"``).
+
+    ## Version history
+    * v0: initial release.
+    """
+
+    metadata = {
+        "name": "cnet_consensus_v0",
+        "render_modes": ["human", "ansi", "rgb_array"],
+        "render_fps": 10,
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, **config: Any) -> None:
+        self.config = ConsensusConfig.from_kwargs(**config)
+        self.render_mode = self.config.render_mode
+        self.max_cycles = self.config.max_cycles
+        self.core = ConsensusCore(self.config, n_copies=1)
+        n = self.config.n_agents
+        self.possible_agents = [f"agent_{i}" for i in range(n)]
+        self.agents: list[str] = []
+        low, high = self.core.obs_bounds()
+        self._observation_spaces = {a: spaces.Box(low, high, (OBS_DIM,), np.float32) for a in self.possible_agents}
+        self._action_spaces = {a: spaces.Discrete(2) for a in self.possible_agents}
+        s_low, s_high = self.core.state_bounds()
+        self.state_space = spaces.Box(s_low, s_high, s_low.shape, np.float32)
+        self._seeds = EpisodeSeeds()
+        self._history = History()
+        self._last_line = ""
+        self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        """The (cached, always the same object) observation space of ``agent``."""
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        """The (cached, always the same object) action space of ``agent``."""
+        return self._action_spaces[agent]
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+        """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.streams.EpisodeSeeds`)."""
+        obs = self.core.reset(seed=self._seeds.next(seed))[0]
+        self.agents = self.possible_agents[:]
+        self._history.clear()
+        self._last_line = ansi_line(0, 0.0, self.core.x[0], 0.0, "." * self.config.n_agents, False)
+        if self.render_mode is not None:
+            self._history.record(0.0, self.core.x[0], [])
+        return {a: obs[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]):
+        """Advance one decision period; ``actions`` must name every live agent exactly once."""
+        if not self.agents:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        unknown = set(actions) - set(self.agents)
+        if unknown:
+            raise KeyError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {self.agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise KeyError(f"actions missing for agent(s) {missing}")
+        want = np.array([[parse_action(a, actions[a]) for a in self.possible_agents]])
+        result = self.core.step(want)
+        obs = self.core.observe()[0]
+        reward = float(result.reward[0])
+        truncated = self.core.step_count >= self.max_cycles
+        agents = self.agents
+        observations = {a: obs[i] for i, a in enumerate(agents)}
+        rewards = dict.fromkeys(agents, reward)
+        terminations = dict.fromkeys(agents, False)
+        truncations = dict.fromkeys(agents, truncated)
+        infos = step_infos(result, 0, agents)
+        if self.render_mode is not None:
+            self._record(result, obs)
+        if truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            print(self._last_line)
+        return observations, rewards, terminations, truncations, infos
+
+    def _record(self, result: StepResult, obs: np.ndarray) -> None:
+        k = self.core.step_count
+        t_start, t_end = (k - 1) * self.config.dt, k * self.config.dt
+        events: list[tuple[float, int, str]] = []
+        symbols = []
+        for i in range(self.config.n_agents):
+            symbol = "."
+            if result.started[0, i]:
+                events.append((t_start, i, "send"))
+                symbol = "S"
+            elif result.refused[0, i]:
+                events.append((t_start, i, "refuse"))
+                symbol = "R"
+            if result.delivered[0, i]:
+                events.append((t_end, i, "deliver"))
+                symbol = "+"
+            elif result.lost[0, i]:
+                events.append((t_end, i, "lose"))
+                symbol = "x"
+            symbols.append(symbol)
+        self._history.record(t_end, self.core.x[0], events)
+        self._last_line = ansi_line(
+            k, t_end, self.core.x[0], float(result.cost[0]), "".join(symbols), bool(obs[0, OBS_BUSY])
+        )
+
+    def render(self) -> np.ndarray | str | None:
+        """``ansi``: the last step as a text line; ``rgb_array``: an image; ``human``: prints the line."""
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode=... to the env")
+            return None
+        if self.render_mode == "ansi":
+            return self._last_line
+        if self.render_mode == "human":
+            print(self._last_line)
+            return None
+        return rgb_frame(self._history, self.config.n_agents, self.config.tau, self.config.mac)
+
+    def state(self) -> np.ndarray:
+        """Global state (see the class docstring), shape ``state_space.shape``."""
+        if self.core.step_count < 0:
+            raise RuntimeError("state() called before reset()")
+        return self.core.state()[0]
+
+    def close(self) -> None:
+        """Nothing to release (rendering uses off-screen matplotlib figures)."""
+
+
+def parallel_env(**config: Any) -> ConsensusParallelEnv:
+    """Create the PettingZoo parallel environment; keywords as in :class:`ConsensusParallelEnv`."""
+    return ConsensusParallelEnv(**config)
+
+
+def env(**config: Any):
+    """Create the AEC form of the environment (PettingZoo's ``parallel_to_aec`` of :func:`parallel_env`)."""
+    return parallel_to_aec(parallel_env(**config))
+
+
+raw_env = parallel_env

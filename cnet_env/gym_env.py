@@ -1,0 +1,93 @@
+"""Gymnasium face: one centralised controller choosing the joint action from the global state."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import ConsensusCore
+from cnet_env.env import step_infos
+from cnet_env.render import History, ansi_line, rgb_frame
+from cnet_env.streams import EpisodeSeeds
+
+
+class ConsensusGymEnv(gymnasium.Env):
+    """Centralised single-agent view of the consensus system (``cnet_env/Consensus-v0``).
+
+    The physics, channel, reward and episode end are those of
+    :class:`~cnet_env.env.ConsensusParallelEnv` (same core, one copy); only the interface differs:
+
+    * action: ``MultiBinary(N)``, entry i = 1 asks agent i to transmit;
+    * observation: the global state, ``Box(N + 9N,)`` float32 (states centred on their mean, then every
+      agent's local observation);
+    * reward: the team reward; ``info`` has the unpenalised ``cost`` and the group counts (``attempts``,
+      ``starts``, ``deliveries``, ``losses``, ``collisions``, ``refusals``);
+    * ``terminated`` is always False, ``truncated`` becomes True after ``max_cycles`` steps.
+
+    Keyword arguments as for the PettingZoo env.
+    """
+
+    metadata = {"render_modes": ["human", "ansi", "rgb_array"], "render_fps": 10}
+
+    def __init__(self, **config: Any) -> None:
+        self.config = ConsensusConfig.from_kwargs(**config)
+        self.render_mode = self.config.render_mode
+        self.core = ConsensusCore(self.config, n_copies=1)
+        n = self.config.n_agents
+        self.action_space = spaces.MultiBinary(n)
+        low, high = self.core.state_bounds()
+        self.observation_space = spaces.Box(low, high, low.shape, np.float32)
+        self._agents = [f"agent_{i}" for i in range(n)]
+        self._seeds = EpisodeSeeds()
+        self._history = History()
+        self._last_line = ""
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode; the same ``seed`` gives the same episode."""
+        super().reset(seed=seed)
+        self.core.reset(seed=self._seeds.next(seed))
+        self._history.clear()
+        self._history.record(0.0, self.core.x[0], [])
+        self._last_line = ansi_line(0, 0.0, self.core.x[0], 0.0, "." * self.config.n_agents, False)
+        return self.core.state()[0], {}
+
+    def step(self, action: Any):
+        """Apply the joint action (``MultiBinary(N)``: N entries, each 0 or 1)."""
+        if self.core.step_count < 0:
+            raise RuntimeError("step() called before reset()")
+        if self.core.step_count >= self.config.max_cycles:
+            raise RuntimeError("step() called after the episode was truncated; call reset()")
+        joint = np.asarray(action)
+        if joint.shape != (self.config.n_agents,):
+            raise ValueError(f"action must have shape ({self.config.n_agents},), got {joint.shape}")
+        result = self.core.step(joint[None, :])
+        info = step_infos(result, 0, self._agents)[self._agents[0]]
+        for key in ("started", "refused", "delivered", "lost"):
+            info[key] = getattr(result, key)[0].copy()
+        truncated = self.core.step_count >= self.config.max_cycles
+        if self.render_mode is not None:
+            symbols = "".join(
+                "S" if s else ("R" if r else ".") for s, r in zip(result.started[0], result.refused[0])
+            )
+            self._history.record(self.core.time, self.core.x[0], [])
+            self._last_line = ansi_line(
+                self.core.step_count, self.core.time, self.core.x[0], float(result.cost[0]), symbols,
+                bool(self.core.in_flight[0] > 0),
+            )
+            if self.render_mode == "human":
+                print(self._last_line)
+        return self.core.state()[0], float(result.reward[0]), False, truncated, info
+
+    def render(self):
+        """``ansi``: the last step as text; ``rgb_array``: the recent trajectory; ``human``: prints the text."""
+        if self.render_mode == "ansi":
+            return self._last_line
+        if self.render_mode == "rgb_array":
+            return rgb_frame(self._history, self.config.n_agents, self.config.tau, self.config.mac)
+        if self.render_mode == "human":
+            print(self._last_line)
+        return None

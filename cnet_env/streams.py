@@ -1,0 +1,99 @@
+"""Per-copy random streams, drawn in blocks so that stepping many copies stays vectorised.
+
+Each copy of the system owns independent ``np.random.Generator`` streams spawned from one
+:class:`numpy.random.SeedSequence`: copy ``i`` of a run seeded with ``s`` sees the same noise whatever the
+number of copies, and no global RNG is ever touched. Drawing one copy at a time each step would cost a Python
+call per copy; instead each stream fills a block of many steps at once and the simulator reads one step's
+slice per call. Generators produce the same variates whether drawn in one block or one at a time, so the
+block size changes speed, never results.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SeedLike = int | np.random.SeedSequence | None
+
+# Aim for about this many variates per refill across all copies: big enough to amortise the Python loop over
+# generators, small enough to stay in cache-friendly memory (8 MiB of float64).
+_TARGET_BLOCK_VARIATES = 1 << 20
+_MAX_BLOCK_STEPS = 1024
+
+
+def seed_sequence(seed: SeedLike) -> np.random.SeedSequence:
+    """Turn a user seed into a :class:`~numpy.random.SeedSequence` (``None``: fresh OS entropy).
+
+    :param seed: ``None``, a non-negative int, or a SeedSequence
+    :return: the SeedSequence
+    """
+    if isinstance(seed, np.random.SeedSequence):
+        return seed
+    if seed is None:
+        return np.random.SeedSequence()
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be None, a non-negative int or a SeedSequence, got {type(seed).__name__}")
+    if seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed}")
+    return np.random.SeedSequence(int(seed))
+
+
+class BlockStream:
+    """One kind of variate (standard normal or uniform on [0, 1)) for ``n_copies`` × ``width`` per step.
+
+    :param generators: one generator per copy
+    :param width: variates per copy per step
+    :param kind: ``"normal"`` or ``"uniform"``
+    """
+
+    def __init__(self, generators: list[np.random.Generator], width: int, kind: str) -> None:
+        self._generators = generators
+        self._width = width
+        self._kind = kind
+        n_copies = len(generators)
+        self._block = int(max(1, min(_MAX_BLOCK_STEPS, _TARGET_BLOCK_VARIATES // max(1, n_copies * width))))
+        self._buffer = np.empty((n_copies, self._block, width))
+        self._next = self._block
+
+    def _refill(self) -> None:
+        draw = "standard_normal" if self._kind == "normal" else "random"
+        for i, generator in enumerate(self._generators):
+            getattr(generator, draw)(out=self._buffer[i])
+        self._next = 0
+
+    def draw(self) -> np.ndarray:
+        """Return this step's variates, shape ``(n_copies, width)`` (a view, valid until the next refill)."""
+        if self._next == self._block:
+            self._refill()
+        out = self._buffer[:, self._next, :]
+        self._next += 1
+        return out
+
+
+def spawn_generators(seed: SeedLike, n_copies: int, n_streams: int) -> list[list[np.random.Generator]]:
+    """Spawn ``n_streams`` independent generators for each of ``n_copies`` copies from one seed.
+
+    :param seed: the run's seed
+    :param n_copies: number of copies
+    :param n_streams: streams per copy (e.g. noise and channel)
+    :return: ``streams[k][i]`` is stream ``k`` of copy ``i``
+    """
+    per_copy = seed_sequence(seed).spawn(n_copies)
+    children = [copy_seq.spawn(n_streams) for copy_seq in per_copy]
+    return [[np.random.Generator(np.random.PCG64(children[i][k])) for i in range(n_copies)] for k in range(n_streams)]
+
+
+class EpisodeSeeds:
+    """Seeds of successive episodes, Gymnasium style.
+
+    ``reset(seed=s)`` restarts the sequence (two resets with the same seed give the same episode); a reset
+    without a seed takes the next child of the current sequence (a fresh, still reproducible episode).
+    """
+
+    def __init__(self) -> None:
+        self._sequence: np.random.SeedSequence | None = None
+
+    def next(self, seed: SeedLike) -> np.random.SeedSequence:
+        """Return the seed of the next episode, restarting the sequence where ``seed`` is given."""
+        if seed is not None or self._sequence is None:
+            self._sequence = seed_sequence(seed)
+        return self._sequence.spawn(1)[0]
