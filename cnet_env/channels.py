@@ -33,6 +33,7 @@ class Channel:
         self.config = config
         self.n_agents = config.n_agents
         self.tau_steps = config.tau_steps
+        self._always = (np.zeros(self.n_agents), np.ones(self.n_agents))
 
     def reset(self, n_copies: int) -> None:
         """Forget all channel-internal state (queues) for a new episode of ``n_copies`` copies."""
@@ -68,7 +69,7 @@ class Channel:
         :return: ``(wait, can_start)``, each ``(N,)``: time until the agent's next start opportunity and
             1.0 where it may start at this step
         """
-        return np.zeros(self.n_agents), np.ones(self.n_agents)
+        return self._always
 
     def pending(self) -> np.ndarray | None:
         """``(R, N)`` bool of requests waiting for a later start (slotted ALOHA), or ``None``."""

@@ -126,7 +126,11 @@ class ConsensusCore:
         # cost of the bridge fluctuation around the straight line: E ∫ ξᵀLξ = tr(L)·dt²/6, tr(L) = N(N−1)
         self._bridge_cost = n * (n - 1) * self.dt**2 / 6.0
         self._sqrt_dt = np.sqrt(self.dt)
-        self._obs = np.zeros((r, n, OBS_DIM), dtype=np.float32)
+        self._ones = np.ones(n)
+        self._no_agents = np.zeros((r, n), dtype=bool)
+        self._no_agents.flags.writeable = False
+        self._no_copies = np.zeros(r, dtype=np.int64)
+        self._no_copies.flags.writeable = False
         self._all_copies = np.arange(r)
         self.step_count = -1  # not reset yet
 
@@ -139,7 +143,7 @@ class ConsensusCore:
         """
         r, n, q = self.n_copies, self.n_agents, self.tau_steps
         noise_gens, channel_gens = spawn_generators(seed, r, 2)
-        self._noise = BlockStream(noise_gens, n, "normal")
+        self._noise = BlockStream(noise_gens, n, "normal", scale=self._sqrt_dt)
         self._uniforms = BlockStream(channel_gens, n, "uniform") if self.channel.needs_uniforms else None
         self.x = np.zeros((r, n))
         self.e = np.zeros((r, n))
@@ -177,15 +181,15 @@ class ConsensusCore:
         q = self.tau_steps
 
         started, refused = self.channel.admit(want, k)
-        n_started = started.sum(axis=1)
-        any_start = n_started > 0
+        # one uniform per copy × agent every step, used or not, so a copy's draws never depend on others
         uniforms = self._uniforms.draw() if self._uniforms is not None else None
-        lost_new, spoil = self.channel.lose(started, n_started, self.in_flight, uniforms)
-        if spoil is not None and spoil.any():
-            self._ring_lost[:, spoil, :] = True
-
-        slot = k % q
-        if any_start.any():
+        # most steps start nothing anywhere: one global test skips the channel's loss logic then
+        if started.any():
+            n_started = self._count_rows(started)
+            lost_new, spoil = self.channel.lose(started, n_started, self.in_flight, uniforms)
+            if spoil is not None and spoil.any():
+                self._ring_lost[:, spoil, :] = True
+            slot = k % q
             self._ring_sent[slot] = started
             if lost_new is None:
                 self._ring_lost[slot] = False
@@ -195,12 +199,15 @@ class ConsensusCore:
             self._ring_any[slot] = True
             self.in_flight += n_started
             self.own_in_flight += started
+            any_start = n_started > 0
             self.e[any_start] = 0.0
             self.last_start_step[any_start] = k
+        else:
+            n_started = self._no_copies
         np.copyto(self.e_step_start, self.e)
 
         # exact noise over the step and the bridge expectation of ∫ xᵀLx given the end points
-        dw = self._noise.draw() * self._sqrt_dt
+        dw = self._noise.draw()
         x0 = self.x
         x1 = x0 + dw
         self.e += dw
@@ -210,25 +217,32 @@ class ConsensusCore:
         self.step_count = k + 1
 
         delivered, lost = self._arrivals((k + 1) % q)
-        n_delivered = delivered.sum(axis=1)
-        n_lost = lost.sum(axis=1)
+        if delivered is self._no_agents:
+            n_delivered = n_lost = self._no_copies
+        else:
+            n_delivered = self._count_rows(delivered)
+            n_lost = self._count_rows(lost)
         reward = -cost
         if self.config.comm_cost:
             reward = reward - self.config.comm_cost * n_started
         return StepResult(
             cost=cost,
             reward=reward,
-            attempts=want.sum(axis=1),
+            attempts=self._count_rows(want) if want.any() else self._no_copies,
             starts=n_started,
-            refusals=np.zeros(self.n_copies, dtype=np.int64) if refused is None else refused.sum(axis=1),
+            refusals=self._count_rows(refused) if refused is not None and refused.any() else self._no_copies,
             deliveries=n_delivered,
             losses=n_lost,
-            collisions=n_lost if self.channel.collides else np.zeros_like(n_lost),
+            collisions=n_lost if self.channel.collides else self._no_copies,
             started=started,
-            refused=np.zeros_like(want) if refused is None else refused,
+            refused=self._no_agents if refused is None else refused,
             delivered=delivered,
             lost=lost,
         )
+
+    def _count_rows(self, mask: np.ndarray) -> np.ndarray:
+        # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows
+        return (mask @ self._ones).astype(np.int64)
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
         actions = np.asarray(actions)
@@ -245,21 +259,23 @@ class ConsensusCore:
         return want
 
     def _step_cost(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-        # aᵀLb = N·(a − ā)·(b − b̄); E∫₀ʰ xᵀLx = h/3·(aᵀLa + aᵀLb + bᵀLb) + tr(L)·h²/6 for a Brownian bridge
-        c0 = x0 - x0.mean(axis=1, keepdims=True)
-        c1 = x1 - x1.mean(axis=1, keepdims=True)
-        quad = np.einsum("ij,ij->i", c0, c0 + c1) + np.einsum("ij,ij->i", c1, c1)
-        return (self.n_agents * self.dt / 3.0) * quad + self._bridge_cost
+        # E∫₀ʰ xᵀLx = h/3·(aᵀLa + aᵀLb + bᵀLb) + tr(L)·h²/6 for a Brownian bridge from a to b, and
+        # aᵀLa + aᵀLb + bᵀLb = N·(a·a + a·b + b·b) − (Σa)² − Σa·Σb − (Σb)² (L = N·I − 11ᵀ)
+        # row sums as BLAS matrix-vector products: much faster than reductions over short rows
+        s0 = x0 @ self._ones
+        s1 = x1 @ self._ones
+        dots = (x0 * (x0 + x1) + x1 * x1) @ self._ones
+        quad = self.n_agents * dots - (s0 * s0 + s0 * s1 + s1 * s1)
+        return (self.dt / 3.0) * quad + self._bridge_cost
 
     def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
         """Deliver (or drop) the packets due now: those in ring ``slot``. Returns ``(delivered, lost)``."""
         if not self._ring_any[slot]:
-            no = np.zeros((self.n_copies, self.n_agents), dtype=bool)
-            return no, no
+            return self._no_agents, self._no_agents
         sent = self._ring_sent[slot]
         lost = sent & self._ring_lost[slot]
         delivered = sent & ~lost
-        copies = np.flatnonzero(delivered.any(axis=1))
+        copies = np.flatnonzero(self._count_rows(delivered))
         if copies.size:
             snap = self._ring_snap[slot, copies]
             d = delivered[copies].astype(float)
@@ -281,7 +297,7 @@ class ConsensusCore:
 
         See :data:`OBS_NAMES` and :data:`OBS_DOC`.
         """
-        obs = self._obs
+        obs = np.empty((self.n_copies, self.n_agents, OBS_DIM), dtype=np.float32)
         k = self.step_count
         obs[:, :, OBS_E] = self.e
         obs[:, :, OBS_E_STEP_START] = self.e_step_start
@@ -294,7 +310,7 @@ class ConsensusCore:
         obs[:, :, OBS_CAN_START] = can_start
         pending = self.channel.pending()
         obs[:, :, OBS_PENDING] = 0.0 if pending is None else pending
-        return obs.copy()
+        return obs
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""

@@ -31,22 +31,21 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     group = {"cost": float(result.cost[copy])}
     for key in GROUP_INFO_KEYS:
         group[key] = int(getattr(result, key)[copy])
-    started, refused = result.started[copy], result.refused[copy]
-    delivered, lost = result.delivered[copy], result.lost[copy]
+    started, refused = result.started[copy].tolist(), result.refused[copy].tolist()
+    delivered, lost = result.delivered[copy].tolist(), result.lost[copy].tolist()
     return {
-        agent: {
-            **group,
-            "started": bool(started[i]),
-            "refused": bool(refused[i]),
-            "delivered": bool(delivered[i]),
-            "lost": bool(lost[i]),
-        }
+        agent: {**group, "started": started[i], "refused": refused[i], "delivered": delivered[i], "lost": lost[i]}
         for i, agent in enumerate(agents)
     }
 
 
+_INTEGER_TYPES = (int, bool, np.int64, np.int32, np.bool_, np.uint8, np.int8)
+
+
 def parse_action(agent: str, action: Any) -> bool:
     """Validate one agent's action (0 = silent, 1 = transmit) and return it as a bool."""
+    if type(action) in _INTEGER_TYPES and (action == 0 or action == 1):  # fast path for Discrete samples
+        return bool(action)
     value = np.asarray(action)
     if value.shape != () or not (np.issubdtype(value.dtype, np.number) or value.dtype == bool):
         raise TypeError(f"action of {agent} must be a scalar 0 or 1, got {action!r}")

@@ -15,8 +15,8 @@ import numpy as np
 SeedLike = int | np.random.SeedSequence | None
 
 # Aim for about this many variates per refill across all copies: big enough to amortise the Python loop over
-# generators, small enough to stay in cache-friendly memory (8 MiB of float64).
-_TARGET_BLOCK_VARIATES = 1 << 20
+# generators (about 2 µs per call), small enough to keep the buffer modest (32 MiB of float64).
+_TARGET_BLOCK_VARIATES = 1 << 22
 _MAX_BLOCK_STEPS = 1024
 
 
@@ -43,12 +43,14 @@ class BlockStream:
     :param generators: one generator per copy
     :param width: variates per copy per step
     :param kind: ``"normal"`` or ``"uniform"``
+    :param scale: factor applied to every variate (e.g. √dt for Brownian increments), once per block
     """
 
-    def __init__(self, generators: list[np.random.Generator], width: int, kind: str) -> None:
+    def __init__(self, generators: list[np.random.Generator], width: int, kind: str, scale: float = 1.0) -> None:
         self._generators = generators
         self._width = width
         self._kind = kind
+        self._scale = scale
         n_copies = len(generators)
         self._block = int(max(1, min(_MAX_BLOCK_STEPS, _TARGET_BLOCK_VARIATES // max(1, n_copies * width))))
         self._buffer = np.empty((n_copies, self._block, width))
@@ -58,6 +60,8 @@ class BlockStream:
         draw = "standard_normal" if self._kind == "normal" else "random"
         for i, generator in enumerate(self._generators):
             getattr(generator, draw)(out=self._buffer[i])
+        if self._scale != 1.0:
+            self._buffer *= self._scale
         self._next = 0
 
     def draw(self) -> np.ndarray:
