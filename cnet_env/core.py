@@ -13,9 +13,15 @@ Time line of one step ``k`` (decision instants are ``k·dt``):
    the-last-start ``e`` restarts from 0 in every copy where something started;
 4. the noise over ``[k·dt, (k+1)·dt)`` is drawn exactly (Gaussian increments of variance ``dt``) and the
    step cost ∫ xᵀLx dt is the Brownian-bridge expectation given the step's end points (unbiased for any dt);
-5. at ``(k+1)·dt`` the packets started at step ``k + 1 − τ/dt`` arrive, unless lost: a packet from agent ``j``
-   started at ``s`` makes every agent ``i ≠ j`` jump by ``x_j(s) − x_i(s)`` (the paper's eq. (3); simultaneous
-   arrivals add up).
+5. at ``(k+1)·dt`` the packets started at step ``s = k + 1 − τ/dt`` arrive, unless lost. An arrival resets
+   the group to consensus with stale information: every agent ``i`` (sender included) takes the value
+   ``x_j(s) + w_i``, where ``x_j(s)`` is the state the sender broadcast and ``w_i`` the noise ``i`` collected
+   since ``s``. When no other packet arrived during ``(s, s + τ)`` this is exactly the paper's eq. (3), a jump of
+   ``x_j(s) − x_i(s)`` for every ``i ≠ j`` and none for the sender; it also keeps MODEL.md's defining property
+   (right after an arrival every difference ``x_i − x_k`` is the noise ``i`` and ``k`` collected since ``s``) when
+   packets overlap, which only the ``ideal`` and ``bernoulli`` channels deliver: there, literal superposition of
+   eq. (3)'s jumps would subtract stale differences twice and drive the states unstable. Packets started at the
+   same step arrive together; the group then takes the mean of their senders' broadcast states.
 """
 
 from __future__ import annotations
@@ -149,13 +155,22 @@ class ConsensusCore:
         self.e = np.zeros((r, n))
         self.e_step_start = np.zeros((r, n))
         self.last_increment = np.zeros((r, n))
-        # packets in flight, indexed by start step mod τ/dt: sender masks, state snapshots, loss flags
+        # x = (noise collected since the episode start) + (sum of the control jumps); keeping the jumps lets an
+        # arrival recover each agent's noise since the send without tracking the noise every step
+        self._jumps = np.zeros((r, n))
+        # packets in flight, indexed by start step mod τ/dt: senders, loss flags, broadcast states, the senders'
+        # noise totals at the start, counts per copy, and the start step of each slot
         self._ring_sent = np.zeros((q, r, n), dtype=bool)
         self._ring_lost = np.zeros((q, r, n), dtype=bool)
         self._ring_snap = np.zeros((q, r, n))
+        self._ring_noise = np.zeros((q, r, n))
+        self._ring_count = np.zeros((q, r), dtype=np.int64)
+        self._ring_start = np.zeros(q, dtype=np.int64)
         self._ring_any = np.zeros(q, dtype=bool)
+        # last step at which a start spoiled every packet in flight (pure ALOHA collisions), per copy
+        self._spoil_step = np.full(r, -1, dtype=np.int64)
         self.in_flight = np.zeros(r, dtype=np.int64)
-        self.own_in_flight = np.zeros((r, n), dtype=np.int64)
+        self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
         self.channel.reset(r)
@@ -187,8 +202,8 @@ class ConsensusCore:
         if started.any():
             n_started = self._count_rows(started)
             lost_new, spoil = self.channel.lose(started, n_started, self.in_flight, uniforms)
-            if spoil is not None and spoil.any():
-                self._ring_lost[:, spoil, :] = True
+            if spoil is not None:
+                self._spoil_step[spoil] = k
             slot = k % q
             self._ring_sent[slot] = started
             if lost_new is None:
@@ -196,6 +211,9 @@ class ConsensusCore:
             else:
                 self._ring_lost[slot] = lost_new
             np.copyto(self._ring_snap[slot], self.x)
+            np.subtract(self.x, self._jumps, out=self._ring_noise[slot])
+            self._ring_count[slot] = n_started
+            self._ring_start[slot] = k
             self._ring_any[slot] = True
             self.in_flight += n_started
             self.own_in_flight += started
@@ -216,12 +234,7 @@ class ConsensusCore:
         self.x = x1
         self.step_count = k + 1
 
-        delivered, lost = self._arrivals((k + 1) % q)
-        if delivered is self._no_agents:
-            n_delivered = n_lost = self._no_copies
-        else:
-            n_delivered = self._count_rows(delivered)
-            n_lost = self._count_rows(lost)
+        delivered, lost, n_delivered, n_lost = self._arrivals((k + 1) % q)
         reward = -cost
         if self.config.comm_cost:
             reward = reward - self.config.comm_cost * n_started
@@ -249,7 +262,7 @@ class ConsensusCore:
         if actions.shape != (self.n_copies, self.n_agents):
             raise ValueError(f"actions must have shape {(self.n_copies, self.n_agents)}, got {actions.shape}")
         if actions.dtype == bool:
-            return actions
+            return actions.copy()  # the result's masks must not alias the caller's buffer
         if not np.issubdtype(actions.dtype, np.number):
             raise TypeError(f"actions must be 0/1 numbers or bools, got dtype {actions.dtype}")
         want = actions == 1
@@ -268,28 +281,38 @@ class ConsensusCore:
         quad = self.n_agents * dots - (s0 * s0 + s0 * s1 + s1 * s1)
         return (self.dt / 3.0) * quad + self._bridge_cost
 
-    def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
-        """Deliver (or drop) the packets due now: those in ring ``slot``. Returns ``(delivered, lost)``."""
+    def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Deliver (or drop) the packets due now, those in ring ``slot``.
+
+        :return: ``(delivered, lost)`` masks ``(R, N)`` and their per-copy counts
+        """
         if not self._ring_any[slot]:
-            return self._no_agents, self._no_agents
+            return self._no_agents, self._no_agents, self._no_copies, self._no_copies
+        self._ring_any[slot] = False  # every field of the slot is overwritten by its next use
         sent = self._ring_sent[slot]
         lost = sent & self._ring_lost[slot]
-        delivered = sent & ~lost
-        copies = np.flatnonzero(self._count_rows(delivered))
+        spoiled = self._spoil_step > self._ring_start[slot]
+        if spoiled.any():
+            lost |= sent & spoiled[:, None]
+        n_due = self._ring_count[slot]
+        if lost.any():
+            delivered = sent & ~lost
+            n_delivered = self._count_rows(delivered)
+        else:
+            delivered, n_delivered = sent.copy(), n_due.copy()
+        copies = np.flatnonzero(n_delivered)
         if copies.size:
-            snap = self._ring_snap[slot, copies]
-            d = delivered[copies].astype(float)
-            # Σ_{j delivered, j≠i} (x_j(s) − x_i(s)) = Σ_j d_j x_j(s) − (Σ_j d_j)·x_i(s)
-            jump = (d * snap).sum(axis=1, keepdims=True) - d.sum(axis=1, keepdims=True) * snap
-            self.x[copies] += jump
+            d = delivered[copies]
+            # a row reduction, not a BLAS product: its rounding must not depend on the number of copies
+            consensus = (self._ring_snap[slot, copies] * d).sum(axis=1) / n_delivered[copies]
+            noise_now = self.x[copies] - self._jumps[copies]
+            x_new = consensus[:, None] + (noise_now - self._ring_noise[slot, copies])
+            self._jumps[copies] = x_new - noise_now
+            self.x[copies] = x_new
             self.last_arrival_step[copies] = self.step_count
-        n_due = sent.sum(axis=1)
         self.in_flight -= n_due
         self.own_in_flight -= sent
-        self._ring_sent[slot] = False
-        self._ring_lost[slot] = False
-        self._ring_any[slot] = False
-        return delivered, lost
+        return delivered, lost, n_delivered, n_due - n_delivered
 
     # ------------------------------------------------------------------ what agents know
     def observe(self) -> np.ndarray:
