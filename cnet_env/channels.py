@@ -28,6 +28,8 @@ class Channel:
     collides: ClassVar[bool] = False
     #: whether the channel needs one uniform variate per copy × agent per step
     needs_uniforms: ClassVar[bool] = False
+    #: whether :meth:`access` is the same at every step (lets the core skip rewriting it)
+    static_access: ClassVar[bool] = True
 
     def __init__(self, config: ConsensusConfig) -> None:
         self.config = config
@@ -120,6 +122,7 @@ class SlottedAlohaChannel(Channel):
 
     name = "slotted_aloha"
     collides = True
+    static_access = False
 
     def reset(self, n_copies: int) -> None:  # noqa: D102
         self._queued = np.zeros((n_copies, self.n_agents), dtype=bool)
@@ -152,6 +155,7 @@ class TdmaChannel(Channel):
     """
 
     name = "tdma"
+    static_access = False
 
     def __init__(self, config: ConsensusConfig) -> None:
         super().__init__(config)

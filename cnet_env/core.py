@@ -174,6 +174,10 @@ class ConsensusCore:
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
         self.channel.reset(r)
+        self._obs64 = np.zeros((r, n, OBS_DIM))
+        wait, can_start = self.channel.access(0)
+        self._obs64[:, :, OBS_ACCESS_WAIT] = wait
+        self._obs64[:, :, OBS_CAN_START] = can_start
         self.step_count = 0
         return self.observe()
 
@@ -220,6 +224,7 @@ class ConsensusCore:
             any_start = n_started > 0
             self.e[any_start] = 0.0
             self.last_start_step[any_start] = k
+            self._refresh_channel_flags()
         else:
             n_started = self._no_copies
         np.copyto(self.e_step_start, self.e)
@@ -273,12 +278,15 @@ class ConsensusCore:
 
     def _step_cost(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
         # E∫₀ʰ xᵀLx = h/3·(aᵀLa + aᵀLb + bᵀLb) + tr(L)·h²/6 for a Brownian bridge from a to b, and
-        # aᵀLa + aᵀLb + bᵀLb = N·(a·a + a·b + b·b) − (Σa)² − Σa·Σb − (Σb)² (L = N·I − 11ᵀ)
+        # aᵀLa + aᵀLb + bᵀLb = ¾·Q(a + b) + ¼·Q(b − a) with Q(v) = vᵀLv = N·v·v − (Σv)² (L = N·I − 11ᵀ)
+        p = x0 + x1
+        w = x1 - x0
         # row sums as BLAS matrix-vector products: much faster than reductions over short rows
-        s0 = x0 @ self._ones
-        s1 = x1 @ self._ones
-        dots = (x0 * (x0 + x1) + x1 * x1) @ self._ones
-        quad = self.n_agents * dots - (s0 * s0 + s0 * s1 + s1 * s1)
+        sp = p @ self._ones
+        sw = w @ self._ones
+        quad = 0.75 * (self.n_agents * ((p * p) @ self._ones) - sp * sp) + 0.25 * (
+            self.n_agents * ((w * w) @ self._ones) - sw * sw
+        )
         return (self.dt / 3.0) * quad + self._bridge_cost
 
     def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -312,6 +320,7 @@ class ConsensusCore:
             self.last_arrival_step[copies] = self.step_count
         self.in_flight -= n_due
         self.own_in_flight -= sent
+        self._refresh_channel_flags()
         return delivered, lost, n_delivered, n_due - n_delivered
 
     # ------------------------------------------------------------------ what agents know
@@ -320,20 +329,25 @@ class ConsensusCore:
 
         See :data:`OBS_NAMES` and :data:`OBS_DOC`.
         """
-        obs = np.empty((self.n_copies, self.n_agents, OBS_DIM), dtype=np.float32)
+        obs = self._obs64  # entries that change only at channel events are kept up to date there
         k = self.step_count
         obs[:, :, OBS_E] = self.e
         obs[:, :, OBS_E_STEP_START] = self.e_step_start
         obs[:, :, OBS_TIME_SINCE_START] = ((k - self.last_start_step) * self.dt)[:, None]
-        obs[:, :, OBS_BUSY] = (self.in_flight > 0)[:, None]
         obs[:, :, OBS_TIME_SINCE_ARRIVAL] = ((k - self.last_arrival_step) * self.dt)[:, None]
-        obs[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
-        wait, can_start = self.channel.access(k)
-        obs[:, :, OBS_ACCESS_WAIT] = wait
-        obs[:, :, OBS_CAN_START] = can_start
+        if not self.channel.static_access:
+            wait, can_start = self.channel.access(k)
+            obs[:, :, OBS_ACCESS_WAIT] = wait
+            obs[:, :, OBS_CAN_START] = can_start
         pending = self.channel.pending()
-        obs[:, :, OBS_PENDING] = 0.0 if pending is None else pending
-        return obs
+        if pending is not None:
+            obs[:, :, OBS_PENDING] = pending
+        return obs.astype(np.float32)
+
+    def _refresh_channel_flags(self) -> None:
+        # busy and own-in-flight change only when a packet starts or comes due
+        self._obs64[:, :, OBS_BUSY] = (self.in_flight > 0)[:, None]
+        self._obs64[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""

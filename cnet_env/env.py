@@ -28,15 +28,18 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     :return: ``{agent: info}``; each info has the unpenalised ``cost``, the group counts of
         :data:`GROUP_INFO_KEYS`, and what the agent itself did (``started``, ``refused``, ``delivered``, ``lost``)
     """
-    group = {"cost": float(result.cost[copy])}
+    info = {"cost": float(result.cost[copy])}
     for key in GROUP_INFO_KEYS:
-        group[key] = int(getattr(result, key)[copy])
-    started, refused = result.started[copy].tolist(), result.refused[copy].tolist()
-    delivered, lost = result.delivered[copy].tolist(), result.lost[copy].tolist()
-    return {
-        agent: {**group, "started": started[i], "refused": refused[i], "delivered": delivered[i], "lost": lost[i]}
-        for i, agent in enumerate(agents)
-    }
+        info[key] = int(getattr(result, key)[copy])
+    info.update(started=False, refused=False, delivered=False, lost=False)
+    infos = dict(zip(agents, map(dict.copy, [info] * len(agents))))
+    # only the few agents that did something need their own flags set (copying one template is much cheaper);
+    # the group counts say which masks have any entry at all
+    for flag, count in (("started", "starts"), ("refused", "refusals"), ("delivered", "deliveries"), ("lost", "losses")):
+        if info[count]:
+            for i in np.flatnonzero(getattr(result, flag)[copy]).tolist():
+                infos[agents[i]][flag] = True
+    return infos
 
 
 _INTEGER_TYPES = (int, bool, np.int64, np.int32, np.bool_, np.uint8, np.int8)
@@ -156,6 +159,7 @@ class ConsensusParallelEnv(ParallelEnv):
         """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.streams.EpisodeSeeds`)."""
         obs = self.core.reset(seed=self._seeds.next(seed))[0]
         self.agents = self.possible_agents[:]
+        self._live_keys = dict.fromkeys(self.agents).keys()
         self._history.clear()
         self._last_line = ansi_line(0, 0.0, self.core.x[0], 0.0, "." * self.config.n_agents, False)
         if self.render_mode is not None:
@@ -166,13 +170,18 @@ class ConsensusParallelEnv(ParallelEnv):
         """Advance one decision period; ``actions`` must name every live agent exactly once."""
         if not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        unknown = set(actions) - set(self.agents)
-        if unknown:
-            raise KeyError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {self.agents}")
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
+        if actions.keys() != self._live_keys:
+            unknown = set(actions) - set(self.agents)
+            if unknown:
+                raise KeyError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {self.agents}")
+            missing = [a for a in self.agents if a not in actions]
             raise KeyError(f"actions missing for agent(s) {missing}")
-        want = np.array([[parse_action(a, actions[a]) for a in self.possible_agents]])
+        values = [actions[a] for a in self.possible_agents]
+        joint = np.array(values) if all(type(v) in _INTEGER_TYPES for v in values) else None
+        if joint is None or not ((joint == 0) | (joint == 1)).all():
+            # slow path, only for unusual action types or invalid values: per-agent checks and clear errors
+            joint = np.array([parse_action(a, v) for a, v in zip(self.possible_agents, values)])
+        want = (joint == 1)[None, :]
         result = self.core.step(want)
         obs = self.core.observe()[0]
         reward = float(result.reward[0])
