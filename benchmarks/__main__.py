@@ -1,0 +1,138 @@
+"""Run the benchmark sections, print every figure with its reference and ratio, and save them as JSON.
+
+Examples::
+
+    python -m benchmarks                       # everything (the reproduction takes its own minutes)
+    python -m benchmarks --skip reproduce      # everything else, about 2-4 minutes on 2 cores
+    python -m benchmarks --only core,scaling   # some sections
+    python -m benchmarks --quick --json /tmp/b.json   # smoke run with tiny sizes (seconds)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import ModuleType
+
+from benchmarks import batched_core, pettingzoo_face, reproduction, scaling, training
+from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
+
+#: the sections, in the order they run
+SECTIONS: dict[str, ModuleType] = {
+    module.NAME: module for module in (pettingzoo_face, batched_core, scaling, training, reproduction)
+}
+DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
+
+
+def parse_sections(values: Sequence[str] | None, flag: str) -> list[str]:
+    """Split ``--only a,b --only c`` into names and check every one is a section."""
+    names = [name.strip() for value in values or () for name in value.split(",") if name.strip()]
+    unknown = [name for name in names if name not in SECTIONS]
+    if unknown:
+        raise SystemExit(f"{flag}: unknown section(s) {unknown}; sections are {list(SECTIONS)}")
+    return names
+
+
+def run_section(run: Callable[[Settings], Section], settings: Settings) -> Section:
+    """Run one section, timing it and noting the machine's load before and after."""
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    start = time.perf_counter()
+    section = run(settings)
+    section.wall_s = time.perf_counter() - start
+    load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    section.load_average = (load_before, load_after)
+    return section
+
+
+def print_section(section: Section) -> None:
+    """Print a section's figures (or its summary notes) and status."""
+    print(f"\n== {section.name}: {section.title}")
+    if section.status != "ok":
+        print(f"  {section.status}")
+    if section.print_figures:
+        for figure in section.figures:
+            print("\n".join(figure.lines()))
+    for note in section.notes:
+        print(note if note.startswith("  ") else f"  {note}")
+    load = ""
+    if section.load_average is not None:
+        load = f", load average {section.load_average[0]:.1f} -> {section.load_average[1]:.1f}"
+    print(f"  ({section.wall_s:.1f} s{load})")
+    sys.stdout.flush()
+
+
+def print_goals(results: dict[str, dict]) -> None:
+    """Summarise every figure that has a goal: the figure, the target and whether it is met."""
+    lines = []
+    for name, section in results.items():
+        for figure in section["figures"]:
+            goal = figure.get("goal")
+            if goal is None:
+                continue
+            if goal["kind"] == "ratio_at_least":
+                measured, target = f"{figure['ratio']:.3f}x", f">= {goal['value']:.2f}x"
+            else:
+                measured, target = f"{figure['subject']['median']:.4g}", f"<= {goal['value']:g}"
+            verdict = "MET" if goal["met"] else "MISSED"
+            lines.append(f"  {verdict:<6} {name}: {figure['name']}: {measured} (goal {target})")
+    if lines:
+        print("\n== goals")
+        print("\n".join(lines))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status (1 if a section failed with an exception)."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny sizes and short repetitions (CI smoke run)")
+    parser.add_argument("--only", action="append", metavar="SECTION", help=f"run only these ({', '.join(SECTIONS)})")
+    parser.add_argument("--skip", action="append", metavar="SECTION", help="leave these sections out")
+    parser.add_argument("--json", type=Path, default=DEFAULT_JSON, help=f"output file (default {DEFAULT_JSON})")
+    parser.add_argument("--repeats", type=int, default=None, help="repetitions per fast measure (default 7)")
+    args = parser.parse_args(argv)
+
+    only = parse_sections(args.only, "--only") or list(SECTIONS)
+    skip = set(parse_sections(args.skip, "--skip"))
+    settings = Settings.make(args.quick, args.repeats)
+    info = machine_info()
+    print(
+        f"machine: {info['cpu_model']}, {info['usable_cores']} usable cores, python {info['python']}, "
+        f"numpy {info['numpy']}, torch {info['torch']} ({info.get('torch_threads')} threads), "
+        f"load {info['load_average_1m']:.2f}"
+        + ("  [QUICK: tiny sizes, figures are not meaningful]" if settings.quick else "")
+    )
+
+    failed = False
+    results: dict[str, dict] = {}
+    for name in only:
+        if name in skip:
+            continue
+        try:
+            section = run_section(SECTIONS[name].run, settings)
+        except Exception as error:  # noqa: BLE001 (report and go on: one broken section must not hide the rest)
+            failed = True
+            traceback.print_exc()
+            section = Section(name, SECTIONS[name].TITLE, status=f"failed: {type(error).__name__}: {error}")
+        print_section(section)
+        results[name] = section.to_json()
+
+    print_goals(results)
+    output = {
+        "machine": info,
+        "settings": {"quick": settings.quick, "repeats": settings.repeats, "target_s": settings.target_s},
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "sections": results,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(output, indent=2) + "\n", encoding="utf-8")
+    print(f"\nfigures written to {args.json}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,108 @@
+"""Profile one batched step of the core (``step`` + ``observe``) and print its hot spots.
+
+Not part of ``python -m benchmarks``: profiling slows the code down, so its figures are shares of time, not
+speeds. Usage::
+
+    python -m benchmarks.profile_core                      # (4096, 12) and (1, 12), cProfile
+    python -m benchmarks.profile_core --shape 256x72 --steps 500
+    python -m benchmarks.profile_core --lines              # line-level, needs the line_profiler package
+
+cProfile lists functions by own time (numpy calls appear as ``{method ...}`` / ``{built-in ...}`` entries);
+``--lines`` times every line of ``ConsensusCore.step``, ``observe``, ``_step_cost``, ``_arrivals``, the
+channel's ``lose`` and the noise stream's ``draw``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+from collections.abc import Sequence
+
+from benchmarks.batched_core import core_workload
+from benchmarks.common import calibrate
+
+DEFAULT_SHAPES: tuple[tuple[int, int], ...] = ((4096, 12), (1, 12))
+
+
+def parse_shape(text: str) -> tuple[int, int]:
+    """``"4096x12"`` -> ``(4096, 12)`` (copies × agents)."""
+    try:
+        copies, agents = (int(part) for part in text.lower().split("x"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"shape must look like COPIESxAGENTS, e.g. 4096x12, got {text!r}") from error
+    return copies, agents
+
+
+def default_steps(n_copies: int, n_agents: int) -> int:
+    """Steps giving about one second of unprofiled work (at least 200, so several noise-block refills)."""
+    return max(200, calibrate(core_workload(n_copies, n_agents), target_s=1.0))
+
+
+def profile_functions(n_copies: int, n_agents: int, steps: int, top: int) -> str:
+    """cProfile ``steps`` iterations; return the ``top`` functions by own time, with their share."""
+    workload = core_workload(n_copies, n_agents)
+    workload.run(50)  # warm-up
+    profiler = cProfile.Profile()
+    profiler.enable()
+    workload.run(steps)
+    profiler.disable()
+    stats = pstats.Stats(profiler)
+    total = sum(entry[2] for entry in stats.stats.values())  # type: ignore[attr-defined]
+    rows = sorted(stats.stats.items(), key=lambda item: item[1][2], reverse=True)  # type: ignore[attr-defined]
+    out = io.StringIO()
+    per_step = 1e6 * total / steps
+    out.write(f"cProfile, copies = {n_copies}, N = {n_agents}, {steps} steps: {per_step:.1f} µs/step (profiled)\n")
+    out.write(f"  {'own %':>6} {'cum %':>6} {'calls/step':>10}  function\n")
+    for (filename, line, name), (_, calls, own, cumulative, _) in rows[:top]:
+        where = name if filename == "~" else f"{filename.rsplit('/', 1)[-1]}:{line}({name})"
+        out.write(f"  {100 * own / total:6.1f} {100 * cumulative / total:6.1f} {calls / steps:10.2f}  {where}\n")
+    return out.getvalue()
+
+
+def profile_lines(n_copies: int, n_agents: int, steps: int) -> str:
+    """Line-level timing with ``line_profiler`` of the core's step and what it calls."""
+    from line_profiler import LineProfiler
+
+    from cnet_env import channels, core, streams
+
+    workload = core_workload(n_copies, n_agents)
+    workload.run(50)
+    profiler = LineProfiler()
+    for function in (
+        core.ConsensusCore.step,
+        core.ConsensusCore.observe,
+        core.ConsensusCore._step_cost,
+        core.ConsensusCore._arrivals,
+        core.ConsensusCore._check_actions,
+        channels.AlohaChannel.lose,
+        streams.BlockStream.draw,
+        streams.BlockStream._refill,
+    ):
+        profiler.add_function(function)
+    profiler.runcall(workload.run, steps)
+    out = io.StringIO()
+    out.write(f"line_profiler, copies = {n_copies}, N = {n_agents}, {steps} steps\n")
+    profiler.print_stats(stream=out, output_unit=1e-6, stripzeros=True)
+    return out.getvalue()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.profile_core", description=__doc__.split("\n")[0])
+    parser.add_argument("--shape", type=parse_shape, action="append", help="COPIESxAGENTS (repeatable)")
+    parser.add_argument("--steps", type=int, default=None, help="steps to profile (default: about 1 s of work)")
+    parser.add_argument("--top", type=int, default=25, help="functions to list")
+    parser.add_argument("--lines", action="store_true", help="line-level timing (needs line_profiler)")
+    args = parser.parse_args(argv)
+    for n_copies, n_agents in args.shape or DEFAULT_SHAPES:
+        steps = args.steps or default_steps(n_copies, n_agents)
+        print(profile_functions(n_copies, n_agents, steps, args.top))
+        if args.lines:
+            print(profile_lines(n_copies, n_agents, steps))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
