@@ -1,0 +1,525 @@
+"""Reproduce the paper's Fig. 1: normalised cost over network load, analytic curves and simulated points.
+
+Usage::
+
+    python -m baselines.reproduce                      # full run into results/fig1/ (about 2 minutes, 2 cores)
+    python -m baselines.reproduce --quick --out tmp    # reduced version for CI (well under a minute)
+
+Writes ``fig1.png``, ``fig1.pdf``, ``fig1_points.csv`` (every simulated point), ``fig1_curves.csv`` (the
+analytic curves) and ``fig1_summary.json`` (total wall time, widest 95 % confidence interval, settings).
+
+What is computed:
+
+* analytic curves (:mod:`cnet_env.theory`, no Monte Carlo): Theorem 3 (TT/TDMA, 1/(2ρ) + 1, the same for
+  every N) and Theorem 4 (ET/pure ALOHA) for N ∈ {2, 3, 6, 12, 72};
+* simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
+  Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
+  (:func:`cnet_env.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.sweeps.run_point` runs
+  :func:`cnet_env.evaluation.evaluate`).
+
+Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. At high
+load, where the cost is driven by long runs of lost packets and has a heavy tail, that can take far more
+simulation than the budget allows, so the budget (``--budget`` seconds of simulation on ``--workers``
+processes) is spent in two phases:
+
+1. a pilot: every point gets an equal share of 30 % of the budget (most low-load points finish here);
+2. the rest goes to the unfinished points (a point's standard error falls as 1/√work, estimated from the
+   pilot): first as many as possible are brought to the target, cheapest first; what is left makes the
+   widest CI of the others as small as possible. Each extension is a fresh run with its own seed.
+
+The two runs of a point are independent; they are pooled weighted by simulated copy-time (not by their
+estimated variances, which would bias heavy-tailed means). Work is planned with a fixed cost model of the
+simulator (seconds per step as a function of copies and agents, measured on a 2-core CI machine), so a run
+is reproducible from its seed and budget; the wall time it really took is measured and reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+#: Numbers of agents of the paper's Fig. 1.
+N_AGENTS_PAPER: tuple[int, ...] = (2, 3, 6, 12, 72)
+
+#: The simulated schemes: (label, policy, channel).
+SCHEMES: tuple[tuple[str, str, str], ...] = (
+    ("TT/TDMA", "tt", "tdma"),
+    ("ET/ALOHA", "et", "aloha"),
+    ("ET/Bernoulli(p_PA)", "et", "bernoulli"),
+)
+
+# Cost model of one simulated step, CPU seconds: a + R·(b + c·N) for ET (ConsensusCore + evaluate + the
+# trigger), TT about 0.75 of that; fitted on the 2-core CI machine (N = 2…72, R = 128…4096).
+_STEP_OVERHEAD_S = 130e-6
+_PER_COPY_S = 0.25e-6
+_PER_AGENT_S = 0.04e-6
+_TT_FACTOR = 0.75
+_PILOT_SHARE = 0.3
+_PLAN_MARGIN = 1.15
+#: TT/TDMA points may sit up to 4 % off the nominal ρ (plotted and compared at the simulated m/k): a slot of
+#: k ≈ 1/ρ steps instead of up to 100 makes them several times cheaper.
+TDMA_LOAD_RTOL = 0.04
+#: Fewest copies of a run (the standard error is estimated between copies).
+MIN_COPIES = 128
+
+
+@dataclass
+class Args:
+    """Command-line options of ``python -m baselines.reproduce``."""
+
+    out: Path = Path("results/fig1")
+    """Output folder (created)."""
+    quick: bool = False
+    """Reduced run for CI: N ∈ {2, 6}, 4 loads, ±5 % CIs, coarse dt, a small budget."""
+    seed: int = 0
+    """Seed of the whole run (every point and phase gets its own child)."""
+    budget: float | None = None
+    """Seconds of simulation per worker (default: 95 full, 8 quick)."""
+    workers: int | None = None
+    """Worker processes (default: min(2, CPUs))."""
+    ci: float | None = None
+    """Target half-width of the 95 % CI relative to the value (default: 0.01 full, 0.05 quick)."""
+    n_rho: int | None = None
+    """Loads per N on a log grid from 0.02 to 1 (default: 16 full, 4 quick)."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+
+@dataclass
+class Task:
+    """One run of one point (picklable: the point is rebuilt inside the worker)."""
+
+    index: int
+    scheme: str
+    policy: str
+    mac: str
+    n_agents: int
+    rho: float
+    seed: np.random.SeedSequence
+    target_rel_stderr: float
+    n_copies: int
+    max_steps: int
+    steps_per_event: int | None = None
+    planned_seconds: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# planning
+# ---------------------------------------------------------------------------------------------------------------
+def rho_grid(n_rho: int) -> np.ndarray:
+    """``n_rho`` loads log-spaced on [0.02, 1] (rounded to 4 significant digits, so names stay readable)."""
+    grid = np.geomspace(0.02, 1.0, n_rho)
+    return np.array([float(f"{r:.4g}") for r in grid])
+
+
+def step_seconds(n_copies: int, n_agents: int, policy: str = "et") -> float:
+    """Modelled seconds of one step of ``n_copies`` copies of ``n_agents`` agents under ``policy``."""
+    seconds = _STEP_OVERHEAD_S + n_copies * (_PER_COPY_S + _PER_AGENT_S * n_agents)
+    return seconds * (_TT_FACTOR if policy == "tt" else 1.0)
+
+
+def copies_options(n_agents: int) -> list[int]:
+    """Candidate numbers of copies: the default for N, halved down to :data:`MIN_COPIES`."""
+    from cnet_env.sweeps import default_n_copies
+
+    options = [default_n_copies(n_agents)]
+    while options[-1] // 2 >= MIN_COPIES:
+        options.append(options[-1] // 2)
+    return options
+
+
+def cheapest_plan(n_agents: int, warmup: int, chunk: int, copy_steps: float, policy: str = "et"
+                  ) -> tuple[int, int, float]:
+    """The number of copies that gets ``copy_steps`` measured copy-steps in the fewest modelled seconds.
+
+    Many copies amortise numpy's per-call overhead, but every copy pays the warm-up: a run that needs many
+    steps anyway (high load) is cheaper with fewer, longer copies.
+
+    :return: ``(n_copies, steps per copy (whole chunks, at least one), modelled seconds)``
+    """
+    best: tuple[int, int, float] | None = None
+    for r in copies_options(n_agents):
+        steps = max(chunk, int(math.ceil(copy_steps / r / chunk)) * chunk)
+        seconds = (warmup + steps) * step_seconds(r, n_agents, policy)
+        if best is None or seconds < best[2]:
+            best = (r, steps, seconds)
+    assert best is not None
+    return best
+
+
+def plan_for_seconds(n_agents: int, warmup: int, chunk: int, seconds: float, policy: str = "et"
+                     ) -> tuple[int, int, float]:
+    """The number of copies that measures the most copy-steps in ``seconds`` (modelled), at least one chunk.
+
+    If no choice fits (the warm-up alone takes longer), the cheapest one (fewest copies) is taken.
+
+    :return: ``(n_copies, steps per copy, modelled seconds)``
+    """
+    plans = []
+    for r in copies_options(n_agents):
+        sps = step_seconds(r, n_agents, policy)
+        steps = max(chunk, int((seconds / sps - warmup) // chunk) * chunk)
+        plans.append((r, steps, (warmup + steps) * sps))
+    fitting = [plan for plan in plans if plan[2] <= seconds * (1 + 1e-9)]
+    if fitting:
+        return max(fitting, key=lambda plan: (plan[0] * plan[1], -plan[2]))
+    return min(plans, key=lambda plan: plan[2])
+
+
+def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], steps_per_event: int | None,
+               target_rel_stderr: float, seconds_each: float) -> list[Task]:
+    """Phase-1 tasks: every (scheme, N, ρ), planned to use about ``seconds_each`` (modelled) at most."""
+    from cnet_env.sweeps import build_point, run_schedule
+
+    root = np.random.SeedSequence(args.seed)
+    tasks = []
+    for n in n_agents_list:
+        for rho in rhos:
+            for label, policy, mac in SCHEMES:
+                point = build_point(policy, mac, n, float(rho), steps_per_event=steps_per_event,
+                                    tdma_load_rtol=TDMA_LOAD_RTOL)
+                warmup, chunk = run_schedule(point)
+                r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each, policy)
+                tasks.append(
+                    Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
+                         r, steps, steps_per_event, seconds)
+                )
+    return tasks
+
+
+def modelled_seconds(record: dict[str, Any]) -> float:
+    """Modelled seconds of a finished run (warm-up included)."""
+    steps = record["steps"] + record["warmup_steps"]
+    return steps * step_seconds(record["n_copies"], record["n_agents"], record["policy"])
+
+
+def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_left: float,
+                      target_rel_stderr: float, root: np.random.SeedSequence) -> list[Task]:
+    """Spread ``seconds_left`` over the points that missed the target in the pilot.
+
+    A point with relative standard error r₁ after w₁ measured copy-steps reaches r (pooled) after
+    w₁((r₁/r)² − 1) more copy-steps (each extension with its cheapest number of copies). First, as many points
+    as possible are brought to the target, cheapest first, using at most 60 % of the time left; the rest of
+    the time goes to the others so that their largest relative standard error is as small as possible (one
+    common level r, found by bisection).
+    """
+    todo = []
+    for record, task in zip(records, tasks):
+        rel = record["stderr"] / record["normalized_cost"] if record["normalized_cost"] > 0 else math.inf
+        if record["target_reached"] or not math.isfinite(rel):
+            continue
+        chunk = max(1, record["chunk_steps"])
+        todo.append((task, rel, record["steps"] * record["n_copies"], record["warmup_steps"], chunk))
+    if not todo or seconds_left <= 0:
+        return []
+
+    def plan(item: tuple, level: float) -> tuple[int, int, float] | None:
+        task, rel, work, warmup, chunk = item
+        level = max(level, target_rel_stderr)
+        if rel <= level:
+            return None
+        # 15 % more than the pilot's variance estimate asks for: that estimate is itself noisy
+        extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
+        return cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
+
+    # 1. to the target, cheapest first
+    to_target = sorted(((plan(item, target_rel_stderr), item) for item in todo), key=lambda pi: pi[0][2])
+    funded: list[tuple[tuple, tuple[int, int, float]]] = []
+    spent = 0.0
+    for p, item in to_target:
+        if spent + p[2] > 0.6 * seconds_left:
+            break
+        funded.append((item, p))
+        spent += p[2]
+    rest = [item for _p, item in to_target[len(funded):]]
+
+    # 2. the rest: one common level
+    def seconds_for(level: float) -> float:
+        return sum(p[2] for p in (plan(item, level) for item in rest) if p is not None)
+
+    left = seconds_left - spent
+    if rest:
+        lo, hi = target_rel_stderr, max(item[1] for item in rest)
+        if seconds_for(lo) <= left:
+            level = lo
+        else:
+            for _ in range(50):
+                mid = math.sqrt(lo * hi)
+                lo, hi = (lo, mid) if seconds_for(mid) <= left else (mid, hi)
+            level = hi
+        funded += [(item, p) for item in rest if (p := plan(item, level)) is not None]
+    return [
+        Task(item[0].index, item[0].scheme, item[0].policy, item[0].mac, item[0].n_agents, item[0].rho,
+             root.spawn(1)[0], target_rel_stderr, r, steps, item[0].steps_per_event, seconds)
+        for item, (r, steps, seconds) in funded
+    ]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# running
+# ---------------------------------------------------------------------------------------------------------------
+def run_task(task: Task) -> tuple[int, dict[str, Any]]:
+    """Build the task's point and simulate it (runs inside a worker process)."""
+    from cnet_env.sweeps import build_point, run_point, run_schedule
+
+    cpu_started = time.process_time()
+    point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
+                        tdma_load_rtol=TDMA_LOAD_RTOL)
+    record = run_point(
+        point,
+        seed=task.seed,
+        target_rel_stderr=task.target_rel_stderr,
+        n_copies=task.n_copies,
+        max_steps=task.max_steps,
+    )
+    record["scheme"] = task.scheme
+    record["chunk_steps"] = run_schedule(point)[1]
+    record["planned_seconds"] = task.planned_seconds
+    record["cpu_time"] = time.process_time() - cpu_started
+    return task.index, record
+
+
+def run_all(tasks: list[Task], workers: int, progress: bool, description: str) -> dict[int, dict[str, Any]]:
+    """Run ``tasks`` on ``workers`` processes, longest planned first (keeps both cores busy to the end)."""
+    from tqdm import tqdm
+
+    ordered = sorted(tasks, key=lambda t: -t.planned_seconds)
+    results: dict[int, dict[str, Any]] = {}
+    bar = tqdm(total=len(ordered), desc=description, unit="pt", disable=not progress, file=sys.stderr)
+    if workers <= 1:
+        for task in ordered:
+            index, record = run_task(task)
+            results[index] = record
+            bar.update()
+    else:
+        context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+        with context.Pool(workers) as pool:
+            for index, record in pool.imap_unordered(run_task, ordered, chunksize=1):
+                results[index] = record
+                bar.update()
+    bar.close()
+    return results
+
+
+def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_rel_stderr: float) -> dict[str, Any]:
+    """Pool two independent runs of one point, weighted by simulated copy-time (see the module docstring)."""
+    if second is None:
+        record = dict(first)
+        record["runs"] = 1
+        record["copy_time"] = first["n_copies"] * first["sim_time"]
+        return record
+    w1 = first["n_copies"] * first["sim_time"]
+    w2 = second["n_copies"] * second["sim_time"]
+    total = w1 + w2
+    record = dict(first)
+    record["runs"] = 2
+    record["copy_time"] = total
+    mean = (w1 * first["normalized_cost"] + w2 * second["normalized_cost"]) / total
+    stderr = math.sqrt((w1 * first["stderr"]) ** 2 + (w2 * second["stderr"]) ** 2) / total
+    record["normalized_cost"] = mean
+    record["stderr"] = stderr
+    record["ci95_rel"] = 1.96 * stderr / mean
+    for key in ("load", "attempt_load"):
+        record[key] = (w1 * first[key] + w2 * second[key]) / total
+    for key in ("loss_rate", "collision_rate"):
+        p1, p2 = first[key], second[key]
+        packets1, packets2 = w1 * first["load"], w2 * second["load"]
+        if math.isfinite(p1) and math.isfinite(p2) and packets1 + packets2 > 0:
+            record[key] = (packets1 * p1 + packets2 * p2) / (packets1 + packets2)
+    for key in ("wall_time", "planned_seconds", "cpu_time"):
+        record[key] = first[key] + second[key]
+    # the two runs may differ in copies: keep both sizes
+    record["n_copies_2"], record["steps_2"], record["warmup_steps_2"] = (
+        second["n_copies"], second["steps"], second["warmup_steps"])
+    record["target_reached"] = bool(stderr <= target_rel_stderr * mean)
+    for key, ref in (("z_theory", "theory"), ("z_theory_discrete", "theory_discrete")):
+        record[key] = (mean - record[ref]) / stderr if record[ref] is not None and stderr > 0 else None
+    return record
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# output
+# ---------------------------------------------------------------------------------------------------------------
+def analytic_curves(n_agents_list: Sequence[int]) -> dict[str, np.ndarray]:
+    """Theorem 3 and Theorem 4 on a dense log grid of ρ in [0.01, 1]."""
+    from cnet_env import theory
+
+    rho = np.geomspace(0.01, 1.0, 200)
+    curves = {"rho": rho, "TT/TDMA (Thm 3)": np.asarray(theory.tt_tdma_cost(rho))}
+    for n in n_agents_list:
+        curves[f"ET/PA N={n} (Thm 4)"] = np.asarray(theory.et_aloha_cost(rho, n))
+    return curves
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write dict rows (union of keys, first-seen order)."""
+    keys: list[str] = []
+    for row in rows:
+        keys += [k for k in row if k not in keys]
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=keys)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in keys})
+
+
+def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.ndarray],
+         n_agents_list: Sequence[int]) -> list[Path]:
+    """Fig. 1 as two panels: (a) the paper's comparison, (b) the Bernoulli-loss check of Lemma 2."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import ScalarFormatter
+
+    colours = {n: plt.get_cmap("viridis")(i / max(1, len(n_agents_list) - 1) * 0.9)
+               for i, n in enumerate(n_agents_list)}
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
+    rho = curves["rho"]
+    panels = (
+        (axes[0], "ET/ALOHA", "(a) TT/TDMA vs ET/pure ALOHA (paper's Fig. 1)"),
+        (axes[1], "ET/Bernoulli(p_PA)", "(b) ET with independent loss p = p_PA(ρ) (Lemma 2's model)"),
+    )
+    for ax, et_scheme, title in panels:
+        ax.plot(rho, curves["TT/TDMA (Thm 3)"], color="black", lw=1.5, label="TT/TDMA, Thm 3")
+        for n in n_agents_list:
+            ax.plot(rho, curves[f"ET/PA N={n} (Thm 4)"], color=colours[n], lw=1.2, label=f"ET, Thm 4, N={n}")
+        for scheme, marker, face in (("TT/TDMA", "s", "none"), (et_scheme, "o", None)):
+            for n in n_agents_list:
+                pts = [r for r in records if r["scheme"] == scheme and r["n_agents"] == n]
+                if not pts:
+                    continue
+                x = np.array([r["rho_design"] for r in pts])
+                y = np.array([r["normalized_cost"] for r in pts])
+                err = 1.96 * np.array([r["stderr"] for r in pts])
+                colour = colours[n]
+                ax.errorbar(x, y, yerr=err, fmt=marker, ms=4, color=colour, mfc=colour if face is None else "none",
+                            elinewidth=0.8, capsize=1.5, lw=0,
+                            label=f"{scheme} sim., N={n}" if scheme != "TT/TDMA" or n == n_agents_list[0] else None)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.yaxis.set_minor_formatter(ScalarFormatter())
+        ax.tick_params(axis="y", which="minor", labelsize=7)
+        ax.set_xlabel("network load ρ")
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("normalised cost J / (τ N (N−1))")
+    axes[0].legend(fontsize=6.5, ncol=2, loc="upper right")
+    axes[1].legend(fontsize=6.5, ncol=2, loc="upper right")
+    fig.suptitle("Simulated points: 95 % CIs (squares: TT/TDMA, all N; circles: ET)", fontsize=9)
+    fig.tight_layout()
+    paths = [path_stem.with_suffix(".png"), path_stem.with_suffix(".pdf")]
+    fig.savefig(paths[0], dpi=150)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------------------------------------------
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    """Parse the command line (errors exit with argparse's message and status 2)."""
+    parser = argparse.ArgumentParser(prog="python -m baselines.reproduce", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Args.out, help="output folder (default results/fig1)")
+    parser.add_argument("--quick", action="store_true", help="reduced run for CI (< 1 minute)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
+    parser.add_argument("--budget", type=float, default=None,
+                        help="seconds of simulation per worker (default 95, quick 8)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default min(2, CPUs))")
+    parser.add_argument("--ci", type=float, default=None,
+                        help="target relative half-width of the 95%% CIs (default 0.01, quick 0.05)")
+    parser.add_argument("--n-rho", type=int, default=None, help="loads per N (default 16, quick 4)")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    ns = parser.parse_args(argv)
+    if ns.seed < 0:
+        parser.error(f"--seed must be an integer >= 0, got {ns.seed}")
+    if ns.budget is not None and not (math.isfinite(ns.budget) and ns.budget > 0):
+        parser.error(f"--budget must be a number of seconds > 0, got {ns.budget}")
+    if ns.workers is not None and ns.workers < 1:
+        parser.error(f"--workers must be an integer >= 1, got {ns.workers}")
+    if ns.ci is not None and not 0 < ns.ci < 1:
+        parser.error(f"--ci must be in (0, 1), got {ns.ci}")
+    if ns.n_rho is not None and ns.n_rho < 2:
+        parser.error(f"--n-rho must be an integer >= 2, got {ns.n_rho}")
+    return Args(**vars(ns))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the reproduction.
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: exit status
+    """
+    args = parse_args(argv)
+    started = time.perf_counter()
+    from cnet_env import theory  # noqa: F401 (fail early, before forking, if the theory is unavailable)
+
+    n_agents_list = (2, 6) if args.quick else N_AGENTS_PAPER
+    n_rho = args.n_rho or (4 if args.quick else 16)
+    rhos = rho_grid(n_rho)
+    ci = args.ci or (0.05 if args.quick else 0.01)
+    target_rel_stderr = ci / 1.96
+    workers = args.workers or max(1, min(2, os.cpu_count() or 1))
+    budget = args.budget or (8.0 if args.quick else 95.0)
+    steps_per_event = 30 if args.quick else None
+    total_seconds = budget * workers
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    # seeding: one root SeedSequence; each point's pilot and extension runs get their own children
+    n_points = len(n_agents_list) * len(rhos) * len(SCHEMES)
+    tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,
+                       _PILOT_SHARE * total_seconds / n_points)
+    first = run_all(tasks, workers, args.progress, "fig1 pilot")
+    first_records = [first[t.index] for t in tasks]
+    used = sum(modelled_seconds(r) for r in first_records)
+    extension_root = np.random.SeedSequence(args.seed, spawn_key=(1,))
+    second_tasks = plan_second_phase(first_records, tasks, total_seconds - used, target_rel_stderr, extension_root)
+    second = run_all(second_tasks, workers, args.progress, "fig1 extension") if second_tasks else {}
+    records = [pool_records(first[t.index], second.get(t.index), target_rel_stderr) for t in tasks]
+
+    curves = analytic_curves(n_agents_list)
+    write_csv(args.out / "fig1_points.csv", records)
+    write_csv(args.out / "fig1_curves.csv",
+              [{key: float(values[i]) for key, values in curves.items()} for i in range(len(curves["rho"]))])
+    figures = plot(args.out / "fig1", records, curves, n_agents_list)
+
+    wall = time.perf_counter() - started
+    widest = max(records, key=lambda r: r["ci95_rel"])
+    summary = {
+        "wall_time_s": wall,
+        "simulation_cpu_s": sum(r["cpu_time"] for r in records),
+        "simulation_planned_s": sum(r["planned_seconds"] for r in records),
+        "widest_ci95_rel": widest["ci95_rel"],
+        "widest_ci95_at": {k: widest[k] for k in ("scheme", "n_agents", "rho")},
+        "points": len(records),
+        "points_within_target": sum(bool(r["target_reached"]) for r in records),
+        "target_ci95_rel": ci,
+        "budget_s_per_worker": budget,
+        "workers": workers,
+        "extension_runs": len(second_tasks),
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
+        "files": [str(p) for p in [args.out / "fig1_points.csv", args.out / "fig1_curves.csv", *figures]],
+    }
+    (args.out / "fig1_summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"wrote {', '.join(summary['files'])} and {args.out / 'fig1_summary.json'}")
+    print(f"total wall time {wall:.1f} s; widest 95% CI +-{100 * widest['ci95_rel']:.2f}% "
+          f"({widest['scheme']}, N={widest['n_agents']}, rho={widest['rho']}); "
+          f"{summary['points_within_target']}/{len(records)} points within +-{100 * ci:g}%")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,536 @@
+"""Baseline triggering policies: time-triggered, event-triggered (with and without carrier sense), random.
+
+Every policy here speaks two protocols at once:
+
+* :class:`cnet_env.evaluation.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs)`` with
+  ``obs`` of shape ``(R, N, OBS_DIM)`` (copies × agents × observation entries) returning ``(R, N)`` bools;
+  this is what :func:`cnet_env.evaluation.evaluate` drives, vectorised over all copies and agents;
+* Stable-Baselines3's ``predict(observation, state=None, episode_start=None, deterministic=True)``, with the
+  observations of :class:`cnet_env.vec_env.ConsensusVecEnv`: ``(R·N, OBS_DIM)`` rows in sub-environment order
+  ``copy·N + agent``; so ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works. Call
+  ``policy.reset(vec_env.config, vec_env.n_copies, seed)`` first: a policy needs the config (``dt``, ``N``,
+  ``tau``) to act. ``episode_start`` (True where a sub-environment starts a new episode) clears the memory of
+  the copies concerned.
+
+Each policy acts only on what an agent knows locally (its own observation row); the one exception, documented
+where it is used, is the tie-break :attr:`EventTriggered.one_sender_per_step`, which emulates the
+*continuous-time* side channel of the paper's Assumption 4 at a finer resolution than ``dt``.
+
+All randomness comes from one ``np.random.Generator`` per policy, made from the seed given to :meth:`reset`
+(one stream for all copies, so a copy's draws depend on the number of copies, unlike the simulator's noise).
+
+Helpers turn a network load ρ into policy parameters: :func:`et_delta_for_load`, :func:`tdma_slot_for_load`,
+:func:`tt_period_for_load`, :func:`random_rate_for_load`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Any
+
+import numpy as np
+
+from cnet_env import theory
+from cnet_env.config import ConsensusConfig, whole_steps
+from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
+from cnet_env.streams import SeedLike, seed_sequence
+
+__all__ = [
+    "BaselinePolicy",
+    "TimeTriggered",
+    "EventTriggered",
+    "EventTriggeredCarrierSense",
+    "RandomTrigger",
+    "et_delta_for_load",
+    "tdma_slot_for_load",
+    "tt_period_for_load",
+    "random_rate_for_load",
+    "bridge_exit_prob_small_step",
+]
+
+# A Brownian bridge over h from a to b with (Δ−|a|)(Δ−|b|) >= this·h leaves (−Δ, Δ) with probability
+# <= 2·exp(−2·18) ≈ 5e-16 (the largest term of theory.bridge_exit_prob's series), so those agent-steps need
+# no evaluation of the series and no random draw: they are the vast majority at any dt that resolves E[T_ET].
+_BRIDGE_NEGLIGIBLE = 18.0
+_EXP_FLOOR = -40.0
+
+
+def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite real number {bound}, got {value!r}")
+    return value
+
+
+def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float, h: float) -> np.ndarray:
+    """:func:`cnet_env.theory.bridge_exit_prob` for 1-d float64 arrays, without its input checks.
+
+    For ``h <= Δ²/4.5`` the theory's image series has exactly four terms that matter (its docstring: error
+    below 5e-16): the two one-sided crossings minus the two double crossings,
+    ``exp(−2(Δ−a)(Δ−b)/h) + exp(−2(Δ+a)(Δ+b)/h) − exp(−4Δ(2Δ−(b−a))/h) − exp(−4Δ(2Δ+(b−a))/h)``. Evaluated
+    here directly, once per step on the few agents near a barrier, it saves the ~0.1 ms per call that the
+    general function spends on validation and broadcasting. Larger steps fall back to the general function.
+    The tests check both against each other.
+
+    :param a: values at the step start (an end point outside (−Δ, Δ) gives probability 1)
+    :param b: values at the step end
+    :param delta: Δ > 0
+    :param h: step length > 0
+    :return: the exit probabilities
+    """
+    if h > delta * delta / 4.5:
+        return np.asarray(theory.bridge_exit_prob(a, b, delta, h), dtype=np.float64)
+    m = -2.0 / h
+    # exponents floored at −40 (terms <= 4e-18): exp() of arguments that underflow is very slow on x86;
+    # inside (−Δ, Δ) every exponent is <= 0
+    terms = np.empty((2, a.size))
+    np.multiply(delta - a, delta - b, out=terms[0])
+    np.multiply(delta + a, delta + b, out=terms[1])
+    terms *= m
+    np.clip(terms, _EXP_FLOOR, 0.0, out=terms)  # > 0 only outside (−Δ, Δ), where the result is 1 anyway
+    np.exp(terms, out=terms)
+    total = terms[0] + terms[1]
+    # the double crossings are <= exp(−4Δ(2Δ − |b−a|)/h): only evaluated when that can exceed e^-40
+    diff = b - a
+    if a.size and 4.0 * delta * (2.0 * delta - float(np.abs(diff).max())) / h < -_EXP_FLOOR:
+        two_delta = 2.0 * delta
+        total -= np.exp(np.clip(m * two_delta * (two_delta - diff), _EXP_FLOOR, 0.0))
+        total -= np.exp(np.clip(m * two_delta * (two_delta + diff), _EXP_FLOOR, 0.0))
+    np.clip(total, 0.0, 1.0, out=total)
+    outside = np.abs(a) >= delta
+    outside |= np.abs(b) >= delta
+    total[outside] = 1.0
+    return total
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# parameters from a network load
+# ---------------------------------------------------------------------------------------------------------------
+def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = None) -> float:
+    """Threshold Δ of the event trigger that produces network load ``rho`` (transmission starts × τ per time).
+
+    Continuous trigger (``dt=None``): ρ = τ / E[T_ET] and E[T_ET] = Δ² E[T_ET | Δ = 1] (Brownian scaling), so
+    Δ² = τ / (ρ E[T_ET | Δ = 1]) with :func:`cnet_env.theory.et_interevent_mean`.
+
+    With ``dt``: the trigger of :class:`EventTriggered` with ``bridge_correction=True`` fires at the end of the
+    step in which the continuous trigger would fire, so its inter-event time is exactly ``dt·⌈T_ET/dt⌉`` and its
+    mean is ``dt·Σ_k P(T_ET > k·dt) = E[T_ET] + dt/2`` (Euler–Maclaurin; every derivative of P(T_ET > t)
+    vanishes at t = 0+, so the remainder falls faster than any power of dt: 3e-6 relative at 10 steps per
+    event). Δ is then chosen so that this discrete mean is τ/ρ, i.e.
+    Δ² = (τ/ρ − dt/2) / E[T_ET | Δ = 1], and the achieved load is ρ.
+
+    :param rho: network load ρ > 0
+    :param n_agents: number of agents N >= 2
+    :param tau: transmission time τ > 0
+    :param dt: decision period of a bridge-corrected trigger, or ``None`` for the continuous trigger
+    :return: Δ
+    """
+    rho = _positive_real("rho", rho)
+    tau = _positive_real("tau", tau)
+    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
+        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    mean_target = tau / rho
+    if dt is not None:
+        dt = _positive_real("dt", dt)
+        if mean_target <= dt:
+            raise ValueError(
+                f"rho={rho!r} asks for a mean inter-event time tau/rho={mean_target!r} <= dt={dt!r}; a step-based "
+                "trigger fires at most once per step: use a smaller dt or a smaller rho"
+            )
+        mean_target -= 0.5 * dt
+    return math.sqrt(mean_target / theory.et_interevent_mean(int(n_agents)))
+
+
+def tdma_slot_for_load(rho: float, tau: float, dt: float) -> float:
+    """TDMA slot length T_slot for load ρ = τ / T_slot, rounded to a whole number of steps (and >= τ).
+
+    The achieved load ``tau / slot`` may differ from ``rho`` by the rounding; it is exact when τ/(ρ·dt) is an
+    integer (choose ``dt`` accordingly, e.g. ``dt = tau / m`` for ``rho = m / k``).
+
+    :param rho: network load in (0, 1] (TDMA cannot carry more than one packet at a time)
+    :param tau: transmission time τ > 0, a whole number of steps
+    :param dt: decision period dt > 0
+    :return: the slot length (a whole number of steps of ``dt``)
+    """
+    rho = _positive_real("rho", rho)
+    if rho > 1.0:
+        raise ValueError(f"rho must be in (0, 1] for TDMA (a slot holds one packet of length tau), got {rho!r}")
+    tau = _positive_real("tau", tau)
+    dt = _positive_real("dt", dt)
+    tau_steps = whole_steps("tau", tau, dt)
+    slot_steps = max(tau_steps, round(tau / (rho * dt)))
+    return slot_steps * dt
+
+
+def tt_period_for_load(rho: float, tau: float) -> float:
+    """Inter-event time T_TT = τ/ρ of the periodic trigger (group-wide: one agent sends per period).
+
+    :param rho: network load ρ > 0
+    :param tau: transmission time τ > 0
+    :return: the period
+    """
+    return _positive_real("tau", tau) / _positive_real("rho", rho)
+
+
+def random_rate_for_load(rho: float, n_agents: int, tau: float) -> float:
+    """Per-agent send rate of :class:`RandomTrigger` whose attempts add up to load ρ: ρ / (N τ).
+
+    :param rho: network load ρ > 0 (attempts per unit time × τ, all agents together)
+    :param n_agents: number of agents N >= 2
+    :param tau: transmission time τ > 0
+    :return: the rate per agent per unit time
+    """
+    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
+        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    return _positive_real("rho", rho) / (int(n_agents) * _positive_real("tau", tau))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the shared machinery: reset/act checks and SB3's predict
+# ---------------------------------------------------------------------------------------------------------------
+class BaselinePolicy:
+    """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
+
+    Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy).
+    """
+
+    #: whether the rule keeps memory per copy (then ``predict`` needs whole copies, not single agent rows)
+    stateful: bool = False
+
+    def __init__(self) -> None:
+        self.config: ConsensusConfig | None = None
+        self.n_copies = 0
+        self.n_agents = 0
+        self.rng = np.random.default_rng(0)
+
+    # -- BatchedPolicy --------------------------------------------------------------------------------------
+    def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
+        """Prepare for a new episode of ``n_copies`` copies of ``config``.
+
+        :param config: the system the policy acts in
+        :param n_copies: number of copies R >= 1
+        :param seed: seed of the policy's own random stream
+        """
+        if not isinstance(config, ConsensusConfig):
+            raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
+        if isinstance(n_copies, bool) or not isinstance(n_copies, numbers.Integral) or n_copies < 1:
+            raise ValueError(f"n_copies must be an integer >= 1, got {n_copies!r}")
+        self.config = config
+        self.n_copies = int(n_copies)
+        self.n_agents = config.n_agents
+        self.rng = np.random.default_rng(seed_sequence(seed))
+        self._configure(config)
+        self._reset_copies(np.ones(self.n_copies, dtype=bool))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Decide who transmits.
+
+        :param obs: observations ``(R, N, OBS_DIM)`` of every copy and agent
+        :return: ``(R, N)`` bool, True = transmit
+        """
+        self._require_reset()
+        obs = np.asarray(obs)
+        expected = (self.n_copies, self.n_agents, OBS_DIM)
+        if obs.shape != expected:
+            raise ValueError(f"obs must have shape (n_copies, n_agents, OBS_DIM) = {expected}, got {obs.shape}")
+        return self._decide(obs)
+
+    # -- Stable-Baselines3 --------------------------------------------------------------------------------
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3-style prediction for the rows of :class:`~cnet_env.vec_env.ConsensusVecEnv`.
+
+        :param observation: ``(R·N, OBS_DIM)`` rows in sub-environment order ``copy·N + agent``, or a single
+            ``(OBS_DIM,)`` row (one agent; only for rules without memory)
+        :param state: unused (the memory lives in the policy); returned as given
+        :param episode_start: ``(R·N,)`` bools; a copy with any True row forgets its memory before acting
+        :param deterministic: unused (the baselines' own randomness is part of the rule)
+        :return: ``(actions, state)``: ``(R·N,)`` int64 of 0/1 (a 0-d array for a single row)
+        """
+        self._require_reset()
+        obs = np.asarray(observation, dtype=np.float32)
+        if obs.shape == (OBS_DIM,):
+            if self.stateful:
+                raise ValueError(
+                    f"{type(self).__name__} keeps memory per copy: pass all (n_copies·N, {OBS_DIM}) rows, not one"
+                )
+            return self._decide(obs.reshape(1, 1, OBS_DIM)).reshape(()).astype(np.int64), state
+        rows = self.n_copies * self.n_agents
+        if obs.ndim != 2 or obs.shape != (rows, OBS_DIM):
+            raise ValueError(
+                f"observation must have shape (n_copies·N, OBS_DIM) = ({rows}, {OBS_DIM}) (as reset with "
+                f"n_copies={self.n_copies}, N={self.n_agents}) or ({OBS_DIM},), got {obs.shape}"
+            )
+        if episode_start is not None:
+            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+            if starts.shape != (rows,):
+                raise ValueError(f"episode_start must have {rows} entries, got shape {np.shape(episode_start)}")
+            per_copy = starts.reshape(self.n_copies, self.n_agents).any(axis=1)
+            if per_copy.any():
+                self._reset_copies(per_copy)
+        actions = self._decide(obs.reshape(self.n_copies, self.n_agents, OBS_DIM))
+        return actions.reshape(rows).astype(np.int64), state
+
+    # -- for subclasses -----------------------------------------------------------------------------------
+    def _configure(self, config: ConsensusConfig) -> None:
+        """Derive step-based parameters from ``config`` (validate them against it)."""
+
+    def _reset_copies(self, copies: np.ndarray) -> None:
+        """Forget the memory of the copies where ``copies`` (``(R,)`` bool) is True."""
+
+    def _decide(self, obs: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _require_reset(self) -> None:
+        if self.config is None:
+            raise RuntimeError(
+                f"{type(self).__name__}.reset(config, n_copies, seed) must be called before act()/predict() "
+                "(the policy needs dt, tau and N; for a ConsensusVecEnv pass vec_env.config and vec_env.n_copies)"
+            )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# time-triggered
+# ---------------------------------------------------------------------------------------------------------------
+class TimeTriggered(BaselinePolicy):
+    """Time-triggered (TT) consensus: one event per period, the sending agent rotating round-robin.
+
+    * On ``tdma`` the slot owner sends at its slot start (observation ``can_start``): the schedule is the MAC's,
+      the period is the slot length, and ``period`` must be ``None`` or equal to it.
+    * On every other channel the policy keeps its own step counter per copy: at step ``k`` with
+      ``k mod P = 0`` (``P`` = period in steps) agent ``(k / P) mod N`` sends. So the group's inter-event time
+      is the constant T_TT = ``period`` and the load is τ / T_TT, as in the paper's Theorem 2.
+
+    :param period: the group's inter-event time T_TT (a whole number of steps); ``None``: the config's ``slot``
+        (which is τ unless set)
+    """
+
+    def __init__(self, period: float | None = None) -> None:
+        super().__init__()
+        self.period = None if period is None else _positive_real("period", period)
+        self.period_steps = 0
+        self._step = np.zeros(0, dtype=np.int64)
+
+    @property
+    def stateful(self) -> bool:  # type: ignore[override]
+        """Memory (the step counter) is kept only off TDMA."""
+        return self.config is not None and self.config.mac != "tdma"
+
+    def _configure(self, config: ConsensusConfig) -> None:
+        period = config.slot if self.period is None else self.period
+        self.period_steps = whole_steps("period", period, config.dt)
+        if config.mac == "tdma" and self.period_steps != config.slot_steps:
+            raise ValueError(
+                f"on tdma the period is the slot: period={self.period!r} differs from slot={config.slot!r}"
+            )
+        self._step = np.zeros(self.n_copies, dtype=np.int64)
+
+    def _reset_copies(self, copies: np.ndarray) -> None:
+        self._step[copies] = 0
+
+    def _decide(self, obs: np.ndarray) -> np.ndarray:
+        assert self.config is not None
+        if self.config.mac == "tdma":
+            return obs[:, :, OBS_CAN_START] > 0.5
+        step = self._step
+        send = np.zeros(obs.shape[:2], dtype=bool)
+        due = np.flatnonzero(step % self.period_steps == 0)
+        if due.size:
+            send[due, (step[due] // self.period_steps) % self.n_agents] = True
+        self._step = step + 1
+        return send
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# event-triggered
+# ---------------------------------------------------------------------------------------------------------------
+class EventTriggered(BaselinePolicy):
+    """Event-triggered (ET) consensus, the paper's rule |x_i(t) − x_i(t_k̂)| >= Δ: agent i sends when |e_i| >= Δ.
+
+    ``e_i`` (observation ``noise_since_start``) is the agent's noise since the last transmission start by anyone,
+    which is what the paper's trigger measures (control jumps excluded).
+
+    With decisions every ``dt`` a check at step ends misses the excursions of the path inside a step, delaying
+    every event (by O(√dt) in the threshold). ``bridge_correction=True`` removes that: if ``|e_i| < Δ`` at the
+    step end, the agent still triggers with the probability that the Brownian bridge between the step's end
+    points (``noise_at_step_start`` → ``noise_since_start`` over ``dt``) left (−Δ, Δ)
+    (:func:`cnet_env.theory.bridge_exit_prob`). Given the end points the steps' bridges are independent, so the
+    event then falls exactly at the end of the step that contains the continuous trigger's event: the
+    inter-event time is ``dt·⌈T_ET/dt⌉``, with mean E[T_ET] + dt/2 (see :func:`et_delta_for_load`), and the
+    statistics converge to the paper's continuous trigger as dt → 0 with an O(dt) error instead of O(√dt).
+
+    ``one_sender_per_step=True``: if several agents of a copy trigger in the same step, one of them (uniformly
+    at random) sends. In continuous time two agents never trigger at the same instant: the first crossing's
+    start is broadcast at once (Assumption 4) and restarts every other agent's ``e`` before it reaches Δ. Within
+    one step the discrete rule cannot see which came first, so without the tie-break a coarse ``dt`` would add
+    same-step collisions on ALOHA that the continuous system does not have. Which agent sends does not change
+    the cost or the timing (every arrival resets the differences whoever sent), so a uniform pick is exact.
+    Turn it off for the literal per-agent rule.
+
+    :param delta: threshold Δ > 0
+    :param bridge_correction: add the Brownian-bridge crossing test (continuous monitoring)
+    :param one_sender_per_step: resolve same-step triggers to one sender (continuous-time emulation)
+    """
+
+    def __init__(self, delta: float, bridge_correction: bool = True, one_sender_per_step: bool = True) -> None:
+        super().__init__()
+        self.delta = _positive_real("delta", delta)
+        self.bridge_correction = bool(bridge_correction)
+        self.one_sender_per_step = bool(one_sender_per_step)
+
+    def _triggers(self, obs: np.ndarray) -> np.ndarray:
+        """``(R, N)`` bool: whose trigger condition fired in the step that just ended."""
+        assert self.config is not None
+        delta = self.delta
+        e = obs[:, :, OBS_E]
+        abs_e = np.abs(e)
+        fired = abs_e >= delta
+        if self.bridge_correction:
+            dt = self.config.dt
+            a = obs[:, :, OBS_E_STEP_START]
+            # screening in the observation's float32 is safe: the cut is 18·dt, far from float32 resolution
+            near = np.flatnonzero((delta - np.abs(a)) * (delta - abs_e) < _BRIDGE_NEGLIGIBLE * dt)
+            if near.size:
+                flat_fired = fired.reshape(-1)
+                near = near[~flat_fired[near]]
+                if near.size:
+                    a_near = a.reshape(-1)[near].astype(np.float64)
+                    e_near = e.reshape(-1)[near].astype(np.float64)
+                    exit_prob = bridge_exit_prob_small_step(a_near, e_near, delta, dt)
+                    flat_fired[near[self.rng.random(near.size) < exit_prob]] = True
+        return fired
+
+    def _one_per_copy(self, send: np.ndarray) -> np.ndarray:
+        """Keep one uniformly chosen sender in every copy with several."""
+        senders = np.flatnonzero(send)  # row-major: sorted by copy, few per step
+        if senders.size < 2:
+            return send
+        copies = senders // send.shape[1]
+        if not (copies[1:] == copies[:-1]).any():
+            return send
+        # random keys; per copy keep the sender with the largest key
+        keys = self.rng.random(senders.size)
+        order = np.lexsort((keys, copies))  # by copy, then key ascending
+        last_of_copy = np.r_[copies[order][1:] != copies[order][:-1], True]
+        flat = send.reshape(-1)
+        flat[senders] = False
+        flat[senders[order[last_of_copy]]] = True
+        return send
+
+    def _decide(self, obs: np.ndarray) -> np.ndarray:
+        send = self._triggers(obs)
+        return self._one_per_copy(send) if self.one_sender_per_step else send
+
+
+class EventTriggeredCarrierSense(EventTriggered):
+    """ET with carrier sense and random backoff (beyond the paper).
+
+    The side channel of Assumption 4 makes "the channel is busy" observable (``channel_busy``). The rule:
+
+    * an agent whose ET trigger fires (as in :class:`EventTriggered`) while the channel is free sends at once;
+    * one whose trigger fires while the channel is busy becomes *pending*: at the first step at which the
+      channel is free it draws a backoff ``B`` uniform on ``{0, 1, …, W}`` steps (``W = backoff / dt``) and sends
+      ``B`` free steps later (the countdown only runs while the channel is free);
+    * any transmission start (by anyone, seen as ``time_since_start`` = dt one step later) cancels every pending
+      request: it restarts all ``e`` (Assumption 4), and after its arrival every agent holds fresh information,
+      so the old trigger is moot.
+
+    So nobody ever starts on a busy channel, and collisions (on ALOHA) only come from starts in the same step:
+    two backoffs ending together, or a backoff ending with a fresh trigger. Same-step fresh triggers are
+    resolved as in :class:`EventTriggered` (``one_sender_per_step``).
+
+    :param delta: threshold Δ > 0
+    :param backoff: backoff window W·dt >= 0 (a whole number of steps); ``None``: τ
+    :param bridge_correction: as in :class:`EventTriggered`
+    :param one_sender_per_step: as in :class:`EventTriggered` (fresh triggers only)
+    """
+
+    stateful = True
+
+    def __init__(
+        self,
+        delta: float,
+        backoff: float | None = None,
+        bridge_correction: bool = True,
+        one_sender_per_step: bool = True,
+    ) -> None:
+        super().__init__(delta, bridge_correction, one_sender_per_step)
+        self.backoff = None if backoff is None else _positive_real("backoff", backoff, allow_zero=True)
+        self.window_steps = 0
+        self.pending = np.zeros((0, 0), dtype=bool)
+        self.countdown = np.zeros((0, 0), dtype=np.int64)
+
+    def _configure(self, config: ConsensusConfig) -> None:
+        backoff = config.tau if self.backoff is None else self.backoff
+        self.window_steps = 0 if backoff == 0 else whole_steps("backoff", backoff, config.dt)
+        shape = (self.n_copies, self.n_agents)
+        self.pending = np.zeros(shape, dtype=bool)
+        self.countdown = np.full(shape, -1, dtype=np.int64)
+
+    def _reset_copies(self, copies: np.ndarray) -> None:
+        self.pending[copies] = False
+        self.countdown[copies] = -1
+
+    def _decide(self, obs: np.ndarray) -> np.ndarray:
+        assert self.config is not None
+        pending, countdown = self.pending, self.countdown
+        # a start in the last step (time since start = dt; 0 only at an episode start) cancels every request
+        new_start = obs[:, 0, OBS_TIME_SINCE_START] < 1.5 * self.config.dt
+        pending[new_start] = False
+        countdown[new_start] = -1
+
+        fired = self._triggers(obs)
+        busy = (obs[:, 0, OBS_BUSY] > 0.5)[:, None]
+        fresh = fired & ~pending
+        send = fresh & ~busy
+        if self.one_sender_per_step:
+            send = self._one_per_copy(send)
+        queued = fresh & busy
+        pending |= queued
+        countdown[queued] = -1
+
+        waiting = pending & ~busy
+        draw = waiting & (countdown < 0)
+        n_draw = int(draw.sum())
+        if n_draw:
+            countdown[draw] = self.rng.integers(0, self.window_steps + 1, size=n_draw)
+        expired = waiting & (countdown == 0)
+        countdown[waiting & (countdown > 0)] -= 1
+        return send | expired
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# random reference
+# ---------------------------------------------------------------------------------------------------------------
+class RandomTrigger(BaselinePolicy):
+    """Each agent sends independently with probability ``rate·dt`` per step.
+
+    A Bernoulli approximation of independent Poisson processes of rate ``rate`` per agent: a reference that
+    uses no information at all, at a matched attempt rate (see :func:`random_rate_for_load`).
+
+    :param rate: send rate per agent per unit time (``rate·dt <= 1``)
+    """
+
+    def __init__(self, rate: float) -> None:
+        super().__init__()
+        self.rate = _positive_real("rate", rate, allow_zero=True)
+        self.prob = 0.0
+
+    def _configure(self, config: ConsensusConfig) -> None:
+        self.prob = self.rate * config.dt
+        if self.prob > 1.0:
+            raise ValueError(
+                f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}"
+            )
+
+    def _decide(self, obs: np.ndarray) -> np.ndarray:
+        return self.rng.random(obs.shape[:2]) < self.prob

@@ -1,0 +1,493 @@
+"""Points of the paper's cost-versus-load plane: parameters from a load, a run, and the matching theory.
+
+One *point* is (policy, channel, N, nominal load ρ). :func:`build_point` turns it into a validated
+:class:`~cnet_env.config.ConsensusConfig` plus a policy (Δ, the TDMA slot, a period or a rate, all chosen
+from ρ through :mod:`cnet_env.theory`), together with the analytic value it should be compared with;
+:func:`run_point` simulates it with :func:`cnet_env.evaluation.evaluate` and returns one flat record (the
+row of a CSV, the JSON of ``python -m baselines.evaluate``). Both command lines (``baselines.evaluate``,
+``baselines.reproduce``) build on this module, so they choose parameters the same way.
+
+Time unit: the normalised cost J/(τN(N−1)) depends only on ρ, N and the resolution dt/τ (Brownian
+scaling), so τ = 1 by default.
+
+Discrete monitoring, exactly. The bridge-corrected event trigger of :class:`~cnet_env.policies.EventTriggered`
+fires at the end of the step that contains the continuous trigger's event, so its inter-event time is exactly
+``T_d = dt·⌈T_ET/dt⌉`` (i.i.d.). The paper's ingredients then have exact discrete counterparts, computed by
+:func:`et_discrete_moments` from the same series as :mod:`cnet_env.theory` (no Monte Carlo):
+
+* E[T_d] = dt Σ_{k>=0} S(k·dt)^N (= E[T_ET] + dt/2 up to exponentially small terms);
+* E[∫_0^{T_d} x_i² dt] = Σ_k [dt·m2(k·dt)·S(k·dt)^{N−1} + dt²/2·S(k·dt)^N] (on (k·dt, (k+1)·dt] the event has
+  not happened iff T_ET > k·dt, and the state then grows by its own variance);
+* pure ALOHA: two starts collide iff their gap is < τ = q·dt, i.e. iff T_ET <= (q−1)·dt, so Lemma 3's loss
+  probability becomes 1 − S((q−1)·dt)^{2N}.
+
+Plugged into Lemma 2's structure these give the cost the simulation must reproduce *at its dt*
+(``theory_discrete``), which separates the discretisation error (``theory_discrete − theory``, O(dt)) from a
+genuine disagreement between the simulated system and the paper's formula (``simulated − theory_discrete``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Any, Callable
+
+import numpy as np
+
+from cnet_env import theory
+from cnet_env.config import MAC_NAMES, ConsensusConfig
+from cnet_env.evaluation import BatchedPolicy, evaluate
+from cnet_env.policies import (
+    EventTriggered,
+    EventTriggeredCarrierSense,
+    RandomTrigger,
+    TimeTriggered,
+    et_delta_for_load,
+    random_rate_for_load,
+    tt_period_for_load,
+)
+from cnet_env.streams import SeedLike
+
+#: Policy names of the command lines and of :func:`build_point`.
+POLICY_NAMES: tuple[str, ...] = ("tt", "et", "et_cs", "random")
+
+#: Default resolution of the event trigger: decision steps per mean inter-event time M, by N. The
+#: discretisation error of the ideal-cost coefficient J̄̄_ET/(N(N−1)E[T]²) is about +0.93/M (N = 2), +0.51/M
+#: (N = 3), +0.26/M (N = 6), +0.11/M (N = 12) and −0.01/M (N = 72), see :func:`et_discrete_moments`; a step
+#: costs more at large N, so the resolution falls with N (errors 0.9 %, 0.6 %, 0.4 %, 0.2 %, 0.03 % of that
+#: coefficient). Pure ALOHA's collision window shrinks by one step (see the module docstring), which matters
+#: more at high load.
+_STEPS_PER_EVENT: tuple[tuple[int, int], ...] = ((2, 100), (3, 80), (6, 60), (12, 50), (72, 40))
+
+#: Largest denominator of ρ = m/k used to put τ and the TDMA slot on one step grid (dt = τ/m, slot = k·dt).
+TDMA_MAX_DENOMINATOR = 100
+#: Relative distance from the nominal ρ accepted by default for the TDMA grid (the theory is always evaluated
+#: at the load m/k actually simulated).
+TDMA_LOAD_RTOL = 1e-9
+
+
+def default_steps_per_event(n_agents: int) -> int:
+    """Default number of decision steps per mean ET inter-event time for ``n_agents`` agents.
+
+    :param n_agents: N >= 2
+    :return: M (interpolated on log N between the table's entries)
+    """
+    ns = np.log([n for n, _ in _STEPS_PER_EVENT])
+    ms = np.log([m for _, m in _STEPS_PER_EVENT])
+    return int(round(float(np.exp(np.interp(math.log(n_agents), ns, ms)))))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# exact theory of the discretely (bridge-) monitored trigger
+# ---------------------------------------------------------------------------------------------------------------
+def et_discrete_moments(n_agents: int, delta: float, dt: float) -> tuple[float, float]:
+    """Mean inter-event time and per-agent state integral of the bridge-corrected trigger checked every ``dt``.
+
+    :param n_agents: N >= 1
+    :param delta: threshold Δ > 0
+    :param dt: decision period > 0
+    :return: ``(E[T_d], E[∫_0^{T_d} x_i² dt])`` without loss and delay (see the module docstring)
+    """
+    # S(u) <= (4/π)·exp(−π²u/8) for u = t/Δ² > 0, so beyond u_end every S^N is below 1e-20
+    u_end = (n_agents * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n_agents * math.pi**2 / 8.0)
+    t_end = u_end * delta * delta
+    k = np.arange(int(math.ceil(t_end / dt)) + 2)
+    t = k * dt
+    surv = np.asarray(theory.single_survival(t, delta))
+    m2 = np.asarray(theory.single_killed_second_moment(t, delta))
+    surv_n = surv**n_agents
+    mean = dt * float(surv_n.sum())
+    state_integral = float(np.sum(dt * m2 * surv ** (n_agents - 1) + 0.5 * dt * dt * surv_n))
+    return mean, state_integral
+
+
+def et_discrete_aloha_loss_prob(n_agents: int, delta: float, dt: float, tau_steps: int) -> float:
+    """Lemma 3 for the bridge-corrected trigger on the step grid: 1 − S((q−1)·dt)^{2N}, q = τ/dt.
+
+    :param n_agents: N >= 1
+    :param delta: threshold Δ > 0
+    :param dt: decision period
+    :param tau_steps: q, the transmission time in steps
+    :return: the probability that a packet overlaps the previous or the next one
+    """
+    surv = float(theory.single_survival((tau_steps - 1) * dt, delta))
+    return 1.0 - surv ** (2 * n_agents)
+
+
+def et_discrete_cost_normalized(
+    n_agents: int, delta: float, dt: float, tau: float, loss_prob: float
+) -> float:
+    """Lemma 2's structure with the discrete trigger's exact ingredients, normalised by τN(N−1).
+
+    J̃ = I_d/(E[T_d]·τ) + p·E[T_d]/((1−p)·τ) + 1 with ``I_d`` the per-agent state integral between events.
+
+    :param n_agents: N >= 2
+    :param delta: threshold Δ
+    :param dt: decision period
+    :param tau: transmission time τ
+    :param loss_prob: loss probability p in [0, 1)
+    :return: the normalised cost
+    """
+    mean, state_integral = et_discrete_moments(n_agents, delta, dt)
+    return state_integral / (mean * tau) + loss_prob * mean / ((1.0 - loss_prob) * tau) + 1.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# points
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class Point:
+    """One simulated point: the system, the policy, and what theory says about it."""
+
+    policy_name: str
+    """``tt``, ``et``, ``et_cs`` or ``random``."""
+    config: ConsensusConfig
+    """The simulated system (its ``max_cycles`` is irrelevant: evaluation is one long run)."""
+    make_policy: Callable[[], BatchedPolicy]
+    """Builds a fresh policy."""
+    rho: float
+    """Nominal load asked for."""
+    rho_design: float
+    """Load the parameters are designed to give (τ/T_slot, τ/period, τ/E[T_d]); differs from ``rho`` by the
+    rounding to the step grid."""
+    params: dict[str, Any]
+    """The policy's parameters (``delta``, ``slot``, ``period``, ``rate``, ``backoff``, ``bridge_correction``)."""
+    theory: float | None
+    """The paper's matching formula at ``rho_design`` (``None`` where there is none)."""
+    theory_name: str | None
+    """Which formula (e.g. ``"Theorem 3"``)."""
+    p_theory: float | None
+    """Lemma 3's p_PA(ρ) where it applies (ET on ``aloha``/``bernoulli``)."""
+    theory_discrete: float | None = None
+    """Exact prediction for the bridge-corrected trigger at this dt (ET only, see the module docstring)."""
+    p_discrete: float | None = None
+    """Exact loss probability at this dt (ET on ``aloha``: Lemma 3 on the step grid; ``bernoulli``: p)."""
+    mean_interevent_design: float | None = None
+    """Designed mean inter-event time (ET: E[T_d] at this dt; TT: the period)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _tdma_grid(rho: float, tau: float, rtol: float) -> tuple[float, float, float]:
+    """ρ ≈ m/k with the smallest k (steps per slot) within ``rtol`` of ρ → (dt = τ/m, slot = k·dt, load m/k).
+
+    The TDMA step cost is exact for any dt, so the coarsest grid on which both τ and the slot are whole
+    steps is the cheapest (and, conditioning on fewer points of the path, the least noisy) one.
+    """
+    for k in range(1, TDMA_MAX_DENOMINATOR + 1):
+        m = max(1, round(rho * k))
+        if m <= k and abs(m / k - rho) <= rtol * rho:
+            break
+    else:
+        frac = Fraction(rho).limit_denominator(TDMA_MAX_DENOMINATOR)
+        m, k = max(1, frac.numerator), max(1, frac.denominator)
+    dt = tau / m
+    return dt, k * dt, m / k
+
+
+def build_point(
+    policy: str,
+    mac: str,
+    n_agents: int,
+    rho: float,
+    *,
+    tau: float = 1.0,
+    dt: float | None = None,
+    loss_prob: float | None = None,
+    steps_per_event: int | None = None,
+    bridge_correction: bool = True,
+    backoff: float | None = None,
+    tdma_load_rtol: float = TDMA_LOAD_RTOL,
+) -> Point:
+    """Choose a policy's parameters for load ``rho`` and the matching theory.
+
+    Resolution (unless ``dt`` is given): TT on ``tdma`` uses ``dt = τ/m`` with ρ ≈ m/k (the smallest k with
+    m/k within ``tdma_load_rtol`` of ρ, else the best fraction with k <= 100; ``rho_design`` = m/k) and slot
+    ``k·dt`` (the step cost is exact in expectation for any dt, so a coarse grid costs no accuracy);
+    the other policies use ``q = max(1, round(ρ·M))`` steps per τ, ``dt = τ/q``, i.e. about M steps per mean
+    inter-event time (``steps_per_event``, default :func:`default_steps_per_event`).
+
+    :param policy: one of :data:`POLICY_NAMES`
+    :param mac: one of :data:`cnet_env.config.MAC_NAMES`
+    :param n_agents: N >= 2
+    :param rho: nominal network load > 0 (<= 1 for TT on TDMA)
+    :param tau: transmission time τ > 0
+    :param dt: decision period (τ must be a whole number of steps); ``None``: chosen as above
+    :param loss_prob: Bernoulli loss p; ``None``: p_PA(ρ) of Lemma 3 on ``bernoulli`` (ignored elsewhere)
+    :param steps_per_event: M (ET, ET-CS, random)
+    :param bridge_correction: ET's continuous-monitoring correction
+    :param backoff: ET-CS backoff window (time; ``None``: τ)
+    :param tdma_load_rtol: TT on TDMA: accept m/k this close to ρ (relative) to get fewer steps per slot
+    :return: the point
+    """
+    if policy not in POLICY_NAMES:
+        raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
+    if mac not in MAC_NAMES:
+        raise ValueError(f"mac must be one of {MAC_NAMES}, got {mac!r}")
+    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 2:
+        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    if not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
+        raise ValueError(f"rho must be a finite number > 0, got {rho!r}")
+    if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau must be a finite number > 0, got {tau!r}")
+    if loss_prob is not None and not 0.0 <= loss_prob < 1.0:
+        raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
+    if steps_per_event is not None and (not isinstance(steps_per_event, int) or steps_per_event < 1):
+        raise ValueError(f"steps_per_event must be an integer >= 1, got {steps_per_event!r}")
+
+    p_pa = float(theory.aloha_loss_prob(rho, n_agents))
+    if mac == "bernoulli":
+        p = p_pa if loss_prob is None else float(loss_prob)
+    else:
+        p = 0.0 if loss_prob is None else float(loss_prob)  # only stored in the config, unused off bernoulli
+    channel_loss = p if mac == "bernoulli" else 0.0
+
+    if policy == "tt" and mac == "tdma":
+        if rho > 1.0:
+            raise ValueError(f"rho must be in (0, 1] for TT on tdma (a slot holds one packet), got {rho!r}")
+        if dt is None:
+            dt, slot, rho_design = _tdma_grid(rho, tau, tdma_load_rtol)
+        else:
+            from cnet_env.policies import tdma_slot_for_load
+
+            slot = tdma_slot_for_load(rho, tau, dt)
+            rho_design = tau / slot
+        config = ConsensusConfig(n_agents=n_agents, mac="tdma", tau=tau, dt=dt, slot=slot, loss_prob=p)
+        return Point(
+            policy_name="tt",
+            config=config,
+            make_policy=TimeTriggered,
+            rho=rho,
+            rho_design=rho_design,
+            params={"slot": config.slot, "period": config.slot},
+            theory=float(theory.tt_tdma_cost(rho_design)),
+            theory_name="Theorem 3",
+            p_theory=0.0,
+            mean_interevent_design=config.slot,
+        )
+
+    if dt is None:
+        m_target = default_steps_per_event(n_agents) if steps_per_event is None else steps_per_event
+        q = max(1, round(rho * m_target))
+        dt = tau / q
+    config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=dt, loss_prob=p)
+
+    if policy == "tt":
+        period_steps = max(1, round(tt_period_for_load(rho, tau) / dt))
+        period = period_steps * dt
+        rho_design = tau / period
+        exact = mac in ("ideal", "bernoulli", "aloha") and period_steps >= config.tau_steps
+        return Point(
+            policy_name="tt",
+            config=config,
+            make_policy=lambda: TimeTriggered(period),
+            rho=rho,
+            rho_design=rho_design,
+            params={"period": period},
+            theory=float(theory.tt_cost_normalized(rho_design, channel_loss)) if exact else None,
+            theory_name="Theorem 2" if exact else None,
+            p_theory=channel_loss if exact else None,
+            mean_interevent_design=period,
+        )
+
+    if policy == "random":
+        rate = random_rate_for_load(rho, n_agents, tau)
+        return Point(
+            policy_name="random",
+            config=config,
+            make_policy=lambda: RandomTrigger(rate),
+            rho=rho,
+            rho_design=rho,
+            params={"rate": rate},
+            theory=None,
+            theory_name=None,
+            p_theory=None,
+            mean_interevent_design=1.0 / (rate * n_agents),
+        )
+
+    # event-triggered (with or without carrier sense)
+    delta = et_delta_for_load(rho, n_agents, tau, dt if bridge_correction else None)
+    if bridge_correction:
+        mean_d, _ = et_discrete_moments(n_agents, delta, dt)
+        rho_design = tau / mean_d
+    else:
+        mean_d, rho_design = None, rho  # the plain check's delay is not modelled exactly
+    params: dict[str, Any] = {"delta": delta, "bridge_correction": bridge_correction}
+    if policy == "et_cs":
+        params["backoff"] = tau if backoff is None else backoff
+
+        def make() -> BatchedPolicy:
+            return EventTriggeredCarrierSense(delta, backoff=params["backoff"], bridge_correction=bridge_correction)
+
+        return Point(
+            policy_name="et_cs",
+            config=config,
+            make_policy=make,
+            rho=rho,
+            rho_design=rho_design,
+            params=params,
+            theory=None,
+            theory_name=None,
+            p_theory=None,
+            mean_interevent_design=mean_d,
+        )
+
+    theory_value: float | None = None
+    theory_name: str | None = None
+    p_theory: float | None = None
+    theory_discrete: float | None = None
+    p_discrete: float | None = None
+    if mac == "aloha":
+        theory_value, theory_name = float(theory.et_aloha_cost(rho_design, n_agents)), "Theorem 4"
+        p_theory = float(theory.aloha_loss_prob(rho_design, n_agents))
+        if bridge_correction:
+            p_discrete = et_discrete_aloha_loss_prob(n_agents, delta, dt, config.tau_steps)
+            theory_discrete = et_discrete_cost_normalized(n_agents, delta, dt, tau, p_discrete)
+    elif mac in ("bernoulli", "ideal"):
+        theory_value = float(theory.et_cost_normalized(rho_design, n_agents, channel_loss))
+        theory_name = "Theorem 4 structure (Lemma 2, given p)"
+        p_theory = p_pa if mac == "bernoulli" else None
+        if bridge_correction:
+            p_discrete = channel_loss
+            theory_discrete = et_discrete_cost_normalized(n_agents, delta, dt, tau, channel_loss)
+    return Point(
+        policy_name="et",
+        config=config,
+        make_policy=lambda: EventTriggered(delta, bridge_correction=bridge_correction),
+        rho=rho,
+        rho_design=rho_design,
+        params=params,
+        theory=theory_value,
+        theory_name=theory_name,
+        p_theory=p_theory,
+        theory_discrete=theory_discrete,
+        p_discrete=p_discrete,
+        mean_interevent_design=mean_d,
+    )
+
+
+def default_n_copies(n_agents: int) -> int:
+    """Copies per run: about 8192 agents in one batch (numpy's per-call overhead amortised, cache-sized).
+
+    :param n_agents: N
+    :return: R in [64, 4096]
+    """
+    return int(min(4096, max(64, 8192 // n_agents)))
+
+
+def run_schedule(point: Point) -> tuple[int, int]:
+    """Warm-up steps and steps between checks of the stopping rule for ``point``.
+
+    TT: the process is cyclo-stationary from the first arrival on, so one period plus τ of warm-up suffices,
+    and chunks are whole periods (averages over whole periods are unbiased). Event-based policies: the run
+    starts in consensus with nothing in flight, and forgets that once a packet sent after the start has been
+    delivered; the warm-up is long enough that this fails with probability <= 1e-2 (``ln(1e-2)/ln(p)`` events
+    at loss probability p, at least 1) plus 2τ. A copy where it failed only starts the measured window with
+    less disagreement than stationary until its first delivery (a mean of 1/(1−p) events), so the bias is
+    below 1e-2/((1−p)·events per copy): < 1e-4 for the run lengths used. Chunks hold 4 mean inter-event times.
+
+    :param point: from :func:`build_point`
+    :return: ``(warmup_steps, chunk_steps)``
+    """
+    config = point.config
+    if point.policy_name == "tt":
+        period_steps = max(1, round(point.mean_interevent_design / config.dt))
+        warmup = max(period_steps, config.tau_steps) + period_steps
+        chunk = period_steps * max(1, math.ceil(200 / period_steps))
+        return warmup, chunk
+    mean = point.mean_interevent_design or (config.tau / point.rho)
+    mean_steps = mean / config.dt
+    p = point.p_discrete if point.p_discrete is not None else (point.p_theory or 0.0)
+    p = min(p, 0.999)
+    events = 1.0 if p <= 0.0 else max(1.0, math.log(1e-2) / math.log(p))
+    warmup = int(math.ceil(events * mean_steps)) + 2 * config.tau_steps
+    chunk = int(math.ceil(4 * mean_steps))
+    return warmup, chunk
+
+
+def run_point(
+    point: Point,
+    *,
+    seed: SeedLike = 0,
+    target_rel_stderr: float = 0.005,
+    n_copies: int | None = None,
+    max_agent_steps: float | None = None,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """Simulate ``point`` with :func:`cnet_env.evaluation.evaluate` and return one flat record.
+
+    Warm-up and chunk length: :func:`run_schedule`.
+
+    :param point: from :func:`build_point`
+    :param seed: seed of the run
+    :param target_rel_stderr: stop once the normalised cost's standard error is below this fraction of it
+    :param n_copies: copies (``None``: :func:`default_n_copies`)
+    :param max_agent_steps: cap on copies × agents × steps after the warm-up (``None``: no such cap)
+    :param max_steps: cap on the steps per copy after the warm-up (``None``: evaluate's default, 10⁶)
+    :return: the record: the point's parameters and theory, the evaluation result, the run's size
+    """
+    config = point.config
+    n = config.n_agents
+    n_copies = default_n_copies(n) if n_copies is None else n_copies
+    warmup, chunk = run_schedule(point)
+    kwargs: dict[str, Any] = {}
+    caps = [] if max_steps is None else [int(max_steps)]
+    if max_agent_steps is not None:
+        caps.append(int(max_agent_steps // (n_copies * n)))
+    if caps:
+        # whole chunks (TT: whole periods), at least one
+        kwargs["max_steps"] = max(chunk, min(caps) // chunk * chunk)
+    result = evaluate(
+        point.make_policy(),
+        config,
+        n_copies=n_copies,
+        seed=seed,
+        target_rel_stderr=target_rel_stderr,
+        chunk_steps=chunk,
+        warmup_steps=warmup,
+        **kwargs,
+    )
+    record: dict[str, Any] = {
+        "policy": point.policy_name,
+        "mac": config.mac,
+        "n_agents": n,
+        "rho": point.rho,
+        "rho_design": point.rho_design,
+        "normalized_cost": result.normalized_cost,
+        "stderr": result.stderr,
+        "ci95_rel": 1.96 * result.stderr / result.normalized_cost if result.normalized_cost else math.nan,
+        "theory": point.theory,
+        "theory_name": point.theory_name,
+        "z_theory": (result.normalized_cost - point.theory) / result.stderr
+        if point.theory is not None and result.stderr > 0
+        else None,
+        "theory_discrete": point.theory_discrete,
+        "z_theory_discrete": (result.normalized_cost - point.theory_discrete) / result.stderr
+        if point.theory_discrete is not None and result.stderr > 0
+        else None,
+        "load": result.load,
+        "attempt_load": result.attempt_load,
+        "loss_rate": result.loss_rate,
+        "collision_rate": result.collision_rate,
+        "p_theory": point.p_theory,
+        "p_discrete": point.p_discrete,
+        "tau": config.tau,
+        "dt": config.dt,
+        "tau_steps": config.tau_steps,
+        "slot": config.slot if config.mac == "tdma" else None,
+        "loss_prob": config.loss_prob if config.mac == "bernoulli" else None,
+        "delta": point.params.get("delta"),
+        "period": point.params.get("period"),
+        "rate": point.params.get("rate"),
+        "backoff": point.params.get("backoff"),
+        "bridge_correction": point.params.get("bridge_correction"),
+        "mean_interevent_design": point.mean_interevent_design,
+        "n_copies": result.n_copies,
+        "steps": result.steps,
+        "warmup_steps": warmup,
+        "sim_time": result.sim_time,
+        "target_rel_stderr": target_rel_stderr,
+        "target_reached": bool(result.stderr <= target_rel_stderr * result.normalized_cost),
+        "wall_time": result.wall_time,
+    }
+    return record

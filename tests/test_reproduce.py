@@ -1,0 +1,100 @@
+"""``python -m baselines.reproduce --quick`` writes the figure (PNG, PDF), the CSV of points and the summary,
+and its planning helpers do what they promise.
+
+The quick run is a smoke test of the whole pipeline (a real subprocess, as CI runs it); the numbers in it are
+checked for internal consistency only (every point has a finite value and CI, the analytic columns are the
+theory module's values), since their statistical agreement with the paper is the subject of
+``tests/test_baselines.py``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from baselines.reproduce import SCHEMES, cheapest_plan, plan_for_seconds, pool_records, rho_grid, step_seconds
+from cnet_env import theory
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("fig1")
+    done = subprocess.run(
+        [sys.executable, "-m", "baselines.reproduce", "--quick", "--out", str(out), "--no-progress",
+         "--workers", "1"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "widest 95% CI" in done.stdout
+    return out
+
+
+def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
+    for name in ("fig1.png", "fig1.pdf", "fig1_points.csv", "fig1_curves.csv", "fig1_summary.json"):
+        assert (quick_run / name).stat().st_size > 1000 or name.endswith(".json")
+    assert (quick_run / "fig1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (quick_run / "fig1.pdf").read_bytes()[:5] == b"%PDF-"
+
+    rows = list(csv.DictReader((quick_run / "fig1_points.csv").open()))
+    assert len(rows) == 2 * 4 * len(SCHEMES)  # N ∈ {2, 6}, 4 loads, 3 schemes
+    assert {r["scheme"] for r in rows} == {label for label, _, _ in SCHEMES}
+    for row in rows:
+        value, stderr = float(row["normalized_cost"]), float(row["stderr"])
+        assert math.isfinite(value) and value > 1.0 and 0 < stderr < value
+        assert float(row["ci95_rel"]) == pytest.approx(1.96 * stderr / value)
+        rho, n = float(row["rho"]), int(row["n_agents"])
+        if row["scheme"] == "TT/TDMA":
+            assert float(row["theory"]) == pytest.approx(theory.tt_tdma_cost(float(row["rho_design"])))
+        elif row["scheme"] == "ET/ALOHA":
+            rho_design = float(row["rho_design"])
+            assert rho_design == pytest.approx(rho, rel=1e-6)  # Δ is chosen for the nominal load on the grid
+            assert float(row["theory"]) == pytest.approx(theory.et_aloha_cost(rho_design, n), rel=1e-12)
+            assert float(row["p_theory"]) == pytest.approx(theory.aloha_loss_prob(rho_design, n), rel=1e-12)
+        else:
+            assert float(row["loss_prob"]) == pytest.approx(theory.aloha_loss_prob(rho, n))
+
+    summary = json.loads((quick_run / "fig1_summary.json").read_text())
+    widest = max(float(r["ci95_rel"]) for r in rows)
+    assert summary["widest_ci95_rel"] == pytest.approx(widest)
+    assert summary["wall_time_s"] > 0 and summary["points"] == len(rows)
+
+    curves = list(csv.DictReader((quick_run / "fig1_curves.csv").open()))
+    rho = np.array([float(c["rho"]) for c in curves])
+    assert np.allclose([float(c["TT/TDMA (Thm 3)"]) for c in curves], 0.5 / rho + 1)
+    assert np.allclose([float(c["ET/PA N=6 (Thm 4)"]) for c in curves], theory.et_aloha_cost(rho, 6))
+
+
+def test_planning_helpers():
+    grid = rho_grid(16)
+    assert len(grid) == 16 and grid[0] == pytest.approx(0.02) and grid[-1] == 1.0
+    assert np.all(np.diff(grid) > 0)
+    # a long run with a long warm-up is cheaper with fewer copies; a short one uses the default (most) copies
+    r_long, steps_long, _ = cheapest_plan(2, warmup=20000, chunk=100, copy_steps=1e8)
+    r_short, _, _ = cheapest_plan(2, warmup=10, chunk=10, copy_steps=1e7)
+    assert r_long < r_short == 4096
+    assert steps_long * r_long >= 1e8 and steps_long % 100 == 0
+    r, steps, seconds = plan_for_seconds(6, warmup=50, chunk=40, seconds=2.0)
+    assert seconds == pytest.approx((50 + steps) * step_seconds(r, 6)) and seconds <= 2.0 + 40 * step_seconds(r, 6)
+
+
+def test_pooling_weights_by_copy_time():
+    """Two runs pooled by simulated copy-time: mean and standard error of the weighted mean."""
+    base = dict(normalized_cost=2.0, stderr=0.1, n_copies=100, sim_time=10.0, load=0.2, attempt_load=0.2,
+                loss_rate=0.1, collision_rate=0.1, wall_time=1.0, planned_seconds=1.0, cpu_time=1.0, steps=100,
+                warmup_steps=5, theory=2.1, theory_discrete=None, target_reached=False)
+    other = dict(base, normalized_cost=3.0, stderr=0.05, n_copies=300, loss_rate=0.2)
+    pooled = pool_records(base, other, target_rel_stderr=0.01)
+    assert pooled["normalized_cost"] == pytest.approx((1 * 2.0 + 3 * 3.0) / 4)
+    assert pooled["stderr"] == pytest.approx(math.sqrt((1 * 0.1) ** 2 + (3 * 0.05) ** 2) / 4)
+    assert pooled["loss_rate"] == pytest.approx((0.1 + 3 * 0.2) / 4)
+    assert pooled["z_theory"] == pytest.approx((pooled["normalized_cost"] - 2.1) / pooled["stderr"])
+    assert pooled["runs"] == 2 and pooled["z_theory_discrete"] is None
