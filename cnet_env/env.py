@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import numpy as np
@@ -11,8 +10,8 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_BUSY, OBS_DIM, ConsensusCore, StepResult
-from cnet_env.render import History, ansi_line, rgb_frame
+from cnet_env.core import OBS_DIM, ConsensusCore, StepResult
+from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds
 
 #: keys of every agent's info dict that count events of the whole group in the step
@@ -141,8 +140,7 @@ class ConsensusParallelEnv(ParallelEnv):
         s_low, s_high = self.core.state_bounds()
         self.state_space = spaces.Box(s_low, s_high, s_low.shape, np.float32)
         self._seeds = EpisodeSeeds()
-        self._history = History()
-        self._last_line = ""
+        self._renderer = CopyRenderer(self.core, self.render_mode)
         self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
 
     def observation_space(self, agent: str) -> spaces.Box:
@@ -160,10 +158,7 @@ class ConsensusParallelEnv(ParallelEnv):
         obs = self.core.reset(seed=self._seeds.next(seed))[0]
         self.agents = self.possible_agents[:]
         self._live_keys = dict.fromkeys(self.agents).keys()
-        self._history.clear()
-        self._last_line = ansi_line(0, 0.0, self.core.x[0], 0.0, "." * self.config.n_agents, False)
-        if self.render_mode is not None:
-            self._history.record(0.0, self.core.x[0], [])
+        self._renderer.start()
         return {a: obs[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
@@ -192,38 +187,10 @@ class ConsensusParallelEnv(ParallelEnv):
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, truncated)
         infos = step_infos(result, 0, agents)
-        if self.render_mode is not None:
-            self._record(result, obs)
+        self._renderer.record(result)
         if truncated:
             self.agents = []
-        if self.render_mode == "human":
-            print(self._last_line)
         return observations, rewards, terminations, truncations, infos
-
-    def _record(self, result: StepResult, obs: np.ndarray) -> None:
-        k = self.core.step_count
-        t_start, t_end = (k - 1) * self.config.dt, k * self.config.dt
-        events: list[tuple[float, int, str]] = []
-        symbols = []
-        for i in range(self.config.n_agents):
-            symbol = "."
-            if result.started[0, i]:
-                events.append((t_start, i, "send"))
-                symbol = "S"
-            elif result.refused[0, i]:
-                events.append((t_start, i, "refuse"))
-                symbol = "R"
-            if result.delivered[0, i]:
-                events.append((t_end, i, "deliver"))
-                symbol = "+"
-            elif result.lost[0, i]:
-                events.append((t_end, i, "lose"))
-                symbol = "x"
-            symbols.append(symbol)
-        self._history.record(t_end, self.core.x[0], events)
-        self._last_line = ansi_line(
-            k, t_end, self.core.x[0], float(result.cost[0]), "".join(symbols), bool(obs[0, OBS_BUSY])
-        )
 
     def render(self) -> np.ndarray | str | None:
         """``ansi``: the last step as a text line; ``rgb_array``: an image; ``human``: prints the line."""
@@ -232,12 +199,7 @@ class ConsensusParallelEnv(ParallelEnv):
 
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode=... to the env")
             return None
-        if self.render_mode == "ansi":
-            return self._last_line
-        if self.render_mode == "human":
-            print(self._last_line)
-            return None
-        return rgb_frame(self._history, self.config.n_agents, self.config.tau, self.config.mac)
+        return self._renderer.render()
 
     def state(self) -> np.ndarray:
         """Global state (see the class docstring), shape ``state_space.shape``."""

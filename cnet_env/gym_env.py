@@ -11,7 +11,7 @@ from gymnasium import spaces
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import ConsensusCore
 from cnet_env.env import step_infos
-from cnet_env.render import History, ansi_line, rgb_frame
+from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds
 
 
@@ -43,16 +43,13 @@ class ConsensusGymEnv(gymnasium.Env):
         self.observation_space = spaces.Box(low, high, low.shape, np.float32)
         self._agents = [f"agent_{i}" for i in range(n)]
         self._seeds = EpisodeSeeds()
-        self._history = History()
-        self._last_line = ""
+        self._renderer = CopyRenderer(self.core, self.render_mode)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode; the same ``seed`` gives the same episode."""
         super().reset(seed=seed)
         self.core.reset(seed=self._seeds.next(seed))
-        self._history.clear()
-        self._history.record(0.0, self.core.x[0], [])
-        self._last_line = ansi_line(0, 0.0, self.core.x[0], 0.0, "." * self.config.n_agents, False)
+        self._renderer.start()
         return self.core.state()[0], {}
 
     def step(self, action: Any):
@@ -69,25 +66,9 @@ class ConsensusGymEnv(gymnasium.Env):
         for key in ("started", "refused", "delivered", "lost"):
             info[key] = getattr(result, key)[0].copy()
         truncated = self.core.step_count >= self.config.max_cycles
-        if self.render_mode is not None:
-            symbols = "".join(
-                "S" if s else ("R" if r else ".") for s, r in zip(result.started[0], result.refused[0])
-            )
-            self._history.record(self.core.time, self.core.x[0], [])
-            self._last_line = ansi_line(
-                self.core.step_count, self.core.time, self.core.x[0], float(result.cost[0]), symbols,
-                bool(self.core.in_flight[0] > 0),
-            )
-            if self.render_mode == "human":
-                print(self._last_line)
+        self._renderer.record(result)
         return self.core.state()[0], float(result.reward[0]), False, truncated, info
 
     def render(self):
         """``ansi``: the last step as text; ``rgb_array``: the recent trajectory; ``human``: prints the text."""
-        if self.render_mode == "ansi":
-            return self._last_line
-        if self.render_mode == "rgb_array":
-            return rgb_frame(self._history, self.config.n_agents, self.config.tau, self.config.mac)
-        if self.render_mode == "human":
-            print(self._last_line)
-        return None
+        return self._renderer.render()

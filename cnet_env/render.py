@@ -84,3 +84,71 @@ def rgb_frame(history: History, n_agents: int, tau: float, mac: str) -> np.ndarr
     canvas.draw()
     image = np.asarray(canvas.buffer_rgba())[:, :, :3].copy()
     return image
+
+
+class CopyRenderer:
+    """Rendering state of one copy of a core, shared by every face (PettingZoo, Gymnasium, VecEnv).
+
+    Feed it each step's :class:`~cnet_env.core.StepResult`; it keeps the recent history for ``rgb_array`` and the
+    last text line for ``ansi``/``human``.
+
+    :param core: the simulator (a :class:`~cnet_env.core.ConsensusCore`)
+    :param render_mode: ``None``, ``"human"``, ``"ansi"`` or ``"rgb_array"``
+    :param copy: which copy to draw
+    """
+
+    def __init__(self, core, render_mode: str | None, copy: int = 0) -> None:
+        self.core = core
+        self.render_mode = render_mode
+        self.copy = copy
+        self.history = History()
+        self.last_line = ""
+
+    def start(self) -> None:
+        """A new episode began: forget the past, record the initial state."""
+        x = self.core.x[self.copy]
+        self.history.clear()
+        if self.render_mode is not None:
+            self.history.record(0.0, x, [])
+        self.last_line = ansi_line(0, 0.0, x, 0.0, "." * self.core.n_agents, False)
+
+    def record(self, result) -> None:
+        """Record the step that just happened (no-op without a render mode)."""
+        if self.render_mode is None:
+            return
+        c, core = self.copy, self.core
+        k = core.step_count
+        t_start, t_end = (k - 1) * core.dt, k * core.dt
+        events: list[tuple[float, int, str]] = []
+        symbols = []
+        for i in range(core.n_agents):
+            symbol = "."
+            if result.started[c, i]:
+                events.append((t_start, i, "send"))
+                symbol = "S"
+            elif result.refused[c, i]:
+                events.append((t_start, i, "refuse"))
+                symbol = "R"
+            if result.delivered[c, i]:
+                events.append((t_end, i, "deliver"))
+                symbol = "+"
+            elif result.lost[c, i]:
+                events.append((t_end, i, "lose"))
+                symbol = "x"
+            symbols.append(symbol)
+        self.history.record(t_end, core.x[c], events)
+        busy = bool(core.in_flight[c] > 0)
+        self.last_line = ansi_line(k, t_end, core.x[c], float(result.cost[c]), "".join(symbols), busy)
+        if self.render_mode == "human":
+            print(self.last_line)
+
+    def render(self) -> np.ndarray | str | None:
+        """``ansi``: the last step as text; ``rgb_array``: an image; ``human``: prints the text; else ``None``."""
+        if self.render_mode == "ansi":
+            return self.last_line
+        if self.render_mode == "rgb_array":
+            cfg = self.core.config
+            return rgb_frame(self.history, cfg.n_agents, cfg.tau, cfg.mac)
+        if self.render_mode == "human":
+            print(self.last_line)
+        return None
