@@ -278,15 +278,22 @@ class ConsensusCore:
 
     def _step_cost(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
         # E∫₀ʰ xᵀLx = h/3·(aᵀLa + aᵀLb + bᵀLb) + tr(L)·h²/6 for a Brownian bridge from a to b, and
-        # aᵀLa + aᵀLb + bᵀLb = ¾·Q(a + b) + ¼·Q(b − a) with Q(v) = vᵀLv = N·v·v − (Σv)² (L = N·I − 11ᵀ)
+        # aᵀLa + aᵀLb + bᵀLb = ¾·Q(a + b) + ¼·Q(b − a) with Q(v) = vᵀLv = N·|v − v̄|² (L = N·I − 11ᵀ).
+        # Centring first avoids the cancellation of N·v·v − (Σv)² when the consensus value has drifted far.
+        n = self.n_agents
+        if self.n_copies == 1:
+            # the same formula on 1-D rows: per-call overhead dominates a single copy
+            p, w = x0[0] + x1[0], x1[0] - x0[0]
+            p = p - p.mean()
+            w = w - w.mean()
+            quad1 = n * (0.75 * float(p @ p) + 0.25 * float(w @ w))
+            return np.array([(self.dt / 3.0) * quad1 + self._bridge_cost])
         p = x0 + x1
         w = x1 - x0
         # row sums as BLAS matrix-vector products: much faster than reductions over short rows
-        sp = p @ self._ones
-        sw = w @ self._ones
-        quad = 0.75 * (self.n_agents * ((p * p) @ self._ones) - sp * sp) + 0.25 * (
-            self.n_agents * ((w * w) @ self._ones) - sw * sw
-        )
+        p -= (p @ self._ones / n)[:, None]
+        w -= (w @ self._ones / n)[:, None]
+        quad = (0.75 * n) * ((p * p) @ self._ones) + (0.25 * n) * ((w * w) @ self._ones)
         return (self.dt / 3.0) * quad + self._bridge_cost
 
     def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -42,6 +42,7 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
 
 
 _INTEGER_TYPES = (int, bool, np.int64, np.int32, np.bool_, np.uint8, np.int8)
+_BINARY = frozenset((0, 1))
 
 
 def parse_action(agent: str, action: Any) -> bool:
@@ -172,11 +173,10 @@ class ConsensusParallelEnv(ParallelEnv):
             missing = [a for a in self.agents if a not in actions]
             raise KeyError(f"actions missing for agent(s) {missing}")
         values = [actions[a] for a in self.possible_agents]
-        joint = np.array(values) if all(type(v) in _INTEGER_TYPES for v in values) else None
-        if joint is None or not ((joint == 0) | (joint == 1)).all():
-            # slow path, only for unusual action types or invalid values: per-agent checks and clear errors
-            joint = np.array([parse_action(a, v) for a, v in zip(self.possible_agents, values)])
-        want = (joint == 1)[None, :]
+        if all(type(v) in _INTEGER_TYPES for v in values) and _BINARY.issuperset(values):
+            want = np.array(values, dtype=bool)[None, :]
+        else:  # unusual action types or invalid values: per-agent checks with clear errors
+            want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values)]])
         result = self.core.step(want)
         obs = self.core.observe()[0]
         reward = float(result.reward[0])
