@@ -1,0 +1,286 @@
+"""Score a trained run with the same evaluation code as the baselines.
+
+:class:`SB3BatchedPolicy` turns an SB3 model plus the observation statistics of its VecNormalize into a
+:class:`cnet_env.evaluation.BatchedPolicy`, so :func:`cnet_env.evaluation.evaluate` runs a learned policy
+exactly as it runs :mod:`cnet_env.policies` (same core, same seeds, same stopping rule, same figures). Actions
+are deterministic by default (the more likely action of each agent).
+
+Usage::
+
+    python -m training.evaluate runs/aloha_l0.02                    # final model, human-readable
+    python -m training.evaluate runs/aloha_l0.02 --which latest --json out.json --rel-stderr 0.005
+
+SB3's own ``evaluate_policy`` also scores the model (on the VecNormalize-wrapped
+:class:`~cnet_env.vec_env.ConsensusVecEnv`, see :func:`sb3_score`) and the baselines (their ``predict``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pickle
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import OBS_DIM
+from cnet_env.evaluation import EvaluationResult, evaluate
+from cnet_env.streams import SeedLike, seed_sequence
+from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
+
+
+class SB3BatchedPolicy:
+    """A trained SB3 policy as a :class:`~cnet_env.evaluation.BatchedPolicy` (parameter sharing: one network,
+    applied to every agent's own observation).
+
+    Observations go through what training put between the env and the network: the run's feature map
+    (:func:`~cnet_env.vec_env.feature_map`), then VecNormalize's ``clip((obs − mean)/√(var + ε))`` with the statistics frozen at save
+    time.
+
+    :param model: a trained PPO/A2C model with a discrete (0/1) action
+    :param obs_mean: VecNormalize's running mean (``None``: no normalisation)
+    :param obs_var: its running variance
+    :param clip_obs: its clipping bound
+    :param epsilon: its ε
+    :param deterministic: take the more likely action (True) or sample from the policy (False)
+    :param transform: the feature map applied first (``None``: none)
+    """
+
+    def __init__(self, model: BaseAlgorithm, obs_mean: np.ndarray | None = None, obs_var: np.ndarray | None = None,
+                 clip_obs: float = 10.0, epsilon: float = 1e-8, deterministic: bool = True,
+                 transform: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        self.model = model
+        self.transform = transform
+        self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64)
+        self.obs_scale = None if obs_var is None else np.sqrt(np.asarray(obs_var, dtype=np.float64) + epsilon)
+        self.clip_obs = float(clip_obs)
+        self.deterministic = bool(deterministic)
+        self.rng = np.random.default_rng(0)
+
+    @classmethod
+    def from_vec_normalize(cls, model: BaseAlgorithm, vec_normalize: VecNormalize | None,
+                           deterministic: bool = True,
+                           transform: Callable[[np.ndarray], np.ndarray] | None = None) -> SB3BatchedPolicy:
+        """Build from a model and its VecNormalize wrapper (or ``None`` if it was trained without one)."""
+        if vec_normalize is None or not vec_normalize.norm_obs:
+            return cls(model, deterministic=deterministic, transform=transform)
+        rms = vec_normalize.obs_rms
+        return cls(model, rms.mean, rms.var, vec_normalize.clip_obs, vec_normalize.epsilon, deterministic, transform)
+
+    @classmethod
+    def from_run(cls, run: LoadedRun, deterministic: bool = True) -> SB3BatchedPolicy:
+        """Build from a run loaded with :func:`load_run` (its VecNormalize statistics and feature map)."""
+        return cls.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map())
+
+    def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
+        """Nothing to reset (the policy is memoryless); ``seed`` seeds the sampling of stochastic actions."""
+        self.rng = np.random.default_rng(seed_sequence(seed))
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        """Action logits ``(..., 2)`` of raw (unnormalised) observations ``(..., OBS_DIM)``."""
+        if self.transform is not None:
+            obs = self.transform(obs)
+        flat = np.asarray(obs, dtype=np.float64).reshape(-1, OBS_DIM)
+        if self.obs_mean is not None:
+            flat = np.clip((flat - self.obs_mean) / self.obs_scale, -self.clip_obs, self.clip_obs)
+        policy = self.model.policy
+        with torch.inference_mode():
+            obs_tensor = torch.as_tensor(flat, dtype=torch.float32)
+            features = BasePolicy.extract_features(policy, obs_tensor, policy.pi_features_extractor)
+            latent = policy.mlp_extractor.forward_actor(features)
+            out = policy.action_net(latent).numpy()
+        return out.reshape(*np.shape(obs)[:-1], 2)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Actions ``(R, N)`` bool for observations ``(R, N, OBS_DIM)``."""
+        logits = self.logits(obs)
+        margin = logits[..., 1] - logits[..., 0]
+        if self.deterministic:
+            return margin > 0  # argmax; a tie goes to 0, as torch.argmax picks the first maximum
+        return self.rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
+
+
+@dataclasses.dataclass
+class LoadedRun:
+    """A trained run read back from disk."""
+
+    model: BaseAlgorithm
+    vec_normalize: VecNormalize | None
+    """The saved VecNormalize (statistics and settings), not attached to any env."""
+    train_config: dict[str, Any]
+    """The run's TrainConfig fields (``config.json``)."""
+    env_config: ConsensusConfig
+    snapshot: Path
+    """The folder the model came from."""
+
+    def feature_map(self, config: ConsensusConfig | None = None) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The run's observation transform (:func:`~cnet_env.vec_env.feature_map`), built for ``config``
+        (default: the training system)."""
+        return feature_map(self.train_config.get("features", "raw"), config or self.env_config,
+                           self.train_config.get("time_cap"))
+
+
+def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
+    """The folder holding ``model.zip`` for ``which`` = ``final``, ``latest`` (checkpoint) or a path."""
+    if which == "final":
+        folder = run_dir / "final"
+    elif which == "latest":
+        pointer = run_dir / "checkpoints" / "latest.json"
+        if not pointer.exists():
+            raise FileNotFoundError(f"no checkpoint under {run_dir / 'checkpoints'}")
+        folder = run_dir / "checkpoints" / json.loads(pointer.read_text())["folder"]
+    else:
+        folder = Path(which)
+    if not (folder / "model.zip").exists():
+        raise FileNotFoundError(f"no model.zip in {folder}")
+    return folder
+
+
+def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
+    """Read a run's model, VecNormalize statistics and config.
+
+    :param run_dir: the run folder written by :mod:`training.train`
+    :param which: ``final``, ``latest`` or the path of a snapshot folder
+    :return: the loaded run
+    """
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    snapshot = resolve_snapshot(run_dir, which)
+    algo_class = {"ppo": PPO, "a2c": A2C}[config["train"]["algo"]]
+    model = algo_class.load(snapshot / "model.zip", device="cpu")
+    vec_normalize = None
+    if (snapshot / "vecnormalize.pkl").exists():
+        with open(snapshot / "vecnormalize.pkl", "rb") as handle:
+            vec_normalize = pickle.load(handle)  # the run's own file (SB3's VecNormalize.load does the same)
+    env_fields = {k: v for k, v in config["env"].items() if k not in ("tau_steps", "slot_steps")}
+    return LoadedRun(model, vec_normalize, config["train"], ConsensusConfig.from_kwargs(**env_fields), snapshot)
+
+
+def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
+                    deterministic: bool = True, overrides: dict[str, Any] | None = None,
+                    max_steps: int = 1_000_000) -> EvaluationResult:
+    """Evaluate a loaded run with :func:`cnet_env.evaluation.evaluate` (as the baselines are).
+
+    :param run: the loaded run
+    :param n_copies: copies of the evaluation
+    :param rel_stderr: target relative standard error of the normalised cost
+    :param seed: the evaluation's seed
+    :param deterministic: deterministic (True) or sampled actions
+    :param overrides: config fields to change for the evaluation (e.g. ``{"comm_cost": 0}``; λ does not enter
+        the reported cost anyway)
+    :param max_steps: cap on steps per copy
+    :return: the evaluation result
+    """
+    config = dataclasses.replace(run.env_config, **(overrides or {}))
+    policy = SB3BatchedPolicy.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map(config))
+    return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr, max_steps=max_steps)
+
+
+def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 128, rel_stderr: float = 0.005,
+                 seed: SeedLike = 0, deterministic: bool = True, overrides: dict[str, Any] | None = None,
+                 max_steps: int = 1_000_000) -> dict[str, Any]:
+    """Load and evaluate a run; return a JSON-ready record (the result, λ, the snapshot's progress).
+
+    :param run_dir: the run folder
+    :param which: ``final``, ``latest`` or a snapshot path
+    :param n_copies: copies of the evaluation
+    :param rel_stderr: target relative standard error
+    :param seed: the evaluation's seed
+    :param deterministic: deterministic or sampled actions
+    :param overrides: config fields changed for the evaluation
+    :param max_steps: cap on steps per copy
+    :return: ``{"comm_cost", "num_timesteps", "deterministic", "config", **EvaluationResult}``
+    """
+    run = load_run(run_dir, which)
+    result = evaluate_loaded(run, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, deterministic=deterministic,
+                             overrides=overrides, max_steps=max_steps)
+    config = dataclasses.replace(run.env_config, **(overrides or {}))
+    return {
+        "run_dir": str(run_dir),
+        "snapshot": str(run.snapshot),
+        "comm_cost": run.env_config.comm_cost,
+        "features": run.train_config.get("features", "raw"),
+        "num_timesteps": int(run.model.num_timesteps),
+        "deterministic": deterministic,
+        "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in ("tau_steps", "slot_steps")},
+        **result.as_dict(),
+    }
+
+
+def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = None, seed: int = 0,
+              deterministic: bool = True) -> tuple[float, float]:
+    """Score the model with SB3's ``evaluate_policy`` on a fresh VecNormalize-wrapped ConsensusVecEnv.
+
+    The VecNormalize statistics are the run's, frozen (``training=False``), and rewards are not normalised, so
+    the returned episode return is the raw team return (−Σ cost − λ·starts over ``max_cycles`` steps).
+
+    :param run: the loaded run
+    :param n_copies: copies of the scoring env
+    :param n_episodes: episodes (default: one per sub-environment, i.e. R·N, all ending together)
+    :param seed: the env's seed
+    :param deterministic: deterministic actions
+    :return: ``(mean episode return, its standard deviation)`` as SB3 reports them
+    """
+    env = VecMonitor(ConsensusVecEnv(n_copies, **{k: v for k, v in dataclasses.asdict(run.env_config).items()
+                                                  if k not in ("tau_steps", "slot_steps")}))
+    transform = run.feature_map()
+    folded = env if transform is None else VecObsTransform(env, transform)
+    if run.vec_normalize is not None:
+        stats = run.vec_normalize
+        wrapped = VecNormalize(folded, training=False, norm_obs=stats.norm_obs, norm_reward=False,
+                               clip_obs=stats.clip_obs, epsilon=stats.epsilon)
+        wrapped.obs_rms = stats.obs_rms
+    else:
+        wrapped = folded
+    wrapped.seed(seed)
+    episodes = env.num_envs if n_episodes is None else n_episodes
+    mean, std = evaluate_policy(run.model, wrapped, n_eval_episodes=episodes, deterministic=deterministic)
+    return float(mean), float(std)
+
+
+def format_result(record: dict[str, Any]) -> str:
+    """A short human-readable summary of an :func:`evaluate_run` record."""
+    return (f"normalised cost {record['normalized_cost']:.4f} ± {record['stderr']:.4f}  "
+            f"load {record['load']:.4f}  attempt load {record['attempt_load']:.4f}  "
+            f"loss rate {record['loss_rate']:.4f}  (λ={record['comm_cost']}, {record['num_timesteps']} training steps, "
+            f"{record['n_copies']} copies × {record['steps']} steps, {record['wall_time']:.1f} s)")
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Command-line entry point (``python -m training.evaluate RUN_DIR ...``)."""
+    parser = argparse.ArgumentParser(description="Evaluate a trained run with cnet_env.evaluation.evaluate.")
+    parser.add_argument("run_dir", help="run folder written by training.train")
+    parser.add_argument("--which", default="final", help="final, latest (checkpoint) or a snapshot folder")
+    parser.add_argument("--n-copies", type=int, default=128, help="copies of the evaluation (>= 2)")
+    parser.add_argument("--rel-stderr", type=float, default=0.005, help="target relative standard error")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the evaluation")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the likelier one")
+    parser.add_argument("--mac", default=None, help="evaluate on another channel than the training one")
+    parser.add_argument("--json", default=None, help="write the record to this file ('-': stdout)")
+    args = parser.parse_args(argv)
+    overrides = {"mac": args.mac} if args.mac else None
+    record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+                          seed=args.seed, deterministic=not args.stochastic, overrides=overrides)
+    if args.json == "-":
+        json.dump(record, sys.stdout, indent=2, default=float)
+        print()
+    else:
+        print(format_result(record))
+        if args.json:
+            Path(args.json).write_text(json.dumps(record, indent=2, default=float))
+    return record
+
+
+if __name__ == "__main__":
+    main()
