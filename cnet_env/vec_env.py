@@ -49,11 +49,10 @@ from cnet_env.core import (
     ConsensusCore,
     StepResult,
 )
-from cnet_env.render import History, ansi_line, rgb_frame
+from cnet_env.env import GROUP_INFO_KEYS
+from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds, seed_sequence
 
-#: Info keys that count events of the whole copy in the step (as in the PettingZoo env's infos).
-GROUP_INFO_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals")
 #: Config fields that :meth:`ConsensusVecEnv.set_attr` may change (for all sub-environments at once).
 MUTABLE_CONFIG_FIELDS: tuple[str, ...] = ("comm_cost", "max_cycles")
 
@@ -87,8 +86,7 @@ class ConsensusVecEnv(VecEnv):
         self.metadata = {"render_modes": ["human", "ansi", "rgb_array"], "render_fps": 10}
         self._episode_seeds = EpisodeSeeds()
         self._actions: np.ndarray | None = None
-        self._history = History()
-        self._last_line = ""
+        self._renderer = CopyRenderer(self.core, self.render_mode)
         self._totals = np.zeros((1 + len(_COUNTED_KEYS), self.n_copies))
         self._tally_steps = 0
         #: the last step's :class:`~cnet_env.core.StepResult` (per-agent flags ``started``, ``lost``, … of every copy)
@@ -123,7 +121,7 @@ class ConsensusVecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        self._start_history()
+        self._renderer.start()
         self.step_seconds += time.perf_counter() - started
         return obs.reshape(self.num_envs, OBS_DIM)
 
@@ -150,19 +148,16 @@ class ConsensusVecEnv(VecEnv):
         truncated = self.core.step_count >= self.config.max_cycles
         self._accumulate(result)
         self.last_result = result
-        if self.render_mode is not None:
-            self._record_history(result)
+        self._renderer.record(result)
         infos = self._infos(result, truncated)
         if truncated:
             dones = np.ones(self.num_envs, dtype=bool)
             for i, info in enumerate(infos):
                 info["terminal_observation"] = obs[i]
             obs = self.core.reset(seed=self._episode_seeds.next(None)).reshape(self.num_envs, OBS_DIM)
-            self._start_history()
+            self._renderer.start()
         else:
             dones = np.zeros(self.num_envs, dtype=bool)
-        if self.render_mode == "human":
-            print(self._last_line)
         self.step_seconds += time.perf_counter() - started_at
         return obs, rewards, dones, infos
 
@@ -311,7 +306,7 @@ class ConsensusVecEnv(VecEnv):
             obs = self.core.observe().reshape(self.num_envs, OBS_DIM)
             return [obs[i] for i in targets]
         if method_name == "render":
-            return [self._render_copy0() for _ in targets]
+            return [self._renderer.render() for _ in targets]
         raise AttributeError(f"sub-environments have no method {method_name!r}; supported: 'state', 'observe', 'render'")
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
@@ -319,52 +314,12 @@ class ConsensusVecEnv(VecEnv):
         return [False for _ in self._indices(indices)]
 
     # ------------------------------------------------------------------ rendering (copy 0)
-    def _start_history(self) -> None:
-        self._history.clear()
-        x0 = self.core.x[0]
-        if self.render_mode is not None:
-            self._history.record(0.0, x0, [])
-        self._last_line = ansi_line(0, 0.0, x0, 0.0, "." * self.n_agents, False)
-
-    def _record_history(self, result: StepResult) -> None:
-        k = self.core.step_count
-        t_start, t_end = (k - 1) * self.config.dt, k * self.config.dt
-        events: list[tuple[float, int, str]] = []
-        symbols = []
-        for i in range(self.n_agents):
-            symbol = "."
-            if result.started[0, i]:
-                events.append((t_start, i, "send"))
-                symbol = "S"
-            elif result.refused[0, i]:
-                events.append((t_start, i, "refuse"))
-                symbol = "R"
-            if result.delivered[0, i]:
-                events.append((t_end, i, "deliver"))
-                symbol = "+"
-            elif result.lost[0, i]:
-                events.append((t_end, i, "lose"))
-                symbol = "x"
-            symbols.append(symbol)
-        self._history.record(t_end, self.core.x[0], events)
-        busy = bool(self.core.in_flight[0] > 0)
-        self._last_line = ansi_line(k, t_end, self.core.x[0], float(result.cost[0]), "".join(symbols), busy)
-
-    def _render_copy0(self) -> np.ndarray | str | None:
-        if self.render_mode == "rgb_array":
-            return rgb_frame(self._history, self.n_agents, self.config.tau, self.config.mac)
-        if self.render_mode == "ansi":
-            return self._last_line
-        if self.render_mode == "human":
-            print(self._last_line)
-        return None
-
     def get_images(self) -> Sequence[np.ndarray | None]:
         """Copy 0's picture only (one image, not one per sub-environment: they would show the same copy)."""
         if self.render_mode != "rgb_array":
             warnings.warn(f"render_mode is {self.render_mode!r}; get_images() needs 'rgb_array'")
             return [None]
-        return [self._render_copy0()]
+        return [self._renderer.render()]
 
     def render(self, mode: str | None = None) -> np.ndarray | str | None:
         """Render copy 0 in the render mode given at construction.
@@ -378,7 +333,7 @@ class ConsensusVecEnv(VecEnv):
         if self.render_mode is None:
             warnings.warn("render() called without a render_mode; pass render_mode=... to ConsensusVecEnv")
             return None
-        return self._render_copy0()
+        return self._renderer.render()
 
     def close(self) -> None:
         """Nothing to release."""
