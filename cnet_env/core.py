@@ -284,8 +284,8 @@ class ConsensusCore:
         if self.n_copies == 1:
             # the same formula on 1-D rows: per-call overhead dominates a single copy
             p, w = x0[0] + x1[0], x1[0] - x0[0]
-            p = p - p.mean()
-            w = w - w.mean()
+            p -= p.sum() / n  # ndarray.mean() goes through a slower Python wrapper
+            w -= w.sum() / n
             quad1 = n * (0.75 * float(p @ p) + 0.25 * float(w @ w))
             return np.array([(self.dt / 3.0) * quad1 + self._bridge_cost])
         p = x0 + x1
