@@ -137,7 +137,6 @@ class ConsensusCore:
         self._no_agents.flags.writeable = False
         self._no_copies = np.zeros(r, dtype=np.int64)
         self._no_copies.flags.writeable = False
-        self._all_copies = np.arange(r)
         self.step_count = -1  # not reset yet
 
     # ------------------------------------------------------------------ episode control

@@ -18,6 +18,14 @@ from cnet_env.streams import EpisodeSeeds
 GROUP_INFO_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals")
 
 
+def group_info(result: StepResult, copy: int) -> dict[str, Any]:
+    """The unpenalised ``cost`` and the group counts of :data:`GROUP_INFO_KEYS` of one copy of a batched step."""
+    info: dict[str, Any] = {"cost": float(result.cost[copy])}
+    for key in GROUP_INFO_KEYS:
+        info[key] = int(getattr(result, key)[copy])
+    return info
+
+
 def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, dict[str, Any]]:
     """Build PettingZoo-style per-agent info dicts for one copy of a batched step.
 
@@ -27,9 +35,7 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     :return: ``{agent: info}``; each info has the unpenalised ``cost``, the group counts of
         :data:`GROUP_INFO_KEYS`, and what the agent itself did (``started``, ``refused``, ``delivered``, ``lost``)
     """
-    info = {"cost": float(result.cost[copy])}
-    for key in GROUP_INFO_KEYS:
-        info[key] = int(getattr(result, key)[copy])
+    info = group_info(result, copy)
     info.update(started=False, refused=False, delivered=False, lost=False)
     infos = dict(zip(agents, map(dict.copy, [info] * len(agents))))
     # only the few agents that did something need their own flags set (copying one template is much cheaper);

@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import ConsensusCore
-from cnet_env.env import step_infos
+from cnet_env.env import group_info
 from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds
 
@@ -41,7 +41,6 @@ class ConsensusGymEnv(gymnasium.Env):
         self.action_space = spaces.MultiBinary(n)
         low, high = self.core.state_bounds()
         self.observation_space = spaces.Box(low, high, low.shape, np.float32)
-        self._agents = [f"agent_{i}" for i in range(n)]
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
 
@@ -62,7 +61,7 @@ class ConsensusGymEnv(gymnasium.Env):
         if joint.shape != (self.config.n_agents,):
             raise ValueError(f"action must have shape ({self.config.n_agents},), got {joint.shape}")
         result = self.core.step(joint[None, :])
-        info = step_infos(result, 0, self._agents)[self._agents[0]]
+        info = group_info(result, 0)
         for key in ("started", "refused", "delivered", "lost"):
             info[key] = getattr(result, key)[0].copy()
         truncated = self.core.step_count >= self.config.max_cycles
