@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 from cnet_env.config import MAC_NAMES
+from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator
 from cnet_env.sweeps import POLICY_NAMES, build_point, run_point
 
 
@@ -69,6 +70,9 @@ class Args:
     """ET-CS backoff window (time, >= 0, a whole number of steps; default τ)."""
     no_bridge: bool = False
     """ET without the Brownian-bridge correction (plain |e| >= Δ check at step ends)."""
+    variance_reduction: str = "auto"
+    """How the run is averaged (:data:`cnet_env.evaluation.VARIANCE_REDUCTION`); the plain average is always
+    reported beside it."""
 
 
 def _number(kind: type, name: str, low: float, high: float = math.inf, low_open: bool = False,
@@ -127,6 +131,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--backoff", type=_number(float, "--backoff", 0.0), default=None,
                         help="ET-CS backoff window, a time >= 0 (default tau)")
     parser.add_argument("--no-bridge", action="store_true", help="ET without the Brownian-bridge correction")
+    parser.add_argument("--variance-reduction", choices=VARIANCE_REDUCTION, default="auto",
+                        help="how the run is averaged (default auto: the most reduced estimator the policy allows; "
+                        "the plain average is reported beside it)")
     return parser
 
 
@@ -172,6 +179,8 @@ def format_text(record: dict[str, Any]) -> str:
         f"(on the step grid {fmt(record['rho_design'])}, measured load {fmt(record['load'])})",
         f"  normalized cost  {record['normalized_cost']:.5f} +- {record['stderr']:.5f} (1 s.e.; 95% CI +-"
         f"{100 * record['ci95_rel']:.2f}%)" + ("" if record["target_reached"] else "  [target not reached]"),
+        f"  estimator        {record['estimator']} (plain time average of the same run: "
+        f"{record['normalized_cost_plain']:.5f} +- {record['stderr_plain']:.5f})",
         f"  theory           {fmt(record['theory'])}  ({record['theory_name'] or 'no matching formula'})"
         + (f", z = {record['z_theory']:+.2f}" if record["z_theory"] is not None else ""),
     ]
@@ -214,12 +223,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
 
     # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
+    try:
+        choose_estimator(point.make_policy(), point.config, args.variance_reduction)
+    except ValueError as exc:  # an estimator this policy or channel does not allow
+        parser.error(str(exc))
     record = run_point(
         point,
         seed=args.seed,
         target_rel_stderr=args.target_rel_stderr,
         n_copies=args.n_copies,
         max_steps=args.max_steps,
+        variance_reduction=args.variance_reduction,
     )
     record["seed"] = args.seed
     if args.json:

@@ -5,6 +5,10 @@ prints, for each requested (N, ρ) (the nearest simulated load), every scheme's 
 standard error, the paper's formula, the exact prediction at the simulated step size where there is one
 (``theory_discrete``), the z-scores against both, and the measured loss rate beside Lemma 3's p and its
 value on the step grid (the collision window on the grid is one step shorter than τ).
+
+``--summary`` prints instead the z-scores of all points per scheme (against the formula and against its value on
+the step grid: count, mean, standard deviation, largest |z|), and for ET/ALOHA the same split into low
+(ρ < 0.3) and high (ρ >= 0.6) load with the relative excess over the formula.
 """
 
 from __future__ import annotations
@@ -27,9 +31,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("csv", nargs="?", default="results/fig1/fig1_points.csv", type=Path)
     parser.add_argument("--n-agents", nargs="+", type=int, default=[2, 6, 72])
     parser.add_argument("--rho", nargs="+", type=float, default=[0.02, 0.2, 0.45, 0.77, 1.0])
+    parser.add_argument("--summary", action="store_true", help="z-score summary of all points per scheme")
     args = parser.parse_args(argv)
     with args.csv.open() as handle:
         rows = list(csv.DictReader(handle))
+    if args.summary:
+        print_summary(rows)
+        return
     print("| N | ρ | scheme | simulated ± s.e. | formula | z | exact on the step grid | z | loss rate | p (Lemma 3) | p on the grid |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n in args.n_agents:
@@ -46,6 +54,37 @@ def main(argv: list[str] | None = None) -> None:
                     f"| {_fmt(row['theory_discrete'])} | {_fmt(row['z_theory_discrete'], 2)} "
                     f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} | {_fmt(row['p_discrete'], 3)} |"
                 )
+
+
+def _stats(values: list[float]) -> str:
+    if not values:
+        return "–"
+    n = len(values)
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+    return f"{n} points, mean {mean:+.2f}, s.d. {sd:.2f}, max |z| {max(abs(v) for v in values):.1f}"
+
+
+def print_summary(rows: list[dict[str, str]]) -> None:
+    """z-scores per scheme (and per load band for ET/ALOHA)."""
+
+    def z(rs: list[dict[str, str]], key: str) -> list[float]:
+        return [float(r[key]) for r in rs if r.get(key) not in ("", None)]
+
+    for scheme in ("TT/TDMA", "ET/ALOHA", "ET/Bernoulli(p_PA)"):
+        rs = [r for r in rows if r["scheme"] == scheme]
+        print(f"{scheme}: vs formula: {_stats(z(rs, 'z_theory'))}")
+        if scheme != "TT/TDMA":
+            print(f"{scheme}: vs step grid: {_stats(z(rs, 'z_theory_discrete'))}")
+        if scheme == "ET/ALOHA":
+            for band, keep in (("rho < 0.3", lambda x: x < 0.3), ("rho >= 0.6", lambda x: x >= 0.6)):
+                sel = [r for r in rs if keep(float(r["rho"]))]
+                excess = [float(r["normalized_cost"]) / float(r["theory"]) - 1 for r in sel]
+                loss = [abs(float(r["loss_rate"]) - float(r["p_discrete"])) for r in sel if r.get("p_discrete")]
+                print(f"  {band}: vs formula: {_stats(z(sel, 'z_theory'))}; vs step grid: "
+                      f"{_stats(z(sel, 'z_theory_discrete'))}; excess over the formula "
+                      f"{100 * min(excess):+.1f} % to {100 * max(excess):+.1f} %; "
+                      f"largest |loss rate − p on the grid| {max(loss):.4f}")
 
 
 if __name__ == "__main__":

@@ -17,20 +17,22 @@ What is computed:
   (:func:`cnet_env.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.sweeps.run_point` runs
   :func:`cnet_env.evaluation.evaluate`).
 
-Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. At high
-load, where the cost is driven by long runs of lost packets and has a heavy tail, that can take far more
-simulation than the budget allows, so the budget (``--budget`` seconds of simulation on ``--workers``
-processes) is spent in two phases:
+Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
+simulator's variance-reduced estimators (:mod:`cnet_env.estimators`: sign symmetrisation for every scheme,
+renewal control variates for ET) make that cheap even at high load, where the plain time average has a heavy
+tail from long runs of lost packets. The budget (``--budget`` seconds of simulation on ``--workers`` processes)
+bounds the work in two phases:
 
-1. a pilot: every point gets an equal share of 30 % of the budget (most low-load points finish here);
-2. the rest goes to the unfinished points (a point's standard error falls as 1/√work, estimated from the
-   pilot): first as many as possible are brought to the target, cheapest first; what is left makes the
-   widest CI of the others as small as possible. Each extension is a fresh run with its own seed.
+1. every point runs until its target, or until a cap of 4 % of the budget (most points need far less);
+2. what is left goes to the points that hit the cap (a point's standard error falls as 1/√work): first as many
+   as possible are brought to the target, cheapest first; what is left makes the widest CI of the others as
+   small as possible. Each extension is a fresh run with its own seed.
 
-The two runs of a point are independent; they are pooled weighted by simulated copy-time (not by their
-estimated variances, which would bias heavy-tailed means). Work is planned with a fixed cost model of the
-simulator (seconds per step as a function of copies and agents, measured on a 2-core CI machine), so a run
-is reproducible from its seed and budget; the wall time it really took is measured and reported.
+ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and the control variates
+gain from long runs. The two runs of a point are independent; they are pooled weighted by simulated copy-time
+(not by their estimated variances, which would bias heavy-tailed means). Work is planned with a fixed cost
+model of the simulator (seconds per step as a function of copies and agents), so a run is reproducible from
+its seed and budget; the wall time it really took is measured and reported.
 """
 
 from __future__ import annotations
@@ -59,13 +61,17 @@ SCHEMES: tuple[tuple[str, str, str], ...] = (
     ("ET/Bernoulli(p_PA)", "et", "bernoulli"),
 )
 
-# Cost model of one simulated step, CPU seconds: a + R·(b + c·N) for ET (ConsensusCore + evaluate + the
-# trigger), TT about 0.75 of that; fitted on the 2-core CI machine (N = 2…72, R = 128…4096).
-_STEP_OVERHEAD_S = 130e-6
-_PER_COPY_S = 0.25e-6
-_PER_AGENT_S = 0.04e-6
+# Cost model of one simulated step, CPU seconds: a + R·(b + c·N) for ET (ConsensusCore with the symmetrised
+# cost + evaluate's control variates + the trigger), TT about 0.75 of that; fitted on a 2-core machine like
+# CI's (N = 2…72, R = 113…4096).
+_STEP_OVERHEAD_S = 210e-6
+_PER_COPY_S = 0.16e-6
+_PER_AGENT_S = 0.031e-6
 _TT_FACTOR = 0.75
-_PILOT_SHARE = 0.3
+#: cap of one point's first run, as a share of the whole budget
+_FIRST_RUN_CAP_SHARE = 0.04
+#: most copies of an ET run (see the module docstring)
+MAX_ET_COPIES = 512
 _PLAN_MARGIN = 1.15
 #: TT/TDMA points may sit up to 4 % off the nominal ρ (plotted and compared at the simulated m/k): a slot of
 #: k ≈ 1/ρ steps instead of up to 100 makes them several times cheaper.
@@ -148,6 +154,12 @@ def cheapest_plan(n_agents: int, warmup: int, chunk: int, copy_steps: float, pol
 
     :return: ``(n_copies, steps per copy (whole chunks, at least one), modelled seconds)``
     """
+    if policy != "tt":
+        # ET: the copies of its first run, and runs long enough (8 chunks, about 32 intervals per copy) for the
+        # control variates to be used
+        r = et_copies(n_agents)
+        steps = max(8 * chunk, int(math.ceil(copy_steps / r / chunk)) * chunk)
+        return r, steps, (warmup + steps) * step_seconds(r, n_agents, policy)
     best: tuple[int, int, float] | None = None
     for r in copies_options(n_agents):
         steps = max(chunk, int(math.ceil(copy_steps / r / chunk)) * chunk)
@@ -177,9 +189,16 @@ def plan_for_seconds(n_agents: int, warmup: int, chunk: int, seconds: float, pol
     return min(plans, key=lambda plan: plan[2])
 
 
+def et_copies(n_agents: int) -> int:
+    """Copies of an ET run: an eighth of the default, between :data:`MIN_COPIES` and :data:`MAX_ET_COPIES`."""
+    from cnet_env.sweeps import default_n_copies
+
+    return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
+
+
 def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], steps_per_event: int | None,
                target_rel_stderr: float, seconds_each: float) -> list[Task]:
-    """Phase-1 tasks: every (scheme, N, ρ), planned to use about ``seconds_each`` (modelled) at most."""
+    """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
     from cnet_env.sweeps import build_point, run_schedule
 
     root = np.random.SeedSequence(args.seed)
@@ -190,7 +209,12 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
                 point = build_point(policy, mac, n, float(rho), steps_per_event=steps_per_event,
                                     tdma_load_rtol=TDMA_LOAD_RTOL)
                 warmup, chunk = run_schedule(point)
-                r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each, policy)
+                if policy == "tt":
+                    r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each, policy)
+                else:
+                    r = et_copies(n)
+                    steps = max(chunk, int((seconds_each / step_seconds(r, n, policy) - warmup) // chunk) * chunk)
+                    seconds = (warmup + steps) * step_seconds(r, n, policy)
                 tasks.append(
                     Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
                          r, steps, steps_per_event, seconds)
@@ -327,6 +351,13 @@ def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_re
     record["copy_time"] = total
     mean = (w1 * first["normalized_cost"] + w2 * second["normalized_cost"]) / total
     stderr = math.sqrt((w1 * first["stderr"]) ** 2 + (w2 * second["stderr"]) ** 2) / total
+    if "normalized_cost_plain" in first and "normalized_cost_plain" in second:
+        record["normalized_cost_plain"] = (
+            w1 * first["normalized_cost_plain"] + w2 * second["normalized_cost_plain"]) / total
+        record["stderr_plain"] = math.sqrt(
+            (w1 * first["stderr_plain"]) ** 2 + (w2 * second["stderr_plain"]) ** 2) / total
+        if first.get("estimator") != second.get("estimator"):
+            record["estimator"] = f"{first.get('estimator')} + {second.get('estimator')}"
     record["normalized_cost"] = mean
     record["stderr"] = stderr
     record["ci95_rel"] = 1.96 * stderr / mean
@@ -478,11 +509,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     total_seconds = budget * workers
     args.out.mkdir(parents=True, exist_ok=True)
 
-    # seeding: one root SeedSequence; each point's pilot and extension runs get their own children
-    n_points = len(n_agents_list) * len(rhos) * len(SCHEMES)
+    # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,
-                       _PILOT_SHARE * total_seconds / n_points)
-    first = run_all(tasks, workers, args.progress, "fig1 pilot")
+                       _FIRST_RUN_CAP_SHARE * total_seconds)
+    first = run_all(tasks, workers, args.progress, "fig1")
     first_records = [first[t.index] for t in tasks]
     used = sum(modelled_seconds(r) for r in first_records)
     extension_root = np.random.SeedSequence(args.seed, spawn_key=(1,))

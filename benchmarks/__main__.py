@@ -20,12 +20,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import ModuleType
 
-from benchmarks import batched_core, pettingzoo_face, reproduction, scaling, training
+from benchmarks import batched_core, pettingzoo_face, reproduction, scaling, training, variance
 from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
 
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {
-    module.NAME: module for module in (pettingzoo_face, batched_core, scaling, training, reproduction)
+    module.NAME: module for module in (pettingzoo_face, batched_core, scaling, training, variance, reproduction)
 }
 DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
 

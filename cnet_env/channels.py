@@ -30,6 +30,14 @@ class Channel:
     needs_uniforms: ClassVar[bool] = False
     #: whether :meth:`access` is the same at every step (lets the core skip rewriting it)
     static_access: ClassVar[bool] = True
+    #: whether every request starts at the step it is made (no refusal, no deferral)
+    admits_immediately: ClassVar[bool] = True
+
+    @property
+    def independent_loss_prob(self) -> float | None:
+        """Probability with which each packet is lost at its start independently of everything else, where the
+        channel's losses are such coin flips (``bernoulli``); ``None`` elsewhere."""
+        return None
 
     def __init__(self, config: ConsensusConfig) -> None:
         self.config = config
@@ -92,6 +100,10 @@ class BernoulliChannel(Channel):
     name = "bernoulli"
     needs_uniforms = True
 
+    @property
+    def independent_loss_prob(self) -> float | None:  # noqa: D102 (documented in the base class)
+        return self.config.loss_prob
+
     def lose(self, started, n_started, in_flight, uniforms):  # noqa: D102 (documented in the base class)
         return started & (uniforms < self.config.loss_prob), None
 
@@ -123,6 +135,7 @@ class SlottedAlohaChannel(Channel):
     name = "slotted_aloha"
     collides = True
     static_access = False
+    admits_immediately = False
 
     def reset(self, n_copies: int) -> None:  # noqa: D102
         self._queued = np.zeros((n_copies, self.n_agents), dtype=bool)
@@ -156,6 +169,7 @@ class TdmaChannel(Channel):
 
     name = "tdma"
     static_access = False
+    admits_immediately = False
 
     def __init__(self, config: ConsensusConfig) -> None:
         super().__init__(config)

@@ -108,22 +108,54 @@ class StepResult:
     """(R, N) whose packet arrived at the end of the step."""
     lost: np.ndarray
     """(R, N) whose packet was due at the end of the step and was lost."""
+    cost_symmetrized: np.ndarray | None = None
+    """(R,) float: the step cost averaged over the signs of every agent's noise in every inter-start interval
+    (``symmetrized=True`` only, see :class:`ConsensusCore`); ``None`` otherwise."""
+    start_gap: np.ndarray | None = None
+    """(R,) int: steps since the previous transmission start, in copies where one started (else 0);
+    ``symmetrized=True`` only."""
+    start_piece: np.ndarray | None = None
+    """(R,) float: Σᵢ eᵢ² just before this step's start reset e, in copies where one started (else 0);
+    ``symmetrized=True`` only."""
+    start_backlog: np.ndarray | None = None
+    """(R,) float: :attr:`ConsensusCore.backlog` right after this step's start (the completed piece included,
+    before the step's arrivals), in copies where one started (else 0); ``symmetrized=True`` only."""
+    start_losses: np.ndarray | None = None
+    """(R,) int: packets of this step's starts that the channel already lost at their start (its own draw or a
+    collision it can already see); ``symmetrized=True`` only."""
 
 
 class ConsensusCore:
     """R independent copies of N single-integrator agents reaching consensus over a shared channel.
 
+    Sign-symmetrised cost (``symmetrized=True``, for :mod:`cnet_env.estimators`). Right after an arrival of a
+    packet started at ``s`` the disagreement ``x − x̄·1`` is the noise collected since ``s``, so at any time it is
+    a sum of pieces: each agent's noise over each inter-start interval since the start of the last delivered
+    packet (the last one only up to now, which is ``e``). If the policy's decisions depend on ``e`` only through
+    quantities that do not change when an agent's ``e`` path is negated (ET's ``|eᵢ| >= Δ``, TT, random
+    sending), flipping the sign of any piece leaves every start, loss and arrival unchanged, so the law of the
+    run is invariant under those flips and averaging ``xᵀLx`` over them keeps its expectation. The average is
+    ``(N − 1)·(B + |e|²)``, where the *backlog* ``B`` is the sum of the squared pieces of the completed intervals
+    since the last delivered packet's start: its step integral is :attr:`StepResult.cost_symmetrized`. The core
+    also reports, at each start, the inter-start gap, the piece just completed and the losses decided at the
+    start, which :class:`cnet_env.estimators.RenewalControls` turns into control variates.
+
     :param config: the system (validated)
     :param n_copies: number of independent copies R >= 1
+    :param symmetrized: also compute the sign-symmetrised step cost and the start records (costs a few
+        array operations per step; the physics is the same either way)
     """
 
-    def __init__(self, config: ConsensusConfig, n_copies: int = 1) -> None:
+    def __init__(self, config: ConsensusConfig, n_copies: int = 1, symmetrized: bool = False) -> None:
         if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)):
             raise TypeError(f"n_copies must be an int, got {type(n_copies).__name__}")
         if n_copies < 1:
             raise ValueError(f"n_copies must be >= 1, got {n_copies}")
         self.config = config
         self.n_copies = int(n_copies)
+        if not isinstance(symmetrized, (bool, np.bool_)):
+            raise TypeError(f"symmetrized must be a bool, got {type(symmetrized).__name__}")
+        self.symmetrized = bool(symmetrized)
         self.n_agents = config.n_agents
         self.dt = config.dt
         self.tau_steps = config.tau_steps
@@ -137,6 +169,8 @@ class ConsensusCore:
         self._no_agents.flags.writeable = False
         self._no_copies = np.zeros(r, dtype=np.int64)
         self._no_copies.flags.writeable = False
+        self._no_pieces = np.zeros(r)
+        self._no_pieces.flags.writeable = False
         self.step_count = -1  # not reset yet
 
     # ------------------------------------------------------------------ episode control
@@ -168,6 +202,12 @@ class ConsensusCore:
         self._ring_any = np.zeros(q, dtype=bool)
         # last step at which a start spoiled every packet in flight (pure ALOHA collisions), per copy
         self._spoil_step = np.full(r, -1, dtype=np.int64)
+        if self.symmetrized:
+            # backlog = _pieces_total − _pieces_at_base: running sum of squared pieces, and its value at the
+            # start of the last delivered packet (kept per ring slot until the packet comes due)
+            self._pieces_total = np.zeros(r)
+            self._pieces_at_base = np.zeros(r)
+            self._ring_pieces = np.zeros((q, r))
         self.in_flight = np.zeros(r, dtype=np.int64)
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
@@ -199,6 +239,7 @@ class ConsensusCore:
         q = self.tau_steps
 
         started, refused = self.channel.admit(want, k)
+        start_gap = start_piece = start_backlog = start_losses = None
         # one uniform per copy × agent every step, used or not, so a copy's draws never depend on others
         uniforms = self._uniforms.draw() if self._uniforms is not None else None
         # most steps start nothing anywhere: one global test skips the channel's loss logic then
@@ -221,11 +262,21 @@ class ConsensusCore:
             self.in_flight += n_started
             self.own_in_flight += started
             any_start = n_started > 0
+            if self.symmetrized:
+                start_gap = np.where(any_start, k - self.last_start_step, 0)
+                start_piece = np.where(any_start, (self.e * self.e) @ self._ones, 0.0)
+                start_losses = self._no_copies if lost_new is None else self._count_rows(lost_new)
+                self._pieces_total += start_piece
+                self._ring_pieces[slot] = self._pieces_total
+                start_backlog = np.where(any_start, self._pieces_total - self._pieces_at_base, 0.0)
             self.e[any_start] = 0.0
             self.last_start_step[any_start] = k
             self._refresh_channel_flags()
         else:
             n_started = self._no_copies
+        if self.symmetrized and start_gap is None:
+            start_gap = start_losses = self._no_copies
+            start_piece = start_backlog = self._no_pieces
         np.copyto(self.e_step_start, self.e)
 
         # exact noise over the step and the bridge expectation of ∫ xᵀLx given the end points
@@ -235,6 +286,7 @@ class ConsensusCore:
         self.e += dw
         self.last_increment = dw
         cost = self._step_cost(x0, x1)
+        cost_symmetrized = self._symmetrized_cost() if self.symmetrized else None
         self.x = x1
         self.step_count = k + 1
 
@@ -255,7 +307,28 @@ class ConsensusCore:
             refused=self._no_agents if refused is None else refused,
             delivered=delivered,
             lost=lost,
+            cost_symmetrized=cost_symmetrized,
+            start_gap=start_gap,
+            start_piece=start_piece,
+            start_backlog=start_backlog,
+            start_losses=start_losses,
         )
+
+    @property
+    def backlog(self) -> np.ndarray:
+        """(R,) the backlog B (``symmetrized=True`` only): squared noise pieces of the completed inter-start
+        intervals since the start of the last delivered packet, summed over agents and intervals."""
+        if not self.symmetrized:
+            raise RuntimeError("backlog is only tracked by a ConsensusCore(..., symmetrized=True)")
+        return self._pieces_total - self._pieces_at_base
+
+    def _symmetrized_cost(self) -> np.ndarray:
+        # (N−1)·∫(B + |e|²) over the step: B is constant inside it, and the bridge expectation of ∫ eᵢ² from a
+        # to b is h/3·(a² + ab + b²) + h²/6 per agent
+        a, b = self.e_step_start, self.e
+        quad = (a * (a + b) + b * b) @ self._ones
+        dt, n = self.dt, self.n_agents
+        return (n - 1) * (dt * self.backlog + (dt / 3.0) * quad + n * dt * dt / 6.0)
 
     def _count_rows(self, mask: np.ndarray) -> np.ndarray:
         # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows
@@ -324,6 +397,9 @@ class ConsensusCore:
             self._jumps[copies] = x_new - noise_now
             self.x[copies] = x_new
             self.last_arrival_step[copies] = self.step_count
+            if self.symmetrized:
+                # the disagreement is now the noise since this packet's start: the backlog restarts there
+                self._pieces_at_base[copies] = self._ring_pieces[slot, copies]
         self.in_flight -= n_due
         self.own_in_flight -= sent
         self._refresh_channel_flags()

@@ -200,6 +200,14 @@ class BaselinePolicy:
 
     #: whether the rule keeps memory per copy (then ``predict`` needs whole copies, not single agent rows)
     stateful: bool = False
+    #: whether the decisions stay the same when an agent's noise path since the last start is negated (``e``
+    #: and ``noise_at_step_start`` together): what the sign-symmetrised cost estimator needs
+    #: (:mod:`cnet_env.estimators`)
+    noise_sign_invariant: bool = False
+    #: whether the decisions depend only on the noise and the time since the last start and on fresh own
+    #: randomness (never on the channel state or older history), so that on a channel that admits every request
+    #: at once the inter-start intervals are i.i.d.: what the renewal control variates need
+    renews_at_starts: bool = False
 
     def __init__(self) -> None:
         self.config: ConsensusConfig | None = None
@@ -314,6 +322,8 @@ class TimeTriggered(BaselinePolicy):
         (which is τ unless set)
     """
 
+    noise_sign_invariant = True  # never looks at the noise
+
     def __init__(self, period: float | None = None) -> None:
         super().__init__()
         self.period = None if period is None else _positive_real("period", period)
@@ -381,11 +391,34 @@ class EventTriggered(BaselinePolicy):
     :param one_sender_per_step: resolve same-step triggers to one sender (continuous-time emulation)
     """
 
+    # |e_i| and the bridge's exit probability from (−Δ, Δ) are even in the path; every start restarts all e
+    noise_sign_invariant = True
+    renews_at_starts = True
+
     def __init__(self, delta: float, bridge_correction: bool = True, one_sender_per_step: bool = True) -> None:
         super().__init__()
         self.delta = _positive_real("delta", delta)
         self.bridge_correction = bool(bridge_correction)
         self.one_sender_per_step = bool(one_sender_per_step)
+
+    def gap_survival(self, config: ConsensusConfig) -> np.ndarray | None:
+        """Exact law of the steps between two starts on a channel that admits every request at once.
+
+        With the bridge correction an agent fires at the end of the step that contains its continuous exit
+        from (−Δ, Δ), and every start restarts all ``e``, so the gap is ⌈T/dt⌉ with T the first exit of N
+        independent Brownian motions: P(gap >= k) = S((k − 1)·dt)^N with S of
+        :func:`cnet_env.theory.single_survival`. Without the correction (exits seen only at step ends) there
+        is no closed form, and ``None`` is returned.
+
+        :return: ``P(gap >= k)`` for k = 1, 2, … until it falls below 1e-20, or ``None``
+        """
+        if not self.bridge_correction:
+            return None
+        n = config.n_agents
+        # S(u) <= (4/π)·exp(−π²u/8) for u = t/Δ², so beyond u_end every S^N is below 1e-20
+        u_end = (n * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n * math.pi**2 / 8.0)
+        j = np.arange(int(math.ceil(u_end * self.delta**2 / config.dt)) + 2)
+        return np.asarray(theory.single_survival(j * config.dt, self.delta)) ** n
 
     def _triggers(self, obs: np.ndarray) -> np.ndarray:
         """``(R, N)`` bool: whose trigger condition fired in the step that just ended."""
@@ -455,6 +488,7 @@ class EventTriggeredCarrierSense(EventTriggered):
     """
 
     stateful = True
+    renews_at_starts = False  # waits on the channel state
 
     def __init__(
         self,
@@ -520,6 +554,9 @@ class RandomTrigger(BaselinePolicy):
     :param rate: send rate per agent per unit time (``rate·dt <= 1``)
     """
 
+    noise_sign_invariant = True
+    renews_at_starts = True  # fresh draws every step
+
     def __init__(self, rate: float) -> None:
         super().__init__()
         self.rate = _positive_real("rate", rate, allow_zero=True)
@@ -531,6 +568,18 @@ class RandomTrigger(BaselinePolicy):
             raise ValueError(
                 f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}"
             )
+
+    def gap_survival(self, config: ConsensusConfig) -> np.ndarray | None:
+        """Exact law of the steps between two starts on a channel that admits every request at once: geometric,
+        P(gap >= k) = a^(k−1) with a = (1 − rate·dt)^N, until it falls below 1e-20 (``None`` if it never sends).
+        """
+        prob = self.rate * config.dt
+        if prob <= 0.0:
+            return None
+        if prob >= 1.0:
+            return np.ones(1)
+        log_a = config.n_agents * math.log1p(-prob)
+        return np.exp(log_a * np.arange(int(math.ceil(-46.0 / log_a)) + 1))
 
     def _decide(self, obs: np.ndarray) -> np.ndarray:
         return self.rng.random(obs.shape[:2]) < self.prob

@@ -413,6 +413,7 @@ def run_point(
     n_copies: int | None = None,
     max_agent_steps: float | None = None,
     max_steps: int | None = None,
+    variance_reduction: str = "auto",
 ) -> dict[str, Any]:
     """Simulate ``point`` with :func:`cnet_env.evaluation.evaluate` and return one flat record.
 
@@ -424,6 +425,7 @@ def run_point(
     :param n_copies: copies (``None``: :func:`default_n_copies`)
     :param max_agent_steps: cap on copies × agents × steps after the warm-up (``None``: no such cap)
     :param max_steps: cap on the steps per copy after the warm-up (``None``: evaluate's default, 10⁶)
+    :param variance_reduction: passed to :func:`cnet_env.evaluation.evaluate`
     :return: the record: the point's parameters and theory, the evaluation result, the run's size
     """
     config = point.config
@@ -445,6 +447,7 @@ def run_point(
         target_rel_stderr=target_rel_stderr,
         chunk_steps=chunk,
         warmup_steps=warmup,
+        variance_reduction=variance_reduction,
         **kwargs,
     )
     record: dict[str, Any] = {
@@ -455,6 +458,9 @@ def run_point(
         "rho_design": point.rho_design,
         "normalized_cost": result.normalized_cost,
         "stderr": result.stderr,
+        "estimator": result.estimator,
+        "normalized_cost_plain": result.normalized_cost_plain,
+        "stderr_plain": result.stderr_plain,
         "ci95_rel": 1.96 * result.stderr / result.normalized_cost if result.normalized_cost else math.nan,
         "theory": point.theory,
         "theory_name": point.theory_name,

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from baselines.reproduce import SCHEMES, cheapest_plan, plan_for_seconds, pool_records, rho_grid, step_seconds
+from baselines.reproduce import SCHEMES, cheapest_plan, et_copies, plan_for_seconds, pool_records, rho_grid, step_seconds
 from cnet_env import theory
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,6 +67,16 @@ def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
     assert summary["widest_ci95_rel"] == pytest.approx(widest)
     assert summary["wall_time_s"] > 0 and summary["points"] == len(rows)
 
+    # every row says how it was averaged, and the plain average of the same run is there beside it
+    assert {r["estimator"] for r in rows} <= {"symmetrized", "symmetrized+controls",
+                                              "symmetrized+controls + symmetrized", "symmetrized + symmetrized+controls"}
+    assert all(float(r["stderr_plain"]) > 0 for r in rows)
+
+    report = subprocess.run([sys.executable, "-m", "baselines.report", str(quick_run / "fig1_points.csv"),
+                             "--summary"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert report.returncode == 0, report.stderr
+    assert "TT/TDMA: vs formula: 8 points" in report.stdout and "rho >= 0.6" in report.stdout
+
     curves = list(csv.DictReader((quick_run / "fig1_curves.csv").open()))
     rho = np.array([float(c["rho"]) for c in curves])
     assert np.allclose([float(c["TT/TDMA (Thm 3)"]) for c in curves], 0.5 / rho + 1)
@@ -77,11 +87,15 @@ def test_planning_helpers():
     grid = rho_grid(16)
     assert len(grid) == 16 and grid[0] == pytest.approx(0.02) and grid[-1] == 1.0
     assert np.all(np.diff(grid) > 0)
-    # a long run with a long warm-up is cheaper with fewer copies; a short one uses the default (most) copies
-    r_long, steps_long, _ = cheapest_plan(2, warmup=20000, chunk=100, copy_steps=1e8)
-    r_short, _, _ = cheapest_plan(2, warmup=10, chunk=10, copy_steps=1e7)
+    # TT: a long run with a long warm-up is cheaper with fewer copies; a short one uses the default (most) copies
+    r_long, steps_long, _ = cheapest_plan(2, warmup=20000, chunk=100, copy_steps=1e8, policy="tt")
+    r_short, _, _ = cheapest_plan(2, warmup=10, chunk=10, copy_steps=1e7, policy="tt")
     assert r_long < r_short == 4096
     assert steps_long * r_long >= 1e8 and steps_long % 100 == 0
+    # ET: the fixed copies of its first run, and at least 8 chunks (so the control variates are used)
+    r_et, steps_et, _ = cheapest_plan(2, warmup=10, chunk=10, copy_steps=100.0, policy="et")
+    assert r_et == et_copies(2) == 512 and steps_et == 80
+    assert et_copies(72) == 113 and et_copies(12) == 128
     r, steps, seconds = plan_for_seconds(6, warmup=50, chunk=40, seconds=2.0)
     assert seconds == pytest.approx((50 + steps) * step_seconds(r, 6)) and seconds <= 2.0 + 40 * step_seconds(r, 6)
 
