@@ -230,7 +230,7 @@ def modelled_seconds(record: dict[str, Any]) -> float:
 
 def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_left: float,
                       target_rel_stderr: float, root: np.random.SeedSequence) -> list[Task]:
-    """Spread ``seconds_left`` over the points that missed the target in the pilot.
+    """Spread ``seconds_left`` over the points that missed the target in their first run.
 
     A point with relative standard error r₁ after w₁ measured copy-steps reaches r (pooled) after
     w₁((r₁/r)² − 1) more copy-steps (each extension with its cheapest number of copies). First, as many points
@@ -253,7 +253,7 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         level = max(level, target_rel_stderr)
         if rel <= level:
             return None
-        # 15 % more than the pilot's variance estimate asks for: that estimate is itself noisy
+        # 15 % more than the first run's variance estimate asks for: that estimate is itself noisy
         extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
         return cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
 

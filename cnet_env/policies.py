@@ -414,11 +414,8 @@ class EventTriggered(BaselinePolicy):
         """
         if not self.bridge_correction:
             return None
-        n = config.n_agents
-        # S(u) <= (4/π)·exp(−π²u/8) for u = t/Δ², so beyond u_end every S^N is below 1e-20
-        u_end = (n * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n * math.pi**2 / 8.0)
-        j = np.arange(int(math.ceil(u_end * self.delta**2 / config.dt)) + 2)
-        return np.asarray(theory.single_survival(j * config.dt, self.delta)) ** n
+        grid = theory.trigger_step_grid(config.n_agents, self.delta, config.dt)
+        return np.asarray(theory.single_survival(grid, self.delta)) ** config.n_agents
 
     def _triggers(self, obs: np.ndarray) -> np.ndarray:
         """``(R, N)`` bool: whose trigger condition fired in the step that just ended."""

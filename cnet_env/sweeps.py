@@ -89,11 +89,7 @@ def et_discrete_moments(n_agents: int, delta: float, dt: float) -> tuple[float, 
     :param dt: decision period > 0
     :return: ``(E[T_d], E[∫_0^{T_d} x_i² dt])`` without loss and delay (see the module docstring)
     """
-    # S(u) <= (4/π)·exp(−π²u/8) for u = t/Δ² > 0, so beyond u_end every S^N is below 1e-20
-    u_end = (n_agents * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n_agents * math.pi**2 / 8.0)
-    t_end = u_end * delta * delta
-    k = np.arange(int(math.ceil(t_end / dt)) + 2)
-    t = k * dt
+    t = theory.trigger_step_grid(n_agents, delta, dt)
     surv = np.asarray(theory.single_survival(t, delta))
     m2 = np.asarray(theory.single_killed_second_moment(t, delta))
     surv_n = surv**n_agents

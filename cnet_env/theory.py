@@ -416,6 +416,21 @@ def et_interevent_survival(t: ArrayLike, n_agents: int, delta: float = 1.0) -> F
     return _out(_surv_unit(arr / (d * d)) ** n, scalar)
 
 
+def trigger_step_grid(n_agents: int, delta: float, dt: float) -> np.ndarray:
+    """Step ends ``j·dt``, j = 0, 1, …, far enough that ``S(t)^N`` of the last is below ``1e-20``.
+
+    The grid on which the step-grid versions of E[T_ET] and the gap law of the bridge-corrected trigger are sums
+    (Lemma 3's series evaluated at step ends). Uses ``S(u) <= (4/pi) exp(-pi^2 u / 8)`` for ``u = t/delta^2 > 0``.
+
+    :param n_agents: N >= 1
+    :param delta: threshold ``delta > 0``
+    :param dt: decision period ``dt > 0``
+    :return: the times, a float array starting at 0
+    """
+    u_end = (n_agents * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n_agents * math.pi**2 / 8.0)
+    return np.arange(int(math.ceil(u_end * delta * delta / dt)) + 2) * dt
+
+
 def _t_end_unit(n: int) -> float:
     """Truncation point (Delta = 1) beyond which ``int S^N`` (and ``int m2 S^{N-1}``) is below ``1e-20``.
 
