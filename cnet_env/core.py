@@ -77,6 +77,10 @@ OBS_DOC: dict[str, str] = {
 }
 
 
+#: The per-copy event counters of :class:`StepResult`, in the order every face reports them (infos, evaluation).
+COUNTER_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals", "deferrals")
+
+
 @dataclass
 class StepResult:
     """What one batched step produced; all arrays have a leading copy axis of length R.
@@ -94,6 +98,8 @@ class StepResult:
     """(R,) transmissions that started."""
     refusals: np.ndarray
     """(R,) requests refused by the MAC (TDMA)."""
+    deferrals: np.ndarray
+    """(R,) requests the MAC put off to a later step (CSMA sensing the channel busy: a backoff is drawn)."""
     deliveries: np.ndarray
     """(R,) packets that arrived at the end of the step."""
     losses: np.ndarray
@@ -300,6 +306,7 @@ class ConsensusCore:
             attempts=self._count_rows(want) if want.any() else self._no_copies,
             starts=n_started,
             refusals=self._count_rows(refused) if refused is not None and refused.any() else self._no_copies,
+            deferrals=self._no_copies,
             deliveries=n_delivered,
             losses=n_lost,
             collisions=n_lost if self.channel.collides else self._no_copies,

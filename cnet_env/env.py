@@ -10,12 +10,12 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_DIM, ConsensusCore, StepResult
+from cnet_env.core import COUNTER_KEYS, OBS_DIM, ConsensusCore, StepResult
 from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds
 
 #: keys of every agent's info dict that count events of the whole group in the step
-GROUP_INFO_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals")
+GROUP_INFO_KEYS: tuple[str, ...] = COUNTER_KEYS
 
 
 def group_info(result: StepResult, copy: int) -> dict[str, Any]:

@@ -167,19 +167,8 @@ class ConsensusVecEnv(VecEnv):
         # copy's dict (SB3 only reads infos there); at an episode end every sub-env gets its own dict, because
         # VecMonitor and VecNormalize write into them (episode statistics, normalised terminal observation).
         columns = [result.cost.tolist()] + [getattr(result, key).tolist() for key in GROUP_INFO_KEYS]
-        per_copy = [
-            {
-                "cost": cost,
-                "attempts": attempts,
-                "starts": starts,
-                "deliveries": deliveries,
-                "losses": losses,
-                "collisions": collisions,
-                "refusals": refusals,
-                "TimeLimit.truncated": truncated,
-            }
-            for cost, attempts, starts, deliveries, losses, collisions, refusals in zip(*columns)
-        ]
+        keys = ("cost",) + GROUP_INFO_KEYS
+        per_copy = [dict(zip(keys, values), **{"TimeLimit.truncated": truncated}) for values in zip(*columns)]
         if truncated:
             return [per_copy[c].copy() for c in self._copy_of_env]
         return [info for info in per_copy for _ in range(self.n_agents)]
