@@ -4,18 +4,30 @@ from __future__ import annotations
 
 import sys
 
-USAGE = """usage: python -m baselines.evaluate --policy {tt,et,et_cs,random}
-                                   --mac {tdma,aloha,slotted_aloha,bernoulli,ideal}
+def _usage() -> str:
+    from cnet_env.config import MAC_NAMES
+    from cnet_env.sweeps import POLICY_NAMES
+
+    return f"""usage: python -m baselines.evaluate --policy {{{','.join(POLICY_NAMES)}}}
+                                   --mac {{{','.join(MAC_NAMES)}}}
                                    --n-agents N --rho RHO [--seed S] [--json] [...]
        python -m baselines.reproduce [--out DIR] [--quick] [--seed S] [...]
+       python -m baselines.report [CSV] [--n-agents N ...] [--rho RHO ...] [--summary]
+       python -m baselines.theory_table [--n-agents N ...]
 
-Run either with --help for all options."""
+Run any of them with --help for all options."""
 
 
-def main() -> int:
-    """Print the usage and return 0 (``--help``) or 2 (anything else)."""
-    print(USAGE)
-    return 0 if sys.argv[1:] in ([], ["-h"], ["--help"]) else 2
+def main(argv: list[str] | None = None) -> int:
+    """Print the usage; return 0 (no arguments, ``-h``, ``--help``) or 2 (anything else: this is no command).
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: the exit status
+    """
+    argv = sys.argv[1:] if argv is None else argv
+    ok = list(argv) in ([], ["-h"], ["--help"])
+    print(_usage(), file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 2
 
 
 if __name__ == "__main__":

@@ -7,55 +7,68 @@ Usage::
     python -m baselines.evaluate --policy et --mac bernoulli --n-agents 2 --rho 0.2          # p = p_PA(ρ)
     python -m baselines.evaluate --policy et_cs --mac aloha --n-agents 6 --rho 0.5 --backoff 0.5
 
-The policy's parameter comes from ρ through the theory (:func:`cnet_env.sweeps.build_point`): the TDMA slot
-τ/ρ for TT, the threshold Δ with τ/E[T_d] = ρ for ET (E[T_d] is the bridge-corrected trigger's exact mean
-inter-event time at the chosen dt), a per-agent rate ρ/(Nτ) for the random trigger. The run stops once the
-standard error of the normalised cost J/(τN(N−1)) is below ``--target-rel-stderr`` of it (between-copy
-standard error). ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with period >= τ:
-Theorem 2; ET/aloha: Theorem 4; ET/bernoulli and ET/ideal: Theorem 4's structure with the channel's p),
-``theory_discrete`` the exact prediction for the simulated dt (ET; see :mod:`cnet_env.sweeps`), ``null``
-where there is none.
+The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
+parameter comes from ρ through the theory (:func:`cnet_env.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
+threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
+grid (its answer is exact there), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr``
+covers the Monte Carlo error (``stderr_statistical``) and the estimated remaining discretisation error
+(``discretization_error``). ``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ
+(E[T_d] the bridge-corrected trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
+
+The run stops once the standard error of the normalised cost J/(τN(N−1)) is below ``--target-rel-stderr`` of
+it. ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with period >= τ: Theorem 2;
+ET/aloha: Theorem 4; ET/bernoulli and ET/ideal: Theorem 4's structure with the channel's p), ``theory_discrete``
+the exact prediction for the finest simulated dt (ET; a diagnostic, see :mod:`cnet_env.sweeps`), ``null`` where
+there is none.
 
 Resolution defaults: τ = 1 (only ρ, N and dt/τ matter); TT on TDMA: dt = τ/m for ρ ≈ m/k, slot k·dt; other
-policies: dt = τ/q with q = max(1, round(ρ·M)) steps per τ, i.e. about M steps per mean inter-event time
-(``--steps-per-event``, default by N from 200 at N = 2 to 40 at N = 72). ``rho`` is the nominal load, ``rho_design``
-the load on the step grid, ``load`` the measured one.
+policies: dt = τ/q with q ≈ ρ·M steps per τ (a multiple of 4 unless ``--grid``), i.e. about M steps per mean
+inter-event time (``--steps-per-event``, default by N from 100 at N = 2 to 40 at N = 72). ``rho`` is the nominal
+load, ``rho_design`` the load the parameters are designed for, ``load`` the measured one.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import sys
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Annotated, Any, Literal, Sequence
 
+import tyro
+
+from cnet_env import cli
+from cnet_env.channels import channel_class
 from cnet_env.config import MAC_NAMES
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator
 from cnet_env.sweeps import POLICY_NAMES, build_point, run_point
 
+PROG = "python -m baselines.evaluate"
+
+PolicyName = Literal[POLICY_NAMES]  # type: ignore[valid-type]
+MacName = Literal[MAC_NAMES]  # type: ignore[valid-type]
+VarianceReduction = Literal[VARIANCE_REDUCTION]  # type: ignore[valid-type]
+
 
 @dataclass
 class Args:
-    """Command-line options of ``python -m baselines.evaluate``."""
+    """Simulate one baseline policy on one channel at one network load and compare it with the paper's formula."""
 
-    policy: str = "et"
-    """Baseline: ``tt`` (time-triggered), ``et`` (event-triggered), ``et_cs`` (ET + carrier sense), ``random``."""
-    mac: str = "aloha"
-    """Channel: ``tdma``, ``aloha``, ``slotted_aloha``, ``bernoulli``, ``ideal``."""
-    n_agents: int = 3
+    policy: PolicyName
+    """Baseline: tt (time-triggered), et (event-triggered), et_cs (ET + carrier sense), random."""
+    mac: MacName
+    """Channel (medium access) model."""
+    n_agents: int
     """Number of agents N >= 2."""
-    rho: float = 0.2
+    rho: float
     """Nominal network load ρ > 0 (transmissions started per unit time × τ); <= 1 for TT on TDMA."""
     seed: int = 0
     """Seed of the run (simulator and policy)."""
     json: bool = False
-    """Print the result as one JSON object instead of text."""
+    """Print the result as one JSON object instead of text (numbers that do not exist are null)."""
     loss_prob: float | None = None
-    """Bernoulli loss p in [0, 1) (default on ``bernoulli``: p_PA(ρ) of Lemma 3)."""
+    """Bernoulli loss probability p in [0, 1) (default on bernoulli: p_PA(ρ) of Lemma 3)."""
     dt: float | None = None
-    """Decision period (τ must be a whole number of steps); default from ρ (see the module docstring)."""
+    """Decision period > 0 (τ must be a whole number of steps); default from ρ (see the module docstring)."""
     tau: float = 1.0
     """Transmission time τ > 0."""
     target_rel_stderr: float = 0.005
@@ -63,105 +76,68 @@ class Args:
     n_copies: int | None = None
     """Independent copies simulated side by side (>= 2; default about 8192/N)."""
     max_steps: int | None = None
-    """Cap on the steps per copy after the warm-up (default 10⁶)."""
+    """Cap on the steps per copy after the warm-up (default 10⁶); a warning says when the run stopped there."""
     steps_per_event: int | None = None
     """Decision steps per mean inter-event time M (non-TDMA policies)."""
     backoff: float | None = None
-    """ET-CS backoff window (time, >= 0, a whole number of steps; default τ)."""
-    no_bridge: bool = False
+    """ET-CS backoff window, a time >= 0 and a whole number of steps (default τ)."""
+    no_bridge: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """ET without the Brownian-bridge correction (plain |e| >= Δ check at step ends)."""
-    variance_reduction: str = "auto"
-    """How the run is averaged (:data:`cnet_env.evaluation.VARIANCE_REDUCTION`); the plain average is always
-    reported beside it."""
+    variance_reduction: VarianceReduction = "auto"
+    """How the run is averaged (default auto: the most reduced estimator the policy allows; the plain average is
+    reported beside it)."""
+    progress: bool = True
+    """Draw a progress bar on stderr once the run has taken a few seconds."""
+    grid: bool = False
+    """Answer for the system on its decision grid (Δ designed for the discrete trigger, one run) instead of the
+    continuous-time limit dt → 0."""
 
 
-def _number(kind: type, name: str, low: float, high: float = math.inf, low_open: bool = False,
-            high_open: bool = True) -> Callable[[str], Any]:
-    """An argparse ``type`` that parses ``kind`` and checks it lies in the interval (named in the message)."""
-    lo = "(" if low_open else "["
-    hi = ")" if high_open else "]"
-    interval = f"{lo}{low:g}, {'inf' if high == math.inf else f'{high:g}'}{hi}"
-
-    def parse(text: str) -> Any:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be {'an integer' if kind is int else 'a number'}, "
-                                             f"got {text!r}") from None
-        if isinstance(value, float) and not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
-        ok_low = value > low if low_open else value >= low
-        ok_high = value < high if high_open else value <= high
-        if not (ok_low and ok_high):
-            raise argparse.ArgumentTypeError(f"{name} must be in {interval}, got {text!r}")
-        return value
-
-    return parse
-
-
-def make_parser() -> argparse.ArgumentParser:
-    """The argument parser (options as in :class:`Args`)."""
-    parser = argparse.ArgumentParser(
-        prog="python -m baselines.evaluate",
-        description="Simulate one baseline policy on one channel at one network load and compare it with the "
-        "paper's formula.",
-    )
-    parser.add_argument("--policy", choices=POLICY_NAMES, required=True,
-                        help="baseline policy: tt, et, et_cs (ET + carrier sense), random")
-    parser.add_argument("--mac", choices=MAC_NAMES, required=True, help="channel (medium access) model")
-    parser.add_argument("--n-agents", type=_number(int, "--n-agents", 2), required=True, help="number of agents N >= 2")
-    parser.add_argument("--rho", type=_number(float, "--rho", 0.0, low_open=True), required=True,
-                        help="nominal network load rho > 0 (<= 1 for TT on TDMA)")
-    parser.add_argument("--seed", type=_number(int, "--seed", 0), default=0, help="seed of the run (default 0)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--loss-prob", type=_number(float, "--loss-prob", 0.0, 1.0), default=None,
-                        help="Bernoulli loss probability in [0, 1) (default on bernoulli: p_PA(rho))")
-    parser.add_argument("--dt", type=_number(float, "--dt", 0.0, low_open=True), default=None,
-                        help="decision period > 0 (tau must be a whole number of steps)")
-    parser.add_argument("--tau", type=_number(float, "--tau", 0.0, low_open=True), default=1.0,
-                        help="transmission time tau > 0 (default 1)")
-    parser.add_argument("--target-rel-stderr", type=_number(float, "--target-rel-stderr", 0.0, low_open=True),
-                        default=0.005, help="relative standard error to reach (default 0.005, 95%% CI ~ +-1%%)")
-    parser.add_argument("--n-copies", type=_number(int, "--n-copies", 2), default=None,
-                        help="independent copies (default ~8192/N)")
-    parser.add_argument("--max-steps", type=_number(int, "--max-steps", 1), default=None,
-                        help="cap on steps per copy after the warm-up (default 1e6)")
-    parser.add_argument("--steps-per-event", type=_number(int, "--steps-per-event", 1), default=None,
-                        help="decision steps per mean inter-event time (non-TDMA policies)")
-    parser.add_argument("--backoff", type=_number(float, "--backoff", 0.0), default=None,
-                        help="ET-CS backoff window, a time >= 0 (default tau)")
-    parser.add_argument("--no-bridge", action="store_true", help="ET without the Brownian-bridge correction")
-    parser.add_argument("--variance-reduction", choices=VARIANCE_REDUCTION, default="auto",
-                        help="how the run is averaged (default auto: the most reduced estimator the policy allows; "
-                        "the plain average is reported beside it)")
-    return parser
+def _check_number(name: str, value: float | None, low: float, high: float = math.inf, low_open: bool = False,
+                  high_open: bool = True, integer: bool = False) -> None:
+    """Exit with a usage error naming ``--name`` unless ``value`` (if given) is finite and in the interval."""
+    if value is None:
+        return
+    flag = "--" + name.replace("_", "-")
+    if not math.isfinite(value):
+        cli.error(PROG, f"{flag} must be finite, got {value!r}")
+    ok_low = value > low if low_open else value >= low
+    ok_high = value < high if high_open else value <= high
+    if not (ok_low and ok_high):
+        interval = f"{'(' if low_open else '['}{low:g}, {'inf' if high == math.inf else f'{high:g}'}{')' if high_open else ']'}"
+        cli.error(PROG, f"{flag} must be {'an integer ' if integer else ''}in {interval}, got {value!r}")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    """Parse and cross-check the command line; errors exit with argparse's message and status 2.
+    """Parse and cross-check the command line; errors exit with a message naming the option and status 2.
 
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the options
     """
-    parser = make_parser()
-    ns = parser.parse_args(argv)
-    args = Args(**vars(ns))
-    if args.policy == "tt" and args.mac == "tdma" and args.rho > 1.0:
-        parser.error(f"--rho must be in (0, 1] for --policy tt on --mac tdma (a slot holds one packet), got {args.rho}")
-    if args.loss_prob is not None and args.mac != "bernoulli":
-        parser.error(f"--loss-prob only applies to --mac bernoulli, got --mac {args.mac}")
+    args = cli.parse(Args, argv, prog=PROG, description=Args.__doc__)
+    _check_number("n_agents", args.n_agents, 2, integer=True)
+    _check_number("rho", args.rho, 0.0, low_open=True)
+    _check_number("seed", args.seed, 0, integer=True)
+    _check_number("loss_prob", args.loss_prob, 0.0, 1.0)
+    _check_number("dt", args.dt, 0.0, low_open=True)
+    _check_number("tau", args.tau, 0.0, low_open=True)
+    _check_number("target_rel_stderr", args.target_rel_stderr, 0.0, low_open=True)
+    _check_number("n_copies", args.n_copies, 2, integer=True)
+    _check_number("max_steps", args.max_steps, 1, integer=True)
+    _check_number("steps_per_event", args.steps_per_event, 1, integer=True)
+    _check_number("backoff", args.backoff, 0.0)
+    channel = channel_class(args.mac)
+    if args.policy == "tt" and channel.scheduled and args.rho > 1.0:
+        cli.error(PROG, f"--rho must be in (0, 1] for --policy tt on --mac {args.mac} (a slot holds one packet), "
+                        f"got {args.rho}")
+    independent = tuple(name for name in MAC_NAMES if channel_class(name).loss_model == "independent")
+    if args.loss_prob is not None and channel.loss_model != "independent":
+        cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(independent)}, got --mac {args.mac}")
     if args.backoff is not None and args.policy != "et_cs":
-        parser.error("--backoff only applies to --policy et_cs")
+        cli.error(PROG, "--backoff only applies to --policy et_cs")
     if args.no_bridge and args.policy not in ("et", "et_cs"):
-        parser.error("--no-bridge only applies to --policy et or et_cs")
+        cli.error(PROG, "--no-bridge only applies to --policy et or et_cs")
     return args
-
-
-def _jsonable(value: Any) -> Any:
-    """NaN/inf are not JSON: write them as null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def format_text(record: dict[str, Any]) -> str:
@@ -179,6 +155,8 @@ def format_text(record: dict[str, Any]) -> str:
         f"(on the step grid {fmt(record['rho_design'])}, measured load {fmt(record['load'])})",
         f"  normalized cost  {record['normalized_cost']:.5f} +- {record['stderr']:.5f} (1 s.e.; 95% CI +-"
         f"{100 * record['ci95_rel']:.2f}%)" + ("" if record["target_reached"] else "  [target not reached]"),
+        f"  time model       {record['time_model']} (statistical s.e. {fmt(record['stderr_statistical'])}, "
+        f"discretisation error {fmt(record['discretization_error'])})",
         f"  estimator        {record['estimator']} (plain time average of the same run: "
         f"{record['normalized_cost_plain']:.5f} +- {record['stderr_plain']:.5f})",
         f"  theory           {fmt(record['theory'])}  ({record['theory_name'] or 'no matching formula'})"
@@ -205,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     :return: exit status
     """
     args = parse_args(argv)
-    parser = make_parser()
+    cli.one_line_warnings(PROG)
     try:
         point = build_point(
             args.policy,
@@ -218,26 +196,31 @@ def main(argv: Sequence[str] | None = None) -> int:
             steps_per_event=args.steps_per_event,
             bridge_correction=not args.no_bridge,
             backoff=args.backoff,
+            grid=args.grid,
         )
     except (ValueError, TypeError) as exc:  # e.g. tau not a whole number of steps of --dt
-        parser.error(str(exc))
+        cli.error(PROG, str(exc))
 
     # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
     try:
         choose_estimator(point.make_policy(), point.config, args.variance_reduction)
     except ValueError as exc:  # an estimator this policy or channel does not allow
-        parser.error(str(exc))
-    record = run_point(
-        point,
-        seed=args.seed,
-        target_rel_stderr=args.target_rel_stderr,
-        n_copies=args.n_copies,
-        max_steps=args.max_steps,
-        variance_reduction=args.variance_reduction,
-    )
+        cli.error(PROG, str(exc))
+    with cli.EvaluationProgress(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
+        record = run_point(
+            point,
+            seed=args.seed,
+            target_rel_stderr=args.target_rel_stderr,
+            n_copies=args.n_copies,
+            max_steps=args.max_steps,
+            variance_reduction=args.variance_reduction,
+            **cli.progress_kwargs(run_point, bar),  # once run_point passes it on to evaluate
+        )
     record["seed"] = args.seed
+    cli.warn_if_imprecise(PROG, f"{args.policy} on {args.mac} at rho={args.rho:g}", record["normalized_cost"],
+                          record["stderr"], args.target_rel_stderr)
     if args.json:
-        print(json.dumps({key: _jsonable(value) for key, value in record.items()}))
+        print(cli.dumps(record, indent=None))
     else:
         print(format_text(record))
     return 0

@@ -13,10 +13,31 @@ the step grid: count, mean, standard deviation, largest |z|), and for ET/ALOHA t
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from cnet_env import cli
+
+PROG = "python -m baselines.report"
+
+
+@dataclass
+class ReportArgs:
+    """Markdown table of simulated versus analytic normalised costs from a reproduction's CSV."""
+
+    csv: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CSV")] = Path("results/fig1/fig1_points.csv")
+    """The points of a reproduction (fig1_points.csv of python -m baselines.reproduce)."""
+    n_agents: tuple[int, ...] = (2, 6, 72)
+    """Numbers of agents N of the table's rows."""
+    rho: tuple[float, ...] = (0.02, 0.2, 0.45, 0.77, 1.0)
+    """Loads ρ of the table's rows (each row shows the nearest simulated load)."""
+    summary: bool = False
+    """Print the z-score summary of all points per scheme instead of the table."""
 
 
 def _fmt(value: str, digits: int = 4) -> str:
@@ -26,15 +47,20 @@ def _fmt(value: str, digits: int = 4) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Print the table."""
-    parser = argparse.ArgumentParser(prog="python -m baselines.report", description=__doc__.splitlines()[0])
-    parser.add_argument("csv", nargs="?", default="results/fig1/fig1_points.csv", type=Path)
-    parser.add_argument("--n-agents", nargs="+", type=int, default=[2, 6, 72])
-    parser.add_argument("--rho", nargs="+", type=float, default=[0.02, 0.2, 0.45, 0.77, 1.0])
-    parser.add_argument("--summary", action="store_true", help="z-score summary of all points per scheme")
-    args = parser.parse_args(argv)
-    with args.csv.open() as handle:
-        rows = list(csv.DictReader(handle))
+    """Print the table (or, with ``--summary``, the z-score summary).
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    """
+    args = cli.parse(ReportArgs, argv, prog=PROG, description=ReportArgs.__doc__)
+    try:
+        with args.csv.open() as handle:
+            rows = list(csv.DictReader(handle))
+    except OSError as exc:
+        cli.error(PROG, f"{args.csv}: cannot be read ({exc.strerror or exc})", usage=False)
+    missing = sorted({"scheme", "n_agents", "rho", "normalized_cost", "stderr"} - set(rows[0] if rows else ()))
+    if missing:
+        cli.error(PROG, f"{args.csv}: no points, or not a reproduction's CSV (missing columns {missing})",
+                  usage=False)
     if args.summary:
         print_summary(rows)
         return

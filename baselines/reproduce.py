@@ -37,19 +37,23 @@ its seed and budget; the wall time it really took is measured and reported.
 
 from __future__ import annotations
 
-import argparse
 import csv
-import json
 import math
 import multiprocessing
 import os
 import sys
+import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+
+from cnet_env import cli
+
+PROG = "python -m baselines.reproduce"
 
 #: Numbers of agents of the paper's Fig. 1.
 N_AGENTS_PAPER: tuple[int, ...] = (2, 3, 6, 12, 72)
@@ -73,9 +77,10 @@ _FIRST_RUN_CAP_SHARE = 0.04
 #: most copies of an ET run (see the module docstring)
 MAX_ET_COPIES = 512
 _PLAN_MARGIN = 1.15
-#: TT/TDMA points may sit up to 4 % off the nominal ρ (plotted and compared at the simulated m/k): a slot of
-#: k ≈ 1/ρ steps instead of up to 100 makes them several times cheaper.
-TDMA_LOAD_RTOL = 0.04
+#: Fig. 1's TT/TDMA points may sit up to 4 % off the nominal ρ (plotted and compared at the simulated m/k): a
+#: slot of k ≈ 1/ρ steps instead of up to 100 makes them several times cheaper. (Not
+#: :data:`cnet_env.sweeps.TDMA_LOAD_RTOL`, the exact-by-default tolerance of ``build_point``.)
+FIG1_TDMA_LOAD_RTOL = 0.04
 #: Fewest copies of a run (the standard error is estimated between copies).
 MIN_COPIES = 128
 
@@ -87,7 +92,7 @@ class Args:
     out: Path = Path("results/fig1")
     """Output folder (created)."""
     quick: bool = False
-    """Reduced run for CI: N ∈ {2, 6}, 4 loads, ±5 % CIs, coarse dt, a small budget."""
+    """Reduced run for CI: N ∈ {2, 6}, 4 loads, ±5 % CIs, coarse dt, a small budget (< 1 minute)."""
     seed: int = 0
     """Seed of the whole run (every point and phase gets its own child)."""
     budget: float | None = None
@@ -99,7 +104,7 @@ class Args:
     n_rho: int | None = None
     """Loads per N on a log grid from 0.02 to 1 (default: 16 full, 4 quick)."""
     progress: bool = True
-    """Show a tqdm progress bar."""
+    """Show a tqdm progress bar on stderr."""
 
 
 @dataclass
@@ -207,7 +212,7 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
         for rho in rhos:
             for label, policy, mac in SCHEMES:
                 point = build_point(policy, mac, n, float(rho), steps_per_event=steps_per_event,
-                                    tdma_load_rtol=TDMA_LOAD_RTOL)
+                                    tdma_load_rtol=FIG1_TDMA_LOAD_RTOL)
                 warmup, chunk = run_schedule(point)
                 if policy == "tt":
                     r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each, policy)
@@ -299,14 +304,17 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
 
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
-                        tdma_load_rtol=TDMA_LOAD_RTOL)
-    record = run_point(
-        point,
-        seed=task.seed,
-        target_rel_stderr=task.target_rel_stderr,
-        n_copies=task.n_copies,
-        max_steps=task.max_steps,
-    )
+                        tdma_load_rtol=FIG1_TDMA_LOAD_RTOL)
+    with warnings.catch_warnings():
+        # a point that misses its target says so in its record (target_reached) and in the summary
+        warnings.simplefilter("ignore", RuntimeWarning)
+        record = run_point(
+            point,
+            seed=task.seed,
+            target_rel_stderr=task.target_rel_stderr,
+            n_copies=task.n_copies,
+            max_steps=task.max_steps,
+        )
     record["scheme"] = task.scheme
     record["chunk_steps"] = run_schedule(point)[1]
     record["planned_seconds"] = task.planned_seconds
@@ -350,7 +358,12 @@ def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_re
     record["runs"] = 2
     record["copy_time"] = total
     mean = (w1 * first["normalized_cost"] + w2 * second["normalized_cost"]) / total
-    stderr = math.sqrt((w1 * first["stderr"]) ** 2 + (w2 * second["stderr"]) ** 2) / total
+    # the Monte Carlo errors of independent runs shrink when pooled; an extrapolation's discretisation error
+    # (both runs on the same grids) does not: it is averaged, then added
+    statistical = math.sqrt((w1 * first["stderr_statistical"]) ** 2 + (w2 * second["stderr_statistical"]) ** 2) / total
+    discretization = (w1 * first["discretization_error"] + w2 * second["discretization_error"]) / total
+    stderr = math.hypot(statistical, discretization)
+    record["stderr_statistical"], record["discretization_error"] = statistical, discretization
     if "normalized_cost_plain" in first and "normalized_cost_plain" in second:
         record["normalized_cost_plain"] = (
             w1 * first["normalized_cost_plain"] + w2 * second["normalized_cost_plain"]) / total
@@ -462,30 +475,33 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
 # command line
 # ---------------------------------------------------------------------------------------------------------------
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    """Parse the command line (errors exit with argparse's message and status 2)."""
-    parser = argparse.ArgumentParser(prog="python -m baselines.reproduce", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", type=Path, default=Args.out, help="output folder (default results/fig1)")
-    parser.add_argument("--quick", action="store_true", help="reduced run for CI (< 1 minute)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
-    parser.add_argument("--budget", type=float, default=None,
-                        help="seconds of simulation per worker (default 95, quick 8)")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes (default min(2, CPUs))")
-    parser.add_argument("--ci", type=float, default=None,
-                        help="target relative half-width of the 95%% CIs (default 0.01, quick 0.05)")
-    parser.add_argument("--n-rho", type=int, default=None, help="loads per N (default 16, quick 4)")
-    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    ns = parser.parse_args(argv)
-    if ns.seed < 0:
-        parser.error(f"--seed must be an integer >= 0, got {ns.seed}")
-    if ns.budget is not None and not (math.isfinite(ns.budget) and ns.budget > 0):
-        parser.error(f"--budget must be a number of seconds > 0, got {ns.budget}")
-    if ns.workers is not None and ns.workers < 1:
-        parser.error(f"--workers must be an integer >= 1, got {ns.workers}")
-    if ns.ci is not None and not 0 < ns.ci < 1:
-        parser.error(f"--ci must be in (0, 1), got {ns.ci}")
-    if ns.n_rho is not None and ns.n_rho < 2:
-        parser.error(f"--n-rho must be an integer >= 2, got {ns.n_rho}")
-    return Args(**vars(ns))
+    """Parse the command line (errors exit with a message naming the option and status 2)."""
+    args = cli.parse(Args, argv, prog=PROG, description=__doc__.split("\n\n")[0])
+    if args.seed < 0:
+        cli.error(PROG, f"--seed must be an integer >= 0, got {args.seed}")
+    if args.budget is not None and not (math.isfinite(args.budget) and args.budget > 0):
+        cli.error(PROG, f"--budget must be a number of seconds > 0, got {args.budget}")
+    if args.workers is not None and args.workers < 1:
+        cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
+    if args.ci is not None and not 0 < args.ci < 1:
+        cli.error(PROG, f"--ci must be in (0, 1), got {args.ci}")
+    if args.n_rho is not None and args.n_rho < 2:
+        cli.error(PROG, f"--n-rho must be an integer >= 2, got {args.n_rho}")
+    return args
+
+
+def prepare_output(out: Path) -> None:
+    """Create the output folder and check that files can be written there, before any simulation runs.
+
+    :param out: the folder
+    :raises SystemExit: status 2 with one line naming the path if it cannot be created or written
+    """
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-", delete=True)
+        probe.close()
+    except OSError as exc:
+        cli.error(PROG, f"--out {out}: cannot create or write the folder ({exc.strerror or exc})", usage=False)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -507,7 +523,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     budget = args.budget or (8.0 if args.quick else 95.0)
     steps_per_event = 30 if args.quick else None
     total_seconds = budget * workers
-    args.out.mkdir(parents=True, exist_ok=True)
+    prepare_output(args.out)
 
     # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,
@@ -543,7 +559,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
         "files": [str(p) for p in [args.out / "fig1_points.csv", args.out / "fig1_curves.csv", *figures]],
     }
-    (args.out / "fig1_summary.json").write_text(json.dumps(summary, indent=2))
+    cli.write_json(args.out / "fig1_summary.json", summary)
     print(f"wrote {', '.join(summary['files'])} and {args.out / 'fig1_summary.json'}")
     print(f"total wall time {wall:.1f} s; widest 95% CI +-{100 * widest['ci95_rel']:.2f}% "
           f"({widest['scheme']}, N={widest['n_agents']}, rho={widest['rho']}); "

@@ -8,17 +8,34 @@ Lemma 4 (Meister et al. 2022, Theorem 2).
 
 from __future__ import annotations
 
-from cnet_env import theory
+from dataclasses import dataclass
 
+from cnet_env import cli, theory
+
+PROG = "python -m baselines.theory_table"
 PAPER_AGENT_COUNTS = (2, 3, 6, 12, 72)
 
 
-def main() -> None:
-    """Print the table as Markdown."""
+@dataclass
+class TheoryTableArgs:
+    """Print the paper's constants computed exactly by cnet_env.theory (no Monte Carlo)."""
+
+    n_agents: tuple[int, ...] = PAPER_AGENT_COUNTS
+    """Numbers of agents N of the table's rows (each >= 2)."""
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print the table as Markdown.
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    """
+    args = cli.parse(TheoryTableArgs, argv, prog=PROG, description=__doc__.split("\n\n")[0])
+    if not args.n_agents or any(n < 2 for n in args.n_agents):
+        cli.error(PROG, f"--n-agents must be one or more integers >= 2, got {list(args.n_agents)}")
     print("| N | E[T_ET \\| Δ=1] | J̄̄_ET(Δ=1)/(N(N−1)) | J̄̄_ET/(N(N−1)E[T_ET]) | P(T_ET > E[T_ET]) | p_PA(ρ=1) "
           "| ET/ALOHA worse than TT/TDMA from ρ = |")
     print("|---|---|---|---|---|---|---|")
-    for n in PAPER_AGENT_COUNTS:
+    for n in args.n_agents:
         print(
             f"| {n} | {theory.et_interevent_mean(n):.9f} | {theory.et_ideal_cost_per_pair(n):.9f} "
             f"| {theory.et_ideal_cost_normalized(n):.9f} | {theory.et_interevent_prob_above_mean(n):.6f} "

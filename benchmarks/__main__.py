@@ -10,15 +10,19 @@ Examples::
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import Annotated
+
+import tyro
+
+from cnet_env import cli
 
 from benchmarks import batched_core, pettingzoo_face, reproduction, scaling, training, variance
 from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
@@ -28,6 +32,23 @@ SECTIONS: dict[str, ModuleType] = {
     module.NAME: module for module in (pettingzoo_face, batched_core, scaling, training, variance, reproduction)
 }
 DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
+PROG = "python -m benchmarks"
+
+
+@dataclass
+class BenchmarkArgs:
+    """Run the benchmark sections, print every figure with its reference and ratio, and save them as JSON."""
+
+    quick: bool = False
+    """Tiny sizes and short repetitions (CI smoke run)."""
+    only: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="SECTION")] = ()
+    """Run only these sections (repeatable, or comma-separated: --only core,scaling)."""
+    skip: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="SECTION")] = ()
+    """Leave these sections out (repeatable, or comma-separated)."""
+    json: Path = DEFAULT_JSON
+    """Output file."""
+    repeats: int | None = None
+    """Repetitions per fast measure (default 7)."""
 
 
 def parse_sections(values: Sequence[str] | None, flag: str) -> list[str]:
@@ -35,7 +56,7 @@ def parse_sections(values: Sequence[str] | None, flag: str) -> list[str]:
     names = [name.strip() for value in values or () for name in value.split(",") if name.strip()]
     unknown = [name for name in names if name not in SECTIONS]
     if unknown:
-        raise SystemExit(f"{flag}: unknown section(s) {unknown}; sections are {list(SECTIONS)}")
+        cli.error(PROG, f"{flag}: unknown section(s) {unknown}; sections are {list(SECTIONS)}")
     return names
 
 
@@ -88,13 +109,10 @@ def print_goals(results: dict[str, dict]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (1 if a section failed with an exception)."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="tiny sizes and short repetitions (CI smoke run)")
-    parser.add_argument("--only", action="append", metavar="SECTION", help=f"run only these ({', '.join(SECTIONS)})")
-    parser.add_argument("--skip", action="append", metavar="SECTION", help="leave these sections out")
-    parser.add_argument("--json", type=Path, default=DEFAULT_JSON, help=f"output file (default {DEFAULT_JSON})")
-    parser.add_argument("--repeats", type=int, default=None, help="repetitions per fast measure (default 7)")
-    args = parser.parse_args(argv)
+    args = cli.parse(BenchmarkArgs, argv, prog=PROG,
+                     description=f"{__doc__.splitlines()[0]} Sections: {', '.join(SECTIONS)}.")
+    if args.repeats is not None and args.repeats < 1:
+        cli.error(PROG, f"--repeats must be an integer >= 1, got {args.repeats}")
 
     only = parse_sections(args.only, "--only") or list(SECTIONS)
     skip = set(parse_sections(args.skip, "--skip"))
@@ -128,8 +146,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "sections": results,
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(output, indent=2) + "\n", encoding="utf-8")
+    try:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        cli.write_json(args.json, output)
+    except OSError as exc:
+        cli.error(PROG, f"--json {args.json}: cannot be written ({exc.strerror or exc})", usage=False)
     print(f"\nfigures written to {args.json}")
     return 1 if failed else 0
 

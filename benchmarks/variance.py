@@ -30,22 +30,23 @@ QUICK_POINTS: tuple[tuple[str, str, int, float, int], ...] = (("et", "aloha", 2,
 
 def run(settings: Settings) -> Section:
     """Time and score both estimators at every point."""
-    from baselines.reproduce import TDMA_LOAD_RTOL, et_copies
+    from baselines.reproduce import FIG1_TDMA_LOAD_RTOL, et_copies
     from cnet_env.evaluation import evaluate
     from cnet_env.sweeps import build_point, default_n_copies, run_schedule
 
     section = Section(NAME, TITLE)
     rows = []
     for policy, mac, n_agents, rho, steps in QUICK_POINTS if settings.quick else POINTS:
+        # the estimators average one run on one grid: the grid system's points
         point = build_point(policy, mac, n_agents, rho, steps_per_event=25 if settings.quick else None,
-                            tdma_load_rtol=TDMA_LOAD_RTOL)
+                            tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=True)
         warmup, chunk = run_schedule(point)
         copies = default_n_copies(n_agents) if policy == "tt" else et_copies(n_agents)
         steps = max(chunk, steps // chunk * chunk)
         results, seconds = {}, {}
         for estimator in ("plain", "auto"):
             start = time.perf_counter()
-            results[estimator] = evaluate(point.make_policy(), point.config, n_copies=copies, seed=3,
+            results[estimator] = evaluate(point.make_policy(), point.config, grid=True, n_copies=copies, seed=3,
                                           chunk_steps=chunk, warmup_steps=warmup, max_steps=steps,
                                           min_steps=steps, target_rel_stderr=1e-12, variance_reduction=estimator)
             seconds[estimator] = time.perf_counter() - start

@@ -4,8 +4,15 @@ A PettingZoo/Gymnasium environment of N single-integrator agents reaching consen
 (TDMA, pure and slotted ALOHA, Bernoulli loss, ideal), after Meister, Dürr and Allgöwer, "Shared Network
 Effects in Time- versus Event-Triggered Consensus of a Single-Integrator Multi-Agent System".
 
-* :func:`parallel_env` / :func:`env`: the PettingZoo parallel and AEC environments;
-* ``gymnasium.make("cnet_env/Consensus-v0")``: the centralised Gymnasium view;
+* :func:`parallel_env` / :func:`env` / :func:`raw_env`: the PettingZoo parallel environment, its AEC form
+  (order-enforcing, as PettingZoo's own ``env()``) and the unwrapped AEC form (module
+  :mod:`cnet_env.pettingzoo_env`);
+* ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")``: the centralised Gymnasium view. The ``cnet_env:``
+  prefix makes Gymnasium import this package first, so the id works in a fresh process (a ``SubprocVecEnv``
+  worker, a script that never imported ``cnet_env``): Gymnasium 1.x loads no plugin entry points. After
+  ``import cnet_env`` the bare id ``"cnet_env/Consensus-v0"`` works too;
+* ``pettingzoo.make("parallel" | "aec", "cnet_env/Consensus-v0")`` where PettingZoo has a registry (>= 1.27;
+  PettingZoo 1.26 has none, and the factories above work with either);
 * :class:`ConsensusCore`: the batched simulator under all of them;
 * :mod:`cnet_env.theory`: the paper's formulas, computed exactly.
 """
@@ -17,10 +24,11 @@ import pettingzoo
 
 from cnet_env.config import MAC_NAMES, ConsensusConfig
 from cnet_env.core import OBS_DIM, OBS_DOC, OBS_NAMES, ConsensusCore, StepResult
-from cnet_env.env import ConsensusParallelEnv, env, parallel_env, raw_env
+from cnet_env.pettingzoo_env import ConsensusParallelEnv, env, parallel_env, raw_env
 
 __version__ = "0.1.0"
 
+#: Id of the environment in Gymnasium's registry (and PettingZoo's, where it has one).
 ENV_ID = "cnet_env/Consensus-v0"
 
 __all__ = [
@@ -40,12 +48,14 @@ __all__ = [
 
 
 def _register() -> None:
+    """Register :data:`ENV_ID` with Gymnasium, and with PettingZoo where it has a registry (>= 1.27)."""
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(id=ENV_ID, entry_point="cnet_env.gym_env:ConsensusGymEnv")
-    if ENV_ID not in pettingzoo.parallel_registry:
-        pettingzoo.register("parallel", ENV_ID, entry_point="cnet_env.env:parallel_env")
-    if ENV_ID not in pettingzoo.aec_registry:
-        pettingzoo.register("aec", ENV_ID, entry_point="cnet_env.env:env")
+    register = getattr(pettingzoo, "register", None)
+    for kind, entry_point in (("parallel", "parallel_env"), ("aec", "env")):
+        registry = getattr(pettingzoo, f"{kind}_registry", None)
+        if register is not None and registry is not None and ENV_ID not in registry:
+            register(kind, ENV_ID, entry_point=f"cnet_env.pettingzoo_env:{entry_point}")
 
 
 _register()

@@ -1,88 +1,154 @@
-"""Channel models (medium access control) behind one interface.
+"""Channel models (medium access control) behind one interface, and their registry.
 
-A channel decides, at each decision step, which of the agents that ask to transmit actually start
-(:meth:`Channel.admit`), and which of the started packets will be lost (:meth:`Channel.lose`). Everything
-else (the ring of packets in flight, their arrival τ later, the one-bit side channel of the paper's
-Assumption 4 that tells every agent that a transmission started) lives in the simulator core and is the same
-for every channel, so a policy runs unchanged on any of them.
+A channel owns its whole semantics: which requests start now, which are refused or put off
+(:meth:`Channel.admit`), which started packets are lost (:meth:`Channel.lose`, at the start, and
+:meth:`Channel.release`, when a packet comes due: pure ALOHA's later collisions), the occupancy of the medium
+(:meth:`Channel.busy`), what each agent knows about its own access (:meth:`Channel.access`, per copy), requests
+waiting inside the MAC (:meth:`Channel.pending`), and the bound of that knowledge in the observation
+(:meth:`Channel.access_wait_bound`). The simulator core (:mod:`cnet_env.core`) keeps the packets themselves (who
+sent what, when it arrives) and asks the channel everything else, so it holds no branch on the channel's name.
+
+Adding a channel is one subclass and one line in :data:`CHANNELS` (see ``docs/extending.md``); the tests
+parametrised over :data:`cnet_env.config.MAC_NAMES` pick it up.
 
 All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` counts. Time is the integer
-step ``k`` shared by all copies; a transmission decided at step ``k`` occupies the channel on
-``[k·dt, k·dt + τ)``.
+step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
+``[k·dt, k·dt + τ)``; the packets due at ``k·dt`` have been released before the decisions of step ``k``.
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from cnet_env.config import ConsensusConfig
+if TYPE_CHECKING:  # config imports this module for its registry
+    from cnet_env.config import ConsensusConfig
+
+
+@dataclass
+class Admission:
+    """What the MAC did with one step's requests (``(R, N)`` bool masks; ``None``: nobody)."""
+
+    started: np.ndarray
+    """Transmissions that start now."""
+    refused: np.ndarray | None = None
+    """Requests dropped without sending (TDMA outside the own slot start)."""
+    deferred: np.ndarray | None = None
+    """Requests put off to a later step with a backoff drawn now (CSMA sensing the channel busy)."""
 
 
 class Channel:
-    """Base channel: everyone may start at any step, nothing is ever lost (the ``ideal`` channel)."""
+    """Base channel: everyone may start at any step, nothing is ever lost (the ``ideal`` channel).
+
+    Subclasses override what differs; the class attributes describe the channel to the rest of the package
+    (estimators, parameter choices, theory) so that nothing else needs to know it by name.
+    """
 
     name: ClassVar[str] = "ideal"
-    #: whether losses are caused by overlapping packets (counted as collisions) rather than drawn at random
+    #: how packets are lost: ``"none"``; ``"independent"`` (each packet by its own coin, ``loss_prob``);
+    #: ``"overlap"`` (any two packets overlapping in time are both lost: pure ALOHA); ``"same_slot"`` (two or
+    #: more starts in one slot are lost: slotted ALOHA); ``"same_step"`` (two or more starts in one step: CSMA)
+    loss_model: ClassVar[str] = "none"
+    #: whether the losses are caused by overlapping packets (counted as collisions) rather than drawn at random
     collides: ClassVar[bool] = False
-    #: whether the channel needs one uniform variate per copy × agent per step
+    #: whether the channel needs one uniform variate per copy × agent per step (drawn every step, used or not,
+    #: so that a copy's draws never depend on the other copies)
     needs_uniforms: ClassVar[bool] = False
     #: whether :meth:`access` is the same at every step (lets the core skip rewriting it)
     static_access: ClassVar[bool] = True
-    #: whether every request starts at the step it is made (no refusal, no deferral)
+    #: whether every request starts at the step it is made (no refusal, no deferral): what the renewal
+    #: control variates of :mod:`cnet_env.estimators` need
     admits_immediately: ClassVar[bool] = True
-
-    @property
-    def independent_loss_prob(self) -> float | None:
-        """Probability with which each packet is lost at its start independently of everything else, where the
-        channel's losses are such coin flips (``bernoulli``); ``None`` elsewhere."""
-        return None
+    #: whether the MAC owns a round-robin schedule that gives each agent its turn (TDMA): a time-triggered
+    #: rule then follows the schedule (``can_start``) instead of a period of its own
+    scheduled: ClassVar[bool] = False
+    #: whether the MAC draws delays of its own in whole steps (CSMA's backoff): then even a rule whose events
+    #: fall on the grid has a grid-dependent answer, and the continuous-time answer is extrapolated
+    grid_timing: ClassVar[bool] = False
 
     def __init__(self, config: ConsensusConfig) -> None:
         self.config = config
         self.n_agents = config.n_agents
         self.tau_steps = config.tau_steps
         self._always = (np.zeros(self.n_agents), np.ones(self.n_agents))
+        self.in_flight = np.zeros(0, dtype=np.int64)
 
+    # ---------------------------------------------------------------- description
+    @property
+    def independent_loss_prob(self) -> float | None:
+        """Probability with which each packet is lost at its start independently of everything else, where the
+        channel's losses are such coin flips (``loss_model == "independent"``); ``None`` elsewhere."""
+        return None
+
+    @property
+    def schedule_period(self) -> int | None:
+        """Steps after which a :attr:`scheduled` channel's access pattern repeats (the TDMA frame); ``None``."""
+        return None
+
+    def access_wait_bound(self) -> float:
+        """Upper bound of the observation ``access_wait`` (time until the agent's next start opportunity)."""
+        return self.config.tau
+
+    # ---------------------------------------------------------------- episode
     def reset(self, n_copies: int) -> None:
-        """Forget all channel-internal state (queues) for a new episode of ``n_copies`` copies."""
+        """Forget all channel state (occupancy, queues) for a new episode of ``n_copies`` copies."""
+        self.in_flight = np.zeros(n_copies, dtype=np.int64)
 
-    def admit(self, want: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray | None]:
+    # ---------------------------------------------------------------- one step
+    def admit(self, want: np.ndarray, step: int, uniforms: np.ndarray | None) -> Admission:
         """Decide which requests start a transmission now.
 
         :param want: ``(R, N)`` bool, the agents asking to transmit at this step
         :param step: the current step k
-        :return: ``(started, refused)``: ``(R, N)`` bool masks; ``refused`` is ``None`` where the channel
-            never refuses
+        :param uniforms: ``(R, N)`` uniforms on [0, 1) if :attr:`needs_uniforms`, else ``None``
+        :return: the started, refused and deferred masks
         """
-        return want, None
+        return Admission(want)
 
-    def lose(
-        self, started: np.ndarray, n_started: np.ndarray, in_flight: np.ndarray, uniforms: np.ndarray | None
-    ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Decide the fate of the packets that started now.
+    def lose(self, started: np.ndarray, n_started: np.ndarray, step: int,
+             uniforms: np.ndarray | None) -> np.ndarray | None:
+        """Take the packets that start now onto the medium and decide which are lost already at their start.
+
+        Called only at steps where some copy starts something. The base class counts them as occupying the
+        channel until :meth:`release`.
 
         :param started: ``(R, N)`` bool, transmissions starting at this step
         :param n_started: ``(R,)`` int, ``started.sum(1)``
-        :param in_flight: ``(R,)`` int, packets (lost or not) still occupying the channel from earlier steps
-        :param uniforms: ``(R, N)`` uniforms on [0, 1) if :attr:`needs_uniforms`, else ``None``
-        :return: ``(lost_new, spoil_in_flight)``: which new packets are lost (``None``: none) and in which
-            copies every packet still in flight is lost too (``None``: none)
+        :param step: the current step k
+        :param uniforms: as in :meth:`admit`
+        :return: ``(R, N)`` bool of the new packets lost, or ``None`` (none)
         """
-        return None, None
+        self.in_flight += n_started
+        return None
+
+    def release(self, start_step: int, n_due: np.ndarray) -> np.ndarray | None:
+        """Take the packets started at ``start_step`` off the medium (they come due now).
+
+        :param start_step: the step at which they started
+        :param n_due: ``(R,)`` int, how many of them per copy
+        :return: ``(R,)`` bool of the copies in which every one of them is lost after all (an overlap that
+            began after their start), or ``None``
+        """
+        self.in_flight -= n_due
+        return None
+
+    def busy(self) -> np.ndarray:
+        """``(R,)`` bool: a transmission (lost or not) occupies the channel (the side channel's busy bit)."""
+        return self.in_flight > 0
 
     def access(self, step: int) -> tuple[np.ndarray, np.ndarray]:
-        """What each agent knows about its access right now (the same in every copy).
+        """What each agent knows about its access at step ``step``.
 
         :param step: the current step k
-        :return: ``(wait, can_start)``, each ``(N,)``: time until the agent's next start opportunity and
-            1.0 where it may start at this step
+        :return: ``(wait, can_start)``, each broadcastable to ``(R, N)`` (``(N,)`` where every copy is the same):
+            time until the agent's next start opportunity and 1.0 where a request made now starts now
         """
         return self._always
 
     def pending(self) -> np.ndarray | None:
-        """``(R, N)`` bool of requests waiting for a later start (slotted ALOHA), or ``None``."""
+        """``(R, N)`` bool of requests waiting inside the MAC for a later start, or ``None`` (never any)."""
         return None
 
 
@@ -93,19 +159,20 @@ class IdealChannel(Channel):
 class BernoulliChannel(Channel):
     """``bernoulli``: every packet is lost independently with probability ``loss_prob``, whatever the timing.
 
-    This is how the paper's Lemma 2 treats loss. One uniform per copy × agent is drawn every step, used or not,
-    so a copy's loss draws do not depend on what the other copies do.
+    This is how the paper's Lemma 2 treats loss.
     """
 
     name = "bernoulli"
+    loss_model = "independent"
     needs_uniforms = True
 
     @property
     def independent_loss_prob(self) -> float | None:  # noqa: D102 (documented in the base class)
         return self.config.loss_prob
 
-    def lose(self, started, n_started, in_flight, uniforms):  # noqa: D102 (documented in the base class)
-        return started & (uniforms < self.config.loss_prob), None
+    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+        self.in_flight += n_started
+        return started & (uniforms < self.config.loss_prob)
 
 
 class AlohaChannel(Channel):
@@ -116,13 +183,25 @@ class AlohaChannel(Channel):
     """
 
     name = "aloha"
+    loss_model = "overlap"
     collides = True
 
-    def lose(self, started, n_started, in_flight, uniforms):  # noqa: D102
-        busy = in_flight > 0
+    def reset(self, n_copies: int) -> None:  # noqa: D102
+        super().reset(n_copies)
+        # last step at which a start spoiled every packet in flight, per copy
+        self._spoil_step = np.full(n_copies, -1, dtype=np.int64)
+
+    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+        busy = self.in_flight > 0
         collision = (n_started >= 2) | ((n_started >= 1) & busy)
-        spoil = (n_started >= 1) & busy
-        return started & collision[:, None], spoil
+        self._spoil_step[(n_started >= 1) & busy] = step
+        self.in_flight += n_started
+        return started & collision[:, None]
+
+    def release(self, start_step, n_due):  # noqa: D102
+        self.in_flight -= n_due
+        spoiled = self._spoil_step > start_step
+        return spoiled if spoiled.any() else None
 
 
 class SlottedAlohaChannel(Channel):
@@ -133,23 +212,26 @@ class SlottedAlohaChannel(Channel):
     """
 
     name = "slotted_aloha"
+    loss_model = "same_slot"
     collides = True
     static_access = False
     admits_immediately = False
 
     def reset(self, n_copies: int) -> None:  # noqa: D102
+        super().reset(n_copies)
         self._queued = np.zeros((n_copies, self.n_agents), dtype=bool)
 
-    def admit(self, want, step):  # noqa: D102
+    def admit(self, want, step, uniforms):  # noqa: D102
         if step % self.tau_steps == 0:
             started = want | self._queued
             self._queued[:] = False
-            return started, None
+            return Admission(started)
         self._queued |= want
-        return np.zeros_like(want), None
+        return Admission(np.zeros_like(want))
 
-    def lose(self, started, n_started, in_flight, uniforms):  # noqa: D102
-        return started & (n_started >= 2)[:, None], None
+    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+        self.in_flight += n_started
+        return started & (n_started >= 2)[:, None]
 
     def access(self, step):  # noqa: D102
         phase = step % self.tau_steps
@@ -170,11 +252,19 @@ class TdmaChannel(Channel):
     name = "tdma"
     static_access = False
     admits_immediately = False
+    scheduled = True
 
     def __init__(self, config: ConsensusConfig) -> None:
         super().__init__(config)
         self.slot_steps = config.slot_steps
         self.frame_steps = self.slot_steps * self.n_agents
+
+    @property
+    def schedule_period(self) -> int | None:  # noqa: D102
+        return self.frame_steps
+
+    def access_wait_bound(self) -> float:  # noqa: D102
+        return self.n_agents * self.config.slot
 
     def owner_mask(self, step: int) -> np.ndarray:
         """``(N,)`` bool: the agent allowed to start at ``step`` (all False between slot starts)."""
@@ -183,9 +273,9 @@ class TdmaChannel(Channel):
             mask[(step // self.slot_steps) % self.n_agents] = True
         return mask
 
-    def admit(self, want, step):  # noqa: D102
+    def admit(self, want, step, uniforms):  # noqa: D102
         started = want & self.owner_mask(step)
-        return started, want & ~started
+        return Admission(started, refused=want & ~started)
 
     def access(self, step):  # noqa: D102
         own_start = np.arange(self.n_agents) * self.slot_steps
@@ -193,15 +283,93 @@ class TdmaChannel(Channel):
         return wait_steps * self.config.dt, (wait_steps == 0).astype(float)
 
 
+class CsmaChannel(Channel):
+    """``csma``: non-persistent CSMA (Kleinrock & Tobagi, 1975) on the one-step grid.
+
+    A request while the channel is sensed busy (a transmission that started at an earlier step still occupies
+    it) is *deferred*: the MAC draws a backoff uniform on 1…W steps (``W·dt`` = the config's ``backoff``,
+    default τ) and senses again then, and again after a new backoff while it stays busy. A deferred request
+    is *pending* until it starts; further requests of the same agent meanwhile are the same request. The packet
+    carries the sender's state at the step it starts (like slotted ALOHA's deferred requests). Starts in the
+    same step do not sense each other and are all lost (the vulnerable period is one step); nothing else is.
+
+    ``can_start`` is 1 where a request made now starts now (channel idle, and the agent not waiting for a retry
+    later); ``access_wait`` is the time until the agent's next start opportunity: its retry when pending, else
+    the channel's remaining occupancy. One uniform per copy × agent is drawn every step for the backoffs.
+    """
+
+    name = "csma"
+    loss_model = "same_step"
+    collides = True
+    needs_uniforms = True
+    grid_timing = True
+    static_access = False
+    admits_immediately = False
+
+    def __init__(self, config: ConsensusConfig) -> None:
+        super().__init__(config)
+        self.window_steps = config.backoff_steps
+
+    def access_wait_bound(self) -> float:  # noqa: D102
+        return max(self.window_steps, self.tau_steps) * self.config.dt
+
+    def reset(self, n_copies: int) -> None:  # noqa: D102
+        super().reset(n_copies)
+        self._pending = np.zeros((n_copies, self.n_agents), dtype=bool)
+        self._retry_step = np.zeros((n_copies, self.n_agents), dtype=np.int64)
+        self._free_step = np.zeros(n_copies, dtype=np.int64)  # first step at which the medium is idle again
+
+    def admit(self, want, step, uniforms):  # noqa: D102
+        pending = self._pending
+        retry_now = pending & (self._retry_step == step)
+        sensing = (want & ~pending) | retry_now
+        if not sensing.any():
+            return Admission(np.zeros_like(want))
+        busy = (self.in_flight > 0)[:, None]
+        started = sensing & ~busy
+        deferred = sensing & busy
+        if deferred.any():
+            backoff = 1 + np.floor(uniforms[deferred] * self.window_steps).astype(np.int64)
+            self._retry_step[deferred] = step + backoff
+        pending &= ~started
+        pending |= deferred
+        return Admission(started, deferred=deferred if deferred.any() else None)
+
+    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+        self.in_flight += n_started
+        self._free_step[n_started > 0] = step + self.tau_steps
+        return started & (n_started >= 2)[:, None]
+
+    def access(self, step):  # noqa: D102
+        idle = (self.in_flight == 0)[:, None]
+        pending = self._pending
+        retry_now = self._retry_step == step
+        can_start = idle & (~pending | retry_now)
+        wait_steps = np.where(pending, self._retry_step - step, np.maximum(self._free_step - step, 0)[:, None])
+        return wait_steps * self.config.dt, can_start.astype(float)
+
+    def pending(self):  # noqa: D102
+        return self._pending
+
+
+#: The channel registry: every channel class by its name, in the order of :data:`cnet_env.config.MAC_NAMES`.
 CHANNELS: dict[str, type[Channel]] = {
-    "tdma": TdmaChannel,
-    "aloha": AlohaChannel,
-    "slotted_aloha": SlottedAlohaChannel,
-    "bernoulli": BernoulliChannel,
-    "ideal": IdealChannel,
+    cls.name: cls
+    for cls in (TdmaChannel, AlohaChannel, SlottedAlohaChannel, BernoulliChannel, IdealChannel, CsmaChannel)
 }
+
+
+def channel_class(mac: str) -> type[Channel]:
+    """The channel class registered under ``mac``.
+
+    :raises ValueError: for a name not in :data:`CHANNELS`
+    """
+    try:
+        return CHANNELS[mac]
+    except (KeyError, TypeError):
+        raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {mac!r}") from None
 
 
 def make_channel(config: ConsensusConfig) -> Channel:
     """Build the channel named by ``config.mac``."""
-    return CHANNELS[config.mac](config)
+    return channel_class(config.mac)(config)

@@ -12,15 +12,27 @@ import numbers
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-#: Channel models (medium access control protocols) understood by the simulator.
-MAC_NAMES: tuple[str, ...] = ("tdma", "aloha", "slotted_aloha", "bernoulli", "ideal")
+from cnet_env.channels import CHANNELS
+
+#: Channel models (medium access control protocols) understood by the simulator: the names of the channel
+#: registry :data:`cnet_env.channels.CHANNELS`, in its order.
+MAC_NAMES: tuple[str, ...] = tuple(CHANNELS)
 
 #: Render modes of the PettingZoo and Gymnasium faces.
 RENDER_MODES: tuple[str, ...] = ("human", "ansi", "rgb_array")
 
-# A time that should be a whole number of steps may differ from one by this relative amount (float round-off
-# of e.g. 0.3 / 0.1), never more: anything larger is a configuration error, not something to round silently.
-_WHOLE_STEPS_RTOL = 1e-9
+#: Relative tolerance of :func:`whole_steps`: a time that should be a whole number of steps of ``dt`` may differ
+#: from one by this fraction of the step count. Float64 round-off (``0.3 / 0.1 = 2.9999999999999996``) is
+#: ~1e-16; a float32 value (``np.float32(0.1)``) is off by up to 2⁻²⁴ ≈ 6e-8 of itself, so a float32 τ over a
+#: float32 dt is off by up to ~1.2e-7: 1e-6 accepts both with margin and still refuses any fraction of a step
+#: that a person would write (10.5 steps, 10.01 steps).
+WHOLE_STEPS_RTOL = 1e-6
+#: Cap of that tolerance in steps, whatever the count: a quarter step is never taken for a whole one.
+WHOLE_STEPS_MAX_DEVIATION = 0.25
+#: Most steps of ``dt`` that one time (τ, the TDMA slot, the CSMA backoff, a policy's period) or the TDMA frame
+#: ``N·slot`` may span. The core keeps a ring of τ/dt slots of ``(copies × agents)`` arrays, so a larger ratio
+#: (``dt=1e-300``, ``tau=1e6``) would allocate gigabytes or fail inside numpy; it is refused at construction.
+MAX_STEPS = 10**6
 
 
 def _check_real(name: str, value: Any) -> float:
@@ -41,17 +53,27 @@ def _check_int(name: str, value: Any) -> int:
 def whole_steps(name: str, duration: float, dt: float) -> int:
     """Return ``duration / dt`` as an int, or raise if it is not a whole number of steps.
 
+    The ratio may differ from a whole number by :data:`WHOLE_STEPS_RTOL` of itself (float round-off, float32
+    inputs), at most :data:`WHOLE_STEPS_MAX_DEVIATION` steps; it may not exceed :data:`MAX_STEPS`.
+
     :param name: parameter name used in the error message
     :param duration: a time (same unit as ``dt``)
     :param dt: the decision period
-    :return: the number of steps
+    :return: the number of steps, in ``[1, MAX_STEPS]``
+    :raises ValueError: the ratio is not a whole number >= 1, or exceeds :data:`MAX_STEPS`
     """
     ratio = duration / dt
-    steps = round(ratio)
-    if steps < 1 or abs(ratio - steps) > _WHOLE_STEPS_RTOL * max(1.0, ratio):
+    if not ratio <= MAX_STEPS:  # also inf and nan
         raise ValueError(
-            f"{name} must be a positive whole number of steps of dt={dt!r}, got {name}={duration!r} "
-            f"({ratio!r} steps)"
+            f"{name}/dt must be at most MAX_STEPS={MAX_STEPS} steps, got {name}={duration!r}, dt={dt!r} "
+            f"({ratio:.6g} steps); use a larger dt or a smaller {name}"
+        )
+    steps = round(ratio)
+    tolerance = min(WHOLE_STEPS_RTOL * max(1.0, ratio), WHOLE_STEPS_MAX_DEVIATION)
+    if steps < 1 or abs(ratio - steps) > tolerance:
+        raise ValueError(
+            f"{name} must be a positive whole number of steps of dt={dt!r} (within a relative "
+            f"{WHOLE_STEPS_RTOL:g}), got {name}={duration!r} ({ratio!r} steps)"
         )
     return steps
 
@@ -66,7 +88,7 @@ class ConsensusConfig:
     n_agents: int = 3
     """Number of agents N (integer, N >= 2)."""
     mac: str = "aloha"
-    """Channel model: one of ``tdma``, ``aloha``, ``slotted_aloha``, ``bernoulli``, ``ideal``."""
+    """Channel model: one of ``tdma``, ``aloha``, ``slotted_aloha``, ``bernoulli``, ``ideal``, ``csma``."""
     tau: float = 0.1
     """Transmission time τ > 0, a whole number of steps of ``dt``."""
     dt: float = 0.01
@@ -75,6 +97,9 @@ class ConsensusConfig:
     """TDMA slot length T_slot >= τ, a whole number of steps (``None``: T_slot = τ, i.e. load ρ = 1)."""
     loss_prob: float = 0.1
     """Packet loss probability p in [0, 1) of the ``bernoulli`` channel."""
+    backoff: float | None = None
+    """CSMA backoff window W·dt: a deferred request retries after 1…W steps, uniformly (a whole number of steps;
+    ``None``: τ). Used by ``csma`` only."""
     comm_cost: float = 0.0
     """Penalty λ >= 0 per transmission started, subtracted from the team reward."""
     max_cycles: int = 1000
@@ -84,6 +109,7 @@ class ConsensusConfig:
 
     tau_steps: int = field(init=False, repr=False)
     slot_steps: int = field(init=False, repr=False)
+    backoff_steps: int = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         n = _check_int("n_agents", self.n_agents)
@@ -105,6 +131,15 @@ class ConsensusConfig:
             slot_steps = whole_steps("slot", slot, dt)
             if slot_steps < tau_steps:
                 raise ValueError(f"slot must be >= tau={tau!r} (TDMA slot holds one packet), got slot={slot!r}")
+        if self.mac == "tdma" and n * slot_steps > MAX_STEPS:
+            raise ValueError(
+                f"the TDMA frame n_agents·slot/dt must be at most MAX_STEPS={MAX_STEPS} steps, got "
+                f"n_agents={n}, slot={slot!r}, dt={dt!r} ({n * slot_steps} steps); use a larger dt, a shorter "
+                "slot or fewer agents"
+            )
+        # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
+        backoff = None if self.backoff is None else _check_real("backoff", self.backoff)
+        backoff_steps = tau_steps if backoff is None else whole_steps("backoff", backoff, dt)
         loss_prob = _check_real("loss_prob", self.loss_prob)
         if not 0.0 <= loss_prob < 1.0:
             raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
@@ -126,6 +161,8 @@ class ConsensusConfig:
             ("max_cycles", max_cycles),
             ("tau_steps", tau_steps),
             ("slot_steps", slot_steps),
+            ("backoff", backoff),
+            ("backoff_steps", backoff_steps),
         ):
             object.__setattr__(self, name, value)
 
@@ -136,10 +173,13 @@ class ConsensusConfig:
         :param kwargs: any of the dataclass fields
         :return: the validated config
         """
-        allowed = {f.name for f in fields(cls) if f.init}
-        unknown = sorted(set(kwargs) - allowed)
+        allowed = [f.name for f in fields(cls) if f.init]
+        unknown = [key for key in kwargs if key not in allowed]
         if unknown:
-            raise TypeError(f"unknown config keyword(s) {unknown}; allowed: {sorted(allowed)}")
+            # Python's own wording ("got an unexpected keyword argument 'x'"), once per unknown keyword: callers
+            # such as TorchRL's GymEnv retry without an optional keyword (``frameskip``) on exactly that text
+            wording = ", ".join(f"an unexpected keyword argument {key!r}" for key in unknown)
+            raise TypeError(f"{cls.__name__}() got {wording}; allowed keywords: {allowed}")
         return cls(**kwargs)
 
     @property

@@ -1,7 +1,10 @@
 """The batched simulator: R independent copies × N agents, stepped together in numpy.
 
-This module is the only place where the physics lives (dynamics, arrivals, step cost, observations,
-counters); every interface of the package is a thin layer over :class:`ConsensusCore`. It imports no RL API.
+This module is the only place where the physics lives (dynamics, the packets in flight and their arrivals,
+observations, counters); every interface of the package is a thin layer over :class:`ConsensusCore`. It imports
+no RL API. The channel (:mod:`cnet_env.channels`) decides admission, loss and occupancy; the topology
+(:mod:`cnet_env.topology`) gives the step cost, who restarts ``e`` at a start and what an arrival does.
+Estimators that need more than the physics attach a :class:`CoreRecorder` (:mod:`cnet_env.estimators`).
 
 Time line of one step ``k`` (decision instants are ``k·dt``):
 
@@ -27,12 +30,14 @@ Time line of one step ``k`` (decision instants are ``k·dt``):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, Sequence
 
 import numpy as np
 
 from cnet_env.channels import Channel, make_channel
 from cnet_env.config import ConsensusConfig
 from cnet_env.streams import BlockStream, SeedLike, spawn_generators
+from cnet_env.topology import CompleteGraph, make_topology
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
 OBS_NAMES: tuple[str, ...] = (
@@ -70,10 +75,12 @@ OBS_DOC: dict[str, str] = {
     "time_since_arrival": "time since the last packet arrived (or episode start). [0, inf)",
     "own_in_flight": "1 if a packet of this agent is still in transmission. {0, 1}",
     "access_wait": "time until this agent's next start opportunity: its own slot under TDMA, the next slot "
-    "under slotted ALOHA, 0 elsewhere. [0, N·slot]",
-    "can_start": "1 if a start at this step is possible for this agent (own slot start under TDMA, slot start "
-    "under slotted ALOHA, always on the other channels). {0, 1}",
-    "pending": "1 if an earlier request of this agent waits for the next slot (slotted ALOHA only). {0, 1}",
+    "under slotted ALOHA, its retry (pending) or the end of the channel's occupancy under CSMA, 0 elsewhere. "
+    "[0, the channel's access_wait_bound()]",
+    "can_start": "1 if a request made at this step starts at this step (own slot start under TDMA, slot start "
+    "under slotted ALOHA, idle channel and no later retry under CSMA, always on the other channels). {0, 1}",
+    "pending": "1 if an earlier request of this agent waits inside the MAC (slotted ALOHA: for the next slot; "
+    "CSMA: for its backoff retry). {0, 1}",
 }
 
 
@@ -114,69 +121,65 @@ class StepResult:
     """(R, N) whose packet arrived at the end of the step."""
     lost: np.ndarray
     """(R, N) whose packet was due at the end of the step and was lost."""
-    cost_symmetrized: np.ndarray | None = None
-    """(R,) float: the step cost averaged over the signs of every agent's noise in every inter-start interval
-    (``symmetrized=True`` only, see :class:`ConsensusCore`); ``None`` otherwise."""
-    start_gap: np.ndarray | None = None
-    """(R,) int: steps since the previous transmission start, in copies where one started (else 0);
-    ``symmetrized=True`` only."""
-    start_piece: np.ndarray | None = None
-    """(R,) float: Σᵢ eᵢ² just before this step's start reset e, in copies where one started (else 0);
-    ``symmetrized=True`` only."""
-    start_backlog: np.ndarray | None = None
-    """(R,) float: :attr:`ConsensusCore.backlog` right after this step's start (the completed piece included,
-    before the step's arrivals), in copies where one started (else 0); ``symmetrized=True`` only."""
-    start_losses: np.ndarray | None = None
-    """(R,) int: packets of this step's starts that the channel already lost at their start (its own draw or a
-    collision it can already see); ``symmetrized=True`` only."""
+
+
+class CoreRecorder(Protocol):
+    """Something that follows a :class:`ConsensusCore` run beyond its physics (e.g. an estimator's records).
+
+    The core calls these hooks at fixed points of :meth:`ConsensusCore.step`; a recorder reads the core's
+    public arrays there (``e`` before a start restarts it, ``e_step_start`` and ``e`` after the noise) and keeps
+    its own state. It must not change the core.
+    """
+
+    def reset(self, core: ConsensusCore) -> None:
+        """A new episode started (called at the end of :meth:`ConsensusCore.reset`)."""
+
+    def on_starts(self, core: ConsensusCore, slot: int, any_start: np.ndarray, lost_at_start: np.ndarray | None
+                  ) -> None:
+        """Transmissions start at this step in the copies ``any_start`` (``(R,)`` bool); called before ``e`` is
+        restarted and before ``last_start_step`` moves. ``slot`` is the packets' ring slot."""
+
+    def on_quiet(self, core: ConsensusCore) -> None:
+        """Nothing starts at this step in any copy."""
+
+    def on_noise(self, core: ConsensusCore) -> None:
+        """The step's noise has been added (``e_step_start`` → ``e``), before the arrivals at its end."""
+
+    def on_arrivals(self, core: ConsensusCore, slot: int, copies: np.ndarray) -> None:
+        """Packets of ring ``slot`` were delivered in ``copies`` (indices) at the end of this step."""
 
 
 class ConsensusCore:
     """R independent copies of N single-integrator agents reaching consensus over a shared channel.
 
-    Sign-symmetrised cost (``symmetrized=True``, for :mod:`cnet_env.estimators`). Right after an arrival of a
-    packet started at ``s`` the disagreement ``x − x̄·1`` is the noise collected since ``s``, so at any time it is
-    a sum of pieces: each agent's noise over each inter-start interval since the start of the last delivered
-    packet (the last one only up to now, which is ``e``). If the policy's decisions depend on ``e`` only through
-    quantities that do not change when an agent's ``e`` path is negated (ET's ``|eᵢ| >= Δ``, TT, random
-    sending), flipping the sign of any piece leaves every start, loss and arrival unchanged, so the law of the
-    run is invariant under those flips and averaging ``xᵀLx`` over them keeps its expectation. The average is
-    ``(N − 1)·(B + |e|²)``, where the *backlog* ``B`` is the sum of the squared pieces of the completed intervals
-    since the last delivered packet's start: its step integral is :attr:`StepResult.cost_symmetrized`. The core
-    also reports, at each start, the inter-start gap, the piece just completed and the losses decided at the
-    start, which :class:`cnet_env.estimators.RenewalControls` turns into control variates.
-
     :param config: the system (validated)
     :param n_copies: number of independent copies R >= 1
-    :param symmetrized: also compute the sign-symmetrised step cost and the start records (costs a few
-        array operations per step; the physics is the same either way)
+    :param recorders: objects following the run through the :class:`CoreRecorder` hooks (for example
+        :class:`cnet_env.estimators.SymmetrizedRecorder`); they never change the physics
     """
 
-    def __init__(self, config: ConsensusConfig, n_copies: int = 1, symmetrized: bool = False) -> None:
+    def __init__(self, config: ConsensusConfig, n_copies: int = 1, recorders: Sequence[CoreRecorder] = ()) -> None:
         if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)):
             raise TypeError(f"n_copies must be an int, got {type(n_copies).__name__}")
         if n_copies < 1:
             raise ValueError(f"n_copies must be >= 1, got {n_copies}")
+        if not isinstance(config, ConsensusConfig):
+            raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
         self.config = config
         self.n_copies = int(n_copies)
-        if not isinstance(symmetrized, (bool, np.bool_)):
-            raise TypeError(f"symmetrized must be a bool, got {type(symmetrized).__name__}")
-        self.symmetrized = bool(symmetrized)
+        self.recorders: tuple[CoreRecorder, ...] = tuple(recorders)
         self.n_agents = config.n_agents
         self.dt = config.dt
         self.tau_steps = config.tau_steps
         self.channel: Channel = make_channel(config)
+        self.topology: CompleteGraph = make_topology(config.n_agents)
         n, r = self.n_agents, self.n_copies
-        # cost of the bridge fluctuation around the straight line: E ∫ ξᵀLξ = tr(L)·dt²/6, tr(L) = N(N−1)
-        self._bridge_cost = n * (n - 1) * self.dt**2 / 6.0
         self._sqrt_dt = np.sqrt(self.dt)
         self._ones = np.ones(n)
         self._no_agents = np.zeros((r, n), dtype=bool)
         self._no_agents.flags.writeable = False
         self._no_copies = np.zeros(r, dtype=np.int64)
         self._no_copies.flags.writeable = False
-        self._no_pieces = np.zeros(r)
-        self._no_pieces.flags.writeable = False
         self.step_count = -1  # not reset yet
 
     # ------------------------------------------------------------------ episode control
@@ -206,15 +209,6 @@ class ConsensusCore:
         self._ring_count = np.zeros((q, r), dtype=np.int64)
         self._ring_start = np.zeros(q, dtype=np.int64)
         self._ring_any = np.zeros(q, dtype=bool)
-        # last step at which a start spoiled every packet in flight (pure ALOHA collisions), per copy
-        self._spoil_step = np.full(r, -1, dtype=np.int64)
-        if self.symmetrized:
-            # backlog = _pieces_total − _pieces_at_base: running sum of squared pieces, and its value at the
-            # start of the last delivered packet (kept per ring slot until the packet comes due)
-            self._pieces_total = np.zeros(r)
-            self._pieces_at_base = np.zeros(r)
-            self._ring_pieces = np.zeros((q, r))
-        self.in_flight = np.zeros(r, dtype=np.int64)
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
@@ -224,7 +218,14 @@ class ConsensusCore:
         self._obs64[:, :, OBS_ACCESS_WAIT] = wait
         self._obs64[:, :, OBS_CAN_START] = can_start
         self.step_count = 0
+        for recorder in self.recorders:
+            recorder.reset(self)
         return self.observe()
+
+    @property
+    def in_flight(self) -> np.ndarray:
+        """(R,) packets (lost or not) occupying the channel, as the channel counts them."""
+        return self.channel.in_flight
 
     @property
     def time(self) -> float:
@@ -244,16 +245,14 @@ class ConsensusCore:
         k = self.step_count
         q = self.tau_steps
 
-        started, refused = self.channel.admit(want, k)
-        start_gap = start_piece = start_backlog = start_losses = None
         # one uniform per copy × agent every step, used or not, so a copy's draws never depend on others
         uniforms = self._uniforms.draw() if self._uniforms is not None else None
+        admission = self.channel.admit(want, k, uniforms)
+        started, refused, deferred = admission.started, admission.refused, admission.deferred
         # most steps start nothing anywhere: one global test skips the channel's loss logic then
         if started.any():
             n_started = self._count_rows(started)
-            lost_new, spoil = self.channel.lose(started, n_started, self.in_flight, uniforms)
-            if spoil is not None:
-                self._spoil_step[spoil] = k
+            lost_new = self.channel.lose(started, n_started, k, uniforms)
             slot = k % q
             self._ring_sent[slot] = started
             if lost_new is None:
@@ -265,24 +264,17 @@ class ConsensusCore:
             self._ring_count[slot] = n_started
             self._ring_start[slot] = k
             self._ring_any[slot] = True
-            self.in_flight += n_started
             self.own_in_flight += started
             any_start = n_started > 0
-            if self.symmetrized:
-                start_gap = np.where(any_start, k - self.last_start_step, 0)
-                start_piece = np.where(any_start, (self.e * self.e) @ self._ones, 0.0)
-                start_losses = self._no_copies if lost_new is None else self._count_rows(lost_new)
-                self._pieces_total += start_piece
-                self._ring_pieces[slot] = self._pieces_total
-                start_backlog = np.where(any_start, self._pieces_total - self._pieces_at_base, 0.0)
-            self.e[any_start] = 0.0
+            for recorder in self.recorders:
+                recorder.on_starts(self, slot, any_start, lost_new)
+            self.topology.restart_noise(self.e, any_start)
             self.last_start_step[any_start] = k
             self._refresh_channel_flags()
         else:
             n_started = self._no_copies
-        if self.symmetrized and start_gap is None:
-            start_gap = start_losses = self._no_copies
-            start_piece = start_backlog = self._no_pieces
+            for recorder in self.recorders:
+                recorder.on_quiet(self)
         np.copyto(self.e_step_start, self.e)
 
         # exact noise over the step and the bridge expectation of ∫ xᵀLx given the end points
@@ -291,8 +283,9 @@ class ConsensusCore:
         x1 = x0 + dw
         self.e += dw
         self.last_increment = dw
-        cost = self._step_cost(x0, x1)
-        cost_symmetrized = self._symmetrized_cost() if self.symmetrized else None
+        cost = self.topology.step_cost(x0, x1, self.dt)
+        for recorder in self.recorders:
+            recorder.on_noise(self)
         self.x = x1
         self.step_count = k + 1
 
@@ -306,7 +299,7 @@ class ConsensusCore:
             attempts=self._count_rows(want) if want.any() else self._no_copies,
             starts=n_started,
             refusals=self._count_rows(refused) if refused is not None and refused.any() else self._no_copies,
-            deferrals=self._no_copies,
+            deferrals=self._no_copies if deferred is None else self._count_rows(deferred),
             deliveries=n_delivered,
             losses=n_lost,
             collisions=n_lost if self.channel.collides else self._no_copies,
@@ -314,28 +307,7 @@ class ConsensusCore:
             refused=self._no_agents if refused is None else refused,
             delivered=delivered,
             lost=lost,
-            cost_symmetrized=cost_symmetrized,
-            start_gap=start_gap,
-            start_piece=start_piece,
-            start_backlog=start_backlog,
-            start_losses=start_losses,
         )
-
-    @property
-    def backlog(self) -> np.ndarray:
-        """(R,) the backlog B (``symmetrized=True`` only): squared noise pieces of the completed inter-start
-        intervals since the start of the last delivered packet, summed over agents and intervals."""
-        if not self.symmetrized:
-            raise RuntimeError("backlog is only tracked by a ConsensusCore(..., symmetrized=True)")
-        return self._pieces_total - self._pieces_at_base
-
-    def _symmetrized_cost(self) -> np.ndarray:
-        # (N−1)·∫(B + |e|²) over the step: B is constant inside it, and the bridge expectation of ∫ eᵢ² from a
-        # to b is h/3·(a² + ab + b²) + h²/6 per agent
-        a, b = self.e_step_start, self.e
-        quad = (a * (a + b) + b * b) @ self._ones
-        dt, n = self.dt, self.n_agents
-        return (n - 1) * (dt * self.backlog + (dt / 3.0) * quad + n * dt * dt / 6.0)
 
     def _count_rows(self, mask: np.ndarray) -> np.ndarray:
         # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows
@@ -355,26 +327,6 @@ class ConsensusCore:
             raise ValueError(f"actions must be 0 (silent) or 1 (transmit), got {bad.ravel()[:5]}")
         return want
 
-    def _step_cost(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-        # E∫₀ʰ xᵀLx = h/3·(aᵀLa + aᵀLb + bᵀLb) + tr(L)·h²/6 for a Brownian bridge from a to b, and
-        # aᵀLa + aᵀLb + bᵀLb = ¾·Q(a + b) + ¼·Q(b − a) with Q(v) = vᵀLv = N·|v − v̄|² (L = N·I − 11ᵀ).
-        # Centring first avoids the cancellation of N·v·v − (Σv)² when the consensus value has drifted far.
-        n = self.n_agents
-        if self.n_copies == 1:
-            # the same formula on 1-D rows: per-call overhead dominates a single copy
-            p, w = x0[0] + x1[0], x1[0] - x0[0]
-            p -= p.sum() / n  # ndarray.mean() goes through a slower Python wrapper
-            w -= w.sum() / n
-            quad1 = n * (0.75 * float(p @ p) + 0.25 * float(w @ w))
-            return np.array([(self.dt / 3.0) * quad1 + self._bridge_cost])
-        p = x0 + x1
-        w = x1 - x0
-        # row sums as BLAS matrix-vector products: much faster than reductions over short rows
-        p -= (p @ self._ones / n)[:, None]
-        w -= (w @ self._ones / n)[:, None]
-        quad = (0.75 * n) * ((p * p) @ self._ones) + (0.25 * n) * ((w * w) @ self._ones)
-        return (self.dt / 3.0) * quad + self._bridge_cost
-
     def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Deliver (or drop) the packets due now, those in ring ``slot``.
 
@@ -385,10 +337,10 @@ class ConsensusCore:
         self._ring_any[slot] = False  # every field of the slot is overwritten by its next use
         sent = self._ring_sent[slot]
         lost = sent & self._ring_lost[slot]
-        spoiled = self._spoil_step > self._ring_start[slot]
-        if spoiled.any():
-            lost |= sent & spoiled[:, None]
         n_due = self._ring_count[slot]
+        spoiled = self.channel.release(int(self._ring_start[slot]), n_due)
+        if spoiled is not None:
+            lost |= sent & spoiled[:, None]
         if lost.any():
             delivered = sent & ~lost
             n_delivered = self._count_rows(delivered)
@@ -396,18 +348,14 @@ class ConsensusCore:
             delivered, n_delivered = sent.copy(), n_due.copy()
         copies = np.flatnonzero(n_delivered)
         if copies.size:
-            d = delivered[copies]
-            # a row reduction, not a BLAS product: its rounding must not depend on the number of copies
-            consensus = (self._ring_snap[slot, copies] * d).sum(axis=1) / n_delivered[copies]
             noise_now = self.x[copies] - self._jumps[copies]
-            x_new = consensus[:, None] + (noise_now - self._ring_noise[slot, copies])
+            x_new = self.topology.arrival_states(self._ring_snap[slot, copies], delivered[copies],
+                                                 n_delivered[copies], noise_now - self._ring_noise[slot, copies])
             self._jumps[copies] = x_new - noise_now
             self.x[copies] = x_new
             self.last_arrival_step[copies] = self.step_count
-            if self.symmetrized:
-                # the disagreement is now the noise since this packet's start: the backlog restarts there
-                self._pieces_at_base[copies] = self._ring_pieces[slot, copies]
-        self.in_flight -= n_due
+            for recorder in self.recorders:
+                recorder.on_arrivals(self, slot, copies)
         self.own_in_flight -= sent
         self._refresh_channel_flags()
         return delivered, lost, n_delivered, n_due - n_delivered
@@ -435,14 +383,13 @@ class ConsensusCore:
 
     def _refresh_channel_flags(self) -> None:
         # busy and own-in-flight change only when a packet starts or comes due
-        self._obs64[:, :, OBS_BUSY] = (self.in_flight > 0)[:, None]
+        self._obs64[:, :, OBS_BUSY] = self.channel.busy()[:, None]
         self._obs64[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""
         inf = np.inf
-        cfg = self.config
-        wait_high = cfg.n_agents * cfg.slot if cfg.mac == "tdma" else cfg.tau
+        wait_high = self.channel.access_wait_bound()
         low = np.array([-inf, -inf, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
         high = np.array([inf, inf, inf, 1, inf, 1, wait_high, 1, 1], dtype=np.float32)
         return low, high

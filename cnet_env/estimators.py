@@ -5,14 +5,19 @@ always reports the plain estimate beside the reduced one. Neither changes what i
 simulated run is averaged; at high load they shrink the variance of the normalised cost by one to two orders of
 magnitude (``python -m benchmarks --only variance``).
 
-**1. Sign symmetrisation** (policies with ``noise_sign_invariant``). The disagreement ``x − x̄·1`` is a sum of
+Which estimator a policy may use is its class's own declaration, :class:`EstimatorContract` (read by
+:func:`contract_of`); a class that declares none is averaged plainly, whatever its parents declare, so a new
+subclass never inherits a contract its changes may break. The records the estimators need beyond the physics
+come from a :class:`SymmetrizedRecorder` attached to the core (``ConsensusCore(config, R, recorders=[...])``).
+
+**1. Sign symmetrisation** (contracts with ``noise_sign_invariant``). The disagreement ``x − x̄·1`` is a sum of
 noise pieces, one per agent and inter-start interval since the start of the last delivered packet. If negating
 any piece changes no decision, the law of the run is invariant under those flips, and the cost averaged over
-them, ``(N − 1)·(B + |e|²)`` with the backlog ``B`` of :class:`~cnet_env.core.ConsensusCore`, has the plain
-cost's expectation: a conditional expectation (Rao–Blackwell), so never a larger variance. It removes the cross
-terms between pieces, which dominate long runs of lost packets.
+them, ``(N − 1)·(B + |e|²)`` with the backlog ``B`` of :class:`SymmetrizedRecorder`, has the plain cost's
+expectation: a conditional expectation (Rao–Blackwell), so never a larger variance. It removes the cross terms
+between pieces, which dominate long runs of lost packets. (On the complete graph, the only topology so far.)
 
-**2. Renewal control variates** (policies with ``renews_at_starts`` on a channel that admits every request at
+**2. Renewal control variates** (contracts with ``renews_at_starts`` on a channel that admits every request at
 once: ``aloha``, ``bernoulli``, ``ideal``). Every start restarts all ``e``, so the m-th inter-start interval's
 data, ``d_m`` = (its length, the piece Σᵢeᵢ² it completes, and on ``bernoulli`` the loss draws made at its
 start), are i.i.d. and independent of everything known at its start. For any ``g_m`` known at the start and any
@@ -61,6 +66,118 @@ MIN_EVENTS = 400
 
 
 @dataclass(frozen=True)
+class EstimatorContract:
+    """What a policy class guarantees about its decisions, so that a reduced estimator stays unbiased."""
+
+    noise_sign_invariant: bool = False
+    """The decisions stay the same when an agent's noise path since the last start is negated (``e`` and
+    ``noise_at_step_start`` together): what the sign-symmetrised cost needs."""
+    renews_at_starts: bool = False
+    """The decisions depend only on the noise and the time since the last start and on fresh own randomness
+    (never on the channel state or older history), so that on a channel that admits every request at once the
+    inter-start intervals are i.i.d.: what the renewal control variates need."""
+
+
+#: The contract of a policy that declares none: plain averaging only.
+PLAIN_CONTRACT = EstimatorContract()
+
+
+def contract_of(policy: object) -> EstimatorContract:
+    """The :class:`EstimatorContract` declared by the policy's own class (``estimator_contract`` in its body).
+
+    Never inherited: a subclass that does not declare one gets :data:`PLAIN_CONTRACT`.
+    """
+    declared = type(policy).__dict__.get("estimator_contract")
+    return declared if isinstance(declared, EstimatorContract) else PLAIN_CONTRACT
+
+
+@dataclass
+class SymmetrizedStep:
+    """The records of one step kept by a :class:`SymmetrizedRecorder` (``(R,)`` arrays)."""
+
+    cost_symmetrized: np.ndarray
+    """float: the step cost averaged over the signs of every agent's noise in every inter-start interval."""
+    start_gap: np.ndarray
+    """int: steps since the previous transmission start, in copies where one started (else 0)."""
+    start_piece: np.ndarray
+    """float: Σᵢ eᵢ² just before this step's start restarted e, in copies where one started (else 0)."""
+    start_backlog: np.ndarray
+    """float: the backlog right after this step's start (the completed piece included, before the step's
+    arrivals), in copies where one started (else 0)."""
+    start_losses: np.ndarray
+    """int: packets of this step's starts that the channel already lost at their start."""
+
+
+class SymmetrizedRecorder:
+    """Follows a core run for the estimators: the backlog, the sign-symmetrised cost, the start records.
+
+    Right after an arrival of a packet started at ``s`` the disagreement ``x − x̄·1`` is the noise collected
+    since ``s``, so at any time it is a sum of pieces: each agent's noise over each inter-start interval since
+    the start of the last delivered packet (the last one only up to now, which is ``e``). The *backlog* ``B`` is
+    the sum of the squared pieces of the completed intervals since the last delivered packet's start; the
+    sign-averaged cost is ``(N − 1)·(B + |e|²)`` (module docstring), integrated over each step exactly. At each
+    start it also records the inter-start gap, the piece just completed and the losses decided at the start,
+    which :class:`RenewalControls` turns into control variates. Attach it with
+    ``ConsensusCore(config, R, recorders=[SymmetrizedRecorder()])``; it costs a few array operations per step.
+    """
+
+    def __init__(self) -> None:
+        self.last: SymmetrizedStep | None = None
+
+    def reset(self, core: ConsensusCore) -> None:  # noqa: D102 (the CoreRecorder hooks)
+        r, q = core.n_copies, core.tau_steps
+        self._n, self._dt = core.n_agents, core.dt
+        self._ones = np.ones(core.n_agents)
+        # backlog = _pieces_total − _pieces_at_base: running sum of squared pieces, and its value at the start
+        # of the last delivered packet (kept per ring slot until the packet comes due)
+        self._pieces_total = np.zeros(r)
+        self._pieces_at_base = np.zeros(r)
+        self._ring_pieces = np.zeros((q, r))
+        self._no_copies = np.zeros(r, dtype=np.int64)
+        self._no_pieces = np.zeros(r)
+        self._starts: tuple[np.ndarray, ...] = (self._no_copies, self._no_pieces, self._no_pieces, self._no_copies)
+        self.last = None
+
+    def on_starts(self, core, slot, any_start, lost_at_start) -> None:  # noqa: D102
+        start_gap = np.where(any_start, core.step_count - core.last_start_step, 0)
+        start_piece = np.where(any_start, (core.e * core.e) @ self._ones, 0.0)
+        start_losses = (
+            self._no_copies if lost_at_start is None else (lost_at_start @ self._ones).astype(np.int64)
+        )
+        self._pieces_total += start_piece
+        self._ring_pieces[slot] = self._pieces_total
+        start_backlog = np.where(any_start, self._pieces_total - self._pieces_at_base, 0.0)
+        self._starts = (start_gap, start_piece, start_backlog, start_losses)
+
+    def on_quiet(self, core) -> None:  # noqa: D102
+        self._starts = (self._no_copies, self._no_pieces, self._no_pieces, self._no_copies)
+
+    def on_noise(self, core) -> None:  # noqa: D102
+        # (N−1)·∫(B + |e|²) over the step: B is constant inside it, and the bridge expectation of ∫ eᵢ² from a
+        # to b is h/3·(a² + ab + b²) + h²/6 per agent
+        a, b = core.e_step_start, core.e
+        quad = (a * (a + b) + b * b) @ self._ones
+        dt, n = self._dt, self._n
+        cost = (n - 1) * (dt * self.backlog + (dt / 3.0) * quad + n * dt * dt / 6.0)
+        self.last = SymmetrizedStep(cost, *self._starts)
+
+    def on_arrivals(self, core, slot, copies) -> None:  # noqa: D102
+        # the disagreement is now the noise since this packet's start: the backlog restarts there
+        self._pieces_at_base[copies] = self._ring_pieces[slot, copies]
+
+    @property
+    def backlog(self) -> np.ndarray:
+        """(R,) the backlog B: squared noise pieces of the completed inter-start intervals since the start of
+        the last delivered packet, summed over agents and intervals."""
+        return self._pieces_total - self._pieces_at_base
+
+
+def attached_recorder(core: ConsensusCore) -> SymmetrizedRecorder | None:
+    """The :class:`SymmetrizedRecorder` attached to ``core``, if any."""
+    return next((r for r in core.recorders if isinstance(r, SymmetrizedRecorder)), None)
+
+
+@dataclass(frozen=True)
 class CostEstimate:
     """The normalised cost J / (τN(N−1)) from one run, reduced and plain."""
 
@@ -76,6 +193,9 @@ class CostEstimate:
     """One of :data:`ESTIMATORS`."""
     n_controls: int
     """Control variates used (0 without them)."""
+    per_copy: np.ndarray | None = None
+    """(R,) the per-copy values whose mean is :attr:`mean` and whose spread between copies gives
+    :attr:`stderr` (so estimates of coupled runs on the same copies can be combined copy by copy)."""
 
 
 class RenewalControls:
@@ -126,20 +246,22 @@ class RenewalControls:
         """Number of control variates, ``n_g · n_phi``."""
         return self.n_g * self.n_phi
 
-    def update(self, result: StepResult, measuring: bool) -> None:
+    def update(self, result: StepResult, record: SymmetrizedStep, measuring: bool) -> None:
         """Take one step's start records (call every step, warm-up included, so the start state is known).
 
         Only the records of the copies that started are kept here; they are processed in one vectorised pass
         when the sums are needed (a few array operations per step instead of a few dozen).
+
+        :param result: the core's step
+        :param record: the same step's :class:`SymmetrizedRecorder` record
+        :param measuring: whether the step is inside the measured window
         """
-        if result.start_gap is None:
-            raise ValueError("RenewalControls needs the start records of a ConsensusCore(..., symmetrized=True)")
         copies = np.flatnonzero(result.starts)
         if copies.size == 0:
             return
         self._pending.append((
-            copies, result.start_gap[copies], result.start_piece[copies], result.start_backlog[copies],
-            result.start_losses[copies], result.starts[copies], measuring,
+            copies, record.start_gap[copies], record.start_piece[copies], record.start_backlog[copies],
+            record.start_losses[copies], result.starts[copies], measuring,
         ))
 
     def flush(self) -> None:
@@ -263,7 +385,7 @@ class RenewalControls:
 class CostEstimator:
     """Collects a run's step costs (and controls) over blocks of chunks and turns them into a :class:`CostEstimate`.
 
-    :param core: the simulator (``symmetrized=True`` for anything but ``plain``)
+    :param core: the simulator (with a :class:`SymmetrizedRecorder` attached for anything but ``plain``)
     :param estimator: one of :data:`ESTIMATORS`
     :param norm: τ N (N − 1), the cost's normalisation
     :param gap_survival: the policy's exact law of the inter-start gap, if it knows it (``gap_survival``)
@@ -273,8 +395,12 @@ class CostEstimator:
                  gap_survival: np.ndarray | None = None) -> None:
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-        if estimator != "plain" and not core.symmetrized:
-            raise ValueError(f"estimator {estimator!r} needs a ConsensusCore(..., symmetrized=True)")
+        self.recorder = attached_recorder(core)
+        if estimator != "plain" and self.recorder is None:
+            raise ValueError(
+                f"estimator {estimator!r} needs a core with a SymmetrizedRecorder: "
+                "ConsensusCore(config, n_copies, recorders=[SymmetrizedRecorder()])"
+            )
         self.core = core
         self.estimator = estimator
         self.norm = norm
@@ -294,16 +420,20 @@ class CostEstimator:
     def warmup_step(self, result: StepResult) -> None:
         """A warm-up step: nothing is measured, but the controls follow the start state."""
         if self.controls is not None:
-            self.controls.update(result, measuring=False)
+            self.controls.update(result, self._record(), measuring=False)
 
     def step(self, result: StepResult) -> None:
         """A measured step."""
         self._plain += result.cost
-        if self.core.symmetrized:
-            self._sym += result.cost_symmetrized
+        if self.recorder is not None:
+            self._sym += self._record().cost_symmetrized
         if self.controls is not None:
-            self.controls.update(result, measuring=True)
+            self.controls.update(result, self._record(), measuring=True)
         self._steps += 1
+
+    def _record(self) -> SymmetrizedStep:
+        assert self.recorder is not None and self.recorder.last is not None
+        return self.recorder.last
 
     @property
     def draining(self) -> bool:
@@ -317,7 +447,7 @@ class CostEstimator:
         term has mean zero exactly (Wald); counting those that *end* in it instead would favour short ones.
         """
         if self.controls is not None:
-            self.controls.update(result, measuring=False)
+            self.controls.update(result, self._record(), measuring=False)
 
     def drop_controls(self) -> None:
         """Give up the controls (an interval never ended): the estimate falls back to ``symmetrized``."""
@@ -364,7 +494,7 @@ class CostEstimator:
         plain = sum(b[1] for b in self._blocks) * scale
         plain_mean, plain_se = _mean_se(plain)
         if self.estimator == "plain":
-            return CostEstimate(plain_mean, plain_se, plain_mean, plain_se, "plain", 0)
+            return CostEstimate(plain_mean, plain_se, plain_mean, plain_se, "plain", 0, plain)
         sym = sum(b[2] for b in self._blocks) * scale
         if (
             self.controls is None
@@ -372,7 +502,7 @@ class CostEstimator:
             or self.controls.count_copy.mean() < MIN_INTERVALS_PER_COPY
         ):
             mean, se = _mean_se(sym)
-            return CostEstimate(mean, se, plain_mean, plain_se, "symmetrized", 0)
+            return CostEstimate(mean, se, plain_mean, plain_se, "symmetrized", 0, sym)
 
         means = self.controls.phi_means()
         # controls per block: Σ g⊗(φ − E φ) = Σ g⊗φ − Σ g ⊗ E φ, as rates like the cost
@@ -413,8 +543,9 @@ class CostEstimator:
         slope[~controls.estimated_phi()] = 0.0
         n_mean = controls.count_copy.mean()
         influence = (controls.phi_copy - np.outer(controls.count_copy, means)) / n_mean
-        mean, se = _mean_se(adjusted + influence @ slope)
-        return CostEstimate(mean, se, plain_mean, plain_se, "symmetrized+controls", int(usable.sum()))
+        per_copy = adjusted + influence @ slope
+        mean, se = _mean_se(per_copy)
+        return CostEstimate(mean, se, plain_mean, plain_se, "symmetrized+controls", int(usable.sum()), per_copy)
 
 
 def interval_means(gap_survival: np.ndarray, tau_steps: int, dt: float, n_agents: int) -> np.ndarray:

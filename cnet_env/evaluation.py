@@ -3,21 +3,29 @@
 A policy is anything with the :class:`BatchedPolicy` methods. :func:`evaluate` runs ``n_copies`` independent
 copies side by side until the normalised cost's standard error (between copies) falls below a target, and
 reports the quantities of the paper's cost-versus-load plane, so baseline and learned numbers come out of the
-same code and are comparable to the digit.
+same code and are comparable to the digit. Its warm-up and the length of its blocks come from one rule,
+:func:`run_schedule`, fed with what is known of the policy's timing (:class:`ScheduleHint`); the baselines'
+points (:mod:`cnet_env.sweeps`) pass theirs, a learned policy gets the generic one.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import sys
 import time
-from dataclasses import asdict, dataclass
+import warnings
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from cnet_env.channels import CHANNELS, channel_class
 from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
-from cnet_env.estimators import ESTIMATORS, CostEstimator
+from cnet_env.core import COUNTER_KEYS, ConsensusCore
+from cnet_env.estimators import ESTIMATORS, CostEstimator, SymmetrizedRecorder, contract_of
 from cnet_env.streams import SeedLike, seed_sequence
+from cnet_env.topology import make_topology
 
 #: The stopping rule's margin under control variates: the estimate before the drain of the last intervals
 #: must be within this fraction of the target (the drain typically moves the standard error by < 10 %).
@@ -26,15 +34,72 @@ _DRAIN_MARGIN = 0.9
 #: Values of :func:`evaluate`'s ``variance_reduction``.
 VARIANCE_REDUCTION: tuple[str, ...] = ("auto",) + ESTIMATORS
 
+#: Evaluations expected to run longer than this (seconds, judged after the first block) show a progress bar
+#: when ``progress=True``.
+PROGRESS_AFTER_SECONDS = 3.0
+
+
+def cost_normalization(config: ConsensusConfig) -> float:
+    """τ·tr L = τ·N(N − 1): what the paper's normalised cost J/(τN(N−1)) divides by."""
+    return make_topology(config.n_agents).cost_normalization(config.tau)
+
+
+@dataclass(frozen=True)
+class ScheduleHint:
+    """What is known of a policy's timing, for :func:`run_schedule` (all optional)."""
+
+    period: float | None = None
+    """A fixed inter-event time (time-triggered rules)."""
+    mean_gap: float | None = None
+    """The mean time between transmission starts (event-based rules)."""
+    loss_prob: float | None = None
+    """The probability that a packet is lost (how many events it takes to forget the start)."""
+
+
+def run_schedule(config: ConsensusConfig, hint: ScheduleHint | None = None) -> tuple[int, int]:
+    """The one rule for an evaluation's warm-up steps and the steps between checks of its stopping rule.
+
+    * A fixed period (TT): the process is cyclo-stationary from the first arrival on, so one period plus τ of
+      warm-up suffices, and blocks are whole periods (averages over whole periods are unbiased).
+    * A mean gap between starts (event-based rules): the run starts in consensus with nothing in flight and
+      forgets that once a packet sent after the start has been delivered; the warm-up is long enough that this
+      fails with probability <= 1e-2 (``ln(1e-2)/ln(p)`` events at loss probability p, at least 1) plus 2τ. A
+      copy where it failed only starts the measured window with less disagreement than stationary until its
+      first delivery (a mean of 1/(1−p) events), so the bias is below 1e-2/((1−p)·events per copy): < 1e-4 for
+      the run lengths used. Blocks hold 4 mean gaps.
+    * Nothing known (e.g. a learned policy): 10 schedule periods of the channel (TDMA frames) or 100·τ, at
+      least one block of 1000 steps.
+
+    :param config: the system
+    :param hint: what is known of the policy's timing
+    :return: ``(warmup_steps, chunk_steps)``
+    """
+    hint = hint or ScheduleHint()
+    if hint.period is not None:
+        period_steps = max(1, round(hint.period / config.dt))
+        warmup = max(period_steps, config.tau_steps) + period_steps
+        chunk = period_steps * max(1, math.ceil(200 / period_steps))
+        return warmup, chunk
+    if hint.mean_gap is not None:
+        mean_steps = hint.mean_gap / config.dt
+        p = min(hint.loss_prob or 0.0, 0.999)
+        events = 1.0 if p <= 0.0 else max(1.0, math.log(1e-2) / math.log(p))
+        warmup = int(math.ceil(events * mean_steps)) + 2 * config.tau_steps
+        chunk = int(math.ceil(4 * mean_steps))
+        return warmup, chunk
+    chunk = 1000
+    frame = channel_class(config.mac)(config).schedule_period or 100 * config.tau_steps
+    return max(10 * frame, chunk), chunk
+
 
 @runtime_checkable
 class BatchedPolicy(Protocol):
     """A triggering policy acting on all copies × agents at once.
 
     Optional attributes let :func:`evaluate` average the run with less variance (:mod:`cnet_env.estimators`):
-    ``noise_sign_invariant`` and ``renews_at_starts`` (bools, see :class:`cnet_env.policies.BaselinePolicy`) and
-    ``gap_survival(config)`` (the exact law of the gap between starts). A policy without them, e.g. a learned
-    one, is averaged plainly.
+    ``estimator_contract`` in the class body (:class:`cnet_env.estimators.EstimatorContract`, never inherited)
+    and ``gap_survival(config)`` (the exact law of the gap between starts). A policy without them, e.g. a
+    learned one, is averaged plainly.
     """
 
     def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
@@ -75,44 +140,243 @@ class EvaluationResult:
     """Simulated time per copy after the warm-up."""
     wall_time: float
     """Seconds spent."""
+    stderr_statistical: float = math.nan
+    """The Monte Carlo part of ``stderr`` (equal to it on the grid)."""
+    discretization_error: float = 0.0
+    """Estimated error left by the extrapolation to dt → 0 (0 for a grid answer, and where the grid is exact)."""
+    time_model: str = "grid"
+    """``"grid"``: the system on its decision grid (a learned policy, or ``grid=True``); ``"exact"``: a rule whose
+    events all fall on the grid, so the grid answer is the continuous-time one; ``"extrapolated"``: the limit
+    dt → 0 from three grids (:func:`extrapolate_levels`)."""
+    levels: list[dict[str, Any]] = field(default_factory=list)
+    """The grid answers behind an extrapolated one: ``dt``, ``normalized_cost``, ``stderr``, ``load``,
+    ``steps`` per level, finest first."""
 
     def as_dict(self) -> dict[str, Any]:
-        """The result as a plain dict (for JSON)."""
-        return asdict(self)
+        """The result as a plain dict for JSON: non-finite numbers (a rate with nothing counted) become ``None``."""
+        return {key: None if isinstance(value, float) and not math.isfinite(value) else value
+                for key, value in asdict(self).items()}
 
 
 def evaluate(
     policy: BatchedPolicy,
     config: ConsensusConfig,
     *,
+    grid: bool = False,
+    **kwargs: Any,
+) -> EvaluationResult:
+    """Score ``policy`` on ``config``: the paper's continuous-time answer by default, or the grid system's.
+
+    * ``grid=True``, or a policy without a continuous-time meaning (one that declares no ``time_model``, e.g. a
+      learned policy, which *is* defined on its grid): the time average on the decision grid ``config.dt``
+      (:func:`evaluate_on_grid`); ``discretization_error`` is 0 by definition.
+    * A rule whose every event falls on the grid (``time_model == "exact"``, e.g. time-triggered sending on a
+      channel without random backoff): the grid answer *is* the continuous-time one.
+    * Otherwise (``time_model == "extrapolate"``: ET, ET-CS, random sending; or any rule on a channel whose own
+      timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
+      extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
+      ``stderr`` then covers the Monte Carlo error and the estimated remaining discretisation error.
+
+    :param policy: the triggering policy
+    :param config: the system; its ``max_cycles`` is ignored (the evaluation is one long run)
+    :param grid: keep the fixed-grid answer
+    :param kwargs: as :func:`evaluate_on_grid` (``n_copies``, ``seed``, ``target_rel_stderr``, ``max_steps``,
+        ``progress``, ``variance_reduction``, ``schedule``, ...); ``target_rel_stderr`` is on the total error
+    :return: the evaluation result
+    """
+    _check_policy(policy)
+    mode = "grid" if grid else continuous_mode(policy, config)
+    if mode != "extrapolated":
+        result = evaluate_on_grid(policy, config, **kwargs)
+        result.time_model = mode
+        return result
+    return _evaluate_extrapolated(policy, config, **kwargs)
+
+
+def _check_policy(policy: object) -> None:
+    if not (callable(getattr(policy, "reset", None)) and callable(getattr(policy, "act", None))):
+        raise TypeError(
+            f"policy must be a BatchedPolicy with reset(config, n_copies, seed) and act(obs), got "
+            f"{type(policy).__name__} {policy!r}; to score a baseline by name, build it with "
+            "cnet_env.sweeps.build_point(name, mac, n_agents, rho) and run cnet_env.sweeps.run_point(point)"
+        )
+
+
+def continuous_mode(policy: object, config: ConsensusConfig) -> str:
+    """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"`` or
+    ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"`` or
+    ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
+    extrapolated."""
+    declared = getattr(policy, "time_model", None)
+    if declared is None:
+        return "grid"
+    if declared == "exact" and not channel_class(config.mac).grid_timing:
+        return "exact"
+    return "extrapolated"
+
+
+#: Ratios of the three grids of an extrapolated answer to the finest one.
+LEVEL_RATIOS: tuple[int, ...] = (1, 2, 4)
+
+
+def level_configs(policy: BatchedPolicy, config: ConsensusConfig) -> list[ConsensusConfig]:
+    """The three systems of an extrapolated answer, finest first: ``config`` and the same system on grids 2·dt and
+    4·dt if τ, the slot, the backoff and the policy's own times are whole steps there; else ``config.dt``
+    becomes the coarsest grid and the others refine it (dt/2, dt/4: always possible, but 7× the steps).
+
+    :raises ValueError: where neither works (a policy time that is not a whole number of steps of dt/4)
+    """
+    def system(dt: float) -> ConsensusConfig | None:
+        try:
+            candidate = dataclasses.replace(config, dt=dt)
+            policy.reset(candidate, 1, 0)  # validates the policy's own times on this grid
+        except ValueError:
+            return None
+        return candidate
+
+    for ratios in ((1, 2, 4), (0.25, 0.5, 1)):
+        levels = [system(config.dt * ratio) for ratio in ratios]
+        if all(level is not None for level in levels):
+            return sorted(levels, key=lambda c: c.dt)  # type: ignore[arg-type, return-value]
+    raise ValueError(
+        f"no three grids dt, 2dt, 4dt or dt/4, dt/2, dt carry this system (tau={config.tau!r}, dt={config.dt!r})"
+        " and the policy's times as whole steps; pass grid=True for the fixed-grid answer"
+    )
+
+
+#: Weights of the first-order Richardson extrapolation J(h) = J₀ + a·h + O(h²) on grids h, 2h, 4h: the answer.
+RICHARDSON_1 = np.array([2.0, -1.0, 0.0])
+#: Weights of the second-order one (J₀ + O(h³)); its distance to the first-order one estimates the latter's error.
+RICHARDSON_2 = np.array([8.0, -6.0, 1.0]) / 3.0
+
+
+def extrapolate_levels(values: np.ndarray, stderrs: np.ndarray) -> tuple[float, float, float]:
+    """The limit dt → 0 from independent grid answers on h, 2h, 4h (finest first).
+
+    With J(h) = J₀ + a·h + b·h² + O(h³) (the bridge-corrected trigger fires O(dt) late; pure ALOHA's collision
+    window and CSMA's backoff are quantised by dt), the first-order extrapolation ``2J(h) − J(2h)`` is
+    J₀ − 2b·h² + O(h³), and the second-order one ``(8J(h) − 6J(2h) + J(4h))/3`` is J₀ + O(h³). The answer is the
+    first-order one; its remaining error is estimated by its distance to the second-order one,
+    ``|2J(h) − 3J(2h) + J(4h)|/3`` (the usual estimate from successive extrapolations; it carries the runs'
+    noise too, which only makes it larger on average). The runs are independent, so the statistical error is
+    ``√Σ wᵢ²·seᵢ²`` with the first-order weights (2, −1).
+
+    :param values: the three grid answers, finest first
+    :param stderrs: their standard errors
+    :return: ``(extrapolated value, statistical standard error, discretisation error estimate)``
+    """
+    values, stderrs = np.asarray(values, float), np.asarray(stderrs, float)
+    value = float(RICHARDSON_1 @ values)
+    statistical = float(np.sqrt((RICHARDSON_1**2) @ (stderrs**2)))
+    discretization = abs(float(RICHARDSON_2 @ values) - value)
+    return value, statistical, discretization
+
+
+def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwargs: Any) -> EvaluationResult:
+    started_at = time.perf_counter()
+    configs = level_configs(policy, config)
+    target = kwargs.pop("target_rel_stderr", 0.005)
+    seeds = seed_sequence(kwargs.pop("seed", 0)).spawn(len(configs))
+    schedule = kwargs.pop("schedule", None)
+    for key in ("warmup_steps", "chunk_steps", "min_steps"):
+        if kwargs.get(key) is not None:
+            raise ValueError(f"{key} is per grid: pass it with grid=True, or leave it to the schedule")
+    # each grid's share of the statistical error: equal relative errors meet the target through the weights
+    # (2, −1); the coarsest grid, which only enters the error estimate, is the cheapest and gets the same (the
+    # discretisation error, not known in advance, comes on top)
+    level_target = target / float(np.sqrt((RICHARDSON_1**2).sum()))
+    results = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for level, seed in zip(configs, seeds):
+            results.append(evaluate_on_grid(policy, level, seed=seed, target_rel_stderr=level_target,
+                                            schedule=schedule, **kwargs))
+    def combine(name: str) -> float:
+        return float(RICHARDSON_1 @ np.array([getattr(r, name) for r in results], dtype=float))
+
+    value, statistical, discretization = extrapolate_levels(
+        np.array([r.normalized_cost for r in results]), np.array([r.stderr for r in results]))
+    plain, plain_se, _ = extrapolate_levels(
+        np.array([r.normalized_cost_plain for r in results]), np.array([r.stderr_plain for r in results]))
+    total = math.hypot(statistical, discretization)
+    if caught or not total <= target * value:
+        warnings.warn(
+            f"evaluate: the continuous-time answer {value:.5g} has a relative error {total / value:.3g} "
+            f"(statistical {statistical / value:.3g}, discretisation {discretization / value:.3g}) above the target "
+            f"{target:g}; a finer dt lowers the discretisation part, max_steps or n_copies the statistical one",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    fine = results[0]
+    return EvaluationResult(
+        normalized_cost=value,
+        stderr=total,
+        estimator=fine.estimator,
+        normalized_cost_plain=plain,
+        stderr_plain=plain_se,
+        cost=value * cost_normalization(config),
+        load=combine("load"),
+        attempt_load=combine("attempt_load"),
+        loss_rate=combine("loss_rate"),
+        collision_rate=combine("collision_rate"),
+        n_copies=fine.n_copies,
+        steps=fine.steps,
+        sim_time=fine.sim_time,
+        wall_time=time.perf_counter() - started_at,
+        stderr_statistical=statistical,
+        discretization_error=discretization,
+        time_model="extrapolated",
+        levels=[{"dt": c.dt, "normalized_cost": r.normalized_cost, "stderr": r.stderr, "load": r.load,
+                 "steps": r.steps} for c, r in zip(configs, results)],
+    )
+
+
+def evaluate_on_grid(
+    policy: BatchedPolicy,
+    config: ConsensusConfig,
+    *,
     n_copies: int = 128,
     seed: SeedLike = 0,
     target_rel_stderr: float = 0.005,
-    chunk_steps: int = 1000,
+    chunk_steps: int | None = None,
     warmup_steps: int | None = None,
     max_steps: int = 1_000_000,
     min_steps: int | None = None,
-    progress: Callable[[int], None] | None = None,
+    progress: bool | Callable[[int], None] | None = None,
     variance_reduction: str = "auto",
+    schedule: ScheduleHint | None = None,
 ) -> EvaluationResult:
-    """Simulate ``policy`` on ``n_copies`` copies until the normalised cost is known to ``target_rel_stderr``.
+    """Simulate ``policy`` on its decision grid, ``n_copies`` copies, until the normalised cost is known to
+    ``target_rel_stderr``.
 
     :param policy: the triggering policy
     :param config: the system; its ``max_cycles`` is ignored (the evaluation is one long run)
     :param n_copies: independent copies (the standard error is estimated between them; use >= 32)
     :param seed: seed of the simulator (the policy gets an independent child of it)
     :param target_rel_stderr: stop once stderr <= target × normalised cost
-    :param chunk_steps: steps between checks of the stopping rule
-    :param warmup_steps: steps discarded first (default: 10 TDMA frames or 100·τ, at least one chunk)
-    :param max_steps: stop after this many steps per copy even if the target is not reached
+    :param chunk_steps: steps between checks of the stopping rule (default: :func:`run_schedule`)
+    :param warmup_steps: steps discarded first (default: :func:`run_schedule`)
+    :param max_steps: stop after exactly this many measured steps per copy if the target is not reached first
+        (a warning says so)
     :param min_steps: run at least this many steps (default: one chunk)
-    :param progress: called with the number of steps done after each chunk
+    :param progress: ``True``: a progress bar on stderr once the run looks longer than
+        :data:`PROGRESS_AFTER_SECONDS`; a callable: called with the number of steps done after each chunk
     :param variance_reduction: how to average the run (:mod:`cnet_env.estimators`): ``"plain"``;
-        ``"symmetrized"`` (needs a policy with ``noise_sign_invariant``); ``"symmetrized+controls"`` (also
-        needs ``renews_at_starts`` and a channel that admits every request at once); ``"auto"``: the most
-        reduced one the policy and channel allow (plain for a policy that declares nothing, e.g. a learned one)
+        ``"symmetrized"`` (needs a policy contract with ``noise_sign_invariant``); ``"symmetrized+controls"``
+        (also needs ``renews_at_starts`` and a channel that admits every request at once); ``"auto"``: the
+        most reduced one the policy and channel allow (plain for a policy that declares nothing, e.g. a learned
+        one)
+    :param schedule: what is known of the policy's timing, for the default warm-up and chunk
+        (:func:`run_schedule`)
     :return: the evaluation result
     """
+    _check_policy(policy)
+    if not isinstance(config, ConsensusConfig):
+        raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
+    if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)):
+        raise TypeError(f"n_copies must be an int, got {type(n_copies).__name__}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
     if n_copies < 2:
         raise ValueError(f"n_copies must be >= 2 to estimate a standard error, got {n_copies}")
     if not target_rel_stderr > 0:
@@ -120,40 +384,43 @@ def evaluate(
     estimator = choose_estimator(policy, config, variance_reduction)
     started_at = time.perf_counter()
     sim_seed, policy_seed = seed_sequence(seed).spawn(2)
-    core = ConsensusCore(config, n_copies=n_copies, symmetrized=estimator != "plain")
+    core = ConsensusCore(config, n_copies=n_copies,
+                         recorders=[] if estimator == "plain" else [SymmetrizedRecorder()])
     obs = core.reset(seed=sim_seed)
     policy.reset(config, n_copies, policy_seed)
-    if warmup_steps is None:
-        frame = config.slot_steps * config.n_agents if config.mac == "tdma" else 100 * config.tau_steps
-        warmup_steps = max(10 * frame, chunk_steps)
-    min_steps = chunk_steps if min_steps is None else min_steps
+    default_warmup, default_chunk = run_schedule(config, schedule)
+    warmup_steps = default_warmup if warmup_steps is None else warmup_steps
+    chunk_steps = min(default_chunk if chunk_steps is None else chunk_steps, max_steps)
+    min_steps = chunk_steps if min_steps is None else min(min_steps, max_steps)
 
     law = getattr(policy, "gap_survival", None)
-    averager = CostEstimator(core, estimator, config.tau * config.n_agents * (config.n_agents - 1),
+    averager = CostEstimator(core, estimator, cost_normalization(config),
                              law(config) if callable(law) and estimator == "symmetrized+controls" else None)
+    bar = _ProgressBar(progress, max_steps, warmup_steps)
     for _ in range(warmup_steps):
         averager.warmup_step(core.step(policy.act(obs)))
         obs = core.observe()
 
-    counts = {key: np.zeros(n_copies, dtype=np.int64) for key in ("attempts", "starts", "deliveries", "losses", "collisions")}
+    counts = {key: np.zeros(n_copies, dtype=np.int64) for key in COUNTER_KEYS}
     steps = 0
     while True:
-        for _ in range(chunk_steps):
+        block = min(chunk_steps, max_steps - steps)
+        for _ in range(block):
             result = core.step(policy.act(obs))
             obs = core.observe()
             averager.step(result)
             for key, total in counts.items():
                 total += getattr(result, key)
-        steps += chunk_steps
+        steps += block
         averager.end_block()
-        if progress is not None:
-            progress(steps)
         estimate = averager.estimate()
         mean, stderr = estimate.mean, estimate.stderr
+        bar.update(steps, stderr / mean if mean > 0 else math.inf)
         # with controls, closing the last intervals (below) moves the error a little: stop with a margin
         margin = _DRAIN_MARGIN if estimate.estimator == "symmetrized+controls" else 1.0
         if steps >= min_steps and (stderr <= margin * target_rel_stderr * mean or steps >= max_steps):
             break
+    bar.close()
 
     if averager.draining:
         # close the intervals that started inside the window (the controls need their lengths); a rule with
@@ -169,6 +436,15 @@ def evaluate(
         estimate = averager.estimate()
         mean, stderr = estimate.mean, estimate.stderr
 
+    if not stderr <= target_rel_stderr * mean:
+        warnings.warn(
+            f"evaluate: the target relative standard error {target_rel_stderr:g} was not reached within "
+            f"max_steps={max_steps} steps per copy (reached {stderr / mean if mean > 0 else math.inf:.3g}, "
+            f"load {counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); raise max_steps "
+            "or n_copies, or accept the larger error",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     sim_time = steps * config.dt
     due = counts["deliveries"].sum() + counts["losses"].sum()
     return EvaluationResult(
@@ -186,6 +462,7 @@ def evaluate(
         steps=steps,
         sim_time=sim_time,
         wall_time=time.perf_counter() - started_at,
+        stderr_statistical=stderr,
     )
 
 
@@ -194,21 +471,51 @@ def choose_estimator(policy: object, config: ConsensusConfig, variance_reduction
 
     :raises ValueError: for an unknown name, or an estimator the policy or channel does not allow
     """
-    from cnet_env.channels import make_channel
-
     if variance_reduction not in VARIANCE_REDUCTION:
         raise ValueError(f"variance_reduction must be one of {VARIANCE_REDUCTION}, got {variance_reduction!r}")
-    symmetric = bool(getattr(policy, "noise_sign_invariant", False))
-    renewal = bool(getattr(policy, "renews_at_starts", False)) and make_channel(config).admits_immediately
+    contract = contract_of(policy)
+    symmetric = contract.noise_sign_invariant
+    renewal = contract.renews_at_starts and channel_class(config.mac).admits_immediately
     allowed = ["plain"] + (["symmetrized"] if symmetric else []) + (["symmetrized+controls"] if symmetric and renewal else [])
     if variance_reduction == "auto":
         return allowed[-1]
     if variance_reduction not in allowed:
+        immediate = tuple(name for name, cls in CHANNELS.items() if cls.admits_immediately)
         why = (
-            "the policy does not declare noise_sign_invariant"
+            f"{type(policy).__name__} declares no estimator_contract with noise_sign_invariant"
             if not symmetric
-            else "it needs a policy with renews_at_starts on a channel that admits every request at once "
-            f"(aloha, bernoulli, ideal), got {type(policy).__name__} on {config.mac!r}"
+            else "it needs a policy whose estimator_contract has renews_at_starts, on a channel that admits "
+            f"every request at once {immediate}, got {type(policy).__name__} on {config.mac!r}"
         )
         raise ValueError(f"variance_reduction={variance_reduction!r} is not valid here: {why}")
     return variance_reduction
+
+
+class _ProgressBar:
+    """A tqdm bar over the measured steps, shown once the run looks longer than :data:`PROGRESS_AFTER_SECONDS`."""
+
+    def __init__(self, progress: bool | Callable[[int], None] | None, max_steps: int, warmup_steps: int) -> None:
+        self._callback = progress if callable(progress) else None
+        self._enabled = progress is True
+        self._max_steps = max_steps
+        self._started = time.perf_counter()
+        self._bar: Any = None
+
+    def update(self, steps: int, rel_stderr: float) -> None:
+        if self._callback is not None:
+            self._callback(steps)
+        if not self._enabled:
+            return
+        if self._bar is None:
+            elapsed = time.perf_counter() - self._started
+            if elapsed * self._max_steps / max(steps, 1) < PROGRESS_AFTER_SECONDS:
+                return
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=self._max_steps, unit="step", desc="evaluate", file=sys.stderr, leave=False)
+        self._bar.n = steps
+        self._bar.set_postfix_str(f"rel. stderr {rel_stderr:.2%}", refresh=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()

@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import ConsensusCore
-from cnet_env.env import group_info
+from cnet_env.pettingzoo_env import AGENT_FLAG_KEYS, group_info, reset_group_info
 from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds
 
@@ -18,14 +18,21 @@ from cnet_env.streams import EpisodeSeeds
 class ConsensusGymEnv(gymnasium.Env):
     """Centralised single-agent view of the consensus system (``cnet_env/Consensus-v0``).
 
+    Make it with ``gymnasium.make("cnet_env:cnet_env/Consensus-v0", **kwargs)``: the ``cnet_env:`` prefix
+    imports the package (which registers the id) first, so this works in a fresh process too, e.g. in the
+    workers of SB3's ``make_vec_env(..., vec_env_cls=SubprocVecEnv)`` under any start method. Gymnasium 1.x
+    loads no plugin entry points, so the bare id ``"cnet_env/Consensus-v0"`` needs a prior ``import cnet_env``.
+
     The physics, channel, reward and episode end are those of
-    :class:`~cnet_env.env.ConsensusParallelEnv` (same core, one copy); only the interface differs:
+    :class:`~cnet_env.pettingzoo_env.ConsensusParallelEnv` (same core, one copy); only the interface differs:
 
     * action: ``MultiBinary(N)``, entry i = 1 asks agent i to transmit;
     * observation: the global state, ``Box(N + 9N,)`` float32 (states centred on their mean, then every
       agent's local observation);
-    * reward: the team reward; ``info`` has the unpenalised ``cost`` and the group counts (``attempts``,
-      ``starts``, ``deliveries``, ``losses``, ``collisions``, ``refusals``);
+    * reward: the team reward; ``info`` has the unpenalised ``cost``, the group counts (``attempts``,
+      ``starts``, ``deliveries``, ``losses``, ``collisions``, ``refusals``, ``deferrals``) and the per-agent
+      ``(N,)`` bool arrays ``started``, ``refused``, ``delivered``, ``lost``; the reset info has the same keys
+      (cost 0.0, counts 0, all-False arrays);
     * ``terminated`` is always False, ``truncated`` becomes True after ``max_cycles`` steps.
 
     Keyword arguments as for the PettingZoo env.
@@ -44,15 +51,30 @@ class ConsensusGymEnv(gymnasium.Env):
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Start an episode; the same ``seed`` gives the same episode."""
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; the same ``seed`` gives the same episode.
+
+        :param seed: a non-negative int, or ``None`` (continue the seed sequence)
+        :param options: ignored
+        :return: ``(state, info)``; the info has the keys of a step's info, with zero counts
+        """
         super().reset(seed=seed)
         self.core.reset(seed=self._seeds.next(seed))
         self._renderer.start()
-        return self.core.state()[0], {}
+        info = reset_group_info()
+        n = self.config.n_agents
+        for key in AGENT_FLAG_KEYS:
+            info[key] = np.zeros(n, dtype=bool)
+        return self.core.state()[0], info
 
-    def step(self, action: Any):
-        """Apply the joint action (``MultiBinary(N)``: N entries, each 0 or 1)."""
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply the joint action (``MultiBinary(N)``: N entries, each 0 or 1).
+
+        :param action: N entries, each 0 or 1
+        :return: ``(state, reward, terminated, truncated, info)``
+        """
         if self.core.step_count < 0:
             raise RuntimeError("step() called before reset()")
         if self.core.step_count >= self.config.max_cycles:
@@ -62,12 +84,12 @@ class ConsensusGymEnv(gymnasium.Env):
             raise ValueError(f"action must have shape ({self.config.n_agents},), got {joint.shape}")
         result = self.core.step(joint[None, :])
         info = group_info(result, 0)
-        for key in ("started", "refused", "delivered", "lost"):
+        for key in AGENT_FLAG_KEYS:
             info[key] = getattr(result, key)[0].copy()
         truncated = self.core.step_count >= self.config.max_cycles
         self._renderer.record(result)
         return self.core.state()[0], float(result.reward[0]), False, truncated, info
 
-    def render(self):
+    def render(self) -> np.ndarray | str | None:
         """``ansi``: the last step as text; ``rgb_array``: the recent trajectory; ``human``: prints the text."""
         return self._renderer.render()

@@ -32,7 +32,9 @@ from typing import Any
 import numpy as np
 
 from cnet_env import theory
+from cnet_env.channels import channel_class
 from cnet_env.config import ConsensusConfig, whole_steps
+from cnet_env.estimators import EstimatorContract
 from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.streams import SeedLike, seed_sequence
 
@@ -195,19 +197,18 @@ def random_rate_for_load(rho: float, n_agents: int, tau: float) -> float:
 class BaselinePolicy:
     """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
 
-    Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy).
+    Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy), and declare
+    in their own body what :func:`cnet_env.evaluation.evaluate` may assume when it averages them:
+    ``estimator_contract = EstimatorContract(...)`` (:mod:`cnet_env.estimators`). The declaration is never
+    inherited: a subclass that declares none is averaged plainly.
     """
 
     #: whether the rule keeps memory per copy (then ``predict`` needs whole copies, not single agent rows)
     stateful: bool = False
-    #: whether the decisions stay the same when an agent's noise path since the last start is negated (``e``
-    #: and ``noise_at_step_start`` together): what the sign-symmetrised cost estimator needs
-    #: (:mod:`cnet_env.estimators`)
-    noise_sign_invariant: bool = False
-    #: whether the decisions depend only on the noise and the time since the last start and on fresh own
-    #: randomness (never on the channel state or older history), so that on a channel that admits every request
-    #: at once the inter-start intervals are i.i.d.: what the renewal control variates need
-    renews_at_starts: bool = False
+    #: what the rule means in continuous time (:func:`cnet_env.evaluation.evaluate`): ``"exact"``, its events
+    #: all fall on the decision grid (so the grid answer is the continuous one); ``"extrapolate"``, its
+    #: parameters are times and its answer on a grid converges as dt → 0; ``None``, defined on its grid only
+    time_model: str | None = None
 
     def __init__(self) -> None:
         self.config: ConsensusConfig | None = None
@@ -322,25 +323,29 @@ class TimeTriggered(BaselinePolicy):
         (which is τ unless set)
     """
 
-    noise_sign_invariant = True  # never looks at the noise
+    # never looks at the noise; its own step counter is not renewed at starts
+    estimator_contract = EstimatorContract(noise_sign_invariant=True)
+    time_model = "exact"  # sends at multiples of the period (or the slot): on the grid
 
     def __init__(self, period: float | None = None) -> None:
         super().__init__()
         self.period = None if period is None else _positive_real("period", period)
         self.period_steps = 0
+        self._follows_schedule = False
         self._step = np.zeros(0, dtype=np.int64)
 
     @property
     def stateful(self) -> bool:  # type: ignore[override]
-        """Memory (the step counter) is kept only off TDMA."""
-        return self.config is not None and self.config.mac != "tdma"
+        """Memory (the step counter) is kept only where the channel has no schedule of its own."""
+        return self.config is not None and not self._follows_schedule
 
     def _configure(self, config: ConsensusConfig) -> None:
         period = config.slot if self.period is None else self.period
         self.period_steps = whole_steps("period", period, config.dt)
-        if config.mac == "tdma" and self.period_steps != config.slot_steps:
+        self._follows_schedule = channel_class(config.mac).scheduled
+        if self._follows_schedule and self.period_steps != config.slot_steps:
             raise ValueError(
-                f"on tdma the period is the slot: period={self.period!r} differs from slot={config.slot!r}"
+                f"on {config.mac} the period is the slot: period={self.period!r} differs from slot={config.slot!r}"
             )
         self._step = np.zeros(self.n_copies, dtype=np.int64)
 
@@ -348,8 +353,7 @@ class TimeTriggered(BaselinePolicy):
         self._step[copies] = 0
 
     def _decide(self, obs: np.ndarray) -> np.ndarray:
-        assert self.config is not None
-        if self.config.mac == "tdma":
+        if self._follows_schedule:
             return obs[:, :, OBS_CAN_START] > 0.5
         step = self._step
         send = np.zeros(obs.shape[:2], dtype=bool)
@@ -392,8 +396,8 @@ class EventTriggered(BaselinePolicy):
     """
 
     # |e_i| and the bridge's exit probability from (−Δ, Δ) are even in the path; every start restarts all e
-    noise_sign_invariant = True
-    renews_at_starts = True
+    estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
+    time_model = "extrapolate"  # the trigger fires at the end of the step holding the crossing: O(dt) late
 
     def __init__(self, delta: float, bridge_correction: bool = True, one_sender_per_step: bool = True) -> None:
         super().__init__()
@@ -485,7 +489,8 @@ class EventTriggeredCarrierSense(EventTriggered):
     """
 
     stateful = True
-    renews_at_starts = False  # waits on the channel state
+    # |e_i| as in ET, but it waits on the channel state: no renewal at starts
+    estimator_contract = EstimatorContract(noise_sign_invariant=True)
 
     def __init__(
         self,
@@ -551,8 +556,9 @@ class RandomTrigger(BaselinePolicy):
     :param rate: send rate per agent per unit time (``rate·dt <= 1``)
     """
 
-    noise_sign_invariant = True
-    renews_at_starts = True  # fresh draws every step
+    # never looks at the noise; fresh draws every step
+    estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
+    time_model = "extrapolate"  # Bernoulli draws per step: independent Poisson processes as dt → 0
 
     def __init__(self, rate: float) -> None:
         super().__init__()

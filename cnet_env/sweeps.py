@@ -36,8 +36,10 @@ from typing import Any, Callable
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.config import MAC_NAMES, ConsensusConfig
-from cnet_env.evaluation import BatchedPolicy, evaluate
+from cnet_env.channels import channel_class
+from cnet_env.config import ConsensusConfig
+from cnet_env.evaluation import BatchedPolicy, ScheduleHint, evaluate
+from cnet_env.evaluation import run_schedule as schedule_rule
 from cnet_env.policies import (
     EventTriggered,
     EventTriggeredCarrierSense,
@@ -65,6 +67,10 @@ TDMA_MAX_DENOMINATOR = 100
 #: Relative distance from the nominal ρ accepted by default for the TDMA grid (the theory is always evaluated
 #: at the load m/k actually simulated).
 TDMA_LOAD_RTOL = 1e-9
+
+#: Most decision steps per mean inter-event time a point may need: beyond, no run fits (a load so low that
+#: one event takes longer than a whole evaluation), and the trigger's step-grid sums would not fit in memory.
+MAX_STEPS_PER_EVENT = 10**6
 
 
 def default_steps_per_event(n_agents: int) -> int:
@@ -160,7 +166,10 @@ class Point:
     p_discrete: float | None = None
     """Exact loss probability at this dt (ET on ``aloha``: Lemma 3 on the step grid; ``bernoulli``: p)."""
     mean_interevent_design: float | None = None
-    """Designed mean inter-event time (ET: E[T_d] at this dt; TT: the period)."""
+    """Designed mean inter-event time (ET: E[T_d] at this dt, or E[T_ET] in continuous time; TT: the period)."""
+    grid: bool = False
+    """Whether the point is the system on its grid (parameters designed for the discrete trigger) or the paper's
+    continuous-time system (parameters from the continuous formulas; :func:`run_point` extrapolates dt → 0)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -194,6 +203,7 @@ def build_point(
     bridge_correction: bool = True,
     backoff: float | None = None,
     tdma_load_rtol: float = TDMA_LOAD_RTOL,
+    grid: bool = False,
 ) -> Point:
     """Choose a policy's parameters for load ``rho`` and the matching theory.
 
@@ -214,12 +224,15 @@ def build_point(
     :param bridge_correction: ET's continuous-monitoring correction
     :param backoff: ET-CS backoff window (time; ``None``: τ)
     :param tdma_load_rtol: TT on TDMA: accept m/k this close to ρ (relative) to get fewer steps per slot
+    :param grid: the system on its grid: Δ designed so that the *discrete* trigger gives load ρ, compared with
+        the step-grid formula. Default (``False``): the paper's continuous-time system: Δ from the continuous
+        E[T_ET], τ/dt a multiple of 4 (so that dt, 2dt, 4dt all carry τ: :func:`run_point` extrapolates to
+        dt → 0), compared with the paper's theorems directly; the step-grid formula stays as a diagnostic
     :return: the point
     """
     if policy not in POLICY_NAMES:
         raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
-    if mac not in MAC_NAMES:
-        raise ValueError(f"mac must be one of {MAC_NAMES}, got {mac!r}")
+    channel = channel_class(mac)  # raises ValueError naming the channels
     if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 2:
         raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
     if not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
@@ -232,15 +245,16 @@ def build_point(
         raise ValueError(f"steps_per_event must be an integer >= 1, got {steps_per_event!r}")
 
     p_pa = float(theory.aloha_loss_prob(rho, n_agents))
-    if mac == "bernoulli":
+    independent = channel.loss_model == "independent"
+    if independent:
         p = p_pa if loss_prob is None else float(loss_prob)
     else:
-        p = 0.0 if loss_prob is None else float(loss_prob)  # only stored in the config, unused off bernoulli
-    channel_loss = p if mac == "bernoulli" else 0.0
+        p = 0.0 if loss_prob is None else float(loss_prob)  # only stored in the config, unused elsewhere
+    channel_loss = p if independent else 0.0
 
-    if policy == "tt" and mac == "tdma":
+    if policy == "tt" and channel.scheduled:
         if rho > 1.0:
-            raise ValueError(f"rho must be in (0, 1] for TT on tdma (a slot holds one packet), got {rho!r}")
+            raise ValueError(f"rho must be in (0, 1] for TT on {mac} (a slot holds one packet), got {rho!r}")
         if dt is None:
             dt, slot, rho_design = _tdma_grid(rho, tau, tdma_load_rtol)
         else:
@@ -248,7 +262,7 @@ def build_point(
 
             slot = tdma_slot_for_load(rho, tau, dt)
             rho_design = tau / slot
-        config = ConsensusConfig(n_agents=n_agents, mac="tdma", tau=tau, dt=dt, slot=slot, loss_prob=p)
+        config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=dt, slot=slot, loss_prob=p)
         return Point(
             policy_name="tt",
             config=config,
@@ -264,16 +278,23 @@ def build_point(
 
     if dt is None:
         m_target = default_steps_per_event(n_agents) if steps_per_event is None else steps_per_event
-        q = max(1, round(rho * m_target))
+        q = max(1, round(rho * m_target)) if grid else 4 * max(1, round(rho * m_target / 4))
         dt = tau / q
+    if tau / (rho * dt) > MAX_STEPS_PER_EVENT:
+        raise ValueError(
+            f"rho={rho!r} gives about {tau / (rho * dt):.3g} decision steps of dt={dt!r} between events, more than "
+            f"MAX_STEPS_PER_EVENT={MAX_STEPS_PER_EVENT:g}: no run fits; choose a larger rho (or a larger dt)"
+        )
     config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=dt, loss_prob=p)
 
     if policy == "tt":
         period_steps = max(1, round(tt_period_for_load(rho, tau) / dt))
         period = period_steps * dt
         rho_design = tau / period
-        exact = mac in ("ideal", "bernoulli", "aloha") and period_steps >= config.tau_steps
+        # Theorem 2: periodic sends that never overlap, on a channel that sends them when asked
+        exact = channel.admits_immediately and period_steps >= config.tau_steps
         return Point(
+            grid=grid,
             policy_name="tt",
             config=config,
             make_policy=lambda: TimeTriggered(period),
@@ -289,6 +310,7 @@ def build_point(
     if policy == "random":
         rate = random_rate_for_load(rho, n_agents, tau)
         return Point(
+            grid=grid,
             policy_name="random",
             config=config,
             make_policy=lambda: RandomTrigger(rate),
@@ -302,20 +324,32 @@ def build_point(
         )
 
     # event-triggered (with or without carrier sense)
-    delta = et_delta_for_load(rho, n_agents, tau, dt if bridge_correction else None)
-    if bridge_correction:
-        mean_d, _ = et_discrete_moments(n_agents, delta, dt)
-        rho_design = tau / mean_d
+    if not grid:
+        # the paper's system: Δ for E[T_ET] = τ/ρ; evaluated in the limit dt → 0
+        delta = et_delta_for_load(rho, n_agents, tau)
+        mean_d, rho_design = tau / rho, rho
     else:
-        mean_d, rho_design = None, rho  # the plain check's delay is not modelled exactly
-    params: dict[str, Any] = {"delta": delta, "bridge_correction": bridge_correction}
+        delta = et_delta_for_load(rho, n_agents, tau, dt if bridge_correction else None)
+        if bridge_correction:
+            mean_d, _ = et_discrete_moments(n_agents, delta, dt)
+            rho_design = tau / mean_d
+        else:
+            mean_d, rho_design = None, rho  # the plain check's delay is not modelled exactly
+    # The tie-break (one sender when several trigger in one step) stands in for the continuous-time side channel,
+    # where the first crossing's start restarts everyone else's e at once; that holds only where a trigger starts
+    # at once. Where requests wait (slotted ALOHA, TDMA, CSMA's deferrals) simultaneous triggers are real.
+    one_sender = channel.admits_immediately
+    params: dict[str, Any] = {"delta": delta, "bridge_correction": bridge_correction,
+                              "one_sender_per_step": one_sender}
     if policy == "et_cs":
         params["backoff"] = tau if backoff is None else backoff
 
         def make() -> BatchedPolicy:
-            return EventTriggeredCarrierSense(delta, backoff=params["backoff"], bridge_correction=bridge_correction)
+            return EventTriggeredCarrierSense(delta, backoff=params["backoff"], bridge_correction=bridge_correction,
+                                              one_sender_per_step=one_sender)
 
         return Point(
+            grid=grid,
             policy_name="et_cs",
             config=config,
             make_policy=make,
@@ -333,23 +367,35 @@ def build_point(
     p_theory: float | None = None
     theory_discrete: float | None = None
     p_discrete: float | None = None
-    if mac == "aloha":
+    # the paper's formula for ET follows from how the channel loses packets
+    if channel.loss_model == "overlap":
         theory_value, theory_name = float(theory.et_aloha_cost(rho_design, n_agents)), "Theorem 4"
         p_theory = float(theory.aloha_loss_prob(rho_design, n_agents))
         if bridge_correction:
             p_discrete = et_discrete_aloha_loss_prob(n_agents, delta, dt, config.tau_steps)
             theory_discrete = et_discrete_cost_normalized(n_agents, delta, dt, tau, p_discrete)
-    elif mac in ("bernoulli", "ideal"):
+    elif channel.loss_model in ("independent", "none"):
         theory_value = float(theory.et_cost_normalized(rho_design, n_agents, channel_loss))
         theory_name = "Theorem 4 structure (Lemma 2, given p)"
-        p_theory = p_pa if mac == "bernoulli" else None
+        p_theory = p_pa if independent else None
         if bridge_correction:
             p_discrete = channel_loss
             theory_discrete = et_discrete_cost_normalized(n_agents, delta, dt, tau, channel_loss)
+    elif channel.loss_model == "same_slot" and config.tau_steps >= 1:
+        # slots of τ: the analogues of Lemma 3 and Theorem 4 (docs/theory-notes.md), at the load of the continuous
+        # trigger with this Δ (a request waits for the boundary, so the grid does not move the starts)
+        rho_c = tau / theory.et_interevent_mean(n_agents, delta)
+        theory_value = float(theory.et_slotted_aloha_cost(rho_c, n_agents))
+        theory_name = "Theorem 4 analogue on slotted ALOHA (the paper's method)"
+        p_theory = float(theory.slotted_aloha_loss_prob(rho_c, n_agents))
+        # without Lemma 2's independence of a loss and its own gap's noise: exact for the model, at every dt
+        theory_discrete = float(theory.et_slotted_aloha_cost_exact(rho_c, n_agents))
+        p_discrete = float(theory.slotted_aloha_packet_loss_prob(rho_c, n_agents))
     return Point(
+        grid=grid,
         policy_name="et",
         config=config,
-        make_policy=lambda: EventTriggered(delta, bridge_correction=bridge_correction),
+        make_policy=lambda: EventTriggered(delta, bridge_correction=bridge_correction, one_sender_per_step=one_sender),
         rho=rho,
         rho_design=rho_design,
         params=params,
@@ -371,34 +417,24 @@ def default_n_copies(n_agents: int) -> int:
     return int(min(4096, max(64, 8192 // n_agents)))
 
 
-def run_schedule(point: Point) -> tuple[int, int]:
-    """Warm-up steps and steps between checks of the stopping rule for ``point``.
+def schedule_hint(point: Point) -> ScheduleHint:
+    """What ``point`` knows of its policy's timing: TT's period; else the designed mean inter-event time and the
+    loss probability (the exact one on the step grid where known)."""
+    if point.policy_name == "tt":
+        return ScheduleHint(period=point.mean_interevent_design)
+    mean = point.mean_interevent_design or (point.config.tau / point.rho)
+    p = point.p_discrete if point.p_discrete is not None else (point.p_theory or 0.0)
+    return ScheduleHint(mean_gap=mean, loss_prob=p)
 
-    TT: the process is cyclo-stationary from the first arrival on, so one period plus τ of warm-up suffices,
-    and chunks are whole periods (averages over whole periods are unbiased). Event-based policies: the run
-    starts in consensus with nothing in flight, and forgets that once a packet sent after the start has been
-    delivered; the warm-up is long enough that this fails with probability <= 1e-2 (``ln(1e-2)/ln(p)`` events
-    at loss probability p, at least 1) plus 2τ. A copy where it failed only starts the measured window with
-    less disagreement than stationary until its first delivery (a mean of 1/(1−p) events), so the bias is
-    below 1e-2/((1−p)·events per copy): < 1e-4 for the run lengths used. Chunks hold 4 mean inter-event times.
+
+def run_schedule(point: Point) -> tuple[int, int]:
+    """Warm-up steps and steps between checks of the stopping rule for ``point``: the one rule of
+    :func:`cnet_env.evaluation.run_schedule` with :func:`schedule_hint`.
 
     :param point: from :func:`build_point`
     :return: ``(warmup_steps, chunk_steps)``
     """
-    config = point.config
-    if point.policy_name == "tt":
-        period_steps = max(1, round(point.mean_interevent_design / config.dt))
-        warmup = max(period_steps, config.tau_steps) + period_steps
-        chunk = period_steps * max(1, math.ceil(200 / period_steps))
-        return warmup, chunk
-    mean = point.mean_interevent_design or (config.tau / point.rho)
-    mean_steps = mean / config.dt
-    p = point.p_discrete if point.p_discrete is not None else (point.p_theory or 0.0)
-    p = min(p, 0.999)
-    events = 1.0 if p <= 0.0 else max(1.0, math.log(1e-2) / math.log(p))
-    warmup = int(math.ceil(events * mean_steps)) + 2 * config.tau_steps
-    chunk = int(math.ceil(4 * mean_steps))
-    return warmup, chunk
+    return schedule_rule(point.config, schedule_hint(point))
 
 
 def run_point(
@@ -410,6 +446,7 @@ def run_point(
     max_agent_steps: float | None = None,
     max_steps: int | None = None,
     variance_reduction: str = "auto",
+    progress: bool | Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Simulate ``point`` with :func:`cnet_env.evaluation.evaluate` and return one flat record.
 
@@ -422,6 +459,7 @@ def run_point(
     :param max_agent_steps: cap on copies × agents × steps after the warm-up (``None``: no such cap)
     :param max_steps: cap on the steps per copy after the warm-up (``None``: evaluate's default, 10⁶)
     :param variance_reduction: passed to :func:`cnet_env.evaluation.evaluate`
+    :param progress: passed to :func:`cnet_env.evaluation.evaluate` (per grid of an extrapolated answer)
     :return: the record: the point's parameters and theory, the evaluation result, the run's size
     """
     config = point.config
@@ -429,21 +467,22 @@ def run_point(
     n_copies = default_n_copies(n) if n_copies is None else n_copies
     warmup, chunk = run_schedule(point)
     kwargs: dict[str, Any] = {}
-    caps = [] if max_steps is None else [int(max_steps)]
-    if max_agent_steps is not None:
-        caps.append(int(max_agent_steps // (n_copies * n)))
-    if caps:
+    if max_steps is not None:
+        kwargs["max_steps"] = int(max_steps)  # exactly, as asked
+    elif max_agent_steps is not None:
         # whole chunks (TT: whole periods), at least one
-        kwargs["max_steps"] = max(chunk, min(caps) // chunk * chunk)
+        cap = int(max_agent_steps // (n_copies * n))
+        kwargs["max_steps"] = max(chunk, cap // chunk * chunk)
     result = evaluate(
         point.make_policy(),
         config,
         n_copies=n_copies,
         seed=seed,
         target_rel_stderr=target_rel_stderr,
-        chunk_steps=chunk,
-        warmup_steps=warmup,
+        schedule=schedule_hint(point),
         variance_reduction=variance_reduction,
+        grid=point.grid,
+        progress=progress,
         **kwargs,
     )
     record: dict[str, Any] = {
@@ -454,6 +493,9 @@ def run_point(
         "rho_design": point.rho_design,
         "normalized_cost": result.normalized_cost,
         "stderr": result.stderr,
+        "stderr_statistical": result.stderr_statistical,
+        "discretization_error": result.discretization_error,
+        "time_model": result.time_model,
         "estimator": result.estimator,
         "normalized_cost_plain": result.normalized_cost_plain,
         "stderr_plain": result.stderr_plain,
@@ -476,8 +518,8 @@ def run_point(
         "tau": config.tau,
         "dt": config.dt,
         "tau_steps": config.tau_steps,
-        "slot": config.slot if config.mac == "tdma" else None,
-        "loss_prob": config.loss_prob if config.mac == "bernoulli" else None,
+        "slot": config.slot if channel_class(config.mac).scheduled else None,
+        "loss_prob": config.loss_prob if channel_class(config.mac).loss_model == "independent" else None,
         "delta": point.params.get("delta"),
         "period": point.params.get("period"),
         "rate": point.params.get("rate"),

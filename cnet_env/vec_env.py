@@ -1,9 +1,16 @@
 """Stable-Baselines3 face: one batched core as an SB3 ``VecEnv`` with parameter sharing.
 
 PettingZoo's usual SB3 route (SuperSuit's ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``) does not
-work for this package: ``PPO(seed=...)`` crashes on its ``ConcatVecEnv``, the copies it makes come out
-identical, and it never marks a truncation as ``TimeLimit.truncated``, so PPO would treat the time limit as a
-terminal state and learn a wrong value function. :class:`ConsensusVecEnv` replaces it.
+work for this package. Measured with SuperSuit 3.11.0 (each point is checked wherever SuperSuit is installed by
+``tests/test_hardening_clients.py::test_supersuit_route_as_documented``):
+
+* ``PPO(..., seed=...)`` crashes: SB3 calls ``env.seed``, and SuperSuit's ``ConcatVecEnv`` has no ``seed``
+  (``AttributeError: 'ConcatVecEnv' object has no attribute 'seed'``); ``reset(seed=...)`` fails the same way,
+  so its copies, each reset from fresh OS entropy, differ (under identical actions) but cannot be reproduced;
+* at the horizon its infos carry ``terminal_observation`` but no ``TimeLimit.truncated``, so PPO treats the
+  time limit as a terminal state and learns a wrong value function.
+
+:class:`ConsensusVecEnv` replaces it.
 
 Layout: ``R`` copies of the N-agent system are stepped together in ONE :class:`~cnet_env.core.ConsensusCore`;
 sub-environment ``i = copy·N + agent`` is one agent of one copy, so ``num_envs = R·N`` and a single policy
@@ -49,7 +56,7 @@ from cnet_env.core import (
     ConsensusCore,
     StepResult,
 )
-from cnet_env.env import GROUP_INFO_KEYS
+from cnet_env.pettingzoo_env import GROUP_INFO_KEYS
 from cnet_env.render import CopyRenderer
 from cnet_env.streams import EpisodeSeeds, seed_sequence
 
@@ -82,6 +89,7 @@ class ConsensusVecEnv(VecEnv):
         self._extra_attrs: list[dict[str, Any]] = [{} for _ in range(n_envs)]
         self._copy_index = np.repeat(np.arange(self.n_copies), self.n_agents)
         self._copy_of_env: list[int] = self._copy_index.tolist()
+        self._info_keys: tuple[str, ...] = ("cost",) + GROUP_INFO_KEYS
         super().__init__(n_envs, observation_space, action_space)
         self.metadata = {"render_modes": ["human", "ansi", "rgb_array"], "render_fps": 10}
         self._episode_seeds = EpisodeSeeds()
@@ -120,15 +128,38 @@ class ConsensusVecEnv(VecEnv):
         obs = self.core.reset(seed=self._episode_seeds.next(seed))
         self._reset_seeds()
         self._reset_options()
-        self.reset_infos = [{} for _ in range(self.num_envs)]
+        # the keys of a step's infos (zero counts), so consumers can build their layout from the reset
+        template = dict.fromkeys(self._info_keys, 0)
+        template["cost"] = 0.0
+        template["TimeLimit.truncated"] = False
+        self.reset_infos = [template.copy() for _ in range(self.num_envs)]
         self._renderer.start()
         self.step_seconds += time.perf_counter() - started
         return obs.reshape(self.num_envs, OBS_DIM)
 
     # ------------------------------------------------------------------ stepping
     def step_async(self, actions: np.ndarray) -> None:
-        """Store the actions of all sub-environments: ``(R·N,)`` (or ``(R·N, 1)``) of 0/1."""
-        self._actions = actions
+        """Check and store the actions of all sub-environments: ``(R·N,)`` (or ``(R·N, 1)``) of 0/1.
+
+        :param actions: an array (or sequence) of ``R·N`` numbers or bools, each 0 or 1 (the values are checked
+            by the core at :meth:`step_wait`)
+        :raises TypeError: ``actions`` is ``None``, a dict, or not numeric
+        :raises ValueError: it does not have ``R·N`` entries
+        """
+        if actions is None or isinstance(actions, (str, bytes, dict)):
+            raise TypeError(
+                f"actions must be an array of {self.num_envs} entries (R·N: one 0/1 per sub-environment), got "
+                f"{type(actions).__name__} {actions!r}"
+            )
+        array = np.asarray(actions)
+        if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool):
+            raise TypeError(
+                f"actions must be an array of {self.num_envs} numbers or bools (R·N: one 0/1 per sub-environment), "
+                f"got {type(actions).__name__} of dtype {array.dtype}"
+            )
+        if array.size != self.num_envs:
+            raise ValueError(f"actions must have {self.num_envs} entries (R·N), got shape {array.shape}")
+        self._actions = array
 
     def step_wait(self) -> VecEnvStepReturn:
         """Step every copy once; autoreset all copies together at the horizon.
@@ -138,10 +169,8 @@ class ConsensusVecEnv(VecEnv):
         started_at = time.perf_counter()
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
-        actions = np.asarray(self._actions)
+        actions = self._actions
         self._actions = None
-        if actions.size != self.num_envs:
-            raise ValueError(f"actions must have {self.num_envs} entries (R·N), got shape {actions.shape}")
         result = self.core.step(actions.reshape(self.n_copies, self.n_agents))
         obs = self.core.observe().reshape(self.num_envs, OBS_DIM)
         rewards = np.repeat(result.reward.astype(np.float32), self.n_agents)
@@ -162,16 +191,17 @@ class ConsensusVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def _infos(self, result: StepResult, truncated: bool) -> list[dict[str, Any]]:
-        # One dict per copy, converted field by field with tolist(): building R·N dicts of numpy scalars would
-        # cost more than the simulation step itself. Between episode ends the N agents of a copy share their
-        # copy's dict (SB3 only reads infos there); at an episode end every sub-env gets its own dict, because
-        # VecMonitor and VecNormalize write into them (episode statistics, normalised terminal observation).
+        # One dict per sub-environment, never shared: wrappers write into single infos (VecMonitor's episode
+        # statistics, VecNormalize's terminal observation, a user's own keys), and a write into one agent's info
+        # must not show up in its copy mates'. The fields are converted once per copy with tolist() (R·N dicts of
+        # numpy scalars would cost more than the simulation step), then the copy's dict is shallow-copied once per
+        # agent, the cheapest way to make R·N dicts (a fraction of a µs each: docs/reliability.md,
+        # ``python -m benchmarks.reliability``).
         columns = [result.cost.tolist()] + [getattr(result, key).tolist() for key in GROUP_INFO_KEYS]
-        keys = ("cost",) + GROUP_INFO_KEYS
-        per_copy = [dict(zip(keys, values), **{"TimeLimit.truncated": truncated}) for values in zip(*columns)]
-        if truncated:
-            return [per_copy[c].copy() for c in self._copy_of_env]
-        return [info for info in per_copy for _ in range(self.n_agents)]
+        keys = self._info_keys
+        extra = {"TimeLimit.truncated": truncated}
+        per_copy = [dict(zip(keys, values), **extra) for values in zip(*columns)]
+        return list(map(dict.copy, [info for info in per_copy for _ in range(self.n_agents)]))
 
     def _accumulate(self, result: StepResult) -> None:
         totals = self._totals

@@ -38,6 +38,7 @@ CHANNEL_CONFIGS: dict[str, dict] = {
     "slotted_aloha": {"mac": "slotted_aloha", "tau": 0.03, "dt": 0.01},
     "bernoulli": {"mac": "bernoulli", "tau": 0.03, "dt": 0.01, "loss_prob": 0.3},
     "ideal": {"mac": "ideal", "tau": 0.03, "dt": 0.01},
+    "csma": {"mac": "csma", "tau": 0.03, "dt": 0.01, "backoff": 0.02},
 }
 
 
@@ -52,6 +53,9 @@ def strict_warnings() -> Iterator[None]:
         warnings.simplefilter("error", UserWarning)
         for pattern in EXPECTED_WARNINGS:
             warnings.filterwarnings("ignore", message=pattern)
+        # matplotlib's own warnings (rgb_array rendering imports it) are no checker's report: the oldest allowed
+        # matplotlib (3.7) warns about pyparsing >= 3.3's renamed functions when it first draws text
+        warnings.filterwarnings("ignore", module=r"matplotlib(\.|$)")
         yield
 
 
@@ -139,6 +143,9 @@ def test_parallel_env_spaces_and_infos() -> None:
     assert infos["agent_1"]["refused"] is True and infos["agent_0"]["refusals"] == 3
 
 
+@pytest.mark.skipif(
+    not hasattr(pettingzoo, "parallel_registry"), reason="this PettingZoo (< 1.27) has no environment registry"
+)
 def test_pettingzoo_registry() -> None:
     """``pettingzoo.make`` (PettingZoo >= 1.27) builds both forms from the id registered on import."""
     assert ENV_ID in pettingzoo.parallel_registry and ENV_ID in pettingzoo.aec_registry
@@ -168,6 +175,7 @@ def test_gymnasium_check_env(mac: str) -> None:
 @pytest.mark.parametrize("mac", MAC_NAMES)
 def test_sb3_check_env(mac: str) -> None:
     # imported here: stable_baselines3 imports torch, which would slow down collecting every test
+    pytest.importorskip("stable_baselines3", reason="stable-baselines3 (the train extra) is not installed")
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
     env = gymnasium.make(ENV_ID, **CHANNEL_CONFIGS[mac])
@@ -180,8 +188,11 @@ def test_gymnasium_make(n_agents: int) -> None:
     env = gymnasium.make(ENV_ID, n_agents=n_agents, mac="aloha", max_cycles=7)
     assert env.action_space == gymnasium.spaces.MultiBinary(n_agents)
     assert env.observation_space.shape == (n_agents + n_agents * OBS_DIM,)
-    obs, info = env.reset(seed=3)
-    assert obs in env.observation_space and info == {}
+    obs, reset_info = env.reset(seed=3)
+    assert obs in env.observation_space
+    # the reset info has the keys of a step's info, with nothing counted yet
+    assert reset_info["cost"] == 0.0 and all(reset_info[key] == 0 for key in cnet_env.core.COUNTER_KEYS)
+    assert all(reset_info[key].shape == (n_agents,) and not reset_info[key].any() for key in ("started", "lost"))
     for k in range(7):
         action = np.zeros(n_agents, dtype=np.int8)
         action[k % n_agents] = 1
@@ -191,4 +202,5 @@ def test_gymnasium_make(n_agents: int) -> None:
         assert terminated is False and truncated == (k == 6)
         assert info["attempts"] == 1 and info["cost"] == pytest.approx(-reward, rel=1e-12)
         assert info["started"].shape == (n_agents,)
+        assert info.keys() == reset_info.keys()
     env.close()

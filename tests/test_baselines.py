@@ -40,8 +40,8 @@ from cnet_env.policies import (
     tdma_slot_for_load,
     tt_period_for_load,
 )
+from cnet_env import sweeps
 from cnet_env.sweeps import (
-    build_point,
     default_steps_per_event,
     et_discrete_aloha_loss_prob,
     et_discrete_cost_normalized,
@@ -51,6 +51,12 @@ from cnet_env.sweeps import (
 
 REPO = Path(__file__).resolve().parents[1]
 Z_GATE = 4.5
+
+
+def build_point(*args, **kwargs):
+    """The grid system's points: these tests compare the simulation with the exact formulas *on its step grid*
+    (the continuous-time answers are tested in test_continuous.py)."""
+    return sweeps.build_point(*args, grid=True, **kwargs)
 
 
 def z_of(record: dict, key: str = "theory") -> float:

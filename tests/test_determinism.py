@@ -24,9 +24,10 @@ CHANNEL_CONFIGS: dict[str, dict[str, Any]] = {
     "slotted_aloha": {"mac": "slotted_aloha", "tau": 0.03, "dt": 0.01},
     "bernoulli": {"mac": "bernoulli", "tau": 0.03, "dt": 0.01, "loss_prob": 0.4},
     "ideal": {"mac": "ideal", "tau": 0.03, "dt": 0.01},
+    "csma": {"mac": "csma", "tau": 0.03, "dt": 0.01, "backoff": 0.02},
 }
 STEP_FIELDS = (
-    "cost", "reward", "attempts", "starts", "refusals", "deliveries", "losses", "collisions",
+    "cost", "reward", "attempts", "starts", "refusals", "deferrals", "deliveries", "losses", "collisions",
     "started", "refused", "delivered", "lost",
 )  # fmt: skip
 
@@ -79,7 +80,7 @@ def test_parallel_env_episode_is_reproducible(mac: str) -> None:
     # the channel did its thing in this episode (so the comparison covered it)
     totals = {key: sum(entry[4]["agent_0"][key] for entry in first[1:]) for key in ("starts", "losses", "refusals")}
     assert totals["starts"] > 15
-    assert (totals["losses"] > 0) == (mac in ("aloha", "slotted_aloha", "bernoulli"))
+    assert (totals["losses"] > 0) == (mac in ("aloha", "slotted_aloha", "bernoulli", "csma"))
     assert (totals["refusals"] > 0) == (mac == "tdma")
 
     other_seed = run_parallel(cnet_env.parallel_env(max_cycles=N_STEPS, **CHANNEL_CONFIGS[mac]), actions, seed=43)

@@ -22,18 +22,40 @@ import pytest
 
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import OBS_E, OBS_E_STEP_START, ConsensusCore
-from cnet_env.estimators import CostEstimator
-from cnet_env.evaluation import choose_estimator, evaluate
+from cnet_env.estimators import (
+    PLAIN_CONTRACT,
+    CostEstimator,
+    EstimatorContract,
+    SymmetrizedRecorder,
+    contract_of,
+)
+from cnet_env import evaluation, sweeps
+from cnet_env.evaluation import choose_estimator
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, RandomTrigger, TimeTriggered
-from cnet_env.sweeps import build_point, run_schedule
+from cnet_env.sweeps import run_schedule
 from cnet_env.streams import seed_sequence
 
 Z_GATE = 4.5
 
 
+# The estimators average one run on one grid: these tests pin the grid system (its exact step-grid values).
+def build_point(*args, **kwargs):
+    return sweeps.build_point(*args, grid=True, **kwargs)
+
+
+def evaluate(*args, **kwargs):
+    return evaluation.evaluate(*args, grid=True, **kwargs)
+
+
+def records(core: ConsensusCore):
+    """The last step's records of the core's SymmetrizedRecorder."""
+    return core.recorders[0].last
+
+
 def run_core(policy, config: ConsensusConfig, n_copies: int, n_steps: int, seed: int, record=None):
-    """Step a symmetrised core with ``policy``; ``record(core, result, e_before)`` is called after each step."""
-    core = ConsensusCore(config, n_copies, symmetrized=True)
+    """Step a core with a SymmetrizedRecorder under ``policy``; ``record(core, result, e_before)`` is called after
+    each step."""
+    core = ConsensusCore(config, n_copies, recorders=[SymmetrizedRecorder()])
     sim_seed, policy_seed = seed_sequence(seed).spawn(2)
     obs = core.reset(seed=sim_seed)
     policy.reset(config, n_copies, policy_seed)
@@ -67,8 +89,8 @@ def test_disagreement_is_the_sum_of_pieces_since_the_last_delivered_start(mac: s
         for c in range(r):
             if result.starts[c]:
                 pieces[c].append((k, e_before[c].copy()))
-                assert result.start_gap[c] == k - (pieces[c][-2][0] if len(pieces[c]) > 1 else 0)
-                np.testing.assert_allclose(result.start_piece[c], e_before[c] @ e_before[c], rtol=1e-12)
+                assert records(core).start_gap[c] == k - (pieces[c][-2][0] if len(pieces[c]) > 1 else 0)
+                np.testing.assert_allclose(records(core).start_piece[c], e_before[c] @ e_before[c], rtol=1e-12)
             if result.delivered[c].any():
                 base[c] = k + 1 - config.tau_steps
                 checked["arrivals"] += 1
@@ -78,7 +100,7 @@ def test_disagreement_is_the_sum_of_pieces_since_the_last_delivered_start(mac: s
             centred = core.x[c] - core.x[c].mean()
             np.testing.assert_allclose(centred, disagreement - disagreement.mean(), atol=1e-10)
             backlog = sum(float(p @ p) for p in since)
-            np.testing.assert_allclose(core.backlog[c], backlog, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(core.recorders[0].backlog[c], backlog, rtol=1e-10, atol=1e-12)
 
     run_core(policy, config, r, 300, seed=3, record=record)
     assert checked["arrivals"] > 50 and checked["pieces"] > 100  # the checks were not vacuous
@@ -92,10 +114,10 @@ def test_symmetrized_step_cost_formula() -> None:
     def record(core: ConsensusCore, result, e_before: np.ndarray) -> None:
         a, b, dt = core.e_step_start, core.e, config.dt
         # the backlog during the step is the one before this step's arrivals
-        backlog = np.where(result.starts > 0, result.start_backlog, record.previous)
+        backlog = np.where(result.starts > 0, records(core).start_backlog, record.previous)
         expected = 3 * (dt * backlog + (dt / 3 * (a * a + a * b + b * b)).sum(axis=1) + 4 * dt * dt / 6)
-        np.testing.assert_allclose(result.cost_symmetrized, expected, rtol=1e-12)
-        record.previous = core.backlog.copy()
+        np.testing.assert_allclose(records(core).cost_symmetrized, expected, rtol=1e-12)
+        record.previous = core.recorders[0].backlog.copy()
         checked.append(1)
 
     record.previous = np.zeros(5)
@@ -133,7 +155,7 @@ def test_symmetrized_and_plain_agree_on_the_same_runs(policy: str, mac: str, n_a
     def record(core, result, e_before):
         if core.step_count > warmup:
             plain[:] += result.cost
-            sym[:] += result.cost_symmetrized
+            sym[:] += records(core).cost_symmetrized
 
     run_core(point.make_policy(), point.config, r, warmup + steps, seed=11, record=record)
     diff = (plain - sym) / plain.mean()
@@ -147,7 +169,7 @@ def test_symmetrized_and_plain_agree_on_the_same_runs(policy: str, mac: str, n_a
 def measured_controls(point, n_copies: int, n_chunks: int, seed: int):
     """Run ``point`` through a CostEstimator with controls; return it (drained and finished)."""
     warmup, chunk = run_schedule(point)
-    core = ConsensusCore(point.config, n_copies, symmetrized=True)
+    core = ConsensusCore(point.config, n_copies, recorders=[SymmetrizedRecorder()])
     policy = point.make_policy()
     a, b = seed_sequence(seed).spawn(2)
     obs = core.reset(seed=a)
@@ -304,9 +326,37 @@ def test_estimator_choice_and_refusals() -> None:
         choose_estimator(Learned(), aloha, "symmetrized")
     with pytest.raises(ValueError, match="renews_at_starts"):
         choose_estimator(TimeTriggered(), tdma, "symmetrized+controls")
-    with pytest.raises(ValueError, match="symmetrized=True"):
+    with pytest.raises(ValueError, match="SymmetrizedRecorder"):
         CostEstimator(ConsensusCore(aloha, 4), "symmetrized", 1.0)
-    with pytest.raises(RuntimeError, match="symmetrized=True"):
-        ConsensusCore(aloha, 4).backlog  # noqa: B018
     with pytest.raises(TypeError, match="symmetrized"):
-        ConsensusCore(aloha, 4, symmetrized=1)
+        ConsensusCore(aloha, 4, symmetrized=True)  # the core reports physics only
+
+
+@pytest.mark.parametrize(
+    ("policy", "contract"),
+    [
+        (TimeTriggered(), EstimatorContract(noise_sign_invariant=True)),
+        (EventTriggered(1.0), EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)),
+        (EventTriggeredCarrierSense(1.0), EstimatorContract(noise_sign_invariant=True)),
+        (RandomTrigger(1.0), EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)),
+    ],
+    ids=["tt", "et", "et_cs", "random"],
+)
+def test_each_baseline_declares_its_own_contract(policy, contract) -> None:
+    """Every baseline class states its estimator contract in its own body (ET-CS does not inherit ET's)."""
+    assert "estimator_contract" in type(policy).__dict__
+    assert contract_of(policy) == contract
+
+
+def test_a_subclass_that_declares_nothing_is_averaged_plainly() -> None:
+    """A subclass may change what the contract relies on; without its own declaration it gets the plain one."""
+
+    class PeekingEventTrigger(EventTriggered):  # e.g. a rule that also looks at the sign of e
+        pass
+
+    policy = PeekingEventTrigger(1.0)
+    assert contract_of(policy) == PLAIN_CONTRACT
+    aloha = ConsensusConfig(n_agents=2, mac="aloha", tau=0.1, dt=0.05)
+    assert choose_estimator(policy, aloha) == "plain"
+    with pytest.raises(ValueError, match="estimator_contract"):
+        choose_estimator(policy, aloha, "symmetrized")

@@ -102,13 +102,54 @@ def test_planning_helpers():
 
 def test_pooling_weights_by_copy_time():
     """Two runs pooled by simulated copy-time: mean and standard error of the weighted mean."""
-    base = dict(normalized_cost=2.0, stderr=0.1, n_copies=100, sim_time=10.0, load=0.2, attempt_load=0.2,
+    base = dict(normalized_cost=2.0, stderr=0.1, stderr_statistical=0.1, discretization_error=0.0, n_copies=100,
+                sim_time=10.0, load=0.2, attempt_load=0.2,
                 loss_rate=0.1, collision_rate=0.1, wall_time=1.0, planned_seconds=1.0, cpu_time=1.0, steps=100,
                 warmup_steps=5, theory=2.1, theory_discrete=None, target_reached=False)
-    other = dict(base, normalized_cost=3.0, stderr=0.05, n_copies=300, loss_rate=0.2)
+    other = dict(base, normalized_cost=3.0, stderr=0.05, stderr_statistical=0.05, n_copies=300, loss_rate=0.2)
     pooled = pool_records(base, other, target_rel_stderr=0.01)
     assert pooled["normalized_cost"] == pytest.approx((1 * 2.0 + 3 * 3.0) / 4)
     assert pooled["stderr"] == pytest.approx(math.sqrt((1 * 0.1) ** 2 + (3 * 0.05) ** 2) / 4)
     assert pooled["loss_rate"] == pytest.approx((0.1 + 3 * 0.2) / 4)
     assert pooled["z_theory"] == pytest.approx((pooled["normalized_cost"] - 2.1) / pooled["stderr"])
     assert pooled["runs"] == 2 and pooled["z_theory_discrete"] is None
+
+
+def test_pooling_keeps_the_discretisation_error() -> None:
+    """Extrapolated runs on the same grids: their Monte Carlo errors pool, their discretisation error (a bias of
+    the grids, the same in both) is averaged and added, never divided down."""
+    base = dict(normalized_cost=2.0, stderr=math.hypot(0.1, 0.05), stderr_statistical=0.1, discretization_error=0.05,
+                n_copies=100, sim_time=10.0, load=0.2, attempt_load=0.2, loss_rate=0.1, collision_rate=0.1,
+                wall_time=1.0, planned_seconds=1.0, cpu_time=1.0, steps=100, warmup_steps=5, theory=2.1,
+                theory_discrete=None, target_reached=False)
+    other = dict(base, stderr_statistical=0.1, discretization_error=0.07)
+    pooled = pool_records(base, other, target_rel_stderr=0.01)
+    statistical = math.sqrt(2 * 0.05**2)
+    assert pooled["stderr_statistical"] == pytest.approx(statistical)
+    assert pooled["discretization_error"] == pytest.approx(0.06)
+    assert pooled["stderr"] == pytest.approx(math.hypot(statistical, 0.06))
+
+
+def test_out_that_cannot_be_created_is_one_line_and_status_2(tmp_path):
+    """``--out`` under a file: one error line naming the path, exit status 2, before any simulation runs."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    out = blocker / "fig1"
+    done = subprocess.run([sys.executable, "-m", "baselines.reproduce", "--quick", "--out", str(out), "--no-progress"],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        f"python -m baselines.reproduce: error: --out {out}: cannot create or write the folder (Not a directory)"]
+    assert done.stdout == ""
+
+
+def test_bad_option_values_are_usage_errors(capsys):
+    from baselines.reproduce import parse_args
+
+    for argv, flag in ((["--ci", "2"], "--ci"), (["--workers", "0"], "--workers"), (["--n-rho", "1"], "--n-rho"),
+                       (["--budget", "nan"], "--budget")):
+        with pytest.raises(SystemExit) as excinfo:
+            parse_args(argv)
+        assert excinfo.value.code == 2 and flag in capsys.readouterr().err
+    args = parse_args(["--out", "x", "--quick", "--no-progress", "--seed", "3"])
+    assert (args.out, args.quick, args.progress, args.seed) == (Path("x"), True, False, 3)

@@ -102,7 +102,7 @@ def test_bad_actions_rejected():
         ConsensusVecEnv(2.5, **CONFIG)
     with pytest.raises(ValueError, match="n_copies"):
         ConsensusVecEnv(0, **CONFIG)
-    with pytest.raises(TypeError, match="unknown config"):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'n_agent'"):
         ConsensusVecEnv(2, n_agent=2)
 
 
@@ -129,8 +129,8 @@ def test_autoreset_terminal_observation_and_truncation():
             assert terminal[OBS_TIME_SINCE_START] == pytest.approx(prev[i, OBS_TIME_SINCE_START] + CONFIG["dt"])
             # the returned observation is the first of the new episode
             assert obs[i, OBS_TIME_SINCE_START] == 0.0 and obs[i, OBS_E] == 0.0 and obs[i, OBS_BUSY] == 0.0
-        if done:
-            assert len({id(info) for info in infos}) == env.num_envs  # wrappers write into them: no sharing
+        # wrappers write into them: one dict per sub-environment at every step, not only at episode ends
+        assert len({id(info) for info in infos}) == env.num_envs
         prev = obs
 
 

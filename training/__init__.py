@@ -1,8 +1,11 @@
 """Learned triggers: training shared policies with Stable-Baselines3 on the batched core.
 
 * :mod:`training.train`: PPO/A2C training (``python -m training.train --help``);
+* :mod:`training.checkpoints`: the files of a run folder (snapshots, checkpoints) and reading them back;
 * :mod:`training.evaluate`: scoring a trained run with the same :func:`cnet_env.evaluation.evaluate` as the
   baselines, and SB3 ``predict`` adapters for the baselines;
 * :mod:`training.sweep`: one run per communication penalty λ, tracing the learned cost–load curve;
 * :mod:`training.plot`: the cost-versus-load plane with learned points, simulated baselines and theory.
+
+Every command line is built by :mod:`cnet_env.cli` from a dataclass of options.
 """

@@ -9,6 +9,11 @@ Usage::
 
     python -m training.evaluate runs/aloha_l0.02                    # final model, human-readable
     python -m training.evaluate runs/aloha_l0.02 --which latest --json out.json --rel-stderr 0.005
+    python -m training.evaluate runs/aloha_l0.02 --json - --max-steps 20000    # JSON on stdout, capped
+
+An evaluation that runs longer than a few seconds draws a progress bar on stderr, and one that stops at
+``--max-steps`` before reaching ``--rel-stderr`` says so in a warning there. Numbers that do not exist (the loss
+rate of a policy that never transmits) are ``null`` in the JSON.
 
 SB3's own ``evaluate_policy`` also scores the model (on the VecNormalize-wrapped
 :class:`~cnet_env.vec_env.ConsensusVecEnv`, see :func:`sb3_score`) and the baselines (their ``predict``).
@@ -16,28 +21,32 @@ SB3's own ``evaluate_policy`` also scores the model (on the VecNormalize-wrapped
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
-import pickle
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+import tyro
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
+from cnet_env import cli
+from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import OBS_DIM
 from cnet_env.evaluation import EvaluationResult, evaluate
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
+from training.checkpoints import latest_checkpoint, load_model, load_vec_normalize
+from training.train import TrainConfig, read_run_config
+
+PROG = "python -m training.evaluate"
 
 
 class SB3BatchedPolicy:
@@ -118,28 +127,35 @@ class LoadedRun:
     model: BaseAlgorithm
     vec_normalize: VecNormalize | None
     """The saved VecNormalize (statistics and settings), not attached to any env."""
-    train_config: dict[str, Any]
-    """The run's TrainConfig fields (``config.json``)."""
-    env_config: ConsensusConfig
+    train_config: TrainConfig
+    """The run's config (``config.json``)."""
     snapshot: Path
     """The folder the model came from."""
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The training system."""
+        return self.train_config.env
 
     def feature_map(self, config: ConsensusConfig | None = None) -> Callable[[np.ndarray], np.ndarray] | None:
         """The run's observation transform (:func:`~cnet_env.vec_env.feature_map`), built for ``config``
         (default: the training system)."""
-        return feature_map(self.train_config.get("features", "raw"), config or self.env_config,
-                           self.train_config.get("time_cap"))
+        return feature_map(self.train_config.features, config or self.env_config, self.train_config.time_cap)
 
 
 def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
-    """The folder holding ``model.zip`` for ``which`` = ``final``, ``latest`` (checkpoint) or a path."""
+    """The folder holding ``model.zip`` for ``which`` = ``final``, ``latest`` (checkpoint) or a path.
+
+    :raises FileNotFoundError: if there is no such snapshot
+    :raises DamagedFileError: if ``checkpoints/latest.json`` is damaged
+    """
     if which == "final":
         folder = run_dir / "final"
     elif which == "latest":
-        pointer = run_dir / "checkpoints" / "latest.json"
-        if not pointer.exists():
-            raise FileNotFoundError(f"no checkpoint under {run_dir / 'checkpoints'}")
-        folder = run_dir / "checkpoints" / json.loads(pointer.read_text())["folder"]
+        found = latest_checkpoint(run_dir)
+        if found is None:
+            raise FileNotFoundError(f"no complete checkpoint under {run_dir / 'checkpoints'}")
+        folder = found
     else:
         folder = Path(which)
     if not (folder / "model.zip").exists():
@@ -153,23 +169,23 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     :param run_dir: the run folder written by :mod:`training.train`
     :param which: ``final``, ``latest`` or the path of a snapshot folder
     :return: the loaded run
+    :raises FileNotFoundError: if the run or the snapshot is missing
+    :raises DamagedFileError: naming the file that is damaged (``config.json``, ``latest.json``, the model, the
+        VecNormalize pickle)
     """
     run_dir = Path(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
+    config = read_run_config(run_dir)
     snapshot = resolve_snapshot(run_dir, which)
-    algo_class = {"ppo": PPO, "a2c": A2C}[config["train"]["algo"]]
-    model = algo_class.load(snapshot / "model.zip", device="cpu")
-    vec_normalize = None
-    if (snapshot / "vecnormalize.pkl").exists():
-        with open(snapshot / "vecnormalize.pkl", "rb") as handle:
-            vec_normalize = pickle.load(handle)  # the run's own file (SB3's VecNormalize.load does the same)
-    env_fields = {k: v for k, v in config["env"].items() if k not in ("tau_steps", "slot_steps")}
-    return LoadedRun(model, vec_normalize, config["train"], ConsensusConfig.from_kwargs(**env_fields), snapshot)
+    algo_class = {"ppo": PPO, "a2c": A2C}[config.algo]
+    model = load_model(algo_class, snapshot / "model.zip", device="cpu")
+    pickled = snapshot / "vecnormalize.pkl"
+    vec_normalize = load_vec_normalize(pickled) if pickled.exists() else None
+    return LoadedRun(model, vec_normalize, config, snapshot)
 
 
 def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
                     deterministic: bool = True, overrides: dict[str, Any] | None = None,
-                    max_steps: int = 1_000_000) -> EvaluationResult:
+                    max_steps: int = 1_000_000, progress: Callable[[int], None] | None = None) -> EvaluationResult:
     """Evaluate a loaded run with :func:`cnet_env.evaluation.evaluate` (as the baselines are).
 
     :param run: the loaded run
@@ -180,16 +196,18 @@ def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 
     :param overrides: config fields to change for the evaluation (e.g. ``{"comm_cost": 0}``; λ does not enter
         the reported cost anyway)
     :param max_steps: cap on steps per copy
+    :param progress: called with the steps done after each chunk (e.g. :class:`cnet_env.cli.EvaluationProgress`)
     :return: the evaluation result
     """
     config = dataclasses.replace(run.env_config, **(overrides or {}))
     policy = SB3BatchedPolicy.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map(config))
-    return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr, max_steps=max_steps)
+    return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr, max_steps=max_steps,
+                    progress=progress)
 
 
 def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 128, rel_stderr: float = 0.005,
                  seed: SeedLike = 0, deterministic: bool = True, overrides: dict[str, Any] | None = None,
-                 max_steps: int = 1_000_000) -> dict[str, Any]:
+                 max_steps: int = 1_000_000, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Load and evaluate a run; return a JSON-ready record (the result, λ, the snapshot's progress).
 
     :param run_dir: the run folder
@@ -200,22 +218,26 @@ def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 1
     :param deterministic: deterministic or sampled actions
     :param overrides: config fields changed for the evaluation
     :param max_steps: cap on steps per copy
-    :return: ``{"comm_cost", "num_timesteps", "deterministic", "config", **EvaluationResult}``
+    :param progress: called with the steps done after each chunk
+    :return: ``{"comm_cost", "num_timesteps", "deterministic", "config", **EvaluationResult}``, non-finite
+        numbers (a loss rate without packets) as ``None``
     """
     run = load_run(run_dir, which)
     result = evaluate_loaded(run, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, deterministic=deterministic,
-                             overrides=overrides, max_steps=max_steps)
+                             overrides=overrides, max_steps=max_steps, progress=progress)
     config = dataclasses.replace(run.env_config, **(overrides or {}))
-    return {
+    return cli.jsonable({
         "run_dir": str(run_dir),
         "snapshot": str(run.snapshot),
         "comm_cost": run.env_config.comm_cost,
-        "features": run.train_config.get("features", "raw"),
+        "features": run.train_config.features,
         "num_timesteps": int(run.model.num_timesteps),
         "deterministic": deterministic,
-        "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in ("tau_steps", "slot_steps")},
+        "config": config_kwargs(config, exclude=tuple(HIDDEN_CONFIG_FIELDS)),
+        "target_rel_stderr": rel_stderr,
+        "max_steps": max_steps,
         **result.as_dict(),
-    }
+    })
 
 
 def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = None, seed: int = 0,
@@ -232,8 +254,7 @@ def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = No
     :param deterministic: deterministic actions
     :return: ``(mean episode return, its standard deviation)`` as SB3 reports them
     """
-    env = VecMonitor(ConsensusVecEnv(n_copies, **{k: v for k, v in dataclasses.asdict(run.env_config).items()
-                                                  if k not in ("tau_steps", "slot_steps")}))
+    env = VecMonitor(ConsensusVecEnv(n_copies, **config_kwargs(run.env_config)))
     transform = run.feature_map()
     folded = env if transform is None else VecObsTransform(env, transform)
     if run.vec_normalize is not None:
@@ -249,36 +270,76 @@ def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = No
     return float(mean), float(std)
 
 
+def _fmt(value: float | None, digits: int = 4) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
 def format_result(record: dict[str, Any]) -> str:
-    """A short human-readable summary of an :func:`evaluate_run` record."""
-    return (f"normalised cost {record['normalized_cost']:.4f} ± {record['stderr']:.4f}  "
-            f"load {record['load']:.4f}  attempt load {record['attempt_load']:.4f}  "
-            f"loss rate {record['loss_rate']:.4f}  (λ={record['comm_cost']}, {record['num_timesteps']} training steps, "
-            f"{record['n_copies']} copies × {record['steps']} steps, {record['wall_time']:.1f} s)")
+    """A short human-readable summary of an :func:`evaluate_run` record (``n/a`` for a missing number)."""
+    return (f"normalised cost {_fmt(record['normalized_cost'])} ± {_fmt(record['stderr'])}  "
+            f"load {_fmt(record['load'])}  attempt load {_fmt(record['attempt_load'])}  "
+            f"loss rate {_fmt(record['loss_rate'])}  (λ={record['comm_cost']}, {record['num_timesteps']} training "
+            f"steps, {record['n_copies']} copies × {record['steps']} steps, {record['wall_time']:.1f} s)")
+
+
+@dataclasses.dataclass
+class EvaluateArgs:
+    """Evaluate a trained run with cnet_env.evaluation.evaluate (the baselines' evaluation)."""
+
+    run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
+    """Run folder written by training.train."""
+    which: str = "final"
+    """final, latest (checkpoint) or a snapshot folder."""
+    n_copies: int = 128
+    """Copies of the evaluation (>= 2)."""
+    rel_stderr: float = 0.005
+    """Target relative standard error of the normalised cost."""
+    max_steps: int = 1_000_000
+    """Cap on the steps per copy (a warning says when the evaluation stopped there before its target)."""
+    seed: int = 0
+    """Seed of the evaluation."""
+    stochastic: bool = False
+    """Sample actions instead of taking the likelier one."""
+    mac: str | None = None
+    """Evaluate on another channel than the training one."""
+    json: str | None = None
+    """Write the record to this file as JSON ('-': print it on stdout instead of the text summary)."""
+    progress: bool = True
+    """Draw a progress bar on stderr once the evaluation has run a few seconds."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Command-line entry point (``python -m training.evaluate RUN_DIR ...``)."""
-    parser = argparse.ArgumentParser(description="Evaluate a trained run with cnet_env.evaluation.evaluate.")
-    parser.add_argument("run_dir", help="run folder written by training.train")
-    parser.add_argument("--which", default="final", help="final, latest (checkpoint) or a snapshot folder")
-    parser.add_argument("--n-copies", type=int, default=128, help="copies of the evaluation (>= 2)")
-    parser.add_argument("--rel-stderr", type=float, default=0.005, help="target relative standard error")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the evaluation")
-    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the likelier one")
-    parser.add_argument("--mac", default=None, help="evaluate on another channel than the training one")
-    parser.add_argument("--json", default=None, help="write the record to this file ('-': stdout)")
-    args = parser.parse_args(argv)
+    """Command-line entry point (``python -m training.evaluate RUN_DIR ...``).
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: the record (see :func:`evaluate_run`)
+    """
+    args = cli.parse(EvaluateArgs, argv, prog=PROG, description=EvaluateArgs.__doc__)
+    cli.one_line_warnings(PROG)
+    if args.n_copies < 2:
+        cli.error(PROG, f"--n-copies must be an integer >= 2, got {args.n_copies}")
+    if not args.rel_stderr > 0:
+        cli.error(PROG, f"--rel-stderr must be > 0, got {args.rel_stderr}")
+    if args.max_steps < 1:
+        cli.error(PROG, f"--max-steps must be an integer >= 1, got {args.max_steps}")
     overrides = {"mac": args.mac} if args.mac else None
-    record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
-                          seed=args.seed, deterministic=not args.stochastic, overrides=overrides)
+    try:
+        with cli.EvaluationProgress(args.max_steps, "evaluate", disable=not args.progress) as bar:
+            record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+                                  seed=args.seed, deterministic=not args.stochastic, overrides=overrides,
+                                  max_steps=args.max_steps, progress=bar)
+    except (FileNotFoundError, DamagedFileError) as exc:
+        cli.error(PROG, str(exc), usage=False)
+    except ValueError as exc:  # e.g. --mac not a channel
+        cli.error(PROG, str(exc))
+    cli.warn_if_imprecise(PROG, f"evaluation of {record['snapshot']}", record["normalized_cost"], record["stderr"],
+                          args.rel_stderr)
     if args.json == "-":
-        json.dump(record, sys.stdout, indent=2, default=float)
-        print()
+        print(cli.dumps(record))
     else:
         print(format_result(record))
         if args.json:
-            Path(args.json).write_text(json.dumps(record, indent=2, default=float))
+            cli.write_json(args.json, record)
     return record
 
 

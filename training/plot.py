@@ -1,12 +1,14 @@
 """The cost-versus-load plane: learned policies beside the simulated baselines and the paper's formulas.
 
-Points (normalised cost J/(τN(N−1)) against achieved load), all from :func:`cnet_env.evaluation.evaluate`:
+Points (normalised cost J/(τN(N−1)) against achieved load):
 
-* learned: one per λ of a :mod:`training.sweep` (deterministic and sampled actions), with standard errors;
-* TT/TDMA: :class:`~cnet_env.policies.TimeTriggered` on ``tdma`` with the slot nearest to τ/ρ;
-* ET/ALOHA: :class:`~cnet_env.policies.EventTriggered` with Δ = ``et_delta_for_load(ρ, N, τ, dt)``;
-* ET with carrier sense on ALOHA: :class:`~cnet_env.policies.EventTriggeredCarrierSense` with the same Δ
-  (its achieved load is lower: triggers on a busy channel wait and may be cancelled);
+* learned: one per λ of a :mod:`training.sweep` (deterministic and sampled actions), with standard errors, from
+  :func:`cnet_env.evaluation.evaluate`;
+* the baselines, each built by :func:`cnet_env.sweeps.build_point` for a nominal load ρ on the learned system's
+  τ and dt and scored by :func:`cnet_env.sweeps.run_point` (the path of ``python -m baselines.evaluate``):
+  TT/TDMA (``build_point("tt", "tdma", …)``: the slot nearest to τ/ρ), ET/ALOHA (``"et"``: Δ for ρ) and ET with
+  carrier sense on ALOHA (``"et_cs"`` with the same nominal ρ; its achieved load is lower: triggers on a busy
+  channel wait and may be cancelled);
 
 and the analytic curves ``theory.tt_tdma_cost`` (Theorem 3) and ``theory.et_aloha_cost`` (Theorem 4).
 
@@ -16,66 +18,83 @@ Usage::
     python -m training.plot --sweep runs/sweep --loads 0.1 0.2 0.3 0.5 0.7 0.9 --rel-stderr 0.01
 
 The baseline simulations are cached in ``baselines.json`` beside the figure and reused while their settings
-(system, loads, precision, seed) are unchanged.
+(system, loads, precision, seed, scorer) are unchanged.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
-import dataclasses
-import json
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cnet_env import theory
+from cnet_env import cli, theory
 from cnet_env.config import ConsensusConfig
-from cnet_env.evaluation import evaluate
-from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered, et_delta_for_load, tdma_slot_for_load
+from cnet_env.sweeps import build_point, run_point
 
+PROG = "python -m training.plot"
 DEFAULT_LOADS: tuple[float, ...] = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+#: Names the scoring path in the cache key, so a cache written by another path is not reused.
+SCORER = "cnet_env.sweeps.run_point"
 
 
-def simulate_baselines(config: ConsensusConfig, loads: list[float], *, n_copies: int, rel_stderr: float, seed: int
+def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float, ...], *, n_copies: int,
+                       rel_stderr: float, seed: int, max_steps: int = 1_000_000, progress: bool = False
                        ) -> list[dict[str, Any]]:
-    """Evaluate TT/TDMA, ET/ALOHA and ET with carrier sense (on ALOHA) at each nominal load.
+    """Build and score TT/TDMA, ET/ALOHA and ET with carrier sense (on ALOHA) at each nominal load.
 
     :param config: the system (N, τ, dt; the channel is set per baseline)
     :param loads: nominal loads ρ (TDMA only for ρ <= 1; ET only where τ/ρ > dt)
     :param n_copies: copies per evaluation
     :param rel_stderr: target relative standard error
     :param seed: evaluation seed
-    :return: one record per (policy, nominal load): ``policy``, ``nominal_load``, parameter, the result's fields
+    :param max_steps: cap on the steps per copy
+    :param progress: draw a bar over the baselines on stderr
+    :return: one :func:`~cnet_env.sweeps.run_point` record per (policy, nominal load), with ``policy`` the label
+        (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
     """
-    aloha = dataclasses.replace(config, mac="aloha")
-    records = []
+    from tqdm.auto import tqdm
+
+    jobs = []
     for rho in loads:
         if rho <= 1.0:
-            slot = tdma_slot_for_load(rho, config.tau, config.dt)
-            tdma = dataclasses.replace(config, mac="tdma", slot=slot)
-            result = evaluate(TimeTriggered(), tdma, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr)
-            records.append({"policy": "TT/TDMA", "nominal_load": rho, "slot": slot, **result.as_dict()})
+            jobs.append(("TT/TDMA", "tt", "tdma", rho))
         if config.tau / rho > config.dt:
-            delta = et_delta_for_load(rho, config.n_agents, config.tau, config.dt)
-            for name, policy in (("ET/ALOHA", EventTriggered(delta)), ("ET-CS/ALOHA", EventTriggeredCarrierSense(delta))):
-                result = evaluate(policy, aloha, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr)
-                records.append({"policy": name, "nominal_load": rho, "delta": delta, **result.as_dict()})
+            jobs += [("ET/ALOHA", "et", "aloha", rho), ("ET-CS/ALOHA", "et_cs", "aloha", rho)]
+    records = []
+    for label, policy, mac, rho in tqdm(jobs, desc="baselines", unit="pt", disable=not progress, file=sys.stderr):
+        # the learned policy lives on its grid: the baselines are scored on the same grid
+        point = build_point(policy, mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True)
+        with cli.EvaluationProgress(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
+            record = run_point(point, seed=seed, target_rel_stderr=rel_stderr, n_copies=n_copies,
+                               max_steps=max_steps, **cli.progress_kwargs(run_point, bar))
+        cli.warn_if_imprecise(PROG, f"{label} at nominal load {rho:g}", record["normalized_cost"], record["stderr"],
+                              rel_stderr)
+        records.append(cli.jsonable({**record, "policy": label, "nominal_load": rho}))
     return records
 
 
-def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float], *, n_copies: int, rel_stderr: float,
-                     seed: int) -> list[dict[str, Any]]:
+def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | tuple[float, ...], *, n_copies: int,
+                     rel_stderr: float, seed: int, max_steps: int = 1_000_000, progress: bool = False
+                     ) -> list[dict[str, Any]]:
     """:func:`simulate_baselines`, reusing ``path`` when it holds the same settings."""
-    key = {"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
-           "n_copies": n_copies, "rel_stderr": rel_stderr, "seed": seed}
+    key = cli.jsonable({"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
+                        "n_copies": n_copies, "rel_stderr": rel_stderr, "seed": seed, "max_steps": max_steps,
+                        "scorer": SCORER})
     if path.exists():
-        cached = json.loads(path.read_text())
-        if cached.get("key") == key:
-            return cached["records"]
-    records = simulate_baselines(config, loads, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed)
-    path.write_text(json.dumps({"key": key, "records": records}, indent=2, default=float))
+        try:
+            cached = cli.read_json(path, keys=("key", "records"))
+        except cli.DamagedFileError as exc:
+            cli.warn(PROG, f"{exc}; simulating the baselines again")
+        else:
+            if cached["key"] == key:
+                return cached["records"]
+    records = simulate_baselines(config, loads, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
+                                 max_steps=max_steps, progress=progress)
+    cli.write_json(path, {"key": key, "records": records})
     return records
 
 
@@ -103,7 +122,8 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
             label="ET/ALOHA, Theorem 4")
     styles = {"TT/TDMA": ("o", "tab:blue"), "ET/ALOHA": ("s", "tab:red"), "ET-CS/ALOHA": ("^", "tab:green")}
     for name, (marker, colour) in styles.items():
-        pts = sorted((r["load"], r["normalized_cost"], r["stderr"]) for r in baselines if r["policy"] == name)
+        pts = sorted(p for p in ((r["load"], r["normalized_cost"], r["stderr"]) for r in baselines
+                                 if r["policy"] == name) if None not in p)  # null: no finite value to plot
         if pts:
             x, y, e = map(np.array, zip(*pts))
             ax.errorbar(x, y, yerr=e, marker=marker, color=colour, ls=":", lw=0.8, ms=4, capsize=2,
@@ -112,8 +132,11 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
     markers = {True: "*", False: "P"}
     colours = iter(["black", "tab:purple", "tab:orange", "tab:brown", "tab:gray", "tab:olive"])
     for features, deterministic in groups:
-        pts = sorted((r["load"], r["normalized_cost"], r["stderr"], r["comm_cost"]) for r in learned
-                     if r.get("features", "?") == features and r["deterministic"] == deterministic)
+        pts = sorted(p for p in ((r["load"], r["normalized_cost"], r["stderr"], r["comm_cost"]) for r in learned
+                                 if r.get("features", "?") == features and r["deterministic"] == deterministic)
+                     if None not in p)
+        if not pts:
+            continue
         x, y, e, lam = map(np.array, zip(*pts))
         ax.errorbar(x, y, yerr=e, marker=markers[deterministic], color=next(colours), ls="-", lw=1.0,
                     ms=9 if deterministic else 7, capsize=2,
@@ -142,43 +165,75 @@ def write_points(stem: Path, learned: list[dict[str, Any]], baselines: list[dict
                      "value": r["comm_cost"], "load": r["load"], "normalized_cost": r["normalized_cost"],
                      "stderr": r["stderr"], "loss_rate": r["loss_rate"]})
     for r in baselines:
-        parameter = "slot" if "slot" in r else "delta"
+        parameter = "slot" if r.get("slot") is not None else "delta"
         rows.append({"policy": r["policy"], "parameter": parameter, "value": r[parameter], "load": r["load"],
                      "normalized_cost": r["normalized_cost"], "stderr": r["stderr"], "loss_rate": r["loss_rate"]})
-    stem.with_suffix(".json").write_text(json.dumps(rows, indent=2, default=float))
+    rows = cli.jsonable(rows)
+    cli.write_json(stem.with_suffix(".json"), rows)
     with open(stem.with_suffix(".csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["policy"])
         writer.writeheader()
         writer.writerows(rows)
 
 
+@dataclass
+class PlotArgs:
+    """Plot the cost-versus-load plane of a sweep beside the baselines."""
+
+    sweep: tuple[str, ...]
+    """Sweep folder(s) (with sweep.json from training.sweep)."""
+    output: str | None = None
+    """PNG path (default: FIRST_SWEEP/cost_vs_load.png)."""
+    loads: tuple[float, ...] = DEFAULT_LOADS
+    """Nominal loads ρ of the baselines."""
+    n_copies: int = 128
+    """Copies per baseline evaluation."""
+    rel_stderr: float = 0.005
+    """Target relative standard error of each baseline."""
+    max_steps: int = 1_000_000
+    """Cap on the steps per copy of each baseline (a warning says when one stopped there before its target)."""
+    seed: int = 12345
+    """Seed of the baseline evaluations."""
+    ymax: float = 5.0
+    """Upper limit of the cost axis."""
+    progress: bool = True
+    """Draw a progress bar over the baselines on stderr."""
+
+
 def main(argv: list[str] | None = None) -> Path:
-    """Command-line entry point (``python -m training.plot --sweep DIR``)."""
-    parser = argparse.ArgumentParser(description="Plot the cost-versus-load plane of a sweep beside the baselines.")
-    parser.add_argument("--sweep", required=True, nargs="+", help="sweep folder(s) (with sweep.json from training.sweep)")
-    parser.add_argument("--output", default=None, help="PNG path (default: FIRST_SWEEP/cost_vs_load.png)")
-    parser.add_argument("--loads", type=float, nargs="+", default=list(DEFAULT_LOADS), help="baseline loads ρ")
-    parser.add_argument("--n-copies", type=int, default=128, help="copies per baseline evaluation")
-    parser.add_argument("--rel-stderr", type=float, default=0.005, help="target relative standard error")
-    parser.add_argument("--seed", type=int, default=12345, help="seed of the baseline evaluations")
-    parser.add_argument("--ymax", type=float, default=5.0, help="upper limit of the cost axis")
-    args = parser.parse_args(argv)
+    """Command-line entry point (``python -m training.plot --sweep DIR``).
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: the PNG written
+    """
+    args = cli.parse(PlotArgs, argv, prog=PROG, description=PlotArgs.__doc__)
+    cli.one_line_warnings(PROG)
+    if args.n_copies < 2:
+        cli.error(PROG, f"--n-copies must be an integer >= 2, got {args.n_copies}")
+    if not args.rel_stderr > 0:
+        cli.error(PROG, f"--rel-stderr must be > 0, got {args.rel_stderr}")
+    if not args.loads or any(not rho > 0 for rho in args.loads):
+        cli.error(PROG, f"--loads must be one or more loads > 0, got {list(args.loads)}")
     sweeps = [Path(folder) for folder in args.sweep]
-    learned = [record for folder in sweeps for record in json.loads((folder / "sweep.json").read_text())]
-    for record in learned:
-        if "features" not in record:  # records written before the field existed: read it from the run
-            config_path = Path(record["run_dir"]) / "config.json"
-            record["features"] = json.loads(config_path.read_text())["train"].get("features", "raw")
+    try:
+        learned = [record for folder in sweeps for record in cli.read_json(folder / "sweep.json")]
+        for record in learned:
+            if "features" not in record:  # records written before the field existed: read it from the run
+                config_path = Path(record["run_dir"]) / "config.json"
+                record["features"] = cli.read_json(config_path, keys=("train",))["train"].get("features", "raw")
+    except (FileNotFoundError, cli.DamagedFileError) as exc:
+        cli.error(PROG, str(exc), usage=False)
     if not learned:
-        raise ValueError(f"{[str(f / 'sweep.json') for f in sweeps]} hold no records")
+        cli.error(PROG, f"{[str(f / 'sweep.json') for f in sweeps]} hold no records")
     config = ConsensusConfig.from_kwargs(**learned[0]["config"])
     systems = {(r["config"]["n_agents"], r["config"]["tau"], r["config"]["dt"]) for r in learned}
     if len(systems) > 1:
-        raise ValueError(f"the sweeps are of different systems (N, τ, dt): {sorted(systems)}")
+        cli.error(PROG, f"the sweeps are of different systems (N, τ, dt): {sorted(systems)}")
     output = Path(args.output) if args.output else sweeps[0] / "cost_vs_load.png"
     output.parent.mkdir(parents=True, exist_ok=True)
     baselines = cached_baselines(output.with_name("baselines.json"), config, args.loads, n_copies=args.n_copies,
-                                 rel_stderr=args.rel_stderr, seed=args.seed)
+                                 rel_stderr=args.rel_stderr, seed=args.seed, max_steps=args.max_steps,
+                                 progress=args.progress)
     plot_plane(output, config, learned, baselines, args.ymax)
     write_points(output.with_suffix(""), learned, baselines)
     print(f"wrote {output} and {output.with_suffix('.csv')}")

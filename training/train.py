@@ -6,7 +6,8 @@ environment is :class:`cnet_env.vec_env.ConsensusVecEnv` (R copies × N agents i
 
     ConsensusVecEnv → VecMonitor (raw episode returns) → VecObsTransform (features) → VecScaleReward → VecNormalize
 
-Usage (every field of :class:`TrainConfig` is a flag; ``--help`` lists them with their docs)::
+Usage (every field of :class:`TrainConfig`, and of the system it holds, is a flag; ``--help`` lists them with
+their docs)::
 
     python -m training.train --n-agents 2 --mac aloha --comm-cost 0.02 --total-timesteps 2000000 \
         --output-dir runs/aloha_l0.02
@@ -16,85 +17,117 @@ Usage (every field of :class:`TrainConfig` is a flag; ``--help`` lists them with
 A run folder holds ``config.json`` (this config and the env's), ``tb/`` (TensorBoard), ``checkpoints/``
 (periodic: model, VecNormalize statistics and a progress JSON; ``latest.json`` names the newest complete one),
 ``final/`` (the same for the end of training) and ``summary.json`` (timings, including the environment's share
-of the wall time). SIGINT/SIGTERM stop training at the next step and save a checkpoint first.
+of the wall time). SB3 trains in whole rollouts of ``n_steps·R·N`` agent-steps, so a run ends at the first
+multiple of that at or past ``--total-timesteps``.
+
+Exit status: 0 when training is complete; 2 for a usage error (a bad value, a folder that already holds a run,
+a damaged file, named in the message); after SIGINT or SIGTERM, training stops at the next step, a checkpoint is
+saved and the status is 130 (SIGINT) or 143 (SIGTERM), so a script can tell an interrupted run from a finished
+one (``--resume`` continues it). A second signal stops at once, without a checkpoint.
 """
 
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
-import inspect
-import json
 import math
 import os
-import shutil
 import signal
 import sys
-import tempfile
 import time
-import types
-import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
 
+from cnet_env import cli
+from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.vec_env import FEATURE_MAPS, ConsensusVecEnv, VecObsTransform, feature_map
+from training.checkpoints import (
+    is_intact,
+    latest_checkpoint,
+    load_model,
+    load_vec_normalize,
+    read_progress,
+    remove_partial_snapshots,
+    remove_run,
+    run_artefacts,
+    save_checkpoint,
+    save_snapshot,
+)
+
+__all__ = ["TrainConfig", "RunFolderError", "train", "parse_config", "run_command", "main", "latest_checkpoint",
+           "save_snapshot", "make_env", "cost_normalization", "planned_timesteps"]
+
+PROG = "python -m training.train"
 
 #: Fields that may differ from the saved config when a run is resumed (everything else must match).
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
     {"total_timesteps", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads", "resume",
-     "output_dir", "eval_after", "eval_copies", "eval_rel_stderr"}
+     "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps"}
 )
 ALGOS: tuple[str, ...] = ("ppo", "a2c")
+#: Exit status of a run stopped by a signal: 128 + the signal's number (130 for SIGINT, 143 for SIGTERM).
+SIGNAL_EXIT_BASE = 128
+
+
+def cost_normalization(config: ConsensusConfig) -> float:
+    """τN(N−1), the factor between the cost rate J and the normalised cost of the paper's plots.
+
+    :param config: the system
+    :return: ``tau * n_agents * (n_agents - 1)``
+    """
+    n = config.n_agents
+    return config.tau * n * (n - 1)
+
+
+def default_system() -> ConsensusConfig:
+    """The system trained by default: :class:`~cnet_env.config.ConsensusConfig` with N = 2 agents and
+    2000-step episodes (every other field at its default)."""
+    return ConsensusConfig(n_agents=2, max_cycles=2000)
+
+
+class RunFolderError(Exception):
+    """The output folder does not fit the request: it holds a run (and neither ``--resume`` nor ``--overwrite``
+    was given), or ``--resume`` finds no run, no checkpoint, or a config that differs in a fixed field."""
 
 
 @dataclass
 class TrainConfig:
     """Everything a training run depends on; the command line overrides any field (``--field-name``)."""
 
-    # ---- the system (see cnet_env.config.ConsensusConfig)
-    n_agents: int = 2
-    """Number of agents N (>= 2)."""
-    mac: str = "aloha"
-    """Channel: tdma, aloha, slotted_aloha, bernoulli or ideal."""
-    tau: float = 0.1
-    """Transmission time τ (a whole number of steps of dt)."""
-    dt: float = 0.01
-    """Decision period dt."""
-    slot: float | None = None
-    """TDMA slot length (None: τ)."""
-    loss_prob: float = 0.1
-    """Loss probability of the bernoulli channel."""
-    comm_cost: float = 0.0
-    """Communication penalty λ >= 0 per transmission started (sets the learned policy's load)."""
-    max_cycles: int = 2000
-    """Episode length in steps; all copies truncate together (then SB3 bootstraps from the value function)."""
+    # ---- the system
+    env: Annotated[ConsensusConfig, Flat] = field(default_factory=default_system)
+    """The system (cnet_env.config.ConsensusConfig; every field of it is a flag). Here N defaults to 2 and
+    max_cycles, the episode length, to 2000 steps: all copies truncate together, then SB3 bootstraps from the
+    value function. comm_cost (λ) sets the learned policy's load."""
 
     # ---- the run
     n_copies: int = 64
     """Copies R of the system stepped together; PPO sees R·N sub-environments."""
     total_timesteps: int = 2_000_000
-    """Training budget in agent-steps (SB3 timesteps: one per sub-environment per step)."""
+    """Training budget in agent-steps (SB3 timesteps: one per sub-environment per step), rounded up to whole
+    rollouts of n_steps·R·N."""
     seed: int = 0
     """Seed of everything: the environment's streams, torch, and SB3's sampling."""
     output_dir: str = "runs/train"
     """Run folder (config, TensorBoard logs, checkpoints, final model)."""
     resume: bool = False
     """Continue the run in output_dir from its latest checkpoint (model, VecNormalize stats, num_timesteps)."""
+    overwrite: bool = False
+    """Delete the run already in output_dir and start a new one (without it, such a folder is refused)."""
     checkpoint_every: int = 1_000_000
     """Save a checkpoint after every this many agent-steps (0: only at the end and on interruption)."""
     keep_checkpoints: int = 2
     """Number of most recent checkpoints kept on disk."""
     progress_bar: bool = True
-    """Show a tqdm progress bar."""
+    """Show tqdm progress bars (training, final evaluation) on stderr."""
     torch_threads: int = 2
     """torch.set_num_threads: on an idle 2-core machine 2 threads trained ~10 % faster than 1 (42.6k/43.9k vs
     36.8k/40.5k agent-steps/s, 64 copies); use 1 when other jobs share the cores."""
@@ -144,21 +177,26 @@ class TrainConfig:
 
     # ---- evaluation at the end
     eval_after: bool = True
-    """Evaluate the final policy with cnet_env.evaluation.evaluate and write final/evaluation.json."""
+    """Evaluate the final policy with cnet_env.evaluation.evaluate and write final/evaluation.json (after a session
+    that trained; a --resume with nothing left to train evaluates only if --eval-after is given)."""
     eval_copies: int = 64
     """Copies used by that evaluation."""
     eval_rel_stderr: float = 0.01
     """Target relative standard error of that evaluation."""
+    eval_max_steps: int = 200_000
+    """Cap on the steps per copy of that evaluation (a warning says when it stopped before its target)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.env, ConsensusConfig):
+            raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
         if self.features not in FEATURE_MAPS:
             raise ValueError(f"features must be one of {FEATURE_MAPS}, got {self.features!r}")
         if self.time_cap is not None and not self.time_cap > 0:
             raise ValueError(f"time_cap must be > 0 or None, got {self.time_cap}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-        for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "keep_checkpoints", "torch_threads",
-                     "eval_copies"):
+        for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "keep_checkpoints",
+                     "torch_threads", "eval_copies", "eval_max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.checkpoint_every < 0:
@@ -171,118 +209,129 @@ class TrainConfig:
             raise ValueError(f"init_transmit_prob must be in (0, 1) or None, got {self.init_transmit_prob}")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"reward_scale must be > 0 or None, got {self.reward_scale}")
+        if not self.eval_rel_stderr > 0:
+            raise ValueError(f"eval_rel_stderr must be > 0, got {self.eval_rel_stderr}")
+        if self.resume and self.overwrite:
+            raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
+                             "--overwrite deletes it")
         self.net_arch = tuple(int(size) for size in self.net_arch)
-        self.env_config()  # validate the system's fields now
 
-    def env_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of :class:`~cnet_env.config.ConsensusConfig` (and ConsensusVecEnv)."""
-        return {name: getattr(self, name) for name in
-                ("n_agents", "mac", "tau", "dt", "slot", "loss_prob", "comm_cost", "max_cycles")}
-
-    def env_config(self) -> ConsensusConfig:
-        """The validated :class:`~cnet_env.config.ConsensusConfig` of the system."""
-        return ConsensusConfig.from_kwargs(**self.env_kwargs())
+    @property
+    def rollout_timesteps(self) -> int:
+        """Agent-steps of one rollout: ``n_steps·R·N`` (SB3 collects whole rollouts)."""
+        return self.n_steps * self.n_copies * self.env.n_agents
 
     def effective_reward_scale(self) -> float:
         """``reward_scale``, or 1/(τN(N−1)dt) where it is None."""
         if self.reward_scale is not None:
             return float(self.reward_scale)
-        return 1.0 / (self.tau * self.n_agents * (self.n_agents - 1) * self.dt)
+        return 1.0 / (cost_normalization(self.env) * self.env.dt)
+
+    def replace_env(self, **changes: Any) -> TrainConfig:
+        """A copy with some fields of the system changed, e.g. ``cfg.replace_env(comm_cost=0.04)``."""
+        return dataclasses.replace(self, env=ConsensusConfig(**{**config_kwargs(self.env), **changes}))
 
     def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict of the fields."""
-        out = dataclasses.asdict(self)
-        out["net_arch"] = list(self.net_arch)
-        return out
+        """A JSON-ready dict of the fields; ``env`` is the system's constructor keywords."""
+        out: dict[str, Any] = {"env": config_kwargs(self.env, exclude=tuple(HIDDEN_CONFIG_FIELDS))}
+        out.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "env")
+        return cli.jsonable(out)
+
+    @classmethod
+    def from_flat(cls, **kwargs: Any) -> TrainConfig:
+        """Build from keywords where the system's fields stand beside the run's (``n_agents=2, n_copies=4``).
+
+        :param kwargs: fields of this class and of :class:`~cnet_env.config.ConsensusConfig`
+        :return: the config
+        """
+        env_names = {f.name for f in dataclasses.fields(ConsensusConfig) if f.init}
+        own = {f.name for f in dataclasses.fields(cls)}
+        env = {k: kwargs.pop(k) for k in list(kwargs) if k in env_names and k not in own}
+        if "env" in kwargs and env:
+            raise TypeError(f"give the system either as env= or as its fields {sorted(env)}, not both")
+        if "env" not in kwargs:
+            kwargs["env"] = ConsensusConfig(**{**config_kwargs(default_system()), **env})
+        if "net_arch" in kwargs:
+            kwargs["net_arch"] = tuple(kwargs["net_arch"])
+        unknown = sorted(set(kwargs) - own)
+        if unknown:
+            raise TypeError(f"unknown TrainConfig field(s) {unknown}")
+        return cls(**kwargs)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> TrainConfig:
-        """Rebuild from :meth:`to_json` output (unknown keys are an error)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig field(s) {unknown}")
+        """Rebuild from :meth:`to_json` output, or from the flat layout of earlier versions.
+
+        Earlier ``config.json`` files list the system's fields (``n_agents``, ``mac``, …) beside the run's; they
+        are moved into ``env``. A config without ``features`` predates that field, when the network saw the raw
+        observation: it gets ``features="raw"``.
+
+        :param data: the ``"train"`` entry of a run's ``config.json``
+        :return: the config
+        :raises ValueError: for unknown fields or invalid values
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"expected an object of TrainConfig fields, got {type(data).__name__}")
         data = dict(data)
-        if "net_arch" in data:
-            data["net_arch"] = tuple(data["net_arch"])
-        return cls(**data)
+        data.setdefault("features", "raw")
+        env = data.pop("env", None)
+        if env is not None:
+            if not isinstance(env, dict):
+                raise ValueError(f"env must be an object of ConsensusConfig fields, got {type(env).__name__}")
+            data["env"] = ConsensusConfig.from_kwargs(**env)
+        try:
+            return cls.from_flat(**data)
+        except TypeError as exc:
+            raise ValueError(str(exc)) from exc
+
+
+def read_run_config(run_dir: Path) -> TrainConfig:
+    """The :class:`TrainConfig` saved in ``run_dir/config.json``.
+
+    :param run_dir: the run folder
+    :return: the config
+    :raises FileNotFoundError: if there is no ``config.json``
+    :raises DamagedFileError: naming the file if it is damaged or holds an invalid config
+    """
+    path = run_dir / "config.json"
+    data = cli.read_json(path, keys=("train",))
+    try:
+        return TrainConfig.from_json(data["train"])
+    except (ValueError, TypeError) as exc:
+        raise DamagedFileError(path, f"does not hold a valid training config: {exc}") from exc
+
+
+def planned_timesteps(start: int, total: int, rollout: int) -> int:
+    """The agent-step count at which SB3's ``learn`` stops: whole rollouts from ``start`` until ``total`` is reached.
+
+    :param start: the model's count at the start of the session
+    :param total: the budget (``--total-timesteps``)
+    :param rollout: agent-steps per rollout
+    :return: ``start + ceil((total − start) / rollout)·rollout`` (``start`` if nothing is left)
+    """
+    remaining = max(0, total - start)
+    return start + math.ceil(remaining / rollout) * rollout
 
 
 # ======================================================================================== command line
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each field of a dataclass (read from its source, as tyro does).
-
-    :param cls: the dataclass
-    :return: ``{field name: docstring}``
-    """
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for node, following in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
-                and isinstance(following.value.value, str)):
-            docs[node.target.id] = " ".join(following.value.value.split())
-    return docs
-
-
-def _optional(kind: Any) -> tuple[Any, bool]:
-    """``(inner type, True)`` for ``X | None``, else ``(kind, False)``."""
-    args = typing.get_args(kind)
-    if (typing.get_origin(kind) in (typing.Union, types.UnionType)) and type(None) in args:
-        inner = [a for a in args if a is not type(None)]
-        return inner[0], True
-    return kind, False
-
-
-def _parse_optional(inner: type):
-    def parse(text: str):
-        return None if text.lower() == "none" else inner(text)
-
-    parse.__name__ = f"{inner.__name__}_or_none"
-    return parse
-
-
-def build_parser(cls: type = TrainConfig, description: str | None = None) -> argparse.ArgumentParser:
-    """An argparse parser with one ``--field-name`` option per field of ``cls``, defaults suppressed.
-
-    Only the options given on the command line appear in the parsed namespace, so a resumed run can tell
-    explicit overrides from defaults.
-
-    :param cls: the config dataclass
-    :param description: the parser's description
-    :return: the parser
-    """
-    parser = argparse.ArgumentParser(description=description, argument_default=argparse.SUPPRESS,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    docs = field_docs(cls)
-    hints = typing.get_type_hints(cls)
-    defaults = cls()
-    for f in dataclasses.fields(cls):
-        kind, optional = _optional(hints[f.name])
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(defaults, f.name)
-        help_text = f"{docs.get(f.name, '')} (default: {default})".replace("%", "%%")
-        if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text)
-        elif typing.get_origin(kind) is tuple:
-            parser.add_argument(flag, type=typing.get_args(kind)[0], nargs="+", help=help_text)
-        else:
-            parser.add_argument(flag, type=_parse_optional(kind) if optional else kind, help=help_text)
-    return parser
-
-
-def parse_config(argv: list[str] | None = None) -> tuple[TrainConfig, set[str]]:
-    """Parse the command line into a config.
+def parse_config(argv: list[str] | None = None) -> TrainConfig:
+    """Parse the command line into a config; with ``--resume``, the saved config's values are the defaults.
 
     :param argv: arguments (default ``sys.argv[1:]``)
-    :return: the config and the names of the fields given explicitly
+    :return: the config
+    :raises RunFolderError: ``--resume`` without a saved ``config.json``
+    :raises DamagedFileError: if that file is damaged
     """
-    namespace = build_parser(TrainConfig, __doc__.split("\n\n")[0]).parse_args(argv)
-    given = vars(namespace)
-    if "net_arch" in given:
-        given["net_arch"] = tuple(given["net_arch"])
-    return TrainConfig(**given), set(given)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    description = __doc__.split("\n\n")[0]
+    cfg = cli.parse(TrainConfig, argv, prog=PROG, description=description)
+    if not cfg.resume:
+        return cfg
+    config_path = Path(cfg.output_dir) / "config.json"
+    if not config_path.exists():
+        raise RunFolderError(f"--resume: {config_path} does not exist, so {cfg.output_dir} holds no run to continue")
+    saved = read_run_config(Path(cfg.output_dir))
+    return cli.parse(TrainConfig, argv, prog=PROG, description=description, default=saved)
 
 
 # ======================================================================================== environment
@@ -338,62 +387,13 @@ def make_env(cfg: TrainConfig) -> tuple[ConsensusVecEnv, VecNormalize]:
     :param cfg: the run's config
     :return: ``(raw ConsensusVecEnv, VecNormalize at the top of the stack)``
     """
-    raw = ConsensusVecEnv(cfg.n_copies, **cfg.env_kwargs())
+    raw = ConsensusVecEnv(cfg.n_copies, **config_kwargs(cfg.env))
     monitored = VecMonitor(raw)
     transform = feature_map(cfg.features, raw.config, cfg.time_cap)
     featured = monitored if transform is None else VecObsTransform(monitored, transform)
     scaled = VecScaleReward(featured, cfg.effective_reward_scale())
     normalized = VecNormalize(scaled, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma)
     return raw, normalized
-
-
-# ======================================================================================== checkpoints
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float))
-    os.replace(tmp, path)
-
-
-def save_snapshot(folder: Path, model, vec_normalize, progress: dict[str, Any]) -> Path:
-    """Save model, VecNormalize statistics and a progress JSON into ``folder``, atomically.
-
-    Everything is written into a temporary sibling folder which is then renamed, so an interruption never
-    leaves a half-written snapshot under the final name.
-
-    :param folder: destination
-    :param model: the SB3 model
-    :param vec_normalize: its VecNormalize wrapper
-    :param progress: JSON-ready progress record (num_timesteps, wall time, …)
-    :return: ``folder``
-    """
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".", dir=folder.parent))
-    model.save(tmp / "model.zip")
-    vec_normalize.save(str(tmp / "vecnormalize.pkl"))
-    _write_json(tmp / "progress.json", progress)
-    if folder.exists():
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
-    return folder
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The newest complete checkpoint of a run (``checkpoints/latest.json``), or None."""
-    pointer = run_dir / "checkpoints" / "latest.json"
-    if not pointer.exists():
-        return None
-    folder = run_dir / "checkpoints" / json.loads(pointer.read_text())["folder"]
-    return folder if (folder / "model.zip").exists() else None
-
-
-def _save_checkpoint(run_dir: Path, model, vec_normalize, progress: dict[str, Any], keep: int) -> Path:
-    checkpoints = run_dir / "checkpoints"
-    folder = save_snapshot(checkpoints / f"step_{progress['num_timesteps']:012d}", model, vec_normalize, progress)
-    _write_json(checkpoints / "latest.json", {"folder": folder.name, "num_timesteps": progress["num_timesteps"]})
-    old = sorted(p for p in checkpoints.glob("step_*") if p.is_dir() and p != folder)
-    for stale in old[: max(0, len(old) - (keep - 1))]:
-        shutil.rmtree(stale, ignore_errors=True)
-    return folder
 
 
 # ======================================================================================== callbacks
@@ -416,12 +416,27 @@ class TrainingMonitor(BaseCallback):
         self.cfg, self.run_dir, self.raw_env, self.vec_normalize = cfg, run_dir, raw_env, vec_normalize
         self.previous_wall_s = previous_wall_s
         self.started = time.perf_counter()
-        self.stop_requested = False
+        #: the signal that asked training to stop (None: none came)
+        self.stop_signal: int | None = None
+        #: whether training did stop early on that request (False if it came after the last step)
+        self.stopped = False
         self.steps_at_rollout_start = 0
         self.last_checkpoint = 0
         self.rollout_s = 0.0
         self.update_s = 0.0
         self._mark = 0.0
+
+    @property
+    def stop_requested(self) -> bool:
+        """Whether a stop was requested (a signal came)."""
+        return self.stop_signal is not None
+
+    def request_stop(self, signum: int) -> None:
+        """Ask training to stop at the next step (called by the signal handler).
+
+        :param signum: the signal's number
+        """
+        self.stop_signal = signum
 
     def _on_training_start(self) -> None:
         self.steps_at_rollout_start = self.last_checkpoint = self.model.num_timesteps
@@ -449,10 +464,13 @@ class TrainingMonitor(BaseCallback):
             self.logger.record("time/rollout_share", self.rollout_s / total)
 
     def _on_step(self) -> bool:
-        return not self.stop_requested
+        if self.stop_signal is not None:
+            self.stopped = True
+            return False
+        return True
 
     def _on_training_end(self) -> None:
-        if not self.stop_requested:  # the last update is not followed by a rollout start
+        if not self.stopped:  # the last update is not followed by a rollout start
             self.update_s += time.perf_counter() - self._mark
 
     def save(self, num_timesteps: int | None = None) -> Path:
@@ -461,24 +479,26 @@ class TrainingMonitor(BaseCallback):
         progress = {"num_timesteps": int(steps), "total_timesteps": self.cfg.total_timesteps,
                     "wall_s": self.previous_wall_s + time.perf_counter() - self.started}
         self.last_checkpoint = steps
-        return _save_checkpoint(self.run_dir, self.model, self.vec_normalize, progress, self.cfg.keep_checkpoints)
+        return save_checkpoint(self.run_dir, self.model, self.vec_normalize, progress, self.cfg.keep_checkpoints)
 
 
 class TqdmProgress(BaseCallback):
-    """A tqdm bar over agent-steps (SB3's own bar also needs ``rich``, which is not a dependency here).
+    """A tqdm bar over agent-steps on stderr (SB3's own bar also needs ``rich``, which is not a dependency here).
 
-    :param total_timesteps: the run's whole budget (a resumed run starts the bar where it stopped)
+    :param total_timesteps: where the bar ends: the count at which training really stops
+        (:func:`planned_timesteps`; a resumed run starts the bar where it stopped)
     """
 
     def __init__(self, total_timesteps: int) -> None:
         super().__init__()
         self.total_timesteps = total_timesteps
+        self.bar: Any = None
 
     def _on_training_start(self) -> None:
         from tqdm.auto import tqdm
 
         self.bar = tqdm(total=self.total_timesteps, initial=self.model.num_timesteps, unit="step", unit_scale=True,
-                        mininterval=2.0, dynamic_ncols=True)
+                        mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
 
     def _on_step(self) -> bool:
         self.bar.update(self.training_env.num_envs)
@@ -488,7 +508,7 @@ class TqdmProgress(BaseCallback):
         self.bar.close()
 
 
-def _transmit_bias(model, probability: float) -> None:
+def _transmit_bias(model: BaseAlgorithm, probability: float) -> None:
     """Set the action layer's bias so that the initial policy transmits with ``probability`` per step."""
     with torch.no_grad():
         bias = model.policy.action_net.bias
@@ -497,32 +517,94 @@ def _transmit_bias(model, probability: float) -> None:
 
 
 # ======================================================================================== training
-def train(cfg: TrainConfig) -> dict[str, Any]:
+def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> TrainConfig | None:
+    """Check the output folder against the request, clear what must go; return the saved config on resume.
+
+    :raises RunFolderError: a run is there but neither resume nor overwrite was asked; resume finds no run or a
+        config that differs in a field that must not change
+    """
+    saved = None
+    if cfg.resume:
+        if not (run_dir / "config.json").exists():
+            raise RunFolderError(f"--resume: {run_dir / 'config.json'} does not exist, so {run_dir} holds no run "
+                                 "to continue")
+        saved = read_run_config(run_dir)
+        changed = sorted(f.name for f in dataclasses.fields(TrainConfig)
+                         if f.name not in RESUMABLE_FIELDS | {"env"} and getattr(cfg, f.name) != getattr(saved, f.name))
+        old_env, new_env = config_kwargs(saved.env), config_kwargs(cfg.env)
+        changed += sorted(name for name in new_env if name not in HIDDEN_CONFIG_FIELDS
+                          and old_env.get(name) != new_env[name])
+        if changed:
+            raise RunFolderError(f"--resume: {changed} differ from the saved run's config ({run_dir / 'config.json'});"
+                                 f" only {sorted(RESUMABLE_FIELDS)} may change")
+    else:
+        present = run_artefacts(run_dir)
+        if present and not cfg.overwrite:
+            raise RunFolderError(f"{run_dir} already holds a run ({', '.join(present)}); pass --resume to continue "
+                                 "it, --overwrite to replace it, or choose another --output-dir")
+        if present:
+            print(f"--overwrite: removing {', '.join(present)} from {run_dir}", file=sys.stderr)
+            remove_run(run_dir)
+    for path in remove_partial_snapshots(run_dir):
+        print(f"removed {path}, a snapshot an interrupted save left half-written", file=sys.stderr)
+    return saved
+
+
+def _evaluate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
+    """Evaluate ``final/`` (with a progress bar if ``cfg.progress_bar``); write ``final/evaluation.json``."""
+    from training.evaluate import evaluate_run
+
+    with cli.EvaluationProgress(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
+        result = evaluate_run(run_dir, which="final", n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
+                              seed=cfg.seed + 1, max_steps=cfg.eval_max_steps, progress=bar)
+    cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", result["normalized_cost"], result["stderr"],
+                          cfg.eval_rel_stderr)
+    cli.write_json(run_dir / "final" / "evaluation.json", result)
+    return result
+
+
+def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec_normalize: VecNormalize,
+                      progress: dict[str, Any], evaluate_anyway: bool) -> dict[str, Any]:
+    """A resumed run whose budget is spent: say so, make sure ``final/`` exists, evaluate only if asked."""
+    steps = int(model.num_timesteps)
+    print(f"nothing to train: {run_dir} has {steps} agent-steps, --total-timesteps is {cfg.total_timesteps}; pass "
+          "a larger --total-timesteps to train on" + ("" if evaluate_anyway else ", --eval-after to evaluate again"),
+          file=sys.stderr)
+    final = run_dir / "final"
+    if not (is_intact(final) and read_progress(final)["num_timesteps"] == steps):
+        save_snapshot(final, model, vec_normalize, progress)
+    out: dict[str, Any] = {"num_timesteps": steps, "trained_timesteps": 0, "nothing_to_train": True,
+                           "interrupted": False}
+    summary_path = run_dir / "summary.json"
+    summary: dict[str, Any] = cli.read_json(summary_path) if summary_path.exists() else {"num_timesteps": steps}
+    if evaluate_anyway:
+        summary["evaluation"] = out["evaluation"] = _evaluate_final(cfg, run_dir)
+        cli.write_json(summary_path, summary)
+    elif not summary_path.exists():
+        cli.write_json(summary_path, summary)
+    return {**out, "exit_status": 0}
+
+
+def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
     """Train (or resume) one run; return its summary (also written to ``summary.json``).
 
     :param cfg: the run's config
-    :return: the summary: num_timesteps, wall and env times, the env's share, the final evaluation if any
+    :param evaluate_if_nothing_trained: evaluate ``final/`` again when a resumed run has nothing left to train
+        (the command line sets it when ``--eval-after`` is given explicitly)
+    :return: the summary: num_timesteps, wall and env times, the env's share, the final evaluation if any;
+        ``interrupted`` and ``exit_status`` (0, or 128 + the signal's number after SIGINT/SIGTERM)
+    :raises RunFolderError: see :func:`_prepare_run_dir`
+    :raises DamagedFileError: a file of the run folder is damaged (named in the message)
     """
     run_dir = Path(cfg.output_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    _prepare_run_dir(cfg, run_dir)
+    checkpoint = latest_checkpoint(run_dir) if cfg.resume else None
+    if cfg.resume and checkpoint is None:
+        raise RunFolderError(f"--resume: no complete checkpoint under {run_dir / 'checkpoints'}")
     torch.set_num_threads(cfg.torch_threads)
     algo_class = {"ppo": PPO, "a2c": A2C}[cfg.algo]
-
-    # ---- resume or start: the config on disk is the run's identity
-    checkpoint = latest_checkpoint(run_dir) if cfg.resume else None
-    config_path = run_dir / "config.json"
-    if cfg.resume and checkpoint is None:
-        raise FileNotFoundError(f"--resume: no checkpoint under {run_dir / 'checkpoints'}")
-    if cfg.resume:
-        saved = TrainConfig.from_json(json.loads(config_path.read_text())["train"])
-        changed = sorted(f.name for f in dataclasses.fields(TrainConfig)
-                         if f.name not in RESUMABLE_FIELDS and getattr(cfg, f.name) != getattr(saved, f.name))
-        if changed:
-            raise ValueError(f"resume: {changed} differ from the saved run's config; only {sorted(RESUMABLE_FIELDS)} "
-                             "may change")
-    if not cfg.resume and (run_dir / "checkpoints").exists():
-        raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or choose another output_dir")
-    _write_json(config_path, {"train": cfg.to_json(), "env": dataclasses.asdict(cfg.env_config())})
+    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
 
     # ---- environment
     raw_env, vec_normalize = make_env(cfg)
@@ -543,98 +625,122 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if cfg.init_transmit_prob is not None:
             _transmit_bias(model, cfg.init_transmit_prob)
         previous_wall = 0.0
+        progress: dict[str, Any] = {"num_timesteps": 0}
     else:
-        vec_normalize = VecNormalize.load(str(checkpoint / "vecnormalize.pkl"), vec_normalize.venv)
+        progress = read_progress(checkpoint)
+        vec_normalize = load_vec_normalize(checkpoint / "vecnormalize.pkl", vec_normalize.venv)
         timer = VecStepTimer(vec_normalize)
-        model = algo_class.load(checkpoint / "model.zip", env=timer, device="cpu",
-                                tensorboard_log=str(run_dir / "tb"))
-        progress = json.loads((checkpoint / "progress.json").read_text())
+        model = load_model(algo_class, checkpoint / "model.zip", env=timer, device="cpu",
+                           tensorboard_log=str(run_dir / "tb"))
         if model.num_timesteps != progress["num_timesteps"]:
-            raise RuntimeError(f"checkpoint {checkpoint}: model has {model.num_timesteps} steps, progress.json says "
-                               f"{progress['num_timesteps']}")
+            raise DamagedFileError(checkpoint / "progress.json", f"says {progress['num_timesteps']} agent-steps, the "
+                                   f"model beside it has {model.num_timesteps}")
         resume_seed = int(np.random.SeedSequence([cfg.seed, model.num_timesteps]).generate_state(1)[0])
         model.set_random_seed(resume_seed)
         previous_wall = float(progress.get("wall_s", 0.0))
 
+    start_steps = int(model.num_timesteps)
+    remaining = max(0, cfg.total_timesteps - start_steps)
+    if remaining == 0:
+        return _nothing_to_train(cfg, run_dir, model, vec_normalize, progress, evaluate_if_nothing_trained)
+
     # ---- learn, with a graceful stop on SIGINT/SIGTERM
     monitor = TrainingMonitor(cfg, run_dir, raw_env, vec_normalize, previous_wall)
-    callbacks = [monitor, TqdmProgress(cfg.total_timesteps)] if cfg.progress_bar else [monitor]
+    end_steps = planned_timesteps(start_steps, cfg.total_timesteps, cfg.rollout_timesteps)
+    callbacks = [monitor, TqdmProgress(end_steps)] if cfg.progress_bar else [monitor]
 
-    def request_stop(signum, frame):  # noqa: ARG001
-        monitor.stop_requested = True
+    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        if monitor.stop_requested:  # a second signal: stop now, without a checkpoint
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        monitor.request_stop(signum)
 
     handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    start_steps = model.num_timesteps
-    remaining = max(0, cfg.total_timesteps - start_steps)
     started = time.perf_counter()
     try:
-        if remaining:
-            model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=checkpoint is None,
-                        tb_log_name="run")
+        model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=checkpoint is None,
+                    tb_log_name="run")
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
     wall = time.perf_counter() - started
+    exit_status = 0 if monitor.stop_signal is None else SIGNAL_EXIT_BASE + monitor.stop_signal
 
-    if monitor.stop_requested:
+    if monitor.stopped:
         # the weights have learned only from the steps before the interrupted rollout
         model.num_timesteps = monitor.steps_at_rollout_start
         folder = monitor.save(monitor.steps_at_rollout_start)
-        print(f"interrupted: checkpoint {folder} at {model.num_timesteps} steps; rerun with --resume", file=sys.stderr)
-        return {"interrupted": True, "num_timesteps": model.num_timesteps, "checkpoint": str(folder)}
+        name = signal.Signals(monitor.stop_signal).name
+        print(f"interrupted by {name}: checkpoint {folder} at {model.num_timesteps} agent-steps; rerun with --resume "
+              "to continue", file=sys.stderr)
+        return {"interrupted": True, "signal": name, "exit_status": exit_status,
+                "num_timesteps": int(model.num_timesteps), "checkpoint": str(folder)}
 
     # ---- final model, summary, evaluation
     progress = {"num_timesteps": int(model.num_timesteps), "total_timesteps": cfg.total_timesteps,
                 "wall_s": previous_wall + wall}
     save_snapshot(run_dir / "final", model, vec_normalize, progress)
     latest = latest_checkpoint(run_dir)
-    if latest is None or json.loads((latest / "progress.json").read_text())["num_timesteps"] != model.num_timesteps:
+    if latest is None or read_progress(latest)["num_timesteps"] != model.num_timesteps:
         # also a checkpoint, so that a later --resume with a larger budget continues from here
-        _save_checkpoint(run_dir, model, vec_normalize, progress, cfg.keep_checkpoints)
+        save_checkpoint(run_dir, model, vec_normalize, progress, cfg.keep_checkpoints)
     learn_s = monitor.rollout_s + monitor.update_s
     summary: dict[str, Any] = {
         "num_timesteps": int(model.num_timesteps),
+        "trained_timesteps": int(model.num_timesteps) - start_steps,
         "wall_s_this_session": wall,
         "wall_s_total": previous_wall + wall,
         "rollout_s": monitor.rollout_s,
         "update_s": monitor.update_s,
         "env_step_s": raw_env.step_seconds,
-        "env_share_of_learn": raw_env.step_seconds / learn_s if learn_s else float("nan"),
+        "env_share_of_learn": raw_env.step_seconds / learn_s if learn_s else None,
         "env_stack_step_s": timer.seconds,
-        "env_stack_share_of_learn": timer.seconds / learn_s if learn_s else float("nan"),
-        "agent_steps_per_s": (model.num_timesteps - start_steps) / wall if wall else float("nan"),
+        "env_stack_share_of_learn": timer.seconds / learn_s if learn_s else None,
+        "agent_steps_per_s": (model.num_timesteps - start_steps) / wall if wall else None,
         "torch_threads": cfg.torch_threads,
+        "interrupted": monitor.stop_requested,
     }
-    if cfg.eval_after:
-        from training.evaluate import evaluate_run
+    if monitor.stop_requested:
+        # the signal came during the last update: training is complete and saved, the evaluation is skipped
+        name = signal.Signals(monitor.stop_signal).name
+        print(f"{name} during the last update: training finished and was saved; the final evaluation was skipped "
+              "(rerun with --resume --eval-after to evaluate)", file=sys.stderr)
+        summary["signal"] = name
+    elif cfg.eval_after:
+        summary["evaluation"] = _evaluate_final(cfg, run_dir)
+    cli.write_json(run_dir / "summary.json", summary)
+    return {**summary, "exit_status": exit_status}
 
-        result = evaluate_run(run_dir, which="final", n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
-                              seed=cfg.seed + 1, max_steps=200_000)
-        _write_json(run_dir / "final" / "evaluation.json", result)
-        summary["evaluation"] = result
-    _write_json(run_dir / "summary.json", summary)
-    return summary
 
-
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Command-line entry point: parse, merge with a saved config when resuming, train.
+def run_command(argv: list[str] | None = None) -> dict[str, Any]:
+    """Parse the command line and train; usage problems exit with status 2 and a message naming the cause.
 
     :param argv: arguments (default ``sys.argv[1:]``)
-    :return: the run's summary
+    :return: the run's summary (see :func:`train`; ``exit_status`` is the command's exit status)
     """
-    cfg, given = parse_config(argv)
-    if cfg.resume:
-        config_path = Path(cfg.output_dir) / "config.json"
-        if not config_path.exists():
-            raise FileNotFoundError(f"--resume: no {config_path}")
-        saved = TrainConfig.from_json(json.loads(config_path.read_text())["train"])
-        cfg = dataclasses.replace(saved, **{name: getattr(cfg, name) for name in given})
-    summary = train(cfg)
-    print(json.dumps({k: v for k, v in summary.items() if k != "evaluation"}, indent=2, default=float))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cli.one_line_warnings(PROG)
+    try:
+        cfg = parse_config(argv)
+        # a resumed run with nothing left to train evaluates again only if --eval-after is given explicitly
+        summary = train(cfg, evaluate_if_nothing_trained=cfg.eval_after and "eval_after" in cli.given_flags(argv))
+    except (RunFolderError, DamagedFileError, FileNotFoundError) as exc:
+        cli.error(PROG, str(exc), usage=False)
+    print(cli.dumps({k: v for k, v in summary.items() if k != "evaluation"}))
     if "evaluation" in summary:
-        print(json.dumps(summary["evaluation"], indent=2, default=float))
+        print(cli.dumps(summary["evaluation"]))
     return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point (``python -m training.train``).
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: the exit status: 0 when complete, 130/143 after SIGINT/SIGTERM (a checkpoint was saved)
+    """
+    return int(run_command(argv)["exit_status"])
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,13 +1,22 @@
-"""PettingZoo faces of the simulator: the parallel env (the core with one copy) and its AEC form."""
+"""PettingZoo faces of the simulator: the parallel env (the core with one copy) and its AEC forms.
+
+Factories (also exported by :mod:`cnet_env`): :func:`parallel_env` (the parallel env), :func:`env` (the AEC
+env wrapped in PettingZoo's ``OrderEnforcingWrapper``, what PettingZoo's own environments return from
+``env()``) and :func:`raw_env` (the unwrapped AEC env, PettingZoo's ``parallel_to_aec_wrapper``).
+
+The module is not called ``env``: the function :func:`cnet_env.env` would hide it.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import COUNTER_KEYS, OBS_DIM, ConsensusCore, StepResult
@@ -16,6 +25,31 @@ from cnet_env.streams import EpisodeSeeds
 
 #: keys of every agent's info dict that count events of the whole group in the step
 GROUP_INFO_KEYS: tuple[str, ...] = COUNTER_KEYS
+
+#: keys of every agent's info dict that say what the agent itself did in the step
+AGENT_FLAG_KEYS: tuple[str, ...] = ("started", "refused", "delivered", "lost")
+
+
+def reset_group_info() -> dict[str, Any]:
+    """The group part of an info before any step: ``cost`` 0.0 and every count of :data:`GROUP_INFO_KEYS` 0.
+
+    Reset infos carry the same keys as step infos (with these values), so a wrapper that builds its info
+    layout from the reset (TorchRL's ``PettingZooWrapper`` does) keeps every key.
+    """
+    info: dict[str, Any] = {"cost": 0.0}
+    info.update(dict.fromkeys(GROUP_INFO_KEYS, 0))
+    return info
+
+
+def reset_infos(agents: list[str]) -> dict[str, dict[str, Any]]:
+    """PettingZoo-style reset infos: per agent, the keys of :func:`step_infos` with zero counts and False flags.
+
+    :param agents: agent names
+    :return: ``{agent: info}``, one dict per agent
+    """
+    template = reset_group_info()
+    template.update(dict.fromkeys(AGENT_FLAG_KEYS, False))
+    return {agent: template.copy() for agent in agents}
 
 
 def group_info(result: StepResult, copy: int) -> dict[str, Any]:
@@ -70,8 +104,8 @@ class ConsensusParallelEnv(ParallelEnv):
     N agents with dynamics dxᵢ = uᵢ dt + dvᵢ (vᵢ independent standard Brownian motions, x(0) = 0) decide every
     ``dt`` whether to broadcast their state. A packet takes τ to arrive; when a packet agent j started at s
     arrives, every other agent jumps by xⱼ(s) − xᵢ(s). The channel (``mac``) decides what starts and what is
-    lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss) or ``ideal``. Every agent
-    learns at once that a transmission started (the paper's one-bit side channel), but not whether it collided.
+    lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss), ``ideal`` or ``csma``
+    (non-persistent carrier sensing; see ``cnet_env.MAC_NAMES``). Every agent learns at once that a transmission started (the paper's one-bit side channel), but not whether it collided.
     See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time- versus Event-Triggered
     Consensus of a Single-Integrator Multi-Agent System".
 
@@ -107,8 +141,8 @@ class ConsensusParallelEnv(ParallelEnv):
 
     ## Info
     Every agent's info has ``cost`` (unpenalised step cost), group counts ``attempts``, ``starts``,
-    ``deliveries``, ``losses``, ``collisions``, ``refusals``, and its own ``started``, ``refused``,
-    ``delivered``, ``lost``.
+    ``deliveries``, ``losses``, ``collisions``, ``refusals``, ``deferrals``, and its own ``started``,
+    ``refused``, ``delivered``, ``lost``. Reset infos have the same keys (cost 0.0, counts 0, flags False).
 
     ## Starting state
     x = 0 (consensus), nothing in flight, time 0.
@@ -119,8 +153,18 @@ class ConsensusParallelEnv(ParallelEnv):
     ## Arguments
     ``n_agents`` (int ≥ 2, default 3), ``mac`` (default ``"aloha"``), ``tau`` (> 0, whole steps, default 0.1),
     ``dt`` (> 0, default 0.01), ``slot`` (TDMA slot ≥ τ, whole steps, default τ), ``loss_prob`` (bernoulli,
-    [0, 1), default 0.1), ``comm_cost`` (λ ≥ 0, default 0), ``max_cycles`` (≥ 1, default 1000),
-    ``render_mode`` (``None``, ``"human"``, ``"ansi"``, ``"rgb_array"``).
+    [0, 1), default 0.1), ``backoff`` (csma backoff window, whole steps, default τ), ``comm_cost`` (λ ≥ 0,
+    default 0), ``max_cycles`` (≥ 1, default 1000), ``render_mode`` (``None``, ``"human"``, ``"ansi"``,
+    ``"rgb_array"``). "Whole steps" allows a relative deviation of ``cnet_env.config.WHOLE_STEPS_RTOL`` = 1e-6
+    (float32 values pass); each time and the TDMA frame N·slot may span at most ``cnet_env.config.MAX_STEPS``
+    = 10⁶ steps of ``dt``. An unknown keyword raises ``TypeError`` ("got an unexpected keyword argument").
+
+    ## Making it
+    ``cnet_env.parallel_env(**kwargs)`` (this class), ``cnet_env.env(**kwargs)`` (AEC, order-enforcing),
+    ``cnet_env.raw_env(**kwargs)`` (AEC, unwrapped); with PettingZoo >= 1.27 also
+    ``pettingzoo.make("parallel", "cnet_env/Consensus-v0")``. The centralised Gymnasium view:
+    ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")`` (the ``cnet_env:`` prefix imports the package
+    first, so it works in a fresh process, e.g. a ``SubprocVecEnv`` worker; Gymnasium 1.x loads no plugins).
 
     ## Version history
     * v0: initial release.
@@ -164,12 +208,26 @@ class ConsensusParallelEnv(ParallelEnv):
         """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.streams.EpisodeSeeds`)."""
         obs = self.core.reset(seed=self._seeds.next(seed))[0]
         self.agents = self.possible_agents[:]
-        self._live_keys = dict.fromkeys(self.agents).keys()
+        # a frozenset, not a dict_keys view: the env must stay picklable (copy.deepcopy, subprocess workers)
+        self._live_keys = frozenset(self.agents)
         self._renderer.start()
-        return {a: obs[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+        return {a: obs[i] for i, a in enumerate(self.agents)}, reset_infos(self.agents)
 
-    def step(self, actions: dict[str, Any]):
-        """Advance one decision period; ``actions`` must name every live agent exactly once."""
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
+        dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
+    ]:
+        """Advance one decision period; ``actions`` must name every live agent exactly once.
+
+        :param actions: a dict ``{agent: 0 or 1}`` with one entry per live agent
+        :return: ``(observations, rewards, terminations, truncations, infos)``, each a dict keyed by agent
+        """
+        if type(actions) is not dict and not isinstance(actions, Mapping):
+            raise TypeError(
+                f"actions must be a dict keyed by agent name ({self.possible_agents}), mapping each to 0 or 1; "
+                f"got {type(actions).__name__} {actions!r}"
+            )
         if not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
         if actions.keys() != self._live_keys:
@@ -198,8 +256,18 @@ class ConsensusParallelEnv(ParallelEnv):
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
-    def render(self) -> np.ndarray | str | None:
-        """``ansi``: the last step as a text line; ``rgb_array``: an image; ``human``: prints the line."""
+    def render(self, mode: str | None = None) -> np.ndarray | str | None:
+        """``ansi``: the last step as a text line; ``rgb_array``: an image; ``human``: prints the line.
+
+        :param mode: ``None`` or the ``render_mode`` given at construction (PettingZoo fixes the mode then; the
+            argument exists for callers such as RLlib's ``ParallelPettingZooEnv`` that pass it again)
+        :return: the rendering, or ``None`` (``human``, or no render mode)
+        """
+        if mode is not None and mode != self.render_mode:
+            raise ValueError(
+                f"render mode must be None or the render_mode given at construction ({self.render_mode!r}), "
+                f"got {mode!r}; create the env with render_mode={mode!r} instead"
+            )
         if self.render_mode is None:
             import gymnasium
 
@@ -217,14 +285,38 @@ class ConsensusParallelEnv(ParallelEnv):
         """Nothing to release (rendering uses off-screen matplotlib figures)."""
 
 
+def _with_card(summary: str) -> str:
+    """A factory's docstring: its one-line summary followed by the env card (the class docstring)."""
+    card = ConsensusParallelEnv.__doc__ or ""
+    lines = card.splitlines()
+    # dedent the card's body (its first line has no indentation)
+    body = "\n".join(line[4:] if line.startswith("    ") else line for line in lines[1:])
+    return f"{summary}\n\n{lines[0]}\n{body}"
+
+
 def parallel_env(**config: Any) -> ConsensusParallelEnv:
-    """Create the PettingZoo parallel environment; keywords as in :class:`ConsensusParallelEnv`."""
+    """Create the PettingZoo parallel environment (replaced by the env card below)."""
     return ConsensusParallelEnv(**config)
 
 
-def env(**config: Any):
-    """Create the AEC form of the environment (PettingZoo's ``parallel_to_aec`` of :func:`parallel_env`)."""
-    return parallel_to_aec(parallel_env(**config))
+def raw_env(**config: Any) -> AECEnv:
+    """Create the unwrapped AEC environment (replaced by the env card below)."""
+    return parallel_to_aec_wrapper(parallel_env(**config))
 
 
-raw_env = parallel_env
+def env(**config: Any) -> AECEnv:
+    """Create the AEC environment (replaced by the env card below)."""
+    return OrderEnforcingWrapper(raw_env(**config))
+
+
+parallel_env.__doc__ = _with_card(
+    "Create the PettingZoo parallel environment, a :class:`ConsensusParallelEnv`; keywords under Arguments."
+)
+raw_env.__doc__ = _with_card(
+    "Create the unwrapped AEC form (PettingZoo's ``parallel_to_aec_wrapper`` of :func:`parallel_env`), "
+    "PettingZoo's ``raw_env`` convention; keywords under Arguments."
+)
+env.__doc__ = _with_card(
+    "Create the AEC form: PettingZoo's ``OrderEnforcingWrapper`` over :func:`raw_env` (what "
+    "``pettingzoo.utils.conversions.parallel_to_aec`` returns); keywords under Arguments."
+)

@@ -1,0 +1,65 @@
+"""How a grid answer converges as dt → 0, and what the Richardson extrapolation makes of it.
+
+Runs one system (default: ET on pure ALOHA, N = 12, ρ = 0.7, τ = 1, the continuous Δ) on grids q = τ/dt in
+``--q`` with :func:`cnet_env.evaluation.evaluate` (``grid=True``, the variance-reduced estimator) and prints
+each grid answer, the successive differences, and the first- and second-order extrapolations from every three
+consecutive grids. ``docs/continuous-time.md`` quotes its output::
+
+    python -m benchmarks.grid_convergence                      # about 2 minutes on 2 cores
+    python -m benchmarks.grid_convergence --n-agents 6 --rho 0.8 --q 12 24 48 96
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Sequence
+
+import numpy as np
+
+from cnet_env.config import ConsensusConfig
+from cnet_env.evaluation import RICHARDSON_1, RICHARDSON_2, evaluate
+from cnet_env.policies import EventTriggered, et_delta_for_load
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print the grid answers and their extrapolations.
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: exit status
+    """
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.grid_convergence", description=__doc__.split("\n")[0])
+    parser.add_argument("--n-agents", type=int, default=12)
+    parser.add_argument("--rho", type=float, default=0.7)
+    parser.add_argument("--mac", default="aloha")
+    parser.add_argument("--q", type=int, nargs="+", default=[8, 16, 32, 64, 128], help="steps per τ, ascending")
+    parser.add_argument("--n-copies", type=int, default=256)
+    parser.add_argument("--rel-stderr", type=float, default=0.001)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    delta = et_delta_for_load(args.rho, args.n_agents, 1.0)
+    print(f"ET on {args.mac}, N={args.n_agents}, rho={args.rho:g}, tau=1, Delta={delta:.6g} (continuous design)")
+    print(f"{'q':>5} {'J(dt)':>9} {'stderr':>8} {'load':>7} {'diff':>8} {'seconds':>8}")
+    values = {}
+    for i, q in enumerate(sorted(args.q)):
+        config = ConsensusConfig(n_agents=args.n_agents, mac=args.mac, tau=1.0, dt=1.0 / q)
+        started = time.perf_counter()
+        result = evaluate(EventTriggered(delta), config, grid=True, n_copies=args.n_copies, seed=args.seed + i,
+                          target_rel_stderr=args.rel_stderr)
+        values[q] = result.normalized_cost
+        coarser = [p for p in values if p < q]
+        diff = f"{result.normalized_cost - values[max(coarser)]:8.4f}" if coarser else " " * 8
+        print(f"{q:>5} {result.normalized_cost:9.4f} {result.stderr:8.4f} {result.load:7.4f} {diff} "
+              f"{time.perf_counter() - started:8.1f}", flush=True)
+    grids = sorted(values)
+    for fine, mid, coarse in zip(grids[2:], grids[1:-1], grids[:-2]):
+        if fine != 2 * mid or mid != 2 * coarse:
+            continue
+        j = np.array([values[fine], values[mid], values[coarse]])
+        print(f"from q = {fine}, {mid}, {coarse}: first-order {RICHARDSON_1 @ j:.4f}, second-order {RICHARDSON_2 @ j:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,403 @@
+"""What every command line of the package shares: how options are parsed, how results are written.
+
+Options. Each command line is a dataclass of options, turned into a parser by `tyro <https://brentyi.github.io/tyro/>`_
+through :func:`parse`: one ``--flag-name`` per field, the help text of each flag taken from the docstring under
+its field, ``--flag`` / ``--no-flag`` for a bool, ``None`` (or ``none``) for an optional value. A nested
+dataclass annotated ``Annotated[X, Flat]`` contributes its fields as top-level flags (no ``--x.`` prefix).
+:class:`~cnet_env.config.ConsensusConfig` nests as its constructor fields, so a field added to it becomes a
+flag of every command line that holds one, without ``render_mode`` (a simulation setting, not an option of a
+batch run). :func:`error` reports a problem found after parsing (across options, or in a file the options name)
+the way a parser does: one line naming the option, exit status 2.
+
+Output. :func:`dumps` and :func:`write_json` write JSON without ``NaN`` or ``Infinity`` (which are not JSON):
+a non-finite number is written as ``null``. :class:`EvaluationProgress` draws a progress bar for a long
+evaluation, :func:`warn_if_imprecise` says when an evaluation stopped before its error target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NoReturn, TypeVar
+
+import numpy as np
+import tyro
+from tyro.constructors import (
+    MISSING_NONPROP,
+    ConstructorRegistry,
+    PrimitiveConstructorSpec,
+    PrimitiveTypeInfo,
+    StructConstructorSpec,
+    StructTypeInfo,
+)
+
+from cnet_env.config import ConsensusConfig
+
+T = TypeVar("T")
+
+#: Marker for a nested dataclass whose fields become top-level flags: ``env: Annotated[ConsensusConfig, Flat]``.
+Flat = tyro.conf.OmitArgPrefixes
+
+#: :class:`~cnet_env.config.ConsensusConfig` fields that are never command-line options.
+HIDDEN_CONFIG_FIELDS: frozenset[str] = frozenset({"render_mode"})
+
+#: Spellings of ``None`` accepted for an optional value.
+NONE_SPELLINGS: tuple[str, ...] = ("None", "none", "null")
+
+
+# ======================================================================================== configs
+def config_kwargs(config: ConsensusConfig, *, exclude: Sequence[str] = ()) -> dict[str, Any]:
+    """The constructor keywords that rebuild ``config`` (its ``init`` fields), e.g. for ``ConsensusVecEnv``.
+
+    Derived fields (``init=False``: ``tau_steps``, ``slot_steps``, …) are left out, so the result stays valid as
+    :class:`~cnet_env.config.ConsensusConfig` grows. A ``slot`` equal to ``tau`` is given as ``None`` (which the
+    config turns into ``tau``), so the keywords also rebuild the same system after ``tau`` is changed.
+
+    :param config: the config
+    :param exclude: field names to leave out
+    :return: ``{field name: value}``
+    """
+    kwargs = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init and f.name not in exclude}
+    if "slot" in kwargs and kwargs["slot"] == config.tau:
+        kwargs["slot"] = None
+    return kwargs
+
+
+def _none_rule(info: PrimitiveTypeInfo) -> PrimitiveConstructorSpec | None:
+    """``None`` on the command line: ``None``, ``none`` or ``null``."""
+    if info.type is not type(None):
+        return None
+    return PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="{None}",
+        choices=NONE_SPELLINGS,
+        instance_from_str=lambda args: None,
+        is_instance=lambda value: value is None,
+        str_from_instance=lambda value: ["None"],
+    )
+
+
+_inside_config_rule: list[bool] = []
+
+
+def _consensus_config_rule(info: StructTypeInfo) -> StructConstructorSpec | None:
+    """:class:`~cnet_env.config.ConsensusConfig` as a group of flags: its ``init`` fields but the hidden ones.
+
+    The fields, their types and help texts are tyro's own for the dataclass; only the hidden fields are dropped
+    and the defaults are the constructor keywords of the default instance (:func:`config_kwargs`), not its
+    normalised attributes.
+    """
+    if info.type is not ConsensusConfig or _inside_config_rule:
+        return None
+    _inside_config_rule.append(True)
+    try:  # tyro's dataclass rule, with no default instance: the class's fields and field docstrings
+        spec = ConstructorRegistry.get_struct_spec(dataclasses.replace(info, default=MISSING_NONPROP))
+    finally:
+        _inside_config_rule.pop()
+    assert isinstance(spec, StructConstructorSpec)
+    default = info.default if isinstance(info.default, ConsensusConfig) else None
+    declared = config_kwargs(default) if default is not None else {}
+    hidden = {name: value for name, value in declared.items() if name in HIDDEN_CONFIG_FIELDS}
+    fields = tuple(
+        dataclasses.replace(f, default=declared.get(f.name, f.default))
+        for f in spec.fields
+        if f.name not in HIDDEN_CONFIG_FIELDS
+    )
+
+    def instantiate(**kwargs: Any) -> ConsensusConfig:
+        return ConsensusConfig(**hidden, **kwargs)
+
+    return StructConstructorSpec(instantiate=instantiate, fields=fields)
+
+
+#: The rules every command line of the package is parsed with.
+REGISTRY = ConstructorRegistry()
+REGISTRY.primitive_rule(_none_rule)
+REGISTRY.struct_rule(_consensus_config_rule)
+
+
+def parse(cls: type[T], argv: Sequence[str] | None = None, *, prog: str, description: str | None = None,
+          default: T | None = None) -> T:
+    """Parse a command line into the options dataclass ``cls``; ``--help`` lists the fields with their docs.
+
+    A value out of its domain is rejected by the dataclass's own validation (``__post_init__``); the message is
+    printed as a usage error with exit status 2.
+
+    :param cls: the options dataclass
+    :param argv: the arguments (default ``sys.argv[1:]``)
+    :param prog: the command shown in the usage line, e.g. ``"python -m training.train"``
+    :param description: the text under the usage line (default: the class docstring)
+    :param default: an instance whose values are the defaults (default: the fields' own defaults)
+    :return: the options
+    """
+    return tyro.cli(cls, args=list(sys.argv[1:] if argv is None else argv), prog=prog, description=description,
+                    default=default if default is not None else MISSING_NONPROP, registry=REGISTRY)
+
+
+def given_flags(argv: Sequence[str]) -> set[str]:
+    """The field names of the flags that appear in ``argv`` (``--eval-after``, ``--no-eval-after`` and
+    ``--eval-after=…`` all give ``eval_after``), for a command that must know whether a default was overridden.
+
+    A scan of the tokens, not a parse: a value that itself looks like a flag would count.
+
+    :param argv: the arguments
+    :return: field names (``-`` → ``_``)
+    """
+    names = set()
+    for token in argv:
+        if token == "--":
+            break
+        if token.startswith("--") and len(token) > 2:
+            name = token[2:].split("=", 1)[0].replace("-", "_")
+            names.add(name)
+            if name.startswith("no_"):
+                names.add(name[3:])
+    return names
+
+
+class UsageError(SystemExit):
+    """Raised by :func:`error`: exit status 2 (``code``), the message as its text (``str(exc)``).
+
+    :param message: what is wrong
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def error(prog: str, message: str, *, usage: bool = True) -> NoReturn:
+    """Report a usage error as a parser does: the usage line and ``PROG: error: MESSAGE`` on stderr, exit 2.
+
+    :param prog: the command, e.g. ``"python -m baselines.evaluate"``
+    :param message: what is wrong, naming the option or the file
+    :param usage: print the usage line first (False: the one error line, for a problem with a file or folder)
+    :raises UsageError: always (a SystemExit with status 2)
+    """
+    print((f"usage: {prog} [-h] [OPTIONS]\n" if usage else "") + f"{prog}: error: {message}", file=sys.stderr)
+    raise UsageError(message)
+
+
+def warn(prog: str, message: str) -> None:
+    """Print ``PROG: warning: MESSAGE`` (one line) on stderr.
+
+    :param prog: the command
+    :param message: the warning
+    """
+    print(f"{prog}: warning: {message}", file=sys.stderr, flush=True)
+
+
+def one_line_warnings(prog: str) -> None:
+    """Make Python warnings (e.g. :func:`cnet_env.evaluation.evaluate`'s when it misses its error target) print
+    as one line ``PROG: warning: MESSAGE`` on stderr, for the rest of the process (a command line's ``main``).
+
+    :param prog: the command
+    """
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None,
+             line: str | None = None) -> None:
+        print(f"{prog}: warning: {message}", file=sys.stderr if file is None else file, flush=True)
+
+    warnings.showwarning = show
+
+
+# ======================================================================================== JSON
+class DamagedFileError(ValueError):
+    """A file the command needs exists but cannot be read (truncated, not JSON, missing keys).
+
+    :param path: the file
+    :param problem: what is wrong with it
+    """
+
+    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by ``None`` and numpy/paths/tuples made JSON types.
+
+    :param value: nested dicts, lists, tuples, dataclass instances, numbers, strings, paths, numpy values
+    :return: the same structure in JSON types
+    """
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if value is None or isinstance(value, str):
+        return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, ConsensusConfig):
+        return jsonable(config_kwargs(value))
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return jsonable({f.name: getattr(value, f.name) for f in dataclasses.fields(value)})
+    if isinstance(value, Mapping):
+        return {str(key): jsonable(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [jsonable(item) for item in value]
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as JSON")
+
+
+def dumps(value: Any, *, indent: int | None = 2) -> str:
+    """JSON text of ``value`` through :func:`jsonable` (``null`` for NaN and ±inf; strict: ``allow_nan=False``).
+
+    :param value: what to write
+    :param indent: indentation (``None``: one line)
+    :return: the JSON text
+    """
+    return json.dumps(jsonable(value), indent=indent, allow_nan=False, ensure_ascii=False)
+
+
+def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None = 2) -> Path:
+    """Write ``value`` as JSON (:func:`dumps`) to ``path`` atomically: a reader never sees half a file.
+
+    :param path: the file (its folder must exist)
+    :param value: what to write
+    :param indent: indentation
+    :return: the path
+    """
+    path = Path(path)
+    text = dumps(value, indent=indent) + "\n"
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as out:
+            out.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_json(path: str | os.PathLike[str], *, keys: Sequence[str] = ()) -> Any:
+    """Read a JSON file, or raise an error that names it.
+
+    :param path: the file
+    :param keys: keys the top-level object must have
+    :return: the parsed value
+    :raises FileNotFoundError: if the file does not exist
+    :raises DamagedFileError: if it is not valid JSON (e.g. truncated) or lacks one of ``keys``
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DamagedFileError(path, f"cannot be read ({exc})") from exc
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DamagedFileError(path, f"is not valid JSON, the file is damaged or truncated ({exc})") from exc
+    missing = [key for key in keys if not isinstance(data, dict) or key not in data]
+    if missing:
+        raise DamagedFileError(path, f"lacks the key(s) {missing}, the file is damaged or not of this kind")
+    return data
+
+
+# ======================================================================================== evaluations
+class EvaluationProgress:
+    """A tqdm bar on stderr for :func:`cnet_env.evaluation.evaluate`'s ``progress=`` callback.
+
+    The bar appears only once the evaluation has run ``delay`` seconds, so quick evaluations stay silent and a
+    long one (e.g. a policy that never transmits, which runs to its cap) shows where it is.
+
+    :param total: steps per copy the evaluation may run (its ``max_steps``), the bar's end
+    :param desc: the bar's label
+    :param delay: seconds before the bar is drawn
+    :param disable: never draw it
+    """
+
+    def __init__(self, total: int | None, desc: str = "evaluate", delay: float = 2.0, disable: bool = False) -> None:
+        self.total, self.desc, self.delay, self.disable = total, desc, delay, disable
+        self.started = time.perf_counter()
+        self.bar: Any = None
+        self.steps = 0
+
+    def __call__(self, steps: int) -> None:
+        """Record that ``steps`` steps per copy are done (called after each chunk)."""
+        if self.disable:
+            return
+        if self.bar is None:
+            if time.perf_counter() - self.started < self.delay:
+                self.steps = steps
+                return
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=self.total, initial=0, desc=self.desc, unit="step", unit_scale=True,
+                            file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+            self.bar.update(self.steps)
+        self.bar.update(max(0, steps - self.steps))
+        self.steps = steps
+
+    def close(self) -> None:
+        """Close the bar (if it was drawn)."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def __enter__(self) -> EvaluationProgress:
+        self.started = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def progress_kwargs(function: Callable[..., Any], progress: Callable[[int], None] | None) -> dict[str, Any]:
+    """``{"progress": progress}`` if ``function`` takes a ``progress`` keyword (as
+    :func:`cnet_env.evaluation.evaluate` does), else ``{}``: for scoring functions that may not pass it on yet
+    (:func:`cnet_env.sweeps.run_point`).
+
+    :param function: the function to be called
+    :param progress: the callback (``None``: none)
+    :return: the keywords to add to the call
+    """
+    if progress is None:
+        return {}
+    try:
+        parameters = inspect.signature(function).parameters
+    except (TypeError, ValueError):
+        return {}
+    takes = "progress" in parameters or any(p.kind is p.VAR_KEYWORD for p in parameters.values())
+    return {"progress": progress} if takes else {}
+
+
+def warn_if_imprecise(prog: str, what: str, normalized_cost: float | None, stderr: float | None,
+                      target_rel_stderr: float) -> bool:
+    """Print a one-line warning if an evaluation stopped before its error target (stderr > target × cost).
+
+    :param prog: the command
+    :param what: what was evaluated (named in the warning)
+    :param normalized_cost: the result's normalised cost
+    :param stderr: its standard error
+    :param target_rel_stderr: the target relative standard error
+    :return: whether the warning was printed
+    """
+    if normalized_cost is None or stderr is None or not (math.isfinite(normalized_cost) and math.isfinite(stderr)):
+        warn(prog, f"{what}: no finite cost or standard error (cost {normalized_cost}, stderr {stderr})")
+        return True
+    if stderr <= target_rel_stderr * abs(normalized_cost):
+        return False
+    rel = stderr / abs(normalized_cost) if normalized_cost else math.inf
+    warn(prog, f"{what}: error target not reached: standard error {stderr:.3g} is {rel:.3g} of the cost "
+               f"{normalized_cost:.4g}, target {target_rel_stderr:g} (the step cap was hit; raise --max-steps)")
+    return True
