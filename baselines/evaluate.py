@@ -6,6 +6,12 @@ Usage::
     python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.3 --json
     python -m baselines.evaluate --policy et --mac bernoulli --n-agents 2 --rho 0.2          # p = p_PA(ρ)
     python -m baselines.evaluate --policy et_cs --mac aloha --n-agents 6 --rho 0.5 --backoff 0.5
+    python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.2 0.4 0.6 0.8 --workers 2 --json
+    python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.2 0.4 --backend ray --ray-address auto
+
+Several loads make a grid of points, one task each (:mod:`cnet_env.backends`: local processes or Ray), point i
+seeded with ``SeedSequence(seed, spawn_key=(i,))``, so the records are the same on every backend and for any
+number of workers; ``--json`` then prints a JSON array.
 
 The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
 parameter comes from ρ through the theory (:func:`cnet_env.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
@@ -36,7 +42,7 @@ from typing import Annotated, Any, Literal, Sequence
 
 import tyro
 
-from cnet_env import cli
+from cnet_env import backends, cli
 from cnet_env.channels import channel_class
 from cnet_env.config import MAC_NAMES
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator
@@ -59,8 +65,9 @@ class Args:
     """Channel (medium access) model."""
     n_agents: int
     """Number of agents N >= 2."""
-    rho: float
-    """Nominal network load ρ > 0 (transmissions started per unit time × τ); <= 1 for TT on TDMA."""
+    rho: tuple[float, ...]
+    """Nominal network load ρ > 0 (transmissions started per unit time × τ); <= 1 for TT on TDMA. Several values
+    make a grid of points."""
     seed: int = 0
     """Seed of the run (simulator and policy)."""
     json: bool = False
@@ -91,6 +98,12 @@ class Args:
     grid: bool = False
     """Answer for the system on its decision grid (Δ designed for the discrete trigger, one run) instead of the
     continuous-time limit dt → 0."""
+    backend: Literal["local", "ray"] = "local"
+    """Where a grid of several loads runs: local processes, or Ray tasks (``pip install -e ".[ray]"``)."""
+    ray_address: str | None = None
+    """With --backend ray: the cluster to join (auto, HOST:6379, ray://HOST:10001); None starts a local Ray."""
+    workers: int | None = None
+    """Processes (local) or tasks in flight (Ray) for a grid of loads (default: min(2, CPUs) locally)."""
 
 
 def _check_number(name: str, value: float | None, low: float, high: float = math.inf, low_open: bool = False,
@@ -116,7 +129,13 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     """
     args = cli.parse(Args, argv, prog=PROG, description=Args.__doc__)
     _check_number("n_agents", args.n_agents, 2, integer=True)
-    _check_number("rho", args.rho, 0.0, low_open=True)
+    if not args.rho:
+        cli.error(PROG, "--rho needs at least one load")
+    for rho in args.rho:
+        _check_number("rho", rho, 0.0, low_open=True)
+    _check_number("workers", args.workers, 1, integer=True)
+    if args.ray_address is not None and args.backend != "ray":
+        cli.error(PROG, "--ray-address only applies to --backend ray")
     _check_number("seed", args.seed, 0, integer=True)
     _check_number("loss_prob", args.loss_prob, 0.0, 1.0)
     _check_number("dt", args.dt, 0.0, low_open=True)
@@ -127,9 +146,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     _check_number("steps_per_event", args.steps_per_event, 1, integer=True)
     _check_number("backoff", args.backoff, 0.0)
     channel = channel_class(args.mac)
-    if args.policy == "tt" and channel.scheduled and args.rho > 1.0:
+    if args.policy == "tt" and channel.scheduled and max(args.rho) > 1.0:
         cli.error(PROG, f"--rho must be in (0, 1] for --policy tt on --mac {args.mac} (a slot holds one packet), "
-                        f"got {args.rho}")
+                        f"got {max(args.rho)}")
     independent = tuple(name for name in MAC_NAMES if channel_class(name).loss_model == "independent")
     if args.loss_prob is not None and channel.loss_model != "independent":
         cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(independent)}, got --mac {args.mac}")
@@ -176,6 +195,23 @@ def format_text(record: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def make_point(args: Args, rho: float) -> Any:
+    """The point of ``args`` at load ``rho`` (:func:`cnet_env.sweeps.build_point`)."""
+    return build_point(args.policy, args.mac, args.n_agents, rho, tau=args.tau, dt=args.dt, loss_prob=args.loss_prob,
+                       steps_per_event=args.steps_per_event, bridge_correction=not args.no_bridge,
+                       backoff=args.backoff, grid=args.grid)
+
+
+def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]:
+    """Build and run one point: ``task`` is ``(args, rho, seed)``; a module-level function, so a process pool or Ray
+    can run it."""
+    args, rho, seed = task
+    point = make_point(args, rho)
+    kwargs = {} if progress is None else {"progress": progress}
+    return run_point(point, seed=seed, target_rel_stderr=args.target_rel_stderr, n_copies=args.n_copies,
+                     max_steps=args.max_steps, variance_reduction=args.variance_reduction, **kwargs)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line.
 
@@ -184,45 +220,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = parse_args(argv)
     cli.one_line_warnings(PROG)
-    try:
-        point = build_point(
-            args.policy,
-            args.mac,
-            args.n_agents,
-            args.rho,
-            tau=args.tau,
-            dt=args.dt,
-            loss_prob=args.loss_prob,
-            steps_per_event=args.steps_per_event,
-            bridge_correction=not args.no_bridge,
-            backoff=args.backoff,
-            grid=args.grid,
-        )
-    except (ValueError, TypeError) as exc:  # e.g. tau not a whole number of steps of --dt
-        cli.error(PROG, str(exc))
+    for rho in args.rho:  # every point's parameters, before anything runs
+        try:
+            point = make_point(args, rho)
+        except (ValueError, TypeError) as exc:  # e.g. tau not a whole number of steps of --dt
+            cli.error(PROG, str(exc))
+        try:
+            choose_estimator(point.make_policy(), point.config, args.variance_reduction)
+        except ValueError as exc:  # an estimator this policy or channel does not allow
+            cli.error(PROG, str(exc))
 
-    # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
-    try:
-        choose_estimator(point.make_policy(), point.config, args.variance_reduction)
-    except ValueError as exc:  # an estimator this policy or channel does not allow
-        cli.error(PROG, str(exc))
-    with cli.EvaluationProgress(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
-        record = run_point(
-            point,
-            seed=args.seed,
-            target_rel_stderr=args.target_rel_stderr,
-            n_copies=args.n_copies,
-            max_steps=args.max_steps,
-            variance_reduction=args.variance_reduction,
-            **cli.progress_kwargs(run_point, bar),  # once run_point passes it on to evaluate
-        )
-    record["seed"] = args.seed
-    cli.warn_if_imprecise(PROG, f"{args.policy} on {args.mac} at rho={args.rho:g}", record["normalized_cost"],
-                          record["stderr"], args.target_rel_stderr)
-    if args.json:
-        print(cli.dumps(record, indent=None))
+    if len(args.rho) == 1:
+        # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
+        seeds: list[Any] = [args.seed]
+        with cli.EvaluationProgress(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
+            records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
     else:
-        print(format_text(record))
+        # a grid: point i gets the i-th child of the run's seed, whichever backend runs it
+        seeds = [backends.point_seed(args.seed, i) for i in range(len(args.rho))]
+        try:
+            records = backends.run_points(score, [(args, rho, seed) for rho, seed in zip(args.rho, seeds)],
+                                          backend=args.backend, ray_address=args.ray_address, workers=args.workers,
+                                          progress=args.progress, description="evaluate")
+        except backends.BackendUnavailableError as exc:
+            cli.error(PROG, str(exc))
+        except backends.TaskFailedError as exc:
+            print(f"{PROG}: {exc.details()}", file=sys.stderr)
+            return 1
+    for index, (record, rho) in enumerate(zip(records, args.rho)):
+        # a grid's point i ran with SeedSequence(seed, spawn_key=(i,)): say so
+        record["seed"] = args.seed
+        if len(args.rho) > 1:
+            record["point_index"] = index
+        cli.warn_if_imprecise(PROG, f"{args.policy} on {args.mac} at rho={rho:g}", record["normalized_cost"],
+                              record["stderr"], args.target_rel_stderr)
+    if args.json:
+        print(cli.dumps(records[0] if len(records) == 1 else records, indent=None))
+    else:
+        print("\n\n".join(format_text(record) for record in records))
     return 0
 
 

@@ -2,11 +2,14 @@
 
 Usage::
 
-    python -m baselines.reproduce                      # full run into results/fig1/ (about 2 minutes, 2 cores)
+    python -m baselines.reproduce                      # full run into results/fig1/ (the paper's continuous-time model)
+    python -m baselines.reproduce --grid               # the grid systems instead (Δ for the discrete trigger)
+    python -m baselines.reproduce --slotted            # + ET on slotted ALOHA and ET-CS/ALOHA in a third panel
     python -m baselines.reproduce --quick --out tmp    # reduced version for CI (well under a minute)
 
 Writes ``fig1.png``, ``fig1.pdf``, ``fig1_points.csv`` (every simulated point), ``fig1_curves.csv`` (the
 analytic curves) and ``fig1_summary.json`` (total wall time, widest 95 % confidence interval, settings).
+Timings and precision of the default run: ``docs/reproduction.md``.
 
 What is computed:
 
@@ -15,15 +18,18 @@ What is computed:
 * simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
   Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
   (:func:`cnet_env.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.sweeps.run_point` runs
-  :func:`cnet_env.evaluation.evaluate`).
+  :func:`cnet_env.evaluation.evaluate`). By default each ET point is the limit dt → 0 (Richardson over three
+  grids, ``docs/continuous-time.md``) and its CI covers the estimated discretisation error too; TT's events
+  fall on the grid, so its grid answer is exact.
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.estimators`: sign symmetrisation for every scheme,
 renewal control variates for ET) make that cheap even at high load, where the plain time average has a heavy
-tail from long runs of lost packets. The budget (``--budget`` seconds of simulation on ``--workers`` processes)
-bounds the work in two phases:
+tail from long runs of lost packets. The budget (``--budget`` modelled seconds of simulation in all, whatever the
+number of ``--workers``, so that the points do not depend on it) bounds the work in two phases:
 
-1. every point runs until its target, or until a cap of 4 % of the budget (most points need far less);
+1. every point runs until its target, or until a cap of 4 % of the budget (an extrapolated point's three grids
+   share it);
 2. what is left goes to the points that hit the cap (a point's standard error falls as 1/√work): first as many
    as possible are brought to the target, cheapest first; what is left makes the widest CI of the others as
    small as possible. Each extension is a fresh run with its own seed.
@@ -39,7 +45,6 @@ from __future__ import annotations
 
 import csv
 import math
-import multiprocessing
 import os
 import sys
 import tempfile
@@ -47,7 +52,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 
@@ -63,6 +68,12 @@ SCHEMES: tuple[tuple[str, str, str], ...] = (
     ("TT/TDMA", "tt", "tdma"),
     ("ET/ALOHA", "et", "aloha"),
     ("ET/Bernoulli(p_PA)", "et", "bernoulli"),
+)
+#: The schemes ``--slotted`` adds: the paper's future work (ET on slotted ALOHA, docs/theory-notes.md) and
+#: ET with carrier sense, in a third panel.
+SLOTTED_SCHEMES: tuple[tuple[str, str, str], ...] = (
+    ("ET/slotted ALOHA", "et", "slotted_aloha"),
+    ("ET-CS/ALOHA", "et_cs", "aloha"),
 )
 
 # Cost model of one simulated step, CPU seconds: a + R·(b + c·N) for ET (ConsensusCore with the symmetrised
@@ -96,15 +107,28 @@ class Args:
     seed: int = 0
     """Seed of the whole run (every point and phase gets its own child)."""
     budget: float | None = None
-    """Seconds of simulation per worker (default: 95 full, 8 quick)."""
+    """Modelled seconds of simulation in all, shared by the workers (default: 190 full, 16 quick; with --slotted
+    5/3 of that). The plan, and so every point, depends on it but not on --workers."""
     workers: int | None = None
     """Worker processes (default: min(2, CPUs))."""
     ci: float | None = None
     """Target half-width of the 95 % CI relative to the value (default: 0.01 full, 0.05 quick)."""
     n_rho: int | None = None
     """Loads per N on a log grid from 0.02 to 1 (default: 16 full, 4 quick)."""
+    grid: bool = False
+    """Answer for the systems on their decision grids (Δ designed for the discrete trigger, one run per point,
+    compared with the step-grid formulas) instead of the paper's continuous-time limit dt → 0."""
+    slotted: bool = False
+    """Also simulate ET on slotted ALOHA (slot = τ) and ET with carrier sense on pure ALOHA, drawn in a third
+    panel beside the slotted-ALOHA analogues of Theorem 4 (adds two schemes: about 2/3 more time at the same
+    budget per point; the budget grows with them)."""
     progress: bool = True
     """Show a tqdm progress bar on stderr."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the points run: local processes, or one Ray task per point (the CSV is the same either way)."""
+    ray_address: str | None = None
+    """With --backend ray: the cluster to join (e.g. auto, HOST:6379, ray://HOST:10001); None starts a local
+    Ray with --workers CPUs."""
 
 
 @dataclass
@@ -123,6 +147,7 @@ class Task:
     max_steps: int
     steps_per_event: int | None = None
     planned_seconds: float = 0.0
+    grid: bool = False
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -210,27 +235,41 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
     tasks = []
     for n in n_agents_list:
         for rho in rhos:
-            for label, policy, mac in SCHEMES:
+            for label, policy, mac in SCHEMES + (SLOTTED_SCHEMES if args.slotted else ()):
                 point = build_point(policy, mac, n, float(rho), steps_per_event=steps_per_event,
-                                    tdma_load_rtol=FIG1_TDMA_LOAD_RTOL)
+                                    tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=args.grid)
                 warmup, chunk = run_schedule(point)
+                # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
+                grids = n_grids(point)
                 if policy == "tt":
-                    r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each, policy)
+                    r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
                 else:
                     r = et_copies(n)
-                    steps = max(chunk, int((seconds_each / step_seconds(r, n, policy) - warmup) // chunk) * chunk)
+                    per_grid = seconds_each / grids
+                    steps = max(chunk, int((per_grid / step_seconds(r, n, policy) - warmup) // chunk) * chunk)
                     seconds = (warmup + steps) * step_seconds(r, n, policy)
+                seconds *= grids
                 tasks.append(
                     Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
-                         r, steps, steps_per_event, seconds)
+                         r, steps, steps_per_event, seconds, args.grid)
                 )
     return tasks
 
 
+def n_grids(point: Any) -> int:
+    """Grids a point's answer runs on: 3 for an extrapolated continuous-time answer, else 1."""
+    from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
+
+    extrapolated = not point.grid and continuous_mode(point.make_policy(), point.config) == "extrapolated"
+    return len(LEVEL_RATIOS) if extrapolated else 1
+
+
 def modelled_seconds(record: dict[str, Any]) -> float:
-    """Modelled seconds of a finished run (warm-up included)."""
+    """Modelled seconds of a finished run (warm-up included, every grid of an extrapolated answer counted as
+    the finest one: an upper bound)."""
     steps = record["steps"] + record["warmup_steps"]
-    return steps * step_seconds(record["n_copies"], record["n_agents"], record["policy"])
+    grids = 3 if record.get("time_model") == "extrapolated" else 1
+    return grids * steps * step_seconds(record["n_copies"], record["n_agents"], record["policy"])
 
 
 def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_left: float,
@@ -245,22 +284,30 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
     """
     todo = []
     for record, task in zip(records, tasks):
-        rel = record["stderr"] / record["normalized_cost"] if record["normalized_cost"] > 0 else math.inf
+        cost = record["normalized_cost"]
+        # more samples shrink the statistical part only: aim it at what the discretisation error leaves of the
+        # target (at least half the target, so a point dominated by its grid still gets its share)
+        rel = record["stderr_statistical"] / cost if cost > 0 else math.inf
+        disc = record["discretization_error"] / cost if cost > 0 else 0.0
         if record["target_reached"] or not math.isfinite(rel):
             continue
+        room = math.sqrt(max(target_rel_stderr**2 - disc**2, 0.25 * target_rel_stderr**2))
         chunk = max(1, record["chunk_steps"])
-        todo.append((task, rel, record["steps"] * record["n_copies"], record["warmup_steps"], chunk))
+        grids = 3 if record.get("time_model") == "extrapolated" else 1
+        todo.append((task, rel * target_rel_stderr / room, record["steps"] * record["n_copies"],
+                     record["warmup_steps"], chunk, grids))
     if not todo or seconds_left <= 0:
         return []
 
     def plan(item: tuple, level: float) -> tuple[int, int, float] | None:
-        task, rel, work, warmup, chunk = item
+        task, rel, work, warmup, chunk, grids = item
         level = max(level, target_rel_stderr)
         if rel <= level:
             return None
         # 15 % more than the first run's variance estimate asks for: that estimate is itself noisy
         extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
-        return cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
+        r, steps, seconds = cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
+        return r, steps, seconds * grids
 
     # 1. to the target, cheapest first
     to_target = sorted(((plan(item, target_rel_stderr), item) for item in todo), key=lambda pi: pi[0][2])
@@ -290,7 +337,7 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         funded += [(item, p) for item in rest if (p := plan(item, level)) is not None]
     return [
         Task(item[0].index, item[0].scheme, item[0].policy, item[0].mac, item[0].n_agents, item[0].rho,
-             root.spawn(1)[0], target_rel_stderr, r, steps, item[0].steps_per_event, seconds)
+             root.spawn(1)[0], target_rel_stderr, r, steps, item[0].steps_per_event, seconds, item[0].grid)
         for item, (r, steps, seconds) in funded
     ]
 
@@ -304,7 +351,7 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
 
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
-                        tdma_load_rtol=FIG1_TDMA_LOAD_RTOL)
+                        tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=task.grid)
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -322,26 +369,41 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     return task.index, record
 
 
-def run_all(tasks: list[Task], workers: int, progress: bool, description: str) -> dict[int, dict[str, Any]]:
-    """Run ``tasks`` on ``workers`` processes, longest planned first (keeps both cores busy to the end)."""
-    from tqdm import tqdm
+def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *, backend: str = "local",
+            ray_address: str | None = None) -> dict[int, dict[str, Any]]:
+    """Run ``tasks`` (one point each) on ``workers`` processes or Ray tasks, longest planned first (keeps the
+    workers busy to the end), through :func:`cnet_env.backends.run_tasks`.
 
-    ordered = sorted(tasks, key=lambda t: -t.planned_seconds)
-    results: dict[int, dict[str, Any]] = {}
-    bar = tqdm(total=len(ordered), desc=description, unit="pt", disable=not progress, file=sys.stderr)
-    if workers <= 1:
-        for task in ordered:
-            index, record = run_task(task)
-            results[index] = record
-            bar.update()
-    else:
-        context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-        with context.Pool(workers) as pool:
-            for index, record in pool.imap_unordered(run_task, ordered, chunksize=1):
-                results[index] = record
-                bar.update()
-    bar.close()
-    return results
+    Every task carries its own seed, so the records do not depend on the backend, the number of workers or the
+    order the tasks finish in. A task that fails is retried; one that fails on every attempt stops the run with
+    an error naming it (after the other tasks finished), never a missing point.
+
+    :param tasks: the tasks
+    :param workers: processes (``local``) or tasks in flight (``ray``)
+    :param progress: draw a tqdm bar over finished points
+    :param description: the bar's label
+    :param backend: ``"local"`` or ``"ray"`` (:data:`cnet_env.backends.BACKENDS`)
+    :param ray_address: the Ray cluster to join (``None``: start a local Ray with ``workers`` CPUs)
+    :return: ``{task.index: record}``
+    :raises SystemExit: status 2 (one line) if the backend cannot be used (``--ray-address`` without ``--backend
+        ray``, ray not installed, a cluster that cannot be reached); status 1 with every failed point and its
+        worker's traceback on stderr if a point failed on every attempt
+    """
+    from cnet_env.backends import BackendUnavailableError, TaskFailedError, run_tasks
+
+    if ray_address is not None and backend != "ray":
+        cli.error(PROG, f"--ray-address {ray_address} needs --backend ray")
+    order = sorted(range(len(tasks)), key=lambda i: -tasks[i].planned_seconds)
+    try:
+        outputs = run_tasks(run_task, tasks, backend=backend, ray_address=ray_address, workers=workers,
+                            progress=progress, description=description, order=order,
+                            label=lambda t: f"{t.scheme}, N={t.n_agents}, rho={t.rho:g}")
+    except BackendUnavailableError as exc:
+        cli.error(PROG, f"--backend {backend}: {exc}", usage=False)
+    except TaskFailedError as exc:
+        print(f"{PROG}: error: {exc.details()}", file=sys.stderr)
+        raise SystemExit(1) from exc
+    return dict(outputs)
 
 
 def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_rel_stderr: float) -> dict[str, Any]:
@@ -395,14 +457,18 @@ def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_re
 # ---------------------------------------------------------------------------------------------------------------
 # output
 # ---------------------------------------------------------------------------------------------------------------
-def analytic_curves(n_agents_list: Sequence[int]) -> dict[str, np.ndarray]:
-    """Theorem 3 and Theorem 4 on a dense log grid of ρ in [0.01, 1]."""
+def analytic_curves(n_agents_list: Sequence[int], slotted: bool = False) -> dict[str, np.ndarray]:
+    """Theorem 3 and Theorem 4 on a dense log grid of ρ in [0.01, 1]; with ``slotted`` also the slotted-ALOHA
+    analogue of Theorem 4 (the paper's method) and its exact form."""
     from cnet_env import theory
 
     rho = np.geomspace(0.01, 1.0, 200)
     curves = {"rho": rho, "TT/TDMA (Thm 3)": np.asarray(theory.tt_tdma_cost(rho))}
     for n in n_agents_list:
         curves[f"ET/PA N={n} (Thm 4)"] = np.asarray(theory.et_aloha_cost(rho, n))
+        if slotted:
+            curves[f"ET/SA N={n} (paper's method)"] = np.asarray(theory.et_slotted_aloha_cost(rho, n))
+            curves[f"ET/SA N={n} (exact)"] = np.asarray(theory.et_slotted_aloha_cost_exact(rho, n))
     return curves
 
 
@@ -429,17 +495,28 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
 
     colours = {n: plt.get_cmap("viridis")(i / max(1, len(n_agents_list) - 1) * 0.9)
                for i, n in enumerate(n_agents_list)}
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
+    slotted = any(r["scheme"] == "ET/slotted ALOHA" for r in records)
+    fig, axes = plt.subplots(1, 3 if slotted else 2, figsize=(18 if slotted else 12, 5), sharey=True)
     rho = curves["rho"]
-    panels = (
-        (axes[0], "ET/ALOHA", "(a) TT/TDMA vs ET/pure ALOHA (paper's Fig. 1)"),
-        (axes[1], "ET/Bernoulli(p_PA)", "(b) ET with independent loss p = p_PA(ρ) (Lemma 2's model)"),
-    )
-    for ax, et_scheme, title in panels:
+    panels = [
+        (axes[0], ("ET/ALOHA",), "(a) TT/TDMA vs ET/pure ALOHA (paper's Fig. 1)", "Thm 4"),
+        (axes[1], ("ET/Bernoulli(p_PA)",), "(b) ET with independent loss p = p_PA(ρ) (Lemma 2's model)", "Thm 4"),
+    ]
+    if slotted:
+        panels.append((axes[2], ("ET/slotted ALOHA", "ET-CS/ALOHA"),
+                       "(c) ET/slotted ALOHA (solid: exact, dashed: paper's method), ET-CS/ALOHA (▲)", "SA"))
+    for ax, et_schemes, title, formula in panels:
         ax.plot(rho, curves["TT/TDMA (Thm 3)"], color="black", lw=1.5, label="TT/TDMA, Thm 3")
         for n in n_agents_list:
-            ax.plot(rho, curves[f"ET/PA N={n} (Thm 4)"], color=colours[n], lw=1.2, label=f"ET, Thm 4, N={n}")
-        for scheme, marker, face in (("TT/TDMA", "s", "none"), (et_scheme, "o", None)):
+            if formula == "Thm 4":
+                ax.plot(rho, curves[f"ET/PA N={n} (Thm 4)"], color=colours[n], lw=1.2, label=f"ET, Thm 4, N={n}")
+            else:
+                ax.plot(rho, curves[f"ET/SA N={n} (exact)"], color=colours[n], lw=1.2,
+                        label=f"ET/SA exact, N={n}")
+                ax.plot(rho, curves[f"ET/SA N={n} (paper's method)"], color=colours[n], lw=0.9, ls="--")
+        markers = [("TT/TDMA", "s", "none")] + [(scheme, "o" if i == 0 else "^", None)
+                                                for i, scheme in enumerate(et_schemes)]
+        for scheme, marker, face in markers:
             for n in n_agents_list:
                 pts = [r for r in records if r["scheme"] == scheme and r["n_agents"] == n]
                 if not pts:
@@ -460,8 +537,8 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("normalised cost J / (τ N (N−1))")
-    axes[0].legend(fontsize=6.5, ncol=2, loc="upper right")
-    axes[1].legend(fontsize=6.5, ncol=2, loc="upper right")
+    for ax in axes:
+        ax.legend(fontsize=6.5, ncol=2, loc="upper right")
     fig.suptitle("Simulated points: 95 % CIs (squares: TT/TDMA, all N; circles: ET)", fontsize=9)
     fig.tight_layout()
     paths = [path_stem.with_suffix(".png"), path_stem.with_suffix(".pdf")]
@@ -520,23 +597,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     ci = args.ci or (0.05 if args.quick else 0.01)
     target_rel_stderr = ci / 1.96
     workers = args.workers or max(1, min(2, os.cpu_count() or 1))
-    budget = args.budget or (8.0 if args.quick else 95.0)
+    budget = args.budget or (16.0 if args.quick else 190.0) * (5 / 3 if args.slotted else 1.0)
     steps_per_event = 30 if args.quick else None
-    total_seconds = budget * workers
+    total_seconds = budget
     prepare_output(args.out)
 
     # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,
                        _FIRST_RUN_CAP_SHARE * total_seconds)
-    first = run_all(tasks, workers, args.progress, "fig1")
+    first = run_all(tasks, workers, args.progress, "fig1", backend=args.backend, ray_address=args.ray_address)
     first_records = [first[t.index] for t in tasks]
     used = sum(modelled_seconds(r) for r in first_records)
     extension_root = np.random.SeedSequence(args.seed, spawn_key=(1,))
     second_tasks = plan_second_phase(first_records, tasks, total_seconds - used, target_rel_stderr, extension_root)
-    second = run_all(second_tasks, workers, args.progress, "fig1 extension") if second_tasks else {}
+    second = (run_all(second_tasks, workers, args.progress, "fig1 extension", backend=args.backend,
+                      ray_address=args.ray_address) if second_tasks else {})
     records = [pool_records(first[t.index], second.get(t.index), target_rel_stderr) for t in tasks]
 
-    curves = analytic_curves(n_agents_list)
+    curves = analytic_curves(n_agents_list, args.slotted)
     write_csv(args.out / "fig1_points.csv", records)
     write_csv(args.out / "fig1_curves.csv",
               [{key: float(values[i]) for key, values in curves.items()} for i in range(len(curves["rho"]))])
@@ -553,7 +631,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "points": len(records),
         "points_within_target": sum(bool(r["target_reached"]) for r in records),
         "target_ci95_rel": ci,
-        "budget_s_per_worker": budget,
+        "budget_s": budget,
         "workers": workers,
         "extension_runs": len(second_tasks),
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},

@@ -52,7 +52,7 @@ def run(settings: Settings) -> Section:
         Timing("python -m baselines.reproduce", "s", [wall], 1),
         goal=Goal("at_most", GOAL_WALL_S, wall <= GOAL_WALL_S),
         notes=f"its own measure: {summary['wall_time_s']:.1f} s; {summary['workers']} workers, "
-        f"budget {summary['budget_s_per_worker']:g} s of simulation each; one repetition",
+        f"budget {summary['budget_s']:g} s of simulation in all; one repetition",
     )
     ci_figure = Figure(
         "widest 95 % CI (relative half-width) over all simulated points",

@@ -14,6 +14,12 @@ parametrised over :data:`cnet_env.config.MAC_NAMES` pick it up.
 All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` counts. Time is the integer
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
 ``[k·dt, k·dt + τ)``; the packets due at ``k·dt`` have been released before the decisions of step ``k``.
+
+On a general communication graph (:class:`cnet_env.topology.GraphTopology`) the medium is per receiver: every
+channel then keeps, per copy and agent, how many transmissions audible there (the agent's own and its
+neighbours') are in flight. The busy bit and carrier sense are local, and each reception (packet, receiver) has
+its own fate, decided by :meth:`Channel.lose_receptions` at the start and :meth:`Channel.release_receptions`
+when it comes due, after the channel's :attr:`Channel.reception_loss`.
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
+
+from cnet_env.topology import CompleteGraph, GraphTopology, Starts, make_topology
 
 if TYPE_CHECKING:  # config imports this module for its registry
     from cnet_env.config import ConsensusConfig
@@ -67,13 +75,22 @@ class Channel:
     #: whether the MAC draws delays of its own in whole steps (CSMA's backoff): then even a rule whose events
     #: fall on the grid has a grid-dependent answer, and the continuous-time answer is extrapolated
     grid_timing: ClassVar[bool] = False
+    #: how a reception (packet, receiver) is lost on a general graph: ``"none"``; ``"independent"`` (each
+    #: reception by its own coin, ``loss_prob``); ``"interference"`` (another transmission audible at the
+    #: receiver overlaps the packet in time: the receiver's own, half duplex, or another neighbour's, hidden
+    #: terminals included)
+    reception_loss: ClassVar[str] = "none"
 
-    def __init__(self, config: ConsensusConfig) -> None:
+    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
         self.config = config
         self.n_agents = config.n_agents
         self.tau_steps = config.tau_steps
         self._always = (np.zeros(self.n_agents), np.ones(self.n_agents))
         self.in_flight = np.zeros(0, dtype=np.int64)
+        if topology is None:
+            topology = make_topology(config)
+        #: the communication graph where it is not the complete one (``None``: the complete graph's shared medium)
+        self.graph: GraphTopology | None = topology if isinstance(topology, GraphTopology) else None
 
     # ---------------------------------------------------------------- description
     @property
@@ -91,10 +108,22 @@ class Channel:
         """Upper bound of the observation ``access_wait`` (time until the agent's next start opportunity)."""
         return self.config.tau
 
+    @property
+    def uniform_width(self) -> int:
+        """Uniform variates per copy per step when :attr:`needs_uniforms` (one per agent)."""
+        return self.n_agents
+
     # ---------------------------------------------------------------- episode
     def reset(self, n_copies: int) -> None:
         """Forget all channel state (occupancy, queues) for a new episode of ``n_copies`` copies."""
         self.in_flight = np.zeros(n_copies, dtype=np.int64)
+        if self.graph is not None:
+            shape = (n_copies, self.n_agents)
+            # per copy and agent: transmissions audible there (own and neighbours') in flight, the step of the
+            # last start audible there, and the first step at which nothing audible is in flight any more
+            self._audible = np.zeros(shape, dtype=np.int64)
+            self._last_audible_start = np.full(shape, -1, dtype=np.int64)
+            self._audible_free_step = np.zeros(shape, dtype=np.int64)
 
     # ---------------------------------------------------------------- one step
     def admit(self, want: np.ndarray, step: int, uniforms: np.ndarray | None) -> Admission:
@@ -135,8 +164,62 @@ class Channel:
         return None
 
     def busy(self) -> np.ndarray:
-        """``(R,)`` bool: a transmission (lost or not) occupies the channel (the side channel's busy bit)."""
+        """``(R,)`` bool: a transmission (lost or not) occupies the channel (the side channel's busy bit).
+
+        On a general graph ``(R, N)``: the agent itself or a neighbour is transmitting (the local busy bit).
+        """
+        if self.graph is not None:
+            return self._audible > 0
         return self.in_flight > 0
+
+    # ---------------------------------------------------------------- one step on a general graph
+    def lose_receptions(self, starts: Starts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+                        ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Take the packets that start now onto a general graph's medium; decide the receptions lost at once.
+
+        Called instead of :meth:`lose` on a :class:`~cnet_env.topology.GraphTopology`, at steps where some copy
+        starts something. Under ``"interference"`` a reception (p, i) is lost if, at p's start, a transmission
+        audible at ``i`` is still in flight or another one audible at ``i`` starts in the same step.
+
+        :param starts: the packets, receptions and hearers (:meth:`GraphTopology.expand_starts`)
+        :param n_started: ``(R,)`` int, packets started per copy
+        :param step: the current step k
+        :param uniforms: as in :meth:`admit`
+        :return: ``(lost, collided)``, ``(P,)`` bool per reception (``None``: none): lost at the start, and
+            which of those were lost by interference
+        """
+        self.in_flight += n_started
+        heard = starts.heard_flat
+        audible = self._audible.reshape(-1)
+        lost = collided = None
+        if self.reception_loss == "interference":
+            pairs = starts.pair_flat
+            before = audible[pairs]  # transmissions audible at each receiver still in flight from earlier steps
+            np.add.at(audible, heard, 1)
+            # lost: something audible was in flight, or another start audible there is in this step
+            collided = (before > 0) | (audible[pairs] - before >= 2)
+            lost = collided
+        else:
+            np.add.at(audible, heard, 1)
+        self._last_audible_start.reshape(-1)[heard] = step
+        self._audible_free_step.reshape(-1)[heard] = step + self.tau_steps
+        return lost, collided
+
+    def release_receptions(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
+        """Take the packets started at ``start_step`` off a general graph's medium (they come due now).
+
+        :param start_step: the step at which they started
+        :param starts: their packets, receptions and hearers
+        :param n_due: ``(R,)`` int, how many of them per copy
+        :return: ``(P,)`` bool of the receptions lost after all (``"interference"``: a start audible at the
+            receiver after the packet's start, while it was in flight), or ``None``
+        """
+        self.in_flight -= n_due
+        np.subtract.at(self._audible.reshape(-1), starts.heard_flat, 1)
+        if self.reception_loss != "interference":
+            return None
+        spoiled = self._last_audible_start.reshape(-1)[starts.pair_flat] > start_step
+        return spoiled if spoiled.any() else None
 
     def access(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """What each agent knows about its access at step ``step``.
@@ -164,15 +247,26 @@ class BernoulliChannel(Channel):
 
     name = "bernoulli"
     loss_model = "independent"
+    reception_loss = "independent"
     needs_uniforms = True
 
     @property
     def independent_loss_prob(self) -> float | None:  # noqa: D102 (documented in the base class)
         return self.config.loss_prob
 
+    @property
+    def uniform_width(self) -> int:
+        """One uniform per agent per step; on a general graph one per arc (sender → neighbour), so each
+        reception has its own coin."""
+        return self.n_agents if self.graph is None else self.graph.n_arcs
+
     def lose(self, started, n_started, step, uniforms):  # noqa: D102
         self.in_flight += n_started
         return started & (uniforms < self.config.loss_prob)
+
+    def lose_receptions(self, starts, n_started, step, uniforms):  # noqa: D102
+        super().lose_receptions(starts, n_started, step, uniforms)
+        return uniforms[starts.pair_copy, starts.pair_arc] < self.config.loss_prob, None
 
 
 class AlohaChannel(Channel):
@@ -180,10 +274,15 @@ class AlohaChannel(Channel):
 
     Two starts at the same step overlap; a start while any packet (even an already collided one) still occupies
     the channel loses the new packet and every packet in flight. The sender is not told.
+
+    On a general graph interference is per receiver: neighbour ``i`` misses ``j``'s packet if another
+    transmission audible at ``i`` (its own, half duplex, or another neighbour's, hidden terminals included)
+    overlaps it in time; other neighbours of ``j`` may still receive it.
     """
 
     name = "aloha"
     loss_model = "overlap"
+    reception_loss = "interference"
     collides = True
 
     def reset(self, n_copies: int) -> None:  # noqa: D102
@@ -208,11 +307,13 @@ class SlottedAlohaChannel(Channel):
     """``slotted_aloha``: starts only at multiples of τ; two or more starts in one slot are all lost.
 
     A request between slot starts waits (is queued) and starts at the next slot start; repeated requests while
-    waiting are one request.
+    waiting are one request. On a general graph a receiver misses a packet if another start audible there (its
+    own or another neighbour's) falls in the same slot.
     """
 
     name = "slotted_aloha"
     loss_model = "same_slot"
+    reception_loss = "interference"  # slots are aligned: only starts in the same slot overlap
     collides = True
     static_access = False
     admits_immediately = False
@@ -247,27 +348,40 @@ class TdmaChannel(Channel):
 
     Only the owner may start, and only at the slot's first step; every other request is refused (nothing is
     sent) and reported. No packet is ever lost.
+
+    With ``tdma_reuse`` on a general graph, slot ``q`` belongs to every agent of colour ``q mod C`` of a
+    distance-2 colouring (:func:`cnet_env.topology.distance2_coloring`): the frame is C slots, and since no two
+    agents within two hops share a colour, no receiver ever hears two transmissions at once (the interference
+    rule of the other channels is applied, and finds nothing to spoil).
     """
 
     name = "tdma"
     static_access = False
     admits_immediately = False
     scheduled = True
+    reception_loss = "interference"  # physically checked; the schedule leaves nothing to collide
 
-    def __init__(self, config: ConsensusConfig) -> None:
-        super().__init__(config)
+    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
+        super().__init__(config, topology)
         self.slot_steps = config.slot_steps
-        self.frame_steps = self.slot_steps * self.n_agents
+        #: each agent's slot within the frame (``None``: the round robin, agent i in slot i)
+        self.colors = None if config.tdma_colors is None else np.array(config.tdma_colors, dtype=np.int64)
+        self.n_slots = config.tdma_slots
+        self.frame_steps = self.slot_steps * self.n_slots
 
     @property
     def schedule_period(self) -> int | None:  # noqa: D102
         return self.frame_steps
 
     def access_wait_bound(self) -> float:  # noqa: D102
-        return self.n_agents * self.config.slot
+        return self.n_slots * self.config.slot
 
     def owner_mask(self, step: int) -> np.ndarray:
-        """``(N,)`` bool: the agent allowed to start at ``step`` (all False between slot starts)."""
+        """``(N,)`` bool: the agents allowed to start at ``step`` (all False between slot starts)."""
+        if self.colors is not None:
+            if step % self.slot_steps != 0:
+                return np.zeros(self.n_agents, dtype=bool)
+            return self.colors == (step // self.slot_steps) % self.n_slots
         mask = np.zeros(self.n_agents, dtype=bool)
         if step % self.slot_steps == 0:
             mask[(step // self.slot_steps) % self.n_agents] = True
@@ -278,7 +392,8 @@ class TdmaChannel(Channel):
         return Admission(started, refused=want & ~started)
 
     def access(self, step):  # noqa: D102
-        own_start = np.arange(self.n_agents) * self.slot_steps
+        slots = np.arange(self.n_agents) if self.colors is None else self.colors
+        own_start = slots * self.slot_steps
         wait_steps = (own_start - step) % self.frame_steps
         return wait_steps * self.config.dt, (wait_steps == 0).astype(float)
 
@@ -296,18 +411,23 @@ class CsmaChannel(Channel):
     ``can_start`` is 1 where a request made now starts now (channel idle, and the agent not waiting for a retry
     later); ``access_wait`` is the time until the agent's next start opportunity: its retry when pending, else
     the channel's remaining occupancy. One uniform per copy × agent is drawn every step for the backoffs.
+
+    On a general graph sensing is local: agent ``i`` senses busy only while itself or a neighbour is
+    transmitting. Two agents out of each other's range may then transmit together, and a common neighbour
+    misses both (hidden terminals): receptions are lost by the interference rule of pure ALOHA.
     """
 
     name = "csma"
     loss_model = "same_step"
+    reception_loss = "interference"
     collides = True
     needs_uniforms = True
     grid_timing = True
     static_access = False
     admits_immediately = False
 
-    def __init__(self, config: ConsensusConfig) -> None:
-        super().__init__(config)
+    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
+        super().__init__(config, topology)
         self.window_steps = config.backoff_steps
 
     def access_wait_bound(self) -> float:  # noqa: D102
@@ -325,7 +445,7 @@ class CsmaChannel(Channel):
         sensing = (want & ~pending) | retry_now
         if not sensing.any():
             return Admission(np.zeros_like(want))
-        busy = (self.in_flight > 0)[:, None]
+        busy = (self._audible > 0) if self.graph is not None else (self.in_flight > 0)[:, None]
         started = sensing & ~busy
         deferred = sensing & busy
         if deferred.any():
@@ -341,11 +461,16 @@ class CsmaChannel(Channel):
         return started & (n_started >= 2)[:, None]
 
     def access(self, step):  # noqa: D102
-        idle = (self.in_flight == 0)[:, None]
         pending = self._pending
         retry_now = self._retry_step == step
+        if self.graph is not None:
+            idle = self._audible == 0
+            free_wait = np.maximum(self._audible_free_step - step, 0)
+        else:
+            idle = (self.in_flight == 0)[:, None]
+            free_wait = np.maximum(self._free_step - step, 0)[:, None]
         can_start = idle & (~pending | retry_now)
-        wait_steps = np.where(pending, self._retry_step - step, np.maximum(self._free_step - step, 0)[:, None])
+        wait_steps = np.where(pending, self._retry_step - step, free_wait)
         return wait_steps * self.config.dt, can_start.astype(float)
 
     def pending(self):  # noqa: D102
@@ -370,6 +495,10 @@ def channel_class(mac: str) -> type[Channel]:
         raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {mac!r}") from None
 
 
-def make_channel(config: ConsensusConfig) -> Channel:
-    """Build the channel named by ``config.mac``."""
-    return channel_class(config.mac)(config)
+def make_channel(config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> Channel:
+    """Build the channel named by ``config.mac``.
+
+    :param config: the system
+    :param topology: its topology (default: :func:`cnet_env.topology.make_topology` of ``config``)
+    """
+    return channel_class(config.mac)(config, topology)

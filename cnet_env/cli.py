@@ -399,5 +399,6 @@ def warn_if_imprecise(prog: str, what: str, normalized_cost: float | None, stder
         return False
     rel = stderr / abs(normalized_cost) if normalized_cost else math.inf
     warn(prog, f"{what}: error target not reached: standard error {stderr:.3g} is {rel:.3g} of the cost "
-               f"{normalized_cost:.4g}, target {target_rel_stderr:g} (the step cap was hit; raise --max-steps)")
+               f"{normalized_cost:.4g}, target {target_rel_stderr:g} (a step cap, or a continuous-time answer's "
+               "discretisation error: see stderr_statistical and discretization_error)")
     return True

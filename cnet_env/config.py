@@ -12,7 +12,10 @@ import numbers
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
 from cnet_env.channels import CHANNELS
+from cnet_env.topology import COST_GRAPHS, GRAPH_FAMILIES, Edges, distance2_coloring, normalize_graph
 
 #: Channel models (medium access control protocols) understood by the simulator: the names of the channel
 #: registry :data:`cnet_env.channels.CHANNELS`, in its order.
@@ -106,10 +109,37 @@ class ConsensusConfig:
     """Episode length in steps (>= 1); episodes end by truncation only."""
     render_mode: str | None = None
     """``None``, ``"human"`` (prints a text line per step), ``"ansi"`` or ``"rgb_array"``."""
+    graph: str = "complete"
+    """Communication graph (undirected, connected, no self-loops): ``complete`` (the paper's), ``ring``, ``line``,
+    ``star`` (hub 0), ``grid`` (shape ``graph_shape``), ``random_geometric`` (``radius``, ``graph_seed``), or an
+    explicit graph: ``"edges:0-1,1-2,…"``, a symmetric 0/1 adjacency matrix or a ``networkx.Graph`` on the nodes
+    0 … N−1 (stored as the ``"edges:…"`` string). Any graph holding every pair is stored as ``complete``."""
+    graph_shape: tuple[int, int] | None = None
+    """``grid`` only: ``(rows, cols)`` with rows·cols = N (``None``: the most nearly square factorisation)."""
+    radius: float | None = None
+    """``random_geometric`` only: N points uniform in the unit square are joined within this distance (``None``:
+    √(2 ln N / N))."""
+    graph_seed: int = 0
+    """``random_geometric`` only: seed of the points (the graph's own, not the simulation's)."""
+    mixing: float = 1.0
+    """Mixing weight γ in (0, 1] of a reception: x_i ← (1 − γ)·x_i + γ·(x_j(s) + w_i). γ = 1 on the complete
+    graph is the paper's rule (the fast path); γ < 1 uses the per-receiver rule on every graph."""
+    cost_graph: str = "complete"
+    """Whose Laplacian the cost xᵀLx uses: ``complete`` (global disagreement, as the paper) or
+    ``communication`` (the communication graph's)."""
+    tdma_reuse: bool = False
+    """``tdma`` only: build the schedule from a distance-2 colouring of the graph (agents of one colour share a
+    slot; no receiver ever hears two), frame = colours × slot. ``False``: round robin over all agents."""
 
     tau_steps: int = field(init=False, repr=False)
     slot_steps: int = field(init=False, repr=False)
     backoff_steps: int = field(init=False, repr=False)
+    graph_edges: Edges | None = field(init=False, repr=False)
+    """The graph's sorted edges ``((i, j), …)``, ``i < j`` (``None`` for the complete graph)."""
+    tdma_colors: tuple[int, ...] | None = field(init=False, repr=False)
+    """``tdma_reuse`` on a graph: each agent's slot in the frame (its colour); ``None``: the round robin."""
+    tdma_slots: int = field(init=False, repr=False)
+    """Slots per TDMA frame: N (round robin) or the number of colours (``tdma_reuse``)."""
 
     def __post_init__(self) -> None:
         n = _check_int("n_agents", self.n_agents)
@@ -131,11 +161,25 @@ class ConsensusConfig:
             slot_steps = whole_steps("slot", slot, dt)
             if slot_steps < tau_steps:
                 raise ValueError(f"slot must be >= tau={tau!r} (TDMA slot holds one packet), got slot={slot!r}")
-        if self.mac == "tdma" and n * slot_steps > MAX_STEPS:
+        graph, graph_shape, radius, graph_seed, edges = self._check_graph(n)
+        mixing = _check_real("mixing", self.mixing)
+        if not 0.0 < mixing <= 1.0:
+            raise ValueError(f"mixing must be in (0, 1], got {mixing!r}")
+        if not isinstance(self.cost_graph, str) or self.cost_graph not in COST_GRAPHS:
+            raise ValueError(f"cost_graph must be one of {COST_GRAPHS}, got {self.cost_graph!r}")
+        if not isinstance(self.tdma_reuse, (bool, np.bool_)):
+            raise TypeError(f"tdma_reuse must be a bool, got {type(self.tdma_reuse).__name__} {self.tdma_reuse!r}")
+        tdma_reuse = bool(self.tdma_reuse)
+        colors = None
+        if tdma_reuse and edges is not None:
+            colors = tuple(distance2_coloring(n, edges).tolist())
+        tdma_slots = n if colors is None else max(colors) + 1
+        if self.mac == "tdma" and tdma_slots * slot_steps > MAX_STEPS:
+            frame = "n_agents·slot/dt" if colors is None else "colours·slot/dt (tdma_reuse)"
             raise ValueError(
-                f"the TDMA frame n_agents·slot/dt must be at most MAX_STEPS={MAX_STEPS} steps, got "
-                f"n_agents={n}, slot={slot!r}, dt={dt!r} ({n * slot_steps} steps); use a larger dt, a shorter "
-                "slot or fewer agents"
+                f"the TDMA frame {frame} must be at most MAX_STEPS={MAX_STEPS} steps, got "
+                f"n_agents={n}, slot={slot!r}, dt={dt!r} ({tdma_slots * slot_steps} steps); use a larger dt, a "
+                "shorter slot or fewer agents"
             )
         # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
         backoff = None if self.backoff is None else _check_real("backoff", self.backoff)
@@ -163,8 +207,58 @@ class ConsensusConfig:
             ("slot_steps", slot_steps),
             ("backoff", backoff),
             ("backoff_steps", backoff_steps),
+            ("graph", graph),
+            ("graph_shape", graph_shape),
+            ("radius", radius),
+            ("graph_seed", graph_seed),
+            ("graph_edges", edges),
+            ("mixing", mixing),
+            ("tdma_reuse", tdma_reuse),
+            ("tdma_colors", colors),
+            ("tdma_slots", tdma_slots),
         ):
             object.__setattr__(self, name, value)
+
+    def _check_graph(self, n: int) -> tuple[str, tuple[int, int] | None, float | None, int, Edges | None]:
+        """Validate ``graph`` and its family's parameters; return them normalised with the edges."""
+        graph = self.graph
+        family = graph if isinstance(graph, str) else None
+        if family is not None and not family.startswith("edges:") and family not in GRAPH_FAMILIES:
+            raise ValueError(f"graph must be one of {GRAPH_FAMILIES}, an 'edges:i-j,…' string, an adjacency matrix "
+                             f"or a networkx.Graph, got {graph!r}")
+        graph_shape = self.graph_shape
+        if graph_shape is not None:
+            if family != "grid":
+                raise ValueError(f"graph_shape is used only with graph='grid', got graph_shape={graph_shape!r} "
+                                 f"with graph={family or type(graph).__name__!r}")
+            if (isinstance(graph_shape, (str, bytes)) or not hasattr(graph_shape, "__len__")
+                    or len(graph_shape) != 2):
+                raise TypeError(f"graph_shape must be a pair (rows, cols) of integers, got {graph_shape!r}")
+            rows, cols = (_check_int("graph_shape", v) for v in graph_shape)
+            if rows < 1 or cols < 1 or rows * cols != n:
+                raise ValueError(f"graph_shape must be (rows, cols) >= 1 with rows·cols = n_agents={n}, got "
+                                 f"{graph_shape!r}")
+            graph_shape = (rows, cols)
+        radius = self.radius
+        if radius is not None:
+            if family != "random_geometric":
+                raise ValueError(f"radius is used only with graph='random_geometric', got radius={radius!r} with "
+                                 f"graph={family or type(graph).__name__!r}")
+            radius = _check_real("radius", radius)
+            if radius <= 0:
+                raise ValueError(f"radius must be > 0, got {radius!r}")
+        graph_seed = _check_int("graph_seed", self.graph_seed)
+        if graph_seed < 0:
+            raise ValueError(f"graph_seed must be a non-negative integer, got {graph_seed}")
+        name, edges = normalize_graph(graph, n, graph_shape, radius, graph_seed)
+        if name == "complete":  # a graph holding every pair is the complete graph, whatever its form
+            graph_shape = radius = None
+        return name, graph_shape, radius, graph_seed, edges
+
+    @property
+    def complete_graph(self) -> bool:
+        """Whether this is the paper's complete graph with its group reset (``graph="complete"``, ``mixing=1``)."""
+        return self.graph == "complete" and self.mixing == 1.0
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> ConsensusConfig:
@@ -184,5 +278,10 @@ class ConsensusConfig:
 
     @property
     def load(self) -> float | None:
-        """TDMA network load ρ = τ / T_slot (``None`` on other channels, where the policy sets the load)."""
-        return self.tau / self.slot if self.mac == "tdma" else None
+        """TDMA network load ρ = τ / T_slot when every agent sends in its slot, (N / colours)·τ / T_slot with
+        ``tdma_reuse`` (``None`` on other channels, where the policy sets the load)."""
+        if self.mac != "tdma":
+            return None
+        if self.tdma_slots == self.n_agents:
+            return self.tau / self.slot
+        return self.n_agents * self.tau / (self.tdma_slots * self.slot)

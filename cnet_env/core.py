@@ -13,7 +13,8 @@ Time line of one step ``k`` (decision instants are ``k·dt``):
 2. agents choose actions; the channel admits starts (TDMA refuses, slotted ALOHA defers) and decides their
    loss; a started packet carries the sender's state at ``k·dt`` (after that instant's arrivals);
 3. every transmission start is known to all agents at once (Assumption 4), so each agent's noise-since-
-   the-last-start ``e`` restarts from 0 in every copy where something started;
+   the-last-start ``e`` restarts from 0 in every copy where something started (on a general graph, the side
+   channel is local: only the senders and their neighbours restart ``e``);
 4. the noise over ``[k·dt, (k+1)·dt)`` is drawn exactly (Gaussian increments of variance ``dt``) and the
    step cost ∫ xᵀLx dt is the Brownian-bridge expectation given the step's end points (unbiased for any dt);
 5. at ``(k+1)·dt`` the packets started at step ``s = k + 1 − τ/dt`` arrive, unless lost. An arrival resets
@@ -25,6 +26,13 @@ Time line of one step ``k`` (decision instants are ``k·dt``):
    packets overlap, which only the ``ideal`` and ``bernoulli`` channels deliver: there, literal superposition of
    eq. (3)'s jumps would subtract stale differences twice and drive the states unstable. Packets started at the
    same step arrive together; the group then takes the mean of their senders' broadcast states.
+
+On a general graph (:class:`~cnet_env.topology.GraphTopology`, ``config.graph != "complete"`` or
+``mixing < 1``) each packet is a set of receptions, one per neighbour of its sender, each with its own fate
+(:meth:`Channel.lose_receptions <cnet_env.channels.Channel.lose_receptions>` at the start,
+:meth:`~cnet_env.channels.Channel.release_receptions` when due); a reception by ``i`` of ``j``'s packet started
+at ``s`` sets ``x_i ← (1 − γ)·x_i + γ·(x_j(s) + w_i)`` and the sender does not move. The complete graph with
+``mixing = 1`` keeps the group-reset path above unchanged.
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ import numpy as np
 from cnet_env.channels import Channel, make_channel
 from cnet_env.config import ConsensusConfig
 from cnet_env.streams import BlockStream, SeedLike, spawn_generators
-from cnet_env.topology import CompleteGraph, make_topology
+from cnet_env.topology import CompleteGraph, GraphTopology, Starts, make_topology
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
 OBS_NAMES: tuple[str, ...] = (
@@ -67,12 +75,16 @@ OBS_DIM = len(OBS_NAMES)
 #: Meaning of each observation entry (index: name, meaning, bounds).
 OBS_DOC: dict[str, str] = {
     "noise_since_start": "e_i: noise the agent collected since the last transmission start by anyone (or the "
-    "episode start); control jumps excluded; the paper's trigger measures |e_i| >= Δ. (-inf, inf)",
+    "episode start; on a general graph: the last start it heard, its own or a neighbour's); control jumps "
+    "excluded; the paper's trigger measures |e_i| >= Δ. (-inf, inf)",
     "noise_at_step_start": "e_i at the start of the step just completed (0 if a start happened then); with "
     "e_i it gives the end points of the last step's path, for a Brownian-bridge crossing test. (-inf, inf)",
-    "time_since_start": "time since the last transmission start by anyone (or episode start). [0, inf)",
-    "channel_busy": "1 if a transmission started less than τ ago still occupies the channel. {0, 1}",
-    "time_since_arrival": "time since the last packet arrived (or episode start). [0, inf)",
+    "time_since_start": "time since the last transmission start by anyone (or episode start; on a general graph "
+    "the last one the agent heard). [0, inf)",
+    "channel_busy": "1 if a transmission started less than τ ago still occupies the channel (on a general graph: "
+    "the agent's own or a neighbour's). {0, 1}",
+    "time_since_arrival": "time since the last packet arrived (or episode start; on a general graph: since the "
+    "agent last received one). [0, inf)",
     "own_in_flight": "1 if a packet of this agent is still in transmission. {0, 1}",
     "access_wait": "time until this agent's next start opportunity: its own slot under TDMA, the next slot "
     "under slotted ALOHA, its retry (pending) or the end of the channel's occupancy under CSMA, 0 elsewhere. "
@@ -85,7 +97,8 @@ OBS_DOC: dict[str, str] = {
 
 
 #: The per-copy event counters of :class:`StepResult`, in the order every face reports them (infos, evaluation).
-COUNTER_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals", "deferrals")
+COUNTER_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "refusals", "deferrals",
+                                 "receptions", "missed_receptions")
 
 
 @dataclass
@@ -108,11 +121,13 @@ class StepResult:
     deferrals: np.ndarray
     """(R,) requests the MAC put off to a later step (CSMA sensing the channel busy: a backoff is drawn)."""
     deliveries: np.ndarray
-    """(R,) packets that arrived at the end of the step."""
+    """(R,) packets that arrived at the end of the step (on a general graph: received by every neighbour)."""
     losses: np.ndarray
-    """(R,) packets that were due at the end of the step and did not arrive."""
+    """(R,) packets that were due at the end of the step and did not arrive (on a general graph: missed by at
+    least one neighbour)."""
     collisions: np.ndarray
-    """(R,) the losses that were caused by overlapping packets."""
+    """(R,) the losses that were caused by overlapping packets; on a general graph, per reception: the missed
+    receptions caused by interference."""
     started: np.ndarray
     """(R, N) which agents started a transmission."""
     refused: np.ndarray
@@ -120,7 +135,12 @@ class StepResult:
     delivered: np.ndarray
     """(R, N) whose packet arrived at the end of the step."""
     lost: np.ndarray
-    """(R, N) whose packet was due at the end of the step and was lost."""
+    """(R, N) whose packet was due at the end of the step and was lost (missed by at least one neighbour)."""
+    receptions: np.ndarray
+    """(R,) receptions (packet, receiver) completed at the end of the step ((N − 1)·deliveries on the complete
+    graph)."""
+    missed_receptions: np.ndarray
+    """(R,) receptions due at the end of the step that failed."""
 
 
 class CoreRecorder(Protocol):
@@ -171,8 +191,10 @@ class ConsensusCore:
         self.n_agents = config.n_agents
         self.dt = config.dt
         self.tau_steps = config.tau_steps
-        self.channel: Channel = make_channel(config)
-        self.topology: CompleteGraph = make_topology(config.n_agents)
+        self.topology: CompleteGraph | GraphTopology = make_topology(config)
+        self.channel: Channel = make_channel(config, self.topology)
+        #: the general communication graph, or ``None`` on the complete graph (its fast path)
+        self.graph: GraphTopology | None = self.topology if isinstance(self.topology, GraphTopology) else None
         n, r = self.n_agents, self.n_copies
         self._sqrt_dt = np.sqrt(self.dt)
         self._ones = np.ones(n)
@@ -192,7 +214,8 @@ class ConsensusCore:
         r, n, q = self.n_copies, self.n_agents, self.tau_steps
         noise_gens, channel_gens = spawn_generators(seed, r, 2)
         self._noise = BlockStream(noise_gens, n, "normal", scale=self._sqrt_dt)
-        self._uniforms = BlockStream(channel_gens, n, "uniform") if self.channel.needs_uniforms else None
+        self._uniforms = (BlockStream(channel_gens, self.channel.uniform_width, "uniform")
+                          if self.channel.needs_uniforms else None)
         self.x = np.zeros((r, n))
         self.e = np.zeros((r, n))
         self.e_step_start = np.zeros((r, n))
@@ -212,6 +235,12 @@ class ConsensusCore:
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
+        if self.graph is not None:
+            # the local side channel: the last start each agent heard (its own or a neighbour's), the last packet
+            # it received; and per ring slot the packets' receptions with their fates decided at the start
+            self.last_heard_step = np.zeros((r, n), dtype=np.int64)
+            self.last_received_step = np.zeros((r, n), dtype=np.int64)
+            self._ring_starts: list[tuple[Starts, np.ndarray | None, np.ndarray | None] | None] = [None] * q
         self.channel.reset(r)
         self._obs64 = np.zeros((r, n, OBS_DIM))
         wait, can_start = self.channel.access(0)
@@ -252,8 +281,15 @@ class ConsensusCore:
         # most steps start nothing anywhere: one global test skips the channel's loss logic then
         if started.any():
             n_started = self._count_rows(started)
-            lost_new = self.channel.lose(started, n_started, k, uniforms)
             slot = k % q
+            if self.graph is None:
+                lost_new = self.channel.lose(started, n_started, k, uniforms)
+                starts = None
+            else:  # per-receiver fates, kept with the slot
+                starts = self.graph.expand_starts(started)
+                lost_pairs, collided_pairs = self.channel.lose_receptions(starts, n_started, k, uniforms)
+                self._ring_starts[slot] = (starts, lost_pairs, collided_pairs)
+                lost_new = None
             self._ring_sent[slot] = started
             if lost_new is None:
                 self._ring_lost[slot] = False
@@ -268,7 +304,11 @@ class ConsensusCore:
             any_start = n_started > 0
             for recorder in self.recorders:
                 recorder.on_starts(self, slot, any_start, lost_new)
-            self.topology.restart_noise(self.e, any_start)
+            if starts is None:
+                self.topology.restart_noise(self.e, any_start)
+            else:  # the side channel is local: the senders and their neighbours hear the starts
+                self.graph.restart_noise(self.e, starts)
+                self.last_heard_step.reshape(-1)[starts.heard_flat] = k
             self.last_start_step[any_start] = k
             self._refresh_channel_flags()
         else:
@@ -289,7 +329,11 @@ class ConsensusCore:
         self.x = x1
         self.step_count = k + 1
 
-        delivered, lost, n_delivered, n_lost = self._arrivals((k + 1) % q)
+        if self.graph is None:
+            delivered, lost, n_delivered, n_lost, receptions, missed = self._arrivals((k + 1) % q)
+            collisions = n_lost if self.channel.collides else self._no_copies
+        else:
+            delivered, lost, n_delivered, n_lost, receptions, missed, collisions = self._arrivals_graph((k + 1) % q)
         reward = -cost
         if self.config.comm_cost:
             reward = reward - self.config.comm_cost * n_started
@@ -302,11 +346,13 @@ class ConsensusCore:
             deferrals=self._no_copies if deferred is None else self._count_rows(deferred),
             deliveries=n_delivered,
             losses=n_lost,
-            collisions=n_lost if self.channel.collides else self._no_copies,
+            collisions=collisions,
             started=started,
             refused=self._no_agents if refused is None else refused,
             delivered=delivered,
             lost=lost,
+            receptions=receptions,
+            missed_receptions=missed,
         )
 
     def _count_rows(self, mask: np.ndarray) -> np.ndarray:
@@ -327,13 +373,14 @@ class ConsensusCore:
             raise ValueError(f"actions must be 0 (silent) or 1 (transmit), got {bad.ravel()[:5]}")
         return want
 
-    def _arrivals(self, slot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Deliver (or drop) the packets due now, those in ring ``slot``.
+    def _arrivals(self, slot: int) -> tuple[np.ndarray, ...]:
+        """Deliver (or drop) the packets due now, those in ring ``slot`` (the complete graph).
 
-        :return: ``(delivered, lost)`` masks ``(R, N)`` and their per-copy counts
+        :return: ``(delivered, lost)`` masks ``(R, N)``, their per-copy counts, and the per-copy receptions and
+            missed receptions ((N − 1) per packet)
         """
         if not self._ring_any[slot]:
-            return self._no_agents, self._no_agents, self._no_copies, self._no_copies
+            return self._no_agents, self._no_agents, self._no_copies, self._no_copies, self._no_copies, self._no_copies
         self._ring_any[slot] = False  # every field of the slot is overwritten by its next use
         sent = self._ring_sent[slot]
         lost = sent & self._ring_lost[slot]
@@ -358,7 +405,83 @@ class ConsensusCore:
                 recorder.on_arrivals(self, slot, copies)
         self.own_in_flight -= sent
         self._refresh_channel_flags()
-        return delivered, lost, n_delivered, n_due - n_delivered
+        n_lost = n_due - n_delivered
+        return delivered, lost, n_delivered, n_lost, n_delivered * (self.n_agents - 1), n_lost * (self.n_agents - 1)
+
+    def _arrivals_graph(self, slot: int) -> tuple[np.ndarray, ...]:
+        """Deliver (or drop) the receptions due now on a general graph, those of ring ``slot``.
+
+        Each received packet moves its receiver ``i`` by the topology's reception rule, with the mean of the
+        broadcast states where ``i`` receives several packets at once; the senders do not move.
+
+        :return: ``(delivered, lost)`` packet masks ``(R, N)`` (received by every neighbour / missed by at least
+            one), their per-copy counts, and the per-copy receptions, missed receptions and collisions (missed
+            receptions caused by interference)
+        """
+        none = self._no_copies
+        if not self._ring_any[slot]:
+            return self._no_agents, self._no_agents, none, none, none, none, none
+        self._ring_any[slot] = False
+        entry = self._ring_starts[slot]
+        assert entry is not None
+        self._ring_starts[slot] = None
+        starts, lost_at_start, collided = entry
+        sent = self._ring_sent[slot]
+        n_due = self._ring_count[slot]
+        r, n = self.n_copies, self.n_agents
+        spoiled = self.channel.release_receptions(int(self._ring_start[slot]), starts, n_due)
+        missed = lost_at_start
+        if spoiled is not None:  # later overlaps are interference
+            missed = spoiled if missed is None else missed | spoiled
+            collided = spoiled if collided is None else collided | spoiled
+        pair_copy = starts.pair_copy
+        if missed is None or not missed.any():
+            delivered, lost, n_delivered, n_lost = sent.copy(), self._no_agents, n_due.copy(), none
+            receptions, n_missed, collisions = np.bincount(pair_copy, minlength=r), none, none
+            received = slice(None)
+        else:
+            received = ~missed
+            receptions = np.bincount(pair_copy[received], minlength=r)
+            n_missed = np.bincount(pair_copy[missed], minlength=r)
+            collisions = none
+            if collided is not None:
+                by_interference = missed & collided
+                if by_interference.any():
+                    collisions = np.bincount(pair_copy[by_interference], minlength=r)
+            bad = starts.pair_packet[missed]  # repeats are harmless below
+            lost = np.zeros((r, n), dtype=bool)
+            lost[starts.packet_copy[bad], starts.packet_sender[bad]] = True
+            delivered = sent & ~lost
+            n_delivered = self._count_rows(delivered)
+            n_lost = n_due - n_delivered
+        targets_all = starts.pair_flat[received]
+        if targets_all.size:
+            sources = pair_copy[received] * n + starts.pair_sender[received]
+            values = self._ring_snap[slot].reshape(-1)[sources]
+            order = np.argsort(targets_all, kind="stable")
+            targets = targets_all[order]
+            mean = values[order]
+            repeat = targets[1:] == targets[:-1]
+            if repeat.any():  # some receivers got several packets at once: the mean of their broadcast states
+                first = np.flatnonzero(np.concatenate(([True], ~repeat)))
+                mean = np.add.reduceat(mean, first) / np.diff(np.append(first, targets.size))
+                targets = targets[first]
+            x, jumps = self.x.reshape(-1), self._jumps.reshape(-1)
+            x_old = x[targets]
+            noise_now = x_old - jumps[targets]
+            x_new = self.graph.reception_states(x_old, mean, noise_now - self._ring_noise[slot].reshape(-1)[targets])
+            jumps[targets] = x_new - noise_now
+            x[targets] = x_new
+            self.last_received_step.reshape(-1)[targets] = self.step_count
+            target_copies = targets // n  # sorted
+            self.last_arrival_step[target_copies] = self.step_count
+            if self.recorders:
+                copies = target_copies[np.concatenate(([True], target_copies[1:] != target_copies[:-1]))]
+                for recorder in self.recorders:
+                    recorder.on_arrivals(self, slot, copies)
+        self.own_in_flight -= sent
+        self._refresh_channel_flags()
+        return delivered, lost, n_delivered, n_lost, receptions, n_missed, collisions
 
     # ------------------------------------------------------------------ what agents know
     def observe(self) -> np.ndarray:
@@ -370,8 +493,12 @@ class ConsensusCore:
         k = self.step_count
         obs[:, :, OBS_E] = self.e
         obs[:, :, OBS_E_STEP_START] = self.e_step_start
-        obs[:, :, OBS_TIME_SINCE_START] = ((k - self.last_start_step) * self.dt)[:, None]
-        obs[:, :, OBS_TIME_SINCE_ARRIVAL] = ((k - self.last_arrival_step) * self.dt)[:, None]
+        if self.graph is None:
+            obs[:, :, OBS_TIME_SINCE_START] = ((k - self.last_start_step) * self.dt)[:, None]
+            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = ((k - self.last_arrival_step) * self.dt)[:, None]
+        else:  # local: the last start each agent heard, the last packet it received
+            obs[:, :, OBS_TIME_SINCE_START] = (k - self.last_heard_step) * self.dt
+            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - self.last_received_step) * self.dt
         if not self.channel.static_access:
             wait, can_start = self.channel.access(k)
             obs[:, :, OBS_ACCESS_WAIT] = wait
@@ -383,7 +510,8 @@ class ConsensusCore:
 
     def _refresh_channel_flags(self) -> None:
         # busy and own-in-flight change only when a packet starts or comes due
-        self._obs64[:, :, OBS_BUSY] = self.channel.busy()[:, None]
+        busy = self.channel.busy()  # (R,) on the complete graph, (R, N) where sensing is local
+        self._obs64[:, :, OBS_BUSY] = busy[:, None] if busy.ndim == 1 else busy
         self._obs64[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:

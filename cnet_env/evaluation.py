@@ -25,7 +25,7 @@ from cnet_env.config import ConsensusConfig
 from cnet_env.core import COUNTER_KEYS, ConsensusCore
 from cnet_env.estimators import ESTIMATORS, CostEstimator, SymmetrizedRecorder, contract_of
 from cnet_env.streams import SeedLike, seed_sequence
-from cnet_env.topology import make_topology
+from cnet_env.topology import CompleteGraph, make_topology
 
 #: The stopping rule's margin under control variates: the estimate before the drain of the last intervals
 #: must be within this fraction of the target (the drain typically moves the standard error by < 10 %).
@@ -40,8 +40,8 @@ PROGRESS_AFTER_SECONDS = 3.0
 
 
 def cost_normalization(config: ConsensusConfig) -> float:
-    """τ·tr L = τ·N(N − 1): what the paper's normalised cost J/(τN(N−1)) divides by."""
-    return make_topology(config.n_agents).cost_normalization(config.tau)
+    """τ·tr L (τ·N(N − 1) for the cost on the complete graph): what the normalised cost J/(τ·tr L) divides by."""
+    return make_topology(config).cost_normalization(config.tau)
 
 
 @dataclass(frozen=True)
@@ -132,7 +132,8 @@ class EvaluationResult:
     loss_rate: float
     """Fraction of the packets that came due and were lost."""
     collision_rate: float
-    """Fraction of the packets that came due and were lost by collision."""
+    """Fraction of the packets that came due and were lost by collision (on a general graph, where collisions
+    are counted per reception: fraction of the receptions that came due and were lost by interference)."""
     n_copies: int
     steps: int
     """Steps per copy after the warm-up."""
@@ -457,7 +458,7 @@ def evaluate_on_grid(
         load=float(counts["starts"].sum() / (n_copies * sim_time) * config.tau),
         attempt_load=float(counts["attempts"].sum() / (n_copies * sim_time) * config.tau),
         loss_rate=float(counts["losses"].sum() / due) if due else float("nan"),
-        collision_rate=float(counts["collisions"].sum() / due) if due else float("nan"),
+        collision_rate=_collision_rate(counts, due, config),
         n_copies=n_copies,
         steps=steps,
         sim_time=sim_time,
@@ -469,10 +470,18 @@ def evaluate_on_grid(
 def choose_estimator(policy: object, config: ConsensusConfig, variance_reduction: str = "auto") -> str:
     """The estimator :func:`evaluate` uses for ``policy`` on ``config`` (see its ``variance_reduction``).
 
-    :raises ValueError: for an unknown name, or an estimator the policy or channel does not allow
+    :raises ValueError: for an unknown name, or an estimator the policy, channel or graph does not allow
     """
     if variance_reduction not in VARIANCE_REDUCTION:
         raise ValueError(f"variance_reduction must be one of {VARIANCE_REDUCTION}, got {variance_reduction!r}")
+    if not config.complete_graph:  # the reduced estimators are derived for the complete graph's group reset only
+        if variance_reduction not in ("auto", "plain"):
+            raise ValueError(
+                f"variance_reduction={variance_reduction!r} is not valid here: the sign-symmetrised estimators are "
+                f"derived for the complete graph only (mixing=1), got graph={config.graph!r}, "
+                f"mixing={config.mixing!r}; use 'plain' or 'auto'"
+            )
+        return "plain"
     contract = contract_of(policy)
     symmetric = contract.noise_sign_invariant
     renewal = contract.renews_at_starts and channel_class(config.mac).admits_immediately
@@ -519,3 +528,11 @@ class _ProgressBar:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+def _collision_rate(counts: dict[str, np.ndarray], due_packets: int, config: ConsensusConfig) -> float:
+    # on the complete graph a collision loses a packet; on a general graph interference loses a reception
+    if isinstance(make_topology(config), CompleteGraph):
+        return float(counts["collisions"].sum() / due_packets) if due_packets else float("nan")
+    receptions = counts["receptions"].sum() + counts["missed_receptions"].sum()
+    return float(counts["collisions"].sum() / receptions) if receptions else float("nan")

@@ -106,6 +106,9 @@ class ConsensusParallelEnv(ParallelEnv):
     arrives, every other agent jumps by xⱼ(s) − xᵢ(s). The channel (``mac``) decides what starts and what is
     lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss), ``ideal`` or ``csma``
     (non-persistent carrier sensing; see ``cnet_env.MAC_NAMES``). Every agent learns at once that a transmission started (the paper's one-bit side channel), but not whether it collided.
+    On another communication graph (``graph``) a broadcast reaches each neighbour of the sender separately,
+    interference is per receiver (half duplex and hidden terminals), a reception moves only its receiver
+    (``mixing`` γ), and the side channel is local: an agent hears its own and its neighbours' starts only.
     See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time- versus Event-Triggered
     Consensus of a Single-Integrator Multi-Agent System".
 
@@ -121,7 +124,7 @@ class ConsensusParallelEnv(ParallelEnv):
 
     | index | name                | meaning                                                        | bounds      |
     |-------|---------------------|----------------------------------------------------------------|-------------|
-    | 0     | noise_since_start   | eᵢ, own noise since the last transmission start by anyone      | (−inf, inf) |
+    | 0     | noise_since_start   | eᵢ, own noise since the last transmission start heard          | (−inf, inf) |
     | 1     | noise_at_step_start | eᵢ at the start of the last step (after any reset then)        | (−inf, inf) |
     | 2     | time_since_start    | time since the last transmission start (or episode start)      | [0, inf)    |
     | 3     | channel_busy        | 1 while a transmission occupies the channel                    | {0, 1}      |
@@ -141,8 +144,9 @@ class ConsensusParallelEnv(ParallelEnv):
 
     ## Info
     Every agent's info has ``cost`` (unpenalised step cost), group counts ``attempts``, ``starts``,
-    ``deliveries``, ``losses``, ``collisions``, ``refusals``, ``deferrals``, and its own ``started``,
-    ``refused``, ``delivered``, ``lost``. Reset infos have the same keys (cost 0.0, counts 0, flags False).
+    ``deliveries``, ``losses``, ``collisions``, ``refusals``, ``deferrals``, ``receptions``,
+    ``missed_receptions`` (per packet and receiver), and its own ``started``, ``refused``, ``delivered``,
+    ``lost``. Reset infos have the same keys (cost 0.0, counts 0, flags False).
 
     ## Starting state
     x = 0 (consensus), nothing in flight, time 0.
@@ -155,7 +159,10 @@ class ConsensusParallelEnv(ParallelEnv):
     ``dt`` (> 0, default 0.01), ``slot`` (TDMA slot ≥ τ, whole steps, default τ), ``loss_prob`` (bernoulli,
     [0, 1), default 0.1), ``backoff`` (csma backoff window, whole steps, default τ), ``comm_cost`` (λ ≥ 0,
     default 0), ``max_cycles`` (≥ 1, default 1000), ``render_mode`` (``None``, ``"human"``, ``"ansi"``,
-    ``"rgb_array"``). "Whole steps" allows a relative deviation of ``cnet_env.config.WHOLE_STEPS_RTOL`` = 1e-6
+    ``"rgb_array"``), ``graph`` (``"complete"`` default, ``"ring"``, ``"line"``, ``"star"``, ``"grid"``,
+    ``"random_geometric"``, ``"edges:0-1,…"``, an adjacency matrix or a ``networkx.Graph``), ``graph_shape``
+    (grid), ``radius`` and ``graph_seed`` (random geometric), ``mixing`` (γ ∈ (0, 1], default 1),
+    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole steps" allows a relative deviation of ``cnet_env.config.WHOLE_STEPS_RTOL`` = 1e-6
     (float32 values pass); each time and the TDMA frame N·slot may span at most ``cnet_env.config.MAX_STEPS``
     = 10⁶ steps of ``dt``. An unknown keyword raises ``TypeError`` ("got an unexpected keyword argument").
 

@@ -37,6 +37,7 @@ from cnet_env.config import ConsensusConfig, whole_steps
 from cnet_env.estimators import EstimatorContract
 from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.streams import SeedLike, seed_sequence
+from cnet_env.topology import GraphTopology, make_topology
 
 __all__ = [
     "BaselinePolicy",
@@ -390,6 +391,12 @@ class EventTriggered(BaselinePolicy):
     the cost or the timing (every arrival resets the differences whoever sent), so a uniform pick is exact.
     Turn it off for the literal per-agent rule.
 
+    On a general graph the side channel is local (``e_i`` restarts only at starts that ``i`` hears), so the
+    tie-break is per neighbourhood: the agents that triggered in one step are taken in a uniformly random order
+    (the order of their crossings within the step) and each sends unless a neighbour taken before it sends,
+    whose start it would have heard first. Agents out of each other's range may send together (and collide at
+    a common neighbour: hidden terminals).
+
     :param delta: threshold Δ > 0
     :param bridge_correction: add the Brownian-bridge crossing test (continuous monitoring)
     :param one_sender_per_step: resolve same-step triggers to one sender (continuous-time emulation)
@@ -443,6 +450,36 @@ class EventTriggered(BaselinePolicy):
                     flat_fired[near[self.rng.random(near.size) < exit_prob]] = True
         return fired
 
+    def _configure(self, config: ConsensusConfig) -> None:
+        topology = make_topology(config)
+        self._graph = topology if isinstance(topology, GraphTopology) else None
+
+    def _one_sender(self, send: np.ndarray) -> np.ndarray:
+        """The same-step tie-break: one per copy on the complete graph, per neighbourhood on a general graph."""
+        graph = getattr(self, "_graph", None)
+        return self._one_per_copy(send) if graph is None else self._one_per_neighbourhood(send, graph)
+
+    def _one_per_neighbourhood(self, send: np.ndarray, graph: GraphTopology) -> np.ndarray:
+        """Keep, in a random order of the senders, each one with no neighbour kept before it (per copy)."""
+        senders = np.flatnonzero(send)
+        if senders.size < 2:
+            return send
+        starts = graph.expand_starts(send)
+        flat = send.reshape(-1)
+        conflicted = np.zeros(senders.size, dtype=bool)
+        conflicted[starts.pair_packet[flat[starts.pair_flat]]] = True  # a sender with a sending neighbour
+        if not conflicted.any():
+            return send
+        candidates = senders[conflicted]
+        keys = self.rng.random(candidates.size)
+        n = send.shape[1]
+        flat[candidates] = False
+        for index in candidates[np.argsort(keys, kind="stable")].tolist():
+            copy, agent = divmod(index, n)
+            if not send[copy, graph.neighbours(agent)].any():
+                flat[index] = True
+        return send
+
     def _one_per_copy(self, send: np.ndarray) -> np.ndarray:
         """Keep one uniformly chosen sender in every copy with several."""
         senders = np.flatnonzero(send)  # row-major: sorted by copy, few per step
@@ -462,7 +499,7 @@ class EventTriggered(BaselinePolicy):
 
     def _decide(self, obs: np.ndarray) -> np.ndarray:
         send = self._triggers(obs)
-        return self._one_per_copy(send) if self.one_sender_per_step else send
+        return self._one_sender(send) if self.one_sender_per_step else send
 
 
 class EventTriggeredCarrierSense(EventTriggered):
@@ -481,6 +518,10 @@ class EventTriggeredCarrierSense(EventTriggered):
     So nobody ever starts on a busy channel, and collisions (on ALOHA) only come from starts in the same step:
     two backoffs ending together, or a backoff ending with a fresh trigger. Same-step fresh triggers are
     resolved as in :class:`EventTriggered` (``one_sender_per_step``).
+
+    On a general graph every input is local: an agent senses busy while itself or a neighbour transmits, and
+    only a start it heard cancels its pending request. Agents two hops apart do not sense each other, so their
+    packets can still overlap at a common neighbour (hidden terminals).
 
     :param delta: threshold Δ > 0
     :param backoff: backoff window W·dt >= 0 (a whole number of steps); ``None``: τ
@@ -506,6 +547,7 @@ class EventTriggeredCarrierSense(EventTriggered):
         self.countdown = np.zeros((0, 0), dtype=np.int64)
 
     def _configure(self, config: ConsensusConfig) -> None:
+        super()._configure(config)
         backoff = config.tau if self.backoff is None else self.backoff
         self.window_steps = 0 if backoff == 0 else whole_steps("backoff", backoff, config.dt)
         shape = (self.n_copies, self.n_agents)
@@ -519,17 +561,18 @@ class EventTriggeredCarrierSense(EventTriggered):
     def _decide(self, obs: np.ndarray) -> np.ndarray:
         assert self.config is not None
         pending, countdown = self.pending, self.countdown
-        # a start in the last step (time since start = dt; 0 only at an episode start) cancels every request
-        new_start = obs[:, 0, OBS_TIME_SINCE_START] < 1.5 * self.config.dt
+        # a start in the last step (time since start = dt; 0 only at an episode start) cancels every request that
+        # heard it (everyone on the complete graph; the sender's neighbours where the side channel is local)
+        new_start = obs[:, :, OBS_TIME_SINCE_START] < 1.5 * self.config.dt
         pending[new_start] = False
         countdown[new_start] = -1
 
         fired = self._triggers(obs)
-        busy = (obs[:, 0, OBS_BUSY] > 0.5)[:, None]
+        busy = obs[:, :, OBS_BUSY] > 0.5  # the same for every agent on the complete graph, local elsewhere
         fresh = fired & ~pending
         send = fresh & ~busy
         if self.one_sender_per_step:
-            send = self._one_per_copy(send)
+            send = self._one_sender(send)
         queued = fresh & busy
         pending |= queued
         countdown[queued] = -1

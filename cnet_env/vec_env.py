@@ -65,7 +65,8 @@ MUTABLE_CONFIG_FIELDS: tuple[str, ...] = ("comm_cost", "max_cycles")
 
 
 # StepResult counters tallied for pop_stats (row 0 of the tally is the cost)
-_COUNTED_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions")
+_COUNTED_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "receptions",
+                                  "missed_receptions")
 
 
 class ConsensusVecEnv(VecEnv):
@@ -213,25 +214,31 @@ class ConsensusVecEnv(VecEnv):
     def pop_stats(self) -> dict[str, float]:
         """Summarise the steps since the last call and start a new tally.
 
-        :return: ``normalized_cost`` (J/(τN(N−1)) over those steps), ``load`` (starts per unit time × τ),
-            ``attempt_load``, ``loss_rate`` and ``collision_rate`` (per packet that came due), ``steps``;
-            NaN where nothing was counted
+        :return: ``normalized_cost`` (J/(τ·tr L) over those steps: J/(τN(N−1)) unless ``cost_graph`` is the
+            communication graph), ``load`` (starts per unit time × τ), ``attempt_load``, ``loss_rate`` and
+            ``collision_rate`` (per packet that came due; on a general graph ``collision_rate`` is per reception,
+            as its ``collisions`` counter), ``reception_loss_rate`` (per reception), ``steps``; NaN where nothing
+            was counted
         """
         cfg = self.config
         totals = self._totals.sum(axis=1)
-        cost, (attempts, starts, deliveries, losses, collisions) = float(totals[0]), totals[1:].tolist()
+        cost, counts = float(totals[0]), totals[1:].tolist()
+        attempts, starts, deliveries, losses, collisions, receptions, missed = counts
         sim_time = self._tally_steps * cfg.dt * self.n_copies
         self._totals[:] = 0.0
         steps, self._tally_steps = self._tally_steps, 0
         due = deliveries + losses
+        receptions_due = receptions + missed
         nan = float("nan")
-        norm = cfg.tau * cfg.n_agents * (cfg.n_agents - 1)
+        norm = self.core.topology.cost_normalization(cfg.tau)
+        collisions_per = due if self.core.graph is None else receptions_due
         return {
             "normalized_cost": cost / sim_time / norm if sim_time else nan,
             "load": starts / sim_time * cfg.tau if sim_time else nan,
             "attempt_load": attempts / sim_time * cfg.tau if sim_time else nan,
             "loss_rate": losses / due if due else nan,
-            "collision_rate": collisions / due if due else nan,
+            "collision_rate": collisions / collisions_per if collisions_per else nan,
+            "reception_loss_rate": missed / receptions_due if receptions_due else nan,
             "steps": float(steps),
         }
 

@@ -132,7 +132,8 @@ def test_parallel_env_spaces_and_infos() -> None:
     assert set(obs) == set(infos) == set(env.possible_agents)
     assert env.state() in env.state_space
     _, rewards, terminations, truncations, infos = env.step(dict.fromkeys(env.agents, 1))
-    keys = {"cost", "attempts", "starts", "deliveries", "losses", "collisions", "refusals", "deferrals"}
+    keys = {"cost", "attempts", "starts", "deliveries", "losses", "collisions", "refusals", "deferrals",
+            "receptions", "missed_receptions"}
     keys |= {"started", "refused", "delivered", "lost"}
     for agent in env.possible_agents:
         assert set(infos[agent]) == keys

@@ -114,7 +114,7 @@ def test_a_held_consensus_config_contributes_all_its_fields_as_flat_flags(capsys
     for f in dataclasses.fields(ConsensusConfig):
         flag = "--" + f.name.replace("_", "-")
         if f.init and f.name not in cli.HIDDEN_CONFIG_FIELDS:
-            assert flag + " " in text, flag
+            assert flag + " " in text or flag + ", --no-" in text, flag  # a bool shows --flag, --no-flag
         else:
             assert flag not in text, flag
     assert "Number of agents N" in text and "Say more." in text
@@ -244,3 +244,20 @@ def test_progress_kwargs_only_where_taken():
     assert cli.progress_kwargs(takes, bar) == {"progress": bar}
     assert cli.progress_kwargs(does_not, bar) == {}
     assert cli.progress_kwargs(takes, None) == {}
+
+
+def test_baselines_evaluate_grid_of_loads_is_the_same_for_any_number_of_workers():
+    """Several ``--rho`` values: one task per point, point i seeded from (seed, i); one worker or two give the
+    same records (wall times aside), as a JSON array in the order of the loads."""
+    def run(workers: str) -> list[dict]:
+        done = subprocess.run(
+            [sys.executable, "-m", "baselines.evaluate", "--policy", "tt", "--mac", "tdma", "--n-agents", "3",
+             "--rho", "0.25", "0.5", "--target-rel-stderr", "0.02", "--json", "--no-progress", "--workers", workers],
+            cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout)
+
+    one, two = run("1"), run("2")
+    assert [r["rho"] for r in one] == [0.25, 0.5] and [r["point_index"] for r in one] == [0, 1]
+    strip = lambda records: [{k: v for k, v in r.items() if k != "wall_time"} for r in records]  # noqa: E731
+    assert strip(one) == strip(two)

@@ -53,21 +53,7 @@ def channel_config(mac: str) -> dict[str, Any]:
     return config
 
 
-def assert_same(a: Any, b: Any, path: str = "") -> None:
-    """Exact (bitwise for arrays) equality of nested dicts/lists/tuples of arrays and scalars."""
-    if isinstance(a, dict):
-        assert a.keys() == b.keys(), path
-        for key in a:
-            assert_same(a[key], b[key], f"{path}/{key}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            assert_same(x, y, f"{path}[{i}]")
-    elif isinstance(a, np.ndarray):
-        assert a.dtype == b.dtype and a.shape == b.shape, path
-        np.testing.assert_array_equal(a, b, err_msg=path)
-    else:
-        assert type(a) is type(b) and a == b, f"{path}: {a!r} != {b!r}"
+from test_determinism import assert_same  # noqa: E402 (exact, bitwise equality of nested episodes)
 
 
 COPIERS: dict[str, Callable[[Any], Any]] = {

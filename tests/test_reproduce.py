@@ -19,7 +19,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from baselines.reproduce import SCHEMES, cheapest_plan, et_copies, plan_for_seconds, pool_records, rho_grid, step_seconds
+from baselines.reproduce import (
+    SCHEMES,
+    SLOTTED_SCHEMES,
+    analytic_curves,
+    cheapest_plan,
+    et_copies,
+    plan_for_seconds,
+    plot,
+    pool_records,
+    rho_grid,
+    step_seconds,
+)
 from cnet_env import theory
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,6 +82,14 @@ def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
     assert {r["estimator"] for r in rows} <= {"symmetrized", "symmetrized+controls",
                                               "symmetrized+controls + symmetrized", "symmetrized + symmetrized+controls"}
     assert all(float(r["stderr_plain"]) > 0 for r in rows)
+    # continuous-time answers: TT exact on its grid; the ET points extrapolated, their error covering both parts
+    for row in rows:
+        statistical, discretization = float(row["stderr_statistical"]), float(row["discretization_error"])
+        assert float(row["stderr"]) == pytest.approx(math.hypot(statistical, discretization))
+        if row["scheme"] == "TT/TDMA":
+            assert row["time_model"] == "exact" and discretization == 0.0
+        else:
+            assert row["time_model"] == "extrapolated" and discretization > 0.0
 
     report = subprocess.run([sys.executable, "-m", "baselines.report", str(quick_run / "fig1_points.csv"),
                              "--summary"], cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -153,3 +172,38 @@ def test_bad_option_values_are_usage_errors(capsys):
         assert excinfo.value.code == 2 and flag in capsys.readouterr().err
     args = parse_args(["--out", "x", "--quick", "--no-progress", "--seed", "3"])
     assert (args.out, args.quick, args.progress, args.seed) == (Path("x"), True, False, 3)
+
+
+def test_slotted_panel_curves_and_figure(tmp_path):
+    """``--slotted``: the analytic curves carry the slotted-ALOHA formulas (the paper's method and the exact
+    one) and the figure gets a third panel for the two extra schemes (checked on hand-made records)."""
+    curves = analytic_curves([2, 6], slotted=True)
+    rho = curves["rho"]
+    assert np.allclose(curves["ET/SA N=6 (exact)"], theory.et_slotted_aloha_cost_exact(rho, 6))
+    assert np.allclose(curves["ET/SA N=2 (paper's method)"], theory.et_slotted_aloha_cost(rho, 2))
+    records = [dict(scheme=label, n_agents=n, rho=r, rho_design=r, normalized_cost=3.0, stderr=0.01)
+               for label, _, _ in SCHEMES + SLOTTED_SCHEMES for n in (2, 6) for r in (0.1, 0.5)]
+    paths = plot(tmp_path / "fig", records, curves, [2, 6])
+    import matplotlib.image
+
+    width = matplotlib.image.imread(paths[0]).shape[1]
+    two_panels = plot(tmp_path / "fig2", [r for r in records if r["scheme"] in {s for s, _, _ in SCHEMES}],
+                      analytic_curves([2, 6]), [2, 6])
+    assert width > 1.3 * matplotlib.image.imread(two_panels[0]).shape[1]  # three panels, not two
+
+
+def test_the_points_do_not_depend_on_the_number_of_workers(quick_run: Path, tmp_path: Path) -> None:
+    """The budget is planned in all, not per worker, and every task carries its own seed: two workers write the
+    same numbers as one (wall and CPU times aside)."""
+    done = subprocess.run(
+        [sys.executable, "-m", "baselines.reproduce", "--quick", "--out", str(tmp_path), "--no-progress",
+         "--workers", "2"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    one = list(csv.DictReader((quick_run / "fig1_points.csv").open()))
+    two = list(csv.DictReader((tmp_path / "fig1_points.csv").open()))
+    assert len(one) == len(two) and one[0].keys() == two[0].keys()
+    timing = {"wall_time", "cpu_time"}
+    for a, b in zip(one, two):
+        assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}

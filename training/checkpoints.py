@@ -10,6 +10,8 @@ at the next start.
 
 from __future__ import annotations
 
+import json
+import os
 import pickle
 import re
 import shutil
@@ -228,3 +230,15 @@ def load_model(algo_class: type[BaseAlgorithm], path: Path, **kwargs: Any) -> Ba
             AssertionError) as exc:  # SB3 asserts "No data found in the saved file" when the zip is unreadable
         raise DamagedFileError(path, f"cannot be loaded, the file is damaged or truncated "
                                      f"({type(exc).__name__}: {exc})") from exc
+
+
+def is_rllib_run(run_dir: str | os.PathLike[str]) -> bool:
+    """Whether ``run_dir`` holds a run of ``python -m training.rllib`` (its ``config.json`` has an ``rllib`` entry).
+
+    Here, not in :mod:`training.rllib`, so that ``training.evaluate`` can tell without importing Ray.
+    """
+    path = Path(run_dir) / "config.json"
+    try:
+        return isinstance(json.loads(path.read_text(encoding="utf-8")).get("rllib"), dict)
+    except (OSError, ValueError, AttributeError):
+        return False

@@ -43,7 +43,7 @@ from cnet_env.core import OBS_DIM
 from cnet_env.evaluation import EvaluationResult, evaluate
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
-from training.checkpoints import latest_checkpoint, load_model, load_vec_normalize
+from training.checkpoints import is_rllib_run, latest_checkpoint, load_model, load_vec_normalize
 from training.train import TrainConfig, read_run_config
 
 PROG = "python -m training.evaluate"
@@ -315,6 +315,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     :return: the record (see :func:`evaluate_run`)
     """
     args = cli.parse(EvaluateArgs, argv, prog=PROG, description=EvaluateArgs.__doc__)
+    if is_rllib_run(args.run_dir):  # a run of python -m training.rllib: the same options, RLlib's loader
+        from training import rllib_evaluate
+
+        return rllib_evaluate.main(argv)
     cli.one_line_warnings(PROG)
     if args.n_copies < 2:
         cli.error(PROG, f"--n-copies must be an integer >= 2, got {args.n_copies}")

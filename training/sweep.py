@@ -21,19 +21,34 @@ Usage::
 Any :class:`~training.train.TrainConfig` flag (``--n-agents``, ``--mac``, ``--tau``, ``--dt``, ...) is passed
 on to every run. Results: ``OUTPUT_DIR/sweep.json`` / ``sweep.csv`` (and ``comparison.json`` / ``.csv``).
 Exit status 130/143 if a run was stopped by SIGINT/SIGTERM (its checkpoint is saved; rerun to resume).
+
+Parallel runs (:mod:`cnet_env.backends`)::
+
+    python -m training.sweep --comm-costs 0.1 0.04 --output-dir runs/sweep --workers 2 --torch-threads 1
+    python -m training.sweep --comm-costs 0.1 0.04 --output-dir runs/sweep --backend ray --ray-address auto
+
+By default the runs go one after the other in this process. With ``--workers`` > 1 or ``--backend ray``, each λ
+is one task (training, then its two evaluations), and with ``--compare`` each learned record's baselines are one
+more task; every task has the seeds it would have in this process (the run's ``--seed``, the evaluations'
+``--sweep-seed``), so the tables are the same whichever backend and however many workers. A failed task is
+retried, then reported (exit status 1), never left out. On a cluster, ``--output-dir`` must be a folder every
+node sees at the same path (a shared file system): each run is written by the node that trains it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import math
+import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from cnet_env import cli, theory
+from cnet_env import backends, cli, theory
 from cnet_env.cli import Flat
 from cnet_env.channels import channel_class
 from cnet_env.config import ConsensusConfig
@@ -79,6 +94,14 @@ class SweepArgs:
     """Seed of the evaluations (the same for every run: common random numbers across λ)."""
     sweep_max_steps: int = 1_000_000
     """Cap on the steps per copy of every evaluation (a warning says when one stopped there before its target)."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the runs go: this machine, or one Ray task per λ (and per comparison); the tables are the same."""
+    ray_address: str | None = None
+    """With --backend ray: the cluster to join (e.g. auto, HOST:6379, ray://HOST:10001); None starts a local Ray
+    with --workers CPUs."""
+    workers: int | None = None
+    """Runs at once (default: locally 1, the runs one after the other in this process; on Ray the cluster's CPUs).
+    Each run uses --torch-threads threads."""
     train: Annotated[TrainConfig, Flat] = field(default_factory=_default_sweep_train)
     """The runs' settings (every training.train flag; comm_cost and output_dir are set per run)."""
 
@@ -231,40 +254,52 @@ def compare(records: list[dict[str, Any]], *, n_copies: int, rel_stderr: float, 
     :param progress: draw a progress bar for an evaluation that takes more than a few seconds
     :return: rows with the learned figures and ``et_*``, ``et_cs_*``, ``tt_tdma_*`` columns
     """
-    rows = []
-    for record in records:
-        config = ConsensusConfig.from_kwargs(**record["config"])
-        learned = {"comm_cost": record["comm_cost"], "features": record.get("features"),
-                   "deterministic": record["deterministic"], "load": record["load"],
-                   "learned_cost": record["normalized_cost"], "learned_stderr": record["stderr"],
-                   "learned_loss_rate": record["loss_rate"]}
-        if not 0.0 < record["load"] < config.tau / config.dt:
-            # no ET threshold produces this load (a policy that never sends, or more than one start per step)
-            rows.append(learned)
-            continue
-        base = baselines_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                 max_steps=max_steps, progress=progress)
-        row = {
-            **learned,
-            "et_delta": base["et"]["delta"],
-            "et_load": base["et"]["load"],
-            "et_cost": base["et"]["normalized_cost"],
-            "et_stderr": base["et"]["stderr"],
-            "et_loss_rate": base["et"]["loss_rate"],
-            "et_aloha_theory": float(theory.et_aloha_cost(record["load"], config.n_agents)),
-            "et_cs_delta": base["et_cs"]["delta"],
-            "et_cs_load": base["et_cs"]["load"],
-            "et_cs_cost": base["et_cs"]["normalized_cost"],
-            "et_cs_stderr": base["et_cs"]["stderr"],
-            "et_cs_loss_rate": base["et_cs"]["loss_rate"],
-            "tt_tdma_theory": base["tt_tdma_theory"],
-        }
-        if "tt_tdma" in base:
-            tt = base["tt_tdma"]
-            row.update(tt_tdma_slot=tt["slot"], tt_tdma_load=tt["load"], tt_tdma_cost=tt["normalized_cost"],
-                       tt_tdma_stderr=tt["stderr"], tt_tdma_theory_at_its_load=tt["theory"])
-        rows.append(cli.jsonable(row))
-    return rows
+    return [compare_record(record, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, max_steps=max_steps,
+                           progress=progress) for record in records]
+
+
+def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, seed: int,
+                   max_steps: int = 1_000_000, progress: bool = True) -> dict[str, Any]:
+    """One row of :func:`compare`: a learned record and the baselines at its achieved load.
+
+    :param record: a learned-policy record from :func:`evaluate_sweep`
+    :param n_copies: copies per baseline evaluation
+    :param rel_stderr: target relative standard error
+    :param seed: evaluation seed
+    :param max_steps: cap on the steps per copy
+    :param progress: draw a progress bar for an evaluation that takes more than a few seconds
+    :return: the row (the learned figures alone where no baseline has this load)
+    """
+    config = ConsensusConfig.from_kwargs(**record["config"])
+    learned = {"comm_cost": record["comm_cost"], "features": record.get("features"),
+               "deterministic": record["deterministic"], "load": record["load"],
+               "learned_cost": record["normalized_cost"], "learned_stderr": record["stderr"],
+               "learned_loss_rate": record["loss_rate"]}
+    if not 0.0 < record["load"] < config.tau / config.dt:
+        # no ET threshold produces this load (a policy that never sends, or more than one start per step)
+        return learned
+    base = baselines_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
+                             max_steps=max_steps, progress=progress)
+    row = {
+        **learned,
+        "et_delta": base["et"]["delta"],
+        "et_load": base["et"]["load"],
+        "et_cost": base["et"]["normalized_cost"],
+        "et_stderr": base["et"]["stderr"],
+        "et_loss_rate": base["et"]["loss_rate"],
+        "et_aloha_theory": float(theory.et_aloha_cost(record["load"], config.n_agents)),
+        "et_cs_delta": base["et_cs"]["delta"],
+        "et_cs_load": base["et_cs"]["load"],
+        "et_cs_cost": base["et_cs"]["normalized_cost"],
+        "et_cs_stderr": base["et_cs"]["stderr"],
+        "et_cs_loss_rate": base["et_cs"]["loss_rate"],
+        "tt_tdma_theory": base["tt_tdma_theory"],
+    }
+    if "tt_tdma" in base:
+        tt = base["tt_tdma"]
+        row.update(tt_tdma_slot=tt["slot"], tt_tdma_load=tt["load"], tt_tdma_cost=tt["normalized_cost"],
+                   tt_tdma_stderr=tt["stderr"], tt_tdma_theory_at_its_load=tt["theory"])
+    return cli.jsonable(row)
 
 
 def write_table(path_stem: Path, rows: list[dict[str, Any]]) -> None:
@@ -308,6 +343,95 @@ def format_comparison(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+# ======================================================================================== parallel runs
+@contextlib.contextmanager
+def _working_directory(path: str) -> Iterator[None]:
+    """Run a task in the sweep's working directory (a worker starts elsewhere), so relative folders, and the
+    paths written into the records, are the same as in the calling process."""
+    before = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(before)
+
+
+@dataclass(frozen=True)
+class LambdaTask:
+    """One λ of the sweep as a task of :func:`cnet_env.backends.run_tasks` (picklable)."""
+
+    index: int
+    """Its position in ``--comm-costs``."""
+    comm_cost: float
+    """λ."""
+    base: TrainConfig
+    """The runs' shared config (the run's seed is its ``seed``, as for a run in the calling process)."""
+    sweep_dir: str
+    """The sweep folder, as given."""
+    cwd: str
+    """The calling process's working directory."""
+    evaluation: dict[str, Any]
+    """Keywords of :func:`evaluate_sweep`: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``."""
+
+
+def run_lambda(task: LambdaTask) -> dict[str, Any]:
+    """Train (or resume, or skip) one λ's run and evaluate it: the body of one parallel task.
+
+    :param task: the λ
+    :return: ``{"records": [deterministic, sampled]}``, or ``{"interrupted": summary}`` if the run was stopped by a
+        signal (its checkpoint is saved)
+    """
+    with _working_directory(task.cwd):
+        try:
+            run_dir = train_one(task.base, task.comm_cost, Path(task.sweep_dir))
+        except SweepInterrupted as stop:
+            return {"interrupted": stop.summary}
+        return {"records": evaluate_sweep([run_dir], progress=False, **task.evaluation)}
+
+
+@dataclass(frozen=True)
+class CompareTask:
+    """The baselines of one learned record as a task of :func:`cnet_env.backends.run_tasks` (picklable)."""
+
+    index: int
+    """Its position among the records."""
+    record: dict[str, Any]
+    """The learned record (from :func:`evaluate_sweep`)."""
+    evaluation: dict[str, Any]
+    """Keywords of :func:`compare_record`: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``."""
+
+
+def compare_task(task: CompareTask) -> dict[str, Any]:
+    """:func:`compare_record` of one record, without progress bars: the body of one parallel task."""
+    return compare_record(task.record, progress=False, **task.evaluation)
+
+
+def _parallel(args: SweepArgs) -> bool:
+    """Whether the sweep runs its λ as tasks (``--backend ray``, or local with ``--workers`` > 1)."""
+    return args.backend == "ray" or (args.workers or 1) > 1
+
+
+def _task_label(task: LambdaTask | CompareTask) -> str:
+    """A task as messages name it: its λ (and the action mode of a comparison)."""
+    if isinstance(task, LambdaTask):
+        return f"lambda={task.comm_cost:g}"
+    mode = "deterministic" if task.record["deterministic"] else "sampled"
+    return f"lambda={task.record['comm_cost']:g}, {mode}"
+
+
+def _run_tasks(args: SweepArgs, fn: Any, tasks: list[Any], description: str, progress: bool) -> list[Any]:
+    """:func:`cnet_env.backends.run_tasks` with the sweep's backend options; failures end the command."""
+    try:
+        return backends.run_tasks(fn, tasks, backend=args.backend, ray_address=args.ray_address,
+                                  workers=args.workers, progress=progress, description=description,
+                                  label=_task_label)
+    except backends.BackendUnavailableError as exc:
+        cli.error(PROG, f"--backend {args.backend}: {exc}", usage=False)
+    except backends.TaskFailedError as exc:
+        print(f"{PROG}: error: {exc.details()}", file=sys.stderr)
+        raise SystemExit(1) from exc
+
+
 def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     """Parse the command line, train, evaluate and compare; see the module docstring.
 
@@ -322,28 +446,49 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         cli.error(PROG, f"--sweep-rel-stderr must be > 0, got {args.sweep_rel_stderr}")
     if args.sweep_max_steps < 1:
         cli.error(PROG, f"--sweep-max-steps must be an integer >= 1, got {args.sweep_max_steps}")
+    if args.workers is not None and args.workers < 1:
+        cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
+    if args.ray_address is not None and args.backend != "ray":
+        cli.error(PROG, f"--ray-address {args.ray_address} needs --backend ray")
     base = args.train
     sweep_dir = Path(base.output_dir)
     sweep_dir.mkdir(parents=True, exist_ok=True)
-
-    try:
-        run_dirs = [train_one(base, comm_cost, sweep_dir) for comm_cost in args.comm_costs]
-    except SweepInterrupted as stop:
-        print(f"sweep stopped: {stop}; rerun the same command to resume", file=sys.stderr)
-        return {"records": [], "exit_status": stop.summary["exit_status"]}
-    except (RunFolderError, cli.DamagedFileError, FileNotFoundError) as exc:
-        cli.error(PROG, str(exc), usage=False)
     evaluation = dict(n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr, seed=args.sweep_seed,
                       max_steps=args.sweep_max_steps)
-    records = evaluate_sweep(run_dirs, progress=base.progress_bar, **evaluation)
+
+    if _parallel(args):
+        # the runs' own bars would interleave: one bar over the runs instead
+        quiet = dataclasses.replace(base, progress_bar=False)
+        tasks = [LambdaTask(i, comm_cost, quiet, str(sweep_dir), os.getcwd(), evaluation)
+                 for i, comm_cost in enumerate(args.comm_costs)]
+        outputs = _run_tasks(args, run_lambda, tasks, "sweep", base.progress_bar)
+        stopped = [out["interrupted"] for out in outputs if "interrupted" in out]
+        if stopped:
+            print(f"sweep stopped: {len(stopped)} run(s) interrupted by {stopped[0].get('signal')}; rerun the same "
+                  "command to resume", file=sys.stderr)
+            return {"records": [], "exit_status": stopped[0]["exit_status"]}
+        records = [record for out in outputs for record in out["records"]]
+    else:
+        try:
+            run_dirs = [train_one(base, comm_cost, sweep_dir) for comm_cost in args.comm_costs]
+        except SweepInterrupted as stop:
+            print(f"sweep stopped: {stop}; rerun the same command to resume", file=sys.stderr)
+            return {"records": [], "exit_status": stop.summary["exit_status"]}
+        except (RunFolderError, cli.DamagedFileError, FileNotFoundError) as exc:
+            cli.error(PROG, str(exc), usage=False)
+        records = evaluate_sweep(run_dirs, progress=base.progress_bar, **evaluation)
     write_table(sweep_dir / "sweep", records)
     for r in records:
         print(f"λ={r['comm_cost']:<8g} {'det ' if r['deterministic'] else 'samp'} load {_num(r['load'], '.4f')}  "
               f"cost {_num(r['normalized_cost'], '.4f')} ± {_num(r['stderr'], '.4f')}  "
               f"loss {_num(r['loss_rate'], '.4f')}")
     out: dict[str, Any] = {"records": records, "exit_status": 0}
-    if args.compare:
+    if args.compare and _parallel(args):
+        rows = _run_tasks(args, compare_task, [CompareTask(i, record, evaluation) for i, record in enumerate(records)],
+                          "compare", base.progress_bar)
+    elif args.compare:
         rows = compare(records, progress=base.progress_bar, **evaluation)
+    if args.compare:
         write_table(sweep_dir / "comparison", rows)
         print(format_comparison(rows))
         out["comparison"] = rows

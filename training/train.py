@@ -48,6 +48,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, 
 from cnet_env import cli
 from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
 from cnet_env.config import ConsensusConfig
+from cnet_env.evaluation import cost_normalization
 from cnet_env.vec_env import FEATURE_MAPS, ConsensusVecEnv, VecObsTransform, feature_map
 from training.checkpoints import (
     is_intact,
@@ -75,16 +76,6 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
 ALGOS: tuple[str, ...] = ("ppo", "a2c")
 #: Exit status of a run stopped by a signal: 128 + the signal's number (130 for SIGINT, 143 for SIGTERM).
 SIGNAL_EXIT_BASE = 128
-
-
-def cost_normalization(config: ConsensusConfig) -> float:
-    """τN(N−1), the factor between the cost rate J and the normalised cost of the paper's plots.
-
-    :param config: the system
-    :return: ``tau * n_agents * (n_agents - 1)``
-    """
-    n = config.n_agents
-    return config.tau * n * (n - 1)
 
 
 def default_system() -> ConsensusConfig:

@@ -1,0 +1,496 @@
+"""Cost versus load of the baselines on general communication graphs (the figures of ``docs/topologies.md``).
+
+Usage::
+
+    nice -n 10 python -m baselines.topologies              # every point (about 25 min on one busy core)
+    python -m baselines.topologies --plot-only              # redraw the figures from the saved CSV
+    python -m baselines.topologies --quick --out /tmp/t.csv --figure-dir /tmp   # smoke run (seconds)
+
+N = 16 agents on the complete graph (the reference), a ring, a 4×4 grid, a star (hub 0) and one fixed random
+geometric graph (radius 0.35, graph seed 3: 27 edges), τ = 1, dt = τ/5, on the decision grid (the system the
+environment simulates; no extrapolation to dt → 0). Schemes:
+
+* ``tt_tdma``: time-triggered on round-robin TDMA (every agent sends at its slot start), slots of 5, 7, 10, 15,
+  25 steps: load τ/T_slot;
+* ``tt_tdma_reuse``: the same on the spatial-reuse schedule (``tdma_reuse=True``: a distance-2 colouring, one
+  slot per colour): load (N/C)·τ/T_slot; on the complete graph and the star C = N, so it is ``tt_tdma`` and is
+  not run again;
+* ``tt_tdma_g05``, ``tt_tdma_reuse_g05``: the two TDMA schemes with receptions that average (``mixing`` γ = 0.5)
+  instead of copy, on the sparse graphs;
+* ``et_aloha``: the event trigger with local e on pure ALOHA; ``et_cs_aloha``: ET with carrier sense (local busy
+  bit) on pure ALOHA; ``et_csma``: ET on non-persistent CSMA (local sensing). Δ is aimed at the loads 0.3, 0.5,
+  0.8, 1.2, 2, 3 from a short pilot run (load ∝ 1/Δ²); the measured load is what is reported.
+
+Each point runs ``--n-copies`` independent copies for ``--warmup-steps`` then ``--steps`` steps (long: on a
+sparse graph with γ = 1 a reception *copies* a neighbour's stale state, and the disagreement between distant
+agents relaxes slowly, over hundreds of τ on the ring). The normalised cost J/(τN(N−1)) is the time average
+per copy, its error the standard error between copies. ``reception_loss`` is the fraction of receptions
+missed, ``collision_share`` the fraction missed by interference, ``drift`` the cost of the second half of the
+window over the first: a point above 1.25 is not stationary (the disagreement grows without bound) and is left
+out of the cost plot. Points already in the CSV are kept (the run resumes); ``--fresh`` starts over.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from cnet_env import cli
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import ConsensusCore
+from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
+from cnet_env.streams import seed_sequence
+
+PROG = "python -m baselines.topologies"
+ROOT = Path(__file__).resolve().parent.parent
+
+N_AGENTS = 16
+TAU = 1.0
+DT = 0.2
+#: the graphs of the study, as ConsensusConfig keywords
+GRAPHS: dict[str, dict[str, Any]] = {
+    "complete": {"graph": "complete"},
+    "ring": {"graph": "ring"},
+    "grid": {"graph": "grid", "graph_shape": (4, 4)},
+    "star": {"graph": "star"},
+    "random_geometric": {"graph": "random_geometric", "radius": 0.35, "graph_seed": 3},
+}
+SCHEMES: tuple[str, ...] = ("tt_tdma", "tt_tdma_reuse", "et_aloha", "et_cs_aloha", "et_csma", "tt_tdma_g05",
+                            "tt_tdma_reuse_g05")
+#: schemes run with receptions that average instead of copy (mixing γ = 0.5), on the non-complete graphs only
+MIXED = {"tt_tdma_g05": "tt_tdma", "tt_tdma_reuse_g05": "tt_tdma_reuse"}
+SLOT_STEPS: tuple[int, ...] = (5, 7, 10, 15, 25)
+ET_LOADS: tuple[float, ...] = (0.3, 0.5, 0.8, 1.2, 2.0, 3.0)
+PILOT_DELTA = 2.0
+FIELDS = ("graph", "scheme", "parameter", "load", "normalized_cost", "stderr", "reception_loss", "collision_share",
+          "packet_loss", "drift", "n_copies", "steps", "wall_s")
+#: a point whose second half of the measurement costs this much more than its first is not stationary
+DRIFT_LIMIT = 1.25
+
+
+@dataclass
+class Options:
+    """Cost versus load of TT/TDMA (with and without spatial reuse), ET/ALOHA, ET-CS and ET/CSMA on graphs."""
+
+    out: Path = ROOT / "docs" / "data" / "topologies.csv"
+    """CSV of the points (appended to; the run resumes from it)."""
+    figure_dir: Path = ROOT / "docs"
+    """Where the figures go (topologies_cost_vs_load.png, topologies_graphs.png)."""
+    graphs: tuple[str, ...] = tuple(GRAPHS)
+    """Graphs to run."""
+    schemes: tuple[str, ...] = SCHEMES
+    """Schemes to run."""
+    n_copies: int = 48
+    """Independent copies per point."""
+    warmup_steps: int = 8000
+    """Steps before the measurement."""
+    steps: int = 25000
+    """Measured steps per copy."""
+    seed: int = 0
+    """Seed of the study (each point gets its own child seed)."""
+    quick: bool = False
+    """Tiny runs (a smoke test of the script; the numbers mean nothing)."""
+    plot_only: bool = False
+    """Only redraw the figures from the CSV."""
+    fresh: bool = False
+    """Start the CSV over instead of resuming."""
+    learned: tuple[Path, ...] = ()
+    """Run folders of ``python -m training.train`` to score with the same protocol (scheme ``learned``, on the
+    graph the run was trained on; needs the train extra); the baselines are not run then."""
+    stochastic: bool = False
+    """With ``learned``: sample the actions from the policy (as in training) instead of taking the argmax."""
+
+
+def config_for(graph: str, scheme: str, parameter: float) -> ConsensusConfig:
+    """The system of one point: ``parameter`` is the slot in steps (TT) or unused (ET: Δ is the policy's)."""
+    kwargs: dict[str, Any] = {"n_agents": N_AGENTS, "tau": TAU, "dt": DT, **GRAPHS[graph]}
+    if scheme in MIXED:
+        kwargs["mixing"] = 0.5
+        scheme = MIXED[scheme]
+    if scheme.startswith("tt_tdma"):
+        kwargs.update(mac="tdma", slot=int(parameter) * DT, tdma_reuse=scheme == "tt_tdma_reuse")
+    elif scheme == "et_csma":
+        kwargs.update(mac="csma")
+    else:
+        kwargs.update(mac="aloha")
+    return ConsensusConfig(**kwargs)
+
+
+def policy_for(scheme: str, parameter: float):
+    """The baseline of one point: TT follows the TDMA schedule; the ET rules use Δ = ``parameter``."""
+    if scheme.startswith("tt_tdma"):
+        return TimeTriggered()
+    if scheme == "et_cs_aloha":
+        return EventTriggeredCarrierSense(parameter)
+    return EventTriggered(parameter)
+
+
+def measure(policy: Any, config: ConsensusConfig, n_copies: int, warmup_steps: int, steps: int,
+            seed: np.random.SeedSequence) -> dict[str, float]:
+    """Run ``policy`` on ``config``: normalised cost per copy (time average), its standard error, load, losses.
+
+    :param policy: a batched policy
+    :param config: the system
+    :param n_copies: independent copies
+    :param warmup_steps: steps discarded first
+    :param steps: measured steps
+    :param seed: seed of the simulation and of the policy
+    :return: the point's numbers
+    """
+    started = time.perf_counter()
+    sim_seed, policy_seed = seed.spawn(2)
+    core = ConsensusCore(config, n_copies)
+    obs = core.reset(seed=sim_seed)
+    policy.reset(config, n_copies, policy_seed)
+    for _ in range(warmup_steps):
+        core.step(policy.act(obs))
+        obs = core.observe()
+    cost = np.zeros(n_copies)
+    first_half = np.zeros(n_copies)
+    totals = dict.fromkeys(("starts", "receptions", "missed_receptions", "collisions", "deliveries", "losses"), 0)
+    for k in range(steps):
+        if k == steps // 2:
+            first_half = cost.copy()
+        result = core.step(policy.act(obs))
+        obs = core.observe()
+        cost += result.cost
+        for key in totals:
+            totals[key] += int(getattr(result, key).sum())
+    sim_time = steps * config.dt
+    per_copy = cost / sim_time / core.topology.cost_normalization(config.tau)
+    receptions = totals["receptions"] + totals["missed_receptions"]
+    packets = totals["deliveries"] + totals["losses"]
+    collisions = totals["collisions"]
+    if core.graph is None and core.channel.collides:  # per packet on the complete graph: N − 1 receptions each
+        collisions *= config.n_agents - 1
+    return {
+        "load": totals["starts"] / (n_copies * sim_time) * config.tau,
+        "normalized_cost": float(per_copy.mean()),
+        "stderr": float(per_copy.std(ddof=1) / math.sqrt(n_copies)),
+        "reception_loss": totals["missed_receptions"] / receptions if receptions else float("nan"),
+        "collision_share": collisions / receptions if receptions else float("nan"),
+        "packet_loss": totals["losses"] / packets if packets else float("nan"),
+        # second half of the window over the first (about 1 when stationary; growing disagreement shows here)
+        "drift": float((cost.sum() - first_half.sum()) / first_half.sum()) if first_half.sum() > 0 else float("nan"),
+        "n_copies": n_copies,
+        "steps": steps,
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def et_deltas(graph: str, scheme: str, options: Options, seed: np.random.SeedSequence) -> list[float]:
+    """Thresholds aimed at :data:`ET_LOADS` from a pilot run at Δ = 2 (load ∝ 1/Δ²)."""
+    pilot_steps = 300 if options.quick else 3000
+    pilot = measure(policy_for(scheme, PILOT_DELTA), config_for(graph, scheme, 0.0), 16, pilot_steps // 3,
+                    pilot_steps, seed)
+    return [round(PILOT_DELTA * math.sqrt(pilot["load"] / rho), 3) for rho in ET_LOADS]
+
+
+def points(graph: str, scheme: str, options: Options, seed: np.random.SeedSequence) -> list[float]:
+    """The parameters of one curve (slot steps, or Δ)."""
+    if scheme in MIXED and graph == "complete":
+        return []  # the study's γ = 0.5 curves are for the sparse graphs
+    if scheme.startswith("tt_tdma"):
+        if "reuse" in scheme and config_for(graph, scheme, SLOT_STEPS[0]).tdma_colors is None:
+            return []
+        if "reuse" in scheme and max(config_for(graph, scheme, SLOT_STEPS[0]).tdma_colors) + 1 == N_AGENTS:
+            return []  # every agent its own colour (the star): the round robin again
+        return [float(s) for s in SLOT_STEPS]
+    return et_deltas(graph, scheme, options, seed)
+
+
+def frame_copy_map(config: ConsensusConfig) -> np.ndarray:
+    """Where each agent's state comes from after one TDMA frame of copying receptions (γ = 1, no loss).
+
+    In a slot every owner broadcasts and each of its neighbours takes the owner's state (plus noise, which does
+    not matter here); the distance-2 colouring (or the round robin) gives every receiver at most one owner. The
+    composite over the frame maps agent i to the agent whose state of one frame ago i holds now.
+
+    :param config: a ``tdma`` config on a general graph
+    :return: ``(N,)`` int, ``source[i]``
+    """
+    n = config.n_agents
+    slots = np.arange(n) if config.tdma_colors is None else np.array(config.tdma_colors)
+    neighbours: list[list[int]] = [[] for _ in range(n)]
+    for a, b in config.graph_edges:
+        neighbours[a].append(b)
+        neighbours[b].append(a)
+    source = np.arange(n)
+    for slot in range(int(slots.max()) + 1):
+        new = source.copy()
+        for owner in np.flatnonzero(slots == slot):
+            for i in neighbours[owner]:
+                new[i] = source[owner]
+        source = new
+    return source
+
+
+def lineages(source: np.ndarray) -> list[int]:
+    """Lengths of the cycles of the map ``i → source[i]``: the lineages that survive every frame for ever.
+
+    One cycle of length 1 (a single agent whose state eventually reaches everyone) means consensus; anything
+    else keeps several independent lineages whose differences collect noise without bound.
+    """
+    n = source.size
+    image = np.arange(n)
+    for _ in range(n):  # after N steps every agent sits on a cycle
+        image = source[image]
+    on_cycle = sorted(set(image.tolist()))
+    seen: set[int] = set()
+    cycles = []
+    for start in on_cycle:
+        if start in seen:
+            continue
+        length, agent = 0, start
+        while agent not in seen:
+            seen.add(agent)
+            agent = int(source[agent])
+            length += 1
+        cycles.append(length)
+    return cycles
+
+
+def print_lineages() -> None:
+    """The surviving lineages of every TDMA schedule of the study (γ = 1)."""
+    print("surviving lineages of one TDMA frame with copying receptions (cycle lengths; [1] = consensus):")
+    for graph in GRAPHS:
+        if graph == "complete":
+            continue
+        for scheme in ("tt_tdma", "tt_tdma_reuse"):
+            config = config_for(graph, scheme, SLOT_STEPS[0])
+            if scheme == "tt_tdma_reuse" and max(config.tdma_colors) + 1 == N_AGENTS:
+                continue
+            print(f"  {graph:>16} {scheme:>13}: {lineages(frame_copy_map(config))}")
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The CSV's rows (numbers as floats)."""
+    if not path.exists():
+        return []
+    with path.open(newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    for row in rows:
+        for key in FIELDS[2:]:
+            row[key] = float(row[key])
+    return rows
+
+
+def graph_name(config: ConsensusConfig) -> str:
+    """The study's name of the graph of ``config`` (a key of :data:`GRAPHS`)."""
+    for name, kwargs in GRAPHS.items():
+        if ConsensusConfig(n_agents=N_AGENTS, tau=TAU, dt=DT, **kwargs).graph_edges == config.graph_edges:
+            return name
+    raise ValueError(f"the run's graph {config.graph!r} is none of the study's graphs {list(GRAPHS)}")
+
+
+def run_learned(options: Options) -> None:
+    """Score trained runs with :func:`measure` (deterministic actions) and append them as scheme ``learned``."""
+    from training.evaluate import SB3BatchedPolicy, load_run
+
+    options.out.parent.mkdir(parents=True, exist_ok=True)
+    new_file = not options.out.exists()
+    with options.out.open("a", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new_file:
+            writer.writeheader()
+        for index, folder in enumerate(options.learned):
+            loaded = load_run(folder)
+            config = loaded.env_config
+            if (config.n_agents, config.tau, config.dt) != (N_AGENTS, TAU, DT):
+                raise ValueError(f"{folder}: trained with N={config.n_agents}, tau={config.tau}, dt={config.dt}; "
+                                 f"the study has N={N_AGENTS}, tau={TAU}, dt={DT}")
+            seed = np.random.SeedSequence(seed_sequence(options.seed).entropy, spawn_key=(99, index))
+            policy = SB3BatchedPolicy.from_run(loaded, deterministic=not options.stochastic)
+            result = measure(policy, config, options.n_copies, options.warmup_steps, options.steps, seed)
+            scheme = f"learned_{config.mac}" + ("_stochastic" if options.stochastic else "")
+            writer.writerow({"graph": graph_name(config), "scheme": scheme,
+                             "parameter": config.comm_cost, **result})
+            handle.flush()
+            print(f"{folder} ({scheme}, λ = {config.comm_cost:g}): {graph_name(config)}, load {result['load']:.3f}  cost "
+                  f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
+                  f"{result['reception_loss']:.3f}", flush=True)
+
+
+def run(options: Options) -> None:
+    """Measure every missing point and append it to the CSV."""
+    if options.fresh and options.out.exists():
+        options.out.unlink()
+    done = {(r["graph"], r["scheme"], r["parameter"]) for r in read_rows(options.out)}
+    options.out.parent.mkdir(parents=True, exist_ok=True)
+    new_file = not options.out.exists()
+    n_copies = 4 if options.quick else options.n_copies
+    warmup = 50 if options.quick else options.warmup_steps
+    steps = 200 if options.quick else options.steps
+    root = seed_sequence(options.seed)
+    with options.out.open("a", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new_file:
+            writer.writeheader()
+        for g_index, graph in enumerate(GRAPHS):
+            if graph not in options.graphs:
+                continue
+            for s_index, scheme in enumerate(SCHEMES):
+                if scheme not in options.schemes:
+                    continue
+                curve_seed = np.random.SeedSequence(root.entropy, spawn_key=(g_index, s_index))
+                pilot_seed, *point_seeds = curve_seed.spawn(1 + 16)
+                for p_index, parameter in enumerate(points(graph, scheme, options, pilot_seed)):
+                    if (graph, scheme, parameter) in done:
+                        continue
+                    result = measure(policy_for(scheme, parameter), config_for(graph, scheme, parameter), n_copies,
+                                     warmup, steps, point_seeds[p_index])
+                    writer.writerow({"graph": graph, "scheme": scheme, "parameter": parameter, **result})
+                    handle.flush()
+                    print(f"{graph:>16} {scheme:>13} {parameter:7.3f}: load {result['load']:.3f}  cost "
+                          f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
+                          f"{result['reception_loss']:.3f}  ({result['wall_s']:.0f} s)", flush=True)
+
+
+LABELS = {
+    "tt_tdma": "TT / TDMA (round robin)",
+    "tt_tdma_reuse": "TT / TDMA with spatial reuse",
+    "et_aloha": "ET / pure ALOHA",
+    "et_cs_aloha": "ET-CS / pure ALOHA",
+    "et_csma": "ET / CSMA",
+    "tt_tdma_g05": "TT / TDMA (round robin), γ = 0.5",
+    "tt_tdma_reuse_g05": "TT / TDMA with reuse, γ = 0.5",
+}
+STYLES = {"tt_tdma": ("C0", "o", "-"), "tt_tdma_reuse": ("C0", "s", "--"), "et_aloha": ("C3", "^", "-"),
+          "et_cs_aloha": ("C2", "v", "-"), "et_csma": ("C1", "D", "-"), "tt_tdma_g05": ("C4", "o", "-"),
+          "tt_tdma_reuse_g05": ("C4", "s", "--")}
+
+
+def plot(options: Options) -> list[Path]:
+    """Draw the cost-versus-load panels (one per graph) and the graphs with their reuse colouring."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cnet_env.topology import grid_positions, random_geometric_points
+
+    rows = read_rows(options.out)
+    written = []
+    graphs = [g for g in GRAPHS if any(r["graph"] == g for r in rows)]
+    fig, grid_axes = plt.subplots(2, 3, figsize=(13.5, 8.2), sharex=True, sharey=True)
+    axes = grid_axes.ravel()
+    for ax, graph in zip(axes, graphs):
+        notes = []
+        for scheme in SCHEMES:
+            curve = sorted((r for r in rows if r["graph"] == graph and r["scheme"] == scheme), key=lambda r: r["load"])
+            if any(not r["drift"] <= DRIFT_LIMIT for r in curve):
+                notes.append((LABELS[scheme], STYLES[scheme][0]))
+            curve = [r for r in curve if r["drift"] <= DRIFT_LIMIT]  # not stationary: no cost to plot
+            if not curve:
+                continue
+            colour, marker, line = STYLES[scheme]
+            ax.errorbar([r["load"] for r in curve], [r["normalized_cost"] for r in curve],
+                        yerr=[1.96 * r["stderr"] for r in curve], color=colour, marker=marker, linestyle=line,
+                        markersize=4, capsize=2, label=LABELS[scheme])
+        for r in rows:
+            if r["graph"] == graph and r["scheme"].startswith("learned"):
+                if not r["drift"] <= DRIFT_LIMIT:
+                    notes.append((f"learned, λ = {r['parameter']:g} ({r['scheme'][8:]})", "k"))
+                    continue
+                sampled = r["scheme"].endswith("stochastic")
+                ax.errorbar([r["load"]], [r["normalized_cost"]], yerr=[1.96 * r["stderr"]], color="k", marker="*",
+                            markersize=11, linestyle="none",
+                            label="learned (PPO" + (", sampled actions)" if sampled else ")") + " / ALOHA")
+                ax.annotate(f"λ = {r['parameter']:g}", (r["load"], r["normalized_cost"]), fontsize=7,
+                            textcoords="offset points", xytext=(6, -10))
+        reference = sorted((r for r in rows if r["graph"] == "complete" and r["scheme"] == "et_aloha"
+                            and r["drift"] <= DRIFT_LIMIT), key=lambda r: r["load"])
+        if graph != "complete" and reference:
+            ax.plot([r["load"] for r in reference], [r["normalized_cost"] for r in reference], color="0.6",
+                    linestyle=":", label="ET / pure ALOHA on the complete graph")
+        for k, (label, colour) in enumerate(notes):
+            ax.annotate(f"not stationary: {label}", (0.03, 0.03 + 0.06 * k), xycoords="axes fraction", fontsize=7,
+                        color=colour)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xticks([0.2, 0.5, 1, 2, 4])
+        ax.set_xticklabels(["0.2", "0.5", "1", "2", "4"])
+        ax.minorticks_off()
+        ax.set_title(graph.replace("_", " "))
+        ax.grid(True, which="major", alpha=0.3)
+    for ax in grid_axes[1]:
+        ax.set_xlabel("network load ρ (starts per τ)")
+    for ax in grid_axes[:, 0]:
+        ax.set_ylabel("normalised cost J / (τ N (N − 1))")
+    handles, labels = [], []
+    for ax in axes[:len(graphs)]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    legend_ax = axes[len(graphs)] if len(graphs) < len(axes) else None
+    if legend_ax is not None:
+        legend_ax.axis("off")
+        legend_ax.legend(handles, labels, loc="center", fontsize=8, frameon=False)
+    fig.suptitle(f"N = {N_AGENTS}, τ = {TAU:g}, dt = τ/{round(TAU / DT)}, mixing γ = 1 unless marked, cost on the "
+                 "complete graph; 95 % intervals", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    path = options.figure_dir / "topologies_cost_vs_load.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+
+    # the graphs and their distance-2 colourings (the reuse schedule's slots)
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
+    for ax, graph in zip(axes, ("ring", "grid", "star", "random_geometric")):
+        config = config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0])
+        if graph == "ring":
+            angle = 2 * np.pi * np.arange(N_AGENTS) / N_AGENTS
+            pos = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        elif graph == "grid":
+            pos = grid_positions((4, 4))
+        elif graph == "star":
+            angle = 2 * np.pi * np.arange(N_AGENTS - 1) / (N_AGENTS - 1)
+            pos = np.vstack([[0.0, 0.0], np.stack([np.cos(angle), np.sin(angle)], axis=1)])
+        else:
+            pos = random_geometric_points(N_AGENTS, GRAPHS[graph]["graph_seed"])
+        for a, b in config.graph_edges:
+            ax.plot(*pos[[a, b]].T, color="0.7", linewidth=1, zorder=1)
+        colours = np.array(config.tdma_colors)
+        ax.scatter(*pos.T, c=colours, cmap="tab20", s=160, zorder=2, edgecolors="k")
+        for i, (px, py) in enumerate(pos):
+            ax.annotate(str(i), (px, py), ha="center", va="center", fontsize=7, zorder=3)
+        ax.set_title(f"{graph.replace('_', ' ')}: {len(config.graph_edges)} edges, {colours.max() + 1} colours",
+                     fontsize=9)
+        ax.set_aspect("equal")
+        ax.axis("off")
+    fig.suptitle("N = 16: agent indices (the round robin's order) and distance-2 colours (the reuse slots)",
+                 fontsize=10)
+    fig.tight_layout()
+    path = options.figure_dir / "topologies_graphs.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the study (or redraw it) and print where the figures went."""
+    options = cli.parse(Options, argv, prog=PROG)
+    unknown = [g for g in options.graphs if g not in GRAPHS] + [s for s in options.schemes if s not in SCHEMES]
+    if unknown:
+        cli.error(PROG, f"unknown graph(s)/scheme(s) {unknown}; graphs are {list(GRAPHS)}, schemes {list(SCHEMES)}")
+    print_lineages()
+    if options.learned:
+        run_learned(options)
+    elif not options.plot_only:
+        run(options)
+    for path in plot(options):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

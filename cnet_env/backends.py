@@ -1,0 +1,546 @@
+"""Run a list of independent, picklable tasks on local processes or on a Ray cluster, with retries.
+
+Every sweep of the package (Fig. 1's points in :mod:`baselines.reproduce`, one training run per λ in
+:mod:`training.sweep`, a grid of loads) is a list of tasks whose results do not depend on where they run: each
+task carries its own seed (a :class:`numpy.random.SeedSequence` child of the run's seed, or the run's seed and the
+task's index), so the results, and every CSV written from them, are the same whichever backend runs them and
+however many workers there are. :func:`run_tasks` runs them:
+
+* ``backend="local"``: ``workers`` processes on this machine (``fork`` on Linux), or the calling process itself
+  for ``workers=1``;
+* ``backend="ray"``: one Ray task per item (``num_cpus=1``), at most ``workers`` in flight. ``ray_address=None``
+  starts a local Ray with ``workers`` CPUs (shut down at exit); an address (``"auto"``, ``"ray://host:10001"``,
+  ``"host:6379"``) joins an existing cluster (``ray start --head`` on one machine, ``ray start
+  --address=HOST:6379`` on the others), and then the client's own copy of ``cnet_env``, ``baselines`` and
+  ``training`` is shipped to the cluster (Ray's ``runtime_env`` ``py_modules``), so the nodes run exactly the
+  client's code; they need the package's dependencies installed (``pip install "cnet_env[ray]"``).
+
+Every task runs with ONE BLAS thread (:func:`blas_threads`), on every backend: a multi-threaded OpenBLAS splits
+its sums by thread count, which moves results in their last digits (measured: a Fig. 1 point's normalised cost
+differed by one unit in the 16th digit between 2-thread fork workers and Ray's 1-thread workers). With one
+thread, the numbers do not depend on the backend, the worker count or the machine's cores.
+
+Failures are never dropped. A task that raises (or whose worker dies) is run again, up to ``retries`` more times,
+with the same arguments (the same seed: a retry gives the result the first try would have given). A task that
+still fails is reported: the others finish, then :class:`TaskFailedError` is raised naming every failed task,
+its attempts and its last error (with the worker's traceback). Ray's own retries are off, so every attempt is
+counted here.
+
+Needs ``ray`` only for ``backend="ray"`` (the optional extra ``pip install "cnet_env[ray]"``); a clear error says
+so when it is missing.
+"""
+
+from __future__ import annotations
+
+import atexit
+import concurrent.futures
+import contextlib
+import ctypes
+import dataclasses
+import multiprocessing
+import os
+import sys
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+#: Values of ``backend``.
+BACKENDS: tuple[str, ...] = ("local", "ray")
+
+#: Default number of extra attempts of a failing task.
+DEFAULT_RETRIES = 2
+
+#: The package folders shipped to an existing Ray cluster (``runtime_env`` ``py_modules``).
+SHIPPED_PACKAGES: tuple[str, ...] = ("cnet_env", "baselines", "training")
+
+
+# ======================================================================================== failures
+@dataclasses.dataclass
+class TaskFailure:
+    """One task that failed on every attempt."""
+
+    position: int
+    """Its position in the list given to :func:`run_tasks`."""
+    label: str
+    """What it is (``label(task)``)."""
+    attempts: int
+    """How many times it was run."""
+    error: str
+    """The last attempt's error: its type, message and the worker's traceback."""
+    first_error: str = ""
+    """The first attempt's error, where it differs from the last (a retry can fail for another reason, e.g.
+    because the first attempt left files behind)."""
+
+
+class TaskFailedError(RuntimeError):
+    """Some tasks failed on every attempt; the others finished (their results are in :attr:`results`).
+
+    :param description: what was run (e.g. ``"fig1"``)
+    :param failures: the failed tasks
+    :param results: the results of the tasks that did finish, by position
+    """
+
+    def __init__(self, description: str, failures: list[TaskFailure], results: dict[int, Any]) -> None:
+        self.description = description
+        self.failures = failures
+        self.results = results
+        lines = [f"{description}: {len(failures)} task(s) failed after every attempt "
+                 f"({len(results)} finished):"]
+        for failure in failures:
+            line = f"  task {failure.position} ({failure.label}), {failure.attempts} attempt(s): {_last_line(failure.error)}"
+            if failure.first_error:
+                line += f" (first attempt: {_last_line(failure.first_error)})"
+            lines.append(line)
+        super().__init__("\n".join(lines))
+
+    def details(self) -> str:
+        """Every failure with its full error text (the workers' tracebacks)."""
+        parts = [str(self)]
+        for failure in self.failures:
+            if failure.first_error:
+                parts.append(f"--- task {failure.position} ({failure.label}), first attempt:\n"
+                             f"{failure.first_error.rstrip()}")
+            parts.append(f"--- task {failure.position} ({failure.label}), last attempt:\n{failure.error.rstrip()}")
+        return "\n".join(parts)
+
+
+class BackendUnavailableError(RuntimeError):
+    """The backend cannot be used here (``ray`` not installed, a cluster that cannot be reached)."""
+
+
+def _last_line(error: str) -> str:
+    """The last line of an error text (``Type: message`` of a traceback)."""
+    return error.strip().splitlines()[-1] if error.strip() else "?"
+
+
+def _describe(exc: BaseException) -> str:
+    """Type, message and traceback of an exception (a Ray task error already holds the worker's traceback)."""
+    text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    return text if text.strip() else f"{type(exc).__name__}: {exc}"
+
+
+class _Attempt:
+    """Book-keeping of one task across its attempts."""
+
+    def __init__(self, position: int, label: str, max_attempts: int) -> None:
+        self.position, self.label, self.max_attempts = position, label, max_attempts
+        self.attempts = 0
+        self.error = ""
+        self.first_error: str | None = None
+
+    def failed(self, error: str) -> bool:
+        """Record a failed attempt; return whether the task may be tried again."""
+        if self.first_error is None:
+            self.first_error = error
+        self.error = error
+        return self.attempts < self.max_attempts
+
+    def failure(self) -> TaskFailure:
+        """The task's :class:`TaskFailure`."""
+        first = self.first_error or ""
+        return TaskFailure(self.position, self.label, self.attempts, self.error,
+                           first if _last_line(first) != _last_line(self.error) else "")
+
+
+# ======================================================================================== BLAS threads
+#: (setter, getter) symbol pairs of the BLAS libraries whose thread count :func:`blas_threads` controls.
+_BLAS_SYMBOLS: tuple[tuple[str, str], ...] = (
+    ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+    ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+    ("openblas_set_num_threads64_", "openblas_get_num_threads64_"),
+    ("openblas_set_num_threads", "openblas_get_num_threads"),
+)
+_blas_handles: list[tuple[Any, Any]] | None = None
+
+
+def _loaded_blas() -> list[tuple[Any, Any]]:
+    """``(set_num_threads, get_num_threads)`` of every OpenBLAS loaded in this process (numpy's, scipy's), found
+    in ``/proc/self/maps`` (Linux; elsewhere none is found and the thread count is left as it is)."""
+    global _blas_handles
+    if _blas_handles is not None:
+        return _blas_handles
+    import numpy  # noqa: F401 (loads numpy's BLAS)
+
+    paths: list[str] = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
+            for line in maps:
+                path = line.rsplit(None, 1)[-1] if "/" in line else ""
+                name = os.path.basename(path).lower()
+                if "openblas" in name and ".so" in name and path not in paths:
+                    paths.append(path)
+    except OSError:
+        pass
+    handles = []
+    for path in paths:
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for setter, getter in _BLAS_SYMBOLS:
+            if hasattr(library, setter) and hasattr(library, getter):
+                handles.append((getattr(library, setter), getattr(library, getter)))
+                break
+    _blas_handles = handles
+    return handles
+
+
+@contextlib.contextmanager
+def blas_threads(n: int = 1) -> Iterator[None]:
+    """Run the body with ``n`` OpenBLAS threads (restored afterwards), whatever the process started with.
+
+    :param n: threads (>= 1)
+    """
+    handles = _loaded_blas()
+    before = [int(get()) for _set, get in handles]
+    for set_threads, _get in handles:
+        set_threads(int(n))
+    try:
+        yield
+    finally:
+        for (set_threads, _get), threads in zip(handles, before):
+            set_threads(threads)
+
+
+def _one_thread_call(fn: Callable[[T], R], task: T) -> R:
+    """``fn(task)`` with one BLAS thread (see the module docstring)."""
+    with blas_threads(1):
+        return fn(task)
+
+
+# ======================================================================================== progress
+class _Bar:
+    """A tqdm bar over finished tasks on stderr (``progress=False``: silent, warnings still printed)."""
+
+    def __init__(self, total: int, description: str, progress: bool) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc=description, unit="pt", disable=not progress, file=sys.stderr)
+        self.description = description
+
+    def done(self) -> None:
+        self.bar.update()
+
+    def warn(self, message: str) -> None:
+        if self.bar.disable:
+            print(f"{self.description}: {message}", file=sys.stderr, flush=True)
+        else:
+            self.bar.write(f"{self.description}: {message}", file=sys.stderr)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _retry_message(state: _Attempt, error: str) -> str:
+    return (f"task {state.position} ({state.label}) failed on attempt {state.attempts}/{state.max_attempts} "
+            f"({_last_line(error)}); retrying")
+
+
+# ======================================================================================== entry point
+def run_tasks(
+    fn: Callable[[T], R],
+    tasks: Sequence[T],
+    *,
+    backend: str = "local",
+    ray_address: str | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    description: str = "tasks",
+    retries: int = DEFAULT_RETRIES,
+    label: Callable[[T], str] | None = None,
+    order: Sequence[int] | None = None,
+) -> list[R]:
+    """Run ``fn(task)`` for every task; return the results in the order of ``tasks``.
+
+    :param fn: a module-level function (picklable by reference: a worker imports its module)
+    :param tasks: the tasks (picklable)
+    :param backend: ``"local"`` (processes on this machine) or ``"ray"``
+    :param ray_address: ``backend="ray"`` only: the cluster to join (``None``: start a local Ray with ``workers``
+        CPUs)
+    :param workers: processes (local) or tasks in flight (Ray); default: ``min(2, CPUs)`` locally, the cluster's
+        CPUs on Ray
+    :param progress: draw a tqdm bar over finished tasks on stderr
+    :param description: the bar's label, also the first word of every message
+    :param retries: extra attempts of a task that fails (>= 0)
+    :param label: names a task in messages (default: its ``index`` attribute, else its position)
+    :param order: the order in which to start the tasks, as positions (default: as given), e.g. the longest first
+        so that the workers stay busy to the end; the results are returned in the order of ``tasks`` anyway
+    :return: ``[fn(task) for task in tasks]``
+    :raises ValueError: an unknown backend, ``workers < 1``, ``retries < 0``, or ``ray_address`` with ``local``
+    :raises BackendUnavailableError: ``backend="ray"`` without ``ray`` installed, or a cluster that cannot be reached
+    :raises TaskFailedError: after all tasks ran, if any failed on every attempt
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be an integer >= 1 or None, got {workers!r}")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+    if backend == "local" and ray_address is not None:
+        raise ValueError(f"ray_address={ray_address!r} needs backend='ray'")
+    tasks = list(tasks)
+    positions = list(range(len(tasks))) if order is None else [int(i) for i in order]
+    if sorted(positions) != list(range(len(tasks))):
+        raise ValueError(f"order must be a permutation of range({len(tasks)}), got {list(order or [])}")
+    name = label or (lambda task: f"index {task.index}" if hasattr(task, "index") else "")
+    states = {i: _Attempt(i, name(tasks[i]) or f"#{i}", retries + 1) for i in positions}
+    if not tasks:
+        return []
+    bar = _Bar(len(tasks), description, progress)
+    try:
+        if backend == "ray":
+            results = _run_ray(fn, tasks, positions, states, bar, ray_address, workers)
+        elif (workers or default_local_workers()) <= 1:
+            results = _run_inline(fn, tasks, positions, states, bar)
+        else:
+            results = _run_processes(fn, tasks, positions, states, bar, workers or default_local_workers())
+    finally:
+        bar.close()
+    failures = [s.failure() for s in states.values() if s.position not in results]
+    if failures:
+        raise TaskFailedError(description, sorted(failures, key=lambda f: f.position), results)
+    return [results[i] for i in range(len(tasks))]
+
+
+def default_local_workers() -> int:
+    """Default number of local worker processes: ``min(2, CPUs)`` (the package's 2-core reference machine)."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+# ======================================================================================== local
+def _run_inline(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt],
+                bar: _Bar) -> dict[int, R]:
+    results: dict[int, R] = {}
+    for i in positions:
+        state = states[i]
+        while True:
+            state.attempts += 1
+            try:
+                results[i] = _one_thread_call(fn, tasks[i])
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # noqa: BLE001 (every failure is reported)
+                error = _describe(exc)
+                if state.failed(error):
+                    bar.warn(_retry_message(state, error))
+                    continue
+                bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
+            else:
+                bar.done()
+            break
+    return results
+
+
+def _call_in_worker(fn: Callable[[T], R], task: T) -> tuple[bool, Any]:
+    """Run ``fn(task)`` in a worker; an exception comes back as text, so an unpicklable one cannot break the pool."""
+    try:
+        return True, _one_thread_call(fn, task)
+    except BaseException as exc:  # noqa: BLE001
+        return False, _describe(exc)
+
+
+def _run_processes(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt],
+                   bar: _Bar, workers: int) -> dict[int, R]:
+    from concurrent.futures.process import BrokenProcessPool
+
+    context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+    results: dict[int, R] = {}
+    queue = list(positions)  # not yet submitted, in start order
+    while queue:
+        # a worker that dies (killed, out of memory) breaks the whole pool: the tasks in flight count an attempt
+        # each, the pool is made again and the rest go on
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+            running: dict[concurrent.futures.Future, int] = {}
+
+            def submit() -> None:
+                while queue and len(running) < workers:
+                    i = queue.pop(0)
+                    states[i].attempts += 1
+                    running[pool.submit(_call_in_worker, fn, tasks[i])] = i
+
+            submit()
+            broken = False
+            while running:
+                done, _ = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+                for future in done:
+                    i = running.pop(future)
+                    state = states[i]
+                    try:
+                        ok, value = future.result()
+                    except BrokenProcessPool as exc:
+                        ok, value = False, f"the worker process died ({exc})"
+                        broken = True
+                    if ok:
+                        results[i] = value
+                        bar.done()
+                    elif state.failed(value):
+                        bar.warn(_retry_message(state, value))
+                        queue.insert(0, i)
+                    else:
+                        bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
+                if broken:
+                    for future, i in running.items():  # lost with the pool: count the attempt, try again
+                        state = states[i]
+                        if state.failed("the worker process died while the task ran"):
+                            queue.insert(0, i)
+                    running.clear()
+                    break
+                submit()
+    return results
+
+
+# ======================================================================================== Ray
+_RAY_STARTED_HERE = False
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise BackendUnavailableError(
+            "backend 'ray' needs the ray package, which is not installed: pip install torch==2.13.0 && "
+            "pip install \"cnet_env[ray]\" (see docs/distributed.md), or use backend 'local'"
+        ) from exc
+    return ray
+
+
+def _shipped_modules() -> list[str]:
+    """The folders of :data:`SHIPPED_PACKAGES` that are importable here."""
+    import importlib.util
+
+    folders = []
+    for name in SHIPPED_PACKAGES:
+        spec = importlib.util.find_spec(name)
+        if spec is not None and spec.submodule_search_locations:
+            folders.append(str(Path(next(iter(spec.submodule_search_locations)))))
+    return folders
+
+
+def ensure_ray(ray_address: str | None = None, workers: int | None = None) -> Any:
+    """Connect to Ray: join ``ray_address``, or start a local Ray with ``workers`` CPUs; once per process.
+
+    A local Ray started here is shut down when the process exits (also after an error). Joining a cluster ships
+    this client's ``cnet_env``, ``baselines`` and ``training`` folders to it (``runtime_env`` ``py_modules``).
+
+    :param ray_address: the cluster (``None``: a local Ray)
+    :param workers: CPUs of a local Ray (default: ``min(2, CPUs)``)
+    :return: the ``ray`` module, initialised
+    :raises BackendUnavailableError: ``ray`` is not installed, or the cluster cannot be reached
+    """
+    global _RAY_STARTED_HERE
+    ray = _import_ray()
+    if ray.is_initialized():
+        return ray
+    # quiet, and no metrics exporter or dashboard on a local one (nothing outside the machine is reached)
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        if ray_address is None:
+            ray.init(num_cpus=workers or default_local_workers(), include_dashboard=False, log_to_driver=True,
+                     configure_logging=False)
+            _RAY_STARTED_HERE = True
+            atexit.register(_shutdown_ray)
+        else:
+            ray.init(address=ray_address, runtime_env={"py_modules": _shipped_modules()}, configure_logging=False)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = "a local Ray" if ray_address is None else f"the Ray cluster at {ray_address!r}"
+        raise BackendUnavailableError(f"cannot start or reach {where}: {exc}") from exc
+    return ray
+
+
+def _shutdown_ray() -> None:
+    global _RAY_STARTED_HERE
+    if _RAY_STARTED_HERE:
+        import ray
+
+        ray.shutdown()
+        _RAY_STARTED_HERE = False
+
+
+def shutdown_ray() -> None:
+    """Shut down the local Ray that :func:`ensure_ray` started (nothing if it joined a cluster or started none)."""
+    _shutdown_ray()
+
+
+def _ray_call(fn: Callable[[T], R], task: T) -> R:
+    """Body of every Ray task (module-level, so that Ray pickles it by reference)."""
+    return _one_thread_call(fn, task)
+
+
+def _run_ray(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt], bar: _Bar,
+             ray_address: str | None, workers: int | None) -> dict[int, R]:
+    ray = ensure_ray(ray_address, workers)
+    if workers is None:
+        workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    # no retries inside Ray: each attempt is submitted (and counted) here
+    remote = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(_ray_call)
+    fn_ref = ray.put(fn)
+    results: dict[int, R] = {}
+    queue = list(positions)
+    running: dict[Any, int] = {}
+
+    def submit() -> None:
+        while queue and len(running) < workers:
+            i = queue.pop(0)
+            states[i].attempts += 1
+            running[remote.remote(fn_ref, tasks[i])] = i
+
+    submit()
+    while running:
+        done, _ = ray.wait(list(running), num_returns=1)
+        for ref in done:
+            i = running.pop(ref)
+            state = states[i]
+            try:
+                results[i] = ray.get(ref)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # noqa: BLE001 (RayTaskError, WorkerCrashedError, ...)
+                error = _describe(exc)
+                if state.failed(error):
+                    bar.warn(_retry_message(state, error))
+                    queue.insert(0, i)
+                else:
+                    bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
+            else:
+                bar.done()
+        submit()
+    return results
+
+
+def run_points(fn: Callable[[T], R], tasks: Sequence[T], *, backend: str = "local", ray_address: str | None = None,
+               workers: int | None = None, progress: bool = True, description: str = "points",
+               retries: int = DEFAULT_RETRIES) -> list[R]:
+    """:func:`run_tasks` for a grid of points (e.g. ``baselines.evaluate`` with several loads): one task per point.
+
+    Each task must carry its own seed (e.g. ``np.random.SeedSequence(seed, spawn_key=(index,))``) so that the
+    results are the same on every backend.
+
+    :param fn: a module-level function of one task
+    :param tasks: one per point
+    :param backend: ``"local"`` or ``"ray"``
+    :param ray_address: the Ray cluster (``None``: a local Ray)
+    :param workers: processes or tasks in flight
+    :param progress: draw a progress bar
+    :param description: the bar's label
+    :param retries: extra attempts of a failing point
+    :return: the results, in the order of ``tasks``
+    """
+    return run_tasks(fn, tasks, backend=backend, ray_address=ray_address, workers=workers, progress=progress,
+                     description=description, retries=retries)
+
+
+def point_seed(seed: int, index: int) -> Any:
+    """The seed of point ``index`` of a run seeded with ``seed``: ``SeedSequence(seed, spawn_key=(index,))``
+    (the ``index``-th child of ``SeedSequence(seed)``, independent of how many points there are).
+
+    :param seed: the run's seed (>= 0)
+    :param index: the point's index (>= 0)
+    :return: a :class:`numpy.random.SeedSequence`
+    """
+    import numpy as np
+
+    return np.random.SeedSequence(int(seed), spawn_key=(int(index),))
