@@ -19,7 +19,7 @@ import sys
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
@@ -242,3 +242,64 @@ def is_rllib_run(run_dir: str | os.PathLike[str]) -> bool:
         return isinstance(json.loads(path.read_text(encoding="utf-8")).get("rllib"), dict)
     except (OSError, ValueError, AttributeError):
         return False
+
+
+def find_snapshot(run_dir: Path, which: str, marker: str, missing: str,
+                  latest: Callable[[Path], Path | None] | None = None) -> Path:
+    """The snapshot folder of a run for ``which`` = ``final``, ``latest`` (the newest complete checkpoint) or a
+    path, checked to hold ``marker``.
+
+    :param run_dir: the run folder
+    :param which: ``final``, ``latest`` or a folder
+    :param marker: the file a snapshot folder must hold
+    :param missing: the error message when it does not (``{folder}`` is filled in)
+    :param latest: how to find the newest checkpoint (default :func:`latest_checkpoint`)
+    :raises FileNotFoundError: if there is no such snapshot
+    """
+    if which == "final":
+        folder = run_dir / "final"
+    elif which == "latest":
+        found = (latest or latest_checkpoint)(run_dir)
+        if found is None:
+            raise FileNotFoundError(f"no complete checkpoint under {run_dir / 'checkpoints'}")
+        folder = found
+    else:
+        folder = Path(which)
+    if not (folder / marker).exists():
+        raise FileNotFoundError(missing.format(folder=folder))
+    return folder
+
+
+class RunFolderError(Exception):
+    """The output folder does not fit the request: it holds a run (and neither ``--resume`` nor ``--overwrite``
+    was given), or ``--resume`` finds no run, no checkpoint, or a config that differs in a fixed field."""
+
+
+def open_run_folder(output_dir: str, resume: bool, prepare: Callable[[Path], Any],
+                    latest: Callable[[Path], Path | None]) -> tuple[Path, Path | None]:
+    """Create the run folder, check it against the request (``prepare``), and find the checkpoint to resume.
+
+    :param output_dir: the run folder
+    :param resume: whether the run continues from its latest checkpoint
+    :param prepare: the trainer's check of the folder (raises :class:`RunFolderError`)
+    :param latest: the trainer's newest complete checkpoint
+    :return: ``(run folder, checkpoint to resume or None)``
+    :raises RunFolderError: ``resume`` and no complete checkpoint
+    """
+    run_dir = Path(output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    prepare(run_dir)
+    checkpoint = latest(run_dir) if resume else None
+    if resume and checkpoint is None:
+        raise RunFolderError(f"--resume: no complete checkpoint under {run_dir / 'checkpoints'}")
+    return run_dir, checkpoint
+
+
+def print_summary(summary: dict[str, Any], omit: tuple[str, ...] = ()) -> None:
+    """Print a training summary as JSON lines: the summary (without ``evaluation`` and ``omit``), then the final
+    evaluation if there was one."""
+    from cnet_env import cli
+
+    print(cli.dumps({k: v for k, v in summary.items() if k not in ("evaluation",) + omit}))
+    if "evaluation" in summary:
+        print(cli.dumps(summary["evaluation"]))

@@ -43,7 +43,7 @@ from cnet_env.core import OBS_DIM
 from cnet_env.evaluation import EvaluationResult, evaluate
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
-from training.checkpoints import is_rllib_run, latest_checkpoint, load_model, load_vec_normalize
+from training.checkpoints import find_snapshot, is_rllib_run, load_model, load_vec_normalize
 from training.train import TrainConfig, read_run_config
 
 PROG = "python -m training.evaluate"
@@ -149,18 +149,7 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
     :raises FileNotFoundError: if there is no such snapshot
     :raises DamagedFileError: if ``checkpoints/latest.json`` is damaged
     """
-    if which == "final":
-        folder = run_dir / "final"
-    elif which == "latest":
-        found = latest_checkpoint(run_dir)
-        if found is None:
-            raise FileNotFoundError(f"no complete checkpoint under {run_dir / 'checkpoints'}")
-        folder = found
-    else:
-        folder = Path(which)
-    if not (folder / "model.zip").exists():
-        raise FileNotFoundError(f"no model.zip in {folder}")
-    return folder
+    return find_snapshot(run_dir, which, "model.zip", "no model.zip in {folder}")
 
 
 def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
@@ -309,34 +298,52 @@ class EvaluateArgs:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Command-line entry point (``python -m training.evaluate RUN_DIR ...``).
+    """Command-line entry point (``python -m training.evaluate RUN_DIR ...``): SB3 runs of :mod:`training.train`,
+    and runs of :mod:`training.rllib` (recognised by their ``config.json``) with RLlib's loader.
 
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the record (see :func:`evaluate_run`)
     """
-    args = cli.parse(EvaluateArgs, argv, prog=PROG, description=EvaluateArgs.__doc__)
-    if is_rllib_run(args.run_dir):  # a run of python -m training.rllib: the same options, RLlib's loader
-        from training import rllib_evaluate
+    return run_cli(argv, PROG)
 
-        return rllib_evaluate.main(argv)
-    cli.one_line_warnings(PROG)
+
+def run_cli(argv: list[str] | None, prog: str, description: str | None = None, rllib_only: bool = False
+            ) -> dict[str, Any]:
+    """The evaluate command, for ``python -m training.evaluate`` and ``python -m training.rllib_evaluate``.
+
+    :param argv: arguments
+    :param prog: the command's name (usage lines, errors)
+    :param description: its ``--help`` text (default: :class:`EvaluateArgs`'s)
+    :param rllib_only: refuse a run that is not one of :mod:`training.rllib`
+    :return: the record
+    """
+    args = cli.parse(EvaluateArgs, argv, prog=prog, description=description or EvaluateArgs.__doc__)
+    cli.one_line_warnings(prog)
     if args.n_copies < 2:
-        cli.error(PROG, f"--n-copies must be an integer >= 2, got {args.n_copies}")
+        cli.error(prog, f"--n-copies must be an integer >= 2, got {args.n_copies}")
     if not args.rel_stderr > 0:
-        cli.error(PROG, f"--rel-stderr must be > 0, got {args.rel_stderr}")
+        cli.error(prog, f"--rel-stderr must be > 0, got {args.rel_stderr}")
     if args.max_steps < 1:
-        cli.error(PROG, f"--max-steps must be an integer >= 1, got {args.max_steps}")
+        cli.error(prog, f"--max-steps must be an integer >= 1, got {args.max_steps}")
+    scorer = evaluate_run
+    if is_rllib_run(args.run_dir):  # the same options and output; RLlib's module and statistics (no cluster)
+        from training import rllib
+
+        scorer = rllib.evaluate_run
+    elif rllib_only:
+        cli.error(prog, f"{args.run_dir}: not a run of training.rllib (no config.json with an 'rllib' entry); "
+                        "score SB3 runs with python -m training.evaluate", usage=False)
     overrides = {"mac": args.mac} if args.mac else None
     try:
         with cli.EvaluationProgress(args.max_steps, "evaluate", disable=not args.progress) as bar:
-            record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
-                                  seed=args.seed, deterministic=not args.stochastic, overrides=overrides,
-                                  max_steps=args.max_steps, progress=bar)
+            record = scorer(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+                            seed=args.seed, deterministic=not args.stochastic, overrides=overrides,
+                            max_steps=args.max_steps, progress=bar)
     except (FileNotFoundError, DamagedFileError) as exc:
-        cli.error(PROG, str(exc), usage=False)
+        cli.error(prog, str(exc), usage=False)
     except ValueError as exc:  # e.g. --mac not a channel
-        cli.error(PROG, str(exc))
-    cli.warn_if_imprecise(PROG, f"evaluation of {record['snapshot']}", record["normalized_cost"], record["stderr"],
+        cli.error(prog, str(exc))
+    cli.warn_if_imprecise(prog, f"evaluation of {record['snapshot']}", record["normalized_cost"], record["stderr"],
                           args.rel_stderr)
     if args.json == "-":
         print(cli.dumps(record))

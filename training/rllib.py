@@ -102,7 +102,8 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
      "num_env_runners"})
 RUN_ARTEFACTS: tuple[str, ...] = ("config.json", "progress.jsonl", "checkpoints", "final", "summary.json")
 #: The file that marks a run folder as an RLlib run (its config); ``training.rllib_evaluate`` reads it.
-from training.checkpoints import is_rllib_run  # noqa: E402,F401 (re-exported; it needs no Ray)
+from training.hyperparameters import LearnerSettings, RunSettings  # noqa: E402
+from training.checkpoints import RunFolderError, find_snapshot, is_rllib_run, open_run_folder, print_summary  # noqa: E402,F401 (is_rllib_run re-exported)
 
 MARKER = "config.json"
 SIGNAL_EXIT_BASE = 128
@@ -485,13 +486,8 @@ def default_system() -> ConsensusConfig:
     return ConsensusConfig(n_agents=2, max_cycles=2000)
 
 
-class RunFolderError(Exception):
-    """The output folder does not fit the request (holds a run without --resume/--overwrite, or --resume finds
-    none, or a config that differs in a fixed field)."""
-
-
 @dataclass
-class RLlibConfig:
+class RLlibConfig(RunSettings, LearnerSettings):
     """Everything an RLlib training run depends on; the command line overrides any field (``--field-name``)."""
 
     # ---- the system
@@ -505,18 +501,8 @@ class RLlibConfig:
     """Run folder (config, progress, checkpoints, final policy)."""
     seed: int = 0
     """Seed of everything: the envs' streams, torch, RLlib's sampling."""
-    resume: bool = False
-    """Continue the run in output_dir from its latest checkpoint, up to --iterations."""
-    overwrite: bool = False
-    """Delete the run already in output_dir and start a new one."""
     checkpoint_every: int = 10
     """Save a checkpoint every this many iterations (0: only at the end and on interruption)."""
-    keep_checkpoints: int = 2
-    """Number of most recent checkpoints kept."""
-    progress_bar: bool = True
-    """Show a tqdm bar over iterations (and the final evaluation's) on stderr."""
-    torch_threads: int = 2
-    """torch.set_num_threads of the learner (this process)."""
 
     # ---- sampling
     env_runner: Literal["batched", "pettingzoo"] = "batched"
@@ -532,72 +518,31 @@ class RLlibConfig:
     """The Ray cluster to join (e.g. auto, HOST:6379); None starts a local Ray with num_env_runners + 1 CPUs."""
 
     # ---- the learner
-    net_arch: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of the policy and of the value network (tanh)."""
-    learning_rate: float = 3e-4
-    """Adam learning rate."""
     minibatch_size: int = 2048
     """PPO minibatch size (agent-steps)."""
     num_epochs: int = 4
     """PPO epochs over each iteration's batch."""
-    gamma: float = 0.99
-    """Discount factor per step."""
-    gae_lambda: float = 0.95
-    """GAE λ."""
-    clip_range: float = 0.2
-    """PPO clipping parameter."""
-    ent_coef: float = 0.0
-    """Entropy bonus coefficient."""
-    vf_coef: float = 0.5
-    """Value loss coefficient."""
-    max_grad_norm: float = 0.5
-    """Global gradient-norm clipping."""
-    features: str = "bounded"
-    """What the network sees (cnet_env.vec_env.feature_map): raw, folded, bounded or clipped."""
-    time_cap: float | None = None
-    """Clock cap of the bounded/clipped features (None: 20·τ)."""
-    norm_obs: bool = True
-    """Normalise observations with a running mean/std shared by all agents."""
     reward_scale: float | None = None
     """Factor on the rewards (None: (1 − γ)/(τN(N−1)dt), so a return is about the normalised cost)."""
-    init_transmit_prob: float | None = 0.01
-    """Initial probability of transmitting per agent per step (None: RLlib's default initialisation)."""
 
     # ---- evaluation at the end
     eval_after: bool = True
     """Evaluate the final policy with cnet_env.evaluation.evaluate (final/evaluation.json)."""
-    eval_copies: int = 64
-    """Copies used by that evaluation."""
-    eval_rel_stderr: float = 0.01
-    """Target relative standard error of that evaluation."""
-    eval_max_steps: int = 200_000
-    """Cap on the steps per copy of that evaluation."""
 
     def __post_init__(self) -> None:
-        from cnet_env.vec_env import FEATURE_MAPS
-
-        if not isinstance(self.env, ConsensusConfig):
-            raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
+        self.check_learner()
         if self.env_runner not in ENV_RUNNERS:
             raise ValueError(f"env_runner must be one of {ENV_RUNNERS}, got {self.env_runner!r}")
-        if self.features not in FEATURE_MAPS:
-            raise ValueError(f"features must be one of {FEATURE_MAPS}, got {self.features!r}")
+        if not isinstance(self.env, ConsensusConfig):
+            raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
         for name in ("iterations", "n_copies", "n_steps", "minibatch_size", "num_epochs", "keep_checkpoints",
                      "torch_threads", "eval_copies", "eval_max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.checkpoint_every < 0 or self.num_env_runners < 0:
             raise ValueError("checkpoint_every and num_env_runners must be >= 0")
-        if not self.net_arch or any(size < 1 for size in self.net_arch):
-            raise ValueError(f"net_arch must be one or more positive layer sizes, got {self.net_arch}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if self.init_transmit_prob is not None and not 0.0 < self.init_transmit_prob < 1.0:
-            raise ValueError(f"init_transmit_prob must be in (0, 1) or None, got {self.init_transmit_prob}")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"reward_scale must be > 0 or None, got {self.reward_scale}")
-        if self.time_cap is not None and not self.time_cap > 0:
-            raise ValueError(f"time_cap must be > 0 or None, got {self.time_cap}")
         if not self.eval_rel_stderr > 0:
             raise ValueError(f"eval_rel_stderr must be > 0, got {self.eval_rel_stderr}")
         if self.resume and self.overwrite:
@@ -854,18 +799,8 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
 
     :raises FileNotFoundError: if there is none
     """
-    if which == "final":
-        folder = run_dir / "final"
-    elif which == "latest":
-        found = latest_checkpoint(run_dir)
-        if found is None:
-            raise FileNotFoundError(f"no complete checkpoint under {run_dir / 'checkpoints'}")
-        folder = found
-    else:
-        folder = Path(which)
-    if not (folder / "cnet.json").exists():
-        raise FileNotFoundError(f"no RLlib checkpoint of training.rllib in {folder} (cnet.json missing)")
-    return folder
+    return find_snapshot(run_dir, which, "cnet.json",
+                         "no RLlib checkpoint of training.rllib in {folder} (cnet.json missing)", latest_checkpoint)
 
 
 def load_policy(run_dir: str | os.PathLike[str], which: str = "final", deterministic: bool = True,
@@ -980,12 +915,8 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
     """
     import torch
 
-    run_dir = Path(cfg.output_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _prepare_run_dir(cfg, run_dir)
-    checkpoint = latest_checkpoint(run_dir) if cfg.resume else None
-    if cfg.resume and checkpoint is None:
-        raise RunFolderError(f"--resume: no complete checkpoint under {run_dir / 'checkpoints'}")
+    run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
+                                          latest_checkpoint)
     meta: dict[str, Any] = cli.read_json(checkpoint / "cnet.json") if checkpoint else {}
     start_iteration = int(meta.get("iteration", 0))
     agent_steps = start_agent_steps = int(meta.get("agent_steps", 0))
@@ -1111,7 +1042,7 @@ def parse_config(argv: list[str] | None = None) -> RLlibConfig:
 
 
 def run_command(argv: list[str] | None = None) -> dict[str, Any]:
-    """Parse the command line and train; usage problems exit with status 2 and a message naming the cause.
+    """Parse the command line and run the RLlib training (usage problems: status 2, a message naming the cause).
 
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the summary (``exit_status`` is the command's exit status)
@@ -1123,19 +1054,15 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         summary = train(cfg)
     except (RunFolderError, DamagedFileError, FileNotFoundError) as exc:
         cli.error(PROG, str(exc), usage=False)
-    print(cli.dumps({k: v for k, v in summary.items() if k not in ("evaluation", "last_iteration")}))
-    if "evaluation" in summary:
-        print(cli.dumps(summary["evaluation"]))
+    print_summary(summary, omit=("last_iteration",))
     return summary
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point (``python -m training.rllib``).
-
-    :param argv: arguments (default ``sys.argv[1:]``)
-    :return: the exit status
-    """
-    return int(run_command(argv)["exit_status"])
+    """Command-line entry point (``python -m training.rllib``): 0 when the iterations are done, 2 for a usage or
+    run-folder problem, 128 + the signal's number after SIGINT/SIGTERM (the checkpoint is saved first)."""
+    summary = run_command(argv)
+    return int(summary["exit_status"])
 
 
 if __name__ == "__main__":

@@ -49,11 +49,14 @@ from cnet_env import cli
 from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import cost_normalization
-from cnet_env.vec_env import FEATURE_MAPS, ConsensusVecEnv, VecObsTransform, feature_map
+from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from training.checkpoints import (
+    RunFolderError,
     is_intact,
     latest_checkpoint,
     load_model,
+    open_run_folder,
+    print_summary,
     load_vec_normalize,
     read_progress,
     remove_partial_snapshots,
@@ -62,6 +65,7 @@ from training.checkpoints import (
     save_checkpoint,
     save_snapshot,
 )
+from training.hyperparameters import LearnerSettings, RunSettings
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "parse_config", "run_command", "main", "latest_checkpoint",
            "save_snapshot", "make_env", "cost_normalization", "planned_timesteps"]
@@ -84,13 +88,8 @@ def default_system() -> ConsensusConfig:
     return ConsensusConfig(n_agents=2, max_cycles=2000)
 
 
-class RunFolderError(Exception):
-    """The output folder does not fit the request: it holds a run (and neither ``--resume`` nor ``--overwrite``
-    was given), or ``--resume`` finds no run, no checkpoint, or a config that differs in a fixed field."""
-
-
 @dataclass
-class TrainConfig:
+class TrainConfig(RunSettings, LearnerSettings):
     """Everything a training run depends on; the command line overrides any field (``--field-name``)."""
 
     # ---- the system
@@ -109,81 +108,33 @@ class TrainConfig:
     """Seed of everything: the environment's streams, torch, and SB3's sampling."""
     output_dir: str = "runs/train"
     """Run folder (config, TensorBoard logs, checkpoints, final model)."""
-    resume: bool = False
-    """Continue the run in output_dir from its latest checkpoint (model, VecNormalize stats, num_timesteps)."""
-    overwrite: bool = False
-    """Delete the run already in output_dir and start a new one (without it, such a folder is refused)."""
     checkpoint_every: int = 1_000_000
     """Save a checkpoint after every this many agent-steps (0: only at the end and on interruption)."""
-    keep_checkpoints: int = 2
-    """Number of most recent checkpoints kept on disk."""
-    progress_bar: bool = True
-    """Show tqdm progress bars (training, final evaluation) on stderr."""
-    torch_threads: int = 2
-    """torch.set_num_threads: on an idle 2-core machine 2 threads trained ~10 % faster than 1 (42.6k/43.9k vs
-    36.8k/40.5k agent-steps/s, 64 copies); use 1 when other jobs share the cores."""
 
     # ---- the learner
     algo: str = "ppo"
     """Algorithm: ppo or a2c."""
-    net_arch: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of the policy and of the value network (tanh activations)."""
-    learning_rate: float = 3e-4
-    """Adam (PPO) / RMSprop (A2C) learning rate."""
     n_steps: int = 64
     """Steps per sub-environment per rollout (a rollout has n_steps·R·N agent-steps)."""
     batch_size: int = 2048
     """PPO minibatch size (agent-steps)."""
     n_epochs: int = 4
     """PPO epochs over each rollout."""
-    gamma: float = 0.99
-    """Discount factor per step (horizon about dt/(1−γ) time units)."""
-    gae_lambda: float = 0.95
-    """GAE λ."""
-    clip_range: float = 0.2
-    """PPO clipping parameter."""
-    ent_coef: float = 0.0
-    """Entropy bonus coefficient."""
-    vf_coef: float = 0.5
-    """Value loss coefficient."""
-    max_grad_norm: float = 0.5
-    """Gradient clipping norm."""
-    features: str = "bounded"
-    """What the network sees (cnet_env.vec_env.feature_map): raw (the observation), folded (|e|, sign(e)·e_step_start:
-    the problem is symmetric under e → −e), bounded (folded, time since start clipped at time_cap, time since
-    arrival replaced by a lost-packet flag, so no input can leave the training range), clipped (folded, both clocks
-    clipped at time_cap)."""
-    time_cap: float | None = None
-    """Clipping bound of the clocks for features=bounded/clipped (None: 20·τ)."""
-    norm_obs: bool = True
-    """Normalise observations with VecNormalize's running statistics."""
     norm_reward: bool = True
     """Normalise rewards by VecNormalize's running return standard deviation."""
     reward_scale: float | None = None
     """Multiply rewards by this before VecNormalize (None: 1/(τN(N−1)dt), so a step's reward is about the
     normalised cost rate; matters only without norm_reward)."""
-    init_transmit_prob: float | None = 0.01
-    """Initial probability of transmitting per agent per step, set through the action layer's bias (None: SB3's
-    default 0.5, which floods the channel at the start)."""
 
     # ---- evaluation at the end
     eval_after: bool = True
     """Evaluate the final policy with cnet_env.evaluation.evaluate and write final/evaluation.json (after a session
     that trained; a --resume with nothing left to train evaluates only if --eval-after is given)."""
-    eval_copies: int = 64
-    """Copies used by that evaluation."""
-    eval_rel_stderr: float = 0.01
-    """Target relative standard error of that evaluation."""
-    eval_max_steps: int = 200_000
-    """Cap on the steps per copy of that evaluation (a warning says when it stopped before its target)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.env, ConsensusConfig):
             raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
-        if self.features not in FEATURE_MAPS:
-            raise ValueError(f"features must be one of {FEATURE_MAPS}, got {self.features!r}")
-        if self.time_cap is not None and not self.time_cap > 0:
-            raise ValueError(f"time_cap must be > 0 or None, got {self.time_cap}")
+        self.check_learner()
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
         for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "keep_checkpoints",
@@ -192,12 +143,6 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
-        if not self.net_arch or any(size < 1 for size in self.net_arch):
-            raise ValueError(f"net_arch must be one or more positive layer sizes, got {self.net_arch}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if self.init_transmit_prob is not None and not 0.0 < self.init_transmit_prob < 1.0:
-            raise ValueError(f"init_transmit_prob must be in (0, 1) or None, got {self.init_transmit_prob}")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"reward_scale must be > 0 or None, got {self.reward_scale}")
         if not self.eval_rel_stderr > 0:
@@ -205,7 +150,6 @@ class TrainConfig:
         if self.resume and self.overwrite:
             raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
                              "--overwrite deletes it")
-        self.net_arch = tuple(int(size) for size in self.net_arch)
 
     @property
     def rollout_timesteps(self) -> int:
@@ -587,12 +531,8 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
     :raises RunFolderError: see :func:`_prepare_run_dir`
     :raises DamagedFileError: a file of the run folder is damaged (named in the message)
     """
-    run_dir = Path(cfg.output_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _prepare_run_dir(cfg, run_dir)
-    checkpoint = latest_checkpoint(run_dir) if cfg.resume else None
-    if cfg.resume and checkpoint is None:
-        raise RunFolderError(f"--resume: no complete checkpoint under {run_dir / 'checkpoints'}")
+    run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
+                                          latest_checkpoint)
     torch.set_num_threads(cfg.torch_threads)
     algo_class = {"ppo": PPO, "a2c": A2C}[cfg.algo]
     cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
@@ -718,9 +658,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         summary = train(cfg, evaluate_if_nothing_trained=cfg.eval_after and "eval_after" in cli.given_flags(argv))
     except (RunFolderError, DamagedFileError, FileNotFoundError) as exc:
         cli.error(PROG, str(exc), usage=False)
-    print(cli.dumps({k: v for k, v in summary.items() if k != "evaluation"}))
-    if "evaluation" in summary:
-        print(cli.dumps(summary["evaluation"]))
+    print_summary(summary)
     return summary
 
 
