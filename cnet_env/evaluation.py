@@ -34,6 +34,9 @@ _DRAIN_MARGIN = 0.9
 #: Values of :func:`evaluate`'s ``variance_reduction``.
 VARIANCE_REDUCTION: tuple[str, ...] = ("auto",) + ESTIMATORS
 
+#: The words of :func:`evaluate_on_grid`'s warning when a run stops at ``max_steps`` before its target.
+_MISSED_TARGET = "was not reached within"
+
 #: Evaluations expected to run longer than this (seconds, judged after the first block) show a progress bar
 #: when ``progress=True``.
 PROGRESS_AFTER_SECONDS = 3.0
@@ -292,6 +295,13 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
         for level, seed in zip(configs, seeds):
             results.append(evaluate_on_grid(policy, level, seed=seed, target_rel_stderr=level_target,
                                             schedule=schedule, **kwargs))
+    for caught_warning in caught:
+        # a grid's own missed target is summed up in the total below; anything else is passed on as it came
+        missed = issubclass(caught_warning.category, RuntimeWarning) and _MISSED_TARGET in str(caught_warning.message)
+        if not missed:
+            warnings.warn_explicit(caught_warning.message, caught_warning.category, caught_warning.filename,
+                                   caught_warning.lineno)
+
     def combine(name: str) -> float:
         return float(RICHARDSON_1 @ np.array([getattr(r, name) for r in results], dtype=float))
 
@@ -300,7 +310,7 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
     plain, plain_se, _ = extrapolate_levels(
         np.array([r.normalized_cost_plain for r in results]), np.array([r.stderr_plain for r in results]))
     total = math.hypot(statistical, discretization)
-    if caught or not total <= target * value:
+    if not total <= target * value:
         warnings.warn(
             f"evaluate: the continuous-time answer {value:.5g} has a relative error {total / value:.3g} "
             f"(statistical {statistical / value:.3g}, discretisation {discretization / value:.3g}) above the target "
@@ -439,7 +449,7 @@ def evaluate_on_grid(
 
     if not stderr <= target_rel_stderr * mean:
         warnings.warn(
-            f"evaluate: the target relative standard error {target_rel_stderr:g} was not reached within "
+            f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} "
             f"max_steps={max_steps} steps per copy (reached {stderr / mean if mean > 0 else math.inf:.3g}, "
             f"load {counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); raise max_steps "
             "or n_copies, or accept the larger error",
