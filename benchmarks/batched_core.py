@@ -40,7 +40,14 @@ def predrawn_actions(n_copies: int, n_agents: int, seed: int) -> np.ndarray:
 
 def core_workload(n_copies: int, n_agents: int, mac: str = "aloha", seed: int = 0) -> Workload:
     """One iteration = ``step(actions)`` + ``observe()`` of a fresh core, rewards read from the step result."""
-    core = ConsensusCore(ConsensusConfig(n_agents=n_agents, mac=mac), n_copies)
+    return config_workload(ConsensusConfig(n_agents=n_agents, mac=mac), n_copies,
+                           f"ConsensusCore({n_copies}x{n_agents}, {mac})", seed)
+
+
+def config_workload(config: ConsensusConfig, n_copies: int, label: str, seed: int = 0) -> Workload:
+    """:func:`core_workload` for any system (e.g. one on a general graph), named ``label``."""
+    n_agents = config.n_agents
+    core = ConsensusCore(config, n_copies)
     core.reset(seed=seed)
     actions = predrawn_actions(n_copies, n_agents, seed + 1)
     cursor = [0]
@@ -55,7 +62,7 @@ def core_workload(n_copies: int, n_agents: int, mac: str = "aloha", seed: int = 
             position = (position + 1) % len(actions)
         cursor[0] = position
 
-    return Workload(f"ConsensusCore({n_copies}x{n_agents}, {mac})", float(n_copies * n_agents), run)
+    return Workload(label, float(n_copies * n_agents), run)
 
 
 def floor_workload(n_copies: int, n_agents: int, dt: float = 0.01, seed: int = 0) -> Workload:

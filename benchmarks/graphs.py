@@ -16,10 +16,9 @@ import argparse
 import json
 import sys
 
-from benchmarks.batched_core import predrawn_actions
+from benchmarks.batched_core import config_workload
 from benchmarks.common import Figure, Section, Settings, Workload, compare, machine_info
 from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
 
 NAME = "graphs"
 TITLE = "Core on general graphs: agent-steps/s on a ring and a random geometric graph vs the complete graph"
@@ -33,24 +32,8 @@ GRAPHS: tuple[str, ...] = ("ring", "random_geometric")
 def graph_workload(graph: str, n_agents: int, n_copies: int, mac: str = "aloha", seed: int = 0) -> Workload:
     """One iteration = ``step(actions)`` + ``observe()`` of a core on ``graph``, rewards read."""
     config = ConsensusConfig(n_agents=n_agents, mac=mac, graph=graph)
-    core = ConsensusCore(config, n_copies)
-    core.reset(seed=seed)
-    actions = predrawn_actions(n_copies, n_agents, seed + 1)
-    cursor = [0]
-
-    def run(iterations: int) -> None:
-        step, observe = core.step, core.observe
-        position = cursor[0]
-        for _ in range(iterations):
-            result = step(actions[position])
-            observe()
-            _ = result.reward
-            position = (position + 1) % len(actions)
-        cursor[0] = position
-
     edges = "all pairs" if config.graph_edges is None else f"{len(config.graph_edges)} edges"
-    return Workload(f"ConsensusCore({n_copies}x{n_agents}, {mac}, {graph}, {edges})", float(n_copies * n_agents),
-                    run)
+    return config_workload(config, n_copies, f"ConsensusCore({n_copies}x{n_agents}, {mac}, {graph}, {edges})", seed)
 
 
 def run(settings: Settings) -> Section:

@@ -21,6 +21,7 @@ from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_E, OBS_TIME_SINCE_ARRIVAL
 from cnet_env.evaluation import choose_estimator
 from cnet_env.policies import EventTriggered, TimeTriggered
 from cnet_env.topology import GraphTopology, distance2_coloring, family_edges
+from test_determinism import CHANNEL_CONFIGS
 
 nx = pytest.importorskip("networkx")
 
@@ -132,14 +133,8 @@ def _run(core: ConsensusCore, actions: np.ndarray, seed: int) -> dict[str, np.nd
     return {key: np.stack(value) for key, value in out.items()}
 
 
-CHANNELS = {
-    "tdma": {"mac": "tdma", "tau": 0.03, "dt": 0.01, "slot": 0.05},
-    "aloha": {"mac": "aloha", "tau": 0.03, "dt": 0.01},
-    "slotted_aloha": {"mac": "slotted_aloha", "tau": 0.03, "dt": 0.01},
-    "bernoulli": {"mac": "bernoulli", "tau": 0.03, "dt": 0.01, "loss_prob": 0.4},
-    "ideal": {"mac": "ideal", "tau": 0.03, "dt": 0.01},
-    "csma": {"mac": "csma", "tau": 0.03, "dt": 0.01, "backoff": 0.02},
-}
+# the channel settings of the determinism tests: τ = 3 steps, so that every channel's events happen
+CHANNELS = CHANNEL_CONFIGS
 
 
 @pytest.mark.parametrize("mac", MAC_NAMES)
