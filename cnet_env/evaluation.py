@@ -112,6 +112,15 @@ class BatchedPolicy(Protocol):
         """Map observations ``(R, N, OBS_DIM)`` float32 to actions ``(R, N)`` (bool or 0/1 ints)."""
 
 
+def _decider(policy: BatchedPolicy, core: ConsensusCore) -> Callable[[np.ndarray], np.ndarray]:
+    """``policy.act`` as :func:`evaluate` calls it: a policy with ``observes_state = True`` (a centralised
+    reference such as :class:`cnet_env.policies.CentralizedScheduler`, not a decentralised trigger) also gets
+    the true states ``x`` ``(R, N)`` of every copy: ``act(obs, x)``."""
+    if getattr(policy, "observes_state", False):
+        return lambda obs: policy.act(obs, core.x)
+    return policy.act
+
+
 @dataclass
 class EvaluationResult:
     """Outcome of :func:`evaluate`; costs are time averages after the warm-up."""
@@ -408,8 +417,9 @@ def evaluate_on_grid(
     averager = CostEstimator(core, estimator, cost_normalization(config),
                              law(config) if callable(law) and estimator == "symmetrized+controls" else None)
     bar = _ProgressBar(progress, max_steps, warmup_steps)
+    act = _decider(policy, core)
     for _ in range(warmup_steps):
-        averager.warmup_step(core.step(policy.act(obs)))
+        averager.warmup_step(core.step(act(obs)))
         obs = core.observe()
 
     counts = {key: np.zeros(n_copies, dtype=np.int64) for key in COUNTER_KEYS}
@@ -417,7 +427,7 @@ def evaluate_on_grid(
     while True:
         block = min(chunk_steps, max_steps - steps)
         for _ in range(block):
-            result = core.step(policy.act(obs))
+            result = core.step(act(obs))
             obs = core.observe()
             averager.step(result)
             for key, total in counts.items():
@@ -437,7 +447,7 @@ def evaluate_on_grid(
         # close the intervals that started inside the window (the controls need their lengths); a rule with
         # renews_at_starts starts again within a few mean intervals, the cap is only a guard
         for _ in range(max(100 * chunk_steps, 100_000)):
-            averager.drain_step(core.step(policy.act(obs)))
+            averager.drain_step(core.step(act(obs)))
             obs = core.observe()
             if not averager.draining:
                 break
@@ -448,10 +458,13 @@ def evaluate_on_grid(
         mean, stderr = estimate.mean, estimate.stderr
 
     if not stderr <= target_rel_stderr * mean:
+        where = (f"max_steps={max_steps} steps per copy" if steps >= max_steps else
+                 f"{steps} steps per copy (the stopping rule met it; closing the last inter-event intervals "
+                 "moved the estimate)")
         warnings.warn(
-            f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} "
-            f"max_steps={max_steps} steps per copy (reached {stderr / mean if mean > 0 else math.inf:.3g}, "
-            f"load {counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); raise max_steps "
+            f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} {where} (reached "
+            f"{stderr / mean if mean > 0 else math.inf:.3g}, load "
+            f"{counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); raise max_steps "
             "or n_copies, or accept the larger error",
             RuntimeWarning,
             stacklevel=2,

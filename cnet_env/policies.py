@@ -45,6 +45,8 @@ __all__ = [
     "EventTriggered",
     "EventTriggeredCarrierSense",
     "RandomTrigger",
+    "CentralizedScheduler",
+    "centralized_threshold_guess",
     "et_delta_for_load",
     "tdma_slot_for_load",
     "tt_period_for_load",
@@ -629,3 +631,92 @@ class RandomTrigger(BaselinePolicy):
 
     def _decide(self, obs: np.ndarray) -> np.ndarray:
         return self.rng.random(obs.shape[:2]) < self.prob
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# centralised reference
+# ---------------------------------------------------------------------------------------------------------------
+def centralized_threshold_guess(rho: float, n_agents: int, tau: float) -> float:
+    """A first threshold θ for :class:`CentralizedScheduler` at load ρ (to be tuned by simulation).
+
+    Under the noise alone E[xᵀLx] grows at rate tr(L) = N(N−1) per unit time (unit noise intensity). If an
+    arrival left about the disagreement that builds up during one flight τ, reaching θ would take
+    θ/(N(N−1)) − τ after it, so one start per τ/ρ means θ ≈ N(N−1)·τ/ρ. A guess only: the threshold is met by
+    the first passage of a fluctuating process, before its mean gets there.
+
+    :param rho: target load in (0, 1) (one packet at a time carries at most load 1)
+    :param n_agents: N >= 2
+    :param tau: transmission time τ > 0
+    :return: θ
+    """
+    rho = _positive_real("rho", rho)
+    if rho >= 1.0:
+        raise ValueError(f"rho must be in (0, 1) for one packet at a time (a start every tau is load 1), got {rho!r}")
+    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
+        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    return n_agents * (n_agents - 1) * _positive_real("tau", tau) / rho
+
+
+class CentralizedScheduler(BaselinePolicy):
+    """A reference with full information: one start at a time, when the group's disagreement reaches θ.
+
+    Not a trigger an agent could run: it sees every state. At each decision, in every copy where the channel
+    is free (no packet in flight) and ``xᵀLx >= θ`` (L the complete graph's Laplacian, so
+    ``xᵀLx = N·Σx_i² − (Σx_i)²``), one agent, chosen uniformly at random, starts. On the complete graph the
+    sender's identity does not change what arrives (every arrival resets the differences whoever sent), and
+    with one packet at a time nothing ever collides, on any channel that starts a request at once (``aloha``,
+    ``bernoulli`` (whose independent losses remain), ``ideal``). θ sets the load (tune it by simulation from
+    :func:`centralized_threshold_guess`).
+
+    It shows what coordination achieves at a load among schemes that send one packet at a time on a threshold
+    of the current disagreement; it is not a proven optimum (a rule could, for example, wait for a packet in
+    flight before deciding, or weigh the agents' differences unequally).
+
+    :func:`cnet_env.evaluation.evaluate` passes it the states (``observes_state``); SB3's ``predict`` cannot.
+
+    :param threshold: θ > 0 on xᵀLx
+    """
+
+    #: evaluate() calls act(obs, x) with the true states (cnet_env.evaluation._decider)
+    observes_state = True
+    time_model = "extrapolate"  # a threshold on a continuous process, checked at step ends
+
+    def __init__(self, threshold: float) -> None:
+        super().__init__()
+        self.threshold = _positive_real("threshold", threshold)
+
+    def _configure(self, config: ConsensusConfig) -> None:
+        if not config.complete_graph:
+            raise ValueError("CentralizedScheduler is defined on the complete graph (graph=None): elsewhere the "
+                             "sender's identity changes what arrives")
+        if not channel_class(config.mac).admits_immediately:
+            raise ValueError(f"CentralizedScheduler needs a channel that starts a request at once, not "
+                             f"mac={config.mac!r}")
+
+    def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:  # type: ignore[override]
+        """Decide who transmits.
+
+        :param obs: observations ``(R, N, OBS_DIM)`` (only ``channel_busy`` is read)
+        :param state: the true states ``x`` ``(R, N)`` of every copy
+        :return: ``(R, N)`` bool: at most one True per copy
+        """
+        self._require_reset()
+        if state is None:
+            raise TypeError("CentralizedScheduler.act needs the states: act(obs, x) with x of shape (n_copies, "
+                            "n_agents); cnet_env.evaluation.evaluate passes them")
+        obs = np.asarray(obs)
+        x = np.asarray(state, dtype=np.float64)
+        expected = (self.n_copies, self.n_agents)
+        if obs.shape != (*expected, OBS_DIM) or x.shape != expected:
+            raise ValueError(f"obs must have shape {(*expected, OBS_DIM)} and state {expected}, got {obs.shape} "
+                             f"and {x.shape}")
+        disagreement = self.n_agents * np.einsum("ij,ij->i", x, x) - x.sum(axis=1) ** 2
+        go = np.flatnonzero((disagreement >= self.threshold) & (obs[:, 0, OBS_BUSY] < 0.5))
+        send = np.zeros(expected, dtype=bool)
+        if go.size:
+            send[go, self.rng.integers(0, self.n_agents, size=go.size)] = True
+        return send
+
+    def _decide(self, obs: np.ndarray) -> np.ndarray:
+        raise TypeError("CentralizedScheduler sees the whole state, which SB3's predict does not pass: score it "
+                        "with cnet_env.evaluation.evaluate")

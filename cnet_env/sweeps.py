@@ -524,6 +524,7 @@ def run_point(
         "period": point.params.get("period"),
         "rate": point.params.get("rate"),
         "backoff": point.params.get("backoff"),
+        "threshold": point.params.get("threshold"),
         "bridge_correction": point.params.get("bridge_correction"),
         "mean_interevent_design": point.mean_interevent_design,
         "n_copies": result.n_copies,

@@ -73,11 +73,20 @@ class ConsensusVecEnv(VecEnv):
     """``R`` copies × ``N`` agents of the consensus system as one SB3 ``VecEnv`` of ``R·N`` sub-environments.
 
     :param n_copies: number of independent copies R >= 1
+    :param step_infos: step infos carry the copy's ``cost`` and counts (:data:`~cnet_env.pettingzoo_env.GROUP_INFO_KEYS`);
+        ``False``: only ``TimeLimit.truncated`` (and ``terminal_observation`` at the horizon), all that SB3 reads,
+        for training, where building R·N full dicts per step was about a third of the env's step time
+        (``training.train`` uses it; the counts stay available through :meth:`pop_stats`)
     :param config: keyword arguments of :class:`~cnet_env.config.ConsensusConfig` (``n_agents``, ``mac``,
         ``tau``, ``dt``, ``slot``, ``loss_prob``, ``comm_cost``, ``max_cycles``, ``render_mode``)
     """
 
-    def __init__(self, n_copies: int = 16, **config: Any) -> None:
+    def __init__(self, n_copies: int = 16, *, step_infos: bool = True, **config: Any) -> None:
+        if not isinstance(step_infos, bool):
+            raise TypeError(f"step_infos must be a bool, got {type(step_infos).__name__} {step_infos!r}")
+        #: whether step infos carry the copy's cost and counts (False: only ``TimeLimit.truncated`` and, at the
+        #: horizon, ``terminal_observation``, which is all SB3 reads; the counts stay in :meth:`pop_stats`)
+        self.step_infos = step_infos
         self.config = ConsensusConfig.from_kwargs(**config)
         self.core = ConsensusCore(self.config, n_copies=n_copies)  # validates n_copies
         self.n_copies = self.core.n_copies
@@ -100,6 +109,8 @@ class ConsensusVecEnv(VecEnv):
         self._tally_steps = 0
         #: the last step's :class:`~cnet_env.core.StepResult` (per-agent flags ``started``, ``lost``, … of every copy)
         self.last_result: StepResult | None = None
+        #: ``(x, e)`` of every copy at the last horizon, just before the automatic reset (``None`` before one)
+        self.terminal_state: tuple[np.ndarray, np.ndarray] | None = None
         #: wall-clock seconds spent inside :meth:`step_wait` and :meth:`reset` (to measure the env's share)
         self.step_seconds = 0.0
 
@@ -179,11 +190,15 @@ class ConsensusVecEnv(VecEnv):
         self._accumulate(result)
         self.last_result = result
         self._renderer.record(result)
-        infos = self._infos(result, truncated)
+        infos = (self._infos(result, truncated) if self.step_infos
+                 else [{"TimeLimit.truncated": truncated} for _ in range(self.num_envs)])
         if truncated:
             dones = np.ones(self.num_envs, dtype=bool)
             for i, info in enumerate(infos):
                 info["terminal_observation"] = obs[i]
+            # the copies' states at the horizon, for wrappers that observe more than the agents do (a
+            # centralised critic's inputs for the terminal observation): the reset below overwrites them
+            self.terminal_state = (self.core.x.copy(), self.core.e.copy())
             obs = self.core.reset(seed=self._episode_seeds.next(None)).reshape(self.num_envs, OBS_DIM)
             self._renderer.start()
         else:

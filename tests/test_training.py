@@ -28,6 +28,7 @@ from cnet_env.cli import DamagedFileError, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from training import evaluate as training_evaluate
+from cnet_env import references
 from training import plot, sweep
 from training.checkpoints import latest_checkpoint
 from training.evaluate import SB3BatchedPolicy, evaluate_loaded, load_run, sb3_score
@@ -433,14 +434,14 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
             "--batch-size", "256", "--n-epochs", "1", "--net-arch", "16", "--total-timesteps", str(ROLLOUT), "--tau",
             "0.01", "--max-cycles", "100", "--no-progress-bar", "--torch-threads", "1", "--init-transmit-prob", "0.2"]
     scored = []
-    real_run_point = sweep.run_point
+    real_run_point = references.run_point
 
     @functools.wraps(real_run_point)
     def spy(point, **kwargs):
         scored.append(point.policy_name)
         return real_run_point(point, **kwargs)
 
-    monkeypatch.setattr(sweep, "run_point", spy)
+    monkeypatch.setattr(references, "run_point", spy)
     result = sweep.run_command(argv)
     assert result["exit_status"] == 0
     assert len(result["records"]) == 4  # 2 λ × (deterministic, sampled)
@@ -452,9 +453,14 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     assert with_load, "the sampled policies send"
     assert all(np.isfinite(r["et_cost"]) and r["tt_tdma_theory"] > 1 for r in with_load)
     assert all("et_cost" not in r for r in rows if r["load"] == 0)
-    # every baseline number came from cnet_env.sweeps.run_point: ET, ET-CS (maybe several tries), TT per row
-    assert scored.count("et") == len(with_load) and scored.count("tt") == len(with_load)
-    assert scored.count("et_cs") >= len(with_load)
+    # every baseline number came from cnet_env.sweeps.run_point (in cnet_env.references): ET and TT once per row,
+    # ET-CS at least once per searched window and once more for the chosen one, the centralised scheduler
+    below_one = [r for r in with_load if r["load"] < 1]
+    assert scored.count("et") == len(with_load) and scored.count("tt") == len(below_one)
+    windows = len({round(w * 0.01 / 0.01) for w in references.ET_CS_WINDOWS_TAU})  # τ = dt = 0.01 here
+    assert scored.count("et_cs") >= (windows + 1) * len(with_load)
+    assert scored.count("centralized") >= len(below_one)
+    assert all(r["et_cs_backoff"] in {w * 0.01 for w in range(5)} for r in with_load)
     # a finished sweep is not retrained
     mtime = (out / "lambda_0.05" / "final" / "model.zip").stat().st_mtime
     sweep.train_one(read_run_config(out / "lambda_0.05"), 0.05, out)

@@ -469,3 +469,28 @@ def test_clipped_features():
     np.testing.assert_array_equal(out[:, OBS_E], np.abs(obs[:, OBS_E]))
     with pytest.raises(ValueError, match="time_cap"):
         feature_map("clipped", config, time_cap=0.0)
+
+
+def test_minimal_step_infos_change_nothing_but_the_infos():
+    """step_infos=False (what training uses): the same observations, rewards and dones on one seed; infos hold only
+    what SB3 reads (TimeLimit.truncated, and terminal_observation at the horizon); the counts stay in pop_stats."""
+    full, lean = make_env(max_cycles=30), make_env(max_cycles=30, step_infos=False)
+    monitored = VecMonitor(lean)
+    full.seed(3), monitored.seed(3)
+    np.testing.assert_array_equal(full.reset(), monitored.reset())
+    rng = np.random.default_rng(1)
+    for step in range(45):
+        actions = (rng.random(full.num_envs) < 0.2).astype(np.int64)
+        a = full.step(actions)
+        b = monitored.step(actions)
+        for x, y in zip(a[:3], b[:3]):
+            np.testing.assert_array_equal(x, y)
+        for info_full, info_lean in zip(a[3], b[3]):
+            assert set(info_lean) <= {"TimeLimit.truncated", "terminal_observation", "episode"}
+            assert info_lean["TimeLimit.truncated"] == info_full["TimeLimit.truncated"]
+            if "terminal_observation" in info_full:
+                np.testing.assert_array_equal(info_full["terminal_observation"], info_lean["terminal_observation"])
+                assert "episode" in info_lean  # VecMonitor still closes the episode
+    assert full.pop_stats() == lean.pop_stats()
+    with pytest.raises(TypeError, match="step_infos"):
+        ConsensusVecEnv(2, step_infos="no")

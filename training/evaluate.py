@@ -10,6 +10,7 @@ Usage::
     python -m training.evaluate runs/aloha_l0.02                    # final model, human-readable
     python -m training.evaluate runs/aloha_l0.02 --which latest --json out.json --rel-stderr 0.005
     python -m training.evaluate runs/aloha_l0.02 --json - --max-steps 20000    # JSON on stdout, capped
+    python -m training.evaluate models/n2_aloha_load0.6 --compare --json -     # beside the references
 
 An evaluation that runs longer than a few seconds draws a progress bar on stderr, and one that stops at
 ``--max-steps`` before reaching ``--rel-stderr`` says so in a warning there. Numbers that do not exist (the loss
@@ -22,7 +23,9 @@ SB3's own ``evaluate_policy`` also scores the model (on the VecNormalize-wrapped
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -41,12 +44,15 @@ from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import OBS_DIM
 from cnet_env.evaluation import EvaluationResult, evaluate
+from cnet_env.references import references_at_load
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from training.checkpoints import find_snapshot, is_rllib_run, load_model, load_vec_normalize
 from training.train import TrainConfig, read_run_config
 
 PROG = "python -m training.evaluate"
+#: A snapshot's calibrated decision offset (:func:`calibrate_decision`).
+DECISION_FILE = "decision.json"
 
 
 class SB3BatchedPolicy:
@@ -64,12 +70,15 @@ class SB3BatchedPolicy:
     :param epsilon: its ε
     :param deterministic: take the more likely action (True) or sample from the policy (False)
     :param transform: the feature map applied first (``None``: none)
+    :param decision_offset: deterministic actions transmit where the logit margin (transmit − stay) exceeds this
+        (0: the argmax; a run trained to a load budget stores a calibrated value, :func:`calibrate_decision`)
     """
 
     def __init__(self, model: BaseAlgorithm, obs_mean: np.ndarray | None = None, obs_var: np.ndarray | None = None,
                  clip_obs: float = 10.0, epsilon: float = 1e-8, deterministic: bool = True,
-                 transform: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 transform: Callable[[np.ndarray], np.ndarray] | None = None, decision_offset: float = 0.0) -> None:
         self.model = model
+        self.decision_offset = float(decision_offset)
         self.transform = transform
         self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64)
         self.obs_scale = None if obs_var is None else np.sqrt(np.asarray(obs_var, dtype=np.float64) + epsilon)
@@ -80,17 +89,22 @@ class SB3BatchedPolicy:
     @classmethod
     def from_vec_normalize(cls, model: BaseAlgorithm, vec_normalize: VecNormalize | None,
                            deterministic: bool = True,
-                           transform: Callable[[np.ndarray], np.ndarray] | None = None) -> SB3BatchedPolicy:
+                           transform: Callable[[np.ndarray], np.ndarray] | None = None,
+                           decision_offset: float = 0.0) -> SB3BatchedPolicy:
         """Build from a model and its VecNormalize wrapper (or ``None`` if it was trained without one)."""
         if vec_normalize is None or not vec_normalize.norm_obs:
-            return cls(model, deterministic=deterministic, transform=transform)
+            return cls(model, deterministic=deterministic, transform=transform, decision_offset=decision_offset)
         rms = vec_normalize.obs_rms
-        return cls(model, rms.mean, rms.var, vec_normalize.clip_obs, vec_normalize.epsilon, deterministic, transform)
+        return cls(model, rms.mean, rms.var, vec_normalize.clip_obs, vec_normalize.epsilon, deterministic, transform,
+                   decision_offset)
 
     @classmethod
-    def from_run(cls, run: LoadedRun, deterministic: bool = True) -> SB3BatchedPolicy:
-        """Build from a run loaded with :func:`load_run` (its VecNormalize statistics and feature map)."""
-        return cls.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map())
+    def from_run(cls, run: LoadedRun, deterministic: bool = True, config: ConsensusConfig | None = None
+                 ) -> SB3BatchedPolicy:
+        """Build from a run loaded with :func:`load_run` (its VecNormalize statistics, feature map for ``config``
+        (default: the training system) and calibrated decision offset)."""
+        return cls.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map(config),
+                                      run.decision_offset)
 
     def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
         """Nothing to reset (the policy is memoryless); ``seed`` seeds the sampling of stochastic actions."""
@@ -101,6 +115,10 @@ class SB3BatchedPolicy:
         if self.transform is not None:
             obs = self.transform(obs)
         flat = np.asarray(obs, dtype=np.float64).reshape(-1, OBS_DIM)
+        width = self.model.observation_space.shape[0]
+        if width > OBS_DIM:
+            # a centralised critic's state columns (training.critic): the policy network never reads them
+            flat = np.concatenate([flat, np.zeros((flat.shape[0], width - OBS_DIM))], axis=1)
         if self.obs_mean is not None:
             flat = np.clip((flat - self.obs_mean) / self.obs_scale, -self.clip_obs, self.clip_obs)
         policy = self.model.policy
@@ -116,7 +134,8 @@ class SB3BatchedPolicy:
         logits = self.logits(obs)
         margin = logits[..., 1] - logits[..., 0]
         if self.deterministic:
-            return margin > 0  # argmax; a tie goes to 0, as torch.argmax picks the first maximum
+            # argmax at offset 0 (a tie goes to 0, as torch.argmax picks the first maximum)
+            return margin > self.decision_offset
         return self.rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
 
 
@@ -131,6 +150,13 @@ class LoadedRun:
     """The run's config (``config.json``)."""
     snapshot: Path
     """The folder the model came from."""
+    decision: dict[str, Any] | None = None
+    """The snapshot's ``decision.json`` (the calibrated decision offset of a run with a load budget), if any."""
+
+    @property
+    def decision_offset(self) -> float:
+        """The deterministic policy's threshold on the logit margin (0 without a calibration)."""
+        return float(self.decision["logit_offset"]) if self.decision else 0.0
 
     @property
     def env_config(self) -> ConsensusConfig:
@@ -169,7 +195,9 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     model = load_model(algo_class, snapshot / "model.zip", device="cpu")
     pickled = snapshot / "vecnormalize.pkl"
     vec_normalize = load_vec_normalize(pickled) if pickled.exists() else None
-    return LoadedRun(model, vec_normalize, config, snapshot)
+    decision_path = snapshot / DECISION_FILE
+    decision = cli.read_json(decision_path, keys=("logit_offset",)) if decision_path.exists() else None
+    return LoadedRun(model, vec_normalize, config, snapshot, decision)
 
 
 def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
@@ -189,9 +217,74 @@ def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 
     :return: the evaluation result
     """
     config = dataclasses.replace(run.env_config, **(overrides or {}))
-    policy = SB3BatchedPolicy.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map(config))
+    policy = SB3BatchedPolicy.from_run(run, deterministic, config)
     return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr, max_steps=max_steps,
                     progress=progress)
+
+
+def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64, rel_stderr: float = 0.01,
+                       seed: SeedLike = 0, max_steps: int = 20_000, tolerance: float = 0.005,
+                       max_evaluations: int = 14) -> dict[str, Any]:
+    """The decision offset b at which the deterministic policy (transmit where the logit margin exceeds b) has
+    load ``target_load`` when evaluated.
+
+    The dual ascent of :attr:`training.train.TrainConfig.target_load` holds the *sampled* policy that PPO trains
+    at the budget; its argmax transmits at another rate. The load falls as b grows (fewer margins exceed it):
+    b is bracketed from 0 with steps doubling from 0.25, then found by regula falsi (Illinois) on
+    log load(b) − log target, with a bisection step where the interpolated point falls in the outer tenth of
+    the bracket (the load can jump by an order of magnitude where the policy starts to flood the channel).
+    Every evaluation uses the same seed (common random numbers), which keeps load(b) monotone in practice.
+
+    :param run: the loaded run (its current offset is ignored)
+    :param target_load: the load to meet
+    :param n_copies: copies per evaluation
+    :param rel_stderr: target relative standard error of each evaluation's cost
+    :param seed: the evaluations' seed
+    :param max_steps: cap on the steps per copy of each evaluation (the load, not the cost, is what is needed:
+        20 000 steps of 64 copies count thousands of starts even at load 0.1)
+    :param tolerance: stop when |load − target| is below this
+    :param max_evaluations: give up (keeping the best offset found) after this many evaluations
+    :return: ``{"logit_offset", "target_load", "load", "evaluations": [[b, load], ...]}``
+    """
+    history: list[list[float]] = []
+
+    def load_at(offset: float) -> float:
+        calibrated = dataclasses.replace(run, decision={"logit_offset": offset})
+        policy = SB3BatchedPolicy.from_run(calibrated)
+        with warnings.catch_warnings():  # the cost's error target may be missed: only the load is needed
+            warnings.simplefilter("ignore", RuntimeWarning)
+            result = evaluate(policy, run.env_config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr,
+                              max_steps=max_steps)
+        history.append([offset, result.load])
+        # on the log scale: the load of a policy that floods the channel is many times the target
+        return math.log(max(result.load, 1e-9)) - math.log(target_load)
+
+    def done() -> bool:
+        return abs(history[-1][1] - target_load) <= tolerance or len(history) >= max_evaluations
+
+    low, f_low = 0.0, load_at(0.0)
+    if not done():
+        # bracket: a larger offset lowers the load
+        step = 0.25 if f_low > 0 else -0.25
+        high, f_high = low + step, load_at(low + step)
+        while f_high * f_low > 0 and not done():
+            low, f_low = high, f_high
+            step *= 2.0
+            high, f_high = high + step, load_at(high + step)
+        while f_high * f_low < 0 and not done():
+            mid = (low * f_high - high * f_low) / (f_high - f_low)
+            width = abs(high - low)
+            if min(abs(mid - low), abs(mid - high)) < 0.1 * width:
+                mid = 0.5 * (low + high)  # safeguard: the load can jump (a policy that floods the channel)
+            f_mid = load_at(mid)
+            if f_mid * f_high < 0:
+                low, f_low = high, f_high
+            else:
+                f_low /= 2.0  # Illinois: the retained end's value is halved so that it does not stall
+            high, f_high = mid, f_mid
+    best = min(history, key=lambda pair: abs(pair[1] - target_load))
+    return {"logit_offset": best[0], "target_load": target_load, "load": best[1], "tolerance": tolerance,
+            "evaluations": history}
 
 
 def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 128, rel_stderr: float = 0.005,
@@ -219,12 +312,15 @@ def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 1
         "run_dir": str(run_dir),
         "snapshot": str(run.snapshot),
         "comm_cost": run.env_config.comm_cost,
+        "target_load": run.train_config.target_load,
+        "decision_offset": run.decision_offset if deterministic else None,
         "features": run.train_config.features,
         "num_timesteps": int(run.model.num_timesteps),
         "deterministic": deterministic,
         "config": config_kwargs(config, exclude=tuple(HIDDEN_CONFIG_FIELDS)),
         "target_rel_stderr": rel_stderr,
         "max_steps": max_steps,
+        "seed": int(seed) if isinstance(seed, (int, np.integer)) else None,
         **result.as_dict(),
     })
 
@@ -246,6 +342,10 @@ def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = No
     env = VecMonitor(ConsensusVecEnv(n_copies, **config_kwargs(run.env_config)))
     transform = run.feature_map()
     folded = env if transform is None else VecObsTransform(env, transform)
+    if run.train_config.critic == "state":
+        from training.critic import VecCriticState
+
+        folded = VecCriticState(folded, env.venv)
     if run.vec_normalize is not None:
         stats = run.vec_normalize
         wrapped = VecNormalize(folded, training=False, norm_obs=stats.norm_obs, norm_reward=False,
@@ -291,10 +391,21 @@ class EvaluateArgs:
     """Sample actions instead of taking the likelier one."""
     mac: str | None = None
     """Evaluate on another channel than the training one."""
+    n_agents: int | None = None
+    """Evaluate with another number of agents than the training one (the policy acts on an agent's own
+    observation, which does not depend on N)."""
     json: str | None = None
     """Write the record to this file as JSON ('-': print it on stdout instead of the text summary)."""
     progress: bool = True
     """Draw a progress bar on stderr once the evaluation has run a few seconds."""
+    torch_threads: int = 1
+    """torch.set_num_threads for the policy network (its matrices are small: one thread is fastest, and more
+    threads on a busy machine were seen to slow an evaluation 15-fold)."""
+    compare: bool = False
+    """Also score the references at the learned policy's achieved load (cnet_env.references: TT/TDMA, the paper's
+    ET, ET with carrier sense with its window tuned, the centralised scheduler), with the same copies, error
+    target and seed; the JSON is then {"learned": {...}, "baselines": {"tt_tdma", "et_<mac>", "et_cs",
+    "centralized"}}."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -325,6 +436,9 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         cli.error(prog, f"--rel-stderr must be > 0, got {args.rel_stderr}")
     if args.max_steps < 1:
         cli.error(prog, f"--max-steps must be an integer >= 1, got {args.max_steps}")
+    if args.torch_threads < 1:
+        cli.error(prog, f"--torch-threads must be an integer >= 1, got {args.torch_threads}")
+    torch.set_num_threads(args.torch_threads)
     scorer = evaluate_run
     if is_rllib_run(args.run_dir):  # the same options and output; RLlib's module and statistics (no cluster)
         from training import rllib
@@ -333,11 +447,13 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     elif rllib_only:
         cli.error(prog, f"{args.run_dir}: not a run of training.rllib (no config.json with an 'rllib' entry); "
                         "score SB3 runs with python -m training.evaluate", usage=False)
-    overrides = {"mac": args.mac} if args.mac else None
+    overrides = {key: value for key, value in (("mac", args.mac), ("n_agents", args.n_agents)) if value is not None}
+    if args.n_agents is not None and args.n_agents < 2:
+        cli.error(prog, f"--n-agents must be an integer >= 2, got {args.n_agents}")
     try:
         with cli.EvaluationProgress(args.max_steps, "evaluate", disable=not args.progress) as bar:
             record = scorer(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
-                            seed=args.seed, deterministic=not args.stochastic, overrides=overrides,
+                            seed=args.seed, deterministic=not args.stochastic, overrides=overrides or None,
                             max_steps=args.max_steps, progress=bar)
     except (FileNotFoundError, DamagedFileError) as exc:
         cli.error(prog, str(exc), usage=False)
@@ -345,13 +461,52 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         cli.error(prog, str(exc))
     cli.warn_if_imprecise(prog, f"evaluation of {record['snapshot']}", record["normalized_cost"], record["stderr"],
                           args.rel_stderr)
+    output: dict[str, Any] = record
+    if args.compare:
+        output = {"learned": record, "baselines": compare_at_load(record, n_copies=args.n_copies,
+                                                                   rel_stderr=args.rel_stderr, seed=args.seed,
+                                                                   max_steps=args.max_steps, progress=args.progress,
+                                                                   prog=prog)}
     if args.json == "-":
-        print(cli.dumps(record))
+        print(cli.dumps(output))
     else:
         print(format_result(record))
+        if args.compare:
+            print(format_references(output["baselines"]))
         if args.json:
-            cli.write_json(args.json, record)
-    return record
+            cli.write_json(args.json, output)
+    return output
+
+
+def compare_at_load(record: dict[str, Any], **run: Any) -> dict[str, dict[str, Any] | None]:
+    """The references at a learned record's achieved load on its system
+    (:func:`cnet_env.references.references_at_load`); none if no reference reaches that load.
+
+    :param record: a record of :func:`evaluate_run`
+    :param run: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``, ``progress``, ``prog``
+    :return: the references' records, JSON-ready
+    """
+    config = ConsensusConfig.from_kwargs(**record["config"])
+    load = record["load"]
+    if not (load is not None and 0.0 < load < config.tau / config.dt):
+        return {}
+    return cli.jsonable(references_at_load(config, load, **run))
+
+
+def format_references(references: dict[str, dict[str, Any] | None]) -> str:
+    """One line per reference: cost ± standard error, achieved load, the tuned parameter."""
+    if not references:
+        return "no reference reaches this load"
+    lines = []
+    for name, rec in references.items():
+        if rec is None:
+            lines.append(f"  {name:<12} n/a at this load")
+            continue
+        tuned = ", ".join(f"{key} {rec[key]:.4g}" for key in ("slot", "delta", "backoff", "threshold")
+                          if rec.get(key) is not None)
+        lines.append(f"  {name:<12} normalised cost {_fmt(rec['normalized_cost'])} ± {_fmt(rec['stderr'])}  load "
+                     f"{_fmt(rec['load'])}  ({tuned})")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

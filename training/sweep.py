@@ -3,20 +3,18 @@
 A larger λ makes transmissions dearer, so the learned policy sends less: each λ gives one point
 (achieved load, normalised cost) of the learned policy in the paper's cost-versus-load plane. Every run is an
 ordinary :mod:`training.train` run in ``OUTPUT_DIR/lambda_<λ>``; a finished run is not retrained, an
-interrupted one is resumed. After training, each policy is evaluated (deterministic and sampled actions) with
-:func:`cnet_env.evaluation.evaluate`, and — with ``--compare`` — set beside the baselines at the load it
-achieves. Every baseline is built by :func:`cnet_env.sweeps.build_point` and scored by
-:func:`cnet_env.sweeps.run_point` (the path of ``python -m baselines.evaluate``), on the learned system's N, τ
-and dt:
-
-* ET: ``build_point("et", mac, N, load)`` (Δ for that load), on the learned policy's channel;
-* ET with carrier sense: ``build_point("et_cs", …)``, its nominal load adjusted until the achieved load matches;
-* TT/TDMA: Theorem 3, 1/(2ρ) + 1, and ``build_point("tt", "tdma", N, load)`` (the slot nearest to τ/load).
+interrupted one is resumed. ``--target-loads`` instead trains one run per load budget
+(``training.train --target-load``, in ``OUTPUT_DIR/load_<load>``). After training, each policy is evaluated
+(deterministic and sampled actions) with :func:`cnet_env.evaluation.evaluate`, and — with ``--compare`` — set
+beside the references at the load it achieves (:func:`cnet_env.references.references_at_load`, on the learned
+system's N, τ, dt and channel): TT/TDMA, the paper's ET, ET with carrier sense with its backoff window tuned,
+and the centralised scheduler.
 
 Usage::
 
     python -m training.sweep --comm-costs 0.1 0.04 0.005 --output-dir runs/sweep --total-timesteps 5000000
     python -m training.sweep --output-dir runs/sweep --comm-costs 0.1 0.04 0.005 --compare   # + baselines
+    python -m training.sweep --target-loads 0.2 0.4 0.6 0.8 --output-dir runs/loads --total-timesteps 8000000
 
 Any :class:`~training.train.TrainConfig` flag (``--n-agents``, ``--mac``, ``--tau``, ``--dt``, ...) is passed
 on to every run. Results: ``OUTPUT_DIR/sweep.json`` / ``sweep.csv`` (and ``comparison.json`` / ``.csv``).
@@ -40,7 +38,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import math
 import os
 import sys
 from collections.abc import Iterator
@@ -48,19 +45,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from cnet_env import backends, cli, theory
+import torch
+
+from cnet_env import backends, cli
 from cnet_env.cli import Flat
-from cnet_env.channels import channel_class
 from cnet_env.config import ConsensusConfig
-from cnet_env.sweeps import build_point, run_point
+from cnet_env.references import references_at_load
 from training.checkpoints import latest_checkpoint
 from training.evaluate import evaluate_run
 from training.train import RunFolderError, TrainConfig, train
 
 PROG = "python -m training.sweep"
-
-#: ET with carrier sense is re-run until its achieved load is within this relative distance of the learned one.
-ET_CS_LOAD_MATCH_RTOL = 0.01
 
 
 class SweepInterrupted(Exception):
@@ -82,8 +77,10 @@ def _default_sweep_train() -> TrainConfig:
 class SweepArgs:
     """Train one policy per communication penalty λ and evaluate each (optionally beside the baselines)."""
 
-    comm_costs: tuple[float, ...]
-    """The λ values, one run each."""
+    comm_costs: tuple[float, ...] = ()
+    """The λ values, one run each (OUTPUT_DIR/lambda_<λ>)."""
+    target_loads: tuple[float, ...] = ()
+    """Instead of --comm-costs: load budgets, one run each (training.train --target-load; OUTPUT_DIR/load_<load>)."""
     compare: bool = False
     """Also evaluate the baselines at each learned load."""
     sweep_eval_copies: int = 128
@@ -94,6 +91,8 @@ class SweepArgs:
     """Seed of the evaluations (the same for every run: common random numbers across λ)."""
     sweep_max_steps: int = 1_000_000
     """Cap on the steps per copy of every evaluation (a warning says when one stopped there before its target)."""
+    sweep_sampled: bool = True
+    """Also evaluate (and compare) each policy with sampled actions, beside the deterministic ones."""
     backend: Literal["local", "ray"] = "local"
     """Where the runs go: this machine, or one Ray task per λ (and per comparison); the tables are the same."""
     ray_address: str | None = None
@@ -106,28 +105,40 @@ class SweepArgs:
     """The runs' settings (every training.train flag; comm_cost and output_dir are set per run)."""
 
 
-def run_name(comm_cost: float) -> str:
-    """Folder name of the run with penalty ``comm_cost`` (``lambda_0.04``)."""
-    return f"lambda_{comm_cost:g}"
+#: What a sweep varies: the fixed price λ (``comm_cost``) or the load budget (``target_load``).
+SWEPT: tuple[str, ...] = ("comm_cost", "target_load")
 
 
-def train_one(base: TrainConfig, comm_cost: float, sweep_dir: Path) -> Path:
-    """Train (or resume, or skip if finished) the run of one λ.
+def run_name(value: float, swept: str = "comm_cost") -> str:
+    """Folder name of the run with penalty λ = ``value`` (``lambda_0.04``) or load budget ``value`` (``load_0.6``)."""
+    return f"lambda_{value:g}" if swept == "comm_cost" else f"load_{value:g}"
 
-    :param base: the config shared by all runs (its ``comm_cost`` and ``output_dir`` are replaced)
-    :param comm_cost: λ of this run
+
+def swept_config(base: TrainConfig, value: float, swept: str = "comm_cost") -> TrainConfig:
+    """``base`` with the swept field set to ``value``."""
+    if swept == "comm_cost":
+        return base.replace_env(comm_cost=value)
+    return dataclasses.replace(base, target_load=value)
+
+
+def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "comm_cost") -> Path:
+    """Train (or resume, or skip if finished) the run of one λ or load budget.
+
+    :param base: the config shared by all runs (its swept field and ``output_dir`` are replaced)
+    :param value: λ, or the load budget, of this run
     :param sweep_dir: the sweep folder
+    :param swept: ``comm_cost`` or ``target_load``
     :return: the run folder
     :raises SweepInterrupted: if the run was stopped by SIGINT/SIGTERM
     """
-    run_dir = sweep_dir / run_name(comm_cost)
+    run_dir = sweep_dir / run_name(value, swept)
     finished = (run_dir / "final" / "model.zip").exists() and (run_dir / "summary.json").exists()
     if finished:
         done = cli.read_json(run_dir / "summary.json", keys=("num_timesteps",))["num_timesteps"]
         if done >= base.total_timesteps:
             return run_dir
     resume = latest_checkpoint(run_dir) is not None
-    cfg = dataclasses.replace(base.replace_env(comm_cost=comm_cost), output_dir=str(run_dir), resume=resume,
+    cfg = dataclasses.replace(swept_config(base, value, swept), output_dir=str(run_dir), resume=resume,
                               overwrite=base.overwrite and not resume, eval_after=False)
     summary = train(cfg)
     if summary["exit_status"]:
@@ -136,8 +147,8 @@ def train_one(base: TrainConfig, comm_cost: float, sweep_dir: Path) -> Path:
 
 
 def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, seed: int,
-                   max_steps: int = 1_000_000, progress: bool = True) -> list[dict[str, Any]]:
-    """Evaluate every run, with deterministic and with sampled actions.
+                   max_steps: int = 1_000_000, progress: bool = True, sampled: bool = True) -> list[dict[str, Any]]:
+    """Evaluate every run, with deterministic and (unless ``sampled`` is False) with sampled actions.
 
     :param run_dirs: run folders
     :param n_copies: copies per evaluation
@@ -145,12 +156,13 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
     :param seed: evaluation seed (the same for every run: common random numbers across λ)
     :param max_steps: cap on the steps per copy
     :param progress: draw a progress bar for an evaluation that takes more than a few seconds
+    :param sampled: also evaluate with sampled actions
     :return: one record per run and action mode (see :func:`training.evaluate.evaluate_run`)
     """
     records = []
     for run_dir in run_dirs:
         summary = cli.read_json(run_dir / "summary.json")
-        for deterministic in (True, False):
+        for deterministic in (True, False) if sampled else (True,):
             mode = "deterministic" if deterministic else "sampled"
             with cli.EvaluationProgress(max_steps, f"{run_dir.name} {mode}", disable=not progress) as bar:
                 record = evaluate_run(run_dir, "final", n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
@@ -161,85 +173,6 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
             record["env_share_of_learn"] = cli.jsonable(summary.get("env_share_of_learn"))
             records.append(record)
     return records
-
-
-def _score(point: Any, *, n_copies: int, rel_stderr: float, seed: int, max_steps: int, what: str,
-           progress: bool = True) -> dict[str, Any]:
-    """:func:`cnet_env.sweeps.run_point` of one baseline, with a progress bar if it takes more than a few seconds
-    and a warning if it missed its error target."""
-    with cli.EvaluationProgress(max_steps, what, disable=not progress) as bar:
-        record = run_point(point, seed=seed, target_rel_stderr=rel_stderr, n_copies=n_copies, max_steps=max_steps,
-                           **cli.progress_kwargs(run_point, bar))
-    cli.warn_if_imprecise(PROG, what, record["normalized_cost"], record["stderr"], rel_stderr)
-    return record
-
-
-def _channel_kwargs(config: ConsensusConfig) -> dict[str, Any]:
-    """``build_point`` keywords that keep the learned system's channel (its Bernoulli loss probability)."""
-    independent = channel_class(config.mac).loss_model == "independent"
-    return {"loss_prob": config.loss_prob} if independent else {}
-
-
-def et_carrier_sense_at_load(config: ConsensusConfig, load: float, *, n_copies: int, rel_stderr: float, seed: int,
-                             max_steps: int = 1_000_000, iterations: int = 4,
-                             tolerance: float = ET_CS_LOAD_MATCH_RTOL, progress: bool = True) -> dict[str, Any]:
-    """ET with carrier sense whose achieved load matches ``load``: ``build_point("et_cs", …)`` at an adjusted ρ.
-
-    Carrier sense defers and cancels triggers, so its achieved load is below the nominal ρ that sets its Δ; each
-    iteration scales the nominal ρ by target/achieved (the load is about proportional to it) and runs again.
-
-    :param config: the learned system (N, τ, dt, channel)
-    :param load: target load
-    :param n_copies: copies per evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: evaluation seed
-    :param max_steps: cap on the steps per copy
-    :param iterations: at most this many evaluations
-    :param tolerance: stop when the relative load mismatch is below this
-    :param progress: draw a progress bar for an evaluation that takes more than a few seconds
-    :return: the :func:`~cnet_env.sweeps.run_point` record of the last evaluation, with ``target_load``
-    """
-    rho = load
-    record: dict[str, Any] = {}
-    for _ in range(iterations):
-        point = build_point("et_cs", config.mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True,
-                            **_channel_kwargs(config))
-        record = _score(point, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, max_steps=max_steps,
-                        what=f"ET-CS at load {load:.4g}", progress=progress)
-        record["target_load"] = load
-        if record["load"] <= 0 or abs(record["load"] / load - 1.0) < tolerance:
-            break
-        rho *= load / record["load"]
-    return record
-
-
-def baselines_at_load(config: ConsensusConfig, load: float, *, n_copies: int, rel_stderr: float, seed: int,
-                      max_steps: int = 1_000_000, progress: bool = True) -> dict[str, Any]:
-    """ET, ET with carrier sense and TT/TDMA (theory and simulation) at one achieved load.
-
-    :param config: the learned policy's system (N, τ, dt; its channel is used for the ET policies)
-    :param load: the load to match
-    :param n_copies: copies per evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: evaluation seed
-    :param max_steps: cap on the steps per copy
-    :param progress: draw a progress bar for an evaluation that takes more than a few seconds
-    :return: ``{"et": record, "et_cs": record, "tt_tdma_theory": float, "tt_tdma": record}`` (records of
-        :func:`cnet_env.sweeps.run_point`)
-    """
-    # the learned policy lives on its grid: every baseline is scored on the same grid (grid=True)
-    point = build_point("et", config.mac, config.n_agents, load, tau=config.tau, dt=config.dt, grid=True,
-                        **_channel_kwargs(config))
-    out: dict[str, Any] = {"et": _score(point, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                        max_steps=max_steps, what=f"ET at load {load:.4g}", progress=progress)}
-    out["et_cs"] = et_carrier_sense_at_load(config, load, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                            max_steps=max_steps, progress=progress)
-    out["tt_tdma_theory"] = float(theory.tt_tdma_cost(load)) if load <= 1.0 else math.inf
-    if load <= 1.0:
-        point = build_point("tt", "tdma", config.n_agents, load, tau=config.tau, dt=config.dt, grid=True)
-        out["tt_tdma"] = _score(point, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, max_steps=max_steps,
-                                what=f"TT/TDMA at load {load:.4g}", progress=progress)
-    return out
 
 
 def compare(records: list[dict[str, Any]], *, n_copies: int, rel_stderr: float, seed: int,
@@ -260,7 +193,8 @@ def compare(records: list[dict[str, Any]], *, n_copies: int, rel_stderr: float, 
 
 def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, seed: int,
                    max_steps: int = 1_000_000, progress: bool = True) -> dict[str, Any]:
-    """One row of :func:`compare`: a learned record and the baselines at its achieved load.
+    """One row of :func:`compare`: a learned record and the references at its achieved load
+    (:func:`cnet_env.references.references_at_load`).
 
     :param record: a learned-policy record from :func:`evaluate_sweep`
     :param n_copies: copies per baseline evaluation
@@ -271,35 +205,39 @@ def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, 
     :return: the row (the learned figures alone where no baseline has this load)
     """
     config = ConsensusConfig.from_kwargs(**record["config"])
-    learned = {"comm_cost": record["comm_cost"], "features": record.get("features"),
-               "deterministic": record["deterministic"], "load": record["load"],
+    learned = {"comm_cost": record["comm_cost"], "target_load": record.get("target_load"),
+               "features": record.get("features"), "deterministic": record["deterministic"], "load": record["load"],
                "learned_cost": record["normalized_cost"], "learned_stderr": record["stderr"],
                "learned_loss_rate": record["loss_rate"]}
     if not 0.0 < record["load"] < config.tau / config.dt:
         # no ET threshold produces this load (a policy that never sends, or more than one start per step)
         return learned
-    base = baselines_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                             max_steps=max_steps, progress=progress)
-    row = {
-        **learned,
-        "et_delta": base["et"]["delta"],
-        "et_load": base["et"]["load"],
-        "et_cost": base["et"]["normalized_cost"],
-        "et_stderr": base["et"]["stderr"],
-        "et_loss_rate": base["et"]["loss_rate"],
-        "et_aloha_theory": float(theory.et_aloha_cost(record["load"], config.n_agents)),
-        "et_cs_delta": base["et_cs"]["delta"],
-        "et_cs_load": base["et_cs"]["load"],
-        "et_cs_cost": base["et_cs"]["normalized_cost"],
-        "et_cs_stderr": base["et_cs"]["stderr"],
-        "et_cs_loss_rate": base["et_cs"]["loss_rate"],
-        "tt_tdma_theory": base["tt_tdma_theory"],
-    }
-    if "tt_tdma" in base:
-        tt = base["tt_tdma"]
-        row.update(tt_tdma_slot=tt["slot"], tt_tdma_load=tt["load"], tt_tdma_cost=tt["normalized_cost"],
-                   tt_tdma_stderr=tt["stderr"], tt_tdma_theory_at_its_load=tt["theory"])
-    return cli.jsonable(row)
+    refs = references_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
+                              max_steps=max_steps, progress=progress, prog=PROG)
+    return cli.jsonable({**learned, **flatten_references(refs, config)})
+
+
+#: The columns of each reference in a comparison row (``<reference>_<column>``).
+REFERENCE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("load", "load"), ("cost", "normalized_cost"), ("stderr", "stderr"), ("loss_rate", "loss_rate"),
+    ("delta", "delta"), ("backoff", "backoff"), ("threshold", "threshold"), ("slot", "slot"),
+)
+
+
+def flatten_references(refs: dict[str, dict[str, Any] | None], config: ConsensusConfig) -> dict[str, Any]:
+    """The records of :func:`~cnet_env.references.references_at_load` as flat columns ``et_cost``,
+    ``et_cs_backoff``, ``tt_tdma_theory``, ``centralized_threshold``, …, with only the parameters each has."""
+    row: dict[str, Any] = {}
+    for name, record in refs.items():
+        if record is None:
+            continue
+        prefix = "et" if name == f"et_{config.mac}" else name
+        for column, key in REFERENCE_COLUMNS:
+            if record.get(key) is not None:
+                row[f"{prefix}_{column}"] = record[key]
+        if record.get("theory") is not None:
+            row[f"{prefix}_theory"] = record["theory"]
+    return row
 
 
 def write_table(path_stem: Path, rows: list[dict[str, Any]]) -> None:
@@ -322,24 +260,26 @@ def _num(value: float | None, spec: str) -> str:
     return "n/a" if value is None else format(value, spec)
 
 
+def _cell(row: dict[str, Any], prefix: str) -> str:
+    if f"{prefix}_cost" not in row:
+        return "—"
+    return (f"{_num(row[f'{prefix}_cost'], '.3f')}±{_num(row.get(f'{prefix}_stderr'), '.3f')} "
+            f"({_num(row.get(f'{prefix}_load'), '.3f')})")
+
+
 def format_comparison(rows: list[dict[str, Any]]) -> str:
-    """The comparison as a plain-text table."""
-    header = (f"{'λ':>8} {'act':>5} {'load':>6} {'learned':>15} {'ET':>15} {'ET/ALOHA th':>11} "
-              f"{'ET-CS (load)':>22} {'TT/TDMA th':>10} {'TT/TDMA sim (load)':>22}")
+    """The comparison as a plain-text table: cost ± standard error (achieved load) of each scheme."""
+    names = (("et", "ET"), ("et_cs", "ET-CS tuned"), ("tt_tdma", "TT/TDMA"), ("centralized", "centralised"))
+    header = f"{'λ/target':>9} {'act':>5} {'load':>6} {'learned':>14} " + " ".join(f"{label:>22}" for _, label in names)
     lines = [header]
     for r in rows:
-        learned = f"{_num(r['learned_cost'], '>8.3f')}±{_num(r['learned_stderr'], '.3f')}"
+        swept = r["target_load"] if r.get("target_load") is not None else r["comm_cost"]
+        learned = f"{_num(r['learned_cost'], '.3f')}±{_num(r['learned_stderr'], '.3f')}"
+        line = f"{swept:>9g} {'det' if r['deterministic'] else 'samp':>5} {r['load']:>6.3f} {learned:>14} "
         if "et_cost" not in r:
-            lines.append(f"{r['comm_cost']:>8g} {'det' if r['deterministic'] else 'samp':>5} {r['load']:>6.3f} "
-                         f"{learned}  (no baseline at this load)")
+            lines.append(line + " (no baseline at this load)")
             continue
-        tt_sim = (f"{_num(r['tt_tdma_cost'], '.3f')}±{_num(r['tt_tdma_stderr'], '.3f')} ({r['tt_tdma_load']:.3f})"
-                  if "tt_tdma_cost" in r else "—")
-        lines.append(
-            f"{r['comm_cost']:>8g} {'det' if r['deterministic'] else 'samp':>5} {r['load']:>6.3f} "
-            f"{learned} {_num(r['et_cost'], '>8.3f')}±{_num(r['et_stderr'], '.3f')} "
-            f"{_num(r['et_aloha_theory'], '>11.3f')} {_num(r['et_cs_cost'], '>8.3f')}±{_num(r['et_cs_stderr'], '.3f')} "
-            f"({r['et_cs_load']:.3f}) {_num(r['tt_tdma_theory'], '>10.3f')} {tt_sim:>22}")
+        lines.append(line + " ".join(f"{_cell(r, prefix):>22}" for prefix, _ in names))
     return "\n".join(lines)
 
 
@@ -361,9 +301,9 @@ class LambdaTask:
     """One λ of the sweep as a task of :func:`cnet_env.backends.run_tasks` (picklable)."""
 
     index: int
-    """Its position in ``--comm-costs``."""
+    """Its position in ``--comm-costs`` (or ``--target-loads``)."""
     comm_cost: float
-    """λ."""
+    """λ, or the load budget where ``swept`` is ``target_load``."""
     base: TrainConfig
     """The runs' shared config (the run's seed is its ``seed``, as for a run in the calling process)."""
     sweep_dir: str
@@ -372,6 +312,10 @@ class LambdaTask:
     """The calling process's working directory."""
     evaluation: dict[str, Any]
     """Keywords of :func:`evaluate_sweep`: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``."""
+    swept: str = "comm_cost"
+    """What ``comm_cost`` holds: λ, or a load budget (``target_load``)."""
+    sampled: bool = True
+    """Also evaluate with sampled actions."""
 
 
 def run_lambda(task: LambdaTask) -> dict[str, Any]:
@@ -383,10 +327,10 @@ def run_lambda(task: LambdaTask) -> dict[str, Any]:
     """
     with _working_directory(task.cwd):
         try:
-            run_dir = train_one(task.base, task.comm_cost, Path(task.sweep_dir))
+            run_dir = train_one(task.base, task.comm_cost, Path(task.sweep_dir), task.swept)
         except SweepInterrupted as stop:
             return {"interrupted": stop.summary}
-        return {"records": evaluate_sweep([run_dir], progress=False, **task.evaluation)}
+        return {"records": evaluate_sweep([run_dir], progress=False, sampled=task.sampled, **task.evaluation)}
 
 
 @dataclass(frozen=True)
@@ -414,7 +358,7 @@ def _parallel(args: SweepArgs) -> bool:
 def _task_label(task: LambdaTask | CompareTask) -> str:
     """A task as messages name it: its λ (and the action mode of a comparison)."""
     if isinstance(task, LambdaTask):
-        return f"lambda={task.comm_cost:g}"
+        return f"{'lambda' if task.swept == 'comm_cost' else 'target_load'}={task.comm_cost:g}"
     mode = "deterministic" if task.record["deterministic"] else "sampled"
     return f"lambda={task.record['comm_cost']:g}, {mode}"
 
@@ -450,7 +394,18 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
     if args.ray_address is not None and args.backend != "ray":
         cli.error(PROG, f"--ray-address {args.ray_address} needs --backend ray")
+    if bool(args.comm_costs) == bool(args.target_loads):
+        cli.error(PROG, "give the runs' values with exactly one of --comm-costs and --target-loads")
+    swept = "comm_cost" if args.comm_costs else "target_load"
+    values = args.comm_costs or args.target_loads
     base = args.train
+    try:  # the runs' configs, validated before anything trains
+        for value in values:
+            swept_config(base, value, swept)
+    except ValueError as exc:
+        cli.error(PROG, str(exc))
+    # the evaluations' policy networks (and training, which sets it again) run on --torch-threads threads
+    torch.set_num_threads(base.torch_threads)
     sweep_dir = Path(base.output_dir)
     sweep_dir.mkdir(parents=True, exist_ok=True)
     evaluation = dict(n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr, seed=args.sweep_seed,
@@ -459,8 +414,8 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     if _parallel(args):
         # the runs' own bars would interleave: one bar over the runs instead
         quiet = dataclasses.replace(base, progress_bar=False)
-        tasks = [LambdaTask(i, comm_cost, quiet, str(sweep_dir), os.getcwd(), evaluation)
-                 for i, comm_cost in enumerate(args.comm_costs)]
+        tasks = [LambdaTask(i, value, quiet, str(sweep_dir), os.getcwd(), evaluation, swept, args.sweep_sampled)
+                 for i, value in enumerate(values)]
         outputs = _run_tasks(args, run_lambda, tasks, "sweep", base.progress_bar)
         stopped = [out["interrupted"] for out in outputs if "interrupted" in out]
         if stopped:
@@ -470,16 +425,17 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         records = [record for out in outputs for record in out["records"]]
     else:
         try:
-            run_dirs = [train_one(base, comm_cost, sweep_dir) for comm_cost in args.comm_costs]
+            run_dirs = [train_one(base, value, sweep_dir, swept) for value in values]
         except SweepInterrupted as stop:
             print(f"sweep stopped: {stop}; rerun the same command to resume", file=sys.stderr)
             return {"records": [], "exit_status": stop.summary["exit_status"]}
         except (RunFolderError, cli.DamagedFileError, FileNotFoundError) as exc:
             cli.error(PROG, str(exc), usage=False)
-        records = evaluate_sweep(run_dirs, progress=base.progress_bar, **evaluation)
+        records = evaluate_sweep(run_dirs, progress=base.progress_bar, sampled=args.sweep_sampled, **evaluation)
     write_table(sweep_dir / "sweep", records)
     for r in records:
-        print(f"λ={r['comm_cost']:<8g} {'det ' if r['deterministic'] else 'samp'} load {_num(r['load'], '.4f')}  "
+        swept_label = f"λ={r['comm_cost']:<8g}" if swept == "comm_cost" else f"target={r['target_load']:<6g}"
+        print(f"{swept_label} {'det ' if r['deterministic'] else 'samp'} load {_num(r['load'], '.4f')}  "
               f"cost {_num(r['normalized_cost'], '.4f')} ± {_num(r['stderr'], '.4f')}  "
               f"loss {_num(r['loss_rate'], '.4f')}")
     out: dict[str, Any] = {"records": records, "exit_status": 0}

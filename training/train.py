@@ -43,12 +43,13 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize, unwrap_vec_wrapper
 
 from cnet_env import cli
 from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import cost_normalization
+from cnet_env.core import OBS_DIM
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from training.checkpoints import (
     RunFolderError,
@@ -65,6 +66,8 @@ from training.checkpoints import (
     save_checkpoint,
     save_snapshot,
 )
+from training.critic import CRITICS, LocalActorPolicy, VecCriticState
+from training.imitation import TEACHERS, imitate
 from training.hyperparameters import LearnerSettings, RunSettings
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "parse_config", "run_command", "main", "latest_checkpoint",
@@ -75,7 +78,8 @@ PROG = "python -m training.train"
 #: Fields that may differ from the saved config when a run is resumed (everything else must match).
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
     {"total_timesteps", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads", "resume",
-     "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps"}
+     "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
+     "calibrate_decision"}
 )
 ALGOS: tuple[str, ...] = ("ppo", "a2c")
 #: Exit status of a run stopped by a signal: 128 + the signal's number (130 for SIGINT, 143 for SIGTERM).
@@ -122,9 +126,46 @@ class TrainConfig(RunSettings, LearnerSettings):
     """PPO epochs over each rollout."""
     norm_reward: bool = True
     """Normalise rewards by VecNormalize's running return standard deviation."""
+    critic: str = "local"
+    """What the value network sees: local (the agent's own features, as the policy) or state (also the copy's
+    state: xᵀLx, mean e², max |e|; training.critic). With state the policy network still reads the agent's own
+    features only, so the trained trigger stays decentralised (centralised training, decentralised execution)."""
     reward_scale: float | None = None
     """Multiply rewards by this before VecNormalize (None: 1/(τN(N−1)dt), so a step's reward is about the
     normalised cost rate; matters only without norm_reward)."""
+
+    # ---- load budget
+    target_load: float | None = None
+    """Train to this achieved load (transmission starts × τ per unit time, all agents together) instead of pricing
+    transmissions with comm_cost: the constrained problem min J subject to load = target is solved by Lagrangian
+    dual ascent. Every start is charged μ·τ·tr(L)·τ in the reward (μ in normalised-cost units per unit of
+    load, so the reward is −dt·τ·tr(L)·(J + μ·load) per step) and after each rollout μ ← μ + load_price_lr ·
+    (achieved load − target) · (rollout agent-steps / 10⁶). μ is free in sign: a negative μ rewards starts, which
+    reaches loads that λ >= 0 cannot. μ is logged to TensorBoard (train/load_price) and kept in checkpoints. At
+    the end the deterministic policy's decision threshold is calibrated to the target (decision_offset). None:
+    no constraint."""
+    load_price_lr: float = 20.0
+    """Step size of the dual ascent on μ, per unit of load error and per million agent-steps (so a run's μ
+    trajectory does not depend on its rollout size)."""
+    load_price_init: float = 0.0
+    """Initial μ of the dual ascent."""
+    calibrate_decision: bool = True
+    """With target_load: after training, shift the deterministic policy's decision threshold on the action logit
+    margin (final/decision.json) until its evaluated load is the target; the stochastic policy that PPO trained
+    meets the target by the dual ascent, its argmax version need not."""
+
+    # ---- warm start
+    imitate: str | None = None
+    """Before PPO, fit the policy to a baseline's decisions and the critic to its returns (training.imitation):
+    et_cs, ET with carrier sense with Δ for target_load (or load 0.5 without one). None: start from the
+    initial policy of init_transmit_prob."""
+    imitation_steps: int = 2000
+    """Steps of every copy the teacher runs for the warm start's data (the last 5/(1−γ) give no value targets)."""
+    imitation_epochs: int = 10
+    """Passes of the warm start's fit over its data."""
+    imitation_backoff: float | None = None
+    """The teacher's backoff window (time, a whole number of steps; None: the whole number of steps nearest 0.2·τ,
+    the window that cost least at N = 2 in the references' search)."""
 
     # ---- evaluation at the end
     eval_after: bool = True
@@ -135,6 +176,8 @@ class TrainConfig(RunSettings, LearnerSettings):
         if not isinstance(self.env, ConsensusConfig):
             raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
         self.check_learner()
+        if self.critic not in CRITICS:
+            raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
         for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "keep_checkpoints",
@@ -147,6 +190,25 @@ class TrainConfig(RunSettings, LearnerSettings):
             raise ValueError(f"reward_scale must be > 0 or None, got {self.reward_scale}")
         if not self.eval_rel_stderr > 0:
             raise ValueError(f"eval_rel_stderr must be > 0, got {self.eval_rel_stderr}")
+        if self.target_load is not None:
+            if isinstance(self.target_load, bool) or not math.isfinite(self.target_load) or self.target_load <= 0:
+                raise ValueError(f"target_load must be a finite load > 0 or None, got {self.target_load!r}")
+            if self.env.comm_cost:
+                raise ValueError(f"give either target_load (the price per start is then learned) or comm_cost "
+                                 f"(a fixed price), not both: comm_cost={self.env.comm_cost!r}")
+        for name in ("load_price_lr", "load_price_init"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
+        if self.load_price_lr < 0:
+            raise ValueError(f"load_price_lr must be >= 0, got {self.load_price_lr!r}")
+        if self.imitate is not None and self.imitate not in TEACHERS:
+            raise ValueError(f"imitate must be one of {TEACHERS} or None, got {self.imitate!r}")
+        if self.imitation_steps < 2 or self.imitation_epochs < 1:
+            raise ValueError(f"imitation_steps must be >= 2 and imitation_epochs >= 1, got {self.imitation_steps} and "
+                             f"{self.imitation_epochs}")
+        if self.imitation_backoff is not None and not (math.isfinite(self.imitation_backoff)
+                                                       and self.imitation_backoff >= 0):
+            raise ValueError(f"imitation_backoff must be a finite time >= 0 or None, got {self.imitation_backoff!r}")
         if self.resume and self.overwrite:
             raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
                              "--overwrite deletes it")
@@ -291,6 +353,54 @@ class VecScaleReward(VecEnvWrapper):
         return obs, rewards * self.scale, dones, infos
 
 
+class VecLoadPrice(VecEnvWrapper):
+    """Charge every transmission start a price in the team reward: the Lagrangian term of a load budget.
+
+    Each copy's agents all receive ``−price_per_start · (starts in the copy this step)`` on top of the env's
+    reward, with ``price_per_start = μ·τ·tr(L)·τ`` (:attr:`TrainConfig.target_load`). :meth:`dual_step` moves μ
+    against the load error after each rollout.
+
+    :param venv: the VecEnv to wrap (its innermost env must be ``raw``)
+    :param raw: the ConsensusVecEnv whose last step's starts are priced
+    :param target_load: the load budget
+    :param lr: dual step per unit of load error per million agent-steps
+    :param price: the initial μ
+    """
+
+    def __init__(self, venv: VecEnv, raw: ConsensusVecEnv, target_load: float, lr: float, price: float = 0.0) -> None:
+        super().__init__(venv)
+        self.raw = raw
+        self.target_load = float(target_load)
+        self.lr = float(lr)
+        self.price = float(price)
+        # a start's share of the normalised Lagrangian J + μ·load, in raw reward units (see the class docstring)
+        self._reward_per_unit_price = cost_normalization(raw.config) * raw.config.tau
+
+    def reset(self):
+        """Reset the wrapped env."""
+        return self.venv.reset()
+
+    def step_wait(self):
+        """Step the wrapped env and charge its starts."""
+        obs, rewards, dones, infos = self.venv.step_wait()
+        if self.price:
+            starts = self.raw.last_result.starts
+            charge = np.repeat((self.price * self._reward_per_unit_price) * starts, self.raw.n_agents)
+            rewards = (rewards - charge).astype(np.float32)
+        return obs, rewards, dones, infos
+
+    def dual_step(self, load: float, agent_steps: int) -> float:
+        """One dual-ascent step after a rollout: μ ← μ + lr·(load − target)·agent_steps/10⁶.
+
+        :param load: the rollout's achieved load (NaN: no step was counted, μ is kept)
+        :param agent_steps: the rollout's agent-steps
+        :return: the new μ
+        """
+        if math.isfinite(load):
+            self.price += self.lr * (load - self.target_load) * agent_steps / 1e6
+        return self.price
+
+
 class VecStepTimer(VecEnvWrapper):
     """Outermost wrapper: accumulates the wall time of the whole environment stack's steps and resets.
 
@@ -322,10 +432,16 @@ def make_env(cfg: TrainConfig) -> tuple[ConsensusVecEnv, VecNormalize]:
     :param cfg: the run's config
     :return: ``(raw ConsensusVecEnv, VecNormalize at the top of the stack)``
     """
-    raw = ConsensusVecEnv(cfg.n_copies, **config_kwargs(cfg.env))
-    monitored = VecMonitor(raw)
+    # SB3 reads only TimeLimit.truncated and terminal_observation from the infos; the counts are logged from
+    # pop_stats, so the step does not build R·N full info dicts (about a third of its time)
+    raw = ConsensusVecEnv(cfg.n_copies, step_infos=False, **config_kwargs(cfg.env))
+    monitored: VecEnv = VecMonitor(raw)  # episode returns without the load price: the env's own reward
+    if cfg.target_load is not None:
+        monitored = VecLoadPrice(monitored, raw, cfg.target_load, cfg.load_price_lr, cfg.load_price_init)
     transform = feature_map(cfg.features, raw.config, cfg.time_cap)
     featured = monitored if transform is None else VecObsTransform(monitored, transform)
+    if cfg.critic == "state":
+        featured = VecCriticState(featured, raw)
     scaled = VecScaleReward(featured, cfg.effective_reward_scale())
     normalized = VecNormalize(scaled, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma)
     return raw, normalized
@@ -360,6 +476,8 @@ class TrainingMonitor(BaseCallback):
         self.rollout_s = 0.0
         self.update_s = 0.0
         self._mark = 0.0
+        #: the load budget's price wrapper (None without target_load)
+        self.load_price: VecLoadPrice | None = unwrap_vec_wrapper(vec_normalize, VecLoadPrice)
 
     @property
     def stop_requested(self) -> bool:
@@ -390,9 +508,13 @@ class TrainingMonitor(BaseCallback):
         now = time.perf_counter()
         self.rollout_s += now - self._mark
         self._mark = now
-        for key, value in self.raw_env.pop_stats().items():
+        stats = self.raw_env.pop_stats()
+        for key, value in stats.items():
             if key != "steps":
                 self.logger.record(f"cnet/{key}", value)
+        if self.load_price is not None:
+            agent_steps = int(stats["steps"]) * self.raw_env.num_envs
+            self.logger.record("train/load_price", self.load_price.dual_step(stats["load"], agent_steps))
         total = self.rollout_s + self.update_s
         if total > 0:
             self.logger.record("time/env_share", self.raw_env.step_seconds / total)
@@ -413,6 +535,8 @@ class TrainingMonitor(BaseCallback):
         steps = self.model.num_timesteps if num_timesteps is None else num_timesteps
         progress = {"num_timesteps": int(steps), "total_timesteps": self.cfg.total_timesteps,
                     "wall_s": self.previous_wall_s + time.perf_counter() - self.started}
+        if self.load_price is not None:
+            progress["load_price"] = self.load_price.price
         self.last_checkpoint = steps
         return save_checkpoint(self.run_dir, self.model, self.vec_normalize, progress, self.cfg.keep_checkpoints)
 
@@ -498,6 +622,37 @@ def _evaluate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     return result
 
 
+def _warm_start(cfg: TrainConfig, model: BaseAlgorithm, env: VecEnv, vec_normalize: VecNormalize,
+                raw_env: ConsensusVecEnv) -> dict[str, Any]:
+    """:func:`training.imitation.imitate` with the run's settings; prints what the student learned."""
+    system = raw_env.config
+    backoff = (round(0.2 * system.tau / system.dt) * system.dt if cfg.imitation_backoff is None
+               else cfg.imitation_backoff)
+    stats = imitate(model, env, vec_normalize, raw_env, teacher=cfg.imitate,
+                    load=cfg.target_load if cfg.target_load is not None else 0.5, backoff=backoff,
+                    steps=cfg.imitation_steps, epochs=cfg.imitation_epochs, batch_size=cfg.batch_size,
+                    gamma=cfg.gamma, vf_coef=cfg.vf_coef, seed=cfg.seed)
+    print(f"warm start: imitated {cfg.imitate} (load {stats['teacher_load']:.3f}, cost "
+          f"{stats['teacher_normalized_cost']:.3f}) on {stats['agent_steps']} agent-steps in {stats['wall_s']:.1f} s;"
+          f" agreement {stats['agreement']:.4f}, send rate {stats['student_send_rate']:.4f} vs "
+          f"{stats['teacher_send_rate']:.4f}", file=sys.stderr)
+    return stats
+
+
+def _calibrate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
+    """Calibrate ``final/``'s deterministic decision to the load budget; write ``final/decision.json``."""
+    from training.evaluate import DECISION_FILE, calibrate_decision, load_run
+
+    assert cfg.target_load is not None
+    # the load is what is needed, not the cost: at most 20 000 steps per evaluation (thousands of starts)
+    decision = calibrate_decision(load_run(run_dir, "final"), cfg.target_load, n_copies=cfg.eval_copies,
+                                  seed=cfg.seed + 2, max_steps=min(cfg.eval_max_steps, 20_000))
+    cli.write_json(run_dir / "final" / DECISION_FILE, decision)
+    print(f"decision offset {decision['logit_offset']:.4g}: deterministic load {decision['load']:.4f} "
+          f"(target {cfg.target_load:g}, {len(decision['evaluations'])} evaluations)", file=sys.stderr)
+    return decision
+
+
 def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec_normalize: VecNormalize,
                       progress: dict[str, Any], evaluate_anyway: bool) -> dict[str, Any]:
     """A resumed run whose budget is spent: say so, make sure ``final/`` exists, evaluate only if asked."""
@@ -508,10 +663,19 @@ def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec
     final = run_dir / "final"
     if not (is_intact(final) and read_progress(final)["num_timesteps"] == steps):
         save_snapshot(final, model, vec_normalize, progress)
+    decision = None
+    if cfg.target_load is not None and cfg.calibrate_decision and not (final / "decision.json").exists():
+        # the run stopped between its final snapshot and the calibration: calibrate now
+        decision = _calibrate_final(cfg, run_dir)
     out: dict[str, Any] = {"num_timesteps": steps, "trained_timesteps": 0, "nothing_to_train": True,
                            "interrupted": False}
     summary_path = run_dir / "summary.json"
     summary: dict[str, Any] = cli.read_json(summary_path) if summary_path.exists() else {"num_timesteps": steps}
+    if not summary_path.exists() and "wall_s" in progress:
+        summary["wall_s_total"] = progress["wall_s"]  # the training's wall time, as its checkpoint recorded it
+    if decision is not None:
+        summary["decision"] = decision
+        cli.write_json(summary_path, summary)
     if evaluate_anyway:
         summary["evaluation"] = out["evaluation"] = _evaluate_final(cfg, run_dir)
         cli.write_json(summary_path, summary)
@@ -544,7 +708,10 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
     # from which the core spawns one stream per copy. A resumed run continues with a seed derived from
     # (seed, num_timesteps), so its new episodes are reproducible and differ from those already seen.
     if checkpoint is None:
-        policy_kwargs = {"net_arch": {"pi": list(cfg.net_arch), "vf": list(cfg.net_arch)}}
+        policy_kwargs: dict[str, Any] = {"net_arch": {"pi": list(cfg.net_arch), "vf": list(cfg.net_arch)}}
+        policy: Any = "MlpPolicy"
+        if cfg.critic == "state":  # the policy network reads the agent's own OBS_DIM features only
+            policy, policy_kwargs["actor_dim"] = LocalActorPolicy, OBS_DIM
         common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps, gamma=cfg.gamma,
                       gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
                       max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
@@ -552,9 +719,12 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         if cfg.algo == "ppo":
             common.update(batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, clip_range=cfg.clip_range)
         timer = VecStepTimer(vec_normalize)
-        model = algo_class("MlpPolicy", timer, **common)
+        model = algo_class(policy, timer, **common)
         if cfg.init_transmit_prob is not None:
             _transmit_bias(model, cfg.init_transmit_prob)
+        if cfg.imitate is not None:
+            warm_start = _warm_start(cfg, model, timer, vec_normalize, raw_env)
+            cli.write_json(run_dir / "imitation.json", warm_start)
         previous_wall = 0.0
         progress: dict[str, Any] = {"num_timesteps": 0}
     else:
@@ -569,6 +739,9 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         resume_seed = int(np.random.SeedSequence([cfg.seed, model.num_timesteps]).generate_state(1)[0])
         model.set_random_seed(resume_seed)
         previous_wall = float(progress.get("wall_s", 0.0))
+        price = unwrap_vec_wrapper(vec_normalize, VecLoadPrice)
+        if price is not None:  # the dual variable continues where the checkpoint left it
+            price.price = float(progress.get("load_price", cfg.load_price_init))
 
     start_steps = int(model.num_timesteps)
     remaining = max(0, cfg.total_timesteps - start_steps)
@@ -611,11 +784,14 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
     # ---- final model, summary, evaluation
     progress = {"num_timesteps": int(model.num_timesteps), "total_timesteps": cfg.total_timesteps,
                 "wall_s": previous_wall + wall}
+    if monitor.load_price is not None:
+        progress["load_price"] = monitor.load_price.price
     save_snapshot(run_dir / "final", model, vec_normalize, progress)
     latest = latest_checkpoint(run_dir)
     if latest is None or read_progress(latest)["num_timesteps"] != model.num_timesteps:
         # also a checkpoint, so that a later --resume with a larger budget continues from here
         save_checkpoint(run_dir, model, vec_normalize, progress, cfg.keep_checkpoints)
+    decision = _calibrate_final(cfg, run_dir) if cfg.target_load is not None and cfg.calibrate_decision else None
     learn_s = monitor.rollout_s + monitor.update_s
     summary: dict[str, Any] = {
         "num_timesteps": int(model.num_timesteps),
@@ -632,6 +808,10 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         "torch_threads": cfg.torch_threads,
         "interrupted": monitor.stop_requested,
     }
+    if monitor.load_price is not None:
+        summary["load_price"] = monitor.load_price.price
+    if decision is not None:
+        summary["decision"] = decision
     if monitor.stop_requested:
         # the signal came during the last update: training is complete and saved, the evaluation is skipped
         name = signal.Signals(monitor.stop_signal).name

@@ -1,0 +1,280 @@
+"""Training to a load budget (training.train --target-load), the comparison JSON and the shipped triggers.
+
+Plumbing on tiny budgets (nothing is learned in a few thousand agent-steps): the price reaches the reward
+exactly, the dual variable moves by its formula and survives a resume, the decision calibration keeps its
+bracket, ``training.evaluate --compare`` prints the documented layout, and every trigger in ``models/`` loads and
+re-scores to its own stored evaluation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+from cnet_env.evaluation import cost_normalization
+from cnet_env.vec_env import ConsensusVecEnv
+from training import models
+from training.evaluate import calibrate_decision, evaluate_run, load_run
+from training.train import TrainConfig, VecLoadPrice, train
+
+REPO = Path(__file__).resolve().parents[1]
+ROLLOUT = 4 * 2 * 64  # copies × agents × n_steps of the tiny config
+
+
+def tiny(tmp_path: Path, **overrides) -> TrainConfig:
+    base = dict(n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=100, n_copies=4, n_steps=64, batch_size=256,
+                n_epochs=1, net_arch=(16, 16), total_timesteps=2 * ROLLOUT, checkpoint_every=ROLLOUT,
+                progress_bar=False, eval_after=False, output_dir=str(tmp_path / "run"), torch_threads=1,
+                target_load=0.5, init_transmit_prob=0.2, eval_copies=4, eval_max_steps=2000)
+    return TrainConfig.from_flat(**{**base, **overrides})
+
+
+def test_price_reaches_the_reward_exactly():
+    """Two envs on one seed and one action sequence: the priced one's rewards are lower by μ·τ·tr(L)·τ per start
+    of the copy, for every agent of the copy (the Lagrangian term of TrainConfig.target_load)."""
+    kwargs = dict(n_agents=3, mac="aloha", tau=0.05, dt=0.01, max_cycles=50)
+    plain, raw = ConsensusVecEnv(4, **kwargs), ConsensusVecEnv(4, **kwargs)
+    priced = VecLoadPrice(VecMonitor(raw), raw, target_load=0.5, lr=1.0, price=0.7)
+    plain.seed(5), priced.seed(5)
+    plain.reset(), priced.reset()
+    rng = np.random.default_rng(0)
+    per_start = 0.7 * cost_normalization(raw.config) * raw.config.tau
+    charged = 0
+    for _ in range(60):
+        actions = rng.random(12) < 0.2
+        plain.step_async(actions), priced.step_async(actions)
+        _, r_plain, _, _ = plain.step_wait()
+        _, r_priced, _, _ = priced.step_wait()
+        starts = np.repeat(raw.last_result.starts, 3)
+        np.testing.assert_allclose(r_plain - r_priced, per_start * starts, rtol=1e-5, atol=1e-6)
+        charged += int(starts.sum())
+    assert charged > 0
+
+
+def test_dual_step_follows_its_formula():
+    raw = ConsensusVecEnv(2, n_agents=2)
+    price = VecLoadPrice(raw, raw, target_load=0.6, lr=20.0, price=0.1)
+    assert price.dual_step(0.7, 500_000) == pytest.approx(0.1 + 20.0 * 0.1 * 0.5)
+    assert price.dual_step(float("nan"), 500_000) == pytest.approx(1.1)  # nothing counted: μ kept
+    assert price.dual_step(0.5, 1_000_000) == pytest.approx(1.1 - 2.0)  # and it may go negative
+
+
+@pytest.mark.parametrize(("overrides", "match"), [
+    ({"target_load": 0.0}, "target_load must be a finite load > 0"),
+    ({"target_load": float("inf")}, "target_load must be a finite load > 0"),
+    ({"comm_cost": 0.01}, "either target_load"),
+    ({"load_price_lr": -1.0}, "load_price_lr must be >= 0"),
+    ({"load_price_init": float("nan")}, "load_price_init must be a finite number"),
+])
+def test_bad_budget_settings_are_named(tmp_path, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        tiny(tmp_path, **overrides)
+
+
+@pytest.fixture(scope="module")
+def budget_run(tmp_path_factory) -> Path:
+    cfg = tiny(tmp_path_factory.mktemp("budget"))
+    summary = train(cfg)
+    assert summary["exit_status"] == 0
+    return Path(cfg.output_dir)
+
+
+def test_budget_run_keeps_price_and_calibration(budget_run, tmp_path):
+    progress = json.loads((budget_run / "final" / "progress.json").read_text())
+    summary = json.loads((budget_run / "summary.json").read_text())
+    assert math.isfinite(progress["load_price"]) and progress["load_price"] == summary["load_price"]
+    assert progress["load_price"] != 0.0  # two rollouts away from the budget moved it
+    decision = json.loads((budget_run / "final" / "decision.json").read_text())
+    assert decision == summary["decision"] and decision["target_load"] == 0.5
+    offsets = [b for b, _ in decision["evaluations"]]
+    assert decision["logit_offset"] in offsets
+    best = min(decision["evaluations"], key=lambda pair: abs(pair[1] - 0.5))
+    assert decision["load"] == best[1]
+    # the run's evaluation uses the calibrated offset
+    assert load_run(budget_run).decision_offset == decision["logit_offset"]
+    # the dual variable continues from the checkpoint on --resume (on a copy: the fixture is shared)
+    copy = tmp_path / "copy"
+    shutil.copytree(budget_run, copy)
+    resumed = dataclasses.replace(tiny(tmp_path), output_dir=str(copy), resume=True, total_timesteps=3 * ROLLOUT,
+                                  calibrate_decision=False)
+    train(resumed)
+    again = json.loads((copy / "final" / "progress.json").read_text())
+    assert again["num_timesteps"] == 3 * ROLLOUT and again["load_price"] != progress["load_price"]
+    assert not (copy / "final" / "decision.json").exists()  # a calibration of older weights is not kept
+
+    # a run stopped between its final snapshot and the calibration is calibrated by a --resume with nothing left
+    stopped = tmp_path / "stopped"
+    shutil.copytree(budget_run, stopped)
+    (stopped / "final" / "decision.json").unlink()
+    (stopped / "summary.json").unlink()
+    train(dataclasses.replace(tiny(tmp_path), output_dir=str(stopped), resume=True))
+    redone = json.loads((stopped / "final" / "decision.json").read_text())
+    assert redone["target_load"] == 0.5 and json.loads((stopped / "summary.json").read_text())["decision"] == redone
+
+
+def test_calibration_is_a_monotone_search(budget_run):
+    """The load of the deterministic policy falls as the offset grows; the search brackets, then narrows."""
+    decision = calibrate_decision(load_run(budget_run), 0.3, n_copies=4, rel_stderr=0.2, max_steps=2000,
+                                  tolerance=0.02, max_evaluations=10)
+    pairs = sorted(decision["evaluations"])
+    loads = [load for _, load in pairs]
+    assert all(a >= b for a, b in zip(loads, loads[1:])), pairs  # common random numbers: monotone
+    assert len(pairs) <= 10
+
+
+def test_compare_json_has_the_documented_layout(budget_run):
+    # sampled actions: the tiny policy (transmit probability about 0.2 per step) surely sends
+    done = subprocess.run([sys.executable, "-m", "training.evaluate", str(budget_run), "--compare", "--json", "-",
+                           "--stochastic",
+                           "--n-copies", "4", "--rel-stderr", "0.3", "--max-steps", "3000", "--no-progress"],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout)
+    assert set(out) == {"learned", "baselines"}
+    learned = out["learned"]
+    assert learned["target_load"] == 0.5 and learned["load"] > 0
+    assert set(out["baselines"]) == {"tt_tdma", "et_aloha", "et_cs", "centralized"}
+    for name, record in [("learned", learned), *out["baselines"].items()]:
+        if record is None:  # TT/TDMA and the centralised scheduler carry at most load 1
+            assert learned["load"] >= 1 and name in ("tt_tdma", "centralized")
+            continue
+        for key in ("normalized_cost", "stderr", "load"):
+            assert isinstance(record[key], float) and record[key] > 0, (name, key)
+
+
+def test_export_list_and_load(budget_run, tmp_path, monkeypatch):
+    target = models.export_run(budget_run, "tiny", models_dir=tmp_path)
+    assert not (target / "checkpoints").exists() and (target / "final" / "decision.json").exists()
+    with pytest.raises(FileExistsError):
+        models.export_run(budget_run, "tiny", models_dir=tmp_path)
+    with pytest.raises(FileNotFoundError, match="not a finished run"):
+        models.export_run(tmp_path / "nothing", "x", models_dir=tmp_path)
+    monkeypatch.setattr(models, "MODELS_DIR", tmp_path)
+    assert models.list_models() == ["tiny"]
+    policy, config = models.load_trigger("tiny")
+    assert config == load_run(budget_run).env_config
+    assert policy.decision_offset == load_run(budget_run).decision_offset
+    with pytest.raises(FileNotFoundError, match="tiny"):
+        models.load_trigger("missing")
+
+
+SHIPPED = models.list_models()
+
+
+@pytest.mark.skipif(not SHIPPED, reason="no trained triggers in models/")
+def test_shipped_triggers_rescore_to_their_stored_evaluation():
+    """The first shipped trigger re-evaluated with its stored evaluation's settings gives its stored numbers (the
+    same seed, the same code: equal unless a float differs in the last bit somewhere, hence 1e-9 relative)."""
+    import torch
+
+    torch.set_num_threads(1)  # small matrices: one thread is fastest (and two xdist workers share two cores)
+    # the quickest one to re-score (N = 2; the stopping rule needs far fewer steps than a lossy N = 12 policy)
+    folder = models.model_path("n2_aloha_load0.6" if "n2_aloha_load0.6" in SHIPPED else SHIPPED[0])
+    stored = json.loads((folder / "final" / "evaluation.json").read_text())
+    again = evaluate_run(folder, n_copies=stored["n_copies"], rel_stderr=stored["target_rel_stderr"],
+                         seed=stored["seed"], max_steps=stored["max_steps"])
+    assert again["normalized_cost"] == pytest.approx(stored["normalized_cost"], rel=1e-9)
+    assert again["load"] == pytest.approx(stored["load"], rel=1e-9)
+    for name in SHIPPED:
+        policy, config = models.load_trigger(name)
+        assert config.n_agents >= 2 and policy.model is not None
+
+
+def test_centralised_critic_trains_and_its_policy_stays_local(tmp_path):
+    """--critic state: the value network sees the copy's state columns, the policy network only the agent's own
+    features; so the trained trigger acts the same whatever the state columns hold, and evaluates like any other."""
+    import torch
+
+    from training.critic import STATE_COLUMNS, LocalActorPolicy
+    from training.evaluate import sb3_score
+
+    cfg = tiny(tmp_path, critic="state", target_load=None, comm_cost=0.01, total_timesteps=ROLLOUT,
+               checkpoint_every=0, eval_after=True)
+    assert train(cfg)["exit_status"] == 0
+    run = load_run(cfg.output_dir)
+    policy = run.model.policy
+    assert isinstance(policy, LocalActorPolicy)
+    width = run.model.observation_space.shape[0]
+    assert width == 9 + len(STATE_COLUMNS)
+    rows = torch.as_tensor(np.random.default_rng(0).normal(size=(16, width)), dtype=torch.float32)
+    shifted = rows.clone()
+    shifted[:, 9:] += 50.0
+    assert torch.equal(policy.mlp_extractor.forward_actor(rows), policy.mlp_extractor.forward_actor(shifted))
+    assert not torch.equal(policy.mlp_extractor.forward_critic(rows), policy.mlp_extractor.forward_critic(shifted))
+    record = json.loads((Path(cfg.output_dir) / "final" / "evaluation.json").read_text())
+    assert math.isfinite(record["normalized_cost"])
+    mean, _ = sb3_score(run, n_copies=2)
+    assert math.isfinite(mean)
+    with pytest.raises(ValueError, match="critic must be one of"):
+        tiny(tmp_path, critic="global")
+
+
+def test_imitation_warm_start_fits_the_teacher(tmp_path):
+    """--imitate et_cs: the teacher's data are collected through the training stack and the fit moves the
+    student towards the teacher (its likelihood of the teacher's actions rises above the initial policy's)."""
+    from training.imitation import collect, make_teacher
+
+    cfg = tiny(tmp_path, imitate="et_cs", imitation_steps=400, imitation_epochs=5, total_timesteps=ROLLOUT,
+               checkpoint_every=0, calibrate_decision=False)
+    assert train(cfg)["exit_status"] == 0
+    stats = json.loads((Path(cfg.output_dir) / "imitation.json").read_text())
+    assert stats["teacher"] == "et_cs" and stats["agent_steps"] == 400 * 4 * 2
+    assert 0 < stats["teacher_send_rate"] < 1 and 0.5 < stats["agreement"] <= 1
+    # the initial policy sends with probability 0.2 per step (init_transmit_prob): its mean negative log-likelihood
+    # of the teacher's actions is at least that of a coin of bias 0.2 against the teacher's rate
+    rate = stats["teacher_send_rate"]
+    initial_nll = -(rate * math.log(0.2) + (1 - rate) * math.log(0.8))
+    assert stats["nll"] < initial_nll
+    with pytest.raises(ValueError, match="imitate must be one of"):
+        tiny(tmp_path, imitate="tt")
+    raw = ConsensusVecEnv(2, n_agents=2, tau=0.03, dt=0.01)
+    teacher = make_teacher("et_cs", raw, 0.5, 0.01)
+    stack = VecNormalize(raw)
+    features, actions, rewards, dones = collect(stack, stack, raw, teacher, 50, seed=0)
+    assert features.shape == (50, 4, 9) and actions.shape == rewards.shape == dones.shape == (50, 4)
+    assert actions.any()  # the teacher sent
+
+
+def test_sweep_needs_exactly_one_kind_of_value(capsys):
+    from training import sweep
+
+    for argv in ([], ["--comm-costs", "0", "--target-loads", "0.5"]):
+        with pytest.raises(SystemExit) as stop:
+            sweep.run_command(argv)
+        assert stop.value.code == 2
+        assert "exactly one of --comm-costs and --target-loads" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.run_command(["--target-loads", "-0.5"])
+    assert "target_load must be a finite load > 0" in capsys.readouterr().err
+    assert sweep.run_name(0.6, "target_load") == "load_0.6" and sweep.run_name(0.04) == "lambda_0.04"
+
+
+def test_plane_table_margins_and_plots(tmp_path):
+    """training.plane from a hand-made comparison: margins are (reference − learned)/combined error, the gap is
+    learned/centralised − 1, and one PNG is written per N."""
+    from training import plane
+
+    folder = tmp_path / "n3"
+    folder.mkdir()
+    row = {"deterministic": True, "target_load": 0.4, "load": 0.41, "learned_cost": 2.0, "learned_stderr": 0.03,
+           "et_cost": 2.5, "et_stderr": 0.04, "et_load": 0.4, "et_cs_cost": 2.1, "et_cs_stderr": 0.04,
+           "et_cs_load": 0.41, "et_cs_backoff": 0.02, "tt_tdma_cost": 2.3, "tt_tdma_stderr": 0.0,
+           "tt_tdma_load": 0.41, "centralized_cost": 1.6, "centralized_stderr": 0.02, "centralized_load": 0.41}
+    (folder / "comparison.json").write_text(json.dumps([row, {**row, "deterministic": False}]))
+    (folder / "sweep.json").write_text(json.dumps([{"deterministic": True, "target_load": 0.4, "run_dir": "r",
+                                                   "config": {"n_agents": 3}}]))
+    rows = plane.main([str(folder), "--csv", str(tmp_path / "t.csv"), "--plots", str(tmp_path / "p")])
+    assert len(rows) == 1
+    r = rows[0]
+    assert r["z_et"] == pytest.approx(0.5 / 0.05) and r["z_tt_tdma"] == pytest.approx(0.3 / 0.03)
+    assert r["z_et_cs"] == pytest.approx(0.1 / 0.05) and r["gap_to_centralized"] == pytest.approx(0.25)
+    assert (tmp_path / "p_n3.png").stat().st_size > 10_000 and (tmp_path / "t.csv").exists()

@@ -1,0 +1,116 @@
+"""The references a learned trigger is compared with (cnet_env.references) and the centralised scheduler.
+
+The scheduler's rule is checked step by step against its definition (it starts exactly when the channel is free
+and xᵀLx >= θ, one agent, never a collision); the tuners are checked for what they promise (the achieved load
+within LOAD_MATCH_RTOL, the chosen ET-CS window the cheapest of the search). Runs are small and seeded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cnet_env import references
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import OBS_BUSY, ConsensusCore
+from cnet_env.evaluation import evaluate
+from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
+
+QUICK = dict(n_copies=32, rel_stderr=0.03, seed=3, max_steps=20_000, progress=False)
+
+
+def _disagreement(x: np.ndarray) -> np.ndarray:
+    """xᵀLx of the complete graph, from the Laplacian itself (not the scheduler's closed form)."""
+    n = x.shape[1]
+    laplacian = n * np.eye(n) - np.ones((n, n))
+    return np.einsum("ri,ij,rj->r", x, laplacian, x)
+
+
+@pytest.mark.parametrize("mac", ["aloha", "ideal"])
+def test_scheduler_starts_exactly_when_free_and_over_threshold(mac):
+    config = ConsensusConfig(n_agents=4, mac=mac, tau=0.05, dt=0.01)
+    theta = centralized_threshold_guess(0.5, 4, 0.05)
+    policy = CentralizedScheduler(theta)
+    core = ConsensusCore(config, n_copies=16)
+    obs = core.reset(seed=7)
+    policy.reset(config, 16, seed=8)
+    starts = 0
+    for _ in range(3000):
+        due = (_disagreement(core.x) >= theta) & (obs[:, 0, OBS_BUSY] < 0.5)
+        action = policy.act(obs, core.x)
+        assert np.array_equal(action.sum(axis=1), due.astype(int))  # one agent where due, nobody elsewhere
+        result = core.step(action)
+        assert np.array_equal(result.starts, due.astype(int))
+        assert not result.collisions.any() and not result.losses.any()
+        starts += int(result.starts.sum())
+        obs = core.observe()
+    assert starts > 100  # the rule did act (not a vacuous pass)
+
+
+def test_scheduler_load_falls_as_the_threshold_rises():
+    config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
+    low, high = (evaluate(CentralizedScheduler(theta), config, grid=True, n_copies=32, seed=1, target_rel_stderr=0.02)
+                 for theta in (0.5, 2.0))
+    # a start per disagreement crossing: a four times higher threshold waits longer; both loads are counts of
+    # thousands of starts, so their difference is many standard errors
+    assert high.load < 0.8 * low.load
+    assert high.collision_rate == 0 and low.collision_rate == 0
+
+
+def test_scheduler_refuses_what_it_is_not_defined_for():
+    with pytest.raises(ValueError, match="threshold"):
+        CentralizedScheduler(0.0)
+    with pytest.raises(ValueError, match="rho"):
+        centralized_threshold_guess(1.0, 3, 0.1)
+    policy = CentralizedScheduler(1.0)
+    with pytest.raises(ValueError, match="starts a request at once"):
+        policy.reset(ConsensusConfig(n_agents=3, mac="tdma", tau=0.1, dt=0.01), 2)
+    with pytest.raises(ValueError, match="complete graph"):
+        policy.reset(ConsensusConfig(n_agents=4, mac="aloha", tau=0.1, dt=0.01, graph="ring"), 2)
+    config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
+    policy.reset(config, 2)
+    obs = ConsensusCore(config, n_copies=2).reset(seed=0)
+    with pytest.raises(TypeError, match="needs the states"):
+        policy.act(obs)
+    with pytest.raises(TypeError, match="evaluate"):
+        policy.predict(obs.reshape(6, -1))
+    with pytest.raises(ValueError, match="shape"):
+        policy.act(obs, np.zeros((2, 2)))
+
+
+def test_centralized_and_tt_meet_the_load():
+    config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
+    central = references.centralized_at_load(config, 0.5, **QUICK)
+    assert abs(central["load"] / 0.5 - 1) < references.LOAD_MATCH_RTOL
+    assert central["threshold"] > 0 and central["collision_rate"] == 0
+    tt = references.tt_tdma_at_load(config, 0.6, **QUICK)
+    assert tt["load"] == pytest.approx(0.6, rel=1e-9)  # on a grid of its own: slot τ/0.6 exactly
+    assert references.tt_tdma_at_load(config, 1.5, **QUICK) is None
+
+
+def test_et_cs_tuning_picks_the_cheapest_window_and_rescores_it():
+    config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
+    record = references.et_cs_tuned_at_load(config, 0.5, windows_tau=(0.0, 0.25, 1.0, 1.02), **QUICK)
+    search = record["window_search"]
+    assert [row["backoff_steps"] for row in search] == [0, 2, 10]  # 1.02τ rounds to 10 steps too: searched once
+    best = min(search, key=lambda row: row["normalized_cost"])
+    assert record["backoff_steps"] == best["backoff_steps"]
+    assert record["backoff"] == pytest.approx(best["backoff"])
+    assert abs(record["load"] / 0.5 - 1) < references.LOAD_MATCH_RTOL
+    # re-scored on the run's own seed, not the selection seed: not the search row's number
+    assert record["normalized_cost"] != best["normalized_cost"]
+
+
+def test_references_at_load_names_every_scheme():
+    config = ConsensusConfig(n_agents=2, mac="aloha", tau=0.1, dt=0.01)
+    refs = references.references_at_load(config, 0.4, **QUICK)
+    assert set(refs) == {"tt_tdma", "et_aloha", "et_cs", "centralized"}
+    for name, record in refs.items():
+        assert record is not None, name
+        assert record["normalized_cost"] > 0 and record["stderr"] > 0, name
+        assert abs(record["load"] / 0.4 - 1) < 0.05, name  # ET's Δ is designed for the load, the rest matched
+    with pytest.raises(ValueError, match="load"):
+        references.references_at_load(config, 0.0, **QUICK)
+    high = references.references_at_load(config, 1.2, **QUICK)
+    assert high["tt_tdma"] is None and high["centralized"] is None
+    assert high["et_cs"]["load_matched"] is False  # carrier sense saturates below 1.2 at N = 2: said, not hidden

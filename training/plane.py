@@ -1,0 +1,182 @@
+"""The cost–load plane of learned triggers: a table and one plot per N from the comparisons of load sweeps.
+
+Reads ``comparison.json`` of sweeps run with ``python -m training.sweep --target-loads ... --compare`` (one folder
+per N), keeps the deterministic policies, and writes
+
+* ``--csv``: one row per (N, target load): the learned policy's achieved load and cost, every reference's cost at
+  that load, the margins z = (reference − learned) / √(se_learned² + se_reference²) and the gap to the
+  centralised scheduler, learned / centralised − 1;
+* ``--plots``: ``<prefix>_n<N>.png`` per N, every scheme's cost against its achieved load;
+* the table as Markdown on stdout (what ``docs/learned-triggers.md`` shows).
+
+Usage::
+
+    python -m training.plane runs/plane/n2 runs/plane/n6 runs/plane/n12 --csv docs/data/learned_plane.csv \
+        --plots docs/learned_plane
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from cnet_env import cli
+
+PROG = "python -m training.plane"
+#: (column prefix in a comparison row, label) of each reference, in the table's order.
+REFERENCES: tuple[tuple[str, str], ...] = (
+    ("tt_tdma", "TT/TDMA"),
+    ("et", "ET/ALOHA"),
+    ("et_cs", "ET-CS tuned"),
+    ("centralized", "centralised"),
+)
+#: The margin (in combined standard errors) by which the learned trigger should beat a decentralised reference.
+GOAL_Z = 3.0
+#: The largest gap to the centralised scheduler the goal allows.
+GOAL_CENTRAL_GAP = 0.10
+
+
+def _z(row: dict[str, Any], prefix: str) -> float | None:
+    cost, se = row.get(f"{prefix}_cost"), row.get(f"{prefix}_stderr")
+    if cost is None or se is None:
+        return None
+    return (cost - row["learned_cost"]) / math.hypot(se, row["learned_stderr"])
+
+
+def plane_rows(sweeps: list[Path]) -> list[dict[str, Any]]:
+    """One row per deterministic learned policy of the sweeps' ``comparison.json``, with margins added.
+
+    :param sweeps: sweep folders
+    :return: rows sorted by N, then target load
+    """
+    rows = []
+    for folder in sweeps:
+        for row in cli.read_json(folder / "comparison.json"):
+            if not row.get("deterministic") or "et_cost" not in row:
+                continue
+            sweep_row = cli.read_json(folder / "sweep.json")
+            record = next(r for r in sweep_row if r["deterministic"] and r.get("target_load") == row["target_load"])
+            out = {"n_agents": record["config"]["n_agents"], "target_load": row["target_load"], "load": row["load"],
+                   "learned_cost": row["learned_cost"], "learned_stderr": row["learned_stderr"],
+                   "train_wall_s": record.get("train_wall_s"), "env_share_of_learn": record.get("env_share_of_learn"),
+                   "run_dir": record["run_dir"]}
+            for prefix, _ in REFERENCES:
+                for column in ("load", "cost", "stderr", "backoff", "threshold", "slot"):
+                    if f"{prefix}_{column}" in row:
+                        out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+                out[f"z_{prefix}"] = _z({**row, **out}, prefix)
+            central = row.get("centralized_cost")
+            out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
+            rows.append(out)
+    return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
+
+
+def _pm(cost: float | None, se: float | None) -> str:
+    return "—" if cost is None else f"{cost:.3f} ± {se:.3f}"
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The table: costs ± standard errors, margins in combined standard errors, the gap to the centralised one."""
+    head = ("| N | target | load | learned | " + " | ".join(label for _, label in REFERENCES)
+            + " | z vs TT / ET / ET-CS | gap to centralised |")
+    lines = [head, "|" + "---|" * (4 + len(REFERENCES) + 2)]
+    for r in rows:
+        cells = []
+        for prefix, _ in REFERENCES:
+            cell = _pm(r.get(f"{prefix}_cost"), r.get(f"{prefix}_stderr"))
+            if prefix == "et_cs" and r.get("et_cs_backoff") is not None:
+                cell += f" (W = {r['et_cs_backoff']:.2g})"
+            cells.append(cell)
+        zs = " / ".join("—" if r.get(f"z_{p}") is None else f"{r[f'z_{p}']:+.1f}" for p in ("tt_tdma", "et", "et_cs"))
+        gap = "—" if r.get("gap_to_centralized") is None else f"{100 * r['gap_to_centralized']:+.1f} %"
+        lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | "
+                     f"{_pm(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells) + f" | {zs} | {gap} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict[str, Any]], prefix: Path) -> list[Path]:
+    """One PNG per N: every scheme's cost (± 1.96 standard errors) against its achieved load."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for n in sorted({r["n_agents"] for r in rows}):
+        mine = [r for r in rows if r["n_agents"] == n]
+        fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
+        series = [("learned", "learned (deterministic)", "k", "o")] + [
+            (p, label, color, marker)
+            for (p, label), color, marker in zip(REFERENCES, ("C0", "C3", "C2", "C4"), ("s", "v", "^", "D"))]
+        for key, label, color, marker in series:
+            points = sorted(((r["load"] if key == "learned" else r.get(f"{key}_load"), r.get(f"{key}_cost"),
+                              r.get(f"{key}_stderr")) for r in mine), key=lambda t: (t[0] is None, t[0]))
+            points = [p for p in points if p[0] is not None and p[1] is not None]
+            if not points:
+                continue
+            xs, ys, es = zip(*points)
+            ax.errorbar(xs, ys, yerr=[1.96 * e for e in es], color=color, marker=marker, ms=5, capsize=2,
+                        lw=1.2 if key != "learned" else 0, label=label)
+        ax.set_xlabel("network load (starts × τ per unit time)")
+        ax.set_ylabel("normalised cost J / (τ N (N−1))")
+        ax.set_title(f"N = {n}, pure ALOHA: learned triggers and references")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = prefix.with_name(f"{prefix.name}_n{n}.png")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+@dataclasses.dataclass
+class PlaneArgs:
+    """Tabulate and plot the learned triggers of load sweeps against the references."""
+
+    sweeps: Annotated[tuple[str, ...], tyro.conf.Positional, tyro.conf.arg(metavar="SWEEP_DIR")]
+    """Sweep folders of training.sweep --target-loads ... --compare (one per N)."""
+    csv: str | None = None
+    """Write the rows here as CSV."""
+    plots: str | None = None
+    """Write <plots>_n<N>.png per N."""
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    """Command-line entry point (``python -m training.plane SWEEP_DIR ...``).
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: the rows
+    """
+    args = cli.parse(PlaneArgs, argv, prog=PROG, description=PlaneArgs.__doc__)
+    try:
+        rows = plane_rows([Path(s) for s in args.sweeps])
+    except (FileNotFoundError, cli.DamagedFileError) as exc:
+        cli.error(PROG, str(exc), usage=False)
+    if args.csv:
+        Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
+        columns = list(dict.fromkeys(k for r in rows for k in r))
+        with open(args.csv, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+    if args.plots:
+        for path in plot(rows, Path(args.plots)):
+            print(f"wrote {path}", file=sys.stderr)
+    print(markdown(rows))
+    met = [r for r in rows if all((r.get(f"z_{p}") or 0) >= GOAL_Z for p in ("tt_tdma", "et", "et_cs"))
+           and r.get("gap_to_centralized") is not None and r["gap_to_centralized"] <= GOAL_CENTRAL_GAP]
+    print(f"\ngoal (>= {GOAL_Z:g} combined standard errors below TT/TDMA, ET and tuned ET-CS, within "
+          f"{100 * GOAL_CENTRAL_GAP:.0f} % of the centralised scheduler) met at {len(met)}/{len(rows)} points")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
