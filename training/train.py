@@ -725,6 +725,8 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         if cfg.imitate is not None:
             warm_start = _warm_start(cfg, model, timer, vec_normalize, raw_env)
             cli.write_json(run_dir / "imitation.json", warm_start)
+            # the env's share is measured against PPO's learning: the teacher's steps are not part of it
+            raw_env.step_seconds = timer.seconds = 0.0
         previous_wall = 0.0
         progress: dict[str, Any] = {"num_timesteps": 0}
     else:
