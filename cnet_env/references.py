@@ -31,7 +31,6 @@ from cnet_env.sweeps import Point, build_point, run_point
 __all__ = [
     "LOAD_MATCH_RTOL",
     "ET_CS_WINDOWS_TAU",
-    "REFERENCE_NAMES",
     "tt_tdma_at_load",
     "et_at_load",
     "et_cs_at_load",
@@ -45,8 +44,6 @@ __all__ = [
 LOAD_MATCH_RTOL = 0.01
 #: Backoff windows of the ET-CS search, in units of τ (each rounded to whole steps; 0: send at the first free step).
 ET_CS_WINDOWS_TAU: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
-#: The reference keys of :func:`references_at_load` (``et`` is ``et_<mac>`` there).
-REFERENCE_NAMES: tuple[str, ...] = ("tt_tdma", "et", "et_cs", "centralized")
 
 
 @dataclasses.dataclass(frozen=True)

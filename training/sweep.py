@@ -115,7 +115,9 @@ def run_name(value: float, swept: str = "comm_cost") -> str:
 
 
 def swept_config(base: TrainConfig, value: float, swept: str = "comm_cost") -> TrainConfig:
-    """``base`` with the swept field set to ``value``."""
+    """``base`` with the swept field (one of :data:`SWEPT`) set to ``value``."""
+    if swept not in SWEPT:
+        raise ValueError(f"swept must be one of {SWEPT}, got {swept!r}")
     if swept == "comm_cost":
         return base.replace_env(comm_cost=value)
     return dataclasses.replace(base, target_load=value)
