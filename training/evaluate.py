@@ -336,7 +336,8 @@ def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = No
     :param n_copies: copies of the scoring env
     :param n_episodes: episodes (default: one per sub-environment, i.e. R·N, all ending together)
     :param seed: the env's seed
-    :param deterministic: deterministic actions
+    :param deterministic: deterministic actions (SB3's own argmax: a calibrated decision offset, ``decision.json``,
+        is not applied here; :func:`evaluate_run` applies it)
     :return: ``(mean episode return, its standard deviation)`` as SB3 reports them
     """
     env = VecMonitor(ConsensusVecEnv(n_copies, **config_kwargs(run.env_config)))
