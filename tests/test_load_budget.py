@@ -278,3 +278,40 @@ def test_plane_table_margins_and_plots(tmp_path):
     assert r["z_et"] == pytest.approx(0.5 / 0.05) and r["z_tt_tdma"] == pytest.approx(0.3 / 0.03)
     assert r["z_et_cs"] == pytest.approx(0.1 / 0.05) and r["gap_to_centralized"] == pytest.approx(0.25)
     assert (tmp_path / "p_n3.png").stat().st_size > 10_000 and (tmp_path / "t.csv").exists()
+
+
+def test_frame_stacked_policy_matches_sb3_through_the_training_stack(tmp_path):
+    """--frame-stack 3: the evaluation adapter keeps the same history as SB3's VecFrameStack (oldest first, zeros
+    before the first step), so its logit margins equal the model's own on the stacked, normalised observations,
+    step after step (margins, not actions: a barely trained policy's argmax is constant and would prove nothing)."""
+    import torch
+    from stable_baselines3.common.vec_env import VecFrameStack
+
+    from training.evaluate import SB3BatchedPolicy
+    from cnet_env.vec_env import VecObsTransform, feature_map
+
+    cfg = tiny(tmp_path, frame_stack=3, target_load=None, comm_cost=0.01, total_timesteps=ROLLOUT,
+               checkpoint_every=0)
+    assert train(cfg)["exit_status"] == 0
+    run = load_run(cfg.output_dir)
+    assert run.model.observation_space.shape == (27,)
+    env = ConsensusVecEnv(4, n_agents=2, tau=0.03, dt=0.01, max_cycles=100)
+    stack = VecFrameStack(VecObsTransform(env, feature_map("bounded", env.config)), 3)
+    normalize = VecNormalize(stack, training=False, norm_reward=False, clip_obs=run.vec_normalize.clip_obs)
+    normalize.obs_rms = run.vec_normalize.obs_rms
+    normalize.seed(2)
+    obs = normalize.reset()
+    adapter = SB3BatchedPolicy.from_run(run)
+    adapter.reset(env.config, 4, seed=0)
+    rng = np.random.default_rng(0)
+    margins = []
+    for _ in range(40):
+        ours = adapter.logits(env.core.observe()).reshape(-1, 2)  # advances the history by one step
+        with torch.no_grad():
+            theirs = run.model.policy.get_distribution(torch.as_tensor(obs)).distribution.logits.numpy()
+        np.testing.assert_allclose(ours[:, 1] - ours[:, 0], theirs[:, 1] - theirs[:, 0], rtol=1e-4, atol=1e-4)
+        margins.append(ours[:, 1] - ours[:, 0])
+        obs, _, _, _ = normalize.step((rng.random(env.num_envs) < 0.3).astype(np.int64))
+    assert np.std(margins) > 1e-3  # the inputs, and so the margins, did change
+    with pytest.raises(ValueError, match="frame_stack"):
+        tiny(tmp_path, frame_stack=0)

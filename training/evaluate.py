@@ -37,7 +37,7 @@ from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
 
 from cnet_env import cli
 from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
@@ -72,12 +72,18 @@ class SB3BatchedPolicy:
     :param transform: the feature map applied first (``None``: none)
     :param decision_offset: deterministic actions transmit where the logit margin (transmit − stay) exceeds this
         (0: the argmax; a run trained to a load budget stores a calibrated value, :func:`calibrate_decision`)
+    :param frame_stack: the network sees the features of the last ``frame_stack`` steps (as SB3's VecFrameStack in
+        training: oldest first, zeros before the first step); then :meth:`act` keeps that history per copy and
+        agent, must be called once per step, and :meth:`reset` clears it
     """
 
     def __init__(self, model: BaseAlgorithm, obs_mean: np.ndarray | None = None, obs_var: np.ndarray | None = None,
                  clip_obs: float = 10.0, epsilon: float = 1e-8, deterministic: bool = True,
-                 transform: Callable[[np.ndarray], np.ndarray] | None = None, decision_offset: float = 0.0) -> None:
+                 transform: Callable[[np.ndarray], np.ndarray] | None = None, decision_offset: float = 0.0,
+                 frame_stack: int = 1) -> None:
         self.model = model
+        self.frame_stack = int(frame_stack)
+        self._history: np.ndarray | None = None
         self.decision_offset = float(decision_offset)
         self.transform = transform
         self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64)
@@ -90,13 +96,14 @@ class SB3BatchedPolicy:
     def from_vec_normalize(cls, model: BaseAlgorithm, vec_normalize: VecNormalize | None,
                            deterministic: bool = True,
                            transform: Callable[[np.ndarray], np.ndarray] | None = None,
-                           decision_offset: float = 0.0) -> SB3BatchedPolicy:
+                           decision_offset: float = 0.0, frame_stack: int = 1) -> SB3BatchedPolicy:
         """Build from a model and its VecNormalize wrapper (or ``None`` if it was trained without one)."""
         if vec_normalize is None or not vec_normalize.norm_obs:
-            return cls(model, deterministic=deterministic, transform=transform, decision_offset=decision_offset)
+            return cls(model, deterministic=deterministic, transform=transform, decision_offset=decision_offset,
+                       frame_stack=frame_stack)
         rms = vec_normalize.obs_rms
         return cls(model, rms.mean, rms.var, vec_normalize.clip_obs, vec_normalize.epsilon, deterministic, transform,
-                   decision_offset)
+                   decision_offset, frame_stack)
 
     @classmethod
     def from_run(cls, run: LoadedRun, deterministic: bool = True, config: ConsensusConfig | None = None
@@ -104,21 +111,30 @@ class SB3BatchedPolicy:
         """Build from a run loaded with :func:`load_run` (its VecNormalize statistics, feature map for ``config``
         (default: the training system) and calibrated decision offset)."""
         return cls.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map(config),
-                                      run.decision_offset)
+                                      run.decision_offset, run.train_config.frame_stack)
 
     def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
-        """Nothing to reset (the policy is memoryless); ``seed`` seeds the sampling of stochastic actions."""
+        """Clear the frame history (with ``frame_stack`` > 1; otherwise the policy is memoryless); ``seed`` seeds
+        the sampling of stochastic actions."""
         self.rng = np.random.default_rng(seed_sequence(seed))
+        self._history = (np.zeros((n_copies * config.n_agents, self.frame_stack, OBS_DIM))
+                         if self.frame_stack > 1 else None)
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
         """Action logits ``(..., 2)`` of raw (unnormalised) observations ``(..., OBS_DIM)``."""
         if self.transform is not None:
             obs = self.transform(obs)
         flat = np.asarray(obs, dtype=np.float64).reshape(-1, OBS_DIM)
+        if self.frame_stack > 1:  # advance the history by this step (oldest first, as VecFrameStack)
+            if self._history is None or self._history.shape[0] != flat.shape[0]:
+                raise RuntimeError("a frame-stacked policy needs reset(config, n_copies) before its first step")
+            self._history[:, :-1] = self._history[:, 1:]
+            self._history[:, -1] = flat
+            flat = self._history.reshape(flat.shape[0], -1)
         width = self.model.observation_space.shape[0]
-        if width > OBS_DIM:
+        if width > flat.shape[1]:
             # a centralised critic's state columns (training.critic): the policy network never reads them
-            flat = np.concatenate([flat, np.zeros((flat.shape[0], width - OBS_DIM))], axis=1)
+            flat = np.concatenate([flat, np.zeros((flat.shape[0], width - flat.shape[1]))], axis=1)
         if self.obs_mean is not None:
             flat = np.clip((flat - self.obs_mean) / self.obs_scale, -self.clip_obs, self.clip_obs)
         policy = self.model.policy
@@ -343,6 +359,8 @@ def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = No
     env = VecMonitor(ConsensusVecEnv(n_copies, **config_kwargs(run.env_config)))
     transform = run.feature_map()
     folded = env if transform is None else VecObsTransform(env, transform)
+    if run.train_config.frame_stack > 1:
+        folded = VecFrameStack(folded, run.train_config.frame_stack)
     if run.train_config.critic == "state":
         from training.critic import VecCriticState
 

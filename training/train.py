@@ -43,7 +43,14 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import (
+    VecEnv,
+    VecEnvWrapper,
+    VecFrameStack,
+    VecMonitor,
+    VecNormalize,
+    unwrap_vec_wrapper,
+)
 
 from cnet_env import cli
 from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
@@ -126,6 +133,10 @@ class TrainConfig(RunSettings, LearnerSettings):
     """PPO epochs over each rollout."""
     norm_reward: bool = True
     """Normalise rewards by VecNormalize's running return standard deviation."""
+    frame_stack: int = 1
+    """Show the network the agent's features of the last frame_stack steps side by side (SB3's VecFrameStack,
+    zeros before the episode's first step): a short memory, e.g. of the error while the channel was busy, which
+    ET with carrier sense keeps as its pending request. 1: the current step only."""
     critic: str = "local"
     """What the value network sees: local (the agent's own features, as the policy) or state (also the copy's
     state: xᵀLx, mean e², max |e|; training.critic). With state the policy network still reads the agent's own
@@ -176,6 +187,8 @@ class TrainConfig(RunSettings, LearnerSettings):
         if not isinstance(self.env, ConsensusConfig):
             raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
         self.check_learner()
+        if isinstance(self.frame_stack, bool) or not isinstance(self.frame_stack, int) or self.frame_stack < 1:
+            raise ValueError(f"frame_stack must be an integer >= 1, got {self.frame_stack!r}")
         if self.critic not in CRITICS:
             raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if self.algo not in ALGOS:
@@ -440,6 +453,8 @@ def make_env(cfg: TrainConfig) -> tuple[ConsensusVecEnv, VecNormalize]:
         monitored = VecLoadPrice(monitored, raw, cfg.target_load, cfg.load_price_lr, cfg.load_price_init)
     transform = feature_map(cfg.features, raw.config, cfg.time_cap)
     featured = monitored if transform is None else VecObsTransform(monitored, transform)
+    if cfg.frame_stack > 1:
+        featured = VecFrameStack(featured, cfg.frame_stack)
     if cfg.critic == "state":
         featured = VecCriticState(featured, raw)
     scaled = VecScaleReward(featured, cfg.effective_reward_scale())
@@ -711,7 +726,7 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         policy_kwargs: dict[str, Any] = {"net_arch": {"pi": list(cfg.net_arch), "vf": list(cfg.net_arch)}}
         policy: Any = "MlpPolicy"
         if cfg.critic == "state":  # the policy network reads the agent's own OBS_DIM features only
-            policy, policy_kwargs["actor_dim"] = LocalActorPolicy, OBS_DIM
+            policy, policy_kwargs["actor_dim"] = LocalActorPolicy, OBS_DIM * cfg.frame_stack
         common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps, gamma=cfg.gamma,
                       gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
                       max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
