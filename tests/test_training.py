@@ -68,7 +68,7 @@ def tiny_config(tmp_path: Path, **overrides) -> TrainConfig:
     base = dict(n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=100, n_copies=4, n_steps=64, batch_size=256,
                 n_epochs=1, net_arch=(16, 16), total_timesteps=4 * ROLLOUT, checkpoint_every=2 * ROLLOUT,
                 progress_bar=False, eval_after=False, output_dir=str(tmp_path / "run"), comm_cost=0.01,
-                torch_threads=1)
+                torch_threads=1, frame_stack=1)  # one frame: the adapter test below rebuilds the single-frame chain
     return TrainConfig.from_flat(**{**base, **overrides})
 
 

@@ -133,10 +133,12 @@ class TrainConfig(RunSettings, LearnerSettings):
     """PPO epochs over each rollout."""
     norm_reward: bool = True
     """Normalise rewards by VecNormalize's running return standard deviation."""
-    frame_stack: int = 1
+    frame_stack: int = 8
     """Show the network the agent's features of the last frame_stack steps side by side (SB3's VecFrameStack,
     zeros before the episode's first step): a short memory, e.g. of the error while the channel was busy, which
-    ET with carrier sense keeps as its pending request. 1: the current step only."""
+    ET with carrier sense keeps as its pending request. 1: the current step only (the default before load
+    budgets; runs saved without this field are read with 1). 8 beat tuned ET-CS at N = 2, load 0.6
+    (docs/learned-triggers.md)."""
     critic: str = "local"
     """What the value network sees: local (the agent's own features, as the policy) or state (also the copy's
     state: xᵀLx, mean e², max |e|; training.critic). With state the policy network still reads the agent's own
@@ -284,6 +286,7 @@ class TrainConfig(RunSettings, LearnerSettings):
             raise ValueError(f"expected an object of TrainConfig fields, got {type(data).__name__}")
         data = dict(data)
         data.setdefault("features", "raw")
+        data.setdefault("frame_stack", 1)  # before the field existed every network saw one step
         env = data.pop("env", None)
         if env is not None:
             if not isinstance(env, dict):
