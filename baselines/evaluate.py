@@ -16,14 +16,17 @@ number of workers; ``--json`` then prints a JSON array.
 The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
 parameter comes from ρ through the theory (:func:`cnet_env.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
 threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
-grid (its answer is exact there), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr``
-covers the Monte Carlo error (``stderr_statistical``) and the estimated remaining discretisation error
-(``discretization_error``). ``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ
+grid (its answer is exact there), ET on aloha, bernoulli and ideal is simulated event by event in continuous
+time (:mod:`cnet_env.continuous`: no grid; ``discretization_error`` is the bound on its tables' error, ~1e-8
+relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the Monte Carlo
+error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``). ``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ
 (E[T_d] the bridge-corrected trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
 
 The run stops once the standard error of the normalised cost J/(τN(N−1)) is below ``--target-rel-stderr`` of
 it. ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with period >= τ: Theorem 2;
-ET/aloha: Theorem 4; ET/bernoulli and ET/ideal: Theorem 4's structure with the channel's p), ``theory_discrete``
+ET/aloha: Theorem 4; ET/bernoulli and ET/ideal: Theorem 4's structure with the channel's p), ``theory_exact``
+the model's exact cost where one is known (ET/aloha: :func:`cnet_env.theory.et_aloha_cost_exact`, which
+Theorem 4 approximates by Lemma 2's independent losses; elsewhere the same as ``theory``), ``theory_discrete``
 the exact prediction for the finest simulated dt (ET; a diagnostic, see :mod:`cnet_env.sweeps`), ``null`` where
 there is none.
 
@@ -45,7 +48,7 @@ import tyro
 from cnet_env import backends, cli
 from cnet_env.channels import channel_class
 from cnet_env.config import MAC_NAMES
-from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator
+from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous_mode
 from cnet_env.sweeps import POLICY_NAMES, build_point, run_point
 
 PROG = "python -m baselines.evaluate"
@@ -181,14 +184,21 @@ def format_text(record: dict[str, Any]) -> str:
         f"  theory           {fmt(record['theory'])}  ({record['theory_name'] or 'no matching formula'})"
         + (f", z = {record['z_theory']:+.2f}" if record["z_theory"] is not None else ""),
     ]
+    if record.get("theory_exact") is not None and record["theory_exact"] != record["theory"]:
+        lines.append(f"  exact            {fmt(record['theory_exact'])}  (the model's exact cost), z = "
+                     f"{record['z_theory_exact']:+.2f}")
     if record["theory_discrete"] is not None:
-        lines.append(f"  theory at this dt {fmt(record['theory_discrete'])}, z = {record['z_theory_discrete']:+.2f}")
+        label = ("  on the dt grid   " if record["time_model"] == "event" else "  theory at this dt ")
+        lines.append(f"{label}{fmt(record['theory_discrete'])}, z = {record['z_theory_discrete']:+.2f}"
+                     + ("  (diagnostic: the answer itself uses no grid)" if record["time_model"] == "event" else ""))
     lines += [
         f"  loss rate        {fmt(record['loss_rate'])}   p_theory {fmt(record['p_theory'])}   p at this dt "
         f"{fmt(record['p_discrete'])}",
         f"  parameters       tau={fmt(record['tau'])} dt={fmt(record['dt'])} delta={fmt(record['delta'])} "
         f"slot={fmt(record['slot'])} period={fmt(record['period'])} rate={fmt(record['rate'])} "
         f"loss_prob={fmt(record['loss_prob'])}",
+        f"  run              {record['n_copies']} copies x {record['events']} gaps between starts, event by event "
+        f"(no grid), {record['wall_time']:.2f} s" if record["time_model"] == "event" else
         f"  run              {record['n_copies']} copies x {record['steps']} steps (+{record['warmup_steps']} "
         f"warm-up), {record['wall_time']:.2f} s",
     ]
@@ -229,6 +239,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             choose_estimator(point.make_policy(), point.config, args.variance_reduction)
         except ValueError as exc:  # an estimator this policy or channel does not allow
             cli.error(PROG, str(exc))
+        if (args.variance_reduction != "auto" and not args.grid
+                and continuous_mode(point.make_policy(), point.config) == "event"):
+            cli.error(PROG, f"--variance-reduction chooses how a grid run is averaged; the continuous-time answer of "
+                            f"--policy {args.policy} on --mac {args.mac} is simulated event by event "
+                            "(docs/continuous-time.md): add --grid")
 
     if len(args.rho) == 1:
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy

@@ -2,13 +2,13 @@
 
 ``python -m baselines.report [results/fig1/fig1_points.csv] [--n-agents 2 6 72] [--rho 0.02 0.2 0.45 1.0]``
 prints, for each requested (N, ρ) (the nearest simulated load), every scheme's simulated normalised cost ± one
-standard error, the paper's formula, the exact prediction at the simulated step size where there is one
-(``theory_discrete``), the z-scores against both, and the measured loss rate beside Lemma 3's p and its
-value on the step grid (the collision window on the grid is one step shorter than τ).
+standard error, the paper's formula, the model's exact cost where one is known (``theory_exact``: for ET on
+pure ALOHA :func:`cnet_env.theory.et_aloha_cost_exact`, elsewhere the paper's formula itself), the z-scores
+against both, and the measured loss rate beside Lemma 3's p.
 
-``--summary`` prints instead the z-scores of all points per scheme (against the formula and against its value on
-the step grid: count, mean, standard deviation, largest |z|), and for ET/ALOHA the same split into low
-(ρ < 0.3) and high (ρ >= 0.6) load with the relative excess over the formula.
+``--summary`` prints instead the z-scores of all points per scheme (against the formula, the exact cost and the
+formula's value on the step grid, a diagnostic: count, mean, standard deviation, largest |z|), and for ET/ALOHA
+the same split into low (ρ < 0.3) and high (ρ >= 0.6) load with the relative excess over the formula.
 """
 
 from __future__ import annotations
@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.summary:
         print_summary(rows)
         return
-    print("| N | ρ | scheme | simulated ± s.e. | formula | z | exact on the step grid | z | loss rate | p (Lemma 3) | p on the grid |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | ρ | scheme | simulated ± s.e. | formula | z | exact | z | loss rate | p (Lemma 3) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for n in args.n_agents:
         for rho in args.rho:
             for scheme in ("TT/TDMA", "ET/ALOHA", "ET/Bernoulli(p_PA)"):
@@ -77,8 +77,8 @@ def main(argv: list[str] | None = None) -> None:
                     f"| {n} | {float(row['rho']):.3g} | {scheme} "
                     f"| {float(row['normalized_cost']):.4g} ± {float(row['stderr']):.2g} "
                     f"| {_fmt(row['theory'])} | {_fmt(row['z_theory'], 2)} "
-                    f"| {_fmt(row['theory_discrete'])} | {_fmt(row['z_theory_discrete'], 2)} "
-                    f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} | {_fmt(row['p_discrete'], 3)} |"
+                    f"| {_fmt(row.get('theory_exact', ''))} | {_fmt(row.get('z_theory_exact', ''), 2)} "
+                    f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} |"
                 )
 
 
@@ -100,17 +100,22 @@ def print_summary(rows: list[dict[str, str]]) -> None:
     for scheme in ("TT/TDMA", "ET/ALOHA", "ET/Bernoulli(p_PA)"):
         rs = [r for r in rows if r["scheme"] == scheme]
         print(f"{scheme}: vs formula: {_stats(z(rs, 'z_theory'))}")
+        if any(r.get("z_theory_exact") not in ("", None) for r in rs):
+            print(f"{scheme}: vs exact: {_stats(z(rs, 'z_theory_exact'))}")
         if scheme != "TT/TDMA":
             print(f"{scheme}: vs step grid: {_stats(z(rs, 'z_theory_discrete'))}")
         if scheme == "ET/ALOHA":
             for band, keep in (("rho < 0.3", lambda x: x < 0.3), ("rho >= 0.6", lambda x: x >= 0.6)):
                 sel = [r for r in rs if keep(float(r["rho"]))]
                 excess = [float(r["normalized_cost"]) / float(r["theory"]) - 1 for r in sel]
-                loss = [abs(float(r["loss_rate"]) - float(r["p_discrete"])) for r in sel if r.get("p_discrete")]
-                print(f"  {band}: vs formula: {_stats(z(sel, 'z_theory'))}; vs step grid: "
+                # the loss probability the run should show: Lemma 3's (continuous time) or its step-grid value
+                expected = ["p_discrete" if r.get("time_model") == "grid" else "p_theory" for r in sel]
+                loss = [abs(float(r["loss_rate"]) - float(r[key])) for r, key in zip(sel, expected) if r.get(key)]
+                print(f"  {band}: vs formula: {_stats(z(sel, 'z_theory'))}; vs exact: "
+                      f"{_stats(z(sel, 'z_theory_exact'))}; vs step grid: "
                       f"{_stats(z(sel, 'z_theory_discrete'))}; excess over the formula "
                       f"{100 * min(excess):+.1f} % to {100 * max(excess):+.1f} %; "
-                      f"largest |loss rate − p on the grid| {max(loss):.4f}")
+                      f"largest |loss rate − its p| {max(loss):.4f}")
 
 
 if __name__ == "__main__":

@@ -14,13 +14,16 @@ Timings and precision of the default run: ``docs/reproduction.md``.
 What is computed:
 
 * analytic curves (:mod:`cnet_env.theory`, no Monte Carlo): Theorem 3 (TT/TDMA, 1/(2ρ) + 1, the same for
-  every N) and Theorem 4 (ET/pure ALOHA) for N ∈ {2, 3, 6, 12, 72};
+  every N), Theorem 4 (ET/pure ALOHA) and ET's exact cost on pure ALOHA (dashed; without Lemma 2's
+  independence assumption, :func:`cnet_env.theory.et_aloha_cost_exact`) for N ∈ {2, 3, 6, 12, 72};
 * simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
   Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
   (:func:`cnet_env.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.sweeps.run_point` runs
-  :func:`cnet_env.evaluation.evaluate`). By default each ET point is the limit dt → 0 (Richardson over three
-  grids, ``docs/continuous-time.md``) and its CI covers the estimated discretisation error too; TT's events
-  fall on the grid, so its grid answer is exact.
+  :func:`cnet_env.evaluation.evaluate`). By default every point is the paper's continuous-time system: each ET
+  point is simulated event by event (exact gaps, the channel on continuous start times, no grid:
+  :mod:`cnet_env.continuous`, ``docs/continuous-time.md``); TT's events fall on the grid, so its grid answer
+  is exact. (ET-CS and slotted ALOHA, with ``--slotted``, are extrapolated to dt → 0 from three grids, their
+  CIs covering the estimated discretisation error too.)
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.estimators`: sign symmetrisation for every scheme,
@@ -83,6 +86,9 @@ _STEP_OVERHEAD_S = 210e-6
 _PER_COPY_S = 0.16e-6
 _PER_AGENT_S = 0.031e-6
 _TT_FACTOR = 0.75
+#: CPU seconds per copy and gap of an event-by-event run (cnet_env.continuous; 110–150 ns measured on the same
+#: machine, N = 2…72)
+_PER_GAP_S = 0.15e-6
 #: cap of one point's first run, as a share of the whole budget
 _FIRST_RUN_CAP_SHARE = 0.04
 #: most copies of an ET run (see the module docstring)
@@ -238,6 +244,14 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
             for label, policy, mac in SCHEMES + (SLOTTED_SCHEMES if args.slotted else ()):
                 point = build_point(policy, mac, n, float(rho), steps_per_event=steps_per_event,
                                     tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=args.grid)
+                if is_event(point):
+                    r = et_copies(n)
+                    gaps = max(4096, int(seconds_each / (r * _PER_GAP_S)))
+                    tasks.append(
+                        Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
+                             r, event_max_steps(point, gaps), steps_per_event, seconds_each, args.grid)
+                    )
+                    continue
                 warmup, chunk = run_schedule(point)
                 # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
                 grids = n_grids(point)
@@ -256,6 +270,19 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
     return tasks
 
 
+def is_event(point: Any) -> bool:
+    """Whether the point's answer is simulated event by event (:mod:`cnet_env.continuous`)."""
+    from cnet_env.evaluation import continuous_mode
+
+    return not point.grid and continuous_mode(point.make_policy(), point.config) == "event"
+
+
+def event_max_steps(point: Any, gaps: float) -> int:
+    """``max_steps`` that caps an event-by-event run of ``point`` at about ``gaps`` gaps per copy (the cap is on
+    simulated time, ``max_steps·dt``; a gap lasts E[T_ET] = τ/ρ on average)."""
+    return max(1, int(math.ceil(gaps * point.mean_interevent_design / point.config.dt)))
+
+
 def n_grids(point: Any) -> int:
     """Grids a point's answer runs on: 3 for an extrapolated continuous-time answer, else 1."""
     from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
@@ -267,6 +294,8 @@ def n_grids(point: Any) -> int:
 def modelled_seconds(record: dict[str, Any]) -> float:
     """Modelled seconds of a finished run (warm-up included, every grid of an extrapolated answer counted as
     the finest one: an upper bound)."""
+    if record.get("time_model") == "event":
+        return record["events"] * record["n_copies"] * _PER_GAP_S
     steps = record["steps"] + record["warmup_steps"]
     grids = 3 if record.get("time_model") == "extrapolated" else 1
     return grids * steps * step_seconds(record["n_copies"], record["n_agents"], record["policy"])
@@ -292,6 +321,9 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         if record["target_reached"] or not math.isfinite(rel):
             continue
         room = math.sqrt(max(target_rel_stderr**2 - disc**2, 0.25 * target_rel_stderr**2))
+        if record.get("time_model") == "event":  # work in copy-gaps, no warm-up, no chunks
+            todo.append((task, rel * target_rel_stderr / room, record["events"] * record["n_copies"], 0, 0, 0))
+            continue
         chunk = max(1, record["chunk_steps"])
         grids = 3 if record.get("time_model") == "extrapolated" else 1
         todo.append((task, rel * target_rel_stderr / room, record["steps"] * record["n_copies"],
@@ -306,6 +338,12 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
             return None
         # 15 % more than the first run's variance estimate asks for: that estimate is itself noisy
         extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
+        if grids == 0:  # event by event: the same copies, max_steps as a cap on simulated time
+            from cnet_env.sweeps import build_point
+
+            r = task.n_copies
+            point = build_point(task.policy, task.mac, task.n_agents, task.rho, tdma_load_rtol=FIG1_TDMA_LOAD_RTOL)
+            return r, event_max_steps(point, extra / r), extra * _PER_GAP_S
         r, steps, seconds = cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
         return r, steps, seconds * grids
 
@@ -446,11 +484,12 @@ def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_re
     for key in ("wall_time", "planned_seconds", "cpu_time"):
         record[key] = first[key] + second[key]
     # the two runs may differ in copies: keep both sizes
-    record["n_copies_2"], record["steps_2"], record["warmup_steps_2"] = (
-        second["n_copies"], second["steps"], second["warmup_steps"])
+    record["n_copies_2"], record["steps_2"], record["warmup_steps_2"], record["events_2"] = (
+        second["n_copies"], second["steps"], second["warmup_steps"], second.get("events", 0))
     record["target_reached"] = bool(stderr <= target_rel_stderr * mean)
-    for key, ref in (("z_theory", "theory"), ("z_theory_discrete", "theory_discrete")):
-        record[key] = (mean - record[ref]) / stderr if record[ref] is not None and stderr > 0 else None
+    for key, ref in (("z_theory", "theory"), ("z_theory_discrete", "theory_discrete"),
+                     ("z_theory_exact", "theory_exact")):
+        record[key] = (mean - record[ref]) / stderr if record.get(ref) is not None and stderr > 0 else None
     return record
 
 
@@ -458,14 +497,16 @@ def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_re
 # output
 # ---------------------------------------------------------------------------------------------------------------
 def analytic_curves(n_agents_list: Sequence[int], slotted: bool = False) -> dict[str, np.ndarray]:
-    """Theorem 3 and Theorem 4 on a dense log grid of ρ in [0.01, 1]; with ``slotted`` also the slotted-ALOHA
-    analogue of Theorem 4 (the paper's method) and its exact form."""
+    """Theorem 3, Theorem 4 and ET's exact cost on pure ALOHA (:func:`cnet_env.theory.et_aloha_cost_exact`) on a
+    dense log grid of ρ in [0.01, 1]; with ``slotted`` also the slotted-ALOHA analogue of Theorem 4 (the paper's
+    method) and its exact form."""
     from cnet_env import theory
 
     rho = np.geomspace(0.01, 1.0, 200)
     curves = {"rho": rho, "TT/TDMA (Thm 3)": np.asarray(theory.tt_tdma_cost(rho))}
     for n in n_agents_list:
         curves[f"ET/PA N={n} (Thm 4)"] = np.asarray(theory.et_aloha_cost(rho, n))
+        curves[f"ET/PA N={n} (exact)"] = np.asarray(theory.et_aloha_cost_exact(rho, n))
         if slotted:
             curves[f"ET/SA N={n} (paper's method)"] = np.asarray(theory.et_slotted_aloha_cost(rho, n))
             curves[f"ET/SA N={n} (exact)"] = np.asarray(theory.et_slotted_aloha_cost_exact(rho, n))
@@ -499,7 +540,7 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
     fig, axes = plt.subplots(1, 3 if slotted else 2, figsize=(18 if slotted else 12, 5), sharey=True)
     rho = curves["rho"]
     panels = [
-        (axes[0], ("ET/ALOHA",), "(a) TT/TDMA vs ET/pure ALOHA (paper's Fig. 1)", "Thm 4"),
+        (axes[0], ("ET/ALOHA",), "(a) TT/TDMA vs ET/pure ALOHA (paper's Fig. 1; dashed: ET's exact cost)", "Thm 4"),
         (axes[1], ("ET/Bernoulli(p_PA)",), "(b) ET with independent loss p = p_PA(ρ) (Lemma 2's model)", "Thm 4"),
     ]
     if slotted:
@@ -510,6 +551,8 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
         for n in n_agents_list:
             if formula == "Thm 4":
                 ax.plot(rho, curves[f"ET/PA N={n} (Thm 4)"], color=colours[n], lw=1.2, label=f"ET, Thm 4, N={n}")
+                if et_schemes == ("ET/ALOHA",):
+                    ax.plot(rho, curves[f"ET/PA N={n} (exact)"], color=colours[n], lw=0.9, ls="--")
             else:
                 ax.plot(rho, curves[f"ET/SA N={n} (exact)"], color=colours[n], lw=1.2,
                         label=f"ET/SA exact, N={n}")

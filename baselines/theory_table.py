@@ -2,7 +2,8 @@
 
 ``python -m baselines.theory_table`` prints, for N in {2, 3, 6, 12, 72}: E[T_ET | Δ=1], the ideal ET cost
 J̄̄_ET(Δ=1) per pair and normalised as in Theorem 4, P(T_ET > E[T_ET]) and p_PA(ρ=1) (the paper's text claims
-1/2 and 3/4), and the load from which ET on pure ALOHA costs more than TT on TDMA; then N0 of the paper's
+1/2 and 3/4), and the load from which ET on pure ALOHA costs more than TT on TDMA (by Theorem 4, and by ET's
+exact cost, :func:`cnet_env.theory.et_aloha_cost_exact`); then N0 of the paper's
 Lemma 4 (Meister et al. 2022, Theorem 2).
 """
 
@@ -33,13 +34,14 @@ def main(argv: list[str] | None = None) -> None:
     if not args.n_agents or any(n < 2 for n in args.n_agents):
         cli.error(PROG, f"--n-agents must be one or more integers >= 2, got {list(args.n_agents)}")
     print("| N | E[T_ET \\| Δ=1] | J̄̄_ET(Δ=1)/(N(N−1)) | J̄̄_ET/(N(N−1)E[T_ET]) | P(T_ET > E[T_ET]) | p_PA(ρ=1) "
-          "| ET/ALOHA worse than TT/TDMA from ρ = |")
-    print("|---|---|---|---|---|---|---|")
+          "| ET/ALOHA worse than TT/TDMA from ρ = (Theorem 4) | (exact) |")
+    print("|---|---|---|---|---|---|---|---|")
     for n in args.n_agents:
         print(
             f"| {n} | {theory.et_interevent_mean(n):.9f} | {theory.et_ideal_cost_per_pair(n):.9f} "
             f"| {theory.et_ideal_cost_normalized(n):.9f} | {theory.et_interevent_prob_above_mean(n):.6f} "
-            f"| {float(theory.aloha_loss_prob(1.0, n)):.6f} | {theory.et_aloha_tt_crossover_load(n):.4f} |"
+            f"| {float(theory.aloha_loss_prob(1.0, n)):.6f} | {theory.et_aloha_tt_crossover_load(n):.4f} "
+            f"| {theory.et_aloha_tt_crossover_load_exact(n):.4f} |"
         )
     n0 = theory.et_loses_to_tt_from()
     print(

@@ -24,12 +24,22 @@ import tyro
 
 from cnet_env import cli
 
-from benchmarks import batched_core, graphs, pettingzoo_face, reproduction, scaling, training, variance
+from benchmarks import (
+    batched_core,
+    continuous_time,
+    graphs,
+    pettingzoo_face,
+    reproduction,
+    scaling,
+    training,
+    variance,
+)
 from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
 
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {
-    module.NAME: module for module in (pettingzoo_face, batched_core, graphs, scaling, training, variance, reproduction)
+    module.NAME: module
+    for module in (pettingzoo_face, batched_core, graphs, scaling, training, variance, continuous_time, reproduction)
 }
 DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
 PROG = "python -m benchmarks"

@@ -3,7 +3,8 @@
 Runs one system (default: ET on pure ALOHA, N = 12, ρ = 0.7, τ = 1, the continuous Δ) on grids q = τ/dt in
 ``--q`` with :func:`cnet_env.evaluation.evaluate` (``grid=True``, the variance-reduced estimator) and prints
 each grid answer, the successive differences, and the first- and second-order extrapolations from every three
-consecutive grids. ``docs/continuous-time.md`` quotes its output::
+consecutive grids, then the limit itself simulated event by event (no grid) and the exact formula.
+``docs/continuous-time.md`` quotes its output::
 
     python -m benchmarks.grid_convergence                      # about 2 minutes on 2 cores
     python -m benchmarks.grid_convergence --n-agents 6 --rho 0.8 --q 12 24 48 96
@@ -18,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from cnet_env import theory
 from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import RICHARDSON_1, RICHARDSON_2, evaluate
 from cnet_env.policies import EventTriggered, et_delta_for_load
@@ -58,6 +60,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         j = np.array([values[fine], values[mid], values[coarse]])
         print(f"from q = {fine}, {mid}, {coarse}: first-order {RICHARDSON_1 @ j:.4f}, second-order {RICHARDSON_2 @ j:.4f}")
+    # the limit itself: the continuous-time system event by event (evaluate's default for ET on these channels)
+    config = ConsensusConfig(n_agents=args.n_agents, mac=args.mac, tau=1.0, dt=1.0 / max(args.q),
+                             loss_prob=float(theory.aloha_loss_prob(args.rho, args.n_agents)))
+    event = evaluate(EventTriggered(delta), config, n_copies=args.n_copies, seed=args.seed,
+                     target_rel_stderr=args.rel_stderr, max_steps=10**9)
+    exact = (theory.et_aloha_cost_exact(args.rho, args.n_agents) if args.mac == "aloha" else
+             theory.et_cost_normalized(args.rho, args.n_agents, config.loss_prob if args.mac == "bernoulli" else 0))
+    print(f"event by event (no grid, {event.time_model}): {event.normalized_cost:.4f} +- {event.stderr:.4f}; "
+          f"exact formula {float(exact):.4f}")
     return 0
 
 

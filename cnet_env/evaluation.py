@@ -20,6 +20,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from cnet_env import continuous
 from cnet_env.channels import CHANNELS, channel_class
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import COUNTER_KEYS, ConsensusCore
@@ -159,8 +160,12 @@ class EvaluationResult:
     """Estimated error left by the extrapolation to dt → 0 (0 for a grid answer, and where the grid is exact)."""
     time_model: str = "grid"
     """``"grid"``: the system on its decision grid (a learned policy, or ``grid=True``); ``"exact"``: a rule whose
-    events all fall on the grid, so the grid answer is the continuous-time one; ``"extrapolated"``: the limit
+    events all fall on the grid, so the grid answer is the continuous-time one; ``"event"``: the continuous-time
+    system simulated event by event, no grid (:mod:`cnet_env.continuous`); ``"extrapolated"``: the limit
     dt → 0 from three grids (:func:`extrapolate_levels`)."""
+    events: int = 0
+    """Gaps between transmission starts measured per copy by an ``"event"`` answer (0 otherwise; ``steps`` is 0
+    there)."""
     levels: list[dict[str, Any]] = field(default_factory=list)
     """The grid answers behind an extrapolated one: ``dt``, ``normalized_cost``, ``stderr``, ``load``,
     ``steps`` per level, finest first."""
@@ -185,6 +190,12 @@ def evaluate(
       (:func:`evaluate_on_grid`); ``discretization_error`` is 0 by definition.
     * A rule whose every event falls on the grid (``time_model == "exact"``, e.g. time-triggered sending on a
       channel without random backoff): the grid answer *is* the continuous-time one.
+    * The threshold trigger (``time_model == "event"``: :class:`cnet_env.policies.EventTriggered`) on ``aloha``,
+      ``bernoulli`` or ``ideal`` on the complete graph: the continuous-time system simulated event by event
+      (:func:`cnet_env.continuous.simulate`: exact gaps, the channel on continuous start times, the state
+      between events integrated given them); ``config.dt`` plays no part. ``max_steps`` caps the simulated
+      time per copy at ``max_steps·dt``; ``discretization_error`` is the bound on the tables' interpolation
+      error (:data:`cnet_env.continuous.TABLE_RTOL`).
     * Otherwise (``time_model == "extrapolate"``: ET, ET-CS, random sending; or any rule on a channel whose own
       timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
       extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
@@ -199,6 +210,8 @@ def evaluate(
     """
     _check_policy(policy)
     mode = "grid" if grid else continuous_mode(policy, config)
+    if mode == "event":
+        return _evaluate_event(policy, config, **kwargs)
     if mode != "extrapolated":
         result = evaluate_on_grid(policy, config, **kwargs)
         result.time_model = mode
@@ -216,13 +229,17 @@ def _check_policy(policy: object) -> None:
 
 
 def continuous_mode(policy: object, config: ConsensusConfig) -> str:
-    """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"`` or
-    ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"`` or
+    """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"``, ``"event"``
+    or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
-    extrapolated."""
+    extrapolated; ``"event"`` holds where :func:`cnet_env.continuous.supports` says so (the threshold trigger
+    itself, not a subclass, on a channel of :data:`cnet_env.continuous.EVENT_CHANNELS` on the complete graph),
+    and is extrapolated elsewhere."""
     declared = getattr(policy, "time_model", None)
     if declared is None:
         return "grid"
+    if declared == "event":
+        return "event" if continuous.supports(policy, config) else "extrapolated"
     if declared == "exact" and not channel_class(config.mac).grid_timing:
         return "exact"
     return "extrapolated"
@@ -351,6 +368,84 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
     )
 
 
+def _evaluate_event(
+    policy: BatchedPolicy,
+    config: ConsensusConfig,
+    *,
+    n_copies: int = 128,
+    seed: SeedLike = 0,
+    target_rel_stderr: float = 0.005,
+    max_steps: int = 1_000_000,
+    progress: bool | Callable[[int], None] | None = None,
+    variance_reduction: str = "auto",
+    schedule: ScheduleHint | None = None,
+    **grid_only: Any,
+) -> EvaluationResult:
+    """:func:`evaluate`'s continuous-time answer by :func:`cnet_env.continuous.simulate` (``progress`` and
+    ``schedule`` concern grid runs and are not needed: such a run takes well under a second)."""
+    for key, value in grid_only.items():
+        if value is not None:
+            raise ValueError(f"{key} is a grid setting: pass it with grid=True (the event-by-event answer has no "
+                             "steps)")
+    if variance_reduction != "auto":
+        raise ValueError(
+            f"variance_reduction={variance_reduction!r} chooses a grid estimator; the event-by-event answer has "
+            "its own (cnet_env.continuous): pass grid=True to average a grid run that way")
+    _check_run(config, n_copies, max_steps, target_rel_stderr)
+    run = continuous.simulate(
+        config.n_agents, float(policy.delta), config.tau, config.mac,  # type: ignore[attr-defined]
+        loss_prob=config.loss_prob, n_copies=int(n_copies),
+        rng=np.random.default_rng(seed_sequence(seed)), target_rel_stderr=target_rel_stderr,
+        max_time=max_steps * config.dt,
+    )
+    table = continuous.TABLE_RTOL * run.normalized_cost
+    total = math.hypot(run.stderr, table)
+    if not total <= target_rel_stderr * run.normalized_cost:
+        warnings.warn(
+            f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} "
+            f"max_steps·dt = {max_steps * config.dt:g} of simulated time per copy (reached "
+            f"{total / run.normalized_cost:.3g}, load {run.load:.3g}); raise max_steps or n_copies, or accept "
+            "the larger error",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    norm = cost_normalization(config)
+    return EvaluationResult(
+        normalized_cost=run.normalized_cost,
+        stderr=total,
+        estimator="event",
+        normalized_cost_plain=run.normalized_cost,
+        stderr_plain=run.stderr,
+        cost=run.normalized_cost * norm,
+        load=run.load,
+        attempt_load=run.load,
+        loss_rate=run.loss_rate,
+        collision_rate=run.loss_rate if config.mac == "aloha" else 0.0,
+        n_copies=run.n_copies,
+        steps=0,
+        sim_time=run.sim_time,
+        wall_time=run.wall_time,
+        stderr_statistical=run.stderr,
+        discretization_error=table,
+        time_model="event",
+        events=run.gaps,
+    )
+
+
+def _check_run(config: ConsensusConfig, n_copies: Any, max_steps: Any, target_rel_stderr: Any) -> None:
+    """The argument checks every evaluation shares (errors name the parameter and its range)."""
+    if not isinstance(config, ConsensusConfig):
+        raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
+    if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)):
+        raise TypeError(f"n_copies must be an int, got {type(n_copies).__name__}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    if n_copies < 2:
+        raise ValueError(f"n_copies must be >= 2 to estimate a standard error, got {n_copies}")
+    if not target_rel_stderr > 0:
+        raise ValueError(f"target_rel_stderr must be > 0, got {target_rel_stderr}")
+
+
 def evaluate_on_grid(
     policy: BatchedPolicy,
     config: ConsensusConfig,
@@ -391,16 +486,7 @@ def evaluate_on_grid(
     :return: the evaluation result
     """
     _check_policy(policy)
-    if not isinstance(config, ConsensusConfig):
-        raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
-    if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)):
-        raise TypeError(f"n_copies must be an int, got {type(n_copies).__name__}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-    if n_copies < 2:
-        raise ValueError(f"n_copies must be >= 2 to estimate a standard error, got {n_copies}")
-    if not target_rel_stderr > 0:
-        raise ValueError(f"target_rel_stderr must be > 0, got {target_rel_stderr}")
+    _check_run(config, n_copies, max_steps, target_rel_stderr)
     estimator = choose_estimator(policy, config, variance_reduction)
     started_at = time.perf_counter()
     sim_seed, policy_seed = seed_sequence(seed).spawn(2)

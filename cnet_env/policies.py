@@ -209,8 +209,10 @@ class BaselinePolicy:
     #: whether the rule keeps memory per copy (then ``predict`` needs whole copies, not single agent rows)
     stateful: bool = False
     #: what the rule means in continuous time (:func:`cnet_env.evaluation.evaluate`): ``"exact"``, its events
-    #: all fall on the decision grid (so the grid answer is the continuous one); ``"extrapolate"``, its
-    #: parameters are times and its answer on a grid converges as dt → 0; ``None``, defined on its grid only
+    #: all fall on the decision grid (so the grid answer is the continuous one); ``"event"``, the threshold
+    #: trigger, simulated event by event where :func:`cnet_env.continuous.supports` allows (else extrapolated);
+    #: ``"extrapolate"``, its parameters are times and its answer on a grid converges as dt → 0; ``None``,
+    #: defined on its grid only
     time_model: str | None = None
 
     def __init__(self) -> None:
@@ -406,7 +408,10 @@ class EventTriggered(BaselinePolicy):
 
     # |e_i| and the bridge's exit probability from (−Δ, Δ) are even in the path; every start restarts all e
     estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
-    time_model = "extrapolate"  # the trigger fires at the end of the step holding the crossing: O(dt) late
+    # in continuous time its gaps are i.i.d. exits of N Brownian motions: simulated event by event where the channel
+    # allows (cnet_env.continuous); elsewhere extrapolated (on a grid it fires at the end of the step holding the
+    # crossing: O(dt) late)
+    time_model = "event"
 
     def __init__(self, delta: float, bridge_correction: bool = True, one_sender_per_step: bool = True) -> None:
         super().__init__()
@@ -534,6 +539,7 @@ class EventTriggeredCarrierSense(EventTriggered):
     stateful = True
     # |e_i| as in ET, but it waits on the channel state: no renewal at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
+    time_model = "extrapolate"  # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
 
     def __init__(
         self,

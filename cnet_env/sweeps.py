@@ -163,13 +163,18 @@ class Point:
     """Lemma 3's p_PA(ρ) where it applies (ET on ``aloha``/``bernoulli``)."""
     theory_discrete: float | None = None
     """Exact prediction for the bridge-corrected trigger at this dt (ET only, see the module docstring)."""
+    theory_exact: float | None = None
+    """The model's exact continuous-time cost at ``rho_design`` where one is known: Theorem 3 (TT/TDMA), Theorem
+    4's structure (ET on ``bernoulli``/``ideal``, where Lemma 2 holds), :func:`cnet_env.theory.et_aloha_cost_exact`
+    (ET on pure ALOHA, where it does not) and :func:`cnet_env.theory.et_slotted_aloha_cost_exact`."""
     p_discrete: float | None = None
     """Exact loss probability at this dt (ET on ``aloha``: Lemma 3 on the step grid; ``bernoulli``: p)."""
     mean_interevent_design: float | None = None
     """Designed mean inter-event time (ET: E[T_d] at this dt, or E[T_ET] in continuous time; TT: the period)."""
     grid: bool = False
     """Whether the point is the system on its grid (parameters designed for the discrete trigger) or the paper's
-    continuous-time system (parameters from the continuous formulas; :func:`run_point` extrapolates dt → 0)."""
+    continuous-time system (parameters from the continuous formulas; :func:`run_point` answers for it: event by
+    event for ET on aloha, bernoulli and ideal, else by extrapolation to dt → 0)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -226,7 +231,7 @@ def build_point(
     :param tdma_load_rtol: TT on TDMA: accept m/k this close to ρ (relative) to get fewer steps per slot
     :param grid: the system on its grid: Δ designed so that the *discrete* trigger gives load ρ, compared with
         the step-grid formula. Default (``False``): the paper's continuous-time system: Δ from the continuous
-        E[T_ET], τ/dt a multiple of 4 (so that dt, 2dt, 4dt all carry τ: :func:`run_point` extrapolates to
+        E[T_ET], τ/dt a multiple of 4 (so that dt, 2dt, 4dt all carry τ where :func:`run_point` extrapolates to
         dt → 0), compared with the paper's theorems directly; the step-grid formula stays as a diagnostic
     :return: the point
     """
@@ -272,6 +277,7 @@ def build_point(
             params={"slot": config.slot, "period": config.slot},
             theory=float(theory.tt_tdma_cost(rho_design)),
             theory_name="Theorem 3",
+            theory_exact=float(theory.tt_tdma_cost(rho_design)),
             p_theory=0.0,
             mean_interevent_design=config.slot,
         )
@@ -366,10 +372,12 @@ def build_point(
     theory_name: str | None = None
     p_theory: float | None = None
     theory_discrete: float | None = None
+    theory_exact: float | None = None
     p_discrete: float | None = None
     # the paper's formula for ET follows from how the channel loses packets
     if channel.loss_model == "overlap":
         theory_value, theory_name = float(theory.et_aloha_cost(rho_design, n_agents)), "Theorem 4"
+        theory_exact = float(theory.et_aloha_cost_exact(rho_design, n_agents))
         p_theory = float(theory.aloha_loss_prob(rho_design, n_agents))
         if bridge_correction:
             p_discrete = et_discrete_aloha_loss_prob(n_agents, delta, dt, config.tau_steps)
@@ -377,6 +385,7 @@ def build_point(
     elif channel.loss_model in ("independent", "none"):
         theory_value = float(theory.et_cost_normalized(rho_design, n_agents, channel_loss))
         theory_name = "Theorem 4 structure (Lemma 2, given p)"
+        theory_exact = theory_value
         p_theory = p_pa if independent else None
         if bridge_correction:
             p_discrete = channel_loss
@@ -390,6 +399,7 @@ def build_point(
         p_theory = float(theory.slotted_aloha_loss_prob(rho_c, n_agents))
         # without Lemma 2's independence of a loss and its own gap's noise: exact for the model, at every dt
         theory_discrete = float(theory.et_slotted_aloha_cost_exact(rho_c, n_agents))
+        theory_exact = theory_discrete
         p_discrete = float(theory.slotted_aloha_packet_loss_prob(rho_c, n_agents))
     return Point(
         grid=grid,
@@ -403,6 +413,7 @@ def build_point(
         theory_name=theory_name,
         p_theory=p_theory,
         theory_discrete=theory_discrete,
+        theory_exact=theory_exact,
         p_discrete=p_discrete,
         mean_interevent_design=mean_d,
     )
@@ -509,6 +520,10 @@ def run_point(
         "z_theory_discrete": (result.normalized_cost - point.theory_discrete) / result.stderr
         if point.theory_discrete is not None and result.stderr > 0
         else None,
+        "theory_exact": point.theory_exact,
+        "z_theory_exact": (result.normalized_cost - point.theory_exact) / result.stderr
+        if point.theory_exact is not None and result.stderr > 0
+        else None,
         "load": result.load,
         "attempt_load": result.attempt_load,
         "loss_rate": result.loss_rate,
@@ -529,7 +544,8 @@ def run_point(
         "mean_interevent_design": point.mean_interevent_design,
         "n_copies": result.n_copies,
         "steps": result.steps,
-        "warmup_steps": warmup,
+        "events": result.events,
+        "warmup_steps": 0 if result.time_model == "event" else warmup,
         "sim_time": result.sim_time,
         "target_rel_stderr": target_rel_stderr,
         "target_reached": bool(result.stderr <= target_rel_stderr * result.normalized_cost),

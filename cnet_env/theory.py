@@ -54,6 +54,8 @@ __all__ = [
     "tt_cost_normalized",
     "et_cost_normalized",
     "et_aloha_cost",
+    "et_aloha_cost_exact",
+    "et_aloha_tt_crossover_load_exact",
     "et_aloha_tt_crossover_load",
     "cost_with_delay",
     "cost_with_loss_and_delay",
@@ -688,6 +690,61 @@ def et_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     return _out(et_ideal_cost_normalized(n) / r + odds / r + 1.0, scalar)
 
 
+def _et_aloha_exact_unit(rho: float, n: int) -> float:
+    """:func:`et_aloha_cost_exact` for one ``rho`` (Delta = 1; see there)."""
+    mean = _et_mean_unit(n)
+    tau = rho * mean
+    s = _surv_unit_scalar(tau)
+    p_long = s**n  # P(T >= tau): the gap leaves the packets on both of its sides alone
+    if p_long <= 0.0:
+        return math.inf
+    edges = sorted({0.0, min(tau, _U_SWITCH), tau, *[tau * 2.0**-k for k in range(1, 12)]})
+    capped = sum(  # E[min(T, tau)]
+        integrate.quad(lambda u: _surv_unit_scalar(u) ** n, lo, hi, epsabs=1e-17, epsrel=1e-13, limit=200)[0]
+        for lo, hi in zip(edges[:-1], edges[1:])
+    )
+    gap_short = capped - tau * p_long  # E[T; T < tau]
+    piece_short = capped - _m2_unit_scalar(tau) * s ** (n - 1)  # E[e_1(T)^2; T < tau] (optional stopping)
+    return (
+        et_ideal_cost_normalized(n) / rho
+        + 1.0
+        + (gap_short + piece_short) / (p_long * tau)
+        + (1.0 - p_long) / (p_long * p_long * rho)
+    )
+
+
+def et_aloha_cost_exact(rho: ArrayLike, n_agents: int) -> FloatOrArray:
+    """Normalised cost of ET on pure ALOHA without Lemma 2's independence assumption (exact for the model).
+
+    Theorem 4 (:func:`et_aloha_cost`) charges every loss independently of the timing (Lemma 2). On pure ALOHA a
+    packet is lost exactly when the gap before or after its start is shorter than τ, so losses come in runs;
+    this formula keeps that. With the gaps ``T_k`` i.i.d. (every start restarts all e; Assumption 4), ``c_k =
+    1{T_k >= tau}``, ``p = P(T >= tau) = S(tau)^N``, packet ``j`` is delivered iff ``c_{j-1} c_j = 1``. Agent 1's
+    noise piece of gap ``k`` stays in the disagreement from the gap's end until the arrival of the first
+    delivered packet started at or after that end; that wait ``D_k`` depends on gap ``k`` only through ``c_k``
+    (a two-state chain over the following gaps: ``V_1 = E[T; T < tau]/p + (1 - p) E[T]/p^2``,
+    ``V_0 = V_1 + E[T]/p``, ``E[D | c] = V_c + tau``). Sign symmetry removes the cross terms, and renewal–reward
+    over the gaps gives (derivation: docs/theory-notes.md, "ET on pure ALOHA, exactly")
+
+    ``J~_ET,PA,exact = J̄̄_ET(1)/(N (N-1) E[T_ET|1]) / rho + 1 + (E[T; T<tau] + E[e_1(T)^2; T<tau])/(p tau)
+    + (1 - p)/(p^2 rho)``
+
+    with ``E[e_1(T)^2; T < tau] = E[min(T, tau)] - m2(tau) S(tau)^(N-1)`` (optional stopping of ``e_1^2 - t``
+    at ``min(T, tau)``) and ``E[T; T < tau] = E[min(T, tau)] - tau p``; ``E[min(T, tau)] = int_0^tau S^N`` by
+    Gauss–Kronrod quadrature. Theorem 4 is the same expression with the third term replaced by
+    ``(1 - p)/(p rho)``, i.e. every short gap charged the mean gap E[T]. Assumptions: the model's only
+    (continuous trigger, Assumption 4, i.i.d. standard BMs, ``x^T L x`` of the complete graph).
+
+    :param rho: nominal load ``tau / E[T_ET]`` in ``(0, inf)`` (float or array).
+    :param n_agents: number of agents ``N >= 1``.
+    :return: the normalised cost (``inf`` where ``P(T >= tau)`` underflows).
+    """
+    n = _n_agents(n_agents)
+    arr, scalar = _real(rho, "rho", 0.0, math.inf, True, True)
+    res = np.array([_et_aloha_exact_unit(float(r), n) for r in arr.reshape(-1)]).reshape(arr.shape)
+    return _out(res, scalar)
+
+
 def et_aloha_tt_crossover_load(n_agents: int) -> float:
     """Smallest load ``rho*`` from which ``J~_ET,PA(rho) >= J~_TT,TDMA(rho)`` (Theorems 3 and 4 compared).
 
@@ -706,6 +763,32 @@ def et_aloha_tt_crossover_load(n_agents: int) -> float:
         return 0.0
     # 1/s^2 - 1 = 1/2 - c  <=>  p = 1 - 1/(3/2 - c)
     return aloha_load_for_loss_prob(1.0 - 1.0 / (1.5 - c), n)
+
+
+def et_aloha_tt_crossover_load_exact(n_agents: int) -> float:
+    """Smallest load from which ET's exact cost on pure ALOHA (:func:`et_aloha_cost_exact`) is at least TT/TDMA's
+    (Theorem 3, exact): :func:`et_aloha_tt_crossover_load` without Lemma 2's independence assumption.
+
+    The difference exact − Theorem 3 is scanned on a log grid of ρ in [1e-3, 1] for its first sign change, which
+    Brent's method then refines. Returns ``0.0`` if ET is already worse at ρ = 1e-3 and ``inf`` if it is better
+    up to ρ = 1 (TT/TDMA is not defined beyond).
+
+    :param n_agents: number of agents ``N >= 1``.
+    :return: the crossover load.
+    """
+    n = _n_agents(n_agents)
+
+    def gap(rho: float) -> float:
+        return _et_aloha_exact_unit(rho, n) - (0.5 / rho + 1.0)
+
+    grid = np.geomspace(1e-3, 1.0, 61)
+    values = [gap(float(r)) for r in grid]
+    if values[0] >= 0.0:
+        return 0.0
+    for lo, hi, v_lo, v_hi in zip(grid[:-1], grid[1:], values[:-1], values[1:]):
+        if v_lo < 0.0 <= v_hi:
+            return float(optimize.brentq(gap, float(lo), float(hi), xtol=1e-12, rtol=1e-12))
+    return math.inf
 
 
 # ----------------------------------------------------------------------------------------------------------------

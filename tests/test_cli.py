@@ -223,7 +223,7 @@ def test_baselines_evaluate_max_steps_is_exact():
     done = subprocess.run(
         [sys.executable, "-m", "baselines.evaluate", "--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho",
          "0.2", "--steps-per-event", "1000", "--n-copies", "8", "--max-steps", "2000", "--target-rel-stderr",
-         "1e-4", "--json"], cwd=REPO, capture_output=True, text=True, timeout=120)
+         "1e-4", "--json", "--grid"], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     record = strict_json(done.stdout)
     assert record["steps"] == 2000

@@ -32,6 +32,7 @@ from baselines.reproduce import (
     step_seconds,
 )
 from cnet_env import theory
+from cnet_env.continuous import TABLE_RTOL
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -79,17 +80,24 @@ def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
     assert summary["wall_time_s"] > 0 and summary["points"] == len(rows)
 
     # every row says how it was averaged, and the plain average of the same run is there beside it
-    assert {r["estimator"] for r in rows} <= {"symmetrized", "symmetrized+controls",
+    assert {r["estimator"] for r in rows} <= {"symmetrized", "symmetrized+controls", "event",
                                               "symmetrized+controls + symmetrized", "symmetrized + symmetrized+controls"}
     assert all(float(r["stderr_plain"]) > 0 for r in rows)
-    # continuous-time answers: TT exact on its grid; the ET points extrapolated, their error covering both parts
+    # continuous-time answers: TT exact on its grid; the ET points event by event (no grid: the error left is the
+    # tables'), compared with the exact formulas too
     for row in rows:
         statistical, discretization = float(row["stderr_statistical"]), float(row["discretization_error"])
         assert float(row["stderr"]) == pytest.approx(math.hypot(statistical, discretization))
         if row["scheme"] == "TT/TDMA":
             assert row["time_model"] == "exact" and discretization == 0.0
         else:
-            assert row["time_model"] == "extrapolated" and discretization > 0.0
+            assert row["time_model"] == "event" and row["estimator"] == "event"
+            assert discretization == pytest.approx(TABLE_RTOL * float(row["normalized_cost"]))
+        exact = float(row["theory_exact"])
+        assert float(row["z_theory_exact"]) == pytest.approx((float(row["normalized_cost"]) - exact)
+                                                              / float(row["stderr"]))
+        if row["scheme"] == "ET/ALOHA":
+            assert exact == pytest.approx(theory.et_aloha_cost_exact(float(row["rho_design"]), int(row["n_agents"])))
 
     report = subprocess.run([sys.executable, "-m", "baselines.report", str(quick_run / "fig1_points.csv"),
                              "--summary"], cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -100,6 +108,7 @@ def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
     rho = np.array([float(c["rho"]) for c in curves])
     assert np.allclose([float(c["TT/TDMA (Thm 3)"]) for c in curves], 0.5 / rho + 1)
     assert np.allclose([float(c["ET/PA N=6 (Thm 4)"]) for c in curves], theory.et_aloha_cost(rho, 6))
+    assert np.allclose([float(c["ET/PA N=6 (exact)"]) for c in curves], theory.et_aloha_cost_exact(rho, 6))
 
 
 def test_planning_helpers():

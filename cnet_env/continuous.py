@@ -1,0 +1,389 @@
+"""The paper's continuous-time ET system, simulated event by event: no decision grid, no extrapolation.
+
+Where it applies (:func:`supports`): the threshold trigger |eᵢ| ≥ Δ (:class:`cnet_env.policies.EventTriggered`)
+on a channel that starts every request at once and decides a packet's fate from the start times or an
+independent coin (``aloha``, ``bernoulli``, ``ideal``), on the complete graph with the reset rule (mixing 1).
+There every start restarts all e (Assumption 4), so the gaps T_k between starts are i.i.d.: T is the first exit
+of N independent standard Brownian motions from (−Δ, Δ), P(T > t) = S(t)^N (Lemma 3's series).
+
+**What is drawn.** Per copy, the sequence of gaps, exactly: T = Δ²·u with S(u)^N = U, U uniform, i.e.
+−log S(u) = E/N with E standard exponential, inverted on a table (:class:`ExitTimeLaw`); and the channel's
+verdict on every packet: on pure ALOHA packet j is lost iff the gap before or after its start is shorter than τ
+(occupancies [s, s + τ) overlap), on ``bernoulli`` by an independent coin, on ``ideal`` never.
+
+**What is integrated exactly.** After the arrival of a packet started at s every difference xᵢ − xⱼ is the noise
+collected since s (docs/model.md), so the disagreement is a sum of noise pieces, one per agent and gap since the
+last delivered packet's start; the trigger sees |e| only, so the cross terms average out (sign symmetry,
+:mod:`cnet_env.estimators`) and the cost rate is (N − 1)·(B + |e|²), B the backlog of completed squared pieces.
+So the cost of gap k, charged to it in full, is
+
+    (N − 1)·(P_k·D_k + Q_k/6),
+
+with P_k = Σᵢ eᵢ(T_k)² the gap's piece, D_k the time from the gap's end to the arrival of the first delivered
+packet started at or after it (how long the piece stays in the backlog), and Q_k = Σᵢ eᵢ(T_k)⁴, because
+∫₀^T eᵢ² dt = eᵢ(T)⁴/6 − a martingale increment (Itô: d(e⁴) = 4e³de + 6e²dt; the increments average out over
+the i.i.d. gaps). Given T_k = t one agent sits at ±Δ and the others are Brownian motions conditioned to stay
+inside, so E[P_k | t] = Δ²·(1 + (N − 1)·m₂(u)/S(u)) and E[Q_k | t] = Δ⁴·(1 + (N − 1)·m₄(u)/S(u)) with
+m_j(u) = E[W_u^j; no exit] (killed moments of the eigen-expansion, u = t/Δ²). D_k depends on gap k only
+through its length (on ALOHA through 1{T_k ≥ τ}) and on later, independent gaps and coins, so these conditional
+means replace P_k and Q_k without bias (Rao–Blackwell): the simulation draws the event times and the channel,
+and integrates the Brownian state between events exactly given them.
+
+**The estimate.** Σ_k (P_k·D_k + Q_k/6) / (τ·N·Σ_k T_k) over the measured gaps of all copies (the time average
+over whole gaps, normalised by τN(N − 1)), its standard error from the spread of the per-copy sums (delta
+method). No warm-up: the run starts like a start, and the law of (T_k, 1{T_k ≥ τ}, D_k) is the same for every
+k ≥ 0. Every measured piece is followed to its full D_k (gaps after the measured ones are drawn until each is
+known). Nothing here depends on a step dt; the only numerical approximation is the table, whose interpolation
+error is below :data:`TABLE_RTOL` (relative; checked by the tests), reported as ``discretization_error``.
+
+The closed form this simulation can be compared with is :func:`cnet_env.theory.et_aloha_cost_exact` (pure
+ALOHA) and Theorem 4's structure with a given p (``bernoulli``, ``ideal``); the simulation uses neither.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import special
+
+from cnet_env import theory
+from cnet_env.config import ConsensusConfig
+
+#: Channels on which a packet's fate follows from the start times or an independent coin, and every request
+#: starts at once: the event-by-event simulation applies.
+EVENT_CHANNELS: tuple[str, ...] = ("aloha", "bernoulli", "ideal")
+
+#: Bound on the relative interpolation error of :class:`ExitTimeLaw`'s tables (u, m₂/S and m₄/S), which the
+#: tests check at the midpoints between knots, where a cubic Hermite interpolant is least accurate.
+TABLE_RTOL = 1e-8
+
+# the table runs over x = log(−log S(u)): from S = 1 − 1e-40 (a gap of u ≈ 0.0054 Δ²; P(T < that) < N·1e-40)
+# to S = e^−80 (P(T > that) = e^−80N)
+_X_LOW, _X_HIGH, _KNOTS = math.log(1e-40), math.log(80.0), 4096
+_GAUSS_LEGENDRE = np.polynomial.legendre.leggauss(256)
+_IMAGES = np.arange(-7, 8)
+# eigen-expansion on (−1, 1): p(u, y) = Σₙ cos(aₙ y) e^{−aₙ² u/2}, aₙ = (2n + 1)π/2, and the integrals of
+# yʲ cos(aₙ y) over (−1, 1) in closed form (by parts; sin aₙ = (−1)ⁿ, cos aₙ = 0)
+_A = (2.0 * np.arange(16) + 1.0) * math.pi / 2.0
+_SIGN = (-1.0) ** np.arange(16)
+_EIGEN_COEF = np.stack([
+    2.0 * _SIGN / _A,
+    2.0 * _SIGN * (1.0 / _A - 2.0 / _A**3),
+    2.0 * _SIGN * (1.0 / _A - 12.0 / _A**3 + 24.0 / _A**5),
+])
+
+
+def killed_moments(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(S(u), m₂(u), m₄(u))`` of a standard Brownian motion from 0 killed on leaving (−1, 1).
+
+    ``m_j(u) = E[W_u^j; no exit by u]``. For u > 1/2 the eigen-expansion (16 terms: the first omitted one is below
+    e^{−600}); for u ≤ 1/2 the method of images, p(u, y) = Σₖ (−1)ᵏ φ_u(y − 2k), |k| ≤ 7, integrated by 256-node
+    Gauss–Legendre quadrature; below u = 10⁻³ the Gaussian limits (1, u, 3u², exact to e^{−500}).
+
+    :param u: times (in units of Δ²), > 0
+    :return: the three arrays
+    """
+    u = np.asarray(u, dtype=float)
+    s, m2, m4 = np.empty_like(u), np.empty_like(u), np.empty_like(u)
+    large = u > 0.5
+    if large.any():
+        decay = np.exp(-np.multiply.outer(u[large], _A**2 / 2.0))
+        s[large], m2[large], m4[large] = _EIGEN_COEF @ decay.T
+    tiny = u < 1e-3
+    s[tiny], m2[tiny], m4[tiny] = 1.0, u[tiny], 3.0 * u[tiny] ** 2
+    middle = ~large & ~tiny
+    if middle.any():
+        y, w = _GAUSS_LEGENDRE
+        um = u[middle][:, None]
+        density = sum((-1.0) ** k * np.exp(-((y - 2.0 * k) ** 2) / (2.0 * um)) for k in _IMAGES) / np.sqrt(
+            2.0 * math.pi * um)
+        s[middle], m2[middle], m4[middle] = density @ w, (density * y**2) @ w, (density * y**4) @ w
+    return s, m2, m4
+
+
+def _neg_log_survival(u: np.ndarray) -> np.ndarray:
+    """−log S(u) with full relative precision also where S is close to 1 (small u) or tiny (large u)."""
+    u = np.asarray(u, dtype=float)
+    out = np.empty_like(u)
+    small = u <= 0.5
+    z = 1.0 / np.sqrt(2.0 * u[small])
+    k = np.arange(8.0)
+    exit_prob = 2.0 * np.tensordot((-1.0) ** k, special.erfc(np.multiply.outer(2.0 * k + 1.0, z)), axes=(0, 0))
+    out[small] = -np.log1p(-exit_prob)
+    decay = np.exp(-np.multiply.outer(u[~small], _A**2 / 2.0))
+    out[~small] = -np.log(decay @ _EIGEN_COEF[0])
+    return out
+
+
+def _hazard(u: np.ndarray) -> np.ndarray:
+    """f(u)/S(u), the exit hazard (d/du of −log S)."""
+    u = np.asarray(u, dtype=float)
+    out = np.empty_like(u)
+    small = u <= 0.5
+    out[small] = np.asarray(theory.single_exit_density(u[small])) / np.exp(-_neg_log_survival(u[small]))
+    decay = np.exp(-np.multiply.outer(u[~small], _A**2 / 2.0))
+    out[~small] = (decay @ (_SIGN * _A)) / (decay @ _EIGEN_COEF[0])
+    return out
+
+
+def exit_time_for(w: np.ndarray) -> np.ndarray:
+    """The u with −log S(u) = w (bisection to full precision, then two Newton steps)."""
+    w = np.asarray(w, dtype=float)
+    lo, hi = np.full_like(w, 1e-4), np.full_like(w, 200.0)
+    for _ in range(64):
+        mid = 0.5 * (lo + hi)
+        below = _neg_log_survival(mid) < w
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    u = 0.5 * (lo + hi)
+    for _ in range(2):
+        u = u - (_neg_log_survival(u) - w) / _hazard(u)
+    return u
+
+
+class ExitTimeLaw:
+    """Exact draws of the ET gap and the conditional moments of the state at its end (Δ = 1; scale by Δ²).
+
+    A cubic Hermite table over x = log(−log S(u)) on :data:`_KNOTS` uniform knots holds u(x), F = m₂(u)/S(u)
+    and G = m₄(u)/S(u) with their exact derivatives (du/dx = w/h(u) with w = e^x and the hazard h; by Dynkin's
+    formula m₂' = S − f and m₄' = 6m₂ − f, so F' = 1 − h + F·h and G' = 6F − h + G·h). A gap of N agents is then
+    u(log(E/N)), E standard exponential: P(T > t) = S(t)^N exactly, up to the table's error.
+    Built once per process (:func:`exit_time_law`), about 0.5 s.
+    """
+
+    def __init__(self) -> None:
+        x = np.linspace(_X_LOW, _X_HIGH, _KNOTS)
+        self.x0 = float(x[0])
+        self.step = float(x[1] - x[0])
+        w = np.exp(x)
+        u = exit_time_for(w)
+        hazard = _hazard(u)
+        s, m2, m4 = killed_moments(u)
+        f_ratio, g_ratio = m2 / s, m4 / s
+        du = w / hazard
+        self.values = np.stack([u, f_ratio, g_ratio])
+        self.slopes = np.stack([du, (1.0 - hazard + f_ratio * hazard) * du,
+                                (6.0 * f_ratio - hazard + g_ratio * hazard) * du]) * self.step
+
+    def interpolate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(u, m₂/S, m₄/S)`` at x = log(−log S(u)) (cubic Hermite)."""
+        t = (np.asarray(x, dtype=float) - self.x0) / self.step
+        i = np.clip(t.astype(np.int64), 0, self.values.shape[1] - 2)
+        s = t - i
+        s2 = s * s
+        s3 = s2 * s
+        h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, 3 * s2 - 2 * s3, s3 - s2
+        v, d = self.values, self.slopes
+        return tuple(h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1]  # type: ignore
+                     for j in range(3))
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Gaps of ``n_agents`` agents in units of Δ², with m₂/S and m₄/S at each (see the class docstring)."""
+        x = np.log(rng.standard_exponential(shape) / n_agents)
+        return self.interpolate(np.clip(x, _X_LOW, _X_HIGH))
+
+
+@functools.lru_cache(maxsize=1)
+def exit_time_law() -> ExitTimeLaw:
+    """The process's :class:`ExitTimeLaw` (built on first use)."""
+    return ExitTimeLaw()
+
+
+def supports(policy: object, config: ConsensusConfig) -> bool:
+    """Whether :func:`simulate` answers for ``policy`` on ``config`` (see the module docstring)."""
+    from cnet_env.policies import EventTriggered
+    from cnet_env.topology import CompleteGraph, make_topology
+
+    return (
+        type(policy) is EventTriggered
+        and config.mac in EVENT_CHANNELS
+        and isinstance(make_topology(config), CompleteGraph)
+        and config.mixing == 1.0
+    )
+
+
+@dataclass
+class EventRun:
+    """What :func:`simulate` measured (per-copy sums over the measured gaps)."""
+
+    normalized_cost: float
+    """J / (τN(N − 1)), all copies pooled."""
+    stderr: float
+    """Its standard error (delta method over the per-copy sums)."""
+    load: float
+    """Starts per unit time × τ."""
+    loss_rate: float
+    """Fraction of the packets that were lost."""
+    n_copies: int
+    gaps: int
+    """Measured gaps per copy."""
+    sim_time: float
+    """Simulated time per copy (mean)."""
+    target_reached: bool
+    wall_time: float
+
+
+class _Copies:
+    """Per-copy running sums of one run and the pieces still waiting for a delivery."""
+
+    def __init__(self, r: int) -> None:
+        self.cost = np.zeros(r)  # Σ P·D + Q/6 (units of Δ⁴·agents: normalised at the end)
+        self.time = np.zeros(r)
+        self.gaps = 0
+        self.packets = np.zeros(r)
+        self.lost = np.zeros(r)
+        # pieces whose packet-to-come is not known yet: Σ P and Σ P·(end − start of the next chunk)
+        self.waiting = np.zeros(r)
+        self.waiting_moment = np.zeros(r)
+        self.previous_long = np.ones(r, dtype=bool)
+        self.first_start_seen = False
+
+
+def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray,
+                  delivered_by_coin: np.ndarray | None, tau: float, mac: str, measured: bool) -> None:
+    """Advance every copy by ``gaps.shape[1]`` gaps.
+
+    :param state: the running sums (updated)
+    :param gaps: (R, M) gap lengths
+    :param piece: (R, M) E[P | gap]: the squared noise piece each gap completes
+    :param quartic: (R, M) E[Q | gap]/6: the gap's own ∫|e|² dt (in mean)
+    :param delivered_by_coin: (R, M) bool, the coin of ``bernoulli`` for the packet started at each gap's start
+    :param tau: transmission time
+    :param mac: ``aloha``, ``bernoulli`` or ``ideal``
+    :param measured: whether these gaps are counted (``False``: the drain, which only resolves waiting pieces)
+    """
+    r, m = gaps.shape
+    long = gaps >= tau
+    if mac == "aloha":
+        previous = np.concatenate([state.previous_long[:, None], long[:, :-1]], axis=1)
+        delivered = previous & long
+    elif mac == "bernoulli":
+        assert delivered_by_coin is not None
+        delivered = delivered_by_coin
+    else:
+        delivered = np.ones((r, m), dtype=bool)
+    state.previous_long = long[:, -1].copy()
+    starts = np.cumsum(gaps, axis=1) - gaps  # start of each gap, from the chunk's start
+    ends = starts + gaps
+    total = ends[:, -1]
+    # pieces waiting from earlier chunks: resolved by this chunk's first delivered start
+    none = m  # "no delivered start at or after this index in the chunk"
+    index = np.where(delivered, np.arange(m), none)
+    first_at_or_after = np.minimum.accumulate(index[:, ::-1], axis=1)[:, ::-1]
+    first = first_at_or_after[:, 0]
+    found = first < none
+    arrival = np.where(found, np.take_along_axis(starts, np.minimum(first, m - 1)[:, None], axis=1)[:, 0] + tau, 0.0)
+    state.cost += np.where(found, state.waiting * arrival - state.waiting_moment, 0.0)
+    state.waiting_moment = np.where(found, 0.0, state.waiting_moment - state.waiting * total)
+    state.waiting = np.where(found, 0.0, state.waiting)
+    if not measured:
+        return
+    # this chunk's pieces: gap k's piece waits for the first delivered start j >= k + 1
+    following = np.concatenate([first_at_or_after[:, 1:], np.full((r, 1), none)], axis=1)
+    resolved = following < none
+    arrival_k = np.take_along_axis(starts, np.minimum(following, m - 1), axis=1) + tau
+    stay = np.where(resolved, arrival_k - ends, 0.0)
+    state.cost += (piece * stay).sum(axis=1) + quartic.sum(axis=1)
+    pending = np.where(resolved, 0.0, piece)
+    state.waiting += pending.sum(axis=1)
+    state.waiting_moment += (pending * (ends - total[:, None])).sum(axis=1)
+    state.time += total
+    # packets: every start but the run's own start at time 0
+    skip = 0 if state.first_start_seen else 1
+    state.first_start_seen = True
+    state.packets += m - skip
+    state.lost += (~delivered[:, skip:]).sum(axis=1)
+    state.gaps += m
+
+
+def _estimate(state: _Copies, norm: float) -> tuple[float, float]:
+    """Pooled ratio Σ cost / (norm·Σ time) and its delta-method standard error between copies."""
+    den = norm * state.time
+    value = float(state.cost.sum() / den.sum())
+    residual = state.cost - value * den
+    stderr = float(residual.std(ddof=1) / (den.mean() * math.sqrt(residual.size)))
+    return value, stderr
+
+
+def simulate(
+    n_agents: int,
+    delta: float,
+    tau: float,
+    mac: str,
+    *,
+    loss_prob: float = 0.0,
+    n_copies: int = 128,
+    rng: np.random.Generator,
+    target_rel_stderr: float = 0.005,
+    max_time: float = math.inf,
+    chunk_gaps: int | None = None,
+    min_gaps: int | None = None,
+) -> EventRun:
+    """Simulate continuous-time ET on ``mac`` event by event until the cost is known to ``target_rel_stderr``.
+
+    :param n_agents: N >= 2
+    :param delta: the threshold Δ > 0
+    :param tau: the transmission time τ > 0
+    :param mac: one of :data:`EVENT_CHANNELS`
+    :param loss_prob: ``bernoulli``'s p (ignored elsewhere)
+    :param n_copies: independent copies (the standard error is estimated between them)
+    :param rng: the generator every draw comes from
+    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
+    :param max_time: stop once the simulated time per copy exceeds this (``target_reached`` then says so)
+    :param chunk_gaps: gaps per copy between checks of the stopping rule (default: about 2¹⁸ gaps in all per
+        check, at least 64 per copy, so that the arrays stay small whatever ``n_copies``)
+    :param min_gaps: measure at least this many gaps per copy (default: about 2¹⁹ in all, at least 512 per copy)
+    :return: the run's estimates
+    """
+    if mac not in EVENT_CHANNELS:
+        raise ValueError(f"mac must be one of {EVENT_CHANNELS} for the event-by-event simulation, got {mac!r}")
+    if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:
+        raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {n_copies!r}")
+    chunk_gaps = max(64, (1 << 18) // n_copies) if chunk_gaps is None else chunk_gaps
+    min_gaps = max(512, (1 << 19) // n_copies) if min_gaps is None else min_gaps
+    started = time.perf_counter()
+    law = exit_time_law()
+    scale2, scale4 = delta * delta, delta**4
+    norm = tau * n_agents
+    state = _Copies(n_copies)
+
+    def chunk(m: int, measured: bool) -> None:
+        u, f_ratio, g_ratio = law.draw(rng, (n_copies, m), n_agents)
+        coin = rng.random((n_copies, m)) >= loss_prob if mac == "bernoulli" else None
+        piece = scale2 * (1.0 + (n_agents - 1) * f_ratio)
+        quartic = scale4 * (1.0 + (n_agents - 1) * g_ratio) / 6.0
+        process_chunk(state, scale2 * u, piece, quartic, coin, tau, mac, measured)
+
+    value, stderr = math.nan, math.inf
+    while True:
+        chunk(chunk_gaps, True)
+        value, stderr = _estimate(state, norm)
+        if state.gaps >= min_gaps and stderr <= target_rel_stderr * value:
+            break
+        if state.time.mean() >= max_time:
+            break
+    drain = 64
+    while state.waiting.any():
+        if drain > 1 << 24:
+            raise RuntimeError(
+                f"continuous ET on {mac}: a measured piece found no delivered packet in {drain} further gaps "
+                f"(load {tau / (scale2 * theory.et_interevent_mean(n_agents)):.3g}); the cost is not finite "
+                "in practice")
+        chunk(drain, False)
+        drain *= 2
+    value, stderr = _estimate(state, norm)
+    return EventRun(
+        normalized_cost=value,
+        stderr=stderr,
+        load=float(tau * state.gaps * n_copies / state.time.sum()),
+        loss_rate=float(state.lost.sum() / state.packets.sum()) if state.packets.sum() else math.nan,
+        n_copies=n_copies,
+        gaps=state.gaps,
+        sim_time=float(state.time.mean()),
+        target_reached=bool(stderr <= target_rel_stderr * value),
+        wall_time=time.perf_counter() - started,
+    )
