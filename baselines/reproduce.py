@@ -249,7 +249,8 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
                     gaps = max(4096, int(seconds_each / (r * _PER_GAP_S)))
                     tasks.append(
                         Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
-                             r, event_max_steps(point, gaps), steps_per_event, seconds_each, args.grid)
+                             r, event_max_steps(point.mean_interevent_design, point.config.dt, gaps),
+                             steps_per_event, seconds_each, args.grid)
                     )
                     continue
                 warmup, chunk = run_schedule(point)
@@ -277,10 +278,10 @@ def is_event(point: Any) -> bool:
     return not point.grid and continuous_mode(point.make_policy(), point.config) == "event"
 
 
-def event_max_steps(point: Any, gaps: float) -> int:
-    """``max_steps`` that caps an event-by-event run of ``point`` at about ``gaps`` gaps per copy (the cap is on
-    simulated time, ``max_steps·dt``; a gap lasts E[T_ET] = τ/ρ on average)."""
-    return max(1, int(math.ceil(gaps * point.mean_interevent_design / point.config.dt)))
+def event_max_steps(mean_gap: float, dt: float, gaps: float) -> int:
+    """``max_steps`` that caps an event-by-event run at about ``gaps`` gaps per copy (the cap is on simulated time,
+    ``max_steps·dt``; a gap lasts ``mean_gap`` = E[T_ET] = τ/ρ on average)."""
+    return max(1, int(math.ceil(gaps * mean_gap / dt)))
 
 
 def n_grids(point: Any) -> int:
@@ -321,29 +322,27 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         if record["target_reached"] or not math.isfinite(rel):
             continue
         room = math.sqrt(max(target_rel_stderr**2 - disc**2, 0.25 * target_rel_stderr**2))
-        if record.get("time_model") == "event":  # work in copy-gaps, no warm-up, no chunks
-            todo.append((task, rel * target_rel_stderr / room, record["events"] * record["n_copies"], 0, 0, 0))
+        if record.get("time_model") == "event":  # work in copy-gaps; no warm-up, no chunks, no grids
+            todo.append((task, rel * target_rel_stderr / room, record["events"] * record["n_copies"], 0, 0, 0,
+                         record["mean_interevent_design"] / record["dt"]))
             continue
         chunk = max(1, record["chunk_steps"])
         grids = 3 if record.get("time_model") == "extrapolated" else 1
         todo.append((task, rel * target_rel_stderr / room, record["steps"] * record["n_copies"],
-                     record["warmup_steps"], chunk, grids))
+                     record["warmup_steps"], chunk, grids, 0.0))
     if not todo or seconds_left <= 0:
         return []
 
     def plan(item: tuple, level: float) -> tuple[int, int, float] | None:
-        task, rel, work, warmup, chunk, grids = item
+        task, rel, work, warmup, chunk, grids, steps_per_gap = item
         level = max(level, target_rel_stderr)
         if rel <= level:
             return None
         # 15 % more than the first run's variance estimate asks for: that estimate is itself noisy
         extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
         if grids == 0:  # event by event: the same copies, max_steps as a cap on simulated time
-            from cnet_env.sweeps import build_point
-
             r = task.n_copies
-            point = build_point(task.policy, task.mac, task.n_agents, task.rho, tdma_load_rtol=FIG1_TDMA_LOAD_RTOL)
-            return r, event_max_steps(point, extra / r), extra * _PER_GAP_S
+            return r, event_max_steps(steps_per_gap, 1.0, extra / r), extra * _PER_GAP_S
         r, steps, seconds = cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
         return r, steps, seconds * grids
 

@@ -157,7 +157,8 @@ class EvaluationResult:
     stderr_statistical: float = math.nan
     """The Monte Carlo part of ``stderr`` (equal to it on the grid)."""
     discretization_error: float = 0.0
-    """Estimated error left by the extrapolation to dt → 0 (0 for a grid answer, and where the grid is exact)."""
+    """Estimated error left by the extrapolation to dt → 0 (0 for a grid answer, and where the grid is exact; for
+    an ``"event"`` answer, which has no grid, the bound on its tables' interpolation error)."""
     time_model: str = "grid"
     """``"grid"``: the system on its decision grid (a learned policy, or ``grid=True``); ``"exact"``: a rule whose
     events all fall on the grid, so the grid answer is the continuous-time one; ``"event"``: the continuous-time
@@ -196,8 +197,8 @@ def evaluate(
       between events integrated given them); ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``; ``discretization_error`` is the bound on the tables' interpolation
       error (:data:`cnet_env.continuous.TABLE_RTOL`).
-    * Otherwise (``time_model == "extrapolate"``: ET, ET-CS, random sending; or any rule on a channel whose own
-      timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
+    * Otherwise (``time_model == "extrapolate"``: ET-CS, random sending, ET on the other channels or on a general
+      graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
       extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
       ``stderr`` then covers the Monte Carlo error and the estimated remaining discretisation error.
 

@@ -202,9 +202,11 @@ def test_exact_aloha_cost_against_theorem_4() -> None:
     assert math.isinf(theory.et_aloha_cost_exact(200.0, 72))
 
 
-def test_simulate_rejects_other_channels_and_reports_unfinished_pieces() -> None:
+def test_simulate_checks_its_arguments_and_stops_at_its_target() -> None:
     with pytest.raises(ValueError, match="mac must be one of"):
         ct.simulate(3, 1.0, 0.1, "tdma", rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="n_copies must be an integer >= 2"):
+        ct.simulate(3, 1.0, 0.1, "aloha", n_copies=1, rng=np.random.default_rng(0))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         run = ct.simulate(3, 1.0, 0.1, "ideal", n_copies=8, rng=np.random.default_rng(0), target_rel_stderr=0.05)

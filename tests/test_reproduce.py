@@ -216,3 +216,22 @@ def test_the_points_do_not_depend_on_the_number_of_workers(quick_run: Path, tmp_
     timing = {"wall_time", "cpu_time"}
     for a, b in zip(one, two):
         assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
+
+
+def test_second_phase_extends_an_event_point_by_gaps():
+    """An event-by-event point that missed its target gets a run of about (r₁/r)²·1.15 − 1 times its gaps, with
+    its copies, capped in simulated time (max_steps·dt = gaps × mean gap), costed at _PER_GAP_S per copy-gap."""
+    from baselines.reproduce import _PER_GAP_S, Task, plan_second_phase
+
+    record = dict(normalized_cost=2.0, stderr_statistical=0.02, discretization_error=0.0, target_reached=False,
+                  time_model="event", events=1000, n_copies=100, mean_interevent_design=1.25, dt=0.25,
+                  steps=0, warmup_steps=0, chunk_steps=0)
+    task = Task(0, "ET/ALOHA", "et", "aloha", 6, 0.8, np.random.SeedSequence(0), 0.005, 100, 10, None, 1.0)
+    [extension] = plan_second_phase([record], [task], seconds_left=100.0, target_rel_stderr=0.005,
+                                    root=np.random.SeedSequence(1))
+    extra_gaps = 1000 * 100 * (1.15 * (0.01 / 0.005) ** 2 - 1.0)
+    assert extension.n_copies == 100 and extension.index == 0
+    assert extension.planned_seconds == pytest.approx(extra_gaps * _PER_GAP_S)
+    assert extension.max_steps == math.ceil(extra_gaps / 100 * 1.25 / 0.25)
+    # nothing to extend once the target is reached
+    assert plan_second_phase([dict(record, target_reached=True)], [task], 100.0, 0.005, np.random.SeedSequence(1)) == []
