@@ -174,7 +174,8 @@ def format_text(record: dict[str, Any]) -> str:
 
     lines = [
         f"{record['policy']} on {record['mac']}, N={record['n_agents']}, rho={fmt(record['rho'])} "
-        f"(on the step grid {fmt(record['rho_design'])}, measured load {fmt(record['load'])})",
+        f"({'designed for' if record['time_model'] == 'event' else 'on the step grid'} {fmt(record['rho_design'])}, "
+        f"measured load {fmt(record['load'])})",
         f"  normalized cost  {record['normalized_cost']:.5f} +- {record['stderr']:.5f} (1 s.e.; 95% CI +-"
         f"{100 * record['ci95_rel']:.2f}%)" + ("" if record["target_reached"] else "  [target not reached]"),
         f"  time model       {record['time_model']} (statistical s.e. {fmt(record['stderr_statistical'])}, "
@@ -239,11 +240,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             choose_estimator(point.make_policy(), point.config, args.variance_reduction)
         except ValueError as exc:  # an estimator this policy or channel does not allow
             cli.error(PROG, str(exc))
-        if (args.variance_reduction != "auto" and not args.grid
-                and continuous_mode(point.make_policy(), point.config) == "event"):
-            cli.error(PROG, f"--variance-reduction chooses how a grid run is averaged; the continuous-time answer of "
-                            f"--policy {args.policy} on --mac {args.mac} is simulated event by event "
-                            "(docs/continuous-time.md): add --grid")
+        event = not args.grid and continuous_mode(point.make_policy(), point.config) == "event"
+        for flag, given in (("--variance-reduction", args.variance_reduction != "auto"), ("--no-bridge", args.no_bridge)):
+            if event and given:
+                cli.error(PROG, f"{flag} concerns runs on the decision grid; the continuous-time answer of --policy "
+                                f"{args.policy} on --mac {args.mac} is simulated event by event with no grid "
+                                "(docs/continuous-time.md): add --grid")
 
     if len(args.rho) == 1:
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy

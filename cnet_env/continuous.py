@@ -4,7 +4,9 @@ Where it applies (:func:`supports`): the threshold trigger |eᵢ| ≥ Δ (:class
 on a channel that starts every request at once and decides a packet's fate from the start times or an
 independent coin (``aloha``, ``bernoulli``, ``ideal``), on the complete graph with the reset rule (mixing 1).
 There every start restarts all e (Assumption 4), so the gaps T_k between starts are i.i.d.: T is the first exit
-of N independent standard Brownian motions from (−Δ, Δ), P(T > t) = S(t)^N (Lemma 3's series).
+of N independent standard Brownian motions from (−Δ, Δ), P(T > t) = S(t)^N (Lemma 3's series). The trigger's
+options for the decision grid (``bridge_correction``, ``one_sender_per_step``) have no continuous-time
+counterpart: with or without them the grid trigger converges to this system as dt → 0.
 
 **What is drawn.** Per copy, the sequence of gaps, exactly: T = Δ²·u with S(u)^N = U, U uniform, i.e.
 −log S(u) = E/N with E standard exponential, inverted on a table (:class:`ExitTimeLaw`); and the channel's

@@ -261,3 +261,18 @@ def test_baselines_evaluate_grid_of_loads_is_the_same_for_any_number_of_workers(
     assert [r["rho"] for r in one] == [0.25, 0.5] and [r["point_index"] for r in one] == [0, 1]
     strip = lambda records: [{k: v for k, v in r.items() if k != "wall_time"} for r in records]  # noqa: E731
     assert strip(one) == strip(two)
+
+
+@pytest.mark.parametrize("flag", [["--no-bridge"], ["--variance-reduction", "plain"]])
+def test_grid_only_flags_on_an_event_answer_are_usage_errors(flag, capsys):
+    """ET on aloha is answered event by event (no grid): a flag that only changes grid runs is refused, naming the
+    flag and the way out (--grid), before anything runs; with --grid it is accepted."""
+    from baselines import evaluate as cli_evaluate
+
+    base = ["--policy", "et", "--mac", "aloha", "--n-agents", "3", "--rho", "0.5", "--no-progress"]
+    with pytest.raises(SystemExit) as exit_info:
+        cli_evaluate.main(base + flag)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert flag[0] in err and "event by event" in err and "--grid" in err
+    assert cli_evaluate.main(base + flag + ["--grid", "--target-rel-stderr", "0.2", "--json"]) == 0
