@@ -16,9 +16,9 @@ number of workers; ``--json`` then prints a JSON array.
 The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
 parameter comes from ρ through the theory (:func:`cnet_env.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
 threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
-grid (its answer is exact there), ET on aloha, bernoulli and ideal is simulated event by event in continuous
-time (:mod:`cnet_env.continuous`: no grid; ``discretization_error`` is the bound on its tables' error, ~1e-8
-relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the Monte Carlo
+grid (its answer is exact there), ET and random sending on aloha, bernoulli and ideal are simulated event by
+event in continuous time (:mod:`cnet_env.continuous`: no grid; ``discretization_error`` is the bound on its
+tables' error, ~1e-8 relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the Monte Carlo
 error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``). ``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ
 (E[T_d] the bridge-corrected trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
 

@@ -1,17 +1,24 @@
-"""The paper's continuous-time ET system, simulated event by event: no decision grid, no extrapolation.
+"""The paper's continuous-time system, simulated event by event: no decision grid, no extrapolation.
 
-Where it applies (:func:`supports`): the threshold trigger |eᵢ| ≥ Δ (:class:`cnet_env.policies.EventTriggered`)
-on a channel that starts every request at once and decides a packet's fate from the start times or an
-independent coin (``aloha``, ``bernoulli``, ``ideal``), on the complete graph with the reset rule (mixing 1).
-There every start restarts all e (Assumption 4), so the gaps T_k between starts are i.i.d.: T is the first exit
-of N independent standard Brownian motions from (−Δ, Δ), P(T > t) = S(t)^N (Lemma 3's series). The trigger's
-options for the decision grid (``bridge_correction``, ``one_sender_per_step``) have no continuous-time
-counterpart: with or without them the grid trigger converges to this system as dt → 0.
+Where it applies (:func:`supports`): a rule whose starts renew the system, i.e. whose decisions depend only on the
+noise since the last start and fresh randomness, and which gives its continuous-time law of the gaps
+(``continuous_gap_law()``, a :class:`GapLaw`), on a channel that starts every request at once and decides a
+packet's fate from the start times or an independent coin (``aloha``, ``bernoulli``, ``ideal``), on the complete
+graph with the reset rule (mixing 1). There every start restarts all e (Assumption 4), so the gaps T_k between
+starts are i.i.d. Two laws ship:
 
-**What is drawn.** Per copy, the sequence of gaps, exactly: T = Δ²·u with S(u)^N = U, U uniform, i.e.
-−log S(u) = E/N with E standard exponential, inverted on a table (:class:`ExitTimeLaw`); and the channel's
-verdict on every packet: on pure ALOHA packet j is lost iff the gap before or after its start is shorter than τ
-(occupancies [s, s + τ) overlap), on ``bernoulli`` by an independent coin, on ``ideal`` never.
+* :class:`ThresholdExit`, the paper's trigger |eᵢ| ≥ Δ (:class:`cnet_env.policies.EventTriggered`): T is the first
+  exit of N independent standard Brownian motions from (−Δ, Δ), P(T > t) = S(t)^N (Lemma 3's series). The
+  trigger's options for the decision grid (``bridge_correction``, ``one_sender_per_step``) have no
+  continuous-time counterpart: with or without them the grid trigger converges to this system as dt → 0.
+* :class:`PoissonStarts`, independent sending at a rate per agent (:class:`cnet_env.policies.RandomTrigger`, whose
+  per-step Bernoulli draws become Poisson processes as dt → 0): T exponential with rate N·rate, and the noise at
+  its end unconditioned, eᵢ(T) ~ N(0, T).
+
+**What is drawn.** Per copy, the sequence of gaps, exactly (for the threshold: T = Δ²·u with S(u)^N = U, U
+uniform, i.e. −log S(u) = E/N with E standard exponential, inverted on a table, :class:`ExitTimeLaw`); and the
+channel's verdict on every packet: on pure ALOHA packet j is lost iff the gap before or after its start is
+shorter than τ (occupancies [s, s + τ) overlap), on ``bernoulli`` by an independent coin, on ``ideal`` never.
 
 **What is integrated exactly.** After the arrival of a packet started at s every difference xᵢ − xⱼ is the noise
 collected since s (docs/model.md), so the disagreement is a sum of noise pieces, one per agent and gap since the
@@ -24,12 +31,13 @@ So the cost of gap k, charged to it in full, is
 with P_k = Σᵢ eᵢ(T_k)² the gap's piece, D_k the time from the gap's end to the arrival of the first delivered
 packet started at or after it (how long the piece stays in the backlog), and Q_k = Σᵢ eᵢ(T_k)⁴, because
 ∫₀^T eᵢ² dt = eᵢ(T)⁴/6 − a martingale increment (Itô: d(e⁴) = 4e³de + 6e²dt; the increments average out over
-the i.i.d. gaps). Given T_k = t one agent sits at ±Δ and the others are Brownian motions conditioned to stay
-inside, so E[P_k | t] = Δ²·(1 + (N − 1)·m₂(u)/S(u)) and E[Q_k | t] = Δ⁴·(1 + (N − 1)·m₄(u)/S(u)) with
-m_j(u) = E[W_u^j; no exit] (killed moments of the eigen-expansion, u = t/Δ²). D_k depends on gap k only
-through its length (on ALOHA through 1{T_k ≥ τ}) and on later, independent gaps and coins, so these conditional
-means replace P_k and Q_k without bias (Rao–Blackwell): the simulation draws the event times and the channel,
-and integrates the Brownian state between events exactly given them.
+the i.i.d. gaps). The law gives E[P_k | T_k] and E[Q_k | T_k]: for the threshold one agent sits at ±Δ and the
+others are Brownian motions conditioned to stay inside, so E[P_k | t] = Δ²·(1 + (N − 1)·m₂(u)/S(u)) and
+E[Q_k | t] = Δ⁴·(1 + (N − 1)·m₄(u)/S(u)) with m_j(u) = E[W_u^j; no exit] (killed moments of the
+eigen-expansion, u = t/Δ²); for Poisson starts N·t and 3N·t². D_k depends on gap k only through its length (on
+ALOHA through 1{T_k ≥ τ}) and on later, independent gaps and coins, so these conditional means replace P_k and
+Q_k without bias (Rao–Blackwell): the simulation draws the event times and the channel, and integrates the
+Brownian state between events exactly given them.
 
 **The estimate.** Σ_k (P_k·D_k + Q_k/6) / (τ·N·Σ_k T_k) over the measured gaps of all copies (the time average
 over whole gaps, normalised by τN(N − 1)), its standard error from the spread of the per-copy sums (delta
@@ -38,8 +46,8 @@ k ≥ 0. Every measured piece is followed to its full D_k (gaps after the measur
 known). Nothing here depends on a step dt; the only numerical approximation is the table, whose interpolation
 error is below :data:`TABLE_RTOL` (relative; checked by the tests), reported as ``discretization_error``.
 
-The closed form this simulation can be compared with is :func:`cnet_env.theory.et_aloha_cost_exact` (pure
-ALOHA) and Theorem 4's structure with a given p (``bernoulli``, ``ideal``); the simulation uses neither.
+The closed forms this simulation can be compared with are :func:`cnet_env.theory.et_aloha_cost_exact` (ET on pure
+ALOHA) and Theorem 4's structure with a given p (ET on ``bernoulli``, ``ideal``); the simulation uses neither.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy import special
@@ -195,13 +204,65 @@ def exit_time_law() -> ExitTimeLaw:
     return ExitTimeLaw()
 
 
+class GapLaw(Protocol):
+    """The continuous-time law of a renewing rule's gaps between starts, and of the state at a gap's end."""
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(T, E[Σᵢeᵢ(T)² | T], E[Σᵢeᵢ(T)⁴ | T]/6)``: i.i.d. gaps of ``shape`` and the conditional means of the
+        squared piece each completes and of its own ∫|e|² dt."""
+
+    def mean_gap(self, n_agents: int) -> float:
+        """E[T]."""
+
+
+@dataclass(frozen=True)
+class ThresholdExit:
+    """The threshold trigger |eᵢ| ≥ Δ: T the first exit of N Brownian motions from (−Δ, Δ) (module docstring)."""
+
+    delta: float
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: D102 (GapLaw)
+        u, f_ratio, g_ratio = exit_time_law().draw(rng, shape, n_agents)
+        d2 = self.delta * self.delta
+        return d2 * u, d2 * (1.0 + (n_agents - 1) * f_ratio), self.delta**4 * (1.0 + (n_agents - 1) * g_ratio) / 6.0
+
+    def mean_gap(self, n_agents: int) -> float:  # noqa: D102
+        return theory.et_interevent_mean(n_agents, self.delta)
+
+
+@dataclass(frozen=True)
+class PoissonStarts:
+    """Independent sending at ``rate`` per agent: T exponential with rate N·rate, eᵢ(T) ~ N(0, T) (the rule never
+    looks at the noise), so E[Σeᵢ² | T] = N·T and E[Σeᵢ⁴ | T]/6 = N·T²/2."""
+
+    rate: float
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: D102 (GapLaw)
+        gaps = rng.standard_exponential(shape) / (n_agents * self.rate)
+        return gaps, n_agents * gaps, 0.5 * n_agents * gaps * gaps
+
+    def mean_gap(self, n_agents: int) -> float:  # noqa: D102
+        return 1.0 / (n_agents * self.rate)
+
+
+def gap_law_of(policy: object) -> GapLaw | None:
+    """The policy's :class:`GapLaw` if its own class declares ``time_model = "event"`` (never inherited: a subclass
+    that changes the decisions, such as carrier sense, must declare it again) and gives one."""
+    if type(policy).__dict__.get("time_model") != "event":
+        return None
+    make = getattr(policy, "continuous_gap_law", None)
+    return make() if callable(make) else None
+
+
 def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config`` (see the module docstring)."""
-    from cnet_env.policies import EventTriggered
     from cnet_env.topology import CompleteGraph, make_topology
 
     return (
-        type(policy) is EventTriggered
+        gap_law_of(policy) is not None
         and config.mac in EVENT_CHANNELS
         and isinstance(make_topology(config), CompleteGraph)
         and config.mixing == 1.0
@@ -312,8 +373,8 @@ def _estimate(state: _Copies, norm: float) -> tuple[float, float]:
 
 
 def simulate(
+    law: GapLaw,
     n_agents: int,
-    delta: float,
     tau: float,
     mac: str,
     *,
@@ -325,10 +386,11 @@ def simulate(
     chunk_gaps: int | None = None,
     min_gaps: int | None = None,
 ) -> EventRun:
-    """Simulate continuous-time ET on ``mac`` event by event until the cost is known to ``target_rel_stderr``.
+    """Simulate the renewing rule of ``law`` on ``mac`` event by event until the cost is known to
+    ``target_rel_stderr``.
 
+    :param law: the gaps' law (:class:`ThresholdExit`, :class:`PoissonStarts`)
     :param n_agents: N >= 2
-    :param delta: the threshold Δ > 0
     :param tau: the transmission time τ > 0
     :param mac: one of :data:`EVENT_CHANNELS`
     :param loss_prob: ``bernoulli``'s p (ignored elsewhere)
@@ -348,17 +410,13 @@ def simulate(
     chunk_gaps = max(64, (1 << 18) // n_copies) if chunk_gaps is None else chunk_gaps
     min_gaps = max(512, (1 << 19) // n_copies) if min_gaps is None else min_gaps
     started = time.perf_counter()
-    law = exit_time_law()
-    scale2, scale4 = delta * delta, delta**4
     norm = tau * n_agents
     state = _Copies(n_copies)
 
     def chunk(m: int, measured: bool) -> None:
-        u, f_ratio, g_ratio = law.draw(rng, (n_copies, m), n_agents)
+        gaps, piece, quartic = law.draw(rng, (n_copies, m), n_agents)
         coin = rng.random((n_copies, m)) >= loss_prob if mac == "bernoulli" else None
-        piece = scale2 * (1.0 + (n_agents - 1) * f_ratio)
-        quartic = scale4 * (1.0 + (n_agents - 1) * g_ratio) / 6.0
-        process_chunk(state, scale2 * u, piece, quartic, coin, tau, mac, measured)
+        process_chunk(state, gaps, piece, quartic, coin, tau, mac, measured)
 
     value, stderr = math.nan, math.inf
     while True:
@@ -372,9 +430,8 @@ def simulate(
     while state.waiting.any():
         if drain > 1 << 24:
             raise RuntimeError(
-                f"continuous ET on {mac}: a measured piece found no delivered packet in {drain} further gaps "
-                f"(load {tau / (scale2 * theory.et_interevent_mean(n_agents)):.3g}); the cost is not finite "
-                "in practice")
+                f"continuous-time {type(law).__name__} on {mac}: a measured piece found no delivered packet in "
+                f"{drain} further gaps (load {tau / law.mean_gap(n_agents):.3g}); the cost is not finite in practice")
         chunk(drain, False)
         drain *= 2
     value, stderr = _estimate(state, norm)

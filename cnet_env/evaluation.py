@@ -191,14 +191,15 @@ def evaluate(
       (:func:`evaluate_on_grid`); ``discretization_error`` is 0 by definition.
     * A rule whose every event falls on the grid (``time_model == "exact"``, e.g. time-triggered sending on a
       channel without random backoff): the grid answer *is* the continuous-time one.
-    * The threshold trigger (``time_model == "event"``: :class:`cnet_env.policies.EventTriggered`) on ``aloha``,
-      ``bernoulli`` or ``ideal`` on the complete graph: the continuous-time system simulated event by event
-      (:func:`cnet_env.continuous.simulate`: exact gaps, the channel on continuous start times, the state
-      between events integrated given them); ``config.dt`` plays no part. ``max_steps`` caps the simulated
+    * A renewing rule (``time_model == "event"``: the threshold trigger :class:`cnet_env.policies.EventTriggered`,
+      random sending :class:`cnet_env.policies.RandomTrigger`) on ``aloha``, ``bernoulli`` or ``ideal`` on the
+      complete graph: the continuous-time system simulated event by event (:func:`cnet_env.continuous.simulate`:
+      exact gaps, the channel on continuous start times, the state between events integrated given them);
+      ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``; ``discretization_error`` is the bound on the tables' interpolation
       error (:data:`cnet_env.continuous.TABLE_RTOL`).
-    * Otherwise (``time_model == "extrapolate"``: ET-CS, random sending, ET on the other channels or on a general
-      graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
+    * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels or on a
+      general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
       extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
       ``stderr`` then covers the Monte Carlo error and the estimated remaining discretisation error.
 
@@ -233,8 +234,8 @@ def continuous_mode(policy: object, config: ConsensusConfig) -> str:
     """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"``, ``"event"``
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
-    extrapolated; ``"event"`` holds where :func:`cnet_env.continuous.supports` says so (the threshold trigger
-    itself, not a subclass, on a channel of :data:`cnet_env.continuous.EVENT_CHANNELS` on the complete graph),
+    extrapolated; ``"event"`` holds where :func:`cnet_env.continuous.supports` says so (declared in the policy's
+    own class, with a gap law, on a channel of :data:`cnet_env.continuous.EVENT_CHANNELS` on the complete graph),
     and is extrapolated elsewhere."""
     declared = getattr(policy, "time_model", None)
     if declared is None:
@@ -393,9 +394,10 @@ def _evaluate_event(
             f"variance_reduction={variance_reduction!r} chooses a grid estimator; the event-by-event answer has "
             "its own (cnet_env.continuous): pass grid=True to average a grid run that way")
     _check_run(config, n_copies, max_steps, target_rel_stderr)
+    law = continuous.gap_law_of(policy)
+    assert law is not None  # continuous_mode checked it
     run = continuous.simulate(
-        config.n_agents, float(policy.delta), config.tau, config.mac,  # type: ignore[attr-defined]
-        loss_prob=config.loss_prob, n_copies=int(n_copies),
+        law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
         rng=np.random.default_rng(seed_sequence(seed)), target_rel_stderr=target_rel_stderr,
         max_time=max_steps * config.dt,
     )

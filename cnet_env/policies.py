@@ -33,6 +33,7 @@ import numpy as np
 
 from cnet_env import theory
 from cnet_env.channels import channel_class
+from cnet_env.continuous import PoissonStarts, ThresholdExit
 from cnet_env.config import ConsensusConfig, whole_steps
 from cnet_env.estimators import EstimatorContract
 from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
@@ -209,8 +210,9 @@ class BaselinePolicy:
     #: whether the rule keeps memory per copy (then ``predict`` needs whole copies, not single agent rows)
     stateful: bool = False
     #: what the rule means in continuous time (:func:`cnet_env.evaluation.evaluate`): ``"exact"``, its events
-    #: all fall on the decision grid (so the grid answer is the continuous one); ``"event"``, the threshold
-    #: trigger, simulated event by event where :func:`cnet_env.continuous.supports` allows (else extrapolated);
+    #: all fall on the decision grid (so the grid answer is the continuous one); ``"event"``, a renewing rule
+    #: with a ``continuous_gap_law()``, simulated event by event where :func:`cnet_env.continuous.supports`
+    #: allows (else extrapolated; read from the class's own body, never inherited);
     #: ``"extrapolate"``, its parameters are times and its answer on a grid converges as dt → 0; ``None``,
     #: defined on its grid only
     time_model: str | None = None
@@ -419,6 +421,11 @@ class EventTriggered(BaselinePolicy):
         self.bridge_correction = bool(bridge_correction)
         self.one_sender_per_step = bool(one_sender_per_step)
 
+    def continuous_gap_law(self) -> ThresholdExit:
+        """The continuous-time law of the gaps between starts (:mod:`cnet_env.continuous`): the first exit of N
+        Brownian motions from (−Δ, Δ), whatever the grid options."""
+        return ThresholdExit(self.delta)
+
     def gap_survival(self, config: ConsensusConfig) -> np.ndarray | None:
         """Exact law of the steps between two starts on a channel that admits every request at once.
 
@@ -609,7 +616,9 @@ class RandomTrigger(BaselinePolicy):
 
     # never looks at the noise; fresh draws every step
     estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
-    time_model = "extrapolate"  # Bernoulli draws per step: independent Poisson processes as dt → 0
+    # Bernoulli draws per step become independent Poisson processes as dt → 0: simulated event by event where the
+    # channel allows (cnet_env.continuous), elsewhere extrapolated
+    time_model = "event"
 
     def __init__(self, rate: float) -> None:
         super().__init__()
@@ -622,6 +631,11 @@ class RandomTrigger(BaselinePolicy):
             raise ValueError(
                 f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}"
             )
+
+    def continuous_gap_law(self) -> PoissonStarts | None:
+        """The continuous-time law of the gaps (:mod:`cnet_env.continuous`): exponential with rate N·rate
+        (``None`` if it never sends)."""
+        return PoissonStarts(self.rate) if self.rate > 0 else None
 
     def gap_survival(self, config: ConsensusConfig) -> np.ndarray | None:
         """Exact law of the steps between two starts on a channel that admits every request at once: geometric,

@@ -107,7 +107,8 @@ def test_which_answers_are_extrapolated() -> None:
     assert continuous_mode(TimeTriggered(0.04), csma) == "extrapolated"  # the backoff is drawn in steps
     assert continuous_mode(EventTriggered(1.0), aloha) == "event"  # tests/test_event_driven.py
     assert continuous_mode(EventTriggered(1.0), csma) == "extrapolated"
-    assert continuous_mode(RandomTrigger(1.0), aloha) == "extrapolated"
+    assert continuous_mode(RandomTrigger(1.0), aloha) == "event"
+    assert continuous_mode(RandomTrigger(0.0), aloha) == "extrapolated"  # never sends: no gap law
     assert continuous_mode(Learned(), aloha) == "grid"
     result = evaluate(Learned(), aloha, n_copies=8, max_steps=200, target_rel_stderr=1.0)
     assert result.time_model == "grid" and result.discretization_error == 0.0 and not result.levels
@@ -123,4 +124,4 @@ def test_level_configs_coarsen_when_they_can_and_refine_otherwise() -> None:
     assert [c.tau_steps for c in refined] == [40, 20, 10]
     assert [c.dt for c in refined] == pytest.approx([0.0025, 0.005, 0.01])
     with pytest.raises(ValueError, match="per grid"):  # an extrapolated answer (ET's own is event by event)
-        evaluate(RandomTrigger(1.0), ConsensusConfig(n_agents=2, mac="aloha", tau=0.08, dt=0.01), warmup_steps=10)
+        evaluate(RandomTrigger(1.0), ConsensusConfig(n_agents=2, mac="csma", tau=0.08, dt=0.01), warmup_steps=10)

@@ -166,12 +166,57 @@ def test_event_answers_are_reproducible_and_checked() -> None:
     assert grid.time_model == "grid" and grid.steps > 0 and grid.events == 0
 
 
+def _random_sending_cost(rho: float, mac: str, p: float = 0.0) -> float:
+    """The exact normalised cost of independent Poisson sending (total rate μ = ρ/τ), by the renewal argument of
+    theory.et_aloha_cost_exact (docs/theory-notes.md) with exponential gaps and eᵢ(T) ~ N(0, T) given T: on ALOHA
+    the two-state chain over the gaps, on bernoulli/ideal Lemma 2 with ∫₀ᵀ e₁² of mean E[T²]/2 = 1/μ², i.e.
+    J̃ = 1/ρ + p/((1 − p)ρ) + 1. Derived by hand, not by the simulator: a reference for it. τ = 1."""
+    mu = rho
+    if mac != "aloha":
+        return 1.0 / rho + p / ((1.0 - p) * rho) + 1.0
+    mean = 1.0 / mu
+    p_long = math.exp(-rho)
+    short = (1.0 - p_long * (1.0 + rho)) / mu  # E[T; T < τ], and E[e₁(T)²; T < τ] alike
+    long = mean - short
+    v1 = short / p_long + (1.0 - p_long) * mean / p_long**2
+    v0 = v1 + mean / p_long
+    return (long * (v1 + 1.0) + short * (v0 + 1.0) + 1.0 / mu**2) / mean
+
+
+@pytest.mark.parametrize(("mac", "rho"), [("aloha", 0.3), ("aloha", 0.8), ("bernoulli", 0.6), ("ideal", 0.5)])
+def test_random_sending_event_by_event_matches_its_renewal_formula(mac: str, rho: float) -> None:
+    """RandomTrigger's continuous-time answer (Poisson starts) against its exact renewal cost, within 4.5 standard
+    errors at 0.3 %; ALOHA's loss rate is 1 − e^{−2ρ}."""
+    from cnet_env.policies import RandomTrigger, random_rate_for_load
+
+    n_agents, p = 3, 0.3
+    config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=1.0, dt=0.125, loss_prob=p if mac == "bernoulli" else 0.1)
+    result = evaluate(RandomTrigger(random_rate_for_load(rho, n_agents, 1.0)), config, n_copies=256, seed=5,
+                      target_rel_stderr=0.003)
+    assert result.time_model == "event"
+    exact = _random_sending_cost(rho, mac, p if mac == "bernoulli" else 0.0)
+    assert abs(result.normalized_cost - exact) < Z_TOL * result.stderr, (result.normalized_cost, exact)
+    if mac == "aloha":
+        packets = result.load * result.sim_time * result.n_copies
+        loss = 1.0 - math.exp(-2.0 * rho)
+        assert abs(result.loss_rate - loss) < Z_TOL * math.sqrt(3 * loss * (1 - loss) / packets)
+
+
 def test_which_rules_are_simulated_event_by_event() -> None:
-    """The threshold trigger itself on aloha, bernoulli, ideal on the complete graph; a subclass (ET-CS), other
-    channels, a general graph or a mixing < 1 fall back to the extrapolation over grids."""
+    """The threshold trigger and random sending themselves on aloha, bernoulli, ideal on the complete graph; a
+    subclass (ET-CS), other channels, a general graph or a mixing < 1 fall back to the extrapolation over grids."""
+    from cnet_env.policies import RandomTrigger
+
     et = EventTriggered(1.0)
     for mac in ct.EVENT_CHANNELS:
         assert continuous_mode(et, ConsensusConfig(n_agents=3, mac=mac, tau=0.04, dt=0.01)) == "event"
+        assert continuous_mode(RandomTrigger(2.0), ConsensusConfig(n_agents=3, mac=mac, tau=0.04, dt=0.01)) == "event"
+    assert ct.gap_law_of(et) == ct.ThresholdExit(1.0)
+
+    class Subclass(EventTriggered):  # changes nothing, declares nothing: not trusted with the parent's law
+        pass
+
+    assert continuous_mode(Subclass(1.0), ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "extrapolated"
     for mac in ("csma", "slotted_aloha"):
         assert continuous_mode(et, ConsensusConfig(n_agents=3, mac=mac, tau=0.04, dt=0.01)) == "extrapolated"
     ring = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, graph="ring")
@@ -204,12 +249,13 @@ def test_exact_aloha_cost_against_theorem_4() -> None:
 
 def test_simulate_checks_its_arguments_and_stops_at_its_target() -> None:
     with pytest.raises(ValueError, match="mac must be one of"):
-        ct.simulate(3, 1.0, 0.1, "tdma", rng=np.random.default_rng(0))
+        ct.simulate(ct.ThresholdExit(1.0), 3, 0.1, "tdma", rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="n_copies must be an integer >= 2"):
-        ct.simulate(3, 1.0, 0.1, "aloha", n_copies=1, rng=np.random.default_rng(0))
+        ct.simulate(ct.ThresholdExit(1.0), 3, 0.1, "aloha", n_copies=1, rng=np.random.default_rng(0))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        run = ct.simulate(3, 1.0, 0.1, "ideal", n_copies=8, rng=np.random.default_rng(0), target_rel_stderr=0.05)
+        run = ct.simulate(ct.ThresholdExit(1.0), 3, 0.1, "ideal", n_copies=8, rng=np.random.default_rng(0),
+                          target_rel_stderr=0.05)
     assert run.target_reached and run.loss_rate == 0.0
 
 
