@@ -86,8 +86,8 @@ _STEP_OVERHEAD_S = 210e-6
 _PER_COPY_S = 0.16e-6
 _PER_AGENT_S = 0.031e-6
 _TT_FACTOR = 0.75
-#: CPU seconds per copy and gap of an event-by-event run (cnet_env.continuous; 110–150 ns measured on the same
-#: machine, N = 2…72)
+#: CPU seconds per copy and gap of an event-by-event run (cnet_env.continuous; 89–150 ns measured on a 2-core
+#: machine, N = 2…72: ``python -m benchmarks --only continuous``), rounded up
 _PER_GAP_S = 0.15e-6
 #: cap of one point's first run, as a share of the whole budget
 _FIRST_RUN_CAP_SHARE = 0.04

@@ -59,7 +59,8 @@ def run(settings: Settings) -> Section:
             f"{label}: precision per second",
             Timing("event by event", "1/(se^2 s)", [1.0 / (event.stderr**2 * event_seconds)], 1),
             Timing("Richardson over grids h, 2h, 4h", "1/(se^2 s)", [1.0 / (grids.stderr**2 * grid_seconds)], 1),
-            notes=f"event {event.normalized_cost:.4f} +- {event.stderr:.4f} in {event_seconds:.2f} s; grids "
+            notes=f"event {event.normalized_cost:.4f} +- {event.stderr:.4f} in {event_seconds:.2f} s "
+            f"({1e9 * event_seconds / (event.events * event.n_copies):.0f} ns per copy and gap); grids "
             f"{grids.normalized_cost:.4f} +- {grids.stderr:.4f} (discretisation {grids.discretization_error:.4f}) "
             f"in {grid_seconds:.1f} s; exact formula {exact:.4f}",
         ))
