@@ -696,7 +696,7 @@ def _et_aloha_exact_unit(rho: float, n: int) -> float:
     tau = rho * mean
     s = _surv_unit_scalar(tau)
     p_long = s**n  # P(T >= tau): the gap leaves the packets on both of its sides alone
-    if p_long <= 0.0:
+    if p_long * p_long * rho <= 0.0:  # the last term, (1 - p)/(p^2 rho), overflows
         return math.inf
     edges = sorted({0.0, min(tau, _U_SWITCH), tau, *[tau * 2.0**-k for k in range(1, 12)]})
     capped = sum(  # E[min(T, tau)]

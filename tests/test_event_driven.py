@@ -244,7 +244,8 @@ def test_exact_aloha_cost_against_theorem_4() -> None:
         assert np.all(np.abs(ratio[low]) <= 2 * p[low] + 1e-12)
     with pytest.raises(ValueError, match="rho"):
         theory.et_aloha_cost_exact(0.0, 3)
-    assert math.isinf(theory.et_aloha_cost_exact(200.0, 72))
+    for extreme in (40.0, 60.0, 200.0):  # P(T >= τ)² underflows: infinite, as Theorem 4 there
+        assert math.isinf(theory.et_aloha_cost_exact(extreme, 72))
 
 
 def test_simulate_checks_its_arguments_and_stops_at_its_target() -> None:
