@@ -39,8 +39,8 @@ def run(settings: Settings) -> Section:
 
     section = Section(NAME, TITLE)
     rows = []
-    evaluate(build_point("et", "aloha", 2, 0.5).make_policy(), build_point("et", "aloha", 2, 0.5).config,
-             n_copies=8, target_rel_stderr=0.5)  # builds the tables once, outside the timings
+    warm = build_point("et", "aloha", 2, 0.5)
+    evaluate(warm.make_policy(), warm.config, n_copies=8, target_rel_stderr=0.5)  # the tables, outside the timings
     for mac, n_agents, rho, target in QUICK_POINTS if settings.quick else POINTS:
         point = build_point("et", mac, n_agents, rho, steps_per_event=25 if settings.quick else None)
         copies = 32 if settings.quick else et_copies(n_agents)
