@@ -1,8 +1,9 @@
 """Write ``trajectories.npz``: reference trajectories of every channel that existed before the architecture rework.
 
 Run once, from the commit whose behaviour is pinned (``python tests/golden/make_golden.py``); the test
-``tests/test_golden.py`` replays the same seeds and actions on the current code and demands bit-identical
-observations, costs, rewards, counters, per-agent masks, estimator records and PettingZoo infos.
+``tests/test_golden.py`` replays the same seeds and actions on the current code and demands the same
+observations, costs, rewards, counters, per-agent masks, estimator records and PettingZoo infos: discrete arrays
+exactly, floating-point arrays to a few ulps (a float's last bits depend on the CPU's BLAS kernels).
 """
 
 from __future__ import annotations
