@@ -85,7 +85,7 @@ def test_train_save_reload_evaluate(trained_run):
     run_dir = trained_run
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["num_timesteps"] == 4 * ROLLOUT
-    for name in ("config.json", "summary.json", "final/model.zip", "final/vecnormalize.pkl", "final/progress.json",
+    for name in ("config.json", "summary.json", "final/model.zip", "final/vecnormalize.json", "final/progress.json",
                  "final/evaluation.json", "checkpoints/latest.json"):
         assert (run_dir / name).exists(), name
     assert list((run_dir / "tb").glob("run_*/events.out.tfevents.*"))
@@ -317,8 +317,8 @@ def _truncate(path: Path) -> None:
     path.write_bytes(data[: len(data) // 2])
 
 
-@pytest.mark.parametrize("damaged", ["checkpoints/step_{last}/vecnormalize.pkl", "checkpoints/step_{last}/progress.json",
-                                     "checkpoints/latest.json", "config.json"])
+@pytest.mark.parametrize("damaged", ["checkpoints/step_{last}/vecnormalize.json",
+                                     "checkpoints/step_{last}/progress.json", "checkpoints/latest.json", "config.json"])
 def test_damaged_file_is_named(checkpointed_run, damaged, capsys):
     path = checkpointed_run / damaged.format(last=f"{2 * ROLLOUT:012d}")
     _truncate(path)

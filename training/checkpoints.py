@@ -6,35 +6,64 @@ A run folder (``training.train --output-dir``) holds ``config.json``, ``summary.
 is written into a temporary sibling ``.tmp-<name>-…`` and renamed when complete, so an interruption leaves no
 half-written snapshot under a final name, only a temporary folder that :func:`remove_partial_snapshots` clears
 at the next start.
+
+A snapshot's VecNormalize statistics are JSON (``vecnormalize.json``, :func:`save_vec_normalize`), which loading
+cannot turn into code; snapshots of earlier versions have a pickle (``vecnormalize.pkl``), still read where no
+JSON is beside it. SB3's ``model.zip`` is unpickled (cloudpickle) on load whatever is done here, so
+:func:`check_trust` verifies the files of a shipped trigger against ``models/SHA256SUMS`` and warns once about any
+other folder this process did not write itself.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 import re
 import shutil
 import sys
 import tempfile
+import warnings
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from cnet_env.cli import DamagedFileError, read_json, write_json
+from training import models
 
 #: What marks a folder as holding a run (``training.train`` refuses to write over it without ``--overwrite``).
 RUN_ARTEFACTS: tuple[str, ...] = ("config.json", "summary.json", "final", "checkpoints", "tb")
-#: The files of a complete snapshot.
-SNAPSHOT_FILES: tuple[str, ...] = ("model.zip", "vecnormalize.pkl", "progress.json")
+#: A snapshot's VecNormalize statistics and settings (JSON, :func:`save_vec_normalize`).
+VEC_NORMALIZE_FILE = "vecnormalize.json"
+#: The same as a pickle (``VecNormalize.save``), as snapshots of earlier versions have them; read only where no
+#: :data:`VEC_NORMALIZE_FILE` is beside it.
+LEGACY_VEC_NORMALIZE_FILE = "vecnormalize.pkl"
+#: The files of a complete snapshot (one of an earlier version has :data:`LEGACY_VEC_NORMALIZE_FILE` instead of
+#: :data:`VEC_NORMALIZE_FILE`).
+SNAPSHOT_FILES: tuple[str, ...] = ("model.zip", VEC_NORMALIZE_FILE, "progress.json")
+#: The version of :data:`VEC_NORMALIZE_FILE`'s layout.
+_VEC_NORMALIZE_FORMAT = 1
+#: Snapshot folders this process wrote (resolved): loading them back needs no warning.
+_WRITTEN_HERE: set[Path] = set()
+#: Run folders outside ``models/`` already warned about in this process.
+_WARNED: set[Path] = set()
 #: Prefix of the temporary folder a snapshot is written into.
 TMP_PREFIX = ".tmp-"
 _CHECKPOINT_NAME = re.compile(r"step_\d{12}")
 #: Temporary folders of earlier versions (``tempfile.mkdtemp(prefix=name + ".")``): ``step_…012d.abc123``, ``final.xyz``.
 _OLD_TMP_NAME = re.compile(r"(step_\d{12}|final)\.[A-Za-z0-9_]+")
+
+
+class UntrustedModelWarning(UserWarning):
+    """A model is loaded from a folder that no manifest vouches for: its files can run code."""
 
 
 def _warn(message: str) -> None:
@@ -105,11 +134,12 @@ def save_snapshot(folder: Path, model: BaseAlgorithm, vec_normalize: VecNormaliz
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{folder.name}-", dir=folder.parent))
     model.save(tmp / "model.zip")
-    vec_normalize.save(str(tmp / "vecnormalize.pkl"))
+    save_vec_normalize(vec_normalize, tmp / VEC_NORMALIZE_FILE)
     write_json(tmp / "progress.json", progress)
     if folder.exists():
         shutil.rmtree(folder)
     tmp.replace(folder)
+    _WRITTEN_HERE.add(folder.resolve())
     return folder
 
 
@@ -133,9 +163,29 @@ def save_checkpoint(run_dir: Path, model: BaseAlgorithm, vec_normalize: VecNorma
     return folder
 
 
+def snapshot_problem(folder: Path) -> str | None:
+    """What makes ``folder`` no complete snapshot: a file of :data:`SNAPSHOT_FILES` missing, or a ``model.zip``
+    that is no readable zip archive (e.g. truncated: its members' checksums are checked); None if it is one."""
+    missing = [name for name in SNAPSHOT_FILES if not (folder / name).is_file()
+               and not (name == VEC_NORMALIZE_FILE and (folder / LEGACY_VEC_NORMALIZE_FILE).is_file())]
+    if missing:
+        return f"{', '.join(missing)} missing"
+    try:
+        with zipfile.ZipFile(folder / "model.zip") as archive:
+            bad = archive.testzip()
+            names = set(archive.namelist())
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"model.zip is damaged or truncated ({exc})"
+    if bad is not None:
+        return f"model.zip is damaged ({bad} fails its checksum)"
+    # a truncated archive can still open: at the directory of the zip that torch wrote inside it (policy.pth)
+    missing_members = sorted({"data", "policy.pth"} - names)
+    return f"model.zip is damaged or truncated (no {', '.join(missing_members)} in it)" if missing_members else None
+
+
 def is_intact(folder: Path) -> bool:
-    """Whether ``folder`` holds every file of a snapshot (:data:`SNAPSHOT_FILES`)."""
-    return all((folder / name).is_file() for name in SNAPSHOT_FILES)
+    """Whether ``folder`` is a complete snapshot (:func:`snapshot_problem`)."""
+    return snapshot_problem(folder) is None
 
 
 def intact_checkpoints(run_dir: Path) -> list[Path]:
@@ -164,11 +214,12 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
             raise DamagedFileError(pointer, f"{exc.problem}; delete it to fall back to the "
                                             "newest complete checkpoint") from exc
         named = run_dir / "checkpoints" / str(data["folder"])
-        if is_intact(named):
+        problem = snapshot_problem(named) if named.is_dir() else "no such folder"
+        if problem is None:
             return named
         found = intact_checkpoints(run_dir)
         fallback = found[-1] if found else None
-        _warn(f"{pointer} names {named}, which is missing or incomplete; "
+        _warn(f"{pointer} names {named}, which is missing or incomplete ({problem}); "
               + (f"using the newest complete checkpoint {fallback}" if fallback else "no complete checkpoint left"))
         return fallback
     found = intact_checkpoints(run_dir)
@@ -190,18 +241,145 @@ def read_progress(folder: Path) -> dict[str, Any]:
     return data
 
 
-def load_vec_normalize(path: Path, venv: VecEnv | None = None) -> VecNormalize:
-    """Read saved VecNormalize statistics (``vecnormalize.pkl``), optionally attached to ``venv``.
+def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
+    """Write VecNormalize's statistics and settings as JSON (:data:`VEC_NORMALIZE_FILE`): the running mean,
+    variance and count of the observations and of the returns, the clipping bounds, γ and ε, the flags.
 
-    :param path: the pickle written by ``VecNormalize.save``
+    Floats are written as the shortest text that reads back to the same double, so :func:`load_vec_normalize`
+    restores them exactly.
+
+    :param vec_normalize: the wrapper
+    :param path: the file
+    :return: ``path``
+    """
+    def rms(stats: RunningMeanStd) -> dict[str, Any]:
+        return {"mean": np.asarray(stats.mean, dtype=np.float64).tolist(),
+                "var": np.asarray(stats.var, dtype=np.float64).tolist(), "count": float(stats.count)}
+
+    record: dict[str, Any] = {
+        "format": _VEC_NORMALIZE_FORMAT,
+        "num_envs": int(vec_normalize.num_envs),
+        "obs_shape": list(vec_normalize.observation_space.shape),
+        "norm_obs": bool(vec_normalize.norm_obs),
+        "norm_reward": bool(vec_normalize.norm_reward),
+        "training": bool(vec_normalize.training),
+        "clip_obs": float(vec_normalize.clip_obs),
+        "clip_reward": float(vec_normalize.clip_reward),
+        "gamma": float(vec_normalize.gamma),
+        "epsilon": float(vec_normalize.epsilon),
+        "ret_rms": rms(vec_normalize.ret_rms),
+    }
+    if vec_normalize.norm_obs:  # SB3 keeps observation statistics only then
+        record["obs_rms"] = rms(vec_normalize.obs_rms)
+    return write_json(path, record)
+
+
+def _read_vec_normalize_json(path: Path) -> dict[str, Any]:
+    """The settings and statistics of a :data:`VEC_NORMALIZE_FILE`, checked (types, shapes, finite values)."""
+    data = read_json(path, keys=("format", "num_envs", "obs_shape", "norm_obs", "norm_reward", "training",
+                                 "clip_obs", "clip_reward", "gamma", "epsilon", "ret_rms"))
+    if data["format"] != _VEC_NORMALIZE_FORMAT:
+        raise DamagedFileError(path, f"format must be {_VEC_NORMALIZE_FORMAT}, got {data['format']!r}")
+    for key in ("norm_obs", "norm_reward", "training"):
+        if not isinstance(data[key], bool):
+            raise DamagedFileError(path, f"{key} must be true or false, got {data[key]!r}")
+    for key in ("clip_obs", "clip_reward", "gamma", "epsilon"):
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            raise DamagedFileError(path, f"{key} must be a finite number > 0, got {value!r}")
+    shape = data["obs_shape"]
+    if not (isinstance(data["num_envs"], int) and data["num_envs"] >= 1 and isinstance(shape, list)
+            and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in shape)):
+        raise DamagedFileError(path, f"num_envs must be an integer >= 1 and obs_shape a list of integers >= 1, got "
+                                     f"{data['num_envs']!r} and {shape!r}")
+
+    def rms(key: str, expected: tuple[int, ...]) -> RunningMeanStd:
+        entry = data.get(key)
+        if not isinstance(entry, dict) or not {"mean", "var", "count"} <= set(entry):
+            raise DamagedFileError(path, f"{key} must be an object with mean, var and count")
+        try:
+            mean = np.asarray(entry["mean"], dtype=np.float64)
+            var = np.asarray(entry["var"], dtype=np.float64)
+            count = float(entry["count"])
+        except (TypeError, ValueError) as exc:
+            raise DamagedFileError(path, f"{key} must hold numbers ({exc})") from exc
+        if mean.shape != expected or var.shape != expected:
+            raise DamagedFileError(path, f"{key}.mean and .var must have shape {list(expected)}, got "
+                                         f"{list(mean.shape)} and {list(var.shape)}")
+        if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all() and count > 0):
+            raise DamagedFileError(path, f"{key}: mean and var must be finite, var >= 0 and count > 0")
+        stats = RunningMeanStd(shape=expected)
+        stats.mean, stats.var, stats.count = mean, var, count
+        return stats
+
+    data["ret_rms"] = rms("ret_rms", ())
+    if data["norm_obs"]:
+        data["obs_rms"] = rms("obs_rms", tuple(shape))
+    return data
+
+
+def _vec_normalize_from_json(path: Path, venv: VecEnv | None) -> VecNormalize:
+    """A VecNormalize with the statistics of a :data:`VEC_NORMALIZE_FILE` (attached to ``venv``, or detached
+    as ``pickle.load`` leaves one: statistics and settings only, until ``set_venv``)."""
+    data = _read_vec_normalize_json(path)
+    settings = {key: data[key] for key in ("training", "norm_obs", "norm_reward", "clip_obs", "clip_reward", "gamma",
+                                           "epsilon")}
+    stats = {key: data[key] for key in ("obs_rms", "ret_rms") if key in data}
+    if venv is not None:
+        if data["norm_obs"] and tuple(venv.observation_space.shape) != tuple(data["obs_shape"]):
+            raise DamagedFileError(path, f"holds statistics of observations of shape {data['obs_shape']}, the "
+                                         f"environment's are {list(venv.observation_space.shape)}")
+        vec_normalize = VecNormalize(venv, **settings)
+        vec_normalize.__dict__.update(stats)
+        return vec_normalize
+    # what VecNormalize.__getstate__ keeps, and what it drops (so that it can be pickled again); the spaces'
+    # bounds are not needed by anything that reads the statistics
+    n = data["num_envs"]
+    state = {"num_envs": n, "observation_space": spaces.Box(-np.inf, np.inf, tuple(data["obs_shape"]), np.float32),
+             "action_space": spaces.Discrete(2), "reset_infos": [{} for _ in range(n)], "_seeds": [None] * n,
+             "_options": [{} for _ in range(n)], "render_mode": None, "metadata": {"render_modes": []},
+             "norm_obs_keys": None, "class_attributes": {}, "returns": np.zeros(n), **settings, **stats}
+    vec_normalize = VecNormalize.__new__(VecNormalize)
+    vec_normalize.__setstate__(state)
+    return vec_normalize
+
+
+def vec_normalize_path(folder: Path) -> Path:
+    """A snapshot's statistics file: :data:`VEC_NORMALIZE_FILE`, or :data:`LEGACY_VEC_NORMALIZE_FILE` where a
+    snapshot of an earlier version has only that.
+
+    :raises FileNotFoundError: naming both if there is neither
+    """
+    path = folder / VEC_NORMALIZE_FILE
+    if path.is_file():
+        return path
+    legacy = folder / LEGACY_VEC_NORMALIZE_FILE
+    if legacy.is_file():
+        return legacy
+    raise FileNotFoundError(f"{path}: no such file (nor {LEGACY_VEC_NORMALIZE_FILE}, as earlier versions wrote): "
+                            "the observation statistics the network was trained with are missing, without them its "
+                            "inputs are wrong; restore the file from the run")
+
+
+def load_vec_normalize(path: Path, venv: VecEnv | None = None) -> VecNormalize:
+    """Read saved VecNormalize statistics, optionally attached to ``venv``.
+
+    :param path: a snapshot folder (its :func:`vec_normalize_path`), or the file itself: a
+        :data:`VEC_NORMALIZE_FILE`, or a pickle written by ``VecNormalize.save`` (which unpickling runs: only one
+        that :func:`check_trust` has passed)
     :param venv: the VecEnv to wrap (None: leave it detached, for its statistics only)
     :return: the VecNormalize
     :raises FileNotFoundError: if it does not exist
-    :raises DamagedFileError: naming the file if it cannot be unpickled (e.g. truncated)
+    :raises DamagedFileError: naming the file if it cannot be read (e.g. truncated) or does not fit ``venv``
     """
+    path = Path(path)
+    if path.is_dir():
+        path = vec_normalize_path(path)
+    if path.suffix == ".json":
+        return _vec_normalize_from_json(path, venv)
     try:
         with open(path, "rb") as handle:
-            vec_normalize = pickle.load(handle)  # the run's own file (SB3's VecNormalize.load does the same)
+            vec_normalize = pickle.load(handle)  # a run of an earlier version (SB3's VecNormalize.load does the same)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: no such file") from None
     except Exception as exc:  # noqa: BLE001 (a truncated pickle raises EOFError, UnpicklingError, ValueError, …)
@@ -212,6 +390,29 @@ def load_vec_normalize(path: Path, venv: VecEnv | None = None) -> VecNormalize:
     if venv is not None:
         vec_normalize.set_venv(venv)
     return vec_normalize
+
+
+def check_trust(run_dir: Path, files: Sequence[Path]) -> None:
+    """Before a run's files are loaded (which runs code from ``model.zip`` and from a pickle): files of a shipped
+    trigger (in ``models/``) must match ``models/SHA256SUMS``; a run elsewhere, which this process did not write
+    itself, gets one :class:`UntrustedModelWarning` per process.
+
+    :param run_dir: the run folder (named in the warning)
+    :param files: the files about to be read (each is hashed once)
+    :raises training.models.UntrustedModelError: naming a file of ``models/`` that is not listed or differs
+    """
+    shipped = [path for path in files if models.is_shipped(path)]
+    models.verify_files(shipped)
+    others = [path for path in files if path not in shipped and path.exists()]
+    if not others or all(path.resolve().parent in _WRITTEN_HERE for path in others if path.parent != run_dir):
+        return
+    key = run_dir.resolve()
+    if key not in _WARNED:
+        _WARNED.add(key)
+        warnings.warn(f"{run_dir} is not a shipped trigger (models/SHA256SUMS does not list it): loading its model "
+                      "runs code from its files (SB3's model.zip, a vecnormalize.pkl of an earlier version and "
+                      "RLlib's checkpoints are unpickled); load only runs you made or trust", UntrustedModelWarning,
+                      stacklevel=3)
 
 
 def load_model(algo_class: type[BaseAlgorithm], path: Path, **kwargs: Any) -> BaseAlgorithm:
@@ -284,10 +485,15 @@ def open_run_folder(output_dir: str, resume: bool, prepare: Callable[[Path], Any
     :param prepare: the trainer's check of the folder (raises :class:`RunFolderError`)
     :param latest: the trainer's newest complete checkpoint
     :return: ``(run folder, checkpoint to resume or None)``
-    :raises RunFolderError: ``resume`` and no complete checkpoint
+    :raises RunFolderError: ``resume`` and no complete checkpoint; ``output_dir`` is a file or cannot be created
     """
     run_dir = Path(output_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunFolderError(f"--output-dir {output_dir} is a file, not a folder: choose a folder for the run")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file on the way (NotADirectoryError), no permission, ...
+        raise RunFolderError(f"--output-dir {output_dir}: cannot create the run folder ({exc})") from exc
     prepare(run_dir)
     checkpoint = latest(run_dir) if resume else None
     if resume and checkpoint is None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import warnings
 from collections.abc import Callable
@@ -47,12 +48,22 @@ from cnet_env.evaluation import EvaluationResult, evaluate
 from cnet_env.references import references_at_load
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
-from training.checkpoints import find_snapshot, is_rllib_run, load_model, load_vec_normalize
+from training.checkpoints import (
+    check_trust,
+    find_snapshot,
+    is_rllib_run,
+    load_model,
+    load_vec_normalize,
+    vec_normalize_path,
+)
+from training.critic import STATE_COLUMNS
 from training.train import TrainConfig, read_run_config
 
 PROG = "python -m training.evaluate"
 #: A snapshot's calibrated decision offset (:func:`calibrate_decision`).
 DECISION_FILE = "decision.json"
+#: An evaluation at more than this many times the training N warns: the policy never saw such a channel.
+N_AGENTS_WARN_FACTOR = 4
 
 
 class SB3BatchedPolicy:
@@ -111,7 +122,7 @@ class SB3BatchedPolicy:
         """Build from a run loaded with :func:`load_run` (its VecNormalize statistics, feature map for ``config``
         (default: the training system) and calibrated decision offset)."""
         return cls.from_vec_normalize(run.model, run.vec_normalize, deterministic, run.feature_map(config),
-                                      run.decision_offset, run.train_config.frame_stack)
+                                      run.decision_offset if deterministic else 0.0, run.train_config.frame_stack)
 
     def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
         """Clear the frame history (with ``frame_stack`` > 1; otherwise the policy is memoryless); ``seed`` seeds
@@ -168,10 +179,22 @@ class LoadedRun:
     """The folder the model came from."""
     decision: dict[str, Any] | None = None
     """The snapshot's ``decision.json`` (the calibrated decision offset of a run with a load budget), if any."""
+    missing_decision: Path | None = None
+    """The ``decision.json`` a final snapshot of a run trained to a load budget should have and lacks (its
+    deterministic policy cannot be built; its stochastic one and :func:`calibrate_decision` need none)."""
 
     @property
     def decision_offset(self) -> float:
-        """The deterministic policy's threshold on the logit margin (0 without a calibration)."""
+        """The deterministic policy's threshold on the logit margin (0 without a calibration).
+
+        :raises FileNotFoundError: naming :attr:`missing_decision` if the calibration is missing
+        """
+        if self.decision is None and self.missing_decision is not None:
+            raise FileNotFoundError(
+                f"{self.missing_decision}: no such file; the run was trained to load budget "
+                f"{self.train_config.target_load:g}, and its deterministic policy transmits at that load only with "
+                "the calibrated decision offset kept there (without it, it would take offset 0 and another load); "
+                "rerun python -m training.train --output-dir RUN_DIR --resume to calibrate, or evaluate --stochastic")
         return float(self.decision["logit_offset"]) if self.decision else 0.0
 
     @property
@@ -195,25 +218,99 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
 
 
 def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
-    """Read a run's model, VecNormalize statistics and config.
+    """Read a run's model, VecNormalize statistics and config, and check that they belong together.
+
+    The files are first passed to :func:`~training.checkpoints.check_trust` (a shipped trigger's must match
+    ``models/SHA256SUMS``; another folder gets a warning once), since loading the model runs code from them.
 
     :param run_dir: the run folder written by :mod:`training.train`
     :param which: ``final``, ``latest`` or the path of a snapshot folder
     :return: the loaded run
-    :raises FileNotFoundError: if the run or the snapshot is missing
+    :raises FileNotFoundError: if the run, the snapshot or its statistics are missing
     :raises DamagedFileError: naming the file that is damaged (``config.json``, ``latest.json``, the model, the
-        VecNormalize pickle)
+        statistics, ``decision.json``) or that does not fit the others (a ``config.json`` whose ``frame_stack`` or
+        ``critic`` gives another network input than the model's)
+    :raises training.models.UntrustedModelError: a file of a shipped trigger that is not the one shipped
     """
     run_dir = Path(run_dir)
-    config = read_run_config(run_dir)
     snapshot = resolve_snapshot(run_dir, which)
+    stats_path = vec_normalize_path(snapshot)
+    decision_path = snapshot / DECISION_FILE
+    check_trust(run_dir, [run_dir / "config.json", snapshot / "model.zip", stats_path, decision_path])
+    config = read_run_config(run_dir)
     algo_class = {"ppo": PPO, "a2c": A2C}[config.algo]
     model = load_model(algo_class, snapshot / "model.zip", device="cpu")
-    pickled = snapshot / "vecnormalize.pkl"
-    vec_normalize = load_vec_normalize(pickled) if pickled.exists() else None
-    decision_path = snapshot / DECISION_FILE
-    decision = cli.read_json(decision_path, keys=("logit_offset",)) if decision_path.exists() else None
-    return LoadedRun(model, vec_normalize, config, snapshot, decision)
+    vec_normalize = load_vec_normalize(stats_path)
+    _check_network_input(run_dir / "config.json", config, model, vec_normalize, stats_path)
+    decision = None
+    if decision_path.exists():
+        decision = cli.read_json(decision_path, keys=("logit_offset",))
+        offset = decision["logit_offset"]
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
+            raise DamagedFileError(decision_path, f"logit_offset must be a finite number, got {offset!r}")
+    # a final snapshot of a run with a load budget is calibrated (checkpoints are not: they keep offset 0)
+    final = snapshot.resolve() == (run_dir / "final").resolve()
+    calibrated = final and config.target_load is not None and config.calibrate_decision
+    return LoadedRun(model, vec_normalize, config, snapshot, decision,
+                     decision_path if calibrated and decision is None else None)
+
+
+def _check_network_input(config_path: Path, config: TrainConfig, model: BaseAlgorithm,
+                         vec_normalize: VecNormalize, stats_path: Path) -> None:
+    """Refuse a ``config.json`` that does not describe the model beside it: the input the run's ``frame_stack``
+    and ``critic`` build (OBS_DIM per frame, the state columns of a centralised critic) must be the network's,
+    and the statistics must be of that input (else the policy would see zero-padded or cut observations)."""
+    width = OBS_DIM * config.frame_stack + (len(STATE_COLUMNS) if config.critic == "state" else 0)
+    network = model.observation_space.shape
+    if tuple(network) != (width,):
+        raise DamagedFileError(config_path, f"frame_stack {config.frame_stack} and critic {config.critic!r} give "
+                                            f"a network input of {width} columns, the model beside it "
+                                            f"({model.observation_space.shape[0]} columns) was trained with another "
+                                            "one: this config.json is not the model's")
+    if vec_normalize.norm_obs and tuple(vec_normalize.obs_rms.mean.shape) != (width,):
+        raise DamagedFileError(stats_path, f"holds statistics of {vec_normalize.obs_rms.mean.shape[0]} columns, "
+                                           f"the model's input has {width}: they are not the model's")
+
+
+def check_evaluation_memory(n_agents: int, n_copies: int, run: LoadedRun) -> None:
+    """Refuse an evaluation whose arrays cannot fit in the memory available, before any is allocated.
+
+    The estimate is a lower bound per copy and agent: the core's state (positions, errors, observations, the
+    noise block) and its ring of packets in flight over one τ (of the training system's step), the policy's frame
+    history and network input and the activations of its largest layer.
+
+    :param n_agents: the evaluated N
+    :param n_copies: its copies
+    :param run: the loaded run (τ/dt, frame stack, network width)
+    :raises ValueError: naming ``n_agents`` and ``n_copies`` if the estimate exceeds the available memory
+    """
+    available = _available_memory()
+    if available is None:
+        return
+    width = run.model.observation_space.shape[0]
+    hidden = max((getattr(layer, "out_features", 0) for layer in run.model.policy.modules()), default=0)
+    per_agent = (8 * (5 + OBS_DIM + 1) + 18 * run.env_config.tau_steps  # core state, noise, ring (flags, doubles)
+                 + 8 * OBS_DIM * run.train_config.frame_stack + 12 * width + 8 * hidden)  # policy
+    needed = per_agent * n_copies * n_agents
+    if needed > available:
+        raise ValueError(f"n_agents {n_agents} × n_copies {n_copies} need at least {needed / 2**30:.3g} GiB "
+                         f"for the evaluation's arrays, more than the {available / 2**30:.3g} GiB of memory "
+                         "available: lower --n-agents or --n-copies")
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available (Linux's MemAvailable; else the physical memory), None if unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
 
 
 def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
@@ -232,7 +329,14 @@ def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 
     :param progress: called with the steps done after each chunk (e.g. :class:`cnet_env.cli.EvaluationProgress`)
     :return: the evaluation result
     """
+    # before the system is built: ConsensusConfig itself takes time and memory that grow with N
+    check_evaluation_memory(int((overrides or {}).get("n_agents", run.env_config.n_agents)), n_copies, run)
     config = dataclasses.replace(run.env_config, **(overrides or {}))
+    trained_n = run.env_config.n_agents
+    if config.n_agents > N_AGENTS_WARN_FACTOR * trained_n:
+        warnings.warn(f"n_agents {config.n_agents} is {config.n_agents / trained_n:.3g} times the N = {trained_n} the "
+                      "policy was trained at: it never saw a channel that busy, and its load and cost there say "
+                      "little about it", UserWarning, stacklevel=2)
     policy = SB3BatchedPolicy.from_run(run, deterministic, config)
     return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr, max_steps=max_steps,
                     progress=progress)
@@ -463,6 +567,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         from training import rllib
 
         scorer = rllib.evaluate_run
+        check_trust(Path(args.run_dir), [Path(args.run_dir)])  # RLlib's checkpoints are unpickled too
     elif rllib_only:
         cli.error(prog, f"{args.run_dir}: not a run of training.rllib (no config.json with an 'rllib' entry); "
                         "score SB3 runs with python -m training.evaluate", usage=False)
@@ -474,7 +579,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
             record = scorer(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
                             seed=args.seed, deterministic=not args.stochastic, overrides=overrides or None,
                             max_steps=args.max_steps, progress=bar)
-    except (FileNotFoundError, DamagedFileError) as exc:
+    except (FileNotFoundError, DamagedFileError) as exc:  # UntrustedModelError is one
         cli.error(prog, str(exc), usage=False)
     except ValueError as exc:  # e.g. --mac not a channel
         cli.error(prog, str(exc))

@@ -13,22 +13,36 @@ and from Python::
     from training.models import load_trigger
     policy, config = load_trigger("n2_aloha_load0.6")
     cnet_env.evaluation.evaluate(policy, config)
+
+Loading a model runs code from its files (SB3's ``model.zip`` holds cloudpickled objects, and runs of older
+versions keep their normalisation statistics as a pickle, ``vecnormalize.pkl``). So :data:`MANIFEST_FILE` in
+``models/`` lists the SHA-256 sum of every file of every shipped trigger: a trigger in ``models/`` whose files are
+not listed or differ from their sums is refused before anything is read (:func:`verify_files`), and
+``python -m training.models verify`` checks the whole folder. ``export`` writes the sums of what it exports.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import os
+import re
 import shutil
 import sys
+import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated
 
 import tyro
 
 from cnet_env import cli
+from cnet_env.cli import DamagedFileError
 from cnet_env.config import ConsensusConfig
 
-__all__ = ["MODELS_DIR", "SHIPPED_FILES", "model_path", "list_models", "load_trigger", "export_run", "main"]
+__all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "UntrustedModelError", "model_path", "list_models",
+           "load_trigger", "export_run", "file_sha256", "read_manifest", "is_shipped", "verify_files",
+           "check_manifest", "main"]
 
 PROG = "python -m training.models"
 #: The folder of the shipped triggers (beside ``training/`` in a clone or an editable install).
@@ -38,12 +52,118 @@ SHIPPED_FILES: tuple[str, ...] = (
     "config.json",
     "summary.json",
     "final/model.zip",
-    "final/vecnormalize.pkl",
+    "final/vecnormalize.json",
     "final/progress.json",
     "final/decision.json",
     "final/evaluation.json",
 )
-_REQUIRED = ("config.json", "final/model.zip", "final/vecnormalize.pkl", "final/progress.json")
+_REQUIRED = ("config.json", "final/model.zip", "final/progress.json")
+#: The statistics file of runs of earlier versions (a pickle): export converts it to ``final/vecnormalize.json``,
+#: and an ``--overwrite`` may delete it from a trigger folder exported by an earlier version.
+_LEGACY_SHIPPED = ("final/vecnormalize.pkl",)
+#: The list of SHA-256 sums of the shipped triggers' files, in ``models/`` (``sha256sum -c`` reads it there).
+MANIFEST_FILE = "SHA256SUMS"
+#: What a trigger's name may be: a plain folder name (no separators, no ``..``, not hidden).
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
+
+
+class UntrustedModelError(DamagedFileError):
+    """A file of a trigger in ``models/`` that is not listed in the manifest or differs from its sum: it is not
+    what was shipped, and loading it would run its code, so it is refused (a :class:`DamagedFileError`, so that
+    every command reports it as one: ``path`` and ``problem``)."""
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 sum of a file, as hex."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_manifest(models_dir: str | os.PathLike[str] | None = None) -> dict[str, str]:
+    """The sums of :data:`MANIFEST_FILE` (``sha256sum`` format: ``HEX  NAME/PATH`` per line).
+
+    :param models_dir: the folder (default :data:`MODELS_DIR`)
+    :return: ``{relative path: hex sum}``, empty if there is no manifest
+    :raises UntrustedModelError: if a line is not of that form
+    """
+    path = Path(MODELS_DIR if models_dir is None else models_dir) / MANIFEST_FILE
+    if not path.is_file():
+        return {}
+    sums = {}
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        digest, sep, relative = line.partition("  ")
+        if not (sep and re.fullmatch(r"[0-9a-f]{64}", digest) and relative):
+            raise UntrustedModelError(path, f"line {number} is not 'SHA256  PATH': {line!r}")
+        sums[relative] = digest
+    return sums
+
+
+def _write_manifest(models_dir: Path, sums: dict[str, str]) -> None:
+    text = "".join(f"{sums[relative]}  {relative}\n" for relative in sorted(sums))
+    handle, tmp = tempfile.mkstemp(prefix=f".{MANIFEST_FILE}.", suffix=".tmp", dir=models_dir)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as out:
+            out.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, models_dir / MANIFEST_FILE)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def is_shipped(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` (resolved: links followed) lies inside :data:`MODELS_DIR`."""
+    return Path(path).resolve().is_relative_to(MODELS_DIR.resolve())
+
+
+def verify_files(paths: Iterable[str | os.PathLike[str]]) -> None:
+    """Check files of shipped triggers against the manifest before they are read (each file hashed once).
+
+    :param paths: files inside :data:`MODELS_DIR` (others are skipped: see :func:`is_shipped`)
+    :raises UntrustedModelError: naming the first file that is not listed or differs from its sum
+    """
+    root = MODELS_DIR.resolve()
+    sums: dict[str, str] | None = None
+    for path in paths:
+        resolved = Path(path).resolve()
+        if not resolved.is_relative_to(root) or not resolved.is_file():
+            continue
+        if sums is None:
+            sums = read_manifest(root)
+        relative = resolved.relative_to(root).as_posix()
+        if relative not in sums:
+            raise UntrustedModelError(path, f"is not listed in {root / MANIFEST_FILE}: it was not shipped (or "
+                                            "exported) with this folder, and loading a model runs code from its "
+                                            "files, so it is refused; restore the folder (git checkout models/) or "
+                                            "export the run again with python -m training.models export")
+        if file_sha256(resolved) != sums[relative]:
+            raise UntrustedModelError(path, f"differs from its SHA-256 sum in {root / MANIFEST_FILE}: it was "
+                                            "modified after it was shipped, and loading a model runs code from its "
+                                            "files, so it is refused; restore it (git checkout models/) or export "
+                                            "the run again with python -m training.models export")
+
+
+def check_manifest(models_dir: str | os.PathLike[str] | None = None) -> list[str]:
+    """Compare every file of every trigger folder with the manifest.
+
+    :param models_dir: the folder (default :data:`MODELS_DIR`)
+    :return: one line per problem (a file not listed, a sum that differs, a listed file that is missing); empty
+        if all agree
+    """
+    root = Path(MODELS_DIR if models_dir is None else models_dir)
+    sums = read_manifest(root)
+    problems = []
+    present = sorted(p.relative_to(root).as_posix() for p in root.glob("*/**/*") if p.is_file())
+    for relative in present:
+        if relative not in sums:
+            problems.append(f"{relative}: not listed in {MANIFEST_FILE}")
+        elif file_sha256(root / relative) != sums[relative]:
+            problems.append(f"{relative}: differs from its sum in {MANIFEST_FILE}")
+    problems += [f"{relative}: listed in {MANIFEST_FILE}, missing" for relative in sorted(set(sums) - set(present))]
+    return problems
 
 
 def model_path(name: str | Path) -> Path:
@@ -62,10 +182,11 @@ def model_path(name: str | Path) -> Path:
 
 
 def list_models() -> list[str]:
-    """The names of the shipped triggers (folders of :data:`MODELS_DIR` with a ``config.json``)."""
+    """The names of the shipped triggers (folders of :data:`MODELS_DIR` with a ``config.json``; not a hidden one,
+    such as the temporary folder of an interrupted export)."""
     if not MODELS_DIR.is_dir():
         return []
-    return sorted(p.name for p in MODELS_DIR.iterdir() if (p / "config.json").is_file())
+    return sorted(p.name for p in MODELS_DIR.iterdir() if (p / "config.json").is_file() and _NAME.fullmatch(p.name))
 
 
 def load_trigger(name: str | Path, deterministic: bool = True):  # -> tuple[SB3BatchedPolicy, ConsensusConfig]
@@ -83,32 +204,88 @@ def load_trigger(name: str | Path, deterministic: bool = True):  # -> tuple[SB3B
 
 
 def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_DIR, overwrite: bool = False) -> Path:
-    """Copy the files of :data:`SHIPPED_FILES` of a finished run into ``models_dir/name``.
+    """Copy the files of :data:`SHIPPED_FILES` of a finished run into ``models_dir/name`` and list their sums in
+    its :data:`MANIFEST_FILE`.
+
+    The statistics are written as ``final/vecnormalize.json``: a run of an earlier version that has only
+    ``vecnormalize.pkl`` has it converted (which unpickles it: export only runs you trust). The files are copied
+    into a temporary folder beside the target and renamed into place, so an interruption leaves no half trigger.
 
     :param run_dir: a finished run of :mod:`training.train`
-    :param name: the trigger's name (a folder name)
+    :param name: the trigger's name: a plain folder name (letters, digits, ``._+-``, not starting with a dot)
     :param models_dir: where shipped triggers live
-    :param overwrite: replace an existing trigger of that name
+    :param overwrite: replace an existing trigger of that name; only a folder that holds an exported trigger and
+        nothing else (the files of :data:`SHIPPED_FILES`) is replaced, file by file
     :return: the new folder
+    :raises ValueError: if ``name`` is not a plain folder name
     :raises FileNotFoundError: if the run lacks a required file (named)
-    :raises FileExistsError: if the trigger exists and ``overwrite`` is False
+    :raises FileExistsError: if the trigger exists and ``overwrite`` is False, or the folder is not an exported
+        trigger (it holds other files, or is a link or a file)
     """
+    from training.checkpoints import VEC_NORMALIZE_FILE, check_trust, load_vec_normalize, save_vec_normalize
+
     source = Path(run_dir)
-    if not name or Path(name).name != name:
-        raise ValueError(f"name must be a plain folder name, got {name!r}")
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ValueError(f"name must be a plain folder name inside {models_dir} (letters, digits and ._+-, not "
+                         f"starting with a dot), got {name!r}")
     missing = [f for f in _REQUIRED if not (source / f).is_file()]
+    stats = source / "final" / VEC_NORMALIZE_FILE
+    legacy = source / _LEGACY_SHIPPED[0]
+    if not (stats.is_file() or legacy.is_file()):
+        missing.append(f"final/{VEC_NORMALIZE_FILE} (or final/vecnormalize.pkl)")
     if missing:
         raise FileNotFoundError(f"{source} is not a finished run: {', '.join(missing)} missing")
-    target = Path(models_dir) / name
-    if target.exists():
-        if not overwrite:
-            raise FileExistsError(f"{target} exists; pass --overwrite to replace it")
-        shutil.rmtree(target)
-    for relative in SHIPPED_FILES:
-        if (source / relative).is_file():
-            (target / relative).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(source / relative, target / relative)
+    models_dir = Path(models_dir)
+    target = models_dir / name
+    old_files = _exported_files(target, overwrite) if target.exists() or target.is_symlink() else []
+    models_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-export-{name}-", dir=models_dir))
+    try:
+        for relative in SHIPPED_FILES:
+            if (source / relative).is_file():
+                (tmp / relative).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(source / relative, tmp / relative)
+        if not stats.is_file():
+            check_trust(source, [legacy])  # unpickled to be converted
+            save_vec_normalize(load_vec_normalize(legacy), tmp / "final" / VEC_NORMALIZE_FILE)
+        for path in old_files:  # only what an export wrote (checked above)
+            path.unlink()
+        for folder in sorted({p.parent for p in old_files}, key=lambda p: len(p.parts), reverse=True):
+            if folder != models_dir and not any(folder.iterdir()):
+                folder.rmdir()
+        tmp.chmod(0o755)  # mkdtemp makes it 0700
+        tmp.replace(target)  # the old trigger's files and folders are gone
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    sums = {k: v for k, v in read_manifest(models_dir).items() if not k.startswith(f"{name}/")}
+    for path in sorted(target.rglob("*")):
+        if path.is_file():
+            sums[path.relative_to(models_dir).as_posix()] = file_sha256(path)
+    _write_manifest(models_dir, sums)
     return target
+
+
+def _exported_files(target: Path, overwrite: bool) -> list[Path]:
+    """The files of an existing trigger folder that ``--overwrite`` may delete (all of them: every file there
+    must be one an export writes), or an error saying why the folder is not replaced."""
+    if not overwrite:
+        raise FileExistsError(f"{target} exists; pass --overwrite to replace it")
+    if target.is_symlink() or not target.is_dir():
+        raise FileExistsError(f"{target} is not a folder of an exported trigger (a link or a file): --overwrite "
+                              "replaces only those; move it away or pick another name")
+    entries = sorted(target.rglob("*"))
+    ours = {target / relative for relative in SHIPPED_FILES + _LEGACY_SHIPPED}
+    files = [p for p in entries if p in ours and p.is_file() and not p.is_symlink()]
+    final = target / "final"
+    foreign = [p for p in entries if p not in files and not (p == final and p.is_dir() and not p.is_symlink())]
+    if foreign or not (target / "config.json").is_file() or not (target / "final" / "model.zip").is_file():
+        what = (f"also holds {', '.join(str(p.relative_to(target)) for p in foreign[:5])}"
+                + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "") if foreign
+                else "lacks config.json or final/model.zip")
+        raise FileExistsError(f"{target} is not a folder of an exported trigger (it {what}): --overwrite deletes "
+                              "only the files an export wrote; move the others away or pick another name")
+    return files
 
 
 @dataclasses.dataclass
@@ -125,7 +302,12 @@ class ExportArgs:
     name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
     """The trigger's folder name under models/."""
     overwrite: bool = False
-    """Replace a trigger of that name."""
+    """Replace a trigger of that name (only a folder holding an exported trigger and nothing else)."""
+
+
+@dataclasses.dataclass
+class VerifyArgs:
+    """Check every file of the shipped triggers against models/SHA256SUMS (exit status 1 if one differs)."""
 
 
 def _describe(name: str) -> str:
@@ -143,18 +325,27 @@ def _describe(name: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point: ``python -m training.models {list,export} ...``.
+    """Command-line entry point: ``python -m training.models {list,export,verify} ...``.
 
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the exit status
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = tyro.extras.subcommand_cli_from_dict({"list": ListArgs, "export": ExportArgs}, args=argv, prog=PROG,
-                                                description=__doc__.split("\n\n")[0])
+    args = tyro.extras.subcommand_cli_from_dict({"list": ListArgs, "export": ExportArgs, "verify": VerifyArgs},
+                                                args=argv, prog=PROG, description=__doc__.split("\n\n")[0])
     if isinstance(args, ListArgs):
         names = list_models()
         print("\n".join(_describe(name) for name in names) if names else f"no trained triggers in {MODELS_DIR}")
         return 0
+    if isinstance(args, VerifyArgs):
+        try:
+            problems = check_manifest()
+        except UntrustedModelError as exc:
+            cli.error(PROG, str(exc), usage=False)
+        n_files = len(read_manifest())
+        print("\n".join(problems) if problems else f"{n_files} files of {len(list_models())} triggers match "
+                                                   f"{MODELS_DIR / MANIFEST_FILE}")
+        return 1 if problems else 0
     try:
         target = export_run(args.run_dir, args.name, overwrite=args.overwrite)
     except (FileNotFoundError, FileExistsError, ValueError) as exc:
