@@ -13,7 +13,10 @@ however many workers there are. :func:`run_tasks` runs them:
   ``"host:6379"``) joins an existing cluster (``ray start --head`` on one machine, ``ray start
   --address=HOST:6379`` on the others), and then the client's own copy of ``cnet_env``, ``baselines`` and
   ``training`` is shipped to the cluster (Ray's ``runtime_env`` ``py_modules``), so the nodes run exactly the
-  client's code; they need the package's dependencies installed (``pip install "cnet_env[ray]"``).
+  client's code; they need the package's dependencies installed (``pip install "cnet_env[ray]"``). An address
+  that does not answer as Ray does is refused within :data:`RAY_CONNECT_TIMEOUT_S` seconds
+  (:func:`check_ray_address`; Ray alone retries it for about 12 minutes). SIGINT leaves Ray first, so the process
+  ends by SIGINT (status 130) as on the local backend.
 
 Every task runs with ONE BLAS thread (:func:`blas_threads`), on every backend: a multi-threaded OpenBLAS splits
 its sums by thread count, which moves results in their last digits (measured: a Fig. 1 point's normalised cost
@@ -37,6 +40,7 @@ import concurrent.futures
 import contextlib
 import ctypes
 import dataclasses
+import math
 import multiprocessing
 import os
 import sys
@@ -56,6 +60,16 @@ DEFAULT_RETRIES = 2
 
 #: The package folders shipped to an existing Ray cluster (``runtime_env`` ``py_modules``).
 SHIPPED_PACKAGES: tuple[str, ...] = ("cnet_env", "baselines", "training")
+
+#: Seconds allowed for a Ray address to answer before :func:`ensure_ray` gives up: the TCP connection and the
+#: first reply of its gRPC server (a GCS or a Ray Client server answers in about a millisecond). Without this
+#: check Ray itself retries an address that does not answer for about 12 minutes (20 attempts of about 36 s).
+RAY_CONNECT_TIMEOUT_S = 10.0
+
+#: The HTTP/2 connection preface and an empty SETTINGS frame: what a gRPC client sends first; a gRPC server
+#: answers with its own SETTINGS frame (frame type 4).
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+_HTTP2_SETTINGS = 4
 
 
 # ======================================================================================== failures
@@ -420,14 +434,106 @@ def _shipped_modules() -> list[str]:
     return folders
 
 
-def ensure_ray(ray_address: str | None = None, workers: int | None = None) -> Any:
+def _check_timeout(name: str, value: Any) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is a finite number of seconds > 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number of seconds > 0, got {value!r}")
+
+
+def _ray_endpoint(ray_address: str) -> tuple[str, int] | None:
+    """The ``(host, port)`` that joining ``ray_address`` connects to first (``auto``: the running cluster Ray
+    finds on this machine); ``None`` where it cannot be told here (Ray then reports the address itself).
+
+    :raises BackendUnavailableError: ``auto`` and no running Ray instance is found
+    """
+    address = ray_address.strip()
+    if address == "local":
+        return None
+    if address == "auto":
+        _import_ray()  # a clear error where ray is missing
+        try:
+            from ray._private.services import canonicalize_bootstrap_address
+
+            address = canonicalize_bootstrap_address("auto") or ""
+        except ConnectionError as exc:  # no running Ray instance found
+            raise BackendUnavailableError(f"cannot reach the Ray cluster at 'auto': {exc}") from exc
+        except Exception:  # noqa: BLE001 (a private helper of Ray: where it changes, Ray reports the address)
+            return None
+    address = address.removeprefix("ray://")
+    host, _, port = address.rpartition(":")
+    host = host.strip("[]")  # an IPv6 literal, [::1]:6379
+    if not host or not port.isdecimal() or not port.isascii():
+        return None
+    return host, int(port)
+
+
+def check_ray_address(ray_address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """Check within ``timeout`` seconds that a Ray cluster answers at ``ray_address``: its port accepts a TCP
+    connection and answers as a gRPC server (a Ray GCS or Ray Client server) does.
+
+    With ``RAY_USE_TLS`` set only the TCP connection is checked (the server then expects TLS first).
+
+    :param ray_address: ``HOST:PORT``, ``ray://HOST:PORT``, ``auto`` (``local`` is not checked)
+    :param timeout: seconds for the connection and for the reply
+    :raises BackendUnavailableError: naming the address, what failed and what to change
+    """
+    import socket
+    import time
+
+    _check_timeout("timeout", timeout)
+    if not isinstance(ray_address, str):
+        raise TypeError(f"ray_address must be a string (HOST:PORT, ray://HOST:PORT, auto), got "
+                        f"{type(ray_address).__name__} {ray_address!r}")
+    if not ray_address.strip():
+        raise ValueError("ray_address must be a Ray address (HOST:PORT, ray://HOST:PORT, auto), got an empty string")
+    endpoint = _ray_endpoint(ray_address)
+    if endpoint is None:
+        return
+    host, port = endpoint
+    fix = ("start a cluster there (ray start --head), give the head's address (HOST:6379, ray://HOST:10001 or "
+           "auto on a node of the cluster), or leave the address out to start a local Ray")
+    where = f"the Ray cluster at {ray_address!r}" + ("" if ray_address.strip() == f"{host}:{port}" else
+                                                       f" ({host}:{port})")
+    deadline = time.monotonic() + timeout
+    try:
+        connection = socket.create_connection((host, port), timeout=timeout)
+    except OSError as exc:  # refused, unreachable, unknown host, timed out
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise BackendUnavailableError(f"cannot reach {where} within {timeout:g} s: {reason}; {fix}") from exc
+    with connection:
+        if os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true", "yes"):
+            return
+        reply = b""
+        try:
+            connection.sendall(_HTTP2_PREFACE)
+            while len(reply) < 9:
+                connection.settimeout(max(1e-3, deadline - time.monotonic()))  # one deadline for both steps
+                chunk = connection.recv(9 - len(reply))
+                if not chunk:
+                    break
+                reply += chunk
+        except OSError:
+            pass
+    if len(reply) < 9 or reply[3] != _HTTP2_SETTINGS:
+        raise BackendUnavailableError(
+            f"{where} accepts connections but does not answer as Ray does (no gRPC reply within {timeout:g} s): "
+            f"is it another service's port, e.g. the dashboard's (8265)? The head's GCS listens on 6379 by default, "
+            f"Ray Client on 10001; {fix}")
+
+
+def ensure_ray(ray_address: str | None = None, workers: int | None = None,
+               connect_timeout: float = RAY_CONNECT_TIMEOUT_S) -> Any:
     """Connect to Ray: join ``ray_address``, or start a local Ray with ``workers`` CPUs; once per process.
 
     A local Ray started here is shut down when the process exits (also after an error). Joining a cluster ships
     this client's ``cnet_env``, ``baselines`` and ``training`` folders to it (``runtime_env`` ``py_modules``).
+    An address is first checked to answer (:func:`check_ray_address`, within ``connect_timeout`` seconds), and
+    Ray then tries it once (``RAY_gcs_server_port_wait_time_s=1`` unless that is set already; Ray's own default
+    retries for about 12 minutes), so an address that does not answer ends with an error in seconds.
 
     :param ray_address: the cluster (``None``: a local Ray)
     :param workers: CPUs of a local Ray (default: ``min(2, CPUs)``)
+    :param connect_timeout: seconds allowed for the address to answer (> 0)
     :return: the ``ray`` module, initialised
     :raises BackendUnavailableError: ``ray`` is not installed, or the cluster cannot be reached
     """
@@ -435,20 +541,65 @@ def ensure_ray(ray_address: str | None = None, workers: int | None = None) -> An
     ray = _import_ray()
     if ray.is_initialized():
         return ray
+    _check_timeout("connect_timeout", connect_timeout)
     # quiet, and no metrics exporter or dashboard on a local one (nothing outside the machine is reached)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         if ray_address is None:
-            ray.init(num_cpus=workers or default_local_workers(), include_dashboard=False, log_to_driver=True,
-                     configure_logging=False)
-            _RAY_STARTED_HERE = True
-            atexit.register(_shutdown_ray)
+            with _sigint_deferred():
+                ray.init(num_cpus=workers or default_local_workers(), include_dashboard=False, log_to_driver=True,
+                         configure_logging=False)
+                _RAY_STARTED_HERE = True
+                atexit.register(_shutdown_ray)
         else:
-            ray.init(address=ray_address, runtime_env={"py_modules": _shipped_modules()}, configure_logging=False)
+            check_ray_address(ray_address, connect_timeout)
+            with _environment(RAY_gcs_server_port_wait_time_s="1"), _sigint_deferred():
+                ray.init(address=ray_address, runtime_env={"py_modules": _shipped_modules()},
+                         configure_logging=False)
     except (ConnectionError, RuntimeError, ValueError) as exc:
+        if isinstance(exc, BackendUnavailableError):
+            raise
         where = "a local Ray" if ray_address is None else f"the Ray cluster at {ray_address!r}"
         raise BackendUnavailableError(f"cannot start or reach {where}: {exc}") from exc
     return ray
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold SIGINT back while the body (``ray.init``) runs; if one came, leave Ray and raise KeyboardInterrupt then.
+
+    ``ray.init`` interrupted half-way leaves processes behind and its shutdown can crash the interpreter
+    (measured: a segmentation fault, or exit status 1 instead of 130); a start takes a few seconds. Outside the
+    main thread (where no signal handler can be set) the body runs as it is.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if received:
+            leave_ray()
+            raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _environment(**defaults: str) -> Iterator[None]:
+    """Set environment variables that are not set already, for the body only."""
+    added = [name for name in defaults if name not in os.environ]
+    for name in added:
+        os.environ[name] = defaults[name]
+    try:
+        yield
+    finally:
+        for name in added:
+            os.environ.pop(name, None)
 
 
 def _shutdown_ray() -> None:
@@ -470,8 +621,31 @@ def _ray_call(fn: Callable[[T], R], task: T) -> R:
     return _one_thread_call(fn, task)
 
 
+def leave_ray() -> None:
+    """Shut down the local Ray that :func:`ensure_ray` started, or disconnect from the cluster it joined (which
+    ends this driver's tasks there); nothing if Ray is not initialised.
+
+    Called on SIGINT: a process that exits with Ray still connected exits with status 1 where Python's own
+    exit by SIGINT gives 130, the status of an interrupted command everywhere else in the package.
+    """
+    global _RAY_STARTED_HERE
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
+    _RAY_STARTED_HERE = False
+
+
 def _run_ray(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt], bar: _Bar,
              ray_address: str | None, workers: int | None) -> dict[int, R]:
+    try:
+        return _run_ray_tasks(fn, tasks, positions, states, bar, ray_address, workers)
+    except KeyboardInterrupt:  # SIGINT: leave Ray, so that the process exits by SIGINT (status 130)
+        leave_ray()
+        raise
+
+
+def _run_ray_tasks(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt],
+                   bar: _Bar, ray_address: str | None, workers: int | None) -> dict[int, R]:
     ray = ensure_ray(ray_address, workers)
     if workers is None:
         workers = max(1, int(ray.cluster_resources().get("CPU", 1)))

@@ -170,6 +170,15 @@ class ConsensusConfig:
         if not isinstance(self.tdma_reuse, (bool, np.bool_)):
             raise TypeError(f"tdma_reuse must be a bool, got {type(self.tdma_reuse).__name__} {self.tdma_reuse!r}")
         tdma_reuse = bool(self.tdma_reuse)
+        # like radius on another family: a setting that would change nothing is refused, not ignored
+        if tdma_reuse and self.mac != "tdma":
+            raise ValueError(f"tdma_reuse is used only with mac='tdma' (it builds the TDMA schedule), got "
+                             f"tdma_reuse=True with mac={self.mac!r}")
+        if tdma_reuse and edges is None:
+            raise ValueError("tdma_reuse needs a graph other than the complete one: on the complete graph every "
+                             "agent hears every other, so the colouring is the round robin; got tdma_reuse=True "
+                             f"with graph={graph!r}" + ("" if isinstance(self.graph, str) and self.graph == graph
+                                                        else " (the given graph holds every pair)"))
         colors = None
         if tdma_reuse and edges is not None:
             colors = tuple(distance2_coloring(n, edges).tolist())

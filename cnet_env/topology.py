@@ -154,7 +154,8 @@ def edges_from_string(text: str, n_agents: int) -> Edges:
     edges = set()
     for token in filter(None, (t.strip() for t in body.split(","))):
         parts = token.split("-")
-        if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        # ASCII digits only: str.isdigit() also accepts '²', which int() then refuses with its own message
+        if len(parts) != 2 or not all(p.strip().isascii() and p.strip().isdigit() for p in parts):
             raise ValueError(f"graph: cannot read edge {token!r} of {text!r}; write '{EDGES_PREFIX}0-1,1-2,…'")
         a, b = int(parts[0]), int(parts[1])
         if a == b:

@@ -3,7 +3,62 @@ share: one declaration, so the two read the same flags the same way."""
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
+from typing import Any
+
+#: Largest seed both trainers accept: SB3 and RLlib seed numpy's legacy ``RandomState``, which takes 32 bits.
+MAX_SEED = 2**32 - 1
+
+
+def check_real(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False,
+               high_open: bool = False, optional: bool = False) -> float | None:
+    """Check that a config field is a finite real number in an interval (or ``None`` where that is allowed).
+
+    :param name: the field, named in the message
+    :param value: its value
+    :param low: the interval's lower end
+    :param high: its upper end
+    :param low_open: exclude ``low``
+    :param high_open: exclude ``high``
+    :param optional: ``None`` is allowed
+    :return: the value as a float (``None`` stays ``None``)
+    :raises TypeError: not a real number (a bool is not one)
+    :raises ValueError: not finite, or outside the interval, naming the field and the interval
+    """
+    if value is None and optional:
+        return None
+    left = "(" if low_open or low == -math.inf else "["
+    right = ")" if high_open or high == math.inf else "]"
+    interval = f"{left}{low:g}, {high:g}{right}"
+    allowed = f"a finite number in {interval}" + (" or None" if optional else "")
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be {allowed}, got {type(value).__name__} {value!r}")
+    number = float(value)
+    inside = ((number > low if low_open else number >= low) and (number < high if high_open else number <= high))
+    if not (math.isfinite(number) and inside):
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+    return number
+
+
+def check_integer(name: str, value: Any, *, low: int, high: int | None = None) -> int:
+    """Check that a config field is an integer in ``[low, high]``.
+
+    :param name: the field, named in the message
+    :param value: its value
+    :param low: the smallest allowed value
+    :param high: the largest (``None``: no bound)
+    :return: the value as an int
+    :raises TypeError: not an integer (a bool or a float is not one)
+    :raises ValueError: outside the range, naming the field and the range
+    """
+    allowed = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be {allowed}, got {type(value).__name__} {value!r}")
+    if value < low or (high is not None and value > high):
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+    return int(value)
 
 
 @dataclass
@@ -48,14 +103,22 @@ class LearnerSettings:
 
         if self.features not in FEATURE_MAPS:
             raise ValueError(f"features must be one of {FEATURE_MAPS}, got {self.features!r}")
-        if self.time_cap is not None and not self.time_cap > 0:
-            raise ValueError(f"time_cap must be > 0 or None, got {self.time_cap}")
-        if not self.net_arch or any(size < 1 for size in self.net_arch):
-            raise ValueError(f"net_arch must be one or more positive layer sizes, got {self.net_arch}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if self.init_transmit_prob is not None and not 0.0 < self.init_transmit_prob < 1.0:
-            raise ValueError(f"init_transmit_prob must be in (0, 1) or None, got {self.init_transmit_prob}")
+        # every float finite and in its range here: NaN would otherwise train NaN weights (RLlib) or fail deep
+        # inside torch (SB3's Adam)
+        check_real("learning_rate", self.learning_rate, low=0.0, low_open=True)
+        check_real("gamma", self.gamma, low=0.0, high=1.0, low_open=True)
+        check_real("gae_lambda", self.gae_lambda, low=0.0, high=1.0)
+        check_real("clip_range", self.clip_range, low=0.0, low_open=True)
+        check_real("ent_coef", self.ent_coef, low=0.0)
+        check_real("vf_coef", self.vf_coef, low=0.0)
+        check_real("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
+        check_real("time_cap", self.time_cap, low=0.0, low_open=True, optional=True)
+        check_real("init_transmit_prob", self.init_transmit_prob, low=0.0, high=1.0, low_open=True, high_open=True,
+                   optional=True)
+        if (isinstance(self.net_arch, (str, bytes)) or not hasattr(self.net_arch, "__len__") or not self.net_arch
+                or any(isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1
+                       for size in self.net_arch)):
+            raise ValueError(f"net_arch must be one or more positive integer layer sizes, got {self.net_arch!r}")
         self.net_arch = tuple(int(size) for size in self.net_arch)
 
 
@@ -81,3 +144,16 @@ class RunSettings:
     """Target relative standard error of the final evaluation."""
     eval_max_steps: int = 200_000
     """Cap on the steps per copy of the final evaluation (a warning says when it stopped before its target)."""
+
+    def check_run(self) -> None:
+        """Validate these fields (called by the subclasses' ``__post_init__``).
+
+        :raises ValueError: naming the field and its allowed range
+        :raises TypeError: a field of the wrong type
+        """
+        for name in ("keep_checkpoints", "torch_threads", "eval_copies", "eval_max_steps"):
+            check_integer(name, getattr(self, name), low=1)
+        check_real("eval_rel_stderr", self.eval_rel_stderr, low=0.0, low_open=True)
+        if self.resume and self.overwrite:
+            raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
+                             "--overwrite deletes it")

@@ -52,6 +52,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import logging
 import math
 import os
 import shutil
@@ -86,6 +87,31 @@ except ImportError as _exc:  # pragma: no cover - exercised where ray is missing
 
 PROG = "python -m training.rllib"
 
+
+class _RLlibOwnDeprecation(logging.Filter):
+    """Drops the one deprecation message that RLlib 2.61 logs about its own code: ``RLModule.__init__`` builds the
+    deprecated ``RLModuleConfig`` for older custom modules (``rl_module.py``) whatever the caller passes, so every
+    process that builds a module printed "`RLModule(config=[RLModuleConfig object])` has been deprecated" although
+    the modules here are built with the new keywords (``RLModuleSpec``: spaces and ``model_config``). Any other
+    message of that logger is kept."""
+
+    MESSAGE = "RLModule(config=[RLModuleConfig object])"
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """Whether to keep ``record``."""
+        return self.MESSAGE not in record.getMessage()
+
+
+def _quiet_rllib_own_deprecation() -> None:
+    """Install :class:`_RLlibOwnDeprecation` on Ray's deprecation logger (once per process: this module is imported
+    by the driver and by every Ray worker that builds the env or a module)."""
+    logger = logging.getLogger("ray._common.deprecation")
+    if not any(isinstance(f, _RLlibOwnDeprecation) for f in logger.filters):
+        logger.addFilter(_RLlibOwnDeprecation())
+
+
+_quiet_rllib_own_deprecation()
+
 #: Ways to step the system under RLlib (``--env-runner``).
 ENV_RUNNERS: tuple[str, ...] = ("batched", "pettingzoo")
 #: The one RLModule every agent maps to.
@@ -102,7 +128,8 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
      "num_env_runners"})
 RUN_ARTEFACTS: tuple[str, ...] = ("config.json", "progress.jsonl", "checkpoints", "final", "summary.json")
 #: The file that marks a run folder as an RLlib run (its config); ``training.rllib_evaluate`` reads it.
-from training.hyperparameters import LearnerSettings, RunSettings  # noqa: E402
+from training.hyperparameters import (MAX_SEED, LearnerSettings, RunSettings, check_integer,  # noqa: E402
+                                      check_real)
 from training.checkpoints import RunFolderError, find_snapshot, is_rllib_run, open_run_folder, print_summary  # noqa: E402,F401 (is_rllib_run re-exported)
 
 MARKER = "config.json"
@@ -531,23 +558,20 @@ class RLlibConfig(RunSettings, LearnerSettings):
 
     def __post_init__(self) -> None:
         self.check_learner()
+        self.check_run()
         if self.env_runner not in ENV_RUNNERS:
             raise ValueError(f"env_runner must be one of {ENV_RUNNERS}, got {self.env_runner!r}")
         if not isinstance(self.env, ConsensusConfig):
             raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
-        for name in ("iterations", "n_copies", "n_steps", "minibatch_size", "num_epochs", "keep_checkpoints",
-                     "torch_threads", "eval_copies", "eval_max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.checkpoint_every < 0 or self.num_env_runners < 0:
-            raise ValueError("checkpoint_every and num_env_runners must be >= 0")
-        if self.reward_scale is not None and not self.reward_scale > 0:
-            raise ValueError(f"reward_scale must be > 0 or None, got {self.reward_scale}")
-        if not self.eval_rel_stderr > 0:
-            raise ValueError(f"eval_rel_stderr must be > 0, got {self.eval_rel_stderr}")
-        if self.resume and self.overwrite:
-            raise ValueError("resume and overwrite exclude each other")
-        self.net_arch = tuple(int(size) for size in self.net_arch)
+        check_integer("seed", self.seed, low=0, high=MAX_SEED)
+        for name in ("iterations", "n_copies", "n_steps", "minibatch_size", "num_epochs"):
+            check_integer(name, getattr(self, name), low=1)
+        for name in ("checkpoint_every", "num_env_runners"):
+            check_integer(name, getattr(self, name), low=0)
+        check_real("reward_scale", self.reward_scale, low=0.0, low_open=True, optional=True)
+        if self.ray_address is not None and (not isinstance(self.ray_address, str) or not self.ray_address.strip()):
+            raise ValueError(f"ray_address must be a Ray address (auto, HOST:PORT, ray://HOST:PORT) or None, got "
+                             f"{self.ray_address!r}")
 
     @property
     def agent_steps_per_iteration(self) -> int:
@@ -921,9 +945,13 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
     start_iteration = int(meta.get("iteration", 0))
     agent_steps = start_agent_steps = int(meta.get("agent_steps", 0))
     previous_wall = float(meta.get("wall_s", 0.0))
-    cli.write_json(run_dir / MARKER, {"format": 1, "trainer": "rllib", "rllib": cfg.to_json(),
-                                      "env": config_kwargs(cfg.env)})
+
+    def write_config() -> None:
+        cli.write_json(run_dir / MARKER, {"format": 1, "trainer": "rllib", "rllib": cfg.to_json(),
+                                          "env": config_kwargs(cfg.env)})
+
     if start_iteration >= cfg.iterations:
+        write_config()
         print(f"nothing to train: {run_dir} has {start_iteration} iterations, --iterations is {cfg.iterations}",
               file=sys.stderr)
         return {"iterations": start_iteration, "agent_steps": agent_steps, "nothing_to_train": True,
@@ -938,6 +966,9 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
     algo = algorithm_config(cfg, seed).build_algo()
     if checkpoint is not None:
         algo.restore_from_path(str(checkpoint.resolve()))
+    # only now that Ray answered and the algorithm is built: a start that fails leaves no config.json behind, which
+    # would make the folder "hold a run" and refuse the next try
+    write_config()
 
     stop: list[int] = []
 
@@ -1049,11 +1080,20 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     cli.one_line_warnings(PROG)
+    from cnet_env import backends
+
     try:
         cfg = parse_config(argv)
         summary = train(cfg)
-    except (RunFolderError, DamagedFileError, FileNotFoundError) as exc:
+    except (RunFolderError, DamagedFileError, FileNotFoundError, backends.BackendUnavailableError) as exc:
         cli.error(PROG, str(exc), usage=False)
+    except KeyboardInterrupt:
+        # SIGINT outside the training loop (Ray's start, building the algorithm, the final evaluation): leave Ray
+        # (a process still connected exits with status 1), then the status of an interrupted run
+        backends.leave_ray()
+        print(f"{PROG}: interrupted by SIGINT outside an iteration (the checkpoints saved so far are kept; --resume "
+              "continues from the latest)", file=sys.stderr)
+        return {"interrupted": True, "signal": "SIGINT", "exit_status": SIGNAL_EXIT_BASE + int(signal.SIGINT)}
     print_summary(summary, omit=("last_iteration",))
     return summary
 

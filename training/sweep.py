@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import math
 import os
 import sys
 from collections.abc import Iterator
@@ -388,8 +389,10 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     cli.one_line_warnings(PROG)
     if args.sweep_eval_copies < 2:
         cli.error(PROG, f"--sweep-eval-copies must be an integer >= 2, got {args.sweep_eval_copies}")
-    if not args.sweep_rel_stderr > 0:
-        cli.error(PROG, f"--sweep-rel-stderr must be > 0, got {args.sweep_rel_stderr}")
+    if not (math.isfinite(args.sweep_rel_stderr) and args.sweep_rel_stderr > 0):
+        cli.error(PROG, f"--sweep-rel-stderr must be a finite number > 0, got {args.sweep_rel_stderr}")
+    if args.sweep_seed < 0:
+        cli.error(PROG, f"--sweep-seed must be an integer >= 0, got {args.sweep_seed}")
     if args.sweep_max_steps < 1:
         cli.error(PROG, f"--sweep-max-steps must be an integer >= 1, got {args.sweep_max_steps}")
     if args.workers is not None and args.workers < 1:
@@ -409,7 +412,10 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     # the evaluations' policy networks (and training, which sets it again) run on --torch-threads threads
     torch.set_num_threads(base.torch_threads)
     sweep_dir = Path(base.output_dir)
-    sweep_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file of that name, a file on the way, no permission
+        cli.error(PROG, f"--output-dir {base.output_dir}: cannot create the sweep folder ({exc})", usage=False)
     evaluation = dict(n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr, seed=args.sweep_seed,
                       max_steps=args.sweep_max_steps)
 

@@ -60,6 +60,7 @@ from cnet_env.core import OBS_DIM
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from training.checkpoints import (
     RunFolderError,
+    check_trust,
     is_intact,
     latest_checkpoint,
     load_model,
@@ -72,10 +73,11 @@ from training.checkpoints import (
     run_artefacts,
     save_checkpoint,
     save_snapshot,
+    vec_normalize_path,
 )
 from training.critic import CRITICS, LocalActorPolicy, VecCriticState
 from training.imitation import TEACHERS, imitate
-from training.hyperparameters import LearnerSettings, RunSettings
+from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings, check_integer, check_real
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "parse_config", "run_command", "main", "latest_checkpoint",
            "save_snapshot", "make_env", "cost_normalization", "planned_timesteps"]
@@ -189,44 +191,27 @@ class TrainConfig(RunSettings, LearnerSettings):
         if not isinstance(self.env, ConsensusConfig):
             raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
         self.check_learner()
-        if isinstance(self.frame_stack, bool) or not isinstance(self.frame_stack, int) or self.frame_stack < 1:
-            raise ValueError(f"frame_stack must be an integer >= 1, got {self.frame_stack!r}")
+        self.check_run()
+        check_integer("seed", self.seed, low=0, high=MAX_SEED)
+        check_integer("frame_stack", self.frame_stack, low=1)
         if self.critic not in CRITICS:
             raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-        for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "keep_checkpoints",
-                     "torch_threads", "eval_copies", "eval_max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.checkpoint_every < 0:
-            raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
-        if self.reward_scale is not None and not self.reward_scale > 0:
-            raise ValueError(f"reward_scale must be > 0 or None, got {self.reward_scale}")
-        if not self.eval_rel_stderr > 0:
-            raise ValueError(f"eval_rel_stderr must be > 0, got {self.eval_rel_stderr}")
-        if self.target_load is not None:
-            if isinstance(self.target_load, bool) or not math.isfinite(self.target_load) or self.target_load <= 0:
-                raise ValueError(f"target_load must be a finite load > 0 or None, got {self.target_load!r}")
-            if self.env.comm_cost:
-                raise ValueError(f"give either target_load (the price per start is then learned) or comm_cost "
-                                 f"(a fixed price), not both: comm_cost={self.env.comm_cost!r}")
-        for name in ("load_price_lr", "load_price_init"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
-        if self.load_price_lr < 0:
-            raise ValueError(f"load_price_lr must be >= 0, got {self.load_price_lr!r}")
+        for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "imitation_epochs"):
+            check_integer(name, getattr(self, name), low=1)
+        check_integer("checkpoint_every", self.checkpoint_every, low=0)
+        check_integer("imitation_steps", self.imitation_steps, low=2)
+        check_real("reward_scale", self.reward_scale, low=0.0, low_open=True, optional=True)
+        check_real("target_load", self.target_load, low=0.0, low_open=True, optional=True)
+        if self.target_load is not None and self.env.comm_cost:
+            raise ValueError(f"give either target_load (the price per start is then learned) or comm_cost "
+                             f"(a fixed price), not both: comm_cost={self.env.comm_cost!r}")
+        check_real("load_price_lr", self.load_price_lr, low=0.0)
+        check_real("load_price_init", self.load_price_init)
         if self.imitate is not None and self.imitate not in TEACHERS:
             raise ValueError(f"imitate must be one of {TEACHERS} or None, got {self.imitate!r}")
-        if self.imitation_steps < 2 or self.imitation_epochs < 1:
-            raise ValueError(f"imitation_steps must be >= 2 and imitation_epochs >= 1, got {self.imitation_steps} and "
-                             f"{self.imitation_epochs}")
-        if self.imitation_backoff is not None and not (math.isfinite(self.imitation_backoff)
-                                                       and self.imitation_backoff >= 0):
-            raise ValueError(f"imitation_backoff must be a finite time >= 0 or None, got {self.imitation_backoff!r}")
-        if self.resume and self.overwrite:
-            raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
-                             "--overwrite deletes it")
+        check_real("imitation_backoff", self.imitation_backoff, low=0.0, optional=True)
 
     @property
     def rollout_timesteps(self) -> int:
@@ -717,7 +702,6 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
                                           latest_checkpoint)
     torch.set_num_threads(cfg.torch_threads)
     algo_class = {"ppo": PPO, "a2c": A2C}[cfg.algo]
-    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
 
     # ---- environment
     raw_env, vec_normalize = make_env(cfg)
@@ -749,7 +733,8 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         progress: dict[str, Any] = {"num_timesteps": 0}
     else:
         progress = read_progress(checkpoint)
-        vec_normalize = load_vec_normalize(checkpoint / "vecnormalize.pkl", vec_normalize.venv)
+        check_trust(run_dir, [checkpoint / "model.zip", vec_normalize_path(checkpoint)])  # both may run code
+        vec_normalize = load_vec_normalize(checkpoint, vec_normalize.venv)
         timer = VecStepTimer(vec_normalize)
         model = load_model(algo_class, checkpoint / "model.zip", env=timer, device="cpu",
                            tensorboard_log=str(run_dir / "tb"))
@@ -762,6 +747,9 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         price = unwrap_vec_wrapper(vec_normalize, VecLoadPrice)
         if price is not None:  # the dual variable continues where the checkpoint left it
             price.price = float(progress.get("load_price", cfg.load_price_init))
+    # only now that the environment and the model are built: a start that fails leaves no config.json behind, which
+    # would make the folder "hold a run" and refuse the next try
+    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
 
     start_steps = int(model.num_timesteps)
     remaining = max(0, cfg.total_timesteps - start_steps)
