@@ -215,6 +215,8 @@ def normalize_graph(graph: Any, n_agents: int, shape: tuple[int, int] | None = N
     :raises ValueError: unknown name, wrong size, asymmetric, self-loops, or disconnected
     :raises TypeError: a value of no accepted type
     """
+    if isinstance(graph, str) and graph == "complete":
+        return "complete", None  # the default: no N(N - 1)/2 edge list to build and check (quadratic in N)
     if isinstance(graph, str):
         if graph.startswith(EDGES_PREFIX):
             name, edges = "edges", edges_from_string(graph, n_agents)

@@ -93,6 +93,22 @@ def test_tdma_reuse_is_refused_where_it_would_change_nothing() -> None:
     assert ring.tdma_slots == 4 and ConsensusConfig(n_agents=4, mac="tdma").tdma_slots == 4
 
 
+
+def test_the_complete_graph_by_name_builds_no_edge_list(monkeypatch) -> None:
+    """``graph="complete"`` (the default) must not list its N(N - 1)/2 pairs: that made a config quadratic in N
+    (5 s at N = 1000), so a large N hung before any size check could refuse it. Any edge-building call fails here."""
+    from cnet_env import topology
+
+    def no_edges(*args, **kwargs):
+        raise AssertionError("the complete graph built an edge list")
+
+    monkeypatch.setattr(topology, "family_edges", no_edges)
+    monkeypatch.setattr(topology, "components", no_edges)
+    assert topology.normalize_graph("complete", 10**6) == ("complete", None)
+    assert ConsensusConfig(n_agents=10**5, mac="aloha").graph == "complete"
+    with pytest.raises(AssertionError, match="edge list"):  # the other families still build theirs
+        topology.normalize_graph("ring", 8)
+
 # ------------------------------------------------------------------------------------------- Ray addresses
 @pytest.fixture
 def closed_port() -> int:

@@ -69,10 +69,10 @@ def test_dual_step_follows_its_formula():
 
 
 @pytest.mark.parametrize(("overrides", "match"), [
-    ({"target_load": 0.0}, "target_load must be a finite load > 0"),
-    ({"target_load": float("inf")}, "target_load must be a finite load > 0"),
+    ({"target_load": 0.0}, r"target_load must be a finite number in \(0, inf\)"),
+    ({"target_load": float("inf")}, r"target_load must be a finite number in \(0, inf\)"),
     ({"comm_cost": 0.01}, "either target_load"),
-    ({"load_price_lr": -1.0}, "load_price_lr must be >= 0"),
+    ({"load_price_lr": -1.0}, r"load_price_lr must be a finite number in \[0, inf\)"),
     ({"load_price_init": float("nan")}, "load_price_init must be a finite number"),
 ])
 def test_bad_budget_settings_are_named(tmp_path, overrides, match):
@@ -254,7 +254,7 @@ def test_sweep_needs_exactly_one_kind_of_value(capsys):
         assert "exactly one of --comm-costs and --target-loads" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         sweep.run_command(["--target-loads", "-0.5"])
-    assert "target_load must be a finite load > 0" in capsys.readouterr().err
+    assert "target_load must be a finite number in (0, inf)" in capsys.readouterr().err
     assert sweep.run_name(0.6, "target_load") == "load_0.6" and sweep.run_name(0.04) == "lambda_0.04"
 
 

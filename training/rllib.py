@@ -130,7 +130,7 @@ RUN_ARTEFACTS: tuple[str, ...] = ("config.json", "progress.jsonl", "checkpoints"
 #: The file that marks a run folder as an RLlib run (its config); ``training.rllib_evaluate`` reads it.
 from training.hyperparameters import (MAX_SEED, LearnerSettings, RunSettings, check_integer,  # noqa: E402
                                       check_real)
-from training.checkpoints import RunFolderError, find_snapshot, is_rllib_run, open_run_folder, print_summary  # noqa: E402,F401 (is_rllib_run re-exported)
+from training.checkpoints import RunFolderError, check_trust, find_snapshot, is_rllib_run, open_run_folder, print_summary  # noqa: E402,F401 (is_rllib_run re-exported)
 
 MARKER = "config.json"
 SIGNAL_EXIT_BASE = 128
@@ -965,6 +965,8 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         np.random.SeedSequence([cfg.seed, start_iteration]).generate_state(1)[0] % (2**31))
     algo = algorithm_config(cfg, seed).build_algo()
     if checkpoint is not None:
+        # RLlib's checkpoints are pickles: the same trust check as SB3's --resume (one warning per process)
+        check_trust(run_dir, sorted(path for path in checkpoint.rglob("*") if path.is_file()))
         algo.restore_from_path(str(checkpoint.resolve()))
     # only now that Ray answered and the algorithm is built: a start that fails leaves no config.json behind, which
     # would make the folder "hold a run" and refuse the next try
