@@ -45,6 +45,7 @@ import numpy as np
 from cnet_env import cli
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import ConsensusCore
+from cnet_env.evaluation import drift_statistic
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
 from cnet_env.streams import seed_sequence
 
@@ -177,8 +178,9 @@ def measure(policy: Any, config: ConsensusConfig, n_copies: int, warmup_steps: i
         "reception_loss": totals["missed_receptions"] / receptions if receptions else float("nan"),
         "collision_share": collisions / receptions if receptions else float("nan"),
         "packet_loss": totals["losses"] / packets if packets else float("nan"),
-        # second half of the window over the first (about 1 when stationary; growing disagreement shows here)
-        "drift": float((cost.sum() - first_half.sum()) / first_half.sum()) if first_half.sum() > 0 else float("nan"),
+        # second half of the window over the first (about 1 when stationary; growing disagreement shows here):
+        # the ratio of evaluate's drift check (whose z-score needs no limit of its own here)
+        "drift": drift_statistic(first_half, cost - first_half).ratio,
         "n_copies": n_copies,
         "steps": steps,
         "wall_s": time.perf_counter() - started,
@@ -198,8 +200,8 @@ def points(graph: str, scheme: str, options: Options, seed: np.random.SeedSequen
     if scheme in MIXED and graph == "complete":
         return []  # the study's γ = 0.5 curves are for the sparse graphs
     if scheme.startswith("tt_tdma"):
-        if "reuse" in scheme and config_for(graph, scheme, SLOT_STEPS[0]).tdma_colors is None:
-            return []
+        if "reuse" in scheme and graph == "complete":
+            return []  # every agent hears every other: no reuse (the config refuses tdma_reuse there)
         if "reuse" in scheme and max(config_for(graph, scheme, SLOT_STEPS[0]).tdma_colors) + 1 == N_AGENTS:
             return []  # every agent its own colour (the star): the round robin again
         return [float(s) for s in SLOT_STEPS]

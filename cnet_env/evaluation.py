@@ -23,7 +23,7 @@ import numpy as np
 from cnet_env import continuous
 from cnet_env.channels import CHANNELS, channel_class
 from cnet_env.config import ConsensusConfig
-from cnet_env.core import COUNTER_KEYS, ConsensusCore
+from cnet_env.core import COUNTER_KEYS, ConsensusCore, StepResult
 from cnet_env.estimators import ESTIMATORS, CostEstimator, SymmetrizedRecorder, contract_of
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.topology import CompleteGraph, make_topology
@@ -38,9 +38,31 @@ VARIANCE_REDUCTION: tuple[str, ...] = ("auto",) + ESTIMATORS
 #: The words of :func:`evaluate_on_grid`'s warning when a run stops at ``max_steps`` before its target.
 _MISSED_TARGET = "was not reached within"
 
+#: A grid run stops early once no copy has started a transmission for ``_QUIET_FACTOR·max_steps/n_copies`` steps
+#: (:func:`quiet_window`): a policy that (almost) never sends.
+_QUIET_FACTOR = 30
+
 #: Evaluations expected to run longer than this (seconds, judged after the first block) show a progress bar
 #: when ``progress=True``.
 PROGRESS_AFTER_SECONDS = 3.0
+
+#: The warm-up rule's tolerance: the fraction of copies that may still remember the start (no packet sent after
+#: it delivered yet) when the measured window opens (:func:`run_schedule`).
+WARMUP_UNFORGOTTEN = 1e-2
+#: A measured warm-up (:func:`schedule_measures_warmup`) gives up after this many mean gaps (or periods), with a
+#: warning: at a loss probability below 0.97 the tolerance is met long before.
+MEASURED_WARMUP_MAX_GAPS = 200
+
+#: The drift check (:func:`drift_statistic`) flags a run whose two halves differ by more than this many standard
+#: errors (between copies)...
+DRIFT_Z = 5.0
+#: ... and by more than this fraction of the first half's cost.
+DRIFT_MIN_CHANGE = 0.02
+#: Fewest copies for the drift check (below, its z-score is too far from normal to bound its false alarms).
+DRIFT_MIN_COPIES = 16
+#: Blocks of equal length the drift check keeps per copy (the halves are split at a block edge: within 1/32 of
+#: the window's middle).
+_DRIFT_BLOCKS = 64
 
 
 def cost_normalization(config: ConsensusConfig) -> float:
@@ -57,43 +79,165 @@ class ScheduleHint:
     mean_gap: float | None = None
     """The mean time between transmission starts (event-based rules)."""
     loss_prob: float | None = None
-    """The probability that a packet is lost (how many events it takes to forget the start)."""
+    """The probability that a packet is lost (how many events it takes to forget the start; ``None``: not known,
+    taken as 0 by :func:`run_schedule`, whose warm-up :func:`evaluate_on_grid` then extends as measured)."""
+
+
+def _forgetting_events(loss_prob: float) -> float:
+    """Events after which all of them were lost with probability <= :data:`WARMUP_UNFORGOTTEN` (at least 1)."""
+    p = min(loss_prob, 0.999)
+    return 1.0 if p <= 0.0 else max(1.0, math.log(WARMUP_UNFORGOTTEN) / math.log(p))
 
 
 def run_schedule(config: ConsensusConfig, hint: ScheduleHint | None = None) -> tuple[int, int]:
     """The one rule for an evaluation's warm-up steps and the steps between checks of its stopping rule.
 
-    * A fixed period (TT): the process is cyclo-stationary from the first arrival on, so one period plus τ of
-      warm-up suffices, and blocks are whole periods (averages over whole periods are unbiased).
-    * A mean gap between starts (event-based rules): the run starts in consensus with nothing in flight and
-      forgets that once a packet sent after the start has been delivered; the warm-up is long enough that this
-      fails with probability <= 1e-2 (``ln(1e-2)/ln(p)`` events at loss probability p, at least 1) plus 2τ. A
-      copy where it failed only starts the measured window with less disagreement than stationary until its
-      first delivery (a mean of 1/(1−p) events), so the bias is below 1e-2/((1−p)·events per copy): < 1e-4 for
-      the run lengths used. Blocks hold 4 mean gaps.
+    The run starts in consensus with nothing in flight and forgets that once a packet sent τ or more after the
+    start has been delivered (from then on it is the stationary process driven by the same noise and decisions,
+    on the complete graph); the warm-up is meant to let this fail in at most :data:`WARMUP_UNFORGOTTEN` of the
+    copies: ``ln(1e-2)/ln(p)`` events at loss probability p (at least 1). A copy where it failed only starts the
+    measured window with less disagreement than stationary until its first delivery (a mean of 1/(1−p) events),
+    so the bias is below 1e-2/((1−p)·events per copy): < 1e-3 for the run lengths used. The count is exact for
+    a fixed period; where the gaps vary it is a first estimate (Poisson starts need ln(100)/(1−p) gaps, not
+    ln(100)/ln(1/p)), and :func:`evaluate_on_grid` extends the warm-up until the tolerance is met as counted
+    (:func:`schedule_measures_warmup`).
+
+    * A fixed period (TT): that many periods after the first send (at most τ in), so the process is
+      cyclo-stationary from then on; blocks are whole periods (averages over whole periods are unbiased).
+    * A mean gap between starts (event-based rules): that many mean gaps plus 2τ. Blocks hold 4 mean gaps.
     * Nothing known (e.g. a learned policy): 10 schedule periods of the channel (TDMA frames) or 100·τ, at
       least one block of 1000 steps.
+
+    On a general graph a delivery does not reset everyone's disagreement, so the rule is a lower bound there
+    (``baselines.topologies`` warms up for thousands of steps); the drift check of :func:`evaluate_on_grid` says
+    when a run was still moving.
 
     :param config: the system
     :param hint: what is known of the policy's timing
     :return: ``(warmup_steps, chunk_steps)``
     """
     hint = hint or ScheduleHint()
+    events = _forgetting_events(hint.loss_prob or 0.0)
     if hint.period is not None:
         period_steps = max(1, round(hint.period / config.dt))
-        warmup = max(period_steps, config.tau_steps) + period_steps
+        warmup = max(period_steps, config.tau_steps) + int(math.ceil(events * period_steps))
         chunk = period_steps * max(1, math.ceil(200 / period_steps))
         return warmup, chunk
     if hint.mean_gap is not None:
         mean_steps = hint.mean_gap / config.dt
-        p = min(hint.loss_prob or 0.0, 0.999)
-        events = 1.0 if p <= 0.0 else max(1.0, math.log(1e-2) / math.log(p))
         warmup = int(math.ceil(events * mean_steps)) + 2 * config.tau_steps
         chunk = int(math.ceil(4 * mean_steps))
         return warmup, chunk
     chunk = 1000
     frame = channel_class(config.mac)(config).schedule_period or 100 * config.tau_steps
     return max(10 * frame, chunk), chunk
+
+
+def schedule_measures_warmup(hint: ScheduleHint | None) -> bool:
+    """Whether :func:`evaluate_on_grid` (left to choose its warm-up) measures it for ``hint``: for a rule with a
+    known timing (a period or a mean gap). It warms up for :func:`run_schedule`'s steps, then on, one mean gap
+    at a time, until at most :data:`WARMUP_UNFORGOTTEN` of the copies have not yet delivered a packet started
+    τ or more after the start (at most :data:`MEASURED_WARMUP_MAX_GAPS` gaps, with a warning): the rule's
+    tolerance, counted instead of predicted, so that it holds for any law of the gaps and where no formula
+    gives the loss probability (carrier sense, CSMA). A run without a hint (a learned policy) keeps the
+    generic warm-up."""
+    return hint is not None and (hint.period is not None or hint.mean_gap is not None)
+
+
+class _StartMemory:
+    """Which copies still remember the start: no packet started τ or more after it delivered yet."""
+
+    def __init__(self, config: ConsensusConfig, n_copies: int) -> None:
+        # a packet delivered at the end of step k (counted from 1) started at step k − τ/dt + 1
+        self._from_step = 2 * config.tau_steps - 1
+        self._steps = 0
+        self.forgotten = np.zeros(n_copies, dtype=bool)
+
+    def update(self, result: StepResult) -> None:
+        """Take one warm-up step's result."""
+        self._steps += 1
+        if self._steps > self._from_step:
+            self.forgotten |= result.deliveries > 0
+
+    @property
+    def remembering(self) -> float:
+        """Fraction of the copies that have not forgotten the start."""
+        return 1.0 - float(self.forgotten.mean())
+
+
+@dataclass(frozen=True)
+class Drift:
+    """The drift check's numbers: the second half of the measured window against the first."""
+
+    ratio: float
+    """Cost of the second half over the first (about 1 when stationary)."""
+    z: float
+    """Mean per-copy difference of the halves' costs over its standard error between copies."""
+    detected: bool
+    """``|z| > DRIFT_Z`` and ``|ratio − 1| > DRIFT_MIN_CHANGE``."""
+
+
+def drift_statistic(first: np.ndarray, second: np.ndarray) -> Drift:
+    """Compare the per-copy cost rates of the first and the second half of a measured window.
+
+    The copies are independent, so under stationarity the per-copy differences ``second − first`` have mean 0
+    and their mean over R copies divided by its standard error between copies is about standard normal (a t
+    with R − 1 degrees of freedom; the halves' correlation inside a copy is in that spread). :data:`DRIFT_Z` = 5
+    keeps false alarms below 1e-6 for normal, below about 2e-4 at the fewest copies checked
+    (:data:`DRIFT_MIN_COPIES`, t with 15 degrees of freedom); :data:`DRIFT_MIN_CHANGE` asks, besides, for a
+    change that matters (the usual target, ±1 % at 95 %), so that a residual warm-up transient of the order of
+    the warm-up rule's 1e-3 in a very long, very precise run is not called drift. A system whose disagreement
+    grows without bound has a second half several times the first.
+
+    :param first: (R,) per-copy cost rates of the first half (any common normalisation)
+    :param second: (R,) the same for the second half
+    :return: the ratio, the z-score and the verdict (``ratio`` is NaN where the first half costs nothing)
+    """
+    first, second = np.asarray(first, dtype=float), np.asarray(second, dtype=float)
+    if first.shape != second.shape or first.ndim != 1 or first.size < 2:
+        raise ValueError(f"first and second must be (R,) arrays of the same length R >= 2, got {first.shape} "
+                         f"and {second.shape}")
+    base = float(first.mean())
+    ratio = float(second.mean()) / base if base > 0 else math.nan
+    diff = second - first
+    spread = float(diff.std(ddof=1)) / math.sqrt(diff.size)
+    mean = float(diff.mean())
+    z = mean / spread if spread > 0 else (0.0 if mean == 0 else math.copysign(math.inf, mean))
+    detected = bool(abs(z) > DRIFT_Z and abs(ratio - 1.0) > DRIFT_MIN_CHANGE)
+    return Drift(ratio, z, detected)
+
+
+class _DriftCheck:
+    """Per-copy plain step costs of the measured window in :data:`_DRIFT_BLOCKS` blocks of equal length (merged
+    pairwise as the run grows), for :func:`drift_statistic` of its two halves."""
+
+    def __init__(self, n_copies: int) -> None:
+        self._size = 1  # steps per block
+        self._blocks: list[np.ndarray] = []
+        self._current = np.zeros(n_copies)
+        self._in_current = 0
+
+    def step(self, cost: np.ndarray) -> None:
+        """Add one measured step's (R,) costs."""
+        self._current += cost
+        self._in_current += 1
+        if self._in_current == self._size:
+            self._blocks.append(self._current)
+            self._current, self._in_current = np.zeros_like(self._current), 0
+            if len(self._blocks) == _DRIFT_BLOCKS:
+                self._blocks = [a + b for a, b in zip(self._blocks[::2], self._blocks[1::2])]
+                self._size *= 2
+
+    def result(self) -> Drift | None:
+        """The halves compared (the steps of an unfinished last block left out), or ``None`` where the check does
+        not apply (fewer than :data:`DRIFT_MIN_COPIES` copies, or fewer than two blocks)."""
+        n_copies = self._current.size
+        if n_copies < DRIFT_MIN_COPIES or len(self._blocks) < 2:
+            return None
+        half = len(self._blocks) // 2
+        first = np.sum(self._blocks[:half], axis=0) / half
+        second = np.sum(self._blocks[half:], axis=0) / (len(self._blocks) - half)
+        return drift_statistic(first, second)
 
 
 @runtime_checkable
@@ -170,6 +314,18 @@ class EvaluationResult:
     levels: list[dict[str, Any]] = field(default_factory=list)
     """The grid answers behind an extrapolated one: ``dt``, ``normalized_cost``, ``stderr``, ``load``,
     ``steps`` per level, finest first."""
+    warmup_steps: int = 0
+    """Steps per copy discarded before the measured window (measured or by the rule, :func:`run_schedule`; the
+    finest grid's for an extrapolated answer; 0 for an ``"event"`` answer)."""
+    drift: float | None = None
+    """The drift check (:func:`drift_statistic`): cost of the second half of the measured window over the first
+    (``None`` where not checked: an ``"event"`` answer, a renewal process stationary by construction; fewer than
+    :data:`DRIFT_MIN_COPIES` copies; a window of one block)."""
+    drift_z: float | None = None
+    """Its z-score between copies (an extrapolated answer: the grid with the largest ``|z|``)."""
+    drift_detected: bool | None = None
+    """``True``: the run is not stationary (its disagreement grows, or its warm-up was too short), and a warning
+    said so; the cost then describes this window only."""
 
     def as_dict(self) -> dict[str, Any]:
         """The result as a plain dict for JSON: non-finite numbers (a rate with nothing counted) become ``None``."""
@@ -196,8 +352,11 @@ def evaluate(
       complete graph: the continuous-time system simulated event by event (:func:`cnet_env.continuous.simulate`:
       exact gaps, the channel on continuous start times, the state between events integrated given them);
       ``config.dt`` plays no part. ``max_steps`` caps the simulated
-      time per copy at ``max_steps·dt``; ``discretization_error`` is the bound on the tables' interpolation
-      error (:data:`cnet_env.continuous.TABLE_RTOL`).
+      time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
+      estimate unbiased);
+      ``discretization_error`` is the bound on the tables' interpolation error
+      (:data:`cnet_env.continuous.TABLE_RTOL`). Where packets are almost never delivered the run stops with a
+      :class:`cnet_env.continuous.DrainBudgetError` naming what to change (see :func:`~cnet_env.continuous.simulate`).
     * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels or on a
       general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
       extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
@@ -347,6 +506,8 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
             stacklevel=3,
         )
     fine = results[0]
+    # the drift check per grid: flagged where any grid was; its numbers from the grid with the largest |z|
+    worst = max((r for r in results if r.drift_z is not None), key=lambda r: abs(r.drift_z or 0.0), default=None)
     return EvaluationResult(
         normalized_cost=value,
         stderr=total,
@@ -367,7 +528,27 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
         time_model="extrapolated",
         levels=[{"dt": c.dt, "normalized_cost": r.normalized_cost, "stderr": r.stderr, "load": r.load,
                  "steps": r.steps} for c, r in zip(configs, results)],
+        warmup_steps=fine.warmup_steps,
+        drift=None if worst is None else worst.drift,
+        drift_z=None if worst is None else worst.drift_z,
+        drift_detected=None if worst is None else any(bool(r.drift_detected) for r in results),
     )
+
+
+def quiet_window(n_copies: int, max_steps: int) -> int:
+    """Measured steps without a single transmission start, in any copy, after which a grid run stops early.
+
+    ``⌈30·max_steps/n_copies⌉`` (at most ``max_steps``): no start in ``n_copies`` × that many copy-steps bounds a
+    policy's start probability per copy-step below 3/(30·max_steps) (95 % upper bound), so the whole run would
+    see fewer than 0.1 starts per copy on average: a policy that (almost) never sends, whose cost grows without
+    bound, is told so in seconds instead of being run to ``max_steps`` (a learned policy that learnt to stay
+    silent took minutes).
+
+    :param n_copies: copies of the run
+    :param max_steps: its cap on the measured steps per copy
+    :return: the window in steps
+    """
+    return int(min(max_steps, max(1, math.ceil(_QUIET_FACTOR * max_steps / n_copies))))
 
 
 def _evaluate_event(
@@ -473,9 +654,11 @@ def evaluate_on_grid(
     :param seed: seed of the simulator (the policy gets an independent child of it)
     :param target_rel_stderr: stop once stderr <= target × normalised cost
     :param chunk_steps: steps between checks of the stopping rule (default: :func:`run_schedule`)
-    :param warmup_steps: steps discarded first (default: :func:`run_schedule`)
+    :param warmup_steps: steps discarded first, exactly (default: :func:`run_schedule`'s, extended as measured
+        for a ``schedule`` with a period or a mean gap, :func:`schedule_measures_warmup`)
     :param max_steps: stop after exactly this many measured steps per copy if the target is not reached first
-        (a warning says so)
+        (a warning says so); earlier, with a warning, where no copy started a transmission for
+        :func:`quiet_window` steps (a policy that never sends)
     :param min_steps: run at least this many steps (default: one chunk)
     :param progress: ``True``: a progress bar on stderr once the run looks longer than
         :data:`PROGRESS_AFTER_SECONDS`; a callable: called with the number of steps done after each chunk
@@ -486,17 +669,20 @@ def evaluate_on_grid(
         one)
     :param schedule: what is known of the policy's timing, for the default warm-up and chunk
         (:func:`run_schedule`)
-    :return: the evaluation result
+    :return: the evaluation result; its ``drift`` fields compare the two halves of the measured window
+        (:func:`drift_statistic`), and a run found not stationary gets a warning
     """
     _check_policy(policy)
     _check_run(config, n_copies, max_steps, target_rel_stderr)
     estimator = choose_estimator(policy, config, variance_reduction)
+    quiet_limit = quiet_window(n_copies, max_steps)
     started_at = time.perf_counter()
     sim_seed, policy_seed = seed_sequence(seed).spawn(2)
     core = ConsensusCore(config, n_copies=n_copies,
                          recorders=[] if estimator == "plain" else [SymmetrizedRecorder()])
     obs = core.reset(seed=sim_seed)
     policy.reset(config, n_copies, policy_seed)
+    memory = _StartMemory(config, n_copies) if warmup_steps is None and schedule_measures_warmup(schedule) else None
     default_warmup, default_chunk = run_schedule(config, schedule)
     warmup_steps = default_warmup if warmup_steps is None else warmup_steps
     chunk_steps = min(default_chunk if chunk_steps is None else chunk_steps, max_steps)
@@ -508,20 +694,49 @@ def evaluate_on_grid(
     bar = _ProgressBar(progress, max_steps, warmup_steps)
     act = _decider(policy, core)
     for _ in range(warmup_steps):
-        averager.warmup_step(core.step(act(obs)))
+        result = core.step(act(obs))
+        averager.warmup_step(result)
         obs = core.observe()
+        if memory is not None:
+            memory.update(result)
+    if memory is not None:
+        assert schedule is not None
+        gap = max(1, math.ceil((schedule.period or schedule.mean_gap or 0.0) / config.dt))
+        extra = 0
+        while memory.remembering > WARMUP_UNFORGOTTEN and extra < MEASURED_WARMUP_MAX_GAPS * gap:
+            for _ in range(gap):  # whole mean gaps, so that the window does not open at one copy's delivery
+                result = core.step(act(obs))
+                averager.warmup_step(result)
+                obs = core.observe()
+                memory.update(result)
+            extra += gap
+        warmup_steps += extra
+        if memory.remembering > WARMUP_UNFORGOTTEN:
+            warnings.warn(
+                f"evaluate: after a warm-up of {warmup_steps} steps ({MEASURED_WARMUP_MAX_GAPS} mean gaps) "
+                f"{memory.remembering:.1%} of the copies have delivered no packet sent after the start (the rule "
+                f"allows {WARMUP_UNFORGOTTEN:.0%}): almost every packet is lost, and the cost measured from here "
+                "may be biased low; pass warmup_steps to choose the warm-up yourself",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+    drift = _DriftCheck(n_copies)
 
     counts = {key: np.zeros(n_copies, dtype=np.int64) for key in COUNTER_KEYS}
     steps = 0
+    quiet = 0  # measured steps since the last block in which some copy started a transmission
     while True:
         block = min(chunk_steps, max_steps - steps)
+        starts_before = int(counts["starts"].sum())
         for _ in range(block):
             result = core.step(act(obs))
             obs = core.observe()
             averager.step(result)
+            drift.step(result.cost)
             for key, total in counts.items():
                 total += getattr(result, key)
         steps += block
+        quiet = quiet + block if int(counts["starts"].sum()) == starts_before else 0
         averager.end_block()
         estimate = averager.estimate()
         mean, stderr = estimate.mean, estimate.stderr
@@ -530,8 +745,13 @@ def evaluate_on_grid(
         margin = _DRAIN_MARGIN if estimate.estimator == "symmetrized+controls" else 1.0
         if steps >= min_steps and (stderr <= margin * target_rel_stderr * mean or steps >= max_steps):
             break
+        if quiet >= quiet_limit:
+            break
     bar.close()
 
+    silent = quiet >= quiet_limit
+    if silent:
+        averager.drop_controls()  # no interval would close: no drain
     if averager.draining:
         # close the intervals that started inside the window (the controls need their lengths); a rule with
         # renews_at_starts starts again within a few mean intervals, the cap is only a guard
@@ -546,7 +766,16 @@ def evaluate_on_grid(
         estimate = averager.estimate()
         mean, stderr = estimate.mean, estimate.stderr
 
-    if not stderr <= target_rel_stderr * mean:
+    if silent:
+        warnings.warn(
+            f"evaluate: the run stopped after {steps} of max_steps={max_steps} steps per copy: no copy started a "
+            f"transmission in the last {quiet} steps ({quiet * config.dt:g} time units in each of {n_copies} "
+            "copies), so the policy (almost) never sends and its cost grows without bound; the numbers describe "
+            f"this window only (the target relative standard error {target_rel_stderr:g} means nothing there)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    elif not stderr <= target_rel_stderr * mean:
         where = (f"max_steps={max_steps} steps per copy" if steps >= max_steps else
                  f"{steps} steps per copy (the stopping rule met it; closing the last inter-event intervals "
                  "moved the estimate)")
@@ -558,6 +787,9 @@ def evaluate_on_grid(
             RuntimeWarning,
             stacklevel=2,
         )
+    checked = drift.result()
+    if checked is not None and checked.detected:
+        warnings.warn(_drift_message(checked, mean, steps), RuntimeWarning, stacklevel=2)
     sim_time = steps * config.dt
     due = counts["deliveries"].sum() + counts["losses"].sum()
     return EvaluationResult(
@@ -576,6 +808,21 @@ def evaluate_on_grid(
         sim_time=sim_time,
         wall_time=time.perf_counter() - started_at,
         stderr_statistical=stderr,
+        warmup_steps=int(warmup_steps),
+        drift=None if checked is None else checked.ratio,
+        drift_z=None if checked is None else checked.z,
+        drift_detected=None if checked is None else checked.detected,
+    )
+
+
+def _drift_message(checked: Drift, mean: float, steps: int) -> str:
+    """The warning of a run the drift check flagged."""
+    return (
+        f"evaluate: not stationary: the second half of the {steps} measured steps per copy costs "
+        f"{checked.ratio:.3g} times the first (z = {checked.z:+.1f} between copies; a stationary system gives "
+        f"|z| < {DRIFT_Z:g}): the disagreement grows without bound (e.g. receptions that copy on a rotating "
+        f"schedule, docs/topologies.md) or the warm-up was too short, so the normalised cost {mean:.4g} describes "
+        "this window only, not a long-run cost (drift_detected in the result)"
     )
 
 

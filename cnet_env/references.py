@@ -220,7 +220,10 @@ def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple
 
 def centralized_point(config: ConsensusConfig, threshold: float, load: float) -> Point:
     """A :class:`~cnet_env.sweeps.Point` of :class:`~cnet_env.policies.CentralizedScheduler` on ``config``'s
-    grid (for :func:`cnet_env.sweeps.run_point`)."""
+    grid (for :func:`cnet_env.sweeps.run_point`). Its ``p_discrete`` is exact: one packet at a time never
+    overlaps, so only ``bernoulli``'s independent losses remain (they set the warm-up,
+    :func:`cnet_env.sweeps.schedule_hint`)."""
+    independent = channel_class(config.mac).loss_model == "independent"
     return Point(
         policy_name="centralized",
         config=config,
@@ -232,6 +235,7 @@ def centralized_point(config: ConsensusConfig, threshold: float, load: float) ->
         theory_name=None,
         p_theory=None,
         mean_interevent_design=config.tau / load,
+        p_discrete=float(config.loss_prob) if independent else 0.0,
         grid=True,
     )
 

@@ -38,6 +38,7 @@ import numpy as np
 from cnet_env import theory
 from cnet_env.channels import channel_class
 from cnet_env.config import ConsensusConfig
+from cnet_env.continuous import TAU_RANGE
 from cnet_env.evaluation import BatchedPolicy, ScheduleHint, evaluate
 from cnet_env.evaluation import run_schedule as schedule_rule
 from cnet_env.policies import (
@@ -128,9 +129,11 @@ def et_discrete_cost_normalized(
     :param delta: threshold Δ
     :param dt: decision period
     :param tau: transmission time τ
-    :param loss_prob: loss probability p in [0, 1)
-    :return: the normalised cost
+    :param loss_prob: loss probability p in [0, 1]
+    :return: the normalised cost (infinite at p = 1, which Lemma 3 on the step grid rounds to at high loads)
     """
+    if loss_prob >= 1.0:  # every packet lost: was a ZeroDivisionError (ET/aloha, N = 2 at ρ = 50, N = 200 at 5)
+        return math.inf
     mean, state_integral = et_discrete_moments(n_agents, delta, dt)
     return state_integral / (mean * tau) + loss_prob * mean / ((1.0 - loss_prob) * tau) + 1.0
 
@@ -242,8 +245,10 @@ def build_point(
         raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
     if not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
         raise ValueError(f"rho must be a finite number > 0, got {rho!r}")
-    if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau > 0):
-        raise ValueError(f"tau must be a finite number > 0, got {tau!r}")
+    if not (isinstance(tau, (int, float)) and TAU_RANGE[0] <= tau <= TAU_RANGE[1]):
+        # only ρ, N and dt/τ matter; outside the range the sums under- or overflow (a ZeroDivisionError at 1e-300)
+        raise ValueError(f"tau must be a number in [{TAU_RANGE[0]:g}, {TAU_RANGE[1]:g}] (only dt/tau matters: use "
+                         f"tau = 1), got {tau!r}")
     if loss_prob is not None and not 0.0 <= loss_prob < 1.0:
         raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
     if steps_per_event is not None and (not isinstance(steps_per_event, int) or steps_per_event < 1):
@@ -252,6 +257,11 @@ def build_point(
     p_pa = float(theory.aloha_loss_prob(rho, n_agents))
     independent = channel.loss_model == "independent"
     if independent:
+        if loss_prob is None and p_pa >= 1.0:
+            raise ValueError(
+                f"rho={rho!r} is too high for {mac} with N={n_agents}: the default loss_prob, Lemma 3's p_PA(rho), "
+                "is 1 to double precision (every packet lost, the cost infinite); choose a smaller rho or pass "
+                "loss_prob")
         p = p_pa if loss_prob is None else float(loss_prob)
     else:
         p = 0.0 if loss_prob is None else float(loss_prob)  # only stored in the config, unused elsewhere
@@ -428,13 +438,48 @@ def default_n_copies(n_agents: int) -> int:
     return int(min(4096, max(64, 8192 // n_agents)))
 
 
+def warmup_loss_prob(point: Point) -> float | None:
+    """The loss probability that sets ``point``'s warm-up (:func:`cnet_env.evaluation.run_schedule`), or ``None``
+    where no formula gives it (taken as 0 there; the evaluation's measured warm-up,
+    :func:`cnet_env.evaluation.schedule_measures_warmup`, makes up the difference).
+
+    * ``bernoulli``: the channel's p, whatever the rule (the only losses); ``ideal``, ``tdma``: 0.
+    * Otherwise the point's exact loss probability at its dt where it has one (``p_discrete``: ET with the bridge
+      correction on ``aloha`` and ``slotted_aloha``; the centralised reference, which never overlaps packets).
+    * Random sending on ``aloha``: each agent starts with probability a = rate·dt per step, and a packet survives
+      iff none of the other N − 1 agents starts in its step and no agent in the q − 1 steps before or after it
+      (q = τ/dt): p = 1 − (1 − a)^((2q − 1)N − 1), exactly.
+    * ET without the bridge correction on ``aloha``: Lemma 3's p_PA; TT where Theorem 2 holds (no overlaps): 0.
+    * ``None``: ET-CS (carrier sense defers and cancels), any rule on ``csma``, random sending and TT on
+      ``slotted_aloha``, TT with a period shorter than τ on ``aloha``.
+
+    :param point: from :func:`build_point` (or :func:`cnet_env.references.centralized_point`)
+    :return: p in [0, 1], or ``None``
+    """
+    config = point.config
+    loss_model = channel_class(config.mac).loss_model
+    if loss_model == "independent":
+        return float(config.loss_prob)
+    if loss_model == "none":
+        return 0.0
+    if point.p_discrete is not None:
+        return float(point.p_discrete)
+    if point.policy_name == "random" and loss_model == "overlap":
+        a = float(point.params["rate"]) * config.dt
+        return -math.expm1(((2 * config.tau_steps - 1) * config.n_agents - 1) * math.log1p(-a)) if a < 1 else 1.0
+    if point.policy_name in ("tt", "et"):
+        return point.p_theory
+    return None
+
+
 def schedule_hint(point: Point) -> ScheduleHint:
-    """What ``point`` knows of its policy's timing: TT's period; else the designed mean inter-event time and the
-    loss probability (the exact one on the step grid where known)."""
+    """What ``point`` knows of its policy's timing: TT's period, else the designed mean inter-event time, and the
+    loss probability of :func:`warmup_loss_prob` (``None`` where unknown; :func:`run_point`'s evaluation extends
+    the warm-up as measured in any case, :func:`cnet_env.evaluation.schedule_measures_warmup`)."""
+    p = warmup_loss_prob(point)
     if point.policy_name == "tt":
-        return ScheduleHint(period=point.mean_interevent_design)
+        return ScheduleHint(period=point.mean_interevent_design, loss_prob=p)
     mean = point.mean_interevent_design or (point.config.tau / point.rho)
-    p = point.p_discrete if point.p_discrete is not None else (point.p_theory or 0.0)
     return ScheduleHint(mean_gap=mean, loss_prob=p)
 
 
@@ -461,7 +506,9 @@ def run_point(
 ) -> dict[str, Any]:
     """Simulate ``point`` with :func:`cnet_env.evaluation.evaluate` and return one flat record.
 
-    Warm-up and chunk length: :func:`run_schedule`.
+    Warm-up and chunk length: :func:`run_schedule` (the warm-up extended as measured by the evaluation,
+    :func:`cnet_env.evaluation.schedule_measures_warmup`; the record's ``warmup_steps`` is the one run). The
+    record's ``drift``, ``drift_z`` and ``drift_detected`` are the evaluation's drift check.
 
     :param point: from :func:`build_point`
     :param seed: seed of the run
@@ -476,7 +523,7 @@ def run_point(
     config = point.config
     n = config.n_agents
     n_copies = default_n_copies(n) if n_copies is None else n_copies
-    warmup, chunk = run_schedule(point)
+    _, chunk = run_schedule(point)
     kwargs: dict[str, Any] = {}
     if max_steps is not None:
         kwargs["max_steps"] = int(max_steps)  # exactly, as asked
@@ -545,10 +592,14 @@ def run_point(
         "n_copies": result.n_copies,
         "steps": result.steps,
         "events": result.events,
-        "warmup_steps": 0 if result.time_model == "event" else warmup,
+        "warmup_steps": result.warmup_steps,  # measured where the loss probability is unknown (schedule_hint)
         "sim_time": result.sim_time,
         "target_rel_stderr": target_rel_stderr,
         "target_reached": bool(result.stderr <= target_rel_stderr * result.normalized_cost),
         "wall_time": result.wall_time,
+        # the drift check between the halves of the measured window (cnet_env.evaluation.drift_statistic)
+        "drift": result.drift,
+        "drift_z": result.drift_z,
+        "drift_detected": result.drift_detected,
     }
     return record
