@@ -48,6 +48,7 @@ import tyro
 from cnet_env import backends, cli
 from cnet_env.channels import channel_class
 from cnet_env.config import MAC_NAMES
+from cnet_env.continuous import DrainBudgetError
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous_mode
 from cnet_env.sweeps import POLICY_NAMES, build_point, run_point
 
@@ -86,7 +87,8 @@ class Args:
     n_copies: int | None = None
     """Independent copies simulated side by side (>= 2; default about 8192/N)."""
     max_steps: int | None = None
-    """Cap on the steps per copy after the warm-up (default 10⁶); a warning says when the run stopped there."""
+    """Cap on the steps per copy after the warm-up (default 10⁶); a warning says when the run stopped there. An
+    event-by-event answer has no steps: each copy stops with the gap in progress at max_steps·dt of time."""
     steps_per_event: int | None = None
     """Decision steps per mean inter-event time M (non-TDMA policies)."""
     backoff: float | None = None
@@ -102,7 +104,7 @@ class Args:
     """Answer for the system on its decision grid (Δ designed for the discrete trigger, one run) instead of the
     continuous-time limit dt → 0."""
     backend: Literal["local", "ray"] = "local"
-    """Where a grid of several loads runs: local processes, or Ray tasks (``pip install -e ".[ray]"``)."""
+    """Where the loads run: local processes, or one Ray task per load (``pip install -e ".[ray]"``)."""
     ray_address: str | None = None
     """With --backend ray: the cluster to join (auto, HOST:6379, ray://HOST:10001); None starts a local Ray."""
     workers: int | None = None
@@ -203,7 +205,22 @@ def format_text(record: dict[str, Any]) -> str:
         f"  run              {record['n_copies']} copies x {record['steps']} steps (+{record['warmup_steps']} "
         f"warm-up), {record['wall_time']:.2f} s",
     ]
+    if record.get("drift_detected"):
+        lines.append(f"  NOT STATIONARY   second half of the run {fmt(record['drift'])} x the first (z = "
+                     f"{record['drift_z']:+.1f}): the cost grows with the run's length, the number is no long-run cost")
     return "\n".join(lines)
+
+
+def _too_rare_to_simulate(point: Any, exc: DrainBudgetError) -> str:
+    """The message of a point whose event-by-event run stopped at its drain budget: its error, the flags that
+    change it here, and the exact cost where one is known."""
+    flags = "--rho, --n-copies" + (", --loss-prob" if channel_class(point.config.mac).loss_model == "independent"
+                                   else "")
+    exact = point.theory_exact
+    known = "" if exact is None else (
+        f"; the model's exact cost there is {exact:.6g} (theory_exact)" if math.isfinite(exact)
+        else "; the model's exact cost there is infinite to double precision (theory_exact)")
+    return f"{exc} (here: {flags}){known}"
 
 
 def make_point(args: Args, rho: float) -> Any:
@@ -221,6 +238,17 @@ def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]
     kwargs = {} if progress is None else {"progress": progress}
     return run_point(point, seed=seed, target_rel_stderr=args.target_rel_stderr, n_copies=args.n_copies,
                      max_steps=args.max_steps, variance_reduction=args.variance_reduction, **kwargs)
+
+
+def score_or_refusal(task: tuple[Args, float, Any]) -> dict[str, Any]:
+    """:func:`score` for a grid of loads: a point that cannot be simulated (its drain budget, see
+    :class:`~cnet_env.continuous.DrainBudgetError`) comes back as ``{"rho": ρ, "refusal": message}`` instead of
+    raising. A backend retries a task that raises, and this would fail the same way on every try."""
+    try:
+        return score(task)
+    except DrainBudgetError as exc:
+        args, rho, _ = task
+        return {"rho": rho, "refusal": _too_rare_to_simulate(make_point(args, rho), exc)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -247,35 +275,48 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 f"{args.policy} on --mac {args.mac} is simulated event by event with no grid "
                                 "(docs/continuous-time.md): add --grid")
 
-    if len(args.rho) == 1:
+    if len(args.rho) == 1 and args.backend == "local":
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
         seeds: list[Any] = [args.seed]
         with cli.EvaluationProgress(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
-            records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
+            try:
+                records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
+            except DrainBudgetError as exc:  # a channel that almost never delivers: say so, and what is known
+                cli.error(PROG, _too_rare_to_simulate(make_point(args, args.rho[0]), exc), usage=False)
     else:
-        # a grid: point i gets the i-th child of the run's seed, whichever backend runs it
-        seeds = [backends.point_seed(args.seed, i) for i in range(len(args.rho))]
+        # a grid: point i gets the i-th child of the run's seed, whichever backend runs it; one load on Ray is one
+        # task with the run's own seed, so that it gives the record a local run gives
+        seeds = ([args.seed] if len(args.rho) == 1 else
+                 [backends.point_seed(args.seed, i) for i in range(len(args.rho))])
         try:
-            records = backends.run_points(score, [(args, rho, seed) for rho, seed in zip(args.rho, seeds)],
-                                          backend=args.backend, ray_address=args.ray_address, workers=args.workers,
-                                          progress=args.progress, description="evaluate")
+            tasks = [(args, rho, seed) for rho, seed in zip(args.rho, seeds)]
+            records = backends.run_points(score_or_refusal, tasks, backend=args.backend, ray_address=args.ray_address,
+                                          workers=args.workers, progress=args.progress, description="evaluate")
         except backends.BackendUnavailableError as exc:
             cli.error(PROG, str(exc))
         except backends.TaskFailedError as exc:
             print(f"{PROG}: {exc.details()}", file=sys.stderr)
             return 1
+    refused = [record for record in records if "refusal" in record]
+    for record in refused:
+        print(f"{PROG}: error: rho={record['rho']:g}: {record['refusal']}", file=sys.stderr)
+    if refused and len(refused) == len(records):
+        return 2
     for index, (record, rho) in enumerate(zip(records, args.rho)):
+        if "refusal" in record:
+            continue
         # a grid's point i ran with SeedSequence(seed, spawn_key=(i,)): say so
         record["seed"] = args.seed
         if len(args.rho) > 1:
             record["point_index"] = index
         cli.warn_if_imprecise(PROG, f"{args.policy} on {args.mac} at rho={rho:g}", record["normalized_cost"],
                               record["stderr"], args.target_rel_stderr)
+    answered = [record for record in records if "refusal" not in record]
     if args.json:
-        print(cli.dumps(records[0] if len(records) == 1 else records, indent=None))
+        print(cli.dumps(answered[0] if len(records) == 1 else answered, indent=None))
     else:
-        print("\n\n".join(format_text(record) for record in records))
-    return 0
+        print("\n\n".join(format_text(record) for record in answered))
+    return 2 if refused else 0
 
 
 if __name__ == "__main__":

@@ -43,8 +43,9 @@ Brownian state between events exactly given them.
 over whole gaps, normalised by τN(N − 1)), its standard error from the spread of the per-copy sums (delta
 method). No warm-up: the run starts like a start, and the law of (T_k, 1{T_k ≥ τ}, D_k) is the same for every
 k ≥ 0. Every measured piece is followed to its full D_k (gaps after the measured ones are drawn until each is
-known). Nothing here depends on a step dt; the only numerical approximation is the table, whose interpolation
-error is below :data:`TABLE_RTOL` (relative; checked by the tests), reported as ``discretization_error``.
+known: the *drain*, bounded in memory and time, see :func:`simulate`). Nothing here depends on a step dt; the
+only numerical approximation is the table, whose interpolation error is below :data:`TABLE_RTOL` (relative;
+checked by the tests), reported as ``discretization_error``.
 
 The closed forms this simulation can be compared with are :func:`cnet_env.theory.et_aloha_cost_exact` (ET on pure
 ALOHA) and Theorem 4's structure with a given p (ET on ``bernoulli``, ``ideal``); the simulation uses neither.
@@ -54,6 +55,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -71,6 +73,21 @@ EVENT_CHANNELS: tuple[str, ...] = ("aloha", "bernoulli", "ideal")
 #: Bound on the relative interpolation error of :class:`ExitTimeLaw`'s tables (u, m₂/S and m₄/S), which the
 #: tests check at the midpoints between knots, where a cubic Hermite interpolant is least accurate.
 TABLE_RTOL = 1e-8
+
+#: The transmission times τ the simulations (event by event here, and the points of :mod:`cnet_env.sweeps`)
+#: accept. Only ρ, N and dt/τ matter (Brownian scaling), but the event sums carry Δ⁴ ∝ τ² and their standard
+#: errors square them (τ⁴ must stay inside the double range: at τ = 1e±100 the standard error came out 0 or
+#: infinite; τ·E[T] underflowed at 1e-300, a ZeroDivisionError, Δ⁴ overflowed at 1e300, an OverflowError), and
+#: grid runs observe times of up to ~10⁸·τ in float32 (at most 3.4e38: τ = 1e50 overflowed there).
+TAU_RANGE: tuple[float, float] = (1e-30, 1e30)
+
+#: Most copies × gaps drawn at once by the drain (see :func:`simulate`; at least 64 gaps per waiting copy): bounds
+#: its memory (about 300 MB at this size, ~20 temporary arrays of 16 MB; the whole process peaked at 390 MB). The
+#: main loop's chunks are 8× smaller.
+DRAIN_ELEMENTS = 1 << 21
+
+#: Default wall-time budget of the drain in seconds (:func:`simulate`'s ``drain_seconds``).
+DRAIN_SECONDS = 30.0
 
 # the table runs over x = log(−log S(u)): from S = 1 − 1e-40 (a gap of u ≈ 0.0054 Δ²; P(T < that) < N·1e-40)
 # to S = e^−80 (P(T > that) = e^−80N)
@@ -222,6 +239,11 @@ class ThresholdExit:
 
     delta: float
 
+    def __post_init__(self) -> None:
+        # Δ⁴ enters the sums: keep it far inside the double range (a larger Δ was an OverflowError in draw)
+        if isinstance(self.delta, bool) or not (isinstance(self.delta, numbers.Real) and 0.0 < self.delta <= 1e75):
+            raise ValueError(f"delta must be a number in (0, 1e75], got {self.delta!r}")
+
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: D102 (GapLaw)
         u, f_ratio, g_ratio = exit_time_law().draw(rng, shape, n_agents)
@@ -238,6 +260,10 @@ class PoissonStarts:
     looks at the noise), so E[Σeᵢ² | T] = N·T and E[Σeᵢ⁴ | T]/6 = N·T²/2."""
 
     rate: float
+
+    def __post_init__(self) -> None:
+        if isinstance(self.rate, bool) or not (isinstance(self.rate, numbers.Real) and 0.0 < self.rate < math.inf):
+            raise ValueError(f"rate must be a finite number > 0, got {self.rate!r}")
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: D102 (GapLaw)
@@ -290,13 +316,22 @@ class EventRun:
     wall_time: float
 
 
+class DrainBudgetError(RuntimeError):
+    """The measured pieces cannot all be followed to their deliveries within the drain's budget (a channel that
+    almost never delivers, whose cost is too large to simulate)."""
+
+
 class _Copies:
     """Per-copy running sums of one run and the pieces still waiting for a delivery."""
 
-    def __init__(self, r: int) -> None:
+    def __init__(self, r: int, max_time: float = math.inf) -> None:
         self.cost = np.zeros(r)  # Σ P·D + Q/6 (units of Δ⁴·agents: normalised at the end)
         self.time = np.zeros(r)
-        self.gaps = 0
+        self.gaps = 0  # gap columns of the measured chunks (per copy, where no copy reached max_time)
+        self.measured = np.zeros(r, dtype=np.int64)  # measured gaps of each copy
+        # a copy's measured window ends with the gap in progress at max_time; closed: that gap is measured
+        self.max_time = max_time
+        self.closed = np.zeros(r, dtype=bool)
         self.packets = np.zeros(r)
         self.lost = np.zeros(r)
         # pieces whose packet-to-come is not known yet: Σ P and Σ P·(end − start of the next chunk)
@@ -304,6 +339,10 @@ class _Copies:
         self.waiting_moment = np.zeros(r)
         self.previous_long = np.ones(r, dtype=bool)
         self.first_start_seen = False
+        # what the drain learnt of the delivered fraction: gaps of copies that stayed waiting (none delivered),
+        # and the copies it resolved (one delivery each)
+        self.drain_packets = 0.0
+        self.drain_delivered = 0.0
 
 
 def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray,
@@ -317,7 +356,8 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     :param delivered_by_coin: (R, M) bool, the coin of ``bernoulli`` for the packet started at each gap's start
     :param tau: transmission time
     :param mac: ``aloha``, ``bernoulli`` or ``ideal``
-    :param measured: whether these gaps are counted (``False``: the drain, which only resolves waiting pieces)
+    :param measured: whether these gaps are counted (``False``: the drain, which only resolves waiting pieces); a
+        copy's gaps are counted up to the one in progress at ``state.max_time``, later ones only drain
     """
     r, m = gaps.shape
     long = gaps >= tau
@@ -345,6 +385,17 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     state.waiting = np.where(found, 0.0, state.waiting)
     if not measured:
         return
+    # a copy's gaps are measured while they start before max_time (so the last one is the gap in progress then:
+    # the number of gaps is a stopping time, and the ratio of the sums stays unbiased, Wald; stopping at the last
+    # gap that *ends* by max_time favours short gaps, ~3 % low at 16 gaps per copy); the rest only drains
+    inside: np.ndarray | None = None
+    if math.isfinite(state.max_time) or state.closed.any():
+        inside = (state.time[:, None] + starts < state.max_time) & ~state.closed[:, None]
+        if inside.all():
+            inside = None
+    if inside is not None:
+        count = inside.sum(axis=1)
+        piece, quartic = np.where(inside, piece, 0.0), np.where(inside, quartic, 0.0)
     # this chunk's pieces: gap k's piece waits for the first delivered start j >= k + 1
     following = np.concatenate([first_at_or_after[:, 1:], np.full((r, 1), none)], axis=1)
     resolved = following < none
@@ -354,12 +405,21 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     pending = np.where(resolved, 0.0, piece)
     state.waiting += pending.sum(axis=1)
     state.waiting_moment += (pending * (ends - total[:, None])).sum(axis=1)
-    state.time += total
     # packets: every start but the run's own start at time 0
     skip = 0 if state.first_start_seen else 1
     state.first_start_seen = True
-    state.packets += m - skip
-    state.lost += (~delivered[:, skip:]).sum(axis=1)
+    if inside is None:
+        state.time += total
+        state.packets += m - skip
+        state.lost += (~delivered[:, skip:]).sum(axis=1)
+        state.measured += m
+    else:
+        last = np.take_along_axis(ends, np.maximum(count - 1, 0)[:, None], axis=1)[:, 0]
+        state.time += np.where(count > 0, last, 0.0)
+        state.packets += np.maximum(count - skip, 0)
+        state.lost += (~delivered[:, skip:] & inside[:, skip:]).sum(axis=1)
+        state.measured += count
+    state.closed |= state.time >= state.max_time
     state.gaps += m
 
 
@@ -370,6 +430,38 @@ def _estimate(state: _Copies, norm: float) -> tuple[float, float]:
     residual = state.cost - value * den
     stderr = float(residual.std(ddof=1) / (den.mean() * math.sqrt(residual.size)))
     return value, stderr
+
+
+def _delivery_counts(state: _Copies) -> tuple[float, float]:
+    """``(delivered, packets)`` seen so far: the measured packets, and the drain's (see :class:`_Copies`)."""
+    packets = float(state.packets.sum())
+    return (packets - float(state.lost.sum()) + state.drain_delivered,
+            packets + state.drain_packets + state.drain_delivered)
+
+
+def _drain_gaps_needed(state: _Copies, n_waiting: int) -> float:
+    """An optimistic count of the gaps the drain still draws: about 1/f per waiting copy until its first delivered
+    start, f the delivered fraction of the measured packets taken at a 5σ upper bound, (√(d + 1) + 2.5)²/n for d
+    delivered of n (so that a prediction above the budget is a safe reason to stop: with none delivered, a
+    fraction at the bound would have shown one with probability 1 − e^−12.25; 0 where nothing was measured)."""
+    delivered, packets = _delivery_counts(state)
+    if packets == 0:
+        return 0.0
+    high = min(1.0, (math.sqrt(delivered + 1.0) + 2.5) ** 2 / packets)
+    return n_waiting / high
+
+
+def _drain_error(law: GapLaw, n_agents: int, tau: float, mac: str, state: _Copies, n_waiting: int, when: str,
+                 drain_seconds: float) -> DrainBudgetError:
+    """The error of a drain that does not fit its budget, naming what to change."""
+    delivered, packets = _delivery_counts(state)
+    return DrainBudgetError(
+        f"continuous-time {type(law).__name__} on {mac} at load {tau / law.mean_gap(n_agents):.3g} (N={n_agents}): "
+        f"{delivered:.0f} of the {packets:.0f} packets drawn were delivered, so following every measured piece of "
+        f"{n_waiting} copies to its delivery takes about {_drain_gaps_needed(state, n_waiting):.2g} or more further "
+        f"gaps ({when}), beyond the drain's budget drain_seconds={drain_seconds:g}: a channel that almost never "
+        "delivers, whose cost is too large to simulate. Lower the load (rho), or use fewer copies "
+        "(n_copies: the drain's work grows with them), or raise drain_seconds")
 
 
 def simulate(
@@ -385,63 +477,121 @@ def simulate(
     max_time: float = math.inf,
     chunk_gaps: int | None = None,
     min_gaps: int | None = None,
+    drain_seconds: float = DRAIN_SECONDS,
 ) -> EventRun:
     """Simulate the renewing rule of ``law`` on ``mac`` event by event until the cost is known to
     ``target_rel_stderr``.
 
+    After the measured gaps, the *drain* draws further gaps until every measured piece has met its delivery.
+    Where packets are rarely delivered (high load on ALOHA, p near 1 on ``bernoulli``) that takes about 1/f gaps
+    per copy at a delivered fraction f, so it is bounded: in memory, by drawing at most :data:`DRAIN_ELEMENTS`
+    copies × gaps at once (after the first rounds, only for the copies still waiting); in time, by
+    ``drain_seconds`` of wall time. The run stops with a :class:`DrainBudgetError` naming what to change once
+    the budget is spent, or as soon as the delivered fraction measured so far (at a 5σ upper bound) predicts
+    that the drain cannot fit it at the run's own speed, also during the measured gaps.
+
     :param law: the gaps' law (:class:`ThresholdExit`, :class:`PoissonStarts`)
     :param n_agents: N >= 2
-    :param tau: the transmission time τ > 0
+    :param tau: the transmission time τ in :data:`TAU_RANGE`
     :param mac: one of :data:`EVENT_CHANNELS`
-    :param loss_prob: ``bernoulli``'s p (ignored elsewhere)
+    :param loss_prob: ``bernoulli``'s p in [0, 1) (ignored elsewhere)
     :param n_copies: independent copies (the standard error is estimated between them)
     :param rng: the generator every draw comes from
     :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
-    :param max_time: stop once the simulated time per copy exceeds this (``target_reached`` then says so)
+    :param max_time: the simulated time per copy: a copy's measured gaps are those that start before it, so it
+        stops with the gap in progress at ``max_time`` (whole gaps keep the estimate unbiased; the run then
+        stops, ``target_reached`` says whether the target was met)
     :param chunk_gaps: gaps per copy between checks of the stopping rule (default: about 2¹⁸ gaps in all per
         check, at least 64 per copy, so that the arrays stay small whatever ``n_copies``)
     :param min_gaps: measure at least this many gaps per copy (default: about 2¹⁹ in all, at least 512 per copy)
+    :param drain_seconds: the drain's wall-time budget (>= 0; see above)
     :return: the run's estimates
+    :raises ValueError: for an argument out of range
+    :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
     """
     if mac not in EVENT_CHANNELS:
         raise ValueError(f"mac must be one of {EVENT_CHANNELS} for the event-by-event simulation, got {mac!r}")
     if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:
         raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {n_copies!r}")
+    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 2:
+        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    if isinstance(tau, bool) or not (isinstance(tau, numbers.Real) and TAU_RANGE[0] <= tau <= TAU_RANGE[1]):
+        raise ValueError(f"tau must be a number in [{TAU_RANGE[0]:g}, {TAU_RANGE[1]:g}] (only dt/tau matters: "
+                         f"use tau = 1), got {tau!r}")
+    if mac == "bernoulli" and not 0.0 <= loss_prob < 1.0:
+        raise ValueError(f"loss_prob must be in [0, 1) on bernoulli, got {loss_prob!r}")
+    if not max_time > 0:
+        raise ValueError(f"max_time must be > 0, got {max_time!r}")
+    if isinstance(drain_seconds, bool) or not (isinstance(drain_seconds, numbers.Real) and drain_seconds >= 0):
+        raise ValueError(f"drain_seconds must be a number >= 0, got {drain_seconds!r}")
     chunk_gaps = max(64, (1 << 18) // n_copies) if chunk_gaps is None else chunk_gaps
     min_gaps = max(512, (1 << 19) // n_copies) if min_gaps is None else min_gaps
     started = time.perf_counter()
+    law.draw(np.random.default_rng(0), (1, 1), n_agents)  # builds the law's tables before the clock below runs
     norm = tau * n_agents
-    state = _Copies(n_copies)
+    state = _Copies(n_copies, max_time)
 
-    def chunk(m: int, measured: bool) -> None:
-        gaps, piece, quartic = law.draw(rng, (n_copies, m), n_agents)
-        coin = rng.random((n_copies, m)) >= loss_prob if mac == "bernoulli" else None
-        process_chunk(state, gaps, piece, quartic, coin, tau, mac, measured)
+    def chunk(target: _Copies, rows: int, m: int, measured: bool) -> None:
+        gaps, piece, quartic = law.draw(rng, (rows, m), n_agents)
+        coin = rng.random((rows, m)) >= loss_prob if mac == "bernoulli" else None
+        process_chunk(target, gaps, piece, quartic, coin, tau, mac, measured)
 
+    def check_outlook(seconds_per_gap: float, elapsed: float = 0.0) -> None:
+        # stop at once where even an optimistic drain cannot fit what is left of the budget
+        n_waiting = int(np.count_nonzero(state.waiting))
+        predicted = _drain_gaps_needed(state, n_waiting) * seconds_per_gap
+        if predicted > drain_seconds - elapsed:
+            when = f"about {predicted:.3g} s at this run's speed" + (
+                f", after {elapsed:.3g} s of drain" if elapsed > 0 else "")
+            raise _drain_error(law, n_agents, tau, mac, state, n_waiting, when, drain_seconds)
+
+    loop_started = time.perf_counter()
     value, stderr = math.nan, math.inf
     while True:
-        chunk(chunk_gaps, True)
+        chunk(state, n_copies, chunk_gaps, True)
         value, stderr = _estimate(state, norm)
         if state.gaps >= min_gaps and stderr <= target_rel_stderr * value:
             break
-        if state.time.mean() >= max_time:
+        if state.closed.all():
             break
+        check_outlook((time.perf_counter() - loop_started) / (n_copies * state.gaps))
+    seconds_per_gap = (time.perf_counter() - loop_started) / (n_copies * state.gaps)
+    drain_started = time.perf_counter()
     drain = 64
     while state.waiting.any():
-        if drain > 1 << 24:
-            raise RuntimeError(
-                f"continuous-time {type(law).__name__} on {mac}: a measured piece found no delivered packet in "
-                f"{drain} further gaps (load {tau / law.mean_gap(n_agents):.3g}); the cost is not finite in practice")
-        chunk(drain, False)
-        drain *= 2
+        elapsed = time.perf_counter() - drain_started
+        check_outlook(seconds_per_gap, elapsed)
+        if elapsed > drain_seconds:
+            raise _drain_error(law, n_agents, tau, mac, state, int(np.count_nonzero(state.waiting)),
+                               f"still waiting after {elapsed:.3g} s", drain_seconds)
+        before = state.waiting != 0
+        if n_copies * drain <= DRAIN_ELEMENTS:
+            m = drain
+            chunk(state, n_copies, m, False)  # every copy, doubling: a few rounds in the usual case
+            drain *= 2
+        else:
+            # only the copies still waiting, at most DRAIN_ELEMENTS draws at once
+            rows = np.flatnonzero(before)
+            m = max(64, DRAIN_ELEMENTS // rows.size)
+            sub = _Copies(rows.size)
+            sub.waiting, sub.waiting_moment = state.waiting[rows], state.waiting_moment[rows]
+            sub.previous_long = state.previous_long[rows]
+            chunk(sub, rows.size, m, False)
+            state.cost[rows] += sub.cost
+            state.waiting[rows], state.waiting_moment[rows] = sub.waiting, sub.waiting_moment
+            state.previous_long[rows] = sub.previous_long
+        still = before & (state.waiting != 0)
+        state.drain_packets += m * float(np.count_nonzero(still))
+        state.drain_delivered += float(np.count_nonzero(before & ~still))
     value, stderr = _estimate(state, norm)
     return EventRun(
         normalized_cost=value,
         stderr=stderr,
-        load=float(tau * state.gaps * n_copies / state.time.sum()),
+        load=float((tau * state.gaps * n_copies if not state.closed.any() else tau * state.measured.sum())
+                   / state.time.sum()),
         loss_rate=float(state.lost.sum() / state.packets.sum()) if state.packets.sum() else math.nan,
         n_copies=n_copies,
-        gaps=state.gaps,
+        gaps=int(state.measured.sum() // n_copies),
         sim_time=float(state.time.mean()),
         target_reached=bool(stderr <= target_rel_stderr * value),
         wall_time=time.perf_counter() - started,

@@ -37,6 +37,8 @@ VARIANCE_REDUCTION: tuple[str, ...] = ("auto",) + ESTIMATORS
 
 #: The words of :func:`evaluate_on_grid`'s warning when a run stops at ``max_steps`` before its target.
 _MISSED_TARGET = "was not reached within"
+#: ... and where no copy started a transmission for :func:`quiet_window` steps (passed on by extrapolated answers).
+_NEVER_SENDS = "(almost) never sends"
 
 #: A grid run stops early once no copy has started a transmission for ``_QUIET_FACTOR·max_steps/n_copies`` steps
 #: (:func:`quiet_window`): a policy that (almost) never sends.
@@ -483,8 +485,11 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
             results.append(evaluate_on_grid(policy, level, seed=seed, target_rel_stderr=level_target,
                                             schedule=schedule, **kwargs))
     for caught_warning in caught:
-        # a grid's own missed target is summed up in the total below; anything else is passed on as it came
-        missed = issubclass(caught_warning.category, RuntimeWarning) and _MISSED_TARGET in str(caught_warning.message)
+        # a grid's own missed target is summed up in the total below (not a policy that never sent); anything else
+        # is passed on as it came
+        text = str(caught_warning.message)
+        missed = (issubclass(caught_warning.category, RuntimeWarning) and _MISSED_TARGET in text
+                  and _NEVER_SENDS not in text)
         if not missed:
             warnings.warn_explicit(caught_warning.message, caught_warning.category, caught_warning.filename,
                                    caught_warning.lineno)
@@ -766,24 +771,21 @@ def evaluate_on_grid(
         estimate = averager.estimate()
         mean, stderr = estimate.mean, estimate.stderr
 
-    if silent:
-        warnings.warn(
-            f"evaluate: the run stopped after {steps} of max_steps={max_steps} steps per copy: no copy started a "
-            f"transmission in the last {quiet} steps ({quiet * config.dt:g} time units in each of {n_copies} "
-            "copies), so the policy (almost) never sends and its cost grows without bound; the numbers describe "
-            f"this window only (the target relative standard error {target_rel_stderr:g} means nothing there)",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    elif not stderr <= target_rel_stderr * mean:
+    if silent or not stderr <= target_rel_stderr * mean:
         where = (f"max_steps={max_steps} steps per copy" if steps >= max_steps else
                  f"{steps} steps per copy (the stopping rule met it; closing the last inter-event intervals "
                  "moved the estimate)")
+        advice = "raise max_steps or n_copies, or accept the larger error"
+        if silent:  # said whether or not the error target was met: the cost of such a run grows without bound
+            where = ((f"max_steps={max_steps} steps per copy" if steps >= max_steps else
+                      f"{steps} steps per copy, where the run stopped early (max_steps={max_steps})")
+                     + f": no copy started a transmission in the last {quiet} steps ({quiet * config.dt:g} time "
+                     f"units in each of {n_copies} copies), so the policy {_NEVER_SENDS}")
+            advice = "its cost grows without bound: the numbers describe this window only"
         warnings.warn(
             f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} {where} (reached "
             f"{stderr / mean if mean > 0 else math.inf:.3g}, load "
-            f"{counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); raise max_steps "
-            "or n_copies, or accept the larger error",
+            f"{counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); {advice}",
             RuntimeWarning,
             stacklevel=2,
         )
