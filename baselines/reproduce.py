@@ -9,7 +9,7 @@ Usage::
 
 Writes ``fig1.png``, ``fig1.pdf``, ``fig1_points.csv`` (every simulated point), ``fig1_curves.csv`` (the
 analytic curves) and ``fig1_summary.json`` (total wall time, widest 95 % confidence interval, settings).
-Timings and precision of the default run: ``docs/reproduction.md``.
+Timings and precision of the default and ``--slotted`` runs: ``docs/reproduction.md``.
 
 What is computed:
 
@@ -100,6 +100,12 @@ _PLAN_MARGIN = 1.15
 FIG1_TDMA_LOAD_RTOL = 0.04
 #: Fewest copies of a run (the standard error is estimated between copies).
 MIN_COPIES = 128
+#: An extrapolated point's run aims its statistical error at this share of the target: ``evaluate`` stops each grid
+#: once the statistical part alone meets the target it is given, and the discretisation estimate
+#: ``|2J(h) − 3J(2h) + J(4h)|/3`` (noise of sd ≈ 0.56× the statistical error where the grids' bias is small) comes on
+#: top, so at a share of 1 such a point ends just above the target almost always (ET-CS at ±1.02…1.3 % for ±1 %).
+#: At 0.75 the estimate has room 0.66× the target: about 89 % of unbiased points meet it, for 1.8× the work.
+EXTRAPOLATED_STAT_SHARE = 0.75
 
 
 @dataclass
@@ -126,8 +132,9 @@ class Args:
     compared with the step-grid formulas) instead of the paper's continuous-time limit dt → 0."""
     slotted: bool = False
     """Also simulate ET on slotted ALOHA (slot = τ) and ET with carrier sense on pure ALOHA, drawn in a third
-    panel beside the slotted-ALOHA analogues of Theorem 4 (adds two schemes: about 2/3 more time at the same
-    budget per point; the budget grows with them)."""
+    panel beside the slotted-ALOHA analogues of Theorem 4. Their 160 points are extrapolated from three grids each,
+    without the renewal control variates: minutes instead of seconds, and not all within --ci at high load
+    (docs/reproduction.md gives the time and precision)."""
     progress: bool = True
     """Show a tqdm progress bar on stderr."""
     backend: Literal["local", "ray"] = "local"
@@ -389,16 +396,21 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
                         tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=task.grid)
+    # an extrapolated run leaves room in the target for its discretisation estimate (EXTRAPOLATED_STAT_SHARE)
+    share = EXTRAPOLATED_STAT_SHARE if n_grids(point) > 1 else 1.0
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
         record = run_point(
             point,
             seed=task.seed,
-            target_rel_stderr=task.target_rel_stderr,
+            target_rel_stderr=share * task.target_rel_stderr,
             n_copies=task.n_copies,
             max_steps=task.max_steps,
         )
+    # judged against the point's own target, with the discretisation error in
+    record["target_rel_stderr"] = task.target_rel_stderr
+    record["target_reached"] = bool(record["stderr"] <= task.target_rel_stderr * record["normalized_cost"])
     record["scheme"] = task.scheme
     record["chunk_steps"] = run_schedule(point)[1]
     record["planned_seconds"] = task.planned_seconds
@@ -524,9 +536,19 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
             writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in keys})
 
 
-def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.ndarray],
-         n_agents_list: Sequence[int]) -> list[Path]:
-    """Fig. 1 as two panels: (a) the paper's comparison, (b) the Bernoulli-loss check of Lemma 2."""
+#: Font size of every tick label of Fig. 1's log y axis (major ticks such as "10" and minor ones alike).
+Y_TICK_FONTSIZE = 7
+
+
+def figure(records: list[dict[str, Any]], curves: dict[str, np.ndarray], n_agents_list: Sequence[int]) -> Any:
+    """Fig. 1 as a matplotlib figure: (a) the paper's comparison, (b) the Bernoulli-loss check of Lemma 2, and with
+    ``--slotted`` records (c) ET on slotted ALOHA and ET-CS.
+
+    :param records: the simulated points (``scheme``, ``n_agents``, ``rho_design``, ``normalized_cost``, ``stderr``)
+    :param curves: :func:`analytic_curves`
+    :param n_agents_list: the numbers of agents drawn (one colour each)
+    :return: the figure (the caller saves and closes it)
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -567,14 +589,16 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
                 y = np.array([r["normalized_cost"] for r in pts])
                 err = 1.96 * np.array([r["stderr"] for r in pts])
                 colour = colours[n]
+                label: str | None = f"{scheme} sim., N={n}"
+                if scheme == "TT/TDMA":  # its cost does not depend on N: one legend entry for the squares of all N
+                    label = "TT/TDMA sim., all N" if n == n_agents_list[0] else None
                 ax.errorbar(x, y, yerr=err, fmt=marker, ms=4, color=colour, mfc=colour if face is None else "none",
-                            elinewidth=0.8, capsize=1.5, lw=0,
-                            label=f"{scheme} sim., N={n}" if scheme != "TT/TDMA" or n == n_agents_list[0] else None)
+                            elinewidth=0.8, capsize=1.5, lw=0, label=label)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(ScalarFormatter())
         ax.yaxis.set_minor_formatter(ScalarFormatter())
-        ax.tick_params(axis="y", which="minor", labelsize=7)
+        ax.tick_params(axis="y", which="both", labelsize=Y_TICK_FONTSIZE)  # "10" (a major tick) like the others
         ax.set_xlabel("network load ρ")
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
@@ -583,11 +607,37 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
         ax.legend(fontsize=6.5, ncol=2, loc="upper right")
     fig.suptitle("Simulated points: 95 % CIs (squares: TT/TDMA, all N; circles: ET)", fontsize=9)
     fig.tight_layout()
+    return fig
+
+
+def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.ndarray],
+         n_agents_list: Sequence[int]) -> list[Path]:
+    """Draw :func:`figure` and save it as ``path_stem`` ``.png`` and ``.pdf``.
+
+    :param path_stem: the files' path without suffix
+    :param records: as :func:`figure`
+    :param curves: as :func:`figure`
+    :param n_agents_list: as :func:`figure`
+    :return: the two paths
+    """
+    import matplotlib.pyplot as plt
+
+    fig = figure(records, curves, n_agents_list)
     paths = [path_stem.with_suffix(".png"), path_stem.with_suffix(".pdf")]
     fig.savefig(paths[0], dpi=150)
     fig.savefig(paths[1])
     plt.close(fig)
     return paths
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    """Write the run's summary as JSON, atomically (:func:`cnet_env.cli.write_json`: with the permissions the
+    other output files get from ``open()``).
+
+    :param path: the file
+    :param summary: what to write
+    """
+    cli.write_json(path, summary)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -679,7 +729,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
         "files": [str(p) for p in [args.out / "fig1_points.csv", args.out / "fig1_curves.csv", *figures]],
     }
-    cli.write_json(args.out / "fig1_summary.json", summary)
+    write_summary(args.out / "fig1_summary.json", summary)
     print(f"wrote {', '.join(summary['files'])} and {args.out / 'fig1_summary.json'}")
     print(f"total wall time {wall:.1f} s; widest 95% CI +-{100 * widest['ci95_rel']:.2f}% "
           f"({widest['scheme']}, N={widest['n_agents']}, rho={widest['rho']}); "

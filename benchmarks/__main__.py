@@ -81,14 +81,18 @@ def run_section(run: Callable[[Settings], Section], settings: Settings) -> Secti
     return section
 
 
-def print_section(section: Section) -> None:
-    """Print a section's figures (or its summary notes) and status."""
+def print_section(section: Section, judge: bool = True) -> None:
+    """Print a section's figures (or its summary notes) and status.
+
+    :param section: the section
+    :param judge: print the goals' verdicts (``False`` for ``--quick``, whose figures are not meaningful)
+    """
     print(f"\n== {section.name}: {section.title}")
     if section.status != "ok":
         print(f"  {section.status}")
     if section.print_figures:
         for figure in section.figures:
-            print("\n".join(figure.lines()))
+            print("\n".join(figure.lines(judge)))
     for note in section.notes:
         print(note if note.startswith("  ") else f"  {note}")
     load = ""
@@ -98,8 +102,17 @@ def print_section(section: Section) -> None:
     sys.stdout.flush()
 
 
-def print_goals(results: dict[str, dict]) -> None:
-    """Summarise every figure that has a goal: the figure, the target and whether it is met."""
+def print_goals(results: dict[str, dict], judge: bool = True) -> None:
+    """Summarise every figure that has a goal: the figure, the target and whether it is met.
+
+    :param results: the sections' JSON forms
+    :param judge: give verdicts; ``False`` (``--quick``: tiny sizes, figures not meaningful) prints one line
+        saying the goals were not judged instead of a MET or MISSED for each
+    """
+    if not judge:
+        if any(figure.get("goal") is not None for section in results.values() for figure in section["figures"]):
+            print("\n== goals: not judged (--quick: tiny sizes; run without --quick to check them)")
+        return
     lines = []
     for name, section in results.items():
         for figure in section["figures"]:
@@ -146,10 +159,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             failed = True
             traceback.print_exc()
             section = Section(name, SECTIONS[name].TITLE, status=f"failed: {type(error).__name__}: {error}")
-        print_section(section)
+        print_section(section, judge=not settings.quick)
         results[name] = section.to_json()
 
-    print_goals(results)
+    print_goals(results, judge=not settings.quick)
     output = {
         "machine": info,
         "settings": {"quick": settings.quick, "repeats": settings.repeats, "target_s": settings.target_s},

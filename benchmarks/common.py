@@ -105,10 +105,19 @@ class Goal:
     value: float
     met: bool
 
-    def describe(self) -> str:
-        """One-line verdict, e.g. ``goal >= 0.50x: MET``."""
-        relation = f">= {self.value:.2f}x" if self.kind == "ratio_at_least" else f"<= {self.value:g}"
-        return f"goal {relation}: {'MET' if self.met else 'MISSED'}"
+    def target(self) -> str:
+        """The threshold as text, e.g. ``>= 0.50x`` or ``<= 120``."""
+        return f">= {self.value:.2f}x" if self.kind == "ratio_at_least" else f"<= {self.value:g}"
+
+    def describe(self, judge: bool = True) -> str:
+        """One-line verdict, e.g. ``goal >= 0.50x: MET``.
+
+        :param judge: say MET or MISSED; ``False`` (a ``--quick`` run, whose tiny sizes make the figure meaningless)
+            names the goal and says it is not judged
+        """
+        if not judge:
+            return f"goal {self.target()} (not judged: --quick sizes)"
+        return f"goal {self.target()}: {'MET' if self.met else 'MISSED'}"
 
 
 @dataclass
@@ -152,8 +161,11 @@ class Figure:
         out.update(self.extra)
         return out
 
-    def lines(self) -> list[str]:
-        """Human-readable lines (subject, reference, ratio and goal)."""
+    def lines(self, judge: bool = True) -> list[str]:
+        """Human-readable lines (subject, reference, ratio and goal).
+
+        :param judge: give the goal's verdict (:meth:`Goal.describe`); ``False`` for a ``--quick`` run
+        """
         s = self.subject
         out = [f"  {self.name}", f"    {s.label:<44} {format_rate(s)} {s.unit}"]
         if self.reference is not None:
@@ -162,10 +174,10 @@ class Figure:
             out.append(f"    {r.label:<44} {format_rate(r)} {r.unit}")
             verdict = f"    ratio {self.ratio:.3f}x (pairs {low:.3f}-{high:.3f})"
             if self.goal is not None:
-                verdict += f"   {self.goal.describe()}"
+                verdict += f"   {self.goal.describe(judge)}"
             out.append(verdict)
         elif self.goal is not None:
-            out.append(f"    {self.goal.describe()}")
+            out.append(f"    {self.goal.describe(judge)}")
         if self.notes:
             out.append(f"    note: {self.notes}")
         busy = s.busy_factor

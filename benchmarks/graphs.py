@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     section = run(Settings.make(args.quick, args.repeats))
     print(TITLE)
     for figure in section.figures:
-        for line in figure.lines():
+        for line in figure.lines(judge=not args.quick):
             print(line)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as handle:

@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     settings = Settings.make(args.quick, args.repeats)
     rows = measure(settings)
     for _, _, steps, infos in rows:
-        print("\n".join(steps.lines() + infos.lines()))
+        print("\n".join(steps.lines(not args.quick) + infos.lines(not args.quick)))
     table = markdown(rows, settings)
     print()
     print(table)

@@ -269,6 +269,9 @@ def dumps(value: Any, *, indent: int | None = 2) -> str:
 def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None = 2) -> Path:
     """Write ``value`` as JSON (:func:`dumps`) to ``path`` atomically: a reader never sees half a file.
 
+    The file gets the mode ``open()`` would give it (0666 less the umask: 0644 usually), not the 0600 of the
+    temporary file it is written to first.
+
     :param path: the file (its folder must exist)
     :param value: what to write
     :param indent: indentation
@@ -278,6 +281,9 @@ def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None =
     text = dumps(value, indent=indent) + "\n"
     handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        umask = os.umask(0)  # reading the umask means setting it: put it straight back
+        os.umask(umask)
+        os.fchmod(handle, 0o666 & ~umask)
         with os.fdopen(handle, "w", encoding="utf-8") as out:
             out.write(text)
         os.replace(tmp, path)

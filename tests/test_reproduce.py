@@ -55,6 +55,9 @@ def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
         assert (quick_run / name).stat().st_size > 1000 or name.endswith(".json")
     assert (quick_run / "fig1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (quick_run / "fig1.pdf").read_bytes()[:5] == b"%PDF-"
+    modes = {name: (quick_run / name).stat().st_mode & 0o777
+             for name in ("fig1.png", "fig1.pdf", "fig1_points.csv", "fig1_curves.csv", "fig1_summary.json")}
+    assert len(set(modes.values())) == 1, modes  # the summary as readable as the rest (it was 0600)
 
     rows = list(csv.DictReader((quick_run / "fig1_points.csv").open()))
     assert len(rows) == 2 * 4 * len(SCHEMES)  # N ∈ {2, 6}, 4 loads, 3 schemes
