@@ -70,3 +70,31 @@ def test_machine_info_is_recorded(quick_results: dict) -> None:
 def test_unknown_section_is_rejected() -> None:
     with pytest.raises(SystemExit, match="unknown section"):
         main(["--only", "no_such_section", "--json", "/dev/null"])
+
+
+def test_attack_classifies_what_a_user_sees() -> None:
+    """``python -m benchmarks.attack`` (the table of docs/reliability.md): a refused input is a clear error, a
+    traceback is called one, a run past the wall-clock limit a hang; the counts line adds them up."""
+    import sys
+
+    from benchmarks import attack
+
+    cases = {case.name: case for case in attack.CASES}
+    refused = attack.run_case(cases["n-agents=1"])
+    assert (refused.verdict, refused.exit_code, refused.ok) == (attack.CLEAR, 2, True)
+    assert "--n-agents must be an integer" in refused.message
+    crash = attack.Case("probe", "raw exception", lambda scratch: [sys.executable, "-c", "raise ValueError('x')"])
+    answer = attack.Case("probe", "answers", lambda scratch: [sys.executable, "-c", "print('{}')"], (attack.ANSWER,))
+    outcomes = [refused, attack.run_case(crash), attack.run_case(answer)]
+    assert [o.verdict for o in outcomes] == [attack.CLEAR, attack.TRACEBACK, attack.ANSWER]
+    assert [o.ok for o in outcomes] == [True, False, True]
+    old_limit = attack.WALL_LIMIT_S
+    attack.WALL_LIMIT_S = 0.5
+    try:
+        hang = attack.run_case(attack.Case("probe", "sleeps", lambda scratch: [sys.executable, "-c",
+                                                                              "import time; time.sleep(30)"]))
+    finally:
+        attack.WALL_LIMIT_S = old_limit
+    assert hang.verdict == attack.HANG and hang.wall_s < 10
+    table = attack.markdown(outcomes + [hang])
+    assert "4 cases ran (0 skipped): 2 as accepted; 1 answer, 1 clear error, 1 traceback, 1 hang" in table
