@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import inspect
 import io
 import pstats
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from benchmarks.batched_core import core_workload
 from benchmarks.common import calibrate
@@ -61,25 +63,29 @@ def profile_functions(n_copies: int, n_agents: int, steps: int, top: int) -> str
     return out.getvalue()
 
 
-def profile_lines(n_copies: int, n_agents: int, steps: int) -> str:
-    """Line-level timing with ``line_profiler`` of the core's step and what it calls."""
-    from line_profiler import LineProfiler
-
+def profiled_functions() -> list[Callable[..., Any]]:
+    """What ``--lines`` times: every function defined on the core, the ALOHA channel and the noise stream (read
+    off the classes, so that a renamed or removed private method cannot leave a stale name here)."""
     from cnet_env import channels, core, streams
+
+    functions: list[Callable[..., Any]] = []
+    for cls in (core.ConsensusCore, channels.AlohaChannel, channels.Channel, streams.BlockStream):
+        functions += [member for member in vars(cls).values() if inspect.isfunction(member)]
+    return functions
+
+
+def profile_lines(n_copies: int, n_agents: int, steps: int) -> str:
+    """Line-level timing with ``line_profiler`` of the core's step and what it calls (:func:`profiled_functions`)."""
+    try:
+        from line_profiler import LineProfiler
+    except ImportError as exc:
+        raise SystemExit("python -m benchmarks.profile_core: error: --lines needs line_profiler "
+                         "(pip install line_profiler)") from exc
 
     workload = core_workload(n_copies, n_agents)
     workload.run(50)
     profiler = LineProfiler()
-    for function in (
-        core.ConsensusCore.step,
-        core.ConsensusCore.observe,
-        core.ConsensusCore._step_cost,
-        core.ConsensusCore._arrivals,
-        core.ConsensusCore._check_actions,
-        channels.AlohaChannel.lose,
-        streams.BlockStream.draw,
-        streams.BlockStream._refill,
-    ):
+    for function in profiled_functions():
         profiler.add_function(function)
     profiler.runcall(workload.run, steps)
     out = io.StringIO()
