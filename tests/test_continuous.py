@@ -47,6 +47,7 @@ def test_extrapolation_on_a_quadratic_error() -> None:
     assert np.all(RICHARDSON_1 == [2.0, -1.0, 0.0])
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 def test_default_answer_matches_a_grid_eight_times_finer_and_the_fixed_grid_does_not() -> None:
     """ET on pure ALOHA, N = 6, ρ = 0.8 (the grids: dt with 30 steps per mean event, dt/4 and dt/8).
 

@@ -245,6 +245,7 @@ def test_reduced_estimates_match_exact_values(policy: str, mac: str, n_agents: i
     assert result.stderr < 0.004 * exact  # the gate resolves a 2 % error
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 def test_reduction_is_real_and_its_error_honest() -> None:
     """ET on pure ALOHA at high load, 10 seeds: the reduced estimates spread as much as the errors they report
     (the ratio's 99.9 % range for 10 samples is about 0.45–1.6), those errors are several times below the plain

@@ -88,6 +88,7 @@ def budget_run(tmp_path_factory) -> Path:
     return Path(cfg.output_dir)
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 def test_budget_run_keeps_price_and_calibration(budget_run, tmp_path):
     progress = json.loads((budget_run / "final" / "progress.json").read_text())
     summary = json.loads((budget_run / "summary.json").read_text())
@@ -121,6 +122,7 @@ def test_budget_run_keeps_price_and_calibration(budget_run, tmp_path):
     assert redone["target_load"] == 0.5 and json.loads((stopped / "summary.json").read_text())["decision"] == redone
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 def test_calibration_is_a_monotone_search(budget_run):
     """The load of the deterministic policy falls as the offset grows; the search brackets, then narrows."""
     decision = calibrate_decision(load_run(budget_run), 0.3, n_copies=4, rel_stderr=0.2, max_steps=2000,
@@ -170,6 +172,7 @@ def test_export_list_and_load(budget_run, tmp_path, monkeypatch):
 SHIPPED = models.list_models()
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 @pytest.mark.skipif(not SHIPPED, reason="no trained triggers in models/")
 def test_shipped_triggers_rescore_to_their_stored_evaluation():
     """The first shipped trigger re-evaluated with its stored evaluation's settings gives its stored numbers (the

@@ -204,6 +204,7 @@ def test_slotted_panel_curves_and_figure(tmp_path):
     assert width > 1.3 * matplotlib.image.imread(two_panels[0]).shape[1]  # three panels, not two
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 def test_the_points_do_not_depend_on_the_number_of_workers(quick_run: Path, tmp_path: Path) -> None:
     """The budget is planned in all, not per worker, and every task carries its own seed: two workers write the
     same numbers as one (wall and CPU times aside)."""

@@ -481,6 +481,7 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     assert png.with_name("baselines.json").stat().st_mtime == cache and scored == []  # reused
 
 
+@pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
 def test_cli_smoke_as_subprocesses(tmp_path):
     """``python -m training.train`` then ``python -m training.evaluate`` on a tiny budget, as a user runs them."""
     run_dir = tmp_path / "run"
