@@ -698,22 +698,23 @@ def evaluate_on_grid(
                              law(config) if callable(law) and estimator == "symmetrized+controls" else None)
     bar = _ProgressBar(progress, max_steps, warmup_steps)
     act = _decider(policy, core)
-    for _ in range(warmup_steps):
-        result = core.step(act(obs))
-        averager.warmup_step(result)
-        obs = core.observe()
-        if memory is not None:
-            memory.update(result)
+
+    def warm_up(n_steps: int) -> None:
+        nonlocal obs
+        for _ in range(n_steps):
+            result = core.step(act(obs))
+            averager.warmup_step(result)
+            obs = core.observe()
+            if memory is not None:
+                memory.update(result)
+
+    warm_up(warmup_steps)
     if memory is not None:
         assert schedule is not None
         gap = max(1, math.ceil((schedule.period or schedule.mean_gap or 0.0) / config.dt))
         extra = 0
         while memory.remembering > WARMUP_UNFORGOTTEN and extra < MEASURED_WARMUP_MAX_GAPS * gap:
-            for _ in range(gap):  # whole mean gaps, so that the window does not open at one copy's delivery
-                result = core.step(act(obs))
-                averager.warmup_step(result)
-                obs = core.observe()
-                memory.update(result)
+            warm_up(gap)  # whole mean gaps, so that the window does not open at one copy's delivery
             extra += gap
         warmup_steps += extra
         if memory.remembering > WARMUP_UNFORGOTTEN:
