@@ -31,6 +31,7 @@ from cnet_env.sweeps import Point, build_point, run_point
 __all__ = [
     "LOAD_MATCH_RTOL",
     "ET_CS_WINDOWS_TAU",
+    "SELECTION_MARGIN",
     "tt_tdma_at_load",
     "et_at_load",
     "et_cs_at_load",
@@ -44,6 +45,9 @@ __all__ = [
 LOAD_MATCH_RTOL = 0.01
 #: Backoff windows of the ET-CS search, in units of τ (each rounded to whole steps; 0: send at the first free step).
 ET_CS_WINDOWS_TAU: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+#: Windows whose first-round cost is within this many combined standard errors of the cheapest go to the second
+#: round of :func:`et_cs_tuned_at_load` (at 2 a window truly as cheap as the best is kept with probability ~0.92)
+SELECTION_MARGIN = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,21 +134,23 @@ def _matched(make_point: Callable[[float], Point], load: float, runner: _Run, wh
     The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist). A
     parameter that ``make_point`` refuses ends the search with the last run.
 
-    :return: the last record (with ``target_load`` and ``load_matched``) and its parameter
+    :return: the record whose load came closest to ``load`` (with ``target_load`` and ``load_matched``) and its
+        parameter
     """
     parameter = load if initial is None else initial
     history: list[tuple[float, float]] = []
-    record: dict[str, Any] = {}
+    runs: list[tuple[dict[str, Any], float]] = []
     for _ in range(iterations):
         try:
             point = make_point(parameter)
         except ValueError:
-            if not record:
+            if not runs:
                 raise
-            break  # the load cannot be pushed further (e.g. ET-CS saturating): keep the last run
+            break  # the load cannot be pushed further (e.g. ET-CS saturating): keep the runs so far
         record = runner.score(point, what, seed=seed, rel_stderr=rel_stderr)
         achieved = record["load"]
         history.append((parameter, achieved))
+        runs.append((record, parameter))
         if achieved <= 0 or abs(achieved / load - 1.0) < LOAD_MATCH_RTOL:
             break
         if len(history) >= 2:
@@ -154,6 +160,8 @@ def _matched(make_point: Callable[[float], Point], load: float, runner: _Run, wh
                 if slope * exponent > 0:  # keep the known direction of the dependence
                     exponent = slope
         parameter *= (load / achieved) ** (1.0 / exponent)
+    # the run whose load came closest (the last one unless the noise of the load estimates made it worse)
+    record, parameter = min(runs, key=lambda run: abs(run[0]["load"] / load - 1.0))
     record["target_load"] = load
     record["load_matched"] = bool(record["load"] > 0 and abs(record["load"] / load - 1.0) < LOAD_MATCH_RTOL)
     return record, parameter
@@ -190,29 +198,45 @@ def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple
                         **run: Any) -> dict[str, Any]:
     """ET with carrier sense at ``load`` with the backoff window that minimises its cost there.
 
-    Each window of ``windows_tau`` (× τ, rounded to whole steps, duplicates dropped) is load-matched and scored
-    on a selection seed at twice the target error; the cheapest window is then load-matched and scored again
-    on the run settings' own seed, and that run is the record.
+    The selection has two rounds, so that the chosen window is not the noise of one run:
+
+    1. each window of ``windows_tau`` (× τ, rounded to whole steps, duplicates dropped) is load-matched and
+       scored on a selection seed at twice the target error;
+    2. every window within :data:`SELECTION_MARGIN` combined standard errors of the cheapest is load-matched and
+       scored again at the target error on a second, independent selection seed; the cheapest there wins.
+
+    The winner is then load-matched and scored on the run settings' own seed, and that run is the record (no
+    selection run enters it, so the reported cost carries no winner's-curse bias).
 
     :param config: the learned system
     :param load: the load to match
     :param windows_tau: the windows searched, in units of τ
     :param run: as in :func:`tt_tdma_at_load`
     :return: the record, with ``backoff`` (the chosen window), ``backoff_steps`` and ``window_search``
-        (``[{"backoff", "load", "normalized_cost", "stderr"}, ...]`` of the selection runs)
+        (``[{"backoff", "load", "normalized_cost", "stderr", "round"}, ...]`` of the selection runs)
     """
     load = _check_load(config, load)
     runner = _Run(**run)
     steps = sorted({max(0, round(w * config.tau / config.dt)) for w in windows_tau})
     if not steps:
         raise ValueError("windows_tau must hold at least one window")
-    search = []
-    for window in steps:
-        rec = et_cs_at_load(config, load, window * config.dt, match_seed=runner.selection_seed(),
-                            match_rel_stderr=2 * runner.rel_stderr, **run)
-        search.append({"backoff": window * config.dt, "backoff_steps": window, "load": rec["load"],
-                       "normalized_cost": rec["normalized_cost"], "stderr": rec["stderr"]})
+
+    def select(window: int, round_: int, rel_stderr: float) -> dict[str, Any]:
+        # a fresh seed object per run (a SeedSequence that runs spawn from changes); round 1's is selection_seed()
+        seed = seed_sequence(runner.seed).spawn(2)[round_ - 1]
+        rec = et_cs_at_load(config, load, window * config.dt, match_seed=seed, match_rel_stderr=rel_stderr, **run)
+        return {"backoff": window * config.dt, "backoff_steps": window, "load": rec["load"],
+                "normalized_cost": rec["normalized_cost"], "stderr": rec["stderr"], "round": round_}
+
+    search = [select(window, 1, 2 * runner.rel_stderr) for window in steps]
     best = min(search, key=lambda row: row["normalized_cost"])
+    close = [row for row in search
+             if row["normalized_cost"] - best["normalized_cost"] <= SELECTION_MARGIN * math.hypot(row["stderr"],
+                                                                                                   best["stderr"])]
+    if len(close) > 1:
+        finals = [select(row["backoff_steps"], 2, runner.rel_stderr) for row in close]
+        search += finals
+        best = min(finals, key=lambda row: row["normalized_cost"])
     record = et_cs_at_load(config, load, best["backoff"], **run)
     record.update(backoff_steps=best["backoff_steps"], window_search=search)
     return record

@@ -76,12 +76,20 @@ class BlockStream:
 def spawn_generators(seed: SeedLike, n_copies: int, n_streams: int) -> list[list[np.random.Generator]]:
     """Spawn ``n_streams`` independent generators for each of ``n_copies`` copies from one seed.
 
-    :param seed: the run's seed
+    :param seed: the run's seed, or one ``np.random.SeedSequence`` per copy (a list of length ``n_copies``: copies
+        given equal seeds see the same noise, e.g. for common random numbers across candidates)
     :param n_copies: number of copies
     :param n_streams: streams per copy (e.g. noise and channel)
     :return: ``streams[k][i]`` is stream ``k`` of copy ``i``
     """
-    per_copy = seed_sequence(seed).spawn(n_copies)
+    if isinstance(seed, (list, tuple)):
+        if len(seed) != n_copies or not all(isinstance(s, np.random.SeedSequence) for s in seed):
+            raise TypeError(f"per-copy seeds must be a list of {n_copies} numpy SeedSequence objects")
+        # a spawned child depends on the parent's state only through its entropy and spawn key: copies of equal
+        # seeds get equal streams
+        per_copy = [np.random.SeedSequence(s.entropy, spawn_key=s.spawn_key) for s in seed]
+    else:
+        per_copy = seed_sequence(seed).spawn(n_copies)
     children = [copy_seq.spawn(n_streams) for copy_seq in per_copy]
     return [[np.random.Generator(np.random.PCG64(children[i][k])) for i in range(n_copies)] for k in range(n_streams)]
 

@@ -7,7 +7,10 @@ within LOAD_MATCH_RTOL, the chosen ET-CS window the cheapest of the search). Run
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
 import pytest
 
 from cnet_env import references
@@ -89,16 +92,28 @@ def test_centralized_and_tt_meet_the_load():
 
 
 def test_et_cs_tuning_picks_the_cheapest_window_and_rescores_it():
+    """Round 1 scores every window once; the windows within SELECTION_MARGIN combined standard errors of the
+    cheapest are scored again on another seed (round 2), and the cheapest there is re-scored on the run's seed."""
     config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
     record = references.et_cs_tuned_at_load(config, 0.5, windows_tau=(0.0, 0.25, 1.0, 1.02), **QUICK)
     search = record["window_search"]
-    assert [row["backoff_steps"] for row in search] == [0, 2, 10]  # 1.02τ rounds to 10 steps too: searched once
-    best = min(search, key=lambda row: row["normalized_cost"])
+    first = [row for row in search if row["round"] == 1]
+    second = [row for row in search if row["round"] == 2]
+    assert [row["backoff_steps"] for row in first] == [0, 2, 10]  # 1.02τ rounds to 10 steps too: searched once
+    leader = min(first, key=lambda row: row["normalized_cost"])
+    close = [row["backoff_steps"] for row in first if row["normalized_cost"] - leader["normalized_cost"]
+             <= references.SELECTION_MARGIN * math.hypot(row["stderr"], leader["stderr"])]
+    if len(close) > 1:
+        assert [row["backoff_steps"] for row in second] == close
+        best = min(second, key=lambda row: row["normalized_cost"])
+    else:
+        assert second == []
+        best = leader
     assert record["backoff_steps"] == best["backoff_steps"]
     assert record["backoff"] == pytest.approx(best["backoff"])
     assert abs(record["load"] / 0.5 - 1) < references.LOAD_MATCH_RTOL
-    # re-scored on the run's own seed, not the selection seed: not the search row's number
-    assert record["normalized_cost"] != best["normalized_cost"]
+    # re-scored on the run's own seed, not a selection seed: not a search row's number
+    assert record["normalized_cost"] not in {row["normalized_cost"] for row in search}
 
 
 def test_references_at_load_names_every_scheme():

@@ -1,0 +1,237 @@
+"""A structured, searchable trigger: ET with carrier sense whose threshold is a function of what the agent knows.
+
+:class:`ShapedThreshold` is :class:`cnet_env.policies.EventTriggeredCarrierSense` with its constant threshold Δ
+replaced by
+
+    send when |e_i + β·c_i| >= Δ(s, lost) = exp(log_delta + g(s/τ) + lost_log_factor·lost),
+
+where ``c_i`` is the agent's own noise that no delivered packet has corrected yet: at every start it adds what
+``e_i`` held just before (its last observation), and every arrival clears it. After a collision the group still
+disagrees by that noise, which ``e_i`` (restarted at the failed start) no longer shows; ``β`` (``carry``) weighs
+it in, and ``s`` is the time since the last transmission start (observation ``time_since_start``), ``g`` is
+piecewise linear between :data:`DEFAULT_KNOTS_TAU` (constant beyond the last knot) and ``lost`` is 1 when the
+packet of the last start was not received (no arrival since that start's packet was due: a collision or a loss;
+the group then still carries the disagreement that packet should have removed). Everything else is ET-CS: the
+Brownian-bridge crossing test (against the threshold at the step's end), the same-step tie-break of fresh
+triggers, and the pending requests with their random backoff on a busy channel.
+
+With ``g ≡ 0``, ``lost_log_factor = 0`` and ``carry = 0`` the rule *is* ET-CS with Δ = exp(log_delta), decision for decision
+and draw for draw (tested), so a search started there can only improve on ET-CS at equal load.
+
+Why the shape helps: every arrival resets the whole group to consensus with stale information, so the cost
+depends only on *when* starts happen and whether they arrive, not on who sends. The group's disagreement
+grows with the time since the last start, which every agent observes; a threshold that falls with ``s``
+makes the agents send at the times a full-state scheduler would, from local information only.
+
+The parameters can differ per copy (:meth:`ShapedThreshold.population`): one core then evaluates a whole
+population of candidate rules at once, copies ``k·C … k·C + C − 1`` belonging to candidate ``k``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
+from cnet_env.estimators import EstimatorContract
+from cnet_env.policies import EventTriggeredCarrierSense
+
+__all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold"]
+
+#: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter.
+DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
+
+# As in cnet_env.policies: a bridge with (Δ−|a|)(Δ−|b|) >= 18·h leaves (−Δ, Δ) with probability <= 5e-16
+_BRIDGE_NEGLIGIBLE = 18.0
+_EXP_FLOOR = -40.0
+
+
+def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float) -> np.ndarray:
+    """Exit probability from (−Δ, Δ) of Brownian bridges from ``a`` to ``b`` over ``h``, Δ per element.
+
+    The four leading terms of the image series (:func:`cnet_env.policies.bridge_exit_prob_small_step`), which
+    are exact to 5e-16 for ``h <= Δ²/4.5``; the caller checks that bound.
+    """
+    m = -2.0 / h
+    total = np.exp(np.clip(m * (delta - a) * (delta - b), _EXP_FLOOR, 0.0))
+    total += np.exp(np.clip(m * (delta + a) * (delta + b), _EXP_FLOOR, 0.0))
+    diff = b - a
+    total -= np.exp(np.clip(m * 2.0 * delta * (2.0 * delta - diff), _EXP_FLOOR, 0.0))
+    total -= np.exp(np.clip(m * 2.0 * delta * (2.0 * delta + diff), _EXP_FLOOR, 0.0))
+    np.clip(total, 0.0, 1.0, out=total)
+    total[(np.abs(a) >= delta) | (np.abs(b) >= delta)] = 1.0
+    return total
+
+
+class ShapedThreshold(EventTriggeredCarrierSense):
+    """ET-CS with the threshold Δ(s, lost) of the module docstring; parameters per candidate.
+
+    :param log_delta: log of the base threshold
+    :param log_factors: ``g`` at the knots (one per knot); ``None``: all 0
+    :param lost_log_factor: added to the log-threshold while the last start's packet is missing
+    :param carry: weight β of the uncorrected noise ``c_i`` of a lost packet
+    :param backoff: ET-CS's backoff window (time, a whole number of steps; ``None``: τ)
+    :param knots_tau: the knots, in units of τ: increasing, the first 0
+    """
+
+    stateful = True
+    estimator_contract = EstimatorContract(noise_sign_invariant=True)  # |e_i|, clocks and flags only
+    time_model = "extrapolate"  # as ET-CS: deferrals and backoffs; its parameters are times
+
+    def __init__(
+        self,
+        log_delta: float,
+        log_factors: Sequence[float] | None = None,
+        lost_log_factor: float = 0.0,
+        carry: float = 0.0,
+        backoff: float | None = None,
+        knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU,
+    ) -> None:
+        knots = np.asarray(knots_tau, dtype=np.float64)
+        if knots.ndim != 1 or knots.size < 2 or knots[0] != 0.0 or not np.all(np.diff(knots) > 0):
+            raise ValueError(f"knots_tau must be increasing, start at 0 and hold at least 2 knots, got {knots_tau!r}")
+        factors = np.zeros(knots.size) if log_factors is None else np.asarray(log_factors, dtype=np.float64)
+        vector = np.concatenate([[float(log_delta)], factors.reshape(-1), [float(lost_log_factor), float(carry)]])
+        self.knots = knots
+        self._set_params(vector.reshape(1, -1), 1)
+        super().__init__(math.exp(float(log_delta)), backoff)
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def n_params(self) -> int:
+        """Length of one candidate's parameter vector: log_delta, one log-factor per knot, lost_log_factor, carry."""
+        return self.knots.size + 3
+
+    @classmethod
+    def population(cls, params: np.ndarray, copies_per_candidate: int, backoff: float | None = None,
+                   knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU) -> ShapedThreshold:
+        """One policy for a population: row ``k`` of ``params`` drives copies ``k·C … k·C + C − 1``.
+
+        :param params: ``(P, n_params)`` parameter vectors (see :meth:`vector`)
+        :param copies_per_candidate: C >= 1
+        :param backoff: as in the constructor (shared by the population)
+        :param knots_tau: as in the constructor
+        :return: the policy; reset it with ``n_copies = P·C``
+        """
+        params = np.asarray(params, dtype=np.float64)
+        policy = cls(float(params.reshape(-1)[0]) if params.size else 0.0, backoff=backoff, knots_tau=knots_tau)
+        if params.ndim != 2 or params.shape[1] != policy.n_params:
+            raise ValueError(f"params must have shape (P, {policy.n_params}), got {params.shape}")
+        policy._set_params(params, copies_per_candidate)
+        return policy
+
+    def _set_params(self, params: np.ndarray, copies: int) -> None:
+        if isinstance(copies, bool) or not isinstance(copies, (int, np.integer)) or copies < 1:
+            raise ValueError(f"copies_per_candidate must be an integer >= 1, got {copies!r}")
+        if not np.all(np.isfinite(params)):
+            raise ValueError("the parameters (log_delta, log_factors, lost_log_factor, carry) must be finite")
+        self.params = params
+        self.copies_per_candidate = int(copies)
+
+    def vector(self) -> np.ndarray:
+        """The first candidate's parameters ``[log_delta, *log_factors, lost_log_factor, carry]``."""
+        return self.params[0].copy()
+
+    def to_json(self) -> dict[str, Any]:
+        """The rule as plain data (a single candidate), read back by :meth:`from_json`."""
+        v = self.vector()
+        return {"rule": "shaped_threshold", "log_delta": float(v[0]), "log_factors": v[1:-2].tolist(),
+                "lost_log_factor": float(v[-2]), "carry": float(v[-1]), "backoff": self.backoff,
+                "knots_tau": self.knots.tolist()}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> ShapedThreshold:
+        """The rule written by :meth:`to_json`."""
+        if data.get("rule") != "shaped_threshold":
+            raise ValueError(f"not a shaped_threshold rule: rule = {data.get('rule')!r}")
+        return cls(data["log_delta"], data["log_factors"], data["lost_log_factor"], data["carry"], data["backoff"],
+                   data["knots_tau"])
+
+    @classmethod
+    def from_vector(cls, vector: Sequence[float], backoff: float | None = None,
+                    knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU) -> ShapedThreshold:
+        """The rule of one parameter vector (:meth:`vector`)."""
+        v = np.asarray(vector, dtype=np.float64)
+        return cls(v[0], v[1:-2], v[-2], v[-1], backoff, knots_tau)
+
+    # ------------------------------------------------------------------ the rule
+    def _configure(self, config: ConsensusConfig) -> None:
+        super()._configure(config)
+        n_candidates = self.params.shape[0]
+        if n_candidates == 1:
+            rows = np.repeat(self.params, self.n_copies, axis=0)
+        elif n_candidates * self.copies_per_candidate == self.n_copies:
+            rows = np.repeat(self.params, self.copies_per_candidate, axis=0)
+        else:
+            raise ValueError(f"n_copies must be P·C = {n_candidates}·{self.copies_per_candidate} for this "
+                             f"population, got {self.n_copies}")
+        self._base = rows[:, :1]
+        self._shape = rows[:, 1:-2]
+        self._lost = rows[:, -2:-1]
+        self._carry = rows[:, -1:]
+        shape = (self.n_copies, self.n_agents)
+        self._last_e = np.zeros(shape)
+        self._uncorrected = np.zeros(shape)
+        # the bridge formula's four terms suffice for dt <= Δ²/4.5 (checked on the smallest threshold it can
+        # meet: the shape's minimum, the lost factor if negative)
+        smallest = float(np.exp(np.min(self._base + self._shape.min(axis=1, keepdims=True)
+                                       + np.minimum(self._lost, 0.0))))
+        if config.dt > smallest ** 2 / 4.5:
+            raise ValueError(f"dt = {config.dt} is too coarse for the smallest threshold {smallest:.4g} of this rule "
+                             "(dt must be <= Δ²/4.5)")
+        self._rows_index = np.arange(self.n_copies)[:, None]
+
+    def _reset_copies(self, copies: np.ndarray) -> None:
+        super()._reset_copies(copies)
+        self._last_e[copies] = 0.0
+        self._uncorrected[copies] = 0.0
+
+    def thresholds(self, obs: np.ndarray) -> np.ndarray:
+        """``(R, N)`` thresholds Δ(s, lost) at the observations ``obs``."""
+        assert self.config is not None
+        tau, dt = self.config.tau, self.config.dt
+        knots = self.knots
+        since_start = obs[:, :, OBS_TIME_SINCE_START].astype(np.float64)
+        x = np.clip(since_start / tau, 0.0, knots[-1])
+        index = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, knots.size - 2)
+        weight = (x - knots[index]) / (knots[index + 1] - knots[index])
+        g = self._shape[self._rows_index, index] * (1.0 - weight) + self._shape[self._rows_index, index + 1] * weight
+        # the last start's packet was due τ after it and has not arrived (no arrival since then)
+        since_arrival = obs[:, :, OBS_TIME_SINCE_ARRIVAL]
+        lost = (since_start >= tau - 0.5 * dt) & (since_arrival > since_start - tau + 0.5 * dt)
+        return np.exp(self._base + g + self._lost * lost)
+
+    def _triggers(self, obs: np.ndarray) -> np.ndarray:
+        assert self.config is not None
+        dt = self.config.dt
+        delta = self.thresholds(obs)
+        # the uncorrected noise: a start (time since start = dt) adds e just before it; an arrival clears it
+        e_now = obs[:, :, OBS_E].astype(np.float64)
+        new_start = obs[:, :, OBS_TIME_SINCE_START] < 1.5 * dt
+        self._uncorrected[new_start] += self._last_e[new_start]
+        self._uncorrected[obs[:, :, OBS_TIME_SINCE_ARRIVAL] < 1.5 * dt] = 0.0
+        self._last_e[:] = e_now
+        carried = self._carry * self._uncorrected
+        if np.any(carried):
+            obs = obs.copy()
+            obs[:, :, OBS_E] += carried
+            obs[:, :, OBS_E_STEP_START] += carried
+        # compared and screened in the observations' float32, as ET compares them with its scalar Δ
+        delta32 = delta.astype(obs.dtype)
+        e = obs[:, :, OBS_E]
+        abs_e = np.abs(e)
+        fired = abs_e >= delta32
+        a = obs[:, :, OBS_E_STEP_START]
+        near = np.flatnonzero((delta32 - np.abs(a)) * (delta32 - abs_e) < np.float32(_BRIDGE_NEGLIGIBLE * dt))
+        if near.size:
+            flat_fired = fired.reshape(-1)
+            near = near[~flat_fired[near]]
+            if near.size:
+                exit_prob = _bridge_exit_prob(a.reshape(-1)[near].astype(np.float64),
+                                              e.reshape(-1)[near].astype(np.float64), delta.reshape(-1)[near], dt)
+                flat_fired[near[self.rng.random(near.size) < exit_prob]] = True
+        return fired

@@ -1,0 +1,150 @@
+"""The searchable trigger :class:`cnet_env.shaped.ShapedThreshold` and the population scorer of the search."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import OBS_E, ConsensusCore
+from cnet_env.policies import EventTriggeredCarrierSense
+from cnet_env.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from training.search import population_scores
+
+
+@pytest.mark.parametrize("n_agents, backoff", [(2, 0.0), (6, 0.02), (12, 0.2)])
+def test_the_flat_shape_is_et_cs_decision_for_decision(n_agents, backoff):
+    """g ≡ 0, no lost factor, no carry: the same decisions as ET-CS with Δ = exp(log_delta) at every step of
+    3000, with the same core and policy seeds (so the warm start of the search *is* tuned ET-CS)."""
+    config = ConsensusConfig(n_agents=n_agents, mac="aloha")
+    log_delta = math.log(0.7)
+    shaped, reference = ShapedThreshold(log_delta, backoff=backoff), EventTriggeredCarrierSense(math.exp(log_delta),
+                                                                                                backoff)
+    cores = ConsensusCore(config, 32), ConsensusCore(config, 32)
+    obs = [core.reset(seed=3) for core in cores]
+    shaped.reset(config, 32, 9)
+    reference.reset(config, 32, 9)
+    starts = 0
+    for _ in range(3000):
+        a, b = shaped.act(obs[0]), reference.act(obs[1])
+        np.testing.assert_array_equal(a, b)
+        starts += int(cores[0].step(a).starts.sum())
+        cores[1].step(b)
+        obs = [core.observe() for core in cores]
+    assert starts > 1000  # not vacuous: the rule sent all along
+
+
+def test_a_population_gives_each_candidate_its_own_rows():
+    """Rows k·C … k·C + C − 1 get candidate k's thresholds: equal to those of the candidate alone."""
+    config = ConsensusConfig(n_agents=3, mac="aloha")
+    rng = np.random.default_rng(0)
+    params = rng.normal(scale=0.2, size=(3, ShapedThreshold(0.0).n_params))
+    params[:, 0] += math.log(0.8)
+    population = ShapedThreshold.population(params, 4, backoff=0.0)
+    population.reset(config, 12, 0)
+    core = ConsensusCore(config, 12)
+    obs = core.reset(seed=1)
+    for _ in range(50):
+        obs = (core.step(np.zeros((12, 3), dtype=bool)), core.observe())[1]
+    together = population.thresholds(obs)
+    for k in range(3):
+        alone = ShapedThreshold.from_vector(params[k], backoff=0.0)
+        alone.reset(config, 4, 0)
+        np.testing.assert_array_equal(together[4 * k:4 * k + 4], alone.thresholds(obs[4 * k:4 * k + 4]))
+    assert not np.array_equal(together[:4], together[4:8])
+
+
+def test_the_threshold_follows_the_knots_and_the_lost_flag():
+    """Δ at time s since the last start is exp(log_delta + g(s/τ)), linear in between, constant beyond the last
+    knot; a missing packet multiplies it by exp(lost_log_factor)."""
+    config = ConsensusConfig(n_agents=2, mac="aloha")
+    factors = np.linspace(0.3, -0.4, len(DEFAULT_KNOTS_TAU))
+    rule = ShapedThreshold(math.log(0.5), factors, lost_log_factor=-0.25)
+    rule.reset(config, 1, 0)
+    obs = np.zeros((1, 2, 9), dtype=np.float32)
+    tau = config.tau
+    for s, arrival, expected in [(0.0, 0.0, factors[0]), (0.75 * tau, 0.75 * tau, 0.5 * (factors[1] + factors[2])),
+                                 (9 * tau, 8 * tau, factors[-1]),  # arrived τ after the start: delivered
+                                 (9 * tau, 20 * tau, factors[-1] - 0.25)]:  # no arrival since: lost
+        obs[..., 2], obs[..., 4] = s, arrival
+        np.testing.assert_allclose(rule.thresholds(obs), 0.5 * np.exp(expected), rtol=1e-6)
+
+
+def test_carry_adds_the_noise_a_lost_packet_left_uncorrected():
+    """Two agents send at once on ALOHA: the packets collide. Each agent's uncorrected noise is then its e just
+    before the start, until the next delivered packet clears it."""
+    config = ConsensusConfig(n_agents=2, mac="aloha")
+    rule = ShapedThreshold(math.log(10.0), carry=1.0)  # a threshold that never fires: we send by hand
+    rule.reset(config, 1, 0)
+    core = ConsensusCore(config, 1)
+    obs = core.reset(seed=4)
+    for _ in range(30):
+        rule.act(obs)
+        core.step(np.zeros((1, 2), dtype=bool))
+        obs = core.observe()
+    before = obs[0, :, OBS_E].astype(np.float64)
+    rule.act(obs)
+    result = core.step(np.ones((1, 2), dtype=bool))  # both start: a collision
+    assert result.starts[0] == 2
+    for _ in range(config.tau_steps + 3):
+        obs = core.observe()
+        rule.act(obs)
+        core.step(np.zeros((1, 2), dtype=bool))
+    assert core.observe()[0, 0, 4] > config.tau  # nothing arrived since the start
+    np.testing.assert_allclose(rule._uncorrected[0], before, rtol=1e-6)
+    rule.act(core.observe())
+    core.step(np.array([[True, False]]))  # one sender: delivered τ later
+    for _ in range(config.tau_steps + 1):
+        rule.act(core.observe())
+        core.step(np.zeros((1, 2), dtype=bool))
+    assert np.all(rule._uncorrected == 0.0)
+
+
+def test_json_round_trip_and_bad_input():
+    rule = ShapedThreshold(-0.3, np.arange(len(DEFAULT_KNOTS_TAU)) * 0.01, lost_log_factor=-0.1, carry=0.5,
+                           backoff=0.02)
+    back = ShapedThreshold.from_json(rule.to_json())
+    np.testing.assert_array_equal(back.vector(), rule.vector())
+    assert back.backoff == rule.backoff
+    with pytest.raises(ValueError, match="finite"):
+        ShapedThreshold(float("nan"))
+    with pytest.raises(ValueError, match="knots_tau"):
+        ShapedThreshold(0.0, knots_tau=(0.5, 1.0))
+    with pytest.raises(ValueError, match="params must have shape"):
+        ShapedThreshold.population(np.zeros((2, 3)), 4)
+    with pytest.raises(ValueError, match="copies_per_candidate"):
+        ShapedThreshold.population(np.zeros((2, rule.n_params)), 0)
+    population = ShapedThreshold.population(np.zeros((2, rule.n_params)), 4)
+    with pytest.raises(ValueError, match="n_copies must be P·C"):
+        population.reset(ConsensusConfig(n_agents=2), 6, 0)
+    with pytest.raises(ValueError, match="not a shaped_threshold rule"):
+        ShapedThreshold.from_json({"rule": "other"})
+
+
+def test_per_copy_seeds_give_common_random_numbers():
+    """The search's common random numbers: copies given equal per-copy seeds see equal noise (silent copies keep
+    equal states, bit for bit), different seeds different noise; a malformed list is refused."""
+    config = ConsensusConfig(n_agents=3, mac="aloha")
+    base = np.random.SeedSequence(5).spawn(2)
+    core = ConsensusCore(config, 4)
+    core.reset(seed=[base[0], base[1], base[0], base[1]])
+    for _ in range(100):
+        core.step(np.zeros((4, 3), dtype=bool))
+    np.testing.assert_array_equal(core.x[0], core.x[2])
+    np.testing.assert_array_equal(core.x[1], core.x[3])
+    assert not np.array_equal(core.x[0], core.x[1])
+    with pytest.raises(TypeError, match="per-copy seeds"):
+        core.reset(seed=[base[0]] * 3)
+
+
+def test_population_scores_shape_and_ranking():
+    """Each candidate gets its own J, load and error; a much lower threshold sends far more (load ∝ Δ^-2)."""
+    config = ConsensusConfig(n_agents=2, mac="aloha")
+    low, high = np.zeros(ShapedThreshold(0.0).n_params), np.zeros(ShapedThreshold(0.0).n_params)
+    low[0], high[0] = math.log(0.5), math.log(1.0)
+    j, load, stderr = population_scores(config, np.stack([low, high]), 0.0, copies=16, warmup_steps=200,
+                                        measure_steps=1000, seed=3)
+    assert j.shape == load.shape == stderr.shape == (2,)
+    assert load[0] > 2.5 * load[1] > 0 and np.all(stderr > 0)

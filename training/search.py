@@ -1,0 +1,362 @@
+"""Search on the deployed trigger (``training.train --algo search``): CMA-ES over a structured rule, scored on
+the objective it is judged by.
+
+PPO optimises a sampled policy while a thresholded argmax is deployed, and its network cannot express the
+continuous-time tie-break that the ET family gets (docs/learned-triggers.md). The search optimises the deployed,
+deterministic rule itself: :class:`cnet_env.shaped.ShapedThreshold`, ET with carrier sense whose threshold is a
+function of the time since the last start and of a lost-packet flag, on the normalised cost J at the load
+budget L. It reads top to bottom (:func:`train_search`):
+
+1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.references.et_cs_tuned_at_load`: the backoff
+   window that costs least there, load-matched). Its Δ and window start the search, and the flat shape
+   (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first population.
+2. **The local price of load.** Two runs of the start at Δ and Δ·e^0.1 give the slope s = dJ/dload of the
+   cost–load curve near L; a candidate at load ℓ is scored ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``: its cost moved
+   along that slope to the budget (a Lagrangian with the price −s) plus a pull towards L.
+3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``). Each generation
+   scores its whole population on *one* :class:`cnet_env.core.ConsensusCore` of P·C copies, candidate ``k``
+   driving copies ``k·C … k·C + C − 1`` (:meth:`~cnet_env.shaped.ShapedThreshold.population`): a generation
+   costs one core run. The generation's seed is derived from (seed, generation).
+4. **Final check.** The search's mean and its start are scored again on 8× the copies (common random numbers);
+   the better is kept, so a search that noise led astray ends at tuned ET-CS, not above it.
+5. **Calibration.** The kept rule's log Δ is moved (secant steps on the evaluated load) until its load is
+   within 0.005 of L; ``final/trigger.json`` holds the calibrated rule, and ``training.evaluate`` reads the run.
+
+The checkpoint (``checkpoints/search.json``) holds plain data: the reference, the slope and every generation's
+fitness values. ``--resume`` replays CMA-ES's ask/tell on them (no simulation; milliseconds), which rebuilds its
+state exactly, checks that the replayed candidates are the recorded ones, and goes on. SIGINT/SIGTERM finish the
+generation in progress, save it, and exit with 128 + the signal's number.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from cnet_env import cli
+from cnet_env.cli import DamagedFileError
+from cnet_env.config import ConsensusConfig
+from cnet_env.core import ConsensusCore
+from cnet_env.evaluation import cost_normalization, evaluate
+from cnet_env.references import et_cs_tuned_at_load
+from cnet_env.shaped import ShapedThreshold
+from cnet_env.streams import SeedLike, seed_sequence
+from training.hyperparameters import check_integer, check_real
+
+if TYPE_CHECKING:
+    from training.train import TrainConfig
+
+__all__ = ["SearchSettings", "STATE_FILE", "RULE_FILE", "population_scores", "calibrate_rule", "train_search"]
+
+#: The search's checkpoint, under ``checkpoints/``.
+STATE_FILE = "search.json"
+#: The calibrated rule of a finished search, under ``final/``.
+RULE_FILE = "trigger.json"
+_STATE_FORMAT = 1
+SIGNAL_EXIT_BASE = 128
+
+
+@dataclass
+class SearchSettings:
+    """The settings of ``--algo search`` (ignored by ppo and a2c)."""
+
+    generations: int = 40
+    """Search: CMA-ES generations (its budget; --total-timesteps is PPO's)."""
+    population: int = 16
+    """Search: candidates per generation (the search distribution's mean is always one of them)."""
+    copies_per_candidate: int = 32
+    """Search: copies of the system each candidate is scored on per generation."""
+    search_warmup_steps: int = 1000
+    """Search: steps per generation before the cost is measured (the start from x = 0 is forgotten)."""
+    search_measure_steps: int | None = None
+    """Search: steps per generation over which each candidate's J and load are measured (None: 3000·max(1, 0.5/L),
+    so that a low budget still sees enough starts: the load's noise, times the price of load, enters the score)."""
+    search_sigma: float = 0.15
+    """Search: CMA-ES's initial step size (the parameters are log-thresholds)."""
+    search_penalty: float = 5.0
+    """Search: weight of the pull towards the budget, penalty·(load − L)²/L."""
+
+    def check_search(self) -> None:
+        """Validate the fields (called by the config's ``__post_init__``)."""
+        check_integer("generations", self.generations, low=1)
+        check_integer("population", self.population, low=2)
+        check_integer("copies_per_candidate", self.copies_per_candidate, low=2)
+        check_integer("search_warmup_steps", self.search_warmup_steps, low=0)
+        if self.search_measure_steps is not None:
+            check_integer("search_measure_steps", self.search_measure_steps, low=1)
+        check_real("search_sigma", self.search_sigma, low=0.0, low_open=True)
+        check_real("search_penalty", self.search_penalty, low=0.0)
+
+
+def _seed(*parts: int) -> np.random.SeedSequence:
+    """The seed of one stage of the search: (run seed, stage, index)."""
+    return np.random.SeedSequence([int(p) for p in parts])
+
+
+def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: float | None, *, copies: int,
+                      warmup_steps: int, measure_steps: int, seed: SeedLike) -> tuple[np.ndarray, np.ndarray,
+                                                                                       np.ndarray]:
+    """Score every candidate of ``params`` on one core: per-candidate mean J, load and J's standard error.
+
+    Common random numbers: copy ``c`` of every candidate sees the same noise and channel streams (those of copy
+    ``c`` of ``seed``), so differences between candidates are measured with less noise than their values (a
+    third of the variance in a pilot at N = 2).
+
+    :param config: the system
+    :param params: ``(P, n_params)`` candidate rules (:class:`~cnet_env.shaped.ShapedThreshold`)
+    :param backoff: their shared backoff window
+    :param copies: copies per candidate C
+    :param warmup_steps: steps before the measurement
+    :param measure_steps: measured steps
+    :param seed: seed of the core (and, spawned from it, of the policy)
+    :return: ``(J, load, stderr)``, each ``(P,)``
+    """
+    n_candidates = params.shape[0]
+    policy = ShapedThreshold.population(params, copies, backoff)
+    core = ConsensusCore(config, n_candidates * copies)
+    core_seed, policy_seed = seed_sequence(seed).spawn(2)
+    shared = core_seed.spawn(copies)
+    obs = core.reset(seed=[shared[c] for _ in range(n_candidates) for c in range(copies)])
+    policy.reset(config, n_candidates * copies, policy_seed)
+    cost = np.zeros(core.n_copies)
+    starts = np.zeros(core.n_copies)
+    for step in range(warmup_steps + measure_steps):
+        result = core.step(policy.act(obs))
+        obs = core.observe()
+        if step >= warmup_steps:
+            cost += result.cost
+            starts += result.starts
+    duration = measure_steps * config.dt
+    j = (cost / (duration * cost_normalization(config))).reshape(n_candidates, copies)
+    load = (starts * config.tau / duration).reshape(n_candidates, copies)
+    return j.mean(axis=1), load.mean(axis=1), j.std(axis=1, ddof=1) / math.sqrt(copies)
+
+
+def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float | None, target_load: float, *,
+                   seed: int, tolerance: float = 0.005, n_copies: int = 64, max_steps: int = 20_000
+                   ) -> tuple[np.ndarray, dict[str, Any]]:
+    """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target.
+
+    :param config: the system
+    :param vector: the rule's parameters
+    :param backoff: its backoff window
+    :param target_load: the load to reach
+    :param seed: seed of the evaluations (each its own, derived from this)
+    :param tolerance: the accepted distance to the target
+    :param n_copies: copies per evaluation
+    :param max_steps: cap per evaluation (the load is what is needed, not the cost)
+    :return: ``(calibrated vector, record)`` with the evaluations tried
+    """
+    history: list[dict[str, float]] = []
+
+    def load_at(shift: float) -> float:
+        candidate = np.array(vector, dtype=np.float64)
+        candidate[0] += shift
+        rule = ShapedThreshold.from_vector(candidate, backoff)
+        result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
+                          target_rel_stderr=0.01, max_steps=max_steps)
+        history.append({"log_delta_shift": shift, "load": result.load})
+        return result.load
+
+    s0, l0 = 0.0, load_at(0.0)
+    s1 = 0.5 * math.log(l0 / target_load)  # the load scales about as Δ^-2
+    l1 = load_at(s1)
+    for _ in range(6):
+        if abs(l1 - target_load) <= tolerance or l1 == l0:
+            break
+        s0, s1, l0 = s1, s1 + (target_load - l1) * (s1 - s0) / (l1 - l0), l1
+        l1 = load_at(s1)
+    best = min(history, key=lambda row: abs(row["load"] - target_load))
+    out = np.array(vector, dtype=np.float64)
+    out[0] += best["log_delta_shift"]
+    return out, {"target_load": target_load, "load": best["load"], "tolerance": tolerance, "evaluations": history}
+
+
+class _Strategy:
+    """CMA-ES with its normal draws from a seeded generator, so that ask/tell replay exactly."""
+
+    def __init__(self, start: np.ndarray, sigma: float, population: int, seed: int) -> None:
+        import cma  # a dependency of the [train] extra, imported where it is used
+
+        rng = np.random.default_rng(_seed(seed, 3))
+        self.es = cma.CMAEvolutionStrategy(start, sigma, {
+            "popsize": population, "seed": seed + 1, "verbose": -9,
+            "randn": lambda *shape: rng.standard_normal(shape)})
+        self.start = start
+
+    def ask(self, generation: int) -> np.ndarray:
+        candidates = np.array(self.es.ask(), dtype=np.float64)
+        candidates[0] = self.es.mean  # the distribution's mean is always scored
+        if generation == 0:
+            candidates[1] = self.start  # tuned ET-CS itself
+        return candidates
+
+    def tell(self, candidates: np.ndarray, fitness: np.ndarray) -> None:
+        self.es.tell(list(candidates), [float(f) for f in fitness])
+
+
+def _read_state(path: Path) -> dict[str, Any]:
+    state = cli.read_json(path, keys=("format", "reference", "slope", "generations"))
+    if state["format"] != _STATE_FORMAT:
+        raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
+    return state
+
+
+def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
+    """Tuned ET-CS at the budget: its window, Δ, cost and load (the warm start)."""
+    assert cfg.target_load is not None
+    record = et_cs_tuned_at_load(system, cfg.target_load, n_copies=cfg.eval_copies, rel_stderr=2 * cfg.eval_rel_stderr,
+                                 seed=cfg.seed + 3, progress=cfg.progress_bar)
+    return {key: record[key] for key in ("backoff", "delta", "normalized_cost", "stderr", "load")}
+
+
+def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str, Any]:
+    """Run (or resume) the search of the module docstring in ``run_dir``; return its summary.
+
+    :param cfg: the run's config (``algo == "search"``, a ``target_load``)
+    :param run_dir: the prepared run folder
+    :param write_config: called once the search has started (writes ``config.json``)
+    :return: the summary (also ``summary.json``), with ``exit_status``
+    """
+    assert cfg.target_load is not None
+    started = time.perf_counter()
+    system = cfg.env
+    budget = cfg.target_load
+    measure = (cfg.search_measure_steps if cfg.search_measure_steps is not None
+               else round(3000 * max(1.0, 0.5 / budget)))
+    state_path = run_dir / "checkpoints" / STATE_FILE
+    state = _read_state(state_path) if cfg.resume and state_path.exists() else None
+
+    # ---- 1.-2. reference, warm start and the price of load (kept in the checkpoint)
+    if state is None:
+        reference = _reference(cfg, system)
+        start = np.zeros(ShapedThreshold(0.0).n_params)
+        start[0] = math.log(float(reference["delta"]))
+        pair = np.stack([start, start + 0.1 * np.eye(start.size)[0]])
+        j_pair, load_pair, _ = population_scores(system, pair, reference["backoff"], copies=8 * cfg.copies_per_candidate,
+                                                 warmup_steps=cfg.search_warmup_steps,
+                                                 measure_steps=measure, seed=_seed(cfg.seed, 0))
+        slope = float((j_pair[1] - j_pair[0]) / (load_pair[1] - load_pair[0]))
+        if not math.isfinite(slope) or slope >= 0:
+            raise RuntimeError(f"the cost does not fall with the load near {budget:g} (slope {slope:.3g}): a load "
+                               "budget there is no trade-off; choose another --target-load")
+        state = {"format": _STATE_FORMAT, "reference": reference, "start": start.tolist(), "slope": slope,
+                 "generations": [], "wall_s": 0.0, "num_timesteps": 0}
+        (run_dir / "checkpoints").mkdir(exist_ok=True)
+        cli.write_json(state_path, state)
+    write_config()
+    print(f"tuned ET-CS at load {budget:g}: window {state['reference']['backoff']:g}, Δ "
+          f"{state['reference']['delta']:.4g}, J {state['reference']['normalized_cost']:.4f} ± "
+          f"{state['reference']['stderr']:.4f}; price of load {-state['slope']:.3g}", file=sys.stderr)
+
+    # ---- 3. CMA-ES: replay the recorded generations, then go on
+    backoff = state["reference"]["backoff"]
+    strategy = _Strategy(np.asarray(state["start"]), cfg.search_sigma, cfg.population, cfg.seed)
+    for generation, record in enumerate(state["generations"]):
+        candidates = strategy.ask(generation)
+        if not np.allclose(candidates, np.asarray(record["candidates"]), rtol=0, atol=1e-12):
+            raise DamagedFileError(state_path, f"generation {generation}'s candidates differ from the replayed search "
+                                   "(another version of cma or of this trainer); start a new run")
+        strategy.tell(candidates, np.asarray(record["fitness"]))
+    done = len(state["generations"])
+    agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (
+        cfg.search_warmup_steps + measure)
+
+    stop: list[int] = []
+
+    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        if stop:  # a second signal: stop now, without saving
+            signal.signal(signum, signal.SIG_DFL)
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    bar = None
+    if cfg.progress_bar:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
+                   desc="search", dynamic_ncols=True)
+    session_start = time.perf_counter()
+    try:
+        for generation in range(done, cfg.generations):
+            if stop:
+                break
+            tick = time.perf_counter()
+            candidates = strategy.ask(generation)
+            j, load, stderr = population_scores(system, candidates, backoff, copies=cfg.copies_per_candidate,
+                                                warmup_steps=cfg.search_warmup_steps,
+                                                measure_steps=measure,
+                                                seed=_seed(cfg.seed, 1, generation))
+            fitness = j + state["slope"] * (budget - load) + cfg.search_penalty * (load - budget) ** 2 / budget
+            strategy.tell(candidates, fitness)
+            state["generations"].append({
+                "candidates": candidates.tolist(), "fitness": fitness.tolist(), "mean_cost": float(j[0]),
+                "mean_cost_stderr": float(stderr[0]), "mean_load": float(load[0]),
+                "sigma": float(strategy.es.sigma), "wall_s": time.perf_counter() - tick})
+            state["num_timesteps"] += agent_steps
+            state["wall_s"] += time.perf_counter() - tick
+            cli.write_json(state_path, state)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"mean J {j[0]:.4f} at load {load[0]:.3f}")
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+        if bar is not None:
+            bar.close()
+    if stop:
+        name = signal.Signals(stop[0]).name
+        print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "
+              "--resume to continue", file=sys.stderr)
+        return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
+                "generations": len(state["generations"]), "checkpoint": str(state_path)}
+
+    # ---- 4. the search's mean against its start (tuned ET-CS), on 8× the copies with common random numbers: a
+    # search whose noise led it astray keeps ET-CS, so it never ends worse than its start at the budget
+    finalists = np.stack([np.asarray(strategy.es.mean, dtype=np.float64), np.asarray(state["start"])])
+    j, load, stderr = population_scores(system, finalists, backoff, copies=8 * cfg.copies_per_candidate,
+                                        warmup_steps=cfg.search_warmup_steps, measure_steps=measure,
+                                        seed=_seed(cfg.seed, 4))
+    fitness = j + state["slope"] * (budget - load) + cfg.search_penalty * (load - budget) ** 2 / budget
+    chosen = int(np.argmin(fitness))
+    finals = [{"which": which, "cost": float(j[k]), "stderr": float(stderr[k]), "load": float(load[k]),
+               "fitness": float(fitness[k])} for k, which in enumerate(("search mean", "tuned ET-CS"))]
+    print(f"final check: search mean {fitness[0]:.4f}, tuned ET-CS {fitness[1]:.4f} (J moved to the budget): "
+          f"keeping {finals[chosen]['which']}", file=sys.stderr)
+
+    # ---- 5. calibrate it to the budget: final/trigger.json
+    vector, decision = calibrate_rule(system, finalists[chosen], backoff, budget,
+                                      seed=cfg.seed, n_copies=cfg.eval_copies,
+                                      max_steps=min(cfg.eval_max_steps, 20_000))
+    rule = ShapedThreshold.from_vector(vector, backoff)
+    final = run_dir / "final"
+    final.mkdir(exist_ok=True)
+    cli.write_json(final / RULE_FILE, rule.to_json())
+    cli.write_json(final / "progress.json", {"num_timesteps": state["num_timesteps"],
+                                             "generations": len(state["generations"]), "wall_s": state["wall_s"]})
+    cli.write_json(final / "decision.json", decision)
+    session = time.perf_counter() - session_start
+    summary: dict[str, Any] = {
+        "algo": "search",
+        "num_timesteps": state["num_timesteps"],
+        "generations": len(state["generations"]),
+        "wall_s_this_session": time.perf_counter() - started,
+        "wall_s_total": state["wall_s"] + (time.perf_counter() - started - session),
+        "agent_steps_per_s": agent_steps * (len(state["generations"]) - done) / session if session > 0 else None,
+        "reference": state["reference"],
+        "price_slope": state["slope"],
+        "final_check": finals,
+        "decision": decision,
+        "interrupted": False,
+    }
+    print(f"calibrated: load {decision['load']:.4f} (target {budget:g}, {len(decision['evaluations'])} evaluations)",
+          file=sys.stderr)
+    return summary
