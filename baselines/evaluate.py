@@ -154,9 +154,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if args.policy == "tt" and channel.scheduled and max(args.rho) > 1.0:
         cli.error(PROG, f"--rho must be in (0, 1] for --policy tt on --mac {args.mac} (a slot holds one packet), "
                         f"got {max(args.rho)}")
-    independent = tuple(name for name in MAC_NAMES if channel_class(name).loss_model == "independent")
-    if args.loss_prob is not None and channel.loss_model != "independent":
-        cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(independent)}, got --mac {args.mac}")
+    takes_loss_prob = tuple(name for name in MAC_NAMES if channel_class(name).uses_loss_prob)
+    if args.loss_prob is not None and not channel.uses_loss_prob:
+        cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(takes_loss_prob)}, got --mac {args.mac}")
     if args.backoff is not None and args.policy != "et_cs":
         cli.error(PROG, "--backoff only applies to --policy et_cs")
     if args.no_bridge and args.policy not in ("et", "et_cs"):
@@ -214,8 +214,7 @@ def format_text(record: dict[str, Any]) -> str:
 def _too_rare_to_simulate(point: Any, exc: DrainBudgetError) -> str:
     """The message of a point whose event-by-event run stopped at its drain budget: its error, the flags that
     change it here, and the exact cost where one is known."""
-    flags = "--rho, --n-copies" + (", --loss-prob" if channel_class(point.config.mac).loss_model == "independent"
-                                   else "")
+    flags = "--rho, --n-copies" + (", --loss-prob" if channel_class(point.config.mac).uses_loss_prob else "")
     exact = point.theory_exact
     known = "" if exact is None else (
         f"; the model's exact cost there is {exact:.6g} (theory_exact)" if math.isfinite(exact)

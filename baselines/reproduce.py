@@ -248,14 +248,14 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
     tasks = []
     for n in n_agents_list:
         for rho in rhos:
-            for label, policy, mac in SCHEMES + (SLOTTED_SCHEMES if args.slotted else ()):
-                point = build_point(policy, mac, n, float(rho), steps_per_event=steps_per_event,
+            for label, policy, channel in SCHEMES + (SLOTTED_SCHEMES if args.slotted else ()):
+                point = build_point(policy, channel, n, float(rho), steps_per_event=steps_per_event,
                                     tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=args.grid)
                 if is_event(point):
                     r = et_copies(n)
                     gaps = max(4096, int(seconds_each / (r * _PER_GAP_S)))
                     tasks.append(
-                        Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
+                        Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
                              r, event_max_steps(point.mean_interevent_design, point.config.dt, gaps),
                              steps_per_event, seconds_each, args.grid)
                     )
@@ -272,7 +272,7 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
                     seconds = (warmup + steps) * step_seconds(r, n, policy)
                 seconds *= grids
                 tasks.append(
-                    Task(len(tasks), label, policy, mac, n, float(rho), root.spawn(1)[0], target_rel_stderr,
+                    Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
                          r, steps, steps_per_event, seconds, args.grid)
                 )
     return tasks

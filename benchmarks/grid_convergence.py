@@ -20,9 +20,11 @@ from typing import Sequence
 import numpy as np
 
 from cnet_env import theory
+from cnet_env.channels import channel_class
 from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import RICHARDSON_1, RICHARDSON_2, evaluate
 from cnet_env.policies import EventTriggered, et_delta_for_load
+from cnet_env.pricing import EtDesign
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -65,10 +67,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                              loss_prob=float(theory.aloha_loss_prob(args.rho, args.n_agents)))
     event = evaluate(EventTriggered(delta), config, n_copies=args.n_copies, seed=args.seed,
                      target_rel_stderr=args.rel_stderr, max_steps=10**9)
-    exact = (theory.et_aloha_cost_exact(args.rho, args.n_agents) if args.mac == "aloha" else
-             theory.et_cost_normalized(args.rho, args.n_agents, config.loss_prob if args.mac == "bernoulli" else 0))
+    # the exact formula is the one the channel points at (its theorem for ET at this load)
+    design = EtDesign(n_agents=args.n_agents, rho=args.rho, rho_design=args.rho, delta=delta, dt=config.dt, tau=1.0,
+                      tau_steps=config.tau_steps, loss_prob=config.loss_prob, bridge_correction=False)
+    exact = channel_class(config.mac).et_prediction(design).theory_exact
     print(f"event by event (no grid, {event.time_model}): {event.normalized_cost:.4f} +- {event.stderr:.4f}; "
-          f"exact formula {float(exact):.4f}")
+          + ("no exact formula" if exact is None else f"exact formula {exact:.4f}"))
     return 0
 
 

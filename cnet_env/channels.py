@@ -8,8 +8,16 @@ waiting inside the MAC (:meth:`Channel.pending`), and the bound of that knowledg
 (:meth:`Channel.access_wait_bound`). The simulator core (:mod:`cnet_env.core`) keeps the packets themselves (who
 sent what, when it arrives) and asks the channel everything else, so it holds no branch on the channel's name.
 
-Adding a channel is one subclass and one line in :data:`CHANNELS` (see ``docs/extending.md``); the tests
-parametrised over :data:`cnet_env.config.MAC_NAMES` pick it up.
+A channel class is also the whole description the rest of the package asks for, so that nothing else branches
+on its name: its grid rule (above), its verdict on continuous start times for the event-by-event simulator of
+:mod:`cnet_env.continuous` (:meth:`Channel.event_delivered`, where :meth:`Channel.has_event_form`), how it loses
+packets and the theorem that prices that (:attr:`Channel.uses_loss_prob`, :meth:`Channel.independent_loss`,
+:meth:`Channel.et_prediction`, :meth:`Channel.tt_prediction`, pointing at :mod:`cnet_env.pricing`, whose formulas
+are :mod:`cnet_env.theory`'s), and whether its losses are collisions (:attr:`Channel.collides`).
+
+Adding a channel to the package is one subclass and one line in :data:`CHANNELS`; from a file of one's own it is
+one subclass and :func:`register_channel` (see ``docs/extending.md``). The tests parametrised over
+:data:`cnet_env.config.MAC_NAMES` pick up the package's own.
 
 All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` counts. Time is the integer
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
@@ -24,6 +32,7 @@ when it comes due, after the channel's :attr:`Channel.reception_loss`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
@@ -31,8 +40,9 @@ import numpy as np
 
 from cnet_env.topology import CompleteGraph, GraphTopology, Starts, make_topology
 
-if TYPE_CHECKING:  # config imports this module for its registry
+if TYPE_CHECKING:  # config imports this module for its registry; pricing imports the theory (scipy) on first use
     from cnet_env.config import ConsensusConfig
+    from cnet_env.pricing import EtDesign, Prediction
 
 
 @dataclass
@@ -80,6 +90,13 @@ class Channel:
     #: receiver overlaps the packet in time: the receiver's own, half duplex, or another neighbour's, hidden
     #: terminals included)
     reception_loss: ClassVar[str] = "none"
+    #: whether the system's ``loss_prob`` is this channel's parameter (its packets are lost by independent coins
+    #: of that probability: ``bernoulli``); the command lines accept ``--loss-prob`` only there
+    uses_loss_prob: ClassVar[bool] = False
+    #: whether the event-by-event simulator (:mod:`cnet_env.continuous`) may ask this class for its verdict on
+    #: continuous start times (:meth:`event_delivered`). Read from the class's own body only, never inherited
+    #: (:meth:`has_event_form`): a subclass that changes admission or losses must declare it again
+    event_form: ClassVar[bool] = True
 
     def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
         self.config = config
@@ -96,7 +113,7 @@ class Channel:
     @property
     def independent_loss_prob(self) -> float | None:
         """Probability with which each packet is lost at its start independently of everything else, where the
-        channel's losses are such coin flips (``loss_model == "independent"``); ``None`` elsewhere."""
+        channel's losses are such coin flips (:attr:`uses_loss_prob`: ``bernoulli``); ``None`` elsewhere."""
         return None
 
     @property
@@ -112,6 +129,91 @@ class Channel:
     def uniform_width(self) -> int:
         """Uniform variates per copy per step when :attr:`needs_uniforms` (one per agent)."""
         return self.n_agents
+
+    # ---------------------------------------------------------------- the continuous-time (event) form
+    @classmethod
+    def has_event_form(cls) -> bool:
+        """Whether :mod:`cnet_env.continuous` may simulate this channel event by event: its own class body
+        declares :attr:`event_form`, and it starts every request at once (:attr:`admits_immediately`)."""
+        return bool(vars(cls).get("event_form", False)) and cls.admits_immediately
+
+    @classmethod
+    def event_coins(cls, rng: np.random.Generator, shape: tuple[int, ...], loss_prob: float) -> np.ndarray | None:
+        """Draw the independent coins of the event form, one per packet (``None``: the channel has none).
+
+        :param rng: the simulation's generator (drawn from only where the channel has coins)
+        :param shape: ``(R, M)``, copies × packets
+        :param loss_prob: the system's ``loss_prob``
+        :return: ``(R, M)`` bool, True where the coin delivers the packet, or ``None``
+        """
+        return None
+
+    @classmethod
+    def event_delivered(cls, gap_before: np.ndarray, gap_after: np.ndarray, tau: float,
+                        coins: np.ndarray | None) -> np.ndarray:
+        """The verdict on packets started at continuous times: which are delivered (the others are lost).
+
+        Every packet occupies the medium for τ from its start; packet ``j`` starts between the gaps
+        ``gap_before[j]`` (since the previous start; ``inf`` for the first start of a run) and ``gap_after[j]``
+        (until the next start). Only for a class with :meth:`has_event_form`.
+
+        :param gap_before: ``(R, M)`` the gap before each start
+        :param gap_after: ``(R, M)`` the gap after it
+        :param tau: the transmission time τ
+        :param coins: the packets' coins of :meth:`event_coins` (``None`` where it draws none)
+        :return: ``(R, M)`` bool, the packets delivered; on this channel every one
+        """
+        return np.ones(np.shape(gap_after), dtype=bool)
+
+    # ---------------------------------------------------------------- how it loses packets, and the theory
+    @classmethod
+    def independent_loss(cls, loss_prob: float) -> float:
+        """The probability with which every packet is lost by its own coin, whatever its timing, on a system whose
+        ``loss_prob`` is ``loss_prob`` (0.0: no such loss; collisions are not counted here).
+
+        :param loss_prob: the system's ``loss_prob``
+        """
+        return 0.0
+
+    @classmethod
+    def independent_sending_loss_prob(cls, attempt_prob: float, n_agents: int, tau_steps: int) -> float | None:
+        """The loss probability of a packet when every agent starts independently with probability
+        ``attempt_prob`` per step (random sending on the grid), where a formula gives it; ``None`` elsewhere.
+
+        :param attempt_prob: a = rate·dt, each agent's start probability per step
+        :param n_agents: N
+        :param tau_steps: q = τ/dt
+        """
+        return None
+
+    @classmethod
+    def et_prediction(cls, design: EtDesign) -> Prediction:
+        """What theory says the paper's event trigger costs on this channel (:class:`cnet_env.pricing.Prediction`,
+        empty where no theorem applies). Here: Theorem 4's structure with the independent loss of
+        :meth:`independent_loss` (none on this channel), :func:`cnet_env.pricing.et_with_independent_loss`.
+
+        :param design: the trigger's design (Δ, dt, the loads)
+        """
+        from cnet_env import pricing
+
+        return pricing.et_with_independent_loss(design, cls.independent_loss(design.loss_prob), None)
+
+    @classmethod
+    def tt_prediction(cls, rho_design: float, period_steps: int, tau_steps: int, loss_prob: float) -> Prediction:
+        """What theory says periodic sending (TT, a period of ``period_steps``) costs on this channel. Here:
+        Theorem 2 where the channel starts every request at once and the sends cannot overlap (period >= τ)
+        (:func:`cnet_env.pricing.tt_periodic`), else nothing.
+
+        :param rho_design: τ/period
+        :param period_steps: the period in steps
+        :param tau_steps: τ in steps
+        :param loss_prob: the system's ``loss_prob``
+        """
+        from cnet_env import pricing
+
+        if cls.admits_immediately and period_steps >= tau_steps:
+            return pricing.tt_periodic(rho_design, cls.independent_loss(loss_prob))
+        return pricing.NO_PREDICTION
 
     # ---------------------------------------------------------------- episode
     def reset(self, n_copies: int) -> None:
@@ -238,6 +340,8 @@ class Channel:
 class IdealChannel(Channel):
     """``ideal``: no loss and no collision; packets still take τ to arrive."""
 
+    event_form = True
+
 
 class BernoulliChannel(Channel):
     """``bernoulli``: every packet is lost independently with probability ``loss_prob``, whatever the timing.
@@ -249,10 +353,37 @@ class BernoulliChannel(Channel):
     loss_model = "independent"
     reception_loss = "independent"
     needs_uniforms = True
+    uses_loss_prob = True
+    event_form = True
 
     @property
     def independent_loss_prob(self) -> float | None:  # noqa: D102 (documented in the base class)
         return self.config.loss_prob
+
+    @classmethod
+    def event_coins(cls, rng: np.random.Generator, shape: tuple[int, ...], loss_prob: float
+                    ) -> np.ndarray | None:  # noqa: D102
+        return rng.random(shape) >= loss_prob
+
+    @classmethod
+    def event_delivered(cls, gap_before: np.ndarray, gap_after: np.ndarray, tau: float,
+                        coins: np.ndarray | None) -> np.ndarray:  # noqa: D102
+        if coins is None:
+            raise ValueError(f"coins must be the packets' coins of {cls.__name__}.event_coins, got None")
+        return coins
+
+    @classmethod
+    def independent_loss(cls, loss_prob: float) -> float:  # noqa: D102
+        return float(loss_prob)
+
+    @classmethod
+    def et_prediction(cls, design: EtDesign) -> Prediction:
+        """Theorem 4's structure with the coin's p (:func:`cnet_env.pricing.et_with_independent_loss`), beside
+        Lemma 3's p_PA at the nominal load (the paper's Bernoulli channel stands for ALOHA's loss rate)."""
+        from cnet_env import pricing, theory
+
+        p_pa = float(theory.aloha_loss_prob(design.rho, design.n_agents))
+        return pricing.et_with_independent_loss(design, cls.independent_loss(design.loss_prob), p_pa)
 
     @property
     def uniform_width(self) -> int:
@@ -284,6 +415,27 @@ class AlohaChannel(Channel):
     loss_model = "overlap"
     reception_loss = "interference"
     collides = True
+    event_form = True
+
+    @classmethod
+    def event_delivered(cls, gap_before: np.ndarray, gap_after: np.ndarray, tau: float,
+                        coins: np.ndarray | None) -> np.ndarray:  # noqa: D102
+        # occupancies [s, s + τ) overlap iff the gap before or after the start is shorter than τ
+        return (gap_before >= tau) & (gap_after >= tau)
+
+    @classmethod
+    def independent_sending_loss_prob(cls, attempt_prob: float, n_agents: int, tau_steps: int) -> float | None:
+        """A packet survives iff none of the other N − 1 agents starts in its step and no agent in the q − 1 steps
+        before or after it: p = 1 − (1 − a)^((2q − 1)N − 1), exactly."""
+        a = attempt_prob
+        return -math.expm1(((2 * tau_steps - 1) * n_agents - 1) * math.log1p(-a)) if a < 1 else 1.0
+
+    @classmethod
+    def et_prediction(cls, design: EtDesign) -> Prediction:
+        """Theorem 4, the exact cost and Lemma 3 on the step grid (:func:`cnet_env.pricing.et_on_aloha`)."""
+        from cnet_env import pricing
+
+        return pricing.et_on_aloha(design)
 
     def reset(self, n_copies: int) -> None:  # noqa: D102
         super().reset(n_copies)
@@ -317,6 +469,13 @@ class SlottedAlohaChannel(Channel):
     collides = True
     static_access = False
     admits_immediately = False
+
+    @classmethod
+    def et_prediction(cls, design: EtDesign) -> Prediction:
+        """The analogues of Lemma 3 and Theorem 4 and the exact cost (:func:`cnet_env.pricing.et_on_slotted_aloha`)."""
+        from cnet_env import pricing
+
+        return pricing.et_on_slotted_aloha(design)
 
     def reset(self, n_copies: int) -> None:  # noqa: D102
         super().reset(n_copies)
@@ -372,6 +531,13 @@ class TdmaChannel(Channel):
     @property
     def schedule_period(self) -> int | None:  # noqa: D102
         return self.frame_steps
+
+    @classmethod
+    def tt_prediction(cls, rho_design: float, period_steps: int, tau_steps: int, loss_prob: float) -> Prediction:
+        """TT in its own slot: Theorem 3 (:func:`cnet_env.pricing.tt_scheduled`)."""
+        from cnet_env import pricing
+
+        return pricing.tt_scheduled(rho_design)
 
     def access_wait_bound(self) -> float:  # noqa: D102
         return self.n_slots * self.config.slot
@@ -433,6 +599,18 @@ class CsmaChannel(Channel):
     def access_wait_bound(self) -> float:  # noqa: D102
         return max(self.window_steps, self.tau_steps) * self.config.dt
 
+    @classmethod
+    def et_prediction(cls, design: EtDesign) -> Prediction:
+        """No theorem prices the trigger on CSMA: the empty prediction."""
+        from cnet_env import pricing
+
+        return pricing.NO_PREDICTION
+
+    def sensed_busy(self) -> np.ndarray:
+        """What a sensing agent finds: ``(R, 1)`` bool, a transmission started at an earlier step occupies the
+        medium; on a general graph ``(R, N)``, one audible at the agent."""
+        return (self._audible > 0) if self.graph is not None else (self.in_flight > 0)[:, None]
+
     def reset(self, n_copies: int) -> None:  # noqa: D102
         super().reset(n_copies)
         self._pending = np.zeros((n_copies, self.n_agents), dtype=bool)
@@ -445,7 +623,7 @@ class CsmaChannel(Channel):
         sensing = (want & ~pending) | retry_now
         if not sensing.any():
             return Admission(np.zeros_like(want))
-        busy = (self._audible > 0) if self.graph is not None else (self.in_flight > 0)[:, None]
+        busy = self.sensed_busy()
         started = sensing & ~busy
         deferred = sensing & busy
         if deferred.any():
@@ -477,20 +655,75 @@ class CsmaChannel(Channel):
         return self._pending
 
 
-#: The channel registry: every channel class by its name, in the order of :data:`cnet_env.config.MAC_NAMES`.
+#: The channel registry: every channel class by its name. The package's own come first, in the order of
+#: :data:`cnet_env.config.MAC_NAMES`; :func:`register_channel` adds others.
 CHANNELS: dict[str, type[Channel]] = {
     cls.name: cls
     for cls in (TdmaChannel, AlohaChannel, SlottedAlohaChannel, BernoulliChannel, IdealChannel, CsmaChannel)
 }
 
+#: The names of the package's own channels (never replaced nor removed by :func:`register_channel`).
+BUILTIN_CHANNELS: tuple[str, ...] = tuple(CHANNELS)
 
-def channel_class(mac: str) -> type[Channel]:
-    """The channel class registered under ``mac``.
+
+def register_channel(cls: type[Channel], *, replace: bool = False) -> type[Channel]:
+    """Add a channel class to the registry under its :attr:`~Channel.name`, from anywhere (a file of one's own).
+
+    ``ConsensusConfig(mac=cls.name)``, the environments and :func:`cnet_env.evaluation.evaluate` then use it like
+    the package's own channels; what it declares (its class attributes and class methods, see :class:`Channel`)
+    is all the rest of the package asks of it. Registering the same class again changes nothing, so the call may
+    sit at the top level of a module imported more than once. Usable as a class decorator. The registry is per
+    process: with a process backend (``backend="process"``, Ray) the module that registers must be imported by
+    the workers as well.
+
+    :param cls: a subclass of :class:`Channel` whose own class body sets ``name``
+    :param replace: allow replacing another class registered earlier under the same name by this function (the
+        package's own channels, :data:`BUILTIN_CHANNELS`, are never replaced)
+    :return: ``cls``
+    :raises TypeError: ``cls`` is not a subclass of :class:`Channel`
+    :raises ValueError: its name is not a non-empty string of its own, or already taken
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Channel)):
+        raise TypeError(f"cls must be a subclass of cnet_env.channels.Channel, got {cls!r}")
+    name = vars(cls).get("name")
+    if not isinstance(name, str) or not name or name != name.strip():
+        inherited = "" if name is not None else f" (it inherits name={cls.name!r}: set name in its class body)"
+        raise ValueError(f"cls.name must be a non-empty string without surrounding blanks, of {cls.__name__}'s "
+                         f"own, got {name!r}{inherited}")
+    known = CHANNELS.get(name)
+    if known is cls:
+        return cls
+    if known is not None and (name in BUILTIN_CHANNELS or not replace):
+        why = "the package's own channel" if name in BUILTIN_CHANNELS else "pass replace=True to replace it"
+        raise ValueError(f"cls.name={name!r} is already registered to {known.__module__}.{known.__qualname__} "
+                         f"({why}); give {cls.__name__} a name of its own")
+    CHANNELS[name] = cls
+    return cls
+
+
+def unregister_channel(name: str) -> type[Channel]:
+    """Remove a channel added by :func:`register_channel` (the package's own stay).
+
+    :param name: its name
+    :return: the class removed
+    :raises ValueError: for one of :data:`BUILTIN_CHANNELS`, or a name not registered
+    """
+    if name in BUILTIN_CHANNELS:
+        raise ValueError(f"name={name!r} is one of the package's own channels {BUILTIN_CHANNELS}: they stay")
+    if not isinstance(name, str) or name not in CHANNELS:
+        raise ValueError(f"name must be a registered channel, one of {tuple(CHANNELS)}, got {name!r}")
+    return CHANNELS.pop(name)
+
+
+def channel_class(mac: str | type[Channel]) -> type[Channel]:
+    """The channel class registered under ``mac`` (a registered class is returned as it is).
 
     :raises ValueError: for a name not in :data:`CHANNELS`
     """
+    if isinstance(mac, type) and issubclass(mac, Channel) and CHANNELS.get(mac.name) is mac:
+        return mac
     try:
-        return CHANNELS[mac]
+        return CHANNELS[mac]  # type: ignore[index]
     except (KeyError, TypeError):
         raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {mac!r}") from None
 

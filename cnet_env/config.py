@@ -14,11 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.channels import CHANNELS
+from cnet_env.channels import CHANNELS, channel_class
 from cnet_env.topology import COST_GRAPHS, GRAPH_FAMILIES, Edges, distance2_coloring, normalize_graph
 
-#: Channel models (medium access control protocols) understood by the simulator: the names of the channel
-#: registry :data:`cnet_env.channels.CHANNELS`, in its order.
+#: The package's own channel models (medium access control protocols): the names of the channel registry
+#: :data:`cnet_env.channels.CHANNELS`, in its order. ``ConsensusConfig(mac=...)`` accepts every name registered
+#: at construction time, those of :func:`cnet_env.channels.register_channel` included.
 MAC_NAMES: tuple[str, ...] = tuple(CHANNELS)
 
 #: Render modes of the PettingZoo and Gymnasium faces.
@@ -91,7 +92,8 @@ class ConsensusConfig:
     n_agents: int = 3
     """Number of agents N (integer, N >= 2)."""
     mac: str = "aloha"
-    """Channel model: one of ``tdma``, ``aloha``, ``slotted_aloha``, ``bernoulli``, ``ideal``, ``csma``."""
+    """Channel model: one of ``tdma``, ``aloha``, ``slotted_aloha``, ``bernoulli``, ``ideal``, ``csma``, or a name
+    added by :func:`cnet_env.channels.register_channel`."""
     tau: float = 0.1
     """Transmission time τ > 0, a whole number of steps of ``dt``."""
     dt: float = 0.01
@@ -145,8 +147,10 @@ class ConsensusConfig:
         n = _check_int("n_agents", self.n_agents)
         if n < 2:
             raise ValueError(f"n_agents must be an integer >= 2, got {n}")
-        if not isinstance(self.mac, str) or self.mac not in MAC_NAMES:
-            raise ValueError(f"mac must be one of {MAC_NAMES}, got {self.mac!r}")
+        if not isinstance(self.mac, str) or self.mac not in CHANNELS:
+            raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {self.mac!r}")
+        # what the configuration needs of its channel (plain data: whether it owns a round-robin schedule)
+        scheduled = CHANNELS[self.mac].scheduled
         dt = _check_real("dt", self.dt)
         if dt <= 0:
             raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -171,8 +175,9 @@ class ConsensusConfig:
             raise TypeError(f"tdma_reuse must be a bool, got {type(self.tdma_reuse).__name__} {self.tdma_reuse!r}")
         tdma_reuse = bool(self.tdma_reuse)
         # like radius on another family: a setting that would change nothing is refused, not ignored
-        if tdma_reuse and self.mac != "tdma":
-            raise ValueError(f"tdma_reuse is used only with mac='tdma' (it builds the TDMA schedule), got "
+        if tdma_reuse and not scheduled:
+            owners = " or ".join(f"mac={name!r}" for name, cls in CHANNELS.items() if cls.scheduled)
+            raise ValueError(f"tdma_reuse is used only with {owners} (it builds the TDMA schedule), got "
                              f"tdma_reuse=True with mac={self.mac!r}")
         if tdma_reuse and edges is None:
             raise ValueError("tdma_reuse needs a graph other than the complete one: on the complete graph every "
@@ -183,7 +188,7 @@ class ConsensusConfig:
         if tdma_reuse and edges is not None:
             colors = tuple(distance2_coloring(n, edges).tolist())
         tdma_slots = n if colors is None else max(colors) + 1
-        if self.mac == "tdma" and tdma_slots * slot_steps > MAX_STEPS:
+        if scheduled and tdma_slots * slot_steps > MAX_STEPS:
             frame = "n_agents·slot/dt" if colors is None else "colours·slot/dt (tdma_reuse)"
             raise ValueError(
                 f"the TDMA frame {frame} must be at most MAX_STEPS={MAX_STEPS} steps, got "
@@ -288,8 +293,8 @@ class ConsensusConfig:
     @property
     def load(self) -> float | None:
         """TDMA network load ρ = τ / T_slot when every agent sends in its slot, (N / colours)·τ / T_slot with
-        ``tdma_reuse`` (``None`` on other channels, where the policy sets the load)."""
-        if self.mac != "tdma":
+        ``tdma_reuse`` (``None`` on a channel without a schedule, where the policy sets the load)."""
+        if not channel_class(self.mac).scheduled:
             return None
         if self.tdma_slots == self.n_agents:
             return self.tau / self.slot

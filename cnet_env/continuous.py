@@ -3,7 +3,8 @@
 Where it applies (:func:`supports`): a rule whose starts renew the system, i.e. whose decisions depend only on the
 noise since the last start and fresh randomness, and which gives its continuous-time law of the gaps
 (``continuous_gap_law()``, a :class:`GapLaw`), on a channel that starts every request at once and decides a
-packet's fate from the start times or an independent coin (``aloha``, ``bernoulli``, ``ideal``), on the complete
+packet's fate from the start times or an independent coin (its class has an event form,
+:meth:`cnet_env.channels.Channel.has_event_form`: ``aloha``, ``bernoulli``, ``ideal``), on the complete
 graph with the reset rule (mixing 1). There every start restarts all e (Assumption 4), so the gaps T_k between
 starts are i.i.d. Two laws ship:
 
@@ -17,8 +18,10 @@ starts are i.i.d. Two laws ship:
 
 **What is drawn.** Per copy, the sequence of gaps, exactly (for the threshold: T = Δ²·u with S(u)^N = U, U
 uniform, i.e. −log S(u) = E/N with E standard exponential, inverted on a table, :class:`ExitTimeLaw`); and the
-channel's verdict on every packet: on pure ALOHA packet j is lost iff the gap before or after its start is
-shorter than τ (occupancies [s, s + τ) overlap), on ``bernoulli`` by an independent coin, on ``ideal`` never.
+channel's verdict on every packet, which the simulation asks of the channel class
+(:meth:`~cnet_env.channels.Channel.event_coins`, :meth:`~cnet_env.channels.Channel.event_delivered`): on pure
+ALOHA packet j is lost iff the gap before or after its start is shorter than τ (occupancies [s, s + τ) overlap),
+on ``bernoulli`` by an independent coin, on ``ideal`` never.
 
 **What is integrated exactly.** After the arrival of a packet started at s every difference xᵢ − xⱼ is the noise
 collected since s (docs/model.md), so the disagreement is a sum of noise pieces, one per agent and gap since the
@@ -64,11 +67,20 @@ import numpy as np
 from scipy import special
 
 from cnet_env import theory
+from cnet_env.channels import CHANNELS, Channel, channel_class
 from cnet_env.config import ConsensusConfig
 
-#: Channels on which a packet's fate follows from the start times or an independent coin, and every request
-#: starts at once: the event-by-event simulation applies.
-EVENT_CHANNELS: tuple[str, ...] = ("aloha", "bernoulli", "ideal")
+
+def event_channels() -> tuple[str, ...]:
+    """The registered channels on which a packet's fate follows from the start times or an independent coin, and
+    every request starts at once (:meth:`cnet_env.channels.Channel.has_event_form`): the event-by-event
+    simulation applies there."""
+    return tuple(name for name, cls in CHANNELS.items() if cls.has_event_form())
+
+
+#: The package's own channels with an event form (:func:`event_channels` at import: ``aloha``, ``bernoulli``,
+#: ``ideal``; :func:`event_channels` also lists those registered later).
+EVENT_CHANNELS: tuple[str, ...] = event_channels()
 
 #: Bound on the relative interpolation error of :class:`ExitTimeLaw`'s tables (u, m₂/S and m₄/S), which the
 #: tests check at the midpoints between knots, where a cubic Hermite interpolant is least accurate.
@@ -289,7 +301,7 @@ def supports(policy: object, config: ConsensusConfig) -> bool:
 
     return (
         gap_law_of(policy) is not None
-        and config.mac in EVENT_CHANNELS
+        and channel_class(config.mac).has_event_form()
         and isinstance(make_topology(config), CompleteGraph)
         and config.mixing == 1.0
     )
@@ -337,7 +349,7 @@ class _Copies:
         # pieces whose packet-to-come is not known yet: Σ P and Σ P·(end − start of the next chunk)
         self.waiting = np.zeros(r)
         self.waiting_moment = np.zeros(r)
-        self.previous_long = np.ones(r, dtype=bool)
+        self.previous_gap = np.full(r, np.inf)  # the gap before each copy's next start (inf: the run's first)
         self.first_start_seen = False
         # what the drain learnt of the delivered fraction: gaps of copies that stayed waiting (none delivered),
         # and the copies it resolved (one delivery each)
@@ -346,30 +358,28 @@ class _Copies:
 
 
 def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray,
-                  delivered_by_coin: np.ndarray | None, tau: float, mac: str, measured: bool) -> None:
+                  delivered_by_coin: np.ndarray | None, tau: float, mac: str | type[Channel],
+                  measured: bool) -> None:
     """Advance every copy by ``gaps.shape[1]`` gaps.
 
     :param state: the running sums (updated)
     :param gaps: (R, M) gap lengths
     :param piece: (R, M) E[P | gap]: the squared noise piece each gap completes
     :param quartic: (R, M) E[Q | gap]/6: the gap's own ∫|e|² dt (in mean)
-    :param delivered_by_coin: (R, M) bool, the coin of ``bernoulli`` for the packet started at each gap's start
+    :param delivered_by_coin: (R, M) bool, the channel's coin (:meth:`~cnet_env.channels.Channel.event_coins`,
+        ``bernoulli``'s) for the packet started at each gap's start, or ``None`` where it has none
     :param tau: transmission time
-    :param mac: ``aloha``, ``bernoulli`` or ``ideal``
+    :param mac: a channel with an event form (its name or class), whose verdict decides each packet's fate
     :param measured: whether these gaps are counted (``False``: the drain, which only resolves waiting pieces); a
         copy's gaps are counted up to the one in progress at ``state.max_time``, later ones only drain
     """
     r, m = gaps.shape
-    long = gaps >= tau
-    if mac == "aloha":
-        previous = np.concatenate([state.previous_long[:, None], long[:, :-1]], axis=1)
-        delivered = previous & long
-    elif mac == "bernoulli":
-        assert delivered_by_coin is not None
-        delivered = delivered_by_coin
-    else:
-        delivered = np.ones((r, m), dtype=bool)
-    state.previous_long = long[:, -1].copy()
+    before = np.concatenate([state.previous_gap[:, None], gaps[:, :-1]], axis=1)
+    channel = channel_class(mac)
+    if not channel.has_event_form():
+        raise ValueError(f"mac must be a channel with an event form, one of {event_channels()}, got {mac!r}")
+    delivered = channel.event_delivered(before, gaps, tau, delivered_by_coin)
+    state.previous_gap = gaps[:, -1].copy()
     starts = np.cumsum(gaps, axis=1) - gaps  # start of each gap, from the chunk's start
     ends = starts + gaps
     total = ends[:, -1]
@@ -468,7 +478,7 @@ def simulate(
     law: GapLaw,
     n_agents: int,
     tau: float,
-    mac: str,
+    mac: str | type[Channel],
     *,
     loss_prob: float = 0.0,
     n_copies: int = 128,
@@ -493,8 +503,8 @@ def simulate(
     :param law: the gaps' law (:class:`ThresholdExit`, :class:`PoissonStarts`)
     :param n_agents: N >= 2
     :param tau: the transmission time τ in :data:`TAU_RANGE`
-    :param mac: one of :data:`EVENT_CHANNELS`
-    :param loss_prob: ``bernoulli``'s p in [0, 1) (ignored elsewhere)
+    :param mac: a channel with an event form (:func:`event_channels`; its name or registered class)
+    :param loss_prob: the p in [0, 1) of a channel whose parameter it is (``bernoulli``; ignored elsewhere)
     :param n_copies: independent copies (the standard error is estimated between them)
     :param rng: the generator every draw comes from
     :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
@@ -509,8 +519,14 @@ def simulate(
     :raises ValueError: for an argument out of range
     :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
     """
-    if mac not in EVENT_CHANNELS:
-        raise ValueError(f"mac must be one of {EVENT_CHANNELS} for the event-by-event simulation, got {mac!r}")
+    try:
+        channel: type[Channel] | None = channel_class(mac)
+    except ValueError:
+        channel = None
+    if channel is None or not channel.has_event_form():
+        raise ValueError(f"mac must be one of {event_channels()} for the event-by-event simulation (a channel with "
+                         f"an event form), got {mac!r}")
+    name = channel.name
     if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:
         raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {n_copies!r}")
     if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 2:
@@ -518,8 +534,8 @@ def simulate(
     if isinstance(tau, bool) or not (isinstance(tau, numbers.Real) and TAU_RANGE[0] <= tau <= TAU_RANGE[1]):
         raise ValueError(f"tau must be a number in [{TAU_RANGE[0]:g}, {TAU_RANGE[1]:g}] (only dt/tau matters: "
                          f"use tau = 1), got {tau!r}")
-    if mac == "bernoulli" and not 0.0 <= loss_prob < 1.0:
-        raise ValueError(f"loss_prob must be in [0, 1) on bernoulli, got {loss_prob!r}")
+    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
+        raise ValueError(f"loss_prob must be in [0, 1) on {name}, got {loss_prob!r}")
     if not max_time > 0:
         raise ValueError(f"max_time must be > 0, got {max_time!r}")
     if isinstance(drain_seconds, bool) or not (isinstance(drain_seconds, numbers.Real) and drain_seconds >= 0):
@@ -533,8 +549,8 @@ def simulate(
 
     def chunk(target: _Copies, rows: int, m: int, measured: bool) -> None:
         gaps, piece, quartic = law.draw(rng, (rows, m), n_agents)
-        coin = rng.random((rows, m)) >= loss_prob if mac == "bernoulli" else None
-        process_chunk(target, gaps, piece, quartic, coin, tau, mac, measured)
+        coin = channel.event_coins(rng, (rows, m), loss_prob)
+        process_chunk(target, gaps, piece, quartic, coin, tau, channel, measured)
 
     def check_outlook(seconds_per_gap: float, elapsed: float = 0.0) -> None:
         # stop at once where even an optimistic drain cannot fit what is left of the budget
@@ -543,7 +559,7 @@ def simulate(
         if predicted > drain_seconds - elapsed:
             when = f"about {predicted:.3g} s at this run's speed" + (
                 f", after {elapsed:.3g} s of drain" if elapsed > 0 else "")
-            raise _drain_error(law, n_agents, tau, mac, state, n_waiting, when, drain_seconds)
+            raise _drain_error(law, n_agents, tau, name, state, n_waiting, when, drain_seconds)
 
     loop_started = time.perf_counter()
     value, stderr = math.nan, math.inf
@@ -562,7 +578,7 @@ def simulate(
         elapsed = time.perf_counter() - drain_started
         check_outlook(seconds_per_gap, elapsed)
         if elapsed > drain_seconds:
-            raise _drain_error(law, n_agents, tau, mac, state, int(np.count_nonzero(state.waiting)),
+            raise _drain_error(law, n_agents, tau, name, state, int(np.count_nonzero(state.waiting)),
                                f"still waiting after {elapsed:.3g} s", drain_seconds)
         before = state.waiting != 0
         if n_copies * drain <= DRAIN_ELEMENTS:
@@ -575,11 +591,11 @@ def simulate(
             m = max(64, DRAIN_ELEMENTS // rows.size)
             sub = _Copies(rows.size)
             sub.waiting, sub.waiting_moment = state.waiting[rows], state.waiting_moment[rows]
-            sub.previous_long = state.previous_long[rows]
+            sub.previous_gap = state.previous_gap[rows]
             chunk(sub, rows.size, m, False)
             state.cost[rows] += sub.cost
             state.waiting[rows], state.waiting_moment[rows] = sub.waiting, sub.waiting_moment
-            state.previous_long[rows] = sub.previous_long
+            state.previous_gap[rows] = sub.previous_gap
         still = before & (state.waiting != 0)
         state.drain_packets += m * float(np.count_nonzero(still))
         state.drain_delivered += float(np.count_nonzero(before & ~still))

@@ -396,7 +396,7 @@ def continuous_mode(policy: object, config: ConsensusConfig) -> str:
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
     extrapolated; ``"event"`` holds where :func:`cnet_env.continuous.supports` says so (declared in the policy's
-    own class, with a gap law, on a channel of :data:`cnet_env.continuous.EVENT_CHANNELS` on the complete graph),
+    own class, with a gap law, on a channel of :func:`cnet_env.continuous.event_channels` on the complete graph),
     and is extrapolated elsewhere."""
     declared = getattr(policy, "time_model", None)
     if declared is None:
@@ -609,7 +609,7 @@ def _evaluate_event(
         load=run.load,
         attempt_load=run.load,
         loss_rate=run.loss_rate,
-        collision_rate=run.loss_rate if config.mac == "aloha" else 0.0,
+        collision_rate=run.loss_rate if channel_class(config.mac).collides else 0.0,
         n_copies=run.n_copies,
         steps=0,
         sim_time=run.sim_time,

@@ -25,8 +25,9 @@ from cnet_env import cli, theory
 from cnet_env.channels import channel_class
 from cnet_env.config import ConsensusConfig
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
+from cnet_env.pricing import Prediction
 from cnet_env.streams import seed_sequence
-from cnet_env.sweeps import Point, build_point, run_point
+from cnet_env.sweeps import Point, build_point, make_point, run_point
 
 __all__ = [
     "LOAD_MATCH_RTOL",
@@ -73,8 +74,7 @@ class _Run:
 
 def _channel_kwargs(config: ConsensusConfig) -> dict[str, Any]:
     """``build_point`` keywords that keep the learned system's channel (its Bernoulli loss probability)."""
-    independent = channel_class(config.mac).loss_model == "independent"
-    return {"loss_prob": config.loss_prob} if independent else {}
+    return {"loss_prob": config.loss_prob} if channel_class(config.mac).uses_loss_prob else {}
 
 
 def _check_load(config: ConsensusConfig, load: float) -> float:
@@ -122,13 +122,13 @@ def et_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, An
     return _Run(**run).score(point, f"ET at load {load:.4g}")
 
 
-def _matched(make_point: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
+def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
              rel_stderr: float | None = None, iterations: int = 4, initial: float | None = None,
              exponent: float = 1.0) -> tuple[dict[str, Any], float]:
-    """Run ``make_point(parameter)`` until its achieved load is within :data:`LOAD_MATCH_RTOL` of ``load``.
+    """Run ``point_for(parameter)`` until its achieved load is within :data:`LOAD_MATCH_RTOL` of ``load``.
 
     The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist). A
-    parameter that ``make_point`` refuses ends the search with the last run.
+    parameter that ``point_for`` refuses ends the search with the last run.
 
     :return: the last record (with ``target_load`` and ``load_matched``) and its parameter
     """
@@ -137,7 +137,7 @@ def _matched(make_point: Callable[[float], Point], load: float, runner: _Run, wh
     record: dict[str, Any] = {}
     for _ in range(iterations):
         try:
-            point = make_point(parameter)
+            point = point_for(parameter)
         except ValueError:
             if not record:
                 raise
@@ -221,23 +221,12 @@ def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple
 def centralized_point(config: ConsensusConfig, threshold: float, load: float) -> Point:
     """A :class:`~cnet_env.sweeps.Point` of :class:`~cnet_env.policies.CentralizedScheduler` on ``config``'s
     grid (for :func:`cnet_env.sweeps.run_point`). Its ``p_discrete`` is exact: one packet at a time never
-    overlaps, so only ``bernoulli``'s independent losses remain (they set the warm-up,
+    overlaps, so only the channel's independent losses remain (``bernoulli``'s; they set the warm-up,
     :func:`cnet_env.sweeps.schedule_hint`)."""
-    independent = channel_class(config.mac).loss_model == "independent"
-    return Point(
-        policy_name="centralized",
-        config=config,
-        make_policy=lambda: CentralizedScheduler(threshold),
-        rho=load,
-        rho_design=load,
-        params={"threshold": threshold},
-        theory=None,
-        theory_name=None,
-        p_theory=None,
-        mean_interevent_design=config.tau / load,
-        p_discrete=float(config.loss_prob) if independent else 0.0,
-        grid=True,
-    )
+    p_discrete = channel_class(config.mac).independent_loss(config.loss_prob)
+    return make_point("centralized", config, lambda: CentralizedScheduler(threshold), load, {"threshold": threshold},
+                      mean_interevent_design=config.tau / load, prediction=Prediction(p_discrete=p_discrete),
+                      grid=True)
 
 
 def centralized_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any]:

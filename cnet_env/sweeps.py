@@ -13,7 +13,8 @@ scaling), so τ = 1 by default.
 Discrete monitoring, exactly. The bridge-corrected event trigger of :class:`~cnet_env.policies.EventTriggered`
 fires at the end of the step that contains the continuous trigger's event, so its inter-event time is exactly
 ``T_d = dt·⌈T_ET/dt⌉`` (i.i.d.). The paper's ingredients then have exact discrete counterparts, computed by
-:func:`et_discrete_moments` from the same series as :mod:`cnet_env.theory` (no Monte Carlo):
+:func:`et_discrete_moments` (in :mod:`cnet_env.pricing`, re-exported here) from the same series as
+:mod:`cnet_env.theory` (no Monte Carlo):
 
 * E[T_d] = dt Σ_{k>=0} S(k·dt)^N (= E[T_ET] + dt/2 up to exponentially small terms);
 * E[∫_0^{T_d} x_i² dt] = Σ_k [dt·m2(k·dt)·S(k·dt)^{N−1} + dt²/2·S(k·dt)^N] (on (k·dt, (k+1)·dt] the event has
@@ -36,7 +37,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.channels import channel_class
+from cnet_env.channels import Channel, channel_class
 from cnet_env.config import ConsensusConfig
 from cnet_env.continuous import TAU_RANGE
 from cnet_env.evaluation import BatchedPolicy, ScheduleHint, evaluate
@@ -49,6 +50,14 @@ from cnet_env.policies import (
     et_delta_for_load,
     random_rate_for_load,
     tt_period_for_load,
+)
+from cnet_env.pricing import (  # noqa: F401 (the step-grid theory lived here: its names stay)
+    NO_PREDICTION,
+    EtDesign,
+    Prediction,
+    et_discrete_aloha_loss_prob,
+    et_discrete_cost_normalized,
+    et_discrete_moments,
 )
 from cnet_env.streams import SeedLike
 
@@ -83,59 +92,6 @@ def default_steps_per_event(n_agents: int) -> int:
     ns = np.log([n for n, _ in _STEPS_PER_EVENT])
     ms = np.log([m for _, m in _STEPS_PER_EVENT])
     return int(round(float(np.exp(np.interp(math.log(n_agents), ns, ms)))))
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# exact theory of the discretely (bridge-) monitored trigger
-# ---------------------------------------------------------------------------------------------------------------
-def et_discrete_moments(n_agents: int, delta: float, dt: float) -> tuple[float, float]:
-    """Mean inter-event time and per-agent state integral of the bridge-corrected trigger checked every ``dt``.
-
-    :param n_agents: N >= 1
-    :param delta: threshold Δ > 0
-    :param dt: decision period > 0
-    :return: ``(E[T_d], E[∫_0^{T_d} x_i² dt])`` without loss and delay (see the module docstring)
-    """
-    t = theory.trigger_step_grid(n_agents, delta, dt)
-    surv = np.asarray(theory.single_survival(t, delta))
-    m2 = np.asarray(theory.single_killed_second_moment(t, delta))
-    surv_n = surv**n_agents
-    mean = dt * float(surv_n.sum())
-    state_integral = float(np.sum(dt * m2 * surv ** (n_agents - 1) + 0.5 * dt * dt * surv_n))
-    return mean, state_integral
-
-
-def et_discrete_aloha_loss_prob(n_agents: int, delta: float, dt: float, tau_steps: int) -> float:
-    """Lemma 3 for the bridge-corrected trigger on the step grid: 1 − S((q−1)·dt)^{2N}, q = τ/dt.
-
-    :param n_agents: N >= 1
-    :param delta: threshold Δ > 0
-    :param dt: decision period
-    :param tau_steps: q, the transmission time in steps
-    :return: the probability that a packet overlaps the previous or the next one
-    """
-    surv = float(theory.single_survival((tau_steps - 1) * dt, delta))
-    return 1.0 - surv ** (2 * n_agents)
-
-
-def et_discrete_cost_normalized(
-    n_agents: int, delta: float, dt: float, tau: float, loss_prob: float
-) -> float:
-    """Lemma 2's structure with the discrete trigger's exact ingredients, normalised by τN(N−1).
-
-    J̃ = I_d/(E[T_d]·τ) + p·E[T_d]/((1−p)·τ) + 1 with ``I_d`` the per-agent state integral between events.
-
-    :param n_agents: N >= 2
-    :param delta: threshold Δ
-    :param dt: decision period
-    :param tau: transmission time τ
-    :param loss_prob: loss probability p in [0, 1]
-    :return: the normalised cost (infinite at p = 1, which Lemma 3 on the step grid rounds to at high loads)
-    """
-    if loss_prob >= 1.0:  # every packet lost: was a ZeroDivisionError (ET/aloha, N = 2 at ρ = 50, N = 200 at 5)
-        return math.inf
-    mean, state_integral = et_discrete_moments(n_agents, delta, dt)
-    return state_integral / (mean * tau) + loss_prob * mean / ((1.0 - loss_prob) * tau) + 1.0
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -198,6 +154,175 @@ def _tdma_grid(rho: float, tau: float, rtol: float) -> tuple[float, float, float
     return dt, k * dt, m / k
 
 
+def make_point(
+    policy_name: str,
+    config: ConsensusConfig,
+    make_policy: Callable[[], BatchedPolicy],
+    rho: float,
+    params: dict[str, Any],
+    *,
+    rho_design: float | None = None,
+    mean_interevent_design: float | None = None,
+    prediction: Prediction = NO_PREDICTION,
+    grid: bool = False,
+) -> Point:
+    """The one builder of a :class:`Point` (:func:`build_point`'s policies, :mod:`cnet_env.references`): the
+    system, the policy, and what theory says about it, as one :class:`~cnet_env.pricing.Prediction`.
+
+    :param policy_name: the policy's name (``tt``, ``et``, ``et_cs``, ``random``, ``centralized``)
+    :param config: the simulated system
+    :param make_policy: builds a fresh policy
+    :param rho: the nominal load asked for
+    :param params: the policy's parameters
+    :param rho_design: the load the parameters give (``None``: ``rho``)
+    :param mean_interevent_design: the designed mean inter-event time (``None``: unknown)
+    :param prediction: the theory fields (default: none)
+    :param grid: whether the point is the system on its grid (see :attr:`Point.grid`)
+    :return: the point
+    """
+    return Point(
+        policy_name=policy_name,
+        config=config,
+        make_policy=make_policy,
+        rho=rho,
+        rho_design=rho if rho_design is None else rho_design,
+        params=params,
+        theory=prediction.theory,
+        theory_name=prediction.theory_name,
+        p_theory=prediction.p_theory,
+        theory_discrete=prediction.theory_discrete,
+        theory_exact=prediction.theory_exact,
+        p_discrete=prediction.p_discrete,
+        mean_interevent_design=mean_interevent_design,
+        grid=grid,
+    )
+
+
+@dataclass(frozen=True)
+class _Request:
+    """What :func:`build_point` was asked, validated: the input of every policy's point builder."""
+
+    policy: str
+    mac: str
+    channel: type[Channel]
+    n_agents: int
+    rho: float
+    tau: float
+    dt: float | None
+    loss_prob: float
+    """The system's ``loss_prob`` (p_PA(ρ) by default where it is the channel's parameter)."""
+    steps_per_event: int | None
+    bridge_correction: bool
+    backoff: float | None
+    tdma_load_rtol: float
+    grid: bool
+
+    def step_config(self) -> tuple[float, ConsensusConfig]:
+        """The decision period (as given, else about M steps per mean inter-event time) and the system on it."""
+        dt = self.dt
+        if dt is None:
+            m_target = default_steps_per_event(self.n_agents) if self.steps_per_event is None else self.steps_per_event
+            q = max(1, round(self.rho * m_target)) if self.grid else 4 * max(1, round(self.rho * m_target / 4))
+            dt = self.tau / q
+        if self.tau / (self.rho * dt) > MAX_STEPS_PER_EVENT:
+            raise ValueError(
+                f"rho={self.rho!r} gives about {self.tau / (self.rho * dt):.3g} decision steps of dt={dt!r} between "
+                f"events, more than MAX_STEPS_PER_EVENT={MAX_STEPS_PER_EVENT:g}: no run fits; choose a larger rho "
+                "(or a larger dt)"
+            )
+        return dt, ConsensusConfig(n_agents=self.n_agents, mac=self.mac, tau=self.tau, dt=dt, loss_prob=self.loss_prob)
+
+
+def _tt_point(req: _Request) -> Point:
+    """TT: in its own slot on a scheduled channel (TDMA), else with a period of its own; priced by the channel
+    (:meth:`~cnet_env.channels.Channel.tt_prediction`: Theorem 3, Theorem 2)."""
+    if req.channel.scheduled:
+        if req.rho > 1.0:
+            raise ValueError(f"rho must be in (0, 1] for TT on {req.mac} (a slot holds one packet), got {req.rho!r}")
+        if req.dt is None:
+            dt, slot, rho_design = _tdma_grid(req.rho, req.tau, req.tdma_load_rtol)
+        else:
+            from cnet_env.policies import tdma_slot_for_load
+
+            dt, slot = req.dt, tdma_slot_for_load(req.rho, req.tau, req.dt)
+            rho_design = req.tau / slot
+        config = ConsensusConfig(n_agents=req.n_agents, mac=req.mac, tau=req.tau, dt=dt, slot=slot,
+                                 loss_prob=req.loss_prob)
+        prediction = req.channel.tt_prediction(rho_design, config.slot_steps, config.tau_steps, req.loss_prob)
+        # the schedule's answer is the same on every grid: the point is not marked as the grid's
+        return make_point("tt", config, TimeTriggered, req.rho, {"slot": config.slot, "period": config.slot},
+                          rho_design=rho_design, mean_interevent_design=config.slot, prediction=prediction)
+    dt, config = req.step_config()
+    period_steps = max(1, round(tt_period_for_load(req.rho, req.tau) / dt))
+    period = period_steps * dt
+    rho_design = req.tau / period
+    prediction = req.channel.tt_prediction(rho_design, period_steps, config.tau_steps, req.loss_prob)
+    return make_point("tt", config, lambda: TimeTriggered(period), req.rho, {"period": period},
+                      rho_design=rho_design, mean_interevent_design=period, prediction=prediction, grid=req.grid)
+
+
+def _random_point(req: _Request) -> Point:
+    """Random sending at the rate for the load (no theorem prices it)."""
+    _, config = req.step_config()
+    rate = random_rate_for_load(req.rho, req.n_agents, req.tau)
+    return make_point("random", config, lambda: RandomTrigger(rate), req.rho, {"rate": rate},
+                      mean_interevent_design=1.0 / (rate * req.n_agents), grid=req.grid)
+
+
+def _et_design(req: _Request, dt: float) -> tuple[float, float | None, float, dict[str, Any]]:
+    """The threshold of ET and ET-CS: ``(Δ, designed mean gap, rho_design, params)``."""
+    if not req.grid:
+        # the paper's system: Δ for E[T_ET] = τ/ρ; evaluated in the limit dt → 0
+        delta = et_delta_for_load(req.rho, req.n_agents, req.tau)
+        mean_d, rho_design = req.tau / req.rho, req.rho
+    else:
+        delta = et_delta_for_load(req.rho, req.n_agents, req.tau, dt if req.bridge_correction else None)
+        if req.bridge_correction:
+            mean_d, _ = et_discrete_moments(req.n_agents, delta, dt)
+            rho_design = req.tau / mean_d
+        else:
+            mean_d, rho_design = None, req.rho  # the plain check's delay is not modelled exactly
+    # The tie-break (one sender when several trigger in one step) stands in for the continuous-time side channel,
+    # where the first crossing's start restarts everyone else's e at once; that holds only where a trigger starts
+    # at once. Where requests wait (slotted ALOHA, TDMA, CSMA's deferrals) simultaneous triggers are real.
+    params: dict[str, Any] = {"delta": delta, "bridge_correction": req.bridge_correction,
+                              "one_sender_per_step": req.channel.admits_immediately}
+    return delta, mean_d, rho_design, params
+
+
+def _et_point(req: _Request) -> Point:
+    """The paper's ET, priced by the channel (:meth:`~cnet_env.channels.Channel.et_prediction`)."""
+    dt, config = req.step_config()
+    delta, mean_d, rho_design, params = _et_design(req, dt)
+    bridge, one_sender = req.bridge_correction, params["one_sender_per_step"]
+    design = EtDesign(n_agents=req.n_agents, rho=req.rho, rho_design=rho_design, delta=delta, dt=dt, tau=req.tau,
+                      tau_steps=config.tau_steps, loss_prob=req.loss_prob, bridge_correction=bridge)
+    return make_point("et", config,
+                      lambda: EventTriggered(delta, bridge_correction=bridge, one_sender_per_step=one_sender),
+                      req.rho, params, rho_design=rho_design, mean_interevent_design=mean_d,
+                      prediction=req.channel.et_prediction(design), grid=req.grid)
+
+
+def _et_cs_point(req: _Request) -> Point:
+    """ET with carrier sense (no theorem prices it)."""
+    dt, config = req.step_config()
+    delta, mean_d, rho_design, params = _et_design(req, dt)
+    params["backoff"] = req.tau if req.backoff is None else req.backoff
+
+    def make() -> BatchedPolicy:
+        return EventTriggeredCarrierSense(delta, backoff=params["backoff"], bridge_correction=req.bridge_correction,
+                                          one_sender_per_step=params["one_sender_per_step"])
+
+    return make_point("et_cs", config, make, req.rho, params, rho_design=rho_design, mean_interevent_design=mean_d,
+                      grid=req.grid)
+
+
+#: How each policy of :data:`POLICY_NAMES` makes its point.
+_POINT_BUILDERS: dict[str, Callable[[_Request], Point]] = {
+    "tt": _tt_point, "et": _et_point, "et_cs": _et_cs_point, "random": _random_point,
+}
+
+
 def build_point(
     policy: str,
     mac: str,
@@ -213,7 +338,8 @@ def build_point(
     tdma_load_rtol: float = TDMA_LOAD_RTOL,
     grid: bool = False,
 ) -> Point:
-    """Choose a policy's parameters for load ``rho`` and the matching theory.
+    """Choose a policy's parameters for load ``rho`` and the matching theory (which the channel gives:
+    :meth:`~cnet_env.channels.Channel.et_prediction`, :meth:`~cnet_env.channels.Channel.tt_prediction`).
 
     Resolution (unless ``dt`` is given): TT on ``tdma`` uses ``dt = τ/m`` with ρ ≈ m/k (the smallest k with
     m/k within ``tdma_load_rtol`` of ρ, else the best fraction with k <= 100; ``rho_design`` = m/k) and slot
@@ -222,7 +348,7 @@ def build_point(
     inter-event time (``steps_per_event``, default :func:`default_steps_per_event`).
 
     :param policy: one of :data:`POLICY_NAMES`
-    :param mac: one of :data:`cnet_env.config.MAC_NAMES`
+    :param mac: a registered channel (:data:`cnet_env.config.MAC_NAMES`, :func:`cnet_env.channels.register_channel`)
     :param n_agents: N >= 2
     :param rho: nominal network load > 0 (<= 1 for TT on TDMA)
     :param tau: transmission time τ > 0
@@ -253,180 +379,20 @@ def build_point(
         raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
     if steps_per_event is not None and (not isinstance(steps_per_event, int) or steps_per_event < 1):
         raise ValueError(f"steps_per_event must be an integer >= 1, got {steps_per_event!r}")
-
-    p_pa = float(theory.aloha_loss_prob(rho, n_agents))
-    independent = channel.loss_model == "independent"
-    if independent:
-        if loss_prob is None and p_pa >= 1.0:
+    if channel.uses_loss_prob and loss_prob is None:
+        p_pa = float(theory.aloha_loss_prob(rho, n_agents))
+        if p_pa >= 1.0:
             raise ValueError(
                 f"rho={rho!r} is too high for {mac} with N={n_agents}: the default loss_prob, Lemma 3's p_PA(rho), "
                 "is 1 to double precision (every packet lost, the cost infinite); choose a smaller rho or pass "
                 "loss_prob")
-        p = p_pa if loss_prob is None else float(loss_prob)
+        p = p_pa
     else:
-        p = 0.0 if loss_prob is None else float(loss_prob)  # only stored in the config, unused elsewhere
-    channel_loss = p if independent else 0.0
-
-    if policy == "tt" and channel.scheduled:
-        if rho > 1.0:
-            raise ValueError(f"rho must be in (0, 1] for TT on {mac} (a slot holds one packet), got {rho!r}")
-        if dt is None:
-            dt, slot, rho_design = _tdma_grid(rho, tau, tdma_load_rtol)
-        else:
-            from cnet_env.policies import tdma_slot_for_load
-
-            slot = tdma_slot_for_load(rho, tau, dt)
-            rho_design = tau / slot
-        config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=dt, slot=slot, loss_prob=p)
-        return Point(
-            policy_name="tt",
-            config=config,
-            make_policy=TimeTriggered,
-            rho=rho,
-            rho_design=rho_design,
-            params={"slot": config.slot, "period": config.slot},
-            theory=float(theory.tt_tdma_cost(rho_design)),
-            theory_name="Theorem 3",
-            theory_exact=float(theory.tt_tdma_cost(rho_design)),
-            p_theory=0.0,
-            mean_interevent_design=config.slot,
-        )
-
-    if dt is None:
-        m_target = default_steps_per_event(n_agents) if steps_per_event is None else steps_per_event
-        q = max(1, round(rho * m_target)) if grid else 4 * max(1, round(rho * m_target / 4))
-        dt = tau / q
-    if tau / (rho * dt) > MAX_STEPS_PER_EVENT:
-        raise ValueError(
-            f"rho={rho!r} gives about {tau / (rho * dt):.3g} decision steps of dt={dt!r} between events, more than "
-            f"MAX_STEPS_PER_EVENT={MAX_STEPS_PER_EVENT:g}: no run fits; choose a larger rho (or a larger dt)"
-        )
-    config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=dt, loss_prob=p)
-
-    if policy == "tt":
-        period_steps = max(1, round(tt_period_for_load(rho, tau) / dt))
-        period = period_steps * dt
-        rho_design = tau / period
-        # Theorem 2: periodic sends that never overlap, on a channel that sends them when asked
-        exact = channel.admits_immediately and period_steps >= config.tau_steps
-        return Point(
-            grid=grid,
-            policy_name="tt",
-            config=config,
-            make_policy=lambda: TimeTriggered(period),
-            rho=rho,
-            rho_design=rho_design,
-            params={"period": period},
-            theory=float(theory.tt_cost_normalized(rho_design, channel_loss)) if exact else None,
-            theory_name="Theorem 2" if exact else None,
-            p_theory=channel_loss if exact else None,
-            mean_interevent_design=period,
-        )
-
-    if policy == "random":
-        rate = random_rate_for_load(rho, n_agents, tau)
-        return Point(
-            grid=grid,
-            policy_name="random",
-            config=config,
-            make_policy=lambda: RandomTrigger(rate),
-            rho=rho,
-            rho_design=rho,
-            params={"rate": rate},
-            theory=None,
-            theory_name=None,
-            p_theory=None,
-            mean_interevent_design=1.0 / (rate * n_agents),
-        )
-
-    # event-triggered (with or without carrier sense)
-    if not grid:
-        # the paper's system: Δ for E[T_ET] = τ/ρ; evaluated in the limit dt → 0
-        delta = et_delta_for_load(rho, n_agents, tau)
-        mean_d, rho_design = tau / rho, rho
-    else:
-        delta = et_delta_for_load(rho, n_agents, tau, dt if bridge_correction else None)
-        if bridge_correction:
-            mean_d, _ = et_discrete_moments(n_agents, delta, dt)
-            rho_design = tau / mean_d
-        else:
-            mean_d, rho_design = None, rho  # the plain check's delay is not modelled exactly
-    # The tie-break (one sender when several trigger in one step) stands in for the continuous-time side channel,
-    # where the first crossing's start restarts everyone else's e at once; that holds only where a trigger starts
-    # at once. Where requests wait (slotted ALOHA, TDMA, CSMA's deferrals) simultaneous triggers are real.
-    one_sender = channel.admits_immediately
-    params: dict[str, Any] = {"delta": delta, "bridge_correction": bridge_correction,
-                              "one_sender_per_step": one_sender}
-    if policy == "et_cs":
-        params["backoff"] = tau if backoff is None else backoff
-
-        def make() -> BatchedPolicy:
-            return EventTriggeredCarrierSense(delta, backoff=params["backoff"], bridge_correction=bridge_correction,
-                                              one_sender_per_step=one_sender)
-
-        return Point(
-            grid=grid,
-            policy_name="et_cs",
-            config=config,
-            make_policy=make,
-            rho=rho,
-            rho_design=rho_design,
-            params=params,
-            theory=None,
-            theory_name=None,
-            p_theory=None,
-            mean_interevent_design=mean_d,
-        )
-
-    theory_value: float | None = None
-    theory_name: str | None = None
-    p_theory: float | None = None
-    theory_discrete: float | None = None
-    theory_exact: float | None = None
-    p_discrete: float | None = None
-    # the paper's formula for ET follows from how the channel loses packets
-    if channel.loss_model == "overlap":
-        theory_value, theory_name = float(theory.et_aloha_cost(rho_design, n_agents)), "Theorem 4"
-        theory_exact = float(theory.et_aloha_cost_exact(rho_design, n_agents))
-        p_theory = float(theory.aloha_loss_prob(rho_design, n_agents))
-        if bridge_correction:
-            p_discrete = et_discrete_aloha_loss_prob(n_agents, delta, dt, config.tau_steps)
-            theory_discrete = et_discrete_cost_normalized(n_agents, delta, dt, tau, p_discrete)
-    elif channel.loss_model in ("independent", "none"):
-        theory_value = float(theory.et_cost_normalized(rho_design, n_agents, channel_loss))
-        theory_name = "Theorem 4 structure (Lemma 2, given p)"
-        theory_exact = theory_value
-        p_theory = p_pa if independent else None
-        if bridge_correction:
-            p_discrete = channel_loss
-            theory_discrete = et_discrete_cost_normalized(n_agents, delta, dt, tau, channel_loss)
-    elif channel.loss_model == "same_slot" and config.tau_steps >= 1:
-        # slots of τ: the analogues of Lemma 3 and Theorem 4 (docs/theory-notes.md), at the load of the continuous
-        # trigger with this Δ (a request waits for the boundary, so the grid does not move the starts)
-        rho_c = tau / theory.et_interevent_mean(n_agents, delta)
-        theory_value = float(theory.et_slotted_aloha_cost(rho_c, n_agents))
-        theory_name = "Theorem 4 analogue on slotted ALOHA (the paper's method)"
-        p_theory = float(theory.slotted_aloha_loss_prob(rho_c, n_agents))
-        # without Lemma 2's independence of a loss and its own gap's noise: exact for the model, at every dt
-        theory_discrete = float(theory.et_slotted_aloha_cost_exact(rho_c, n_agents))
-        theory_exact = theory_discrete
-        p_discrete = float(theory.slotted_aloha_packet_loss_prob(rho_c, n_agents))
-    return Point(
-        grid=grid,
-        policy_name="et",
-        config=config,
-        make_policy=lambda: EventTriggered(delta, bridge_correction=bridge_correction, one_sender_per_step=one_sender),
-        rho=rho,
-        rho_design=rho_design,
-        params=params,
-        theory=theory_value,
-        theory_name=theory_name,
-        p_theory=p_theory,
-        theory_discrete=theory_discrete,
-        theory_exact=theory_exact,
-        p_discrete=p_discrete,
-        mean_interevent_design=mean_d,
-    )
+        p = 0.0 if loss_prob is None else float(loss_prob)  # elsewhere only stored in the config, unused
+    request = _Request(policy=policy, mac=channel.name, channel=channel, n_agents=n_agents, rho=rho, tau=tau, dt=dt,
+                       loss_prob=p, steps_per_event=steps_per_event, bridge_correction=bridge_correction,
+                       backoff=backoff, tdma_load_rtol=tdma_load_rtol, grid=grid)
+    return _POINT_BUILDERS[policy](request)
 
 
 def default_n_copies(n_agents: int) -> int:
@@ -457,16 +423,16 @@ def warmup_loss_prob(point: Point) -> float | None:
     :return: p in [0, 1], or ``None``
     """
     config = point.config
-    loss_model = channel_class(config.mac).loss_model
-    if loss_model == "independent":
-        return float(config.loss_prob)
-    if loss_model == "none":
-        return 0.0
+    channel = channel_class(config.mac)
+    if not channel.collides:  # the channel's own coins are the only losses, whatever the rule
+        return channel.independent_loss(config.loss_prob)
     if point.p_discrete is not None:
         return float(point.p_discrete)
-    if point.policy_name == "random" and loss_model == "overlap":
-        a = float(point.params["rate"]) * config.dt
-        return -math.expm1(((2 * config.tau_steps - 1) * config.n_agents - 1) * math.log1p(-a)) if a < 1 else 1.0
+    if point.policy_name == "random":
+        p = channel.independent_sending_loss_prob(float(point.params["rate"]) * config.dt, config.n_agents,
+                                                  config.tau_steps)
+        if p is not None:
+            return p
     if point.policy_name in ("tt", "et"):
         return point.p_theory
     return None
@@ -521,6 +487,7 @@ def run_point(
     :return: the record: the point's parameters and theory, the evaluation result, the run's size
     """
     config = point.config
+    channel = channel_class(config.mac)
     n = config.n_agents
     n_copies = default_n_copies(n) if n_copies is None else n_copies
     _, chunk = run_schedule(point)
@@ -580,8 +547,8 @@ def run_point(
         "tau": config.tau,
         "dt": config.dt,
         "tau_steps": config.tau_steps,
-        "slot": config.slot if channel_class(config.mac).scheduled else None,
-        "loss_prob": config.loss_prob if channel_class(config.mac).loss_model == "independent" else None,
+        "slot": config.slot if channel.scheduled else None,
+        "loss_prob": config.loss_prob if channel.uses_loss_prob else None,
         "delta": point.params.get("delta"),
         "period": point.params.get("period"),
         "rate": point.params.get("rate"),

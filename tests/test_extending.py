@@ -4,18 +4,24 @@ The page's first Python block (a channel class and the registry line) is execute
 ``cnet_env.channels``; the registry and the list of channel names are then patched the way the edit would change
 them, and the new channel runs through PettingZoo's API test and a seeded episode. So the page cannot drift from
 the interface it documents.
+
+Its "from a file of one's own" example, ``docs/examples/p_persistent_csma.py``, is executed as a user would
+(``runpy``) and checked against the package's ``csma``.
 """
 
 from __future__ import annotations
 
 import re
+import runpy
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import cnet_env
-from cnet_env import channels, config
+from cnet_env import channels, config, continuous
+from cnet_env.config import ConsensusConfig
 
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 
@@ -50,3 +56,126 @@ def test_the_documented_channel_plugs_in(monkeypatch: pytest.MonkeyPatch) -> Non
     # half the requests are dropped, as the example's admit() says
     assert totals["starts"] + totals["refusals"] == totals["attempts"] > 100
     assert 0.35 < totals["starts"] / totals["attempts"] < 0.65
+
+
+# ------------------------------------------------------------------------------------------- a channel from outside
+EXAMPLE = PAGE.parent / "examples" / "p_persistent_csma.py"
+
+
+@pytest.fixture
+def registry() -> Iterator[None]:
+    """Whatever a test registers is gone afterwards (the registry is per process, shared by every test)."""
+    before = dict(channels.CHANNELS)
+    yield
+    channels.CHANNELS.clear()
+    channels.CHANNELS.update(before)
+
+
+def _run(mac: str, backoff: float | None = None, p_request: float = 0.08, steps: int = 1500,
+         seed: int = 3) -> dict[str, np.ndarray]:
+    """One seeded batched run with a fixed request stream: every step's discrete outcomes, stacked."""
+    from cnet_env.core import ConsensusCore
+
+    config = ConsensusConfig(n_agents=5, mac=mac, tau=0.04, dt=0.01, backoff=backoff)
+    core = ConsensusCore(config, n_copies=32)
+    obs = [core.reset(seed=seed)]
+    requests = np.random.default_rng(11)
+    keys = ("cost", "starts", "deferrals", "losses", "collisions", "deliveries", "started", "delivered")
+    out: dict[str, list[np.ndarray]] = {key: [] for key in keys}
+    for _ in range(steps):
+        result = core.step(requests.random((32, 5)) < p_request)
+        for key in keys:
+            out[key].append(np.asarray(getattr(result, key)).copy())
+        obs.append(core.observe())
+    stacked = {key: np.stack(values) for key, values in out.items()}
+    stacked["obs"] = np.stack(obs)
+    return stacked
+
+
+def test_the_p_persistent_csma_example_runs_from_its_own_file(registry: None) -> None:
+    """docs/examples/p_persistent_csma.py, executed as a user's file: registered from outside, it works in
+    ConsensusConfig, PettingZoo's API test and evaluate; with p = 1 it is the package's csma with a one-step
+    backoff, step for step at the same seed; with p < 1 requests sensed idle are deferred, and fewer packets collide."""
+    from pettingzoo.test import parallel_api_test
+
+    from cnet_env.evaluation import evaluate
+    from cnet_env.policies import EventTriggered
+
+    excerpt = re.search(r"```python\n# docs/examples/p_persistent_csma\.py \(excerpt\)\n(.*?)```", PAGE.read_text(),
+                        re.S)
+    assert excerpt is not None, "docs/extending.md lost the example's excerpt"
+    assert excerpt.group(1) in EXAMPLE.read_text(), "the excerpt in docs/extending.md is not the file's own text"
+    namespace = runpy.run_path(str(EXAMPLE))
+    assert channels.channel_class("p_csma") is namespace["PPersistentCsmaChannel"]
+    assert channels.channel_class("p_csma").persistence == 0.5
+    make = namespace["p_persistent_csma"]
+    one, low = make(1.0), make(0.25)
+    assert make(1.0) is one and one.name in channels.CHANNELS and low.persistence == 0.25
+    assert "p_csma" not in config.MAC_NAMES  # the package's own names are unchanged
+
+    # p = 1: the package's csma with backoff = dt (a deferred request senses again at the next step)
+    persistent, csma = _run(one.name), _run("csma", backoff=0.01)
+    assert persistent["deferrals"].sum() > 100 and persistent["collisions"].sum() > 10
+    for key, values in csma.items():
+        np.testing.assert_array_equal(persistent[key], values, err_msg=key)
+    # ... and not the package's csma with its default window (a random backoff of 1…4 steps)
+    assert not np.array_equal(persistent["started"], _run("csma")["started"])
+
+    # p < 1: a request sensed idle waits with probability 1 − p, so more deferrals, fewer starts, fewer collisions
+    spread = _run(low.name)
+    assert spread["deferrals"].sum() > 2 * persistent["deferrals"].sum()
+    assert spread["starts"].sum() < persistent["starts"].sum()
+    collided = {name: run["collisions"].sum() / run["starts"].sum() for name, run in (("1", persistent),
+                                                                                        ("low", spread))}
+    assert collided["low"] < 0.75 * collided["1"], collided
+
+    # the faces: PettingZoo's API test, and the one evaluation of every policy
+    parallel_api_test(cnet_env.parallel_env(mac=low.name, n_agents=3, tau=0.03, dt=0.01, max_cycles=200),
+                      num_cycles=200)
+    result = evaluate(EventTriggered(0.2), ConsensusConfig(n_agents=3, mac=low.name, tau=0.03, dt=0.01), grid=True,
+                      n_copies=16, max_steps=3000, target_rel_stderr=0.5, seed=0)
+    assert result.normalized_cost > 0 and result.load > 0 and result.collision_rate >= 0
+    assert not continuous.supports(EventTriggered(0.2), ConsensusConfig(n_agents=3, mac=low.name, tau=0.03,
+                                                                        dt=0.01))
+    with pytest.raises(ValueError, match="persistence must be a probability in"):
+        make(0.0)
+    with pytest.raises(ValueError, match="persistence must be a probability in"):
+        make(1.5)
+
+
+def test_register_channel_checks_what_it_is_given(registry: None) -> None:
+    class Nameless(channels.CsmaChannel):  # inherits "csma"
+        pass
+
+    class Mine(channels.AlohaChannel):
+        name = "mine"
+
+    class Other(channels.AlohaChannel):
+        name = "mine"
+
+    with pytest.raises(TypeError, match="cls must be a subclass of cnet_env.channels.Channel"):
+        channels.register_channel(dict)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="cls.name must be a non-empty string.*inherits name='csma'"):
+        channels.register_channel(Nameless)
+    assert channels.register_channel(Mine) is Mine and channels.register_channel(Mine) is Mine
+    with pytest.raises(ValueError, match="cls.name='mine' is already registered.*replace=True"):
+        channels.register_channel(Other)
+    assert channels.register_channel(Other, replace=True) is Other
+    assert ConsensusConfig(mac="mine").mac == "mine"
+
+    class Aloha(channels.AlohaChannel):
+        name = "aloha"
+
+    with pytest.raises(ValueError, match="the package's own channel"):
+        channels.register_channel(Aloha, replace=True)
+    # the event form is not inherited: a subclass of ALOHA is not simulated event by event unless it says so
+    assert channels.AlohaChannel.has_event_form() and not Mine.has_event_form()
+    with pytest.raises(ValueError, match="mac must be one of"):
+        continuous.simulate(continuous.PoissonStarts(1.0), 2, 1.0, "mine", rng=np.random.default_rng(0))
+    assert channels.unregister_channel("mine") is Other
+    with pytest.raises(ValueError, match="mac must be one of"):
+        ConsensusConfig(mac="mine")
+    with pytest.raises(ValueError, match="one of the package's own channels"):
+        channels.unregister_channel("csma")
+    with pytest.raises(ValueError, match="name must be a registered channel"):
+        channels.unregister_channel("mine")
