@@ -19,7 +19,6 @@ for the table only. Cases that need an extra that is not installed (Ray) are lis
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
 import os
@@ -34,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from benchmarks.common import REPO_ROOT
+from cnet_env import cli
 
 #: every case's limits: what "ends" means for the issue's must-show (60 s, 2 GB)
 WALL_LIMIT_S = 60.0
@@ -275,16 +275,25 @@ def markdown(outcomes: Sequence[Outcome]) -> str:
     return "\n".join(rows)
 
 
+@dataclass
+class AttackArgs:
+    """Run every case, print one line per case, then the markdown table of docs/reliability.md."""
+
+    only: str | None = None
+    """Comma-separated groups to run (default: all): evaluate, models, ray, train."""
+    markdown: bool = False
+    """Print only the table."""
+    repo: str | None = None
+    """Run the commands in another checkout (e.g. a git worktree of an older commit: before/after)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.attack", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--only", help="comma-separated groups: " + ", ".join(sorted({c.group for c in CASES})))
-    parser.add_argument("--markdown", action="store_true", help="print only the table")
-    parser.add_argument("--repo", type=Path, default=None,
-                        help="run the commands in another checkout (e.g. a git worktree of an older commit: before/after)")
-    args = parser.parse_args(argv)
+    """Command-line entry point (``python -m benchmarks.attack``): 0 if every case is as accepted."""
+    args = cli.parse(AttackArgs, argv, prog="python -m benchmarks.attack", description=__doc__.split("\n\n")[0])
     if args.repo is not None:  # `python -m` puts the working folder first on sys.path: that checkout's code runs
         global REPO_ROOT, SHIPPED_MODEL
-        REPO_ROOT, SHIPPED_MODEL = args.repo.resolve(), args.repo.resolve() / "models" / SHIPPED_MODEL.name
+        repo = Path(args.repo).resolve()
+        REPO_ROOT, SHIPPED_MODEL = repo, repo / "models" / SHIPPED_MODEL.name
     groups = set(args.only.split(",")) if args.only else None
     outcomes = []
     for case in CASES:

@@ -12,12 +12,13 @@ Run alone with ``python -m benchmarks.graphs`` (add ``--quick`` for a smoke run,
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 
 from benchmarks.batched_core import config_workload
 from benchmarks.common import Figure, Section, Settings, Workload, compare, machine_info
+from cnet_env import cli
 from cnet_env.config import ConsensusConfig
 
 NAME = "graphs"
@@ -50,13 +51,21 @@ def run(settings: Settings) -> Section:
     return section
 
 
+@dataclass
+class GraphsArgs:
+    """Run the section alone and print its figures."""
+
+    quick: bool = False
+    """Tiny sizes and short repetitions (smoke run)."""
+    repeats: int | None = None
+    """Repetitions per measure (default 7)."""
+    json: str | None = None
+    """Write the section as JSON to this file."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the section alone and print its figures (``--quick``, ``--json PATH``)."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.graphs", description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="tiny sizes and short repetitions (smoke run)")
-    parser.add_argument("--repeats", type=int, default=None, help="repetitions per measure (default 7)")
-    parser.add_argument("--json", default=None, help="write the section as JSON to this file")
-    args = parser.parse_args(argv)
+    args = cli.parse(GraphsArgs, argv, prog="python -m benchmarks.graphs", description=__doc__.splitlines()[0])
     section = run(Settings.make(args.quick, args.repeats))
     print(TITLE)
     for figure in section.figures:

@@ -12,17 +12,37 @@ consecutive grids, then the limit itself simulated event by event (no grid) and 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
-from cnet_env import theory
+from cnet_env import cli, theory
 from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import RICHARDSON_1, RICHARDSON_2, evaluate
 from cnet_env.policies import EventTriggered, et_delta_for_load
+
+
+@dataclass
+class GridConvergenceArgs:
+    """ET's grid answers J(dt) at q steps per τ, their extrapolations to dt → 0 and the event-by-event answer."""
+
+    n_agents: int = 12
+    """Agents N."""
+    rho: float = 0.7
+    """Design load ρ (Δ for it in continuous time)."""
+    mac: str = "aloha"
+    """Channel."""
+    q: tuple[int, ...] = (8, 16, 32, 64, 128)
+    """Steps per τ, ascending."""
+    n_copies: int = 256
+    """Copies of each evaluation."""
+    rel_stderr: float = 0.001
+    """Target relative standard error of each evaluation."""
+    seed: int = 0
+    """Seed of the first evaluation (the i-th grid uses seed + i)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -31,15 +51,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: exit status
     """
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.grid_convergence", description=__doc__.split("\n")[0])
-    parser.add_argument("--n-agents", type=int, default=12)
-    parser.add_argument("--rho", type=float, default=0.7)
-    parser.add_argument("--mac", default="aloha")
-    parser.add_argument("--q", type=int, nargs="+", default=[8, 16, 32, 64, 128], help="steps per τ, ascending")
-    parser.add_argument("--n-copies", type=int, default=256)
-    parser.add_argument("--rel-stderr", type=float, default=0.001)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+    args = cli.parse(GridConvergenceArgs, argv, prog="python -m benchmarks.grid_convergence",
+                     description=__doc__.split("\n")[0])
+    if not args.q:
+        cli.error("python -m benchmarks.grid_convergence", "--q needs at least one number of steps per τ")
     delta = et_delta_for_load(args.rho, args.n_agents, 1.0)
     print(f"ET on {args.mac}, N={args.n_agents}, rho={args.rho:g}, tau=1, Delta={delta:.6g} (continuous design)")
     print(f"{'q':>5} {'J(dt)':>9} {'stderr':>8} {'load':>7} {'diff':>8} {'seconds':>8}")

@@ -14,16 +14,19 @@ channel's ``lose`` and the noise stream's ``draw``.
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import inspect
 import io
 import pstats
 from collections.abc import Callable, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+import tyro
 
 from benchmarks.batched_core import core_workload
 from benchmarks.common import calibrate
+from cnet_env import cli
 
 DEFAULT_SHAPES: tuple[tuple[int, int], ...] = ((4096, 12), (1, 12))
 
@@ -33,7 +36,7 @@ def parse_shape(text: str) -> tuple[int, int]:
     try:
         copies, agents = (int(part) for part in text.lower().split("x"))
     except ValueError as error:
-        raise argparse.ArgumentTypeError(f"shape must look like COPIESxAGENTS, e.g. 4096x12, got {text!r}") from error
+        raise ValueError(f"--shape must look like COPIESxAGENTS, e.g. 4096x12, got {text!r}") from error
     return copies, agents
 
 
@@ -94,15 +97,29 @@ def profile_lines(n_copies: int, n_agents: int, steps: int) -> str:
     return out.getvalue()
 
 
+@dataclass
+class ProfileArgs:
+    """Profile the batched core's step at some sizes."""
+
+    shape: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="COPIESxAGENTS")] = ()
+    """Copies × agents to profile, e.g. 4096x12 (repeatable; default 4096x12 and 1x12)."""
+    steps: int | None = None
+    """Steps to profile (default: about 1 s of work)."""
+    top: int = 25
+    """Functions to list."""
+    lines: bool = False
+    """Line-level timing (needs line_profiler)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.profile_core", description=__doc__.split("\n")[0])
-    parser.add_argument("--shape", type=parse_shape, action="append", help="COPIESxAGENTS (repeatable)")
-    parser.add_argument("--steps", type=int, default=None, help="steps to profile (default: about 1 s of work)")
-    parser.add_argument("--top", type=int, default=25, help="functions to list")
-    parser.add_argument("--lines", action="store_true", help="line-level timing (needs line_profiler)")
-    args = parser.parse_args(argv)
-    for n_copies, n_agents in args.shape or DEFAULT_SHAPES:
+    prog = "python -m benchmarks.profile_core"
+    args = cli.parse(ProfileArgs, argv, prog=prog, description=__doc__.split("\n")[0])
+    try:
+        shapes = [parse_shape(text) for text in args.shape] or list(DEFAULT_SHAPES)
+    except ValueError as error:
+        cli.error(prog, str(error))
+    for n_copies, n_agents in shapes:
         steps = args.steps or default_steps(n_copies, n_agents)
         print(profile_functions(n_copies, n_agents, steps, args.top))
         if args.lines:

@@ -14,14 +14,15 @@ Run ``python -m benchmarks.reliability`` (about a minute on 2 cores; ``--quick``
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from benchmarks.common import REPO_ROOT, Figure, Settings, Workload, compare, machine_info
+from cnet_env import cli
 from cnet_env.core import StepResult
 from cnet_env.pettingzoo_env import GROUP_INFO_KEYS
 from cnet_env.vec_env import ConsensusVecEnv
@@ -128,13 +129,22 @@ def write_doc(table: str) -> None:
     DOC_PATH.write_text(text[:start] + "\n" + table + "\n" + text[end:], encoding="utf-8")
 
 
+@dataclass
+class ReliabilityArgs:
+    """Measure, print the figures and the markdown table."""
+
+    quick: bool = False
+    """Tiny sizes: checks the script, the figures mean little."""
+    repeats: int | None = None
+    """Repetitions per workload (default 7)."""
+    write_doc: bool = False
+    """Replace the table in docs/reliability.md."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Measure, print the figures and the markdown table; with ``--write-doc`` also update the doc."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="tiny sizes: checks the script, figures mean little")
-    parser.add_argument("--repeats", type=int, default=None, help="repetitions per workload (default 7)")
-    parser.add_argument("--write-doc", action="store_true", help=f"replace the table in {DOC_PATH.name}")
-    args = parser.parse_args(argv)
+    args = cli.parse(ReliabilityArgs, argv, prog="python -m benchmarks.reliability",
+                     description=__doc__.splitlines()[0])
     settings = Settings.make(args.quick, args.repeats)
     rows = measure(settings)
     for _, _, steps, infos in rows:

@@ -45,7 +45,7 @@ class RecordingET(EventTriggered):
         self.steps_at = np.zeros((n_copies, self.cap), dtype=np.int64)
         self.packets = np.zeros((n_copies, self.cap), dtype=np.int64)
 
-    def act(self, obs):
+    def act(self, obs, state=None):
         self.calls += 1
         if self.calls > 2:  # obs of steps 0 and 1 count time from the episode start; no start can be there
             new = np.flatnonzero(np.abs(obs[:, 0, OBS_TIME_SINCE_START] - self.config.dt) < 0.25 * self.config.dt)
@@ -55,7 +55,7 @@ class RecordingET(EventTriggered):
                 self.steps_at[new, self.count[new]] = self.calls - 2  # start step = obs step - 1
                 self.packets[new, self.count[new]] = m
                 self.count[new] += 1
-        return super().act(obs)
+        return super().act(obs, state)
 
 
 def event_stats(pol, tau_steps, dt, tau):

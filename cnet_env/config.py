@@ -7,8 +7,6 @@ error that names the parameter and its allowed range.
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -16,6 +14,7 @@ import numpy as np
 
 from cnet_env.channels import CHANNELS
 from cnet_env.topology import COST_GRAPHS, GRAPH_FAMILIES, Edges, distance2_coloring, normalize_graph
+from cnet_env.validation import check_integer, check_real
 
 #: Channel models (medium access control protocols) understood by the simulator: the names of the channel
 #: registry :data:`cnet_env.channels.CHANNELS`, in its order.
@@ -38,19 +37,9 @@ WHOLE_STEPS_MAX_DEVIATION = 0.25
 MAX_STEPS = 10**6
 
 
-def _check_real(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return value
-
-
-def _check_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    return int(value)
+def _real(name: str, value: Any, **limits: Any) -> Any:
+    """:func:`cnet_env.validation.check_real` in the wording of this module's messages (``tau must be > 0``)."""
+    return check_real(name, value, wording="bounds", **limits)
 
 
 def whole_steps(name: str, duration: float, dt: float) -> int:
@@ -142,29 +131,21 @@ class ConsensusConfig:
     """Slots per TDMA frame: N (round robin) or the number of colours (``tdma_reuse``)."""
 
     def __post_init__(self) -> None:
-        n = _check_int("n_agents", self.n_agents)
-        if n < 2:
-            raise ValueError(f"n_agents must be an integer >= 2, got {n}")
+        n = check_integer("n_agents", self.n_agents, low=2)
         if not isinstance(self.mac, str) or self.mac not in MAC_NAMES:
             raise ValueError(f"mac must be one of {MAC_NAMES}, got {self.mac!r}")
-        dt = _check_real("dt", self.dt)
-        if dt <= 0:
-            raise ValueError(f"dt must be > 0, got {dt!r}")
-        tau = _check_real("tau", self.tau)
-        if tau <= 0:
-            raise ValueError(f"tau must be > 0, got {tau!r}")
+        dt = _real("dt", self.dt, low=0.0, low_open=True)
+        tau = _real("tau", self.tau, low=0.0, low_open=True)
         tau_steps = whole_steps("tau", tau, dt)
         if self.slot is None:
             slot, slot_steps = tau, tau_steps
         else:
-            slot = _check_real("slot", self.slot)
+            slot = _real("slot", self.slot)  # its range: whole_steps below
             slot_steps = whole_steps("slot", slot, dt)
             if slot_steps < tau_steps:
                 raise ValueError(f"slot must be >= tau={tau!r} (TDMA slot holds one packet), got slot={slot!r}")
         graph, graph_shape, radius, graph_seed, edges = self._check_graph(n)
-        mixing = _check_real("mixing", self.mixing)
-        if not 0.0 < mixing <= 1.0:
-            raise ValueError(f"mixing must be in (0, 1], got {mixing!r}")
+        mixing = _real("mixing", self.mixing, low=0.0, high=1.0, low_open=True)
         if not isinstance(self.cost_graph, str) or self.cost_graph not in COST_GRAPHS:
             raise ValueError(f"cost_graph must be one of {COST_GRAPHS}, got {self.cost_graph!r}")
         if not isinstance(self.tdma_reuse, (bool, np.bool_)):
@@ -191,17 +172,11 @@ class ConsensusConfig:
                 "shorter slot or fewer agents"
             )
         # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
-        backoff = None if self.backoff is None else _check_real("backoff", self.backoff)
+        backoff = _real("backoff", self.backoff, optional=True)  # its range: whole_steps
         backoff_steps = tau_steps if backoff is None else whole_steps("backoff", backoff, dt)
-        loss_prob = _check_real("loss_prob", self.loss_prob)
-        if not 0.0 <= loss_prob < 1.0:
-            raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
-        comm_cost = _check_real("comm_cost", self.comm_cost)
-        if comm_cost < 0:
-            raise ValueError(f"comm_cost must be >= 0, got {comm_cost!r}")
-        max_cycles = _check_int("max_cycles", self.max_cycles)
-        if max_cycles < 1:
-            raise ValueError(f"max_cycles must be an integer >= 1, got {max_cycles}")
+        loss_prob = _real("loss_prob", self.loss_prob, low=0.0, high=1.0, high_open=True)
+        comm_cost = _real("comm_cost", self.comm_cost, low=0.0)
+        max_cycles = check_integer("max_cycles", self.max_cycles, low=1)
         if self.render_mode is not None and self.render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {self.render_mode!r}")
         for name, value in (
@@ -243,7 +218,7 @@ class ConsensusConfig:
             if (isinstance(graph_shape, (str, bytes)) or not hasattr(graph_shape, "__len__")
                     or len(graph_shape) != 2):
                 raise TypeError(f"graph_shape must be a pair (rows, cols) of integers, got {graph_shape!r}")
-            rows, cols = (_check_int("graph_shape", v) for v in graph_shape)
+            rows, cols = (check_integer("graph_shape", v, low=1) for v in graph_shape)
             if rows < 1 or cols < 1 or rows * cols != n:
                 raise ValueError(f"graph_shape must be (rows, cols) >= 1 with rows·cols = n_agents={n}, got "
                                  f"{graph_shape!r}")
@@ -253,12 +228,8 @@ class ConsensusConfig:
             if family != "random_geometric":
                 raise ValueError(f"radius is used only with graph='random_geometric', got radius={radius!r} with "
                                  f"graph={family or type(graph).__name__!r}")
-            radius = _check_real("radius", radius)
-            if radius <= 0:
-                raise ValueError(f"radius must be > 0, got {radius!r}")
-        graph_seed = _check_int("graph_seed", self.graph_seed)
-        if graph_seed < 0:
-            raise ValueError(f"graph_seed must be a non-negative integer, got {graph_seed}")
+            radius = _real("radius", radius, low=0.0, low_open=True)
+        graph_seed = check_integer("graph_seed", self.graph_seed, low=0)
         name, edges = normalize_graph(graph, n, graph_shape, radius, graph_seed)
         if name == "complete":  # a graph holding every pair is the complete graph, whatever its form
             graph_shape = radius = None

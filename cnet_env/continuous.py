@@ -275,12 +275,13 @@ class PoissonStarts:
 
 
 def gap_law_of(policy: object) -> GapLaw | None:
-    """The policy's :class:`GapLaw` if its own class declares ``time_model = "event"`` (never inherited: a subclass
-    that changes the decisions, such as carrier sense, must declare it again) and gives one."""
-    if type(policy).__dict__.get("time_model") != "event":
-        return None
-    make = getattr(policy, "continuous_gap_law", None)
-    return make() if callable(make) else None
+    """The policy's :class:`GapLaw` if its own class declares ``time_model = "event"`` (never inherited, see
+    :mod:`cnet_env.protocol`: a subclass that changes the decisions, such as carrier sense, must declare it again)
+    and gives one."""
+    from cnet_env.protocol import as_policy
+
+    policy = as_policy(policy)
+    return policy.continuous_gap_law() if policy.time_model == "event" else None
 
 
 def supports(policy: object, config: ConsensusConfig) -> bool:

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnet_env.core import ConsensusCore, StepResult
+from cnet_env.protocol import as_policy
 
 #: Estimators :func:`cnet_env.evaluation.evaluate` can use, plainest first.
 ESTIMATORS: tuple[str, ...] = ("plain", "symmetrized", "symmetrized+controls")
@@ -85,10 +86,11 @@ PLAIN_CONTRACT = EstimatorContract()
 def contract_of(policy: object) -> EstimatorContract:
     """The :class:`EstimatorContract` declared by the policy's own class (``estimator_contract`` in its body).
 
-    Never inherited: a subclass that does not declare one gets :data:`PLAIN_CONTRACT`.
+    Never inherited (:class:`cnet_env.protocol.BatchedPolicy`): a subclass that does not declare one, and a
+    policy that declares none, get :data:`PLAIN_CONTRACT`.
     """
-    declared = type(policy).__dict__.get("estimator_contract")
-    return declared if isinstance(declared, EstimatorContract) else PLAIN_CONTRACT
+    declared = as_policy(policy).estimator_contract
+    return PLAIN_CONTRACT if declared is None else declared
 
 
 @dataclass

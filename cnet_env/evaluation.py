@@ -1,6 +1,9 @@
 """One evaluation loop for every policy (baselines and learned), on the batched core.
 
-A policy is anything with the :class:`BatchedPolicy` methods. :func:`evaluate` runs ``n_copies`` independent
+A policy is a :class:`~cnet_env.protocol.BatchedPolicy` (:mod:`cnet_env.protocol`: its methods, and the
+declarations read here: ``time_model``, ``estimator_contract``, ``observes_state``, ``continuous_gap_law``,
+``gap_survival``); an object with only ``reset`` and ``act(obs)`` is scored as a grid policy that declares
+nothing (:func:`~cnet_env.protocol.as_policy`). :func:`evaluate` runs ``n_copies`` independent
 copies side by side until the normalised cost's standard error (between copies) falls below a target, and
 reports the quantities of the paper's cost-versus-load plane, so baseline and learned numbers come out of the
 same code and are comparable to the digit. Its warm-up and the length of its blocks come from one rule,
@@ -16,7 +19,7 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -25,6 +28,7 @@ from cnet_env.channels import CHANNELS, channel_class
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import COUNTER_KEYS, ConsensusCore, StepResult
 from cnet_env.estimators import ESTIMATORS, CostEstimator, SymmetrizedRecorder, contract_of
+from cnet_env.protocol import BatchedPolicy, as_policy, policy_name
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.topology import CompleteGraph, make_topology
 
@@ -242,30 +246,12 @@ class _DriftCheck:
         return drift_statistic(first, second)
 
 
-@runtime_checkable
-class BatchedPolicy(Protocol):
-    """A triggering policy acting on all copies × agents at once.
-
-    Optional attributes let :func:`evaluate` average the run with less variance (:mod:`cnet_env.estimators`):
-    ``estimator_contract`` in the class body (:class:`cnet_env.estimators.EstimatorContract`, never inherited)
-    and ``gap_survival(config)`` (the exact law of the gap between starts). A policy without them, e.g. a
-    learned one, is averaged plainly.
-    """
-
-    def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
-        """Prepare for a new episode of ``n_copies`` copies of ``config`` (own randomness seeded by ``seed``)."""
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Map observations ``(R, N, OBS_DIM)`` float32 to actions ``(R, N)`` (bool or 0/1 ints)."""
-
-
 def _decider(policy: BatchedPolicy, core: ConsensusCore) -> Callable[[np.ndarray], np.ndarray]:
-    """``policy.act`` as :func:`evaluate` calls it: a policy with ``observes_state = True`` (a centralised
-    reference such as :class:`cnet_env.policies.CentralizedScheduler`, not a decentralised trigger) also gets
-    the true states ``x`` ``(R, N)`` of every copy: ``act(obs, x)``."""
-    if getattr(policy, "observes_state", False):
-        return lambda obs: policy.act(obs, core.x)
-    return policy.act
+    """``policy.act`` as :func:`evaluate` calls it: ``act(obs, state)`` with ``state`` the true states ``x``
+    ``(R, N)`` of every copy for a policy that declares ``observes_state`` (a centralised reference such as
+    :class:`cnet_env.policies.CentralizedScheduler`, not a decentralised trigger), ``None`` for any other."""
+    observes_state = policy.observes_state
+    return lambda obs: policy.act(obs, core.x if observes_state else None)
 
 
 @dataclass
@@ -371,7 +357,7 @@ def evaluate(
         ``progress``, ``variance_reduction``, ``schedule``, ...); ``target_rel_stderr`` is on the total error
     :return: the evaluation result
     """
-    _check_policy(policy)
+    policy = as_policy(policy)
     mode = "grid" if grid else continuous_mode(policy, config)
     if mode == "event":
         return _evaluate_event(policy, config, **kwargs)
@@ -382,23 +368,15 @@ def evaluate(
     return _evaluate_extrapolated(policy, config, **kwargs)
 
 
-def _check_policy(policy: object) -> None:
-    if not (callable(getattr(policy, "reset", None)) and callable(getattr(policy, "act", None))):
-        raise TypeError(
-            f"policy must be a BatchedPolicy with reset(config, n_copies, seed) and act(obs), got "
-            f"{type(policy).__name__} {policy!r}; to score a baseline by name, build it with "
-            "cnet_env.sweeps.build_point(name, mac, n_agents, rho) and run cnet_env.sweeps.run_point(point)"
-        )
-
-
-def continuous_mode(policy: object, config: ConsensusConfig) -> str:
+def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str:
     """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"``, ``"event"``
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
     extrapolated; ``"event"`` holds where :func:`cnet_env.continuous.supports` says so (declared in the policy's
     own class, with a gap law, on a channel of :data:`cnet_env.continuous.EVENT_CHANNELS` on the complete graph),
     and is extrapolated elsewhere."""
-    declared = getattr(policy, "time_model", None)
+    policy = as_policy(policy)
+    declared = policy.time_model
     if declared is None:
         return "grid"
     if declared == "event":
@@ -677,7 +655,7 @@ def evaluate_on_grid(
     :return: the evaluation result; its ``drift`` fields compare the two halves of the measured window
         (:func:`drift_statistic`), and a run found not stationary gets a warning
     """
-    _check_policy(policy)
+    policy = as_policy(policy)
     _check_run(config, n_copies, max_steps, target_rel_stderr)
     estimator = choose_estimator(policy, config, variance_reduction)
     quiet_limit = quiet_window(n_copies, max_steps)
@@ -693,9 +671,8 @@ def evaluate_on_grid(
     chunk_steps = min(default_chunk if chunk_steps is None else chunk_steps, max_steps)
     min_steps = chunk_steps if min_steps is None else min(min_steps, max_steps)
 
-    law = getattr(policy, "gap_survival", None)
     averager = CostEstimator(core, estimator, cost_normalization(config),
-                             law(config) if callable(law) and estimator == "symmetrized+controls" else None)
+                             policy.gap_survival(config) if estimator == "symmetrized+controls" else None)
     bar = _ProgressBar(progress, max_steps, warmup_steps)
     act = _decider(policy, core)
 
@@ -829,7 +806,7 @@ def _drift_message(checked: Drift, mean: float, steps: int) -> str:
     )
 
 
-def choose_estimator(policy: object, config: ConsensusConfig, variance_reduction: str = "auto") -> str:
+def choose_estimator(policy: BatchedPolicy | Any, config: ConsensusConfig, variance_reduction: str = "auto") -> str:
     """The estimator :func:`evaluate` uses for ``policy`` on ``config`` (see its ``variance_reduction``).
 
     :raises ValueError: for an unknown name, or an estimator the policy, channel or graph does not allow
@@ -853,10 +830,10 @@ def choose_estimator(policy: object, config: ConsensusConfig, variance_reduction
     if variance_reduction not in allowed:
         immediate = tuple(name for name, cls in CHANNELS.items() if cls.admits_immediately)
         why = (
-            f"{type(policy).__name__} declares no estimator_contract with noise_sign_invariant"
+            f"{policy_name(policy)} declares no estimator_contract with noise_sign_invariant"
             if not symmetric
             else "it needs a policy whose estimator_contract has renews_at_starts, on a channel that admits "
-            f"every request at once {immediate}, got {type(policy).__name__} on {config.mac!r}"
+            f"every request at once {immediate}, got {policy_name(policy)} on {config.mac!r}"
         )
         raise ValueError(f"variance_reduction={variance_reduction!r} is not valid here: {why}")
     return variance_reduction

@@ -2,9 +2,10 @@
 
 Every policy here speaks two protocols at once:
 
-* :class:`cnet_env.evaluation.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs)`` with
-  ``obs`` of shape ``(R, N, OBS_DIM)`` (copies × agents × observation entries) returning ``(R, N)`` bools;
-  this is what :func:`cnet_env.evaluation.evaluate` drives, vectorised over all copies and agents;
+* :class:`cnet_env.protocol.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs, state=None)``
+  with ``obs`` of shape ``(R, N, OBS_DIM)`` (copies × agents × observation entries) returning ``(R, N)``
+  bools; this is what :func:`cnet_env.evaluation.evaluate` drives, vectorised over all copies and agents, and
+  each class states there what the evaluation may assume (``time_model``, ``estimator_contract``, …);
 * Stable-Baselines3's ``predict(observation, state=None, episode_start=None, deterministic=True)``, with the
   observations of :class:`cnet_env.vec_env.ConsensusVecEnv`: ``(R·N, OBS_DIM)`` rows in sub-environment order
   ``copy·N + agent``; so ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works. Call
@@ -37,8 +38,10 @@ from cnet_env.continuous import PoissonStarts, ThresholdExit
 from cnet_env.config import ConsensusConfig, whole_steps
 from cnet_env.estimators import EstimatorContract
 from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
+from cnet_env.protocol import BatchedPolicy
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.topology import GraphTopology, make_topology
+from cnet_env.validation import check_real
 
 __all__ = [
     "BaselinePolicy",
@@ -63,13 +66,8 @@ _EXP_FLOOR = -40.0
 
 
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be a finite real number {bound}, got {value!r}")
-    return value
+    """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.validation.check_real`."""
+    return float(check_real(name, value, low=0.0, low_open=not allow_zero, wording="bounds"))  # type: ignore[arg-type]
 
 
 def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float, h: float) -> np.ndarray:
@@ -198,24 +196,15 @@ def random_rate_for_load(rho: float, n_agents: int, tau: float) -> float:
 # ---------------------------------------------------------------------------------------------------------------
 # the shared machinery: reset/act checks and SB3's predict
 # ---------------------------------------------------------------------------------------------------------------
-class BaselinePolicy:
+class BaselinePolicy(BatchedPolicy):
     """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
 
     Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy), and declare
-    in their own body what :func:`cnet_env.evaluation.evaluate` may assume when it averages them:
-    ``estimator_contract = EstimatorContract(...)`` (:mod:`cnet_env.estimators`). The declaration is never
-    inherited: a subclass that declares none is averaged plainly.
+    in their own body what :func:`cnet_env.evaluation.evaluate` may assume (:class:`cnet_env.protocol.BatchedPolicy`:
+    ``time_model``, ``estimator_contract = EstimatorContract(...)`` of :mod:`cnet_env.estimators`, ``stateful``,
+    ``observes_state``). ``time_model = "event"`` and the contract are never inherited: a subclass that declares
+    none is averaged plainly and extrapolated over grids.
     """
-
-    #: whether the rule keeps memory per copy (then ``predict`` needs whole copies, not single agent rows)
-    stateful: bool = False
-    #: what the rule means in continuous time (:func:`cnet_env.evaluation.evaluate`): ``"exact"``, its events
-    #: all fall on the decision grid (so the grid answer is the continuous one); ``"event"``, a renewing rule
-    #: with a ``continuous_gap_law()``, simulated event by event where :func:`cnet_env.continuous.supports`
-    #: allows (else extrapolated; read from the class's own body, never inherited);
-    #: ``"extrapolate"``, its parameters are times and its answer on a grid converges as dt → 0; ``None``,
-    #: defined on its grid only
-    time_model: str | None = None
 
     def __init__(self) -> None:
         self.config: ConsensusConfig | None = None
@@ -242,10 +231,11 @@ class BaselinePolicy:
         self._configure(config)
         self._reset_copies(np.ones(self.n_copies, dtype=bool))
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """Decide who transmits.
 
         :param obs: observations ``(R, N, OBS_DIM)`` of every copy and agent
+        :param state: the true states (given only to a rule that declares ``observes_state``; unused here)
         :return: ``(R, N)`` bool, True = transmit
         """
         self._require_reset()
@@ -420,6 +410,7 @@ class EventTriggered(BaselinePolicy):
         self.delta = _positive_real("delta", delta)
         self.bridge_correction = bool(bridge_correction)
         self.one_sender_per_step = bool(one_sender_per_step)
+        self._graph: GraphTopology | None = None  # set by reset on a general graph
 
     def continuous_gap_law(self) -> ThresholdExit:
         """The continuous-time law of the gaps between starts (:mod:`cnet_env.continuous`): the first exit of N
@@ -470,7 +461,7 @@ class EventTriggered(BaselinePolicy):
 
     def _one_sender(self, send: np.ndarray) -> np.ndarray:
         """The same-step tie-break: one per copy on the complete graph, per neighbourhood on a general graph."""
-        graph = getattr(self, "_graph", None)
+        graph = self._graph
         return self._one_per_copy(send) if graph is None else self._one_per_neighbourhood(send, graph)
 
     def _one_per_neighbourhood(self, send: np.ndarray, graph: GraphTopology) -> np.ndarray:
@@ -697,7 +688,7 @@ class CentralizedScheduler(BaselinePolicy):
     :param threshold: θ > 0 on xᵀLx
     """
 
-    #: evaluate() calls act(obs, x) with the true states (cnet_env.evaluation._decider)
+    #: evaluate() calls act(obs, x) with the true states (cnet_env.protocol.BatchedPolicy.observes_state)
     observes_state = True
     time_model = "extrapolate"  # a threshold on a continuous process, checked at step ends
 
@@ -713,7 +704,7 @@ class CentralizedScheduler(BaselinePolicy):
             raise ValueError(f"CentralizedScheduler needs a channel that starts a request at once, not "
                              f"mac={config.mac!r}")
 
-    def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:  # type: ignore[override]
+    def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """Decide who transmits.
 
         :param obs: observations ``(R, N, OBS_DIM)`` (only ``channel_busy`` is read)

@@ -29,7 +29,7 @@ import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -45,6 +45,7 @@ from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import OBS_DIM
 from cnet_env.evaluation import EvaluationResult, evaluate
+from cnet_env.protocol import BatchedPolicy
 from cnet_env.references import references_at_load
 from cnet_env.streams import SeedLike, seed_sequence
 from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
@@ -57,7 +58,7 @@ from training.checkpoints import (
     vec_normalize_path,
 )
 from training.critic import STATE_COLUMNS
-from training.train import TrainConfig, read_run_config
+from training.train_config import TrainConfig, read_run_config
 
 PROG = "python -m training.evaluate"
 #: A snapshot's calibrated decision offset (:func:`calibrate_decision`).
@@ -66,9 +67,14 @@ DECISION_FILE = "decision.json"
 N_AGENTS_WARN_FACTOR = 4
 
 
-class SB3BatchedPolicy:
-    """A trained SB3 policy as a :class:`~cnet_env.evaluation.BatchedPolicy` (parameter sharing: one network,
+class SB3BatchedPolicy(BatchedPolicy):
+    """A trained SB3 policy as a :class:`~cnet_env.protocol.BatchedPolicy` (parameter sharing: one network,
     applied to every agent's own observation).
+
+    It declares nothing (every default of the protocol): a learned policy is defined on the grid it was trained
+    on (``time_model`` ``None``: the answer is the grid system's), has no estimator contract (plain averaging)
+    and sees only each agent's own observation (``observes_state`` False). With ``frame_stack`` > 1 it keeps a
+    history per copy and agent (``stateful``).
 
     Observations go through what training put between the env and the network: the run's feature map
     (:func:`~cnet_env.vec_env.feature_map`), then VecNormalize's ``clip((obs − mean)/√(var + ε))`` with the statistics frozen at save
@@ -156,8 +162,14 @@ class SB3BatchedPolicy:
             out = policy.action_net(latent).numpy()
         return out.reshape(*np.shape(obs)[:-1], 2)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Actions ``(R, N)`` bool for observations ``(R, N, OBS_DIM)``."""
+    @property
+    def stateful(self) -> bool:  # type: ignore[override]
+        """Whether the policy keeps a frame history per copy and agent (``frame_stack`` > 1)."""
+        return self.frame_stack > 1
+
+    def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+        """Actions ``(R, N)`` bool for observations ``(R, N, OBS_DIM)`` (``state`` is never given: a learned trigger
+        acts on its own observation)."""
         logits = self.logits(obs)
         margin = logits[..., 1] - logits[..., 0]
         if self.deterministic:
@@ -166,9 +178,56 @@ class SB3BatchedPolicy:
         return self.rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
 
 
+class TrainedRun(Protocol):
+    """A trained run's snapshot as :func:`evaluate_loaded` and :func:`evaluate_run` score it, whichever trainer
+    wrote it: :class:`LoadedRun` (SB3, :mod:`training.train`) or :class:`training.rllib_scorer.LoadedRLlibRun`
+    (:mod:`training.rllib`). Every field of the record of :func:`evaluate_run` comes from here or from the
+    evaluation, so the two trainers' records have the same keys."""
+
+    #: ``"sb3"`` or ``"rllib"`` (the record's ``trainer``)
+    trainer: ClassVar[str]
+    #: torch threads for the evaluation (``None``: leave the caller's setting)
+    torch_threads: ClassVar[int | None]
+    #: the folder the policy came from
+    snapshot: Path
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The training system."""
+
+    @property
+    def features(self) -> str:
+        """The feature map the network was trained on."""
+
+    @property
+    def target_load(self) -> float | None:
+        """The load budget trained to (``None``: the price λ = ``comm_cost``)."""
+
+    @property
+    def decision_offset(self) -> float:
+        """The deterministic policy's threshold on the logit margin."""
+
+    @property
+    def num_timesteps(self) -> int:
+        """Agent-steps trained."""
+
+    @property
+    def iteration(self) -> int | None:
+        """Training iterations done (``None``: the trainer counts agent-steps only)."""
+
+    def check_size(self, n_agents: int, n_copies: int) -> None:
+        """Refuse an evaluation of ``n_agents`` × ``n_copies`` whose arrays cannot fit in memory (ValueError)."""
+
+    def policy(self, config: ConsensusConfig, deterministic: bool) -> BatchedPolicy:
+        """The trained policy, acting on ``config`` (its feature map built for it)."""
+
+
 @dataclasses.dataclass
 class LoadedRun:
-    """A trained run read back from disk."""
+    """A trained SB3 run read back from disk (a :class:`TrainedRun`)."""
+
+    trainer: ClassVar[str] = "sb3"
+    torch_threads: ClassVar[int | None] = None
 
     model: BaseAlgorithm
     vec_normalize: VecNormalize | None
@@ -201,6 +260,34 @@ class LoadedRun:
     def env_config(self) -> ConsensusConfig:
         """The training system."""
         return self.train_config.env
+
+    @property
+    def features(self) -> str:
+        """The feature map the network was trained on."""
+        return self.train_config.features
+
+    @property
+    def target_load(self) -> float | None:
+        """The load budget trained to (``None``: the price λ = ``comm_cost``)."""
+        return self.train_config.target_load
+
+    @property
+    def num_timesteps(self) -> int:
+        """Agent-steps trained (SB3's ``num_timesteps``)."""
+        return int(self.model.num_timesteps)
+
+    @property
+    def iteration(self) -> int | None:
+        """``None``: SB3 counts agent-steps, not iterations."""
+        return None
+
+    def check_size(self, n_agents: int, n_copies: int) -> None:
+        """:func:`check_evaluation_memory`."""
+        check_evaluation_memory(n_agents, n_copies, self)
+
+    def policy(self, config: ConsensusConfig, deterministic: bool) -> SB3BatchedPolicy:
+        """:meth:`SB3BatchedPolicy.from_run` for ``config``."""
+        return SB3BatchedPolicy.from_run(self, deterministic, config)
 
     def feature_map(self, config: ConsensusConfig | None = None) -> Callable[[np.ndarray], np.ndarray] | None:
         """The run's observation transform (:func:`~cnet_env.vec_env.feature_map`), built for ``config``
@@ -284,13 +371,23 @@ def check_evaluation_memory(n_agents: int, n_copies: int, run: LoadedRun) -> Non
     :param run: the loaded run (τ/dt, frame stack, network width)
     :raises ValueError: naming ``n_agents`` and ``n_copies`` if the estimate exceeds the available memory
     """
+    hidden = max((layer.out_features for layer in run.model.policy.modules() if isinstance(layer, torch.nn.Linear)),
+                 default=0)
+    check_memory(n_agents, n_copies, tau_steps=run.env_config.tau_steps, frame_stack=run.train_config.frame_stack,
+                 width=run.model.observation_space.shape[0], hidden=hidden)
+
+
+def check_memory(n_agents: int, n_copies: int, *, tau_steps: int, frame_stack: int, width: int, hidden: int) -> None:
+    """:func:`check_evaluation_memory` for any trained network: ``frame_stack`` frames of features, an input of
+    ``width`` columns, a largest layer of ``hidden`` units, on a system of τ/dt = ``tau_steps``.
+
+    :raises ValueError: naming ``n_agents`` and ``n_copies`` if the estimate exceeds the available memory
+    """
     available = _available_memory()
     if available is None:
         return
-    width = run.model.observation_space.shape[0]
-    hidden = max((getattr(layer, "out_features", 0) for layer in run.model.policy.modules()), default=0)
-    per_agent = (8 * (5 + OBS_DIM + 1) + 18 * run.env_config.tau_steps  # core state, noise, ring (flags, doubles)
-                 + 8 * OBS_DIM * run.train_config.frame_stack + 12 * width + 8 * hidden)  # policy
+    per_agent = (8 * (5 + OBS_DIM + 1) + 18 * tau_steps  # core state, noise, ring (flags, doubles)
+                 + 8 * OBS_DIM * frame_stack + 12 * width + 8 * hidden)  # policy
     needed = per_agent * n_copies * n_agents
     if needed > available:
         raise ValueError(f"n_agents {n_agents} × n_copies {n_copies} need at least {needed / 2**30:.3g} GiB "
@@ -313,12 +410,12 @@ def _available_memory() -> int | None:
         return None
 
 
-def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
+def evaluate_loaded(run: TrainedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
                     deterministic: bool = True, overrides: dict[str, Any] | None = None,
                     max_steps: int = 1_000_000, progress: Callable[[int], None] | None = None) -> EvaluationResult:
     """Evaluate a loaded run with :func:`cnet_env.evaluation.evaluate` (as the baselines are).
 
-    :param run: the loaded run
+    :param run: the loaded run (SB3's :class:`LoadedRun` or RLlib's, any :class:`TrainedRun`)
     :param n_copies: copies of the evaluation
     :param rel_stderr: target relative standard error of the normalised cost
     :param seed: the evaluation's seed
@@ -330,16 +427,22 @@ def evaluate_loaded(run: LoadedRun, *, n_copies: int = 128, rel_stderr: float = 
     :return: the evaluation result
     """
     # before the system is built: ConsensusConfig itself takes time and memory that grow with N
-    check_evaluation_memory(int((overrides or {}).get("n_agents", run.env_config.n_agents)), n_copies, run)
+    run.check_size(int((overrides or {}).get("n_agents", run.env_config.n_agents)), n_copies)
     config = dataclasses.replace(run.env_config, **(overrides or {}))
     trained_n = run.env_config.n_agents
     if config.n_agents > N_AGENTS_WARN_FACTOR * trained_n:
         warnings.warn(f"n_agents {config.n_agents} is {config.n_agents / trained_n:.3g} times the N = {trained_n} the "
                       "policy was trained at: it never saw a channel that busy, and its load and cost there say "
                       "little about it", UserWarning, stacklevel=2)
-    policy = SB3BatchedPolicy.from_run(run, deterministic, config)
-    return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr, max_steps=max_steps,
-                    progress=progress)
+    policy = run.policy(config, deterministic)
+    threads = torch.get_num_threads()
+    if run.torch_threads is not None:
+        torch.set_num_threads(run.torch_threads)
+    try:
+        return evaluate(policy, config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr,
+                        max_steps=max_steps, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64, rel_stderr: float = 0.01,
@@ -407,10 +510,28 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
             "evaluations": history}
 
 
-def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 128, rel_stderr: float = 0.005,
-                 seed: SeedLike = 0, deterministic: bool = True, overrides: dict[str, Any] | None = None,
-                 max_steps: int = 1_000_000, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Load and evaluate a run; return a JSON-ready record (the result, λ, the snapshot's progress).
+def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> TrainedRun:
+    """Load a run of either trainer: :func:`load_run` for :mod:`training.train`'s, and
+    :func:`training.rllib_scorer.load_rllib_run` for :mod:`training.rllib`'s (recognised by their ``config.json``;
+    RLlib must be installed).
+
+    :param run_dir: the run folder
+    :param which: ``final``, ``latest`` or a snapshot path
+    :return: the loaded run
+    """
+    if is_rllib_run(Path(run_dir)):
+        from training.rllib_scorer import load_rllib_run
+
+        return load_rllib_run(run_dir, which)
+    return load_run(run_dir, which)
+
+
+def evaluate_run(run_dir: str | os.PathLike[str], which: str = "final", *, n_copies: int = 128,
+                 rel_stderr: float = 0.005, seed: SeedLike = 0, deterministic: bool = True,
+                 overrides: dict[str, Any] | None = None, max_steps: int = 1_000_000,
+                 progress: Callable[[int], None] | None = None, run: TrainedRun | None = None) -> dict[str, Any]:
+    """Load and evaluate a run of either trainer; return a JSON-ready record (the result, λ, the snapshot's
+    progress), the same keys for both.
 
     :param run_dir: the run folder
     :param which: ``final``, ``latest`` or a snapshot path
@@ -421,21 +542,26 @@ def evaluate_run(run_dir: str | Path, which: str = "final", *, n_copies: int = 1
     :param overrides: config fields changed for the evaluation
     :param max_steps: cap on steps per copy
     :param progress: called with the steps done after each chunk
-    :return: ``{"comm_cost", "num_timesteps", "deterministic", "config", **EvaluationResult}``, non-finite
+    :param run: the run already loaded from ``run_dir`` and ``which`` (default: :func:`load_trained`)
+    :return: ``{"run_dir", "snapshot", "trainer", "comm_cost", "target_load", "decision_offset", "features",
+        "num_timesteps", "iteration", "deterministic", "config", "target_rel_stderr", "max_steps", "seed",
+        **EvaluationResult}`` (``num_timesteps``: agent-steps; ``iteration``: ``None`` for SB3), non-finite
         numbers (a loss rate without packets) as ``None``
     """
-    run = load_run(run_dir, which)
+    run = load_trained(run_dir, which) if run is None else run
     result = evaluate_loaded(run, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, deterministic=deterministic,
                              overrides=overrides, max_steps=max_steps, progress=progress)
     config = dataclasses.replace(run.env_config, **(overrides or {}))
     return cli.jsonable({
         "run_dir": str(run_dir),
         "snapshot": str(run.snapshot),
+        "trainer": run.trainer,
         "comm_cost": run.env_config.comm_cost,
-        "target_load": run.train_config.target_load,
+        "target_load": run.target_load,
         "decision_offset": run.decision_offset if deterministic else None,
-        "features": run.train_config.features,
-        "num_timesteps": int(run.model.num_timesteps),
+        "features": run.features,
+        "num_timesteps": run.num_timesteps,
+        "iteration": run.iteration,
         "deterministic": deterministic,
         "config": config_kwargs(config, exclude=tuple(HIDDEN_CONFIG_FIELDS)),
         "target_rel_stderr": rel_stderr,
@@ -533,7 +659,8 @@ class EvaluateArgs:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (``python -m training.evaluate RUN_DIR ...``): SB3 runs of :mod:`training.train`,
-    and runs of :mod:`training.rllib` (recognised by their ``config.json``) with RLlib's loader.
+    and runs of :mod:`training.rllib` (recognised by their ``config.json``) with RLlib's loader
+    (:func:`load_trained`).
 
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the record (see :func:`evaluate_run`)
@@ -562,11 +689,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     if args.torch_threads < 1:
         cli.error(prog, f"--torch-threads must be an integer >= 1, got {args.torch_threads}")
     torch.set_num_threads(args.torch_threads)
-    scorer = evaluate_run
     if is_rllib_run(args.run_dir):  # the same options and output; RLlib's module and statistics (no cluster)
-        from training import rllib
-
-        scorer = rllib.evaluate_run
         check_trust(Path(args.run_dir), [Path(args.run_dir)])  # RLlib's checkpoints are unpickled too
     elif rllib_only:
         cli.error(prog, f"{args.run_dir}: not a run of training.rllib (no config.json with an 'rllib' entry); "
@@ -576,7 +699,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         cli.error(prog, f"--n-agents must be an integer >= 2, got {args.n_agents}")
     try:
         with cli.EvaluationProgress(args.max_steps, "evaluate", disable=not args.progress) as bar:
-            record = scorer(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+            record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
                             seed=args.seed, deterministic=not args.stochastic, overrides=overrides or None,
                             max_steps=args.max_steps, progress=bar)
     except (FileNotFoundError, DamagedFileError) as exc:  # UntrustedModelError is one

@@ -1,64 +1,18 @@
 """The learner settings that the SB3 trainer (:mod:`training.train`) and the RLlib one (:mod:`training.rllib`)
-share: one declaration, so the two read the same flags the same way."""
+share: one declaration, so the two read the same flags the same way. Their range checks are
+:mod:`cnet_env.validation`'s (:func:`check_real`, :func:`check_integer`, re-exported here)."""
 
 from __future__ import annotations
 
-import math
 import numbers
 from dataclasses import dataclass
-from typing import Any
+
+from cnet_env.validation import check_integer, check_real
+
+__all__ = ["MAX_SEED", "LearnerSettings", "RunSettings", "check_integer", "check_real"]
 
 #: Largest seed both trainers accept: SB3 and RLlib seed numpy's legacy ``RandomState``, which takes 32 bits.
 MAX_SEED = 2**32 - 1
-
-
-def check_real(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False,
-               high_open: bool = False, optional: bool = False) -> float | None:
-    """Check that a config field is a finite real number in an interval (or ``None`` where that is allowed).
-
-    :param name: the field, named in the message
-    :param value: its value
-    :param low: the interval's lower end
-    :param high: its upper end
-    :param low_open: exclude ``low``
-    :param high_open: exclude ``high``
-    :param optional: ``None`` is allowed
-    :return: the value as a float (``None`` stays ``None``)
-    :raises TypeError: not a real number (a bool is not one)
-    :raises ValueError: not finite, or outside the interval, naming the field and the interval
-    """
-    if value is None and optional:
-        return None
-    left = "(" if low_open or low == -math.inf else "["
-    right = ")" if high_open or high == math.inf else "]"
-    interval = f"{left}{low:g}, {high:g}{right}"
-    allowed = f"a finite number in {interval}" + (" or None" if optional else "")
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be {allowed}, got {type(value).__name__} {value!r}")
-    number = float(value)
-    inside = ((number > low if low_open else number >= low) and (number < high if high_open else number <= high))
-    if not (math.isfinite(number) and inside):
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
-    return number
-
-
-def check_integer(name: str, value: Any, *, low: int, high: int | None = None) -> int:
-    """Check that a config field is an integer in ``[low, high]``.
-
-    :param name: the field, named in the message
-    :param value: its value
-    :param low: the smallest allowed value
-    :param high: the largest (``None``: no bound)
-    :return: the value as an int
-    :raises TypeError: not an integer (a bool or a float is not one)
-    :raises ValueError: outside the range, naming the field and the range
-    """
-    allowed = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be {allowed}, got {type(value).__name__} {value!r}")
-    if value < low or (high is not None and value > high):
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
-    return int(value)
 
 
 @dataclass
