@@ -31,6 +31,7 @@ from benchmarks import (
     pettingzoo_face,
     reproduction,
     scaling,
+    search,
     training,
     variance,
 )
@@ -39,7 +40,8 @@ from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {
     module.NAME: module
-    for module in (pettingzoo_face, batched_core, graphs, scaling, training, variance, continuous_time, reproduction)
+    for module in (pettingzoo_face, batched_core, graphs, scaling, training, search, variance, continuous_time,
+                   reproduction)
 }
 DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
 PROG = "python -m benchmarks"

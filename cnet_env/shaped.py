@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from cnet_env import theory
 from cnet_env.config import ConsensusConfig
 from cnet_env.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 from cnet_env.estimators import EstimatorContract
@@ -53,8 +54,9 @@ _EXP_FLOOR = -40.0
 def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float) -> np.ndarray:
     """Exit probability from (−Δ, Δ) of Brownian bridges from ``a`` to ``b`` over ``h``, Δ per element.
 
-    The four leading terms of the image series (:func:`cnet_env.policies.bridge_exit_prob_small_step`), which
-    are exact to 5e-16 for ``h <= Δ²/4.5``; the caller checks that bound.
+    The four leading terms of the image series (:func:`cnet_env.policies.bridge_exit_prob_small_step`), exact to
+    5e-16 where ``h <= Δ²/4.5``; elements with a smaller Δ get the whole series
+    (:func:`cnet_env.theory.bridge_exit_prob`).
     """
     m = -2.0 / h
     total = np.exp(np.clip(m * (delta - a) * (delta - b), _EXP_FLOOR, 0.0))
@@ -64,6 +66,9 @@ def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float)
     total -= np.exp(np.clip(m * 2.0 * delta * (2.0 * delta + diff), _EXP_FLOOR, 0.0))
     np.clip(total, 0.0, 1.0, out=total)
     total[(np.abs(a) >= delta) | (np.abs(b) >= delta)] = 1.0
+    narrow = delta * delta < 4.5 * h
+    if narrow.any():
+        total[narrow] = theory.bridge_exit_prob(a[narrow], b[narrow], delta[narrow], h)
     return total
 
 
@@ -80,7 +85,9 @@ class ShapedThreshold(EventTriggeredCarrierSense):
 
     stateful = True
     estimator_contract = EstimatorContract(noise_sign_invariant=True)  # |e_i|, clocks and flags only
-    time_model = "extrapolate"  # as ET-CS: deferrals and backoffs; its parameters are times
+    # a learned rule is scored on the decision grid it was searched on, as every learned trigger (and every
+    # reference beside it, cnet_env.references) is: evaluate() keeps the grid answer
+    time_model = None
 
     def __init__(
         self,
@@ -176,13 +183,6 @@ class ShapedThreshold(EventTriggeredCarrierSense):
         shape = (self.n_copies, self.n_agents)
         self._last_e = np.zeros(shape)
         self._uncorrected = np.zeros(shape)
-        # the bridge formula's four terms suffice for dt <= Δ²/4.5 (checked on the smallest threshold it can
-        # meet: the shape's minimum, the lost factor if negative)
-        smallest = float(np.exp(np.min(self._base + self._shape.min(axis=1, keepdims=True)
-                                       + np.minimum(self._lost, 0.0))))
-        if config.dt > smallest ** 2 / 4.5:
-            raise ValueError(f"dt = {config.dt} is too coarse for the smallest threshold {smallest:.4g} of this rule "
-                             "(dt must be <= Δ²/4.5)")
         self._rows_index = np.arange(self.n_copies)[:, None]
 
     def _reset_copies(self, copies: np.ndarray) -> None:

@@ -184,7 +184,7 @@ class TrainedRun(Protocol):
     (:mod:`training.rllib`). Every field of the record of :func:`evaluate_run` comes from here or from the
     evaluation, so the two trainers' records have the same keys."""
 
-    #: ``"sb3"`` or ``"rllib"`` (the record's ``trainer``)
+    #: ``"sb3"``, ``"search"`` or ``"rllib"`` (the record's ``trainer``)
     trainer: ClassVar[str]
     #: torch threads for the evaluation (``None``: leave the caller's setting)
     torch_threads: ClassVar[int | None]
@@ -511,7 +511,8 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
 
 
 def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> TrainedRun:
-    """Load a run of either trainer: :func:`load_run` for :mod:`training.train`'s, and
+    """Load a run of any trainer: :func:`load_run` for :mod:`training.train`'s SB3 runs,
+    :func:`training.search.load_search_run` for its searches (``--algo search``), and
     :func:`training.rllib_scorer.load_rllib_run` for :mod:`training.rllib`'s (recognised by their ``config.json``;
     RLlib must be installed).
 
@@ -523,6 +524,10 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
         from training.rllib_scorer import load_rllib_run
 
         return load_rllib_run(run_dir, which)
+    from training.search import is_search_run, load_search_run
+
+    if is_search_run(run_dir):
+        return load_search_run(run_dir, which)
     return load_run(run_dir, which)
 
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from cnet_env.validation import check_integer, check_real
 
-__all__ = ["MAX_SEED", "LearnerSettings", "RunSettings", "check_integer", "check_real"]
+__all__ = ["MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer", "check_real"]
 
 #: Largest seed both trainers accept: SB3 and RLlib seed numpy's legacy ``RandomState``, which takes 32 bits.
 MAX_SEED = 2**32 - 1
@@ -111,3 +111,35 @@ class RunSettings:
         if self.resume and self.overwrite:
             raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
                              "--overwrite deletes it")
+
+
+@dataclass
+class SearchSettings:
+    """The settings of ``--algo search`` (ignored by ppo and a2c)."""
+
+    generations: int = 40
+    """Search: CMA-ES generations (its budget; --total-timesteps is PPO's)."""
+    population: int = 16
+    """Search: candidates per generation (the search distribution's mean is always one of them)."""
+    copies_per_candidate: int = 32
+    """Search: copies of the system each candidate is scored on per generation."""
+    search_warmup_steps: int = 1000
+    """Search: steps per generation before the cost is measured (the start from x = 0 is forgotten)."""
+    search_measure_steps: int | None = None
+    """Search: steps per generation over which each candidate's J and load are measured (None: 3000·max(1, 0.5/L),
+    so that a low budget still sees enough starts: the load's noise, times the price of load, enters the score)."""
+    search_sigma: float = 0.15
+    """Search: CMA-ES's initial step size (the parameters are log-thresholds)."""
+    search_penalty: float = 5.0
+    """Search: weight of the pull towards the budget, penalty·(load − L)²/L."""
+
+    def check_search(self) -> None:
+        """Validate the fields (called by the config's ``__post_init__``)."""
+        check_integer("generations", self.generations, low=1)
+        check_integer("population", self.population, low=2)
+        check_integer("copies_per_candidate", self.copies_per_candidate, low=2)
+        check_integer("search_warmup_steps", self.search_warmup_steps, low=0)
+        if self.search_measure_steps is not None:
+            check_integer("search_measure_steps", self.search_measure_steps, low=1)
+        check_real("search_sigma", self.search_sigma, low=0.0, low_open=True)
+        check_real("search_penalty", self.search_penalty, low=0.0)

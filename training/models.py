@@ -53,11 +53,14 @@ SHIPPED_FILES: tuple[str, ...] = (
     "summary.json",
     "final/model.zip",
     "final/vecnormalize.json",
+    "final/trigger.json",
     "final/progress.json",
     "final/decision.json",
     "final/evaluation.json",
 )
 _REQUIRED = ("config.json", "final/model.zip", "final/progress.json")
+#: What a finished search (``training.train --algo search``) must have: its rule instead of a network.
+_REQUIRED_SEARCH = ("config.json", "final/trigger.json", "final/progress.json")
 #: The statistics file of runs of earlier versions (a pickle): export converts it to ``final/vecnormalize.json``,
 #: and an ``--overwrite`` may delete it from a trigger folder exported by an earlier version.
 _LEGACY_SHIPPED = ("final/vecnormalize.pkl",)
@@ -197,10 +200,10 @@ def load_trigger(name: str | Path, deterministic: bool = True):  # -> tuple[SB3B
     :return: ``(policy, config)``: the policy for :func:`cnet_env.evaluation.evaluate` and the system it was
         trained on
     """
-    from training.evaluate import SB3BatchedPolicy, load_run
+    from training.evaluate import load_trained
 
-    run = load_run(model_path(name), "final")
-    return SB3BatchedPolicy.from_run(run, deterministic), run.env_config
+    run = load_trained(model_path(name), "final")
+    return run.policy(run.env_config, deterministic), run.env_config
 
 
 def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_DIR, overwrite: bool = False) -> Path:
@@ -211,7 +214,7 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
     ``vecnormalize.pkl`` has it converted (which unpickles it: export only runs you trust). The files are copied
     into a temporary folder beside the target and renamed into place, so an interruption leaves no half trigger.
 
-    :param run_dir: a finished run of :mod:`training.train`
+    :param run_dir: a finished run of :mod:`training.train` (a network with its statistics, or a search's rule)
     :param name: the trigger's name: a plain folder name (letters, digits, ``._+-``, not starting with a dot)
     :param models_dir: where shipped triggers live
     :param overwrite: replace an existing trigger of that name; only a folder that holds an exported trigger and
@@ -228,10 +231,11 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ValueError(f"name must be a plain folder name inside {models_dir} (letters, digits and ._+-, not "
                          f"starting with a dot), got {name!r}")
-    missing = [f for f in _REQUIRED if not (source / f).is_file()]
+    search = (source / "final" / "trigger.json").is_file()
+    missing = [f for f in (_REQUIRED_SEARCH if search else _REQUIRED) if not (source / f).is_file()]
     stats = source / "final" / VEC_NORMALIZE_FILE
     legacy = source / _LEGACY_SHIPPED[0]
-    if not (stats.is_file() or legacy.is_file()):
+    if not search and not (stats.is_file() or legacy.is_file()):
         missing.append(f"final/{VEC_NORMALIZE_FILE} (or final/vecnormalize.pkl)")
     if missing:
         raise FileNotFoundError(f"{source} is not a finished run: {', '.join(missing)} missing")
@@ -245,7 +249,7 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
             if (source / relative).is_file():
                 (tmp / relative).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(source / relative, tmp / relative)
-        if not stats.is_file():
+        if not search and not stats.is_file():
             check_trust(source, [legacy])  # unpickled to be converted
             save_vec_normalize(load_vec_normalize(legacy), tmp / "final" / VEC_NORMALIZE_FILE)
         for path in old_files:  # only what an export wrote (checked above)
@@ -279,10 +283,11 @@ def _exported_files(target: Path, overwrite: bool) -> list[Path]:
     files = [p for p in entries if p in ours and p.is_file() and not p.is_symlink()]
     final = target / "final"
     foreign = [p for p in entries if p not in files and not (p == final and p.is_dir() and not p.is_symlink())]
-    if foreign or not (target / "config.json").is_file() or not (target / "final" / "model.zip").is_file():
+    trained = (target / "final" / "model.zip").is_file() or (target / "final" / "trigger.json").is_file()
+    if foreign or not (target / "config.json").is_file() or not trained:
         what = (f"also holds {', '.join(str(p.relative_to(target)) for p in foreign[:5])}"
                 + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "") if foreign
-                else "lacks config.json or final/model.zip")
+                else "lacks config.json or final/model.zip (final/trigger.json)")
         raise FileExistsError(f"{target} is not a folder of an exported trigger (it {what}): --overwrite deletes "
                               "only the files an export wrote; move the others away or pick another name")
     return files

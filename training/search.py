@@ -11,7 +11,7 @@ budget L. It reads top to bottom (:func:`train_search`):
    window that costs least there, load-matched). Its Δ and window start the search, and the flat shape
    (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first population.
 2. **The local price of load.** Two runs of the start at Δ and Δ·e^0.1 give the slope s = dJ/dload of the
-   cost–load curve near L; a candidate at load ℓ is scored ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``: its cost moved
+   cost–load curve near L (where noise gives a slope >= 0, s = −J/load, the slope of J ∝ 1/load); a candidate at load ℓ is scored ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``: its cost moved
    along that slope to the budget (a Lagrangian with the price −s) plus a pull towards L.
 3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``). Each generation
    scores its whole population on *one* :class:`cnet_env.core.ConsensusCore` of P·C copies, candidate ``k``
@@ -34,9 +34,10 @@ import math
 import signal
 import sys
 import time
-from dataclasses import dataclass
+import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -48,12 +49,13 @@ from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.references import et_cs_tuned_at_load
 from cnet_env.shaped import ShapedThreshold
 from cnet_env.streams import SeedLike, seed_sequence
-from training.hyperparameters import check_integer, check_real
 
 if TYPE_CHECKING:
-    from training.train import TrainConfig
+    from training.train_config import TrainConfig
 
-__all__ = ["SearchSettings", "STATE_FILE", "RULE_FILE", "population_scores", "calibrate_rule", "train_search"]
+__all__ = ["STATE_FILE", "RULE_FILE", "population_scores", "calibrate_rule", "train_search", "search_checkpoint",
+           "is_search_run",
+           "LoadedSearchRun", "load_search_run"]
 
 #: The search's checkpoint, under ``checkpoints/``.
 STATE_FILE = "search.json"
@@ -61,38 +63,6 @@ STATE_FILE = "search.json"
 RULE_FILE = "trigger.json"
 _STATE_FORMAT = 1
 SIGNAL_EXIT_BASE = 128
-
-
-@dataclass
-class SearchSettings:
-    """The settings of ``--algo search`` (ignored by ppo and a2c)."""
-
-    generations: int = 40
-    """Search: CMA-ES generations (its budget; --total-timesteps is PPO's)."""
-    population: int = 16
-    """Search: candidates per generation (the search distribution's mean is always one of them)."""
-    copies_per_candidate: int = 32
-    """Search: copies of the system each candidate is scored on per generation."""
-    search_warmup_steps: int = 1000
-    """Search: steps per generation before the cost is measured (the start from x = 0 is forgotten)."""
-    search_measure_steps: int | None = None
-    """Search: steps per generation over which each candidate's J and load are measured (None: 3000·max(1, 0.5/L),
-    so that a low budget still sees enough starts: the load's noise, times the price of load, enters the score)."""
-    search_sigma: float = 0.15
-    """Search: CMA-ES's initial step size (the parameters are log-thresholds)."""
-    search_penalty: float = 5.0
-    """Search: weight of the pull towards the budget, penalty·(load − L)²/L."""
-
-    def check_search(self) -> None:
-        """Validate the fields (called by the config's ``__post_init__``)."""
-        check_integer("generations", self.generations, low=1)
-        check_integer("population", self.population, low=2)
-        check_integer("copies_per_candidate", self.copies_per_candidate, low=2)
-        check_integer("search_warmup_steps", self.search_warmup_steps, low=0)
-        if self.search_measure_steps is not None:
-            check_integer("search_measure_steps", self.search_measure_steps, low=1)
-        check_real("search_sigma", self.search_sigma, low=0.0, low_open=True)
-        check_real("search_penalty", self.search_penalty, low=0.0)
 
 
 def _seed(*parts: int) -> np.random.SeedSequence:
@@ -160,8 +130,10 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
         candidate = np.array(vector, dtype=np.float64)
         candidate[0] += shift
         rule = ShapedThreshold.from_vector(candidate, backoff)
-        result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
-                          target_rel_stderr=0.01, max_steps=max_steps)
+        with warnings.catch_warnings():  # the load is what is needed: a cost short of its error target is fine
+            warnings.filterwarnings("ignore", message="evaluate: the target relative standard error")
+            result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
+                              target_rel_stderr=0.01, max_steps=max_steps)
         history.append({"log_delta_shift": shift, "load": result.load})
         return result.load
 
@@ -209,6 +181,12 @@ def _read_state(path: Path) -> dict[str, Any]:
     return state
 
 
+def search_checkpoint(run_dir: Path) -> Path | None:
+    """The search's checkpoint in ``run_dir`` (``checkpoints/search.json``), or None."""
+    path = run_dir / "checkpoints" / STATE_FILE
+    return path if path.is_file() else None
+
+
 def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
     """Tuned ET-CS at the budget: its window, Δ, cost and load (the warm start)."""
     assert cfg.target_load is not None
@@ -245,8 +223,11 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
                                                  measure_steps=measure, seed=_seed(cfg.seed, 0))
         slope = float((j_pair[1] - j_pair[0]) / (load_pair[1] - load_pair[0]))
         if not math.isfinite(slope) or slope >= 0:
-            raise RuntimeError(f"the cost does not fall with the load near {budget:g} (slope {slope:.3g}): a load "
-                               "budget there is no trade-off; choose another --target-load")
+            # noise (tiny budgets) or a load beyond the cost's minimum: price the load by J ∝ 1/load instead
+            fallback = -float(j_pair.mean() / load_pair.mean())
+            print(f"the measured slope dJ/dload {slope:.3g} near load {budget:g} is not negative; the price of load "
+                  f"is taken from J ∝ 1/load instead ({-fallback:.3g})", file=sys.stderr)
+            slope = fallback
         state = {"format": _STATE_FORMAT, "reference": reference, "start": start.tolist(), "slope": slope,
                  "generations": [], "wall_s": 0.0, "num_timesteps": 0}
         (run_dir / "checkpoints").mkdir(exist_ok=True)
@@ -266,6 +247,11 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
                                    "(another version of cma or of this trainer); start a new run")
         strategy.tell(candidates, np.asarray(record["fitness"]))
     done = len(state["generations"])
+    if done >= cfg.generations and (run_dir / "final" / RULE_FILE).is_file():
+        print(f"nothing to train: {run_dir} has searched {done} generations, --generations is {cfg.generations}; pass "
+              "a larger --generations to search on", file=sys.stderr)
+        return {"algo": "search", "generations": done, "num_timesteps": state["num_timesteps"],
+                "nothing_to_train": True, "interrupted": False}
     agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (
         cfg.search_warmup_steps + measure)
 
@@ -360,3 +346,99 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     print(f"calibrated: load {decision['load']:.4f} (target {budget:g}, {len(decision['evaluations'])} evaluations)",
           file=sys.stderr)
     return summary
+
+
+def is_search_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a run of ``training.train --algo search`` (its ``config.json`` says so)."""
+    path = Path(run_dir) / "config.json"
+    try:
+        return cli.read_json(path, keys=("train",))["train"].get("algo") == "search"
+    except (OSError, ValueError, AttributeError, DamagedFileError):
+        return False
+
+
+@dataclass
+class LoadedSearchRun:
+    """A finished search read back from disk (a :class:`training.evaluate.TrainedRun`): the calibrated rule of
+    ``final/trigger.json``. The rule is deterministic but for ET-CS's random backoff and bridge tests, so
+    ``deterministic`` changes nothing."""
+
+    trainer: ClassVar[str] = "search"
+    torch_threads: ClassVar[int | None] = None
+
+    train_config: TrainConfig
+    """The run's config (``config.json``)."""
+    snapshot: Path
+    """The folder the rule came from (``final/``)."""
+    rule: dict[str, Any]
+    """``final/trigger.json``: :meth:`cnet_env.shaped.ShapedThreshold.to_json`."""
+    progress: dict[str, Any]
+    """``final/progress.json``."""
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The training system."""
+        return self.train_config.env
+
+    @property
+    def features(self) -> str:
+        """What the rule reads: |e|, the time since the last start and the lost flag (no feature map)."""
+        return "shaped_threshold"
+
+    @property
+    def target_load(self) -> float | None:
+        """The load budget searched at."""
+        return self.train_config.target_load
+
+    @property
+    def decision_offset(self) -> float:
+        """0: the calibration moved the rule's own threshold (``log_delta``)."""
+        return 0.0
+
+    @property
+    def num_timesteps(self) -> int:
+        """Agent-steps the search simulated."""
+        return int(self.progress["num_timesteps"])
+
+    @property
+    def iteration(self) -> int | None:
+        """Generations searched."""
+        return int(self.progress["generations"])
+
+    def check_size(self, n_agents: int, n_copies: int) -> None:
+        """The rule keeps a few float arrays per copy × agent: nothing beyond the core's own size to check."""
+
+    def policy(self, config: ConsensusConfig, deterministic: bool) -> ShapedThreshold:  # noqa: ARG002
+        """The calibrated rule (for any N: it reads only the agent's own observation)."""
+        return ShapedThreshold.from_json(self.rule)
+
+
+def load_search_run(run_dir: str | Path, which: str = "final") -> LoadedSearchRun:
+    """Read a finished search: its config and ``final/trigger.json`` (checked against ``models/SHA256SUMS`` for a
+    shipped trigger; plain JSON runs no code, so no other folder needs a warning).
+
+    :param run_dir: the run folder
+    :param which: ``final`` (a search's checkpoint holds its search, not a calibrated rule) or a folder with a
+        ``trigger.json``
+    :raises FileNotFoundError: no calibrated rule there
+    :raises DamagedFileError: a damaged or invalid ``trigger.json`` or ``progress.json`` (named)
+    """
+    from training import models
+    from training.train_config import read_run_config
+
+    run_dir = Path(run_dir)
+    snapshot = run_dir / "final" if which == "final" else Path(which)
+    path = snapshot / RULE_FILE
+    if which == "latest" or not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file; a search's calibrated rule is in final/ once the search has "
+                                "finished (rerun python -m training.train --output-dir RUN_DIR --resume to finish it)")
+    # plain JSON, which runs no code: a shipped trigger's files are checked against the manifest, no others warned of
+    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json") if models.is_shipped(p)])
+    rule = cli.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
+                                     "knots_tau"))
+    try:
+        ShapedThreshold.from_json(rule)
+    except (TypeError, ValueError) as exc:
+        raise DamagedFileError(path, f"does not hold a valid rule: {exc}") from exc
+    progress = cli.read_json(snapshot / "progress.json", keys=("num_timesteps", "generations"))
+    return LoadedSearchRun(read_run_config(run_dir), snapshot, rule, progress)

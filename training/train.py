@@ -35,6 +35,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -475,7 +476,40 @@ def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec
 
 
 def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
-    """Train (or resume) one run; return its summary (also written to ``summary.json``).
+    """Train (or resume) one run with its algorithm (:data:`TRAINERS`); return its summary (also ``summary.json``).
+
+    :param cfg: the run's config
+    :param evaluate_if_nothing_trained: evaluate ``final/`` again when a resumed run has nothing left to train
+    :return: the summary, with ``interrupted`` and ``exit_status`` (0, or 128 + the signal's number)
+    :raises RunFolderError: see :func:`_prepare_run_dir`
+    :raises DamagedFileError: a file of the run folder is damaged (named in the message)
+    """
+    assert cfg.algo is not None  # resolved by TrainConfig
+    return TRAINERS[cfg.algo](cfg, evaluate_if_nothing_trained)
+
+
+def _write_config(cfg: TrainConfig, run_dir: Path) -> None:
+    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
+
+
+def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
+    """``--algo search``: :func:`training.search.train_search` in the run folder, then the final evaluation."""
+    from training.search import search_checkpoint, train_search
+
+    run_dir, _ = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d), search_checkpoint)
+    summary = train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir))
+    if summary.get("interrupted"):
+        return summary
+    nothing = bool(summary.get("nothing_to_train"))
+    if (cfg.eval_after and not nothing) or (nothing and evaluate_if_nothing_trained):
+        summary["evaluation"] = _evaluate_final(cfg, run_dir)
+    if not nothing or "evaluation" in summary:
+        cli.write_json(run_dir / "summary.json", summary)
+    return {**summary, "exit_status": 0}
+
+
+def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
+    """PPO or A2C (Stable-Baselines3) on the batched VecEnv; return the summary (also written to ``summary.json``).
 
     :param cfg: the run's config
     :param evaluate_if_nothing_trained: evaluate ``final/`` again when a resumed run has nothing left to train
@@ -536,7 +570,7 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
             price.price = float(progress.get("load_price", cfg.load_price_init))
     # only now that the environment and the model are built: a start that fails leaves no config.json behind, which
     # would make the folder "hold a run" and refuse the next try
-    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
+    _write_config(cfg, run_dir)
 
     start_steps = int(model.num_timesteps)
     remaining = max(0, cfg.total_timesteps - start_steps)
@@ -617,6 +651,11 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
         summary["evaluation"] = _evaluate_final(cfg, run_dir)
     cli.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": exit_status}
+
+
+#: The trainer of each ``--algo``.
+TRAINERS: dict[str, Callable[[TrainConfig, bool], dict[str, Any]]] = {
+    "ppo": train_sb3, "a2c": train_sb3, "search": train_search_run}
 
 
 def run_command(argv: list[str] | None = None) -> dict[str, Any]:

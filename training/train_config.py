@@ -18,18 +18,18 @@ from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import cost_normalization
 from cnet_env.validation import check_integer, check_real
 from training.critic import CRITICS
-from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings
+from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings, SearchSettings
 from training.imitation import TEACHERS
 
 __all__ = ["RESUMABLE_FIELDS", "ALGOS", "default_system", "TrainConfig", "read_run_config"]
 
 #: Fields that may differ from the saved config when a run is resumed (everything else must match).
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
-    {"total_timesteps", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads", "resume",
+    {"total_timesteps", "generations", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads", "resume",
      "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
      "calibrate_decision"}
 )
-ALGOS: tuple[str, ...] = ("ppo", "a2c")
+ALGOS: tuple[str, ...] = ("ppo", "a2c", "search")
 
 
 def default_system() -> ConsensusConfig:
@@ -39,7 +39,7 @@ def default_system() -> ConsensusConfig:
 
 
 @dataclass
-class TrainConfig(RunSettings, LearnerSettings):
+class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
     """Everything a training run depends on; the command line overrides any field (``--field-name``)."""
 
     # ---- the system
@@ -62,8 +62,9 @@ class TrainConfig(RunSettings, LearnerSettings):
     """Save a checkpoint after every this many agent-steps (0: only at the end and on interruption)."""
 
     # ---- the learner
-    algo: str = "ppo"
-    """Algorithm: ppo or a2c."""
+    algo: str | None = None
+    """Algorithm: search (CMA-ES on the deployed trigger, training.search: needs a target_load), ppo or a2c. None:
+    search with a target_load (it beats PPO there, docs/learned-triggers.md), else ppo."""
     n_steps: int = 64
     """Steps per sub-environment per rollout (a rollout has n_steps·R·N agent-steps)."""
     batch_size: int = 2048
@@ -133,8 +134,14 @@ class TrainConfig(RunSettings, LearnerSettings):
         check_integer("frame_stack", self.frame_stack, low=1)
         if self.critic not in CRITICS:
             raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+        if self.algo is None:
+            self.algo = "search" if self.target_load is not None else "ppo"
         if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+            raise ValueError(f"algo must be one of {ALGOS} or None, got {self.algo!r}")
+        self.check_search()
+        if self.algo == "search" and self.target_load is None:
+            raise ValueError("algo='search' optimises the trigger at a load budget: give target_load (a fixed price "
+                             "comm_cost is PPO's: algo='ppo')")
         for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "imitation_epochs"):
             check_integer(name, getattr(self, name), low=1)
         check_integer("checkpoint_every", self.checkpoint_every, low=0)

@@ -1,0 +1,125 @@
+"""Section ``search``: the search's agent-steps/s (``training.train --algo search``) beside the core's own rate,
+and PPO's learning throughput beside both.
+
+Subject: one generation's scoring, :func:`training.search.population_scores`: a population of P candidate
+:class:`~cnet_env.shaped.ShapedThreshold` rules, C copies each, on one :class:`~cnet_env.core.ConsensusCore` of
+P·C copies (the rule's thresholds, bridge tests and carrier-sense memory per copy, common random numbers).
+
+Reference: the same core, the same P·C copies and steps, with the paper's ET-CS (one scalar Δ) deciding: what the
+rule's per-copy parameters cost on top of the cheapest threshold rule. Beside them, PPO's agent-steps/s on the
+same system (SB3 on :class:`~cnet_env.vec_env.ConsensusVecEnv`, rollout and update, the training defaults): the
+throughput a learner gets from the same core when it must also run a network and its gradient.
+Goal: the search's rate at least half the reference's (the population costs about one core run).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from benchmarks.common import Figure, Goal, Section, Settings, Timing, Workload, compare, module_available
+
+NAME = "search"
+TITLE = "Search: population scoring agent-steps/s vs the core under ET-CS; PPO's learning rate beside it"
+
+GOAL_RATIO = 0.5
+
+
+@dataclass(frozen=True)
+class SearchBenchConfig:
+    """System and population of the search benchmark (the search's defaults)."""
+
+    n_agents: int = 6
+    """Agents N."""
+    population: int = 16
+    """Candidates P."""
+    copies_per_candidate: int = 32
+    """Copies C per candidate."""
+    steps: int = 200
+    """Steps per timed iteration (of the whole population)."""
+    ppo_copies: int = 64
+    """PPO's copies (training.train's default)."""
+
+
+def run(settings: Settings) -> Section:
+    """Measure the section (see the module docstring)."""
+    section = Section(NAME, TITLE)
+    if not module_available("cma"):
+        section.status = "skipped: cma is not installed (pip install -e '.[train]')"
+        return section
+    from cnet_env.config import ConsensusConfig
+    from cnet_env.core import ConsensusCore
+    from cnet_env.policies import EventTriggeredCarrierSense
+    from cnet_env.shaped import ShapedThreshold
+    from training.search import population_scores
+
+    bench = SearchBenchConfig(steps=20, population=4, copies_per_candidate=4) if settings.quick else SearchBenchConfig()
+    config = ConsensusConfig(n_agents=bench.n_agents, mac="aloha")
+    n_copies = bench.population * bench.copies_per_candidate
+    rng = np.random.default_rng(0)
+    params = rng.normal(scale=0.1, size=(bench.population, ShapedThreshold(0.0).n_params))
+    params[:, 0] += math.log(0.75)
+    agent_steps = n_copies * bench.n_agents * bench.steps
+
+    def search_generation(iterations: int) -> None:
+        for i in range(iterations):
+            population_scores(config, params, 0.02, copies=bench.copies_per_candidate, warmup_steps=0,
+                              measure_steps=bench.steps, seed=i)
+
+    def core_under_et_cs(iterations: int) -> None:
+        for i in range(iterations):
+            policy = EventTriggeredCarrierSense(0.75, 0.02)
+            core = ConsensusCore(config, n_copies)
+            obs = core.reset(seed=i)
+            policy.reset(config, n_copies, i)
+            for _ in range(bench.steps):
+                core.step(policy.act(obs))
+                obs = core.observe()
+
+    subject, reference = compare(Workload("search generation (ShapedThreshold population)", agent_steps,
+                                          search_generation),
+                                 Workload("same core, ET-CS deciding", agent_steps, core_under_et_cs),
+                                 "agent-steps/s", settings, repeats=3 if not settings.quick else 1)
+    shape = f"N={bench.n_agents}, {bench.population}x{bench.copies_per_candidate} copies"
+    figure = Figure(f"search scoring vs the core ({shape})", subject, reference)
+    assert figure.ratio is not None
+    figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)
+    section.figures.append(figure)
+
+    if module_available("stable_baselines3") and module_available("torch"):
+        ppo = _ppo_rate(config, bench, settings)
+        section.figures.append(Figure(f"PPO learning (N={bench.n_agents}, {bench.ppo_copies} copies, rollout + update)",
+                                      ppo))
+        section.notes.append(f"search / PPO agent-steps/s: {subject.median / ppo.median:.1f}x")
+    return section
+
+
+def _ppo_rate(config: object, bench: SearchBenchConfig, settings: Settings) -> Timing:
+    """SB3 PPO's agent-steps/s on ConsensusVecEnv with training.train's defaults (one torch thread)."""
+    import time
+
+    import torch
+    from stable_baselines3 import PPO
+
+    from cnet_env.cli import config_kwargs
+    from cnet_env.vec_env import ConsensusVecEnv
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        env = ConsensusVecEnv(bench.ppo_copies if not settings.quick else 4, **config_kwargs(config))  # type: ignore[arg-type]
+        n_steps = 64 if not settings.quick else 8
+        model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=2048 if not settings.quick else 64, n_epochs=4,
+                    device="cpu", seed=0, verbose=0)
+        rollout = n_steps * env.num_envs
+        model.learn(rollout)  # warm-up
+        rates = []
+        for _ in range(3 if not settings.quick else 1):
+            start = time.perf_counter()
+            model.learn(rollout, reset_num_timesteps=False)
+            rates.append(rollout / (time.perf_counter() - start))
+        return Timing("SB3 PPO on ConsensusVecEnv", "agent-steps/s", rates, 1)
+    finally:
+        torch.set_num_threads(threads)
