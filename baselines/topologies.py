@@ -26,8 +26,10 @@ sparse graph with γ = 1 a reception *copies* a neighbour's stale state, and the
 agents relaxes slowly, over hundreds of τ on the ring). The normalised cost J/(τN(N−1)) is the time average
 per copy, its error the standard error between copies. ``reception_loss`` is the fraction of receptions
 missed, ``collision_share`` the fraction missed by interference, ``drift`` the cost of the second half of the
-window over the first: a point above 1.25 is not stationary (the disagreement grows without bound) and is left
-out of the cost plot. Points already in the CSV are kept (the run resumes); ``--fresh`` starts over.
+window over the first (evaluate's drift check; NaN, unchecked, under 16 copies): a point above 1.25 is not
+stationary (the disagreement grows without bound) and is left out of the cost plot. Every point is scored by
+:func:`cnet_env.evaluation.evaluate` on the decision grid with plain averages over a fixed window. Points
+already in the CSV are kept (the run resumes); ``--fresh`` starts over.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from __future__ import annotations
 import csv
 import math
 import sys
-import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -44,8 +46,7 @@ import numpy as np
 
 from cnet_env import cli
 from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
-from cnet_env.evaluation import drift_statistic
+from cnet_env.evaluation import evaluate
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
 from cnet_env.streams import seed_sequence
 
@@ -135,7 +136,9 @@ def policy_for(scheme: str, parameter: float):
 
 def measure(policy: Any, config: ConsensusConfig, n_copies: int, warmup_steps: int, steps: int,
             seed: np.random.SeedSequence) -> dict[str, float]:
-    """Run ``policy`` on ``config``: normalised cost per copy (time average), its standard error, load, losses.
+    """Run ``policy`` on ``config`` on the shared evaluation path (:func:`cnet_env.evaluation.evaluate` on the
+    decision grid, plain time averages, a fixed window): normalised cost per copy, its standard error, load,
+    losses.
 
     :param policy: a batched policy
     :param config: the system
@@ -145,45 +148,24 @@ def measure(policy: Any, config: ConsensusConfig, n_copies: int, warmup_steps: i
     :param seed: seed of the simulation and of the policy
     :return: the point's numbers
     """
-    started = time.perf_counter()
-    sim_seed, policy_seed = seed.spawn(2)
-    core = ConsensusCore(config, n_copies)
-    obs = core.reset(seed=sim_seed)
-    policy.reset(config, n_copies, policy_seed)
-    for _ in range(warmup_steps):
-        core.step(policy.act(obs))
-        obs = core.observe()
-    cost = np.zeros(n_copies)
-    first_half = np.zeros(n_copies)
-    totals = dict.fromkeys(("starts", "receptions", "missed_receptions", "collisions", "deliveries", "losses"), 0)
-    for k in range(steps):
-        if k == steps // 2:
-            first_half = cost.copy()
-        result = core.step(policy.act(obs))
-        obs = core.observe()
-        cost += result.cost
-        for key in totals:
-            totals[key] += int(getattr(result, key).sum())
-    sim_time = steps * config.dt
-    per_copy = cost / sim_time / core.topology.cost_normalization(config.tau)
-    receptions = totals["receptions"] + totals["missed_receptions"]
-    packets = totals["deliveries"] + totals["losses"]
-    collisions = totals["collisions"]
-    if core.graph is None and core.channel.collides:  # per packet on the complete graph: N − 1 receptions each
-        collisions *= config.n_agents - 1
+    with warnings.catch_warnings():
+        # the drift check's verdict is the CSV's drift column (and the plot leaves such points out)
+        warnings.filterwarnings("ignore", message="evaluate: not stationary", category=RuntimeWarning)
+        result = evaluate(policy, config, grid=True, n_copies=n_copies, seed=seed, warmup_steps=warmup_steps,
+                          min_steps=steps, max_steps=steps, target_rel_stderr=math.inf, variance_reduction="plain")
     return {
-        "load": totals["starts"] / (n_copies * sim_time) * config.tau,
-        "normalized_cost": float(per_copy.mean()),
-        "stderr": float(per_copy.std(ddof=1) / math.sqrt(n_copies)),
-        "reception_loss": totals["missed_receptions"] / receptions if receptions else float("nan"),
-        "collision_share": collisions / receptions if receptions else float("nan"),
-        "packet_loss": totals["losses"] / packets if packets else float("nan"),
+        "load": result.load,
+        "normalized_cost": result.normalized_cost,
+        "stderr": result.stderr,
+        "reception_loss": result.reception_loss_rate,
+        "collision_share": result.collision_rate,  # per reception: on the complete graph, per packet is the same
+        "packet_loss": result.loss_rate,
         # second half of the window over the first (about 1 when stationary; growing disagreement shows here):
-        # the ratio of evaluate's drift check (whose z-score needs no limit of its own here)
-        "drift": drift_statistic(first_half, cost - first_half).ratio,
+        # evaluate's drift check (NaN under its DRIFT_MIN_COPIES copies)
+        "drift": math.nan if result.drift is None else result.drift,
         "n_copies": n_copies,
-        "steps": steps,
-        "wall_s": time.perf_counter() - started,
+        "steps": result.steps,
+        "wall_s": result.wall_time,
     }
 
 
@@ -387,9 +369,9 @@ def plot(options: Options) -> list[Path]:
         notes = []
         for scheme in SCHEMES:
             curve = sorted((r for r in rows if r["graph"] == graph and r["scheme"] == scheme), key=lambda r: r["load"])
-            if any(not r["drift"] <= DRIFT_LIMIT for r in curve):
+            if any(r["drift"] > DRIFT_LIMIT for r in curve):
                 notes.append((LABELS[scheme], STYLES[scheme][0]))
-            curve = [r for r in curve if r["drift"] <= DRIFT_LIMIT]  # not stationary: no cost to plot
+            curve = [r for r in curve if not r["drift"] > DRIFT_LIMIT]  # not stationary: no cost to plot
             if not curve:
                 continue
             colour, marker, line = STYLES[scheme]
@@ -398,7 +380,7 @@ def plot(options: Options) -> list[Path]:
                         markersize=4, capsize=2, label=LABELS[scheme])
         for r in rows:
             if r["graph"] == graph and r["scheme"].startswith("learned"):
-                if not r["drift"] <= DRIFT_LIMIT:
+                if r["drift"] > DRIFT_LIMIT:
                     notes.append((f"learned, λ = {r['parameter']:g} ({r['scheme'][8:]})", "k"))
                     continue
                 sampled = r["scheme"].endswith("stochastic")
@@ -408,7 +390,7 @@ def plot(options: Options) -> list[Path]:
                 ax.annotate(f"λ = {r['parameter']:g}", (r["load"], r["normalized_cost"]), fontsize=7,
                             textcoords="offset points", xytext=(6, -10))
         reference = sorted((r for r in rows if r["graph"] == "complete" and r["scheme"] == "et_aloha"
-                            and r["drift"] <= DRIFT_LIMIT), key=lambda r: r["load"])
+                            and not r["drift"] > DRIFT_LIMIT), key=lambda r: r["load"])
         if graph != "complete" and reference:
             ax.plot([r["load"] for r in reference], [r["normalized_cost"] for r in reference], color="0.6",
                     linestyle=":", label="ET / pure ALOHA on the complete graph")

@@ -2,7 +2,8 @@
 
 A channel owns its whole semantics: which requests start now, which are refused or put off
 (:meth:`Channel.admit`), which started packets are lost (:meth:`Channel.lose`, at the start, and
-:meth:`Channel.release`, when a packet comes due: pure ALOHA's later collisions), the occupancy of the medium
+:meth:`Channel.release`, when a packet comes due: pure ALOHA's later collisions; both take the topology's record
+of the transmissions, :class:`cnet_env.topology.Starts`), the occupancy of the medium
 (:meth:`Channel.busy`), what each agent knows about its own access (:meth:`Channel.access`, per copy), requests
 waiting inside the MAC (:meth:`Channel.pending`), and the bound of that knowledge in the observation
 (:meth:`Channel.access_wait_bound`). The simulator core (:mod:`cnet_env.core`) keeps the packets themselves (who
@@ -15,11 +16,14 @@ All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` 
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
 ``[k·dt, k·dt + τ)``; the packets due at ``k·dt`` have been released before the decisions of step ``k``.
 
-On a general communication graph (:class:`cnet_env.topology.GraphTopology`) the medium is per receiver: every
-channel then keeps, per copy and agent, how many transmissions audible there (the agent's own and its
-neighbours') are in flight. The busy bit and carrier sense are local, and each reception (packet, receiver) has
-its own fate, decided by :meth:`Channel.lose_receptions` at the start and :meth:`Channel.release_receptions`
-when it comes due, after the channel's :attr:`Channel.reception_loss`.
+On the complete graph the medium is shared (:attr:`Topology.shared_medium <cnet_env.topology.Topology.shared_medium>`):
+a packet has one fate, decided per copy by the packet rules :meth:`Channel.lose_packets` and
+:meth:`Channel.release_packets` after the channel's :attr:`Channel.loss_model`. On a general communication graph
+(:class:`cnet_env.topology.GraphTopology`) the medium is per receiver: every channel then keeps, per copy and
+agent, how many transmissions audible there (the agent's own and its neighbours') are in flight. The busy bit and
+carrier sense are local, and each reception (packet, receiver) has its own fate, decided by the reception rules
+:meth:`Channel.lose_receptions` and :meth:`Channel.release_receptions` after the channel's
+:attr:`Channel.reception_loss`. :meth:`Channel.lose` and :meth:`Channel.release` pick the rules of the medium.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from cnet_env.topology import CompleteGraph, GraphTopology, Starts, make_topology
+from cnet_env.topology import CompleteGraph, GraphStarts, GraphTopology, Starts, Topology, make_topology
 
 if TYPE_CHECKING:  # config imports this module for its registry
     from cnet_env.config import ConsensusConfig
@@ -81,7 +85,7 @@ class Channel:
     #: terminals included)
     reception_loss: ClassVar[str] = "none"
 
-    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
+    def __init__(self, config: ConsensusConfig, topology: Topology | None = None) -> None:
         self.config = config
         self.n_agents = config.n_agents
         self.tau_steps = config.tau_steps
@@ -89,6 +93,8 @@ class Channel:
         self.in_flight = np.zeros(0, dtype=np.int64)
         if topology is None:
             topology = make_topology(config)
+        #: whether a packet has one fate for all its receivers (the complete graph's shared medium)
+        self.shared_medium = topology.shared_medium
         #: the communication graph where it is not the complete one (``None``: the complete graph's shared medium)
         self.graph: GraphTopology | None = topology if isinstance(topology, GraphTopology) else None
 
@@ -136,12 +142,49 @@ class Channel:
         """
         return Admission(want)
 
-    def lose(self, started: np.ndarray, n_started: np.ndarray, step: int,
-             uniforms: np.ndarray | None) -> np.ndarray | None:
+    def lose(self, starts: Starts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+             ) -> tuple[np.ndarray | None, np.ndarray | None]:
         """Take the packets that start now onto the medium and decide which are lost already at their start.
 
-        Called only at steps where some copy starts something. The base class counts them as occupying the
-        channel until :meth:`release`.
+        Called only at steps where some copy starts something; the packets occupy the channel until
+        :meth:`release`. On the shared medium this is :meth:`lose_packets`, elsewhere :meth:`lose_receptions`.
+
+        :param starts: the topology's record of them (:meth:`cnet_env.topology.Topology.expand_starts`)
+        :param n_started: ``(R,)`` int, packets started per copy
+        :param step: the current step k
+        :param uniforms: as in :meth:`admit`
+        :return: ``(lost, collided)``, each ``None`` where empty: on the shared medium ``(R, N)`` bool of the
+            new packets lost and ``None`` (whether losses are collisions is :attr:`collides`); on a general
+            graph ``(P,)`` bool per reception, lost and lost by interference
+        """
+        if self.shared_medium:
+            return self.lose_packets(starts.started, n_started, step, uniforms), None
+        assert isinstance(starts, GraphStarts)
+        return self.lose_receptions(starts, n_started, step, uniforms)
+
+    def release(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
+        """Take the packets started at ``start_step`` off the medium (they come due now).
+
+        On the shared medium this is :meth:`release_packets`, elsewhere :meth:`release_receptions`.
+
+        :param start_step: the step at which they started
+        :param starts: their record, as :meth:`lose` got it
+        :param n_due: ``(R,)`` int, how many of them per copy
+        :return: what is lost after all by an overlap that began after their start (interference), or ``None``:
+            ``(R,)`` bool of the copies in which every one of them is, on the shared medium; ``(P,)`` bool of the
+            receptions on a general graph
+        """
+        if self.shared_medium:
+            return self.release_packets(start_step, n_due)
+        assert isinstance(starts, GraphStarts)
+        return self.release_receptions(start_step, starts, n_due)
+
+    # ---------------------------------------------------------------- the shared medium's packet rules
+    def lose_packets(self, started: np.ndarray, n_started: np.ndarray, step: int,
+                     uniforms: np.ndarray | None) -> np.ndarray | None:
+        """:meth:`lose` on the shared medium: which of the packets ``started`` are lost at their start.
+
+        The base class only counts them as occupying the channel until :meth:`release_packets`.
 
         :param started: ``(R, N)`` bool, transmissions starting at this step
         :param n_started: ``(R,)`` int, ``started.sum(1)``
@@ -152,8 +195,8 @@ class Channel:
         self.in_flight += n_started
         return None
 
-    def release(self, start_step: int, n_due: np.ndarray) -> np.ndarray | None:
-        """Take the packets started at ``start_step`` off the medium (they come due now).
+    def release_packets(self, start_step: int, n_due: np.ndarray) -> np.ndarray | None:
+        """:meth:`release` on the shared medium.
 
         :param start_step: the step at which they started
         :param n_due: ``(R,)`` int, how many of them per copy
@@ -172,13 +215,12 @@ class Channel:
             return self._audible > 0
         return self.in_flight > 0
 
-    # ---------------------------------------------------------------- one step on a general graph
-    def lose_receptions(self, starts: Starts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+    # ---------------------------------------------------------------- a general graph's reception rules
+    def lose_receptions(self, starts: GraphStarts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
                         ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Take the packets that start now onto a general graph's medium; decide the receptions lost at once.
+        """:meth:`lose` on a general graph's medium: decide the receptions lost at the packets' start.
 
-        Called instead of :meth:`lose` on a :class:`~cnet_env.topology.GraphTopology`, at steps where some copy
-        starts something. Under ``"interference"`` a reception (p, i) is lost if, at p's start, a transmission
+        Under ``"interference"`` a reception (p, i) is lost if, at p's start, a transmission
         audible at ``i`` is still in flight or another one audible at ``i`` starts in the same step.
 
         :param starts: the packets, receptions and hearers (:meth:`GraphTopology.expand_starts`)
@@ -189,7 +231,7 @@ class Channel:
             which of those were lost by interference
         """
         self.in_flight += n_started
-        heard = starts.heard_flat
+        heard = starts.heard
         audible = self._audible.reshape(-1)
         lost = collided = None
         if self.reception_loss == "interference":
@@ -205,8 +247,8 @@ class Channel:
         self._audible_free_step.reshape(-1)[heard] = step + self.tau_steps
         return lost, collided
 
-    def release_receptions(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
-        """Take the packets started at ``start_step`` off a general graph's medium (they come due now).
+    def release_receptions(self, start_step: int, starts: GraphStarts, n_due: np.ndarray) -> np.ndarray | None:
+        """:meth:`release` on a general graph's medium: the packets started at ``start_step`` come due now.
 
         :param start_step: the step at which they started
         :param starts: their packets, receptions and hearers
@@ -215,7 +257,7 @@ class Channel:
             receiver after the packet's start, while it was in flight), or ``None``
         """
         self.in_flight -= n_due
-        np.subtract.at(self._audible.reshape(-1), starts.heard_flat, 1)
+        np.subtract.at(self._audible.reshape(-1), starts.heard, 1)
         if self.reception_loss != "interference":
             return None
         spoiled = self._last_audible_start.reshape(-1)[starts.pair_flat] > start_step
@@ -260,7 +302,7 @@ class BernoulliChannel(Channel):
         reception has its own coin."""
         return self.n_agents if self.graph is None else self.graph.n_arcs
 
-    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+    def lose_packets(self, started, n_started, step, uniforms):  # noqa: D102
         self.in_flight += n_started
         return started & (uniforms < self.config.loss_prob)
 
@@ -290,14 +332,14 @@ class AlohaChannel(Channel):
         # last step at which a start spoiled every packet in flight, per copy
         self._spoil_step = np.full(n_copies, -1, dtype=np.int64)
 
-    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+    def lose_packets(self, started, n_started, step, uniforms):  # noqa: D102
         busy = self.in_flight > 0
         collision = (n_started >= 2) | ((n_started >= 1) & busy)
         self._spoil_step[(n_started >= 1) & busy] = step
         self.in_flight += n_started
         return started & collision[:, None]
 
-    def release(self, start_step, n_due):  # noqa: D102
+    def release_packets(self, start_step, n_due):  # noqa: D102
         self.in_flight -= n_due
         spoiled = self._spoil_step > start_step
         return spoiled if spoiled.any() else None
@@ -330,7 +372,7 @@ class SlottedAlohaChannel(Channel):
         self._queued |= want
         return Admission(np.zeros_like(want))
 
-    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+    def lose_packets(self, started, n_started, step, uniforms):  # noqa: D102
         self.in_flight += n_started
         return started & (n_started >= 2)[:, None]
 
@@ -455,7 +497,7 @@ class CsmaChannel(Channel):
         pending |= deferred
         return Admission(started, deferred=deferred if deferred.any() else None)
 
-    def lose(self, started, n_started, step, uniforms):  # noqa: D102
+    def lose_packets(self, started, n_started, step, uniforms):  # noqa: D102
         self.in_flight += n_started
         self._free_step[n_started > 0] = step + self.tau_steps
         return started & (n_started >= 2)[:, None]
@@ -495,7 +537,7 @@ def channel_class(mac: str) -> type[Channel]:
         raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {mac!r}") from None
 
 
-def make_channel(config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> Channel:
+def make_channel(config: ConsensusConfig, topology: Topology | None = None) -> Channel:
     """Build the channel named by ``config.mac``.
 
     :param config: the system

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env.channels import CHANNELS
-from cnet_env.topology import COST_GRAPHS, GRAPH_FAMILIES, Edges, distance2_coloring, normalize_graph
+from cnet_env.topology import COST_GRAPHS, FAMILIES, Edges, Topology, distance2_coloring, make_topology, normalize_graph
 
 #: Channel models (medium access control protocols) understood by the simulator: the names of the channel
 #: registry :data:`cnet_env.channels.CHANNELS`, in its order.
@@ -111,9 +111,10 @@ class ConsensusConfig:
     """``None``, ``"human"`` (prints a text line per step), ``"ansi"`` or ``"rgb_array"``."""
     graph: str = "complete"
     """Communication graph (undirected, connected, no self-loops): ``complete`` (the paper's), ``ring``, ``line``,
-    ``star`` (hub 0), ``grid`` (shape ``graph_shape``), ``random_geometric`` (``radius``, ``graph_seed``), or an
-    explicit graph: ``"edges:0-1,1-2,…"``, a symmetric 0/1 adjacency matrix or a ``networkx.Graph`` on the nodes
-    0 … N−1 (stored as the ``"edges:…"`` string). Any graph holding every pair is stored as ``complete``."""
+    ``star`` (hub 0), ``grid`` (shape ``graph_shape``), ``random_geometric`` (``radius``, ``graph_seed``), any family
+    registered with :func:`cnet_env.graphs.graph_family`, or an explicit graph: ``"edges:0-1,1-2,…"``, a symmetric
+    0/1 adjacency matrix or a ``networkx.Graph`` on the nodes 0 … N−1 (stored as the ``"edges:…"`` string). Any
+    graph holding every pair is stored as ``complete``."""
     graph_shape: tuple[int, int] | None = None
     """``grid`` only: ``(rows, cols)`` with rows·cols = N (``None``: the most nearly square factorisation)."""
     radius: float | None = None
@@ -232,8 +233,8 @@ class ConsensusConfig:
         """Validate ``graph`` and its family's parameters; return them normalised with the edges."""
         graph = self.graph
         family = graph if isinstance(graph, str) else None
-        if family is not None and not family.startswith("edges:") and family not in GRAPH_FAMILIES:
-            raise ValueError(f"graph must be one of {GRAPH_FAMILIES}, an 'edges:i-j,…' string, an adjacency matrix "
+        if family is not None and not family.startswith("edges:") and family not in FAMILIES:
+            raise ValueError(f"graph must be one of {tuple(FAMILIES)}, an 'edges:i-j,…' string, an adjacency matrix "
                              f"or a networkx.Graph, got {graph!r}")
         graph_shape = self.graph_shape
         if graph_shape is not None:
@@ -268,6 +269,13 @@ class ConsensusConfig:
     def complete_graph(self) -> bool:
         """Whether this is the paper's complete graph with its group reset (``graph="complete"``, ``mixing=1``)."""
         return self.graph == "complete" and self.mixing == 1.0
+
+    @property
+    def topology(self) -> Topology:
+        """The system's communication topology (:func:`cnet_env.topology.make_topology`): a
+        :class:`~cnet_env.topology.CompleteGraph` for the complete graph with ``mixing=1`` (the default), else a
+        :class:`~cnet_env.topology.GraphTopology`; shared between equal configs (it holds no run state)."""
+        return make_topology(self)
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> ConsensusConfig:

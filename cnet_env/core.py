@@ -27,12 +27,15 @@ Time line of one step ``k`` (decision instants are ``k·dt``):
    eq. (3)'s jumps would subtract stale differences twice and drive the states unstable. Packets started at the
    same step arrive together; the group then takes the mean of their senders' broadcast states.
 
-On a general graph (:class:`~cnet_env.topology.GraphTopology`, ``config.graph != "complete"`` or
-``mixing < 1``) each packet is a set of receptions, one per neighbour of its sender, each with its own fate
-(:meth:`Channel.lose_receptions <cnet_env.channels.Channel.lose_receptions>` at the start,
-:meth:`~cnet_env.channels.Channel.release_receptions` when due); a reception by ``i`` of ``j``'s packet started
-at ``s`` sets ``x_i ← (1 − γ)·x_i + γ·(x_j(s) + w_i)`` and the sender does not move. The complete graph with
-``mixing = 1`` keeps the group-reset path above unchanged.
+The graph enters through one protocol, :class:`~cnet_env.topology.Topology`, on one path: at a start the
+topology records the transmissions (:meth:`~cnet_env.topology.Topology.expand_starts`), the channel decides
+their fates from that record (:meth:`Channel.lose <cnet_env.channels.Channel.lose>`,
+:meth:`~cnet_env.channels.Channel.release` when due) and the topology applies what comes due
+(:meth:`~cnet_env.topology.Topology.arrive`). The group reset above is :class:`~cnet_env.topology.CompleteGraph`'s
+rule; on a general graph (:class:`~cnet_env.topology.GraphTopology`, ``config.graph != "complete"`` or
+``mixing < 1``) each packet is a set of receptions, one per neighbour of its sender, each with its own fate; a
+reception by ``i`` of ``j``'s packet started at ``s`` sets ``x_i ← (1 − γ)·x_i + γ·(x_j(s) + w_i)`` and the
+sender does not move.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ import numpy as np
 from cnet_env.channels import Channel, make_channel
 from cnet_env.config import ConsensusConfig
 from cnet_env.streams import BlockStream, SeedLike, spawn_generators
-from cnet_env.topology import CompleteGraph, GraphTopology, Starts, make_topology
+from cnet_env.topology import GraphTopology, Starts, Topology, make_topology
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
 OBS_NAMES: tuple[str, ...] = (
@@ -191,9 +194,11 @@ class ConsensusCore:
         self.n_agents = config.n_agents
         self.dt = config.dt
         self.tau_steps = config.tau_steps
-        self.topology: CompleteGraph | GraphTopology = make_topology(config)
+        #: who hears whom: everything that depends on the graph (the core holds no branch on it)
+        self.topology: Topology = make_topology(config)
         self.channel: Channel = make_channel(config, self.topology)
-        #: the general communication graph, or ``None`` on the complete graph (its fast path)
+        #: the general communication graph, or ``None`` on the complete graph (kept for callers; the core asks
+        #: :attr:`topology`)
         self.graph: GraphTopology | None = self.topology if isinstance(self.topology, GraphTopology) else None
         n, r = self.n_agents, self.n_copies
         self._sqrt_dt = np.sqrt(self.dt)
@@ -223,10 +228,9 @@ class ConsensusCore:
         # x = (noise collected since the episode start) + (sum of the control jumps); keeping the jumps lets an
         # arrival recover each agent's noise since the send without tracking the noise every step
         self._jumps = np.zeros((r, n))
-        # packets in flight, indexed by start step mod τ/dt: senders, loss flags, broadcast states, the senders'
-        # noise totals at the start, counts per copy, and the start step of each slot
+        # packets in flight, indexed by start step mod τ/dt: senders, broadcast states, the noise totals at the
+        # start, counts per copy, the start step of each slot, and the topology's record with the channel's fates
         self._ring_sent = np.zeros((q, r, n), dtype=bool)
-        self._ring_lost = np.zeros((q, r, n), dtype=bool)
         self._ring_snap = np.zeros((q, r, n))
         self._ring_noise = np.zeros((q, r, n))
         self._ring_count = np.zeros((q, r), dtype=np.int64)
@@ -235,12 +239,11 @@ class ConsensusCore:
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
-        if self.graph is not None:
-            # the local side channel: the last start each agent heard (its own or a neighbour's), the last packet
-            # it received; and per ring slot the packets' receptions with their fates decided at the start
-            self.last_heard_step = np.zeros((r, n), dtype=np.int64)
-            self.last_received_step = np.zeros((r, n), dtype=np.int64)
-            self._ring_starts: list[tuple[Starts, np.ndarray | None, np.ndarray | None] | None] = [None] * q
+        # what agents know: the last start each heard, the last packet each received ((R, 1) where everyone
+        # learns everything at once, (R, N) where the side channel is local)
+        self.last_heard_step = self.topology.agent_clock(r)
+        self.last_received_step = self.topology.agent_clock(r)
+        self._ring_starts: list[tuple[Starts, tuple[np.ndarray | None, np.ndarray | None]] | None] = [None] * q
         self.channel.reset(r)
         self._obs64 = np.zeros((r, n, OBS_DIM))
         wait, can_start = self.channel.access(0)
@@ -282,19 +285,11 @@ class ConsensusCore:
         if started.any():
             n_started = self._count_rows(started)
             slot = k % q
-            if self.graph is None:
-                lost_new = self.channel.lose(started, n_started, k, uniforms)
-                starts = None
-            else:  # per-receiver fates, kept with the slot
-                starts = self.graph.expand_starts(started)
-                lost_pairs, collided_pairs = self.channel.lose_receptions(starts, n_started, k, uniforms)
-                self._ring_starts[slot] = (starts, lost_pairs, collided_pairs)
-                lost_new = None
-            self._ring_sent[slot] = started
-            if lost_new is None:
-                self._ring_lost[slot] = False
-            else:
-                self._ring_lost[slot] = lost_new
+            sent = self._ring_sent[slot]
+            np.copyto(sent, started)  # the ring's own copy: the step result hands ``started`` to the caller
+            starts = self.topology.expand_starts(sent, n_started)
+            fates = self.channel.lose(starts, n_started, k, uniforms)
+            self._ring_starts[slot] = (starts, fates)
             np.copyto(self._ring_snap[slot], self.x)
             np.subtract(self.x, self._jumps, out=self._ring_noise[slot])
             self._ring_count[slot] = n_started
@@ -302,13 +297,12 @@ class ConsensusCore:
             self._ring_any[slot] = True
             self.own_in_flight += started
             any_start = n_started > 0
-            for recorder in self.recorders:
-                recorder.on_starts(self, slot, any_start, lost_new)
-            if starts is None:
-                self.topology.restart_noise(self.e, any_start)
-            else:  # the side channel is local: the senders and their neighbours hear the starts
-                self.graph.restart_noise(self.e, starts)
-                self.last_heard_step.reshape(-1)[starts.heard_flat] = k
+            if self.recorders:
+                lost_packets = self.topology.packet_losses(starts, fates[0])
+                for recorder in self.recorders:
+                    recorder.on_starts(self, slot, any_start, lost_packets)
+            self.topology.restart_noise(self.e, starts)
+            self.last_heard_step.reshape(-1)[starts.heard] = k
             self.last_start_step[any_start] = k
             self._refresh_channel_flags()
         else:
@@ -329,11 +323,7 @@ class ConsensusCore:
         self.x = x1
         self.step_count = k + 1
 
-        if self.graph is None:
-            delivered, lost, n_delivered, n_lost, receptions, missed = self._arrivals((k + 1) % q)
-            collisions = n_lost if self.channel.collides else self._no_copies
-        else:
-            delivered, lost, n_delivered, n_lost, receptions, missed, collisions = self._arrivals_graph((k + 1) % q)
+        delivered, lost, n_delivered, n_lost, receptions, missed, collisions = self._arrivals((k + 1) % q)
         reward = -cost
         if self.config.comm_cost:
             reward = reward - self.config.comm_cost * n_started
@@ -374,114 +364,34 @@ class ConsensusCore:
         return want
 
     def _arrivals(self, slot: int) -> tuple[np.ndarray, ...]:
-        """Deliver (or drop) the packets due now, those in ring ``slot`` (the complete graph).
+        """Deliver (or drop) the packets due now, those of ring ``slot``: the channel releases them, the topology
+        applies them (:meth:`~cnet_env.topology.Topology.arrive`).
 
-        :return: ``(delivered, lost)`` masks ``(R, N)``, their per-copy counts, and the per-copy receptions and
-            missed receptions ((N − 1) per packet)
+        :return: ``(delivered, lost)`` packet masks ``(R, N)``, their per-copy counts, and the per-copy
+            receptions, missed receptions and collisions
         """
         if not self._ring_any[slot]:
-            return self._no_agents, self._no_agents, self._no_copies, self._no_copies, self._no_copies, self._no_copies
+            none = self._no_copies
+            return self._no_agents, self._no_agents, none, none, none, none, none
         self._ring_any[slot] = False  # every field of the slot is overwritten by its next use
+        entry = self._ring_starts[slot]
+        assert entry is not None
+        self._ring_starts[slot] = None
+        starts, fates = entry
         sent = self._ring_sent[slot]
-        lost = sent & self._ring_lost[slot]
         n_due = self._ring_count[slot]
-        spoiled = self.channel.release(int(self._ring_start[slot]), n_due)
-        if spoiled is not None:
-            lost |= sent & spoiled[:, None]
-        if lost.any():
-            delivered = sent & ~lost
-            n_delivered = self._count_rows(delivered)
-        else:
-            delivered, n_delivered = sent.copy(), n_due.copy()
-        copies = np.flatnonzero(n_delivered)
+        spoiled = self.channel.release(int(self._ring_start[slot]), starts, n_due)
+        due = self.topology.arrive(starts, sent, n_due, fates, spoiled, self.channel.collides, self._ring_snap[slot],
+                                   self._ring_noise[slot], self.x, self._jumps, self.last_received_step,
+                                   self.step_count)
+        copies = due.copies
         if copies.size:
-            noise_now = self.x[copies] - self._jumps[copies]
-            x_new = self.topology.arrival_states(self._ring_snap[slot, copies], delivered[copies],
-                                                 n_delivered[copies], noise_now - self._ring_noise[slot, copies])
-            self._jumps[copies] = x_new - noise_now
-            self.x[copies] = x_new
             self.last_arrival_step[copies] = self.step_count
             for recorder in self.recorders:
                 recorder.on_arrivals(self, slot, copies)
         self.own_in_flight -= sent
         self._refresh_channel_flags()
-        n_lost = n_due - n_delivered
-        return delivered, lost, n_delivered, n_lost, n_delivered * (self.n_agents - 1), n_lost * (self.n_agents - 1)
-
-    def _arrivals_graph(self, slot: int) -> tuple[np.ndarray, ...]:
-        """Deliver (or drop) the receptions due now on a general graph, those of ring ``slot``.
-
-        Each received packet moves its receiver ``i`` by the topology's reception rule, with the mean of the
-        broadcast states where ``i`` receives several packets at once; the senders do not move.
-
-        :return: ``(delivered, lost)`` packet masks ``(R, N)`` (received by every neighbour / missed by at least
-            one), their per-copy counts, and the per-copy receptions, missed receptions and collisions (missed
-            receptions caused by interference)
-        """
-        none = self._no_copies
-        if not self._ring_any[slot]:
-            return self._no_agents, self._no_agents, none, none, none, none, none
-        self._ring_any[slot] = False
-        entry = self._ring_starts[slot]
-        assert entry is not None
-        self._ring_starts[slot] = None
-        starts, lost_at_start, collided = entry
-        sent = self._ring_sent[slot]
-        n_due = self._ring_count[slot]
-        r, n = self.n_copies, self.n_agents
-        spoiled = self.channel.release_receptions(int(self._ring_start[slot]), starts, n_due)
-        missed = lost_at_start
-        if spoiled is not None:  # later overlaps are interference
-            missed = spoiled if missed is None else missed | spoiled
-            collided = spoiled if collided is None else collided | spoiled
-        pair_copy = starts.pair_copy
-        if missed is None or not missed.any():
-            delivered, lost, n_delivered, n_lost = sent.copy(), self._no_agents, n_due.copy(), none
-            receptions, n_missed, collisions = np.bincount(pair_copy, minlength=r), none, none
-            received = slice(None)
-        else:
-            received = ~missed
-            receptions = np.bincount(pair_copy[received], minlength=r)
-            n_missed = np.bincount(pair_copy[missed], minlength=r)
-            collisions = none
-            if collided is not None:
-                by_interference = missed & collided
-                if by_interference.any():
-                    collisions = np.bincount(pair_copy[by_interference], minlength=r)
-            bad = starts.pair_packet[missed]  # repeats are harmless below
-            lost = np.zeros((r, n), dtype=bool)
-            lost[starts.packet_copy[bad], starts.packet_sender[bad]] = True
-            delivered = sent & ~lost
-            n_delivered = self._count_rows(delivered)
-            n_lost = n_due - n_delivered
-        targets_all = starts.pair_flat[received]
-        if targets_all.size:
-            sources = pair_copy[received] * n + starts.pair_sender[received]
-            values = self._ring_snap[slot].reshape(-1)[sources]
-            order = np.argsort(targets_all, kind="stable")
-            targets = targets_all[order]
-            mean = values[order]
-            repeat = targets[1:] == targets[:-1]
-            if repeat.any():  # some receivers got several packets at once: the mean of their broadcast states
-                first = np.flatnonzero(np.concatenate(([True], ~repeat)))
-                mean = np.add.reduceat(mean, first) / np.diff(np.append(first, targets.size))
-                targets = targets[first]
-            x, jumps = self.x.reshape(-1), self._jumps.reshape(-1)
-            x_old = x[targets]
-            noise_now = x_old - jumps[targets]
-            x_new = self.graph.reception_states(x_old, mean, noise_now - self._ring_noise[slot].reshape(-1)[targets])
-            jumps[targets] = x_new - noise_now
-            x[targets] = x_new
-            self.last_received_step.reshape(-1)[targets] = self.step_count
-            target_copies = targets // n  # sorted
-            self.last_arrival_step[target_copies] = self.step_count
-            if self.recorders:
-                copies = target_copies[np.concatenate(([True], target_copies[1:] != target_copies[:-1]))]
-                for recorder in self.recorders:
-                    recorder.on_arrivals(self, slot, copies)
-        self.own_in_flight -= sent
-        self._refresh_channel_flags()
-        return delivered, lost, n_delivered, n_lost, receptions, n_missed, collisions
+        return due.delivered, due.lost, due.n_delivered, due.n_lost, due.receptions, due.missed, due.collisions
 
     # ------------------------------------------------------------------ what agents know
     def observe(self) -> np.ndarray:
@@ -493,12 +403,9 @@ class ConsensusCore:
         k = self.step_count
         obs[:, :, OBS_E] = self.e
         obs[:, :, OBS_E_STEP_START] = self.e_step_start
-        if self.graph is None:
-            obs[:, :, OBS_TIME_SINCE_START] = ((k - self.last_start_step) * self.dt)[:, None]
-            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = ((k - self.last_arrival_step) * self.dt)[:, None]
-        else:  # local: the last start each agent heard, the last packet it received
-            obs[:, :, OBS_TIME_SINCE_START] = (k - self.last_heard_step) * self.dt
-            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - self.last_received_step) * self.dt
+        # the last start each agent heard, the last packet it received (one clock per copy on the complete graph)
+        obs[:, :, OBS_TIME_SINCE_START] = (k - self.last_heard_step) * self.dt
+        obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - self.last_received_step) * self.dt
         if not self.channel.static_access:
             wait, can_start = self.channel.access(k)
             obs[:, :, OBS_ACCESS_WAIT] = wait

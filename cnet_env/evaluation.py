@@ -26,7 +26,7 @@ from cnet_env.config import ConsensusConfig
 from cnet_env.core import COUNTER_KEYS, ConsensusCore, StepResult
 from cnet_env.estimators import ESTIMATORS, CostEstimator, SymmetrizedRecorder, contract_of
 from cnet_env.streams import SeedLike, seed_sequence
-from cnet_env.topology import CompleteGraph, make_topology
+from cnet_env.topology import make_topology
 
 #: The stopping rule's margin under control variates: the estimate before the drain of the last intervals
 #: must be within this fraction of the target (the drain typically moves the standard error by < 10 %).
@@ -328,6 +328,9 @@ class EvaluationResult:
     drift_detected: bool | None = None
     """``True``: the run is not stationary (its disagreement grows, or its warm-up was too short), and a warning
     said so; the cost then describes this window only."""
+    reception_loss_rate: float = math.nan
+    """Fraction of the receptions (packet, receiver) that came due and were missed: a grid answer's count (equal to
+    ``loss_rate`` on the complete graph, where a packet's receptions share its fate); NaN for the other answers."""
 
     def as_dict(self) -> dict[str, Any]:
         """The result as a plain dict for JSON: non-finite numbers (a rate with nothing counted) become ``None``."""
@@ -795,6 +798,7 @@ def evaluate_on_grid(
         warnings.warn(_drift_message(checked, mean, steps), RuntimeWarning, stacklevel=2)
     sim_time = steps * config.dt
     due = counts["deliveries"].sum() + counts["losses"].sum()
+    receptions_due = counts["receptions"].sum() + counts["missed_receptions"].sum()
     return EvaluationResult(
         normalized_cost=mean,
         stderr=stderr,
@@ -805,7 +809,8 @@ def evaluate_on_grid(
         load=float(counts["starts"].sum() / (n_copies * sim_time) * config.tau),
         attempt_load=float(counts["attempts"].sum() / (n_copies * sim_time) * config.tau),
         loss_rate=float(counts["losses"].sum() / due) if due else float("nan"),
-        collision_rate=_collision_rate(counts, due, config),
+        # per packet on the complete graph, per reception where interference loses receptions
+        collision_rate=config.topology.collision_rate(counts["collisions"].sum(), due, receptions_due),
         n_copies=n_copies,
         steps=steps,
         sim_time=sim_time,
@@ -815,6 +820,7 @@ def evaluate_on_grid(
         drift=None if checked is None else checked.ratio,
         drift_z=None if checked is None else checked.z,
         drift_detected=None if checked is None else checked.detected,
+        reception_loss_rate=float(counts["missed_receptions"].sum() / receptions_due) if receptions_due else math.nan,
     )
 
 
@@ -890,11 +896,3 @@ class _ProgressBar:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
-
-
-def _collision_rate(counts: dict[str, np.ndarray], due_packets: int, config: ConsensusConfig) -> float:
-    # on the complete graph a collision loses a packet; on a general graph interference loses a reception
-    if isinstance(make_topology(config), CompleteGraph):
-        return float(counts["collisions"].sum() / due_packets) if due_packets else float("nan")
-    receptions = counts["receptions"].sum() + counts["missed_receptions"].sum()
-    return float(counts["collisions"].sum() / receptions) if receptions else float("nan")

@@ -38,7 +38,7 @@ from cnet_env.config import ConsensusConfig, whole_steps
 from cnet_env.estimators import EstimatorContract
 from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.streams import SeedLike, seed_sequence
-from cnet_env.topology import GraphTopology, make_topology
+from cnet_env.topology import Topology, make_topology
 
 __all__ = [
     "BaselinePolicy",
@@ -465,51 +465,16 @@ class EventTriggered(BaselinePolicy):
         return fired
 
     def _configure(self, config: ConsensusConfig) -> None:
-        topology = make_topology(config)
-        self._graph = topology if isinstance(topology, GraphTopology) else None
+        self._topology: Topology = make_topology(config)
 
     def _one_sender(self, send: np.ndarray) -> np.ndarray:
-        """The same-step tie-break: one per copy on the complete graph, per neighbourhood on a general graph."""
-        graph = getattr(self, "_graph", None)
-        return self._one_per_copy(send) if graph is None else self._one_per_neighbourhood(send, graph)
-
-    def _one_per_neighbourhood(self, send: np.ndarray, graph: GraphTopology) -> np.ndarray:
-        """Keep, in a random order of the senders, each one with no neighbour kept before it (per copy)."""
-        senders = np.flatnonzero(send)
-        if senders.size < 2:
-            return send
-        starts = graph.expand_starts(send)
-        flat = send.reshape(-1)
-        conflicted = np.zeros(senders.size, dtype=bool)
-        conflicted[starts.pair_packet[flat[starts.pair_flat]]] = True  # a sender with a sending neighbour
-        if not conflicted.any():
-            return send
-        candidates = senders[conflicted]
-        keys = self.rng.random(candidates.size)
-        n = send.shape[1]
-        flat[candidates] = False
-        for index in candidates[np.argsort(keys, kind="stable")].tolist():
-            copy, agent = divmod(index, n)
-            if not send[copy, graph.neighbours(agent)].any():
-                flat[index] = True
-        return send
-
-    def _one_per_copy(self, send: np.ndarray) -> np.ndarray:
-        """Keep one uniformly chosen sender in every copy with several."""
-        senders = np.flatnonzero(send)  # row-major: sorted by copy, few per step
-        if senders.size < 2:
-            return send
-        copies = senders // send.shape[1]
-        if not (copies[1:] == copies[:-1]).any():
-            return send
-        # random keys; per copy keep the sender with the largest key
-        keys = self.rng.random(senders.size)
-        order = np.lexsort((keys, copies))  # by copy, then key ascending
-        last_of_copy = np.r_[copies[order][1:] != copies[order][:-1], True]
-        flat = send.reshape(-1)
-        flat[senders] = False
-        flat[senders[order[last_of_copy]]] = True
-        return send
+        """The same-step tie-break: of senders that hear each other keep some at random, none hearing another
+        (:meth:`Topology.keep_apart <cnet_env.topology.Topology.keep_apart>`: one per copy on the complete graph,
+        per neighbourhood on a general graph)."""
+        topology = getattr(self, "_topology", None)
+        if topology is None:  # not reset yet: the shape alone says how many agents share the medium
+            topology = make_topology(send.shape[1])
+        return topology.keep_apart(send, self.rng)
 
     def _decide(self, obs: np.ndarray) -> np.ndarray:
         send = self._triggers(obs)

@@ -1,205 +1,64 @@
 """Who hears whom and what disagreement costs: the communication topology the core consults.
 
-The core (:mod:`cnet_env.core`) asks its topology for everything that depends on the graph: the step cost
-∫ xᵀLx dt, the cost's normalisation, which agents restart their noise-since-the-last-start ``e`` when a
-transmission starts, and what an arriving packet does to the receivers' states. There are two topologies:
+A topology is one protocol, :class:`Topology`: the core (:mod:`cnet_env.core`) asks it for everything that depends
+on the graph (the step cost ∫ xᵀLx dt and its normalisation, the record of a step's transmissions, which agents
+restart their noise-since-the-last-start ``e``, what the packets that come due do to the states and counters,
+the shape of what agents know of starts and arrivals); the channels read its records to decide the packets'
+fates, the policies ask it which senders would disturb each other, the faces how collisions are counted. Two
+implementations:
 
 * :class:`CompleteGraph`, the paper's all-to-all graph with its group reset (the fast path, ``graph="complete"``
-  with ``mixing=1``);
+  with ``mixing=1``): the medium is shared, a packet has one fate, an arrival resets everyone;
 * :class:`GraphTopology`, any undirected connected graph: a broadcast reaches each neighbour separately, each
-  reception mixes the sender's stale state into the receiver's (``mixing`` γ), the side channel is local.
+  reception has its own fate and mixes the sender's stale state into the receiver's (``mixing`` γ), the side
+  channel is local.
 
-The functions below build and validate graphs (:func:`normalize_graph`: named families, explicit adjacency
-matrices, ``networkx.Graph`` objects and the canonical ``"edges:i-j,…"`` string) and colour them
-(:func:`distance2_coloring`, the spatial-reuse TDMA schedule). Graphs are edge tuples ``((i, j), …)`` with
-``i < j``, sorted, so a configuration that holds one stays hashable.
+:func:`make_topology` (also ``config.topology``) picks one for a configuration; :func:`normalize_graph` validates
+a graph in any accepted form (named families, explicit adjacency matrices, ``networkx.Graph`` objects, the
+canonical ``"edges:i-j,…"`` string). The families, the parsers and the colouring live in :mod:`cnet_env.graphs`
+(re-exported here).
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import numbers
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+
+from cnet_env.graphs import (  # noqa: F401 (re-exported: the graph helpers' historical home)
+    EDGES_PREFIX,
+    FAMILIES,
+    GRAPH_FAMILIES,
+    Edges,
+    FamilyOptions,
+    _is_networkx_graph,
+    components,
+    default_grid_shape,
+    default_radius,
+    distance2_coloring,
+    edges_from_adjacency,
+    edges_from_networkx,
+    edges_from_string,
+    edges_string,
+    family_edges,
+    graph_family,
+    grid_positions,
+    is_complete,
+    random_geometric_points,
+)
 
 if TYPE_CHECKING:  # config imports this module for its graph validation
     from cnet_env.config import ConsensusConfig
 
-#: Named graph families of ``ConsensusConfig(graph=...)``.
-GRAPH_FAMILIES: tuple[str, ...] = ("complete", "ring", "line", "star", "grid", "random_geometric")
-#: Prefix of the canonical string form of an explicit graph: ``"edges:0-1,1-2,2-3"``.
-EDGES_PREFIX = "edges:"
 #: Values of ``ConsensusConfig(cost_graph=...)``: whose Laplacian the cost xᵀLx uses.
 COST_GRAPHS: tuple[str, ...] = ("complete", "communication")
 
-Edges = tuple[tuple[int, int], ...]
 
-
-# ================================================================================================ building
-def default_grid_shape(n_agents: int) -> tuple[int, int]:
-    """The most nearly square ``(rows, cols)`` with ``rows·cols = n_agents`` and ``rows <= cols``."""
-    rows = max(d for d in range(1, math.isqrt(n_agents) + 1) if n_agents % d == 0)
-    return rows, n_agents // rows
-
-
-def default_radius(n_agents: int) -> float:
-    """Default radius of ``random_geometric``: √(2 ln N / N), about 2.5× the connectivity threshold
-    √(ln N / (π N)) of N uniform points in the unit square (0.59 at N = 16, 0.21 at N = 256)."""
-    return math.sqrt(2.0 * math.log(n_agents) / n_agents)
-
-
-def random_geometric_points(n_agents: int, graph_seed: int) -> np.ndarray:
-    """The ``(N, 2)`` positions of ``random_geometric``: uniform in the unit square, from ``graph_seed``."""
-    return np.random.default_rng(np.random.SeedSequence(graph_seed)).random((n_agents, 2))
-
-
-def grid_positions(shape: tuple[int, int]) -> np.ndarray:
-    """``(N, 2)`` positions of the grid's nodes (node ``r·cols + c`` at ``(c, rows − 1 − r)``)."""
-    rows, cols = shape
-    index = np.arange(rows * cols)
-    return np.stack([index % cols, rows - 1 - index // cols], axis=1).astype(float)
-
-
-def family_edges(family: str, n_agents: int, shape: tuple[int, int] | None = None, radius: float | None = None,
-                 graph_seed: int = 0) -> Edges:
-    """The edges of a named family on ``n_agents`` nodes (``complete`` included).
-
-    :param family: one of :data:`GRAPH_FAMILIES`
-    :param n_agents: N >= 2
-    :param shape: ``grid`` only: ``(rows, cols)`` with ``rows·cols = N`` (default :func:`default_grid_shape`)
-    :param radius: ``random_geometric`` only: connection radius in the unit square (default
-        :func:`default_radius`)
-    :param graph_seed: ``random_geometric`` only: seed of the positions
-    :return: sorted edges ``(i, j)``, ``i < j``
-    """
-    n = n_agents
-    if family == "complete":
-        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    elif family == "ring":
-        pairs = [(i, (i + 1) % n) for i in range(n)]
-    elif family == "line":
-        pairs = [(i, i + 1) for i in range(n - 1)]
-    elif family == "star":
-        pairs = [(0, i) for i in range(1, n)]
-    elif family == "grid":
-        rows, cols = default_grid_shape(n) if shape is None else shape
-        pairs = [(r * cols + c, r * cols + c + 1) for r in range(rows) for c in range(cols - 1)]
-        pairs += [(r * cols + c, (r + 1) * cols + c) for r in range(rows - 1) for c in range(cols)]
-    elif family == "random_geometric":
-        points = random_geometric_points(n, graph_seed)
-        r = default_radius(n) if radius is None else radius
-        dist2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(axis=-1)
-        i, j = np.nonzero(np.triu(dist2 <= r * r, k=1))
-        pairs = list(zip(i.tolist(), j.tolist()))
-    else:
-        raise ValueError(f"graph must be one of {GRAPH_FAMILIES}, an adjacency matrix, a networkx.Graph or an "
-                         f"'{EDGES_PREFIX}i-j,…' string, got {family!r}")
-    return tuple(sorted({(min(a, b), max(a, b)) for a, b in pairs if a != b}))
-
-
-def edges_from_adjacency(adjacency: Any, n_agents: int) -> Edges:
-    """Validate a symmetric 0/1 adjacency matrix without self-loops and return its edges.
-
-    :raises ValueError: wrong shape, entries other than 0/1, asymmetric, or a self-loop
-    """
-    try:
-        matrix = np.asarray(adjacency)
-    except Exception as exc:  # noqa: BLE001 (anything numpy cannot read is the caller's type error)
-        raise TypeError(f"graph must be a name, an adjacency matrix or a networkx.Graph, got {adjacency!r}") from exc
-    if matrix.dtype == object or not (np.issubdtype(matrix.dtype, np.number) or matrix.dtype == bool):
-        raise TypeError(f"graph as an adjacency matrix must hold 0/1 numbers, got dtype {matrix.dtype}")
-    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
-        raise ValueError(f"graph as an adjacency matrix must be square (N, N), got shape {matrix.shape}")
-    if matrix.shape[0] != n_agents:
-        raise ValueError(f"graph has {matrix.shape[0]} nodes but n_agents={n_agents}; pass n_agents="
-                         f"{matrix.shape[0]}")
-    ones = matrix == 1
-    if not (ones | (matrix == 0)).all():
-        raise ValueError("graph as an adjacency matrix must hold only 0 and 1")
-    if (ones != ones.T).any():
-        i, j = np.argwhere(ones != ones.T)[0]
-        raise ValueError(f"graph must be undirected: the adjacency matrix is not symmetric (entry ({i}, {j}))")
-    if ones.diagonal().any():
-        loop = int(np.argmax(ones.diagonal()))
-        raise ValueError(f"graph must have no self-loops: adjacency diagonal entry ({loop}, {loop}) is 1")
-    i, j = np.nonzero(np.triu(ones, k=1))
-    return tuple(zip(i.tolist(), j.tolist()))
-
-
-def edges_from_networkx(graph: Any, n_agents: int) -> Edges:
-    """The edges of a ``networkx.Graph`` whose nodes are exactly ``0 … n_agents − 1``.
-
-    :raises ValueError: a directed graph or multigraph, other node labels, or a self-loop
-    """
-    if graph.is_directed() or graph.is_multigraph():
-        raise ValueError("graph must be an undirected simple networkx.Graph (not directed, not a multigraph)")
-    nodes = set(graph.nodes)
-    if nodes != set(range(n_agents)):
-        raise ValueError(f"graph's nodes must be the integers 0 … n_agents − 1 = {n_agents - 1}, got "
-                         f"{len(nodes)} nodes {sorted(nodes, key=repr)[:6]}…")
-    edges = set()
-    for a, b in graph.edges:
-        if a == b:
-            raise ValueError(f"graph must have no self-loops, got edge ({a}, {b})")
-        edges.add((min(int(a), int(b)), max(int(a), int(b))))
-    return tuple(sorted(edges))
-
-
-def edges_from_string(text: str, n_agents: int) -> Edges:
-    """Parse the canonical string ``"edges:0-1,1-2"`` (node indices in ``0 … N − 1``)."""
-    body = text[len(EDGES_PREFIX):].strip()
-    edges = set()
-    for token in filter(None, (t.strip() for t in body.split(","))):
-        parts = token.split("-")
-        # ASCII digits only: str.isdigit() also accepts '²', which int() then refuses with its own message
-        if len(parts) != 2 or not all(p.strip().isascii() and p.strip().isdigit() for p in parts):
-            raise ValueError(f"graph: cannot read edge {token!r} of {text!r}; write '{EDGES_PREFIX}0-1,1-2,…'")
-        a, b = int(parts[0]), int(parts[1])
-        if a == b:
-            raise ValueError(f"graph must have no self-loops, got edge {token!r}")
-        if max(a, b) >= n_agents:
-            raise ValueError(f"graph: edge {token!r} names node {max(a, b)} but n_agents={n_agents}")
-        edges.add((min(a, b), max(a, b)))
-    return tuple(sorted(edges))
-
-
-def edges_string(edges: Edges) -> str:
-    """The canonical string form of an explicit graph, ``"edges:0-1,1-2"`` (what the config stores)."""
-    return EDGES_PREFIX + ",".join(f"{a}-{b}" for a, b in edges)
-
-
-def components(n_agents: int, edges: Edges) -> int:
-    """Number of connected components of the graph."""
-    parent = list(range(n_agents))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    count = n_agents
-    for a, b in edges:
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[ra] = rb
-            count -= 1
-    return count
-
-
-def is_complete(n_agents: int, edges: Edges) -> bool:
-    """Whether ``edges`` holds every pair of the ``n_agents`` nodes."""
-    return len(edges) == n_agents * (n_agents - 1) // 2
-
-
-def _is_networkx_graph(value: Any) -> bool:
-    module = type(value).__module__ or ""
-    return module.startswith("networkx") and hasattr(value, "edges") and hasattr(value, "is_directed")
-
-
+# ================================================================================================ validation
 def normalize_graph(graph: Any, n_agents: int, shape: tuple[int, int] | None = None, radius: float | None = None,
                     graph_seed: int = 0) -> tuple[str, Edges | None]:
     """Validate a graph given in any accepted form and return its canonical name and edges.
@@ -239,98 +98,183 @@ def normalize_graph(graph: Any, n_agents: int, shape: tuple[int, int] | None = N
     return (edges_string(edges) if name == "edges" else name), edges
 
 
-# ================================================================================================ colouring
-def distance2_coloring(n_agents: int, edges: Edges) -> np.ndarray:
-    """A colouring in which no two agents within two hops share a colour (a colouring of the square graph).
-
-    Then no receiver ever has two neighbours (or itself and a neighbour) of one colour, so one colour's agents
-    may transmit together without any receiver hearing two: the spatial-reuse TDMA schedule. Greedy colourings
-    in three deterministic orders (index order, decreasing square-graph degree, DSATUR) are tried and the one with
-    fewest colours kept (the first of equals); colours are then renumbered in order of first appearance by agent
-    index, so agent 0 has colour 0. On the complete graph this is the round robin (agent i has colour i).
-
-    :param n_agents: N
-    :param edges: the graph
-    :return: ``(N,)`` int colours ``0 … C − 1``
-    """
-    n = n_agents
-    adj = [set() for _ in range(n)]
-    for a, b in edges:
-        adj[a].add(b)
-        adj[b].add(a)
-    square = [set() for _ in range(n)]
-    for v in range(n):
-        for u in adj[v]:
-            square[v].add(u)
-            square[v].update(adj[u])
-        square[v].discard(v)
-
-    def greedy(order: list[int]) -> list[int]:
-        colour = [-1] * n
-        for v in order:
-            used = {colour[u] for u in square[v]}
-            c = 0
-            while c in used:
-                c += 1
-            colour[v] = c
-        return colour
-
-    def dsatur() -> list[int]:
-        colour = [-1] * n
-        saturation: list[set[int]] = [set() for _ in range(n)]
-        for _ in range(n):
-            v = max((u for u in range(n) if colour[u] < 0),
-                    key=lambda u: (len(saturation[u]), len(square[u]), -u))
-            c = 0
-            while c in saturation[v]:
-                c += 1
-            colour[v] = c
-            for u in square[v]:
-                saturation[u].add(c)
-        return colour
-
-    candidates = [greedy(list(range(n))), greedy(sorted(range(n), key=lambda v: (-len(square[v]), v))), dsatur()]
-    best = min(candidates, key=lambda col: max(col) + 1)
-    renumber: dict[int, int] = {}
-    for c in best:
-        renumber.setdefault(c, len(renumber))
-    return np.array([renumber[c] for c in best], dtype=np.int64)
-
-
 # ================================================================================================ topologies
 def _bridge_step_cost(quad_of_p_w: tuple[np.ndarray, np.ndarray], trace: float, dt: float) -> np.ndarray:
     quad_p, quad_w = quad_of_p_w
     return (dt / 3.0) * (0.75 * quad_p + 0.25 * quad_w) + trace * dt**2 / 6.0
 
 
-class CompleteGraph:
+def _count_rows(mask: np.ndarray, ones: np.ndarray) -> np.ndarray:
+    # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows
+    return (mask @ ones).astype(np.int64)
+
+
+@dataclass(slots=True)
+class Starts:
+    """The transmissions that start at one step, as a topology describes them to the core and the channel.
+
+    A topology may extend it (:class:`GraphStarts`: the receptions of each packet); the core keeps it with the
+    packets until they come due and hands it back to the channel then.
+    """
+
+    started: np.ndarray
+    """(R, N) bool: who starts (the core's copy, valid until the packets come due)."""
+    heard: np.ndarray
+    """Index into the flattened ``(R, L)`` arrays of :meth:`Topology.agent_clock` of every clock that hears a
+    start (repeats allowed): a boolean ``(R,)`` mask of the copies with a start on the complete graph
+    (``L = 1``), flat ``copy·N + agent`` indices of every sender and neighbour on a general graph (``L = N``)."""
+
+
+@dataclass(slots=True)
+class Arrivals:
+    """What the packets that came due at one step did (the core's step result takes the counters from it)."""
+
+    delivered: np.ndarray
+    """(R, N) bool: whose packet arrived (on a general graph: was received by every neighbour)."""
+    lost: np.ndarray
+    """(R, N) bool: whose packet was lost (on a general graph: missed by at least one neighbour)."""
+    n_delivered: np.ndarray
+    """(R,) int: ``delivered`` per copy."""
+    n_lost: np.ndarray
+    """(R,) int: ``lost`` per copy."""
+    receptions: np.ndarray
+    """(R,) int: receptions (packet, receiver) completed."""
+    missed: np.ndarray
+    """(R,) int: receptions that failed."""
+    collisions: np.ndarray
+    """(R,) int: losses caused by overlapping transmissions (packets on the complete graph, receptions on a
+    general graph)."""
+    copies: np.ndarray
+    """Sorted indices of the copies in which some agent's state changed."""
+
+
+class Topology(ABC):
+    """What the core, the channels, the policies and the faces ask of a communication topology.
+
+    A topology holds no run state (one object may serve many cores): it answers with the arrays it is given.
+    The core asks it, at every step, for
+
+    * the step cost (:meth:`step_cost`) and its normalisation (:meth:`cost_normalization`);
+    * the record of the transmissions that start (:meth:`expand_starts`), which the channel reads to decide their
+      fates (:meth:`cnet_env.channels.Channel.lose`, :meth:`~cnet_env.channels.Channel.release`), and who
+      restarts ``e`` then (:meth:`restart_noise`);
+    * what the packets that come due do to the states and the counters (:meth:`arrive`);
+    * the shape of what each agent knows of starts and arrivals (:meth:`agent_clock`).
+
+    The policies ask it which simultaneous senders would disturb each other (:meth:`keep_apart`), the faces how
+    to turn collisions into a rate (:meth:`collision_rate`). See ``docs/extending.md`` for a new kind of topology.
+    """
+
+    #: short name (display, tests)
+    name: ClassVar[str] = "topology"
+    #: whether every agent hears every transmission (the complete graph): a packet then has one fate, decided per
+    #: copy (the channel's packet rules); otherwise the medium is per receiver and every reception has its own
+    shared_medium: ClassVar[bool] = False
+    n_agents: int
+    """N."""
+    laplacian_trace: float
+    """tr L of the cost's Laplacian."""
+
+    @property
+    @abstractmethod
+    def n_links(self) -> int:
+        """Independent fates per copy a channel may draw a coin for: one per sender on the shared medium, one per
+        arc (sender → receiver) on a general graph."""
+
+    @abstractmethod
+    def laplacian(self) -> np.ndarray:
+        """The ``(N, N)`` Laplacian of the cost."""
+
+    def cost_normalization(self, tau: float) -> float:
+        """τ·tr L: the normalisation of the cost J (the paper's τ·N(N − 1) on the complete cost graph)."""
+        return tau * self.laplacian_trace
+
+    @abstractmethod
+    def step_cost(self, x0: np.ndarray, x1: np.ndarray, dt: float) -> np.ndarray:
+        """E ∫₀^dt xᵀLx for Brownian bridges from ``x0`` to ``x1`` (``(R, N)`` each), per copy."""
+
+    @abstractmethod
+    def agent_clock(self, n_copies: int) -> np.ndarray:
+        """A fresh zero step clock of what agents learn (the last start heard, the last packet received),
+        ``(R, 1)`` where every agent learns everything at once (one clock per copy), else ``(R, N)``; it
+        broadcasts against ``(R, N)`` and :attr:`Starts.heard` indexes it flattened."""
+
+    @abstractmethod
+    def expand_starts(self, started: np.ndarray, n_started: np.ndarray | None = None) -> Starts:
+        """The record of the transmissions ``started`` (``(R, N)`` bool; ``n_started`` its row sums, if known)."""
+
+    @abstractmethod
+    def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
+        """Restart ``e`` (``(R, N)``, in place) of the agents that hear the starts."""
+
+    def packet_losses(self, starts: Starts, lost: np.ndarray | None) -> np.ndarray | None:
+        """The channel's losses at the start as an ``(R, N)`` mask of packets, where a packet has one fate
+        (recorders read it); ``None`` where receptions have fates of their own (the default) or none is lost."""
+        return None
+
+    @abstractmethod
+    def arrive(self, starts: Starts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
+               spoiled: np.ndarray | None, collides: bool, snap: np.ndarray, noise_at_start: np.ndarray,
+               x: np.ndarray, jumps: np.ndarray, last_received: np.ndarray, step: int) -> Arrivals:
+        """Deliver (or drop) the packets ``starts`` now due, moving the receivers' states in place.
+
+        :param starts: their record (:meth:`expand_starts`)
+        :param sent: ``(R, N)`` bool, their senders
+        :param n_due: ``(R,)`` int, how many per copy
+        :param fates: ``(lost, collided)`` from :meth:`cnet_env.channels.Channel.lose` at their start
+        :param spoiled: what :meth:`cnet_env.channels.Channel.release` lost after all (by interference)
+        :param collides: the channel's :attr:`~cnet_env.channels.Channel.collides`
+        :param snap: ``(R, N)`` the states broadcast at the start
+        :param noise_at_start: ``(R, N)`` each agent's noise total at the start
+        :param x: ``(R, N)`` the states (updated in place)
+        :param jumps: ``(R, N)`` the sums of the control jumps, ``x`` minus the noise total (updated in place)
+        :param last_received: the :meth:`agent_clock` of the last packet received (updated in place)
+        :param step: the step now ending (the clock's new value)
+        :return: the masks and counters, and the copies whose states changed
+        """
+
+    @abstractmethod
+    def keep_apart(self, send: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The same-step tie-break of a policy: keep, at random, senders of which no two hear each other
+        (``send`` ``(R, N)`` bool, changed in place and returned; draws from ``rng`` only where two conflict)."""
+
+    @abstractmethod
+    def collision_rate(self, collisions: float, due_packets: float, due_receptions: float) -> float:
+        """The share of what came due that collided, per the unit the core counts collisions in (NaN: nothing)."""
+
+
+class CompleteGraph(Topology):
     """All-to-all communication, cost on the complete graph's Laplacian L = N·I − 11ᵀ.
 
     * every agent hears every start (the paper's one-bit side channel, Assumption 4), so a start restarts every
-      agent's ``e`` in its copy;
+      agent's ``e`` in its copy, and the medium is shared: a packet has one fate;
     * a delivered packet reaches everyone: the group resets to consensus with stale information, each agent
       ``i`` taking the sender's broadcast state plus the noise ``i`` collected since the packet's start (the
       mean of the senders' states when several packets of one step arrive together);
     * tr L = N(N − 1), so the paper's normalised cost is J / (τ·N(N − 1)).
 
+    Everything runs on ``(R, N)`` rows (the fast path): no per-reception record is built.
+
     :param n_agents: N >= 2
     """
 
     name = "complete"
+    shared_medium = True
 
     def __init__(self, n_agents: int) -> None:
         self.n_agents = int(n_agents)
         self.laplacian_trace = float(self.n_agents * (self.n_agents - 1))
         self._ones = np.ones(self.n_agents)
 
+    @property
+    def n_links(self) -> int:
+        """One per sender: a packet has one fate."""
+        return self.n_agents
+
     def laplacian(self) -> np.ndarray:
         """The ``(N, N)`` Laplacian N·I − 11ᵀ of the cost."""
         n = self.n_agents
         return n * np.eye(n) - np.ones((n, n))
-
-    def cost_normalization(self, tau: float) -> float:
-        """τ·tr L = τ·N(N − 1): the paper's normalisation of the cost J."""
-        return tau * self.laplacian_trace
 
     def step_cost(self, x0: np.ndarray, x1: np.ndarray, dt: float) -> np.ndarray:
         """E ∫₀^dt xᵀLx for Brownian bridges from ``x0`` to ``x1`` (``(R, N)`` each), per copy.
@@ -357,9 +301,21 @@ class CompleteGraph:
         quad = (0.75 * n) * ((p * p) @ ones) + (0.25 * n) * ((w * w) @ ones)
         return (dt / 3.0) * quad + bridge
 
-    def restart_noise(self, e: np.ndarray, any_start: np.ndarray) -> None:
+    def agent_clock(self, n_copies: int) -> np.ndarray:
+        """``(R, 1)``: every agent of a copy hears every start and receives every packet."""
+        return np.zeros((n_copies, 1), dtype=np.int64)
+
+    def expand_starts(self, started: np.ndarray, n_started: np.ndarray | None = None) -> Starts:
+        """The starts as they are: ``heard`` is the mask of the copies with one."""
+        return Starts(started, started.any(axis=1) if n_started is None else n_started > 0)
+
+    def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
         """Restart ``e`` (``(R, N)``, in place) of the agents that heard a start: all of a copy with one."""
-        e[any_start] = 0.0
+        e[starts.heard] = 0.0
+
+    def packet_losses(self, starts: Starts, lost: np.ndarray | None) -> np.ndarray | None:
+        """The channel's ``(R, N)`` packet losses themselves."""
+        return lost
 
     def arrival_states(self, snap: np.ndarray, delivered: np.ndarray, n_delivered: np.ndarray,
                        noise_since_start: np.ndarray) -> np.ndarray:
@@ -375,14 +331,63 @@ class CompleteGraph:
         consensus = (snap * delivered).sum(axis=1) / n_delivered
         return consensus[:, None] + noise_since_start
 
+    def arrive(self, starts: Starts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
+               spoiled: np.ndarray | None, collides: bool, snap: np.ndarray, noise_at_start: np.ndarray,
+               x: np.ndarray, jumps: np.ndarray, last_received: np.ndarray, step: int) -> Arrivals:
+        """The group reset (:meth:`arrival_states`) in every copy where a packet arrived; a packet is lost by its
+        fate at the start or, for the whole copy, by ``spoiled`` (``(R,)`` bool); every loss of a channel that
+        :attr:`~cnet_env.channels.Channel.collides` is a collision; receptions are N − 1 per packet."""
+        lost_at_start = fates[0]
+        lost = sent & lost_at_start if lost_at_start is not None else np.zeros_like(sent)
+        if spoiled is not None:
+            lost |= sent & spoiled[:, None]
+        if lost.any():
+            delivered = sent & ~lost
+            n_delivered = _count_rows(delivered, self._ones)
+        else:
+            delivered, n_delivered = sent.copy(), n_due.copy()
+        copies = np.flatnonzero(n_delivered)
+        if copies.size:
+            noise_now = x[copies] - jumps[copies]
+            x_new = self.arrival_states(snap[copies], delivered[copies], n_delivered[copies],
+                                        noise_now - noise_at_start[copies])
+            jumps[copies] = x_new - noise_now
+            x[copies] = x_new
+            last_received[copies] = step
+        n_lost = n_due - n_delivered
+        links = self.n_agents - 1
+        return Arrivals(delivered, lost, n_delivered, n_lost, n_delivered * links, n_lost * links,
+                        n_lost if collides else np.zeros_like(n_lost), copies)
 
-@dataclass
-class Starts:
+    def keep_apart(self, send: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Keep one uniformly chosen sender in every copy with several (everyone hears everyone)."""
+        senders = np.flatnonzero(send)  # row-major: sorted by copy, few per step
+        if senders.size < 2:
+            return send
+        copies = senders // send.shape[1]
+        if not (copies[1:] == copies[:-1]).any():
+            return send
+        # random keys; per copy keep the sender with the largest key
+        keys = rng.random(senders.size)
+        order = np.lexsort((keys, copies))  # by copy, then key ascending
+        last_of_copy = np.r_[copies[order][1:] != copies[order][:-1], True]
+        flat = send.reshape(-1)
+        flat[senders] = False
+        flat[senders[order[last_of_copy]]] = True
+        return send
+
+    def collision_rate(self, collisions: float, due_packets: float, due_receptions: float) -> float:
+        """Per packet: a collision loses the packet for everyone."""
+        return float(collisions / due_packets) if due_packets else float("nan")
+
+
+@dataclass(slots=True)
+class GraphStarts(Starts):
     """The transmissions that start at one step on a :class:`GraphTopology`, flattened over copies.
 
     Packets ``p`` (one per started (copy, sender)), their receptions (one per packet and neighbour of its sender,
-    "pairs"), and the (copy, agent) entries that hear a start (sender and neighbours, with repeats), as flat
-    indices ``copy·N + agent`` into ``(R, N)`` arrays.
+    "pairs"), and in :attr:`heard` the (copy, agent) entries that hear a start (sender and neighbours, with
+    repeats), as flat indices ``copy·N + agent`` into ``(R, N)`` arrays.
     """
 
     packet_copy: np.ndarray
@@ -399,8 +404,11 @@ class Starts:
     """(P,) index of the arc sender → receiver in :attr:`GraphTopology.arc_src` / ``arc_dst``."""
     pair_flat: np.ndarray
     """(P,) ``copy·N + receiver``."""
-    heard_flat: np.ndarray
-    """(S + P,) ``copy·N + agent`` of every agent that hears a start (its sender, then its receivers)."""
+
+    @property
+    def heard_flat(self) -> np.ndarray:
+        """(S + P,) ``copy·N + agent`` of every agent that hears a start (its sender, then its receivers)."""
+        return self.heard
 
     @property
     def pair_sender(self) -> np.ndarray:
@@ -408,7 +416,7 @@ class Starts:
         return self.packet_sender[self.pair_packet]
 
 
-class GraphTopology:
+class GraphTopology(Topology):
     """An undirected connected communication graph with per-receiver receptions and a local side channel.
 
     * a broadcast by ``j`` reaches each neighbour of ``j`` separately (the channel decides each reception's
@@ -429,6 +437,7 @@ class GraphTopology:
     """
 
     name = "graph"
+    shared_medium = False
 
     def __init__(self, n_agents: int, edges: Edges, mixing: float = 1.0, cost_graph: str = "complete",
                  family: str = "edges") -> None:
@@ -447,11 +456,17 @@ class GraphTopology:
         self.indptr = np.concatenate([[0], np.cumsum(self.degree)]).astype(np.int64)
         self.adjacency = np.zeros((n, n), dtype=bool)
         self.adjacency[self.arc_src, self.arc_dst] = True
+        self._ones = np.ones(n)
         self._complete = CompleteGraph(n)
         if cost_graph == "complete":
             self.laplacian_trace = self._complete.laplacian_trace
         else:
             self.laplacian_trace = float(self.n_arcs)  # tr L = Σ degrees = 2|E|
+
+    @property
+    def n_links(self) -> int:
+        """One per arc: each reception has its own coin."""
+        return self.n_arcs
 
     def neighbours(self, agent: int) -> np.ndarray:
         """The neighbours of ``agent``, sorted."""
@@ -484,7 +499,11 @@ class GraphTopology:
         dw = w[:, a] - w[:, b]
         return _bridge_step_cost(((dp * dp).sum(axis=1), (dw * dw).sum(axis=1)), self.laplacian_trace, dt)
 
-    def expand_starts(self, started: np.ndarray) -> Starts:
+    def agent_clock(self, n_copies: int) -> np.ndarray:
+        """``(R, N)``: each agent hears its own and its neighbours' starts and receives packets on its own."""
+        return np.zeros((n_copies, self.n_agents), dtype=np.int64)
+
+    def expand_starts(self, started: np.ndarray, n_started: np.ndarray | None = None) -> GraphStarts:
         """The packets, receptions and hearers of the transmissions ``started`` (``(R, N)`` bool).
 
         Work proportional to the neighbourhoods of the senders.
@@ -501,12 +520,12 @@ class GraphTopology:
         pair_receiver = self.arc_dst[pair_arc]
         pair_copy = packet_copy[pair_packet]
         pair_flat = pair_copy * n + pair_receiver
-        return Starts(packet_copy, packet_sender, pair_packet, pair_copy, pair_receiver, pair_arc, pair_flat,
-                      np.concatenate([flat, pair_flat]))
+        return GraphStarts(started, np.concatenate([flat, pair_flat]), packet_copy, packet_sender, pair_packet,
+                           pair_copy, pair_receiver, pair_arc, pair_flat)
 
     def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
         """Restart ``e`` (``(R, N)``, in place) of the agents that heard a start: each sender and its neighbours."""
-        e.reshape(-1)[starts.heard_flat] = 0.0
+        e.reshape(-1)[starts.heard] = 0.0
 
     def reception_states(self, x: np.ndarray, mean_broadcast: np.ndarray, noise_since_start: np.ndarray
                          ) -> np.ndarray:
@@ -521,22 +540,111 @@ class GraphTopology:
             return target
         return (1.0 - self.mixing) * x + self.mixing * target
 
+    def arrive(self, starts: Starts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
+               spoiled: np.ndarray | None, collides: bool, snap: np.ndarray, noise_at_start: np.ndarray,
+               x: np.ndarray, jumps: np.ndarray, last_received: np.ndarray, step: int) -> Arrivals:
+        """Each received packet moves its receiver ``i`` by :meth:`reception_states`, with the mean of the
+        broadcast states where ``i`` receives several packets at once; the senders do not move. ``fates`` and
+        ``spoiled`` are per reception (``(P,)`` bool); ``spoiled`` receptions were lost by interference."""
+        assert isinstance(starts, GraphStarts)
+        lost_at_start, collided = fates
+        r, n = sent.shape
+        none = np.zeros(r, dtype=np.int64)
+        missed = lost_at_start
+        if spoiled is not None:  # later overlaps are interference
+            missed = spoiled if missed is None else missed | spoiled
+            collided = spoiled if collided is None else collided | spoiled
+        pair_copy = starts.pair_copy
+        if missed is None or not missed.any():
+            delivered, lost, n_delivered, n_lost = sent.copy(), np.zeros_like(sent), n_due.copy(), none
+            receptions, n_missed, collisions = np.bincount(pair_copy, minlength=r), none, none
+            received: slice | np.ndarray = slice(None)
+        else:
+            received = ~missed
+            receptions = np.bincount(pair_copy[received], minlength=r)
+            n_missed = np.bincount(pair_copy[missed], minlength=r)
+            collisions = none
+            if collided is not None:
+                by_interference = missed & collided
+                if by_interference.any():
+                    collisions = np.bincount(pair_copy[by_interference], minlength=r)
+            bad = starts.pair_packet[missed]  # repeats are harmless below
+            lost = np.zeros((r, n), dtype=bool)
+            lost[starts.packet_copy[bad], starts.packet_sender[bad]] = True
+            delivered = sent & ~lost
+            n_delivered = _count_rows(delivered, self._ones)
+            n_lost = n_due - n_delivered
+        copies = none[:0]
+        targets_all = starts.pair_flat[received]
+        if targets_all.size:
+            sources = pair_copy[received] * n + starts.pair_sender[received]
+            values = snap.reshape(-1)[sources]
+            order = np.argsort(targets_all, kind="stable")
+            targets = targets_all[order]
+            mean = values[order]
+            repeat = targets[1:] == targets[:-1]
+            if repeat.any():  # some receivers got several packets at once: the mean of their broadcast states
+                first = np.flatnonzero(np.concatenate(([True], ~repeat)))
+                mean = np.add.reduceat(mean, first) / np.diff(np.append(first, targets.size))
+                targets = targets[first]
+            x_flat, jumps_flat = x.reshape(-1), jumps.reshape(-1)
+            x_old = x_flat[targets]
+            noise_now = x_old - jumps_flat[targets]
+            x_new = self.reception_states(x_old, mean, noise_now - noise_at_start.reshape(-1)[targets])
+            jumps_flat[targets] = x_new - noise_now
+            x_flat[targets] = x_new
+            last_received.reshape(-1)[targets] = step
+            target_copies = targets // n  # sorted
+            copies = target_copies[np.concatenate(([True], target_copies[1:] != target_copies[:-1]))]
+        return Arrivals(delivered, lost, n_delivered, n_lost, receptions, n_missed, collisions, copies)
+
+    def keep_apart(self, send: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Keep, in a random order of the senders, each one with no neighbour kept before it (per copy)."""
+        senders = np.flatnonzero(send)
+        if senders.size < 2:
+            return send
+        starts = self.expand_starts(send)
+        flat = send.reshape(-1)
+        conflicted = np.zeros(senders.size, dtype=bool)
+        conflicted[starts.pair_packet[flat[starts.pair_flat]]] = True  # a sender with a sending neighbour
+        if not conflicted.any():
+            return send
+        candidates = senders[conflicted]
+        keys = rng.random(candidates.size)
+        n = send.shape[1]
+        flat[candidates] = False
+        for index in candidates[np.argsort(keys, kind="stable")].tolist():
+            copy, agent = divmod(index, n)
+            if not send[copy, self.neighbours(agent)].any():
+                flat[index] = True
+        return send
+
+    def collision_rate(self, collisions: float, due_packets: float, due_receptions: float) -> float:
+        """Per reception: interference loses a reception, other neighbours may still receive the packet."""
+        return float(collisions / due_receptions) if due_receptions else float("nan")
+
+
+@functools.lru_cache(maxsize=64)
+def _complete_graph(n_agents: int) -> CompleteGraph:
+    return CompleteGraph(n_agents)
+
 
 @functools.lru_cache(maxsize=64)
 def _graph_topology(n_agents: int, edges: Edges, mixing: float, cost_graph: str, family: str) -> GraphTopology:
     return GraphTopology(n_agents, edges, mixing, cost_graph, family)
 
 
-def make_topology(config: ConsensusConfig | int) -> CompleteGraph | GraphTopology:
-    """The topology of a system: :class:`CompleteGraph` for the paper's complete graph with ``mixing = 1``,
-    else a :class:`GraphTopology` (shared between configs with the same graph: it holds no run state).
+def make_topology(config: ConsensusConfig | int) -> Topology:
+    """The topology of a system (also :attr:`ConsensusConfig.topology <cnet_env.config.ConsensusConfig.topology>`):
+    :class:`CompleteGraph` for the paper's complete graph with ``mixing = 1``, else a :class:`GraphTopology`.
+    Topologies hold no run state, so one object serves every config with the same graph.
 
     :param config: a :class:`~cnet_env.config.ConsensusConfig`, or a number of agents (the complete graph)
     """
     if isinstance(config, numbers.Integral):
-        return CompleteGraph(int(config))
+        return _complete_graph(int(config))
     if config.graph == "complete" and config.mixing == 1.0:
-        return CompleteGraph(config.n_agents)
+        return _complete_graph(config.n_agents)
     edges = config.graph_edges
     if edges is None:  # the complete graph with mixing < 1: the per-receiver rule on all pairs
         edges = family_edges("complete", config.n_agents)

@@ -245,14 +245,14 @@ class ConsensusVecEnv(VecEnv):
         due = deliveries + losses
         receptions_due = receptions + missed
         nan = float("nan")
-        norm = self.core.topology.cost_normalization(cfg.tau)
-        collisions_per = due if self.core.graph is None else receptions_due
+        topology = self.core.topology
+        norm = topology.cost_normalization(cfg.tau)
         return {
             "normalized_cost": cost / sim_time / norm if sim_time else nan,
             "load": starts / sim_time * cfg.tau if sim_time else nan,
             "attempt_load": attempts / sim_time * cfg.tau if sim_time else nan,
             "loss_rate": losses / due if due else nan,
-            "collision_rate": collisions / collisions_per if collisions_per else nan,
+            "collision_rate": topology.collision_rate(collisions, due, receptions_due),
             "reception_loss_rate": missed / receptions_due if receptions_due else nan,
             "steps": float(steps),
         }
