@@ -34,7 +34,8 @@ def tiny(tmp_path: Path, **overrides) -> TrainConfig:
     base = dict(n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=100, n_copies=4, n_steps=64, batch_size=256,
                 n_epochs=1, net_arch=(16, 16), total_timesteps=2 * ROLLOUT, checkpoint_every=ROLLOUT,
                 progress_bar=False, eval_after=False, output_dir=str(tmp_path / "run"), torch_threads=1,
-                target_load=0.5, init_transmit_prob=0.2, eval_copies=4, eval_max_steps=2000, frame_stack=1)
+                target_load=0.5, init_transmit_prob=0.2, eval_copies=4, eval_max_steps=2000, frame_stack=1,
+                algo="ppo")  # PPO at a load budget (the search, the default there, has its own tests)
     return TrainConfig.from_flat(**{**base, **overrides})
 
 

@@ -26,7 +26,7 @@ TINY = dict(n_agents=2, mac="aloha", target_load=0.5, population=4, copies_per_c
 
 def _run(folder: Path, **changes) -> dict:
     cfg = TrainConfig.from_flat(**{**TINY, "output_dir": str(folder), **changes})
-    assert cfg.algo == "search"  # the default at a load budget
+    assert cfg.algo is None and cfg.method == "search"  # the default at a load budget
     return train(cfg)
 
 
@@ -102,6 +102,6 @@ def test_a_search_exports_and_loads_as_a_shipped_trigger(resumed_pair, tmp_path)
 def test_search_needs_a_load_budget():
     with pytest.raises(ValueError, match="target_load"):
         TrainConfig.from_flat(n_agents=2, algo="search")
-    assert TrainConfig.from_flat(n_agents=2).algo == "ppo"
+    assert TrainConfig.from_flat(n_agents=2).method == "ppo"
     with pytest.raises(ValueError, match="population"):
         TrainConfig.from_flat(n_agents=2, target_load=0.5, population=1)

@@ -188,6 +188,8 @@ class TrainedRun(Protocol):
     trainer: ClassVar[str]
     #: torch threads for the evaluation (``None``: leave the caller's setting)
     torch_threads: ClassVar[int | None]
+    #: whether the policy has a sampled form besides its deterministic one (``deterministic=False``)
+    samples_actions: ClassVar[bool]
     #: the folder the policy came from
     snapshot: Path
 
@@ -228,6 +230,7 @@ class LoadedRun:
 
     trainer: ClassVar[str] = "sb3"
     torch_threads: ClassVar[int | None] = None
+    samples_actions: ClassVar[bool] = True
 
     model: BaseAlgorithm
     vec_normalize: VecNormalize | None
@@ -325,7 +328,7 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     decision_path = snapshot / DECISION_FILE
     check_trust(run_dir, [run_dir / "config.json", snapshot / "model.zip", stats_path, decision_path])
     config = read_run_config(run_dir)
-    algo_class = {"ppo": PPO, "a2c": A2C}[config.algo]
+    algo_class = {"ppo": PPO, "a2c": A2C}[config.method]
     model = load_model(algo_class, snapshot / "model.zip", device="cpu")
     vec_normalize = load_vec_normalize(stats_path)
     _check_network_input(run_dir / "config.json", config, model, vec_normalize, stats_path)

@@ -73,6 +73,7 @@ def plane_rows(sweeps: list[Path]) -> list[dict[str, Any]]:
                 out[f"z_{prefix}"] = _z({**row, **out}, prefix)
             central = row.get("centralized_cost")
             out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
+            out["method"] = record.get("trainer")  # search, sb3 (PPO/A2C) or rllib
             rows.append(out)
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
 

@@ -102,6 +102,7 @@ class LoadedRLlibRun:
     #: one torch thread: the batches are small (R·N rows), and a second thread made each step 1.4x to 40x slower on
     #: a busy 2-core machine (0.3 ms with one thread, 0.4 to 11 ms with two, 64 copies × 3 agents)
     torch_threads: ClassVar[int | None] = 1
+    samples_actions: ClassVar[bool] = True
 
     module: Any
     """The shared RLModule (torch, in eval mode)."""

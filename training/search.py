@@ -350,10 +350,11 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
 
 def is_search_run(run_dir: str | Path) -> bool:
     """Whether ``run_dir`` holds a run of ``training.train --algo search`` (its ``config.json`` says so)."""
-    path = Path(run_dir) / "config.json"
+    from training.train_config import read_run_config
+
     try:
-        return cli.read_json(path, keys=("train",))["train"].get("algo") == "search"
-    except (OSError, ValueError, AttributeError, DamagedFileError):
+        return read_run_config(Path(run_dir)).method == "search"
+    except (OSError, ValueError, TypeError, DamagedFileError):
         return False
 
 
@@ -365,6 +366,7 @@ class LoadedSearchRun:
 
     trainer: ClassVar[str] = "search"
     torch_threads: ClassVar[int | None] = None
+    samples_actions: ClassVar[bool] = False
 
     train_config: TrainConfig
     """The run's config (``config.json``)."""

@@ -53,7 +53,7 @@ from cnet_env.cli import Flat
 from cnet_env.config import ConsensusConfig
 from cnet_env.references import references_at_load
 from training.checkpoints import latest_checkpoint
-from training.evaluate import evaluate_run
+from training.evaluate import evaluate_run, load_trained
 from training.train import RunFolderError, TrainConfig, train
 
 PROG = "python -m training.sweep"
@@ -159,17 +159,19 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
     :param seed: evaluation seed (the same for every run: common random numbers across λ)
     :param max_steps: cap on the steps per copy
     :param progress: draw a progress bar for an evaluation that takes more than a few seconds
-    :param sampled: also evaluate with sampled actions
+    :param sampled: also evaluate with sampled actions (where the run's policy has a sampled form:
+        ``samples_actions``; a search's rule has none)
     :return: one record per run and action mode (see :func:`training.evaluate.evaluate_run`)
     """
     records = []
     for run_dir in run_dirs:
         summary = cli.read_json(run_dir / "summary.json")
-        for deterministic in (True, False) if sampled else (True,):
+        run = load_trained(run_dir, "final")
+        for deterministic in (True, False) if sampled and run.samples_actions else (True,):
             mode = "deterministic" if deterministic else "sampled"
             with cli.EvaluationProgress(max_steps, f"{run_dir.name} {mode}", disable=not progress) as bar:
                 record = evaluate_run(run_dir, "final", n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                      deterministic=deterministic, max_steps=max_steps, progress=bar)
+                                      deterministic=deterministic, max_steps=max_steps, progress=bar, run=run)
             cli.warn_if_imprecise(PROG, f"{run_dir.name}, {mode} actions", record["normalized_cost"],
                                   record["stderr"], rel_stderr)
             record["train_wall_s"] = summary.get("wall_s_total")

@@ -484,8 +484,7 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
     :raises RunFolderError: see :func:`_prepare_run_dir`
     :raises DamagedFileError: a file of the run folder is damaged (named in the message)
     """
-    assert cfg.algo is not None  # resolved by TrainConfig
-    return TRAINERS[cfg.algo](cfg, evaluate_if_nothing_trained)
+    return TRAINERS[cfg.method](cfg, evaluate_if_nothing_trained)
 
 
 def _write_config(cfg: TrainConfig, run_dir: Path) -> None:
@@ -522,7 +521,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
     run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
                                           latest_checkpoint)
     torch.set_num_threads(cfg.torch_threads)
-    algo_class = {"ppo": PPO, "a2c": A2C}[cfg.algo]
+    algo_class = {"ppo": PPO, "a2c": A2C}[cfg.method]
 
     # ---- environment
     raw_env, vec_normalize = make_env(cfg)
@@ -539,7 +538,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
                       gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
                       max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
                       tensorboard_log=str(run_dir / "tb"), seed=cfg.seed, device="cpu", verbose=0)
-        if cfg.algo == "ppo":
+        if cfg.method == "ppo":
             common.update(batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, clip_range=cfg.clip_range)
         timer = VecStepTimer(vec_normalize)
         model = algo_class(policy, timer, **common)

@@ -134,12 +134,10 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
         check_integer("frame_stack", self.frame_stack, low=1)
         if self.critic not in CRITICS:
             raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
-        if self.algo is None:
-            self.algo = "search" if self.target_load is not None else "ppo"
-        if self.algo not in ALGOS:
+        if self.algo is not None and self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS} or None, got {self.algo!r}")
         self.check_search()
-        if self.algo == "search" and self.target_load is None:
+        if self.method == "search" and self.target_load is None:
             raise ValueError("algo='search' optimises the trigger at a load budget: give target_load (a fixed price "
                              "comm_cost is PPO's: algo='ppo')")
         for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "imitation_epochs"):
@@ -156,6 +154,14 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
         if self.imitate is not None and self.imitate not in TEACHERS:
             raise ValueError(f"imitate must be one of {TEACHERS} or None, got {self.imitate!r}")
         check_real("imitation_backoff", self.imitation_backoff, low=0.0, optional=True)
+
+    @property
+    def method(self) -> str:
+        """The algorithm that trains: ``algo``, or where it is None, ``search`` with a target_load, else ``ppo``
+        (resolved here, not stored, so that a sweep's runs at load budgets get the search by default)."""
+        if self.algo is not None:
+            return self.algo
+        return "search" if self.target_load is not None else "ppo"
 
     @property
     def rollout_timesteps(self) -> int:
