@@ -6,5 +6,5 @@
   N ∈ {2, 3, 6, 12, 72}) with simulated points and 95 % confidence intervals, as PNG, PDF and CSV.
 
 The policies live in :mod:`cnet_env.policies`, the parameter choices and theory per point in
-:mod:`cnet_env.sweeps`.
+:mod:`cnet_env.experiments.sweeps`.
 """

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import sys
 
+
 def _usage() -> str:
-    from cnet_env.config import MAC_NAMES
-    from cnet_env.sweeps import POLICY_NAMES
+    from cnet_env.experiments.sweeps import POLICY_NAMES
+    from cnet_env.sim.config import MAC_NAMES
 
     return f"""usage: python -m baselines.evaluate --policy {{{','.join(POLICY_NAMES)}}}
                                    --mac {{{','.join(MAC_NAMES)}}}

@@ -9,15 +9,15 @@ Usage::
     python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.2 0.4 0.6 0.8 --workers 2 --json
     python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.2 0.4 --backend ray --ray-address auto
 
-Several loads make a grid of points, one task each (:mod:`cnet_env.backends`: local processes or Ray), point i
+Several loads make a grid of points, one task each (:mod:`cnet_env.experiments.backends`: local processes or Ray), point i
 seeded with ``SeedSequence(seed, spawn_key=(i,))``, so the records are the same on every backend and for any
 number of workers; ``--json`` then prints a JSON array.
 
 The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
-parameter comes from ρ through the theory (:func:`cnet_env.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
+parameter comes from ρ through the theory (:func:`cnet_env.experiments.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
 threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
 grid (its answer is exact there), ET and random sending on aloha, bernoulli and ideal are simulated event by
-event in continuous time (:mod:`cnet_env.continuous`: no grid; ``discretization_error`` is the bound on its
+event in continuous time (:mod:`cnet_env.evaluation.continuous`: no grid; ``discretization_error`` is the bound on its
 tables' error, ~1e-8 relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the Monte Carlo
 error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``). ``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ
 (E[T_d] the bridge-corrected trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
@@ -27,7 +27,7 @@ it. ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with pe
 ET/aloha: Theorem 4; ET/bernoulli and ET/ideal: Theorem 4's structure with the channel's p), ``theory_exact``
 the model's exact cost where one is known (ET/aloha: :func:`cnet_env.theory.et_aloha_cost_exact`, which
 Theorem 4 approximates by Lemma 2's independent losses; elsewhere the same as ``theory``), ``theory_discrete``
-the exact prediction for the finest simulated dt (ET; a diagnostic, see :mod:`cnet_env.sweeps`), ``null`` where
+the exact prediction for the finest simulated dt (ET; a diagnostic, see :mod:`cnet_env.experiments.sweeps`), ``null`` where
 there is none.
 
 Resolution defaults: τ = 1 (only ρ, N and dt/τ matter); TT on TDMA: dt = τ/m for ρ ≈ m/k, slot k·dt; other
@@ -45,12 +45,12 @@ from typing import Annotated, Any, Literal, Sequence
 
 import tyro
 
-from cnet_env import backends, cli
-from cnet_env.channels import channel_class
-from cnet_env.config import MAC_NAMES
-from cnet_env.continuous import DrainBudgetError
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous_mode
-from cnet_env.sweeps import POLICY_NAMES, build_point, run_point
+from cnet_env.evaluation.continuous import DrainBudgetError
+from cnet_env.experiments import backends, cli
+from cnet_env.experiments.sweeps import POLICY_NAMES, build_point, run_point
+from cnet_env.sim.channels import channel_class
+from cnet_env.sim.config import MAC_NAMES
 
 PROG = "python -m baselines.evaluate"
 
@@ -165,7 +165,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
 
 
 def format_text(record: dict[str, Any]) -> str:
-    """Human-readable summary of a :func:`cnet_env.sweeps.run_point` record."""
+    """Human-readable summary of a :func:`cnet_env.experiments.sweeps.run_point` record."""
 
     def fmt(value: Any) -> str:
         if value is None:
@@ -223,7 +223,7 @@ def _too_rare_to_simulate(point: Any, exc: DrainBudgetError) -> str:
 
 
 def make_point(args: Args, rho: float) -> Any:
-    """The point of ``args`` at load ``rho`` (:func:`cnet_env.sweeps.build_point`)."""
+    """The point of ``args`` at load ``rho`` (:func:`cnet_env.experiments.sweeps.build_point`)."""
     return build_point(args.policy, args.mac, args.n_agents, rho, tau=args.tau, dt=args.dt, loss_prob=args.loss_prob,
                        steps_per_event=args.steps_per_event, bridge_correction=not args.no_bridge,
                        backoff=args.backoff, grid=args.grid)
@@ -241,7 +241,7 @@ def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]
 
 def score_or_refusal(task: tuple[Args, float, Any]) -> dict[str, Any]:
     """:func:`score` for a grid of loads: a point that cannot be simulated (its drain budget, see
-    :class:`~cnet_env.continuous.DrainBudgetError`) comes back as ``{"rho": ρ, "refusal": message}`` instead of
+    :class:`~cnet_env.evaluation.continuous.DrainBudgetError`) comes back as ``{"rho": ρ, "refusal": message}`` instead of
     raising. A backend retries a task that raises, and this would fail the same way on every try."""
     try:
         return score(task)
@@ -288,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         seeds = ([args.seed] if len(args.rho) == 1 else
                  [backends.point_seed(args.seed, i) for i in range(len(args.rho))])
         try:
-            tasks = [(args, rho, seed) for rho, seed in zip(args.rho, seeds)]
+            tasks = [(args, rho, seed) for rho, seed in zip(args.rho, seeds, strict=True)]
             records = backends.run_points(score_or_refusal, tasks, backend=args.backend, ray_address=args.ray_address,
                                           workers=args.workers, progress=args.progress, description="evaluate")
         except backends.BackendUnavailableError as exc:
@@ -301,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: rho={record['rho']:g}: {record['refusal']}", file=sys.stderr)
     if refused and len(refused) == len(records):
         return 2
-    for index, (record, rho) in enumerate(zip(records, args.rho)):
+    for index, (record, rho) in enumerate(zip(records, args.rho, strict=True)):
         if "refusal" in record:
             continue
         # a grid's point i ran with SeedSequence(seed, spawn_key=(i,)): say so

@@ -21,7 +21,7 @@ from typing import Annotated
 
 import tyro
 
-from cnet_env import cli
+from cnet_env.experiments import cli
 
 PROG = "python -m baselines.report"
 
@@ -110,7 +110,7 @@ def print_summary(rows: list[dict[str, str]]) -> None:
                 excess = [float(r["normalized_cost"]) / float(r["theory"]) - 1 for r in sel]
                 # the loss probability the run should show: Lemma 3's (continuous time) or its step-grid value
                 expected = ["p_discrete" if r.get("time_model") == "grid" else "p_theory" for r in sel]
-                loss = [abs(float(r["loss_rate"]) - float(r[key])) for r, key in zip(sel, expected) if r.get(key)]
+                loss = [abs(float(r["loss_rate"]) - float(r[key])) for r, key in zip(sel, expected, strict=True) if r.get(key)]
                 print(f"  {band}: vs formula: {_stats(z(sel, 'z_theory'))}; vs exact: "
                       f"{_stats(z(sel, 'z_theory_exact'))}; vs step grid: "
                       f"{_stats(z(sel, 'z_theory_discrete'))}; excess over the formula "

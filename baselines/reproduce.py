@@ -18,15 +18,15 @@ What is computed:
   independence assumption, :func:`cnet_env.theory.et_aloha_cost_exact`) for N ∈ {2, 3, 6, 12, 72};
 * simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
   Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
-  (:func:`cnet_env.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.sweeps.run_point` runs
+  (:func:`cnet_env.experiments.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.experiments.sweeps.run_point` runs
   :func:`cnet_env.evaluation.evaluate`). By default every point is the paper's continuous-time system: each ET
   point is simulated event by event (exact gaps, the channel on continuous start times, no grid:
-  :mod:`cnet_env.continuous`, ``docs/continuous-time.md``); TT's events fall on the grid, so its grid answer
+  :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events fall on the grid, so its grid answer
   is exact. (ET-CS and slotted ALOHA, with ``--slotted``, are extrapolated to dt → 0 from three grids, their
   CIs covering the estimated discretisation error too.)
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
-simulator's variance-reduced estimators (:mod:`cnet_env.estimators`: sign symmetrisation for every scheme,
+simulator's variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`: sign symmetrisation for every scheme,
 renewal control variates for ET) make that cheap even at high load, where the plain time average has a heavy
 tail from long runs of lost packets. The budget (``--budget`` modelled seconds of simulation in all, whatever the
 number of ``--workers``, so that the points do not depend on it) bounds the work in two phases:
@@ -59,7 +59,7 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 
-from cnet_env import cli
+from cnet_env.experiments import cli
 
 PROG = "python -m baselines.reproduce"
 
@@ -86,7 +86,7 @@ _STEP_OVERHEAD_S = 210e-6
 _PER_COPY_S = 0.16e-6
 _PER_AGENT_S = 0.031e-6
 _TT_FACTOR = 0.75
-#: CPU seconds per copy and gap of an event-by-event run (cnet_env.continuous; 89–150 ns measured on a 2-core
+#: CPU seconds per copy and gap of an event-by-event run (cnet_env.evaluation.continuous; 89–150 ns measured on a 2-core
 #: machine, N = 2…72: ``python -m benchmarks --only continuous``), rounded up
 _PER_GAP_S = 0.15e-6
 #: cap of one point's first run, as a share of the whole budget
@@ -96,7 +96,7 @@ MAX_ET_COPIES = 512
 _PLAN_MARGIN = 1.15
 #: Fig. 1's TT/TDMA points may sit up to 4 % off the nominal ρ (plotted and compared at the simulated m/k): a
 #: slot of k ≈ 1/ρ steps instead of up to 100 makes them several times cheaper. (Not
-#: :data:`cnet_env.sweeps.TDMA_LOAD_RTOL`, the exact-by-default tolerance of ``build_point``.)
+#: :data:`cnet_env.experiments.sweeps.TDMA_LOAD_RTOL`, the exact-by-default tolerance of ``build_point``.)
 FIG1_TDMA_LOAD_RTOL = 0.04
 #: Fewest copies of a run (the standard error is estimated between copies).
 MIN_COPIES = 128
@@ -180,7 +180,7 @@ def step_seconds(n_copies: int, n_agents: int, policy: str = "et") -> float:
 
 def copies_options(n_agents: int) -> list[int]:
     """Candidate numbers of copies: the default for N, halved down to :data:`MIN_COPIES`."""
-    from cnet_env.sweeps import default_n_copies
+    from cnet_env.experiments.sweeps import default_n_copies
 
     options = [default_n_copies(n_agents)]
     while options[-1] // 2 >= MIN_COPIES:
@@ -234,7 +234,7 @@ def plan_for_seconds(n_agents: int, warmup: int, chunk: int, seconds: float, pol
 
 def et_copies(n_agents: int) -> int:
     """Copies of an ET run: an eighth of the default, between :data:`MIN_COPIES` and :data:`MAX_ET_COPIES`."""
-    from cnet_env.sweeps import default_n_copies
+    from cnet_env.experiments.sweeps import default_n_copies
 
     return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
 
@@ -242,7 +242,7 @@ def et_copies(n_agents: int) -> int:
 def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], steps_per_event: int | None,
                target_rel_stderr: float, seconds_each: float) -> list[Task]:
     """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
-    from cnet_env.sweeps import build_point, run_schedule
+    from cnet_env.experiments.sweeps import build_point, run_schedule
 
     root = np.random.SeedSequence(args.seed)
     tasks = []
@@ -279,7 +279,7 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
 
 
 def is_event(point: Any) -> bool:
-    """Whether the point's answer is simulated event by event (:mod:`cnet_env.continuous`)."""
+    """Whether the point's answer is simulated event by event (:mod:`cnet_env.evaluation.continuous`)."""
     from cnet_env.evaluation import continuous_mode
 
     return not point.grid and continuous_mode(point.make_policy(), point.config) == "event"
@@ -320,7 +320,7 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
     common level r, found by bisection).
     """
     todo = []
-    for record, task in zip(records, tasks):
+    for record, task in zip(records, tasks, strict=True):
         cost = record["normalized_cost"]
         # more samples shrink the statistical part only: aim it at what the discretisation error leaves of the
         # target (at least half the target, so a point dominated by its grid still gets its share)
@@ -391,7 +391,7 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
 # ---------------------------------------------------------------------------------------------------------------
 def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     """Build the task's point and simulate it (runs inside a worker process)."""
-    from cnet_env.sweeps import build_point, run_point, run_schedule
+    from cnet_env.experiments.sweeps import build_point, run_point, run_schedule
 
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
@@ -421,7 +421,7 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
 def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *, backend: str = "local",
             ray_address: str | None = None) -> dict[int, dict[str, Any]]:
     """Run ``tasks`` (one point each) on ``workers`` processes or Ray tasks, longest planned first (keeps the
-    workers busy to the end), through :func:`cnet_env.backends.run_tasks`.
+    workers busy to the end), through :func:`cnet_env.experiments.backends.run_tasks`.
 
     Every task carries its own seed, so the records do not depend on the backend, the number of workers or the
     order the tasks finish in. A task that fails is retried; one that fails on every attempt stops the run with
@@ -431,14 +431,14 @@ def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *
     :param workers: processes (``local``) or tasks in flight (``ray``)
     :param progress: draw a tqdm bar over finished points
     :param description: the bar's label
-    :param backend: ``"local"`` or ``"ray"`` (:data:`cnet_env.backends.BACKENDS`)
+    :param backend: ``"local"`` or ``"ray"`` (:data:`cnet_env.experiments.backends.BACKENDS`)
     :param ray_address: the Ray cluster to join (``None``: start a local Ray with ``workers`` CPUs)
     :return: ``{task.index: record}``
     :raises SystemExit: status 2 (one line) if the backend cannot be used (``--ray-address`` without ``--backend
         ray``, ray not installed, a cluster that cannot be reached); status 1 with every failed point and its
         worker's traceback on stderr if a point failed on every attempt
     """
-    from cnet_env.backends import BackendUnavailableError, TaskFailedError, run_tasks
+    from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError, run_tasks
 
     if ray_address is not None and backend != "ray":
         cli.error(PROG, f"--ray-address {ray_address} needs --backend ray")
@@ -631,7 +631,7 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """Write the run's summary as JSON, atomically (:func:`cnet_env.cli.write_json`: with the permissions the
+    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.cli.write_json`: with the permissions the
     other output files get from ``open()``).
 
     :param path: the file

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cnet_env import cli, theory
+from cnet_env import theory
+from cnet_env.experiments import cli
 
 PROG = "python -m baselines.theory_table"
 PAPER_AGENT_COUNTS = (2, 3, 6, 12, 72)

@@ -44,11 +44,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cnet_env import cli
-from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import evaluate
+from cnet_env.experiments import cli
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
-from cnet_env.streams import seed_sequence
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.streams import seed_sequence
 
 PROG = "python -m baselines.topologies"
 ROOT = Path(__file__).resolve().parent.parent
@@ -358,14 +358,14 @@ def plot(options: Options) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cnet_env.topology import grid_positions, random_geometric_points
+    from cnet_env.sim.topology import grid_positions, random_geometric_points
 
     rows = read_rows(options.out)
     written = []
     graphs = [g for g in GRAPHS if any(r["graph"] == g for r in rows)]
     fig, grid_axes = plt.subplots(2, 3, figsize=(13.5, 8.2), sharex=True, sharey=True)
     axes = grid_axes.ravel()
-    for ax, graph in zip(axes, graphs):
+    for ax, graph in zip(axes, graphs, strict=False):
         notes = []
         for scheme in SCHEMES:
             curve = sorted((r for r in rows if r["graph"] == graph and r["scheme"] == scheme), key=lambda r: r["load"])
@@ -410,7 +410,7 @@ def plot(options: Options) -> list[Path]:
         ax.set_ylabel("normalised cost J / (τ N (N − 1))")
     handles, labels = [], []
     for ax in axes[:len(graphs)]:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
@@ -428,7 +428,7 @@ def plot(options: Options) -> list[Path]:
 
     # the graphs and their distance-2 colourings (the reuse schedule's slots)
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
-    for ax, graph in zip(axes, ("ring", "grid", "star", "random_geometric")):
+    for ax, graph in zip(axes, ("ring", "grid", "star", "random_geometric"), strict=True):
         config = config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0])
         if graph == "ring":
             angle = 2 * np.pi * np.arange(N_AGENTS) / N_AGENTS

@@ -4,7 +4,7 @@ Run everything with ``python -m benchmarks`` (``--quick`` for a smoke run, ``--o
 ``--json PATH`` for where the figures go; default ``results/benchmarks.json``). Sections:
 
 * ``pettingzoo``: parallel steps/s of ``cnet_env.parallel_env`` vs a minimal hand-written ParallelEnv;
-* ``core``: agent-steps/s of the batched :class:`~cnet_env.core.ConsensusCore` vs the noise + xᵀLx floor;
+* ``core``: agent-steps/s of the batched :class:`~cnet_env.sim.core.ConsensusCore` vs the noise + xᵀLx floor;
 * ``scaling``: the core over a grid of agents × copies;
 * ``training``: SB3 PPO on the batched ``ConsensusVecEnv`` vs a ``DummyVecEnv`` of the Gymnasium view, and
   the share of wall time spent in the environment;

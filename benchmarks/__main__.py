@@ -22,8 +22,6 @@ from typing import Annotated
 
 import tyro
 
-from cnet_env import cli
-
 from benchmarks import (
     batched_core,
     continuous_time,
@@ -36,6 +34,7 @@ from benchmarks import (
     variance,
 )
 from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
+from cnet_env.experiments import cli
 
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from benchmarks.common import REPO_ROOT
-from cnet_env import cli
+from cnet_env.experiments import cli
 
 #: every case's limits: what "ends" means for the issue's must-show (60 s, 2 GB)
 WALL_LIMIT_S = 60.0

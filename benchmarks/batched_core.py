@@ -1,4 +1,4 @@
-"""Section ``core``: agent-steps per second of :class:`~cnet_env.core.ConsensusCore` against the arithmetic floor.
+"""Section ``core``: agent-steps per second of :class:`~cnet_env.sim.core.ConsensusCore` against the arithmetic floor.
 
 The subject is one batched step of R copies × N agents on pure ALOHA, observations (``observe()``) and
 rewards included, with pre-drawn sparse random actions (1 % transmit probability per agent and step, cycled).
@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
 
 NAME = "core"
 TITLE = "Batched core: agent-steps/s of ConsensusCore (aloha, observe + rewards) vs the noise + xᵀLx floor"

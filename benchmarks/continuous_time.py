@@ -1,7 +1,7 @@
 """Section ``continuous``: the continuous-time answer for ET, event by event against extrapolation over grids.
 
 For each point the paper's continuous-time system is answered twice in this process: event by event
-(:mod:`cnet_env.continuous`, the default of :func:`cnet_env.evaluation.evaluate` for ET on aloha, bernoulli and
+(:mod:`cnet_env.evaluation.continuous`, the default of :func:`cnet_env.evaluation.evaluate` for ET on aloha, bernoulli and
 ideal) and by the Richardson extrapolation over three grids (the default before, still used for the rules without
 an event-by-event form). The figure is the *efficiency*, precision per second 1 / (stderr² · seconds), where the
 extrapolation's stderr includes its estimated discretisation error; its ratio says how many times less time the
@@ -33,9 +33,9 @@ QUICK_POINTS: tuple[tuple[str, int, float, float], ...] = (("aloha", 2, 0.77, 0.
 def run(settings: Settings) -> Section:
     """Time and score both answers at every point."""
     from baselines.reproduce import et_copies
-    from cnet_env import theory
-    from cnet_env.evaluation import _evaluate_extrapolated, evaluate
-    from cnet_env.sweeps import build_point
+    from cnet_env.evaluation import evaluate
+    from cnet_env.evaluation.modes import _evaluate_extrapolated
+    from cnet_env.experiments.sweeps import build_point
 
     section = Section(NAME, TITLE)
     rows = []

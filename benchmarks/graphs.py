@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 from benchmarks.batched_core import config_workload
 from benchmarks.common import Figure, Section, Settings, Workload, compare, machine_info
-from cnet_env import cli
-from cnet_env.config import ConsensusConfig
+from cnet_env.experiments import cli
+from cnet_env.sim.config import ConsensusConfig
 
 NAME = "graphs"
 TITLE = "Core on general graphs: agent-steps/s on a ring and a random geometric graph vs the complete graph"

@@ -19,12 +19,13 @@ from typing import Sequence
 
 import numpy as np
 
-from cnet_env import cli, theory
-from cnet_env.channels import channel_class
-from cnet_env.config import ConsensusConfig
+from cnet_env import theory
 from cnet_env.evaluation import RICHARDSON_1, RICHARDSON_2, evaluate
+from cnet_env.experiments import cli
 from cnet_env.policies import EventTriggered, et_delta_for_load
-from cnet_env.pricing import EtDesign
+from cnet_env.sim.channels import channel_class
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.theory.pricing import EtDesign
 
 
 @dataclass
@@ -72,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{q:>5} {result.normalized_cost:9.4f} {result.stderr:8.4f} {result.load:7.4f} {diff} "
               f"{time.perf_counter() - started:8.1f}", flush=True)
     grids = sorted(values)
-    for fine, mid, coarse in zip(grids[2:], grids[1:-1], grids[:-2]):
+    for fine, mid, coarse in zip(grids[2:], grids[1:-1], grids[:-2], strict=True):
         if fine != 2 * mid or mid != 2 * coarse:
             continue
         j = np.array([values[fine], values[mid], values[coarse]])

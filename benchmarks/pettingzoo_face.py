@@ -104,7 +104,7 @@ def predrawn_actions(agents: list[str], count: int, seed: int) -> list[dict[str,
     """``count`` joint actions as PettingZoo action dicts (Python ints 0/1), drawn before any timing."""
     rng = np.random.default_rng(seed)
     draws = rng.random((count, len(agents))) < TRANSMIT_PROBABILITY
-    return [{a: int(v) for a, v in zip(agents, row)} for row in draws]
+    return [{a: int(v) for a, v in zip(agents, row, strict=True)} for row in draws]
 
 
 def stepping_workload(env: ParallelEnv, label: str, actions: list[dict[str, int]]) -> Workload:

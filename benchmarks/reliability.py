@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import REPO_ROOT, Figure, Settings, Workload, compare, machine_info
-from cnet_env import cli
-from cnet_env.core import StepResult
-from cnet_env.pettingzoo_env import GROUP_INFO_KEYS
-from cnet_env.vec_env import ConsensusVecEnv
+from cnet_env.envs.pettingzoo_env import GROUP_INFO_KEYS
+from cnet_env.envs.vec_env import ConsensusVecEnv
+from cnet_env.experiments import cli
+from cnet_env.sim.core import StepResult
 
 #: (copies R, agents N) measured: SB3's usual small batch, the training default (64 copies of 2), a large N
 SHAPES: tuple[tuple[int, int], ...] = ((16, 3), (64, 2), (64, 12))
@@ -40,7 +40,7 @@ class SharedInfosVecEnv(ConsensusVecEnv):
     def _infos(self, result: StepResult, truncated: bool) -> list[dict[str, Any]]:
         columns = [result.cost.tolist()] + [getattr(result, key).tolist() for key in GROUP_INFO_KEYS]
         keys = ("cost",) + GROUP_INFO_KEYS
-        per_copy = [dict(zip(keys, values), **{"TimeLimit.truncated": truncated}) for values in zip(*columns)]
+        per_copy = [dict(zip(keys, values, strict=True), **{"TimeLimit.truncated": truncated}) for values in zip(*columns, strict=True)]
         if truncated:
             return [per_copy[c].copy() for c in self._copy_of_env]
         return [info for info in per_copy for _ in range(self.n_agents)]

@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from cnet_env import cli
+from cnet_env.experiments import cli
 
 PROG = "python -m benchmarks.rllib_env_runner"
 MODES: tuple[str, ...] = ("rllib_pettingzoo", "pettingzoo", "batched")
@@ -49,8 +49,9 @@ class Args:
 
 def _make_env_rllib_pettingzoo(env_config: Any) -> Any:
     """RLlib's unmodified ``ParallelPettingZooEnv`` around :func:`cnet_env.parallel_env` (the reference)."""
-    import cnet_env
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    import cnet_env
 
     return ParallelPettingZooEnv(cnet_env.parallel_env(**dict(env_config)["env"]))
 
@@ -68,7 +69,7 @@ def measure(mode: str, n_agents: int, copies: int, n_steps: int, repeats: int, m
     """
     from ray.tune.registry import register_env
 
-    from cnet_env.config import ConsensusConfig
+    from cnet_env.sim.config import ConsensusConfig
     from training import rllib
 
     cfg = rllib.RLlibConfig(env=ConsensusConfig(n_agents=n_agents, mac=mac, max_cycles=2000), n_copies=copies,

@@ -2,12 +2,12 @@
 and PPO's learning throughput beside both.
 
 Subject: one generation's scoring, :func:`training.search.population_scores`: a population of P candidate
-:class:`~cnet_env.shaped.ShapedThreshold` rules, C copies each, on one :class:`~cnet_env.core.ConsensusCore` of
+:class:`~cnet_env.policies.shaped.ShapedThreshold` rules, C copies each, on one :class:`~cnet_env.sim.core.ConsensusCore` of
 P·C copies (the rule's thresholds, bridge tests and carrier-sense memory per copy, common random numbers).
 
 Reference: the same core, the same P·C copies and steps, with the paper's ET-CS (one scalar Δ) deciding: what the
 rule's per-copy parameters cost on top of the cheapest threshold rule. Beside them, PPO's agent-steps/s on the
-same system (SB3 on :class:`~cnet_env.vec_env.ConsensusVecEnv`, rollout and update, the training defaults): the
+same system (SB3 on :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`, rollout and update, the training defaults): the
 throughput a learner gets from the same core when it must also run a network and its gradient.
 Goal: the search's rate at least half the reference's (the population costs about one core run).
 """
@@ -49,10 +49,10 @@ def run(settings: Settings) -> Section:
     if not module_available("cma"):
         section.status = "skipped: cma is not installed (pip install -e '.[train]')"
         return section
-    from cnet_env.config import ConsensusConfig
-    from cnet_env.core import ConsensusCore
     from cnet_env.policies import EventTriggeredCarrierSense
-    from cnet_env.shaped import ShapedThreshold
+    from cnet_env.policies.shaped import ShapedThreshold
+    from cnet_env.sim.config import ConsensusConfig
+    from cnet_env.sim.core import ConsensusCore
     from training.search import population_scores
 
     bench = SearchBenchConfig(steps=20, population=4, copies_per_candidate=4) if settings.quick else SearchBenchConfig()
@@ -103,8 +103,8 @@ def _ppo_rate(config: object, bench: SearchBenchConfig, settings: Settings) -> T
     import torch
     from stable_baselines3 import PPO
 
-    from cnet_env.cli import config_kwargs
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
+    from cnet_env.experiments.cli import config_kwargs
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

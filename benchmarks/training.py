@@ -1,6 +1,6 @@
 """Section ``training``: SB3 PPO agent-steps/s on the batched ``ConsensusVecEnv`` and the environment's share.
 
-Subject: PPO with parameter sharing on ``cnet_env.vec_env.ConsensusVecEnv(n_copies, n_agents=N, ...)``, whose
+Subject: PPO with parameter sharing on ``cnet_env.envs.vec_env.ConsensusVecEnv(n_copies, n_agents=N, ...)``, whose
 ``num_envs = copies × N`` (one SB3 "env" per agent, one Python call per batched step).
 
 Reference: the same PPO settings (``n_steps``, ``batch_size``, ``n_epochs``, network, device) on the same
@@ -128,7 +128,7 @@ def _build_learners(config: TrainingBenchConfig) -> tuple[_Learner, _Learner]:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     import cnet_env  # noqa: F401 (registers cnet_env/Consensus-v0)
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
 
     TimedVecEnv, _ = _make_timing_classes()
     system = {"n_agents": config.n_agents, "mac": config.mac}
@@ -180,7 +180,7 @@ def _time_learner(learner: _Learner) -> tuple[float, float, float, float]:
 def run(settings: Settings) -> Section:
     """Warm both learners up with one rollout, then time them alternately."""
     section = Section(NAME, TITLE)
-    missing = [m for m in ("cnet_env.vec_env", "stable_baselines3", "torch") if not module_available(m)]
+    missing = [m for m in ("cnet_env.envs.vec_env", "stable_baselines3", "torch") if not module_available(m)]
     if missing:
         section.status = f"skipped: module not available ({', '.join(missing)})"
         return section

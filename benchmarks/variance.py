@@ -1,4 +1,4 @@
-"""Section ``variance``: what the variance-reduced estimators (:mod:`cnet_env.estimators`) buy per second.
+"""Section ``variance``: what the variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`) buy per second.
 
 For each point the same simulation (same seed, same copies and steps) is averaged twice: by the plain time
 average (``variance_reduction="plain"``, which also skips the symmetrised core's extra work) and by the estimator
@@ -32,7 +32,7 @@ def run(settings: Settings) -> Section:
     """Time and score both estimators at every point."""
     from baselines.reproduce import FIG1_TDMA_LOAD_RTOL, et_copies
     from cnet_env.evaluation import evaluate
-    from cnet_env.sweeps import build_point, default_n_copies, run_schedule
+    from cnet_env.experiments.sweeps import build_point, default_n_copies, run_schedule
 
     section = Section(NAME, TITLE)
     rows = []

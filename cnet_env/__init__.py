@@ -6,7 +6,7 @@ Effects in Time- versus Event-Triggered Consensus of a Single-Integrator Multi-A
 
 * :func:`parallel_env` / :func:`env` / :func:`raw_env`: the PettingZoo parallel environment, its AEC form
   (order-enforcing, as PettingZoo's own ``env()``) and the unwrapped AEC form (module
-  :mod:`cnet_env.pettingzoo_env`);
+  :mod:`cnet_env.envs.pettingzoo_env`);
 * ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")``: the centralised Gymnasium view. The ``cnet_env:``
   prefix makes Gymnasium import this package first, so the id works in a fresh process (a ``SubprocVecEnv``
   worker, a script that never imported ``cnet_env``): Gymnasium 1.x loads no plugin entry points. After
@@ -15,6 +15,21 @@ Effects in Time- versus Event-Triggered Consensus of a Single-Integrator Multi-A
   PettingZoo 1.26 has none, and the factories above work with either);
 * :class:`ConsensusCore`: the batched simulator under all of them;
 * :mod:`cnet_env.theory`: the paper's formulas, computed exactly.
+
+The package is in layers, each a sub-package that imports only the layers below it (``tests/test_architecture.py``
+checks this, that the imports between modules form no cycle, and that no module exceeds 800 lines):
+
+1. :mod:`cnet_env.theory`: the paper's formulas and their step-grid pricing (imports nothing else of the package);
+2. :mod:`cnet_env.sim`: configuration, topology, channels, the batched core;
+3. :mod:`cnet_env.envs` (PettingZoo, Gymnasium, SB3 faces, rendering) and, beside it, :mod:`cnet_env.evaluation`
+   (the policy protocol, the estimators, the grid, event-by-event and extrapolated evaluations);
+4. :mod:`cnet_env.policies`: the baselines and the shaped trigger;
+5. :mod:`cnet_env.experiments`: command-line options, load sweeps, references at a load, process/Ray backends.
+
+Public entry points: this module, :mod:`cnet_env.theory`, :mod:`cnet_env.evaluation` and :mod:`cnet_env.policies`
+(packages whose ``__init__`` re-exports their names). The old flat paths ``cnet_env.config``, ``cnet_env.core``,
+``cnet_env.estimators``, ``cnet_env.protocol``, ``cnet_env.vec_env``, ``cnet_env.sweeps`` and
+``cnet_env.references`` still import (each is the new module itself); nothing inside the package uses them.
 """
 
 from __future__ import annotations
@@ -22,9 +37,9 @@ from __future__ import annotations
 import gymnasium
 import pettingzoo
 
-from cnet_env.config import MAC_NAMES, ConsensusConfig
-from cnet_env.core import OBS_DIM, OBS_DOC, OBS_NAMES, ConsensusCore, StepResult
-from cnet_env.pettingzoo_env import ConsensusParallelEnv, env, parallel_env, raw_env
+from cnet_env.envs.pettingzoo_env import ConsensusParallelEnv, env, parallel_env, raw_env
+from cnet_env.sim.config import MAC_NAMES, ConsensusConfig
+from cnet_env.sim.core import OBS_DIM, OBS_DOC, OBS_NAMES, ConsensusCore, StepResult
 
 __version__ = "0.1.0"
 
@@ -50,12 +65,12 @@ __all__ = [
 def _register() -> None:
     """Register :data:`ENV_ID` with Gymnasium, and with PettingZoo where it has a registry (>= 1.27)."""
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="cnet_env.gym_env:ConsensusGymEnv")
+        gymnasium.register(id=ENV_ID, entry_point="cnet_env.envs.gym_env:ConsensusGymEnv")
     register = getattr(pettingzoo, "register", None)
     for kind, entry_point in (("parallel", "parallel_env"), ("aec", "env")):
         registry = getattr(pettingzoo, f"{kind}_registry", None)
         if register is not None and registry is not None and ENV_ID not in registry:
-            register(kind, ENV_ID, entry_point=f"cnet_env.pettingzoo_env:{entry_point}")
+            register(kind, ENV_ID, entry_point=f"cnet_env.envs.pettingzoo_env:{entry_point}")
 
 
 _register()

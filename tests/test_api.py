@@ -192,7 +192,7 @@ def test_gymnasium_make(n_agents: int) -> None:
     obs, reset_info = env.reset(seed=3)
     assert obs in env.observation_space
     # the reset info has the keys of a step's info, with nothing counted yet
-    assert reset_info["cost"] == 0.0 and all(reset_info[key] == 0 for key in cnet_env.core.COUNTER_KEYS)
+    assert reset_info["cost"] == 0.0 and all(reset_info[key] == 0 for key in cnet_env.sim.core.COUNTER_KEYS)
     assert all(reset_info[key].shape == (n_agents,) and not reset_info[key].any() for key in ("started", "lost"))
     for k in range(7):
         action = np.zeros(n_agents, dtype=np.int8)

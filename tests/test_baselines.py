@@ -1,4 +1,4 @@
-"""Tests of the baseline policies (:mod:`cnet_env.policies`), the sweep helpers (:mod:`cnet_env.sweeps`) and
+"""Tests of the baseline policies (:mod:`cnet_env.policies`), the sweep helpers (:mod:`cnet_env.experiments.sweeps`) and
 ``python -m baselines.evaluate``.
 
 Statistical gates. Every Monte Carlo comparison uses a fixed seed and gates on |z| < 4.5, z = (estimate −
@@ -8,7 +8,7 @@ value, so a wrong formula or a broken simulator (errors of a few %) fails. Two k
 
 * the paper's continuous-time formulas (``theory``), checked where the simulated step is fine enough that the
   exactly known discretisation error is below about one standard error;
-* the exact prediction for the simulated step (``theory_discrete``, :mod:`cnet_env.sweeps`), which has no
+* the exact prediction for the simulated step (``theory_discrete``, :mod:`cnet_env.experiments.sweeps`), which has no
   discretisation error at all, so a failure there is a real disagreement.
 
 Where the paper's formula is expected to fail (ET on pure ALOHA at high load, where losses are not independent
@@ -27,27 +27,27 @@ import numpy as np
 import pytest
 
 from cnet_env import theory
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_BUSY, OBS_DIM, ConsensusCore
-from cnet_env.policies import (
-    EventTriggered,
-    bridge_exit_prob_small_step,
-    EventTriggeredCarrierSense,
-    RandomTrigger,
-    TimeTriggered,
-    et_delta_for_load,
-    random_rate_for_load,
-    tdma_slot_for_load,
-    tt_period_for_load,
-)
-from cnet_env import sweeps
-from cnet_env.sweeps import (
+from cnet_env.experiments import sweeps
+from cnet_env.experiments.sweeps import (
     default_steps_per_event,
     et_discrete_aloha_loss_prob,
     et_discrete_cost_normalized,
     et_discrete_moments,
     run_point,
 )
+from cnet_env.policies import (
+    EventTriggered,
+    EventTriggeredCarrierSense,
+    RandomTrigger,
+    TimeTriggered,
+    bridge_exit_prob_small_step,
+    et_delta_for_load,
+    random_rate_for_load,
+    tdma_slot_for_load,
+    tt_period_for_load,
+)
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_BUSY, OBS_DIM, ConsensusCore
 
 REPO = Path(__file__).resolve().parents[1]
 Z_GATE = 4.5
@@ -499,7 +499,7 @@ def test_sb3_evaluate_policy_runs_baselines_on_the_vec_env():
     """SB3's evaluate_policy drives the baselines' predict on ConsensusVecEnv (skipped if either is missing);
     TT on TDMA gives the same mean episode return as a manual rollout with act() on an identical VecEnv."""
     pytest.importorskip("stable_baselines3")
-    vec_env_module = pytest.importorskip("cnet_env.vec_env")
+    vec_env_module = pytest.importorskip("cnet_env.envs.vec_env")
     from stable_baselines3.common.evaluation import evaluate_policy
 
     kwargs = dict(n_agents=3, mac="tdma", tau=0.02, dt=0.01, slot=0.04, max_cycles=60)

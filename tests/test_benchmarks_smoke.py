@@ -108,7 +108,7 @@ def test_profile_core_times_functions_that_exist() -> None:
     import importlib.util
 
     from benchmarks import profile_core
-    from cnet_env import channels, core
+    from cnet_env.sim import channels, core
 
     functions = profile_core.profiled_functions()
     assert core.ConsensusCore.step in functions and channels.AlohaChannel.lose in functions

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore, StepResult
-from cnet_env.core import (
+from cnet_env.sim.core import (
     OBS_ACCESS_WAIT,
     OBS_BUSY,
     OBS_CAN_START,

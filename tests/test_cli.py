@@ -1,7 +1,7 @@
-"""The shared command-line layer (:mod:`cnet_env.cli`) and every command line built on it.
+"""The shared command-line layer (:mod:`cnet_env.experiments.cli`) and every command line built on it.
 
 Options from dataclasses (one flag per field, help from the field docstrings, the system's fields picked up
-from :class:`~cnet_env.config.ConsensusConfig` itself), usage lines that name the real command, usage errors
+from :class:`~cnet_env.sim.config.ConsensusConfig` itself), usage lines that name the real command, usage errors
 with status 2, JSON without NaN, progress bars and precision warnings on stderr.
 """
 
@@ -20,9 +20,9 @@ from typing import Annotated
 import numpy as np
 import pytest
 
-from cnet_env import cli
-from cnet_env.cli import DamagedFileError, Flat, config_kwargs
-from cnet_env.config import ConsensusConfig
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import DamagedFileError, Flat, config_kwargs
+from cnet_env.sim.config import ConsensusConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -211,7 +211,7 @@ def test_benchmarks_cli_sections(capsys):
 
 def test_fig1_tolerance_has_its_own_name():
     from baselines import reproduce
-    from cnet_env import sweeps
+    from cnet_env.experiments import sweeps
 
     assert reproduce.FIG1_TDMA_LOAD_RTOL == 0.04 and sweeps.TDMA_LOAD_RTOL == 1e-9
     assert not hasattr(reproduce, "TDMA_LOAD_RTOL")  # no second constant of that name

@@ -7,7 +7,7 @@ Library-only where it can be (no torch, no SB3, no Ray: the oldest-versions venv
 * ``graph="edges:0-1,1-²"`` is an error naming ``graph`` (``str.isdigit`` accepts ``²``, ``int`` does not), and a
   non-ASCII digit is not read as a node;
 * ``tdma_reuse=True`` off TDMA or on the complete graph is refused, as ``radius`` on another family is;
-* :func:`cnet_env.backends.check_ray_address`: an address where nothing listens, or where something that is not Ray
+* :func:`cnet_env.experiments.backends.check_ray_address`: an address where nothing listens, or where something that is not Ray
   listens, is refused within its bound with a message naming the address (Ray itself retries for minutes).
 
 Where SB3 is installed: ``training.train``'s config refuses bad numbers, the command line turns ``--seed -1`` and
@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cnet_env import backends
-from cnet_env.backends import BackendUnavailableError, check_ray_address
-from cnet_env.config import ConsensusConfig
+from cnet_env.experiments import backends
+from cnet_env.experiments.backends import BackendUnavailableError, check_ray_address
+from cnet_env.sim.config import ConsensusConfig
 from training.hyperparameters import MAX_SEED, check_integer, check_real
 
 
@@ -97,7 +97,7 @@ def test_tdma_reuse_is_refused_where_it_would_change_nothing() -> None:
 def test_the_complete_graph_by_name_builds_no_edge_list(monkeypatch) -> None:
     """``graph="complete"`` (the default) must not list its N(N - 1)/2 pairs: that made a config quadratic in N
     (5 s at N = 1000), so a large N hung before any size check could refuse it. Any edge-building call fails here."""
-    from cnet_env import topology
+    from cnet_env.sim import topology
 
     def no_edges(*args, **kwargs):
         raise AssertionError("the complete graph built an edge list")

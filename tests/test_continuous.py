@@ -19,7 +19,6 @@ import warnings
 import numpy as np
 import pytest
 
-from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import (
     RICHARDSON_1,
     RICHARDSON_2,
@@ -28,8 +27,9 @@ from cnet_env.evaluation import (
     extrapolate_levels,
     level_configs,
 )
+from cnet_env.experiments.sweeps import build_point, run_point
 from cnet_env.policies import EventTriggered, RandomTrigger, TimeTriggered
-from cnet_env.sweeps import build_point, run_point
+from cnet_env.sim.config import ConsensusConfig
 
 
 def test_extrapolation_on_a_quadratic_error() -> None:
@@ -77,7 +77,7 @@ def test_default_answer_matches_a_grid_eight_times_finer_and_the_fixed_grid_does
     assert abs(value - finer.normalized_cost) < 4.5 * math.hypot(error, finer_error)
     assert abs(value - extrapolated) < 4.5 * math.hypot(error, extrapolated_error), (value, extrapolated)
     assert (fixed["normalized_cost"] - value) / math.hypot(fixed["stderr"], error) < -5.0
-    from cnet_env.evaluation import _evaluate_extrapolated
+    from cnet_env.evaluation.modes import _evaluate_extrapolated
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed the target

@@ -16,9 +16,9 @@ from test_channels import W, agents_mask, counts, drive, events, make_core
 
 import cnet_env
 from cnet_env import ConsensusConfig, ConsensusCore
-from cnet_env.core import OBS_ACCESS_WAIT, OBS_BUSY, OBS_CAN_START, OBS_PENDING
 from cnet_env.evaluation import choose_estimator
-from cnet_env.sweeps import build_point, run_point
+from cnet_env.experiments.sweeps import build_point, run_point
+from cnet_env.sim.core import OBS_ACCESS_WAIT, OBS_BUSY, OBS_CAN_START, OBS_PENDING
 
 TAU = 3
 
@@ -95,7 +95,7 @@ def test_no_start_while_an_earlier_transmission_occupies_the_channel() -> None:
 def test_backoff_is_uniform_on_one_to_w_steps() -> None:
     """The retry delay of a deferral is uniform on {1, …, W}: every value occurs, and the mean is (W+1)/2 within
     4.5 standard errors (variance (W²−1)/12 per draw). Driven on the channel itself, kept busy."""
-    from cnet_env.channels import CsmaChannel
+    from cnet_env.sim.channels import CsmaChannel
 
     w, r, n = 5, 400, 4
     channel = CsmaChannel(ConsensusConfig(n_agents=n, mac="csma", tau=0.03, dt=0.01, backoff=w * 0.01))

@@ -42,7 +42,7 @@ def run_parallel(env: cnet_env.ConsensusParallelEnv, actions: np.ndarray, seed: 
     obs, infos = env.reset(seed=seed)
     record.append((obs, infos, env.state()))
     for step_actions in actions:
-        out = env.step({agent: int(a) for agent, a in zip(env.possible_agents, step_actions)})
+        out = env.step({agent: int(a) for agent, a in zip(env.possible_agents, step_actions, strict=True)})
         record.append((*out, env.state()))
         if not env.agents:
             break
@@ -57,7 +57,7 @@ def assert_same(a: Any, b: Any, path: str = "") -> None:
             assert_same(a[key], b[key], f"{path}/{key}")
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
             assert_same(x, y, f"{path}[{i}]")
     elif isinstance(a, np.ndarray):
         assert a.dtype == b.dtype and a.shape == b.shape, path
@@ -275,7 +275,7 @@ def test_observations_stay_in_their_spaces(mac: str, config: dict[str, Any]) -> 
             if k == n_steps:
                 break
             joint = rng.random(n_agents) < prob
-            obs, *_ = env.step(dict(zip(env.agents, joint.astype(int))))
+            obs, *_ = env.step(dict(zip(env.agents, joint.astype(int), strict=True)))
             gym_obs, *_ = gym_env.step(joint.astype(np.int8))
         assert not env.agents
         for agent, batch in agent_obs.items():

@@ -1,4 +1,4 @@
-"""The variance-reduced cost estimators (:mod:`cnet_env.estimators`): exact bookkeeping, no bias, honest errors.
+"""The variance-reduced cost estimators (:mod:`cnet_env.evaluation.estimators`): exact bookkeeping, no bias, honest errors.
 
 * Bookkeeping, exactly: the disagreement ``x − x̄·1`` is the sum of the per-agent noise pieces since the start of
   the last delivered packet (recomputed here from the recorded pieces, on every channel), so the backlog and the
@@ -20,20 +20,21 @@ import math
 import numpy as np
 import pytest
 
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_E, OBS_E_STEP_START, ConsensusCore
-from cnet_env.estimators import (
+from cnet_env import evaluation
+from cnet_env.evaluation import choose_estimator
+from cnet_env.evaluation.estimators import (
     PLAIN_CONTRACT,
     CostEstimator,
     EstimatorContract,
     SymmetrizedRecorder,
     contract_of,
 )
-from cnet_env import evaluation, sweeps
-from cnet_env.evaluation import choose_estimator
+from cnet_env.experiments import sweeps
+from cnet_env.experiments.sweeps import run_schedule
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, RandomTrigger, TimeTriggered
-from cnet_env.sweeps import run_schedule
-from cnet_env.streams import seed_sequence
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, ConsensusCore
+from cnet_env.sim.streams import seed_sequence
 
 Z_GATE = 4.5
 

@@ -17,10 +17,10 @@ import math
 import numpy as np
 import pytest
 
-from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import evaluate, evaluate_on_grid
+from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT, build_point
 from cnet_env.policies import EventTriggered
-from cnet_env.sweeps import MAX_STEPS_PER_EVENT, build_point
+from cnet_env.sim.config import ConsensusConfig
 
 
 class Silent:

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 
 from baselines import evaluate as evaluate_cli
-from cnet_env import continuous as ct
-from cnet_env import sweeps, theory
-from cnet_env.config import ConsensusConfig
+from cnet_env import theory
+from cnet_env.evaluation import continuous as ct
 from cnet_env.evaluation import evaluate, evaluate_on_grid, quiet_window
+from cnet_env.experiments import sweeps
 from cnet_env.policies import EventTriggered, et_delta_for_load
+from cnet_env.sim.config import ConsensusConfig
 
 Z_TOL = 4.5
 

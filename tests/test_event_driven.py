@@ -1,4 +1,4 @@
-"""The continuous-time ET system simulated event by event (cnet_env.continuous), and the exact ALOHA formula.
+"""The continuous-time ET system simulated event by event (cnet_env.evaluation.continuous), and the exact ALOHA formula.
 
 * The tables: the interpolated gap and conditional moments agree with direct evaluation to TABLE_RTOL at the
   knots' midpoints (where cubic Hermite interpolation is worst); the killed moments agree with the theory module
@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from cnet_env import continuous as ct
 from cnet_env import theory
-from cnet_env.config import ConsensusConfig
+from cnet_env.evaluation import continuous as ct
 from cnet_env.evaluation import continuous_mode, evaluate
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, et_delta_for_load
+from cnet_env.sim.config import ConsensusConfig
 
 Z_TOL = 4.5
 
@@ -49,7 +49,7 @@ def test_killed_moments_match_the_theory_module_and_dynkin() -> None:
     s, m2, m4 = ct.killed_moments(u)
     np.testing.assert_allclose(s, theory.single_survival(u), rtol=1e-12)
     np.testing.assert_allclose(m2, theory.single_killed_second_moment(u), rtol=1e-12)
-    for ui, m4i, si in zip(u[::5], m4[::5], s[::5]):
+    for ui, m4i, si in zip(u[::5], m4[::5], s[::5], strict=True):
         integral = integrate.quad(lambda v: float(theory.single_killed_second_moment(v)), 0.0, ui,
                                   epsabs=1e-15, epsrel=1e-12, limit=200)[0]
         assert m4i == pytest.approx(6.0 * integral - (1.0 - si), rel=1e-7, abs=1e-15)
@@ -103,7 +103,7 @@ def test_piece_stays_and_chunking(mac: str) -> None:
         expected[c] = (piece[c, :measured] * stays).sum() + quartic[c, :measured].sum()
     for bounds in ([0, measured, m], [0, 17, 120, 121, 300, measured, measured + 10, m]):
         state = ct._Copies(r)
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             ct.process_chunk(state, gaps[:, lo:hi], piece[:, lo:hi], quartic[:, lo:hi], coin[:, lo:hi], tau, mac,
                              measured=hi <= measured)
         assert not state.waiting.any()

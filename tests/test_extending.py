@@ -1,7 +1,7 @@
 """docs/extending.md's "adding a channel" example is real code that works.
 
 The page's first Python block (a channel class and the registry line) is executed in the namespace of
-``cnet_env.channels``; the registry and the list of channel names are then patched the way the edit would change
+``cnet_env.sim.channels``; the registry and the list of channel names are then patched the way the edit would change
 them, and the new channel runs through PettingZoo's API test and a seeded episode. So the page cannot drift from
 the interface it documents.
 
@@ -15,13 +15,15 @@ import re
 import runpy
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 import cnet_env
-from cnet_env import channels, config, continuous
-from cnet_env.config import ConsensusConfig
+from cnet_env.evaluation import continuous
+from cnet_env.sim import channels, config
+from cnet_env.sim.config import ConsensusConfig
 
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 
@@ -30,6 +32,7 @@ def example_channel() -> type:
     block = re.search(r"```python\n(.*?)```", PAGE.read_text(), re.S)
     assert block is not None, "docs/extending.md lost its example"
     namespace = dict(vars(channels))
+    namespace["registry"] = SimpleNamespace(CHANNELS={})  # the block fills a fresh registry, not the package's
     exec(compile(block.group(1), str(PAGE), "exec"), namespace)  # noqa: S102 (our own documentation)
     registry = namespace["CHANNELS"]
     assert list(registry)[: len(channels.CHANNELS)] == list(channels.CHANNELS)  # the old ones, in order
@@ -74,7 +77,7 @@ def registry() -> Iterator[None]:
 def _run(mac: str, backoff: float | None = None, p_request: float = 0.08, steps: int = 1500,
          seed: int = 3) -> dict[str, np.ndarray]:
     """One seeded batched run with a fixed request stream: every step's discrete outcomes, stacked."""
-    from cnet_env.core import ConsensusCore
+    from cnet_env.sim.core import ConsensusCore
 
     config = ConsensusConfig(n_agents=5, mac=mac, tau=0.04, dt=0.01, backoff=backoff)
     core = ConsensusCore(config, n_copies=32)
@@ -153,7 +156,7 @@ def test_register_channel_checks_what_it_is_given(registry: None) -> None:
     class Other(channels.AlohaChannel):
         name = "mine"
 
-    with pytest.raises(TypeError, match="cls must be a subclass of cnet_env.channels.Channel"):
+    with pytest.raises(TypeError, match="cls must be a subclass of cnet_env.sim.channels.Channel"):
         channels.register_channel(dict)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="cls.name must be a non-empty string.*inherits name='csma'"):
         channels.register_channel(Nameless)

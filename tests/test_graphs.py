@@ -14,14 +14,14 @@ import pickle
 
 import numpy as np
 import pytest
+from test_determinism import CHANNEL_CONFIGS
 
 from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore
-from cnet_env.channels import make_channel
-from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_E, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 from cnet_env.evaluation import choose_estimator
 from cnet_env.policies import EventTriggered, TimeTriggered
-from cnet_env.topology import GraphTopology, distance2_coloring, family_edges
-from test_determinism import CHANNEL_CONFIGS
+from cnet_env.sim.channels import make_channel
+from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_E, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
+from cnet_env.sim.topology import GraphTopology, distance2_coloring, family_edges
 
 nx = pytest.importorskip("networkx")
 

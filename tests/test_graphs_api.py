@@ -23,9 +23,11 @@ from test_api import strict_warnings
 from test_determinism import action_sequence, assert_same, assert_same_copies, rewards_of, run_copies, run_parallel
 
 import cnet_env
-from cnet_env import ENV_ID, ConsensusConfig, cli
+from cnet_env import ENV_ID, ConsensusConfig
 
 # (graph, channel) cases: τ = 3 steps so that packets overlap under random actions
+from cnet_env.experiments import cli
+
 CASES: dict[str, dict[str, Any]] = {
     "ring8_aloha": {"graph": "ring", "n_agents": 8, "mac": "aloha", "tau": 0.03, "dt": 0.01},
     "grid_csma": {"graph": "grid", "n_agents": 9, "mac": "csma", "tau": 0.03, "dt": 0.01, "backoff": 0.02},
@@ -107,7 +109,7 @@ def test_copies_are_independent_and_observations_stay_in_their_space(case: str) 
     space = env.observation_space("agent_0")
     for step_actions in copy_actions[:100, 0]:
         before = {a: o.copy() for a, o in obs.items()}
-        obs, *_ = env.step({a: int(v) for a, v in zip(env.possible_agents, step_actions)})
+        obs, *_ = env.step({a: int(v) for a, v in zip(env.possible_agents, step_actions, strict=True)})
         assert all(o in space for o in obs.values())
         assert all(not np.shares_memory(before[a], o) for a, o in obs.items())
     assert env.state() in env.state_space
@@ -115,7 +117,7 @@ def test_copies_are_independent_and_observations_stay_in_their_space(case: str) 
 
 def test_vec_env_on_a_graph() -> None:
     pytest.importorskip("stable_baselines3", reason="stable-baselines3 (the train extra) is not installed")
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
 
     vec = ConsensusVecEnv(n_copies=3, **CASES["grid_csma"], max_cycles=50)
     vec.seed(0)

@@ -31,8 +31,8 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 import cnet_env
 from cnet_env import ENV_ID, MAC_NAMES, ConsensusConfig
-from cnet_env.config import MAX_STEPS, WHOLE_STEPS_MAX_DEVIATION, WHOLE_STEPS_RTOL, whole_steps
-from cnet_env.core import COUNTER_KEYS
+from cnet_env.sim.config import MAX_STEPS, WHOLE_STEPS_MAX_DEVIATION, WHOLE_STEPS_RTOL, whole_steps
+from cnet_env.sim.core import COUNTER_KEYS
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 AGENT_FLAGS = ("started", "refused", "delivered", "lost")
@@ -55,7 +55,6 @@ def channel_config(mac: str) -> dict[str, Any]:
 
 from test_determinism import assert_same  # noqa: E402 (exact, bitwise equality of nested episodes)
 
-
 COPIERS: dict[str, Callable[[Any], Any]] = {
     "pickle": lambda env: pickle.loads(pickle.dumps(env)),
     "deepcopy": copy.deepcopy,
@@ -67,7 +66,7 @@ def parallel_trajectory(env: cnet_env.ConsensusParallelEnv, actions: np.ndarray)
     """Everything the parallel env hands out over ``actions`` (stops at truncation)."""
     record: list[Any] = []
     for step_actions in actions:
-        out = env.step({agent: int(a) for agent, a in zip(env.possible_agents, step_actions)})
+        out = env.step({agent: int(a) for agent, a in zip(env.possible_agents, step_actions, strict=True)})
         record.append((*out, env.state(), env.render()))
         if not env.agents:
             break
@@ -134,7 +133,7 @@ def test_gymnasium_env_copy_continues_identically(how: str) -> None:
 @pytest.mark.parametrize("how", list(COPIERS))
 def test_vec_env_copy_continues_identically(how: str) -> None:
     pytest.importorskip("stable_baselines3", reason="ConsensusVecEnv needs stable-baselines3 (the train extra)")
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
 
     env = ConsensusVecEnv(3, n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=8)
     env.seed(3)
@@ -171,7 +170,7 @@ def test_parallel_step_needs_a_dict_keyed_by_agent(actions: Any) -> None:
 def test_vec_env_step_refuses_bad_containers(actions: Any, error: type[Exception], pattern: str) -> None:
     """Issue 10.2: ``ConsensusVecEnv.step(None)`` says what is wrong instead of "step_wait() without step_async()"."""
     pytest.importorskip("stable_baselines3", reason="ConsensusVecEnv needs stable-baselines3 (the train extra)")
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
 
     env = ConsensusVecEnv(3, n_agents=2)
     env.reset()
@@ -289,13 +288,13 @@ def test_aec_and_gymnasium_reset_infos_have_the_step_keys() -> None:
 
 def test_vec_env_reset_infos_have_the_step_keys() -> None:
     pytest.importorskip("stable_baselines3", reason="ConsensusVecEnv needs stable-baselines3 (the train extra)")
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
 
     env = ConsensusVecEnv(2, n_agents=3)
     env.reset()
     _, _, _, infos = env.step(np.zeros(env.num_envs, dtype=np.int64))
     assert len(env.reset_infos) == env.num_envs
-    for reset_info, info in zip(env.reset_infos, infos):
+    for reset_info, info in zip(env.reset_infos, infos, strict=True):
         assert reset_info.keys() == info.keys()
         assert reset_info["TimeLimit.truncated"] is False and reset_info["cost"] == 0.0
     assert len({id(info) for info in env.reset_infos}) == env.num_envs
@@ -324,9 +323,9 @@ def test_import_without_pettingzoo_registry() -> None:
 
 @pytest.mark.skipif(not hasattr(pettingzoo, "aec_registry"), reason="this PettingZoo (< 1.27) has no registry")
 def test_pettingzoo_registry_entry_points() -> None:
-    """The registered entry points name the renamed module (``cnet_env.pettingzoo_env``)."""
+    """The registered entry points name the renamed module (``cnet_env.envs.pettingzoo_env``)."""
     for registry, factory in ((pettingzoo.parallel_registry, "parallel_env"), (pettingzoo.aec_registry, "env")):
-        assert registry[ENV_ID].entry_point == f"cnet_env.pettingzoo_env:{factory}"
+        assert registry[ENV_ID].entry_point == f"cnet_env.envs.pettingzoo_env:{factory}"
     assert isinstance(pettingzoo.make("aec", ENV_ID), OrderEnforcingWrapper)
 
 
@@ -396,7 +395,7 @@ def test_unknown_keyword_uses_pythons_wording(make: Callable[..., Any]) -> None:
 def test_vec_env_infos_are_one_dict_per_sub_environment() -> None:
     """Issue 10.10: a wrapper writing into one agent's info on a non-final step writes into that info only."""
     pytest.importorskip("stable_baselines3", reason="ConsensusVecEnv needs stable-baselines3 (the train extra)")
-    from cnet_env.vec_env import ConsensusVecEnv
+    from cnet_env.envs.vec_env import ConsensusVecEnv
 
     env = ConsensusVecEnv(2, n_agents=3, max_cycles=5)
     env.reset()
@@ -442,11 +441,11 @@ def test_pyproject_metadata() -> None:
 def test_no_public_function_hides_a_submodule() -> None:
     """Issue 9.8: ``cnet_env.env`` was both a function and (hidden) the module ``cnet_env/env.py``."""
     submodules = {info.name for info in pkgutil.iter_modules(cnet_env.__path__)}
-    assert "pettingzoo_env" in submodules and "env" not in submodules
+    assert "envs" in submodules and "env" not in submodules  # the faces live in cnet_env/envs/
     public = {name: getattr(cnet_env, name) for name in dir(cnet_env) if not name.startswith("_")}
     clashes = sorted(name for name, value in public.items() if callable(value) and name in submodules)
     assert not clashes, f"public callables named like submodules: {clashes}"
-    module = importlib.import_module("cnet_env.pettingzoo_env")
+    module = importlib.import_module("cnet_env.envs.pettingzoo_env")
     assert module.ConsensusParallelEnv is cnet_env.ConsensusParallelEnv
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import cnet_env
-from cnet_env.core import COUNTER_KEYS
+from cnet_env.sim.core import COUNTER_KEYS
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: the id that works without a prior ``import cnet_env`` (Gymnasium imports the module before the ``:``)
@@ -121,7 +121,7 @@ def supersuit_vec_env(n_copies: int, **config: Any) -> Any:
 
 
 def test_supersuit_route_as_documented() -> None:
-    """Issue 10.12: exactly what ``cnet_env.vec_env``'s docstring says was measured with SuperSuit 3.11.
+    """Issue 10.12: exactly what ``cnet_env.envs.vec_env``'s docstring says was measured with SuperSuit 3.11.
 
     If a SuperSuit release fixes a point, this test fails and the docstring must be updated.
     """
@@ -129,9 +129,9 @@ def test_supersuit_route_as_documented() -> None:
     pytest.importorskip("stable_baselines3", reason="stable-baselines3 (the train extra) is not installed")
     from stable_baselines3 import PPO
 
-    import cnet_env.vec_env
+    import cnet_env.envs.vec_env
 
-    assert "SuperSuit 3.11.0" in (cnet_env.vec_env.__doc__ or "")
+    assert "SuperSuit 3.11.0" in (cnet_env.envs.vec_env.__doc__ or "")
     n_agents, max_cycles = 3, 5
     venv = supersuit_vec_env(2, n_agents=n_agents, mac="aloha", max_cycles=max_cycles)
     # PPO(seed=...) crashes, and so does reset(seed=...): no way to seed the copies

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
+from cnet_env.envs.vec_env import ConsensusVecEnv
 from cnet_env.evaluation import cost_normalization
-from cnet_env.vec_env import ConsensusVecEnv
 from training import models
 from training.evaluate import calibrate_decision, evaluate_run, load_run
 from training.train import TrainConfig, VecLoadPrice, train
@@ -129,7 +129,7 @@ def test_calibration_is_a_monotone_search(budget_run):
                                   tolerance=0.02, max_evaluations=10)
     pairs = sorted(decision["evaluations"])
     loads = [load for _, load in pairs]
-    assert all(a >= b for a, b in zip(loads, loads[1:])), pairs  # common random numbers: monotone
+    assert all(a >= b for a, b in zip(loads, loads[1:], strict=False)), pairs  # common random numbers: monotone
     assert len(pairs) <= 10
 
 
@@ -290,8 +290,8 @@ def test_frame_stacked_policy_matches_sb3_through_the_training_stack(tmp_path):
     import torch
     from stable_baselines3.common.vec_env import VecFrameStack
 
+    from cnet_env.envs.vec_env import VecObsTransform, feature_map
     from training.evaluate import SB3BatchedPolicy
-    from cnet_env.vec_env import VecObsTransform, feature_map
 
     cfg = tiny(tmp_path, frame_stack=3, target_load=None, comm_cost=0.01, total_timesteps=ROLLOUT,
                checkpoint_every=0)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cnet_env.cli import DamagedFileError
+from cnet_env.experiments.cli import DamagedFileError
 from training import evaluate as training_evaluate
 from training import models
 from training.checkpoints import (

@@ -19,7 +19,8 @@ import pytest
 import cnet_env
 from baselines import reproduce
 from benchmarks.common import Figure, Goal, Section, Timing
-from cnet_env import ConsensusConfig, cli
+from cnet_env import ConsensusConfig
+from cnet_env.experiments import cli
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text(encoding="utf-8")
@@ -165,7 +166,7 @@ def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch
     """An extrapolated point (ET-CS) runs to a statistical target of EXTRAPOLATED_STAT_SHARE × its target, so
     the discretisation estimate that comes on top can fit; an event-by-event point (ET/ALOHA), which has none,
     runs to its target. Either is judged (``target_reached``) against the point's own target, total error in."""
-    import cnet_env.sweeps
+    import cnet_env.experiments.sweeps
 
     asked: list[float] = []
 
@@ -174,7 +175,7 @@ def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch
         return {"normalized_cost": 2.0, "stderr": 0.009, "target_reached": False,
                 "target_rel_stderr": target_rel_stderr}
 
-    monkeypatch.setattr(cnet_env.sweeps, "run_point", fake_run_point)
+    monkeypatch.setattr(cnet_env.experiments.sweeps, "run_point", fake_run_point)
     target = 0.005
     for scheme, policy, mac, share in (("ET-CS/ALOHA", "et_cs", "aloha", reproduce.EXTRAPOLATED_STAT_SHARE),
                                        ("ET/ALOHA", "et", "aloha", 1.0)):

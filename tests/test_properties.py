@@ -71,7 +71,7 @@ def test_random_episodes_keep_the_invariants(scenario: tuple[dict[str, Any], int
             assert np.all(np.isfinite(o)) and o in env.observation_space(agent)
         state = env.state()
         assert np.all(np.isfinite(state)) and state in env.state_space
-        obs, rewards, terminations, truncations, infos = env.step(dict(zip(env.possible_agents, joint.astype(int))))
+        obs, rewards, terminations, truncations, infos = env.step(dict(zip(env.possible_agents, joint.astype(int), strict=True)))
 
         info = infos["agent_0"]
         reward = rewards["agent_0"]
@@ -88,7 +88,9 @@ def test_random_episodes_keep_the_invariants(scenario: tuple[dict[str, Any], int
         assert info["attempts"] == int(joint.sum())
         assert info["refusals"] <= info["attempts"] and info["collisions"] <= info["losses"]
         assert not any(i["started"] and i["refused"] for i in infos.values())
-        if mac != "slotted_aloha":  # every request starts now or is refused (slotted ALOHA defers instead)
+        # every request starts now or is refused, except where the MAC puts it off: slotted ALOHA queues it for the
+        # next slot, CSMA defers one made while the channel is sensed busy
+        if mac not in ("slotted_aloha", "csma"):
             assert info["attempts"] == info["starts"] + info["refusals"]
         for key in GROUP_KEYS:
             totals[key] += info[key]

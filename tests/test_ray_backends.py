@@ -1,4 +1,4 @@
-"""Tests of :mod:`cnet_env.backends`: local processes always, Ray where it is installed (the ``[ray]`` extra).
+"""Tests of :mod:`cnet_env.experiments.backends`: local processes always, Ray where it is installed (the ``[ray]`` extra).
 
 * results come back in the order of the tasks, whatever order they finish in;
 * a task that raises, or whose worker dies, is retried with the same arguments; one that fails on every attempt
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from cnet_env import backends
-from cnet_env.backends import TaskFailedError, run_tasks
+from cnet_env.experiments import backends
+from cnet_env.experiments.backends import TaskFailedError, run_tasks
 
 REPO = Path(__file__).resolve().parents[1]
 HAVE_RAY = importlib.util.find_spec("ray") is not None
@@ -175,6 +175,6 @@ def test_reproduce_quick_on_ray_writes_the_local_csv(tmp_path):
     assert rows_local[0] == rows_ray[0]  # the same columns, in the same order
     assert len(rows_local) == len(rows_ray) > 1
     timing = {rows_local[0].index(name) for name in ("wall_time", "cpu_time")}
-    for row_local, row_ray in zip(rows_local[1:], rows_ray[1:]):
+    for row_local, row_ray in zip(rows_local[1:], rows_ray[1:], strict=True):
         assert [v for i, v in enumerate(row_local) if i not in timing] == \
                [v for i, v in enumerate(row_ray) if i not in timing]

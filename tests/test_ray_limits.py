@@ -30,7 +30,7 @@ import pytest
 
 pytest.importorskip("ray", reason="ray is not installed (the optional [ray] extra)")
 
-from cnet_env import backends  # noqa: E402
+from cnet_env.experiments import backends  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,7 +41,7 @@ import sys
 import time
 from pathlib import Path
 
-from cnet_env import backends
+from cnet_env.experiments import backends
 
 
 def wait(marker: str) -> None:
@@ -192,7 +192,7 @@ def test_building_the_module_logs_no_deprecation(rllib) -> None:
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
     from ray.util import debug
 
-    from cnet_env.core import OBS_DIM
+    from cnet_env.sim.core import OBS_DIM
 
     records: list[logging.LogRecord] = []
 

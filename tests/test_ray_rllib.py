@@ -3,7 +3,7 @@
 * the adapter :class:`~training.rllib.CnetParallelPettingZooEnv` fixes what RLlib's ``ParallelPettingZooEnv``
   trips on: agent order, ``render()``, seeding (42, colliding ``seed + i``);
 * :class:`~training.rllib.BatchedConsensusEnv` is the batched core: copy ``c`` under given actions is copy ``c``
-  of a :class:`~cnet_env.core.ConsensusCore` seeded alike; rewards per copy; all copies truncate together;
+  of a :class:`~cnet_env.sim.core.ConsensusCore` seeded alike; rewards per copy; all copies truncate together;
 * the shared observation filter's batched update equals RLlib's one-at-a-time ``RunningStat.push``;
 * the evaluation policy computes the logits RLlib's ``forward_inference`` computes, on the observations the
   connector feeds the module;
@@ -26,8 +26,8 @@ import pytest
 pytest.importorskip("ray.rllib", reason="ray[rllib] is not installed (the optional [ray] extra)")
 
 import cnet_env  # noqa: E402
-from cnet_env.config import ConsensusConfig  # noqa: E402
-from cnet_env.core import OBS_DIM, ConsensusCore  # noqa: E402
+from cnet_env.sim.config import ConsensusConfig  # noqa: E402
+from cnet_env.sim.core import OBS_DIM, ConsensusCore  # noqa: E402
 from training import rllib  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -96,7 +96,7 @@ def test_batched_env_is_the_batched_core():
     for step in range(20):
         actions = rng.random((4, 3)) < 0.2
         obs, rewards, terminateds, truncateds, infos = env.step(
-            {a: int(v) for a, v in zip(env.possible_agents, actions.ravel())})
+            {a: int(v) for a, v in zip(env.possible_agents, actions.ravel(), strict=True)})
         result = core.step(actions)
         np.testing.assert_array_equal(np.stack(list(obs.values())).reshape(4, 3, OBS_DIM), core.observe())
         np.testing.assert_allclose(np.array(list(rewards.values())).reshape(4, 3),

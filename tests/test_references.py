@@ -1,4 +1,4 @@
-"""The references a learned trigger is compared with (cnet_env.references) and the centralised scheduler.
+"""The references a learned trigger is compared with (cnet_env.experiments.references) and the centralised scheduler.
 
 The scheduler's rule is checked step by step against its definition (it starts exactly when the channel is free
 and xᵀLx >= θ, one agent, never a collision); the tuners are checked for what they promise (the achieved load
@@ -10,14 +10,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 import pytest
 
-from cnet_env import references
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_BUSY, ConsensusCore
 from cnet_env.evaluation import evaluate
+from cnet_env.experiments import references
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_BUSY, ConsensusCore
 
 QUICK = dict(n_copies=32, rel_stderr=0.03, seed=3, max_steps=20_000, progress=False)
 

@@ -24,7 +24,7 @@ def run_parallel(mac: str, render_mode: str | None, n_steps: int, render_every: 
     obs, _ = env.reset(seed=3)
     rewards, frames = [], []
     for k in range(n_steps):
-        obs, reward, _, _, infos = env.step(dict(zip(env.possible_agents, requests(k, 3).astype(int))))
+        obs, reward, _, _, infos = env.step(dict(zip(env.possible_agents, requests(k, 3).astype(int), strict=True)))
         rewards.append((reward["agent_0"], infos["agent_0"], {a: o.copy() for a, o in obs.items()}))
         if render_mode is not None and (k + 1) % render_every == 0:
             frames.append(env.render())
@@ -102,7 +102,7 @@ def test_rendering_does_not_change_the_trajectory(mac: str, capsys: pytest.Captu
     plain, _ = run_parallel(mac, None, n_steps=40)
     for mode, every in (("ansi", 1), ("human", 1), ("rgb_array", 40)):
         rendered, _ = run_parallel(mac, mode, n_steps=40, render_every=every)
-        for (r0, i0, o0), (r1, i1, o1) in zip(plain, rendered):
+        for (r0, i0, o0), (r1, i1, o1) in zip(plain, rendered, strict=True):
             assert r0 == r1 and i0 == i1
             for agent in o0:
                 np.testing.assert_array_equal(o0[agent], o1[agent])

@@ -32,7 +32,7 @@ from baselines.reproduce import (
     step_seconds,
 )
 from cnet_env import theory
-from cnet_env.continuous import TABLE_RTOL
+from cnet_env.evaluation.continuous import TABLE_RTOL
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -218,7 +218,7 @@ def test_the_points_do_not_depend_on_the_number_of_workers(quick_run: Path, tmp_
     two = list(csv.DictReader((tmp_path / "fig1_points.csv").open()))
     assert len(one) == len(two) and one[0].keys() == two[0].keys()
     timing = {"wall_time", "cpu_time"}
-    for a, b in zip(one, two):
+    for a, b in zip(one, two, strict=True):
         assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
 
 

@@ -11,9 +11,9 @@ import pytest
 pytest.importorskip("cma")
 pytest.importorskip("stable_baselines3")
 
-from cnet_env.cli import DamagedFileError  # noqa: E402
 from cnet_env.evaluation import evaluate  # noqa: E402
-from cnet_env.shaped import ShapedThreshold  # noqa: E402
+from cnet_env.experiments.cli import DamagedFileError  # noqa: E402
+from cnet_env.policies.shaped import ShapedThreshold  # noqa: E402
 from training import models  # noqa: E402
 from training.evaluate import evaluate_run, load_trained  # noqa: E402
 from training.train import train  # noqa: E402

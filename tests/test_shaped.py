@@ -1,4 +1,4 @@
-"""The searchable trigger :class:`cnet_env.shaped.ShapedThreshold` and the population scorer of the search."""
+"""The searchable trigger :class:`cnet_env.policies.shaped.ShapedThreshold` and the population scorer of the search."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_E, ConsensusCore
 from cnet_env.policies import EventTriggeredCarrierSense
-from cnet_env.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_E, ConsensusCore
 from training.search import population_scores
 
 
@@ -154,7 +154,7 @@ def test_the_bridge_test_with_a_threshold_per_element_is_the_exact_series():
     """The per-element bridge exit probability equals cnet_env.theory's exact image series to 1e-15, for thresholds
     where four terms suffice (Δ² >= 4.5·dt) and for narrower ones (the whole series)."""
     from cnet_env import theory
-    from cnet_env.shaped import _bridge_exit_prob
+    from cnet_env.policies.shaped import _bridge_exit_prob
 
     rng = np.random.default_rng(0)
     delta = rng.uniform(0.05, 1.0, 4000)

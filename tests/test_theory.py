@@ -18,6 +18,7 @@ import pytest
 from scipy import integrate, special
 
 from cnet_env import theory as th
+from cnet_env.theory import brownian
 
 N_PAPER = (2, 3, 6, 12, 72)
 
@@ -134,7 +135,7 @@ def test_killed_second_moment_dynkin_identity(delta):
 def test_killed_second_moment_vs_density_quadrature():
     # integrate x^2 against the image-series killed density (independent of the module's formulas)
     for t in (0.05, 0.5, 2.0):
-        val, _ = integrate.quad(lambda x: x * x * ref_killed_density(x, t), -1, 1, epsabs=1e-15, epsrel=1e-12)
+        val, _ = integrate.quad(lambda x, t=t: x * x * ref_killed_density(x, t), -1, 1, epsabs=1e-15, epsrel=1e-12)
         assert th.single_killed_second_moment(t) == pytest.approx(val, rel=1e-10)
 
 
@@ -153,8 +154,8 @@ def test_scalar_and_vector_series_agree():
     u = np.concatenate([np.linspace(0, 2, 401), [3.0, 7.0, 20.0]])
     s_vec = th.single_survival(u)
     m_vec = th.single_killed_second_moment(u)
-    s_sca = np.array([th._surv_unit_scalar(float(v)) for v in u])
-    m_sca = np.array([th._m2_unit_scalar(float(v)) for v in u])
+    s_sca = np.array([brownian._surv_unit_scalar(float(v)) for v in u])
+    m_sca = np.array([brownian._m2_unit_scalar(float(v)) for v in u])
     assert np.max(np.abs(s_vec - s_sca)) < 1e-15
     assert np.max(np.abs(m_vec - m_sca)) < 1e-15
 

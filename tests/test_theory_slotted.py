@@ -2,7 +2,7 @@
 
 Reference values come from independent routes: closed-form limits (low load), the step-grid sums written out
 here, a Monte Carlo of the event law from exactly sampled exit times (no simulator), and the simulator itself
-(:class:`cnet_env.core.ConsensusCore`, the fixed-grid evaluation of :mod:`cnet_env.evaluation`). Monte Carlo
+(:class:`cnet_env.sim.core.ConsensusCore`, the fixed-grid evaluation of :mod:`cnet_env.evaluation`). Monte Carlo
 gates are |z| < 4.5 with fixed seeds, z = (estimate − formula) / (Monte Carlo standard error).
 
 Simulation runs use ``EventTriggered(delta, one_sender_per_step=False)``: every agent whose trigger fires
@@ -25,9 +25,9 @@ import pytest
 from scipy import integrate
 
 from cnet_env import theory as th
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
 from cnet_env.policies import EventTriggered, et_delta_for_load
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
 
 try:  # the fixed-grid evaluation (exact for this system at any dt, see the module docstring)
     from cnet_env.evaluation import evaluate_on_grid as evaluate_grid

@@ -24,19 +24,19 @@ import numpy as np
 import pytest
 from stable_baselines3.common.vec_env import VecNormalize
 
-from cnet_env.cli import DamagedFileError, config_kwargs
-from cnet_env.config import ConsensusConfig
-from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
+from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
+from cnet_env.experiments import references
+from cnet_env.experiments.cli import DamagedFileError, config_kwargs
+from cnet_env.sim.config import ConsensusConfig
 from training import evaluate as training_evaluate
-from cnet_env import references
 from training import plot, sweep
 from training.checkpoints import latest_checkpoint
 from training.evaluate import SB3BatchedPolicy, evaluate_loaded, load_run, sb3_score
 from training.train import (
+    RunFolderError,
     TqdmProgress,
     TrainConfig,
     TrainingMonitor,
-    RunFolderError,
     main,
     parse_config,
     planned_timesteps,
@@ -191,7 +191,7 @@ def test_resume_with_nothing_left_says_so_and_does_not_evaluate(tmp_path, capsys
     assert "nothing to train" in capsys.readouterr().err
     assert calls == [] and (run_dir / "final" / "evaluation.json").stat().st_mtime_ns == evaluation_mtime
     after = load_run(run_dir, "final")
-    for p, q in zip(params_before, after.model.policy.parameters()):
+    for p, q in zip(params_before, after.model.policy.parameters(), strict=True):
         np.testing.assert_array_equal(p.numpy(), q.detach().numpy())
     np.testing.assert_array_equal(before.vec_normalize.obs_rms.mean, after.vec_normalize.obs_rms.mean)
 
@@ -453,7 +453,7 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     assert with_load, "the sampled policies send"
     assert all(np.isfinite(r["et_cost"]) and r["tt_tdma_theory"] > 1 for r in with_load)
     assert all("et_cost" not in r for r in rows if r["load"] == 0)
-    # every baseline number came from cnet_env.sweeps.run_point (in cnet_env.references): ET and TT once per row,
+    # every baseline number came from cnet_env.experiments.sweeps.run_point (in cnet_env.experiments.references): ET and TT once per row,
     # ET-CS at least once per searched window and once more for the chosen one, the centralised scheduler
     below_one = [r for r in with_load if r["load"] < 1]
     assert scored.count("et") == len(with_load) and scored.count("tt") == len(below_one)

@@ -19,9 +19,9 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 import cnet_env
-from cnet_env.core import OBS_BUSY, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
+from cnet_env.envs.vec_env import ConsensusVecEnv, VecFoldSign, feature_map, fold_sign
 from cnet_env.policies import EventTriggered
-from cnet_env.vec_env import ConsensusVecEnv, VecFoldSign, feature_map, fold_sign
+from cnet_env.sim.core import OBS_BUSY, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 
 N_COPIES = 3
 N_AGENTS = 2
@@ -148,7 +148,7 @@ def test_truncation_bootstraps_in_ppo_rollout():
             self.rewards.append(self.locals["rewards"].copy())  # before SB3 adds the bootstrap in place
             infos, dones = self.locals["infos"], self.locals["dones"]
             extra = np.zeros(len(infos), dtype=np.float32)
-            for i, (done, info) in enumerate(zip(dones, infos)):
+            for i, (done, info) in enumerate(zip(dones, infos, strict=True)):
                 if done:
                     obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
                     extra[i] = self.model.gamma * self.model.policy.predict_values(obs).item()
@@ -306,7 +306,7 @@ def test_vec_monitor_episode_returns():
     monitored.reset()
     rng = np.random.default_rng(5)
     total = np.zeros(env.num_envs)
-    for step, a in enumerate(random_actions(rng, env.num_envs, CONFIG["max_cycles"]), start=1):
+    for a in random_actions(rng, env.num_envs, CONFIG["max_cycles"]):
         _, rewards, dones, infos = monitored.step(a)
         total += rewards
     assert dones.all()
@@ -419,7 +419,7 @@ def test_fold_sign_and_wrapper():
         np.testing.assert_array_equal(o_fold, fold_sign(o_raw))
         np.testing.assert_array_equal(r_fold, r_raw)
     assert d_fold.all()
-    for a_info, b_info in zip(i_raw, i_fold):
+    for a_info, b_info in zip(i_raw, i_fold, strict=True):
         np.testing.assert_array_equal(b_info["terminal_observation"], fold_sign(a_info["terminal_observation"]))
 
 
@@ -479,13 +479,13 @@ def test_minimal_step_infos_change_nothing_but_the_infos():
     full.seed(3), monitored.seed(3)
     np.testing.assert_array_equal(full.reset(), monitored.reset())
     rng = np.random.default_rng(1)
-    for step in range(45):
+    for _ in range(45):
         actions = (rng.random(full.num_envs) < 0.2).astype(np.int64)
         a = full.step(actions)
         b = monitored.step(actions)
-        for x, y in zip(a[:3], b[:3]):
+        for x, y in zip(a[:3], b[:3], strict=True):
             np.testing.assert_array_equal(x, y)
-        for info_full, info_lean in zip(a[3], b[3]):
+        for info_full, info_lean in zip(a[3], b[3], strict=True):
             assert set(info_lean) <= {"TimeLimit.truncated", "terminal_observation", "episode"}
             assert info_lean["TimeLimit.truncated"] == info_full["TimeLimit.truncated"]
             if "terminal_observation" in info_full:

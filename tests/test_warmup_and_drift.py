@@ -10,8 +10,6 @@ import warnings
 import numpy as np
 import pytest
 
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
 from cnet_env.evaluation import (
     DRIFT_Z,
     WARMUP_UNFORGOTTEN,
@@ -22,10 +20,12 @@ from cnet_env.evaluation import (
     run_schedule,
     schedule_measures_warmup,
 )
+from cnet_env.experiments.references import centralized_point
+from cnet_env.experiments.sweeps import build_point, run_point, schedule_hint, warmup_loss_prob
 from cnet_env.policies import TimeTriggered
-from cnet_env.references import centralized_point
-from cnet_env.streams import seed_sequence
-from cnet_env.sweeps import build_point, run_point, schedule_hint, warmup_loss_prob
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
+from cnet_env.sim.streams import seed_sequence
 
 Z_GATE = 4.5
 

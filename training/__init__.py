@@ -10,5 +10,5 @@
 * :mod:`training.sweep`: one run per communication penalty λ, tracing the learned cost–load curve;
 * :mod:`training.plot`: the cost-versus-load plane with learned points, simulated baselines and theory.
 
-Every command line is built by :mod:`cnet_env.cli` from a dataclass of options.
+Every command line is built by :mod:`cnet_env.experiments.cli` from a dataclass of options.
 """

@@ -21,7 +21,7 @@ from stable_baselines3.common.torch_layers import MlpExtractor
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from torch import nn
 
-from cnet_env.vec_env import ConsensusVecEnv
+from cnet_env.envs.vec_env import ConsensusVecEnv
 
 __all__ = ["CRITICS", "STATE_COLUMNS", "copy_state_columns", "VecCriticState", "LocalActorPolicy"]
 
@@ -77,7 +77,7 @@ class VecCriticState(VecEnvWrapper):
         if dones.any() and self.raw.terminal_state is not None:
             terminal = np.stack([info["terminal_observation"] for info in infos])
             terminal = self._append(terminal, *self.raw.terminal_state)
-            for info, row in zip(infos, terminal):
+            for info, row in zip(infos, terminal, strict=True):
                 info["terminal_observation"] = row
         return self._append(obs, self.raw.core.x, self.raw.core.e), rewards, dones, infos
 

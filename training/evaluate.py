@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -40,15 +39,15 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
 
-from cnet_env import cli
-from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_DIM
+from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import EvaluationResult, evaluate
-from cnet_env.protocol import BatchedPolicy
-from cnet_env.references import references_at_load
-from cnet_env.streams import SeedLike, seed_sequence
-from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
+from cnet_env.evaluation.protocol import BatchedPolicy
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.experiments.references import references_at_load
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_DIM
+from cnet_env.sim.streams import SeedLike, seed_sequence
 from training.checkpoints import (
     check_trust,
     find_snapshot,

@@ -1,13 +1,13 @@
 """The learner settings that the SB3 trainer (:mod:`training.train`) and the RLlib one (:mod:`training.rllib`)
 share: one declaration, so the two read the same flags the same way. Their range checks are
-:mod:`cnet_env.validation`'s (:func:`check_real`, :func:`check_integer`, re-exported here)."""
+:mod:`cnet_env.sim.validation`'s (:func:`check_real`, :func:`check_integer`, re-exported here)."""
 
 from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass
 
-from cnet_env.validation import check_integer, check_real
+from cnet_env.sim.validation import check_integer, check_real
 
 __all__ = ["MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer", "check_real"]
 
@@ -36,7 +36,7 @@ class LearnerSettings:
     max_grad_norm: float = 0.5
     """Gradient clipping norm (global)."""
     features: str = "bounded"
-    """What the network sees (cnet_env.vec_env.feature_map): raw (the observation), folded (|e|, sign(e)·e_step_start:
+    """What the network sees (cnet_env.envs.vec_env.feature_map): raw (the observation), folded (|e|, sign(e)·e_step_start:
     the problem is symmetric under e → −e), bounded (folded, time since start clipped at time_cap, time since
     arrival replaced by a lost-packet flag, so no input can leave the training range), clipped (folded, both clocks
     clipped at time_cap)."""
@@ -53,7 +53,7 @@ class LearnerSettings:
 
         :raises ValueError: naming the field and its allowed range
         """
-        from cnet_env.vec_env import FEATURE_MAPS
+        from cnet_env.envs.vec_env import FEATURE_MAPS
 
         if self.features not in FEATURE_MAPS:
             raise ValueError(f"features must be one of {FEATURE_MAPS}, got {self.features!r}")

@@ -24,8 +24,8 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+from cnet_env.envs.vec_env import ConsensusVecEnv
 from cnet_env.policies import EventTriggeredCarrierSense, et_delta_for_load
-from cnet_env.vec_env import ConsensusVecEnv
 
 __all__ = ["TEACHERS", "make_teacher", "collect", "fit", "imitate"]
 

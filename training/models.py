@@ -36,9 +36,9 @@ from typing import Annotated
 
 import tyro
 
-from cnet_env import cli
-from cnet_env.cli import DamagedFileError
-from cnet_env.config import ConsensusConfig
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.sim.config import ConsensusConfig
 
 __all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "UntrustedModelError", "model_path", "list_models",
            "load_trigger", "export_run", "file_sha256", "read_manifest", "is_shipped", "verify_files",

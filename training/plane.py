@@ -26,7 +26,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env import cli
+from cnet_env.experiments import cli
 
 PROG = "python -m training.plane"
 #: (column prefix in a comparison row, label) of each reference, in the table's order.
@@ -113,14 +113,14 @@ def plot(rows: list[dict[str, Any]], prefix: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
         series = [("learned", "learned (deterministic)", "k", "o")] + [
             (p, label, color, marker)
-            for (p, label), color, marker in zip(REFERENCES, ("C0", "C3", "C2", "C4"), ("s", "v", "^", "D"))]
+            for (p, label), color, marker in zip(REFERENCES, ("C0", "C3", "C2", "C4"), ("s", "v", "^", "D"), strict=True)]
         for key, label, color, marker in series:
             points = sorted(((r["load"] if key == "learned" else r.get(f"{key}_load"), r.get(f"{key}_cost"),
                               r.get(f"{key}_stderr")) for r in mine), key=lambda t: (t[0] is None, t[0]))
             points = [p for p in points if p[0] is not None and p[1] is not None]
             if not points:
                 continue
-            xs, ys, es = zip(*points)
+            xs, ys, es = zip(*points, strict=True)
             ax.errorbar(xs, ys, yerr=[1.96 * e for e in es], color=color, marker=marker, ms=5, capsize=2,
                         lw=1.2 if key != "learned" else 0, label=label)
         ax.set_xlabel("network load (starts × τ per unit time)")

@@ -4,8 +4,8 @@ Points (normalised cost J/(τN(N−1)) against achieved load):
 
 * learned: one per λ of a :mod:`training.sweep` (deterministic and sampled actions), with standard errors, from
   :func:`cnet_env.evaluation.evaluate`;
-* the baselines, each built by :func:`cnet_env.sweeps.build_point` for a nominal load ρ on the learned system's
-  τ and dt and scored by :func:`cnet_env.sweeps.run_point` (the path of ``python -m baselines.evaluate``):
+* the baselines, each built by :func:`cnet_env.experiments.sweeps.build_point` for a nominal load ρ on the learned system's
+  τ and dt and scored by :func:`cnet_env.experiments.sweeps.run_point` (the path of ``python -m baselines.evaluate``):
   TT/TDMA (``build_point("tt", "tdma", …)``: the slot nearest to τ/ρ), ET/ALOHA (``"et"``: Δ for ρ) and ET with
   carrier sense on ALOHA (``"et_cs"`` with the same nominal ρ; its achieved load is lower: triggers on a busy
   channel wait and may be cancelled);
@@ -31,14 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env import cli, theory
-from cnet_env.config import ConsensusConfig
-from cnet_env.sweeps import build_point, run_point
+from cnet_env import theory
+from cnet_env.experiments import cli
+from cnet_env.experiments.sweeps import build_point, run_point
+from cnet_env.sim.config import ConsensusConfig
 
 PROG = "python -m training.plot"
 DEFAULT_LOADS: tuple[float, ...] = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 #: Names the scoring path in the cache key, so a cache written by another path is not reused.
-SCORER = "cnet_env.sweeps.run_point"
+SCORER = "cnet_env.sweeps.run_point"  # its path before the layers (cnet_env.experiments.sweeps): caches stay valid
 
 
 def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float, ...], *, n_copies: int,
@@ -53,7 +54,7 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
     :param seed: evaluation seed
     :param max_steps: cap on the steps per copy
     :param progress: draw a bar over the baselines on stderr
-    :return: one :func:`~cnet_env.sweeps.run_point` record per (policy, nominal load), with ``policy`` the label
+    :return: one :func:`~cnet_env.experiments.sweeps.run_point` record per (policy, nominal load), with ``policy`` the label
         (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
     """
     from tqdm.auto import tqdm
@@ -125,7 +126,7 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
         pts = sorted(p for p in ((r["load"], r["normalized_cost"], r["stderr"]) for r in baselines
                                  if r["policy"] == name) if None not in p)  # null: no finite value to plot
         if pts:
-            x, y, e = map(np.array, zip(*pts))
+            x, y, e = map(np.array, zip(*pts, strict=True))
             ax.errorbar(x, y, yerr=e, marker=marker, color=colour, ls=":", lw=0.8, ms=4, capsize=2,
                         label=f"{name} (simulated)")
     groups = sorted({(r.get("features", "?"), r["deterministic"]) for r in learned}, key=lambda g: (g[0], not g[1]))
@@ -137,12 +138,12 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
                      if None not in p)
         if not pts:
             continue
-        x, y, e, lam = map(np.array, zip(*pts))
+        x, y, e, lam = map(np.array, zip(*pts, strict=True))
         ax.errorbar(x, y, yerr=e, marker=markers[deterministic], color=next(colours), ls="-", lw=1.0,
                     ms=9 if deterministic else 7, capsize=2,
                     label=f"learned PPO, {features} features, {'deterministic' if deterministic else 'sampled'}")
         if deterministic:
-            for xi, yi, li in zip(x, y, lam):
+            for xi, yi, li in zip(x, y, lam, strict=True):
                 ax.annotate(f"λ={li:g}", (xi, yi), textcoords="offset points", xytext=(5, 6), fontsize=7)
     ax.set_xlim(0.0, 1.2)
     ax.set_ylim(1.0, ymax)

@@ -3,7 +3,7 @@
 Every agent is an RLlib agent, and all of them map to ONE RLModule (``"shared"``): parameter sharing, as in the
 SB3 path (:mod:`training.train`). What the network sees and how it learns follows that path where it matters:
 
-* observations: the run's feature map (:func:`cnet_env.vec_env.feature_map`, default ``bounded``), then a
+* observations: the run's feature map (:func:`cnet_env.envs.vec_env.feature_map`, default ``bounded``), then a
   running mean/std normalisation clipped at ±10 (:class:`SharedObsFilter`: one statistic shared by every agent,
   as VecNormalize keeps one for every sub-environment; RLlib's own ``MeanStdFilter`` keeps one per agent id);
 * networks: separate policy and value MLPs, ``--net-arch`` hidden sizes, tanh; the policy's initial transmit
@@ -16,7 +16,7 @@ SB3 path (:mod:`training.train`). What the network sees and how it learns follow
 
 Two ways to step the system (``--env-runner``):
 
-* ``batched`` (default): :class:`BatchedConsensusEnv`, a MultiAgentEnv over ONE :class:`~cnet_env.core.ConsensusCore`
+* ``batched`` (default): :class:`BatchedConsensusEnv`, a MultiAgentEnv over ONE :class:`~cnet_env.sim.core.ConsensusCore`
   with ``--n-copies`` copies: one ``step`` call advances every copy; its agents are ``c<copy>_agent_<i>``;
 * ``pettingzoo``: RLlib's route for a PettingZoo env, ``ParallelPettingZooEnv`` around
   :func:`cnet_env.parallel_env` (one copy per env, ``--n-copies`` envs per runner, stepped one after the other by
@@ -65,20 +65,55 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env import cli
-from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
-from training.checkpoints import (RunFolderError, check_trust, is_rllib_run, open_run_folder,  # noqa: F401
-                                  print_summary)  # is_rllib_run re-exported
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from training.checkpoints import (  # noqa: F401
+    RunFolderError,
+    check_trust,
+    is_rllib_run,
+    open_run_folder,
+    print_summary,  # is_rllib_run re-exported
+)
+from training.rllib_config import (  # noqa: F401
+    ENV_NAME,
+    ENV_RUNNERS,
+    FILTER_CLIP,
+    FILTER_EPSILON,
+    MARKER,
+    MODULE_ID,
+    RESUMABLE_FIELDS,
+    RUN_ARTEFACTS,
+    RLlibConfig,
+    checkpoint_name,
+    default_system,
+    latest_checkpoint,
+    normalise,
+    observation_transform,
+    read_run_config,
+)
+
 # the roles' modules: their names are re-exported here (training.rllib.RLlibConfig, .BatchedConsensusEnv, ...)
-from training.rllib_env import (BatchedConsensusEnv, CnetParallelPettingZooEnv, SharedObsFilter,  # noqa: F401
-                                SystemMetrics, TriggerPPOModule, _context, _EpisodeSeeding, _push_batch, _Tally,
-                                filter_statistics, make_env)
-from training.rllib_config import (ENV_NAME, ENV_RUNNERS, FILTER_CLIP, FILTER_EPSILON, MARKER,  # noqa: F401
-                                   MODULE_ID, RESUMABLE_FIELDS, RUN_ARTEFACTS, RLlibConfig, checkpoint_name,
-                                   default_system, latest_checkpoint, normalise, observation_transform,
-                                   read_run_config)
-from training.rllib_scorer import (LoadedRLlibRun, RLlibBatchedPolicy, evaluate_run, load_policy,  # noqa: F401
-                                   load_rllib_run, resolve_snapshot)
+from training.rllib_env import (  # noqa: F401
+    BatchedConsensusEnv,
+    CnetParallelPettingZooEnv,
+    SharedObsFilter,
+    SystemMetrics,
+    TriggerPPOModule,
+    _context,
+    _EpisodeSeeding,
+    _push_batch,
+    _Tally,
+    filter_statistics,
+    make_env,
+)
+from training.rllib_scorer import (  # noqa: F401
+    LoadedRLlibRun,
+    RLlibBatchedPolicy,
+    evaluate_run,
+    load_policy,
+    load_rllib_run,
+    resolve_snapshot,
+)
 
 PROG = "python -m training.rllib"
 #: Exit status of a run stopped by a signal: 128 + the signal's number.
@@ -153,8 +188,8 @@ def _register_env() -> None:
 
 def ensure_ray(cfg: RLlibConfig) -> None:
     """Start a local Ray (``num_env_runners + 1`` CPUs) or join ``cfg.ray_address`` (see
-    :func:`cnet_env.backends.ensure_ray`)."""
-    from cnet_env import backends
+    :func:`cnet_env.experiments.backends.ensure_ray`)."""
+    from cnet_env.experiments import backends
 
     backends.ensure_ray(cfg.ray_address, cfg.num_env_runners + 1)
 
@@ -390,7 +425,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     cli.one_line_warnings(PROG)
-    from cnet_env import backends
+    from cnet_env.experiments import backends
 
     try:
         cfg = parse_config(argv)

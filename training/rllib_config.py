@@ -16,10 +16,10 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 
-from cnet_env import cli
-from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
-from cnet_env.config import ConsensusConfig
-from cnet_env.validation import check_integer, check_real
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.validation import check_integer, check_real
 from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings
 
 #: What a module of the RLlib path says where Ray's RLlib is not installed.
@@ -56,7 +56,7 @@ class RLlibConfig(RunSettings, LearnerSettings):
 
     # ---- the system
     env: Annotated[ConsensusConfig, Flat] = field(default_factory=default_system)
-    """The system (every cnet_env.config.ConsensusConfig field is a flag); N defaults to 2, max_cycles to 2000."""
+    """The system (every cnet_env.sim.config.ConsensusConfig field is a flag); N defaults to 2, max_cycles to 2000."""
 
     # ---- the run
     iterations: int = 100
@@ -99,7 +99,7 @@ class RLlibConfig(RunSettings, LearnerSettings):
         if self.env_runner not in ENV_RUNNERS:
             raise ValueError(f"env_runner must be one of {ENV_RUNNERS}, got {self.env_runner!r}")
         if not isinstance(self.env, ConsensusConfig):
-            raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
+            raise TypeError(f"env must be a cnet_env.sim.config.ConsensusConfig, got {type(self.env).__name__}")
         check_integer("seed", self.seed, low=0, high=MAX_SEED)
         for name in ("iterations", "n_copies", "n_steps", "minibatch_size", "num_epochs"):
             check_integer(name, getattr(self, name), low=1)
@@ -179,8 +179,8 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 # ======================================================================================== observations
 def observation_transform(features: str, config: ConsensusConfig, time_cap: float | None
                           ) -> Callable[[np.ndarray], np.ndarray] | None:
-    """The run's feature map (:func:`cnet_env.vec_env.feature_map`)."""
-    from cnet_env.vec_env import feature_map
+    """The run's feature map (:func:`cnet_env.envs.vec_env.feature_map`)."""
+    from cnet_env.envs.vec_env import feature_map
 
     return feature_map(features, config, time_cap)
 

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_DIM, ConsensusCore
-from cnet_env.streams import EpisodeSeeds
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_DIM, ConsensusCore
+from cnet_env.sim.streams import EpisodeSeeds
 from training.rllib_config import MODULE_ID, RLLIB_MISSING, normalise, observation_transform
 
 try:
@@ -135,7 +135,7 @@ class CnetParallelPettingZooEnv(MultiAgentEnv):
     * seeding: see :class:`_EpisodeSeeding`; no seedless reset at construction;
     * ``reward_scale`` multiplies the team reward (the raw per-step rewards are of order τN(N−1)dt, tiny).
 
-    :param env: a :class:`cnet_env.pettingzoo_env.ConsensusParallelEnv`
+    :param env: a :class:`cnet_env.envs.pettingzoo_env.ConsensusParallelEnv`
     :param seed: the run's seed (``None``: fresh OS entropy)
     :param worker_index: the env runner's index
     :param vector_index: the env's index in its runner (``None``: order of creation in this process)
@@ -230,7 +230,7 @@ class BatchedConsensusEnv(MultiAgentEnv):
         self._true["__all__"] = True
 
     def _obs_dict(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        return dict(zip(self.possible_agents, obs.reshape(-1, OBS_DIM)))
+        return dict(zip(self.possible_agents, obs.reshape(-1, OBS_DIM), strict=True))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Start an episode in every copy (seeded by :class:`_EpisodeSeeding`)."""
@@ -248,7 +248,7 @@ class BatchedConsensusEnv(MultiAgentEnv):
         result = self.core.step(actions.reshape(self.n_copies, self.n_agents).astype(bool))
         self.tally.add(result.cost, result.starts)
         obs = self._obs_dict(self.core.observe())
-        rewards = dict(zip(self.possible_agents, np.repeat(result.reward * self.reward_scale, self.n_agents).tolist()))
+        rewards = dict(zip(self.possible_agents, np.repeat(result.reward * self.reward_scale, self.n_agents).tolist(), strict=True))
         done = self.core.step_count >= self.config.max_cycles
         truncateds = dict(self._true if done else self._false)
         return obs, rewards, dict(self._false), truncateds, {}
@@ -338,7 +338,7 @@ class SharedObsFilter(MeanStdFilter):
             _push_batch(running.buffer, x)
         out = normalise(x, running.running_stats.mean, running.running_stats.std, self.clip_by_value)
         box = self._agent_space()
-        for episode, row in zip(agents, out):
+        for episode, row in zip(agents, out, strict=True):
             episode.set_observations(at_indices=-1, new_data=row)
             # the agent's own (output) space, set once: the Dict over all agents would cost O(agents) per agent
             # per step (the setter digests the whole space)

@@ -1,4 +1,4 @@
-"""Score a run of :mod:`training.rllib`: its shared module as a :class:`~cnet_env.protocol.BatchedPolicy`.
+"""Score a run of :mod:`training.rllib`: its shared module as a :class:`~cnet_env.evaluation.protocol.BatchedPolicy`.
 
 :func:`load_rllib_run` reads the run's config, module and observation statistics from a checkpoint (no Ray
 cluster is started; RLlib must be installed to rebuild the module); :class:`LoadedRLlibRun` is a
@@ -16,19 +16,27 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from cnet_env import cli
-from cnet_env.cli import DamagedFileError
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_DIM
-from cnet_env.protocol import BatchedPolicy
-from cnet_env.streams import SeedLike, seed_sequence
+from cnet_env.evaluation.protocol import BatchedPolicy
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_DIM
+from cnet_env.sim.streams import SeedLike, seed_sequence
 from training.checkpoints import find_snapshot
-from training.rllib_config import (FILTER_CLIP, MODULE_ID, RLLIB_MISSING, RLlibConfig, latest_checkpoint, normalise,
-                                   observation_transform, read_run_config)
+from training.rllib_config import (
+    FILTER_CLIP,
+    MODULE_ID,
+    RLLIB_MISSING,
+    RLlibConfig,
+    latest_checkpoint,
+    normalise,
+    observation_transform,
+    read_run_config,
+)
 
 
 class RLlibBatchedPolicy(BatchedPolicy):
-    """A trained RLlib module as a :class:`~cnet_env.protocol.BatchedPolicy`: the run's feature map, the
+    """A trained RLlib module as a :class:`~cnet_env.evaluation.protocol.BatchedPolicy`: the run's feature map, the
     observation statistics frozen at save time, then the module's ``forward_inference`` on every agent.
 
     Like SB3's :class:`training.evaluate.SB3BatchedPolicy` it declares nothing (every default of the protocol):

@@ -35,20 +35,20 @@ import signal
 import sys
 import time
 import warnings
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from cnet_env import cli
-from cnet_env.cli import DamagedFileError
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
 from cnet_env.evaluation import cost_normalization, evaluate
-from cnet_env.references import et_cs_tuned_at_load
-from cnet_env.shaped import ShapedThreshold
-from cnet_env.streams import SeedLike, seed_sequence
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments.references import et_cs_tuned_at_load
+from cnet_env.policies.shaped import ShapedThreshold
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
+from cnet_env.sim.streams import SeedLike, seed_sequence
 
 if TYPE_CHECKING:
     from training.train_config import TrainConfig

@@ -6,7 +6,7 @@ ordinary :mod:`training.train` run in ``OUTPUT_DIR/lambda_<λ>``; a finished run
 interrupted one is resumed. ``--target-loads`` instead trains one run per load budget
 (``training.train --target-load``, in ``OUTPUT_DIR/load_<load>``). After training, each policy is evaluated
 (deterministic and sampled actions) with :func:`cnet_env.evaluation.evaluate`, and — with ``--compare`` — set
-beside the references at the load it achieves (:func:`cnet_env.references.references_at_load`, on the learned
+beside the references at the load it achieves (:func:`cnet_env.experiments.references.references_at_load`, on the learned
 system's N, τ, dt and channel): TT/TDMA, the paper's ET, ET with carrier sense with its backoff window tuned,
 and the centralised scheduler.
 
@@ -20,7 +20,7 @@ Any :class:`~training.train.TrainConfig` flag (``--n-agents``, ``--mac``, ``--ta
 on to every run. Results: ``OUTPUT_DIR/sweep.json`` / ``sweep.csv`` (and ``comparison.json`` / ``.csv``).
 Exit status 130/143 if a run was stopped by SIGINT/SIGTERM (its checkpoint is saved; rerun to resume).
 
-Parallel runs (:mod:`cnet_env.backends`)::
+Parallel runs (:mod:`cnet_env.experiments.backends`)::
 
     python -m training.sweep --comm-costs 0.1 0.04 --output-dir runs/sweep --workers 2 --torch-threads 1
     python -m training.sweep --comm-costs 0.1 0.04 --output-dir runs/sweep --backend ray --ray-address auto
@@ -48,10 +48,10 @@ from typing import Annotated, Any, Literal
 
 import torch
 
-from cnet_env import backends, cli
-from cnet_env.cli import Flat
-from cnet_env.config import ConsensusConfig
-from cnet_env.references import references_at_load
+from cnet_env.experiments import backends, cli
+from cnet_env.experiments.cli import Flat
+from cnet_env.experiments.references import references_at_load
+from cnet_env.sim.config import ConsensusConfig
 from training.checkpoints import latest_checkpoint
 from training.evaluate import evaluate_run
 from training.train import RunFolderError, TrainConfig, train
@@ -197,7 +197,7 @@ def compare(records: list[dict[str, Any]], *, n_copies: int, rel_stderr: float, 
 def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, seed: int,
                    max_steps: int = 1_000_000, progress: bool = True) -> dict[str, Any]:
     """One row of :func:`compare`: a learned record and the references at its achieved load
-    (:func:`cnet_env.references.references_at_load`).
+    (:func:`cnet_env.experiments.references.references_at_load`).
 
     :param record: a learned-policy record from :func:`evaluate_sweep`
     :param n_copies: copies per baseline evaluation
@@ -228,7 +228,7 @@ REFERENCE_COLUMNS: tuple[tuple[str, str], ...] = (
 
 
 def flatten_references(refs: dict[str, dict[str, Any] | None], config: ConsensusConfig) -> dict[str, Any]:
-    """The records of :func:`~cnet_env.references.references_at_load` as flat columns ``et_cost``,
+    """The records of :func:`~cnet_env.experiments.references.references_at_load` as flat columns ``et_cost``,
     ``et_cs_backoff``, ``tt_tdma_theory``, ``centralized_threshold``, …, with only the parameters each has."""
     row: dict[str, Any] = {}
     for name, record in refs.items():
@@ -301,7 +301,7 @@ def _working_directory(path: str) -> Iterator[None]:
 
 @dataclass(frozen=True)
 class LambdaTask:
-    """One λ of the sweep as a task of :func:`cnet_env.backends.run_tasks` (picklable)."""
+    """One λ of the sweep as a task of :func:`cnet_env.experiments.backends.run_tasks` (picklable)."""
 
     index: int
     """Its position in ``--comm-costs`` (or ``--target-loads``)."""
@@ -338,7 +338,7 @@ def run_lambda(task: LambdaTask) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class CompareTask:
-    """The baselines of one learned record as a task of :func:`cnet_env.backends.run_tasks` (picklable)."""
+    """The baselines of one learned record as a task of :func:`cnet_env.experiments.backends.run_tasks` (picklable)."""
 
     index: int
     """Its position among the records."""
@@ -367,7 +367,7 @@ def _task_label(task: LambdaTask | CompareTask) -> str:
 
 
 def _run_tasks(args: SweepArgs, fn: Any, tasks: list[Any], description: str, progress: bool) -> list[Any]:
-    """:func:`cnet_env.backends.run_tasks` with the sweep's backend options; failures end the command."""
+    """:func:`cnet_env.experiments.backends.run_tasks` with the sweep's backend options; failures end the command."""
     try:
         return backends.run_tasks(fn, tasks, backend=args.backend, ray_address=args.ray_address,
                                   workers=args.workers, progress=progress, description=description,

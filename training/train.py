@@ -34,8 +34,8 @@ import os
 import signal
 import sys
 import time
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,20 +52,21 @@ from stable_baselines3.common.vec_env import (
     unwrap_vec_wrapper,
 )
 
-from cnet_env import cli
-from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
-from cnet_env.core import OBS_DIM
-from cnet_env.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.sim.core import OBS_DIM
+from training import evaluate as scoring  # the scorer imports training.train_config, never this module
 from training.checkpoints import (
     RunFolderError,
     check_trust,
     is_intact,
     latest_checkpoint,
     load_model,
+    load_vec_normalize,
     open_run_folder,
     print_summary,
-    load_vec_normalize,
     read_progress,
     remove_partial_snapshots,
     remove_run,
@@ -74,7 +75,6 @@ from training.checkpoints import (
     save_snapshot,
     vec_normalize_path,
 )
-from training import evaluate as scoring  # the scorer imports training.train_config, never this module
 from training.critic import LocalActorPolicy, VecCriticState
 from training.imitation import imitate
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config

@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
-from cnet_env import cli
-from cnet_env.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
-from cnet_env.config import ConsensusConfig
 from cnet_env.evaluation import cost_normalization
-from cnet_env.validation import check_integer, check_real
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.validation import check_integer, check_real
 from training.critic import CRITICS
 from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings, SearchSettings
 from training.imitation import TEACHERS

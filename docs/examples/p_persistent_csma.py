@@ -31,9 +31,9 @@ from typing import ClassVar
 
 import numpy as np
 
-from cnet_env.channels import CHANNELS, Admission, CsmaChannel, register_channel
-from cnet_env.config import ConsensusConfig
-from cnet_env.topology import CompleteGraph, GraphTopology
+from cnet_env.sim.channels import CHANNELS, Admission, CsmaChannel, register_channel
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.topology import CompleteGraph, GraphTopology
 
 
 def check_persistence(p: object) -> float:
@@ -96,7 +96,7 @@ def p_persistent_csma(p: float) -> type[PPersistentCsmaChannel]:
 
 def _demo() -> None:
     """The same request stream on 1-persistent and 0.2-persistent CSMA: starts, deferrals, collided fraction."""
-    from cnet_env.core import ConsensusCore
+    from cnet_env.sim.core import ConsensusCore
 
     for p in (1.0, 0.2):
         config = ConsensusConfig(n_agents=6, mac=p_persistent_csma(p).name, tau=0.05, dt=0.01)

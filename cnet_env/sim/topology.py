@@ -1,6 +1,6 @@
 """Who hears whom and what disagreement costs: the communication topology the core consults.
 
-A topology is one protocol, :class:`Topology`: the core (:mod:`cnet_env.core`) asks it for everything that depends
+A topology is one protocol, :class:`Topology`: the core (:mod:`cnet_env.sim.core`) asks it for everything that depends
 on the graph (the step cost ∫ xᵀLx dt and its normalisation, the record of a step's transmissions, which agents
 restart their noise-since-the-last-start ``e``, what the packets that come due do to the states and counters,
 the shape of what agents know of starts and arrivals); the channels read its records to decide the packets'
@@ -15,7 +15,7 @@ implementations:
 
 :func:`make_topology` (also ``config.topology``) picks one for a configuration; :func:`normalize_graph` validates
 a graph in any accepted form (named families, explicit adjacency matrices, ``networkx.Graph`` objects, the
-canonical ``"edges:i-j,…"`` string). The families, the parsers and the colouring live in :mod:`cnet_env.graphs`
+canonical ``"edges:i-j,…"`` string). The families, the parsers and the colouring live in :mod:`cnet_env.sim.graphs`
 (re-exported here).
 """
 
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from cnet_env.graphs import (  # noqa: F401 (re-exported: the graph helpers' historical home)
+from cnet_env.sim.graphs import (  # noqa: F401 (re-exported: the graph helpers' historical home)
     EDGES_PREFIX,
     FAMILIES,
     GRAPH_FAMILIES,
@@ -52,7 +52,7 @@ from cnet_env.graphs import (  # noqa: F401 (re-exported: the graph helpers' his
 )
 
 if TYPE_CHECKING:  # config imports this module for its graph validation
-    from cnet_env.config import ConsensusConfig
+    from cnet_env.sim.config import ConsensusConfig
 
 #: Values of ``ConsensusConfig(cost_graph=...)``: whose Laplacian the cost xᵀLx uses.
 COST_GRAPHS: tuple[str, ...] = ("complete", "communication")
@@ -156,7 +156,7 @@ class Topology(ABC):
 
     * the step cost (:meth:`step_cost`) and its normalisation (:meth:`cost_normalization`);
     * the record of the transmissions that start (:meth:`expand_starts`), which the channel reads to decide their
-      fates (:meth:`cnet_env.channels.Channel.lose`, :meth:`~cnet_env.channels.Channel.release`), and who
+      fates (:meth:`cnet_env.sim.channels.Channel.lose`, :meth:`~cnet_env.sim.channels.Channel.release`), and who
       restarts ``e`` then (:meth:`restart_noise`);
     * what the packets that come due do to the states and the counters (:meth:`arrive`);
     * the shape of what each agent knows of starts and arrivals (:meth:`agent_clock`).
@@ -221,9 +221,9 @@ class Topology(ABC):
         :param starts: their record (:meth:`expand_starts`)
         :param sent: ``(R, N)`` bool, their senders
         :param n_due: ``(R,)`` int, how many per copy
-        :param fates: ``(lost, collided)`` from :meth:`cnet_env.channels.Channel.lose` at their start
-        :param spoiled: what :meth:`cnet_env.channels.Channel.release` lost after all (by interference)
-        :param collides: the channel's :attr:`~cnet_env.channels.Channel.collides`
+        :param fates: ``(lost, collided)`` from :meth:`cnet_env.sim.channels.Channel.lose` at their start
+        :param spoiled: what :meth:`cnet_env.sim.channels.Channel.release` lost after all (by interference)
+        :param collides: the channel's :attr:`~cnet_env.sim.channels.Channel.collides`
         :param snap: ``(R, N)`` the states broadcast at the start
         :param noise_at_start: ``(R, N)`` each agent's noise total at the start
         :param x: ``(R, N)`` the states (updated in place)
@@ -307,7 +307,7 @@ class CompleteGraph(Topology):
 
     def expand_starts(self, started: np.ndarray, n_started: np.ndarray | None = None) -> Starts:
         """The starts as they are: ``heard`` is the mask of the copies with one."""
-        return Starts(started, started.any(axis=1) if n_started is None else n_started > 0)
+        return Starts(started, np.asarray(started.any(axis=1) if n_started is None else n_started > 0))
 
     def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
         """Restart ``e`` (``(R, N)``, in place) of the agents that heard a start: all of a copy with one."""
@@ -336,7 +336,7 @@ class CompleteGraph(Topology):
                x: np.ndarray, jumps: np.ndarray, last_received: np.ndarray, step: int) -> Arrivals:
         """The group reset (:meth:`arrival_states`) in every copy where a packet arrived; a packet is lost by its
         fate at the start or, for the whole copy, by ``spoiled`` (``(R,)`` bool); every loss of a channel that
-        :attr:`~cnet_env.channels.Channel.collides` is a collision; receptions are N − 1 per packet."""
+        :attr:`~cnet_env.sim.channels.Channel.collides` is a collision; receptions are N − 1 per packet."""
         lost_at_start = fates[0]
         lost = sent & lost_at_start if lost_at_start is not None else np.zeros_like(sent)
         if spoiled is not None:
@@ -635,13 +635,13 @@ def _graph_topology(n_agents: int, edges: Edges, mixing: float, cost_graph: str,
 
 
 def make_topology(config: ConsensusConfig | int) -> Topology:
-    """The topology of a system (also :attr:`ConsensusConfig.topology <cnet_env.config.ConsensusConfig.topology>`):
+    """The topology of a system (also :attr:`ConsensusConfig.topology <cnet_env.sim.config.ConsensusConfig.topology>`):
     :class:`CompleteGraph` for the paper's complete graph with ``mixing = 1``, else a :class:`GraphTopology`.
     Topologies hold no run state, so one object serves every config with the same graph.
 
-    :param config: a :class:`~cnet_env.config.ConsensusConfig`, or a number of agents (the complete graph)
+    :param config: a :class:`~cnet_env.sim.config.ConsensusConfig`, or a number of agents (the complete graph)
     """
-    if isinstance(config, numbers.Integral):
+    if isinstance(config, (int, numbers.Integral)):  # int first: the type checker narrows on it
         return _complete_graph(int(config))
     if config.graph == "complete" and config.mixing == 1.0:
         return _complete_graph(config.n_agents)

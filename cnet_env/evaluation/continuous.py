@@ -4,7 +4,7 @@ Where it applies (:func:`supports`): a rule whose starts renew the system, i.e. 
 noise since the last start and fresh randomness, and which gives its continuous-time law of the gaps
 (``continuous_gap_law()``, a :class:`GapLaw`), on a channel that starts every request at once and decides a
 packet's fate from the start times or an independent coin (its class has an event form,
-:meth:`cnet_env.channels.Channel.has_event_form`: ``aloha``, ``bernoulli``, ``ideal``), on the complete
+:meth:`cnet_env.sim.channels.Channel.has_event_form`: ``aloha``, ``bernoulli``, ``ideal``), on the complete
 graph with the reset rule (mixing 1). There every start restarts all e (Assumption 4), so the gaps T_k between
 starts are i.i.d. Two laws ship:
 
@@ -19,14 +19,14 @@ starts are i.i.d. Two laws ship:
 **What is drawn.** Per copy, the sequence of gaps, exactly (for the threshold: T = Δ²·u with S(u)^N = U, U
 uniform, i.e. −log S(u) = E/N with E standard exponential, inverted on a table, :class:`ExitTimeLaw`); and the
 channel's verdict on every packet, which the simulation asks of the channel class
-(:meth:`~cnet_env.channels.Channel.event_coins`, :meth:`~cnet_env.channels.Channel.event_delivered`): on pure
+(:meth:`~cnet_env.sim.channels.Channel.event_coins`, :meth:`~cnet_env.sim.channels.Channel.event_delivered`): on pure
 ALOHA packet j is lost iff the gap before or after its start is shorter than τ (occupancies [s, s + τ) overlap),
 on ``bernoulli`` by an independent coin, on ``ideal`` never.
 
 **What is integrated exactly.** After the arrival of a packet started at s every difference xᵢ − xⱼ is the noise
 collected since s (docs/model.md), so the disagreement is a sum of noise pieces, one per agent and gap since the
 last delivered packet's start; the trigger sees |e| only, so the cross terms average out (sign symmetry,
-:mod:`cnet_env.estimators`) and the cost rate is (N − 1)·(B + |e|²), B the backlog of completed squared pieces.
+:mod:`cnet_env.evaluation.estimators`) and the cost rate is (N − 1)·(B + |e|²), B the backlog of completed squared pieces.
 So the cost of gap k, charged to it in full, is
 
     (N − 1)·(P_k·D_k + Q_k/6),
@@ -67,13 +67,13 @@ import numpy as np
 from scipy import special
 
 from cnet_env import theory
-from cnet_env.channels import CHANNELS, Channel, channel_class
-from cnet_env.config import ConsensusConfig
+from cnet_env.sim.channels import CHANNELS, Channel, channel_class
+from cnet_env.sim.config import ConsensusConfig
 
 
 def event_channels() -> tuple[str, ...]:
     """The registered channels on which a packet's fate follows from the start times or an independent coin, and
-    every request starts at once (:meth:`cnet_env.channels.Channel.has_event_form`): the event-by-event
+    every request starts at once (:meth:`cnet_env.sim.channels.Channel.has_event_form`): the event-by-event
     simulation applies there."""
     return tuple(name for name, cls in CHANNELS.items() if cls.has_event_form())
 
@@ -86,7 +86,7 @@ EVENT_CHANNELS: tuple[str, ...] = event_channels()
 #: tests check at the midpoints between knots, where a cubic Hermite interpolant is least accurate.
 TABLE_RTOL = 1e-8
 
-#: The transmission times τ the simulations (event by event here, and the points of :mod:`cnet_env.sweeps`)
+#: The transmission times τ the simulations (event by event here, and the points of :mod:`cnet_env.experiments.sweeps`)
 #: accept. Only ρ, N and dt/τ matter (Brownian scaling), but the event sums carry Δ⁴ ∝ τ² and their standard
 #: errors square them (τ⁴ must stay inside the double range: at τ = 1e±100 the standard error came out 0 or
 #: infinite; τ·E[T] underflowed at 1e-300, a ZeroDivisionError, Δ⁴ overflowed at 1e300, an OverflowError), and
@@ -217,7 +217,7 @@ class ExitTimeLaw:
         s3 = s2 * s
         h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, 3 * s2 - 2 * s3, s3 - s2
         v, d = self.values, self.slopes
-        return tuple(h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1]  # type: ignore
+        return tuple(h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1]
                      for j in range(3))
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
@@ -257,12 +257,14 @@ class ThresholdExit:
             raise ValueError(f"delta must be a number in (0, 1e75], got {self.delta!r}")
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: D102 (GapLaw)
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Draw the gaps of ``shape`` and the noise at their ends: first exits of N Brownian motions from (−Δ, Δ)."""
         u, f_ratio, g_ratio = exit_time_law().draw(rng, shape, n_agents)
         d2 = self.delta * self.delta
         return d2 * u, d2 * (1.0 + (n_agents - 1) * f_ratio), self.delta**4 * (1.0 + (n_agents - 1) * g_ratio) / 6.0
 
-    def mean_gap(self, n_agents: int) -> float:  # noqa: D102
+    def mean_gap(self, n_agents: int) -> float:
+        """E[T_ET] for N agents (:func:`cnet_env.theory.et_interevent_mean`)."""
         return theory.et_interevent_mean(n_agents, self.delta)
 
 
@@ -278,19 +280,21 @@ class PoissonStarts:
             raise ValueError(f"rate must be a finite number > 0, got {self.rate!r}")
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: D102 (GapLaw)
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Draw the gaps of ``shape`` (exponential, rate N·rate) and the unconditioned noise at their ends."""
         gaps = rng.standard_exponential(shape) / (n_agents * self.rate)
         return gaps, n_agents * gaps, 0.5 * n_agents * gaps * gaps
 
-    def mean_gap(self, n_agents: int) -> float:  # noqa: D102
+    def mean_gap(self, n_agents: int) -> float:
+        """1/(N·rate): the mean of an exponential gap."""
         return 1.0 / (n_agents * self.rate)
 
 
 def gap_law_of(policy: object) -> GapLaw | None:
     """The policy's :class:`GapLaw` if its own class declares ``time_model = "event"`` (never inherited, see
-    :mod:`cnet_env.protocol`: a subclass that changes the decisions, such as carrier sense, must declare it again)
+    :mod:`cnet_env.evaluation.protocol`: a subclass that changes the decisions, such as carrier sense, must declare it again)
     and gives one."""
-    from cnet_env.protocol import as_policy
+    from cnet_env.evaluation.protocol import as_policy
 
     policy = as_policy(policy)
     return policy.continuous_gap_law() if policy.time_model == "event" else None
@@ -298,7 +302,7 @@ def gap_law_of(policy: object) -> GapLaw | None:
 
 def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config`` (see the module docstring)."""
-    from cnet_env.topology import CompleteGraph, make_topology
+    from cnet_env.sim.topology import CompleteGraph, make_topology
 
     return (
         gap_law_of(policy) is not None
@@ -367,7 +371,7 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     :param gaps: (R, M) gap lengths
     :param piece: (R, M) E[P | gap]: the squared noise piece each gap completes
     :param quartic: (R, M) E[Q | gap]/6: the gap's own ∫|e|² dt (in mean)
-    :param delivered_by_coin: (R, M) bool, the channel's coin (:meth:`~cnet_env.channels.Channel.event_coins`,
+    :param delivered_by_coin: (R, M) bool, the channel's coin (:meth:`~cnet_env.sim.channels.Channel.event_coins`,
         ``bernoulli``'s) for the packet started at each gap's start, or ``None`` where it has none
     :param tau: transmission time
     :param mac: a channel with an event form (its name or class), whose verdict decides each packet's fate

@@ -1,6 +1,6 @@
 """The range checks of every configuration and parameter: one helper per kind of number, one wording.
 
-:class:`cnet_env.config.ConsensusConfig`, the policies' parameters (:mod:`cnet_env.policies`) and the trainers'
+:class:`cnet_env.sim.config.ConsensusConfig`, the policies' parameters (:mod:`cnet_env.policies`) and the trainers'
 configs (:mod:`training.hyperparameters`, :mod:`training.train_config`, :mod:`training.rllib_config`) all check
 their numbers here, after parsing, so an out-of-range value is refused with the same kind of message wherever it
 is given: the parameter's name, what is allowed, what was given::

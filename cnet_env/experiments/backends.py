@@ -216,7 +216,7 @@ def blas_threads(n: int = 1) -> Iterator[None]:
     try:
         yield
     finally:
-        for (set_threads, _get), threads in zip(handles, before):
+        for (set_threads, _get), threads in zip(handles, before, strict=True):
             set_threads(threads)
 
 
@@ -370,13 +370,14 @@ def _run_processes(fn: Callable[[T], R], tasks: list[T], positions: list[int], s
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
             running: dict[concurrent.futures.Future, int] = {}
 
-            def submit() -> None:
+            def submit(pool: concurrent.futures.ProcessPoolExecutor,
+                       running: dict[concurrent.futures.Future, int]) -> None:
                 while queue and len(running) < workers:
                     i = queue.pop(0)
                     states[i].attempts += 1
                     running[pool.submit(_call_in_worker, fn, tasks[i])] = i
 
-            submit()
+            submit(pool, running)
             broken = False
             while running:
                 done, _ = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
@@ -397,13 +398,13 @@ def _run_processes(fn: Callable[[T], R], tasks: list[T], positions: list[int], s
                     else:
                         bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
                 if broken:
-                    for future, i in running.items():  # lost with the pool: count the attempt, try again
+                    for i in running.values():  # lost with the pool: count the attempt, try again
                         state = states[i]
                         if state.failed("the worker process died while the task ran"):
                             queue.insert(0, i)
                     running.clear()
                     break
-                submit()
+                submit(pool, running)
     return results
 
 

@@ -2,12 +2,12 @@
 
 Every policy here speaks two protocols at once:
 
-* :class:`cnet_env.protocol.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs, state=None)``
+* :class:`cnet_env.evaluation.protocol.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs, state=None)``
   with ``obs`` of shape ``(R, N, OBS_DIM)`` (copies × agents × observation entries) returning ``(R, N)``
   bools; this is what :func:`cnet_env.evaluation.evaluate` drives, vectorised over all copies and agents, and
   each class states there what the evaluation may assume (``time_model``, ``estimator_contract``, …);
 * Stable-Baselines3's ``predict(observation, state=None, episode_start=None, deterministic=True)``, with the
-  observations of :class:`cnet_env.vec_env.ConsensusVecEnv`: ``(R·N, OBS_DIM)`` rows in sub-environment order
+  observations of :class:`cnet_env.envs.vec_env.ConsensusVecEnv`: ``(R·N, OBS_DIM)`` rows in sub-environment order
   ``copy·N + agent``; so ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works. Call
   ``policy.reset(vec_env.config, vec_env.n_copies, seed)`` first: a policy needs the config (``dt``, ``N``,
   ``tau``) to act. ``episode_start`` (True where a sub-environment starts a new episode) clears the memory of
@@ -28,20 +28,20 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.channels import channel_class
-from cnet_env.continuous import PoissonStarts, ThresholdExit
-from cnet_env.config import ConsensusConfig, whole_steps
-from cnet_env.estimators import EstimatorContract
-from cnet_env.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
-from cnet_env.protocol import BatchedPolicy
-from cnet_env.streams import SeedLike, seed_sequence
-from cnet_env.topology import Topology, make_topology
-from cnet_env.validation import check_real
+from cnet_env.evaluation.continuous import PoissonStarts, ThresholdExit
+from cnet_env.evaluation.estimators import EstimatorContract
+from cnet_env.evaluation.protocol import BatchedPolicy, TimeModel
+from cnet_env.sim.channels import channel_class
+from cnet_env.sim.config import ConsensusConfig, whole_steps
+from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
+from cnet_env.sim.streams import SeedLike, seed_sequence
+from cnet_env.sim.topology import Topology, make_topology
+from cnet_env.sim.validation import check_real
 
 __all__ = [
     "BaselinePolicy",
@@ -66,7 +66,7 @@ _EXP_FLOOR = -40.0
 
 
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
-    """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.validation.check_real`."""
+    """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.sim.validation.check_real`."""
     return float(check_real(name, value, low=0.0, low_open=not allow_zero, wording="bounds"))  # type: ignore[arg-type]
 
 
@@ -200,8 +200,8 @@ class BaselinePolicy(BatchedPolicy):
     """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
 
     Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy), and declare
-    in their own body what :func:`cnet_env.evaluation.evaluate` may assume (:class:`cnet_env.protocol.BatchedPolicy`:
-    ``time_model``, ``estimator_contract = EstimatorContract(...)`` of :mod:`cnet_env.estimators`, ``stateful``,
+    in their own body what :func:`cnet_env.evaluation.evaluate` may assume (:class:`cnet_env.evaluation.protocol.BatchedPolicy`:
+    ``time_model``, ``estimator_contract = EstimatorContract(...)`` of :mod:`cnet_env.evaluation.estimators`, ``stateful``,
     ``observes_state``). ``time_model = "event"`` and the contract are never inherited: a subclass that declares
     none is averaged plainly and extrapolated over grids.
     """
@@ -253,7 +253,7 @@ class BaselinePolicy(BatchedPolicy):
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """SB3-style prediction for the rows of :class:`~cnet_env.vec_env.ConsensusVecEnv`.
+        """SB3-style prediction for the rows of :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`.
 
         :param observation: ``(R·N, OBS_DIM)`` rows in sub-environment order ``copy·N + agent``, or a single
             ``(OBS_DIM,)`` row (one agent; only for rules without memory)
@@ -282,7 +282,7 @@ class BaselinePolicy(BatchedPolicy):
                 raise ValueError(f"episode_start must have {rows} entries, got shape {np.shape(episode_start)}")
             per_copy = starts.reshape(self.n_copies, self.n_agents).any(axis=1)
             if per_copy.any():
-                self._reset_copies(per_copy)
+                self._reset_copies(np.asarray(per_copy))
         actions = self._decide(obs.reshape(self.n_copies, self.n_agents, OBS_DIM))
         return actions.reshape(rows).astype(np.int64), state
 
@@ -322,7 +322,7 @@ class TimeTriggered(BaselinePolicy):
 
     # never looks at the noise; its own step counter is not renewed at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
-    time_model = "exact"  # sends at multiples of the period (or the slot): on the grid
+    time_model: ClassVar[TimeModel | None] = "exact"  # sends at multiples of the period (or the slot): on the grid
 
     def __init__(self, period: float | None = None) -> None:
         super().__init__()
@@ -338,6 +338,7 @@ class TimeTriggered(BaselinePolicy):
 
     def _configure(self, config: ConsensusConfig) -> None:
         period = config.slot if self.period is None else self.period
+        assert period is not None  # ConsensusConfig resolved slot=None to tau
         self.period_steps = whole_steps("period", period, config.dt)
         self._follows_schedule = channel_class(config.mac).scheduled
         if self._follows_schedule and self.period_steps != config.slot_steps:
@@ -401,9 +402,9 @@ class EventTriggered(BaselinePolicy):
     # |e_i| and the bridge's exit probability from (−Δ, Δ) are even in the path; every start restarts all e
     estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
     # in continuous time its gaps are i.i.d. exits of N Brownian motions: simulated event by event where the channel
-    # allows (cnet_env.continuous); elsewhere extrapolated (on a grid it fires at the end of the step holding the
+    # allows (cnet_env.evaluation.continuous); elsewhere extrapolated (on a grid it fires at the end of the step holding the
     # crossing: O(dt) late)
-    time_model = "event"
+    time_model: ClassVar[TimeModel | None] = "event"
 
     def __init__(self, delta: float, bridge_correction: bool = True, one_sender_per_step: bool = True) -> None:
         super().__init__()
@@ -413,7 +414,7 @@ class EventTriggered(BaselinePolicy):
         self._topology: Topology | None = None  # set by reset (the tie-break asks it)
 
     def continuous_gap_law(self) -> ThresholdExit:
-        """The continuous-time law of the gaps between starts (:mod:`cnet_env.continuous`): the first exit of N
+        """The continuous-time law of the gaps between starts (:mod:`cnet_env.evaluation.continuous`): the first exit of N
         Brownian motions from (−Δ, Δ), whatever the grid options."""
         return ThresholdExit(self.delta)
 
@@ -460,7 +461,7 @@ class EventTriggered(BaselinePolicy):
 
     def _one_sender(self, send: np.ndarray) -> np.ndarray:
         """The same-step tie-break: of senders that hear each other keep some at random, none hearing another
-        (:meth:`Topology.keep_apart <cnet_env.topology.Topology.keep_apart>`: one per copy on the complete graph,
+        (:meth:`Topology.keep_apart <cnet_env.sim.topology.Topology.keep_apart>`: one per copy on the complete graph,
         per neighbourhood on a general graph)."""
         topology = self._topology
         if topology is None:  # not reset yet: the shape alone says how many agents share the medium
@@ -502,7 +503,7 @@ class EventTriggeredCarrierSense(EventTriggered):
     stateful = True
     # |e_i| as in ET, but it waits on the channel state: no renewal at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
-    time_model = "extrapolate"  # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
+    time_model: ClassVar[TimeModel | None] = "extrapolate"  # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
 
     def __init__(
         self,
@@ -573,8 +574,8 @@ class RandomTrigger(BaselinePolicy):
     # never looks at the noise; fresh draws every step
     estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
     # Bernoulli draws per step become independent Poisson processes as dt → 0: simulated event by event where the
-    # channel allows (cnet_env.continuous), elsewhere extrapolated
-    time_model = "event"
+    # channel allows (cnet_env.evaluation.continuous), elsewhere extrapolated
+    time_model: ClassVar[TimeModel | None] = "event"
 
     def __init__(self, rate: float) -> None:
         super().__init__()
@@ -589,7 +590,7 @@ class RandomTrigger(BaselinePolicy):
             )
 
     def continuous_gap_law(self) -> PoissonStarts | None:
-        """The continuous-time law of the gaps (:mod:`cnet_env.continuous`): exponential with rate N·rate
+        """The continuous-time law of the gaps (:mod:`cnet_env.evaluation.continuous`): exponential with rate N·rate
         (``None`` if it never sends)."""
         return PoissonStarts(self.rate) if self.rate > 0 else None
 
@@ -653,9 +654,9 @@ class CentralizedScheduler(BaselinePolicy):
     :param threshold: θ > 0 on xᵀLx
     """
 
-    #: evaluate() calls act(obs, x) with the true states (cnet_env.protocol.BatchedPolicy.observes_state)
+    #: evaluate() calls act(obs, x) with the true states (cnet_env.evaluation.protocol.BatchedPolicy.observes_state)
     observes_state = True
-    time_model = "extrapolate"  # a threshold on a continuous process, checked at step ends
+    time_model: ClassVar[TimeModel | None] = "extrapolate"  # a threshold on a continuous process, checked at step ends
 
     def __init__(self, threshold: float) -> None:
         super().__init__()

@@ -8,11 +8,11 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import ConsensusCore
-from cnet_env.pettingzoo_env import AGENT_FLAG_KEYS, group_info, reset_group_info
-from cnet_env.render import CopyRenderer
-from cnet_env.streams import EpisodeSeeds
+from cnet_env.envs.pettingzoo_env import AGENT_FLAG_KEYS, group_info, reset_group_info
+from cnet_env.envs.render import CopyRenderer
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
+from cnet_env.sim.streams import EpisodeSeeds
 
 
 class ConsensusGymEnv(gymnasium.Env):
@@ -24,7 +24,7 @@ class ConsensusGymEnv(gymnasium.Env):
     loads no plugin entry points, so the bare id ``"cnet_env/Consensus-v0"`` needs a prior ``import cnet_env``.
 
     The physics, channel, reward and episode end are those of
-    :class:`~cnet_env.pettingzoo_env.ConsensusParallelEnv` (same core, one copy); only the interface differs:
+    :class:`~cnet_env.envs.pettingzoo_env.ConsensusParallelEnv` (same core, one copy); only the interface differs:
 
     * action: ``MultiBinary(N)``, entry i = 1 asks agent i to transmit;
     * observation: the global state, ``Box(N + 9N,)`` float32 (states centred on their mean, then every

@@ -4,7 +4,7 @@ Options. Each command line is a dataclass of options, turned into a parser by `t
 through :func:`parse`: one ``--flag-name`` per field, the help text of each flag taken from the docstring under
 its field, ``--flag`` / ``--no-flag`` for a bool, ``None`` (or ``none``) for an optional value. A nested
 dataclass annotated ``Annotated[X, Flat]`` contributes its fields as top-level flags (no ``--x.`` prefix).
-:class:`~cnet_env.config.ConsensusConfig` nests as its constructor fields, so a field added to it becomes a
+:class:`~cnet_env.sim.config.ConsensusConfig` nests as its constructor fields, so a field added to it becomes a
 flag of every command line that holds one, without ``render_mode`` (a simulation setting, not an option of a
 batch run). :func:`error` reports a problem found after parsing (across options, or in a file the options name)
 the way a parser does: one line naming the option, exit status 2.
@@ -40,14 +40,14 @@ from tyro.constructors import (
     StructTypeInfo,
 )
 
-from cnet_env.config import ConsensusConfig
+from cnet_env.sim.config import ConsensusConfig
 
 T = TypeVar("T")
 
 #: Marker for a nested dataclass whose fields become top-level flags: ``env: Annotated[ConsensusConfig, Flat]``.
 Flat = tyro.conf.OmitArgPrefixes
 
-#: :class:`~cnet_env.config.ConsensusConfig` fields that are never command-line options.
+#: :class:`~cnet_env.sim.config.ConsensusConfig` fields that are never command-line options.
 HIDDEN_CONFIG_FIELDS: frozenset[str] = frozenset({"render_mode"})
 
 #: Spellings of ``None`` accepted for an optional value.
@@ -59,7 +59,7 @@ def config_kwargs(config: ConsensusConfig, *, exclude: Sequence[str] = ()) -> di
     """The constructor keywords that rebuild ``config`` (its ``init`` fields), e.g. for ``ConsensusVecEnv``.
 
     Derived fields (``init=False``: ``tau_steps``, ``slot_steps``, …) are left out, so the result stays valid as
-    :class:`~cnet_env.config.ConsensusConfig` grows. A ``slot`` equal to ``tau`` is given as ``None`` (which the
+    :class:`~cnet_env.sim.config.ConsensusConfig` grows. A ``slot`` equal to ``tau`` is given as ``None`` (which the
     config turns into ``tau``), so the keywords also rebuild the same system after ``tau`` is changed.
 
     :param config: the config
@@ -90,7 +90,7 @@ _inside_config_rule: list[bool] = []
 
 
 def _consensus_config_rule(info: StructTypeInfo) -> StructConstructorSpec | None:
-    """:class:`~cnet_env.config.ConsensusConfig` as a group of flags: its ``init`` fields but the hidden ones.
+    """:class:`~cnet_env.sim.config.ConsensusConfig` as a group of flags: its ``init`` fields but the hidden ones.
 
     The fields, their types and help texts are tyro's own for the dataclass; only the hidden fields are dropped
     and the defaults are the constructor keywords of the default instance (:func:`config_kwargs`), not its
@@ -371,7 +371,7 @@ class EvaluationProgress:
 def progress_kwargs(function: Callable[..., Any], progress: Callable[[int], None] | None) -> dict[str, Any]:
     """``{"progress": progress}`` if ``function`` takes a ``progress`` keyword (as
     :func:`cnet_env.evaluation.evaluate` does), else ``{}``: for scoring functions that may not pass it on yet
-    (:func:`cnet_env.sweeps.run_point`).
+    (:func:`cnet_env.experiments.sweeps.run_point`).
 
     :param function: the function to be called
     :param progress: the callback (``None``: none)

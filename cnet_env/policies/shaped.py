@@ -31,15 +31,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
-from cnet_env.estimators import EstimatorContract
-from cnet_env.policies import EventTriggeredCarrierSense
+from cnet_env.evaluation.estimators import EstimatorContract
+from cnet_env.evaluation.protocol import TimeModel
+from cnet_env.policies.rules import EventTriggeredCarrierSense
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 
 __all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold"]
 
@@ -86,13 +87,13 @@ class ShapedThreshold(EventTriggeredCarrierSense):
     stateful = True
     estimator_contract = EstimatorContract(noise_sign_invariant=True)  # |e_i|, clocks and flags only
     # a learned rule is scored on the decision grid it was searched on, as every learned trigger (and every
-    # reference beside it, cnet_env.references) is: evaluate() keeps the grid answer
-    time_model = None
+    # reference beside it, cnet_env.experiments.references) is: evaluate() keeps the grid answer
+    time_model: ClassVar[TimeModel | None] = None
 
     def __init__(
         self,
         log_delta: float,
-        log_factors: Sequence[float] | None = None,
+        log_factors: Sequence[float] | np.ndarray | None = None,
         lost_log_factor: float = 0.0,
         carry: float = 0.0,
         backoff: float | None = None,

@@ -1,14 +1,14 @@
 """What theory says a point costs: the predictions a channel's loss model points at.
 
-A channel class declares the theorem that prices it (:meth:`cnet_env.channels.Channel.et_prediction`,
-:meth:`~cnet_env.channels.Channel.tt_prediction`); the functions here assemble that theorem's answer from the
+A channel class declares the theorem that prices it (:meth:`cnet_env.sim.channels.Channel.et_prediction`,
+:meth:`~cnet_env.sim.channels.Channel.tt_prediction`); the functions here assemble that theorem's answer from the
 formulas of :mod:`cnet_env.theory` into one :class:`Prediction`, the theory fields of a
-:class:`cnet_env.sweeps.Point`. So :func:`cnet_env.sweeps.build_point`, :mod:`cnet_env.references` and
+:class:`cnet_env.experiments.sweeps.Point`. So :func:`cnet_env.experiments.sweeps.build_point`, :mod:`cnet_env.experiments.references` and
 ``baselines.evaluate`` ask the channel, and nothing branches on how it loses packets.
 
 The exact theory of the bridge-corrected trigger checked every dt (its inter-event moments on the step grid and
-Lemma 3 there, see :mod:`cnet_env.sweeps`) lives here as well, since the ALOHA and Bernoulli predictions use it;
-:mod:`cnet_env.sweeps` re-exports it under its old names.
+Lemma 3 there, see :mod:`cnet_env.experiments.sweeps`) lives here as well, since the ALOHA and Bernoulli predictions use it;
+:mod:`cnet_env.experiments.sweeps` re-exports it under its old names.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Prediction:
-    """The theory fields of a point (``None``: no formula gives it); see :class:`cnet_env.sweeps.Point`."""
+    """The theory fields of a point (``None``: no formula gives it); see :class:`cnet_env.experiments.sweeps.Point`."""
 
     theory: float | None = None
     """The paper's matching formula."""
@@ -90,7 +90,7 @@ def et_discrete_moments(n_agents: int, delta: float, dt: float) -> tuple[float, 
     :param n_agents: N >= 1
     :param delta: threshold Δ > 0
     :param dt: decision period > 0
-    :return: ``(E[T_d], E[∫_0^{T_d} x_i² dt])`` without loss and delay (see :mod:`cnet_env.sweeps`)
+    :return: ``(E[T_d], E[∫_0^{T_d} x_i² dt])`` without loss and delay (see :mod:`cnet_env.experiments.sweeps`)
     """
     t = theory.trigger_step_grid(n_agents, delta, dt)
     surv = np.asarray(theory.single_survival(t, delta))

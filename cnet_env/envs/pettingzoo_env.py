@@ -18,10 +18,10 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from cnet_env.config import ConsensusConfig
-from cnet_env.core import COUNTER_KEYS, OBS_DIM, ConsensusCore, StepResult
-from cnet_env.render import CopyRenderer
-from cnet_env.streams import EpisodeSeeds
+from cnet_env.envs.render import CopyRenderer
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import COUNTER_KEYS, OBS_DIM, ConsensusCore, StepResult
+from cnet_env.sim.streams import EpisodeSeeds
 
 #: keys of every agent's info dict that count events of the whole group in the step
 GROUP_INFO_KEYS: tuple[str, ...] = COUNTER_KEYS
@@ -71,7 +71,7 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     """
     info = group_info(result, copy)
     info.update(started=False, refused=False, delivered=False, lost=False)
-    infos = dict(zip(agents, map(dict.copy, [info] * len(agents))))
+    infos = dict(zip(agents, map(dict.copy, [info] * len(agents)), strict=True))
     # only the few agents that did something need their own flags set (copying one template is much cheaper);
     # the group counts say which masks have any entry at all
     for flag, count in (("started", "starts"), ("refused", "refusals"), ("delivered", "deliveries"), ("lost", "losses")):
@@ -162,8 +162,8 @@ class ConsensusParallelEnv(ParallelEnv):
     ``"rgb_array"``), ``graph`` (``"complete"`` default, ``"ring"``, ``"line"``, ``"star"``, ``"grid"``,
     ``"random_geometric"``, ``"edges:0-1,…"``, an adjacency matrix or a ``networkx.Graph``), ``graph_shape``
     (grid), ``radius`` and ``graph_seed`` (random geometric), ``mixing`` (γ ∈ (0, 1], default 1),
-    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole steps" allows a relative deviation of ``cnet_env.config.WHOLE_STEPS_RTOL`` = 1e-6
-    (float32 values pass); each time and the TDMA frame N·slot may span at most ``cnet_env.config.MAX_STEPS``
+    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole steps" allows a relative deviation of ``cnet_env.sim.config.WHOLE_STEPS_RTOL`` = 1e-6
+    (float32 values pass); each time and the TDMA frame N·slot may span at most ``cnet_env.sim.config.MAX_STEPS``
     = 10⁶ steps of ``dt``. An unknown keyword raises ``TypeError`` ("got an unexpected keyword argument").
 
     ## Making it
@@ -212,7 +212,7 @@ class ConsensusParallelEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
-        """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.streams.EpisodeSeeds`)."""
+        """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.sim.streams.EpisodeSeeds`)."""
         obs = self.core.reset(seed=self._seeds.next(seed))[0]
         self.agents = self.possible_agents[:]
         # a frozenset, not a dict_keys view: the env must stay picklable (copy.deepcopy, subprocess workers)
@@ -247,7 +247,7 @@ class ConsensusParallelEnv(ParallelEnv):
         if all(type(v) in _INTEGER_TYPES for v in values) and _BINARY.issuperset(values):
             want = np.array(values, dtype=bool)[None, :]
         else:  # unusual action types or invalid values: per-agent checks with clear errors
-            want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values)]])
+            want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values, strict=True)]])
         result = self.core.step(want)
         obs = self.core.observe()[0]
         reward = float(result.reward[0])

@@ -53,8 +53,8 @@ def rgb_frame(history: History, n_agents: int, tau: float, mac: str) -> np.ndarr
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.4, 4.0), dpi=80)
     canvas = FigureCanvasAgg(fig)
@@ -70,7 +70,7 @@ def rgb_frame(history: History, n_agents: int, tau: float, mac: str) -> np.ndarr
     for kind, (marker, colour) in styles.items():
         pts = [(t, a) for t, a, k in history.events if k == kind]
         if pts:
-            t, a = zip(*pts)
+            t, a = zip(*pts, strict=True)
             ax_c.scatter(t, a, marker=marker, color=colour, s=18, label=kind)
     for t, a, k in history.events:
         if k == "send":
@@ -89,10 +89,10 @@ def rgb_frame(history: History, n_agents: int, tau: float, mac: str) -> np.ndarr
 class CopyRenderer:
     """Rendering state of one copy of a core, shared by every face (PettingZoo, Gymnasium, VecEnv).
 
-    Feed it each step's :class:`~cnet_env.core.StepResult`; it keeps the recent history for ``rgb_array`` and the
+    Feed it each step's :class:`~cnet_env.sim.core.StepResult`; it keeps the recent history for ``rgb_array`` and the
     last text line for ``ansi``/``human``.
 
-    :param core: the simulator (a :class:`~cnet_env.core.ConsensusCore`)
+    :param core: the simulator (a :class:`~cnet_env.sim.core.ConsensusCore`)
     :param render_mode: ``None``, ``"human"``, ``"ansi"`` or ``"rgb_array"``
     :param copy: which copy to draw
     """

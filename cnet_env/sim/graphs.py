@@ -3,7 +3,7 @@
 A graph is a sorted tuple of edges ``((i, j), …)`` with ``i < j`` (:data:`Edges`), so a configuration that holds
 one stays hashable. A *family* is one function from the number of agents (and the family's options) to its
 edges, registered under its name with :func:`graph_family`; ``ConsensusConfig(graph=name)`` then builds it,
-and :func:`cnet_env.topology.normalize_graph` validates it (connected, no self-loops) like any other graph.
+and :func:`cnet_env.sim.topology.normalize_graph` validates it (connected, no self-loops) like any other graph.
 Explicit graphs are read from a symmetric 0/1 adjacency matrix, a ``networkx.Graph`` or the canonical
 ``"edges:i-j,…"`` string. :func:`distance2_coloring` gives the spatial-reuse TDMA schedule.
 """
@@ -120,7 +120,7 @@ def random_geometric_pairs(n: int, options: FamilyOptions) -> list[tuple[int, in
     r = default_radius(n) if options.radius is None else options.radius
     dist2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(axis=-1)
     i, j = np.nonzero(np.triu(dist2 <= r * r, k=1))
-    return list(zip(i.tolist(), j.tolist()))
+    return list(zip(i.tolist(), j.tolist(), strict=True))
 
 
 #: The built-in families of ``ConsensusConfig(graph=...)`` (:data:`FAMILIES` also holds any registered later).
@@ -174,7 +174,7 @@ def edges_from_adjacency(adjacency: Any, n_agents: int) -> Edges:
         loop = int(np.argmax(ones.diagonal()))
         raise ValueError(f"graph must have no self-loops: adjacency diagonal entry ({loop}, {loop}) is 1")
     i, j = np.nonzero(np.triu(ones, k=1))
-    return tuple(zip(i.tolist(), j.tolist()))
+    return tuple(zip(i.tolist(), j.tolist(), strict=True))
 
 
 def edges_from_networkx(graph: Any, n_agents: int) -> Edges:
@@ -263,11 +263,11 @@ def distance2_coloring(n_agents: int, edges: Edges) -> np.ndarray:
     :return: ``(N,)`` int colours ``0 … C − 1``
     """
     n = n_agents
-    adj = [set() for _ in range(n)]
+    adj: list[set[int]] = [set() for _ in range(n)]
     for a, b in edges:
         adj[a].add(b)
         adj[b].add(a)
-    square = [set() for _ in range(n)]
+    square: list[set[int]] = [set() for _ in range(n)]
     for v in range(n):
         for u in adj[v]:
             square[v].add(u)

@@ -1,0 +1,295 @@
+"""The reference schemes at a given achieved load: what a learned trigger is compared with.
+
+A learned policy lands at some load; each reference is tuned to that same load on the learned system's N, τ,
+dt and channel, and scored by :func:`cnet_env.experiments.sweeps.run_point` (the evaluation of ``python -m
+baselines.evaluate``) on the decision grid, where the learned policy lives (``grid=True``):
+
+* ``tt_tdma``: TT on TDMA with slot τ/load (Theorem 3 beside it; on a grid of its own, where its answer is exact);
+* ``et_<mac>``: the paper's ET on the learned policy's channel, Δ for that load;
+* ``et_cs``: ET with carrier sense, its backoff window chosen from :data:`ET_CS_WINDOWS_TAU` to minimise the
+  cost at the load (its nominal load re-adjusted per window until the achieved load matches);
+* ``centralized``: :class:`cnet_env.policies.CentralizedScheduler` (full state, one packet at a time), its
+  threshold tuned until its load matches.
+
+Tuning runs are selected on one seed and the chosen setting is then scored on another, so the reported value
+carries no winner's-curse bias from the selection.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+from cnet_env import theory
+from cnet_env.experiments import cli
+from cnet_env.experiments.sweeps import Point, build_point, make_point, run_point
+from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
+from cnet_env.sim.channels import channel_class
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.streams import seed_sequence
+from cnet_env.theory.pricing import Prediction
+
+__all__ = [
+    "LOAD_MATCH_RTOL",
+    "ET_CS_WINDOWS_TAU",
+    "SELECTION_MARGIN",
+    "tt_tdma_at_load",
+    "et_at_load",
+    "et_cs_at_load",
+    "et_cs_tuned_at_load",
+    "centralized_point",
+    "centralized_at_load",
+    "references_at_load",
+]
+
+#: A tuned reference is re-run until its achieved load is within this relative distance of the target.
+LOAD_MATCH_RTOL = 0.01
+#: Backoff windows of the ET-CS search, in units of τ (each rounded to whole steps; 0: send at the first free step).
+ET_CS_WINDOWS_TAU: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+#: Windows whose first-round cost is within this many combined standard errors of the cheapest go to the second
+#: round of :func:`et_cs_tuned_at_load` (at 2 a window truly as cheap as the best is kept with probability ~0.92)
+SELECTION_MARGIN = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """How every reference run is scored (:func:`cnet_env.experiments.sweeps.run_point`)."""
+
+    n_copies: int = 128
+    rel_stderr: float = 0.005
+    seed: int = 0
+    max_steps: int = 1_000_000
+    progress: bool = True
+    prog: str = "cnet_env.experiments.references"
+
+    def score(self, point: Point, what: str, seed: Any = None, rel_stderr: float | None = None) -> dict[str, Any]:
+        rel = self.rel_stderr if rel_stderr is None else rel_stderr
+        with cli.EvaluationProgress(self.max_steps, what, disable=not self.progress) as bar:
+            record = run_point(point, seed=self.seed if seed is None else seed, target_rel_stderr=rel,
+                               n_copies=self.n_copies, max_steps=self.max_steps,
+                               **cli.progress_kwargs(run_point, bar))
+        cli.warn_if_imprecise(self.prog, what, record["normalized_cost"], record["stderr"], rel)
+        return record
+
+    def selection_seed(self) -> Any:
+        """A seed independent of :attr:`seed`, for the runs that choose a setting."""
+        return seed_sequence(self.seed).spawn(1)[0]
+
+
+def _channel_kwargs(config: ConsensusConfig) -> dict[str, Any]:
+    """``build_point`` keywords that keep the learned system's channel (its Bernoulli loss probability)."""
+    return {"loss_prob": config.loss_prob} if channel_class(config.mac).uses_loss_prob else {}
+
+
+def _check_load(config: ConsensusConfig, load: float) -> float:
+    if isinstance(load, bool) or not isinstance(load, (int, float)) or not math.isfinite(load) or load <= 0:
+        raise ValueError(f"load must be a finite number > 0, got {load!r}")
+    if load >= config.tau / config.dt:
+        raise ValueError(f"load={load!r} needs more than one start per step (tau/dt = {config.tau / config.dt:g})")
+    return float(load)
+
+
+def tt_tdma_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any] | None:
+    """TT on TDMA at ``load`` (slot τ/load), or ``None`` above load 1.
+
+    TT's events fall on its grid and its step cost is exact in expectation for any dt, so its answer does not
+    depend on the grid: the run uses ``build_point``'s own grid dt = τ/m with a slot of k steps, m/k within
+    :data:`~cnet_env.experiments.sweeps.TDMA_LOAD_RTOL` of ``load``, rather than the learned dt, on which a whole number of
+    steps per slot would round the load (at dt = τ/10, load 0.6 would become 10/17 = 0.588).
+
+    :param config: the learned system (N, τ)
+    :param load: the load to match
+    :param run: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``, ``progress``, ``prog``
+    :return: the :func:`~cnet_env.experiments.sweeps.run_point` record, with ``theory`` (Theorem 3 at its own load) and
+        ``theory_at_load`` (at ``load``)
+    """
+    load = _check_load(config, load)
+    if load > 1.0:
+        return None
+    point = build_point("tt", "tdma", config.n_agents, load, tau=config.tau, grid=True)
+    record = _Run(**run).score(point, f"TT/TDMA at load {load:.4g}")
+    record["theory_at_load"] = float(theory.tt_tdma_cost(load))
+    return record
+
+
+def et_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any]:
+    """The paper's ET on ``config``'s channel with Δ for ``load`` (on the grid: the discrete trigger's load).
+
+    :param config: the learned system
+    :param load: the load to match
+    :param run: as in :func:`tt_tdma_at_load`
+    :return: the record (``theory``: the paper's formula for that channel, where there is one)
+    """
+    load = _check_load(config, load)
+    point = build_point("et", config.mac, config.n_agents, load, tau=config.tau, dt=config.dt, grid=True,
+                        **_channel_kwargs(config))
+    return _Run(**run).score(point, f"ET at load {load:.4g}")
+
+
+def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
+             rel_stderr: float | None = None, iterations: int = 4, initial: float | None = None,
+             exponent: float = 1.0) -> tuple[dict[str, Any], float]:
+    """Run ``point_for(parameter)`` until its achieved load is within :data:`LOAD_MATCH_RTOL` of ``load``.
+
+    The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist). A
+    parameter that ``point_for`` refuses ends the search with the last run.
+
+    :return: the record whose load came closest to ``load`` (with ``target_load`` and ``load_matched``) and its
+        parameter
+    """
+    parameter = load if initial is None else initial
+    history: list[tuple[float, float]] = []
+    runs: list[tuple[dict[str, Any], float]] = []
+    for _ in range(iterations):
+        try:
+            point = point_for(parameter)
+        except ValueError:
+            if not runs:
+                raise
+            break  # the load cannot be pushed further (e.g. ET-CS saturating): keep the runs so far
+        record = runner.score(point, what, seed=seed, rel_stderr=rel_stderr)
+        achieved = record["load"]
+        history.append((parameter, achieved))
+        runs.append((record, parameter))
+        if achieved <= 0 or abs(achieved / load - 1.0) < LOAD_MATCH_RTOL:
+            break
+        if len(history) >= 2:
+            (p0, l0), (p1, l1) = history[-2], history[-1]
+            if p0 != p1 and l0 > 0 and l1 > 0 and l0 != l1:
+                slope = math.log(l1 / l0) / math.log(p1 / p0)
+                if slope * exponent > 0:  # keep the known direction of the dependence
+                    exponent = slope
+        parameter *= (load / achieved) ** (1.0 / exponent)
+    # the run whose load came closest (the last one unless the noise of the load estimates made it worse)
+    record, parameter = min(runs, key=lambda run: abs(run[0]["load"] / load - 1.0))
+    record["target_load"] = load
+    record["load_matched"] = bool(record["load"] > 0 and abs(record["load"] / load - 1.0) < LOAD_MATCH_RTOL)
+    return record, parameter
+
+
+def et_cs_at_load(config: ConsensusConfig, load: float, backoff: float | None = None, *, match_seed: Any = None,
+                  match_rel_stderr: float | None = None, **run: Any) -> dict[str, Any]:
+    """ET with carrier sense whose achieved load matches ``load``: ``build_point("et_cs", …)`` at an adjusted ρ.
+
+    Carrier sense defers and cancels triggers, so its achieved load is below the nominal ρ that sets its Δ; the
+    nominal ρ is scaled by target/achieved (the load is about proportional to it) until they match.
+
+    :param config: the learned system
+    :param load: the load to match
+    :param backoff: the backoff window (time, a whole number of steps; ``None``: τ)
+    :param match_seed: the runs' seed (default: the run settings' ``seed``)
+    :param match_rel_stderr: their target relative standard error (default: the run settings' ``rel_stderr``)
+    :param run: as in :func:`tt_tdma_at_load`
+    :return: the record of the last run, with ``target_load``
+    """
+    load = _check_load(config, load)
+    runner = _Run(**run)
+
+    def make(rho: float) -> Point:
+        return build_point("et_cs", config.mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True,
+                           backoff=backoff, **_channel_kwargs(config))
+
+    label = f"ET-CS (window {config.tau if backoff is None else backoff:g}) at load {load:.4g}"
+    record, _ = _matched(make, load, runner, label, seed=match_seed, rel_stderr=match_rel_stderr)
+    return record
+
+
+def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple[float, ...] = ET_CS_WINDOWS_TAU,
+                        **run: Any) -> dict[str, Any]:
+    """ET with carrier sense at ``load`` with the backoff window that minimises its cost there.
+
+    The selection has two rounds, so that the chosen window is not the noise of one run:
+
+    1. each window of ``windows_tau`` (× τ, rounded to whole steps, duplicates dropped) is load-matched and
+       scored on a selection seed at twice the target error;
+    2. every window within :data:`SELECTION_MARGIN` combined standard errors of the cheapest is load-matched and
+       scored again at the target error on a second, independent selection seed; the cheapest there wins.
+
+    The winner is then load-matched and scored on the run settings' own seed, and that run is the record (no
+    selection run enters it, so the reported cost carries no winner's-curse bias).
+
+    :param config: the learned system
+    :param load: the load to match
+    :param windows_tau: the windows searched, in units of τ
+    :param run: as in :func:`tt_tdma_at_load`
+    :return: the record, with ``backoff`` (the chosen window), ``backoff_steps`` and ``window_search``
+        (``[{"backoff", "load", "normalized_cost", "stderr", "round"}, ...]`` of the selection runs)
+    """
+    load = _check_load(config, load)
+    runner = _Run(**run)
+    steps = sorted({max(0, round(w * config.tau / config.dt)) for w in windows_tau})
+    if not steps:
+        raise ValueError("windows_tau must hold at least one window")
+
+    def select(window: int, round_: int, rel_stderr: float) -> dict[str, Any]:
+        # a fresh seed object per run (a SeedSequence that runs spawn from changes); round 1's is selection_seed()
+        seed = seed_sequence(runner.seed).spawn(2)[round_ - 1]
+        rec = et_cs_at_load(config, load, window * config.dt, match_seed=seed, match_rel_stderr=rel_stderr, **run)
+        return {"backoff": window * config.dt, "backoff_steps": window, "load": rec["load"],
+                "normalized_cost": rec["normalized_cost"], "stderr": rec["stderr"], "round": round_}
+
+    search = [select(window, 1, 2 * runner.rel_stderr) for window in steps]
+    best = min(search, key=lambda row: row["normalized_cost"])
+    close = [row for row in search
+             if row["normalized_cost"] - best["normalized_cost"] <= SELECTION_MARGIN * math.hypot(row["stderr"],
+                                                                                                   best["stderr"])]
+    if len(close) > 1:
+        finals = [select(row["backoff_steps"], 2, runner.rel_stderr) for row in close]
+        search += finals
+        best = min(finals, key=lambda row: row["normalized_cost"])
+    record = et_cs_at_load(config, load, best["backoff"], **run)
+    record.update(backoff_steps=best["backoff_steps"], window_search=search)
+    return record
+
+
+def centralized_point(config: ConsensusConfig, threshold: float, load: float) -> Point:
+    """A :class:`~cnet_env.experiments.sweeps.Point` of :class:`~cnet_env.policies.CentralizedScheduler` on ``config``'s
+    grid (for :func:`cnet_env.experiments.sweeps.run_point`). Its ``p_discrete`` is exact: one packet at a time never
+    overlaps, so only the channel's independent losses remain (``bernoulli``'s; they set the warm-up,
+    :func:`cnet_env.experiments.sweeps.schedule_hint`)."""
+    p_discrete = channel_class(config.mac).independent_loss(config.loss_prob)
+    return make_point("centralized", config, lambda: CentralizedScheduler(threshold), load, {"threshold": threshold},
+                      mean_interevent_design=config.tau / load, prediction=Prediction(p_discrete=p_discrete),
+                      grid=True)
+
+
+def centralized_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any]:
+    """:class:`~cnet_env.policies.CentralizedScheduler` with its threshold θ tuned until its load matches.
+
+    The threshold starts at :func:`~cnet_env.policies.centralized_threshold_guess` and is moved as
+    θ·(achieved/target)^(1/slope) (load falls as θ grows; the log–log slope is re-estimated from the runs).
+
+    :param config: the learned system (complete graph; a channel that starts requests at once)
+    :param load: the load to match, in (0, 1)
+    :param run: as in :func:`tt_tdma_at_load`
+    :return: the record, with ``threshold`` and ``target_load``
+    """
+    load = _check_load(config, load)
+    runner = _Run(**run)
+    system = dataclasses.replace(config, comm_cost=0.0)
+    record, threshold = _matched(lambda theta: centralized_point(system, theta, load), load, runner,
+                                 f"centralised at load {load:.4g}", iterations=6,
+                                 initial=centralized_threshold_guess(load, config.n_agents, config.tau),
+                                 exponent=-1.0)
+    record["threshold"] = record.get("threshold") or threshold
+    return record
+
+
+def references_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, dict[str, Any] | None]:
+    """Every reference at ``load`` on the learned system: ``{"tt_tdma", "et_<mac>", "et_cs", "centralized"}``.
+
+    ``tt_tdma`` is ``None`` above load 1 and ``centralized`` at load 1 or more (one packet at a time carries
+    less), or off the complete graph / on a channel that does not start requests at once.
+
+    :param config: the learned system
+    :param load: the learned policy's achieved load
+    :param run: as in :func:`tt_tdma_at_load`
+    :return: the records
+    """
+    out: dict[str, dict[str, Any] | None] = {"tt_tdma": tt_tdma_at_load(config, load, **run)}
+    out[f"et_{config.mac}"] = et_at_load(config, load, **run)
+    out["et_cs"] = et_cs_tuned_at_load(config, load, **run)
+    central_ok = load < 1.0 and config.complete_graph and channel_class(config.mac).admits_immediately
+    out["centralized"] = centralized_at_load(config, load, **run) if central_ok else None
+    return out

@@ -1,0 +1,20 @@
+"""The simulator: the configuration, the topology, the channels, the batched core.
+
+* :mod:`cnet_env.sim.config`: :class:`~cnet_env.sim.config.ConsensusConfig`, the validated system;
+* :mod:`cnet_env.sim.core`: :class:`~cnet_env.sim.core.ConsensusCore`, R copies × N agents stepped in numpy;
+* :mod:`cnet_env.sim.channels`: the channel models (medium access control) and
+  :func:`~cnet_env.sim.channels.register_channel`; :mod:`cnet_env.sim.channel_interface`: their base class;
+* :mod:`cnet_env.sim.registry`: the channel registry as plain data (names → classes), which the channels fill and
+  the configuration reads;
+* :mod:`cnet_env.sim.topology`, :mod:`cnet_env.sim.graphs`: who hears whom, the graph families;
+* :mod:`cnet_env.sim.streams`: the per-copy random streams; :mod:`cnet_env.sim.validation`: the range checks.
+
+Layer: above :mod:`cnet_env.theory` only (the channels price themselves with :mod:`cnet_env.theory.pricing`); it
+imports nothing of :mod:`cnet_env.envs`, :mod:`cnet_env.evaluation`, :mod:`cnet_env.policies` or
+:mod:`cnet_env.experiments`. Importing any module of it first imports :mod:`cnet_env.sim.channels` (below), so the
+registry holds the package's own channels before a configuration is validated.
+"""
+
+from __future__ import annotations
+
+from cnet_env.sim import channels as channels  # fills the channel registry (cnet_env.sim.registry)

@@ -1,0 +1,350 @@
+"""The channel interface: :class:`Channel`, the base class every channel model subclasses, and :class:`Admission`.
+
+:class:`Channel` is also the ``ideal`` channel's behaviour (everyone may start at any step, nothing is lost), and
+documents every hook and declaration a channel may override; the package's channels, their registry and
+:func:`~cnet_env.sim.channels.register_channel` are in :mod:`cnet_env.sim.channels` (which re-exports these two
+names, the module the rest of the package and ``docs/extending.md`` import them from).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from cnet_env.sim.topology import GraphStarts, GraphTopology, Starts, Topology, make_topology
+
+if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing, imported (scipy) on first use
+    from cnet_env.sim.config import ConsensusConfig
+    from cnet_env.theory.pricing import EtDesign, Prediction
+
+
+@dataclass
+class Admission:
+    """What the MAC did with one step's requests (``(R, N)`` bool masks; ``None``: nobody)."""
+
+    started: np.ndarray
+    """Transmissions that start now."""
+    refused: np.ndarray | None = None
+    """Requests dropped without sending (TDMA outside the own slot start)."""
+    deferred: np.ndarray | None = None
+    """Requests put off to a later step with a backoff drawn now (CSMA sensing the channel busy)."""
+
+
+class Channel:
+    """Base channel: everyone may start at any step, nothing is ever lost (the ``ideal`` channel).
+
+    Subclasses override what differs; the class attributes describe the channel to the rest of the package
+    (estimators, parameter choices, theory) so that nothing else needs to know it by name.
+    """
+
+    name: ClassVar[str] = "ideal"
+    #: how packets are lost: ``"none"``; ``"independent"`` (each packet by its own coin, ``loss_prob``);
+    #: ``"overlap"`` (any two packets overlapping in time are both lost: pure ALOHA); ``"same_slot"`` (two or
+    #: more starts in one slot are lost: slotted ALOHA); ``"same_step"`` (two or more starts in one step: CSMA)
+    loss_model: ClassVar[str] = "none"
+    #: whether the losses are caused by overlapping packets (counted as collisions) rather than drawn at random
+    collides: ClassVar[bool] = False
+    #: whether the channel needs one uniform variate per copy × agent per step (drawn every step, used or not,
+    #: so that a copy's draws never depend on the other copies)
+    needs_uniforms: ClassVar[bool] = False
+    #: whether :meth:`access` is the same at every step (lets the core skip rewriting it)
+    static_access: ClassVar[bool] = True
+    #: whether every request starts at the step it is made (no refusal, no deferral): what the renewal
+    #: control variates of :mod:`cnet_env.evaluation.estimators` need
+    admits_immediately: ClassVar[bool] = True
+    #: whether the MAC owns a round-robin schedule that gives each agent its turn (TDMA): a time-triggered
+    #: rule then follows the schedule (``can_start``) instead of a period of its own
+    scheduled: ClassVar[bool] = False
+    #: whether the MAC draws delays of its own in whole steps (CSMA's backoff): then even a rule whose events
+    #: fall on the grid has a grid-dependent answer, and the continuous-time answer is extrapolated
+    grid_timing: ClassVar[bool] = False
+    #: how a reception (packet, receiver) is lost on a general graph: ``"none"``; ``"independent"`` (each
+    #: reception by its own coin, ``loss_prob``); ``"interference"`` (another transmission audible at the
+    #: receiver overlaps the packet in time: the receiver's own, half duplex, or another neighbour's, hidden
+    #: terminals included)
+    reception_loss: ClassVar[str] = "none"
+    #: whether the system's ``loss_prob`` is this channel's parameter (its packets are lost by independent coins
+    #: of that probability: ``bernoulli``); the command lines accept ``--loss-prob`` only there
+    uses_loss_prob: ClassVar[bool] = False
+    #: whether the event-by-event simulator (:mod:`cnet_env.evaluation.continuous`) may ask this class for its verdict on
+    #: continuous start times (:meth:`event_delivered`). Read from the class's own body only, never inherited
+    #: (:meth:`has_event_form`): a subclass that changes admission or losses must declare it again
+    event_form: ClassVar[bool] = True
+
+    def __init__(self, config: ConsensusConfig, topology: Topology | None = None) -> None:
+        self.config = config
+        self.n_agents = config.n_agents
+        self.tau_steps = config.tau_steps
+        self._always = (np.zeros(self.n_agents), np.ones(self.n_agents))
+        self.in_flight = np.zeros(0, dtype=np.int64)
+        if topology is None:
+            topology = make_topology(config)
+        #: whether a packet has one fate for all its receivers (the complete graph's shared medium)
+        self.shared_medium = topology.shared_medium
+        #: the communication graph where it is not the complete one (``None``: the complete graph's shared medium)
+        self.graph: GraphTopology | None = topology if isinstance(topology, GraphTopology) else None
+
+    # ---------------------------------------------------------------- description
+    @property
+    def independent_loss_prob(self) -> float | None:
+        """Probability with which each packet is lost at its start independently of everything else, where the
+        channel's losses are such coin flips (:attr:`uses_loss_prob`: ``bernoulli``); ``None`` elsewhere."""
+        return None
+
+    @property
+    def schedule_period(self) -> int | None:
+        """Steps after which a :attr:`scheduled` channel's access pattern repeats (the TDMA frame); ``None``."""
+        return None
+
+    def access_wait_bound(self) -> float:
+        """Upper bound of the observation ``access_wait`` (time until the agent's next start opportunity)."""
+        return self.config.tau
+
+    @property
+    def uniform_width(self) -> int:
+        """Uniform variates per copy per step when :attr:`needs_uniforms` (one per agent)."""
+        return self.n_agents
+
+    # ---------------------------------------------------------------- the continuous-time (event) form
+    @classmethod
+    def has_event_form(cls) -> bool:
+        """Whether :mod:`cnet_env.evaluation.continuous` may simulate this channel event by event: its own class body
+        declares :attr:`event_form`, and it starts every request at once (:attr:`admits_immediately`)."""
+        return bool(vars(cls).get("event_form", False)) and cls.admits_immediately
+
+    @classmethod
+    def event_coins(cls, rng: np.random.Generator, shape: tuple[int, ...], loss_prob: float) -> np.ndarray | None:
+        """Draw the independent coins of the event form, one per packet (``None``: the channel has none).
+
+        :param rng: the simulation's generator (drawn from only where the channel has coins)
+        :param shape: ``(R, M)``, copies × packets
+        :param loss_prob: the system's ``loss_prob``
+        :return: ``(R, M)`` bool, True where the coin delivers the packet, or ``None``
+        """
+        return None
+
+    @classmethod
+    def event_delivered(cls, gap_before: np.ndarray, gap_after: np.ndarray, tau: float,
+                        coins: np.ndarray | None) -> np.ndarray:
+        """The verdict on packets started at continuous times: which are delivered (the others are lost).
+
+        Every packet occupies the medium for τ from its start; packet ``j`` starts between the gaps
+        ``gap_before[j]`` (since the previous start; ``inf`` for the first start of a run) and ``gap_after[j]``
+        (until the next start). Only for a class with :meth:`has_event_form`.
+
+        :param gap_before: ``(R, M)`` the gap before each start
+        :param gap_after: ``(R, M)`` the gap after it
+        :param tau: the transmission time τ
+        :param coins: the packets' coins of :meth:`event_coins` (``None`` where it draws none)
+        :return: ``(R, M)`` bool, the packets delivered; on this channel every one
+        """
+        return np.ones(np.shape(gap_after), dtype=bool)
+
+    # ---------------------------------------------------------------- how it loses packets, and the theory
+    @classmethod
+    def independent_loss(cls, loss_prob: float) -> float:
+        """The probability with which every packet is lost by its own coin, whatever its timing, on a system whose
+        ``loss_prob`` is ``loss_prob`` (0.0: no such loss; collisions are not counted here).
+
+        :param loss_prob: the system's ``loss_prob``
+        """
+        return 0.0
+
+    @classmethod
+    def independent_sending_loss_prob(cls, attempt_prob: float, n_agents: int, tau_steps: int) -> float | None:
+        """The loss probability of a packet when every agent starts independently with probability
+        ``attempt_prob`` per step (random sending on the grid), where a formula gives it; ``None`` elsewhere.
+
+        :param attempt_prob: a = rate·dt, each agent's start probability per step
+        :param n_agents: N
+        :param tau_steps: q = τ/dt
+        """
+        return None
+
+    @classmethod
+    def et_prediction(cls, design: EtDesign) -> Prediction:
+        """What theory says the paper's event trigger costs on this channel (:class:`cnet_env.theory.pricing.Prediction`,
+        empty where no theorem applies). Here: Theorem 4's structure with the independent loss of
+        :meth:`independent_loss` (none on this channel), :func:`cnet_env.theory.pricing.et_with_independent_loss`.
+
+        :param design: the trigger's design (Δ, dt, the loads)
+        """
+        from cnet_env.theory import pricing
+
+        return pricing.et_with_independent_loss(design, cls.independent_loss(design.loss_prob), None)
+
+    @classmethod
+    def tt_prediction(cls, rho_design: float, period_steps: int, tau_steps: int, loss_prob: float) -> Prediction:
+        """What theory says periodic sending (TT, a period of ``period_steps``) costs on this channel. Here:
+        Theorem 2 where the channel starts every request at once and the sends cannot overlap (period >= τ)
+        (:func:`cnet_env.theory.pricing.tt_periodic`), else nothing.
+
+        :param rho_design: τ/period
+        :param period_steps: the period in steps
+        :param tau_steps: τ in steps
+        :param loss_prob: the system's ``loss_prob``
+        """
+        from cnet_env.theory import pricing
+
+        if cls.admits_immediately and period_steps >= tau_steps:
+            return pricing.tt_periodic(rho_design, cls.independent_loss(loss_prob))
+        return pricing.NO_PREDICTION
+
+    # ---------------------------------------------------------------- episode
+    def reset(self, n_copies: int) -> None:
+        """Forget all channel state (occupancy, queues) for a new episode of ``n_copies`` copies."""
+        self.in_flight = np.zeros(n_copies, dtype=np.int64)
+        if self.graph is not None:
+            shape = (n_copies, self.n_agents)
+            # per copy and agent: transmissions audible there (own and neighbours') in flight, the step of the
+            # last start audible there, and the first step at which nothing audible is in flight any more
+            self._audible = np.zeros(shape, dtype=np.int64)
+            self._last_audible_start = np.full(shape, -1, dtype=np.int64)
+            self._audible_free_step = np.zeros(shape, dtype=np.int64)
+
+    # ---------------------------------------------------------------- one step
+    def admit(self, want: np.ndarray, step: int, uniforms: np.ndarray | None) -> Admission:
+        """Decide which requests start a transmission now.
+
+        :param want: ``(R, N)`` bool, the agents asking to transmit at this step
+        :param step: the current step k
+        :param uniforms: ``(R, N)`` uniforms on [0, 1) if :attr:`needs_uniforms`, else ``None``
+        :return: the started, refused and deferred masks
+        """
+        return Admission(want)
+
+    def lose(self, starts: Starts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+             ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Take the packets that start now onto the medium and decide which are lost already at their start.
+
+        Called only at steps where some copy starts something; the packets occupy the channel until
+        :meth:`release`. On the shared medium this is :meth:`lose_packets`, elsewhere :meth:`lose_receptions`.
+
+        :param starts: the topology's record of them (:meth:`cnet_env.sim.topology.Topology.expand_starts`)
+        :param n_started: ``(R,)`` int, packets started per copy
+        :param step: the current step k
+        :param uniforms: as in :meth:`admit`
+        :return: ``(lost, collided)``, each ``None`` where empty: on the shared medium ``(R, N)`` bool of the
+            new packets lost and ``None`` (whether losses are collisions is :attr:`collides`); on a general
+            graph ``(P,)`` bool per reception, lost and lost by interference
+        """
+        if self.shared_medium:
+            return self.lose_packets(starts.started, n_started, step, uniforms), None
+        assert isinstance(starts, GraphStarts)
+        return self.lose_receptions(starts, n_started, step, uniforms)
+
+    def release(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
+        """Take the packets started at ``start_step`` off the medium (they come due now).
+
+        On the shared medium this is :meth:`release_packets`, elsewhere :meth:`release_receptions`.
+
+        :param start_step: the step at which they started
+        :param starts: their record, as :meth:`lose` got it
+        :param n_due: ``(R,)`` int, how many of them per copy
+        :return: what is lost after all by an overlap that began after their start (interference), or ``None``:
+            ``(R,)`` bool of the copies in which every one of them is, on the shared medium; ``(P,)`` bool of the
+            receptions on a general graph
+        """
+        if self.shared_medium:
+            return self.release_packets(start_step, n_due)
+        assert isinstance(starts, GraphStarts)
+        return self.release_receptions(start_step, starts, n_due)
+
+    # ---------------------------------------------------------------- the shared medium's packet rules
+    def lose_packets(self, started: np.ndarray, n_started: np.ndarray, step: int,
+                     uniforms: np.ndarray | None) -> np.ndarray | None:
+        """:meth:`lose` on the shared medium: which of the packets ``started`` are lost at their start.
+
+        The base class only counts them as occupying the channel until :meth:`release_packets`.
+
+        :param started: ``(R, N)`` bool, transmissions starting at this step
+        :param n_started: ``(R,)`` int, ``started.sum(1)``
+        :param step: the current step k
+        :param uniforms: as in :meth:`admit`
+        :return: ``(R, N)`` bool of the new packets lost, or ``None`` (none)
+        """
+        self.in_flight += n_started
+        return None
+
+    def release_packets(self, start_step: int, n_due: np.ndarray) -> np.ndarray | None:
+        """:meth:`release` on the shared medium.
+
+        :param start_step: the step at which they started
+        :param n_due: ``(R,)`` int, how many of them per copy
+        :return: ``(R,)`` bool of the copies in which every one of them is lost after all (an overlap that
+            began after their start), or ``None``
+        """
+        self.in_flight -= n_due
+        return None
+
+    def busy(self) -> np.ndarray:
+        """``(R,)`` bool: a transmission (lost or not) occupies the channel (the side channel's busy bit).
+
+        On a general graph ``(R, N)``: the agent itself or a neighbour is transmitting (the local busy bit).
+        """
+        if self.graph is not None:
+            return self._audible > 0
+        return self.in_flight > 0
+
+    # ---------------------------------------------------------------- a general graph's reception rules
+    def lose_receptions(self, starts: GraphStarts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+                        ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """:meth:`lose` on a general graph's medium: decide the receptions lost at the packets' start.
+
+        Under ``"interference"`` a reception (p, i) is lost if, at p's start, a transmission
+        audible at ``i`` is still in flight or another one audible at ``i`` starts in the same step.
+
+        :param starts: the packets, receptions and hearers (:meth:`GraphTopology.expand_starts`)
+        :param n_started: ``(R,)`` int, packets started per copy
+        :param step: the current step k
+        :param uniforms: as in :meth:`admit`
+        :return: ``(lost, collided)``, ``(P,)`` bool per reception (``None``: none): lost at the start, and
+            which of those were lost by interference
+        """
+        self.in_flight += n_started
+        heard = starts.heard
+        audible = self._audible.reshape(-1)
+        lost = collided = None
+        if self.reception_loss == "interference":
+            pairs = starts.pair_flat
+            before = audible[pairs]  # transmissions audible at each receiver still in flight from earlier steps
+            np.add.at(audible, heard, 1)
+            # lost: something audible was in flight, or another start audible there is in this step
+            collided = (before > 0) | (audible[pairs] - before >= 2)
+            lost = collided
+        else:
+            np.add.at(audible, heard, 1)
+        self._last_audible_start.reshape(-1)[heard] = step
+        self._audible_free_step.reshape(-1)[heard] = step + self.tau_steps
+        return lost, collided
+
+    def release_receptions(self, start_step: int, starts: GraphStarts, n_due: np.ndarray) -> np.ndarray | None:
+        """:meth:`release` on a general graph's medium: the packets started at ``start_step`` come due now.
+
+        :param start_step: the step at which they started
+        :param starts: their packets, receptions and hearers
+        :param n_due: ``(R,)`` int, how many of them per copy
+        :return: ``(P,)`` bool of the receptions lost after all (``"interference"``: a start audible at the
+            receiver after the packet's start, while it was in flight), or ``None``
+        """
+        self.in_flight -= n_due
+        np.subtract.at(self._audible.reshape(-1), starts.heard, 1)
+        if self.reception_loss != "interference":
+            return None
+        spoiled = self._last_audible_start.reshape(-1)[starts.pair_flat] > start_step
+        return spoiled if spoiled.any() else None
+
+    def access(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """What each agent knows about its access at step ``step``.
+
+        :param step: the current step k
+        :return: ``(wait, can_start)``, each broadcastable to ``(R, N)`` (``(N,)`` where every copy is the same):
+            time until the agent's next start opportunity and 1.0 where a request made now starts now
+        """
+        return self._always
+
+    def pending(self) -> np.ndarray | None:
+        """``(R, N)`` bool of requests waiting inside the MAC for a later start, or ``None`` (never any)."""
+        return None
