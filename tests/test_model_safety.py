@@ -261,8 +261,11 @@ def test_manifest_lists_every_shipped_file_with_its_sum():
     assert sorted(sums) == files
     assert {relative.split("/")[0] for relative in sums} == set(names)
     for name in names:
+        kind = "rule" if (models.MODELS_DIR / name / "final" / "trigger.json").is_file() else "network"
+        other = models.KIND_FILES["network" if kind == "rule" else "rule"]
         for relative in models.SHIPPED_FILES:
-            assert f"{name}/{relative}" in sums, (name, relative)
+            if relative not in other:  # a network has no rule file, a searched rule no network
+                assert f"{name}/{relative}" in sums, (name, relative)
     assert not [f for f in files if f.endswith(".pkl")]
     assert models.check_manifest() == []
     assert models.main(["verify"]) == 0

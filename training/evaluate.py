@@ -425,7 +425,7 @@ def evaluate_loaded(run: TrainedRun, *, n_copies: int = 128, rel_stderr: float =
     :param overrides: config fields to change for the evaluation (e.g. ``{"comm_cost": 0}``; λ does not enter
         the reported cost anyway)
     :param max_steps: cap on steps per copy
-    :param progress: called with the steps done after each chunk (e.g. :class:`cnet_env.cli.EvaluationProgress`)
+    :param progress: called with the steps done after each chunk (e.g. :class:`cnet_env.experiments.cli.EvaluationProgress`)
     :return: the evaluation result
     """
     # before the system is built: ConsensusConfig itself takes time and memory that grow with N
@@ -658,7 +658,7 @@ class EvaluateArgs:
     """torch.set_num_threads for the policy network (its matrices are small: one thread is fastest, and more
     threads on a busy machine were seen to slow an evaluation 15-fold)."""
     compare: bool = False
-    """Also score the references at the learned policy's achieved load (cnet_env.references: TT/TDMA, the paper's
+    """Also score the references at the learned policy's achieved load (cnet_env.experiments.references: TT/TDMA, the paper's
     ET, ET with carrier sense with its window tuned, the centralised scheduler), with the same copies, error
     target and seed; the JSON is then {"learned": {...}, "baselines": {"tt_tdma", "et_<mac>", "et_cs",
     "centralized"}}."""
@@ -734,7 +734,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
 
 def compare_at_load(record: dict[str, Any], **run: Any) -> dict[str, dict[str, Any] | None]:
     """The references at a learned record's achieved load on its system
-    (:func:`cnet_env.references.references_at_load`); none if no reference reaches that load.
+    (:func:`cnet_env.experiments.references.references_at_load`); none if no reference reaches that load.
 
     :param record: a record of :func:`evaluate_run`
     :param run: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``, ``progress``, ``prog``

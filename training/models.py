@@ -40,7 +40,7 @@ from cnet_env.experiments import cli
 from cnet_env.experiments.cli import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 
-__all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "UntrustedModelError", "model_path", "list_models",
+__all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "KIND_FILES", "UntrustedModelError", "model_path", "list_models",
            "load_trigger", "export_run", "file_sha256", "read_manifest", "is_shipped", "verify_files",
            "check_manifest", "main"]
 
@@ -58,6 +58,9 @@ SHIPPED_FILES: tuple[str, ...] = (
     "final/decision.json",
     "final/evaluation.json",
 )
+#: The files only one kind of trigger has: a network (SB3's model and its statistics) or a searched rule.
+KIND_FILES: dict[str, tuple[str, ...]] = {"network": ("final/model.zip", "final/vecnormalize.json"),
+                                          "rule": ("final/trigger.json",)}
 _REQUIRED = ("config.json", "final/model.zip", "final/progress.json")
 #: What a finished search (``training.train --algo search``) must have: its rule instead of a network.
 _REQUIRED_SEARCH = ("config.json", "final/trigger.json", "final/progress.json")

@@ -3,19 +3,19 @@ the objective it is judged by.
 
 PPO optimises a sampled policy while a thresholded argmax is deployed, and its network cannot express the
 continuous-time tie-break that the ET family gets (docs/learned-triggers.md). The search optimises the deployed,
-deterministic rule itself: :class:`cnet_env.shaped.ShapedThreshold`, ET with carrier sense whose threshold is a
+deterministic rule itself: :class:`cnet_env.policies.shaped.ShapedThreshold`, ET with carrier sense whose threshold is a
 function of the time since the last start and of a lost-packet flag, on the normalised cost J at the load
 budget L. It reads top to bottom (:func:`train_search`):
 
-1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.references.et_cs_tuned_at_load`: the backoff
+1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`: the backoff
    window that costs least there, load-matched). Its Δ and window start the search, and the flat shape
    (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first population.
 2. **The local price of load.** Two runs of the start at Δ and Δ·e^0.1 give the slope s = dJ/dload of the
    cost–load curve near L (where noise gives a slope >= 0, s = −J/load, the slope of J ∝ 1/load); a candidate at load ℓ is scored ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``: its cost moved
    along that slope to the budget (a Lagrangian with the price −s) plus a pull towards L.
 3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``). Each generation
-   scores its whole population on *one* :class:`cnet_env.core.ConsensusCore` of P·C copies, candidate ``k``
-   driving copies ``k·C … k·C + C − 1`` (:meth:`~cnet_env.shaped.ShapedThreshold.population`): a generation
+   scores its whole population on *one* :class:`cnet_env.sim.core.ConsensusCore` of P·C copies, candidate ``k``
+   driving copies ``k·C … k·C + C − 1`` (:meth:`~cnet_env.policies.shaped.ShapedThreshold.population`): a generation
    costs one core run. The generation's seed is derived from (seed, generation).
 4. **Final check.** The search's mean and its start are scored again on 8× the copies (common random numbers);
    the better is kept, so a search that noise led astray ends at tuned ET-CS, not above it.
@@ -80,7 +80,7 @@ def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: floa
     third of the variance in a pilot at N = 2).
 
     :param config: the system
-    :param params: ``(P, n_params)`` candidate rules (:class:`~cnet_env.shaped.ShapedThreshold`)
+    :param params: ``(P, n_params)`` candidate rules (:class:`~cnet_env.policies.shaped.ShapedThreshold`)
     :param backoff: their shared backoff window
     :param copies: copies per candidate C
     :param warmup_steps: steps before the measurement
@@ -373,7 +373,7 @@ class LoadedSearchRun:
     snapshot: Path
     """The folder the rule came from (``final/``)."""
     rule: dict[str, Any]
-    """``final/trigger.json``: :meth:`cnet_env.shaped.ShapedThreshold.to_json`."""
+    """``final/trigger.json``: :meth:`cnet_env.policies.shaped.ShapedThreshold.to_json`."""
     progress: dict[str, Any]
     """``final/progress.json``."""
 

@@ -33,7 +33,7 @@ ALGOS: tuple[str, ...] = ("ppo", "a2c", "search")
 
 
 def default_system() -> ConsensusConfig:
-    """The system trained by default: :class:`~cnet_env.config.ConsensusConfig` with N = 2 agents and
+    """The system trained by default: :class:`~cnet_env.sim.config.ConsensusConfig` with N = 2 agents and
     2000-step episodes (every other field at its default)."""
     return ConsensusConfig(n_agents=2, max_cycles=2000)
 
@@ -44,7 +44,7 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
 
     # ---- the system
     env: Annotated[ConsensusConfig, Flat] = field(default_factory=default_system)
-    """The system (cnet_env.config.ConsensusConfig; every field of it is a flag). Here N defaults to 2 and
+    """The system (cnet_env.sim.config.ConsensusConfig; every field of it is a flag). Here N defaults to 2 and
     max_cycles, the episode length, to 2000 steps: all copies truncate together, then SB3 bootstraps from the
     value function. comm_cost (λ) sets the learned policy's load."""
 
@@ -188,7 +188,7 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
     def from_flat(cls, **kwargs: Any) -> TrainConfig:
         """Build from keywords where the system's fields stand beside the run's (``n_agents=2, n_copies=4``).
 
-        :param kwargs: fields of this class and of :class:`~cnet_env.config.ConsensusConfig`
+        :param kwargs: fields of this class and of :class:`~cnet_env.sim.config.ConsensusConfig`
         :return: the config
         """
         env_names = {f.name for f in dataclasses.fields(ConsensusConfig) if f.init}
