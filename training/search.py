@@ -181,6 +181,11 @@ def _read_state(path: Path) -> dict[str, Any]:
     return state
 
 
+def _fitness(cost: np.ndarray, load: np.ndarray, budget: float, slope: float, penalty: float) -> np.ndarray:
+    """A candidate's score: its cost moved to the budget along the slope, plus the pull towards the budget."""
+    return cost + slope * (budget - load) + penalty * (load - budget) ** 2 / budget
+
+
 def search_checkpoint(run_dir: Path) -> Path | None:
     """The search's checkpoint in ``run_dir`` (``checkpoints/search.json``), or None."""
     path = run_dir / "checkpoints" / STATE_FILE
@@ -281,7 +286,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
                                                 warmup_steps=cfg.search_warmup_steps,
                                                 measure_steps=measure,
                                                 seed=_seed(cfg.seed, 1, generation))
-            fitness = j + state["slope"] * (budget - load) + cfg.search_penalty * (load - budget) ** 2 / budget
+            fitness = _fitness(j, load, budget, state["slope"], cfg.search_penalty)
             strategy.tell(candidates, fitness)
             state["generations"].append({
                 "candidates": candidates.tolist(), "fitness": fitness.tolist(), "mean_cost": float(j[0]),
@@ -311,7 +316,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     j, load, stderr = population_scores(system, finalists, backoff, copies=8 * cfg.copies_per_candidate,
                                         warmup_steps=cfg.search_warmup_steps, measure_steps=measure,
                                         seed=_seed(cfg.seed, 4))
-    fitness = j + state["slope"] * (budget - load) + cfg.search_penalty * (load - budget) ** 2 / budget
+    fitness = _fitness(j, load, budget, state["slope"], cfg.search_penalty)
     chosen = int(np.argmin(fitness))
     finals = [{"which": which, "cost": float(j[k]), "stderr": float(stderr[k]), "load": float(load[k]),
                "fitness": float(fitness[k])} for k, which in enumerate(("search mean", "tuned ET-CS"))]
