@@ -38,7 +38,7 @@ from cnet_env.experiments import cli
 #: every case's limits: what "ends" means for the issue's must-show (60 s, 2 GB)
 WALL_LIMIT_S = 60.0
 MEMORY_LIMIT_BYTES = 2 * 2**30
-SHIPPED_MODEL = REPO_ROOT / "models" / "n2_aloha_load0.6"
+SHIPPED_MODEL = REPO_ROOT / "models" / "ppo_n2_aloha_load0.6"
 EVALUATE = [sys.executable, "-m", "baselines.evaluate", "--json", "--no-progress"]
 
 ANSWER, CLEAR, TRACEBACK, HANG, OOM = "answer", "clear error", "traceback", "hang", "out of memory"

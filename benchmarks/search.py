@@ -9,7 +9,9 @@ Reference: the same core, the same P·C copies and steps, with the paper's ET-CS
 rule's per-copy parameters cost on top of the cheapest threshold rule. Beside them, PPO's agent-steps/s on the
 same system (SB3 on :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`, rollout and update, the training defaults): the
 throughput a learner gets from the same core when it must also run a network and its gradient.
-Goal: the search's rate at least half the reference's (the population costs about one core run).
+Goal: the search's rate at least half the reference's (the population costs about one core run). Also: the same
+generation cut into 2 slices on 2 local worker processes against 1 (``--search-workers``; the ratio is the speedup,
+at most the cores free), with generations 4× longer so that the workers' start is a small part of it.
 """
 
 from __future__ import annotations
@@ -87,6 +89,21 @@ def run(settings: Settings) -> Section:
     assert figure.ratio is not None
     figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)
     section.figures.append(figure)
+
+    # the population in 2 slices on 2 local worker processes against the same 2 slices in this process: what
+    # --search-workers 2 buys (the same answer; tests/test_ray_backends.py)
+    from training.search import sharded_scores
+
+    def sliced(workers: int) -> Workload:
+        def body(iterations: int) -> None:
+            for i in range(iterations):
+                sharded_scores(config, params, 0.02, shards=2, workers=workers, copies=bench.copies_per_candidate,
+                               warmup_steps=0, measure_steps=bench.steps * 4, seed=i)
+        return Workload(f"search generation, 2 slices, {workers} worker process{'es' if workers > 1 else ''}",
+                        4 * agent_steps, body)
+
+    two, one = compare(sliced(2), sliced(1), "agent-steps/s", settings, repeats=3 if not settings.quick else 1)
+    section.figures.append(Figure("search on 2 local workers vs 1 (--search-workers)", two, one))
 
     if module_available("stable_baselines3") and module_available("torch"):
         ppo = _ppo_rate(config, bench, settings)

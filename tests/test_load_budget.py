@@ -21,7 +21,8 @@ import pytest
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from cnet_env.envs.vec_env import ConsensusVecEnv
-from cnet_env.evaluation import cost_normalization
+from cnet_env.evaluation import BatchedPolicy, cost_normalization
+from cnet_env.policies.shaped import ShapedThreshold
 from training import models
 from training.evaluate import calibrate_decision, evaluate_run, load_run
 from training.train import TrainConfig, VecLoadPrice, train
@@ -182,15 +183,16 @@ def test_shipped_triggers_rescore_to_their_stored_evaluation():
 
     torch.set_num_threads(1)  # small matrices: one thread is fastest (and two xdist workers share two cores)
     # the quickest one to re-score (N = 2; the stopping rule needs far fewer steps than a lossy N = 12 policy)
-    folder = models.model_path("n2_aloha_load0.6" if "n2_aloha_load0.6" in SHIPPED else SHIPPED[0])
+    folder = models.model_path("ppo_n2_aloha_load0.6" if "ppo_n2_aloha_load0.6" in SHIPPED else SHIPPED[0])
     stored = json.loads((folder / "final" / "evaluation.json").read_text())
     again = evaluate_run(folder, n_copies=stored["n_copies"], rel_stderr=stored["target_rel_stderr"],
                          seed=stored["seed"], max_steps=stored["max_steps"])
     assert again["normalized_cost"] == pytest.approx(stored["normalized_cost"], rel=1e-9)
     assert again["load"] == pytest.approx(stored["load"], rel=1e-9)
-    for name in SHIPPED:
+    for name in SHIPPED:  # every shipped trigger loads as a policy that acts on its system
         policy, config = models.load_trigger(name)
-        assert config.n_agents >= 2 and policy.model is not None
+        assert config.n_agents >= 2 and isinstance(policy, BatchedPolicy)
+        assert (policy.model is not None) if name.startswith("ppo_") else isinstance(policy, ShapedThreshold)
 
 
 def test_centralised_critic_trains_and_its_policy_stays_local(tmp_path):

@@ -16,6 +16,7 @@ Every broken folder is a copy of a shipped trigger in a temporary folder (nothin
 from __future__ import annotations
 
 import json
+import math
 import pickle
 import shutil
 import warnings
@@ -38,13 +39,13 @@ from training.checkpoints import (
 from training.evaluate import evaluate_loaded, load_run
 
 pytestmark = [
-    pytest.mark.skipif("n2_aloha_load0.6" not in models.list_models(), reason="needs the shipped trigger"),
+    pytest.mark.skipif("ppo_n2_aloha_load0.6" not in models.list_models(), reason="needs the shipped trigger"),
     # most folders here are copies outside models/: their one warning each is checked on its own below
     pytest.mark.filterwarnings("ignore::training.checkpoints.UntrustedModelWarning"),
 ]
 
 #: The trigger copied into the broken folders: N = 2, 8 frames, trained to load budget 0.6 (calibrated offset).
-NAME = "n2_aloha_load0.6"
+NAME = "ppo_n2_aloha_load0.6"
 
 
 def copy_trigger(where: Path, name: str = NAME) -> Path:
@@ -360,3 +361,29 @@ def test_statistics_are_json_and_read_back_exactly(tmp_path):
     with pytest.raises(DamagedFileError) as info:
         load_vec_normalize(saved)
     assert info.value.path == stats
+
+
+def test_rescore_sets_a_new_seed_beside_the_stored_evaluation(monkeypatch, capsys):
+    """``training.models rescore``: the stored evaluation's settings with the new seed, z in combined standard
+    errors, exit status 1 for |z| >= 3 and 2 for an unknown name (the evaluation itself is stubbed: its numbers
+    are the stored ones moved by a known amount)."""
+    import training.evaluate
+
+    stored = json.loads((models.MODELS_DIR / NAME / "final" / "evaluation.json").read_text())
+    calls = []
+
+    def fake_evaluate_run(folder, *, n_copies, rel_stderr, seed, max_steps):
+        calls.append((n_copies, rel_stderr, seed, max_steps))
+        return {"normalized_cost": stored["normalized_cost"] + shift * math.hypot(stored["stderr"], stored["stderr"]),
+                "stderr": stored["stderr"], "load": stored["load"]}
+
+    monkeypatch.setattr(training.evaluate, "evaluate_run", fake_evaluate_run)
+    for shift, status in ((1.0, 0), (3.5, 1)):
+        row = models.rescore(NAME, 99)
+        assert row["z"] == pytest.approx(shift, rel=1e-9) and row["seed"] == 99
+        assert models.main(["rescore", NAME, "--seed", "99"]) == status
+    assert calls[0] == (stored["n_copies"], stored["target_rel_stderr"], 99, stored["max_steps"])
+    assert "z +3.50" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        models.main(["rescore", "no_such_trigger"])
+    assert exc.value.code == 2

@@ -178,3 +178,53 @@ def test_reproduce_quick_on_ray_writes_the_local_csv(tmp_path):
     for row_local, row_ray in zip(rows_local[1:], rows_ray[1:], strict=True):
         assert [v for i, v in enumerate(row_local) if i not in timing] == \
                [v for i, v in enumerate(row_ray) if i not in timing]
+
+
+# ------------------------------------------------------------------------------------- the search's slices
+def _search_slices(**where):
+    """Five candidate rules scored in 2 slices (training.search.sharded_scores), calibrated to load 0.4."""
+    import numpy as np
+
+    from cnet_env.policies.shaped import ShapedThreshold
+    from cnet_env.sim.config import ConsensusConfig
+    from training.search import sharded_scores
+
+    config = ConsensusConfig(n_agents=2, mac="aloha")
+    params = np.random.default_rng(2).normal(scale=0.1, size=(5, ShapedThreshold(0.0).n_params))
+    params[:, 0] += np.log(0.7)
+    return config, params, sharded_scores(config, params, 0.05, copies=4, warmup_steps=100, measure_steps=300,
+                                          seed=11, target_load=0.4, **where)
+
+
+def test_search_slices_are_the_same_inline_and_on_worker_processes():
+    """The population cut into 2 slices: scored inline, on 2 worker processes, and slice by slice with
+    population_scores at the same seed, every number is the same (the answer depends on the slices only). One
+    slice is population_scores itself."""
+    import numpy as np
+
+    from training.search import Scores, population_scores
+
+    config, params, inline = _search_slices(shards=2, workers=1)
+    _, _, processes = _search_slices(shards=2, workers=2)
+    by_hand = [population_scores(config, part, 0.05, copies=4, warmup_steps=100, measure_steps=300, seed=11,
+                                 target_load=0.4) for part in np.array_split(params, 2)]
+    for field in Scores._fields:
+        np.testing.assert_array_equal(getattr(inline, field), getattr(processes, field))
+        np.testing.assert_array_equal(getattr(inline, field), np.concatenate([getattr(p, field) for p in by_hand]))
+    _, _, whole = _search_slices(shards=1)
+    np.testing.assert_array_equal(whole.cost, population_scores(config, params, 0.05, copies=4, warmup_steps=100,
+                                                                measure_steps=300, seed=11, target_load=0.4).cost)
+    assert inline.cost.shape == (5,) and np.all(inline.load > 0)
+
+
+@needs_ray
+def test_search_slices_on_ray_are_the_same_as_locally():
+    """``--backend ray`` (a local Ray with 2 workers) scores the 2 slices to the same numbers as one process."""
+    import numpy as np
+
+    from training.search import Scores
+
+    _, _, inline = _search_slices(shards=2, workers=1)
+    _, _, on_ray = _search_slices(shards=2, workers=2, backend="ray")
+    for field in Scores._fields:
+        np.testing.assert_array_equal(getattr(on_ray, field), getattr(inline, field))

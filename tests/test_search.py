@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -105,3 +106,46 @@ def test_search_needs_a_load_budget():
     assert TrainConfig.from_flat(n_agents=2).method == "ppo"
     with pytest.raises(ValueError, match="population"):
         TrainConfig.from_flat(n_agents=2, target_load=0.5, population=1)
+    with pytest.raises(ValueError, match="search_shards"):
+        TrainConfig.from_flat(n_agents=2, target_load=0.5, population=4, search_shards=5)
+    with pytest.raises(ValueError, match="search_backend"):
+        TrainConfig.from_flat(n_agents=2, target_load=0.5, search_backend="slurm")
+    with pytest.raises(ValueError, match="search_ray_address"):
+        TrainConfig.from_flat(n_agents=2, target_load=0.5, search_ray_address="auto")
+    with pytest.raises(ValueError, match="search_workers"):
+        TrainConfig.from_flat(n_agents=2, target_load=0.5, search_workers=0)
+    assert TrainConfig.from_flat(n_agents=2, target_load=0.5, search_workers=3).shards == 3  # one slice per worker
+    assert TrainConfig.from_flat(n_agents=2, target_load=0.5, search_workers=3, search_shards=2).shards == 2
+
+
+def test_a_search_on_two_worker_processes_is_the_search_in_one_given_the_slices(tmp_path):
+    """--search-workers 2 --search-shards 2 and --search-workers 1 --search-shards 2 write the same checkpoint and rule: where the
+    slices run does not change the search."""
+    one = _run(tmp_path / "one", generations=2, search_shards=2, search_workers=1)
+    two = _run(tmp_path / "two", generations=2, search_shards=2, search_workers=2)
+    assert one["exit_status"] == two["exit_status"] == 0
+    states = [json.loads((tmp_path / name / "checkpoints" / "search.json").read_text()) for name in ("one", "two")]
+    for a, b in zip(*(s["generations"] for s in states), strict=True):
+        assert a["candidates"] == b["candidates"] and a["fitness"] == b["fitness"]
+    rules = [json.loads((tmp_path / name / "final" / "trigger.json").read_text()) for name in ("one", "two")]
+    assert rules[0] == rules[1]
+
+
+def test_a_sweep_keeps_a_finished_search_and_resumes_a_short_one(resumed_pair, tmp_path):
+    """training.sweep over load budgets: a finished search with its generations is not run again, one with fewer
+    generations than asked is resumed to them (not refused as an occupied folder)."""
+    import shutil
+
+    from training.sweep import run_name, train_one
+
+    root, _, _ = resumed_pair
+    sweep_dir = tmp_path / "sweep"
+    folder = sweep_dir / run_name(0.5, "target_load")
+    shutil.copytree(root / "straight", folder)
+    state = folder / "checkpoints" / "search.json"
+    before = state.read_bytes()
+    base = TrainConfig.from_flat(**{k: v for k, v in TINY.items() if k != "target_load"}, generations=3)
+    assert train_one(base, 0.5, sweep_dir, "target_load") == folder
+    assert state.read_bytes() == before  # kept as it was
+    train_one(dataclasses.replace(base, generations=4), 0.5, sweep_dir, "target_load")
+    assert len(json.loads(state.read_text())["generations"]) == 4

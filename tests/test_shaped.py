@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cnet_env.policies import EventTriggeredCarrierSense
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, ConsensusCore
 from training.search import population_scores
@@ -144,10 +144,42 @@ def test_population_scores_shape_and_ranking():
     config = ConsensusConfig(n_agents=2, mac="aloha")
     low, high = np.zeros(ShapedThreshold(0.0).n_params), np.zeros(ShapedThreshold(0.0).n_params)
     low[0], high[0] = math.log(0.5), math.log(1.0)
-    j, load, stderr = population_scores(config, np.stack([low, high]), 0.0, copies=16, warmup_steps=200,
-                                        measure_steps=1000, seed=3)
-    assert j.shape == load.shape == stderr.shape == (2,)
-    assert load[0] > 2.5 * load[1] > 0 and np.all(stderr > 0)
+    scores = population_scores(config, np.stack([low, high]), 0.0, copies=16, warmup_steps=200, measure_steps=1000,
+                               seed=3)
+    assert scores.cost.shape == scores.load.shape == scores.stderr.shape == (2,)
+    assert scores.copy_cost.shape == scores.copy_load.shape == (2, 16)
+    np.testing.assert_allclose(scores.copy_cost.mean(axis=1), scores.cost, rtol=1e-12)
+    assert scores.load[0] > 2.5 * scores.load[1] > 0 and np.all(scores.stderr > 0)
+    np.testing.assert_array_equal(scores.log_delta, [low[0], high[0]])  # no target load: nothing calibrated
+
+
+def test_the_warm_up_calibrates_every_candidate_to_the_target_load():
+    """Candidates whose thresholds send at loads 0.11 to 0.75 all end within 0.03 of the target 0.3 once the
+    warm-up calibrates them. The tolerance: the calibration's last Newton steps average parts of ~380 starts per
+    candidate (load noise ~5 %, ~2 % after the decreasing gains) and the measured load has ~5800 starts (1.3 %):
+    together about 0.007 at load 0.3, so 0.03 is over 4 standard deviations."""
+    config = ConsensusConfig(n_agents=2, mac="aloha")
+    params = np.zeros((3, ShapedThreshold(0.0).n_params))
+    params[:, 0] = np.log([0.45, 0.7, 1.3])
+    plain = population_scores(config, params, 0.05, copies=64, warmup_steps=2000, measure_steps=3000, seed=4)
+    assert plain.load.max() > 0.6 and plain.load.min() < 0.15  # far from the target without the calibration
+    scores = population_scores(config, params, 0.05, copies=64, warmup_steps=2000, measure_steps=3000, seed=4,
+                               target_load=0.3)
+    assert np.all(np.abs(scores.load - 0.3) < 0.03), scores.load
+    assert np.ptp(scores.log_delta) < 0.1  # the same rule shape lands at about the same threshold
+    with pytest.raises(ValueError, match="log_delta must hold 2 finite"):
+        ShapedThreshold.population(params[:2], 4, 0.0).set_log_delta(np.zeros(3))
+
+
+def test_knots_reach_the_mean_gap_at_low_budgets():
+    """Beyond the default knots (up to 5τ), two more at 1.5 and 2.5 mean gaps τ/L where those pass 6.25τ."""
+    assert knots_for_budget(None) == knots_for_budget(0.6) == knots_for_budget(0.8) == DEFAULT_KNOTS_TAU
+    assert knots_for_budget(0.2) == (*DEFAULT_KNOTS_TAU, 7.5, 12.5)
+    assert knots_for_budget(0.3) == (*DEFAULT_KNOTS_TAU, 8.333333)  # 1.5/0.3 = 5 is not beyond 6.25
+    assert knots_for_budget(0.4) == DEFAULT_KNOTS_TAU  # 2.5/0.4 = 6.25 is not beyond either
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="target_load"):
+            knots_for_budget(bad)
 
 
 def test_the_bridge_test_with_a_threshold_per_element_is_the_exact_series():
@@ -162,3 +194,22 @@ def test_the_bridge_test_with_a_threshold_per_element_is_the_exact_series():
     assert (delta**2 < 4.5 * 0.01).sum() > 300  # both regimes are exercised
     np.testing.assert_allclose(_bridge_exit_prob(a, b, delta, 0.01), theory.bridge_exit_prob(a, b, delta, 0.01),
                                rtol=0, atol=1e-15)
+
+
+def test_the_final_check_keeps_the_search_mean_only_when_it_is_clearly_better():
+    """The mean replaces the start only when lower by more than 2 standard errors of the paired difference: the
+    same per-copy costs shifted by 1.5 and by 3 paired standard errors give 'start' and 'mean'."""
+    from training.search import FINAL_CHECK_Z, Scores, keep_search_mean
+
+    rng = np.random.default_rng(0)
+    start = 2.0 + rng.normal(scale=0.1, size=256)
+    noise = rng.normal(scale=0.02, size=256)  # the paired difference's own noise (common random numbers)
+    stderr = noise.std(ddof=1) / math.sqrt(256)
+    load = np.full((2, 256), 0.4)
+    for shift, kept in ((1.5, 1), (3.0, 0)):
+        mean = start + noise - noise.mean() - shift * stderr
+        costs = np.stack([mean, start])
+        scores = Scores(costs.mean(axis=1), load.mean(axis=1), costs.std(axis=1) / 16, np.zeros(2), costs, load)
+        chosen, se = keep_search_mean(scores, scores.cost, slope=-3.0, budget=0.4)
+        assert chosen == kept and se == pytest.approx(stderr, rel=1e-9)
+    assert FINAL_CHECK_Z == 2.0

@@ -123,8 +123,9 @@ class SearchSettings:
     """Search: candidates per generation (the search distribution's mean is always one of them)."""
     copies_per_candidate: int = 32
     """Search: copies of the system each candidate is scored on per generation."""
-    search_warmup_steps: int = 1000
-    """Search: steps per generation before the cost is measured (the start from x = 0 is forgotten)."""
+    search_warmup_steps: int = 2000
+    """Search: steps per generation before the cost is measured: the start from x = 0 is forgotten and every
+    candidate's log Δ is calibrated to the budget (training.search.population_scores)."""
     search_measure_steps: int | None = None
     """Search: steps per generation over which each candidate's J and load are measured (None: 3000·max(1, 0.5/L),
     so that a low budget still sees enough starts: the load's noise, times the price of load, enters the score)."""
@@ -132,6 +133,17 @@ class SearchSettings:
     """Search: CMA-ES's initial step size (the parameters are log-thresholds)."""
     search_penalty: float = 5.0
     """Search: weight of the pull towards the budget, penalty·(load − L)²/L."""
+    search_shards: int | None = None
+    """Search: the population is scored in this many slices, each one core run (None: one per worker). The
+    answer depends on the slices, not on the backend or the worker count: fix it to get the same search on a
+    laptop and a cluster."""
+    search_backend: str = "local"
+    """Search: where the slices run: ``local`` (processes on this machine) or ``ray``
+    (cnet_env.experiments.backends)."""
+    search_workers: int = 1
+    """Search: processes (local) or Ray tasks in flight that score slices at once."""
+    search_ray_address: str | None = None
+    """Search: the Ray cluster to join (``auto``, ``host:6379``, ``ray://host:10001``; None: a local Ray)."""
 
     def check_search(self) -> None:
         """Validate the fields (called by the config's ``__post_init__``)."""
@@ -143,3 +155,15 @@ class SearchSettings:
             check_integer("search_measure_steps", self.search_measure_steps, low=1)
         check_real("search_sigma", self.search_sigma, low=0.0, low_open=True)
         check_real("search_penalty", self.search_penalty, low=0.0)
+        check_integer("search_workers", self.search_workers, low=1)
+        if self.search_shards is not None:
+            check_integer("search_shards", self.search_shards, low=1, high=self.population)
+        if self.search_backend not in ("local", "ray"):
+            raise ValueError(f"search_backend must be 'local' or 'ray', got {self.search_backend!r}")
+        if self.search_ray_address is not None and self.search_backend != "ray":
+            raise ValueError("search_ray_address is for search_backend='ray'")
+
+    @property
+    def shards(self) -> int:
+        """The slices the population is scored in (:attr:`search_shards`, or one per worker)."""
+        return self.search_shards if self.search_shards is not None else min(self.search_workers, self.population)

@@ -7,6 +7,7 @@ final evaluation; no checkpoints, no TensorBoard logs), so every command that re
     python -m training.models list
     python -m training.evaluate models/n2_aloha_load0.6 --compare --json -
     python -m training.models export runs/plane/n2/load_0.6 n2_aloha_load0.6      # how the folder was made
+    python -m training.models rescore --seed 2027                                # every trigger on a new seed
 
 and from Python::
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
 import re
 import shutil
@@ -32,7 +34,7 @@ import sys
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -318,6 +320,40 @@ class VerifyArgs:
     """Check every file of the shipped triggers against models/SHA256SUMS (exit status 1 if one differs)."""
 
 
+@dataclasses.dataclass
+class RescoreArgs:
+    """Evaluate shipped triggers again on a new seed, with their stored evaluation's settings, and set each beside
+    its stored evaluation (exit status 1 if one differs by 3 combined standard errors or more)."""
+
+    names: Annotated[tuple[str, ...], tyro.conf.Positional, tyro.conf.arg(metavar="NAME")] = ()
+    """Triggers to rescore (default: all with a stored evaluation)."""
+    seed: int = 2027
+    """The new evaluation seed (the stored evaluations used 12345)."""
+    json: str | None = None
+    """Write the rows here as JSON (``-``: stdout, then no table)."""
+
+
+def rescore(name: str, seed: int) -> dict[str, Any]:
+    """A shipped trigger's stored evaluation and a new one on ``seed`` (the same copies, target error and cap).
+
+    :param name: a name of :func:`list_models`
+    :param seed: the new seed
+    :return: ``{"name", "stored_cost", "stored_stderr", "stored_load", "cost", "stderr", "load", "seed", "z"}``
+        with ``z`` the difference in combined standard errors
+    """
+    from training.evaluate import evaluate_run
+
+    folder = model_path(name)
+    stored = cli.read_json(folder / "final" / "evaluation.json",
+                           keys=("normalized_cost", "stderr", "load", "n_copies", "target_rel_stderr", "max_steps"))
+    again = evaluate_run(folder, n_copies=stored["n_copies"], rel_stderr=stored["target_rel_stderr"], seed=seed,
+                         max_steps=stored["max_steps"])
+    z = (again["normalized_cost"] - stored["normalized_cost"]) / math.hypot(again["stderr"], stored["stderr"])
+    return {"name": name, "stored_cost": stored["normalized_cost"], "stored_stderr": stored["stderr"],
+            "stored_load": stored["load"], "cost": again["normalized_cost"], "stderr": again["stderr"],
+            "load": again["load"], "seed": seed, "z": z}
+
+
 def _describe(name: str) -> str:
     folder = MODELS_DIR / name
     data = cli.read_json(folder / "config.json", keys=("train",))["train"]
@@ -339,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     :return: the exit status
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = tyro.extras.subcommand_cli_from_dict({"list": ListArgs, "export": ExportArgs, "verify": VerifyArgs},
+    args = tyro.extras.subcommand_cli_from_dict({"list": ListArgs, "export": ExportArgs, "verify": VerifyArgs,
+                                                 "rescore": RescoreArgs},
                                                 args=argv, prog=PROG, description=__doc__.split("\n\n")[0])
     if isinstance(args, ListArgs):
         names = list_models()
@@ -354,6 +391,25 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(problems) if problems else f"{n_files} files of {len(list_models())} triggers match "
                                                    f"{MODELS_DIR / MANIFEST_FILE}")
         return 1 if problems else 0
+    if isinstance(args, RescoreArgs):
+        names = list(args.names) or [n for n in list_models() if (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
+        unknown = [n for n in names if n not in list_models()]
+        if unknown:
+            cli.error(PROG, f"no shipped trigger named {', '.join(unknown)} (python -m {PROG} list)", usage=False)
+        rows = []
+        for name in names:
+            rows.append(rescore(name, args.seed))
+            if args.json != "-":
+                r = rows[-1]
+                print(f"{name:<24} stored {r['stored_cost']:.4f} ± {r['stored_stderr']:.4f} at load "
+                      f"{r['stored_load']:.4f}   seed {args.seed}: {r['cost']:.4f} ± {r['stderr']:.4f} at load "
+                      f"{r['load']:.4f}   z {r['z']:+.2f}", flush=True)
+        if args.json is not None:
+            cli.write_json(args.json, rows)
+        within = sum(abs(r["z"]) < 3 for r in rows)
+        if args.json != "-":
+            print(f"within 3 combined standard errors: {within}/{len(rows)}")
+        return 0 if within == len(rows) else 1
     try:
         target = export_run(args.run_dir, args.name, overwrite=args.overwrite)
     except (FileNotFoundError, FileExistsError, ValueError) as exc:

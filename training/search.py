@@ -7,18 +7,26 @@ deterministic rule itself: :class:`cnet_env.policies.shaped.ShapedThreshold`, ET
 function of the time since the last start and of a lost-packet flag, on the normalised cost J at the load
 budget L. It reads top to bottom (:func:`train_search`):
 
-1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`: the backoff
-   window that costs least there, load-matched). Its Δ and window start the search, and the flat shape
-   (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first population.
+1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`,
+   at the evaluation's target error: the backoff window that costs least there, load-matched). Its Δ and window
+   start the search, and the flat shape (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first
+   population. The knots reach beyond the mean gap τ/L at low budgets
+   (:func:`cnet_env.policies.shaped.knots_for_budget`).
 2. **The local price of load.** Two runs of the start at Δ and Δ·e^0.1 give the slope s = dJ/dload of the
-   cost–load curve near L (where noise gives a slope >= 0, s = −J/load, the slope of J ∝ 1/load); a candidate at load ℓ is scored ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``: its cost moved
-   along that slope to the budget (a Lagrangian with the price −s) plus a pull towards L.
-3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``). Each generation
-   scores its whole population on *one* :class:`cnet_env.sim.core.ConsensusCore` of P·C copies, candidate ``k``
-   driving copies ``k·C … k·C + C − 1`` (:meth:`~cnet_env.policies.shaped.ShapedThreshold.population`): a generation
-   costs one core run. The generation's seed is derived from (seed, generation).
-4. **Final check.** The search's mean and its start are scored again on 8× the copies (common random numbers);
-   the better is kept, so a search that noise led astray ends at tuned ET-CS, not above it.
+   cost–load curve near L (where noise gives a slope >= 0, s = −J/load, the slope of J ∝ 1/load).
+3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``) on the shape: ``g``
+   at the knots, the lost factor and the carry. Each generation scores its whole population on *one*
+   :class:`cnet_env.sim.core.ConsensusCore` of P·C copies, candidate ``k`` driving copies ``k·C … k·C + C − 1``
+   (:meth:`~cnet_env.policies.shaped.ShapedThreshold.population`): a generation costs one core run. Inside
+   that run's warm-up every candidate's log Δ is calibrated to L (:func:`population_scores`), so candidates are
+   compared at the budget's load; the residual load error is priced, ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``. The
+   generation's seed is derived from (seed, generation).
+4. **Final check.** The search's mean and its start are scored again, calibrated, on 8× the copies (common random
+   numbers), at every backoff window of the references
+   (:data:`cnet_env.experiments.references.ET_CS_WINDOWS_TAU`): the best flat rule is tuned ET-CS, selected by a
+   paired comparison rather than the start's noisier one; the best mean replaces it only where better by
+   :data:`FINAL_CHECK_Z` standard errors of the paired difference, so a search that noise led astray ends at
+   tuned ET-CS, not above it.
 5. **Calibration.** The kept rule's log Δ is moved (secant steps on the evaluated load) until its load is
    within 0.005 of L; ``final/trigger.json`` holds the calibrated rule, and ``training.evaluate`` reads the run.
 
@@ -35,17 +43,18 @@ import signal
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import numpy as np
 
 from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.experiments import cli
 from cnet_env.experiments.cli import DamagedFileError
-from cnet_env.experiments.references import et_cs_tuned_at_load
-from cnet_env.policies.shaped import ShapedThreshold
+from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
@@ -53,15 +62,18 @@ from cnet_env.sim.streams import SeedLike, seed_sequence
 if TYPE_CHECKING:
     from training.train_config import TrainConfig
 
-__all__ = ["STATE_FILE", "RULE_FILE", "population_scores", "calibrate_rule", "train_search", "search_checkpoint",
-           "is_search_run",
-           "LoadedSearchRun", "load_search_run"]
+__all__ = ["STATE_FILE", "RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard",
+           "sharded_scores", "keep_search_mean", "calibrate_rule", "train_search",
+           "search_checkpoint", "is_search_run", "LoadedSearchRun", "load_search_run"]
 
 #: The search's checkpoint, under ``checkpoints/``.
 STATE_FILE = "search.json"
 #: The calibrated rule of a finished search, under ``final/``.
 RULE_FILE = "trigger.json"
-_STATE_FORMAT = 1
+_STATE_FORMAT = 2
+#: The search's mean replaces its start (tuned ET-CS) only where it scores lower by this many standard errors of
+#: the paired (common random numbers) difference.
+FINAL_CHECK_Z = 2.0
 SIGNAL_EXIT_BASE = 128
 
 
@@ -70,48 +82,172 @@ def _seed(*parts: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([int(p) for p in parts])
 
 
+class Scores(NamedTuple):
+    """One generation's scores, per candidate (each ``(P,)``)."""
+
+    cost: np.ndarray
+    """Mean normalised cost J over the candidate's copies."""
+    load: np.ndarray
+    """Mean load over its copies."""
+    stderr: np.ndarray
+    """Standard error of J between its copies."""
+    log_delta: np.ndarray
+    """The log Δ it was measured at: its own, or the one the warm-up calibrated it to (``target_load``)."""
+    copy_cost: np.ndarray
+    """``(P, C)``: J of each copy (copy ``c`` of every candidate saw the same random streams)."""
+    copy_load: np.ndarray
+    """``(P, C)``: the load of each copy."""
+
+
 def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: float | None, *, copies: int,
-                      warmup_steps: int, measure_steps: int, seed: SeedLike) -> tuple[np.ndarray, np.ndarray,
-                                                                                       np.ndarray]:
+                      warmup_steps: int, measure_steps: int, seed: SeedLike,
+                      knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU, target_load: float | None = None,
+                      calibration_rounds: int = 8) -> Scores:
     """Score every candidate of ``params`` on one core: per-candidate mean J, load and J's standard error.
 
     Common random numbers: copy ``c`` of every candidate sees the same noise and channel streams (those of copy
     ``c`` of ``seed``), so differences between candidates are measured with less noise than their values (a
     third of the variance in a pilot at N = 2).
 
+    With ``target_load``, each candidate is calibrated to that load inside its own warm-up: the warm-up is cut into
+    ``calibration_rounds + 2`` equal parts; after the first (the start from x = 0) each of the next
+    ``calibration_rounds`` ends with a Newton step on the candidate's log Δ from the load its copies had in that part
+    (``d log load / d log Δ ≈ −2·(1 − L)``: the load is τ over the mean gap, τ plus a first exit time ∝ Δ²), with
+    decreasing gains (1, 1, 2/3, 1/2, …) so that the noise of one part averages out; the last part lets the system
+    settle at the calibrated thresholds before J and the load are measured with them fixed. Candidates are then
+    compared at (nearly) the same load, which is what the budget asks, instead of along a linear price of load.
+
     :param config: the system
-    :param params: ``(P, n_params)`` candidate rules (:class:`~cnet_env.policies.shaped.ShapedThreshold`)
+    :param params: ``(P, n_params)`` candidate rules (:class:`~cnet_env.policies.shaped.ShapedThreshold`); with
+        ``target_load`` column 0 is only the calibration's first guess
     :param backoff: their shared backoff window
     :param copies: copies per candidate C
     :param warmup_steps: steps before the measurement
     :param measure_steps: measured steps
     :param seed: seed of the core (and, spawned from it, of the policy)
-    :return: ``(J, load, stderr)``, each ``(P,)``
+    :param knots_tau: the rules' knots
+    :param target_load: calibrate every candidate to this load in the warm-up (None: no calibration)
+    :param calibration_rounds: Newton steps of that calibration
+    :return: the :class:`Scores`
     """
     n_candidates = params.shape[0]
-    policy = ShapedThreshold.population(params, copies, backoff)
+    policy = ShapedThreshold.population(params, copies, backoff, knots_tau)
     core = ConsensusCore(config, n_candidates * copies)
-    core_seed, policy_seed = seed_sequence(seed).spawn(2)
+    # the children spawn() would give first, without advancing the caller's seed: every slice of a population
+    # (sharded_scores) given the same SeedSequence object then sees the same streams, inline as in a worker
+    root = seed_sequence(seed)
+    core_seed, policy_seed = (np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, i),
+                                                     pool_size=root.pool_size) for i in range(2))
     shared = core_seed.spawn(copies)
     obs = core.reset(seed=[shared[c] for _ in range(n_candidates) for c in range(copies)])
     policy.reset(config, n_candidates * copies, policy_seed)
+    log_delta = np.array(params[:, 0], dtype=np.float64)
+    part = warmup_steps // (calibration_rounds + 2) if target_load is not None else 0
+    # the steps after which a calibration round ends: round k covers parts k + 1 (part 0 is the start from x = 0)
+    round_ends = {part * (k + 2): k for k in range(calibration_rounds)} if part > 0 else {}
+    elasticity = 2.0 * max(1.0 - (target_load or 0.0), 0.2)
     cost = np.zeros(core.n_copies)
     starts = np.zeros(core.n_copies)
     for step in range(warmup_steps + measure_steps):
         result = core.step(policy.act(obs))
         obs = core.observe()
         if step >= warmup_steps:
+            if step == warmup_steps:
+                starts[:] = 0.0  # the calibration's count of the settling part
             cost += result.cost
             starts += result.starts
+        elif round_ends:
+            starts += result.starts
+            if step + 1 == part:
+                starts[:] = 0.0
+            elif step + 1 in round_ends:
+                assert target_load is not None
+                k = round_ends[step + 1]
+                part_load = starts.reshape(n_candidates, copies).mean(axis=1) * config.tau / (part * config.dt)
+                # half a start's worth keeps a silent part finite: its step is then bounded, not infinite
+                ratio = np.maximum(part_load, 0.5 * config.tau / (part * config.dt * copies)) / target_load
+                gain = 1.0 if k < 2 else 2.0 / (k + 1)
+                log_delta += gain * np.clip(np.log(ratio) / elasticity, -1.0, 1.0)
+                policy.set_log_delta(log_delta)
+                starts[:] = 0.0
     duration = measure_steps * config.dt
     j = (cost / (duration * cost_normalization(config))).reshape(n_candidates, copies)
     load = (starts * config.tau / duration).reshape(n_candidates, copies)
-    return j.mean(axis=1), load.mean(axis=1), j.std(axis=1, ddof=1) / math.sqrt(copies)
+    return Scores(j.mean(axis=1), load.mean(axis=1), j.std(axis=1, ddof=1) / math.sqrt(copies), log_delta, j, load)
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One slice of a population to score (:func:`population_scores`'s arguments): a task for
+    :func:`cnet_env.experiments.backends.run_tasks`."""
+
+    index: int
+    """The slice's position in the population."""
+    config: ConsensusConfig
+    """The system."""
+    params: np.ndarray
+    """The slice's candidate rules."""
+    backoff: float | None
+    """Their shared backoff window."""
+    copies: int
+    """Copies per candidate."""
+    warmup_steps: int
+    """Steps before the measurement."""
+    measure_steps: int
+    """Measured steps."""
+    seed: Any
+    """The generation's seed, the same for every slice: copy ``c`` of every candidate sees the same streams."""
+    knots_tau: tuple[float, ...]
+    """The rules' knots."""
+    target_load: float | None
+    """The calibration's target (None: none)."""
+
+
+def score_shard(task: ShardTask) -> Scores:
+    """Score one slice (module level, so a worker process or a Ray task imports it by name)."""
+    return population_scores(task.config, task.params, task.backoff, copies=task.copies,
+                             warmup_steps=task.warmup_steps, measure_steps=task.measure_steps, seed=task.seed,
+                             knots_tau=task.knots_tau, target_load=task.target_load)
+
+
+def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float | None, *, shards: int = 1,
+                   backend: str = "local", workers: int = 1, ray_address: str | None = None,
+                   **score: Any) -> Scores:
+    """:func:`population_scores` of ``params`` cut into ``shards`` contiguous slices, each one core run on its own
+    worker (:func:`cnet_env.experiments.backends.run_tasks`).
+
+    Every slice gets the same seed, so copy ``c`` of every candidate still sees the same noise (common random
+    numbers across slices). The answer depends on ``shards`` only: the same on one process, on local workers and
+    on Ray; with ``shards = 1`` it is :func:`population_scores` itself.
+
+    :param config: the system
+    :param params: ``(P, n_params)`` candidate rules
+    :param backoff: their shared backoff window
+    :param shards: slices (at most P)
+    :param backend: ``local`` or ``ray``
+    :param workers: slices scored at once
+    :param ray_address: the Ray cluster (``backend="ray"``)
+    :param score: the other keywords of :func:`population_scores` (``copies``, ``warmup_steps``,
+        ``measure_steps``, ``seed``, ``knots_tau``, ``target_load``)
+    :return: the :class:`Scores` of all candidates, in their order
+    """
+    shards = min(shards, params.shape[0])
+    if shards == 1 and backend == "local":
+        return population_scores(config, params, backoff, **score)
+    from cnet_env.experiments.backends import run_tasks
+
+    knots = tuple(score.pop("knots_tau", DEFAULT_KNOTS_TAU))
+    target = score.pop("target_load", None)
+    tasks = [ShardTask(k, config, part, backoff, knots_tau=knots, target_load=target, **score)
+             for k, part in enumerate(np.array_split(params, shards))]
+    parts = run_tasks(score_shard, tasks, backend=backend, ray_address=ray_address, workers=workers,
+                      progress=False, description="search slices")
+    return Scores(*(np.concatenate([getattr(part, field) for part in parts]) for field in Scores._fields))
 
 
 def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float | None, target_load: float, *,
-                   seed: int, tolerance: float = 0.005, n_copies: int = 64, max_steps: int = 20_000
-                   ) -> tuple[np.ndarray, dict[str, Any]]:
+                   seed: int, tolerance: float = 0.005, n_copies: int = 64, max_steps: int = 20_000,
+                   knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU) -> tuple[np.ndarray, dict[str, Any]]:
     """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target.
 
     :param config: the system
@@ -122,6 +258,7 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     :param tolerance: the accepted distance to the target
     :param n_copies: copies per evaluation
     :param max_steps: cap per evaluation (the load is what is needed, not the cost)
+    :param knots_tau: the rule's knots
     :return: ``(calibrated vector, record)`` with the evaluations tried
     """
     history: list[dict[str, float]] = []
@@ -129,7 +266,7 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     def load_at(shift: float) -> float:
         candidate = np.array(vector, dtype=np.float64)
         candidate[0] += shift
-        rule = ShapedThreshold.from_vector(candidate, backoff)
+        rule = ShapedThreshold.from_vector(candidate, backoff, knots_tau)
         with warnings.catch_warnings():  # the load is what is needed: a cost short of its error target is fine
             warnings.filterwarnings("ignore", message="evaluate: the target relative standard error")
             result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
@@ -175,7 +312,7 @@ class _Strategy:
 
 
 def _read_state(path: Path) -> dict[str, Any]:
-    state = cli.read_json(path, keys=("format", "reference", "slope", "generations"))
+    state = cli.read_json(path, keys=("format", "reference", "slope", "generations", "knots_tau", "start_log_delta"))
     if state["format"] != _STATE_FORMAT:
         raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
     return state
@@ -184,6 +321,19 @@ def _read_state(path: Path) -> dict[str, Any]:
 def _fitness(cost: np.ndarray, load: np.ndarray, budget: float, slope: float, penalty: float) -> np.ndarray:
     """A candidate's score: its cost moved to the budget along the slope, plus the pull towards the budget."""
     return cost + slope * (budget - load) + penalty * (load - budget) ** 2 / budget
+
+
+def keep_search_mean(scores: Scores, fitness: np.ndarray, slope: float, budget: float) -> tuple[int, float]:
+    """The final check's verdict on the finalists ``[search mean, start]``: 0 (keep the mean) where its fitness is
+    lower than the start's by more than :data:`FINAL_CHECK_Z` standard errors of the paired difference (per copy,
+    J moved to the budget along ``slope``; copy c of both saw the same streams), else 1 (keep the start).
+
+    :return: ``(the finalist kept, the standard error of the difference)``
+    """
+    per_copy = scores.copy_cost + slope * (budget - scores.copy_load)
+    difference = per_copy[0] - per_copy[1]
+    stderr = float(difference.std(ddof=1) / math.sqrt(difference.size))
+    return (0 if fitness[0] - fitness[1] < -FINAL_CHECK_Z * stderr else 1), stderr
 
 
 def search_checkpoint(run_dir: Path) -> Path | None:
@@ -195,7 +345,7 @@ def search_checkpoint(run_dir: Path) -> Path | None:
 def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
     """Tuned ET-CS at the budget: its window, Δ, cost and load (the warm start)."""
     assert cfg.target_load is not None
-    record = et_cs_tuned_at_load(system, cfg.target_load, n_copies=cfg.eval_copies, rel_stderr=2 * cfg.eval_rel_stderr,
+    record = et_cs_tuned_at_load(system, cfg.target_load, n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
                                  seed=cfg.seed + 3, progress=cfg.progress_bar)
     return {key: record[key] for key in ("backoff", "delta", "normalized_cost", "stderr", "load")}
 
@@ -214,27 +364,32 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     budget = cfg.target_load
     measure = (cfg.search_measure_steps if cfg.search_measure_steps is not None
                else round(3000 * max(1.0, 0.5 / budget)))
+    # where the population's slices are scored; the answer depends on the slices only (sharded_scores)
+    distribution: dict[str, Any] = {"shards": cfg.shards, "backend": cfg.search_backend,
+                                    "workers": cfg.search_workers, "ray_address": cfg.search_ray_address}
     state_path = run_dir / "checkpoints" / STATE_FILE
     state = _read_state(state_path) if cfg.resume and state_path.exists() else None
 
     # ---- 1.-2. reference, warm start and the price of load (kept in the checkpoint)
     if state is None:
         reference = _reference(cfg, system)
-        start = np.zeros(ShapedThreshold(0.0).n_params)
-        start[0] = math.log(float(reference["delta"]))
-        pair = np.stack([start, start + 0.1 * np.eye(start.size)[0]])
-        j_pair, load_pair, _ = population_scores(system, pair, reference["backoff"], copies=8 * cfg.copies_per_candidate,
-                                                 warmup_steps=cfg.search_warmup_steps,
-                                                 measure_steps=measure, seed=_seed(cfg.seed, 0))
-        slope = float((j_pair[1] - j_pair[0]) / (load_pair[1] - load_pair[0]))
+        knots = knots_for_budget(budget)
+        start_log_delta = math.log(float(reference["delta"]))
+        pair = np.zeros((2, ShapedThreshold(0.0, knots_tau=knots).n_params))
+        pair[:, 0] = start_log_delta, start_log_delta + 0.1
+        scores = sharded_scores(system, pair, reference["backoff"], **distribution,
+                                copies=8 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
+                                measure_steps=measure, seed=_seed(cfg.seed, 0), knots_tau=knots)
+        slope = float((scores.cost[1] - scores.cost[0]) / (scores.load[1] - scores.load[0]))
         if not math.isfinite(slope) or slope >= 0:
             # noise (tiny budgets) or a load beyond the cost's minimum: price the load by J ∝ 1/load instead
-            fallback = -float(j_pair.mean() / load_pair.mean())
+            fallback = -float(scores.cost.mean() / scores.load.mean())
             print(f"the measured slope dJ/dload {slope:.3g} near load {budget:g} is not negative; the price of load "
                   f"is taken from J ∝ 1/load instead ({-fallback:.3g})", file=sys.stderr)
             slope = fallback
-        state = {"format": _STATE_FORMAT, "reference": reference, "start": start.tolist(), "slope": slope,
-                 "generations": [], "wall_s": 0.0, "num_timesteps": 0}
+        state = {"format": _STATE_FORMAT, "reference": reference, "knots_tau": list(knots),
+                 "start_log_delta": start_log_delta, "slope": slope, "generations": [], "wall_s": 0.0,
+                 "num_timesteps": 0}
         (run_dir / "checkpoints").mkdir(exist_ok=True)
         cli.write_json(state_path, state)
     write_config()
@@ -242,9 +397,13 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
           f"{state['reference']['delta']:.4g}, J {state['reference']['normalized_cost']:.4f} ± "
           f"{state['reference']['stderr']:.4f}; price of load {-state['slope']:.3g}", file=sys.stderr)
 
-    # ---- 3. CMA-ES: replay the recorded generations, then go on
+    # ---- 3. CMA-ES on the shape (g at the knots, lost factor, carry): log Δ is calibrated to the budget inside
+    # every candidate's own warm-up, so the search compares shapes at the budget's load. Replay the recorded
+    # generations, then go on
     backoff = state["reference"]["backoff"]
-    strategy = _Strategy(np.asarray(state["start"]), cfg.search_sigma, cfg.population, cfg.seed)
+    knots = tuple(state["knots_tau"])
+    shape_start = np.zeros(ShapedThreshold(0.0, knots_tau=knots).n_params - 1)  # flat: tuned ET-CS itself
+    strategy = _Strategy(shape_start, cfg.search_sigma, cfg.population, cfg.seed)
     for generation, record in enumerate(state["generations"]):
         candidates = strategy.ask(generation)
         if not np.allclose(candidates, np.asarray(record["candidates"]), rtol=0, atol=1e-12):
@@ -259,6 +418,27 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
                 "nothing_to_train": True, "interrupted": False}
     agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (
         cfg.search_warmup_steps + measure)
+
+    def full_rules(shapes: np.ndarray, anchor: tuple[float, np.ndarray]) -> np.ndarray:
+        """The shapes with the calibration's first guess of log Δ: the anchor's calibrated log Δ, moved by the
+        mean change of the knots' log-factors from the anchor's (which shifts the threshold alike)."""
+        anchor_log_delta, anchor_shape = anchor
+        n_knots = len(knots)
+        guess = anchor_log_delta - (shapes[:, :n_knots] - anchor_shape[:n_knots]).mean(axis=1)
+        return np.column_stack([guess, shapes])
+
+    def scored(shapes: np.ndarray, anchor: tuple[float, np.ndarray], copies: int, seed: np.random.SeedSequence,
+               window: float | None = None) -> tuple[Scores, np.ndarray]:
+        window = backoff if window is None else window
+        result = sharded_scores(system, full_rules(shapes, anchor), window, **distribution, copies=copies,
+                                warmup_steps=cfg.search_warmup_steps, measure_steps=measure, seed=seed,
+                                knots_tau=knots, target_load=budget)
+        return result, _fitness(result.cost, result.load, budget, state["slope"], cfg.search_penalty)
+
+    anchor = (float(state["start_log_delta"]), shape_start)
+    if state["generations"]:
+        last = state["generations"][-1]
+        anchor = (float(last["log_delta"][0]), np.asarray(last["candidates"][0]))
 
     stop: list[int] = []
 
@@ -282,22 +462,20 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
                 break
             tick = time.perf_counter()
             candidates = strategy.ask(generation)
-            j, load, stderr = population_scores(system, candidates, backoff, copies=cfg.copies_per_candidate,
-                                                warmup_steps=cfg.search_warmup_steps,
-                                                measure_steps=measure,
-                                                seed=_seed(cfg.seed, 1, generation))
-            fitness = _fitness(j, load, budget, state["slope"], cfg.search_penalty)
+            result, fitness = scored(candidates, anchor, cfg.copies_per_candidate, _seed(cfg.seed, 1, generation))
             strategy.tell(candidates, fitness)
+            anchor = (float(result.log_delta[0]), candidates[0])  # row 0 is the distribution's mean
             state["generations"].append({
-                "candidates": candidates.tolist(), "fitness": fitness.tolist(), "mean_cost": float(j[0]),
-                "mean_cost_stderr": float(stderr[0]), "mean_load": float(load[0]),
-                "sigma": float(strategy.es.sigma), "wall_s": time.perf_counter() - tick})
+                "candidates": candidates.tolist(), "fitness": fitness.tolist(), "log_delta": result.log_delta.tolist(),
+                "mean_cost": float(result.cost[0]), "mean_cost_stderr": float(result.stderr[0]),
+                "mean_load": float(result.load[0]), "sigma": float(strategy.es.sigma),
+                "wall_s": time.perf_counter() - tick})
             state["num_timesteps"] += agent_steps
             state["wall_s"] += time.perf_counter() - tick
             cli.write_json(state_path, state)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix_str(f"mean J {j[0]:.4f} at load {load[0]:.3f}")
+                bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
@@ -310,24 +488,35 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
                 "generations": len(state["generations"]), "checkpoint": str(state_path)}
 
-    # ---- 4. the search's mean against its start (tuned ET-CS), on 8× the copies with common random numbers: a
-    # search whose noise led it astray keeps ET-CS, so it never ends worse than its start at the budget
-    finalists = np.stack([np.asarray(strategy.es.mean, dtype=np.float64), np.asarray(state["start"])])
-    j, load, stderr = population_scores(system, finalists, backoff, copies=8 * cfg.copies_per_candidate,
-                                        warmup_steps=cfg.search_warmup_steps, measure_steps=measure,
-                                        seed=_seed(cfg.seed, 4))
-    fitness = _fitness(j, load, budget, state["slope"], cfg.search_penalty)
-    chosen = int(np.argmin(fitness))
-    finals = [{"which": which, "cost": float(j[k]), "stderr": float(stderr[k]), "load": float(load[k]),
-               "fitness": float(fitness[k])} for k, which in enumerate(("search mean", "tuned ET-CS"))]
-    print(f"final check: search mean {fitness[0]:.4f}, tuned ET-CS {fitness[1]:.4f} (J moved to the budget): "
-          f"keeping {finals[chosen]['which']}", file=sys.stderr)
+    # ---- 4. the final check: the search's mean and its start (flat: ET-CS), both calibrated, at every backoff
+    # window of the references (ET_CS_WINDOWS_TAU; the start's window was picked by a noisier selection), on 8× the
+    # copies with the same seed, so every number is paired with every other copy by copy. The best flat rule is
+    # tuned ET-CS; the best mean replaces it only where lower by FINAL_CHECK_Z standard errors of the paired
+    # difference, so a search that noise led astray ends at tuned ET-CS, not above it
+    finalists = np.stack([np.asarray(strategy.es.mean, dtype=np.float64), shape_start])
+    windows = sorted({max(0, round(w * system.tau / system.dt)) * system.dt for w in ET_CS_WINDOWS_TAU} | {backoff})
+    checks = [(window, *scored(finalists, anchor, 8 * cfg.copies_per_candidate, _seed(cfg.seed, 4), window))
+              for window in windows]
+    best = [min(range(len(checks)), key=lambda i: checks[i][2][row]) for row in (0, 1)]  # per finalist
+    paired = Scores(*(np.stack([getattr(checks[best[row]][1], field)[row] for row in (0, 1)])
+                      for field in Scores._fields))
+    paired_fitness = np.array([checks[best[row]][2][row] for row in (0, 1)])
+    chosen, difference_stderr = keep_search_mean(paired, paired_fitness, state["slope"], budget)
+    backoff = checks[best[chosen]][0]
+    finals = [{"which": which, "backoff": window, "cost": float(result.cost[k]), "stderr": float(result.stderr[k]),
+               "load": float(result.load[k]), "log_delta": float(result.log_delta[k]), "fitness": float(fitness[k])}
+              for window, result, fitness in checks for k, which in enumerate(("search mean", "flat (ET-CS)"))]
+    print(f"final check: search mean {paired_fitness[0]:.4f} (window {checks[best[0]][0]:g}), tuned ET-CS "
+          f"{paired_fitness[1]:.4f} (window {checks[best[1]][0]:g}) (J moved to the budget; paired difference "
+          f"{paired_fitness[0] - paired_fitness[1]:+.4f} ± {difference_stderr:.4f}): keeping "
+          f"{('search mean', 'tuned ET-CS')[chosen]}", file=sys.stderr)
+    chosen_vector = np.concatenate([[paired.log_delta[chosen]], finalists[chosen]])
 
     # ---- 5. calibrate it to the budget: final/trigger.json
-    vector, decision = calibrate_rule(system, finalists[chosen], backoff, budget,
+    vector, decision = calibrate_rule(system, chosen_vector, backoff, budget, knots_tau=knots,
                                       seed=cfg.seed, n_copies=cfg.eval_copies,
                                       max_steps=min(cfg.eval_max_steps, 20_000))
-    rule = ShapedThreshold.from_vector(vector, backoff)
+    rule = ShapedThreshold.from_vector(vector, backoff, knots)
     final = run_dir / "final"
     final.mkdir(exist_ok=True)
     cli.write_json(final / RULE_FILE, rule.to_json())
@@ -345,6 +534,8 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         "reference": state["reference"],
         "price_slope": state["slope"],
         "final_check": finals,
+        "final_check_difference_stderr": difference_stderr,
+        "backoff": backoff,
         "decision": decision,
         "interrupted": False,
     }

@@ -134,14 +134,19 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     :return: the run folder
     :raises SweepInterrupted: if the run was stopped by SIGINT/SIGTERM
     """
+    from training.search import RULE_FILE, search_checkpoint
+
     run_dir = sweep_dir / run_name(value, swept)
-    finished = (run_dir / "final" / "model.zip").exists() and (run_dir / "summary.json").exists()
-    if finished:
-        done = cli.read_json(run_dir / "summary.json", keys=("num_timesteps",))["num_timesteps"]
-        if done >= base.total_timesteps:
+    run_cfg = swept_config(base, value, swept)
+    search = run_cfg.method == "search"
+    trained = run_dir / "final" / (RULE_FILE if search else "model.zip")
+    if trained.exists() and (run_dir / "summary.json").exists():
+        # a finished run is kept if it has its budget: generations for the search, agent-steps for PPO
+        key, budget = ("generations", run_cfg.generations) if search else ("num_timesteps", run_cfg.total_timesteps)
+        if cli.read_json(run_dir / "summary.json", keys=(key,))[key] >= budget:
             return run_dir
-    resume = latest_checkpoint(run_dir) is not None
-    cfg = dataclasses.replace(swept_config(base, value, swept), output_dir=str(run_dir), resume=resume,
+    resume = (search_checkpoint(run_dir) if search else latest_checkpoint(run_dir)) is not None
+    cfg = dataclasses.replace(run_cfg, output_dir=str(run_dir), resume=resume,
                               overwrite=base.overwrite and not resume, eval_after=False)
     summary = train(cfg)
     if summary["exit_status"]:

@@ -42,10 +42,27 @@ from cnet_env.policies.rules import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 
-__all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold"]
+__all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold", "knots_for_budget"]
 
 #: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter.
 DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
+
+
+
+def knots_for_budget(target_load: float | None) -> tuple[float, ...]:
+    """The knots of a rule searched at load budget ``target_load``: :data:`DEFAULT_KNOTS_TAU`, and at low budgets,
+    where the mean gap between starts τ/L passes 5τ, two more at 1.5 and 2.5 mean gaps (those beyond 6.25τ), so
+    that the shape still bends where most gaps end.
+
+    :param target_load: the budget L in (0, 1]; None: the default knots
+    """
+    if target_load is None:
+        return DEFAULT_KNOTS_TAU
+    if not 0.0 < target_load <= 1.0:
+        raise ValueError(f"target_load must lie in (0, 1], got {target_load!r}")
+    extra = tuple(round(m / target_load, 6) for m in (1.5, 2.5) if m / target_load > 1.25 * DEFAULT_KNOTS_TAU[-1])
+    return DEFAULT_KNOTS_TAU + extra
+
 
 # As in cnet_env.policies: a bridge with (Δ−|a|)(Δ−|b|) >= 18·h leaves (−Δ, Δ) with probability <= 5e-16
 _BRIDGE_NEGLIGIBLE = 18.0
@@ -139,6 +156,19 @@ class ShapedThreshold(EventTriggeredCarrierSense):
             raise ValueError("the parameters (log_delta, log_factors, lost_log_factor, carry) must be finite")
         self.params = params
         self.copies_per_candidate = int(copies)
+
+    def set_log_delta(self, log_delta: np.ndarray) -> None:
+        """Set each candidate's ``log_delta`` (``(P,)``) on a reset policy, keeping its state (a calibration step).
+
+        :param log_delta: one finite value per candidate
+        """
+        log_delta = np.asarray(log_delta, dtype=np.float64)
+        if log_delta.shape != (self.params.shape[0],) or not np.all(np.isfinite(log_delta)):
+            raise ValueError(f"log_delta must hold {self.params.shape[0]} finite values, got shape {log_delta.shape}")
+        self.params = self.params.copy()
+        self.params[:, 0] = log_delta
+        if self.config is not None:
+            self._base = np.repeat(log_delta, self.n_copies // log_delta.size)[:, None]
 
     def vector(self) -> np.ndarray:
         """The first candidate's parameters ``[log_delta, *log_factors, lost_log_factor, carry]``."""
