@@ -106,6 +106,8 @@ def test_search_needs_a_load_budget():
     assert TrainConfig.from_flat(n_agents=2).method == "ppo"
     with pytest.raises(ValueError, match="population"):
         TrainConfig.from_flat(n_agents=2, target_load=0.5, population=1)
+    with pytest.raises(ValueError, match="search_warmup_steps"):
+        TrainConfig.from_flat(n_agents=2, target_load=0.5, search_warmup_steps=9)  # no room for the calibration
     with pytest.raises(ValueError, match="search_shards"):
         TrainConfig.from_flat(n_agents=2, target_load=0.5, population=4, search_shards=5)
     with pytest.raises(ValueError, match="search_backend"):

@@ -167,6 +167,8 @@ def test_the_warm_up_calibrates_every_candidate_to_the_target_load():
                                target_load=0.3)
     assert np.all(np.abs(scores.load - 0.3) < 0.03), scores.load
     assert np.ptp(scores.log_delta) < 0.1  # the same rule shape lands at about the same threshold
+    with pytest.raises(ValueError, match="warmup_steps must be >= calibration_rounds"):
+        population_scores(config, params, 0.05, copies=4, warmup_steps=9, measure_steps=10, seed=4, target_load=0.3)
     with pytest.raises(ValueError, match="log_delta must hold 2 finite"):
         ShapedThreshold.population(params[:2], 4, 0.0).set_log_delta(np.zeros(3))
 

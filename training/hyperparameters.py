@@ -9,7 +9,10 @@ from dataclasses import dataclass
 
 from cnet_env.sim.validation import check_integer, check_real
 
-__all__ = ["MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer", "check_real"]
+__all__ = ["CALIBRATION_ROUNDS", "MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer", "check_real"]
+
+#: Newton steps of the search's calibration of each candidate to the budget in its warm-up.
+CALIBRATION_ROUNDS = 8
 
 #: Largest seed both trainers accept: SB3 and RLlib seed numpy's legacy ``RandomState``, which takes 32 bits.
 MAX_SEED = 2**32 - 1
@@ -150,7 +153,8 @@ class SearchSettings:
         check_integer("generations", self.generations, low=1)
         check_integer("population", self.population, low=2)
         check_integer("copies_per_candidate", self.copies_per_candidate, low=2)
-        check_integer("search_warmup_steps", self.search_warmup_steps, low=0)
+        # the warm-up calibrates every candidate in 8 rounds of at least one step (training.search.population_scores)
+        check_integer("search_warmup_steps", self.search_warmup_steps, low=CALIBRATION_ROUNDS + 2)
         if self.search_measure_steps is not None:
             check_integer("search_measure_steps", self.search_measure_steps, low=1)
         check_real("search_sigma", self.search_sigma, low=0.0, low_open=True)

@@ -58,6 +58,7 @@ from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_f
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
+from training.hyperparameters import CALIBRATION_ROUNDS
 
 if TYPE_CHECKING:
     from training.train_config import TrainConfig
@@ -102,7 +103,7 @@ class Scores(NamedTuple):
 def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: float | None, *, copies: int,
                       warmup_steps: int, measure_steps: int, seed: SeedLike,
                       knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU, target_load: float | None = None,
-                      calibration_rounds: int = 8) -> Scores:
+                      calibration_rounds: int = CALIBRATION_ROUNDS) -> Scores:
     """Score every candidate of ``params`` on one core: per-candidate mean J, load and J's standard error.
 
     Common random numbers: copy ``c`` of every candidate sees the same noise and channel streams (those of copy
@@ -129,7 +130,12 @@ def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: floa
     :param target_load: calibrate every candidate to this load in the warm-up (None: no calibration)
     :param calibration_rounds: Newton steps of that calibration
     :return: the :class:`Scores`
+    :raises ValueError: a ``target_load`` with fewer than ``calibration_rounds + 2`` warm-up steps (no room to
+        calibrate)
     """
+    if target_load is not None and warmup_steps < calibration_rounds + 2:
+        raise ValueError(f"warmup_steps must be >= calibration_rounds + 2 = {calibration_rounds + 2} to calibrate to "
+                         f"target_load, got {warmup_steps}")
     n_candidates = params.shape[0]
     policy = ShapedThreshold.population(params, copies, backoff, knots_tau)
     core = ConsensusCore(config, n_candidates * copies)
