@@ -508,7 +508,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
                       for field in Scores._fields))
     paired_fitness = np.array([checks[best[row]][2][row] for row in (0, 1)])
     chosen, difference_stderr = keep_search_mean(paired, paired_fitness, state["slope"], budget)
-    backoff = checks[best[chosen]][0]
+    chosen_backoff = checks[best[chosen]][0]
     finals = [{"which": which, "backoff": window, "cost": float(result.cost[k]), "stderr": float(result.stderr[k]),
                "load": float(result.load[k]), "log_delta": float(result.log_delta[k]), "fitness": float(fitness[k])}
               for window, result, fitness in checks for k, which in enumerate(("search mean", "flat (ET-CS)"))]
@@ -519,10 +519,10 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     chosen_vector = np.concatenate([[paired.log_delta[chosen]], finalists[chosen]])
 
     # ---- 5. calibrate it to the budget: final/trigger.json
-    vector, decision = calibrate_rule(system, chosen_vector, backoff, budget, knots_tau=knots,
+    vector, decision = calibrate_rule(system, chosen_vector, chosen_backoff, budget, knots_tau=knots,
                                       seed=cfg.seed, n_copies=cfg.eval_copies,
                                       max_steps=min(cfg.eval_max_steps, 20_000))
-    rule = ShapedThreshold.from_vector(vector, backoff, knots)
+    rule = ShapedThreshold.from_vector(vector, chosen_backoff, knots)
     final = run_dir / "final"
     final.mkdir(exist_ok=True)
     cli.write_json(final / RULE_FILE, rule.to_json())
@@ -541,7 +541,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         "price_slope": state["slope"],
         "final_check": finals,
         "final_check_difference_stderr": difference_stderr,
-        "backoff": backoff,
+        "backoff": chosen_backoff,
         "decision": decision,
         "interrupted": False,
     }
