@@ -108,6 +108,17 @@ class Options:
     graph the run was trained on; needs the train extra); the baselines are not run then."""
     stochastic: bool = False
     """With ``learned``: sample the actions from the policy (as in training) instead of taking the argmax."""
+    generalist: Path | None = None
+    """A conditioned trigger (``python -m training.generalist``, e.g. ``models/generalist_aloha``) to place on
+    each graph of ``--generalist-graphs`` at each load of ``--generalist-loads`` (calibrated there), scored with
+    the study's protocol beside TT/TDMA (round robin and spatial reuse), ET/ALOHA, ET-CS and ET/CSMA at its
+    load; rows go to ``--generalist-out``. The other points are not run then."""
+    generalist_graphs: tuple[str, ...] = ("ring", "grid")
+    """Graphs of the generalist's comparison."""
+    generalist_loads: tuple[float, ...] = (0.5, 0.8)
+    """Loads of the generalist's comparison (in (0, 1]; it was searched on budgets up to 0.9)."""
+    generalist_out: Path = ROOT / "docs" / "data" / "topologies_generalist.csv"
+    """CSV of the generalist's comparison (rewritten)."""
 
 
 def config_for(graph: str, scheme: str, parameter: float) -> ConsensusConfig:
@@ -302,6 +313,86 @@ def run_learned(options: Options) -> None:
                   f"{result['reception_loss']:.3f}", flush=True)
 
 
+def _matched_delta(graph: str, scheme: str, load: float, seed: np.random.SeedSequence, quick: bool) -> float:
+    """Δ of an ET scheme at ``load`` on ``graph``: secant steps in log Δ (load ∝ Δ^-2 to start) on short runs."""
+    steps = 300 if quick else 4000
+    history: list[tuple[float, float]] = []
+    delta = PILOT_DELTA
+    for _ in range(2 if quick else 5):
+        pilot = measure(policy_for(scheme, delta), config_for(graph, scheme, 0.0), 16, steps // 3, steps, seed)
+        history.append((math.log(delta), math.log(max(pilot["load"], 1e-6))))
+        if abs(pilot["load"] / load - 1.0) < 0.01:
+            break
+        if len(history) == 1:
+            slope = -2.0
+        else:
+            (x0, y0), (x1, y1) = history[-2], history[-1]
+            slope = (y1 - y0) / (x1 - x0) if x1 != x0 and y1 != y0 else -2.0
+            slope = min(slope, -0.2)  # the load falls as Δ grows
+        delta = math.exp(history[-1][0] + (math.log(load) - history[-1][1]) / slope)
+    best = min(history, key=lambda h: abs(h[1] - math.log(load)))
+    return round(math.exp(best[0]), 4)
+
+
+def _reuse_colours(graph: str) -> int:
+    return max(config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_colors) + 1
+
+
+def run_generalist(options: Options) -> list[dict[str, Any]]:
+    """Place a conditioned trigger on the graphs at the loads asked, score it and the baselines at its load with
+    the study's protocol, write ``--generalist-out``, and print the margins z = (baseline − generalist)/SE."""
+    from training.generalist import load_generalist_run
+    from training.models import model_path
+
+    assert options.generalist is not None
+    family = load_generalist_run(model_path(options.generalist))
+    n_copies = 4 if options.quick else options.n_copies
+    warmup = 50 if options.quick else options.warmup_steps
+    steps = 200 if options.quick else options.steps
+    root = seed_sequence(options.seed)
+    rows: list[dict[str, Any]] = []
+    for g_index, graph in enumerate(options.generalist_graphs):
+        for l_index, target in enumerate(options.generalist_loads):
+            seed = np.random.SeedSequence(root.entropy, spawn_key=(77, g_index, l_index))
+            calibration_seed, measure_seed, *match_seeds = seed.spawn(2 + 3)
+            system = config_for(graph, "et_aloha", 0.0)
+            placed = family.at(N_AGENTS, target, system=system, seed=int(calibration_seed.generate_state(1)[0]),
+                               n_copies=8 if options.quick else 32, max_steps=300 if options.quick else 10_000)
+            policy = placed.policy(system, True)
+            learned = measure(policy, system, n_copies, warmup, steps, measure_seed)
+            load = learned["load"]
+            point = [("generalist", float(target), policy, system, learned)]
+            colours = _reuse_colours(graph)
+            for scheme, per_slot in (("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / colours)):
+                slot = max(5, round(per_slot * TAU / (max(load, 1e-6) * DT)))  # a slot is at least τ = 5 steps
+                point.append((scheme, float(slot), TimeTriggered(), config_for(graph, scheme, slot), None))
+            for k, scheme in enumerate(("et_aloha", "et_cs_aloha", "et_csma")):
+                delta = _matched_delta(graph, scheme, load, match_seeds[k], options.quick)
+                point.append((scheme, delta, policy_for(scheme, delta), config_for(graph, scheme, 0.0), None))
+            for scheme, parameter, rule, config, result in point:
+                result = result or measure(rule, config, n_copies, warmup, steps, measure_seed)
+                row = {"graph": graph, "target_load": target, "scheme": scheme, "parameter": parameter, **result}
+                if scheme == "generalist":
+                    row["calibrated_log_delta"] = (placed.calibration or {}).get("log_delta")
+                else:
+                    row["z"] = (result["normalized_cost"] - learned["normalized_cost"]) / math.hypot(
+                        result["stderr"], learned["stderr"])
+                rows.append(row)
+                print(f"{graph:>5} L={target:g} {scheme:>13} {parameter:8.4g}: load {result['load']:.3f}  cost "
+                      f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}"
+                      + (f"  z {row['z']:+.1f}" if "z" in row else ""), flush=True)
+    options.generalist_out.parent.mkdir(parents=True, exist_ok=True)
+    with options.generalist_out.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+        writer.writeheader()
+        writer.writerows(rows)
+    wins = sum(all(r["z"] >= 3 for r in rows if r["graph"] == g and r["target_load"] == t and "z" in r)
+               for g in options.generalist_graphs for t in options.generalist_loads)
+    print(f"generalist >= 3 combined standard errors below every decentralised baseline at {wins}/"
+          f"{len(options.generalist_graphs) * len(options.generalist_loads)} graph points", flush=True)
+    return rows
+
+
 def run(options: Options) -> None:
     """Measure every missing point and append it to the CSV."""
     if options.fresh and options.out.exists():
@@ -467,6 +558,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         cli.error(PROG, f"unknown graph(s)/scheme(s) {unknown}; graphs are {list(GRAPHS)}, schemes {list(SCHEMES)}")
     print_lineages()
+    if options.generalist is not None:
+        unknown = [g for g in options.generalist_graphs if g not in GRAPHS]
+        bad = [t for t in options.generalist_loads if not 0.0 < t <= 1.0]
+        if unknown or bad:
+            cli.error(PROG, f"--generalist-graphs must be of {list(GRAPHS)} and --generalist-loads in (0, 1]; got "
+                            f"{unknown or ''} {bad or ''}")
+        run_generalist(options)
+        return 0
     if options.learned:
         run_learned(options)
     elif not options.plot_only:

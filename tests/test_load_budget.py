@@ -190,8 +190,11 @@ def test_shipped_triggers_rescore_to_their_stored_evaluation():
     assert again["normalized_cost"] == pytest.approx(stored["normalized_cost"], rel=1e-9)
     assert again["load"] == pytest.approx(stored["load"], rel=1e-9)
     for name in SHIPPED:  # every shipped trigger loads as a policy that acts on its system
-        policy, config = models.load_trigger(name)
-        assert config.n_agents >= 2 and isinstance(policy, BatchedPolicy)
+        conditioned = (models.model_path(name) / "final" / "generalist.json").is_file()
+        # a conditioned trigger is placed at a team size and budget (its guess of Δ: no calibration runs here)
+        place = {"n_agents": 24, "target_load": 0.35, "calibrate": False} if conditioned else {}
+        policy, config = models.load_trigger(name, **place)
+        assert config.n_agents == (24 if conditioned else config.n_agents) >= 2 and isinstance(policy, BatchedPolicy)
         assert (policy.model is not None) if name.startswith("ppo_") else isinstance(policy, ShapedThreshold)
 
 

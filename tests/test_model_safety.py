@@ -262,10 +262,14 @@ def test_manifest_lists_every_shipped_file_with_its_sum():
     assert sorted(sums) == files
     assert {relative.split("/")[0] for relative in sums} == set(names)
     for name in names:
-        kind = "rule" if (models.MODELS_DIR / name / "final" / "trigger.json").is_file() else "network"
-        other = models.KIND_FILES["network" if kind == "rule" else "rule"]
+        kinds = [k for k, files in models.KIND_FILES.items() if (models.MODELS_DIR / name / files[0]).is_file()]
+        assert len(kinds) == 1, (name, kinds)  # a network, a searched rule or a conditioned family: one of them
+        others = {f for k, files in models.KIND_FILES.items() if k != kinds[0] for f in files}
         for relative in models.SHIPPED_FILES:
-            if relative not in other:  # a network has no rule file, a searched rule no network
+            # a network has no rule file, a searched rule no network; only searched rules and networks are
+            # evaluated at their one system (a conditioned family runs at any N and L: no evaluation.json)
+            if relative not in others and not (kinds[0] == "conditioned" and relative in (
+                    "final/evaluation.json", "final/decision.json")):
                 assert f"{name}/{relative}" in sums, (name, relative)
     assert not [f for f in files if f.endswith(".pkl")]
     assert models.check_manifest() == []

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -526,8 +527,11 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
         from training.rllib_scorer import load_rllib_run
 
         return load_rllib_run(run_dir, which)
+    from training.generalist import is_generalist_run, load_generalist_run
     from training.search import is_search_run, load_search_run
 
+    if is_generalist_run(run_dir):
+        return load_generalist_run(run_dir, which)
     if is_search_run(run_dir):
         return load_search_run(run_dir, which)
     return load_run(run_dir, which)
@@ -574,6 +578,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], which: str = "final", *, n_cop
         "target_rel_stderr": rel_stderr,
         "max_steps": max_steps,
         "seed": int(seed) if isinstance(seed, (int, np.integer)) else None,
+        "calibration": getattr(run, "calibration", None),  # a conditioned trigger's placement at (N, L)
         **result.as_dict(),
     })
 
@@ -650,6 +655,12 @@ class EvaluateArgs:
     n_agents: int | None = None
     """Evaluate with another number of agents than the training one (the policy acts on an agent's own
     observation, which does not depend on N)."""
+    target_load: float | None = None
+    """The load budget L at which to place a conditioned trigger (a run of training.generalist, with --n-agents):
+    its shape is conditioned on (N, L) and its threshold calibrated to L before the evaluation (a few short
+    evaluations, reported in the record's "calibration"). Only for such a run."""
+    no_calibrate: bool = False
+    """With --target-load: keep the conditioning's own guess of the threshold (no calibration)."""
     json: str | None = None
     """Write the record to this file as JSON ('-': print it on stdout instead of the text summary)."""
     progress: bool = True
@@ -705,10 +716,12 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     if args.n_agents is not None and args.n_agents < 2:
         cli.error(prog, f"--n-agents must be an integer >= 2, got {args.n_agents}")
     try:
+        run = load_trained(args.run_dir, args.which)
+        run = _place(run, args, prog)
         with cli.EvaluationProgress(args.max_steps, "evaluate", disable=not args.progress) as bar:
             record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
                             seed=args.seed, deterministic=not args.stochastic, overrides=overrides or None,
-                            max_steps=args.max_steps, progress=bar)
+                            max_steps=args.max_steps, progress=bar, run=run)
     except (FileNotFoundError, DamagedFileError) as exc:  # UntrustedModelError is one
         cli.error(prog, str(exc), usage=False)
     except ValueError as exc:  # e.g. --mac not a channel
@@ -730,6 +743,30 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         if args.json:
             cli.write_json(args.json, output)
     return output
+
+
+def _place(run: TrainedRun, args: EvaluateArgs, prog: str) -> TrainedRun:
+    """A conditioned trigger placed (and calibrated) at --n-agents and --target-load; any other run as it is."""
+    from training.generalist import LoadedGeneralistRun
+
+    if not isinstance(run, LoadedGeneralistRun):
+        if args.target_load is not None or args.no_calibrate:
+            cli.error(prog, "--target-load and --no-calibrate apply to a conditioned trigger (a run of "
+                            f"training.generalist) only; {args.run_dir} is a run of {run.trainer}")
+        return run
+    if args.n_agents is None or args.target_load is None:
+        cli.error(prog, f"{args.run_dir} is a conditioned trigger: give the team size and the budget it runs at, "
+                        "--n-agents N --target-load L")
+    if not 0.0 < args.target_load <= 1.0:
+        cli.error(prog, f"--target-load must lie in (0, 1], got {args.target_load}")
+    placed = run.at(args.n_agents, args.target_load, calibrate=not args.no_calibrate, seed=args.seed)
+    calibration = placed.calibration or {}
+    if calibration.get("calibrated"):
+        print(f"{prog}: calibrated log Δ {calibration['guess_log_delta']:.4f} -> {calibration['log_delta']:.4f} "
+              f"for load {args.target_load:g} at N = {args.n_agents} (load {calibration['load']:.4f}, "
+              f"{len(calibration['evaluations'])} evaluations of {calibration['n_copies']} copies, "
+              f"{calibration['wall_s']:.1f} s)", file=sys.stderr)
+    return placed
 
 
 def compare_at_load(record: dict[str, Any], **run: Any) -> dict[str, dict[str, Any] | None]:

@@ -56,16 +56,20 @@ SHIPPED_FILES: tuple[str, ...] = (
     "final/model.zip",
     "final/vecnormalize.json",
     "final/trigger.json",
+    "final/generalist.json",
     "final/progress.json",
     "final/decision.json",
     "final/evaluation.json",
 )
 #: The files only one kind of trigger has: a network (SB3's model and its statistics) or a searched rule.
 KIND_FILES: dict[str, tuple[str, ...]] = {"network": ("final/model.zip", "final/vecnormalize.json"),
-                                          "rule": ("final/trigger.json",)}
+                                          "rule": ("final/trigger.json",),
+                                          "conditioned": ("final/generalist.json",)}
 _REQUIRED = ("config.json", "final/model.zip", "final/progress.json")
 #: What a finished search (``training.train --algo search``) must have: its rule instead of a network.
 _REQUIRED_SEARCH = ("config.json", "final/trigger.json", "final/progress.json")
+#: What a finished generalist (``training.generalist``) must have: its conditioned family.
+_REQUIRED_GENERALIST = ("config.json", "final/generalist.json", "final/progress.json")
 #: The statistics file of runs of earlier versions (a pickle): export converts it to ``final/vecnormalize.json``,
 #: and an ``--overwrite`` may delete it from a trigger folder exported by an earlier version.
 _LEGACY_SHIPPED = ("final/vecnormalize.pkl",)
@@ -197,17 +201,37 @@ def list_models() -> list[str]:
     return sorted(p.name for p in MODELS_DIR.iterdir() if (p / "config.json").is_file() and _NAME.fullmatch(p.name))
 
 
-def load_trigger(name: str | Path, deterministic: bool = True):  # -> tuple[SB3BatchedPolicy, ConsensusConfig]
+def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int | None = None,
+                 target_load: float | None = None, calibrate: bool = True, seed: int = 0):
+    # -> tuple[BatchedPolicy, ConsensusConfig]
     """A shipped (or any) trained trigger as a :class:`~cnet_env.evaluation.BatchedPolicy`, with its system.
+
+    A conditioned trigger (``generalist_aloha``, :mod:`training.generalist`) is one rule for any team size and
+    load budget: give ``n_agents`` and ``target_load``, and its threshold is calibrated to that load at that N
+    (a few short evaluations; ``calibrate=False`` keeps the conditioning's guess).
 
     :param name: a name of :func:`list_models` or a run folder
     :param deterministic: deterministic actions (the calibrated decision) or sampled ones
+    :param n_agents: the team size (a conditioned trigger only, and required for one)
+    :param target_load: the load budget in (0, 1] (a conditioned trigger only, and required for one)
+    :param calibrate: calibrate a conditioned trigger's threshold to ``target_load``
+    :param seed: seed of that calibration
     :return: ``(policy, config)``: the policy for :func:`cnet_env.evaluation.evaluate` and the system it was
-        trained on
+        trained on (a conditioned trigger: that system at ``n_agents``)
+    :raises ValueError: ``n_agents``/``target_load`` missing for a conditioned trigger, or given for another
     """
     from training.evaluate import load_trained
+    from training.generalist import LoadedGeneralistRun
 
     run = load_trained(model_path(name), "final")
+    if isinstance(run, LoadedGeneralistRun):
+        if n_agents is None or target_load is None:
+            raise ValueError(f"{name} is a conditioned trigger: pass n_agents and target_load (the team size and the "
+                             "load budget it is to run at)")
+        run = run.at(n_agents, target_load, calibrate=calibrate, seed=seed)
+    elif n_agents is not None or target_load is not None:
+        raise ValueError(f"n_agents and target_load place a conditioned trigger; {name} is a {run.trainer} trigger "
+                         "trained for one system (evaluate it at another N with a changed config instead)")
     return run.policy(run.env_config, deterministic), run.env_config
 
 
@@ -236,8 +260,10 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ValueError(f"name must be a plain folder name inside {models_dir} (letters, digits and ._+-, not "
                          f"starting with a dot), got {name!r}")
-    search = (source / "final" / "trigger.json").is_file()
-    missing = [f for f in (_REQUIRED_SEARCH if search else _REQUIRED) if not (source / f).is_file()]
+    conditioned = (source / "final" / "generalist.json").is_file()
+    search = conditioned or (source / "final" / "trigger.json").is_file()  # plain JSON either way: no statistics
+    required = _REQUIRED_GENERALIST if conditioned else _REQUIRED_SEARCH if search else _REQUIRED
+    missing = [f for f in required if not (source / f).is_file()]
     stats = source / "final" / VEC_NORMALIZE_FILE
     legacy = source / _LEGACY_SHIPPED[0]
     if not search and not (stats.is_file() or legacy.is_file()):
@@ -288,7 +314,7 @@ def _exported_files(target: Path, overwrite: bool) -> list[Path]:
     files = [p for p in entries if p in ours and p.is_file() and not p.is_symlink()]
     final = target / "final"
     foreign = [p for p in entries if p not in files and not (p == final and p.is_dir() and not p.is_symlink())]
-    trained = (target / "final" / "model.zip").is_file() or (target / "final" / "trigger.json").is_file()
+    trained = any((target / "final" / f).is_file() for f in ("model.zip", "trigger.json", "generalist.json"))
     if foreign or not (target / "config.json").is_file() or not trained:
         what = (f"also holds {', '.join(str(p.relative_to(target)) for p in foreign[:5])}"
                 + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "") if foreign
@@ -356,7 +382,13 @@ def rescore(name: str, seed: int) -> dict[str, Any]:
 
 def _describe(name: str) -> str:
     folder = MODELS_DIR / name
-    data = cli.read_json(folder / "config.json", keys=("train",))["train"]
+    config = cli.read_json(folder / "config.json", keys=("train",))
+    data = config["train"]
+    if config.get("method") == "generalist":
+        low, high = data["n_agents_range"]
+        return (f"{name:<24} conditioned on N and L (searched on N in [{low}, {high}], L in "
+                f"[{data['load_range'][0]:g}, {data['load_range'][1]:g}]) {data['env']['mac']} τ={data['env']['tau']:g} "
+                f"dt={data['env']['dt']:g}")
     env = ConsensusConfig.from_kwargs(**data["env"])
     line = f"{name:<24} N={env.n_agents} {env.mac} τ={env.tau:g} dt={env.dt:g}"
     if data.get("target_load") is not None:

@@ -65,7 +65,7 @@ if TYPE_CHECKING:
 
 __all__ = ["STATE_FILE", "RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard",
            "sharded_scores", "keep_search_mean", "calibrate_rule", "train_search",
-           "search_checkpoint", "is_search_run", "LoadedSearchRun", "load_search_run"]
+           "search_checkpoint", "is_search_run", "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The search's checkpoint, under ``checkpoints/``.
 STATE_FILE = "search.json"
@@ -253,7 +253,8 @@ def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float |
 
 def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float | None, target_load: float, *,
                    seed: int, tolerance: float = 0.005, n_copies: int = 64, max_steps: int = 20_000,
-                   knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU) -> tuple[np.ndarray, dict[str, Any]]:
+                   knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU, rel_stderr: float = 0.01
+                   ) -> tuple[np.ndarray, dict[str, Any]]:
     """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target.
 
     :param config: the system
@@ -265,6 +266,8 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     :param n_copies: copies per evaluation
     :param max_steps: cap per evaluation (the load is what is needed, not the cost)
     :param knots_tau: the rule's knots
+    :param rel_stderr: each evaluation stops at this relative error of its cost (or at ``max_steps``); its load
+        is then known to about as well
     :return: ``(calibrated vector, record)`` with the evaluations tried
     """
     history: list[dict[str, float]] = []
@@ -276,7 +279,7 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
         with warnings.catch_warnings():  # the load is what is needed: a cost short of its error target is fine
             warnings.filterwarnings("ignore", message="evaluate: the target relative standard error")
             result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
-                              target_rel_stderr=0.01, max_steps=max_steps)
+                              target_rel_stderr=rel_stderr, max_steps=max_steps)
         history.append({"log_delta_shift": shift, "load": result.load})
         return result.load
 
@@ -315,6 +318,18 @@ class _Strategy:
 
     def tell(self, candidates: np.ndarray, fitness: np.ndarray) -> None:
         self.es.tell(list(candidates), [float(f) for f in fitness])
+
+    def replay(self, generations: list[dict[str, Any]], path: Path) -> None:
+        """Ask and tell the recorded generations again (no simulation), checking the candidates against the record.
+
+        :raises DamagedFileError: naming ``path``, where a replayed generation's candidates differ from its record
+        """
+        for generation, record in enumerate(generations):
+            candidates = self.ask(generation)
+            if not np.allclose(candidates, np.asarray(record["candidates"]), rtol=0, atol=1e-12):
+                raise DamagedFileError(path, f"generation {generation}'s candidates differ from the replayed search "
+                                       "(another version of cma or of this trainer); start a new run")
+            self.tell(candidates, np.asarray(record["fitness"]))
 
 
 def _read_state(path: Path) -> dict[str, Any]:
@@ -410,12 +425,7 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     knots = tuple(state["knots_tau"])
     shape_start = np.zeros(ShapedThreshold(0.0, knots_tau=knots).n_params - 1)  # flat: tuned ET-CS itself
     strategy = _Strategy(shape_start, cfg.search_sigma, cfg.population, cfg.seed)
-    for generation, record in enumerate(state["generations"]):
-        candidates = strategy.ask(generation)
-        if not np.allclose(candidates, np.asarray(record["candidates"]), rtol=0, atol=1e-12):
-            raise DamagedFileError(state_path, f"generation {generation}'s candidates differ from the replayed search "
-                                   "(another version of cma or of this trainer); start a new run")
-        strategy.tell(candidates, np.asarray(record["fitness"]))
+    strategy.replay(state["generations"], state_path)
     done = len(state["generations"])
     if done >= cfg.generations and (run_dir / "final" / RULE_FILE).is_file():
         print(f"nothing to train: {run_dir} has searched {done} generations, --generations is {cfg.generations}; pass "
@@ -560,8 +570,34 @@ def is_search_run(run_dir: str | Path) -> bool:
         return False
 
 
+class SearchedRuleProgress:
+    """What a searched rule's run reports besides its rule (a base of the loaded runs of :mod:`training.search` and
+    :mod:`training.generalist`): the progress of ``final/progress.json``, no decision offset, no size limit."""
+
+    progress: dict[str, Any]
+    """``final/progress.json``."""
+
+    @property
+    def decision_offset(self) -> float:
+        """0: the calibration moved the rule's own threshold (``log_delta``)."""
+        return 0.0
+
+    @property
+    def num_timesteps(self) -> int:
+        """Agent-steps the search simulated."""
+        return int(self.progress["num_timesteps"])
+
+    @property
+    def iteration(self) -> int | None:
+        """Generations searched."""
+        return int(self.progress["generations"])
+
+    def check_size(self, n_agents: int, n_copies: int) -> None:
+        """The rule keeps a few float arrays per copy × agent: nothing beyond the core's own size to check."""
+
+
 @dataclass
-class LoadedSearchRun:
+class LoadedSearchRun(SearchedRuleProgress):
     """A finished search read back from disk (a :class:`training.evaluate.TrainedRun`): the calibrated rule of
     ``final/trigger.json``. The rule is deterministic but for ET-CS's random backoff and bridge tests, so
     ``deterministic`` changes nothing."""
@@ -593,24 +629,6 @@ class LoadedSearchRun:
     def target_load(self) -> float | None:
         """The load budget searched at."""
         return self.train_config.target_load
-
-    @property
-    def decision_offset(self) -> float:
-        """0: the calibration moved the rule's own threshold (``log_delta``)."""
-        return 0.0
-
-    @property
-    def num_timesteps(self) -> int:
-        """Agent-steps the search simulated."""
-        return int(self.progress["num_timesteps"])
-
-    @property
-    def iteration(self) -> int | None:
-        """Generations searched."""
-        return int(self.progress["generations"])
-
-    def check_size(self, n_agents: int, n_copies: int) -> None:
-        """The rule keeps a few float arrays per copy × agent: nothing beyond the core's own size to check."""
 
     def policy(self, config: ConsensusConfig, deterministic: bool) -> ShapedThreshold:  # noqa: ARG002
         """The calibrated rule (for any N: it reads only the agent's own observation)."""

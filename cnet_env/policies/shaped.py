@@ -190,7 +190,7 @@ class ShapedThreshold(EventTriggeredCarrierSense):
                    data["knots_tau"])
 
     @classmethod
-    def from_vector(cls, vector: Sequence[float], backoff: float | None = None,
+    def from_vector(cls, vector: Sequence[float] | np.ndarray, backoff: float | None = None,
                     knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU) -> ShapedThreshold:
         """The rule of one parameter vector (:meth:`vector`)."""
         v = np.asarray(vector, dtype=np.float64)

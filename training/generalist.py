@@ -1,0 +1,533 @@
+"""One trigger for any team size and load budget: CMA-ES over the conditioned shape map of
+:class:`cnet_env.policies.generalist.ConditionedThreshold`, scored on (N, L) drawn afresh every generation.
+
+The learner is the search of :mod:`training.search` (it beat PPO at every point of the plane), lifted from one
+rule to a family: a candidate is a weight matrix W mapping the conditioning features φ(N, L) to the rule's
+shape. It reads top to bottom (:func:`train_generalist`):
+
+1. **Start.** W fitted (ridge regression) to the shapes of the per-point specialists in ``models/``
+   (``--warm-start models``), or W = 0, ET-CS at every point (``--warm-start flat``); the log-threshold guess w
+   fitted to the specialists' calibrated thresholds (it only starts each calibration).
+2. **A generation.** K points (N, L) are drawn from the generation's seed: N log-uniform on the integers of
+   ``--n-agents-range``, L uniform on ``--load-range``. Every point is one core of P·C copies
+   (:func:`training.search.population_scores`), cores of different N side by side (one task each, on
+   ``--workers`` processes or Ray): candidate k drives copies k·C … k·C + C − 1, every candidate is
+   calibrated to the point's L inside its warm-up and then measured at it, with common random numbers.
+3. **Fitness**: the mean over the K points of log J, moved to the budget along J ∝ 1/load (``log J + log(ℓ/L)``)
+   plus a pull towards it: relative costs, so that no point's scale dominates the others.
+4. **Final check** (:func:`final_check`): the search's mean and its start on a fixed grid of 16 points with 4×
+   the copies, paired; the start is kept only where better by :data:`training.search.FINAL_CHECK_Z` paired
+   standard errors of the mean relative cost.
+5. **Finish.** w is refitted to the calibrated log Δ of the kept map over the second half of the generations,
+   and the family is written to ``final/generalist.json`` (plain JSON, runs no code).
+
+The checkpoint ``checkpoints/generalist.json`` holds every generation's points and fitness; ``--resume`` (the
+default) replays CMA-ES on them and goes on. Use it with ``training.evaluate RUN --n-agents N --target-load L``
+(which calibrates its log Δ at that point and reports it) or ``training.models.load_trigger(name, n_agents=N,
+target_load=L)``::
+
+    python -m training.generalist --output-dir runs/generalist_aloha --workers 2
+    python -m training.evaluate runs/generalist_aloha --n-agents 24 --target-load 0.35 --compare
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import DamagedFileError, Flat
+from cnet_env.policies.generalist import (
+    CONDITIONING_FEATURES,
+    ConditionedThreshold,
+    conditioning_features,
+    log_delta_features,
+)
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from cnet_env.sim.config import ConsensusConfig
+from training.hyperparameters import MAX_SEED, check_integer, check_real
+from training.search import (
+    FINAL_CHECK_Z,
+    SIGNAL_EXIT_BASE,
+    Scores,
+    SearchedRuleProgress,
+    ShardTask,
+    _seed,
+    _Strategy,
+    calibrate_rule,
+    score_shard,
+)
+
+__all__ = ["STATE_FILE", "RULE_FILE", "GeneralistConfig", "draw_points", "warm_start", "point_fitness",
+           "final_check", "train_generalist", "is_generalist_run", "LoadedGeneralistRun", "load_generalist_run", "main"]
+
+PROG = "python -m training.generalist"
+#: The trainer's checkpoint, under ``checkpoints/``.
+STATE_FILE = "generalist.json"
+#: The finished family, under ``final/``.
+RULE_FILE = "generalist.json"
+_STATE_FORMAT = 1
+_RIDGE = 0.3
+
+
+def _default_system() -> ConsensusConfig:
+    return ConsensusConfig(n_agents=2, max_cycles=2000)  # the specialists' system (training.train's default)
+
+
+@dataclass
+class GeneralistConfig:
+    """Search one conditioned trigger over team sizes and load budgets (CMA-ES on the shape map)."""
+
+    env: Annotated[ConsensusConfig, Flat] = field(default_factory=_default_system)
+    """The system (its ``n_agents`` is replaced by every drawn N; τ, dt and the channel are kept)."""
+    output_dir: str = "runs/generalist_aloha"
+    """The run folder (config.json, checkpoints/, final/generalist.json)."""
+    n_agents_range: tuple[int, int] = (2, 16)
+    """Team sizes drawn: log-uniform on the integers of this closed range."""
+    load_range: tuple[float, float] = (0.1, 0.9)
+    """Load budgets drawn: uniform on this range (inside (0, 1))."""
+    points_per_generation: int = 6
+    """(N, L) points per generation, each one core (one task)."""
+    generations: int = 80
+    """CMA-ES generations."""
+    population: int = 16
+    """Candidates per generation."""
+    copies_per_candidate: int = 32
+    """Copies of the system per candidate at N = 8; at other N scaled by 8/N (at least 2): a small team's cost
+    varies more from copy to copy, and every point then costs about the same agent-steps."""
+    warmup_steps: int = 2000
+    """Steps before the measurement (the per-candidate calibration to L runs in them; at least 10)."""
+    measure_steps: int | None = None
+    """Measured steps per point (None: 3000·max(1, 0.5/L), as the single-point search)."""
+    sigma: float = 0.05
+    """CMA-ES's initial step size on the weights (the warm start is already close: the specialists' fit)."""
+    backoff_tau: float = 0.2
+    """Carrier-sense backoff window, in units of τ (the searched shapes vary by under 0.5 % across windows)."""
+    warm_start: str = "models"
+    """models (W fitted to the specialists in models/) or flat (W = 0: ET-CS at every point)."""
+    workers: int = 1
+    """Points scored at once (local processes, or Ray tasks in flight)."""
+    backend: str = "local"
+    """Where the points are scored: local or ray (cnet_env.experiments.backends)."""
+    ray_address: str | None = None
+    """The Ray cluster (backend ray; None: a local Ray)."""
+    seed: int = 0
+    """Seed of the draws, the cores and CMA-ES."""
+    resume: bool = True
+    """Go on from checkpoints/generalist.json where the folder has one."""
+
+    def __post_init__(self) -> None:
+        low, high = self.n_agents_range
+        check_integer("n_agents_range[0]", low, low=2)
+        check_integer("n_agents_range[1]", high, low=low)
+        lo, hi = self.load_range
+        check_real("load_range[0]", lo, low=0.0, high=1.0, low_open=True, high_open=True)
+        check_real("load_range[1]", hi, low=lo, high=1.0, high_open=True)
+        for name in ("points_per_generation", "generations", "population", "copies_per_candidate", "workers"):
+            check_integer(name, getattr(self, name), low=1)
+        check_integer("population", self.population, low=4)
+        check_integer("copies_per_candidate", self.copies_per_candidate, low=2)
+        check_integer("warmup_steps", self.warmup_steps, low=10)
+        if self.measure_steps is not None:
+            check_integer("measure_steps", self.measure_steps, low=1)
+        check_real("sigma", self.sigma, low=0.0, low_open=True)
+        check_real("backoff_tau", self.backoff_tau, low=0.0)
+        check_integer("seed", self.seed, low=0, high=MAX_SEED)
+        if self.warm_start not in ("models", "flat"):
+            raise ValueError(f"warm_start must be 'models' or 'flat', got {self.warm_start!r}")
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"backend must be 'local' or 'ray', got {self.backend!r}")
+
+    def system(self, n_agents: int) -> ConsensusConfig:
+        """The system at team size ``n_agents``."""
+        return dataclasses.replace(self.env, n_agents=n_agents)
+
+    def copies(self, n_agents: int) -> int:
+        """Copies per candidate at team size ``n_agents``."""
+        return max(2, round(self.copies_per_candidate * 8 / n_agents))
+
+    def measure(self, target_load: float) -> int:
+        """Measured steps at budget ``target_load``."""
+        return self.measure_steps if self.measure_steps is not None else round(3000 * max(1.0, 0.5 / target_load))
+
+
+def draw_points(cfg: GeneralistConfig, generation: int) -> list[tuple[int, float]]:
+    """The generation's (N, L) points, from (seed, generation) alone (so a resumed run draws the same)."""
+    rng = np.random.default_rng(_seed(cfg.seed, 5, generation))
+    low, high = cfg.n_agents_range
+    sizes = np.unique(np.round(np.exp(np.linspace(math.log(low), math.log(high), 64))).astype(int))
+    edges = np.log(np.r_[sizes - 0.5, sizes[-1] + 0.5].clip(min=low - 0.5 + 1e-9))
+    weights = np.diff(edges) / np.diff(edges).sum()  # log-uniform on the integers
+    n = rng.choice(sizes, size=cfg.points_per_generation, p=weights)
+    loads = rng.uniform(*cfg.load_range, size=cfg.points_per_generation)
+    return [(int(a), round(float(b), 4)) for a, b in zip(n, loads, strict=True)]
+
+
+def _specialists(models_dir: Path, mac: str) -> list[tuple[int, float, dict[str, Any]]]:
+    found = []
+    for folder in sorted(models_dir.glob(f"n*_{mac}_load*")):
+        path = folder / "final" / "trigger.json"
+        if not path.is_file():
+            continue
+        config = cli.read_json(folder / "config.json")
+        found.append((int(config["env"]["n_agents"]), float(config["train"]["target_load"]), cli.read_json(path)))
+    return found
+
+
+def warm_start(cfg: GeneralistConfig, models_dir: Path | None = None) -> ConditionedThreshold:
+    """The start of the search (step 1 of the module docstring).
+
+    The specialists are the searched rules ``n<N>_<mac>_load<L>`` of the system's channel. Without them a flat
+    start guesses log Δ from load ∝ Δ⁻² alone (the calibration in every warm-up corrects it).
+
+    :param cfg: the config (``warm_start``, ``backoff_tau``, the channel)
+    :param models_dir: where the specialists are (default: the shipped ``models/``)
+    :raises FileNotFoundError: ``warm_start="models"`` and fewer specialists than features
+    """
+    from training.models import MODELS_DIR
+
+    knots = DEFAULT_KNOTS_TAU
+    found = _specialists(MODELS_DIR if models_dir is None else models_dir, cfg.env.mac)
+    if len(found) < len(CONDITIONING_FEATURES):
+        if cfg.warm_start == "flat":
+            return ConditionedThreshold.flat([0.0, -0.5, 0.0, 0.0], knots, cfg.backoff_tau)
+        raise FileNotFoundError(f"{models_dir or MODELS_DIR}: {len(found)} searched specialists "
+                                f"(n*_{cfg.env.mac}_load*), at least {len(CONDITIONING_FEATURES)} needed to start the "
+                                "map from them (or pass --warm-start flat)")
+    phi, psi, shapes, levels = [], [], [], []
+    for n, load, rule in found:
+        factors = np.asarray(rule["log_factors"][:len(knots)])  # the knots the specialists share
+        phi.append(conditioning_features(n, load))
+        psi.append(log_delta_features(n, load))
+        shapes.append(np.r_[factors, rule["lost_log_factor"], rule["carry"]])
+        levels.append(rule["log_delta"] + factors.mean() - 0.5 * math.log(cfg.env.tau))
+    x, y = np.array(phi), np.array(shapes)
+    weights = np.linalg.solve(x.T @ x + _RIDGE * np.eye(x.shape[1]), x.T @ y)
+    log_weights = np.linalg.lstsq(np.array(psi), np.array(levels), rcond=None)[0]
+    if cfg.warm_start == "flat":
+        weights = np.zeros_like(weights)
+    return ConditionedThreshold(weights, log_weights, knots, cfg.backoff_tau)
+
+
+def point_fitness(scores: Scores, target_load: float, penalty: float = 5.0) -> np.ndarray:
+    """Each candidate's score at one point: log J moved to the budget along J ∝ 1/load, plus a pull towards it.
+
+    The move is trusted only near the budget (relative loads 0.8 … 1.25, where the calibration puts every
+    candidate): beyond, it is clipped, so that a candidate the calibration could not bring to the budget (one that
+    never sends, say) is charged the pull instead of gaining an unbounded log(load/L)."""
+    relative = scores.load / target_load
+    moved = np.log(np.clip(relative, 0.8, 1.25))
+    return np.log(np.maximum(scores.cost, 1e-300)) + moved + penalty * (relative - 1.0) ** 2
+
+
+def _tasks(cfg: GeneralistConfig, family: ConditionedThreshold, candidates: np.ndarray,
+           points: list[tuple[int, float]], generation: int) -> list[ShardTask]:
+    tasks = []
+    for index, (n, load) in enumerate(points):
+        system = cfg.system(n)
+        rules = np.stack([family.with_shape_weights(c).vector(n, load, system.tau) for c in candidates])
+        tasks.append(ShardTask(index, system, rules, family.backoff(system.tau, system.dt), cfg.copies(n),
+                               cfg.warmup_steps, cfg.measure(load), _seed(cfg.seed, 6, generation, index),
+                               family.knots_tau, load))
+    return tasks
+
+
+def _score(cfg: GeneralistConfig, tasks: list[ShardTask]) -> list[Scores]:
+    if cfg.workers == 1 and cfg.backend == "local":
+        return [score_shard(task) for task in tasks]
+    from cnet_env.experiments.backends import run_tasks
+
+    # the largest cores first, so that the workers stay busy to the end
+    order = sorted(range(len(tasks)), key=lambda i: -tasks[i].config.n_agents * (tasks[i].warmup_steps
+                                                                                   + tasks[i].measure_steps))
+    return run_tasks(score_shard, tasks, backend=cfg.backend, ray_address=cfg.ray_address, workers=cfg.workers,
+                     progress=False, description="generalist points", order=order)
+
+
+def _fit_log_delta(family: ConditionedThreshold, generations: list[dict[str, Any]], tau: float) -> np.ndarray:
+    """w refitted to the mean's calibrated log Δ at the points of the second half of the generations."""
+    psi, levels = [], []
+    for record in generations[len(generations) // 2:]:
+        mean = family.with_shape_weights(np.asarray(record["candidates"][0]))
+        for (n, load), log_delta in zip(record["points"], record["mean_log_delta"], strict=True):
+            psi.append(log_delta_features(n, load))
+            levels.append(log_delta + mean.shape(n, load)[:len(family.knots_tau)].mean() - 0.5 * math.log(tau))
+    if len(psi) < 2 * len(family.log_delta_weights):
+        return family.log_delta_weights
+    return np.linalg.lstsq(np.array(psi), np.array(levels), rcond=None)[0]
+
+
+def final_check(cfg: GeneralistConfig, mean: ConditionedThreshold, start: ConditionedThreshold) -> dict[str, Any]:
+    """Score the search's mean and its start on a fixed grid of points (N ∈ {2, 4, 8, 16} within the range, L ∈
+    {0.2, 0.4, 0.6, 0.8} within it), 4× the copies, paired copy by copy; the mean is kept unless the start's mean
+    fitness is lower by :data:`FINAL_CHECK_Z` standard errors of the paired difference (a search that noise led
+    astray ends at its start, not above it).
+
+    :return: ``{"points", "mean_fitness": [mean, start], "difference", "stderr", "kept"}``
+    """
+    low, high = cfg.n_agents_range
+    points = [(n, load) for n in sorted({min(max(n, low), high) for n in (2, 4, 8, 16)})
+              for load in sorted({min(max(load, cfg.load_range[0]), cfg.load_range[1]) for load in (0.2, 0.4, 0.6, 0.8)})]
+    both = np.stack([mean.shape_weights.reshape(-1), start.shape_weights.reshape(-1)])
+    check_cfg = dataclasses.replace(cfg, copies_per_candidate=4 * cfg.copies_per_candidate)
+    tasks = _tasks(check_cfg, start, both, points, cfg.generations + 1_000_000)  # a seed no generation used
+    results = _score(cfg, tasks)
+    # per point and copy: log J of each copy moved alike, so the mean over copies of the difference is paired
+    differences = []
+    for result, (_, load) in zip(results, points, strict=True):
+        per_copy = np.log(result.copy_cost) + np.log(np.clip(result.copy_load / load, 0.8, 1.25))
+        differences.append(per_copy[0] - per_copy[1])
+    point_means = np.array([d.mean() for d in differences])
+    point_vars = np.array([d.var(ddof=1) / d.size for d in differences])
+    difference = float(point_means.mean())
+    stderr = float(math.sqrt(point_vars.sum()) / len(points))
+    fitness = [np.mean([point_fitness(r, load)[k] for r, (_, load) in zip(results, points, strict=True)])
+               for k in (0, 1)]
+    kept = "start" if difference > FINAL_CHECK_Z * stderr else "search mean"
+    return {"points": [list(p) for p in points], "mean_fitness": [float(f) for f in fitness],
+            "difference": difference, "stderr": stderr, "kept": kept}
+
+
+def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
+    """Run (or resume) the search of the module docstring; return its summary (also ``summary.json``).
+
+    :raises DamagedFileError: a checkpoint whose replay differs from what it recorded
+    :raises FileExistsError: a run folder with a checkpoint and ``resume=False``
+    """
+    run_dir = Path(cfg.output_dir)
+    state_path = run_dir / "checkpoints" / STATE_FILE
+    if state_path.exists() and not cfg.resume:
+        raise FileExistsError(f"{run_dir} already holds a generalist search; pass --resume to go on, or another "
+                              "--output-dir")
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    if state_path.exists():
+        state = cli.read_json(state_path, keys=("format", "start", "generations"))
+        if state["format"] != _STATE_FORMAT:
+            raise DamagedFileError(state_path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
+        start = ConditionedThreshold.from_json(state["start"])
+    else:
+        start = warm_start(cfg)
+        state = {"format": _STATE_FORMAT, "start": start.to_json(), "generations": [], "wall_s": 0.0,
+                 "num_timesteps": 0}
+        cli.write_json(state_path, state)
+    settings = {**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}, "env": cli.config_kwargs(cfg.env)}
+    cli.write_json(run_dir / "config.json", {"method": "generalist", "train": settings})
+
+    strategy = _Strategy(start.shape_weights.reshape(-1), cfg.sigma, cfg.population, cfg.seed)
+    strategy.replay(state["generations"], state_path)
+
+    stop: list[int] = []
+
+    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        if stop:
+            signal.signal(signum, signal.SIG_DFL)
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for generation in range(len(state["generations"]), cfg.generations):
+            if stop:
+                break
+            tick = time.perf_counter()
+            candidates = strategy.ask(generation)
+            points = draw_points(cfg, generation)
+            tasks = _tasks(cfg, start, candidates, points, generation)
+            results = _score(cfg, tasks)
+            per_point = np.stack([point_fitness(r, load) for r, (_, load) in zip(results, points, strict=True)])
+            fitness = per_point.mean(axis=0)
+            strategy.tell(candidates, fitness)
+            state["generations"].append({
+                "points": [list(p) for p in points], "candidates": candidates.tolist(), "fitness": fitness.tolist(),
+                "mean_cost": [float(r.cost[0]) for r in results], "mean_load": [float(r.load[0]) for r in results],
+                "mean_log_delta": [float(r.log_delta[0]) for r in results],
+                "mean_point_fitness": per_point[:, 0].tolist(), "sigma": float(strategy.es.sigma),
+                "wall_s": time.perf_counter() - tick})
+            state["num_timesteps"] += sum(t.params.shape[0] * t.copies * t.config.n_agents
+                                          * (t.warmup_steps + t.measure_steps) for t in tasks)
+            state["wall_s"] += time.perf_counter() - tick
+            cli.write_json(state_path, state)
+            print(f"generation {generation}: mean fitness {fitness[0]:+.4f} (best {fitness.min():+.4f}) at "
+                  + ", ".join(f"N={n} L={load:.2f}" for n, load in points)
+                  + f"; sigma {strategy.es.sigma:.3f}; {time.perf_counter() - tick:.0f} s", file=sys.stderr)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if stop:
+        name = signal.Signals(stop[0]).name
+        print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun to "
+              "continue", file=sys.stderr)
+        return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
+                "generations": len(state["generations"])}
+
+    mean = start.with_shape_weights(np.asarray(strategy.es.mean))
+    check = final_check(cfg, mean, start)
+    kept = mean if check["kept"] == "search mean" else start
+    print(f"final check over {len(check['points'])} points: search mean {check['mean_fitness'][0]:+.4f}, start "
+          f"{check['mean_fitness'][1]:+.4f} (paired difference {check['difference']:+.4f} ± {check['stderr']:.4f}): "
+          f"keeping the {check['kept']}", file=sys.stderr)
+    family = ConditionedThreshold(kept.shape_weights, _fit_log_delta(kept, state["generations"], cfg.env.tau),
+                                  kept.knots_tau, kept.backoff_tau)
+    final = run_dir / "final"
+    final.mkdir(exist_ok=True)
+    cli.write_json(final / RULE_FILE, family.to_json())
+    cli.write_json(final / "progress.json", {"num_timesteps": state["num_timesteps"],
+                                             "generations": len(state["generations"]), "wall_s": state["wall_s"]})
+    summary = {"algo": "generalist", "generations": len(state["generations"]), "num_timesteps": state["num_timesteps"],
+               "wall_s_total": state["wall_s"], "final_check": check, "interrupted": False}
+    cli.write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def is_generalist_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a run of this trainer (its ``config.json`` says ``"method": "generalist"``)."""
+    path = Path(run_dir) / "config.json"
+    try:
+        return bool(json.loads(path.read_text(encoding="utf-8")).get("method") == "generalist")
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+@dataclass
+class LoadedGeneralistRun(SearchedRuleProgress):
+    """A finished generalist search read back from disk (a :class:`training.evaluate.TrainedRun`), placed at one
+    team size and load budget by :meth:`at`, which calibrates its log Δ there (and reports it)."""
+
+    trainer: ClassVar[str] = "generalist"
+    torch_threads: ClassVar[int | None] = None
+    samples_actions: ClassVar[bool] = False
+
+    train: dict[str, Any]
+    """The run's settings (``config.json``'s ``train``)."""
+    snapshot: Path
+    """The folder the family came from (``final/``)."""
+    family: ConditionedThreshold
+    """The conditioned family of ``final/generalist.json``."""
+    progress: dict[str, Any]
+    """``final/progress.json``."""
+    n_agents: int | None = None
+    """The team size it is placed at (None: not placed)."""
+    point_load: float | None = None
+    """The load budget it is placed at (None: not placed)."""
+    calibration: dict[str, Any] | None = None
+    """What :meth:`at` did to reach the budget: the guessed and the calibrated log Δ, the loads it measured."""
+    system: ConsensusConfig | None = None
+    """The system it is placed on, where that is not the training system at the placed N (e.g. a graph)."""
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The system it is placed on: by default the training system at the placed team size."""
+        if self.system is not None:
+            return self.system
+        allowed = {f.name for f in dataclasses.fields(ConsensusConfig) if f.init}
+        env = ConsensusConfig.from_kwargs(**{k: v for k, v in self.train["env"].items() if k in allowed})
+        return env if self.n_agents is None else dataclasses.replace(env, n_agents=self.n_agents)
+
+    @property
+    def features(self) -> str:
+        """What the rule reads: as a searched rule, with its shape conditioned on (N, L)."""
+        return "conditioned_threshold"
+
+    @property
+    def target_load(self) -> float | None:
+        """The load budget it is placed at."""
+        return self.point_load
+
+    def at(self, n_agents: int, target_load: float, *, calibrate: bool = True, seed: int = 0, n_copies: int = 32,
+           max_steps: int = 10_000, rel_stderr: float = 0.004, tolerance: float = 0.005,
+           system: ConsensusConfig | None = None) -> LoadedGeneralistRun:
+        """The family placed at N agents and budget L, its log Δ calibrated there (secant steps on the evaluated
+        load, :func:`training.search.calibrate_rule`; a few evaluations of ``n_copies`` copies, each until its
+        cost is known to ``rel_stderr`` or for ``max_steps`` steps, until the load is within ``tolerance``).
+
+        :param calibrate: False: keep the conditioning's guess of log Δ
+        :param system: place it on this system (its N must be ``n_agents``; e.g. a graph, another τ or channel)
+            instead of the training system at ``n_agents``
+        :return: a new run with :attr:`calibration` recorded
+        :raises ValueError: ``system`` with another N
+        """
+        if system is not None and system.n_agents != n_agents:
+            raise ValueError(f"system has n_agents {system.n_agents}, not the n_agents {n_agents} asked for")
+        placed = dataclasses.replace(self, n_agents=check_integer("n_agents", n_agents, low=2),
+                                     point_load=check_real("target_load", target_load, low=0.0, high=1.0,
+                                                           low_open=True), system=system)
+        config = placed.env_config
+        guess = self.family.vector(n_agents, target_load, config.tau)
+        record: dict[str, Any] = {"guess_log_delta": float(guess[0]), "log_delta": float(guess[0]),
+                                  "calibrated": calibrate}
+        if calibrate:
+            tick = time.perf_counter()
+            vector, decision = calibrate_rule(config, guess, self.family.backoff(config.tau, config.dt), target_load,
+                                              seed=seed, tolerance=tolerance, n_copies=n_copies, max_steps=max_steps,
+                                              knots_tau=self.family.knots_tau, rel_stderr=rel_stderr)
+            record.update(decision, log_delta=float(vector[0]), wall_s=time.perf_counter() - tick,
+                          n_copies=n_copies, max_steps=max_steps)
+        return dataclasses.replace(placed, calibration=record)
+
+    def policy(self, config: ConsensusConfig, deterministic: bool) -> ShapedThreshold:  # noqa: ARG002
+        """The rule at ``config``'s N and the placed budget (calibrated log Δ where placed at that N).
+
+        :raises ValueError: not placed at a budget (:meth:`at`)
+        """
+        if self.point_load is None:
+            raise ValueError("a conditioned trigger must be placed at a team size and a load budget first: "
+                             "run.at(n_agents, target_load) (training.evaluate --n-agents N --target-load L)")
+        log_delta = (self.calibration["log_delta"] if self.calibration is not None and config.n_agents == self.n_agents
+                     else None)
+        return self.family.rule(config.n_agents, self.point_load, config.tau, config.dt, log_delta=log_delta)
+
+
+def load_generalist_run(run_dir: str | Path, which: str = "final") -> LoadedGeneralistRun:
+    """Read a finished generalist search (checked against ``models/SHA256SUMS`` for a shipped one).
+
+    :param run_dir: the run folder
+    :param which: ``final`` or a folder with a ``generalist.json``
+    :raises FileNotFoundError: no finished family there
+    :raises DamagedFileError: a damaged or invalid ``generalist.json`` (named)
+    """
+    from training import models
+
+    run_dir = Path(run_dir)
+    snapshot = run_dir / "final" if which == "final" else Path(which)
+    path = snapshot / RULE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file; a generalist's family is in final/ once its search has "
+                                f"finished (rerun {PROG} --output-dir RUN_DIR to finish it)")
+    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json") if models.is_shipped(p)])
+    data = cli.read_json(path, keys=("rule", "shape_weights", "log_delta_weights", "knots_tau", "backoff_tau"))
+    try:
+        family = ConditionedThreshold.from_json(data)
+    except (TypeError, ValueError) as exc:
+        raise DamagedFileError(path, f"does not hold a valid conditioned rule: {exc}") from exc
+    train = cli.read_json(run_dir / "config.json", keys=("method", "train"))["train"]
+    progress = cli.read_json(snapshot / "progress.json", keys=("num_timesteps", "generations"))
+    return LoadedGeneralistRun(train, snapshot, family, progress)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Command-line entry point (``python -m training.generalist``)."""
+    try:
+        cfg = cli.parse(GeneralistConfig, argv, prog=PROG, description=GeneralistConfig.__doc__)
+    except (ValueError, TypeError) as exc:
+        cli.error(PROG, str(exc))
+    try:
+        summary = train_generalist(cfg)
+    except (FileExistsError, FileNotFoundError, DamagedFileError) as exc:
+        cli.error(PROG, str(exc), usage=False)
+    print(json.dumps(summary, indent=2))
+    if summary.get("interrupted"):
+        sys.exit(summary["exit_status"])
+    return summary
+
+
+if __name__ == "__main__":
+    main()
