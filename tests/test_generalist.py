@@ -384,3 +384,11 @@ def test_warm_start_without_specialists(tmp_path):
         warm_start(GeneralistConfig(**TINY), models_dir=tmp_path)
     flat = warm_start(GeneralistConfig(**{**TINY, "warm_start": "flat"}), models_dir=tmp_path)
     assert not np.any(flat.shape_weights) and flat.log_delta(4, 0.4, 0.1) < flat.log_delta(4, 0.2, 0.1)
+
+
+@pytest.mark.skipif("generalist_aloha" not in models.list_models(), reason="needs the shipped generalist")
+def test_rescore_refuses_a_conditioned_trigger(capsys):
+    """rescore compares a trigger with its stored evaluation; a conditioned trigger has none: a usage error."""
+    with pytest.raises(SystemExit) as exit_info:
+        models.main(["rescore", "generalist_aloha"])
+    assert exit_info.value.code == 2 and "no stored evaluation" in capsys.readouterr().err

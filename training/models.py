@@ -61,7 +61,8 @@ SHIPPED_FILES: tuple[str, ...] = (
     "final/decision.json",
     "final/evaluation.json",
 )
-#: The files only one kind of trigger has: a network (SB3's model and its statistics) or a searched rule.
+#: The files only one kind of trigger has: a network (SB3's model and its statistics), a searched rule, or a family
+#: of searched rules conditioned on N and L (training.generalist).
 KIND_FILES: dict[str, tuple[str, ...]] = {"network": ("final/model.zip", "final/vecnormalize.json"),
                                           "rule": ("final/trigger.json",),
                                           "conditioned": ("final/generalist.json",)}
@@ -428,6 +429,11 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [n for n in names if n not in list_models()]
         if unknown:
             cli.error(PROG, f"no shipped trigger named {', '.join(unknown)} (python -m {PROG} list)", usage=False)
+        unscored = [n for n in names if not (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
+        if unscored:
+            cli.error(PROG, f"{', '.join(unscored)} has no stored evaluation to rescore against (a conditioned "
+                            "trigger runs at any N and L: score it with python -m training.generalist_table)",
+                      usage=False)
         rows = []
         for name in names:
             rows.append(rescore(name, args.seed))
