@@ -64,6 +64,7 @@ from training.search import (
     _seed,
     _Strategy,
     calibrate_rule,
+    deferred_stop,
     score_shard,
 )
 
@@ -325,16 +326,7 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
     strategy = _Strategy(start.shape_weights.reshape(-1), cfg.sigma, cfg.population, cfg.seed)
     strategy.replay(state["generations"], state_path)
 
-    stop: list[int] = []
-
-    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if stop:
-            signal.signal(signum, signal.SIG_DFL)
-            raise KeyboardInterrupt
-        stop.append(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with deferred_stop() as stop:
         for generation in range(len(state["generations"]), cfg.generations):
             if stop:
                 break
@@ -359,9 +351,6 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
             print(f"generation {generation}: mean fitness {fitness[0]:+.4f} (best {fitness.min():+.4f}) at "
                   + ", ".join(f"N={n} L={load:.2f}" for n, load in points)
                   + f"; sigma {strategy.es.sigma:.3f}; {time.perf_counter() - tick:.0f} s", file=sys.stderr)
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
     if stop:
         name = signal.Signals(stop[0]).name
         print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun to "

@@ -36,6 +36,7 @@ import tyro
 
 from cnet_env.experiments import cli
 from cnet_env.experiments.references import et_cs_tuned_at_load
+from training.plane import plus_minus
 
 __all__ = ["SPECIALIST_MARGIN", "UNSEEN_Z", "UNSEEN_SHARE", "LOAD_TOLERANCE", "CellTask", "score_cell", "table_rows",
            "verdicts", "markdown", "main"]
@@ -141,19 +142,15 @@ def verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "worst_load_error": max((abs(r["load_error"]) for r in rows), default=None)}
 
 
-def _pm(cost: float | None, se: float | None) -> str:
-    return "—" if cost is None or se is None else f"{cost:.3f} ± {se:.3f}"
-
-
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table as Markdown, one row per cell."""
     lines = ["| N | L | load | generalist | tuned ET-CS (W) | z vs ET-CS | specialist | vs specialist |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         versus = "—" if r["vs_specialist"] is None else f"{100 * r['vs_specialist']:+.1f} %"
-        lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | {_pm(r['cost'], r['stderr'])} | "
-                     f"{_pm(r['et_cs_cost'], r['et_cs_stderr'])} ({r['et_cs_backoff']:.2g}) | {r['z_et_cs']:+.1f} | "
-                     f"{_pm(r['specialist_cost'], r['specialist_stderr'])} | {versus} |")
+        lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | {plus_minus(r['cost'], r['stderr'])} | "
+                     f"{plus_minus(r['et_cs_cost'], r['et_cs_stderr'])} ({r['et_cs_backoff']:.2g}) | {r['z_et_cs']:+.1f} | "
+                     f"{plus_minus(r['specialist_cost'], r['specialist_stderr'])} | {versus} |")
     return "\n".join(lines)
 
 

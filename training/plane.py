@@ -78,7 +78,8 @@ def plane_rows(sweeps: list[Path]) -> list[dict[str, Any]]:
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
 
 
-def _pm(cost: float | None, se: float | None) -> str:
+def plus_minus(cost: float | None, se: float | None) -> str:
+    """``cost ± se`` to 3 decimals, a dash where there is no cost."""
     return "—" if cost is None else f"{cost:.3f} ± {se:.3f}"
 
 
@@ -90,14 +91,14 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         cells = []
         for prefix, _ in REFERENCES:
-            cell = _pm(r.get(f"{prefix}_cost"), r.get(f"{prefix}_stderr"))
+            cell = plus_minus(r.get(f"{prefix}_cost"), r.get(f"{prefix}_stderr"))
             if prefix == "et_cs" and r.get("et_cs_backoff") is not None:
                 cell += f" (W = {r['et_cs_backoff']:.2g})"
             cells.append(cell)
         zs = " / ".join("—" if r.get(f"z_{p}") is None else f"{r[f'z_{p}']:+.1f}" for p in ("tt_tdma", "et", "et_cs"))
         gap = "—" if r.get("gap_to_centralized") is None else f"{100 * r['gap_to_centralized']:+.1f} %"
         lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | "
-                     f"{_pm(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells) + f" | {zs} | {gap} |")
+                     f"{plus_minus(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells) + f" | {zs} | {gap} |")
     return "\n".join(lines)
 
 

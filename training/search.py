@@ -38,12 +38,13 @@ generation in progress, save it, and exit with 128 + the signal's number.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
@@ -65,7 +66,7 @@ if TYPE_CHECKING:
 
 __all__ = ["STATE_FILE", "RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard",
            "sharded_scores", "keep_search_mean", "calibrate_rule", "train_search",
-           "search_checkpoint", "is_search_run", "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
+           "search_checkpoint", "deferred_stop", "is_search_run", "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The search's checkpoint, under ``checkpoints/``.
 STATE_FILE = "search.json"
@@ -332,6 +333,29 @@ class _Strategy:
             self.tell(candidates, np.asarray(record["fitness"]))
 
 
+@contextlib.contextmanager
+def deferred_stop() -> Iterator[list[int]]:
+    """Inside: SIGINT/SIGTERM are recorded, not raised, so that a search finishes and saves its generation before it
+    stops; a second signal stops at once (KeyboardInterrupt, nothing saved). The handlers are restored on exit.
+
+    :yield: the signals received so far (empty until one arrives)
+    """
+    stop: list[int] = []
+
+    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        if stop:  # a second signal: stop now, without saving
+            signal.signal(signum, signal.SIG_DFL)
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
 def _read_state(path: Path) -> dict[str, Any]:
     state = cli.read_json(path, keys=("format", "reference", "slope", "generations", "knots_tau", "start_log_delta"))
     if state["format"] != _STATE_FORMAT:
@@ -456,47 +480,39 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         last = state["generations"][-1]
         anchor = (float(last["log_delta"][0]), np.asarray(last["candidates"][0]))
 
-    stop: list[int] = []
+    with deferred_stop() as stop:
+        bar = None
+        if cfg.progress_bar:
+            from tqdm.auto import tqdm
 
-    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if stop:  # a second signal: stop now, without saving
-            signal.signal(signum, signal.SIG_DFL)
-            raise KeyboardInterrupt
-        stop.append(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    bar = None
-    if cfg.progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
-                   desc="search", dynamic_ncols=True)
-    session_start = time.perf_counter()
-    try:
-        for generation in range(done, cfg.generations):
-            if stop:
-                break
-            tick = time.perf_counter()
-            candidates = strategy.ask(generation)
-            result, fitness = scored(candidates, anchor, cfg.copies_per_candidate, _seed(cfg.seed, 1, generation))
-            strategy.tell(candidates, fitness)
-            anchor = (float(result.log_delta[0]), candidates[0])  # row 0 is the distribution's mean
-            state["generations"].append({
-                "candidates": candidates.tolist(), "fitness": fitness.tolist(), "log_delta": result.log_delta.tolist(),
-                "mean_cost": float(result.cost[0]), "mean_cost_stderr": float(result.stderr[0]),
-                "mean_load": float(result.load[0]), "sigma": float(strategy.es.sigma),
-                "wall_s": time.perf_counter() - tick})
-            state["num_timesteps"] += agent_steps
-            state["wall_s"] += time.perf_counter() - tick
-            cli.write_json(state_path, state)
+            bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
+                       desc="search", dynamic_ncols=True)
+        session_start = time.perf_counter()
+        try:
+            for generation in range(done, cfg.generations):
+                if stop:
+                    break
+                tick = time.perf_counter()
+                candidates = strategy.ask(generation)
+                result, fitness = scored(candidates, anchor, cfg.copies_per_candidate,
+                                         _seed(cfg.seed, 1, generation))
+                strategy.tell(candidates, fitness)
+                anchor = (float(result.log_delta[0]), candidates[0])  # row 0 is the distribution's mean
+                state["generations"].append({
+                    "candidates": candidates.tolist(), "fitness": fitness.tolist(),
+                    "log_delta": result.log_delta.tolist(),
+                    "mean_cost": float(result.cost[0]), "mean_cost_stderr": float(result.stderr[0]),
+                    "mean_load": float(result.load[0]), "sigma": float(strategy.es.sigma),
+                    "wall_s": time.perf_counter() - tick})
+                state["num_timesteps"] += agent_steps
+                state["wall_s"] += time.perf_counter() - tick
+                cli.write_json(state_path, state)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
+        finally:
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
-        if bar is not None:
-            bar.close()
+                bar.close()
     if stop:
         name = signal.Signals(stop[0]).name
         print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "
