@@ -50,7 +50,6 @@ import csv
 import math
 import os
 import sys
-import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass
@@ -660,17 +659,13 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
 
 
 def prepare_output(out: Path) -> None:
-    """Create the output folder and check that files can be written there, before any simulation runs.
+    """Create the output folder and check that files can be written there, before any simulation runs
+    (:func:`cnet_env.experiments.cli.output_folder`).
 
     :param out: the folder
     :raises SystemExit: status 2 with one line naming the path if it cannot be created or written
     """
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-", delete=True)
-        probe.close()
-    except OSError as exc:
-        cli.error(PROG, f"--out {out}: cannot create or write the folder ({exc.strerror or exc})", usage=False)
+    cli.output_folder(PROG, "--out", out)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -557,6 +557,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     unknown = [g for g in options.graphs if g not in GRAPHS] + [s for s in options.schemes if s not in SCHEMES]
     if unknown:
         cli.error(PROG, f"unknown graph(s)/scheme(s) {unknown}; graphs are {list(GRAPHS)}, schemes {list(SCHEMES)}")
+    # every value and output path before the first point runs (a study takes minutes to hours)
+    cli.check_option(PROG, "--seed", options.seed, low=0, integer=True)
+    cli.check_option(PROG, "--n-copies", options.n_copies, low=2, integer=True)
+    cli.check_option(PROG, "--warmup-steps", options.warmup_steps, low=0, integer=True)
+    cli.check_option(PROG, "--steps", options.steps, low=1, integer=True)
+    if options.generalist is not None:
+        cli.output_file(PROG, "--generalist-out", options.generalist_out)
+    else:
+        cli.output_folder(PROG, "--figure-dir", options.figure_dir)
+        if not options.plot_only:
+            cli.output_file(PROG, "--out", options.out)
     print_lineages()
     if options.generalist is not None:
         unknown = [g for g in options.generalist_graphs if g not in GRAPHS]

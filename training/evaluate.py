@@ -380,37 +380,68 @@ def check_evaluation_memory(n_agents: int, n_copies: int, run: LoadedRun) -> Non
                  width=run.model.observation_space.shape[0], hidden=hidden)
 
 
-def check_memory(n_agents: int, n_copies: int, *, tau_steps: int, frame_stack: int, width: int, hidden: int) -> None:
+def check_memory(n_agents: int, n_copies: int, *, tau_steps: int, frame_stack: int, width: int, hidden: int,
+                 extra_per_agent: int = 0, what: str = "the evaluation's arrays",
+                 lower: str = "--n-agents or --n-copies") -> None:
     """:func:`check_evaluation_memory` for any trained network: ``frame_stack`` frames of features, an input of
-    ``width`` columns, a largest layer of ``hidden`` units, on a system of τ/dt = ``tau_steps``.
+    ``width`` columns, a largest layer of ``hidden`` units, on a system of τ/dt = ``tau_steps``. A rule without
+    a network (a searched trigger) passes 0 for all three: the core's own arrays remain.
 
+    :param extra_per_agent: bytes per copy and agent beyond those (e.g. a trainer's rollout buffer)
+    :param what: what the arrays are for, named in the message
+    :param lower: the options the message suggests lowering
     :raises ValueError: naming ``n_agents`` and ``n_copies`` if the estimate exceeds the available memory
     """
     available = _available_memory()
     if available is None:
         return
     per_agent = (8 * (5 + OBS_DIM + 1) + 18 * tau_steps  # core state, noise, ring (flags, doubles)
-                 + 8 * OBS_DIM * frame_stack + 12 * width + 8 * hidden)  # policy
+                 + 8 * OBS_DIM * frame_stack + 12 * width + 8 * hidden  # policy
+                 + extra_per_agent)
     needed = per_agent * n_copies * n_agents
     if needed > available:
         raise ValueError(f"n_agents {n_agents} × n_copies {n_copies} need at least {needed / 2**30:.3g} GiB "
-                         f"for the evaluation's arrays, more than the {available / 2**30:.3g} GiB of memory "
-                         "available: lower --n-agents or --n-copies")
+                         f"for {what}, more than the {available / 2**30:.3g} GiB of memory available: lower "
+                         f"{lower}")
 
 
 def _available_memory() -> int | None:
-    """Bytes of memory available (Linux's MemAvailable; else the physical memory), None if unknown."""
+    """Bytes of memory available: Linux's MemAvailable (else the physical memory), and no more than the address
+    space the process may still take under its ``RLIMIT_AS`` (``ulimit -v``); None if unknown."""
+    physical: int | None = None
     try:
         with open("/proc/meminfo", encoding="ascii") as handle:
             for line in handle:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+                    physical = int(line.split()[1]) * 1024
+                    break
     except (OSError, ValueError, IndexError):
         pass
+    if physical is None:
+        try:
+            physical = int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+        except (AttributeError, OSError, ValueError):
+            pass
+    address_space = _address_space_left()
+    if physical is None or address_space is None:
+        return physical if address_space is None else address_space
+    return min(physical, address_space)
+
+
+def _address_space_left() -> int | None:
+    """Bytes of address space left under the soft ``RLIMIT_AS``: the limit less the process's VmSize (None: no
+    limit, or not Linux)."""
     try:
-        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-    except (AttributeError, OSError, ValueError):
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if limit == resource.RLIM_INFINITY:
+            return None
+        with open("/proc/self/status", encoding="ascii") as handle:
+            size = next(int(line.split()[1]) * 1024 for line in handle if line.startswith("VmSize:"))
+    except (ImportError, OSError, ValueError, IndexError, StopIteration):
         return None
+    return max(0, limit - size)
 
 
 def evaluate_loaded(run: TrainedRun, *, n_copies: int = 128, rel_stderr: float = 0.005, seed: SeedLike = 0,
@@ -706,6 +737,9 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         cli.error(prog, f"--max-steps must be an integer >= 1, got {args.max_steps}")
     if args.torch_threads < 1:
         cli.error(prog, f"--torch-threads must be an integer >= 1, got {args.torch_threads}")
+    cli.check_option(prog, "--seed", args.seed, low=0, integer=True)
+    if args.json not in (None, "-"):  # before the evaluation, not after it
+        cli.output_file(prog, "--json", args.json)
     torch.set_num_threads(args.torch_threads)
     if is_rllib_run(args.run_dir):  # the same options and output; RLlib's module and statistics (no cluster)
         check_trust(Path(args.run_dir), [Path(args.run_dir)])  # RLlib's checkpoints are unpickled too
@@ -759,6 +793,7 @@ def _place(run: TrainedRun, args: EvaluateArgs, prog: str) -> TrainedRun:
                         "--n-agents N --target-load L")
     if not 0.0 < args.target_load <= 1.0:
         cli.error(prog, f"--target-load must lie in (0, 1], got {args.target_load}")
+    run.check_size(args.n_agents, args.n_copies)  # before the calibration's runs at that N
     placed = run.at(args.n_agents, args.target_load, calibrate=not args.no_calibrate, seed=args.seed)
     calibration = placed.calibration or {}
     if calibration.get("calibrated"):

@@ -386,6 +386,10 @@ def is_generalist_run(run_dir: str | Path) -> bool:
         return False
 
 
+#: Copies of each of the placement's calibrating evaluations (:meth:`LoadedGeneralistRun.at`).
+PLACEMENT_COPIES = 32
+
+
 @dataclass
 class LoadedGeneralistRun(SearchedRuleProgress):
     """A finished generalist search read back from disk (a :class:`training.evaluate.TrainedRun`), placed at one
@@ -431,7 +435,8 @@ class LoadedGeneralistRun(SearchedRuleProgress):
         """The load budget it is placed at."""
         return self.point_load
 
-    def at(self, n_agents: int, target_load: float, *, calibrate: bool = True, seed: int = 0, n_copies: int = 32,
+    def at(self, n_agents: int, target_load: float, *, calibrate: bool = True, seed: int = 0,
+           n_copies: int = PLACEMENT_COPIES,
            max_steps: int = 10_000, rel_stderr: float = 0.004, tolerance: float = 0.005,
            system: ConsensusConfig | None = None) -> LoadedGeneralistRun:
         """The family placed at N agents and budget L, its log Δ calibrated there (secant steps on the evaluated
@@ -442,13 +447,16 @@ class LoadedGeneralistRun(SearchedRuleProgress):
         :param system: place it on this system (its N must be ``n_agents``; e.g. a graph, another τ or channel)
             instead of the training system at ``n_agents``
         :return: a new run with :attr:`calibration` recorded
-        :raises ValueError: ``system`` with another N
+        :raises ValueError: ``system`` with another N; N × ``n_copies`` too large for the memory available
+            (:meth:`check_size`, before any run)
         """
         if system is not None and system.n_agents != n_agents:
             raise ValueError(f"system has n_agents {system.n_agents}, not the n_agents {n_agents} asked for")
         placed = dataclasses.replace(self, n_agents=check_integer("n_agents", n_agents, low=2),
                                      point_load=check_real("target_load", target_load, low=0.0, high=1.0,
                                                            low_open=True), system=system)
+        if calibrate:  # before the system is built at this N (its config alone grows with N)
+            (self if system is None else placed).check_size(n_agents, n_copies)
         config = placed.env_config
         guess = self.family.vector(n_agents, target_load, config.tau)
         record: dict[str, Any] = {"guess_log_delta": float(guess[0]), "log_delta": float(guess[0]),
@@ -508,6 +516,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         cfg = cli.parse(GeneralistConfig, argv, prog=PROG, description=GeneralistConfig.__doc__)
     except (ValueError, TypeError) as exc:
         cli.error(PROG, str(exc))
+    cli.output_folder(PROG, "--output-dir", cfg.output_dir)  # before the warm start's runs
     try:
         summary = train_generalist(cfg)
     except (FileExistsError, FileNotFoundError, DamagedFileError) as exc:

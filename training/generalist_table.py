@@ -186,6 +186,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     :return: the rows
     """
     from cnet_env.experiments.backends import run_tasks
+    from training.generalist import PLACEMENT_COPIES, load_generalist_run
     from training.models import model_path
 
     args = cli.parse(TableArgs, argv, prog=PROG, description=TableArgs.__doc__)
@@ -196,10 +197,24 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     for load in args.loads:
         if not 0.0 < load <= 1.0:
             cli.error(PROG, f"--loads must lie in (0, 1], got {load}")
+    # here, not in the cells: a cell that fails is retried (run_tasks), each try after its calibration's runs
+    cli.check_option(PROG, "--n-copies", args.n_copies, low=2, integer=True)
+    cli.check_option(PROG, "--rel-stderr", args.rel_stderr, low=0.0, low_open=True)
+    cli.check_option(PROG, "--seed", args.seed, low=0, integer=True)
+    cli.check_option(PROG, "--max-steps", args.max_steps, low=1, integer=True)
+    cli.check_option(PROG, "--workers", args.workers, low=1, integer=True)
+    if args.cells_dir:
+        cli.output_folder(PROG, "--cells-dir", args.cells_dir)
+    if args.csv:
+        cli.output_file(PROG, "--csv", args.csv)
     try:
         model = str(model_path(args.model))
-    except (FileNotFoundError, ValueError) as exc:
+        # the largest team's runs (the calibration's copies or the evaluation's) fit in memory
+        load_generalist_run(model).check_size(max(args.n_agents), max(args.n_copies, PLACEMENT_COPIES))
+    except (FileNotFoundError, cli.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
+    except ValueError as exc:
+        cli.error(PROG, str(exc))
     cells_dir = Path(args.cells_dir) if args.cells_dir else None
     settings = {"model": model, "n_copies": args.n_copies, "rel_stderr": args.rel_stderr, "seed": args.seed,
                 "max_steps": args.max_steps}
@@ -214,8 +229,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             if cell.pop("settings", None) == settings:
                 done[task.index] = cell
     todo = [t for t in tasks if t.index not in done]
-    if cells_dir is not None:
-        cells_dir.mkdir(parents=True, exist_ok=True)
     # the largest teams first, so that the workers stay busy to the end
     order = sorted(range(len(todo)), key=lambda i: -todo[i].n_agents)
     for task, cell in zip(todo, run_tasks(score_cell, todo, workers=args.workers, order=order,
@@ -223,7 +236,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         done[task.index] = cell
     rows = table_rows([done[t.index] for t in tasks])
     if args.csv:
-        Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
         with open(args.csv, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
             writer.writeheader()

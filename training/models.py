@@ -425,6 +425,9 @@ def main(argv: list[str] | None = None) -> int:
                                                    f"{MODELS_DIR / MANIFEST_FILE}")
         return 1 if problems else 0
     if isinstance(args, RescoreArgs):
+        cli.check_option(PROG, "--seed", args.seed, low=0, integer=True)
+        if args.json not in (None, "-"):  # before the evaluations, not after them
+            cli.output_file(PROG, "--json", args.json)
         names = list(args.names) or [n for n in list_models() if (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
         unknown = [n for n in names if n not in list_models()]
         if unknown:

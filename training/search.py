@@ -55,10 +55,12 @@ from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.experiments import cli
 from cnet_env.experiments.cli import DamagedFileError
 from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
+from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, MAX_BUDGET, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
+from cnet_env.sim.validation import check_real
 from training.hyperparameters import CALIBRATION_ROUNDS
 
 if TYPE_CHECKING:
@@ -66,7 +68,7 @@ if TYPE_CHECKING:
 
 __all__ = ["STATE_FILE", "RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard",
            "sharded_scores", "keep_search_mean", "calibrate_rule", "train_search",
-           "search_checkpoint", "deferred_stop", "is_search_run", "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
+           "search_checkpoint", "budget_range", "check_budget", "deferred_stop", "is_search_run", "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The search's checkpoint, under ``checkpoints/``.
 STATE_FILE = "search.json"
@@ -77,6 +79,36 @@ _STATE_FORMAT = 2
 #: the paired (common random numbers) difference.
 FINAL_CHECK_Z = 2.0
 SIGNAL_EXIT_BASE = 128
+
+
+def budget_range(config: ConsensusConfig) -> tuple[float, float]:
+    """The load budgets L the search runs at on ``config``: ``low <= L <= high``.
+
+    ``high`` is :data:`cnet_env.policies.shaped.MAX_BUDGET` (1: carrier sense keeps one packet in flight, and
+    :func:`~cnet_env.policies.shaped.knots_for_budget` refuses more). ``low`` is the smallest load whose reference,
+    tuned ET-CS (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`), can be built on ``config``'s step:
+    :func:`~cnet_env.experiments.sweeps.build_point` refuses more than
+    :data:`~cnet_env.experiments.sweeps.MAX_STEPS_PER_EVENT` steps between events, τ/(L·dt).
+
+    :param config: the system searched on (τ, dt)
+    :return: ``(low, high)``
+    """
+    return config.tau / (config.dt * MAX_STEPS_PER_EVENT), MAX_BUDGET
+
+
+def check_budget(config: ConsensusConfig, target_load: float, name: str = "target_load") -> float:
+    """Refuse a load budget outside :func:`budget_range` before any work (the reference alone takes minutes).
+
+    :param config: the system searched on
+    :param target_load: the budget L
+    :param name: the parameter named in the error
+    :return: the budget as a float
+    :raises ValueError: naming ``name`` and the range
+    """
+    low, high = budget_range(config)
+    checked = check_real(name, target_load, low=low, high=high)
+    assert checked is not None  # not optional
+    return checked
 
 
 def _seed(*parts: int) -> np.random.SeedSequence:
@@ -588,10 +620,16 @@ def is_search_run(run_dir: str | Path) -> bool:
 
 class SearchedRuleProgress:
     """What a searched rule's run reports besides its rule (a base of the loaded runs of :mod:`training.search` and
-    :mod:`training.generalist`): the progress of ``final/progress.json``, no decision offset, no size limit."""
+    :mod:`training.generalist`): the progress of ``final/progress.json``, no decision offset, the core's size
+    limit."""
 
     progress: dict[str, Any]
     """``final/progress.json``."""
+
+    if TYPE_CHECKING:
+        @property
+        def env_config(self) -> ConsensusConfig:
+            """The system it runs on (each subclass's own)."""
 
     @property
     def decision_offset(self) -> float:
@@ -609,7 +647,11 @@ class SearchedRuleProgress:
         return int(self.progress["generations"])
 
     def check_size(self, n_agents: int, n_copies: int) -> None:
-        """The rule keeps a few float arrays per copy × agent: nothing beyond the core's own size to check."""
+        """:func:`training.evaluate.check_memory` for a rule without a network: the core's own arrays (the rule's
+        few per copy × agent come on top), refused before the system is built."""
+        from training.evaluate import check_memory
+
+        check_memory(n_agents, n_copies, tau_steps=self.env_config.tau_steps, frame_stack=0, width=0, hidden=0)
 
 
 @dataclass

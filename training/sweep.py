@@ -54,7 +54,7 @@ from cnet_env.experiments.references import references_at_load
 from cnet_env.sim.config import ConsensusConfig
 from training.checkpoints import latest_checkpoint
 from training.evaluate import evaluate_run, load_trained
-from training.train import RunFolderError, TrainConfig, train
+from training.train import RunFolderError, TrainConfig, check_training_memory, train
 
 PROG = "python -m training.sweep"
 
@@ -413,7 +413,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     base = args.train
     try:  # the runs' configs, validated before anything trains
         for value in values:
-            swept_config(base, value, swept)
+            check_training_memory(swept_config(base, value, swept))
     except ValueError as exc:
         cli.error(PROG, str(exc))
     # the evaluations' policy networks (and training, which sets it again) run on --torch-threads threads

@@ -79,8 +79,8 @@ from training.critic import LocalActorPolicy, VecCriticState
 from training.imitation import imitate
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
-__all__ = ["TrainConfig", "RunFolderError", "train", "parse_config", "run_command", "main", "latest_checkpoint",
-           "save_snapshot", "make_env", "cost_normalization", "planned_timesteps", "read_run_config", "default_system",
+__all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "parse_config", "run_command", "main",
+           "latest_checkpoint", "save_snapshot", "make_env", "cost_normalization", "planned_timesteps", "read_run_config", "default_system",
            "RESUMABLE_FIELDS", "ALGOS"]
 
 PROG = "python -m training.train"
@@ -487,6 +487,31 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
     return TRAINERS[cfg.method](cfg, evaluate_if_nothing_trained)
 
 
+def check_training_memory(cfg: TrainConfig) -> None:
+    """Refuse a run whose arrays cannot fit in the memory available, before the run folder or any array is made
+    (:func:`training.evaluate.check_memory`, a lower bound per copy and agent).
+
+    PPO and A2C: the evaluation's arrays for the network, and SB3's rollout buffer, ``n_steps`` rows of the network
+    input and of 8 scalars (float32) per sub-environment. The search: the core's own arrays on its largest run, a
+    generation's P·C copies, the 16·C of the slope's and the final check's two rules, or the reference's
+    ``eval_copies``.
+
+    :param cfg: the run's config
+    :raises ValueError: naming the team size and the copies
+    """
+    env = cfg.env
+    if cfg.method == "search":
+        copies = max(cfg.population * cfg.copies_per_candidate, 16 * cfg.copies_per_candidate, cfg.eval_copies)
+        scoring.check_memory(env.n_agents, copies, tau_steps=env.tau_steps, frame_stack=0, width=0, hidden=0,
+                             what="the search's largest run",
+                             lower="--n-agents, --population, --copies-per-candidate or --eval-copies")
+        return
+    width = OBS_DIM * cfg.frame_stack
+    scoring.check_memory(env.n_agents, cfg.n_copies, tau_steps=env.tau_steps, frame_stack=cfg.frame_stack,
+                         width=width, hidden=max(cfg.net_arch), extra_per_agent=4 * cfg.n_steps * (width + 8),
+                         what="the training's arrays")
+
+
 def _write_config(cfg: TrainConfig, run_dir: Path) -> None:
     cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
 
@@ -667,6 +692,10 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     cli.one_line_warnings(PROG)
     try:
         cfg = parse_config(argv)
+        try:
+            check_training_memory(cfg)
+        except ValueError as exc:
+            cli.error(PROG, str(exc))
         # a resumed run with nothing left to train evaluates again only if --eval-after is given explicitly
         summary = train(cfg, evaluate_if_nothing_trained=cfg.eval_after and "eval_after" in cli.given_flags(argv))
     except (RunFolderError, DamagedFileError, FileNotFoundError) as exc:

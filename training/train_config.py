@@ -20,6 +20,7 @@ from cnet_env.sim.validation import check_integer, check_real
 from training.critic import CRITICS
 from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings, SearchSettings
 from training.imitation import TEACHERS
+from training.search import check_budget
 
 __all__ = ["RESUMABLE_FIELDS", "ALGOS", "default_system", "TrainConfig", "read_run_config"]
 
@@ -146,6 +147,8 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
         check_integer("imitation_steps", self.imitation_steps, low=2)
         check_real("reward_scale", self.reward_scale, low=0.0, low_open=True, optional=True)
         check_real("target_load", self.target_load, low=0.0, low_open=True, optional=True)
+        if self.method == "search" and self.target_load is not None:  # the search's own range, before any work
+            check_budget(self.env, self.target_load)
         if self.target_load is not None and self.env.comm_cost:
             raise ValueError(f"give either target_load (the price per start is then learned) or comm_cost "
                              f"(a fixed price), not both: comm_cost={self.env.comm_cost!r}")

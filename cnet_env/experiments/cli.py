@@ -7,7 +7,8 @@ dataclass annotated ``Annotated[X, Flat]`` contributes its fields as top-level f
 :class:`~cnet_env.sim.config.ConsensusConfig` nests as its constructor fields, so a field added to it becomes a
 flag of every command line that holds one, without ``render_mode`` (a simulation setting, not an option of a
 batch run). :func:`error` reports a problem found after parsing (across options, or in a file the options name)
-the way a parser does: one line naming the option, exit status 2.
+the way a parser does: one line naming the option, exit status 2; :func:`output_folder` and :func:`output_file`
+check an output path that way before the work starts.
 
 Output. :func:`dumps` and :func:`write_json` write JSON without ``NaN`` or ``Infinity`` (which are not JSON):
 a non-finite number is written as ``null``. :class:`EvaluationProgress` draws a progress bar for a long
@@ -41,6 +42,7 @@ from tyro.constructors import (
 )
 
 from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.validation import check_integer, check_real
 
 T = TypeVar("T")
 
@@ -197,6 +199,71 @@ def warn(prog: str, message: str) -> None:
     :param message: the warning
     """
     print(f"{prog}: warning: {message}", file=sys.stderr, flush=True)
+
+
+def check_option(prog: str, flag: str, value: Any, *, low: float, high: float | None = None, integer: bool = False,
+                 low_open: bool = False) -> None:
+    """Refuse an option's value outside its range as a usage error (:func:`error`), before any work: an integer
+    (:func:`~cnet_env.sim.validation.check_integer`) or a finite real number
+    (:func:`~cnet_env.sim.validation.check_real`: NaN and ±inf are refused) in ``[low, high]``.
+
+    :param prog: the command
+    :param flag: the option, named in the message, e.g. ``"--n-copies"``
+    :param value: its value
+    :param low: the smallest allowed value (excluded where ``low_open``)
+    :param high: the largest (None: no bound)
+    :param integer: the value must be an integer
+    :param low_open: exclude ``low`` (real numbers)
+    :raises UsageError: the value is out of its range
+    """
+    try:
+        if integer:
+            check_integer(flag, value, low=int(low), high=None if high is None else int(high))
+        else:
+            check_real(flag, value, low=low, high=math.inf if high is None else high, low_open=low_open)
+    except (TypeError, ValueError) as exc:
+        error(prog, str(exc))
+
+
+def output_folder(prog: str, option: str, path: str | os.PathLike[str]) -> Path:
+    """Check, before any work, that ``path`` is a folder the command can write into (created, with its parents,
+    if missing); else :func:`error` naming the option, so that a long run does not fail at its first write.
+
+    :param prog: the command
+    :param option: the flag that named the folder, e.g. ``"--figure-dir"``
+    :param path: the folder
+    :return: the folder
+    :raises UsageError: a file of that name, or a folder that cannot be created or written
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        error(prog, f"{option} {path}: is a file, not a folder", usage=False)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        # a probe file, not os.access: the access bits say nothing of a read-only mount, and root passes them all
+        tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-", delete=True).close()
+    except OSError as exc:  # a file on the way (NotADirectoryError), no permission, a read-only file system
+        error(prog, f"{option} {path}: cannot create or write the folder ({exc.strerror or exc})", usage=False)
+    return path
+
+
+def output_file(prog: str, option: str, path: str | os.PathLike[str]) -> Path:
+    """Check, before any work, that ``path`` can be written as a file: not a folder, in a folder the command can
+    write into (:func:`output_folder`, which creates it if missing); else :func:`error` naming the option.
+
+    :param prog: the command
+    :param option: the flag that named the file, e.g. ``"--json"``
+    :param path: the file (``-`` for stdout is the caller's to handle)
+    :return: the file
+    :raises UsageError: a folder of that name, or a file that cannot be written
+    """
+    path = Path(path)
+    if path.is_dir():
+        error(prog, f"{option} {path}: is a folder, not a file", usage=False)
+    output_folder(prog, f"{option} {path}: its folder", path.parent)
+    if path.exists() and not os.access(path, os.W_OK):
+        error(prog, f"{option} {path}: the file is not writable", usage=False)
+    return path
 
 
 def one_line_warnings(prog: str) -> None:

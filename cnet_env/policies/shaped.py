@@ -42,11 +42,16 @@ from cnet_env.policies.rules import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 
-__all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold", "knots_for_budget"]
+__all__ = ["DEFAULT_KNOTS_TAU", "MAX_BUDGET", "ShapedThreshold", "knots_for_budget"]
 
 #: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter.
 DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
 
+
+
+#: The largest load budget a rule is searched at: with carrier sense one packet is in flight at a time, so the
+#: load (starts × τ per unit time) cannot pass 1.
+MAX_BUDGET = 1.0
 
 
 def knots_for_budget(target_load: float | None) -> tuple[float, ...]:
@@ -58,8 +63,8 @@ def knots_for_budget(target_load: float | None) -> tuple[float, ...]:
     """
     if target_load is None:
         return DEFAULT_KNOTS_TAU
-    if not 0.0 < target_load <= 1.0:
-        raise ValueError(f"target_load must lie in (0, 1], got {target_load!r}")
+    if not 0.0 < target_load <= MAX_BUDGET:
+        raise ValueError(f"target_load must lie in (0, {MAX_BUDGET:g}], got {target_load!r}")
     extra = tuple(round(m / target_load, 6) for m in (1.5, 2.5) if m / target_load > 1.25 * DEFAULT_KNOTS_TAU[-1])
     return DEFAULT_KNOTS_TAU + extra
 
