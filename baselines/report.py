@@ -1,10 +1,11 @@
 """Markdown table of simulated versus analytic normalised costs from a reproduction's CSV.
 
 ``python -m baselines.report [results/fig1/fig1_points.csv] [--n-agents 2 6 72] [--rho 0.02 0.2 0.45 1.0]``
-prints, for each requested (N, ρ) (the nearest simulated load), every scheme's simulated normalised cost ± one
+prints, for each requested (N, ρ), every scheme's simulated normalised cost ± one
 standard error, the paper's formula, the model's exact cost where one is known (``theory_exact``: for ET on
 pure ALOHA :func:`cnet_env.theory.et_aloha_cost_exact`, elsewhere the paper's formula itself), the z-scores
-against both, and the measured loss rate beside Lemma 3's p.
+against both, and the measured loss rate beside Lemma 3's p. The rows are those of the simulated load nearest to
+each ρ; where that is another load, its cell says so (``0.209 (nearest to 0.2)``) and a warning on stderr names it.
 
 ``--summary`` prints instead the z-scores of all points per scheme (against the formula, the exact cost and the
 formula's value on the step grid, a diagnostic: count, mean, standard deviation, largest |z|), and for ET/ALOHA
@@ -24,6 +25,8 @@ import tyro
 from cnet_env.experiments import cli
 
 PROG = "python -m baselines.report"
+#: A simulated load this close (relative) to a requested ρ is that ρ (the CSV's loads are rounded to 4 digits).
+NEAREST_RTOL = 1e-3
 
 
 @dataclass
@@ -35,7 +38,7 @@ class ReportArgs:
     n_agents: tuple[int, ...] = (2, 6, 72)
     """Numbers of agents N of the table's rows."""
     rho: tuple[float, ...] = (0.02, 0.2, 0.45, 0.77, 1.0)
-    """Loads ρ of the table's rows (each row shows the nearest simulated load)."""
+    """Loads ρ of the table's rows (each row shows the nearest simulated load, marked where it is another)."""
     summary: bool = False
     """Print the z-score summary of all points per scheme instead of the table."""
 
@@ -66,6 +69,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     print("| N | ρ | scheme | simulated ± s.e. | formula | z | exact | z | loss rate | p (Lemma 3) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
+    nearest: dict[float, set[float]] = {}
     for n in args.n_agents:
         for rho in args.rho:
             for scheme in ("TT/TDMA", "ET/ALOHA", "ET/Bernoulli(p_PA)"):
@@ -73,13 +77,21 @@ def main(argv: list[str] | None = None) -> None:
                 if not candidates:
                     continue
                 row = min(candidates, key=lambda r: abs(math.log(float(r["rho"]) / rho)))
+                simulated = float(row["rho"])
+                shown = f"{simulated:.3g}"
+                if not math.isclose(simulated, rho, rel_tol=NEAREST_RTOL):  # not silently another load
+                    shown += f" (nearest to {rho:g})"
+                    nearest.setdefault(rho, set()).add(simulated)
                 print(
-                    f"| {n} | {float(row['rho']):.3g} | {scheme} "
+                    f"| {n} | {shown} | {scheme} "
                     f"| {float(row['normalized_cost']):.4g} ± {float(row['stderr']):.2g} "
                     f"| {_fmt(row['theory'])} | {_fmt(row['z_theory'], 2)} "
                     f"| {_fmt(row.get('theory_exact', ''))} | {_fmt(row.get('z_theory_exact', ''), 2)} "
                     f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} |"
                 )
+    for rho, simulated in nearest.items():
+        cli.warn(PROG, f"ρ = {rho:g} was not simulated in {args.csv}: its rows show the nearest simulated load, "
+                       f"{', '.join(f'{value:.4g}' for value in sorted(simulated))}")
 
 
 def _stats(values: list[float]) -> str:

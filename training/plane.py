@@ -158,12 +158,18 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     :return: the rows
     """
     args = cli.parse(PlaneArgs, argv, prog=PROG, description=PlaneArgs.__doc__)
+    if not args.sweeps:
+        cli.error(PROG, "give one or more SWEEP_DIR (folders of training.sweep --target-loads ... --compare)")
+    if args.csv:
+        cli.output_file(PROG, "--csv", args.csv)
     try:
         rows = plane_rows([Path(s) for s in args.sweeps])
     except (FileNotFoundError, cli.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
+    if not rows:  # an empty table would read as a result
+        cli.error(PROG, f"{', '.join(args.sweeps)}: no deterministic learned policy with a comparison in "
+                        "comparison.json (run training.sweep with --compare)", usage=False)
     if args.csv:
-        Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
         columns = list(dict.fromkeys(k for r in rows for k in r))
         with open(args.csv, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=columns)

@@ -2,8 +2,9 @@
 
 Points (normalised cost J/(τN(N−1)) against achieved load):
 
-* learned: one per λ of a :mod:`training.sweep` (deterministic and sampled actions), with standard errors, from
-  :func:`cnet_env.evaluation.evaluate`;
+* learned: one per λ or load budget L of a :mod:`training.sweep` (deterministic and sampled actions), with
+  standard errors, from :func:`cnet_env.evaluation.evaluate`, labelled by the method that trained it (the
+  search's rule, PPO, A2C: :func:`learned_label`) and marked with its λ or L;
 * the baselines, each built by :func:`cnet_env.experiments.sweeps.build_point` for a nominal load ρ on the learned system's
   τ and dt and scored by :func:`cnet_env.experiments.sweeps.run_point` (the path of ``python -m baselines.evaluate``):
   TT/TDMA (``build_point("tt", "tdma", …)``: the slot nearest to τ/ρ), ET/ALOHA (``"et"``: Δ for ρ) and ET with
@@ -99,6 +100,28 @@ def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | t
     return records
 
 
+#: How the legend names each trainer's policies (:attr:`training.evaluate.TrainedRun.trainer`); SB3's by the
+#: record's ``algo``.
+TRAINER_LABELS: dict[str, str] = {"search": "searched rule", "generalist": "conditioned rule", "rllib": "RLlib PPO"}
+
+
+def learned_label(record: dict[str, Any]) -> str:
+    """The legend entry of a learned record: the method that trained it (the search's rule, PPO, A2C, …), the
+    features a network reads, and the action mode."""
+    trainer = record.get("trainer")
+    method = TRAINER_LABELS.get(str(trainer), str(record.get("algo") or "ppo").upper())
+    features = f", {record.get('features', '?')} features" if trainer in (None, "sb3", "rllib") else ""
+    return f"learned {method}{features}, {'deterministic' if record['deterministic'] else 'sampled'}"
+
+
+def swept_value(record: dict[str, Any]) -> tuple[str, float]:
+    """What set a learned record's load: its load budget (``target_load``) where it has one, else its price λ
+    (``comm_cost``), as ``(parameter, value)``."""
+    if record.get("target_load") is not None:
+        return "target_load", float(record["target_load"])
+    return "comm_cost", float(record["comm_cost"])
+
+
 def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]], baselines: list[dict[str, Any]],
                ymax: float = 5.0) -> None:
     """Draw the cost-versus-load plane into ``path`` (PNG).
@@ -106,7 +129,7 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
     :param path: output file
     :param config: the system (for the title and the ET/ALOHA formula's N)
     :param learned: learned-policy records (``load``, ``normalized_cost``, ``stderr``, ``comm_cost``,
-        ``deterministic``)
+        ``target_load``, ``deterministic``, ``trainer``)
     :param baselines: records of :func:`simulate_baselines`
     :param ymax: upper limit of the cost axis
     """
@@ -129,22 +152,24 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
             x, y, e = map(np.array, zip(*pts, strict=True))
             ax.errorbar(x, y, yerr=e, marker=marker, color=colour, ls=":", lw=0.8, ms=4, capsize=2,
                         label=f"{name} (simulated)")
-    groups = sorted({(r.get("features", "?"), r["deterministic"]) for r in learned}, key=lambda g: (g[0], not g[1]))
+    labels = sorted({learned_label(r) for r in learned})
     markers = {True: "*", False: "P"}
     colours = iter(["black", "tab:purple", "tab:orange", "tab:brown", "tab:gray", "tab:olive"])
-    for features, deterministic in groups:
-        pts = sorted(p for p in ((r["load"], r["normalized_cost"], r["stderr"], r["comm_cost"]) for r in learned
-                                 if r.get("features", "?") == features and r["deterministic"] == deterministic)
+    names = {"target_load": "L", "comm_cost": "λ"}
+    for label in labels:
+        group = [r for r in learned if learned_label(r) == label]
+        deterministic = bool(group[0]["deterministic"])
+        pts = sorted(p for p in ((r["load"], r["normalized_cost"], r["stderr"], *swept_value(r)) for r in group)
                      if None not in p)
         if not pts:
             continue
-        x, y, e, lam = map(np.array, zip(*pts, strict=True))
+        x, y, e = (np.array([p[i] for p in pts]) for i in range(3))
         ax.errorbar(x, y, yerr=e, marker=markers[deterministic], color=next(colours), ls="-", lw=1.0,
-                    ms=9 if deterministic else 7, capsize=2,
-                    label=f"learned PPO, {features} features, {'deterministic' if deterministic else 'sampled'}")
+                    ms=9 if deterministic else 7, capsize=2, label=label)
         if deterministic:
-            for xi, yi, li in zip(x, y, lam, strict=True):
-                ax.annotate(f"λ={li:g}", (xi, yi), textcoords="offset points", xytext=(5, 6), fontsize=7)
+            for xi, yi, (_, _, _, parameter, value) in zip(x, y, pts, strict=True):
+                ax.annotate(f"{names[parameter]}={value:g}", (xi, yi), textcoords="offset points", xytext=(5, 6),
+                            fontsize=7)
     ax.set_xlim(0.0, 1.2)
     ax.set_ylim(1.0, ymax)
     ax.set_xlabel("achieved network load ρ (transmission starts per unit time × τ)")
@@ -161,9 +186,9 @@ def write_points(stem: Path, learned: list[dict[str, Any]], baselines: list[dict
     """All plotted points as ``<stem>.csv`` and ``<stem>.json`` (policy, load, cost, stderr, loss rate, parameter)."""
     rows = []
     for r in learned:
-        mode = "det" if r["deterministic"] else "sampled"
-        rows.append({"policy": f"learned ({r.get('features', '?')}, {mode})", "parameter": "comm_cost",
-                     "value": r["comm_cost"], "load": r["load"], "normalized_cost": r["normalized_cost"],
+        parameter, value = swept_value(r)
+        rows.append({"policy": learned_label(r), "parameter": parameter,
+                     "value": value, "load": r["load"], "normalized_cost": r["normalized_cost"],
                      "stderr": r["stderr"], "loss_rate": r["loss_rate"]})
     for r in baselines:
         parameter = "slot" if r.get("slot") is not None else "delta"
@@ -222,6 +247,9 @@ def main(argv: list[str] | None = None) -> Path:
             if "features" not in record:  # records written before the field existed: read it from the run
                 config_path = Path(record["run_dir"]) / "config.json"
                 record["features"] = cli.read_json(config_path, keys=("train",))["train"].get("features", "raw")
+            if record.get("trainer") == "sb3" and "algo" not in record:  # PPO or A2C: the run's config says
+                algo = cli.read_json(Path(record["run_dir"]) / "config.json", keys=("train",))["train"].get("algo")
+                record["algo"] = algo or "ppo"  # None trains PPO on SB3 (a search is another trainer)
     except (FileNotFoundError, cli.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if not learned:
@@ -230,8 +258,7 @@ def main(argv: list[str] | None = None) -> Path:
     systems = {(r["config"]["n_agents"], r["config"]["tau"], r["config"]["dt"]) for r in learned}
     if len(systems) > 1:
         cli.error(PROG, f"the sweeps are of different systems (N, τ, dt): {sorted(systems)}")
-    output = Path(args.output) if args.output else sweeps[0] / "cost_vs_load.png"
-    output.parent.mkdir(parents=True, exist_ok=True)
+    output = cli.output_file(PROG, "--output", args.output if args.output else sweeps[0] / "cost_vs_load.png")
     baselines = cached_baselines(output.with_name("baselines.json"), config, args.loads, n_copies=args.n_copies,
                                  rel_stderr=args.rel_stderr, seed=args.seed, max_steps=args.max_steps,
                                  progress=args.progress)
