@@ -1,7 +1,7 @@
 """Attack the command-line tools from outside: bad inputs, extreme loads, broken model folders, dead Ray addresses.
 
-Each case runs one command in a fresh process, with a wall-clock limit and a memory limit, and is classified by
-what a user sees:
+Each case runs one command in a fresh process, with a wall-clock limit (60 s), a memory limit (2 GiB of peak RSS)
+and an address-space cap (8 GiB, or the hard ``RLIMIT_AS`` where lower), and is classified by what a user sees:
 
 * ``clear error``: exit code not 0, a message on stderr and no Python traceback;
 * ``answer``: exit code 0 (with ``--json``: a JSON object on stdout);
@@ -35,9 +35,12 @@ from pathlib import Path
 from benchmarks.common import REPO_ROOT
 from cnet_env.experiments import cli
 
-#: every case's limits: what "ends" means for the issue's must-show (60 s, 2 GB)
+#: every case's limits: what "ends" means for the issue's must-show (60 s, 2 GiB of peak RSS)
 WALL_LIMIT_S = 60.0
 MEMORY_LIMIT_BYTES = 2 * 2**30
+#: the child's address-space cap (RLIMIT_AS), 4× the memory limit: 8 GiB (numpy and torch reserve far more virtual
+#: memory than they touch); lowered to the hard limit where the calling shell set a lower one
+ADDRESS_SPACE_BYTES = 4 * MEMORY_LIMIT_BYTES
 SHIPPED_MODEL = REPO_ROOT / "models" / "ppo_n2_aloha_load0.6"
 EVALUATE = [sys.executable, "-m", "baselines.evaluate", "--json", "--no-progress"]
 
@@ -191,16 +194,23 @@ CASES: tuple[Case, ...] = (
 )
 
 
+def address_space_cap() -> int:
+    """The children's address-space cap: :data:`ADDRESS_SPACE_BYTES`, or the hard ``RLIMIT_AS`` where that is
+    lower (a process may not raise its hard limit: asking for more fails in the child)."""
+    hard = resource.getrlimit(resource.RLIMIT_AS)[1]
+    return ADDRESS_SPACE_BYTES if hard == resource.RLIM_INFINITY else min(ADDRESS_SPACE_BYTES, hard)
+
+
 def _limit_memory() -> None:  # pragma: no cover - runs in the child
-    resource.setrlimit(resource.RLIMIT_AS, (4 * MEMORY_LIMIT_BYTES, 4 * MEMORY_LIMIT_BYTES))
+    resource.setrlimit(resource.RLIMIT_AS, (address_space_cap(), resource.getrlimit(resource.RLIMIT_AS)[1]))
 
 
 def run_case(case: Case) -> Outcome:
     """Run ``case`` in a scratch folder and classify what a user would see.
 
-    The child's address space is capped at 4× the memory limit (numpy and torch reserve far more virtual memory
-    than they touch), so a runaway allocation ends as a ``MemoryError`` instead of taking the machine; the
-    memory limit itself is judged on the child's peak RSS (``wait4``).
+    The child's address space is capped at :func:`address_space_cap` (8 GiB, 4× the memory limit: numpy and torch
+    reserve far more virtual memory than they touch), so a runaway allocation ends as a ``MemoryError`` instead of
+    taking the machine; the memory limit itself (2 GiB) is judged on the child's peak RSS (``wait4``).
     """
     if case.needs is not None and importlib.util.find_spec(case.needs) is None:
         return Outcome(case, f"skipped ({case.needs} not installed)", None, 0.0, float("nan"), "")
@@ -295,6 +305,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         repo = Path(args.repo).resolve()
         REPO_ROOT, SHIPPED_MODEL = repo, repo / "models" / SHIPPED_MODEL.name
     groups = set(args.only.split(",")) if args.only else None
+    print(f"limits per case: {WALL_LIMIT_S:g} s wall clock, {MEMORY_LIMIT_BYTES / 2**30:g} GiB peak RSS, address "
+          f"space capped at {address_space_cap() / 2**30:.3g} GiB", flush=True)
     outcomes = []
     for case in CASES:
         if groups is not None and case.group not in groups:

@@ -11,6 +11,7 @@ plain average has a heavy tail) plus TT/TDMA (symmetrisation only).
 from __future__ import annotations
 
 import time
+import warnings
 
 from benchmarks.common import Figure, Section, Settings, Timing
 
@@ -46,9 +47,15 @@ def run(settings: Settings) -> Section:
         results, seconds = {}, {}
         for estimator in ("plain", "auto"):
             start = time.perf_counter()
-            results[estimator] = evaluate(point.make_policy(), point.config, grid=True, n_copies=copies, seed=3,
-                                          chunk_steps=chunk, warmup_steps=warmup, max_steps=steps,
-                                          min_steps=steps, target_rel_stderr=1e-12, variance_reduction=estimator)
+            with warnings.catch_warnings():
+                # both estimators must average the same run of exactly `steps` steps: the target 1e-12 is there
+                # never to stop it early, so evaluate's "target ... was not reached within max_steps" is expected
+                # (only that warning: a drift or a policy that never sends would still be reported)
+                warnings.filterwarnings("ignore", message=r"evaluate: the target relative standard error 1e-12 was "
+                                        r"not reached within", category=RuntimeWarning)
+                results[estimator] = evaluate(point.make_policy(), point.config, grid=True, n_copies=copies, seed=3,
+                                              chunk_steps=chunk, warmup_steps=warmup, max_steps=steps,
+                                              min_steps=steps, target_rel_stderr=1e-12, variance_reduction=estimator)
             seconds[estimator] = time.perf_counter() - start
         plain, reduced = results["plain"], results["auto"]
         label = f"{policy.upper()}/{mac} N={n_agents} rho={rho:g}"

@@ -120,3 +120,40 @@ def test_profile_core_times_functions_that_exist() -> None:
     else:
         with pytest.raises(SystemExit, match="needs line_profiler"):
             profile_core.profile_lines(8, 2, 20)
+
+
+def test_variance_section_lets_no_warning_through() -> None:
+    """The variance section averages runs of a fixed length (a target of 1e-12 that is never to stop them): the
+    expected "target ... not reached" is scoped there, and nothing else warns (``benchmarks --quick`` printed two
+    such warnings)."""
+    import warnings
+
+    from benchmarks import variance
+    from benchmarks.common import Settings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        section = variance.run(Settings.make(quick=True))
+    assert len(section.tables["points"]) == len(variance.QUICK_POINTS)
+
+
+def test_attack_cap_is_clamped_to_a_lower_hard_limit() -> None:
+    """Under a hard RLIMIT_AS below the attack's 8 GiB, the children get that limit (asking for more failed in
+    every child before any case ran)."""
+    import subprocess
+    import sys
+
+    from benchmarks import attack
+
+    assert attack.ADDRESS_SPACE_BYTES == 4 * attack.MEMORY_LIMIT_BYTES == 8 * 2**30
+    hard = 6 * 2**30
+    code = ("import resource, sys\nresource.setrlimit(resource.RLIMIT_AS, (%d, %d))\n"
+            "from benchmarks import attack\n"
+            "case = attack.Case('probe', 'limit', lambda scratch: [sys.executable, '-c', "
+            "'import resource; print(resource.getrlimit(resource.RLIMIT_AS)[0])'], (attack.ANSWER,))\n"
+            "outcome = attack.run_case(case)\nprint(attack.address_space_cap(), outcome.verdict, outcome.message)"
+            % (hard, hard))
+    done = subprocess.run([sys.executable, "-c", code], cwd=attack.REPO_ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == [str(hard), attack.ANSWER, str(hard)]  # the cap, and what the child was given
