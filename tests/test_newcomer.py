@@ -71,6 +71,26 @@ def test_readme_states_the_pettingzoo_registry_requirement() -> None:
         assert "PettingZoo ≥ 1.27" in line, line
 
 
+def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_cpu_wheel_first() -> None:
+    """``[train]`` asks for ``torch>=X`` (a pin ``==`` refused every other build and index); the README's first
+    command and ``.ci/run`` install the tested version's CPU wheel first, which meets that floor; ``[ray]`` takes
+    torch through ``[train]`` only."""
+    pyproject = (REPO / "pyproject.toml").read_text(encoding="utf-8")  # a regex, not tomllib: Python 3.10
+    [train] = re.findall(r'^train = \[(.*)\]', pyproject, flags=re.MULTILINE)
+    [ray] = re.findall(r'^ray = \[(.*)\]', pyproject, flags=re.MULTILINE)
+    torch = [item.strip('" ') for item in train.split(",") if item.strip('" ').startswith("torch")]
+    assert len(torch) == 1 and re.fullmatch(r"torch>=[0-9][0-9.]*", torch[0]), torch
+    assert "torch" not in ray.replace("cnet_env[train]", "") and "cnet_env[train]" in ray
+    floor = tuple(map(int, torch[0].split(">=")[1].split(".")))
+    first = README.split("```bash\n", 1)[1].splitlines()[0]
+    ci = [line for line in (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+          if line.startswith("pip install") and "torch" in line]
+    for command in [first, *ci]:
+        [pinned] = re.findall(r"pip install (?:--quiet )?torch==([0-9.]+) ", command + " ")
+        assert tuple(map(int, pinned.split("."))) >= floor, command
+    assert first.startswith("pip install torch==") and len(ci) == 2
+
+
 # ---------------------------------------------------------------------------------------------- Fig. 1
 def _records(schemes: tuple[tuple[str, str, str], ...], ns: list[int]) -> list[dict]:
     return [dict(scheme=label, n_agents=n, rho=r, rho_design=r, normalized_cost=3.0 + n / 10, stderr=0.01)

@@ -497,3 +497,11 @@ def test_cli_smoke_as_subprocesses(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     record = strict_json(done.stdout)
     assert record["steps"] <= 2000 and math.isfinite(record["normalized_cost"])
+
+
+def test_the_learner_runs_on_one_torch_thread_unless_told():
+    """The networks are small: one thread is the default (2 trained 17-20x slower on a shared 2-core machine,
+    training.hyperparameters.RunSettings.torch_threads); --torch-threads still overrides it, in the sweep too."""
+    assert parse_config([]).torch_threads == 1
+    assert parse_config(["--torch-threads", "2"]).torch_threads == 2
+    assert sweep.SweepArgs().train.torch_threads == 1
