@@ -324,3 +324,47 @@ def test_frame_stacked_policy_matches_sb3_through_the_training_stack(tmp_path):
     assert np.std(margins) > 1e-3  # the inputs, and so the margins, did change
     with pytest.raises(ValueError, match="frame_stack"):
         tiny(tmp_path, frame_stack=0)
+
+
+# ---------------------------------------------------------------------------------------------- the search's budgets
+@pytest.mark.parametrize("budget", [1.5, 1e-300, 1.0000001])
+def test_a_search_budget_outside_the_searchs_range_is_refused_by_the_config(budget):
+    """``--target-load`` 1.5 and 1e-300 passed TrainConfig and failed after the reference's tuning (45 s) with a
+    raw ValueError; the range is now the search's own (training.search.budget_range), checked at construction."""
+    from training.train_config import TrainConfig
+
+    with pytest.raises(ValueError, match=r"target_load must be a finite number in \[1e-05, 1\]"):
+        TrainConfig(target_load=budget)
+    TrainConfig(target_load=budget, algo="ppo")  # PPO's dual ascent has no such range
+
+
+def test_the_search_budget_range_is_what_the_search_can_run():
+    """Both ends of budget_range are where the search's own steps stop working: the reference's build_point
+    refuses a load just below ``low`` (too many steps between events), the knots refuse a budget above ``high``
+    (at ``low`` itself build_point runs, but for a minute: not here)."""
+    from cnet_env.experiments.sweeps import build_point
+    from cnet_env.policies.shaped import knots_for_budget
+    from training.search import budget_range
+    from training.train_config import default_system
+
+    system = default_system()
+    low, high = budget_range(system)
+    make = lambda rho: build_point("et_cs", system.mac, system.n_agents, rho, tau=system.tau, dt=system.dt,  # noqa: E731
+                                   grid=True)
+    with pytest.raises(ValueError, match="MAX_STEPS_PER_EVENT"):
+        make(low * (1 - 1e-9))
+    knots_for_budget(high)
+    with pytest.raises(ValueError, match="target_load"):
+        knots_for_budget(high * (1 + 1e-12))
+
+
+def test_sweep_refuses_a_search_budget_before_training(tmp_path, monkeypatch, capsys):
+    """``training.sweep --target-loads 1.5``: one usage line, no run trained."""
+    from training import sweep
+
+    monkeypatch.setattr(sweep, "train_one", lambda *a, **k: pytest.fail("a run was trained"))
+    with pytest.raises(SystemExit) as info:
+        sweep.main(["--target-loads", "0.5", "1.5", "--output-dir", str(tmp_path / "s")])
+    assert info.value.code == 2
+    assert "target_load must be a finite number in [1e-05, 1], got 1.5" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
