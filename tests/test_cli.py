@@ -276,3 +276,223 @@ def test_grid_only_flags_on_an_event_answer_are_usage_errors(flag, capsys):
     err = capsys.readouterr().err
     assert flag[0] in err and "event by event" in err and "--grid" in err
     assert cli_evaluate.main(base + flag + ["--grid", "--target-rel-stderr", "0.2", "--json"]) == 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values and output paths refused before the work
+# ---------------------------------------------------------------------------------------------------------------
+def _usage_error(main, argv, capsys) -> str:
+    """Run ``main(argv)``, expect exit status 2, return the one error line it printed."""
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("usage:")]
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_check_option_names_the_flag_and_the_range(capsys):
+    cli.check_option("p", "--n", 3, low=2, integer=True)
+    cli.check_option("p", "--x", 0.5, low=0.0, low_open=True)
+    for flag, value, allowed, message in (
+            ("--seed", -1, dict(low=0, integer=True), "--seed must be an integer >= 0, got -1"),
+            ("--n", 2.0, dict(low=2, integer=True), "--n must be an integer >= 2, got float 2.0"),
+            ("--x", math.nan, dict(low=0.0, low_open=True), "--x must be a finite number in (0, inf), got nan"),
+            ("--x", 0.0, dict(low=0.0, low_open=True), "--x must be a finite number in (0, inf), got 0.0")):
+        assert _usage_error(lambda argv: cli.check_option("p", flag, value, **allowed), [], capsys) == \
+            f"p: error: {message}"
+
+
+def test_output_folder_and_file_are_checked_and_made(tmp_path, capsys):
+    """A missing folder (and its parents) is created; a file where a folder is wanted, a folder where a file is
+    wanted, or a folder under a file, is one error line naming the option."""
+    assert cli.output_folder("p", "--dir", tmp_path / "a" / "b") == tmp_path / "a" / "b"
+    assert (tmp_path / "a" / "b").is_dir() and list((tmp_path / "a" / "b").iterdir()) == []  # no probe left
+    assert cli.output_file("p", "--json", tmp_path / "c" / "out.json") == tmp_path / "c" / "out.json"
+    assert (tmp_path / "c").is_dir() and not (tmp_path / "c" / "out.json").exists()
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert _usage_error(lambda argv: cli.output_folder("p", "--dir", blocker), [], capsys) == \
+        f"p: error: --dir {blocker}: is a file, not a folder"
+    assert _usage_error(lambda argv: cli.output_file("p", "--json", tmp_path), [], capsys) == \
+        f"p: error: --json {tmp_path}: is a folder, not a file"
+    line = _usage_error(lambda argv: cli.output_file("p", "--csv", blocker / "x.csv"), [], capsys)
+    assert line == f"p: error: --csv {blocker / 'x.csv'}: its folder {blocker}: is a file, not a folder"
+    line = _usage_error(lambda argv: cli.output_folder("p", "--dir", blocker / "sub"), [], capsys)
+    assert line.startswith(f"p: error: --dir {blocker / 'sub'}: cannot create or write the folder")
+
+
+def _no_work(*args, **kwargs):
+    pytest.fail("the work started before the options were checked")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
+    (["--n-copies", "0"], "--n-copies must be an integer >= 2, got 0"),
+    (["--steps", "0"], "--steps must be an integer >= 1, got 0"),
+    (["--warmup-steps", "-1"], "--warmup-steps must be an integer >= 0, got -1"),
+    (["--out", "{tmp}"], "--out {tmp}: is a folder, not a file"),
+    (["--figure-dir", "{tmp}/file"], "--figure-dir {tmp}/file: is a file, not a folder"),
+    (["--generalist", "models/generalist_aloha", "--generalist-out", "{tmp}"],
+     "--generalist-out {tmp}: is a folder, not a file"),
+])
+def test_topologies_refuses_values_and_paths_before_the_study(argv, message, tmp_path, monkeypatch, capsys):
+    from baselines import topologies
+
+    (tmp_path / "file").write_text("x")
+    for work in ("print_lineages", "run", "run_learned", "run_generalist", "plot"):
+        monkeypatch.setattr(topologies, work, _no_work)
+    argv = [a.format(tmp=tmp_path) for a in argv]
+    assert _usage_error(topologies.main, argv, capsys) == \
+        f"python -m baselines.topologies: error: {message.format(tmp=tmp_path)}"
+
+
+def test_topologies_makes_a_missing_figure_folder(tmp_path, monkeypatch):
+    from baselines import topologies
+
+    monkeypatch.setattr(topologies, "print_lineages", lambda: None)
+    monkeypatch.setattr(topologies, "plot", lambda options: [])
+    assert topologies.main(["--plot-only", "--figure-dir", str(tmp_path / "new" / "figs")]) == 0
+    assert (tmp_path / "new" / "figs").is_dir()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
+    (["--workers", "0"], "--workers must be an integer >= 1, got 0"),
+    (["--n-copies", "0"], "--n-copies must be an integer >= 2, got 0"),
+    (["--rel-stderr", "nan"], "--rel-stderr must be a finite number in (0, inf), got nan"),
+    (["--max-steps", "0"], "--max-steps must be an integer >= 1, got 0"),
+    (["--cells-dir", "{tmp}/file"], "--cells-dir {tmp}/file: is a file, not a folder"),
+    (["--csv", "{tmp}"], "--csv {tmp}: is a folder, not a file"),
+    (["--n-agents", "2", "1000000000"], "n_agents 1000000000 × n_copies 128 need at least"),
+])
+def test_generalist_table_refuses_values_and_paths_before_the_cells(argv, message, tmp_path, monkeypatch, capsys):
+    """Each of these failed in every cell, retried 3 times after the cell's calibration (104-113 s), then gave a
+    traceback (or, for the paths, failed after the table was scored)."""
+    from cnet_env.experiments import backends
+    from training import generalist_table
+
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setattr(backends, "run_tasks", _no_work)
+    argv = ["generalist_aloha", *(a.format(tmp=tmp_path) for a in argv)]
+    line = _usage_error(generalist_table.main, argv, capsys)
+    assert line.startswith(f"python -m training.generalist_table: error: {message.format(tmp=tmp_path)}")
+
+
+def test_generalist_output_dir_that_is_a_file_is_refused_before_the_warm_start(tmp_path, monkeypatch, capsys):
+    from training import generalist
+
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setattr(generalist, "train_generalist", _no_work)
+    assert _usage_error(generalist.main, ["--output-dir", str(tmp_path / "file")], capsys) == \
+        f"python -m training.generalist: error: --output-dir {tmp_path / 'file'}: is a file, not a folder"
+
+
+def test_evaluate_and_rescore_check_json_and_seed_before_scoring(tmp_path, monkeypatch, capsys):
+    """``training.evaluate --json DIR`` and ``training.models rescore --json DIR`` failed after the evaluation;
+    ``rescore --seed -1`` gave a traceback."""
+    from training import evaluate, models
+
+    monkeypatch.setattr(evaluate, "load_trained", _no_work)
+    monkeypatch.setattr(models, "rescore", _no_work)
+    assert _usage_error(evaluate.main, ["models/n2_aloha_load0.6", "--json", str(tmp_path)], capsys) == \
+        f"python -m training.evaluate: error: --json {tmp_path}: is a folder, not a file"
+    assert _usage_error(models.main, ["rescore", "n2_aloha_load0.6", "--json", str(tmp_path)], capsys) == \
+        f"python -m training.models: error: --json {tmp_path}: is a folder, not a file"
+    assert _usage_error(models.main, ["rescore", "n2_aloha_load0.6", "--seed", "-1"], capsys) == \
+        "python -m training.models: error: --seed must be an integer >= 0, got -1"
+
+
+def test_searched_and_conditioned_rules_refuse_a_size_that_cannot_fit(monkeypatch, capsys):
+    """At --n-agents 10**6 and more they ran into numpy's _ArrayMemoryError; the generalist only after its
+    calibration had started. Now the size is refused before any array, as the PPO loader does."""
+    from training import evaluate, generalist
+    from training.generalist import load_generalist_run
+    from training.search import load_search_run
+
+    searched = load_search_run("models/n2_aloha_load0.6")
+    with pytest.raises(ValueError, match=r"n_agents 1000000000 × n_copies 128 need at least .* GiB"):
+        searched.check_size(10**9, 128)
+    searched.check_size(2, 128)
+    family = load_generalist_run("models/generalist_aloha")
+    monkeypatch.setattr(generalist, "calibrate_rule", _no_work)
+    with pytest.raises(ValueError, match=r"n_agents 1000000000 × n_copies 32 need at least"):
+        family.at(10**9, 0.5)
+    monkeypatch.setattr(evaluate, "evaluate_run", _no_work)
+    line = _usage_error(evaluate.main, ["models/generalist_aloha", "--n-agents", "1000000000", "--target-load",
+                                        "0.5"], capsys)
+    assert line.startswith("python -m training.evaluate: error: n_agents 1000000000 × n_copies 128 need at least")
+
+
+def test_available_memory_counts_the_address_space_limit(monkeypatch):
+    """Under ``ulimit -v`` the allocation fails long before the machine's memory is used: the check counts it."""
+    import resource
+
+    from training.evaluate import _available_memory, check_memory
+
+    check_memory(2, 4_000_000, tau_steps=10, frame_stack=0, width=0, hidden=0)  # 2.4 GB: fits this machine
+    real = resource.getrlimit
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (
+        (_vm_size() + 2**30, resource.RLIM_INFINITY) if which == resource.RLIMIT_AS else real(which)))
+    assert _available_memory() <= 2**30
+    with pytest.raises(ValueError, match="lower --n-agents or --n-copies"):
+        check_memory(2, 4_000_000, tau_steps=10, frame_stack=0, width=0, hidden=0)
+
+
+def _vm_size() -> int:
+    with open("/proc/self/status", encoding="ascii") as handle:
+        return next(int(line.split()[1]) * 1024 for line in handle if line.startswith("VmSize:"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "ppo", "--n-copies", "1000000000"], "n_agents 2 × n_copies 1000000000 need at least"),
+    (["--algo", "ppo", "--n-agents", "100000000"], "n_agents 100000000 × n_copies 64 need at least"),
+    (["--target-load", "0.5", "--n-agents", "100000000"], "n_agents 100000000 × n_copies 512 need at least"),
+])
+def test_training_refuses_a_size_that_cannot_fit_before_the_run_folder(argv, message, tmp_path, monkeypatch, capsys):
+    """PPO at a huge --n-copies or --n-agents ran into a MemoryError building its environment."""
+    from training import train
+
+    monkeypatch.setattr(train, "train", _no_work)
+    line = _usage_error(train.main, [*argv, "--output-dir", str(tmp_path / "run")], capsys)
+    assert line.startswith(f"python -m training.train: error: {message}")
+    assert not (tmp_path / "run").exists()
+
+
+def test_plane_refuses_no_folders_and_an_empty_table(tmp_path, capsys):
+    from training import plane
+
+    assert "give one or more SWEEP_DIR" in _usage_error(plane.main, [], capsys)
+    (tmp_path / "comparison.json").write_text("[]")
+    assert "no deterministic learned policy" in _usage_error(plane.main, [str(tmp_path)], capsys)
+
+
+def test_plot_labels_learned_points_by_method_and_by_what_set_the_load():
+    """A search's sweep was labelled "learned PPO ... λ=0"."""
+    from training.plot import learned_label, swept_value
+
+    searched = {"trainer": "search", "features": "shaped_threshold", "deterministic": True, "target_load": 0.6,
+                "comm_cost": 0.0}
+    ppo = {"trainer": "sb3", "algo": "ppo", "features": "bounded", "deterministic": False, "target_load": None,
+           "comm_cost": 0.04}
+    a2c = {**ppo, "algo": "a2c", "deterministic": True, "target_load": 0.4}
+    assert learned_label(searched) == "learned searched rule, deterministic"
+    assert learned_label(ppo) == "learned PPO, bounded features, sampled"
+    assert learned_label(a2c) == "learned A2C, bounded features, deterministic"
+    assert swept_value(searched) == ("target_load", 0.6) and swept_value(a2c) == ("target_load", 0.4)
+    assert swept_value(ppo) == ("comm_cost", 0.04)
+
+
+def test_report_says_where_a_row_is_at_the_nearest_simulated_load(tmp_path, capsys):
+    """``--rho 0.2`` showed the grid's 0.209 rows as if they were 0.2."""
+    from baselines import report
+
+    path = tmp_path / "points.csv"
+    columns = "scheme,n_agents,rho,normalized_cost,stderr,theory,z_theory,loss_rate,p_theory"
+    path.write_text(f"{columns}\nTT/TDMA,2,0.2091,3.3,0.01,3.33,-0.6,0,0\nTT/TDMA,2,0.5,2.0,0.01,2.0,0.1,0,0\n")
+    report.main([str(path), "--n-agents", "2", "--rho", "0.2", "0.5"])
+    captured = capsys.readouterr()
+    rows = [line for line in captured.out.splitlines() if line.startswith("| 2 |")]
+    assert rows[0].startswith("| 2 | 0.209 (nearest to 0.2) | TT/TDMA |") and rows[1].startswith("| 2 | 0.5 | TT/TDMA |")
+    assert captured.err == (f"python -m baselines.report: warning: ρ = 0.2 was not simulated in {path}: its rows "
+                            "show the nearest simulated load, 0.2091\n")
