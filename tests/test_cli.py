@@ -299,7 +299,7 @@ def test_check_option_names_the_flag_and_the_range(capsys):
             ("--n", 2.0, dict(low=2, integer=True), "--n must be an integer >= 2, got float 2.0"),
             ("--x", math.nan, dict(low=0.0, low_open=True), "--x must be a finite number in (0, inf), got nan"),
             ("--x", 0.0, dict(low=0.0, low_open=True), "--x must be a finite number in (0, inf), got 0.0")):
-        assert _usage_error(lambda argv: cli.check_option("p", flag, value, **allowed), [], capsys) == \
+        assert _usage_error(lambda argv, f=flag, v=value, a=allowed: cli.check_option("p", f, v, **a), [], capsys) == \
             f"p: error: {message}"
 
 
