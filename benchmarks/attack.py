@@ -147,6 +147,25 @@ def _export_to_parent(scratch: Path) -> list[str]:
     return [sys.executable, "-c", code, str(SHIPPED_MODEL), str(scratch / "models")]
 
 
+def _module(module: str, *args: str) -> Callable[[Path], list[str]]:
+    """``python -m MODULE ARGS`` with ``{scratch}`` in an argument replaced by the scratch folder, which holds a
+    file named ``file`` (for the cases that name a file where a folder is wanted)."""
+    def build(scratch: Path) -> list[str]:
+        (scratch / "file").write_text("not a folder\n")
+        return [sys.executable, "-m", module, *(arg.format(scratch=scratch) for arg in args)]
+    return build
+
+
+def _topologies(*args: str) -> Callable[[Path], list[str]]:
+    """``baselines.topologies`` writing into the scratch folder (never docs/, should a case run the study)."""
+    return _module("baselines.topologies", "--out", "{scratch}/t.csv", "--figure-dir", "{scratch}", *args)
+
+
+def _table(*args: str) -> Callable[[Path], list[str]]:
+    """``training.generalist_table`` on the shipped generalist, one small cell unless told."""
+    return _module("training.generalist_table", "generalist_aloha", "--n-agents", "2", "--loads", "0.5", *args)
+
+
 CASES: tuple[Case, ...] = (
     # the event-by-event evaluator and the point builder at extreme loads and times
     Case("evaluate", "et/aloha N=2 rho=5", _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2",
@@ -191,6 +210,39 @@ CASES: tuple[Case, ...] = (
          _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", "0.6",
                    "--backend", "ray", "--ray-address", "127.0.0.1:1"), needs="ray"),
     Case("ray", "rllib --ray-address 127.0.0.1:1", _rllib("--ray-address", "127.0.0.1:1"), needs="ray"),
+    # cli: issue 31 items 9, 10, 11, 16 (inputs and output paths refused up front, sizes that cannot fit)
+    Case("train", "search --target-load 1.5", _train("--target-load", "1.5"), needs="torch"),
+    Case("train", "search --target-load 1e-300", _train("--target-load", "1e-300"), needs="torch"),
+    Case("train", "sweep --target-loads 1.5", _module("training.sweep", "--target-loads", "1.5", "--output-dir",
+                                                      "{scratch}/sweep"), needs="torch"),
+    Case("train", "ppo --n-copies 1e9", _train("--algo", "ppo", "--n-copies", "1000000000"), needs="torch"),
+    Case("train", "ppo --n-agents 1e8", _train("--algo", "ppo", "--n-agents", "100000000"), needs="torch"),
+    Case("train", "generalist --output-dir FILE", _output_dir_is_a_file("training.generalist"), needs="cma"),
+    Case("models", "searched rule --n-agents 1e6", _module("training.evaluate", "models/n2_aloha_load0.6",
+                                                           "--n-agents", "1000000", "--json", "-"), needs="torch"),
+    Case("models", "generalist --n-agents 1e6", _module("training.evaluate", "models/generalist_aloha", "--n-agents",
+                                                        "1000000", "--target-load", "0.5", "--json", "-"),
+         needs="torch"),
+    Case("models", "evaluate --json DIR", _module("training.evaluate", "models/n2_aloha_load0.6", "--json",
+                                                  "{scratch}"), needs="torch"),
+    Case("models", "rescore --seed -1", _module("training.models", "rescore", "n2_aloha_load0.6", "--seed", "-1"),
+         needs="torch"),
+    Case("models", "rescore --json DIR", _module("training.models", "rescore", "n2_aloha_load0.6", "--json",
+                                                 "{scratch}"), needs="torch"),
+    Case("study", "topologies --seed -1", _topologies("--seed", "-1")),
+    Case("study", "topologies --n-copies 0", _topologies("--n-copies", "0")),
+    Case("study", "topologies --steps 0", _topologies("--steps", "0")),
+    Case("study", "topologies --warmup-steps -1", _topologies("--warmup-steps", "-1")),
+    Case("study", "topologies --out DIR", _topologies("--out", "{scratch}")),
+    Case("study", "topologies --figure-dir FILE", _topologies("--figure-dir", "{scratch}/file")),
+    Case("study", "generalist_table --seed -1", _table("--seed", "-1"), needs="torch"),
+    Case("study", "generalist_table --workers 0", _table("--workers", "0"), needs="torch"),
+    Case("study", "generalist_table --n-copies 0", _table("--n-copies", "0"), needs="torch"),
+    Case("study", "generalist_table --rel-stderr nan", _table("--rel-stderr", "nan"), needs="torch"),
+    Case("study", "generalist_table --max-steps 0", _table("--max-steps", "0"), needs="torch"),
+    Case("study", "generalist_table --n-agents 1e6", _table("--n-agents", "1000000"), needs="torch"),
+    Case("study", "generalist_table --cells-dir FILE", _table("--cells-dir", "{scratch}/file"), needs="torch"),
+    Case("study", "plane with no folders", _module("training.plane")),
 )
 
 
@@ -290,7 +342,7 @@ class AttackArgs:
     """Run every case, print one line per case, then the markdown table of docs/reliability.md."""
 
     only: str | None = None
-    """Comma-separated groups to run (default: all): evaluate, models, ray, train."""
+    """Comma-separated groups to run (default: all): evaluate, models, ray, study, train."""
     markdown: bool = False
     """Print only the table."""
     repo: str | None = None
