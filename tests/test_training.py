@@ -473,7 +473,10 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     assert sorted(scored) == ["et", "et", "et_cs", "et_cs", "tt", "tt"]
     assert png.exists() and png.stat().st_size > 10_000
     points = strict_json(png.with_suffix(".json").read_text())
-    assert {p["policy"] for p in points} >= {"TT/TDMA", "ET/ALOHA", "ET-CS/ALOHA", "learned (bounded, det)"}
+    assert {p["policy"] for p in points} >= {"TT/TDMA", "ET/ALOHA", "ET-CS/ALOHA",
+                                             "learned PPO, bounded features, deterministic"}
+    assert {(p["parameter"], p["value"]) for p in points if p["policy"].startswith("learned")} == {
+        ("comm_cost", 0.05), ("comm_cost", 0.0)}  # a sweep of prices λ, labelled by λ
     cache = png.with_name("baselines.json").stat().st_mtime
     scored.clear()
     plot.main(["--sweep", str(out), "--loads", "0.3", "0.6", "--n-copies", "2", "--rel-stderr", "0.5",
