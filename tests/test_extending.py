@@ -182,3 +182,97 @@ def test_register_channel_checks_what_it_is_given(registry: None) -> None:
         channels.unregister_channel("csma")
     with pytest.raises(ValueError, match="name must be a registered channel"):
         channels.unregister_channel("mine")
+
+
+# --------------------------------------------------------------- what a plug-in declares and returns is checked
+def test_register_channel_refuses_a_declaration_outside_its_values(registry: None) -> None:
+    """A misspelt ``reception_loss`` would mean "no interference" without a word (the base class tests for
+    ``"interference"`` only): ``register_channel`` refuses it, and every other closed declaration, listing the
+    allowed values; the package's own channels pass the same check."""
+    from cnet_env.sim.channel_interface import CLOSED_DECLARATIONS, FLAG_DECLARATIONS, check_declarations
+
+    for cls in channels.CHANNELS.values():
+        check_declarations(cls)
+    for attribute, allowed in CLOSED_DECLARATIONS.items():
+        bad = type(f"Bad_{attribute}", (channels.AlohaChannel,), {"name": f"bad_{attribute}", attribute: "interferance"})
+        with pytest.raises(ValueError, match=rf"Bad_{attribute}\.{attribute} must be one of "
+                                             rf"{re.escape(str(allowed))}, got 'interferance'"):
+            channels.register_channel(bad)
+        assert bad.name not in channels.CHANNELS
+        wrong = type(f"Wrong_{attribute}", (channels.AlohaChannel,), {"name": f"wrong_{attribute}", attribute: 1})
+        with pytest.raises(TypeError, match=rf"{attribute} must be a string, one of"):
+            channels.register_channel(wrong)
+    for flag in FLAG_DECLARATIONS:
+        bad = type(f"Flag_{flag}", (channels.AlohaChannel,), {"name": f"flag_{flag}", flag: "yes"})
+        with pytest.raises(TypeError, match=rf"Flag_{flag}\.{flag} must be a bool \(True or False\), got str 'yes'"):
+            channels.register_channel(bad)
+
+
+class _Admits(channels.AlohaChannel):
+    """A plug-in whose ``admit`` returns whatever the test sets in ``answer`` (a callable of ``want``)."""
+
+    name = "admits_anything"
+    answer = staticmethod(lambda want: channels.Admission(want))
+
+    def admit(self, want, step, uniforms):
+        return type(self).answer(want)
+
+
+def _step_with(answer, want_prob: float = 0.3):
+    from cnet_env.sim.core import ConsensusCore
+
+    _Admits.answer = staticmethod(answer)
+    channels.register_channel(_Admits)
+    core = ConsensusCore(ConsensusConfig(n_agents=4, mac=_Admits.name, tau=0.02, dt=0.01), n_copies=3)
+    core.reset(seed=0)
+    actions = np.random.default_rng(0).random((3, 4)) < want_prob
+    actions[0, 1] = False  # agent 1 of copy 0 never asks
+    return core.step(actions)
+
+
+def test_the_core_refuses_a_plugin_that_starts_agents_that_never_asked(registry: None) -> None:
+    """Starting everyone, asked or not, used to run on with silently wrong numbers; now the step raises, naming
+    the channel class, the step, the copy and the agent. A valid answer runs as before."""
+    assert _step_with(lambda want: channels.Admission(want.copy())).starts.sum() >= 0
+    with pytest.raises(ValueError, match=r"_Admits\.admit \(mac='admits_anything'\): Admission\.started holds "
+                                         r"agent \d of copy 0 at step 0, which did not ask to transmit"):
+        _step_with(lambda want: channels.Admission(np.ones_like(want)))
+    with pytest.raises(ValueError, match=r"Admission\.refused holds agent"):
+        _step_with(lambda want: channels.Admission(np.zeros_like(want), refused=np.ones_like(want)))
+    with pytest.raises(ValueError, match=r"is both started and deferred"):
+        _step_with(lambda want: channels.Admission(want.copy(), deferred=want.copy()), want_prob=1.0)
+
+
+def test_the_core_names_a_plugin_whose_admission_has_the_wrong_shape_or_type(registry: None) -> None:
+    """A wrong shape or type used to fail deep inside numpy (a broadcast or a ring buffer's copy) without naming
+    the channel; now the step says which channel and which field."""
+    with pytest.raises(TypeError, match=r"_Admits\.admit \(mac='admits_anything'\) must return a "
+                                        r"cnet_env\.sim\.channels\.Admission, got ndarray"):
+        _step_with(lambda want: want)
+    with pytest.raises(ValueError, match=r"_Admits\.admit .*Admission\.started must have shape \(3, 4\) "
+                                         r"\(copies, agents\), got \(4,\)"):
+        _step_with(lambda want: channels.Admission(want[0]))
+    with pytest.raises(TypeError, match=r"Admission\.started must be a numpy bool array of shape \(3, 4\), got "
+                                        r"int64 array"):
+        _step_with(lambda want: channels.Admission(want.astype(np.int64)))
+    with pytest.raises(TypeError, match=r"Admission\.deferred must be a numpy bool array .* or None, got list"):
+        _step_with(lambda want: channels.Admission(want.copy(), deferred=[]))
+
+
+def test_the_admission_check_allows_requests_that_waited_and_skips_the_package_own() -> None:
+    """A start of a request that waited inside the MAC (``pending()`` before the step) is a request: the
+    p-persistent example (from outside, so checked) runs; the package's own channels are trusted (no check)."""
+    from cnet_env.sim.channel_interface import check_admission
+    from cnet_env.sim.core import ConsensusCore
+
+    for mac in channels.BUILTIN_CHANNELS:
+        assert not ConsensusCore(ConsensusConfig(mac=mac)).check_admission
+    core = ConsensusCore(ConsensusConfig(n_agents=3, mac="slotted_aloha", tau=0.02, dt=0.01), n_copies=2)
+    core.reset(seed=0)
+    want = np.zeros((2, 3), dtype=bool)
+    queued = np.zeros((2, 3), dtype=bool)
+    queued[1, 2] = True
+    started = queued.copy()
+    check_admission(core.channel, channels.Admission(started), want, queued, 2)  # waited: fine
+    with pytest.raises(ValueError, match=r"SlottedAlohaChannel\.admit .*agent 2 of copy 1 at step 2"):
+        check_admission(core.channel, channels.Admission(started), want, None, 2)

@@ -476,6 +476,49 @@ def test_event_trigger_tie_break_is_per_neighbourhood() -> None:
     np.testing.assert_array_equal(policy.act(obs), np.tile([1, 0, 0, 1, 0, 0], (r, 1)).astype(bool))
 
 
+def _et_load_on_tdma(config: ConsensusConfig, one_sender: bool, n_copies: int = 16, steps: int = 2000,
+                     warmup: int = 250) -> tuple[float, float]:
+    """Load of EventTriggered(0.5) on ``config`` (seeded): the mean over copies and its standard error."""
+    policy = EventTriggered(0.5, one_sender_per_step=one_sender)
+    core = ConsensusCore(config, n_copies)
+    obs = core.reset(seed=7)
+    policy.reset(config, n_copies, seed=8)
+    starts = np.zeros(n_copies)
+    for k in range(warmup + steps):
+        result = core.step(policy.act(obs))
+        obs = core.observe()
+        if k >= warmup:
+            starts += result.starts
+    per_copy = starts * config.tau / (steps * config.dt)
+    return float(per_copy.mean()), float(per_copy.std(ddof=1) / np.sqrt(n_copies))
+
+
+@pytest.mark.parametrize("reuse", [True, False])
+def test_tie_break_on_tdma_keeps_the_slot_owners(reuse: bool) -> None:
+    """On TDMA the same-step tie-break weighs only the requests that can start (the slot owners): a refused
+    request silences nobody, so it must not displace an owner. Before, the tie-break drew among every agent that
+    fired, and on the 4×4 grid EventTriggered(0.5) sent at load 1.28 with it against 2.83 without on the reuse
+    schedule (0.40 against 0.89 on round robin). Now the loads agree within noise: |z| < 4 on the standard error
+    between 16 seeded copies (they are in fact equal: owners of one slot never hear each other, so nothing is
+    left to break and no draw is taken)."""
+    config = ConsensusConfig(n_agents=16, graph="grid", graph_shape=(4, 4), mac="tdma", tdma_reuse=reuse, tau=1.0,
+                             dt=0.2)
+    with_tie_break, se_with = _et_load_on_tdma(config, True)
+    without, se_without = _et_load_on_tdma(config, False)
+    assert without > (2.5 if reuse else 0.8)  # most owners fire at their slot start
+    z = (with_tie_break - without) / np.hypot(se_with, se_without)
+    assert abs(z) < 4, (with_tie_break, without, z)
+    # the owner wins even where every agent fires: on round robin at a slot start the owner's neighbours fire too
+    policy = EventTriggered(0.5, bridge_correction=False)
+    policy.reset(config, 64, seed=1)
+    obs = np.zeros((64, 16, 9), dtype=np.float32)
+    obs[:, :, OBS_E] = 1.0
+    owners = np.array(config.tdma_colors) == 0 if reuse else np.arange(16) == 0
+    obs[:, :, OBS_CAN_START] = owners
+    send = policy.act(obs).astype(bool)
+    assert send[:, owners].all() and send[:, ~owners].all()  # the others are passed on, for the MAC to refuse
+
+
 def test_time_triggered_follows_the_reuse_schedule() -> None:
     config = ConsensusConfig(n_agents=16, graph="grid", mac="tdma", tdma_reuse=True, tau=0.1, dt=0.1)
     policy = TimeTriggered()

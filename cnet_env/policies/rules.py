@@ -394,6 +394,11 @@ class EventTriggered(BaselinePolicy):
     whose start it would have heard first. Agents out of each other's range may send together (and collide at
     a common neighbour: hidden terminals).
 
+    On TDMA (a channel that :attr:`~cnet_env.sim.channels.Channel.refuses` what cannot start now) only the
+    requests that can start (``can_start``: the slot owners at their slot start) take part in the tie-break; the
+    others are refused by the MAC, start nothing and silence nobody, so they pass unchanged and never displace
+    an owner.
+
     :param delta: threshold Δ > 0
     :param bridge_correction: add the Brownian-bridge crossing test (continuous monitoring)
     :param one_sender_per_step: resolve same-step triggers to one sender (continuous-time emulation)
@@ -412,6 +417,7 @@ class EventTriggered(BaselinePolicy):
         self.bridge_correction = bool(bridge_correction)
         self.one_sender_per_step = bool(one_sender_per_step)
         self._topology: Topology | None = None  # set by reset (the tie-break asks it)
+        self._refusing = False  # set by reset: the channel refuses what cannot start now (the tie-break skips it)
 
     def continuous_gap_law(self) -> ThresholdExit:
         """The continuous-time law of the gaps between starts (:mod:`cnet_env.evaluation.continuous`): the first exit of N
@@ -458,19 +464,29 @@ class EventTriggered(BaselinePolicy):
 
     def _configure(self, config: ConsensusConfig) -> None:
         self._topology = make_topology(config)
+        self._refusing = channel_class(config.mac).refuses
 
-    def _one_sender(self, send: np.ndarray) -> np.ndarray:
+    def _one_sender(self, send: np.ndarray, obs: np.ndarray) -> np.ndarray:
         """The same-step tie-break: of senders that hear each other keep some at random, none hearing another
         (:meth:`Topology.keep_apart <cnet_env.sim.topology.Topology.keep_apart>`: one per copy on the complete graph,
-        per neighbourhood on a general graph)."""
+        per neighbourhood on a general graph).
+
+        On a channel that refuses a request it cannot start now (:attr:`Channel.refuses
+        <cnet_env.sim.channels.Channel.refuses>`: TDMA outside the owner's slot start) only the requests that can
+        start (``can_start``) take part: a refused one starts nothing and silences nobody, so it must not displace
+        a slot owner; it goes on to the MAC as it is (and is refused there)."""
         topology = self._topology
         if topology is None:  # not reset yet: the shape alone says how many agents share the medium
             topology = make_topology(send.shape[1])
+        if self._refusing:
+            refused = send & (obs[:, :, OBS_CAN_START] < 0.5)
+            if refused.any():
+                return topology.keep_apart(send & ~refused, self.rng) | refused
         return topology.keep_apart(send, self.rng)
 
     def _decide(self, obs: np.ndarray) -> np.ndarray:
         send = self._triggers(obs)
-        return self._one_sender(send) if self.one_sender_per_step else send
+        return self._one_sender(send, obs) if self.one_sender_per_step else send
 
 
 class EventTriggeredCarrierSense(EventTriggered):
@@ -544,7 +560,7 @@ class EventTriggeredCarrierSense(EventTriggered):
         fresh = fired & ~pending
         send = fresh & ~busy
         if self.one_sender_per_step:
-            send = self._one_sender(send)
+            send = self._one_sender(send, obs)
         queued = fresh & busy
         pending |= queued
         countdown[queued] = -1

@@ -19,6 +19,16 @@ if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing,
     from cnet_env.sim.config import ConsensusConfig
     from cnet_env.theory.pricing import EtDesign, Prediction
 
+#: The values a channel may declare for each of its attributes with a closed set of values (the strings; the
+#: flags are :data:`FLAG_DECLARATIONS`): :func:`check_declarations` refuses any other.
+CLOSED_DECLARATIONS: dict[str, tuple[str, ...]] = {
+    "loss_model": ("none", "independent", "overlap", "same_slot", "same_step"),
+    "reception_loss": ("none", "independent", "interference"),
+}
+#: The channel's declarations that are flags (each must be a bool).
+FLAG_DECLARATIONS: tuple[str, ...] = ("collides", "needs_uniforms", "static_access", "admits_immediately",
+                                      "scheduled", "refuses", "grid_timing", "uses_loss_prob", "event_form")
+
 
 @dataclass
 class Admission:
@@ -57,6 +67,11 @@ class Channel:
     #: whether the MAC owns a round-robin schedule that gives each agent its turn (TDMA): a time-triggered
     #: rule then follows the schedule (``can_start``) instead of a period of its own
     scheduled: ClassVar[bool] = False
+    #: whether a request that cannot start at the step it is made (``can_start`` 0) is refused, dropped with
+    #: nothing sent, rather than kept for a later start (TDMA outside the owner's slot start). Such a request
+    #: starts nothing and silences nobody, so the policies' same-step tie-break
+    #: (:meth:`cnet_env.sim.topology.Topology.keep_apart`) chooses only among the requests that can start
+    refuses: ClassVar[bool] = False
     #: whether the MAC draws delays of its own in whole steps (CSMA's backoff): then even a rule whose events
     #: fall on the grid has a grid-dependent answer, and the continuous-time answer is extrapolated
     grid_timing: ClassVar[bool] = False
@@ -348,3 +363,103 @@ class Channel:
     def pending(self) -> np.ndarray | None:
         """``(R, N)`` bool of requests waiting inside the MAC for a later start, or ``None`` (never any)."""
         return None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# what a channel declares and returns, checked (for channels from outside the package)
+# ---------------------------------------------------------------------------------------------------------------
+def check_declarations(cls: type[Channel]) -> None:
+    """Check a channel class's declarations: every attribute of :data:`CLOSED_DECLARATIONS` one of its values,
+    every one of :data:`FLAG_DECLARATIONS` a bool (a misspelt ``reception_loss`` would otherwise silently mean
+    no interference).
+
+    :param cls: the channel class
+    :raises TypeError: a declaration of the wrong type, naming the class, the attribute and what is allowed
+    :raises ValueError: a string declaration outside its set, naming the class, the attribute and the allowed values
+    """
+    for attribute, allowed in CLOSED_DECLARATIONS.items():
+        value = getattr(cls, attribute)
+        if not isinstance(value, str):
+            raise TypeError(f"{cls.__name__}.{attribute} must be a string, one of {allowed}, got "
+                            f"{type(value).__name__} {value!r}")
+        if value not in allowed:
+            raise ValueError(f"{cls.__name__}.{attribute} must be one of {allowed}, got {value!r}")
+    for attribute in FLAG_DECLARATIONS:
+        value = getattr(cls, attribute)
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{cls.__name__}.{attribute} must be a bool (True or False), got "
+                            f"{type(value).__name__} {value!r}")
+
+
+def check_admission(channel: Channel, admission: object, want: np.ndarray, waiting: np.ndarray | None,
+                    step: int) -> None:
+    """Check what a channel's :meth:`Channel.admit` returned against the requests it was given.
+
+    A start, refusal or deferral must be of an agent that asked to transmit at this step (``want``) or whose
+    earlier request waits inside the MAC (``waiting``, what :meth:`Channel.pending` said before the call); no
+    agent is both started and refused or deferred; every mask is an ``(R, N)`` numpy bool array (or ``None``
+    where :class:`Admission` allows it). One vectorised subset test per mask given: the core runs it at every
+    step of a channel from outside the package (:func:`cnet_env.sim.channels.register_channel`).
+
+    :param channel: the channel that answered
+    :param admission: what its :meth:`Channel.admit` returned
+    :param want: ``(R, N)`` bool, the requests it was given
+    :param waiting: the requests waiting inside the MAC before the call (a copy of :meth:`Channel.pending`), or
+        ``None``
+    :param step: the step k of the call
+    :raises TypeError: not an :class:`Admission`, or a mask that is not a numpy bool array, naming the class
+    :raises ValueError: a mask of the wrong shape, or one that starts, refuses or defers an agent that did not ask
+        and has no request waiting, or an agent both started and refused or deferred, naming the class, the step,
+        the copy and the agent
+    """
+    # the hot path: plain attribute tests and one subset test per mask; messages are built only on a failure
+    if type(admission) is Admission:
+        started, refused, deferred = admission.started, admission.refused, admission.deferred
+        allowed = want if waiting is None else want | waiting
+        if (_is_mask(started, want) and (waiting is None or _is_mask(waiting, want))
+                and not (started > allowed).any()
+                and (refused is None or (_is_mask(refused, want) and not ((refused > allowed) | (refused & started)).any()))
+                and (deferred is None or (_is_mask(deferred, want)
+                                          and not ((deferred > allowed) | (deferred & started)).any()))):
+            return
+    _admission_error(channel, admission, want, waiting, step)
+
+
+def _is_mask(mask: object, want: np.ndarray) -> bool:
+    return type(mask) is np.ndarray and mask.dtype == np.bool_ and mask.shape == want.shape
+
+
+def _admission_error(channel: Channel, admission: object, want: np.ndarray, waiting: np.ndarray | None,
+                     step: int) -> None:
+    """Raise the error :func:`check_admission` found, naming the channel's class."""
+    name = type(channel).__name__
+    where = f"{name}.admit (mac={channel.name!r})"
+    if not isinstance(admission, Admission):
+        raise TypeError(f"{where} must return a cnet_env.sim.channels.Admission, got {type(admission).__name__}")
+    allowed = want
+    if waiting is not None:
+        if not _is_mask(waiting, want):
+            raise TypeError(f"{name}.pending() (mac={channel.name!r}) must return None or a numpy bool array of "
+                            f"shape {want.shape}, got {waiting.dtype}{waiting.shape}")
+        allowed = want | waiting
+    started = admission.started
+    for field in ("started", "refused", "deferred"):
+        mask = getattr(admission, field)
+        if mask is None and field != "started":
+            continue
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_:
+            kind = f"{mask.dtype} array" if isinstance(mask, np.ndarray) else type(mask).__name__
+            raise TypeError(f"{where}: Admission.{field} must be a numpy bool array of shape {want.shape}"
+                            f"{'' if field == 'started' else ' or None'}, got {kind}")
+        if mask.shape != want.shape:
+            raise ValueError(f"{where}: Admission.{field} must have shape {want.shape} (copies, agents), got "
+                             f"{mask.shape}")
+        if (mask > allowed).any():  # True where the mask holds an agent that neither asked nor waits
+            copy, agent = np.argwhere(mask > allowed)[0]
+            raise ValueError(f"{where}: Admission.{field} holds agent {agent} of copy {copy} at step {step}, which "
+                             "did not ask to transmit and has no request waiting (pending()): a channel may only "
+                             "start, refuse or defer requests")
+        if field != "started" and (mask & started).any():
+            copy, agent = np.argwhere(mask & started)[0]
+            raise ValueError(f"{where}: agent {agent} of copy {copy} at step {step} is both started and {field}")
+    raise AssertionError("check_admission found a fault that _admission_error does not name")  # pragma: no cover

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cnet_env.sim import registry
-from cnet_env.sim.channel_interface import Admission, Channel
+from cnet_env.sim.channel_interface import Admission, Channel, check_declarations
 from cnet_env.sim.topology import CompleteGraph, GraphTopology, Topology
 
 if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing, imported (scipy) on first use
@@ -247,6 +247,7 @@ class TdmaChannel(Channel):
     static_access = False
     admits_immediately = False
     scheduled = True
+    refuses = True
     reception_loss = "interference"  # physically checked; the schedule leaves nothing to collide
 
     def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
@@ -406,6 +407,15 @@ CHANNELS.update(
 
 #: The names of the package's own channels (never replaced nor removed by :func:`register_channel`).
 BUILTIN_CHANNELS: tuple[str, ...] = tuple(CHANNELS)
+#: The package's own channel classes: the core trusts their admissions; every other class's are checked at every
+#: step (:func:`check_admission`)
+BUILTIN_CHANNEL_CLASSES: frozenset[type[Channel]] = frozenset(CHANNELS.values())
+
+
+def trusted(channel: Channel) -> bool:
+    """Whether ``channel`` is an instance of one of the package's own classes (:data:`BUILTIN_CHANNEL_CLASSES`,
+    not a subclass of one): the core checks the admissions of every other channel at every step."""
+    return type(channel) in BUILTIN_CHANNEL_CLASSES
 
 
 def register_channel(cls: type[Channel], *, replace: bool = False) -> type[Channel]:
@@ -418,12 +428,17 @@ def register_channel(cls: type[Channel], *, replace: bool = False) -> type[Chann
     process: with a process backend (``backend="process"``, Ray) the module that registers must be imported by
     the workers as well.
 
+    What it declares is checked here (:func:`check_declarations`: ``loss_model`` and ``reception_loss`` among
+    their values, the flags bools), and what its :meth:`~Channel.admit` returns is checked by the core at every
+    step (:func:`check_admission`: only requests start, are refused or deferred; ``(R, N)`` bool masks).
+
     :param cls: a subclass of :class:`Channel` whose own class body sets ``name``
     :param replace: allow replacing another class registered earlier under the same name by this function (the
         package's own channels, :data:`BUILTIN_CHANNELS`, are never replaced)
     :return: ``cls``
-    :raises TypeError: ``cls`` is not a subclass of :class:`Channel`
-    :raises ValueError: its name is not a non-empty string of its own, or already taken
+    :raises TypeError: ``cls`` is not a subclass of :class:`Channel`, or a declaration has the wrong type
+    :raises ValueError: its name is not a non-empty string of its own, or already taken, or a declaration is
+        not one of its allowed values (the message lists them)
     """
     if not (isinstance(cls, type) and issubclass(cls, Channel)):
         raise TypeError(f"cls must be a subclass of cnet_env.sim.channels.Channel, got {cls!r}")
@@ -439,6 +454,7 @@ def register_channel(cls: type[Channel], *, replace: bool = False) -> type[Chann
         why = "the package's own channel" if name in BUILTIN_CHANNELS else "pass replace=True to replace it"
         raise ValueError(f"cls.name={name!r} is already registered to {known.__module__}.{known.__qualname__} "
                          f"({why}); give {cls.__name__} a name of its own")
+    check_declarations(cls)
     CHANNELS[name] = cls
     return cls
 

@@ -45,7 +45,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from cnet_env.sim.channels import Channel, make_channel
+from cnet_env.sim.channel_interface import check_admission
+from cnet_env.sim.channels import Channel, make_channel, trusted
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import BlockStream, SeedLike, spawn_generators
 from cnet_env.sim.topology import GraphTopology, Starts, Topology, make_topology
@@ -197,6 +198,9 @@ class ConsensusCore:
         #: who hears whom: everything that depends on the graph (the core holds no branch on it)
         self.topology: Topology = make_topology(config)
         self.channel: Channel = make_channel(config, self.topology)
+        #: whether every step checks the channel's admission (a channel from outside the package: a start of an
+        #: agent that never asked would otherwise go unnoticed; the package's own channels are trusted)
+        self.check_admission = not trusted(self.channel)
         #: the general communication graph, or ``None`` on the complete graph (kept for callers; the core asks
         #: :attr:`topology`)
         self.graph: GraphTopology | None = self.topology if isinstance(self.topology, GraphTopology) else None
@@ -279,7 +283,13 @@ class ConsensusCore:
 
         # one uniform per copy × agent every step, used or not, so a copy's draws never depend on others
         uniforms = self._uniforms.draw() if self._uniforms is not None else None
-        admission = self.channel.admit(want, k, uniforms)
+        if self.check_admission:
+            waiting = self.channel.pending()  # copied: admit may change the MAC's queue in place
+            waiting = None if waiting is None else np.array(waiting)
+            admission = self.channel.admit(want, k, uniforms)
+            check_admission(self.channel, admission, want, waiting, k)
+        else:
+            admission = self.channel.admit(want, k, uniforms)
         started, refused, deferred = admission.started, admission.refused, admission.deferred
         # most steps start nothing anywhere: one global test skips the channel's loss logic then
         if started.any():
