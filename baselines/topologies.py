@@ -19,7 +19,15 @@ environment simulates; no extrapolation to dt → 0). Schemes:
   instead of copy, on the sparse graphs;
 * ``et_aloha``: the event trigger with local e on pure ALOHA; ``et_cs_aloha``: ET with carrier sense (local busy
   bit) on pure ALOHA; ``et_csma``: ET on non-persistent CSMA (local sensing). Δ is aimed at the loads 0.3, 0.5,
-  0.8, 1.2, 2, 3 from a short pilot run (load ∝ 1/Δ²); the measured load is what is reported.
+  0.8, 1.2, 2, 3 from a short pilot run (load ∝ 1/Δ²); the measured load is what is reported;
+* ``et_tdma``, ``et_tdma_reuse``: slot-aware ET, the event trigger on the two TDMA schedules with slots of τ: an
+  agent sends at its own slot start if its trigger fired (its request is refused elsewhere), Δ of
+  :data:`ET_TDMA_DELTAS`.
+
+Every trigger is compared with TT on round robin *at its own load* (:func:`equal_load_table`, printed after a run
+and by ``--plot-only``): TT's cost there is interpolated, linearly in log cost against log load, between the two
+measured slots that bracket that load (a whole-step slot runs only at the loads τ/T_slot). The generalist's
+comparison (``--generalist``) does the same with TT runs at the two whole-step slots that bracket its load.
 
 Each point runs ``--n-copies`` independent copies for ``--warmup-steps`` then ``--steps`` steps (long: on a
 sparse graph with γ = 1 a reception *copies* a neighbour's stale state, and the disagreement between distant
@@ -65,12 +73,16 @@ GRAPHS: dict[str, dict[str, Any]] = {
     "random_geometric": {"graph": "random_geometric", "radius": 0.35, "graph_seed": 3},
 }
 SCHEMES: tuple[str, ...] = ("tt_tdma", "tt_tdma_reuse", "et_aloha", "et_cs_aloha", "et_csma", "tt_tdma_g05",
-                            "tt_tdma_reuse_g05")
+                            "tt_tdma_reuse_g05", "et_tdma", "et_tdma_reuse")
+#: the event triggers of the study (compared with TT on round robin at equal load)
+TRIGGERS: tuple[str, ...] = ("et_aloha", "et_cs_aloha", "et_csma", "et_tdma", "et_tdma_reuse")
 #: schemes run with receptions that average instead of copy (mixing γ = 0.5), on the non-complete graphs only
 MIXED = {"tt_tdma_g05": "tt_tdma", "tt_tdma_reuse_g05": "tt_tdma_reuse"}
 SLOT_STEPS: tuple[int, ...] = (5, 7, 10, 15, 25)
 ET_LOADS: tuple[float, ...] = (0.3, 0.5, 0.8, 1.2, 2.0, 3.0)
 PILOT_DELTA = 2.0
+#: thresholds of slot-aware ET (on TDMA its load saturates below one send per slot, so no pilot aims it)
+ET_TDMA_DELTAS: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
 FIELDS = ("graph", "scheme", "parameter", "load", "normalized_cost", "stderr", "reception_loss", "collision_share",
           "packet_loss", "drift", "n_copies", "steps", "wall_s")
 #: a point whose second half of the measurement costs this much more than its first is not stationary
@@ -129,6 +141,8 @@ def config_for(graph: str, scheme: str, parameter: float) -> ConsensusConfig:
         scheme = MIXED[scheme]
     if scheme.startswith("tt_tdma"):
         kwargs.update(mac="tdma", slot=int(parameter) * DT, tdma_reuse=scheme == "tt_tdma_reuse")
+    elif scheme.startswith("et_tdma"):
+        kwargs.update(mac="tdma", tdma_reuse=scheme == "et_tdma_reuse")  # slots of τ
     elif scheme == "et_csma":
         kwargs.update(mac="csma")
     else:
@@ -192,12 +206,12 @@ def points(graph: str, scheme: str, options: Options, seed: np.random.SeedSequen
     """The parameters of one curve (slot steps, or Δ)."""
     if scheme in MIXED and graph == "complete":
         return []  # the study's γ = 0.5 curves are for the sparse graphs
-    if scheme.startswith("tt_tdma"):
+    if scheme.startswith(("tt_tdma", "et_tdma")):
         if "reuse" in scheme and graph == "complete":
             return []  # every agent hears every other: no reuse (the config refuses tdma_reuse there)
         if "reuse" in scheme and max(config_for(graph, scheme, SLOT_STEPS[0]).tdma_colors) + 1 == N_AGENTS:
             return []  # every agent its own colour (the star): the round robin again
-        return [float(s) for s in SLOT_STEPS]
+        return [float(s) for s in SLOT_STEPS] if scheme.startswith("tt") else list(ET_TDMA_DELTAS)
     return et_deltas(graph, scheme, options, seed)
 
 
@@ -263,6 +277,70 @@ def print_lineages() -> None:
             if scheme == "tt_tdma_reuse" and max(config.tdma_colors) + 1 == N_AGENTS:
                 continue
             print(f"  {graph:>16} {scheme:>13}: {lineages(frame_copy_map(config))}")
+
+
+def log_log_at(curve: Sequence[tuple[float, float, float]], load: float) -> tuple[float, float] | None:
+    """A cost curve's value at ``load``: linear in log cost against log load between the two measured points that
+    bracket it (the point itself where one sits at ``load``), with its standard error from theirs (independent runs:
+    each point's relative error times its weight).
+
+    :param curve: measured points ``(load, cost, stderr)``
+    :param load: where
+    :return: ``(cost, stderr)``, or ``None`` outside the curve's loads
+    """
+    points = sorted(curve)
+    for at, cost, stderr in points:
+        if math.isclose(at, load, rel_tol=1e-9):
+            return cost, stderr
+    for (l0, c0, e0), (l1, c1, e1) in zip(points, points[1:], strict=False):  # neighbours
+        if l0 < load < l1:
+            w = math.log(load / l0) / math.log(l1 / l0)
+            cost = math.exp((1.0 - w) * math.log(c0) + w * math.log(c1))
+            return cost, cost * math.hypot((1.0 - w) * e0 / c0, w * e1 / c1)
+    return None
+
+
+def equal_load_table(rows: Sequence[dict[str, Any]], graphs: Sequence[str] = ("ring", "grid")) -> list[dict[str, Any]]:
+    """Every stationary trigger point (:data:`TRIGGERS`) on ``graphs`` beside TT on round robin at the trigger's own
+    load (:func:`log_log_at` on TT's measured slots; points outside TT's loads, above one send per τ or below its
+    longest slot, have no TT at equal load and are left out).
+
+    :param rows: the study's rows (:func:`read_rows`)
+    :param graphs: the graphs to compare on
+    :return: one dict per trigger point: graph, scheme, parameter, load, its cost and standard error, TT's
+        interpolated cost and standard error there, and ``ratio`` = trigger / TT
+    """
+    table = []
+    for graph in graphs:
+        tt = [(r["load"], r["normalized_cost"], r["stderr"]) for r in rows
+              if r["graph"] == graph and r["scheme"] == "tt_tdma" and not r["drift"] > DRIFT_LIMIT]
+        for r in rows:
+            if r["graph"] != graph or r["scheme"] not in TRIGGERS or r["drift"] > DRIFT_LIMIT:
+                continue
+            at = log_log_at(tt, r["load"])
+            if at is not None:
+                table.append({"graph": graph, "scheme": r["scheme"], "parameter": r["parameter"], "load": r["load"],
+                              "cost": r["normalized_cost"], "stderr": r["stderr"], "tt_cost": at[0],
+                              "tt_stderr": at[1], "ratio": r["normalized_cost"] / at[0]})
+    return table
+
+
+def print_equal_load(rows: Sequence[dict[str, Any]]) -> None:
+    """Print :func:`equal_load_table`: per graph and trigger, the range of trigger / TT round robin at equal load."""
+    table = equal_load_table(rows)
+    if not table:
+        return
+    print("every trigger against TT on round robin at the trigger's own load (TT interpolated log-log between its "
+          "two bracketing slots):")
+    for graph in dict.fromkeys(t["graph"] for t in table):
+        mine = [t for t in table if t["graph"] == graph]
+        for scheme in dict.fromkeys(t["scheme"] for t in mine):
+            part = [t for t in mine if t["scheme"] == scheme]
+            print(f"  {graph:>5} {scheme:>13}: {len(part)} points at loads {min(t['load'] for t in part):.3f}-"
+                  f"{max(t['load'] for t in part):.3f}, cost {min(t['ratio'] for t in part):.2f}-"
+                  f"{max(t['ratio'] for t in part):.1f}x TT's")
+        print(f"  {graph:>5} every trigger: {min(t['ratio'] for t in mine):.2f}-{max(t['ratio'] for t in mine):.1f}x "
+              "TT's")
 
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
@@ -334,6 +412,40 @@ def _matched_delta(graph: str, scheme: str, load: float, seed: np.random.SeedSeq
     return round(math.exp(best[0]), 4)
 
 
+def tt_at_load(graph: str, scheme: str, load: float, slot: float, n_copies: int, warmup: int, steps: int,
+               seeds: Sequence[np.random.SeedSequence]) -> dict[str, Any]:
+    """TT on a TDMA schedule at exactly ``load``: run at ``slot`` where it is a whole number of steps, else at the two
+    whole-step slots that bracket it and interpolate (:func:`log_log_at`); a slot under τ (5 steps) is out of TT's
+    reach, and it runs at τ, its highest load, instead.
+
+    :param graph: the study's graph
+    :param scheme: ``tt_tdma`` or ``tt_tdma_reuse``
+    :param load: the load to report TT at
+    :param slot: the slot, in steps, of that load (τ/load on round robin)
+    :param n_copies: copies per run
+    :param warmup: warm-up steps
+    :param steps: measured steps
+    :param seeds: one seed per run (two)
+    :return: :func:`measure`'s numbers at ``load`` (the worse drift of the two runs, their summed wall time) and
+        ``tt_at_load``, how they were got
+    """
+    slots = sorted({max(5, math.floor(slot + 1e-9)), max(5, math.ceil(slot - 1e-9))})
+    runs = [measure(TimeTriggered(), config_for(graph, scheme, s), n_copies, warmup, steps, seed)
+            for s, seed in zip(slots, seeds[:len(slots)], strict=True)]
+    if len(runs) == 1:
+        how = "exact" if slots[0] >= slot - 1e-9 else f"out of reach: slot {slots[0]} (TT's highest load)"
+        return {**runs[0], "tt_at_load": f"{how}, slot {slots[0]}"}
+    # TT's load on a schedule is the schedule's (config.load, exactly in the long run; a short window's count of
+    # whole frames would not bracket the load)
+    nominal = [config_for(graph, scheme, s).load for s in slots]
+    at = log_log_at([(at, r["normalized_cost"], r["stderr"]) for at, r in zip(nominal, runs, strict=True)], load)
+    assert at is not None, (slots, nominal, load)  # the two slots bracket the load
+    loads = ", ".join(f"{s} ({at:.3f})" for s, at in zip(slots, nominal, strict=True))
+    return {**runs[0], "load": load, "normalized_cost": at[0], "stderr": at[1],
+            "drift": max(r["drift"] for r in runs), "wall_s": sum(r["wall_s"] for r in runs),
+            "tt_at_load": f"interpolated log-log between slots {loads}"}
+
+
 def _reuse_colours(graph: str) -> int:
     return max(config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_colors) + 1
 
@@ -363,9 +475,11 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
             load = learned["load"]
             point = [("generalist", float(target), policy, system, learned)]
             colours = _reuse_colours(graph)
-            for scheme, per_slot in (("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / colours)):
-                slot = max(5, round(per_slot * TAU / (max(load, 1e-6) * DT)))  # a slot is at least τ = 5 steps
-                point.append((scheme, float(slot), TimeTriggered(), config_for(graph, scheme, slot), None))
+            tt_seeds = seed.spawn(4)  # after the five above: their streams are unchanged
+            for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / colours))):
+                exact = per_slot * TAU / (max(load, 1e-6) * DT)  # the slot, in steps, that runs at the load
+                tt = tt_at_load(graph, scheme, load, exact, n_copies, warmup, steps, tt_seeds[2 * k:2 * k + 2])
+                point.append((scheme, exact, TimeTriggered(), None, tt))
             for k, scheme in enumerate(("et_aloha", "et_cs_aloha", "et_csma")):
                 delta = _matched_delta(graph, scheme, load, match_seeds[k], options.quick)
                 point.append((scheme, delta, policy_for(scheme, delta), config_for(graph, scheme, 0.0), None))
@@ -380,7 +494,8 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
                 rows.append(row)
                 print(f"{graph:>5} L={target:g} {scheme:>13} {parameter:8.4g}: load {result['load']:.3f}  cost "
                       f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}"
-                      + (f"  z {row['z']:+.1f}" if "z" in row else ""), flush=True)
+                      + (f"  z {row['z']:+.1f}" if "z" in row else "")
+                      + (f"  ({row['tt_at_load']})" if "tt_at_load" in row else ""), flush=True)
     options.generalist_out.parent.mkdir(parents=True, exist_ok=True)
     with options.generalist_out.open("w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
@@ -436,10 +551,12 @@ LABELS = {
     "et_csma": "ET / CSMA",
     "tt_tdma_g05": "TT / TDMA (round robin), γ = 0.5",
     "tt_tdma_reuse_g05": "TT / TDMA with reuse, γ = 0.5",
+    "et_tdma": "ET / TDMA (round robin, slot τ)",
+    "et_tdma_reuse": "ET / TDMA with reuse (slot τ)",
 }
 STYLES = {"tt_tdma": ("C0", "o", "-"), "tt_tdma_reuse": ("C0", "s", "--"), "et_aloha": ("C3", "^", "-"),
           "et_cs_aloha": ("C2", "v", "-"), "et_csma": ("C1", "D", "-"), "tt_tdma_g05": ("C4", "o", "-"),
-          "tt_tdma_reuse_g05": ("C4", "s", "--")}
+          "tt_tdma_reuse_g05": ("C4", "s", "--"), "et_tdma": ("C5", "P", "-"), "et_tdma_reuse": ("C5", "X", "--")}
 
 
 def plot(options: Options) -> list[Path]:
@@ -570,6 +687,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_learned(options)
     elif not options.plot_only:
         run(options)
+    print_equal_load(read_rows(options.out))
     for path in plot(options):
         print(f"wrote {path}")
     return 0

@@ -355,10 +355,13 @@ def test_graph_comparison_runs_on_a_graph(tiny_runs, tmp_path):
     assert [r["scheme"] for r in rows] == ["generalist", "tt_tdma", "tt_tdma_reuse", "et_aloha", "et_cs_aloha",
                                            "et_csma"]
     assert all(r["graph"] == "ring" for r in rows) and rows[0]["z"] == "" and all(r["z"] for r in rows[1:])
-    # TT's slots give the generalist's load: round robin τ/load, reuse (N/C)·τ/load, in whole steps >= τ
+    # TT is reported at the generalist's own load: the slot of that load (round robin τ/load, reuse (N/C)·τ/load,
+    # in steps), interpolated between the two whole-step slots that bracket it unless it is whole
     load = float(rows[0]["load"])
-    assert int(float(rows[1]["parameter"])) == max(5, round(1.0 / (load * 0.2)))
-    assert int(float(rows[2]["parameter"])) == max(5, round(4.0 / (load * 0.2)))
+    for row, per_slot in zip(rows[1:3], (1.0, 4.0), strict=True):
+        assert float(row["parameter"]) == pytest.approx(per_slot / (load * 0.2), rel=1e-12)
+        assert float(row["load"]) == load
+        assert row["tt_at_load"].startswith(("exact", "interpolated log-log between slots"))
 
 
 @pytest.mark.skipif("generalist_aloha" not in models.list_models(), reason="needs the shipped generalist")

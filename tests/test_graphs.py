@@ -605,3 +605,30 @@ def test_copying_receptions_on_a_rotating_schedule_never_agree() -> None:
     for extra in ({}, {"tdma_reuse": True, "mixing": 0.5}):
         steady = window_costs(**extra)
         assert steady[2] < 1.5 * steady[0]
+
+
+def test_tt_is_compared_at_the_load_it_runs_at() -> None:
+    """baselines.topologies reports TT at the load it is compared at: a slot of 6 steps runs at 0.833, not at the
+    0.8 the generalist's comparison asked for. The slot of the load is used where it is whole (L = 0.5: 10 steps,
+    exact); elsewhere the two whole-step slots that bracket it run and their costs are interpolated log-log (on a
+    power law, exact to rounding); TT's load is its schedule's. The equal-load table puts each trigger beside TT
+    interpolated at the trigger's own load."""
+    from baselines.topologies import equal_load_table, log_log_at, tt_at_load
+
+    curve = [(0.2, 50.0, 0.5), (0.5, 20.0, 0.2), (1.0, 10.0, 0.1)]  # cost = 10 / load, 1 % errors
+    cost, stderr = log_log_at(curve, 0.8)
+    assert cost == pytest.approx(12.5, rel=1e-14) and 0.0 < stderr < 0.125 * 1.0001
+    assert log_log_at(curve, 0.5) == (20.0, 0.2) and log_log_at(curve, 1.2) is None
+    seeds = np.random.SeedSequence(0).spawn(2)
+    at = tt_at_load("grid", "tt_tdma", 0.8, 1.0 / (0.8 * 0.2), 2, 10, 60, seeds)
+    assert at["load"] == 0.8 and at["tt_at_load"] == "interpolated log-log between slots 6 (0.833), 7 (0.714)"
+    exact = tt_at_load("grid", "tt_tdma", 0.5, 1.0 / (0.5 * 0.2), 2, 10, 60, seeds)
+    assert exact["tt_at_load"] == "exact, slot 10" and exact["load"] == pytest.approx(0.5, abs=0.02)
+    rows = [{"graph": "grid", "scheme": "tt_tdma", "parameter": 5.0 * k, "load": 1.0 / k, "normalized_cost": 10.0 * k,
+             "stderr": 0.1, "drift": 1.0} for k in (1, 2, 5)]
+    rows.append({"graph": "grid", "scheme": "et_tdma", "parameter": 1.0, "load": 0.8, "normalized_cost": 25.0,
+                 "stderr": 1.0, "drift": 1.0})
+    rows.append({"graph": "grid", "scheme": "et_aloha", "parameter": 3.0, "load": 2.0, "normalized_cost": 9.0,
+                 "stderr": 1.0, "drift": 1.0})  # above TT's loads: no TT at equal load
+    (row,) = equal_load_table(rows)
+    assert row["scheme"] == "et_tdma" and row["ratio"] == pytest.approx(2.0, rel=1e-14)
