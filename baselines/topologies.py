@@ -131,6 +131,10 @@ class Options:
     """Loads of the generalist's comparison (in (0, 1]; it was searched on budgets up to 0.9)."""
     generalist_out: Path = ROOT / "docs" / "data" / "topologies_generalist.csv"
     """CSV of the generalist's comparison (rewritten)."""
+    generalist_tt_only: bool = False
+    """With ``generalist``: redo only the TT rows of ``--generalist-out`` (with the seeds the full run gives them), at
+    the generalist's load recorded there; its other rows are kept as they are (no placement, calibration or ET
+    matching: minutes instead of a quarter of an hour)."""
 
 
 def config_for(graph: str, scheme: str, parameter: float) -> ConsensusConfig:
@@ -446,6 +450,53 @@ def tt_at_load(graph: str, scheme: str, load: float, slot: float, n_copies: int,
             "tt_at_load": f"interpolated log-log between slots {loads}"}
 
 
+def _tt_points(graph: str, load: float, n_copies: int, warmup: int, steps: int,
+               seeds: Sequence[np.random.SeedSequence]) -> list[tuple[str, float, dict[str, Any]]]:
+    """TT on round robin and on the reuse schedule at ``load`` (:func:`tt_at_load`): ``(scheme, slot, result)``."""
+    points = []
+    for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / _reuse_colours(graph)))):
+        exact = per_slot * TAU / (max(load, 1e-6) * DT)  # the slot, in steps, that runs at the load
+        points.append((scheme, exact, tt_at_load(graph, scheme, load, exact, n_copies, warmup, steps,
+                                                 seeds[2 * k:2 * k + 2])))
+    return points
+
+
+def _generalist_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of a ``--generalist-out`` CSV, the numbers the TT rows are redone from as floats (which print back as
+    they were read), the rest as text."""
+    if not path.is_file():
+        raise FileNotFoundError(f"--generalist-tt-only redoes the TT rows of {path}, which does not exist: run "
+                                "without it first")
+    with path.open(newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    for row in rows:
+        for key, value in row.items():
+            if key in ("target_load", "load", "normalized_cost", "stderr", "z") and value not in ("", None):
+                row[key] = float(value)
+    return rows
+
+
+def _redo_tt_rows(rows: Sequence[dict[str, Any]], graph: str, target: float, n_copies: int, warmup: int, steps: int,
+                  seeds: Sequence[np.random.SeedSequence]) -> list[dict[str, Any]]:
+    """One point of the generalist's comparison with its TT rows redone at the generalist's recorded load."""
+    point = [dict(r) for r in rows if r["graph"] == graph and r["target_load"] == target]
+    learned = next((r for r in point if r["scheme"] == "generalist"), None)
+    if learned is None:
+        raise ValueError(f"the generalist's CSV has no generalist row for {graph} at load {target:g}: run without "
+                         "--generalist-tt-only")
+    redone = {scheme: (exact, tt) for scheme, exact, tt in _tt_points(graph, learned["load"], n_copies, warmup, steps,
+                                                                       seeds)}
+    for row in point:
+        if row["scheme"] in redone:
+            exact, tt = redone[row["scheme"]]
+            row.update(parameter=exact, **tt, z=(tt["normalized_cost"] - learned["normalized_cost"]) / math.hypot(
+                tt["stderr"], learned["stderr"]))
+            print(f"{graph:>5} L={target:g} {row['scheme']:>13} {exact:8.4g}: load {tt['load']:.3f}  cost "
+                  f"{tt['normalized_cost']:.4g} ± {tt['stderr']:.2g}  z {row['z']:+.1f}  ({tt['tt_at_load']})",
+                  flush=True)
+    return point
+
+
 def _reuse_colours(graph: str) -> int:
     return max(config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_colors) + 1
 
@@ -463,10 +514,14 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
     steps = 200 if options.quick else options.steps
     root = seed_sequence(options.seed)
     rows: list[dict[str, Any]] = []
+    kept = _generalist_rows(options.generalist_out) if options.generalist_tt_only else []
     for g_index, graph in enumerate(options.generalist_graphs):
         for l_index, target in enumerate(options.generalist_loads):
             seed = np.random.SeedSequence(root.entropy, spawn_key=(77, g_index, l_index))
             calibration_seed, measure_seed, *match_seeds = seed.spawn(2 + 3)
+            if options.generalist_tt_only:
+                rows += _redo_tt_rows(kept, graph, target, n_copies, warmup, steps, seed.spawn(4))
+                continue
             system = config_for(graph, "et_aloha", 0.0)
             placed = family.at(N_AGENTS, target, system=system, seed=int(calibration_seed.generate_state(1)[0]),
                                n_copies=8 if options.quick else 32, max_steps=300 if options.quick else 10_000)
@@ -474,11 +529,8 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
             learned = measure(policy, system, n_copies, warmup, steps, measure_seed)
             load = learned["load"]
             point = [("generalist", float(target), policy, system, learned)]
-            colours = _reuse_colours(graph)
             tt_seeds = seed.spawn(4)  # after the five above: their streams are unchanged
-            for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / colours))):
-                exact = per_slot * TAU / (max(load, 1e-6) * DT)  # the slot, in steps, that runs at the load
-                tt = tt_at_load(graph, scheme, load, exact, n_copies, warmup, steps, tt_seeds[2 * k:2 * k + 2])
+            for scheme, exact, tt in _tt_points(graph, load, n_copies, warmup, steps, tt_seeds):
                 point.append((scheme, exact, TimeTriggered(), None, tt))
             for k, scheme in enumerate(("et_aloha", "et_cs_aloha", "et_csma")):
                 delta = _matched_delta(graph, scheme, load, match_seeds[k], options.quick)
@@ -501,7 +553,8 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
         writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         writer.writeheader()
         writer.writerows(rows)
-    wins = sum(all(r["z"] >= 3 for r in rows if r["graph"] == g and r["target_load"] == t and "z" in r)
+    wins = sum(all(r["z"] >= 3 for r in rows if r["graph"] == g and r["target_load"] == t
+                   and isinstance(r.get("z"), float))
                for g in options.generalist_graphs for t in options.generalist_loads)
     print(f"generalist >= 3 combined standard errors below every decentralised baseline at {wins}/"
           f"{len(options.generalist_graphs) * len(options.generalist_loads)} graph points", flush=True)

@@ -14,6 +14,7 @@ import pickle
 
 import numpy as np
 import pytest
+from test_baselines import per_copy_counts
 from test_determinism import CHANNEL_CONFIGS
 
 from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore
@@ -479,16 +480,8 @@ def test_event_trigger_tie_break_is_per_neighbourhood() -> None:
 def _et_load_on_tdma(config: ConsensusConfig, one_sender: bool, n_copies: int = 16, steps: int = 2000,
                      warmup: int = 250) -> tuple[float, float]:
     """Load of EventTriggered(0.5) on ``config`` (seeded): the mean over copies and its standard error."""
-    policy = EventTriggered(0.5, one_sender_per_step=one_sender)
-    core = ConsensusCore(config, n_copies)
-    obs = core.reset(seed=7)
-    policy.reset(config, n_copies, seed=8)
-    starts = np.zeros(n_copies)
-    for k in range(warmup + steps):
-        result = core.step(policy.act(obs))
-        obs = core.observe()
-        if k >= warmup:
-            starts += result.starts
+    starts, _, _ = per_copy_counts(EventTriggered(0.5, one_sender_per_step=one_sender), config, n_copies, warmup,
+                                   steps, seed=7)
     per_copy = starts * config.tau / (steps * config.dt)
     return float(per_copy.mean()), float(per_copy.std(ddof=1) / np.sqrt(n_copies))
 
@@ -507,6 +500,8 @@ def test_tie_break_on_tdma_keeps_the_slot_owners(reuse: bool) -> None:
     without, se_without = _et_load_on_tdma(config, False)
     assert without > (2.5 if reuse else 0.8)  # most owners fire at their slot start
     z = (with_tie_break - without) / np.hypot(se_with, se_without)
+    print(f"grid, {'reuse' if reuse else 'round robin'}: EventTriggered(0.5) at load {with_tie_break:.3f} ± "
+          f"{se_with:.3f} with the tie-break, {without:.3f} ± {se_without:.3f} without (z = {z:+.2f})")
     assert abs(z) < 4, (with_tie_break, without, z)
     # the owner wins even where every agent fires: on round robin at a slot start the owner's neighbours fire too
     policy = EventTriggered(0.5, bridge_correction=False)
