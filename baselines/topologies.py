@@ -465,8 +465,7 @@ def _generalist_rows(path: Path) -> list[dict[str, Any]]:
     """The rows of a ``--generalist-out`` CSV, the numbers the TT rows are redone from as floats (which print back as
     they were read), the rest as text."""
     if not path.is_file():
-        raise FileNotFoundError(f"--generalist-tt-only redoes the TT rows of {path}, which does not exist: run "
-                                "without it first")
+        raise ValueError(f"{path} is not a file (the TT rows redone are those of an earlier full run's CSV)")
     with path.open(newline="", encoding="utf-8") as handle:
         rows = list(csv.DictReader(handle))
     for row in rows:
@@ -474,6 +473,24 @@ def _generalist_rows(path: Path) -> list[dict[str, Any]]:
             if key in ("target_load", "load", "normalized_cost", "stderr", "z") and value not in ("", None):
                 row[key] = float(value)
     return rows
+
+
+def check_tt_only(options: Options) -> None:
+    """Before any work: ``--generalist-tt-only`` needs a ``--generalist-out`` with a generalist row (its load, cost
+    and standard error) for every graph and load asked.
+
+    :raises ValueError: naming the file and what it lacks
+    """
+    try:
+        rows = _generalist_rows(options.generalist_out)
+        have = {(r["graph"], r["target_load"]) for r in rows if r["scheme"] == "generalist"
+                and all(isinstance(r.get(key), float) for key in ("load", "normalized_cost", "stderr"))}
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"--generalist-tt-only: cannot read {options.generalist_out}: {error}") from None
+    missing = [(g, t) for g in options.generalist_graphs for t in options.generalist_loads if (g, t) not in have]
+    if missing:
+        raise ValueError(f"--generalist-tt-only: {options.generalist_out} has no complete generalist row for "
+                         f"{', '.join(f'{g} at {t:g}' for g, t in missing)}: run without --generalist-tt-only first")
 
 
 def _redo_tt_rows(rows: Sequence[dict[str, Any]], graph: str, target: float, n_copies: int, warmup: int, steps: int,
@@ -734,6 +751,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if unknown or bad:
             cli.error(PROG, f"--generalist-graphs must be of {list(GRAPHS)} and --generalist-loads in (0, 1]; got "
                             f"{unknown or ''} {bad or ''}")
+        if options.generalist_tt_only:
+            try:
+                check_tt_only(options)
+            except ValueError as error:
+                cli.error(PROG, str(error))
         run_generalist(options)
         return 0
     if options.learned:

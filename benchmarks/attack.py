@@ -188,6 +188,13 @@ CASES: tuple[Case, ...] = (
          _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", "0.6",
                    "--backend", "ray", "--ray-address", "127.0.0.1:1"), needs="ray"),
     Case("ray", "rllib --ray-address 127.0.0.1:1", _rllib("--ray-address", "127.0.0.1:1"), needs="ray"),
+    # channels: issue 31 items 15, 22, 23 (the new --generalist-tt-only refuses a CSV it cannot redo, before any work)
+    Case("topologies", "--generalist-tt-only, no such CSV",
+         lambda scratch: [sys.executable, "-m", "baselines.topologies", "--generalist", "models/generalist_aloha",
+                          "--generalist-tt-only", "--generalist-out", str(scratch / "none.csv")]),
+    Case("topologies", "--generalist-tt-only, the CSV is a folder",
+         lambda scratch: [sys.executable, "-m", "baselines.topologies", "--generalist", "models/generalist_aloha",
+                          "--generalist-tt-only", "--generalist-out", str(scratch)]),
 )
 
 
