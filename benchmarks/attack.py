@@ -243,6 +243,13 @@ CASES: tuple[Case, ...] = (
     Case("study", "generalist_table --n-agents 1e6", _table("--n-agents", "1000000"), needs="torch"),
     Case("study", "generalist_table --cells-dir FILE", _table("--cells-dir", "{scratch}/file"), needs="torch"),
     Case("study", "plane with no folders", _module("training.plane")),
+    # channels: issue 31 items 15, 22, 23 (the new --generalist-tt-only refuses a CSV it cannot redo, before any work)
+    Case("topologies", "--generalist-tt-only, no such CSV",
+         lambda scratch: [sys.executable, "-m", "baselines.topologies", "--generalist", "models/generalist_aloha",
+                          "--generalist-tt-only", "--generalist-out", str(scratch / "none.csv")]),
+    Case("topologies", "--generalist-tt-only, the CSV is a folder",
+         lambda scratch: [sys.executable, "-m", "baselines.topologies", "--generalist", "models/generalist_aloha",
+                          "--generalist-tt-only", "--generalist-out", str(scratch)]),
 )
 
 

@@ -14,6 +14,7 @@ import pickle
 
 import numpy as np
 import pytest
+from test_baselines import per_copy_counts
 from test_determinism import CHANNEL_CONFIGS
 
 from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore
@@ -476,6 +477,43 @@ def test_event_trigger_tie_break_is_per_neighbourhood() -> None:
     np.testing.assert_array_equal(policy.act(obs), np.tile([1, 0, 0, 1, 0, 0], (r, 1)).astype(bool))
 
 
+def _et_load_on_tdma(config: ConsensusConfig, one_sender: bool, n_copies: int = 16, steps: int = 2000,
+                     warmup: int = 250) -> tuple[float, float]:
+    """Load of EventTriggered(0.5) on ``config`` (seeded): the mean over copies and its standard error."""
+    starts, _, _ = per_copy_counts(EventTriggered(0.5, one_sender_per_step=one_sender), config, n_copies, warmup,
+                                   steps, seed=7)
+    per_copy = starts * config.tau / (steps * config.dt)
+    return float(per_copy.mean()), float(per_copy.std(ddof=1) / np.sqrt(n_copies))
+
+
+@pytest.mark.parametrize("reuse", [True, False])
+def test_tie_break_on_tdma_keeps_the_slot_owners(reuse: bool) -> None:
+    """On TDMA the same-step tie-break weighs only the requests that can start (the slot owners): a refused
+    request silences nobody, so it must not displace an owner. Before, the tie-break drew among every agent that
+    fired, and on the 4×4 grid EventTriggered(0.5) sent at load 1.265 with it against 2.833 without on the reuse
+    schedule (0.383 against 0.896 on round robin; this test's seeds, on the code before the fix). Now the loads agree within noise: |z| < 4 on the standard error
+    between 16 seeded copies (they are in fact equal: owners of one slot never hear each other, so nothing is
+    left to break and no draw is taken)."""
+    config = ConsensusConfig(n_agents=16, graph="grid", graph_shape=(4, 4), mac="tdma", tdma_reuse=reuse, tau=1.0,
+                             dt=0.2)
+    with_tie_break, se_with = _et_load_on_tdma(config, True)
+    without, se_without = _et_load_on_tdma(config, False)
+    assert without > (2.5 if reuse else 0.8)  # most owners fire at their slot start
+    z = (with_tie_break - without) / np.hypot(se_with, se_without)
+    print(f"grid, {'reuse' if reuse else 'round robin'}: EventTriggered(0.5) at load {with_tie_break:.3f} ± "
+          f"{se_with:.3f} with the tie-break, {without:.3f} ± {se_without:.3f} without (z = {z:+.2f})")
+    assert abs(z) < 4, (with_tie_break, without, z)
+    # the owner wins even where every agent fires: on round robin at a slot start the owner's neighbours fire too
+    policy = EventTriggered(0.5, bridge_correction=False)
+    policy.reset(config, 64, seed=1)
+    obs = np.zeros((64, 16, 9), dtype=np.float32)
+    obs[:, :, OBS_E] = 1.0
+    owners = np.array(config.tdma_colors) == 0 if reuse else np.arange(16) == 0
+    obs[:, :, OBS_CAN_START] = owners
+    send = policy.act(obs).astype(bool)
+    assert send[:, owners].all() and send[:, ~owners].all()  # the others are passed on, for the MAC to refuse
+
+
 def test_time_triggered_follows_the_reuse_schedule() -> None:
     config = ConsensusConfig(n_agents=16, graph="grid", mac="tdma", tdma_reuse=True, tau=0.1, dt=0.1)
     policy = TimeTriggered()
@@ -562,3 +600,30 @@ def test_copying_receptions_on_a_rotating_schedule_never_agree() -> None:
     for extra in ({}, {"tdma_reuse": True, "mixing": 0.5}):
         steady = window_costs(**extra)
         assert steady[2] < 1.5 * steady[0]
+
+
+def test_tt_is_compared_at_the_load_it_runs_at() -> None:
+    """baselines.topologies reports TT at the load it is compared at: a slot of 6 steps runs at 0.833, not at the
+    0.8 the generalist's comparison asked for. The slot of the load is used where it is whole (L = 0.5: 10 steps,
+    exact); elsewhere the two whole-step slots that bracket it run and their costs are interpolated log-log (on a
+    power law, exact to rounding); TT's load is its schedule's. The equal-load table puts each trigger beside TT
+    interpolated at the trigger's own load."""
+    from baselines.topologies import equal_load_table, log_log_at, tt_at_load
+
+    curve = [(0.2, 50.0, 0.5), (0.5, 20.0, 0.2), (1.0, 10.0, 0.1)]  # cost = 10 / load, 1 % errors
+    cost, stderr = log_log_at(curve, 0.8)
+    assert cost == pytest.approx(12.5, rel=1e-14) and 0.0 < stderr < 0.125 * 1.0001
+    assert log_log_at(curve, 0.5) == (20.0, 0.2) and log_log_at(curve, 1.2) is None
+    seeds = np.random.SeedSequence(0).spawn(2)
+    at = tt_at_load("grid", "tt_tdma", 0.8, 1.0 / (0.8 * 0.2), 2, 10, 60, seeds)
+    assert at["load"] == 0.8 and at["tt_at_load"] == "interpolated log-log between slots 6 (0.833), 7 (0.714)"
+    exact = tt_at_load("grid", "tt_tdma", 0.5, 1.0 / (0.5 * 0.2), 2, 10, 60, seeds)
+    assert exact["tt_at_load"] == "exact, slot 10" and exact["load"] == pytest.approx(0.5, abs=0.02)
+    rows = [{"graph": "grid", "scheme": "tt_tdma", "parameter": 5.0 * k, "load": 1.0 / k, "normalized_cost": 10.0 * k,
+             "stderr": 0.1, "drift": 1.0} for k in (1, 2, 5)]
+    rows.append({"graph": "grid", "scheme": "et_tdma", "parameter": 1.0, "load": 0.8, "normalized_cost": 25.0,
+                 "stderr": 1.0, "drift": 1.0})
+    rows.append({"graph": "grid", "scheme": "et_aloha", "parameter": 3.0, "load": 2.0, "normalized_cost": 9.0,
+                 "stderr": 1.0, "drift": 1.0})  # above TT's loads: no TT at equal load
+    (row,) = equal_load_table(rows)
+    assert row["scheme"] == "et_tdma" and row["ratio"] == pytest.approx(2.0, rel=1e-14)
