@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from benchmarks.common import REPO_ROOT
 from cnet_env.experiments import cli
@@ -94,11 +95,12 @@ def _output_dir_is_a_file(trainer: str) -> Callable[[Path], list[str]]:
     return build
 
 
-def _broken_model(mutate: Callable[[Path], None]) -> Callable[[Path], list[str]]:
-    """``training.evaluate`` on a copy of a shipped model, broken by ``mutate`` (given the copy's ``final/``)."""
+def _broken_model(mutate: Callable[[Path], None], name: str | None = None) -> Callable[[Path], list[str]]:
+    """``training.evaluate`` on a copy of a shipped model (``name``, default the PPO one), broken by ``mutate``
+    (given the copy's ``final/``)."""
     def build(scratch: Path) -> list[str]:
         copy = scratch / "model"
-        shutil.copytree(SHIPPED_MODEL, copy)
+        shutil.copytree(SHIPPED_MODEL if name is None else SHIPPED_MODEL.parent / name, copy)
         mutate(copy / "final")
         return [sys.executable, "-m", "training.evaluate", str(copy), "--json", "-", "--max-steps", "2000"]
     return build
@@ -142,6 +144,127 @@ def _export_to_parent(scratch: Path) -> list[str]:
             "    export_run(sys.argv[1], '..', models_dir=sys.argv[2], overwrite=True)\n"
             "except ValueError as error:\n    sys.exit(f'error: {error}')")
     return [sys.executable, "-c", code, str(SHIPPED_MODEL), str(scratch / "models")]
+
+
+class _RunsCode:
+    """A pickle that creates a marker file when it is loaded: what a crafted model file can do."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[object, tuple[Path]]:
+        return (Path.touch, (self.marker,))
+
+
+#: the file a crafted pickle creates if it runs: a case that leaves it has executed crafted code
+CODE_RAN_MARKER = "crafted-code-ran"
+
+
+def crafted_model_zip(source: Path, target: Path, marker: Path) -> Path:
+    """A copy of SB3's ``model.zip`` at ``target`` whose ``ep_info_buffer`` is a crafted pickle that creates
+    ``marker`` when SB3's ``load`` deserialises it (what a crafted model.zip can do)."""
+    import base64
+    import pickle
+    import zipfile
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.infolist():
+            data = old.read(item.filename)
+            if item.filename == "data":
+                fields = json.loads(data)
+                fields["ep_info_buffer"] = {":type:": "<class 'collections.deque'>",
+                                            ":serialized:": base64.b64encode(pickle.dumps(_RunsCode(marker))).decode()}
+                data = json.dumps(fields).encode()
+            new.writestr(item, data)
+    return target
+
+
+def _scratch_models(scratch: Path, names: Sequence[str]) -> Path:
+    """A models/ folder in ``scratch`` with copies of shipped triggers and their lines of the manifest."""
+    shipped = SHIPPED_MODEL.parent
+    root = scratch / "models"
+    root.mkdir()
+    for name in names:
+        shutil.copytree(shipped / name, root / name)
+    lines = [line for line in (shipped / "SHA256SUMS").read_text().splitlines()
+             if line.partition("  ")[2].split("/")[0] in names]
+    (root / "SHA256SUMS").write_text("".join(f"{line}\n" for line in lines))
+    return root
+
+
+def _with_models(root: Path, module: str, *args: str) -> list[str]:
+    """``module.main(args)`` in a process whose training.models.MODELS_DIR is ``root`` (never the repository's)."""
+    # earlier versions bound MODELS_DIR as export_run's default: that too, so that a run against an older checkout
+    # (--repo) never writes into its models/
+    code = ("import sys\nfrom pathlib import Path\nfrom training import models\nmodels.MODELS_DIR = Path(sys.argv[1])\n"
+            "models.export_run.__defaults__ = (models.MODELS_DIR, *models.export_run.__defaults__[1:])\n"
+            f"from {module} import main\nstatus = main(sys.argv[2:])\nsys.exit(status if isinstance(status, int) "
+            "else 0)")
+    return [sys.executable, "-c", code, str(root), *args]
+
+
+def _linked_model(what: str, command: str = "evaluate") -> Callable[[Path], list[str]]:
+    """The PPO trigger in a scratch models/ with ``what`` (``model.zip`` or ``folder``) replaced by a link to a
+    crafted copy elsewhere, then loaded by ``training.evaluate`` or ``training.models rescore``."""
+    def build(scratch: Path) -> list[str]:
+        name = SHIPPED_MODEL.name
+        folder = _scratch_models(scratch, [name]) / name
+        elsewhere = scratch / "elsewhere"
+        shutil.copytree(folder, elsewhere)
+        crafted_model_zip(folder / "final" / "model.zip", elsewhere / "final" / "model.zip", scratch / CODE_RAN_MARKER)
+        if what == "model.zip":
+            (folder / "final" / "model.zip").unlink()
+            (folder / "final" / "model.zip").symlink_to(elsewhere / "final" / "model.zip")
+        else:
+            shutil.rmtree(folder)
+            folder.symlink_to(elsewhere)
+        if command == "rescore":
+            return _with_models(folder.parent, "training.models", "rescore", name)
+        return _with_models(folder.parent, "training.evaluate", str(folder), "--json", "-", "--max-steps", "2000")
+    return build
+
+
+def _export_untrusted(scratch: Path) -> list[str]:
+    """``training.models export RUN NAME`` (no --trust-pickle) of a run whose model.zip was never shipped."""
+    root = _scratch_models(scratch, [])
+    run = scratch / "run"
+    shutil.copytree(SHIPPED_MODEL, run)
+    model = run / "final" / "model.zip"
+    model.write_bytes(model.read_bytes() + b"\0")
+    return _with_models(root, "training.models", "export", str(run), "mine")
+
+
+def _broken_rule(name: str, mutate: Callable[[dict], None], rule_file: str = "trigger.json",
+                 *args: str) -> Callable[[Path], list[str]]:
+    """``training.evaluate`` on a copy of the shipped searched trigger ``name`` whose ``final/RULE_FILE`` was
+    edited by ``mutate`` (given the parsed JSON)."""
+    def build(scratch: Path) -> list[str]:
+        copy = scratch / "model"
+        shutil.copytree(SHIPPED_MODEL.parent / name, copy)
+        path = copy / "final" / rule_file
+        data = json.loads(path.read_text())
+        mutate(data)
+        path.write_text(json.dumps(data))
+        return [sys.executable, "-m", "training.evaluate", str(copy), "--json", "-", "--max-steps", "2000", *args]
+    return build
+
+
+def _set(key: str, value: Callable[[Any], Any]) -> Callable[[dict], None]:
+    def mutate(data: dict) -> None:
+        data[key] = value(data[key])
+    return mutate
+
+
+def _remove_config(final: Path) -> None:
+    (final.parent / "config.json").unlink()
+
+
+def _list_with_a_broken_folder(scratch: Path) -> list[str]:
+    """``training.models list`` on a scratch models/ of two triggers, one with a damaged config.json."""
+    root = _scratch_models(scratch, [SHIPPED_MODEL.name, "n2_aloha_load0.6"])
+    (root / "n2_aloha_load0.6" / "config.json").write_text('{"train": ')
+    return _with_models(root, "training.models", "list")
 
 
 CASES: tuple[Case, ...] = (
@@ -188,6 +311,29 @@ CASES: tuple[Case, ...] = (
          _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", "0.6",
                    "--backend", "ray", "--ray-address", "127.0.0.1:1"), needs="ray"),
     Case("ray", "rllib --ray-address 127.0.0.1:1", _rllib("--ray-address", "127.0.0.1:1"), needs="ray"),
+    # models: issue 31 items 1, 2, 7, 8 (links in models/, export of a run never shipped, rule files, list)
+    Case("models", "final/model.zip a link to a crafted zip", _linked_model("model.zip"), needs="torch"),
+    Case("models", "trigger folder a link to a crafted copy", _linked_model("folder"), needs="torch"),
+    Case("models", "rescore, model.zip a link to a crafted zip", _linked_model("model.zip", "rescore"),
+         needs="torch"),
+    Case("models", "untrusted run: export without --trust-pickle", _export_untrusted, needs="torch"),
+    Case("models", "trigger.json log_factors one short", _broken_rule("n2_aloha_load0.6",
+                                                                      _set("log_factors", lambda v: v[:-1]))),
+    Case("models", "trigger.json log_factors one long", _broken_rule("n2_aloha_load0.6",
+                                                                     _set("log_factors", lambda v: [*v, 0.5]))),
+    Case("models", "trigger.json knots_tau one short", _broken_rule("n2_aloha_load0.6",
+                                                                    _set("knots_tau", lambda v: v[:-1]))),
+    Case("models", "trigger.json log_delta 1e6", _broken_rule("n2_aloha_load0.6", _set("log_delta", lambda v: 1e6))),
+    Case("models", "trigger.json log_delta true", _broken_rule("n2_aloha_load0.6",
+                                                               _set("log_delta", lambda v: True))),
+    Case("models", "trigger.json carry NaN", _broken_rule("n2_aloha_load0.6", _set("carry", lambda v: float("nan")))),
+    Case("models", "generalist.json a weight true",
+         _broken_rule("generalist_aloha", _set("log_delta_weights", lambda v: [True, *v[1:]]), "generalist.json",
+                      "--n-agents", "4", "--target-load", "0.5")),
+    Case("models", "searched rule without config.json", _broken_model(_remove_config, "n2_aloha_load0.6")),
+    Case("models", "run folder missing", lambda scratch: [sys.executable, "-m", "training.evaluate",
+                                                          str(scratch / "nowhere"), "--json", "-"]),
+    Case("models", "list with a damaged config.json", _list_with_a_broken_folder),
 )
 
 
@@ -233,8 +379,11 @@ def run_case(case: Case) -> Outcome:
         text = (logs / "stderr").read_text(errors="replace")
         stdout = (logs / "stdout").read_text(errors="replace")
         bystander_lost = case.name.startswith("export") and not (scratch / "bystander.txt").exists()
+        code_ran = (scratch / CODE_RAN_MARKER).exists()  # a crafted pickle of the case was executed
     peak_mb = usage.ru_maxrss / 1024 if usage is not None else float("nan")  # Linux: KiB
-    if bystander_lost:
+    if code_ran:
+        verdict = "ran crafted code"
+    elif bystander_lost:
         verdict = "deleted a bystander"
     elif timed_out:
         verdict = HANG

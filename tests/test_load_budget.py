@@ -156,7 +156,7 @@ def test_compare_json_has_the_documented_layout(budget_run):
 
 
 def test_export_list_and_load(budget_run, tmp_path, monkeypatch):
-    target = models.export_run(budget_run, "tiny", models_dir=tmp_path)
+    target = models.export_run(budget_run, "tiny", models_dir=tmp_path, trust_pickle=True)  # this test's own run
     assert not (target / "checkpoints").exists() and (target / "final" / "decision.json").exists()
     with pytest.raises(FileExistsError):
         models.export_run(budget_run, "tiny", models_dir=tmp_path)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmarks.attack import crafted_model_zip
 from cnet_env.experiments.cli import DamagedFileError
 from training import evaluate as training_evaluate
 from training import models
@@ -357,7 +358,9 @@ def test_statistics_are_json_and_read_back_exactly(tmp_path):
     config = run.env_config
     policy.reset(config, 3), old_policy.reset(config, 3)
     assert np.array_equal(policy.logits(obs), old_policy.logits(obs))
-    exported = models.export_run(legacy, "converted", models_dir=tmp_path / "models")
+    with pytest.raises(models.UntrustedModelError, match="trust-pickle"):  # converting it unpickles it
+        models.export_run(legacy, "converted", models_dir=tmp_path / "models")
+    exported = models.export_run(legacy, "converted", models_dir=tmp_path / "models", trust_pickle=True)
     assert (exported / "final" / VEC_NORMALIZE_FILE).is_file()
     assert not (exported / "final" / LEGACY_VEC_NORMALIZE_FILE).exists()
     stats = saved / VEC_NORMALIZE_FILE
@@ -391,3 +394,190 @@ def test_rescore_sets_a_new_seed_beside_the_stored_evaluation(monkeypatch, capsy
     with pytest.raises(SystemExit) as exc:
         models.main(["rescore", "no_such_trigger"])
     assert exc.value.code == 2
+
+
+# ======================================================================================== links inside models/
+@pytest.mark.parametrize("link", ["model.zip", "folder", "final"])
+def test_a_link_inside_models_is_refused_before_it_runs(tmp_path, monkeypatch, capsys, link):
+    """``final/model.zip``, ``final/`` or the whole trigger folder replaced by a link to a crafted copy elsewhere:
+    the resolved file lay outside models/, so it only warned and then unpickled the crafted file. Every load path
+    (load_trigger, load_run, training.evaluate, rescore) refuses it before anything is read, verify names the link;
+    the same crafted file loaded from a folder of its own does run code."""
+    folder = tampered_models(tmp_path, monkeypatch)
+    marker = tmp_path / "ran"
+    elsewhere = copy_trigger(tmp_path / "elsewhere")
+    crafted = crafted_model_zip(folder / "final" / "model.zip", elsewhere / "final" / "model.zip", marker)
+    if link == "model.zip":
+        (folder / "final" / "model.zip").unlink()
+        (folder / "final" / "model.zip").symlink_to(crafted)
+    elif link == "final":
+        shutil.rmtree(folder / "final")
+        (folder / "final").symlink_to(elsewhere / "final")
+    else:
+        shutil.rmtree(folder)
+        folder.symlink_to(elsewhere)
+    with pytest.raises(models.UntrustedModelError, match="symbolic link"):
+        models.load_trigger(NAME)
+    with pytest.raises(models.UntrustedModelError, match="symbolic link"):
+        load_run(models.MODELS_DIR / NAME)
+    with pytest.raises(SystemExit) as exit_info:
+        training_evaluate.main([str(folder), "--n-copies", "2", "--no-progress"])
+    assert exit_info.value.code == 2 and "symbolic link" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        models.main(["rescore", NAME])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "symbolic link" in err and "Traceback" not in err
+    assert not marker.exists()
+    problems = models.check_manifest(models.MODELS_DIR)
+    assert any("symbolic link" in line for line in problems), problems
+    assert models.main(["verify"]) == 1
+    load_run(elsewhere)  # with its warning (ignored here): the crafted file is unpickled, and does run code
+    assert marker.exists()
+
+
+# ======================================================================================== export of an untrusted run
+def test_export_of_a_run_never_shipped_warns_and_a_pickle_needs_the_flag(tmp_path, capsys):
+    """Export once wrote any run's sums into SHA256SUMS without a word, after which its pickle loaded silently. A
+    copy of a shipped trigger (every sum already listed) exports as before; a model.zip not listed is refused
+    without --trust-pickle (nothing written), and exported with it, with a warning naming the files; a searched
+    rule (plain JSON) not listed exports with the warning alone."""
+    out = tmp_path / "models"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UntrustedModelWarning)
+        models.export_run(copy_trigger(tmp_path / "shipped"), "copy", models_dir=out)
+    run = copy_trigger(tmp_path / "runs")
+    model = run / "final" / "model.zip"
+    model.write_bytes(model.read_bytes() + b"\0")  # another network: a run that was never shipped
+    before = (out / models.MANIFEST_FILE).read_text()
+    with pytest.raises(models.UntrustedModelError, match="trust-pickle") as info:
+        models.export_run(run, "mine", models_dir=out)
+    assert info.value.path == model
+    assert not (out / "mine").exists() and (out / models.MANIFEST_FILE).read_text() == before
+    assert sorted(p.name for p in out.iterdir()) == [models.MANIFEST_FILE, "copy"]  # no temporary folder left
+    with pytest.warns(UntrustedModelWarning, match="final/model.zip") as caught:
+        models.export_run(run, "mine", models_dir=out, trust_pickle=True)
+    assert "summary.json" not in str(caught[0].message)  # the files of the shipped trigger it was copied from
+    assert models.read_manifest(out)["mine/final/model.zip"] == models.file_sha256(model)
+    rule = copy_trigger(tmp_path / "rules", "n2_aloha_load0.6")
+    path = rule / "final" / "trigger.json"
+    path.write_text(path.read_text().replace('"carry": ', '"carry": 0.125, "old_carry": ', 1))
+    with pytest.warns(UntrustedModelWarning, match="final/trigger.json"):
+        models.export_run(rule, "rule", models_dir=out)
+    assert models.check_manifest(out) == []
+
+
+def test_export_cli_warns_on_one_line_and_refuses_a_pickle(tmp_path, monkeypatch, capsys):
+    """Through the CLI: exit status 2 and the flag named for a pickle, a one-line warning with --trust-pickle."""
+    run = copy_trigger(tmp_path / "runs")
+    monkeypatch.setattr(models, "MODELS_DIR", tmp_path / "models")
+    model = run / "final" / "model.zip"
+    model.write_bytes(model.read_bytes() + b"\0")
+    with pytest.raises(SystemExit) as exit_info:
+        models.main(["export", str(run), "mine"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "--trust-pickle" in err and "Traceback" not in err
+    assert not (tmp_path / "models" / "mine").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", UntrustedModelWarning)  # this module ignores it elsewhere
+        assert models.main(["export", str(run), "mine", "--trust-pickle"]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith(f"{models.PROG}: warning: {run} is not a shipped trigger") and err.count("\n") == 1
+
+
+# ======================================================================================== list with a broken folder
+def test_list_names_a_broken_folder_and_lists_the_others(tmp_path, monkeypatch, capsys):
+    """A damaged config.json, a damaged evaluation.json or a folder without config.json made ``list`` crash or
+    vanish silently: the others are listed, each broken one named on stderr, and the exit status is 1."""
+    root = tmp_path / "models"
+    for name in (NAME, "n2_aloha_load0.6", "n6_aloha_load0.4", "n12_aloha_load0.8"):
+        copy_trigger(root, name)
+    monkeypatch.setattr(models, "MODELS_DIR", root)
+    assert models.main(["list"]) == 0
+    good = capsys.readouterr().out.splitlines()
+    assert len(good) == 4
+    (root / "n2_aloha_load0.6" / "config.json").write_text('{"train": ')
+    (root / "n6_aloha_load0.4" / "final" / "evaluation.json").write_text('{"normalized_cost": "abc"}')
+    (root / "n12_aloha_load0.8" / "config.json").unlink()
+    assert models.main(["list"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out.splitlines() == [good[3]]  # ppo_n2_aloha_load0.6, last in name order
+    for name in ("n2_aloha_load0.6/config.json", "n6_aloha_load0.4/final/evaluation.json", "n12_aloha_load0.8"):
+        assert name in captured.err, name
+    assert "Traceback" not in captured.err
+
+
+def test_an_unknown_name_points_to_the_list_command(capsys):
+    with pytest.raises(SystemExit):
+        models.main(["rescore", "no_such_trigger"])
+    err = capsys.readouterr().err
+    assert "(python -m training.models list)" in err and "python -m python -m" not in err
+
+
+# ======================================================================================== rule files and folders
+SEARCHED = "n2_aloha_load0.6"
+
+
+@pytest.mark.parametrize(("field", "edit", "named"), [
+    ("log_factors", lambda v: v[:-1], "log_factors must hold one value per knot"),  # was an IndexError
+    ("log_factors", lambda v: [*v, 0.5], "log_factors must hold one value per knot"),  # was ignored
+    ("knots_tau", lambda v: v[:-1], "log_factors must hold one value per knot"),  # was another rule
+    ("log_delta", lambda v: 1e6, "log_delta must be in"),  # was an OverflowError
+    ("log_delta", lambda v: True, "log_delta must be a real number"),  # was read as 1.0
+    ("log_factors", lambda v: [True, *v[1:]], r"log_factors\[0\] must be a real number"),
+    ("carry", lambda v: float("inf"), "carry must be finite"),
+    ("knots_tau", lambda v: "0 0.5 1", "knots_tau must be a list"),
+    ("backoff", lambda v: False, "backoff must be a real number"),
+])
+def test_a_damaged_rule_file_is_refused_naming_it(tmp_path, capsys, field, edit, named):
+    """Every damaged trigger.json is refused when it is read, naming the file and the field, before any evaluation;
+    the CLI exits 2 with one line."""
+    folder = copy_trigger(tmp_path, SEARCHED)
+    path = folder / "final" / "trigger.json"
+    rule = json.loads(path.read_text())
+    rule[field] = edit(rule[field])
+    path.write_text(json.dumps(rule))  # json.dumps writes Infinity for inf, as a careless writer would
+    with pytest.raises(DamagedFileError, match=named) as info:
+        training_evaluate.load_trained(folder)
+    assert info.value.path == path
+    with pytest.raises(SystemExit) as exit_info:
+        training_evaluate.main([str(folder), "--n-copies", "2", "--max-steps", "100", "--no-progress"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and str(path) in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(("field", "edit", "named"), [
+    ("shape_weights", lambda v: [[True, *v[0][1:]], *v[1:]], r"shape_weights\[0\]\[0\] must be a real number"),
+    ("shape_weights", lambda v: [v[0][:-1], *v[1:]], "shape_weights must have rows of equal length"),
+    ("log_delta_weights", lambda v: [float("nan"), *v[1:]], r"log_delta_weights\[0\] must be finite"),
+    ("knots_tau", lambda v: [False, *v[1:]], r"knots_tau\[0\] must be a real number"),
+    ("backoff_tau", lambda v: True, "backoff_tau must be"),
+])
+def test_a_damaged_generalist_file_is_refused_naming_it(tmp_path, field, edit, named):
+    """The generalist's generalist.json is checked the same way (a bool is not a weight)."""
+    from training.generalist import load_generalist_run
+
+    folder = copy_trigger(tmp_path, "generalist_aloha")
+    path = folder / "final" / "generalist.json"
+    data = json.loads(path.read_text())
+    data[field] = edit(data[field])
+    path.write_text(json.dumps(data))
+    with pytest.raises(DamagedFileError, match=named) as info:
+        load_generalist_run(folder)
+    assert info.value.path == path
+
+
+@pytest.mark.parametrize("name", [NAME, SEARCHED, "generalist_aloha"])
+def test_a_missing_config_or_folder_is_named(tmp_path, capsys, name):
+    """A folder without config.json was reported as "no model.zip in X/final", a missing folder too."""
+    folder = copy_trigger(tmp_path, name)
+    (folder / "config.json").unlink()
+    with pytest.raises(FileNotFoundError, match="config.json: no such file") as info:
+        training_evaluate.load_trained(folder)
+    assert "model.zip" not in str(info.value)
+    with pytest.raises(FileNotFoundError, match="no such folder") as info:
+        training_evaluate.load_trained(tmp_path / "nowhere")
+    assert "model.zip" not in str(info.value)
+    with pytest.raises(SystemExit) as exit_info:
+        training_evaluate.main([str(folder), "--no-progress"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and str(folder / "config.json") in err and "model.zip" not in err

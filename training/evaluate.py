@@ -307,6 +307,26 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
     return find_snapshot(run_dir, which, "model.zip", "no model.zip in {folder}")
 
 
+def check_run_folder(run_dir: str | os.PathLike[str]) -> Path:
+    """Refuse what cannot be a run folder before a loader looks for its snapshot (which would report a missing
+    folder or ``config.json`` as a missing ``model.zip``).
+
+    :param run_dir: the run folder
+    :return: it, as a path
+    :raises FileNotFoundError: naming the missing folder, or its missing ``config.json``
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir}: {'not a folder' if run_dir.exists() else 'no such folder'}; give a run "
+                                "folder (of training.train, training.rllib or training.generalist) or a trigger "
+                                "folder of models/ (python -m training.models list)")
+    if not (run_dir / "config.json").is_file():
+        raise FileNotFoundError(f"{run_dir / 'config.json'}: no such file; every run folder holds the config it was "
+                                "trained with, and its model cannot be read without it (restore the file, or the "
+                                "whole folder if it is a partial copy)")
+    return run_dir
+
+
 def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     """Read a run's model, VecNormalize statistics and config, and check that they belong together.
 
@@ -316,18 +336,19 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     :param run_dir: the run folder written by :mod:`training.train`
     :param which: ``final``, ``latest`` or the path of a snapshot folder
     :return: the loaded run
-    :raises FileNotFoundError: if the run, the snapshot or its statistics are missing
+    :raises FileNotFoundError: if the run, its ``config.json``, the snapshot or its statistics are missing
     :raises DamagedFileError: naming the file that is damaged (``config.json``, ``latest.json``, the model, the
         statistics, ``decision.json``) or that does not fit the others (a ``config.json`` whose ``frame_stack`` or
         ``critic`` gives another network input than the model's)
     :raises training.models.UntrustedModelError: a file of a shipped trigger that is not the one shipped
     """
-    run_dir = Path(run_dir)
+    run_dir = check_run_folder(run_dir)
+    check_trust(run_dir, [run_dir / "config.json"])
+    config = read_run_config(run_dir)  # a damaged one is named as such, not as a missing model.zip
     snapshot = resolve_snapshot(run_dir, which)
     stats_path = vec_normalize_path(snapshot)
     decision_path = snapshot / DECISION_FILE
-    check_trust(run_dir, [run_dir / "config.json", snapshot / "model.zip", stats_path, decision_path])
-    config = read_run_config(run_dir)
+    check_trust(run_dir, [snapshot / "model.zip", stats_path, decision_path])
     algo_class = {"ppo": PPO, "a2c": A2C}[config.method]
     model = load_model(algo_class, snapshot / "model.zip", device="cpu")
     vec_normalize = load_vec_normalize(stats_path)
@@ -522,7 +543,9 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
     :param run_dir: the run folder
     :param which: ``final``, ``latest`` or a snapshot path
     :return: the loaded run
+    :raises FileNotFoundError: no such folder, no ``config.json`` there (:func:`check_run_folder`), or no snapshot
     """
+    check_run_folder(run_dir)
     if is_rllib_run(Path(run_dir)):
         from training.rllib_scorer import load_rllib_run
 

@@ -7,6 +7,7 @@ final evaluation; no checkpoints, no TensorBoard logs), so every command that re
     python -m training.models list
     python -m training.evaluate models/n2_aloha_load0.6 --compare --json -
     python -m training.models export runs/plane/n2/load_0.6 n2_aloha_load0.6      # how the folder was made
+    python -m training.models export runs/plane_fs/n2/load_0.6 ppo_n2_aloha_load0.6 --trust-pickle   # a network
     python -m training.models rescore --seed 2027                                # every trigger on a new seed
 
 and from Python::
@@ -19,7 +20,10 @@ Loading a model runs code from its files (SB3's ``model.zip`` holds cloudpickled
 versions keep their normalisation statistics as a pickle, ``vecnormalize.pkl``). So :data:`MANIFEST_FILE` in
 ``models/`` lists the SHA-256 sum of every file of every shipped trigger: a trigger in ``models/`` whose files are
 not listed or differ from their sums is refused before anything is read (:func:`verify_files`), and
-``python -m training.models verify`` checks the whole folder. ``export`` writes the sums of what it exports.
+``python -m training.models verify`` checks the whole folder; a symbolic link inside ``models/`` is refused too.
+``export`` writes the sums of what it exports: a run whose files are not listed yet is named in a warning, and a
+pickle among them (a network's ``model.zip``) is exported only with ``--trust-pickle``. ``list`` names a folder it
+cannot read on stderr, after listing the others, and exits with status 1.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import re
 import shutil
 import sys
 import tempfile
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any
@@ -74,6 +79,8 @@ _REQUIRED_GENERALIST = ("config.json", "final/generalist.json", "final/progress.
 #: The statistics file of runs of earlier versions (a pickle): export converts it to ``final/vecnormalize.json``,
 #: and an ``--overwrite`` may delete it from a trigger folder exported by an earlier version.
 _LEGACY_SHIPPED = ("final/vecnormalize.pkl",)
+#: The files of a run that are pickles (loading them runs code): export lists them only with ``--trust-pickle``.
+_PICKLES = ("final/model.zip", *_LEGACY_SHIPPED)
 #: The list of SHA-256 sums of the shipped triggers' files, in ``models/`` (``sha256sum -c`` reads it there).
 MANIFEST_FILE = "SHA256SUMS"
 #: What a trigger's name may be: a plain folder name (no separators, no ``..``, not hidden).
@@ -127,20 +134,46 @@ def _write_manifest(models_dir: Path, sums: dict[str, str]) -> None:
         raise
 
 
+def _shipped_parts(path: str | os.PathLike[str]) -> tuple[Path, tuple[str, ...]] | None:
+    """Where ``path``, as given (links not followed), lies in :data:`MODELS_DIR`: the folder that is ``models/``
+    (one of its ancestors, whatever link leads there) and the names below it; ``None`` outside it."""
+    absolute = Path(os.path.abspath(path))
+    root = MODELS_DIR.resolve()
+    for depth, ancestor in enumerate(reversed((absolute, *absolute.parents))):
+        if ancestor.resolve() == root:
+            return ancestor, absolute.parts[depth + 1:]
+    return None
+
+
 def is_shipped(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` (resolved: links followed) lies inside :data:`MODELS_DIR`."""
-    return Path(path).resolve().is_relative_to(MODELS_DIR.resolve())
+    """Whether ``path`` lies inside :data:`MODELS_DIR`, as given or resolved (links followed): a link in
+    ``models/`` to a file elsewhere is in ``models/`` (and refused by :func:`verify_files`)."""
+    return _shipped_parts(path) is not None or Path(path).resolve().is_relative_to(MODELS_DIR.resolve())
 
 
 def verify_files(paths: Iterable[str | os.PathLike[str]]) -> None:
     """Check files of shipped triggers against the manifest before they are read (each file hashed once).
 
+    A symbolic link inside ``models/`` (a file, a trigger folder or its ``final/``) is refused whatever it points
+    to: the manifest lists the files of the folder, and a link would load another file under a listed name.
+
     :param paths: files inside :data:`MODELS_DIR` (others are skipped: see :func:`is_shipped`)
-    :raises UntrustedModelError: naming the first file that is not listed or differs from its sum
+    :raises UntrustedModelError: naming the first file that is a link, is not listed or differs from its sum
     """
     root = MODELS_DIR.resolve()
     sums: dict[str, str] | None = None
     for path in paths:
+        where = _shipped_parts(path)
+        if where is not None:
+            anchor, names = where
+            for depth in range(1, len(names) + 1):
+                link = anchor.joinpath(*names[:depth])
+                if link.is_symlink():
+                    raise UntrustedModelError(path, f"is read through the symbolic link {link} (to "
+                                                    f"{os.readlink(link)}) inside {root}: only the files listed in "
+                                                    f"{MANIFEST_FILE} themselves are loaded from there, and loading "
+                                                    "a model runs code from its files, so it is refused; restore "
+                                                    "the folder (git checkout models/)")
         resolved = Path(path).resolve()
         if not resolved.is_relative_to(root) or not resolved.is_file():
             continue
@@ -163,13 +196,16 @@ def check_manifest(models_dir: str | os.PathLike[str] | None = None) -> list[str
     """Compare every file of every trigger folder with the manifest.
 
     :param models_dir: the folder (default :data:`MODELS_DIR`)
-    :return: one line per problem (a file not listed, a sum that differs, a listed file that is missing); empty
-        if all agree
+    :return: one line per problem (a symbolic link, a file not listed, a sum that differs, a listed file that is
+        missing); empty if all agree
     """
     root = Path(MODELS_DIR if models_dir is None else models_dir)
     sums = read_manifest(root)
     problems = []
     present = sorted(p.relative_to(root).as_posix() for p in root.glob("*/**/*") if p.is_file())
+    links = sorted(Path(folder, name).relative_to(root).as_posix() for folder, dirs, files in os.walk(root)
+                   for name in dirs + files if Path(folder, name).is_symlink())
+    problems += [f"{relative}: a symbolic link (loading refuses links inside {root.name}/)" for relative in links]
     for relative in present:
         if relative not in sums:
             problems.append(f"{relative}: not listed in {MANIFEST_FILE}")
@@ -236,9 +272,16 @@ def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int 
     return run.policy(run.env_config, deterministic), run.env_config
 
 
-def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_DIR, overwrite: bool = False) -> Path:
+def export_run(run_dir: str | Path, name: str, models_dir: str | Path | None = None, overwrite: bool = False,
+               trust_pickle: bool = False) -> Path:
     """Copy the files of :data:`SHIPPED_FILES` of a finished run into ``models_dir/name`` and list their sums in
     its :data:`MANIFEST_FILE`.
+
+    Listing a file's sum makes it trusted: from then on it loads without a warning. So a run whose files are not
+    already listed (in :data:`MODELS_DIR`'s manifest or ``models_dir``'s: a run that was never shipped) gets an
+    :class:`~training.checkpoints.UntrustedModelWarning` naming them, and a pickle among them (SB3's ``model.zip``,
+    a ``vecnormalize.pkl`` to convert) is exported only with ``trust_pickle`` (``--trust-pickle``): plain JSON
+    (a searched rule, a conditioned family) runs no code and needs no flag.
 
     The statistics are written as ``final/vecnormalize.json``: a run of an earlier version that has only
     ``vecnormalize.pkl`` has it converted (which unpickles it: export only runs you trust). The files are copied
@@ -246,18 +289,27 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
 
     :param run_dir: a finished run of :mod:`training.train` (a network with its statistics, or a search's rule)
     :param name: the trigger's name: a plain folder name (letters, digits, ``._+-``, not starting with a dot)
-    :param models_dir: where shipped triggers live
+    :param models_dir: where shipped triggers live (default :data:`MODELS_DIR`)
     :param overwrite: replace an existing trigger of that name; only a folder that holds an exported trigger and
         nothing else (the files of :data:`SHIPPED_FILES`) is replaced, file by file
+    :param trust_pickle: export a pickle whose sum is not listed yet (you made the run, or trust it)
     :return: the new folder
     :raises ValueError: if ``name`` is not a plain folder name
+    :raises UntrustedModelError: a pickle not listed yet, without ``trust_pickle`` (named; nothing is written)
     :raises FileNotFoundError: if the run lacks a required file (named)
     :raises FileExistsError: if the trigger exists and ``overwrite`` is False, or the folder is not an exported
         trigger (it holds other files, or is a link or a file)
     """
-    from training.checkpoints import VEC_NORMALIZE_FILE, check_trust, load_vec_normalize, save_vec_normalize
+    from training.checkpoints import (
+        VEC_NORMALIZE_FILE,
+        UntrustedModelWarning,
+        check_trust,
+        load_vec_normalize,
+        save_vec_normalize,
+    )
 
     source = Path(run_dir)
+    models_dir = MODELS_DIR if models_dir is None else models_dir
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ValueError(f"name must be a plain folder name inside {models_dir} (letters, digits and ._+-, not "
                          f"starting with a dot), got {name!r}")
@@ -274,6 +326,23 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
     models_dir = Path(models_dir)
     target = models_dir / name
     old_files = _exported_files(target, overwrite) if target.exists() or target.is_symlink() else []
+    convert = not search and not stats.is_file()  # a pickle of an earlier version, unpickled to be converted
+    listed = set(read_manifest(MODELS_DIR).values()) | set(read_manifest(models_dir).values())
+    new = [relative for relative in SHIPPED_FILES + (_LEGACY_SHIPPED if convert else ())
+           if (source / relative).is_file() and file_sha256(source / relative) not in listed]
+    pickles = [relative for relative in new if relative in _PICKLES]
+    if pickles and not trust_pickle:
+        what = (f"exporting it lists its sum in {models_dir / MANIFEST_FILE}, after which it loads without a "
+                "warning" if pickles[0] not in _LEGACY_SHIPPED else "exporting unpickles it, to convert it to "
+                f"final/{VEC_NORMALIZE_FILE}")
+        raise UntrustedModelError(source / pickles[0], f"is a pickle (loading it runs code) of a run that "
+                                                       f"{MANIFEST_FILE} does not list: {what}; export it only if "
+                                                       "you made the run or trust it, with --trust-pickle "
+                                                       "(trust_pickle=True)")
+    if new:
+        warnings.warn(f"{source} is not a shipped trigger: {', '.join(new)} not listed in {MANIFEST_FILE}; the "
+                      f"export lists {'their sums' if len(new) > 1 else 'its sum'} in {models_dir / MANIFEST_FILE}, "
+                      "and from then on the trigger loads without a warning", UntrustedModelWarning, stacklevel=2)
     models_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-export-{name}-", dir=models_dir))
     try:
@@ -281,7 +350,7 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path = MODELS_D
             if (source / relative).is_file():
                 (tmp / relative).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(source / relative, tmp / relative)
-        if not search and not stats.is_file():
+        if convert:
             check_trust(source, [legacy])  # unpickled to be converted
             save_vec_normalize(load_vec_normalize(legacy), tmp / "final" / VEC_NORMALIZE_FILE)
         for path in old_files:  # only what an export wrote (checked above)
@@ -327,7 +396,8 @@ def _exported_files(target: Path, overwrite: bool) -> list[Path]:
 
 @dataclasses.dataclass
 class ListArgs:
-    """List the shipped triggers with their system and final evaluation."""
+    """List the shipped triggers with their system and final evaluation (a folder that cannot be read is named on
+    stderr, after the others, and the exit status is then 1)."""
 
 
 @dataclasses.dataclass
@@ -340,6 +410,10 @@ class ExportArgs:
     """The trigger's folder name under models/."""
     overwrite: bool = False
     """Replace a trigger of that name (only a folder holding an exported trigger and nothing else)."""
+    trust_pickle: bool = False
+    """Export a pickle (SB3's model.zip, a vecnormalize.pkl to convert) that SHA256SUMS does not list yet: its sum
+    is then listed, and it loads without a warning. Only for a run you made or trust; a searched rule (plain
+    JSON) needs no flag."""
 
 
 @dataclasses.dataclass
@@ -382,23 +456,55 @@ def rescore(name: str, seed: int) -> dict[str, Any]:
 
 
 def _describe(name: str) -> str:
+    """One line of ``list`` for a trigger.
+
+    :raises DamagedFileError: naming ``config.json`` or ``final/evaluation.json`` if it cannot be described
+    """
     folder = MODELS_DIR / name
-    config = cli.read_json(folder / "config.json", keys=("train",))
-    data = config["train"]
-    if config.get("method") == "generalist":
-        low, high = data["n_agents_range"]
-        return (f"{name:<24} conditioned on N and L (searched on N in [{low}, {high}], L in "
-                f"[{data['load_range'][0]:g}, {data['load_range'][1]:g}]) {data['env']['mac']} τ={data['env']['tau']:g} "
-                f"dt={data['env']['dt']:g}")
-    env = ConsensusConfig.from_kwargs(**data["env"])
-    line = f"{name:<24} N={env.n_agents} {env.mac} τ={env.tau:g} dt={env.dt:g}"
-    if data.get("target_load") is not None:
-        line += f" target load {data['target_load']:g}"
+    config_path = folder / "config.json"
+    config = cli.read_json(config_path, keys=("train",))
+    try:
+        data = config["train"]
+        if config.get("method") == "generalist":
+            low, high = data["n_agents_range"]
+            return (f"{name:<24} conditioned on N and L (searched on N in [{low}, {high}], L in "
+                    f"[{data['load_range'][0]:g}, {data['load_range'][1]:g}]) {data['env']['mac']} "
+                    f"τ={data['env']['tau']:g} dt={data['env']['dt']:g}")
+        env = ConsensusConfig.from_kwargs(**data["env"])
+        line = f"{name:<24} N={env.n_agents} {env.mac} τ={env.tau:g} dt={env.dt:g}"
+        if data.get("target_load") is not None:
+            line += f" target load {data['target_load']:g}"
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:  # JSON, but not a trigger's config
+        raise DamagedFileError(config_path, f"does not describe a trigger ({type(exc).__name__}: {exc})") from exc
     evaluation = folder / "final" / "evaluation.json"
     if evaluation.is_file():
-        record = cli.read_json(evaluation)
-        line += f"  cost {record['normalized_cost']:.4f} ± {record['stderr']:.4f} at load {record['load']:.4f}"
+        record = cli.read_json(evaluation, keys=("normalized_cost", "stderr", "load"))
+        try:
+            line += f"  cost {record['normalized_cost']:.4f} ± {record['stderr']:.4f} at load {record['load']:.4f}"
+        except (TypeError, ValueError) as exc:
+            raise DamagedFileError(evaluation, f"does not hold an evaluation ({type(exc).__name__}: {exc})") from exc
     return line
+
+
+def _list() -> int:
+    """``list``: one line per trigger; a folder that cannot be described (a damaged ``config.json`` or
+    ``evaluation.json``, or none) is named on stderr after the others are listed, and the status is then 1."""
+    names = list_models()
+    broken = [f"{p}: no config.json, not a trigger folder" for p in sorted(MODELS_DIR.iterdir())
+              if p.is_dir() and _NAME.fullmatch(p.name) and p.name not in names] if MODELS_DIR.is_dir() else []
+    for name in names:
+        try:
+            print(_describe(name), flush=True)
+        except DamagedFileError as exc:
+            broken.append(str(exc))
+    if not names:
+        print(f"no trained triggers in {MODELS_DIR}")
+    for line in broken:
+        print(f"{PROG}: warning: {line}", file=sys.stderr)
+    if broken:
+        print(f"{PROG}: {len(broken)} folder{'s' if len(broken) > 1 else ''} of {MODELS_DIR} could not be listed "
+              f"(exit status 1); {PROG} verify checks them against {MANIFEST_FILE}", file=sys.stderr)
+    return 1 if broken else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -412,9 +518,7 @@ def main(argv: list[str] | None = None) -> int:
                                                  "rescore": RescoreArgs},
                                                 args=argv, prog=PROG, description=__doc__.split("\n\n")[0])
     if isinstance(args, ListArgs):
-        names = list_models()
-        print("\n".join(_describe(name) for name in names) if names else f"no trained triggers in {MODELS_DIR}")
-        return 0
+        return _list()
     if isinstance(args, VerifyArgs):
         try:
             problems = check_manifest()
@@ -428,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
         names = list(args.names) or [n for n in list_models() if (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
         unknown = [n for n in names if n not in list_models()]
         if unknown:
-            cli.error(PROG, f"no shipped trigger named {', '.join(unknown)} (python -m {PROG} list)", usage=False)
+            cli.error(PROG, f"no shipped trigger named {', '.join(unknown)} ({PROG} list)", usage=False)
         unscored = [n for n in names if not (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
         if unscored:
             cli.error(PROG, f"{', '.join(unscored)} has no stored evaluation to rescore against (a conditioned "
@@ -436,7 +540,10 @@ def main(argv: list[str] | None = None) -> int:
                       usage=False)
         rows = []
         for name in names:
-            rows.append(rescore(name, args.seed))
+            try:
+                rows.append(rescore(name, args.seed))
+            except (FileNotFoundError, DamagedFileError) as exc:  # UntrustedModelError is one
+                cli.error(PROG, str(exc), usage=False)
             if args.json != "-":
                 r = rows[-1]
                 print(f"{name:<24} stored {r['stored_cost']:.4f} ± {r['stored_stderr']:.4f} at load "
@@ -448,9 +555,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.json != "-":
             print(f"within 3 combined standard errors: {within}/{len(rows)}")
         return 0 if within == len(rows) else 1
+    cli.one_line_warnings(PROG)
     try:
-        target = export_run(args.run_dir, args.name, overwrite=args.overwrite)
-    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        target = export_run(args.run_dir, args.name, overwrite=args.overwrite, trust_pickle=args.trust_pickle)
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:  # UntrustedModelError is a ValueError
         cli.error(PROG, str(exc), usage=False)
     size = sum(p.stat().st_size for p in target.rglob("*") if p.is_file())
     print(f"exported {args.run_dir} to {target} ({size / 1024:.0f} KiB)")

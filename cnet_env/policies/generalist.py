@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
-from cnet_env.sim.validation import check_integer, check_real
+from cnet_env.sim.validation import check_integer, check_real, check_reals
 
 __all__ = ["CONDITIONING_FEATURES", "LOG_DELTA_FEATURES", "conditioning_features", "log_delta_features",
            "ConditionedThreshold"]
@@ -105,17 +105,16 @@ class ConditionedThreshold:
     def __init__(self, shape_weights: np.ndarray | Sequence[Sequence[float]],
                  log_delta_weights: np.ndarray | Sequence[float], knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU,
                  backoff_tau: float = 0.2) -> None:
-        self.knots_tau = tuple(float(k) for k in knots_tau)
+        # every entry a finite real number (a bool is not one): what a hand-edited generalist.json can hold
+        self.knots_tau = tuple(check_reals("knots_tau", knots_tau))
         n_shape = len(self.knots_tau) + 2
-        weights = np.asarray(shape_weights, dtype=np.float64)
+        weights = np.asarray(check_reals("shape_weights", shape_weights, ndim=2), dtype=np.float64)
         if weights.shape != (len(CONDITIONING_FEATURES), n_shape):
             raise ValueError(f"shape_weights must have shape ({len(CONDITIONING_FEATURES)}, {n_shape}), got "
                              f"{weights.shape}")
-        log_weights = np.asarray(log_delta_weights, dtype=np.float64)
+        log_weights = np.asarray(check_reals("log_delta_weights", log_delta_weights), dtype=np.float64)
         if log_weights.shape != (len(LOG_DELTA_FEATURES),):
             raise ValueError(f"log_delta_weights must have shape ({len(LOG_DELTA_FEATURES)},), got {log_weights.shape}")
-        if not (np.all(np.isfinite(weights)) and np.all(np.isfinite(log_weights))):
-            raise ValueError("shape_weights and log_delta_weights must be finite")
         self.backoff_tau = _real("backoff_tau", backoff_tau, low=0.0)
         ShapedThreshold(0.0, knots_tau=self.knots_tau)  # validates the knots
         self.shape_weights = weights
@@ -178,8 +177,12 @@ class ConditionedThreshold:
     def from_json(cls, data: dict[str, Any]) -> ConditionedThreshold:
         """The family written by :meth:`to_json`.
 
-        :raises ValueError: another rule, or features other than this version's
+        :raises TypeError: ``data`` not a dict, or a field of the wrong type (named)
+        :raises ValueError: another rule, features other than this version's, a missing field, or a value out of
+            range (named)
         """
+        if not isinstance(data, dict):
+            raise TypeError(f"a conditioned_threshold rule is a JSON object, got {type(data).__name__}")
         if data.get("rule") != "conditioned_threshold":
             raise ValueError(f"not a conditioned_threshold rule: rule = {data.get('rule')!r}")
         if (tuple(data.get("conditioning_features", ())) != CONDITIONING_FEATURES
@@ -187,4 +190,7 @@ class ConditionedThreshold:
             raise ValueError(f"the rule's features {data.get('conditioning_features')!r} / "
                              f"{data.get('log_delta_features')!r} are not this version's {CONDITIONING_FEATURES!r} / "
                              f"{LOG_DELTA_FEATURES!r}")
+        missing = [key for key in ("shape_weights", "log_delta_weights", "knots_tau", "backoff_tau") if key not in data]
+        if missing:
+            raise ValueError(f"the rule lacks {', '.join(missing)}")
         return cls(data["shape_weights"], data["log_delta_weights"], data["knots_tau"], data["backoff_tau"])

@@ -41,9 +41,14 @@ from cnet_env.evaluation.protocol import TimeModel
 from cnet_env.policies.rules import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
+from cnet_env.sim.validation import check_real, check_reals
 
-__all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold", "knots_for_budget"]
+__all__ = ["DEFAULT_KNOTS_TAU", "LOG_DELTA_LIMIT", "RULE_KEYS", "ShapedThreshold", "knots_for_budget"]
 
+#: The bound on ``log_delta``: Δ = exp(log_delta) is a positive finite double well inside it.
+LOG_DELTA_LIMIT = 700.0
+#: The fields of a rule's JSON (:meth:`ShapedThreshold.to_json`) besides ``"rule"``.
+RULE_KEYS: tuple[str, ...] = ("log_delta", "log_factors", "lost_log_factor", "carry", "backoff", "knots_tau")
 #: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter.
 DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
 
@@ -93,8 +98,8 @@ def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float)
 class ShapedThreshold(EventTriggeredCarrierSense):
     """ET-CS with the threshold Δ(s, lost) of the module docstring; parameters per candidate.
 
-    :param log_delta: log of the base threshold
-    :param log_factors: ``g`` at the knots (one per knot); ``None``: all 0
+    :param log_delta: log of the base threshold, in [−:data:`LOG_DELTA_LIMIT`, :data:`LOG_DELTA_LIMIT`]
+    :param log_factors: ``g`` at the knots (exactly one per knot); ``None``: all 0
     :param lost_log_factor: added to the log-threshold while the last start's packet is missing
     :param carry: weight β of the uncorrected noise ``c_i`` of a lost packet
     :param backoff: ET-CS's backoff window (time, a whole number of steps; ``None``: τ)
@@ -116,14 +121,23 @@ class ShapedThreshold(EventTriggeredCarrierSense):
         backoff: float | None = None,
         knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU,
     ) -> None:
-        knots = np.asarray(knots_tau, dtype=np.float64)
-        if knots.ndim != 1 or knots.size < 2 or knots[0] != 0.0 or not np.all(np.diff(knots) > 0):
+        knots = np.asarray(check_reals("knots_tau", knots_tau), dtype=np.float64)
+        if knots.size < 2 or knots[0] != 0.0 or not np.all(np.diff(knots) > 0):
             raise ValueError(f"knots_tau must be increasing, start at 0 and hold at least 2 knots, got {knots_tau!r}")
-        factors = np.zeros(knots.size) if log_factors is None else np.asarray(log_factors, dtype=np.float64)
-        vector = np.concatenate([[float(log_delta)], factors.reshape(-1), [float(lost_log_factor), float(carry)]])
+        factors = (np.zeros(knots.size) if log_factors is None
+                   else np.asarray(check_reals("log_factors", log_factors), dtype=np.float64))
+        if factors.size != knots.size:  # fewer failed at the first step, more were silently another rule
+            raise ValueError(f"log_factors must hold one value per knot of knots_tau ({knots.size}), got "
+                             f"{factors.size}")
+        # Δ = exp(log_delta) must be a positive finite threshold
+        base = check_real("log_delta", log_delta, low=-LOG_DELTA_LIMIT, high=LOG_DELTA_LIMIT, wording="bounds")
+        extra = [check_real(key, value, wording="bounds") for key, value in
+                 (("lost_log_factor", lost_log_factor), ("carry", carry))]
+        assert base is not None  # not optional
+        vector = np.concatenate([[base], factors, extra])
         self.knots = knots
         self._set_params(vector.reshape(1, -1), 1)
-        super().__init__(math.exp(float(log_delta)), backoff)
+        super().__init__(math.exp(base), backoff)
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -183,9 +197,19 @@ class ShapedThreshold(EventTriggeredCarrierSense):
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> ShapedThreshold:
-        """The rule written by :meth:`to_json`."""
+        """The rule written by :meth:`to_json`, checked as the constructor checks its arguments (a bool or a string
+        is not a number, one log-factor per knot, ``log_delta`` in [−700, 700]).
+
+        :raises TypeError: ``data`` not a dict, or a field of the wrong type (named)
+        :raises ValueError: another rule, a missing field, or a value out of range (named)
+        """
+        if not isinstance(data, dict):
+            raise TypeError(f"a shaped_threshold rule is a JSON object, got {type(data).__name__}")
         if data.get("rule") != "shaped_threshold":
             raise ValueError(f"not a shaped_threshold rule: rule = {data.get('rule')!r}")
+        missing = [key for key in RULE_KEYS if key not in data]
+        if missing:
+            raise ValueError(f"the rule lacks {', '.join(missing)}")
         return cls(data["log_delta"], data["log_factors"], data["lost_log_factor"], data["carry"], data["backoff"],
                    data["knots_tau"])
 

@@ -19,7 +19,7 @@ import math
 import numbers
 from typing import Any
 
-__all__ = ["interval", "bounds", "WORDINGS", "check_real", "check_integer"]
+__all__ = ["interval", "bounds", "WORDINGS", "check_real", "check_reals", "check_integer"]
 
 
 def interval(low: float = -math.inf, high: float = math.inf, *, low_open: bool = False,
@@ -118,3 +118,29 @@ def check_integer(name: str, value: Any, *, low: int, high: int | None = None) -
     if number < low or (high is not None and number > high):
         raise ValueError(f"{name} must be {allowed}, got {value!r}")
     return number
+
+
+def check_reals(name: str, value: Any, *, ndim: int = 1, wording: str = "bounds") -> list[Any]:
+    """Check that a parameter is a list (nested ``ndim`` deep, rows of equal length) of finite real numbers, as
+    :func:`check_real` checks one: a rule's parameters read from a JSON file, where ``true`` or a string must not
+    pass as a number.
+
+    :param name: the parameter, named in the message with the index of the bad entry (``log_factors[2]``)
+    :param value: a list or tuple (nested), or an array (anything with ``tolist``, e.g. numpy's)
+    :param ndim: how deep the lists nest (1: a vector, 2: a matrix)
+    :param wording: as in :func:`check_real`
+    :return: the values as (nested) lists of floats
+    :raises TypeError: not a list at some depth, or an entry that is not a real number (a bool is not one)
+    :raises ValueError: an entry that is not finite, or rows of different lengths
+    """
+    if hasattr(value, "tolist") and not isinstance(value, (list, tuple)):
+        value = value.tolist()  # an array of bools gives bools, refused below
+    if not isinstance(value, (list, tuple)):
+        kind = "a list of " + "lists of " * (ndim - 1) + "real numbers"
+        raise TypeError(f"{name} must be {kind}, got {type(value).__name__} {value!r}")
+    if ndim == 1:
+        return [check_real(f"{name}[{index}]", item, wording=wording) for index, item in enumerate(value)]
+    rows = [check_reals(f"{name}[{index}]", item, ndim=ndim - 1, wording=wording) for index, item in enumerate(value)]
+    if len({len(row) for row in rows}) > 1:
+        raise ValueError(f"{name} must have rows of equal length, got lengths {[len(row) for row in rows]}")
+    return rows
