@@ -7,7 +7,8 @@ what a user sees:
 * ``answer``: exit code 0 (with ``--json``: a JSON object on stdout);
 * ``traceback``: a raw Python traceback (exit 1 or any other code): a bug;
 * ``hang``: still running at the wall-clock limit (killed): a bug;
-* ``out of memory``: killed at the memory limit: a bug.
+* ``out of memory``: killed at the memory limit: a bug;
+* ``ran crafted code``: a crafted pickle the case planted was executed (it left :data:`CODE_RAN_MARKER`): a bug.
 
 Each case says which outcomes it accepts (an extreme load may answer or refuse; a NaN learning rate must refuse).
 The table printed at the end is the one of ``docs/reliability.md`` ("The attack, rerun"), with the peak memory

@@ -120,3 +120,16 @@ def test_profile_core_times_functions_that_exist() -> None:
     else:
         with pytest.raises(SystemExit, match="needs line_profiler"):
             profile_core.profile_lines(8, 2, 20)
+
+
+def test_attack_calls_a_case_that_ran_crafted_code_so() -> None:
+    """A case whose command leaves the marker of a crafted pickle has executed it, whatever its exit status."""
+    import sys
+
+    from benchmarks import attack
+
+    def build(scratch):
+        return [sys.executable, "-c", f"import pathlib; pathlib.Path({str(scratch / attack.CODE_RAN_MARKER)!r}).touch()"]
+
+    ran = attack.run_case(attack.Case("probe", "runs crafted code", build, (attack.CLEAR, attack.ANSWER)))
+    assert (ran.verdict, ran.ok) == ("ran crafted code", False)
