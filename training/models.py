@@ -340,9 +340,9 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path | None = N
                                                        "you made the run or trust it, with --trust-pickle "
                                                        "(trust_pickle=True)")
     if new:
-        warnings.warn(f"{source} is not a shipped trigger: {', '.join(new)} not listed in {MANIFEST_FILE}; the "
-                      f"export lists {'their sums' if len(new) > 1 else 'its sum'} in {models_dir / MANIFEST_FILE}, "
-                      "and from then on the trigger loads without a warning", UntrustedModelWarning, stacklevel=2)
+        warnings.warn(f"{source} is not a shipped trigger ({', '.join(new)} not listed in {MANIFEST_FILE}): the "
+                      f"export lists the sums of what it writes in {models_dir / MANIFEST_FILE}, and from then on "
+                      "the trigger loads without a warning", UntrustedModelWarning, stacklevel=2)
     models_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-export-{name}-", dir=models_dir))
     try:
