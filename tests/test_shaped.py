@@ -123,6 +123,29 @@ def test_json_round_trip_and_bad_input():
         ShapedThreshold.from_json({"rule": "other"})
 
 
+@pytest.mark.parametrize(("kwargs", "error", "named"), [
+    ({"log_factors": np.zeros(len(DEFAULT_KNOTS_TAU) - 1)}, ValueError, "one value per knot"),
+    ({"log_factors": np.zeros(len(DEFAULT_KNOTS_TAU) + 1)}, ValueError, "one value per knot"),
+    ({"log_factors": np.zeros(len(DEFAULT_KNOTS_TAU)), "knots_tau": DEFAULT_KNOTS_TAU[:-1]}, ValueError,
+     "one value per knot"),
+    ({"log_delta": 1e6}, ValueError, r"log_delta must be in \[-700, 700\]"),
+    ({"log_delta": True}, TypeError, "log_delta must be a real number"),
+    ({"log_factors": [True] + [0.0] * (len(DEFAULT_KNOTS_TAU) - 1)}, TypeError, r"log_factors\[0\]"),
+    ({"knots_tau": np.array([False, True])}, TypeError, r"knots_tau\[0\]"),
+    ({"carry": float("inf")}, ValueError, "carry must be finite"),
+    ({"lost_log_factor": "0.1"}, TypeError, "lost_log_factor must be a real number"),
+])
+def test_the_rule_refuses_parameters_that_are_not_its_own(kwargs, error, named):
+    """One log-factor per knot (fewer gave an IndexError at the first step, more were ignored), a log_delta whose
+    exp is a finite threshold (1e6 raised OverflowError), no bools for numbers (true was read as 1.0)."""
+    with pytest.raises(error, match=named):
+        ShapedThreshold(**{"log_delta": 0.0, **kwargs})
+    data = {**ShapedThreshold(0.0).to_json(), **{key: np.asarray(value).tolist() if isinstance(value, np.ndarray)
+                                                 else value for key, value in kwargs.items()}}
+    with pytest.raises(error, match=named):
+        ShapedThreshold.from_json(data)
+
+
 def test_per_copy_seeds_give_common_random_numbers():
     """The search's common random numbers: copies given equal per-copy seeds see equal noise (silent copies keep
     equal states, bit for bit), different seeds different noise; a malformed list is refused."""
