@@ -157,3 +157,16 @@ def test_attack_cap_is_clamped_to_a_lower_hard_limit() -> None:
                           timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == [str(hard), attack.ANSWER, str(hard)]  # the cap, and what the child was given
+
+
+def test_attack_calls_a_case_that_ran_crafted_code_so() -> None:
+    """A case whose command leaves the marker of a crafted pickle has executed it, whatever its exit status."""
+    import sys
+
+    from benchmarks import attack
+
+    def build(scratch):
+        return [sys.executable, "-c", f"import pathlib; pathlib.Path({str(scratch / attack.CODE_RAN_MARKER)!r}).touch()"]
+
+    ran = attack.run_case(attack.Case("probe", "runs crafted code", build, (attack.CLEAR, attack.ANSWER)))
+    assert (ran.verdict, ran.ok) == ("ran crafted code", False)
