@@ -144,6 +144,79 @@ def _export_to_parent(scratch: Path) -> list[str]:
     return [sys.executable, "-c", code, str(SHIPPED_MODEL), str(scratch / "models")]
 
 
+# trainers: issue 31 items 5, 6, 12: what the cases at the end of CASES build
+#: The tiny search the checkpoint cases resume (its checkpoint is written by hand: no search runs in the build).
+_SEARCH_FLAGS = ("--n-agents", "2", "--target-load", "0.5", "--population", "4", "--copies-per-candidate", "4",
+                 "--search-warmup-steps", "50", "--search-measure-steps", "300", "--generations", "2",
+                 "--no-progress-bar", "--no-eval-after")
+
+
+def _search_checkpoint(edit: Callable[[dict], None], seed: int = 7) -> Callable[[Path], list[str]]:
+    """``training.train --resume`` on a search folder whose checkpoint (as the trainer writes it, no generation yet,
+    made with ``--seed 7``) is edited by ``edit``; the run's config.json has ``--seed seed``."""
+    def build(scratch: Path) -> list[str]:
+        from training.search import search_settings, state_digest
+        from training.train import _write_config
+        from training.train_config import TrainConfig
+
+        run = scratch / "run"
+        (run / "checkpoints").mkdir(parents=True)
+        flags = dict(n_agents=2, target_load=0.5, population=4, copies_per_candidate=4, search_warmup_steps=50,
+                     search_measure_steps=300, generations=2, output_dir=str(run))
+        state = {"format": 2, "settings": search_settings(TrainConfig.from_flat(**flags, seed=7)),
+                 "reference": {"backoff": 0.02, "delta": 0.55, "normalized_cost": 1.42, "stderr": 0.07, "load": 0.5},
+                 "knots_tau": [0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.5, 7.0], "start_log_delta": -0.6, "slope": -1.6,
+                 "generations": [], "wall_s": 1.0, "num_timesteps": 0}
+        state["digest"] = state_digest(state)
+        edit(state)
+        # json.dumps writes NaN for float("nan"), the way a careless writer would
+        (run / "checkpoints" / "search.json").write_text(json.dumps(state))
+        _write_config(TrainConfig.from_flat(**flags, seed=seed), run)
+        return [sys.executable, "-m", "training.train", "--output-dir", str(run), "--resume", *_SEARCH_FLAGS,
+                "--seed", str(seed)]
+    return build
+
+
+def _set_entry(key: str, value: object) -> Callable[[dict], None]:
+    def edit(state: dict) -> None:
+        state[key] = value
+    return edit
+
+
+def _generalist_checkpoint(edit: Callable[[dict], None], *flags: str) -> Callable[[Path], list[str]]:
+    """``python -m training.generalist`` resuming a checkpoint of one recorded generation (as the trainer writes
+    it), edited by ``edit``, with ``flags`` added to the command."""
+    def build(scratch: Path) -> list[str]:
+        from cnet_env.policies.generalist import ConditionedThreshold
+        from training.generalist import GeneralistConfig, draw_points, run_settings
+        from training.search import state_digest
+
+        run = scratch / "run"
+        (run / "checkpoints").mkdir(parents=True)
+        cfg = GeneralistConfig(output_dir=str(run), points_per_generation=2, population=4, copies_per_candidate=4,
+                               warmup_steps=40, measure_steps=200, generations=2, warm_start="flat")
+        start = ConditionedThreshold.flat([0.0, -0.5, 0.0, 0.0])
+        record = {"points": [list(p) for p in draw_points(cfg, 0)],
+                  "candidates": [[0.0] * start.shape_weights.size] * 4, "fitness": [0.4, 0.5, 0.6, 0.7],
+                  "mean_cost": [1.5, 1.6], "mean_load": [0.5, 0.5], "mean_log_delta": [-0.6, -0.6],
+                  "mean_point_fitness": [0.4, 0.4], "sigma": 0.05, "wall_s": 1.0}
+        state = {"format": 1, "settings": run_settings(cfg), "start": start.to_json(), "generations": [record],
+                 "wall_s": 1.0, "num_timesteps": 100}
+        state["digest"] = state_digest(state)
+        edit(state)
+        (run / "checkpoints" / "generalist.json").write_text(json.dumps(state))
+        settings = {f: getattr(cfg, f) for f in ("n_agents_range", "load_range", "seed")}
+        (run / "config.json").write_text(json.dumps({"method": "generalist", "train": settings}))
+        return [sys.executable, "-m", "training.generalist", "--output-dir", str(run), "--points-per-generation", "2",
+                "--population", "4", "--copies-per-candidate", "4", "--warmup-steps", "40", "--measure-steps", "200",
+                "--generations", "2", "--warm-start", "flat", *flags]
+    return build
+
+
+def _nan_generalist_fitness(state: dict) -> None:
+    state["generations"][0]["fitness"][1] = float("nan")
+
+
 CASES: tuple[Case, ...] = (
     # the event-by-event evaluator and the point builder at extreme loads and times
     Case("evaluate", "et/aloha N=2 rho=5", _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2",
@@ -188,6 +261,36 @@ CASES: tuple[Case, ...] = (
          _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", "0.6",
                    "--backend", "ray", "--ray-address", "127.0.0.1:1"), needs="ray"),
     Case("ray", "rllib --ray-address 127.0.0.1:1", _rllib("--ray-address", "127.0.0.1:1"), needs="ray"),
+    # trainers: issue 31 items 4-6, 12 (damaged and foreign checkpoints, resumes with other settings, dead Ray
+    # addresses)
+    Case("train", "search --resume: NaN slope", _search_checkpoint(_set_entry("slope", float("nan"))),
+         needs="cma"),
+    Case("train", "search --resume: slope -1e308", _search_checkpoint(_set_entry("slope", -1e308)), needs="cma"),
+    Case("train", "search --resume: slope a string", _search_checkpoint(_set_entry("slope", "steep")), needs="cma"),
+    Case("train", "search --resume: num_timesteps -1", _search_checkpoint(_set_entry("num_timesteps", -1)),
+         needs="cma"),
+    Case("train", "search --resume: generations an object", _search_checkpoint(_set_entry("generations", {})),
+         needs="cma"),
+    Case("train", "search --resume: no reference", _search_checkpoint(lambda state: state.pop("reference")),
+         needs="cma"),
+    Case("train", "search --resume: an edited number", _search_checkpoint(_set_entry("start_log_delta", -0.7)),
+         needs="cma"),
+    Case("train", "search --resume with config.json's seed changed",
+         _search_checkpoint(lambda state: None, seed=8), needs="cma"),
+    Case("train", "generalist resume with another --n-agents-range",
+         _generalist_checkpoint(lambda state: None, "--n-agents-range", "2", "8"), needs="cma"),
+    Case("train", "generalist resume: NaN fitness", _generalist_checkpoint(_nan_generalist_fitness), needs="cma"),
+    Case("train", "generalist resume: num_timesteps -1", _generalist_checkpoint(_set_entry("num_timesteps", -1)),
+         needs="cma"),
+    Case("train", "generalist --ray-address without --backend ray",
+         lambda scratch: [sys.executable, "-m", "training.generalist", "--output-dir", str(scratch / "run"),
+                          "--ray-address", "127.0.0.1:1"], needs="cma"),
+    Case("ray", "search --search-ray-address 127.0.0.1:1",
+         lambda scratch: [sys.executable, "-m", "training.train", "--output-dir", str(scratch / "run"), *_SEARCH_FLAGS,
+                          "--search-backend", "ray", "--search-ray-address", "127.0.0.1:1"], needs="ray"),
+    Case("ray", "generalist --ray-address 127.0.0.1:1",
+         lambda scratch: [sys.executable, "-m", "training.generalist", "--output-dir", str(scratch / "run"),
+                          "--backend", "ray", "--ray-address", "127.0.0.1:1"], needs="ray"),
 )
 
 

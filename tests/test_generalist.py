@@ -392,3 +392,164 @@ def test_rescore_refuses_a_conditioned_trigger(capsys):
     with pytest.raises(SystemExit) as exit_info:
         models.main(["rescore", "generalist_aloha"])
     assert exit_info.value.code == 2 and "no stored evaluation" in capsys.readouterr().err
+
+
+# ======================================================================================== resume, checked
+def _copy(root, tmp_path, name="split"):
+    import shutil
+
+    folder = tmp_path / name
+    shutil.copytree(root / name, folder)
+    return folder
+
+
+@pytest.mark.parametrize("changes", [dict(n_agents_range=(2, 8)), dict(load_range=(0.2, 0.8)),
+                                     dict(population=6), dict(seed=4), dict(copies_per_candidate=6)])
+def test_a_resume_with_other_settings_is_refused_by_name(tiny_runs, tmp_path, changes):
+    """A resume that would mix generations of two searches (another N or load range, population, seed, …) is
+    refused, naming the fields, and config.json is left as it was (before: it went on and rewrote config.json)."""
+    from training.checkpoints import RunFolderError
+
+    root, _, _ = tiny_runs
+    folder = _copy(root, tmp_path)
+    before = (folder / "config.json").read_text()
+    with pytest.raises(RunFolderError, match=next(iter(changes))):
+        train_generalist(GeneralistConfig(**{**TINY, **changes}, generations=3, output_dir=str(folder)))
+    assert (folder / "config.json").read_text() == before
+    with pytest.raises(SystemExit) as exit_info:  # the command line: one line, exit 2
+        from training.generalist import main
+
+        main(["--output-dir", str(folder), "--generations", "3", "--points-per-generation", "2", "--population", "4",
+              "--copies-per-candidate", "4", "--warmup-steps", "40", "--measure-steps", "200", "--seed", "9"])
+    assert exit_info.value.code == 2
+
+
+def _edit_state(folder, edit):
+    path = folder / "checkpoints" / "generalist.json"
+    state = json.loads(path.read_text())
+    edit(state)
+    path.write_text(json.dumps(state))
+
+
+def _setter(*keys_and_value):
+    *keys, value = keys_and_value
+
+    def edit(state):
+        target = state
+        for key in keys[:-1]:
+            target = target[key]
+        target[keys[-1]] = value
+    return edit
+
+
+@pytest.mark.parametrize(("edit", "named"), [
+    (_setter("generations", 0, "fitness", 0, float("nan")), r"generations\[0\].fitness"),
+    (_setter("generations", 0, "fitness", 0, 1e308), r"generations\[0\].fitness"),
+    (_setter("generations", 0, "fitness", [1.0]), r"generations\[0\].fitness"),
+    (_setter("generations", 1, "points", [[2, 0.5]]), r"generations\[1\].points"),
+    (_setter("generations", 1, "points", 0, 0, 3), r"generations\[1\].points"),
+    (_setter("generations", 0, "candidates", "abc"), r"generations\[0\].candidates"),
+    (_setter("generations", 0, "mean_cost", [None, 1.0]), r"generations\[0\].mean_cost"),
+    (_setter("generations", 0, "sigma", -1.0), r"generations\[0\].sigma"),
+    (_setter("generations", "many"), "generations"),
+    (_setter("start", "shape_weights", [[0.0]]), "start"),
+    (_setter("start", 7), "start"),
+    (_setter("num_timesteps", -1), "num_timesteps"),
+    (_setter("wall_s", "long"), "wall_s"),
+])
+def test_a_damaged_checkpoint_is_refused_naming_the_file(tiny_runs, tmp_path, edit, named):
+    """Before: 8 of 12 such edits raised tracebacks, and a NaN fitness was accepted once, after which the
+    checkpoint could not be resumed."""
+    from cnet_env.experiments.cli import DamagedFileError
+
+    root, _, _ = tiny_runs
+    folder = _copy(root, tmp_path)
+    _edit_state(folder, edit)
+    with pytest.raises(DamagedFileError, match=rf"generalist\.json: .*{named}"):
+        train_generalist(GeneralistConfig(**TINY, generations=3, output_dir=str(folder)))
+
+
+def test_an_interrupted_final_check_is_redone(tiny_runs, tmp_path, monkeypatch, capsys):
+    """The 3-generation run resumed to 4, stopped by SIGTERM in its final check: 143 and a message (before: a raw
+    KeyboardInterrupt, or a kill without a word), no final/ of 3 generations left behind; the next resume ends
+    with the final/ of the uninterrupted resume."""
+    import os
+    import signal
+
+    import training.generalist as generalist
+
+    root, _, _ = tiny_runs
+    plain, folder = _copy(root, tmp_path / "a"), _copy(root, tmp_path / "b")
+    train_generalist(GeneralistConfig(**TINY, generations=4, output_dir=str(plain)))
+    original = generalist.final_check
+
+    def interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(generalist, "final_check", interrupted)
+    summary = train_generalist(GeneralistConfig(**TINY, generations=4, output_dir=str(folder)))
+    assert summary["exit_status"] == 143 and summary["generations"] == 4
+    assert "interrupted by SIGTERM during the final check" in capsys.readouterr().err
+    assert not (folder / "final").exists()
+    monkeypatch.undo()
+    train_generalist(GeneralistConfig(**TINY, generations=4, output_dir=str(folder)))
+    assert (folder / "final" / "generalist.json").read_text() == (plain / "final" / "generalist.json").read_text()
+
+
+def test_the_final_check_prints_what_it_decides_on(tiny_runs):
+    """The final check's two figures are the quantity its decision compares (the mean relative cost, without the
+    pull towards the budget that the fitness adds): their difference is the paired difference, and the verdict
+    follows from it (before: the printed fitness could contradict the verdict)."""
+    from training.search import FINAL_CHECK_Z
+
+    _, straight, _ = tiny_runs
+    check = straight["final_check"]
+    mean, start = check["mean_relative_cost"]
+    assert mean - start == pytest.approx(check["difference"], rel=0, abs=1e-12)
+    assert check["kept"] == ("start" if check["difference"] > FINAL_CHECK_Z * check["stderr"] else "search mean")
+
+
+def test_ray_address_needs_the_ray_backend_and_ray_is_checked_first(tmp_path, monkeypatch, capsys):
+    """--ray-address with the local backend is refused (before: ignored); with --backend ray an unreachable Ray is
+    a one-line error before any work (here the package's unavailability, raised by ensure_ray)."""
+    from cnet_env.experiments import backends
+    from training import generalist
+
+    with pytest.raises(ValueError, match="ray_address"):
+        GeneralistConfig(**TINY, ray_address="127.0.0.1:1")
+
+    def unreachable(address, workers=None, **kwargs):
+        raise backends.BackendUnavailableError(f"cannot reach the Ray cluster at {address!r} within 5 s: refused")
+
+    monkeypatch.setattr(backends, "ensure_ray", unreachable)
+    monkeypatch.setattr(generalist, "warm_start", lambda *a, **k: pytest.fail("work done before Ray was checked"))
+    with pytest.raises(SystemExit) as exit_info:
+        generalist.main(["--output-dir", str(tmp_path / "run"), "--backend", "ray", "--ray-address", "127.0.0.1:1"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "cannot reach the Ray cluster at '127.0.0.1:1'" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_placement_that_misses_the_budget_says_so(tiny_runs):
+    """at() records calibrated true only within the tolerance of the budget, else false with a warning; its
+    evaluations use the copies and the step cap asked for (the evaluate command passes its own)."""
+    root, _, _ = tiny_runs
+    run = load_generalist_run(root / "straight")
+    with pytest.warns(RuntimeWarning, match="not within 1e-09 of the budget"):
+        placed = run.at(3, 0.5, seed=1, tolerance=1e-9, n_copies=8, max_steps=1500)
+    record = placed.calibration
+    assert record["calibrated"] is False and record["n_copies"] == 8 and record["max_steps"] == 1500
+    assert abs(record["load"] - 0.5) > 1e-9
+
+
+def test_evaluate_places_with_its_own_copies_and_steps(tiny_runs, capsys):
+    """training.evaluate --n-agents N --target-load L calibrates with --n-copies, --rel-stderr and --max-steps
+    (before: fixed 32 copies, 10 000 steps and 0.004 whatever was asked)."""
+    root, _, _ = tiny_runs
+    record = training_evaluate.main([str(root / "straight"), "--n-agents", "4", "--target-load", "0.5",
+                                     "--n-copies", "12", "--rel-stderr", "0.05", "--max-steps", "2500",
+                                     "--no-progress", "--json", "-"])
+    capsys.readouterr()
+    assert record["calibration"]["n_copies"] == 12 and record["calibration"]["max_steps"] == 2500

@@ -151,3 +151,296 @@ def test_a_sweep_keeps_a_finished_search_and_resumes_a_short_one(resumed_pair, t
     assert state.read_bytes() == before  # kept as it was
     train_one(dataclasses.replace(base, generations=4), 0.5, sweep_dir, "target_load")
     assert len(json.loads(state.read_text())["generations"]) == 4
+
+
+# ======================================================================================== interruptions
+def _signal_when(monkeypatch, owner, name: str, signum: int, *, before: bool = True, when=None) -> None:
+    """Replace ``owner.name`` by a wrapper that sends this process ``signum`` (a real signal, through the trainer's
+    handler) as it is called, where ``when(*args)`` holds, then calls the original."""
+    import os
+
+    original = getattr(owner, name)
+
+    def wrapper(*args, **kwargs):
+        if when is None or when(*args, **kwargs):
+            os.kill(os.getpid(), signum)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, wrapper)
+
+
+@pytest.fixture(scope="module")
+def four_generations(resumed_pair):
+    """The 3-generation run resumed to 4 without interruption: what every interrupted resume must end at."""
+    import shutil
+
+    root, _, _ = resumed_pair
+    folder = root / "four"
+    shutil.copytree(root / "split", folder)
+    summary = _run(folder, generations=4, resume=True)
+    assert summary["exit_status"] == 0 and summary["generations"] == 4
+    return folder
+
+
+def _final_files(folder: Path) -> dict[str, str]:
+    return {name: (folder / "final" / name).read_text() for name in ("trigger.json", "decision.json")}
+
+
+@pytest.mark.parametrize(("phase", "signum", "target"), [
+    ("the final check", 15, ("training.search", "keep_search_mean")),
+    ("the calibration", 2, ("training.search", "calibrate_rule")),
+    ("the writing of final/", 2, ("cnet_env.experiments.cli", "write_json")),
+])
+def test_an_interrupted_final_step_is_redone_on_resume(resumed_pair, four_generations, tmp_path, monkeypatch, capsys,
+                                                       phase, signum, target):
+    """A 3-generation search resumed to 4 and stopped by SIGINT/SIGTERM after its generations: 128 + the signal and
+    a message naming the phase; no final/ is left (the old one, of 3 generations, is removed; a half-written one is
+    never put in place). The next --resume redoes what was cut (before: 'nothing to train', exit 0, the old final/)
+    and ends with the final/ of the uninterrupted resume."""
+    import importlib
+    import shutil
+    import signal
+
+    root, _, _ = resumed_pair
+    folder = tmp_path / "run"
+    shutil.copytree(root / "split", folder)
+    module, name = target
+    when = (lambda path, *a, **k: Path(path).name == "progress.json" and Path(path).parent.name.startswith(".tmp-final")
+            ) if name == "write_json" else None
+    _signal_when(monkeypatch, importlib.import_module(module), name, signum, when=when)
+    summary = _run(folder, generations=4, resume=True)
+    assert summary["interrupted"] and summary["exit_status"] == 128 + signum
+    assert summary["signal"] == signal.Signals(signum).name and summary["generations"] == 4
+    assert f"interrupted by {signal.Signals(signum).name} during {phase}" in capsys.readouterr().err
+    assert not (folder / "final").exists() and not list(folder.glob(".tmp-*"))
+    monkeypatch.undo()
+    again = _run(folder, generations=4, resume=True)
+    assert again["exit_status"] == 0 and not again.get("nothing_to_train")
+    assert _final_files(folder) == _final_files(four_generations)
+
+
+def test_a_signal_in_a_generation_saves_it_and_a_second_stops_at_once(resumed_pair, tmp_path, monkeypatch, capsys):
+    """One signal while a generation is scored: the generation finishes, is saved, 143. Two: stop at once with 130
+    and a message (before: a raw KeyboardInterrupt), the checkpoint as it was."""
+    import shutil
+
+    import training.search as search
+
+    root, _, _ = resumed_pair
+    folder = tmp_path / "run"
+    shutil.copytree(root / "split", folder)
+    _signal_when(monkeypatch, search, "check_fitness", 15)
+    summary = _run(folder, generations=5, resume=True)
+    assert summary["exit_status"] == 143 and summary["generations"] == 4
+    assert len(json.loads((folder / "checkpoints" / "search.json").read_text())["generations"]) == 4
+    capsys.readouterr()
+    import os
+    import signal
+
+    monkeypatch.undo()
+    original = search.check_fitness
+
+    def twice(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGINT)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(search, "check_fitness", twice)
+    summary = _run(folder, generations=5, resume=True)
+    assert summary["exit_status"] == 130 and summary["generations"] == 4
+    assert "interrupted by SIGINT during generation 4" in capsys.readouterr().err
+    assert len(json.loads((folder / "checkpoints" / "search.json").read_text())["generations"]) == 4
+
+
+def test_a_signal_during_the_reference_or_the_evaluation_exits_with_a_message(resumed_pair, tmp_path, monkeypatch,
+                                                                               capsys):
+    """SIGINT while tuned ET-CS is computed (nothing saved: the folder holds no run, the same command starts
+    again), and during the final evaluation of a finished search (final/ complete; summary.json written)."""
+    import shutil
+
+    import training.search as search
+    import training.train as train_module
+    from training.checkpoints import run_artefacts
+
+    _signal_when(monkeypatch, search, "_reference", 2)
+    summary = _run(tmp_path / "fresh", generations=2)
+    assert summary["exit_status"] == 130 and "during the reference" in capsys.readouterr().err
+    assert run_artefacts(tmp_path / "fresh") == []
+    monkeypatch.undo()
+
+    root, _, _ = resumed_pair
+    folder = tmp_path / "done"
+    shutil.copytree(root / "straight", folder)
+    _signal_when(monkeypatch, train_module, "_evaluate_final", 15)
+    cfg = TrainConfig.from_flat(**{**TINY, "output_dir": str(folder), "generations": 3, "resume": True})
+    summary = train(cfg, evaluate_if_nothing_trained=True)
+    assert summary["exit_status"] == 143 and "during the final evaluation" in capsys.readouterr().err
+    assert (folder / "final" / "trigger.json").is_file()
+
+
+# ======================================================================================== checkpoints checked on load
+def _edited_copy(root: Path, tmp_path: Path, edit) -> Path:
+    import shutil
+
+    folder = tmp_path / "copy"
+    shutil.copytree(root / "split", folder)
+    path = folder / "checkpoints" / "search.json"
+    state = json.loads(path.read_text())
+    edit(state)
+    path.write_text(json.dumps(state))  # NaN as NaN, the way a careless writer would
+    return folder
+
+
+def _set(*keys_and_value):
+    *keys, value = keys_and_value
+
+    def edit(state):
+        target = state
+        for key in keys[:-1]:
+            target = target[key]
+        target[keys[-1]] = value
+    return edit
+
+
+def _drop(*keys):
+    def edit(state):
+        target = state
+        for key in keys[:-1]:
+            target = target[key]
+        del target[keys[-1]]
+    return edit
+
+
+@pytest.mark.parametrize(("edit", "named"), [
+    (_set("slope", float("nan")), "slope"),
+    (_set("slope", 1e308), "slope"),
+    (_set("slope", -1e308), "slope"),
+    (_set("slope", "steep"), "slope"),
+    (_set("slope", 0.5), "slope"),
+    (_drop("reference"), "reference"),
+    (_set("reference", "delta", -1.0), "reference.delta"),
+    (_drop("reference", "load"), "reference"),
+    (_set("knots_tau", [0.0, 2.0, 1.0]), "knots_tau"),
+    (_set("generations", {"0": []}), "generations"),
+    (_set("generations", 0, "fitness", [1.0, 2.0]), r"generations\[0\].fitness"),
+    (_set("generations", 0, "fitness", [1.0, None, 2.0, 3.0]), r"generations\[0\].fitness"),
+    (_set("generations", 1, "candidates", 0, 0, "0.1"), r"generations\[1\].candidates"),
+    (_set("generations", 1, "candidates", [[0.0] * 10] * 3 + [[0.0] * 9]), r"generations\[1\].candidates"),
+    (_drop("generations", 0, "sigma"), r"generations\[0\]"),
+    (_set("generations", 0, "sigma", 0.0), r"generations\[0\].sigma"),
+    (_set("num_timesteps", -5), "num_timesteps"),
+    (_set("num_timesteps", 1.5), "num_timesteps"),
+    (_set("start_log_delta", True), "start_log_delta"),
+])
+def test_a_damaged_checkpoint_is_refused_naming_the_file_and_the_entry(resumed_pair, tmp_path, edit, named):
+    """Every edit a resume cannot trust: a DamagedFileError naming search.json and the entry, before any work
+    (before: NaN went on as a NaN fitness written as null, ±1e308 was accepted, the others raised tracebacks)."""
+    root, _, _ = resumed_pair
+    folder = _edited_copy(root, tmp_path, edit)
+    with pytest.raises(DamagedFileError, match=rf"search\.json: .*{named}"):
+        _run(folder, generations=4, resume=True)
+
+
+def test_a_changed_seed_or_an_edit_is_not_blamed_on_cma(resumed_pair, tmp_path):
+    """A seed changed in config.json names the field and both values; a valid-looking edit of a recorded number
+    says the file was edited; only a replay that differs with the same inputs and an intact file names cma."""
+    from training.search import state_digest
+
+    root, _, _ = resumed_pair
+    folder = _edited_copy(root, tmp_path, lambda state: None)
+    config = json.loads((folder / "config.json").read_text())
+    config["train"]["seed"] = 8
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(DamagedFileError, match=r"seed 7 there, 8 in") as error:
+        _run(folder, generations=4, resume=True, seed=8)
+    assert "cma" not in str(error.value)
+
+    edited = _edited_copy(root, tmp_path / "b", _set("generations", 0, "fitness", 2, 1.25))
+    with pytest.raises(DamagedFileError, match="was edited after the trainer wrote it") as error:
+        _run(edited, generations=4, resume=True)
+    assert "cma" not in str(error.value)
+
+    def other_cma(state):
+        state["generations"][1]["candidates"][2][0] += 0.5
+        state["cma_version"] = "3.0.0"
+        state["digest"] = state_digest(state)  # as that version would have written it
+
+    replayed = _edited_copy(root, tmp_path / "c", other_cma)
+    with pytest.raises(DamagedFileError, match=r"written with cma 3\.0\.0, this is cma"):
+        _run(replayed, generations=4, resume=True)
+
+
+def test_a_non_finite_fitness_is_refused_where_it_appears(resumed_pair, tmp_path, monkeypatch):
+    """A NaN cost in a generation: FloatingPointError naming the generation and the candidate; nothing of it is
+    saved (before: written as null, after which no resume could read the checkpoint)."""
+    import training.search as search
+
+    root, _, _ = resumed_pair
+    folder = _edited_copy(root, tmp_path, lambda state: None)
+    original = search.sharded_scores
+
+    def nan_cost(*args, **kwargs):
+        scores = original(*args, **kwargs)
+        scores.cost[2] = np.nan
+        return scores
+
+    monkeypatch.setattr(search, "sharded_scores", nan_cost)
+    with pytest.raises(FloatingPointError, match="generation 3: candidate 2 has fitness nan"):
+        _run(folder, generations=4, resume=True)
+    assert len(json.loads((folder / "checkpoints" / "search.json").read_text())["generations"]) == 3
+
+
+# ======================================================================================== the calibration's verdict
+def test_the_calibration_records_whether_it_reached_the_budget(resumed_pair):
+    """final/decision.json says calibrated true only where the load reached lies within the tolerance of the
+    budget; with a tolerance no evaluation can meet, it says false, with the load reached (before: no verdict,
+    and a calibration that stopped off the budget read as calibrated)."""
+    from cnet_env.sim.config import ConsensusConfig
+    from training.search import calibrate_rule
+
+    root, straight, _ = resumed_pair
+    decision = json.loads((root / "straight" / "final" / "decision.json").read_text())
+    assert decision["calibrated"] == (abs(decision["load"] - 0.5) <= decision["tolerance"])
+    rule = json.loads((root / "straight" / "final" / "trigger.json").read_text())
+    vector = ShapedThreshold.from_json(rule).vector()
+    _, record = calibrate_rule(ConsensusConfig(n_agents=2, max_cycles=2000), vector, rule["backoff"], 0.5, seed=1,
+                               tolerance=1e-9, n_copies=8, max_steps=500, knots_tau=rule["knots_tau"])
+    assert record["calibrated"] is False and abs(record["load"] - 0.5) > 1e-9 and len(record["evaluations"]) >= 2
+
+
+def test_cma_injection_warning_is_silenced_at_small_populations():
+    """Population 4: cma injects a selective mirror as row 0, which the search replaces by the mean; its
+    'orphanated injected solution' warning came every generation (before), and is expected: none now."""
+    import warnings
+
+    from training.search import _Strategy
+
+    strategy = _Strategy(np.zeros(10), 0.15, 4, 0)
+    rng = np.random.default_rng(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for generation in range(8):
+            candidates = strategy.ask(generation)
+            strategy.tell(candidates, rng.random(4))
+
+
+def test_an_unreachable_ray_is_a_clear_error_before_any_work(tmp_path, monkeypatch, capsys):
+    """--search-backend ray with a cluster that does not answer: one line and exit 2 before tuned ET-CS is computed
+    or the folder written (before: a raw BackendUnavailableError once the reference was done). Unavailability is
+    the package's own (ensure_ray raising, as it does for a dead address or a missing ray)."""
+    from cnet_env.experiments import backends
+    from training import search
+    from training.train import main
+
+    def unreachable(address, workers=None, **kwargs):
+        raise backends.BackendUnavailableError(f"cannot reach the Ray cluster at {address!r} within 5 s: refused")
+
+    monkeypatch.setattr(backends, "ensure_ray", unreachable)
+    monkeypatch.setattr(search, "_reference", lambda *a, **k: pytest.fail("the reference was computed first"))
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--n-agents", "2", "--target-load", "0.5", "--search-backend", "ray", "--search-ray-address",
+              "127.0.0.1:1", "--output-dir", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "cannot reach the Ray cluster at '127.0.0.1:1'" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()

@@ -16,6 +16,9 @@ other folder this process did not write itself.
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import json
 import math
 import os
@@ -26,7 +29,7 @@ import sys
 import tempfile
 import warnings
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Callable
 
@@ -60,6 +63,10 @@ TMP_PREFIX = ".tmp-"
 _CHECKPOINT_NAME = re.compile(r"step_\d{12}")
 #: Temporary folders of earlier versions (``tempfile.mkdtemp(prefix=name + ".")``): ``step_…012d.abc123``, ``final.xyz``.
 _OLD_TMP_NAME = re.compile(r"(step_\d{12}|final)\.[A-Za-z0-9_]+")
+#: The lock file a trainer holds in its run folder while it runs (:func:`lock_run_folder`).
+LOCK_FILE = ".lock"
+#: The run folders this process has locked (resolved) and the open lock files that hold the locks.
+_LOCKS: dict[Path, Any] = {}
 
 
 class UntrustedModelWarning(UserWarning):
@@ -119,6 +126,70 @@ def remove_partial_snapshots(run_dir: Path) -> list[Path]:
     return removed
 
 
+class RunFolderError(Exception):
+    """The output folder does not fit the request: it holds a run (and neither ``--resume`` nor ``--overwrite``
+    was given), or ``--resume`` finds no run, no checkpoint, or a config that differs in a fixed field."""
+
+
+class RunFolderLockedError(RunFolderError):
+    """Another process is writing the run folder (it holds the folder's :data:`LOCK_FILE`)."""
+
+
+def lock_run_folder(run_dir: Path) -> Path:
+    """Lock a run folder for this process, so that a second trainer started on it stops instead of writing over it.
+
+    An exclusive ``flock`` on ``run_dir/.lock``, held until the process ends: the kernel releases it when the process
+    exits, however it ends (a crash or ``kill -9`` included), so a stale lock cannot outlive its holder. The same
+    process may lock the same folder again (a resumed run in one session, the tests).
+
+    :param run_dir: the run folder (it must exist)
+    :return: the lock file
+    :raises RunFolderLockedError: another process holds the lock (naming the folder and, where recorded, its pid)
+    """
+    key = run_dir.resolve()
+    path = run_dir / LOCK_FILE
+    if key in _LOCKS:
+        return path
+    handle = open(path, "a+", encoding="utf-8")  # noqa: SIM115 (kept open: the lock lives as long as the file)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        handle.seek(0)
+        holder = handle.read().strip()
+        handle.close()
+        if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise
+        raise RunFolderLockedError(f"{run_dir} is in use by another run (process {holder or 'unknown'} holds "
+                                   f"{path}): wait for it to end, or choose another --output-dir") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    _LOCKS[key] = handle
+    return path
+
+
+@contextlib.contextmanager
+def replaced_folder(folder: Path) -> Iterator[Path]:
+    """Write a folder's new contents into a temporary sibling (:data:`TMP_PREFIX`) and put it in place of
+    ``folder`` only when the body completes: an interruption leaves the old folder or none, never a half-written
+    one under the name (:func:`remove_partial_snapshots` clears the temporary folder at the next start).
+
+    :param folder: the folder to (re)write
+    :yield: the temporary folder to write into
+    """
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{folder.name}-", dir=folder.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.replace(folder)
+
+
 def save_snapshot(folder: Path, model: BaseAlgorithm, vec_normalize: VecNormalize, progress: dict[str, Any]) -> Path:
     """Save model, VecNormalize statistics and a progress JSON into ``folder``, atomically.
 
@@ -131,14 +202,10 @@ def save_snapshot(folder: Path, model: BaseAlgorithm, vec_normalize: VecNormaliz
     :param progress: JSON-ready progress record (num_timesteps, wall time, …)
     :return: ``folder``
     """
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{folder.name}-", dir=folder.parent))
-    model.save(tmp / "model.zip")
-    save_vec_normalize(vec_normalize, tmp / VEC_NORMALIZE_FILE)
-    write_json(tmp / "progress.json", progress)
-    if folder.exists():
-        shutil.rmtree(folder)
-    tmp.replace(folder)
+    with replaced_folder(folder) as tmp:
+        model.save(tmp / "model.zip")
+        save_vec_normalize(vec_normalize, tmp / VEC_NORMALIZE_FILE)
+        write_json(tmp / "progress.json", progress)
     _WRITTEN_HERE.add(folder.resolve())
     return folder
 
@@ -471,11 +538,6 @@ def find_snapshot(run_dir: Path, which: str, marker: str, missing: str,
     return folder
 
 
-class RunFolderError(Exception):
-    """The output folder does not fit the request: it holds a run (and neither ``--resume`` nor ``--overwrite``
-    was given), or ``--resume`` finds no run, no checkpoint, or a config that differs in a fixed field."""
-
-
 def open_run_folder(output_dir: str, resume: bool, prepare: Callable[[Path], Any],
                     latest: Callable[[Path], Path | None]) -> tuple[Path, Path | None]:
     """Create the run folder, check it against the request (``prepare``), and find the checkpoint to resume.
@@ -485,7 +547,8 @@ def open_run_folder(output_dir: str, resume: bool, prepare: Callable[[Path], Any
     :param prepare: the trainer's check of the folder (raises :class:`RunFolderError`)
     :param latest: the trainer's newest complete checkpoint
     :return: ``(run folder, checkpoint to resume or None)``
-    :raises RunFolderError: ``resume`` and no complete checkpoint; ``output_dir`` is a file or cannot be created
+    :raises RunFolderError: ``resume`` and no complete checkpoint; ``output_dir`` is a file or cannot be created;
+        another process runs in it (:func:`lock_run_folder`)
     """
     run_dir = Path(output_dir)
     if run_dir.exists() and not run_dir.is_dir():
@@ -494,6 +557,7 @@ def open_run_folder(output_dir: str, resume: bool, prepare: Callable[[Path], Any
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # a file on the way (NotADirectoryError), no permission, ...
         raise RunFolderError(f"--output-dir {output_dir}: cannot create the run folder ({exc})") from exc
+    lock_run_folder(run_dir)  # before prepare, which may clear the folder (--overwrite)
     prepare(run_dir)
     checkpoint = latest(run_dir) if resume else None
     if resume and checkpoint is None:

@@ -759,7 +759,9 @@ def _place(run: TrainedRun, args: EvaluateArgs, prog: str) -> TrainedRun:
                         "--n-agents N --target-load L")
     if not 0.0 < args.target_load <= 1.0:
         cli.error(prog, f"--target-load must lie in (0, 1], got {args.target_load}")
-    placed = run.at(args.n_agents, args.target_load, calibrate=not args.no_calibrate, seed=args.seed)
+    # the calibration's evaluations use the evaluation's copies, error target and step cap (bounded: LoadedGeneralistRun.at)
+    placed = run.at(args.n_agents, args.target_load, calibrate=not args.no_calibrate, seed=args.seed,
+                    n_copies=args.n_copies, max_steps=args.max_steps, rel_stderr=args.rel_stderr)
     calibration = placed.calibration or {}
     if calibration.get("calibrated"):
         print(f"{prog}: calibrated log Δ {calibration['guess_log_delta']:.4f} -> {calibration['log_delta']:.4f} "

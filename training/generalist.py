@@ -35,9 +35,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import signal
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
@@ -45,6 +47,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 
 from cnet_env.experiments import cli
+from cnet_env.experiments.backends import BackendUnavailableError
 from cnet_env.experiments.cli import DamagedFileError, Flat
 from cnet_env.policies.generalist import (
     CONDITIONING_FEATURES,
@@ -54,6 +57,7 @@ from cnet_env.policies.generalist import (
 )
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
 from cnet_env.sim.config import ConsensusConfig
+from training.checkpoints import RunFolderError
 from training.hyperparameters import MAX_SEED, check_integer, check_real
 from training.search import (
     FINAL_CHECK_Z,
@@ -61,11 +65,20 @@ from training.search import (
     Scores,
     SearchedRuleProgress,
     ShardTask,
+    StopRequests,
     _seed,
     _Strategy,
     calibrate_rule,
+    check_fitness,
+    check_state_inputs,
+    checked_array,
+    checked_integer,
+    checked_real,
+    checked_record,
     deferred_stop,
+    interrupted_summary,
     score_shard,
+    write_state,
 )
 
 __all__ = ["STATE_FILE", "RULE_FILE", "GeneralistConfig", "draw_points", "warm_start", "point_fitness",
@@ -78,6 +91,9 @@ STATE_FILE = "generalist.json"
 RULE_FILE = "generalist.json"
 _STATE_FORMAT = 1
 _RIDGE = 0.3
+#: The most agent-steps one evaluation of a placement's calibration runs (:meth:`LoadedGeneralistRun.at`): about
+#: ten seconds of one core; the load it measures is known to about 1 % from the starts of a few thousand copy-steps.
+CALIBRATION_AGENT_STEPS = 20_000_000
 
 
 def _default_system() -> ConsensusConfig:
@@ -147,6 +163,9 @@ class GeneralistConfig:
             raise ValueError(f"warm_start must be 'models' or 'flat', got {self.warm_start!r}")
         if self.backend not in ("local", "ray"):
             raise ValueError(f"backend must be 'local' or 'ray', got {self.backend!r}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ValueError(f"ray_address {self.ray_address!r} is for backend 'ray' (pass --backend ray), the backend "
+                             "is 'local'")
 
     def system(self, n_agents: int) -> ConsensusConfig:
         """The system at team size ``n_agents``."""
@@ -273,7 +292,9 @@ def final_check(cfg: GeneralistConfig, mean: ConditionedThreshold, start: Condit
     fitness is lower by :data:`FINAL_CHECK_Z` standard errors of the paired difference (a search that noise led
     astray ends at its start, not above it).
 
-    :return: ``{"points", "mean_fitness": [mean, start], "difference", "stderr", "kept"}``
+    :return: ``{"points", "mean_fitness": [mean, start] (with the pull towards the budget), "mean_relative_cost":
+        [mean, start] (what the decision compares: ``difference`` is their difference), "difference", "stderr",
+        "kept"}``
     """
     low, high = cfg.n_agents_range
     points = [(n, load) for n in sorted({min(max(n, low), high) for n in (2, 4, 8, 16)})
@@ -287,6 +308,10 @@ def final_check(cfg: GeneralistConfig, mean: ConditionedThreshold, start: Condit
     for result, (_, load) in zip(results, points, strict=True):
         per_copy = np.log(result.copy_cost) + np.log(np.clip(result.copy_load / load, 0.8, 1.25))
         differences.append(per_copy[0] - per_copy[1])
+    # what the decision compares, per finalist: the mean over points of the copies' mean of that quantity (the
+    # fitness adds the pull towards the budget, which the paired difference leaves out)
+    relative = [float(np.mean([(np.log(r.copy_cost[k]) + np.log(np.clip(r.copy_load[k] / load, 0.8, 1.25))).mean()
+                               for r, (_, load) in zip(results, points, strict=True)])) for k in (0, 1)]
     point_means = np.array([d.mean() for d in differences])
     point_vars = np.array([d.var(ddof=1) / d.size for d in differences])
     difference = float(point_means.mean())
@@ -295,82 +320,197 @@ def final_check(cfg: GeneralistConfig, mean: ConditionedThreshold, start: Condit
                for k in (0, 1)]
     kept = "start" if difference > FINAL_CHECK_Z * stderr else "search mean"
     return {"points": [list(p) for p in points], "mean_fitness": [float(f) for f in fitness],
-            "difference": difference, "stderr": stderr, "kept": kept}
+            "mean_relative_cost": relative, "difference": difference, "stderr": stderr, "kept": kept}
+
+
+#: The fields of :class:`GeneralistConfig` that a resumed run may change: where and how fast it runs, and how far.
+RESUMABLE_FIELDS = frozenset({"output_dir", "generations", "workers", "backend", "ray_address", "resume"})
+
+
+def run_settings(cfg: GeneralistConfig) -> dict[str, Any]:
+    """The settings the recorded generations depend on (every field but :data:`RESUMABLE_FIELDS`), as JSON."""
+    settings = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name not in RESUMABLE_FIELDS}
+    return cli.jsonable({**settings, "env": cli.config_kwargs(cfg.env)})
+
+
+def _read_state(path: Path, cfg: GeneralistConfig, config_path: Path) -> tuple[dict[str, Any], ConditionedThreshold]:
+    """The checkpoint, checked entry by entry (a :class:`DamagedFileError` naming the file and the entry), against the
+    run's settings (:func:`training.search.check_state_inputs`) and against the draws of its seed."""
+    state = cli.read_json(path, keys=("format", "start", "generations"))
+    if state["format"] != _STATE_FORMAT:
+        raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
+    try:
+        start = ConditionedThreshold.from_json(state["start"])
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise DamagedFileError(path, f"is damaged: start does not hold a conditioned rule ({exc})") from None
+    checked_real(path, "wall_s", state.get("wall_s", 0.0), low=0.0)
+    checked_integer(path, "num_timesteps", state.get("num_timesteps", 0), low=0)
+    if not isinstance(state["generations"], list):
+        raise DamagedFileError(path, f"is damaged: generations must be a list, got {type(state['generations']).__name__}")
+    k, population, n_weights = cfg.points_per_generation, cfg.population, start.shape_weights.size
+    for g, record in enumerate(state["generations"]):
+        name = f"generations[{g}]"
+        checked_record(path, name, record, ("points", "candidates", "fitness", "mean_cost", "mean_load",
+                                            "mean_log_delta", "sigma"))
+        checked_array(path, f"{name}.points", record["points"], (k, 2))
+        checked_array(path, f"{name}.candidates", record["candidates"], (population, n_weights))
+        checked_array(path, f"{name}.fitness", record["fitness"], (population,))
+        checked_array(path, f"{name}.mean_cost", record["mean_cost"], (k,), low=0.0)
+        checked_array(path, f"{name}.mean_load", record["mean_load"], (k,), low=0.0)
+        checked_array(path, f"{name}.mean_log_delta", record["mean_log_delta"], (k,), low=-700.0, high=700.0)
+        checked_real(path, f"{name}.sigma", record["sigma"], low=0.0, low_open=True)
+    check_state_inputs(path, state, run_settings(cfg), config_path)
+    for g, record in enumerate(state["generations"]):
+        if record["points"] != [list(point) for point in draw_points(cfg, g)]:
+            raise DamagedFileError(path, f"is damaged: generations[{g}].points are not the points seed {cfg.seed} "
+                                         "draws for that generation (another run's checkpoint, or an edited one)")
+    return state, start
+
+
+def _check_resumable(cfg: GeneralistConfig, run_dir: Path) -> None:
+    """Refuse to resume a run whose ``config.json`` differs from ``cfg`` in a field that changes the run (the check of
+    a checkpoint of an earlier version, which recorded no settings of its own)."""
+    path = run_dir / "config.json"
+    if not path.is_file():
+        return
+    saved = cli.read_json(path, keys=("method", "train"))["train"]
+    if not isinstance(saved, dict):
+        raise DamagedFileError(path, "is damaged: train must be an object")
+    wanted = run_settings(cfg)
+    changed = sorted(key for key in wanted if key in saved and cli.jsonable(saved[key]) != wanted[key])
+    if changed:
+        details = "; ".join(f"{key} {saved[key]!r} there, {wanted[key]!r} asked" for key in changed)
+        raise RunFolderError(f"{run_dir} holds a generalist search with other settings ({details}): resume it with "
+                             f"its own (only {sorted(RESUMABLE_FIELDS - {'resume', 'output_dir'})} may change), or "
+                             "choose another --output-dir")
 
 
 def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
     """Run (or resume) the search of the module docstring; return its summary (also ``summary.json``).
 
-    :raises DamagedFileError: a checkpoint whose replay differs from what it recorded
+    The run folder is locked for the process (:func:`training.checkpoints.lock_run_folder`). SIGINT/SIGTERM stop
+    every phase with 128 + the signal's number and a message: a generation in progress is finished and saved
+    first; the final check and the writing of ``final/`` (whole or not at all) are redone on resume.
+
+    :raises DamagedFileError: a damaged checkpoint (named), or one whose replay differs from what it recorded
     :raises FileExistsError: a run folder with a checkpoint and ``resume=False``
+    :raises RunFolderError: a checkpoint made with other settings; another process runs in the folder
+    :raises BackendUnavailableError: ``backend="ray"`` and Ray cannot be started or reached (checked first)
+    :raises FloatingPointError: a candidate's fitness is not finite (nothing of its generation is saved)
     """
+    from training.checkpoints import lock_run_folder
+
     run_dir = Path(cfg.output_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunFolderError(f"--output-dir {run_dir} is a file, not a folder: choose a folder for the run")
     state_path = run_dir / "checkpoints" / STATE_FILE
+    if cfg.backend == "ray":  # before any work: the cluster answers, or a clear error
+        from cnet_env.experiments.backends import ensure_ray
+
+        ensure_ray(cfg.ray_address, cfg.workers)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file on the way, no permission, ...
+        raise RunFolderError(f"--output-dir {run_dir}: cannot create the run folder ({exc})") from exc
+    lock_run_folder(run_dir)  # before anything is written
+    (run_dir / "checkpoints").mkdir(exist_ok=True)
     if state_path.exists() and not cfg.resume:
         raise FileExistsError(f"{run_dir} already holds a generalist search; pass --resume to go on, or another "
-                              "--output-dir")
-    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+                             "--output-dir")
+    with deferred_stop(immediate=True) as stop:
+        try:
+            return _train(cfg, run_dir, stop)
+        except KeyboardInterrupt as exc:
+            summary = interrupted_summary(exc, stop, f"the generations saved in {state_path} are kept; rerun to "
+                                                     "continue (what came after them is redone)")
+            return {**summary, "generations": stop.saved}
+
+
+def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str, Any]:
+    """:func:`train_generalist`'s phases, with ``stop`` (:class:`training.search.StopRequests`) telling how a signal
+    is met in each."""
+    state_path = run_dir / "checkpoints" / STATE_FILE
+    stop.phase = "the check of the checkpoint"
     if state_path.exists():
-        state = cli.read_json(state_path, keys=("format", "start", "generations"))
-        if state["format"] != _STATE_FORMAT:
-            raise DamagedFileError(state_path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
-        start = ConditionedThreshold.from_json(state["start"])
+        _check_resumable(cfg, run_dir)
+        state, start = _read_state(state_path, cfg, run_dir / "config.json")
     else:
+        stop.phase = "the warm start"
         start = warm_start(cfg)
-        state = {"format": _STATE_FORMAT, "start": start.to_json(), "generations": [], "wall_s": 0.0,
-                 "num_timesteps": 0}
-        cli.write_json(state_path, state)
+        state = {"format": _STATE_FORMAT, "settings": run_settings(cfg), "start": start.to_json(), "generations": [],
+                 "wall_s": 0.0, "num_timesteps": 0}
+        write_state(state_path, state)
+    state["settings"] = run_settings(cfg)  # a checkpoint of an earlier version records them from now on (checked)
     settings = {**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}, "env": cli.config_kwargs(cfg.env)}
     cli.write_json(run_dir / "config.json", {"method": "generalist", "train": settings})
 
+    stop.phase = "the replay of the checkpoint"
     strategy = _Strategy(start.shape_weights.reshape(-1), cfg.sigma, cfg.population, cfg.seed)
-    strategy.replay(state["generations"], state_path)
+    strategy.replay(state["generations"], state_path, state.get("cma_version"))
+    stop.saved = len(state["generations"])
+    final = run_dir / "final"
+    if final.exists() and len(state["generations"]) < cfg.generations:
+        # a family of fewer generations than the search is about to have: redone at the end, not left behind
+        print(f"removing {final}: the search goes on from {len(state['generations'])} to {cfg.generations} "
+              "generations", file=sys.stderr)
+        shutil.rmtree(final)
+        (run_dir / "summary.json").unlink(missing_ok=True)
 
-    with deferred_stop() as stop:
-        for generation in range(len(state["generations"]), cfg.generations):
-            if stop:
-                break
-            tick = time.perf_counter()
-            candidates = strategy.ask(generation)
-            points = draw_points(cfg, generation)
-            tasks = _tasks(cfg, start, candidates, points, generation)
-            results = _score(cfg, tasks)
-            per_point = np.stack([point_fitness(r, load) for r, (_, load) in zip(results, points, strict=True)])
-            fitness = per_point.mean(axis=0)
-            strategy.tell(candidates, fitness)
-            state["generations"].append({
-                "points": [list(p) for p in points], "candidates": candidates.tolist(), "fitness": fitness.tolist(),
-                "mean_cost": [float(r.cost[0]) for r in results], "mean_load": [float(r.load[0]) for r in results],
-                "mean_log_delta": [float(r.log_delta[0]) for r in results],
-                "mean_point_fitness": per_point[:, 0].tolist(), "sigma": float(strategy.es.sigma),
-                "wall_s": time.perf_counter() - tick})
-            state["num_timesteps"] += sum(t.params.shape[0] * t.copies * t.config.n_agents
-                                          * (t.warmup_steps + t.measure_steps) for t in tasks)
-            state["wall_s"] += time.perf_counter() - tick
-            cli.write_json(state_path, state)
-            print(f"generation {generation}: mean fitness {fitness[0]:+.4f} (best {fitness.min():+.4f}) at "
-                  + ", ".join(f"N={n} L={load:.2f}" for n, load in points)
-                  + f"; sigma {strategy.es.sigma:.3f}; {time.perf_counter() - tick:.0f} s", file=sys.stderr)
+    stop.phase, stop.immediate = "the generations", False  # a signal lets the generation in progress finish
+    for generation in range(len(state["generations"]), cfg.generations):
+        if stop:
+            break
+        stop.phase = f"generation {generation} (a second signal)"
+        tick = time.perf_counter()
+        candidates = strategy.ask(generation)
+        points = draw_points(cfg, generation)
+        tasks = _tasks(cfg, start, candidates, points, generation)
+        results = _score(cfg, tasks)
+        per_point = np.stack([point_fitness(r, load) for r, (_, load) in zip(results, points, strict=True)])
+        fitness = per_point.mean(axis=0)
+        check_fitness(fitness, generation, np.mean([r.cost for r in results], axis=0),
+                      np.mean([r.load for r in results], axis=0))
+        strategy.tell(candidates, fitness)
+        state["generations"].append({
+            "points": [list(p) for p in points], "candidates": candidates.tolist(), "fitness": fitness.tolist(),
+            "mean_cost": [float(r.cost[0]) for r in results], "mean_load": [float(r.load[0]) for r in results],
+            "mean_log_delta": [float(r.log_delta[0]) for r in results],
+            "mean_point_fitness": per_point[:, 0].tolist(), "sigma": float(strategy.es.sigma),
+            "wall_s": time.perf_counter() - tick})
+        state["num_timesteps"] += sum(t.params.shape[0] * t.copies * t.config.n_agents
+                                      * (t.warmup_steps + t.measure_steps) for t in tasks)
+        state["wall_s"] += time.perf_counter() - tick
+        write_state(state_path, state)
+        stop.saved = len(state["generations"])
+        print(f"generation {generation}: mean fitness {fitness[0]:+.4f} (best {fitness.min():+.4f}) at "
+              + ", ".join(f"N={n} L={load:.2f}" for n, load in points)
+              + f"; sigma {strategy.es.sigma:.3f}; {time.perf_counter() - tick:.0f} s", file=sys.stderr)
     if stop:
         name = signal.Signals(stop[0]).name
         print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun to "
               "continue", file=sys.stderr)
         return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
                 "generations": len(state["generations"])}
+    stop.immediate = True  # from here on, a signal stops at once: all that follows is redone on resume
 
+    stop.phase = "the final check"
     mean = start.with_shape_weights(np.asarray(strategy.es.mean))
     check = final_check(cfg, mean, start)
     kept = mean if check["kept"] == "search mean" else start
-    print(f"final check over {len(check['points'])} points: search mean {check['mean_fitness'][0]:+.4f}, start "
-          f"{check['mean_fitness'][1]:+.4f} (paired difference {check['difference']:+.4f} ± {check['stderr']:.4f}): "
-          f"keeping the {check['kept']}", file=sys.stderr)
+    print(f"final check over {len(check['points'])} points: mean relative cost (log J moved to the budget) of the "
+          f"search mean {check['mean_relative_cost'][0]:+.4f}, of the start {check['mean_relative_cost'][1]:+.4f} "
+          f"(paired difference {check['difference']:+.4f} ± {check['stderr']:.4f}; the start is kept only where "
+          f"lower by {FINAL_CHECK_Z:g} standard errors): keeping the {check['kept']}", file=sys.stderr)
     family = ConditionedThreshold(kept.shape_weights, _fit_log_delta(kept, state["generations"], cfg.env.tau),
                                   kept.knots_tau, kept.backoff_tau)
-    final = run_dir / "final"
-    final.mkdir(exist_ok=True)
-    cli.write_json(final / RULE_FILE, family.to_json())
-    cli.write_json(final / "progress.json", {"num_timesteps": state["num_timesteps"],
-                                             "generations": len(state["generations"]), "wall_s": state["wall_s"]})
+    stop.phase = "the writing of final/"
+    from training.checkpoints import replaced_folder
+
+    with replaced_folder(run_dir / "final") as folder:  # whole or not at all
+        cli.write_json(folder / RULE_FILE, family.to_json())
+        cli.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
+                                                  "generations": len(state["generations"]),
+                                                  "wall_s": state["wall_s"]})
     summary = {"algo": "generalist", "generations": len(state["generations"]), "num_timesteps": state["num_timesteps"],
                "wall_s_total": state["wall_s"], "final_check": check, "interrupted": False}
     cli.write_json(run_dir / "summary.json", summary)
@@ -435,8 +575,13 @@ class LoadedGeneralistRun(SearchedRuleProgress):
            max_steps: int = 10_000, rel_stderr: float = 0.004, tolerance: float = 0.005,
            system: ConsensusConfig | None = None) -> LoadedGeneralistRun:
         """The family placed at N agents and budget L, its log Δ calibrated there (secant steps on the evaluated
-        load, :func:`training.search.calibrate_rule`; a few evaluations of ``n_copies`` copies, each until its
+        load, :func:`training.search.calibrate_rule`; at most 8 evaluations of ``n_copies`` copies, each until its
         cost is known to ``rel_stderr`` or for ``max_steps`` steps, until the load is within ``tolerance``).
+
+        The effort is bounded: an evaluation runs at most 20 000 steps (the load is what is needed, as in the
+        search's own calibration) and :data:`CALIBRATION_AGENT_STEPS` agent-steps (fewer steps at a large N, at
+        least 1 000). ``calibration["calibrated"]`` says whether the load reached lies within ``tolerance`` of
+        the budget; where it does not (a plateau of the load, or the steps ran out) a warning says so.
 
         :param calibrate: False: keep the conditioning's guess of log Δ
         :param system: place it on this system (its N must be ``n_agents``; e.g. a graph, another τ or channel)
@@ -455,11 +600,18 @@ class LoadedGeneralistRun(SearchedRuleProgress):
                                   "calibrated": calibrate}
         if calibrate:
             tick = time.perf_counter()
+            steps = min(max_steps, 20_000, max(1_000, CALIBRATION_AGENT_STEPS // (n_copies * n_agents)))
             vector, decision = calibrate_rule(config, guess, self.family.backoff(config.tau, config.dt), target_load,
-                                              seed=seed, tolerance=tolerance, n_copies=n_copies, max_steps=max_steps,
+                                              seed=seed, tolerance=tolerance, n_copies=n_copies, max_steps=steps,
                                               knots_tau=self.family.knots_tau, rel_stderr=rel_stderr)
             record.update(decision, log_delta=float(vector[0]), wall_s=time.perf_counter() - tick,
-                          n_copies=n_copies, max_steps=max_steps)
+                          n_copies=n_copies, max_steps=steps)
+            if not decision["calibrated"]:
+                warnings.warn(f"the calibration at N = {n_agents}, load {target_load:g} ended at load "
+                              f"{decision['load']:.4f}, not within {tolerance:g} of the budget "
+                              f"({len(decision['evaluations'])} evaluations of {n_copies} copies × {steps} steps): "
+                              "the rule is the one nearest the budget, recorded as not calibrated",
+                              RuntimeWarning, stacklevel=2)
         return dataclasses.replace(placed, calibration=record)
 
     def policy(self, config: ConsensusConfig, deterministic: bool) -> ShapedThreshold:  # noqa: ARG002
@@ -504,13 +656,14 @@ def load_generalist_run(run_dir: str | Path, which: str = "final") -> LoadedGene
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (``python -m training.generalist``)."""
+    cli.one_line_warnings(PROG)
     try:
         cfg = cli.parse(GeneralistConfig, argv, prog=PROG, description=GeneralistConfig.__doc__)
     except (ValueError, TypeError) as exc:
         cli.error(PROG, str(exc))
     try:
         summary = train_generalist(cfg)
-    except (FileExistsError, FileNotFoundError, DamagedFileError) as exc:
+    except (RunFolderError, FileExistsError, FileNotFoundError, DamagedFileError, BackendUnavailableError, FloatingPointError) as exc:
         cli.error(PROG, str(exc), usage=False)
     print(json.dumps(summary, indent=2))
     if summary.get("interrupted"):

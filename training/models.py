@@ -203,7 +203,8 @@ def list_models() -> list[str]:
 
 
 def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int | None = None,
-                 target_load: float | None = None, calibrate: bool = True, seed: int = 0):
+                 target_load: float | None = None, calibrate: bool = True, seed: int = 0, n_copies: int = 32,
+                 max_steps: int = 10_000, rel_stderr: float = 0.004):
     # -> tuple[BatchedPolicy, ConsensusConfig]
     """A shipped (or any) trained trigger as a :class:`~cnet_env.evaluation.BatchedPolicy`, with its system.
 
@@ -217,6 +218,9 @@ def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int 
     :param target_load: the load budget in (0, 1] (a conditioned trigger only, and required for one)
     :param calibrate: calibrate a conditioned trigger's threshold to ``target_load``
     :param seed: seed of that calibration
+    :param n_copies: copies of each of its evaluations
+    :param max_steps: cap on each evaluation's steps (bounded further at a large N)
+    :param rel_stderr: each evaluation stops at this relative error of its cost
     :return: ``(policy, config)``: the policy for :func:`cnet_env.evaluation.evaluate` and the system it was
         trained on (a conditioned trigger: that system at ``n_agents``)
     :raises ValueError: ``n_agents``/``target_load`` missing for a conditioned trigger, or given for another
@@ -229,7 +233,8 @@ def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int 
         if n_agents is None or target_load is None:
             raise ValueError(f"{name} is a conditioned trigger: pass n_agents and target_load (the team size and the "
                              "load budget it is to run at)")
-        run = run.at(n_agents, target_load, calibrate=calibrate, seed=seed)
+        run = run.at(n_agents, target_load, calibrate=calibrate, seed=seed, n_copies=n_copies, max_steps=max_steps,
+                     rel_stderr=rel_stderr)
     elif n_agents is not None or target_load is not None:
         raise ValueError(f"n_agents and target_load place a conditioned trigger; {name} is a {run.trainer} trigger "
                          "trained for one system (evaluate it at another N with a changed config instead)")

@@ -39,7 +39,9 @@ generation in progress, save it, and exit with 128 + the signal's number.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
+import shutil
 import signal
 import sys
 import time
@@ -59,7 +61,7 @@ from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_f
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
-from training.hyperparameters import CALIBRATION_ROUNDS
+from training.hyperparameters import CALIBRATION_ROUNDS, check_integer, check_real
 
 if TYPE_CHECKING:
     from training.train_config import TrainConfig
@@ -269,7 +271,9 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     :param knots_tau: the rule's knots
     :param rel_stderr: each evaluation stops at this relative error of its cost (or at ``max_steps``); its load
         is then known to about as well
-    :return: ``(calibrated vector, record)`` with the evaluations tried
+    :return: ``(calibrated vector, record)``: the evaluations tried, the load reached and ``calibrated``, whether
+        it lies within ``tolerance`` of the target (False: the steps stopped short, on a plateau of the load or
+        after the last one; the rule is the one nearest the target)
     """
     history: list[dict[str, float]] = []
 
@@ -285,7 +289,7 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
         return result.load
 
     s0, l0 = 0.0, load_at(0.0)
-    s1 = 0.5 * math.log(l0 / target_load)  # the load scales about as Δ^-2
+    s1 = 0.5 * math.log(max(l0, 1e-6) / target_load)  # the load scales about as Δ^-2 (a silent rule: a big step)
     l1 = load_at(s1)
     for _ in range(6):
         if abs(l1 - target_load) <= tolerance or l1 == l0:
@@ -295,7 +299,36 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     best = min(history, key=lambda row: abs(row["load"] - target_load))
     out = np.array(vector, dtype=np.float64)
     out[0] += best["log_delta_shift"]
-    return out, {"target_load": target_load, "load": best["load"], "tolerance": tolerance, "evaluations": history}
+    return out, {"target_load": target_load, "load": best["load"], "tolerance": tolerance,
+                 "calibrated": bool(abs(best["load"] - target_load) <= tolerance), "evaluations": history}
+
+
+@contextlib.contextmanager
+def _injection_expected() -> Iterator[None]:
+    """Silence cma's "orphanated injected solution" InjectionWarning, for the body only. At small populations cma
+    injects a selective mirror (the reflection of the last generation's worst candidate, option ``CMA_mirrors``)
+    as row 0 of the population, and :meth:`_Strategy.ask` replaces row 0 by the distribution's mean, which is
+    always scored; cma then takes the mean as an ordinary sample and warns, every generation, about the mirror it
+    no longer finds. Expected, and harmless: one mirrored sample fewer; the update is CMA-ES's own on the
+    candidates scored (and keeping row 0 as it is would change every recorded search's replay)."""
+    import cma
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="orphanated injected solution",
+                                category=cma.evolution_strategy.InjectionWarning)
+        yield
+
+
+def _replay_culprit(cma_version: str | None) -> str:
+    """What makes a replay with the same inputs differ: the cma version, where it changed, else this trainer."""
+    import cma
+
+    if cma_version is None:  # a checkpoint of an earlier version: no settings, digest or cma version recorded
+        return (f"another version of cma (this is {cma.__version__}) or of this trainer wrote it, or it was edited "
+                "(a checkpoint of an earlier version records no digest)")
+    if cma_version != str(cma.__version__):
+        return f"it was written with cma {cma_version}, this is cma {cma.__version__}"
+    return f"it was written with this cma ({cma_version}) by another version of this trainer"
 
 
 class _Strategy:
@@ -311,17 +344,23 @@ class _Strategy:
         self.start = start
 
     def ask(self, generation: int) -> np.ndarray:
-        candidates = np.array(self.es.ask(), dtype=np.float64)
+        with _injection_expected():
+            candidates = np.array(self.es.ask(), dtype=np.float64)
         candidates[0] = self.es.mean  # the distribution's mean is always scored
         if generation == 0:
             candidates[1] = self.start  # tuned ET-CS itself
         return candidates
 
     def tell(self, candidates: np.ndarray, fitness: np.ndarray) -> None:
-        self.es.tell(list(candidates), [float(f) for f in fitness])
+        with _injection_expected():
+            self.es.tell(list(candidates), [float(f) for f in fitness])
 
-    def replay(self, generations: list[dict[str, Any]], path: Path) -> None:
+    def replay(self, generations: list[dict[str, Any]], path: Path, cma_version: str | None = None) -> None:
         """Ask and tell the recorded generations again (no simulation), checking the candidates against the record.
+
+        Call it on a checkpoint whose inputs are checked (:func:`check_state_inputs`): a difference is then the
+        replay's own, another version of cma (``cma_version``: the one that wrote it, where recorded) or of this
+        trainer.
 
         :raises DamagedFileError: naming ``path``, where a replayed generation's candidates differ from its record
         """
@@ -329,23 +368,50 @@ class _Strategy:
             candidates = self.ask(generation)
             if not np.allclose(candidates, np.asarray(record["candidates"]), rtol=0, atol=1e-12):
                 raise DamagedFileError(path, f"generation {generation}'s candidates differ from the replayed search "
-                                       "(another version of cma or of this trainer); start a new run")
+                                       f"with the same settings: {_replay_culprit(cma_version)}; start a new run")
             self.tell(candidates, np.asarray(record["fitness"]))
 
 
-@contextlib.contextmanager
-def deferred_stop() -> Iterator[list[int]]:
-    """Inside: SIGINT/SIGTERM are recorded, not raised, so that a search finishes and saves its generation before it
-    stops; a second signal stops at once (KeyboardInterrupt, nothing saved). The handlers are restored on exit.
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM where the trainer stops at once (:func:`deferred_stop`): a phase that is redone on
+    ``--resume`` rather than finished, or a second signal. A KeyboardInterrupt, so that the task runners
+    (:func:`cnet_env.experiments.backends.run_tasks`) pass it on instead of retrying the task it came in.
 
+    :param signum: the signal's number
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopRequests(list[int]):
+    """The signals received inside :func:`deferred_stop` (empty until one arrives), and how the next one is met."""
+
+    immediate: bool = False
+    """Raise :class:`Interrupted` at once (a phase that is redone on resume); False: record the signal, so that
+    the phase in progress (a generation) finishes and is saved first."""
+    phase: str = ""
+    """What the trainer is doing, for the message of an interruption."""
+    saved: int = 0
+    """Generations saved so far, for the summary of an interruption."""
+
+
+@contextlib.contextmanager
+def deferred_stop(immediate: bool = False) -> Iterator[StopRequests]:
+    """Inside: SIGINT/SIGTERM are recorded, not raised, so that a search finishes and saves its generation before it
+    stops; with :attr:`StopRequests.immediate` set, and for a second signal, :class:`Interrupted` is raised at once
+    (nothing more saved). The handlers are restored on exit.
+
+    :param immediate: the initial :attr:`StopRequests.immediate`
     :yield: the signals received so far (empty until one arrives)
     """
-    stop: list[int] = []
+    stop = StopRequests()
+    stop.immediate = immediate
 
     def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if stop:  # a second signal: stop now, without saving
-            signal.signal(signum, signal.SIG_DFL)
-            raise KeyboardInterrupt
+        if stop.immediate or stop:  # a phase that is redone, or a second signal: stop now
+            raise Interrupted(signum)
         stop.append(signum)
 
     handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -356,11 +422,180 @@ def deferred_stop() -> Iterator[list[int]]:
             signal.signal(sig, handler)
 
 
-def _read_state(path: Path) -> dict[str, Any]:
+def interrupted_summary(exc: KeyboardInterrupt, stop: StopRequests, saved: str) -> dict[str, Any]:
+    """Print what an :class:`Interrupted` (or a plain KeyboardInterrupt: SIGINT) stopped, and the summary to return.
+
+    :param exc: the interruption
+    :param stop: the trainer's :class:`StopRequests` (its :attr:`~StopRequests.phase`)
+    :param saved: what is saved and how to go on
+    :return: ``{"interrupted": True, "signal", "exit_status": 128 + the signal's number, "phase"}``
+    """
+    signum = getattr(exc, "signum", signal.SIGINT)
+    name = signal.Signals(signum).name
+    print(f"interrupted by {name} during {stop.phase}: {saved}", file=sys.stderr)
+    return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + signum, "phase": stop.phase}
+
+
+#: The largest magnitude a checkpoint's numbers may have (a cost, a fitness, a slope, a parameter): far beyond any
+#: that a search produces, and small enough that sums and products of them stay finite (1e308 would overflow).
+CHECKPOINT_BOUND = 1e12
+
+
+def checked_real(path: Path, name: str, value: Any, **limits: Any) -> float:
+    """A number of a checkpoint, checked (:func:`cnet_env.sim.validation.check_real`, at most
+    :data:`CHECKPOINT_BOUND` in magnitude): a :class:`DamagedFileError` naming ``path`` and the entry."""
+    limits = {"low": -CHECKPOINT_BOUND, "high": CHECKPOINT_BOUND, **limits}
+    try:
+        number = check_real(name, value, **limits)
+    except (TypeError, ValueError) as exc:
+        raise DamagedFileError(path, f"is damaged: {exc}") from None
+    assert number is not None
+    return number
+
+
+def checked_integer(path: Path, name: str, value: Any, *, low: int, high: int | None = None) -> int:
+    """An integer of a checkpoint, checked: a :class:`DamagedFileError` naming ``path`` and the entry."""
+    try:
+        return check_integer(name, value, low=low, high=high)
+    except (TypeError, ValueError) as exc:
+        raise DamagedFileError(path, f"is damaged: {exc}") from None
+
+
+def checked_array(path: Path, name: str, value: Any, shape: tuple[int, ...], *, low: float = -CHECKPOINT_BOUND,
+                  high: float = CHECKPOINT_BOUND) -> np.ndarray:
+    """A (nested) list of numbers of a checkpoint, checked: JSON numbers only (no strings, no booleans, no null),
+    of ``shape`` (``-1``: any length), finite and in ``[low, high]``; a :class:`DamagedFileError` naming ``path``
+    and the entry otherwise."""
+    def leaves(item: Any) -> Iterator[Any]:
+        if isinstance(item, list):
+            for element in item:
+                yield from leaves(element)
+        else:
+            yield item
+
+    if not isinstance(value, list):
+        raise DamagedFileError(path, f"is damaged: {name} must be a list of numbers, got {type(value).__name__} "
+                                     f"{value!r:.80}")
+    bad = [leaf for leaf in leaves(value) if isinstance(leaf, bool) or not isinstance(leaf, (int, float))]
+    if bad:
+        raise DamagedFileError(path, f"is damaged: {name} must hold numbers only, got {bad[0]!r:.80}")
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except ValueError as exc:  # ragged
+        raise DamagedFileError(path, f"is damaged: {name} must be a regular array of numbers ({exc})") from None
+    if array.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, array.shape, strict=True)):
+        expected = "(" + ", ".join("any" if n == -1 else str(n) for n in shape) + ")"
+        raise DamagedFileError(path, f"is damaged: {name} must have shape {expected}, got {array.shape}")
+    if not (np.all(np.isfinite(array)) and np.all(array >= low) and np.all(array <= high)):
+        raise DamagedFileError(path, f"is damaged: {name} must hold finite numbers in [{low:g}, {high:g}], got "
+                                     f"{array[~((array >= low) & (array <= high))][:3].tolist()}")
+    return array
+
+
+def checked_record(path: Path, name: str, value: Any, keys: Sequence[str]) -> dict[str, Any]:
+    """An object of a checkpoint with ``keys``: a :class:`DamagedFileError` naming ``path`` and the entry otherwise."""
+    if not isinstance(value, dict):
+        raise DamagedFileError(path, f"is damaged: {name} must be an object, got {type(value).__name__}")
+    missing = [key for key in keys if key not in value]
+    if missing:
+        raise DamagedFileError(path, f"is damaged: {name} lacks the key(s) {missing}")
+    return value
+
+
+def state_digest(state: dict[str, Any]) -> str:
+    """SHA-256 of a checkpoint's contents (all but its ``digest``), as the trainer wrote them: an edit after the
+    write changes it, so that a replay that differs can be told from an edited file."""
+    import hashlib
+
+    body = {key: value for key, value in state.items() if key != "digest"}
+    return hashlib.sha256(json.dumps(cli.jsonable(body), sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
+def write_state(path: Path, state: dict[str, Any]) -> None:
+    """Write a checkpoint with its :func:`state_digest` (atomically: :func:`cnet_env.experiments.cli.write_json`)."""
+    import cma
+
+    state["cma_version"] = str(cma.__version__)
+    state["digest"] = state_digest(state)
+    cli.write_json(path, state)
+
+
+def check_state_inputs(path: Path, state: dict[str, Any], settings: dict[str, Any], config_path: Path) -> None:
+    """Refuse a checkpoint made with other inputs than the run asks for (a changed seed, population, …), naming the
+    fields, or one edited after it was written (:func:`state_digest`); a checkpoint of an earlier version, which
+    recorded neither, is not checked here (its replay still is).
+
+    :raises DamagedFileError: naming ``path`` and the fields that differ
+    """
+    stored = state.get("settings")
+    if stored is not None:
+        if not isinstance(stored, dict):
+            raise DamagedFileError(path, f"is damaged: settings must be an object, got {type(stored).__name__}")
+        wanted = cli.jsonable(settings)
+        changed = sorted(key for key in set(wanted) | set(stored) if stored.get(key) != wanted.get(key))
+        if changed:
+            details = "; ".join(f"{key} {stored.get(key)!r} there, {wanted.get(key)!r} in {config_path}"
+                                for key in changed)
+            raise DamagedFileError(path, f"was written by a run with other settings ({details}): the checkpoint "
+                                         "belongs to another run, or it or the config was edited; restore the file, "
+                                         "or start a new run in another --output-dir")
+    digest = state.get("digest")
+    if digest is not None and digest != state_digest(state):
+        raise DamagedFileError(path, "was edited after the trainer wrote it (its contents do not match its digest); "
+                                     "restore the file, or start a new run in another --output-dir")
+
+
+def _read_state(path: Path, settings: dict[str, Any], config_path: Path) -> dict[str, Any]:
+    """The search's checkpoint, checked entry by entry (:class:`DamagedFileError` naming the file and the entry),
+    against the run's settings and its digest (:func:`check_state_inputs`)."""
     state = cli.read_json(path, keys=("format", "reference", "slope", "generations", "knots_tau", "start_log_delta"))
     if state["format"] != _STATE_FORMAT:
         raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
+    reference = checked_record(path, "reference", state["reference"],
+                               ("backoff", "delta", "normalized_cost", "stderr", "load"))
+    if reference["backoff"] is not None:
+        checked_real(path, "reference.backoff", reference["backoff"], low=0.0)
+    checked_real(path, "reference.delta", reference["delta"], low=0.0, low_open=True)
+    checked_real(path, "reference.normalized_cost", reference["normalized_cost"], low=0.0)
+    checked_real(path, "reference.stderr", reference["stderr"], low=0.0)
+    checked_real(path, "reference.load", reference["load"], low=0.0)
+    knots = checked_array(path, "knots_tau", state["knots_tau"], (-1,), low=0.0)
+    if knots.size < 2 or knots[0] != 0.0 or not np.all(np.diff(knots) > 0):
+        raise DamagedFileError(path, f"is damaged: knots_tau must be increasing from 0, with at least 2 knots, got "
+                                     f"{knots.tolist()}")
+    checked_real(path, "start_log_delta", state["start_log_delta"], low=-700.0, high=700.0)  # exp() stays finite
+    # the price of load: negative (a higher load lowers the cost), as the search measured or fell back to
+    checked_real(path, "slope", state["slope"], high=0.0, high_open=True)
+    checked_real(path, "wall_s", state.get("wall_s", 0.0), low=0.0)
+    checked_integer(path, "num_timesteps", state.get("num_timesteps", 0), low=0)
+    if not isinstance(state["generations"], list):
+        raise DamagedFileError(path, f"is damaged: generations must be a list, got {type(state['generations']).__name__}")
+    population, n_shape = int(settings["population"]), knots.size + 2
+    for g, record in enumerate(state["generations"]):
+        name = f"generations[{g}]"
+        checked_record(path, name, record, ("candidates", "fitness", "log_delta", "mean_cost", "mean_load", "sigma"))
+        checked_array(path, f"{name}.candidates", record["candidates"], (population, n_shape))
+        checked_array(path, f"{name}.fitness", record["fitness"], (population,))
+        checked_array(path, f"{name}.log_delta", record["log_delta"], (population,), low=-700.0, high=700.0)
+        checked_real(path, f"{name}.mean_cost", record["mean_cost"], low=0.0)
+        checked_real(path, f"{name}.mean_load", record["mean_load"], low=0.0)
+        checked_real(path, f"{name}.sigma", record["sigma"], low=0.0, low_open=True)
+    check_state_inputs(path, state, settings, config_path)
     return state
+
+
+def check_fitness(fitness: np.ndarray, generation: int, cost: np.ndarray, load: np.ndarray) -> None:
+    """Refuse a generation whose fitness is not finite before it reaches CMA-ES or the checkpoint (where JSON would
+    keep it as ``null`` and the next resume fail).
+
+    :raises FloatingPointError: naming the generation, the candidate and its cost and load
+    """
+    bad = np.flatnonzero(~np.isfinite(fitness))
+    if bad.size:
+        k = int(bad[0])
+        raise FloatingPointError(f"generation {generation}: candidate {k} has fitness {fitness[k]} (cost {cost[k]}, "
+                                 f"load {load[k]}); the generation is not saved, the search stops (a bug: please "
+                                 "report it with the run's config.json)")
 
 
 def _fitness(cost: np.ndarray, load: np.ndarray, budget: float, slope: float, penalty: float) -> np.ndarray:
@@ -398,25 +633,76 @@ def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
 def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str, Any]:
     """Run (or resume) the search of the module docstring in ``run_dir``; return its summary.
 
+    SIGINT/SIGTERM stop every phase with 128 + the signal's number and a message: a generation in progress is
+    finished and saved first; the reference, the final check, the calibration and the writing of ``final/`` are
+    redone on ``--resume`` (``final/`` is written whole or not at all, and one made from fewer generations than the
+    checkpoint holds is removed).
+
     :param cfg: the run's config (``algo == "search"``, a ``target_load``)
     :param run_dir: the prepared run folder
     :param write_config: called once the search has started (writes ``config.json``)
-    :return: the summary (also ``summary.json``), with ``exit_status``
+    :return: the summary (also ``summary.json``), with ``exit_status`` where interrupted
+    :raises DamagedFileError: a damaged checkpoint, or one made with other settings (named)
+    :raises FloatingPointError: a candidate's fitness is not finite (nothing of its generation is saved)
     """
+    state_path = run_dir / "checkpoints" / STATE_FILE
+    with deferred_stop(immediate=True) as stop:
+        try:
+            return _search(cfg, run_dir, write_config, stop)
+        except KeyboardInterrupt as exc:
+            saved = (f"the generations saved in {state_path} are kept; rerun with --resume to continue (what came "
+                     "after them is redone)" if state_path.is_file() else
+                     "nothing was saved; rerun the same command to start again")
+            return {**interrupted_summary(exc, stop, saved), "generations": stop.saved, "checkpoint": str(state_path)}
+
+
+def measure_steps(cfg: TrainConfig) -> int:
+    """The steps over which a generation measures each candidate (``--search-measure-steps``, or its default)."""
+    assert cfg.target_load is not None
+    return (cfg.search_measure_steps if cfg.search_measure_steps is not None
+            else round(3000 * max(1.0, 0.5 / cfg.target_load)))
+
+
+def search_settings(cfg: TrainConfig) -> dict[str, Any]:
+    """What a search's recorded generations depend on (kept in its checkpoint, compared on resume), as JSON."""
+    return cli.jsonable({"seed": cfg.seed, "target_load": cfg.target_load, "population": cfg.population,
+                         "copies_per_candidate": cfg.copies_per_candidate,
+                         "search_warmup_steps": cfg.search_warmup_steps, "search_measure_steps": measure_steps(cfg),
+                         "search_sigma": cfg.search_sigma, "search_penalty": cfg.search_penalty, "shards": cfg.shards,
+                         "env": cli.config_kwargs(cfg.env)})
+
+
+def _final_generations(final: Path) -> int | None:
+    """The generations a complete ``final/`` was made from (its ``progress.json``); None if it is missing or
+    incomplete (an earlier version wrote its files one by one)."""
+    if not all((final / name).is_file() for name in (RULE_FILE, "progress.json", "decision.json")):
+        return None
+    try:
+        generations = cli.read_json(final / "progress.json", keys=("generations",))["generations"]
+    except (OSError, DamagedFileError):
+        return None
+    return generations if isinstance(generations, int) and not isinstance(generations, bool) else None
+
+
+def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: StopRequests) -> dict[str, Any]:
+    """:func:`train_search`'s phases, with ``stop`` telling how a signal is met in each."""
     assert cfg.target_load is not None
     started = time.perf_counter()
     system = cfg.env
     budget = cfg.target_load
-    measure = (cfg.search_measure_steps if cfg.search_measure_steps is not None
-               else round(3000 * max(1.0, 0.5 / budget)))
+    measure = measure_steps(cfg)
     # where the population's slices are scored; the answer depends on the slices only (sharded_scores)
     distribution: dict[str, Any] = {"shards": cfg.shards, "backend": cfg.search_backend,
                                     "workers": cfg.search_workers, "ray_address": cfg.search_ray_address}
+    settings = search_settings(cfg)  # a checkpoint made with other values is refused by name
     state_path = run_dir / "checkpoints" / STATE_FILE
-    state = _read_state(state_path) if cfg.resume and state_path.exists() else None
+    stop.phase = "the check of the checkpoint"
+    state = (_read_state(state_path, settings, run_dir / "config.json") if cfg.resume and state_path.exists()
+             else None)
 
     # ---- 1.-2. reference, warm start and the price of load (kept in the checkpoint)
     if state is None:
+        stop.phase = "the reference (tuned ET-CS) and the price of load"
         reference = _reference(cfg, system)
         knots = knots_for_budget(budget)
         start_log_delta = math.log(float(reference["delta"]))
@@ -425,18 +711,24 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         scores = sharded_scores(system, pair, reference["backoff"], **distribution,
                                 copies=8 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
                                 measure_steps=measure, seed=_seed(cfg.seed, 0), knots_tau=knots)
-        slope = float((scores.cost[1] - scores.cost[0]) / (scores.load[1] - scores.load[0]))
+        with np.errstate(divide="ignore", invalid="ignore"):  # equal loads: a non-finite slope, replaced below
+            slope = float((scores.cost[1] - scores.cost[0]) / (scores.load[1] - scores.load[0]))
         if not math.isfinite(slope) or slope >= 0:
             # noise (tiny budgets) or a load beyond the cost's minimum: price the load by J ∝ 1/load instead
             fallback = -float(scores.cost.mean() / scores.load.mean())
             print(f"the measured slope dJ/dload {slope:.3g} near load {budget:g} is not negative; the price of load "
                   f"is taken from J ∝ 1/load instead ({-fallback:.3g})", file=sys.stderr)
             slope = fallback
-        state = {"format": _STATE_FORMAT, "reference": reference, "knots_tau": list(knots),
+        if not (math.isfinite(slope) and slope < 0):
+            raise FloatingPointError(f"the price of load at {budget:g} is {-slope:g} (cost {scores.cost.tolist()} at "
+                                     f"loads {scores.load.tolist()}): the start never sends at this budget? Try "
+                                     "more --search-measure-steps")
+        state = {"format": _STATE_FORMAT, "settings": settings, "reference": reference, "knots_tau": list(knots),
                  "start_log_delta": start_log_delta, "slope": slope, "generations": [], "wall_s": 0.0,
                  "num_timesteps": 0}
         (run_dir / "checkpoints").mkdir(exist_ok=True)
-        cli.write_json(state_path, state)
+        write_state(state_path, state)
+    state["settings"] = settings  # a checkpoint of an earlier version records them from now on (they were checked)
     write_config()
     print(f"tuned ET-CS at load {budget:g}: window {state['reference']['backoff']:g}, Δ "
           f"{state['reference']['delta']:.4g}, J {state['reference']['normalized_cost']:.4f} ± "
@@ -445,17 +737,32 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     # ---- 3. CMA-ES on the shape (g at the knots, lost factor, carry): log Δ is calibrated to the budget inside
     # every candidate's own warm-up, so the search compares shapes at the budget's load. Replay the recorded
     # generations, then go on
+    stop.phase = "the replay of the checkpoint"
     backoff = state["reference"]["backoff"]
     knots = tuple(state["knots_tau"])
     shape_start = np.zeros(ShapedThreshold(0.0, knots_tau=knots).n_params - 1)  # flat: tuned ET-CS itself
     strategy = _Strategy(shape_start, cfg.search_sigma, cfg.population, cfg.seed)
-    strategy.replay(state["generations"], state_path)
-    done = len(state["generations"])
-    if done >= cfg.generations and (run_dir / "final" / RULE_FILE).is_file():
+    strategy.replay(state["generations"], state_path, state.get("cma_version"))
+    done = stop.saved = len(state["generations"])
+    final = run_dir / "final"
+    made_from = _final_generations(final)
+    if done >= cfg.generations and made_from == done:
         print(f"nothing to train: {run_dir} has searched {done} generations, --generations is {cfg.generations}; pass "
               "a larger --generations to search on", file=sys.stderr)
         return {"algo": "search", "generations": done, "num_timesteps": state["num_timesteps"],
                 "nothing_to_train": True, "interrupted": False}
+    stale = [path for path in (final, run_dir / "summary.json") if path.exists()]
+    if stale:
+        # made from fewer generations than the checkpoint holds (a resume interrupted after its generations), or
+        # incomplete: redone below, and not left behind meanwhile as if it were this search's result
+        print(f"removing {', '.join(map(str, stale))}: made from "
+              + (f"{made_from} generations" if made_from is not None else "an unfinished final step")
+              + f", the search has {done} and goes on to {max(done, cfg.generations)}", file=sys.stderr)
+        for path in stale:
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
     agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (
         cfg.search_warmup_steps + measure)
 
@@ -480,51 +787,55 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         last = state["generations"][-1]
         anchor = (float(last["log_delta"][0]), np.asarray(last["candidates"][0]))
 
-    with deferred_stop() as stop:
-        bar = None
-        if cfg.progress_bar:
-            from tqdm.auto import tqdm
+    bar = None
+    if cfg.progress_bar:
+        from tqdm.auto import tqdm
 
-            bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
-                       desc="search", dynamic_ncols=True)
-        session_start = time.perf_counter()
-        try:
-            for generation in range(done, cfg.generations):
-                if stop:
-                    break
-                tick = time.perf_counter()
-                candidates = strategy.ask(generation)
-                result, fitness = scored(candidates, anchor, cfg.copies_per_candidate,
-                                         _seed(cfg.seed, 1, generation))
-                strategy.tell(candidates, fitness)
-                anchor = (float(result.log_delta[0]), candidates[0])  # row 0 is the distribution's mean
-                state["generations"].append({
-                    "candidates": candidates.tolist(), "fitness": fitness.tolist(),
-                    "log_delta": result.log_delta.tolist(),
-                    "mean_cost": float(result.cost[0]), "mean_cost_stderr": float(result.stderr[0]),
-                    "mean_load": float(result.load[0]), "sigma": float(strategy.es.sigma),
-                    "wall_s": time.perf_counter() - tick})
-                state["num_timesteps"] += agent_steps
-                state["wall_s"] += time.perf_counter() - tick
-                cli.write_json(state_path, state)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
-        finally:
+        bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
+                   desc="search", dynamic_ncols=True)
+    session_start = time.perf_counter()
+    stop.phase, stop.immediate = "the generations", False  # a signal lets the generation in progress finish
+    try:
+        for generation in range(done, cfg.generations):
+            if stop:
+                break
+            stop.phase = f"generation {generation} (a second signal)"
+            tick = time.perf_counter()
+            candidates = strategy.ask(generation)
+            result, fitness = scored(candidates, anchor, cfg.copies_per_candidate, _seed(cfg.seed, 1, generation))
+            check_fitness(fitness, generation, result.cost, result.load)
+            strategy.tell(candidates, fitness)
+            anchor = (float(result.log_delta[0]), candidates[0])  # row 0 is the distribution's mean
+            state["generations"].append({
+                "candidates": candidates.tolist(), "fitness": fitness.tolist(),
+                "log_delta": result.log_delta.tolist(),
+                "mean_cost": float(result.cost[0]), "mean_cost_stderr": float(result.stderr[0]),
+                "mean_load": float(result.load[0]), "sigma": float(strategy.es.sigma),
+                "wall_s": time.perf_counter() - tick})
+            state["num_timesteps"] += agent_steps
+            state["wall_s"] += time.perf_counter() - tick
+            write_state(state_path, state)
+            stop.saved = len(state["generations"])
             if bar is not None:
-                bar.close()
+                bar.update(1)
+                bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
+    finally:
+        if bar is not None:
+            bar.close()
     if stop:
         name = signal.Signals(stop[0]).name
         print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "
               "--resume to continue", file=sys.stderr)
         return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
                 "generations": len(state["generations"]), "checkpoint": str(state_path)}
+    stop.immediate = True  # from here on, a signal stops at once: all that follows is redone on resume
 
     # ---- 4. the final check: the search's mean and its start (flat: ET-CS), both calibrated, at every backoff
     # window of the references (ET_CS_WINDOWS_TAU; the start's window was picked by a noisier selection), on 8× the
     # copies with the same seed, so every number is paired with every other copy by copy. The best flat rule is
     # tuned ET-CS; the best mean replaces it only where lower by FINAL_CHECK_Z standard errors of the paired
     # difference, so a search that noise led astray ends at tuned ET-CS, not above it
+    stop.phase = "the final check"
     finalists = np.stack([np.asarray(strategy.es.mean, dtype=np.float64), shape_start])
     windows = sorted({max(0, round(w * system.tau / system.dt)) * system.dt for w in ET_CS_WINDOWS_TAU} | {backoff})
     checks = [(window, *scored(finalists, anchor, 8 * cfg.copies_per_candidate, _seed(cfg.seed, 4), window))
@@ -545,16 +856,21 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
     chosen_vector = np.concatenate([[paired.log_delta[chosen]], finalists[chosen]])
 
     # ---- 5. calibrate it to the budget: final/trigger.json
+    stop.phase = "the calibration"
     vector, decision = calibrate_rule(system, chosen_vector, chosen_backoff, budget, knots_tau=knots,
                                       seed=cfg.seed, n_copies=cfg.eval_copies,
                                       max_steps=min(cfg.eval_max_steps, 20_000))
     rule = ShapedThreshold.from_vector(vector, chosen_backoff, knots)
-    final = run_dir / "final"
-    final.mkdir(exist_ok=True)
-    cli.write_json(final / RULE_FILE, rule.to_json())
-    cli.write_json(final / "progress.json", {"num_timesteps": state["num_timesteps"],
-                                             "generations": len(state["generations"]), "wall_s": state["wall_s"]})
-    cli.write_json(final / "decision.json", decision)
+    stop.phase = "the writing of final/"
+    from training.checkpoints import replaced_folder
+
+    with replaced_folder(final) as folder:  # whole or not at all
+        cli.write_json(folder / RULE_FILE, rule.to_json())
+        cli.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
+                                                  "generations": len(state["generations"]),
+                                                  "wall_s": state["wall_s"]})
+        cli.write_json(folder / "decision.json", decision)
+    stop.phase = "the end of the search"
     session = time.perf_counter() - session_start
     summary: dict[str, Any] = {
         "algo": "search",
@@ -571,7 +887,11 @@ def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str
         "decision": decision,
         "interrupted": False,
     }
-    print(f"calibrated: load {decision['load']:.4f} (target {budget:g}, {len(decision['evaluations'])} evaluations)",
+    print(f"calibrated: load {decision['load']:.4f} (target {budget:g}, {len(decision['evaluations'])} evaluations)"
+          if decision["calibrated"] else
+          f"warning: not calibrated: the calibration ended at load {decision['load']:.4f}, {decision['tolerance']:g} "
+          f"or more from the budget {budget:g} ({len(decision['evaluations'])} evaluations); final/decision.json "
+          "records calibrated false (more --eval-copies or --eval-max-steps measure the load better)",
           file=sys.stderr)
     return summary
 

@@ -55,6 +55,7 @@ from stable_baselines3.common.vec_env import (
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
 from cnet_env.experiments import cli
+from cnet_env.experiments.backends import BackendUnavailableError
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
 from cnet_env.sim.core import OBS_DIM
 from training import evaluate as scoring  # the scorer imports training.train_config, never this module
@@ -492,17 +493,33 @@ def _write_config(cfg: TrainConfig, run_dir: Path) -> None:
 
 
 def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
-    """``--algo search``: :func:`training.search.train_search` in the run folder, then the final evaluation."""
-    from training.search import search_checkpoint, train_search
+    """``--algo search``: :func:`training.search.train_search` in the run folder, then the final evaluation.
 
+    :raises BackendUnavailableError: ``--search-backend ray`` and Ray cannot be started or reached (checked before
+        anything is computed or written)
+    """
+    from training.search import deferred_stop, interrupted_summary, search_checkpoint, train_search
+
+    if cfg.search_backend == "ray":
+        from cnet_env.experiments.backends import ensure_ray
+
+        ensure_ray(cfg.search_ray_address, cfg.search_workers)
     run_dir, _ = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d), search_checkpoint)
     summary = train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir))
     if summary.get("interrupted"):
         return summary
     nothing = bool(summary.get("nothing_to_train"))
+    if not nothing:
+        cli.write_json(run_dir / "summary.json", summary)
     if (cfg.eval_after and not nothing) or (nothing and evaluate_if_nothing_trained):
-        summary["evaluation"] = _evaluate_final(cfg, run_dir)
-    if not nothing or "evaluation" in summary:
+        with deferred_stop(immediate=True) as stop:
+            stop.phase = "the final evaluation"
+            try:
+                summary["evaluation"] = _evaluate_final(cfg, run_dir)
+            except KeyboardInterrupt as exc:
+                return {**summary, **interrupted_summary(exc, stop, f"{run_dir / 'final'} is complete, the evaluation "
+                                                                    "was skipped (rerun with --resume --eval-after "
+                                                                    "to evaluate)")}
         cli.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": 0}
 
@@ -669,7 +686,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         cfg = parse_config(argv)
         # a resumed run with nothing left to train evaluates again only if --eval-after is given explicitly
         summary = train(cfg, evaluate_if_nothing_trained=cfg.eval_after and "eval_after" in cli.given_flags(argv))
-    except (RunFolderError, DamagedFileError, FileNotFoundError) as exc:
+    except (RunFolderError, DamagedFileError, FileNotFoundError, BackendUnavailableError, FloatingPointError) as exc:
         cli.error(PROG, str(exc), usage=False)
     print_summary(summary)
     return summary
