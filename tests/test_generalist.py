@@ -424,38 +424,32 @@ def test_a_resume_with_other_settings_is_refused_by_name(tiny_runs, tmp_path, ch
     assert exit_info.value.code == 2
 
 
-def _edit_state(folder, edit):
+def _edit_state(folder, keys, value):
+    """Set the entry at ``keys`` of the folder's checkpoint to ``value`` (NaN written as NaN, as a careless writer
+    would)."""
     path = folder / "checkpoints" / "generalist.json"
     state = json.loads(path.read_text())
-    edit(state)
+    target = state
+    for key in keys[:-1]:
+        target = target[key]
+    target[keys[-1]] = value
     path.write_text(json.dumps(state))
 
 
-def _setter(*keys_and_value):
-    *keys, value = keys_and_value
-
-    def edit(state):
-        target = state
-        for key in keys[:-1]:
-            target = target[key]
-        target[keys[-1]] = value
-    return edit
-
-
 @pytest.mark.parametrize(("edit", "named"), [
-    (_setter("generations", 0, "fitness", 0, float("nan")), r"generations\[0\].fitness"),
-    (_setter("generations", 0, "fitness", 0, 1e308), r"generations\[0\].fitness"),
-    (_setter("generations", 0, "fitness", [1.0]), r"generations\[0\].fitness"),
-    (_setter("generations", 1, "points", [[2, 0.5]]), r"generations\[1\].points"),
-    (_setter("generations", 1, "points", 0, 0, 3), r"generations\[1\].points"),
-    (_setter("generations", 0, "candidates", "abc"), r"generations\[0\].candidates"),
-    (_setter("generations", 0, "mean_cost", [None, 1.0]), r"generations\[0\].mean_cost"),
-    (_setter("generations", 0, "sigma", -1.0), r"generations\[0\].sigma"),
-    (_setter("generations", "many"), "generations"),
-    (_setter("start", "shape_weights", [[0.0]]), "start"),
-    (_setter("start", 7), "start"),
-    (_setter("num_timesteps", -1), "num_timesteps"),
-    (_setter("wall_s", "long"), "wall_s"),
+    ((("generations", 0, "fitness", 0), float("nan")), r"generations\[0\].fitness"),
+    ((("generations", 0, "fitness", 0), 1e308), r"generations\[0\].fitness"),
+    ((("generations", 0, "fitness"), [1.0]), r"generations\[0\].fitness"),
+    ((("generations", 1, "points"), [[2, 0.5]]), r"generations\[1\].points"),
+    ((("generations", 1, "points", 0, 0), 3), r"generations\[1\].points"),
+    ((("generations", 0, "candidates"), "abc"), r"generations\[0\].candidates"),
+    ((("generations", 0, "mean_cost"), [None, 1.0]), r"generations\[0\].mean_cost"),
+    ((("generations", 0, "sigma"), -1.0), r"generations\[0\].sigma"),
+    ((("generations",), "many"), "generations"),
+    ((("start", "shape_weights"), [[0.0]]), "start"),
+    ((("start",), 7), "start"),
+    ((("num_timesteps",), -1), "num_timesteps"),
+    ((("wall_s",), "long"), "wall_s"),
 ])
 def test_a_damaged_checkpoint_is_refused_naming_the_file(tiny_runs, tmp_path, edit, named):
     """Before: 8 of 12 such edits raised tracebacks, and a NaN fitness was accepted once, after which the
@@ -464,7 +458,7 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(tiny_runs, tmp_path, ed
 
     root, _, _ = tiny_runs
     folder = _copy(root, tmp_path)
-    _edit_state(folder, edit)
+    _edit_state(folder, *edit)
     with pytest.raises(DamagedFileError, match=rf"generalist\.json: .*{named}"):
         train_generalist(GeneralistConfig(**TINY, generations=3, output_dir=str(folder)))
 

@@ -151,7 +151,8 @@ def test_rllib_unreachable_address_is_a_usage_error_and_leaves_no_config(rllib, 
     done = _run("-m", "training.rllib", *TINY, "--output-dir", str(run), "--ray-address", f"127.0.0.1:{closed_port}")
     assert done.returncode == 2, done.stderr[-3000:]
     assert f"error: cannot reach the Ray cluster at '127.0.0.1:{closed_port}' within 10 s" in done.stderr
-    assert not (run / "config.json").exists() and list(run.iterdir()) == []
+    # nothing but the lock the trainer held while it ran (training.checkpoints.lock_run_folder, released at exit)
+    assert not (run / "config.json").exists() and [p.name for p in run.iterdir()] in ([], [".lock"])
 
 
 @pytest.mark.parametrize(("field", "value", "error"), [

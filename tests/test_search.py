@@ -291,23 +291,21 @@ def _edited_copy(root: Path, tmp_path: Path, edit) -> Path:
     return folder
 
 
+_DROP = object()
+
+
 def _set(*keys_and_value):
+    """An edit of the checkpoint: the entry at the keys set to the last argument (:data:`_DROP`: removed)."""
     *keys, value = keys_and_value
 
     def edit(state):
         target = state
         for key in keys[:-1]:
             target = target[key]
-        target[keys[-1]] = value
-    return edit
-
-
-def _drop(*keys):
-    def edit(state):
-        target = state
-        for key in keys[:-1]:
-            target = target[key]
-        del target[keys[-1]]
+        if value is _DROP:
+            del target[keys[-1]]
+        else:
+            target[keys[-1]] = value
     return edit
 
 
@@ -317,16 +315,16 @@ def _drop(*keys):
     (_set("slope", -1e308), "slope"),
     (_set("slope", "steep"), "slope"),
     (_set("slope", 0.5), "slope"),
-    (_drop("reference"), "reference"),
+    (_set("reference", _DROP), "reference"),
     (_set("reference", "delta", -1.0), "reference.delta"),
-    (_drop("reference", "load"), "reference"),
+    (_set("reference", "load", _DROP), "reference"),
     (_set("knots_tau", [0.0, 2.0, 1.0]), "knots_tau"),
     (_set("generations", {"0": []}), "generations"),
     (_set("generations", 0, "fitness", [1.0, 2.0]), r"generations\[0\].fitness"),
     (_set("generations", 0, "fitness", [1.0, None, 2.0, 3.0]), r"generations\[0\].fitness"),
     (_set("generations", 1, "candidates", 0, 0, "0.1"), r"generations\[1\].candidates"),
     (_set("generations", 1, "candidates", [[0.0] * 10] * 3 + [[0.0] * 9]), r"generations\[1\].candidates"),
-    (_drop("generations", 0, "sigma"), r"generations\[0\]"),
+    (_set("generations", 0, "sigma", _DROP), r"generations\[0\]"),
     (_set("generations", 0, "sigma", 0.0), r"generations\[0\].sigma"),
     (_set("num_timesteps", -5), "num_timesteps"),
     (_set("num_timesteps", 1.5), "num_timesteps"),
@@ -393,19 +391,28 @@ def test_a_non_finite_fitness_is_refused_where_it_appears(resumed_pair, tmp_path
 # ======================================================================================== the calibration's verdict
 def test_the_calibration_records_whether_it_reached_the_budget(resumed_pair):
     """final/decision.json says calibrated true only where the load reached lies within the tolerance of the
-    budget; with a tolerance no evaluation can meet, it says false, with the load reached (before: no verdict,
-    and a calibration that stopped off the budget read as calibrated)."""
-    from cnet_env.sim.config import ConsensusConfig
-    from training.search import calibrate_rule
-
+    budget (before: no verdict, and a calibration that stopped off the budget read as calibrated)."""
     root, straight, _ = resumed_pair
     decision = json.loads((root / "straight" / "final" / "decision.json").read_text())
     assert decision["calibrated"] == (abs(decision["load"] - 0.5) <= decision["tolerance"])
-    rule = json.loads((root / "straight" / "final" / "trigger.json").read_text())
-    vector = ShapedThreshold.from_json(rule).vector()
-    _, record = calibrate_rule(ConsensusConfig(n_agents=2, max_cycles=2000), vector, rule["backoff"], 0.5, seed=1,
-                               tolerance=1e-9, n_copies=8, max_steps=500, knots_tau=rule["knots_tau"])
-    assert record["calibrated"] is False and abs(record["load"] - 0.5) > 1e-9 and len(record["evaluations"]) >= 2
+    assert straight["decision"] == decision
+
+
+def test_a_calibration_that_stops_off_the_budget_is_not_called_calibrated():
+    """A tolerance no evaluation meets: calibrated false, with the load reached and every evaluation. The budget
+    is off the grid of loads these evaluations can measure (starts × τ over copies × duration), so no evaluation
+    lands within 1e-7 of it."""
+    import math
+
+    from cnet_env.sim.config import ConsensusConfig
+    from training.search import calibrate_rule
+
+    budget = 0.5 + math.pi * 1e-4
+    rule = ShapedThreshold(-0.6, backoff=0.02)
+    _, record = calibrate_rule(ConsensusConfig(n_agents=2, max_cycles=2000), rule.vector(), 0.02, budget, seed=1,
+                               tolerance=1e-7, n_copies=8, max_steps=500)
+    assert record["calibrated"] is False and abs(record["load"] - budget) > 1e-7
+    assert len(record["evaluations"]) >= 2 and record["load"] in [e["load"] for e in record["evaluations"]]
 
 
 def test_cma_injection_warning_is_silenced_at_small_populations():

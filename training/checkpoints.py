@@ -148,8 +148,15 @@ def lock_run_folder(run_dir: Path) -> Path:
     """
     key = run_dir.resolve()
     path = run_dir / LOCK_FILE
-    if key in _LOCKS:
-        return path
+    held = _LOCKS.get(key)
+    if held is not None:
+        try:
+            if os.stat(path).st_ino == os.fstat(held.fileno()).st_ino:
+                return path
+        except FileNotFoundError:  # the folder was removed and made again since: lock the new one
+            pass
+        held.close()
+        del _LOCKS[key]
     handle = open(path, "a+", encoding="utf-8")  # noqa: SIM115 (kept open: the lock lives as long as the file)
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -22,7 +22,9 @@ shape. It reads top to bottom (:func:`train_generalist`):
    and the family is written to ``final/generalist.json`` (plain JSON, runs no code).
 
 The checkpoint ``checkpoints/generalist.json`` holds every generation's points and fitness; ``--resume`` (the
-default) replays CMA-ES on them and goes on. Use it with ``training.evaluate RUN --n-agents N --target-load L``
+default) checks it (entry by entry, its settings against the run's, its digest), replays CMA-ES on it and goes on.
+SIGINT/SIGTERM finish the generation in progress and save it; in the final check or the writing of ``final/`` they
+stop at once, and the next run redoes that step (exit status 128 + the signal's number, with a message, in both). Use it with ``training.evaluate RUN --n-agents N --target-load L``
 (which calibrates its log Δ at that point and reports it) or ``training.models.load_trigger(name, n_agents=N,
 target_load=L)``::
 
@@ -70,6 +72,7 @@ from training.search import (
     _Strategy,
     calibrate_rule,
     check_fitness,
+    check_state_digest,
     check_state_inputs,
     checked_array,
     checked_integer,
@@ -335,7 +338,7 @@ def run_settings(cfg: GeneralistConfig) -> dict[str, Any]:
 
 def _read_state(path: Path, cfg: GeneralistConfig, config_path: Path) -> tuple[dict[str, Any], ConditionedThreshold]:
     """The checkpoint, checked entry by entry (a :class:`DamagedFileError` naming the file and the entry), against the
-    run's settings (:func:`training.search.check_state_inputs`) and against the draws of its seed."""
+    run's settings (:func:`training.search.check_state_inputs`), the draws of its seed and its digest."""
     state = cli.read_json(path, keys=("format", "start", "generations"))
     if state["format"] != _STATE_FORMAT:
         raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
@@ -364,6 +367,7 @@ def _read_state(path: Path, cfg: GeneralistConfig, config_path: Path) -> tuple[d
         if record["points"] != [list(point) for point in draw_points(cfg, g)]:
             raise DamagedFileError(path, f"is damaged: generations[{g}].points are not the points seed {cfg.seed} "
                                          "draws for that generation (another run's checkpoint, or an edited one)")
+    check_state_digest(path, state)
     return state, start
 
 
@@ -421,8 +425,9 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
         try:
             return _train(cfg, run_dir, stop)
         except KeyboardInterrupt as exc:
-            summary = interrupted_summary(exc, stop, f"the generations saved in {state_path} are kept; rerun to "
-                                                     "continue (what came after them is redone)")
+            saved = (f"the generations saved in {state_path} are kept; rerun to continue (what came after them is "
+                     "redone)" if state_path.is_file() else "nothing was saved; rerun the same command to start again")
+            summary = interrupted_summary(exc, stop, saved)
             return {**summary, "generations": stop.saved}
 
 

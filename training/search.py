@@ -32,8 +32,10 @@ budget L. It reads top to bottom (:func:`train_search`):
 
 The checkpoint (``checkpoints/search.json``) holds plain data: the reference, the slope and every generation's
 fitness values. ``--resume`` replays CMA-ES's ask/tell on them (no simulation; milliseconds), which rebuilds its
-state exactly, checks that the replayed candidates are the recorded ones, and goes on. SIGINT/SIGTERM finish the
-generation in progress, save it, and exit with 128 + the signal's number.
+state exactly, checks that the replayed candidates are the recorded ones, and goes on; the checkpoint is checked on
+load entry by entry, against the run's settings and against its digest, so that a changed seed or an edited file is
+named as such. SIGINT/SIGTERM finish the generation in progress, save it, and exit with 128 + the signal's number;
+in any other phase they stop at once (128 + the signal's number, and a message), and ``--resume`` redoes it.
 """
 
 from __future__ import annotations
@@ -358,9 +360,9 @@ class _Strategy:
     def replay(self, generations: list[dict[str, Any]], path: Path, cma_version: str | None = None) -> None:
         """Ask and tell the recorded generations again (no simulation), checking the candidates against the record.
 
-        Call it on a checkpoint whose inputs are checked (:func:`check_state_inputs`): a difference is then the
-        replay's own, another version of cma (``cma_version``: the one that wrote it, where recorded) or of this
-        trainer.
+        Call it on a checkpoint whose inputs and digest are checked (:func:`check_state_inputs`,
+        :func:`check_state_digest`): a difference is then another version of cma (``cma_version``: the one that
+        wrote it, where recorded) or of this trainer.
 
         :raises DamagedFileError: naming ``path``, where a replayed generation's candidates differ from its record
         """
@@ -522,23 +524,30 @@ def write_state(path: Path, state: dict[str, Any]) -> None:
 
 def check_state_inputs(path: Path, state: dict[str, Any], settings: dict[str, Any], config_path: Path) -> None:
     """Refuse a checkpoint made with other inputs than the run asks for (a changed seed, population, …), naming the
-    fields, or one edited after it was written (:func:`state_digest`); a checkpoint of an earlier version, which
-    recorded neither, is not checked here (its replay still is).
+    fields; a checkpoint of an earlier version, which recorded none, is not checked here (its replay still is).
 
     :raises DamagedFileError: naming ``path`` and the fields that differ
     """
     stored = state.get("settings")
-    if stored is not None:
-        if not isinstance(stored, dict):
-            raise DamagedFileError(path, f"is damaged: settings must be an object, got {type(stored).__name__}")
-        wanted = cli.jsonable(settings)
-        changed = sorted(key for key in set(wanted) | set(stored) if stored.get(key) != wanted.get(key))
-        if changed:
-            details = "; ".join(f"{key} {stored.get(key)!r} there, {wanted.get(key)!r} in {config_path}"
-                                for key in changed)
-            raise DamagedFileError(path, f"was written by a run with other settings ({details}): the checkpoint "
-                                         "belongs to another run, or it or the config was edited; restore the file, "
-                                         "or start a new run in another --output-dir")
+    if stored is None:
+        return
+    if not isinstance(stored, dict):
+        raise DamagedFileError(path, f"is damaged: settings must be an object, got {type(stored).__name__}")
+    wanted = cli.jsonable(settings)
+    changed = sorted(key for key in set(wanted) | set(stored) if stored.get(key) != wanted.get(key))
+    if changed:
+        details = "; ".join(f"{key} {stored.get(key)!r} there, {wanted.get(key)!r} in {config_path}" for key in changed)
+        raise DamagedFileError(path, f"was written by a run with other settings ({details}): the checkpoint belongs "
+                                     "to another run, or it or the config was edited; restore the file, or start a "
+                                     "new run in another --output-dir")
+
+
+def check_state_digest(path: Path, state: dict[str, Any]) -> None:
+    """Refuse a checkpoint edited after it was written (:func:`state_digest`; one of an earlier version records
+    no digest).
+
+    :raises DamagedFileError: naming ``path``
+    """
     digest = state.get("digest")
     if digest is not None and digest != state_digest(state):
         raise DamagedFileError(path, "was edited after the trainer wrote it (its contents do not match its digest); "
@@ -581,6 +590,7 @@ def _read_state(path: Path, settings: dict[str, Any], config_path: Path) -> dict
         checked_real(path, f"{name}.mean_load", record["mean_load"], low=0.0)
         checked_real(path, f"{name}.sigma", record["sigma"], low=0.0, low_open=True)
     check_state_inputs(path, state, settings, config_path)
+    check_state_digest(path, state)
     return state
 
 
