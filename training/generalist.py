@@ -24,9 +24,9 @@ shape. It reads top to bottom (:func:`train_generalist`):
 The checkpoint ``checkpoints/generalist.json`` holds every generation's points and fitness; ``--resume`` (the
 default) checks it (entry by entry, its settings against the run's, its digest), replays CMA-ES on it and goes on.
 SIGINT/SIGTERM finish the generation in progress and save it; in the final check or the writing of ``final/`` they
-stop at once, and the next run redoes that step (exit status 128 + the signal's number, with a message, in both). Use it with ``training.evaluate RUN --n-agents N --target-load L``
-(which calibrates its log Δ at that point and reports it) or ``training.models.load_trigger(name, n_agents=N,
-target_load=L)``::
+stop at once, and the next run redoes that step (exit status 128 + the signal's number, with a message, in both).
+Use it with ``training.evaluate RUN --n-agents N --target-load L`` (which calibrates its log Δ at that point and
+reports it) or ``training.models.load_trigger(name, n_agents=N, target_load=L)``::
 
     python -m training.generalist --output-dir runs/generalist_aloha --workers 2
     python -m training.evaluate runs/generalist_aloha --n-agents 24 --target-load 0.35 --compare
