@@ -42,6 +42,7 @@ from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNorma
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import EvaluationResult, evaluate
+from cnet_env.evaluation.paired import Contender
 from cnet_env.evaluation.protocol import BatchedPolicy
 from cnet_env.experiments import cli
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
@@ -672,7 +673,9 @@ class EvaluateArgs:
     """Also score the references at the learned policy's achieved load (cnet_env.experiments.references: TT/TDMA, the paper's
     ET, ET with carrier sense with its window tuned, the centralised scheduler), with the same copies, error
     target and seed; the JSON is then {"learned": {...}, "baselines": {"tt_tdma", "et_<mac>", "et_cs",
-    "centralized"}}."""
+    "centralized"}}. Each reference is then scored once more beside the learned policy on common random numbers
+    (the same seed, copies and window), and its record gains the paired difference reference - learned with its
+    standard error and z (paired_difference, paired_stderr, z_paired)."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -730,16 +733,15 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
                           args.rel_stderr)
     output: dict[str, Any] = record
     if args.compare:
-        output = {"learned": record, "baselines": compare_at_load(record, n_copies=args.n_copies,
-                                                                   rel_stderr=args.rel_stderr, seed=args.seed,
-                                                                   max_steps=args.max_steps, progress=args.progress,
-                                                                   prog=prog)}
+        output = {"learned": record, "baselines": compare_at_load(record, learned=learned_contender(
+            run, record, not args.stochastic), n_copies=args.n_copies, rel_stderr=args.rel_stderr, seed=args.seed,
+            max_steps=args.max_steps, progress=args.progress, prog=prog)}
     if args.json == "-":
         print(cli.dumps(output))
     else:
         print(format_result(record))
         if args.compare:
-            print(format_references(output["baselines"]))
+            print(format_references(output["baselines"], record))
         if args.json:
             cli.write_json(args.json, output)
     return output
@@ -769,11 +771,21 @@ def _place(run: TrainedRun, args: EvaluateArgs, prog: str) -> TrainedRun:
     return placed
 
 
-def compare_at_load(record: dict[str, Any], **run: Any) -> dict[str, dict[str, Any] | None]:
+def learned_contender(run: TrainedRun, record: dict[str, Any], deterministic: bool = True) -> Contender:
+    """The evaluated policy of ``record`` (a record of :func:`evaluate_run` of ``run``) as the learned side of a
+    paired comparison (:func:`cnet_env.experiments.references.pair_with_references`): on the record's system."""
+    config = ConsensusConfig.from_kwargs(**record["config"])
+    return Contender("learned", lambda: run.policy(config, deterministic), config)
+
+
+def compare_at_load(record: dict[str, Any], *, learned: Contender | None = None,
+                    **run: Any) -> dict[str, dict[str, Any] | None]:
     """The references at a learned record's achieved load on its system
     (:func:`cnet_env.experiments.references.references_at_load`); none if no reference reaches that load.
 
     :param record: a record of :func:`evaluate_run`
+    :param learned: the record's policy (:func:`learned_contender`): each reference is then also compared with it
+        on common random numbers (its record's ``paired_difference``, ``paired_stderr``, ``z_paired``)
     :param run: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``, ``progress``, ``prog``
     :return: the references' records, JSON-ready
     """
@@ -781,11 +793,13 @@ def compare_at_load(record: dict[str, Any], **run: Any) -> dict[str, dict[str, A
     load = record["load"]
     if not (load is not None and 0.0 < load < config.tau / config.dt):
         return {}
-    return cli.jsonable(references_at_load(config, load, **run))
+    paired = None if learned is None else (learned, (record["warmup_steps"], record["steps"]))
+    return cli.jsonable(references_at_load(config, load, paired_with=paired, **run))
 
 
-def format_references(references: dict[str, dict[str, Any] | None]) -> str:
-    """One line per reference: cost ± standard error, achieved load, the tuned parameter."""
+def format_references(references: dict[str, dict[str, Any] | None], learned: dict[str, Any] | None = None) -> str:
+    """One line per reference: cost ± standard error, achieved load, the tuned parameter, and (where the records
+    have them) the margin over the learned record in unpaired and paired standard errors."""
     if not references:
         return "no reference reaches this load"
     lines = []
@@ -795,8 +809,16 @@ def format_references(references: dict[str, dict[str, Any] | None]) -> str:
             continue
         tuned = ", ".join(f"{key} {rec[key]:.4g}" for key in ("slot", "delta", "backoff", "threshold")
                           if rec.get(key) is not None)
-        lines.append(f"  {name:<12} normalised cost {_fmt(rec['normalized_cost'])} ± {_fmt(rec['stderr'])}  load "
-                     f"{_fmt(rec['load'])}  ({tuned})")
+        line = (f"  {name:<12} normalised cost {_fmt(rec['normalized_cost'])} ± {_fmt(rec['stderr'])}  load "
+                f"{_fmt(rec['load'])}  ({tuned})")
+        if learned is not None and learned.get("normalized_cost") is not None and rec["normalized_cost"] is not None:
+            z = (rec["normalized_cost"] - learned["normalized_cost"]) / math.hypot(rec["stderr"], learned["stderr"])
+            line += f"  z {z:+.2f}"
+        if rec.get("paired_difference") is not None:
+            z_paired = "n/a" if rec.get("z_paired") is None else f"{rec['z_paired']:+.2f}"
+            line += (f"  paired: reference − learned {rec['paired_difference']:+.4f} ± {_fmt(rec['paired_stderr'])}"
+                     f"  z {z_paired}")
+        lines.append(line)
     return "\n".join(lines)
 
 

@@ -4,14 +4,22 @@ Reads ``comparison.json`` of sweeps run with ``python -m training.sweep --target
 per N), keeps the deterministic policies, and writes
 
 * ``--csv``: one row per (N, target load): the learned policy's achieved load and cost, every reference's cost at
-  that load, the margins z = (reference − learned) / √(se_learned² + se_reference²) and the gap to the
-  centralised scheduler, learned / centralised − 1;
+  that load, the margins z = (reference − learned) / √(se_learned² + se_reference²), the paired margins
+  ``z_<reference>_paired`` (reference − learned on common random numbers over its standard error,
+  :func:`cnet_env.experiments.references.pair_with_references`) and the gap to the centralised scheduler,
+  learned / centralised − 1;
 * ``--plots``: ``<prefix>_n<N>.png`` per N, every scheme's cost against its achieved load;
 * the table as Markdown on stdout (what ``docs/learned-triggers.md`` shows).
+
+A folder may also be a trained run or a shipped trigger (``models/<name>``, with ``final/evaluation.json``): its
+stored evaluation is the learned record, and the references are computed at its load with that evaluation's
+copies, target error, cap and seed (:func:`training.sweep.compare_record`), ``--workers`` at a time.
 
 Usage::
 
     python -m training.plane runs/plane/n2 runs/plane/n6 runs/plane/n12 --csv docs/data/learned_plane.csv \
+        --plots docs/learned_plane
+    python -m training.plane models/n*_aloha_load* --workers 2 --csv docs/data/learned_plane.csv \
         --plots docs/learned_plane
 """
 
@@ -49,33 +57,85 @@ def _z(row: dict[str, Any], prefix: str) -> float | None:
     return (cost - row["learned_cost"]) / math.hypot(se, row["learned_stderr"])
 
 
-def plane_rows(sweeps: list[Path]) -> list[dict[str, Any]]:
-    """One row per deterministic learned policy of the sweeps' ``comparison.json``, with margins added.
+def _stored_run(folder: Path) -> dict[str, Any]:
+    """A run folder's stored evaluation as a sweep's record (``run_dir`` the folder, ``train_wall_s`` from its
+    summary)."""
+    record = cli.read_json(folder / "final" / "evaluation.json",
+                           keys=("normalized_cost", "stderr", "load", "config", "deterministic", "n_copies",
+                                 "target_rel_stderr", "max_steps", "seed", "warmup_steps", "steps"))
+    summary = folder / "summary.json"
+    extra = cli.read_json(summary) if summary.is_file() else {}
+    return {**record, "run_dir": str(folder), "train_wall_s": extra.get("wall_s_total"),
+            "env_share_of_learn": extra.get("env_share_of_learn")}
 
-    :param sweeps: sweep folders
+
+def _compared_runs(folders: list[Path], workers: int) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """``(comparison row, record)`` of each run folder: the references at its stored evaluation's load, with that
+    evaluation's copies, target error, cap and seed."""
+    from cnet_env.experiments import backends
+    from training.sweep import CompareTask, compare_task
+
+    records = [_stored_run(folder) for folder in folders]
+    tasks = [CompareTask(i, record, {"n_copies": record["n_copies"], "rel_stderr": record["target_rel_stderr"],
+                                     "seed": record["seed"], "max_steps": record["max_steps"]})
+             for i, record in enumerate(records)]
+    rows = backends.run_tasks(compare_task, tasks, workers=workers, description="plane",
+                              label=lambda task: task.record["run_dir"])
+    return list(zip(rows, records, strict=True))
+
+
+def _is_run(folder: Path) -> bool:
+    return not (folder / "comparison.json").exists() and (folder / "final" / "evaluation.json").is_file()
+
+
+def plane_rows(sweeps: list[Path], workers: int = 1) -> list[dict[str, Any]]:
+    """One row per deterministic learned policy of the sweeps' ``comparison.json`` (or of each run folder, compared
+    now: :func:`_compared_runs`), with margins added.
+
+    :param sweeps: sweep folders, or run folders with a stored evaluation (``final/evaluation.json``)
+    :param workers: run folders compared at once
     :return: rows sorted by N, then target load
     """
-    rows = []
+    pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
     for folder in sweeps:
+        if _is_run(folder):
+            continue
+        sweep_rows = cli.read_json(folder / "sweep.json")
         for row in cli.read_json(folder / "comparison.json"):
-            if not row.get("deterministic") or "et_cost" not in row:
-                continue
-            sweep_row = cli.read_json(folder / "sweep.json")
-            record = next(r for r in sweep_row if r["deterministic"] and r.get("target_load") == row["target_load"])
-            out = {"n_agents": record["config"]["n_agents"], "target_load": row["target_load"], "load": row["load"],
-                   "learned_cost": row["learned_cost"], "learned_stderr": row["learned_stderr"],
-                   "train_wall_s": record.get("train_wall_s"), "env_share_of_learn": record.get("env_share_of_learn"),
-                   "run_dir": record["run_dir"]}
-            for prefix, _ in REFERENCES:
-                for column in ("load", "cost", "stderr", "backoff", "threshold", "slot"):
-                    if f"{prefix}_{column}" in row:
-                        out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
-                out[f"z_{prefix}"] = _z({**row, **out}, prefix)
-            central = row.get("centralized_cost")
-            out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
-            out["method"] = record.get("trainer")  # search, sb3 (PPO/A2C) or rllib
-            rows.append(out)
+            if row.get("deterministic") and "et_cost" in row:
+                pairs.append((row, next(r for r in sweep_rows
+                                        if r["deterministic"] and r.get("target_load") == row["target_load"])))
+    runs = [folder for folder in sweeps if _is_run(folder)]
+    if runs:
+        pairs += [(row, record) for row, record in _compared_runs(runs, workers) if "et_cost" in row]
+    rows = []
+    for row, record in pairs:
+        out = {"n_agents": record["config"]["n_agents"], "target_load": row["target_load"], "load": row["load"],
+               "learned_cost": row["learned_cost"], "learned_stderr": row["learned_stderr"],
+               "train_wall_s": record.get("train_wall_s"), "env_share_of_learn": record.get("env_share_of_learn"),
+               "run_dir": record["run_dir"]}
+        for prefix, _ in REFERENCES:
+            for column in ("load", "cost", "stderr", "backoff", "threshold", "slot"):
+                if f"{prefix}_{column}" in row:
+                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out[f"z_{prefix}"] = _z({**row, **out}, prefix)
+        central = row.get("centralized_cost")
+        out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
+        out["method"] = record.get("trainer")  # search, sb3 (PPO/A2C) or rllib
+        # added after the columns above (a file of an earlier version keeps its columns): the paired margins
+        for prefix, _ in REFERENCES:
+            for column in ("paired_difference", "paired_stderr"):
+                if f"{prefix}_{column}" in row:
+                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out[f"z_{prefix}_paired"] = row.get(f"z_{prefix}_paired")
+        rows.append(out)
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
+
+
+def _margin(row: dict[str, Any], prefix: str) -> float | None:
+    """The margin over a reference in standard errors: the paired one where the row has it, else the unpaired."""
+    paired = row.get(f"z_{prefix}_paired")
+    return paired if paired is not None else row.get(f"z_{prefix}")
 
 
 def plus_minus(cost: float | None, se: float | None) -> str:
@@ -85,9 +145,11 @@ def plus_minus(cost: float | None, se: float | None) -> str:
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table: costs ± standard errors, margins in combined standard errors, the gap to the centralised one."""
+    paired = any(r.get("z_et_cs_paired") is not None for r in rows)
     head = ("| N | target | load | learned | " + " | ".join(label for _, label in REFERENCES)
-            + " | z vs TT / ET / ET-CS | gap to centralised |")
-    lines = [head, "|" + "---|" * (4 + len(REFERENCES) + 2)]
+            + " | z vs TT / ET / ET-CS |" + (" paired z vs TT / ET / ET-CS |" if paired else "")
+            + " gap to centralised |")
+    lines = [head, "|" + "---|" * (4 + len(REFERENCES) + 2 + paired)]
     for r in rows:
         cells = []
         for prefix, _ in REFERENCES:
@@ -96,6 +158,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                 cell += f" (W = {r['et_cs_backoff']:.2g})"
             cells.append(cell)
         zs = " / ".join("—" if r.get(f"z_{p}") is None else f"{r[f'z_{p}']:+.1f}" for p in ("tt_tdma", "et", "et_cs"))
+        if paired:
+            zs += " | " + " / ".join("—" if r.get(f"z_{p}_paired") is None else f"{r[f'z_{p}_paired']:+.1f}"
+                                     for p in ("tt_tdma", "et", "et_cs"))
         gap = "—" if r.get("gap_to_centralized") is None else f"{100 * r['gap_to_centralized']:+.1f} %"
         lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | "
                      f"{plus_minus(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells) + f" | {zs} | {gap} |")
@@ -149,6 +214,8 @@ class PlaneArgs:
     """Write the rows here as CSV."""
     plots: str | None = None
     """Write <plots>_n<N>.png per N."""
+    workers: int = 1
+    """Run folders (not sweeps) compared at once, each in its own process."""
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
@@ -158,8 +225,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     :return: the rows
     """
     args = cli.parse(PlaneArgs, argv, prog=PROG, description=PlaneArgs.__doc__)
+    if args.workers < 1:
+        cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
     try:
-        rows = plane_rows([Path(s) for s in args.sweeps])
+        rows = plane_rows([Path(s) for s in args.sweeps], args.workers)
     except (FileNotFoundError, cli.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if args.csv:
@@ -173,9 +242,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         for path in plot(rows, Path(args.plots)):
             print(f"wrote {path}", file=sys.stderr)
     print(markdown(rows))
-    met = [r for r in rows if all((r.get(f"z_{p}") or 0) >= GOAL_Z for p in ("tt_tdma", "et", "et_cs"))
+    met = [r for r in rows if all((_margin(r, p) or 0) >= GOAL_Z for p in ("tt_tdma", "et", "et_cs"))
            and r.get("gap_to_centralized") is not None and r["gap_to_centralized"] <= GOAL_CENTRAL_GAP]
-    print(f"\ngoal (>= {GOAL_Z:g} combined standard errors below TT/TDMA, ET and tuned ET-CS, within "
+    which = "paired standard errors" if any(r.get("z_et_cs_paired") is not None for r in rows) else \
+        "combined standard errors"
+    print(f"\ngoal (>= {GOAL_Z:g} {which} below TT/TDMA, ET and tuned ET-CS, within "
           f"{100 * GOAL_CENTRAL_GAP:.0f} % of the centralised scheduler) met at {len(met)}/{len(rows)} points")
     return rows
 

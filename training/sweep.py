@@ -53,7 +53,7 @@ from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.references import references_at_load
 from cnet_env.sim.config import ConsensusConfig
 from training.checkpoints import latest_checkpoint
-from training.evaluate import evaluate_run, load_trained
+from training.evaluate import evaluate_run, learned_contender, load_trained
 from training.train import RunFolderError, TrainConfig, train
 
 PROG = "python -m training.sweep"
@@ -222,8 +222,11 @@ def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, 
     if not 0.0 < record["load"] < config.tau / config.dt:
         # no ET threshold produces this load (a policy that never sends, or more than one start per step)
         return learned
+    # the learned policy is scored again beside each reference on common random numbers (z_<reference>_paired)
+    contender = learned_contender(load_trained(record["run_dir"], "final"), record, record["deterministic"])
     refs = references_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                              max_steps=max_steps, progress=progress, prog=PROG)
+                              max_steps=max_steps, progress=progress, prog=PROG,
+                              paired_with=(contender, (record["warmup_steps"], record["steps"])))
     return cli.jsonable({**learned, **flatten_references(refs, config)})
 
 
@@ -231,6 +234,7 @@ def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, 
 REFERENCE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("load", "load"), ("cost", "normalized_cost"), ("stderr", "stderr"), ("loss_rate", "loss_rate"),
     ("delta", "delta"), ("backoff", "backoff"), ("threshold", "threshold"), ("slot", "slot"),
+    ("paired_difference", "paired_difference"), ("paired_stderr", "paired_stderr"),
 )
 
 
@@ -247,6 +251,8 @@ def flatten_references(refs: dict[str, dict[str, Any] | None], config: Consensus
                 row[f"{prefix}_{column}"] = record[key]
         if record.get("theory") is not None:
             row[f"{prefix}_theory"] = record["theory"]
+        if record.get("paired_difference") is not None:  # reference − learned on common random numbers
+            row[f"z_{prefix}_paired"] = record.get("z_paired")
     return row
 
 

@@ -125,11 +125,17 @@ class EvaluationResult:
     reception_loss_rate: float = math.nan
     """Fraction of the receptions (packet, receiver) that came due and were missed: a grid answer's count (equal to
     ``loss_rate`` on the complete graph, where a packet's receptions share its fate); NaN for the other answers."""
+    copy_costs: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """``(n_copies,)``: each copy's value of ``normalized_cost`` (their mean; their spread between copies gives
+    ``stderr``), so that runs on the same copies' noise are compared copy by copy
+    (:func:`cnet_env.evaluation.paired.paired_difference`); a grid answer's only (``None`` for the others). Left
+    out of :meth:`as_dict`."""
 
     def as_dict(self) -> dict[str, Any]:
-        """The result as a plain dict for JSON: non-finite numbers (a rate with nothing counted) become ``None``."""
+        """The result as a plain dict for JSON: non-finite numbers (a rate with nothing counted) become ``None``;
+        the per-copy costs are left out."""
         return {key: None if isinstance(value, float) and not math.isfinite(value) else value
-                for key, value in asdict(self).items()}
+                for key, value in asdict(self).items() if key != "copy_costs"}
 
 
 def _check_run(config: ConsensusConfig, n_copies: Any, max_steps: Any, target_rel_stderr: Any) -> None:
@@ -328,6 +334,7 @@ def evaluate_on_grid(
         drift_z=None if checked is None else checked.z,
         drift_detected=None if checked is None else checked.detected,
         reception_loss_rate=float(counts["missed_receptions"].sum() / receptions_due) if receptions_due else math.nan,
+        copy_costs=None if estimate.per_copy is None else np.array(estimate.per_copy, dtype=np.float64),
     )
 
 

@@ -13,6 +13,13 @@ baselines.evaluate``) on the decision grid, where the learned policy lives (``gr
 
 Tuning runs are selected on one seed and the chosen setting is then scored on another, so the reported value
 carries no winner's-curse bias from the selection.
+
+With ``paired_with`` (the learned policy as a :class:`~cnet_env.evaluation.paired.Contender` and its own run's
+window), :func:`references_at_load` then scores the learned policy and every chosen reference once more on common
+random numbers (:func:`pair_with_references`: the run settings' seed and copies, one warm-up and one measured
+window in time, :func:`cnet_env.evaluation.paired.evaluate_paired`) and adds to each reference's record the
+paired difference reference − learned, its standard error and z (``paired_difference``, ``paired_stderr``,
+``z_paired``): the noise the two share cancels out of the difference.
 """
 
 from __future__ import annotations
@@ -22,8 +29,9 @@ import math
 from typing import Any, Callable
 
 from cnet_env import theory
+from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired
 from cnet_env.experiments import cli
-from cnet_env.experiments.sweeps import Point, build_point, make_point, run_point
+from cnet_env.experiments.sweeps import Point, build_point, make_point, run_point, schedule_hint
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
 from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig
@@ -41,6 +49,8 @@ __all__ = [
     "centralized_point",
     "centralized_at_load",
     "references_at_load",
+    "reference_point",
+    "pair_with_references",
 ]
 
 #: A tuned reference is re-run until its achieved load is within this relative distance of the target.
@@ -82,6 +92,20 @@ def _channel_kwargs(config: ConsensusConfig) -> dict[str, Any]:
     return {"loss_prob": config.loss_prob} if channel_class(config.mac).uses_loss_prob else {}
 
 
+def _tt_tdma_point(config: ConsensusConfig, load: float) -> Point:
+    return build_point("tt", "tdma", config.n_agents, load, tau=config.tau, grid=True)
+
+
+def _et_point(config: ConsensusConfig, load: float) -> Point:
+    return build_point("et", config.mac, config.n_agents, load, tau=config.tau, dt=config.dt, grid=True,
+                       **_channel_kwargs(config))
+
+
+def _et_cs_point(config: ConsensusConfig, rho: float, backoff: float | None) -> Point:
+    return build_point("et_cs", config.mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True,
+                       backoff=backoff, **_channel_kwargs(config))
+
+
 def _check_load(config: ConsensusConfig, load: float) -> float:
     if isinstance(load, bool) or not isinstance(load, (int, float)) or not math.isfinite(load) or load <= 0:
         raise ValueError(f"load must be a finite number > 0, got {load!r}")
@@ -107,7 +131,7 @@ def tt_tdma_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[st
     load = _check_load(config, load)
     if load > 1.0:
         return None
-    point = build_point("tt", "tdma", config.n_agents, load, tau=config.tau, grid=True)
+    point = _tt_tdma_point(config, load)
     record = _Run(**run).score(point, f"TT/TDMA at load {load:.4g}")
     record["theory_at_load"] = float(theory.tt_tdma_cost(load))
     return record
@@ -122,9 +146,7 @@ def et_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, An
     :return: the record (``theory``: the paper's formula for that channel, where there is one)
     """
     load = _check_load(config, load)
-    point = build_point("et", config.mac, config.n_agents, load, tau=config.tau, dt=config.dt, grid=True,
-                        **_channel_kwargs(config))
-    return _Run(**run).score(point, f"ET at load {load:.4g}")
+    return _Run(**run).score(_et_point(config, load), f"ET at load {load:.4g}")
 
 
 def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
@@ -187,8 +209,7 @@ def et_cs_at_load(config: ConsensusConfig, load: float, backoff: float | None = 
     runner = _Run(**run)
 
     def make(rho: float) -> Point:
-        return build_point("et_cs", config.mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True,
-                           backoff=backoff, **_channel_kwargs(config))
+        return _et_cs_point(config, rho, backoff)
 
     label = f"ET-CS (window {config.tau if backoff is None else backoff:g}) at load {load:.4g}"
     record, _ = _matched(make, load, runner, label, seed=match_seed, rel_stderr=match_rel_stderr)
@@ -276,7 +297,9 @@ def centralized_at_load(config: ConsensusConfig, load: float, **run: Any) -> dic
     return record
 
 
-def references_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, dict[str, Any] | None]:
+def references_at_load(config: ConsensusConfig, load: float, *,
+                       paired_with: tuple[Contender, tuple[int, int]] | None = None,
+                       **run: Any) -> dict[str, dict[str, Any] | None]:
     """Every reference at ``load`` on the learned system: ``{"tt_tdma", "et_<mac>", "et_cs", "centralized"}``.
 
     ``tt_tdma`` is ``None`` above load 1 and ``centralized`` at load 1 or more (one packet at a time carries
@@ -284,6 +307,8 @@ def references_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict
 
     :param config: the learned system
     :param load: the learned policy's achieved load
+    :param paired_with: the learned policy and its own run's ``(warmup_steps, steps)`` on ``config``'s dt: then
+        every reference is also compared with it on common random numbers (:func:`pair_with_references`)
     :param run: as in :func:`tt_tdma_at_load`
     :return: the records
     """
@@ -292,4 +317,74 @@ def references_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict
     out["et_cs"] = et_cs_tuned_at_load(config, load, **run)
     central_ok = load < 1.0 and config.complete_graph and channel_class(config.mac).admits_immediately
     out["centralized"] = centralized_at_load(config, load, **run) if central_ok else None
+    if paired_with is not None:
+        learned, (warmup_steps, steps) = paired_with
+        pair_with_references(config, out, learned, (config.dt, warmup_steps, steps), **run)
     return out
+
+
+def reference_point(config: ConsensusConfig, name: str, record: dict[str, Any]) -> Point:
+    """The :class:`~cnet_env.experiments.sweeps.Point` a reference's record of :func:`references_at_load` was scored
+    at (the same policy and parameters, to score it again).
+
+    :param config: the learned system
+    :param name: ``tt_tdma``, ``et_<mac>``, ``et_cs`` or ``centralized``
+    :param record: its record
+    :return: the point
+    :raises ValueError: an unknown reference name
+    """
+    if name == "tt_tdma":
+        return _tt_tdma_point(config, record["rho"])
+    if name == f"et_{config.mac}":
+        return _et_point(config, record["rho"])
+    if name == "et_cs":
+        return _et_cs_point(config, record["rho"], record["backoff"])
+    if name == "centralized":
+        return centralized_point(dataclasses.replace(config, comm_cost=0.0), record["threshold"],
+                                 record["target_load"])
+    raise ValueError(f"name must be tt_tdma, et_{config.mac}, et_cs or centralized, got {name!r}")
+
+
+def pair_with_references(config: ConsensusConfig, references: dict[str, dict[str, Any] | None], learned: Contender,
+                         learned_run: tuple[float, int, int], **run: Any) -> dict[str, Any]:
+    """Score ``learned`` and every reference of ``references`` again on common random numbers, and add to each
+    reference's record the paired difference reference − learned.
+
+    Every run has the run settings' seed and copies, and one window: the longest warm-up and the longest measured
+    time of the runs being paired (the learned one's ``learned_run`` and each record's own,
+    :func:`cnet_env.evaluation.paired.common_window`), so copy ``i`` of each sees the same noise over the same
+    time. The references' selection (ET-CS's window, the load matching) is not redone: the chosen setting is scored.
+
+    :param config: the learned system
+    :param references: records of :func:`references_at_load` (``None`` entries skipped); each gains
+        ``paired_difference``, ``paired_stderr``, ``z_paired`` (positive: the learned policy is cheaper),
+        ``paired_correlation``, ``paired_cost``/``paired_cost_stderr`` (the reference on the paired run),
+        ``paired_learned_cost``/``paired_learned_stderr`` (the learned policy on its paired run) and
+        ``paired_warmup_time``/``paired_measure_time`` (the window)
+    :param learned: the learned policy
+    :param learned_run: ``(dt, warmup_steps, steps)`` of its own evaluation
+    :param run: ``n_copies``, ``seed``, ``max_steps`` (as in :func:`tt_tdma_at_load`; ``rel_stderr``,
+        ``progress`` and ``prog`` are not used: the window fixes each run's length)
+    :return: ``{"seed", "n_copies", "warmup_time", "measure_time", "learned_cost", "learned_stderr"}``: the paired
+        runs' settings and the learned policy's figures on them
+    """
+    settings = _Run(**run)
+    chosen = {name: record for name, record in references.items() if record is not None}
+    contenders = [learned]
+    for name, record in chosen.items():
+        point = reference_point(config, name, record)
+        contenders.append(Contender(name, point.make_policy, point.config, schedule_hint(point)))
+    window = common_window([learned_run] + [(record["dt"], record["warmup_steps"], record["steps"])
+                                            for record in chosen.values()])
+    results, differences = evaluate_paired(contenders, n_copies=settings.n_copies, seed=settings.seed,
+                                           window=window)
+    base = results[learned.name]
+    for name, record in chosen.items():
+        paired = differences[name]
+        record.update(paired_difference=paired.difference, paired_stderr=paired.stderr, z_paired=paired.z,
+                      paired_correlation=paired.correlation, paired_cost=results[name].normalized_cost,
+                      paired_cost_stderr=results[name].stderr, paired_learned_cost=base.normalized_cost,
+                      paired_learned_stderr=base.stderr, paired_warmup_time=window[0], paired_measure_time=window[1])
+    return {"seed": settings.seed if isinstance(settings.seed, int) else None, "n_copies": settings.n_copies,
+            "warmup_time": window[0], "measure_time": window[1], "learned_cost": base.normalized_cost,
+            "learned_stderr": base.stderr}
