@@ -5,7 +5,9 @@ For each cell the trigger of :mod:`training.generalist` is placed at (N, L) (its
 log Δ calibrated to L by a few short evaluations: :meth:`training.generalist.LoadedGeneralistRun.at`) and scored
 with the plane's protocol (:func:`training.evaluate.evaluate_run`: 128 copies, 0.35 % target error, seed 12345);
 tuned ET-CS (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`) is load-matched to the load the
-trigger reached, on the same copies, error target and seed; the specialist is the shipped
+trigger reached, on the same copies, error target and seed, and the two are then scored again side by side on
+common random numbers (:func:`cnet_env.experiments.references.pair_with_references`: ``z_et_cs_paired``, the
+difference ET-CS − generalist over its paired standard error); the specialist is the shipped
 ``models/n<N>_aloha_load<L>`` with its stored evaluation (the same protocol). Every cell is one task
 (:func:`cnet_env.experiments.backends.run_tasks`, ``--workers``) and is saved as it finishes under
 ``--cells-dir``, so an interrupted table goes on where it stopped.
@@ -14,7 +16,8 @@ The verdicts printed at the end are those the generalist is judged by:
 
 * at a cell with a specialist: the generalist's cost within :data:`SPECIALIST_MARGIN` (2 %) of it;
 * at every other cell (a team size or a load no specialist was trained at): at or below tuned ET-CS within
-  :data:`UNSEEN_Z` (1) combined standard error, at :data:`UNSEEN_SHARE` (80 %) of them or more;
+  :data:`UNSEEN_Z` (1) standard error, at :data:`UNSEEN_SHARE` (80 %) of them or more (the paired standard error
+  where the cell has it, else the combined one);
 * at every cell: the achieved load within :data:`LOAD_TOLERANCE` (0.03) of L.
 
 Usage::
@@ -35,7 +38,7 @@ from typing import Annotated, Any
 import tyro
 
 from cnet_env.experiments import cli
-from cnet_env.experiments.references import et_cs_tuned_at_load
+from cnet_env.experiments.references import et_cs_tuned_at_load, pair_with_references
 from training.plane import plus_minus
 
 __all__ = ["SPECIALIST_MARGIN", "UNSEEN_Z", "UNSEEN_SHARE", "LOAD_TOLERANCE", "CellTask", "score_cell", "table_rows",
@@ -83,7 +86,7 @@ def score_cell(task: CellTask) -> dict[str, Any]:
     it by name)."""
     import time
 
-    from training.evaluate import evaluate_run
+    from training.evaluate import evaluate_run, learned_contender
     from training.generalist import load_generalist_run
 
     tick = time.perf_counter()
@@ -93,6 +96,9 @@ def score_cell(task: CellTask) -> dict[str, Any]:
     reference = et_cs_tuned_at_load(placed.env_config, record["load"], n_copies=task.n_copies,
                                     rel_stderr=task.rel_stderr, seed=task.seed, max_steps=task.max_steps,
                                     progress=False)
+    pair_with_references(placed.env_config, {"et_cs": reference}, learned_contender(placed, record),
+                         (placed.env_config.dt, record["warmup_steps"], record["steps"]), n_copies=task.n_copies,
+                         seed=task.seed, max_steps=task.max_steps)
     calibration = placed.calibration or {}
     cell = {"n_agents": task.n_agents, "target_load": task.target_load, "load": record["load"],
             "cost": record["normalized_cost"], "stderr": record["stderr"],
@@ -101,7 +107,8 @@ def score_cell(task: CellTask) -> dict[str, Any]:
             "guess_log_delta": calibration.get("guess_log_delta"),
             "et_cs_cost": reference["normalized_cost"], "et_cs_stderr": reference["stderr"],
             "et_cs_load": reference["load"], "et_cs_backoff": reference["backoff"],
-            "wall_s": time.perf_counter() - tick}
+            "et_cs_paired_difference": reference["paired_difference"], "et_cs_paired_stderr": reference["paired_stderr"],
+            "z_et_cs_paired": reference["z_paired"], "wall_s": time.perf_counter() - tick}
     if task.save_to is not None:
         cli.write_json(task.save_to, {**cell, "settings": task.settings})
     return cell
@@ -128,8 +135,16 @@ def table_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
         specialist = _specialist(cell["n_agents"], cell["target_load"])
         row.update(specialist or {"specialist_cost": None, "specialist_stderr": None, "specialist_load": None})
         row["vs_specialist"] = cell["cost"] / specialist["specialist_cost"] - 1.0 if specialist else None
+        # the paired columns last, after those of a table of an earlier version (None in a cell saved by one)
+        for key in ("et_cs_paired_difference", "et_cs_paired_stderr", "z_et_cs_paired"):
+            row[key] = row.pop(key, None)
         rows.append(row)
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
+
+
+def _margin(row: dict[str, Any]) -> float:
+    """z vs tuned ET-CS: the paired one where the row has it, else the combined one."""
+    return row["z_et_cs"] if row.get("z_et_cs_paired") is None else row["z_et_cs_paired"]
 
 
 def verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -137,20 +152,21 @@ def verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
     seen = [r for r in rows if r["vs_specialist"] is not None]
     unseen = [r for r in rows if r["vs_specialist"] is None]
     return {"seen": len(seen), "seen_within": sum(r["vs_specialist"] <= SPECIALIST_MARGIN for r in seen),
-            "unseen": len(unseen), "unseen_at_or_below": sum(r["z_et_cs"] >= -UNSEEN_Z for r in unseen),
+            "unseen": len(unseen), "unseen_at_or_below": sum(_margin(r) >= -UNSEEN_Z for r in unseen),
             "cells": len(rows), "load_within": sum(abs(r["load_error"]) <= LOAD_TOLERANCE for r in rows),
             "worst_load_error": max((abs(r["load_error"]) for r in rows), default=None)}
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table as Markdown, one row per cell."""
-    lines = ["| N | L | load | generalist | tuned ET-CS (W) | z vs ET-CS | specialist | vs specialist |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| N | L | load | generalist | tuned ET-CS (W) | z vs ET-CS | paired z | specialist | vs specialist |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         versus = "—" if r["vs_specialist"] is None else f"{100 * r['vs_specialist']:+.1f} %"
+        paired = "—" if r.get("z_et_cs_paired") is None else f"{r['z_et_cs_paired']:+.1f}"
         lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | {plus_minus(r['cost'], r['stderr'])} | "
                      f"{plus_minus(r['et_cs_cost'], r['et_cs_stderr'])} ({r['et_cs_backoff']:.2g}) | {r['z_et_cs']:+.1f} | "
-                     f"{plus_minus(r['specialist_cost'], r['specialist_stderr'])} | {versus} |")
+                     f"{paired} | {plus_minus(r['specialist_cost'], r['specialist_stderr'])} | {versus} |")
     return "\n".join(lines)
 
 
@@ -231,7 +247,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     print(markdown(rows))
     v = verdicts(rows)
     print(f"\nwith a specialist: within {100 * SPECIALIST_MARGIN:g} % of it at {v['seen_within']}/{v['seen']}; "
-          f"without: at or below tuned ET-CS (z >= -{UNSEEN_Z:g}) at {v['unseen_at_or_below']}/{v['unseen']} "
+          f"without: at or below tuned ET-CS (z >= -{UNSEEN_Z:g}, paired where the cells have it) at {v['unseen_at_or_below']}/{v['unseen']} "
           f"(goal {100 * UNSEEN_SHARE:g} %); load within {LOAD_TOLERANCE:g} of L at {v['load_within']}/{v['cells']} "
           f"(worst {v['worst_load_error']:.4f})", file=sys.stdout)
     return rows

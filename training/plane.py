@@ -19,8 +19,8 @@ Usage::
 
     python -m training.plane runs/plane/n2 runs/plane/n6 runs/plane/n12 --csv docs/data/learned_plane.csv \
         --plots docs/learned_plane
-    python -m training.plane models/n*_aloha_load* --workers 2 --csv docs/data/learned_plane.csv \
-        --plots docs/learned_plane
+    python -m training.plane models/n*_aloha_load* --workers 2 --cache-dir runs/plane_models \
+        --csv docs/data/learned_plane.csv --plots docs/learned_plane
 """
 
 from __future__ import annotations
@@ -69,31 +69,68 @@ def _stored_run(folder: Path) -> dict[str, Any]:
             "env_share_of_learn": extra.get("env_share_of_learn")}
 
 
-def _compared_runs(folders: list[Path], workers: int) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+@dataclasses.dataclass(frozen=True)
+class RunTask:
+    """The comparison of one run folder (a task of :func:`cnet_env.experiments.backends.run_tasks`)."""
+
+    index: int
+    """Its position among the run folders."""
+    record: dict[str, Any]
+    """Its stored evaluation (:func:`_stored_run`)."""
+    save_to: str | None = None
+    """Write the comparison row here as JSON once done (with the record it compares), so that a rerun reuses it."""
+
+
+def compare_run(task: RunTask) -> dict[str, Any]:
+    """The references at a run's stored evaluation (:func:`training.sweep.compare_record` with that evaluation's
+    copies, target error, cap and seed), saved to ``task.save_to``; module level, so a worker imports it."""
+    from training.sweep import compare_record
+
+    record = task.record
+    row = compare_record(record, n_copies=record["n_copies"], rel_stderr=record["target_rel_stderr"],
+                         seed=record["seed"], max_steps=record["max_steps"], progress=False)
+    if task.save_to is not None:
+        cli.write_json(task.save_to, {"row": row, "record": record})
+    return row
+
+
+def _compared_runs(folders: list[Path], workers: int, cache_dir: Path | None = None
+                   ) -> list[tuple[dict[str, Any], dict[str, Any]]]:
     """``(comparison row, record)`` of each run folder: the references at its stored evaluation's load, with that
-    evaluation's copies, target error, cap and seed."""
+    evaluation's copies, target error, cap and seed; a row saved in ``cache_dir`` for the same stored evaluation
+    is reused."""
     from cnet_env.experiments import backends
-    from training.sweep import CompareTask, compare_task
 
     records = [_stored_run(folder) for folder in folders]
-    tasks = [CompareTask(i, record, {"n_copies": record["n_copies"], "rel_stderr": record["target_rel_stderr"],
-                                     "seed": record["seed"], "max_steps": record["max_steps"]})
-             for i, record in enumerate(records)]
-    rows = backends.run_tasks(compare_task, tasks, workers=workers, description="plane",
+    rows: dict[int, dict[str, Any]] = {}
+    tasks = []
+    for i, (folder, record) in enumerate(zip(folders, records, strict=True)):
+        save_to = None if cache_dir is None else cache_dir / f"{folder.name}.json"
+        if save_to is not None and save_to.is_file():
+            saved = cli.read_json(save_to, keys=("row", "record"))
+            if saved["record"] == cli.jsonable(record):
+                rows[i] = saved["row"]
+                continue
+        tasks.append(RunTask(i, record, None if save_to is None else str(save_to)))
+    if cache_dir is not None:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+    done = backends.run_tasks(compare_run, tasks, workers=workers, description="plane",
                               label=lambda task: task.record["run_dir"])
-    return list(zip(rows, records, strict=True))
+    rows.update({task.index: row for task, row in zip(tasks, done, strict=True)})
+    return [(rows[i], record) for i, record in enumerate(records)]
 
 
 def _is_run(folder: Path) -> bool:
     return not (folder / "comparison.json").exists() and (folder / "final" / "evaluation.json").is_file()
 
 
-def plane_rows(sweeps: list[Path], workers: int = 1) -> list[dict[str, Any]]:
+def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = None) -> list[dict[str, Any]]:
     """One row per deterministic learned policy of the sweeps' ``comparison.json`` (or of each run folder, compared
     now: :func:`_compared_runs`), with margins added.
 
     :param sweeps: sweep folders, or run folders with a stored evaluation (``final/evaluation.json``)
     :param workers: run folders compared at once
+    :param cache_dir: save each run folder's comparison here, and reuse a saved one (of the same stored evaluation)
     :return: rows sorted by N, then target load
     """
     pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
@@ -107,7 +144,7 @@ def plane_rows(sweeps: list[Path], workers: int = 1) -> list[dict[str, Any]]:
                                         if r["deterministic"] and r.get("target_load") == row["target_load"])))
     runs = [folder for folder in sweeps if _is_run(folder)]
     if runs:
-        pairs += [(row, record) for row, record in _compared_runs(runs, workers) if "et_cost" in row]
+        pairs += [(row, record) for row, record in _compared_runs(runs, workers, cache_dir) if "et_cost" in row]
     rows = []
     for row, record in pairs:
         out = {"n_agents": record["config"]["n_agents"], "target_load": row["target_load"], "load": row["load"],
@@ -216,6 +253,9 @@ class PlaneArgs:
     """Write <plots>_n<N>.png per N."""
     workers: int = 1
     """Run folders (not sweeps) compared at once, each in its own process."""
+    cache_dir: str | None = None
+    """Save each run folder's comparison here as it finishes, and reuse the saved ones (an interrupted table goes
+    on where it stopped)."""
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
@@ -228,7 +268,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.workers < 1:
         cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
     try:
-        rows = plane_rows([Path(s) for s in args.sweeps], args.workers)
+        rows = plane_rows([Path(s) for s in args.sweeps], args.workers,
+                          None if args.cache_dir is None else Path(args.cache_dir))
     except (FileNotFoundError, cli.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if args.csv:
