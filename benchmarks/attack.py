@@ -188,6 +188,10 @@ CASES: tuple[Case, ...] = (
          _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", "0.6",
                    "--backend", "ray", "--ray-address", "127.0.0.1:1"), needs="ray"),
     Case("ray", "rllib --ray-address 127.0.0.1:1", _rllib("--ray-address", "127.0.0.1:1"), needs="ray"),
+    # paired: issue 31 items 18c, 20 (training.plane compares run folders, --workers at a time)
+    Case("plane", "plane RUN --workers 0",
+         lambda scratch: [sys.executable, "-m", "training.plane", str(SHIPPED_MODEL), "--workers", "0"],
+         needs="torch"),
 )
 
 

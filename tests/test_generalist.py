@@ -291,6 +291,14 @@ def test_table_verdicts_count_what_the_issue_asks(monkeypatch):
                  "worst_load_error": pytest.approx(0.04)}
     assert rows[0]["vs_specialist"] == pytest.approx(1.52 / 1.50 - 1)
     assert "| 24 | 0.5 |" in generalist_table.markdown(rows)
+    # a cell with the paired margin is judged by it (here the unpaired z = −0.7 would pass, the paired −2.5 not),
+    # and the paired columns come after the earlier version's
+    paired = generalist_table.table_rows([{**_cell(24, 0.5, 2.00, 0.01, 1.99, 0.01), "et_cs_paired_difference": -0.01,
+                                           "et_cs_paired_stderr": 0.004, "z_et_cs_paired": -2.5}])
+    assert generalist_table.verdicts(paired)["unseen_at_or_below"] == 0
+    assert list(paired[0])[-3:] == ["et_cs_paired_difference", "et_cs_paired_stderr", "z_et_cs_paired"]
+    assert rows[1]["z_et_cs_paired"] is None  # a cell saved by an earlier version
+    assert "| -0.7 | -2.5 |" in generalist_table.markdown(paired)
 
 
 def test_table_cli_scores_and_resumes(tiny_runs, tmp_path, capsys):
@@ -300,6 +308,8 @@ def test_table_cli_scores_and_resumes(tiny_runs, tmp_path, capsys):
             "--max-steps", "3000", "--cells-dir", str(tmp_path / "cells"), "--csv", str(tmp_path / "t.csv")]
     rows = generalist_table.main(argv)
     assert len(rows) == 1 and rows[0]["n_agents"] == 3 and rows[0]["et_cs_cost"] > 0
+    assert rows[0]["et_cs_paired_stderr"] > 0  # tuned ET-CS scored again beside the trigger on common noise
+    assert rows[0]["z_et_cs_paired"] == pytest.approx(rows[0]["et_cs_paired_difference"] / rows[0]["et_cs_paired_stderr"])
     saved = tmp_path / "cells" / "n3_load0.5.json"
     stamp = saved.stat().st_mtime_ns
     assert generalist_table.main(argv) == rows and saved.stat().st_mtime_ns == stamp

@@ -131,3 +131,18 @@ def test_references_are_paired_with_the_learned_rule():
     assert point.params["backoff"] == pytest.approx(refs["et_cs"]["backoff"])
     with pytest.raises(ValueError, match="et_cs"):
         references.reference_point(CONFIG, "nope", refs["et_cs"])
+
+
+def test_compare_prints_the_paired_z():
+    """training.evaluate --compare's text output: each reference's unpaired z and, where its record has it, the
+    paired difference and z (the records here stand for what compare_at_load returns)."""
+    from training.evaluate import format_references
+
+    learned = {"normalized_cost": 1.50, "stderr": 0.005}
+    refs = {"et_cs": {"normalized_cost": 1.52, "stderr": 0.005, "load": 0.6, "backoff": 0.02,
+                      "paired_difference": 0.021, "paired_stderr": 0.003, "z_paired": 7.0},
+            "centralized": None}
+    text = format_references(refs, learned)
+    assert f"z {0.02 / math.hypot(0.005, 0.005):+.2f}" in text
+    assert "paired: reference − learned +0.0210 ± 0.0030  z +7.00" in text
+    assert "centralized  n/a" in text
