@@ -287,6 +287,57 @@ def test_plane_table_margins_and_plots(tmp_path):
     assert r["z_et"] == pytest.approx(0.5 / 0.05) and r["z_tt_tdma"] == pytest.approx(0.3 / 0.03)
     assert r["z_et_cs"] == pytest.approx(0.1 / 0.05) and r["gap_to_centralized"] == pytest.approx(0.25)
     assert (tmp_path / "p_n3.png").stat().st_size > 10_000 and (tmp_path / "t.csv").exists()
+    assert r["z_et_cs_paired"] is None  # a comparison made without pairing
+
+
+def test_plane_reports_the_paired_margins_and_judges_by_them(tmp_path, capsys):
+    """The paired columns of a comparison row pass into the table after the unpaired ones, and the goal uses the
+    paired z where there is one: here z vs ET-CS is +2.0 unpaired (goal missed) and +5.0 paired (met)."""
+    from training import plane
+
+    folder = tmp_path / "n3"
+    folder.mkdir()
+    row = {"deterministic": True, "target_load": 0.4, "load": 0.41, "learned_cost": 2.0, "learned_stderr": 0.03,
+           "et_cost": 2.5, "et_stderr": 0.04, "et_cs_cost": 2.1, "et_cs_stderr": 0.04, "tt_tdma_cost": 2.3,
+           "tt_tdma_stderr": 0.0, "centralized_cost": 1.9, "centralized_stderr": 0.02,
+           "et_cs_paired_difference": 0.1, "et_cs_paired_stderr": 0.02, "z_et_cs_paired": 5.0, "z_et_paired": 20.0,
+           "z_tt_tdma_paired": 12.0}
+    (folder / "comparison.json").write_text(json.dumps([row]))
+    (folder / "sweep.json").write_text(json.dumps([{"deterministic": True, "target_load": 0.4, "run_dir": "r",
+                                                   "config": {"n_agents": 3}}]))
+    rows = plane.main([str(folder), "--csv", str(tmp_path / "t.csv")])
+    out = capsys.readouterr().out
+    assert rows[0]["z_et_cs"] == pytest.approx(2.0) and rows[0]["z_et_cs_paired"] == 5.0
+    assert "| +10.0 / +10.0 / +2.0 | +12.0 / +20.0 / +5.0 |" in out
+    assert "3 paired standard errors" in out and "met at 1/1 points" in out
+    header = (tmp_path / "t.csv").read_text().splitlines()[0].split(",")
+    assert header.index("z_et_cs_paired") > header.index("method")  # added after the earlier columns
+
+
+def test_plane_rebuilds_from_run_folders_through_its_cache(tmp_path, capsys, monkeypatch):
+    """A run folder (a shipped trigger with its stored evaluation) is compared, and its row saved in --cache-dir;
+    a row saved for the same stored evaluation is reused without any evaluation, one for another is not."""
+    from training import plane
+
+    run = tmp_path / "n2_aloha_load0.6"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "models" / "n2_aloha_load0.6", run)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    record = plane._stored_run(run)
+    row = {"target_load": 0.6, "load": record["load"], "learned_cost": record["normalized_cost"],
+           "learned_stderr": record["stderr"], "et_cost": 3.0, "et_stderr": 0.01, "et_cs_cost": 1.6,
+           "et_cs_stderr": 0.006, "z_et_cs_paired": 20.0}
+    (cache / f"{run.name}.json").write_text(json.dumps({"row": row, "record": record}))
+    rows = plane.main([str(run), "--cache-dir", str(cache)])
+    assert rows[0]["run_dir"] == str(run) and rows[0]["z_et_cs_paired"] == 20.0 and rows[0]["method"] == "search"
+    assert rows[0]["train_wall_s"] == record["train_wall_s"] > 0
+    stale = {**record, "normalized_cost": record["normalized_cost"] + 1}
+    (cache / f"{run.name}.json").write_text(json.dumps({"row": row, "record": stale}))
+    calls = []
+    monkeypatch.setattr("cnet_env.experiments.backends.run_tasks", lambda fn, tasks, **kw: calls.append(tasks) or [row])
+    plane.main([str(run), "--cache-dir", str(cache)])
+    assert [task.record["run_dir"] for task in calls[0]] == [str(run)]  # compared again, not reused
+    capsys.readouterr()
 
 
 def test_frame_stacked_policy_matches_sb3_through_the_training_stack(tmp_path):
