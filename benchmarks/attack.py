@@ -496,6 +496,10 @@ CASES: tuple[Case, ...] = (
     Case("ray", "generalist --ray-address 127.0.0.1:1",
          lambda scratch: [sys.executable, "-m", "training.generalist", "--output-dir", str(scratch / "run"),
                           "--backend", "ray", "--ray-address", "127.0.0.1:1"], needs="ray"),
+    # paired: issue 31 items 18c, 20 (training.plane compares run folders, --workers at a time)
+    Case("plane", "plane RUN --workers 0",
+         lambda scratch: [sys.executable, "-m", "training.plane", str(SHIPPED_MODEL), "--workers", "0"],
+         needs="torch"),
 )
 
 

@@ -4,15 +4,23 @@ Reads ``comparison.json`` of sweeps run with ``python -m training.sweep --target
 per N), keeps the deterministic policies, and writes
 
 * ``--csv``: one row per (N, target load): the learned policy's achieved load and cost, every reference's cost at
-  that load, the margins z = (reference − learned) / √(se_learned² + se_reference²) and the gap to the
-  centralised scheduler, learned / centralised − 1;
+  that load, the margins z = (reference − learned) / √(se_learned² + se_reference²), the paired margins
+  ``z_<reference>_paired`` (reference − learned on common random numbers over its standard error,
+  :func:`cnet_env.experiments.references.pair_with_references`) and the gap to the centralised scheduler,
+  learned / centralised − 1;
 * ``--plots``: ``<prefix>_n<N>.png`` per N, every scheme's cost against its achieved load;
 * the table as Markdown on stdout (what ``docs/learned-triggers.md`` shows).
+
+A folder may also be a trained run or a shipped trigger (``models/<name>``, with ``final/evaluation.json``): its
+stored evaluation is the learned record, and the references are computed at its load with that evaluation's
+copies, target error, cap and seed (:func:`training.sweep.compare_record`), ``--workers`` at a time.
 
 Usage::
 
     python -m training.plane runs/plane/n2 runs/plane/n6 runs/plane/n12 --csv docs/data/learned_plane.csv \
         --plots docs/learned_plane
+    python -m training.plane models/n*_aloha_load* --workers 2 --cache-dir runs/plane_models \
+        --csv docs/data/learned_plane.csv --plots docs/learned_plane
 """
 
 from __future__ import annotations
@@ -49,33 +57,122 @@ def _z(row: dict[str, Any], prefix: str) -> float | None:
     return (cost - row["learned_cost"]) / math.hypot(se, row["learned_stderr"])
 
 
-def plane_rows(sweeps: list[Path]) -> list[dict[str, Any]]:
-    """One row per deterministic learned policy of the sweeps' ``comparison.json``, with margins added.
+def _stored_run(folder: Path) -> dict[str, Any]:
+    """A run folder's stored evaluation as a sweep's record (``run_dir`` the folder, ``train_wall_s`` from its
+    summary)."""
+    record = cli.read_json(folder / "final" / "evaluation.json",
+                           keys=("normalized_cost", "stderr", "load", "config", "deterministic", "n_copies",
+                                 "target_rel_stderr", "max_steps", "seed", "warmup_steps", "steps"))
+    summary = folder / "summary.json"
+    extra = cli.read_json(summary) if summary.is_file() else {}
+    return {**record, "run_dir": str(folder), "train_wall_s": extra.get("wall_s_total"),
+            "env_share_of_learn": extra.get("env_share_of_learn")}
 
-    :param sweeps: sweep folders
+
+@dataclasses.dataclass(frozen=True)
+class RunTask:
+    """The comparison of one run folder (a task of :func:`cnet_env.experiments.backends.run_tasks`)."""
+
+    index: int
+    """Its position among the run folders."""
+    record: dict[str, Any]
+    """Its stored evaluation (:func:`_stored_run`)."""
+    save_to: str | None = None
+    """Write the comparison row here as JSON once done (with the record it compares), so that a rerun reuses it."""
+
+
+def compare_run(task: RunTask) -> dict[str, Any]:
+    """The references at a run's stored evaluation (:func:`training.sweep.compare_record` with that evaluation's
+    copies, target error, cap and seed), saved to ``task.save_to``; module level, so a worker imports it."""
+    from training.sweep import compare_record
+
+    record = task.record
+    row = compare_record(record, n_copies=record["n_copies"], rel_stderr=record["target_rel_stderr"],
+                         seed=record["seed"], max_steps=record["max_steps"], progress=False)
+    if task.save_to is not None:
+        cli.write_json(task.save_to, {"row": row, "record": record})
+    return row
+
+
+def _compared_runs(folders: list[Path], workers: int, cache_dir: Path | None = None
+                   ) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """``(comparison row, record)`` of each run folder: the references at its stored evaluation's load, with that
+    evaluation's copies, target error, cap and seed; a row saved in ``cache_dir`` for the same stored evaluation
+    is reused."""
+    from cnet_env.experiments import backends
+
+    records = [_stored_run(folder) for folder in folders]
+    rows: dict[int, dict[str, Any]] = {}
+    tasks = []
+    for i, (folder, record) in enumerate(zip(folders, records, strict=True)):
+        save_to = None if cache_dir is None else cache_dir / f"{folder.name}.json"
+        if save_to is not None and save_to.is_file():
+            saved = cli.read_json(save_to, keys=("row", "record"))
+            if saved["record"] == cli.jsonable(record):
+                rows[i] = saved["row"]
+                continue
+        tasks.append(RunTask(i, record, None if save_to is None else str(save_to)))
+    if cache_dir is not None:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+    done = backends.run_tasks(compare_run, tasks, workers=workers, description="plane",
+                              label=lambda task: task.record["run_dir"])
+    rows.update({task.index: row for task, row in zip(tasks, done, strict=True)})
+    return [(rows[i], record) for i, record in enumerate(records)]
+
+
+def _is_run(folder: Path) -> bool:
+    return not (folder / "comparison.json").exists() and (folder / "final" / "evaluation.json").is_file()
+
+
+def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = None) -> list[dict[str, Any]]:
+    """One row per deterministic learned policy of the sweeps' ``comparison.json`` (or of each run folder, compared
+    now: :func:`_compared_runs`), with margins added.
+
+    :param sweeps: sweep folders, or run folders with a stored evaluation (``final/evaluation.json``)
+    :param workers: run folders compared at once
+    :param cache_dir: save each run folder's comparison here, and reuse a saved one (of the same stored evaluation)
     :return: rows sorted by N, then target load
     """
-    rows = []
+    pairs: list[tuple[dict[str, Any], dict[str, Any]]] = []
     for folder in sweeps:
+        if _is_run(folder):
+            continue
+        sweep_rows = cli.read_json(folder / "sweep.json")
         for row in cli.read_json(folder / "comparison.json"):
-            if not row.get("deterministic") or "et_cost" not in row:
-                continue
-            sweep_row = cli.read_json(folder / "sweep.json")
-            record = next(r for r in sweep_row if r["deterministic"] and r.get("target_load") == row["target_load"])
-            out = {"n_agents": record["config"]["n_agents"], "target_load": row["target_load"], "load": row["load"],
-                   "learned_cost": row["learned_cost"], "learned_stderr": row["learned_stderr"],
-                   "train_wall_s": record.get("train_wall_s"), "env_share_of_learn": record.get("env_share_of_learn"),
-                   "run_dir": record["run_dir"]}
-            for prefix, _ in REFERENCES:
-                for column in ("load", "cost", "stderr", "backoff", "threshold", "slot"):
-                    if f"{prefix}_{column}" in row:
-                        out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
-                out[f"z_{prefix}"] = _z({**row, **out}, prefix)
-            central = row.get("centralized_cost")
-            out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
-            out["method"] = record.get("trainer")  # search, sb3 (PPO/A2C) or rllib
-            rows.append(out)
+            if row.get("deterministic") and "et_cost" in row:
+                pairs.append((row, next(r for r in sweep_rows
+                                        if r["deterministic"] and r.get("target_load") == row["target_load"])))
+    runs = [folder for folder in sweeps if _is_run(folder)]
+    if runs:
+        pairs += [(row, record) for row, record in _compared_runs(runs, workers, cache_dir) if "et_cost" in row]
+    rows = []
+    for row, record in pairs:
+        out = {"n_agents": record["config"]["n_agents"], "target_load": row["target_load"], "load": row["load"],
+               "learned_cost": row["learned_cost"], "learned_stderr": row["learned_stderr"],
+               "train_wall_s": record.get("train_wall_s"), "env_share_of_learn": record.get("env_share_of_learn"),
+               "run_dir": record["run_dir"]}
+        for prefix, _ in REFERENCES:
+            for column in ("load", "cost", "stderr", "backoff", "threshold", "slot"):
+                if f"{prefix}_{column}" in row:
+                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out[f"z_{prefix}"] = _z({**row, **out}, prefix)
+        central = row.get("centralized_cost")
+        out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
+        out["method"] = record.get("trainer")  # search, sb3 (PPO/A2C) or rllib
+        # added after the columns above (a file of an earlier version keeps its columns): the paired margins
+        for prefix, _ in REFERENCES:
+            for column in ("paired_difference", "paired_stderr"):
+                if f"{prefix}_{column}" in row:
+                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out[f"z_{prefix}_paired"] = row.get(f"z_{prefix}_paired")
+        rows.append(out)
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
+
+
+def _margin(row: dict[str, Any], prefix: str) -> float | None:
+    """The margin over a reference in standard errors: the paired one where the row has it, else the unpaired."""
+    paired = row.get(f"z_{prefix}_paired")
+    return paired if paired is not None else row.get(f"z_{prefix}")
 
 
 def plus_minus(cost: float | None, se: float | None) -> str:
@@ -85,9 +182,11 @@ def plus_minus(cost: float | None, se: float | None) -> str:
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table: costs ± standard errors, margins in combined standard errors, the gap to the centralised one."""
+    paired = any(r.get("z_et_cs_paired") is not None for r in rows)
     head = ("| N | target | load | learned | " + " | ".join(label for _, label in REFERENCES)
-            + " | z vs TT / ET / ET-CS | gap to centralised |")
-    lines = [head, "|" + "---|" * (4 + len(REFERENCES) + 2)]
+            + " | z vs TT / ET / ET-CS |" + (" paired z vs TT / ET / ET-CS |" if paired else "")
+            + " gap to centralised |")
+    lines = [head, "|" + "---|" * (4 + len(REFERENCES) + 2 + paired)]
     for r in rows:
         cells = []
         for prefix, _ in REFERENCES:
@@ -96,6 +195,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                 cell += f" (W = {r['et_cs_backoff']:.2g})"
             cells.append(cell)
         zs = " / ".join("—" if r.get(f"z_{p}") is None else f"{r[f'z_{p}']:+.1f}" for p in ("tt_tdma", "et", "et_cs"))
+        if paired:
+            zs += " | " + " / ".join("—" if r.get(f"z_{p}_paired") is None else f"{r[f'z_{p}_paired']:+.1f}"
+                                     for p in ("tt_tdma", "et", "et_cs"))
         gap = "—" if r.get("gap_to_centralized") is None else f"{100 * r['gap_to_centralized']:+.1f} %"
         lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | "
                      f"{plus_minus(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells) + f" | {zs} | {gap} |")
@@ -149,6 +251,11 @@ class PlaneArgs:
     """Write the rows here as CSV."""
     plots: str | None = None
     """Write <plots>_n<N>.png per N."""
+    workers: int = 1
+    """Run folders (not sweeps) compared at once, each in its own process."""
+    cache_dir: str | None = None
+    """Save each run folder's comparison here as it finishes, and reuse the saved ones (an interrupted table goes
+    on where it stopped)."""
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
@@ -159,11 +266,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     """
     args = cli.parse(PlaneArgs, argv, prog=PROG, description=PlaneArgs.__doc__)
     if not args.sweeps:
-        cli.error(PROG, "give one or more SWEEP_DIR (folders of training.sweep --target-loads ... --compare)")
+        cli.error(PROG, "give one or more folders: SWEEP_DIR (training.sweep --target-loads ... --compare), a run "
+                        "folder or a trigger in models/")
+    if args.workers < 1:
+        cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
     if args.csv:
         cli.output_file(PROG, "--csv", args.csv)
     try:
-        rows = plane_rows([Path(s) for s in args.sweeps])
+        rows = plane_rows([Path(s) for s in args.sweeps], args.workers,
+                          None if args.cache_dir is None else Path(args.cache_dir))
     except (FileNotFoundError, cli.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if not rows:  # an empty table would read as a result
@@ -179,9 +290,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         for path in plot(rows, Path(args.plots)):
             print(f"wrote {path}", file=sys.stderr)
     print(markdown(rows))
-    met = [r for r in rows if all((r.get(f"z_{p}") or 0) >= GOAL_Z for p in ("tt_tdma", "et", "et_cs"))
+    met = [r for r in rows if all((_margin(r, p) or 0) >= GOAL_Z for p in ("tt_tdma", "et", "et_cs"))
            and r.get("gap_to_centralized") is not None and r["gap_to_centralized"] <= GOAL_CENTRAL_GAP]
-    print(f"\ngoal (>= {GOAL_Z:g} combined standard errors below TT/TDMA, ET and tuned ET-CS, within "
+    which = "paired standard errors" if any(r.get("z_et_cs_paired") is not None for r in rows) else \
+        "combined standard errors"
+    print(f"\ngoal (>= {GOAL_Z:g} {which} below TT/TDMA, ET and tuned ET-CS, within "
           f"{100 * GOAL_CENTRAL_GAP:.0f} % of the centralised scheduler) met at {len(met)}/{len(rows)} points")
     return rows
 
