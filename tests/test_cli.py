@@ -462,7 +462,7 @@ def test_training_refuses_a_size_that_cannot_fit_before_the_run_folder(argv, mes
 def test_plane_refuses_no_folders_and_an_empty_table(tmp_path, capsys):
     from training import plane
 
-    assert "give one or more SWEEP_DIR" in _usage_error(plane.main, [], capsys)
+    assert "give one or more folders: SWEEP_DIR" in _usage_error(plane.main, [], capsys)
     (tmp_path / "comparison.json").write_text("[]")
     assert "no deterministic learned policy" in _usage_error(plane.main, [str(tmp_path)], capsys)
 
