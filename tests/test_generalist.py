@@ -21,7 +21,7 @@ from cnet_env.policies.generalist import (  # noqa: E402
     conditioning_features,
     log_delta_features,
 )
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold  # noqa: E402
+from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold  # noqa: E402
 from cnet_env.sim.config import ConsensusConfig  # noqa: E402
 from training import evaluate as training_evaluate  # noqa: E402
 from training import generalist_table, models  # noqa: E402
@@ -35,7 +35,7 @@ from training.generalist import (  # noqa: E402
 )
 
 TINY = dict(points_per_generation=2, population=4, copies_per_candidate=4, warmup_steps=40, measure_steps=200, seed=3)
-N_SHAPE = len(DEFAULT_KNOTS_TAU) + 2
+N_SHAPE = len(FIRST_KNOTS_TAU) + 2
 
 
 # ======================================================================================== the feature map
@@ -79,7 +79,7 @@ def test_family_rule_is_the_shaped_threshold_of_its_map():
     assert np.array_equal(rule.vector()[1:], shape)
     expected = 0.5 * math.log(0.1) + log_delta_features(12, 0.45) @ family.log_delta_weights - shape[:8].mean()
     assert rule.vector()[0] == pytest.approx(expected, rel=0, abs=1e-14)
-    assert rule.backoff == pytest.approx(0.02) and rule.knots.tolist() == list(DEFAULT_KNOTS_TAU)
+    assert rule.backoff == pytest.approx(0.02) and rule.knots.tolist() == list(FIRST_KNOTS_TAU)
     # Δ in units of √τ: quadrupling τ doubles the guessed Δ
     assert family.log_delta(12, 0.45, 0.4) - family.log_delta(12, 0.45, 0.1) == pytest.approx(math.log(2))
     again = ConditionedThreshold.from_json(json.loads(json.dumps(family.to_json())))
@@ -147,13 +147,34 @@ def test_warm_start_fits_the_shipped_specialists():
         config = json.loads((folder / "config.json").read_text())
         n, load = config["env"]["n_agents"], config["train"]["target_load"]
         rule = json.loads((folder / "final" / "trigger.json").read_text())
-        shape = np.r_[rule["log_factors"][:8], rule["lost_log_factor"], rule["carry"]]
+        factors = np.interp(FIRST_KNOTS_TAU, rule["knots_tau"], rule["log_factors"])  # g at the family's knots
+        shape = np.r_[factors, rule["lost_log_factor"], rule["carry"]]
         fitted.append(np.sum((family.shape(n, load) - shape) ** 2))
         zero.append(np.sum(shape ** 2))
         # the threshold's level (log Δ plus the mean of g at the knots) is what the guess fits
         guessed_level = family.log_delta(n, load, 0.1) + family.shape(n, load)[:8].mean()
-        assert abs(guessed_level - (rule["log_delta"] + np.mean(rule["log_factors"][:8]))) < 0.5, (n, load)
+        assert abs(guessed_level - (rule["log_delta"] + np.mean(factors))) < 0.5, (n, load)
     assert len(fitted) >= 5 and sum(fitted) < 0.5 * sum(zero)
+
+
+def test_warm_start_reads_each_specialist_at_its_own_knots(tmp_path):
+    """A specialist searched on finer knots (the quarter-τ ones) enters the fit as its g at the family's knots:
+    the shipped specialists rewritten on their knots plus the midpoints between them, the same function, give the
+    same start."""
+    for folder in sorted(models.MODELS_DIR.glob("n*_aloha_load*")):
+        rule = json.loads((folder / "final" / "trigger.json").read_text())
+        knots = np.asarray(rule["knots_tau"])
+        finer = np.union1d(knots, 0.5 * (knots[1:] + knots[:-1]))
+        rule["log_factors"] = np.interp(finer, knots, rule["log_factors"]).tolist()
+        rule["knots_tau"] = finer.tolist()
+        (tmp_path / folder.name / "final").mkdir(parents=True)
+        (tmp_path / folder.name / "config.json").write_text((folder / "config.json").read_text())
+        (tmp_path / folder.name / "final" / "trigger.json").write_text(json.dumps(rule))
+    cfg = GeneralistConfig(**TINY)
+    shipped, finer_start = warm_start(cfg), warm_start(cfg, models_dir=tmp_path)
+    np.testing.assert_allclose(finer_start.shape_weights, shipped.shape_weights, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(finer_start.log_delta_weights, shipped.log_delta_weights, rtol=1e-12, atol=1e-12)
+    assert finer_start.knots_tau == shipped.knots_tau == FIRST_KNOTS_TAU
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from cnet_env.evaluation.estimators import PLAIN_CONTRACT, EstimatorContract, contract_of
+from cnet_env.evaluation.grid import choose_estimator
 from cnet_env.policies import EventTriggeredCarrierSense
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, FIRST_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.core import OBS_E, ConsensusCore
+from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START, ConsensusCore
 from training.search import population_scores
 
 
@@ -65,7 +67,10 @@ def test_the_threshold_follows_the_knots_and_the_lost_flag():
     rule.reset(config, 1, 0)
     obs = np.zeros((1, 2, 9), dtype=np.float32)
     tau = config.tau
-    for s, arrival, expected in [(0.0, 0.0, factors[0]), (0.75 * tau, 0.75 * tau, 0.5 * (factors[1] + factors[2])),
+    knots = np.array(DEFAULT_KNOTS_TAU)
+    middle = 0.5 * (knots[1] + knots[2])  # halfway between the second and third knots
+    for s, arrival, expected in [(0.0, 0.0, factors[0]), (middle * tau, middle * tau, 0.5 * (factors[1] + factors[2])),
+                                 (0.6 * tau, 0.6 * tau, np.interp(0.6, knots, factors)),
                                  (9 * tau, 8 * tau, factors[-1]),  # arrived τ after the start: delivered
                                  (9 * tau, 20 * tau, factors[-1] - 0.25)]:  # no arrival since: lost
         obs[..., 2], obs[..., 4] = s, arrival
@@ -215,3 +220,114 @@ def test_the_final_check_keeps_the_search_mean_only_when_it_is_clearly_better():
         chosen, se = keep_search_mean(scores, scores.cost, slope=-3.0, budget=0.4)
         assert chosen == kept and se == pytest.approx(stderr, rel=1e-9)
     assert FINAL_CHECK_Z == 2.0
+
+
+def test_the_default_knots_resolve_the_first_tau():
+    """The shape has a knot every quarter τ up to 1.5τ: it can raise the threshold while the last packet is in flight
+    (the first τ after a start) and drop it within a quarter τ after the packet is due."""
+    assert {0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5} <= set(DEFAULT_KNOTS_TAU)
+    assert ShapedThreshold(0.0).n_params == len(DEFAULT_KNOTS_TAU) + 3 == 13
+    assert set(FIRST_KNOTS_TAU) < set(DEFAULT_KNOTS_TAU)
+
+
+def _shipped_rules() -> list[tuple[str, dict]]:
+    from cnet_env.experiments import cli
+    from training.models import MODELS_DIR
+
+    return [(path.parent.parent.name, cli.read_json(path)) for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]
+
+
+@pytest.mark.parametrize(("name", "data"), _shipped_rules(), ids=[name for name, _ in _shipped_rules()])
+def test_a_stored_rule_keeps_its_own_knots(name, data):
+    """Every shipped trigger.json (those of 8 knots, written before the quarter-τ knots, and the others) reads back as
+    the rule it stores: the same knots and parameters, written back to the same JSON, and the threshold at any time
+    since the last start the piecewise-linear interpolation between its own knots (numpy's interp, not the rule's
+    code), flat beyond the last, times exp(lost_log_factor) while the packet is missing."""
+    rule = ShapedThreshold.from_json(data)
+    assert rule.to_json() == data
+    assert rule.knots.tolist() == data["knots_tau"] and rule.n_params == len(data["knots_tau"]) + 3
+    config = ConsensusConfig(n_agents=3, mac="aloha")
+    rule.reset(config, 1, 0)
+    tau, knots = config.tau, np.asarray(data["knots_tau"])
+    since_start = np.linspace(0.0, 1.2 * knots[-1], 999).astype(np.float32) * np.float32(tau)
+    for lost in (False, True):
+        since_arrival = since_start + np.float32(tau) if lost else np.maximum(since_start - np.float32(tau), 0.0)
+        obs = np.zeros((1, since_start.size, 9), dtype=np.float32)
+        obs[0, :, OBS_TIME_SINCE_START], obs[0, :, OBS_TIME_SINCE_ARRIVAL] = since_start, since_arrival
+        flag = lost & (since_start >= tau - 0.005)
+        expected = np.exp(data["log_delta"] + np.interp(since_start.astype(np.float64) / tau, knots,
+                                                        data["log_factors"]) + data["lost_log_factor"] * flag)
+        np.testing.assert_allclose(rule.thresholds(obs)[0], expected, rtol=1e-14, atol=0)
+    if len(data["knots_tau"]) == len(FIRST_KNOTS_TAU):  # the knots of the first searches, not today's default
+        assert tuple(data["knots_tau"]) == FIRST_KNOTS_TAU
+
+
+def _decisions_under_sign_flips(carry: float, flips: str) -> tuple[np.ndarray, np.ndarray]:
+    """Actions of two copies of one rule (same seeds) over 1500 steps of N = 3 on ALOHA: one sees the core's
+    observations, the other the same with e and noise_at_step_start negated, ``flips``: ``"piece"``, a sign per
+    agent and inter-start interval, drawn anew at every start (the flips the sign-symmetrised estimator averages
+    over); ``"copy"``: one sign per copy for the whole run."""
+    config = ConsensusConfig(n_agents=3, mac="aloha")
+    copies = 64
+    rule = dict(log_delta=math.log(0.6), log_factors=np.linspace(0.4, -0.3, len(DEFAULT_KNOTS_TAU)),
+                lost_log_factor=-0.3, carry=carry, backoff=0.02)
+    plain, flipped = ShapedThreshold(**rule), ShapedThreshold(**rule)
+    plain.reset(config, copies, 5)
+    flipped.reset(config, copies, 5)
+    core = ConsensusCore(config, copies)
+    obs = core.reset(seed=2)
+    rng = np.random.default_rng(9)
+    signs = np.where(rng.random((copies, 1)) < 0.5, -1.0, 1.0).astype(np.float32) * np.ones((1, 3), np.float32)
+    seen, other = [], []
+    for _ in range(1500):
+        if flips == "piece":  # e restarts at a start: a new piece for every agent of that copy
+            started = obs[:, 0, OBS_TIME_SINCE_START] < 1.5 * config.dt
+            signs[started] = np.where(rng.random((int(started.sum()), 3)) < 0.5, -1.0, 1.0)
+        negated = obs.copy()
+        negated[:, :, OBS_E] *= signs
+        negated[:, :, OBS_E_STEP_START] *= signs
+        actions = plain.act(obs)
+        seen.append(actions)
+        other.append(flipped.act(negated))
+        core.step(actions)
+        obs = core.observe()
+    return np.array(seen), np.array(other)
+
+
+def test_sign_symmetrised_estimator_only_without_carry():
+    """The sign-symmetrised estimator needs decisions that stay the same when any one agent's noise piece (since a
+    start) is negated. Without carry the rule reads |e_i|: every decision stays. With carry it reads
+    |e_i + β·c_i|, and c_i holds earlier pieces: flipping pieces one by one changes decisions (flipping a whole
+    copy does not, but that is not the estimator's premise), so the rule falls back to the plain estimator
+    wherever a candidate carries noise."""
+    seen, other = _decisions_under_sign_flips(0.0, "piece")
+    assert seen.sum() > 500
+    np.testing.assert_array_equal(seen, other)
+    seen, other = _decisions_under_sign_flips(0.8, "copy")
+    np.testing.assert_array_equal(seen, other)
+    seen, other = _decisions_under_sign_flips(0.8, "piece")
+    assert (seen != other).any()
+
+    aloha = ConsensusConfig(n_agents=3, mac="aloha")
+    assert contract_of(ShapedThreshold(0.0)) == EstimatorContract(noise_sign_invariant=True)
+    assert choose_estimator(ShapedThreshold(0.0), aloha) == "symmetrized"
+    assert contract_of(ShapedThreshold(0.0, carry=1e-9)) == PLAIN_CONTRACT
+    assert choose_estimator(ShapedThreshold(0.0, carry=-0.1), aloha) == "plain"
+    with pytest.raises(ValueError, match="noise_sign_invariant"):
+        choose_estimator(ShapedThreshold(0.0, carry=0.1), aloha, "symmetrized")
+    params = np.zeros((2, ShapedThreshold(0.0).n_params))
+    assert contract_of(ShapedThreshold.population(params, 4)) == EstimatorContract(noise_sign_invariant=True)
+    params[1, -1] = 0.2  # one candidate of the population carries noise: the whole run is averaged plainly
+    assert contract_of(ShapedThreshold.population(params, 4)) == PLAIN_CONTRACT
+    assert ShapedThreshold.estimator_contract == EstimatorContract(noise_sign_invariant=True)  # the class's own
+
+
+def test_a_carrying_rule_is_evaluated_plainly():
+    """evaluate() takes the fallback: a rule with carry reports the plain estimate as its estimate."""
+    from cnet_env.evaluation import evaluate
+
+    config = ConsensusConfig(n_agents=2, mac="aloha")
+    for carry, estimator in ((0.0, "symmetrized"), (0.3, "plain")):
+        result = evaluate(ShapedThreshold(math.log(0.7), carry=carry), config, n_copies=8, max_steps=400, target_rel_stderr=0.5,
+                          warmup_steps=100, seed=3)
+        assert result.estimator == estimator

@@ -52,7 +52,7 @@ from cnet_env.policies.generalist import (
     conditioning_features,
     log_delta_features,
 )
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold
 from cnet_env.sim.config import ConsensusConfig
 from training.hyperparameters import MAX_SEED, check_integer, check_real
 from training.search import (
@@ -196,7 +196,7 @@ def warm_start(cfg: GeneralistConfig, models_dir: Path | None = None) -> Conditi
     """
     from training.models import MODELS_DIR
 
-    knots = DEFAULT_KNOTS_TAU
+    knots = FIRST_KNOTS_TAU
     found = _specialists(MODELS_DIR if models_dir is None else models_dir, cfg.env.mac)
     if len(found) < len(CONDITIONING_FEATURES):
         if cfg.warm_start == "flat":
@@ -206,7 +206,8 @@ def warm_start(cfg: GeneralistConfig, models_dir: Path | None = None) -> Conditi
                                 "map from them (or pass --warm-start flat)")
     phi, psi, shapes, levels = [], [], [], []
     for n, load, rule in found:
-        factors = np.asarray(rule["log_factors"][:len(knots)])  # the knots the specialists share
+        # the specialist's g read at the family's knots (its own knots may be finer: piecewise linear, flat beyond)
+        factors = np.interp(knots, rule["knots_tau"], rule["log_factors"])
         phi.append(conditioning_features(n, load))
         psi.append(log_delta_features(n, load))
         shapes.append(np.r_[factors, rule["lost_log_factor"], rule["carry"]])

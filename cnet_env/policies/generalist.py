@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold
+from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold
 from cnet_env.sim.validation import check_integer, check_real
 
 __all__ = ["CONDITIONING_FEATURES", "LOG_DELTA_FEATURES", "conditioning_features", "log_delta_features",
@@ -103,7 +103,7 @@ class ConditionedThreshold:
     """
 
     def __init__(self, shape_weights: np.ndarray | Sequence[Sequence[float]],
-                 log_delta_weights: np.ndarray | Sequence[float], knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU,
+                 log_delta_weights: np.ndarray | Sequence[float], knots_tau: Sequence[float] = FIRST_KNOTS_TAU,
                  backoff_tau: float = 0.2) -> None:
         self.knots_tau = tuple(float(k) for k in knots_tau)
         n_shape = len(self.knots_tau) + 2
@@ -122,7 +122,7 @@ class ConditionedThreshold:
         self.log_delta_weights = log_weights
 
     @classmethod
-    def flat(cls, log_delta_weights: np.ndarray | Sequence[float], knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU,
+    def flat(cls, log_delta_weights: np.ndarray | Sequence[float], knots_tau: Sequence[float] = FIRST_KNOTS_TAU,
              backoff_tau: float = 0.2) -> ConditionedThreshold:
         """The family with ``g ≡ 0``: ET with carrier sense at every (N, L)."""
         return cls(np.zeros((len(CONDITIONING_FEATURES), len(knots_tau) + 2)), log_delta_weights, knots_tau,

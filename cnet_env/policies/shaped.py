@@ -36,17 +36,21 @@ from typing import Any, ClassVar
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.evaluation.estimators import EstimatorContract
+from cnet_env.evaluation.estimators import PLAIN_CONTRACT, EstimatorContract
 from cnet_env.evaluation.protocol import TimeModel
 from cnet_env.policies.rules import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 
-__all__ = ["DEFAULT_KNOTS_TAU", "ShapedThreshold", "knots_for_budget"]
+__all__ = ["DEFAULT_KNOTS_TAU", "FIRST_KNOTS_TAU", "ShapedThreshold", "knots_for_budget"]
 
-#: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter.
-DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
-
+#: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter: every
+#: quarter τ up to 1.5τ, so that the threshold can change while the last packet is in flight (the first τ) and
+#: just after it is due, then coarser.
+DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
+#: The knots of the first searches (before the quarter-τ knots 0.25 and 0.75): the rules shipped then store them in
+#: their ``trigger.json``, which keeps every rule's own knots, and the generalist's family keeps them.
+FIRST_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
 
 
 def knots_for_budget(target_load: float | None) -> tuple[float, ...]:
@@ -90,6 +94,27 @@ def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float)
     return total
 
 
+class _UnlessCarried:
+    """:class:`ShapedThreshold`'s ``estimator_contract``: ``contract`` where no candidate carries noise (carry 0),
+    the plain contract where one does.
+
+    The sign-symmetrised estimator averages over the signs of each agent's noise in each inter-start interval
+    separately (:mod:`cnet_env.evaluation.estimators`), so it needs decisions that do not change when one such piece
+    is negated. With carry β ≠ 0 the rule compares ``|e_i + β·c_i|``, and ``c_i`` holds the agent's pieces of
+    earlier intervals: negating one of them and not the current one changes the decision
+    (``tests/test_shaped.py``). Negating every piece of a copy at once keeps the decisions, but that is not the
+    estimator's premise.
+    """
+
+    def __init__(self, contract: EstimatorContract) -> None:
+        self.contract = contract
+
+    def __get__(self, policy: ShapedThreshold | None, owner: type | None = None) -> EstimatorContract:
+        if policy is None or not np.any(policy.params[:, -1]):
+            return self.contract
+        return PLAIN_CONTRACT
+
+
 class ShapedThreshold(EventTriggeredCarrierSense):
     """ET-CS with the threshold Δ(s, lost) of the module docstring; parameters per candidate.
 
@@ -102,7 +127,8 @@ class ShapedThreshold(EventTriggeredCarrierSense):
     """
 
     stateful = True
-    estimator_contract = EstimatorContract(noise_sign_invariant=True)  # |e_i|, clocks and flags only
+    # |e_i|, clocks and flags only, where the carry is 0; plain averaging where a candidate carries noise
+    estimator_contract = _UnlessCarried(EstimatorContract(noise_sign_invariant=True))
     # a learned rule is scored on the decision grid it was searched on, as every learned trigger (and every
     # reference beside it, cnet_env.experiments.references) is: evaluate() keeps the grid answer
     time_model: ClassVar[TimeModel | None] = None
