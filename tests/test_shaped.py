@@ -230,11 +230,21 @@ def test_the_default_knots_resolve_the_first_tau():
     assert set(FIRST_KNOTS_TAU) < set(DEFAULT_KNOTS_TAU)
 
 
+#: models/n2_aloha_load0.4/final/trigger.json as shipped before the quarter-τ knots (8 knots)
+_FIRST_N2_LOAD04 = {
+    "rule": "shaped_threshold", "log_delta": -0.31388546353232055,
+    "log_factors": [-0.30301593235671714, 0.3070094731178543, 0.2200998641784226, -0.21364747157024563,
+                    -0.16762926865424027, -0.08633983026646933, -0.1753936298050813, -0.19628887408554238],
+    "lost_log_factor": 0.1495320520905429, "carry": -0.08528765845194473, "backoff": 0.0,
+    "knots_tau": [0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0]}
+
+
 def _shipped_rules() -> list[tuple[str, dict]]:
     from cnet_env.experiments import cli
     from training.models import MODELS_DIR
 
-    return [(path.parent.parent.name, cli.read_json(path)) for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]
+    shipped = [(path.parent.parent.name, cli.read_json(path)) for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]
+    return [*shipped, ("first_n2_aloha_load0.4", _FIRST_N2_LOAD04)]
 
 
 @pytest.mark.parametrize(("name", "data"), _shipped_rules(), ids=[name for name, _ in _shipped_rules()])
