@@ -36,22 +36,28 @@ from typing import Any, ClassVar
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.evaluation.estimators import EstimatorContract
+from cnet_env.evaluation.estimators import PLAIN_CONTRACT, EstimatorContract
 from cnet_env.evaluation.protocol import TimeModel
 from cnet_env.policies.rules import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 from cnet_env.sim.validation import check_real, check_reals
 
-__all__ = ["DEFAULT_KNOTS_TAU", "LOG_DELTA_LIMIT", "MAX_BUDGET", "RULE_KEYS", "ShapedThreshold", "knots_for_budget"]
+__all__ = ["DEFAULT_KNOTS_TAU", "FIRST_KNOTS_TAU", "LOG_DELTA_LIMIT", "MAX_BUDGET", "RULE_KEYS", "ShapedThreshold",
+           "knots_for_budget"]
 
 #: The bound on ``log_delta``: Δ = exp(log_delta) is a positive finite double well inside it.
 LOG_DELTA_LIMIT = 700.0
 #: The fields of a rule's JSON (:meth:`ShapedThreshold.to_json`) besides ``"rule"``.
 RULE_KEYS: tuple[str, ...] = ("log_delta", "log_factors", "lost_log_factor", "carry", "backoff", "knots_tau")
-#: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter.
-DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
 
+#: Times since the last start, in units of τ, at which the log-threshold's shape ``g`` is a free parameter: every
+#: quarter τ up to 1.5τ, so that the threshold can change while the last packet is in flight (the first τ) and
+#: just after it is due, then coarser.
+DEFAULT_KNOTS_TAU: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
+#: The knots of the first searches (before the quarter-τ knots 0.25 and 0.75): the rules shipped then store them in
+#: their ``trigger.json``, which keeps every rule's own knots, and the generalist's family keeps them.
+FIRST_KNOTS_TAU: tuple[float, ...] = (0.0, 0.5, 1.0, 1.25, 1.5, 2.0, 3.0, 5.0)
 
 
 #: The largest load budget a rule is searched at: with carrier sense one packet is in flight at a time, so the
@@ -100,6 +106,27 @@ def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float)
     return total
 
 
+class _UnlessCarried:
+    """:class:`ShapedThreshold`'s ``estimator_contract``: ``contract`` where no candidate carries noise (carry 0),
+    the plain contract where one does.
+
+    The sign-symmetrised estimator averages over the signs of each agent's noise in each inter-start interval
+    separately (:mod:`cnet_env.evaluation.estimators`), so it needs decisions that do not change when one such piece
+    is negated. With carry β ≠ 0 the rule compares ``|e_i + β·c_i|``, and ``c_i`` holds the agent's pieces of
+    earlier intervals: negating one of them and not the current one changes the decision
+    (``tests/test_shaped.py``). Negating every piece of a copy at once keeps the decisions, but that is not the
+    estimator's premise.
+    """
+
+    def __init__(self, contract: EstimatorContract) -> None:
+        self.contract = contract
+
+    def __get__(self, policy: ShapedThreshold | None, owner: type | None = None) -> EstimatorContract:
+        if policy is None or not np.any(policy.params[:, -1]):
+            return self.contract
+        return PLAIN_CONTRACT
+
+
 class ShapedThreshold(EventTriggeredCarrierSense):
     """ET-CS with the threshold Δ(s, lost) of the module docstring; parameters per candidate.
 
@@ -112,7 +139,8 @@ class ShapedThreshold(EventTriggeredCarrierSense):
     """
 
     stateful = True
-    estimator_contract = EstimatorContract(noise_sign_invariant=True)  # |e_i|, clocks and flags only
+    # |e_i|, clocks and flags only, where the carry is 0; plain averaging where a candidate carries noise
+    estimator_contract = _UnlessCarried(EstimatorContract(noise_sign_invariant=True))
     # a learned rule is scored on the decision grid it was searched on, as every learned trigger (and every
     # reference beside it, cnet_env.experiments.references) is: evaluate() keeps the grid answer
     time_model: ClassVar[TimeModel | None] = None
