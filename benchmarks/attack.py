@@ -297,7 +297,8 @@ def _search_checkpoint(edit: Callable[[dict], None], seed: int = 7) -> Callable[
     """``training.train --resume`` on a search folder whose checkpoint (as the trainer writes it, no generation yet,
     made with ``--seed 7``) is edited by ``edit``; the run's config.json has ``--seed seed``."""
     def build(scratch: Path) -> list[str]:
-        from training.search import search_settings, state_digest
+        from training.search import search_settings
+        from training.search_state import state_digest
         from training.train import _write_config
         from training.train_config import TrainConfig
 
@@ -331,7 +332,7 @@ def _generalist_checkpoint(edit: Callable[[dict], None], *flags: str) -> Callabl
     def build(scratch: Path) -> list[str]:
         from cnet_env.policies.generalist import ConditionedThreshold
         from training.generalist import GeneralistConfig, draw_points, run_settings
-        from training.search import state_digest
+        from training.search_state import state_digest
 
         run = scratch / "run"
         (run / "checkpoints").mkdir(parents=True)

@@ -224,12 +224,12 @@ def test_a_signal_in_a_generation_saves_it_and_a_second_stops_at_once(resumed_pa
     and a message (before: a raw KeyboardInterrupt), the checkpoint as it was."""
     import shutil
 
-    import training.search as search
+    import training.search_state as search_state
 
     root, _, _ = resumed_pair
     folder = tmp_path / "run"
     shutil.copytree(root / "split", folder)
-    _signal_when(monkeypatch, search, "check_fitness", 15)
+    _signal_when(monkeypatch, search_state, "check_fitness", 15)
     summary = _run(folder, generations=5, resume=True)
     assert summary["exit_status"] == 143 and summary["generations"] == 4
     assert len(json.loads((folder / "checkpoints" / "search.json").read_text())["generations"]) == 4
@@ -238,14 +238,14 @@ def test_a_signal_in_a_generation_saves_it_and_a_second_stops_at_once(resumed_pa
     import signal
 
     monkeypatch.undo()
-    original = search.check_fitness
+    original = search_state.check_fitness
 
     def twice(*args, **kwargs):
         os.kill(os.getpid(), signal.SIGTERM)
         os.kill(os.getpid(), signal.SIGINT)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(search, "check_fitness", twice)
+    monkeypatch.setattr(search_state, "check_fitness", twice)
     summary = _run(folder, generations=5, resume=True)
     assert summary["exit_status"] == 130 and summary["generations"] == 4
     assert "interrupted by SIGINT during generation 4" in capsys.readouterr().err
@@ -342,7 +342,7 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file_and_the_entry(resumed_p
 def test_a_changed_seed_or_an_edit_is_not_blamed_on_cma(resumed_pair, tmp_path):
     """A seed changed in config.json names the field and both values; a valid-looking edit of a recorded number
     says the file was edited; only a replay that differs with the same inputs and an intact file names cma."""
-    from training.search import state_digest
+    from training.search_state import state_digest
 
     root, _, _ = resumed_pair
     folder = _edited_copy(root, tmp_path, lambda state: None)

@@ -63,14 +63,17 @@ from training.checkpoints import RunFolderError
 from training.hyperparameters import MAX_SEED, check_integer, check_real
 from training.search import (
     FINAL_CHECK_Z,
-    SIGNAL_EXIT_BASE,
     Scores,
     SearchedRuleProgress,
     ShardTask,
-    StopRequests,
     _seed,
     _Strategy,
     calibrate_rule,
+    score_shard,
+)
+from training.search_state import (
+    SIGNAL_EXIT_BASE,
+    StopRequests,
     check_fitness,
     check_state_digest,
     check_state_inputs,
@@ -80,7 +83,6 @@ from training.search import (
     checked_record,
     deferred_stop,
     interrupted_summary,
-    score_shard,
     write_state,
 )
 
@@ -339,7 +341,7 @@ def run_settings(cfg: GeneralistConfig) -> dict[str, Any]:
 
 def _read_state(path: Path, cfg: GeneralistConfig, config_path: Path) -> tuple[dict[str, Any], ConditionedThreshold]:
     """The checkpoint, checked entry by entry (a :class:`DamagedFileError` naming the file and the entry), against the
-    run's settings (:func:`training.search.check_state_inputs`), the draws of its seed and its digest."""
+    run's settings (:func:`training.search_state.check_state_inputs`), the draws of its seed and its digest."""
     state = cli.read_json(path, keys=("format", "start", "generations"))
     if state["format"] != _STATE_FORMAT:
         raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
@@ -433,7 +435,7 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
 
 
 def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str, Any]:
-    """:func:`train_generalist`'s phases, with ``stop`` (:class:`training.search.StopRequests`) telling how a signal
+    """:func:`train_generalist`'s phases, with ``stop`` (:class:`training.search_state.StopRequests`) telling how a signal
     is met in each."""
     state_path = run_dir / "checkpoints" / STATE_FILE
     stop.phase = "the check of the checkpoint"

@@ -134,7 +134,8 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     :return: the run folder
     :raises SweepInterrupted: if the run was stopped by SIGINT/SIGTERM
     """
-    from training.search import RULE_FILE, search_checkpoint
+    from training.search import RULE_FILE
+    from training.search_state import search_checkpoint
 
     run_dir = sweep_dir / run_name(value, swept)
     run_cfg = swept_config(base, value, swept)

@@ -523,7 +523,8 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
     :raises BackendUnavailableError: ``--search-backend ray`` and Ray cannot be started or reached (checked before
         anything is computed or written)
     """
-    from training.search import deferred_stop, interrupted_summary, search_checkpoint, train_search
+    from training.search import train_search
+    from training.search_state import deferred_stop, interrupted_summary, search_checkpoint
 
     if cfg.search_backend == "ray":
         from cnet_env.experiments.backends import ensure_ray
