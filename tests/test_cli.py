@@ -463,6 +463,7 @@ def test_plane_refuses_no_folders_and_an_empty_table(tmp_path, capsys):
     from training import plane
 
     assert "give one or more folders: SWEEP_DIR" in _usage_error(plane.main, [], capsys)
+    (tmp_path / "sweep.json").write_text("[]")
     (tmp_path / "comparison.json").write_text("[]")
     assert "no deterministic learned policy" in _usage_error(plane.main, [str(tmp_path)], capsys)
 

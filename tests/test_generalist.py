@@ -266,8 +266,10 @@ def test_evaluate_cli_places_and_reports(tiny_runs, capsys):
             training_evaluate.main([*argv, "--no-progress"])
         assert exit_info.value.code == 2
         assert "--target-load" in capsys.readouterr().err
-    record = training_evaluate.main([run, "--n-agents", "4", "--target-load", "0.5", "--n-copies", "16",
-                                     "--rel-stderr", "0.05", "--no-progress", "--json", "-"])
+    # the calibration runs with the evaluation's copies and error target: enough of both for the load to be known
+    # within its 0.005 tolerance (16 copies at 5 % missed it on some seeds)
+    record = training_evaluate.main([run, "--n-agents", "4", "--target-load", "0.5", "--n-copies", "32",
+                                     "--rel-stderr", "0.01", "--no-progress", "--json", "-"])
     err = capsys.readouterr().err
     assert "calibrated log Δ" in err and "N = 4" in err
     assert record["config"]["n_agents"] == 4 and record["target_load"] == 0.5
@@ -566,10 +568,11 @@ def test_a_placement_that_misses_the_budget_says_so(tiny_runs):
     root, _, _ = tiny_runs
     run = load_generalist_run(root / "straight")
     with pytest.warns(RuntimeWarning, match="not within 1e-09 of the budget"):
-        placed = run.at(3, 0.5, seed=1, tolerance=1e-9, n_copies=8, max_steps=1500)
+        # a budget off the loads that 8 copies can measure (multiples of τ / (8 × their time)): it cannot be hit
+        placed = run.at(3, 0.51234567, seed=1, tolerance=1e-9, n_copies=8, max_steps=1500)
     record = placed.calibration
     assert record["calibrated"] is False and record["n_copies"] == 8 and record["max_steps"] == 1500
-    assert abs(record["load"] - 0.5) > 1e-9
+    assert abs(record["load"] - 0.51234567) > 1e-9
 
 
 def test_evaluate_places_with_its_own_copies_and_steps(tiny_runs, capsys):

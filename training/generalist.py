@@ -677,7 +677,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         cfg = cli.parse(GeneralistConfig, argv, prog=PROG, description=GeneralistConfig.__doc__)
     except (ValueError, TypeError) as exc:
         cli.error(PROG, str(exc))
-    cli.output_folder(PROG, "--output-dir", cfg.output_dir)  # before the warm start's runs
+    if Path(cfg.output_dir).exists():  # before the warm start's runs; a missing one is made after the Ray check
+        cli.output_folder(PROG, "--output-dir", cfg.output_dir)
     try:
         summary = train_generalist(cfg)
     except (RunFolderError, FileExistsError, FileNotFoundError, DamagedFileError, BackendUnavailableError, FloatingPointError) as exc:

@@ -298,8 +298,7 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     :param n_copies: copies per evaluation
     :param max_steps: cap per evaluation (the load is what is needed, not the cost)
     :param knots_tau: the rule's knots
-    :param rel_stderr: each evaluation stops at this relative error of its cost (or at ``max_steps``); its load
-        is then known to about as well
+    :param rel_stderr: each evaluation stops at this relative error of its cost (its load's), or at ``max_steps``
     :return: ``(calibrated vector, record)``: the evaluations tried, the load reached and ``calibrated``, whether
         it lies within ``tolerance`` of the target (False: the steps stopped short, on a plateau of the load or
         after the last one; the rule is the one nearest the target)
@@ -318,13 +317,14 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
         return result.load
 
     s0, l0 = 0.0, load_at(0.0)
-    s1 = 0.5 * math.log(max(l0, 1e-6) / target_load)  # the load scales about as Δ^-2 (a silent rule: a big step)
-    l1 = load_at(s1)
-    for _ in range(6):
-        if abs(l1 - target_load) <= tolerance or l1 == l0:
-            break
-        s0, s1, l0 = s1, s1 + (target_load - l1) * (s1 - s0) / (l1 - l0), l1
+    if abs(l0 - target_load) > tolerance:  # else the start is the answer (a step of 0 would only redraw the noise)
+        s1 = 0.5 * math.log(max(l0, 1e-6) / target_load)  # the load scales about as Δ^-2 (silent: a big step)
         l1 = load_at(s1)
+        for _ in range(6):
+            if abs(l1 - target_load) <= tolerance or l1 == l0:
+                break
+            s0, s1, l0 = s1, s1 + (target_load - l1) * (s1 - s0) / (l1 - l0), l1
+            l1 = load_at(s1)
     best = min(history, key=lambda row: abs(row["load"] - target_load))
     out = np.array(vector, dtype=np.float64)
     out[0] += best["log_delta_shift"]
