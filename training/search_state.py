@@ -27,6 +27,7 @@ import numpy as np
 
 from cnet_env.experiments import cli
 from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.sim.validation import check_reals
 from training.hyperparameters import check_integer, check_real
 
 __all__ = ["STATE_FILE", "STATE_FORMAT", "SIGNAL_EXIT_BASE", "CHECKPOINT_BOUND", "Interrupted", "StopRequests",
@@ -139,32 +140,20 @@ def checked_integer(path: Path, name: str, value: Any, *, low: int, high: int | 
 
 def checked_array(path: Path, name: str, value: Any, shape: tuple[int, ...], *, low: float = -CHECKPOINT_BOUND,
                   high: float = CHECKPOINT_BOUND) -> np.ndarray:
-    """A (nested) list of numbers of a checkpoint, checked: JSON numbers only (no strings, no booleans, no null),
-    of ``shape`` (``-1``: any length), finite and in ``[low, high]``; a :class:`DamagedFileError` naming ``path``
-    and the entry otherwise."""
-    def leaves(item: Any) -> Iterator[Any]:
-        if isinstance(item, list):
-            for element in item:
-                yield from leaves(element)
-        else:
-            yield item
-
-    if not isinstance(value, list):
-        raise DamagedFileError(path, f"is damaged: {name} must be a list of numbers, got {type(value).__name__} "
-                                     f"{value!r:.80}")
-    bad = [leaf for leaf in leaves(value) if isinstance(leaf, bool) or not isinstance(leaf, (int, float))]
-    if bad:
-        raise DamagedFileError(path, f"is damaged: {name} must hold numbers only, got {bad[0]!r:.80}")
+    """A (nested) list of numbers of a checkpoint, checked: finite JSON numbers only, regular
+    (:func:`cnet_env.sim.validation.check_reals`), of ``shape`` (``-1``: any length) and in ``[low, high]``; a
+    :class:`DamagedFileError` naming ``path`` and the entry otherwise."""
     try:
-        array = np.asarray(value, dtype=np.float64)
-    except ValueError as exc:  # ragged
-        raise DamagedFileError(path, f"is damaged: {name} must be a regular array of numbers ({exc})") from None
+        array = np.asarray(check_reals(name, value, ndim=len(shape)), dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DamagedFileError(path, f"is damaged: {exc}") from None
     if array.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, array.shape, strict=True)):
         expected = "(" + ", ".join("any" if n == -1 else str(n) for n in shape) + ")"
         raise DamagedFileError(path, f"is damaged: {name} must have shape {expected}, got {array.shape}")
-    if not (np.all(np.isfinite(array)) and np.all(array >= low) and np.all(array <= high)):
-        raise DamagedFileError(path, f"is damaged: {name} must hold finite numbers in [{low:g}, {high:g}], got "
-                                     f"{array[~((array >= low) & (array <= high))][:3].tolist()}")
+    outside = array[(array < low) | (array > high)]
+    if outside.size:
+        raise DamagedFileError(path, f"is damaged: {name} must hold numbers in [{low:g}, {high:g}], got "
+                                     f"{outside[:3].tolist()}")
     return array
 
 
