@@ -120,10 +120,20 @@ def test_references_are_paired_with_the_learned_rule():
                                          **quick)
     for name, record in refs.items():
         assert record is not None, name
-        assert record["paired_difference"] == pytest.approx(record["paired_cost"] - record["paired_learned_cost"],
-                                                            abs=1e-14), name
+        assert record["paired_unmoved_difference"] == pytest.approx(
+            record["paired_cost"] - record["paired_learned_cost"], abs=1e-14), name
         assert record["z_paired"] == pytest.approx(record["paired_difference"] / record["paired_stderr"]), name
         assert record["paired_measure_time"] >= mine.steps * CONFIG.dt
+    # every reference but TT (whose slot fixes its load) moved to the learned load along its own slope
+    for name, record in refs.items():
+        assert record is not None
+        slope = record["paired_load_slope"]
+        if name == "tt_tdma":
+            assert slope is None and record["paired_difference"] == record["paired_unmoved_difference"]
+            continue
+        assert slope is not None and math.isfinite(slope), name
+        moved = record["paired_unmoved_difference"] - slope * (record["paired_load"] - record["paired_learned_load"])
+        assert record["paired_difference"] == pytest.approx(moved, rel=1e-9, abs=1e-12), name
     # one learned run on one window, shared by every reference
     assert len({(r["paired_learned_cost"], r["paired_warmup_time"], r["paired_measure_time"])
                 for r in refs.values() if r is not None}) == 1
@@ -146,3 +156,54 @@ def test_compare_prints_the_paired_z():
     assert f"z {0.02 / math.hypot(0.005, 0.005):+.2f}" in text
     assert "paired: reference − learned +0.0210 ± 0.0030  z +7.00" in text
     assert "centralized  n/a" in text
+
+
+def test_match_load_finds_the_parameter_of_a_load():
+    """match_load's secant on a load that is a power of the parameter (exactly: no noise) reaches the target within
+    its tolerance in a few runs, whichever the sign of the dependence, and keeps the closest run where a parameter
+    is refused."""
+    calls: list[float] = []
+
+    def run_at(parameter: float, power: float = 1.7) -> float:
+        calls.append(parameter)
+        return 0.3 * parameter ** power
+
+    result, parameter, matched = references.match_load(run_at, lambda load: load, 0.45, 1.0, rtol=1e-3)
+    assert matched and abs(result / 0.45 - 1) < 1e-3 and len(calls) <= 4
+    assert parameter == pytest.approx((0.45 / 0.3) ** (1 / 1.7), rel=1e-3)
+    _, _, matched = references.match_load(lambda p: 2.0 / p, lambda load: load, 0.5, 1.0, exponent=-1.0,
+                                          rtol=1e-9)
+    assert matched  # 1/p is its own first guess: exact in one step
+
+    def saturating(parameter: float) -> float:
+        if parameter > 1.2:
+            raise ValueError("cannot send more")
+        return 0.5 * parameter
+
+    result, parameter, matched = references.match_load(saturating, lambda load: load, 0.9, 1.0)
+    assert (result, parameter, matched) == (0.5, 1.0, False)
+    with pytest.raises(ValueError, match="cannot send more"):
+        references.match_load(saturating, lambda load: load, 0.9, 2.0)
+
+
+def test_a_rule_moved_to_the_load_of_its_own_family_differs_by_noise_only():
+    """ET(0.51) against ET(0.5) on common noise: at their own loads (0.634 against 0.657) the two differ by about
+    15 paired standard errors; moved along the family's slope to ET(0.5)'s load (the slope from ET at 0.51 × (1 ±
+    0.05), as pair_with_references measures it) they are one rule at one load, and what is left is noise and the
+    curvature the linear move ignores (< 1 % of the raw difference here): |z| < 4. Seeds 1-3 gave moved z
+    -0.2, -0.6, -1.5 and raw z -17, -14, -16."""
+    contenders = [_et("a", 0.5), _et("b", 0.51), _et("low", 0.51 * 0.95), _et("high", 0.51 * 1.05)]
+    results, _ = evaluate_paired(contenders, n_copies=64, seed=1, window=(2.0, 40.0))
+    low, high = results["low"], results["high"]
+    slope = (high.normalized_cost - low.normalized_cost) / (high.load - low.load)
+    raw = paired_difference(results["a"], results["b"])
+    moved = paired_difference(results["a"], results["b"], slope)
+    assert abs(raw.z) > 10
+    assert abs(moved.z) < 4
+    # copy by copy: the other run's cost moved by the slope times the copies' load gap
+    b, a = results["b"], results["a"]
+    per_copy = b.copy_costs - slope * (b.copy_loads - a.copy_loads) - a.copy_costs
+    assert moved.difference == pytest.approx(per_copy.mean(), rel=1e-12)
+    assert b.copy_loads.mean() == pytest.approx(b.load, rel=1e-12)
+    with pytest.raises(ValueError, match="load_slope must be finite"):
+        paired_difference(a, b, math.nan)

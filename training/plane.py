@@ -165,6 +165,12 @@ def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = No
                 if f"{prefix}_{column}" in row:
                     out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
             out[f"z_{prefix}_paired"] = row.get(f"z_{prefix}_paired")
+        # and after those: the paired difference before the reference was moved to the learned load, and the
+        # slope that moved it (cnet_env.experiments.references.pair_with_references)
+        for prefix, _ in REFERENCES:
+            for column in ("paired_unmoved_difference", "paired_load_slope"):
+                if f"{prefix}_{column}" in row:
+                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
         rows.append(out)
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
 

@@ -236,6 +236,7 @@ REFERENCE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("load", "load"), ("cost", "normalized_cost"), ("stderr", "stderr"), ("loss_rate", "loss_rate"),
     ("delta", "delta"), ("backoff", "backoff"), ("threshold", "threshold"), ("slot", "slot"),
     ("paired_difference", "paired_difference"), ("paired_stderr", "paired_stderr"),
+    ("paired_unmoved_difference", "paired_unmoved_difference"), ("paired_load_slope", "paired_load_slope"),
 )
 
 

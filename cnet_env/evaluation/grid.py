@@ -130,12 +130,16 @@ class EvaluationResult:
     ``stderr``), so that runs on the same copies' noise are compared copy by copy
     (:func:`cnet_env.evaluation.paired.paired_difference`); a grid answer's only (``None`` for the others). Left
     out of :meth:`as_dict`."""
+    copy_loads: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """``(n_copies,)``: each copy's load (``load`` is their mean), beside ``copy_costs`` and where it is: what
+    :func:`cnet_env.evaluation.paired.paired_difference` needs to compare two runs at one load. Left out of
+    :meth:`as_dict`."""
 
     def as_dict(self) -> dict[str, Any]:
         """The result as a plain dict for JSON: non-finite numbers (a rate with nothing counted) become ``None``;
-        the per-copy costs are left out."""
+        the per-copy costs and loads are left out."""
         return {key: None if isinstance(value, float) and not math.isfinite(value) else value
-                for key, value in asdict(self).items() if key != "copy_costs"}
+                for key, value in asdict(self).items() if key not in ("copy_costs", "copy_loads")}
 
 
 def _check_run(config: ConsensusConfig, n_copies: Any, max_steps: Any, target_rel_stderr: Any) -> None:
@@ -335,6 +339,7 @@ def evaluate_on_grid(
         drift_detected=None if checked is None else checked.detected,
         reception_loss_rate=float(counts["missed_receptions"].sum() / receptions_due) if receptions_due else math.nan,
         copy_costs=None if estimate.per_copy is None else np.array(estimate.per_copy, dtype=np.float64),
+        copy_loads=None if estimate.per_copy is None else counts["starts"] * (config.tau / sim_time),
     )
 
 

@@ -68,20 +68,32 @@ class PairedDifference:
                 for key, value in asdict(self).items()}
 
 
-def paired_difference(base: EvaluationResult, other: EvaluationResult) -> PairedDifference:
+def paired_difference(base: EvaluationResult, other: EvaluationResult, load_slope: float | None = None
+                      ) -> PairedDifference:
     """``other − base`` copy by copy (both runs on the same seed and copies).
+
+    With ``load_slope`` s = dJ/d(load) of ``other``'s family (its cost against its load as its parameter moves),
+    ``other`` is first moved to ``base``'s load: copy ``i`` counts ``J_other,i − s·(L_other,i − L_base,i)``, whose
+    mean is ``other``'s cost at ``base``'s load to first order, so two rules that send slightly differently are
+    compared at one load, and the noise of the two loads enters the standard error copy by copy.
 
     :param base: the first result (e.g. a learned trigger)
     :param other: the second (e.g. a reference)
+    :param load_slope: s, or ``None``: the raw difference, at the loads the two ran at
     :return: the paired difference
-    :raises ValueError: a result without per-copy costs (not a grid answer), or results of different copies
+    :raises ValueError: a result without per-copy costs (not a grid answer), or results of different copies, or a
+        non-finite slope
     """
     for name, result in (("base", base), ("other", other)):
-        if result.copy_costs is None:
+        if result.copy_costs is None or (load_slope is not None and result.copy_loads is None):
             raise ValueError(f"{name} has no per-copy costs (only a grid answer of evaluate_on_grid has them)")
     a, b = np.asarray(base.copy_costs, dtype=np.float64), np.asarray(other.copy_costs, dtype=np.float64)
     if a.shape != b.shape or a.size < 2:
         raise ValueError(f"a paired difference needs the same copies (>= 2) in both runs, got {a.size} and {b.size}")
+    if load_slope is not None:
+        if not math.isfinite(load_slope):
+            raise ValueError(f"load_slope must be finite, got {load_slope!r}")
+        b = b - load_slope * (np.asarray(other.copy_loads) - np.asarray(base.copy_loads))
     per_copy = b - a
     difference = float(per_copy.mean())
     stderr = float(per_copy.std(ddof=1) / math.sqrt(per_copy.size))

@@ -25,11 +25,14 @@ paired difference reference − learned, its standard error and z (``paired_diff
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import Any, Callable
+import warnings
+from typing import Any, Callable, TypeVar
 
 from cnet_env import theory
-from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired
+from cnet_env.evaluation.grid import EvaluationResult
+from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired, paired_difference
 from cnet_env.experiments import cli
 from cnet_env.experiments.sweeps import Point, build_point, make_point, run_point, schedule_hint
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
@@ -38,8 +41,12 @@ from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import seed_sequence
 from cnet_env.theory.pricing import Prediction
 
+T = TypeVar("T")
+
 __all__ = [
     "LOAD_MATCH_RTOL",
+    "PAIRED_SLOPE_STEP",
+    "match_load",
     "ET_CS_WINDOWS_TAU",
     "SELECTION_MARGIN",
     "tt_tdma_at_load",
@@ -55,6 +62,12 @@ __all__ = [
 
 #: A tuned reference is re-run until its achieved load is within this relative distance of the target.
 LOAD_MATCH_RTOL = 0.01
+#: On the paired runs each reference's cost is moved to the learned policy's load along its own cost–load slope,
+#: measured by two more paired runs at its parameter × (1 ± this): at the plane's loads the 1 % of
+#: LOAD_MATCH_RTOL moves J by up to 0.6 %, several paired standard errors, and on common noise the load does not
+#: follow the parameter smoothly enough to be re-matched closer (a 2 % jitter at 16 copies). The two runs span
+#: ±5 % of load, where J's slope is known to a few % and its curvature changes it by < 0.1 %.
+PAIRED_SLOPE_STEP = 0.05
 #: Backoff windows of the ET-CS search, in units of τ (each rounded to whole steps; 0: send at the first free step).
 ET_CS_WINDOWS_TAU: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
 #: Windows whose first-round cost is within this many combined standard errors of the cheapest go to the second
@@ -149,32 +162,40 @@ def et_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, An
     return _Run(**run).score(_et_point(config, load), f"ET at load {load:.4g}")
 
 
-def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
-             rel_stderr: float | None = None, iterations: int = 4, initial: float | None = None,
-             exponent: float = 1.0) -> tuple[dict[str, Any], float]:
-    """Run ``point_for(parameter)`` until its achieved load is within :data:`LOAD_MATCH_RTOL` of ``load``.
+def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load: float, initial: float, *,
+               iterations: int = 4, exponent: float = 1.0, rtol: float = LOAD_MATCH_RTOL
+               ) -> tuple[T, float, bool]:
+    """Run ``run_at(parameter)`` until its achieved load is within ``rtol`` (relative) of ``load``.
 
-    The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist). A
-    parameter that ``point_for`` refuses ends the search with the last run.
+    The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist, keeping
+    the known sign of the dependence). A parameter that ``run_at`` refuses (``ValueError``) ends the search with
+    the runs so far.
 
-    :return: the record whose load came closest to ``load`` (with ``target_load`` and ``load_matched``) and its
-        parameter
+    :param run_at: one run at a parameter
+    :param load_of: the achieved load of a run
+    :param load: the load to match (> 0)
+    :param initial: the first parameter
+    :param iterations: the most runs
+    :param exponent: the first guess of d log load / d log parameter (its sign is kept)
+    :param rtol: the relative distance to ``load`` that ends the search
+    :return: the run whose load came closest (the last one unless the noise of the load estimates made it worse),
+        its parameter, and whether its load is within ``rtol``
+    :raises ValueError: the first parameter refused by ``run_at``
     """
-    parameter = load if initial is None else initial
+    parameter = initial
     history: list[tuple[float, float]] = []
-    runs: list[tuple[dict[str, Any], float]] = []
+    runs: list[tuple[T, float, float]] = []
     for _ in range(iterations):
         try:
-            point = point_for(parameter)
+            result = run_at(parameter)
         except ValueError:
             if not runs:
                 raise
             break  # the load cannot be pushed further (e.g. ET-CS saturating): keep the runs so far
-        record = runner.score(point, what, seed=seed, rel_stderr=rel_stderr)
-        achieved = record["load"]
+        achieved = load_of(result)
         history.append((parameter, achieved))
-        runs.append((record, parameter))
-        if achieved <= 0 or abs(achieved / load - 1.0) < LOAD_MATCH_RTOL:
+        runs.append((result, parameter, achieved))
+        if achieved <= 0 or abs(achieved / load - 1.0) < rtol:
             break
         if len(history) >= 2:
             (p0, l0), (p1, l1) = history[-2], history[-1]
@@ -183,10 +204,24 @@ def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, wha
                 if slope * exponent > 0:  # keep the known direction of the dependence
                     exponent = slope
         parameter *= (load / achieved) ** (1.0 / exponent)
-    # the run whose load came closest (the last one unless the noise of the load estimates made it worse)
-    record, parameter = min(runs, key=lambda run: abs(run[0]["load"] / load - 1.0))
+    result, parameter, achieved = min(runs, key=lambda run: abs(run[2] / load - 1.0))
+    return result, parameter, bool(achieved > 0 and abs(achieved / load - 1.0) < rtol)
+
+
+def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
+             rel_stderr: float | None = None, iterations: int = 4, initial: float | None = None,
+             exponent: float = 1.0) -> tuple[dict[str, Any], float]:
+    """:func:`match_load` of ``runner.score(point_for(parameter))`` runs (each to the run settings' error target).
+
+    :return: the record whose load came closest to ``load`` (with ``target_load`` and ``load_matched``) and its
+        parameter
+    """
+    record, parameter, matched = match_load(
+        lambda value: runner.score(point_for(value), what, seed=seed, rel_stderr=rel_stderr),
+        lambda rec: float(rec["load"]), load, load if initial is None else initial, iterations=iterations,
+        exponent=exponent)
     record["target_load"] = load
-    record["load_matched"] = bool(record["load"] > 0 and abs(record["load"] / load - 1.0) < LOAD_MATCH_RTOL)
+    record["load_matched"] = matched
     return record, parameter
 
 
@@ -345,46 +380,102 @@ def reference_point(config: ConsensusConfig, name: str, record: dict[str, Any]) 
     raise ValueError(f"name must be tt_tdma, et_{config.mac}, et_cs or centralized, got {name!r}")
 
 
+def _tunable(config: ConsensusConfig, name: str, record: dict[str, Any]
+             ) -> tuple[float, Callable[[float], Point], float] | None:
+    """The continuous parameter a reference's load follows: ``(its value in record, the point at a value, the sign
+    of d load / d parameter)``, or ``None`` for TT on TDMA (its load is set exactly by its slot)."""
+    if name in (f"et_{config.mac}", "et_cs"):
+        backoff = record.get("backoff")
+        return (float(record["rho"]), (lambda rho: _et_point(config, rho)) if name != "et_cs" else
+                (lambda rho: _et_cs_point(config, rho, backoff)), 1.0)
+    if name == "centralized":
+        system = dataclasses.replace(config, comm_cost=0.0)
+        return float(record["threshold"]), lambda theta: centralized_point(system, theta, record["target_load"]), -1.0
+    return None
+
+
 def pair_with_references(config: ConsensusConfig, references: dict[str, dict[str, Any] | None], learned: Contender,
                          learned_run: tuple[float, int, int], **run: Any) -> dict[str, Any]:
     """Score ``learned`` and every reference of ``references`` again on common random numbers, and add to each
-    reference's record the paired difference reference − learned.
+    reference's record the paired difference reference − learned, at the learned policy's load.
 
     Every run has the run settings' seed and copies, and one window: the longest warm-up and the longest measured
     time of the runs being paired (the learned one's ``learned_run`` and each record's own,
     :func:`cnet_env.evaluation.paired.common_window`), so copy ``i`` of each sees the same noise over the same
-    time. The references' selection (ET-CS's window, the load matching) is not redone: the chosen setting is scored.
+    time. The references' selection (ET-CS's window, the load matching) is not redone: the chosen setting is
+    scored. Its tuning matched its load to :data:`LOAD_MATCH_RTOL` only, on other noise, and a 1 % load difference
+    is worth more J than the paired standard error; so two more paired runs at its parameter (Δ, or the
+    centralised threshold) × (1 ± :data:`PAIRED_SLOPE_STEP`) give its slope s = dJ/d(load), and the difference is
+    taken with the reference moved to the learned load copy by copy
+    (:func:`~cnet_env.evaluation.paired.paired_difference` with ``load_slope``). TT on TDMA, whose slot fixes its
+    load, is compared as it ran.
 
     :param config: the learned system
     :param references: records of :func:`references_at_load` (``None`` entries skipped); each gains
-        ``paired_difference``, ``paired_stderr``, ``z_paired`` (positive: the learned policy is cheaper),
-        ``paired_correlation``, ``paired_cost``/``paired_cost_stderr`` (the reference on the paired run),
-        ``paired_learned_cost``/``paired_learned_stderr`` (the learned policy on its paired run) and
+        ``paired_difference``, ``paired_stderr``, ``z_paired`` (positive: the learned policy is cheaper; at the
+        learned load), ``paired_unmoved_difference`` (the same at the loads the two ran at),
+        ``paired_correlation``, ``paired_cost``/``paired_cost_stderr``/``paired_load`` (the reference on the
+        paired run), ``paired_load_slope`` (s; ``None`` for TT), ``paired_learned_cost``/
+        ``paired_learned_stderr``/``paired_learned_load`` (the learned policy on its paired run) and
         ``paired_warmup_time``/``paired_measure_time`` (the window)
     :param learned: the learned policy
     :param learned_run: ``(dt, warmup_steps, steps)`` of its own evaluation
     :param run: ``n_copies``, ``seed``, ``max_steps`` (as in :func:`tt_tdma_at_load`; ``rel_stderr``,
         ``progress`` and ``prog`` are not used: the window fixes each run's length)
-    :return: ``{"seed", "n_copies", "warmup_time", "measure_time", "learned_cost", "learned_stderr"}``: the paired
-        runs' settings and the learned policy's figures on them
+    :return: ``{"seed", "n_copies", "warmup_time", "measure_time", "learned_cost", "learned_stderr",
+        "learned_load"}``: the paired runs' settings and the learned policy's figures on them
     """
     settings = _Run(**run)
     chosen = {name: record for name, record in references.items() if record is not None}
-    contenders = [learned]
-    for name, record in chosen.items():
-        point = reference_point(config, name, record)
-        contenders.append(Contender(name, point.make_policy, point.config, schedule_hint(point)))
     window = common_window([learned_run] + [(record["dt"], record["warmup_steps"], record["steps"])
                                             for record in chosen.values()])
-    results, differences = evaluate_paired(contenders, n_copies=settings.n_copies, seed=settings.seed,
-                                           window=window)
+
+    def paired_run(name: str, point: Point) -> EvaluationResult:
+        contender = Contender(name, point.make_policy, point.config, schedule_hint(point))
+        return evaluate_paired([contender], n_copies=settings.n_copies, seed=settings.seed,
+                               window=window)[0][name]
+
+    results, _ = evaluate_paired([learned], n_copies=settings.n_copies, seed=settings.seed, window=window)
     base = results[learned.name]
     for name, record in chosen.items():
-        paired = differences[name]
+        result = paired_run(name, reference_point(config, name, record))
+        slope = _load_slope(config, name, record, functools.partial(paired_run, name))
+        paired = paired_difference(base, result, slope)
         record.update(paired_difference=paired.difference, paired_stderr=paired.stderr, z_paired=paired.z,
-                      paired_correlation=paired.correlation, paired_cost=results[name].normalized_cost,
-                      paired_cost_stderr=results[name].stderr, paired_learned_cost=base.normalized_cost,
-                      paired_learned_stderr=base.stderr, paired_warmup_time=window[0], paired_measure_time=window[1])
+                      paired_unmoved_difference=paired_difference(base, result).difference,
+                      paired_correlation=paired.correlation, paired_cost=result.normalized_cost,
+                      paired_cost_stderr=result.stderr, paired_load=result.load, paired_load_slope=slope,
+                      paired_learned_cost=base.normalized_cost, paired_learned_stderr=base.stderr,
+                      paired_learned_load=base.load, paired_warmup_time=window[0], paired_measure_time=window[1])
     return {"seed": settings.seed if isinstance(settings.seed, int) else None, "n_copies": settings.n_copies,
             "warmup_time": window[0], "measure_time": window[1], "learned_cost": base.normalized_cost,
-            "learned_stderr": base.stderr}
+            "learned_stderr": base.stderr, "learned_load": base.load}
+
+
+def _load_slope(config: ConsensusConfig, name: str, record: dict[str, Any],
+                run: Callable[[Point], EvaluationResult]) -> float | None:
+    """dJ/d(load) of a reference's family at its parameter, from ``run`` at parameter × (1 ± PAIRED_SLOPE_STEP)
+    (``None`` for TT on TDMA: its load is its slot's). Its sign is the family's: negative below a contention
+    channel's best load, positive above it (ET on ALOHA at N = 2 and load 0.65: +6.5). Two runs at one load (a
+    saturated channel) give no slope: ``None`` too, with a warning naming both runs (the difference is then the one
+    at the loads the two ran at)."""
+    if name in (f"et_{config.mac}", "et_cs"):
+        def point_at(factor: float) -> Point:
+            rho = record["rho"] * factor
+            return _et_point(config, rho) if name != "et_cs" else _et_cs_point(config, rho, record["backoff"])
+    elif name == "centralized":
+        system = dataclasses.replace(config, comm_cost=0.0)
+
+        def point_at(factor: float) -> Point:
+            return centralized_point(system, record["threshold"] * factor, record["target_load"])
+    else:
+        return None
+    low, high = run(point_at(1.0 - PAIRED_SLOPE_STEP)), run(point_at(1.0 + PAIRED_SLOPE_STEP))
+    slope = (high.normalized_cost - low.normalized_cost) / (high.load - low.load) if high.load != low.load else math.nan
+    if not math.isfinite(slope):
+        warnings.warn(f"{name}: no cost-load slope from its parameter x (1 -/+ {PAIRED_SLOPE_STEP:g}) (loads "
+                      f"{low.load:.5g}, {high.load:.5g}, costs {low.normalized_cost:.5g}, "
+                      f"{high.normalized_cost:.5g}): its paired difference is at the loads the two ran at",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    return float(slope)
