@@ -30,6 +30,7 @@ from benchmarks import (
     reproduction,
     scaling,
     search,
+    torchrl_face,
     training,
     variance,
 )
@@ -39,8 +40,8 @@ from cnet_env.experiments import cli
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {
     module.NAME: module
-    for module in (pettingzoo_face, batched_core, graphs, scaling, training, search, variance, continuous_time,
-                   reproduction)
+    for module in (pettingzoo_face, batched_core, graphs, scaling, torchrl_face, training, search, variance,
+                   continuous_time, reproduction)
 }
 DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
 PROG = "python -m benchmarks"

@@ -109,6 +109,7 @@ class ConsensusTorchRLEnv(EnvBase):
         self._episode_seeds = EpisodeSeeds()
         self._next_seed: SeedLike = None
         self._group_size = torch.Size([self.n_copies, self.n_agents])
+        self._np_dtype = np.float32 if dtype == torch.float32 else np.float64
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -171,7 +172,7 @@ class ConsensusTorchRLEnv(EnvBase):
         seed, self._next_seed = self._next_seed, None
         obs = self.core.reset(seed=self._episode_seeds.next(seed))
         r, n = self.n_copies, self.n_agents
-        return self._output(obs, np.zeros((2, r)), np.zeros((len(COUNTER_KEYS), r), dtype=np.int64),
+        return self._output(obs, np.zeros((2, r), dtype=self._np_dtype), np.zeros((len(COUNTER_KEYS), r), dtype=np.int64),
                             np.zeros((len(AGENT_FLAG_KEYS), r, n), dtype=bool), False, None)
 
     # ------------------------------------------------------------------ stepping
@@ -179,7 +180,7 @@ class ConsensusTorchRLEnv(EnvBase):
         """Step every copy once with the group's actions."""
         result = self.core.step(self._read_actions(tensordict.get((GROUP, "action"))))
         # one stack per kind: a copy (the core may hand out its read-only or reused buffers) and one tensor each
-        money = np.stack((result.reward, result.cost))
+        money = np.stack((result.reward, result.cost), dtype=self._np_dtype)
         counts = np.stack([getattr(result, key) for key in COUNTER_KEYS])
         flags = np.stack([getattr(result, key) for key in AGENT_FLAG_KEYS])
         truncated = self.core.step_count >= self.config.max_cycles
@@ -213,20 +214,23 @@ class ConsensusTorchRLEnv(EnvBase):
         ``(len(COUNTER_KEYS), R)``, ``flags`` ``(len(AGENT_FLAG_KEYS), R, N)``; ``result`` ``None`` at a reset (no
         reward entry)."""
         r, n = self.n_copies, self.n_agents
-        money_t = torch.from_numpy(money).to(self.dtype)
+        money_t = torch.from_numpy(money)
         counts_t = torch.from_numpy(counts)[:, :, None].expand(-1, r, n)
         info: dict[str, torch.Tensor] = {"cost": money_t[1, :, None].expand(r, n)}
         info.update(zip(COUNTER_KEYS, counts_t.unbind(0), strict=True))
         info.update(zip(AGENT_FLAG_KEYS, torch.from_numpy(flags).unbind(0), strict=True))
-        done = torch.full((r, 1), truncated, dtype=torch.bool)
-        group_done = done[:, None, :].expand(r, n, 1)
-        group: dict[str, Any] = {"observation": torch.from_numpy(obs), "info": info, "done": group_done,
-                                 "terminated": torch.zeros_like(group_done), "truncated": group_done}
+        # one tensor per entry (a consumer may write into one), the group's are views of the copy's (R, 1) ones:
+        # torch.zeros_like of an expanded view took 7 ms at 4096 × 12
+        done, terminated, truncated_t = (torch.full((r, 1), value, dtype=torch.bool)
+                                         for value in (truncated, False, truncated))  # never terminated
+        group: dict[str, Any] = {"observation": torch.from_numpy(obs), "info": info}
+        group.update((key, value[:, None, :].expand(r, n, 1)) for key, value in (
+            ("done", done), ("terminated", terminated), ("truncated", truncated_t)))
         if result is not None:
             group["reward"] = money_t[0, :, None, None].expand(r, n, 1)
         # built unchecked (as TorchRL's own GymLikeEnv does): every entry above is a CPU tensor of the spec's shape
         source: dict[str, Any] = {GROUP: TensorDict._new_unsafe(group, batch_size=self._group_size, device=_CPU),
-                                  "done": done, "terminated": torch.zeros_like(done), "truncated": done}
+                                  "done": done, "terminated": terminated, "truncated": truncated_t}
         if self.with_state:
             source["state"] = torch.from_numpy(self.core.state()).to(self.dtype)
         out = TensorDict._new_unsafe(source, batch_size=self.batch_size, device=_CPU)
