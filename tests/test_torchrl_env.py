@@ -63,7 +63,8 @@ def assert_step_equal(td: Any, result: StepResult, obs: np.ndarray, dtype: torch
     assert torch.equal(group["reward"], expected_reward)
     assert torch.equal(group["info", "cost"], torch.from_numpy(result.cost).to(dtype)[:, None].expand(-1, n))
     for key in COUNTER_KEYS:
-        assert torch.equal(group["info", key], torch.from_numpy(getattr(result, key).copy())[:, None].expand(-1, n)), key
+        expected = torch.from_numpy(getattr(result, key).copy())[:, None].expand(-1, n)
+        assert torch.equal(group["info", key], expected), key
     for key in AGENT_FLAG_KEYS:
         assert torch.equal(group["info", key], torch.from_numpy(getattr(result, key).copy())), key
 

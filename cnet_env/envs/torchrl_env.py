@@ -46,6 +46,7 @@ tensordict pinned; ``import cnet_env`` never imports them). See docs/torchrl.md.
 
 from __future__ import annotations
 
+import operator
 from typing import Any
 
 import numpy as np
@@ -67,6 +68,8 @@ FLOAT_DTYPES: tuple[torch.dtype, ...] = (torch.float32, torch.float64)
 
 _DONE_KEYS: tuple[str, ...] = ("done", "terminated", "truncated")
 _CPU = torch.device("cpu")
+_COUNTERS = operator.attrgetter(*COUNTER_KEYS)
+_FLAGS = operator.attrgetter(*AGENT_FLAG_KEYS)
 
 
 class ConsensusTorchRLEnv(EnvBase):
@@ -110,6 +113,7 @@ class ConsensusTorchRLEnv(EnvBase):
         self._next_seed: SeedLike = None
         self._group_size = torch.Size([self.n_copies, self.n_agents])
         self._np_dtype = np.float32 if dtype == torch.float32 else np.float64
+        self._action_shape = self._group_size if categorical_actions else torch.Size([*self._group_size, 2])
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -172,8 +176,9 @@ class ConsensusTorchRLEnv(EnvBase):
         seed, self._next_seed = self._next_seed, None
         obs = self.core.reset(seed=self._episode_seeds.next(seed))
         r, n = self.n_copies, self.n_agents
-        return self._output(obs, np.zeros((2, r), dtype=self._np_dtype), np.zeros((len(COUNTER_KEYS), r), dtype=np.int64),
-                            np.zeros((len(AGENT_FLAG_KEYS), r, n), dtype=bool), False, None)
+        counts = np.zeros((len(COUNTER_KEYS), r), dtype=np.int64)
+        flags = np.zeros((len(AGENT_FLAG_KEYS), r, n), dtype=bool)
+        return self._output(obs, np.zeros((2, r), dtype=self._np_dtype), counts, flags, False, None)
 
     # ------------------------------------------------------------------ stepping
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -181,8 +186,8 @@ class ConsensusTorchRLEnv(EnvBase):
         result = self.core.step(self._read_actions(tensordict.get((GROUP, "action"))))
         # one stack per kind: a copy (the core may hand out its read-only or reused buffers) and one tensor each
         money = np.stack((result.reward, result.cost), dtype=self._np_dtype)
-        counts = np.stack([getattr(result, key) for key in COUNTER_KEYS])
-        flags = np.stack([getattr(result, key) for key in AGENT_FLAG_KEYS])
+        counts = np.stack(_COUNTERS(result))
+        flags = np.stack(_FLAGS(result))
         truncated = self.core.step_count >= self.config.max_cycles
         return self._output(self.core.observe(), money, counts, flags, truncated, result)
 
@@ -196,11 +201,10 @@ class ConsensusTorchRLEnv(EnvBase):
         return next_tensordict_out
 
     def _read_actions(self, action: torch.Tensor) -> np.ndarray:
-        shape = (self.n_copies, self.n_agents) if self.categorical_actions else (self.n_copies, self.n_agents, 2)
-        if tuple(action.shape) != shape:
-            raise ValueError(f"('{GROUP}', 'action') must have shape {shape} (copies, agents"
+        if action.shape != self._action_shape:
+            raise ValueError(f"('{GROUP}', 'action') must have shape {tuple(self._action_shape)} (copies, agents"
                              f"{'' if self.categorical_actions else ', one-hot'}), got {tuple(action.shape)}")
-        array = action.detach().cpu().numpy()
+        array = (action if action.device == _CPU else action.cpu()).detach().numpy()
         if self.categorical_actions:
             return array  # the core checks the values (0/1 numbers or bools)
         if not ((array == 0) | (array == 1)).all() or not (array.sum(axis=-1) == 1).all():
@@ -214,20 +218,25 @@ class ConsensusTorchRLEnv(EnvBase):
         ``(len(COUNTER_KEYS), R)``, ``flags`` ``(len(AGENT_FLAG_KEYS), R, N)``; ``result`` ``None`` at a reset (no
         reward entry)."""
         r, n = self.n_copies, self.n_agents
-        money_t = torch.from_numpy(money)
-        counts_t = torch.from_numpy(counts)[:, :, None].expand(-1, r, n)
-        info: dict[str, torch.Tensor] = {"cost": money_t[1, :, None].expand(r, n)}
+        # views, not indexing: a torch indexing call costs a few µs, and this runs every step
+        reward, cost = torch.from_numpy(money).unsqueeze(2).unbind(0)
+        counts_t = torch.from_numpy(counts).unsqueeze(2).expand(-1, r, n)
+        info: dict[str, torch.Tensor] = {"cost": cost.expand(r, n)}
         info.update(zip(COUNTER_KEYS, counts_t.unbind(0), strict=True))
         info.update(zip(AGENT_FLAG_KEYS, torch.from_numpy(flags).unbind(0), strict=True))
-        # one tensor per entry (a consumer may write into one), the group's are views of the copy's (R, 1) ones:
-        # torch.zeros_like of an expanded view took 7 ms at 4096 × 12
-        done, terminated, truncated_t = (torch.full((r, 1), value, dtype=torch.bool)
-                                         for value in (truncated, False, truncated))  # never terminated
-        group: dict[str, Any] = {"observation": torch.from_numpy(obs), "info": info}
-        group.update((key, value[:, None, :].expand(r, n, 1)) for key, value in (
-            ("done", done), ("terminated", terminated), ("truncated", truncated_t)))
+        # done, terminated (never: the task is continuing), truncated: one (R, 1) row each of one array (a consumer
+        # may write into one), the group's are views of them (torch.zeros_like of an expanded view took 7 ms at
+        # 4096 × 12)
+        ends = np.zeros((3, r, 1), dtype=bool)
+        if truncated:
+            ends[0] = ends[2] = True
+        ends_t = torch.from_numpy(ends)
+        done, terminated, truncated_t = ends_t.unbind(0)
+        group_done, group_terminated, group_truncated = ends_t.unsqueeze(2).expand(3, r, n, 1).unbind(0)
+        group: dict[str, Any] = {"observation": torch.from_numpy(obs), "info": info, "done": group_done,
+                                 "terminated": group_terminated, "truncated": group_truncated}
         if result is not None:
-            group["reward"] = money_t[0, :, None, None].expand(r, n, 1)
+            group["reward"] = reward.unsqueeze(2).expand(r, n, 1)
         # built unchecked (as TorchRL's own GymLikeEnv does): every entry above is a CPU tensor of the spec's shape
         source: dict[str, Any] = {GROUP: TensorDict._new_unsafe(group, batch_size=self._group_size, device=_CPU),
                                   "done": done, "terminated": terminated, "truncated": truncated_t}
