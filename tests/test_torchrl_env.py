@@ -43,10 +43,10 @@ def test_check_env_specs(name: str) -> None:
     check_env_specs(env, seed=1, break_when_any_done="both")
 
 
-@pytest.mark.parametrize("options", [{"state": True}, {"categorical_actions": False, "dtype": torch.float64}],
-                         ids=["state", "onehot-float64"])
+@pytest.mark.parametrize("options", [{"state": True}, {"categorical_actions": False, "dtype": torch.float64},
+                                     {"n_copies": 1}], ids=["state", "onehot-float64", "one-copy"])
 def test_check_env_specs_options(options: dict[str, Any]) -> None:
-    env = ConsensusTorchRLEnv(3, max_cycles=2, mac="slotted_aloha", **options)
+    env = ConsensusTorchRLEnv(**{"n_copies": 3, **options}, max_cycles=2, mac="slotted_aloha")
     check_env_specs(env, seed=2, break_when_any_done="both")
 
 
