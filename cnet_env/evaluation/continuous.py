@@ -61,7 +61,7 @@ import math
 import numbers
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 from scipy import special
@@ -355,6 +355,9 @@ class _Copies:
         self.waiting = np.zeros(r)
         self.waiting_moment = np.zeros(r)
         self.previous_gap = np.full(r, np.inf)  # the gap before each copy's next start (inf: the run's first)
+        # packets started at the start that ended each copy's last gap (several in one slot on slotted ALOHA, whose
+        # verdict on them is known then: cnet_env.evaluation.continuous_slotted; the run's own start counts as one)
+        self.previous_count = np.ones(r, dtype=np.int64)
         self.first_start_seen = False
         # what the drain learnt of the delivered fraction: gaps of copies that stayed waiting (none delivered),
         # and the copies it resolved (one delivery each)
@@ -378,13 +381,32 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     :param measured: whether these gaps are counted (``False``: the drain, which only resolves waiting pieces); a
         copy's gaps are counted up to the one in progress at ``state.max_time``, later ones only drain
     """
-    r, m = gaps.shape
     before = np.concatenate([state.previous_gap[:, None], gaps[:, :-1]], axis=1)
     channel = channel_class(mac)
     if not channel.has_event_form():
         raise ValueError(f"mac must be a channel with an event form, one of {event_channels()}, got {mac!r}")
     delivered = channel.event_delivered(before, gaps, tau, delivered_by_coin)
     state.previous_gap = gaps[:, -1].copy()
+    advance(state, gaps, piece, quartic, delivered, tau, measured)
+
+
+def advance(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray, delivered: np.ndarray,
+            tau: float, measured: bool) -> np.ndarray | None:
+    """Advance every copy by ``gaps.shape[1]`` gaps whose packets' fates are known (:func:`process_chunk` with the
+    channel's verdict taken already; the slotted channel's comes from the starts of each slot,
+    :mod:`cnet_env.evaluation.continuous_slotted`).
+
+    :param state: the running sums (updated)
+    :param gaps: (R, M) gap lengths
+    :param piece: (R, M) E[P | gap]
+    :param quartic: (R, M) E[Q | gap]/6
+    :param delivered: (R, M) bool, whether the packet started at each gap's start is delivered
+    :param tau: transmission time
+    :param measured: whether these gaps are counted (see :func:`process_chunk`)
+    :return: where only some gaps were measured (a copy reached ``state.max_time``), the (R, M) mask of the
+        measured ones; ``None`` where all were, or none (``measured`` false)
+    """
+    r, m = gaps.shape
     starts = np.cumsum(gaps, axis=1) - gaps  # start of each gap, from the chunk's start
     ends = starts + gaps
     total = ends[:, -1]
@@ -399,7 +421,7 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     state.waiting_moment = np.where(found, 0.0, state.waiting_moment - state.waiting * total)
     state.waiting = np.where(found, 0.0, state.waiting)
     if not measured:
-        return
+        return None
     # a copy's gaps are measured while they start before max_time (so the last one is the gap in progress then:
     # the number of gaps is a stopping time, and the ratio of the sums stays unbiased, Wald; stopping at the last
     # gap that *ends* by max_time favours short gaps, ~3 % low at 16 gaps per copy); the rest only drains
@@ -436,6 +458,7 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
         state.measured += count
     state.closed |= state.time >= state.max_time
     state.gaps += m
+    return inside
 
 
 def _estimate(state: _Copies, norm: float) -> tuple[float, float]:
@@ -524,14 +547,73 @@ def simulate(
     :raises ValueError: for an argument out of range
     :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
     """
+    channel = channel_with_form(mac, lambda cls: cls.has_event_form(), event_channels(),
+                                "the event-by-event simulation (a channel with an event form)")
+    name = channel.name
+    check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
+    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
+        raise ValueError(f"loss_prob must be in [0, 1) on {name}, got {loss_prob!r}")
+    started = time.perf_counter()
+    law.draw(np.random.default_rng(0), (1, 1), n_agents)  # builds the law's tables before the clock below runs
+    state = _Copies(n_copies, max_time)
+
+    def chunk(target: _Copies, rows: int, m: int, measured: bool) -> None:
+        gaps, piece, quartic = law.draw(rng, (rows, m), n_agents)
+        coin = channel.event_coins(rng, (rows, m), loss_prob)
+        process_chunk(target, gaps, piece, quartic, coin, tau, channel, measured)
+
+    value, stderr = run_and_drain(state, chunk, law, n_agents, tau, name, target_rel_stderr=target_rel_stderr,
+                                  chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
+    starts = float(state.gaps * n_copies if not state.closed.any() else state.measured.sum())
+    loss_rate = float(state.lost.sum() / state.packets.sum()) if state.packets.sum() else math.nan
+    return event_run(state, value, stderr, tau * starts, loss_rate, target_rel_stderr, started)
+
+
+def channel_with_form(mac: str | type[Channel], has_form: Callable[[type[Channel]], bool], names: tuple[str, ...],
+                      what: str) -> type[Channel]:
+    """The channel class of ``mac`` where ``has_form`` says it has the form a simulation needs.
+
+    :raises ValueError: naming ``mac``, the channels that have it (``names``) and ``what`` needs it
+    """
     try:
         channel: type[Channel] | None = channel_class(mac)
     except ValueError:
         channel = None
-    if channel is None or not channel.has_event_form():
-        raise ValueError(f"mac must be one of {event_channels()} for the event-by-event simulation (a channel with "
-                         f"an event form), got {mac!r}")
-    name = channel.name
+    if channel is None or not has_form(channel):
+        raise ValueError(f"mac must be one of {names} for {what}, got {mac!r}")
+    return channel
+
+
+def event_run(state: _Copies, value: float, stderr: float, packets_tau: float, loss_rate: float,
+              target_rel_stderr: float, started: float) -> EventRun:
+    """The :class:`EventRun` of a finished run.
+
+    :param state: its copies
+    :param value: the normalised cost
+    :param stderr: its standard error
+    :param packets_tau: the packets counted in the load, times τ
+    :param loss_rate: the fraction of the packets lost
+    :param target_rel_stderr: the run's target
+    :param started: its start (``time.perf_counter()``)
+    """
+    return EventRun(
+        normalized_cost=value,
+        stderr=stderr,
+        load=float(packets_tau / state.time.sum()),
+        loss_rate=loss_rate,
+        n_copies=state.cost.size,
+        gaps=int(state.measured.sum() // state.cost.size),
+        sim_time=float(state.time.mean()),
+        target_reached=bool(stderr <= target_rel_stderr * value),
+        wall_time=time.perf_counter() - started,
+    )
+
+
+def check_run_arguments(n_agents: int, tau: float, n_copies: int, max_time: float, drain_seconds: float) -> None:
+    """Validate the arguments every event-by-event run shares (:func:`simulate`'s).
+
+    :raises ValueError: naming the first one out of range
+    """
     if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:
         raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {n_copies!r}")
     if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 2:
@@ -539,23 +621,35 @@ def simulate(
     if isinstance(tau, bool) or not (isinstance(tau, numbers.Real) and TAU_RANGE[0] <= tau <= TAU_RANGE[1]):
         raise ValueError(f"tau must be a number in [{TAU_RANGE[0]:g}, {TAU_RANGE[1]:g}] (only dt/tau matters: "
                          f"use tau = 1), got {tau!r}")
-    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
-        raise ValueError(f"loss_prob must be in [0, 1) on {name}, got {loss_prob!r}")
     if not max_time > 0:
         raise ValueError(f"max_time must be > 0, got {max_time!r}")
     if isinstance(drain_seconds, bool) or not (isinstance(drain_seconds, numbers.Real) and drain_seconds >= 0):
         raise ValueError(f"drain_seconds must be a number >= 0, got {drain_seconds!r}")
+
+
+def run_and_drain(state: _Copies, chunk: Callable[[_Copies, int, int, bool], None], law: GapLaw, n_agents: int,
+                  tau: float, name: str, *, target_rel_stderr: float, chunk_gaps: int | None, min_gaps: int | None,
+                  drain_seconds: float) -> tuple[float, float]:
+    """Measure gaps until the target or ``state.max_time``, then drain (:func:`simulate`'s loop and its bounds).
+
+    :param state: the copies (updated)
+    :param chunk: ``chunk(target, rows, m, measured)`` draws ``m`` gaps for each of ``rows`` copies of ``target``
+        and advances it (:func:`process_chunk`, :func:`advance`)
+    :param law: the gaps' law (named, with its load, in a :class:`DrainBudgetError`)
+    :param n_agents: N
+    :param tau: τ
+    :param name: the channel's name (for the error)
+    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
+    :param chunk_gaps: gaps per copy between checks (``None``: :func:`simulate`'s default)
+    :param min_gaps: measure at least this many gaps per copy (``None``: :func:`simulate`'s default)
+    :param drain_seconds: the drain's wall-time budget
+    :return: ``(normalised cost, standard error)``
+    :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
+    """
+    n_copies = state.cost.size
     chunk_gaps = max(64, (1 << 18) // n_copies) if chunk_gaps is None else chunk_gaps
     min_gaps = max(512, (1 << 19) // n_copies) if min_gaps is None else min_gaps
-    started = time.perf_counter()
-    law.draw(np.random.default_rng(0), (1, 1), n_agents)  # builds the law's tables before the clock below runs
     norm = tau * n_agents
-    state = _Copies(n_copies, max_time)
-
-    def chunk(target: _Copies, rows: int, m: int, measured: bool) -> None:
-        gaps, piece, quartic = law.draw(rng, (rows, m), n_agents)
-        coin = channel.event_coins(rng, (rows, m), loss_prob)
-        process_chunk(target, gaps, piece, quartic, coin, tau, channel, measured)
 
     def check_outlook(seconds_per_gap: float, elapsed: float = 0.0) -> None:
         # stop at once where even an optimistic drain cannot fit what is left of the budget
@@ -596,24 +690,12 @@ def simulate(
             m = max(64, DRAIN_ELEMENTS // rows.size)
             sub = _Copies(rows.size)
             sub.waiting, sub.waiting_moment = state.waiting[rows], state.waiting_moment[rows]
-            sub.previous_gap = state.previous_gap[rows]
+            sub.previous_gap, sub.previous_count = state.previous_gap[rows], state.previous_count[rows]
             chunk(sub, rows.size, m, False)
             state.cost[rows] += sub.cost
             state.waiting[rows], state.waiting_moment[rows] = sub.waiting, sub.waiting_moment
-            state.previous_gap[rows] = sub.previous_gap
+            state.previous_gap[rows], state.previous_count[rows] = sub.previous_gap, sub.previous_count
         still = before & (state.waiting != 0)
         state.drain_packets += m * float(np.count_nonzero(still))
         state.drain_delivered += float(np.count_nonzero(before & ~still))
-    value, stderr = _estimate(state, norm)
-    return EventRun(
-        normalized_cost=value,
-        stderr=stderr,
-        load=float((tau * state.gaps * n_copies if not state.closed.any() else tau * state.measured.sum())
-                   / state.time.sum()),
-        loss_rate=float(state.lost.sum() / state.packets.sum()) if state.packets.sum() else math.nan,
-        n_copies=n_copies,
-        gaps=int(state.measured.sum() // n_copies),
-        sim_time=float(state.time.mean()),
-        target_reached=bool(stderr <= target_rel_stderr * value),
-        wall_time=time.perf_counter() - started,
-    )
+    return _estimate(state, norm)

@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cnet_env.evaluation import continuous
+from cnet_env.evaluation import continuous, continuous_slotted
 from cnet_env.evaluation.grid import _MISSED_TARGET, _NEVER_SENDS, EvaluationResult, _check_run, evaluate_on_grid
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
@@ -85,7 +85,8 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     if declared is None:
         return "grid"
     if declared == "event":
-        return "event" if continuous.supports(policy, config) else "extrapolated"
+        supported = continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
+        return "event" if supported else "extrapolated"
     if declared == "exact" and not channel_class(config.mac).grid_timing:
         return "exact"
     return "extrapolated"
@@ -249,11 +250,16 @@ def _evaluate_event(
     _check_run(config, n_copies, max_steps, target_rel_stderr)
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
-    run = continuous.simulate(
-        law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
-        rng=np.random.default_rng(seed_sequence(seed)), target_rel_stderr=target_rel_stderr,
-        max_time=max_steps * config.dt,
-    )
+    rng = np.random.default_rng(seed_sequence(seed))
+    if isinstance(law, continuous.ThresholdExit) and channel_class(config.mac).has_slot_event_form():
+        run = continuous_slotted.simulate(
+            law, config.n_agents, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    else:
+        run = continuous.simulate(
+            law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
+            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt,
+        )
     table = continuous.TABLE_RTOL * run.normalized_cost
     total = math.hypot(run.stderr, table)
     if not total <= target_rel_stderr * run.normalized_cost:

@@ -27,7 +27,8 @@ CLOSED_DECLARATIONS: dict[str, tuple[str, ...]] = {
 }
 #: The channel's declarations that are flags (each must be a bool).
 FLAG_DECLARATIONS: tuple[str, ...] = ("collides", "needs_uniforms", "static_access", "admits_immediately",
-                                      "scheduled", "refuses", "grid_timing", "uses_loss_prob", "event_form")
+                                      "scheduled", "refuses", "grid_timing", "uses_loss_prob", "event_form",
+                                      "slot_event_form")
 
 
 @dataclass
@@ -87,6 +88,12 @@ class Channel:
     #: continuous start times (:meth:`event_delivered`). Read from the class's own body only, never inherited
     #: (:meth:`has_event_form`): a subclass that changes admission or losses must declare it again
     event_form: ClassVar[bool] = True
+    #: whether the slotted event-by-event simulator (:mod:`cnet_env.evaluation.continuous_slotted`) may ask this class
+    #: for its verdict on the packets that start together at one slot boundary (:meth:`event_slot_delivered`):
+    #: starts only at multiples of τ, a request between them waits for the next one (and is one request however
+    #: often it is repeated), and a slot's packets' fate follows from how many start in it. Read from the class's
+    #: own body only, never inherited (:meth:`has_slot_event_form`), as :attr:`event_form`
+    slot_event_form: ClassVar[bool] = False
 
     def __init__(self, config: ConsensusConfig, topology: Topology | None = None) -> None:
         self.config = config
@@ -156,6 +163,23 @@ class Channel:
         :return: ``(R, M)`` bool, the packets delivered; on this channel every one
         """
         return np.ones(np.shape(gap_after), dtype=bool)
+
+    @classmethod
+    def has_slot_event_form(cls) -> bool:
+        """Whether :mod:`cnet_env.evaluation.continuous_slotted` may simulate this channel slot by slot: its own class
+        body declares :attr:`slot_event_form`."""
+        return bool(vars(cls).get("slot_event_form", False))
+
+    @classmethod
+    def event_slot_delivered(cls, n_started: np.ndarray) -> np.ndarray:
+        """The verdict on the packets that start together at one slot boundary, given how many start there (the
+        same for each of them). Only for a class with :meth:`has_slot_event_form`.
+
+        :param n_started: packets started at the boundary (integers >= 1, any shape)
+        :return: bool of the shape of ``n_started``, True where they are delivered
+        :raises NotImplementedError: on a channel without a slot event form
+        """
+        raise NotImplementedError(f"{cls.__name__} has no slot event form (slot_event_form)")
 
     # ---------------------------------------------------------------- how it loses packets, and the theory
     @classmethod

@@ -193,6 +193,12 @@ class SlottedAlohaChannel(Channel):
     collides = True
     static_access = False
     admits_immediately = False
+    slot_event_form = True
+
+    @classmethod
+    def event_slot_delivered(cls, n_started: np.ndarray) -> np.ndarray:
+        """A slot's packets are delivered iff exactly one starts in it (the grid's rule, :meth:`lose_packets`)."""
+        return np.asarray(n_started) == 1
 
     @classmethod
     def et_prediction(cls, design: EtDesign) -> Prediction:
@@ -218,7 +224,7 @@ class SlottedAlohaChannel(Channel):
     def lose_packets(self, started, n_started, step, uniforms):
         """Lose every packet of a slot in which two or more start."""
         self.in_flight += n_started
-        return started & (n_started >= 2)[:, None]
+        return started & ~self.event_slot_delivered(n_started)[:, None]
 
     def access(self, step):
         """The time until the next slot start; ``can_start`` 1 at a slot start."""

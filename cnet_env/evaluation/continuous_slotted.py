@@ -1,0 +1,238 @@
+"""ET on slotted ALOHA in continuous time, simulated slot by slot: no decision grid, no extrapolation.
+
+The system (docs/model.md, ``slotted_aloha``): starts only at the slot boundaries k·τ; a request made between
+them waits for the next boundary (repeated requests are one request); two or more starts at one boundary are all
+lost, one alone is delivered τ later, at the next boundary. The trigger is the paper's |eᵢ| ≥ Δ
+(:class:`cnet_env.policies.EventTriggered`), continuously monitored. What the grid system does as dt → 0, and
+what this module therefore simulates:
+
+* an agent whose |eᵢ| reaches Δ mid-slot is *pending* until the next boundary and starts there whatever its eᵢ
+  does meanwhile (the MAC holds the request; its eᵢ keeps running, since nobody has started, and the packet
+  carries its state at the boundary);
+* every other agent whose |eᵢ| reaches Δ before that boundary joins it; no start happens between boundaries, so
+  nothing restarts anyone's e before the boundary;
+* at the boundary every start restarts all e (Assumption 4), lost or not.
+
+So with T_i the first exits of N independent Brownian motions from (−Δ, Δ) and T = minᵢ T_i, the gap between
+two starts is G = τ·K with K = ⌈T/τ⌉, and M = #{i : T_i ≤ K·τ} agents start at its end; the gaps are i.i.d.
+(renewal at every start). Per gap the simulation draws:
+
+* **K exactly**: P(K > k) = S(kτ)ᴺ, i.e. K is the first k with −log S(kτ) > E/N, E standard exponential
+  (``E/N = −log S(T)`` is the minimum's own survival, so T itself is never needed);
+* **M exactly**: given T, the other N − 1 agents are independent and have survived to T, so each has exited by
+  Kτ with probability 1 − S(Kτ)/S(T) = −expm1(E/N + log S(Kτ)); M − 1 is binomial with that probability;
+* **the state at the boundary, in conditional mean given (K, M)**: given K = k and M = m the agents are
+  independent, m of them exited in ((k − 1)τ, kτ] and the others survived to kτ, so (Δ = 1; optional stopping:
+  an exited agent's e keeps diffusing from ±1 until the boundary)
+
+    E[e² | exit in slot k] = (m₂((k−1)τ) + τ·S((k−1)τ) − m₂(kτ)) / (S((k−1)τ) − S(kτ)),
+    E[e⁴ | exit in slot k] = (m₄((k−1)τ) + 6τ·m₂((k−1)τ) + 3τ²·S((k−1)τ) − m₄(kτ)) / (S((k−1)τ) − S(kτ)),
+    E[eʲ | survive to kτ] = mⱼ(kτ)/S(kτ)
+
+  (killed moments, :func:`cnet_env.evaluation.continuous.killed_moments`), which give the gap's piece
+  E[P | K, M] = Σᵢ E[eᵢ(G)²] and E[Q | K, M]/6 = Σᵢ E[eᵢ(G)⁴]/6, the gap's own ∫|e|² dt in mean (Itô);
+* **the verdict** of the channel class on the boundary's M starts
+  (:meth:`~cnet_env.sim.channels.Channel.event_slot_delivered`: delivered iff M = 1).
+
+The rest is :mod:`cnet_env.evaluation.continuous`'s, unchanged: a gap's piece stays in the disagreement until the
+first delivered packet started at or after the gap's end arrives (τ later), the cost of gap k is
+(N − 1)·(P_k·D_k + Q_k/6), D_k depends on gap k only through M_k (its own start's verdict) and on later gaps, so
+the conditional means given (K_k, M_k) replace P_k and Q_k without bias (Rao–Blackwell); the drain, its memory
+and time bounds, the stopping rule and the standard error (:func:`cnet_env.evaluation.continuous.run_and_drain`).
+
+The slot-boundary quantities S(kτ), m₂(kτ), m₄(kτ) are computed directly (no interpolation table) for the k
+drawn so far (:class:`SlotTable`); the only approximation is the killed moments' own accuracy (eigen-expansion
+and Gauss–Legendre quadrature, far below :data:`cnet_env.evaluation.continuous.TABLE_RTOL`). The closed form this
+can be compared with, :func:`cnet_env.theory.et_slotted_aloha_cost_exact`, is derived by a different route (sums
+over the slot index) and is not used.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from cnet_env.evaluation import continuous
+from cnet_env.sim.channels import CHANNELS, Channel, channel_class
+from cnet_env.sim.config import ConsensusConfig
+
+#: Most slot-boundary entries :class:`SlotTable` computes at once (bounds the killed moments' quadrature arrays).
+_TABLE_BLOCK = 4096
+
+
+def slot_channels() -> tuple[str, ...]:
+    """The registered channels with a slot event form (:meth:`cnet_env.sim.channels.Channel.has_slot_event_form`:
+    ``slotted_aloha``), on which :func:`simulate` applies."""
+    return tuple(name for name, cls in CHANNELS.items() if cls.has_slot_event_form())
+
+
+def supports(policy: object, config: ConsensusConfig) -> bool:
+    """Whether :func:`simulate` answers for ``policy`` on ``config``: a threshold trigger whose own class declares
+    ``time_model = "event"`` (:func:`cnet_env.evaluation.continuous.gap_law_of` gives a
+    :class:`~cnet_env.evaluation.continuous.ThresholdExit`) on a channel with a slot event form, on the complete
+    graph with the reset rule (mixing 1)."""
+    from cnet_env.sim.topology import CompleteGraph, make_topology
+
+    return (
+        isinstance(continuous.gap_law_of(policy), continuous.ThresholdExit)
+        and channel_class(config.mac).has_slot_event_form()
+        and isinstance(make_topology(config), CompleteGraph)
+        and config.mixing == 1.0
+    )
+
+
+class SlotTable:
+    """−log S(kτ), and per slot k the conditional moments of the state at its closing boundary (Δ = 1), for
+    k = 0, 1, …, grown on demand (:meth:`cover`).
+
+    ``exit_square[k]``, ``exit_quartic[k]``: E[e(kτ)ʲ | the agent exited in ((k − 1)τ, kτ]] for j = 2, 4;
+    ``stay_square[k]``, ``stay_quartic[k]``: E[e(kτ)ʲ | it survived to kτ] (module docstring).
+
+    :param slot: τ/Δ² > 0
+    """
+
+    def __init__(self, slot: float) -> None:
+        if not (isinstance(slot, float) and 0.0 < slot < math.inf):
+            raise ValueError(f"slot must be a float in (0, inf) (tau/delta**2), got {slot!r}")
+        self.slot = slot
+        self.neg_log_survival = np.zeros(1)
+        self.stay_square = np.zeros(1)
+        self.stay_quartic = np.zeros(1)
+        self.exit_square = np.ones(1)  # slot 0 never holds an exit: a placeholder
+        self.exit_quartic = np.ones(1)
+
+    def cover(self, w: float) -> None:
+        """Extend the table until −log S(kτ) > ``w`` at its last entry (every K with E/N <= ``w`` is then in it)."""
+        while self.neg_log_survival[-1] <= w:
+            n = self.neg_log_survival.size
+            u = np.arange(n, 2 * n + 63, dtype=float) * self.slot  # doubling: O(size) work in all
+            neg_log = continuous._neg_log_survival(u)
+            s, m2, m4 = (np.concatenate(parts) for parts in zip(
+                *(continuous.killed_moments(u[i:i + _TABLE_BLOCK]) for i in range(0, u.size, _TABLE_BLOCK)), strict=True))
+            f, g = m2 / s, m4 / s
+            # the previous boundary of each new slot
+            f_prev = np.concatenate([self.stay_square[-1:], f[:-1]])
+            g_prev = np.concatenate([self.stay_quartic[-1:], g[:-1]])
+            exit_prob = -np.expm1(np.concatenate([self.neg_log_survival[-1:], neg_log[:-1]]) - neg_log)
+            tau = self.slot
+            with np.errstate(divide="ignore", invalid="ignore"):
+                square = (f_prev + tau - f * (1.0 - exit_prob)) / exit_prob
+                quartic = (g_prev + 6.0 * tau * f_prev + 3.0 * tau * tau - g * (1.0 - exit_prob)) / exit_prob
+            # an exited agent sits at ±1 and diffuses for r in [0, τ] more: e² in [1, 1 + τ] in mean, e⁴ in
+            # [1, 1 + 6τ + 3τ²]; the clip only acts where the exit probability is so small (e^−500 in the first
+            # slots of a short τ) that the difference above has no digits left, slots never drawn in practice
+            square = np.clip(np.nan_to_num(square, nan=1.0 + 0.5 * tau), 1.0, 1.0 + tau)
+            quartic = np.clip(np.nan_to_num(quartic, nan=1.0 + 3.0 * tau), 1.0, 1.0 + 6.0 * tau + 3.0 * tau * tau)
+            self.neg_log_survival = np.concatenate([self.neg_log_survival, np.maximum.accumulate(np.maximum(neg_log, self.neg_log_survival[-1]))])
+            self.stay_square = np.concatenate([self.stay_square, f])
+            self.stay_quartic = np.concatenate([self.stay_quartic, g])
+            self.exit_square = np.concatenate([self.exit_square, square])
+            self.exit_quartic = np.concatenate([self.exit_quartic, quartic])
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(K, M, E[Σeᵢ(G)² | K, M], E[Σeᵢ(G)⁴ | K, M]/6)`` of ``shape`` i.i.d. gaps (Δ = 1; module docstring)."""
+        w = rng.standard_exponential(shape) / n_agents  # −log S(T) of the first exit T
+        self.cover(float(w.max()))
+        k = np.searchsorted(self.neg_log_survival, w, side="right")
+        others = -np.expm1(w - self.neg_log_survival[k])  # each other agent has exited by Kτ, given T
+        m = 1 + rng.binomial(n_agents - 1, np.clip(others, 0.0, 1.0))
+        stay = n_agents - m
+        piece = m * self.exit_square[k] + stay * self.stay_square[k]
+        quartic = (m * self.exit_quartic[k] + stay * self.stay_quartic[k]) / 6.0
+        return k, m, piece, quartic
+
+
+def process_slots(state: continuous._Copies, slots: np.ndarray, counts: np.ndarray, piece: np.ndarray,
+                  quartic: np.ndarray, tau: float, channel: type[Channel], measured: bool
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Advance every copy by ``slots.shape[1]`` gaps of ``slots`` slots each, ``counts`` starts closing each.
+
+    :param state: the running sums (updated; ``state.previous_count`` carries the starts that closed the last gap)
+    :param slots: (R, M) K of each gap, integers >= 1
+    :param counts: (R, M) M of each gap: the packets started at its closing boundary, integers >= 1
+    :param piece: (R, M) E[P | K, M] (in time units: Δ² scaled)
+    :param quartic: (R, M) E[Q | K, M]/6 (Δ⁴ scaled)
+    :param tau: τ, the slot
+    :param channel: the channel class (its :meth:`~cnet_env.sim.channels.Channel.event_slot_delivered`)
+    :param measured: whether these gaps are counted (``False``: the drain)
+    :return: where measured, ``(packets, lost)`` per copy: the packets that closed the measured gaps and those of
+        them lost; ``None`` for the drain
+    """
+    opening = np.concatenate([state.previous_count[:, None], counts[:, :-1]], axis=1)
+    state.previous_count = counts[:, -1].copy()
+    delivered = channel.event_slot_delivered(opening)
+    inside = continuous.advance(state, tau * slots, piece, quartic, delivered, tau, measured)
+    if not measured:
+        return None
+    lost = np.where(channel.event_slot_delivered(counts), 0, counts)
+    if inside is not None:
+        counts, lost = np.where(inside, counts, 0), np.where(inside, lost, 0)
+    return counts.sum(axis=1), lost.sum(axis=1)
+
+
+def simulate(
+    law: continuous.ThresholdExit,
+    n_agents: int,
+    tau: float,
+    mac: str | type[Channel] = "slotted_aloha",
+    *,
+    n_copies: int = 128,
+    rng: np.random.Generator,
+    target_rel_stderr: float = 0.005,
+    max_time: float = math.inf,
+    chunk_gaps: int | None = None,
+    min_gaps: int | None = None,
+    drain_seconds: float = continuous.DRAIN_SECONDS,
+) -> continuous.EventRun:
+    """Simulate ET (the threshold of ``law``) on a slotted channel (slot τ) slot by slot until the cost is known to
+    ``target_rel_stderr``: :func:`cnet_env.evaluation.continuous.simulate`'s run, with the gaps of the module
+    docstring. ``load`` is the packets started per unit time × τ (several per slot where they collide), and
+    ``loss_rate`` the fraction of them lost.
+
+    :param law: the trigger's :class:`~cnet_env.evaluation.continuous.ThresholdExit`
+    :param n_agents: N >= 2
+    :param tau: τ in :data:`~cnet_env.evaluation.continuous.TAU_RANGE`, the slot
+    :param mac: a channel with a slot event form (:func:`slot_channels`; its name or registered class)
+    :param n_copies: independent copies (>= 2)
+    :param rng: the generator every draw comes from
+    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
+    :param max_time: the simulated time per copy (a copy stops with the gap in progress then)
+    :param chunk_gaps: gaps per copy between checks of the stopping rule (``None``: as
+        :func:`~cnet_env.evaluation.continuous.simulate`)
+    :param min_gaps: measure at least this many gaps per copy (``None``: as there)
+    :param drain_seconds: the drain's wall-time budget (>= 0)
+    :return: the run's estimates
+    :raises ValueError: for an argument out of range
+    :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
+    """
+    channel = continuous.channel_with_form(mac, lambda cls: cls.has_slot_event_form(), slot_channels(),
+                                           "the slot-by-slot simulation (a channel with a slot event form)")
+    if not isinstance(law, continuous.ThresholdExit):
+        raise ValueError(f"law must be a ThresholdExit (the threshold trigger) on {channel.name}, got {law!r}")
+    continuous.check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
+    started = time.perf_counter()
+    d2 = law.delta * law.delta
+    slot = float(tau / d2)
+    if not 0.0 < slot < math.inf:
+        raise ValueError(f"tau/delta**2 must be a positive finite number, got tau={tau!r}, delta={law.delta!r}")
+    table = SlotTable(slot)
+    state = continuous._Copies(n_copies, max_time)
+    packets = np.zeros(n_copies)
+    lost = np.zeros(n_copies)
+
+    def chunk(target: continuous._Copies, rows: int, m: int, measured: bool) -> None:
+        k, count, piece, quartic = table.draw(rng, (rows, m), n_agents)
+        counted = process_slots(target, k, count, d2 * piece, d2 * d2 * quartic, tau, channel, measured)
+        if counted is not None:
+            packets[:] += counted[0]
+            lost[:] += counted[1]
+
+    value, stderr = continuous.run_and_drain(
+        state, chunk, law, n_agents, tau, channel.name, target_rel_stderr=target_rel_stderr, chunk_gaps=chunk_gaps,
+        min_gaps=min_gaps, drain_seconds=drain_seconds)
+    total_packets = float(packets.sum())
+    loss_rate = float(lost.sum() / total_packets) if total_packets else math.nan
+    return continuous.event_run(state, value, stderr, tau * total_packets, loss_rate, target_rel_stderr, started)
