@@ -22,8 +22,9 @@ What is computed:
   :func:`cnet_env.evaluation.evaluate`). By default every point is the paper's continuous-time system: each ET
   point is simulated event by event (exact gaps, the channel on continuous start times, no grid:
   :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events fall on the grid, so its grid answer
-  is exact. (ET-CS and slotted ALOHA, with ``--slotted``, are extrapolated to dt → 0 from three grids, their
-  CIs covering the estimated discretisation error too.)
+  is exact. (With ``--slotted``, ET on slotted ALOHA is simulated slot by slot,
+  :mod:`cnet_env.evaluation.continuous_slotted`; ET-CS is extrapolated to dt → 0 from three grids, its CIs
+  covering the estimated discretisation error too.)
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`: sign symmetrisation for every scheme,
@@ -88,6 +89,9 @@ _TT_FACTOR = 0.75
 #: CPU seconds per copy and gap of an event-by-event run (cnet_env.evaluation.continuous; 89–150 ns measured on a 2-core
 #: machine, N = 2…72: ``python -m benchmarks --only continuous``), rounded up
 _PER_GAP_S = 0.15e-6
+#: the same for a slot-by-slot run (cnet_env.evaluation.continuous_slotted: ET on slotted ALOHA; 280–320 ns at
+#: N = 2…12, 590 ns at N = 72 near ρ = 1, where most slots draw a binomial), rounded up
+_PER_SLOT_GAP_S = 0.5e-6
 #: cap of one point's first run, as a share of the whole budget
 _FIRST_RUN_CAP_SHARE = 0.04
 #: most copies of an ET run (see the module docstring)
@@ -131,9 +135,10 @@ class Args:
     compared with the step-grid formulas) instead of the paper's continuous-time limit dt → 0."""
     slotted: bool = False
     """Also simulate ET on slotted ALOHA (slot = τ) and ET with carrier sense on pure ALOHA, drawn in a third
-    panel beside the slotted-ALOHA analogues of Theorem 4. Their 160 points are extrapolated from three grids each,
-    without the renewal control variates: minutes instead of seconds, and not all within --ci at high load
-    (docs/reproduction.md gives the time and precision)."""
+    panel beside the slotted-ALOHA analogues of Theorem 4. ET on slotted ALOHA is simulated slot by slot
+    (:mod:`cnet_env.evaluation.continuous_slotted`, seconds); ET-CS is extrapolated from three grids, without the
+    renewal control variates: minutes, and not all within --ci at high load (docs/reproduction.md gives the time
+    and precision)."""
     progress: bool = True
     """Show a tqdm progress bar on stderr."""
     backend: Literal["local", "ray"] = "local"
@@ -252,7 +257,7 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
                                     tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=args.grid)
                 if is_event(point):
                     r = et_copies(n)
-                    gaps = max(4096, int(seconds_each / (r * _PER_GAP_S)))
+                    gaps = max(4096, int(seconds_each / (r * gap_seconds(channel))))
                     tasks.append(
                         Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
                              r, event_max_steps(point.mean_interevent_design, point.config.dt, gaps),
@@ -275,6 +280,14 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], 
                          r, steps, steps_per_event, seconds, args.grid)
                 )
     return tasks
+
+
+def gap_seconds(mac: str) -> float:
+    """Modelled CPU seconds per copy and gap of an event-by-event run on ``mac`` (slot by slot on a channel with a
+    slot event form)."""
+    from cnet_env.sim.channels import channel_class
+
+    return _PER_SLOT_GAP_S if channel_class(mac).has_slot_event_form() else _PER_GAP_S
 
 
 def is_event(point: Any) -> bool:
@@ -302,7 +315,7 @@ def modelled_seconds(record: dict[str, Any]) -> float:
     """Modelled seconds of a finished run (warm-up included, every grid of an extrapolated answer counted as
     the finest one: an upper bound)."""
     if record.get("time_model") == "event":
-        return record["events"] * record["n_copies"] * _PER_GAP_S
+        return record["events"] * record["n_copies"] * gap_seconds(record["mac"])
     steps = record["steps"] + record["warmup_steps"]
     grids = 3 if record.get("time_model") == "extrapolated" else 1
     return grids * steps * step_seconds(record["n_copies"], record["n_agents"], record["policy"])
@@ -348,7 +361,7 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
         if grids == 0:  # event by event: the same copies, max_steps as a cap on simulated time
             r = task.n_copies
-            return r, event_max_steps(steps_per_gap, 1.0, extra / r), extra * _PER_GAP_S
+            return r, event_max_steps(steps_per_gap, 1.0, extra / r), extra * gap_seconds(task.mac)
         r, steps, seconds = cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
         return r, steps, seconds * grids
 

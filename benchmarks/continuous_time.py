@@ -2,11 +2,12 @@
 
 For each point the paper's continuous-time system is answered twice in this process: event by event
 (:mod:`cnet_env.evaluation.continuous`, the default of :func:`cnet_env.evaluation.evaluate` for ET on aloha, bernoulli and
-ideal) and by the Richardson extrapolation over three grids (the default before, still used for the rules without
-an event-by-event form). The figure is the *efficiency*, precision per second 1 / (stderr² · seconds), where the
+ideal; :mod:`cnet_env.evaluation.continuous_slotted`, slot by slot, on slotted_aloha) and by the Richardson
+extrapolation over three grids (the default before, still used for the rules without an event-by-event form). The figure is the *efficiency*, precision per second 1 / (stderr² · seconds), where the
 extrapolation's stderr includes its estimated discretisation error; its ratio says how many times less time the
 event-by-event answer needs for the same confidence interval. The notes give both answers and the exact formula
-(:func:`cnet_env.theory.et_aloha_cost_exact`, Theorem 4's structure on bernoulli), so the figure is also a check.
+(:func:`cnet_env.theory.et_aloha_cost_exact`, Theorem 4's structure on bernoulli,
+:func:`cnet_env.theory.et_slotted_aloha_cost_exact`), so the figure is also a check.
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ POINTS: tuple[tuple[str, int, float, float], ...] = (
     ("aloha", 12, 0.7704, 0.01),
     ("aloha", 72, 1.0, 0.01),
     ("bernoulli", 2, 1.0, 0.01),
+    # slot by slot (cnet_env.evaluation.continuous_slotted); N = 72, ρ = 0.77 was reproduce --slotted's widest
+    # point while it was extrapolated (±9.39 %)
+    ("slotted_aloha", 6, 0.5, 0.01),
+    ("slotted_aloha", 72, 0.7704, 0.03),
 )
 QUICK_POINTS: tuple[tuple[str, int, float, float], ...] = (("aloha", 2, 0.77, 0.1),)
 

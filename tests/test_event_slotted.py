@@ -89,6 +89,25 @@ def test_drawn_slots_and_starts_follow_the_joint_law(n_agents: int, slot: float)
     assert test.pvalue > 1e-4, test
 
 
+@pytest.mark.parametrize(("n", "p"), [(1, 0.3), (5, 0.02), (71, 0.01), (71, 0.2), (71, 0.999)])
+def test_truncated_binomial_is_binomial(n: int, p: float) -> None:
+    """400 000 draws against scipy's Binomial(n, p) pmf (chi-square, cells below 20 expected pooled, p-value >
+    1e-4); p = 0 and p = 1 give 0 and n exactly; mixed probabilities in one call keep their shape."""
+    rng = np.random.default_rng(n)
+    x = continuous_slotted.truncated_binomial(rng, n, np.full(400_000, p))
+    expected = stats.binom(n, p).pmf(np.arange(n + 1)) * x.size
+    observed = np.bincount(x, minlength=n + 1)
+    big = expected >= 20
+    f_obs, f_exp = observed[big], expected[big]
+    if not big.all():
+        f_obs, f_exp = np.append(f_obs, observed[~big].sum()), np.append(f_exp, expected[~big].sum())
+    assert stats.chisquare(f_obs, f_exp * x.size / f_exp.sum()).pvalue > 1e-4
+    assert np.all(continuous_slotted.truncated_binomial(rng, n, np.zeros(1000)) == 0)
+    assert np.all(continuous_slotted.truncated_binomial(rng, n, np.ones(1000)) == n)
+    mixed = continuous_slotted.truncated_binomial(rng, n, np.array([[0.0, 1.0], [1.0, 0.0]]))
+    np.testing.assert_array_equal(mixed, [[0, n], [n, 0]])
+
+
 @pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.05), (3, 1.0), (6, 0.5), (12, 0.2), (72, 0.77)])
 def test_slot_answers_match_the_exact_cost(n_agents: int, rho: float) -> None:
     """The simulated cost against the exact slotted-ALOHA cost; load (packets per unit time × τ) and packet loss

@@ -18,6 +18,7 @@ name below import from here):
 * :mod:`cnet_env.evaluation.grid`: the run on the decision grid (:func:`evaluate_on_grid`, :class:`EvaluationResult`);
 * :mod:`cnet_env.evaluation.estimators`: the variance-reduced cost estimators and their contracts;
 * :mod:`cnet_env.evaluation.continuous`: the continuous-time system simulated event by event;
+* :mod:`cnet_env.evaluation.continuous_slotted`: ET on slotted ALOHA simulated slot by slot (on the former);
 * :mod:`cnet_env.evaluation.modes`: :func:`evaluate`, which picks the grid, event or extrapolated answer.
 
 Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`), below :mod:`cnet_env.policies` and
@@ -26,7 +27,7 @@ Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`), below :mod:`cnet_
 
 from __future__ import annotations
 
-from cnet_env.evaluation import continuous, estimators, protocol
+from cnet_env.evaluation import continuous, continuous_slotted, estimators, protocol
 from cnet_env.evaluation.grid import (
     PROGRESS_AFTER_SECONDS,
     VARIANCE_REDUCTION,
@@ -65,6 +66,7 @@ from cnet_env.evaluation.schedule import (
 
 __all__ = [
     "continuous",
+    "continuous_slotted",
     "estimators",
     "protocol",
     "PROGRESS_AFTER_SECONDS",

@@ -52,6 +52,10 @@ checked by the tests), reported as ``discretization_error``.
 
 The closed forms this simulation can be compared with are :func:`cnet_env.theory.et_aloha_cost_exact` (ET on pure
 ALOHA) and Theorem 4's structure with a given p (ET on ``bernoulli``, ``ideal``); the simulation uses neither.
+
+ET on slotted ALOHA, whose requests wait for the slot boundary, is simulated slot by slot by
+:mod:`cnet_env.evaluation.continuous_slotted` on this module's bookkeeping (:func:`advance`) and run loop
+(:func:`run_and_drain`).
 """
 
 from __future__ import annotations

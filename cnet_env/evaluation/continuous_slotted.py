@@ -137,12 +137,40 @@ class SlotTable:
         w = rng.standard_exponential(shape) / n_agents  # −log S(T) of the first exit T
         self.cover(float(w.max()))
         k = np.searchsorted(self.neg_log_survival, w, side="right")
-        others = -np.expm1(w - self.neg_log_survival[k])  # each other agent has exited by Kτ, given T
-        m = 1 + rng.binomial(n_agents - 1, np.clip(others, 0.0, 1.0))
+        others = np.clip(-np.expm1(w - self.neg_log_survival[k]), 0.0, 1.0)  # each other's exit by Kτ, given T
+        m = 1 + truncated_binomial(rng, n_agents - 1, others)
         stay = n_agents - m
         piece = m * self.exit_square[k] + stay * self.stay_square[k]
         quartic = (m * self.exit_quartic[k] + stay * self.stay_quartic[k]) / 6.0
         return k, m, piece, quartic
+
+
+def truncated_binomial(rng: np.random.Generator, n: int, p: np.ndarray) -> np.ndarray:
+    """Binomial(``n``, ``p``) draws, exactly, with one uniform per draw and a binomial draw only where the result is
+    not 0 (``rng.binomial`` costs ~180 ns a draw; at low load almost every draw is 0).
+
+    With q = 1 − p and U uniform the result is 0 where U < qⁿ; elsewhere (U − qⁿ)/(1 − qⁿ) is uniform, and it
+    gives the first success J among the n trials, truncated to J <= n: P(J <= j | J <= n) = (1 − qʲ)/(1 − qⁿ), so
+    J = ⌈log(1 − U + qⁿ)/log q⌉, and the result is 1 + Binomial(n − J, p) over the trials after it.
+
+    :param rng: the generator
+    :param n: trials, an integer >= 0
+    :param p: success probabilities in [0, 1] (any shape)
+    :return: int64 counts of the shape of ``p``
+    """
+    with np.errstate(divide="ignore"):
+        log_q = np.log1p(-p)  # −inf where p = 1
+    u = rng.random(p.shape)
+    none = np.exp(n * log_q)  # P(no success); exp(−inf) = 0 where p = 1
+    out = np.zeros(p.shape, dtype=np.int64)
+    some = np.flatnonzero(u >= none)
+    if some.size:
+        u_s, none_s, log_q_s = u.ravel()[some], none.ravel()[some], log_q.ravel()[some]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            first = np.ceil(np.log1p(none_s - u_s) / log_q_s)
+        first = np.clip(np.nan_to_num(first, nan=1.0, posinf=float(n)), 1, n).astype(np.int64)
+        out.ravel()[some] = 1 + rng.binomial(n - first, p.ravel()[some])
+    return out
 
 
 def process_slots(state: continuous._Copies, slots: np.ndarray, counts: np.ndarray, piece: np.ndarray,
