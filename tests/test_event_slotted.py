@@ -1,11 +1,13 @@
-"""ET on slotted ALOHA in continuous time, simulated slot by slot (cnet_env.evaluation.continuous_slotted).
+"""ET (and random sending) on slotted ALOHA in continuous time, simulated slot by slot
+(cnet_env.evaluation.continuous_slotted).
 
 * The slot table: the conditional moments of an exited agent's state at the slot's closing boundary agree with
   a direct quadrature over the exit density (another route than the killed moments' differences).
 * The draws: (K, M) follow P(K = k, M = m) = C(N, m)·d_kᵐ·s_k^(N−m) (chi-square).
 * The answers: against cnet_env.theory.et_slotted_aloha_cost_exact (derived by sums over the slot index, no
   simulation) within 4.5 standard errors (fixed seeds; a 4.5σ miss has probability 7e-6 per check), with the
-  load and packet loss of the same theory; ``evaluate`` and the command line answer event by event.
+  load and packet loss of the same theory; random sending against its renewal formula, derived here;
+  ``evaluate`` and the command line answer event by event.
 * Slow: against the Richardson extrapolation over three grids and a grid 8× finer at six points, within 3
   combined standard errors (issue 30 item 6's criterion; the grid's own first-order error is estimated from a
   grid at dt/4 and included).
@@ -130,6 +132,24 @@ def test_slot_answers_match_the_exact_cost(n_agents: int, rho: float) -> None:
     assert abs(run.load / load - 1) < Z_TOL * spread / math.sqrt(run.gaps * run.n_copies)
 
 
+@pytest.mark.parametrize(("n_agents", "a"), [(2, 0.3), (6, 0.1), (12, 0.05), (3, 1.5)])
+def test_random_sending_slot_by_slot_matches_its_renewal_formula(n_agents: int, a: float) -> None:
+    """Poisson requests at rate λ per agent (a = λτ): K is geometric with g = 1 − e^(−Na), M independent of K
+    (memoryless) with P(M = 1) = N(1 − e^(−a))e^(−(N−1)a)/g, and the noise unconditioned, so Lemma 2 holds
+    exactly: J/(τN(N−1)) = (2 − g)/(2g) + 1 + p/((1 − p)g) with p = 1 − P(M = 1); the load is N(1 − e^(−a)) and
+    the packet loss 1 − e^(−(N−1)a). Derived by hand, not by the code under test; within 4.5 standard errors."""
+    run = continuous_slotted.simulate(ct.PoissonStarts(a), n_agents, 1.0, n_copies=256,
+                                      rng=np.random.default_rng(int(100 * a) + n_agents), target_rel_stderr=0.004)
+    g = -math.expm1(-n_agents * a)
+    p = 1.0 - n_agents * -math.expm1(-a) * math.exp(-(n_agents - 1) * a) / g
+    exact = (2.0 - g) / (2.0 * g) + 1.0 + p / ((1.0 - p) * g)
+    assert abs(run.normalized_cost - exact) < Z_TOL * run.stderr, (run.normalized_cost, exact, run.stderr)
+    packets = run.load * run.sim_time * run.n_copies
+    loss = -math.expm1(-(n_agents - 1) * a)
+    assert abs(run.loss_rate - loss) < Z_TOL * math.sqrt(3 * loss * (1 - loss) / packets)
+    assert run.load == pytest.approx(n_agents * -math.expm1(-a), rel=Z_TOL * math.sqrt(3 / packets))
+
+
 def test_evaluate_and_the_command_line_answer_slot_by_slot() -> None:
     """The issue's command: ``time_model`` ``event``, no steps, the exact cost within 3 combined standard errors
     (its own z); ``evaluate`` is reproducible for a seed."""
@@ -157,13 +177,17 @@ def test_evaluate_and_the_command_line_answer_slot_by_slot() -> None:
 
 
 def test_which_slotted_rules_are_simulated_slot_by_slot() -> None:
-    """ET itself on the complete graph; random sending, a subclass that declares nothing, ET with carrier
-    sense, a general graph or mixing < 1 are extrapolated; the slot event form is the slotted channel's own."""
+    """ET and random sending themselves on the complete graph; a rule that never sends, a subclass that declares
+    nothing, ET with carrier sense, a general graph or mixing < 1 are extrapolated; the slot event form is the
+    slotted channel's own."""
     from cnet_env.policies import EventTriggeredCarrierSense, RandomTrigger
 
     config = ConsensusConfig(n_agents=4, mac="slotted_aloha", tau=0.04, dt=0.01)
     assert continuous_mode(EventTriggered(1.0), config) == "event"
-    assert continuous_mode(RandomTrigger(2.0), config) == "extrapolated"
+    assert continuous_mode(RandomTrigger(2.0), config) == "event"
+    assert continuous_mode(RandomTrigger(0.0), config) == "extrapolated"  # never sends: no gap law
+    result = evaluate(RandomTrigger(2.0), config, n_copies=16, seed=0, target_rel_stderr=0.05)
+    assert result.time_model == "event" and result.steps == 0
     assert continuous_mode(EventTriggeredCarrierSense(1.0, backoff=0.04), config) == "extrapolated"
 
     class Subclass(EventTriggered):
@@ -192,8 +216,8 @@ def test_simulate_checks_its_arguments() -> None:
         continuous_slotted.simulate(law, 3, 1.0, "aloha", rng=rng)
     with pytest.raises(ValueError, match="mac must be one of"):
         continuous_slotted.simulate(law, 3, 1.0, "no_such_mac", rng=rng)
-    with pytest.raises(ValueError, match="law must be a ThresholdExit"):
-        continuous_slotted.simulate(ct.PoissonStarts(1.0), 3, 1.0, rng=rng)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="law must be one of"):
+        continuous_slotted.simulate(object(), 3, 1.0, rng=rng)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="n_copies must be an integer >= 2"):
         continuous_slotted.simulate(law, 3, 1.0, n_copies=1, rng=rng)
     with pytest.raises(ValueError, match="n_agents must be an integer >= 2"):

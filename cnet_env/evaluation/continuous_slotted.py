@@ -1,4 +1,5 @@
-"""ET on slotted ALOHA in continuous time, simulated slot by slot: no decision grid, no extrapolation.
+"""ET (and random sending) on slotted ALOHA in continuous time, simulated slot by slot: no decision grid, no
+extrapolation.
 
 The system (docs/model.md, ``slotted_aloha``): starts only at the slot boundaries k·τ; a request made between
 them waits for the next boundary (repeated requests are one request); two or more starts at one boundary are all
@@ -40,6 +41,9 @@ first delivered packet started at or after the gap's end arrives (τ later), the
 the conditional means given (K_k, M_k) replace P_k and Q_k without bias (Rao–Blackwell); the drain, its memory
 and time bounds, the stopping rule and the standard error (:func:`cnet_env.evaluation.continuous.run_and_drain`).
 
+Random sending (:class:`~cnet_env.evaluation.continuous.PoissonStarts`) has the same form with exponential
+requests and the noise unconditioned (:func:`poisson_slots`).
+
 The slot-boundary quantities S(kτ), m₂(kτ), m₄(kτ) are computed directly (no interpolation table) for the k
 drawn so far (:class:`SlotTable`); the only approximation is the killed moments' own accuracy (eigen-expansion
 and Gauss–Legendre quadrature, far below :data:`cnet_env.evaluation.continuous.TABLE_RTOL`). The closed form this
@@ -68,15 +72,20 @@ def slot_channels() -> tuple[str, ...]:
     return tuple(name for name, cls in CHANNELS.items() if cls.has_slot_event_form())
 
 
+#: The gap laws :func:`simulate` knows in slotted form: the threshold (module docstring) and Poisson requests
+#: (:func:`poisson_slots`).
+SLOT_LAWS: tuple[type, ...] = (continuous.ThresholdExit, continuous.PoissonStarts)
+
+
 def supports(policy: object, config: ConsensusConfig) -> bool:
-    """Whether :func:`simulate` answers for ``policy`` on ``config``: a threshold trigger whose own class declares
-    ``time_model = "event"`` (:func:`cnet_env.evaluation.continuous.gap_law_of` gives a
-    :class:`~cnet_env.evaluation.continuous.ThresholdExit`) on a channel with a slot event form, on the complete
-    graph with the reset rule (mixing 1)."""
+    """Whether :func:`simulate` answers for ``policy`` on ``config``: a rule whose own class declares
+    ``time_model = "event"`` with a gap law of :data:`SLOT_LAWS` (:func:`cnet_env.evaluation.continuous.gap_law_of`:
+    the threshold trigger, random sending) on a channel with a slot event form, on the complete graph with the
+    reset rule (mixing 1)."""
     from cnet_env.sim.topology import CompleteGraph, make_topology
 
     return (
-        isinstance(continuous.gap_law_of(policy), continuous.ThresholdExit)
+        isinstance(continuous.gap_law_of(policy), SLOT_LAWS)
         and channel_class(config.mac).has_slot_event_form()
         and isinstance(make_topology(config), CompleteGraph)
         and config.mixing == 1.0
@@ -173,6 +182,24 @@ def truncated_binomial(rng: np.random.Generator, n: int, p: np.ndarray) -> np.nd
     return out
 
 
+def poisson_slots(rng: np.random.Generator, shape: tuple[int, ...], n_agents: int, rate: float, tau: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The slotted form of independent Poisson requests at ``rate`` per agent (random sending): the first request
+    comes after T, exponential with rate N·rate, so K = ⌈T/τ⌉; each other agent, memoryless, requests in
+    (T, Kτ] with probability 1 − exp(−rate·(Kτ − T)); the rule never looks at the noise, so eᵢ(G) ~ N(0, G)
+    with G = Kτ: E[Σeᵢ² | G] = N·G and E[Σeᵢ⁴ | G]/6 = N·G²/2 (in time units, as :meth:`SlotTable.draw`'s
+    scaled by Δ).
+
+    :return: ``(K, M, E[P | K], E[Q | K]/6)`` of ``shape`` i.i.d. gaps
+    """
+    first = rng.standard_exponential(shape) / (n_agents * rate)
+    k = np.maximum(np.ceil(first / tau), 1.0)
+    others = -np.expm1(-rate * (k * tau - first))
+    m = 1 + truncated_binomial(rng, n_agents - 1, np.clip(others, 0.0, 1.0))
+    gap = k * tau
+    return k.astype(np.int64), m, n_agents * gap, 0.5 * n_agents * gap * gap
+
+
 def process_slots(state: continuous._Copies, slots: np.ndarray, counts: np.ndarray, piece: np.ndarray,
                   quartic: np.ndarray, tau: float, channel: type[Channel], measured: bool
                   ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -202,7 +229,7 @@ def process_slots(state: continuous._Copies, slots: np.ndarray, counts: np.ndarr
 
 
 def simulate(
-    law: continuous.ThresholdExit,
+    law: continuous.ThresholdExit | continuous.PoissonStarts,
     n_agents: int,
     tau: float,
     mac: str | type[Channel] = "slotted_aloha",
@@ -215,12 +242,13 @@ def simulate(
     min_gaps: int | None = None,
     drain_seconds: float = continuous.DRAIN_SECONDS,
 ) -> continuous.EventRun:
-    """Simulate ET (the threshold of ``law``) on a slotted channel (slot τ) slot by slot until the cost is known to
+    """Simulate ET (the threshold of ``law``) or random sending (its Poisson requests, :func:`poisson_slots`) on a
+    slotted channel (slot τ) slot by slot until the cost is known to
     ``target_rel_stderr``: :func:`cnet_env.evaluation.continuous.simulate`'s run, with the gaps of the module
     docstring. ``load`` is the packets started per unit time × τ (several per slot where they collide), and
     ``loss_rate`` the fraction of them lost.
 
-    :param law: the trigger's :class:`~cnet_env.evaluation.continuous.ThresholdExit`
+    :param law: the rule's gap law, one of :data:`SLOT_LAWS`
     :param n_agents: N >= 2
     :param tau: τ in :data:`~cnet_env.evaluation.continuous.TAU_RANGE`, the slot
     :param mac: a channel with a slot event form (:func:`slot_channels`; its name or registered class)
@@ -238,22 +266,32 @@ def simulate(
     """
     channel = continuous.channel_with_form(mac, lambda cls: cls.has_slot_event_form(), slot_channels(),
                                            "the slot-by-slot simulation (a channel with a slot event form)")
-    if not isinstance(law, continuous.ThresholdExit):
-        raise ValueError(f"law must be a ThresholdExit (the threshold trigger) on {channel.name}, got {law!r}")
+    if not isinstance(law, SLOT_LAWS):
+        raise ValueError(f"law must be one of {[cls.__name__ for cls in SLOT_LAWS]} on {channel.name}, got {law!r}")
     continuous.check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
     started = time.perf_counter()
-    d2 = law.delta * law.delta
-    slot = float(tau / d2)
-    if not 0.0 < slot < math.inf:
-        raise ValueError(f"tau/delta**2 must be a positive finite number, got tau={tau!r}, delta={law.delta!r}")
-    table = SlotTable(slot)
+    if isinstance(law, continuous.ThresholdExit):
+        d2 = law.delta * law.delta
+        slot = float(tau / d2)
+        if not 0.0 < slot < math.inf:
+            raise ValueError(f"tau/delta**2 must be a positive finite number, got tau={tau!r}, delta={law.delta!r}")
+        table = SlotTable(slot)
+
+        def draw(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            k, count, piece, quartic = table.draw(rng, shape, n_agents)
+            return k, count, d2 * piece, d2 * d2 * quartic
+    else:
+        rate = float(law.rate)  # a PoissonStarts
+
+        def draw(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            return poisson_slots(rng, shape, n_agents, rate, tau)
     state = continuous._Copies(n_copies, max_time)
     packets = np.zeros(n_copies)
     lost = np.zeros(n_copies)
 
     def chunk(target: continuous._Copies, rows: int, m: int, measured: bool) -> None:
-        k, count, piece, quartic = table.draw(rng, (rows, m), n_agents)
-        counted = process_slots(target, k, count, d2 * piece, d2 * d2 * quartic, tau, channel, measured)
+        k, count, piece, quartic = draw((rows, m))
+        counted = process_slots(target, k, count, piece, quartic, tau, channel, measured)
         if counted is not None:
             packets[:] += counted[0]
             lost[:] += counted[1]

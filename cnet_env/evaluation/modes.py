@@ -44,7 +44,7 @@ def evaluate(
       random sending :class:`cnet_env.policies.RandomTrigger`) on ``aloha``, ``bernoulli`` or ``ideal`` on the
       complete graph: the continuous-time system simulated event by event (:func:`cnet_env.evaluation.continuous.simulate`:
       exact gaps, the channel on continuous start times, the state between events integrated given them); the
-      threshold trigger on ``slotted_aloha`` likewise, slot by slot
+      same rules on ``slotted_aloha`` likewise, slot by slot
       (:func:`cnet_env.evaluation.continuous_slotted.simulate`);
       ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
@@ -52,8 +52,8 @@ def evaluate(
       ``discretization_error`` is the bound on the tables' interpolation error
       (:data:`cnet_env.evaluation.continuous.TABLE_RTOL`). Where packets are almost never delivered the run stops with a
       :class:`cnet_env.evaluation.continuous.DrainBudgetError` naming what to change (see :func:`~cnet_env.evaluation.continuous.simulate`).
-    * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels (random
-      sending on ``slotted_aloha`` too) or on a general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
+    * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels or on a
+      general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
       extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
       ``stderr`` then covers the Monte Carlo error and the estimated remaining discretisation error.
 
@@ -253,7 +253,9 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
-    if isinstance(law, continuous.ThresholdExit) and channel_class(config.mac).has_slot_event_form():
+    if channel_class(config.mac).has_slot_event_form():
+        # continuous_slotted.supports checked the law
+        assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
         run = continuous_slotted.simulate(
             law, config.n_agents, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
             target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
