@@ -92,11 +92,11 @@ def test_drawn_slots_and_starts_follow_the_joint_law(n_agents: int, slot: float)
 
 
 @pytest.mark.parametrize(("n", "p"), [(1, 0.3), (5, 0.02), (71, 0.01), (71, 0.2), (71, 0.999)])
-def test_truncated_binomial_is_binomial(n: int, p: float) -> None:
+def test_binomial_by_first_success_is_binomial(n: int, p: float) -> None:
     """400 000 draws against scipy's Binomial(n, p) pmf (chi-square, cells below 20 expected pooled, p-value >
     1e-4); p = 0 and p = 1 give 0 and n exactly; mixed probabilities in one call keep their shape."""
     rng = np.random.default_rng(n)
-    x = continuous_slotted.truncated_binomial(rng, n, np.full(400_000, p))
+    x = continuous_slotted.binomial_by_first_success(rng, n, np.full(400_000, p))
     expected = stats.binom(n, p).pmf(np.arange(n + 1)) * x.size
     observed = np.bincount(x, minlength=n + 1)
     big = expected >= 20
@@ -104,9 +104,9 @@ def test_truncated_binomial_is_binomial(n: int, p: float) -> None:
     if not big.all():
         f_obs, f_exp = np.append(f_obs, observed[~big].sum()), np.append(f_exp, expected[~big].sum())
     assert stats.chisquare(f_obs, f_exp * x.size / f_exp.sum()).pvalue > 1e-4
-    assert np.all(continuous_slotted.truncated_binomial(rng, n, np.zeros(1000)) == 0)
-    assert np.all(continuous_slotted.truncated_binomial(rng, n, np.ones(1000)) == n)
-    mixed = continuous_slotted.truncated_binomial(rng, n, np.array([[0.0, 1.0], [1.0, 0.0]]))
+    assert np.all(continuous_slotted.binomial_by_first_success(rng, n, np.zeros(1000)) == 0)
+    assert np.all(continuous_slotted.binomial_by_first_success(rng, n, np.ones(1000)) == n)
+    mixed = continuous_slotted.binomial_by_first_success(rng, n, np.array([[0.0, 1.0], [1.0, 0.0]]))
     np.testing.assert_array_equal(mixed, [[0, n], [n, 0]])
 
 
@@ -280,9 +280,14 @@ def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agent
                                 target_rel_stderr=0.008) for k in (4, 8))
     assert richardson.time_model == "extrapolated"
     value, error = default.normalized_cost, default.stderr
-    assert abs(richardson.normalized_cost - value) < 3.0 * math.hypot(richardson.stderr, error), (
-        richardson.normalized_cost, richardson.stderr, value, error)
     grid_bias = abs(finer.normalized_cost - fine.normalized_cost)
     finer_error = math.hypot(finer.stderr, grid_bias)
+    print(f"N={n_agents} rho={rho}: slot by slot {value:.4f}±{error:.4f}, Richardson "
+          f"{richardson.normalized_cost:.4f}±{richardson.stderr:.4f} "
+          f"(z={(richardson.normalized_cost - value) / math.hypot(richardson.stderr, error):+.2f}), dt/8 "
+          f"{finer.normalized_cost:.4f}±{finer_error:.4f} (z={(finer.normalized_cost - value) / math.hypot(finer_error, error):+.2f}), "
+          f"exact {float(theory.et_slotted_aloha_cost_exact(rho, n_agents)):.4f}")
+    assert abs(richardson.normalized_cost - value) < 3.0 * math.hypot(richardson.stderr, error), (
+        richardson.normalized_cost, richardson.stderr, value, error)
     assert abs(finer.normalized_cost - value) < 3.0 * math.hypot(finer_error, error), (
         finer.normalized_cost, finer_error, value, error)

@@ -118,8 +118,8 @@ class SlotTable:
             n = self.neg_log_survival.size
             u = np.arange(n, 2 * n + 63, dtype=float) * self.slot  # doubling: O(size) work in all
             neg_log = continuous._neg_log_survival(u)
-            s, m2, m4 = (np.concatenate(parts) for parts in zip(
-                *(continuous.killed_moments(u[i:i + _TABLE_BLOCK]) for i in range(0, u.size, _TABLE_BLOCK)), strict=True))
+            blocks = [continuous.killed_moments(u[i:i + _TABLE_BLOCK]) for i in range(0, u.size, _TABLE_BLOCK)]
+            s, m2, m4 = (np.concatenate(parts) for parts in zip(*blocks, strict=True))
             f, g = m2 / s, m4 / s
             # the previous boundary of each new slot
             f_prev = np.concatenate([self.stay_square[-1:], f[:-1]])
@@ -134,7 +134,8 @@ class SlotTable:
             # slots of a short τ) that the difference above has no digits left, slots never drawn in practice
             square = np.clip(np.nan_to_num(square, nan=1.0 + 0.5 * tau), 1.0, 1.0 + tau)
             quartic = np.clip(np.nan_to_num(quartic, nan=1.0 + 3.0 * tau), 1.0, 1.0 + 6.0 * tau + 3.0 * tau * tau)
-            self.neg_log_survival = np.concatenate([self.neg_log_survival, np.maximum.accumulate(np.maximum(neg_log, self.neg_log_survival[-1]))])
+            rising = np.maximum.accumulate(np.maximum(neg_log, self.neg_log_survival[-1]))  # for searchsorted
+            self.neg_log_survival = np.concatenate([self.neg_log_survival, rising])
             self.stay_square = np.concatenate([self.stay_square, f])
             self.stay_quartic = np.concatenate([self.stay_quartic, g])
             self.exit_square = np.concatenate([self.exit_square, square])
@@ -147,14 +148,14 @@ class SlotTable:
         self.cover(float(w.max()))
         k = np.searchsorted(self.neg_log_survival, w, side="right")
         others = np.clip(-np.expm1(w - self.neg_log_survival[k]), 0.0, 1.0)  # each other's exit by Kτ, given T
-        m = 1 + truncated_binomial(rng, n_agents - 1, others)
+        m = 1 + binomial_by_first_success(rng, n_agents - 1, others)
         stay = n_agents - m
         piece = m * self.exit_square[k] + stay * self.stay_square[k]
         quartic = (m * self.exit_quartic[k] + stay * self.stay_quartic[k]) / 6.0
         return k, m, piece, quartic
 
 
-def truncated_binomial(rng: np.random.Generator, n: int, p: np.ndarray) -> np.ndarray:
+def binomial_by_first_success(rng: np.random.Generator, n: int, p: np.ndarray) -> np.ndarray:
     """Binomial(``n``, ``p``) draws, exactly, with one uniform per draw and a binomial draw only where the result is
     not 0 (``rng.binomial`` costs ~180 ns a draw; at low load almost every draw is 0).
 
@@ -195,7 +196,7 @@ def poisson_slots(rng: np.random.Generator, shape: tuple[int, ...], n_agents: in
     first = rng.standard_exponential(shape) / (n_agents * rate)
     k = np.maximum(np.ceil(first / tau), 1.0)
     others = -np.expm1(-rate * (k * tau - first))
-    m = 1 + truncated_binomial(rng, n_agents - 1, np.clip(others, 0.0, 1.0))
+    m = 1 + binomial_by_first_success(rng, n_agents - 1, np.clip(others, 0.0, 1.0))
     gap = k * tau
     return k.astype(np.int64), m, n_agents * gap, 0.5 * n_agents * gap * gap
 
