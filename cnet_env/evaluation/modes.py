@@ -80,8 +80,9 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
     extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the policy's
-    own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the complete graph),
-    and is extrapolated elsewhere."""
+    own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the complete graph)
+    or :func:`cnet_env.evaluation.continuous_slotted.supports` does (the same on a channel with a slot event form), and
+    is extrapolated elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:

@@ -59,7 +59,8 @@ TIME_MODELS: dict[str | None, str] = {
     "exact": "every event falls on the grid (time-triggered sending): the grid answer is the continuous-time one, "
              "unless the channel's own delays are drawn in steps (then extrapolated)",
     "event": "a renewing rule with a continuous_gap_law(): the continuous-time system simulated event by event, "
-             "no grid, where cnet_env.evaluation.continuous.supports allows (else extrapolated)",
+             "no grid, where cnet_env.evaluation.continuous.supports (or, slot by slot on slotted ALOHA, "
+             "cnet_env.evaluation.continuous_slotted.supports) allows (else extrapolated)",
     "extrapolate": "its parameters are times and its grid answers converge as dt -> 0: the limit by Richardson "
                    "extrapolation over three grids",
 }
