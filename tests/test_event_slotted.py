@@ -233,6 +233,24 @@ def test_simulate_checks_its_arguments() -> None:
             continuous_slotted.SlotTable(bad)  # type: ignore[arg-type]
 
 
+def test_a_load_that_never_delivers_is_one_error_line(capsys: pytest.CaptureFixture[str]) -> None:
+    """N = 12, ρ = 20: no slot is ever delivered (p_SA = 1 to double precision), so the pieces cannot be followed
+    to a delivery: the drain's bound stops the run during the measured gaps, and the command line prints one
+    error line naming the flags and the exact cost (infinite), status 2, no traceback."""
+    from baselines import evaluate as cli_evaluate
+
+    with pytest.raises(ct.DrainBudgetError, match=r"slotted_aloha at load 20 \(N=12\)"):
+        continuous_slotted.simulate(ct.ThresholdExit(_delta(20.0, 12)), 12, 1.0, n_copies=64,
+                                    rng=np.random.default_rng(0), drain_seconds=1.0)
+    with pytest.raises(SystemExit) as caught:
+        cli_evaluate.main(["--policy", "et", "--mac", "slotted_aloha", "--n-agents", "12", "--rho", "20", "--json",
+                           "--no-progress"])
+    assert caught.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "--rho" in err and "infinite" in err
+
+
 def test_max_time_caps_the_run_and_keeps_it_unbiased() -> None:
     """A time cap: every copy stops with the gap in progress at max_time (whole gaps), the target is reported
     missed, and the short runs' pooled answer still agrees with the exact cost."""

@@ -332,3 +332,12 @@ def test_slotted_paper_method_underestimates(simulated_costs, n, rho, q):
     print(f"N={n} rho={rho}: simulated {cost:.4f}±{se:.4f}, paper's method {paper:.4f} ({excess:+.1f} %)")
     assert (cost - paper) / se > 5.0
     assert 0.05 < cost / paper - 1.0 < 0.15
+
+
+def test_slotted_costs_are_infinite_where_no_slot_is_delivered():
+    """Far above load 1 p_SA rounds to 1 (N = 12, ρ = 20): both costs are infinite (they divided by 1 − p_SA = 0,
+    a ZeroDivisionError that ended the command line with a traceback), and finite just below."""
+    assert th.slotted_aloha_loss_prob(20.0, 12) == 1.0
+    assert math.isinf(th.et_slotted_aloha_cost_exact(20.0, 12)) and math.isinf(th.et_slotted_aloha_cost(20.0, 12))
+    assert math.isfinite(th.et_slotted_aloha_cost_exact(2.0, 12)) and math.isfinite(th.et_slotted_aloha_cost(2.0, 12))
+    np.testing.assert_array_equal(np.isinf(th.et_slotted_aloha_cost_exact(np.array([0.5, 20.0]), 12)), [False, True])

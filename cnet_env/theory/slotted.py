@@ -212,8 +212,10 @@ def et_slotted_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     :param n_agents: number of agents ``N >= 1``.
     :return: the normalised cost.
     """
+    # infinite where no slot is ever delivered (p_SA rounds to 1 far above load 1: the cost is unbounded)
     return _slotted(
-        rho, n_agents, lambda tau, g, ideal, pf, ps, mm, lost, qf: ideal / (tau * tau * g) + pf / (1.0 - pf) * g + 1.0
+        rho, n_agents, lambda tau, g, ideal, pf, ps, mm, lost, qf:
+        ideal / (tau * tau * g) + pf / (1.0 - pf) * g + 1.0 if pf < 1.0 else math.inf
     )
 
 
@@ -242,5 +244,7 @@ def et_slotted_aloha_cost_exact(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     return _slotted(
         rho,
         n_agents,
-        lambda tau, g, ideal, pf, ps, mm, lost, qf: ideal / (tau * tau * g) + qf / ((1.0 - pf) * tau) + 1.0,
+        # infinite where no slot is ever delivered, as et_slotted_aloha_cost
+        lambda tau, g, ideal, pf, ps, mm, lost, qf:
+        ideal / (tau * tau * g) + qf / ((1.0 - pf) * tau) + 1.0 if pf < 1.0 else math.inf,
     )
