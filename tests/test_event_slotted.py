@@ -91,6 +91,42 @@ def test_drawn_slots_and_starts_follow_the_joint_law(n_agents: int, slot: float)
     assert test.pvalue > 1e-4, test
 
 
+def test_slot_bookkeeping_matches_a_loop_in_any_chunking() -> None:
+    """process_slots: gap k's piece stays from the gap's end until τ after the first boundary at or after it where
+    exactly one agent starts (a plain loop over the gaps), the same in one chunk or in eight (the starts that
+    close a chunk's last gap are carried into the next); packets and lost packets count every start of a
+    measured gap's closing boundary."""
+    rng = np.random.default_rng(3)
+    r, m, tau = 3, 400, 0.5
+    slots = rng.integers(1, 5, (r, m))
+    counts = 1 + rng.binomial(3, 0.25, (r, m))
+    counts[:, -40:] = 1  # every piece meets a delivery inside the draws
+    piece, quartic = rng.random((r, m)), rng.random((r, m))
+    measured = m - 50  # the last 50 gaps only drain
+    ends = np.cumsum(tau * slots, axis=1)
+    expected = np.zeros(r)
+    for c in range(r):
+        for k in range(measured):
+            j = next(j for j in range(k, m) if counts[c, j] == 1)
+            expected[c] += piece[c, k] * (ends[c, j] + tau - ends[c, k]) + quartic[c, k]
+    channel = SlottedAlohaChannel
+    for bounds in ([0, measured, m], [0, 1, 17, 120, 121, 300, measured, measured + 10, m]):
+        state = ct._Copies(r)
+        packets, lost = np.zeros(r), np.zeros(r)
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            counted = continuous_slotted.process_slots(state, slots[:, lo:hi], counts[:, lo:hi], piece[:, lo:hi],
+                                                       quartic[:, lo:hi], tau, channel, measured=hi <= measured)
+            if counted is not None:
+                packets += counted[0]
+                lost += counted[1]
+        assert not state.waiting.any()
+        np.testing.assert_allclose(state.cost, expected, rtol=1e-12)
+        np.testing.assert_allclose(state.time, ends[:, measured - 1], rtol=1e-12)
+        np.testing.assert_array_equal(packets, counts[:, :measured].sum(axis=1))
+        np.testing.assert_array_equal(lost, np.where(counts[:, :measured] >= 2, counts[:, :measured], 0).sum(axis=1))
+        np.testing.assert_array_equal(state.previous_count, counts[:, -1])
+
+
 @pytest.mark.parametrize(("n", "p"), [(1, 0.3), (5, 0.02), (71, 0.01), (71, 0.2), (71, 0.999)])
 def test_binomial_by_first_success_is_binomial(n: int, p: float) -> None:
     """400 000 draws against scipy's Binomial(n, p) pmf (chi-square, cells below 20 expected pooled, p-value >
