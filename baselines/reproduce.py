@@ -89,9 +89,9 @@ _TT_FACTOR = 0.75
 #: CPU seconds per copy and gap of an event-by-event run (cnet_env.evaluation.continuous; 89–150 ns measured on a 2-core
 #: machine, N = 2…72: ``python -m benchmarks --only continuous``), rounded up
 _PER_GAP_S = 0.15e-6
-#: the same for a slot-by-slot run (cnet_env.evaluation.continuous_slotted: ET on slotted ALOHA; 280–320 ns at
-#: N = 2…12, 590 ns at N = 72 near ρ = 1, where most slots draw a binomial), rounded up
-_PER_SLOT_GAP_S = 0.5e-6
+#: the same for a slot-by-slot run (cnet_env.evaluation.continuous_slotted: ET on slotted ALOHA; 230–340 ns of CPU
+#: measured, N = 2…72), rounded up
+_PER_SLOT_GAP_S = 0.4e-6
 #: cap of one point's first run, as a share of the whole budget
 _FIRST_RUN_CAP_SHARE = 0.04
 #: most copies of an ET run (see the module docstring)

@@ -147,11 +147,12 @@ class SlotTable:
         w = rng.standard_exponential(shape) / n_agents  # −log S(T) of the first exit T
         self.cover(float(w.max()))
         k = np.searchsorted(self.neg_log_survival, w, side="right")
-        others = np.clip(-np.expm1(w - self.neg_log_survival[k]), 0.0, 1.0)  # each other's exit by Kτ, given T
+        # np.take: a fifth of fancy indexing's time here
+        others = np.clip(-np.expm1(w - np.take(self.neg_log_survival, k)), 0.0, 1.0)  # each other's exit by Kτ
         m = 1 + binomial_by_first_success(rng, n_agents - 1, others)
         stay = n_agents - m
-        piece = m * self.exit_square[k] + stay * self.stay_square[k]
-        quartic = (m * self.exit_quartic[k] + stay * self.stay_quartic[k]) / 6.0
+        piece = m * np.take(self.exit_square, k) + stay * np.take(self.stay_square, k)
+        quartic = (m * np.take(self.exit_quartic, k) + stay * np.take(self.stay_quartic, k)) / 6.0
         return k, m, piece, quartic
 
 
@@ -168,18 +169,16 @@ def binomial_by_first_success(rng: np.random.Generator, n: int, p: np.ndarray) -
     :param p: success probabilities in [0, 1] (any shape)
     :return: int64 counts of the shape of ``p``
     """
-    with np.errstate(divide="ignore"):
-        log_q = np.log1p(-p)  # −inf where p = 1
     u = rng.random(p.shape)
-    none = np.exp(n * log_q)  # P(no success); exp(−inf) = 0 where p = 1
+    none = (1.0 - p) ** n  # P(no success)
     out = np.zeros(p.shape, dtype=np.int64)
     some = np.flatnonzero(u >= none)
     if some.size:
-        u_s, none_s, log_q_s = u.ravel()[some], none.ravel()[some], log_q.ravel()[some]
+        u_s, none_s, p_s = np.take(u, some), np.take(none, some), np.take(p, some)
         with np.errstate(divide="ignore", invalid="ignore"):
-            first = np.ceil(np.log1p(none_s - u_s) / log_q_s)
+            first = np.ceil(np.log1p(none_s - u_s) / np.log1p(-p_s))  # log q = −inf where p = 1
         first = np.clip(np.nan_to_num(first, nan=1.0, posinf=float(n)), 1, n).astype(np.int64)
-        out.ravel()[some] = 1 + rng.binomial(n - first, p.ravel()[some])
+        out.ravel()[some] = 1 + rng.binomial(n - first, p_s)
     return out
 
 
