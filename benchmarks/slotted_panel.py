@@ -2,7 +2,7 @@
 own planning and runs (the same tasks, seeds, caps and extension phase, with the full run's budget as the bound):
 how long they take and how many are within ±1 %. Prints one JSON line::
 
-    python -m benchmarks.slotted_panel            # about 15 CPU-seconds on 2 workers
+    python -m benchmarks.slotted_panel            # about 13 CPU-seconds on 2 workers
 
 ``cpu_s`` is the simulation's CPU time summed over the points (the workers' ``cpu_time``), ``wall_s`` the whole
 process's wall time from the first task (it depends on the machine's load); the z-scores are against the exact
