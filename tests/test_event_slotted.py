@@ -29,7 +29,7 @@ from scipy import integrate, stats
 from cnet_env import theory
 from cnet_env.evaluation import continuous as ct
 from cnet_env.evaluation import continuous_mode, continuous_slotted, evaluate
-from cnet_env.policies import EventTriggered
+from cnet_env.policies import EventTriggered, RandomTrigger
 from cnet_env.sim.channels import CHANNELS, SlottedAlohaChannel
 from cnet_env.sim.config import ConsensusConfig
 
@@ -216,7 +216,7 @@ def test_which_slotted_rules_are_simulated_slot_by_slot() -> None:
     """ET and random sending themselves on the complete graph; a rule that never sends, a subclass that declares
     nothing, ET with carrier sense, a general graph or mixing < 1 are extrapolated; the slot event form is the
     slotted channel's own."""
-    from cnet_env.policies import EventTriggeredCarrierSense, RandomTrigger
+    from cnet_env.policies import EventTriggeredCarrierSense
 
     config = ConsensusConfig(n_agents=4, mac="slotted_aloha", tau=0.04, dt=0.01)
     assert continuous_mode(EventTriggered(1.0), config) == "event"
@@ -310,9 +310,31 @@ class _OnTheGrids(EventTriggered):
     estimator_contract = EventTriggered.estimator_contract
 
 
-@pytest.mark.slow  # about 5 minutes in all: `pytest -m "not slow"` leaves it out
+class _RandomOnTheGrids(RandomTrigger):
+    """Random sending, likewise (its grid draws a Bernoulli request per step: O(dt) from the Poisson limit)."""
+
+    time_model = "extrapolate"
+    estimator_contract = RandomTrigger.estimator_contract
+
+
+def _rules(rule: str, n_agents: int, rho: float) -> tuple[object, object, float]:
+    """``(default policy, the same rule on the grids, exact cost)`` at nominal load ρ: the threshold trigger (Δ for
+    τ/E[T_ET] = ρ, the package's grid trigger without the same-step tie-break) or random sending at N·λ·τ = ρ."""
+    if rule == "et":
+        delta = _delta(rho, n_agents)
+        return (EventTriggered(delta), _OnTheGrids(delta, one_sender_per_step=False),
+                float(theory.et_slotted_aloha_cost_exact(rho, n_agents)))
+    rate = rho / n_agents
+    g = -math.expm1(-rho)
+    p = 1.0 - n_agents * -math.expm1(-rate) * math.exp(-(n_agents - 1) * rate) / g
+    return RandomTrigger(rate), _RandomOnTheGrids(rate), (2.0 - g) / (2.0 * g) + 1.0 + p / ((1.0 - p) * g)
+
+
+@pytest.mark.slow  # about 10 CPU-minutes in all: `pytest -m "not slow"` leaves it out
+@pytest.mark.parametrize("rule", ["et", "random"])
 @pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.1), (2, 0.9), (3, 0.5), (6, 0.25), (12, 0.7), (72, 0.3)])
-def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agents: int, rho: float) -> None:
+def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(rule: str, n_agents: int,
+                                                                         rho: float) -> None:
     """The default answer (slot by slot) against (a) the Richardson extrapolation over dt, 2dt, 4dt and (b) an
     independent grid answer at dt/8 whose error includes its own first-order discretisation error (the distance
     to an independent grid answer at dt/4), within 3 combined standard errors; dt carries 4 steps per τ. The
@@ -322,10 +344,9 @@ def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agent
 
     dt = 0.25
     config = ConsensusConfig(n_agents=n_agents, mac="slotted_aloha", tau=1.0, dt=dt)
-    delta = _delta(rho, n_agents)
-    default = evaluate(EventTriggered(delta), config, n_copies=256, seed=1, target_rel_stderr=0.003)
+    policy, grid_policy, exact = _rules(rule, n_agents, rho)
+    default = evaluate(policy, config, n_copies=256, seed=1, target_rel_stderr=0.003)
     assert default.time_model == "event"
-    grid_policy = _OnTheGrids(delta, one_sender_per_step=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed its target
         richardson = _evaluate_extrapolated(grid_policy, config, n_copies=256, seed=2, target_rel_stderr=0.012)
@@ -336,12 +357,10 @@ def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agent
     value, error = default.normalized_cost, default.stderr
     grid_bias = abs(finer.normalized_cost - fine.normalized_cost)
     finer_error = math.hypot(finer.stderr, grid_bias)
-    print(f"N={n_agents} rho={rho}: slot by slot {value:.4f}±{error:.4f}, Richardson "
-          f"{richardson.normalized_cost:.4f}±{richardson.stderr:.4f} "
-          f"(z={(richardson.normalized_cost - value) / math.hypot(richardson.stderr, error):+.2f}), dt/8 "
-          f"{finer.normalized_cost:.4f}±{finer_error:.4f} (z={(finer.normalized_cost - value) / math.hypot(finer_error, error):+.2f}), "
-          f"exact {float(theory.et_slotted_aloha_cost_exact(rho, n_agents)):.4f}")
-    assert abs(richardson.normalized_cost - value) < 3.0 * math.hypot(richardson.stderr, error), (
-        richardson.normalized_cost, richardson.stderr, value, error)
-    assert abs(finer.normalized_cost - value) < 3.0 * math.hypot(finer_error, error), (
-        finer.normalized_cost, finer_error, value, error)
+    z_richardson = (richardson.normalized_cost - value) / math.hypot(richardson.stderr, error)
+    z_finer = (finer.normalized_cost - value) / math.hypot(finer_error, error)
+    print(f"{rule} N={n_agents} rho={rho}: slot by slot {value:.4f}±{error:.4f} (exact {exact:.4f}), Richardson "
+          f"{richardson.normalized_cost:.4f}±{richardson.stderr:.4f} (z={z_richardson:+.2f}), dt/8 "
+          f"{finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
+    assert abs(z_richardson) < 3.0, (richardson.normalized_cost, richardson.stderr, value, error)
+    assert abs(z_finer) < 3.0, (finer.normalized_cost, finer_error, value, error)
