@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cnet_env.evaluation import continuous
+from cnet_env.evaluation import continuous, continuous_slotted
 from cnet_env.evaluation.grid import _MISSED_TARGET, _NEVER_SENDS, EvaluationResult, _check_run, evaluate_on_grid
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
@@ -43,7 +43,9 @@ def evaluate(
     * A renewing rule (``time_model == "event"``: the threshold trigger :class:`cnet_env.policies.EventTriggered`,
       random sending :class:`cnet_env.policies.RandomTrigger`) on ``aloha``, ``bernoulli`` or ``ideal`` on the
       complete graph: the continuous-time system simulated event by event (:func:`cnet_env.evaluation.continuous.simulate`:
-      exact gaps, the channel on continuous start times, the state between events integrated given them);
+      exact gaps, the channel on continuous start times, the state between events integrated given them); the
+      same rules on ``slotted_aloha`` likewise, slot by slot
+      (:func:`cnet_env.evaluation.continuous_slotted.simulate`);
       ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
       estimate unbiased);
@@ -78,14 +80,16 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
     extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the policy's
-    own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the complete graph),
-    and is extrapolated elsewhere."""
+    own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the complete graph)
+    or :func:`cnet_env.evaluation.continuous_slotted.supports` does (the same on a channel with a slot event form), and
+    is extrapolated elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:
         return "grid"
     if declared == "event":
-        return "event" if continuous.supports(policy, config) else "extrapolated"
+        supported = continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
+        return "event" if supported else "extrapolated"
     if declared == "exact" and not channel_class(config.mac).grid_timing:
         return "exact"
     return "extrapolated"
@@ -249,11 +253,18 @@ def _evaluate_event(
     _check_run(config, n_copies, max_steps, target_rel_stderr)
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
-    run = continuous.simulate(
-        law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
-        rng=np.random.default_rng(seed_sequence(seed)), target_rel_stderr=target_rel_stderr,
-        max_time=max_steps * config.dt,
-    )
+    rng = np.random.default_rng(seed_sequence(seed))
+    if channel_class(config.mac).has_slot_event_form():
+        # continuous_slotted.supports checked the law
+        assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
+        run = continuous_slotted.simulate(
+            law, config.n_agents, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    else:
+        run = continuous.simulate(
+            law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
+            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt,
+        )
     table = continuous.TABLE_RTOL * run.normalized_cost
     total = math.hypot(run.stderr, table)
     if not total <= target_rel_stderr * run.normalized_cost:
