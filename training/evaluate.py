@@ -350,7 +350,7 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     stats_path = vec_normalize_path(snapshot)
     decision_path = snapshot / DECISION_FILE
     check_trust(run_dir, [snapshot / "model.zip", stats_path, decision_path])
-    algo_class = {"ppo": PPO, "a2c": A2C}[config.method]
+    algo_class = {"sb3_ppo": PPO, "a2c": A2C}[config.method]
     model = load_model(algo_class, snapshot / "model.zip", device="cpu")
     vec_normalize = load_vec_normalize(stats_path)
     _check_network_input(run_dir / "config.json", config, model, vec_normalize, stats_path)
@@ -568,7 +568,8 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
 
 def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> TrainedRun:
     """Load a run of any trainer: :func:`load_run` for :mod:`training.train`'s SB3 runs,
-    :func:`training.search.load_search_run` for its searches (``--algo search``), and
+    :func:`training.search.load_search_run` for its searches (``--algo search``) and its batched PPO's rules
+    (``--algo ppo``, :class:`training.ppo_run.LoadedPPORun`), and
     :func:`training.rllib_scorer.load_rllib_run` for :mod:`training.rllib`'s (recognised by their ``config.json``;
     RLlib must be installed).
 
@@ -583,10 +584,13 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
 
         return load_rllib_run(run_dir, which)
     from training.generalist import is_generalist_run, load_generalist_run
+    from training.ppo_run import LoadedPPORun, is_batched_ppo_run
     from training.search import is_search_run, load_search_run
 
     if is_generalist_run(run_dir):
         return load_generalist_run(run_dir, which)
+    if is_batched_ppo_run(run_dir):
+        return load_search_run(run_dir, which, LoadedPPORun)
     if is_search_run(run_dir):
         return load_search_run(run_dir, which)
     return load_run(run_dir, which)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from cnet_env.sim.validation import check_integer, check_real
 
-__all__ = ["CALIBRATION_ROUNDS", "MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer", "check_real"]
+__all__ = ["CALIBRATION_ROUNDS", "MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "BatchedPPOSettings", "check_integer", "check_real"]
 
 #: Newton steps of the search's calibration of each candidate to the budget in its warm-up.
 CALIBRATION_ROUNDS = 8
@@ -174,3 +174,43 @@ class SearchSettings:
     def shards(self) -> int:
         """The slices the population is scored in (:attr:`search_shards`, or one per worker)."""
         return self.search_shards if self.search_shards is not None else min(self.search_workers, self.population)
+
+
+@dataclass
+class BatchedPPOSettings:
+    """The settings of ``--algo ppo``, the batched learner of :mod:`training.batched_ppo` (ignored by the others;
+    it shares gamma, gae_lambda, clip_range, ent_coef and max_grad_norm with SB3)."""
+
+    ppo_copies: int = 512
+    """PPO: copies R of the system stepped together in one core (the rollout holds ppo_steps·R·N agent-steps)."""
+    ppo_steps: int = 64
+    """PPO: steps per copy per rollout."""
+    ppo_epochs: int = 4
+    """PPO: epochs of the clipped surrogate over each rollout."""
+    ppo_minibatch: int = 16384
+    """PPO: rows per minibatch (the rule's decisions that matter; the critic's copy-steps)."""
+    ppo_learning_rate: float = 0.01
+    """PPO: Adam step of the rule's parameters (log-thresholds, a lost factor and a carry)."""
+    ppo_critic_learning_rate: float = 1e-3
+    """PPO: Adam step of the centralised critic."""
+    ppo_temperature: float = 0.1
+    """PPO: the relaxation's first temperature T (on the log-threshold): the rule fires with probability
+    σ((log|e| − log Δ)/T) per step."""
+    ppo_final_temperature: float = 0.02
+    """PPO: T at the end of the budget (geometric in between); the deployed rule is its limit T → 0."""
+    ppo_price_lr: float = 2.0
+    """PPO: dual step on the load's price μ per unit of load error, after every rollout (with target_load)."""
+    ppo_backoff: float = 0.0
+    """PPO: the rule's ET-CS backoff window (time, a whole number of steps)."""
+
+    def check_batched_ppo(self) -> None:
+        """Validate the fields (called by the config's ``__post_init__``)."""
+        for name in ("ppo_copies", "ppo_steps", "ppo_epochs", "ppo_minibatch"):
+            check_integer(name, getattr(self, name), low=1)
+        for name in ("ppo_learning_rate", "ppo_critic_learning_rate", "ppo_temperature", "ppo_final_temperature"):
+            check_real(name, getattr(self, name), low=0.0, low_open=True)
+        check_real("ppo_price_lr", self.ppo_price_lr, low=0.0)
+        check_real("ppo_backoff", self.ppo_backoff, low=0.0)
+        if self.ppo_final_temperature > self.ppo_temperature:
+            raise ValueError(f"ppo_final_temperature must be <= ppo_temperature = {self.ppo_temperature!r} (the "
+                             f"relaxation anneals towards the deterministic rule), got {self.ppo_final_temperature!r}")

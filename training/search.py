@@ -739,6 +739,8 @@ class LoadedSearchRun(SearchedRuleProgress):
     trainer: ClassVar[str] = "search"
     torch_threads: ClassVar[int | None] = None
     samples_actions: ClassVar[bool] = False
+    #: the entries ``final/progress.json`` must hold
+    progress_keys: ClassVar[tuple[str, ...]] = ("num_timesteps", "generations")
 
     train_config: TrainConfig
     """The run's config (``config.json``)."""
@@ -769,13 +771,16 @@ class LoadedSearchRun(SearchedRuleProgress):
         return ShapedThreshold.from_json(self.rule)
 
 
-def load_search_run(run_dir: str | Path, which: str = "final") -> LoadedSearchRun:
+def load_search_run(run_dir: str | Path, which: str = "final", loaded: type[LoadedSearchRun] = LoadedSearchRun
+                    ) -> LoadedSearchRun:
     """Read a finished search: its config and ``final/trigger.json`` (checked against ``models/SHA256SUMS`` for a
     shipped trigger; plain JSON runs no code, so no other folder needs a warning).
 
     :param run_dir: the run folder
     :param which: ``final`` (a search's checkpoint holds its search, not a calibrated rule) or a folder with a
         ``trigger.json``
+    :param loaded: the class of the loaded run (:class:`LoadedSearchRun`, or a subclass for another trainer whose
+        result is a rule: :class:`training.ppo_run.LoadedPPORun`)
     :raises FileNotFoundError: no calibrated rule there
     :raises DamagedFileError: a damaged or invalid ``trigger.json`` or ``progress.json`` (named)
     """
@@ -796,5 +801,5 @@ def load_search_run(run_dir: str | Path, which: str = "final") -> LoadedSearchRu
         ShapedThreshold.from_json(rule)
     except (TypeError, ValueError) as exc:
         raise DamagedFileError(path, f"does not hold a valid rule: {exc}") from exc
-    progress = cli.read_json(snapshot / "progress.json", keys=("num_timesteps", "generations"))
-    return LoadedSearchRun(read_run_config(run_dir), snapshot, rule, progress)
+    progress = cli.read_json(snapshot / "progress.json", keys=loaded.progress_keys)
+    return loaded(read_run_config(run_dir), snapshot, rule, progress)

@@ -143,7 +143,7 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     trained = run_dir / "final" / (RULE_FILE if search else "model.zip")
     if trained.exists() and (run_dir / "summary.json").exists():
         # a finished run is kept if it has its budget: generations for the search, agent-steps for PPO
-        key, budget = ("generations", run_cfg.generations) if search else ("num_timesteps", run_cfg.total_timesteps)
+        key, budget = ("generations", run_cfg.generations) if search else ("num_timesteps", run_cfg.timesteps)
         if cli.read_json(run_dir / "summary.json", keys=(key,))[key] >= budget:
             return run_dir
     resume = (search_checkpoint(run_dir) if search else latest_checkpoint(run_dir)) is not None

@@ -327,7 +327,7 @@ class TrainingMonitor(BaseCallback):
     def save(self, num_timesteps: int | None = None) -> Path:
         """Write a checkpoint (at ``num_timesteps``, default the model's count) and update ``latest.json``."""
         steps = self.model.num_timesteps if num_timesteps is None else num_timesteps
-        progress = {"num_timesteps": int(steps), "total_timesteps": self.cfg.total_timesteps,
+        progress = {"num_timesteps": int(steps), "total_timesteps": self.cfg.timesteps,
                     "wall_s": self.previous_wall_s + time.perf_counter() - self.started}
         if self.load_price is not None:
             progress["load_price"] = self.load_price.price
@@ -449,7 +449,7 @@ def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec
                       progress: dict[str, Any], evaluate_anyway: bool) -> dict[str, Any]:
     """A resumed run whose budget is spent: say so, make sure ``final/`` exists, evaluate only if asked."""
     steps = int(model.num_timesteps)
-    print(f"nothing to train: {run_dir} has {steps} agent-steps, --total-timesteps is {cfg.total_timesteps}; pass "
+    print(f"nothing to train: {run_dir} has {steps} agent-steps, --total-timesteps is {cfg.timesteps}; pass "
           "a larger --total-timesteps to train on" + ("" if evaluate_anyway else ", --eval-after to evaluate again"),
           file=sys.stderr)
     final = run_dir / "final"
@@ -492,7 +492,7 @@ def check_training_memory(cfg: TrainConfig) -> None:
     """Refuse a run whose arrays cannot fit in the memory available, before the run folder or any array is made
     (:func:`training.evaluate.check_memory`, a lower bound per copy and agent).
 
-    PPO and A2C: the evaluation's arrays for the network, and SB3's rollout buffer, ``n_steps`` rows of the network
+    ppo: the core's own arrays and the rollout's records. SB3's PPO and A2C: the evaluation's arrays for the network, and SB3's rollout buffer, ``n_steps`` rows of the network
     input and of 8 scalars (float32) per sub-environment. The search: the core's own arrays on its largest run, a
     generation's P·C copies, the 16·C of the slope's and the final check's two rules, or the reference's
     ``eval_copies``.
@@ -506,6 +506,11 @@ def check_training_memory(cfg: TrainConfig) -> None:
         scoring.check_memory(env.n_agents, copies, tau_steps=env.tau_steps, frame_stack=0, width=0, hidden=0,
                              what="the search's largest run",
                              lower="--n-agents, --population, --copies-per-candidate or --eval-copies")
+        return
+    if cfg.method == "ppo":  # the core of ppo_copies, and the rollout's 8 float64 arrays per step, copy and agent
+        scoring.check_memory(env.n_agents, max(cfg.ppo_copies, cfg.eval_copies), tau_steps=env.tau_steps,
+                             frame_stack=0, width=0, hidden=0, extra_per_agent=64 * cfg.ppo_steps,
+                             what="the training's arrays", lower="--n-agents, --ppo-copies or --ppo-steps")
         return
     width = OBS_DIM * cfg.frame_stack
     scoring.check_memory(env.n_agents, cfg.n_copies, tau_steps=env.tau_steps, frame_stack=cfg.frame_stack,
@@ -524,16 +529,36 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
         anything is computed or written)
     """
     from training.search import train_search
-    from training.search_state import deferred_stop, interrupted_summary, search_checkpoint
+    from training.search_state import search_checkpoint
 
     if cfg.search_backend == "ray":
         from cnet_env.experiments.backends import ensure_ray
 
         ensure_ray(cfg.search_ray_address, cfg.search_workers)
     run_dir, _ = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d), search_checkpoint)
-    summary = train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir))
+    return _finish_rule_run(cfg, run_dir, train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir)),
+                            evaluate_if_nothing_trained)
+
+
+def train_batched_ppo_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
+    """``--algo ppo``: :func:`training.ppo_run.train_batched_ppo` in the run folder, then the final evaluation."""
+    from training.ppo_run import ppo_checkpoint, train_batched_ppo
+
+    run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
+                                          ppo_checkpoint)
+    summary = train_batched_ppo(cfg, run_dir, checkpoint, lambda: _write_config(cfg, run_dir))
+    return _finish_rule_run(cfg, run_dir, summary, evaluate_if_nothing_trained)
+
+
+def _finish_rule_run(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any],
+                     evaluate_if_nothing_trained: bool) -> dict[str, Any]:
+    """A trainer whose result is a rule (the search, the batched PPO): ``summary.json``, then the final evaluation
+    (a signal during it skips it: exit 128 + the signal's number, ``final/`` complete)."""
+    from training.search_state import deferred_stop, interrupted_summary
+
     if summary.get("interrupted"):
         return summary
+    summary.pop("exit_status", None)
     nothing = bool(summary.get("nothing_to_train"))
     if not nothing:
         cli.write_json(run_dir / "summary.json", summary)
@@ -564,7 +589,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
     run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
                                           latest_checkpoint)
     torch.set_num_threads(cfg.torch_threads)
-    algo_class = {"ppo": PPO, "a2c": A2C}[cfg.method]
+    algo_class = {"sb3_ppo": PPO, "a2c": A2C}[cfg.method]
 
     # ---- environment
     raw_env, vec_normalize = make_env(cfg)
@@ -581,7 +606,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
                       gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
                       max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
                       tensorboard_log=str(run_dir / "tb"), seed=cfg.seed, device="cpu", verbose=0)
-        if cfg.method == "ppo":
+        if cfg.method == "sb3_ppo":
             common.update(batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, clip_range=cfg.clip_range)
         timer = VecStepTimer(vec_normalize)
         model = algo_class(policy, timer, **common)
@@ -615,13 +640,13 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
     _write_config(cfg, run_dir)
 
     start_steps = int(model.num_timesteps)
-    remaining = max(0, cfg.total_timesteps - start_steps)
+    remaining = max(0, cfg.timesteps - start_steps)
     if remaining == 0:
         return _nothing_to_train(cfg, run_dir, model, vec_normalize, progress, evaluate_if_nothing_trained)
 
     # ---- learn, with a graceful stop on SIGINT/SIGTERM
     monitor = TrainingMonitor(cfg, run_dir, raw_env, vec_normalize, previous_wall)
-    end_steps = planned_timesteps(start_steps, cfg.total_timesteps, cfg.rollout_timesteps)
+    end_steps = planned_timesteps(start_steps, cfg.timesteps, cfg.rollout_timesteps)
     callbacks = [monitor, TqdmProgress(end_steps)] if cfg.progress_bar else [monitor]
 
     def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
@@ -653,7 +678,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
                 "num_timesteps": int(model.num_timesteps), "checkpoint": str(folder)}
 
     # ---- final model, summary, evaluation
-    progress = {"num_timesteps": int(model.num_timesteps), "total_timesteps": cfg.total_timesteps,
+    progress = {"num_timesteps": int(model.num_timesteps), "total_timesteps": cfg.timesteps,
                 "wall_s": previous_wall + wall}
     if monitor.load_price is not None:
         progress["load_price"] = monitor.load_price.price
@@ -697,7 +722,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
 
 #: The trainer of each ``--algo``.
 TRAINERS: dict[str, Callable[[TrainConfig, bool], dict[str, Any]]] = {
-    "ppo": train_sb3, "a2c": train_sb3, "search": train_search_run}
+    "ppo": train_batched_ppo_run, "sb3_ppo": train_sb3, "a2c": train_sb3, "search": train_search_run}
 
 
 def run_command(argv: list[str] | None = None) -> dict[str, Any]:

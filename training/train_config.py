@@ -1,4 +1,4 @@
-"""The configuration of an SB3 training run (:mod:`training.train`): :class:`TrainConfig` and its file.
+"""The configuration of a training run (:mod:`training.train`): :class:`TrainConfig` and its file.
 
 Its own module, free of the trainer, so that the scorer (:mod:`training.evaluate`) and the sweeps read a run's
 config without importing the trainer (and the trainer imports the scorer, never the reverse).
@@ -18,11 +18,11 @@ from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Fla
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.validation import check_integer, check_real
 from training.critic import CRITICS
-from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings, SearchSettings
+from training.hyperparameters import MAX_SEED, BatchedPPOSettings, LearnerSettings, RunSettings, SearchSettings
 from training.imitation import TEACHERS
 from training.search import check_budget
 
-__all__ = ["RESUMABLE_FIELDS", "ALGOS", "default_system", "TrainConfig", "read_run_config"]
+__all__ = ["RESUMABLE_FIELDS", "ALGOS", "SB3_ALGOS", "DEFAULT_TIMESTEPS", "default_system", "TrainConfig", "read_run_config"]
 
 #: Fields that may differ from the saved config when a run is resumed (everything else must match).
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
@@ -30,7 +30,12 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
      "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
      "calibrate_decision"}
 )
-ALGOS: tuple[str, ...] = ("ppo", "a2c", "search")
+ALGOS: tuple[str, ...] = ("ppo", "sb3_ppo", "a2c", "search")
+#: The algorithms trained by Stable-Baselines3 on :class:`cnet_env.envs.vec_env.ConsensusVecEnv`.
+SB3_ALGOS: tuple[str, ...] = ("sb3_ppo", "a2c")
+#: ``--total-timesteps``'s default per algorithm (agent-steps): SB3's 2 M, the batched PPO's budget of about ten
+#: minutes on two cores at N = 6 (docs/learned-triggers.md).
+DEFAULT_TIMESTEPS: dict[str, int] = {"sb3_ppo": 2_000_000, "a2c": 2_000_000, "ppo": 100_000_000, "search": 0}
 
 
 def default_system() -> ConsensusConfig:
@@ -40,7 +45,7 @@ def default_system() -> ConsensusConfig:
 
 
 @dataclass
-class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
+class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettings):
     """Everything a training run depends on; the command line overrides any field (``--field-name``)."""
 
     # ---- the system
@@ -51,10 +56,11 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
 
     # ---- the run
     n_copies: int = 64
-    """Copies R of the system stepped together; PPO sees R·N sub-environments."""
-    total_timesteps: int = 2_000_000
-    """Training budget in agent-steps (SB3 timesteps: one per sub-environment per step), rounded up to whole
-    rollouts of n_steps·R·N."""
+    """Copies R of the system stepped together for SB3 (sb3_ppo, a2c), which sees R·N sub-environments (the batched
+    ppo's are ppo_copies)."""
+    total_timesteps: int | None = None
+    """Training budget in agent-steps (one per agent per step), rounded up to whole rollouts (n_steps·R·N for SB3,
+    ppo_steps·ppo_copies·N for ppo). None: 2 M for sb3_ppo and a2c, 100 M for ppo."""
     seed: int = 0
     """Seed of everything: the environment's streams, torch, and SB3's sampling."""
     output_dir: str = "runs/train"
@@ -64,8 +70,10 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
 
     # ---- the learner
     algo: str | None = None
-    """Algorithm: search (CMA-ES on the deployed trigger, training.search: needs a target_load), ppo or a2c. None:
-    search with a target_load (it beats PPO there, docs/learned-triggers.md), else ppo."""
+    """Algorithm: ppo (the batched PPO of training.batched_ppo: a relaxation of the searched rule family, trained
+    by policy gradient on the core itself), search (CMA-ES on the deployed trigger, training.search: needs a
+    target_load), sb3_ppo or a2c (Stable-Baselines3 on an MLP, the ppo of earlier versions). None: search with a
+    target_load, else ppo."""
     n_steps: int = 64
     """Steps per sub-environment per rollout (a rollout has n_steps·R·N agent-steps)."""
     batch_size: int = 2048
@@ -138,10 +146,13 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
         if self.algo is not None and self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS} or None, got {self.algo!r}")
         self.check_search()
+        self.check_batched_ppo()
         if self.method == "search" and self.target_load is None:
             raise ValueError("algo='search' optimises the trigger at a load budget: give target_load (a fixed price "
                              "comm_cost is PPO's: algo='ppo')")
-        for name in ("n_copies", "total_timesteps", "n_steps", "batch_size", "n_epochs", "imitation_epochs"):
+        if self.total_timesteps is not None:
+            check_integer("total_timesteps", self.total_timesteps, low=1)
+        for name in ("n_copies", "n_steps", "batch_size", "n_epochs", "imitation_epochs"):
             check_integer(name, getattr(self, name), low=1)
         check_integer("checkpoint_every", self.checkpoint_every, low=0)
         check_integer("imitation_steps", self.imitation_steps, low=2)
@@ -167,8 +178,17 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
         return "search" if self.target_load is not None else "ppo"
 
     @property
+    def timesteps(self) -> int:
+        """The budget in agent-steps: ``total_timesteps``, or its default for the algorithm
+        (:data:`DEFAULT_TIMESTEPS`)."""
+        return self.total_timesteps if self.total_timesteps is not None else DEFAULT_TIMESTEPS[self.method]
+
+    @property
     def rollout_timesteps(self) -> int:
-        """Agent-steps of one rollout: ``n_steps·R·N`` (SB3 collects whole rollouts)."""
+        """Agent-steps of one rollout: ``n_steps·R·N`` for SB3, ``ppo_steps·ppo_copies·N`` for ppo (both collect
+        whole rollouts)."""
+        if self.method == "ppo":
+            return self.ppo_steps * self.ppo_copies * self.env.n_agents
         return self.n_steps * self.n_copies * self.env.n_agents
 
     def effective_reward_scale(self) -> float:
@@ -225,6 +245,9 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings):
         data = dict(data)
         data.setdefault("features", "raw")
         data.setdefault("frame_stack", 1)  # before the field existed every network saw one step
+        if "ppo_copies" not in data and data.get("algo") in ("ppo", None) and (
+                data.get("algo") == "ppo" or data.get("target_load") is None):
+            data["algo"] = "sb3_ppo"  # saved before the batched learner: its PPO was SB3's
         env = data.pop("env", None)
         if env is not None:
             if not isinstance(env, dict):

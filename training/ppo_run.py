@@ -1,0 +1,240 @@
+"""``training.train --algo ppo``: the batched PPO of :mod:`training.batched_ppo` in a run folder.
+
+A run folder holds ``config.json``, ``checkpoints/ppo/`` (``state.pt``: the rule's parameters, the critic, both
+optimisers and the load's price, plain tensors read with ``torch.load(weights_only=True)``; ``progress.json``),
+``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, calibrated to the load budget by
+:func:`training.search.calibrate_rule`; ``progress.json``; ``decision.json``) and ``summary.json``. The finished
+run is a searched rule's kind: ``training.evaluate RUN``, ``--compare``, ``training.models export`` and the sweeps
+read it as they read a search (:class:`LoadedPPORun`).
+
+SIGINT/SIGTERM during the rollouts finish the rollout and update in progress, save a checkpoint and exit with
+128 + the signal's number (``--resume`` continues); during the price's measurement, the calibration or the final
+evaluation they stop at once (those are redone on ``--resume``). A second signal stops at once.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from cnet_env.experiments import cli
+from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.policies.shaped import ShapedThreshold
+from training import search_state
+from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule
+
+if TYPE_CHECKING:
+    from training.batched_ppo import BatchedPPO, LearnerOptions
+    from training.train_config import TrainConfig
+
+__all__ = ["CHECKPOINT_DIR", "STATE_FILE", "ppo_checkpoint", "learner_options", "train_batched_ppo",
+           "LoadedPPORun", "is_batched_ppo_run"]
+
+#: The checkpoint folder of a run (under ``checkpoints/``).
+CHECKPOINT_DIR = "ppo"
+#: The learner's state in it.
+STATE_FILE = "state.pt"
+
+
+def ppo_checkpoint(run_dir: Path) -> Path | None:
+    """The run's complete checkpoint (``checkpoints/ppo/`` with its state and progress), or None."""
+    folder = run_dir / "checkpoints" / CHECKPOINT_DIR
+    return folder if (folder / STATE_FILE).is_file() and (folder / "progress.json").is_file() else None
+
+
+def learner_options(cfg: TrainConfig) -> LearnerOptions:
+    """The learner's settings from the run's config."""
+    from training.batched_ppo import LearnerOptions
+
+    return LearnerOptions(copies=cfg.ppo_copies, steps=cfg.ppo_steps, epochs=cfg.ppo_epochs,
+                          minibatch=cfg.ppo_minibatch, learning_rate=cfg.ppo_learning_rate,
+                          critic_learning_rate=cfg.ppo_critic_learning_rate, gamma=cfg.gamma,
+                          gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
+                          max_grad_norm=cfg.max_grad_norm, temperature=cfg.ppo_temperature,
+                          final_temperature=cfg.ppo_final_temperature, backoff=cfg.ppo_backoff)
+
+
+def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:
+    import torch
+
+    from training.checkpoints import replaced_folder
+
+    folder = run_dir / "checkpoints" / CHECKPOINT_DIR
+    with replaced_folder(folder) as tmp:  # whole or not at all
+        torch.save(learner.state_dict(), tmp / STATE_FILE)
+        cli.write_json(tmp / "progress.json", progress)
+    return folder
+
+
+def _load(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    import pickle
+
+    import torch
+
+    progress = cli.read_json(checkpoint / "progress.json", keys=("num_timesteps", "iterations", "wall_s"))
+    try:
+        state = torch.load(checkpoint / STATE_FILE, weights_only=True)  # tensors and numbers only: runs no code
+    except (OSError, RuntimeError, pickle.UnpicklingError, EOFError, ValueError) as exc:
+        raise DamagedFileError(checkpoint / STATE_FILE, f"cannot be read ({exc})") from None
+    if not isinstance(state, dict) or int(state.get("iteration", -1)) != progress["iterations"]:
+        raise DamagedFileError(checkpoint / STATE_FILE, "does not match the progress.json beside it")
+    return state, progress
+
+
+def train_batched_ppo(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_config: Any) -> dict[str, Any]:
+    """Train (or resume) in the prepared ``run_dir``; return the summary (with ``exit_status``).
+
+    :param cfg: the run's config (``method == "ppo"``)
+    :param run_dir: the run folder, checked (:func:`training.checkpoints.open_run_folder`)
+    :param checkpoint: the checkpoint to resume (None: a new run)
+    :param write_config: called once the learner is built (writes ``config.json``)
+    """
+    with search_state.deferred_stop(immediate=True) as stop:
+        try:
+            return _train(cfg, run_dir, checkpoint, write_config, stop)
+        except KeyboardInterrupt as exc:
+            saved = ("the checkpoint is kept; rerun with --resume to continue (what came after it is redone)"
+                     if ppo_checkpoint(run_dir) is not None else "nothing was saved; rerun the same command")
+            return search_state.interrupted_summary(exc, stop, saved)
+
+
+def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_config: Any,
+           stop: search_state.StopRequests) -> dict[str, Any]:
+    import torch
+
+    from training.batched_ppo import BatchedPPO
+    from training.checkpoints import replaced_folder
+
+    started = time.perf_counter()
+    torch.set_num_threads(cfg.torch_threads)
+    per_iteration = cfg.rollout_timesteps
+    total_iterations = max(1, math.ceil(cfg.timesteps / per_iteration))
+    state, progress = _load(checkpoint) if checkpoint is not None else (None, None)
+    stop.phase = "the price of load" if state is None else "the start"
+    learner = BatchedPPO(cfg.env, learner_options(cfg), cfg.target_load, np.random.SeedSequence([cfg.seed, 0]),
+                         total_iterations, price=None if state is None else float(state["price"]))
+    previous_wall = 0.0
+    if state is not None and progress is not None:
+        learner.load_state_dict(state)
+        learner.restart(np.random.SeedSequence([cfg.seed, 1, learner.iteration]))
+        previous_wall = float(progress["wall_s"])
+    write_config()
+    done = learner.iteration
+    if done >= total_iterations and (run_dir / "final" / RULE_FILE).is_file():
+        print(f"nothing to train: {run_dir} has {done * per_iteration} agent-steps, --total-timesteps is "
+              f"{cfg.timesteps}; pass a larger --total-timesteps to train on", file=sys.stderr)
+        return {"algo": "ppo", "num_timesteps": done * per_iteration, "nothing_to_train": True, "interrupted": False,
+                "exit_status": 0}
+    if state is None:
+        print(f"price of load {learner.price:.4g} (−dJ/dload of the start rule near load {cfg.target_load})"
+              if cfg.target_load is not None else f"price of load {learner.price:.4g} (comm_cost)", file=sys.stderr)
+
+    def progress_now() -> dict[str, Any]:
+        return {"num_timesteps": learner.iteration * per_iteration, "iterations": learner.iteration,
+                "total_timesteps": cfg.timesteps, "wall_s": previous_wall + time.perf_counter() - started}
+
+    bar = None
+    if cfg.progress_bar:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total_iterations * per_iteration, initial=done * per_iteration, unit="step",
+                   unit_scale=True, mininterval=2.0, dynamic_ncols=True, file=sys.stderr, desc="ppo")
+    session = time.perf_counter()
+    last_saved = learner.iteration
+    stats: dict[str, float] = {}
+    stop.phase, stop.immediate = "the rollouts", False  # a signal lets the iteration in progress finish
+    try:
+        while learner.iteration < total_iterations and not stop:
+            stats = learner.iterate()
+            if not all(math.isfinite(v) for v in learner.vector()):
+                raise FloatingPointError(f"the rule's parameters are not finite after iteration {learner.iteration}")
+            if bar is not None:
+                bar.update(per_iteration)
+                bar.set_postfix_str(f"J {stats['cost']:.3f} load {stats['load']:.3f} T {stats['temperature']:.3g}")
+            if cfg.checkpoint_every and (learner.iteration - last_saved) * per_iteration >= cfg.checkpoint_every:
+                _save(run_dir, learner, progress_now())
+                last_saved = learner.iteration
+    finally:
+        if bar is not None:
+            bar.close()
+    learn_s = time.perf_counter() - session
+    trained = (learner.iteration - done) * per_iteration
+    stop.immediate = True
+    if stop:
+        folder = _save(run_dir, learner, progress_now())
+        name = __import__("signal").Signals(stop[0]).name
+        print(f"interrupted by {name}: checkpoint {folder} at {learner.iteration * per_iteration} agent-steps; rerun "
+              "with --resume to continue", file=sys.stderr)
+        return {"interrupted": True, "signal": name, "exit_status": search_state.SIGNAL_EXIT_BASE + stop[0],
+                "num_timesteps": learner.iteration * per_iteration, "checkpoint": str(folder)}
+    if learner.iteration != last_saved or ppo_checkpoint(run_dir) is None:
+        _save(run_dir, learner, progress_now())  # so that a larger --total-timesteps continues from here
+
+    # ---- the deployed rule: the relaxation's limit T → 0, calibrated to the budget
+    stop.phase = "the calibration"
+    vector = learner.vector()
+    decision = None
+    if cfg.target_load is not None and cfg.calibrate_decision:
+        vector, decision = calibrate_rule(cfg.env, vector, cfg.ppo_backoff, cfg.target_load, knots_tau=learner.knots,
+                                          seed=cfg.seed, n_copies=cfg.eval_copies,
+                                          max_steps=min(cfg.eval_max_steps, 20_000))
+    rule = ShapedThreshold.from_vector(vector, cfg.ppo_backoff, learner.knots)
+    stop.phase = "the writing of final/"
+    final_progress = progress_now()
+    with replaced_folder(run_dir / "final") as folder:
+        cli.write_json(folder / RULE_FILE, rule.to_json())
+        cli.write_json(folder / "progress.json", final_progress)
+        if decision is not None:
+            cli.write_json(folder / "decision.json", decision)
+    summary: dict[str, Any] = {
+        "algo": "ppo",
+        "num_timesteps": learner.iteration * per_iteration,
+        "trained_timesteps": trained,
+        "iterations": learner.iteration,
+        "wall_s_this_session": time.perf_counter() - started,
+        "wall_s_total": final_progress["wall_s"],
+        "learn_s": learn_s,
+        "agent_steps_per_s": trained / learn_s if learn_s > 0 and trained else None,
+        "load_price": learner.price,
+        "temperature": learner.policy.temperature,
+        "last_iteration": stats,
+        "interrupted": False,
+    }
+    if decision is not None:
+        summary["decision"] = decision
+        print(f"calibrated: load {decision['load']:.4f} (target {cfg.target_load:g}, "
+              f"{len(decision['evaluations'])} evaluations)" if decision["calibrated"] else
+              f"warning: not calibrated: the calibration ended at load {decision['load']:.4f} "
+              f"(target {cfg.target_load:g})", file=sys.stderr)
+    return summary
+
+
+def is_batched_ppo_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a run of ``training.train --algo ppo`` (its ``config.json`` says so)."""
+    from training.train_config import read_run_config
+
+    try:
+        return read_run_config(Path(run_dir)).method == "ppo"
+    except (OSError, ValueError, TypeError, DamagedFileError):
+        return False
+
+
+@dataclass
+class LoadedPPORun(LoadedSearchRun):
+    """A finished ``--algo ppo`` run read back (a :class:`training.evaluate.TrainedRun`): the deterministic rule of
+    ``final/trigger.json``, read as a search's is."""
+
+    trainer: ClassVar[str] = "ppo"
+    progress_keys: ClassVar[tuple[str, ...]] = ("num_timesteps", "iterations")
+
+    @property
+    def iteration(self) -> int | None:
+        """Rollouts (PPO iterations) trained."""
+        return int(self.progress["iterations"])
+
