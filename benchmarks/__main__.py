@@ -26,6 +26,7 @@ from benchmarks import (
     batched_core,
     continuous_time,
     graphs,
+    learner,
     pettingzoo_face,
     reproduction,
     scaling,
@@ -39,8 +40,8 @@ from cnet_env.experiments import cli
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {
     module.NAME: module
-    for module in (pettingzoo_face, batched_core, graphs, scaling, training, search, variance, continuous_time,
-                   reproduction)
+    for module in (pettingzoo_face, batched_core, graphs, scaling, training, search, learner, variance,
+                   continuous_time, reproduction)
 }
 DEFAULT_JSON = REPO_ROOT / "results" / "benchmarks.json"
 PROG = "python -m benchmarks"

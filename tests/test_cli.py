@@ -445,8 +445,9 @@ def _vm_size() -> int:
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--algo", "ppo", "--n-copies", "1000000000"], "n_agents 2 × n_copies 1000000000 need at least"),
-    (["--algo", "ppo", "--n-agents", "100000000"], "n_agents 100000000 × n_copies 64 need at least"),
+    (["--algo", "sb3_ppo", "--n-copies", "1000000000"], "n_agents 2 × n_copies 1000000000 need at least"),
+    (["--algo", "sb3_ppo", "--n-agents", "100000000"], "n_agents 100000000 × n_copies 64 need at least"),
+    (["--algo", "ppo", "--ppo-copies", "1000000000"], "n_agents 2 × n_copies 1000000000 need at least"),
     (["--target-load", "0.5", "--n-agents", "100000000"], "n_agents 100000000 × n_copies 512 need at least"),
 ])
 def test_training_refuses_a_size_that_cannot_fit_before_the_run_folder(argv, message, tmp_path, monkeypatch, capsys):

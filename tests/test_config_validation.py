@@ -275,7 +275,7 @@ def test_a_start_that_fails_before_training_leaves_no_config(train_module, tmp_p
     def broken(cfg):
         raise RuntimeError("the environment cannot be built")
 
-    cfg = train_module.TrainConfig(output_dir=str(tmp_path / "run"), progress_bar=False)
+    cfg = train_module.TrainConfig(output_dir=str(tmp_path / "run"), progress_bar=False, algo="sb3_ppo")
     monkeypatch.setattr(train_module, "make_env", broken)
     with pytest.raises(RuntimeError, match="cannot be built"):
         train_module.train(cfg)

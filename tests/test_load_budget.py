@@ -36,7 +36,7 @@ def tiny(tmp_path: Path, **overrides) -> TrainConfig:
                 n_epochs=1, net_arch=(16, 16), total_timesteps=2 * ROLLOUT, checkpoint_every=ROLLOUT,
                 progress_bar=False, eval_after=False, output_dir=str(tmp_path / "run"), torch_threads=1,
                 target_load=0.5, init_transmit_prob=0.2, eval_copies=4, eval_max_steps=2000, frame_stack=1,
-                algo="ppo")  # PPO at a load budget (the search, the default there, has its own tests)
+                algo="sb3_ppo")  # SB3's PPO at a load budget (the search, the default there, has its own tests)
     return TrainConfig.from_flat(**{**base, **overrides})
 
 
@@ -386,7 +386,7 @@ def test_a_search_budget_outside_the_searchs_range_is_refused_by_the_config(budg
 
     with pytest.raises(ValueError, match=r"target_load must be a finite number in \[1e-05, 1\]"):
         TrainConfig(target_load=budget)
-    TrainConfig(target_load=budget, algo="ppo")  # PPO's dual ascent has no such range
+    TrainConfig(target_load=budget, algo="sb3_ppo")  # SB3 PPO's dual ascent has no such range
 
 
 def test_the_search_budget_range_is_what_the_search_can_run():

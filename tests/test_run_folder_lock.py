@@ -55,7 +55,7 @@ def test_a_second_run_into_a_locked_folder_is_refused(held, capsys):
     from training.train_config import TrainConfig
 
     folder, process = held
-    for extra in ({}, {"target_load": 0.5, "generations": 1}):
+    for extra in ({"algo": "sb3_ppo"}, {"target_load": 0.5, "generations": 1}):
         cfg = TrainConfig.from_flat(n_agents=2, total_timesteps=512, output_dir=str(folder), progress_bar=False,
                                     **extra)
         with pytest.raises(RunFolderError, match=rf"in use by another run \(process {process.pid} holds"):

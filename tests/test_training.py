@@ -52,7 +52,7 @@ ROLLOUT = 4 * 2 * 64
 
 TINY_FLAGS = ["--n-agents", "2", "--tau", "0.03", "--max-cycles", "100", "--n-copies", "4", "--n-steps", "64",
               "--batch-size", "256", "--n-epochs", "1", "--net-arch", "16", "16", "--torch-threads", "1",
-              "--comm-cost", "0.01"]
+              "--comm-cost", "0.01", "--algo", "sb3_ppo"]
 
 
 def strict_json(text: str):
@@ -68,7 +68,7 @@ def tiny_config(tmp_path: Path, **overrides) -> TrainConfig:
     base = dict(n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=100, n_copies=4, n_steps=64, batch_size=256,
                 n_epochs=1, net_arch=(16, 16), total_timesteps=4 * ROLLOUT, checkpoint_every=2 * ROLLOUT,
                 progress_bar=False, eval_after=False, output_dir=str(tmp_path / "run"), comm_cost=0.01,
-                torch_threads=1, frame_stack=1)  # one frame: the adapter test below rebuilds the single-frame chain
+                torch_threads=1, frame_stack=1, algo="sb3_ppo")  # one frame: the adapter test below rebuilds the single-frame chain
     return TrainConfig.from_flat(**{**base, **overrides})
 
 
@@ -432,7 +432,8 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     argv = ["--comm-costs", "0.05", "0", "--compare", "--sweep-eval-copies", "2", "--sweep-rel-stderr", "0.5",
             "--sweep-max-steps", "4000", "--output-dir", str(out), "--n-copies", "4", "--n-steps", "64",
             "--batch-size", "256", "--n-epochs", "1", "--net-arch", "16", "--total-timesteps", str(ROLLOUT), "--tau",
-            "0.01", "--max-cycles", "100", "--no-progress-bar", "--torch-threads", "1", "--init-transmit-prob", "0.2"]
+            "0.01", "--max-cycles", "100", "--no-progress-bar", "--torch-threads", "1", "--init-transmit-prob", "0.2",
+            "--algo", "sb3_ppo"]
     scored = []
     real_run_point = references.run_point
 

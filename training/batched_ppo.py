@@ -94,7 +94,7 @@ class LearnerOptions:
     hidden: tuple[int, ...] = (32, 32)
     """The critic's hidden layers."""
     critic_epochs: int = 1
-    """Passes of the critic's fit over each rollout (its backward pass is most of an update's time)."""
+    """Minibatches of the critic's fit per rollout, each drawn from the rollout's copy-steps."""
 
 
 class RelaxedShapedThreshold(ShapedThreshold):
@@ -384,14 +384,12 @@ class BatchedPPO:
         # the actor's rows: decisions that matter (not pending) and could have gone either way
         prob = batch["prob"]
         keep = batch["mask"] & (prob > _DECISIVE) & (prob < 1.0 - _DECISIVE)
-        t_index, _, _ = np.nonzero(keep)
+        t_index, copy_index, _ = np.nonzero(keep)
         rows = {key: torch.from_numpy(np.ascontiguousarray(batch[key][keep])) for key in ROLLOUT_KEYS[:5]}
         rows["lost"] = rows["lost"].to(torch.float64)
         action = torch.from_numpy(batch["fired"][keep]).to(torch.float64)
         copy_advantage = advantage.reshape(-1)
-        flat_index = torch.from_numpy(np.nonzero(keep)[0] * r + np.nonzero(keep)[1])
-        row_advantage = copy_advantage[flat_index].unsqueeze(-1)
-        del t_index
+        row_advantage = copy_advantage[torch.from_numpy(t_index * r + copy_index)].unsqueeze(-1)
         with torch.no_grad():
             logits = self.actor(**rows)
             old_log_prob = torch.distributions.Bernoulli(logits=logits).log_prob(action)
@@ -416,16 +414,16 @@ class BatchedPPO:
                     nn.utils.clip_grad_norm_(self.actor.parameters(), o.max_grad_norm)
                     self.actor_optim.step()
                     stats["actor_loss"] = float(out["loss_objective"].detach())
+        # the critic: one minibatch of the rollout's copy-steps per epoch (its backward pass is the update's largest
+        # cost; the next rollouts bring fresh samples)
         for _ in range(o.critic_epochs):
-            order = torch.randperm(critic_x.shape[0], generator=self._torch_gen)
-            for start in range(0, critic_x.shape[0], o.minibatch):
-                index = order[start:start + o.minibatch]
-                loss = ((self.critic(critic_x[index]) - critic_y[index]) ** 2).mean()
-                self.critic_optim.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(self.critic.parameters(), o.max_grad_norm)
-                self.critic_optim.step()
-                stats["critic_loss"] = float(loss.detach())
+            index = torch.randperm(critic_x.shape[0], generator=self._torch_gen)[:o.minibatch]
+            loss = ((self.critic(critic_x[index]) - critic_y[index]) ** 2).mean()
+            self.critic_optim.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.critic.parameters(), o.max_grad_norm)
+            self.critic_optim.step()
+            stats["critic_loss"] = float(loss.detach())
         return stats
 
     def iterate(self) -> dict[str, float]:

@@ -198,10 +198,12 @@ class BatchedPPOSettings:
     σ((log|e| − log Δ)/T) per step."""
     ppo_final_temperature: float = 0.02
     """PPO: T at the end of the budget (geometric in between); the deployed rule is its limit T → 0."""
-    ppo_price_lr: float = 2.0
-    """PPO: dual step on the load's price μ per unit of load error, after every rollout (with target_load)."""
     ppo_backoff: float = 0.0
     """PPO: the rule's ET-CS backoff window (time, a whole number of steps)."""
+    ppo_price: float | None = None
+    """PPO: the price μ of load in the reward (normalised cost per unit of load) with target_load; None: measured
+    at the start, −dJ/dload of the start rule near the budget (as the search prices load). The budget itself is
+    held by log Δ, which follows the load error after every rollout."""
 
     def check_batched_ppo(self) -> None:
         """Validate the fields (called by the config's ``__post_init__``)."""
@@ -209,7 +211,7 @@ class BatchedPPOSettings:
             check_integer(name, getattr(self, name), low=1)
         for name in ("ppo_learning_rate", "ppo_critic_learning_rate", "ppo_temperature", "ppo_final_temperature"):
             check_real(name, getattr(self, name), low=0.0, low_open=True)
-        check_real("ppo_price_lr", self.ppo_price_lr, low=0.0)
+        check_real("ppo_price", self.ppo_price, optional=True)
         check_real("ppo_backoff", self.ppo_backoff, low=0.0)
         if self.ppo_final_temperature > self.ppo_temperature:
             raise ValueError(f"ppo_final_temperature must be <= ppo_temperature = {self.ppo_temperature!r} (the "

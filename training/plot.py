@@ -102,14 +102,15 @@ def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | t
 
 #: How the legend names each trainer's policies (:attr:`training.evaluate.TrainedRun.trainer`); SB3's by the
 #: record's ``algo``.
-TRAINER_LABELS: dict[str, str] = {"search": "searched rule", "generalist": "conditioned rule", "rllib": "RLlib PPO"}
+TRAINER_LABELS: dict[str, str] = {"search": "searched rule", "generalist": "conditioned rule", "rllib": "RLlib PPO",
+                                  "ppo": "PPO-trained rule"}
 
 
 def learned_label(record: dict[str, Any]) -> str:
     """The legend entry of a learned record: the method that trained it (the search's rule, PPO, A2C, …), the
     features a network reads, and the action mode."""
     trainer = record.get("trainer")
-    method = TRAINER_LABELS.get(str(trainer), str(record.get("algo") or "ppo").upper())
+    method = TRAINER_LABELS.get(str(trainer), str(record.get("algo") or "ppo").upper().removeprefix("SB3_"))
     features = f", {record.get('features', '?')} features" if trainer in (None, "sb3", "rllib") else ""
     return f"learned {method}{features}, {'deterministic' if record['deterministic'] else 'sampled'}"
 

@@ -57,7 +57,8 @@ def learner_options(cfg: TrainConfig) -> LearnerOptions:
                           critic_learning_rate=cfg.ppo_critic_learning_rate, gamma=cfg.gamma,
                           gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
                           max_grad_norm=cfg.max_grad_norm, temperature=cfg.ppo_temperature,
-                          final_temperature=cfg.ppo_final_temperature, backoff=cfg.ppo_backoff)
+                          final_temperature=cfg.ppo_final_temperature, backoff=cfg.ppo_backoff,
+                          price=cfg.ppo_price)
 
 
 def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:

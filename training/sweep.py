@@ -134,19 +134,22 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     :return: the run folder
     :raises SweepInterrupted: if the run was stopped by SIGINT/SIGTERM
     """
+    from training.ppo_run import ppo_checkpoint
     from training.search import RULE_FILE
     from training.search_state import search_checkpoint
 
     run_dir = sweep_dir / run_name(value, swept)
     run_cfg = swept_config(base, value, swept)
     search = run_cfg.method == "search"
-    trained = run_dir / "final" / (RULE_FILE if search else "model.zip")
+    rule = run_cfg.method in ("search", "ppo")  # a trainer whose result is a rule (trigger.json)
+    trained = run_dir / "final" / (RULE_FILE if rule else "model.zip")
     if trained.exists() and (run_dir / "summary.json").exists():
         # a finished run is kept if it has its budget: generations for the search, agent-steps for PPO
         key, budget = ("generations", run_cfg.generations) if search else ("num_timesteps", run_cfg.timesteps)
         if cli.read_json(run_dir / "summary.json", keys=(key,))[key] >= budget:
             return run_dir
-    resume = (search_checkpoint(run_dir) if search else latest_checkpoint(run_dir)) is not None
+    find = search_checkpoint if search else ppo_checkpoint if rule else latest_checkpoint
+    resume = find(run_dir) is not None
     cfg = dataclasses.replace(run_cfg, output_dir=str(run_dir), resume=resume,
                               overwrite=base.overwrite and not resume, eval_after=False)
     summary = train(cfg)

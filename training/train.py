@@ -544,6 +544,12 @@ def train_batched_ppo_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = 
     """``--algo ppo``: :func:`training.ppo_run.train_batched_ppo` in the run folder, then the final evaluation."""
     from training.ppo_run import ppo_checkpoint, train_batched_ppo
 
+    try:
+        import tensordict  # noqa: F401
+        import torchrl  # noqa: F401
+    except ImportError as exc:
+        raise BackendUnavailableError(f"--algo ppo needs torchrl and tensordict (pip install -e '.[train]'): {exc}; "
+                                      "--algo sb3_ppo trains SB3's PPO without them") from None
     run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
                                           ppo_checkpoint)
     summary = train_batched_ppo(cfg, run_dir, checkpoint, lambda: _write_config(cfg, run_dir))

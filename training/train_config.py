@@ -35,7 +35,7 @@ ALGOS: tuple[str, ...] = ("ppo", "sb3_ppo", "a2c", "search")
 SB3_ALGOS: tuple[str, ...] = ("sb3_ppo", "a2c")
 #: ``--total-timesteps``'s default per algorithm (agent-steps): SB3's 2 M, the batched PPO's budget of about ten
 #: minutes on two cores at N = 6 (docs/learned-triggers.md).
-DEFAULT_TIMESTEPS: dict[str, int] = {"sb3_ppo": 2_000_000, "a2c": 2_000_000, "ppo": 100_000_000, "search": 0}
+DEFAULT_TIMESTEPS: dict[str, int] = {"sb3_ppo": 2_000_000, "a2c": 2_000_000, "ppo": 60_000_000, "search": 0}
 
 
 def default_system() -> ConsensusConfig:
@@ -60,7 +60,7 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettin
     ppo's are ppo_copies)."""
     total_timesteps: int | None = None
     """Training budget in agent-steps (one per agent per step), rounded up to whole rollouts (n_steps·R·N for SB3,
-    ppo_steps·ppo_copies·N for ppo). None: 2 M for sb3_ppo and a2c, 100 M for ppo."""
+    ppo_steps·ppo_copies·N for ppo). None: 2 M for sb3_ppo and a2c, 60 M for ppo."""
     seed: int = 0
     """Seed of everything: the environment's streams, torch, and SB3's sampling."""
     output_dir: str = "runs/train"
