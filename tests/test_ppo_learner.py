@@ -82,6 +82,15 @@ def test_a_tiny_run_end_to_end_loads_in_evaluate(tmp_path: Path):
     assert isinstance(loaded, LoadedPPORun) and loaded.trainer == "ppo" and loaded.iteration == 3
     record = evaluate_run(run, n_copies=4, rel_stderr=0.5, max_steps=500, seed=1)
     assert record["trainer"] == "ppo" and record["features"] == "shaped_threshold" and record["load"] > 0
+    # training.models exports it as a rule (plain JSON, no network) and loads it back as the same rule
+    from cnet_env.policies.shaped import ShapedThreshold
+    from training.models import export_run, load_trigger
+
+    exported = export_run(run, "tiny_ppo", models_dir=tmp_path / "models")
+    assert (exported / "final" / "trigger.json").is_file() and not (exported / "final" / "model.zip").exists()
+    policy, config = load_trigger(exported)
+    assert isinstance(policy, ShapedThreshold) and config == cfg.env
+    assert policy.to_json() == json.loads((run / "final" / "trigger.json").read_text())
 
 
 @pytest.mark.slow
