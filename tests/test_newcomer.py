@@ -78,7 +78,8 @@ def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_c
     pyproject = (REPO / "pyproject.toml").read_text(encoding="utf-8")  # a regex, not tomllib: Python 3.10
     [train] = re.findall(r'^train = \[(.*)\]', pyproject, flags=re.MULTILINE)
     [ray] = re.findall(r'^ray = \[(.*)\]', pyproject, flags=re.MULTILINE)
-    torch = [item.strip('" ') for item in train.split(",") if item.strip('" ').startswith("torch")]
+    # torch itself, not torchrl (whose name starts with it)
+    torch = [item.strip('" ') for item in train.split(",") if re.match(r"torch(?![a-z])", item.strip('" '))]
     assert len(torch) == 1 and re.fullmatch(r"torch>=[0-9][0-9.]*", torch[0]), torch
     assert "torch" not in ray.replace("cnet_env[train]", "") and "cnet_env[train]" in ray
     floor = tuple(map(int, torch[0].split(">=")[1].split(".")))
