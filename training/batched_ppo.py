@@ -82,7 +82,7 @@ class LearnerOptions:
     """Entropy bonus (ClipPPOLoss's entropy_coeff)."""
     max_grad_norm: float = 0.5
     """Gradient clipping of either network."""
-    temperature: float = 0.3
+    temperature: float = 0.1
     """T at the start."""
     final_temperature: float = 0.02
     """T at the end of the budget (geometric in between)."""

@@ -568,8 +568,7 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
 
 def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> TrainedRun:
     """Load a run of any trainer: :func:`load_run` for :mod:`training.train`'s SB3 runs,
-    :func:`training.search.load_search_run` for its searches (``--algo search``) and its batched PPO's rules
-    (``--algo ppo``, :class:`training.ppo_run.LoadedPPORun`), and
+    :func:`training.search.load_search_run` for its rules (``--algo search``, and ``ppo``: the batched PPO's), and
     :func:`training.rllib_scorer.load_rllib_run` for :mod:`training.rllib`'s (recognised by their ``config.json``;
     RLlib must be installed).
 

@@ -408,7 +408,6 @@ def keep_search_mean(scores: Scores, fitness: np.ndarray, slope: float, budget: 
     return (0 if fitness[0] - fitness[1] < -FINAL_CHECK_Z * stderr else 1), stderr
 
 
-
 def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
     """Tuned ET-CS at the budget: its window, Δ, cost and load (the warm start)."""
     assert cfg.target_load is not None
@@ -551,8 +550,7 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
                 shutil.rmtree(path)
             else:
                 path.unlink()
-    agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (
-        cfg.search_warmup_steps + measure)
+    agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (cfg.search_warmup_steps + measure)
 
     def full_rules(shapes: np.ndarray, anchor: tuple[float, np.ndarray]) -> np.ndarray:
         """The shapes with the calibration's first guess of log Δ: the anchor's calibrated log Δ, moved by the
@@ -739,8 +737,7 @@ class LoadedSearchRun(SearchedRuleProgress):
     trainer: ClassVar[str] = "search"
     torch_threads: ClassVar[int | None] = None
     samples_actions: ClassVar[bool] = False
-    #: the entries ``final/progress.json`` must hold
-    progress_keys: ClassVar[tuple[str, ...]] = ("num_timesteps", "generations")
+    progress_keys: ClassVar[tuple[str, ...]] = ("num_timesteps", "generations")  # final/progress.json holds them
 
     train_config: TrainConfig
     """The run's config (``config.json``)."""
@@ -771,16 +768,14 @@ class LoadedSearchRun(SearchedRuleProgress):
         return ShapedThreshold.from_json(self.rule)
 
 
-def load_search_run(run_dir: str | Path, which: str = "final", loaded: type[LoadedSearchRun] = LoadedSearchRun
+def load_search_run(run_dir: str | Path, which: str = "final", kind: type[LoadedSearchRun] = LoadedSearchRun
                     ) -> LoadedSearchRun:
     """Read a finished search: its config and ``final/trigger.json`` (checked against ``models/SHA256SUMS`` for a
     shipped trigger; plain JSON runs no code, so no other folder needs a warning).
 
     :param run_dir: the run folder
-    :param which: ``final`` (a search's checkpoint holds its search, not a calibrated rule) or a folder with a
-        ``trigger.json``
-    :param loaded: the class of the loaded run (:class:`LoadedSearchRun`, or a subclass for another trainer whose
-        result is a rule: :class:`training.ppo_run.LoadedPPORun`)
+    :param which: ``final`` (a search's checkpoint holds its search, not a rule) or a folder with a ``trigger.json``
+    :param kind: the class read (a subclass for another trainer of rules: training.ppo_run.LoadedPPORun)
     :raises FileNotFoundError: no calibrated rule there
     :raises DamagedFileError: a damaged or invalid ``trigger.json`` or ``progress.json`` (named)
     """
@@ -801,5 +796,5 @@ def load_search_run(run_dir: str | Path, which: str = "final", loaded: type[Load
         ShapedThreshold.from_json(rule)
     except (TypeError, ValueError) as exc:
         raise DamagedFileError(path, f"does not hold a valid rule: {exc}") from exc
-    progress = cli.read_json(snapshot / "progress.json", keys=loaded.progress_keys)
-    return loaded(read_run_config(run_dir), snapshot, rule, progress)
+    progress = cli.read_json(snapshot / "progress.json", keys=kind.progress_keys)
+    return kind(read_run_config(run_dir), snapshot, rule, progress)
