@@ -153,6 +153,7 @@ def test_sigint_saves_a_checkpoint_and_exits_130(tmp_path: Path, monkeypatch):
     (["--ppo-copies", "0"], "ppo_copies"),
     (["--ppo-backoff", "-1"], "ppo_backoff"),
     (["--total-timesteps", "0"], "total_timesteps"),
+    (["--target-load", "1.5"], "target_load"),  # the rule family's range (carrier sense: one packet at a time)
 ])
 def test_bad_arguments_are_refused_in_one_line(argv, message, tmp_path: Path, capsys):
     with pytest.raises(SystemExit) as exit_info:

@@ -158,7 +158,7 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettin
         check_integer("imitation_steps", self.imitation_steps, low=2)
         check_real("reward_scale", self.reward_scale, low=0.0, low_open=True, optional=True)
         check_real("target_load", self.target_load, low=0.0, low_open=True, optional=True)
-        if self.method == "search" and self.target_load is not None:  # the search's own range, before any work
+        if self.method in ("search", "ppo") and self.target_load is not None:  # the rule family's range, before any work
             check_budget(self.env, self.target_load)
         if self.target_load is not None and self.env.comm_cost:
             raise ValueError(f"give either target_load (the price per start is then learned) or comm_cost "
