@@ -122,7 +122,8 @@ def test_resume_continues_from_the_checkpoint(tmp_path: Path):
         train(tiny(tmp_path, total_timesteps=5 * ROLLOUT, ppo_copies=16, resume=True))
 
 
-def test_sigint_saves_a_checkpoint_and_exits_130(tmp_path: Path, monkeypatch):
+@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_saves_a_checkpoint_and_exits_128_plus_its_number(signum, status, tmp_path: Path, monkeypatch):
     from training import batched_ppo
 
     real = batched_ppo.BatchedPPO.iterate
@@ -132,13 +133,13 @@ def test_sigint_saves_a_checkpoint_and_exits_130(tmp_path: Path, monkeypatch):
         out = real(self)
         calls.append(1)
         if len(calls) == 1:
-            os.kill(os.getpid(), signal.SIGINT)  # recorded: the iteration in progress finishes
+            os.kill(os.getpid(), signum)  # recorded: the iteration in progress finishes
         return out
 
     monkeypatch.setattr(batched_ppo.BatchedPPO, "iterate", iterate_then_signal)
     cfg = tiny(tmp_path, total_timesteps=5 * ROLLOUT, calibrate_decision=False)
     summary = train(cfg)
-    assert summary["exit_status"] == 130 and summary["interrupted"] and summary["num_timesteps"] == ROLLOUT
+    assert summary["exit_status"] == status and summary["interrupted"] and summary["num_timesteps"] == ROLLOUT
     run = Path(cfg.output_dir)
     assert json.loads((run / "checkpoints" / "ppo" / "progress.json").read_text())["iterations"] == 1
     assert not (run / "final").exists()
