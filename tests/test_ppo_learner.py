@@ -19,7 +19,7 @@ pytest.importorskip("cma")
 import torch  # noqa: E402
 
 from cnet_env.sim.config import ConsensusConfig  # noqa: E402
-from training.batched_ppo import ROLLOUT_KEYS, BatchedPPO, LearnerOptions  # noqa: E402
+from training.batched_ppo import ACTOR_KEYS, BatchedPPO, LearnerOptions  # noqa: E402
 from training.train import main, train  # noqa: E402
 from training.train_config import TrainConfig, read_run_config  # noqa: E402
 
@@ -47,12 +47,34 @@ def test_the_torch_actor_gives_the_rollouts_probabilities():
         learner.actor.vector[1:] = torch.linspace(-0.3, 0.3, learner.actor.vector.numel() - 1, dtype=torch.float64)
     learner.policy.set_vector(learner.vector())
     batch = learner.rollout()
-    rows = {key: torch.from_numpy(np.ascontiguousarray(batch[key])) for key in ROLLOUT_KEYS[:5]}
-    rows["lost"] = rows["lost"].to(torch.float64)
+    rows = {key: torch.from_numpy(np.ascontiguousarray(batch[key])) for key in ACTOR_KEYS}
     with torch.no_grad():
         prob = torch.sigmoid(learner.actor(**rows)).numpy()
     np.testing.assert_allclose(prob, batch["prob"], rtol=1e-12, atol=1e-15)
     assert batch["fired"].any() and not batch["fired"].all()
+
+
+def test_the_relaxation_cools_to_the_deployed_rule():
+    """As T → 0 the relaxed rule's firing probability is the deterministic rule's: 1 where |e| >= Δ, else the
+    Brownian bridge's exit probability that ShapedThreshold draws against (the same series, to rounding)."""
+    from cnet_env.policies.shaped import _bridge_exit_prob
+    from training.batched_ppo import relaxed_logit
+
+    rng = np.random.default_rng(5)
+    dt, size = 0.01, 4000
+    vector = torch.tensor([np.log(0.8), 0.1, -0.2, 0.0, 0.3, -0.1], dtype=torch.float64)  # 3 knots
+    e = rng.normal(scale=0.6, size=size)
+    e_start = e - rng.normal(scale=np.sqrt(dt), size=size)
+    index = rng.integers(0, 2, size=size)
+    weight = rng.random(size)
+    lost = (rng.random(size) < 0.3).astype(np.float64)
+    tensors = [torch.from_numpy(x) for x in (e, e_start, np.zeros(size), index, weight, lost)]
+    prob = torch.sigmoid(relaxed_logit(vector, 1e-9, dt, *tensors)).numpy()
+    shape = vector[1:-2].numpy()
+    delta = np.exp(vector[0].item() + shape[index] * (1 - weight) + shape[index + 1] * weight + vector[-2].item() * lost)
+    expected = _bridge_exit_prob(e_start, e, delta, dt)  # 1 outside (−Δ, Δ)
+    np.testing.assert_allclose(prob, expected, rtol=1e-9, atol=1e-12)
+    assert (prob == 1).sum() > 100 and ((prob > 1e-6) & (prob < 1)).sum() > 10
 
 
 def test_the_load_follows_the_budget():

@@ -43,13 +43,22 @@ from cnet_env.evaluation import cost_normalization
 from cnet_env.policies.rules import et_delta_for_load
 from cnet_env.policies.shaped import ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.core import OBS_BUSY, OBS_E, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START, ConsensusCore
+from cnet_env.sim.core import (
+    OBS_BUSY,
+    OBS_E,
+    OBS_E_STEP_START,
+    OBS_TIME_SINCE_ARRIVAL,
+    OBS_TIME_SINCE_START,
+    ConsensusCore,
+)
 from cnet_env.sim.streams import SeedLike, seed_sequence
 
 __all__ = ["LearnerOptions", "RelaxedShapedThreshold", "ShapedActor", "CopyCritic", "BatchedPPO", "ROLLOUT_KEYS"]
 
-#: The per-agent arrays a rollout records for the actor's loss.
-ROLLOUT_KEYS: tuple[str, ...] = ("e", "uncorrected", "knot_index", "knot_weight", "lost", "fired", "mask")
+#: The per-agent arrays a rollout records for the actor's loss (the first six are the logit's inputs).
+ROLLOUT_KEYS: tuple[str, ...] = ("e", "e_start", "uncorrected", "knot_index", "knot_weight", "lost", "fired", "mask")
+#: The logit's inputs among them.
+ACTOR_KEYS: tuple[str, ...] = ROLLOUT_KEYS[:6]
 # a |e + β·c| below this is taken as this in the log (a log of 0 would give an infinite logit)
 _TINY = 1e-6
 # rows whose behaviour probability is this close to 0 or 1 carry no gradient worth a row of the minibatch
@@ -97,11 +106,40 @@ class LearnerOptions:
     """Minibatches of the critic's fit per rollout, each drawn from the rollout's copy-steps."""
 
 
+def relaxed_logit(vector: torch.Tensor, temperature: float | torch.Tensor, dt: float, e: torch.Tensor,
+                  e_start: torch.Tensor, uncorrected: torch.Tensor, knot_index: torch.Tensor, knot_weight: torch.Tensor,
+                  lost: torch.Tensor) -> torch.Tensor:
+    """The logit of the relaxed rule's firing probability ``p = 1 − (1 − σ(z))·(1 − b)``.
+
+    ``z = (log|e + β·c| − log Δ(s, lost))/T`` relaxes the end-of-step test ``|e| >= Δ``, and ``b`` is the
+    deterministic rule's own Brownian-bridge exit probability from (−Δ, Δ) over the step (the four leading terms of
+    the image series, :func:`cnet_env.policies.bridge_exit_prob_small_step`; 1 outside), so that as T → 0 the
+    relaxed rule *is* the deployed one, bridge test included. One function for the rollout (numpy arrays seen as
+    tensors) and the loss (the parameters with their gradient).
+    """
+    shape = vector[1:-2]
+    g = shape[knot_index] * (1.0 - knot_weight) + shape[knot_index + 1] * knot_weight
+    log_delta = vector[0] + g + vector[-2] * lost
+    delta = torch.exp(log_delta)
+    b = e + vector[-1] * uncorrected
+    a = e_start + vector[-1] * uncorrected
+    z = (torch.log(torch.clamp(b.abs(), min=_TINY)) - log_delta) / temperature
+    m = -2.0 / dt
+    diff = b - a
+    bridge = (torch.exp(torch.clamp(m * (delta - a) * (delta - b), -40.0, 0.0))
+              + torch.exp(torch.clamp(m * (delta + a) * (delta + b), -40.0, 0.0))
+              - torch.exp(torch.clamp(m * 2.0 * delta * (2.0 * delta - diff), -40.0, 0.0))
+              - torch.exp(torch.clamp(m * 2.0 * delta * (2.0 * delta + diff), -40.0, 0.0)))
+    bridge = torch.where((a.abs() >= delta) | (b.abs() >= delta), torch.ones_like(bridge), bridge)
+    bridge = torch.clamp(bridge, 0.0, 1.0 - 1e-15)
+    log_stay = -torch.nn.functional.softplus(z) + torch.log1p(-bridge)  # log(1 − p)
+    return torch.log(-torch.expm1(log_stay)) - log_stay
+
+
 class RelaxedShapedThreshold(ShapedThreshold):
     """:class:`~cnet_env.policies.shaped.ShapedThreshold` whose trigger test is a Bernoulli draw of probability
-    ``σ((log|e + β·c| − log Δ(s, lost)) / T)`` (no bridge test: the relaxation smooths the crossing), recording the
-    inputs of each draw for the learner (:data:`ROLLOUT_KEYS`, each ``(R, N)``, in :attr:`record` after each
-    :meth:`act`).
+    σ(:func:`relaxed_logit`), recording the inputs of each draw for the learner (:data:`ROLLOUT_KEYS`, each
+    ``(R, N)``, in :attr:`record` after each :meth:`act`).
 
     :param vector: the rule's parameters ``[log_delta, *log_factors, lost_log_factor, carry]``
     :param backoff: ET-CS's backoff window
@@ -115,11 +153,13 @@ class RelaxedShapedThreshold(ShapedThreshold):
         super().__init__(v[0], v[1:-2], v[-2], v[-1], backoff, knots_tau)
         self.temperature = float(temperature)
         self.record: dict[str, np.ndarray] = {}
+        self._vector = torch.as_tensor(v.copy())
 
     def set_vector(self, vector: np.ndarray) -> None:
         """Replace the parameters (after an update), keeping the policy's state (pending requests, carry)."""
         v = np.asarray(vector, dtype=np.float64).reshape(1, -1)
         self._set_params(v, 1)
+        self._vector = torch.as_tensor(v[0].copy())
         if self.config is not None:
             rows = np.repeat(v, self.n_copies, axis=0)
             self._base, self._shape, self._lost, self._carry = rows[:, :1], rows[:, 1:-2], rows[:, -2:-1], rows[:, -1:]
@@ -132,23 +172,23 @@ class RelaxedShapedThreshold(ShapedThreshold):
         x = np.clip(since_start / tau, 0.0, knots[-1])
         index = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, knots.size - 2)
         weight = (x - knots[index]) / (knots[index + 1] - knots[index])
-        g = self._shape[self._rows_index, index] * (1.0 - weight) + self._shape[self._rows_index, index + 1] * weight
         since_arrival = obs[:, :, OBS_TIME_SINCE_ARRIVAL]
         lost = (since_start >= tau - 0.5 * dt) & (since_arrival > since_start - tau + 0.5 * dt)
-        log_delta = self._base + g + self._lost * lost
         # the uncorrected noise, as the deterministic rule keeps it
         e_now = obs[:, :, OBS_E].astype(np.float64)
         new_start = obs[:, :, OBS_TIME_SINCE_START] < 1.5 * dt
         self._uncorrected[new_start] += self._last_e[new_start]
         self._uncorrected[obs[:, :, OBS_TIME_SINCE_ARRIVAL] < 1.5 * dt] = 0.0
         self._last_e[:] = e_now
-        effective = np.abs(e_now + self._carry * self._uncorrected)
-        z = (np.log(np.maximum(effective, _TINY)) - log_delta) / self.temperature
-        prob = 0.5 * (1.0 + np.tanh(0.5 * z))  # σ(z), without overflow
+        record = {"e": e_now, "e_start": obs[:, :, OBS_E_STEP_START].astype(np.float64),
+                  "uncorrected": self._uncorrected.copy(), "knot_index": index, "knot_weight": weight,
+                  "lost": lost.astype(np.float64)}
+        with torch.no_grad():
+            logit = relaxed_logit(self._vector, self.temperature, dt,
+                                  *(torch.from_numpy(record[key]) for key in ACTOR_KEYS))
+            prob = torch.sigmoid(logit).numpy()
         fired = self.rng.random(prob.shape) < prob
-        self.record = {"e": e_now, "uncorrected": self._uncorrected.copy(), "knot_index": index,
-                       "knot_weight": weight, "lost": lost, "fired": fired, "mask": ~self.pending,
-                       "prob": prob}
+        self.record = {**record, "fired": fired, "mask": ~self.pending, "prob": prob}
         return fired
 
 
@@ -158,20 +198,17 @@ class ShapedActor(nn.Module):
     :param vector: the initial ``[log_delta, *log_factors, lost_log_factor, carry]``
     """
 
-    def __init__(self, vector: np.ndarray) -> None:
+    def __init__(self, vector: np.ndarray, dt: float) -> None:
         super().__init__()
         self.vector = nn.Parameter(torch.as_tensor(np.asarray(vector, dtype=np.float64), dtype=torch.float64))
         self.register_buffer("temperature", torch.tensor(1.0, dtype=torch.float64))
+        self.dt = float(dt)
 
-    def forward(self, e: torch.Tensor, uncorrected: torch.Tensor, knot_index: torch.Tensor, knot_weight: torch.Tensor,
-                lost: torch.Tensor) -> torch.Tensor:
-        """The logit of firing, one per row."""
-        v = self.vector
-        shape = v[1:-2]
-        g = shape[knot_index] * (1.0 - knot_weight) + shape[knot_index + 1] * knot_weight
-        log_delta = v[0] + g + v[-2] * lost
-        effective = torch.clamp((e + v[-1] * uncorrected).abs(), min=_TINY)
-        return (torch.log(effective) - log_delta) / self.temperature
+    def forward(self, e: torch.Tensor, e_start: torch.Tensor, uncorrected: torch.Tensor, knot_index: torch.Tensor,
+                knot_weight: torch.Tensor, lost: torch.Tensor) -> torch.Tensor:
+        """The logit of firing, one per row (:func:`relaxed_logit`)."""
+        return relaxed_logit(self.vector, self.temperature, self.dt, e, e_start, uncorrected, knot_index,
+                             knot_weight, lost)
 
 
 def critic_features(core: ConsensusCore, obs: np.ndarray, scale: float) -> np.ndarray:
@@ -266,10 +303,10 @@ class BatchedPPO:
         self.policy = RelaxedShapedThreshold(vector, options.backoff, self.knots, options.temperature)
         self.policy.reset(config, options.copies, policy_seed)
         torch.manual_seed(int(torch_seed.generate_state(1)[0]))
-        self.actor = ShapedActor(vector)
+        self.actor = ShapedActor(vector, config.dt)
         self.critic = CopyCritic(5 + config.n_agents, options.hidden)
         self.actor_module = ProbabilisticActor(
-            TensorDictModule(self.actor, in_keys=list(ROLLOUT_KEYS[:5]), out_keys=["logits"]),
+            TensorDictModule(self.actor, in_keys=list(ACTOR_KEYS), out_keys=["logits"]),
             in_keys=["logits"], distribution_class=torch.distributions.Bernoulli, return_log_prob=True,
             log_prob_key="action_log_prob")
         self.loss = ClipPPOLoss(self.actor_module, None, clip_epsilon=options.clip_range, entropy_coeff=options.ent_coef,
@@ -341,10 +378,8 @@ class BatchedPPO:
         features = np.empty((t_steps + 1, r, width), dtype=np.float32)
         reward = np.empty((t_steps, r))
         starts_total = 0.0
-        records = {key: np.empty((t_steps, r, n), dtype=np.float64 if key in ("e", "uncorrected", "knot_weight",
-                                                                             "prob") else
-                                 np.int64 if key == "knot_index" else bool)
-                   for key in (*ROLLOUT_KEYS, "prob")}
+        kinds = {"knot_index": np.int64, "fired": bool, "mask": bool}
+        records = {key: np.empty((t_steps, r, n), dtype=kinds.get(key, np.float64)) for key in (*ROLLOUT_KEYS, "prob")}
         rate = (1.0 - o.gamma) / (config.dt * self.norm)
         start_price = self.price * config.tau * self.norm  # μ·load per start, in the cost's units
         obs = self.obs
@@ -385,8 +420,7 @@ class BatchedPPO:
         prob = batch["prob"]
         keep = batch["mask"] & (prob > _DECISIVE) & (prob < 1.0 - _DECISIVE)
         t_index, copy_index, _ = np.nonzero(keep)
-        rows = {key: torch.from_numpy(np.ascontiguousarray(batch[key][keep])) for key in ROLLOUT_KEYS[:5]}
-        rows["lost"] = rows["lost"].to(torch.float64)
+        rows = {key: torch.from_numpy(np.ascontiguousarray(batch[key][keep])) for key in ACTOR_KEYS}
         action = torch.from_numpy(batch["fired"][keep]).to(torch.float64)
         copy_advantage = advantage.reshape(-1)
         row_advantage = copy_advantage[torch.from_numpy(t_index * r + copy_index)].unsqueeze(-1)
