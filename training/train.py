@@ -1,6 +1,9 @@
-"""Train one shared triggering policy with PPO (or A2C) on the batched consensus core.
+"""Train one shared trigger on the batched consensus core: PPO, the search, or SB3's PPO or A2C.
 
-Every agent of every copy runs the same network on its own local observation (parameter sharing) and
+``--algo ppo`` trains the searched rule family by policy gradient on the core itself (:mod:`training.batched_ppo`,
+run folder :mod:`training.ppo_run`), ``--algo search`` searches it (:mod:`training.search`); both deploy a rule
+(``final/trigger.json``). The rest of this docstring is SB3's path (``--algo sb3_ppo`` or ``a2c``): every agent
+of every copy runs the same network on its own local observation (parameter sharing) and
 decides each ``dt`` whether to transmit; the team reward is −∫ xᵀLx dt − λ·(transmissions started). The
 environment is :class:`cnet_env.vec_env.ConsensusVecEnv` (R copies × N agents in one core), wrapped as
 
