@@ -133,8 +133,9 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         return {"algo": "ppo", "num_timesteps": done * per_iteration, "nothing_to_train": True, "interrupted": False,
                 "exit_status": 0}
     if state is None:
-        print(f"price of load {learner.price:.4g} (−dJ/dload of the start rule near load {cfg.target_load})"
-              if cfg.target_load is not None else f"price of load {learner.price:.4g} (comm_cost)", file=sys.stderr)
+        source = ("comm_cost" if cfg.target_load is None else "--ppo-price" if cfg.ppo_price is not None else
+                  f"−dJ/dload of the start rule near load {cfg.target_load}")
+        print(f"price of load {learner.price:.4g} ({source})", file=sys.stderr)
 
     def progress_now() -> dict[str, Any]:
         return {"num_timesteps": learner.iteration * per_iteration, "iterations": learner.iteration,
