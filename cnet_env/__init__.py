@@ -41,7 +41,7 @@ from cnet_env.envs.pettingzoo_env import ConsensusParallelEnv, env, parallel_env
 from cnet_env.sim.config import MAC_NAMES, ConsensusConfig
 from cnet_env.sim.core import OBS_DIM, OBS_DOC, OBS_NAMES, ConsensusCore, StepResult
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 #: Id of the environment in Gymnasium's registry (and PettingZoo's, where it has one).
 ENV_ID = "cnet_env/Consensus-v0"
