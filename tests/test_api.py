@@ -8,55 +8,23 @@ observation (``e_i``, ``e_i`` at step start) and the times since the last start/
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import types
-import warnings
-from collections.abc import Iterator
 
 import gymnasium
 import numpy as np
 import pettingzoo
 import pytest
+from conftest import CHANNEL_CONFIGS, strict_warnings
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render_test
 
 import cnet_env
 from cnet_env import ENV_ID, MAC_NAMES, OBS_DIM
 
-# Warnings the checkers raise for the deliberately unbounded observation entries (see the module docstring).
-EXPECTED_WARNINGS = (
-    r".*m(in|ax)imum observation space value is -?infinity",
-    r".*Box observation space m(in|ax)imum value is -?infinity",
-)
-
-# Channel configurations that make every channel do its characteristic thing under random actions in a few
-# hundred steps: τ = 3 steps so that ALOHA packets overlap, a TDMA slot longer than τ (load 3/5), iid loss.
-CHANNEL_CONFIGS: dict[str, dict] = {
-    "tdma": {"mac": "tdma", "tau": 0.03, "dt": 0.01, "slot": 0.05},
-    "aloha": {"mac": "aloha", "tau": 0.03, "dt": 0.01},
-    "slotted_aloha": {"mac": "slotted_aloha", "tau": 0.03, "dt": 0.01},
-    "bernoulli": {"mac": "bernoulli", "tau": 0.03, "dt": 0.01, "loss_prob": 0.3},
-    "ideal": {"mac": "ideal", "tau": 0.03, "dt": 0.01},
-    "csma": {"mac": "csma", "tau": 0.03, "dt": 0.01, "backoff": 0.02},
-}
-
 
 def test_channel_configs_cover_every_channel() -> None:
     assert set(CHANNEL_CONFIGS) == set(MAC_NAMES)
-
-
-@contextlib.contextmanager
-def strict_warnings() -> Iterator[None]:
-    """Turn every UserWarning (how the API checkers report problems) into an error, except the expected ones."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", UserWarning)
-        for pattern in EXPECTED_WARNINGS:
-            warnings.filterwarnings("ignore", message=pattern)
-        # matplotlib's own warnings (rgb_array rendering imports it) are no checker's report: the oldest allowed
-        # matplotlib (3.7) warns about pyparsing >= 3.3's renamed functions when it first draws text
-        warnings.filterwarnings("ignore", module=r"matplotlib(\.|$)")
-        yield
 
 
 def channel_module(mac: str) -> types.SimpleNamespace:

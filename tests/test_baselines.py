@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import per_copy_counts
 
 from cnet_env import theory
 from cnet_env.experiments import sweeps
@@ -66,24 +67,6 @@ def z_of(record: dict, key: str = "theory") -> float:
 # ------------------------------------------------------------------------------------------------------------
 # helpers that step the one simulator and keep per-copy counts (evaluate() only reports pooled rates)
 # ------------------------------------------------------------------------------------------------------------
-def per_copy_counts(policy, config: ConsensusConfig, n_copies: int, warmup: int, steps: int, seed: int):
-    """Run ``policy`` on the core; return per-copy (starts, deliveries, losses) after the warm-up."""
-    core = ConsensusCore(config, n_copies)
-    obs = core.reset(seed=seed)
-    policy.reset(config, n_copies, seed + 1)
-    starts = np.zeros(n_copies)
-    deliveries = np.zeros(n_copies)
-    losses = np.zeros(n_copies)
-    for k in range(warmup + steps):
-        result = core.step(policy.act(obs))
-        obs = core.observe()
-        if k >= warmup:
-            starts += result.starts
-            deliveries += result.deliveries
-            losses += result.losses
-    return starts, deliveries, losses
-
-
 def ratio_and_stderr(num: np.ndarray, den: np.ndarray) -> tuple[float, float]:
     """Σnum/Σden over copies and its delta-method standard error (copies are independent)."""
     ratio = num.sum() / den.sum()

@@ -11,13 +11,11 @@ at step k starts at k·dt and its packet arrives at the end of step k + τ/dt �
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
-
 import numpy as np
 import pytest
+from conftest import W, agents_mask, assert_no_jump, counts, drive, events, make_core
 
-from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore, StepResult
+from cnet_env import MAC_NAMES
 from cnet_env.sim.core import (
     OBS_ACCESS_WAIT,
     OBS_BUSY,
@@ -30,82 +28,7 @@ from cnet_env.sim.core import (
     OBS_TIME_SINCE_START,
 )
 
-Schedule = dict[int, list[int]] | Callable[[int], np.ndarray]
-
-
-@dataclass
-class Trace:
-    """Everything recorded while driving a core; index k is step k (``obs`` has one more entry, index n_steps)."""
-
-    results: list[StepResult] = field(default_factory=list)
-    x_before: list[np.ndarray] = field(default_factory=list)
-    x_after: list[np.ndarray] = field(default_factory=list)
-    e_before: list[np.ndarray] = field(default_factory=list)
-    increments: list[np.ndarray] = field(default_factory=list)
-    obs: list[np.ndarray] = field(default_factory=list)
-
-    def series(self, name: str) -> np.ndarray:
-        """``(n_steps, R)`` (or ``(n_steps, R, N)``) array of one StepResult field over the run."""
-        return np.array([getattr(r, name) for r in self.results])
-
-
-def drive(core: ConsensusCore, schedule: Schedule, n_steps: int, seed: int = 0) -> Trace:
-    """Reset ``core`` and step it ``n_steps`` times.
-
-    :param core: the simulator
-    :param schedule: ``{step: [agents requesting]}`` (same in every copy), or a function of the step returning
-        the ``(R, N)`` request mask
-    :param n_steps: number of steps
-    :param seed: seed of the run
-    :return: the trace
-    """
-    trace = Trace()
-    trace.obs.append(core.reset(seed=seed))
-    for k in range(n_steps):
-        if callable(schedule):
-            actions = np.asarray(schedule(k), dtype=bool)
-        else:
-            actions = np.zeros((core.n_copies, core.n_agents), dtype=bool)
-            actions[:, schedule.get(k, [])] = True
-        trace.x_before.append(core.x.copy())
-        trace.e_before.append(core.e.copy())
-        trace.results.append(core.step(actions))
-        trace.increments.append(core.last_increment.copy())
-        trace.x_after.append(core.x.copy())
-        trace.obs.append(core.observe())
-    return trace
-
-
-def make_core(n_copies: int = 1, **config) -> ConsensusCore:
-    defaults = {"n_agents": 3, "tau": 3.0, "dt": 1.0}
-    return ConsensusCore(ConsensusConfig(**{**defaults, **config}), n_copies=n_copies)
-
-
-def agents_mask(n_agents: int, *agents: int) -> np.ndarray:
-    mask = np.zeros(n_agents, dtype=bool)
-    mask[list(agents)] = True
-    return mask
-
-
-def assert_no_jump(trace: Trace, steps: range) -> None:
-    """No packet arrived in ``steps``: the state moved by exactly the step's noise."""
-    for k in steps:
-        np.testing.assert_array_equal(trace.x_after[k], trace.x_before[k] + trace.increments[k], err_msg=f"step {k}")
-
-
-def counts(trace: Trace, name: str) -> list[int]:
-    return trace.series(name)[:, 0].tolist()
-
-
-def events(n_steps: int, at: dict[int, int]) -> list[int]:
-    """The per-step count list that is ``at[k]`` at the steps named and 0 elsewhere."""
-    return [at.get(k, 0) for k in range(n_steps)]
-
-
 # ---------------------------------------------------------------------------------------------- pure ALOHA
-# The scenarios start after W silent steps: x(0) = 0, so a packet sent at time 0 carries the consensus value and
-# its arrival would not move anyone; after W steps of noise a (wrong) arrival would show as a jump.
-W = 4
 
 
 def test_aloha_overlapping_sends_collide() -> None:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from test_channels import W, agents_mask, counts, drive, events, make_core
+from conftest import W, agents_mask, counts, drive, events, make_core
 
 import cnet_env
 from cnet_env import ConsensusConfig, ConsensusCore

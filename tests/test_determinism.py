@@ -12,62 +12,24 @@ from typing import Any
 import gymnasium
 import numpy as np
 import pytest
+from conftest import (
+    CHANNEL_CONFIGS,
+    action_sequence,
+    assert_same,
+    assert_same_copies,
+    rewards_of,
+    run_copies,
+    run_parallel,
+)
 
 import cnet_env
 from cnet_env import ENV_ID, MAC_NAMES, ConsensusConfig, ConsensusCore
 
 N_STEPS = 600
-# τ = 3 steps and a slot of 5 steps so that collisions, deferrals and refusals all happen under random actions
-CHANNEL_CONFIGS: dict[str, dict[str, Any]] = {
-    "tdma": {"mac": "tdma", "tau": 0.03, "dt": 0.01, "slot": 0.05},
-    "aloha": {"mac": "aloha", "tau": 0.03, "dt": 0.01},
-    "slotted_aloha": {"mac": "slotted_aloha", "tau": 0.03, "dt": 0.01},
-    "bernoulli": {"mac": "bernoulli", "tau": 0.03, "dt": 0.01, "loss_prob": 0.4},
-    "ideal": {"mac": "ideal", "tau": 0.03, "dt": 0.01},
-    "csma": {"mac": "csma", "tau": 0.03, "dt": 0.01, "backoff": 0.02},
-}
 STEP_FIELDS = (
     "cost", "reward", "attempts", "starts", "refusals", "deferrals", "deliveries", "losses", "collisions",
     "started", "refused", "delivered", "lost",
 )  # fmt: skip
-
-
-def action_sequence(n_steps: int, n_agents: int, seed: int, prob: float = 0.2) -> np.ndarray:
-    return np.random.default_rng(seed).random((n_steps, n_agents)) < prob
-
-
-def run_parallel(env: cnet_env.ConsensusParallelEnv, actions: np.ndarray, seed: int | None) -> list[Any]:
-    """One episode of the PettingZoo env driven by ``actions``; returns everything it handed out, in order."""
-    record: list[Any] = []
-    obs, infos = env.reset(seed=seed)
-    record.append((obs, infos, env.state()))
-    for step_actions in actions:
-        out = env.step({agent: int(a) for agent, a in zip(env.possible_agents, step_actions, strict=True)})
-        record.append((*out, env.state()))
-        if not env.agents:
-            break
-    return record
-
-
-def assert_same(a: Any, b: Any, path: str = "") -> None:
-    """Exact (bitwise for arrays) equality of nested tuples/lists/dicts of arrays and scalars."""
-    if isinstance(a, dict):
-        assert a.keys() == b.keys(), path
-        for key in a:
-            assert_same(a[key], b[key], f"{path}/{key}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{path}[{i}]")
-    elif isinstance(a, np.ndarray):
-        assert a.dtype == b.dtype and a.shape == b.shape, path
-        np.testing.assert_array_equal(a, b, err_msg=path)
-    else:
-        assert type(a) is type(b) and a == b, f"{path}: {a!r} != {b!r}"
-
-
-def rewards_of(record: list[Any]) -> np.ndarray:
-    return np.array([entry[1]["agent_0"] for entry in record[1:]])
 
 
 @pytest.mark.parametrize("mac", MAC_NAMES)
@@ -151,37 +113,6 @@ def test_reset_seeding_sequence(mac: str) -> None:
     fresh_a = run_parallel(cnet_env.parallel_env(max_cycles=n, **CHANNEL_CONFIGS[mac]), actions, seed=None)
     fresh_b = run_parallel(cnet_env.parallel_env(max_cycles=n, **CHANNEL_CONFIGS[mac]), actions, seed=None)
     assert not np.any(rewards_of(fresh_a) == rewards_of(fresh_b))
-
-
-def run_copies(config: ConsensusConfig, n_copies: int, copy_actions: np.ndarray) -> tuple[Any, Any, Any, Any]:
-    """Run ``n_copies`` copies; the first ones get ``copy_actions[:, i]``, the rest random requests.
-
-    :return: costs ``(steps, m)``, observations ``(steps, m, N, D)``, final x ``(m, N)`` of the first m copies,
-        and the noise stream's block length (internal; ``None`` if the core no longer has one)
-    """
-    n_steps, compared, n_agents = copy_actions.shape
-    m = min(n_copies, compared)
-    # whatever the other copies do must not matter
-    actions = np.random.default_rng(n_copies).random((n_steps, n_copies, n_agents)) < 0.5
-    actions[:, :m] = copy_actions[:, :m]
-    core = ConsensusCore(config, n_copies=n_copies)
-    core.reset(seed=123)
-    block = getattr(getattr(core, "_noise", None), "_block", None)
-    costs, observations = [], []
-    for k in range(n_steps):
-        result = core.step(actions[k])
-        costs.append(result.cost[:m].copy())
-        observations.append(core.observe()[:m])
-    return np.array(costs), np.array(observations), core.x[:m].copy(), block
-
-
-def assert_same_copies(a: tuple[Any, ...], b: tuple[Any, ...], m: int) -> None:
-    """States and observations bitwise; costs to round-off (their row sums are BLAS products, whose rounding
-    may depend on the number of rows)."""
-    for i in range(m):
-        np.testing.assert_allclose(a[0][:, i], b[0][:, i], rtol=1e-12, atol=0)
-        np.testing.assert_array_equal(a[1][:, i], b[1][:, i])
-        np.testing.assert_array_equal(a[2][i], b[2][i])
 
 
 @pytest.mark.parametrize("mac", MAC_NAMES)

@@ -14,8 +14,7 @@ import pickle
 
 import numpy as np
 import pytest
-from test_baselines import per_copy_counts
-from test_determinism import CHANNEL_CONFIGS
+from conftest import CHANNEL_CONFIGS, per_copy_counts
 
 from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore
 from cnet_env.evaluation import choose_estimator

@@ -3,8 +3,8 @@ SB3 VecEnv and the command-line flags.
 
 ``parallel_env(graph="ring", n_agents=8, mac="aloha")`` is the case the issue names; the other graphs and
 channels make sure that hidden terminals, local sensing, the reuse schedule and per-reception coins all pass
-through the checkers. The determinism helpers are the package's own (``tests/test_determinism.py``), the strict
-warning filter that of ``tests/test_api.py``.
+through the checkers. The determinism helpers and the strict warning filter are the suite's
+own (``tests/conftest.py``).
 """
 
 from __future__ import annotations
@@ -17,10 +17,17 @@ from typing import Annotated, Any
 import gymnasium
 import numpy as np
 import pytest
+from conftest import (
+    action_sequence,
+    assert_same,
+    assert_same_copies,
+    rewards_of,
+    run_copies,
+    run_parallel,
+    strict_warnings,
+)
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render_test
-from test_api import strict_warnings
-from test_determinism import action_sequence, assert_same, assert_same_copies, rewards_of, run_copies, run_parallel
 
 import cnet_env
 from cnet_env import ENV_ID, ConsensusConfig

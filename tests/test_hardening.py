@@ -53,7 +53,7 @@ def channel_config(mac: str) -> dict[str, Any]:
     return config
 
 
-from test_determinism import assert_same  # noqa: E402 (exact, bitwise equality of nested episodes)
+from conftest import assert_same  # noqa: E402 (exact, bitwise equality of nested episodes)
 
 COPIERS: dict[str, Callable[[Any], Any]] = {
     "pickle": lambda env: pickle.loads(pickle.dumps(env)),
