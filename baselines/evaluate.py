@@ -9,26 +9,27 @@ Usage::
     python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.2 0.4 0.6 0.8 --workers 2 --json
     python -m baselines.evaluate --policy et --mac aloha --n-agents 6 --rho 0.2 0.4 --backend ray --ray-address auto
 
-Several loads make a grid of points, one task each (:mod:`cnet_env.experiments.backends`: local processes or Ray), point i
-seeded with ``SeedSequence(seed, spawn_key=(i,))``, so the records are the same on every backend and for any
+Several loads make a grid of points, one task each (:mod:`cnet_env.experiments.backends`: local processes or Ray), point
+i seeded with ``SeedSequence(seed, spawn_key=(i,))``, so the records are the same on every backend and for any
 number of workers; ``--json`` then prints a JSON array.
 
 The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
-parameter comes from ρ through the theory (:func:`cnet_env.experiments.sweeps.build_point`): the TDMA slot τ/ρ for TT, the
-threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
+parameter comes from ρ through the theory (:func:`cnet_env.experiments.sweeps.build_point`): the TDMA slot τ/ρ for TT,
+the threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
 grid (its answer is exact there), ET and random sending on aloha, bernoulli and ideal are simulated event by
 event in continuous time (:mod:`cnet_env.evaluation.continuous`: no grid; ``discretization_error`` is the bound on its
-tables' error, ~1e-8 relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the Monte Carlo
-error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``). ``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ
-(E[T_d] the bridge-corrected trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
+tables' error, ~1e-8 relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the
+Monte Carlo error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``).
+``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ (E[T_d] the bridge-corrected
+trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
 
 The run stops once the standard error of the normalised cost J/(τN(N−1)) is below ``--target-rel-stderr`` of
 it. ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with period >= τ: Theorem 2;
 ET/aloha: Theorem 4; ET/bernoulli and ET/ideal: Theorem 4's structure with the channel's p), ``theory_exact``
 the model's exact cost where one is known (ET/aloha: :func:`cnet_env.theory.et_aloha_cost_exact`, which
 Theorem 4 approximates by Lemma 2's independent losses; elsewhere the same as ``theory``), ``theory_discrete``
-the exact prediction for the finest simulated dt (ET; a diagnostic, see :mod:`cnet_env.experiments.sweeps`), ``null`` where
-there is none.
+the exact prediction for the finest simulated dt (ET; a diagnostic, see :mod:`cnet_env.experiments.sweeps`), ``null``
+where there is none.
 
 Resolution defaults: τ = 1 (only ρ, N and dt/τ matter); TT on TDMA: dt = τ/m for ρ ≈ m/k, slot k·dt; other
 policies: dt = τ/q with q ≈ ρ·M steps per τ (a multiple of 4 unless ``--grid``), i.e. about M steps per mean
@@ -40,8 +41,9 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, Sequence
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -122,7 +124,8 @@ def _check_number(name: str, value: float | None, low: float, high: float = math
     ok_low = value > low if low_open else value >= low
     ok_high = value < high if high_open else value <= high
     if not (ok_low and ok_high):
-        interval = f"{'(' if low_open else '['}{low:g}, {'inf' if high == math.inf else f'{high:g}'}{')' if high_open else ']'}"
+        upper = "inf" if high == math.inf else f"{high:g}"
+        interval = f"{'(' if low_open else '['}{low:g}, {upper}{')' if high_open else ']'}"
         cli.error(PROG, f"{flag} must be {'an integer ' if integer else ''}in {interval}, got {value!r}")
 
 
@@ -241,8 +244,8 @@ def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]
 
 def score_or_refusal(task: tuple[Args, float, Any]) -> dict[str, Any]:
     """:func:`score` for a grid of loads: a point that cannot be simulated (its drain budget, see
-    :class:`~cnet_env.evaluation.continuous.DrainBudgetError`) comes back as ``{"rho": ρ, "refusal": message}`` instead of
-    raising. A backend retries a task that raises, and this would fail the same way on every try."""
+    :class:`~cnet_env.evaluation.continuous.DrainBudgetError`) comes back as ``{"rho": ρ, "refusal": message}`` instead
+    of raising. A backend retries a task that raises, and this would fail the same way on every try."""
     try:
         return score(task)
     except DrainBudgetError as exc:
@@ -268,7 +271,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as exc:  # an estimator this policy or channel does not allow
             cli.error(PROG, str(exc))
         event = not args.grid and continuous_mode(point.make_policy(), point.config) == "event"
-        for flag, given in (("--variance-reduction", args.variance_reduction != "auto"), ("--no-bridge", args.no_bridge)):
+        for flag, given in (("--variance-reduction", args.variance_reduction != "auto"),
+                            ("--no-bridge", args.no_bridge)):
             if event and given:
                 cli.error(PROG, f"{flag} concerns runs on the decision grid; the continuous-time answer of --policy "
                                 f"{args.policy} on --mac {args.mac} is simulated event by event with no grid "

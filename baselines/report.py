@@ -89,9 +89,9 @@ def main(argv: list[str] | None = None) -> None:
                     f"| {_fmt(row.get('theory_exact', ''))} | {_fmt(row.get('z_theory_exact', ''), 2)} "
                     f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} |"
                 )
-    for rho, simulated in nearest.items():
+    for rho, loads in nearest.items():
         cli.warn(PROG, f"ρ = {rho:g} was not simulated in {args.csv}: its rows show the nearest simulated load, "
-                       f"{', '.join(f'{value:.4g}' for value in sorted(simulated))}")
+                       f"{', '.join(f'{value:.4g}' for value in sorted(loads))}")
 
 
 def _stats(values: list[float]) -> str:
@@ -122,7 +122,8 @@ def print_summary(rows: list[dict[str, str]]) -> None:
                 excess = [float(r["normalized_cost"]) / float(r["theory"]) - 1 for r in sel]
                 # the loss probability the run should show: Lemma 3's (continuous time) or its step-grid value
                 expected = ["p_discrete" if r.get("time_model") == "grid" else "p_theory" for r in sel]
-                loss = [abs(float(r["loss_rate"]) - float(r[key])) for r, key in zip(sel, expected, strict=True) if r.get(key)]
+                loss = [abs(float(r["loss_rate"]) - float(r[key]))
+                        for r, key in zip(sel, expected, strict=True) if r.get(key)]
                 print(f"  {band}: vs formula: {_stats(z(sel, 'z_theory'))}; vs exact: "
                       f"{_stats(z(sel, 'z_theory_exact'))}; vs step grid: "
                       f"{_stats(z(sel, 'z_theory_discrete'))}; excess over the formula "

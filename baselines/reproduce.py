@@ -18,12 +18,12 @@ What is computed:
   independence assumption, :func:`cnet_env.theory.et_aloha_cost_exact`) for N ∈ {2, 3, 6, 12, 72};
 * simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
   Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
-  (:func:`cnet_env.experiments.sweeps.build_point` chooses Δ, the slot and dt; :func:`cnet_env.experiments.sweeps.run_point` runs
-  :func:`cnet_env.evaluation.evaluate`). By default every point is the paper's continuous-time system: each ET
-  point is simulated event by event (exact gaps, the channel on continuous start times, no grid:
-  :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events fall on the grid, so its grid answer
-  is exact. (ET-CS and slotted ALOHA, with ``--slotted``, are extrapolated to dt → 0 from three grids, their
-  CIs covering the estimated discretisation error too.)
+  (:func:`cnet_env.experiments.sweeps.build_point` chooses Δ, the slot and dt;
+  :func:`cnet_env.experiments.sweeps.run_point` runs :func:`cnet_env.evaluation.evaluate`). By default every point is
+  the paper's continuous-time system: each ET point is simulated event by event (exact gaps, the channel on continuous
+  start times, no grid: :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events fall on the
+  grid, so its grid answer is exact. (ET-CS and slotted ALOHA, with ``--slotted``, are extrapolated to dt → 0 from three
+  grids, their CIs covering the estimated discretisation error too.)
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`: sign symmetrisation for every scheme,
@@ -52,9 +52,10 @@ import os
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -238,19 +239,20 @@ def et_copies(n_agents: int) -> int:
     return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
 
 
-def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float], steps_per_event: int | None,
-               target_rel_stderr: float, seconds_each: float) -> list[Task]:
+def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] | np.ndarray,
+               steps_per_event: int | None, target_rel_stderr: float, seconds_each: float) -> list[Task]:
     """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
     from cnet_env.experiments.sweeps import build_point, run_schedule
 
     root = np.random.SeedSequence(args.seed)
-    tasks = []
+    tasks: list[Task] = []
     for n in n_agents_list:
         for rho in rhos:
             for label, policy, channel in SCHEMES + (SLOTTED_SCHEMES if args.slotted else ()):
                 point = build_point(policy, channel, n, float(rho), steps_per_event=steps_per_event,
                                     tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=args.grid)
                 if is_event(point):
+                    assert point.mean_interevent_design is not None, "an event-by-event point has its design gap"
                     r = et_copies(n)
                     gaps = max(4096, int(seconds_each / (r * _PER_GAP_S)))
                     tasks.append(
@@ -353,7 +355,8 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         return r, steps, seconds * grids
 
     # 1. to the target, cheapest first
-    to_target = sorted(((plan(item, target_rel_stderr), item) for item in todo), key=lambda pi: pi[0][2])
+    planned = [(p, item) for item in todo if (p := plan(item, target_rel_stderr)) is not None]
+    to_target = sorted(planned, key=lambda pi: pi[0][2])
     funded: list[tuple[tuple, tuple[int, int, float]]] = []
     spent = 0.0
     for p, item in to_target:
@@ -559,7 +562,7 @@ def figure(records: list[dict[str, Any]], curves: dict[str, np.ndarray], n_agent
     slotted = any(r["scheme"] == "ET/slotted ALOHA" for r in records)
     fig, axes = plt.subplots(1, 3 if slotted else 2, figsize=(18 if slotted else 12, 5), sharey=True)
     rho = curves["rho"]
-    panels = [
+    panels: list[tuple[Any, tuple[str, ...], str, str]] = [
         (axes[0], ("ET/ALOHA",), "(a) TT/TDMA vs ET/pure ALOHA (paper's Fig. 1; dashed: ET's exact cost)", "Thm 4"),
         (axes[1], ("ET/Bernoulli(p_PA)",), "(b) ET with independent loss p = p_PA(ρ) (Lemma 2's model)", "Thm 4"),
     ]
@@ -630,8 +633,8 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.cli.write_json`: with the permissions the
-    other output files get from ``open()``).
+    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.cli.write_json`: with the permissions
+    the other output files get from ``open()``).
 
     :param path: the file
     :param summary: what to write

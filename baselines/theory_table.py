@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> None:
             f"| {theory.et_aloha_tt_crossover_load_exact(n):.4f} |"
         )
     n0 = theory.et_loses_to_tt_from()
+    assert n0 is not None, "Lemma 4: there is one below the scan's default end, N = 200"
     print(
         f"\nN0 = {n0}: ideal ET costs more than TT at the same mean rate for every N >= N0 "
         f"(ratio {theory.et_tt_ideal_cost_ratio(n0 - 1):.7f} at N = {n0 - 1}, "

@@ -46,9 +46,10 @@ import csv
 import math
 import sys
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -213,7 +214,7 @@ def points(graph: str, scheme: str, options: Options, seed: np.random.SeedSequen
     if scheme.startswith(("tt_tdma", "et_tdma")):
         if "reuse" in scheme and graph == "complete":
             return []  # every agent hears every other: no reuse (the config refuses tdma_reuse there)
-        if "reuse" in scheme and max(config_for(graph, scheme, SLOT_STEPS[0]).tdma_colors) + 1 == N_AGENTS:
+        if "reuse" in scheme and config_for(graph, scheme, SLOT_STEPS[0]).tdma_slots == N_AGENTS:
             return []  # every agent its own colour (the star): the round robin again
         return [float(s) for s in SLOT_STEPS] if scheme.startswith("tt") else list(ET_TDMA_DELTAS)
     return et_deltas(graph, scheme, options, seed)
@@ -232,6 +233,7 @@ def frame_copy_map(config: ConsensusConfig) -> np.ndarray:
     n = config.n_agents
     slots = np.arange(n) if config.tdma_colors is None else np.array(config.tdma_colors)
     neighbours: list[list[int]] = [[] for _ in range(n)]
+    assert config.graph_edges is not None, "a general graph"
     for a, b in config.graph_edges:
         neighbours[a].append(b)
         neighbours[b].append(a)
@@ -278,7 +280,7 @@ def print_lineages() -> None:
             continue
         for scheme in ("tt_tdma", "tt_tdma_reuse"):
             config = config_for(graph, scheme, SLOT_STEPS[0])
-            if scheme == "tt_tdma_reuse" and max(config.tdma_colors) + 1 == N_AGENTS:
+            if scheme == "tt_tdma_reuse" and config.tdma_slots == N_AGENTS:
                 continue
             print(f"  {graph:>16} {scheme:>13}: {lineages(frame_copy_map(config))}")
 
@@ -390,8 +392,8 @@ def run_learned(options: Options) -> None:
             writer.writerow({"graph": graph_name(config), "scheme": scheme,
                              "parameter": config.comm_cost, **result})
             handle.flush()
-            print(f"{folder} ({scheme}, λ = {config.comm_cost:g}): {graph_name(config)}, load {result['load']:.3f}  cost "
-                  f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
+            print(f"{folder} ({scheme}, λ = {config.comm_cost:g}): {graph_name(config)}, load {result['load']:.3f}  "
+                  f"cost {result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
                   f"{result['reception_loss']:.3f}", flush=True)
 
 
@@ -441,7 +443,7 @@ def tt_at_load(graph: str, scheme: str, load: float, slot: float, n_copies: int,
         return {**runs[0], "tt_at_load": f"{how}, slot {slots[0]}"}
     # TT's load on a schedule is the schedule's (config.load, exactly in the long run; a short window's count of
     # whole frames would not bracket the load)
-    nominal = [config_for(graph, scheme, s).load for s in slots]
+    nominal = [_schedule_load(config_for(graph, scheme, s)) for s in slots]
     at = log_log_at([(at, r["normalized_cost"], r["stderr"]) for at, r in zip(nominal, runs, strict=True)], load)
     assert at is not None, (slots, nominal, load)  # the two slots bracket the load
     loads = ", ".join(f"{s} ({at:.3f})" for s, at in zip(slots, nominal, strict=True))
@@ -514,8 +516,14 @@ def _redo_tt_rows(rows: Sequence[dict[str, Any]], graph: str, target: float, n_c
     return point
 
 
+def _schedule_load(config: ConsensusConfig) -> float:
+    """The load of a TDMA config's schedule (every TT point's channel has one)."""
+    assert config.load is not None, "a scheduled channel"
+    return config.load
+
+
 def _reuse_colours(graph: str) -> int:
-    return max(config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_colors) + 1
+    return config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_slots
 
 
 def run_generalist(options: Options) -> list[dict[str, Any]]:
@@ -545,7 +553,8 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
             policy = placed.policy(system, True)
             learned = measure(policy, system, n_copies, warmup, steps, measure_seed)
             load = learned["load"]
-            point = [("generalist", float(target), policy, system, learned)]
+            point: list[tuple[str, float, Any, ConsensusConfig | None, dict[str, Any] | None]] = [
+                ("generalist", float(target), policy, system, learned)]
             tt_seeds = seed.spawn(4)  # after the five above: their streams are unchanged
             for scheme, exact, tt in _tt_points(graph, load, n_copies, warmup, steps, tt_seeds):
                 point.append((scheme, exact, TimeTriggered(), None, tt))
@@ -553,7 +562,9 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
                 delta = _matched_delta(graph, scheme, load, match_seeds[k], options.quick)
                 point.append((scheme, delta, policy_for(scheme, delta), config_for(graph, scheme, 0.0), None))
             for scheme, parameter, rule, config, result in point:
-                result = result or measure(rule, config, n_copies, warmup, steps, measure_seed)
+                if result is None:
+                    assert config is not None, "only the TT points come measured, without their config"
+                    result = measure(rule, config, n_copies, warmup, steps, measure_seed)
                 row = {"graph": graph, "target_load": target, "scheme": scheme, "parameter": parameter, **result}
                 if scheme == "generalist":
                     row["calibrated_log_delta"] = (placed.calibration or {}).get("log_delta")
@@ -708,6 +719,7 @@ def plot(options: Options) -> list[Path]:
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
     for ax, graph in zip(axes, ("ring", "grid", "star", "random_geometric"), strict=True):
         config = config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0])
+        assert config.graph_edges is not None, "the four sparse graphs"
         if graph == "ring":
             angle = 2 * np.pi * np.arange(N_AGENTS) / N_AGENTS
             pos = np.stack([np.cos(angle), np.sin(angle)], axis=1)

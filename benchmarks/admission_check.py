@@ -1,4 +1,5 @@
-"""What the core's check of a plug-in channel's admission costs (:func:`cnet_env.sim.channel_interface.check_admission`).
+"""What the core's check of a plug-in channel's admission costs
+(:func:`cnet_env.sim.channel_interface.check_admission`).
 
 Not part of ``python -m benchmarks``: a share, not a speed. Usage::
 

@@ -1,8 +1,8 @@
 """Section ``continuous``: the continuous-time answer for ET, event by event against extrapolation over grids.
 
 For each point the paper's continuous-time system is answered twice in this process: event by event
-(:mod:`cnet_env.evaluation.continuous`, the default of :func:`cnet_env.evaluation.evaluate` for ET on aloha, bernoulli and
-ideal) and by the Richardson extrapolation over three grids (the default before, still used for the rules without
+(:mod:`cnet_env.evaluation.continuous`, the default of :func:`cnet_env.evaluation.evaluate` for ET on aloha, bernoulli
+and ideal) and by the Richardson extrapolation over three grids (the default before, still used for the rules without
 an event-by-event form). The figure is the *efficiency*, precision per second 1 / (stderr² · seconds), where the
 extrapolation's stderr includes its estimated discretisation error; its ratio says how many times less time the
 event-by-event answer needs for the same confidence interval. The notes give both answers and the exact formula

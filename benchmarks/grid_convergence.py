@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -77,7 +77,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if fine != 2 * mid or mid != 2 * coarse:
             continue
         j = np.array([values[fine], values[mid], values[coarse]])
-        print(f"from q = {fine}, {mid}, {coarse}: first-order {RICHARDSON_1 @ j:.4f}, second-order {RICHARDSON_2 @ j:.4f}")
+        print(f"from q = {fine}, {mid}, {coarse}: first-order {RICHARDSON_1 @ j:.4f}, "
+              f"second-order {RICHARDSON_2 @ j:.4f}")
     # the limit itself: the continuous-time system event by event (evaluate's default for ET on these channels)
     config = ConsensusConfig(n_agents=args.n_agents, mac=args.mac, tau=1.0, dt=1.0 / max(args.q),
                              loss_prob=float(theory.aloha_loss_prob(args.rho, args.n_agents)))

@@ -56,12 +56,12 @@ class MinimalParallelEnv(ParallelEnv):
         self._x = np.zeros(n_agents)
         self._t = 0
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 (one env per benchmark; the cache is the PettingZoo idiom)
+    @functools.cache  # noqa: B019 (one env per benchmark; the cache is the PettingZoo idiom)
     def observation_space(self, agent: str) -> spaces.Box:
         """``Box(9,)`` float32."""
         return spaces.Box(-np.inf, np.inf, (9,), np.float32)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Discrete:
         """``Discrete(2)``."""
         return spaces.Discrete(2)

@@ -40,7 +40,8 @@ class SharedInfosVecEnv(ConsensusVecEnv):
     def _infos(self, result: StepResult, truncated: bool) -> list[dict[str, Any]]:
         columns = [result.cost.tolist()] + [getattr(result, key).tolist() for key in GROUP_INFO_KEYS]
         keys = ("cost",) + GROUP_INFO_KEYS
-        per_copy = [dict(zip(keys, values, strict=True), **{"TimeLimit.truncated": truncated}) for values in zip(*columns, strict=True)]
+        per_copy = [dict(zip(keys, values, strict=True), **{"TimeLimit.truncated": truncated})
+                    for values in zip(*columns, strict=True)]
         if truncated:
             return [per_copy[c].copy() for c in self._copy_of_env]
         return [info for info in per_copy for _ in range(self.n_agents)]

@@ -2,8 +2,9 @@
 and PPO's learning throughput beside both.
 
 Subject: one generation's scoring, :func:`training.search.population_scores`: a population of P candidate
-:class:`~cnet_env.policies.shaped.ShapedThreshold` rules, C copies each, on one :class:`~cnet_env.sim.core.ConsensusCore` of
-P·C copies (the rule's thresholds, bridge tests and carrier-sense memory per copy, common random numbers).
+:class:`~cnet_env.policies.shaped.ShapedThreshold` rules, C copies each, on one
+:class:`~cnet_env.sim.core.ConsensusCore` of P·C copies (the rule's thresholds, bridge tests and carrier-sense memory
+per copy, common random numbers).
 
 Reference: the same core, the same P·C copies and steps, with the paper's ET-CS (one scalar Δ) deciding: what the
 rule's per-copy parameters cost on top of the cheapest threshold rule. Beside them, PPO's agent-steps/s on the

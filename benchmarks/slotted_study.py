@@ -41,6 +41,7 @@ class RecordingET(EventTriggered):
 
     def reset(self, config, n_copies, seed=None):
         super().reset(config, n_copies, seed)
+        self.dt = config.dt
         self.calls = 0
         self.count = np.zeros(n_copies, dtype=np.int64)
         self.steps_at = np.zeros((n_copies, self.cap), dtype=np.int64)
@@ -49,7 +50,7 @@ class RecordingET(EventTriggered):
     def act(self, obs, state=None):
         self.calls += 1
         if self.calls > 2:  # obs of steps 0 and 1 count time from the episode start; no start can be there
-            new = np.flatnonzero(np.abs(obs[:, 0, OBS_TIME_SINCE_START] - self.config.dt) < 0.25 * self.config.dt)
+            new = np.flatnonzero(np.abs(obs[:, 0, OBS_TIME_SINCE_START] - self.dt) < 0.25 * self.dt)
             new = new[self.count[new] < self.cap]
             if new.size:
                 m = obs[new, :, OBS_OWN_IN_FLIGHT].sum(axis=1).astype(np.int64)
@@ -105,7 +106,8 @@ def run(n, rho, q, one_sender=False, seed=0, target=0.01, n_copies=None, max_ste
     wall = time.time() - t0
     out = dict(n=n, rho=rho, q=q, dt=dt, one_sender=one_sender, delta=delta, n_copies=n_copies,
                cost=res.normalized_cost, cost_se=res.stderr, estimator=res.estimator,
-               cost_paper=float(th.et_slotted_aloha_cost(rho, n)), cost_exact=float(th.et_slotted_aloha_cost_exact(rho, n)),
+               cost_paper=float(th.et_slotted_aloha_cost(rho, n)),
+               cost_exact=float(th.et_slotted_aloha_cost_exact(rho, n)),
                load_eval=res.load, pkt_loss_eval=res.loss_rate,
                load_th=float(th.slotted_aloha_achieved_load(rho, n)),
                pkt_loss_th=float(th.slotted_aloha_packet_loss_prob(rho, n)),

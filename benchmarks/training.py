@@ -131,8 +131,8 @@ def _build_learners(config: TrainingBenchConfig) -> tuple[_Learner, _Learner]:
     from cnet_env.envs.vec_env import ConsensusVecEnv
 
     TimedVecEnv, _ = _make_timing_classes()
-    system = {"n_agents": config.n_agents, "mac": config.mac}
-    ppo = {
+    system: dict[str, Any] = {"n_agents": config.n_agents, "mac": config.mac}
+    ppo: dict[str, Any] = {
         "n_steps": config.n_steps,
         "batch_size": config.batch_size,
         "n_epochs": config.n_epochs,

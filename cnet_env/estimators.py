@@ -1,7 +1,8 @@
-"""Old path of :mod:`cnet_env.evaluation.estimators`, kept because ``tests/test_golden.py``, pinned unchanged, imports it.
+"""Old path of :mod:`cnet_env.evaluation.estimators`, kept because ``tests/test_golden.py``, pinned unchanged, imports
+it.
 
-``import cnet_env.estimators`` gives the module :mod:`cnet_env.evaluation.estimators` itself (the same object, so every name, and
-a patch of one, is shared); new code imports ``cnet_env.evaluation.estimators``.
+``import cnet_env.estimators`` gives the module :mod:`cnet_env.evaluation.estimators` itself (the same object, so every
+name, and a patch of one, is shared); new code imports ``cnet_env.evaluation.estimators``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
-"""Old path of :mod:`cnet_env.evaluation.protocol`, kept because ``docs/learned-triggers.md`` names ``cnet_env.protocol.BatchedPolicy``.
+"""Old path of :mod:`cnet_env.evaluation.protocol`, kept because ``docs/learned-triggers.md`` names
+``cnet_env.protocol.BatchedPolicy``.
 
-``import cnet_env.protocol`` gives the module :mod:`cnet_env.evaluation.protocol` itself (the same object, so every name, and
-a patch of one, is shared); new code imports ``cnet_env.evaluation.protocol``.
+``import cnet_env.protocol`` gives the module :mod:`cnet_env.evaluation.protocol` itself (the same object, so every
+name, and a patch of one, is shared); new code imports ``cnet_env.evaluation.protocol``.
 """
 
 from __future__ import annotations

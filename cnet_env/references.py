@@ -1,7 +1,7 @@
 """Old path of :mod:`cnet_env.experiments.references`, kept because the README and ``docs/learned-triggers.md`` name it.
 
-``import cnet_env.references`` gives the module :mod:`cnet_env.experiments.references` itself (the same object, so every name, and
-a patch of one, is shared); new code imports ``cnet_env.experiments.references``.
+``import cnet_env.references`` gives the module :mod:`cnet_env.experiments.references` itself (the same object, so every
+name, and a patch of one, is shared); new code imports ``cnet_env.experiments.references``.
 """
 
 from __future__ import annotations

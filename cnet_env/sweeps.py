@@ -1,7 +1,7 @@
 """Old path of :mod:`cnet_env.experiments.sweeps`, kept because the README and ``docs/learned-triggers.md`` name it.
 
-``import cnet_env.sweeps`` gives the module :mod:`cnet_env.experiments.sweeps` itself (the same object, so every name, and
-a patch of one, is shared); new code imports ``cnet_env.experiments.sweeps``.
+``import cnet_env.sweeps`` gives the module :mod:`cnet_env.experiments.sweeps` itself (the same object, so every name,
+and a patch of one, is shared); new code imports ``cnet_env.experiments.sweeps``.
 """
 
 from __future__ import annotations

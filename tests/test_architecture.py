@@ -142,7 +142,8 @@ def test_the_graph_is_read() -> None:
     runtime, every = graphs()
     assert "cnet_env.sim.registry" in runtime["cnet_env.sim.config"]
     assert "cnet_env.sim.config" in runtime["cnet_env.envs.pettingzoo_env"]
-    assert "cnet_env.evaluation.continuous" in runtime["cnet_env.evaluation.modes"]  # from cnet_env.evaluation import continuous
+    # from cnet_env.evaluation import continuous
+    assert "cnet_env.evaluation.continuous" in runtime["cnet_env.evaluation.modes"]
     assert "cnet_env.theory.pricing" in every["cnet_env.sim.channels"]  # inside a method
     assert "cnet_env.theory.pricing" not in runtime["cnet_env.sim.channels"]  # TYPE_CHECKING only
     assert {layer_of(name) for name in MODULES} == set(LAYERS) | {None}

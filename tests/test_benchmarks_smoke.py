@@ -147,12 +147,11 @@ def test_attack_cap_is_clamped_to_a_lower_hard_limit() -> None:
 
     assert attack.ADDRESS_SPACE_BYTES == 4 * attack.MEMORY_LIMIT_BYTES == 8 * 2**30
     hard = 6 * 2**30
-    code = ("import resource, sys\nresource.setrlimit(resource.RLIMIT_AS, (%d, %d))\n"
+    code = (f"import resource, sys\nresource.setrlimit(resource.RLIMIT_AS, ({hard}, {hard}))\n"
             "from benchmarks import attack\n"
             "case = attack.Case('probe', 'limit', lambda scratch: [sys.executable, '-c', "
             "'import resource; print(resource.getrlimit(resource.RLIMIT_AS)[0])'], (attack.ANSWER,))\n"
-            "outcome = attack.run_case(case)\nprint(attack.address_space_cap(), outcome.verdict, outcome.message)"
-            % (hard, hard))
+            "outcome = attack.run_case(case)\nprint(attack.address_space_cap(), outcome.verdict, outcome.message)")
     done = subprocess.run([sys.executable, "-c", code], cwd=attack.REPO_ROOT, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
@@ -166,7 +165,8 @@ def test_attack_calls_a_case_that_ran_crafted_code_so() -> None:
     from benchmarks import attack
 
     def build(scratch):
-        return [sys.executable, "-c", f"import pathlib; pathlib.Path({str(scratch / attack.CODE_RAN_MARKER)!r}).touch()"]
+        marker = str(scratch / attack.CODE_RAN_MARKER)
+        return [sys.executable, "-c", f"import pathlib; pathlib.Path({marker!r}).touch()"]
 
     ran = attack.run_case(attack.Case("probe", "runs crafted code", build, (attack.CLEAR, attack.ANSWER)))
     assert (ran.verdict, ran.ok) == ("ran crafted code", False)

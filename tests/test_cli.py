@@ -494,6 +494,7 @@ def test_report_says_where_a_row_is_at_the_nearest_simulated_load(tmp_path, caps
     report.main([str(path), "--n-agents", "2", "--rho", "0.2", "0.5"])
     captured = capsys.readouterr()
     rows = [line for line in captured.out.splitlines() if line.startswith("| 2 |")]
-    assert rows[0].startswith("| 2 | 0.209 (nearest to 0.2) | TT/TDMA |") and rows[1].startswith("| 2 | 0.5 | TT/TDMA |")
+    assert rows[0].startswith("| 2 | 0.209 (nearest to 0.2) | TT/TDMA |")
+    assert rows[1].startswith("| 2 | 0.5 | TT/TDMA |")
     assert captured.err == (f"python -m baselines.report: warning: ρ = 0.2 was not simulated in {path}: its rows "
                             "show the nearest simulated load, 0.2091\n")

@@ -7,8 +7,8 @@ Library-only where it can be (no torch, no SB3, no Ray: the oldest-versions venv
 * ``graph="edges:0-1,1-²"`` is an error naming ``graph`` (``str.isdigit`` accepts ``²``, ``int`` does not), and a
   non-ASCII digit is not read as a node;
 * ``tdma_reuse=True`` off TDMA or on the complete graph is refused, as ``radius`` on another family is;
-* :func:`cnet_env.experiments.backends.check_ray_address`: an address where nothing listens, or where something that is not Ray
-  listens, is refused within its bound with a message naming the address (Ray itself retries for minutes).
+* :func:`cnet_env.experiments.backends.check_ray_address`: an address where nothing listens, or where something that
+  is not Ray listens, is refused within its bound with a message naming the address (Ray itself retries for minutes).
 
 Where SB3 is installed: ``training.train``'s config refuses bad numbers, the command line turns ``--seed -1`` and
 ``--output-dir FILE`` into usage errors (status 2), and a start that fails before training leaves no ``config.json``.

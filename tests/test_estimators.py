@@ -1,4 +1,5 @@
-"""The variance-reduced cost estimators (:mod:`cnet_env.evaluation.estimators`): exact bookkeeping, no bias, honest errors.
+"""The variance-reduced cost estimators (:mod:`cnet_env.evaluation.estimators`): exact bookkeeping, no bias, honest
+errors.
 
 * Bookkeeping, exactly: the disagreement ``x − x̄·1`` is the sum of the per-agent noise pieces since the start of
   the last delivered packet (recomputed here from the recorded pieces, on every channel), so the backlog and the

@@ -123,7 +123,8 @@ def test_event_answers_match_the_exact_formulas(mac: str, n_agents: int, rho: fl
     rate against Lemma 3's p_PA (ALOHA; exact there) or the coin's p."""
     tau = 1.0
     p = float(theory.aloha_loss_prob(rho, n_agents)) if mac != "ideal" else 0.0
-    config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=tau / 8, loss_prob=p if mac == "bernoulli" else 0.1)
+    config = ConsensusConfig(n_agents=n_agents, mac=mac, tau=tau, dt=tau / 8,
+                             loss_prob=p if mac == "bernoulli" else 0.1)
     result = evaluate(EventTriggered(et_delta_for_load(rho, n_agents, tau)), config, n_copies=256, seed=11,
                       target_rel_stderr=0.003)
     assert result.time_model == "event" and result.estimator == "event" and result.steps == 0

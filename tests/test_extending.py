@@ -194,7 +194,8 @@ def test_register_channel_refuses_a_declaration_outside_its_values(registry: Non
     for cls in channels.CHANNELS.values():
         check_declarations(cls)
     for attribute, allowed in CLOSED_DECLARATIONS.items():
-        bad = type(f"Bad_{attribute}", (channels.AlohaChannel,), {"name": f"bad_{attribute}", attribute: "interferance"})
+        bad = type(f"Bad_{attribute}", (channels.AlohaChannel,),
+                   {"name": f"bad_{attribute}", attribute: "interferance"})
         with pytest.raises(ValueError, match=rf"Bad_{attribute}\.{attribute} must be one of "
                                              rf"{re.escape(str(allowed))}, got 'interferance'"):
             channels.register_channel(bad)

@@ -261,7 +261,8 @@ def test_evaluate_cli_places_and_reports(tiny_runs, capsys):
     without both it is a usage error; --target-load on another kind of run too."""
     root, _, _ = tiny_runs
     run = str(root / "straight")
-    for argv in ([run, "--n-agents", "4"], [run, "--target-load", "0.5"], [run, "--n-agents", "4", "--target-load", "0"]):
+    for argv in ([run, "--n-agents", "4"], [run, "--target-load", "0.5"],
+                 [run, "--n-agents", "4", "--target-load", "0"]):
         with pytest.raises(SystemExit) as exit_info:
             training_evaluate.main([*argv, "--no-progress"])
         assert exit_info.value.code == 2
@@ -332,7 +333,8 @@ def test_table_cli_scores_and_resumes(tiny_runs, tmp_path, capsys):
     rows = generalist_table.main(argv)
     assert len(rows) == 1 and rows[0]["n_agents"] == 3 and rows[0]["et_cs_cost"] > 0
     assert rows[0]["et_cs_paired_stderr"] > 0  # tuned ET-CS scored again beside the trigger on common noise
-    assert rows[0]["z_et_cs_paired"] == pytest.approx(rows[0]["et_cs_paired_difference"] / rows[0]["et_cs_paired_stderr"])
+    row = rows[0]
+    assert row["z_et_cs_paired"] == pytest.approx(row["et_cs_paired_difference"] / row["et_cs_paired_stderr"])
     saved = tmp_path / "cells" / "n3_load0.5.json"
     stamp = saved.stat().st_mtime_ns
     assert generalist_table.main(argv) == rows and saved.stat().st_mtime_ns == stamp

@@ -490,9 +490,9 @@ def test_tie_break_on_tdma_keeps_the_slot_owners(reuse: bool) -> None:
     """On TDMA the same-step tie-break weighs only the requests that can start (the slot owners): a refused
     request silences nobody, so it must not displace an owner. Before, the tie-break drew among every agent that
     fired, and on the 4×4 grid EventTriggered(0.5) sent at load 1.265 with it against 2.833 without on the reuse
-    schedule (0.383 against 0.896 on round robin; this test's seeds, on the code before the fix). Now the loads agree within noise: |z| < 4 on the standard error
-    between 16 seeded copies (they are in fact equal: owners of one slot never hear each other, so nothing is
-    left to break and no draw is taken)."""
+    schedule (0.383 against 0.896 on round robin; this test's seeds, on the code before the fix). Now the loads agree
+    within noise: |z| < 4 on the standard error between 16 seeded copies (they are in fact equal: owners of one slot
+    never hear each other, so nothing is left to break and no draw is taken)."""
     config = ConsensusConfig(n_agents=16, graph="grid", graph_shape=(4, 4), mac="tdma", tdma_reuse=reuse, tau=1.0,
                              dt=0.2)
     with_tie_break, se_with = _et_load_on_tdma(config, True)

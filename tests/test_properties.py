@@ -71,7 +71,8 @@ def test_random_episodes_keep_the_invariants(scenario: tuple[dict[str, Any], int
             assert np.all(np.isfinite(o)) and o in env.observation_space(agent)
         state = env.state()
         assert np.all(np.isfinite(state)) and state in env.state_space
-        obs, rewards, terminations, truncations, infos = env.step(dict(zip(env.possible_agents, joint.astype(int), strict=True)))
+        actions = dict(zip(env.possible_agents, joint.astype(int), strict=True))
+        obs, rewards, terminations, truncations, infos = env.step(actions)
 
         info = infos["agent_0"]
         reward = rewards["agent_0"]

@@ -1,4 +1,5 @@
-"""Tests of :mod:`cnet_env.experiments.backends`: local processes always, Ray where it is installed (the ``[ray]`` extra).
+"""Tests of :mod:`cnet_env.experiments.backends`: local processes always, Ray where it is installed (the ``[ray]``
+extra).
 
 * results come back in the order of the tasks, whatever order they finish in;
 * a task that raises, or whose worker dies, is retried with the same arguments; one that fails on every attempt

@@ -84,7 +84,8 @@ def test_quick_run_writes_figure_csv_and_summary(quick_run: Path):
 
     # every row says how it was averaged, and the plain average of the same run is there beside it
     assert {r["estimator"] for r in rows} <= {"symmetrized", "symmetrized+controls", "event",
-                                              "symmetrized+controls + symmetrized", "symmetrized + symmetrized+controls"}
+                                              "symmetrized+controls + symmetrized",
+                                              "symmetrized + symmetrized+controls"}
     assert all(float(r["stderr_plain"]) > 0 for r in rows)
     # continuous-time answers: TT exact on its grid; the ET points event by event (no grid: the error left is the
     # tables'), compared with the exact formulas too

@@ -121,8 +121,8 @@ def test_search_needs_a_load_budget():
 
 
 def test_a_search_on_two_worker_processes_is_the_search_in_one_given_the_slices(tmp_path):
-    """--search-workers 2 --search-shards 2 and --search-workers 1 --search-shards 2 write the same checkpoint and rule: where the
-    slices run does not change the search."""
+    """--search-workers 2 --search-shards 2 and --search-workers 1 --search-shards 2 write the same checkpoint and rule:
+    where the slices run does not change the search."""
     one = _run(tmp_path / "one", generations=2, search_shards=2, search_workers=1)
     two = _run(tmp_path / "two", generations=2, search_shards=2, search_workers=2)
     assert one["exit_status"] == two["exit_status"] == 0

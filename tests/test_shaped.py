@@ -266,7 +266,8 @@ def _shipped_rules() -> list[tuple[str, dict]]:
     from cnet_env.experiments import cli
     from training.models import MODELS_DIR
 
-    shipped = [(path.parent.parent.name, cli.read_json(path)) for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]
+    shipped = [(path.parent.parent.name, cli.read_json(path))
+               for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]
     return [*shipped, ("first_n2_aloha_load0.4", _FIRST_N2_LOAD04)]
 
 
@@ -361,6 +362,6 @@ def test_a_carrying_rule_is_evaluated_plainly():
 
     config = ConsensusConfig(n_agents=2, mac="aloha")
     for carry, estimator in ((0.0, "symmetrized"), (0.3, "plain")):
-        result = evaluate(ShapedThreshold(math.log(0.7), carry=carry), config, n_copies=8, max_steps=400, target_rel_stderr=0.5,
-                          warmup_steps=100, seed=3)
+        result = evaluate(ShapedThreshold(math.log(0.7), carry=carry), config, n_copies=8, max_steps=400,
+                          target_rel_stderr=0.5, warmup_steps=100, seed=3)
         assert result.estimator == estimator

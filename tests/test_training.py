@@ -453,8 +453,9 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     assert with_load, "the sampled policies send"
     assert all(np.isfinite(r["et_cost"]) and r["tt_tdma_theory"] > 1 for r in with_load)
     assert all("et_cost" not in r for r in rows if r["load"] == 0)
-    # every baseline number came from cnet_env.experiments.sweeps.run_point (in cnet_env.experiments.references): ET and TT once per row,
-    # ET-CS at least once per searched window and once more for the chosen one, the centralised scheduler
+    # every baseline number came from cnet_env.experiments.sweeps.run_point (in cnet_env.experiments.references): ET and
+    # TT once per row, ET-CS at least once per searched window and once more for the chosen one, the centralised
+    # scheduler
     below_one = [r for r in with_load if r["load"] < 1]
     assert scored.count("et") == len(with_load) and scored.count("tt") == len(below_one)
     windows = len({round(w * 0.01 / 0.01) for w in references.ET_CS_WINDOWS_TAU})  # τ = dt = 0.01 here

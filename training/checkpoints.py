@@ -29,9 +29,9 @@ import sys
 import tempfile
 import warnings
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -61,7 +61,8 @@ _WARNED: set[Path] = set()
 #: Prefix of the temporary folder a snapshot is written into.
 TMP_PREFIX = ".tmp-"
 _CHECKPOINT_NAME = re.compile(r"step_\d{12}")
-#: Temporary folders of earlier versions (``tempfile.mkdtemp(prefix=name + ".")``): ``step_…012d.abc123``, ``final.xyz``.
+#: Temporary folders of earlier versions (``tempfile.mkdtemp(prefix=name + ".")``): ``step_…012d.abc123``,
+#: ``final.xyz``.
 _OLD_TMP_NAME = re.compile(r"(step_\d{12}|final)\.[A-Za-z0-9_]+")
 #: The lock file a trainer holds in its run folder while it runs (:func:`lock_run_folder`).
 LOCK_FILE = ".lock"
@@ -315,6 +316,22 @@ def read_progress(folder: Path) -> dict[str, Any]:
     return data
 
 
+def space_shape(space: spaces.Space) -> tuple[int, ...]:
+    """The shape of an observation space (Gymnasium types it optional, for spaces that have none)."""
+    if space.shape is None:
+        raise TypeError(f"a {type(space).__name__} space has no shape")
+    return space.shape
+
+
+def obs_statistics(vec_normalize: VecNormalize) -> RunningMeanStd:
+    """VecNormalize's observation statistics: one :class:`RunningMeanStd` (SB3 keeps one per key for a Dict
+    space, which no environment of this package has)."""
+    stats = vec_normalize.obs_rms
+    if not isinstance(stats, RunningMeanStd):
+        raise TypeError("observation statistics per key (a Dict space) are not supported")
+    return stats
+
+
 def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
     """Write VecNormalize's statistics and settings as JSON (:data:`VEC_NORMALIZE_FILE`): the running mean,
     variance and count of the observations and of the returns, the clipping bounds, γ and ε, the flags.
@@ -333,7 +350,7 @@ def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
     record: dict[str, Any] = {
         "format": _VEC_NORMALIZE_FORMAT,
         "num_envs": int(vec_normalize.num_envs),
-        "obs_shape": list(vec_normalize.observation_space.shape),
+        "obs_shape": list(space_shape(vec_normalize.observation_space)),
         "norm_obs": bool(vec_normalize.norm_obs),
         "norm_reward": bool(vec_normalize.norm_reward),
         "training": bool(vec_normalize.training),
@@ -344,7 +361,7 @@ def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
         "ret_rms": rms(vec_normalize.ret_rms),
     }
     if vec_normalize.norm_obs:  # SB3 keeps observation statistics only then
-        record["obs_rms"] = rms(vec_normalize.obs_rms)
+        record["obs_rms"] = rms(obs_statistics(vec_normalize))
     return write_json(path, record)
 
 
@@ -398,21 +415,23 @@ def _vec_normalize_from_json(path: Path, venv: VecEnv | None) -> VecNormalize:
     data = _read_vec_normalize_json(path)
     settings = {key: data[key] for key in ("training", "norm_obs", "norm_reward", "clip_obs", "clip_reward", "gamma",
                                            "epsilon")}
-    stats = {key: data[key] for key in ("obs_rms", "ret_rms") if key in data}
+    stats: dict[str, Any] = {key: data[key] for key in ("obs_rms", "ret_rms") if key in data}
     if venv is not None:
-        if data["norm_obs"] and tuple(venv.observation_space.shape) != tuple(data["obs_shape"]):
+        if data["norm_obs"] and space_shape(venv.observation_space) != tuple(data["obs_shape"]):
             raise DamagedFileError(path, f"holds statistics of observations of shape {data['obs_shape']}, the "
-                                         f"environment's are {list(venv.observation_space.shape)}")
+                                         f"environment's are {list(space_shape(venv.observation_space))}")
         vec_normalize = VecNormalize(venv, **settings)
         vec_normalize.__dict__.update(stats)
         return vec_normalize
     # what VecNormalize.__getstate__ keeps, and what it drops (so that it can be pickled again); the spaces'
     # bounds are not needed by anything that reads the statistics
     n = data["num_envs"]
-    state = {"num_envs": n, "observation_space": spaces.Box(-np.inf, np.inf, tuple(data["obs_shape"]), np.float32),
-             "action_space": spaces.Discrete(2), "reset_infos": [{} for _ in range(n)], "_seeds": [None] * n,
-             "_options": [{} for _ in range(n)], "render_mode": None, "metadata": {"render_modes": []},
-             "norm_obs_keys": None, "class_attributes": {}, "returns": np.zeros(n), **settings, **stats}
+    box = spaces.Box(-np.inf, np.inf, tuple(data["obs_shape"]), np.float32)
+    state: dict[str, Any] = {"num_envs": n, "observation_space": box,
+                             "action_space": spaces.Discrete(2), "reset_infos": [{} for _ in range(n)],
+                             "_seeds": [None] * n, "_options": [{} for _ in range(n)], "render_mode": None,
+                             "metadata": {"render_modes": []}, "norm_obs_keys": None, "class_attributes": {},
+                             "returns": np.zeros(n), **settings, **stats}
     vec_normalize = VecNormalize.__new__(VecNormalize)
     vec_normalize.__setstate__(state)
     return vec_normalize

@@ -57,12 +57,15 @@ class VecCriticState(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, raw: ConsensusVecEnv) -> None:
-        low = np.concatenate([venv.observation_space.low, np.zeros(len(STATE_COLUMNS), dtype=np.float32)])
-        high = np.concatenate([venv.observation_space.high, np.full(len(STATE_COLUMNS), np.inf, dtype=np.float32)])
+        space = venv.observation_space
+        assert isinstance(space, gym.spaces.Box)  # the consensus env's feature rows
+        low = np.concatenate([space.low, np.zeros(len(STATE_COLUMNS), dtype=np.float32)])
+        high = np.concatenate([space.high, np.full(len(STATE_COLUMNS), np.inf, dtype=np.float32)])
         super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
         self.raw = raw
 
-    def _append(self, obs: np.ndarray, x: np.ndarray, e: np.ndarray) -> np.ndarray:
+    def _append(self, obs: Any, x: np.ndarray, e: np.ndarray) -> np.ndarray:
+        assert isinstance(obs, np.ndarray)  # rows of a Box observation (the constructor checked the space)
         state = np.repeat(copy_state_columns(x, e, self.raw.config.tau), self.raw.n_agents, axis=0)
         return np.concatenate([obs.reshape(state.shape[0], -1), state], axis=1)
 
@@ -119,8 +122,9 @@ class LocalActorPolicy(ActorCriticPolicy):
         super().__init__(*args, **kwargs)
 
     def _build_mlp_extractor(self) -> None:
-        self.mlp_extractor = _LocalActorExtractor(self.features_dim, self.actor_dim, self.net_arch,
-                                                  self.activation_fn, self.device)
+        # SB3 declares an MlpExtractor; what it uses is forward_actor/forward_critic and the latent sizes
+        self.mlp_extractor = _LocalActorExtractor(  # type: ignore[assignment]
+            self.features_dim, self.actor_dim, self.net_arch, self.activation_fn, self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -29,7 +29,7 @@ import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Protocol
+from typing import Annotated, Any, ClassVar, Protocol, cast
 
 import numpy as np
 import torch
@@ -37,8 +37,8 @@ import tyro
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecMonitor, VecNormalize
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import EvaluationResult, evaluate
@@ -56,6 +56,8 @@ from training.checkpoints import (
     is_rllib_run,
     load_model,
     load_vec_normalize,
+    obs_statistics,
+    space_shape,
     vec_normalize_path,
 )
 from training.critic import STATE_COLUMNS
@@ -78,8 +80,8 @@ class SB3BatchedPolicy(BatchedPolicy):
     history per copy and agent (``stateful``).
 
     Observations go through what training put between the env and the network: the run's feature map
-    (:func:`~cnet_env.vec_env.feature_map`), then VecNormalize's ``clip((obs − mean)/√(var + ε))`` with the statistics frozen at save
-    time.
+    (:func:`~cnet_env.vec_env.feature_map`), then VecNormalize's ``clip((obs − mean)/√(var + ε))`` with the statistics
+    frozen at save time.
 
     :param model: a trained PPO/A2C model with a discrete (0/1) action
     :param obs_mean: VecNormalize's running mean (``None``: no normalisation)
@@ -119,7 +121,7 @@ class SB3BatchedPolicy(BatchedPolicy):
         if vec_normalize is None or not vec_normalize.norm_obs:
             return cls(model, deterministic=deterministic, transform=transform, decision_offset=decision_offset,
                        frame_stack=frame_stack)
-        rms = vec_normalize.obs_rms
+        rms = obs_statistics(vec_normalize)
         return cls(model, rms.mean, rms.var, vec_normalize.clip_obs, vec_normalize.epsilon, deterministic, transform,
                    decision_offset, frame_stack)
 
@@ -149,13 +151,15 @@ class SB3BatchedPolicy(BatchedPolicy):
             self._history[:, :-1] = self._history[:, 1:]
             self._history[:, -1] = flat
             flat = self._history.reshape(flat.shape[0], -1)
-        width = self.model.observation_space.shape[0]
+        width = space_shape(self.model.observation_space)[0]
         if width > flat.shape[1]:
             # a centralised critic's state columns (training.critic): the policy network never reads them
             flat = np.concatenate([flat, np.zeros((flat.shape[0], width - flat.shape[1]))], axis=1)
         if self.obs_mean is not None:
+            assert self.obs_scale is not None, "the statistics come as a mean and a variance"
             flat = np.clip((flat - self.obs_mean) / self.obs_scale, -self.clip_obs, self.clip_obs)
         policy = self.model.policy
+        assert isinstance(policy, ActorCriticPolicy)  # PPO's and A2C's (training.critic's subclasses it)
         with torch.inference_mode():
             obs_tensor = torch.as_tensor(flat, dtype=torch.float32)
             features = BasePolicy.extract_features(policy, obs_tensor, policy.pi_features_extractor)
@@ -350,7 +354,8 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     stats_path = vec_normalize_path(snapshot)
     decision_path = snapshot / DECISION_FILE
     check_trust(run_dir, [snapshot / "model.zip", stats_path, decision_path])
-    algo_class = {"ppo": PPO, "a2c": A2C}[config.method]
+    algorithms: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "a2c": A2C}
+    algo_class = algorithms[config.method]
     model = load_model(algo_class, snapshot / "model.zip", device="cpu")
     vec_normalize = load_vec_normalize(stats_path)
     _check_network_input(run_dir / "config.json", config, model, vec_normalize, stats_path)
@@ -373,15 +378,15 @@ def _check_network_input(config_path: Path, config: TrainConfig, model: BaseAlgo
     and ``critic`` build (OBS_DIM per frame, the state columns of a centralised critic) must be the network's,
     and the statistics must be of that input (else the policy would see zero-padded or cut observations)."""
     width = OBS_DIM * config.frame_stack + (len(STATE_COLUMNS) if config.critic == "state" else 0)
-    network = model.observation_space.shape
-    if tuple(network) != (width,):
+    network = space_shape(model.observation_space)
+    if network != (width,):
         raise DamagedFileError(config_path, f"frame_stack {config.frame_stack} and critic {config.critic!r} give "
                                             f"a network input of {width} columns, the model beside it "
-                                            f"({model.observation_space.shape[0]} columns) was trained with another "
+                                            f"({network[0]} columns) was trained with another "
                                             "one: this config.json is not the model's")
-    if vec_normalize.norm_obs and tuple(vec_normalize.obs_rms.mean.shape) != (width,):
-        raise DamagedFileError(stats_path, f"holds statistics of {vec_normalize.obs_rms.mean.shape[0]} columns, "
-                                           f"the model's input has {width}: they are not the model's")
+    if vec_normalize.norm_obs and tuple(obs_statistics(vec_normalize).mean.shape) != (width,):
+        raise DamagedFileError(stats_path, f"holds statistics of {obs_statistics(vec_normalize).mean.shape[0]} "
+                                           f"columns, the model's input has {width}: they are not the model's")
 
 
 def check_evaluation_memory(n_agents: int, n_copies: int, run: LoadedRun) -> None:
@@ -399,7 +404,7 @@ def check_evaluation_memory(n_agents: int, n_copies: int, run: LoadedRun) -> Non
     hidden = max((layer.out_features for layer in run.model.policy.modules() if isinstance(layer, torch.nn.Linear)),
                  default=0)
     check_memory(n_agents, n_copies, tau_steps=run.env_config.tau_steps, frame_stack=run.train_config.frame_stack,
-                 width=run.model.observation_space.shape[0], hidden=hidden)
+                 width=space_shape(run.model.observation_space)[0], hidden=hidden)
 
 
 def check_memory(n_agents: int, n_copies: int, *, tau_steps: int, frame_stack: int, width: int, hidden: int,
@@ -479,7 +484,8 @@ def evaluate_loaded(run: TrainedRun, *, n_copies: int = 128, rel_stderr: float =
     :param overrides: config fields to change for the evaluation (e.g. ``{"comm_cost": 0}``; λ does not enter
         the reported cost anyway)
     :param max_steps: cap on steps per copy
-    :param progress: called with the steps done after each chunk (e.g. :class:`cnet_env.experiments.cli.EvaluationProgress`)
+    :param progress: called with the steps done after each chunk (e.g.
+        :class:`cnet_env.experiments.cli.EvaluationProgress`)
     :return: the evaluation result
     """
     # before the system is built: ConsensusConfig itself takes time and memory that grow with N
@@ -577,8 +583,9 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
     :return: the loaded run
     :raises FileNotFoundError: no such folder, no ``config.json`` there (:func:`check_run_folder`), or no snapshot
     """
+    run_dir = Path(run_dir)
     check_run_folder(run_dir)
-    if is_rllib_run(Path(run_dir)):
+    if is_rllib_run(run_dir):
         from training.rllib_scorer import load_rllib_run
 
         return load_rllib_run(run_dir, which)
@@ -653,25 +660,28 @@ def sb3_score(run: LoadedRun, *, n_copies: int = 16, n_episodes: int | None = No
         is not applied here; :func:`evaluate_run` applies it)
     :return: ``(mean episode return, its standard deviation)`` as SB3 reports them
     """
-    env = VecMonitor(ConsensusVecEnv(n_copies, **config_kwargs(run.env_config)))
+    raw = ConsensusVecEnv(n_copies, **config_kwargs(run.env_config))
+    env = VecMonitor(raw)
     transform = run.feature_map()
-    folded = env if transform is None else VecObsTransform(env, transform)
+    folded: VecEnv = env if transform is None else VecObsTransform(env, transform)
     if run.train_config.frame_stack > 1:
         folded = VecFrameStack(folded, run.train_config.frame_stack)
     if run.train_config.critic == "state":
         from training.critic import VecCriticState
 
-        folded = VecCriticState(folded, env.venv)
+        folded = VecCriticState(folded, raw)
+    wrapped = folded
     if run.vec_normalize is not None:
         stats = run.vec_normalize
-        wrapped = VecNormalize(folded, training=False, norm_obs=stats.norm_obs, norm_reward=False,
-                               clip_obs=stats.clip_obs, epsilon=stats.epsilon)
-        wrapped.obs_rms = stats.obs_rms
-    else:
-        wrapped = folded
+        normalized = VecNormalize(folded, training=False, norm_obs=stats.norm_obs, norm_reward=False,
+                                  clip_obs=stats.clip_obs, epsilon=stats.epsilon)
+        normalized.obs_rms = stats.obs_rms
+        wrapped = normalized
     wrapped.seed(seed)
     episodes = env.num_envs if n_episodes is None else n_episodes
-    mean, std = evaluate_policy(run.model, wrapped, n_eval_episodes=episodes, deterministic=deterministic)
+    # without return_episode_rewards: the mean and standard deviation, two floats
+    mean, std = cast(tuple[float, float], evaluate_policy(run.model, wrapped, n_eval_episodes=episodes,
+                                                          deterministic=deterministic))
     return float(mean), float(std)
 
 
@@ -724,8 +734,8 @@ class EvaluateArgs:
     """torch.set_num_threads for the policy network (its matrices are small: one thread is fastest, and more
     threads on a busy machine were seen to slow an evaluation 15-fold)."""
     compare: bool = False
-    """Also score the references at the learned policy's achieved load (cnet_env.experiments.references: TT/TDMA, the paper's
-    ET, ET with carrier sense with its window tuned, the centralised scheduler), with the same copies, error
+    """Also score the references at the learned policy's achieved load (cnet_env.experiments.references: TT/TDMA, the
+    paper's ET, ET with carrier sense with its window tuned, the centralised scheduler), with the same copies, error
     target and seed; the JSON is then {"learned": {...}, "baselines": {"tt_tdma", "et_<mac>", "et_cs",
     "centralized"}}. Each reference is then scored once more beside the learned policy on common random numbers
     (the same seed, copies and window), and its record gains the paired difference reference - learned with its
@@ -819,7 +829,8 @@ def _place(run: TrainedRun, args: EvaluateArgs, prog: str) -> TrainedRun:
     if not 0.0 < args.target_load <= 1.0:
         cli.error(prog, f"--target-load must lie in (0, 1], got {args.target_load}")
     run.check_size(args.n_agents, args.n_copies)  # before the calibration's runs at that N
-    # the calibration's evaluations use the evaluation's copies, error target and step cap (bounded: LoadedGeneralistRun.at)
+    # the calibration's evaluations use the evaluation's copies, error target and step cap (bounded:
+    # LoadedGeneralistRun.at)
     placed = run.at(args.n_agents, args.target_load, calibrate=not args.no_calibrate, seed=args.seed,
                     n_copies=args.n_copies, max_steps=args.max_steps, rel_stderr=args.rel_stderr)
     calibration = placed.calibration or {}

@@ -304,7 +304,8 @@ def final_check(cfg: GeneralistConfig, mean: ConditionedThreshold, start: Condit
     """
     low, high = cfg.n_agents_range
     points = [(n, load) for n in sorted({min(max(n, low), high) for n in (2, 4, 8, 16)})
-              for load in sorted({min(max(load, cfg.load_range[0]), cfg.load_range[1]) for load in (0.2, 0.4, 0.6, 0.8)})]
+              for load in sorted({min(max(load, cfg.load_range[0]), cfg.load_range[1])
+                                  for load in (0.2, 0.4, 0.6, 0.8)})]
     both = np.stack([mean.shape_weights.reshape(-1), start.shape_weights.reshape(-1)])
     check_cfg = dataclasses.replace(cfg, copies_per_candidate=4 * cfg.copies_per_candidate)
     tasks = _tasks(check_cfg, start, both, points, cfg.generations + 1_000_000)  # a seed no generation used
@@ -352,7 +353,8 @@ def _read_state(path: Path, cfg: GeneralistConfig, config_path: Path) -> tuple[d
     checked_real(path, "wall_s", state.get("wall_s", 0.0), low=0.0)
     checked_integer(path, "num_timesteps", state.get("num_timesteps", 0), low=0)
     if not isinstance(state["generations"], list):
-        raise DamagedFileError(path, f"is damaged: generations must be a list, got {type(state['generations']).__name__}")
+        raise DamagedFileError(path, f"is damaged: generations must be a list, got "
+                                     f"{type(state['generations']).__name__}")
     k, population, n_weights = cfg.points_per_generation, cfg.population, start.shape_weights.size
     for g, record in enumerate(state["generations"]):
         name = f"generations[{g}]"
@@ -435,8 +437,8 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
 
 
 def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str, Any]:
-    """:func:`train_generalist`'s phases, with ``stop`` (:class:`training.search_state.StopRequests`) telling how a signal
-    is met in each."""
+    """:func:`train_generalist`'s phases, with ``stop`` (:class:`training.search_state.StopRequests`) telling how a
+    signal is met in each."""
     state_path = run_dir / "checkpoints" / STATE_FILE
     stop.phase = "the check of the checkpoint"
     if state_path.exists():
@@ -659,7 +661,8 @@ def load_generalist_run(run_dir: str | Path, which: str = "final") -> LoadedGene
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file; a generalist's family is in final/ once its search has "
                                 f"finished (rerun {PROG} --output-dir RUN_DIR to finish it)")
-    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json") if models.is_shipped(p)])
+    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
+                         if models.is_shipped(p)])
     data = cli.read_json(path, keys=("rule", "shape_weights", "log_delta_weights", "knots_tau", "backoff_tau"))
     try:
         family = ConditionedThreshold.from_json(data)
@@ -681,7 +684,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         cli.output_folder(PROG, "--output-dir", cfg.output_dir)
     try:
         summary = train_generalist(cfg)
-    except (RunFolderError, FileExistsError, FileNotFoundError, DamagedFileError, BackendUnavailableError, FloatingPointError) as exc:
+    except (RunFolderError, FileExistsError, FileNotFoundError, DamagedFileError, BackendUnavailableError,
+            FloatingPointError) as exc:
         cli.error(PROG, str(exc), usage=False)
     print(json.dumps(summary, indent=2))
     if summary.get("interrupted"):

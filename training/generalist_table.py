@@ -22,7 +22,8 @@ The verdicts printed at the end are those the generalist is judged by:
 
 Usage::
 
-    python -m training.generalist_table models/generalist_aloha --workers 2 --csv docs/data/generalist_table.csv --cells-dir runs/generalist_table
+    python -m training.generalist_table models/generalist_aloha --workers 2 --csv docs/data/generalist_table.csv
+    --cells-dir runs/generalist_table
 """
 
 from __future__ import annotations
@@ -107,7 +108,8 @@ def score_cell(task: CellTask) -> dict[str, Any]:
             "guess_log_delta": calibration.get("guess_log_delta"),
             "et_cs_cost": reference["normalized_cost"], "et_cs_stderr": reference["stderr"],
             "et_cs_load": reference["load"], "et_cs_backoff": reference["backoff"],
-            "et_cs_paired_difference": reference["paired_difference"], "et_cs_paired_stderr": reference["paired_stderr"],
+            "et_cs_paired_difference": reference["paired_difference"],
+            "et_cs_paired_stderr": reference["paired_stderr"],
             "z_et_cs_paired": reference["z_paired"], "wall_s": time.perf_counter() - tick}
     if task.save_to is not None:
         cli.write_json(task.save_to, {**cell, "settings": task.settings})
@@ -164,9 +166,11 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         versus = "—" if r["vs_specialist"] is None else f"{100 * r['vs_specialist']:+.1f} %"
         paired = "—" if r.get("z_et_cs_paired") is None else f"{r['z_et_cs_paired']:+.1f}"
-        lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | {plus_minus(r['cost'], r['stderr'])} | "
-                     f"{plus_minus(r['et_cs_cost'], r['et_cs_stderr'])} ({r['et_cs_backoff']:.2g}) | {r['z_et_cs']:+.1f} | "
-                     f"{paired} | {plus_minus(r['specialist_cost'], r['specialist_stderr'])} | {versus} |")
+        lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | "
+                     f"{plus_minus(r['cost'], r['stderr'])} | "
+                     f"{plus_minus(r['et_cs_cost'], r['et_cs_stderr'])} ({r['et_cs_backoff']:.2g}) | "
+                     f"{r['z_et_cs']:+.1f} | {paired} | {plus_minus(r['specialist_cost'], r['specialist_stderr'])} | "
+                     f"{versus} |")
     return "\n".join(lines)
 
 
@@ -259,7 +263,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     print(markdown(rows))
     v = verdicts(rows)
     print(f"\nwith a specialist: within {100 * SPECIALIST_MARGIN:g} % of it at {v['seen_within']}/{v['seen']}; "
-          f"without: at or below tuned ET-CS (z >= -{UNSEEN_Z:g}, paired where the cells have it) at {v['unseen_at_or_below']}/{v['unseen']} "
+          f"without: at or below tuned ET-CS (z >= -{UNSEEN_Z:g}, paired where the cells have it) at "
+          f"{v['unseen_at_or_below']}/{v['unseen']} "
           f"(goal {100 * UNSEEN_SHARE:g} %); load within {LOAD_TOLERANCE:g} of L at {v['load_within']}/{v['cells']} "
           f"(worst {v['worst_load_error']:.4f})", file=sys.stdout)
     return rows

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 from cnet_env.sim.validation import check_integer, check_real
 
-__all__ = ["CALIBRATION_ROUNDS", "MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer", "check_real"]
+__all__ = ["CALIBRATION_ROUNDS", "MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "check_integer",
+           "check_real"]
 
 #: Newton steps of the search's calibration of each candidate to the budget in its warm-up.
 CALIBRATION_ROUNDS = 8
@@ -39,10 +40,10 @@ class LearnerSettings:
     max_grad_norm: float = 0.5
     """Gradient clipping norm (global)."""
     features: str = "bounded"
-    """What the network sees (cnet_env.envs.vec_env.feature_map): raw (the observation), folded (|e|, sign(e)·e_step_start:
-    the problem is symmetric under e → −e), bounded (folded, time since start clipped at time_cap, time since
-    arrival replaced by a lost-packet flag, so no input can leave the training range), clipped (folded, both clocks
-    clipped at time_cap)."""
+    """What the network sees (cnet_env.envs.vec_env.feature_map): raw (the observation), folded (|e|,
+    sign(e)·e_step_start: the problem is symmetric under e → −e), bounded (folded, time since start clipped at time_cap,
+    time since arrival replaced by a lost-packet flag, so no input can leave the training range), clipped (folded, both
+    clocks clipped at time_cap)."""
     time_cap: float | None = None
     """Clipping bound of the clocks for features=bounded/clipped (None: 20·τ)."""
     norm_obs: bool = True

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from cnet_env.envs.vec_env import ConsensusVecEnv
@@ -68,10 +70,13 @@ def collect(env: VecEnv, vec_normalize: VecNormalize, raw: ConsensusVecEnv, teac
     """
     teacher.reset(raw.config, raw.n_copies, seed)
     env.reset()
-    features, actions, rewards, dones = [], [], [], []
+    features: list[np.ndarray] = []
+    actions, rewards, dones = [], [], []
     for _ in range(steps):
         action = teacher.act(raw.core.observe()).reshape(-1).astype(np.int64)
-        features.append(vec_normalize.get_original_obs().copy())
+        original = vec_normalize.get_original_obs()
+        assert isinstance(original, np.ndarray)  # a Box observation (a Dict one would give a dict)
+        features.append(original.copy())
         actions.append(action)
         _, reward, done, _ = env.step(action)
         if done.any():  # a new episode in every copy: the teacher forgets its pending requests
@@ -99,6 +104,8 @@ def fit(model: BaseAlgorithm, obs: np.ndarray, actions: np.ndarray, returns: np.
 
     :return: the last epoch's mean ``nll``, ``value_mse`` and the student's ``agreement`` with the teacher
     """
+    # PPO and A2C: on-policy algorithms with an actor-critic policy (the clipping norm and evaluate_actions)
+    assert isinstance(model, OnPolicyAlgorithm) and isinstance(model.policy, ActorCriticPolicy)
     policy = model.policy
     policy.set_training_mode(True)
     obs_t = th.as_tensor(obs, dtype=th.float32)
@@ -126,7 +133,9 @@ def fit(model: BaseAlgorithm, obs: np.ndarray, actions: np.ndarray, returns: np.
         stats = {"nll": nll_sum / obs_t.shape[0], "value_mse": mse_sum / obs_t.shape[0]}
     policy.set_training_mode(False)
     with th.no_grad():
-        predicted = policy.get_distribution(obs_t).distribution.probs.argmax(dim=1)
+        distribution = policy.get_distribution(obs_t).distribution
+        assert isinstance(distribution, th.distributions.Categorical)  # a Discrete action
+        predicted = distribution.probs.argmax(dim=1)
     stats["agreement"] = float((predicted == act_t).float().mean())
     stats["teacher_send_rate"] = float(act_t.float().mean())
     stats["student_send_rate"] = float(predicted.float().mean())
@@ -164,6 +173,7 @@ def imitate(model: BaseAlgorithm, env: VecEnv, vec_normalize: VecNormalize, raw:
     value_mask[: max(0, actions.shape[0] - horizon)] = True
     returns = _returns(rewards, dones, gamma)
     obs = vec_normalize.normalize_obs(features.reshape(-1, features.shape[-1]))
+    assert isinstance(obs, np.ndarray)  # a Box observation
     stats = fit(model, obs, actions.reshape(-1), returns.reshape(-1), value_mask.reshape(-1), epochs, batch_size,
                 vf_coef)
     return {"teacher": teacher, "delta": policy.delta, "backoff": backoff, "teacher_load": teacher_stats["load"],

@@ -47,8 +47,8 @@ from cnet_env.experiments import cli
 from cnet_env.experiments.cli import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 
-__all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "KIND_FILES", "UntrustedModelError", "model_path", "list_models",
-           "load_trigger", "export_run", "file_sha256", "read_manifest", "is_shipped", "verify_files",
+__all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "KIND_FILES", "UntrustedModelError", "model_path",
+           "list_models", "load_trigger", "export_run", "file_sha256", "read_manifest", "is_shipped", "verify_files",
            "check_manifest", "main"]
 
 PROG = "python -m training.models"
@@ -537,7 +537,8 @@ def main(argv: list[str] | None = None) -> int:
         cli.check_option(PROG, "--seed", args.seed, low=0, integer=True)
         if args.json not in (None, "-"):  # before the evaluations, not after them
             cli.output_file(PROG, "--json", args.json)
-        names = list(args.names) or [n for n in list_models() if (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
+        names = list(args.names) or [n for n in list_models()
+                                     if (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
         unknown = [n for n in names if n not in list_models()]
         if unknown:
             cli.error(PROG, f"no shipped trigger named {', '.join(unknown)} ({PROG} list)", usage=False)

@@ -200,7 +200,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                                      for p in ("tt_tdma", "et", "et_cs"))
         gap = "—" if r.get("gap_to_centralized") is None else f"{100 * r['gap_to_centralized']:+.1f} %"
         lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['load']:.3f} | "
-                     f"{plus_minus(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells) + f" | {zs} | {gap} |")
+                     f"{plus_minus(r['learned_cost'], r['learned_stderr'])} | " + " | ".join(cells)
+                     + f" | {zs} | {gap} |")
     return "\n".join(lines)
 
 
@@ -217,7 +218,8 @@ def plot(rows: list[dict[str, Any]], prefix: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
         series = [("learned", "learned (deterministic)", "k", "o")] + [
             (p, label, color, marker)
-            for (p, label), color, marker in zip(REFERENCES, ("C0", "C3", "C2", "C4"), ("s", "v", "^", "D"), strict=True)]
+            for (p, label), color, marker in zip(REFERENCES, ("C0", "C3", "C2", "C4"), ("s", "v", "^", "D"),
+                                                 strict=True)]
         for key, label, color, marker in series:
             points = sorted(((r["load"] if key == "learned" else r.get(f"{key}_load"), r.get(f"{key}_cost"),
                               r.get(f"{key}_stderr")) for r in mine), key=lambda t: (t[0] is None, t[0]))

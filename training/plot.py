@@ -5,11 +5,11 @@ Points (normalised cost J/(τN(N−1)) against achieved load):
 * learned: one per λ or load budget L of a :mod:`training.sweep` (deterministic and sampled actions), with
   standard errors, from :func:`cnet_env.evaluation.evaluate`, labelled by the method that trained it (the
   search's rule, PPO, A2C: :func:`learned_label`) and marked with its λ or L;
-* the baselines, each built by :func:`cnet_env.experiments.sweeps.build_point` for a nominal load ρ on the learned system's
-  τ and dt and scored by :func:`cnet_env.experiments.sweeps.run_point` (the path of ``python -m baselines.evaluate``):
-  TT/TDMA (``build_point("tt", "tdma", …)``: the slot nearest to τ/ρ), ET/ALOHA (``"et"``: Δ for ρ) and ET with
-  carrier sense on ALOHA (``"et_cs"`` with the same nominal ρ; its achieved load is lower: triggers on a busy
-  channel wait and may be cancelled);
+* the baselines, each built by :func:`cnet_env.experiments.sweeps.build_point` for a nominal load ρ on the learned
+  system's τ and dt and scored by :func:`cnet_env.experiments.sweeps.run_point` (the path of ``python -m
+  baselines.evaluate``): TT/TDMA (``build_point("tt", "tdma", …)``: the slot nearest to τ/ρ), ET/ALOHA (``"et"``: Δ for
+  ρ) and ET with carrier sense on ALOHA (``"et_cs"`` with the same nominal ρ; its achieved load is lower: triggers on a
+  busy channel wait and may be cancelled);
 
 and the analytic curves ``theory.tt_tdma_cost`` (Theorem 3) and ``theory.et_aloha_cost`` (Theorem 4).
 
@@ -55,8 +55,8 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
     :param seed: evaluation seed
     :param max_steps: cap on the steps per copy
     :param progress: draw a bar over the baselines on stderr
-    :return: one :func:`~cnet_env.experiments.sweeps.run_point` record per (policy, nominal load), with ``policy`` the label
-        (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
+    :return: one :func:`~cnet_env.experiments.sweeps.run_point` record per (policy, nominal load), with ``policy`` the
+        label (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
     """
     from tqdm.auto import tqdm
 
@@ -159,15 +159,16 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
     for label in labels:
         group = [r for r in learned if learned_label(r) == label]
         deterministic = bool(group[0]["deterministic"])
-        pts = sorted(p for p in ((r["load"], r["normalized_cost"], r["stderr"], *swept_value(r)) for r in group)
-                     if None not in p)
-        if not pts:
+        points: list[tuple[Any, Any, Any, str, float]] = sorted(
+            p for p in ((r["load"], r["normalized_cost"], r["stderr"], *swept_value(r)) for r in group)
+            if None not in p)
+        if not points:
             continue
-        x, y, e = (np.array([p[i] for p in pts]) for i in range(3))
+        x, y, e = (np.array([p[i] for p in points]) for i in range(3))
         ax.errorbar(x, y, yerr=e, marker=markers[deterministic], color=next(colours), ls="-", lw=1.0,
                     ms=9 if deterministic else 7, capsize=2, label=label)
         if deterministic:
-            for xi, yi, (_, _, _, parameter, value) in zip(x, y, pts, strict=True):
+            for xi, yi, (_, _, _, parameter, value) in zip(x, y, points, strict=True):
                 ax.annotate(f"{names[parameter]}={value:g}", (xi, yi), textcoords="offset points", xytext=(5, 6),
                             fontsize=7)
     ax.set_xlim(0.0, 1.2)

@@ -16,8 +16,9 @@ SB3 path (:mod:`training.train`). What the network sees and how it learns follow
 
 Two ways to step the system (``--env-runner``):
 
-* ``batched`` (default): :class:`BatchedConsensusEnv`, a MultiAgentEnv over ONE :class:`~cnet_env.sim.core.ConsensusCore`
-  with ``--n-copies`` copies: one ``step`` call advances every copy; its agents are ``c<copy>_agent_<i>``;
+* ``batched`` (default): :class:`BatchedConsensusEnv`, a MultiAgentEnv over ONE
+  :class:`~cnet_env.sim.core.ConsensusCore` with ``--n-copies`` copies: one ``step`` call advances every copy; its
+  agents are ``c<copy>_agent_<i>``;
 * ``pettingzoo``: RLlib's route for a PettingZoo env, ``ParallelPettingZooEnv`` around
   :func:`cnet_env.parallel_env` (one copy per env, ``--n-copies`` envs per runner, stepped one after the other by
   RLlib's ``SyncVectorMultiAgentEnv``), with the thin adapter :class:`CnetParallelPettingZooEnv` where RLlib's

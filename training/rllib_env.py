@@ -82,7 +82,11 @@ class _EpisodeSeeding:
     def __init__(self, seed: int | None, worker_index: int = 0, vector_index: int | None = None) -> None:
         if vector_index is None:
             vector_index = next(_env_counter.setdefault(worker_index, itertools.count()))
-        self.entropy = int(seed) if seed is not None else int(np.random.SeedSequence().entropy)
+        if seed is None:
+            fresh = np.random.SeedSequence().entropy
+            assert isinstance(fresh, int)  # drawn from the OS when none is given: one int
+            seed = fresh
+        self.entropy = int(seed)
         self.key = (int(worker_index), int(vector_index))
         self.episodes = EpisodeSeeds()
         self.started = False
@@ -217,8 +221,8 @@ class BatchedConsensusEnv(MultiAgentEnv):
         self._agent_ids = set(self.possible_agents)
         low, high = self.core.obs_bounds()
         box = spaces.Box(low, high, (OBS_DIM,), np.float32)
-        self.observation_spaces = dict.fromkeys(self.possible_agents, box)
-        self.action_spaces = dict.fromkeys(self.possible_agents, spaces.Discrete(2))
+        self.observation_spaces: dict[str, spaces.Space] = dict.fromkeys(self.possible_agents, box)
+        self.action_spaces: dict[str, spaces.Space] = dict.fromkeys(self.possible_agents, spaces.Discrete(2))
         self.observation_space = spaces.Dict(self.observation_spaces)
         self.action_space = spaces.Dict(self.action_spaces)
         self.reward_scale = float(reward_scale)
@@ -248,7 +252,8 @@ class BatchedConsensusEnv(MultiAgentEnv):
         result = self.core.step(actions.reshape(self.n_copies, self.n_agents).astype(bool))
         self.tally.add(result.cost, result.starts)
         obs = self._obs_dict(self.core.observe())
-        rewards = dict(zip(self.possible_agents, np.repeat(result.reward * self.reward_scale, self.n_agents).tolist(), strict=True))
+        scaled = np.repeat(result.reward * self.reward_scale, self.n_agents).tolist()
+        rewards = dict(zip(self.possible_agents, scaled, strict=True))
         done = self.core.step_count >= self.config.max_cycles
         truncateds = dict(self._true if done else self._false)
         return obs, rewards, dict(self._false), truncateds, {}
@@ -265,8 +270,8 @@ def make_env(env_config: Any) -> MultiAgentEnv:
     import cnet_env
 
     options, worker, vector = _context(env_config)
-    common = dict(seed=options.get("seed"), worker_index=worker, vector_index=vector,
-                  reward_scale=float(options.get("reward_scale", 1.0)))
+    common: dict[str, Any] = dict(seed=options.get("seed"), worker_index=worker, vector_index=vector,
+                                  reward_scale=float(options.get("reward_scale", 1.0)))
     system = dict(options.get("env", {}))
     if options.get("env_runner", "batched") == "batched":
         return BatchedConsensusEnv(ConsensusConfig.from_kwargs(**system), int(options.get("n_copies", 1)), **common)
@@ -310,6 +315,8 @@ class SharedObsFilter(MeanStdFilter):
     :param kwargs: passed to ``MeanStdFilter`` (``clip_by_value``, ``update_stats``, ...)
     """
 
+    _filters: dict[str, Any] | None  # MeanStdFilter's, rebuilt with the one shared statistic
+
     def __init__(self, *, features: str = "bounded", env: dict[str, Any] | None = None,
                  time_cap: float | None = None, **kwargs: Any) -> None:
         super().__init__(multi_agent=False, **kwargs)
@@ -326,6 +333,7 @@ class SharedObsFilter(MeanStdFilter):
         """Normalise the last observation of every agent of every episode (in place, as ``MeanStdFilter``)."""
         if self._filters is None:
             self._init_new_filters()
+        assert self._filters is not None
         running = self._filters[MODULE_ID]
         agents = list(self.single_agent_episode_iterator(episodes))
         if not agents:

@@ -789,7 +789,8 @@ def load_search_run(run_dir: str | Path, which: str = "final") -> LoadedSearchRu
         raise FileNotFoundError(f"{path}: no such file; a search's calibrated rule is in final/ once the search has "
                                 "finished (rerun python -m training.train --output-dir RUN_DIR --resume to finish it)")
     # plain JSON, which runs no code: a shipped trigger's files are checked against the manifest, no others warned of
-    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json") if models.is_shipped(p)])
+    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
+                         if models.is_shipped(p)])
     rule = cli.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
                                      "knots_tau"))
     try:

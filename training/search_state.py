@@ -241,7 +241,8 @@ def read_state(path: Path, settings: dict[str, Any], config_path: Path) -> dict[
     checked_real(path, "wall_s", state.get("wall_s", 0.0), low=0.0)
     checked_integer(path, "num_timesteps", state.get("num_timesteps", 0), low=0)
     if not isinstance(state["generations"], list):
-        raise DamagedFileError(path, f"is damaged: generations must be a list, got {type(state['generations']).__name__}")
+        raise DamagedFileError(path, f"is damaged: generations must be a list, got "
+                                     f"{type(state['generations']).__name__}")
     population, n_shape = int(settings["population"]), knots.size + 2
     for g, record in enumerate(state["generations"]):
         name = f"generations[{g}]"

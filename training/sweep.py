@@ -6,8 +6,8 @@ ordinary :mod:`training.train` run in ``OUTPUT_DIR/lambda_<λ>``; a finished run
 interrupted one is resumed. ``--target-loads`` instead trains one run per load budget
 (``training.train --target-load``, in ``OUTPUT_DIR/load_<load>``). After training, each policy is evaluated
 (deterministic and sampled actions) with :func:`cnet_env.evaluation.evaluate`, and — with ``--compare`` — set
-beside the references at the load it achieves (:func:`cnet_env.experiments.references.references_at_load`, on the learned
-system's N, τ, dt and channel): TT/TDMA, the paper's ET, ET with carrier sense with its backoff window tuned,
+beside the references at the load it achieves (:func:`cnet_env.experiments.references.references_at_load`, on the
+learned system's N, τ, dt and channel): TT/TDMA, the paper's ET, ET with carrier sense with its backoff window tuned,
 and the centralised scheduler.
 
 Usage::
@@ -430,8 +430,8 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         sweep_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # a file of that name, a file on the way, no permission
         cli.error(PROG, f"--output-dir {base.output_dir}: cannot create the sweep folder ({exc})", usage=False)
-    evaluation = dict(n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr, seed=args.sweep_seed,
-                      max_steps=args.sweep_max_steps)
+    evaluation: dict[str, Any] = dict(n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr,
+                                      seed=args.sweep_seed, max_steps=args.sweep_max_steps)
 
     if _parallel(args):
         # the runs' own bars would interleave: one bar over the runs instead

@@ -81,8 +81,8 @@ from training.imitation import imitate
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "parse_config", "run_command", "main",
-           "latest_checkpoint", "save_snapshot", "make_env", "cost_normalization", "planned_timesteps", "read_run_config", "default_system",
-           "RESUMABLE_FIELDS", "ALGOS"]
+           "latest_checkpoint", "save_snapshot", "make_env", "cost_normalization", "planned_timesteps",
+           "read_run_config", "default_system", "RESUMABLE_FIELDS", "ALGOS"]
 
 PROG = "python -m training.train"
 
@@ -176,7 +176,9 @@ class VecLoadPrice(VecEnvWrapper):
         """Step the wrapped env and charge its starts."""
         obs, rewards, dones, infos = self.venv.step_wait()
         if self.price:
-            starts = self.raw.last_result.starts
+            result = self.raw.last_result
+            assert result is not None  # the wrapped env has just stepped
+            starts = result.starts
             charge = np.repeat((self.price * self._reward_per_unit_price) * starts, self.raw.n_agents)
             rewards = (rewards - charge).astype(np.float32)
         return obs, rewards, dones, infos
@@ -364,7 +366,9 @@ class TqdmProgress(BaseCallback):
 def _transmit_bias(model: BaseAlgorithm, probability: float) -> None:
     """Set the action layer's bias so that the initial policy transmits with ``probability`` per step."""
     with torch.no_grad():
-        bias = model.policy.action_net.bias
+        action_net = model.policy.action_net
+        assert isinstance(action_net, torch.nn.Linear)  # SB3's head for a Discrete action
+        bias = action_net.bias
         bias.zero_()
         bias[1] = math.log(probability / (1.0 - probability))
 
@@ -421,6 +425,7 @@ def _warm_start(cfg: TrainConfig, model: BaseAlgorithm, env: VecEnv, vec_normali
     system = raw_env.config
     backoff = (round(0.2 * system.tau / system.dt) * system.dt if cfg.imitation_backoff is None
                else cfg.imitation_backoff)
+    assert cfg.imitate is not None  # called only with a teacher
     stats = imitate(model, env, vec_normalize, raw_env, teacher=cfg.imitate,
                     load=cfg.target_load if cfg.target_load is not None else 0.5, backoff=backoff,
                     steps=cfg.imitation_steps, epochs=cfg.imitation_epochs, batch_size=cfg.batch_size,
@@ -564,7 +569,8 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
     run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
                                           latest_checkpoint)
     torch.set_num_threads(cfg.torch_threads)
-    algo_class = {"ppo": PPO, "a2c": A2C}[cfg.method]
+    algorithms: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "a2c": A2C}
+    algo_class = algorithms[cfg.method]
 
     # ---- environment
     raw_env, vec_normalize = make_env(cfg)
@@ -577,10 +583,10 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
         policy: Any = "MlpPolicy"
         if cfg.critic == "state":  # the policy network reads the agent's own OBS_DIM features only
             policy, policy_kwargs["actor_dim"] = LocalActorPolicy, OBS_DIM * cfg.frame_stack
-        common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps, gamma=cfg.gamma,
-                      gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-                      max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
-                      tensorboard_log=str(run_dir / "tb"), seed=cfg.seed, device="cpu", verbose=0)
+        common: dict[str, Any] = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps, gamma=cfg.gamma,
+                                      gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
+                                      max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
+                                      tensorboard_log=str(run_dir / "tb"), seed=cfg.seed, device="cpu", verbose=0)
         if cfg.method == "ppo":
             common.update(batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, clip_range=cfg.clip_range)
         timer = VecStepTimer(vec_normalize)
@@ -622,7 +628,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
     # ---- learn, with a graceful stop on SIGINT/SIGTERM
     monitor = TrainingMonitor(cfg, run_dir, raw_env, vec_normalize, previous_wall)
     end_steps = planned_timesteps(start_steps, cfg.total_timesteps, cfg.rollout_timesteps)
-    callbacks = [monitor, TqdmProgress(end_steps)] if cfg.progress_bar else [monitor]
+    callbacks: list[BaseCallback] = [monitor, TqdmProgress(end_steps)] if cfg.progress_bar else [monitor]
 
     def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
         if monitor.stop_requested:  # a second signal: stop now, without a checkpoint
@@ -641,12 +647,13 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
             signal.signal(sig, handler)
     wall = time.perf_counter() - started
     exit_status = 0 if monitor.stop_signal is None else SIGNAL_EXIT_BASE + monitor.stop_signal
+    signal_name = "" if monitor.stop_signal is None else signal.Signals(monitor.stop_signal).name
 
     if monitor.stopped:
         # the weights have learned only from the steps before the interrupted rollout
         model.num_timesteps = monitor.steps_at_rollout_start
         folder = monitor.save(monitor.steps_at_rollout_start)
-        name = signal.Signals(monitor.stop_signal).name
+        name = signal_name
         print(f"interrupted by {name}: checkpoint {folder} at {model.num_timesteps} agent-steps; rerun with --resume "
               "to continue", file=sys.stderr)
         return {"interrupted": True, "signal": name, "exit_status": exit_status,
@@ -685,7 +692,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
         summary["decision"] = decision
     if monitor.stop_requested:
         # the signal came during the last update: training is complete and saved, the evaluation is skipped
-        name = signal.Signals(monitor.stop_signal).name
+        name = signal_name
         print(f"{name} during the last update: training finished and was saved; the final evaluation was skipped "
               "(rerun with --resume --eval-after to evaluate)", file=sys.stderr)
         summary["signal"] = name

@@ -26,8 +26,8 @@ __all__ = ["RESUMABLE_FIELDS", "ALGOS", "default_system", "TrainConfig", "read_r
 
 #: Fields that may differ from the saved config when a run is resumed (everything else must match).
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
-    {"total_timesteps", "generations", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads", "resume",
-     "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
+    {"total_timesteps", "generations", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads",
+     "resume", "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
      "calibrate_decision"}
 )
 ALGOS: tuple[str, ...] = ("ppo", "a2c", "search")

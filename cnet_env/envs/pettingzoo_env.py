@@ -74,7 +74,8 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     infos = dict(zip(agents, map(dict.copy, [info] * len(agents)), strict=True))
     # only the few agents that did something need their own flags set (copying one template is much cheaper);
     # the group counts say which masks have any entry at all
-    for flag, count in (("started", "starts"), ("refused", "refusals"), ("delivered", "deliveries"), ("lost", "losses")):
+    for flag, count in (("started", "starts"), ("refused", "refusals"), ("delivered", "deliveries"),
+                        ("lost", "losses")):
         if info[count]:
             for i in np.flatnonzero(getattr(result, flag)[copy]).tolist():
                 infos[agents[i]][flag] = True
@@ -105,12 +106,12 @@ class ConsensusParallelEnv(ParallelEnv):
     ``dt`` whether to broadcast their state. A packet takes τ to arrive; when a packet agent j started at s
     arrives, every other agent jumps by xⱼ(s) − xᵢ(s). The channel (``mac``) decides what starts and what is
     lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss), ``ideal`` or ``csma``
-    (non-persistent carrier sensing; see ``cnet_env.MAC_NAMES``). Every agent learns at once that a transmission started (the paper's one-bit side channel), but not whether it collided.
-    On another communication graph (``graph``) a broadcast reaches each neighbour of the sender separately,
-    interference is per receiver (half duplex and hidden terminals), a reception moves only its receiver
-    (``mixing`` γ), and the side channel is local: an agent hears its own and its neighbours' starts only.
-    See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time- versus Event-Triggered
-    Consensus of a Single-Integrator Multi-Agent System".
+    (non-persistent carrier sensing; see ``cnet_env.MAC_NAMES``). Every agent learns at once that a transmission started
+    (the paper's one-bit side channel), but not whether it collided. On another communication graph (``graph``) a
+    broadcast reaches each neighbour of the sender separately, interference is per receiver (half duplex and hidden
+    terminals), a reception moves only its receiver (``mixing`` γ), and the side channel is local: an agent hears its
+    own and its neighbours' starts only. See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time-
+    versus Event-Triggered Consensus of a Single-Integrator Multi-Agent System".
 
     ## Agents
     ``agent_0 … agent_{N-1}``, all alive for the whole episode.
@@ -162,9 +163,10 @@ class ConsensusParallelEnv(ParallelEnv):
     ``"rgb_array"``), ``graph`` (``"complete"`` default, ``"ring"``, ``"line"``, ``"star"``, ``"grid"``,
     ``"random_geometric"``, ``"edges:0-1,…"``, an adjacency matrix or a ``networkx.Graph``), ``graph_shape``
     (grid), ``radius`` and ``graph_seed`` (random geometric), ``mixing`` (γ ∈ (0, 1], default 1),
-    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole steps" allows a relative deviation of ``cnet_env.sim.config.WHOLE_STEPS_RTOL`` = 1e-6
-    (float32 values pass); each time and the TDMA frame N·slot may span at most ``cnet_env.sim.config.MAX_STEPS``
-    = 10⁶ steps of ``dt``. An unknown keyword raises ``TypeError`` ("got an unexpected keyword argument").
+    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole
+    steps" allows a relative deviation of ``cnet_env.sim.config.WHOLE_STEPS_RTOL`` = 1e-6 (float32 values pass); each
+    time and the TDMA frame N·slot may span at most ``cnet_env.sim.config.MAX_STEPS`` = 10⁶ steps of ``dt``. An unknown
+    keyword raises ``TypeError`` ("got an unexpected keyword argument").
 
     ## Making it
     ``cnet_env.parallel_env(**kwargs)`` (this class), ``cnet_env.env(**kwargs)`` (AEC, order-enforcing),

@@ -45,7 +45,8 @@ def ansi_line(step: int, time: float, x: np.ndarray, cost: float, symbols: str, 
     Symbols per agent: ``.`` silent, ``S`` started, ``R`` refused, ``+`` its packet arrived, ``x`` its packet lost.
     """
     spread = float(np.max(x) - np.min(x))
-    return f"step {step:6d} t={time:9.3f} chan={'busy' if busy else 'idle'} [{symbols}] spread={spread:8.4f} cost={cost:10.6f}"
+    return (f"step {step:6d} t={time:9.3f} chan={'busy' if busy else 'idle'} [{symbols}] spread={spread:8.4f} "
+            f"cost={cost:10.6f}")
 
 
 def rgb_frame(history: History, n_agents: int, tau: float, mac: str) -> np.ndarray:
@@ -66,7 +67,8 @@ def rgb_frame(history: History, n_agents: int, tau: float, mac: str) -> np.ndarr
         ax_x.plot(times, centred, lw=1)
     ax_x.set_ylabel("x_i − mean(x)")
     ax_x.set_title(f"cnet_env consensus, N={n_agents}, mac={mac}", fontsize=9)
-    styles = {"send": ("|", "tab:blue"), "deliver": ("o", "tab:green"), "lose": ("x", "tab:red"), "refuse": (".", "0.6")}
+    styles = {"send": ("|", "tab:blue"), "deliver": ("o", "tab:green"), "lose": ("x", "tab:red"),
+              "refuse": (".", "0.6")}
     for kind, (marker, colour) in styles.items():
         pts = [(t, a) for t, a, k in history.events if k == kind]
         if pts:

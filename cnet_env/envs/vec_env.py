@@ -73,10 +73,11 @@ class ConsensusVecEnv(VecEnv):
     """``R`` copies × ``N`` agents of the consensus system as one SB3 ``VecEnv`` of ``R·N`` sub-environments.
 
     :param n_copies: number of independent copies R >= 1
-    :param step_infos: step infos carry the copy's ``cost`` and counts (:data:`~cnet_env.envs.pettingzoo_env.GROUP_INFO_KEYS`);
-        ``False``: only ``TimeLimit.truncated`` (and ``terminal_observation`` at the horizon), all that SB3 reads,
-        for training, where building R·N full dicts per step was about a third of the env's step time
-        (``training.train`` uses it; the counts stay available through :meth:`pop_stats`)
+    :param step_infos: step infos carry the copy's ``cost`` and counts
+        (:data:`~cnet_env.envs.pettingzoo_env.GROUP_INFO_KEYS`); ``False``: only ``TimeLimit.truncated`` (and
+        ``terminal_observation`` at the horizon), all that SB3 reads, for training, where building R·N full dicts per
+        step was about a third of the env's step time (``training.train`` uses it; the counts stay available through
+        :meth:`pop_stats`)
     :param config: keyword arguments of :class:`~cnet_env.sim.config.ConsensusConfig` (``n_agents``, ``mac``,
         ``tau``, ``dt``, ``slot``, ``loss_prob``, ``comm_cost``, ``max_cycles``, ``render_mode``)
     """
@@ -107,7 +108,8 @@ class ConsensusVecEnv(VecEnv):
         self._renderer = CopyRenderer(self.core, self.render_mode)
         self._totals = np.zeros((1 + len(_COUNTED_KEYS), self.n_copies))
         self._tally_steps = 0
-        #: the last step's :class:`~cnet_env.sim.core.StepResult` (per-agent flags ``started``, ``lost``, … of every copy)
+        #: the last step's :class:`~cnet_env.sim.core.StepResult` (per-agent flags ``started``, ``lost``, … of
+        #: every copy)
         self.last_result: StepResult | None = None
         #: ``(x, e)`` of every copy at the last horizon, just before the automatic reset (``None`` before one)
         self.terminal_state: tuple[np.ndarray, np.ndarray] | None = None
@@ -318,14 +320,16 @@ class ConsensusVecEnv(VecEnv):
                     "create a new ConsensusVecEnv instead"
                 )
             if sorted(targets) != list(range(self.num_envs)):
-                raise ValueError(f"{attr_name!r} is shared by all copies; set it for all sub-environments (indices=None)")
+                raise ValueError(f"{attr_name!r} is shared by all copies; set it for all sub-environments "
+                                 "(indices=None)")
             self.config = dataclasses.replace(self.config, **{attr_name: value})
             self.core.config = self.config
             return
         for i in targets:
             self._extra_attrs[i][attr_name] = value
 
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any) -> list[Any]:
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
         """Call a method per addressed sub-environment.
 
         Supported: ``"state"`` (the copy's global state, as the PettingZoo env's ``state()``), ``"observe"`` (the
@@ -348,7 +352,8 @@ class ConsensusVecEnv(VecEnv):
             return [obs[i] for i in targets]
         if method_name == "render":
             return [self._renderer.render() for _ in targets]
-        raise AttributeError(f"sub-environments have no method {method_name!r}; supported: 'state', 'observe', 'render'")
+        raise AttributeError(f"sub-environments have no method {method_name!r}; supported: 'state', 'observe', "
+                             "'render'")
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
         """No sub-environment is a Gymnasium env, so none is wrapped: ``[False]`` per addressed sub-environment."""
@@ -369,11 +374,12 @@ class ConsensusVecEnv(VecEnv):
         :return: ``rgb_array``: an ``(H, W, 3)`` uint8 image; ``ansi``: the last step as text; else ``None``
         """
         if mode is not None and mode != self.render_mode:
-            warnings.warn(f"render mode {mode!r} differs from the render_mode {self.render_mode!r} given at construction",
-                          stacklevel=2)
+            warnings.warn(f"render mode {mode!r} differs from the render_mode {self.render_mode!r} given at "
+                          "construction", stacklevel=2)
             return None
         if self.render_mode is None:
-            warnings.warn("render() called without a render_mode; pass render_mode=... to ConsensusVecEnv", stacklevel=2)
+            warnings.warn("render() called without a render_mode; pass render_mode=... to ConsensusVecEnv",
+                          stacklevel=2)
             return None
         return self._renderer.render()
 
@@ -453,7 +459,8 @@ def clipped_features(obs: np.ndarray, time_cap: float) -> np.ndarray:
 FEATURE_MAPS: tuple[str, ...] = ("raw", "folded", "bounded", "clipped")
 
 
-def feature_map(name: str, config: ConsensusConfig, time_cap: float | None = None) -> Callable[[np.ndarray], np.ndarray] | None:
+def feature_map(name: str, config: ConsensusConfig, time_cap: float | None = None
+                ) -> Callable[[np.ndarray], np.ndarray] | None:
     """The observation transform a policy is trained and evaluated with.
 
     :param name: ``raw`` (none), ``folded`` (:func:`fold_sign`), ``bounded`` (:func:`bounded_features`) or

@@ -1,7 +1,7 @@
 """One evaluation loop for every policy (baselines and learned), on the batched core.
 
-A policy is a :class:`~cnet_env.evaluation.protocol.BatchedPolicy` (:mod:`cnet_env.evaluation.protocol`: its methods, and the
-declarations read here: ``time_model``, ``estimator_contract``, ``observes_state``, ``continuous_gap_law``,
+A policy is a :class:`~cnet_env.evaluation.protocol.BatchedPolicy` (:mod:`cnet_env.evaluation.protocol`: its methods,
+and the declarations read here: ``time_model``, ``estimator_contract``, ``observes_state``, ``continuous_gap_law``,
 ``gap_survival``); an object with only ``reset`` and ``act(obs)`` is scored as a grid policy that declares
 nothing (:func:`~cnet_env.evaluation.protocol.as_policy`). :func:`evaluate` runs ``n_copies`` independent
 copies side by side until the normalised cost's standard error (between copies) falls below a target, and

@@ -26,8 +26,8 @@ on ``bernoulli`` by an independent coin, on ``ideal`` never.
 **What is integrated exactly.** After the arrival of a packet started at s every difference xᵢ − xⱼ is the noise
 collected since s (docs/model.md), so the disagreement is a sum of noise pieces, one per agent and gap since the
 last delivered packet's start; the trigger sees |e| only, so the cross terms average out (sign symmetry,
-:mod:`cnet_env.evaluation.estimators`) and the cost rate is (N − 1)·(B + |e|²), B the backlog of completed squared pieces.
-So the cost of gap k, charged to it in full, is
+:mod:`cnet_env.evaluation.estimators`) and the cost rate is (N − 1)·(B + |e|²), B the backlog of completed squared
+pieces. So the cost of gap k, charged to it in full, is
 
     (N − 1)·(P_k·D_k + Q_k/6),
 
@@ -292,8 +292,8 @@ class PoissonStarts:
 
 def gap_law_of(policy: object) -> GapLaw | None:
     """The policy's :class:`GapLaw` if its own class declares ``time_model = "event"`` (never inherited, see
-    :mod:`cnet_env.evaluation.protocol`: a subclass that changes the decisions, such as carrier sense, must declare it again)
-    and gives one."""
+    :mod:`cnet_env.evaluation.protocol`: a subclass that changes the decisions, such as carrier sense, must declare it
+    again) and gives one."""
     from cnet_env.evaluation.protocol import as_policy
 
     policy = as_policy(policy)

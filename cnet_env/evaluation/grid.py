@@ -12,8 +12,9 @@ import math
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -356,7 +357,8 @@ def choose_estimator(policy: BatchedPolicy | Any, config: ConsensusConfig, varia
     contract = contract_of(policy)
     symmetric = contract.noise_sign_invariant
     renewal = contract.renews_at_starts and channel_class(config.mac).admits_immediately
-    allowed = ["plain"] + (["symmetrized"] if symmetric else []) + (["symmetrized+controls"] if symmetric and renewal else [])
+    allowed = (["plain"] + (["symmetrized"] if symmetric else [])
+               + (["symmetrized+controls"] if symmetric and renewal else []))
     if variance_reduction == "auto":
         return allowed[-1]
     if variance_reduction not in allowed:

@@ -13,7 +13,8 @@ import dataclasses
 import math
 import time
 import warnings
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -42,18 +43,20 @@ def evaluate(
       channel without random backoff): the grid answer *is* the continuous-time one.
     * A renewing rule (``time_model == "event"``: the threshold trigger :class:`cnet_env.policies.EventTriggered`,
       random sending :class:`cnet_env.policies.RandomTrigger`) on ``aloha``, ``bernoulli`` or ``ideal`` on the
-      complete graph: the continuous-time system simulated event by event (:func:`cnet_env.evaluation.continuous.simulate`:
-      exact gaps, the channel on continuous start times, the state between events integrated given them);
-      ``config.dt`` plays no part. ``max_steps`` caps the simulated
+      complete graph: the continuous-time system simulated event by event
+      (:func:`cnet_env.evaluation.continuous.simulate`: exact gaps, the channel on continuous start times, the state
+      between events integrated given them); ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
       estimate unbiased);
       ``discretization_error`` is the bound on the tables' interpolation error
       (:data:`cnet_env.evaluation.continuous.TABLE_RTOL`). Where packets are almost never delivered the run stops with a
-      :class:`cnet_env.evaluation.continuous.DrainBudgetError` naming what to change (see :func:`~cnet_env.evaluation.continuous.simulate`).
+      :class:`cnet_env.evaluation.continuous.DrainBudgetError` naming what to change (see
+      :func:`~cnet_env.evaluation.continuous.simulate`).
     * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels or on a
-      general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the policy's parameters fixed, by Richardson
-      extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`).
-      ``stderr`` then covers the Monte Carlo error and the estimated remaining discretisation error.
+      general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the
+      policy's parameters fixed, by Richardson extrapolation over independent runs on grids h, 2h, 4h
+      (:func:`level_configs`, :func:`extrapolate_levels`). ``stderr`` then covers the Monte Carlo error and the
+      estimated remaining discretisation error.
 
     :param policy: the triggering policy
     :param config: the system; its ``max_cycles`` is ignored (the evaluation is one long run)
@@ -77,9 +80,9 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"``, ``"event"``
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
-    extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the policy's
-    own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the complete graph),
-    and is extrapolated elsewhere."""
+    extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the
+    policy's own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the
+    complete graph), and is extrapolated elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:

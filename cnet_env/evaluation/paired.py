@@ -15,8 +15,9 @@ difference is the difference of the two reported costs to rounding, whichever es
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 

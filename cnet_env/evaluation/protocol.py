@@ -84,8 +84,8 @@ class BatchedPolicy:
     #: What the rule means in continuous time (:data:`TIME_MODELS`): ``"exact"``, ``"event"``, ``"extrapolate"``
     #: or ``None`` (defined on its grid only). Never inherited as ``"event"``.
     time_model: ClassVar[TimeModel | None] = None
-    #: What the rule guarantees the variance-reduced estimators (:class:`cnet_env.evaluation.estimators.EstimatorContract`);
-    #: ``None``: plain averaging. Never inherited.
+    #: What the rule guarantees the variance-reduced estimators
+    #: (:class:`cnet_env.evaluation.estimators.EstimatorContract`); ``None``: plain averaging. Never inherited.
     estimator_contract: ClassVar[EstimatorContract | None] = None
     #: ``act`` is given the true states ``x`` ``(R, N)`` of every copy as ``state`` (a centralised reference such
     #: as :class:`cnet_env.policies.CentralizedScheduler`); otherwise ``state`` is always ``None``.
@@ -106,8 +106,9 @@ class BatchedPolicy:
             from cnet_env.evaluation.estimators import EstimatorContract
 
             if not isinstance(cls.estimator_contract, EstimatorContract):
-                raise TypeError(f"{cls.__name__}.estimator_contract must be a cnet_env.evaluation.estimators.EstimatorContract "
-                                f"or None, got {cls.estimator_contract!r}")
+                raise TypeError(f"{cls.__name__}.estimator_contract must be a "
+                                f"cnet_env.evaluation.estimators.EstimatorContract or None, got "
+                                f"{cls.estimator_contract!r}")
 
     def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
         """Prepare for a new episode of ``n_copies`` copies of ``config`` (own randomness seeded by ``seed``)."""
@@ -165,8 +166,9 @@ def as_policy(policy: object) -> BatchedPolicy:
     kind = type(policy)
     declared = [name for name in DECLARATIONS if any(name in vars(klass) for klass in kind.__mro__)]
     if declared:
-        raise TypeError(f"{kind.__name__} declares {', '.join(declared)} but is not a cnet_env.evaluation.protocol.BatchedPolicy: "
-                        "subclass it (or cnet_env.policies.BaselinePolicy) so that the evaluation reads them")
+        raise TypeError(f"{kind.__name__} declares {', '.join(declared)} but is not a "
+                        "cnet_env.evaluation.protocol.BatchedPolicy: subclass it (or cnet_env.policies.BaselinePolicy) "
+                        "so that the evaluation reads them")
     try:
         reset, act = policy.reset, policy.act  # type: ignore[attr-defined]
     except AttributeError:
@@ -175,7 +177,8 @@ def as_policy(policy: object) -> BatchedPolicy:
         raise TypeError(
             f"policy must be a BatchedPolicy with reset(config, n_copies, seed) and act(obs), got "
             f"{kind.__name__} {policy!r}; to score a baseline by name, build it with "
-            "cnet_env.experiments.sweeps.build_point(name, mac, n_agents, rho) and run cnet_env.experiments.sweeps.run_point(point)"
+            "cnet_env.experiments.sweeps.build_point(name, mac, n_agents, rho) and run "
+            "cnet_env.experiments.sweeps.run_point(point)"
         )
     return _Undeclared(policy)
 

@@ -105,7 +105,8 @@ class TaskFailedError(RuntimeError):
         lines = [f"{description}: {len(failures)} task(s) failed after every attempt "
                  f"({len(results)} finished):"]
         for failure in failures:
-            line = f"  task {failure.position} ({failure.label}), {failure.attempts} attempt(s): {_last_line(failure.error)}"
+            line = (f"  task {failure.position} ({failure.label}), {failure.attempts} attempt(s): "
+                    f"{_last_line(failure.error)}")
             if failure.first_error:
                 line += f" (first attempt: {_last_line(failure.first_error)})"
             lines.append(line)

@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from cnet_env import theory
 from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired
@@ -119,8 +120,8 @@ def tt_tdma_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[st
 
     TT's events fall on its grid and its step cost is exact in expectation for any dt, so its answer does not
     depend on the grid: the run uses ``build_point``'s own grid dt = τ/m with a slot of k steps, m/k within
-    :data:`~cnet_env.experiments.sweeps.TDMA_LOAD_RTOL` of ``load``, rather than the learned dt, on which a whole number of
-    steps per slot would round the load (at dt = τ/10, load 0.6 would become 10/17 = 0.588).
+    :data:`~cnet_env.experiments.sweeps.TDMA_LOAD_RTOL` of ``load``, rather than the learned dt, on which a whole number
+    of steps per slot would round the load (at dt = τ/10, load 0.6 would become 10/17 = 0.588).
 
     :param config: the learned system (N, τ)
     :param load: the load to match

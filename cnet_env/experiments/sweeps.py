@@ -30,9 +30,10 @@ genuine disagreement between the simulated system and the paper's formula (``sim
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -348,7 +349,8 @@ def build_point(
     inter-event time (``steps_per_event``, default :func:`default_steps_per_event`).
 
     :param policy: one of :data:`POLICY_NAMES`
-    :param mac: a registered channel (:data:`cnet_env.sim.config.MAC_NAMES`, :func:`cnet_env.sim.channels.register_channel`)
+    :param mac: a registered channel (:data:`cnet_env.sim.config.MAC_NAMES`,
+        :func:`cnet_env.sim.channels.register_channel`)
     :param n_agents: N >= 2
     :param rho: nominal network load > 0 (<= 1 for TT on TDMA)
     :param tau: transmission time τ > 0

@@ -200,10 +200,11 @@ class BaselinePolicy(BatchedPolicy):
     """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
 
     Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy), and declare
-    in their own body what :func:`cnet_env.evaluation.evaluate` may assume (:class:`cnet_env.evaluation.protocol.BatchedPolicy`:
-    ``time_model``, ``estimator_contract = EstimatorContract(...)`` of :mod:`cnet_env.evaluation.estimators`, ``stateful``,
-    ``observes_state``). ``time_model = "event"`` and the contract are never inherited: a subclass that declares
-    none is averaged plainly and extrapolated over grids.
+    in their own body what :func:`cnet_env.evaluation.evaluate` may assume
+    (:class:`cnet_env.evaluation.protocol.BatchedPolicy`: ``time_model``, ``estimator_contract =
+    EstimatorContract(...)`` of :mod:`cnet_env.evaluation.estimators`, ``stateful``, ``observes_state``). ``time_model =
+    "event"`` and the contract are never inherited: a subclass that declares none is averaged plainly and extrapolated
+    over grids.
     """
 
     def __init__(self) -> None:
@@ -407,8 +408,8 @@ class EventTriggered(BaselinePolicy):
     # |e_i| and the bridge's exit probability from (−Δ, Δ) are even in the path; every start restarts all e
     estimator_contract = EstimatorContract(noise_sign_invariant=True, renews_at_starts=True)
     # in continuous time its gaps are i.i.d. exits of N Brownian motions: simulated event by event where the channel
-    # allows (cnet_env.evaluation.continuous); elsewhere extrapolated (on a grid it fires at the end of the step holding the
-    # crossing: O(dt) late)
+    # allows (cnet_env.evaluation.continuous); elsewhere extrapolated (on a grid it fires at the end of the step holding
+    # the crossing: O(dt) late)
     time_model: ClassVar[TimeModel | None] = "event"
 
     def __init__(self, delta: float, bridge_correction: bool = True, one_sender_per_step: bool = True) -> None:
@@ -420,8 +421,8 @@ class EventTriggered(BaselinePolicy):
         self._refusing = False  # set by reset: the channel refuses what cannot start now (the tie-break skips it)
 
     def continuous_gap_law(self) -> ThresholdExit:
-        """The continuous-time law of the gaps between starts (:mod:`cnet_env.evaluation.continuous`): the first exit of N
-        Brownian motions from (−Δ, Δ), whatever the grid options."""
+        """The continuous-time law of the gaps between starts (:mod:`cnet_env.evaluation.continuous`): the first exit of
+        N Brownian motions from (−Δ, Δ), whatever the grid options."""
         return ThresholdExit(self.delta)
 
     def gap_survival(self, config: ConsensusConfig) -> np.ndarray | None:
@@ -519,7 +520,8 @@ class EventTriggeredCarrierSense(EventTriggered):
     stateful = True
     # |e_i| as in ET, but it waits on the channel state: no renewal at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
-    time_model: ClassVar[TimeModel | None] = "extrapolate"  # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
+    # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
+    time_model: ClassVar[TimeModel | None] = "extrapolate"
 
     def __init__(
         self,

@@ -15,8 +15,8 @@ the group then still carries the disagreement that packet should have removed). 
 Brownian-bridge crossing test (against the threshold at the step's end), the same-step tie-break of fresh
 triggers, and the pending requests with their random backoff on a busy channel.
 
-With ``g ≡ 0``, ``lost_log_factor = 0`` and ``carry = 0`` the rule *is* ET-CS with Δ = exp(log_delta), decision for decision
-and draw for draw (tested), so a search started there can only improve on ET-CS at equal load.
+With ``g ≡ 0``, ``lost_log_factor = 0`` and ``carry = 0`` the rule *is* ET-CS with Δ = exp(log_delta), decision for
+decision and draw for draw (tested), so a search started there can only improve on ET-CS at equal load.
 
 Why the shape helps: every arrival resets the whole group to consensus with stale information, so the cost
 depends only on *when* starts happen and whether they arrive, not on who sends. The group's disagreement

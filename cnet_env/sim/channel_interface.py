@@ -83,8 +83,8 @@ class Channel:
     #: whether the system's ``loss_prob`` is this channel's parameter (its packets are lost by independent coins
     #: of that probability: ``bernoulli``); the command lines accept ``--loss-prob`` only there
     uses_loss_prob: ClassVar[bool] = False
-    #: whether the event-by-event simulator (:mod:`cnet_env.evaluation.continuous`) may ask this class for its verdict on
-    #: continuous start times (:meth:`event_delivered`). Read from the class's own body only, never inherited
+    #: whether the event-by-event simulator (:mod:`cnet_env.evaluation.continuous`) may ask this class for its verdict
+    #: on continuous start times (:meth:`event_delivered`). Read from the class's own body only, never inherited
     #: (:meth:`has_event_form`): a subclass that changes admission or losses must declare it again
     event_form: ClassVar[bool] = True
 
@@ -180,9 +180,10 @@ class Channel:
 
     @classmethod
     def et_prediction(cls, design: EtDesign) -> Prediction:
-        """What theory says the paper's event trigger costs on this channel (:class:`cnet_env.theory.pricing.Prediction`,
-        empty where no theorem applies). Here: Theorem 4's structure with the independent loss of
-        :meth:`independent_loss` (none on this channel), :func:`cnet_env.theory.pricing.et_with_independent_loss`.
+        """What theory says the paper's event trigger costs on this channel
+        (:class:`cnet_env.theory.pricing.Prediction`, empty where no theorem applies). Here: Theorem 4's structure with
+        the independent loss of :meth:`independent_loss` (none on this channel),
+        :func:`cnet_env.theory.pricing.et_with_independent_loss`.
 
         :param design: the trigger's design (Δ, dt, the loads)
         """
@@ -418,7 +419,8 @@ def check_admission(channel: Channel, admission: object, want: np.ndarray, waiti
         allowed = want if waiting is None else want | waiting
         if (_is_mask(started, want) and (waiting is None or _is_mask(waiting, want))
                 and not (started > allowed).any()
-                and (refused is None or (_is_mask(refused, want) and not ((refused > allowed) | (refused & started)).any()))
+                and (refused is None
+                     or (_is_mask(refused, want) and not ((refused > allowed) | (refused & started)).any()))
                 and (deferred is None or (_is_mask(deferred, want)
                                           and not ((deferred > allowed) | (deferred & started)).any()))):
             return

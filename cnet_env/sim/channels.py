@@ -11,8 +11,8 @@ sent what, when it arrives) and asks the channel everything else, so it holds no
 
 A channel class is also the whole description the rest of the package asks for, so that nothing else branches
 on its name: its grid rule (above), its verdict on continuous start times for the event-by-event simulator of
-:mod:`cnet_env.evaluation.continuous` (:meth:`Channel.event_delivered`, where :meth:`Channel.has_event_form`), how it loses
-packets and the theorem that prices that (:attr:`Channel.uses_loss_prob`, :meth:`Channel.independent_loss`,
+:mod:`cnet_env.evaluation.continuous` (:meth:`Channel.event_delivered`, where :meth:`Channel.has_event_form`), how it
+loses packets and the theorem that prices that (:attr:`Channel.uses_loss_prob`, :meth:`Channel.independent_loss`,
 :meth:`Channel.et_prediction`, :meth:`Channel.tt_prediction`, pointing at :mod:`cnet_env.theory.pricing`, whose formulas
 are :mod:`cnet_env.theory`'s), and whether its losses are collisions (:attr:`Channel.collides`).
 
@@ -24,13 +24,13 @@ All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` 
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
 ``[k·dt, k·dt + τ)``; the packets due at ``k·dt`` have been released before the decisions of step ``k``.
 
-On the complete graph the medium is shared (:attr:`Topology.shared_medium <cnet_env.sim.topology.Topology.shared_medium>`):
-a packet has one fate, decided per copy by the packet rules :meth:`Channel.lose_packets` and
-:meth:`Channel.release_packets` after the channel's :attr:`Channel.loss_model`. On a general communication graph
-(:class:`cnet_env.sim.topology.GraphTopology`) the medium is per receiver: every channel then keeps, per copy and
-agent, how many transmissions audible there (the agent's own and its neighbours') are in flight. The busy bit and
-carrier sense are local, and each reception (packet, receiver) has its own fate, decided by the reception rules
-:meth:`Channel.lose_receptions` and :meth:`Channel.release_receptions` after the channel's
+On the complete graph the medium is shared (:attr:`Topology.shared_medium
+<cnet_env.sim.topology.Topology.shared_medium>`): a packet has one fate, decided per copy by the packet rules
+:meth:`Channel.lose_packets` and :meth:`Channel.release_packets` after the channel's :attr:`Channel.loss_model`. On a
+general communication graph (:class:`cnet_env.sim.topology.GraphTopology`) the medium is per receiver: every channel
+then keeps, per copy and agent, how many transmissions audible there (the agent's own and its neighbours') are in
+flight. The busy bit and carrier sense are local, and each reception (packet, receiver) has its own fate, decided by the
+reception rules :meth:`Channel.lose_receptions` and :meth:`Channel.release_receptions` after the channel's
 :attr:`Channel.reception_loss`. :meth:`Channel.lose` and :meth:`Channel.release` pick the rules of the medium.
 """
 
@@ -196,7 +196,8 @@ class SlottedAlohaChannel(Channel):
 
     @classmethod
     def et_prediction(cls, design: EtDesign) -> Prediction:
-        """The analogues of Lemma 3 and Theorem 4 and the exact cost (:func:`cnet_env.theory.pricing.et_on_slotted_aloha`)."""
+        """The analogues of Lemma 3 and Theorem 4 and the exact cost
+        (:func:`cnet_env.theory.pricing.et_on_slotted_aloha`)."""
         from cnet_env.theory import pricing
 
         return pricing.et_on_slotted_aloha(design)

@@ -31,24 +31,25 @@ The graph enters through one protocol, :class:`~cnet_env.sim.topology.Topology`,
 topology records the transmissions (:meth:`~cnet_env.sim.topology.Topology.expand_starts`), the channel decides
 their fates from that record (:meth:`Channel.lose <cnet_env.sim.channels.Channel.lose>`,
 :meth:`~cnet_env.sim.channels.Channel.release` when due) and the topology applies what comes due
-(:meth:`~cnet_env.sim.topology.Topology.arrive`). The group reset above is :class:`~cnet_env.sim.topology.CompleteGraph`'s
-rule; on a general graph (:class:`~cnet_env.sim.topology.GraphTopology`, ``config.graph != "complete"`` or
-``mixing < 1``) each packet is a set of receptions, one per neighbour of its sender, each with its own fate; a
-reception by ``i`` of ``j``'s packet started at ``s`` sets ``x_i ← (1 − γ)·x_i + γ·(x_j(s) + w_i)`` and the
-sender does not move.
+(:meth:`~cnet_env.sim.topology.Topology.arrive`). The group reset above is
+:class:`~cnet_env.sim.topology.CompleteGraph`'s rule; on a general graph (:class:`~cnet_env.sim.topology.GraphTopology`,
+``config.graph != "complete"`` or ``mixing < 1``) each packet is a set of receptions, one per neighbour of its sender,
+each with its own fate; a reception by ``i`` of ``j``'s packet started at ``s`` sets ``x_i ← (1 − γ)·x_i + γ·(x_j(s) +
+w_i)`` and the sender does not move.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 
 from cnet_env.sim.channel_interface import check_admission
 from cnet_env.sim.channels import Channel, make_channel, trusted
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.streams import BlockStream, SeedLike, spawn_generators
+from cnet_env.sim.streams import BlockStream, CopySeeds, spawn_generators
 from cnet_env.sim.topology import GraphTopology, Starts, Topology, make_topology
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
@@ -214,10 +215,11 @@ class ConsensusCore:
         self.step_count = -1  # not reset yet
 
     # ------------------------------------------------------------------ episode control
-    def reset(self, seed: SeedLike = None) -> np.ndarray:
+    def reset(self, seed: CopySeeds = None) -> np.ndarray:
         """Start a new episode in every copy: x(0) = 0, nothing in flight.
 
-        :param seed: seed of the run; copy ``i`` draws from the ``i``-th spawned child of this seed
+        :param seed: seed of the run; copy ``i`` draws from the ``i``-th spawned child of this seed (or from the
+            ``i``-th of a list of one SeedSequence per copy, :func:`~cnet_env.sim.streams.spawn_generators`)
         :return: the first observations, ``(R, N, OBS_DIM)`` float32
         """
         r, n, q = self.n_copies, self.n_agents, self.tau_steps

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 SeedLike = int | np.random.SeedSequence | None
+#: a run's seed, or one SeedSequence per copy (:func:`spawn_generators`)
+CopySeeds = SeedLike | list[np.random.SeedSequence]
 
 # Aim for about this many variates per refill across all copies: big enough to amortise the Python loop over
 # generators (about 2 µs per call), small enough to keep the buffer modest (32 MiB of float64).
@@ -73,7 +75,7 @@ class BlockStream:
         return out
 
 
-def spawn_generators(seed: SeedLike, n_copies: int, n_streams: int) -> list[list[np.random.Generator]]:
+def spawn_generators(seed: CopySeeds, n_copies: int, n_streams: int) -> list[list[np.random.Generator]]:
     """Spawn ``n_streams`` independent generators for each of ``n_copies`` copies from one seed.
 
     :param seed: the run's seed, or one ``np.random.SeedSequence`` per copy (a list of length ``n_copies``: copies

@@ -4,7 +4,6 @@ Lemma 1, Lemma 2 and Theorem 2 (unnormalised), and Lemma 4 (ET vs. TT without ne
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -334,7 +333,7 @@ def et_tt_ideal_cost_ratio(n_agents: int) -> float:
     return 2.0 * et_ideal_cost_normalized(n_agents)
 
 
-def et_loses_to_tt_from(max_agents: int = 200) -> Optional[int]:
+def et_loses_to_tt_from(max_agents: int = 200) -> int | None:
     """Smallest ``N0`` with ``J̄̄_ET > J̄̄_TT(T_TT = E[T_ET])`` for every ``N in [N0, max_agents]`` (Lemma 4).
 
     Computed from :func:`et_tt_ideal_cost_ratio` for ``N = 2 .. max_agents`` (not assumed): scans downwards from
@@ -344,7 +343,7 @@ def et_loses_to_tt_from(max_agents: int = 200) -> Optional[int]:
     :return: ``N0``, or ``None`` if ``J̄̄_ET <= J̄̄_TT`` at ``N = max_agents``.
     """
     m = _n_agents(max_agents, "max_agents", 2)
-    n0: Optional[int] = None
+    n0: int | None = None
     for n in range(m, 1, -1):
         if et_tt_ideal_cost_ratio(n) > 1.0:
             n0 = n

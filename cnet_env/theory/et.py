@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -84,12 +84,12 @@ def _quad_unit(f: Callable[[float], float], n: int) -> float:
     return total
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _et_mean_unit(n: int) -> float:
     return _quad_unit(lambda u: _surv_unit_scalar(u) ** n, n)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _et_state_integral_unit(n: int) -> float:
     if n == 1:
         return _quad_unit(_m2_unit_scalar, n)

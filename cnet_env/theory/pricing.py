@@ -3,12 +3,13 @@
 A channel class declares the theorem that prices it (:meth:`cnet_env.sim.channels.Channel.et_prediction`,
 :meth:`~cnet_env.sim.channels.Channel.tt_prediction`); the functions here assemble that theorem's answer from the
 formulas of :mod:`cnet_env.theory` into one :class:`Prediction`, the theory fields of a
-:class:`cnet_env.experiments.sweeps.Point`. So :func:`cnet_env.experiments.sweeps.build_point`, :mod:`cnet_env.experiments.references` and
-``baselines.evaluate`` ask the channel, and nothing branches on how it loses packets.
+:class:`cnet_env.experiments.sweeps.Point`. So :func:`cnet_env.experiments.sweeps.build_point`,
+:mod:`cnet_env.experiments.references` and ``baselines.evaluate`` ask the channel, and nothing branches on how it loses
+packets.
 
 The exact theory of the bridge-corrected trigger checked every dt (its inter-event moments on the step grid and
-Lemma 3 there, see :mod:`cnet_env.experiments.sweeps`) lives here as well, since the ALOHA and Bernoulli predictions use it;
-:mod:`cnet_env.experiments.sweeps` re-exports it under its old names.
+Lemma 3 there, see :mod:`cnet_env.experiments.sweeps`) lives here as well, since the ALOHA and Bernoulli predictions use
+it; :mod:`cnet_env.experiments.sweeps` re-exports it under its old names.
 """
 
 from __future__ import annotations
