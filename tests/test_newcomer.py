@@ -91,6 +91,16 @@ def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_c
     assert first.startswith("pip install torch==") and len(ci) == 2
 
 
+def test_ci_runs_the_readme_test_command_then_the_slow_set() -> None:
+    """The README's test command leaves the slow tests out; ``.ci/run`` runs that very command and then the slow
+    set in its first venv, so that no test is dropped."""
+    command = README.split("```bash\n", 1)[1].splitlines()[1]
+    assert command == 'python -m pytest -n 2 -m "not slow" tests'
+    ci = (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+    first_venv = ci[:ci.index("deactivate")]
+    assert first_venv[-2:] == [command, "python -m pytest -n 2 -m slow tests"]
+
+
 # ---------------------------------------------------------------------------------------------- Fig. 1
 def _records(schemes: tuple[tuple[str, str, str], ...], ns: list[int]) -> list[dict]:
     return [dict(scheme=label, n_agents=n, rho=r, rho_design=r, normalized_cost=3.0 + n / 10, stderr=0.01)
