@@ -209,6 +209,8 @@ def test_a_run_folder_with_a_search_is_not_restarted(tiny_runs):
 
 
 # ======================================================================================== placing it at (N, L)
+@pytest.mark.slow  # statistical: two calibrations and evaluations (the rule a placement gives is checked fast by
+# test_family_rule_is_the_shaped_threshold_of_its_map)
 def test_loaded_generalist_at_two_team_sizes(tiny_runs):
     """The same family placed at N = 3 and N = 12: two rules with the shapes of their N, each calibrated to the
     budget (the record says how), each evaluating near it."""
@@ -229,6 +231,7 @@ def test_loaded_generalist_at_two_team_sizes(tiny_runs):
                               placed[12].policy(placed[12].env_config, True).vector())
 
 
+@pytest.mark.slow  # statistical: six evaluations of the tiny run (the shipped family's: the next slow test)
 def test_load_conditioning_orders_the_loads(tiny_runs):
     """By its conditioning alone (no calibration), a higher budget gives a higher load, at two N; and calibrated,
     each load lies within 0.03 of its budget. Loads are counts of starts: discrete and seeded, compared exactly."""
@@ -256,9 +259,8 @@ def test_load_trigger_places_a_conditioned_trigger(tiny_runs):
             models.load_trigger("n2_aloha_load0.6", n_agents=5, target_load=0.4)
 
 
-def test_evaluate_cli_places_and_reports(tiny_runs, capsys):
-    """training.evaluate RUN --n-agents N --target-load L calibrates, reports the calibration, and scores at N;
-    without both it is a usage error; --target-load on another kind of run too."""
+def test_evaluate_cli_refuses_half_a_placement(tiny_runs, capsys):
+    """training.evaluate RUN with only one of --n-agents N and --target-load L (or L = 0) is a usage error."""
     root, _, _ = tiny_runs
     run = str(root / "straight")
     for argv in ([run, "--n-agents", "4"], [run, "--target-load", "0.5"],
@@ -267,6 +269,14 @@ def test_evaluate_cli_places_and_reports(tiny_runs, capsys):
             training_evaluate.main([*argv, "--no-progress"])
         assert exit_info.value.code == 2
         assert "--target-load" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # end to end: a calibration and an evaluation through the CLI (its usage errors: the test above)
+def test_evaluate_cli_places_and_reports(tiny_runs, capsys):
+    """training.evaluate RUN --n-agents N --target-load L calibrates, reports the calibration, and scores at N;
+    --target-load on another kind of run is a usage error."""
+    root, _, _ = tiny_runs
+    run = str(root / "straight")
     # the calibration runs with the evaluation's copies and error target: enough of both for the load to be known
     # within its 0.005 tolerance (16 copies at 5 % missed it on some seeds)
     record = training_evaluate.main([run, "--n-agents", "4", "--target-load", "0.5", "--n-copies", "32",
@@ -325,6 +335,7 @@ def test_table_verdicts_count_what_the_issue_asks(monkeypatch):
     assert "| -0.7 | -2.5 |" in generalist_table.markdown(paired)
 
 
+@pytest.mark.slow  # end to end: one cell of the table (its verdicts: test_table_verdicts_count_what_the_issue_asks)
 def test_table_cli_scores_and_resumes(tiny_runs, tmp_path, capsys):
     """One cell end to end (tiny precision), saved; a rerun reuses the saved cell (no new evaluation)."""
     root, _, _ = tiny_runs
@@ -373,6 +384,7 @@ def test_final_check_is_recorded(tiny_runs):
     assert math.isfinite(check["difference"]) and check["stderr"] > 0
 
 
+@pytest.mark.slow  # end to end: baselines.topologies --generalist on a ring
 def test_graph_comparison_runs_on_a_graph(tiny_runs, tmp_path):
     """baselines.topologies --generalist places the family on a graph (its own system: ring, τ = 1, dt = 0.2),
     scores it and every decentralised baseline at its load, and writes one row per scheme with its margin z
@@ -399,6 +411,7 @@ def test_graph_comparison_runs_on_a_graph(tiny_runs, tmp_path):
         assert row["tt_at_load"].startswith(("exact", "interpolated log-log between slots"))
 
 
+@pytest.mark.slow  # statistical: the shipped family's loads at two N, five evaluations
 @pytest.mark.skipif("generalist_aloha" not in models.list_models(), reason="needs the shipped generalist")
 def test_shipped_generalist_at_two_team_sizes_and_two_budgets():
     """The shipped family at N = 3 and N = 24: by its conditioning alone a higher budget gives a higher load at
@@ -564,6 +577,7 @@ def test_ray_address_needs_the_ray_backend_and_ray_is_checked_first(tmp_path, mo
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow  # eight calibration rounds, each with the rule's full warm-up (max_steps caps the measurement only)
 def test_a_placement_that_misses_the_budget_says_so(tiny_runs):
     """at() records calibrated true only within the tolerance of the budget, else false with a warning; its
     evaluations use the copies and the step cap asked for (the evaluate command passes its own)."""
@@ -577,6 +591,7 @@ def test_a_placement_that_misses_the_budget_says_so(tiny_runs):
     assert abs(record["load"] - 0.51234567) > 1e-9
 
 
+@pytest.mark.slow  # end to end: a calibration through the CLI
 def test_evaluate_places_with_its_own_copies_and_steps(tiny_runs, capsys):
     """training.evaluate --n-agents N --target-load L calibrates with --n-copies, --rel-stderr and --max-steps
     (before: fixed 32 copies, 10 000 steps and 0.004 whatever was asked)."""

@@ -427,6 +427,7 @@ def test_evaluate_cli_max_steps_json_without_nan_and_warning(trained_run, tmp_pa
     assert strict_json(capsys.readouterr().out)["steps"] == 1000
 
 
+@pytest.mark.slow  # end to end: two trainings, their evaluations and the references, then the plot
 def test_sweep_and_plot(tmp_path, monkeypatch):
     out = tmp_path / "sweep"
     argv = ["--comm-costs", "0.05", "0", "--compare", "--sweep-eval-copies", "2", "--sweep-rel-stderr", "0.5",
