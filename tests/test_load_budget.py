@@ -135,6 +135,7 @@ def test_calibration_is_a_monotone_search(budget_run):
     assert len(pairs) <= 10
 
 
+@pytest.mark.slow  # end to end: the module's trained budget run (about 40 s) scored by the CLI with its references
 def test_compare_json_has_the_documented_layout(budget_run):
     # sampled actions: the tiny policy (transmit probability about 0.2 per step) surely sends
     done = subprocess.run([sys.executable, "-m", "training.evaluate", str(budget_run), "--compare", "--json", "-",
@@ -155,6 +156,7 @@ def test_compare_json_has_the_documented_layout(budget_run):
             assert isinstance(record[key], float) and record[key] > 0, (name, key)
 
 
+@pytest.mark.slow  # end to end: exports the module's trained budget run
 def test_export_list_and_load(budget_run, tmp_path, monkeypatch):
     target = models.export_run(budget_run, "tiny", models_dir=tmp_path, trust_pickle=True)  # this test's own run
     assert not (target / "checkpoints").exists() and (target / "final" / "decision.json").exists()

@@ -25,6 +25,11 @@ TINY = dict(n_agents=2, mac="aloha", target_load=0.5, population=4, copies_per_c
             progress_bar=False, seed=7)
 
 
+# Every test that needs a search trained (the module fixtures: three tiny runs, then one resumed to 4 generations,
+# about 1.5 CPU-minutes, mostly the final calibration's warm-ups) or trains one itself is end to end: slow.
+SEARCH_RUN = pytest.mark.slow
+
+
 def _run(folder: Path, **changes) -> dict:
     cfg = TrainConfig.from_flat(**{**TINY, "output_dir": str(folder), **changes})
     assert cfg.algo is None and cfg.method == "search"  # the default at a load budget
@@ -41,6 +46,7 @@ def resumed_pair(tmp_path_factory):
     return root, straight, resumed
 
 
+@SEARCH_RUN
 def test_a_search_run_folder_is_a_trained_trigger(resumed_pair):
     """config.json, the checkpoint, final/{trigger,progress,decision}.json; training.evaluate reads it (the rule,
     the generations, the agent-steps) and scores it with the evaluation every trigger gets."""
@@ -61,6 +67,7 @@ def test_a_search_run_folder_is_a_trained_trigger(resumed_pair):
     assert record["normalized_cost"] == direct.normalized_cost and direct.discretization_error == 0
 
 
+@SEARCH_RUN
 def test_resume_replays_the_search_exactly(resumed_pair):
     """Two generations, then --resume to three: the same generations (candidates, fitness) and the same calibrated
     rule as three straight, since CMA-ES is rebuilt by replaying its recorded ask/tell."""
@@ -74,6 +81,7 @@ def test_resume_replays_the_search_exactly(resumed_pair):
     assert resumed["generations"] == 3 and straight["decision"] == resumed["decision"]
 
 
+@SEARCH_RUN
 def test_a_tampered_checkpoint_is_refused(resumed_pair, tmp_path):
     """A recorded candidate that the replay does not reproduce names the file instead of searching on."""
     root, _, _ = resumed_pair
@@ -89,6 +97,7 @@ def test_a_tampered_checkpoint_is_refused(resumed_pair, tmp_path):
         _run(folder, generations=4, resume=True)
 
 
+@SEARCH_RUN
 def test_a_search_exports_and_loads_as_a_shipped_trigger(resumed_pair, tmp_path):
     root, _, _ = resumed_pair
     target = models.export_run(root / "straight", "search_test", models_dir=tmp_path / "models")
@@ -120,6 +129,7 @@ def test_search_needs_a_load_budget():
     assert TrainConfig.from_flat(n_agents=2, target_load=0.5, search_workers=3, search_shards=2).shards == 2
 
 
+@SEARCH_RUN
 def test_a_search_on_two_worker_processes_is_the_search_in_one_given_the_slices(tmp_path):
     """--search-workers 2 --search-shards 2 and --search-workers 1 --search-shards 2 write the same checkpoint and rule:
     where the slices run does not change the search."""
@@ -133,6 +143,7 @@ def test_a_search_on_two_worker_processes_is_the_search_in_one_given_the_slices(
     assert rules[0] == rules[1]
 
 
+@SEARCH_RUN
 def test_a_sweep_keeps_a_finished_search_and_resumes_a_short_one(resumed_pair, tmp_path):
     """training.sweep over load budgets: a finished search with its generations is not run again, one with fewer
     generations than asked is resumed to them (not refused as an occupied folder)."""
@@ -186,6 +197,7 @@ def _final_files(folder: Path) -> dict[str, str]:
     return {name: (folder / "final" / name).read_text() for name in ("trigger.json", "decision.json")}
 
 
+@SEARCH_RUN
 @pytest.mark.parametrize(("phase", "signum", "target"), [
     ("the final check", 15, ("training.search", "keep_search_mean")),
     ("the calibration", 2, ("training.search", "calibrate_rule")),
@@ -219,6 +231,7 @@ def test_an_interrupted_final_step_is_redone_on_resume(resumed_pair, four_genera
     assert _final_files(folder) == _final_files(four_generations)
 
 
+@SEARCH_RUN
 def test_a_signal_in_a_generation_saves_it_and_a_second_stops_at_once(resumed_pair, tmp_path, monkeypatch, capsys):
     """One signal while a generation is scored: the generation finishes, is saved, 143. Two: stop at once with 130
     and a message (before: a raw KeyboardInterrupt), the checkpoint as it was."""
@@ -252,6 +265,7 @@ def test_a_signal_in_a_generation_saves_it_and_a_second_stops_at_once(resumed_pa
     assert len(json.loads((folder / "checkpoints" / "search.json").read_text())["generations"]) == 4
 
 
+@SEARCH_RUN
 def test_a_signal_during_the_reference_or_the_evaluation_exits_with_a_message(resumed_pair, tmp_path, monkeypatch,
                                                                                capsys):
     """SIGINT while tuned ET-CS is computed (nothing saved: the folder holds no run, the same command starts
@@ -330,6 +344,7 @@ def _set(*keys_and_value):
     (_set("num_timesteps", 1.5), "num_timesteps"),
     (_set("start_log_delta", True), "start_log_delta"),
 ])
+@SEARCH_RUN
 def test_a_damaged_checkpoint_is_refused_naming_the_file_and_the_entry(resumed_pair, tmp_path, edit, named):
     """Every edit a resume cannot trust: a DamagedFileError naming search.json and the entry, before any work
     (before: NaN went on as a NaN fitness written as null, ±1e308 was accepted, the others raised tracebacks)."""
@@ -339,6 +354,7 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file_and_the_entry(resumed_p
         _run(folder, generations=4, resume=True)
 
 
+@SEARCH_RUN
 def test_a_changed_seed_or_an_edit_is_not_blamed_on_cma(resumed_pair, tmp_path):
     """A seed changed in config.json names the field and both values; a valid-looking edit of a recorded number
     says the file was edited; only a replay that differs with the same inputs and an intact file names cma."""
@@ -368,6 +384,7 @@ def test_a_changed_seed_or_an_edit_is_not_blamed_on_cma(resumed_pair, tmp_path):
         _run(replayed, generations=4, resume=True)
 
 
+@SEARCH_RUN
 def test_a_non_finite_fitness_is_refused_where_it_appears(resumed_pair, tmp_path, monkeypatch):
     """A NaN cost in a generation: FloatingPointError naming the generation and the candidate; nothing of it is
     saved (before: written as null, after which no resume could read the checkpoint)."""
@@ -389,6 +406,7 @@ def test_a_non_finite_fitness_is_refused_where_it_appears(resumed_pair, tmp_path
 
 
 # ======================================================================================== the calibration's verdict
+@SEARCH_RUN
 def test_the_calibration_records_whether_it_reached_the_budget(resumed_pair):
     """final/decision.json says calibrated true only where the load reached lies within the tolerance of the
     budget (before: no verdict, and a calibration that stopped off the budget read as calibrated)."""
@@ -398,6 +416,7 @@ def test_the_calibration_records_whether_it_reached_the_budget(resumed_pair):
     assert straight["decision"] == decision
 
 
+@SEARCH_RUN
 def test_a_calibration_that_stops_off_the_budget_is_not_called_calibrated():
     """A tolerance no evaluation meets: calibrated false, with the load reached and every evaluation. The budget
     is off the grid of loads these evaluations can measure (starts × τ over copies × duration), so no evaluation
