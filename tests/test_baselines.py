@@ -255,6 +255,9 @@ def test_tt_tdma_matches_theorem_3(n_agents, rho):
 # ------------------------------------------------------------------------------------------------------------
 # the ET trigger's inter-event time
 # ------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow  # statistical: 22k gaps at two dt; the bridge's exit probability is checked exactly by
+# test_fast_bridge_formula_equals_theory, the corrected trigger's mean through the discrete predictions of the
+# Theorem 4 tests
 def test_et_interevent_mean_bridge_vs_plain():
     """Mean inter-event time of the ET trigger (ideal channel, N = 3, Δ = 1), from 16 i.i.d. gaps per copy:
 
@@ -375,7 +378,9 @@ def test_et_aloha_exceeds_theorem_4_at_high_load():
 
 @pytest.mark.parametrize(
     ("n_agents", "rho", "q", "n_copies", "events"),
-    [(3, 0.3, 30, 512, 100), (6, 0.5, 50, 256, 60), (12, 2.0, 50, 256, 100), (3, 1.0, 200, 512, 40)],
+    # the two N = 3 cases, the longest, are slow: N = 6 and 12 check the same formula fast
+    [pytest.param(3, 0.3, 30, 512, 100, marks=pytest.mark.slow), (6, 0.5, 50, 256, 60), (12, 2.0, 50, 256, 100),
+     pytest.param(3, 1.0, 200, 512, 40, marks=pytest.mark.slow)],
 )
 def test_et_aloha_loss_rate_is_lemma_3_at_any_load(n_agents, rho, q, n_copies, events):
     """The collision process of ET on pure ALOHA is exactly Lemma 3's (a packet is lost iff the previous or the

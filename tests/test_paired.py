@@ -76,6 +76,7 @@ def test_paired_stderr_is_smaller_for_rules_that_share_the_noise():
     assert apart.stderr > 0.7 * apart.unpaired_stderr
 
 
+@pytest.mark.slow  # statistical: 24 paired runs
 def test_paired_stderr_matches_the_spread_over_seeds():
     """The paired standard error is an honest error bar: over 24 independent seeds the paired differences of two
     rules scatter by what their standard errors say. With 24 seeds the sample standard deviation is within ±15 %
@@ -109,6 +110,8 @@ def test_bad_input_is_refused_before_any_run():
         paired_difference(result, other)
 
 
+@pytest.mark.slow  # end to end: every reference tuned at the load, then paired (the paired figures' arithmetic:
+# test_paired_difference_is_the_difference_of_the_reported_costs; --compare's paired z: the last test)
 def test_references_are_paired_with_the_learned_rule():
     """pair_with_references scores the learned rule and each chosen reference on one window and seed, and each
     reference's record gains the paired figures, consistent with its paired run."""
