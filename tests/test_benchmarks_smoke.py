@@ -24,6 +24,7 @@ def quick_results(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return json.loads(path.read_text(encoding="utf-8"))
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_every_section_ran_or_was_skipped_with_a_reason(quick_results: dict) -> None:
     assert set(quick_results["sections"]) == set(SECTIONS)
     for name, section in quick_results["sections"].items():
@@ -32,12 +33,14 @@ def test_every_section_ran_or_was_skipped_with_a_reason(quick_results: dict) -> 
             assert section["figures"], f"section {name} ran but produced no figure"
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_core_sections_ran(quick_results: dict) -> None:
     # these depend only on cnet_env itself, so they must never be skipped
     for name in ("pettingzoo", "core", "scaling"):
         assert quick_results["sections"][name]["status"] == "ok"
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_figures_are_consistent(quick_results: dict) -> None:
     for section in quick_results["sections"].values():
         for figure in section["figures"]:
@@ -60,6 +63,7 @@ def test_figures_are_consistent(quick_results: dict) -> None:
                     assert goal["met"] == (figure["subject"]["median"] <= goal["value"])
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_machine_info_is_recorded(quick_results: dict) -> None:
     machine = quick_results["machine"]
     assert machine["cpu_model"] and machine["logical_cores"] >= 1

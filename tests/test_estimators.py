@@ -145,7 +145,9 @@ def test_symmetrized_core_changes_no_physics() -> None:
 # ------------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("policy", "mac", "n_agents", "rho"),
-    [("et", "aloha", 2, 0.6), ("et", "bernoulli", 3, 0.8), ("tt", "tdma", 3, 0.5), ("et_cs", "aloha", 2, 0.5)],
+    # ET on aloha and ET-CS are slow: ET on bernoulli and TT check the same identity fast
+    [pytest.param("et", "aloha", 2, 0.6, marks=pytest.mark.slow), ("et", "bernoulli", 3, 0.8), ("tt", "tdma", 3, 0.5),
+     pytest.param("et_cs", "aloha", 2, 0.5, marks=pytest.mark.slow)],
 )
 def test_symmetrized_and_plain_agree_on_the_same_runs(policy: str, mac: str, n_agents: int, rho: float) -> None:
     """Per copy, plain − symmetrised time averages have mean zero (a paired z-test: both see the same paths)."""
@@ -230,8 +232,9 @@ def test_renewal_controls_have_mean_zero(mac: str, n_agents: int, rho: float) ->
 
 @pytest.mark.parametrize(
     ("policy", "mac", "n_agents", "rho", "steps"),
-    [("tt", "tdma", 6, 0.77, 20000), ("et", "bernoulli", 2, 0.77, 30000), ("et", "bernoulli", 6, 0.5, 12000),
-     ("et", "ideal", 3, 0.6, 8000)],
+    # the two bernoulli cases are slow (the longest runs): TT and ET on the ideal channel are checked fast
+    [("tt", "tdma", 6, 0.77, 20000), pytest.param("et", "bernoulli", 2, 0.77, 30000, marks=pytest.mark.slow),
+     pytest.param("et", "bernoulli", 6, 0.5, 12000, marks=pytest.mark.slow), ("et", "ideal", 3, 0.6, 8000)],
 )
 def test_reduced_estimates_match_exact_values(policy: str, mac: str, n_agents: int, rho: float, steps: int) -> None:
     """TT/TDMA against Theorem 3, ET/Bernoulli and ET/ideal against the exact step-grid value of Theorem 4's

@@ -380,7 +380,9 @@ def test_half_written_snapshots_are_removed_at_start(checkpointed_run, capsys):
 # ---------------------------------------------------------------------------------------------------------------
 # signals (real processes)
 # ---------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize(("signum", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+# SIGTERM takes the path SIGINT takes, another number: slow
+@pytest.mark.parametrize(("signum", "status"), [(signal.SIGINT, 130),
+                                                pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow)])
 def test_signal_saves_a_checkpoint_and_exits_128_plus_signal(tmp_path, signum, status):
     run_dir = tmp_path / "run"
     command = [sys.executable, "-m", "training.train", *TINY_FLAGS, "--total-timesteps", str(10**9),
