@@ -246,6 +246,7 @@ def test_progress_kwargs_only_where_taken():
     assert cli.progress_kwargs(takes, None) == {}
 
 
+@pytest.mark.slow  # end to end: two CLI runs of a grid of loads (the backends' seeding per task: test_ray_backends)
 def test_baselines_evaluate_grid_of_loads_is_the_same_for_any_number_of_workers():
     """Several ``--rho`` values: one task per point, point i seeded from (seed, i); one worker or two give the
     same records (wall times aside), as a JSON array in the order of the loads."""

@@ -145,8 +145,9 @@ def test_symmetrized_core_changes_no_physics() -> None:
 # ------------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("policy", "mac", "n_agents", "rho"),
-    # ET on aloha and ET-CS are slow: ET on bernoulli and TT check the same identity fast
-    [pytest.param("et", "aloha", 2, 0.6, marks=pytest.mark.slow), ("et", "bernoulli", 3, 0.8), ("tt", "tdma", 3, 0.5),
+    # ET on bernoulli checks the identity fast; the other three are slow
+    [pytest.param("et", "aloha", 2, 0.6, marks=pytest.mark.slow), ("et", "bernoulli", 3, 0.8),
+     pytest.param("tt", "tdma", 3, 0.5, marks=pytest.mark.slow),
      pytest.param("et_cs", "aloha", 2, 0.5, marks=pytest.mark.slow)],
 )
 def test_symmetrized_and_plain_agree_on_the_same_runs(policy: str, mac: str, n_agents: int, rho: float) -> None:

@@ -54,6 +54,7 @@ def test_gymnasium_make_qualified_id_in_a_fresh_process() -> None:
     assert bare.returncode != 0 and "NotFound" in bare.stderr  # NamespaceNotFound / NameNotFound by version
 
 
+@pytest.mark.slow  # end to end: SB3 starting two worker processes (each imports the package and torch)
 def test_subproc_vec_env_with_the_default_start_method() -> None:
     """Issue 10.7: SB3's ``make_vec_env(..., vec_env_cls=SubprocVecEnv)`` (forkserver/spawn workers)."""
     pytest.importorskip("stable_baselines3", reason="stable-baselines3 (the train extra) is not installed")

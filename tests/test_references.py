@@ -115,6 +115,7 @@ def test_et_cs_tuning_picks_the_cheapest_window_and_rescores_it():
     assert record["normalized_cost"] not in {row["normalized_cost"] for row in search}
 
 
+@pytest.mark.slow  # end to end: every reference tuned at two loads (each one's tuning: the tests above)
 def test_references_at_load_names_every_scheme():
     config = ConsensusConfig(n_agents=2, mac="aloha", tau=0.1, dt=0.01)
     refs = references.references_at_load(config, 0.4, **QUICK)

@@ -89,8 +89,10 @@ def tt_core(
     return float(per_copy.mean()), float(per_copy.std(ddof=1) / np.sqrt(n_copies))
 
 
-# (ρ, dt, steps of the PettingZoo episode): coarse dt = τ at two loads, and one fine dt = τ/5
-PARALLEL_CASES = [(1.0, 1.0, 12_000), (0.25, 1.0, 12_000), (0.5, 0.2, 18_000)]
+# (ρ, dt, steps of the PettingZoo episode): coarse dt = τ at two loads (slow: the fine case and
+# test_baselines.py::test_tt_tdma_matches_theorem_3 check the same formula fast), and one fine dt = τ/5
+PARALLEL_CASES = [pytest.param(1.0, 1.0, 12_000, marks=pytest.mark.slow),
+                  pytest.param(0.25, 1.0, 12_000, marks=pytest.mark.slow), (0.5, 0.2, 18_000)]
 
 
 @pytest.mark.parametrize("rho, dt, n_steps", PARALLEL_CASES)
