@@ -49,6 +49,7 @@ def test_scheduler_starts_exactly_when_free_and_over_threshold(mac):
     assert starts > 100  # the rule did act (not a vacuous pass)
 
 
+@pytest.mark.slow  # statistical: two runs to 2 %; the load matching below relies on the same monotonicity
 def test_scheduler_load_falls_as_the_threshold_rises():
     config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
     low, high = (evaluate(CentralizedScheduler(theta), config, grid=True, n_copies=32, seed=1, target_rel_stderr=0.02)
