@@ -13,6 +13,8 @@ Needs the ``[torchrl]`` extra (skipped without it). Run alone with ``python -m b
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from benchmarks.batched_core import core_workload, predrawn_actions
@@ -36,12 +38,12 @@ def torchrl_workload(n_copies: int, n_agents: int, mac: str = "aloha", seed: int
 
     env = ConsensusTorchRLEnv(n_copies, n_agents=n_agents, mac=mac)
     env.set_seed(seed)
-    state = [env.reset(), 0]
+    state: list[Any] = [env.reset(), 0]
     actions = [torch.from_numpy(a.astype(np.int64)) for a in predrawn_actions(n_copies, n_agents, seed + 1)]
     key = (GROUP, "action")
 
     def run(iterations: int) -> None:
-        td, position = state
+        td, position = state[0], int(state[1])
         step = env.step_and_maybe_reset
         for _ in range(iterations):
             td.set(key, actions[position])

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import per_copy_counts
 
 from cnet_env import theory
 from cnet_env.experiments import sweeps
@@ -66,24 +67,6 @@ def z_of(record: dict, key: str = "theory") -> float:
 # ------------------------------------------------------------------------------------------------------------
 # helpers that step the one simulator and keep per-copy counts (evaluate() only reports pooled rates)
 # ------------------------------------------------------------------------------------------------------------
-def per_copy_counts(policy, config: ConsensusConfig, n_copies: int, warmup: int, steps: int, seed: int):
-    """Run ``policy`` on the core; return per-copy (starts, deliveries, losses) after the warm-up."""
-    core = ConsensusCore(config, n_copies)
-    obs = core.reset(seed=seed)
-    policy.reset(config, n_copies, seed + 1)
-    starts = np.zeros(n_copies)
-    deliveries = np.zeros(n_copies)
-    losses = np.zeros(n_copies)
-    for k in range(warmup + steps):
-        result = core.step(policy.act(obs))
-        obs = core.observe()
-        if k >= warmup:
-            starts += result.starts
-            deliveries += result.deliveries
-            losses += result.losses
-    return starts, deliveries, losses
-
-
 def ratio_and_stderr(num: np.ndarray, den: np.ndarray) -> tuple[float, float]:
     """Σnum/Σden over copies and its delta-method standard error (copies are independent)."""
     ratio = num.sum() / den.sum()
@@ -272,6 +255,9 @@ def test_tt_tdma_matches_theorem_3(n_agents, rho):
 # ------------------------------------------------------------------------------------------------------------
 # the ET trigger's inter-event time
 # ------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow  # statistical: 22k gaps at two dt; the bridge's exit probability is checked exactly by
+# test_fast_bridge_formula_equals_theory, the corrected trigger's mean through the discrete predictions of the
+# Theorem 4 tests
 def test_et_interevent_mean_bridge_vs_plain():
     """Mean inter-event time of the ET trigger (ideal channel, N = 3, Δ = 1), from 16 i.i.d. gaps per copy:
 
@@ -392,7 +378,9 @@ def test_et_aloha_exceeds_theorem_4_at_high_load():
 
 @pytest.mark.parametrize(
     ("n_agents", "rho", "q", "n_copies", "events"),
-    [(3, 0.3, 30, 512, 100), (6, 0.5, 50, 256, 60), (12, 2.0, 50, 256, 100), (3, 1.0, 200, 512, 40)],
+    # the two N = 3 cases, the longest, are slow: N = 6 and 12 check the same formula fast
+    [pytest.param(3, 0.3, 30, 512, 100, marks=pytest.mark.slow), (6, 0.5, 50, 256, 60), (12, 2.0, 50, 256, 100),
+     pytest.param(3, 1.0, 200, 512, 40, marks=pytest.mark.slow)],
 )
 def test_et_aloha_loss_rate_is_lemma_3_at_any_load(n_agents, rho, q, n_copies, events):
     """The collision process of ET on pure ALOHA is exactly Lemma 3's (a packet is lost iff the previous or the

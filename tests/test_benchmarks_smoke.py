@@ -24,6 +24,7 @@ def quick_results(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return json.loads(path.read_text(encoding="utf-8"))
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_every_section_ran_or_was_skipped_with_a_reason(quick_results: dict) -> None:
     assert set(quick_results["sections"]) == set(SECTIONS)
     for name, section in quick_results["sections"].items():
@@ -32,12 +33,14 @@ def test_every_section_ran_or_was_skipped_with_a_reason(quick_results: dict) -> 
             assert section["figures"], f"section {name} ran but produced no figure"
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_core_sections_ran(quick_results: dict) -> None:
     # these depend only on cnet_env itself, so they must never be skipped
     for name in ("pettingzoo", "core", "scaling"):
         assert quick_results["sections"][name]["status"] == "ok"
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_figures_are_consistent(quick_results: dict) -> None:
     for section in quick_results["sections"].values():
         for figure in section["figures"]:
@@ -60,6 +63,7 @@ def test_figures_are_consistent(quick_results: dict) -> None:
                     assert goal["met"] == (figure["subject"]["median"] <= goal["value"])
 
 
+@pytest.mark.slow  # end to end: every benchmark section at --quick (the module fixture, about 40 s)
 def test_machine_info_is_recorded(quick_results: dict) -> None:
     machine = quick_results["machine"]
     assert machine["cpu_model"] and machine["logical_cores"] >= 1
@@ -147,12 +151,11 @@ def test_attack_cap_is_clamped_to_a_lower_hard_limit() -> None:
 
     assert attack.ADDRESS_SPACE_BYTES == 4 * attack.MEMORY_LIMIT_BYTES == 8 * 2**30
     hard = 6 * 2**30
-    code = ("import resource, sys\nresource.setrlimit(resource.RLIMIT_AS, (%d, %d))\n"
+    code = (f"import resource, sys\nresource.setrlimit(resource.RLIMIT_AS, ({hard}, {hard}))\n"
             "from benchmarks import attack\n"
             "case = attack.Case('probe', 'limit', lambda scratch: [sys.executable, '-c', "
             "'import resource; print(resource.getrlimit(resource.RLIMIT_AS)[0])'], (attack.ANSWER,))\n"
-            "outcome = attack.run_case(case)\nprint(attack.address_space_cap(), outcome.verdict, outcome.message)"
-            % (hard, hard))
+            "outcome = attack.run_case(case)\nprint(attack.address_space_cap(), outcome.verdict, outcome.message)")
     done = subprocess.run([sys.executable, "-c", code], cwd=attack.REPO_ROOT, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
@@ -166,7 +169,8 @@ def test_attack_calls_a_case_that_ran_crafted_code_so() -> None:
     from benchmarks import attack
 
     def build(scratch):
-        return [sys.executable, "-c", f"import pathlib; pathlib.Path({str(scratch / attack.CODE_RAN_MARKER)!r}).touch()"]
+        marker = str(scratch / attack.CODE_RAN_MARKER)
+        return [sys.executable, "-c", f"import pathlib; pathlib.Path({marker!r}).touch()"]
 
     ran = attack.run_case(attack.Case("probe", "runs crafted code", build, (attack.CLEAR, attack.ANSWER)))
     assert (ran.verdict, ran.ok) == ("ran crafted code", False)

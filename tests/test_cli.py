@@ -246,6 +246,7 @@ def test_progress_kwargs_only_where_taken():
     assert cli.progress_kwargs(takes, None) == {}
 
 
+@pytest.mark.slow  # end to end: two CLI runs of a grid of loads (the backends' seeding per task: test_ray_backends)
 def test_baselines_evaluate_grid_of_loads_is_the_same_for_any_number_of_workers():
     """Several ``--rho`` values: one task per point, point i seeded from (seed, i); one worker or two give the
     same records (wall times aside), as a JSON array in the order of the loads."""
@@ -495,6 +496,7 @@ def test_report_says_where_a_row_is_at_the_nearest_simulated_load(tmp_path, caps
     report.main([str(path), "--n-agents", "2", "--rho", "0.2", "0.5"])
     captured = capsys.readouterr()
     rows = [line for line in captured.out.splitlines() if line.startswith("| 2 |")]
-    assert rows[0].startswith("| 2 | 0.209 (nearest to 0.2) | TT/TDMA |") and rows[1].startswith("| 2 | 0.5 | TT/TDMA |")
+    assert rows[0].startswith("| 2 | 0.209 (nearest to 0.2) | TT/TDMA |")
+    assert rows[1].startswith("| 2 | 0.5 | TT/TDMA |")
     assert captured.err == (f"python -m baselines.report: warning: ρ = 0.2 was not simulated in {path}: its rows "
                             "show the nearest simulated load, 0.2091\n")

@@ -71,7 +71,8 @@ def test_the_relaxation_cools_to_the_deployed_rule():
     tensors = [torch.from_numpy(x) for x in (e, e_start, np.zeros(size), index, weight, lost)]
     prob = torch.sigmoid(relaxed_logit(vector, 1e-9, dt, *tensors)).numpy()
     shape = vector[1:-2].numpy()
-    delta = np.exp(vector[0].item() + shape[index] * (1 - weight) + shape[index + 1] * weight + vector[-2].item() * lost)
+    delta = np.exp(vector[0].item() + shape[index] * (1 - weight) + shape[index + 1] * weight
+                   + vector[-2].item() * lost)
     expected = _bridge_exit_prob(e_start, e, delta, dt)  # 1 outside (−Δ, Δ)
     np.testing.assert_allclose(prob, expected, rtol=1e-9, atol=1e-12)
     assert (prob == 1).sum() > 100 and ((prob > 1e-6) & (prob < 1)).sum() > 10

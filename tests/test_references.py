@@ -49,6 +49,7 @@ def test_scheduler_starts_exactly_when_free_and_over_threshold(mac):
     assert starts > 100  # the rule did act (not a vacuous pass)
 
 
+@pytest.mark.slow  # statistical: two runs to 2 %; the load matching below relies on the same monotonicity
 def test_scheduler_load_falls_as_the_threshold_rises():
     config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
     low, high = (evaluate(CentralizedScheduler(theta), config, grid=True, n_copies=32, seed=1, target_rel_stderr=0.02)
@@ -115,6 +116,7 @@ def test_et_cs_tuning_picks_the_cheapest_window_and_rescores_it():
     assert record["normalized_cost"] not in {row["normalized_cost"] for row in search}
 
 
+@pytest.mark.slow  # end to end: every reference tuned at two loads (each one's tuning: the tests above)
 def test_references_at_load_names_every_scheme():
     config = ConsensusConfig(n_agents=2, mac="aloha", tau=0.1, dt=0.01)
     refs = references.references_at_load(config, 0.4, **QUICK)

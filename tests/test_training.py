@@ -68,7 +68,8 @@ def tiny_config(tmp_path: Path, **overrides) -> TrainConfig:
     base = dict(n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=100, n_copies=4, n_steps=64, batch_size=256,
                 n_epochs=1, net_arch=(16, 16), total_timesteps=4 * ROLLOUT, checkpoint_every=2 * ROLLOUT,
                 progress_bar=False, eval_after=False, output_dir=str(tmp_path / "run"), comm_cost=0.01,
-                torch_threads=1, frame_stack=1, algo="sb3_ppo")  # one frame: the adapter test below rebuilds the single-frame chain
+                # one frame: the adapter test below rebuilds the single-frame chain
+                torch_threads=1, frame_stack=1, algo="sb3_ppo")
     return TrainConfig.from_flat(**{**base, **overrides})
 
 
@@ -380,7 +381,9 @@ def test_half_written_snapshots_are_removed_at_start(checkpointed_run, capsys):
 # ---------------------------------------------------------------------------------------------------------------
 # signals (real processes)
 # ---------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize(("signum", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+# SIGTERM takes the path SIGINT takes, another number: slow
+@pytest.mark.parametrize(("signum", "status"), [(signal.SIGINT, 130),
+                                                pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow)])
 def test_signal_saves_a_checkpoint_and_exits_128_plus_signal(tmp_path, signum, status):
     run_dir = tmp_path / "run"
     command = [sys.executable, "-m", "training.train", *TINY_FLAGS, "--total-timesteps", str(10**9),
@@ -427,6 +430,7 @@ def test_evaluate_cli_max_steps_json_without_nan_and_warning(trained_run, tmp_pa
     assert strict_json(capsys.readouterr().out)["steps"] == 1000
 
 
+@pytest.mark.slow  # end to end: two trainings, their evaluations and the references, then the plot
 def test_sweep_and_plot(tmp_path, monkeypatch):
     out = tmp_path / "sweep"
     argv = ["--comm-costs", "0.05", "0", "--compare", "--sweep-eval-copies", "2", "--sweep-rel-stderr", "0.5",
@@ -454,8 +458,9 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     assert with_load, "the sampled policies send"
     assert all(np.isfinite(r["et_cost"]) and r["tt_tdma_theory"] > 1 for r in with_load)
     assert all("et_cost" not in r for r in rows if r["load"] == 0)
-    # every baseline number came from cnet_env.experiments.sweeps.run_point (in cnet_env.experiments.references): ET and TT once per row,
-    # ET-CS at least once per searched window and once more for the chosen one, the centralised scheduler
+    # every baseline number came from cnet_env.experiments.sweeps.run_point (in cnet_env.experiments.references): ET and
+    # TT once per row, ET-CS at least once per searched window and once more for the chosen one, the centralised
+    # scheduler
     below_one = [r for r in with_load if r["load"] < 1]
     assert scored.count("et") == len(with_load) and scored.count("tt") == len(below_one)
     windows = len({round(w * 0.01 / 0.01) for w in references.ET_CS_WINDOWS_TAU})  # τ = dt = 0.01 here

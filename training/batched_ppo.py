@@ -198,6 +198,8 @@ class ShapedActor(nn.Module):
     :param vector: the initial ``[log_delta, *log_factors, lost_log_factor, carry]``
     """
 
+    temperature: torch.Tensor  # a buffer (register_buffer): saved with the weights, not trained
+
     def __init__(self, vector: np.ndarray, dt: float) -> None:
         super().__init__()
         self.vector = nn.Parameter(torch.as_tensor(np.asarray(vector, dtype=np.float64), dtype=torch.float64))
@@ -309,7 +311,8 @@ class BatchedPPO:
             TensorDictModule(self.actor, in_keys=list(ACTOR_KEYS), out_keys=["logits"]),
             in_keys=["logits"], distribution_class=torch.distributions.Bernoulli, return_log_prob=True,
             log_prob_key="action_log_prob")
-        self.loss = ClipPPOLoss(self.actor_module, None, clip_epsilon=options.clip_range, entropy_coeff=options.ent_coef,
+        self.loss = ClipPPOLoss(self.actor_module, None, clip_epsilon=options.clip_range,
+                                entropy_coeff=options.ent_coef,
                                 entropy_bonus=options.ent_coef > 0, critic_coeff=None, normalize_advantage=True,
                                 functional=False)
         self.loss.set_keys(sample_log_prob="action_log_prob")

@@ -22,12 +22,13 @@ from training.hyperparameters import MAX_SEED, BatchedPPOSettings, LearnerSettin
 from training.imitation import TEACHERS
 from training.search import check_budget
 
-__all__ = ["RESUMABLE_FIELDS", "ALGOS", "SB3_ALGOS", "DEFAULT_TIMESTEPS", "default_system", "TrainConfig", "read_run_config"]
+__all__ = ["RESUMABLE_FIELDS", "ALGOS", "SB3_ALGOS", "DEFAULT_TIMESTEPS", "default_system", "TrainConfig",
+           "read_run_config"]
 
 #: Fields that may differ from the saved config when a run is resumed (everything else must match).
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
-    {"total_timesteps", "generations", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads", "resume",
-     "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
+    {"total_timesteps", "generations", "checkpoint_every", "keep_checkpoints", "progress_bar", "torch_threads",
+     "resume", "overwrite", "output_dir", "eval_after", "eval_copies", "eval_rel_stderr", "eval_max_steps",
      "calibrate_decision"}
 )
 ALGOS: tuple[str, ...] = ("ppo", "sb3_ppo", "a2c", "search")
@@ -158,7 +159,8 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettin
         check_integer("imitation_steps", self.imitation_steps, low=2)
         check_real("reward_scale", self.reward_scale, low=0.0, low_open=True, optional=True)
         check_real("target_load", self.target_load, low=0.0, low_open=True, optional=True)
-        if self.method in ("search", "ppo") and self.target_load is not None:  # the rule family's range, before any work
+        # the rule family's range, before any work
+        if self.method in ("search", "ppo") and self.target_load is not None:
             check_budget(self.env, self.target_load)
         if self.target_load is not None and self.env.comm_cost:
             raise ValueError(f"give either target_load (the price per start is then learned) or comm_cost "
