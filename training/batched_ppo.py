@@ -166,20 +166,9 @@ class RelaxedShapedThreshold(ShapedThreshold):
 
     def _triggers(self, obs: np.ndarray) -> np.ndarray:
         assert self.config is not None
-        tau, dt = self.config.tau, self.config.dt
-        knots = self.knots
-        since_start = obs[:, :, OBS_TIME_SINCE_START].astype(np.float64)
-        x = np.clip(since_start / tau, 0.0, knots[-1])
-        index = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, knots.size - 2)
-        weight = (x - knots[index]) / (knots[index + 1] - knots[index])
-        since_arrival = obs[:, :, OBS_TIME_SINCE_ARRIVAL]
-        lost = (since_start >= tau - 0.5 * dt) & (since_arrival > since_start - tau + 0.5 * dt)
-        # the uncorrected noise, as the deterministic rule keeps it
-        e_now = obs[:, :, OBS_E].astype(np.float64)
-        new_start = obs[:, :, OBS_TIME_SINCE_START] < 1.5 * dt
-        self._uncorrected[new_start] += self._last_e[new_start]
-        self._uncorrected[obs[:, :, OBS_TIME_SINCE_ARRIVAL] < 1.5 * dt] = 0.0
-        self._last_e[:] = e_now
+        dt = self.config.dt
+        index, weight, lost = self.knot_inputs(obs)
+        e_now = self.track_uncorrected(obs)  # the uncorrected noise, as the deterministic rule keeps it
         record = {"e": e_now, "e_start": obs[:, :, OBS_E_STEP_START].astype(np.float64),
                   "uncorrected": self._uncorrected.copy(), "knot_index": index, "knot_weight": weight,
                   "lost": lost.astype(np.float64)}

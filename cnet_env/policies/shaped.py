@@ -278,8 +278,10 @@ class ShapedThreshold(EventTriggeredCarrierSense):
         self._last_e[copies] = 0.0
         self._uncorrected[copies] = 0.0
 
-    def thresholds(self, obs: np.ndarray) -> np.ndarray:
-        """``(R, N)`` thresholds Δ(s, lost) at the observations ``obs``."""
+    def knot_inputs(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What Δ(s, lost) reads at the observations ``obs``: ``(index, weight, lost)``, each ``(R, N)``: s/τ lies
+        ``weight`` of the way from knot ``index`` to the next, and ``lost`` says the last start's packet is
+        overdue."""
         assert self.config is not None
         tau, dt = self.config.tau, self.config.dt
         knots = self.knots
@@ -287,22 +289,35 @@ class ShapedThreshold(EventTriggeredCarrierSense):
         x = np.clip(since_start / tau, 0.0, knots[-1])
         index = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, knots.size - 2)
         weight = (x - knots[index]) / (knots[index + 1] - knots[index])
-        g = self._shape[self._rows_index, index] * (1.0 - weight) + self._shape[self._rows_index, index + 1] * weight
         # the last start's packet was due τ after it and has not arrived (no arrival since then)
         since_arrival = obs[:, :, OBS_TIME_SINCE_ARRIVAL]
         lost = (since_start >= tau - 0.5 * dt) & (since_arrival > since_start - tau + 0.5 * dt)
+        return index, weight, lost
+
+    def thresholds(self, obs: np.ndarray) -> np.ndarray:
+        """``(R, N)`` thresholds Δ(s, lost) at the observations ``obs``."""
+        index, weight, lost = self.knot_inputs(obs)
+        g = self._shape[self._rows_index, index] * (1.0 - weight) + self._shape[self._rows_index, index + 1] * weight
         return np.exp(self._base + g + self._lost * lost)
 
-    def _triggers(self, obs: np.ndarray) -> np.ndarray:
+    def track_uncorrected(self, obs: np.ndarray) -> np.ndarray:
+        """Update each agent's uncorrected noise c_i from the observations ``obs`` of this step, and return e_i now.
+
+        A start (time since start = dt) adds e just before it; an arrival clears it."""
         assert self.config is not None
         dt = self.config.dt
-        delta = self.thresholds(obs)
-        # the uncorrected noise: a start (time since start = dt) adds e just before it; an arrival clears it
         e_now = obs[:, :, OBS_E].astype(np.float64)
         new_start = obs[:, :, OBS_TIME_SINCE_START] < 1.5 * dt
         self._uncorrected[new_start] += self._last_e[new_start]
         self._uncorrected[obs[:, :, OBS_TIME_SINCE_ARRIVAL] < 1.5 * dt] = 0.0
         self._last_e[:] = e_now
+        return e_now
+
+    def _triggers(self, obs: np.ndarray) -> np.ndarray:
+        assert self.config is not None
+        dt = self.config.dt
+        delta = self.thresholds(obs)
+        self.track_uncorrected(obs)
         carried = self._carry * self._uncorrected
         if np.any(carried):
             obs = obs.copy()
