@@ -95,9 +95,9 @@ class RunSettings:
     """Show tqdm progress bars (training, final evaluation) on stderr."""
     torch_threads: int = 1
     """torch.set_num_threads of the learner. The networks are small (64 units): on a 2-core machine shared with other
-    jobs, ``training.train --algo ppo --total-timesteps 24576 --no-eval-after --torch-threads T`` trained at 7.80k and
-    7.94k agent-steps/s with T = 1, and at 0.46k and 0.39k with T = 2 (17-20x slower; load average 12). On an idle
-    2-core machine 2 threads were about 10 % faster (42.6k/43.9k vs 36.8k/40.5k agent-steps/s): pass
+    jobs, ``training.train --algo sb3_ppo --total-timesteps 24576 --no-eval-after --torch-threads T`` trained at
+    7.80k and 7.94k agent-steps/s with T = 1, and at 0.46k and 0.39k with T = 2 (17-20x slower; load average 12).
+    On an idle 2-core machine 2 threads were about 10 % faster (42.6k/43.9k vs 36.8k/40.5k agent-steps/s): pass
     --torch-threads 2 there."""
     eval_copies: int = 64
     """Copies used by the final evaluation (cnet_env.evaluation.evaluate)."""
