@@ -176,7 +176,11 @@ class ConsensusParallelEnv(ParallelEnv):
     first, so it works in a fresh process, e.g. a ``SubprocVecEnv`` worker; Gymnasium 1.x loads no plugins).
 
     ## Version history
-    * v0: initial release.
+    * v0 (0.1.0): initial release: TDMA, ALOHA, slotted ALOHA, Bernoulli loss, ideal channel.
+    * v0 (0.2.0): CSMA, general graphs, ``mixing``, ``cost_graph`` and ``tdma_reuse`` added as new options. The id
+      stays v0 because nothing a v0 user can make changed: with the 0.1.0 keywords the five channels give 0.1.0's
+      observations, rewards and ends bit for bit (compared on seeded runs of both versions; the golden
+      trajectories of ``tests/test_golden.py`` pin them from here on). A change there would be v1.
     """
 
     metadata = {
