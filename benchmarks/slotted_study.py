@@ -18,7 +18,7 @@ import numpy as np
 
 from cnet_env import theory as th
 from cnet_env.evaluation import evaluate_on_grid as evaluate
-from cnet_env.evaluation.estimators import EstimatorContract
+from cnet_env.evaluation.protocol import EstimatorContract
 from cnet_env.policies import EventTriggered, et_delta_for_load
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_OWN_IN_FLIGHT, OBS_TIME_SINCE_START

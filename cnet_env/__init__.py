@@ -27,9 +27,8 @@ checks this, that the imports between modules form no cycle, and that no module 
 5. :mod:`cnet_env.experiments`: command-line options, load sweeps, references at a load, process/Ray backends.
 
 Public entry points: this module, :mod:`cnet_env.theory`, :mod:`cnet_env.evaluation` and :mod:`cnet_env.policies`
-(packages whose ``__init__`` re-exports their names). The old flat paths ``cnet_env.config``, ``cnet_env.core``,
-``cnet_env.estimators``, ``cnet_env.protocol``, ``cnet_env.vec_env``, ``cnet_env.sweeps`` and
-``cnet_env.references`` still import (each is the new module itself); nothing inside the package uses them.
+(packages whose ``__init__`` re-exports their names); every other module is imported by its path in its layer
+(``cnet_env.sim.config``, ``cnet_env.envs.vec_env``, ``cnet_env.experiments.sweeps``, ...).
 """
 
 from __future__ import annotations

@@ -7,12 +7,13 @@ is an edge to ``cnet_env.sim.config``, ``from cnet_env.sim.config import Consens
 ``cnet_env.sim.config``). Importing a submodule is not counted as importing its parent package (Python runs the
 parent's ``__init__`` first, but that is the package's own business, not a dependency of the importer).
 
-* **No cycle** is checked on the *module-level runtime* imports: the statements at the top level of a module,
-  those under a top-level ``if`` / ``try`` included, except ``if TYPE_CHECKING:`` blocks (annotations only, never
-  run). Imports inside functions are not counted there: they run after every module has loaded.
+* **No cycle** is checked on the *module-level* imports: the statements at the top level of a module, those under
+  a top-level ``if`` / ``try`` included, ``if TYPE_CHECKING:`` blocks too (a declaration a module needs even for its
+  annotations belongs below it). Imports inside functions are not counted there: they run after every module has
+  loaded.
 * **Layers** are checked on *every* import, module level, ``TYPE_CHECKING`` and inside functions alike: a module
   of a layer imports only its own layer and the layers below it, and no module inside a layer imports a top-level
-  module of ``cnet_env/`` (the package's ``__init__``, the public re-exports, the old paths kept as shims).
+  module of ``cnet_env/`` (the package's ``__init__``, the public re-exports).
 """
 
 from __future__ import annotations
@@ -71,19 +72,13 @@ def resolve(importer: str, node: ast.Import | ast.ImportFrom) -> Iterator[str]:
         yield child if child in MODULES else base
 
 
-def is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
 def module_level_imports(body: list[ast.stmt]) -> Iterator[ast.Import | ast.ImportFrom]:
-    """The import statements that run when the module is imported (``if TYPE_CHECKING:`` blocks left out)."""
+    """The import statements at module level, ``if TYPE_CHECKING:`` blocks included."""
     for node in body:
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             yield node
         elif isinstance(node, ast.If):
-            if not is_type_checking(node.test):
-                yield from module_level_imports(node.body)
+            yield from module_level_imports(node.body)
             yield from module_level_imports(node.orelse)
         elif isinstance(node, ast.Try):
             for block in (node.body, *(handler.body for handler in node.handlers), node.orelse, node.finalbody):
@@ -91,17 +86,17 @@ def module_level_imports(body: list[ast.stmt]) -> Iterator[ast.Import | ast.Impo
 
 
 def graphs() -> tuple[dict[str, set[str]], dict[str, set[str]]]:
-    """``(runtime, every)``: per module, the modules it imports at module level at run time, and all it imports."""
-    runtime: dict[str, set[str]] = {}
+    """``(module_level, every)``: per module, the modules it imports at module level, and all it imports."""
+    module_level: dict[str, set[str]] = {}
     every: dict[str, set[str]] = {}
     for name, path in MODULES.items():
         tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-        runtime[name] = {target for node in module_level_imports(tree.body) for target in resolve(name, node)}
+        module_level[name] = {target for node in module_level_imports(tree.body) for target in resolve(name, node)}
         every[name] = {target for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
                        for target in resolve(name, node)}
-        runtime[name].discard(name)
+        module_level[name].discard(name)
         every[name].discard(name)
-    return runtime, every
+    return module_level, every
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -139,20 +134,28 @@ def layer_of(name: str) -> str | None:
 
 def test_the_graph_is_read() -> None:
     """The parser sees the package's real edges (a guard against a test that passes because it reads nothing)."""
-    runtime, every = graphs()
-    assert "cnet_env.sim.registry" in runtime["cnet_env.sim.config"]
-    assert "cnet_env.sim.config" in runtime["cnet_env.envs.pettingzoo_env"]
+    module_level, every = graphs()
+    assert "cnet_env.sim.registry" in module_level["cnet_env.sim.config"]
+    assert "cnet_env.sim.config" in module_level["cnet_env.envs.pettingzoo_env"]
     # from cnet_env.evaluation import continuous
-    assert "cnet_env.evaluation.continuous" in runtime["cnet_env.evaluation.modes"]
+    assert "cnet_env.evaluation.continuous" in module_level["cnet_env.evaluation.modes"]
     assert "cnet_env.theory.pricing" in every["cnet_env.sim.channels"]  # inside a method
-    assert "cnet_env.theory.pricing" not in runtime["cnet_env.sim.channels"]  # TYPE_CHECKING only
+    assert "cnet_env.theory.pricing" in module_level["cnet_env.sim.channels"]  # under TYPE_CHECKING
     assert {layer_of(name) for name in MODULES} == set(LAYERS) | {None}
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
 
 
+#: Module-level edges left out of the cycle check, each a known circle with its owner.
+CYCLE_EXEMPT: frozenset[tuple[str, str]] = frozenset({
+    ("cnet_env.sim.topology", "cnet_env.sim.config"),  # owned by medium refactor (TYPE_CHECKING: ConsensusConfig)
+})
+
+
 def test_no_import_cycle() -> None:
-    runtime, _ = graphs()
-    cycle = find_cycle(runtime)
+    module_level, _ = graphs()
+    for importer, target in CYCLE_EXEMPT:
+        module_level[importer].discard(target)
+    cycle = find_cycle(module_level)
     assert cycle is None, "import cycle between modules of cnet_env: " + " -> ".join(cycle or ())
 
 
@@ -211,9 +214,7 @@ def test_registered_channels_still_validate() -> None:
 
 
 def test_public_paths_still_import() -> None:
-    """The public entry points, and the old flat paths kept as shims (each is the new module itself)."""
-    import importlib
-
+    """The public entry points import; the old flat paths (shims before 0.2.0) are gone."""
     import cnet_env
     import cnet_env.evaluation
     import cnet_env.policies
@@ -226,7 +227,5 @@ def test_public_paths_still_import() -> None:
     assert all(hasattr(cnet_env.policies, name) for name in cnet_env.policies.__all__)
     assert all(hasattr(cnet_env.theory, name) for name in cnet_env.theory.__all__)
     assert all(hasattr(cnet_env.evaluation, name) for name in cnet_env.evaluation.__all__)
-    for old, new in (("config", "sim.config"), ("core", "sim.core"), ("estimators", "evaluation.estimators"),
-                     ("protocol", "evaluation.protocol"), ("sweeps", "experiments.sweeps"),
-                     ("references", "experiments.references")):
-        assert importlib.import_module(f"cnet_env.{old}") is importlib.import_module(f"cnet_env.{new}")
+    old = {"config", "core", "estimators", "protocol", "sweeps", "references", "vec_env"}
+    assert not old & {path.stem for path in PACKAGE.glob("*.py")}, "an old flat path is back"

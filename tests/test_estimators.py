@@ -23,13 +23,8 @@ import pytest
 
 from cnet_env import evaluation
 from cnet_env.evaluation import choose_estimator
-from cnet_env.evaluation.estimators import (
-    PLAIN_CONTRACT,
-    CostEstimator,
-    EstimatorContract,
-    SymmetrizedRecorder,
-    contract_of,
-)
+from cnet_env.evaluation.estimators import CostEstimator, SymmetrizedRecorder, contract_of
+from cnet_env.evaluation.protocol import PLAIN_CONTRACT, EstimatorContract
 from cnet_env.experiments import sweeps
 from cnet_env.experiments.sweeps import run_schedule
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, RandomTrigger, TimeTriggered

@@ -16,6 +16,7 @@ from baselines import evaluate as evaluate_cli
 from cnet_env import theory
 from cnet_env.evaluation import continuous as ct
 from cnet_env.evaluation import evaluate, evaluate_on_grid, quiet_window
+from cnet_env.evaluation.protocol import GapLaw
 from cnet_env.experiments import sweeps
 from cnet_env.policies import EventTriggered, et_delta_for_load
 from cnet_env.sim.config import ConsensusConfig
@@ -26,7 +27,7 @@ Z_TOL = 4.5
 class _Recording:
     """A gap law that records the shape of every draw (to check the drain's memory bound)."""
 
-    def __init__(self, law: ct.GapLaw) -> None:
+    def __init__(self, law: GapLaw) -> None:
         self.law = law
         self.shapes: list[tuple[int, ...]] = []
 

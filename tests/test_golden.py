@@ -3,7 +3,7 @@
 ``tests/golden/trajectories.npz`` was written by ``tests/golden/make_golden.py`` on the commit before the channel
 interface, the recorders and the topology seam existed. Here the same seeds and actions run on the current
 code: observations, global states, costs, rewards, counters, per-agent masks, the estimator's records (now from
-:class:`~cnet_env.estimators.SymmetrizedRecorder`) and the PettingZoo infos must match them.
+:class:`~cnet_env.evaluation.estimators.SymmetrizedRecorder`) and the PettingZoo infos must match them.
 
 What "match" means (:func:`assert_matches_golden`):
 
@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from cnet_env import ConsensusConfig, ConsensusCore
-from cnet_env.estimators import SymmetrizedRecorder
+from cnet_env.evaluation.estimators import SymmetrizedRecorder
 
 GOLDEN = Path(__file__).with_name("golden")
 _spec = importlib.util.spec_from_file_location("make_golden", GOLDEN / "make_golden.py")

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from cnet_env.evaluation.estimators import PLAIN_CONTRACT, EstimatorContract, contract_of
+from cnet_env.evaluation.estimators import contract_of
 from cnet_env.evaluation.grid import choose_estimator
+from cnet_env.evaluation.protocol import PLAIN_CONTRACT, EstimatorContract
 from cnet_env.policies import EventTriggeredCarrierSense
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, FIRST_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig

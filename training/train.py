@@ -5,7 +5,7 @@ run folder :mod:`training.ppo_run`), ``--algo search`` searches it (:mod:`traini
 (``final/trigger.json``). The rest of this docstring is SB3's path (``--algo sb3_ppo`` or ``a2c``): every agent
 of every copy runs the same network on its own local observation (parameter sharing) and
 decides each ``dt`` whether to transmit; the team reward is −∫ xᵀLx dt − λ·(transmissions started). The
-environment is :class:`cnet_env.vec_env.ConsensusVecEnv` (R copies × N agents in one core), wrapped as
+environment is :class:`cnet_env.envs.vec_env.ConsensusVecEnv` (R copies × N agents in one core), wrapped as
 
     ConsensusVecEnv → VecMonitor (raw episode returns) → VecObsTransform (features) → VecScaleReward → VecNormalize
 

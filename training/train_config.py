@@ -137,7 +137,7 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettin
 
     def __post_init__(self) -> None:
         if not isinstance(self.env, ConsensusConfig):
-            raise TypeError(f"env must be a cnet_env.config.ConsensusConfig, got {type(self.env).__name__}")
+            raise TypeError(f"env must be a cnet_env.sim.config.ConsensusConfig, got {type(self.env).__name__}")
         self.check_learner()
         self.check_run()
         check_integer("seed", self.seed, low=0, high=MAX_SEED)

@@ -2,8 +2,8 @@
 
 Where it applies (:func:`supports`): a rule whose starts renew the system, i.e. whose decisions depend only on the
 noise since the last start and fresh randomness, and which gives its continuous-time law of the gaps
-(``continuous_gap_law()``, a :class:`GapLaw`), on a channel that starts every request at once and decides a
-packet's fate from the start times or an independent coin (its class has an event form,
+(``continuous_gap_law()``, a :class:`~cnet_env.evaluation.protocol.GapLaw`), on a channel that starts every request
+at once and decides a packet's fate from the start times or an independent coin (its class has an event form,
 :meth:`cnet_env.sim.channels.Channel.has_event_form`: ``aloha``, ``bernoulli``, ``ideal``), on the complete
 graph with the reset rule (mixing 1). There every start restarts all e (Assumption 4), so the gaps T_k between
 starts are i.i.d. Two laws ship:
@@ -66,12 +66,12 @@ import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 from scipy import special
 
 from cnet_env import theory
+from cnet_env.evaluation.protocol import GapLaw, as_policy
 from cnet_env.sim.channels import CHANNELS, Channel, channel_class
 from cnet_env.sim.config import ConsensusConfig
 
@@ -238,18 +238,6 @@ def exit_time_law() -> ExitTimeLaw:
     return ExitTimeLaw()
 
 
-class GapLaw(Protocol):
-    """The continuous-time law of a renewing rule's gaps between starts, and of the state at a gap's end."""
-
-    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(T, E[Σᵢeᵢ(T)² | T], E[Σᵢeᵢ(T)⁴ | T]/6)``: i.i.d. gaps of ``shape`` and the conditional means of the
-        squared piece each completes and of its own ∫|e|² dt."""
-
-    def mean_gap(self, n_agents: int) -> float:
-        """E[T]."""
-
-
 @dataclass(frozen=True)
 class ThresholdExit:
     """The threshold trigger |eᵢ| ≥ Δ: T the first exit of N Brownian motions from (−Δ, Δ) (module docstring)."""
@@ -299,8 +287,6 @@ def gap_law_of(policy: object) -> GapLaw | None:
     """The policy's :class:`GapLaw` if its own class declares ``time_model = "event"`` (never inherited, see
     :mod:`cnet_env.evaluation.protocol`: a subclass that changes the decisions, such as carrier sense, must declare it
     again) and gives one."""
-    from cnet_env.evaluation.protocol import as_policy
-
     policy = as_policy(policy)
     return policy.continuous_gap_law() if policy.time_model == "event" else None
 

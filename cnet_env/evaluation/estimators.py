@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cnet_env.evaluation.protocol import as_policy
+from cnet_env.evaluation.protocol import PLAIN_CONTRACT, EstimatorContract, as_policy
 from cnet_env.sim.core import ConsensusCore, StepResult
 
 #: Estimators :func:`cnet_env.evaluation.evaluate` can use, plainest first.
@@ -64,23 +64,6 @@ MIN_INTERVALS_PER_COPY = 16
 _RIDGE = 1e-3
 #: fewest occurrences of each outcome of an indicator for the controls built on it (see RenewalControls.usable)
 MIN_EVENTS = 400
-
-
-@dataclass(frozen=True)
-class EstimatorContract:
-    """What a policy class guarantees about its decisions, so that a reduced estimator stays unbiased."""
-
-    noise_sign_invariant: bool = False
-    """The decisions stay the same when an agent's noise path since the last start is negated (``e`` and
-    ``noise_at_step_start`` together): what the sign-symmetrised cost needs."""
-    renews_at_starts: bool = False
-    """The decisions depend only on the noise and the time since the last start and on fresh own randomness
-    (never on the channel state or older history), so that on a channel that admits every request at once the
-    inter-start intervals are i.i.d.: what the renewal control variates need."""
-
-
-#: The contract of a policy that declares none: plain averaging only.
-PLAIN_CONTRACT = EstimatorContract()
 
 
 def contract_of(policy: object) -> EstimatorContract:

@@ -11,13 +11,13 @@ declaration               default         what it changes in the answer
 ``time_model``            ``None``        which answer :func:`~cnet_env.evaluation.evaluate` gives by
                                           default (see :data:`TIME_MODELS`)
 ``estimator_contract``    ``None``        which estimators may average the run
-                                          (:class:`cnet_env.evaluation.estimators.EstimatorContract`)
+                                          (:class:`EstimatorContract`)
 ``observes_state``        ``False``       whether ``act`` gets the true states ``x`` (a centralised
                                           reference, not a decentralised trigger)
 ``stateful``              ``False``       whether the rule keeps memory per copy (then SB3's ``predict``
                                           needs whole copies)
 ``continuous_gap_law()``  ``None``        an ``"event"`` rule's continuous-time law of the gaps between
-                                          starts (:class:`cnet_env.evaluation.continuous.GapLaw`)
+                                          starts (:class:`GapLaw`)
 ``gap_survival(config)``  ``None``        the exact law of the steps between starts on the grid, for the
                                           renewal control variates
 ========================  ==============  =================================================================
@@ -38,17 +38,47 @@ This module imports nothing heavy (numpy for the type hints only), so any module
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol
 
 if TYPE_CHECKING:
     import numpy as np
 
-    from cnet_env.evaluation.continuous import GapLaw
-    from cnet_env.evaluation.estimators import EstimatorContract
     from cnet_env.sim.config import ConsensusConfig
     from cnet_env.sim.streams import SeedLike
 
-__all__ = ["BatchedPolicy", "TimeModel", "TIME_MODELS", "DECLARATIONS", "as_policy", "policy_name"]
+__all__ = ["BatchedPolicy", "EstimatorContract", "GapLaw", "PLAIN_CONTRACT", "TimeModel", "TIME_MODELS", "DECLARATIONS",
+           "as_policy", "policy_name"]
+
+
+@dataclass(frozen=True)
+class EstimatorContract:
+    """What a policy class guarantees about its decisions, so that a reduced estimator stays unbiased."""
+
+    noise_sign_invariant: bool = False
+    """The decisions stay the same when an agent's noise path since the last start is negated (``e`` and
+    ``noise_at_step_start`` together): what the sign-symmetrised cost needs."""
+    renews_at_starts: bool = False
+    """The decisions depend only on the noise and the time since the last start and on fresh own randomness
+    (never on the channel state or older history), so that on a channel that admits every request at once the
+    inter-start intervals are i.i.d.: what the renewal control variates need."""
+
+
+#: The contract of a policy that declares none: plain averaging only.
+PLAIN_CONTRACT = EstimatorContract()
+
+
+class GapLaw(Protocol):
+    """The continuous-time law of a renewing rule's gaps between starts, and of the state at a gap's end."""
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(T, E[Σᵢeᵢ(T)² | T], E[Σᵢeᵢ(T)⁴ | T]/6)``: i.i.d. gaps of ``shape`` and the conditional means of the
+        squared piece each completes and of its own ∫|e|² dt."""
+
+    def mean_gap(self, n_agents: int) -> float:
+        """E[T]."""
+
 
 #: Values of :attr:`BatchedPolicy.time_model`.
 TimeModel = Literal["exact", "event", "extrapolate"]
@@ -86,7 +116,7 @@ class BatchedPolicy:
     #: or ``None`` (defined on its grid only). Never inherited as ``"event"``.
     time_model: ClassVar[TimeModel | None] = None
     #: What the rule guarantees the variance-reduced estimators
-    #: (:class:`cnet_env.evaluation.estimators.EstimatorContract`); ``None``: plain averaging. Never inherited.
+    #: (:class:`EstimatorContract`); ``None``: plain averaging. Never inherited.
     estimator_contract: ClassVar[EstimatorContract | None] = None
     #: ``act`` is given the true states ``x`` ``(R, N)`` of every copy as ``state`` (a centralised reference such
     #: as :class:`cnet_env.policies.CentralizedScheduler`); otherwise ``state`` is always ``None``.
@@ -103,13 +133,9 @@ class BatchedPolicy:
             cls.time_model = "extrapolate"
         if cls.time_model not in TIME_MODELS:
             raise TypeError(f"{cls.__name__}.time_model must be one of {tuple(TIME_MODELS)}, got {cls.time_model!r}")
-        if cls.estimator_contract is not None:
-            from cnet_env.evaluation.estimators import EstimatorContract
-
-            if not isinstance(cls.estimator_contract, EstimatorContract):
-                raise TypeError(f"{cls.__name__}.estimator_contract must be a "
-                                f"cnet_env.evaluation.estimators.EstimatorContract or None, got "
-                                f"{cls.estimator_contract!r}")
+        if cls.estimator_contract is not None and not isinstance(cls.estimator_contract, EstimatorContract):
+            raise TypeError(f"{cls.__name__}.estimator_contract must be a cnet_env.evaluation.protocol."
+                            f"EstimatorContract or None, got {cls.estimator_contract!r}")
 
     def reset(self, config: ConsensusConfig, n_copies: int, seed: SeedLike = None) -> None:
         """Prepare for a new episode of ``n_copies`` copies of ``config`` (own randomness seeded by ``seed``)."""

@@ -34,8 +34,7 @@ import numpy as np
 
 from cnet_env import theory
 from cnet_env.evaluation.continuous import PoissonStarts, ThresholdExit
-from cnet_env.evaluation.estimators import EstimatorContract
-from cnet_env.evaluation.protocol import BatchedPolicy, TimeModel
+from cnet_env.evaluation.protocol import BatchedPolicy, EstimatorContract, TimeModel
 from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig, whole_steps
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
@@ -202,7 +201,7 @@ class BaselinePolicy(BatchedPolicy):
     Subclasses implement :meth:`_decide` (and :meth:`_reset_copies` if they keep memory per copy), and declare
     in their own body what :func:`cnet_env.evaluation.evaluate` may assume
     (:class:`cnet_env.evaluation.protocol.BatchedPolicy`: ``time_model``, ``estimator_contract =
-    EstimatorContract(...)`` of :mod:`cnet_env.evaluation.estimators`, ``stateful``, ``observes_state``). ``time_model =
+    EstimatorContract(...)`` of :mod:`cnet_env.evaluation.protocol`, ``stateful``, ``observes_state``). ``time_model =
     "event"`` and the contract are never inherited: a subclass that declares none is averaged plainly and extrapolated
     over grids.
     """

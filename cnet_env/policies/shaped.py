@@ -36,8 +36,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.evaluation.estimators import PLAIN_CONTRACT, EstimatorContract
-from cnet_env.evaluation.protocol import TimeModel
+from cnet_env.evaluation.protocol import PLAIN_CONTRACT, EstimatorContract, TimeModel
 from cnet_env.policies.rules import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
