@@ -57,7 +57,7 @@ def test_the_torch_actor_gives_the_rollouts_probabilities():
 def test_the_relaxation_cools_to_the_deployed_rule():
     """As T → 0 the relaxed rule's firing probability is the deterministic rule's: 1 where |e| >= Δ, else the
     Brownian bridge's exit probability that ShapedThreshold draws against (the same series, to rounding)."""
-    from cnet_env.policies.shaped import _bridge_exit_prob
+    from cnet_env.policies import bridge_exit_prob_small_step
     from training.batched_ppo import relaxed_logit
 
     rng = np.random.default_rng(5)
@@ -73,7 +73,7 @@ def test_the_relaxation_cools_to_the_deployed_rule():
     shape = vector[1:-2].numpy()
     delta = np.exp(vector[0].item() + shape[index] * (1 - weight) + shape[index + 1] * weight
                    + vector[-2].item() * lost)
-    expected = _bridge_exit_prob(e_start, e, delta, dt)  # 1 outside (−Δ, Δ)
+    expected = bridge_exit_prob_small_step(e_start, e, delta, dt)  # 1 outside (−Δ, Δ)
     np.testing.assert_allclose(prob, expected, rtol=1e-9, atol=1e-12)
     assert (prob == 1).sum() > 100 and ((prob > 1e-6) & (prob < 1)).sum() > 10
 

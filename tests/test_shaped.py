@@ -217,14 +217,14 @@ def test_the_bridge_test_with_a_threshold_per_element_is_the_exact_series():
     """The per-element bridge exit probability equals cnet_env.theory's exact image series to 1e-15, for thresholds
     where four terms suffice (Δ² >= 4.5·dt) and for narrower ones (the whole series)."""
     from cnet_env import theory
-    from cnet_env.policies.shaped import _bridge_exit_prob
+    from cnet_env.policies import bridge_exit_prob_small_step
 
     rng = np.random.default_rng(0)
     delta = rng.uniform(0.05, 1.0, 4000)
     a, b = rng.uniform(-1, 1, 4000) * delta, rng.uniform(-1, 1, 4000) * delta
     assert (delta**2 < 4.5 * 0.01).sum() > 300  # both regimes are exercised
-    np.testing.assert_allclose(_bridge_exit_prob(a, b, delta, 0.01), theory.bridge_exit_prob(a, b, delta, 0.01),
-                               rtol=0, atol=1e-15)
+    np.testing.assert_allclose(bridge_exit_prob_small_step(a, b, delta, 0.01),
+                               theory.bridge_exit_prob(a, b, delta, 0.01), rtol=0, atol=1e-15)
 
 
 def test_the_final_check_keeps_the_search_mean_only_when_it_is_clearly_better():

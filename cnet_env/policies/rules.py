@@ -55,6 +55,7 @@ __all__ = [
     "tt_period_for_load",
     "random_rate_for_load",
     "bridge_exit_prob_small_step",
+    "add_bridge_crossings",
 ]
 
 # A Brownian bridge over h from a to b with (Δ−|a|)(Δ−|b|) >= this·h leaves (−Δ, Δ) with probability
@@ -69,23 +70,24 @@ def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
     return float(check_real(name, value, low=0.0, low_open=not allow_zero, wording="bounds"))  # type: ignore[arg-type]
 
 
-def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float, h: float) -> np.ndarray:
+def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float | np.ndarray, h: float) -> np.ndarray:
     """:func:`cnet_env.theory.bridge_exit_prob` for 1-d float64 arrays, without its input checks.
 
     For ``h <= Δ²/4.5`` the theory's image series has exactly four terms that matter (its docstring: error
     below 5e-16): the two one-sided crossings minus the two double crossings,
     ``exp(−2(Δ−a)(Δ−b)/h) + exp(−2(Δ+a)(Δ+b)/h) − exp(−4Δ(2Δ−(b−a))/h) − exp(−4Δ(2Δ+(b−a))/h)``. Evaluated
     here directly, once per step on the few agents near a barrier, it saves the ~0.1 ms per call that the
-    general function spends on validation and broadcasting. Larger steps fall back to the general function.
-    The tests check both against each other.
+    general function spends on validation and broadcasting. Elements with a larger step get the general
+    function. The tests check both against each other.
 
     :param a: values at the step start (an end point outside (−Δ, Δ) gives probability 1)
     :param b: values at the step end
-    :param delta: Δ > 0
+    :param delta: Δ > 0, one for all elements or one per element (an array like ``a``)
     :param h: step length > 0
     :return: the exit probabilities
     """
-    if h > delta * delta / 4.5:
+    narrow = np.asarray(delta * delta < 4.5 * h)
+    if narrow.all():
         return np.asarray(theory.bridge_exit_prob(a, b, delta, h), dtype=np.float64)
     m = -2.0 / h
     # exponents floored at −40 (terms <= 4e-18): exp() of arguments that underflow is very slow on x86;
@@ -97,17 +99,45 @@ def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float, h: f
     np.clip(terms, _EXP_FLOOR, 0.0, out=terms)  # > 0 only outside (−Δ, Δ), where the result is 1 anyway
     np.exp(terms, out=terms)
     total = terms[0] + terms[1]
-    # the double crossings are <= exp(−4Δ(2Δ − |b−a|)/h): only evaluated when that can exceed e^-40
+    # the double crossings are <= exp(−4Δ(2Δ − |b−a|)/h): only evaluated when one can exceed e^-40
     diff = b - a
-    if a.size and 4.0 * delta * (2.0 * delta - float(np.abs(diff).max())) / h < -_EXP_FLOOR:
-        two_delta = 2.0 * delta
+    two_delta = 2.0 * delta
+    if a.size and float(np.min(4.0 * delta * (two_delta - np.abs(diff)))) / h < -_EXP_FLOOR:
         total -= np.exp(np.clip(m * two_delta * (two_delta - diff), _EXP_FLOOR, 0.0))
         total -= np.exp(np.clip(m * two_delta * (two_delta + diff), _EXP_FLOOR, 0.0))
     np.clip(total, 0.0, 1.0, out=total)
     outside = np.abs(a) >= delta
     outside |= np.abs(b) >= delta
     total[outside] = 1.0
+    if narrow.any():  # Δ per element, some of them narrow: the whole series there
+        total[narrow] = theory.bridge_exit_prob(a[narrow], b[narrow], np.asarray(delta)[narrow], h)
     return total
+
+
+def add_bridge_crossings(fired: np.ndarray, obs: np.ndarray, delta: float | np.ndarray, dt: float,
+                         rng: np.random.Generator) -> None:
+    """Mark in ``fired`` the agents whose |e| stayed below Δ at both ends of the step but whose Brownian bridge
+    between them left (−Δ, Δ), each drawn with its :func:`bridge_exit_prob_small_step` from ``rng``.
+
+    Only the agents near a barrier are evaluated (screened in the observations' float32: the cut, 18·dt, is far
+    from its resolution); one draw per such agent not yet fired.
+
+    :param fired: ``(R, N)`` bool, updated in place
+    :param obs: ``(R, N, OBS_DIM)`` observations of the step (``e`` at its start and end)
+    :param delta: Δ, one for all agents or an ``(R, N)`` array
+    :param dt: the step
+    :param rng: the policy's generator
+    """
+    e, a = obs[:, :, OBS_E], obs[:, :, OBS_E_STEP_START]
+    screen = np.asarray(delta, dtype=obs.dtype)
+    near = np.flatnonzero((screen - np.abs(a)) * (screen - np.abs(e)) < obs.dtype.type(_BRIDGE_NEGLIGIBLE * dt))
+    flat_fired = fired.reshape(-1)
+    near = near[~flat_fired[near]]
+    if near.size:
+        per_agent = delta.reshape(-1)[near] if isinstance(delta, np.ndarray) else delta
+        exit_prob = bridge_exit_prob_small_step(a.reshape(-1)[near].astype(np.float64),
+                                                e.reshape(-1)[near].astype(np.float64), per_agent, dt)
+        flat_fired[near[rng.random(near.size) < exit_prob]] = True
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -448,18 +478,7 @@ class EventTriggered(BaselinePolicy):
         abs_e = np.abs(e)
         fired = abs_e >= delta
         if self.bridge_correction:
-            dt = self.config.dt
-            a = obs[:, :, OBS_E_STEP_START]
-            # screening in the observation's float32 is safe: the cut is 18·dt, far from float32 resolution
-            near = np.flatnonzero((delta - np.abs(a)) * (delta - abs_e) < _BRIDGE_NEGLIGIBLE * dt)
-            if near.size:
-                flat_fired = fired.reshape(-1)
-                near = near[~flat_fired[near]]
-                if near.size:
-                    a_near = a.reshape(-1)[near].astype(np.float64)
-                    e_near = e.reshape(-1)[near].astype(np.float64)
-                    exit_prob = bridge_exit_prob_small_step(a_near, e_near, delta, dt)
-                    flat_fired[near[self.rng.random(near.size) < exit_prob]] = True
+            add_bridge_crossings(fired, obs, delta, self.config.dt, self.rng)
         return fired
 
     def _configure(self, config: ConsensusConfig) -> None:

@@ -35,9 +35,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from cnet_env import theory
 from cnet_env.evaluation.protocol import PLAIN_CONTRACT, EstimatorContract, TimeModel
-from cnet_env.policies.rules import EventTriggeredCarrierSense
+from cnet_env.policies.rules import EventTriggeredCarrierSense, add_bridge_crossings
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 from cnet_env.sim.validation import check_real, check_reals
@@ -77,32 +76,6 @@ def knots_for_budget(target_load: float | None) -> tuple[float, ...]:
         raise ValueError(f"target_load must lie in (0, {MAX_BUDGET:g}], got {target_load!r}")
     extra = tuple(round(m / target_load, 6) for m in (1.5, 2.5) if m / target_load > 1.25 * DEFAULT_KNOTS_TAU[-1])
     return DEFAULT_KNOTS_TAU + extra
-
-
-# As in cnet_env.policies: a bridge with (Δ−|a|)(Δ−|b|) >= 18·h leaves (−Δ, Δ) with probability <= 5e-16
-_BRIDGE_NEGLIGIBLE = 18.0
-_EXP_FLOOR = -40.0
-
-
-def _bridge_exit_prob(a: np.ndarray, b: np.ndarray, delta: np.ndarray, h: float) -> np.ndarray:
-    """Exit probability from (−Δ, Δ) of Brownian bridges from ``a`` to ``b`` over ``h``, Δ per element.
-
-    The four leading terms of the image series (:func:`cnet_env.policies.bridge_exit_prob_small_step`), exact to
-    5e-16 where ``h <= Δ²/4.5``; elements with a smaller Δ get the whole series
-    (:func:`cnet_env.theory.bridge_exit_prob`).
-    """
-    m = -2.0 / h
-    total = np.exp(np.clip(m * (delta - a) * (delta - b), _EXP_FLOOR, 0.0))
-    total += np.exp(np.clip(m * (delta + a) * (delta + b), _EXP_FLOOR, 0.0))
-    diff = b - a
-    total -= np.exp(np.clip(m * 2.0 * delta * (2.0 * delta - diff), _EXP_FLOOR, 0.0))
-    total -= np.exp(np.clip(m * 2.0 * delta * (2.0 * delta + diff), _EXP_FLOOR, 0.0))
-    np.clip(total, 0.0, 1.0, out=total)
-    total[(np.abs(a) >= delta) | (np.abs(b) >= delta)] = 1.0
-    narrow = delta * delta < 4.5 * h
-    if narrow.any():
-        total[narrow] = theory.bridge_exit_prob(a[narrow], b[narrow], delta[narrow], h)
-    return total
 
 
 class _UnlessCarried:
@@ -322,18 +295,7 @@ class ShapedThreshold(EventTriggeredCarrierSense):
             obs = obs.copy()
             obs[:, :, OBS_E] += carried
             obs[:, :, OBS_E_STEP_START] += carried
-        # compared and screened in the observations' float32, as ET compares them with its scalar Δ
-        delta32 = delta.astype(obs.dtype)
-        e = obs[:, :, OBS_E]
-        abs_e = np.abs(e)
-        fired = abs_e >= delta32
-        a = obs[:, :, OBS_E_STEP_START]
-        near = np.flatnonzero((delta32 - np.abs(a)) * (delta32 - abs_e) < np.float32(_BRIDGE_NEGLIGIBLE * dt))
-        if near.size:
-            flat_fired = fired.reshape(-1)
-            near = near[~flat_fired[near]]
-            if near.size:
-                exit_prob = _bridge_exit_prob(a.reshape(-1)[near].astype(np.float64),
-                                              e.reshape(-1)[near].astype(np.float64), delta.reshape(-1)[near], dt)
-                flat_fired[near[self.rng.random(near.size) < exit_prob]] = True
+        # compared in the observations' float32, as ET compares them with its scalar Δ
+        fired = np.abs(obs[:, :, OBS_E]) >= delta.astype(obs.dtype)
+        add_bridge_crossings(fired, obs, delta, dt, self.rng)
         return fired
