@@ -61,6 +61,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cnet_env.experiments import cli
+from cnet_env.experiments.plots import Series, plot_cost_vs_load
 
 PROG = "python -m baselines.reproduce"
 
@@ -583,16 +584,16 @@ def figure(records: list[dict[str, Any]], curves: dict[str, np.ndarray], n_agent
         panels.append((axes[2], ("ET/slotted ALOHA", "ET-CS/ALOHA"),
                        "(c) ET/slotted ALOHA (solid: exact, dashed: paper's method), ET-CS/ALOHA (▲)", "SA"))
     for ax, et_schemes, title, formula in panels:
-        ax.plot(rho, curves["TT/TDMA (Thm 3)"], color="black", lw=1.5, label="TT/TDMA, Thm 3")
+        series = [Series(rho, curves["TT/TDMA (Thm 3)"], "TT/TDMA, Thm 3", style=dict(color="black", lw=1.5))]
         for n in n_agents_list:
+            solid, dashed = dict(color=colours[n], lw=1.2), dict(color=colours[n], lw=0.9, ls="--")
             if formula == "Thm 4":
-                ax.plot(rho, curves[f"ET/PA N={n} (Thm 4)"], color=colours[n], lw=1.2, label=f"ET, Thm 4, N={n}")
+                series.append(Series(rho, curves[f"ET/PA N={n} (Thm 4)"], f"ET, Thm 4, N={n}", style=solid))
                 if et_schemes == ("ET/ALOHA",):
-                    ax.plot(rho, curves[f"ET/PA N={n} (exact)"], color=colours[n], lw=0.9, ls="--")
+                    series.append(Series(rho, curves[f"ET/PA N={n} (exact)"], style=dashed))
             else:
-                ax.plot(rho, curves[f"ET/SA N={n} (exact)"], color=colours[n], lw=1.2,
-                        label=f"ET/SA exact, N={n}")
-                ax.plot(rho, curves[f"ET/SA N={n} (paper's method)"], color=colours[n], lw=0.9, ls="--")
+                series.append(Series(rho, curves[f"ET/SA N={n} (exact)"], f"ET/SA exact, N={n}", style=solid))
+                series.append(Series(rho, curves[f"ET/SA N={n} (paper's method)"], style=dashed))
         markers = [("TT/TDMA", "s", "none")] + [(scheme, "o" if i == 0 else "^", None)
                                                 for i, scheme in enumerate(et_schemes)]
         for scheme, marker, face in markers:
@@ -607,17 +608,15 @@ def figure(records: list[dict[str, Any]], curves: dict[str, np.ndarray], n_agent
                 label: str | None = f"{scheme} sim., N={n}"
                 if scheme == "TT/TDMA":  # its cost does not depend on N: one legend entry for the squares of all N
                     label = "TT/TDMA sim., all N" if n == n_agents_list[0] else None
-                ax.errorbar(x, y, yerr=err, fmt=marker, ms=4, color=colour, mfc=colour if face is None else "none",
-                            elinewidth=0.8, capsize=1.5, lw=0, label=label)
+                series.append(Series(x, y, label, err, dict(fmt=marker, ms=4, color=colour, elinewidth=0.8,
+                                                            mfc=colour if face is None else "none", capsize=1.5, lw=0)))
+        plot_cost_vs_load(ax, series, cost_label=ax is axes[0], grid="both")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(ScalarFormatter())
         ax.yaxis.set_minor_formatter(ScalarFormatter())
         ax.tick_params(axis="y", which="both", labelsize=Y_TICK_FONTSIZE)  # "10" (a major tick) like the others
-        ax.set_xlabel("network load ρ")
         ax.set_title(title, fontsize=10)
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].set_ylabel("normalised cost J / (τ N (N−1))")
     for ax in axes:
         ax.legend(fontsize=6.5, ncol=2, loc="upper right")
     fig.suptitle("Simulated points: 95 % CIs (squares: TT/TDMA, all N; circles: ET)", fontsize=9)

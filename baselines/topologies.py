@@ -55,6 +55,7 @@ import numpy as np
 
 from cnet_env.evaluation import evaluate
 from cnet_env.experiments import cli
+from cnet_env.experiments.plots import Series, plot_cost_vs_load
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import seed_sequence
@@ -654,8 +655,9 @@ def plot(options: Options) -> list[Path]:
     graphs = [g for g in GRAPHS if any(r["graph"] == g for r in rows)]
     fig, grid_axes = plt.subplots(2, 3, figsize=(13.5, 8.2), sharex=True, sharey=True)
     axes = grid_axes.ravel()
-    for ax, graph in zip(axes, graphs, strict=False):
+    for index, (ax, graph) in enumerate(zip(axes, graphs, strict=False)):
         notes = []
+        series = []
         for scheme in SCHEMES:
             curve = sorted((r for r in rows if r["graph"] == graph and r["scheme"] == scheme), key=lambda r: r["load"])
             if any(r["drift"] > DRIFT_LIMIT for r in curve):
@@ -664,25 +666,28 @@ def plot(options: Options) -> list[Path]:
             if not curve:
                 continue
             colour, marker, line = STYLES[scheme]
-            ax.errorbar([r["load"] for r in curve], [r["normalized_cost"] for r in curve],
-                        yerr=[1.96 * r["stderr"] for r in curve], color=colour, marker=marker, linestyle=line,
-                        markersize=4, capsize=2, label=LABELS[scheme])
+            series.append(Series([r["load"] for r in curve], [r["normalized_cost"] for r in curve], LABELS[scheme],
+                                 [1.96 * r["stderr"] for r in curve],
+                                 dict(color=colour, marker=marker, linestyle=line, markersize=4, capsize=2)))
         for r in rows:
             if r["graph"] == graph and r["scheme"].startswith("learned"):
                 if r["drift"] > DRIFT_LIMIT:
                     notes.append((f"learned, λ = {r['parameter']:g} ({r['scheme'][8:]})", "k"))
                     continue
                 sampled = r["scheme"].endswith("stochastic")
-                ax.errorbar([r["load"]], [r["normalized_cost"]], yerr=[1.96 * r["stderr"]], color="k", marker="*",
-                            markersize=11, linestyle="none",
-                            label="learned (PPO" + (", sampled actions)" if sampled else ")") + " / ALOHA")
+                series.append(Series([r["load"]], [r["normalized_cost"]],
+                                     "learned (PPO" + (", sampled actions)" if sampled else ")") + " / ALOHA",
+                                     [1.96 * r["stderr"]],
+                                     dict(color="k", marker="*", markersize=11, linestyle="none")))
                 ax.annotate(f"λ = {r['parameter']:g}", (r["load"], r["normalized_cost"]), fontsize=7,
                             textcoords="offset points", xytext=(6, -10))
         reference = sorted((r for r in rows if r["graph"] == "complete" and r["scheme"] == "et_aloha"
                             and not r["drift"] > DRIFT_LIMIT), key=lambda r: r["load"])
         if graph != "complete" and reference:
-            ax.plot([r["load"] for r in reference], [r["normalized_cost"] for r in reference], color="0.6",
-                    linestyle=":", label="ET / pure ALOHA on the complete graph")
+            series.append(Series([r["load"] for r in reference], [r["normalized_cost"] for r in reference],
+                                 "ET / pure ALOHA on the complete graph", style=dict(color="0.6", linestyle=":")))
+        columns = grid_axes.shape[1]
+        plot_cost_vs_load(ax, series, load_label=index >= columns, cost_label=index % columns == 0)
         for k, (label, colour) in enumerate(notes):
             ax.annotate(f"not stationary: {label}", (0.03, 0.03 + 0.06 * k), xycoords="axes fraction", fontsize=7,
                         color=colour)
@@ -692,11 +697,6 @@ def plot(options: Options) -> list[Path]:
         ax.set_xticklabels(["0.2", "0.5", "1", "2", "4"])
         ax.minorticks_off()
         ax.set_title(graph.replace("_", " "))
-        ax.grid(True, which="major", alpha=0.3)
-    for ax in grid_axes[1]:
-        ax.set_xlabel("network load ρ (starts per τ)")
-    for ax in grid_axes[:, 0]:
-        ax.set_ylabel("normalised cost J / (τ N (N − 1))")
     handles, labels = [], []
     for ax in axes[:len(graphs)]:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):

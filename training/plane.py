@@ -35,6 +35,7 @@ from typing import Annotated, Any
 import tyro
 
 from cnet_env.experiments import cli
+from cnet_env.experiments.plots import Series, plot_cost_vs_load
 
 PROG = "python -m training.plane"
 #: (column prefix in a comparison row, label) of each reference, in the table's order.
@@ -233,12 +234,9 @@ def plot(rows: list[dict[str, Any]], prefix: Path) -> list[Path]:
             if not points:
                 continue
             xs, ys, es = zip(*points, strict=True)
-            ax.errorbar(xs, ys, yerr=[1.96 * e for e in es], color=color, marker=marker, ms=5, capsize=2,
-                        lw=1.2 if key != "learned" else 0, label=label)
-        ax.set_xlabel("network load (starts × τ per unit time)")
-        ax.set_ylabel("normalised cost J / (τ N (N−1))")
+            plot_cost_vs_load(ax, [Series(xs, ys, label, [1.96 * e for e in es], dict(
+                color=color, marker=marker, ms=5, capsize=2, lw=1.2 if key != "learned" else 0))])
         ax.set_title(f"N = {n}, pure ALOHA: learned triggers and references")
-        ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
         path = prefix.with_name(f"{prefix.name}_n{n}.png")

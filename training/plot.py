@@ -34,6 +34,7 @@ import numpy as np
 
 from cnet_env import theory
 from cnet_env.experiments import cli
+from cnet_env.experiments.plots import plot_cost_vs_load
 from cnet_env.experiments.sweeps import build_point, run_point
 from cnet_env.sim.config import ConsensusConfig
 
@@ -174,10 +175,8 @@ def plot_plane(path: Path, config: ConsensusConfig, learned: list[dict[str, Any]
                             fontsize=7)
     ax.set_xlim(0.0, 1.2)
     ax.set_ylim(1.0, ymax)
-    ax.set_xlabel("achieved network load ρ (transmission starts per unit time × τ)")
-    ax.set_ylabel("normalised cost J / (τ N (N−1))")
+    plot_cost_vs_load(ax, [])  # the axes' labels and grid
     ax.set_title(f"cost vs load, N={config.n_agents}, τ={config.tau:g}, dt={config.dt:g}", fontsize=10)
-    ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path)
