@@ -113,20 +113,12 @@ class Args:
     """Processes (local) or tasks in flight (Ray) for a grid of loads (default: min(2, CPUs) locally)."""
 
 
-def _check_number(name: str, value: float | None, low: float, high: float = math.inf, low_open: bool = False,
-                  high_open: bool = True, integer: bool = False) -> None:
-    """Exit with a usage error naming ``--name`` unless ``value`` (if given) is finite and in the interval."""
-    if value is None:
-        return
-    flag = "--" + name.replace("_", "-")
-    if not math.isfinite(value):
-        cli.error(PROG, f"{flag} must be finite, got {value!r}")
-    ok_low = value > low if low_open else value >= low
-    ok_high = value < high if high_open else value <= high
-    if not (ok_low and ok_high):
-        upper = "inf" if high == math.inf else f"{high:g}"
-        interval = f"{'(' if low_open else '['}{low:g}, {upper}{')' if high_open else ']'}"
-        cli.error(PROG, f"{flag} must be {'an integer ' if integer else ''}in {interval}, got {value!r}")
+def _check_number(name: str, value: float | None, low: float, high: float | None = None, integer: bool = False,
+                  **open_ends: bool) -> None:
+    """Exit with a usage error naming ``--name`` unless ``value`` (if given) is in range
+    (:func:`cnet_env.experiments.cli.check_option`)."""
+    if value is not None:
+        cli.check_option(PROG, "--" + name.replace("_", "-"), value, low=low, high=high, integer=integer, **open_ends)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -145,7 +137,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if args.ray_address is not None and args.backend != "ray":
         cli.error(PROG, "--ray-address only applies to --backend ray")
     _check_number("seed", args.seed, 0, integer=True)
-    _check_number("loss_prob", args.loss_prob, 0.0, 1.0)
+    _check_number("loss_prob", args.loss_prob, 0.0, 1.0, high_open=True)
     _check_number("dt", args.dt, 0.0, low_open=True)
     _check_number("tau", args.tau, 0.0, low_open=True)
     _check_number("target_rel_stderr", args.target_rel_stderr, 0.0, low_open=True)

@@ -298,8 +298,8 @@ def test_check_option_names_the_flag_and_the_range(capsys):
     for flag, value, allowed, message in (
             ("--seed", -1, dict(low=0, integer=True), "--seed must be an integer >= 0, got -1"),
             ("--n", 2.0, dict(low=2, integer=True), "--n must be an integer >= 2, got float 2.0"),
-            ("--x", math.nan, dict(low=0.0, low_open=True), "--x must be a finite number in (0, inf), got nan"),
-            ("--x", 0.0, dict(low=0.0, low_open=True), "--x must be a finite number in (0, inf), got 0.0")):
+            ("--x", math.nan, dict(low=0.0, low_open=True), "--x must be finite, got nan"),
+            ("--x", 0.0, dict(low=0.0, low_open=True), "--x must be > 0, got 0.0")):
         assert _usage_error(lambda argv, f=flag, v=value, a=allowed: cli.check_option("p", f, v, **a), [], capsys) == \
             f"p: error: {message}"
 
@@ -361,7 +361,7 @@ def test_topologies_makes_a_missing_figure_folder(tmp_path, monkeypatch):
     (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
     (["--workers", "0"], "--workers must be an integer >= 1, got 0"),
     (["--n-copies", "0"], "--n-copies must be an integer >= 2, got 0"),
-    (["--rel-stderr", "nan"], "--rel-stderr must be a finite number in (0, inf), got nan"),
+    (["--rel-stderr", "nan"], "--rel-stderr must be finite, got nan"),
     (["--max-steps", "0"], "--max-steps must be an integer >= 1, got 0"),
     (["--cells-dir", "{tmp}/file"], "--cells-dir {tmp}/file: is a file, not a folder"),
     (["--csv", "{tmp}"], "--csv {tmp}: is a folder, not a file"),

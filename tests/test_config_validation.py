@@ -34,23 +34,46 @@ from training.hyperparameters import MAX_SEED, check_integer, check_real
 
 
 # ------------------------------------------------------------------------------------------- number checks
-@pytest.mark.parametrize(("value", "bounds", "interval"), [
-    (math.nan, {"low": 0.0, "low_open": True}, "(0, inf)"),
-    (math.inf, {"low": 0.0, "low_open": True}, "(0, inf)"),
-    (-math.inf, {}, "(-inf, inf)"),
-    (0.0, {"low": 0.0, "low_open": True}, "(0, inf)"),
-    (1.5, {"low": 0.0, "high": 1.0}, "[0, 1]"),
-    (1.0, {"low": 0.0, "high": 1.0, "high_open": True}, "[0, 1)"),
+@pytest.mark.parametrize(("value", "bounds", "allowed"), [
+    (math.nan, {"low": 0.0, "low_open": True}, "finite"),
+    (math.inf, {"low": 0.0, "low_open": True}, "finite"),
+    (-math.inf, {}, "finite"),
+    (0.0, {"low": 0.0, "low_open": True}, "> 0"),
+    (-1.0, {"low": 0.0}, ">= 0"),
+    (2.0, {"high": 1.0, "high_open": True}, "< 1"),
+    (1.5, {"low": 0.0, "high": 1.0}, "in [0, 1]"),
+    (1.0, {"low": 0.0, "high": 1.0, "high_open": True}, "in [0, 1)"),
 ])
-def test_check_real_refuses_non_finite_and_out_of_range(value: float, bounds: dict, interval: str) -> None:
-    with pytest.raises(ValueError, match=rf"^learning_rate must be a finite number in {re.escape(interval)}, got"):
+def test_check_real_refuses_non_finite_and_out_of_range(value: float, bounds: dict, allowed: str) -> None:
+    """One wording (cnet_env.sim.validation): the name, what is allowed, what was given."""
+    said = rf"^learning_rate must be {re.escape(allowed)}, got {re.escape(repr(value))}$"
+    with pytest.raises(ValueError, match=said):
         check_real("learning_rate", value, **bounds)
+
+
+def test_one_range_check_for_the_formulas_and_the_configs() -> None:
+    """cnet_env.theory.checks is the one helper: the configs' path re-uses it, and an array argument of a formula is
+    refused in the words of a scalar one; importing it leaves the formulas (scipy) unloaded."""
+    import subprocess
+    import sys
+
+    from cnet_env import theory
+    from cnet_env.sim import validation
+    from cnet_env.theory import checks
+
+    assert validation.check_real is checks.check_real and validation.check_integer is checks.check_integer
+    with pytest.raises(ValueError, match=r"^loss_prob must be in \[0, 1\), got 1\.5$"):
+        theory.cost_with_loss_and_delay(1.0, np.array([0.1, 1.5]), 2.0, 0.1, 2)
+    with pytest.raises(ValueError, match=r"^loss_prob must be in \[0, 1\), got 1\.5$"):
+        check_real("loss_prob", 1.5, low=0.0, high=1.0, high_open=True)
+    code = "import sys, cnet_env, cnet_env.sim.validation; assert 'scipy' not in sys.modules, 'scipy loaded'"
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_check_real_types_and_none() -> None:
     assert check_real("x", 3, low=0.0) == 3.0 and isinstance(check_real("x", np.float32(0.5)), float)
     assert check_real("time_cap", None, optional=True) is None
-    with pytest.raises(TypeError, match="^time_cap must be a finite number in .* got NoneType"):
+    with pytest.raises(TypeError, match="^time_cap must be a real number, got NoneType"):
         check_real("time_cap", None)
     with pytest.raises(TypeError, match="^gamma must be .* got bool True"):
         check_real("gamma", True)
@@ -248,7 +271,7 @@ def test_train_config_refuses_bad_numbers(train_module, field: str, value, error
 
 def test_train_command_line_bad_values_are_usage_errors(train_module, tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
-    for argv, says in ((["--learning-rate", "nan"], "learning_rate must be a finite number in (0, inf)"),
+    for argv, says in ((["--learning-rate", "nan"], "learning_rate must be finite, got nan"),
                        (["--seed", "-1"], "seed must be an integer in [0, 4294967295], got -1")):
         with pytest.raises(SystemExit) as exit_info:
             train_module.run_command([*argv, "--output-dir", str(run)])

@@ -77,7 +77,7 @@ def test_drain_stops_at_its_time_budget_naming_what_to_change() -> None:
         ct.simulate(ct.PoissonStarts(0.5), 2, 1.0, "bernoulli", loss_prob=0.999, n_copies=64,
                     rng=np.random.default_rng(0), target_rel_stderr=0.5, drain_seconds=0.0)
     assert isinstance(caught.value, RuntimeError)
-    with pytest.raises(ValueError, match="drain_seconds must be a number >= 0"):
+    with pytest.raises(ValueError, match="drain_seconds must be >= 0, got -1.0"):
         ct.simulate(ct.PoissonStarts(0.5), 2, 1.0, "ideal", rng=np.random.default_rng(0), drain_seconds=-1.0)
 
 
@@ -136,9 +136,9 @@ def test_a_step_grid_that_loses_every_packet_costs_infinity(n_agents: int, rho: 
 def test_tau_outside_its_range_is_refused(tau: float, capsys: pytest.CaptureFixture[str]) -> None:
     """τ = 1e-300 was a ZeroDivisionError (τ·E[T] underflows), τ = 1e300 an OverflowError (Δ⁴): refused, naming
     tau and the range (continuous.TAU_RANGE), by build_point, the simulation and the command line."""
-    with pytest.raises(ValueError, match=r"tau must be a number in \[1e-30, 1e\+30\]"):
+    with pytest.raises(ValueError, match=r"^tau must be (in \[1e-30, 1e\+30\]|finite), got"):
         sweeps.build_point("et", "aloha", 2, 0.5, tau=tau)
-    with pytest.raises(ValueError, match=r"tau must be a number in \[1e-30, 1e\+30\]"):
+    with pytest.raises(ValueError, match=r"^tau must be (in \[1e-30, 1e\+30\]|finite), got"):
         ct.simulate(ct.PoissonStarts(1.0), 2, tau, "ideal", rng=np.random.default_rng(0))
     if math.isfinite(tau):
         with pytest.raises(SystemExit) as caught:
@@ -146,7 +146,7 @@ def test_tau_outside_its_range_is_refused(tau: float, capsys: pytest.CaptureFixt
                                repr(tau), "--no-progress"])
         assert caught.value.code == 2
         err = capsys.readouterr().err
-        assert "tau must be a number in" in err and "Traceback" not in err
+        assert "error: tau must be in [1e-30, 1e+30], got" in err and "Traceback" not in err
 
 
 def test_the_ends_of_the_tau_range_give_the_same_normalised_cost() -> None:

@@ -258,11 +258,11 @@ def test_simulate_checks_its_arguments() -> None:
         continuous_slotted.simulate(law, 3, 1.0, n_copies=1, rng=rng)
     with pytest.raises(ValueError, match="n_agents must be an integer >= 2"):
         continuous_slotted.simulate(law, 1, 1.0, rng=rng)
-    with pytest.raises(ValueError, match="tau must be a number in"):
+    with pytest.raises(ValueError, match=r"tau must be in \[1e-30, 1e\+30\], got 0.0"):
         continuous_slotted.simulate(law, 3, 0.0, rng=rng)
     with pytest.raises(ValueError, match="max_time must be > 0"):
         continuous_slotted.simulate(law, 3, 1.0, rng=rng, max_time=0.0)
-    with pytest.raises(ValueError, match="drain_seconds must be a number >= 0"):
+    with pytest.raises(ValueError, match="drain_seconds must be >= 0, got -1.0"):
         continuous_slotted.simulate(law, 3, 1.0, rng=rng, drain_seconds=-1.0)
     for bad in (0.0, -1.0, math.inf, math.nan, 1):
         with pytest.raises(ValueError, match="slot must be a float in"):

@@ -71,11 +71,11 @@ def test_dual_step_follows_its_formula():
 
 
 @pytest.mark.parametrize(("overrides", "match"), [
-    ({"target_load": 0.0}, r"target_load must be a finite number in \(0, inf\)"),
-    ({"target_load": float("inf")}, r"target_load must be a finite number in \(0, inf\)"),
+    ({"target_load": 0.0}, "target_load must be > 0, got 0.0"),
+    ({"target_load": float("inf")}, "target_load must be finite, got inf"),
     ({"comm_cost": 0.01}, "either target_load"),
-    ({"load_price_lr": -1.0}, r"load_price_lr must be a finite number in \[0, inf\)"),
-    ({"load_price_init": float("nan")}, "load_price_init must be a finite number"),
+    ({"load_price_lr": -1.0}, "load_price_lr must be >= 0, got -1.0"),
+    ({"load_price_init": float("nan")}, "load_price_init must be finite, got nan"),
 ])
 def test_bad_budget_settings_are_named(tmp_path, overrides, match):
     with pytest.raises(ValueError, match=match):
@@ -265,7 +265,7 @@ def test_sweep_needs_exactly_one_kind_of_value(capsys):
         assert "exactly one of --comm-costs and --target-loads" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         sweep.run_command(["--target-loads", "-0.5"])
-    assert "target_load must be a finite number in (0, inf)" in capsys.readouterr().err
+    assert "target_load must be > 0, got -0.5" in capsys.readouterr().err
     assert sweep.run_name(0.6, "target_load") == "load_0.6" and sweep.run_name(0.04) == "lambda_0.04"
 
 
@@ -386,7 +386,7 @@ def test_a_search_budget_outside_the_searchs_range_is_refused_by_the_config(budg
     raw ValueError; the range is now the search's own (training.search.budget_range), checked at construction."""
     from training.train_config import TrainConfig
 
-    with pytest.raises(ValueError, match=r"target_load must be a finite number in \[1e-05, 1\]"):
+    with pytest.raises(ValueError, match=r"target_load must be in \[1e-05, 1\], got"):
         TrainConfig(target_load=budget)
     TrainConfig(target_load=budget, algo="sb3_ppo")  # SB3 PPO's dual ascent has no such range
 
@@ -419,5 +419,5 @@ def test_sweep_refuses_a_search_budget_before_training(tmp_path, monkeypatch, ca
     with pytest.raises(SystemExit) as info:
         sweep.main(["--target-loads", "0.5", "1.5", "--output-dir", str(tmp_path / "s")])
     assert info.value.code == 2
-    assert "target_load must be a finite number in [1e-05, 1], got 1.5" in capsys.readouterr().err
+    assert "target_load must be in [1e-05, 1], got 1.5" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()

@@ -175,7 +175,7 @@ def test_rllib_command_line_bad_values_are_usage_errors(rllib, tmp_path: Path, c
     with pytest.raises(SystemExit) as exit_info:
         rllib.run_command(["--learning-rate", "nan", "--output-dir", str(tmp_path / "run")])
     assert exit_info.value.code == 2
-    assert "learning_rate must be a finite number in (0, inf)" in " ".join(
+    assert "learning_rate must be finite, got nan" in " ".join(
         capsys.readouterr().err.replace("│", " ").split())
     afile = tmp_path / "afile"
     afile.write_text("a bystander")

@@ -398,7 +398,7 @@ def test_lemma_level_formulas_by_hand():
 
 
 def test_validation_errors():
-    with pytest.raises(ValueError, match=r"rho must be in \(0, inf\), got 0\.0"):
+    with pytest.raises(ValueError, match=r"rho must be > 0, got 0\.0"):
         th.aloha_loss_prob(0.0, 2)
     with pytest.raises(ValueError, match="rho"):
         th.aloha_loss_prob(np.array([0.5, -1.0]), 2)
@@ -422,7 +422,7 @@ def test_validation_errors():
         th.et_interevent_mean(2, delta=-1.0)
     with pytest.raises(TypeError, match="delta"):
         th.et_interevent_mean(2, delta="1")
-    with pytest.raises(ValueError, match="n_agents must be an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="n_agents must be an integer >= 1, got 0"):
         th.et_interevent_mean(0)
     with pytest.raises(TypeError, match="n_agents"):
         th.et_interevent_mean(2.0)

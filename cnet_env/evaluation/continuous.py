@@ -74,6 +74,7 @@ from cnet_env import theory
 from cnet_env.evaluation.protocol import GapLaw, as_policy
 from cnet_env.sim.channels import CHANNELS, Channel, channel_class
 from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.validation import check_integer, check_real
 
 
 def event_channels() -> tuple[str, ...]:
@@ -603,19 +604,16 @@ def event_run(state: _Copies, value: float, stderr: float, packets_tau: float, l
 def check_run_arguments(n_agents: int, tau: float, n_copies: int, max_time: float, drain_seconds: float) -> None:
     """Validate the arguments every event-by-event run shares (:func:`simulate`'s).
 
-    :raises ValueError: naming the first one out of range
+    :raises ValueError: naming the first one out of range (:mod:`cnet_env.sim.validation`)
+    :raises TypeError: naming the first one that is not a number
     """
     if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:
         raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {n_copies!r}")
-    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
-    if isinstance(tau, bool) or not (isinstance(tau, numbers.Real) and TAU_RANGE[0] <= tau <= TAU_RANGE[1]):
-        raise ValueError(f"tau must be a number in [{TAU_RANGE[0]:g}, {TAU_RANGE[1]:g}] (only dt/tau matters: "
-                         f"use tau = 1), got {tau!r}")
+    check_integer("n_agents", n_agents, low=2)
+    check_real("tau", tau, low=TAU_RANGE[0], high=TAU_RANGE[1])  # only dt/tau matters: use tau = 1
     if not max_time > 0:
         raise ValueError(f"max_time must be > 0, got {max_time!r}")
-    if isinstance(drain_seconds, bool) or not (isinstance(drain_seconds, numbers.Real) and drain_seconds >= 0):
-        raise ValueError(f"drain_seconds must be a number >= 0, got {drain_seconds!r}")
+    check_real("drain_seconds", drain_seconds, low=0.0)
 
 
 def run_and_drain(state: _Copies, chunk: Callable[[_Copies, int, int, bool], None], law: GapLaw, n_agents: int,

@@ -202,7 +202,7 @@ def warn(prog: str, message: str) -> None:
 
 
 def check_option(prog: str, flag: str, value: Any, *, low: float, high: float | None = None, integer: bool = False,
-                 low_open: bool = False) -> None:
+                 low_open: bool = False, high_open: bool = False) -> None:
     """Refuse an option's value outside its range as a usage error (:func:`error`), before any work: an integer
     (:func:`~cnet_env.sim.validation.check_integer`) or a finite real number
     (:func:`~cnet_env.sim.validation.check_real`: NaN and ±inf are refused) in ``[low, high]``.
@@ -214,13 +214,15 @@ def check_option(prog: str, flag: str, value: Any, *, low: float, high: float | 
     :param high: the largest (None: no bound)
     :param integer: the value must be an integer
     :param low_open: exclude ``low`` (real numbers)
+    :param high_open: exclude ``high`` (real numbers)
     :raises UsageError: the value is out of its range
     """
     try:
         if integer:
             check_integer(flag, value, low=int(low), high=None if high is None else int(high))
         else:
-            check_real(flag, value, low=low, high=math.inf if high is None else high, low_open=low_open)
+            check_real(flag, value, low=low, high=math.inf if high is None else high, low_open=low_open,
+                       high_open=high_open)
     except (TypeError, ValueError) as exc:
         error(prog, str(exc))
 

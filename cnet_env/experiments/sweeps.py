@@ -53,6 +53,7 @@ from cnet_env.policies import (
 from cnet_env.sim.channels import Channel, channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike
+from cnet_env.sim.validation import check_integer, check_real
 from cnet_env.theory.pricing import (  # noqa: F401 (the step-grid theory lived here: its names stay)
     NO_PREDICTION,
     EtDesign,
@@ -369,18 +370,13 @@ def build_point(
     if policy not in POLICY_NAMES:
         raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
     channel = channel_class(mac)  # raises ValueError naming the channels
-    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
-    if not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho > 0):
-        raise ValueError(f"rho must be a finite number > 0, got {rho!r}")
-    if not (isinstance(tau, (int, float)) and TAU_RANGE[0] <= tau <= TAU_RANGE[1]):
-        # only ρ, N and dt/τ matter; outside the range the sums under- or overflow (a ZeroDivisionError at 1e-300)
-        raise ValueError(f"tau must be a number in [{TAU_RANGE[0]:g}, {TAU_RANGE[1]:g}] (only dt/tau matters: use "
-                         f"tau = 1), got {tau!r}")
-    if loss_prob is not None and not 0.0 <= loss_prob < 1.0:
-        raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
-    if steps_per_event is not None and (not isinstance(steps_per_event, int) or steps_per_event < 1):
-        raise ValueError(f"steps_per_event must be an integer >= 1, got {steps_per_event!r}")
+    check_integer("n_agents", n_agents, low=2)
+    check_real("rho", rho, low=0.0, low_open=True)
+    # only ρ, N and dt/τ matter (use tau = 1); outside the range the sums under- or overflow (1e-300: ZeroDivisionError)
+    check_real("tau", tau, low=TAU_RANGE[0], high=TAU_RANGE[1])
+    check_real("loss_prob", loss_prob, low=0.0, high=1.0, high_open=True, optional=True)
+    if steps_per_event is not None:
+        check_integer("steps_per_event", steps_per_event, low=1)
     if channel.uses_loss_prob and loss_prob is None:
         p_pa = float(theory.aloha_loss_prob(rho, n_agents))
         if p_pa >= 1.0:

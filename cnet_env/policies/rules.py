@@ -67,7 +67,7 @@ _EXP_FLOOR = -40.0
 
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
     """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.sim.validation.check_real`."""
-    return float(check_real(name, value, low=0.0, low_open=not allow_zero, wording="bounds"))  # type: ignore[arg-type]
+    return float(check_real(name, value, low=0.0, low_open=not allow_zero))  # type: ignore[arg-type]
 
 
 def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float | np.ndarray, h: float) -> np.ndarray:

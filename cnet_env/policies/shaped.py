@@ -135,8 +135,8 @@ class ShapedThreshold(EventTriggeredCarrierSense):
             raise ValueError(f"log_factors must hold one value per knot of knots_tau ({knots.size}), got "
                              f"{factors.size}")
         # Δ = exp(log_delta) must be a positive finite threshold
-        base = check_real("log_delta", log_delta, low=-LOG_DELTA_LIMIT, high=LOG_DELTA_LIMIT, wording="bounds")
-        extra = [check_real(key, value, wording="bounds") for key, value in
+        base = check_real("log_delta", log_delta, low=-LOG_DELTA_LIMIT, high=LOG_DELTA_LIMIT)
+        extra = [check_real(key, value) for key, value in
                  (("lost_log_factor", lost_log_factor), ("carry", carry))]
         assert base is not None  # not optional
         vector = np.concatenate([[base], factors, extra])

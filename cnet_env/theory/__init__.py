@@ -39,50 +39,54 @@ topic:
 
 from __future__ import annotations
 
-from cnet_env.theory._numbers import FloatOrArray
-from cnet_env.theory.brownian import (
-    bridge_exit_prob,
-    single_exit_density,
-    single_killed_second_moment,
-    single_survival,
-)
-from cnet_env.theory.costs import (
-    aloha_load_for_loss_prob,
-    aloha_loss_prob,
-    cost_with_delay,
-    cost_with_loss_and_delay,
-    et_aloha_cost,
-    et_aloha_cost_exact,
-    et_aloha_tt_crossover_load,
-    et_aloha_tt_crossover_load_exact,
-    et_cost_normalized,
-    et_loses_to_tt_from,
-    et_tt_ideal_cost_ratio,
-    tt_cost,
-    tt_cost_normalized,
-    tt_ideal_cost,
-    tt_tdma_cost,
-)
-from cnet_env.theory.et import (
-    et_ideal_cost,
-    et_ideal_cost_normalized,
-    et_ideal_cost_per_pair,
-    et_ideal_state_integral,
-    et_interevent_mean,
-    et_interevent_median,
-    et_interevent_prob_above_mean,
-    et_interevent_survival,
-    trigger_step_grid,
-)
-from cnet_env.theory.slotted import (
-    et_slotted_aloha_cost,
-    et_slotted_aloha_cost_exact,
-    et_slotted_ideal_cost_normalized,
-    slotted_aloha_achieved_load,
-    slotted_aloha_busy_slot_fraction,
-    slotted_aloha_loss_prob,
-    slotted_aloha_packet_loss_prob,
-)
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # at run time loaded on first use (module __getattr__): cnet_env.theory.checks stays cheap
+    from cnet_env.theory.brownian import (
+        bridge_exit_prob,
+        single_exit_density,
+        single_killed_second_moment,
+        single_survival,
+    )
+    from cnet_env.theory.checks import FloatOrArray
+    from cnet_env.theory.costs import (
+        aloha_load_for_loss_prob,
+        aloha_loss_prob,
+        cost_with_delay,
+        cost_with_loss_and_delay,
+        et_aloha_cost,
+        et_aloha_cost_exact,
+        et_aloha_tt_crossover_load,
+        et_aloha_tt_crossover_load_exact,
+        et_cost_normalized,
+        et_loses_to_tt_from,
+        et_tt_ideal_cost_ratio,
+        tt_cost,
+        tt_cost_normalized,
+        tt_ideal_cost,
+        tt_tdma_cost,
+    )
+    from cnet_env.theory.et import (
+        et_ideal_cost,
+        et_ideal_cost_normalized,
+        et_ideal_cost_per_pair,
+        et_ideal_state_integral,
+        et_interevent_mean,
+        et_interevent_median,
+        et_interevent_prob_above_mean,
+        et_interevent_survival,
+        trigger_step_grid,
+    )
+    from cnet_env.theory.slotted import (
+        et_slotted_aloha_cost,
+        et_slotted_aloha_cost_exact,
+        et_slotted_ideal_cost_normalized,
+        slotted_aloha_achieved_load,
+        slotted_aloha_busy_slot_fraction,
+        slotted_aloha_loss_prob,
+        slotted_aloha_packet_loss_prob,
+    )
 
 __all__ = [
     "FloatOrArray",
@@ -122,3 +126,17 @@ __all__ = [
     "et_slotted_aloha_cost",
     "et_slotted_aloha_cost_exact",
 ]
+
+#: The modules that hold the names above (scipy is imported with the first of them a name is read from).
+_MODULES = ("checks", "brownian", "costs", "et", "slotted")
+
+
+def __getattr__(name: str) -> Any:
+    """A name of :data:`__all__` from its module, imported on first use (then cached in this module)."""
+    if name in __all__:
+        for module in _MODULES:
+            found = getattr(importlib.import_module(f"{__name__}.{module}"), name, None)
+            if found is not None:
+                globals()[name] = found
+                return found
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

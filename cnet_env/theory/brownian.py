@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import special
 
-from cnet_env.theory._numbers import FloatOrArray, _as_real_array, _delta, _out, _real
+from cnet_env.theory.checks import FloatOrArray, as_output, as_real_array, check_delta, real_in
 
 __all__ = [
     "single_survival",
@@ -187,9 +187,9 @@ def single_survival(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
     :param delta: half-width ``delta > 0`` of the interval (the ET threshold).
     :return: ``S(t)`` (float for scalar ``t``, ndarray otherwise).
     """
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(_surv_unit(arr / (d * d)), scalar)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(_surv_unit(arr / (d * d)), scalar)
 
 
 def single_exit_density(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
@@ -204,9 +204,9 @@ def single_exit_density(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
     :param delta: half-width ``delta > 0``.
     :return: the density (float for scalar ``t``, ndarray otherwise); ``f(0) = 0``.
     """
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(_dens_unit(arr / (d * d)) / (d * d), scalar)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(_dens_unit(arr / (d * d)) / (d * d), scalar)
 
 
 def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
@@ -230,9 +230,9 @@ def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArra
     :param delta: half-width ``delta > 0``.
     :return: ``m2(t)`` (float for scalar ``t``, ndarray otherwise); ``m2(0) = 0``.
     """
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(d * d * _m2_unit(arr / (d * d)), scalar)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(d * d * _m2_unit(arr / (d * d)), scalar)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -346,10 +346,10 @@ def bridge_exit_prob(a: ArrayLike, b: ArrayLike, delta: ArrayLike, h: ArrayLike)
         (float if all inputs are scalars). Each exponential is floored at ``e^-700``, so probabilities are
         resolved down to ~1e-303 (smaller ones come out as a few times 1e-304 instead of 0).
     """
-    a_arr, s1 = _as_real_array(a, "a")
-    b_arr, s2 = _as_real_array(b, "b")
-    d_arr, s3 = _real(delta, "delta", 0.0, math.inf, True, True)
-    h_arr, s4 = _real(h, "h", 0.0, math.inf, True, True)
+    a_arr, s1 = as_real_array(a, "a")
+    b_arr, s2 = as_real_array(b, "b")
+    d_arr, s3 = real_in(delta, "delta", 0.0, math.inf, True, True)
+    h_arr, s4 = real_in(h, "h", 0.0, math.inf, True, True)
     if np.isnan(a_arr).any():
         raise ValueError("a must be in (-inf, inf), got nan")
     if np.isnan(b_arr).any():
@@ -382,4 +382,4 @@ def bridge_exit_prob(a: ArrayLike, b: ArrayLike, delta: ArrayLike, h: ArrayLike)
             m_c = m2h_all if scalar_params else m2h_all[lo:hi]
             _bridge_core(flat_a[lo:hi], flat_b[lo:hi], d_c, m_c, n_pos, n_neg, flat_out[lo:hi])
     res = out
-    return _out(res, s1 and s2 and s3 and s4)
+    return as_output(res, s1 and s2 and s3 and s4)

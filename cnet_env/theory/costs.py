@@ -9,8 +9,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import integrate, optimize
 
-from cnet_env.theory._numbers import FloatOrArray, _n_agents, _out, _real
 from cnet_env.theory.brownian import _LAMBDA0, _U_SWITCH, _m2_unit_scalar, _surv_unit, _surv_unit_scalar
+from cnet_env.theory.checks import FloatOrArray, as_output, check_n_agents, real_in
 from cnet_env.theory.et import _et_mean_unit, et_ideal_cost_normalized
 
 __all__ = [
@@ -51,9 +51,9 @@ def aloha_loss_prob(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     :param n_agents: number of agents ``N >= 1``.
     :return: ``p_PA`` in ``[0, 1]`` (float for scalar ``rho``, ndarray otherwise).
     """
-    n = _n_agents(n_agents)
-    arr, scalar = _real(rho, "rho", 0.0, math.inf, True, True)
-    return _out(1.0 - _aloha_success(arr, n), scalar)
+    n = check_n_agents(n_agents)
+    arr, scalar = real_in(rho, "rho", 0.0, math.inf, True, True)
+    return as_output(1.0 - _aloha_success(arr, n), scalar)
 
 
 def aloha_load_for_loss_prob(loss_prob: float, n_agents: int) -> float:
@@ -66,8 +66,8 @@ def aloha_load_for_loss_prob(loss_prob: float, n_agents: int) -> float:
     :param n_agents: number of agents ``N >= 1``.
     :return: the network load ``rho``.
     """
-    n = _n_agents(n_agents)
-    p_arr, scalar = _real(loss_prob, "loss_prob", 0.0, 1.0, True, True)
+    n = check_n_agents(n_agents)
+    p_arr, scalar = real_in(loss_prob, "loss_prob", 0.0, 1.0, True, True)
     if not scalar:
         raise TypeError("loss_prob must be a real scalar")
     target = (1.0 - float(p_arr)) ** (1.0 / (2 * n))  # S(u) = target
@@ -86,9 +86,9 @@ def tt_tdma_cost(rho: ArrayLike) -> FloatOrArray:
     :param rho: network load in ``(0, inf)`` (float or array).
     :return: ``J~_TT,TDMA`` (``inf`` where ``rho > 1``).
     """
-    arr, scalar = _real(rho, "rho", 0.0, math.inf, True, True)
+    arr, scalar = real_in(rho, "rho", 0.0, math.inf, True, True)
     res = np.where(arr <= 1.0, 0.5 / arr + 1.0, np.inf)
-    return _out(res, scalar)
+    return as_output(res, scalar)
 
 
 def tt_cost_normalized(rho: ArrayLike, loss_prob: ArrayLike = 0.0) -> FloatOrArray:
@@ -101,9 +101,9 @@ def tt_cost_normalized(rho: ArrayLike, loss_prob: ArrayLike = 0.0) -> FloatOrArr
     :param loss_prob: loss probability in ``[0, 1)`` (broadcast against ``rho``).
     :return: the normalised cost.
     """
-    r, s1 = _real(rho, "rho", 0.0, math.inf, True, True)
-    p, s2 = _real(loss_prob, "loss_prob", 0.0, 1.0, False, True)
-    return _out(0.5 / r + p / ((1.0 - p) * r) + 1.0, s1 and s2)
+    r, s1 = real_in(rho, "rho", 0.0, math.inf, True, True)
+    p, s2 = real_in(loss_prob, "loss_prob", 0.0, 1.0, False, True)
+    return as_output(0.5 / r + p / ((1.0 - p) * r) + 1.0, s1 and s2)
 
 
 def et_cost_normalized(rho: ArrayLike, n_agents: int, loss_prob: ArrayLike) -> FloatOrArray:
@@ -117,11 +117,11 @@ def et_cost_normalized(rho: ArrayLike, n_agents: int, loss_prob: ArrayLike) -> F
     :param loss_prob: loss probability in ``[0, 1)`` (broadcast against ``rho``).
     :return: the normalised cost.
     """
-    n = _n_agents(n_agents)
-    r, s1 = _real(rho, "rho", 0.0, math.inf, True, True)
-    p, s2 = _real(loss_prob, "loss_prob", 0.0, 1.0, False, True)
+    n = check_n_agents(n_agents)
+    r, s1 = real_in(rho, "rho", 0.0, math.inf, True, True)
+    p, s2 = real_in(loss_prob, "loss_prob", 0.0, 1.0, False, True)
     c = et_ideal_cost_normalized(n)
-    return _out(c / r + p / ((1.0 - p) * r) + 1.0, s1 and s2)
+    return as_output(c / r + p / ((1.0 - p) * r) + 1.0, s1 and s2)
 
 
 def et_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
@@ -136,12 +136,12 @@ def et_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     :param n_agents: number of agents ``N >= 1``.
     :return: the normalised cost.
     """
-    n = _n_agents(n_agents)
-    r, scalar = _real(rho, "rho", 0.0, math.inf, True, True)
+    n = check_n_agents(n_agents)
+    r, scalar = real_in(rho, "rho", 0.0, math.inf, True, True)
     succ = _aloha_success(r, n)
     with np.errstate(divide="ignore", over="ignore"):
         odds = 1.0 / succ - 1.0
-    return _out(et_ideal_cost_normalized(n) / r + odds / r + 1.0, scalar)
+    return as_output(et_ideal_cost_normalized(n) / r + odds / r + 1.0, scalar)
 
 
 def _et_aloha_exact_unit(rho: float, n: int) -> float:
@@ -193,10 +193,10 @@ def et_aloha_cost_exact(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     :param n_agents: number of agents ``N >= 1``.
     :return: the normalised cost (``inf`` where ``P(T >= tau)`` underflows).
     """
-    n = _n_agents(n_agents)
-    arr, scalar = _real(rho, "rho", 0.0, math.inf, True, True)
+    n = check_n_agents(n_agents)
+    arr, scalar = real_in(rho, "rho", 0.0, math.inf, True, True)
     res = np.array([_et_aloha_exact_unit(float(r), n) for r in arr.reshape(-1)]).reshape(arr.shape)
-    return _out(res, scalar)
+    return as_output(res, scalar)
 
 
 def et_aloha_tt_crossover_load(n_agents: int) -> float:
@@ -211,7 +211,7 @@ def et_aloha_tt_crossover_load(n_agents: int) -> float:
     :param n_agents: number of agents ``N >= 1``.
     :return: ``rho*``.
     """
-    n = _n_agents(n_agents)
+    n = check_n_agents(n_agents)
     c = et_ideal_cost_normalized(n)
     if c >= 0.5:
         return 0.0
@@ -230,7 +230,7 @@ def et_aloha_tt_crossover_load_exact(n_agents: int) -> float:
     :param n_agents: number of agents ``N >= 1``.
     :return: the crossover load.
     """
-    n = _n_agents(n_agents)
+    n = check_n_agents(n_agents)
 
     def gap(rho: float) -> float:
         return _et_aloha_exact_unit(rho, n) - (0.5 / rho + 1.0)
@@ -258,10 +258,10 @@ def cost_with_delay(cost_no_delay: ArrayLike, mean_delay: ArrayLike, n_agents: i
     :param n_agents: number of agents ``N >= 1``.
     :return: ``J`` (float if all inputs are scalars).
     """
-    n = _n_agents(n_agents)
-    j, s1 = _real(cost_no_delay, "cost_no_delay", 0.0, math.inf, False, True)
-    d, s2 = _real(mean_delay, "mean_delay", 0.0, math.inf, False, True)
-    return _out(j + n * (n - 1) * d, s1 and s2)
+    n = check_n_agents(n_agents)
+    j, s1 = real_in(cost_no_delay, "cost_no_delay", 0.0, math.inf, False, True)
+    d, s2 = real_in(mean_delay, "mean_delay", 0.0, math.inf, False, True)
+    return as_output(j + n * (n - 1) * d, s1 and s2)
 
 
 def cost_with_loss_and_delay(
@@ -282,12 +282,12 @@ def cost_with_loss_and_delay(
     :param n_agents: number of agents ``N >= 1``.
     :return: ``J`` (float if all inputs are scalars).
     """
-    n = _n_agents(n_agents)
-    j, s1 = _real(cost_ideal, "cost_ideal", 0.0, math.inf, False, True)
-    p, s2 = _real(loss_prob, "loss_prob", 0.0, 1.0, False, True)
-    t, s3 = _real(mean_interevent, "mean_interevent", 0.0, math.inf, True, True)
-    d, s4 = _real(mean_delay, "mean_delay", 0.0, math.inf, False, True)
-    return _out(j + n * (n - 1) * (p * t / (1.0 - p) + d), s1 and s2 and s3 and s4)
+    n = check_n_agents(n_agents)
+    j, s1 = real_in(cost_ideal, "cost_ideal", 0.0, math.inf, False, True)
+    p, s2 = real_in(loss_prob, "loss_prob", 0.0, 1.0, False, True)
+    t, s3 = real_in(mean_interevent, "mean_interevent", 0.0, math.inf, True, True)
+    d, s4 = real_in(mean_delay, "mean_delay", 0.0, math.inf, False, True)
+    return as_output(j + n * (n - 1) * (p * t / (1.0 - p) + d), s1 and s2 and s3 and s4)
 
 
 def tt_cost(period: ArrayLike, loss_prob: ArrayLike, mean_delay: ArrayLike, n_agents: int) -> FloatOrArray:
@@ -299,11 +299,11 @@ def tt_cost(period: ArrayLike, loss_prob: ArrayLike, mean_delay: ArrayLike, n_ag
     :param n_agents: number of agents ``N >= 1``.
     :return: ``J_TT`` (float if all inputs are scalars).
     """
-    n = _n_agents(n_agents)
-    t, s1 = _real(period, "period", 0.0, math.inf, True, True)
-    p, s2 = _real(loss_prob, "loss_prob", 0.0, 1.0, False, True)
-    d, s3 = _real(mean_delay, "mean_delay", 0.0, math.inf, False, True)
-    return _out(n * (n - 1) * (0.5 * t + p * t / (1.0 - p) + d), s1 and s2 and s3)
+    n = check_n_agents(n_agents)
+    t, s1 = real_in(period, "period", 0.0, math.inf, True, True)
+    p, s2 = real_in(loss_prob, "loss_prob", 0.0, 1.0, False, True)
+    d, s3 = real_in(mean_delay, "mean_delay", 0.0, math.inf, False, True)
+    return as_output(n * (n - 1) * (0.5 * t + p * t / (1.0 - p) + d), s1 and s2 and s3)
 
 
 def tt_ideal_cost(period: ArrayLike, n_agents: int) -> FloatOrArray:
@@ -313,9 +313,9 @@ def tt_ideal_cost(period: ArrayLike, n_agents: int) -> FloatOrArray:
     :param n_agents: number of agents ``N >= 1``.
     :return: ``J̄̄_TT``.
     """
-    n = _n_agents(n_agents)
-    t, s = _real(period, "period", 0.0, math.inf, True, True)
-    return _out(0.5 * n * (n - 1) * t, s)
+    n = check_n_agents(n_agents)
+    t, s = real_in(period, "period", 0.0, math.inf, True, True)
+    return as_output(0.5 * n * (n - 1) * t, s)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -342,7 +342,7 @@ def et_loses_to_tt_from(max_agents: int = 200) -> int | None:
     :param max_agents: upper end of the scanned range, an int ``>= 2``.
     :return: ``N0``, or ``None`` if ``J̄̄_ET <= J̄̄_TT`` at ``N = max_agents``.
     """
-    m = _n_agents(max_agents, "max_agents", 2)
+    m = check_n_agents(max_agents, "max_agents", 2)
     n0: int | None = None
     for n in range(m, 1, -1):
         if et_tt_ideal_cost_ratio(n) > 1.0:

@@ -10,8 +10,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import integrate, optimize
 
-from cnet_env.theory._numbers import FloatOrArray, _delta, _n_agents, _out, _real
 from cnet_env.theory.brownian import _LAMBDA0, _U_SWITCH, _m2_unit_scalar, _surv_unit, _surv_unit_scalar
+from cnet_env.theory.checks import FloatOrArray, as_output, check_delta, check_n_agents, real_in
 
 __all__ = [
     "et_interevent_survival",
@@ -41,10 +41,10 @@ def et_interevent_survival(t: ArrayLike, n_agents: int, delta: float = 1.0) -> F
     :param delta: ET threshold ``delta > 0``.
     :return: ``P(T_ET > t)`` (float for scalar ``t``, ndarray otherwise).
     """
-    n = _n_agents(n_agents)
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(_surv_unit(arr / (d * d)) ** n, scalar)
+    n = check_n_agents(n_agents)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(_surv_unit(arr / (d * d)) ** n, scalar)
 
 
 def trigger_step_grid(n_agents: int, delta: float, dt: float) -> np.ndarray:
@@ -109,8 +109,8 @@ def et_interevent_mean(n_agents: int, delta: float = 1.0) -> float:
     :param delta: ET threshold ``delta > 0``.
     :return: ``E[T_ET]``.
     """
-    n = _n_agents(n_agents)
-    d = _delta(delta)
+    n = check_n_agents(n_agents)
+    d = check_delta(delta)
     return d * d * _et_mean_unit(n)
 
 
@@ -125,8 +125,8 @@ def et_interevent_median(n_agents: int, delta: float = 1.0) -> float:
     :param delta: ET threshold ``delta > 0``.
     :return: the median of ``T_ET``.
     """
-    n = _n_agents(n_agents)
-    d = _delta(delta)
+    n = check_n_agents(n_agents)
+    d = check_delta(delta)
     target = 0.5 ** (1.0 / n)
     hi = math.log((4.0 / math.pi) / target) / _LAMBDA0 + 1e-12
     root = optimize.brentq(lambda u: _surv_unit_scalar(u) - target, 1e-6, hi, xtol=1e-15, rtol=1e-15, maxiter=200)
@@ -141,7 +141,7 @@ def et_interevent_prob_above_mean(n_agents: int) -> float:
     :param n_agents: number of agents ``N >= 1``.
     :return: the probability.
     """
-    n = _n_agents(n_agents)
+    n = check_n_agents(n_agents)
     return _surv_unit_scalar(_et_mean_unit(n)) ** n
 
 
@@ -157,8 +157,8 @@ def et_ideal_state_integral(n_agents: int, delta: float = 1.0) -> float:
     :param delta: ET threshold ``delta > 0``.
     :return: the integral.
     """
-    n = _n_agents(n_agents)
-    d = _delta(delta)
+    n = check_n_agents(n_agents)
+    d = check_delta(delta)
     return d**4 * _et_state_integral_unit(n)
 
 
@@ -174,8 +174,8 @@ def et_ideal_cost(n_agents: int, delta: float = 1.0) -> float:
     :param delta: ET threshold ``delta > 0``.
     :return: ``J̄̄_ET``.
     """
-    n = _n_agents(n_agents)
-    d = _delta(delta)
+    n = check_n_agents(n_agents)
+    d = check_delta(delta)
     return n * (n - 1) * d * d * _et_state_integral_unit(n) / _et_mean_unit(n)
 
 
@@ -189,8 +189,8 @@ def et_ideal_cost_per_pair(n_agents: int, delta: float = 1.0) -> float:
     :param delta: ET threshold ``delta > 0``.
     :return: the per-(ordered-)pair ideal cost.
     """
-    n = _n_agents(n_agents)
-    d = _delta(delta)
+    n = check_n_agents(n_agents)
+    d = check_delta(delta)
     return d * d * _et_state_integral_unit(n) / _et_mean_unit(n)
 
 
@@ -203,5 +203,5 @@ def et_ideal_cost_normalized(n_agents: int) -> float:
     :param n_agents: number of agents ``N >= 1``.
     :return: the coefficient.
     """
-    n = _n_agents(n_agents)
+    n = check_n_agents(n_agents)
     return _et_state_integral_unit(n) / _et_mean_unit(n) ** 2

@@ -9,8 +9,8 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cnet_env.theory._numbers import FloatOrArray, _n_agents, _out, _real
 from cnet_env.theory.brownian import _LAMBDA0, _m2_unit, _surv_unit
+from cnet_env.theory.checks import FloatOrArray, as_output, check_n_agents, real_in
 from cnet_env.theory.et import _et_mean_unit
 
 __all__ = [
@@ -93,14 +93,14 @@ def _slotted_sums(rho: float, n: int) -> tuple[float, float, float, float, float
 
 def _slotted(rho: ArrayLike, n_agents: int, pick: Callable[..., float]) -> FloatOrArray:
     """Validate ``rho``/``n_agents`` and map ``pick(*_slotted_sums(rho, n))`` over ``rho`` (vectorised)."""
-    n = _n_agents(n_agents)
-    arr, scalar = _real(rho, "rho", 0.0, math.inf, True, True)
+    n = check_n_agents(n_agents)
+    arr, scalar = real_in(rho, "rho", 0.0, math.inf, True, True)
     if np.any(arr < _SLOTTED_MIN_RHO):
         first = float(np.ravel(arr[arr < _SLOTTED_MIN_RHO])[0])
         raise ValueError(f"rho must be in [{_SLOTTED_MIN_RHO:g}, inf) for the slotted-ALOHA sums, got {first!r}")
     flat = arr.reshape(-1)
     res = np.array([pick(*_slotted_sums(float(r), n)) for r in flat], dtype=np.float64).reshape(arr.shape)
-    return _out(res, scalar)
+    return as_output(res, scalar)
 
 
 def slotted_aloha_loss_prob(rho: ArrayLike, n_agents: int) -> FloatOrArray:
