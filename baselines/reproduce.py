@@ -95,7 +95,7 @@ _PER_GAP_S = 0.15e-6
 #: measured, N = 2…72), rounded up
 _PER_SLOT_GAP_S = 0.4e-6
 #: cap of one point's first run, as a share of the whole budget
-_FIRST_RUN_CAP_SHARE = 0.04
+FIRST_RUN_CAP_SHARE = 0.04
 #: most copies of an ET run (see the module docstring)
 MAX_ET_COPIES = 512
 _PLAN_MARGIN = 1.15
@@ -706,7 +706,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,
-                       _FIRST_RUN_CAP_SHARE * total_seconds)
+                       FIRST_RUN_CAP_SHARE * total_seconds)
     first = run_all(tasks, workers, args.progress, "fig1", backend=args.backend, ray_address=args.ray_address)
     first_records = [first[t.index] for t in tasks]
     used = sum(modelled_seconds(r) for r in first_records)

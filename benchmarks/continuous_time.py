@@ -40,7 +40,7 @@ def run(settings: Settings) -> Section:
     """Time and score both answers at every point."""
     from baselines.reproduce import et_copies
     from cnet_env.evaluation import evaluate
-    from cnet_env.evaluation.modes import _evaluate_extrapolated
+    from cnet_env.evaluation.modes import evaluate_extrapolated
     from cnet_env.experiments.sweeps import build_point
 
     section = Section(NAME, TITLE)
@@ -56,7 +56,7 @@ def run(settings: Settings) -> Section:
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a missed target shows in the stderr compared
-            grids = _evaluate_extrapolated(point.make_policy(), point.config, n_copies=copies, seed=3,
+            grids = evaluate_extrapolated(point.make_policy(), point.config, n_copies=copies, seed=3,
                                            target_rel_stderr=target)
         grid_seconds = time.perf_counter() - start
         exact = point.theory_exact

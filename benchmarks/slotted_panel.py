@@ -27,7 +27,7 @@ def main() -> None:
     target = ci / 1.96
     budget = 190.0 * 5 / 3  # reproduce's default with --slotted
     tasks = [task for task in rp.make_tasks(args, rp.N_AGENTS_PAPER, rp.rho_grid(16), None, target,
-                                            rp._FIRST_RUN_CAP_SHARE * budget) if task.scheme == SCHEME]
+                                            rp.FIRST_RUN_CAP_SHARE * budget) if task.scheme == SCHEME]
     workers = 2
     first = rp.run_all(tasks, workers, False, SCHEME)
     first_records = [first[task.index] for task in tasks]

@@ -77,11 +77,11 @@ def test_default_answer_matches_a_grid_eight_times_finer_and_the_fixed_grid_does
     assert abs(value - finer.normalized_cost) < 4.5 * math.hypot(error, finer_error)
     assert abs(value - extrapolated) < 4.5 * math.hypot(error, extrapolated_error), (value, extrapolated)
     assert (fixed["normalized_cost"] - value) / math.hypot(fixed["stderr"], error) < -5.0
-    from cnet_env.evaluation.modes import _evaluate_extrapolated
+    from cnet_env.evaluation.modes import evaluate_extrapolated
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed the target
-        richardson = _evaluate_extrapolated(policy, point.config, n_copies=256, seed=4, target_rel_stderr=0.01)
+        richardson = evaluate_extrapolated(policy, point.config, n_copies=256, seed=4, target_rel_stderr=0.01)
     assert richardson.time_model == "extrapolated" and richardson.discretization_error > 0
     assert abs(richardson.normalized_cost - value) < 4.5 * math.hypot(richardson.stderr, error)
 

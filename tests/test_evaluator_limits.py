@@ -210,7 +210,7 @@ def test_each_copy_measures_the_gaps_that_start_before_max_time() -> None:
     long = gaps >= tau
     delivered = np.concatenate([np.ones((r, 1), bool), long[:, :-1]], axis=1) & long
     starts = np.concatenate([np.zeros((r, 1)), np.cumsum(gaps, axis=1)], axis=1)
-    state = ct._Copies(r, max_time)
+    state = ct.CopySums(r, max_time)
     for lo, hi in ((0, 40), (40, 100), (100, 200), (200, m)):
         ct.process_chunk(state, gaps[:, lo:hi], piece[:, lo:hi], quartic[:, lo:hi], None, tau, "aloha", True)
     assert state.closed.all() and not state.waiting.any()

@@ -39,7 +39,7 @@ def test_table_interpolation_error_is_below_table_rtol() -> None:
     assert np.max(np.abs(f_ratio / (m2 / s) - 1)) < ct.TABLE_RTOL
     assert np.max(np.abs(g_ratio / (m4 / s) - 1)) < ct.TABLE_RTOL
     # and the table inverts what it claims to: −log S(u(x)) = e^x
-    assert np.max(np.abs(ct._neg_log_survival(u_direct) / np.exp(x) - 1)) < 1e-12
+    assert np.max(np.abs(ct.neg_log_survival(u_direct) / np.exp(x) - 1)) < 1e-12
 
 
 def test_killed_moments_match_the_theory_module_and_dynkin() -> None:
@@ -102,7 +102,7 @@ def test_piece_stays_and_chunking(mac: str) -> None:
         assert not np.isnan(stays).any()
         expected[c] = (piece[c, :measured] * stays).sum() + quartic[c, :measured].sum()
     for bounds in ([0, measured, m], [0, 17, 120, 121, 300, measured, measured + 10, m]):
-        state = ct._Copies(r)
+        state = ct.CopySums(r)
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             ct.process_chunk(state, gaps[:, lo:hi], piece[:, lo:hi], quartic[:, lo:hi], coin[:, lo:hi], tau, mac,
                              measured=hi <= measured)

@@ -111,7 +111,7 @@ def test_slot_bookkeeping_matches_a_loop_in_any_chunking() -> None:
             expected[c] += piece[c, k] * (ends[c, j] + tau - ends[c, k]) + quartic[c, k]
     channel = SlottedAlohaChannel
     for bounds in ([0, measured, m], [0, 1, 17, 120, 121, 300, measured, measured + 10, m]):
-        state = ct._Copies(r)
+        state = ct.CopySums(r)
         packets, lost = np.zeros(r), np.zeros(r)
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             counted = continuous_slotted.process_slots(state, slots[:, lo:hi], counts[:, lo:hi], piece[:, lo:hi],
@@ -340,7 +340,7 @@ def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(rule: s
     to an independent grid answer at dt/4), within 3 combined standard errors; dt carries 4 steps per τ. The
     grid trigger is the package's for this channel (``build_point``: no same-step tie-break, which would drop
     real collisions here, docs/theory-notes.md), with the same estimators."""
-    from cnet_env.evaluation.modes import _evaluate_extrapolated
+    from cnet_env.evaluation.modes import evaluate_extrapolated
 
     dt = 0.25
     config = ConsensusConfig(n_agents=n_agents, mac="slotted_aloha", tau=1.0, dt=dt)
@@ -349,7 +349,7 @@ def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(rule: s
     assert default.time_model == "event"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed its target
-        richardson = _evaluate_extrapolated(grid_policy, config, n_copies=256, seed=2, target_rel_stderr=0.012)
+        richardson = evaluate_extrapolated(grid_policy, config, n_copies=256, seed=2, target_rel_stderr=0.012)
         fine, finer = (evaluate(grid_policy, ConsensusConfig(n_agents=n_agents, mac="slotted_aloha", tau=1.0,
                                                              dt=dt / k), grid=True, n_copies=128, seed=k,
                                 target_rel_stderr=0.008) for k in (4, 8))

@@ -154,8 +154,8 @@ def test_scalar_and_vector_series_agree():
     u = np.concatenate([np.linspace(0, 2, 401), [3.0, 7.0, 20.0]])
     s_vec = th.single_survival(u)
     m_vec = th.single_killed_second_moment(u)
-    s_sca = np.array([brownian._surv_unit_scalar(float(v)) for v in u])
-    m_sca = np.array([brownian._m2_unit_scalar(float(v)) for v in u])
+    s_sca = np.array([brownian.surv_unit_scalar(float(v)) for v in u])
+    m_sca = np.array([brownian.m2_unit_scalar(float(v)) for v in u])
     assert np.max(np.abs(s_vec - s_sca)) < 1e-15
     assert np.max(np.abs(m_vec - m_sca)) < 1e-15
 

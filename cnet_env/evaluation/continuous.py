@@ -151,7 +151,7 @@ def killed_moments(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return s, m2, m4
 
 
-def _neg_log_survival(u: np.ndarray) -> np.ndarray:
+def neg_log_survival(u: np.ndarray) -> np.ndarray:
     """−log S(u) with full relative precision also where S is close to 1 (small u) or tiny (large u)."""
     u = np.asarray(u, dtype=float)
     out = np.empty_like(u)
@@ -170,7 +170,7 @@ def _hazard(u: np.ndarray) -> np.ndarray:
     u = np.asarray(u, dtype=float)
     out = np.empty_like(u)
     small = u <= 0.5
-    out[small] = np.asarray(theory.single_exit_density(u[small])) / np.exp(-_neg_log_survival(u[small]))
+    out[small] = np.asarray(theory.single_exit_density(u[small])) / np.exp(-neg_log_survival(u[small]))
     decay = np.exp(-np.multiply.outer(u[~small], _A**2 / 2.0))
     out[~small] = (decay @ (_SIGN * _A)) / (decay @ _EIGEN_COEF[0])
     return out
@@ -182,11 +182,11 @@ def exit_time_for(w: np.ndarray) -> np.ndarray:
     lo, hi = np.full_like(w, 1e-4), np.full_like(w, 200.0)
     for _ in range(64):
         mid = 0.5 * (lo + hi)
-        below = _neg_log_survival(mid) < w
+        below = neg_log_survival(mid) < w
         lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
     u = 0.5 * (lo + hi)
     for _ in range(2):
-        u = u - (_neg_log_survival(u) - w) / _hazard(u)
+        u = u - (neg_log_survival(u) - w) / _hazard(u)
     return u
 
 
@@ -330,7 +330,7 @@ class DrainBudgetError(RuntimeError):
     almost never delivers, whose cost is too large to simulate)."""
 
 
-class _Copies:
+class CopySums:
     """Per-copy running sums of one run and the pieces still waiting for a delivery."""
 
     def __init__(self, r: int, max_time: float = math.inf) -> None:
@@ -357,7 +357,7 @@ class _Copies:
         self.drain_delivered = 0.0
 
 
-def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray,
+def process_chunk(state: CopySums, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray,
                   delivered_by_coin: np.ndarray | None, tau: float, mac: str | type[Channel],
                   measured: bool) -> None:
     """Advance every copy by ``gaps.shape[1]`` gaps.
@@ -382,7 +382,7 @@ def process_chunk(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: 
     advance(state, gaps, piece, quartic, delivered, tau, measured)
 
 
-def advance(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray, delivered: np.ndarray,
+def advance(state: CopySums, gaps: np.ndarray, piece: np.ndarray, quartic: np.ndarray, delivered: np.ndarray,
             tau: float, measured: bool) -> np.ndarray | None:
     """Advance every copy by ``gaps.shape[1]`` gaps whose packets' fates are known (:func:`process_chunk` with the
     channel's verdict taken already; the slotted channel's comes from the starts of each slot,
@@ -453,7 +453,7 @@ def advance(state: _Copies, gaps: np.ndarray, piece: np.ndarray, quartic: np.nda
     return inside
 
 
-def _estimate(state: _Copies, norm: float) -> tuple[float, float]:
+def _estimate(state: CopySums, norm: float) -> tuple[float, float]:
     """Pooled ratio Σ cost / (norm·Σ time) and its delta-method standard error between copies."""
     den = norm * state.time
     value = float(state.cost.sum() / den.sum())
@@ -462,14 +462,14 @@ def _estimate(state: _Copies, norm: float) -> tuple[float, float]:
     return value, stderr
 
 
-def _delivery_counts(state: _Copies) -> tuple[float, float]:
-    """``(delivered, packets)`` seen so far: the measured packets, and the drain's (see :class:`_Copies`)."""
+def _delivery_counts(state: CopySums) -> tuple[float, float]:
+    """``(delivered, packets)`` seen so far: the measured packets, and the drain's (see :class:`CopySums`)."""
     packets = float(state.packets.sum())
     return (packets - float(state.lost.sum()) + state.drain_delivered,
             packets + state.drain_packets + state.drain_delivered)
 
 
-def _drain_gaps_needed(state: _Copies, n_waiting: int) -> float:
+def _drain_gaps_needed(state: CopySums, n_waiting: int) -> float:
     """An optimistic count of the gaps the drain still draws: about 1/f per waiting copy until its first delivered
     start, f the delivered fraction of the measured packets taken at a 5σ upper bound, (√(d + 1) + 2.5)²/n for d
     delivered of n (so that a prediction above the budget is a safe reason to stop: with none delivered, a
@@ -481,7 +481,7 @@ def _drain_gaps_needed(state: _Copies, n_waiting: int) -> float:
     return n_waiting / high
 
 
-def _drain_error(law: GapLaw, n_agents: int, tau: float, mac: str, state: _Copies, n_waiting: int, when: str,
+def _drain_error(law: GapLaw, n_agents: int, tau: float, mac: str, state: CopySums, n_waiting: int, when: str,
                  drain_seconds: float) -> DrainBudgetError:
     """The error of a drain that does not fit its budget, naming what to change."""
     delivered, packets = _delivery_counts(state)
@@ -547,9 +547,9 @@ def simulate(
         raise ValueError(f"loss_prob must be in [0, 1) on {name}, got {loss_prob!r}")
     started = time.perf_counter()
     law.draw(np.random.default_rng(0), (1, 1), n_agents)  # builds the law's tables before the clock below runs
-    state = _Copies(n_copies, max_time)
+    state = CopySums(n_copies, max_time)
 
-    def chunk(target: _Copies, rows: int, m: int, measured: bool) -> None:
+    def chunk(target: CopySums, rows: int, m: int, measured: bool) -> None:
         gaps, piece, quartic = law.draw(rng, (rows, m), n_agents)
         coin = channel.event_coins(rng, (rows, m), loss_prob)
         process_chunk(target, gaps, piece, quartic, coin, tau, channel, measured)
@@ -576,7 +576,7 @@ def channel_with_form(mac: str | type[Channel], has_form: Callable[[type[Channel
     return channel
 
 
-def event_run(state: _Copies, value: float, stderr: float, packets_tau: float, loss_rate: float,
+def event_run(state: CopySums, value: float, stderr: float, packets_tau: float, loss_rate: float,
               target_rel_stderr: float, started: float) -> EventRun:
     """The :class:`EventRun` of a finished run.
 
@@ -616,7 +616,7 @@ def check_run_arguments(n_agents: int, tau: float, n_copies: int, max_time: floa
     check_real("drain_seconds", drain_seconds, low=0.0)
 
 
-def run_and_drain(state: _Copies, chunk: Callable[[_Copies, int, int, bool], None], law: GapLaw, n_agents: int,
+def run_and_drain(state: CopySums, chunk: Callable[[CopySums, int, int, bool], None], law: GapLaw, n_agents: int,
                   tau: float, name: str, *, target_rel_stderr: float, chunk_gaps: int | None, min_gaps: int | None,
                   drain_seconds: float) -> tuple[float, float]:
     """Measure gaps until the target or ``state.max_time``, then drain (:func:`simulate`'s loop and its bounds).
@@ -677,7 +677,7 @@ def run_and_drain(state: _Copies, chunk: Callable[[_Copies, int, int, bool], Non
             # only the copies still waiting, at most DRAIN_ELEMENTS draws at once
             rows = np.flatnonzero(before)
             m = max(64, DRAIN_ELEMENTS // rows.size)
-            sub = _Copies(rows.size)
+            sub = CopySums(rows.size)
             sub.waiting, sub.waiting_moment = state.waiting[rows], state.waiting_moment[rows]
             sub.previous_gap, sub.previous_count = state.previous_gap[rows], state.previous_count[rows]
             chunk(sub, rows.size, m, False)

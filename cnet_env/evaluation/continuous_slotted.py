@@ -117,7 +117,7 @@ class SlotTable:
         while self.neg_log_survival[-1] <= w:
             n = self.neg_log_survival.size
             u = np.arange(n, 2 * n + 63, dtype=float) * self.slot  # doubling: O(size) work in all
-            neg_log = continuous._neg_log_survival(u)
+            neg_log = continuous.neg_log_survival(u)
             blocks = [continuous.killed_moments(u[i:i + _TABLE_BLOCK]) for i in range(0, u.size, _TABLE_BLOCK)]
             s, m2, m4 = (np.concatenate(parts) for parts in zip(*blocks, strict=True))
             f, g = m2 / s, m4 / s
@@ -200,7 +200,7 @@ def poisson_slots(rng: np.random.Generator, shape: tuple[int, ...], n_agents: in
     return k.astype(np.int64), m, n_agents * gap, 0.5 * n_agents * gap * gap
 
 
-def process_slots(state: continuous._Copies, slots: np.ndarray, counts: np.ndarray, piece: np.ndarray,
+def process_slots(state: continuous.CopySums, slots: np.ndarray, counts: np.ndarray, piece: np.ndarray,
                   quartic: np.ndarray, tau: float, channel: type[Channel], measured: bool
                   ) -> tuple[np.ndarray, np.ndarray] | None:
     """Advance every copy by ``slots.shape[1]`` gaps of ``slots`` slots each, ``counts`` starts closing each.
@@ -285,11 +285,11 @@ def simulate(
 
         def draw(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
             return poisson_slots(rng, shape, n_agents, rate, tau)
-    state = continuous._Copies(n_copies, max_time)
+    state = continuous.CopySums(n_copies, max_time)
     packets = np.zeros(n_copies)
     lost = np.zeros(n_copies)
 
-    def chunk(target: continuous._Copies, rows: int, m: int, measured: bool) -> None:
+    def chunk(target: continuous.CopySums, rows: int, m: int, measured: bool) -> None:
         k, count, piece, quartic = draw((rows, m))
         counted = process_slots(target, k, count, piece, quartic, tau, channel, measured)
         if counted is not None:

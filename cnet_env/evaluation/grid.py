@@ -23,11 +23,11 @@ from cnet_env.evaluation.protocol import BatchedPolicy, as_policy, policy_name
 from cnet_env.evaluation.schedule import (
     MEASURED_WARMUP_MAX_GAPS,
     WARMUP_UNFORGOTTEN,
+    DriftCheck,
     ScheduleHint,
-    _drift_message,
-    _DriftCheck,
-    _StartMemory,
+    StartMemory,
     cost_normalization,
+    drift_message,
     quiet_window,
     run_schedule,
     schedule_measures_warmup,
@@ -45,9 +45,9 @@ _DRAIN_MARGIN = 0.9
 VARIANCE_REDUCTION: tuple[str, ...] = ("auto",) + ESTIMATORS
 
 #: The words of :func:`evaluate_on_grid`'s warning when a run stops at ``max_steps`` before its target.
-_MISSED_TARGET = "was not reached within"
+MISSED_TARGET = "was not reached within"
 #: ... and where no copy started a transmission for :func:`quiet_window` steps (passed on by extrapolated answers).
-_NEVER_SENDS = "(almost) never sends"
+NEVER_SENDS = "(almost) never sends"
 
 #: Evaluations expected to run longer than this (seconds, judged after the first block) show a progress bar
 #: when ``progress=True``.
@@ -143,7 +143,7 @@ class EvaluationResult:
                 for key, value in asdict(self).items() if key not in ("copy_costs", "copy_loads")}
 
 
-def _check_run(config: ConsensusConfig, n_copies: Any, max_steps: Any, target_rel_stderr: Any) -> None:
+def check_grid_arguments(config: ConsensusConfig, n_copies: Any, max_steps: Any, target_rel_stderr: Any) -> None:
     """The argument checks every evaluation shares (errors name the parameter and its range)."""
     if not isinstance(config, ConsensusConfig):
         raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
@@ -200,7 +200,7 @@ def evaluate_on_grid(
         (:func:`drift_statistic`), and a run found not stationary gets a warning
     """
     policy = as_policy(policy)
-    _check_run(config, n_copies, max_steps, target_rel_stderr)
+    check_grid_arguments(config, n_copies, max_steps, target_rel_stderr)
     estimator = choose_estimator(policy, config, variance_reduction)
     quiet_limit = quiet_window(n_copies, max_steps)
     started_at = time.perf_counter()
@@ -209,7 +209,7 @@ def evaluate_on_grid(
                          recorders=[] if estimator == "plain" else [SymmetrizedRecorder()])
     obs = core.reset(seed=sim_seed)
     policy.reset(config, n_copies, policy_seed)
-    memory = _StartMemory(config, n_copies) if warmup_steps is None and schedule_measures_warmup(schedule) else None
+    memory = StartMemory(config, n_copies) if warmup_steps is None and schedule_measures_warmup(schedule) else None
     default_warmup, default_chunk = run_schedule(config, schedule)
     warmup_steps = default_warmup if warmup_steps is None else warmup_steps
     chunk_steps = min(default_chunk if chunk_steps is None else chunk_steps, max_steps)
@@ -247,7 +247,7 @@ def evaluate_on_grid(
                 RuntimeWarning,
                 stacklevel=2,
             )
-    drift = _DriftCheck(n_copies)
+    drift = DriftCheck(n_copies)
 
     counts = {key: np.zeros(n_copies, dtype=np.int64) for key in COUNTER_KEYS}
     steps = 0
@@ -302,10 +302,10 @@ def evaluate_on_grid(
             where = ((f"max_steps={max_steps} steps per copy" if steps >= max_steps else
                       f"{steps} steps per copy, where the run stopped early (max_steps={max_steps})")
                      + f": no copy started a transmission in the last {quiet} steps ({quiet * config.dt:g} time "
-                     f"units in each of {n_copies} copies), so the policy {_NEVER_SENDS}")
+                     f"units in each of {n_copies} copies), so the policy {NEVER_SENDS}")
             advice = "its cost grows without bound: the numbers describe this window only"
         warnings.warn(
-            f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} {where} (reached "
+            f"evaluate: the target relative standard error {target_rel_stderr:g} {MISSED_TARGET} {where} (reached "
             f"{stderr / mean if mean > 0 else math.inf:.3g}, load "
             f"{counts['starts'].sum() / (n_copies * steps * config.dt) * config.tau:.3g}); {advice}",
             RuntimeWarning,
@@ -313,7 +313,7 @@ def evaluate_on_grid(
         )
     checked = drift.result()
     if checked is not None and checked.detected:
-        warnings.warn(_drift_message(checked, mean, steps), RuntimeWarning, stacklevel=2)
+        warnings.warn(drift_message(checked, mean, steps), RuntimeWarning, stacklevel=2)
     sim_time = steps * config.dt
     due = counts["deliveries"].sum() + counts["losses"].sum()
     receptions_due = counts["receptions"].sum() + counts["missed_receptions"].sum()

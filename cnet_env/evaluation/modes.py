@@ -19,7 +19,13 @@ from typing import Any
 import numpy as np
 
 from cnet_env.evaluation import continuous, continuous_slotted
-from cnet_env.evaluation.grid import _MISSED_TARGET, _NEVER_SENDS, EvaluationResult, _check_run, evaluate_on_grid
+from cnet_env.evaluation.grid import (
+    MISSED_TARGET,
+    NEVER_SENDS,
+    EvaluationResult,
+    check_grid_arguments,
+    evaluate_on_grid,
+)
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
 from cnet_env.sim.channels import channel_class
@@ -75,7 +81,7 @@ def evaluate(
         result = evaluate_on_grid(policy, config, **kwargs)
         result.time_model = mode
         return result
-    return _evaluate_extrapolated(policy, config, **kwargs)
+    return evaluate_extrapolated(policy, config, **kwargs)
 
 
 def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str:
@@ -155,7 +161,15 @@ def extrapolate_levels(values: np.ndarray, stderrs: np.ndarray) -> tuple[float, 
     return value, statistical, discretization
 
 
-def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwargs: Any) -> EvaluationResult:
+def evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwargs: Any) -> EvaluationResult:
+    """The continuous-time answer by Richardson extrapolation over the grids of :func:`level_configs` (what
+    :func:`cnet_env.evaluation.evaluate` runs for ``time_model="extrapolate"``; the benchmarks time it directly).
+
+    :param policy: the rule
+    :param config: the system at its finest grid
+    :param kwargs: :func:`cnet_env.evaluation.evaluate`'s options (``target_rel_stderr``, ``seed``, ...)
+    :return: the extrapolated result
+    """
     started_at = time.perf_counter()
     configs = level_configs(policy, config)
     target = kwargs.pop("target_rel_stderr", 0.005)
@@ -178,8 +192,8 @@ def _evaluate_extrapolated(policy: BatchedPolicy, config: ConsensusConfig, **kwa
         # a grid's own missed target is summed up in the total below (not a policy that never sent); anything else
         # is passed on as it came
         text = str(caught_warning.message)
-        missed = (issubclass(caught_warning.category, RuntimeWarning) and _MISSED_TARGET in text
-                  and _NEVER_SENDS not in text)
+        missed = (issubclass(caught_warning.category, RuntimeWarning) and MISSED_TARGET in text
+                  and NEVER_SENDS not in text)
         if not missed:
             warnings.warn_explicit(caught_warning.message, caught_warning.category, caught_warning.filename,
                                    caught_warning.lineno)
@@ -253,7 +267,7 @@ def _evaluate_event(
         raise ValueError(
             f"variance_reduction={variance_reduction!r} chooses a grid estimator; the event-by-event answer has "
             "its own (cnet_env.evaluation.continuous): pass grid=True to average a grid run that way")
-    _check_run(config, n_copies, max_steps, target_rel_stderr)
+    check_grid_arguments(config, n_copies, max_steps, target_rel_stderr)
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
@@ -272,7 +286,7 @@ def _evaluate_event(
     total = math.hypot(run.stderr, table)
     if not total <= target_rel_stderr * run.normalized_cost:
         warnings.warn(
-            f"evaluate: the target relative standard error {target_rel_stderr:g} {_MISSED_TARGET} "
+            f"evaluate: the target relative standard error {target_rel_stderr:g} {MISSED_TARGET} "
             f"max_steps·dt = {max_steps * config.dt:g} of simulated time per copy (reached "
             f"{total / run.normalized_cost:.3g}, load {run.load:.3g}); raise max_steps or n_copies, or accept "
             "the larger error",

@@ -121,7 +121,7 @@ def schedule_measures_warmup(hint: ScheduleHint | None) -> bool:
     return hint is not None and (hint.period is not None or hint.mean_gap is not None)
 
 
-class _StartMemory:
+class StartMemory:
     """Which copies still remember the start: no packet started τ or more after it delivered yet."""
 
     def __init__(self, config: ConsensusConfig, n_copies: int) -> None:
@@ -184,7 +184,7 @@ def drift_statistic(first: np.ndarray, second: np.ndarray) -> Drift:
     return Drift(ratio, z, detected)
 
 
-class _DriftCheck:
+class DriftCheck:
     """Per-copy plain step costs of the measured window in :data:`_DRIFT_BLOCKS` blocks of equal length (merged
     pairwise as the run grows), for :func:`drift_statistic` of its two halves."""
 
@@ -234,7 +234,7 @@ def quiet_window(n_copies: int, max_steps: int) -> int:
 
 
 
-def _drift_message(checked: Drift, mean: float, steps: int) -> str:
+def drift_message(checked: Drift, mean: float, steps: int) -> str:
     """The warning of a run the drift check flagged."""
     return (
         f"evaluate: not stationary: the second half of the {steps} measured steps per copy costs "

@@ -26,13 +26,13 @@ __all__ = [
 #: Switch point in ``u = t / Delta^2`` between the image (small-time) and eigenfunction (large-time) series.
 #: At ``u = 1/2`` the first omitted image term is below ``erfc(13/1) ~ 1e-75`` and the first omitted eigen term
 #: below ``exp(-(2*12+1)^2 pi^2 / 16) ~ 1e-167``; both series are accurate to rounding (~1e-16) there.
-_U_SWITCH = 0.5
+U_SWITCH = 0.5
 #: Number of image terms ``k = 0..K-1`` (survival, density) resp. ``k = 0..K-1`` mirror pairs (second moment).
 _N_IMAGE = 7
 #: Number of eigenfunction terms ``n = 0..M-1``.
 _N_EIGEN = 12
 
-_LAMBDA0 = math.pi**2 / 8.0  # principal eigenvalue of -1/2 d^2/dx^2 on (-1, 1) with Dirichlet conditions
+LAMBDA0 = math.pi**2 / 8.0  # principal eigenvalue of -1/2 d^2/dx^2 on (-1, 1) with Dirichlet conditions
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -57,11 +57,11 @@ def _eigen_sum(coef: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.
     return np.tensordot(coef, np.exp(-np.multiply.outer(_LAM_EIG, u)), axes=(0, 0))
 
 
-def _surv_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
+def surv_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
     """Survival of a BM from 0 in (-1, 1) up to time ``u >= 0`` (vectorised)."""
     u = np.asarray(u, dtype=np.float64)
     out = np.empty_like(u)
-    small = u <= _U_SWITCH
+    small = u <= U_SWITCH
     if np.any(small):
         us = u[small]
         with np.errstate(divide="ignore"):
@@ -77,23 +77,23 @@ def _dens_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
     """Exit-time density ``-dS/du`` of a BM from 0 in (-1, 1) (vectorised)."""
     u = np.asarray(u, dtype=np.float64)
     out = np.zeros_like(u)
-    small = (u <= _U_SWITCH) & (u > 0.0)
+    small = (u <= U_SWITCH) & (u > 0.0)
     if np.any(small):
         us = u[small]
         c = 2.0 * _K_IMG + 1.0
         expo = np.exp(-np.multiply.outer(c**2, 0.5 / us))
         out[small] = 2.0 * _INV_SQRT2PI * us**-1.5 * np.tensordot(_SIGN_IMG * c, expo, axes=(0, 0))
-    large = u > _U_SWITCH
+    large = u > U_SWITCH
     if np.any(large):
         out[large] = _eigen_sum(_C_DENS, u[large])
     return np.maximum(out, 0.0)
 
 
-def _m2_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
+def m2_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
     """``E[x(u)^2 ; no exit by u]`` for a BM from 0 killed outside (-1, 1) (vectorised)."""
     u = np.asarray(u, dtype=np.float64)
     out = np.zeros_like(u)
-    small = (u <= _U_SWITCH) & (u > 0.0)
+    small = (u <= U_SWITCH) & (u > 0.0)
     if np.any(small):
         us = u[small]
         s = np.sqrt(us)
@@ -109,7 +109,7 @@ def _m2_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
             mk = (mu**2 + us) * mass + 2.0 * mu * s * (phi_a - phi_b) + us * (alpha * phi_a - beta * phi_b)
             total = total + 2.0 * (-1.0) ** k * mk
         out[small] = total
-    large = u > _U_SWITCH
+    large = u > U_SWITCH
     if np.any(large):
         out[large] = _eigen_sum(_C_M2, u[large])
     return np.maximum(out, 0.0)
@@ -122,8 +122,8 @@ _C_M2_L = [float(c) for c in _C_M2]
 _LAM_L = [float(v) for v in _LAM_EIG]
 
 
-def _surv_unit_scalar(u: float) -> float:
-    if u <= _U_SWITCH:
+def surv_unit_scalar(u: float) -> float:
+    if u <= U_SWITCH:
         if u <= 0.0:
             return 1.0
         z = _INV_SQRT2 / math.sqrt(u)
@@ -143,8 +143,8 @@ def _surv_unit_scalar(u: float) -> float:
     return min(1.0, max(0.0, acc))
 
 
-def _m2_unit_scalar(u: float) -> float:
-    if u <= _U_SWITCH:
+def m2_unit_scalar(u: float) -> float:
+    if u <= U_SWITCH:
         if u <= 0.0:
             return 0.0
         s = math.sqrt(u)
@@ -189,7 +189,7 @@ def single_survival(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
     """
     d = check_delta(delta)
     arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
-    return as_output(_surv_unit(arr / (d * d)), scalar)
+    return as_output(surv_unit(arr / (d * d)), scalar)
 
 
 def single_exit_density(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
@@ -232,7 +232,7 @@ def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArra
     """
     d = check_delta(delta)
     arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
-    return as_output(d * d * _m2_unit(arr / (d * d)), scalar)
+    return as_output(d * d * m2_unit(arr / (d * d)), scalar)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -9,9 +9,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import integrate, optimize
 
-from cnet_env.theory.brownian import _LAMBDA0, _U_SWITCH, _m2_unit_scalar, _surv_unit, _surv_unit_scalar
+from cnet_env.theory.brownian import LAMBDA0, U_SWITCH, m2_unit_scalar, surv_unit, surv_unit_scalar
 from cnet_env.theory.checks import FloatOrArray, as_output, check_n_agents, real_in
-from cnet_env.theory.et import _et_mean_unit, et_ideal_cost_normalized
+from cnet_env.theory.et import et_ideal_cost_normalized, et_mean_unit
 
 __all__ = [
     "aloha_loss_prob",
@@ -37,7 +37,7 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------------------------
 def _aloha_success(rho: NDArray[np.float64], n: int) -> NDArray[np.float64]:
     """``P(T_ET > tau)^2`` with ``tau = rho E[T_ET|Delta=1]`` (Delta = 1 wlog)."""
-    return _surv_unit(rho * _et_mean_unit(n)) ** (2 * n)
+    return surv_unit(rho * et_mean_unit(n)) ** (2 * n)
 
 
 def aloha_loss_prob(rho: ArrayLike, n_agents: int) -> FloatOrArray:
@@ -71,9 +71,9 @@ def aloha_load_for_loss_prob(loss_prob: float, n_agents: int) -> float:
     if not scalar:
         raise TypeError("loss_prob must be a real scalar")
     target = (1.0 - float(p_arr)) ** (1.0 / (2 * n))  # S(u) = target
-    hi = max(math.log((4.0 / math.pi) / target) / _LAMBDA0, 1e-3) + 1e-9
-    u = optimize.brentq(lambda v: _surv_unit_scalar(v) - target, 1e-9, hi, xtol=1e-15, rtol=1e-15, maxiter=300)
-    return float(u) / _et_mean_unit(n)
+    hi = max(math.log((4.0 / math.pi) / target) / LAMBDA0, 1e-3) + 1e-9
+    u = optimize.brentq(lambda v: surv_unit_scalar(v) - target, 1e-9, hi, xtol=1e-15, rtol=1e-15, maxiter=300)
+    return float(u) / et_mean_unit(n)
 
 
 def tt_tdma_cost(rho: ArrayLike) -> FloatOrArray:
@@ -146,19 +146,19 @@ def et_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
 
 def _et_aloha_exact_unit(rho: float, n: int) -> float:
     """:func:`et_aloha_cost_exact` for one ``rho`` (Delta = 1; see there)."""
-    mean = _et_mean_unit(n)
+    mean = et_mean_unit(n)
     tau = rho * mean
-    s = _surv_unit_scalar(tau)
+    s = surv_unit_scalar(tau)
     p_long = s**n  # P(T >= tau): the gap leaves the packets on both of its sides alone
     if p_long * p_long * rho <= 0.0:  # the last term, (1 - p)/(p^2 rho), overflows
         return math.inf
-    edges = sorted({0.0, min(tau, _U_SWITCH), tau, *[tau * 2.0**-k for k in range(1, 12)]})
+    edges = sorted({0.0, min(tau, U_SWITCH), tau, *[tau * 2.0**-k for k in range(1, 12)]})
     capped = sum(  # E[min(T, tau)]
-        integrate.quad(lambda u: _surv_unit_scalar(u) ** n, lo, hi, epsabs=1e-17, epsrel=1e-13, limit=200)[0]
+        integrate.quad(lambda u: surv_unit_scalar(u) ** n, lo, hi, epsabs=1e-17, epsrel=1e-13, limit=200)[0]
         for lo, hi in zip(edges[:-1], edges[1:], strict=True)
     )
     gap_short = capped - tau * p_long  # E[T; T < tau]
-    piece_short = capped - _m2_unit_scalar(tau) * s ** (n - 1)  # E[e_1(T)^2; T < tau] (optional stopping)
+    piece_short = capped - m2_unit_scalar(tau) * s ** (n - 1)  # E[e_1(T)^2; T < tau] (optional stopping)
     return (
         et_ideal_cost_normalized(n) / rho
         + 1.0

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import integrate, optimize
 
-from cnet_env.theory.brownian import _LAMBDA0, _U_SWITCH, _m2_unit_scalar, _surv_unit, _surv_unit_scalar
+from cnet_env.theory.brownian import LAMBDA0, U_SWITCH, m2_unit_scalar, surv_unit, surv_unit_scalar
 from cnet_env.theory.checks import FloatOrArray, as_output, check_delta, check_n_agents, real_in
 
 __all__ = [
@@ -44,7 +44,7 @@ def et_interevent_survival(t: ArrayLike, n_agents: int, delta: float = 1.0) -> F
     n = check_n_agents(n_agents)
     d = check_delta(delta)
     arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
-    return as_output(_surv_unit(arr / (d * d)) ** n, scalar)
+    return as_output(surv_unit(arr / (d * d)) ** n, scalar)
 
 
 def trigger_step_grid(n_agents: int, delta: float, dt: float) -> np.ndarray:
@@ -68,14 +68,14 @@ def _t_end_unit(n: int) -> float:
     For ``u > 0`` the eigen series of ``S`` alternates with decreasing terms, so ``S(u) <= (4/pi) exp(-lambda_0 u)``;
     also ``m2(u) <= S(u)``. Hence ``int_U^inf S^N du <= (4/pi)^N exp(-N lambda_0 U)/(N lambda_0)``.
     """
-    return (n * math.log(4.0 / math.pi) - math.log(n * _LAMBDA0) + 20.0 * math.log(10.0)) / (n * _LAMBDA0)
+    return (n * math.log(4.0 / math.pi) - math.log(n * LAMBDA0) + 20.0 * math.log(10.0)) / (n * LAMBDA0)
 
 
 def _quad_unit(f: Callable[[float], float], n: int) -> float:
     """Integrate a scalar integrand over ``[0, inf)`` (Delta = 1) by adaptive Gauss-Kronrod on panels."""
     t_end = _t_end_unit(n)
     # geometric panel edges concentrate nodes where S^N falls off (around u ~ 1/(2 log N) for large N)
-    edges = sorted({0.0, _U_SWITCH, *[t_end * 2.0**-k for k in range(12)]})
+    edges = sorted({0.0, U_SWITCH, *[t_end * 2.0**-k for k in range(12)]})
     edges = [e for e in edges if e <= t_end]
     total = 0.0
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
@@ -85,15 +85,15 @@ def _quad_unit(f: Callable[[float], float], n: int) -> float:
 
 
 @functools.cache
-def _et_mean_unit(n: int) -> float:
-    return _quad_unit(lambda u: _surv_unit_scalar(u) ** n, n)
+def et_mean_unit(n: int) -> float:
+    return _quad_unit(lambda u: surv_unit_scalar(u) ** n, n)
 
 
 @functools.cache
 def _et_state_integral_unit(n: int) -> float:
     if n == 1:
-        return _quad_unit(_m2_unit_scalar, n)
-    return _quad_unit(lambda u: _m2_unit_scalar(u) * _surv_unit_scalar(u) ** (n - 1), n)
+        return _quad_unit(m2_unit_scalar, n)
+    return _quad_unit(lambda u: m2_unit_scalar(u) * surv_unit_scalar(u) ** (n - 1), n)
 
 
 def et_interevent_mean(n_agents: int, delta: float = 1.0) -> float:
@@ -111,7 +111,7 @@ def et_interevent_mean(n_agents: int, delta: float = 1.0) -> float:
     """
     n = check_n_agents(n_agents)
     d = check_delta(delta)
-    return d * d * _et_mean_unit(n)
+    return d * d * et_mean_unit(n)
 
 
 def et_interevent_median(n_agents: int, delta: float = 1.0) -> float:
@@ -128,8 +128,8 @@ def et_interevent_median(n_agents: int, delta: float = 1.0) -> float:
     n = check_n_agents(n_agents)
     d = check_delta(delta)
     target = 0.5 ** (1.0 / n)
-    hi = math.log((4.0 / math.pi) / target) / _LAMBDA0 + 1e-12
-    root = optimize.brentq(lambda u: _surv_unit_scalar(u) - target, 1e-6, hi, xtol=1e-15, rtol=1e-15, maxiter=200)
+    hi = math.log((4.0 / math.pi) / target) / LAMBDA0 + 1e-12
+    root = optimize.brentq(lambda u: surv_unit_scalar(u) - target, 1e-6, hi, xtol=1e-15, rtol=1e-15, maxiter=200)
     return d * d * float(root)
 
 
@@ -142,7 +142,7 @@ def et_interevent_prob_above_mean(n_agents: int) -> float:
     :return: the probability.
     """
     n = check_n_agents(n_agents)
-    return _surv_unit_scalar(_et_mean_unit(n)) ** n
+    return surv_unit_scalar(et_mean_unit(n)) ** n
 
 
 def et_ideal_state_integral(n_agents: int, delta: float = 1.0) -> float:
@@ -176,7 +176,7 @@ def et_ideal_cost(n_agents: int, delta: float = 1.0) -> float:
     """
     n = check_n_agents(n_agents)
     d = check_delta(delta)
-    return n * (n - 1) * d * d * _et_state_integral_unit(n) / _et_mean_unit(n)
+    return n * (n - 1) * d * d * _et_state_integral_unit(n) / et_mean_unit(n)
 
 
 def et_ideal_cost_per_pair(n_agents: int, delta: float = 1.0) -> float:
@@ -191,7 +191,7 @@ def et_ideal_cost_per_pair(n_agents: int, delta: float = 1.0) -> float:
     """
     n = check_n_agents(n_agents)
     d = check_delta(delta)
-    return d * d * _et_state_integral_unit(n) / _et_mean_unit(n)
+    return d * d * _et_state_integral_unit(n) / et_mean_unit(n)
 
 
 def et_ideal_cost_normalized(n_agents: int) -> float:
@@ -204,4 +204,4 @@ def et_ideal_cost_normalized(n_agents: int) -> float:
     :return: the coefficient.
     """
     n = check_n_agents(n_agents)
-    return _et_state_integral_unit(n) / _et_mean_unit(n) ** 2
+    return _et_state_integral_unit(n) / et_mean_unit(n) ** 2

@@ -9,9 +9,9 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cnet_env.theory.brownian import _LAMBDA0, _m2_unit, _surv_unit
+from cnet_env.theory.brownian import LAMBDA0, m2_unit, surv_unit
 from cnet_env.theory.checks import FloatOrArray, as_output, check_n_agents, real_in
-from cnet_env.theory.et import _et_mean_unit
+from cnet_env.theory.et import et_mean_unit
 
 __all__ = [
     "slotted_aloha_loss_prob",
@@ -49,15 +49,15 @@ def _slotted_sums(rho: float, n: int) -> tuple[float, float, float, float, float
         ``p_success = P(M = 1)``, ``mean_m = E[M]``, ``lost_packets = E[M; M >= 2]`` and
         ``q_fail = E[e_1(G)^2; M >= 2]``.
     """
-    tau = rho * _et_mean_unit(n)
-    u_end = (n * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n * _LAMBDA0)
+    tau = rho * et_mean_unit(n)
+    u_end = (n * math.log(4.0 / math.pi) + 20.0 * math.log(10.0)) / (n * LAMBDA0)
     n_terms = int(math.ceil(u_end / tau)) + 3  # k = 0 .. n_terms - 1; s_(k-1)^N < 1e-20 beyond
     g = ideal = p_fail = p_succ = mean_m = lost = q_fail = 0.0
     for lo in range(0, n_terms, _SLOTTED_CHUNK):
         hi = min(lo + _SLOTTED_CHUNK, n_terms)
         k = np.arange(max(lo - 1, 0), hi, dtype=np.float64)  # one overlap for the differences
-        s = _surv_unit(k * tau)
-        m2 = _m2_unit(k * tau)
+        s = surv_unit(k * tau)
+        m2 = m2_unit(k * tau)
         own = slice(1, None) if lo > 0 else slice(None)  # the entries k = lo .. hi-1
         s_own, m2_own = s[own], m2[own]
         sn = s_own**n
