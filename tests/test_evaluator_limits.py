@@ -16,6 +16,7 @@ from baselines import evaluate as evaluate_cli
 from cnet_env import theory
 from cnet_env.evaluation import continuous as ct
 from cnet_env.evaluation import evaluate, evaluate_on_grid, quiet_window
+from cnet_env.evaluation.protocol import GapLaw
 from cnet_env.experiments import sweeps
 from cnet_env.policies import EventTriggered, et_delta_for_load
 from cnet_env.sim.config import ConsensusConfig
@@ -26,7 +27,7 @@ Z_TOL = 4.5
 class _Recording:
     """A gap law that records the shape of every draw (to check the drain's memory bound)."""
 
-    def __init__(self, law: ct.GapLaw) -> None:
+    def __init__(self, law: GapLaw) -> None:
         self.law = law
         self.shapes: list[tuple[int, ...]] = []
 
@@ -76,7 +77,7 @@ def test_drain_stops_at_its_time_budget_naming_what_to_change() -> None:
         ct.simulate(ct.PoissonStarts(0.5), 2, 1.0, "bernoulli", loss_prob=0.999, n_copies=64,
                     rng=np.random.default_rng(0), target_rel_stderr=0.5, drain_seconds=0.0)
     assert isinstance(caught.value, RuntimeError)
-    with pytest.raises(ValueError, match="drain_seconds must be a number >= 0"):
+    with pytest.raises(ValueError, match="drain_seconds must be >= 0, got -1.0"):
         ct.simulate(ct.PoissonStarts(0.5), 2, 1.0, "ideal", rng=np.random.default_rng(0), drain_seconds=-1.0)
 
 
@@ -135,9 +136,9 @@ def test_a_step_grid_that_loses_every_packet_costs_infinity(n_agents: int, rho: 
 def test_tau_outside_its_range_is_refused(tau: float, capsys: pytest.CaptureFixture[str]) -> None:
     """τ = 1e-300 was a ZeroDivisionError (τ·E[T] underflows), τ = 1e300 an OverflowError (Δ⁴): refused, naming
     tau and the range (continuous.TAU_RANGE), by build_point, the simulation and the command line."""
-    with pytest.raises(ValueError, match=r"tau must be a number in \[1e-30, 1e\+30\]"):
+    with pytest.raises(ValueError, match=r"^tau must be (in \[1e-30, 1e\+30\]|finite), got"):
         sweeps.build_point("et", "aloha", 2, 0.5, tau=tau)
-    with pytest.raises(ValueError, match=r"tau must be a number in \[1e-30, 1e\+30\]"):
+    with pytest.raises(ValueError, match=r"^tau must be (in \[1e-30, 1e\+30\]|finite), got"):
         ct.simulate(ct.PoissonStarts(1.0), 2, tau, "ideal", rng=np.random.default_rng(0))
     if math.isfinite(tau):
         with pytest.raises(SystemExit) as caught:
@@ -145,7 +146,7 @@ def test_tau_outside_its_range_is_refused(tau: float, capsys: pytest.CaptureFixt
                                repr(tau), "--no-progress"])
         assert caught.value.code == 2
         err = capsys.readouterr().err
-        assert "tau must be a number in" in err and "Traceback" not in err
+        assert "error: tau must be in [1e-30, 1e+30], got" in err and "Traceback" not in err
 
 
 def test_the_ends_of_the_tau_range_give_the_same_normalised_cost() -> None:
@@ -209,7 +210,7 @@ def test_each_copy_measures_the_gaps_that_start_before_max_time() -> None:
     long = gaps >= tau
     delivered = np.concatenate([np.ones((r, 1), bool), long[:, :-1]], axis=1) & long
     starts = np.concatenate([np.zeros((r, 1)), np.cumsum(gaps, axis=1)], axis=1)
-    state = ct._Copies(r, max_time)
+    state = ct.CopySums(r, max_time)
     for lo, hi in ((0, 40), (40, 100), (100, 200), (200, m)):
         ct.process_chunk(state, gaps[:, lo:hi], piece[:, lo:hi], quartic[:, lo:hi], None, tau, "aloha", True)
     assert state.closed.all() and not state.waiting.any()

@@ -154,8 +154,8 @@ def test_scalar_and_vector_series_agree():
     u = np.concatenate([np.linspace(0, 2, 401), [3.0, 7.0, 20.0]])
     s_vec = th.single_survival(u)
     m_vec = th.single_killed_second_moment(u)
-    s_sca = np.array([brownian._surv_unit_scalar(float(v)) for v in u])
-    m_sca = np.array([brownian._m2_unit_scalar(float(v)) for v in u])
+    s_sca = np.array([brownian.surv_unit_scalar(float(v)) for v in u])
+    m_sca = np.array([brownian.m2_unit_scalar(float(v)) for v in u])
     assert np.max(np.abs(s_vec - s_sca)) < 1e-15
     assert np.max(np.abs(m_vec - m_sca)) < 1e-15
 
@@ -398,7 +398,7 @@ def test_lemma_level_formulas_by_hand():
 
 
 def test_validation_errors():
-    with pytest.raises(ValueError, match=r"rho must be in \(0, inf\), got 0\.0"):
+    with pytest.raises(ValueError, match=r"rho must be > 0, got 0\.0"):
         th.aloha_loss_prob(0.0, 2)
     with pytest.raises(ValueError, match="rho"):
         th.aloha_loss_prob(np.array([0.5, -1.0]), 2)
@@ -422,7 +422,7 @@ def test_validation_errors():
         th.et_interevent_mean(2, delta=-1.0)
     with pytest.raises(TypeError, match="delta"):
         th.et_interevent_mean(2, delta="1")
-    with pytest.raises(ValueError, match="n_agents must be an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="n_agents must be an integer >= 1, got 0"):
         th.et_interevent_mean(0)
     with pytest.raises(TypeError, match="n_agents"):
         th.et_interevent_mean(2.0)

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import special
 
-from cnet_env.theory._numbers import FloatOrArray, _as_real_array, _delta, _out, _real
+from cnet_env.theory.checks import FloatOrArray, as_output, as_real_array, check_delta, real_in
 
 __all__ = [
     "single_survival",
@@ -26,13 +26,13 @@ __all__ = [
 #: Switch point in ``u = t / Delta^2`` between the image (small-time) and eigenfunction (large-time) series.
 #: At ``u = 1/2`` the first omitted image term is below ``erfc(13/1) ~ 1e-75`` and the first omitted eigen term
 #: below ``exp(-(2*12+1)^2 pi^2 / 16) ~ 1e-167``; both series are accurate to rounding (~1e-16) there.
-_U_SWITCH = 0.5
+U_SWITCH = 0.5
 #: Number of image terms ``k = 0..K-1`` (survival, density) resp. ``k = 0..K-1`` mirror pairs (second moment).
 _N_IMAGE = 7
 #: Number of eigenfunction terms ``n = 0..M-1``.
 _N_EIGEN = 12
 
-_LAMBDA0 = math.pi**2 / 8.0  # principal eigenvalue of -1/2 d^2/dx^2 on (-1, 1) with Dirichlet conditions
+LAMBDA0 = math.pi**2 / 8.0  # principal eigenvalue of -1/2 d^2/dx^2 on (-1, 1) with Dirichlet conditions
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -57,11 +57,11 @@ def _eigen_sum(coef: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.
     return np.tensordot(coef, np.exp(-np.multiply.outer(_LAM_EIG, u)), axes=(0, 0))
 
 
-def _surv_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
+def surv_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
     """Survival of a BM from 0 in (-1, 1) up to time ``u >= 0`` (vectorised)."""
     u = np.asarray(u, dtype=np.float64)
     out = np.empty_like(u)
-    small = u <= _U_SWITCH
+    small = u <= U_SWITCH
     if np.any(small):
         us = u[small]
         with np.errstate(divide="ignore"):
@@ -77,23 +77,23 @@ def _dens_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
     """Exit-time density ``-dS/du`` of a BM from 0 in (-1, 1) (vectorised)."""
     u = np.asarray(u, dtype=np.float64)
     out = np.zeros_like(u)
-    small = (u <= _U_SWITCH) & (u > 0.0)
+    small = (u <= U_SWITCH) & (u > 0.0)
     if np.any(small):
         us = u[small]
         c = 2.0 * _K_IMG + 1.0
         expo = np.exp(-np.multiply.outer(c**2, 0.5 / us))
         out[small] = 2.0 * _INV_SQRT2PI * us**-1.5 * np.tensordot(_SIGN_IMG * c, expo, axes=(0, 0))
-    large = u > _U_SWITCH
+    large = u > U_SWITCH
     if np.any(large):
         out[large] = _eigen_sum(_C_DENS, u[large])
     return np.maximum(out, 0.0)
 
 
-def _m2_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
+def m2_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
     """``E[x(u)^2 ; no exit by u]`` for a BM from 0 killed outside (-1, 1) (vectorised)."""
     u = np.asarray(u, dtype=np.float64)
     out = np.zeros_like(u)
-    small = (u <= _U_SWITCH) & (u > 0.0)
+    small = (u <= U_SWITCH) & (u > 0.0)
     if np.any(small):
         us = u[small]
         s = np.sqrt(us)
@@ -109,7 +109,7 @@ def _m2_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
             mk = (mu**2 + us) * mass + 2.0 * mu * s * (phi_a - phi_b) + us * (alpha * phi_a - beta * phi_b)
             total = total + 2.0 * (-1.0) ** k * mk
         out[small] = total
-    large = u > _U_SWITCH
+    large = u > U_SWITCH
     if np.any(large):
         out[large] = _eigen_sum(_C_M2, u[large])
     return np.maximum(out, 0.0)
@@ -122,8 +122,8 @@ _C_M2_L = [float(c) for c in _C_M2]
 _LAM_L = [float(v) for v in _LAM_EIG]
 
 
-def _surv_unit_scalar(u: float) -> float:
-    if u <= _U_SWITCH:
+def surv_unit_scalar(u: float) -> float:
+    if u <= U_SWITCH:
         if u <= 0.0:
             return 1.0
         z = _INV_SQRT2 / math.sqrt(u)
@@ -143,8 +143,8 @@ def _surv_unit_scalar(u: float) -> float:
     return min(1.0, max(0.0, acc))
 
 
-def _m2_unit_scalar(u: float) -> float:
-    if u <= _U_SWITCH:
+def m2_unit_scalar(u: float) -> float:
+    if u <= U_SWITCH:
         if u <= 0.0:
             return 0.0
         s = math.sqrt(u)
@@ -187,9 +187,9 @@ def single_survival(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
     :param delta: half-width ``delta > 0`` of the interval (the ET threshold).
     :return: ``S(t)`` (float for scalar ``t``, ndarray otherwise).
     """
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(_surv_unit(arr / (d * d)), scalar)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(surv_unit(arr / (d * d)), scalar)
 
 
 def single_exit_density(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
@@ -204,9 +204,9 @@ def single_exit_density(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
     :param delta: half-width ``delta > 0``.
     :return: the density (float for scalar ``t``, ndarray otherwise); ``f(0) = 0``.
     """
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(_dens_unit(arr / (d * d)) / (d * d), scalar)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(_dens_unit(arr / (d * d)) / (d * d), scalar)
 
 
 def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArray:
@@ -230,9 +230,9 @@ def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArra
     :param delta: half-width ``delta > 0``.
     :return: ``m2(t)`` (float for scalar ``t``, ndarray otherwise); ``m2(0) = 0``.
     """
-    d = _delta(delta)
-    arr, scalar = _real(t, "t", 0.0, math.inf, False, False)
-    return _out(d * d * _m2_unit(arr / (d * d)), scalar)
+    d = check_delta(delta)
+    arr, scalar = real_in(t, "t", 0.0, math.inf, False, False)
+    return as_output(d * d * m2_unit(arr / (d * d)), scalar)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -346,10 +346,10 @@ def bridge_exit_prob(a: ArrayLike, b: ArrayLike, delta: ArrayLike, h: ArrayLike)
         (float if all inputs are scalars). Each exponential is floored at ``e^-700``, so probabilities are
         resolved down to ~1e-303 (smaller ones come out as a few times 1e-304 instead of 0).
     """
-    a_arr, s1 = _as_real_array(a, "a")
-    b_arr, s2 = _as_real_array(b, "b")
-    d_arr, s3 = _real(delta, "delta", 0.0, math.inf, True, True)
-    h_arr, s4 = _real(h, "h", 0.0, math.inf, True, True)
+    a_arr, s1 = as_real_array(a, "a")
+    b_arr, s2 = as_real_array(b, "b")
+    d_arr, s3 = real_in(delta, "delta", 0.0, math.inf, True, True)
+    h_arr, s4 = real_in(h, "h", 0.0, math.inf, True, True)
     if np.isnan(a_arr).any():
         raise ValueError("a must be in (-inf, inf), got nan")
     if np.isnan(b_arr).any():
@@ -382,4 +382,4 @@ def bridge_exit_prob(a: ArrayLike, b: ArrayLike, delta: ArrayLike, h: ArrayLike)
             m_c = m2h_all if scalar_params else m2h_all[lo:hi]
             _bridge_core(flat_a[lo:hi], flat_b[lo:hi], d_c, m_c, n_pos, n_neg, flat_out[lo:hi])
     res = out
-    return _out(res, s1 and s2 and s3 and s4)
+    return as_output(res, s1 and s2 and s3 and s4)
