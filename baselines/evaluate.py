@@ -51,7 +51,7 @@ from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous
 from cnet_env.evaluation.continuous import DrainBudgetError
 from cnet_env.experiments import backends, cli
 from cnet_env.experiments.sweeps import POLICY_NAMES, build_point, run_point
-from cnet_env.sim.channels import channel_class
+from cnet_env.sim.channels import CHANNELS, channel_class
 from cnet_env.sim.config import MAC_NAMES
 
 PROG = "python -m baselines.evaluate"
@@ -157,7 +157,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if args.policy == "tt" and channel.scheduled and max(args.rho) > 1.0:
         cli.error(PROG, f"--rho must be in (0, 1] for --policy tt on --mac {args.mac} (a slot holds one packet), "
                         f"got {max(args.rho)}")
-    takes_loss_prob = tuple(name for name in MAC_NAMES if channel_class(name).uses_loss_prob)
+    takes_loss_prob = tuple(name for name in MAC_NAMES if CHANNELS[name].uses_loss_prob)
     if args.loss_prob is not None and not channel.uses_loss_prob:
         cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(takes_loss_prob)}, got --mac {args.mac}")
     if args.backoff is not None and args.policy != "et_cs":
@@ -217,7 +217,7 @@ def format_text(record: dict[str, Any]) -> str:
 def _too_rare_to_simulate(point: Any, exc: DrainBudgetError) -> str:
     """The message of a point whose event-by-event run stopped at its drain budget: its error, the flags that
     change it here, and the exact cost where one is known."""
-    flags = "--rho, --n-copies" + (", --loss-prob" if channel_class(point.config.mac).uses_loss_prob else "")
+    flags = "--rho, --n-copies" + (", --loss-prob" if point.config.channel.uses_loss_prob else "")
     exact = point.theory_exact
     known = "" if exact is None else (
         f"; the model's exact cost there is {exact:.6g} (theory_exact)" if math.isfinite(exact)

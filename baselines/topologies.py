@@ -647,7 +647,7 @@ def plot(options: Options) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cnet_env.sim.topology import grid_positions, random_geometric_points
+    from cnet_env.sim.graphs import grid_positions, random_geometric_points
 
     rows = read_rows(options.out)
     written = []

@@ -23,7 +23,6 @@ from cnet_env import theory
 from cnet_env.evaluation import RICHARDSON_1, RICHARDSON_2, evaluate
 from cnet_env.experiments import cli
 from cnet_env.policies import EventTriggered, et_delta_for_load
-from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.theory.pricing import EtDesign
 
@@ -87,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the exact formula is the one the channel points at (its theorem for ET at this load)
     design = EtDesign(n_agents=args.n_agents, rho=args.rho, rho_design=args.rho, delta=delta, dt=config.dt, tau=1.0,
                       tau_steps=config.tau_steps, loss_prob=config.loss_prob, bridge_correction=False)
-    exact = channel_class(config.mac).et_prediction(design).theory_exact
+    exact = config.channel.et_prediction(design).theory_exact
     print(f"event by event (no grid, {event.time_model}): {event.normalized_cost:.4f} +- {event.stderr:.4f}; "
           + ("no exact formula" if exact is None else f"exact formula {exact:.4f}"))
     return 0

@@ -97,17 +97,17 @@ def test_tdma_reuse_is_refused_where_it_would_change_nothing() -> None:
 def test_the_complete_graph_by_name_builds_no_edge_list(monkeypatch) -> None:
     """``graph="complete"`` (the default) must not list its N(N - 1)/2 pairs: that made a config quadratic in N
     (5 s at N = 1000), so a large N hung before any size check could refuse it. Any edge-building call fails here."""
-    from cnet_env.sim import topology
+    from cnet_env.sim import graphs
 
     def no_edges(*args, **kwargs):
         raise AssertionError("the complete graph built an edge list")
 
-    monkeypatch.setattr(topology, "family_edges", no_edges)
-    monkeypatch.setattr(topology, "components", no_edges)
-    assert topology.normalize_graph("complete", 10**6) == ("complete", None)
+    monkeypatch.setattr(graphs, "family_edges", no_edges)
+    monkeypatch.setattr(graphs, "components", no_edges)
+    assert graphs.normalize_graph("complete", 10**6) == ("complete", None)
     assert ConsensusConfig(n_agents=10**5, mac="aloha").graph == "complete"
     with pytest.raises(AssertionError, match="edge list"):  # the other families still build theirs
-        topology.normalize_graph("ring", 8)
+        graphs.normalize_graph("ring", 8)
 
 # ------------------------------------------------------------------------------------------- Ray addresses
 @pytest.fixture

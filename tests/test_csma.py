@@ -100,7 +100,7 @@ def test_backoff_is_uniform_on_one_to_w_steps() -> None:
     w, r, n = 5, 400, 4
     channel = CsmaChannel(ConsensusConfig(n_agents=n, mac="csma", tau=0.03, dt=0.01, backoff=w * 0.01))
     channel.reset(r)
-    channel.in_flight[:] = 1  # busy: every fresh request is deferred
+    channel.medium.in_flight[:] = 1  # busy: every fresh request is deferred
     rng = np.random.default_rng(4)
     want = np.ones((r, n), dtype=bool)
     admission = channel.admit(want, 10, rng.random((r, n)))

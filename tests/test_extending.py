@@ -75,11 +75,11 @@ def registry() -> Iterator[None]:
 
 
 def _run(mac: str, backoff: float | None = None, p_request: float = 0.08, steps: int = 1500,
-         seed: int = 3) -> dict[str, np.ndarray]:
+         seed: int = 3, **mac_params: float) -> dict[str, np.ndarray]:
     """One seeded batched run with a fixed request stream: every step's discrete outcomes, stacked."""
     from cnet_env.sim.core import ConsensusCore
 
-    config = ConsensusConfig(n_agents=5, mac=mac, tau=0.04, dt=0.01, backoff=backoff)
+    config = ConsensusConfig(n_agents=5, mac=mac, tau=0.04, dt=0.01, backoff=backoff, mac_params=mac_params or None)
     core = ConsensusCore(config, n_copies=32)
     obs = [core.reset(seed=seed)]
     requests = np.random.default_rng(11)
@@ -110,14 +110,14 @@ def test_the_p_persistent_csma_example_runs_from_its_own_file(registry: None) ->
     assert excerpt.group(1) in EXAMPLE.read_text(), "the excerpt in docs/extending.md is not the file's own text"
     namespace = runpy.run_path(str(EXAMPLE))
     assert channels.channel_class("p_csma") is namespace["PPersistentCsmaChannel"]
-    assert channels.channel_class("p_csma").persistence == 0.5
-    make = namespace["p_persistent_csma"]
-    one, low = make(1.0), make(0.25)
-    assert make(1.0) is one and one.name in channels.CHANNELS and low.persistence == 0.25
+    assert ConsensusConfig(mac="p_csma").params.p == 0.5  # the block's default
+    low = ConsensusConfig(mac="p_csma", mac_params={"p": 0.25})
+    assert low.channel is namespace["PPersistentCsmaChannel"] and low.params.p == 0.25
+    assert low != ConsensusConfig(mac="p_csma") and low == ConsensusConfig(mac="p_csma", mac_params={"p": 0.25})
     assert "p_csma" not in config.MAC_NAMES  # the package's own names are unchanged
 
     # p = 1: the package's csma with backoff = dt (a deferred request senses again at the next step)
-    persistent, csma = _run(one.name), _run("csma", backoff=0.01)
+    persistent, csma = _run("p_csma", p=1.0), _run("csma", backoff=0.01)
     assert persistent["deferrals"].sum() > 100 and persistent["collisions"].sum() > 10
     for key, values in csma.items():
         np.testing.assert_array_equal(persistent[key], values, err_msg=key)
@@ -125,7 +125,7 @@ def test_the_p_persistent_csma_example_runs_from_its_own_file(registry: None) ->
     assert not np.array_equal(persistent["started"], _run("csma")["started"])
 
     # p < 1: a request sensed idle waits with probability 1 − p, so more deferrals, fewer starts, fewer collisions
-    spread = _run(low.name)
+    spread = _run("p_csma", p=0.25)
     assert spread["deferrals"].sum() > 2 * persistent["deferrals"].sum()
     assert spread["starts"].sum() < persistent["starts"].sum()
     collided = {name: run["collisions"].sum() / run["starts"].sum() for name, run in (("1", persistent),
@@ -133,17 +133,22 @@ def test_the_p_persistent_csma_example_runs_from_its_own_file(registry: None) ->
     assert collided["low"] < 0.75 * collided["1"], collided
 
     # the faces: PettingZoo's API test, and the one evaluation of every policy
-    parallel_api_test(cnet_env.parallel_env(mac=low.name, n_agents=3, tau=0.03, dt=0.01, max_cycles=200),
-                      num_cycles=200)
-    result = evaluate(EventTriggered(0.2), ConsensusConfig(n_agents=3, mac=low.name, tau=0.03, dt=0.01), grid=True,
-                      n_copies=16, max_steps=3000, target_rel_stderr=0.5, seed=0)
+    small = {"n_agents": 3, "mac": "p_csma", "mac_params": {"p": 0.25}, "tau": 0.03, "dt": 0.01}
+    parallel_api_test(cnet_env.parallel_env(max_cycles=200, **small), num_cycles=200)
+    result = evaluate(EventTriggered(0.2), ConsensusConfig(**small), grid=True, n_copies=16, max_steps=3000,
+                      target_rel_stderr=0.5, seed=0)
     assert result.normalized_cost > 0 and result.load > 0 and result.collision_rate >= 0
-    assert not continuous.supports(EventTriggered(0.2), ConsensusConfig(n_agents=3, mac=low.name, tau=0.03,
-                                                                        dt=0.01))
-    with pytest.raises(ValueError, match="persistence must be a probability in"):
-        make(0.0)
-    with pytest.raises(ValueError, match="persistence must be a probability in"):
-        make(1.5)
+    assert not continuous.supports(EventTriggered(0.2), ConsensusConfig(**small))
+    # the block checks its parameter; the configuration refuses a name the block does not have
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match=r"p must be a persistence probability in \(0, 1\]"):
+            ConsensusConfig(mac="p_csma", mac_params={"p": bad})
+    with pytest.raises(ValueError, match=r"mac_params holds \['q'\], which mac='p_csma' does not take"):
+        ConsensusConfig(mac="p_csma", mac_params={"q": 0.5})
+    with pytest.raises(ValueError, match=r"mac_params holds \['backoff'\]"):  # a keyword of the configuration
+        ConsensusConfig(mac="p_csma", mac_params={"backoff": 0.02})
+    with pytest.raises(TypeError, match="mac_params must be a mapping"):
+        ConsensusConfig(mac="p_csma", mac_params=[("p", 0.5)])  # type: ignore[arg-type]
 
 
 def test_register_channel_checks_what_it_is_given(registry: None) -> None:

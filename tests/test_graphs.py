@@ -21,7 +21,8 @@ from cnet_env.evaluation import choose_estimator
 from cnet_env.policies import EventTriggered, TimeTriggered
 from cnet_env.sim.channels import make_channel
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_E, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
-from cnet_env.sim.topology import GraphTopology, distance2_coloring, family_edges
+from cnet_env.sim.graphs import distance2_coloring, family_edges
+from cnet_env.sim.topology import GraphTopology
 
 nx = pytest.importorskip("networkx")
 
@@ -152,8 +153,9 @@ def test_complete_graph_as_explicit_adjacency_is_bit_identical_to_the_default(ma
 def _general_engine_core(config: ConsensusConfig, n_copies: int) -> ConsensusCore:
     """A core that runs the per-receiver engine (:class:`GraphTopology`) on the complete graph."""
     core = ConsensusCore(config, n_copies)
-    core.topology = core.graph = GraphTopology(config.n_agents, family_edges("complete", config.n_agents))
+    core.topology = GraphTopology(config.n_agents, family_edges("complete", config.n_agents))
     core.channel = make_channel(config, core.topology)
+    core.medium = core.channel.medium
     return core
 
 

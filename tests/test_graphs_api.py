@@ -52,7 +52,7 @@ N_STEPS = 400
 
 def test_the_named_case_is_a_graph() -> None:
     env = cnet_env.parallel_env(**CASES["ring8_aloha"])
-    assert env.core.graph is not None and env.core.topology.name == "graph" and len(env.possible_agents) == 8
+    assert env.core.topology.name == "graph" and len(env.possible_agents) == 8
 
 
 @pytest.mark.parametrize("case", sorted(CASES))

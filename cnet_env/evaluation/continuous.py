@@ -307,14 +307,7 @@ def gap_law_of(policy: object) -> GapLaw | None:
 
 def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config`` (see the module docstring)."""
-    from cnet_env.sim.topology import CompleteGraph, make_topology
-
-    return (
-        gap_law_of(policy) is not None
-        and channel_class(config.mac).has_event_form()
-        and isinstance(make_topology(config), CompleteGraph)
-        and config.mixing == 1.0
-    )
+    return gap_law_of(policy) is not None and config.channel.has_event_form() and config.topology.group_reset
 
 
 @dataclass

@@ -59,7 +59,7 @@ import time
 import numpy as np
 
 from cnet_env.evaluation import continuous
-from cnet_env.sim.channels import CHANNELS, Channel, channel_class
+from cnet_env.sim.channels import CHANNELS, Channel
 from cnet_env.sim.config import ConsensusConfig
 
 #: Most slot-boundary entries :class:`SlotTable` computes at once (bounds the killed moments' quadrature arrays).
@@ -82,13 +82,10 @@ def supports(policy: object, config: ConsensusConfig) -> bool:
     ``time_model = "event"`` with a gap law of :data:`SLOT_LAWS` (:func:`cnet_env.evaluation.continuous.gap_law_of`:
     the threshold trigger, random sending) on a channel with a slot event form, on the complete graph with the
     reset rule (mixing 1)."""
-    from cnet_env.sim.topology import CompleteGraph, make_topology
-
     return (
         isinstance(continuous.gap_law_of(policy), SLOT_LAWS)
-        and channel_class(config.mac).has_slot_event_form()
-        and isinstance(make_topology(config), CompleteGraph)
-        and config.mixing == 1.0
+        and config.channel.has_slot_event_form()
+        and config.topology.group_reset
     )
 
 

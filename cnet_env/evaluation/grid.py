@@ -32,7 +32,7 @@ from cnet_env.evaluation.schedule import (
     run_schedule,
     schedule_measures_warmup,
 )
-from cnet_env.sim.channels import CHANNELS, channel_class
+from cnet_env.sim.channels import CHANNELS
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import COUNTER_KEYS, ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
@@ -351,7 +351,7 @@ def choose_estimator(policy: BatchedPolicy | Any, config: ConsensusConfig, varia
     """
     if variance_reduction not in VARIANCE_REDUCTION:
         raise ValueError(f"variance_reduction must be one of {VARIANCE_REDUCTION}, got {variance_reduction!r}")
-    if not config.complete_graph:  # the reduced estimators are derived for the complete graph's group reset only
+    if not config.topology.group_reset:  # the reduced estimators are derived for the group reset only
         if variance_reduction not in ("auto", "plain"):
             raise ValueError(
                 f"variance_reduction={variance_reduction!r} is not valid here: the sign-symmetrised estimators are "
@@ -361,7 +361,7 @@ def choose_estimator(policy: BatchedPolicy | Any, config: ConsensusConfig, varia
         return "plain"
     contract = contract_of(policy)
     symmetric = contract.noise_sign_invariant
-    renewal = contract.renews_at_starts and channel_class(config.mac).admits_immediately
+    renewal = contract.renews_at_starts and config.channel.admits_immediately
     allowed = (["plain"] + (["symmetrized"] if symmetric else [])
                + (["symmetrized+controls"] if symmetric and renewal else []))
     if variance_reduction == "auto":

@@ -22,7 +22,6 @@ from cnet_env.evaluation import continuous, continuous_slotted
 from cnet_env.evaluation.grid import _MISSED_TARGET, _NEVER_SENDS, EvaluationResult, _check_run, evaluate_on_grid
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
-from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike, seed_sequence
 
@@ -93,7 +92,7 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     if declared == "event":
         supported = continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
         return "event" if supported else "extrapolated"
-    if declared == "exact" and not channel_class(config.mac).grid_timing:
+    if declared == "exact" and not config.channel.grid_timing:
         return "exact"
     return "extrapolated"
 
@@ -257,7 +256,7 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
-    if channel_class(config.mac).has_slot_event_form():
+    if config.channel.has_slot_event_form():
         # continuous_slotted.supports checked the law
         assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
         run = continuous_slotted.simulate(
@@ -290,7 +289,7 @@ def _evaluate_event(
         load=run.load,
         attempt_load=run.load,
         loss_rate=run.loss_rate,
-        collision_rate=run.loss_rate if channel_class(config.mac).collides else 0.0,
+        collision_rate=run.loss_rate if config.channel.collides else 0.0,
         n_copies=run.n_copies,
         steps=0,
         sim_time=run.sim_time,

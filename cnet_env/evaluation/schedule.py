@@ -13,10 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import StepResult
-from cnet_env.sim.topology import make_topology
 
 #: A grid run stops early once no copy has started a transmission for ``_QUIET_FACTOR·max_steps/n_copies`` steps
 #: (:func:`quiet_window`): a policy that (almost) never sends.
@@ -44,7 +42,7 @@ _DRIFT_BLOCKS = 64
 
 def cost_normalization(config: ConsensusConfig) -> float:
     """τ·tr L (τ·N(N − 1) for the cost on the complete graph): what the normalised cost J/(τ·tr L) divides by."""
-    return make_topology(config).cost_normalization(config.tau)
+    return config.topology.cost_normalization(config.tau)
 
 
 @dataclass(frozen=True)
@@ -106,7 +104,7 @@ def run_schedule(config: ConsensusConfig, hint: ScheduleHint | None = None) -> t
         chunk = int(math.ceil(4 * mean_steps))
         return warmup, chunk
     chunk = 1000
-    frame = channel_class(config.mac)(config).schedule_period or 100 * config.tau_steps
+    frame = config.channel(config).schedule_period or 100 * config.tau_steps
     return max(10 * frame, chunk), chunk
 
 

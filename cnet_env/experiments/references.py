@@ -37,7 +37,6 @@ from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired
 from cnet_env.experiments import cli
 from cnet_env.experiments.sweeps import Point, build_point, make_point, run_point, schedule_hint
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
-from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import seed_sequence
 from cnet_env.theory.pricing import Prediction
@@ -103,7 +102,7 @@ class _Run:
 
 def _channel_kwargs(config: ConsensusConfig) -> dict[str, Any]:
     """``build_point`` keywords that keep the learned system's channel (its Bernoulli loss probability)."""
-    return {"loss_prob": config.loss_prob} if channel_class(config.mac).uses_loss_prob else {}
+    return {"loss_prob": config.loss_prob} if config.channel.uses_loss_prob else {}
 
 
 def _tt_tdma_point(config: ConsensusConfig, load: float) -> Point:
@@ -305,7 +304,7 @@ def centralized_point(config: ConsensusConfig, threshold: float, load: float) ->
     grid (for :func:`cnet_env.experiments.sweeps.run_point`). Its ``p_discrete`` is exact: one packet at a time never
     overlaps, so only the channel's independent losses remain (``bernoulli``'s; they set the warm-up,
     :func:`cnet_env.experiments.sweeps.schedule_hint`)."""
-    p_discrete = channel_class(config.mac).independent_loss(config.loss_prob)
+    p_discrete = config.channel.independent_loss(config.loss_prob)
     return make_point("centralized", config, lambda: CentralizedScheduler(threshold), load, {"threshold": threshold},
                       mean_interevent_design=config.tau / load, prediction=Prediction(p_discrete=p_discrete),
                       grid=True)
@@ -351,7 +350,7 @@ def references_at_load(config: ConsensusConfig, load: float, *,
     out: dict[str, dict[str, Any] | None] = {"tt_tdma": tt_tdma_at_load(config, load, **run)}
     out[f"et_{config.mac}"] = et_at_load(config, load, **run)
     out["et_cs"] = et_cs_tuned_at_load(config, load, **run)
-    central_ok = load < 1.0 and config.complete_graph and channel_class(config.mac).admits_immediately
+    central_ok = load < 1.0 and config.topology.group_reset and config.channel.admits_immediately
     out["centralized"] = centralized_at_load(config, load, **run) if central_ok else None
     if paired_with is not None:
         learned, (warmup_steps, steps) = paired_with

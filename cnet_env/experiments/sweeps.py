@@ -425,7 +425,7 @@ def warmup_loss_prob(point: Point) -> float | None:
     :return: p in [0, 1], or ``None``
     """
     config = point.config
-    channel = channel_class(config.mac)
+    channel = config.channel
     if not channel.collides:  # the channel's own coins are the only losses, whatever the rule
         return channel.independent_loss(config.loss_prob)
     if point.p_discrete is not None:
@@ -489,7 +489,7 @@ def run_point(
     :return: the record: the point's parameters and theory, the evaluation result, the run's size
     """
     config = point.config
-    channel = channel_class(config.mac)
+    channel = config.channel
     n = config.n_agents
     n_copies = default_n_copies(n) if n_copies is None else n_copies
     _, chunk = run_schedule(point)

@@ -36,7 +36,6 @@ from cnet_env import theory
 from cnet_env.evaluation.continuous import PoissonStarts, ThresholdExit
 from cnet_env.evaluation.estimators import EstimatorContract
 from cnet_env.evaluation.protocol import BatchedPolicy, TimeModel
-from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig, whole_steps
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.sim.streams import SeedLike, seed_sequence
@@ -341,7 +340,7 @@ class TimeTriggered(BaselinePolicy):
         period = config.slot if self.period is None else self.period
         assert period is not None  # ConsensusConfig resolved slot=None to tau
         self.period_steps = whole_steps("period", period, config.dt)
-        self._follows_schedule = channel_class(config.mac).scheduled
+        self._follows_schedule = config.channel.scheduled
         if self._follows_schedule and self.period_steps != config.slot_steps:
             raise ValueError(
                 f"on {config.mac} the period is the slot: period={self.period!r} differs from slot={config.slot!r}"
@@ -464,8 +463,8 @@ class EventTriggered(BaselinePolicy):
         return fired
 
     def _configure(self, config: ConsensusConfig) -> None:
-        self._topology = make_topology(config)
-        self._refusing = channel_class(config.mac).refuses
+        self._topology = config.topology
+        self._refusing = config.channel.refuses
 
     def _one_sender(self, send: np.ndarray, obs: np.ndarray) -> np.ndarray:
         """The same-step tie-break: of senders that hear each other keep some at random, none hearing another
@@ -681,10 +680,10 @@ class CentralizedScheduler(BaselinePolicy):
         self.threshold = _positive_real("threshold", threshold)
 
     def _configure(self, config: ConsensusConfig) -> None:
-        if not config.complete_graph:
+        if not config.topology.group_reset:
             raise ValueError("CentralizedScheduler is defined on the complete graph (graph=None): elsewhere the "
                              "sender's identity changes what arrives")
-        if not channel_class(config.mac).admits_immediately:
+        if not config.channel.admits_immediately:
             raise ValueError(f"CentralizedScheduler needs a channel that starts a request at once, not "
                              f"mac={config.mac!r}")
 

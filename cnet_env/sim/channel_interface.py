@@ -9,11 +9,11 @@ names, the module the rest of the package and ``docs/extending.md`` import them 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from cnet_env.sim.topology import GraphStarts, GraphTopology, Starts, Topology, make_topology
+from cnet_env.sim.topology import Medium, Topology
 
 if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing, imported (scipy) on first use
     from cnet_env.sim.config import ConsensusConfig
@@ -31,6 +31,18 @@ FLAG_DECLARATIONS: tuple[str, ...] = ("collides", "needs_uniforms", "static_acce
                                       "slot_event_form")
 
 
+@dataclass(frozen=True)
+class ChannelParams:
+    """A channel's own parameters: one frozen block per channel class (:attr:`Channel.Params`), which checks its
+    values in ``__post_init__`` (a ``ValueError`` naming the parameter and its range).
+
+    The configuration builds the block of its channel (``config.params``): the fields that share a name with a
+    top-level keyword of :class:`~cnet_env.sim.config.ConsensusConfig` (``loss_prob``, ``backoff``, ``slot``,
+    ``tdma_reuse``, the user API of the package's channels, validated there) take its value, the others come
+    from ``ConsensusConfig(mac_params={...})``. This base block, the ``ideal`` channel's, has none.
+    """
+
+
 @dataclass
 class Admission:
     """What the MAC did with one step's requests (``(R, N)`` bool masks; ``None``: nobody)."""
@@ -46,11 +58,17 @@ class Admission:
 class Channel:
     """Base channel: everyone may start at any step, nothing is ever lost (the ``ideal`` channel).
 
-    Subclasses override what differs; the class attributes describe the channel to the rest of the package
-    (estimators, parameter choices, theory) so that nothing else needs to know it by name.
+    A channel states its admission (:meth:`admit`, :meth:`access`, :meth:`pending`) and its loss rule
+    (:attr:`loss_model` where a packet has one fate, :attr:`reception_loss` where each reception has its own); the
+    topology builds the :attr:`medium` that applies the rule and owns the occupancy and busy sensing
+    (:class:`cnet_env.sim.topology.Medium`). Subclasses override what differs; the class attributes describe the
+    channel to the rest of the package (estimators, parameter choices, theory) so that nothing else needs to know
+    it by name.
     """
 
     name: ClassVar[str] = "ideal"
+    #: the block of the channel's own parameters (:class:`ChannelParams`); an instance is ``config.params``
+    Params: ClassVar[type[ChannelParams]] = ChannelParams
     #: how packets are lost: ``"none"``; ``"independent"`` (each packet by its own coin, ``loss_prob``);
     #: ``"overlap"`` (any two packets overlapping in time are both lost: pure ALOHA); ``"same_slot"`` (two or
     #: more starts in one slot are lost: slotted ALOHA); ``"same_step"`` (two or more starts in one step: CSMA)
@@ -95,18 +113,17 @@ class Channel:
     #: own body only, never inherited (:meth:`has_slot_event_form`), as :attr:`event_form`
     slot_event_form: ClassVar[bool] = False
 
-    def __init__(self, config: ConsensusConfig, topology: Topology | None = None) -> None:
+    def __init__(self, config: ConsensusConfig, topology: Topology[Any] | None = None) -> None:
         self.config = config
+        #: this channel's parameters (:attr:`Params`), as the configuration built and checked them
+        self.params = config.params
         self.n_agents = config.n_agents
         self.tau_steps = config.tau_steps
         self._always = (np.zeros(self.n_agents), np.ones(self.n_agents))
-        self.in_flight = np.zeros(0, dtype=np.int64)
-        if topology is None:
-            topology = make_topology(config)
-        #: whether a packet has one fate for all its receivers (the complete graph's shared medium)
-        self.shared_medium = topology.shared_medium
-        #: the communication graph where it is not the complete one (``None``: the complete graph's shared medium)
-        self.graph: GraphTopology | None = topology if isinstance(topology, GraphTopology) else None
+        self.topology: Topology[Any] = config.topology if topology is None else topology
+        #: the medium the topology built for this channel's loss rule: occupancy, busy sensing, the fates
+        self.medium: Medium[Any] = self.topology.medium(self.loss_model, self.reception_loss,
+                                                        self.independent_loss_prob, self.tau_steps)
 
     # ---------------------------------------------------------------- description
     @property
@@ -234,15 +251,8 @@ class Channel:
 
     # ---------------------------------------------------------------- episode
     def reset(self, n_copies: int) -> None:
-        """Forget all channel state (occupancy, queues) for a new episode of ``n_copies`` copies."""
-        self.in_flight = np.zeros(n_copies, dtype=np.int64)
-        if self.graph is not None:
-            shape = (n_copies, self.n_agents)
-            # per copy and agent: transmissions audible there (own and neighbours') in flight, the step of the
-            # last start audible there, and the first step at which nothing audible is in flight any more
-            self._audible = np.zeros(shape, dtype=np.int64)
-            self._last_audible_start = np.full(shape, -1, dtype=np.int64)
-            self._audible_free_step = np.zeros(shape, dtype=np.int64)
+        """Forget all channel state (the medium's occupancy, queues) for a new episode of ``n_copies`` copies."""
+        self.medium.reset(n_copies)
 
     # ---------------------------------------------------------------- one step
     def admit(self, want: np.ndarray, step: int, uniforms: np.ndarray | None) -> Admission:
@@ -254,127 +264,6 @@ class Channel:
         :return: the started, refused and deferred masks
         """
         return Admission(want)
-
-    def lose(self, starts: Starts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
-             ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Take the packets that start now onto the medium and decide which are lost already at their start.
-
-        Called only at steps where some copy starts something; the packets occupy the channel until
-        :meth:`release`. On the shared medium this is :meth:`lose_packets`, elsewhere :meth:`lose_receptions`.
-
-        :param starts: the topology's record of them (:meth:`cnet_env.sim.topology.Topology.expand_starts`)
-        :param n_started: ``(R,)`` int, packets started per copy
-        :param step: the current step k
-        :param uniforms: as in :meth:`admit`
-        :return: ``(lost, collided)``, each ``None`` where empty: on the shared medium ``(R, N)`` bool of the
-            new packets lost and ``None`` (whether losses are collisions is :attr:`collides`); on a general
-            graph ``(P,)`` bool per reception, lost and lost by interference
-        """
-        if self.shared_medium:
-            return self.lose_packets(starts.started, n_started, step, uniforms), None
-        assert isinstance(starts, GraphStarts)
-        return self.lose_receptions(starts, n_started, step, uniforms)
-
-    def release(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
-        """Take the packets started at ``start_step`` off the medium (they come due now).
-
-        On the shared medium this is :meth:`release_packets`, elsewhere :meth:`release_receptions`.
-
-        :param start_step: the step at which they started
-        :param starts: their record, as :meth:`lose` got it
-        :param n_due: ``(R,)`` int, how many of them per copy
-        :return: what is lost after all by an overlap that began after their start (interference), or ``None``:
-            ``(R,)`` bool of the copies in which every one of them is, on the shared medium; ``(P,)`` bool of the
-            receptions on a general graph
-        """
-        if self.shared_medium:
-            return self.release_packets(start_step, n_due)
-        assert isinstance(starts, GraphStarts)
-        return self.release_receptions(start_step, starts, n_due)
-
-    # ---------------------------------------------------------------- the shared medium's packet rules
-    def lose_packets(self, started: np.ndarray, n_started: np.ndarray, step: int,
-                     uniforms: np.ndarray | None) -> np.ndarray | None:
-        """:meth:`lose` on the shared medium: which of the packets ``started`` are lost at their start.
-
-        The base class only counts them as occupying the channel until :meth:`release_packets`.
-
-        :param started: ``(R, N)`` bool, transmissions starting at this step
-        :param n_started: ``(R,)`` int, ``started.sum(1)``
-        :param step: the current step k
-        :param uniforms: as in :meth:`admit`
-        :return: ``(R, N)`` bool of the new packets lost, or ``None`` (none)
-        """
-        self.in_flight += n_started
-        return None
-
-    def release_packets(self, start_step: int, n_due: np.ndarray) -> np.ndarray | None:
-        """:meth:`release` on the shared medium.
-
-        :param start_step: the step at which they started
-        :param n_due: ``(R,)`` int, how many of them per copy
-        :return: ``(R,)`` bool of the copies in which every one of them is lost after all (an overlap that
-            began after their start), or ``None``
-        """
-        self.in_flight -= n_due
-        return None
-
-    def busy(self) -> np.ndarray:
-        """``(R,)`` bool: a transmission (lost or not) occupies the channel (the side channel's busy bit).
-
-        On a general graph ``(R, N)``: the agent itself or a neighbour is transmitting (the local busy bit).
-        """
-        if self.graph is not None:
-            return self._audible > 0
-        return self.in_flight > 0
-
-    # ---------------------------------------------------------------- a general graph's reception rules
-    def lose_receptions(self, starts: GraphStarts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
-                        ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """:meth:`lose` on a general graph's medium: decide the receptions lost at the packets' start.
-
-        Under ``"interference"`` a reception (p, i) is lost if, at p's start, a transmission
-        audible at ``i`` is still in flight or another one audible at ``i`` starts in the same step.
-
-        :param starts: the packets, receptions and hearers (:meth:`GraphTopology.expand_starts`)
-        :param n_started: ``(R,)`` int, packets started per copy
-        :param step: the current step k
-        :param uniforms: as in :meth:`admit`
-        :return: ``(lost, collided)``, ``(P,)`` bool per reception (``None``: none): lost at the start, and
-            which of those were lost by interference
-        """
-        self.in_flight += n_started
-        heard = starts.heard
-        audible = self._audible.reshape(-1)
-        lost = collided = None
-        if self.reception_loss == "interference":
-            pairs = starts.pair_flat
-            before = audible[pairs]  # transmissions audible at each receiver still in flight from earlier steps
-            np.add.at(audible, heard, 1)
-            # lost: something audible was in flight, or another start audible there is in this step
-            collided = (before > 0) | (audible[pairs] - before >= 2)
-            lost = collided
-        else:
-            np.add.at(audible, heard, 1)
-        self._last_audible_start.reshape(-1)[heard] = step
-        self._audible_free_step.reshape(-1)[heard] = step + self.tau_steps
-        return lost, collided
-
-    def release_receptions(self, start_step: int, starts: GraphStarts, n_due: np.ndarray) -> np.ndarray | None:
-        """:meth:`release` on a general graph's medium: the packets started at ``start_step`` come due now.
-
-        :param start_step: the step at which they started
-        :param starts: their packets, receptions and hearers
-        :param n_due: ``(R,)`` int, how many of them per copy
-        :return: ``(P,)`` bool of the receptions lost after all (``"interference"``: a start audible at the
-            receiver after the packet's start, while it was in flight), or ``None``
-        """
-        self.in_flight -= n_due
-        np.subtract.at(self._audible.reshape(-1), starts.heard, 1)
-        if self.reception_loss != "interference":
-            return None
-        spoiled = self._last_audible_start.reshape(-1)[starts.pair_flat] > start_step
-        return spoiled if spoiled.any() else None
 
     def access(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """What each agent knows about its access at step ``step``.

@@ -1,20 +1,23 @@
 """Channel models (medium access control) behind one interface, and their registry.
 
-A channel owns its whole semantics: which requests start now, which are refused or put off
-(:meth:`Channel.admit`), which started packets are lost (:meth:`Channel.lose`, at the start, and
-:meth:`Channel.release`, when a packet comes due: pure ALOHA's later collisions; both take the topology's record
-of the transmissions, :class:`cnet_env.sim.topology.Starts`), the occupancy of the medium
-(:meth:`Channel.busy`), what each agent knows about its own access (:meth:`Channel.access`, per copy), requests
-waiting inside the MAC (:meth:`Channel.pending`), and the bound of that knowledge in the observation
-(:meth:`Channel.access_wait_bound`). The simulator core (:mod:`cnet_env.sim.core`) keeps the packets themselves (who
-sent what, when it arrives) and asks the channel everything else, so it holds no branch on the channel's name.
+A channel states its admission and its loss rule: which requests start now, which are refused or put off
+(:meth:`Channel.admit`), what each agent knows about its own access (:meth:`Channel.access`, per copy, and its bound
+:meth:`Channel.access_wait_bound`), the requests waiting inside the MAC (:meth:`Channel.pending`), and how packets are
+lost (:attr:`Channel.loss_model` where a packet has one fate, :attr:`Channel.reception_loss` where each reception
+has its own). The topology builds the medium that applies that rule and owns the occupancy and busy sensing
+(:class:`cnet_env.sim.topology.Medium`: the complete graph's :class:`~cnet_env.sim.topology.SharedMedium`, a general
+graph's :class:`~cnet_env.sim.topology.ReceiverMedium`); a channel reads it (:attr:`Channel.medium`) where its access
+depends on it (CSMA's carrier sense) and never asks which graph it is on. The simulator core
+(:mod:`cnet_env.sim.core`) keeps the packets themselves (who sent what, when it arrives), so it holds no branch on the
+channel's name.
 
 A channel class is also the whole description the rest of the package asks for, so that nothing else branches
-on its name: its grid rule (above), its verdict on continuous start times for the event-by-event simulator of
+on its name: its verdict on continuous start times for the event-by-event simulator of
 :mod:`cnet_env.evaluation.continuous` (:meth:`Channel.event_delivered`, where :meth:`Channel.has_event_form`), how it
 loses packets and the theorem that prices that (:attr:`Channel.uses_loss_prob`, :meth:`Channel.independent_loss`,
 :meth:`Channel.et_prediction`, :meth:`Channel.tt_prediction`, pointing at :mod:`cnet_env.theory.pricing`, whose formulas
-are :mod:`cnet_env.theory`'s), and whether its losses are collisions (:attr:`Channel.collides`).
+are :mod:`cnet_env.theory`'s), and whether its losses are collisions (:attr:`Channel.collides`). A configuration
+resolves its ``mac`` to the class once (``config.channel``).
 
 Adding a channel to the package is one subclass and one line in :data:`CHANNELS`; from a file of one's own it is
 one subclass and :func:`register_channel` (see ``docs/extending.md``). The tests parametrised over
@@ -23,31 +26,49 @@ one subclass and :func:`register_channel` (see ``docs/extending.md``). The tests
 All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` counts. Time is the integer
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
 ``[k·dt, k·dt + τ)``; the packets due at ``k·dt`` have been released before the decisions of step ``k``.
-
-On the complete graph the medium is shared (:attr:`Topology.shared_medium
-<cnet_env.sim.topology.Topology.shared_medium>`): a packet has one fate, decided per copy by the packet rules
-:meth:`Channel.lose_packets` and :meth:`Channel.release_packets` after the channel's :attr:`Channel.loss_model`. On a
-general communication graph (:class:`cnet_env.sim.topology.GraphTopology`) the medium is per receiver: every channel
-then keeps, per copy and agent, how many transmissions audible there (the agent's own and its neighbours') are in
-flight. The busy bit and carrier sense are local, and each reception (packet, receiver) has its own fate, decided by the
-reception rules :meth:`Channel.lose_receptions` and :meth:`Channel.release_receptions` after the channel's
-:attr:`Channel.reception_loss`. :meth:`Channel.lose` and :meth:`Channel.release` pick the rules of the medium.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cnet_env.sim import registry
-from cnet_env.sim.channel_interface import Admission, Channel, check_declarations
-from cnet_env.sim.topology import CompleteGraph, GraphTopology, Topology
+from cnet_env.sim.channel_interface import Admission, Channel, ChannelParams, check_declarations
+from cnet_env.sim.topology import Topology
 
 if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing, imported (scipy) on first use
     from cnet_env.sim.config import ConsensusConfig
     from cnet_env.theory.pricing import EtDesign, Prediction
+
+
+@dataclass(frozen=True)
+class LossParams(ChannelParams):
+    """``bernoulli``'s parameter."""
+
+    loss_prob: float = 0.1
+    """Each packet's loss probability, in [0, 1) (``ConsensusConfig(loss_prob=...)``)."""
+
+
+@dataclass(frozen=True)
+class BackoffParams(ChannelParams):
+    """``csma``'s parameter."""
+
+    backoff: float | None = None
+    """The backoff window W·dt (``ConsensusConfig(backoff=...)``; ``None``: τ)."""
+
+
+@dataclass(frozen=True)
+class ScheduleParams(ChannelParams):
+    """``tdma``'s parameters."""
+
+    slot: float | None = None
+    """The slot length, >= τ (``ConsensusConfig(slot=...)``)."""
+    tdma_reuse: bool = False
+    """Whether the frame follows a distance-2 colouring of the graph (``ConsensusConfig(tdma_reuse=...)``)."""
 
 
 class IdealChannel(Channel):
@@ -63,6 +84,7 @@ class BernoulliChannel(Channel):
     """
 
     name = "bernoulli"
+    Params = LossParams
     loss_model = "independent"
     reception_loss = "independent"
     needs_uniforms = True
@@ -71,8 +93,8 @@ class BernoulliChannel(Channel):
 
     @property
     def independent_loss_prob(self) -> float | None:
-        """The configuration's ``loss_prob``: every packet is lost by its own coin."""
-        return self.config.loss_prob
+        """The block's ``loss_prob``: every packet is lost by its own coin."""
+        return self.params.loss_prob
 
     @classmethod
     def event_coins(cls, rng: np.random.Generator, shape: tuple[int, ...], loss_prob: float
@@ -105,19 +127,9 @@ class BernoulliChannel(Channel):
 
     @property
     def uniform_width(self) -> int:
-        """One uniform per agent per step; on a general graph one per arc (sender → neighbour), so each
-        reception has its own coin."""
-        return self.n_agents if self.graph is None else self.graph.n_arcs
-
-    def lose_packets(self, started, n_started, step, uniforms):
-        """Lose each started packet with probability ``loss_prob`` (its own uniform)."""
-        self.in_flight += n_started
-        return started & (uniforms < self.config.loss_prob)
-
-    def lose_receptions(self, starts, n_started, step, uniforms):
-        """Lose each reception with probability ``loss_prob`` (one uniform per arc)."""
-        super().lose_receptions(starts, n_started, step, uniforms)
-        return uniforms[starts.pair_copy, starts.pair_arc] < self.config.loss_prob, None
+        """One uniform per fate the medium draws a coin for (:attr:`Topology.n_links
+        <cnet_env.sim.topology.Topology.n_links>`): per sender, or per arc where each reception has its own."""
+        return self.topology.n_links
 
 
 class AlohaChannel(Channel):
@@ -158,25 +170,6 @@ class AlohaChannel(Channel):
 
         return pricing.et_on_aloha(design)
 
-    def reset(self, n_copies: int) -> None:
-        """Forget the packets in flight and the steps at which starts spoiled them."""
-        super().reset(n_copies)
-        # last step at which a start spoiled every packet in flight, per copy
-        self._spoil_step = np.full(n_copies, -1, dtype=np.int64)
-
-    def lose_packets(self, started, n_started, step, uniforms):
-        """Lose the packets that start together or while another one is in flight (and spoil those)."""
-        busy = self.in_flight > 0
-        collision = (n_started >= 2) | ((n_started >= 1) & busy)
-        self._spoil_step[(n_started >= 1) & busy] = step
-        self.in_flight += n_started
-        return started & collision[:, None]
-
-    def release_packets(self, start_step, n_due):
-        """The due packets spoiled by a start after theirs (``None``: none)."""
-        self.in_flight -= n_due
-        spoiled = self._spoil_step > start_step
-        return spoiled if spoiled.any() else None
 
 
 class SlottedAlohaChannel(Channel):
@@ -197,7 +190,7 @@ class SlottedAlohaChannel(Channel):
 
     @classmethod
     def event_slot_delivered(cls, n_started: np.ndarray) -> np.ndarray:
-        """A slot's packets are delivered iff exactly one starts in it (the grid's rule, :meth:`lose_packets`)."""
+        """A slot's packets are delivered iff exactly one starts in it (the grid's rule, ``"same_slot"``)."""
         return np.asarray(n_started) == 1
 
     @classmethod
@@ -209,7 +202,7 @@ class SlottedAlohaChannel(Channel):
         return pricing.et_on_slotted_aloha(design)
 
     def reset(self, n_copies: int) -> None:
-        """Forget the packets in flight and the queued requests."""
+        """Forget the medium's state and the queued requests."""
         super().reset(n_copies)
         self._queued = np.zeros((n_copies, self.n_agents), dtype=bool)
 
@@ -221,11 +214,6 @@ class SlottedAlohaChannel(Channel):
             return Admission(started)
         self._queued |= want
         return Admission(np.zeros_like(want))
-
-    def lose_packets(self, started, n_started, step, uniforms):
-        """Lose every packet of a slot in which two or more start."""
-        self.in_flight += n_started
-        return started & ~self.event_slot_delivered(n_started)[:, None]
 
     def access(self, step):
         """The time until the next slot start; ``can_start`` 1 at a slot start."""
@@ -245,19 +233,20 @@ class TdmaChannel(Channel):
     sent) and reported. No packet is ever lost.
 
     With ``tdma_reuse`` on a general graph, slot ``q`` belongs to every agent of colour ``q mod C`` of a
-    distance-2 colouring (:func:`cnet_env.sim.topology.distance2_coloring`): the frame is C slots, and since no two
+    distance-2 colouring (:func:`cnet_env.sim.graphs.distance2_coloring`): the frame is C slots, and since no two
     agents within two hops share a colour, no receiver ever hears two transmissions at once (the interference
     rule of the other channels is applied, and finds nothing to spoil).
     """
 
     name = "tdma"
+    Params = ScheduleParams
     static_access = False
     admits_immediately = False
     scheduled = True
     refuses = True
     reception_loss = "interference"  # physically checked; the schedule leaves nothing to collide
 
-    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
+    def __init__(self, config: ConsensusConfig, topology: Topology[Any] | None = None) -> None:
         super().__init__(config, topology)
         self.slot_steps = config.slot_steps
         #: each agent's slot within the frame (``None``: the round robin, agent i in slot i)
@@ -279,9 +268,7 @@ class TdmaChannel(Channel):
 
     def access_wait_bound(self) -> float:
         """One frame: the longest an agent waits for its own slot."""
-        slot = self.config.slot
-        assert slot is not None  # ConsensusConfig resolved None to tau
-        return self.n_slots * slot
+        return self.n_slots * self.params.slot  # the configuration resolved None to tau
 
     def owner_mask(self, step: int) -> np.ndarray:
         """``(N,)`` bool: the agents allowed to start at ``step`` (all False between slot starts)."""
@@ -327,6 +314,7 @@ class CsmaChannel(Channel):
     """
 
     name = "csma"
+    Params = BackoffParams
     loss_model = "same_step"
     reception_loss = "interference"
     collides = True
@@ -335,7 +323,7 @@ class CsmaChannel(Channel):
     static_access = False
     admits_immediately = False
 
-    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
+    def __init__(self, config: ConsensusConfig, topology: Topology[Any] | None = None) -> None:
         super().__init__(config, topology)
         self.window_steps = config.backoff_steps
 
@@ -350,17 +338,11 @@ class CsmaChannel(Channel):
 
         return pricing.NO_PREDICTION
 
-    def sensed_busy(self) -> np.ndarray:
-        """What a sensing agent finds: ``(R, 1)`` bool, a transmission started at an earlier step occupies the
-        medium; on a general graph ``(R, N)``, one audible at the agent."""
-        return (self._audible > 0) if self.graph is not None else (self.in_flight > 0)[:, None]
-
     def reset(self, n_copies: int) -> None:
-        """Forget the packets in flight, the pending requests and their retry steps."""
+        """Forget the medium's state, the pending requests and their retry steps."""
         super().reset(n_copies)
         self._pending = np.zeros((n_copies, self.n_agents), dtype=bool)
         self._retry_step = np.zeros((n_copies, self.n_agents), dtype=np.int64)
-        self._free_step = np.zeros(n_copies, dtype=np.int64)  # first step at which the medium is idle again
 
     def admit(self, want, step, uniforms):
         """Start the sensing requests where the medium is idle; defer the others by a random backoff."""
@@ -369,7 +351,7 @@ class CsmaChannel(Channel):
         sensing = (want & ~pending) | retry_now
         if not sensing.any():
             return Admission(np.zeros_like(want))
-        busy = self.sensed_busy()
+        busy = self.medium.busy()  # a transmission started at an earlier step audible at the agent
         started = sensing & ~busy
         deferred = sensing & busy
         if deferred.any():
@@ -379,24 +361,12 @@ class CsmaChannel(Channel):
         pending |= deferred
         return Admission(started, deferred=deferred if deferred.any() else None)
 
-    def lose_packets(self, started, n_started, step, uniforms):
-        """Lose every packet of a step in which two or more start (they do not sense each other)."""
-        self.in_flight += n_started
-        self._free_step[n_started > 0] = step + self.tau_steps
-        return started & (n_started >= 2)[:, None]
-
     def access(self, step):
         """The time until each agent's next start opportunity and whether a request made now starts now."""
         pending = self._pending
         retry_now = self._retry_step == step
-        if self.graph is not None:
-            idle = self._audible == 0
-            free_wait = np.maximum(self._audible_free_step - step, 0)
-        else:
-            idle = (self.in_flight == 0)[:, None]
-            free_wait = np.maximum(self._free_step - step, 0)[:, None]
-        can_start = idle & (~pending | retry_now)
-        wait_steps = np.where(pending, self._retry_step - step, free_wait)
+        can_start = ~self.medium.busy() & (~pending | retry_now)
+        wait_steps = np.where(pending, self._retry_step - step, self.medium.free_wait(step))
         return wait_steps * self.config.dt, can_start.astype(float)
 
     def pending(self):
@@ -493,10 +463,10 @@ def channel_class(mac: str | type[Channel]) -> type[Channel]:
         raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {mac!r}") from None
 
 
-def make_channel(config: ConsensusConfig, topology: Topology | None = None) -> Channel:
+def make_channel(config: ConsensusConfig, topology: Topology[Any] | None = None) -> Channel:
     """Build the channel named by ``config.mac``.
 
     :param config: the system
-    :param topology: its topology (default: :func:`cnet_env.sim.topology.make_topology` of ``config``)
+    :param topology: its topology (default: ``config.topology``)
     """
-    return channel_class(config.mac)(config, topology)
+    return config.channel(config, topology)

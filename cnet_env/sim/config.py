@@ -7,21 +7,15 @@ error that names the parameter and its allowed range.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
+from cnet_env.sim.graphs import EDGES_PREFIX, FAMILIES, Edges, distance2_coloring, normalize_graph
 from cnet_env.sim.registry import CHANNELS
-from cnet_env.sim.topology import (
-    COST_GRAPHS,
-    FAMILIES,
-    Edges,
-    Topology,
-    distance2_coloring,
-    make_topology,
-    normalize_graph,
-)
+from cnet_env.sim.topology import COST_GRAPHS, Topology, make_topology
 from cnet_env.sim.validation import check_integer, check_real
 
 #: The package's own channel models (medium access control protocols): the names of the channel registry
@@ -80,6 +74,24 @@ def whole_steps(name: str, duration: float, dt: float) -> int:
     return steps
 
 
+def _channel_params(channel: Any, mac: str, given: Any, shared: dict[str, Any]) -> Any:
+    """The parameter block of ``channel``: its fields named in ``shared`` (the configuration's own keywords, already
+    validated) from there, the others from ``given`` (``mac_params``); the block checks them.
+
+    :raises TypeError: ``mac_params`` not a mapping
+    :raises ValueError: a name in ``mac_params`` that is no field of the block, or one of the shared keywords
+    """
+    if given is not None and not isinstance(given, Mapping):
+        raise TypeError(f"mac_params must be a mapping of parameter names to values, got {type(given).__name__}")
+    names = [f.name for f in fields(channel.Params)]
+    own = [name for name in names if name not in shared]
+    unknown = sorted(set(given or ()) - set(own))
+    if unknown:
+        raise ValueError(f"mac_params holds {unknown}, which mac={mac!r} does not take (its own parameters: {own}; "
+                         f"{sorted(shared)} are keywords of the configuration)")
+    return channel.Params(**{name: shared[name] for name in names if name in shared}, **dict(given or {}))
+
+
 @dataclass(frozen=True)
 class ConsensusConfig:
     """The parameters of one consensus-over-a-shared-channel system.
@@ -131,6 +143,10 @@ class ConsensusConfig:
     tdma_reuse: bool = False
     """``tdma`` only: build the schedule from a distance-2 colouring of the graph (agents of one colour share a
     slot; no receiver ever hears two), frame = colours × slot. ``False``: round robin over all agents."""
+    mac_params: Mapping[str, Any] | None = field(default=None, compare=False)
+    """The channel's own parameters that are not keywords above, by name (``{"p": 0.2}`` for a channel whose
+    :attr:`~cnet_env.sim.channel_interface.Channel.Params` block has a field ``p``); checked by that block. Equal
+    configurations compare by the block they build (:attr:`params`)."""
 
     tau_steps: int = field(init=False, repr=False)
     slot_steps: int = field(init=False, repr=False)
@@ -141,13 +157,19 @@ class ConsensusConfig:
     """``tdma_reuse`` on a graph: each agent's slot in the frame (its colour); ``None``: the round robin."""
     tdma_slots: int = field(init=False, repr=False)
     """Slots per TDMA frame: N (round robin) or the number of colours (``tdma_reuse``)."""
+    params: Any = field(init=False, repr=False)
+    """The channel's parameter block (an instance of its ``Params``), built from the keywords above it shares
+    and :attr:`mac_params`, and checked there."""
+    channel: Any = field(init=False, repr=False, compare=False)
+    """The channel class ``mac`` names (a subclass of :class:`cnet_env.sim.channel_interface.Channel`), resolved
+    once here: everything downstream asks it, never the registry again."""
 
     def __post_init__(self) -> None:
         n = check_integer("n_agents", self.n_agents, low=2)
         if not isinstance(self.mac, str) or self.mac not in CHANNELS:
             raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {self.mac!r}")
-        # what the configuration needs of its channel (plain data: whether it owns a round-robin schedule)
-        scheduled = CHANNELS[self.mac].scheduled
+        channel = CHANNELS[self.mac]
+        scheduled = channel.scheduled  # what the configuration needs of its channel: whether it owns a schedule
         dt = _real("dt", self.dt, low=0.0, low_open=True)
         tau = _real("tau", self.tau, low=0.0, low_open=True)
         tau_steps = whole_steps("tau", tau, dt)
@@ -192,6 +214,8 @@ class ConsensusConfig:
         loss_prob = _real("loss_prob", self.loss_prob, low=0.0, high=1.0, high_open=True)
         comm_cost = _real("comm_cost", self.comm_cost, low=0.0)
         max_cycles = check_integer("max_cycles", self.max_cycles, low=1)
+        params = _channel_params(channel, self.mac, self.mac_params,
+                                 {"loss_prob": loss_prob, "backoff": backoff, "slot": slot, "tdma_reuse": tdma_reuse})
         if self.render_mode is not None and self.render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {self.render_mode!r}")
         for name, value in (
@@ -215,6 +239,8 @@ class ConsensusConfig:
             ("tdma_reuse", tdma_reuse),
             ("tdma_colors", colors),
             ("tdma_slots", tdma_slots),
+            ("params", params),
+            ("channel", channel),
         ):
             object.__setattr__(self, name, value)
 
@@ -222,7 +248,7 @@ class ConsensusConfig:
         """Validate ``graph`` and its family's parameters; return them normalised with the edges."""
         graph = self.graph
         family = graph if isinstance(graph, str) else None
-        if family is not None and not family.startswith("edges:") and family not in FAMILIES:
+        if family is not None and not family.startswith(EDGES_PREFIX) and family not in FAMILIES:
             raise ValueError(f"graph must be one of {tuple(FAMILIES)}, an 'edges:i-j,…' string, an adjacency matrix "
                              f"or a networkx.Graph, got {graph!r}")
         graph_shape = self.graph_shape
@@ -250,17 +276,19 @@ class ConsensusConfig:
             graph_shape = radius = None
         return name, graph_shape, radius, graph_seed, edges
 
-    @property
-    def complete_graph(self) -> bool:
-        """Whether this is the paper's complete graph with its group reset (``graph="complete"``, ``mixing=1``)."""
-        return self.graph == "complete" and self.mixing == 1.0
+    def __getstate__(self) -> dict[str, Any]:
+        # the channel travels by its name: a worker process resolves it in its own registry
+        return {key: value for key, value in self.__dict__.items() if key != "channel"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state, channel=CHANNELS[state["mac"]])
 
     @property
-    def topology(self) -> Topology:
+    def topology(self) -> Topology[Any]:
         """The system's communication topology (:func:`cnet_env.sim.topology.make_topology`): a
         :class:`~cnet_env.sim.topology.CompleteGraph` for the complete graph with ``mixing=1`` (the default), else a
         :class:`~cnet_env.sim.topology.GraphTopology`; shared between equal configs (it holds no run state)."""
-        return make_topology(self)
+        return make_topology(self.n_agents, self.graph_edges, self.mixing, self.cost_graph, self.graph)
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> ConsensusConfig:
@@ -282,7 +310,7 @@ class ConsensusConfig:
     def load(self) -> float | None:
         """TDMA network load ρ = τ / T_slot when every agent sends in its slot, (N / colours)·τ / T_slot with
         ``tdma_reuse`` (``None`` on a channel without a schedule, where the policy sets the load)."""
-        if not CHANNELS[self.mac].scheduled:
+        if not self.channel.scheduled:
             return None
         slot = self.slot
         assert slot is not None  # __post_init__ resolved None to tau

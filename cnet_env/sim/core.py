@@ -2,8 +2,9 @@
 
 This module is the only place where the physics lives (dynamics, the packets in flight and their arrivals,
 observations, counters); every interface of the package is a thin layer over :class:`ConsensusCore`. It imports
-no RL API. The channel (:mod:`cnet_env.sim.channels`) decides admission, loss and occupancy; the topology
-(:mod:`cnet_env.sim.topology`) gives the step cost, who restarts ``e`` at a start and what an arrival does.
+no RL API. The channel (:mod:`cnet_env.sim.channels`) decides admission; the topology (:mod:`cnet_env.sim.topology`)
+gives the step cost, who restarts ``e`` at a start and what an arrival does, and builds the medium that keeps the
+occupancy and decides the packets' fates by the channel's loss rule.
 Estimators that need more than the physics attach a :class:`CoreRecorder` (:mod:`cnet_env.evaluation.estimators`).
 
 Time line of one step ``k`` (decision instants are ``k·dt``):
@@ -28,9 +29,9 @@ Time line of one step ``k`` (decision instants are ``k·dt``):
    same step arrive together; the group then takes the mean of their senders' broadcast states.
 
 The graph enters through one protocol, :class:`~cnet_env.sim.topology.Topology`, on one path: at a start the
-topology records the transmissions (:meth:`~cnet_env.sim.topology.Topology.expand_starts`), the channel decides
-their fates from that record (:meth:`Channel.lose <cnet_env.sim.channels.Channel.lose>`,
-:meth:`~cnet_env.sim.channels.Channel.release` when due) and the topology applies what comes due
+topology records the transmissions (:meth:`~cnet_env.sim.topology.Topology.expand_starts`), the channel's medium
+decides their fates from that record (:meth:`Medium.lose <cnet_env.sim.topology.Medium.lose>`,
+:meth:`~cnet_env.sim.topology.Medium.release` when due) and the topology applies what comes due
 (:meth:`~cnet_env.sim.topology.Topology.arrive`). The group reset above is
 :class:`~cnet_env.sim.topology.CompleteGraph`'s rule; on a general graph (:class:`~cnet_env.sim.topology.GraphTopology`,
 ``config.graph != "complete"`` or ``mixing < 1``) each packet is a set of receptions, one per neighbour of its sender,
@@ -42,7 +43,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -50,7 +51,7 @@ from cnet_env.sim.channel_interface import check_admission
 from cnet_env.sim.channels import Channel, make_channel, trusted
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import BlockStream, CopySeeds, spawn_generators
-from cnet_env.sim.topology import GraphTopology, Starts, Topology, make_topology
+from cnet_env.sim.topology import Medium, Starts, Topology
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
 OBS_NAMES: tuple[str, ...] = (
@@ -197,14 +198,13 @@ class ConsensusCore:
         self.dt = config.dt
         self.tau_steps = config.tau_steps
         #: who hears whom: everything that depends on the graph (the core holds no branch on it)
-        self.topology: Topology = make_topology(config)
+        self.topology: Topology[Any] = config.topology
         self.channel: Channel = make_channel(config, self.topology)
+        #: the channel's medium, built by the topology: occupancy, busy sensing and the packets' fates
+        self.medium: Medium[Any] = self.channel.medium
         #: whether every step checks the channel's admission (a channel from outside the package: a start of an
         #: agent that never asked would otherwise go unnoticed; the package's own channels are trusted)
         self.check_admission = not trusted(self.channel)
-        #: the general communication graph, or ``None`` on the complete graph (kept for callers; the core asks
-        #: :attr:`topology`)
-        self.graph: GraphTopology | None = self.topology if isinstance(self.topology, GraphTopology) else None
         n, r = self.n_agents, self.n_copies
         self._sqrt_dt = np.sqrt(self.dt)
         self._ones = np.ones(n)
@@ -263,7 +263,7 @@ class ConsensusCore:
     @property
     def in_flight(self) -> np.ndarray:
         """(R,) packets (lost or not) occupying the channel, as the channel counts them."""
-        return self.channel.in_flight
+        return self.medium.in_flight
 
     @property
     def time(self) -> float:
@@ -300,7 +300,7 @@ class ConsensusCore:
             sent = self._ring_sent[slot]
             np.copyto(sent, started)  # the ring's own copy: the step result hands ``started`` to the caller
             starts = self.topology.expand_starts(sent, n_started)
-            fates = self.channel.lose(starts, n_started, k, uniforms)
+            fates = self.medium.lose(starts, n_started, k, uniforms)
             self._ring_starts[slot] = (starts, fates)
             np.copyto(self._ring_snap[slot], self.x)
             np.subtract(self.x, self._jumps, out=self._ring_noise[slot])
@@ -392,7 +392,7 @@ class ConsensusCore:
         starts, fates = entry
         sent = self._ring_sent[slot]
         n_due = self._ring_count[slot]
-        spoiled = self.channel.release(int(self._ring_start[slot]), starts, n_due)
+        spoiled = self.medium.release(int(self._ring_start[slot]), starts, n_due)
         due = self.topology.arrive(starts, sent, n_due, fates, spoiled, self.channel.collides, self._ring_snap[slot],
                                    self._ring_noise[slot], self.x, self._jumps, self.last_received_step,
                                    self.step_count)
@@ -429,8 +429,7 @@ class ConsensusCore:
 
     def _refresh_channel_flags(self) -> None:
         # busy and own-in-flight change only when a packet starts or comes due
-        busy = self.channel.busy()  # (R,) on the complete graph, (R, N) where sensing is local
-        self._obs64[:, :, OBS_BUSY] = busy[:, None] if busy.ndim == 1 else busy
+        self._obs64[:, :, OBS_BUSY] = self.medium.busy()  # (R, 1) on the shared medium, (R, N) per receiver
         self._obs64[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,7 @@
 A graph is a sorted tuple of edges ``((i, j), …)`` with ``i < j`` (:data:`Edges`), so a configuration that holds
 one stays hashable. A *family* is one function from the number of agents (and the family's options) to its
 edges, registered under its name with :func:`graph_family`; ``ConsensusConfig(graph=name)`` then builds it,
-and :func:`cnet_env.sim.topology.normalize_graph` validates it (connected, no self-loops) like any other graph.
+and :func:`normalize_graph` validates it (connected, no self-loops) like any other graph.
 Explicit graphs are read from a symmetric 0/1 adjacency matrix, a ``networkx.Graph`` or the canonical
 ``"edges:i-j,…"`` string. :func:`distance2_coloring` gives the spatial-reuse TDMA schedule.
 """
@@ -246,6 +246,46 @@ def is_complete(n_agents: int, edges: Edges) -> bool:
 def _is_networkx_graph(value: Any) -> bool:
     module = type(value).__module__ or ""
     return module.startswith("networkx") and hasattr(value, "edges") and hasattr(value, "is_directed")
+
+
+# ================================================================================================ validation
+def normalize_graph(graph: Any, n_agents: int, shape: tuple[int, int] | None = None, radius: float | None = None,
+                    graph_seed: int = 0) -> tuple[str, Edges | None]:
+    """Validate a graph given in any accepted form and return its canonical name and edges.
+
+    :param graph: a name of :data:`GRAPH_FAMILIES`, an ``"edges:…"`` string, a symmetric 0/1 adjacency matrix
+        (array-like ``(N, N)``), or a ``networkx.Graph`` on the nodes ``0 … N − 1``
+    :param n_agents: N
+    :param shape: ``grid``'s shape (validated by the caller)
+    :param radius: ``random_geometric``'s radius (validated by the caller)
+    :param graph_seed: ``random_geometric``'s seed
+    :return: ``(name, edges)``: ``("complete", None)`` whenever the graph holds every pair (whatever its form),
+        else the family's name or the ``"edges:…"`` string, with the sorted edges
+    :raises ValueError: unknown name, wrong size, asymmetric, self-loops, or disconnected
+    :raises TypeError: a value of no accepted type
+    """
+    if isinstance(graph, str) and graph == "complete":
+        return "complete", None  # the default: no N(N - 1)/2 edge list to build and check (quadratic in N)
+    if isinstance(graph, str):
+        if graph.startswith(EDGES_PREFIX):
+            name, edges = "edges", edges_from_string(graph, n_agents)
+        else:
+            name, edges = graph, family_edges(graph, n_agents, shape, radius, graph_seed)
+    elif _is_networkx_graph(graph):
+        name, edges = "edges", edges_from_networkx(graph, n_agents)
+    elif isinstance(graph, (list, tuple, np.ndarray)) or hasattr(graph, "__array__"):
+        name, edges = "edges", edges_from_adjacency(graph, n_agents)
+    else:
+        raise TypeError(f"graph must be one of {GRAPH_FAMILIES}, an '{EDGES_PREFIX}…' string, an adjacency matrix "
+                        f"or a networkx.Graph, got {type(graph).__name__} {graph!r}")
+    count = components(n_agents, edges)
+    if count > 1:
+        hint = (f" with radius={radius if radius is not None else default_radius(n_agents)!r}, graph_seed="
+                f"{graph_seed!r}; use a larger radius or another graph_seed" if name == "random_geometric" else "")
+        raise ValueError(f"graph must be connected, got {count} components (graph={name!r}{hint})")
+    if is_complete(n_agents, edges):
+        return "complete", None
+    return (edges_string(edges) if name == "edges" else name), edges
 
 
 # ================================================================================================ colouring

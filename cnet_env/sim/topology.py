@@ -1,101 +1,35 @@
-"""Who hears whom and what disagreement costs: the communication topology the core consults.
+"""Who hears whom and what disagreement costs: the communication topology the core consults, and its medium.
 
 A topology is one protocol, :class:`Topology`: the core (:mod:`cnet_env.sim.core`) asks it for everything that depends
 on the graph (the step cost ∫ xᵀLx dt and its normalisation, the record of a step's transmissions, which agents
 restart their noise-since-the-last-start ``e``, what the packets that come due do to the states and counters,
-the shape of what agents know of starts and arrivals); the channels read its records to decide the packets'
-fates, the policies ask it which senders would disturb each other, the faces how collisions are counted. Two
-implementations:
+the shape of what agents know of starts and arrivals); it builds the channel's :class:`Medium`, which owns the
+occupancy, busy sensing and the packets' fates by the loss rule the channel declares; the policies ask it which
+senders would disturb each other, the faces how collisions are counted. Two implementations:
 
 * :class:`CompleteGraph`, the paper's all-to-all graph with its group reset (the fast path, ``graph="complete"``
-  with ``mixing=1``): the medium is shared, a packet has one fate, an arrival resets everyone;
-* :class:`GraphTopology`, any undirected connected graph: a broadcast reaches each neighbour separately, each
-  reception has its own fate and mixes the sender's stale state into the receiver's (``mixing`` γ), the side
-  channel is local.
+  with ``mixing=1``): its :class:`SharedMedium` gives a packet one fate, an arrival resets everyone;
+* :class:`GraphTopology`, any undirected connected graph: a broadcast reaches each neighbour separately, its
+  :class:`ReceiverMedium` gives each reception its own fate and a local busy bit, and a reception mixes the
+  sender's stale state into the receiver's (``mixing`` γ).
 
-:func:`make_topology` (also ``config.topology``) picks one for a configuration; :func:`normalize_graph` validates
-a graph in any accepted form (named families, explicit adjacency matrices, ``networkx.Graph`` objects, the
-canonical ``"edges:i-j,…"`` string). The families, the parsers and the colouring live in :mod:`cnet_env.sim.graphs`
-(re-exported here).
+:func:`make_topology` (also ``config.topology``) picks one; the graph families, their validation
+(:func:`cnet_env.sim.graphs.normalize_graph`) and the colouring live in :mod:`cnet_env.sim.graphs`.
 """
 
 from __future__ import annotations
 
 import functools
-import numbers
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 
-from cnet_env.sim.graphs import (  # noqa: F401 (re-exported: the graph helpers' historical home)
-    EDGES_PREFIX,
-    FAMILIES,
-    GRAPH_FAMILIES,
-    Edges,
-    FamilyOptions,
-    _is_networkx_graph,
-    components,
-    default_grid_shape,
-    default_radius,
-    distance2_coloring,
-    edges_from_adjacency,
-    edges_from_networkx,
-    edges_from_string,
-    edges_string,
-    family_edges,
-    graph_family,
-    grid_positions,
-    is_complete,
-    random_geometric_points,
-)
-
-if TYPE_CHECKING:  # config imports this module for its graph validation
-    from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.graphs import EDGES_PREFIX, Edges, family_edges
 
 #: Values of ``ConsensusConfig(cost_graph=...)``: whose Laplacian the cost xᵀLx uses.
 COST_GRAPHS: tuple[str, ...] = ("complete", "communication")
-
-
-# ================================================================================================ validation
-def normalize_graph(graph: Any, n_agents: int, shape: tuple[int, int] | None = None, radius: float | None = None,
-                    graph_seed: int = 0) -> tuple[str, Edges | None]:
-    """Validate a graph given in any accepted form and return its canonical name and edges.
-
-    :param graph: a name of :data:`GRAPH_FAMILIES`, an ``"edges:…"`` string, a symmetric 0/1 adjacency matrix
-        (array-like ``(N, N)``), or a ``networkx.Graph`` on the nodes ``0 … N − 1``
-    :param n_agents: N
-    :param shape: ``grid``'s shape (validated by the caller)
-    :param radius: ``random_geometric``'s radius (validated by the caller)
-    :param graph_seed: ``random_geometric``'s seed
-    :return: ``(name, edges)``: ``("complete", None)`` whenever the graph holds every pair (whatever its form),
-        else the family's name or the ``"edges:…"`` string, with the sorted edges
-    :raises ValueError: unknown name, wrong size, asymmetric, self-loops, or disconnected
-    :raises TypeError: a value of no accepted type
-    """
-    if isinstance(graph, str) and graph == "complete":
-        return "complete", None  # the default: no N(N - 1)/2 edge list to build and check (quadratic in N)
-    if isinstance(graph, str):
-        if graph.startswith(EDGES_PREFIX):
-            name, edges = "edges", edges_from_string(graph, n_agents)
-        else:
-            name, edges = graph, family_edges(graph, n_agents, shape, radius, graph_seed)
-    elif _is_networkx_graph(graph):
-        name, edges = "edges", edges_from_networkx(graph, n_agents)
-    elif isinstance(graph, (list, tuple, np.ndarray)) or hasattr(graph, "__array__"):
-        name, edges = "edges", edges_from_adjacency(graph, n_agents)
-    else:
-        raise TypeError(f"graph must be one of {GRAPH_FAMILIES}, an '{EDGES_PREFIX}…' string, an adjacency matrix "
-                        f"or a networkx.Graph, got {type(graph).__name__} {graph!r}")
-    count = components(n_agents, edges)
-    if count > 1:
-        hint = (f" with radius={radius if radius is not None else default_radius(n_agents)!r}, graph_seed="
-                f"{graph_seed!r}; use a larger radius or another graph_seed" if name == "random_geometric" else "")
-        raise ValueError(f"graph must be connected, got {count} components (graph={name!r}{hint})")
-    if is_complete(n_agents, edges):
-        return "complete", None
-    return (edges_string(edges) if name == "edges" else name), edges
 
 
 # ================================================================================================ topologies
@@ -126,6 +60,41 @@ class Starts:
 
 
 @dataclass(slots=True)
+class GraphStarts(Starts):
+    """The transmissions that start at one step on a :class:`GraphTopology`, flattened over copies.
+
+    Packets ``p`` (one per started (copy, sender)), their receptions (one per packet and neighbour of its sender,
+    "pairs"), and in :attr:`heard` the (copy, agent) entries that hear a start (sender and neighbours, with
+    repeats), as flat indices ``copy·N + agent`` into ``(R, N)`` arrays.
+    """
+
+    packet_copy: np.ndarray
+    """(S,) copy of each packet."""
+    packet_sender: np.ndarray
+    """(S,) sender of each packet."""
+    pair_packet: np.ndarray
+    """(P,) index into the packets of each reception."""
+    pair_copy: np.ndarray
+    """(P,) copy of each reception."""
+    pair_receiver: np.ndarray
+    """(P,) receiving agent of each reception."""
+    pair_arc: np.ndarray
+    """(P,) index of the arc sender → receiver in :attr:`GraphTopology.arc_src` / ``arc_dst``."""
+    pair_flat: np.ndarray
+    """(P,) ``copy·N + receiver``."""
+
+    @property
+    def heard_flat(self) -> np.ndarray:
+        """(S + P,) ``copy·N + agent`` of every agent that hears a start (its sender, then its receivers)."""
+        return self.heard
+
+    @property
+    def pair_sender(self) -> np.ndarray:
+        """(P,) sender of each reception."""
+        return self.packet_sender[self.pair_packet]
+
+
+@dataclass(slots=True)
 class Arrivals:
     """What the packets that came due at one step did (the core's step result takes the counters from it)."""
 
@@ -148,16 +117,186 @@ class Arrivals:
     """Sorted indices of the copies in which some agent's state changed."""
 
 
-class Topology(ABC):
+S = TypeVar("S", bound=Starts)
+
+
+class Medium(ABC, Generic[S]):
+    """The medium a channel's packets share, built by the topology (:meth:`Topology.medium`): it owns the
+    occupancy, busy sensing and the packets' fates, decided by the loss rule the channel declares. The channel
+    only admits (:meth:`cnet_env.sim.channel_interface.Channel.admit`); the core takes the started packets onto the
+    medium (:meth:`lose`) and off it when they come due (:meth:`release`).
+
+    :param loss_rule: the channel's rule on this kind of medium (its ``loss_model`` or ``reception_loss``)
+    :param loss_prob: the probability of the ``"independent"`` rule's coins (``None`` where the rule has none)
+    :param tau_steps: q = τ/dt, the steps a packet occupies the medium
+    :raises ValueError: an ``"independent"`` rule without its probability
+    """
+
+    def __init__(self, loss_rule: str, loss_prob: float | None, tau_steps: int) -> None:
+        if loss_rule == "independent" and loss_prob is None:
+            raise ValueError("a channel whose loss rule is 'independent' must give its independent_loss_prob")
+        self.loss_rule, self.loss_prob, self.tau_steps = loss_rule, float(loss_prob or 0.0), tau_steps
+        #: (R,) packets (lost or not) occupying the medium, per copy
+        self.in_flight = np.zeros(0, dtype=np.int64)
+
+    def reset(self, n_copies: int) -> None:
+        """Forget everything in flight for a new episode of ``n_copies`` copies."""
+        self.in_flight = np.zeros(n_copies, dtype=np.int64)
+
+    @abstractmethod
+    def lose(self, starts: S, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+             ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Take the packets that start now onto the medium; decide which are lost at their start.
+
+        :param starts: the topology's record of them (:meth:`Topology.expand_starts`)
+        :param n_started: ``(R,)`` int, packets started per copy
+        :param step: the current step k
+        :param uniforms: the step's uniforms of the channel (the ``"independent"`` rule's coins), or ``None``
+        :return: ``(lost, collided)``, each ``None`` where empty: what :meth:`Topology.arrive` reads
+        """
+
+    @abstractmethod
+    def release(self, start_step: int, starts: S, n_due: np.ndarray) -> np.ndarray | None:
+        """Take the packets started at ``start_step`` off the medium (they come due now); return what an overlap
+        that began after their start lost after all, or ``None``.
+
+        :param start_step: the step at which they started
+        :param starts: their record, as :meth:`lose` got it
+        :param n_due: ``(R,)`` int, how many of them per copy
+        """
+
+    @abstractmethod
+    def busy(self) -> np.ndarray:
+        """Bool broadcastable to ``(R, N)``: what each agent senses, a transmission occupying the medium where it
+        listens (the side channel's busy bit, and carrier sense)."""
+
+    @abstractmethod
+    def free_wait(self, step: int) -> np.ndarray:
+        """Int broadcastable to ``(R, N)``: steps from ``step`` until the medium each agent senses is idle."""
+
+
+class SharedMedium(Medium[Starts]):
+    """The complete graph's medium: every agent hears every transmission, so a packet has one fate, per copy.
+
+    Rules (the channel's ``loss_model``): ``"none"``; ``"independent"``, each packet by its own coin;
+    ``"overlap"``, any two packets overlapping in time are both lost, a start while a packet flies spoiling that
+    one too (pure ALOHA); ``"same_slot"`` / ``"same_step"``, the packets of a step in which two or more start.
+    """
+
+    def reset(self, n_copies: int) -> None:
+        """Forget the packets in flight, when the medium comes free and the steps at which starts spoiled them."""
+        super().reset(n_copies)
+        self._spoil_step = np.full(n_copies, -1, dtype=np.int64)  # last start that spoiled everything in flight
+        self._free_step = np.zeros(n_copies, dtype=np.int64)  # first step at which the medium is idle again
+
+    def lose(self, starts: Starts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+             ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """``(R, N)`` bool of the new packets lost at their start (or ``None``), and ``None``."""
+        started, rule, lost = starts.started, self.loss_rule, None
+        if rule == "independent":
+            lost = started & (np.asarray(uniforms) < self.loss_prob)
+        elif rule == "overlap":
+            spoiling = (n_started >= 1) & (self.in_flight > 0)
+            self._spoil_step[spoiling] = step
+            lost = started & ((n_started >= 2) | spoiling)[:, None]
+        elif rule != "none":  # same_slot, same_step
+            lost = started & (n_started >= 2)[:, None]
+        self.in_flight += n_started
+        self._free_step[n_started > 0] = step + self.tau_steps
+        return lost, None
+
+    def release(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
+        """``(R,)`` bool of the copies in which every due packet is lost after all (``"overlap"``), or ``None``."""
+        self.in_flight -= n_due
+        if self.loss_rule != "overlap":
+            return None
+        spoiled = self._spoil_step > start_step
+        return spoiled if spoiled.any() else None
+
+    def busy(self) -> np.ndarray:
+        """``(R, 1)``: a transmission occupies the medium."""
+        return (self.in_flight > 0)[:, None]
+
+    def free_wait(self, step: int) -> np.ndarray:
+        """``(R, 1)``: steps until the last packet started leaves the medium."""
+        return np.maximum(self._free_step - step, 0)[:, None]
+
+
+class ReceiverMedium(Medium[GraphStarts]):
+    """A general graph's medium, per receiver: each agent hears its own and its neighbours' transmissions, so
+    each reception (packet, receiver) has its own fate and the busy bit is local.
+
+    Rules (the channel's ``reception_loss``): ``"none"``; ``"independent"``, each reception by its own coin (one
+    uniform per arc); ``"interference"``, another transmission audible at the receiver overlaps the packet in time
+    (the receiver's own, half duplex, or another neighbour's, hidden terminals included).
+
+    :param n_agents: N
+    """
+
+    def __init__(self, n_agents: int, loss_rule: str, loss_prob: float | None, tau_steps: int) -> None:
+        super().__init__(loss_rule, loss_prob, tau_steps)
+        self.n_agents = n_agents
+
+    def reset(self, n_copies: int) -> None:
+        """Forget everything audible anywhere."""
+        super().reset(n_copies)
+        shape = (n_copies, self.n_agents)
+        # per copy and agent: transmissions audible there (own and neighbours') in flight, the step of the
+        # last start audible there, and the first step at which nothing audible is in flight any more
+        self._audible = np.zeros(shape, dtype=np.int64)
+        self._last_audible_start = np.full(shape, -1, dtype=np.int64)
+        self._audible_free_step = np.zeros(shape, dtype=np.int64)
+
+    def lose(self, starts: GraphStarts, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
+             ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """``(P,)`` bool per reception (``None``: none): lost at the start, and lost by interference. Under
+        ``"interference"`` a reception (p, i) is lost if, at p's start, a transmission audible at ``i`` is still in
+        flight or another one audible at ``i`` starts in the same step."""
+        self.in_flight += n_started
+        heard = starts.heard
+        audible = self._audible.reshape(-1)
+        lost = collided = None
+        if self.loss_rule == "interference":
+            pairs = starts.pair_flat
+            before = audible[pairs]  # transmissions audible at each receiver still in flight from earlier steps
+            np.add.at(audible, heard, 1)
+            lost = collided = (before > 0) | (audible[pairs] - before >= 2)
+        else:
+            np.add.at(audible, heard, 1)
+            if self.loss_rule == "independent":
+                lost = np.asarray(uniforms)[starts.pair_copy, starts.pair_arc] < self.loss_prob
+        self._last_audible_start.reshape(-1)[heard] = step
+        self._audible_free_step.reshape(-1)[heard] = step + self.tau_steps
+        return lost, collided
+
+    def release(self, start_step: int, starts: GraphStarts, n_due: np.ndarray) -> np.ndarray | None:
+        """``(P,)`` bool of the receptions lost after all (``"interference"``: a start audible at the receiver
+        after the packet's start, while it was in flight), or ``None``."""
+        self.in_flight -= n_due
+        np.subtract.at(self._audible.reshape(-1), starts.heard, 1)
+        if self.loss_rule != "interference":
+            return None
+        spoiled = self._last_audible_start.reshape(-1)[starts.pair_flat] > start_step
+        return spoiled if spoiled.any() else None
+
+    def busy(self) -> np.ndarray:
+        """``(R, N)``: the agent itself or a neighbour is transmitting."""
+        return self._audible > 0
+
+    def free_wait(self, step: int) -> np.ndarray:
+        """``(R, N)``: steps until nothing audible at the agent is in flight."""
+        return np.maximum(self._audible_free_step - step, 0)
+
+
+class Topology(ABC, Generic[S]):
     """What the core, the channels, the policies and the faces ask of a communication topology.
 
     A topology holds no run state (one object may serve many cores): it answers with the arrays it is given.
     The core asks it, at every step, for
 
     * the step cost (:meth:`step_cost`) and its normalisation (:meth:`cost_normalization`);
-    * the record of the transmissions that start (:meth:`expand_starts`), which the channel reads to decide their
-      fates (:meth:`cnet_env.sim.channels.Channel.lose`, :meth:`~cnet_env.sim.channels.Channel.release`), and who
-      restarts ``e`` then (:meth:`restart_noise`);
+    * the record of the transmissions that start (:meth:`expand_starts`), which its :class:`Medium` (built once
+      per channel, :meth:`medium`) reads to decide their fates, and who restarts ``e`` then (:meth:`restart_noise`);
     * what the packets that come due do to the states and the counters (:meth:`arrive`);
     * the shape of what each agent knows of starts and arrivals (:meth:`agent_clock`).
 
@@ -167,9 +306,9 @@ class Topology(ABC):
 
     #: short name (display, tests)
     name: ClassVar[str] = "topology"
-    #: whether every agent hears every transmission (the complete graph): a packet then has one fate, decided per
-    #: copy (the channel's packet rules); otherwise the medium is per receiver and every reception has its own
-    shared_medium: ClassVar[bool] = False
+    #: whether an arrival resets every agent of its copy to the sender's state (the paper's group reset, which
+    #: the reduced estimators and the event-by-event simulators are derived for)
+    group_reset: ClassVar[bool] = False
     n_agents: int
     """N."""
     laplacian_trace: float
@@ -180,6 +319,16 @@ class Topology(ABC):
     def n_links(self) -> int:
         """Independent fates per copy a channel may draw a coin for: one per sender on the shared medium, one per
         arc (sender → receiver) on a general graph."""
+
+    @abstractmethod
+    def medium(self, loss_model: str, reception_loss: str, loss_prob: float | None, tau_steps: int) -> Medium[S]:
+        """A fresh medium for one channel, ruled by the loss rule the channel declares for this kind of medium.
+
+        :param loss_model: the channel's rule where a packet has one fate (:class:`SharedMedium`)
+        :param reception_loss: its rule where each reception has its own (:class:`ReceiverMedium`)
+        :param loss_prob: the probability of its independent coins, or ``None``
+        :param tau_steps: q = τ/dt
+        """
 
     @abstractmethod
     def laplacian(self) -> np.ndarray:
@@ -200,20 +349,20 @@ class Topology(ABC):
         broadcasts against ``(R, N)`` and :attr:`Starts.heard` indexes it flattened."""
 
     @abstractmethod
-    def expand_starts(self, started: np.ndarray, n_started: np.ndarray | None = None) -> Starts:
+    def expand_starts(self, started: np.ndarray, n_started: np.ndarray | None = None) -> S:
         """The record of the transmissions ``started`` (``(R, N)`` bool; ``n_started`` its row sums, if known)."""
 
     @abstractmethod
-    def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
+    def restart_noise(self, e: np.ndarray, starts: S) -> None:
         """Restart ``e`` (``(R, N)``, in place) of the agents that hear the starts."""
 
-    def packet_losses(self, starts: Starts, lost: np.ndarray | None) -> np.ndarray | None:
-        """The channel's losses at the start as an ``(R, N)`` mask of packets, where a packet has one fate
+    def packet_losses(self, starts: S, lost: np.ndarray | None) -> np.ndarray | None:
+        """The medium's losses at the start as an ``(R, N)`` mask of packets, where a packet has one fate
         (recorders read it); ``None`` where receptions have fates of their own (the default) or none is lost."""
         return None
 
     @abstractmethod
-    def arrive(self, starts: Starts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
+    def arrive(self, starts: S, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
                spoiled: np.ndarray | None, collides: bool, snap: np.ndarray, noise_at_start: np.ndarray,
                x: np.ndarray, jumps: np.ndarray, last_received: np.ndarray, step: int) -> Arrivals:
         """Deliver (or drop) the packets ``starts`` now due, moving the receivers' states in place.
@@ -221,8 +370,8 @@ class Topology(ABC):
         :param starts: their record (:meth:`expand_starts`)
         :param sent: ``(R, N)`` bool, their senders
         :param n_due: ``(R,)`` int, how many per copy
-        :param fates: ``(lost, collided)`` from :meth:`cnet_env.sim.channels.Channel.lose` at their start
-        :param spoiled: what :meth:`cnet_env.sim.channels.Channel.release` lost after all (by interference)
+        :param fates: ``(lost, collided)`` from :meth:`Medium.lose` at their start
+        :param spoiled: what :meth:`Medium.release` lost after all (by interference)
         :param collides: the channel's :attr:`~cnet_env.sim.channels.Channel.collides`
         :param snap: ``(R, N)`` the states broadcast at the start
         :param noise_at_start: ``(R, N)`` each agent's noise total at the start
@@ -243,7 +392,7 @@ class Topology(ABC):
         """The share of what came due that collided, per the unit the core counts collisions in (NaN: nothing)."""
 
 
-class CompleteGraph(Topology):
+class CompleteGraph(Topology[Starts]):
     """All-to-all communication, cost on the complete graph's Laplacian L = N·I − 11ᵀ.
 
     * every agent hears every start (the paper's one-bit side channel, Assumption 4), so a start restarts every
@@ -259,7 +408,7 @@ class CompleteGraph(Topology):
     """
 
     name = "complete"
-    shared_medium = True
+    group_reset = True
 
     def __init__(self, n_agents: int) -> None:
         self.n_agents = int(n_agents)
@@ -270,6 +419,11 @@ class CompleteGraph(Topology):
     def n_links(self) -> int:
         """One per sender: a packet has one fate."""
         return self.n_agents
+
+    def medium(self, loss_model: str, reception_loss: str, loss_prob: float | None, tau_steps: int
+               ) -> SharedMedium:
+        """The shared medium, ruled by ``loss_model``."""
+        return SharedMedium(loss_model, loss_prob, tau_steps)
 
     def laplacian(self) -> np.ndarray:
         """The ``(N, N)`` Laplacian N·I − 11ᵀ of the cost."""
@@ -381,42 +535,7 @@ class CompleteGraph(Topology):
         return float(collisions / due_packets) if due_packets else float("nan")
 
 
-@dataclass(slots=True)
-class GraphStarts(Starts):
-    """The transmissions that start at one step on a :class:`GraphTopology`, flattened over copies.
-
-    Packets ``p`` (one per started (copy, sender)), their receptions (one per packet and neighbour of its sender,
-    "pairs"), and in :attr:`heard` the (copy, agent) entries that hear a start (sender and neighbours, with
-    repeats), as flat indices ``copy·N + agent`` into ``(R, N)`` arrays.
-    """
-
-    packet_copy: np.ndarray
-    """(S,) copy of each packet."""
-    packet_sender: np.ndarray
-    """(S,) sender of each packet."""
-    pair_packet: np.ndarray
-    """(P,) index into the packets of each reception."""
-    pair_copy: np.ndarray
-    """(P,) copy of each reception."""
-    pair_receiver: np.ndarray
-    """(P,) receiving agent of each reception."""
-    pair_arc: np.ndarray
-    """(P,) index of the arc sender → receiver in :attr:`GraphTopology.arc_src` / ``arc_dst``."""
-    pair_flat: np.ndarray
-    """(P,) ``copy·N + receiver``."""
-
-    @property
-    def heard_flat(self) -> np.ndarray:
-        """(S + P,) ``copy·N + agent`` of every agent that hears a start (its sender, then its receivers)."""
-        return self.heard
-
-    @property
-    def pair_sender(self) -> np.ndarray:
-        """(P,) sender of each reception."""
-        return self.packet_sender[self.pair_packet]
-
-
-class GraphTopology(Topology):
+class GraphTopology(Topology[GraphStarts]):
     """An undirected connected communication graph with per-receiver receptions and a local side channel.
 
     * a broadcast by ``j`` reaches each neighbour of ``j`` separately (the channel decides each reception's
@@ -437,7 +556,6 @@ class GraphTopology(Topology):
     """
 
     name = "graph"
-    shared_medium = False
 
     def __init__(self, n_agents: int, edges: Edges, mixing: float = 1.0, cost_graph: str = "complete",
                  family: str = "edges") -> None:
@@ -467,6 +585,11 @@ class GraphTopology(Topology):
     def n_links(self) -> int:
         """One per arc: each reception has its own coin."""
         return self.n_arcs
+
+    def medium(self, loss_model: str, reception_loss: str, loss_prob: float | None, tau_steps: int
+               ) -> ReceiverMedium:
+        """The per-receiver medium, ruled by ``reception_loss``."""
+        return ReceiverMedium(self.n_agents, reception_loss, loss_prob, tau_steps)
 
     def neighbours(self, agent: int) -> np.ndarray:
         """The neighbours of ``agent``, sorted."""
@@ -523,7 +646,7 @@ class GraphTopology(Topology):
         return GraphStarts(started, np.concatenate([flat, pair_flat]), packet_copy, packet_sender, pair_packet,
                            pair_copy, pair_receiver, pair_arc, pair_flat)
 
-    def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
+    def restart_noise(self, e: np.ndarray, starts: GraphStarts) -> None:
         """Restart ``e`` (``(R, N)``, in place) of the agents that heard a start: each sender and its neighbours."""
         e.reshape(-1)[starts.heard] = 0.0
 
@@ -540,13 +663,12 @@ class GraphTopology(Topology):
             return target
         return (1.0 - self.mixing) * x + self.mixing * target
 
-    def arrive(self, starts: Starts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
+    def arrive(self, starts: GraphStarts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
                spoiled: np.ndarray | None, collides: bool, snap: np.ndarray, noise_at_start: np.ndarray,
                x: np.ndarray, jumps: np.ndarray, last_received: np.ndarray, step: int) -> Arrivals:
         """Each received packet moves its receiver ``i`` by :meth:`reception_states`, with the mean of the
         broadcast states where ``i`` receives several packets at once; the senders do not move. ``fates`` and
         ``spoiled`` are per reception (``(P,)`` bool); ``spoiled`` receptions were lost by interference."""
-        assert isinstance(starts, GraphStarts)
         lost_at_start, collided = fates
         r, n = sent.shape
         none = np.zeros(r, dtype=np.int64)
@@ -625,28 +747,22 @@ class GraphTopology(Topology):
 
 
 @functools.lru_cache(maxsize=64)
-def _complete_graph(n_agents: int) -> CompleteGraph:
-    return CompleteGraph(n_agents)
+def make_topology(n_agents: int, edges: Edges | None = None, mixing: float = 1.0, cost_graph: str = "complete",
+                  family: str = "complete") -> Topology[Any]:
+    """The topology of a system (what :attr:`ConsensusConfig.topology <cnet_env.sim.config.ConsensusConfig.topology>`
+    gives): :class:`CompleteGraph` for the complete graph (``edges`` ``None``) with ``mixing = 1``, else a
+    :class:`GraphTopology`. Topologies hold no run state, so one object serves every config with the same graph.
 
-
-@functools.lru_cache(maxsize=64)
-def _graph_topology(n_agents: int, edges: Edges, mixing: float, cost_graph: str, family: str) -> GraphTopology:
-    return GraphTopology(n_agents, edges, mixing, cost_graph, family)
-
-
-def make_topology(config: ConsensusConfig | int) -> Topology:
-    """The topology of a system (also :attr:`ConsensusConfig.topology <cnet_env.sim.config.ConsensusConfig.topology>`):
-    :class:`CompleteGraph` for the paper's complete graph with ``mixing = 1``, else a :class:`GraphTopology`.
-    Topologies hold no run state, so one object serves every config with the same graph.
-
-    :param config: a :class:`~cnet_env.sim.config.ConsensusConfig`, or a number of agents (the complete graph)
+    :param n_agents: N
+    :param edges: the graph's validated edges (:func:`cnet_env.sim.graphs.normalize_graph`), ``None`` for the
+        complete graph
+    :param mixing: γ in (0, 1]
+    :param cost_graph: one of :data:`COST_GRAPHS`
+    :param family: the graph's name (for display; an ``"edges:…"`` string is shown as ``"edges"``)
     """
-    if isinstance(config, (int, numbers.Integral)):  # int first: the type checker narrows on it
-        return _complete_graph(int(config))
-    if config.graph == "complete" and config.mixing == 1.0:
-        return _complete_graph(config.n_agents)
-    edges = config.graph_edges
+    n_agents = int(n_agents)
+    if edges is None and mixing == 1.0:
+        return CompleteGraph(n_agents)
     if edges is None:  # the complete graph with mixing < 1: the per-receiver rule on all pairs
-        edges = family_edges("complete", config.n_agents)
-    family = "edges" if config.graph.startswith(EDGES_PREFIX) else config.graph
-    return _graph_topology(config.n_agents, edges, config.mixing, config.cost_graph, family)
+        edges = family_edges("complete", n_agents)
+    return GraphTopology(n_agents, edges, mixing, cost_graph, "edges" if family.startswith(EDGES_PREFIX) else family)

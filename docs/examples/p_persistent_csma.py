@@ -18,7 +18,7 @@ Use::
     import runpy
     runpy.run_path("docs/examples/p_persistent_csma.py")   # or import it from your own package
     env = cnet_env.parallel_env(mac="p_csma", n_agents=4)   # p = 0.5
-    env = cnet_env.parallel_env(mac=p_persistent_csma(0.2).name, n_agents=4)
+    env = cnet_env.parallel_env(mac="p_csma", mac_params={"p": 0.2}, n_agents=4)
 
 Run it (``python docs/examples/p_persistent_csma.py``) to compare ``p = 1`` with ``p = 0.2`` on one request
 stream.
@@ -27,36 +27,35 @@ stream.
 from __future__ import annotations
 
 import numbers
-from typing import ClassVar
+from dataclasses import dataclass
 
 import numpy as np
 
-from cnet_env.sim.channels import CHANNELS, Admission, CsmaChannel, register_channel
+from cnet_env.sim.channels import Admission, ChannelParams, CsmaChannel, register_channel
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.topology import CompleteGraph, GraphTopology
 
 
-def check_persistence(p: object) -> float:
-    """``p`` as a float, or a ValueError naming it: a persistence probability in (0, 1]."""
-    if isinstance(p, bool) or not isinstance(p, numbers.Real) or not 0.0 < float(p) <= 1.0:
-        raise ValueError(f"persistence must be a probability in (0, 1], got {p!r}")
-    return float(p)
+@dataclass(frozen=True)
+class Persistence(ChannelParams):
+    """p-persistent CSMA's parameter block: ``ConsensusConfig(mac="p_csma", mac_params={"p": 0.2})``."""
+
+    p: float = 0.5
+    """The probability with which a request that senses the medium idle starts (else it waits one step)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.p, bool) or not isinstance(self.p, numbers.Real) or not 0.0 < float(self.p) <= 1.0:
+            raise ValueError(f"p must be a persistence probability in (0, 1], got {self.p!r}")
 
 
 class PPersistentCsmaChannel(CsmaChannel):
-    """``p_csma``: p-persistent CSMA with persistence ``p = 0.5`` (:func:`p_persistent_csma` for another p).
+    """``p_csma``: p-persistent CSMA, its persistence ``p`` in its parameter block (:class:`Persistence`).
 
     ``can_start`` (inherited) is 1 where a request made now is sensed idle now; it then starts with probability p.
     The backoff window of the config is not used (a waiting request senses at every step).
     """
 
     name = "p_csma"
-    #: the probability with which a request that senses the medium idle starts (else it waits one step)
-    persistence: ClassVar[float] = 0.5
-
-    def __init__(self, config: ConsensusConfig, topology: CompleteGraph | GraphTopology | None = None) -> None:
-        super().__init__(config, topology)
-        self.p = check_persistence(self.persistence)
+    Params = Persistence
 
     def admit(self, want: np.ndarray, step: int, uniforms: np.ndarray | None) -> Admission:
         """Every request waiting or new senses; an idle medium lets it start with probability p (the step's
@@ -66,7 +65,7 @@ class PPersistentCsmaChannel(CsmaChannel):
         sensing = want | pending
         if not sensing.any():
             return Admission(np.zeros_like(want))
-        started = sensing & ~self.sensed_busy() & (uniforms < self.p)
+        started = sensing & ~self.medium.busy() & (uniforms < self.params.p)
         deferred = sensing & ~started
         self._retry_step[deferred] = step + 1  # what access() reports: the next sensing is one step away
         pending[...] = deferred
@@ -76,30 +75,12 @@ class PPersistentCsmaChannel(CsmaChannel):
 register_channel(PPersistentCsmaChannel)
 
 
-def p_persistent_csma(p: float) -> type[PPersistentCsmaChannel]:
-    """The p-persistent CSMA channel with persistence ``p``, registered (once) as ``p_csma_<p>``.
-
-    :param p: the persistence in (0, 1]
-    :return: its class; ``ConsensusConfig(mac=cls.name)`` uses it
-    :raises ValueError: for ``p`` outside (0, 1]
-    """
-    p = check_persistence(p)
-    name = f"p_csma_{p:g}"
-    known = CHANNELS.get(name)
-    if known is not None and issubclass(known, PPersistentCsmaChannel) and known.persistence == p:
-        return known
-    cls = type(f"PPersistentCsma_{p:g}".replace(".", "_"), (PPersistentCsmaChannel,),
-               {"name": name, "persistence": p, "__module__": __name__,
-                "__doc__": f"``{name}``: p-persistent CSMA with persistence {p:g}."})
-    return register_channel(cls)  # type: ignore[return-value]
-
-
 def _demo() -> None:
     """The same request stream on 1-persistent and 0.2-persistent CSMA: starts, deferrals, collided fraction."""
     from cnet_env.sim.core import ConsensusCore
 
     for p in (1.0, 0.2):
-        config = ConsensusConfig(n_agents=6, mac=p_persistent_csma(p).name, tau=0.05, dt=0.01)
+        config = ConsensusConfig(n_agents=6, mac="p_csma", mac_params={"p": p}, tau=0.05, dt=0.01)
         core = ConsensusCore(config, n_copies=64)
         core.reset(seed=0)
         requests = np.random.default_rng(1)
