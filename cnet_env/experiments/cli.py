@@ -49,8 +49,9 @@ T = TypeVar("T")
 #: Marker for a nested dataclass whose fields become top-level flags: ``env: Annotated[ConsensusConfig, Flat]``.
 Flat = tyro.conf.OmitArgPrefixes
 
-#: :class:`~cnet_env.sim.config.ConsensusConfig` fields that are never command-line options.
-HIDDEN_CONFIG_FIELDS: frozenset[str] = frozenset({"render_mode"})
+#: :class:`~cnet_env.sim.config.ConsensusConfig` fields that are never command-line options (``mac_params``: no
+#: ``--mac`` choice, the package's own channels, has parameters beyond the top-level keywords).
+HIDDEN_CONFIG_FIELDS: frozenset[str] = frozenset({"render_mode", "mac_params"})
 
 #: Spellings of ``None`` accepted for an optional value.
 NONE_SPELLINGS: tuple[str, ...] = ("None", "none", "null")

@@ -69,7 +69,8 @@ class Channel:
     name: ClassVar[str] = "ideal"
     #: the block of the channel's own parameters (:class:`ChannelParams`); an instance is ``config.params``
     Params: ClassVar[type[ChannelParams]] = ChannelParams
-    #: how packets are lost: ``"none"``; ``"independent"`` (each packet by its own coin, ``loss_prob``);
+    #: how packets are lost where a packet has one fate (:class:`~cnet_env.sim.topology.SharedMedium` applies it):
+    #: ``"none"``; ``"independent"`` (each packet by its own coin of :attr:`independent_loss_prob`);
     #: ``"overlap"`` (any two packets overlapping in time are both lost: pure ALOHA); ``"same_slot"`` (two or
     #: more starts in one slot are lost: slotted ALOHA); ``"same_step"`` (two or more starts in one step: CSMA)
     loss_model: ClassVar[str] = "none"
@@ -94,10 +95,11 @@ class Channel:
     #: whether the MAC draws delays of its own in whole steps (CSMA's backoff): then even a rule whose events
     #: fall on the grid has a grid-dependent answer, and the continuous-time answer is extrapolated
     grid_timing: ClassVar[bool] = False
-    #: how a reception (packet, receiver) is lost on a general graph: ``"none"``; ``"independent"`` (each
-    #: reception by its own coin, ``loss_prob``); ``"interference"`` (another transmission audible at the
-    #: receiver overlaps the packet in time: the receiver's own, half duplex, or another neighbour's, hidden
-    #: terminals included)
+    #: how a reception (packet, receiver) is lost where each has its own fate
+    #: (:class:`~cnet_env.sim.topology.ReceiverMedium` applies it): ``"none"``; ``"independent"`` (each
+    #: reception by its own coin of :attr:`independent_loss_prob`); ``"interference"`` (another transmission
+    #: audible at the receiver overlaps the packet in time: the receiver's own, half duplex, or another
+    #: neighbour's, hidden terminals included)
     reception_loss: ClassVar[str] = "none"
     #: whether the system's ``loss_prob`` is this channel's parameter (its packets are lost by independent coins
     #: of that probability: ``bernoulli``); the command lines accept ``--loss-prob`` only there

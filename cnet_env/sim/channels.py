@@ -47,28 +47,25 @@ if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing,
 
 @dataclass(frozen=True)
 class LossParams(ChannelParams):
-    """``bernoulli``'s parameter."""
+    """``bernoulli``'s parameter: each packet's loss probability (``ConsensusConfig(loss_prob=...)``)."""
 
     loss_prob: float = 0.1
-    """Each packet's loss probability, in [0, 1) (``ConsensusConfig(loss_prob=...)``)."""
 
 
 @dataclass(frozen=True)
 class BackoffParams(ChannelParams):
-    """``csma``'s parameter."""
+    """``csma``'s parameter: the backoff window W·dt (``ConsensusConfig(backoff=...)``; ``None``: τ)."""
 
     backoff: float | None = None
-    """The backoff window W·dt (``ConsensusConfig(backoff=...)``; ``None``: τ)."""
 
 
 @dataclass(frozen=True)
 class ScheduleParams(ChannelParams):
-    """``tdma``'s parameters."""
+    """``tdma``'s parameters: the slot (>= τ) and whether the frame follows a distance-2 colouring of the graph
+    (``ConsensusConfig(slot=..., tdma_reuse=...)``)."""
 
     slot: float | None = None
-    """The slot length, >= τ (``ConsensusConfig(slot=...)``)."""
     tdma_reuse: bool = False
-    """Whether the frame follows a distance-2 colouring of the graph (``ConsensusConfig(tdma_reuse=...)``)."""
 
 
 class IdealChannel(Channel):

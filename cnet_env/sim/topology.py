@@ -84,11 +84,6 @@ class GraphStarts(Starts):
     """(P,) ``copy·N + receiver``."""
 
     @property
-    def heard_flat(self) -> np.ndarray:
-        """(S + P,) ``copy·N + agent`` of every agent that hears a start (its sender, then its receivers)."""
-        return self.heard
-
-    @property
     def pair_sender(self) -> np.ndarray:
         """(P,) sender of each reception."""
         return self.packet_sender[self.pair_packet]
@@ -602,10 +597,6 @@ class GraphTopology(Topology[GraphStarts]):
     def laplacian(self) -> np.ndarray:
         """The ``(N, N)`` Laplacian of the cost (the complete graph's or the communication graph's)."""
         return self._complete.laplacian() if self.cost_graph == "complete" else self.communication_laplacian()
-
-    def cost_normalization(self, tau: float) -> float:
-        """τ·tr L of the cost's Laplacian: N(N − 1)·τ (``cost_graph="complete"``) or 2|E|·τ."""
-        return tau * self.laplacian_trace
 
     def step_cost(self, x0: np.ndarray, x1: np.ndarray, dt: float) -> np.ndarray:
         """E ∫₀^dt xᵀLx for Brownian bridges from ``x0`` to ``x1`` (``(R, N)`` each), per copy.
