@@ -19,7 +19,6 @@ from conftest import CHANNEL_CONFIGS, per_copy_counts
 from cnet_env import MAC_NAMES, ConsensusConfig, ConsensusCore
 from cnet_env.evaluation import choose_estimator
 from cnet_env.policies import EventTriggered, TimeTriggered
-from cnet_env.sim.channels import make_channel
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_E, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 from cnet_env.sim.graphs import distance2_coloring, family_edges
 from cnet_env.sim.topology import GraphTopology
@@ -154,7 +153,7 @@ def _general_engine_core(config: ConsensusConfig, n_copies: int) -> ConsensusCor
     """A core that runs the per-receiver engine (:class:`GraphTopology`) on the complete graph."""
     core = ConsensusCore(config, n_copies)
     core.topology = GraphTopology(config.n_agents, family_edges("complete", config.n_agents))
-    core.channel = make_channel(config, core.topology)
+    core.channel = config.channel(config, core.topology)
     core.medium = core.channel.medium
     return core
 

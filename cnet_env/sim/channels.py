@@ -458,12 +458,3 @@ def channel_class(mac: str | type[Channel]) -> type[Channel]:
         return CHANNELS[mac]  # type: ignore[index]
     except (KeyError, TypeError):
         raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {mac!r}") from None
-
-
-def make_channel(config: ConsensusConfig, topology: Topology[Any] | None = None) -> Channel:
-    """Build the channel named by ``config.mac``.
-
-    :param config: the system
-    :param topology: its topology (default: ``config.topology``)
-    """
-    return config.channel(config, topology)

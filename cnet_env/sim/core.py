@@ -48,7 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from cnet_env.sim.channel_interface import check_admission
-from cnet_env.sim.channels import Channel, make_channel, trusted
+from cnet_env.sim.channels import Channel, trusted
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import BlockStream, CopySeeds, spawn_generators
 from cnet_env.sim.topology import Medium, Starts, Topology
@@ -199,7 +199,7 @@ class ConsensusCore:
         self.tau_steps = config.tau_steps
         #: who hears whom: everything that depends on the graph (the core holds no branch on it)
         self.topology: Topology[Any] = config.topology
-        self.channel: Channel = make_channel(config, self.topology)
+        self.channel: Channel = config.channel(config, self.topology)
         #: the channel's medium, built by the topology: occupancy, busy sensing and the packets' fates
         self.medium: Medium[Any] = self.channel.medium
         #: whether every step checks the channel's admission (a channel from outside the package: a start of an

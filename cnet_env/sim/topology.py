@@ -141,24 +141,14 @@ class Medium(ABC, Generic[S]):
     @abstractmethod
     def lose(self, starts: S, n_started: np.ndarray, step: int, uniforms: np.ndarray | None
              ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Take the packets that start now onto the medium; decide which are lost at their start.
-
-        :param starts: the topology's record of them (:meth:`Topology.expand_starts`)
-        :param n_started: ``(R,)`` int, packets started per copy
-        :param step: the current step k
-        :param uniforms: the step's uniforms of the channel (the ``"independent"`` rule's coins), or ``None``
-        :return: ``(lost, collided)``, each ``None`` where empty: what :meth:`Topology.arrive` reads
-        """
+        """Take the packets that start now (their record ``starts``, ``n_started`` ``(R,)`` per copy, at step
+        ``step``) onto the medium and return ``(lost, collided)`` at their start, each ``None`` where empty, as
+        :meth:`Topology.arrive` reads them; ``uniforms`` are the channel's (the ``"independent"`` rule's coins)."""
 
     @abstractmethod
     def release(self, start_step: int, starts: S, n_due: np.ndarray) -> np.ndarray | None:
-        """Take the packets started at ``start_step`` off the medium (they come due now); return what an overlap
-        that began after their start lost after all, or ``None``.
-
-        :param start_step: the step at which they started
-        :param starts: their record, as :meth:`lose` got it
-        :param n_due: ``(R,)`` int, how many of them per copy
-        """
+        """Take the ``n_due`` (``(R,)``) packets started at ``start_step`` (their record ``starts``) off the medium;
+        return what an overlap that began after their start lost after all, or ``None``."""
 
     @abstractmethod
     def busy(self) -> np.ndarray:
