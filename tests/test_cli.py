@@ -73,7 +73,9 @@ def test_config_kwargs_rebuild_the_config_from_its_own_fields():
     for config in (ConsensusConfig(), ConsensusConfig(mac="tdma", tau=0.1, slot=0.3, n_agents=4),
                    ConsensusConfig(mac="bernoulli", loss_prob=0.3, comm_cost=0.2, max_cycles=7)):
         kwargs = config_kwargs(config)
-        assert list(kwargs) == init_fields  # every constructor field, none of the derived ones
+        # every constructor field, none of the derived ones; mac_params only where given (saved configs stay as
+        # they were)
+        assert list(kwargs) == [name for name in init_fields if name != "mac_params"]
         assert ConsensusConfig(**kwargs) == config
     # slot = tau is given back as None, so the same keywords follow a changed tau
     kwargs = config_kwargs(ConsensusConfig(tau=0.1))

@@ -166,3 +166,38 @@ def test_nothing_outside_the_topology_asks_which_graph_it_is_on() -> None:
                       for path in sorted((ROOT / folder).rglob("*.py"))
                       if re.search(r"channel_class\([\w.]*config\.mac\)", path.read_text())]
     assert not resolved_again, resolved_again  # the configuration carries its class: config.channel
+
+
+def test_a_channel_block_of_its_own_travels_in_mac_params() -> None:
+    """A registered channel's own parameter comes in through ``mac_params``, is checked by its block, compares
+    and hashes with the config, and is kept by ``config_kwargs`` (where a built-in channel's None is left out)."""
+    from dataclasses import dataclass
+
+    from cnet_env.experiments.cli import config_kwargs
+    from cnet_env.sim.channels import ChannelParams
+
+    @dataclass(frozen=True)
+    class Width(ChannelParams):
+        width: int = 2
+
+        def __post_init__(self) -> None:
+            if not isinstance(self.width, int) or self.width < 1:
+                raise ValueError(f"width must be an integer >= 1, got {self.width!r}")
+
+    class Wide(IdealChannel):
+        name = "test_wide"
+        Params = Width
+
+    register_channel(Wide)
+    try:
+        config = ConsensusConfig(mac="test_wide", mac_params={"width": 3})
+        assert config.params == Width(3) and config.channel is Wide
+        assert config != ConsensusConfig(mac="test_wide")
+        assert hash(config) == hash(ConsensusConfig(mac="test_wide", mac_params={"width": 3}))
+        assert config_kwargs(config)["mac_params"] == {"width": 3}
+        assert ConsensusConfig(**config_kwargs(config)) == config
+        assert "mac_params" not in config_kwargs(ConsensusConfig(mac="test_wide"))
+        with pytest.raises(ValueError, match="width must be an integer >= 1, got 0"):
+            ConsensusConfig(mac="test_wide", mac_params={"width": 0})
+    finally:
+        unregister_channel("test_wide")

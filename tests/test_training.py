@@ -26,7 +26,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.experiments import references
-from cnet_env.experiments.cli import DamagedFileError, config_kwargs
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
 from cnet_env.sim.config import ConsensusConfig
 from training import evaluate as training_evaluate
 from training import plot, sweep
@@ -227,13 +227,13 @@ def test_cli_parsing_and_docs(capsys):
     assert excinfo.value.code == 0
     help_text = " ".join(capsys.readouterr().out.split())
     assert help_text.startswith("usage: python -m training.train")
-    # every field of TrainConfig and of the system (but render_mode and the derived ones) is a documented flag
+    # every field of TrainConfig and of the system (but the hidden ones and the derived ones) is a documented flag
     names = [f.name for f in dataclasses.fields(TrainConfig) if f.name != "env"]
-    names += [f.name for f in dataclasses.fields(ConsensusConfig) if f.init and f.name != "render_mode"]
+    names += [f.name for f in dataclasses.fields(ConsensusConfig) if f.init and f.name not in HIDDEN_CONFIG_FIELDS]
     for name in names:
         assert re.search(f"--{name.replace('_', '-')}[ ,]", help_text), name
     assert "Number of agents N" in help_text and "Copies R of the system" in help_text
-    for hidden in ("--render-mode", "--tau-steps", "--slot-steps"):
+    for hidden in ("--render-mode", "--mac-params", "--tau-steps", "--slot-steps"):
         assert hidden not in help_text
 
 

@@ -72,6 +72,8 @@ def config_kwargs(config: ConsensusConfig, *, exclude: Sequence[str] = ()) -> di
     kwargs = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init and f.name not in exclude}
     if "slot" in kwargs and kwargs["slot"] == config.tau:
         kwargs["slot"] = None
+    if kwargs.get("mac_params", ()) is None:  # the default: saved configs and run settings stay as they were
+        del kwargs["mac_params"]
     return kwargs
 
 
