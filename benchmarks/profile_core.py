@@ -9,7 +9,7 @@ speeds. Usage::
 
 cProfile lists functions by own time (numpy calls appear as ``{method ...}`` / ``{built-in ...}`` entries);
 ``--lines`` times every line of ``ConsensusCore.step``, ``observe``, ``_step_cost``, ``_arrivals``, the
-channel's ``lose`` and the noise stream's ``draw``.
+shared medium's ``lose`` (where the channel's loss rule is applied) and the noise stream's ``draw``.
 """
 
 from __future__ import annotations
@@ -67,12 +67,12 @@ def profile_functions(n_copies: int, n_agents: int, steps: int, top: int) -> str
 
 
 def profiled_functions() -> list[Callable[..., Any]]:
-    """What ``--lines`` times: every function defined on the core, the ALOHA channel and the noise stream (read
-    off the classes, so that a renamed or removed private method cannot leave a stale name here)."""
-    from cnet_env.sim import channels, core, streams
+    """What ``--lines`` times: every function defined on the core, the channel, the shared medium and the noise
+    stream (read off the classes, so that a renamed or removed private method cannot leave a stale name here)."""
+    from cnet_env.sim import channels, core, streams, topology
 
     functions: list[Callable[..., Any]] = []
-    for cls in (core.ConsensusCore, channels.AlohaChannel, channels.Channel, streams.BlockStream):
+    for cls in (core.ConsensusCore, channels.Channel, topology.SharedMedium, streams.BlockStream):
         functions += [member for member in vars(cls).values() if inspect.isfunction(member)]
     return functions
 

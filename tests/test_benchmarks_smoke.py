@@ -107,16 +107,16 @@ def test_attack_classifies_what_a_user_sees() -> None:
 def test_profile_core_times_functions_that_exist() -> None:
     """``benchmarks.profile_core --lines`` named ``ConsensusCore._step_cost``, which no longer existed (an
     AttributeError): the functions are now read off the classes, so the list holds only real ones, the step and
-    the channel's loss rule among them; the function-level profile runs everywhere, the line-level one where
+    the medium's loss rule among them; the function-level profile runs everywhere, the line-level one where
     line_profiler is installed (it is not a dependency)."""
     import importlib.util
 
     from benchmarks import profile_core
-    from cnet_env.sim import channels, core
+    from cnet_env.sim import core, topology
 
     functions = profile_core.profiled_functions()
-    assert core.ConsensusCore.step in functions and channels.AlohaChannel.lose in functions
-    assert all(callable(f) and f.__qualname__.split(".")[0] in {"ConsensusCore", "AlohaChannel", "Channel",
+    assert core.ConsensusCore.step in functions and topology.SharedMedium.lose in functions
+    assert all(callable(f) and f.__qualname__.split(".")[0] in {"ConsensusCore", "Channel", "SharedMedium",
                                                                 "BlockStream"} for f in functions)
     assert "(step)" in profile_core.profile_functions(8, 2, 20, top=40)  # cProfile names it core.py:LINE(step)
     if importlib.util.find_spec("line_profiler") is not None:

@@ -6,7 +6,7 @@
   :func:`~cnet_env.sim.channels.register_channel`; :mod:`cnet_env.sim.channel_interface`: their base class;
 * :mod:`cnet_env.sim.registry`: the channel registry as plain data (names → classes), which the channels fill and
   the configuration reads;
-* :mod:`cnet_env.sim.topology`, :mod:`cnet_env.sim.graphs`: who hears whom, the graph families;
+* :mod:`cnet_env.sim.topology`, :mod:`cnet_env.sim.graphs`: who hears whom and the channel's medium, the graphs;
 * :mod:`cnet_env.sim.streams`: the per-copy random streams; :mod:`cnet_env.sim.validation`: the range checks.
 
 Layer: above :mod:`cnet_env.theory` only (the channels price themselves with :mod:`cnet_env.theory.pricing`); it

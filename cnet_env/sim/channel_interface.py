@@ -1,9 +1,10 @@
-"""The channel interface: :class:`Channel`, the base class every channel model subclasses, and :class:`Admission`.
+"""The channel interface: :class:`Channel`, the base class every channel model subclasses, its parameter block
+:class:`ChannelParams`, and :class:`Admission`.
 
 :class:`Channel` is also the ``ideal`` channel's behaviour (everyone may start at any step, nothing is lost), and
 documents every hook and declaration a channel may override; the package's channels, their registry and
-:func:`~cnet_env.sim.channels.register_channel` are in :mod:`cnet_env.sim.channels` (which re-exports these two
-names, the module the rest of the package and ``docs/extending.md`` import them from).
+:func:`~cnet_env.sim.channels.register_channel` are in :mod:`cnet_env.sim.channels` (which imports these names,
+the module the rest of the package and ``docs/extending.md`` take them from).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :mod:`cnet_env.sim.channels` defines the channel classes and registers them here (the package's own when it is
 imported, which :mod:`cnet_env.sim` does first; others through :func:`cnet_env.sim.channels.register_channel`);
-:mod:`cnet_env.sim.config` reads it to validate ``mac`` and to ask whether the channel owns a schedule. This
+:mod:`cnet_env.sim.config` reads it to resolve ``mac`` to its class once (``config.channel``). This
 module imports nothing of the package, so the configuration need not import the channels (which need the
 configuration's type): the two no longer import each other.
 """
