@@ -28,7 +28,6 @@ from cnet_env.evaluation.grid import (
 )
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
-from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike, seed_sequence
 
@@ -99,7 +98,7 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     if declared == "event":
         supported = continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
         return "event" if supported else "extrapolated"
-    if declared == "exact" and not channel_class(config.mac).grid_timing:
+    if declared == "exact" and not config.channel.grid_timing:
         return "exact"
     return "extrapolated"
 
@@ -271,7 +270,7 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
-    if channel_class(config.mac).has_slot_event_form():
+    if config.channel.has_slot_event_form():
         # continuous_slotted.supports checked the law
         assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
         run = continuous_slotted.simulate(
@@ -304,7 +303,7 @@ def _evaluate_event(
         load=run.load,
         attempt_load=run.load,
         loss_rate=run.loss_rate,
-        collision_rate=run.loss_rate if channel_class(config.mac).collides else 0.0,
+        collision_rate=run.loss_rate if config.channel.collides else 0.0,
         n_copies=run.n_copies,
         steps=0,
         sim_time=run.sim_time,
