@@ -54,10 +54,16 @@ def reset_infos(agents: list[str]) -> dict[str, dict[str, Any]]:
 
 def group_info(result: StepResult, copy: int) -> dict[str, Any]:
     """The unpenalised ``cost`` and the group counts of :data:`GROUP_INFO_KEYS` of one copy of a batched step."""
-    info: dict[str, Any] = {"cost": float(result.cost[copy])}
+    # ndarray.item(i) hands back the Python number without building a numpy scalar first
+    info: dict[str, Any] = {"cost": result.cost.item(copy)}
     for key in GROUP_INFO_KEYS:
-        info[key] = int(getattr(result, key)[copy])
+        info[key] = getattr(result, key).item(copy)
     return info
+
+
+#: each agent flag of :data:`AGENT_FLAG_KEYS` and the group count that says whether any agent has it
+_FLAG_COUNTS: tuple[tuple[str, str], ...] = (("started", "starts"), ("refused", "refusals"),
+                                             ("delivered", "deliveries"), ("lost", "losses"))
 
 
 def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, dict[str, Any]]:
@@ -71,18 +77,19 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     """
     info = group_info(result, copy)
     info.update(started=False, refused=False, delivered=False, lost=False)
-    infos = dict(zip(agents, map(dict.copy, [info] * len(agents)), strict=True))
+    fresh = info.copy
+    infos = {agent: fresh() for agent in agents}
     # only the few agents that did something need their own flags set (copying one template is much cheaper);
     # the group counts say which masks have any entry at all
-    for flag, count in (("started", "starts"), ("refused", "refusals"), ("delivered", "deliveries"),
-                        ("lost", "losses")):
+    for flag, count in _FLAG_COUNTS:
         if info[count]:
-            for i in np.flatnonzero(getattr(result, flag)[copy]).tolist():
+            for i in getattr(result, flag)[copy].nonzero()[0].tolist():
                 infos[agents[i]][flag] = True
     return infos
 
 
 _INTEGER_TYPES = (int, bool, np.int64, np.int32, np.bool_, np.uint8, np.int8)
+_INTEGER_TYPE_SET = frozenset(_INTEGER_TYPES)
 _BINARY = frozenset((0, 1))
 
 
@@ -220,7 +227,7 @@ class ConsensusParallelEnv(ParallelEnv):
         # a frozenset, not a dict_keys view: the env must stay picklable (copy.deepcopy, subprocess workers)
         self._live_keys = frozenset(self.agents)
         self._renderer.start()
-        return {a: obs[i] for i, a in enumerate(self.agents)}, reset_infos(self.agents)
+        return dict(zip(self.agents, obs, strict=True)), reset_infos(self.agents)
 
     def step(
         self, actions: dict[str, Any]
@@ -237,25 +244,28 @@ class ConsensusParallelEnv(ParallelEnv):
                 f"actions must be a dict keyed by agent name ({self.possible_agents}), mapping each to 0 or 1; "
                 f"got {type(actions).__name__} {actions!r}"
             )
-        if not self.agents:
+        agents = self.agents
+        if not agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        if actions.keys() != self._live_keys:
-            unknown = set(actions) - set(self.agents)
-            if unknown:
-                raise KeyError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {self.agents}")
-            missing = [a for a in self.agents if a not in actions]
-            raise KeyError(f"actions missing for agent(s) {missing}")
-        values = [actions[a] for a in self.possible_agents]
-        if all(type(v) in _INTEGER_TYPES for v in values) and _BINARY.issuperset(values):
-            want = np.array(values, dtype=bool)[None, :]
+        if list(actions) == agents:  # the usual dict, keyed in agent order: its values are in index order
+            values = list(actions.values())
+        else:
+            if actions.keys() != self._live_keys:
+                unknown = set(actions) - set(agents)
+                if unknown:
+                    raise KeyError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {agents}")
+                missing = [a for a in agents if a not in actions]
+                raise KeyError(f"actions missing for agent(s) {missing}")
+            values = [actions[a] for a in self.possible_agents]
+        if _INTEGER_TYPE_SET.issuperset(map(type, values)) and _BINARY.issuperset(values):
+            want = np.array(values, dtype=bool).reshape(1, -1)
         else:  # unusual action types or invalid values: per-agent checks with clear errors
             want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values, strict=True)]])
         result = self.core.step(want)
-        obs = self.core.observe()[0]
-        reward = float(result.reward[0])
+        reward = result.reward.item(0)
         truncated = self.core.step_count >= self.max_cycles
-        agents = self.agents
-        observations = {a: obs[i] for i, a in enumerate(agents)}
+        # iterating the (N, OBS_DIM) array yields the same row views as indexing it, at less cost per agent
+        observations = dict(zip(agents, self.core.observe()[0], strict=True))
         rewards = dict.fromkeys(agents, reward)
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, truncated)

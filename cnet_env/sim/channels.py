@@ -166,9 +166,9 @@ class AlohaChannel(Channel):
 
     def lose_packets(self, started, n_started, step, uniforms):
         """Lose the packets that start together or while another one is in flight (and spoil those)."""
-        busy = self.in_flight > 0
-        collision = (n_started >= 2) | ((n_started >= 1) & busy)
-        self._spoil_step[(n_started >= 1) & busy] = step
+        spoiling = (n_started >= 1) & (self.in_flight > 0)
+        collision = (n_started >= 2) | spoiling
+        self._spoil_step[spoiling] = step
         self.in_flight += n_started
         return started & collision[:, None]
 
@@ -176,7 +176,7 @@ class AlohaChannel(Channel):
         """The due packets spoiled by a start after theirs (``None``: none)."""
         self.in_flight -= n_due
         spoiled = self._spoil_step > start_step
-        return spoiled if spoiled.any() else None
+        return spoiled if np.count_nonzero(spoiled) else None
 
 
 class SlottedAlohaChannel(Channel):

@@ -293,8 +293,9 @@ class ConsensusCore:
         else:
             admission = self.channel.admit(want, k, uniforms)
         started, refused, deferred = admission.started, admission.refused, admission.deferred
-        # most steps start nothing anywhere: one global test skips the channel's loss logic then
-        if started.any():
+        # most steps start nothing anywhere: one global test skips the channel's loss logic then (count_nonzero is
+        # a plain C call; ndarray.any() goes through a Python wrapper, which dominates at one copy)
+        if np.count_nonzero(started):
             n_started = self._count_rows(started)
             slot = k % q
             sent = self._ring_sent[slot]
@@ -342,9 +343,10 @@ class ConsensusCore:
         return StepResult(
             cost=cost,
             reward=reward,
-            attempts=self._count_rows(want) if want.any() else self._no_copies,
+            attempts=self._count_rows(want) if np.count_nonzero(want) else self._no_copies,
             starts=n_started,
-            refusals=self._count_rows(refused) if refused is not None and refused.any() else self._no_copies,
+            refusals=(self._count_rows(refused) if refused is not None and np.count_nonzero(refused)
+                      else self._no_copies),
             deferrals=self._no_copies if deferred is None else self._count_rows(deferred),
             deliveries=n_delivered,
             losses=n_lost,
@@ -416,8 +418,13 @@ class ConsensusCore:
         obs[:, :, OBS_E] = self.e
         obs[:, :, OBS_E_STEP_START] = self.e_step_start
         # the last start each agent heard, the last packet it received (one clock per copy on the complete graph)
-        obs[:, :, OBS_TIME_SINCE_START] = (k - self.last_heard_step) * self.dt
-        obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - self.last_received_step) * self.dt
+        heard, received = self.last_heard_step, self.last_received_step
+        if heard.size == 1:  # one clock: Python arithmetic, the same IEEE operations at a tenth of numpy's call cost
+            obs[:, :, OBS_TIME_SINCE_START] = (k - heard.item()) * self.dt
+            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - received.item()) * self.dt
+        else:
+            obs[:, :, OBS_TIME_SINCE_START] = (k - heard) * self.dt
+            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - received) * self.dt
         if not self.channel.static_access:
             wait, can_start = self.channel.access(k)
             obs[:, :, OBS_ACCESS_WAIT] = wait

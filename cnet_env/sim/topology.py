@@ -287,7 +287,8 @@ class CompleteGraph(Topology):
         bridge = self.laplacian_trace * dt**2 / 6.0  # E ∫ ξᵀLξ of the bridge fluctuation
         if x0.shape[0] == 1:
             # the same formula on 1-D rows: per-call overhead dominates a single copy
-            p, w = x0[0] + x1[0], x1[0] - x0[0]
+            a, b = x0[0], x1[0]
+            p, w = a + b, b - a
             p -= p.sum() / n  # ndarray.mean() goes through a slower Python wrapper
             w -= w.sum() / n
             quad1 = n * (0.75 * float(p @ p) + 0.25 * float(w @ w))
@@ -341,13 +342,19 @@ class CompleteGraph(Topology):
         lost = sent & lost_at_start if lost_at_start is not None else np.zeros_like(sent)
         if spoiled is not None:
             lost |= sent & spoiled[:, None]
-        if lost.any():
+        if np.count_nonzero(lost):
             delivered = sent & ~lost
             n_delivered = _count_rows(delivered, self._ones)
         else:
             delivered, n_delivered = sent.copy(), n_due.copy()
-        copies = np.flatnonzero(n_delivered)
-        if copies.size:
+        copies = n_delivered.nonzero()[0]
+        if copies.size == x.shape[0]:  # every copy (always, at one copy): the same row operations without gathers
+            noise_now = x - jumps
+            x_new = self.arrival_states(snap, delivered, n_delivered, noise_now - noise_at_start)
+            np.subtract(x_new, noise_now, out=jumps)
+            x[...] = x_new
+            last_received[...] = step
+        elif copies.size:
             noise_now = x[copies] - jumps[copies]
             x_new = self.arrival_states(snap[copies], delivered[copies], n_delivered[copies],
                                         noise_now - noise_at_start[copies])
