@@ -159,7 +159,7 @@ def algorithm_config(cfg: RLlibConfig, seed: int) -> Any:
         .framework("torch")
         .env_runners(num_env_runners=cfg.num_env_runners, num_envs_per_env_runner=1 if batched else cfg.n_copies,
                      rollout_fragment_length=fragment, env_to_module_connector=env_to_module,
-                     num_cpus_per_env_runner=1)
+                     num_cpus_per_env_runner=1, env_runner_cls=_env_runner_class(batched))
         .learners(num_learners=0)
         .multi_agent(policies={MODULE_ID}, policy_mapping_fn=_to_shared_module, count_steps_by="agent_steps")
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={
@@ -174,6 +174,16 @@ def algorithm_config(cfg: RLlibConfig, seed: int) -> Any:
         .reporting(metrics_num_episodes_for_smoothing=1)
         .debugging(seed=seed, log_level="ERROR")
     )
+
+
+def _env_runner_class(batched: bool) -> Any:
+    """:class:`training.rllib_runner.BatchedEnvRunner` for the batched env (its sampling loop runs on arrays),
+    RLlib's default runner otherwise (``None``)."""
+    if not batched:
+        return None
+    from training.rllib_runner import BatchedEnvRunner
+
+    return BatchedEnvRunner
 
 
 def _to_shared_module(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:

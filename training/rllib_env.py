@@ -249,14 +249,22 @@ class BatchedConsensusEnv(MultiAgentEnv):
                                   count=len(self.possible_agents))
         except KeyError as exc:
             raise KeyError(f"actions missing for agent {exc.args[0]!r}: every agent acts at every step") from None
-        result = self.core.step(actions.reshape(self.n_copies, self.n_agents).astype(bool))
-        self.tally.add(result.cost, result.starts)
-        obs = self._obs_dict(self.core.observe())
-        scaled = np.repeat(result.reward * self.reward_scale, self.n_agents).tolist()
-        rewards = dict(zip(self.possible_agents, scaled, strict=True))
-        done = self.core.step_count >= self.config.max_cycles
+        obs, scaled, done = self.step_arrays(actions)
+        rewards = dict(zip(self.possible_agents, scaled.tolist(), strict=True))
         truncateds = dict(self._true if done else self._false)
-        return obs, rewards, dict(self._false), truncateds, {}
+        return self._obs_dict(obs), rewards, dict(self._false), truncateds, {}
+
+    def step_arrays(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """:meth:`step` on arrays (what :class:`training.rllib_runner.BatchedEnvRunner` calls): no dicts.
+
+        :param actions: ``(R·N,)`` 0/1, agent by agent in :attr:`possible_agents` order
+        :return: the observations ``(R, N, OBS_DIM)`` float32, the scaled rewards ``(R·N,)`` and whether the
+            episode ended (truncation, in every copy at once)
+        """
+        result = self.core.step(np.asarray(actions).reshape(self.n_copies, self.n_agents).astype(bool))
+        self.tally.add(result.cost, result.starts)
+        scaled = np.repeat(result.reward * self.reward_scale, self.n_agents)
+        return self.core.observe(), scaled, self.core.step_count >= self.config.max_cycles
 
 
 def make_env(env_config: Any) -> MultiAgentEnv:
@@ -331,20 +339,10 @@ class SharedObsFilter(MeanStdFilter):
     def __call__(self, *, rl_module: Any, batch: dict[str, Any], episodes: list[Any], explore: bool | None = None,
                  persistent_data: dict | None = None, **kwargs: Any) -> Any:
         """Normalise the last observation of every agent of every episode (in place, as ``MeanStdFilter``)."""
-        if self._filters is None:
-            self._init_new_filters()
-        assert self._filters is not None
-        running = self._filters[MODULE_ID]
         agents = list(self.single_agent_episode_iterator(episodes))
         if not agents:
             return batch
-        x = np.stack([episode.get_observations(indices=-1) for episode in agents]).astype(np.float32)
-        if self._transform is not None:
-            x = self._transform(x)
-        if self._update_stats:
-            _push_batch(running.running_stats, x)
-            _push_batch(running.buffer, x)
-        out = normalise(x, running.running_stats.mean, running.running_stats.std, self.clip_by_value)
+        out = self.filter_rows(np.stack([episode.get_observations(indices=-1) for episode in agents]))
         box = self._agent_space()
         for episode, row in zip(agents, out, strict=True):
             episode.set_observations(at_indices=-1, new_data=row)
@@ -353,6 +351,24 @@ class SharedObsFilter(MeanStdFilter):
             if episode.observation_space is not box:
                 episode.observation_space = box
         return batch
+
+    def filter_rows(self, x: np.ndarray) -> np.ndarray:
+        """The connector's work on an array: feature map, statistics update (if updating), normalisation.
+
+        :param x: ``(M, OBS_DIM)`` raw observations, one row per agent
+        :return: ``(M, OBS_DIM)`` float32, what the agents' episodes hold
+        """
+        if self._filters is None:
+            self._init_new_filters()
+        assert self._filters is not None
+        running = self._filters[MODULE_ID]
+        x = x.astype(np.float32)
+        if self._transform is not None:
+            x = self._transform(x)
+        if self._update_stats:
+            _push_batch(running.running_stats, x)
+            _push_batch(running.buffer, x)
+        return normalise(x, running.running_stats.mean, running.running_stats.std, self.clip_by_value)
 
     def _agent_space(self) -> Any:
         """One agent's output observation space: ``Box(±clip, (OBS_DIM,), float32)`` (cached)."""

@@ -289,8 +289,9 @@ class CompleteGraph(Topology):
             # the same formula on 1-D rows: per-call overhead dominates a single copy
             a, b = x0[0], x1[0]
             p, w = a + b, b - a
-            p -= p.sum() / n  # ndarray.mean() goes through a slower Python wrapper
-            w -= w.sum() / n
+            # np.add.reduce is what ndarray.sum() and mean() call, without their Python wrappers
+            p -= np.add.reduce(p) / n
+            w -= np.add.reduce(w) / n
             quad1 = n * (0.75 * float(p @ p) + 0.25 * float(w @ w))
             return np.array([(dt / 3.0) * quad1 + bridge])
         ones = self._ones
