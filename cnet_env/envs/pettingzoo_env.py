@@ -258,7 +258,7 @@ class ConsensusParallelEnv(ParallelEnv):
                 raise KeyError(f"actions missing for agent(s) {missing}")
             values = [actions[a] for a in self.possible_agents]
         if _INTEGER_TYPE_SET.issuperset(map(type, values)) and _BINARY.issuperset(values):
-            want = np.array(values, dtype=bool).reshape(1, -1)
+            want = np.array([values], dtype=bool)
         else:  # unusual action types or invalid values: per-agent checks with clear errors
             want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values, strict=True)]])
         result = self.core.step(want)

@@ -241,7 +241,7 @@ class ConsensusCore:
         self._ring_noise = np.zeros((q, r, n))
         self._ring_count = np.zeros((q, r), dtype=np.int64)
         self._ring_start = np.zeros(q, dtype=np.int64)
-        self._ring_any = np.zeros(q, dtype=bool)
+        self._ring_any = [False] * q  # a list: read every step, a numpy index would cost more than the test
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
