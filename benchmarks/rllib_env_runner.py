@@ -6,7 +6,8 @@ Three ways to feed RLlib's ``MultiAgentEnvRunner`` (new API stack, PPO's default
 * ``rllib_pettingzoo``: RLlib's own ``ParallelPettingZooEnv`` around :func:`cnet_env.parallel_env`, R envs of one
   copy each in RLlib's ``SyncVectorMultiAgentEnv`` (what a new user writes);
 * ``pettingzoo``: the same through :class:`training.rllib.CnetParallelPettingZooEnv` (the thin adapter);
-* ``batched``: :class:`training.rllib.BatchedConsensusEnv`, ONE env whose ``step`` advances all R copies.
+* ``batched``: :class:`training.rllib.BatchedConsensusEnv`, ONE env whose ``step`` advances all R copies, sampled
+  by :class:`training.rllib_runner.BatchedEnvRunner` (its loop on arrays; what ``--env-runner batched`` runs).
 
 Each is timed on ``EnvRunner.sample()`` (policy inference, connectors, env steps, episode bookkeeping) after a
 warm-up; the figure is agent-steps sampled per second, best of ``--repeats``. Usage::

@@ -213,6 +213,7 @@ class ConsensusCore:
         self._no_copies = np.zeros(r, dtype=np.int64)
         self._no_copies.flags.writeable = False
         self.step_count = -1  # not reset yet
+        self._obs_cols: list[np.ndarray] | None = None
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: CopySeeds = None) -> np.ndarray:
@@ -414,17 +415,18 @@ class ConsensusCore:
         See :data:`OBS_NAMES` and :data:`OBS_DOC`.
         """
         obs = self._obs64  # entries that change only at channel events are kept up to date there
+        cols = self._columns()
         k = self.step_count
-        obs[:, :, OBS_E] = self.e
-        obs[:, :, OBS_E_STEP_START] = self.e_step_start
+        cols[OBS_E][...] = self.e
+        cols[OBS_E_STEP_START][...] = self.e_step_start
         # the last start each agent heard, the last packet it received (one clock per copy on the complete graph)
         heard, received = self.last_heard_step, self.last_received_step
         if heard.size == 1:  # one clock: Python arithmetic, the same IEEE operations at a tenth of numpy's call cost
-            obs[:, :, OBS_TIME_SINCE_START] = (k - heard.item()) * self.dt
-            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - received.item()) * self.dt
+            cols[OBS_TIME_SINCE_START].fill((k - heard.item()) * self.dt)
+            cols[OBS_TIME_SINCE_ARRIVAL].fill((k - received.item()) * self.dt)
         else:
-            obs[:, :, OBS_TIME_SINCE_START] = (k - heard) * self.dt
-            obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - received) * self.dt
+            cols[OBS_TIME_SINCE_START][...] = (k - heard) * self.dt
+            cols[OBS_TIME_SINCE_ARRIVAL][...] = (k - received) * self.dt
         if not self.channel.static_access:
             wait, can_start = self.channel.access(k)
             obs[:, :, OBS_ACCESS_WAIT] = wait
@@ -434,11 +436,21 @@ class ConsensusCore:
             obs[:, :, OBS_PENDING] = pending
         return obs.astype(np.float32)
 
+    def _columns(self) -> list[np.ndarray]:
+        # (R, N) views of the observation buffer's entries: assigning to a view skips numpy's parsing of a
+        # three-part index, which at one copy costs more than the copy itself; rebuilt for a new buffer (each
+        # reset) and after a copy or unpickling, where the views no longer alias the buffer
+        cols = self._obs_cols
+        if cols is None or cols[0].base is not self._obs64:
+            cols = self._obs_cols = [self._obs64[:, :, i] for i in range(OBS_DIM)]
+        return cols
+
     def _refresh_channel_flags(self) -> None:
         # busy and own-in-flight change only when a packet starts or comes due
         busy = self.channel.busy()  # (R,) on the complete graph, (R, N) where sensing is local
-        self._obs64[:, :, OBS_BUSY] = busy[:, None] if busy.ndim == 1 else busy
-        self._obs64[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
+        cols = self._columns()
+        cols[OBS_BUSY][...] = busy[:, None] if busy.ndim == 1 else busy
+        cols[OBS_OWN_IN_FLIGHT][...] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""
