@@ -241,7 +241,7 @@ class ConsensusCore:
         self._ring_snap = np.zeros((q, r, n))
         self._ring_noise = np.zeros((q, r, n))
         self._ring_count = np.zeros((q, r), dtype=np.int64)
-        self._ring_start = np.zeros(q, dtype=np.int64)
+        self._ring_start = [0] * q  # the start step of each slot (Python ints: read and written per packet)
         self._ring_any = [False] * q  # a list: read every step, a numpy index would cost more than the test
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
@@ -395,7 +395,7 @@ class ConsensusCore:
         starts, fates = entry
         sent = self._ring_sent[slot]
         n_due = self._ring_count[slot]
-        spoiled = self.channel.release(int(self._ring_start[slot]), starts, n_due)
+        spoiled = self.channel.release(self._ring_start[slot], starts, n_due)
         due = self.topology.arrive(starts, sent, n_due, fates, spoiled, self.channel.collides, self._ring_snap[slot],
                                    self._ring_noise[slot], self.x, self._jumps, self.last_received_step,
                                    self.step_count)
@@ -449,7 +449,10 @@ class ConsensusCore:
         # busy and own-in-flight change only when a packet starts or comes due
         busy = self.channel.busy()  # (R,) on the complete graph, (R, N) where sensing is local
         cols = self._columns()
-        cols[OBS_BUSY][...] = busy[:, None] if busy.ndim == 1 else busy
+        if busy.ndim == 1:  # one bit per copy: broadcast over the agents through the (N, R) transpose
+            cols[OBS_BUSY].T[...] = busy
+        else:
+            cols[OBS_BUSY][...] = busy
         cols[OBS_OWN_IN_FLIGHT][...] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
