@@ -213,6 +213,7 @@ class ConsensusCore:
         self._no_copies = np.zeros(r, dtype=np.int64)
         self._no_copies.flags.writeable = False
         self.step_count = -1  # not reset yet
+        self._obs_cols: list[np.ndarray] | None = None
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: CopySeeds = None) -> np.ndarray:
@@ -240,8 +241,8 @@ class ConsensusCore:
         self._ring_snap = np.zeros((q, r, n))
         self._ring_noise = np.zeros((q, r, n))
         self._ring_count = np.zeros((q, r), dtype=np.int64)
-        self._ring_start = np.zeros(q, dtype=np.int64)
-        self._ring_any = np.zeros(q, dtype=bool)
+        self._ring_start = [0] * q  # the start step of each slot (Python ints: read and written per packet)
+        self._ring_any = [False] * q  # a list: read every step, a numpy index would cost more than the test
         self.own_in_flight = np.zeros((r, n), dtype=np.int16)
         self.last_start_step = np.zeros(r, dtype=np.int64)
         self.last_arrival_step = np.zeros(r, dtype=np.int64)
@@ -293,8 +294,9 @@ class ConsensusCore:
         else:
             admission = self.channel.admit(want, k, uniforms)
         started, refused, deferred = admission.started, admission.refused, admission.deferred
-        # most steps start nothing anywhere: one global test skips the channel's loss logic then
-        if started.any():
+        # most steps start nothing anywhere: one global test skips the channel's loss logic then (count_nonzero is
+        # a plain C call; ndarray.any() goes through a Python wrapper, which dominates at one copy)
+        if np.count_nonzero(started):
             n_started = self._count_rows(started)
             slot = k % q
             sent = self._ring_sent[slot]
@@ -342,9 +344,10 @@ class ConsensusCore:
         return StepResult(
             cost=cost,
             reward=reward,
-            attempts=self._count_rows(want) if want.any() else self._no_copies,
+            attempts=self._count_rows(want) if np.count_nonzero(want) else self._no_copies,
             starts=n_started,
-            refusals=self._count_rows(refused) if refused is not None and refused.any() else self._no_copies,
+            refusals=(self._count_rows(refused) if refused is not None and np.count_nonzero(refused)
+                      else self._no_copies),
             deferrals=self._no_copies if deferred is None else self._count_rows(deferred),
             deliveries=n_delivered,
             losses=n_lost,
@@ -412,12 +415,18 @@ class ConsensusCore:
         See :data:`OBS_NAMES` and :data:`OBS_DOC`.
         """
         obs = self._obs64  # entries that change only at channel events are kept up to date there
+        cols = self._columns()
         k = self.step_count
-        obs[:, :, OBS_E] = self.e
-        obs[:, :, OBS_E_STEP_START] = self.e_step_start
+        cols[OBS_E][...] = self.e
+        cols[OBS_E_STEP_START][...] = self.e_step_start
         # the last start each agent heard, the last packet it received (one clock per copy on the complete graph)
-        obs[:, :, OBS_TIME_SINCE_START] = (k - self.last_heard_step) * self.dt
-        obs[:, :, OBS_TIME_SINCE_ARRIVAL] = (k - self.last_received_step) * self.dt
+        heard, received = self.last_heard_step, self.last_received_step
+        if heard.size == 1:  # one clock: Python arithmetic, the same IEEE operations at a tenth of numpy's call cost
+            cols[OBS_TIME_SINCE_START].fill((k - heard.item()) * self.dt)
+            cols[OBS_TIME_SINCE_ARRIVAL].fill((k - received.item()) * self.dt)
+        else:
+            cols[OBS_TIME_SINCE_START][...] = (k - heard) * self.dt
+            cols[OBS_TIME_SINCE_ARRIVAL][...] = (k - received) * self.dt
         if not self.channel.static_access:
             wait, can_start = self.channel.access(k)
             obs[:, :, OBS_ACCESS_WAIT] = wait
@@ -427,10 +436,20 @@ class ConsensusCore:
             obs[:, :, OBS_PENDING] = pending
         return obs.astype(np.float32)
 
+    def _columns(self) -> list[np.ndarray]:
+        # (R, N) views of the observation buffer's entries: assigning to a view skips numpy's parsing of a
+        # three-part index, which at one copy costs more than the copy itself; rebuilt for a new buffer (each
+        # reset) and after a copy or unpickling, where the views no longer alias the buffer
+        cols = self._obs_cols
+        if cols is None or cols[0].base is not self._obs64:
+            cols = self._obs_cols = [self._obs64[:, :, i] for i in range(OBS_DIM)]
+        return cols
+
     def _refresh_channel_flags(self) -> None:
         # busy and own-in-flight change only when a packet starts or comes due
-        self._obs64[:, :, OBS_BUSY] = self.medium.busy()  # (R, 1) on the shared medium, (R, N) per receiver
-        self._obs64[:, :, OBS_OWN_IN_FLIGHT] = self.own_in_flight > 0
+        cols = self._columns()
+        cols[OBS_BUSY][...] = self.medium.busy()  # (R, 1) on the shared medium, (R, N) per receiver
+        cols[OBS_OWN_IN_FLIGHT][...] = self.own_in_flight > 0
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""
