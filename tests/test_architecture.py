@@ -145,16 +145,8 @@ def test_the_graph_is_read() -> None:
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
 
 
-#: Module-level edges left out of the cycle check, each a known circle with its owner.
-CYCLE_EXEMPT: frozenset[tuple[str, str]] = frozenset({
-    ("cnet_env.sim.topology", "cnet_env.sim.config"),  # owned by medium refactor (TYPE_CHECKING: ConsensusConfig)
-})
-
-
 def test_no_import_cycle() -> None:
     module_level, _ = graphs()
-    for importer, target in CYCLE_EXEMPT:
-        module_level[importer].discard(target)
     cycle = find_cycle(module_level)
     assert cycle is None, "import cycle between modules of cnet_env: " + " -> ".join(cycle or ())
 
