@@ -49,7 +49,7 @@ import tyro
 
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous_mode
 from cnet_env.evaluation.continuous import DrainBudgetError
-from cnet_env.experiments import backends, cli
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.sweeps import POLICY_NAMES, build_point, run_point
 from cnet_env.sim.channels import channel_class
 from cnet_env.sim.config import MAC_NAMES
@@ -316,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                               record["stderr"], args.target_rel_stderr)
     answered = [record for record in records if "refusal" not in record]
     if args.json:
-        print(cli.dumps(answered[0] if len(records) == 1 else answered, indent=None))
+        print(files.dumps(answered[0] if len(records) == 1 else answered, indent=None))
     else:
         print("\n\n".join(format_text(record) for record in answered))
     return 2 if refused else 0

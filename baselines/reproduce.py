@@ -60,7 +60,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 
 PROG = "python -m baselines.reproduce"
 
@@ -646,13 +646,13 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.cli.write_json`: with the permissions
+    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.files.write_json`: with the permissions
     the other output files get from ``open()``).
 
     :param path: the file
     :param summary: what to write
     """
-    cli.write_json(path, summary)
+    files.write_json(path, summary)
 
 
 # ---------------------------------------------------------------------------------------------------------------

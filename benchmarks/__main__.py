@@ -36,7 +36,7 @@ from benchmarks import (
     variance,
 )
 from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 
 #: the sections, in the order they run
 SECTIONS: dict[str, ModuleType] = {
@@ -174,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     try:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        cli.write_json(args.json, output)
+        files.write_json(args.json, output)
     except OSError as exc:
         cli.error(PROG, f"--json {args.json}: cannot be written ({exc.strerror or exc})", usage=False)
     print(f"\nfigures written to {args.json}")

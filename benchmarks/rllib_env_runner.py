@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 
 PROG = "python -m benchmarks.rllib_env_runner"
 MODES: tuple[str, ...] = ("rllib_pettingzoo", "pettingzoo", "batched")
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.json:
         from benchmarks.common import machine_info
 
-        cli.write_json(args.json, {"args": dataclasses.asdict(args), "machine": machine_info(), "rows": rows})
+        files.write_json(args.json, {"args": dataclasses.asdict(args), "machine": machine_info(), "rows": rows})
     return rows
 
 

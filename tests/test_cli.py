@@ -20,8 +20,9 @@ from typing import Annotated
 import numpy as np
 import pytest
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError, Flat, config_kwargs
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.cli import Flat, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,29 +41,29 @@ def strict_json(text: str):
 def test_json_never_holds_nan():
     value = {"a": math.nan, "b": [math.inf, -math.inf, 1.5], "c": np.float64("nan"), "d": np.int64(3),
              "e": (np.bool_(True), Path("x/y")), "f": np.array([1.0, np.nan]), "g": None}
-    text = cli.dumps(value)
+    text = files.dumps(value)
     assert "NaN" not in text and "Infinity" not in text
     assert strict_json(text) == {"a": None, "b": [None, None, 1.5], "c": None, "d": 3, "e": [True, "x/y"],
                                  "f": [1.0, None], "g": None}
     with pytest.raises(TypeError, match="object"):
-        cli.dumps({"x": object()})
+        files.dumps({"x": object()})
 
 
 def test_write_and_read_json(tmp_path):
-    path = cli.write_json(tmp_path / "out.json", {"x": math.nan, "config": ConsensusConfig(n_agents=4)})
+    path = files.write_json(tmp_path / "out.json", {"x": math.nan, "config": ConsensusConfig(n_agents=4)})
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]  # no temporary file left
-    data = cli.read_json(path, keys=("x", "config"))
+    data = files.read_json(path, keys=("x", "config"))
     assert data["x"] is None and ConsensusConfig(**data["config"]) == ConsensusConfig(n_agents=4)
 
     path.write_text('{"x": 1, "conf')  # truncated
     with pytest.raises(DamagedFileError) as info:
-        cli.read_json(path)
+        files.read_json(path)
     assert info.value.path == path and str(path) in str(info.value) and "truncated" in str(info.value)
     path.write_text('{"x": 1}')
     with pytest.raises(DamagedFileError, match="config"):
-        cli.read_json(path, keys=("x", "config"))
+        files.read_json(path, keys=("x", "config"))
     with pytest.raises(FileNotFoundError, match="nope.json"):
-        cli.read_json(tmp_path / "nope.json")
+        files.read_json(tmp_path / "nope.json")
 
 
 # ---------------------------------------------------------------------------------------------------------------

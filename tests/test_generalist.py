@@ -505,7 +505,7 @@ def _edit_state(folder, keys, value):
 def test_a_damaged_checkpoint_is_refused_naming_the_file(tiny_runs, tmp_path, edit, named):
     """Before: 8 of 12 such edits raised tracebacks, and a NaN fitness was accepted once, after which the
     checkpoint could not be resumed."""
-    from cnet_env.experiments.cli import DamagedFileError
+    from cnet_env.experiments.files import DamagedFileError
 
     root, _, _ = tiny_runs
     folder = _copy(root, tmp_path)

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from benchmarks.attack import crafted_model_zip
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments.files import DamagedFileError
 from training import evaluate as training_evaluate
 from training import models
 from training.checkpoints import (

@@ -20,7 +20,7 @@ import cnet_env
 from baselines import reproduce
 from benchmarks.common import Figure, Goal, Section, Timing
 from cnet_env import ConsensusConfig
-from cnet_env.experiments import cli
+from cnet_env.experiments import files
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text(encoding="utf-8")
@@ -153,7 +153,7 @@ def test_summary_json_gets_the_mode_of_the_other_output_files(tmp_path: Path) ->
     try:
         reproduce.write_csv(tmp_path / "fig1_points.csv", [{"a": 1}])
         reproduce.write_summary(tmp_path / "fig1_summary.json", {"points": 1})
-        cli.write_json(tmp_path / "config.json", {"any": "json the package writes"})  # the shared writer
+        files.write_json(tmp_path / "config.json", {"any": "json the package writes"})  # the shared writer
     finally:
         os.umask(old)
     names = ("fig1_points.csv", "fig1_summary.json", "config.json")

@@ -13,7 +13,7 @@ pytest.importorskip("cma")
 pytest.importorskip("stable_baselines3")
 
 from cnet_env.evaluation import evaluate  # noqa: E402
-from cnet_env.experiments.cli import DamagedFileError  # noqa: E402
+from cnet_env.experiments.files import DamagedFileError  # noqa: E402
 from cnet_env.policies.shaped import ShapedThreshold  # noqa: E402
 from training import models  # noqa: E402
 from training.evaluate import evaluate_run, load_trained  # noqa: E402
@@ -201,7 +201,7 @@ def _final_files(folder: Path) -> dict[str, str]:
 @pytest.mark.parametrize(("phase", "signum", "target"), [
     ("the final check", 15, ("training.search", "keep_search_mean")),
     ("the calibration", 2, ("training.search", "calibrate_rule")),
-    ("the writing of final/", 2, ("cnet_env.experiments.cli", "write_json")),
+    ("the writing of final/", 2, ("cnet_env.experiments.files", "write_json")),
 ])
 def test_an_interrupted_final_step_is_redone_on_resume(resumed_pair, four_generations, tmp_path, monkeypatch, capsys,
                                                        phase, signum, target):

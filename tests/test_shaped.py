@@ -263,10 +263,10 @@ _FIRST_N2_LOAD04 = {
 
 
 def _shipped_rules() -> list[tuple[str, dict]]:
-    from cnet_env.experiments import cli
+    from cnet_env.experiments import files
     from training.models import MODELS_DIR
 
-    shipped = [(path.parent.parent.name, cli.read_json(path))
+    shipped = [(path.parent.parent.name, files.read_json(path))
                for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]
     return [*shipped, ("first_n2_aloha_load0.4", _FIRST_N2_LOAD04)]
 

@@ -26,7 +26,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.experiments import references
-from cnet_env.experiments.cli import DamagedFileError, config_kwargs
+from cnet_env.experiments.cli import config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from training import evaluate as training_evaluate
 from training import plot, sweep

@@ -39,7 +39,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from cnet_env.experiments.cli import DamagedFileError, read_json, write_json
+from cnet_env.experiments import files
+from cnet_env.experiments.files import DamagedFileError, read_json, write_json
 from training import models
 
 #: What marks a folder as holding a run (``training.train`` refuses to write over it without ``--overwrite``).
@@ -594,8 +595,6 @@ def open_run_folder(output_dir: str, resume: bool, prepare: Callable[[Path], Any
 def print_summary(summary: dict[str, Any], omit: tuple[str, ...] = ()) -> None:
     """Print a training summary as JSON lines: the summary (without ``evaluation`` and ``omit``), then the final
     evaluation if there was one."""
-    from cnet_env.experiments import cli
-
-    print(cli.dumps({k: v for k, v in summary.items() if k not in ("evaluation",) + omit}))
+    print(files.dumps({k: v for k, v in summary.items() if k not in ("evaluation",) + omit}))
     if "evaluation" in summary:
-        print(cli.dumps(summary["evaluation"]))
+        print(files.dumps(summary["evaluation"]))

@@ -44,8 +44,9 @@ from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import EvaluationResult, evaluate
 from cnet_env.evaluation.paired import Contender
 from cnet_env.evaluation.protocol import BatchedPolicy
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.experiments.references import references_at_load
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_DIM
@@ -361,7 +362,7 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     _check_network_input(run_dir / "config.json", config, model, vec_normalize, stats_path)
     decision = None
     if decision_path.exists():
-        decision = cli.read_json(decision_path, keys=("logit_offset",))
+        decision = files.read_json(decision_path, keys=("logit_offset",))
         offset = decision["logit_offset"]
         if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
             raise DamagedFileError(decision_path, f"logit_offset must be a finite number, got {offset!r}")
@@ -628,7 +629,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], which: str = "final", *, n_cop
     result = evaluate_loaded(run, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, deterministic=deterministic,
                              overrides=overrides, max_steps=max_steps, progress=progress)
     config = dataclasses.replace(run.env_config, **(overrides or {}))
-    return cli.jsonable({
+    return files.jsonable({
         "run_dir": str(run_dir),
         "snapshot": str(run.snapshot),
         "trainer": run.trainer,
@@ -807,13 +808,13 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
             run, record, not args.stochastic), n_copies=args.n_copies, rel_stderr=args.rel_stderr, seed=args.seed,
             max_steps=args.max_steps, progress=args.progress, prog=prog)}
     if args.json == "-":
-        print(cli.dumps(output))
+        print(files.dumps(output))
     else:
         print(format_result(record))
         if args.compare:
             print(format_references(output["baselines"], record))
         if args.json:
-            cli.write_json(args.json, output)
+            files.write_json(args.json, output)
     return output
 
 
@@ -868,7 +869,7 @@ def compare_at_load(record: dict[str, Any], *, learned: Contender | None = None,
     if not (load is not None and 0.0 < load < config.tau / config.dt):
         return {}
     paired = None if learned is None else (learned, (record["warmup_steps"], record["steps"]))
-    return cli.jsonable(references_at_load(config, load, paired_with=paired, **run))
+    return files.jsonable(references_at_load(config, load, paired_with=paired, **run))
 
 
 def format_references(references: dict[str, dict[str, Any] | None], learned: dict[str, Any] | None = None) -> str:

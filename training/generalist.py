@@ -48,9 +48,10 @@ from typing import Annotated, Any, ClassVar
 
 import numpy as np
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 from cnet_env.experiments.backends import BackendUnavailableError
-from cnet_env.experiments.cli import DamagedFileError, Flat
+from cnet_env.experiments.cli import Flat
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.generalist import (
     CONDITIONING_FEATURES,
     ConditionedThreshold,
@@ -203,8 +204,8 @@ def _specialists(models_dir: Path, mac: str) -> list[tuple[int, float, dict[str,
         path = folder / "final" / "trigger.json"
         if not path.is_file():
             continue
-        config = cli.read_json(folder / "config.json")
-        found.append((int(config["env"]["n_agents"]), float(config["train"]["target_load"]), cli.read_json(path)))
+        config = files.read_json(folder / "config.json")
+        found.append((int(config["env"]["n_agents"]), float(config["train"]["target_load"]), files.read_json(path)))
     return found
 
 
@@ -337,13 +338,13 @@ RESUMABLE_FIELDS = frozenset({"output_dir", "generations", "workers", "backend",
 def run_settings(cfg: GeneralistConfig) -> dict[str, Any]:
     """The settings the recorded generations depend on (every field but :data:`RESUMABLE_FIELDS`), as JSON."""
     settings = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name not in RESUMABLE_FIELDS}
-    return cli.jsonable({**settings, "env": cli.config_kwargs(cfg.env)})
+    return files.jsonable({**settings, "env": cli.config_kwargs(cfg.env)})
 
 
 def _read_state(path: Path, cfg: GeneralistConfig, config_path: Path) -> tuple[dict[str, Any], ConditionedThreshold]:
     """The checkpoint, checked entry by entry (a :class:`DamagedFileError` naming the file and the entry), against the
     run's settings (:func:`training.search_state.check_state_inputs`), the draws of its seed and its digest."""
-    state = cli.read_json(path, keys=("format", "start", "generations"))
+    state = files.read_json(path, keys=("format", "start", "generations"))
     if state["format"] != _STATE_FORMAT:
         raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {_STATE_FORMAT}")
     try:
@@ -382,11 +383,11 @@ def _check_resumable(cfg: GeneralistConfig, run_dir: Path) -> None:
     path = run_dir / "config.json"
     if not path.is_file():
         return
-    saved = cli.read_json(path, keys=("method", "train"))["train"]
+    saved = files.read_json(path, keys=("method", "train"))["train"]
     if not isinstance(saved, dict):
         raise DamagedFileError(path, "is damaged: train must be an object")
     wanted = run_settings(cfg)
-    changed = sorted(key for key in wanted if key in saved and cli.jsonable(saved[key]) != wanted[key])
+    changed = sorted(key for key in wanted if key in saved and files.jsonable(saved[key]) != wanted[key])
     if changed:
         details = "; ".join(f"{key} {saved[key]!r} there, {wanted[key]!r} asked" for key in changed)
         raise RunFolderError(f"{run_dir} holds a generalist search with other settings ({details}): resume it with "
@@ -452,7 +453,7 @@ def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str
         write_state(state_path, state)
     state["settings"] = run_settings(cfg)  # a checkpoint of an earlier version records them from now on (checked)
     settings = {**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}, "env": cli.config_kwargs(cfg.env)}
-    cli.write_json(run_dir / "config.json", {"method": "generalist", "train": settings})
+    files.write_json(run_dir / "config.json", {"method": "generalist", "train": settings})
 
     stop.phase = "the replay of the checkpoint"
     strategy = _Strategy(start.shape_weights.reshape(-1), cfg.sigma, cfg.population, cfg.seed)
@@ -517,13 +518,13 @@ def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str
     from training.checkpoints import replaced_folder
 
     with replaced_folder(run_dir / "final") as folder:  # whole or not at all
-        cli.write_json(folder / RULE_FILE, family.to_json())
-        cli.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
+        files.write_json(folder / RULE_FILE, family.to_json())
+        files.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
                                                   "generations": len(state["generations"]),
                                                   "wall_s": state["wall_s"]})
     summary = {"algo": "generalist", "generations": len(state["generations"]), "num_timesteps": state["num_timesteps"],
                "wall_s_total": state["wall_s"], "final_check": check, "interrupted": False}
-    cli.write_json(run_dir / "summary.json", summary)
+    files.write_json(run_dir / "summary.json", summary)
     return summary
 
 
@@ -663,13 +664,13 @@ def load_generalist_run(run_dir: str | Path, which: str = "final") -> LoadedGene
                                 f"finished (rerun {PROG} --output-dir RUN_DIR to finish it)")
     models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
                          if models.is_shipped(p)])
-    data = cli.read_json(path, keys=("rule", "shape_weights", "log_delta_weights", "knots_tau", "backoff_tau"))
+    data = files.read_json(path, keys=("rule", "shape_weights", "log_delta_weights", "knots_tau", "backoff_tau"))
     try:
         family = ConditionedThreshold.from_json(data)
     except (TypeError, ValueError) as exc:
         raise DamagedFileError(path, f"does not hold a valid conditioned rule: {exc}") from exc
-    train = cli.read_json(run_dir / "config.json", keys=("method", "train"))["train"]
-    progress = cli.read_json(snapshot / "progress.json", keys=("num_timesteps", "generations"))
+    train = files.read_json(run_dir / "config.json", keys=("method", "train"))["train"]
+    progress = files.read_json(snapshot / "progress.json", keys=("num_timesteps", "generations"))
     return LoadedGeneralistRun(train, snapshot, family, progress)
 
 

@@ -38,7 +38,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 from cnet_env.experiments.references import et_cs_tuned_at_load, pair_with_references
 from training.plane import plus_minus
 
@@ -112,7 +112,7 @@ def score_cell(task: CellTask) -> dict[str, Any]:
             "et_cs_paired_stderr": reference["paired_stderr"],
             "z_et_cs_paired": reference["z_paired"], "wall_s": time.perf_counter() - tick}
     if task.save_to is not None:
-        cli.write_json(task.save_to, {**cell, "settings": task.settings})
+        files.write_json(task.save_to, {**cell, "settings": task.settings})
     return cell
 
 
@@ -122,7 +122,7 @@ def _specialist(n_agents: int, target_load: float) -> dict[str, Any] | None:
     path = MODELS_DIR / f"n{n_agents}_aloha_load{target_load:g}" / "final" / "evaluation.json"
     if not path.is_file():
         return None
-    stored = cli.read_json(path, keys=("normalized_cost", "stderr", "load"))
+    stored = files.read_json(path, keys=("normalized_cost", "stderr", "load"))
     return {"specialist_cost": stored["normalized_cost"], "specialist_stderr": stored["stderr"],
             "specialist_load": stored["load"]}
 
@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         model = str(model_path(args.model))
         # the largest team's runs (the calibration's copies or the evaluation's) fit in memory
         load_generalist_run(model).check_size(max(args.n_agents), max(args.n_copies, PLACEMENT_COPIES))
-    except (FileNotFoundError, cli.DamagedFileError) as exc:
+    except (FileNotFoundError, files.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     except ValueError as exc:
         cli.error(PROG, str(exc))
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     done: dict[int, dict[str, Any]] = {}
     for task in tasks:
         if task.save_to is not None and Path(task.save_to).is_file():
-            cell = cli.read_json(task.save_to)
+            cell = files.read_json(task.save_to)
             if cell.pop("settings", None) == settings:
                 done[task.index] = cell
     todo = [t for t in tasks if t.index not in done]

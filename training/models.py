@@ -43,8 +43,8 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 
 __all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "KIND_FILES", "UntrustedModelError", "model_path",
@@ -450,7 +450,7 @@ def rescore(name: str, seed: int) -> dict[str, Any]:
     from training.evaluate import evaluate_run
 
     folder = model_path(name)
-    stored = cli.read_json(folder / "final" / "evaluation.json",
+    stored = files.read_json(folder / "final" / "evaluation.json",
                            keys=("normalized_cost", "stderr", "load", "n_copies", "target_rel_stderr", "max_steps"))
     again = evaluate_run(folder, n_copies=stored["n_copies"], rel_stderr=stored["target_rel_stderr"], seed=seed,
                          max_steps=stored["max_steps"])
@@ -467,7 +467,7 @@ def _describe(name: str) -> str:
     """
     folder = MODELS_DIR / name
     config_path = folder / "config.json"
-    config = cli.read_json(config_path, keys=("train",))
+    config = files.read_json(config_path, keys=("train",))
     try:
         data = config["train"]
         if config.get("method") == "generalist":
@@ -483,7 +483,7 @@ def _describe(name: str) -> str:
         raise DamagedFileError(config_path, f"does not describe a trigger ({type(exc).__name__}: {exc})") from exc
     evaluation = folder / "final" / "evaluation.json"
     if evaluation.is_file():
-        record = cli.read_json(evaluation, keys=("normalized_cost", "stderr", "load"))
+        record = files.read_json(evaluation, keys=("normalized_cost", "stderr", "load"))
         try:
             line += f"  cost {record['normalized_cost']:.4f} ± {record['stderr']:.4f} at load {record['load']:.4f}"
         except (TypeError, ValueError) as exc:
@@ -559,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['stored_load']:.4f}   seed {args.seed}: {r['cost']:.4f} ± {r['stderr']:.4f} at load "
                       f"{r['load']:.4f}   z {r['z']:+.2f}", flush=True)
         if args.json is not None:
-            cli.write_json(args.json, rows)
+            files.write_json(args.json, rows)
         within = sum(abs(r["z"]) < 3 for r in rows)
         if args.json != "-":
             print(f"within 3 combined standard errors: {within}/{len(rows)}")

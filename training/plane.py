@@ -34,7 +34,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 
 PROG = "python -m training.plane"
 #: (column prefix in a comparison row, label) of each reference, in the table's order.
@@ -60,11 +60,11 @@ def _z(row: dict[str, Any], prefix: str) -> float | None:
 def _stored_run(folder: Path) -> dict[str, Any]:
     """A run folder's stored evaluation as a sweep's record (``run_dir`` the folder, ``train_wall_s`` from its
     summary)."""
-    record = cli.read_json(folder / "final" / "evaluation.json",
+    record = files.read_json(folder / "final" / "evaluation.json",
                            keys=("normalized_cost", "stderr", "load", "config", "deterministic", "n_copies",
                                  "target_rel_stderr", "max_steps", "seed", "warmup_steps", "steps"))
     summary = folder / "summary.json"
-    extra = cli.read_json(summary) if summary.is_file() else {}
+    extra = files.read_json(summary) if summary.is_file() else {}
     return {**record, "run_dir": str(folder), "train_wall_s": extra.get("wall_s_total"),
             "env_share_of_learn": extra.get("env_share_of_learn")}
 
@@ -90,7 +90,7 @@ def compare_run(task: RunTask) -> dict[str, Any]:
     row = compare_record(record, n_copies=record["n_copies"], rel_stderr=record["target_rel_stderr"],
                          seed=record["seed"], max_steps=record["max_steps"], progress=False)
     if task.save_to is not None:
-        cli.write_json(task.save_to, {"row": row, "record": record})
+        files.write_json(task.save_to, {"row": row, "record": record})
     return row
 
 
@@ -107,8 +107,8 @@ def _compared_runs(folders: list[Path], workers: int, cache_dir: Path | None = N
     for i, (folder, record) in enumerate(zip(folders, records, strict=True)):
         save_to = None if cache_dir is None else cache_dir / f"{folder.name}.json"
         if save_to is not None and save_to.is_file():
-            saved = cli.read_json(save_to, keys=("row", "record"))
-            if saved["record"] == cli.jsonable(record):
+            saved = files.read_json(save_to, keys=("row", "record"))
+            if saved["record"] == files.jsonable(record):
                 rows[i] = saved["row"]
                 continue
         tasks.append(RunTask(i, record, None if save_to is None else str(save_to)))
@@ -137,8 +137,8 @@ def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = No
     for folder in sweeps:
         if _is_run(folder):
             continue
-        sweep_rows = cli.read_json(folder / "sweep.json")
-        for row in cli.read_json(folder / "comparison.json"):
+        sweep_rows = files.read_json(folder / "sweep.json")
+        for row in files.read_json(folder / "comparison.json"):
             if row.get("deterministic") and "et_cost" in row:
                 pairs.append((row, next(r for r in sweep_rows
                                         if r["deterministic"] and r.get("target_load") == row["target_load"])))
@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     try:
         rows = plane_rows([Path(s) for s in args.sweeps], args.workers,
                           None if args.cache_dir is None else Path(args.cache_dir))
-    except (FileNotFoundError, cli.DamagedFileError) as exc:
+    except (FileNotFoundError, files.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if not rows:  # an empty table would read as a result
         cli.error(PROG, f"{', '.join(args.sweeps)}: no deterministic learned policy with a comparison in "

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 from cnet_env.experiments.sweeps import build_point, run_point
 from cnet_env.sim.config import ConsensusConfig
 
@@ -75,7 +75,7 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
                                max_steps=max_steps, **cli.progress_kwargs(run_point, bar))
         cli.warn_if_imprecise(PROG, f"{label} at nominal load {rho:g}", record["normalized_cost"], record["stderr"],
                               rel_stderr)
-        records.append(cli.jsonable({**record, "policy": label, "nominal_load": rho}))
+        records.append(files.jsonable({**record, "policy": label, "nominal_load": rho}))
     return records
 
 
@@ -83,20 +83,20 @@ def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | t
                      rel_stderr: float, seed: int, max_steps: int = 1_000_000, progress: bool = False
                      ) -> list[dict[str, Any]]:
     """:func:`simulate_baselines`, reusing ``path`` when it holds the same settings."""
-    key = cli.jsonable({"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
+    key = files.jsonable({"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
                         "n_copies": n_copies, "rel_stderr": rel_stderr, "seed": seed, "max_steps": max_steps,
                         "scorer": SCORER})
     if path.exists():
         try:
-            cached = cli.read_json(path, keys=("key", "records"))
-        except cli.DamagedFileError as exc:
+            cached = files.read_json(path, keys=("key", "records"))
+        except files.DamagedFileError as exc:
             cli.warn(PROG, f"{exc}; simulating the baselines again")
         else:
             if cached["key"] == key:
                 return cached["records"]
     records = simulate_baselines(config, loads, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
                                  max_steps=max_steps, progress=progress)
-    cli.write_json(path, {"key": key, "records": records})
+    files.write_json(path, {"key": key, "records": records})
     return records
 
 
@@ -196,8 +196,8 @@ def write_points(stem: Path, learned: list[dict[str, Any]], baselines: list[dict
         parameter = "slot" if r.get("slot") is not None else "delta"
         rows.append({"policy": r["policy"], "parameter": parameter, "value": r[parameter], "load": r["load"],
                      "normalized_cost": r["normalized_cost"], "stderr": r["stderr"], "loss_rate": r["loss_rate"]})
-    rows = cli.jsonable(rows)
-    cli.write_json(stem.with_suffix(".json"), rows)
+    rows = files.jsonable(rows)
+    files.write_json(stem.with_suffix(".json"), rows)
     with open(stem.with_suffix(".csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["policy"])
         writer.writeheader()
@@ -244,15 +244,15 @@ def main(argv: list[str] | None = None) -> Path:
         cli.error(PROG, f"--loads must be one or more loads > 0, got {list(args.loads)}")
     sweeps = [Path(folder) for folder in args.sweep]
     try:
-        learned = [record for folder in sweeps for record in cli.read_json(folder / "sweep.json")]
+        learned = [record for folder in sweeps for record in files.read_json(folder / "sweep.json")]
         for record in learned:
             if "features" not in record:  # records written before the field existed: read it from the run
                 config_path = Path(record["run_dir"]) / "config.json"
-                record["features"] = cli.read_json(config_path, keys=("train",))["train"].get("features", "raw")
+                record["features"] = files.read_json(config_path, keys=("train",))["train"].get("features", "raw")
             if record.get("trainer") == "sb3" and "algo" not in record:  # PPO or A2C: the run's config says
-                algo = cli.read_json(Path(record["run_dir"]) / "config.json", keys=("train",))["train"].get("algo")
+                algo = files.read_json(Path(record["run_dir"]) / "config.json", keys=("train",))["train"].get("algo")
                 record["algo"] = algo or "ppo"  # None trains PPO on SB3 (a search is another trainer)
-    except (FileNotFoundError, cli.DamagedFileError) as exc:
+    except (FileNotFoundError, files.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if not learned:
         cli.error(PROG, f"{[str(f / 'sweep.json') for f in sweeps]} hold no records")

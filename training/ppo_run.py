@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments import files
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
 from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule
@@ -69,7 +69,7 @@ def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:
     folder = run_dir / "checkpoints" / CHECKPOINT_DIR
     with replaced_folder(folder) as tmp:  # whole or not at all
         torch.save(learner.state_dict(), tmp / STATE_FILE)
-        cli.write_json(tmp / "progress.json", progress)
+        files.write_json(tmp / "progress.json", progress)
     return folder
 
 
@@ -78,7 +78,7 @@ def _load(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any]]:
 
     import torch
 
-    progress = cli.read_json(checkpoint / "progress.json", keys=("num_timesteps", "iterations", "wall_s"))
+    progress = files.read_json(checkpoint / "progress.json", keys=("num_timesteps", "iterations", "wall_s"))
     try:
         state = torch.load(checkpoint / STATE_FILE, weights_only=True)  # tensors and numbers only: runs no code
     except (OSError, RuntimeError, pickle.UnpicklingError, EOFError, ValueError) as exc:
@@ -190,10 +190,10 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     stop.phase = "the writing of final/"
     final_progress = progress_now()
     with replaced_folder(run_dir / "final") as folder:
-        cli.write_json(folder / RULE_FILE, rule.to_json())
-        cli.write_json(folder / "progress.json", final_progress)
+        files.write_json(folder / RULE_FILE, rule.to_json())
+        files.write_json(folder / "progress.json", final_progress)
         if decision is not None:
-            cli.write_json(folder / "decision.json", decision)
+            files.write_json(folder / "decision.json", decision)
     summary: dict[str, Any] = {
         "algo": "ppo",
         "num_timesteps": learner.iteration * per_iteration,

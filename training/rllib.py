@@ -66,8 +66,9 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from training.checkpoints import (  # noqa: F401
     RunFolderError,
     check_trust,
@@ -202,7 +203,7 @@ def _save(algo: Any, folder: Path, meta: dict[str, Any]) -> Path:
     tmp = folder.with_name(f".tmp-{folder.name}")
     shutil.rmtree(tmp, ignore_errors=True)
     algo.save_to_path(str(tmp.resolve()))
-    cli.write_json(tmp / "cnet.json", meta)
+    files.write_json(tmp / "cnet.json", meta)
     if folder.exists():
         shutil.rmtree(folder)
     os.replace(tmp, folder)
@@ -220,7 +221,7 @@ def save_checkpoint(algo: Any, run_dir: Path, meta: dict[str, Any], keep: int) -
     """
     root = run_dir / "checkpoints"
     folder = _save(algo, root / checkpoint_name(meta["iteration"]), meta)
-    cli.write_json(root / "latest.json", {"checkpoint": folder.name, **meta})
+    files.write_json(root / "latest.json", {"checkpoint": folder.name, **meta})
     for old in sorted(p for p in root.glob("iter_*") if p.is_dir())[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return folder
@@ -251,7 +252,7 @@ def _prepare_run_dir(cfg: RLlibConfig, run_dir: Path) -> None:
 def _iteration_line(result: dict[str, Any], iteration: int, agent_steps: int, wall: float) -> dict[str, Any]:
     runners = result.get("env_runners", {})
     learner = result.get("learners", {}).get(MODULE_ID, {})
-    return cli.jsonable({
+    return files.jsonable({
         "iteration": iteration,
         "agent_steps": agent_steps,
         "wall_s": wall,
@@ -285,13 +286,13 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
 
     run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
                                           latest_checkpoint)
-    meta: dict[str, Any] = cli.read_json(checkpoint / "cnet.json") if checkpoint else {}
+    meta: dict[str, Any] = files.read_json(checkpoint / "cnet.json") if checkpoint else {}
     start_iteration = int(meta.get("iteration", 0))
     agent_steps = start_agent_steps = int(meta.get("agent_steps", 0))
     previous_wall = float(meta.get("wall_s", 0.0))
 
     def write_config() -> None:
-        cli.write_json(run_dir / MARKER, {"format": 1, "trainer": "rllib", "rllib": cfg.to_json(),
+        files.write_json(run_dir / MARKER, {"format": 1, "trainer": "rllib", "rllib": cfg.to_json(),
                                           "env": config_kwargs(cfg.env)})
 
     if start_iteration >= cfg.iterations:
@@ -366,7 +367,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         meta = snapshot_meta()
         _save(algo, run_dir / "final", meta)
         latest = latest_checkpoint(run_dir)
-        if latest is None or cli.read_json(latest / "cnet.json")["iteration"] != iteration:
+        if latest is None or files.read_json(latest / "cnet.json")["iteration"] != iteration:
             save_checkpoint(algo, run_dir, meta, cfg.keep_checkpoints)
     finally:
         for sig, handler in handlers.items():
@@ -393,9 +394,9 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
                                   seed=cfg.seed + 1, max_steps=cfg.eval_max_steps, progress=bar_)
         cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", record["normalized_cost"], record["stderr"],
                               cfg.eval_rel_stderr)
-        cli.write_json(run_dir / "final" / "evaluation.json", record)
+        files.write_json(run_dir / "final" / "evaluation.json", record)
         summary["evaluation"] = record
-    cli.write_json(run_dir / "summary.json", summary)
+    files.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": 0}
 
 

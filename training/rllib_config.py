@@ -16,8 +16,9 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
+from cnet_env.experiments import files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, Flat, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.validation import check_integer, check_real
 from training.hyperparameters import MAX_SEED, LearnerSettings, RunSettings
@@ -127,7 +128,7 @@ class RLlibConfig(RunSettings, LearnerSettings):
         """A JSON-ready dict of the fields (``env``: the system's constructor keywords)."""
         out: dict[str, Any] = {"env": config_kwargs(self.env, exclude=tuple(HIDDEN_CONFIG_FIELDS))}
         out.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "env")
-        return cli.jsonable(out)
+        return files.jsonable(out)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> RLlibConfig:
@@ -154,7 +155,7 @@ def read_run_config(run_dir: Path) -> RLlibConfig:
     :raises DamagedFileError: if it is damaged, or not an RLlib run's
     """
     path = run_dir / MARKER
-    data = cli.read_json(path, keys=("rllib",))
+    data = files.read_json(path, keys=("rllib",))
     try:
         return RLlibConfig.from_json(data["rllib"])
     except (ValueError, TypeError) as exc:
@@ -172,7 +173,7 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     latest = run_dir / "checkpoints" / "latest.json"
     if not latest.exists():
         return None
-    folder = run_dir / "checkpoints" / cli.read_json(latest, keys=("checkpoint",))["checkpoint"]
+    folder = run_dir / "checkpoints" / files.read_json(latest, keys=("checkpoint",))["checkpoint"]
     return folder if (folder / "cnet.json").exists() and (folder / "rllib_checkpoint.json").exists() else None
 
 

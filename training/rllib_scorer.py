@@ -17,8 +17,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from cnet_env.evaluation.protocol import BatchedPolicy
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments import files
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_DIM
 from cnet_env.sim.streams import SeedLike, seed_sequence
@@ -189,7 +189,7 @@ def load_rllib_run(run_dir: str | os.PathLike[str], which: str = "final") -> Loa
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     folder = resolve_snapshot(run_dir, which)
-    meta = cli.read_json(folder / "cnet.json", keys=("iteration", "agent_steps"))
+    meta = files.read_json(folder / "cnet.json", keys=("iteration", "agent_steps"))
     module_dir = folder / "learner_group" / "learner" / "rl_module" / MODULE_ID
     if not module_dir.exists():
         raise DamagedFileError(module_dir, "is missing: the checkpoint is incomplete")

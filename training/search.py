@@ -55,8 +55,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 import numpy as np
 
 from cnet_env.evaluation import cost_normalization, evaluate
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load
 from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, MAX_BUDGET, ShapedThreshold, knots_for_budget
@@ -452,7 +452,7 @@ def measure_steps(cfg: TrainConfig) -> int:
 
 def search_settings(cfg: TrainConfig) -> dict[str, Any]:
     """What a search's recorded generations depend on (kept in its checkpoint, compared on resume), as JSON."""
-    return cli.jsonable({"seed": cfg.seed, "target_load": cfg.target_load, "population": cfg.population,
+    return files.jsonable({"seed": cfg.seed, "target_load": cfg.target_load, "population": cfg.population,
                          "copies_per_candidate": cfg.copies_per_candidate,
                          "search_warmup_steps": cfg.search_warmup_steps, "search_measure_steps": measure_steps(cfg),
                          "search_sigma": cfg.search_sigma, "search_penalty": cfg.search_penalty, "shards": cfg.shards,
@@ -465,7 +465,7 @@ def _final_generations(final: Path) -> int | None:
     if not all((final / name).is_file() for name in (RULE_FILE, "progress.json", "decision.json")):
         return None
     try:
-        generations = cli.read_json(final / "progress.json", keys=("generations",))["generations"]
+        generations = files.read_json(final / "progress.json", keys=("generations",))["generations"]
     except (OSError, DamagedFileError):
         return None
     return generations if isinstance(generations, int) and not isinstance(generations, bool) else None
@@ -651,11 +651,11 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     from training.checkpoints import replaced_folder
 
     with replaced_folder(final) as folder:  # whole or not at all
-        cli.write_json(folder / RULE_FILE, rule.to_json())
-        cli.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
+        files.write_json(folder / RULE_FILE, rule.to_json())
+        files.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
                                                   "generations": len(state["generations"]),
                                                   "wall_s": state["wall_s"]})
-        cli.write_json(folder / "decision.json", decision)
+        files.write_json(folder / "decision.json", decision)
     stop.phase = "the end of the search"
     session = time.perf_counter() - session_start
     summary: dict[str, Any] = {
@@ -791,11 +791,11 @@ def load_search_run(run_dir: str | Path, which: str = "final", kind: type[Loaded
     # plain JSON, which runs no code: a shipped trigger's files are checked against the manifest, no others warned of
     models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
                          if models.is_shipped(p)])
-    rule = cli.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
+    rule = files.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
                                      "knots_tau"))
     try:
         ShapedThreshold.from_json(rule)
     except (TypeError, ValueError) as exc:
         raise DamagedFileError(path, f"does not hold a valid rule: {exc}") from exc
-    progress = cli.read_json(snapshot / "progress.json", keys=kind.progress_keys)
+    progress = files.read_json(snapshot / "progress.json", keys=kind.progress_keys)
     return kind(read_run_config(run_dir), snapshot, rule, progress)

@@ -4,7 +4,7 @@ SIGINT/SIGTERM: the state handling of :mod:`training.search`, shared by :mod:`tr
 The checkpoint holds plain data (the reference, the slope and every generation's fitness values: see
 :func:`training.search.train_search`). It is written atomically with a SHA-256 digest of its contents and the
 version of cma (:func:`write_state`), and checked on load entry by entry (:func:`read_state`: types, shapes and
-ranges, a :class:`~cnet_env.experiments.cli.DamagedFileError` naming the file and the entry), against the run's
+ranges, a :class:`~cnet_env.experiments.files.DamagedFileError` naming the file and the entry), against the run's
 settings (:func:`check_state_inputs`) and against its digest (:func:`check_state_digest`), so that a changed seed
 or an edited file is named as such; a replay that still differs is put down to cma or the trainer
 (:func:`replay_culprit`). Inside :func:`deferred_stop`, a signal is recorded, so that the generation in progress
@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments import files
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.validation import check_reals
 from training.hyperparameters import check_integer, check_real
 
@@ -173,16 +173,16 @@ def state_digest(state: dict[str, Any]) -> str:
     import hashlib
 
     body = {key: value for key, value in state.items() if key != "digest"}
-    return hashlib.sha256(json.dumps(cli.jsonable(body), sort_keys=True, allow_nan=False).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(files.jsonable(body), sort_keys=True, allow_nan=False).encode()).hexdigest()
 
 
 def write_state(path: Path, state: dict[str, Any]) -> None:
-    """Write a checkpoint with its :func:`state_digest` (atomically: :func:`cnet_env.experiments.cli.write_json`)."""
+    """Write a checkpoint with its :func:`state_digest` (atomically: :func:`cnet_env.experiments.files.write_json`)."""
     import cma
 
     state["cma_version"] = str(cma.__version__)
     state["digest"] = state_digest(state)
-    cli.write_json(path, state)
+    files.write_json(path, state)
 
 
 def check_state_inputs(path: Path, state: dict[str, Any], settings: dict[str, Any], config_path: Path) -> None:
@@ -196,7 +196,7 @@ def check_state_inputs(path: Path, state: dict[str, Any], settings: dict[str, An
         return
     if not isinstance(stored, dict):
         raise DamagedFileError(path, f"is damaged: settings must be an object, got {type(stored).__name__}")
-    wanted = cli.jsonable(settings)
+    wanted = files.jsonable(settings)
     changed = sorted(key for key in set(wanted) | set(stored) if stored.get(key) != wanted.get(key))
     if changed:
         details = "; ".join(f"{key} {stored.get(key)!r} there, {wanted.get(key)!r} in {config_path}" for key in changed)
@@ -220,7 +220,7 @@ def check_state_digest(path: Path, state: dict[str, Any]) -> None:
 def read_state(path: Path, settings: dict[str, Any], config_path: Path) -> dict[str, Any]:
     """The search's checkpoint, checked entry by entry (:class:`DamagedFileError` naming the file and the entry),
     against the run's settings and its digest (:func:`check_state_inputs`)."""
-    state = cli.read_json(path, keys=("format", "reference", "slope", "generations", "knots_tau", "start_log_delta"))
+    state = files.read_json(path, keys=("format", "reference", "slope", "generations", "knots_tau", "start_log_delta"))
     if state["format"] != STATE_FORMAT:
         raise DamagedFileError(path, f"has format {state['format']!r}; this version reads {STATE_FORMAT}")
     reference = checked_record(path, "reference", state["reference"],

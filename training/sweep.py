@@ -48,7 +48,7 @@ from typing import Annotated, Any, Literal
 
 import torch
 
-from cnet_env.experiments import backends, cli
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.references import references_at_load
 from cnet_env.sim.config import ConsensusConfig
@@ -146,7 +146,7 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     if trained.exists() and (run_dir / "summary.json").exists():
         # a finished run is kept if it has its budget: generations for the search, agent-steps for PPO
         key, budget = ("generations", run_cfg.generations) if search else ("num_timesteps", run_cfg.timesteps)
-        if cli.read_json(run_dir / "summary.json", keys=(key,))[key] >= budget:
+        if files.read_json(run_dir / "summary.json", keys=(key,))[key] >= budget:
             return run_dir
     find = search_checkpoint if search else ppo_checkpoint if rule else latest_checkpoint
     resume = find(run_dir) is not None
@@ -174,7 +174,7 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
     """
     records = []
     for run_dir in run_dirs:
-        summary = cli.read_json(run_dir / "summary.json")
+        summary = files.read_json(run_dir / "summary.json")
         run = load_trained(run_dir, "final")
         for deterministic in (True, False) if sampled and run.samples_actions else (True,):
             mode = "deterministic" if deterministic else "sampled"
@@ -184,7 +184,7 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
             cli.warn_if_imprecise(PROG, f"{run_dir.name}, {mode} actions", record["normalized_cost"],
                                   record["stderr"], rel_stderr)
             record["train_wall_s"] = summary.get("wall_s_total")
-            record["env_share_of_learn"] = cli.jsonable(summary.get("env_share_of_learn"))
+            record["env_share_of_learn"] = files.jsonable(summary.get("env_share_of_learn"))
             records.append(record)
     return records
 
@@ -231,7 +231,7 @@ def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, 
     refs = references_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
                               max_steps=max_steps, progress=progress, prog=PROG,
                               paired_with=(contender, (record["warmup_steps"], record["steps"])))
-    return cli.jsonable({**learned, **flatten_references(refs, config)})
+    return files.jsonable({**learned, **flatten_references(refs, config)})
 
 
 #: The columns of each reference in a comparison row (``<reference>_<column>``).
@@ -264,16 +264,16 @@ def flatten_references(refs: dict[str, dict[str, Any] | None], config: Consensus
 def write_table(path_stem: Path, rows: list[dict[str, Any]]) -> None:
     """Write rows as ``<stem>.json`` and ``<stem>.csv`` (nested values JSON-encoded in the CSV, ``null`` and an
     empty cell for a number that does not exist)."""
-    cli.write_json(path_stem.with_suffix(".json"), rows)
+    files.write_json(path_stem.with_suffix(".json"), rows)
     if not rows:
         return
-    rows = cli.jsonable(rows)
+    rows = files.jsonable(rows)
     columns = list(dict.fromkeys(key for row in rows for key in row))
     with open(path_stem.with_suffix(".csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: cli.dumps(v, indent=None) if isinstance(v, (dict, list)) else v
+            writer.writerow({k: files.dumps(v, indent=None) if isinstance(v, (dict, list)) else v
                              for k, v in row.items()})
 
 
@@ -455,7 +455,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         except SweepInterrupted as stop:
             print(f"sweep stopped: {stop}; rerun the same command to resume", file=sys.stderr)
             return {"records": [], "exit_status": stop.summary["exit_status"]}
-        except (RunFolderError, cli.DamagedFileError, FileNotFoundError) as exc:
+        except (RunFolderError, files.DamagedFileError, FileNotFoundError) as exc:
             cli.error(PROG, str(exc), usage=False)
         records = evaluate_sweep(run_dirs, progress=base.progress_bar, sampled=args.sweep_sampled, **evaluation)
     write_table(sweep_dir / "sweep", records)

@@ -57,9 +57,10 @@ from stable_baselines3.common.vec_env import (
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 from cnet_env.experiments.backends import BackendUnavailableError
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.core import OBS_DIM
 from training import evaluate as scoring  # the scorer imports training.train_config, never this module
 from training.checkpoints import (
@@ -418,7 +419,7 @@ def _evaluate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
                                       max_steps=cfg.eval_max_steps, progress=bar)
     cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", result["normalized_cost"], result["stderr"],
                           cfg.eval_rel_stderr)
-    cli.write_json(run_dir / "final" / "evaluation.json", result)
+    files.write_json(run_dir / "final" / "evaluation.json", result)
     return result
 
 
@@ -447,7 +448,7 @@ def _calibrate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     decision = scoring.calibrate_decision(scoring.load_run(run_dir, "final"), cfg.target_load,
                                           n_copies=cfg.eval_copies, seed=cfg.seed + 2,
                                           max_steps=min(cfg.eval_max_steps, 20_000))
-    cli.write_json(run_dir / "final" / scoring.DECISION_FILE, decision)
+    files.write_json(run_dir / "final" / scoring.DECISION_FILE, decision)
     print(f"decision offset {decision['logit_offset']:.4g}: deterministic load {decision['load']:.4f} "
           f"(target {cfg.target_load:g}, {len(decision['evaluations'])} evaluations)", file=sys.stderr)
     return decision
@@ -470,17 +471,17 @@ def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec
     out: dict[str, Any] = {"num_timesteps": steps, "trained_timesteps": 0, "nothing_to_train": True,
                            "interrupted": False}
     summary_path = run_dir / "summary.json"
-    summary: dict[str, Any] = cli.read_json(summary_path) if summary_path.exists() else {"num_timesteps": steps}
+    summary: dict[str, Any] = files.read_json(summary_path) if summary_path.exists() else {"num_timesteps": steps}
     if not summary_path.exists() and "wall_s" in progress:
         summary["wall_s_total"] = progress["wall_s"]  # the training's wall time, as its checkpoint recorded it
     if decision is not None:
         summary["decision"] = decision
-        cli.write_json(summary_path, summary)
+        files.write_json(summary_path, summary)
     if evaluate_anyway:
         summary["evaluation"] = out["evaluation"] = _evaluate_final(cfg, run_dir)
-        cli.write_json(summary_path, summary)
+        files.write_json(summary_path, summary)
     elif not summary_path.exists():
-        cli.write_json(summary_path, summary)
+        files.write_json(summary_path, summary)
     return {**out, "exit_status": 0}
 
 
@@ -528,7 +529,7 @@ def check_training_memory(cfg: TrainConfig) -> None:
 
 
 def _write_config(cfg: TrainConfig, run_dir: Path) -> None:
-    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
+    files.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
 
 
 def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
@@ -576,7 +577,7 @@ def _finish_rule_run(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any],
     summary.pop("exit_status", None)
     nothing = bool(summary.get("nothing_to_train"))
     if not nothing:
-        cli.write_json(run_dir / "summary.json", summary)
+        files.write_json(run_dir / "summary.json", summary)
     if (cfg.eval_after and not nothing) or (nothing and evaluate_if_nothing_trained):
         with deferred_stop(immediate=True) as stop:
             stop.phase = "the final evaluation"
@@ -586,7 +587,7 @@ def _finish_rule_run(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any],
                 return {**summary, **interrupted_summary(exc, stop, f"{run_dir / 'final'} is complete, the evaluation "
                                                                     "was skipped (rerun with --resume --eval-after "
                                                                     "to evaluate)")}
-        cli.write_json(run_dir / "summary.json", summary)
+        files.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": 0}
 
 
@@ -630,7 +631,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
             _transmit_bias(model, cfg.init_transmit_prob)
         if cfg.imitate is not None:
             warm_start = _warm_start(cfg, model, timer, vec_normalize, raw_env)
-            cli.write_json(run_dir / "imitation.json", warm_start)
+            files.write_json(run_dir / "imitation.json", warm_start)
             # the env's share is measured against PPO's learning: the teacher's steps are not part of it
             raw_env.step_seconds = timer.seconds = 0.0
         previous_wall = 0.0
@@ -733,7 +734,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
         summary["signal"] = name
     elif cfg.eval_after:
         summary["evaluation"] = _evaluate_final(cfg, run_dir)
-    cli.write_json(run_dir / "summary.json", summary)
+    files.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": exit_status}
 
 

@@ -13,8 +13,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from cnet_env.evaluation import cost_normalization
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, Flat, config_kwargs
+from cnet_env.experiments import files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, Flat, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.validation import check_integer, check_real
 from training.critic import CRITICS
@@ -207,7 +208,7 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettin
         """A JSON-ready dict of the fields; ``env`` is the system's constructor keywords."""
         out: dict[str, Any] = {"env": config_kwargs(self.env, exclude=tuple(HIDDEN_CONFIG_FIELDS))}
         out.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "env")
-        return cli.jsonable(out)
+        return files.jsonable(out)
 
     @classmethod
     def from_flat(cls, **kwargs: Any) -> TrainConfig:
@@ -270,7 +271,7 @@ def read_run_config(run_dir: Path) -> TrainConfig:
     :raises DamagedFileError: naming the file if it is damaged or holds an invalid config
     """
     path = run_dir / "config.json"
-    data = cli.read_json(path, keys=("train",))
+    data = files.read_json(path, keys=("train",))
     try:
         return TrainConfig.from_json(data["train"])
     except (ValueError, TypeError) as exc:
