@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import sys
 
+from cnet_env.experiments.sweeps import POLICY_NAMES
+from cnet_env.sim.config import MAC_NAMES
+
 
 def _usage() -> str:
-    from cnet_env.experiments.sweeps import POLICY_NAMES
-    from cnet_env.sim.config import MAC_NAMES
-
     return f"""usage: python -m baselines.evaluate --policy {{{','.join(POLICY_NAMES)}}}
                                    --mac {{{','.join(MAC_NAMES)}}}
                                    --n-agents N --rho RHO [--seed S] [--json] [...]

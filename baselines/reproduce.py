@@ -60,7 +60,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from cnet_env import theory
+from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
 from cnet_env.experiments import cli, files
+from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError, run_tasks
+from cnet_env.experiments.sweeps import build_point, default_n_copies, run_point, run_schedule
+from cnet_env.sim.channels import channel_class
 
 PROG = "python -m baselines.reproduce"
 
@@ -185,8 +190,6 @@ def step_seconds(n_copies: int, n_agents: int, policy: str = "et") -> float:
 
 def copies_options(n_agents: int) -> list[int]:
     """Candidate numbers of copies: the default for N, halved down to :data:`MIN_COPIES`."""
-    from cnet_env.experiments.sweeps import default_n_copies
-
     options = [default_n_copies(n_agents)]
     while options[-1] // 2 >= MIN_COPIES:
         options.append(options[-1] // 2)
@@ -239,16 +242,12 @@ def plan_for_seconds(n_agents: int, warmup: int, chunk: int, seconds: float, pol
 
 def et_copies(n_agents: int) -> int:
     """Copies of an ET run: an eighth of the default, between :data:`MIN_COPIES` and :data:`MAX_ET_COPIES`."""
-    from cnet_env.experiments.sweeps import default_n_copies
-
     return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
 
 
 def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] | np.ndarray,
                steps_per_event: int | None, target_rel_stderr: float, seconds_each: float) -> list[Task]:
     """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
-    from cnet_env.experiments.sweeps import build_point, run_schedule
-
     root = np.random.SeedSequence(args.seed)
     tasks: list[Task] = []
     for n in n_agents_list:
@@ -287,15 +286,11 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
 def gap_seconds(mac: str) -> float:
     """Modelled CPU seconds per copy and gap of an event-by-event run on ``mac`` (slot by slot on a channel with a
     slot event form)."""
-    from cnet_env.sim.channels import channel_class
-
     return _PER_SLOT_GAP_S if channel_class(mac).has_slot_event_form() else _PER_GAP_S
 
 
 def is_event(point: Any) -> bool:
     """Whether the point's answer is simulated event by event (:mod:`cnet_env.evaluation.continuous`)."""
-    from cnet_env.evaluation import continuous_mode
-
     return not point.grid and continuous_mode(point.make_policy(), point.config) == "event"
 
 
@@ -307,8 +302,6 @@ def event_max_steps(mean_gap: float, dt: float, gaps: float) -> int:
 
 def n_grids(point: Any) -> int:
     """Grids a point's answer runs on: 3 for an extrapolated continuous-time answer, else 1."""
-    from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
-
     extrapolated = not point.grid and continuous_mode(point.make_policy(), point.config) == "extrapolated"
     return len(LEVEL_RATIOS) if extrapolated else 1
 
@@ -406,8 +399,6 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
 # ---------------------------------------------------------------------------------------------------------------
 def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     """Build the task's point and simulate it (runs inside a worker process)."""
-    from cnet_env.experiments.sweeps import build_point, run_point, run_schedule
-
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
                         tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=task.grid)
@@ -453,8 +444,6 @@ def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *
         ray``, ray not installed, a cluster that cannot be reached); status 1 with every failed point and its
         worker's traceback on stderr if a point failed on every attempt
     """
-    from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError, run_tasks
-
     if ray_address is not None and backend != "ray":
         cli.error(PROG, f"--ray-address {ray_address} needs --backend ray")
     order = sorted(range(len(tasks)), key=lambda i: -tasks[i].planned_seconds)
@@ -526,8 +515,6 @@ def analytic_curves(n_agents_list: Sequence[int], slotted: bool = False) -> dict
     """Theorem 3, Theorem 4 and ET's exact cost on pure ALOHA (:func:`cnet_env.theory.et_aloha_cost_exact`) on a
     dense log grid of ρ in [0.01, 1]; with ``slotted`` also the slotted-ALOHA analogue of Theorem 4 (the paper's
     method) and its exact form."""
-    from cnet_env import theory
-
     rho = np.geomspace(0.01, 1.0, 200)
     curves = {"rho": rho, "TT/TDMA (Thm 3)": np.asarray(theory.tt_tdma_cost(rho))}
     for n in n_agents_list:
@@ -692,7 +679,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = parse_args(argv)
     started = time.perf_counter()
-    from cnet_env import theory  # noqa: F401 (fail early, before forking, if the theory is unavailable)
 
     n_agents_list = (2, 6) if args.quick else N_AGENTS_PAPER
     n_rho = args.n_rho or (4 if args.quick else 16)

@@ -58,6 +58,8 @@ from cnet_env.experiments import cli
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import seed_sequence
+from cnet_env.sim.topology import grid_positions, random_geometric_points
+from training.manifest import model_path
 
 PROG = "python -m baselines.topologies"
 ROOT = Path(__file__).resolve().parent.parent
@@ -371,7 +373,7 @@ def graph_name(config: ConsensusConfig) -> str:
 
 def run_learned(options: Options) -> None:
     """Score trained runs with :func:`measure` (deterministic actions) and append them as scheme ``learned``."""
-    from training.evaluate import SB3BatchedPolicy, load_run
+    from training.sb3_run import SB3BatchedPolicy, load_run
 
     options.out.parent.mkdir(parents=True, exist_ok=True)
     new_file = not options.out.exists()
@@ -530,7 +532,6 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
     """Place a conditioned trigger on the graphs at the loads asked, score it and the baselines at its load with
     the study's protocol, write ``--generalist-out``, and print the margins z = (baseline − generalist)/SE."""
     from training.generalist import load_generalist_run
-    from training.models import model_path
 
     assert options.generalist is not None
     family = load_generalist_run(model_path(options.generalist))
@@ -647,7 +648,6 @@ def plot(options: Options) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cnet_env.sim.topology import grid_positions, random_geometric_points
 
     rows = read_rows(options.out)
     written = []

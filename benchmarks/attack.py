@@ -36,6 +36,8 @@ from typing import Any
 
 from benchmarks.common import REPO_ROOT
 from cnet_env.experiments import cli
+from cnet_env.policies.generalist import ConditionedThreshold
+from training.search_state import state_digest
 
 #: every case's limits: what "ends" means for the issue's must-show (60 s, 2 GiB of peak RSS)
 WALL_LIMIT_S = 60.0
@@ -215,10 +217,12 @@ def _scratch_models(scratch: Path, names: Sequence[str]) -> Path:
 
 
 def _with_models(root: Path, module: str, *args: str) -> list[str]:
-    """``module.main(args)`` in a process whose training.models.MODELS_DIR is ``root`` (never the repository's)."""
-    # earlier versions bound MODELS_DIR as export_run's default: that too, so that a run against an older checkout
-    # (--repo) never writes into its models/
+    """``module.main(args)`` in a process whose training.manifest.MODELS_DIR is ``root`` (never the repository's)."""
+    # earlier versions kept MODELS_DIR in training.models and bound it as export_run's default: those too, so that a
+    # run against an older checkout (--repo) never writes into its models/
     code = ("import sys\nfrom pathlib import Path\nfrom training import models\nmodels.MODELS_DIR = Path(sys.argv[1])\n"
+            "try:\n    from training import manifest\n    manifest.MODELS_DIR = models.MODELS_DIR\n"
+            "except ImportError:\n    pass\n"
             "models.export_run.__defaults__ = (models.MODELS_DIR, *models.export_run.__defaults__[1:])\n"
             f"from {module} import main\nstatus = main(sys.argv[2:])\nsys.exit(status if isinstance(status, int) "
             "else 0)")
@@ -298,7 +302,6 @@ def _search_checkpoint(edit: Callable[[dict], None], seed: int = 7) -> Callable[
     made with ``--seed 7``) is edited by ``edit``; the run's config.json has ``--seed seed``."""
     def build(scratch: Path) -> list[str]:
         from training.search import search_settings
-        from training.search_state import state_digest
         from training.train import _write_config
         from training.train_config import TrainConfig
 
@@ -330,9 +333,7 @@ def _generalist_checkpoint(edit: Callable[[dict], None], *flags: str) -> Callabl
     """``python -m training.generalist`` resuming a checkpoint of one recorded generation (as the trainer writes
     it), edited by ``edit``, with ``flags`` added to the command."""
     def build(scratch: Path) -> list[str]:
-        from cnet_env.policies.generalist import ConditionedThreshold
         from training.generalist import GeneralistConfig, draw_points, run_settings
-        from training.search_state import state_digest
 
         run = scratch / "run"
         (run / "checkpoints").mkdir(parents=True)

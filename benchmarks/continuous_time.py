@@ -17,7 +17,11 @@ import math
 import time
 import warnings
 
+from baselines.reproduce import et_copies
 from benchmarks.common import Figure, Section, Settings, Timing
+from cnet_env.evaluation import evaluate
+from cnet_env.evaluation.modes import _evaluate_extrapolated
+from cnet_env.experiments.sweeps import build_point
 
 NAME = "continuous"
 TITLE = "Continuous-time ET answers: event by event vs Richardson over three grids (precision per second)"
@@ -38,11 +42,6 @@ QUICK_POINTS: tuple[tuple[str, int, float, float], ...] = (("aloha", 2, 0.77, 0.
 
 def run(settings: Settings) -> Section:
     """Time and score both answers at every point."""
-    from baselines.reproduce import et_copies
-    from cnet_env.evaluation import evaluate
-    from cnet_env.evaluation.modes import _evaluate_extrapolated
-    from cnet_env.experiments.sweeps import build_point
-
     section = Section(NAME, TITLE)
     rows = []
     warm = build_point("et", "aloha", 2, 0.5)

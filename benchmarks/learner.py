@@ -15,6 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare, module_available
+from cnet_env.experiments.cli import config_kwargs
+from cnet_env.policies import EventTriggeredCarrierSense
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
 
 NAME = "learner"
 TITLE = "Learner: batched PPO's agent-steps/s (updates included) vs the core and vs SB3 PPO"
@@ -47,9 +51,6 @@ def run(settings: Settings) -> Section:
         return section
     import torch
 
-    from cnet_env.policies import EventTriggeredCarrierSense
-    from cnet_env.sim.config import ConsensusConfig
-    from cnet_env.sim.core import ConsensusCore
     from training.batched_ppo import BatchedPPO, LearnerOptions
 
     bench = LearnerBenchConfig(copies=16, steps=8) if settings.quick else LearnerBenchConfig()
@@ -110,7 +111,6 @@ def _sb3_workload(config: object, bench: LearnerBenchConfig, settings: Settings)
     from stable_baselines3 import PPO
 
     from cnet_env.envs.vec_env import ConsensusVecEnv
-    from cnet_env.experiments.cli import config_kwargs
 
     env = ConsensusVecEnv(bench.ppo_copies if not settings.quick else 4, **config_kwargs(config))  # type: ignore[arg-type]
     n_steps = 64 if not settings.quick else 8

@@ -27,6 +27,7 @@ import tyro
 from benchmarks.batched_core import core_workload
 from benchmarks.common import calibrate
 from cnet_env.experiments import cli
+from cnet_env.sim import channels, core, streams
 
 DEFAULT_SHAPES: tuple[tuple[int, int], ...] = ((4096, 12), (1, 12))
 
@@ -69,8 +70,6 @@ def profile_functions(n_copies: int, n_agents: int, steps: int, top: int) -> str
 def profiled_functions() -> list[Callable[..., Any]]:
     """What ``--lines`` times: every function defined on the core, the ALOHA channel and the noise stream (read
     off the classes, so that a renamed or removed private method cannot leave a stale name here)."""
-    from cnet_env.sim import channels, core, streams
-
     functions: list[Callable[..., Any]] = []
     for cls in (core.ConsensusCore, channels.AlohaChannel, channels.Channel, streams.BlockStream):
         functions += [member for member in vars(cls).values() if inspect.isfunction(member)]

@@ -1,12 +1,12 @@
 """Sampling throughput of RLlib's env runner on this package: the batched core against single-copy PettingZoo envs.
 
 Three ways to feed RLlib's ``MultiAgentEnvRunner`` (new API stack, PPO's default module, the
-:class:`training.rllib.SharedObsFilter` connector, one local runner, no remote actors) with R copies × N agents:
+:class:`training.rllib_env.SharedObsFilter` connector, one local runner, no remote actors) with R copies × N agents:
 
 * ``rllib_pettingzoo``: RLlib's own ``ParallelPettingZooEnv`` around :func:`cnet_env.parallel_env`, R envs of one
   copy each in RLlib's ``SyncVectorMultiAgentEnv`` (what a new user writes);
-* ``pettingzoo``: the same through :class:`training.rllib.CnetParallelPettingZooEnv` (the thin adapter);
-* ``batched``: :class:`training.rllib.BatchedConsensusEnv`, ONE env whose ``step`` advances all R copies.
+* ``pettingzoo``: the same through :class:`training.rllib_env.CnetParallelPettingZooEnv` (the thin adapter);
+* ``batched``: :class:`training.rllib_env.BatchedConsensusEnv`, ONE env whose ``step`` advances all R copies.
 
 Each is timed on ``EnvRunner.sample()`` (policy inference, connectors, env steps, episode bookkeeping) after a
 warm-up; the figure is agent-steps sampled per second, best of ``--repeats``. Usage::
@@ -23,7 +23,11 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import cnet_env
+from benchmarks.common import machine_info
 from cnet_env.experiments import cli, files
+from cnet_env.sim.config import ConsensusConfig
+from training.rllib_config import RLlibConfig
 
 PROG = "python -m benchmarks.rllib_env_runner"
 MODES: tuple[str, ...] = ("rllib_pettingzoo", "pettingzoo", "batched")
@@ -51,7 +55,6 @@ def _make_env_rllib_pettingzoo(env_config: Any) -> Any:
     """RLlib's unmodified ``ParallelPettingZooEnv`` around :func:`cnet_env.parallel_env` (the reference)."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
-    import cnet_env
 
     return ParallelPettingZooEnv(cnet_env.parallel_env(**dict(env_config)["env"]))
 
@@ -69,14 +72,13 @@ def measure(mode: str, n_agents: int, copies: int, n_steps: int, repeats: int, m
     """
     from ray.tune.registry import register_env
 
-    from cnet_env.sim.config import ConsensusConfig
     from training import rllib
 
-    cfg = rllib.RLlibConfig(env=ConsensusConfig(n_agents=n_agents, mac=mac, max_cycles=2000), n_copies=copies,
-                            n_steps=n_steps, env_runner="batched" if mode == "batched" else "pettingzoo",
-                            progress_bar=False, eval_after=False, torch_threads=1)
+    cfg = RLlibConfig(env=ConsensusConfig(n_agents=n_agents, mac=mac, max_cycles=2000), n_copies=copies,
+                      n_steps=n_steps, env_runner="batched" if mode == "batched" else "pettingzoo",
+                      progress_bar=False, eval_after=False, torch_threads=1)
     rllib.ensure_ray(cfg)
-    rllib._register_env()
+    rllib.register_consensus_env()
     register_env("cnet_env_rllib_reference", _make_env_rllib_pettingzoo)
     config = rllib.algorithm_config(cfg, seed=0)
     if mode == "rllib_pettingzoo":
@@ -121,8 +123,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             print(f"N={args.n_agents:<3} R={copies:<4} {mode:<17} {row['agent_steps_per_s']:>10.0f} agent-steps/s  "
                   f"x{row['ratio_to_rllib_pettingzoo']:.2f}", flush=True)
     if args.json:
-        from benchmarks.common import machine_info
-
         files.write_json(args.json, {"args": dataclasses.asdict(args), "machine": machine_info(), "rows": rows})
     return rows
 

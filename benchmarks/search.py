@@ -23,6 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from benchmarks.common import Figure, Goal, Section, Settings, Timing, Workload, compare, module_available
+from cnet_env.experiments.cli import config_kwargs
+from cnet_env.policies import EventTriggeredCarrierSense
+from cnet_env.policies.shaped import ShapedThreshold
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.core import ConsensusCore
 
 NAME = "search"
 TITLE = "Search: population scoring agent-steps/s vs the core under ET-CS; PPO's learning rate beside it"
@@ -52,10 +57,6 @@ def run(settings: Settings) -> Section:
     if not module_available("cma"):
         section.status = "skipped: cma is not installed (pip install -e '.[train]')"
         return section
-    from cnet_env.policies import EventTriggeredCarrierSense
-    from cnet_env.policies.shaped import ShapedThreshold
-    from cnet_env.sim.config import ConsensusConfig
-    from cnet_env.sim.core import ConsensusCore
     from training.search import population_scores
 
     bench = SearchBenchConfig(steps=20, population=4, copies_per_candidate=4) if settings.quick else SearchBenchConfig()
@@ -122,7 +123,6 @@ def _ppo_rate(config: object, bench: SearchBenchConfig, settings: Settings) -> T
     from stable_baselines3 import PPO
 
     from cnet_env.envs.vec_env import ConsensusVecEnv
-    from cnet_env.experiments.cli import config_kwargs
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+import cnet_env  # noqa: F401 (registers cnet_env/Consensus-v0)
 from benchmarks.common import Figure, Goal, Section, Settings, Timing, module_available
 
 NAME = "training"
@@ -127,7 +128,6 @@ def _build_learners(config: TrainingBenchConfig) -> tuple[_Learner, _Learner]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    import cnet_env  # noqa: F401 (registers cnet_env/Consensus-v0)
     from cnet_env.envs.vec_env import ConsensusVecEnv
 
     TimedVecEnv, _ = _make_timing_classes()

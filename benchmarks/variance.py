@@ -13,7 +13,10 @@ from __future__ import annotations
 import time
 import warnings
 
+from baselines.reproduce import FIG1_TDMA_LOAD_RTOL, et_copies
 from benchmarks.common import Figure, Section, Settings, Timing
+from cnet_env.evaluation import evaluate
+from cnet_env.experiments.sweeps import build_point, default_n_copies, run_schedule
 
 NAME = "variance"
 TITLE = "Variance reduction: precision per second, reduced vs plain estimator, same runs"
@@ -31,10 +34,6 @@ QUICK_POINTS: tuple[tuple[str, str, int, float, int], ...] = (("et", "aloha", 2,
 
 def run(settings: Settings) -> Section:
     """Time and score both estimators at every point."""
-    from baselines.reproduce import FIG1_TDMA_LOAD_RTOL, et_copies
-    from cnet_env.evaluation import evaluate
-    from cnet_env.experiments.sweeps import build_point, default_n_copies, run_schedule
-
     section = Section(NAME, TITLE)
     rows = []
     for policy, mac, n_agents, rho, steps in QUICK_POINTS if settings.quick else POINTS:

@@ -1,11 +1,12 @@
-"""The shape of the package: layers that import only downwards, no import cycle, no module over 800 lines.
+"""The shape of the package folders: layers that import only downwards, no import cycle, no module over 800 lines.
 
 The import graph is read from the source with :mod:`ast` (nothing is imported): one node per module of
-``cnet_env/`` (a package is its ``__init__``), one edge per ``import cnet_env.x`` / ``from cnet_env.x import y``
-/ ``from . import y`` / ``from .x import y``, resolved to the module it names (``from cnet_env.sim import config``
-is an edge to ``cnet_env.sim.config``, ``from cnet_env.sim.config import ConsensusConfig`` one to
-``cnet_env.sim.config``). Importing a submodule is not counted as importing its parent package (Python runs the
-parent's ``__init__`` first, but that is the package's own business, not a dependency of the importer).
+``cnet_env/``, ``training/``, ``baselines/`` and ``benchmarks/`` (a package is its ``__init__``), one edge per
+``import cnet_env.x`` / ``from cnet_env.x import y`` / ``from . import y`` / ``from .x import y``, resolved to the
+module it names (``from cnet_env.sim import config`` is an edge to ``cnet_env.sim.config``, ``from
+cnet_env.sim.config import ConsensusConfig`` one to ``cnet_env.sim.config``). Importing a submodule is not counted
+as importing its parent package (Python runs the parent's ``__init__`` first, but that is the package's own
+business, not a dependency of the importer).
 
 * **No cycle** is checked on the *module-level runtime* imports: the statements at the top level of a module,
   those under a top-level ``if`` / ``try`` included, except ``if TYPE_CHECKING:`` blocks (annotations only, never
@@ -13,6 +14,15 @@ parent's ``__init__`` first, but that is the package's own business, not a depen
 * **Layers** are checked on *every* import, module level, ``TYPE_CHECKING`` and inside functions alike: a module
   of a layer imports only its own layer and the layers below it, and no module inside a layer imports a top-level
   module of ``cnet_env/`` (the package's ``__init__``, the public re-exports, the old paths kept as shims).
+
+The four folders are layers too (:data:`PACKAGES`), as the code truly is: ``cnet_env`` (the simulator and its
+evaluation) below ``training`` (the trainers, which score with the evaluation), below ``baselines`` (the paper's
+figures and the topology study, which place trained triggers on graphs), below ``benchmarks`` (which time all of
+them). Every import, function-level and ``TYPE_CHECKING`` ones included, goes to its own folder or one below;
+the modules of the three upper folders form no cycle even counting their ``TYPE_CHECKING`` imports. Inside a
+function a module of the folders may import another only to keep an optional dependency (:data:`OPTIONAL`: torch,
+SB3, Ray, ...) off its own import path: the imported module reaches one at module level and the importer does not.
+Any other deferred import would only dodge a cycle (or hide a dependency), and is refused.
 """
 
 from __future__ import annotations
@@ -23,8 +33,14 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "cnet_env"
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "cnet_env"
 MAX_LINES = 800
+#: The package folders, bottom first: a folder imports only its own and those below it.
+PACKAGES: dict[str, int] = {"cnet_env": 0, "training": 1, "baselines": 2, "benchmarks": 3}
+#: The optional third-party dependencies (extras of pyproject.toml) that a function may import lazily, or through
+#: a module of the folders that imports them.
+OPTIONAL = frozenset({"torch", "stable_baselines3", "ray", "torchrl", "tensordict", "cma", "tensorboard"})
 
 #: The layers, bottom first: a layer may import those with a lower rank; equal ranks do not import each other.
 LAYERS: dict[str, int] = {
@@ -39,11 +55,12 @@ LAYERS: dict[str, int] = {
 
 def module_name(path: Path) -> str:
     """``cnet_env/sim/core.py`` → ``cnet_env.sim.core``; ``cnet_env/sim/__init__.py`` → ``cnet_env.sim``."""
-    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    parts = path.relative_to(ROOT).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-MODULES: dict[str, Path] = {module_name(path): path for path in sorted(PACKAGE.rglob("*.py"))}
+MODULES: dict[str, Path] = {module_name(path): path for package in PACKAGES
+                            for path in sorted((ROOT / package).rglob("*.py"))}
 
 
 def is_package(name: str) -> bool:
@@ -51,7 +68,7 @@ def is_package(name: str) -> bool:
 
 
 def resolve(importer: str, node: ast.Import | ast.ImportFrom) -> Iterator[str]:
-    """The modules of ``cnet_env`` that one import statement names."""
+    """The modules of the package folders that one import statement names."""
     if isinstance(node, ast.Import):
         for alias in node.names:
             if alias.name in MODULES:
@@ -90,18 +107,74 @@ def module_level_imports(body: list[ast.stmt]) -> Iterator[ast.Import | ast.Impo
                 yield from module_level_imports(block)
 
 
+def module_level_and_typing(body: list[ast.stmt]) -> Iterator[ast.Import | ast.ImportFrom]:
+    """Every import statement outside functions and classes, ``if TYPE_CHECKING:`` blocks included."""
+    for node in body:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        elif isinstance(node, ast.If):
+            yield from module_level_and_typing(node.body)
+            yield from module_level_and_typing(node.orelse)
+        elif isinstance(node, ast.Try):
+            for block in (node.body, *(handler.body for handler in node.handlers), node.orelse, node.finalbody):
+                yield from module_level_and_typing(block)
+
+
+def third_party(node: ast.Import | ast.ImportFrom) -> set[str]:
+    """The top-level names of what an import statement imports from outside the package folders."""
+    if isinstance(node, ast.ImportFrom):
+        names = [] if node.level or not node.module else [node.module]
+    else:
+        names = [alias.name for alias in node.names]
+    return {name.split(".")[0] for name in names} - set(PACKAGES)
+
+
+def trees() -> dict[str, ast.Module]:
+    return {name: ast.parse(path.read_text(encoding="utf-8"), filename=str(path)) for name, path in MODULES.items()}
+
+
 def graphs() -> tuple[dict[str, set[str]], dict[str, set[str]]]:
     """``(runtime, every)``: per module, the modules it imports at module level at run time, and all it imports."""
     runtime: dict[str, set[str]] = {}
     every: dict[str, set[str]] = {}
-    for name, path in MODULES.items():
-        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    for name, tree in trees().items():
         runtime[name] = {target for node in module_level_imports(tree.body) for target in resolve(name, node)}
         every[name] = {target for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
                        for target in resolve(name, node)}
         runtime[name].discard(name)
         every[name].discard(name)
     return runtime, every
+
+
+def function_level_imports(tree: ast.Module) -> Iterator[ast.Import | ast.ImportFrom]:
+    """The import statements inside functions (and methods) of a module."""
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for inner in ast.walk(node):
+                if isinstance(inner, (ast.Import, ast.ImportFrom)):
+                    yield inner
+
+
+def reaches_optional(runtime: dict[str, set[str]], tree_of: dict[str, ast.Module]) -> dict[str, set[str]]:
+    """Per module, the optional dependencies its import (module level, run time, transitively) loads."""
+    direct = {name: {dep for node in module_level_imports(tree.body) for dep in third_party(node)} & OPTIONAL
+              for name, tree in tree_of.items()}
+    reached: dict[str, set[str]] = {}
+
+    def visit(name: str, seen: set[str]) -> set[str]:
+        if name in reached:
+            return reached[name]
+        seen.add(name)
+        out = set(direct[name])
+        for target in runtime[name]:
+            if target not in seen:
+                out |= visit(target, seen)
+        reached[name] = out
+        return out
+
+    for name in tree_of:
+        visit(name, set())
+    return reached
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -132,9 +205,11 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def layer_of(name: str) -> str | None:
-    """The layer of a module (``None``: a top-level module of ``cnet_env``, the package's ``__init__`` included)."""
+    """The layer of a module of ``cnet_env`` (``None``: a top-level module of ``cnet_env``, the package's
+    ``__init__`` included, or a module of another folder)."""
     parts = name.split(".")
-    return parts[1] if len(parts) > 1 and parts[1] in LAYERS and (len(parts) > 2 or is_package(name)) else None
+    return (parts[1] if parts[0] == "cnet_env" and len(parts) > 1 and parts[1] in LAYERS
+            and (len(parts) > 2 or is_package(name)) else None)
 
 
 def test_the_graph_is_read() -> None:
@@ -153,7 +228,47 @@ def test_the_graph_is_read() -> None:
 def test_no_import_cycle() -> None:
     runtime, _ = graphs()
     cycle = find_cycle(runtime)
-    assert cycle is None, "import cycle between modules of cnet_env: " + " -> ".join(cycle or ())
+    assert cycle is None, "import cycle between modules of the package folders: " + " -> ".join(cycle or ())
+
+
+def test_no_cycle_above_cnet_env_with_type_checking_imports() -> None:
+    """training/, baselines/ and benchmarks/: no cycle even through ``if TYPE_CHECKING:`` imports."""
+    upper = {name: tree for name, tree in trees().items() if not name.startswith("cnet_env")}
+    graph = {name: {target for node in module_level_and_typing(tree.body) for target in resolve(name, node)
+                    if target in upper and target != name} for name, tree in upper.items()}
+    assert find_cycle({"a": {"b"}, "b": {"a"}}) == ["a", "b", "a"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle (TYPE_CHECKING imports counted): " + " -> ".join(cycle or ())
+
+
+def test_package_folders_import_only_downwards() -> None:
+    """cnet_env < training < baselines < benchmarks, for every import (inside functions and TYPE_CHECKING too)."""
+    _, every = graphs()
+    assert "training.sb3_run" in every["baselines.topologies"]  # the parser sees the cross-folder edges
+    wrong = [f"{importer} imports {target}" for importer, targets in sorted(every.items()) for target in sorted(targets)
+             if PACKAGES[target.split(".")[0]] > PACKAGES[importer.split(".")[0]]]
+    assert not wrong, "imports against the folders' layers (cnet_env < training < baselines < benchmarks):\n" + (
+        "\n".join(wrong))
+
+
+def test_function_level_imports_only_defer_optional_dependencies() -> None:
+    """A module of training/, baselines/ or benchmarks/ imports another module of the folders inside a function
+    only where that module loads an optional dependency (torch, SB3, Ray, ...) that the importer does not load."""
+    tree_of = trees()
+    runtime, _ = graphs()
+    heavy = reaches_optional(runtime, tree_of)
+    assert "torch" in heavy["training.sb3_run"] and not heavy["training.hyperparameters"]
+    wrong = []
+    for name, tree in sorted(tree_of.items()):
+        if name.startswith("cnet_env"):
+            continue
+        for node in function_level_imports(tree):
+            for target in resolve(name, node):
+                if not heavy[target] - heavy[name]:
+                    wrong.append(f"{MODULES[name].relative_to(ROOT)}:{node.lineno} imports {target} inside a "
+                                 f"function (it loads no optional dependency that {name} does not: import it at "
+                                 "the top)")
+    assert not wrong, "\n".join(wrong)
 
 
 def test_layers_import_only_downwards() -> None:
@@ -185,7 +300,7 @@ def test_the_channel_registry_breaks_the_config_cycle() -> None:
 @pytest.mark.parametrize("name", sorted(MODULES))
 def test_no_module_over_800_lines(name: str) -> None:
     lines = len(MODULES[name].read_text(encoding="utf-8").splitlines())
-    assert lines <= MAX_LINES, f"{MODULES[name].relative_to(PACKAGE.parent)} has {lines} lines (at most {MAX_LINES})"
+    assert lines <= MAX_LINES, f"{MODULES[name].relative_to(ROOT)} has {lines} lines (at most {MAX_LINES})"
 
 
 def test_registered_channels_still_validate() -> None:

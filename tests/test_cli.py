@@ -430,7 +430,7 @@ def test_available_memory_counts_the_address_space_limit(monkeypatch):
     """Under ``ulimit -v`` the allocation fails long before the machine's memory is used: the check counts it."""
     import resource
 
-    from training.evaluate import _available_memory, check_memory
+    from training.memory import _available_memory, check_memory
 
     check_memory(2, 4_000_000, tau_steps=10, frame_stack=0, width=0, hidden=0)  # 2.4 GB: fits this machine
     real = resource.getrlimit

@@ -24,7 +24,7 @@ from cnet_env.policies.generalist import (  # noqa: E402
 from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold  # noqa: E402
 from cnet_env.sim.config import ConsensusConfig  # noqa: E402
 from training import evaluate as training_evaluate  # noqa: E402
-from training import generalist_table, models  # noqa: E402
+from training import generalist_table, manifest, models  # noqa: E402
 from training.generalist import (  # noqa: E402
     GeneralistConfig,
     LoadedGeneralistRun,
@@ -143,7 +143,7 @@ def test_warm_start_fits_the_shipped_specialists():
     flat = warm_start(GeneralistConfig(**{**TINY, "warm_start": "flat"}))
     assert not np.any(flat.shape_weights) and np.array_equal(flat.log_delta_weights, family.log_delta_weights)
     fitted, zero = [], []
-    for folder in sorted(models.MODELS_DIR.glob("n*_aloha_load*")):
+    for folder in sorted(manifest.MODELS_DIR.glob("n*_aloha_load*")):
         config = json.loads((folder / "config.json").read_text())
         n, load = config["env"]["n_agents"], config["train"]["target_load"]
         rule = json.loads((folder / "final" / "trigger.json").read_text())
@@ -161,7 +161,7 @@ def test_warm_start_reads_each_specialist_at_its_own_knots(tmp_path):
     """A specialist searched on finer knots (the quarter-τ ones) enters the fit as its g at the family's knots:
     the shipped specialists rewritten on their knots plus the midpoints between them, the same function, give the
     same start."""
-    for folder in sorted(models.MODELS_DIR.glob("n*_aloha_load*")):
+    for folder in sorted(manifest.MODELS_DIR.glob("n*_aloha_load*")):
         rule = json.loads((folder / "final" / "trigger.json").read_text())
         knots = np.asarray(rule["knots_tau"])
         finer = np.union1d(knots, 0.5 * (knots[1:] + knots[:-1]))
@@ -254,7 +254,7 @@ def test_load_trigger_places_a_conditioned_trigger(tiny_runs):
         models.load_trigger(root / "straight")
     policy, config = models.load_trigger(root / "straight", n_agents=5, target_load=0.4, calibrate=False)
     assert config.n_agents == 5 and isinstance(policy, ShapedThreshold)
-    if "n2_aloha_load0.6" in models.list_models():
+    if "n2_aloha_load0.6" in manifest.list_models():
         with pytest.raises(ValueError, match="conditioned"):
             models.load_trigger("n2_aloha_load0.6", n_agents=5, target_load=0.4)
 
@@ -285,9 +285,9 @@ def test_evaluate_cli_places_and_reports(tiny_runs, capsys):
     assert "calibrated log Δ" in err and "N = 4" in err
     assert record["config"]["n_agents"] == 4 and record["target_load"] == 0.5
     assert record["calibration"]["calibrated"] and record["trainer"] == "generalist"
-    if "n2_aloha_load0.6" in models.list_models():
+    if "n2_aloha_load0.6" in manifest.list_models():
         with pytest.raises(SystemExit) as exit_info:
-            training_evaluate.main([str(models.model_path("n2_aloha_load0.6")), "--target-load", "0.5",
+            training_evaluate.main([str(manifest.model_path("n2_aloha_load0.6")), "--target-load", "0.5",
                                     "--no-progress"])
         assert exit_info.value.code == 2 and "conditioned" in capsys.readouterr().err
 
@@ -298,7 +298,7 @@ def test_export_ships_a_generalist(tiny_runs, tmp_path):
     target = models.export_run(root / "straight", "tiny_generalist", models_dir=tmp_path)
     files = sorted(p.relative_to(target).as_posix() for p in target.rglob("*") if p.is_file())
     assert files == ["config.json", "final/generalist.json", "final/progress.json", "summary.json"]
-    assert sorted(models.read_manifest(tmp_path)) == [f"tiny_generalist/{f}" for f in files]
+    assert sorted(manifest.read_manifest(tmp_path)) == [f"tiny_generalist/{f}" for f in files]
     assert load_generalist_run(target).family.to_json() == load_generalist_run(root / "straight").family.to_json()
 
 
@@ -412,7 +412,7 @@ def test_graph_comparison_runs_on_a_graph(tiny_runs, tmp_path):
 
 
 @pytest.mark.slow  # statistical: the shipped family's loads at two N, five evaluations
-@pytest.mark.skipif("generalist_aloha" not in models.list_models(), reason="needs the shipped generalist")
+@pytest.mark.skipif("generalist_aloha" not in manifest.list_models(), reason="needs the shipped generalist")
 def test_shipped_generalist_at_two_team_sizes_and_two_budgets():
     """The shipped family at N = 3 and N = 24: by its conditioning alone a higher budget gives a higher load at
     both N, and calibrated at L = 0.6 each lands within 0.03 of it on a fresh seed (the calibration's tolerance is
@@ -437,7 +437,7 @@ def test_warm_start_without_specialists(tmp_path):
     assert not np.any(flat.shape_weights) and flat.log_delta(4, 0.4, 0.1) < flat.log_delta(4, 0.2, 0.1)
 
 
-@pytest.mark.skipif("generalist_aloha" not in models.list_models(), reason="needs the shipped generalist")
+@pytest.mark.skipif("generalist_aloha" not in manifest.list_models(), reason="needs the shipped generalist")
 def test_rescore_refuses_a_conditioned_trigger(capsys):
     """rescore compares a trigger with its stored evaluation; a conditioned trigger has none: a usage error."""
     with pytest.raises(SystemExit) as exit_info:

@@ -23,8 +23,9 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from cnet_env.envs.vec_env import ConsensusVecEnv
 from cnet_env.evaluation import BatchedPolicy, cost_normalization
 from cnet_env.policies.shaped import ShapedThreshold
-from training import models
-from training.evaluate import calibrate_decision, evaluate_run, load_run
+from training import manifest, models
+from training.evaluate import evaluate_run
+from training.sb3_run import calibrate_decision, load_run
 from training.train import TrainConfig, VecLoadPrice, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -164,8 +165,8 @@ def test_export_list_and_load(budget_run, tmp_path, monkeypatch):
         models.export_run(budget_run, "tiny", models_dir=tmp_path)
     with pytest.raises(FileNotFoundError, match="not a finished run"):
         models.export_run(tmp_path / "nothing", "x", models_dir=tmp_path)
-    monkeypatch.setattr(models, "MODELS_DIR", tmp_path)
-    assert models.list_models() == ["tiny"]
+    monkeypatch.setattr(manifest, "MODELS_DIR", tmp_path)
+    assert manifest.list_models() == ["tiny"]
     policy, config = models.load_trigger("tiny")
     assert config == load_run(budget_run).env_config
     assert policy.decision_offset == load_run(budget_run).decision_offset
@@ -173,7 +174,7 @@ def test_export_list_and_load(budget_run, tmp_path, monkeypatch):
         models.load_trigger("missing")
 
 
-SHIPPED = models.list_models()
+SHIPPED = manifest.list_models()
 
 
 @pytest.mark.slow  # among the longest tests: `pytest -m "not slow"` leaves it out
@@ -185,14 +186,14 @@ def test_shipped_triggers_rescore_to_their_stored_evaluation():
 
     torch.set_num_threads(1)  # small matrices: one thread is fastest (and two xdist workers share two cores)
     # the quickest one to re-score (N = 2; the stopping rule needs far fewer steps than a lossy N = 12 policy)
-    folder = models.model_path("ppo_n2_aloha_load0.6" if "ppo_n2_aloha_load0.6" in SHIPPED else SHIPPED[0])
+    folder = manifest.model_path("ppo_n2_aloha_load0.6" if "ppo_n2_aloha_load0.6" in SHIPPED else SHIPPED[0])
     stored = json.loads((folder / "final" / "evaluation.json").read_text())
     again = evaluate_run(folder, n_copies=stored["n_copies"], rel_stderr=stored["target_rel_stderr"],
                          seed=stored["seed"], max_steps=stored["max_steps"])
     assert again["normalized_cost"] == pytest.approx(stored["normalized_cost"], rel=1e-9)
     assert again["load"] == pytest.approx(stored["load"], rel=1e-9)
     for name in SHIPPED:  # every shipped trigger loads as a policy that acts on its system
-        conditioned = (models.model_path(name) / "final" / "generalist.json").is_file()
+        conditioned = (manifest.model_path(name) / "final" / "generalist.json").is_file()
         # a conditioned trigger is placed at a team size and budget (its guess of Δ: no calibration runs here)
         place = {"n_agents": 24, "target_load": 0.35, "calibrate": False} if conditioned else {}
         policy, config = models.load_trigger(name, **place)
@@ -206,7 +207,7 @@ def test_centralised_critic_trains_and_its_policy_stays_local(tmp_path):
     import torch
 
     from training.critic import STATE_COLUMNS, LocalActorPolicy
-    from training.evaluate import sb3_score
+    from training.sb3_run import sb3_score
 
     cfg = tiny(tmp_path, critic="state", target_load=None, comm_cost=0.01, total_timesteps=ROLLOUT,
                checkpoint_every=0, eval_after=True)
@@ -350,7 +351,7 @@ def test_frame_stacked_policy_matches_sb3_through_the_training_stack(tmp_path):
     from stable_baselines3.common.vec_env import VecFrameStack
 
     from cnet_env.envs.vec_env import VecObsTransform, feature_map
-    from training.evaluate import SB3BatchedPolicy
+    from training.sb3_run import SB3BatchedPolicy
 
     cfg = tiny(tmp_path, frame_stack=3, target_load=None, comm_cost=0.01, total_timesteps=ROLLOUT,
                checkpoint_every=0)
@@ -383,7 +384,8 @@ def test_frame_stacked_policy_matches_sb3_through_the_training_stack(tmp_path):
 @pytest.mark.parametrize("budget", [1.5, 1e-300, 1.0000001])
 def test_a_search_budget_outside_the_searchs_range_is_refused_by_the_config(budget):
     """``--target-load`` 1.5 and 1e-300 passed TrainConfig and failed after the reference's tuning (45 s) with a
-    raw ValueError; the range is now the search's own (training.search.budget_range), checked at construction."""
+    raw ValueError; the range is now the search's own (training.hyperparameters.budget_range), checked at
+    construction."""
     from training.train_config import TrainConfig
 
     with pytest.raises(ValueError, match=r"target_load must be a finite number in \[1e-05, 1\]"):
@@ -397,7 +399,7 @@ def test_the_search_budget_range_is_what_the_search_can_run():
     (at ``low`` itself build_point runs, but for a minute: not here)."""
     from cnet_env.experiments.sweeps import build_point
     from cnet_env.policies.shaped import knots_for_budget
-    from training.search import budget_range
+    from training.hyperparameters import budget_range
     from training.train_config import default_system
 
     system = default_system()

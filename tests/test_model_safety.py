@@ -28,7 +28,7 @@ import pytest
 from benchmarks.attack import crafted_model_zip
 from cnet_env.experiments.files import DamagedFileError
 from training import evaluate as training_evaluate
-from training import models
+from training import manifest, memory, models, run_kinds, sb3_run
 from training.checkpoints import (
     LEGACY_VEC_NORMALIZE_FILE,
     VEC_NORMALIZE_FILE,
@@ -37,10 +37,11 @@ from training.checkpoints import (
     load_vec_normalize,
     save_snapshot,
 )
-from training.evaluate import evaluate_loaded, load_run
+from training.evaluate import evaluate_loaded
+from training.sb3_run import load_run
 
 pytestmark = [
-    pytest.mark.skipif("ppo_n2_aloha_load0.6" not in models.list_models(), reason="needs the shipped trigger"),
+    pytest.mark.skipif("ppo_n2_aloha_load0.6" not in manifest.list_models(), reason="needs the shipped trigger"),
     # most folders here are copies outside models/: their one warning each is checked on its own below
     pytest.mark.filterwarnings("ignore::training.checkpoints.UntrustedModelWarning"),
 ]
@@ -51,7 +52,7 @@ NAME = "ppo_n2_aloha_load0.6"
 
 def copy_trigger(where: Path, name: str = NAME) -> Path:
     """A copy of a shipped trigger folder at ``where/name``."""
-    return Path(shutil.copytree(models.MODELS_DIR / name, where / name))
+    return Path(shutil.copytree(manifest.MODELS_DIR / name, where / name))
 
 
 def legacy_pickle(folder: Path) -> Path:
@@ -82,7 +83,7 @@ def test_export_refuses_names_outside_models_and_keeps_the_bystander(tmp_path, m
     bystander = repo / "bystander.txt"
     bystander.write_text("not the command's")
     run = copy_trigger(tmp_path / "runs")
-    monkeypatch.setattr(models, "MODELS_DIR", repo / "models")
+    monkeypatch.setattr(manifest, "MODELS_DIR", repo / "models")
     with pytest.raises(SystemExit) as exit_info:
         models.main(["export", str(run), "..", "--overwrite"])
     assert exit_info.value.code == 2
@@ -101,9 +102,9 @@ def test_overwrite_replaces_only_an_exported_trigger(tmp_path):
     out = tmp_path / "models"
     run = copy_trigger(tmp_path / "runs")
     target = models.export_run(run, "mine", models_dir=out)
-    sums = models.read_manifest(out)
+    sums = manifest.read_manifest(out)
     assert sorted(sums) == sorted(f"mine/{p.relative_to(target).as_posix()}" for p in target.rglob("*") if p.is_file())
-    assert models.check_manifest(out) == []
+    assert manifest.check_manifest(out) == []
     notes = target / "final" / "notes.txt"
     notes.write_text("mine")
     with pytest.raises(FileExistsError, match="notes.txt"):
@@ -117,7 +118,7 @@ def test_overwrite_replaces_only_an_exported_trigger(tmp_path):
     (target / "summary.json").write_text("{}")  # an exported file, changed: replaced by the new export
     assert models.export_run(run, "mine", models_dir=out, overwrite=True) == target
     assert (target / "summary.json").read_bytes() == (run / "summary.json").read_bytes()
-    assert models.check_manifest(out) == []
+    assert manifest.check_manifest(out) == []
     other = out / "other"
     other.mkdir()
     (other / "data.csv").write_text("1,2")
@@ -244,7 +245,7 @@ def test_sizes_beyond_memory_are_refused_before_allocating(tmp_path, monkeypatch
     with pytest.raises(ValueError, match=r"n_agents 2 × n_copies 1000000000000 need at least .* GiB"):
         evaluate_loaded(run, n_copies=10**12)  # petabytes on any machine
     # with 1 MiB available, 100 agents × 128 copies (tens of MB) do not fit either
-    monkeypatch.setattr(training_evaluate, "_available_memory", lambda: 2**20)
+    monkeypatch.setattr(memory, "_available_memory", lambda: 2**20)
     with pytest.raises(ValueError, match="lower --n-agents or --n-copies"):
         evaluate_loaded(run, n_copies=128, overrides={"n_agents": 100})
     with pytest.raises(SystemExit) as exit_info:
@@ -256,24 +257,25 @@ def test_sizes_beyond_memory_are_refused_before_allocating(tmp_path, monkeypatch
 def test_manifest_lists_every_shipped_file_with_its_sum():
     """models/SHA256SUMS names every file of every shipped trigger (and nothing else) with its right sum; the
     statistics are JSON, no pickle is shipped."""
-    names = models.list_models()
-    sums = models.read_manifest()
-    files = sorted(p.relative_to(models.MODELS_DIR).as_posix() for name in names
-                   for p in (models.MODELS_DIR / name).rglob("*") if p.is_file())
+    names = manifest.list_models()
+    sums = manifest.read_manifest()
+    files = sorted(p.relative_to(manifest.MODELS_DIR).as_posix() for name in names
+                   for p in (manifest.MODELS_DIR / name).rglob("*") if p.is_file())
     assert sorted(sums) == files
     assert {relative.split("/")[0] for relative in sums} == set(names)
     for name in names:
-        kinds = [k for k, files in models.KIND_FILES.items() if (models.MODELS_DIR / name / files[0]).is_file()]
-        assert len(kinds) == 1, (name, kinds)  # a network, a searched rule or a conditioned family: one of them
-        others = {f for k, files in models.KIND_FILES.items() if k != kinds[0] for f in files}
+        kind = run_kinds.run_kind(manifest.MODELS_DIR / name)  # a network, a searched rule or a conditioned family
+        assert kind.files and (manifest.MODELS_DIR / name / "final" / kind.files[0]).is_file(), (name, kind.name)
+        others = {f"final/{f}" for other in run_kinds.RUN_KINDS for f in other.files} - {
+            f"final/{f}" for f in kind.files}
         for relative in models.SHIPPED_FILES:
             # a network has no rule file, a searched rule no network; only searched rules and networks are
             # evaluated at their one system (a conditioned family runs at any N and L: no evaluation.json)
-            if relative not in others and not (kinds[0] == "conditioned" and relative in (
+            if relative not in others and not (kind.name == "generalist" and relative in (
                     "final/evaluation.json", "final/decision.json")):
                 assert f"{name}/{relative}" in sums, (name, relative)
     assert not [f for f in files if f.endswith(".pkl")]
-    assert models.check_manifest() == []
+    assert manifest.check_manifest() == []
     assert models.main(["verify"]) == 0
 
 
@@ -281,9 +283,9 @@ def tampered_models(tmp_path: Path, monkeypatch) -> Path:
     """A models/ folder of one shipped trigger with the shipped manifest, standing in for MODELS_DIR."""
     root = tmp_path / "models"
     folder = copy_trigger(root)
-    sums = {k: v for k, v in models.read_manifest().items() if k.startswith(f"{NAME}/")}
-    (root / models.MANIFEST_FILE).write_text("".join(f"{v}  {k}\n" for k, v in sorted(sums.items())))
-    monkeypatch.setattr(models, "MODELS_DIR", root)
+    sums = {k: v for k, v in manifest.read_manifest().items() if k.startswith(f"{NAME}/")}
+    (root / manifest.MANIFEST_FILE).write_text("".join(f"{v}  {k}\n" for k, v in sorted(sums.items())))
+    monkeypatch.setattr(manifest, "MODELS_DIR", root)
     return folder
 
 
@@ -295,13 +297,13 @@ def test_shipped_copy_loads_and_a_tampered_file_is_refused(tmp_path, monkeypatch
         models.load_trigger(NAME)
     path = folder / "final" / "model.zip"
     path.write_bytes(path.read_bytes() + b"\0")
-    with pytest.raises(models.UntrustedModelError, match="differs from its SHA-256 sum") as info:
+    with pytest.raises(manifest.UntrustedModelError, match="differs from its SHA-256 sum") as info:
         models.load_trigger(NAME)
     assert info.value.path == path
     with pytest.raises(SystemExit) as exit_info:
         training_evaluate.main([str(folder), "--n-copies", "2", "--no-progress"])
     assert exit_info.value.code == 2 and str(path) in capsys.readouterr().err
-    assert models.check_manifest(folder.parent) == [f"{NAME}/final/model.zip: differs from its sum in SHA256SUMS"]
+    assert manifest.check_manifest(folder.parent) == [f"{NAME}/final/model.zip: differs from its sum in SHA256SUMS"]
 
 
 def test_unlisted_pickle_in_models_is_refused_before_it_runs(tmp_path, monkeypatch):
@@ -311,7 +313,7 @@ def test_unlisted_pickle_in_models_is_refused_before_it_runs(tmp_path, monkeypat
     marker = tmp_path / "ran"
     (folder / "final" / VEC_NORMALIZE_FILE).unlink()
     (folder / "final" / LEGACY_VEC_NORMALIZE_FILE).write_bytes(pickle.dumps(_RunsCode(marker)))
-    with pytest.raises(models.UntrustedModelError, match="is not listed"):
+    with pytest.raises(manifest.UntrustedModelError, match="is not listed"):
         models.load_trigger(NAME)
     assert not marker.exists()
     pickle.loads((folder / "final" / LEGACY_VEC_NORMALIZE_FILE).read_bytes())  # the crafted file does run code
@@ -353,12 +355,12 @@ def test_statistics_are_json_and_read_back_exactly(tmp_path):
     legacy_pickle(legacy / "final")
     old_run = load_run(legacy)
     obs = np.random.default_rng(0).normal(size=(3, 2, 9))
-    policy = training_evaluate.SB3BatchedPolicy.from_run(run)
-    old_policy = training_evaluate.SB3BatchedPolicy.from_run(old_run)
+    policy = sb3_run.SB3BatchedPolicy.from_run(run)
+    old_policy = sb3_run.SB3BatchedPolicy.from_run(old_run)
     config = run.env_config
     policy.reset(config, 3), old_policy.reset(config, 3)
     assert np.array_equal(policy.logits(obs), old_policy.logits(obs))
-    with pytest.raises(models.UntrustedModelError, match="trust-pickle"):  # converting it unpickles it
+    with pytest.raises(manifest.UntrustedModelError, match="trust-pickle"):  # converting it unpickles it
         models.export_run(legacy, "converted", models_dir=tmp_path / "models")
     exported = models.export_run(legacy, "converted", models_dir=tmp_path / "models", trust_pickle=True)
     assert (exported / "final" / VEC_NORMALIZE_FILE).is_file()
@@ -374,9 +376,7 @@ def test_rescore_sets_a_new_seed_beside_the_stored_evaluation(monkeypatch, capsy
     """``training.models rescore``: the stored evaluation's settings with the new seed, z in combined standard
     errors, exit status 1 for |z| >= 3 and 2 for an unknown name (the evaluation itself is stubbed: its numbers
     are the stored ones moved by a known amount)."""
-    import training.evaluate
-
-    stored = json.loads((models.MODELS_DIR / NAME / "final" / "evaluation.json").read_text())
+    stored = json.loads((manifest.MODELS_DIR / NAME / "final" / "evaluation.json").read_text())
     calls = []
 
     def fake_evaluate_run(folder, *, n_copies, rel_stderr, seed, max_steps):
@@ -384,7 +384,7 @@ def test_rescore_sets_a_new_seed_beside_the_stored_evaluation(monkeypatch, capsy
         return {"normalized_cost": stored["normalized_cost"] + shift * math.hypot(stored["stderr"], stored["stderr"]),
                 "stderr": stored["stderr"], "load": stored["load"]}
 
-    monkeypatch.setattr(training.evaluate, "evaluate_run", fake_evaluate_run)
+    monkeypatch.setattr(models, "evaluate_run", fake_evaluate_run)
     for shift, status in ((1.0, 0), (3.5, 1)):
         row = models.rescore(NAME, 99)
         assert row["z"] == pytest.approx(shift, rel=1e-9) and row["seed"] == 99
@@ -416,10 +416,10 @@ def test_a_link_inside_models_is_refused_before_it_runs(tmp_path, monkeypatch, c
     else:
         shutil.rmtree(folder)
         folder.symlink_to(elsewhere)
-    with pytest.raises(models.UntrustedModelError, match="symbolic link"):
+    with pytest.raises(manifest.UntrustedModelError, match="symbolic link"):
         models.load_trigger(NAME)
-    with pytest.raises(models.UntrustedModelError, match="symbolic link"):
-        load_run(models.MODELS_DIR / NAME)
+    with pytest.raises(manifest.UntrustedModelError, match="symbolic link"):
+        load_run(manifest.MODELS_DIR / NAME)
     with pytest.raises(SystemExit) as exit_info:
         training_evaluate.main([str(folder), "--n-copies", "2", "--no-progress"])
     assert exit_info.value.code == 2 and "symbolic link" in capsys.readouterr().err
@@ -428,7 +428,7 @@ def test_a_link_inside_models_is_refused_before_it_runs(tmp_path, monkeypatch, c
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "symbolic link" in err and "Traceback" not in err
     assert not marker.exists()
-    problems = models.check_manifest(models.MODELS_DIR)
+    problems = manifest.check_manifest(manifest.MODELS_DIR)
     assert any("symbolic link" in line for line in problems), problems
     assert models.main(["verify"]) == 1
     load_run(elsewhere)  # with its warning (ignored here): the crafted file is unpickled, and does run code
@@ -448,28 +448,28 @@ def test_export_of_a_run_never_shipped_warns_and_a_pickle_needs_the_flag(tmp_pat
     run = copy_trigger(tmp_path / "runs")
     model = run / "final" / "model.zip"
     model.write_bytes(model.read_bytes() + b"\0")  # another network: a run that was never shipped
-    before = (out / models.MANIFEST_FILE).read_text()
-    with pytest.raises(models.UntrustedModelError, match="trust-pickle") as info:
+    before = (out / manifest.MANIFEST_FILE).read_text()
+    with pytest.raises(manifest.UntrustedModelError, match="trust-pickle") as info:
         models.export_run(run, "mine", models_dir=out)
     assert info.value.path == model
-    assert not (out / "mine").exists() and (out / models.MANIFEST_FILE).read_text() == before
-    assert sorted(p.name for p in out.iterdir()) == [models.MANIFEST_FILE, "copy"]  # no temporary folder left
+    assert not (out / "mine").exists() and (out / manifest.MANIFEST_FILE).read_text() == before
+    assert sorted(p.name for p in out.iterdir()) == [manifest.MANIFEST_FILE, "copy"]  # no temporary folder left
     with pytest.warns(UntrustedModelWarning, match="final/model.zip") as caught:
         models.export_run(run, "mine", models_dir=out, trust_pickle=True)
     assert "summary.json" not in str(caught[0].message)  # the files of the shipped trigger it was copied from
-    assert models.read_manifest(out)["mine/final/model.zip"] == models.file_sha256(model)
+    assert manifest.read_manifest(out)["mine/final/model.zip"] == manifest.file_sha256(model)
     rule = copy_trigger(tmp_path / "rules", "n2_aloha_load0.6")
     path = rule / "final" / "trigger.json"
     path.write_text(path.read_text().replace('"carry": ', '"carry": 0.125, "old_carry": ', 1))
     with pytest.warns(UntrustedModelWarning, match="final/trigger.json"):
         models.export_run(rule, "rule", models_dir=out)
-    assert models.check_manifest(out) == []
+    assert manifest.check_manifest(out) == []
 
 
 def test_export_cli_warns_on_one_line_and_refuses_a_pickle(tmp_path, monkeypatch, capsys):
     """Through the CLI: exit status 2 and the flag named for a pickle, a one-line warning with --trust-pickle."""
     run = copy_trigger(tmp_path / "runs")
-    monkeypatch.setattr(models, "MODELS_DIR", tmp_path / "models")
+    monkeypatch.setattr(manifest, "MODELS_DIR", tmp_path / "models")
     model = run / "final" / "model.zip"
     model.write_bytes(model.read_bytes() + b"\0")
     with pytest.raises(SystemExit) as exit_info:
@@ -491,7 +491,7 @@ def test_list_names_a_broken_folder_and_lists_the_others(tmp_path, monkeypatch, 
     root = tmp_path / "models"
     for name in (NAME, "n2_aloha_load0.6", "n6_aloha_load0.4", "n12_aloha_load0.8"):
         copy_trigger(root, name)
-    monkeypatch.setattr(models, "MODELS_DIR", root)
+    monkeypatch.setattr(manifest, "MODELS_DIR", root)
     assert models.main(["list"]) == 0
     good = capsys.readouterr().out.splitlines()
     assert len(good) == 4
@@ -537,7 +537,7 @@ def test_a_damaged_rule_file_is_refused_naming_it(tmp_path, capsys, field, edit,
     rule[field] = edit(rule[field])
     path.write_text(json.dumps(rule))  # json.dumps writes Infinity for inf, as a careless writer would
     with pytest.raises(DamagedFileError, match=named) as info:
-        training_evaluate.load_trained(folder)
+        run_kinds.load_trained(folder)
     assert info.value.path == path
     with pytest.raises(SystemExit) as exit_info:
         training_evaluate.main([str(folder), "--n-copies", "2", "--max-steps", "100", "--no-progress"])
@@ -572,10 +572,10 @@ def test_a_missing_config_or_folder_is_named(tmp_path, capsys, name):
     folder = copy_trigger(tmp_path, name)
     (folder / "config.json").unlink()
     with pytest.raises(FileNotFoundError, match="config.json: no such file") as info:
-        training_evaluate.load_trained(folder)
+        run_kinds.load_trained(folder)
     assert "model.zip" not in str(info.value)
     with pytest.raises(FileNotFoundError, match="no such folder") as info:
-        training_evaluate.load_trained(tmp_path / "nowhere")
+        run_kinds.load_trained(tmp_path / "nowhere")
     assert "model.zip" not in str(info.value)
     with pytest.raises(SystemExit) as exit_info:
         training_evaluate.main([str(folder), "--no-progress"])

@@ -90,8 +90,9 @@ def test_the_load_follows_the_budget():
 
 
 def test_a_tiny_run_end_to_end_loads_in_evaluate(tmp_path: Path):
-    from training.evaluate import evaluate_run, load_trained
+    from training.evaluate import evaluate_run
     from training.ppo_run import LoadedPPORun, ppo_checkpoint
+    from training.run_kinds import load_trained
 
     cfg = tiny(tmp_path, calibrate_decision=False)
     summary = train(cfg)
@@ -191,7 +192,7 @@ def test_bad_arguments_are_refused_in_one_line(argv, message, tmp_path: Path, ca
 def test_sb3_ppo_stays_available_and_old_runs_read_as_it():
     """Configs saved before the batched learner (no ppo_* fields) trained SB3's PPO: they read as sb3_ppo, and the
     shipped SB3 run still loads as an SB3 network."""
-    from training.evaluate import load_trained
+    from training.run_kinds import load_trained
 
     assert TrainConfig.from_json({"algo": "ppo", "env": {"n_agents": 2}}).method == "sb3_ppo"
     assert TrainConfig.from_json({"algo": None, "env": {"n_agents": 2}}).method == "sb3_ppo"

@@ -167,8 +167,10 @@ def test_rllib_unreachable_address_is_a_usage_error_and_leaves_no_config(rllib, 
     ("iterations", 2.5, TypeError),
 ])
 def test_rllib_config_refuses_bad_numbers(rllib, field: str, value, error: type[Exception]) -> None:
+    from training import rllib_config
+
     with pytest.raises(error, match=f"^{field} must be "):
-        rllib.RLlibConfig(**{field: value})
+        rllib_config.RLlibConfig(**{field: value})
 
 
 def test_rllib_command_line_bad_values_are_usage_errors(rllib, tmp_path: Path, capsys) -> None:
@@ -194,6 +196,7 @@ def test_building_the_module_logs_no_deprecation(rllib) -> None:
     from ray.util import debug
 
     from cnet_env.sim.core import OBS_DIM
+    from training import rllib_env
 
     records: list[logging.LogRecord] = []
 
@@ -206,7 +209,7 @@ def test_building_the_module_logs_no_deprecation(rllib) -> None:
     logger.addHandler(handler)
     debug._logged.discard("RLModule(config=[RLModuleConfig object])")  # RLlib logs it once per process
     try:
-        RLModuleSpec(module_class=rllib.TriggerPPOModule,
+        RLModuleSpec(module_class=rllib_env.TriggerPPOModule,
                      observation_space=gym.spaces.Box(-1, 1, (OBS_DIM,), np.float32),
                      action_space=gym.spaces.Discrete(2),
                      model_config={"fcnet_hiddens": [8], "fcnet_activation": "tanh", "head_fcnet_hiddens": [],

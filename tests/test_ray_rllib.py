@@ -1,8 +1,8 @@
 """Tests of :mod:`training.rllib` (RLlib PPO, new API stack): skipped where ray[rllib] is not installed.
 
-* the adapter :class:`~training.rllib.CnetParallelPettingZooEnv` fixes what RLlib's ``ParallelPettingZooEnv``
+* the adapter :class:`~training.rllib_env.CnetParallelPettingZooEnv` fixes what RLlib's ``ParallelPettingZooEnv``
   trips on: agent order, ``render()``, seeding (42, colliding ``seed + i``);
-* :class:`~training.rllib.BatchedConsensusEnv` is the batched core: copy ``c`` under given actions is copy ``c``
+* :class:`~training.rllib_env.BatchedConsensusEnv` is the batched core: copy ``c`` under given actions is copy ``c``
   of a :class:`~cnet_env.sim.core.ConsensusCore` seeded alike; rewards per copy; all copies truncate together;
 * the shared observation filter's batched update equals RLlib's one-at-a-time ``RunningStat.push``;
 * the evaluation policy computes the logits RLlib's ``forward_inference`` computes, on the observations the
@@ -28,7 +28,8 @@ pytest.importorskip("ray.rllib", reason="ray[rllib] is not installed (the option
 import cnet_env  # noqa: E402
 from cnet_env.sim.config import ConsensusConfig  # noqa: E402
 from cnet_env.sim.core import OBS_DIM, ConsensusCore  # noqa: E402
-from training import rllib  # noqa: E402
+from training import evaluate as training_evaluate  # noqa: E402
+from training import rllib_config, rllib_env, rllib_scorer  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--n-copies", "2", "--n-steps", "16", "--minibatch-size", "64", "--num-epochs", "1", "--net-arch", "16",
@@ -38,7 +39,7 @@ TINY = ["--n-copies", "2", "--n-steps", "16", "--minibatch-size", "64", "--num-e
 
 # ------------------------------------------------------------------------------------------- the adapter
 def test_adapter_keeps_pettingzoo_agent_order_and_renders_in_its_mode():
-    env = rllib.CnetParallelPettingZooEnv(cnet_env.parallel_env(n_agents=5, render_mode="ansi"), seed=0)
+    env = rllib_env.CnetParallelPettingZooEnv(cnet_env.parallel_env(n_agents=5, render_mode="ansi"), seed=0)
     assert env.agents == env.possible_agents == [f"agent_{i}" for i in range(5)]
     obs, infos = env.reset()
     assert list(obs) == env.agents
@@ -58,7 +59,7 @@ def _episode(env, steps: int = 30, seed: int | None = None) -> np.ndarray:
 
 
 def test_adapter_seeds_from_the_run_not_from_rllibs_42():
-    make = lambda **kw: rllib.CnetParallelPettingZooEnv(cnet_env.parallel_env(n_agents=3), **kw)  # noqa: E731
+    make = lambda **kw: rllib_env.CnetParallelPettingZooEnv(cnet_env.parallel_env(n_agents=3), **kw)  # noqa: E731
     # the same run seed, runner and env index: the same episodes, also after RLlib's reset(seed=42)
     a, b = make(seed=5, vector_index=0), make(seed=5, vector_index=0)
     np.testing.assert_array_equal(_episode(a, seed=42), _episode(b, seed=42))
@@ -86,11 +87,11 @@ def test_rllibs_own_wrapper_orders_agents_from_a_set():
 # ------------------------------------------------------------------------------------------- batched env
 def test_batched_env_is_the_batched_core():
     config = ConsensusConfig(n_agents=3, mac="aloha", max_cycles=20)
-    env = rllib.BatchedConsensusEnv(config, 4, seed=3, vector_index=0, reward_scale=2.0)
+    env = rllib_env.BatchedConsensusEnv(config, 4, seed=3, vector_index=0, reward_scale=2.0)
     obs, _ = env.reset(seed=11)
     assert len(obs) == 12 and list(obs)[:4] == ["c0_agent_0", "c0_agent_1", "c0_agent_2", "c1_agent_0"]
     core = ConsensusCore(config, n_copies=4)
-    core_obs = core.reset(seed=rllib._EpisodeSeeding(3, 0, 0).next(11))
+    core_obs = core.reset(seed=rllib_env.EpisodeSeeding(3, 0, 0).next(11))
     np.testing.assert_array_equal(np.stack(list(obs.values())).reshape(4, 3, OBS_DIM), core_obs)
     rng = np.random.default_rng(0)
     for step in range(20):
@@ -118,7 +119,7 @@ def test_batched_update_equals_one_push_per_row():
         x = rng.normal(3.0, 2.0, (size, OBS_DIM))
         for row in x:
             one_by_one.push(row)
-        rllib._push_batch(batched, x)
+        rllib_env.push_batch(batched, x)
     for name in ("mean_array", "sum_sq_diff_array", "mean_delta_array", "sum_sq_diff_delta_array"):
         np.testing.assert_allclose(getattr(batched, name), getattr(one_by_one, name), rtol=1e-12, atol=1e-12)
     assert batched.num_pushes == one_by_one.num_pushes == 38
@@ -141,10 +142,10 @@ def rllib_run(tmp_path_factory) -> Path:
 
 
 def test_one_iteration_saves_a_checkpoint_and_an_evaluation(rllib_run):
-    latest = rllib.latest_checkpoint(rllib_run)
+    latest = rllib_config.latest_checkpoint(rllib_run)
     assert latest is not None and latest.name == "iter_000001"
     assert (latest / "rllib_checkpoint.json").exists()
-    assert (latest / "learner_group" / "learner" / "rl_module" / rllib.MODULE_ID).is_dir()
+    assert (latest / "learner_group" / "learner" / "rl_module" / rllib_config.MODULE_ID).is_dir()
     meta = json.loads((latest / "cnet.json").read_text())
     assert meta["iteration"] == 1 and meta["agent_steps"] > 0
     assert meta["obs_filter"]["count"] > 0 and len(meta["obs_filter"]["mean"]) == OBS_DIM
@@ -157,7 +158,7 @@ def test_one_iteration_saves_a_checkpoint_and_an_evaluation(rllib_run):
 
 def test_evaluation_is_the_packages_and_reproducible(rllib_run):
     saved = json.loads((rllib_run / "final" / "evaluation.json").read_text())
-    again = rllib.evaluate_run(rllib_run, "final", n_copies=4, rel_stderr=0.5, seed=1, max_steps=2000)
+    again = training_evaluate.evaluate_run(rllib_run, "final", n_copies=4, rel_stderr=0.5, seed=1, max_steps=2000)
     for key in ("normalized_cost", "stderr", "load", "steps", "n_copies"):
         assert again[key] == saved[key], key
     done = _rllib(str(rllib_run), "--n-copies", "4", "--max-steps", "1500", "--json", "-", "--stochastic",
@@ -170,12 +171,12 @@ def test_evaluation_is_the_packages_and_reproducible(rllib_run):
 def test_policy_logits_are_rllibs_forward_inference(rllib_run):
     import torch
 
-    policy, cfg, meta = rllib.load_policy(rllib_run)
+    policy, cfg, meta = rllib_scorer.load_policy(rllib_run)
     obs = ConsensusCore(cfg.env, n_copies=5).reset(seed=0)
     for _ in range(3):
         obs = np.abs(obs) + np.random.default_rng(0).random(obs.shape).astype(np.float32)
     ours = policy.logits(obs).reshape(-1, 2)
-    x = rllib.normalise(policy.transform(obs).reshape(-1, OBS_DIM), np.asarray(meta["obs_filter"]["mean"]),
+    x = rllib_config.normalise(policy.transform(obs).reshape(-1, OBS_DIM), np.asarray(meta["obs_filter"]["mean"]),
                         np.asarray(meta["obs_filter"]["std"]))
     with torch.inference_mode():
         theirs = policy.module.forward_inference({"obs": torch.as_tensor(x)})["action_dist_inputs"].numpy()
@@ -189,7 +190,7 @@ def test_resume_continues_and_a_second_run_is_refused(rllib_run):
     progress = [json.loads(line) for line in (rllib_run / "progress.jsonl").read_text().splitlines()]
     assert [p["iteration"] for p in progress] == [1, 2]
     assert progress[1]["agent_steps"] == 2 * progress[0]["agent_steps"]
-    assert rllib.latest_checkpoint(rllib_run).name == "iter_000002"
+    assert rllib_config.latest_checkpoint(rllib_run).name == "iter_000002"
     assert json.loads((rllib_run / "final" / "cnet.json").read_text())["iteration"] == 2
     refused = _rllib("--output-dir", str(rllib_run), "--iterations", "1", "--no-progress-bar", timeout=120)
     assert refused.returncode == 2 and "already holds a run" in refused.stderr and "Traceback" not in refused.stderr

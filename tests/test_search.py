@@ -15,8 +15,12 @@ pytest.importorskip("stable_baselines3")
 from cnet_env.evaluation import evaluate  # noqa: E402
 from cnet_env.experiments.files import DamagedFileError  # noqa: E402
 from cnet_env.policies.shaped import ShapedThreshold  # noqa: E402
-from training import models  # noqa: E402
-from training.evaluate import evaluate_run, load_trained  # noqa: E402
+from training import (
+    manifest,
+    models,  # noqa: E402
+)
+from training.evaluate import evaluate_run  # noqa: E402
+from training.run_kinds import load_trained  # noqa: E402
 from training.train import train  # noqa: E402
 from training.train_config import TrainConfig  # noqa: E402
 
@@ -102,7 +106,7 @@ def test_a_search_exports_and_loads_as_a_shipped_trigger(resumed_pair, tmp_path)
     root, _, _ = resumed_pair
     target = models.export_run(root / "straight", "search_test", models_dir=tmp_path / "models")
     assert (target / "final" / "trigger.json").is_file() and not (target / "final" / "model.zip").exists()
-    sums = (tmp_path / "models" / models.MANIFEST_FILE).read_text()
+    sums = (tmp_path / "models" / manifest.MANIFEST_FILE).read_text()
     assert "search_test/final/trigger.json" in sums
     rule = json.loads((target / "final" / "trigger.json").read_text())
     again = ShapedThreshold.from_json(rule)

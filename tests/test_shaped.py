@@ -264,7 +264,7 @@ _FIRST_N2_LOAD04 = {
 
 def _shipped_rules() -> list[tuple[str, dict]]:
     from cnet_env.experiments import files
-    from training.models import MODELS_DIR
+    from training.manifest import MODELS_DIR
 
     shipped = [(path.parent.parent.name, files.read_json(path))
                for path in sorted(MODELS_DIR.glob("*/final/trigger.json"))]

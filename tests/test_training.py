@@ -32,7 +32,8 @@ from cnet_env.sim.config import ConsensusConfig
 from training import evaluate as training_evaluate
 from training import plot, sweep
 from training.checkpoints import latest_checkpoint
-from training.evaluate import SB3BatchedPolicy, evaluate_loaded, load_run, sb3_score
+from training.evaluate import evaluate_loaded
+from training.sb3_run import SB3BatchedPolicy, load_run, sb3_score
 from training.train import (
     RunFolderError,
     TqdmProgress,

@@ -52,6 +52,7 @@ from cnet_env.sim.core import (
     ConsensusCore,
 )
 from cnet_env.sim.streams import SeedLike, seed_sequence
+from training.search import population_scores
 
 __all__ = ["LearnerOptions", "RelaxedShapedThreshold", "ShapedActor", "CopyCritic", "BatchedPPO", "ROLLOUT_KEYS"]
 
@@ -251,8 +252,6 @@ def measured_price(config: ConsensusConfig, vector: np.ndarray, backoff: float, 
     """μ = −dJ/dload of the deterministic rule ``vector`` near ``target_load``: two runs at Δ and Δ·e^0.1, each
     calibrated to about the budget first (:func:`training.search.population_scores`, common random numbers);
     where noise gives a slope >= 0, J/load (the slope of J ∝ 1/load)."""
-    from training.search import population_scores
-
     pair = np.stack([vector, vector])
     pair[1, 0] += 0.1
     scores = population_scores(config, pair, backoff, copies=copies, warmup_steps=2000, measure_steps=3000,

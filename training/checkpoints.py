@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
-import json
 import math
 import os
 import pickle
@@ -41,7 +40,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from cnet_env.experiments import files
 from cnet_env.experiments.files import DamagedFileError, read_json, write_json
-from training import models
+from training import manifest
 
 #: What marks a folder as holding a run (``training.train`` refuses to write over it without ``--overwrite``).
 RUN_ARTEFACTS: tuple[str, ...] = ("config.json", "summary.json", "final", "checkpoints", "tb")
@@ -493,10 +492,10 @@ def check_trust(run_dir: Path, files: Sequence[Path]) -> None:
 
     :param run_dir: the run folder (named in the warning)
     :param files: the files about to be read (each is hashed once)
-    :raises training.models.UntrustedModelError: naming a file of ``models/`` that is not listed or differs
+    :raises training.manifest.UntrustedModelError: naming a file of ``models/`` that is not listed or differs
     """
-    shipped = [path for path in files if models.is_shipped(path)]
-    models.verify_files(shipped)
+    shipped = [path for path in files if manifest.is_shipped(path)]
+    manifest.verify_files(shipped)
     others = [path for path in files if path not in shipped and path.exists()]
     if not others or all(path.resolve().parent in _WRITTEN_HERE for path in others if path.parent != run_dir):
         return
@@ -527,16 +526,24 @@ def load_model(algo_class: type[BaseAlgorithm], path: Path, **kwargs: Any) -> Ba
                                      f"({type(exc).__name__}: {exc})") from exc
 
 
-def is_rllib_run(run_dir: str | os.PathLike[str]) -> bool:
-    """Whether ``run_dir`` holds a run of ``python -m training.rllib`` (its ``config.json`` has an ``rllib`` entry).
+def check_run_folder(run_dir: str | os.PathLike[str]) -> Path:
+    """Refuse what cannot be a run folder before a loader looks for its snapshot (which would report a missing
+    folder or ``config.json`` as a missing ``model.zip``).
 
-    Here, not in :mod:`training.rllib`, so that ``training.evaluate`` can tell without importing Ray.
+    :param run_dir: the run folder
+    :return: it, as a path
+    :raises FileNotFoundError: naming the missing folder, or its missing ``config.json``
     """
-    path = Path(run_dir) / "config.json"
-    try:
-        return isinstance(json.loads(path.read_text(encoding="utf-8")).get("rllib"), dict)
-    except (OSError, ValueError, AttributeError):
-        return False
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir}: {'not a folder' if run_dir.exists() else 'no such folder'}; give a run "
+                                "folder (of training.train, training.rllib or training.generalist) or a trigger "
+                                "folder of models/ (python -m training.models list)")
+    if not (run_dir / "config.json").is_file():
+        raise FileNotFoundError(f"{run_dir / 'config.json'}: no such file; every run folder holds the config it was "
+                                "trained with, and its model cannot be read without it (restore the file, or the "
+                                "whole folder if it is a partial copy)")
+    return run_dir
 
 
 def find_snapshot(run_dir: Path, which: str, marker: str, missing: str,

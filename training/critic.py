@@ -5,7 +5,7 @@ does not show; a critic on local observations alone is a poor baseline and the p
 (``training.train --critic state``, the MAPPO recipe: centralised training, decentralised execution) each row the
 learner sees is the agent's features followed by :data:`STATE_COLUMNS` columns describing its copy, and
 :class:`LocalActorPolicy` feeds only the first ``actor_dim`` columns (the agent's own) to the policy network. A
-trained policy therefore acts on local information only: :class:`training.evaluate.SB3BatchedPolicy` pads the
+trained policy therefore acts on local information only: :class:`training.sb3_run.SB3BatchedPolicy` pads the
 state columns with zeros, which the policy network never reads.
 """
 

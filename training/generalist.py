@@ -49,7 +49,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 
 from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import BackendUnavailableError
+from cnet_env.experiments.backends import BackendUnavailableError, ensure_ray, run_tasks
 from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.generalist import (
@@ -60,7 +60,8 @@ from cnet_env.policies.generalist import (
 )
 from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold
 from cnet_env.sim.config import ConsensusConfig
-from training.checkpoints import RunFolderError
+from training import manifest
+from training.checkpoints import RunFolderError, lock_run_folder, replaced_folder
 from training.hyperparameters import MAX_SEED, check_integer, check_real
 from training.search import (
     FINAL_CHECK_Z,
@@ -88,7 +89,7 @@ from training.search_state import (
 )
 
 __all__ = ["STATE_FILE", "RULE_FILE", "GeneralistConfig", "draw_points", "warm_start", "point_fitness",
-           "final_check", "train_generalist", "is_generalist_run", "LoadedGeneralistRun", "load_generalist_run", "main"]
+           "final_check", "train_generalist", "LoadedGeneralistRun", "load_generalist_run", "main"]
 
 PROG = "python -m training.generalist"
 #: The trainer's checkpoint, under ``checkpoints/``.
@@ -219,14 +220,12 @@ def warm_start(cfg: GeneralistConfig, models_dir: Path | None = None) -> Conditi
     :param models_dir: where the specialists are (default: the shipped ``models/``)
     :raises FileNotFoundError: ``warm_start="models"`` and fewer specialists than features
     """
-    from training.models import MODELS_DIR
-
     knots = FIRST_KNOTS_TAU
-    found = _specialists(MODELS_DIR if models_dir is None else models_dir, cfg.env.mac)
+    found = _specialists(manifest.MODELS_DIR if models_dir is None else models_dir, cfg.env.mac)
     if len(found) < len(CONDITIONING_FEATURES):
         if cfg.warm_start == "flat":
             return ConditionedThreshold.flat([0.0, -0.5, 0.0, 0.0], knots, cfg.backoff_tau)
-        raise FileNotFoundError(f"{models_dir or MODELS_DIR}: {len(found)} searched specialists "
+        raise FileNotFoundError(f"{models_dir or manifest.MODELS_DIR}: {len(found)} searched specialists "
                                 f"(n*_{cfg.env.mac}_load*), at least {len(CONDITIONING_FEATURES)} needed to start the "
                                 "map from them (or pass --warm-start flat)")
     phi, psi, shapes, levels = [], [], [], []
@@ -271,8 +270,6 @@ def _tasks(cfg: GeneralistConfig, family: ConditionedThreshold, candidates: np.n
 def _score(cfg: GeneralistConfig, tasks: list[ShardTask]) -> list[Scores]:
     if cfg.workers == 1 and cfg.backend == "local":
         return [score_shard(task) for task in tasks]
-    from cnet_env.experiments.backends import run_tasks
-
     # the largest cores first, so that the workers stay busy to the end
     order = sorted(range(len(tasks)), key=lambda i: -tasks[i].config.n_agents * (tasks[i].warmup_steps
                                                                                    + tasks[i].measure_steps))
@@ -408,15 +405,11 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
     :raises BackendUnavailableError: ``backend="ray"`` and Ray cannot be started or reached (checked first)
     :raises FloatingPointError: a candidate's fitness is not finite (nothing of its generation is saved)
     """
-    from training.checkpoints import lock_run_folder
-
     run_dir = Path(cfg.output_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise RunFolderError(f"--output-dir {run_dir} is a file, not a folder: choose a folder for the run")
     state_path = run_dir / "checkpoints" / STATE_FILE
     if cfg.backend == "ray":  # before any work: the cluster answers, or a clear error
-        from cnet_env.experiments.backends import ensure_ray
-
         ensure_ray(cfg.ray_address, cfg.workers)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -515,8 +508,6 @@ def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str
     family = ConditionedThreshold(kept.shape_weights, _fit_log_delta(kept, state["generations"], cfg.env.tau),
                                   kept.knots_tau, kept.backoff_tau)
     stop.phase = "the writing of final/"
-    from training.checkpoints import replaced_folder
-
     with replaced_folder(run_dir / "final") as folder:  # whole or not at all
         files.write_json(folder / RULE_FILE, family.to_json())
         files.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
@@ -528,27 +519,16 @@ def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str
     return summary
 
 
-def is_generalist_run(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a run of this trainer (its ``config.json`` says ``"method": "generalist"``)."""
-    path = Path(run_dir) / "config.json"
-    try:
-        return bool(json.loads(path.read_text(encoding="utf-8")).get("method") == "generalist")
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
 #: Copies of each of the placement's calibrating evaluations (:meth:`LoadedGeneralistRun.at`).
 PLACEMENT_COPIES = 32
 
 
 @dataclass
 class LoadedGeneralistRun(SearchedRuleProgress):
-    """A finished generalist search read back from disk (a :class:`training.evaluate.TrainedRun`), placed at one
+    """A finished generalist search read back from disk (a :class:`training.trained_run.TrainedRun`), placed at one
     team size and load budget by :meth:`at`, which calibrates its log Δ there (and reports it)."""
 
     trainer: ClassVar[str] = "generalist"
-    torch_threads: ClassVar[int | None] = None
-    samples_actions: ClassVar[bool] = False
 
     train: dict[str, Any]
     """The run's settings (``config.json``'s ``train``)."""
@@ -654,16 +634,14 @@ def load_generalist_run(run_dir: str | Path, which: str = "final") -> LoadedGene
     :raises FileNotFoundError: no finished family there
     :raises DamagedFileError: a damaged or invalid ``generalist.json`` (named)
     """
-    from training import models
-
     run_dir = Path(run_dir)
     snapshot = run_dir / "final" if which == "final" else Path(which)
     path = snapshot / RULE_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file; a generalist's family is in final/ once its search has "
                                 f"finished (rerun {PROG} --output-dir RUN_DIR to finish it)")
-    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
-                         if models.is_shipped(p)])
+    manifest.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
+                         if manifest.is_shipped(p)])
     data = files.read_json(path, keys=("rule", "shape_weights", "log_delta_weights", "knots_tau", "backoff_tau"))
     try:
         family = ConditionedThreshold.from_json(data)

@@ -39,7 +39,11 @@ from typing import Annotated, Any
 import tyro
 
 from cnet_env.experiments import cli, files
+from cnet_env.experiments.backends import run_tasks
 from cnet_env.experiments.references import et_cs_tuned_at_load, pair_with_references
+from training import manifest
+from training.evaluate import evaluate_run, learned_contender
+from training.generalist import PLACEMENT_COPIES, load_generalist_run
 from training.plane import plus_minus
 
 __all__ = ["SPECIALIST_MARGIN", "UNSEEN_Z", "UNSEEN_SHARE", "LOAD_TOLERANCE", "CellTask", "score_cell", "table_rows",
@@ -87,8 +91,6 @@ def score_cell(task: CellTask) -> dict[str, Any]:
     it by name)."""
     import time
 
-    from training.evaluate import evaluate_run, learned_contender
-    from training.generalist import load_generalist_run
 
     tick = time.perf_counter()
     placed = load_generalist_run(task.model).at(task.n_agents, task.target_load, seed=task.seed)
@@ -117,9 +119,7 @@ def score_cell(task: CellTask) -> dict[str, Any]:
 
 
 def _specialist(n_agents: int, target_load: float) -> dict[str, Any] | None:
-    from training.models import MODELS_DIR
-
-    path = MODELS_DIR / f"n{n_agents}_aloha_load{target_load:g}" / "final" / "evaluation.json"
+    path = manifest.MODELS_DIR / f"n{n_agents}_aloha_load{target_load:g}" / "final" / "evaluation.json"
     if not path.is_file():
         return None
     stored = files.read_json(path, keys=("normalized_cost", "stderr", "load"))
@@ -205,10 +205,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
     :return: the rows
     """
-    from cnet_env.experiments.backends import run_tasks
-    from training.generalist import PLACEMENT_COPIES, load_generalist_run
-    from training.models import model_path
-
     args = cli.parse(TableArgs, argv, prog=PROG, description=TableArgs.__doc__)
     cli.one_line_warnings(PROG)
     for n in args.n_agents:
@@ -228,7 +224,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.csv:
         cli.output_file(PROG, "--csv", args.csv)
     try:
-        model = str(model_path(args.model))
+        model = str(manifest.model_path(args.model))
         # the largest team's runs (the calibration's copies or the evaluation's) fit in memory
         load_generalist_run(model).check_size(max(args.n_agents), max(args.n_copies, PLACEMENT_COPIES))
     except (FileNotFoundError, files.DamagedFileError) as exc:

@@ -7,6 +7,9 @@ from __future__ import annotations
 import numbers
 from dataclasses import dataclass
 
+from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT
+from cnet_env.policies.shaped import MAX_BUDGET
+from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.validation import check_integer, check_real
 
 __all__ = ["CALIBRATION_ROUNDS", "MAX_SEED", "LearnerSettings", "RunSettings", "SearchSettings", "BatchedPPOSettings",
@@ -217,3 +220,33 @@ class BatchedPPOSettings:
         if self.ppo_final_temperature > self.ppo_temperature:
             raise ValueError(f"ppo_final_temperature must be <= ppo_temperature = {self.ppo_temperature!r} (the "
                              f"relaxation anneals towards the deterministic rule), got {self.ppo_final_temperature!r}")
+
+
+def budget_range(config: ConsensusConfig) -> tuple[float, float]:
+    """The load budgets L the search runs at on ``config``: ``low <= L <= high``.
+
+    ``high`` is :data:`cnet_env.policies.shaped.MAX_BUDGET` (1: carrier sense keeps one packet in flight, and
+    :func:`~cnet_env.policies.shaped.knots_for_budget` refuses more). ``low`` is the smallest load whose reference,
+    tuned ET-CS (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`), can be built on ``config``'s step:
+    :func:`~cnet_env.experiments.sweeps.build_point` refuses more than
+    :data:`~cnet_env.experiments.sweeps.MAX_STEPS_PER_EVENT` steps between events, τ/(L·dt).
+
+    :param config: the system searched on (τ, dt)
+    :return: ``(low, high)``
+    """
+    return config.tau / (config.dt * MAX_STEPS_PER_EVENT), MAX_BUDGET
+
+
+def check_budget(config: ConsensusConfig, target_load: float, name: str = "target_load") -> float:
+    """Refuse a load budget outside :func:`budget_range` before any work (the reference alone takes minutes).
+
+    :param config: the system searched on
+    :param target_load: the budget L
+    :param name: the parameter named in the error
+    :return: the budget as a float
+    :raises ValueError: naming ``name`` and the range
+    """
+    low, high = budget_range(config)
+    checked = check_real(name, target_load, low=low, high=high)
+    assert checked is not None  # not optional
+    return checked

@@ -29,15 +29,11 @@ cannot read on stderr, after listing the others, and exits with status 1.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
-import os
-import re
 import shutil
 import sys
 import tempfile
 import warnings
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -46,198 +42,42 @@ import tyro
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
+from training import manifest
+from training.checkpoints import (
+    VEC_NORMALIZE_FILE,
+    UntrustedModelWarning,
+    check_trust,
+    load_vec_normalize,
+    save_vec_normalize,
+)
+from training.evaluate import evaluate_run
+from training.generalist import LoadedGeneralistRun
+from training.manifest import (
+    MANIFEST_FILE,
+    NAME,
+    UntrustedModelError,
+    check_manifest,
+    file_sha256,
+    list_models,
+    model_path,
+    read_manifest,
+    write_manifest,
+)
+from training.run_kinds import RUN_KINDS, load_trained
 
-__all__ = ["MODELS_DIR", "MANIFEST_FILE", "SHIPPED_FILES", "KIND_FILES", "UntrustedModelError", "model_path",
-           "list_models", "load_trigger", "export_run", "file_sha256", "read_manifest", "is_shipped", "verify_files",
-           "check_manifest", "main"]
+__all__ = ["SHIPPED_FILES", "load_trigger", "export_run", "rescore", "main"]
 
 PROG = "python -m training.models"
-#: The folder of the shipped triggers (beside ``training/`` in a clone or an editable install).
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
-#: The files of a run that a shipped trigger keeps (``final/decision.json`` only where the run has one).
-SHIPPED_FILES: tuple[str, ...] = (
-    "config.json",
-    "summary.json",
-    "final/model.zip",
-    "final/vecnormalize.json",
-    "final/trigger.json",
-    "final/generalist.json",
-    "final/progress.json",
-    "final/decision.json",
-    "final/evaluation.json",
-)
-#: The files only one kind of trigger has: a network (SB3's model and its statistics), a searched rule, or a family
-#: of searched rules conditioned on N and L (training.generalist).
-KIND_FILES: dict[str, tuple[str, ...]] = {"network": ("final/model.zip", "final/vecnormalize.json"),
-                                          "rule": ("final/trigger.json",),
-                                          "conditioned": ("final/generalist.json",)}
-_REQUIRED = ("config.json", "final/model.zip", "final/progress.json")
-#: What a finished search (``training.train --algo search``) must have: its rule instead of a network.
-_REQUIRED_SEARCH = ("config.json", "final/trigger.json", "final/progress.json")
-#: What a finished generalist (``training.generalist``) must have: its conditioned family.
-_REQUIRED_GENERALIST = ("config.json", "final/generalist.json", "final/progress.json")
+#: The files of a run that a shipped trigger keeps (``final/decision.json`` only where the run has one): those of
+#: every kind of run (:data:`training.run_kinds.RUN_KINDS`) that is exported.
+SHIPPED_FILES: tuple[str, ...] = ("config.json", "summary.json",
+                                  *dict.fromkeys(f"final/{name}" for kind in RUN_KINDS for name in kind.files),
+                                  "final/progress.json", "final/decision.json", "final/evaluation.json")
 #: The statistics file of runs of earlier versions (a pickle): export converts it to ``final/vecnormalize.json``,
 #: and an ``--overwrite`` may delete it from a trigger folder exported by an earlier version.
 _LEGACY_SHIPPED = ("final/vecnormalize.pkl",)
 #: The files of a run that are pickles (loading them runs code): export lists them only with ``--trust-pickle``.
 _PICKLES = ("final/model.zip", *_LEGACY_SHIPPED)
-#: The list of SHA-256 sums of the shipped triggers' files, in ``models/`` (``sha256sum -c`` reads it there).
-MANIFEST_FILE = "SHA256SUMS"
-#: What a trigger's name may be: a plain folder name (no separators, no ``..``, not hidden).
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
-
-
-class UntrustedModelError(DamagedFileError):
-    """A file of a trigger in ``models/`` that is not listed in the manifest or differs from its sum: it is not
-    what was shipped, and loading it would run its code, so it is refused (a :class:`DamagedFileError`, so that
-    every command reports it as one: ``path`` and ``problem``)."""
-
-
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """The SHA-256 sum of a file, as hex."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def read_manifest(models_dir: str | os.PathLike[str] | None = None) -> dict[str, str]:
-    """The sums of :data:`MANIFEST_FILE` (``sha256sum`` format: ``HEX  NAME/PATH`` per line).
-
-    :param models_dir: the folder (default :data:`MODELS_DIR`)
-    :return: ``{relative path: hex sum}``, empty if there is no manifest
-    :raises UntrustedModelError: if a line is not of that form
-    """
-    path = Path(MODELS_DIR if models_dir is None else models_dir) / MANIFEST_FILE
-    if not path.is_file():
-        return {}
-    sums = {}
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        digest, sep, relative = line.partition("  ")
-        if not (sep and re.fullmatch(r"[0-9a-f]{64}", digest) and relative):
-            raise UntrustedModelError(path, f"line {number} is not 'SHA256  PATH': {line!r}")
-        sums[relative] = digest
-    return sums
-
-
-def _write_manifest(models_dir: Path, sums: dict[str, str]) -> None:
-    text = "".join(f"{sums[relative]}  {relative}\n" for relative in sorted(sums))
-    handle, tmp = tempfile.mkstemp(prefix=f".{MANIFEST_FILE}.", suffix=".tmp", dir=models_dir)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            out.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, models_dir / MANIFEST_FILE)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _shipped_parts(path: str | os.PathLike[str]) -> tuple[Path, tuple[str, ...]] | None:
-    """Where ``path``, as given (links not followed), lies in :data:`MODELS_DIR`: the folder that is ``models/``
-    (one of its ancestors, whatever link leads there) and the names below it; ``None`` outside it."""
-    absolute = Path(os.path.abspath(path))
-    root = MODELS_DIR.resolve()
-    for depth, ancestor in enumerate(reversed((absolute, *absolute.parents))):
-        if ancestor.resolve() == root:
-            return ancestor, absolute.parts[depth + 1:]
-    return None
-
-
-def is_shipped(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` lies inside :data:`MODELS_DIR`, as given or resolved (links followed): a link in
-    ``models/`` to a file elsewhere is in ``models/`` (and refused by :func:`verify_files`)."""
-    return _shipped_parts(path) is not None or Path(path).resolve().is_relative_to(MODELS_DIR.resolve())
-
-
-def verify_files(paths: Iterable[str | os.PathLike[str]]) -> None:
-    """Check files of shipped triggers against the manifest before they are read (each file hashed once).
-
-    A symbolic link inside ``models/`` (a file, a trigger folder or its ``final/``) is refused whatever it points
-    to: the manifest lists the files of the folder, and a link would load another file under a listed name.
-
-    :param paths: files inside :data:`MODELS_DIR` (others are skipped: see :func:`is_shipped`)
-    :raises UntrustedModelError: naming the first file that is a link, is not listed or differs from its sum
-    """
-    root = MODELS_DIR.resolve()
-    sums: dict[str, str] | None = None
-    for path in paths:
-        where = _shipped_parts(path)
-        if where is not None:
-            anchor, names = where
-            for depth in range(1, len(names) + 1):
-                link = anchor.joinpath(*names[:depth])
-                if link.is_symlink():
-                    raise UntrustedModelError(path, f"is read through the symbolic link {link} (to "
-                                                    f"{os.readlink(link)}) inside {root}: only the files listed in "
-                                                    f"{MANIFEST_FILE} themselves are loaded from there, and loading "
-                                                    "a model runs code from its files, so it is refused; restore "
-                                                    "the folder (git checkout models/)")
-        resolved = Path(path).resolve()
-        if not resolved.is_relative_to(root) or not resolved.is_file():
-            continue
-        if sums is None:
-            sums = read_manifest(root)
-        relative = resolved.relative_to(root).as_posix()
-        if relative not in sums:
-            raise UntrustedModelError(path, f"is not listed in {root / MANIFEST_FILE}: it was not shipped (or "
-                                            "exported) with this folder, and loading a model runs code from its "
-                                            "files, so it is refused; restore the folder (git checkout models/) or "
-                                            "export the run again with python -m training.models export")
-        if file_sha256(resolved) != sums[relative]:
-            raise UntrustedModelError(path, f"differs from its SHA-256 sum in {root / MANIFEST_FILE}: it was "
-                                            "modified after it was shipped, and loading a model runs code from its "
-                                            "files, so it is refused; restore it (git checkout models/) or export "
-                                            "the run again with python -m training.models export")
-
-
-def check_manifest(models_dir: str | os.PathLike[str] | None = None) -> list[str]:
-    """Compare every file of every trigger folder with the manifest.
-
-    :param models_dir: the folder (default :data:`MODELS_DIR`)
-    :return: one line per problem (a symbolic link, a file not listed, a sum that differs, a listed file that is
-        missing); empty if all agree
-    """
-    root = Path(MODELS_DIR if models_dir is None else models_dir)
-    sums = read_manifest(root)
-    problems = []
-    present = sorted(p.relative_to(root).as_posix() for p in root.glob("*/**/*") if p.is_file())
-    links = sorted(Path(folder, name).relative_to(root).as_posix() for folder, dirs, files in os.walk(root)
-                   for name in dirs + files if Path(folder, name).is_symlink())
-    problems += [f"{relative}: a symbolic link (loading refuses links inside {root.name}/)" for relative in links]
-    for relative in present:
-        if relative not in sums:
-            problems.append(f"{relative}: not listed in {MANIFEST_FILE}")
-        elif file_sha256(root / relative) != sums[relative]:
-            problems.append(f"{relative}: differs from its sum in {MANIFEST_FILE}")
-    problems += [f"{relative}: listed in {MANIFEST_FILE}, missing" for relative in sorted(set(sums) - set(present))]
-    return problems
-
-
-def model_path(name: str | Path) -> Path:
-    """The folder of a shipped trigger (a name in :data:`MODELS_DIR`) or of any run folder given as a path.
-
-    :raises FileNotFoundError: naming the shipped triggers if there is no such folder
-    """
-    path = Path(name)
-    if path.is_dir():
-        return path
-    shipped = MODELS_DIR / str(name)
-    if shipped.is_dir():
-        return shipped
-    raise FileNotFoundError(f"no trained trigger {str(name)!r}: not a folder, and not one of {list_models()} in "
-                            f"{MODELS_DIR}")
-
-
-def list_models() -> list[str]:
-    """The names of the shipped triggers (folders of :data:`MODELS_DIR` with a ``config.json``; not a hidden one,
-    such as the temporary folder of an interrupted export)."""
-    if not MODELS_DIR.is_dir():
-        return []
-    return sorted(p.name for p in MODELS_DIR.iterdir() if (p / "config.json").is_file() and _NAME.fullmatch(p.name))
-
-
 def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int | None = None,
                  target_load: float | None = None, calibrate: bool = True, seed: int = 0, n_copies: int = 32,
                  max_steps: int = 10_000, rel_stderr: float = 0.004):
@@ -261,9 +101,6 @@ def load_trigger(name: str | Path, deterministic: bool = True, *, n_agents: int 
         trained on (a conditioned trigger: that system at ``n_agents``)
     :raises ValueError: ``n_agents``/``target_load`` missing for a conditioned trigger, or given for another
     """
-    from training.evaluate import load_trained
-    from training.generalist import LoadedGeneralistRun
-
     run = load_trained(model_path(name), "final")
     if isinstance(run, LoadedGeneralistRun):
         if n_agents is None or target_load is None:
@@ -305,22 +142,16 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path | None = N
     :raises FileExistsError: if the trigger exists and ``overwrite`` is False, or the folder is not an exported
         trigger (it holds other files, or is a link or a file)
     """
-    from training.checkpoints import (
-        VEC_NORMALIZE_FILE,
-        UntrustedModelWarning,
-        check_trust,
-        load_vec_normalize,
-        save_vec_normalize,
-    )
-
     source = Path(run_dir)
-    models_dir = MODELS_DIR if models_dir is None else models_dir
-    if not isinstance(name, str) or not _NAME.fullmatch(name):
+    models_dir = manifest.MODELS_DIR if models_dir is None else models_dir
+    if not isinstance(name, str) or not NAME.fullmatch(name):
         raise ValueError(f"name must be a plain folder name inside {models_dir} (letters, digits and ._+-, not "
                          f"starting with a dot), got {name!r}")
-    conditioned = (source / "final" / "generalist.json").is_file()
-    search = conditioned or (source / "final" / "trigger.json").is_file()  # plain JSON either way: no statistics
-    required = _REQUIRED_GENERALIST if conditioned else _REQUIRED_SEARCH if search else _REQUIRED
+    # the kind whose trained file is there (SB3's network if none is)
+    kind = next((kind for kind in RUN_KINDS if kind.files and (source / "final" / kind.files[0]).is_file()),
+                RUN_KINDS[0])
+    search = kind is not RUN_KINDS[0]  # a rule or a family of rules: plain JSON, no statistics
+    required = ("config.json", f"final/{kind.files[0]}", "final/progress.json")
     missing = [f for f in required if not (source / f).is_file()]
     stats = source / "final" / VEC_NORMALIZE_FILE
     legacy = source / _LEGACY_SHIPPED[0]
@@ -332,7 +163,7 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path | None = N
     target = models_dir / name
     old_files = _exported_files(target, overwrite) if target.exists() or target.is_symlink() else []
     convert = not search and not stats.is_file()  # a pickle of an earlier version, unpickled to be converted
-    listed = set(read_manifest(MODELS_DIR).values()) | set(read_manifest(models_dir).values())
+    listed = set(read_manifest(manifest.MODELS_DIR).values()) | set(read_manifest(models_dir).values())
     new = [relative for relative in SHIPPED_FILES + (_LEGACY_SHIPPED if convert else ())
            if (source / relative).is_file() and file_sha256(source / relative) not in listed]
     pickles = [relative for relative in new if relative in _PICKLES]
@@ -372,7 +203,7 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path | None = N
     for path in sorted(target.rglob("*")):
         if path.is_file():
             sums[path.relative_to(models_dir).as_posix()] = file_sha256(path)
-    _write_manifest(models_dir, sums)
+    write_manifest(models_dir, sums)
     return target
 
 
@@ -389,7 +220,7 @@ def _exported_files(target: Path, overwrite: bool) -> list[Path]:
     files = [p for p in entries if p in ours and p.is_file() and not p.is_symlink()]
     final = target / "final"
     foreign = [p for p in entries if p not in files and not (p == final and p.is_dir() and not p.is_symlink())]
-    trained = any((target / "final" / f).is_file() for f in ("model.zip", "trigger.json", "generalist.json"))
+    trained = any((target / "final" / kind.files[0]).is_file() for kind in RUN_KINDS if kind.files)
     if foreign or not (target / "config.json").is_file() or not trained:
         what = (f"also holds {', '.join(str(p.relative_to(target)) for p in foreign[:5])}"
                 + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "") if foreign
@@ -447,8 +278,6 @@ def rescore(name: str, seed: int) -> dict[str, Any]:
     :return: ``{"name", "stored_cost", "stored_stderr", "stored_load", "cost", "stderr", "load", "seed", "z"}``
         with ``z`` the difference in combined standard errors
     """
-    from training.evaluate import evaluate_run
-
     folder = model_path(name)
     stored = files.read_json(folder / "final" / "evaluation.json",
                            keys=("normalized_cost", "stderr", "load", "n_copies", "target_rel_stderr", "max_steps"))
@@ -465,7 +294,7 @@ def _describe(name: str) -> str:
 
     :raises DamagedFileError: naming ``config.json`` or ``final/evaluation.json`` if it cannot be described
     """
-    folder = MODELS_DIR / name
+    folder = manifest.MODELS_DIR / name
     config_path = folder / "config.json"
     config = files.read_json(config_path, keys=("train",))
     try:
@@ -495,20 +324,20 @@ def _list() -> int:
     """``list``: one line per trigger; a folder that cannot be described (a damaged ``config.json`` or
     ``evaluation.json``, or none) is named on stderr after the others are listed, and the status is then 1."""
     names = list_models()
-    broken = [f"{p}: no config.json, not a trigger folder" for p in sorted(MODELS_DIR.iterdir())
-              if p.is_dir() and _NAME.fullmatch(p.name) and p.name not in names] if MODELS_DIR.is_dir() else []
+    broken = [f"{p}: no config.json, not a trigger folder" for p in sorted(manifest.MODELS_DIR.iterdir())
+              if p.is_dir() and NAME.fullmatch(p.name) and p.name not in names] if manifest.MODELS_DIR.is_dir() else []
     for name in names:
         try:
             print(_describe(name), flush=True)
         except DamagedFileError as exc:
             broken.append(str(exc))
     if not names:
-        print(f"no trained triggers in {MODELS_DIR}")
+        print(f"no trained triggers in {manifest.MODELS_DIR}")
     for line in broken:
         print(f"{PROG}: warning: {line}", file=sys.stderr)
     if broken:
-        print(f"{PROG}: {len(broken)} folder{'s' if len(broken) > 1 else ''} of {MODELS_DIR} could not be listed "
-              f"(exit status 1); {PROG} verify checks them against {MANIFEST_FILE}", file=sys.stderr)
+        print(f"{PROG}: {len(broken)} folder{'s' if len(broken) > 1 else ''} of {manifest.MODELS_DIR} could not be "
+              f"listed (exit status 1); {PROG} verify checks them against {MANIFEST_FILE}", file=sys.stderr)
     return 1 if broken else 0
 
 
@@ -531,18 +360,18 @@ def main(argv: list[str] | None = None) -> int:
             cli.error(PROG, str(exc), usage=False)
         n_files = len(read_manifest())
         print("\n".join(problems) if problems else f"{n_files} files of {len(list_models())} triggers match "
-                                                   f"{MODELS_DIR / MANIFEST_FILE}")
+                                                   f"{manifest.MODELS_DIR / MANIFEST_FILE}")
         return 1 if problems else 0
     if isinstance(args, RescoreArgs):
         cli.check_option(PROG, "--seed", args.seed, low=0, integer=True)
         if args.json not in (None, "-"):  # before the evaluations, not after them
             cli.output_file(PROG, "--json", args.json)
         names = list(args.names) or [n for n in list_models()
-                                     if (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
+                                     if (manifest.MODELS_DIR / n / "final" / "evaluation.json").is_file()]
         unknown = [n for n in names if n not in list_models()]
         if unknown:
             cli.error(PROG, f"no shipped trigger named {', '.join(unknown)} ({PROG} list)", usage=False)
-        unscored = [n for n in names if not (MODELS_DIR / n / "final" / "evaluation.json").is_file()]
+        unscored = [n for n in names if not (manifest.MODELS_DIR / n / "final" / "evaluation.json").is_file()]
         if unscored:
             cli.error(PROG, f"{', '.join(unscored)} has no stored evaluation to rescore against (a conditioned "
                             "trigger runs at any N and L: score it with python -m training.generalist_table)",

@@ -34,7 +34,8 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli, files
+from cnet_env.experiments import backends, cli, files
+from training.sweep import compare_record
 
 PROG = "python -m training.plane"
 #: (column prefix in a comparison row, label) of each reference, in the table's order.
@@ -84,8 +85,6 @@ class RunTask:
 def compare_run(task: RunTask) -> dict[str, Any]:
     """The references at a run's stored evaluation (:func:`training.sweep.compare_record` with that evaluation's
     copies, target error, cap and seed), saved to ``task.save_to``; module level, so a worker imports it."""
-    from training.sweep import compare_record
-
     record = task.record
     row = compare_record(record, n_copies=record["n_copies"], rel_stderr=record["target_rel_stderr"],
                          seed=record["seed"], max_steps=record["max_steps"], progress=False)
@@ -99,8 +98,6 @@ def _compared_runs(folders: list[Path], workers: int, cache_dir: Path | None = N
     """``(comparison row, record)`` of each run folder: the references at its stored evaluation's load, with that
     evaluation's copies, target error, cap and seed; a row saved in ``cache_dir`` for the same stored evaluation
     is reused."""
-    from cnet_env.experiments import backends
-
     records = [_stored_run(folder) for folder in folders]
     rows: dict[int, dict[str, Any]] = {}
     tasks = []

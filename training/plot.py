@@ -100,7 +100,7 @@ def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | t
     return records
 
 
-#: How the legend names each trainer's policies (:attr:`training.evaluate.TrainedRun.trainer`); SB3's by the
+#: How the legend names each trainer's policies (:attr:`training.trained_run.TrainedRun.trainer`); SB3's by the
 #: record's ``algo``.
 TRAINER_LABELS: dict[str, str] = {"search": "searched rule", "generalist": "conditioned rule", "rllib": "RLlib PPO",
                                   "ppo": "PPO-trained rule"}

@@ -15,26 +15,27 @@ evaluation they stop at once (those are redone on ``--resume``). A second signal
 from __future__ import annotations
 
 import math
+import pickle
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
+import torch
 
 from cnet_env.experiments import files
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
-from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule
-
-if TYPE_CHECKING:
-    from training.batched_ppo import BatchedPPO, LearnerOptions
-    from training.train_config import TrainConfig
+from training.batched_ppo import BatchedPPO, LearnerOptions
+from training.checkpoints import replaced_folder
+from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule, load_search_run
+from training.train_config import TrainConfig
 
 __all__ = ["CHECKPOINT_DIR", "STATE_FILE", "ppo_checkpoint", "learner_options", "train_batched_ppo",
-           "LoadedPPORun", "is_batched_ppo_run"]
+           "LoadedPPORun", "load_ppo_run"]
 
 #: The checkpoint folder of a run (under ``checkpoints/``).
 CHECKPOINT_DIR = "ppo"
@@ -50,8 +51,6 @@ def ppo_checkpoint(run_dir: Path) -> Path | None:
 
 def learner_options(cfg: TrainConfig) -> LearnerOptions:
     """The learner's settings from the run's config."""
-    from training.batched_ppo import LearnerOptions
-
     return LearnerOptions(copies=cfg.ppo_copies, steps=cfg.ppo_steps, epochs=cfg.ppo_epochs,
                           minibatch=cfg.ppo_minibatch, learning_rate=cfg.ppo_learning_rate,
                           critic_learning_rate=cfg.ppo_critic_learning_rate, gamma=cfg.gamma,
@@ -62,10 +61,6 @@ def learner_options(cfg: TrainConfig) -> LearnerOptions:
 
 
 def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:
-    import torch
-
-    from training.checkpoints import replaced_folder
-
     folder = run_dir / "checkpoints" / CHECKPOINT_DIR
     with replaced_folder(folder) as tmp:  # whole or not at all
         torch.save(learner.state_dict(), tmp / STATE_FILE)
@@ -74,10 +69,6 @@ def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:
 
 
 def _load(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    import pickle
-
-    import torch
-
     progress = files.read_json(checkpoint / "progress.json", keys=("num_timesteps", "iterations", "wall_s"))
     try:
         state = torch.load(checkpoint / STATE_FILE, weights_only=True)  # tensors and numbers only: runs no code
@@ -107,11 +98,6 @@ def train_batched_ppo(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, 
 
 def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_config: Any,
            stop: search_state.StopRequests) -> dict[str, Any]:
-    import torch
-
-    from training.batched_ppo import BatchedPPO
-    from training.checkpoints import replaced_folder
-
     started = time.perf_counter()
     torch.set_num_threads(cfg.torch_threads)
     per_iteration = cfg.rollout_timesteps
@@ -217,19 +203,9 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     return summary
 
 
-def is_batched_ppo_run(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a run of ``training.train --algo ppo`` (its ``config.json`` says so)."""
-    from training.train_config import read_run_config
-
-    try:
-        return read_run_config(Path(run_dir)).method == "ppo"
-    except (OSError, ValueError, TypeError, DamagedFileError):
-        return False
-
-
 @dataclass
 class LoadedPPORun(LoadedSearchRun):
-    """A finished ``--algo ppo`` run read back (a :class:`training.evaluate.TrainedRun`): the deterministic rule of
+    """A finished ``--algo ppo`` run read back (a :class:`training.trained_run.TrainedRun`): the deterministic rule of
     ``final/trigger.json``, read as a search's is."""
 
     trainer: ClassVar[str] = "ppo"
@@ -240,3 +216,7 @@ class LoadedPPORun(LoadedSearchRun):
         """Rollouts (PPO iterations) trained."""
         return int(self.progress["iterations"])
 
+
+def load_ppo_run(run_dir: str | Path, which: str = "final") -> LoadedPPORun:
+    """Read a finished ``--algo ppo`` run: :func:`training.search.load_search_run` as :class:`LoadedPPORun`."""
+    return load_search_run(run_dir, which, LoadedPPORun)  # type: ignore[return-value]

@@ -66,55 +66,34 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.experiments import cli, files
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
-from training.checkpoints import (  # noqa: F401
+from training.checkpoints import (
     RunFolderError,
     check_trust,
-    is_rllib_run,
     open_run_folder,
-    print_summary,  # is_rllib_run re-exported
+    print_summary,
 )
-from training.rllib_config import (  # noqa: F401
+from training.evaluate import evaluate_run
+from training.rllib_config import (
     ENV_NAME,
-    ENV_RUNNERS,
     FILTER_CLIP,
-    FILTER_EPSILON,
     MARKER,
     MODULE_ID,
     RESUMABLE_FIELDS,
     RUN_ARTEFACTS,
     RLlibConfig,
     checkpoint_name,
-    default_system,
     latest_checkpoint,
-    normalise,
-    observation_transform,
     read_run_config,
 )
-
-# the roles' modules: their names are re-exported here (training.rllib.RLlibConfig, .BatchedConsensusEnv, ...)
-from training.rllib_env import (  # noqa: F401
-    BatchedConsensusEnv,
-    CnetParallelPettingZooEnv,
+from training.rllib_env import (
     SharedObsFilter,
     SystemMetrics,
     TriggerPPOModule,
-    _context,
-    _EpisodeSeeding,
-    _push_batch,
-    _Tally,
     filter_statistics,
     make_env,
-)
-from training.rllib_scorer import (  # noqa: F401
-    LoadedRLlibRun,
-    RLlibBatchedPolicy,
-    evaluate_run,
-    load_policy,
-    load_rllib_run,
-    resolve_snapshot,
 )
 
 PROG = "python -m training.rllib"
@@ -182,7 +161,7 @@ def _to_shared_module(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
     return MODULE_ID
 
 
-def _register_env() -> None:
+def register_consensus_env() -> None:
     from ray.tune.registry import register_env
 
     register_env(ENV_NAME, make_env)
@@ -191,8 +170,6 @@ def _register_env() -> None:
 def ensure_ray(cfg: RLlibConfig) -> None:
     """Start a local Ray (``num_env_runners + 1`` CPUs) or join ``cfg.ray_address`` (see
     :func:`cnet_env.experiments.backends.ensure_ray`)."""
-    from cnet_env.experiments import backends
-
     backends.ensure_ray(cfg.ray_address, cfg.num_env_runners + 1)
 
 
@@ -304,7 +281,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
 
     torch.set_num_threads(cfg.torch_threads)
     ensure_ray(cfg)
-    _register_env()
+    register_consensus_env()
     # a resumed session samples new episodes: its seed is derived from (seed, iteration), as training.train does
     seed = cfg.seed if checkpoint is None else int(
         np.random.SeedSequence([cfg.seed, start_iteration]).generate_state(1)[0] % (2**31))
@@ -427,7 +404,6 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     cli.one_line_warnings(PROG)
-    from cnet_env.experiments import backends
 
     try:
         cfg = parse_config(argv)

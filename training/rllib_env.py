@@ -3,7 +3,7 @@ metrics callback.
 
 * :class:`BatchedConsensusEnv`: ONE MultiAgentEnv over the batched core (``--env-runner batched``);
 * :class:`CnetParallelPettingZooEnv`: the thin adapter of RLlib's ``ParallelPettingZooEnv`` route
-  (``--env-runner pettingzoo``), with the per-runner episode seeding of :class:`_EpisodeSeeding`;
+  (``--env-runner pettingzoo``), with the per-runner episode seeding of :class:`EpisodeSeeding`;
 * :func:`make_env`: the env creator registered with Ray (:data:`~training.rllib_config.ENV_NAME`);
 * :class:`SharedObsFilter`: the feature map and ONE running mean/std statistic for every agent;
 * :class:`TriggerPPOModule` (initial transmit probability) and :class:`SystemMetrics` (the training system's
@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+import cnet_env
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_DIM, ConsensusCore
 from cnet_env.sim.streams import EpisodeSeeds
@@ -66,7 +67,7 @@ _quiet_rllib_own_deprecation()
 _env_counter: dict[int, itertools.count] = {}
 
 
-class _EpisodeSeeding:
+class EpisodeSeeding:
     """Episode seeds of one env under RLlib: from the run's seed, the runner's index and the env's index in it.
 
     ``reset(seed=s)`` restarts the sequence at ``SeedSequence([run entropy, s], spawn_key=(runner, env))``, so
@@ -136,7 +137,7 @@ class CnetParallelPettingZooEnv(MultiAgentEnv):
     * agent order: PettingZoo's ``possible_agents`` (RLlib's wrapper lists ``set(env.agents)``, whose order
       changes with the process's hash seed);
     * ``render()``: in the env's own ``render_mode`` (RLlib's wrapper passes ``self.render_mode``, None);
-    * seeding: see :class:`_EpisodeSeeding`; no seedless reset at construction;
+    * seeding: see :class:`EpisodeSeeding`; no seedless reset at construction;
     * ``reward_scale`` multiplies the team reward (the raw per-step rewards are of order τN(N−1)dt, tiny).
 
     :param env: a :class:`cnet_env.envs.pettingzoo_env.ConsensusParallelEnv`
@@ -159,12 +160,12 @@ class CnetParallelPettingZooEnv(MultiAgentEnv):
         self.action_space = spaces.Dict(self.action_spaces)
         self.render_mode = getattr(env, "render_mode", None)
         self.reward_scale = float(reward_scale)
-        self._seeding = _EpisodeSeeding(seed, worker_index, vector_index)
+        self._seeding = EpisodeSeeding(seed, worker_index, vector_index)
         self.tally = _Tally()
         self.config = env.config
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """Start an episode (seeded by :class:`_EpisodeSeeding`); all agents act."""
+        """Start an episode (seeded by :class:`EpisodeSeeding`); all agents act."""
         obs, infos = self.par_env.reset(seed=self._seeding.next(seed), options=options)
         self.agents = list(self.possible_agents)
         return obs, infos or {}
@@ -226,7 +227,7 @@ class BatchedConsensusEnv(MultiAgentEnv):
         self.observation_space = spaces.Dict(self.observation_spaces)
         self.action_space = spaces.Dict(self.action_spaces)
         self.reward_scale = float(reward_scale)
-        self._seeding = _EpisodeSeeding(seed, worker_index, vector_index)
+        self._seeding = EpisodeSeeding(seed, worker_index, vector_index)
         self.tally = _Tally()
         self._false = dict.fromkeys(self.possible_agents, False)
         self._false["__all__"] = False
@@ -237,7 +238,7 @@ class BatchedConsensusEnv(MultiAgentEnv):
         return dict(zip(self.possible_agents, obs.reshape(-1, OBS_DIM), strict=True))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """Start an episode in every copy (seeded by :class:`_EpisodeSeeding`)."""
+        """Start an episode in every copy (seeded by :class:`EpisodeSeeding`)."""
         obs = self.core.reset(seed=self._seeding.next(seed))
         self.agents = list(self.possible_agents)
         return self._obs_dict(obs), {}
@@ -267,8 +268,6 @@ def make_env(env_config: Any) -> MultiAgentEnv:
     :param env_config: the env config
     :return: a :class:`BatchedConsensusEnv` or a :class:`CnetParallelPettingZooEnv`
     """
-    import cnet_env
-
     options, worker, vector = _context(env_config)
     common: dict[str, Any] = dict(seed=options.get("seed"), worker_index=worker, vector_index=vector,
                                   reward_scale=float(options.get("reward_scale", 1.0)))
@@ -279,7 +278,7 @@ def make_env(env_config: Any) -> MultiAgentEnv:
 
 
 # ======================================================================================== observations
-def _push_batch(stat: Any, x: np.ndarray) -> None:
+def push_batch(stat: Any, x: np.ndarray) -> None:
     """Add the rows of ``x`` to an RLlib ``RunningStat`` (and its deltas) at once, as that many ``push`` calls
     would (Chan et al.'s pairwise update instead of one Welford step per row)."""
     m = x.shape[0]
@@ -342,8 +341,8 @@ class SharedObsFilter(MeanStdFilter):
         if self._transform is not None:
             x = self._transform(x)
         if self._update_stats:
-            _push_batch(running.running_stats, x)
-            _push_batch(running.buffer, x)
+            push_batch(running.running_stats, x)
+            push_batch(running.buffer, x)
         out = normalise(x, running.running_stats.mean, running.running_stats.std, self.clip_by_value)
         box = self._agent_space()
         for episode, row in zip(agents, out, strict=True):

@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     refusing runs that are not of :mod:`training.rllib`.
 
     :param argv: arguments (default ``sys.argv[1:]``)
-    :return: the record (see :func:`training.rllib.evaluate_run`)
+    :return: the record (see :func:`training.evaluate.evaluate_run`)
     """
     from training.evaluate import run_cli
 

@@ -2,8 +2,8 @@
 
 :func:`load_rllib_run` reads the run's config, module and observation statistics from a checkpoint (no Ray
 cluster is started; RLlib must be installed to rebuild the module); :class:`LoadedRLlibRun` is a
-:class:`training.evaluate.TrainedRun`, so :func:`training.evaluate.evaluate_run` scores it with the same code
-and the same record as an SB3 run (:func:`evaluate_run` here is that, for an RLlib run).
+:class:`training.trained_run.TrainedRun`, so :func:`training.evaluate.evaluate_run` scores it with the same code
+and the same record as an SB3 run.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_DIM
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from training.checkpoints import find_snapshot
+from training.memory import check_memory
 from training.rllib_config import (
     FILTER_CLIP,
     MODULE_ID,
@@ -33,13 +34,14 @@ from training.rllib_config import (
     observation_transform,
     read_run_config,
 )
+from training.trained_run import LoadedRunBase
 
 
 class RLlibBatchedPolicy(BatchedPolicy):
     """A trained RLlib module as a :class:`~cnet_env.evaluation.protocol.BatchedPolicy`: the run's feature map, the
     observation statistics frozen at save time, then the module's ``forward_inference`` on every agent.
 
-    Like SB3's :class:`training.evaluate.SB3BatchedPolicy` it declares nothing (every default of the protocol):
+    Like SB3's :class:`training.sb3_run.SB3BatchedPolicy` it declares nothing (every default of the protocol):
     a grid policy, averaged plainly, acting on each agent's own observation, without memory.
 
     :param module: the shared RLModule (torch)
@@ -102,8 +104,8 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
 
 
 @dataclass
-class LoadedRLlibRun:
-    """A trained RLlib run read back from disk: a :class:`training.evaluate.TrainedRun`, so
+class LoadedRLlibRun(LoadedRunBase):
+    """A trained RLlib run read back from disk: a :class:`training.trained_run.TrainedRun`, so
     :func:`training.evaluate.evaluate_run` scores it as it scores SB3's runs (the same record)."""
 
     trainer: ClassVar[str] = "rllib"
@@ -122,26 +124,6 @@ class LoadedRLlibRun:
     """The checkpoint folder the module came from."""
 
     @property
-    def env_config(self) -> ConsensusConfig:
-        """The training system."""
-        return self.train_config.env
-
-    @property
-    def features(self) -> str:
-        """The feature map the network was trained on."""
-        return self.train_config.features
-
-    @property
-    def target_load(self) -> float | None:
-        """``None``: RLlib runs are trained at the price λ = ``comm_cost``."""
-        return None
-
-    @property
-    def decision_offset(self) -> float:
-        """0: the deterministic policy takes the likelier action."""
-        return 0.0
-
-    @property
     def num_timesteps(self) -> int:
         """Agent-steps trained."""
         return int(self.meta["agent_steps"])
@@ -158,9 +140,7 @@ class LoadedRLlibRun:
         return self.meta.get("obs_filter") if self.train_config.norm_obs else None
 
     def check_size(self, n_agents: int, n_copies: int) -> None:
-        """:func:`training.evaluate.check_memory` for this network (one frame, OBS_DIM inputs)."""
-        from training.evaluate import check_memory
-
+        """:func:`training.memory.check_memory` for this network (one frame, OBS_DIM inputs)."""
         check_memory(n_agents, n_copies, tau_steps=self.env_config.tau_steps, frame_stack=1, width=OBS_DIM,
                      hidden=max(self.train_config.net_arch))
 
@@ -210,29 +190,3 @@ def load_policy(run_dir: str | os.PathLike[str], which: str = "final", determini
     """
     run = load_rllib_run(run_dir, which)
     return run.policy(config or run.env_config, deterministic), run.train_config, run.meta
-
-
-def evaluate_run(run_dir: str | os.PathLike[str], which: str = "final", *, n_copies: int = 128,
-                 rel_stderr: float = 0.005, seed: SeedLike = 0, deterministic: bool = True,
-                 overrides: dict[str, Any] | None = None, max_steps: int = 1_000_000,
-                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Score an RLlib run with :func:`training.evaluate.evaluate_run` (the one record of SB3's and RLlib's runs,
-    scored by :func:`cnet_env.evaluation.evaluate` as the baselines are).
-
-    :param run_dir: the run folder
-    :param which: ``final``, ``latest`` or a checkpoint folder
-    :param n_copies: copies of the evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: the evaluation's seed
-    :param deterministic: deterministic or sampled actions
-    :param overrides: config fields changed for the evaluation (e.g. ``{"mac": "csma"}``)
-    :param max_steps: cap on steps per copy
-    :param progress: called with the steps done after each chunk
-    :return: the record of :func:`training.evaluate.evaluate_run` (``trainer`` ``"rllib"``, ``num_timesteps``:
-        agent-steps, ``iteration``)
-    """
-    from training import evaluate
-
-    return evaluate.evaluate_run(run_dir, which, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                 deterministic=deterministic, overrides=overrides, max_steps=max_steps,
-                                 progress=progress, run=load_rllib_run(run_dir, which))

@@ -50,27 +50,27 @@ import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
 from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.experiments import cli, files
+from cnet_env.experiments.backends import run_tasks
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load
-from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, MAX_BUDGET, ShapedThreshold, knots_for_budget
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
-from training import search_state
-from training.hyperparameters import CALIBRATION_ROUNDS, check_real
-
-if TYPE_CHECKING:
-    from training.train_config import TrainConfig
+from training import manifest, search_state
+from training.checkpoints import replaced_folder
+from training.hyperparameters import CALIBRATION_ROUNDS
+from training.train_config import TrainConfig, read_run_config
+from training.trained_run import LoadedRunBase
 
 __all__ = ["RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard", "sharded_scores",
-           "keep_search_mean", "calibrate_rule", "train_search", "budget_range", "check_budget", "is_search_run",
+           "keep_search_mean", "calibrate_rule", "train_search",
            "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The calibrated rule of a finished search, under ``final/``.
@@ -78,36 +78,6 @@ RULE_FILE = "trigger.json"
 #: The search's mean replaces its start (tuned ET-CS) only where it scores lower by this many standard errors of
 #: the paired (common random numbers) difference.
 FINAL_CHECK_Z = 2.0
-
-
-def budget_range(config: ConsensusConfig) -> tuple[float, float]:
-    """The load budgets L the search runs at on ``config``: ``low <= L <= high``.
-
-    ``high`` is :data:`cnet_env.policies.shaped.MAX_BUDGET` (1: carrier sense keeps one packet in flight, and
-    :func:`~cnet_env.policies.shaped.knots_for_budget` refuses more). ``low`` is the smallest load whose reference,
-    tuned ET-CS (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`), can be built on ``config``'s step:
-    :func:`~cnet_env.experiments.sweeps.build_point` refuses more than
-    :data:`~cnet_env.experiments.sweeps.MAX_STEPS_PER_EVENT` steps between events, τ/(L·dt).
-
-    :param config: the system searched on (τ, dt)
-    :return: ``(low, high)``
-    """
-    return config.tau / (config.dt * MAX_STEPS_PER_EVENT), MAX_BUDGET
-
-
-def check_budget(config: ConsensusConfig, target_load: float, name: str = "target_load") -> float:
-    """Refuse a load budget outside :func:`budget_range` before any work (the reference alone takes minutes).
-
-    :param config: the system searched on
-    :param target_load: the budget L
-    :param name: the parameter named in the error
-    :return: the budget as a float
-    :raises ValueError: naming ``name`` and the range
-    """
-    low, high = budget_range(config)
-    checked = check_real(name, target_load, low=low, high=high)
-    assert checked is not None  # not optional
-    return checked
 
 
 def _seed(*parts: int) -> np.random.SeedSequence:
@@ -272,8 +242,6 @@ def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float |
     shards = min(shards, params.shape[0])
     if shards == 1 and backend == "local":
         return population_scores(config, params, backoff, **score)
-    from cnet_env.experiments.backends import run_tasks
-
     knots = tuple(score.pop("knots_tau", DEFAULT_KNOTS_TAU))
     target = score.pop("target_load", None)
     tasks = [ShardTask(k, config, part, backoff, knots_tau=knots, target_load=target, **score)
@@ -648,8 +616,6 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
                                       max_steps=min(cfg.eval_max_steps, 20_000))
     rule = ShapedThreshold.from_vector(vector, chosen_backoff, knots)
     stop.phase = "the writing of final/"
-    from training.checkpoints import replaced_folder
-
     with replaced_folder(final) as folder:  # whole or not at all
         files.write_json(folder / RULE_FILE, rule.to_json())
         files.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
@@ -682,33 +648,12 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     return summary
 
 
-def is_search_run(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a run of ``training.train --algo search`` (its ``config.json`` says so)."""
-    from training.train_config import read_run_config
-
-    try:
-        return read_run_config(Path(run_dir)).method == "search"
-    except (OSError, ValueError, TypeError, DamagedFileError):
-        return False
-
-
-class SearchedRuleProgress:
+class SearchedRuleProgress(LoadedRunBase):
     """What a searched rule's run reports besides its rule (a base of the loaded runs of :mod:`training.search` and
-    :mod:`training.generalist`): the progress of ``final/progress.json``, no decision offset, the core's size
-    limit."""
+    :mod:`training.generalist`): the progress of ``final/progress.json``."""
 
     progress: dict[str, Any]
     """``final/progress.json``."""
-
-    if TYPE_CHECKING:
-        @property
-        def env_config(self) -> ConsensusConfig:
-            """The system it runs on (each subclass's own)."""
-
-    @property
-    def decision_offset(self) -> float:
-        """0: the calibration moved the rule's own threshold (``log_delta``)."""
-        return 0.0
 
     @property
     def num_timesteps(self) -> int:
@@ -720,23 +665,14 @@ class SearchedRuleProgress:
         """Generations searched."""
         return int(self.progress["generations"])
 
-    def check_size(self, n_agents: int, n_copies: int) -> None:
-        """:func:`training.evaluate.check_memory` for a rule without a network: the core's own arrays (the rule's
-        few per copy × agent come on top), refused before the system is built."""
-        from training.evaluate import check_memory
-
-        check_memory(n_agents, n_copies, tau_steps=self.env_config.tau_steps, frame_stack=0, width=0, hidden=0)
-
 
 @dataclass
 class LoadedSearchRun(SearchedRuleProgress):
-    """A finished search read back from disk (a :class:`training.evaluate.TrainedRun`): the calibrated rule of
+    """A finished search read back from disk (a :class:`training.trained_run.TrainedRun`): the calibrated rule of
     ``final/trigger.json``. The rule is deterministic but for ET-CS's random backoff and bridge tests, so
     ``deterministic`` changes nothing."""
 
     trainer: ClassVar[str] = "search"
-    torch_threads: ClassVar[int | None] = None
-    samples_actions: ClassVar[bool] = False
     progress_keys: ClassVar[tuple[str, ...]] = ("num_timesteps", "generations")  # final/progress.json holds them
 
     train_config: TrainConfig
@@ -749,19 +685,9 @@ class LoadedSearchRun(SearchedRuleProgress):
     """``final/progress.json``."""
 
     @property
-    def env_config(self) -> ConsensusConfig:
-        """The training system."""
-        return self.train_config.env
-
-    @property
     def features(self) -> str:
         """What the rule reads: |e|, the time since the last start and the lost flag (no feature map)."""
         return "shaped_threshold"
-
-    @property
-    def target_load(self) -> float | None:
-        """The load budget searched at."""
-        return self.train_config.target_load
 
     def policy(self, config: ConsensusConfig, deterministic: bool) -> ShapedThreshold:  # noqa: ARG002
         """The calibrated rule (for any N: it reads only the agent's own observation)."""
@@ -779,9 +705,6 @@ def load_search_run(run_dir: str | Path, which: str = "final", kind: type[Loaded
     :raises FileNotFoundError: no calibrated rule there
     :raises DamagedFileError: a damaged or invalid ``trigger.json`` or ``progress.json`` (named)
     """
-    from training import models
-    from training.train_config import read_run_config
-
     run_dir = Path(run_dir)
     snapshot = run_dir / "final" if which == "final" else Path(which)
     path = snapshot / RULE_FILE
@@ -789,8 +712,8 @@ def load_search_run(run_dir: str | Path, which: str = "final", kind: type[Loaded
         raise FileNotFoundError(f"{path}: no such file; a search's calibrated rule is in final/ once the search has "
                                 "finished (rerun python -m training.train --output-dir RUN_DIR --resume to finish it)")
     # plain JSON, which runs no code: a shipped trigger's files are checked against the manifest, no others warned of
-    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
-                         if models.is_shipped(p)])
+    manifest.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
+                           if manifest.is_shipped(p)])
     rule = files.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
                                      "knots_tau"))
     try:

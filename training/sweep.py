@@ -53,7 +53,11 @@ from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.references import references_at_load
 from cnet_env.sim.config import ConsensusConfig
 from training.checkpoints import latest_checkpoint
-from training.evaluate import evaluate_run, learned_contender, load_trained
+from training.evaluate import evaluate_run, learned_contender
+from training.ppo_run import ppo_checkpoint
+from training.run_kinds import load_trained
+from training.search import RULE_FILE
+from training.search_state import search_checkpoint
 from training.train import RunFolderError, TrainConfig, check_training_memory, train
 
 PROG = "python -m training.sweep"
@@ -134,10 +138,6 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     :return: the run folder
     :raises SweepInterrupted: if the run was stopped by SIGINT/SIGTERM
     """
-    from training.ppo_run import ppo_checkpoint
-    from training.search import RULE_FILE
-    from training.search_state import search_checkpoint
-
     run_dir = sweep_dir / run_name(value, swept)
     run_cfg = swept_config(base, value, swept)
     search = run_cfg.method == "search"

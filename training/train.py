@@ -58,11 +58,12 @@ from stable_baselines3.common.vec_env import (
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
 from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import BackendUnavailableError
+from cnet_env.experiments.backends import BackendUnavailableError, ensure_ray
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.core import OBS_DIM
-from training import evaluate as scoring  # the scorer imports training.train_config, never this module
+from training import evaluate as scoring
+from training import sb3_run
 from training.checkpoints import (
     RunFolderError,
     check_trust,
@@ -82,6 +83,10 @@ from training.checkpoints import (
 )
 from training.critic import LocalActorPolicy, VecCriticState
 from training.imitation import imitate
+from training.memory import check_memory
+from training.ppo_run import ppo_checkpoint, train_batched_ppo
+from training.search import train_search
+from training.search_state import deferred_stop, interrupted_summary, search_checkpoint
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "parse_config", "run_command", "main",
@@ -445,10 +450,10 @@ def _calibrate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     """Calibrate ``final/``'s deterministic decision to the load budget; write ``final/decision.json``."""
     assert cfg.target_load is not None
     # the load is what is needed, not the cost: at most 20 000 steps per evaluation (thousands of starts)
-    decision = scoring.calibrate_decision(scoring.load_run(run_dir, "final"), cfg.target_load,
+    decision = sb3_run.calibrate_decision(sb3_run.load_run(run_dir, "final"), cfg.target_load,
                                           n_copies=cfg.eval_copies, seed=cfg.seed + 2,
                                           max_steps=min(cfg.eval_max_steps, 20_000))
-    files.write_json(run_dir / "final" / scoring.DECISION_FILE, decision)
+    files.write_json(run_dir / "final" / sb3_run.DECISION_FILE, decision)
     print(f"decision offset {decision['logit_offset']:.4g}: deterministic load {decision['load']:.4f} "
           f"(target {cfg.target_load:g}, {len(decision['evaluations'])} evaluations)", file=sys.stderr)
     return decision
@@ -499,7 +504,7 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
 
 def check_training_memory(cfg: TrainConfig) -> None:
     """Refuse a run whose arrays cannot fit in the memory available, before the run folder or any array is made
-    (:func:`training.evaluate.check_memory`, a lower bound per copy and agent).
+    (:func:`training.memory.check_memory`, a lower bound per copy and agent).
 
     ppo: the core's own arrays and the rollout's records. SB3's PPO and A2C: the evaluation's arrays for the
     network, and SB3's rollout buffer, ``n_steps`` rows of the network input and of 8 scalars (float32) per
@@ -513,17 +518,17 @@ def check_training_memory(cfg: TrainConfig) -> None:
     env = cfg.env
     if cfg.method == "search":
         copies = max(cfg.population * cfg.copies_per_candidate, 16 * cfg.copies_per_candidate, cfg.eval_copies)
-        scoring.check_memory(env.n_agents, copies, tau_steps=env.tau_steps, frame_stack=0, width=0, hidden=0,
+        check_memory(env.n_agents, copies, tau_steps=env.tau_steps, frame_stack=0, width=0, hidden=0,
                              what="the search's largest run",
                              lower="--n-agents, --population, --copies-per-candidate or --eval-copies")
         return
     if cfg.method == "ppo":  # the core of ppo_copies, and the rollout's 8 float64 arrays per step, copy and agent
-        scoring.check_memory(env.n_agents, max(cfg.ppo_copies, cfg.eval_copies), tau_steps=env.tau_steps,
+        check_memory(env.n_agents, max(cfg.ppo_copies, cfg.eval_copies), tau_steps=env.tau_steps,
                              frame_stack=0, width=0, hidden=0, extra_per_agent=64 * cfg.ppo_steps,
                              what="the training's arrays", lower="--n-agents, --ppo-copies or --ppo-steps")
         return
     width = OBS_DIM * cfg.frame_stack
-    scoring.check_memory(env.n_agents, cfg.n_copies, tau_steps=env.tau_steps, frame_stack=cfg.frame_stack,
+    check_memory(env.n_agents, cfg.n_copies, tau_steps=env.tau_steps, frame_stack=cfg.frame_stack,
                          width=width, hidden=max(cfg.net_arch), extra_per_agent=4 * cfg.n_steps * (width + 8),
                          what="the training's arrays")
 
@@ -538,12 +543,7 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
     :raises BackendUnavailableError: ``--search-backend ray`` and Ray cannot be started or reached (checked before
         anything is computed or written)
     """
-    from training.search import train_search
-    from training.search_state import search_checkpoint
-
     if cfg.search_backend == "ray":
-        from cnet_env.experiments.backends import ensure_ray
-
         ensure_ray(cfg.search_ray_address, cfg.search_workers)
     run_dir, _ = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d), search_checkpoint)
     return _finish_rule_run(cfg, run_dir, train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir)),
@@ -552,8 +552,6 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
 
 def train_batched_ppo_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
     """``--algo ppo``: :func:`training.ppo_run.train_batched_ppo` in the run folder, then the final evaluation."""
-    from training.ppo_run import ppo_checkpoint, train_batched_ppo
-
     try:
         import tensordict  # noqa: F401
         import torchrl  # noqa: F401
@@ -570,8 +568,6 @@ def _finish_rule_run(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any],
                      evaluate_if_nothing_trained: bool) -> dict[str, Any]:
     """A trainer whose result is a rule (the search, the batched PPO): ``summary.json``, then the final evaluation
     (a signal during it skips it: exit 128 + the signal's number, ``final/`` complete)."""
-    from training.search_state import deferred_stop, interrupted_summary
-
     if summary.get("interrupted"):
         return summary
     summary.pop("exit_status", None)

@@ -19,9 +19,15 @@ from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.validation import check_integer, check_real
 from training.critic import CRITICS
-from training.hyperparameters import MAX_SEED, BatchedPPOSettings, LearnerSettings, RunSettings, SearchSettings
+from training.hyperparameters import (
+    MAX_SEED,
+    BatchedPPOSettings,
+    LearnerSettings,
+    RunSettings,
+    SearchSettings,
+    check_budget,
+)
 from training.imitation import TEACHERS
-from training.search import check_budget
 
 __all__ = ["RESUMABLE_FIELDS", "ALGOS", "SB3_ALGOS", "DEFAULT_TIMESTEPS", "default_system", "TrainConfig",
            "read_run_config"]

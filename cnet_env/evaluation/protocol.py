@@ -78,7 +78,7 @@ class BatchedPolicy:
 
     Subclasses implement :meth:`reset` and :meth:`act` and state, in their own class body, what the evaluation
     may assume (see the module docstring for what each declaration changes in the answer). A learned policy
-    (:class:`training.evaluate.SB3BatchedPolicy`, :class:`training.rllib_scorer.RLlibBatchedPolicy`) declares
+    (:class:`training.sb3_run.SB3BatchedPolicy`, :class:`training.rllib_scorer.RLlibBatchedPolicy`) declares
     nothing and keeps every default.
     """
 

@@ -1,0 +1,101 @@
+"""What every trained run read back from disk is, whichever trainer wrote it: the :class:`TrainedRun` protocol that
+:mod:`training.evaluate` scores, and :class:`LoadedRunBase`, the properties the loaded runs share (the training
+system, feature map and budget of the run's config; no decision offset; the core's own memory check). The kinds
+of run and their loaders are listed in :mod:`training.run_kinds`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+from cnet_env.evaluation.protocol import BatchedPolicy
+from cnet_env.sim.config import ConsensusConfig
+from training.memory import check_memory
+
+
+class TrainedRun(Protocol):
+    """A trained run's snapshot as :func:`training.evaluate.evaluate_loaded` and :func:`training.evaluate.evaluate_run`
+    score it, whichever trainer wrote it (:data:`training.run_kinds.RUN_KINDS`). Every field of the record of
+    :func:`~training.evaluate.evaluate_run` comes from here or from the evaluation, so every trainer's records
+    have the same keys."""
+
+    #: the kind of run, a name of :data:`training.run_kinds.RUN_KINDS` (the record's ``trainer``)
+    trainer: ClassVar[str]
+    #: torch threads for the evaluation (``None``: leave the caller's setting)
+    torch_threads: ClassVar[int | None]
+    #: whether the policy has a sampled form besides its deterministic one (``deterministic=False``)
+    samples_actions: ClassVar[bool]
+    #: the folder the policy came from
+    snapshot: Path
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The training system."""
+
+    @property
+    def features(self) -> str:
+        """The feature map the network was trained on."""
+
+    @property
+    def target_load(self) -> float | None:
+        """The load budget trained to (``None``: the price λ = ``comm_cost``)."""
+
+    @property
+    def decision_offset(self) -> float:
+        """The deterministic policy's threshold on the logit margin."""
+
+    @property
+    def num_timesteps(self) -> int:
+        """Agent-steps trained."""
+
+    @property
+    def iteration(self) -> int | None:
+        """Training iterations done (``None``: the trainer counts agent-steps only)."""
+
+    def check_size(self, n_agents: int, n_copies: int) -> None:
+        """Refuse an evaluation of ``n_agents`` × ``n_copies`` whose arrays cannot fit in memory (ValueError)."""
+
+    def policy(self, config: ConsensusConfig, deterministic: bool) -> BatchedPolicy:
+        """The trained policy, acting on ``config`` (its feature map built for it)."""
+
+
+class LoadedRunBase:
+    """The properties a loaded run (a :class:`TrainedRun`) forwards from its config, ``train_config`` (a
+    :class:`~training.train_config.TrainConfig` or :class:`~training.rllib_config.RLlibConfig`); a subclass
+    overrides what its trainer records otherwise."""
+
+    trainer: ClassVar[str]
+    torch_threads: ClassVar[int | None] = None
+    samples_actions: ClassVar[bool] = False
+    train_config: Any
+    snapshot: Path
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The training system."""
+        return self.train_config.env
+
+    @property
+    def features(self) -> str:
+        """The feature map the policy was trained on."""
+        return str(self.train_config.features)
+
+    @property
+    def target_load(self) -> float | None:
+        """The load budget trained to (``None``: the price λ = ``comm_cost``)."""
+        return getattr(self.train_config, "target_load", None)
+
+    @property
+    def decision_offset(self) -> float:
+        """0: the deterministic policy takes the likelier action (or the rule its calibrated threshold)."""
+        return 0.0
+
+    @property
+    def iteration(self) -> int | None:
+        """``None``: the trainer counts agent-steps only."""
+        return None
+
+    def check_size(self, n_agents: int, n_copies: int) -> None:
+        """:func:`~training.memory.check_memory` for a policy without a network (a rule): the core's own arrays
+        (the rule's few per copy × agent come on top), refused before the system is built."""
+        check_memory(n_agents, n_copies, tau_steps=self.env_config.tau_steps, frame_stack=0, width=0, hidden=0)
