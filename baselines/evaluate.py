@@ -281,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(args.rho) == 1 and args.backend == "local":
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
         seeds: list[Any] = [args.seed]
-        with cli.EvaluationProgress(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
+        with cli.ProgressBar(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
             try:
                 records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
             except DrainBudgetError as exc:  # a channel that almost never delivers: say so, and what is known

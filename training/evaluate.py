@@ -66,7 +66,7 @@ def evaluate_loaded(run: TrainedRun, *, n_copies: int = 128, rel_stderr: float =
         the reported cost anyway)
     :param max_steps: cap on steps per copy
     :param progress: called with the steps done after each chunk (e.g.
-        :class:`cnet_env.experiments.cli.EvaluationProgress`)
+        :class:`cnet_env.experiments.cli.ProgressBar`)
     :return: the evaluation result
     """
     # before the system is built: ConsensusConfig itself takes time and memory that grow with N
@@ -238,7 +238,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     try:
         run = load_trained(args.run_dir, args.which)
         run = _place(run, args, prog)
-        with cli.EvaluationProgress(args.max_steps, "evaluate", disable=not args.progress) as bar:
+        with cli.ProgressBar(args.max_steps, "evaluate", disable=not args.progress) as bar:
             record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
                             seed=args.seed, deterministic=not args.stochastic, overrides=overrides or None,
                             max_steps=args.max_steps, progress=bar, run=run)

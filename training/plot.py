@@ -25,7 +25,6 @@ The baseline simulations are cached in ``baselines.json`` beside the figure and 
 from __future__ import annotations
 
 import csv
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,8 +57,6 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
     :return: one :func:`~cnet_env.experiments.sweeps.run_point` record per (policy, nominal load), with ``policy`` the
         label (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
     """
-    from tqdm.auto import tqdm
-
     jobs = []
     for rho in loads:
         if rho <= 1.0:
@@ -67,15 +64,18 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
         if config.tau / rho > config.dt:
             jobs += [("ET/ALOHA", "et", "aloha", rho), ("ET-CS/ALOHA", "et_cs", "aloha", rho)]
     records = []
-    for label, policy, mac, rho in tqdm(jobs, desc="baselines", unit="pt", disable=not progress, file=sys.stderr):
+    points = cli.ProgressBar(len(jobs), "baselines", unit="pt", delay=0.0, disable=not progress)
+    for label, policy, mac, rho in jobs:
         # the learned policy lives on its grid: the baselines are scored on the same grid
         point = build_point(policy, mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True)
-        with cli.EvaluationProgress(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
+        with cli.ProgressBar(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
             record = run_point(point, seed=seed, target_rel_stderr=rel_stderr, n_copies=n_copies,
                                max_steps=max_steps, **cli.progress_kwargs(run_point, bar))
         cli.warn_if_imprecise(PROG, f"{label} at nominal load {rho:g}", record["normalized_cost"], record["stderr"],
                               rel_stderr)
         records.append(files.jsonable({**record, "policy": label, "nominal_load": rho}))
+        points.update()
+    points.close()
     return records
 
 

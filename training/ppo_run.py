@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from cnet_env.experiments import files
+from cnet_env.experiments import cli, files
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
@@ -127,12 +127,8 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         return {"num_timesteps": learner.iteration * per_iteration, "iterations": learner.iteration,
                 "total_timesteps": cfg.timesteps, "wall_s": previous_wall + time.perf_counter() - started}
 
-    bar = None
-    if cfg.progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=total_iterations * per_iteration, initial=done * per_iteration, unit="step",
-                   unit_scale=True, mininterval=2.0, dynamic_ncols=True, file=sys.stderr, desc="ppo")
+    bar = cli.ProgressBar(total_iterations * per_iteration, "ppo", initial=done * per_iteration,
+                          disable=not cfg.progress_bar)
     session = time.perf_counter()
     last_saved = learner.iteration
     stats: dict[str, float] = {}
@@ -142,15 +138,12 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
             stats = learner.iterate()
             if not all(math.isfinite(v) for v in learner.vector()):
                 raise FloatingPointError(f"the rule's parameters are not finite after iteration {learner.iteration}")
-            if bar is not None:
-                bar.update(per_iteration)
-                bar.set_postfix_str(f"J {stats['cost']:.3f} load {stats['load']:.3f} T {stats['temperature']:.3g}")
+            bar.update(per_iteration, f"J {stats['cost']:.3f} load {stats['load']:.3f} T {stats['temperature']:.3g}")
             if cfg.checkpoint_every and (learner.iteration - last_saved) * per_iteration >= cfg.checkpoint_every:
                 _save(run_dir, learner, progress_now())
                 last_saved = learner.iteration
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     learn_s = time.perf_counter() - session
     trained = (learner.iteration - done) * per_iteration
     stop.immediate = True

@@ -304,10 +304,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         stop.append(signum)
 
     handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=cfg.iterations, initial=start_iteration, unit="it", disable=not cfg.progress_bar,
-               file=sys.stderr, dynamic_ncols=True)
+    bar = cli.ProgressBar(cfg.iterations, "rllib", unit="it", initial=start_iteration, disable=not cfg.progress_bar)
     started = time.perf_counter()
     iteration = start_iteration
     sample_s = learn_s = 0.0
@@ -329,8 +326,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
                 last = _iteration_line(result, iteration, agent_steps, previous_wall + time.perf_counter() - started)
                 log.write(json.dumps(last, allow_nan=False) + "\n")
                 log.flush()
-                bar.update()
-                bar.set_postfix(cost=last["normalized_cost"], load=last["load"], refresh=False)
+                bar.update(1, f"cost={last['normalized_cost']}, load={last['load']}")
                 if cfg.checkpoint_every and iteration % cfg.checkpoint_every == 0 and iteration < cfg.iterations:
                     save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
         bar.close()
@@ -366,7 +362,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         "last_iteration": last,
     }
     if cfg.eval_after:
-        with cli.EvaluationProgress(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar_:
+        with cli.ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar_:
             record = evaluate_run(run_dir, "final", n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
                                   seed=cfg.seed + 1, max_steps=cfg.eval_max_steps, progress=bar_)
         cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", record["normalized_cost"], record["stderr"],

@@ -541,12 +541,8 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
         last = state["generations"][-1]
         anchor = (float(last["log_delta"][0]), np.asarray(last["candidates"][0]))
 
-    bar = None
-    if cfg.progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
-                   desc="search", dynamic_ncols=True)
+    bar = cli.ProgressBar(cfg.generations, "search", unit="gen", initial=min(done, cfg.generations),
+                          disable=not cfg.progress_bar)
     session_start = time.perf_counter()
     stop.phase, stop.immediate = "the generations", False  # a signal lets the generation in progress finish
     try:
@@ -570,12 +566,9 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
             state["wall_s"] += time.perf_counter() - tick
             search_state.write_state(state_path, state)
             stop.saved = len(state["generations"])
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
+            bar.update(1, f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     if stop:
         name = signal.Signals(stop[0]).name
         print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "

@@ -347,7 +347,8 @@ class TrainingMonitor(BaseCallback):
 
 
 class TqdmProgress(BaseCallback):
-    """A tqdm bar over agent-steps on stderr (SB3's own bar also needs ``rich``, which is not a dependency here).
+    """The package's progress bar (:class:`cnet_env.experiments.cli.ProgressBar`) over agent-steps, as an SB3
+    callback (SB3's own bar also needs ``rich``, which is not a dependency here).
 
     :param total_timesteps: where the bar ends: the count at which training really stops
         (:func:`planned_timesteps`; a resumed run starts the bar where it stopped)
@@ -356,19 +357,18 @@ class TqdmProgress(BaseCallback):
     def __init__(self, total_timesteps: int) -> None:
         super().__init__()
         self.total_timesteps = total_timesteps
-        self.bar: Any = None
+        self.bar: cli.ProgressBar | None = None
 
     def _on_training_start(self) -> None:
-        from tqdm.auto import tqdm
-
-        self.bar = tqdm(total=self.total_timesteps, initial=self.model.num_timesteps, unit="step", unit_scale=True,
-                        mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
+        self.bar = cli.ProgressBar(self.total_timesteps, "train", initial=self.model.num_timesteps)
 
     def _on_step(self) -> bool:
+        assert self.bar is not None  # made at the training's start
         self.bar.update(self.training_env.num_envs)
         return True
 
     def _on_training_end(self) -> None:
+        assert self.bar is not None
         self.bar.close()
 
 
@@ -418,7 +418,7 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> TrainConfig | None:
 
 def _evaluate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     """Evaluate ``final/`` (with a progress bar if ``cfg.progress_bar``); write ``final/evaluation.json``."""
-    with cli.EvaluationProgress(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
+    with cli.ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
         result = scoring.evaluate_run(run_dir, which="final", n_copies=cfg.eval_copies,
                                       rel_stderr=cfg.eval_rel_stderr, seed=cfg.seed + 1,
                                       max_steps=cfg.eval_max_steps, progress=bar)

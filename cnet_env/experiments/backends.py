@@ -49,6 +49,8 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from cnet_env.experiments.cli import ProgressBar
+
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -227,29 +229,6 @@ def _one_thread_call(fn: Callable[[T], R], task: T) -> R:
         return fn(task)
 
 
-# ======================================================================================== progress
-class _Bar:
-    """A tqdm bar over finished tasks on stderr (``progress=False``: silent, warnings still printed)."""
-
-    def __init__(self, total: int, description: str, progress: bool) -> None:
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=total, desc=description, unit="pt", disable=not progress, file=sys.stderr)
-        self.description = description
-
-    def done(self) -> None:
-        self.bar.update()
-
-    def warn(self, message: str) -> None:
-        if self.bar.disable:
-            print(f"{self.description}: {message}", file=sys.stderr, flush=True)
-        else:
-            self.bar.write(f"{self.description}: {message}", file=sys.stderr)
-
-    def close(self) -> None:
-        self.bar.close()
-
-
 def _retry_message(state: _Attempt, error: str) -> str:
     return (f"task {state.position} ({state.label}) failed on attempt {state.attempts}/{state.max_attempts} "
             f"({_last_line(error)}); retrying")
@@ -305,7 +284,7 @@ def run_tasks(
     states = {i: _Attempt(i, name(tasks[i]) or f"#{i}", retries + 1) for i in positions}
     if not tasks:
         return []
-    bar = _Bar(len(tasks), description, progress)
+    bar = ProgressBar(len(tasks), description, unit="pt", delay=0.0, disable=not progress)
     try:
         if backend == "ray":
             results = _run_ray(fn, tasks, positions, states, bar, ray_address, workers)
@@ -328,7 +307,7 @@ def default_local_workers() -> int:
 
 # ======================================================================================== local
 def _run_inline(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt],
-                bar: _Bar) -> dict[int, R]:
+                bar: ProgressBar) -> dict[int, R]:
     results: dict[int, R] = {}
     for i in positions:
         state = states[i]
@@ -341,11 +320,11 @@ def _run_inline(fn: Callable[[T], R], tasks: list[T], positions: list[int], stat
             except BaseException as exc:  # noqa: BLE001 (every failure is reported)
                 error = _describe(exc)
                 if state.failed(error):
-                    bar.warn(_retry_message(state, error))
+                    bar.write(f"{bar.desc}: {_retry_message(state, error)}")
                     continue
-                bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
+                bar.write(f"{bar.desc}: task {i} ({state.label}) failed on every attempt ({state.attempts})")
             else:
-                bar.done()
+                bar.update()
             break
     return results
 
@@ -359,7 +338,7 @@ def _call_in_worker(fn: Callable[[T], R], task: T) -> tuple[bool, Any]:
 
 
 def _run_processes(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt],
-                   bar: _Bar, workers: int) -> dict[int, R]:
+                   bar: ProgressBar, workers: int) -> dict[int, R]:
     from concurrent.futures.process import BrokenProcessPool
 
     context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
@@ -392,12 +371,12 @@ def _run_processes(fn: Callable[[T], R], tasks: list[T], positions: list[int], s
                         broken = True
                     if ok:
                         results[i] = value
-                        bar.done()
+                        bar.update()
                     elif state.failed(value):
-                        bar.warn(_retry_message(state, value))
+                        bar.write(f"{bar.desc}: {_retry_message(state, value)}")
                         queue.insert(0, i)
                     else:
-                        bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
+                        bar.write(f"{bar.desc}: task {i} ({state.label}) failed on every attempt ({state.attempts})")
                 if broken:
                     for i in running.values():  # lost with the pool: count the attempt, try again
                         state = states[i]
@@ -637,7 +616,7 @@ def leave_ray() -> None:
     _RAY_STARTED_HERE = False
 
 
-def _run_ray(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt], bar: _Bar,
+def _run_ray(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt], bar: ProgressBar,
              ray_address: str | None, workers: int | None) -> dict[int, R]:
     try:
         return _run_ray_tasks(fn, tasks, positions, states, bar, ray_address, workers)
@@ -647,7 +626,7 @@ def _run_ray(fn: Callable[[T], R], tasks: list[T], positions: list[int], states:
 
 
 def _run_ray_tasks(fn: Callable[[T], R], tasks: list[T], positions: list[int], states: dict[int, _Attempt],
-                   bar: _Bar, ray_address: str | None, workers: int | None) -> dict[int, R]:
+                   bar: ProgressBar, ray_address: str | None, workers: int | None) -> dict[int, R]:
     ray = ensure_ray(ray_address, workers)
     if workers is None:
         workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -677,12 +656,12 @@ def _run_ray_tasks(fn: Callable[[T], R], tasks: list[T], positions: list[int], s
             except BaseException as exc:  # noqa: BLE001 (RayTaskError, WorkerCrashedError, ...)
                 error = _describe(exc)
                 if state.failed(error):
-                    bar.warn(_retry_message(state, error))
+                    bar.write(f"{bar.desc}: {_retry_message(state, error)}")
                     queue.insert(0, i)
                 else:
-                    bar.warn(f"task {i} ({state.label}) failed on every attempt ({state.attempts})")
+                    bar.write(f"{bar.desc}: task {i} ({state.label}) failed on every attempt ({state.attempts})")
             else:
-                bar.done()
+                bar.update()
         submit()
     return results
 

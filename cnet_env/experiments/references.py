@@ -89,7 +89,7 @@ class _Run:
 
     def score(self, point: Point, what: str, seed: Any = None, rel_stderr: float | None = None) -> dict[str, Any]:
         rel = self.rel_stderr if rel_stderr is None else rel_stderr
-        with cli.EvaluationProgress(self.max_steps, what, disable=not self.progress) as bar:
+        with cli.ProgressBar(self.max_steps, what, disable=not self.progress) as bar:
             record = run_point(point, seed=self.seed if seed is None else seed, target_rel_stderr=rel,
                                n_copies=self.n_copies, max_steps=self.max_steps,
                                **cli.progress_kwargs(run_point, bar))
