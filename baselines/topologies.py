@@ -55,6 +55,7 @@ import numpy as np
 
 from cnet_env.evaluation import evaluate
 from cnet_env.experiments import cli
+from cnet_env.experiments.references import match_load
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import seed_sequence
@@ -400,24 +401,14 @@ def run_learned(options: Options) -> None:
 
 
 def _matched_delta(graph: str, scheme: str, load: float, seed: np.random.SeedSequence, quick: bool) -> float:
-    """Δ of an ET scheme at ``load`` on ``graph``: secant steps in log Δ (load ∝ Δ^-2 to start) on short runs."""
+    """Δ of an ET scheme at ``load`` on ``graph``: :func:`~cnet_env.experiments.references.match_load` (load ∝
+    Δ^-2 to start) on short runs."""
     steps = 300 if quick else 4000
-    history: list[tuple[float, float]] = []
-    delta = PILOT_DELTA
-    for _ in range(2 if quick else 5):
-        pilot = measure(policy_for(scheme, delta), config_for(graph, scheme, 0.0), 16, steps // 3, steps, seed)
-        history.append((math.log(delta), math.log(max(pilot["load"], 1e-6))))
-        if abs(pilot["load"] / load - 1.0) < 0.01:
-            break
-        if len(history) == 1:
-            slope = -2.0
-        else:
-            (x0, y0), (x1, y1) = history[-2], history[-1]
-            slope = (y1 - y0) / (x1 - x0) if x1 != x0 and y1 != y0 else -2.0
-            slope = min(slope, -0.2)  # the load falls as Δ grows
-        delta = math.exp(history[-1][0] + (math.log(load) - history[-1][1]) / slope)
-    best = min(history, key=lambda h: abs(h[1] - math.log(load)))
-    return round(math.exp(best[0]), 4)
+    _, delta, _ = match_load(
+        lambda delta: measure(policy_for(scheme, delta), config_for(graph, scheme, 0.0), 16, steps // 3, steps, seed),
+        lambda pilot: max(pilot["load"], 1e-6), load, PILOT_DELTA, iterations=2 if quick else 5, exponent=-2.0,
+        rtol=0.01)
+    return round(delta, 4)
 
 
 def tt_at_load(graph: str, scheme: str, load: float, slot: float, n_copies: int, warmup: int, steps: int,

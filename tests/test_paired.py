@@ -189,6 +189,24 @@ def test_match_load_finds_the_parameter_of_a_load():
         references.match_load(saturating, lambda load: load, 0.9, 2.0)
 
 
+def test_match_load_stops_within_an_absolute_tolerance():
+    """``atol`` (the search's calibration of a rule asks for |load - L| <= tolerance): the first run within it
+    ends the search; a load that does not move never gets there and is reported as not matched."""
+    calls: list[float] = []
+
+    def run_at(parameter: float) -> float:  # load ∝ Δ^-2, the calibration's first guess: exact in one step
+        calls.append(parameter)
+        return 0.3 * parameter ** -2.0
+
+    result, parameter, matched = references.match_load(run_at, lambda load: load, 0.5, 1.0, iterations=8,
+                                                       exponent=-2.0, atol=1e-9)
+    assert matched and abs(result - 0.5) <= 1e-9 and len(calls) == 2
+    result, _, matched = references.match_load(run_at, lambda load: load, 0.31, 1.0, exponent=-2.0, atol=0.02)
+    assert matched and result == 0.3 and len(calls) == 3  # within 0.02 at the start: no step (rtol would take one)
+    _, _, matched = references.match_load(lambda p: 0.3, lambda load: load, 0.5, 1.0, atol=0.01)
+    assert not matched
+
+
 def test_a_rule_moved_to_the_load_of_its_own_family_differs_by_noise_only():
     """ET(0.51) against ET(0.5) on common noise: at their own loads (0.634 against 0.657) the two differ by about
     15 paired standard errors; moved along the family's slope to ET(0.5)'s load (the slope from ET at 0.51 × (1 ±

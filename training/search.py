@@ -58,7 +58,7 @@ from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.backends import run_tasks
 from cnet_env.experiments.files import DamagedFileError
-from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load
+from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load, match_load
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
@@ -255,7 +255,8 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
                    seed: int, tolerance: float = 0.005, n_copies: int = 64, max_steps: int = 20_000,
                    knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU, rel_stderr: float = 0.01
                    ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target.
+    """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target
+    (:func:`cnet_env.experiments.references.match_load`, at most 8 evaluations).
 
     :param config: the system
     :param vector: the rule's parameters
@@ -273,31 +274,24 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     """
     history: list[dict[str, float]] = []
 
-    def load_at(shift: float) -> float:
+    def load_at(factor: float) -> float:  # the rule with its Δ times factor
         candidate = np.array(vector, dtype=np.float64)
-        candidate[0] += shift
+        candidate[0] += math.log(factor)
         rule = ShapedThreshold.from_vector(candidate, backoff, knots_tau)
         with warnings.catch_warnings():  # the load is what is needed: a cost short of its error target is fine
             warnings.filterwarnings("ignore", message="evaluate: the target relative standard error")
             result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
                               target_rel_stderr=rel_stderr, max_steps=max_steps)
-        history.append({"log_delta_shift": shift, "load": result.load})
+        history.append({"log_delta_shift": math.log(factor), "load": result.load})
         return result.load
 
-    s0, l0 = 0.0, load_at(0.0)
-    if abs(l0 - target_load) > tolerance:  # else the start is the answer (a step of 0 would only redraw the noise)
-        s1 = 0.5 * math.log(max(l0, 1e-6) / target_load)  # the load scales about as Δ^-2 (silent: a big step)
-        l1 = load_at(s1)
-        for _ in range(6):
-            if abs(l1 - target_load) <= tolerance or l1 == l0:
-                break
-            s0, s1, l0 = s1, s1 + (target_load - l1) * (s1 - s0) / (l1 - l0), l1
-            l1 = load_at(s1)
-    best = min(history, key=lambda row: abs(row["load"] - target_load))
+    # the load scales about as Δ^-2 (a first exit time ∝ Δ²); a silent evaluation counts as a tiny load (a big step)
+    load, factor, calibrated = match_load(load_at, lambda load: max(load, 1e-6), target_load, 1.0, iterations=8,
+                                          exponent=-2.0, atol=tolerance)
     out = np.array(vector, dtype=np.float64)
-    out[0] += best["log_delta_shift"]
-    return out, {"target_load": target_load, "load": best["load"], "tolerance": tolerance,
-                 "calibrated": bool(abs(best["load"] - target_load) <= tolerance), "evaluations": history}
+    out[0] += math.log(factor)
+    return out, {"target_load": target_load, "load": load, "tolerance": tolerance, "calibrated": calibrated,
+                 "evaluations": history}
 
 
 @contextlib.contextmanager

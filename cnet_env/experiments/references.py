@@ -164,9 +164,13 @@ def et_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, An
 
 
 def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load: float, initial: float, *,
-               iterations: int = 4, exponent: float = 1.0, rtol: float = LOAD_MATCH_RTOL
+               iterations: int = 4, exponent: float = 1.0, rtol: float = LOAD_MATCH_RTOL, atol: float | None = None
                ) -> tuple[T, float, bool]:
-    """Run ``run_at(parameter)`` until its achieved load is within ``rtol`` (relative) of ``load``.
+    """Run ``run_at(parameter)`` until its achieved load is within ``rtol`` (relative) of ``load``, or within
+    ``atol`` (absolute) where that is given.
+
+    The one load matcher of the package: the references' tuning, the search's calibration of a rule
+    (:func:`training.search.calibrate_rule`) and the topology study's ET Δ all call it.
 
     The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist, keeping
     the known sign of the dependence). A parameter that ``run_at`` refuses (``ValueError``) ends the search with
@@ -179,10 +183,15 @@ def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load
     :param iterations: the most runs
     :param exponent: the first guess of d log load / d log parameter (its sign is kept)
     :param rtol: the relative distance to ``load`` that ends the search
+    :param atol: the absolute distance to ``load`` that ends it instead (``None``: ``rtol`` does)
     :return: the run whose load came closest (the last one unless the noise of the load estimates made it worse),
-        its parameter, and whether its load is within ``rtol``
+        its parameter, and whether its load is within ``rtol`` (``atol``)
     :raises ValueError: the first parameter refused by ``run_at``
     """
+    def within(achieved: float) -> bool:
+        distance = abs(achieved - load) if atol is not None else abs(achieved / load - 1.0)
+        return achieved > 0 and (distance <= atol if atol is not None else distance < rtol)
+
     parameter = initial
     history: list[tuple[float, float]] = []
     runs: list[tuple[T, float, float]] = []
@@ -196,7 +205,7 @@ def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load
         achieved = load_of(result)
         history.append((parameter, achieved))
         runs.append((result, parameter, achieved))
-        if achieved <= 0 or abs(achieved / load - 1.0) < rtol:
+        if achieved <= 0 or within(achieved):
             break
         if len(history) >= 2:
             (p0, l0), (p1, l1) = history[-2], history[-1]
@@ -206,7 +215,7 @@ def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load
                     exponent = slope
         parameter *= (load / achieved) ** (1.0 / exponent)
     result, parameter, achieved = min(runs, key=lambda run: abs(run[2] / load - 1.0))
-    return result, parameter, bool(achieved > 0 and abs(achieved / load - 1.0) < rtol)
+    return result, parameter, within(achieved)
 
 
 def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
