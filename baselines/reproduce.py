@@ -62,8 +62,8 @@ import numpy as np
 
 from cnet_env import theory
 from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
-from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError, run_tasks
+from cnet_env.experiments import backends, cli, files
+from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError
 from cnet_env.experiments.sweeps import build_point, default_n_copies, run_point, run_schedule
 from cnet_env.sim.channels import channel_class
 
@@ -448,7 +448,7 @@ def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *
         cli.error(PROG, f"--ray-address {ray_address} needs --backend ray")
     order = sorted(range(len(tasks)), key=lambda i: -tasks[i].planned_seconds)
     try:
-        outputs = run_tasks(run_task, tasks, backend=backend, ray_address=ray_address, workers=workers,
+        outputs = backends.run_tasks(run_task, tasks, backend=backend, ray_address=ray_address, workers=workers,
                             progress=progress, description=description, order=order,
                             label=lambda t: f"{t.scheme}, N={t.n_agents}, rho={t.rho:g}")
     except BackendUnavailableError as exc:

@@ -200,8 +200,6 @@ def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch
     """An extrapolated point (ET-CS) runs to a statistical target of EXTRAPOLATED_STAT_SHARE × its target, so
     the discretisation estimate that comes on top can fit; an event-by-event point (ET/ALOHA), which has none,
     runs to its target. Either is judged (``target_reached``) against the point's own target, total error in."""
-    import cnet_env.experiments.sweeps
-
     asked: list[float] = []
 
     def fake_run_point(point, *, target_rel_stderr, **kwargs):  # the record fields run_task reads
@@ -209,7 +207,7 @@ def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch
         return {"normalized_cost": 2.0, "stderr": 0.009, "target_reached": False,
                 "target_rel_stderr": target_rel_stderr}
 
-    monkeypatch.setattr(cnet_env.experiments.sweeps, "run_point", fake_run_point)
+    monkeypatch.setattr(reproduce, "run_point", fake_run_point)
     target = 0.005
     for scheme, policy, mac, share in (("ET-CS/ALOHA", "et_cs", "aloha", reproduce.EXTRAPOLATED_STAT_SHARE),
                                        ("ET/ALOHA", "et", "aloha", 1.0)):

@@ -48,8 +48,8 @@ from typing import Annotated, Any, ClassVar
 
 import numpy as np
 
-from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import BackendUnavailableError, ensure_ray, run_tasks
+from cnet_env.experiments import backends, cli, files
+from cnet_env.experiments.backends import BackendUnavailableError
 from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.generalist import (
@@ -273,7 +273,7 @@ def _score(cfg: GeneralistConfig, tasks: list[ShardTask]) -> list[Scores]:
     # the largest cores first, so that the workers stay busy to the end
     order = sorted(range(len(tasks)), key=lambda i: -tasks[i].config.n_agents * (tasks[i].warmup_steps
                                                                                    + tasks[i].measure_steps))
-    return run_tasks(score_shard, tasks, backend=cfg.backend, ray_address=cfg.ray_address, workers=cfg.workers,
+    return backends.run_tasks(score_shard, tasks, backend=cfg.backend, ray_address=cfg.ray_address, workers=cfg.workers,
                      progress=False, description="generalist points", order=order)
 
 
@@ -410,7 +410,7 @@ def train_generalist(cfg: GeneralistConfig) -> dict[str, Any]:
         raise RunFolderError(f"--output-dir {run_dir} is a file, not a folder: choose a folder for the run")
     state_path = run_dir / "checkpoints" / STATE_FILE
     if cfg.backend == "ray":  # before any work: the cluster answers, or a clear error
-        ensure_ray(cfg.ray_address, cfg.workers)
+        backends.ensure_ray(cfg.ray_address, cfg.workers)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # a file on the way, no permission, ...

@@ -38,8 +38,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import run_tasks
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.references import et_cs_tuned_at_load, pair_with_references
 from training import manifest
 from training.evaluate import evaluate_run, learned_contender
@@ -247,7 +246,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     todo = [t for t in tasks if t.index not in done]
     # the largest teams first, so that the workers stay busy to the end
     order = sorted(range(len(todo)), key=lambda i: -todo[i].n_agents)
-    for task, cell in zip(todo, run_tasks(score_cell, todo, workers=args.workers, order=order,
+    for task, cell in zip(todo, backends.run_tasks(score_cell, todo, workers=args.workers, order=order,
                                           description="generalist cells"), strict=True):
         done[task.index] = cell
     rows = table_rows([done[t.index] for t in tasks])

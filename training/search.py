@@ -55,8 +55,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 
 from cnet_env.evaluation import cost_normalization, evaluate
-from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import run_tasks
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load, match_load
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
@@ -246,7 +245,7 @@ def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float |
     target = score.pop("target_load", None)
     tasks = [ShardTask(k, config, part, backoff, knots_tau=knots, target_load=target, **score)
              for k, part in enumerate(np.array_split(params, shards))]
-    parts = run_tasks(score_shard, tasks, backend=backend, ray_address=ray_address, workers=workers,
+    parts = backends.run_tasks(score_shard, tasks, backend=backend, ray_address=ray_address, workers=workers,
                       progress=False, description="search slices")
     return Scores(*(np.concatenate([getattr(part, field) for part in parts]) for field in Scores._fields))
 

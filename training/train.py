@@ -57,8 +57,8 @@ from stable_baselines3.common.vec_env import (
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
-from cnet_env.experiments import cli, files
-from cnet_env.experiments.backends import BackendUnavailableError, ensure_ray
+from cnet_env.experiments import backends, cli, files
+from cnet_env.experiments.backends import BackendUnavailableError
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.core import OBS_DIM
@@ -544,7 +544,7 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
         anything is computed or written)
     """
     if cfg.search_backend == "ray":
-        ensure_ray(cfg.search_ray_address, cfg.search_workers)
+        backends.ensure_ray(cfg.search_ray_address, cfg.search_workers)
     run_dir, _ = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d), search_checkpoint)
     return _finish_rule_run(cfg, run_dir, train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir)),
                             evaluate_if_nothing_trained)
