@@ -272,7 +272,7 @@ def test_progress_bar_total_is_what_runs(tmp_path, monkeypatch):
     original = TqdmProgress._on_training_end
 
     def record(self):
-        seen.update(n=self.bar.n, total=self.bar.total)
+        seen.update(n=self.bar.steps, total=self.bar.total)
         original(self)
 
     monkeypatch.setattr(TqdmProgress, "_on_training_end", record)
