@@ -49,7 +49,7 @@ import tyro
 
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous_mode
 from cnet_env.evaluation.continuous import DrainBudgetError
-from cnet_env.experiments import backends, cli
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.sweeps import POLICY_NAMES, build_point, run_point
 from cnet_env.sim.channels import CHANNELS, channel_class
 from cnet_env.sim.config import MAC_NAMES
@@ -273,7 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(args.rho) == 1 and args.backend == "local":
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
         seeds: list[Any] = [args.seed]
-        with cli.EvaluationProgress(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
+        with cli.ProgressBar(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
             try:
                 records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
             except DrainBudgetError as exc:  # a channel that almost never delivers: say so, and what is known
@@ -308,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                               record["stderr"], args.target_rel_stderr)
     answered = [record for record in records if "refusal" not in record]
     if args.json:
-        print(cli.dumps(answered[0] if len(records) == 1 else answered, indent=None))
+        print(files.dumps(answered[0] if len(records) == 1 else answered, indent=None))
     else:
         print("\n\n".join(format_text(record) for record in answered))
     return 2 if refused else 0

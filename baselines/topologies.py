@@ -56,9 +56,12 @@ import numpy as np
 from cnet_env.evaluation import evaluate
 from cnet_env.experiments import cli
 from cnet_env.experiments.plots import Series, plot_cost_vs_load
+from cnet_env.experiments.references import match_load
 from cnet_env.policies import EventTriggered, EventTriggeredCarrierSense, TimeTriggered
 from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.graphs import grid_positions, random_geometric_points
 from cnet_env.sim.streams import seed_sequence
+from training.manifest import model_path
 
 PROG = "python -m baselines.topologies"
 ROOT = Path(__file__).resolve().parent.parent
@@ -372,7 +375,7 @@ def graph_name(config: ConsensusConfig) -> str:
 
 def run_learned(options: Options) -> None:
     """Score trained runs with :func:`measure` (deterministic actions) and append them as scheme ``learned``."""
-    from training.evaluate import SB3BatchedPolicy, load_run
+    from training.sb3_run import SB3BatchedPolicy, load_run
 
     options.out.parent.mkdir(parents=True, exist_ok=True)
     new_file = not options.out.exists()
@@ -399,24 +402,14 @@ def run_learned(options: Options) -> None:
 
 
 def _matched_delta(graph: str, scheme: str, load: float, seed: np.random.SeedSequence, quick: bool) -> float:
-    """Δ of an ET scheme at ``load`` on ``graph``: secant steps in log Δ (load ∝ Δ^-2 to start) on short runs."""
+    """Δ of an ET scheme at ``load`` on ``graph``: :func:`~cnet_env.experiments.references.match_load` (load ∝
+    Δ^-2 to start) on short runs."""
     steps = 300 if quick else 4000
-    history: list[tuple[float, float]] = []
-    delta = PILOT_DELTA
-    for _ in range(2 if quick else 5):
-        pilot = measure(policy_for(scheme, delta), config_for(graph, scheme, 0.0), 16, steps // 3, steps, seed)
-        history.append((math.log(delta), math.log(max(pilot["load"], 1e-6))))
-        if abs(pilot["load"] / load - 1.0) < 0.01:
-            break
-        if len(history) == 1:
-            slope = -2.0
-        else:
-            (x0, y0), (x1, y1) = history[-2], history[-1]
-            slope = (y1 - y0) / (x1 - x0) if x1 != x0 and y1 != y0 else -2.0
-            slope = min(slope, -0.2)  # the load falls as Δ grows
-        delta = math.exp(history[-1][0] + (math.log(load) - history[-1][1]) / slope)
-    best = min(history, key=lambda h: abs(h[1] - math.log(load)))
-    return round(math.exp(best[0]), 4)
+    _, delta, _ = match_load(
+        lambda delta: measure(policy_for(scheme, delta), config_for(graph, scheme, 0.0), 16, steps // 3, steps, seed),
+        lambda pilot: max(pilot["load"], 1e-6), load, PILOT_DELTA, iterations=2 if quick else 5, exponent=-2.0,
+        rtol=0.01)
+    return round(delta, 4)
 
 
 def tt_at_load(graph: str, scheme: str, load: float, slot: float, n_copies: int, warmup: int, steps: int,
@@ -531,7 +524,6 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
     """Place a conditioned trigger on the graphs at the loads asked, score it and the baselines at its load with
     the study's protocol, write ``--generalist-out``, and print the margins z = (baseline − generalist)/SE."""
     from training.generalist import load_generalist_run
-    from training.models import model_path
 
     assert options.generalist is not None
     family = load_generalist_run(model_path(options.generalist))
@@ -647,8 +639,6 @@ def plot(options: Options) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from cnet_env.sim.graphs import grid_positions, random_geometric_points
 
     rows = read_rows(options.out)
     written = []

@@ -20,8 +20,9 @@ from typing import Annotated
 import numpy as np
 import pytest
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError, Flat, config_kwargs
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.cli import Flat, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,29 +41,29 @@ def strict_json(text: str):
 def test_json_never_holds_nan():
     value = {"a": math.nan, "b": [math.inf, -math.inf, 1.5], "c": np.float64("nan"), "d": np.int64(3),
              "e": (np.bool_(True), Path("x/y")), "f": np.array([1.0, np.nan]), "g": None}
-    text = cli.dumps(value)
+    text = files.dumps(value)
     assert "NaN" not in text and "Infinity" not in text
     assert strict_json(text) == {"a": None, "b": [None, None, 1.5], "c": None, "d": 3, "e": [True, "x/y"],
                                  "f": [1.0, None], "g": None}
     with pytest.raises(TypeError, match="object"):
-        cli.dumps({"x": object()})
+        files.dumps({"x": object()})
 
 
 def test_write_and_read_json(tmp_path):
-    path = cli.write_json(tmp_path / "out.json", {"x": math.nan, "config": ConsensusConfig(n_agents=4)})
+    path = files.write_json(tmp_path / "out.json", {"x": math.nan, "config": ConsensusConfig(n_agents=4)})
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]  # no temporary file left
-    data = cli.read_json(path, keys=("x", "config"))
+    data = files.read_json(path, keys=("x", "config"))
     assert data["x"] is None and ConsensusConfig(**data["config"]) == ConsensusConfig(n_agents=4)
 
     path.write_text('{"x": 1, "conf')  # truncated
     with pytest.raises(DamagedFileError) as info:
-        cli.read_json(path)
+        files.read_json(path)
     assert info.value.path == path and str(path) in str(info.value) and "truncated" in str(info.value)
     path.write_text('{"x": 1}')
     with pytest.raises(DamagedFileError, match="config"):
-        cli.read_json(path, keys=("x", "config"))
+        files.read_json(path, keys=("x", "config"))
     with pytest.raises(FileNotFoundError, match="nope.json"):
-        cli.read_json(tmp_path / "nope.json")
+        files.read_json(tmp_path / "nope.json")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -141,15 +142,32 @@ def test_given_flags_and_errors(capsys):
 
 
 def test_progress_bar_and_precision_warning(capsys):
-    with cli.EvaluationProgress(3000, "slow", delay=0.0) as bar:
+    with cli.ProgressBar(3000, "slow", delay=0.0) as bar:
         for steps in (1000, 2000, 3000):
             bar(steps)
     err = capsys.readouterr().err
     assert "slow" in err and "3.00k/3.00k" in err
-    with cli.EvaluationProgress(3000, "quick", delay=60.0) as bar:
+    with cli.ProgressBar(3000, "quick", delay=60.0) as bar:
         bar(1000)
     assert capsys.readouterr().err == ""  # an evaluation shorter than the delay stays silent
 
+
+def test_the_progress_bar_steps_from_a_resumed_count_and_writes_above_itself(capsys):
+    """The one bar of the trainers and the task runner: stepped by :meth:`update` from ``initial`` (a resumed run),
+    a postfix after it, and messages on stderr whether it is drawn or not (a disabled bar still prints them)."""
+    with cli.ProgressBar(10, "gens", unit="gen", delay=0.0, initial=4) as bar:
+        bar.update(1, "mean J 0.5")
+        bar.update(2)
+        bar.write("gens: task 3 failed; retrying")
+    err = capsys.readouterr().err
+    assert "7/10" in err and "mean J 0.5" in err and "gens: task 3 failed; retrying\n" in err
+    with cli.ProgressBar(10, "off", disable=True) as bar:
+        bar.update(5)
+        bar.write("off: a warning")
+    assert capsys.readouterr().err == "off: a warning\n"
+
+
+def test_warn_if_imprecise(capsys):
     assert not cli.warn_if_imprecise("p", "x", 2.0, 0.01, 0.01)
     assert capsys.readouterr().err == ""
     assert cli.warn_if_imprecise("p", "ET at 0.3", 2.0, 0.1, 0.01)
@@ -431,7 +449,7 @@ def test_available_memory_counts_the_address_space_limit(monkeypatch):
     """Under ``ulimit -v`` the allocation fails long before the machine's memory is used: the check counts it."""
     import resource
 
-    from training.evaluate import _available_memory, check_memory
+    from training.memory import _available_memory, check_memory
 
     check_memory(2, 4_000_000, tau_steps=10, frame_stack=0, width=0, hidden=0)  # 2.4 GB: fits this machine
     real = resource.getrlimit

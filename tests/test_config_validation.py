@@ -45,28 +45,24 @@ from training.hyperparameters import MAX_SEED, check_integer, check_real
     (1.0, {"low": 0.0, "high": 1.0, "high_open": True}, "in [0, 1)"),
 ])
 def test_check_real_refuses_non_finite_and_out_of_range(value: float, bounds: dict, allowed: str) -> None:
-    """One wording (cnet_env.sim.validation): the name, what is allowed, what was given."""
+    """One wording (cnet_env.theory.checks): the name, what is allowed, what was given."""
     said = rf"^learning_rate must be {re.escape(allowed)}, got {re.escape(repr(value))}$"
     with pytest.raises(ValueError, match=said):
         check_real("learning_rate", value, **bounds)
 
 
 def test_one_range_check_for_the_formulas_and_the_configs() -> None:
-    """cnet_env.theory.checks is the one helper: the configs' path re-uses it, and an array argument of a formula is
-    refused in the words of a scalar one; importing it leaves the formulas (scipy) unloaded."""
+    """cnet_env.theory.checks is the one helper: an array argument of a formula is refused in the words of a scalar
+    one; importing it leaves the formulas (scipy) unloaded."""
     import subprocess
     import sys
 
     from cnet_env import theory
-    from cnet_env.sim import validation
-    from cnet_env.theory import checks
-
-    assert validation.check_real is checks.check_real and validation.check_integer is checks.check_integer
     with pytest.raises(ValueError, match=r"^loss_prob must be in \[0, 1\), got 1\.5$"):
         theory.cost_with_loss_and_delay(1.0, np.array([0.1, 1.5]), 2.0, 0.1, 2)
     with pytest.raises(ValueError, match=r"^loss_prob must be in \[0, 1\), got 1\.5$"):
         check_real("loss_prob", 1.5, low=0.0, high=1.0, high_open=True)
-    code = "import sys, cnet_env, cnet_env.sim.validation; assert 'scipy' not in sys.modules, 'scipy loaded'"
+    code = "import sys, cnet_env, cnet_env.theory.checks; assert 'scipy' not in sys.modules, 'scipy loaded'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

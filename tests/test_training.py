@@ -26,12 +26,14 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.experiments import references
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from training import evaluate as training_evaluate
 from training import plot, sweep
 from training.checkpoints import latest_checkpoint
-from training.evaluate import SB3BatchedPolicy, evaluate_loaded, load_run, sb3_score
+from training.evaluate import evaluate_loaded
+from training.sb3_run import SB3BatchedPolicy, load_run, sb3_score
 from training.train import (
     RunFolderError,
     TqdmProgress,
@@ -270,7 +272,7 @@ def test_progress_bar_total_is_what_runs(tmp_path, monkeypatch):
     original = TqdmProgress._on_training_end
 
     def record(self):
-        seen.update(n=self.bar.n, total=self.bar.total)
+        seen.update(n=self.bar.steps, total=self.bar.total)
         original(self)
 
     monkeypatch.setattr(TqdmProgress, "_on_training_end", record)

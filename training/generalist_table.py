@@ -38,8 +38,11 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.references import et_cs_tuned_at_load, pair_with_references
+from training import manifest
+from training.evaluate import evaluate_run, learned_contender
+from training.generalist import PLACEMENT_COPIES, load_generalist_run
 from training.plane import plus_minus
 
 __all__ = ["SPECIALIST_MARGIN", "UNSEEN_Z", "UNSEEN_SHARE", "LOAD_TOLERANCE", "CellTask", "score_cell", "table_rows",
@@ -87,8 +90,6 @@ def score_cell(task: CellTask) -> dict[str, Any]:
     it by name)."""
     import time
 
-    from training.evaluate import evaluate_run, learned_contender
-    from training.generalist import load_generalist_run
 
     tick = time.perf_counter()
     placed = load_generalist_run(task.model).at(task.n_agents, task.target_load, seed=task.seed)
@@ -112,17 +113,15 @@ def score_cell(task: CellTask) -> dict[str, Any]:
             "et_cs_paired_stderr": reference["paired_stderr"],
             "z_et_cs_paired": reference["z_paired"], "wall_s": time.perf_counter() - tick}
     if task.save_to is not None:
-        cli.write_json(task.save_to, {**cell, "settings": task.settings})
+        files.write_json(task.save_to, {**cell, "settings": task.settings})
     return cell
 
 
 def _specialist(n_agents: int, target_load: float) -> dict[str, Any] | None:
-    from training.models import MODELS_DIR
-
-    path = MODELS_DIR / f"n{n_agents}_aloha_load{target_load:g}" / "final" / "evaluation.json"
+    path = manifest.MODELS_DIR / f"n{n_agents}_aloha_load{target_load:g}" / "final" / "evaluation.json"
     if not path.is_file():
         return None
-    stored = cli.read_json(path, keys=("normalized_cost", "stderr", "load"))
+    stored = files.read_json(path, keys=("normalized_cost", "stderr", "load"))
     return {"specialist_cost": stored["normalized_cost"], "specialist_stderr": stored["stderr"],
             "specialist_load": stored["load"]}
 
@@ -205,10 +204,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
     :return: the rows
     """
-    from cnet_env.experiments.backends import run_tasks
-    from training.generalist import PLACEMENT_COPIES, load_generalist_run
-    from training.models import model_path
-
     args = cli.parse(TableArgs, argv, prog=PROG, description=TableArgs.__doc__)
     cli.one_line_warnings(PROG)
     for n in args.n_agents:
@@ -228,10 +223,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.csv:
         cli.output_file(PROG, "--csv", args.csv)
     try:
-        model = str(model_path(args.model))
+        model = str(manifest.model_path(args.model))
         # the largest team's runs (the calibration's copies or the evaluation's) fit in memory
         load_generalist_run(model).check_size(max(args.n_agents), max(args.n_copies, PLACEMENT_COPIES))
-    except (FileNotFoundError, cli.DamagedFileError) as exc:
+    except (FileNotFoundError, files.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     except ValueError as exc:
         cli.error(PROG, str(exc))
@@ -245,13 +240,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     done: dict[int, dict[str, Any]] = {}
     for task in tasks:
         if task.save_to is not None and Path(task.save_to).is_file():
-            cell = cli.read_json(task.save_to)
+            cell = files.read_json(task.save_to)
             if cell.pop("settings", None) == settings:
                 done[task.index] = cell
     todo = [t for t in tasks if t.index not in done]
     # the largest teams first, so that the workers stay busy to the end
     order = sorted(range(len(todo)), key=lambda i: -todo[i].n_agents)
-    for task, cell in zip(todo, run_tasks(score_cell, todo, workers=args.workers, order=order,
+    for task, cell in zip(todo, backends.run_tasks(score_cell, todo, workers=args.workers, order=order,
                                           description="generalist cells"), strict=True):
         done[task.index] = cell
     rows = table_rows([done[t.index] for t in tasks])

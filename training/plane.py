@@ -34,8 +34,9 @@ from typing import Annotated, Any
 
 import tyro
 
-from cnet_env.experiments import cli
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.plots import Series, plot_cost_vs_load
+from training.sweep import compare_record
 
 PROG = "python -m training.plane"
 #: (column prefix in a comparison row, label) of each reference, in the table's order.
@@ -61,11 +62,11 @@ def _z(row: dict[str, Any], prefix: str) -> float | None:
 def _stored_run(folder: Path) -> dict[str, Any]:
     """A run folder's stored evaluation as a sweep's record (``run_dir`` the folder, ``train_wall_s`` from its
     summary)."""
-    record = cli.read_json(folder / "final" / "evaluation.json",
+    record = files.read_json(folder / "final" / "evaluation.json",
                            keys=("normalized_cost", "stderr", "load", "config", "deterministic", "n_copies",
                                  "target_rel_stderr", "max_steps", "seed", "warmup_steps", "steps"))
     summary = folder / "summary.json"
-    extra = cli.read_json(summary) if summary.is_file() else {}
+    extra = files.read_json(summary) if summary.is_file() else {}
     return {**record, "run_dir": str(folder), "train_wall_s": extra.get("wall_s_total"),
             "env_share_of_learn": extra.get("env_share_of_learn")}
 
@@ -85,13 +86,11 @@ class RunTask:
 def compare_run(task: RunTask) -> dict[str, Any]:
     """The references at a run's stored evaluation (:func:`training.sweep.compare_record` with that evaluation's
     copies, target error, cap and seed), saved to ``task.save_to``; module level, so a worker imports it."""
-    from training.sweep import compare_record
-
     record = task.record
     row = compare_record(record, n_copies=record["n_copies"], rel_stderr=record["target_rel_stderr"],
                          seed=record["seed"], max_steps=record["max_steps"], progress=False)
     if task.save_to is not None:
-        cli.write_json(task.save_to, {"row": row, "record": record})
+        files.write_json(task.save_to, {"row": row, "record": record})
     return row
 
 
@@ -100,16 +99,14 @@ def _compared_runs(folders: list[Path], workers: int, cache_dir: Path | None = N
     """``(comparison row, record)`` of each run folder: the references at its stored evaluation's load, with that
     evaluation's copies, target error, cap and seed; a row saved in ``cache_dir`` for the same stored evaluation
     is reused."""
-    from cnet_env.experiments import backends
-
     records = [_stored_run(folder) for folder in folders]
     rows: dict[int, dict[str, Any]] = {}
     tasks = []
     for i, (folder, record) in enumerate(zip(folders, records, strict=True)):
         save_to = None if cache_dir is None else cache_dir / f"{folder.name}.json"
         if save_to is not None and save_to.is_file():
-            saved = cli.read_json(save_to, keys=("row", "record"))
-            if saved["record"] == cli.jsonable(record):
+            saved = files.read_json(save_to, keys=("row", "record"))
+            if saved["record"] == files.jsonable(record):
                 rows[i] = saved["row"]
                 continue
         tasks.append(RunTask(i, record, None if save_to is None else str(save_to)))
@@ -138,8 +135,8 @@ def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = No
     for folder in sweeps:
         if _is_run(folder):
             continue
-        sweep_rows = cli.read_json(folder / "sweep.json")
-        for row in cli.read_json(folder / "comparison.json"):
+        sweep_rows = files.read_json(folder / "sweep.json")
+        for row in files.read_json(folder / "comparison.json"):
             if row.get("deterministic") and "et_cost" in row:
                 pairs.append((row, next(r for r in sweep_rows
                                         if r["deterministic"] and r.get("target_load") == row["target_load"])))
@@ -281,7 +278,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     try:
         rows = plane_rows([Path(s) for s in args.sweeps], args.workers,
                           None if args.cache_dir is None else Path(args.cache_dir))
-    except (FileNotFoundError, cli.DamagedFileError) as exc:
+    except (FileNotFoundError, files.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if not rows:  # an empty table would read as a result
         cli.error(PROG, f"{', '.join(args.sweeps)}: no deterministic learned policy with a comparison in "

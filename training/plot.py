@@ -25,7 +25,6 @@ The baseline simulations are cached in ``baselines.json`` beside the figure and 
 from __future__ import annotations
 
 import csv
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.experiments import cli
+from cnet_env.experiments import cli, files
 from cnet_env.experiments.plots import plot_cost_vs_load
 from cnet_env.experiments.sweeps import build_point, run_point
 from cnet_env.sim.config import ConsensusConfig
@@ -59,8 +58,6 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
     :return: one :func:`~cnet_env.experiments.sweeps.run_point` record per (policy, nominal load), with ``policy`` the
         label (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
     """
-    from tqdm.auto import tqdm
-
     jobs = []
     for rho in loads:
         if rho <= 1.0:
@@ -68,15 +65,18 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
         if config.tau / rho > config.dt:
             jobs += [("ET/ALOHA", "et", "aloha", rho), ("ET-CS/ALOHA", "et_cs", "aloha", rho)]
     records = []
-    for label, policy, mac, rho in tqdm(jobs, desc="baselines", unit="pt", disable=not progress, file=sys.stderr):
+    points = cli.ProgressBar(len(jobs), "baselines", unit="pt", delay=0.0, disable=not progress)
+    for label, policy, mac, rho in jobs:
         # the learned policy lives on its grid: the baselines are scored on the same grid
         point = build_point(policy, mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True)
-        with cli.EvaluationProgress(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
+        with cli.ProgressBar(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
             record = run_point(point, seed=seed, target_rel_stderr=rel_stderr, n_copies=n_copies,
                                max_steps=max_steps, **cli.progress_kwargs(run_point, bar))
         cli.warn_if_imprecise(PROG, f"{label} at nominal load {rho:g}", record["normalized_cost"], record["stderr"],
                               rel_stderr)
-        records.append(cli.jsonable({**record, "policy": label, "nominal_load": rho}))
+        records.append(files.jsonable({**record, "policy": label, "nominal_load": rho}))
+        points.update()
+    points.close()
     return records
 
 
@@ -84,24 +84,24 @@ def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | t
                      rel_stderr: float, seed: int, max_steps: int = 1_000_000, progress: bool = False
                      ) -> list[dict[str, Any]]:
     """:func:`simulate_baselines`, reusing ``path`` when it holds the same settings."""
-    key = cli.jsonable({"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
+    key = files.jsonable({"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
                         "n_copies": n_copies, "rel_stderr": rel_stderr, "seed": seed, "max_steps": max_steps,
                         "scorer": SCORER})
     if path.exists():
         try:
-            cached = cli.read_json(path, keys=("key", "records"))
-        except cli.DamagedFileError as exc:
+            cached = files.read_json(path, keys=("key", "records"))
+        except files.DamagedFileError as exc:
             cli.warn(PROG, f"{exc}; simulating the baselines again")
         else:
             if cached["key"] == key:
                 return cached["records"]
     records = simulate_baselines(config, loads, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
                                  max_steps=max_steps, progress=progress)
-    cli.write_json(path, {"key": key, "records": records})
+    files.write_json(path, {"key": key, "records": records})
     return records
 
 
-#: How the legend names each trainer's policies (:attr:`training.evaluate.TrainedRun.trainer`); SB3's by the
+#: How the legend names each trainer's policies (:attr:`training.trained_run.TrainedRun.trainer`); SB3's by the
 #: record's ``algo``.
 TRAINER_LABELS: dict[str, str] = {"search": "searched rule", "generalist": "conditioned rule", "rllib": "RLlib PPO",
                                   "ppo": "PPO-trained rule"}
@@ -195,8 +195,8 @@ def write_points(stem: Path, learned: list[dict[str, Any]], baselines: list[dict
         parameter = "slot" if r.get("slot") is not None else "delta"
         rows.append({"policy": r["policy"], "parameter": parameter, "value": r[parameter], "load": r["load"],
                      "normalized_cost": r["normalized_cost"], "stderr": r["stderr"], "loss_rate": r["loss_rate"]})
-    rows = cli.jsonable(rows)
-    cli.write_json(stem.with_suffix(".json"), rows)
+    rows = files.jsonable(rows)
+    files.write_json(stem.with_suffix(".json"), rows)
     with open(stem.with_suffix(".csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["policy"])
         writer.writeheader()
@@ -243,15 +243,15 @@ def main(argv: list[str] | None = None) -> Path:
         cli.error(PROG, f"--loads must be one or more loads > 0, got {list(args.loads)}")
     sweeps = [Path(folder) for folder in args.sweep]
     try:
-        learned = [record for folder in sweeps for record in cli.read_json(folder / "sweep.json")]
+        learned = [record for folder in sweeps for record in files.read_json(folder / "sweep.json")]
         for record in learned:
             if "features" not in record:  # records written before the field existed: read it from the run
                 config_path = Path(record["run_dir"]) / "config.json"
-                record["features"] = cli.read_json(config_path, keys=("train",))["train"].get("features", "raw")
+                record["features"] = files.read_json(config_path, keys=("train",))["train"].get("features", "raw")
             if record.get("trainer") == "sb3" and "algo" not in record:  # PPO or A2C: the run's config says
-                algo = cli.read_json(Path(record["run_dir"]) / "config.json", keys=("train",))["train"].get("algo")
+                algo = files.read_json(Path(record["run_dir"]) / "config.json", keys=("train",))["train"].get("algo")
                 record["algo"] = algo or "ppo"  # None trains PPO on SB3 (a search is another trainer)
-    except (FileNotFoundError, cli.DamagedFileError) as exc:
+    except (FileNotFoundError, files.DamagedFileError) as exc:
         cli.error(PROG, str(exc), usage=False)
     if not learned:
         cli.error(PROG, f"{[str(f / 'sweep.json') for f in sweeps]} hold no records")

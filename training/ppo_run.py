@@ -15,26 +15,27 @@ evaluation they stop at once (those are redone on ``--resume``). A second signal
 from __future__ import annotations
 
 import math
+import pickle
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
+import torch
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
-from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule
-
-if TYPE_CHECKING:
-    from training.batched_ppo import BatchedPPO, LearnerOptions
-    from training.train_config import TrainConfig
+from training.batched_ppo import BatchedPPO, LearnerOptions
+from training.checkpoints import replaced_folder
+from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule, load_search_run
+from training.train_config import TrainConfig
 
 __all__ = ["CHECKPOINT_DIR", "STATE_FILE", "ppo_checkpoint", "learner_options", "train_batched_ppo",
-           "LoadedPPORun", "is_batched_ppo_run"]
+           "LoadedPPORun", "load_ppo_run"]
 
 #: The checkpoint folder of a run (under ``checkpoints/``).
 CHECKPOINT_DIR = "ppo"
@@ -50,8 +51,6 @@ def ppo_checkpoint(run_dir: Path) -> Path | None:
 
 def learner_options(cfg: TrainConfig) -> LearnerOptions:
     """The learner's settings from the run's config."""
-    from training.batched_ppo import LearnerOptions
-
     return LearnerOptions(copies=cfg.ppo_copies, steps=cfg.ppo_steps, epochs=cfg.ppo_epochs,
                           minibatch=cfg.ppo_minibatch, learning_rate=cfg.ppo_learning_rate,
                           critic_learning_rate=cfg.ppo_critic_learning_rate, gamma=cfg.gamma,
@@ -62,23 +61,15 @@ def learner_options(cfg: TrainConfig) -> LearnerOptions:
 
 
 def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:
-    import torch
-
-    from training.checkpoints import replaced_folder
-
     folder = run_dir / "checkpoints" / CHECKPOINT_DIR
     with replaced_folder(folder) as tmp:  # whole or not at all
         torch.save(learner.state_dict(), tmp / STATE_FILE)
-        cli.write_json(tmp / "progress.json", progress)
+        files.write_json(tmp / "progress.json", progress)
     return folder
 
 
 def _load(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    import pickle
-
-    import torch
-
-    progress = cli.read_json(checkpoint / "progress.json", keys=("num_timesteps", "iterations", "wall_s"))
+    progress = files.read_json(checkpoint / "progress.json", keys=("num_timesteps", "iterations", "wall_s"))
     try:
         state = torch.load(checkpoint / STATE_FILE, weights_only=True)  # tensors and numbers only: runs no code
     except (OSError, RuntimeError, pickle.UnpicklingError, EOFError, ValueError) as exc:
@@ -107,11 +98,6 @@ def train_batched_ppo(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, 
 
 def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_config: Any,
            stop: search_state.StopRequests) -> dict[str, Any]:
-    import torch
-
-    from training.batched_ppo import BatchedPPO
-    from training.checkpoints import replaced_folder
-
     started = time.perf_counter()
     torch.set_num_threads(cfg.torch_threads)
     per_iteration = cfg.rollout_timesteps
@@ -141,12 +127,8 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         return {"num_timesteps": learner.iteration * per_iteration, "iterations": learner.iteration,
                 "total_timesteps": cfg.timesteps, "wall_s": previous_wall + time.perf_counter() - started}
 
-    bar = None
-    if cfg.progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=total_iterations * per_iteration, initial=done * per_iteration, unit="step",
-                   unit_scale=True, mininterval=2.0, dynamic_ncols=True, file=sys.stderr, desc="ppo")
+    bar = cli.ProgressBar(total_iterations * per_iteration, "ppo", initial=done * per_iteration,
+                          disable=not cfg.progress_bar)
     session = time.perf_counter()
     last_saved = learner.iteration
     stats: dict[str, float] = {}
@@ -156,15 +138,12 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
             stats = learner.iterate()
             if not all(math.isfinite(v) for v in learner.vector()):
                 raise FloatingPointError(f"the rule's parameters are not finite after iteration {learner.iteration}")
-            if bar is not None:
-                bar.update(per_iteration)
-                bar.set_postfix_str(f"J {stats['cost']:.3f} load {stats['load']:.3f} T {stats['temperature']:.3g}")
+            bar.update(per_iteration, f"J {stats['cost']:.3f} load {stats['load']:.3f} T {stats['temperature']:.3g}")
             if cfg.checkpoint_every and (learner.iteration - last_saved) * per_iteration >= cfg.checkpoint_every:
                 _save(run_dir, learner, progress_now())
                 last_saved = learner.iteration
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     learn_s = time.perf_counter() - session
     trained = (learner.iteration - done) * per_iteration
     stop.immediate = True
@@ -190,10 +169,10 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     stop.phase = "the writing of final/"
     final_progress = progress_now()
     with replaced_folder(run_dir / "final") as folder:
-        cli.write_json(folder / RULE_FILE, rule.to_json())
-        cli.write_json(folder / "progress.json", final_progress)
+        files.write_json(folder / RULE_FILE, rule.to_json())
+        files.write_json(folder / "progress.json", final_progress)
         if decision is not None:
-            cli.write_json(folder / "decision.json", decision)
+            files.write_json(folder / "decision.json", decision)
     summary: dict[str, Any] = {
         "algo": "ppo",
         "num_timesteps": learner.iteration * per_iteration,
@@ -217,19 +196,9 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     return summary
 
 
-def is_batched_ppo_run(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a run of ``training.train --algo ppo`` (its ``config.json`` says so)."""
-    from training.train_config import read_run_config
-
-    try:
-        return read_run_config(Path(run_dir)).method == "ppo"
-    except (OSError, ValueError, TypeError, DamagedFileError):
-        return False
-
-
 @dataclass
 class LoadedPPORun(LoadedSearchRun):
-    """A finished ``--algo ppo`` run read back (a :class:`training.evaluate.TrainedRun`): the deterministic rule of
+    """A finished ``--algo ppo`` run read back (a :class:`training.trained_run.TrainedRun`): the deterministic rule of
     ``final/trigger.json``, read as a search's is."""
 
     trainer: ClassVar[str] = "ppo"
@@ -240,3 +209,7 @@ class LoadedPPORun(LoadedSearchRun):
         """Rollouts (PPO iterations) trained."""
         return int(self.progress["iterations"])
 
+
+def load_ppo_run(run_dir: str | Path, which: str = "final") -> LoadedPPORun:
+    """Read a finished ``--algo ppo`` run: :func:`training.search.load_search_run` as :class:`LoadedPPORun`."""
+    return load_search_run(run_dir, which, LoadedPPORun)  # type: ignore[return-value]

@@ -66,54 +66,34 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
-from training.checkpoints import (  # noqa: F401
+from cnet_env.experiments import backends, cli, files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
+from training.checkpoints import (
     RunFolderError,
     check_trust,
-    is_rllib_run,
     open_run_folder,
-    print_summary,  # is_rllib_run re-exported
+    print_summary,
 )
-from training.rllib_config import (  # noqa: F401
+from training.evaluate import evaluate_run
+from training.rllib_config import (
     ENV_NAME,
-    ENV_RUNNERS,
     FILTER_CLIP,
-    FILTER_EPSILON,
     MARKER,
     MODULE_ID,
     RESUMABLE_FIELDS,
     RUN_ARTEFACTS,
     RLlibConfig,
     checkpoint_name,
-    default_system,
     latest_checkpoint,
-    normalise,
-    observation_transform,
     read_run_config,
 )
-
-# the roles' modules: their names are re-exported here (training.rllib.RLlibConfig, .BatchedConsensusEnv, ...)
-from training.rllib_env import (  # noqa: F401
-    BatchedConsensusEnv,
-    CnetParallelPettingZooEnv,
+from training.rllib_env import (
     SharedObsFilter,
     SystemMetrics,
     TriggerPPOModule,
-    _context,
-    _EpisodeSeeding,
-    _push_batch,
-    _Tally,
     filter_statistics,
     make_env,
-)
-from training.rllib_scorer import (  # noqa: F401
-    LoadedRLlibRun,
-    RLlibBatchedPolicy,
-    evaluate_run,
-    load_policy,
-    load_rllib_run,
-    resolve_snapshot,
 )
 
 PROG = "python -m training.rllib"
@@ -191,7 +171,7 @@ def _to_shared_module(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
     return MODULE_ID
 
 
-def _register_env() -> None:
+def register_consensus_env() -> None:
     from ray.tune.registry import register_env
 
     register_env(ENV_NAME, make_env)
@@ -200,8 +180,6 @@ def _register_env() -> None:
 def ensure_ray(cfg: RLlibConfig) -> None:
     """Start a local Ray (``num_env_runners + 1`` CPUs) or join ``cfg.ray_address`` (see
     :func:`cnet_env.experiments.backends.ensure_ray`)."""
-    from cnet_env.experiments import backends
-
     backends.ensure_ray(cfg.ray_address, cfg.num_env_runners + 1)
 
 
@@ -212,7 +190,7 @@ def _save(algo: Any, folder: Path, meta: dict[str, Any]) -> Path:
     tmp = folder.with_name(f".tmp-{folder.name}")
     shutil.rmtree(tmp, ignore_errors=True)
     algo.save_to_path(str(tmp.resolve()))
-    cli.write_json(tmp / "cnet.json", meta)
+    files.write_json(tmp / "cnet.json", meta)
     if folder.exists():
         shutil.rmtree(folder)
     os.replace(tmp, folder)
@@ -230,7 +208,7 @@ def save_checkpoint(algo: Any, run_dir: Path, meta: dict[str, Any], keep: int) -
     """
     root = run_dir / "checkpoints"
     folder = _save(algo, root / checkpoint_name(meta["iteration"]), meta)
-    cli.write_json(root / "latest.json", {"checkpoint": folder.name, **meta})
+    files.write_json(root / "latest.json", {"checkpoint": folder.name, **meta})
     for old in sorted(p for p in root.glob("iter_*") if p.is_dir())[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return folder
@@ -261,7 +239,7 @@ def _prepare_run_dir(cfg: RLlibConfig, run_dir: Path) -> None:
 def _iteration_line(result: dict[str, Any], iteration: int, agent_steps: int, wall: float) -> dict[str, Any]:
     runners = result.get("env_runners", {})
     learner = result.get("learners", {}).get(MODULE_ID, {})
-    return cli.jsonable({
+    return files.jsonable({
         "iteration": iteration,
         "agent_steps": agent_steps,
         "wall_s": wall,
@@ -295,13 +273,13 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
 
     run_dir, checkpoint = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d),
                                           latest_checkpoint)
-    meta: dict[str, Any] = cli.read_json(checkpoint / "cnet.json") if checkpoint else {}
+    meta: dict[str, Any] = files.read_json(checkpoint / "cnet.json") if checkpoint else {}
     start_iteration = int(meta.get("iteration", 0))
     agent_steps = start_agent_steps = int(meta.get("agent_steps", 0))
     previous_wall = float(meta.get("wall_s", 0.0))
 
     def write_config() -> None:
-        cli.write_json(run_dir / MARKER, {"format": 1, "trainer": "rllib", "rllib": cfg.to_json(),
+        files.write_json(run_dir / MARKER, {"format": 1, "trainer": "rllib", "rllib": cfg.to_json(),
                                           "env": config_kwargs(cfg.env)})
 
     if start_iteration >= cfg.iterations:
@@ -313,7 +291,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
 
     torch.set_num_threads(cfg.torch_threads)
     ensure_ray(cfg)
-    _register_env()
+    register_consensus_env()
     # a resumed session samples new episodes: its seed is derived from (seed, iteration), as training.train does
     seed = cfg.seed if checkpoint is None else int(
         np.random.SeedSequence([cfg.seed, start_iteration]).generate_state(1)[0] % (2**31))
@@ -336,10 +314,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         stop.append(signum)
 
     handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=cfg.iterations, initial=start_iteration, unit="it", disable=not cfg.progress_bar,
-               file=sys.stderr, dynamic_ncols=True)
+    bar = cli.ProgressBar(cfg.iterations, "rllib", unit="it", initial=start_iteration, disable=not cfg.progress_bar)
     started = time.perf_counter()
     iteration = start_iteration
     sample_s = learn_s = 0.0
@@ -361,8 +336,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
                 last = _iteration_line(result, iteration, agent_steps, previous_wall + time.perf_counter() - started)
                 log.write(json.dumps(last, allow_nan=False) + "\n")
                 log.flush()
-                bar.update()
-                bar.set_postfix(cost=last["normalized_cost"], load=last["load"], refresh=False)
+                bar.update(1, f"cost={last['normalized_cost']}, load={last['load']}")
                 if cfg.checkpoint_every and iteration % cfg.checkpoint_every == 0 and iteration < cfg.iterations:
                     save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
         bar.close()
@@ -376,7 +350,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         meta = snapshot_meta()
         _save(algo, run_dir / "final", meta)
         latest = latest_checkpoint(run_dir)
-        if latest is None or cli.read_json(latest / "cnet.json")["iteration"] != iteration:
+        if latest is None or files.read_json(latest / "cnet.json")["iteration"] != iteration:
             save_checkpoint(algo, run_dir, meta, cfg.keep_checkpoints)
     finally:
         for sig, handler in handlers.items():
@@ -398,14 +372,14 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         "last_iteration": last,
     }
     if cfg.eval_after:
-        with cli.EvaluationProgress(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar_:
+        with cli.ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar_:
             record = evaluate_run(run_dir, "final", n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
                                   seed=cfg.seed + 1, max_steps=cfg.eval_max_steps, progress=bar_)
         cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", record["normalized_cost"], record["stderr"],
                               cfg.eval_rel_stderr)
-        cli.write_json(run_dir / "final" / "evaluation.json", record)
+        files.write_json(run_dir / "final" / "evaluation.json", record)
         summary["evaluation"] = record
-    cli.write_json(run_dir / "summary.json", summary)
+    files.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": 0}
 
 
@@ -436,7 +410,6 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     cli.one_line_warnings(PROG)
-    from cnet_env.experiments import backends
 
     try:
         cfg = parse_config(argv)

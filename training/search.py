@@ -50,27 +50,26 @@ import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
 from cnet_env.evaluation import cost_normalization, evaluate
-from cnet_env.experiments import cli
-from cnet_env.experiments.cli import DamagedFileError
-from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load
-from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT
-from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, MAX_BUDGET, ShapedThreshold, knots_for_budget
+from cnet_env.experiments import backends, cli, files
+from cnet_env.experiments.files import DamagedFileError
+from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load, match_load
+from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
-from training import search_state
-from training.hyperparameters import CALIBRATION_ROUNDS, check_real
-
-if TYPE_CHECKING:
-    from training.train_config import TrainConfig
+from training import manifest, search_state
+from training.checkpoints import replaced_folder
+from training.hyperparameters import CALIBRATION_ROUNDS
+from training.train_config import TrainConfig, read_run_config
+from training.trained_run import LoadedRunBase
 
 __all__ = ["RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard", "sharded_scores",
-           "keep_search_mean", "calibrate_rule", "train_search", "budget_range", "check_budget", "is_search_run",
+           "keep_search_mean", "calibrate_rule", "train_search",
            "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The calibrated rule of a finished search, under ``final/``.
@@ -78,36 +77,6 @@ RULE_FILE = "trigger.json"
 #: The search's mean replaces its start (tuned ET-CS) only where it scores lower by this many standard errors of
 #: the paired (common random numbers) difference.
 FINAL_CHECK_Z = 2.0
-
-
-def budget_range(config: ConsensusConfig) -> tuple[float, float]:
-    """The load budgets L the search runs at on ``config``: ``low <= L <= high``.
-
-    ``high`` is :data:`cnet_env.policies.shaped.MAX_BUDGET` (1: carrier sense keeps one packet in flight, and
-    :func:`~cnet_env.policies.shaped.knots_for_budget` refuses more). ``low`` is the smallest load whose reference,
-    tuned ET-CS (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`), can be built on ``config``'s step:
-    :func:`~cnet_env.experiments.sweeps.build_point` refuses more than
-    :data:`~cnet_env.experiments.sweeps.MAX_STEPS_PER_EVENT` steps between events, τ/(L·dt).
-
-    :param config: the system searched on (τ, dt)
-    :return: ``(low, high)``
-    """
-    return config.tau / (config.dt * MAX_STEPS_PER_EVENT), MAX_BUDGET
-
-
-def check_budget(config: ConsensusConfig, target_load: float, name: str = "target_load") -> float:
-    """Refuse a load budget outside :func:`budget_range` before any work (the reference alone takes minutes).
-
-    :param config: the system searched on
-    :param target_load: the budget L
-    :param name: the parameter named in the error
-    :return: the budget as a float
-    :raises ValueError: naming ``name`` and the range
-    """
-    low, high = budget_range(config)
-    checked = check_real(name, target_load, low=low, high=high)
-    assert checked is not None  # not optional
-    return checked
 
 
 def _seed(*parts: int) -> np.random.SeedSequence:
@@ -272,13 +241,11 @@ def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float |
     shards = min(shards, params.shape[0])
     if shards == 1 and backend == "local":
         return population_scores(config, params, backoff, **score)
-    from cnet_env.experiments.backends import run_tasks
-
     knots = tuple(score.pop("knots_tau", DEFAULT_KNOTS_TAU))
     target = score.pop("target_load", None)
     tasks = [ShardTask(k, config, part, backoff, knots_tau=knots, target_load=target, **score)
              for k, part in enumerate(np.array_split(params, shards))]
-    parts = run_tasks(score_shard, tasks, backend=backend, ray_address=ray_address, workers=workers,
+    parts = backends.run_tasks(score_shard, tasks, backend=backend, ray_address=ray_address, workers=workers,
                       progress=False, description="search slices")
     return Scores(*(np.concatenate([getattr(part, field) for part in parts]) for field in Scores._fields))
 
@@ -287,7 +254,8 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
                    seed: int, tolerance: float = 0.005, n_copies: int = 64, max_steps: int = 20_000,
                    knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU, rel_stderr: float = 0.01
                    ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target.
+    """Move the rule's log Δ by secant steps on its evaluated load until it is within ``tolerance`` of the target
+    (:func:`cnet_env.experiments.references.match_load`, at most 8 evaluations).
 
     :param config: the system
     :param vector: the rule's parameters
@@ -305,31 +273,24 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
     """
     history: list[dict[str, float]] = []
 
-    def load_at(shift: float) -> float:
+    def load_at(factor: float) -> float:  # the rule with its Δ times factor
         candidate = np.array(vector, dtype=np.float64)
-        candidate[0] += shift
+        candidate[0] += math.log(factor)
         rule = ShapedThreshold.from_vector(candidate, backoff, knots_tau)
         with warnings.catch_warnings():  # the load is what is needed: a cost short of its error target is fine
             warnings.filterwarnings("ignore", message="evaluate: the target relative standard error")
             result = evaluate(rule, config, grid=True, n_copies=n_copies, seed=_seed(seed, 2, len(history)),
                               target_rel_stderr=rel_stderr, max_steps=max_steps)
-        history.append({"log_delta_shift": shift, "load": result.load})
+        history.append({"log_delta_shift": math.log(factor), "load": result.load})
         return result.load
 
-    s0, l0 = 0.0, load_at(0.0)
-    if abs(l0 - target_load) > tolerance:  # else the start is the answer (a step of 0 would only redraw the noise)
-        s1 = 0.5 * math.log(max(l0, 1e-6) / target_load)  # the load scales about as Δ^-2 (silent: a big step)
-        l1 = load_at(s1)
-        for _ in range(6):
-            if abs(l1 - target_load) <= tolerance or l1 == l0:
-                break
-            s0, s1, l0 = s1, s1 + (target_load - l1) * (s1 - s0) / (l1 - l0), l1
-            l1 = load_at(s1)
-    best = min(history, key=lambda row: abs(row["load"] - target_load))
+    # the load scales about as Δ^-2 (a first exit time ∝ Δ²); a silent evaluation counts as a tiny load (a big step)
+    load, factor, calibrated = match_load(load_at, lambda load: max(load, 1e-6), target_load, 1.0, iterations=8,
+                                          exponent=-2.0, atol=tolerance)
     out = np.array(vector, dtype=np.float64)
-    out[0] += best["log_delta_shift"]
-    return out, {"target_load": target_load, "load": best["load"], "tolerance": tolerance,
-                 "calibrated": bool(abs(best["load"] - target_load) <= tolerance), "evaluations": history}
+    out[0] += math.log(factor)
+    return out, {"target_load": target_load, "load": load, "tolerance": tolerance, "calibrated": calibrated,
+                 "evaluations": history}
 
 
 @contextlib.contextmanager
@@ -452,7 +413,7 @@ def measure_steps(cfg: TrainConfig) -> int:
 
 def search_settings(cfg: TrainConfig) -> dict[str, Any]:
     """What a search's recorded generations depend on (kept in its checkpoint, compared on resume), as JSON."""
-    return cli.jsonable({"seed": cfg.seed, "target_load": cfg.target_load, "population": cfg.population,
+    return files.jsonable({"seed": cfg.seed, "target_load": cfg.target_load, "population": cfg.population,
                          "copies_per_candidate": cfg.copies_per_candidate,
                          "search_warmup_steps": cfg.search_warmup_steps, "search_measure_steps": measure_steps(cfg),
                          "search_sigma": cfg.search_sigma, "search_penalty": cfg.search_penalty, "shards": cfg.shards,
@@ -465,7 +426,7 @@ def _final_generations(final: Path) -> int | None:
     if not all((final / name).is_file() for name in (RULE_FILE, "progress.json", "decision.json")):
         return None
     try:
-        generations = cli.read_json(final / "progress.json", keys=("generations",))["generations"]
+        generations = files.read_json(final / "progress.json", keys=("generations",))["generations"]
     except (OSError, DamagedFileError):
         return None
     return generations if isinstance(generations, int) and not isinstance(generations, bool) else None
@@ -573,12 +534,8 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
         last = state["generations"][-1]
         anchor = (float(last["log_delta"][0]), np.asarray(last["candidates"][0]))
 
-    bar = None
-    if cfg.progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.generations, initial=min(done, cfg.generations), unit="gen", file=sys.stderr,
-                   desc="search", dynamic_ncols=True)
+    bar = cli.ProgressBar(cfg.generations, "search", unit="gen", initial=min(done, cfg.generations),
+                          disable=not cfg.progress_bar)
     session_start = time.perf_counter()
     stop.phase, stop.immediate = "the generations", False  # a signal lets the generation in progress finish
     try:
@@ -602,12 +559,9 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
             state["wall_s"] += time.perf_counter() - tick
             search_state.write_state(state_path, state)
             stop.saved = len(state["generations"])
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
+            bar.update(1, f"mean J {result.cost[0]:.4f} at load {result.load[0]:.3f}")
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     if stop:
         name = signal.Signals(stop[0]).name
         print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "
@@ -648,14 +602,12 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
                                       max_steps=min(cfg.eval_max_steps, 20_000))
     rule = ShapedThreshold.from_vector(vector, chosen_backoff, knots)
     stop.phase = "the writing of final/"
-    from training.checkpoints import replaced_folder
-
     with replaced_folder(final) as folder:  # whole or not at all
-        cli.write_json(folder / RULE_FILE, rule.to_json())
-        cli.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
+        files.write_json(folder / RULE_FILE, rule.to_json())
+        files.write_json(folder / "progress.json", {"num_timesteps": state["num_timesteps"],
                                                   "generations": len(state["generations"]),
                                                   "wall_s": state["wall_s"]})
-        cli.write_json(folder / "decision.json", decision)
+        files.write_json(folder / "decision.json", decision)
     stop.phase = "the end of the search"
     session = time.perf_counter() - session_start
     summary: dict[str, Any] = {
@@ -682,33 +634,12 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     return summary
 
 
-def is_search_run(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a run of ``training.train --algo search`` (its ``config.json`` says so)."""
-    from training.train_config import read_run_config
-
-    try:
-        return read_run_config(Path(run_dir)).method == "search"
-    except (OSError, ValueError, TypeError, DamagedFileError):
-        return False
-
-
-class SearchedRuleProgress:
+class SearchedRuleProgress(LoadedRunBase):
     """What a searched rule's run reports besides its rule (a base of the loaded runs of :mod:`training.search` and
-    :mod:`training.generalist`): the progress of ``final/progress.json``, no decision offset, the core's size
-    limit."""
+    :mod:`training.generalist`): the progress of ``final/progress.json``."""
 
     progress: dict[str, Any]
     """``final/progress.json``."""
-
-    if TYPE_CHECKING:
-        @property
-        def env_config(self) -> ConsensusConfig:
-            """The system it runs on (each subclass's own)."""
-
-    @property
-    def decision_offset(self) -> float:
-        """0: the calibration moved the rule's own threshold (``log_delta``)."""
-        return 0.0
 
     @property
     def num_timesteps(self) -> int:
@@ -720,23 +651,14 @@ class SearchedRuleProgress:
         """Generations searched."""
         return int(self.progress["generations"])
 
-    def check_size(self, n_agents: int, n_copies: int) -> None:
-        """:func:`training.evaluate.check_memory` for a rule without a network: the core's own arrays (the rule's
-        few per copy × agent come on top), refused before the system is built."""
-        from training.evaluate import check_memory
-
-        check_memory(n_agents, n_copies, tau_steps=self.env_config.tau_steps, frame_stack=0, width=0, hidden=0)
-
 
 @dataclass
 class LoadedSearchRun(SearchedRuleProgress):
-    """A finished search read back from disk (a :class:`training.evaluate.TrainedRun`): the calibrated rule of
+    """A finished search read back from disk (a :class:`training.trained_run.TrainedRun`): the calibrated rule of
     ``final/trigger.json``. The rule is deterministic but for ET-CS's random backoff and bridge tests, so
     ``deterministic`` changes nothing."""
 
     trainer: ClassVar[str] = "search"
-    torch_threads: ClassVar[int | None] = None
-    samples_actions: ClassVar[bool] = False
     progress_keys: ClassVar[tuple[str, ...]] = ("num_timesteps", "generations")  # final/progress.json holds them
 
     train_config: TrainConfig
@@ -749,19 +671,9 @@ class LoadedSearchRun(SearchedRuleProgress):
     """``final/progress.json``."""
 
     @property
-    def env_config(self) -> ConsensusConfig:
-        """The training system."""
-        return self.train_config.env
-
-    @property
     def features(self) -> str:
         """What the rule reads: |e|, the time since the last start and the lost flag (no feature map)."""
         return "shaped_threshold"
-
-    @property
-    def target_load(self) -> float | None:
-        """The load budget searched at."""
-        return self.train_config.target_load
 
     def policy(self, config: ConsensusConfig, deterministic: bool) -> ShapedThreshold:  # noqa: ARG002
         """The calibrated rule (for any N: it reads only the agent's own observation)."""
@@ -779,9 +691,6 @@ def load_search_run(run_dir: str | Path, which: str = "final", kind: type[Loaded
     :raises FileNotFoundError: no calibrated rule there
     :raises DamagedFileError: a damaged or invalid ``trigger.json`` or ``progress.json`` (named)
     """
-    from training import models
-    from training.train_config import read_run_config
-
     run_dir = Path(run_dir)
     snapshot = run_dir / "final" if which == "final" else Path(which)
     path = snapshot / RULE_FILE
@@ -789,13 +698,13 @@ def load_search_run(run_dir: str | Path, which: str = "final", kind: type[Loaded
         raise FileNotFoundError(f"{path}: no such file; a search's calibrated rule is in final/ once the search has "
                                 "finished (rerun python -m training.train --output-dir RUN_DIR --resume to finish it)")
     # plain JSON, which runs no code: a shipped trigger's files are checked against the manifest, no others warned of
-    models.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
-                         if models.is_shipped(p)])
-    rule = cli.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
+    manifest.verify_files([p for p in (run_dir / "config.json", path, snapshot / "progress.json")
+                           if manifest.is_shipped(p)])
+    rule = files.read_json(path, keys=("rule", "log_delta", "log_factors", "lost_log_factor", "carry", "backoff",
                                      "knots_tau"))
     try:
         ShapedThreshold.from_json(rule)
     except (TypeError, ValueError) as exc:
         raise DamagedFileError(path, f"does not hold a valid rule: {exc}") from exc
-    progress = cli.read_json(snapshot / "progress.json", keys=kind.progress_keys)
+    progress = files.read_json(snapshot / "progress.json", keys=kind.progress_keys)
     return kind(read_run_config(run_dir), snapshot, rule, progress)

@@ -57,11 +57,13 @@ from stable_baselines3.common.vec_env import (
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
-from cnet_env.experiments import cli
+from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.backends import BackendUnavailableError
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, DamagedFileError, config_kwargs
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.core import OBS_DIM
-from training import evaluate as scoring  # the scorer imports training.train_config, never this module
+from training import evaluate as scoring
+from training import sb3_run
 from training.checkpoints import (
     RunFolderError,
     check_trust,
@@ -81,6 +83,10 @@ from training.checkpoints import (
 )
 from training.critic import LocalActorPolicy, VecCriticState
 from training.imitation import imitate
+from training.memory import check_memory
+from training.ppo_run import ppo_checkpoint, train_batched_ppo
+from training.search import train_search
+from training.search_state import deferred_stop, interrupted_summary, search_checkpoint
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "parse_config", "run_command", "main",
@@ -341,7 +347,8 @@ class TrainingMonitor(BaseCallback):
 
 
 class TqdmProgress(BaseCallback):
-    """A tqdm bar over agent-steps on stderr (SB3's own bar also needs ``rich``, which is not a dependency here).
+    """The package's progress bar (:class:`cnet_env.experiments.cli.ProgressBar`) over agent-steps, as an SB3
+    callback (SB3's own bar also needs ``rich``, which is not a dependency here).
 
     :param total_timesteps: where the bar ends: the count at which training really stops
         (:func:`planned_timesteps`; a resumed run starts the bar where it stopped)
@@ -350,19 +357,18 @@ class TqdmProgress(BaseCallback):
     def __init__(self, total_timesteps: int) -> None:
         super().__init__()
         self.total_timesteps = total_timesteps
-        self.bar: Any = None
+        self.bar: cli.ProgressBar | None = None
 
     def _on_training_start(self) -> None:
-        from tqdm.auto import tqdm
-
-        self.bar = tqdm(total=self.total_timesteps, initial=self.model.num_timesteps, unit="step", unit_scale=True,
-                        mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
+        self.bar = cli.ProgressBar(self.total_timesteps, "train", initial=self.model.num_timesteps)
 
     def _on_step(self) -> bool:
+        assert self.bar is not None  # made at the training's start
         self.bar.update(self.training_env.num_envs)
         return True
 
     def _on_training_end(self) -> None:
+        assert self.bar is not None
         self.bar.close()
 
 
@@ -412,13 +418,13 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> TrainConfig | None:
 
 def _evaluate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     """Evaluate ``final/`` (with a progress bar if ``cfg.progress_bar``); write ``final/evaluation.json``."""
-    with cli.EvaluationProgress(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
+    with cli.ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
         result = scoring.evaluate_run(run_dir, which="final", n_copies=cfg.eval_copies,
                                       rel_stderr=cfg.eval_rel_stderr, seed=cfg.seed + 1,
                                       max_steps=cfg.eval_max_steps, progress=bar)
     cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", result["normalized_cost"], result["stderr"],
                           cfg.eval_rel_stderr)
-    cli.write_json(run_dir / "final" / "evaluation.json", result)
+    files.write_json(run_dir / "final" / "evaluation.json", result)
     return result
 
 
@@ -444,10 +450,10 @@ def _calibrate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     """Calibrate ``final/``'s deterministic decision to the load budget; write ``final/decision.json``."""
     assert cfg.target_load is not None
     # the load is what is needed, not the cost: at most 20 000 steps per evaluation (thousands of starts)
-    decision = scoring.calibrate_decision(scoring.load_run(run_dir, "final"), cfg.target_load,
+    decision = sb3_run.calibrate_decision(sb3_run.load_run(run_dir, "final"), cfg.target_load,
                                           n_copies=cfg.eval_copies, seed=cfg.seed + 2,
                                           max_steps=min(cfg.eval_max_steps, 20_000))
-    cli.write_json(run_dir / "final" / scoring.DECISION_FILE, decision)
+    files.write_json(run_dir / "final" / sb3_run.DECISION_FILE, decision)
     print(f"decision offset {decision['logit_offset']:.4g}: deterministic load {decision['load']:.4f} "
           f"(target {cfg.target_load:g}, {len(decision['evaluations'])} evaluations)", file=sys.stderr)
     return decision
@@ -470,17 +476,17 @@ def _nothing_to_train(cfg: TrainConfig, run_dir: Path, model: BaseAlgorithm, vec
     out: dict[str, Any] = {"num_timesteps": steps, "trained_timesteps": 0, "nothing_to_train": True,
                            "interrupted": False}
     summary_path = run_dir / "summary.json"
-    summary: dict[str, Any] = cli.read_json(summary_path) if summary_path.exists() else {"num_timesteps": steps}
+    summary: dict[str, Any] = files.read_json(summary_path) if summary_path.exists() else {"num_timesteps": steps}
     if not summary_path.exists() and "wall_s" in progress:
         summary["wall_s_total"] = progress["wall_s"]  # the training's wall time, as its checkpoint recorded it
     if decision is not None:
         summary["decision"] = decision
-        cli.write_json(summary_path, summary)
+        files.write_json(summary_path, summary)
     if evaluate_anyway:
         summary["evaluation"] = out["evaluation"] = _evaluate_final(cfg, run_dir)
-        cli.write_json(summary_path, summary)
+        files.write_json(summary_path, summary)
     elif not summary_path.exists():
-        cli.write_json(summary_path, summary)
+        files.write_json(summary_path, summary)
     return {**out, "exit_status": 0}
 
 
@@ -498,7 +504,7 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
 
 def check_training_memory(cfg: TrainConfig) -> None:
     """Refuse a run whose arrays cannot fit in the memory available, before the run folder or any array is made
-    (:func:`training.evaluate.check_memory`, a lower bound per copy and agent).
+    (:func:`training.memory.check_memory`, a lower bound per copy and agent).
 
     ppo: the core's own arrays and the rollout's records. SB3's PPO and A2C: the evaluation's arrays for the
     network, and SB3's rollout buffer, ``n_steps`` rows of the network input and of 8 scalars (float32) per
@@ -512,23 +518,23 @@ def check_training_memory(cfg: TrainConfig) -> None:
     env = cfg.env
     if cfg.method == "search":
         copies = max(cfg.population * cfg.copies_per_candidate, 16 * cfg.copies_per_candidate, cfg.eval_copies)
-        scoring.check_memory(env.n_agents, copies, tau_steps=env.tau_steps, frame_stack=0, width=0, hidden=0,
+        check_memory(env.n_agents, copies, tau_steps=env.tau_steps, frame_stack=0, width=0, hidden=0,
                              what="the search's largest run",
                              lower="--n-agents, --population, --copies-per-candidate or --eval-copies")
         return
     if cfg.method == "ppo":  # the core of ppo_copies, and the rollout's 8 float64 arrays per step, copy and agent
-        scoring.check_memory(env.n_agents, max(cfg.ppo_copies, cfg.eval_copies), tau_steps=env.tau_steps,
+        check_memory(env.n_agents, max(cfg.ppo_copies, cfg.eval_copies), tau_steps=env.tau_steps,
                              frame_stack=0, width=0, hidden=0, extra_per_agent=64 * cfg.ppo_steps,
                              what="the training's arrays", lower="--n-agents, --ppo-copies or --ppo-steps")
         return
     width = OBS_DIM * cfg.frame_stack
-    scoring.check_memory(env.n_agents, cfg.n_copies, tau_steps=env.tau_steps, frame_stack=cfg.frame_stack,
+    check_memory(env.n_agents, cfg.n_copies, tau_steps=env.tau_steps, frame_stack=cfg.frame_stack,
                          width=width, hidden=max(cfg.net_arch), extra_per_agent=4 * cfg.n_steps * (width + 8),
                          what="the training's arrays")
 
 
 def _write_config(cfg: TrainConfig, run_dir: Path) -> None:
-    cli.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
+    files.write_json(run_dir / "config.json", {"format": 2, "train": cfg.to_json(), "env": config_kwargs(cfg.env)})
 
 
 def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
@@ -537,13 +543,8 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
     :raises BackendUnavailableError: ``--search-backend ray`` and Ray cannot be started or reached (checked before
         anything is computed or written)
     """
-    from training.search import train_search
-    from training.search_state import search_checkpoint
-
     if cfg.search_backend == "ray":
-        from cnet_env.experiments.backends import ensure_ray
-
-        ensure_ray(cfg.search_ray_address, cfg.search_workers)
+        backends.ensure_ray(cfg.search_ray_address, cfg.search_workers)
     run_dir, _ = open_run_folder(cfg.output_dir, cfg.resume, lambda d: _prepare_run_dir(cfg, d), search_checkpoint)
     return _finish_rule_run(cfg, run_dir, train_search(cfg, run_dir, lambda: _write_config(cfg, run_dir)),
                             evaluate_if_nothing_trained)
@@ -551,8 +552,6 @@ def train_search_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False
 
 def train_batched_ppo_run(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> dict[str, Any]:
     """``--algo ppo``: :func:`training.ppo_run.train_batched_ppo` in the run folder, then the final evaluation."""
-    from training.ppo_run import ppo_checkpoint, train_batched_ppo
-
     try:
         import tensordict  # noqa: F401
         import torchrl  # noqa: F401
@@ -569,14 +568,12 @@ def _finish_rule_run(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any],
                      evaluate_if_nothing_trained: bool) -> dict[str, Any]:
     """A trainer whose result is a rule (the search, the batched PPO): ``summary.json``, then the final evaluation
     (a signal during it skips it: exit 128 + the signal's number, ``final/`` complete)."""
-    from training.search_state import deferred_stop, interrupted_summary
-
     if summary.get("interrupted"):
         return summary
     summary.pop("exit_status", None)
     nothing = bool(summary.get("nothing_to_train"))
     if not nothing:
-        cli.write_json(run_dir / "summary.json", summary)
+        files.write_json(run_dir / "summary.json", summary)
     if (cfg.eval_after and not nothing) or (nothing and evaluate_if_nothing_trained):
         with deferred_stop(immediate=True) as stop:
             stop.phase = "the final evaluation"
@@ -586,7 +583,7 @@ def _finish_rule_run(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any],
                 return {**summary, **interrupted_summary(exc, stop, f"{run_dir / 'final'} is complete, the evaluation "
                                                                     "was skipped (rerun with --resume --eval-after "
                                                                     "to evaluate)")}
-        cli.write_json(run_dir / "summary.json", summary)
+        files.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": 0}
 
 
@@ -630,7 +627,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
             _transmit_bias(model, cfg.init_transmit_prob)
         if cfg.imitate is not None:
             warm_start = _warm_start(cfg, model, timer, vec_normalize, raw_env)
-            cli.write_json(run_dir / "imitation.json", warm_start)
+            files.write_json(run_dir / "imitation.json", warm_start)
             # the env's share is measured against PPO's learning: the teacher's steps are not part of it
             raw_env.step_seconds = timer.seconds = 0.0
         previous_wall = 0.0
@@ -733,7 +730,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
         summary["signal"] = name
     elif cfg.eval_after:
         summary["evaluation"] = _evaluate_final(cfg, run_dir)
-    cli.write_json(run_dir / "summary.json", summary)
+    files.write_json(run_dir / "summary.json", summary)
     return {**summary, "exit_status": exit_status}
 
 

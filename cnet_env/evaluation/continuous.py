@@ -74,7 +74,7 @@ from cnet_env import theory
 from cnet_env.evaluation.protocol import GapLaw, as_policy
 from cnet_env.sim.channels import CHANNELS, Channel, channel_class
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.validation import check_integer, check_real
+from cnet_env.theory.checks import check_integer, check_real
 
 
 def event_channels() -> tuple[str, ...]:
@@ -597,7 +597,7 @@ def event_run(state: CopySums, value: float, stderr: float, packets_tau: float, 
 def check_run_arguments(n_agents: int, tau: float, n_copies: int, max_time: float, drain_seconds: float) -> None:
     """Validate the arguments every event-by-event run shares (:func:`simulate`'s).
 
-    :raises ValueError: naming the first one out of range (:mod:`cnet_env.sim.validation`)
+    :raises ValueError: naming the first one out of range (:mod:`cnet_env.theory.checks`)
     :raises TypeError: naming the first one that is not a number
     """
     if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:

@@ -10,27 +10,24 @@ batch run). :func:`error` reports a problem found after parsing (across options,
 the way a parser does: one line naming the option, exit status 2; :func:`output_folder` and :func:`output_file`
 check an output path that way before the work starts.
 
-Output. :func:`dumps` and :func:`write_json` write JSON without ``NaN`` or ``Infinity`` (which are not JSON):
-a non-finite number is written as ``null``. :class:`EvaluationProgress` draws a progress bar for a long
-evaluation, :func:`warn_if_imprecise` says when an evaluation stopped before its error target.
+Output. JSON is read and written by :mod:`cnet_env.experiments.files`. :class:`ProgressBar` draws the
+progress bar of long work, :func:`warn_if_imprecise` says when an evaluation stopped before its error target.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
-import json
 import math
 import os
 import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
-import numpy as np
 import tyro
 from tyro.constructors import (
     MISSING_NONPROP,
@@ -42,7 +39,7 @@ from tyro.constructors import (
 )
 
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.validation import check_integer, check_real
+from cnet_env.theory.checks import check_integer, check_real
 
 T = TypeVar("T")
 
@@ -207,8 +204,8 @@ def warn(prog: str, message: str) -> None:
 def check_option(prog: str, flag: str, value: Any, *, low: float, high: float | None = None, integer: bool = False,
                  low_open: bool = False, high_open: bool = False) -> None:
     """Refuse an option's value outside its range as a usage error (:func:`error`), before any work: an integer
-    (:func:`~cnet_env.sim.validation.check_integer`) or a finite real number
-    (:func:`~cnet_env.sim.validation.check_real`: NaN and ±inf are refused) in ``[low, high]``.
+    (:func:`~cnet_env.theory.checks.check_integer`) or a finite real number
+    (:func:`~cnet_env.theory.checks.check_real`: NaN and ±inf are refused) in ``[low, high]``.
 
     :param prog: the command
     :param flag: the option, named in the message, e.g. ``"--n-copies"``
@@ -285,146 +282,57 @@ def one_line_warnings(prog: str) -> None:
     warnings.showwarning = show
 
 
-# ======================================================================================== JSON
-class DamagedFileError(ValueError):
-    """A file the command needs exists but cannot be read (truncated, not JSON, missing keys).
-
-    :param path: the file
-    :param problem: what is wrong with it
-    """
-
-    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
-
-
-def jsonable(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by ``None`` and numpy/paths/tuples made JSON types.
-
-    :param value: nested dicts, lists, tuples, dataclass instances, numbers, strings, paths, numpy values
-    :return: the same structure in JSON types
-    """
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if value is None or isinstance(value, str):
-        return value
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, ConsensusConfig):
-        return jsonable(config_kwargs(value))
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return jsonable({f.name: getattr(value, f.name) for f in dataclasses.fields(value)})
-    if isinstance(value, Mapping):
-        return {str(key): jsonable(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple, set, frozenset)):
-        return [jsonable(item) for item in value]
-    raise TypeError(f"cannot write {type(value).__name__} {value!r} as JSON")
-
-
-def dumps(value: Any, *, indent: int | None = 2) -> str:
-    """JSON text of ``value`` through :func:`jsonable` (``null`` for NaN and ±inf; strict: ``allow_nan=False``).
-
-    :param value: what to write
-    :param indent: indentation (``None``: one line)
-    :return: the JSON text
-    """
-    return json.dumps(jsonable(value), indent=indent, allow_nan=False, ensure_ascii=False)
-
-
-def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None = 2) -> Path:
-    """Write ``value`` as JSON (:func:`dumps`) to ``path`` atomically: a reader never sees half a file.
-
-    The file gets the mode ``open()`` would give it (0666 less the umask: 0644 usually), not the 0600 of the
-    temporary file it is written to first.
-
-    :param path: the file (its folder must exist)
-    :param value: what to write
-    :param indent: indentation
-    :return: the path
-    """
-    path = Path(path)
-    text = dumps(value, indent=indent) + "\n"
-    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)  # reading the umask means setting it: put it straight back
-        os.umask(umask)
-        os.fchmod(handle, 0o666 & ~umask)
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            out.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def read_json(path: str | os.PathLike[str], *, keys: Sequence[str] = ()) -> Any:
-    """Read a JSON file, or raise an error that names it.
-
-    :param path: the file
-    :param keys: keys the top-level object must have
-    :return: the parsed value
-    :raises FileNotFoundError: if the file does not exist
-    :raises DamagedFileError: if it is not valid JSON (e.g. truncated) or lacks one of ``keys``
-    """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DamagedFileError(path, f"cannot be read ({exc})") from exc
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise DamagedFileError(path, f"is not valid JSON, the file is damaged or truncated ({exc})") from exc
-    missing = [key for key in keys if not isinstance(data, dict) or key not in data]
-    if missing:
-        raise DamagedFileError(path, f"lacks the key(s) {missing}, the file is damaged or not of this kind")
-    return data
-
-
 # ======================================================================================== evaluations
-class EvaluationProgress:
-    """A tqdm bar on stderr for :func:`cnet_env.evaluation.evaluate`'s ``progress=`` callback.
+class ProgressBar:
+    """The package's progress bar: tqdm on stderr, drawn only once the work has run ``delay`` seconds, so quick work
+    stays silent and a long one (e.g. an evaluation of a policy that never transmits, which runs to its cap) shows
+    where it is. Called with a count (``bar(steps)``: :func:`cnet_env.evaluation.evaluate`'s ``progress=``
+    callback) or stepped (:meth:`update`).
 
-    The bar appears only once the evaluation has run ``delay`` seconds, so quick evaluations stay silent and a
-    long one (e.g. a policy that never transmits, which runs to its cap) shows where it is.
-
-    :param total: steps per copy the evaluation may run (its ``max_steps``), the bar's end
+    :param total: where the bar ends (e.g. an evaluation's ``max_steps``, a trainer's generations)
     :param desc: the bar's label
+    :param unit: what it counts
     :param delay: seconds before the bar is drawn
     :param disable: never draw it
+    :param initial: the count it starts at (a resumed run)
     """
 
-    def __init__(self, total: int | None, desc: str = "evaluate", delay: float = 2.0, disable: bool = False) -> None:
-        self.total, self.desc, self.delay, self.disable = total, desc, delay, disable
+    def __init__(self, total: int | None, desc: str = "evaluate", *, unit: str = "step", delay: float = 2.0,
+                 disable: bool = False, initial: int = 0) -> None:
+        self.total, self.desc, self.unit, self.delay, self.disable = total, desc, unit, delay, disable
         self.started = time.perf_counter()
         self.bar: Any = None
-        self.steps = 0
+        self.steps = self.initial = initial
 
-    def __call__(self, steps: int) -> None:
-        """Record that ``steps`` steps per copy are done (called after each chunk)."""
+    def __call__(self, steps: int, postfix: str | None = None) -> None:
+        """Record that the count has reached ``steps`` (called after each chunk of work)."""
         if self.disable:
             return
         if self.bar is None:
             if time.perf_counter() - self.started < self.delay:
                 self.steps = steps
                 return
-            from tqdm.auto import tqdm
+            from tqdm.auto import tqdm  # tqdm.auto: a notebook gets its widget
 
-            self.bar = tqdm(total=self.total, initial=0, desc=self.desc, unit="step", unit_scale=True,
+            self.bar = tqdm(total=self.total, initial=self.initial, desc=self.desc, unit=self.unit,
+                            unit_scale=self.unit == "step",  # thousands of steps: 3.00k; generations: 7/10
                             file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
-            self.bar.update(self.steps)
+            self.bar.update(self.steps - self.initial)
         self.bar.update(max(0, steps - self.steps))
         self.steps = steps
+        if postfix is not None:
+            self.bar.set_postfix_str(postfix, refresh=False)
+
+    def update(self, n: int = 1, postfix: str | None = None) -> None:
+        """Advance the count by ``n``; ``postfix``: a short status shown after the bar."""
+        self(self.steps + n, postfix)
+
+    def write(self, message: str) -> None:
+        """Print ``message`` on stderr (above the bar, if it is drawn)."""
+        if self.bar is None:
+            print(message, file=sys.stderr, flush=True)
+        else:
+            self.bar.write(message, file=sys.stderr)
 
     def close(self) -> None:
         """Close the bar (if it was drawn)."""
@@ -432,7 +340,7 @@ class EvaluationProgress:
             self.bar.close()
             self.bar = None
 
-    def __enter__(self) -> EvaluationProgress:
+    def __enter__(self) -> ProgressBar:
         self.started = time.perf_counter()
         return self
 

@@ -53,7 +53,7 @@ from cnet_env.policies import (
 from cnet_env.sim.channels import Channel, channel_class
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike
-from cnet_env.sim.validation import check_integer, check_real
+from cnet_env.theory.checks import check_integer, check_real
 from cnet_env.theory.pricing import (  # noqa: F401 (the step-grid theory lived here: its names stay)
     NO_PREDICTION,
     EtDesign,

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold
-from cnet_env.sim.validation import check_integer, check_real, check_reals
+from cnet_env.theory.checks import check_integer, check_real, check_reals
 
 __all__ = ["CONDITIONING_FEATURES", "LOG_DELTA_FEATURES", "conditioning_features", "log_delta_features",
            "ConditionedThreshold"]

@@ -39,7 +39,7 @@ from cnet_env.sim.config import ConsensusConfig, whole_steps
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from cnet_env.sim.topology import Topology, make_topology
-from cnet_env.sim.validation import check_real
+from cnet_env.theory.checks import check_real
 
 __all__ = [
     "BaselinePolicy",
@@ -65,7 +65,7 @@ _EXP_FLOOR = -40.0
 
 
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
-    """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.sim.validation.check_real`."""
+    """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.theory.checks.check_real`."""
     return float(check_real(name, value, low=0.0, low_open=not allow_zero))  # type: ignore[arg-type]
 
 

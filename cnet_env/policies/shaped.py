@@ -39,7 +39,7 @@ from cnet_env.evaluation.protocol import PLAIN_CONTRACT, EstimatorContract, Time
 from cnet_env.policies.rules import EventTriggeredCarrierSense, add_bridge_crossings
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
-from cnet_env.sim.validation import check_real, check_reals
+from cnet_env.theory.checks import check_real, check_reals
 
 __all__ = ["DEFAULT_KNOTS_TAU", "FIRST_KNOTS_TAU", "LOG_DELTA_LIMIT", "MAX_BUDGET", "RULE_KEYS", "ShapedThreshold",
            "knots_for_budget"]

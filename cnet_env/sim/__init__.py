@@ -7,7 +7,7 @@
 * :mod:`cnet_env.sim.registry`: the channel registry as plain data (names → classes), which the channels fill and
   the configuration reads;
 * :mod:`cnet_env.sim.topology`, :mod:`cnet_env.sim.graphs`: who hears whom and the channel's medium, the graphs;
-* :mod:`cnet_env.sim.streams`: the per-copy random streams; :mod:`cnet_env.sim.validation`: the range checks.
+* :mod:`cnet_env.sim.streams`: the per-copy random streams (the range checks are :mod:`cnet_env.theory.checks`).
 
 Layer: above :mod:`cnet_env.theory` only (the channels price themselves with :mod:`cnet_env.theory.pricing`); it
 imports nothing of :mod:`cnet_env.envs`, :mod:`cnet_env.evaluation`, :mod:`cnet_env.policies` or

@@ -16,7 +16,7 @@ import numpy as np
 from cnet_env.sim.graphs import EDGES_PREFIX, FAMILIES, Edges, distance2_coloring, normalize_graph
 from cnet_env.sim.registry import CHANNELS
 from cnet_env.sim.topology import COST_GRAPHS, Topology, make_topology
-from cnet_env.sim.validation import check_integer, check_real
+from cnet_env.theory.checks import check_integer, check_real
 
 #: The package's own channel models (medium access control protocols): the names of the channel registry
 #: :data:`cnet_env.sim.registry.CHANNELS` (filled by :mod:`cnet_env.sim.channels`, which :mod:`cnet_env.sim` imports
@@ -39,11 +39,6 @@ WHOLE_STEPS_MAX_DEVIATION = 0.25
 #: ``N·slot`` may span. The core keeps a ring of τ/dt slots of ``(copies × agents)`` arrays, so a larger ratio
 #: (``dt=1e-300``, ``tau=1e6``) would allocate gigabytes or fail inside numpy; it is refused at construction.
 MAX_STEPS = 10**6
-
-
-def _real(name: str, value: Any, **limits: Any) -> Any:
-    """:func:`cnet_env.sim.validation.check_real` in the wording of this module's messages (``tau must be > 0``)."""
-    return check_real(name, value, wording="bounds", **limits)
 
 
 def whole_steps(name: str, duration: float, dt: float) -> int:
@@ -170,18 +165,18 @@ class ConsensusConfig:
             raise ValueError(f"mac must be one of {tuple(CHANNELS)}, got {self.mac!r}")
         channel = CHANNELS[self.mac]
         scheduled = channel.scheduled  # what the configuration needs of its channel: whether it owns a schedule
-        dt = _real("dt", self.dt, low=0.0, low_open=True)
-        tau = _real("tau", self.tau, low=0.0, low_open=True)
+        dt = check_real("dt", self.dt, low=0.0, low_open=True)
+        tau = check_real("tau", self.tau, low=0.0, low_open=True)
         tau_steps = whole_steps("tau", tau, dt)
         if self.slot is None:
             slot, slot_steps = tau, tau_steps
         else:
-            slot = _real("slot", self.slot)  # its range: whole_steps below
+            slot = check_real("slot", self.slot)  # its range: whole_steps below
             slot_steps = whole_steps("slot", slot, dt)
             if slot_steps < tau_steps:
                 raise ValueError(f"slot must be >= tau={tau!r} (TDMA slot holds one packet), got slot={slot!r}")
         graph, graph_shape, radius, graph_seed, edges = self._check_graph(n)
-        mixing = _real("mixing", self.mixing, low=0.0, high=1.0, low_open=True)
+        mixing = check_real("mixing", self.mixing, low=0.0, high=1.0, low_open=True)
         if not isinstance(self.cost_graph, str) or self.cost_graph not in COST_GRAPHS:
             raise ValueError(f"cost_graph must be one of {COST_GRAPHS}, got {self.cost_graph!r}")
         if not isinstance(self.tdma_reuse, (bool, np.bool_)):
@@ -209,10 +204,10 @@ class ConsensusConfig:
                 "shorter slot or fewer agents"
             )
         # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
-        backoff = _real("backoff", self.backoff, optional=True)  # its range: whole_steps
+        backoff = check_real("backoff", self.backoff, optional=True)  # its range: whole_steps
         backoff_steps = tau_steps if backoff is None else whole_steps("backoff", backoff, dt)
-        loss_prob = _real("loss_prob", self.loss_prob, low=0.0, high=1.0, high_open=True)
-        comm_cost = _real("comm_cost", self.comm_cost, low=0.0)
+        loss_prob = check_real("loss_prob", self.loss_prob, low=0.0, high=1.0, high_open=True)
+        comm_cost = check_real("comm_cost", self.comm_cost, low=0.0)
         max_cycles = check_integer("max_cycles", self.max_cycles, low=1)
         params = _channel_params(channel, self.mac, self.mac_params,
                                  {"loss_prob": loss_prob, "backoff": backoff, "slot": slot, "tdma_reuse": tdma_reuse})
@@ -269,7 +264,7 @@ class ConsensusConfig:
             if family != "random_geometric":
                 raise ValueError(f"radius is used only with graph='random_geometric', got radius={radius!r} with "
                                  f"graph={family or type(graph).__name__!r}")
-            radius = _real("radius", radius, low=0.0, low_open=True)
+            radius = check_real("radius", radius, low=0.0, low_open=True)
         graph_seed = check_integer("graph_seed", self.graph_seed, low=0)
         name, edges = normalize_graph(graph, n, graph_shape, radius, graph_seed)
         if name == "complete":  # a graph holding every pair is the complete graph, whatever its form

@@ -1,6 +1,6 @@
 """The range checks of every formula, configuration and parameter: one helper per kind of number, one wording.
 
-The formulas of :mod:`cnet_env.theory` (arrays allowed: :func:`real_in`), and through :mod:`cnet_env.sim.validation`
+The formulas of :mod:`cnet_env.theory` (arrays allowed: :func:`real_in`), and through :mod:`cnet_env.theory.checks`
 :class:`cnet_env.sim.config.ConsensusConfig`, the policies' parameters, the command lines
 (:func:`cnet_env.experiments.cli.check_option`) and the trainers' configs all check their numbers here, so an
 out-of-range value is refused with the same message wherever it is given: the parameter's name, what is allowed,
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,7 +67,7 @@ def bounds(low: float = -math.inf, high: float = math.inf, *, low_open: bool = F
 
 
 def check_real(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False,
-               high_open: bool = False, optional: bool = False, wording: Literal["bounds"] = "bounds") -> float | None:
+               high_open: bool = False, optional: bool = False) -> float | None:
     """Check that a parameter is a finite real number in a range (or ``None`` where that is allowed).
 
     :param name: the parameter, named in the message
@@ -77,13 +77,10 @@ def check_real(name: str, value: Any, *, low: float = -math.inf, high: float = m
     :param low_open: exclude ``low``
     :param high_open: exclude ``high``
     :param optional: ``None`` is allowed
-    :param wording: the one wording; still named by ``cnet_env/sim/config.py`` (to go with the medium refactor)
     :return: the value as a float (``None`` stays ``None``)
     :raises TypeError: not a real number (a bool is not one), naming the parameter
     :raises ValueError: not finite, or outside the range, naming the parameter and the range
     """
-    if wording != "bounds":
-        raise ValueError(f"wording must be 'bounds', got {wording!r}")
     if value is None and optional:
         return None
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
