@@ -25,7 +25,7 @@ from ray.rllib.utils.metrics import WEIGHTS_SEQ_NO  # noqa: E402
 from cnet_env.sim.config import ConsensusConfig  # noqa: E402
 from cnet_env.sim.core import OBS_DIM  # noqa: E402
 from training import rllib  # noqa: E402
-from training.rllib_config import MODULE_ID  # noqa: E402
+from training.rllib_config import MODULE_ID, RLlibConfig  # noqa: E402
 from training.rllib_env import SharedObsFilter  # noqa: E402
 from training.rllib_runner import BatchedEnvRunner, _Chunk, chunk_episode  # noqa: E402
 
@@ -97,10 +97,10 @@ def test_chunk_episode_is_rllibs_own_construction(numpy, truncated):
 
 @pytest.fixture(scope="module")
 def runner():
-    cfg = rllib.RLlibConfig(env=ConsensusConfig(n_agents=2, mac="aloha", max_cycles=6), n_copies=3, n_steps=4,
+    cfg = RLlibConfig(env=ConsensusConfig(n_agents=2, mac="aloha", max_cycles=6), n_copies=3, n_steps=4,
                             progress_bar=False, eval_after=False, torch_threads=1, init_transmit_prob=0.3)
     rllib.ensure_ray(cfg)
-    rllib._register_env()
+    rllib.register_consensus_env()
     config = rllib.algorithm_config(cfg, seed=5)
     assert config.env_runner_cls is BatchedEnvRunner
     built = BatchedEnvRunner(config=config)

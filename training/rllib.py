@@ -95,6 +95,7 @@ from training.rllib_env import (
     filter_statistics,
     make_env,
 )
+from training.rllib_runner import BatchedEnvRunner
 
 PROG = "python -m training.rllib"
 #: Exit status of a run stopped by a signal: 128 + the signal's number.
@@ -159,11 +160,7 @@ def algorithm_config(cfg: RLlibConfig, seed: int) -> Any:
 def _env_runner_class(batched: bool) -> Any:
     """:class:`training.rllib_runner.BatchedEnvRunner` for the batched env (its sampling loop runs on arrays),
     RLlib's default runner otherwise (``None``)."""
-    if not batched:
-        return None
-    from training.rllib_runner import BatchedEnvRunner
-
-    return BatchedEnvRunner
+    return BatchedEnvRunner if batched else None
 
 
 def _to_shared_module(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
