@@ -576,7 +576,8 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
     """Load a run of any trainer: :func:`load_run` for :mod:`training.train`'s SB3 runs,
     :func:`training.search.load_search_run` for its rules (``--algo search``, and ``ppo``: the batched PPO's), and
     :func:`training.rllib_scorer.load_rllib_run` for :mod:`training.rllib`'s (recognised by their ``config.json``;
-    RLlib must be installed).
+    RLlib must be installed) and :func:`training.benchmarl_scorer.load_benchmarl_run` for
+    :mod:`training.benchmarl`'s.
 
     :param run_dir: the run folder
     :param which: ``final``, ``latest`` or a snapshot path
@@ -589,6 +590,10 @@ def load_trained(run_dir: str | os.PathLike[str], which: str = "final") -> Train
         from training.rllib_scorer import load_rllib_run
 
         return load_rllib_run(run_dir, which)
+    from training.benchmarl_scorer import is_benchmarl_run, load_benchmarl_run
+
+    if is_benchmarl_run(run_dir):
+        return load_benchmarl_run(run_dir, which)
     from training.generalist import is_generalist_run, load_generalist_run
     from training.ppo_run import LoadedPPORun, is_batched_ppo_run
     from training.search import is_search_run, load_search_run
