@@ -142,11 +142,13 @@ def actor_layers(experiment: Any) -> list[tuple[np.ndarray, np.ndarray]]:
              state[f"params.{i}.bias"].detach().cpu().numpy().copy()) for i in indices]
 
 
-def train(args: BenchmarlArgs, run_dir: Path, system: ConsensusConfig) -> dict[str, Any]:
-    """Run the BenchMARL experiment and write the run folder; return the summary."""
-    import benchmarl
+def build_experiment(args: BenchmarlArgs, run_dir: Path, system: ConsensusConfig) -> tuple[Any, Any]:
+    """BenchMARL's ``Experiment`` for the options (its yaml defaults, the options' overrides) and its
+    :class:`~cnet_env.envs.benchmarl_task.TaskCallback`; BenchMARL's folder is ``run_dir/benchmarl``.
+
+    :return: ``(experiment, callback)``
+    """
     import torch
-    import torchrl
     from benchmarl.algorithms import IppoConfig, MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig
@@ -170,9 +172,24 @@ def train(args: BenchmarlArgs, run_dir: Path, system: ConsensusConfig) -> dict[s
     critic = MlpConfig.get_from_yaml()
     critic.num_cells = list(args.num_cells)
     callback = TaskCallback(system, args.init_transmit_prob)
-    started = time.perf_counter()
     experiment = Experiment(task=task, algorithm_config=algorithm, model_config=model, critic_model_config=critic,
                             seed=args.seed, config=config, callbacks=[callback])
+    return experiment, callback
+
+
+def activation_name(experiment: Any) -> str:
+    """The actor's activation as ``torch.nn.<Name>`` (:data:`training.benchmarl_scorer.ACTIVATIONS`)."""
+    return f"torch.nn.{experiment.model_config.activation_class.__name__}"
+
+
+def train(args: BenchmarlArgs, run_dir: Path, system: ConsensusConfig) -> dict[str, Any]:
+    """Run the BenchMARL experiment and write the run folder; return the summary."""
+    import benchmarl
+    import torch
+    import torchrl
+
+    started = time.perf_counter()
+    experiment, callback = build_experiment(args, run_dir, system)
     experiment.run()
     wall = time.perf_counter() - started
     final = run_dir / "final"
@@ -184,7 +201,7 @@ def train(args: BenchmarlArgs, run_dir: Path, system: ConsensusConfig) -> dict[s
                                 "history": callback.history}
     cli.write_json(final / PROGRESS_FILE, cli.jsonable(progress))
     record = {"format": 1, "env": config_kwargs(system),
-              "benchmarl": {"algorithm": args.algorithm, "activation": f"torch.nn.{model.activation_class.__name__}",
+              "benchmarl": {"algorithm": args.algorithm, "activation": activation_name(experiment),
                             "target_load": args.target_load, "options": dataclasses.asdict(args),
                             "versions": {"benchmarl": benchmarl.__version__, "torchrl": torchrl.__version__,
                                          "torch": torch.__version__}}}
