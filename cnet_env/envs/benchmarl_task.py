@@ -33,8 +33,8 @@ import torch
 from benchmarl.environments.common import Task, TaskClass
 from benchmarl.experiment.callback import Callback
 from tensordict import TensorDictBase
-from torchrl.data import Composite
-from torchrl.envs import Compose, EnvBase, Transform, TransformedEnv
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, RewardScaling, Transform, TransformedEnv
 
 from cnet_env.envs.benchmarl_features import policy_features, reward_scale
 from cnet_env.envs.torchrl_env import GROUP, ConsensusTorchRLEnv
@@ -91,8 +91,6 @@ class PolicyFeatures(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Features are unbounded in the spec (|e| is; the clocks are clipped)."""
-        from torchrl.data import Unbounded
-
         spec = observation_spec[GROUP, "observation"]
         observation_spec[GROUP, "observation"] = Unbounded(shape=spec.shape, dtype=spec.dtype, device=spec.device)
         return observation_spec
@@ -219,8 +217,6 @@ class CnetTaskClass(TaskClass):
     def get_env_transforms(self, env: EnvBase) -> list[Transform]:
         """:class:`PolicyFeatures`, the reward scaling and, with a budget, :class:`LoadPrice` (after the scaling:
         its price is in scaled units)."""
-        from torchrl.envs import RewardScaling
-
         transforms: list[Transform] = [
             PolicyFeatures(self.system),
             RewardScaling(loc=0.0, scale=reward_scale(self.system), in_keys=[(GROUP, "reward")])]
