@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cnet_env.experiments.files import DamagedFileError
+from training.benchmarl_scorer import load_benchmarl_run
 from training.checkpoints import check_run_folder
 from training.generalist import load_generalist_run
 from training.ppo_run import load_ppo_run
@@ -48,13 +49,15 @@ RUN_KINDS: tuple[RunKind, ...] = (
     RunKind("ppo", ("ppo",), ("trigger.json",), load_ppo_run),
     RunKind("generalist", ("generalist",), ("generalist.json",), load_generalist_run),
     RunKind("rllib", ("rllib",), (), load_rllib_run),
+    RunKind("benchmarl", ("benchmarl",), (), load_benchmarl_run),
 )
 
 
 def run_method(run_dir: str | os.PathLike[str]) -> str | None:
-    """The method a run folder's ``config.json`` records: ``rllib`` for a run of :mod:`training.rllib` (an
-    ``rllib`` entry), ``generalist`` for one of :mod:`training.generalist`, else :mod:`training.train`'s
-    ``--algo`` (``sb3_ppo``, ``a2c``, ``search``, ``ppo``); ``None`` where the file cannot be read as one."""
+    """The method a run folder's ``config.json`` records: ``rllib`` or ``benchmarl`` for a run of
+    :mod:`training.rllib` or :mod:`training.benchmarl` (an entry of that name), ``generalist`` for one of
+    :mod:`training.generalist`, else :mod:`training.train`'s ``--algo`` (``sb3_ppo``, ``a2c``, ``search``,
+    ``ppo``); ``None`` where the file cannot be read as one."""
     path = Path(run_dir) / "config.json"
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -62,8 +65,9 @@ def run_method(run_dir: str | os.PathLike[str]) -> str | None:
         return None
     if not isinstance(data, dict):
         return None
-    if isinstance(data.get("rllib"), dict):
-        return "rllib"
+    for trainer in ("rllib", "benchmarl"):  # their trainers' own config records
+        if isinstance(data.get(trainer), dict):
+            return trainer
     if data.get("method") == "generalist":
         return "generalist"
     try:
