@@ -13,7 +13,6 @@ import numpy as np
 from cnet_env.envs.vec_env import bounded_features
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_ACCESS_WAIT, OBS_TIME_SINCE_START
-from cnet_env.sim.topology import make_topology
 
 #: Clipping bound of the ``time_since_start`` clock in the features, in units of τ (``bounded_features``' default).
 TIME_CAP_TAUS = 20.0
@@ -26,7 +25,7 @@ def reward_scale(config: ConsensusConfig) -> float:
     :param config: the system
     :return: the factor
     """
-    return 1.0 / (make_topology(config).cost_normalization(config.tau) * config.dt)
+    return 1.0 / (config.topology.cost_normalization(config.tau) * config.dt)
 
 
 def policy_features(obs: np.ndarray, config: ConsensusConfig) -> np.ndarray:
