@@ -225,8 +225,11 @@ def test_which_rules_are_simulated_event_by_event() -> None:
     assert continuous_mode(et, ring) == "extrapolated"
     mixed = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, mixing=0.5)
     assert continuous_mode(et, mixed) == "extrapolated"
+    # carrier sense has its own event form with a backoff window > 0 (tests/test_event_carrier_sense.py)
     cs = EventTriggeredCarrierSense(1.0, backoff=0.04)
-    assert continuous_mode(cs, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "extrapolated"
+    assert continuous_mode(cs, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "event"
+    cs0 = EventTriggeredCarrierSense(1.0, backoff=0.0)
+    assert continuous_mode(cs0, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "extrapolated"
 
 
 def test_exact_aloha_cost_against_theorem_4() -> None:

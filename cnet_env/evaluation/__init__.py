@@ -27,7 +27,7 @@ Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`), below :mod:`cnet_
 
 from __future__ import annotations
 
-from cnet_env.evaluation import continuous, continuous_slotted, estimators, protocol
+from cnet_env.evaluation import continuous, continuous_cs, continuous_slotted, estimators, protocol
 from cnet_env.evaluation.grid import (
     PROGRESS_AFTER_SECONDS,
     VARIANCE_REDUCTION,
@@ -66,6 +66,7 @@ from cnet_env.evaluation.schedule import (
 
 __all__ = [
     "continuous",
+    "continuous_cs",
     "continuous_slotted",
     "estimators",
     "protocol",

@@ -66,7 +66,7 @@ import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from scipy import special
@@ -238,6 +238,7 @@ def exit_time_law() -> ExitTimeLaw:
     return ExitTimeLaw()
 
 
+@runtime_checkable
 class GapLaw(Protocol):
     """The continuous-time law of a renewing rule's gaps between starts, and of the state at a gap's end."""
 
@@ -309,8 +310,10 @@ def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config`` (see the module docstring)."""
     from cnet_env.sim.topology import CompleteGraph, make_topology
 
+    # a law that needs more than the number of agents to draw its gaps (carrier sense: τ and the channel's busy
+    # periods, cnet_env.evaluation.continuous_cs) is not a GapLaw and is simulated elsewhere
     return (
-        gap_law_of(policy) is not None
+        isinstance(gap_law_of(policy), GapLaw)
         and channel_class(config.mac).has_event_form()
         and isinstance(make_topology(config), CompleteGraph)
         and config.mixing == 1.0

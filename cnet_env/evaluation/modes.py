@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.evaluation import continuous, continuous_slotted
+from cnet_env.evaluation import continuous, continuous_cs, continuous_slotted
 from cnet_env.evaluation.grid import _MISSED_TARGET, _NEVER_SENDS, EvaluationResult, _check_run, evaluate_on_grid
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
@@ -91,7 +91,8 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     if declared is None:
         return "grid"
     if declared == "event":
-        supported = continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
+        supported = (continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
+                     or continuous_cs.supports(policy, config))
         return "event" if supported else "extrapolated"
     if declared == "exact" and not channel_class(config.mac).grid_timing:
         return "exact"
@@ -257,7 +258,12 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
-    if channel_class(config.mac).has_slot_event_form():
+    if isinstance(law, continuous_cs.CarrierSenseExit):
+        # continuous_cs.supports checked the channel and the window
+        run = continuous_cs.simulate(
+            law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
+            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    elif channel_class(config.mac).has_slot_event_form():
         # continuous_slotted.supports checked the law
         assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
         run = continuous_slotted.simulate(

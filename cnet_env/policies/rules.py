@@ -34,6 +34,7 @@ import numpy as np
 
 from cnet_env import theory
 from cnet_env.evaluation.continuous import PoissonStarts, ThresholdExit
+from cnet_env.evaluation.continuous_cs import CarrierSenseExit
 from cnet_env.evaluation.estimators import EstimatorContract
 from cnet_env.evaluation.protocol import BatchedPolicy, TimeModel
 from cnet_env.sim.channels import channel_class
@@ -520,8 +521,9 @@ class EventTriggeredCarrierSense(EventTriggered):
     stateful = True
     # |e_i| as in ET, but it waits on the channel state: no renewal at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
-    # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
-    time_model: ClassVar[TimeModel | None] = "extrapolate"
+    # in continuous time every start still restarts all e and cancels every request, and with a window > 0 no two
+    # starts coincide: simulated event by event (cnet_env.evaluation.continuous_cs); elsewhere extrapolated
+    time_model: ClassVar[TimeModel | None] = "event"
 
     def __init__(
         self,
@@ -535,6 +537,11 @@ class EventTriggeredCarrierSense(EventTriggered):
         self.window_steps = 0
         self.pending = np.zeros((0, 0), dtype=bool)
         self.countdown = np.zeros((0, 0), dtype=np.int64)
+
+    def continuous_gap_law(self) -> CarrierSenseExit:  # type: ignore[override]
+        """The continuous-time description (:mod:`cnet_env.evaluation.continuous_cs`): Δ and the backoff window,
+        whatever the grid options."""
+        return CarrierSenseExit(self.delta, self.backoff)
 
     def _configure(self, config: ConsensusConfig) -> None:
         super()._configure(config)

@@ -1,0 +1,292 @@
+"""ET with carrier sense (:class:`cnet_env.policies.EventTriggeredCarrierSense`) in continuous time, simulated
+event by event: no decision grid, no extrapolation.
+
+**The grid rule and its limit dt → 0.** On its grid the rule senses the channel's busy bit every step
+(docs/model.md, ``channel_busy``): an agent whose trigger |eᵢ| ≥ Δ fires while the channel is free sends at once;
+one whose trigger fires while it is busy becomes *pending*; at the first free step every pending agent draws a
+backoff uniform on {0, 1, …, W/dt} steps, counted down only while the channel is free, and sends when it runs
+out; any start cancels every pending request (it restarts all e, Assumption 4). Nobody starts on a busy channel,
+so collisions come only from starts in one step (two backoffs ending together, a backoff and a fresh trigger),
+with probability O(dt) per packet. As dt → 0 (W fixed, > 0) that is the system simulated here:
+
+* a start at s restarts every e and occupies the channel on [s, s + τ); no start happens inside it;
+* an agent whose |eᵢ| reaches Δ in (s, s + τ) is pending: each does so independently with probability
+  q = 1 − S(τ) (S the survival of one Brownian motion in (−Δ, Δ), Lemma 3), M ~ Binomial(N, q) of them;
+* at s + τ the channel frees and the packet arrives (nothing overlapped it); the pending agents draw backoffs
+  uniform on [0, W] (the first ends after B, the least of M uniforms), the N − M others go on from their state
+  at s + τ, killed Brownian motions that have survived to τ (their first exit after τ has
+  P(V > v) = (S(τ + v)/S(τ))^(N − M));
+* the next start comes at s + τ + G, G = min(B, V): a backoff winner or a fresh trigger, never both
+  (probability 0), so every packet is alone on the channel.
+
+Every start restarts all e and cancels every request, so the gaps T = τ + G between starts are i.i.d. (renewal at
+every start, as for ET on pure ALOHA: :mod:`cnet_env.evaluation.continuous`). Per gap the simulation draws M
+(binomial), V (−log S(τ + V) = −log S(τ) + E/(N − M), E standard exponential, on
+:class:`~cnet_env.evaluation.continuous.ExitTimeLaw`'s table) and B, and takes the state at the gap's end in
+conditional mean given (M, G, who sent) (Δ = 1; optional stopping):
+
+* a pending agent exited in (0, τ) and has diffused freely since: E[e²] = a₂ + G, E[e⁴] = a₄ + 6a₂G + 3G², with
+  a₂, a₄ the moments at τ of an agent that exited before τ (slot 1 of
+  :class:`cnet_env.evaluation.continuous_slotted.SlotTable`);
+* an agent that neither was pending nor sent has survived to τ + G: E[eʲ] = mⱼ(τ + G)/S(τ + G) (killed moments);
+* a fresh sender sits at ±Δ: e² = e⁴ = 1.
+
+The rest is :func:`cnet_env.evaluation.continuous.simulate`'s, unchanged: the channel's verdict on the continuous
+start times (:meth:`~cnet_env.sim.channels.Channel.event_delivered`; on pure ALOHA every gap is at least τ, so
+every packet is delivered; ``bernoulli`` draws its coin), the pieces, the drain, the stopping rule and the
+standard error. The verdict depends on a gap only through T ≥ τ and independent coins, so the conditional means
+replace the pieces without bias (Rao–Blackwell).
+
+With W = 0 every pending agent starts at s + τ at once (a real collision when two are pending): that case is not
+simulated here (:func:`supports` says no, and the answer is extrapolated over grids).
+
+**The exact cost** (:func:`cost_exact`, docs/theory-notes.md): every packet is alone, so by the renewal-reward
+theorem J/(τN(N − 1)) = E[D]/τ + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]) with E[D] = τ + p·E[T]/(1 − p) (p = 0 on ``aloha`` and
+``ideal``; E[Σeᵢ(T)²] = N·E[T] by optional stopping), and E[T], E[∫|e|²] are one-dimensional integrals over the
+time since the channel freed, summed over M. The simulation does not use it.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cnet_env.evaluation import continuous
+from cnet_env.evaluation.continuous_slotted import SlotTable
+from cnet_env.sim.channels import Channel, channel_class
+from cnet_env.sim.config import ConsensusConfig
+
+# −log S(u) = 1e-40 at u ≈ 0.0054: below it mⱼ/S equal the free moments (u, 3u²) to ~1e-38 relative
+_X_LOW, _X_HIGH = math.log(1e-40), math.log(80.0)
+# the largest −log S(τ/Δ²) accepted (τ ≈ 48 Δ²): the table runs to 80, and a gap must fit after τ
+_MAX_NEG_LOG_SURVIVAL = 60.0
+# composite Gauss–Legendre for cost_exact: panels × nodes per panel
+_PANELS, _NODES = 64, 24
+
+
+@dataclass(frozen=True)
+class CarrierSenseExit:
+    """The continuous-time description of ET with carrier sense: the threshold Δ and the backoff window W
+    (``None``: τ, the rule's default). Bound to a τ by :meth:`gaps` (module docstring)."""
+
+    delta: float
+    backoff: float | None = None
+
+    def __post_init__(self) -> None:
+        continuous.ThresholdExit(self.delta)  # the same check of Δ
+        if self.backoff is not None and (isinstance(self.backoff, bool) or not (
+                isinstance(self.backoff, numbers.Real) and 0.0 <= self.backoff < math.inf)):
+            raise ValueError(f"backoff must be a finite number >= 0 or None (tau), got {self.backoff!r}")
+
+    def window(self, tau: float) -> float:
+        """W for transmission time ``tau``."""
+        return float(tau if self.backoff is None else self.backoff)
+
+    def gaps(self, tau: float) -> CarrierSenseGaps:
+        """The law of the gaps between starts for transmission time ``tau`` (a
+        :class:`~cnet_env.evaluation.continuous.GapLaw`)."""
+        return CarrierSenseGaps(float(self.delta), self.window(tau), float(tau))
+
+
+@functools.lru_cache(maxsize=64)
+def _busy_period(slot: float) -> tuple[float, float, float]:
+    """``(−log S(τ), a₂, a₄)`` at τ = ``slot`` (Δ = 1): the survival of the busy period and the moments at its end
+    of an agent that exited in it."""
+    table = SlotTable(slot)
+    table.cover(0.0)
+    return float(table.neg_log_survival[1]), float(table.exit_square[1]), float(table.exit_quartic[1])
+
+
+@functools.lru_cache(maxsize=64)
+def _binomial_cdf(n_agents: int, neg_log_survival: float) -> np.ndarray:
+    """P(M <= m) for m = 0…N − 1 of M ~ Binomial(N, 1 − e^(−``neg_log_survival``)), summed from the exact terms."""
+    from scipy import stats
+
+    return np.cumsum(stats.binom.pmf(np.arange(n_agents), n_agents, -math.expm1(-neg_log_survival)))
+
+
+def _stay_moments(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(m₂/S, m₄/S)`` at ``u`` (Δ = 1), the moments of an agent that survived to u, on the exit table."""
+    neg_log = continuous._neg_log_survival(u)
+    small = neg_log < 1e-40
+    with np.errstate(divide="ignore"):
+        x = np.clip(np.log(neg_log), _X_LOW, _X_HIGH)
+    _, f, g = continuous.exit_time_law().interpolate(x)
+    return np.where(small, u, f), np.where(small, 3.0 * u * u, g)
+
+
+@dataclass(frozen=True)
+class CarrierSenseGaps:
+    """The gaps between starts of ET with carrier sense (threshold ``delta``, backoff window ``backoff`` > 0,
+    transmission time ``tau``) and the state at their ends, in conditional mean (module docstring)."""
+
+    delta: float
+    backoff: float
+    tau: float
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.backoff, float) and 0.0 < self.backoff < math.inf):
+            raise ValueError(f"backoff must be a float in (0, inf) for the event-by-event form (W = 0 sends every "
+                             f"pending request at once: extrapolated), got {self.backoff!r}")
+        slot = self.tau / self.delta**2
+        if not (0.0 < slot < math.inf) or _busy_period(slot)[0] > _MAX_NEG_LOG_SURVIVAL:
+            raise ValueError(f"tau/delta**2 must be in (0, ~48] (an agent must be able to stay inside the threshold "
+                             f"for the busy period), got tau={self.tau!r}, delta={self.delta!r}")
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(T, E[Σeᵢ(T)² | M, G, sender], E[Σeᵢ(T)⁴ | M, G, sender]/6)`` of ``shape`` i.i.d. gaps."""
+        d2 = self.delta * self.delta
+        tau, window = self.tau / d2, self.backoff / d2
+        neg_log_tau, a2, a4 = _busy_period(tau)
+        # M ~ Binomial(N, q) by inversion of its distribution function: one uniform per gap
+        pending = np.searchsorted(_binomial_cdf(n_agents, neg_log_tau), rng.random(shape), side="right")
+        stay = n_agents - pending
+        with np.errstate(divide="ignore"):
+            # the first exit after τ of the agents still inside (none: never)
+            w = neg_log_tau + rng.standard_exponential(shape) / stay
+            u_exit, f_exit, g_exit = continuous.exit_time_law().interpolate(np.clip(np.log(w), _X_LOW, _X_HIGH))
+            fresh_wait = np.where(stay > 0, np.maximum(u_exit - tau, 0.0), np.inf)
+            # the first of the pending agents' backoffs (none pending: never)
+            backoff = np.where(pending > 0, -window * np.expm1(np.log(rng.random(shape)) / pending), np.inf)
+        fresh = fresh_wait < backoff
+        g = np.where(fresh, fresh_wait, backoff)
+        f_end, g_end = f_exit.copy(), g_exit.copy()
+        late = np.flatnonzero(~fresh)
+        if late.size:
+            f_late, g_late = _stay_moments(tau + np.take(g, late))
+            f_end.ravel()[late], g_end.ravel()[late] = f_late, g_late
+        sender = fresh.astype(float)  # a fresh sender sits at ±1; a backoff winner is one of the pending
+        inside = stay - sender
+        piece = pending * (a2 + g) + inside * f_end + sender
+        quartic = pending * (a4 + 6.0 * a2 * g + 3.0 * g * g) + inside * g_end + sender
+        return d2 * (tau + g), d2 * piece, d2 * d2 * quartic / 6.0
+
+    def mean_gap(self, n_agents: int) -> float:
+        """E[T] (:func:`cost_exact`'s quadrature)."""
+        return _exact_sums(self.delta, self.backoff, self.tau, n_agents)[0]
+
+
+def supports(policy: object, config: ConsensusConfig) -> bool:
+    """Whether :func:`simulate` answers for ``policy`` on ``config``: a rule whose own class declares
+    ``time_model = "event"`` with a :class:`CarrierSenseExit` (ET with carrier sense) whose window is > 0, on a
+    channel with an event form (:func:`cnet_env.evaluation.continuous.event_channels`), on the complete graph with
+    the reset rule (mixing 1)."""
+    from cnet_env.sim.topology import CompleteGraph, make_topology
+
+    law = continuous.gap_law_of(policy)
+    return (
+        isinstance(law, CarrierSenseExit)
+        and law.window(config.tau) > 0.0
+        and channel_class(config.mac).has_event_form()
+        and isinstance(make_topology(config), CompleteGraph)
+        and config.mixing == 1.0
+    )
+
+
+def simulate(law: CarrierSenseExit, n_agents: int, tau: float, mac: str | type[Channel] = "aloha",
+             **kwargs: Any) -> continuous.EventRun:
+    """Simulate ET with carrier sense (``law``) on ``mac`` event by event:
+    :func:`cnet_env.evaluation.continuous.simulate` with the gaps of :meth:`CarrierSenseExit.gaps` (module
+    docstring).
+
+    :param law: Δ and the backoff window (> 0)
+    :param n_agents: N >= 2
+    :param tau: τ in :data:`~cnet_env.evaluation.continuous.TAU_RANGE`
+    :param mac: a channel with an event form (its name or registered class)
+    :param kwargs: as :func:`cnet_env.evaluation.continuous.simulate` (``rng`` required; ``loss_prob``,
+        ``n_copies``, ``target_rel_stderr``, ``max_time``, …)
+    :return: the run's estimates
+    :raises ValueError: for an argument out of range (a window of 0 among them)
+    """
+    if not isinstance(law, CarrierSenseExit):
+        raise ValueError(f"law must be a CarrierSenseExit, got {law!r}")
+    continuous.check_run_arguments(n_agents, tau, 2, math.inf, 0.0)
+    return continuous.simulate(law.gaps(tau), n_agents, tau, mac, **kwargs)
+
+
+@functools.lru_cache(maxsize=256)
+def _exact_sums(delta: float, backoff: float, tau: float, n_agents: int) -> tuple[float, float]:
+    """``(E[T], E[∫₀ᵀ|e|² dt])`` of one gap (time units), by composite Gauss–Legendre over the time v since the
+    channel freed, summed over the number M of pending agents (module docstring)."""
+    from scipy import stats  # on first use: the simulation does not need it
+
+    d2 = delta * delta
+    slot, window = tau / d2, backoff / d2
+    neg_log_tau, a2, _ = _busy_period(slot)
+    n = n_agents
+    pending = np.arange(n + 1)
+    weight = stats.binom.pmf(pending, n, -math.expm1(-neg_log_tau))
+    y, w = np.polynomial.legendre.leggauss(_NODES)
+
+    def nodes(length: float) -> tuple[np.ndarray, np.ndarray]:
+        edges = np.linspace(0.0, length, _PANELS + 1)
+        half = 0.5 * np.diff(edges)
+        v = ((edges[:-1] + edges[1:]) * 0.5)[:, None] + half[:, None] * y
+        return v.ravel(), (half[:, None] * w).ravel()
+
+    def survivor_terms(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s, m2, _ = continuous.killed_moments(slot + v)
+        ratio = np.exp(continuous._neg_log_survival(np.array([slot]))[0] - continuous._neg_log_survival(slot + v))
+        return ratio, m2 / s * ratio  # S(τ + v)/S(τ) and E[e²; survive to τ + v | survived to τ]
+
+    # M >= 1: v in [0, W]; the backoffs' survival (1 − v/W)^M
+    v, wv = nodes(window)
+    ratio, stay2 = survivor_terms(v)
+    k = pending[1:, None]
+    back = (1.0 - v / window) ** k
+    inside = ratio ** (n - k)
+    gap_m = (back * inside) @ wv
+    with np.errstate(divide="ignore", invalid="ignore"):
+        before = np.where(n - k > 0, ratio ** np.maximum(n - k - 1, 0), 0.0)
+    state_m = (back * (k * (a2 + v) * inside + (n - k) * stay2 * before)) @ wv
+    # M = 0: every agent inside; v in [0, L] with N·(−log S(τ + L) + log S(τ)) ≈ 750
+    length = continuous.exit_time_for(np.array([neg_log_tau + 750.0 / n]))[0] - slot
+    v0, w0 = nodes(length)
+    ratio0, stay0 = survivor_terms(v0)
+    gap_0 = (ratio0**n) @ w0
+    state_0 = (n * stay0 * ratio0 ** (n - 1)) @ w0
+    mean_gap = slot + weight[0] * gap_0 + weight[1:] @ gap_m
+    state = n * slot * slot / 2.0 + weight[0] * state_0 + weight[1:] @ state_m
+    return float(d2 * mean_gap), float(d2 * d2 * state)
+
+
+@dataclass(frozen=True)
+class ExactCost:
+    """What :func:`cost_exact` computes."""
+
+    normalized_cost: float
+    """J/(τN(N − 1))."""
+    load: float
+    """τ/E[T]: starts per unit time × τ."""
+    mean_gap: float
+    """E[T]."""
+
+
+def cost_exact(delta: float, n_agents: int, tau: float = 1.0, backoff: float | None = None, *,
+               loss_prob: float = 0.0) -> ExactCost:
+    """The exact continuous-time cost of ET with carrier sense on pure ALOHA or ``ideal`` (``loss_prob`` 0), or on
+    ``bernoulli`` with loss probability ``loss_prob``, by the renewal-reward theorem (module docstring,
+    docs/theory-notes.md): J/(τN(N − 1)) = 1 + p·E[T]/((1 − p)τ) + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]).
+
+    :param delta: Δ > 0
+    :param n_agents: N >= 2
+    :param tau: τ > 0
+    :param backoff: the window W > 0 (``None``: τ)
+    :param loss_prob: p in [0, 1)
+    :return: the cost, the load and E[T]
+    :raises ValueError: for an argument out of range
+    """
+    law = CarrierSenseExit(delta, backoff).gaps(tau)  # validates Δ, W > 0 and τ/Δ²
+    continuous.check_run_arguments(n_agents, tau, 2, math.inf, 0.0)
+    if isinstance(loss_prob, bool) or not (isinstance(loss_prob, numbers.Real) and 0.0 <= loss_prob < 1.0):
+        raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
+    mean_gap, state = _exact_sums(law.delta, law.backoff, law.tau, int(n_agents))
+    p = float(loss_prob)
+    cost = 1.0 + p * mean_gap / ((1.0 - p) * law.tau) + state / (law.tau * n_agents * mean_gap)
+    return ExactCost(normalized_cost=cost, load=law.tau / mean_gap, mean_gap=mean_gap)
