@@ -63,8 +63,10 @@ from cnet_env.sim.config import ConsensusConfig
 
 # −log S(u) = 1e-40 at u ≈ 0.0054: below it mⱼ/S equal the free moments (u, 3u²) to ~1e-38 relative
 _X_LOW, _X_HIGH = math.log(1e-40), math.log(80.0)
-# the largest −log S(τ/Δ²) accepted (τ ≈ 48 Δ²): the table runs to 80, and a gap must fit after τ
-_MAX_NEG_LOG_SURVIVAL = 60.0
+# the largest τ/Δ² accepted (−log S ≈ 59 there): the exit table runs to −log S = 80, and a gap must fit after τ
+_MAX_SLOT = 48.0
+#: knots of :class:`StayTable`
+_STAY_KNOTS = 2048
 # composite Gauss–Legendre for cost_exact: panels × nodes per panel
 _PANELS, _NODES = 64, 24
 
@@ -110,14 +112,43 @@ def _binomial_cdf(n_agents: int, neg_log_survival: float) -> np.ndarray:
     return np.cumsum(stats.binom.pmf(np.arange(n_agents), n_agents, -math.expm1(-neg_log_survival)))
 
 
-def _stay_moments(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(m₂/S, m₄/S)`` at ``u`` (Δ = 1), the moments of an agent that survived to u, on the exit table."""
-    neg_log = continuous._neg_log_survival(u)
-    small = neg_log < 1e-40
-    with np.errstate(divide="ignore"):
-        x = np.clip(np.log(neg_log), _X_LOW, _X_HIGH)
-    _, f, g = continuous.exit_time_law().interpolate(x)
-    return np.where(small, u, f), np.where(small, 3.0 * u * u, g)
+class StayTable:
+    """m₂/S and m₄/S (the moments of an agent that survived to u, Δ = 1) for u in [τ, τ + W]: the gap's end when a
+    backoff ends it. A cubic Hermite table on :data:`_STAY_KNOTS` uniform knots with the exact derivatives
+    (F' = 1 − h + F·h, G' = 6F − h + G·h, h the exit hazard: Dynkin, as in
+    :class:`~cnet_env.evaluation.continuous.ExitTimeLaw`); its relative error is below
+    :data:`~cnet_env.evaluation.continuous.TABLE_RTOL` (checked by the tests at every midpoint).
+
+    :param slot: τ/Δ²
+    :param window: W/Δ² > 0
+    """
+
+    def __init__(self, slot: float, window: float) -> None:
+        u = slot + np.linspace(0.0, window, _STAY_KNOTS)
+        self.u0, self.step = float(u[0]), float(u[1] - u[0])
+        s, m2, m4 = continuous.killed_moments(u)
+        hazard = continuous._hazard(u)
+        f, g = m2 / s, m4 / s
+        self.values = np.stack([f, g])
+        self.slopes = np.stack([1.0 - hazard + f * hazard, 6.0 * f - hazard + g * hazard]) * self.step
+
+    def interpolate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(m₂/S, m₄/S)`` at ``u`` in [τ, τ + W]."""
+        t = (np.asarray(u, dtype=float) - self.u0) / self.step
+        i = np.clip(t.astype(np.int64), 0, self.values.shape[1] - 2)
+        x = t - i
+        x2 = x * x
+        x3 = x2 * x
+        h00, h10, h01, h11 = 2 * x3 - 3 * x2 + 1, x3 - 2 * x2 + x, 3 * x2 - 2 * x3, x3 - x2
+        v, d = self.values, self.slopes
+        f, g = (h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1] for j in range(2))
+        return f, g
+
+
+@functools.lru_cache(maxsize=64)
+def stay_table(slot: float, window: float) -> StayTable:
+    """The :class:`StayTable` of τ/Δ² = ``slot`` and W/Δ² = ``window`` (built on first use)."""
+    return StayTable(slot, window)
 
 
 @dataclass(frozen=True)
@@ -134,9 +165,9 @@ class CarrierSenseGaps:
             raise ValueError(f"backoff must be a float in (0, inf) for the event-by-event form (W = 0 sends every "
                              f"pending request at once: extrapolated), got {self.backoff!r}")
         slot = self.tau / self.delta**2
-        if not (0.0 < slot < math.inf) or _busy_period(slot)[0] > _MAX_NEG_LOG_SURVIVAL:
-            raise ValueError(f"tau/delta**2 must be in (0, ~48] (an agent must be able to stay inside the threshold "
-                             f"for the busy period), got tau={self.tau!r}, delta={self.delta!r}")
+        if not 0.0 < slot <= _MAX_SLOT:
+            raise ValueError(f"tau/delta**2 must be in (0, {_MAX_SLOT:g}] (an agent must be able to stay inside the "
+                             f"threshold for the busy period), got tau={self.tau!r}, delta={self.delta!r}")
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,7 +190,7 @@ class CarrierSenseGaps:
         f_end, g_end = f_exit.copy(), g_exit.copy()
         late = np.flatnonzero(~fresh)
         if late.size:
-            f_late, g_late = _stay_moments(tau + np.take(g, late))
+            f_late, g_late = stay_table(tau, window).interpolate(tau + np.take(g, late))
             f_end.ravel()[late], g_end.ravel()[late] = f_late, g_late
         sender = fresh.astype(float)  # a fresh sender sits at ±1; a backoff winner is one of the pending
         inside = stay - sender
