@@ -238,8 +238,24 @@ def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]
     args, rho, seed = task
     point = make_point(args, rho)
     kwargs = {} if progress is None else {"progress": progress}
-    return run_point(point, seed=seed, target_rel_stderr=args.target_rel_stderr, n_copies=args.n_copies,
-                     max_steps=args.max_steps, variance_reduction=args.variance_reduction, **kwargs)
+    record = run_point(point, seed=seed, target_rel_stderr=args.target_rel_stderr, n_copies=args.n_copies,
+                       max_steps=args.max_steps, variance_reduction=args.variance_reduction, **kwargs)
+    return with_carrier_sense_exact(record)
+
+
+def with_carrier_sense_exact(record: dict[str, Any]) -> dict[str, Any]:
+    """Add ET-CS's exact continuous-time cost (:func:`cnet_env.evaluation.continuous_cs.cost_exact`, a quadrature of
+    a few tenths of a second, so only here and not in every point of a sweep) to the record of an event-by-event
+    ET-CS answer: ``theory_exact`` and ``z_theory_exact``."""
+    if record.get("policy") != "et_cs" or record.get("time_model") != "event" or record.get("theory_exact"):
+        return record
+    from cnet_env.evaluation import continuous_cs
+
+    exact = continuous_cs.cost_exact(record["delta"], record["n_agents"], record["tau"], record["backoff"],
+                                     loss_prob=record["loss_prob"] or 0.0).normalized_cost
+    stderr = record["stderr"]
+    return {**record, "theory_exact": exact,
+            "z_theory_exact": (record["normalized_cost"] - exact) / stderr if stderr > 0 else None}
 
 
 def score_or_refusal(task: tuple[Args, float, Any]) -> dict[str, Any]:

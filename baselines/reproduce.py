@@ -93,6 +93,10 @@ _PER_GAP_S = 0.15e-6
 #: the same for a slot-by-slot run (cnet_env.evaluation.continuous_slotted: ET on slotted ALOHA; 230–340 ns of CPU
 #: measured, N = 2…72), rounded up
 _PER_SLOT_GAP_S = 0.4e-6
+#: the same for ET with carrier sense (cnet_env.evaluation.continuous_cs: the busy period's binomial, the first
+#: exit after it and the backoff; 480 ns of CPU measured at N = 12, ρ = 0.7 with the 2-core machine's load
+#: average near 7), rounded up
+_PER_CS_GAP_S = 0.5e-6
 #: cap of one point's first run, as a share of the whole budget
 _FIRST_RUN_CAP_SHARE = 0.04
 #: most copies of an ET run (see the module docstring)
@@ -259,7 +263,7 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
                 if is_event(point):
                     assert point.mean_interevent_design is not None, "an event-by-event point has its design gap"
                     r = et_copies(n)
-                    gaps = max(4096, int(seconds_each / (r * gap_seconds(channel))))
+                    gaps = max(4096, int(seconds_each / (r * gap_seconds(channel, policy))))
                     tasks.append(
                         Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
                              r, event_max_steps(point.mean_interevent_design, point.config.dt, gaps),
@@ -284,11 +288,13 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
     return tasks
 
 
-def gap_seconds(mac: str) -> float:
-    """Modelled CPU seconds per copy and gap of an event-by-event run on ``mac`` (slot by slot on a channel with a
-    slot event form)."""
+def gap_seconds(mac: str, policy: str = "et") -> float:
+    """Modelled CPU seconds per copy and gap of an event-by-event run of ``policy`` on ``mac`` (slot by slot on a
+    channel with a slot event form; ET-CS with its busy periods and backoffs)."""
     from cnet_env.sim.channels import channel_class
 
+    if policy == "et_cs":
+        return _PER_CS_GAP_S
     return _PER_SLOT_GAP_S if channel_class(mac).has_slot_event_form() else _PER_GAP_S
 
 
@@ -317,7 +323,7 @@ def modelled_seconds(record: dict[str, Any]) -> float:
     """Modelled seconds of a finished run (warm-up included, every grid of an extrapolated answer counted as
     the finest one: an upper bound)."""
     if record.get("time_model") == "event":
-        return record["events"] * record["n_copies"] * gap_seconds(record["mac"])
+        return record["events"] * record["n_copies"] * gap_seconds(record["mac"], record["policy"])
     steps = record["steps"] + record["warmup_steps"]
     grids = 3 if record.get("time_model") == "extrapolated" else 1
     return grids * steps * step_seconds(record["n_copies"], record["n_agents"], record["policy"])
@@ -363,7 +369,7 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
         extra = work * (_PLAN_MARGIN * (rel / level) ** 2 - 1.0)
         if grids == 0:  # event by event: the same copies, max_steps as a cap on simulated time
             r = task.n_copies
-            return r, event_max_steps(steps_per_gap, 1.0, extra / r), extra * gap_seconds(task.mac)
+            return r, event_max_steps(steps_per_gap, 1.0, extra / r), extra * gap_seconds(task.mac, task.policy)
         r, steps, seconds = cheapest_plan(task.n_agents, warmup, chunk, extra, task.policy)
         return r, steps, seconds * grids
 

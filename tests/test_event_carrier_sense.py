@@ -174,3 +174,49 @@ def test_bad_arguments_are_refused() -> None:
         cc.simulate(ct.ThresholdExit(1.0), 3, 1.0, rng=np.random.default_rng(0))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="mac"):
         cc.simulate(cc.CarrierSenseExit(1.0), 3, 1.0, "csma", rng=np.random.default_rng(0))
+
+
+# --------------------------------------------------------------------------- against the grids (slow)
+class _CarrierSenseOnTheGrids(EventTriggeredCarrierSense):
+    """The same rule, answered by the extrapolation over three grids with the same estimators (the answer before
+    issue 30)."""
+
+    time_model = "extrapolate"
+    estimator_contract = EventTriggeredCarrierSense.estimator_contract
+
+
+@pytest.mark.slow  # a few CPU-minutes in all: `pytest -m "not slow"` leaves it out
+@pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.3), (2, 0.9), (3, 0.6), (6, 0.5), (12, 0.7), (72, 0.4)])
+def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agents: int, rho: float) -> None:
+    """The default answer (event by event) against (a) the Richardson extrapolation over dt, 2dt, 4dt of the
+    point's own grid and (b) an independent grid answer at dt/8 whose error includes its own first-order
+    discretisation error (the distance to an independent grid answer at dt/4), within 3 combined standard
+    errors; the grid rule is the package's (``build_point("et_cs", "aloha", …)``: Δ for the continuous trigger,
+    the window τ), with the same estimators. Also against the exact cost."""
+    import dataclasses
+
+    from cnet_env.evaluation.modes import _evaluate_extrapolated
+
+    point = build_point("et_cs", "aloha", n_agents, rho)
+    config, delta, window = point.config, point.params["delta"], point.params["backoff"]
+    default = evaluate(point.make_policy(), config, n_copies=256, seed=1, target_rel_stderr=0.003)
+    assert default.time_model == "event"
+    grid_policy = _CarrierSenseOnTheGrids(delta, backoff=window)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed its target
+        richardson = _evaluate_extrapolated(grid_policy, config, n_copies=256, seed=2, target_rel_stderr=0.01)
+        fine, finer = (evaluate(grid_policy, dataclasses.replace(config, dt=config.dt / k), grid=True, n_copies=128,
+                                seed=k, target_rel_stderr=0.008) for k in (4, 8))
+    assert richardson.time_model == "extrapolated"
+    value, error = default.normalized_cost, default.stderr
+    exact = cc.cost_exact(delta, n_agents, config.tau, window).normalized_cost
+    grid_bias = abs(finer.normalized_cost - fine.normalized_cost)
+    finer_error = math.hypot(finer.stderr, grid_bias)
+    z_richardson = (richardson.normalized_cost - value) / math.hypot(richardson.stderr, error)
+    z_finer = (finer.normalized_cost - value) / math.hypot(finer_error, error)
+    print(f"ET-CS N={n_agents} rho={rho} (dt={config.dt:.4g}): event {value:.4f}±{error:.4f} (exact {exact:.4f}, "
+          f"z={(value - exact) / error:+.2f}), Richardson {richardson.normalized_cost:.4f}±{richardson.stderr:.4f} "
+          f"(z={z_richardson:+.2f}), dt/8 {finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
+    assert abs(value - exact) < Z_TOL * error
+    assert abs(z_richardson) < 3.0, (richardson.normalized_cost, richardson.stderr, value, error)
+    assert abs(z_finer) < 3.0, (finer.normalized_cost, finer_error, value, error)

@@ -68,7 +68,7 @@ _MAX_SLOT = 48.0
 #: knots of :class:`StayTable`
 _STAY_KNOTS = 2048
 # composite Gauss–Legendre for cost_exact: panels × nodes per panel
-_PANELS, _NODES = 64, 24
+_PANELS, _NODES = 32, 16
 
 
 @dataclass(frozen=True)
@@ -276,8 +276,8 @@ def _exact_sums(delta: float, backoff: float, tau: float, n_agents: int) -> tupl
     with np.errstate(divide="ignore", invalid="ignore"):
         before = np.where(n - k > 0, ratio ** np.maximum(n - k - 1, 0), 0.0)
     state_m = (back * (k * (a2 + v) * inside + (n - k) * stay2 * before)) @ wv
-    # M = 0: every agent inside; v in [0, L] with N·(−log S(τ + L) + log S(τ)) ≈ 750
-    length = continuous.exit_time_for(np.array([neg_log_tau + 750.0 / n]))[0] - slot
+    # M = 0: every agent inside; v in [0, L] with (S(τ + L)/S(τ))^N = e^−40 (the tail beyond: below 1e-17 relative)
+    length = float(continuous.exit_time_law().interpolate(np.log([neg_log_tau + 40.0 / n]))[0][0]) - slot
     v0, w0 = nodes(length)
     ratio0, stay0 = survivor_terms(v0)
     gap_0 = (ratio0**n) @ w0
