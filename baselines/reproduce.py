@@ -23,8 +23,7 @@ What is computed:
   the paper's continuous-time system: each ET point is simulated event by event (exact gaps, the channel on
   continuous start times, no grid: :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events
   fall on the grid, so its grid answer is exact. (With ``--slotted``, ET on slotted ALOHA is simulated slot by slot,
-  :mod:`cnet_env.evaluation.continuous_slotted`; ET-CS is extrapolated to dt → 0 from three grids, its CIs
-  covering the estimated discretisation error too.)
+  :mod:`cnet_env.evaluation.continuous_slotted`, and ET-CS event by event, :mod:`cnet_env.evaluation.continuous_cs`.)
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`: sign symmetrisation for every scheme,
@@ -141,9 +140,8 @@ class Args:
     slotted: bool = False
     """Also simulate ET on slotted ALOHA (slot = τ) and ET with carrier sense on pure ALOHA, drawn in a third
     panel beside the slotted-ALOHA analogues of Theorem 4. ET on slotted ALOHA is simulated slot by slot
-    (:mod:`cnet_env.evaluation.continuous_slotted`, seconds); ET-CS is extrapolated from three grids, without the
-    renewal control variates: minutes, and not all within --ci at high load (docs/reproduction.md gives the time
-    and precision)."""
+    (:mod:`cnet_env.evaluation.continuous_slotted`), ET-CS event by event (:mod:`cnet_env.evaluation.continuous_cs`):
+    seconds of CPU for the panel (docs/reproduction.md gives the time and precision)."""
     progress: bool = True
     """Show a tqdm progress bar on stderr."""
     backend: Literal["local", "ray"] = "local"

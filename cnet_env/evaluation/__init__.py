@@ -19,6 +19,7 @@ name below import from here):
 * :mod:`cnet_env.evaluation.estimators`: the variance-reduced cost estimators and their contracts;
 * :mod:`cnet_env.evaluation.continuous`: the continuous-time system simulated event by event;
 * :mod:`cnet_env.evaluation.continuous_slotted`: ET on slotted ALOHA simulated slot by slot (on the former);
+* :mod:`cnet_env.evaluation.continuous_cs`: ET with carrier sense simulated event by event, and its exact cost;
 * :mod:`cnet_env.evaluation.modes`: :func:`evaluate`, which picks the grid, event or extrapolated answer.
 
 Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`), below :mod:`cnet_env.policies` and

@@ -46,7 +46,9 @@ def evaluate(
       complete graph: the continuous-time system simulated event by event
       (:func:`cnet_env.evaluation.continuous.simulate`: exact gaps, the channel on continuous start times, the state
       between events integrated given them); the same rules on ``slotted_aloha`` likewise, slot by slot
-      (:func:`cnet_env.evaluation.continuous_slotted.simulate`);
+      (:func:`cnet_env.evaluation.continuous_slotted.simulate`); ET with carrier sense
+      (:class:`cnet_env.policies.EventTriggeredCarrierSense`, a backoff window > 0) on the same channels as ET, with
+      its busy periods, deferrals and backoffs in continuous time (:func:`cnet_env.evaluation.continuous_cs.simulate`);
       ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
       estimate unbiased);
@@ -54,7 +56,8 @@ def evaluate(
       (:data:`cnet_env.evaluation.continuous.TABLE_RTOL`). Where packets are almost never delivered the run stops with a
       :class:`cnet_env.evaluation.continuous.DrainBudgetError` naming what to change (see
       :func:`~cnet_env.evaluation.continuous.simulate`).
-    * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels or on a
+    * Otherwise (``time_model == "extrapolate"``, or ``"event"`` where no event form applies: ET-CS with a window
+      of 0 or off those channels; ET and random sending on the other channels or on a
       general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the
       policy's parameters fixed, by Richardson extrapolation over independent runs on grids h, 2h, 4h
       (:func:`level_configs`, :func:`extrapolate_levels`). ``stderr`` then covers the Monte Carlo error and the
@@ -85,7 +88,8 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the
     policy's own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the
     complete graph) or :func:`cnet_env.evaluation.continuous_slotted.supports` does (the same on a channel with a slot
-    event form), and is extrapolated elsewhere."""
+    event form) or :func:`cnet_env.evaluation.continuous_cs.supports` does (carrier sense), and is extrapolated
+    elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:

@@ -60,7 +60,8 @@ TIME_MODELS: dict[str | None, str] = {
              "unless the channel's own delays are drawn in steps (then extrapolated)",
     "event": "a renewing rule with a continuous_gap_law(): the continuous-time system simulated event by event, "
              "no grid, where cnet_env.evaluation.continuous.supports (or, slot by slot on slotted ALOHA, "
-             "cnet_env.evaluation.continuous_slotted.supports) allows (else extrapolated)",
+             "cnet_env.evaluation.continuous_slotted.supports; with carrier sense, "
+             "cnet_env.evaluation.continuous_cs.supports) allows (else extrapolated)",
     "extrapolate": "its parameters are times and its grid answers converge as dt -> 0: the limit by Richardson "
                    "extrapolation over three grids",
 }

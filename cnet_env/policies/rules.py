@@ -508,6 +508,10 @@ class EventTriggeredCarrierSense(EventTriggered):
     two backoffs ending together, or a backoff ending with a fresh trigger. Same-step fresh triggers are
     resolved as in :class:`EventTriggered` (``one_sender_per_step``).
 
+    In continuous time (dt → 0, window > 0) no two starts coincide, so no packet collides; the deferrals and
+    backoffs remain. That system is simulated event by event (:mod:`cnet_env.evaluation.continuous_cs`, which also
+    gives its exact cost).
+
     On a general graph every input is local: an agent senses busy while itself or a neighbour transmits, and
     only a start it heard cancels its pending request. Agents two hops apart do not sense each other, so their
     packets can still overlap at a common neighbour (hidden terminals).
