@@ -107,7 +107,8 @@ def test_which_answers_are_extrapolated() -> None:
     assert continuous_mode(TimeTriggered(0.04), aloha) == "exact"
     assert continuous_mode(TimeTriggered(0.04), csma) == "extrapolated"  # the backoff is drawn in steps
     assert continuous_mode(EventTriggered(1.0), aloha) == "event"  # tests/test_event_driven.py
-    assert continuous_mode(EventTriggered(1.0), csma) == "extrapolated"
+    assert continuous_mode(EventTriggered(1.0), csma) == "event"  # tests/test_event_csma.py
+    assert continuous_mode(RandomTrigger(1.0), csma) == "extrapolated"
     assert continuous_mode(RandomTrigger(1.0), aloha) == "event"
     assert continuous_mode(RandomTrigger(0.0), aloha) == "extrapolated"  # never sends: no gap law
     assert continuous_mode(Learned(), aloha) == "grid"

@@ -136,7 +136,9 @@ def test_baselines_evaluate_on_csma(policy: str) -> None:
     kwargs = dict(seed=3, target_rel_stderr=0.03, n_copies=64, max_steps=40_000)
     record = run_point(build_point(policy, "csma", 3, 0.6, steps_per_event=20), **kwargs)
     assert math.isfinite(record["normalized_cost"]) and record["stderr"] > 0
-    assert record["estimator"] == "symmetrized"  # sign-invariant rules; csma defers, so no renewal controls
+    # ET: event by event in continuous time (tests/test_event_csma.py); the others: sign-invariant rules averaged
+    # on their grids (csma defers, so no renewal controls)
+    assert record["estimator"] == ("event" if policy == "et" else "symmetrized")
     assert 0.05 < record["load"] < 1.0
     if policy == "et":
         aloha = run_point(build_point("et", "aloha", 3, 0.6, steps_per_event=20), **kwargs)

@@ -218,7 +218,8 @@ def test_which_rules_are_simulated_event_by_event() -> None:
         pass
 
     assert continuous_mode(Subclass(1.0), ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "extrapolated"
-    assert continuous_mode(et, ConsensusConfig(n_agents=3, mac="csma", tau=0.04, dt=0.01)) == "extrapolated"
+    # non-persistent CSMA has its own event form (tests/test_event_csma.py)
+    assert continuous_mode(et, ConsensusConfig(n_agents=3, mac="csma", tau=0.04, dt=0.01)) == "event"
     # slotted ALOHA has its own slot-by-slot form: tests/test_event_slotted.py
     assert continuous_mode(et, ConsensusConfig(n_agents=3, mac="slotted_aloha", tau=0.04, dt=0.01)) == "event"
     ring = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, graph="ring")

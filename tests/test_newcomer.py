@@ -197,9 +197,9 @@ def test_quick_benchmark_run_prints_no_verdict(tmp_path: Path, capsys: pytest.Ca
 
 # ---------------------------------------------------------------------------------------------- --slotted
 def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    """An extrapolated point (ET on CSMA) runs to a statistical target of EXTRAPOLATED_STAT_SHARE × its target, so
-    the discretisation estimate that comes on top can fit; an event-by-event point (ET/ALOHA), which has none,
-    runs to its target. Either is judged (``target_reached``) against the point's own target, total error in."""
+    """An extrapolated point (random sending on CSMA) runs to a statistical target of EXTRAPOLATED_STAT_SHARE × its
+    target, so the discretisation estimate that comes on top can fit; an event-by-event point (ET/ALOHA), which has
+    none, runs to its target. Either is judged (``target_reached``) against the point's own target, total error in."""
     import cnet_env.experiments.sweeps
 
     asked: list[float] = []
@@ -211,7 +211,7 @@ def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch
 
     monkeypatch.setattr(cnet_env.experiments.sweeps, "run_point", fake_run_point)
     target = 0.005
-    for scheme, policy, mac, share in (("ET/CSMA", "et", "csma", reproduce.EXTRAPOLATED_STAT_SHARE),
+    for scheme, policy, mac, share in (("random/CSMA", "random", "csma", reproduce.EXTRAPOLATED_STAT_SHARE),
                                        ("ET/ALOHA", "et", "aloha", 1.0)):
         task = reproduce.Task(0, scheme, policy, mac, 6, 0.5, np.random.SeedSequence(0), target, 128, 1000)
         _, record = reproduce.run_task(task)

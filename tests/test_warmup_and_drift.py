@@ -240,8 +240,9 @@ def test_drift_is_not_checked_where_it_does_not_apply() -> None:
 
 
 def test_an_extrapolated_answer_carries_the_check() -> None:
-    """ET on CSMA is extrapolated from three grids: each is checked and the answer reports the verdict."""
-    point = build_point("et", "csma", 2, 0.5)
+    """Random sending on CSMA is extrapolated from three grids: each is checked and the answer reports the
+    verdict."""
+    point = build_point("random", "csma", 2, 0.5)
     record = run_point(point, seed=0, n_copies=32, max_steps=1000, target_rel_stderr=0.05)
     assert record["time_model"] == "extrapolated" and record["drift_detected"] is False
     assert abs(record["drift_z"]) < DRIFT_Z

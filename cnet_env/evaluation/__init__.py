@@ -20,6 +20,7 @@ name below import from here):
 * :mod:`cnet_env.evaluation.continuous`: the continuous-time system simulated event by event;
 * :mod:`cnet_env.evaluation.continuous_slotted`: ET on slotted ALOHA simulated slot by slot (on the former);
 * :mod:`cnet_env.evaluation.continuous_cs`: ET with carrier sense simulated event by event, and its exact cost;
+* :mod:`cnet_env.evaluation.continuous_csma`: ET on non-persistent CSMA simulated event by event;
 * :mod:`cnet_env.evaluation.modes`: :func:`evaluate`, which picks the grid, event or extrapolated answer.
 
 Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`), below :mod:`cnet_env.policies` and
@@ -28,7 +29,7 @@ Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`), below :mod:`cnet_
 
 from __future__ import annotations
 
-from cnet_env.evaluation import continuous, continuous_cs, continuous_slotted, estimators, protocol
+from cnet_env.evaluation import continuous, continuous_cs, continuous_csma, continuous_slotted, estimators, protocol
 from cnet_env.evaluation.grid import (
     PROGRESS_AFTER_SECONDS,
     VARIANCE_REDUCTION,
@@ -68,6 +69,7 @@ from cnet_env.evaluation.schedule import (
 __all__ = [
     "continuous",
     "continuous_cs",
+    "continuous_csma",
     "continuous_slotted",
     "estimators",
     "protocol",

@@ -124,7 +124,9 @@ class StayTable:
     """
 
     def __init__(self, slot: float, window: float) -> None:
-        u = slot + np.linspace(0.0, window, _STAY_KNOTS)
+        # beyond τ + 400 an agent inside has survived with probability below e^−490 (and S underflows from ~560 on):
+        # the table stops there and holds its last value
+        u = slot + np.linspace(0.0, min(window, 400.0), _STAY_KNOTS)
         self.u0, self.step = float(u[0]), float(u[1] - u[0])
         s, m2, m4 = continuous.killed_moments(u)
         hazard = continuous._hazard(u)
@@ -133,9 +135,9 @@ class StayTable:
         self.slopes = np.stack([1.0 - hazard + f * hazard, 6.0 * f - hazard + g * hazard]) * self.step
 
     def interpolate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(m₂/S, m₄/S)`` at ``u`` in [τ, τ + W]."""
-        t = (np.asarray(u, dtype=float) - self.u0) / self.step
-        i = np.clip(t.astype(np.int64), 0, self.values.shape[1] - 2)
+        """``(m₂/S, m₄/S)`` at ``u`` in [τ, τ + W] (clipped to the table's range)."""
+        t = np.clip((np.asarray(u, dtype=float) - self.u0) / self.step, 0.0, self.values.shape[1] - 1.0)
+        i = np.minimum(t.astype(np.int64), self.values.shape[1] - 2)
         x = t - i
         x2 = x * x
         x3 = x2 * x

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.evaluation import continuous, continuous_cs, continuous_slotted
+from cnet_env.evaluation import continuous, continuous_cs, continuous_csma, continuous_slotted
 from cnet_env.evaluation.grid import _MISSED_TARGET, _NEVER_SENDS, EvaluationResult, _check_run, evaluate_on_grid
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
@@ -49,6 +49,8 @@ def evaluate(
       (:func:`cnet_env.evaluation.continuous_slotted.simulate`); ET with carrier sense
       (:class:`cnet_env.policies.EventTriggeredCarrierSense`, a backoff window > 0) on the same channels as ET, with
       its busy periods, deferrals and backoffs in continuous time (:func:`cnet_env.evaluation.continuous_cs.simulate`);
+      the threshold trigger on non-persistent ``csma`` likewise (:func:`cnet_env.evaluation.continuous_csma.simulate`:
+      the MAC's pending requests and retries);
       ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
       estimate unbiased);
@@ -88,15 +90,16 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the
     policy's own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the
     complete graph) or :func:`cnet_env.evaluation.continuous_slotted.supports` does (the same on a channel with a slot
-    event form) or :func:`cnet_env.evaluation.continuous_cs.supports` does (carrier sense), and is extrapolated
-    elsewhere."""
+    event form) or :func:`cnet_env.evaluation.continuous_cs.supports` does (carrier sense) or
+    :func:`cnet_env.evaluation.continuous_csma.supports` does (the threshold on non-persistent CSMA), and is
+    extrapolated elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:
         return "grid"
     if declared == "event":
         supported = (continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
-                     or continuous_cs.supports(policy, config))
+                     or continuous_cs.supports(policy, config) or continuous_csma.supports(policy, config))
         return "event" if supported else "extrapolated"
     if declared == "exact" and not channel_class(config.mac).grid_timing:
         return "exact"
@@ -267,6 +270,11 @@ def _evaluate_event(
         run = continuous_cs.simulate(
             law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
             rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    elif continuous_csma.supports(policy, config):
+        assert isinstance(law, continuous.ThresholdExit)  # continuous_csma.supports checked it
+        run = continuous_csma.simulate(
+            law, config.n_agents, config.tau, config.backoff, n_copies=int(n_copies), rng=rng,
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
     elif channel_class(config.mac).has_slot_event_form():
         # continuous_slotted.supports checked the law
         assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
