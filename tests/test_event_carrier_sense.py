@@ -11,6 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
+from grid_checks import against_grids
 from scipy import stats
 
 from cnet_env.evaluation import continuous as ct
@@ -214,10 +215,7 @@ def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agen
     assert richardson.time_model == "extrapolated"
     value, error = default.normalized_cost, default.stderr
     exact = cc.cost_exact(delta, n_agents, config.tau, window).normalized_cost
-    grid_bias = abs(finer.normalized_cost - fine.normalized_cost)
-    finer_error = math.hypot(finer.stderr, grid_bias)
-    z_richardson = (richardson.normalized_cost - value) / math.hypot(richardson.stderr, error)
-    z_finer = (finer.normalized_cost - value) / math.hypot(finer_error, error)
+    z_richardson, z_finer, finer_error = against_grids(default, richardson, fine, finer)
     print(f"ET-CS N={n_agents} rho={rho} (dt={config.dt:.4g}): event {value:.4f}±{error:.4f} (exact {exact:.4f}, "
           f"z={(value - exact) / error:+.2f}), Richardson {richardson.normalized_cost:.4f}±{richardson.stderr:.4f} "
           f"(z={z_richardson:+.2f}), dt/8 {finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
