@@ -162,6 +162,20 @@ def test_evaluate_answers_et_cs_event_by_event_where_it_can() -> None:
     assert result.time_model == "event" and result.collision_rate == 0.0
 
 
+def test_the_cli_record_carries_the_exact_cost() -> None:
+    """``python -m baselines.evaluate --policy et_cs`` adds the exact cost and its z to an event-by-event record,
+    and leaves any other record as it is."""
+    from baselines.evaluate import with_carrier_sense_exact
+
+    record = {"policy": "et_cs", "time_model": "event", "delta": 1.5, "n_agents": 6, "tau": 1.0, "backoff": 0.5,
+              "loss_prob": None, "normalized_cost": 2.0, "stderr": 0.01, "theory_exact": None}
+    out = with_carrier_sense_exact(record)
+    exact = cc.cost_exact(1.5, 6, 1.0, 0.5).normalized_cost
+    assert out["theory_exact"] == exact and out["z_theory_exact"] == pytest.approx((2.0 - exact) / 0.01, rel=1e-12)
+    for other in ({**record, "time_model": "extrapolated"}, {**record, "policy": "et"}):
+        assert with_carrier_sense_exact(other) == other
+
+
 def test_bad_arguments_are_refused() -> None:
     """Δ, the window and τ/Δ² are checked where the law is made; cost_exact checks p."""
     with pytest.raises(ValueError, match="delta"):
