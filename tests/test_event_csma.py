@@ -101,7 +101,7 @@ class _EtOnTheGrids(EventTriggered):
     estimator_contract = EventTriggered.estimator_contract
 
 
-@pytest.mark.slow  # a few CPU-minutes in all: `pytest -m "not slow"` leaves it out
+@pytest.mark.slow  # 1–3.5 CPU-minutes a point: `pytest -m "not slow"` leaves it out
 @pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.3), (2, 0.9), (3, 0.6), (6, 0.5), (12, 0.7), (72, 0.4)])
 def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agents: int, rho: float) -> None:
     """The default answer (event by event) against (a) the Richardson extrapolation over dt, 2dt, 4dt (dt of about
