@@ -294,7 +294,10 @@ def gap_law_of(policy: object) -> GapLaw | None:
 
 def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config`` (see the module docstring)."""
-    return gap_law_of(policy) is not None and config.channel.has_event_form() and config.topology.group_reset
+    # a law that needs more than the number of agents to draw its gaps (carrier sense: τ and the channel's busy
+    # periods, cnet_env.evaluation.continuous_cs) is not a GapLaw and is simulated elsewhere
+    return (isinstance(gap_law_of(policy), GapLaw) and config.channel.has_event_form()
+            and config.topology.group_reset)
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.evaluation import continuous, continuous_slotted
+from cnet_env.evaluation import continuous, continuous_cs, continuous_csma, continuous_slotted
 from cnet_env.evaluation.grid import (
     MISSED_TARGET,
     NEVER_SENDS,
@@ -51,7 +51,11 @@ def evaluate(
       complete graph: the continuous-time system simulated event by event
       (:func:`cnet_env.evaluation.continuous.simulate`: exact gaps, the channel on continuous start times, the state
       between events integrated given them); the same rules on ``slotted_aloha`` likewise, slot by slot
-      (:func:`cnet_env.evaluation.continuous_slotted.simulate`);
+      (:func:`cnet_env.evaluation.continuous_slotted.simulate`); ET with carrier sense
+      (:class:`cnet_env.policies.EventTriggeredCarrierSense`, a backoff window > 0) on the same channels as ET, with
+      its busy periods, deferrals and backoffs in continuous time (:func:`cnet_env.evaluation.continuous_cs.simulate`);
+      the threshold trigger on non-persistent ``csma`` likewise (:func:`cnet_env.evaluation.continuous_csma.simulate`:
+      the MAC's pending requests and retries);
       ``config.dt`` plays no part. ``max_steps`` caps the simulated
       time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
       estimate unbiased);
@@ -59,7 +63,8 @@ def evaluate(
       (:data:`cnet_env.evaluation.continuous.TABLE_RTOL`). Where packets are almost never delivered the run stops with a
       :class:`cnet_env.evaluation.continuous.DrainBudgetError` naming what to change (see
       :func:`~cnet_env.evaluation.continuous.simulate`).
-    * Otherwise (``time_model == "extrapolate"``: ET-CS; ET and random sending on the other channels or on a
+    * Otherwise (``time_model == "extrapolate"``, or ``"event"`` where no event form applies: ET-CS with a window
+      of 0 or off those channels; ET and random sending on the other channels or on a
       general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the
       policy's parameters fixed, by Richardson extrapolation over independent runs on grids h, 2h, 4h
       (:func:`level_configs`, :func:`extrapolate_levels`). ``stderr`` then covers the Monte Carlo error and the
@@ -90,13 +95,16 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
     extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the
     policy's own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the
     complete graph) or :func:`cnet_env.evaluation.continuous_slotted.supports` does (the same on a channel with a slot
-    event form), and is extrapolated elsewhere."""
+    event form) or :func:`cnet_env.evaluation.continuous_cs.supports` does (carrier sense) or
+    :func:`cnet_env.evaluation.continuous_csma.supports` does (the threshold on non-persistent CSMA), and is
+    extrapolated elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:
         return "grid"
     if declared == "event":
-        supported = continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
+        supported = (continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
+                     or continuous_cs.supports(policy, config) or continuous_csma.supports(policy, config))
         return "event" if supported else "extrapolated"
     if declared == "exact" and not config.channel.grid_timing:
         return "exact"
@@ -270,7 +278,17 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
-    if config.channel.has_slot_event_form():
+    if isinstance(law, continuous_cs.CarrierSenseExit):
+        # continuous_cs.supports checked the channel and the window
+        run = continuous_cs.simulate(
+            law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
+            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    elif continuous_csma.supports(policy, config):
+        assert isinstance(law, continuous.ThresholdExit)  # continuous_csma.supports checked it
+        run = continuous_csma.simulate(
+            law, config.n_agents, config.tau, config.backoff, n_copies=int(n_copies), rng=rng,
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    elif config.channel.has_slot_event_form():
         # continuous_slotted.supports checked the law
         assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
         run = continuous_slotted.simulate(

@@ -39,7 +39,7 @@ This module imports nothing heavy (numpy for the type hints only), so any module
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
     import numpy as np
@@ -68,6 +68,7 @@ class EstimatorContract:
 PLAIN_CONTRACT = EstimatorContract()
 
 
+@runtime_checkable
 class GapLaw(Protocol):
     """The continuous-time law of a renewing rule's gaps between starts, and of the state at a gap's end."""
 
@@ -90,7 +91,8 @@ TIME_MODELS: dict[str | None, str] = {
              "unless the channel's own delays are drawn in steps (then extrapolated)",
     "event": "a renewing rule with a continuous_gap_law(): the continuous-time system simulated event by event, "
              "no grid, where cnet_env.evaluation.continuous.supports (or, slot by slot on slotted ALOHA, "
-             "cnet_env.evaluation.continuous_slotted.supports) allows (else extrapolated)",
+             "cnet_env.evaluation.continuous_slotted.supports; with carrier sense, "
+             "cnet_env.evaluation.continuous_cs.supports) allows (else extrapolated)",
     "extrapolate": "its parameters are times and its grid answers converge as dt -> 0: the limit by Richardson "
                    "extrapolation over three grids",
 }

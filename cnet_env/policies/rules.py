@@ -34,6 +34,7 @@ import numpy as np
 
 from cnet_env import theory
 from cnet_env.evaluation.continuous import PoissonStarts, ThresholdExit
+from cnet_env.evaluation.continuous_cs import CarrierSenseExit
 from cnet_env.evaluation.protocol import BatchedPolicy, EstimatorContract, TimeModel
 from cnet_env.sim.config import ConsensusConfig, whole_steps
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
@@ -66,7 +67,7 @@ _EXP_FLOOR = -40.0
 
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
     """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.theory.checks.check_real`."""
-    return float(check_real(name, value, low=0.0, low_open=not allow_zero))  # type: ignore[arg-type]
+    return check_real(name, value, low=0.0, low_open=not allow_zero)
 
 
 def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float | np.ndarray, h: float) -> np.ndarray:
@@ -524,6 +525,10 @@ class EventTriggeredCarrierSense(EventTriggered):
     two backoffs ending together, or a backoff ending with a fresh trigger. Same-step fresh triggers are
     resolved as in :class:`EventTriggered` (``one_sender_per_step``).
 
+    In continuous time (dt → 0, window > 0) no two starts coincide, so no packet collides; the deferrals and
+    backoffs remain. That system is simulated event by event (:mod:`cnet_env.evaluation.continuous_cs`, which also
+    gives its exact cost).
+
     On a general graph every input is local: an agent senses busy while itself or a neighbour transmits, and
     only a start it heard cancels its pending request. Agents two hops apart do not sense each other, so their
     packets can still overlap at a common neighbour (hidden terminals).
@@ -537,8 +542,9 @@ class EventTriggeredCarrierSense(EventTriggered):
     stateful = True
     # |e_i| as in ET, but it waits on the channel state: no renewal at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
-    # deferrals and backoffs: no event-by-event form; the limit dt → 0 from three grids
-    time_model: ClassVar[TimeModel | None] = "extrapolate"
+    # in continuous time every start still restarts all e and cancels every request, and with a window > 0 no two
+    # starts coincide: simulated event by event (cnet_env.evaluation.continuous_cs); elsewhere extrapolated
+    time_model: ClassVar[TimeModel | None] = "event"
 
     def __init__(
         self,
@@ -552,6 +558,11 @@ class EventTriggeredCarrierSense(EventTriggered):
         self.window_steps = 0
         self.pending = np.zeros((0, 0), dtype=bool)
         self.countdown = np.zeros((0, 0), dtype=np.int64)
+
+    def continuous_gap_law(self) -> CarrierSenseExit:  # type: ignore[override]
+        """The continuous-time description (:mod:`cnet_env.evaluation.continuous_cs`): Δ and the backoff window,
+        whatever the grid options."""
+        return CarrierSenseExit(self.delta, self.backoff)
 
     def _configure(self, config: ConsensusConfig) -> None:
         super()._configure(config)

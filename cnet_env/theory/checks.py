@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,6 +66,12 @@ def bounds(low: float = -math.inf, high: float = math.inf, *, low_open: bool = F
     return f"in {interval(low, high, low_open=low_open, high_open=high_open)}"
 
 
+@overload
+def check_real(name: str, value: Any, *, low: float = ..., high: float = ..., low_open: bool = ...,
+               high_open: bool = ..., optional: Literal[False] = ...) -> float: ...
+@overload
+def check_real(name: str, value: Any, *, low: float = ..., high: float = ..., low_open: bool = ...,
+               high_open: bool = ..., optional: bool) -> float | None: ...
 def check_real(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False,
                high_open: bool = False, optional: bool = False) -> float | None:
     """Check that a parameter is a finite real number in a range (or ``None`` where that is allowed).
