@@ -73,9 +73,9 @@ def test_readme_states_the_pettingzoo_registry_requirement() -> None:
 
 def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_cpu_wheel_first() -> None:
     """``[train]`` asks for ``torch>=X`` (a pin ``==`` refused every other build and index); the README's first
-    command and ``.ci/run`` (its main, ``[ray]`` and ``[torchrl]`` venvs) install the tested version's CPU wheel
-    first, which meets that floor; ``[ray]`` takes torch through ``[train]`` only, ``[torchrl]`` asks for the same
-    floor."""
+    command and ``.ci/run`` (its main, ``[ray]``, ``[torchrl]`` and ``[benchmarl]`` venvs) install the tested
+    version's CPU wheel first, which meets that floor; ``[ray]`` takes torch through ``[train]`` only, ``[torchrl]``
+    and ``[benchmarl]`` ask for the same floor."""
     pyproject = (REPO / "pyproject.toml").read_text(encoding="utf-8")  # a regex, not tomllib: Python 3.10
     [train] = re.findall(r'^train = \[(.*)\]', pyproject, flags=re.MULTILINE)
     [ray] = re.findall(r'^ray = \[(.*)\]', pyproject, flags=re.MULTILINE)
@@ -83,8 +83,9 @@ def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_c
     torch = [item.strip('" ') for item in train.split(",") if re.match(r"torch(?![a-z])", item.strip('" '))]
     assert len(torch) == 1 and re.fullmatch(r"torch>=[0-9][0-9.]*", torch[0]), torch
     assert "torch" not in ray.replace("cnet_env[train]", "") and "cnet_env[train]" in ray
-    [torchrl] = re.findall(r'^torchrl = \[(.*)\]', pyproject, flags=re.MULTILINE)
-    assert [item.strip('" ') for item in torchrl.split(",") if item.strip('" ').startswith("torch>")] == torch
+    for extra in ("torchrl", "benchmarl"):
+        [items] = re.findall(rf'^{extra} = \[([^\]]*)\]', pyproject, flags=re.MULTILINE)  # may span lines
+        assert [item.strip('" ') for item in items.split(",") if item.strip('" ').startswith("torch>")] == torch
     floor = tuple(map(int, torch[0].split(">=")[1].split(".")))
     first = README.split("```bash\n", 1)[1].splitlines()[0]
     ci = [line for line in (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
@@ -92,7 +93,7 @@ def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_c
     for command in [first, *ci]:
         [pinned] = re.findall(r"pip install (?:--quiet )?torch==([0-9.]+) ", command + " ")
         assert tuple(map(int, pinned.split("."))) >= floor, command
-    assert first.startswith("pip install torch==") and len(ci) == 3
+    assert first.startswith("pip install torch==") and len(ci) == 4
 
 
 def test_ci_runs_the_readme_test_command_then_the_slow_set() -> None:
