@@ -34,6 +34,7 @@ def tiny(tmp_path: Path, **overrides) -> TrainConfig:
     base = dict(**SYSTEM, algo="ppo", ppo_copies=8, ppo_steps=16, ppo_epochs=2, ppo_minibatch=256,
                 total_timesteps=3 * ROLLOUT, checkpoint_every=ROLLOUT, target_load=0.5, ppo_price=1.0,
                 progress_bar=False, eval_after=False, eval_copies=4, eval_max_steps=500, torch_threads=1,
+                ppo_backoff_check=False,
                 output_dir=str(tmp_path / "run"))
     return TrainConfig.from_flat(**{**base, **overrides})
 

@@ -200,7 +200,11 @@ class BatchedPPOSettings:
     ppo_final_temperature: float = 0.02
     """PPO: T at the end of the budget (geometric in between); the deployed rule is its limit T → 0."""
     ppo_backoff: float = 0.0
-    """PPO: the rule's ET-CS backoff window (time, a whole number of steps)."""
+    """PPO: the rule's ET-CS backoff window in training (time, a whole number of steps)."""
+    ppo_backoff_check: bool = True
+    """PPO with target_load: after training, score the rule at every backoff window of the references and at
+    ppo_backoff, calibrated, and deploy the one that costs least (the search's final check,
+    :func:`training.search.window_check`); False: deploy ppo_backoff."""
     ppo_price: float | None = None
     """PPO: the price μ of load in the reward (normalised cost per unit of load) with target_load; None: measured
     at the start, −dJ/dload of the start rule near the budget (as the search prices load). The budget itself is

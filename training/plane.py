@@ -48,6 +48,11 @@ REFERENCES: tuple[tuple[str, str], ...] = (
 GOAL_Z = 3.0
 #: The largest gap to the centralised scheduler the goal allows.
 GOAL_CENTRAL_GAP = 0.10
+#: ``--against``: the points (of 12) where the run should be within 1 combined standard error of the searched rule
+#: or below it.
+AGAINST_GOAL_POINTS = 8
+#: ``--against``: the most combined standard errors above the searched rule the goal allows at any point.
+AGAINST_MAX_Z = 3.0
 
 
 def _z(row: dict[str, Any], prefix: str) -> float | None:
@@ -175,6 +180,149 @@ def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = No
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
 
 
+def _run_folders(folders: list[Path]) -> list[Path]:
+    """The run folders among ``folders`` and inside the sweep folders among them (each with a ``config.json``)."""
+    out = []
+    for folder in folders:
+        out += [folder] if (folder / "config.json").is_file() else sorted(
+            sub for sub in folder.iterdir() if (sub / "config.json").is_file())
+    return out
+
+
+def searched_rule_dir(models: Path, config: dict[str, Any], target_load: float) -> Path:
+    """The shipped searched rule of a run's (N, channel, L): ``models/n<N>_<mac>_load<L>``."""
+    return models / f"n{config['n_agents']}_{config['mac']}_load{target_load:g}"
+
+
+#: The columns of an ``--against`` row that say how both were evaluated (copies, target error, cap on the steps).
+EVALUATION_KEYS = ("eval_copies", "eval_rel_stderr", "eval_max_steps")
+
+
+@dataclasses.dataclass(frozen=True)
+class AgainstTask:
+    """One run against the searched rule of its point (a task of :func:`cnet_env.experiments.backends.run_tasks`)."""
+
+    run_dir: str
+    """The trained run."""
+    searched_dir: str
+    """The searched rule it is compared with."""
+    seed: int
+    """The evaluations' seed (both, ``training.evaluate --seed``)."""
+    paired: bool
+    """Also score both on one window with that seed (common random numbers)."""
+    evaluation: tuple[int, float, int] = (128, 0.005, 1_000_000)
+    """Copies, target relative standard error and cap on the steps of each evaluation (training.evaluate's)."""
+    save_to: str | None = None
+    """Write the row here as JSON once done, so that a rerun reuses it."""
+
+
+def compare_against(task: AgainstTask) -> dict[str, Any]:
+    """A run and the searched rule of its point, each evaluated as ``training.evaluate DIR --seed SEED`` does (its
+    defaults: 128 copies to a relative error of 0.005), and, with ``paired``, both again on the common window of the
+    two (:func:`cnet_env.evaluation.paired.evaluate_paired`): ``z = (run − searched)/√(se² + se²)`` and the paired
+    difference run − searched with its standard error; the train walls from the summaries."""
+    from cnet_env.evaluation.paired import common_window, evaluate_paired
+    from cnet_env.sim.config import ConsensusConfig
+    from training.evaluate import evaluate_run, learned_contender, load_trained
+
+    sides = {}
+    for name, folder in (("searched", task.searched_dir), ("rl", task.run_dir)):
+        run = load_trained(folder)
+        n_copies, rel_stderr, max_steps = task.evaluation
+        record = evaluate_run(folder, seed=task.seed, run=run, n_copies=n_copies, rel_stderr=rel_stderr,
+                              max_steps=max_steps)
+        summary = cli.read_json(Path(folder) / "summary.json", keys=("wall_s_total",))
+        sides[name] = (run, record, summary)
+    (searched_run, searched, searched_summary), (rl_run, rl, rl_summary) = sides["searched"], sides["rl"]
+    row: dict[str, Any] = {
+        "n_agents": rl["config"]["n_agents"], "target_load": rl["target_load"],
+        "rl_load": rl["load"], "rl_cost": rl["normalized_cost"], "rl_stderr": rl["stderr"],
+        "searched_load": searched["load"], "searched_cost": searched["normalized_cost"],
+        "searched_stderr": searched["stderr"],
+        "z": (rl["normalized_cost"] - searched["normalized_cost"]) / math.hypot(rl["stderr"], searched["stderr"]),
+        "rl_backoff": rl_summary.get("backoff"), "searched_backoff": searched_summary.get("backoff"),
+        "rl_train_wall_s": rl_summary["wall_s_total"], "search_wall_s": searched_summary["wall_s_total"],
+        "seed": task.seed, **dict(zip(EVALUATION_KEYS, task.evaluation, strict=True)), "run_dir": task.run_dir,
+        "searched_dir": task.searched_dir}
+    if task.paired:
+        window = common_window([(ConsensusConfig.from_kwargs(**r["config"]).dt, r["warmup_steps"], r["steps"])
+                                for r in (searched, rl)])
+        _, differences = evaluate_paired([learned_contender(searched_run, searched), dataclasses.replace(
+            learned_contender(rl_run, rl), name="rl")], n_copies=rl["n_copies"], seed=task.seed, window=window)
+        paired = differences["rl"]
+        row.update(paired_difference=paired.difference, paired_stderr=paired.stderr, z_paired=paired.z)
+    row = cli.jsonable(row)
+    if task.save_to is not None:
+        cli.write_json(task.save_to, row)
+    return row
+
+
+def against_rows(folders: list[Path], models: Path, *, seed: int, paired: bool, workers: int = 1,
+                 cache_dir: Path | None = None, evaluation: tuple[int, float, int] = AgainstTask.evaluation
+                 ) -> list[dict[str, Any]]:
+    """One row per run folder (of ``folders``, or of the sweeps among them) with a load budget: the run against the
+    searched rule of its point in ``models`` (:func:`compare_against`); a row saved in ``cache_dir`` for the same
+    run, rule, seed and pairing is reused.
+
+    :raises FileNotFoundError: where a point has no searched rule in ``models``
+    """
+    from cnet_env.experiments import backends
+    from training.train_config import read_run_config
+
+    tasks, rows = [], []
+    for folder in _run_folders(folders):
+        cfg = read_run_config(folder)
+        if cfg.target_load is None:
+            continue
+        searched = searched_rule_dir(models, {"n_agents": cfg.env.n_agents, "mac": cfg.env.mac}, cfg.target_load)
+        if not (searched / "summary.json").is_file():
+            raise FileNotFoundError(f"{folder}: no searched rule at its point ({searched}/summary.json)")
+        key = f"{folder.parent.name}_{folder.name}.json"
+        save_to = None if cache_dir is None else cache_dir / key
+        if save_to is not None and save_to.is_file():
+            saved = cli.read_json(save_to)
+            if (saved.get("run_dir"), saved.get("searched_dir"), saved.get("seed"), "z_paired" in saved,
+                    tuple(saved.get(k) for k in EVALUATION_KEYS)) == (str(folder), str(searched), seed, paired,
+                                                                       evaluation):
+                rows.append(saved)
+                continue
+        tasks.append(AgainstTask(str(folder), str(searched), seed, paired, evaluation,
+                                 None if save_to is None else str(save_to)))
+    if cache_dir is not None:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+    rows += backends.run_tasks(compare_against, tasks, workers=workers, description="against",
+                               label=lambda task: task.run_dir)
+    return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
+
+
+def against_goal(rows: list[dict[str, Any]]) -> str:
+    """The goal of the RL plane (issue 28): within 1 combined standard error of the searched rule or below at
+    :data:`AGAINST_GOAL_POINTS` of the points, never above by more than :data:`AGAINST_MAX_Z`, no longer to train."""
+    within = sum(r["z"] <= 1.0 for r in rows)
+    worst = max(r["z"] for r in rows)
+    faster = sum(r["rl_train_wall_s"] <= r["search_wall_s"] for r in rows)
+    met = within >= AGAINST_GOAL_POINTS and worst <= AGAINST_MAX_Z and faster == len(rows)
+    return (f"within 1 combined standard error of the searched rule or below at {within}/{len(rows)} points (goal "
+            f">= {AGAINST_GOAL_POINTS} of 12), largest z {worst:+.2f} (goal <= {AGAINST_MAX_Z:g}), train wall <= the "
+            f"search's at {faster}/{len(rows)}: goal {'met' if met else 'not met'}")
+
+
+def against_markdown(rows: list[dict[str, Any]]) -> str:
+    """The table of :func:`against_rows`."""
+    paired = any(r.get("z_paired") is not None for r in rows)
+    lines = ["| N | target | RL load | RL | searched load | searched | z |" + (" paired z |" if paired else "")
+             + " RL window | search window | RL wall (s) | search wall (s) |",
+             "|" + "---|" * (11 + paired)]
+    for r in rows:
+        zp = (" — |" if r.get("z_paired") is None else f" {r['z_paired']:+.2f} |") if paired else ""
+        windows = " | ".join("—" if r.get(k) is None else f"{r[k]:g}" for k in ("rl_backoff", "searched_backoff"))
+        lines.append(f"| {r['n_agents']} | {r['target_load']:g} | {r['rl_load']:.3f} | "
+                     f"{plus_minus(r['rl_cost'], r['rl_stderr'])} | {r['searched_load']:.3f} | "
+                     f"{plus_minus(r['searched_cost'], r['searched_stderr'])} | {r['z']:+.2f} |{zp} {windows} | "
+                     f"{r['rl_train_wall_s']:.0f} | {r['search_wall_s']:.0f} |")
+    return "\n".join(lines)
+
+
 def _margin(row: dict[str, Any], prefix: str) -> float | None:
     """The margin over a reference in standard errors: the paired one where the row has it, else the unpaired."""
     paired = row.get(f"z_{prefix}_paired")
@@ -264,6 +412,29 @@ class PlaneArgs:
     cache_dir: str | None = None
     """Save each run folder's comparison here as it finishes, and reuse the saved ones (an interrupted table goes
     on where it stopped)."""
+    against: str | None = None
+    """Instead of the references: compare every run folder (given, or inside a given sweep folder) with the searched
+    rule of its point in this folder (AGAINST/n<N>_<mac>_load<L>, e.g. models), both evaluated now as
+    training.evaluate DIR --seed SEED does."""
+    seed: int = 2027
+    """With --against: the evaluations' seed."""
+    paired: bool = True
+    """With --against: also score each pair on their common window with that seed (common random numbers)."""
+    eval_copies: int = 128
+    """With --against: copies of each evaluation (training.evaluate's --n-copies)."""
+    eval_rel_stderr: float = 0.005
+    """With --against: target relative standard error of each evaluation (training.evaluate's --rel-stderr)."""
+    eval_max_steps: int = 1_000_000
+    """With --against: cap on the steps per copy of each evaluation (training.evaluate's --max-steps)."""
+
+
+def _write_csv(path: str | None, rows: list[dict[str, Any]]) -> None:
+    if path:
+        columns = list(dict.fromkeys(k for r in rows for k in r))
+        with open(path, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
@@ -280,6 +451,24 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
     if args.csv:
         cli.output_file(PROG, "--csv", args.csv)
+    if args.against is not None:
+        cli.check_option(PROG, "--seed", args.seed, low=0, integer=True)
+        cli.check_option(PROG, "--eval-copies", args.eval_copies, low=2, integer=True)
+        cli.check_option(PROG, "--eval-rel-stderr", args.eval_rel_stderr, low=0.0, low_open=True)
+        cli.check_option(PROG, "--eval-max-steps", args.eval_max_steps, low=1, integer=True)
+        try:
+            rows = against_rows([Path(s) for s in args.sweeps], Path(args.against), seed=args.seed,
+                                paired=args.paired, workers=args.workers,
+                                cache_dir=None if args.cache_dir is None else Path(args.cache_dir),
+                                evaluation=(args.eval_copies, args.eval_rel_stderr, args.eval_max_steps))
+        except (FileNotFoundError, cli.DamagedFileError) as exc:
+            cli.error(PROG, str(exc), usage=False)
+        if not rows:
+            cli.error(PROG, f"{', '.join(args.sweeps)}: no run folder with a load budget", usage=False)
+        _write_csv(args.csv, rows)
+        print(against_markdown(rows))
+        print("\n" + against_goal(rows))
+        return rows
     try:
         rows = plane_rows([Path(s) for s in args.sweeps], args.workers,
                           None if args.cache_dir is None else Path(args.cache_dir))
@@ -288,12 +477,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if not rows:  # an empty table would read as a result
         cli.error(PROG, f"{', '.join(args.sweeps)}: no deterministic learned policy with a comparison in "
                         "comparison.json (run training.sweep with --compare)", usage=False)
-    if args.csv:
-        columns = list(dict.fromkeys(k for r in rows for k in r))
-        with open(args.csv, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=columns)
-            writer.writeheader()
-            writer.writerows(rows)
+    _write_csv(args.csv, rows)
     if args.plots:
         for path in plot(rows, Path(args.plots)):
             print(f"wrote {path}", file=sys.stderr)

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from training.train_config import TrainConfig
 
 __all__ = ["CHECKPOINT_DIR", "STATE_FILE", "ppo_checkpoint", "learner_options", "train_batched_ppo",
-           "LoadedPPORun", "is_batched_ppo_run"]
+           "final_check", "LoadedPPORun", "is_batched_ppo_run"]
 
 #: The checkpoint folder of a run (under ``checkpoints/``).
 CHECKPOINT_DIR = "ppo"
@@ -178,15 +178,20 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     if learner.iteration != last_saved or ppo_checkpoint(run_dir) is None:
         _save(run_dir, learner, progress_now())  # so that a larger --total-timesteps continues from here
 
-    # ---- the deployed rule: the relaxation's limit T → 0, calibrated to the budget
+    # ---- the deployed rule: the relaxation's limit T → 0, at the backoff window that costs least, calibrated to the
+    # budget
+    vector, backoff, checks = learner.vector(), cfg.ppo_backoff, None
+    trained_log_delta = float(vector[0])
+    if cfg.target_load is not None and cfg.ppo_backoff_check:
+        stop.phase = "the final check"
+        backoff, vector, checks = final_check(cfg, learner)
     stop.phase = "the calibration"
-    vector = learner.vector()
     decision = None
     if cfg.target_load is not None and cfg.calibrate_decision:
-        vector, decision = calibrate_rule(cfg.env, vector, cfg.ppo_backoff, cfg.target_load, knots_tau=learner.knots,
+        vector, decision = calibrate_rule(cfg.env, vector, backoff, cfg.target_load, knots_tau=learner.knots,
                                           seed=cfg.seed, n_copies=cfg.eval_copies,
                                           max_steps=min(cfg.eval_max_steps, 20_000))
-    rule = ShapedThreshold.from_vector(vector, cfg.ppo_backoff, learner.knots)
+    rule = ShapedThreshold.from_vector(vector, backoff, learner.knots)
     stop.phase = "the writing of final/"
     final_progress = progress_now()
     with replaced_folder(run_dir / "final") as folder:
@@ -206,8 +211,12 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         "load_price": learner.price,
         "temperature": learner.policy.temperature,
         "last_iteration": stats,
+        "trained_log_delta": trained_log_delta,
+        "backoff": backoff,
         "interrupted": False,
     }
+    if checks is not None:
+        summary["final_check"] = checks
     if decision is not None:
         summary["decision"] = decision
         print(f"calibrated: load {decision['load']:.4f} (target {cfg.target_load:g}, "
@@ -215,6 +224,35 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
               f"warning: not calibrated: the calibration ended at load {decision['load']:.4f} "
               f"(target {cfg.target_load:g})", file=sys.stderr)
     return summary
+
+
+def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarray, list[dict[str, Any]]]:
+    """The search's final check (:func:`training.search.window_check`) on the trained rule: scored at every backoff
+    window of the references and at ``ppo_backoff``, calibrated to the budget, on 4 × the search's copies per
+    candidate (half its 8 × for two finalists: one rule here) with one seed (common random numbers), J moved to
+    the budget at the learner's price of load.
+
+    :return: ``(the window of least fitness, the rule with the log Δ calibrated there, one record per window)``
+    """
+    from training.search import measure_steps, window_check
+
+    assert cfg.target_load is not None
+    distribution = {"shards": cfg.shards, "backend": cfg.search_backend, "workers": cfg.search_workers,
+                    "ray_address": cfg.search_ray_address}
+    checks = window_check(cfg.env, learner.vector()[None, :], cfg.ppo_backoff, budget=cfg.target_load,
+                          slope=-learner.price, penalty=cfg.search_penalty, distribution=distribution,
+                          copies=4 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
+                          measure_steps=measure_steps(cfg), seed=np.random.SeedSequence([cfg.seed, 4]),
+                          knots_tau=learner.knots)
+    records = [{"backoff": window, "cost": float(result.cost[0]), "stderr": float(result.stderr[0]),
+                "load": float(result.load[0]), "log_delta": float(result.log_delta[0]), "fitness": float(fitness[0])}
+               for window, result, fitness in checks]
+    best = min(range(len(checks)), key=lambda i: records[i]["fitness"])
+    vector = learner.vector()
+    vector[0] = records[best]["log_delta"]
+    print("final check: " + ", ".join(f"window {r['backoff']:g} {r['fitness']:.4f}" for r in records)
+          + f" (J moved to the budget): keeping window {records[best]['backoff']:g}", file=sys.stderr)
+    return records[best]["backoff"], vector, records
 
 
 def is_batched_ppo_run(run_dir: str | Path) -> bool:

@@ -70,8 +70,8 @@ if TYPE_CHECKING:
     from training.train_config import TrainConfig
 
 __all__ = ["RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard", "sharded_scores",
-           "keep_search_mean", "calibrate_rule", "train_search", "budget_range", "check_budget", "is_search_run",
-           "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
+           "keep_search_mean", "window_check", "calibrate_rule", "train_search", "budget_range", "check_budget",
+           "is_search_run", "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The calibrated rule of a finished search, under ``final/``.
 RULE_FILE = "trigger.json"
@@ -408,6 +408,20 @@ def keep_search_mean(scores: Scores, fitness: np.ndarray, slope: float, budget: 
     return (0 if fitness[0] - fitness[1] < -FINAL_CHECK_Z * stderr else 1), stderr
 
 
+def window_check(config: ConsensusConfig, rules: np.ndarray, extra_window: float, *, budget: float, slope: float,
+                 penalty: float, distribution: dict[str, Any], **score: Any) -> list[tuple[float, Scores, np.ndarray]]:
+    """The final check: ``rules`` (column 0: log Δ's first guess) at every backoff window of the references
+    (:data:`ET_CS_WINDOWS_TAU`, in whole steps) and ``extra_window``, calibrated to ``budget``, one seed for all
+    (common random numbers), by :func:`sharded_scores` (``distribution``: its ``shards``, ``backend``, ...;
+    ``score``: :func:`population_scores`'s ``copies``, ``seed``, ...); each with its fitness (J moved to the budget
+    along ``slope``, plus ``penalty``'s pull). :return: ``(window, scores, fitness)`` per window, sorted"""
+    windows = sorted({max(0, round(w * config.tau / config.dt)) * config.dt for w in ET_CS_WINDOWS_TAU}
+                     | {extra_window})
+    return [(window, result, _fitness(result.cost, result.load, budget, slope, penalty))
+            for window in windows
+            for result in (sharded_scores(config, rules, window, **distribution, **score, target_load=budget),)]
+
+
 def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
     """Tuned ET-CS at the budget: its window, Δ, cost and load (the warm start)."""
     assert cfg.target_load is not None
@@ -562,10 +576,9 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
 
     def scored(shapes: np.ndarray, anchor: tuple[float, np.ndarray], copies: int, seed: np.random.SeedSequence,
                window: float | None = None) -> tuple[Scores, np.ndarray]:
-        window = backoff if window is None else window
-        result = sharded_scores(system, full_rules(shapes, anchor), window, **distribution, copies=copies,
-                                warmup_steps=cfg.search_warmup_steps, measure_steps=measure, seed=seed,
-                                knots_tau=knots, target_load=budget)
+        result = sharded_scores(system, full_rules(shapes, anchor), backoff if window is None else window,
+                                **distribution, copies=copies, warmup_steps=cfg.search_warmup_steps,
+                                measure_steps=measure, seed=seed, knots_tau=knots, target_load=budget)
         return result, _fitness(result.cost, result.load, budget, state["slope"], cfg.search_penalty)
 
     anchor = (float(state["start_log_delta"]), shape_start)
@@ -623,9 +636,10 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     # difference, so a search that noise led astray ends at tuned ET-CS, not above it
     stop.phase = "the final check"
     finalists = np.stack([np.asarray(strategy.es.mean, dtype=np.float64), shape_start])
-    windows = sorted({max(0, round(w * system.tau / system.dt)) * system.dt for w in ET_CS_WINDOWS_TAU} | {backoff})
-    checks = [(window, *scored(finalists, anchor, 8 * cfg.copies_per_candidate, _seed(cfg.seed, 4), window))
-              for window in windows]
+    checks = window_check(system, full_rules(finalists, anchor), backoff, budget=budget, slope=state["slope"],
+                          penalty=cfg.search_penalty, distribution=distribution, copies=8 * cfg.copies_per_candidate,
+                          warmup_steps=cfg.search_warmup_steps, measure_steps=measure, seed=_seed(cfg.seed, 4),
+                          knots_tau=knots)
     best = [min(range(len(checks)), key=lambda i: checks[i][2][row]) for row in (0, 1)]  # per finalist
     paired = Scores(*(np.stack([getattr(checks[best[row]][1], field)[row] for row in (0, 1)])
                       for field in Scores._fields))
