@@ -2,14 +2,15 @@
 
 A run folder holds ``config.json``, ``checkpoints/ppo/`` (``state.pt``: the rule's parameters, the critic, both
 optimisers and the load's price, plain tensors read with ``torch.load(weights_only=True)``; ``progress.json``),
-``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, calibrated to the load budget by
-:func:`training.search.calibrate_rule`; ``progress.json``; ``decision.json``) and ``summary.json``. The finished
+``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, at the backoff window the search's
+final check picks (:func:`final_check`), calibrated to the load budget by :func:`training.search.calibrate_rule`;
+``progress.json``; ``decision.json``) and ``summary.json`` (with ``final_check``, one record per window). The finished
 run is a searched rule's kind: ``training.evaluate RUN``, ``--compare``, ``training.models export`` and the sweeps
 read it as they read a search (:class:`LoadedPPORun`).
 
 SIGINT/SIGTERM during the rollouts finish the rollout and update in progress, save a checkpoint and exit with
-128 + the signal's number (``--resume`` continues); during the price's measurement, the calibration or the final
-evaluation they stop at once (those are redone on ``--resume``). A second signal stops at once.
+128 + the signal's number (``--resume`` continues); during the price's measurement, the final check, the
+calibration or the final evaluation they stop at once (those are redone on ``--resume``). A second signal stops at once.
 """
 
 from __future__ import annotations
@@ -228,9 +229,9 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
 
 def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarray, list[dict[str, Any]]]:
     """The search's final check (:func:`training.search.window_check`) on the trained rule: scored at every backoff
-    window of the references and at ``ppo_backoff``, calibrated to the budget, on 4 × the search's copies per
-    candidate (half its 8 × for two finalists: one rule here) with one seed (common random numbers), J moved to
-    the budget at the learner's price of load.
+    window of the references and at ``ppo_backoff``, calibrated to the budget, with one seed (common random
+    numbers), J moved to the budget at the learner's price of load; on 4 × ``copies_per_candidate`` copies (the
+    search's check has 8 ×, for two finalists), which keeps its time within the search's.
 
     :return: ``(the window of least fitness, the rule with the log Δ calibrated there, one record per window)``
     """
