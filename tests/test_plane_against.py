@@ -75,3 +75,14 @@ def test_a_point_without_a_searched_rule_is_a_one_line_error(run_and_models, tmp
     with pytest.raises(SystemExit) as stop:
         main([str(run), "--against", str(tmp_path)])
     assert stop.value.code != 0 and "no searched rule at its point" in capsys.readouterr().err
+
+
+def test_an_unfinished_run_is_left_out_by_name(run_and_models, tmp_path: Path, capsys):
+    run, models = run_and_models
+    sweep = tmp_path / "sweep"
+    shutil.copytree(run, sweep / "load_0.5")
+    (sweep / "load_0.6").mkdir()
+    shutil.copy(run / "config.json", sweep / "load_0.6" / "config.json")  # started, not finished: no summary.json
+    rows = against_rows([sweep], models, seed=3, paired=False, evaluation=EVALUATION)
+    assert [r["run_dir"] for r in rows] == [str(sweep / "load_0.5")]
+    assert f"{sweep / 'load_0.6'}: left out, not finished" in capsys.readouterr().err

@@ -11,8 +11,9 @@ relaxed one fires with probability ``σ((log|e_i + β·c_i| − log Δ(s, lost))
 sense, pending requests, the backoff, the same-step tie-break) is the rule's own. The temperature ``T`` anneals
 geometrically from :attr:`~training.hyperparameters.BatchedPPOSettings.ppo_temperature` to
 :attr:`~training.hyperparameters.BatchedPPOSettings.ppo_final_temperature`; as ``T → 0`` the relaxation is the
-deterministic threshold, and the run deploys that rule (``final/trigger.json``, calibrated to the load budget as
-a search's is, :func:`training.search.calibrate_rule`). Only the decisions that matter enter the loss: an agent
+deterministic threshold, and the run deploys that rule (``final/trigger.json``, at the backoff window the
+search's final check picks, :func:`training.ppo_run.final_check`, calibrated to the load budget as a search's is,
+:func:`training.search.calibrate_rule`). Only the decisions that matter enter the loss: an agent
 whose request is already pending cannot change anything by firing again.
 
 **The critic** is centralised (training only; the deployed rule stays decentralised): one value per copy from the

@@ -274,6 +274,9 @@ def against_rows(folders: list[Path], models: Path, *, seed: int, paired: bool, 
         cfg = read_run_config(folder)
         if cfg.target_load is None:
             continue
+        if not (folder / "summary.json").is_file():
+            print(f"{folder}: left out, not finished (no summary.json)", file=sys.stderr)
+            continue
         searched = searched_rule_dir(models, {"n_agents": cfg.env.n_agents, "mac": cfg.env.mac}, cfg.target_load)
         if not (searched / "summary.json").is_file():
             raise FileNotFoundError(f"{folder}: no searched rule at its point ({searched}/summary.json)")
