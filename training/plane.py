@@ -284,9 +284,10 @@ def against_rows(folders: list[Path], models: Path, *, seed: int, paired: bool, 
         save_to = None if cache_dir is None else cache_dir / key
         if save_to is not None and save_to.is_file():
             saved = cli.read_json(save_to)
+            wall = cli.read_json(folder / "summary.json").get("wall_s_total")  # a retrained run walls anew
             if (saved.get("run_dir"), saved.get("searched_dir"), saved.get("seed"), "z_paired" in saved,
-                    tuple(saved.get(k) for k in EVALUATION_KEYS)) == (str(folder), str(searched), seed, paired,
-                                                                       evaluation):
+                    tuple(saved.get(k) for k in EVALUATION_KEYS), saved.get("rl_train_wall_s")) == (
+                    str(folder), str(searched), seed, paired, evaluation, wall):
                 rows.append(saved)
                 continue
         tasks.append(AgainstTask(str(folder), str(searched), seed, paired, evaluation,
