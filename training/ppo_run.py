@@ -2,14 +2,15 @@
 
 A run folder holds ``config.json``, ``checkpoints/ppo/`` (``state.pt``: the rule's parameters, the critic, both
 optimisers and the load's price, plain tensors read with ``torch.load(weights_only=True)``; ``progress.json``),
-``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, calibrated to the load budget by
-:func:`training.search.calibrate_rule`; ``progress.json``; ``decision.json``) and ``summary.json``. The finished
+``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, at the backoff window the search's
+final check picks (:func:`final_check`), calibrated to the load budget by :func:`training.search.calibrate_rule`;
+``progress.json``; ``decision.json``) and ``summary.json`` (with ``final_check``, one record per window). The finished
 run is a searched rule's kind: ``training.evaluate RUN``, ``--compare``, ``training.models export`` and the sweeps
 read it as they read a search (:class:`LoadedPPORun`).
 
 SIGINT/SIGTERM during the rollouts finish the rollout and update in progress, save a checkpoint and exit with
-128 + the signal's number (``--resume`` continues); during the price's measurement, the calibration or the final
-evaluation they stop at once (those are redone on ``--resume``). A second signal stops at once.
+128 + the signal's number (``--resume`` continues); during the price's measurement, the final check, the
+calibration or the final evaluation they stop at once (those are redone on ``--resume``). A second signal stops at once.
 """
 
 from __future__ import annotations
@@ -31,11 +32,11 @@ from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
 from training.batched_ppo import BatchedPPO, LearnerOptions
 from training.checkpoints import replaced_folder
-from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule, load_search_run
+from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule, load_search_run, measure_steps, window_check
 from training.train_config import TrainConfig
 
 __all__ = ["CHECKPOINT_DIR", "STATE_FILE", "ppo_checkpoint", "learner_options", "train_batched_ppo",
-           "LoadedPPORun", "load_ppo_run"]
+           "final_check", "LoadedPPORun", "load_ppo_run"]
 
 #: The checkpoint folder of a run (under ``checkpoints/``).
 CHECKPOINT_DIR = "ppo"
@@ -157,15 +158,20 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     if learner.iteration != last_saved or ppo_checkpoint(run_dir) is None:
         _save(run_dir, learner, progress_now())  # so that a larger --total-timesteps continues from here
 
-    # ---- the deployed rule: the relaxation's limit T → 0, calibrated to the budget
+    # ---- the deployed rule: the relaxation's limit T → 0, at the backoff window that costs least, calibrated to the
+    # budget
+    vector, backoff, checks = learner.vector(), cfg.ppo_backoff, None
+    trained_log_delta = float(vector[0])
+    if cfg.target_load is not None and cfg.ppo_backoff_check:
+        stop.phase = "the final check"
+        backoff, vector, checks = final_check(cfg, learner)
     stop.phase = "the calibration"
-    vector = learner.vector()
     decision = None
     if cfg.target_load is not None and cfg.calibrate_decision:
-        vector, decision = calibrate_rule(cfg.env, vector, cfg.ppo_backoff, cfg.target_load, knots_tau=learner.knots,
+        vector, decision = calibrate_rule(cfg.env, vector, backoff, cfg.target_load, knots_tau=learner.knots,
                                           seed=cfg.seed, n_copies=cfg.eval_copies,
                                           max_steps=min(cfg.eval_max_steps, 20_000))
-    rule = ShapedThreshold.from_vector(vector, cfg.ppo_backoff, learner.knots)
+    rule = ShapedThreshold.from_vector(vector, backoff, learner.knots)
     stop.phase = "the writing of final/"
     final_progress = progress_now()
     with replaced_folder(run_dir / "final") as folder:
@@ -185,8 +191,12 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         "load_price": learner.price,
         "temperature": learner.policy.temperature,
         "last_iteration": stats,
+        "trained_log_delta": trained_log_delta,
+        "backoff": backoff,
         "interrupted": False,
     }
+    if checks is not None:
+        summary["final_check"] = checks
     if decision is not None:
         summary["decision"] = decision
         print(f"calibrated: load {decision['load']:.4f} (target {cfg.target_load:g}, "
@@ -194,6 +204,33 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
               f"warning: not calibrated: the calibration ended at load {decision['load']:.4f} "
               f"(target {cfg.target_load:g})", file=sys.stderr)
     return summary
+
+
+def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarray, list[dict[str, Any]]]:
+    """The search's final check (:func:`training.search.window_check`) on the trained rule: scored at every backoff
+    window of the references and at ``ppo_backoff``, calibrated to the budget, with one seed (common random
+    numbers), J moved to the budget at the learner's price of load; on 4 × ``copies_per_candidate`` copies (the
+    search's check has 8 ×, for two finalists), which keeps its time within the search's.
+
+    :return: ``(the window of least fitness, the rule with the log Δ calibrated there, one record per window)``
+    """
+    assert cfg.target_load is not None
+    distribution = {"shards": cfg.shards, "backend": cfg.search_backend, "workers": cfg.search_workers,
+                    "ray_address": cfg.search_ray_address}
+    checks = window_check(cfg.env, learner.vector()[None, :], cfg.ppo_backoff, budget=cfg.target_load,
+                          slope=-learner.price, penalty=cfg.search_penalty, distribution=distribution,
+                          copies=4 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
+                          measure_steps=measure_steps(cfg), seed=np.random.SeedSequence([cfg.seed, 4]),
+                          knots_tau=learner.knots)
+    records = [{"backoff": window, "cost": float(result.cost[0]), "stderr": float(result.stderr[0]),
+                "load": float(result.load[0]), "log_delta": float(result.log_delta[0]), "fitness": float(fitness[0])}
+               for window, result, fitness in checks]
+    best = min(range(len(checks)), key=lambda i: records[i]["fitness"])
+    vector = learner.vector()
+    vector[0] = records[best]["log_delta"]
+    print("final check: " + ", ".join(f"window {r['backoff']:g} {r['fitness']:.4f}" for r in records)
+          + f" (J moved to the budget): keeping window {records[best]['backoff']:g}", file=sys.stderr)
+    return records[best]["backoff"], vector, records
 
 
 @dataclass
