@@ -49,6 +49,7 @@ import tyro
 
 from cnet_env.evaluation import VARIANCE_REDUCTION, choose_estimator, continuous_cs, continuous_mode
 from cnet_env.evaluation.continuous import DrainBudgetError
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.sweeps import POLICY_NAMES, build_point, run_point
 from cnet_env.sim.channels import CHANNELS, channel_class
@@ -287,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(args.rho) == 1 and args.backend == "local":
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
         seeds: list[Any] = [args.seed]
-        with cli.ProgressBar(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
+        with ProgressBar(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
             try:
                 records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
             except DrainBudgetError as exc:  # a channel that almost never delivers: say so, and what is known

@@ -20,6 +20,7 @@ from typing import Annotated
 import numpy as np
 import pytest
 
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.cli import Flat, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
@@ -142,12 +143,12 @@ def test_given_flags_and_errors(capsys):
 
 
 def test_progress_bar_and_precision_warning(capsys):
-    with cli.ProgressBar(3000, "slow", delay=0.0) as bar:
+    with ProgressBar(3000, "slow", delay=0.0) as bar:
         for steps in (1000, 2000, 3000):
             bar(steps)
     err = capsys.readouterr().err
     assert "slow" in err and "3.00k/3.00k" in err
-    with cli.ProgressBar(3000, "quick", delay=60.0) as bar:
+    with ProgressBar(3000, "quick", delay=60.0) as bar:
         bar(1000)
     assert capsys.readouterr().err == ""  # an evaluation shorter than the delay stays silent
 
@@ -155,13 +156,13 @@ def test_progress_bar_and_precision_warning(capsys):
 def test_the_progress_bar_steps_from_a_resumed_count_and_writes_above_itself(capsys):
     """The one bar of the trainers and the task runner: stepped by :meth:`update` from ``initial`` (a resumed run),
     a postfix after it, and messages on stderr whether it is drawn or not (a disabled bar still prints them)."""
-    with cli.ProgressBar(10, "gens", unit="gen", delay=0.0, initial=4) as bar:
+    with ProgressBar(10, "gens", unit="gen", delay=0.0, initial=4) as bar:
         bar.update(1, "mean J 0.5")
         bar.update(2)
         bar.write("gens: task 3 failed; retrying")
     err = capsys.readouterr().err
     assert "7/10" in err and "mean J 0.5" in err and "gens: task 3 failed; retrying\n" in err
-    with cli.ProgressBar(10, "off", disable=True) as bar:
+    with ProgressBar(10, "off", disable=True) as bar:
         bar.update(5)
         bar.write("off: a warning")
     assert capsys.readouterr().err == "off: a warning\n"

@@ -36,6 +36,7 @@ import tyro
 
 from cnet_env.evaluation import EvaluationResult, evaluate
 from cnet_env.evaluation.paired import Contender
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
@@ -66,7 +67,7 @@ def evaluate_loaded(run: TrainedRun, *, n_copies: int = 128, rel_stderr: float =
         the reported cost anyway)
     :param max_steps: cap on steps per copy
     :param progress: called with the steps done after each chunk (e.g.
-        :class:`cnet_env.experiments.cli.ProgressBar`)
+        :class:`cnet_env.experiments.ProgressBar`)
     :return: the evaluation result
     """
     # before the system is built: ConsensusConfig itself takes time and memory that grow with N
@@ -238,7 +239,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     try:
         run = load_trained(args.run_dir, args.which)
         run = _place(run, args, prog)
-        with cli.ProgressBar(args.max_steps, "evaluate", disable=not args.progress) as bar:
+        with ProgressBar(args.max_steps, "evaluate", disable=not args.progress) as bar:
             record = evaluate_run(args.run_dir, args.which, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
                             seed=args.seed, deterministic=not args.stochastic, overrides=overrides or None,
                             max_steps=args.max_steps, progress=bar, run=run)

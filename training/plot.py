@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env import theory
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.plots import plot_cost_vs_load
 from cnet_env.experiments.sweeps import build_point, run_point
@@ -65,11 +66,11 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
         if config.tau / rho > config.dt:
             jobs += [("ET/ALOHA", "et", "aloha", rho), ("ET-CS/ALOHA", "et_cs", "aloha", rho)]
     records = []
-    points = cli.ProgressBar(len(jobs), "baselines", unit="pt", delay=0.0, disable=not progress)
+    points = ProgressBar(len(jobs), "baselines", unit="pt", delay=0.0, disable=not progress)
     for label, policy, mac, rho in jobs:
         # the learned policy lives on its grid: the baselines are scored on the same grid
         point = build_point(policy, mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True)
-        with cli.ProgressBar(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
+        with ProgressBar(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
             record = run_point(point, seed=seed, target_rel_stderr=rel_stderr, n_copies=n_copies,
                                max_steps=max_steps, **cli.progress_kwargs(run_point, bar))
         cli.warn_if_imprecise(PROG, f"{label} at nominal load {rho:g}", record["normalized_cost"], record["stderr"],

@@ -26,7 +26,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from cnet_env.experiments import cli, files
+from cnet_env.evaluation.progress import ProgressBar
+from cnet_env.experiments import files
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
@@ -128,7 +129,7 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         return {"num_timesteps": learner.iteration * per_iteration, "iterations": learner.iteration,
                 "total_timesteps": cfg.timesteps, "wall_s": previous_wall + time.perf_counter() - started}
 
-    bar = cli.ProgressBar(total_iterations * per_iteration, "ppo", initial=done * per_iteration,
+    bar = ProgressBar(total_iterations * per_iteration, "ppo", initial=done * per_iteration,
                           disable=not cfg.progress_bar)
     session = time.perf_counter()
     last_saved = learner.iteration

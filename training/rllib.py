@@ -66,6 +66,7 @@ from typing import Any
 
 import numpy as np
 
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
@@ -311,7 +312,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         stop.append(signum)
 
     handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    bar = cli.ProgressBar(cfg.iterations, "rllib", unit="it", initial=start_iteration, disable=not cfg.progress_bar)
+    bar = ProgressBar(cfg.iterations, "rllib", unit="it", initial=start_iteration, disable=not cfg.progress_bar)
     started = time.perf_counter()
     iteration = start_iteration
     sample_s = learn_s = 0.0
@@ -369,7 +370,7 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
         "last_iteration": last,
     }
     if cfg.eval_after:
-        with cli.ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar_:
+        with ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar_:
             record = evaluate_run(run_dir, "final", n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
                                   seed=cfg.seed + 1, max_steps=cfg.eval_max_steps, progress=bar_)
         cli.warn_if_imprecise(PROG, f"final evaluation of {run_dir}", record["normalized_cost"], record["stderr"],

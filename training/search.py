@@ -55,6 +55,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 
 from cnet_env.evaluation import cost_normalization, evaluate
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load, match_load
@@ -547,7 +548,7 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
         last = state["generations"][-1]
         anchor = (float(last["log_delta"][0]), np.asarray(last["candidates"][0]))
 
-    bar = cli.ProgressBar(cfg.generations, "search", unit="gen", initial=min(done, cfg.generations),
+    bar = ProgressBar(cfg.generations, "search", unit="gen", initial=min(done, cfg.generations),
                           disable=not cfg.progress_bar)
     session_start = time.perf_counter()
     stop.phase, stop.immediate = "the generations", False  # a signal lets the generation in progress finish

@@ -48,6 +48,7 @@ from typing import Annotated, Any, Literal
 
 import torch
 
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.references import references_at_load
@@ -178,7 +179,7 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
         run = load_trained(run_dir, "final")
         for deterministic in (True, False) if sampled and run.samples_actions else (True,):
             mode = "deterministic" if deterministic else "sampled"
-            with cli.ProgressBar(max_steps, f"{run_dir.name} {mode}", disable=not progress) as bar:
+            with ProgressBar(max_steps, f"{run_dir.name} {mode}", disable=not progress) as bar:
                 record = evaluate_run(run_dir, "final", n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
                                       deterministic=deterministic, max_steps=max_steps, progress=bar, run=run)
             cli.warn_if_imprecise(PROG, f"{run_dir.name}, {mode} actions", record["normalized_cost"],

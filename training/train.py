@@ -57,6 +57,7 @@ from stable_baselines3.common.vec_env import (
 
 from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map
 from cnet_env.evaluation import cost_normalization
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.backends import BackendUnavailableError
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
@@ -347,7 +348,7 @@ class TrainingMonitor(BaseCallback):
 
 
 class TqdmProgress(BaseCallback):
-    """The package's progress bar (:class:`cnet_env.experiments.cli.ProgressBar`) over agent-steps, as an SB3
+    """The package's progress bar (:class:`cnet_env.experiments.ProgressBar`) over agent-steps, as an SB3
     callback (SB3's own bar also needs ``rich``, which is not a dependency here).
 
     :param total_timesteps: where the bar ends: the count at which training really stops
@@ -357,10 +358,10 @@ class TqdmProgress(BaseCallback):
     def __init__(self, total_timesteps: int) -> None:
         super().__init__()
         self.total_timesteps = total_timesteps
-        self.bar: cli.ProgressBar | None = None
+        self.bar: ProgressBar | None = None
 
     def _on_training_start(self) -> None:
-        self.bar = cli.ProgressBar(self.total_timesteps, "train", initial=self.model.num_timesteps)
+        self.bar = ProgressBar(self.total_timesteps, "train", initial=self.model.num_timesteps)
 
     def _on_step(self) -> bool:
         assert self.bar is not None  # made at the training's start
@@ -418,7 +419,7 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> TrainConfig | None:
 
 def _evaluate_final(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     """Evaluate ``final/`` (with a progress bar if ``cfg.progress_bar``); write ``final/evaluation.json``."""
-    with cli.ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
+    with ProgressBar(cfg.eval_max_steps, "final evaluation", disable=not cfg.progress_bar) as bar:
         result = scoring.evaluate_run(run_dir, which="final", n_copies=cfg.eval_copies,
                                       rel_stderr=cfg.eval_rel_stderr, seed=cfg.seed + 1,
                                       max_steps=cfg.eval_max_steps, progress=bar)

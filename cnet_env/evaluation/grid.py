@@ -9,7 +9,6 @@ and returns an :class:`EvaluationResult`. Part of :mod:`cnet_env.evaluation` (wh
 from __future__ import annotations
 
 import math
-import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env.evaluation.estimators import ESTIMATORS, CostEstimator, SymmetrizedRecorder, contract_of
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.evaluation.protocol import BatchedPolicy, as_policy, policy_name
 from cnet_env.evaluation.schedule import (
     MEASURED_WARMUP_MAX_GAPS,
@@ -49,7 +49,7 @@ MISSED_TARGET = "was not reached within"
 #: ... and where no copy started a transmission for :func:`quiet_window` steps (passed on by extrapolated answers).
 NEVER_SENDS = "(almost) never sends"
 
-#: Evaluations expected to run longer than this (seconds, judged after the first block) show a progress bar
+#: Evaluations that have run longer than this (seconds) show a progress bar
 #: when ``progress=True``.
 PROGRESS_AFTER_SECONDS = 3.0
 
@@ -187,7 +187,7 @@ def evaluate_on_grid(
         (a warning says so); earlier, with a warning, where no copy started a transmission for
         :func:`quiet_window` steps (a policy that never sends)
     :param min_steps: run at least this many steps (default: one chunk)
-    :param progress: ``True``: a progress bar on stderr once the run looks longer than
+    :param progress: ``True``: a progress bar on stderr once the run has taken longer than
         :data:`PROGRESS_AFTER_SECONDS`; a callable: called with the number of steps done after each chunk
     :param variance_reduction: how to average the run (:mod:`cnet_env.evaluation.estimators`): ``"plain"``;
         ``"symmetrized"`` (needs a policy contract with ``noise_sign_invariant``); ``"symmetrized+controls"``
@@ -217,7 +217,8 @@ def evaluate_on_grid(
 
     averager = CostEstimator(core, estimator, cost_normalization(config),
                              policy.gap_survival(config) if estimator == "symmetrized+controls" else None)
-    bar = _ProgressBar(progress, max_steps, warmup_steps)
+    callback = progress if callable(progress) else None
+    bar = ProgressBar(max_steps, "evaluate", delay=PROGRESS_AFTER_SECONDS, disable=progress is not True)
     act = _decider(policy, core)
 
     def warm_up(n_steps: int) -> None:
@@ -267,7 +268,9 @@ def evaluate_on_grid(
         averager.end_block()
         estimate = averager.estimate()
         mean, stderr = estimate.mean, estimate.stderr
-        bar.update(steps, stderr / mean if mean > 0 else math.inf)
+        if callback is not None:
+            callback(steps)
+        bar(steps, f"rel. stderr {stderr / mean if mean > 0 else math.inf:.2%}")
         # with controls, closing the last intervals (below) moves the error a little: stop with a margin
         margin = _DRAIN_MARGIN if estimate.estimator == "symmetrized+controls" else 1.0
         if steps >= min_steps and (stderr <= margin * target_rel_stderr * mean or steps >= max_steps):
@@ -376,33 +379,3 @@ def choose_estimator(policy: BatchedPolicy | Any, config: ConsensusConfig, varia
         )
         raise ValueError(f"variance_reduction={variance_reduction!r} is not valid here: {why}")
     return variance_reduction
-
-
-class _ProgressBar:
-    """A tqdm bar over the measured steps, shown once the run looks longer than :data:`PROGRESS_AFTER_SECONDS`."""
-
-    def __init__(self, progress: bool | Callable[[int], None] | None, max_steps: int, warmup_steps: int) -> None:
-        self._callback = progress if callable(progress) else None
-        self._enabled = progress is True
-        self._max_steps = max_steps
-        self._started = time.perf_counter()
-        self._bar: Any = None
-
-    def update(self, steps: int, rel_stderr: float) -> None:
-        if self._callback is not None:
-            self._callback(steps)
-        if not self._enabled:
-            return
-        if self._bar is None:
-            elapsed = time.perf_counter() - self._started
-            if elapsed * self._max_steps / max(steps, 1) < PROGRESS_AFTER_SECONDS:
-                return
-            from tqdm.auto import tqdm
-
-            self._bar = tqdm(total=self._max_steps, unit="step", desc="evaluate", file=sys.stderr, leave=False)
-        self._bar.n = steps
-        self._bar.set_postfix_str(f"rel. stderr {rel_stderr:.2%}", refresh=True)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()

@@ -49,7 +49,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from cnet_env.experiments.cli import ProgressBar
+from cnet_env.evaluation.progress import ProgressBar
 
 T = TypeVar("T")
 R = TypeVar("R")

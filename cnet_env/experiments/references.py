@@ -34,6 +34,7 @@ from typing import Any, TypeVar
 from cnet_env import theory
 from cnet_env.evaluation.grid import EvaluationResult
 from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired, paired_difference
+from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import cli
 from cnet_env.experiments.sweeps import Point, build_point, make_point, run_point, schedule_hint
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
@@ -88,7 +89,7 @@ class _Run:
 
     def score(self, point: Point, what: str, seed: Any = None, rel_stderr: float | None = None) -> dict[str, Any]:
         rel = self.rel_stderr if rel_stderr is None else rel_stderr
-        with cli.ProgressBar(self.max_steps, what, disable=not self.progress) as bar:
+        with ProgressBar(self.max_steps, what, disable=not self.progress) as bar:
             record = run_point(point, seed=self.seed if seed is None else seed, target_rel_stderr=rel,
                                n_copies=self.n_copies, max_steps=self.max_steps,
                                **cli.progress_kwargs(run_point, bar))
