@@ -93,7 +93,7 @@ def run(settings: Settings) -> Section:
     section.figures.append(figure)
 
     # the population in 2 slices on 2 local worker processes against the same 2 slices in this process: what
-    # --search-workers 2 buys (the same answer; tests/test_ray_backends.py)
+    # --search-workers 2 buys (the same answer; tests/experiments/test_ray_backends.py)
     from training.search import sharded_scores
 
     def sliced(workers: int) -> Workload:

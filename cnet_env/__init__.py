@@ -16,8 +16,9 @@ Effects in Time- versus Event-Triggered Consensus of a Single-Integrator Multi-A
 * :class:`ConsensusCore`: the batched simulator under all of them;
 * :mod:`cnet_env.theory`: the paper's formulas, computed exactly.
 
-The package is in layers, each a sub-package that imports only the layers below it (``tests/test_architecture.py``
-checks this, that the imports between modules form no cycle, and that no module exceeds 800 lines):
+The package is in layers, each a sub-package that imports only the layers below it
+(``tests/package/test_architecture.py`` checks this, that the imports between modules form no cycle, and that no
+module exceeds 800 lines):
 
 1. :mod:`cnet_env.theory`: the paper's formulas and their step-grid pricing (imports nothing else of the package);
 2. :mod:`cnet_env.sim`: configuration, topology, channels, the batched core;

@@ -136,7 +136,7 @@ def algorithm_config(cfg: RLlibConfig, seed: int) -> Any:
     return (
         PPOConfig()
         # RLlib's env checker resets every env with seed 42 and takes a random step before sampling: the envs are
-        # tested here (tests/test_ray_rllib.py), and the seeds are the run's
+        # tested here (tests/training/test_ray_rllib.py), and the seeds are the run's
         .environment(ENV_NAME, env_config=env_config, disable_env_checking=True)
         .framework("torch")
         .env_runners(num_env_runners=cfg.num_env_runners, num_envs_per_env_runner=1 if batched else cfg.n_copies,

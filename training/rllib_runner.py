@@ -196,7 +196,7 @@ class BatchedEnvRunner(MultiAgentEnvRunner):
 def chunk_episode(chunk: _Chunk, agents: list[str], obs_space: Any, action_space: Any, *, truncated: bool,
                   numpy: bool, mapping_fn: Any) -> MultiAgentEpisode:
     """A chunk's steps as RLlib's ``MultiAgentEpisode``: what RLlib's constructor builds from the same steps (one
-    dict per step) and ``to_numpy()`` makes of it when ``numpy`` (tests/test_rllib_runner.py compares the two),
+    dict per step) and ``to_numpy()`` makes of it when ``numpy`` (tests/training/test_rllib_runner.py compares the two),
     built from each agent's slice of the arrays instead of step by step.
 
     :param chunk: the steps (every agent acts at every step; no lookback)

@@ -187,7 +187,7 @@ class ConsensusParallelEnv(ParallelEnv):
     * v0 (0.2.0): CSMA, general graphs, ``mixing``, ``cost_graph`` and ``tdma_reuse`` added as new options. The id
       stays v0 because nothing a v0 user can make changed: with the 0.1.0 keywords the five channels give 0.1.0's
       observations, rewards and ends bit for bit (compared on seeded runs of both versions; the golden
-      trajectories of ``tests/test_golden.py`` pin them from here on). A change there would be v1.
+      trajectories of ``tests/sim/test_golden.py`` pin them from here on). A change there would be v1.
     """
 
     metadata = {

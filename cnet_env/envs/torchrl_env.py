@@ -193,7 +193,7 @@ class ConsensusTorchRLEnv(EnvBase):
 
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
         """Skip ``EnvBase``'s completion of missing done keys and reshaping of rewards: :meth:`_step` writes every
-        done and reward entry at its spec's shape (tests/test_torchrl_env.py checks the result is unchanged by
+        done and reward entry at its spec's shape (tests/envs/test_torchrl_env.py checks the result is unchanged by
         it). It walked the nested done spec every step: the largest part of TorchRL's work around ``_step``.
         With ``run_type_checks`` the base method runs."""
         if self.run_type_checks:

@@ -2,7 +2,7 @@
 
 PettingZoo's usual SB3 route (SuperSuit's ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``) does not
 work for this package. Measured with SuperSuit 3.11.0 (each point is checked wherever SuperSuit is installed by
-``tests/test_hardening_clients.py::test_supersuit_route_as_documented``):
+``tests/envs/test_third_party_clients.py::test_supersuit_route_as_documented``):
 
 * ``PPO(..., seed=...)`` crashes: SB3 calls ``env.seed``, and SuperSuit's ``ConcatVecEnv`` has no ``seed``
   (``AttributeError: 'ConcatVecEnv' object has no attribute 'seed'``); ``reset(seed=...)`` fails the same way,

@@ -86,7 +86,7 @@ class _UnlessCarried:
     separately (:mod:`cnet_env.evaluation.estimators`), so it needs decisions that do not change when one such piece
     is negated. With carry β ≠ 0 the rule compares ``|e_i + β·c_i|``, and ``c_i`` holds the agent's pieces of
     earlier intervals: negating one of them and not the current one changes the decision
-    (``tests/test_shaped.py``). Negating every piece of a copy at once keeps the decisions, but that is not the
+    (``tests/policies/test_shaped.py``). Negating every piece of a copy at once keeps the decisions, but that is not the
     estimator's premise.
     """
 
