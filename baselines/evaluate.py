@@ -243,7 +243,7 @@ def with_carrier_sense_exact(record: dict[str, Any]) -> dict[str, Any]:
     if record.get("policy") != "et_cs" or record.get("time_model") != "event" or record.get("theory_exact"):
         return record
     exact = continuous_cs.cost_exact(record["delta"], record["n_agents"], record["tau"], record["backoff"],
-                                     loss_prob=record["loss_prob"] or 0.0).normalized_cost
+                                     loss_prob=record["loss_prob"] or 0.0, mac=record["mac"]).normalized_cost
     stderr = record["stderr"]
     return {**record, "theory_exact": exact,
             "z_theory_exact": (record["normalized_cost"] - exact) / stderr if stderr > 0 else None}

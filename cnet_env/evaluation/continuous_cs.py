@@ -37,13 +37,25 @@ every packet is delivered; ``bernoulli`` draws its coin), the pieces, the drain,
 standard error. The verdict depends on a gap only through T ≥ τ and independent coins, so the conditional means
 replace the pieces without bias (Rao–Blackwell).
 
-With W = 0 every pending agent starts at s + τ at once (a real collision when two are pending): that case is not
-simulated here (:func:`supports` says no, and the answer is extrapolated over grids).
+**A window of 0** (every pending agent starts the instant the channel frees). The grid rule's pending agents all
+start at the first free step, so in the limit the M pending agents start together at s + τ: the gap is T = τ (no
+wait) when M >= 1, and T = τ + V (a fresh trigger, one sender) when M = 0. The M packets that start together are
+one event for the renewal (every e restarts) and M packets for the channel, whose verdict on them is its own
+(:func:`together_delivered`: on pure ALOHA starts at one instant overlap, so two or more are all lost; on
+``bernoulli`` each has its coin and the group is reset when one arrives, docs/model.md; on ``ideal`` all arrive).
+The state at the gap's end is that of the W > 0 case at G = 0 (or the fresh trigger's), and a piece now waits
+past a lost start, which depends on the gap's own M: the conditional means given (M, G) still replace P and Q
+without bias, since the verdict depends on the gap only through M (:func:`simulate`, with the starts counted
+per packet as :mod:`cnet_env.evaluation.continuous_slotted` counts a slot's).
 
-**The exact cost** (:func:`cost_exact`, docs/theory-notes.md): every packet is alone, so by the renewal-reward
-theorem J/(τN(N − 1)) = E[D]/τ + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]) with E[D] = τ + p·E[T]/(1 − p) (p = 0 on ``aloha`` and
-``ideal``; E[Σeᵢ(T)²] = N·E[T] by optional stopping), and E[T], E[∫|e|²] are one-dimensional integrals over the
-time since the channel freed, summed over M. The simulation does not use it.
+**The exact cost** (:func:`cost_exact`, docs/theory-notes.md): by the renewal-reward theorem
+J/(τN(N − 1)) = E[P·D]/(τ·N·E[T]) + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]), D the time from a gap's end to the arrival of the
+first delivered packet started there or later. A start is delivered with probability π(M) given its gap's M, so
+with π = E[π(M)], E[P·D] = τ·E[P] + E[P·(1 − π(M))]·E[T]/π (a lost start passes the piece on to the next gap and
+the first delivered start after it; E[Σeᵢ(T)²] = N·E[T] by optional stopping). With W > 0 every packet is alone
+(π = 1 − p, p = 0 on ``aloha`` and ``ideal``), which gives E[D]/τ = 1 + p·E[T]/((1 − p)τ). E[T], E[∫|e|²] and
+E[P | M] are one-dimensional integrals over the time since the channel freed, summed over M. The simulation does
+not use it.
 """
 
 from __future__ import annotations
@@ -51,6 +63,7 @@ from __future__ import annotations
 import functools
 import math
 import numbers
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -102,6 +115,13 @@ def _busy_period(slot: float) -> tuple[float, float, float]:
     table = SlotTable(slot)
     table.cover(0.0)
     return float(table.neg_log_survival[1]), float(table.exit_square[1]), float(table.exit_quartic[1])
+
+
+@functools.lru_cache(maxsize=64)
+def _freed_moments(slot: float) -> tuple[float, float]:
+    """``(m₂/S, m₄/S)`` at τ = ``slot`` (Δ = 1): the moments, as the channel frees, of an agent that stayed inside."""
+    s, m2, m4 = continuous.killed_moments(np.array([slot]))
+    return float(m2[0] / s[0]), float(m4[0] / s[0])
 
 
 @functools.lru_cache(maxsize=64)
@@ -163,9 +183,8 @@ class CarrierSenseGaps:
     tau: float
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.backoff, float) and 0.0 < self.backoff < math.inf):
-            raise ValueError(f"backoff must be a float in (0, inf) for the event-by-event form (W = 0 sends every "
-                             f"pending request at once: extrapolated), got {self.backoff!r}")
+        if not (isinstance(self.backoff, float) and 0.0 <= self.backoff < math.inf):
+            raise ValueError(f"backoff must be a float in [0, inf), got {self.backoff!r}")
         slot = self.tau / self.delta**2
         if not 0.0 < slot <= _MAX_SLOT:
             raise ValueError(f"tau/delta**2 must be in (0, {_MAX_SLOT:g}] (an agent must be able to stay inside the "
@@ -173,7 +192,18 @@ class CarrierSenseGaps:
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(T, E[Σeᵢ(T)² | M, G, sender], E[Σeᵢ(T)⁴ | M, G, sender]/6)`` of ``shape`` i.i.d. gaps."""
+        """``(T, E[Σeᵢ(T)² | M, G, sender], E[Σeᵢ(T)⁴ | M, G, sender]/6)`` of ``shape`` i.i.d. gaps (a window > 0:
+        one packet starts at each gap's end; :meth:`draw_starts` for any window)."""
+        if self.backoff == 0.0:
+            raise ValueError("a window of 0 starts several packets at once: draw them with draw_starts")
+        gaps, _, piece, quartic = self.draw_starts(rng, shape, n_agents)
+        return gaps, piece, quartic
+
+    def draw_starts(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(T, C, E[Σeᵢ(T)² | M, G, sender], E[Σeᵢ(T)⁴ | M, G, sender]/6)`` of ``shape`` i.i.d. gaps, C the
+        packets that start together at each gap's end (1 with a window > 0; M, or 1 for a fresh trigger, with a
+        window of 0: module docstring)."""
         d2 = self.delta * self.delta
         tau, window = self.tau / d2, self.backoff / d2
         neg_log_tau, a2, a4 = _busy_period(tau)
@@ -185,20 +215,27 @@ class CarrierSenseGaps:
             w = neg_log_tau + rng.standard_exponential(shape) / stay
             u_exit, f_exit, g_exit = continuous.exit_time_law().interpolate(np.clip(np.log(w), _X_LOW, _X_HIGH))
             fresh_wait = np.where(stay > 0, np.maximum(u_exit - tau, 0.0), np.inf)
-            # the first of the pending agents' backoffs (none pending: never)
-            backoff = np.where(pending > 0, -window * np.expm1(np.log(rng.random(shape)) / pending), np.inf)
+            # the first of the pending agents' backoffs (none pending: never; a window of 0: at once)
+            if window > 0.0:
+                backoff = np.where(pending > 0, -window * np.expm1(np.log(rng.random(shape)) / pending), np.inf)
+            else:
+                backoff = np.where(pending > 0, 0.0, np.inf)
         fresh = fresh_wait < backoff
         g = np.where(fresh, fresh_wait, backoff)
         f_end, g_end = f_exit.copy(), g_exit.copy()
         late = np.flatnonzero(~fresh)
         if late.size:
-            f_late, g_late = stay_table(tau, window).interpolate(tau + np.take(g, late))
+            if window > 0.0:
+                f_late, g_late = stay_table(tau, window).interpolate(tau + np.take(g, late))
+            else:
+                f_late, g_late = (np.full(late.size, value) for value in _freed_moments(tau))
             f_end.ravel()[late], g_end.ravel()[late] = f_late, g_late
         sender = fresh.astype(float)  # a fresh sender sits at ±1; a backoff winner is one of the pending
         inside = stay - sender
         piece = pending * (a2 + g) + inside * f_end + sender
         quartic = pending * (a4 + 6.0 * a2 * g + 3.0 * g * g) + inside * g_end + sender
-        return d2 * (tau + g), d2 * piece, d2 * d2 * quartic / 6.0
+        starts = np.where(fresh, 1, pending) if window == 0.0 else np.ones(shape, dtype=np.int64)
+        return d2 * (tau + g), starts, d2 * piece, d2 * d2 * quartic / 6.0
 
     def mean_gap(self, n_agents: int) -> float:
         """E[T] (:func:`cost_exact`'s quadrature)."""
@@ -213,10 +250,28 @@ def supports(policy: object, config: ConsensusConfig) -> bool:
     law = continuous.gap_law_of(policy)
     return (
         isinstance(law, CarrierSenseExit)
-        and law.window(config.tau) > 0.0
         and config.channel.has_event_form()
         and config.topology.group_reset
     )
+
+
+def together_delivered(channel: type[Channel], counts: np.ndarray, tau: float, coins: np.ndarray | None
+                       ) -> np.ndarray:
+    """The channel's verdict on ``counts`` packets that start together on a free channel, with no other start
+    within τ (a start of ET with carrier sense): whether the group is reset, i.e. one of them arrives
+    (docs/model.md: packets that arrive together give the mean of their senders' states).
+
+    :param channel: a channel class with an event form
+    :param counts: packets starting together (integers >= 1, any shape)
+    :param tau: τ
+    :param coins: where the channel has coins (:meth:`~cnet_env.sim.channels.Channel.event_coins`), whether at
+        least one packet of each group survives its coin; ``None`` where it has none
+    :return: bool of the shape of ``counts``
+    """
+    counts = np.asarray(counts)
+    # the others of a group start 0 after it: overlapping on a channel that loses overlaps
+    before = np.where(counts > 1, 0.0, np.inf)
+    return channel.event_delivered(before, np.full(counts.shape, np.inf), tau, coins)
 
 
 def simulate(law: CarrierSenseExit, n_agents: int, tau: float, mac: str | type[Channel] = "aloha",
@@ -237,13 +292,62 @@ def simulate(law: CarrierSenseExit, n_agents: int, tau: float, mac: str | type[C
     if not isinstance(law, CarrierSenseExit):
         raise ValueError(f"law must be a CarrierSenseExit, got {law!r}")
     continuous.check_run_arguments(n_agents, tau, 2, math.inf, 0.0)
-    return continuous.simulate(law.gaps(tau), n_agents, tau, mac, **kwargs)
+    gaps = law.gaps(tau)
+    if gaps.backoff > 0.0:
+        return continuous.simulate(gaps, n_agents, tau, mac, **kwargs)
+    return _simulate_together(gaps, n_agents, tau, mac, **kwargs)
+
+
+def _simulate_together(law: CarrierSenseGaps, n_agents: int, tau: float, mac: str | type[Channel], *,
+                       loss_prob: float = 0.0, n_copies: int = 128, rng: np.random.Generator,
+                       target_rel_stderr: float = 0.005, max_time: float = math.inf, chunk_gaps: int | None = None,
+                       min_gaps: int | None = None, drain_seconds: float = continuous.DRAIN_SECONDS
+                       ) -> continuous.EventRun:
+    """:func:`simulate` with a window of 0: several packets may start at a gap's end (module docstring), so the
+    channel's verdict is on each start's group (:func:`together_delivered`), and ``load`` and ``loss_rate`` count
+    packets, as :func:`cnet_env.evaluation.continuous_slotted.simulate` counts a slot's."""
+    channel = continuous.channel_with_form(mac, lambda cls: cls.has_event_form(), continuous.event_channels(),
+                                           "the event-by-event simulation (a channel with an event form)")
+    continuous.check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
+    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
+        raise ValueError(f"loss_prob must be in [0, 1) on {channel.name}, got {loss_prob!r}")
+    started = time.perf_counter()
+    law.draw_starts(np.random.default_rng(0), (1, 1), n_agents)  # builds the tables before the clock below runs
+    has_coins = _has_coins(channel, loss_prob)
+    survive = 1.0 - channel.independent_loss(loss_prob)
+    state = continuous.CopySums(n_copies, max_time)
+    packets = np.zeros(n_copies)
+    lost = np.zeros(n_copies)
+
+    def chunk(target: continuous.CopySums, rows: int, m: int, measured: bool) -> None:
+        gaps, counts, piece, quartic = law.draw_starts(rng, (rows, m), n_agents)
+        # the packets that open each gap: those that closed the one before (the run's own start: one packet)
+        opening = np.concatenate([target.previous_count[:, None], counts[:, :-1]], axis=1)
+        target.previous_count = counts[:, -1].copy()
+        arrived = rng.binomial(opening, survive) if has_coins else opening  # each packet's own coin
+        delivered = together_delivered(channel, opening, tau, arrived > 0 if has_coins else None)
+        skip = 0 if target.first_start_seen else 1  # the run's own start is not a packet (as advance counts)
+        inside = continuous.advance(target, gaps, piece, quartic, delivered, tau, measured)
+        if measured:
+            lost_here = np.where(delivered, opening - arrived, opening)
+            if inside is not None:
+                opening, lost_here = np.where(inside, opening, 0), np.where(inside, lost_here, 0)
+            packets[:] += opening[:, skip:].sum(axis=1)
+            lost[:] += lost_here[:, skip:].sum(axis=1)
+
+    value, stderr = continuous.run_and_drain(
+        state, chunk, law, n_agents, tau, channel.name, target_rel_stderr=target_rel_stderr, chunk_gaps=chunk_gaps,
+        min_gaps=min_gaps, drain_seconds=drain_seconds)
+    total_packets = float(packets.sum())
+    loss_rate = float(lost.sum() / total_packets) if total_packets else math.nan
+    return continuous.event_run(state, value, stderr, tau * total_packets, loss_rate, target_rel_stderr, started)
 
 
 @functools.lru_cache(maxsize=256)
-def _exact_sums(delta: float, backoff: float, tau: float, n_agents: int) -> tuple[float, float]:
-    """``(E[T], E[∫₀ᵀ|e|² dt])`` of one gap (time units), by composite Gauss–Legendre over the time v since the
-    channel freed, summed over the number M of pending agents (module docstring)."""
+def _exact_sums(delta: float, backoff: float, tau: float, n_agents: int
+                ) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """``(E[T], E[∫₀ᵀ|e|² dt], E[P | M] for a window of 0, P(M))`` of one gap (time units; M = 0…N pending agents),
+    by composite Gauss–Legendre over the time v since the channel freed, summed over M (module docstring)."""
     from scipy import stats  # on first use: the simulation does not need it
 
     d2 = delta * delta
@@ -265,16 +369,18 @@ def _exact_sums(delta: float, backoff: float, tau: float, n_agents: int) -> tupl
         ratio = np.exp(continuous.neg_log_survival(np.array([slot]))[0] - continuous.neg_log_survival(slot + v))
         return ratio, m2 / s * ratio  # S(τ + v)/S(τ) and E[e²; survive to τ + v | survived to τ]
 
-    # M >= 1: v in [0, W]; the backoffs' survival (1 − v/W)^M
-    v, wv = nodes(window)
-    ratio, stay2 = survivor_terms(v)
-    k = pending[1:, None]
-    back = (1.0 - v / window) ** k
-    inside = ratio ** (n - k)
-    gap_m = (back * inside) @ wv
-    with np.errstate(divide="ignore", invalid="ignore"):
-        before = np.where(n - k > 0, ratio ** np.maximum(n - k - 1, 0), 0.0)
-    state_m = (back * (k * (a2 + v) * inside + (n - k) * stay2 * before)) @ wv
+    # M >= 1: v in [0, W]; the backoffs' survival (1 − v/W)^M (a window of 0: no wait, nothing to add)
+    gap_m = state_m = np.zeros(n)
+    if window > 0.0:
+        v, wv = nodes(window)
+        ratio, stay2 = survivor_terms(v)
+        k = pending[1:, None]
+        back = (1.0 - v / window) ** k
+        inside = ratio ** (n - k)
+        gap_m = (back * inside) @ wv
+        with np.errstate(divide="ignore", invalid="ignore"):
+            before = np.where(n - k > 0, ratio ** np.maximum(n - k - 1, 0), 0.0)
+        state_m = (back * (k * (a2 + v) * inside + (n - k) * stay2 * before)) @ wv
     # M = 0: every agent inside; v in [0, L] with (S(τ + L)/S(τ))^N = e^−40 (the tail beyond: below 1e-17 relative)
     length = float(continuous.exit_time_law().interpolate(np.log([neg_log_tau + 40.0 / n]))[0][0]) - slot
     v0, w0 = nodes(length)
@@ -283,7 +389,10 @@ def _exact_sums(delta: float, backoff: float, tau: float, n_agents: int) -> tupl
     state_0 = (n * stay0 * ratio0 ** (n - 1)) @ w0
     mean_gap = slot + weight[0] * gap_0 + weight[1:] @ gap_m
     state = n * slot * slot / 2.0 + weight[0] * state_0 + weight[1:] @ state_m
-    return float(d2 * mean_gap), float(d2 * d2 * state)
+    # E[P | M] with a window of 0 (optional stopping from τ on: E[P | M = 0] = N·(m₂/S at τ) + N·E[V | M = 0])
+    stay_square, _ = _freed_moments(slot)
+    piece = np.where(pending > 0, pending * a2 + (n - pending) * stay_square, n * stay_square + n * gap_0)
+    return float(d2 * mean_gap), float(d2 * d2 * state), d2 * piece, weight
 
 
 @dataclass(frozen=True)
@@ -293,30 +402,55 @@ class ExactCost:
     normalized_cost: float
     """J/(τN(N − 1))."""
     load: float
-    """τ/E[T]: starts per unit time × τ."""
+    """Packets started per unit time × τ: τ/E[T], or τ·E[C]/E[T] with a window of 0 (C packets a start)."""
     mean_gap: float
     """E[T]."""
 
 
 def cost_exact(delta: float, n_agents: int, tau: float = 1.0, backoff: float | None = None, *,
-               loss_prob: float = 0.0) -> ExactCost:
-    """The exact continuous-time cost of ET with carrier sense on pure ALOHA or ``ideal`` (``loss_prob`` 0), or on
-    ``bernoulli`` with loss probability ``loss_prob``, by the renewal-reward theorem (module docstring,
-    docs/theory-notes.md): J/(τN(N − 1)) = 1 + p·E[T]/((1 − p)τ) + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]).
+               loss_prob: float = 0.0, mac: str | type[Channel] = "aloha") -> ExactCost:
+    """The exact continuous-time cost of ET with carrier sense on pure ALOHA, ``ideal`` or ``bernoulli`` (loss
+    probability ``loss_prob``), by the renewal-reward theorem (module docstring, docs/theory-notes.md):
+    J/(τN(N − 1)) = 1 + E[P·(1 − π(M))]/(π·τ·N) + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]), π(M) the probability that the start
+    closing a gap with M pending agents is delivered (:func:`together_delivered`) and π its mean; with a window
+    W > 0 every packet is alone, and the middle term is p·E[T]/((1 − p)τ).
 
     :param delta: Δ > 0
     :param n_agents: N >= 2
     :param tau: τ > 0
-    :param backoff: the window W > 0 (``None``: τ)
-    :param loss_prob: p in [0, 1)
+    :param backoff: the window W >= 0 (``None``: τ)
+    :param loss_prob: p in [0, 1) (used on a channel whose parameter it is: ``bernoulli``)
+    :param mac: a channel with an event form (its name or class); with W > 0 only ``bernoulli``'s coins matter
     :return: the cost, the load and E[T]
     :raises ValueError: for an argument out of range
     """
-    law = CarrierSenseExit(delta, backoff).gaps(tau)  # validates Δ, W > 0 and τ/Δ²
+    law = CarrierSenseExit(delta, backoff).gaps(tau)  # validates Δ, W and τ/Δ²
     continuous.check_run_arguments(n_agents, tau, 2, math.inf, 0.0)
     if isinstance(loss_prob, bool) or not (isinstance(loss_prob, numbers.Real) and 0.0 <= loss_prob < 1.0):
         raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
-    mean_gap, state = _exact_sums(law.delta, law.backoff, law.tau, int(n_agents))
-    p = float(loss_prob)
-    cost = 1.0 + p * mean_gap / ((1.0 - p) * law.tau) + state / (law.tau * n_agents * mean_gap)
-    return ExactCost(normalized_cost=cost, load=law.tau / mean_gap, mean_gap=mean_gap)
+    channel = continuous.channel_with_form(mac, lambda cls: cls.has_event_form(), continuous.event_channels(),
+                                           "the exact cost (a channel with an event form)")
+    if loss_prob > 0.0 and not channel.uses_loss_prob:
+        raise ValueError(f"loss_prob={loss_prob!r} is a coin's p, and {channel.name} has no coins: pass 0, or "
+                         "mac='bernoulli'")
+    n = int(n_agents)
+    mean_gap, state, piece, weight = _exact_sums(law.delta, law.backoff, law.tau, n)
+    p = channel.independent_loss(float(loss_prob))
+    packets = 1.0
+    if law.backoff > 0.0:
+        middle = p * mean_gap / ((1.0 - p) * law.tau)
+    else:
+        starts = np.maximum(np.arange(n + 1), 1)  # a fresh trigger's start is one packet
+        coins = np.ones(starts.shape, dtype=bool) if _has_coins(channel, float(loss_prob)) else None
+        delivered = together_delivered(channel, starts, law.tau, coins) * (1.0 - p**starts)
+        mean_delivered = float(weight @ delivered)
+        middle = float(weight @ (piece * (1.0 - delivered))) / (mean_delivered * law.tau * n)
+        packets = float(weight @ starts)
+    cost = 1.0 + middle + state / (law.tau * n * mean_gap)
+    return ExactCost(normalized_cost=cost, load=law.tau * packets / mean_gap, mean_gap=mean_gap)
+
+
+def _has_coins(channel: type[Channel], loss_prob: float) -> bool:
+    """Whether ``channel`` loses packets by independent coins (:meth:`~cnet_env.sim.channels.Channel.event_coins`
+    draws some; asked with an empty shape, so nothing is drawn)."""
+    return channel.event_coins(np.random.default_rng(0), (0,), loss_prob) is not None

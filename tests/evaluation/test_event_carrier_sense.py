@@ -69,7 +69,7 @@ def test_drawn_gaps_follow_the_law_and_the_state_means_are_right(n: int, rho: fl
     delta = _delta(rho, n)
     law = cc.CarrierSenseGaps(delta, window, 1.0)
     gap, piece, quartic = law.draw(np.random.default_rng(7), (200_000,), n)
-    mean_gap, state = cc._exact_sums(delta, window, 1.0, n)
+    mean_gap, state, _, _ = cc._exact_sums(delta, window, 1.0, n)
     assert gap.min() >= 1.0
     for sample, mean in ((gap, mean_gap), (piece, n * mean_gap), (quartic, state)):
         assert abs(sample.mean() - mean) < Z_TOL * sample.std() / math.sqrt(sample.size), (sample.mean(), mean)
@@ -110,13 +110,71 @@ def test_event_answer_matches_the_exact_cost(n: int, rho: float, mac: str, loss_
     delta = _delta(rho, n)
     run = cc.simulate(cc.CarrierSenseExit(delta), n, 1.0, mac, loss_prob=loss_prob, n_copies=256,
                       rng=np.random.default_rng(11), target_rel_stderr=0.003)
-    exact = cc.cost_exact(delta, n, 1.0, loss_prob=loss_prob)
+    exact = cc.cost_exact(delta, n, 1.0, loss_prob=loss_prob, mac=mac)
     assert abs(run.normalized_cost - exact.normalized_cost) < Z_TOL * run.stderr, (run, exact)
     assert run.load == pytest.approx(exact.load, rel=0.01)
     if mac != "bernoulli":
         assert run.loss_rate == 0.0
     else:
         assert run.loss_rate == pytest.approx(loss_prob, abs=0.01)
+
+
+@pytest.mark.parametrize(("n", "rho", "mac", "loss_prob"),
+                         [(2, 0.3, "aloha", 0.0), (12, 0.7, "aloha", 0.0), (72, 1.0, "aloha", 0.0),
+                          (6, 0.5, "bernoulli", 0.3), (3, 0.8, "ideal", 0.0)])
+def test_a_window_of_zero_matches_its_exact_cost(n: int, rho: float, mac: str, loss_prob: float) -> None:
+    """W = 0: the pending agents start together as the channel frees (collisions on pure ALOHA, each packet its
+    coin on ``bernoulli``, all arriving on ``ideal``). The simulation (groups through the channel's verdict and
+    continuous.advance's bookkeeping) against the renewal-reward formula (cost_exact's E[P·(1 − π(M))] term), two
+    routes that share only the gap law's moments: cost within Z_TOL standard errors; the load (packets, not
+    starts) within 1 %, and the loss rate against the formula's own E[C·(1 − π)]/E[C] within 0.01."""
+    delta = _delta(rho, n)
+    run = cc.simulate(cc.CarrierSenseExit(delta, 0.0), n, 1.0, mac, loss_prob=loss_prob, n_copies=256,
+                      rng=np.random.default_rng(12), target_rel_stderr=0.003)
+    exact = cc.cost_exact(delta, n, 1.0, 0.0, loss_prob=loss_prob, mac=mac)
+    assert abs(run.normalized_cost - exact.normalized_cost) < Z_TOL * run.stderr, (run, exact)
+    assert run.load == pytest.approx(exact.load, rel=0.01)
+    _, _, _, weight = cc._exact_sums(delta, 0.0, 1.0, n)
+    starts = np.maximum(np.arange(n + 1), 1)
+    per_packet = {"aloha": np.where(starts > 1, 1.0, 0.0), "bernoulli": np.full(n + 1, loss_prob),
+                  "ideal": np.zeros(n + 1)}[mac]
+    assert run.loss_rate == pytest.approx(float(weight @ (starts * per_packet) / (weight @ starts)), abs=0.01)
+    if mac == "aloha" and rho >= 0.7:
+        assert run.loss_rate > 0.02  # the groups do collide: the case is not vacuous
+
+
+def test_a_window_of_zero_draws_groups_of_the_pending_agents() -> None:
+    """draw_starts with W = 0: a gap is τ exactly when M >= 1 agents are pending, and C = M packets close it;
+    when none is, a fresh trigger closes it after τ, one packet. P(C = c) against the binomial weights
+    (chi-square over 2e5 gaps, p > 1e-4); with W > 0, draw and draw_starts draw the same gaps from one seed."""
+    n, tau = 6, 1.0
+    law = cc.CarrierSenseExit(_delta(0.6, n), 0.0).gaps(tau)
+    gaps, counts, piece, quartic = law.draw_starts(np.random.default_rng(5), (200_000,), n)
+    d2 = law.delta**2
+    neg_log, _, _ = cc._busy_period(tau / d2)
+    weight = stats.binom.pmf(np.arange(n + 1), n, -math.expm1(-neg_log))
+    together = np.abs(gaps - tau) <= 1e-12 * tau
+    assert np.all(gaps >= tau * (1 - 1e-12))
+    observed = np.bincount(np.where(together, counts, 0), minlength=n + 1)
+    assert np.all(counts[~together] == 1)
+    expected = weight * counts.size
+    keep = expected > 20
+    chi2 = float((((observed - expected) ** 2 / expected)[keep]).sum())
+    assert stats.chi2.sf(chi2, keep.sum() - 1) > 1e-4
+    # the state's conditional means against the quadrature's E[T], E[∫|e|²] and E[P | M] (by M, where drawn often)
+    mean_gap, state, piece_given, _ = cc._exact_sums(law.delta, 0.0, tau, n)
+    groups = np.where(together, counts, 0)
+    for sample, mean in [(gaps, mean_gap), (piece, n * mean_gap), (quartic, state)] + [
+            (piece[groups == m], piece_given[m]) for m in range(n + 1) if observed[m] > 1000]:
+        # a group's piece (M >= 1) is one number: its spread is 0 and it must agree to rounding
+        tolerance = Z_TOL * sample.std() / math.sqrt(sample.size) + 1e-12 * abs(mean)
+        assert abs(sample.mean() - mean) < tolerance, (sample.mean(), mean)
+    windowed = cc.CarrierSenseExit(_delta(0.6, n), 0.3).gaps(tau)
+    three = windowed.draw(np.random.default_rng(6), (64, 8), n)
+    four = windowed.draw_starts(np.random.default_rng(6), (64, 8), n)
+    for a, b in zip(three, (four[0], four[2], four[3]), strict=True):
+        assert np.array_equal(a, b)
+    assert np.all(four[1] == 1)
 
 
 def test_exact_cost_quadrature_is_converged_and_carrier_sense_beats_et_on_aloha() -> None:
@@ -138,13 +196,13 @@ def test_exact_cost_quadrature_is_converged_and_carrier_sense_beats_et_on_aloha(
 
 
 def test_evaluate_answers_et_cs_event_by_event_where_it_can() -> None:
-    """ET-CS on the event channels of the complete graph with a window > 0 is answered event by event (no steps);
-    a window of 0 (every pending agent starts at once), a general graph, CSMA and slotted ALOHA are
-    extrapolated; ET itself keeps its own form."""
+    """ET-CS on the event channels of the complete graph is answered event by event (no steps), with a window of 0
+    (every pending agent starts at once) too; a general graph, CSMA and slotted ALOHA are extrapolated; ET itself
+    keeps its own form."""
     config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)
     assert continuous_mode(EventTriggeredCarrierSense(1.0, backoff=0.04), config) == "event"
     assert continuous_mode(EventTriggeredCarrierSense(1.0), config) == "event"  # None: τ
-    assert continuous_mode(EventTriggeredCarrierSense(1.0, backoff=0.0), config) == "extrapolated"
+    assert continuous_mode(EventTriggeredCarrierSense(1.0, backoff=0.0), config) == "event"
     for other in (ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, graph="ring"),
                   ConsensusConfig(n_agents=3, mac="csma", tau=0.04, dt=0.01),
                   ConsensusConfig(n_agents=3, mac="slotted_aloha", tau=0.04, dt=0.01)):
@@ -167,7 +225,8 @@ def test_the_cli_record_carries_the_exact_cost() -> None:
     and leaves any other record as it is."""
     from baselines.evaluate import with_carrier_sense_exact
 
-    record = {"policy": "et_cs", "time_model": "event", "delta": 1.5, "n_agents": 6, "tau": 1.0, "backoff": 0.5,
+    record = {"policy": "et_cs", "mac": "aloha", "time_model": "event", "delta": 1.5, "n_agents": 6, "tau": 1.0,
+              "backoff": 0.5,
               "loss_prob": None, "normalized_cost": 2.0, "stderr": 0.01, "theory_exact": None}
     out = with_carrier_sense_exact(record)
     exact = cc.cost_exact(1.5, 6, 1.0, 0.5).normalized_cost
@@ -182,8 +241,12 @@ def test_bad_arguments_are_refused() -> None:
         cc.CarrierSenseExit(-1.0)
     with pytest.raises(ValueError, match="backoff"):
         cc.CarrierSenseExit(1.0, backoff=-0.5)
-    with pytest.raises(ValueError, match="backoff"):
-        cc.CarrierSenseExit(1.0, backoff=0.0).gaps(1.0)
+    with pytest.raises(ValueError, match="draw_starts"):  # a window of 0 starts groups: the 3-tuple draw refuses
+        cc.CarrierSenseExit(1.0, backoff=0.0).gaps(1.0).draw(np.random.default_rng(0), (2, 2), 3)
+    with pytest.raises(ValueError, match="mac"):
+        cc.cost_exact(1.0, 3, mac="csma")
+    with pytest.raises(ValueError, match="loss_prob"):  # a coin's p on a channel without coins: refused, not ignored
+        cc.cost_exact(1.0, 3, loss_prob=0.2, mac="aloha")
     with pytest.raises(ValueError, match="tau/delta"):
         cc.CarrierSenseExit(0.1).gaps(10.0)
     with pytest.raises(ValueError, match="loss_prob"):
@@ -204,18 +267,22 @@ class _CarrierSenseOnTheGrids(EventTriggeredCarrierSense):
 
 
 @pytest.mark.slow  # 1–3.5 CPU-minutes a point: `pytest -m "not slow"` leaves it out
-@pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.3), (2, 0.9), (3, 0.6), (6, 0.5), (12, 0.7), (72, 0.4)])
-def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agents: int, rho: float) -> None:
+@pytest.mark.parametrize(("n_agents", "rho", "window"),
+                         [(2, 0.3, None), (2, 0.9, None), (3, 0.6, None), (6, 0.5, None), (12, 0.7, None),
+                          (72, 0.4, None), (2, 0.9, 0.0), (6, 0.5, 0.0), (12, 0.7, 0.0)])
+def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agents: int, rho: float,
+                                                                          window: float | None) -> None:
     """The default answer (event by event) against (a) the Richardson extrapolation over dt, 2dt, 4dt (dt of about
     SLOW_STEPS_PER_EVENT steps per mean gap) and (b) an independent grid answer at dt/8 whose error includes its own
     first-order discretisation error (the distance to an independent grid answer at dt/4), within 3 combined standard
     errors; the grid rule is the package's (``build_point("et_cs", "aloha", …)``: Δ for the continuous trigger, the
-    window τ), with the same estimators. Also against the exact cost."""
+    window τ, or 0: every pending agent starts as the channel frees, the groups collide), with the same estimators.
+    Also against the exact cost."""
     import dataclasses
 
     from cnet_env.evaluation.modes import evaluate_extrapolated
 
-    point = build_point("et_cs", "aloha", n_agents, rho, steps_per_event=SLOW_STEPS_PER_EVENT)
+    point = build_point("et_cs", "aloha", n_agents, rho, steps_per_event=SLOW_STEPS_PER_EVENT, backoff=window)
     config, delta, window = point.config, point.params["delta"], point.params["backoff"]
     default = evaluate(point.make_policy(), config, n_copies=256, seed=1, target_rel_stderr=0.003)
     assert default.time_model == "event"
@@ -230,9 +297,10 @@ def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agen
     value, error = default.normalized_cost, default.stderr
     exact = cc.cost_exact(delta, n_agents, config.tau, window).normalized_cost
     z_richardson, z_finer, finer_error = against_grids(default, richardson, fine, finer)
-    print(f"ET-CS N={n_agents} rho={rho} (dt={config.dt:.4g}): event {value:.4f}±{error:.4f} (exact {exact:.4f}, "
-          f"z={(value - exact) / error:+.2f}), Richardson {richardson.normalized_cost:.4f}±{richardson.stderr:.4f} "
-          f"(z={z_richardson:+.2f}), dt/8 {finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
+    print(f"ET-CS N={n_agents} rho={rho} W={window} (dt={config.dt:.4g}): event {value:.4f}±{error:.4f} "
+          f"(exact {exact:.4f}, z={(value - exact) / error:+.2f}), "
+          f"Richardson {richardson.normalized_cost:.4f}±{richardson.stderr:.4f} (z={z_richardson:+.2f}), "
+          f"dt/8 {finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
     assert abs(value - exact) < Z_TOL * error
     assert abs(z_richardson) < 3.0, (richardson.normalized_cost, richardson.stderr, value, error)
     assert abs(z_finer) < 3.0, (finer.normalized_cost, finer_error, value, error)

@@ -226,11 +226,10 @@ def test_which_rules_are_simulated_event_by_event() -> None:
     assert continuous_mode(et, ring) == "extrapolated"
     mixed = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, mixing=0.5)
     assert continuous_mode(et, mixed) == "extrapolated"
-    # carrier sense has its own event form with a backoff window > 0 (tests/evaluation/test_event_carrier_sense.py)
-    cs = EventTriggeredCarrierSense(1.0, backoff=0.04)
-    assert continuous_mode(cs, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "event"
-    cs0 = EventTriggeredCarrierSense(1.0, backoff=0.0)
-    assert continuous_mode(cs0, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "extrapolated"
+    # carrier sense has its own event form, any backoff window (tests/evaluation/test_event_carrier_sense.py)
+    for window in (0.04, 0.0):
+        cs = EventTriggeredCarrierSense(1.0, backoff=window)
+        assert continuous_mode(cs, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "event"
 
 
 def test_exact_aloha_cost_against_theorem_4() -> None:
