@@ -684,3 +684,17 @@ def run_and_drain(state: CopySums, chunk: Callable[[CopySums, int, int, bool], N
         state.drain_packets += m * float(np.count_nonzero(still))
         state.drain_delivered += float(np.count_nonzero(before & ~still))
     return _estimate(state, norm)
+
+
+def run_counting_packets(state: CopySums, chunk: Callable[[CopySums, int, int, bool], None], law: GapLaw,
+                         n_agents: int, tau: float, name: str, packets: np.ndarray, lost: np.ndarray,
+                         started: float, *, target_rel_stderr: float, chunk_gaps: int | None, min_gaps: int | None,
+                         drain_seconds: float) -> EventRun:
+    """:func:`run_and_drain`, then the :class:`EventRun` of a simulation whose ``chunk`` counts the packets itself
+    (several may start at once: :mod:`cnet_env.evaluation.continuous_slotted`, a carrier-sense window of 0):
+    ``load`` from ``packets`` (per copy, filled by ``chunk``), ``loss_rate`` from ``lost``."""
+    value, stderr = run_and_drain(state, chunk, law, n_agents, tau, name, target_rel_stderr=target_rel_stderr,
+                                  chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
+    total_packets = float(packets.sum())
+    loss_rate = float(lost.sum() / total_packets) if total_packets else math.nan
+    return event_run(state, value, stderr, tau * total_packets, loss_rate, target_rel_stderr, started)

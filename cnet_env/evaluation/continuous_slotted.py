@@ -293,9 +293,6 @@ def simulate(
             packets[:] += counted[0]
             lost[:] += counted[1]
 
-    value, stderr = continuous.run_and_drain(
-        state, chunk, law, n_agents, tau, channel.name, target_rel_stderr=target_rel_stderr, chunk_gaps=chunk_gaps,
-        min_gaps=min_gaps, drain_seconds=drain_seconds)
-    total_packets = float(packets.sum())
-    loss_rate = float(lost.sum() / total_packets) if total_packets else math.nan
-    return continuous.event_run(state, value, stderr, tau * total_packets, loss_rate, target_rel_stderr, started)
+    return continuous.run_counting_packets(
+        state, chunk, law, n_agents, tau, channel.name, packets, lost, started, target_rel_stderr=target_rel_stderr,
+        chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
