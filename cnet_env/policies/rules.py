@@ -542,8 +542,8 @@ class EventTriggeredCarrierSense(EventTriggered):
     stateful = True
     # |e_i| as in ET, but it waits on the channel state: no renewal at starts
     estimator_contract = EstimatorContract(noise_sign_invariant=True)
-    # in continuous time every start still restarts all e and cancels every request, and with a window > 0 no two
-    # starts coincide: simulated event by event (cnet_env.evaluation.continuous_cs); elsewhere extrapolated
+    # in continuous time every start still restarts all e and cancels every request (with a window of 0 the pending
+    # agents start together): simulated event by event (cnet_env.evaluation.continuous_cs); elsewhere extrapolated
     time_model: ClassVar[TimeModel | None] = "event"
 
     def __init__(
@@ -558,6 +558,11 @@ class EventTriggeredCarrierSense(EventTriggered):
         self.window_steps = 0
         self.pending = np.zeros((0, 0), dtype=bool)
         self.countdown = np.zeros((0, 0), dtype=np.int64)
+
+    def gap_survival(self, config: ConsensusConfig) -> np.ndarray | None:
+        """``None``: deferral and backoff change the law of the steps between starts, which has no closed form on the
+        grid (ET's, which this class would inherit, is not this rule's)."""
+        return None
 
     def continuous_gap_law(self) -> CarrierSenseExit:  # type: ignore[override]
         """The continuous-time description (:mod:`cnet_env.evaluation.continuous_cs`): Δ and the backoff window,

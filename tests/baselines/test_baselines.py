@@ -409,6 +409,15 @@ def test_et_aloha_loss_rate_is_lemma_3_at_any_load(n_agents, rho, q, n_copies, e
 # ------------------------------------------------------------------------------------------------------------
 # carrier sense (beyond the paper)
 # ------------------------------------------------------------------------------------------------------------
+def test_carrier_sense_claims_no_grid_gap_law():
+    """ET's exact law of the steps between starts (``gap_survival``, used by the renewal control variates) is not
+    carrier sense's, whose deferrals and backoffs lengthen the gaps: ET-CS, a subclass, must not inherit it."""
+    config = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01)
+    assert EventTriggered(1.0).gap_survival(config) is not None
+    assert EventTriggeredCarrierSense(1.0).gap_survival(config) is None
+    assert EventTriggeredCarrierSense(1.0, backoff=0.0).gap_survival(config) is None
+
+
 def test_carrier_sense_never_starts_on_a_busy_channel():
     """ET-CS never asks to send while the channel is busy, so on ALOHA every lost packet started in a step with
     two or more starts (exact count), and a longer backoff window makes such same-step starts rarer."""
