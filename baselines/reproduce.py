@@ -60,7 +60,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
+from cnet_env.evaluation import LEVEL_RATIOS, continuous, continuous_mode
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError
 from cnet_env.experiments.plots import Series, plot_cost_vs_load
@@ -119,6 +119,16 @@ MIN_COPIES = 128
 #: top, so at a share of 1 such a point ends just above the target almost always (ET-CS at ±1.02…1.3 % for ±1 %).
 #: At 0.75 the estimate has room 0.66× the target: about 89 % of unbiased points meet it, for 1.8× the work.
 EXTRAPOLATED_STAT_SHARE = 0.75
+#: An event-by-event run measures at least this many gaps in all (over its copies, at least 64 per copy) and checks
+#: its stopping rule after every such chunk. The simulation's own default (2¹⁹ at least, checked every 2¹⁸) took most
+#: of Fig. 1's ET time at low load, where ±1 % needs a few ten thousand gaps (such points ended at ±0.1–0.2 %); 2¹⁵
+#: gaps over at least 113 copies still give the standard error from ≥ 113 per-copy sums of ≥ 64 gaps each.
+EVENT_MIN_GAPS = 1 << 15
+
+
+def event_gaps_per_copy(n_copies: int) -> int:
+    """Gaps per copy of an event-by-event run's minimum and of each chunk between checks (:data:`EVENT_MIN_GAPS`)."""
+    return max(64, EVENT_MIN_GAPS // n_copies)
 
 
 @dataclass
@@ -404,11 +414,13 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
 # ---------------------------------------------------------------------------------------------------------------
 def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     """Build the task's point and simulate it (runs inside a worker process)."""
+    backends.keep_freed_memory()  # a no-op after the first call (a forked worker inherits main's)
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
                         tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=task.grid)
     # an extrapolated run leaves room in the target for its discretisation estimate (EXTRAPOLATED_STAT_SHARE)
     share = EXTRAPOLATED_STAT_SHARE if n_grids(point) > 1 else 1.0
+    per_copy = event_gaps_per_copy(task.n_copies) if is_event(point) else None
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -418,6 +430,8 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
             target_rel_stderr=share * task.target_rel_stderr,
             n_copies=task.n_copies,
             max_steps=task.max_steps,
+            min_gaps=per_copy,
+            chunk_gaps=per_copy,
         )
     # judged against the point's own target, with the discretisation error in
     record["target_rel_stderr"] = task.target_rel_stderr
@@ -693,6 +707,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     steps_per_event = 30 if args.quick else None
     total_seconds = budget
     prepare_output(args.out)
+    backends.keep_freed_memory()  # before the workers fork: they inherit it
+    # ET's gap tables, built once here rather than once per worker (forked workers inherit them)
+    continuous.exit_time_law()
 
     # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,

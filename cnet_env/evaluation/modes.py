@@ -30,6 +30,7 @@ from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike, seed_sequence
+from cnet_env.theory.checks import check_integer
 
 
 def evaluate(
@@ -262,10 +263,14 @@ def _evaluate_event(
     progress: bool | Callable[[int], None] | None = None,
     variance_reduction: str = "auto",
     schedule: ScheduleHint | None = None,
+    min_gaps: int | None = None,
+    chunk_gaps: int | None = None,
     **grid_only: Any,
 ) -> EvaluationResult:
     """:func:`evaluate`'s continuous-time answer by :func:`cnet_env.evaluation.continuous.simulate` (``progress`` and
-    ``schedule`` concern grid runs and are not needed: such a run takes well under a second)."""
+    ``schedule`` concern grid runs and are not needed: such a run takes well under a second). ``min_gaps`` and
+    ``chunk_gaps`` (gaps per copy: the least measured, and those between checks of the stopping rule; ``None``:
+    each simulation's default) are this answer's own settings, passed to the simulation."""
     for key, value in grid_only.items():
         if value is not None:
             raise ValueError(f"{key} is a grid setting: pass it with grid=True (the event-by-event answer has no "
@@ -278,26 +283,28 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
+    gaps = {key: check_integer(key, value, low=1)
+            for key, value in (("min_gaps", min_gaps), ("chunk_gaps", chunk_gaps)) if value is not None}
     if isinstance(law, continuous_cs.CarrierSenseExit):
         # continuous_cs.supports checked the channel and the window
         run = continuous_cs.simulate(
             law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
-            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps)
     elif continuous_csma.supports(policy, config):
         assert isinstance(law, continuous.ThresholdExit)  # continuous_csma.supports checked it
         run = continuous_csma.simulate(
             law, config.n_agents, config.tau, config.backoff, n_copies=int(n_copies), rng=rng,
-            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps)
     elif config.channel.has_slot_event_form():
         # continuous_slotted.supports checked the law
         assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
         run = continuous_slotted.simulate(
             law, config.n_agents, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
-            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps)
     else:
         run = continuous.simulate(
             law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
-            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt,
+            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps,
         )
     table = continuous.TABLE_RTOL * run.normalized_cost
     total = math.hypot(run.stderr, table)

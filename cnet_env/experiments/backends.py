@@ -40,6 +40,7 @@ import concurrent.futures
 import contextlib
 import ctypes
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -221,6 +222,41 @@ def blas_threads(n: int = 1) -> Iterator[None]:
     finally:
         for (set_threads, _get), threads in zip(handles, before, strict=True):
             set_threads(threads)
+
+
+#: glibc's mallopt parameters (malloc.h): M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+#: What :func:`keep_freed_memory` sets: arrays up to 32 MiB (glibc's largest mmap threshold) come from the heap,
+#: and up to 512 MiB of freed heap stays with the process
+KEPT_MMAP_THRESHOLD, KEPT_TRIM_THRESHOLD, KEPT_TOP_PAD = 1 << 25, 1 << 29, 1 << 26
+
+
+@functools.lru_cache(maxsize=1)
+def keep_freed_memory() -> bool:
+    """Let this process (and the workers it forks later) reuse the memory of freed large arrays instead of handing
+    it back to the kernel (glibc's ``mallopt``; elsewhere nothing changes).
+
+    By default glibc maps every array above a threshold (128 KiB, adapted up to 32 MiB) fresh from the kernel and
+    trims the heap's top when it is freed: a simulation that builds and drops arrays of a few MB per chunk (the
+    event-by-event evaluator, :mod:`cnet_env.evaluation.continuous`) then pays a page fault per 4 KiB every
+    chunk. Measured on Fig. 1's ET points (``python -m baselines.reproduce``): 1.1 million page faults and 3.1 s
+    of system time per 40 points, about as much as their user time; none with this setting. Results do not
+    change (only where memory comes from); the process keeps up to :data:`KEPT_TRIM_THRESHOLD` bytes of freed
+    heap.
+
+    :return: whether the settings were applied (glibc found and every call accepted)
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return all(bool(mallopt(param, value)) for param, value in (
+        (_M_MMAP_THRESHOLD, KEPT_MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, KEPT_TRIM_THRESHOLD),
+        (_M_TOP_PAD, KEPT_TOP_PAD)))
 
 
 def _one_thread_call(fn: Callable[[T], R], task: T) -> R:

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env import theory
-from cnet_env.evaluation import BatchedPolicy, ScheduleHint, evaluate
+from cnet_env.evaluation import BatchedPolicy, ScheduleHint, continuous_mode, evaluate
 from cnet_env.evaluation import run_schedule as schedule_rule
 from cnet_env.evaluation.continuous import TAU_RANGE
 from cnet_env.policies import (
@@ -467,6 +467,8 @@ def run_point(
     max_steps: int | None = None,
     variance_reduction: str = "auto",
     progress: bool | Callable[[int], None] | None = None,
+    min_gaps: int | None = None,
+    chunk_gaps: int | None = None,
 ) -> dict[str, Any]:
     """Simulate ``point`` with :func:`cnet_env.evaluation.evaluate` and return one flat record.
 
@@ -482,7 +484,11 @@ def run_point(
     :param max_steps: cap on the steps per copy after the warm-up (``None``: evaluate's default, 10⁶)
     :param variance_reduction: passed to :func:`cnet_env.evaluation.evaluate`
     :param progress: passed to :func:`cnet_env.evaluation.evaluate` (per grid of an extrapolated answer)
+    :param min_gaps: for an event-by-event answer only: measure at least this many gaps per copy (``None``: the
+        simulation's default, :func:`cnet_env.evaluation.continuous.simulate`)
+    :param chunk_gaps: for an event-by-event answer only: gaps per copy between checks of the stopping rule
     :return: the record: the point's parameters and theory, the evaluation result, the run's size
+    :raises ValueError: ``min_gaps`` or ``chunk_gaps`` given for a point not answered event by event
     """
     config = point.config
     channel = config.channel
@@ -496,6 +502,12 @@ def run_point(
         # whole chunks (TT: whole periods), at least one
         cap = int(max_agent_steps // (n_copies * n))
         kwargs["max_steps"] = max(chunk, cap // chunk * chunk)
+    for key, value in (("min_gaps", min_gaps), ("chunk_gaps", chunk_gaps)):
+        if value is not None:
+            if point.grid or continuous_mode(point.make_policy(), config) != "event":
+                raise ValueError(f"{key} is a setting of an event-by-event answer; {point.policy_name} on "
+                                 f"{config.mac} is answered {'on its grid' if point.grid else 'on grids'}")
+            kwargs[key] = value
     result = evaluate(
         point.make_policy(),
         config,
