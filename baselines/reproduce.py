@@ -113,6 +113,11 @@ _PLAN_MARGIN = 1.15
 FIG1_TDMA_LOAD_RTOL = 0.04
 #: Fewest copies of a run (the standard error is estimated between copies).
 MIN_COPIES = 128
+#: Agents (copies × N) of a TT/TDMA point's first run (:func:`tt_copies`).
+TT_AGENT_COPIES = 2048
+#: Fewest copies of a TT/TDMA first run: the standard error is estimated between at least 64 copies (with 113,
+#: N = 72's default, before).
+TT_MIN_COPIES = 64
 #: An extrapolated point's run aims its statistical error at this share of the target: ``evaluate`` stops each grid
 #: once the statistical part alone meets the target it is given, and the discretisation estimate
 #: ``|2J(h) − 3J(2h) + J(4h)|/3`` (noise of sd ≈ 0.56× the statistical error where the grids' bias is small) comes on
@@ -124,6 +129,10 @@ EXTRAPOLATED_STAT_SHARE = 0.75
 #: of Fig. 1's ET time at low load, where ±1 % needs a few ten thousand gaps (such points ended at ±0.1–0.2 %); 2¹⁵
 #: gaps over at least 113 copies still give the standard error from ≥ 113 per-copy sums of ≥ 64 gaps each.
 EVENT_MIN_GAPS = 1 << 15
+#: An event-by-event run stops once its error is within this share of the target: the drain that follows resolves
+#: the pieces still waiting for a delivery, which raises the estimate and its error a little, and at a share of 1
+#: three of Fig. 1's 160 ET points ended just outside ±1 % and needed a second run.
+EVENT_STAT_SHARE = 0.95
 
 
 def event_gaps_per_copy(n_copies: int) -> int:
@@ -258,6 +267,18 @@ def et_copies(n_agents: int) -> int:
     return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
 
 
+def tt_copies(n_agents: int) -> int:
+    """Copies of a TT/TDMA point's first run: about :data:`TT_AGENT_COPIES` agents in all, at least
+    :data:`TT_MIN_COPIES`, at most the default (:func:`cnet_env.experiments.sweeps.default_n_copies`).
+
+    The run stops at the first chunk whose CI meets the target; with the default's ~8192 agents even one chunk
+    overshot it (±0.2 % at ρ = 1 for ±1 % asked) and every copy paid its generators (two spawned PCG64 streams,
+    about 60 µs per copy) and the warm-up. Measured on the 2-core machine (N = 2, 6, 72; ρ = 0.02, 0.21, 1): about
+    2048 agents is the cheapest or within 20 % of it everywhere, 1.2–7× cheaper than the default.
+    """
+    return int(min(default_n_copies(n_agents), max(TT_MIN_COPIES, TT_AGENT_COPIES // n_agents)))
+
+
 def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] | np.ndarray,
                steps_per_event: int | None, target_rel_stderr: float, seconds_each: float) -> list[Task]:
     """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
@@ -281,7 +302,13 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
                 warmup, chunk = run_schedule(point)
                 # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
                 grids = n_grids(point)
-                if policy == "tt":
+                if policy == "tt" and grids == 1:
+                    # the first run stops at its target, chunk by chunk: few copies, so that it stops near it
+                    r = tt_copies(n)
+                    sps = step_seconds(r, n, policy)
+                    steps = max(chunk, int((seconds_each / sps - warmup) // chunk) * chunk)
+                    seconds = (warmup + steps) * sps
+                elif policy == "tt":
                     r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
                 else:
                     r = et_copies(n)
@@ -418,9 +445,11 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
                         tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=task.grid)
-    # an extrapolated run leaves room in the target for its discretisation estimate (EXTRAPOLATED_STAT_SHARE)
-    share = EXTRAPOLATED_STAT_SHARE if n_grids(point) > 1 else 1.0
-    per_copy = event_gaps_per_copy(task.n_copies) if is_event(point) else None
+    # an extrapolated run leaves room in the target for its discretisation estimate (EXTRAPOLATED_STAT_SHARE), an
+    # event-by-event one for its drain (EVENT_STAT_SHARE)
+    event = is_event(point)
+    share = EXTRAPOLATED_STAT_SHARE if n_grids(point) > 1 else EVENT_STAT_SHARE if event else 1.0
+    per_copy = event_gaps_per_copy(task.n_copies) if event else None
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -695,6 +724,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     :return: exit status
     """
     args = parse_args(argv)
+    # one BLAS thread in this process too, as in every task (backends.blas_threads): the same numbers wherever a
+    # table or curve is computed, and no threads spinning against the workers for the machine's cores (a 256-node
+    # Gauss–Legendre rule took 1.5 s with OpenBLAS's threads on a busy 2-core machine, 0.02 s with one)
+    with backends.blas_threads(1):
+        return reproduce(args)
+
+
+def reproduce(args: Args) -> int:
+    """Run the reproduction of ``args`` (:func:`main` after parsing; the caller sets the BLAS threads).
+
+    :param args: the options
+    :return: exit status
+    """
     started = time.perf_counter()
 
     n_agents_list = (2, 6) if args.quick else N_AGENTS_PAPER
@@ -708,8 +750,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     total_seconds = budget
     prepare_output(args.out)
     backends.keep_freed_memory()  # before the workers fork: they inherit it
-    # ET's gap tables, built once here rather than once per worker (forked workers inherit them)
-    continuous.exit_time_law()
+    if not args.grid:  # ET's gap tables, built once here rather than once per worker (forked workers inherit them)
+        continuous.exit_time_law()
 
     # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,

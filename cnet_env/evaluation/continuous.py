@@ -110,7 +110,15 @@ DRAIN_SECONDS = 30.0
 # the table runs over x = log(−log S(u)): from S = 1 − 1e-40 (a gap of u ≈ 0.0054 Δ²; P(T < that) < N·1e-40)
 # to S = e^−80 (P(T > that) = e^−80N)
 _X_LOW, _X_HIGH, _KNOTS = math.log(1e-40), math.log(80.0), 4096
-_GAUSS_LEGENDRE = np.polynomial.legendre.leggauss(256)
+
+
+@functools.cache
+def _gauss_legendre() -> tuple[np.ndarray, np.ndarray]:
+    """256-node Gauss–Legendre rule on (−1, 1), computed on first use (not at import: its 256×256 eigenproblem
+    took 0.7–1.5 s with a multi-threaded BLAS on a busy 2-core machine, 0.02 s with one thread)."""
+    return np.polynomial.legendre.leggauss(256)
+
+
 _IMAGES = np.arange(-7, 8)
 # eigen-expansion on (−1, 1): p(u, y) = Σₙ cos(aₙ y) e^{−aₙ² u/2}, aₙ = (2n + 1)π/2, and the integrals of
 # yʲ cos(aₙ y) over (−1, 1) in closed form (by parts; sin aₙ = (−1)ⁿ, cos aₙ = 0)
@@ -143,7 +151,7 @@ def killed_moments(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     s[tiny], m2[tiny], m4[tiny] = 1.0, u[tiny], 3.0 * u[tiny] ** 2
     middle = ~large & ~tiny
     if middle.any():
-        y, w = _GAUSS_LEGENDRE
+        y, w = _gauss_legendre()
         um = u[middle][:, None]
         density = sum((-1.0) ** k * np.exp(-((y - 2.0 * k) ** 2) / (2.0 * um)) for k in _IMAGES) / np.sqrt(
             2.0 * math.pi * um)
