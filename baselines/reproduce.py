@@ -115,6 +115,10 @@ FIG1_TDMA_LOAD_RTOL = 0.04
 MIN_COPIES = 128
 #: Agents (copies × N) of a TT/TDMA point's first run (:func:`tt_copies`).
 TT_AGENT_COPIES = 2048
+#: Least steps between checks of a TT/TDMA run's stopping rule (whole periods; the package's rule,
+#: :func:`cnet_env.evaluation.run_schedule`, takes at least 200, more than ±1 % needs with tt_copies' copies at high
+#: load: ±0.4 % at ρ = 1).
+TT_CHUNK_MIN_STEPS = 50
 #: Fewest copies of a TT/TDMA first run: the standard error is estimated between at least 64 copies (with 113,
 #: N = 72's default, before).
 TT_MIN_COPIES = 64
@@ -279,6 +283,19 @@ def tt_copies(n_agents: int) -> int:
     return int(min(default_n_copies(n_agents), max(TT_MIN_COPIES, TT_AGENT_COPIES // n_agents)))
 
 
+def point_schedule(point: Any) -> tuple[int, int]:
+    """Warm-up and steps between checks of ``point``'s runs: :func:`cnet_env.experiments.sweeps.run_schedule`, with
+    TT/TDMA's checks every whole period after at least :data:`TT_CHUNK_MIN_STEPS` steps.
+
+    :return: ``(warmup_steps, chunk_steps)``
+    """
+    warmup, chunk = run_schedule(point)
+    if point.policy_name == "tt" and not n_grids(point) > 1:
+        period = max(1, round(point.mean_interevent_design / point.config.dt))
+        chunk = period * max(1, math.ceil(TT_CHUNK_MIN_STEPS / period))
+    return warmup, chunk
+
+
 def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] | np.ndarray,
                steps_per_event: int | None, target_rel_stderr: float, seconds_each: float) -> list[Task]:
     """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
@@ -299,7 +316,7 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
                              steps_per_event, seconds_each, args.grid)
                     )
                     continue
-                warmup, chunk = run_schedule(point)
+                warmup, chunk = point_schedule(point)
                 # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
                 grids = n_grids(point)
                 if policy == "tt" and grids == 1:
@@ -461,12 +478,13 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
             max_steps=task.max_steps,
             min_gaps=per_copy,
             chunk_gaps=per_copy,
+            chunk_steps=point_schedule(point)[1] if point.policy_name == "tt" and n_grids(point) == 1 else None,
         )
     # judged against the point's own target, with the discretisation error in
     record["target_rel_stderr"] = task.target_rel_stderr
     record["target_reached"] = bool(record["stderr"] <= task.target_rel_stderr * record["normalized_cost"])
     record["scheme"] = task.scheme
-    record["chunk_steps"] = run_schedule(point)[1]
+    record["chunk_steps"] = point_schedule(point)[1]
     record["planned_seconds"] = task.planned_seconds
     record["cpu_time"] = time.process_time() - cpu_started
     return task.index, record

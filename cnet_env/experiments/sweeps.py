@@ -469,6 +469,7 @@ def run_point(
     progress: bool | Callable[[int], None] | None = None,
     min_gaps: int | None = None,
     chunk_gaps: int | None = None,
+    chunk_steps: int | None = None,
 ) -> dict[str, Any]:
     """Simulate ``point`` with :func:`cnet_env.evaluation.evaluate` and return one flat record.
 
@@ -487,6 +488,8 @@ def run_point(
     :param min_gaps: for an event-by-event answer only: measure at least this many gaps per copy (``None``: the
         simulation's default, :func:`cnet_env.evaluation.continuous.simulate`)
     :param chunk_gaps: for an event-by-event answer only: gaps per copy between checks of the stopping rule
+    :param chunk_steps: for an answer on grids only: steps between checks of the stopping rule (``None``:
+        :func:`run_schedule`'s), also the least measured
     :return: the record: the point's parameters and theory, the evaluation result, the run's size
     :raises ValueError: ``min_gaps`` or ``chunk_gaps`` given for a point not answered event by event
     """
@@ -496,6 +499,8 @@ def run_point(
     n_copies = default_n_copies(n) if n_copies is None else n_copies
     _, chunk = run_schedule(point)
     kwargs: dict[str, Any] = {}
+    if chunk_steps is not None:
+        chunk = kwargs["chunk_steps"] = chunk_steps  # evaluate refuses it for an event-by-event answer
     if max_steps is not None:
         kwargs["max_steps"] = int(max_steps)  # exactly, as asked
     elif max_agent_steps is not None:

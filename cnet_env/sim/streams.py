@@ -20,6 +20,8 @@ CopySeeds = SeedLike | list[np.random.SeedSequence]
 # generators (about 2 µs per call), small enough to keep the buffer modest (32 MiB of float64).
 _TARGET_BLOCK_VARIATES = 1 << 22
 _MAX_BLOCK_STEPS = 1024
+#: Steps of a stream's first block (then doubling up to the largest)
+_FIRST_BLOCK_STEPS = 16
 
 
 def seed_sequence(seed: SeedLike) -> np.random.SeedSequence:
@@ -54,11 +56,18 @@ class BlockStream:
         self._kind = kind
         self._scale = scale
         n_copies = len(generators)
+        #: the largest block, in steps
         self._block = int(max(1, min(_MAX_BLOCK_STEPS, _TARGET_BLOCK_VARIATES // max(1, n_copies * width))))
-        self._buffer = np.empty((n_copies, self._block, width))
-        self._next = self._block
+        # the first blocks are short and double up to the largest (so all blocks before it hold fewer than twice
+        # its steps): a short run (a few hundred steps) does not draw a whole block of ~4 million variates it never
+        # reads (a Fig. 1 TT point at 64 copies of 72 agents spent most of its time on one)
+        self._buffer = np.empty((n_copies, 0, width))
+        self._next = 0
 
     def _refill(self) -> None:
+        steps = min(self._block, max(_FIRST_BLOCK_STEPS, 2 * self._buffer.shape[1]))
+        if self._buffer.shape[1] != steps:
+            self._buffer = np.empty((len(self._generators), steps, self._width))
         draw = "standard_normal" if self._kind == "normal" else "random"
         for i, generator in enumerate(self._generators):
             getattr(generator, draw)(out=self._buffer[i])
@@ -68,7 +77,7 @@ class BlockStream:
 
     def draw(self) -> np.ndarray:
         """Return this step's variates, shape ``(n_copies, width)`` (a view, valid until the next refill)."""
-        if self._next == self._block:
+        if self._next == self._buffer.shape[1]:
             self._refill()
         out = self._buffer[:, self._next, :]
         self._next += 1

@@ -128,15 +128,25 @@ def test_copy_does_not_depend_on_the_number_of_copies(mac: str) -> None:
 
 
 def test_copy_does_not_depend_on_the_stream_block_length() -> None:
-    """The random streams refill in blocks whose length shrinks with R·N (streams.py): R = 1400 gets shorter
-    blocks than R = 1, and 1100 steps cross refills at different steps; the block length must not change results.
-    Bernoulli uses both streams (noise and loss uniforms)."""
-    n_steps, n_agents = 1100, 3
+    """The random streams refill in blocks whose largest length shrinks with R·N (streams.py): R = 1400 gets
+    shorter blocks than R = 1; the first blocks double up to the largest (fewer than twice its steps in all), so
+    2100 steps cross refills at different steps; the block length must not change results. Bernoulli uses both
+    streams (noise and loss uniforms)."""
+    n_steps, n_agents = 2100, 3
     config = ConsensusConfig(n_agents=n_agents, **CHANNEL_CONFIGS["bernoulli"])
     copy_actions = action_sequence(n_steps, n_agents, seed=100)[:, None, :]
     single, many = run_copies(config, 1, copy_actions), run_copies(config, 1400, copy_actions)
     if single[3] is not None and many[3] is not None:
-        assert single[3] != many[3] and n_steps > many[3], "the test no longer crosses different refills"
+
+        def refills(largest: int) -> set[int]:  # the steps inside the run at which such a stream refills
+            done, block, steps = 0, 0, set()
+            while done < n_steps:
+                steps.add(done)
+                block = min(largest, max(16, 2 * block))
+                done += block
+            return steps
+
+        assert refills(single[3]) ^ refills(many[3]), "the test no longer crosses different refills"
     assert_same_copies(single, many, 1)
 
 
