@@ -37,7 +37,8 @@ number of ``--workers``, so that the points do not depend on it) bounds the work
    as possible are brought to the target, cheapest first; what is left makes the widest CI of the others as
    small as possible. Each extension is a fresh run with its own seed.
 
-ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and the control variates
+The sample sizes of the first runs (the least gaps of an event-by-event point, a TT point's copies and checks) are
+:mod:`baselines.fig1_plan`'s. ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and the control variates
 gain from long runs. The two runs of a point are independent; they are pooled weighted by simulated copy-time
 (not by their estimated variances, which would bias heavy-tailed means). Work is planned with a fixed cost
 model of the simulator (seconds per step as a function of copies and agents), so a run is reproducible from
@@ -59,6 +60,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from baselines.fig1_plan import (
+    EVENT_STAT_SHARE,
+    TT_CHUNK_MIN_STEPS,
+    event_gaps_per_copy,
+    tt_copies,
+)
 from cnet_env import theory
 from cnet_env.evaluation import LEVEL_RATIOS, continuous, continuous_mode
 from cnet_env.experiments import backends, cli, files
@@ -113,35 +120,12 @@ _PLAN_MARGIN = 1.15
 FIG1_TDMA_LOAD_RTOL = 0.04
 #: Fewest copies of a run (the standard error is estimated between copies).
 MIN_COPIES = 128
-#: Agents (copies × N) of a TT/TDMA point's first run (:func:`tt_copies`).
-TT_AGENT_COPIES = 2048
-#: Least steps between checks of a TT/TDMA run's stopping rule (whole periods; the package's rule,
-#: :func:`cnet_env.evaluation.run_schedule`, takes at least 200, more than ±1 % needs with tt_copies' copies at high
-#: load: ±0.4 % at ρ = 1).
-TT_CHUNK_MIN_STEPS = 50
-#: Fewest copies of a TT/TDMA first run: the standard error is estimated between at least 64 copies (with 113,
-#: N = 72's default, before).
-TT_MIN_COPIES = 64
 #: An extrapolated point's run aims its statistical error at this share of the target: ``evaluate`` stops each grid
 #: once the statistical part alone meets the target it is given, and the discretisation estimate
 #: ``|2J(h) − 3J(2h) + J(4h)|/3`` (noise of sd ≈ 0.56× the statistical error where the grids' bias is small) comes on
 #: top, so at a share of 1 such a point ends just above the target almost always (ET-CS at ±1.02…1.3 % for ±1 %).
 #: At 0.75 the estimate has room 0.66× the target: about 89 % of unbiased points meet it, for 1.8× the work.
 EXTRAPOLATED_STAT_SHARE = 0.75
-#: An event-by-event run measures at least this many gaps in all (over its copies, at least 64 per copy) and checks
-#: its stopping rule after every such chunk. The simulation's own default (2¹⁹ at least, checked every 2¹⁸) took most
-#: of Fig. 1's ET time at low load, where ±1 % needs a few ten thousand gaps (such points ended at ±0.1–0.2 %); 2¹⁵
-#: gaps over at least 113 copies still give the standard error from ≥ 113 per-copy sums of ≥ 64 gaps each.
-EVENT_MIN_GAPS = 1 << 15
-#: An event-by-event run stops once its error is within this share of the target: the drain that follows resolves
-#: the pieces still waiting for a delivery, which raises the estimate and its error a little, and at a share of 1
-#: three of Fig. 1's 160 ET points ended just outside ±1 % and needed a second run.
-EVENT_STAT_SHARE = 0.95
-
-
-def event_gaps_per_copy(n_copies: int) -> int:
-    """Gaps per copy of an event-by-event run's minimum and of each chunk between checks (:data:`EVENT_MIN_GAPS`)."""
-    return max(64, EVENT_MIN_GAPS // n_copies)
 
 
 @dataclass
@@ -269,18 +253,6 @@ def plan_for_seconds(n_agents: int, warmup: int, chunk: int, seconds: float, pol
 def et_copies(n_agents: int) -> int:
     """Copies of an ET run: an eighth of the default, between :data:`MIN_COPIES` and :data:`MAX_ET_COPIES`."""
     return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
-
-
-def tt_copies(n_agents: int) -> int:
-    """Copies of a TT/TDMA point's first run: about :data:`TT_AGENT_COPIES` agents in all, at least
-    :data:`TT_MIN_COPIES`, at most the default (:func:`cnet_env.experiments.sweeps.default_n_copies`).
-
-    The run stops at the first chunk whose CI meets the target; with the default's ~8192 agents even one chunk
-    overshot it (±0.2 % at ρ = 1 for ±1 % asked) and every copy paid its generators (two spawned PCG64 streams,
-    about 60 µs per copy) and the warm-up. Measured on the 2-core machine (N = 2, 6, 72; ρ = 0.02, 0.21, 1): about
-    2048 agents is the cheapest or within 20 % of it everywhere, 1.2–7× cheaper than the default.
-    """
-    return int(min(default_n_copies(n_agents), max(TT_MIN_COPIES, TT_AGENT_COPIES // n_agents)))
 
 
 def point_schedule(point: Any) -> tuple[int, int]:

@@ -200,7 +200,8 @@ def test_quick_benchmark_run_prints_no_verdict(tmp_path: Path, capsys: pytest.Ca
 def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch: pytest.MonkeyPatch) -> None:
     """An extrapolated point (random sending on CSMA) runs to a statistical target of EXTRAPOLATED_STAT_SHARE × its
     target, so the discretisation estimate that comes on top can fit; an event-by-event point (ET/ALOHA), which has
-    none, runs to its target. Either is judged (``target_reached``) against the point's own target, total error in."""
+    none, runs to EVENT_STAT_SHARE × its target, room for what its drain adds. Either is judged (``target_reached``)
+    against the point's own target, total error in."""
     asked: list[float] = []
 
     def fake_run_point(point, *, target_rel_stderr, **kwargs):  # the record fields run_task reads
@@ -211,10 +212,10 @@ def test_extrapolated_point_leaves_room_for_its_discretisation_error(monkeypatch
     monkeypatch.setattr(reproduce, "run_point", fake_run_point)
     target = 0.005
     for scheme, policy, mac, share in (("random/CSMA", "random", "csma", reproduce.EXTRAPOLATED_STAT_SHARE),
-                                       ("ET/ALOHA", "et", "aloha", 1.0)):
+                                       ("ET/ALOHA", "et", "aloha", reproduce.EVENT_STAT_SHARE)):
         task = reproduce.Task(0, scheme, policy, mac, 6, 0.5, np.random.SeedSequence(0), target, 128, 1000)
         _, record = reproduce.run_task(task)
         assert asked[-1] == pytest.approx(share * target, rel=1e-12)
         assert record["target_rel_stderr"] == target
         assert record["target_reached"] is True  # 0.009 <= 0.005 × 2.0
-    assert reproduce.EXTRAPOLATED_STAT_SHARE < 1.0
+    assert reproduce.EXTRAPOLATED_STAT_SHARE < reproduce.EVENT_STAT_SHARE < 1.0

@@ -1,26 +1,23 @@
-"""Fig. 1's plan of sample sizes (``baselines.reproduce``): event-by-event points measure from
-:data:`~baselines.reproduce.EVENT_MIN_GAPS` gaps and stop once their CI meets the target; TT/TDMA's first runs use
-about :data:`~baselines.reproduce.TT_AGENT_COPIES` agents, so that they too stop near it. The points keep the
-target (±1 % at 95 %) and stay unbiased against their exact costs (|z| < 4: each run's error is its own standard
-error, so a correct run is that far off with probability 6e-5)."""
+"""Fig. 1's plan of sample sizes (``baselines.fig1_plan``, used by ``baselines.reproduce``): event-by-event points
+measure from :data:`~baselines.fig1_plan.EVENT_MIN_GAPS` gaps and stop once their CI meets the target; TT/TDMA's
+first runs use about :data:`~baselines.fig1_plan.TT_AGENT_COPIES` agents, so that they too stop near it. The points
+keep the target (±1 % at 95 %) and stay unbiased against their exact costs (|z| < 4: each run's error is its own
+standard error, so a correct run is that far off with probability 6e-5)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from baselines.reproduce import (
+from baselines.fig1_plan import (
     EVENT_MIN_GAPS,
     EVENT_STAT_SHARE,
-    N_AGENTS_PAPER,
     TT_AGENT_COPIES,
     TT_MIN_COPIES,
-    Args,
     event_gaps_per_copy,
-    make_tasks,
-    run_task,
     tt_copies,
 )
+from baselines.reproduce import N_AGENTS_PAPER, Args, make_tasks, run_task
 from cnet_env.experiments.sweeps import default_n_copies
 
 TARGET = 0.01 / 1.96
