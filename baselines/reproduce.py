@@ -38,11 +38,11 @@ number of ``--workers``, so that the points do not depend on it) bounds the work
    small as possible. Each extension is a fresh run with its own seed.
 
 The sample sizes of the first runs (the least gaps of an event-by-event point, a TT point's copies and checks) are
-:mod:`baselines.fig1_plan`'s. ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and the control variates
-gain from long runs. The two runs of a point are independent; they are pooled weighted by simulated copy-time
-(not by their estimated variances, which would bias heavy-tailed means). Work is planned with a fixed cost
-model of the simulator (seconds per step as a function of copies and agents), so a run is reproducible from
-its seed and budget; the wall time it really took is measured and reported.
+:mod:`baselines.fig1_plan`'s. ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and
+the control variates gain from long runs. The two runs of a point are independent; they are pooled weighted by
+simulated copy-time (not by their estimated variances, which would bias heavy-tailed means). Work is planned with a
+fixed cost model of the simulator (seconds per step as a function of copies and agents), so a run is reproducible
+from its seed and budget; the wall time it really took is measured and reported.
 """
 
 from __future__ import annotations
