@@ -37,11 +37,12 @@ number of ``--workers``, so that the points do not depend on it) bounds the work
    as possible are brought to the target, cheapest first; what is left makes the widest CI of the others as
    small as possible. Each extension is a fresh run with its own seed.
 
-ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and the control variates
-gain from long runs. The two runs of a point are independent; they are pooled weighted by simulated copy-time
-(not by their estimated variances, which would bias heavy-tailed means). Work is planned with a fixed cost
-model of the simulator (seconds per step as a function of copies and agents), so a run is reproducible from
-its seed and budget; the wall time it really took is measured and reported.
+The sample sizes of the first runs (the least gaps of an event-by-event point, a TT point's copies and checks) are
+:mod:`baselines.fig1_plan`'s. ET runs use few copies (at most 512) and long runs: every copy pays the warm-up, and
+the control variates gain from long runs. The two runs of a point are independent; they are pooled weighted by
+simulated copy-time (not by their estimated variances, which would bias heavy-tailed means). Work is planned with a
+fixed cost model of the simulator (seconds per step as a function of copies and agents), so a run is reproducible
+from its seed and budget; the wall time it really took is measured and reported.
 """
 
 from __future__ import annotations
@@ -59,8 +60,14 @@ from typing import Any, Literal
 
 import numpy as np
 
+from baselines.fig1_plan import (
+    EVENT_STAT_SHARE,
+    TT_CHUNK_MIN_STEPS,
+    event_gaps_per_copy,
+    tt_copies,
+)
 from cnet_env import theory
-from cnet_env.evaluation import LEVEL_RATIOS, continuous_mode
+from cnet_env.evaluation import LEVEL_RATIOS, continuous, continuous_mode
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.backends import BackendUnavailableError, TaskFailedError
 from cnet_env.experiments.plots import Series, plot_cost_vs_load
@@ -248,6 +255,19 @@ def et_copies(n_agents: int) -> int:
     return int(min(MAX_ET_COPIES, max(min(MIN_COPIES, default_n_copies(n_agents)), default_n_copies(n_agents) // 8)))
 
 
+def point_schedule(point: Any) -> tuple[int, int]:
+    """Warm-up and steps between checks of ``point``'s runs: :func:`cnet_env.experiments.sweeps.run_schedule`, with
+    TT/TDMA's checks every whole period after at least :data:`TT_CHUNK_MIN_STEPS` steps.
+
+    :return: ``(warmup_steps, chunk_steps)``
+    """
+    warmup, chunk = run_schedule(point)
+    if point.policy_name == "tt" and not n_grids(point) > 1:
+        period = max(1, round(point.mean_interevent_design / point.config.dt))
+        chunk = period * max(1, math.ceil(TT_CHUNK_MIN_STEPS / period))
+    return warmup, chunk
+
+
 def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] | np.ndarray,
                steps_per_event: int | None, target_rel_stderr: float, seconds_each: float) -> list[Task]:
     """Phase-1 tasks: every (scheme, N, ρ), capped at about ``seconds_each`` (modelled)."""
@@ -268,10 +288,16 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
                              steps_per_event, seconds_each, args.grid)
                     )
                     continue
-                warmup, chunk = run_schedule(point)
+                warmup, chunk = point_schedule(point)
                 # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
                 grids = n_grids(point)
-                if policy == "tt":
+                if policy == "tt" and grids == 1:
+                    # the first run stops at its target, chunk by chunk: few copies, so that it stops near it
+                    r = tt_copies(n)
+                    sps = step_seconds(r, n, policy)
+                    steps = max(chunk, int((seconds_each / sps - warmup) // chunk) * chunk)
+                    seconds = (warmup + steps) * sps
+                elif policy == "tt":
                     r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
                 else:
                     r = et_copies(n)
@@ -404,11 +430,15 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
 # ---------------------------------------------------------------------------------------------------------------
 def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     """Build the task's point and simulate it (runs inside a worker process)."""
+    backends.keep_freed_memory()  # a no-op after the first call (a forked worker inherits main's)
     cpu_started = time.process_time()
     point = build_point(task.policy, task.mac, task.n_agents, task.rho, steps_per_event=task.steps_per_event,
                         tdma_load_rtol=FIG1_TDMA_LOAD_RTOL, grid=task.grid)
-    # an extrapolated run leaves room in the target for its discretisation estimate (EXTRAPOLATED_STAT_SHARE)
-    share = EXTRAPOLATED_STAT_SHARE if n_grids(point) > 1 else 1.0
+    # an extrapolated run leaves room in the target for its discretisation estimate (EXTRAPOLATED_STAT_SHARE), an
+    # event-by-event one for its drain (EVENT_STAT_SHARE)
+    event = is_event(point)
+    share = EXTRAPOLATED_STAT_SHARE if n_grids(point) > 1 else EVENT_STAT_SHARE if event else 1.0
+    per_copy = event_gaps_per_copy(task.n_copies) if event else None
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -418,12 +448,15 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
             target_rel_stderr=share * task.target_rel_stderr,
             n_copies=task.n_copies,
             max_steps=task.max_steps,
+            min_gaps=per_copy,
+            chunk_gaps=per_copy,
+            chunk_steps=point_schedule(point)[1] if point.policy_name == "tt" and n_grids(point) == 1 else None,
         )
     # judged against the point's own target, with the discretisation error in
     record["target_rel_stderr"] = task.target_rel_stderr
     record["target_reached"] = bool(record["stderr"] <= task.target_rel_stderr * record["normalized_cost"])
     record["scheme"] = task.scheme
-    record["chunk_steps"] = run_schedule(point)[1]
+    record["chunk_steps"] = point_schedule(point)[1]
     record["planned_seconds"] = task.planned_seconds
     record["cpu_time"] = time.process_time() - cpu_started
     return task.index, record
@@ -681,6 +714,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     :return: exit status
     """
     args = parse_args(argv)
+    # one BLAS thread in this process too, as in every task (backends.blas_threads): the same numbers wherever a
+    # table or curve is computed, and no threads spinning against the workers for the machine's cores (a 256-node
+    # Gauss–Legendre rule took 1.5 s with OpenBLAS's threads on a busy 2-core machine, 0.02 s with one)
+    with backends.blas_threads(1):
+        return reproduce(args)
+
+
+def reproduce(args: Args) -> int:
+    """Run the reproduction of ``args`` (:func:`main` after parsing; the caller sets the BLAS threads).
+
+    :param args: the options
+    :return: exit status
+    """
     started = time.perf_counter()
 
     n_agents_list = (2, 6) if args.quick else N_AGENTS_PAPER
@@ -693,6 +739,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     steps_per_event = 30 if args.quick else None
     total_seconds = budget
     prepare_output(args.out)
+    backends.keep_freed_memory()  # before the workers fork: they inherit it
+    if not args.grid:  # ET's gap tables, built once here rather than once per worker (forked workers inherit them)
+        continuous.exit_time_law()
 
     # seeding: one root SeedSequence; each point's first and extension runs get their own children
     tasks = make_tasks(args, n_agents_list, rhos, steps_per_event, target_rel_stderr,
