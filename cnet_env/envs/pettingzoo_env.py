@@ -54,11 +54,13 @@ def reset_infos(agents: list[str]) -> dict[str, dict[str, Any]]:
 
 def group_info(result: StepResult, copy: int) -> dict[str, Any]:
     """The unpenalised ``cost`` and the group counts of :data:`GROUP_INFO_KEYS` of one copy of a batched step."""
-    # ndarray.item(i) hands back the Python number without building a numpy scalar first
-    info: dict[str, Any] = {"cost": result.cost.item(copy)}
-    for key in GROUP_INFO_KEYS:
-        info[key] = getattr(result, key).item(copy)
-    return info
+    # ndarray.item(i) hands back the Python number without building a numpy scalar first; the keys are spelt out
+    # (a third cheaper than a loop over GROUP_INFO_KEYS; tests/envs/test_faces_edge_cases.py checks they are those)
+    r, c = result, copy
+    return {"cost": r.cost.item(c), "attempts": r.attempts.item(c), "starts": r.starts.item(c),
+            "deliveries": r.deliveries.item(c), "losses": r.losses.item(c), "collisions": r.collisions.item(c),
+            "refusals": r.refusals.item(c), "deferrals": r.deferrals.item(c), "receptions": r.receptions.item(c),
+            "missed_receptions": r.missed_receptions.item(c)}
 
 
 #: each agent flag of :data:`AGENT_FLAG_KEYS` and the group count that says whether any agent has it
@@ -213,6 +215,8 @@ class ConsensusParallelEnv(ParallelEnv):
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
         self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._all_false = dict.fromkeys(self.possible_agents, False)
+        self._all_true = dict.fromkeys(self.possible_agents, True)
 
     def observation_space(self, agent: str) -> spaces.Box:
         """The (cached, always the same object) observation space of ``agent``."""
@@ -271,8 +275,10 @@ class ConsensusParallelEnv(ParallelEnv):
         # iterating the (N, OBS_DIM) array yields the same row views as indexing it, at less cost per agent
         observations = dict(zip(agents, self.core.observe()[0], strict=True))
         rewards = dict.fromkeys(agents, reward)
-        terminations = dict.fromkeys(agents, False)
-        truncations = dict.fromkeys(agents, truncated)
+        # copies of prebuilt dicts (a fresh dict every step: callers may change theirs, RLlib adds "__all__"); while
+        # the episode runs agents is possible_agents, so the prebuilt ones have the right keys
+        terminations = self._all_false.copy()
+        truncations = (self._all_true if truncated else self._all_false).copy()
         infos = step_infos(result, 0, agents)
         self._renderer.record(result)
         if truncated:

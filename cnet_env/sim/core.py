@@ -51,7 +51,7 @@ from cnet_env.sim.channel_interface import check_admission
 from cnet_env.sim.channels import Channel, trusted
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import BlockStream, CopySeeds, spawn_generators
-from cnet_env.sim.topology import Medium, Starts, Topology
+from cnet_env.sim.topology import Medium, Starts, Topology, _count_rows
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
 OBS_NAMES: tuple[str, ...] = (
@@ -107,7 +107,7 @@ COUNTER_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "
                                  "receptions", "missed_receptions")
 
 
-@dataclass
+@dataclass(slots=True)
 class StepResult:
     """What one batched step produced; all arrays have a leading copy axis of length R.
 
@@ -213,7 +213,8 @@ class ConsensusCore:
         self._no_copies = np.zeros(r, dtype=np.int64)
         self._no_copies.flags.writeable = False
         self.step_count = -1  # not reset yet
-        self._obs_cols: list[np.ndarray] | None = None
+        self._obs_cols: list[np.ndarray] = []
+        self._flags_stale = False
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: CopySeeds = None) -> np.ndarray:
@@ -256,6 +257,8 @@ class ConsensusCore:
         wait, can_start = self.channel.access(0)
         self._obs64[:, :, OBS_ACCESS_WAIT] = wait
         self._obs64[:, :, OBS_CAN_START] = can_start
+        self._obs_cols = self._column_views()
+        self._flags_stale = False  # nothing in flight: the buffer's zeros are right
         self.step_count = 0
         for recorder in self.recorders:
             recorder.reset(self)
@@ -296,8 +299,9 @@ class ConsensusCore:
         started, refused, deferred = admission.started, admission.refused, admission.deferred
         # most steps start nothing anywhere: one global test skips the channel's loss logic then (count_nonzero is
         # a plain C call; ndarray.any() goes through a Python wrapper, which dominates at one copy)
-        if np.count_nonzero(started):
-            n_started = self._count_rows(started)
+        total_started = np.count_nonzero(started)
+        if total_started:
+            n_started = self._count_rows(started, total_started)
             slot = k % q
             sent = self._ring_sent[slot]
             np.copyto(sent, started)  # the ring's own copy: the step result hands ``started`` to the caller
@@ -318,12 +322,12 @@ class ConsensusCore:
             self.topology.restart_noise(self.e, starts)
             self.last_heard_step.reshape(-1)[starts.heard] = k
             self.last_start_step[any_start] = k
-            self._refresh_channel_flags()
+            self._flags_stale = True
         else:
             n_started = self._no_copies
             for recorder in self.recorders:
                 recorder.on_quiet(self)
-        np.copyto(self.e_step_start, self.e)
+        self.e_step_start[...] = self.e  # an Ellipsis assignment: numpy's cheapest copy into an existing array
 
         # exact noise over the step and the bridge expectation of ∫ xᵀLx given the end points
         dw = self._noise.draw()
@@ -341,14 +345,20 @@ class ConsensusCore:
         reward = -cost
         if self.config.comm_cost:
             reward = reward - self.config.comm_cost * n_started
+        total_wanted = np.count_nonzero(want)
+        refusals = self._no_copies
+        if refused is not None:
+            total_refused = np.count_nonzero(refused)
+            if total_refused:
+                refusals = self._count_rows(refused, total_refused)
         return StepResult(
             cost=cost,
             reward=reward,
-            attempts=self._count_rows(want) if np.count_nonzero(want) else self._no_copies,
+            attempts=self._count_rows(want, total_wanted) if total_wanted else self._no_copies,
             starts=n_started,
-            refusals=(self._count_rows(refused) if refused is not None and np.count_nonzero(refused)
-                      else self._no_copies),
-            deferrals=self._no_copies if deferred is None else self._count_rows(deferred),
+            refusals=refusals,
+            deferrals=(self._no_copies if deferred is None
+                       else self._count_rows(deferred, np.count_nonzero(deferred))),
             deliveries=n_delivered,
             losses=n_lost,
             collisions=collisions,
@@ -360,9 +370,11 @@ class ConsensusCore:
             missed_receptions=missed,
         )
 
-    def _count_rows(self, mask: np.ndarray) -> np.ndarray:
-        # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows
-        return (mask @ self._ones).astype(np.int64)
+    def _count_rows(self, mask: np.ndarray, total: int | np.integer) -> np.ndarray:
+        # (R, N) bool -> (R,) int64, given the mask's total count (known to the caller from its any-test)
+        if self.n_copies == 1:
+            return np.array([total], dtype=np.int64)
+        return _count_rows(mask, self._ones)
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
         actions = np.asarray(actions)
@@ -405,7 +417,7 @@ class ConsensusCore:
             for recorder in self.recorders:
                 recorder.on_arrivals(self, slot, copies)
         self.own_in_flight -= sent
-        self._refresh_channel_flags()
+        self._flags_stale = True
         return due.delivered, due.lost, due.n_delivered, due.n_lost, due.receptions, due.missed, due.collisions
 
     # ------------------------------------------------------------------ what agents know
@@ -415,7 +427,9 @@ class ConsensusCore:
         See :data:`OBS_NAMES` and :data:`OBS_DOC`.
         """
         obs = self._obs64  # entries that change only at channel events are kept up to date there
-        cols = self._columns()
+        cols = self._obs_cols
+        if self._flags_stale:
+            self._refresh_channel_flags()
         k = self.step_count
         cols[OBS_E][...] = self.e
         cols[OBS_E_STEP_START][...] = self.e_step_start
@@ -436,20 +450,28 @@ class ConsensusCore:
             obs[:, :, OBS_PENDING] = pending
         return obs.astype(np.float32)
 
-    def _columns(self) -> list[np.ndarray]:
+    def _column_views(self) -> list[np.ndarray]:
         # (R, N) views of the observation buffer's entries: assigning to a view skips numpy's parsing of a
-        # three-part index, which at one copy costs more than the copy itself; rebuilt for a new buffer (each
-        # reset) and after a copy or unpickling, where the views no longer alias the buffer
-        cols = self._obs_cols
-        if cols is None or cols[0].base is not self._obs64:
-            cols = self._obs_cols = [self._obs64[:, :, i] for i in range(OBS_DIM)]
-        return cols
+        # three-part index, which at one copy costs more than the copy itself; made for each new buffer (each
+        # reset) and again after a copy or unpickling (__setstate__), where views would no longer alias the buffer
+        return [self._obs64[:, :, i] for i in range(OBS_DIM)]
 
     def _refresh_channel_flags(self) -> None:
-        # busy and own-in-flight change only when a packet starts or comes due
-        cols = self._columns()
+        # busy and own-in-flight change only when a packet starts or comes due; observe() refreshes them once,
+        # however many events the step had
+        cols = self._obs_cols
         cols[OBS_BUSY][...] = self.medium.busy()  # (R, 1) on the shared medium, (R, N) per receiver
         cols[OBS_OWN_IN_FLIGHT][...] = self.own_in_flight > 0
+        self._flags_stale = False
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_obs_cols", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._obs_cols = self._column_views() if "_obs64" in state else []
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)`` float32 arrays of shape ``(OBS_DIM,)`` bounding every observation entry."""

@@ -10,6 +10,8 @@ block size changes speed, never results.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 SeedLike = int | np.random.SeedSequence | None
@@ -56,6 +58,7 @@ class BlockStream:
         n_copies = len(generators)
         self._block = int(max(1, min(_MAX_BLOCK_STEPS, _TARGET_BLOCK_VARIATES // max(1, n_copies * width))))
         self._buffer = np.empty((n_copies, self._block, width))
+        self._steps: list[np.ndarray] = []
         self._next = self._block
 
     def _refill(self) -> None:
@@ -64,13 +67,29 @@ class BlockStream:
             getattr(generator, draw)(out=self._buffer[i])
         if self._scale != 1.0:
             self._buffer *= self._scale
+        self._steps = self._step_views()
         self._next = 0
+
+    def _step_views(self) -> list[np.ndarray]:
+        # one (n_copies, width) view of the buffer per step, made together in C: a three-part index per draw costs
+        # more at one copy
+        return list(self._buffer.swapaxes(0, 1))
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the step views are not pickled (a copy would no longer alias the buffer): they are made again from it
+        state = self.__dict__.copy()
+        del state["_steps"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._steps = self._step_views()
 
     def draw(self) -> np.ndarray:
         """Return this step's variates, shape ``(n_copies, width)`` (a view, valid until the next refill)."""
         if self._next == self._block:
             self._refill()
-        out = self._buffer[:, self._next, :]
+        out = self._steps[self._next]
         self._next += 1
         return out
 

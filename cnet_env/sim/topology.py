@@ -39,7 +39,10 @@ def _bridge_step_cost(quad_of_p_w: tuple[np.ndarray, np.ndarray], trace: float, 
 
 
 def _count_rows(mask: np.ndarray, ones: np.ndarray) -> np.ndarray:
-    # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows
+    # (R, N) bool -> (R,) int64; a BLAS product is ~3x faster than count_nonzero over short rows, but at one copy
+    # count_nonzero is one C call where the product casts the mask first
+    if mask.shape[0] == 1:
+        return np.array([np.count_nonzero(mask)], dtype=np.int64)
     return (mask @ ones).astype(np.int64)
 
 
@@ -181,13 +184,13 @@ class SharedMedium(Medium[Starts]):
         if rule == "independent":
             lost = started & (np.asarray(uniforms) < self.loss_prob)
         elif rule == "overlap":
-            spoiling = (n_started >= 1) & (self.in_flight > 0)
+            spoiling = starts.heard & (self.in_flight > 0)  # heard: the copies with a start
             self._spoil_step[spoiling] = step
             lost = started & ((n_started >= 2) | spoiling)[:, None]
         elif rule != "none":  # same_slot, same_step
             lost = started & (n_started >= 2)[:, None]
         self.in_flight += n_started
-        self._free_step[n_started > 0] = step + self.tau_steps
+        self._free_step[starts.heard] = step + self.tau_steps
         return lost, None
 
     def release(self, start_step: int, starts: Starts, n_due: np.ndarray) -> np.ndarray | None:
@@ -431,7 +434,8 @@ class CompleteGraph(Topology[Starts]):
             # np.add.reduce is what ndarray.sum() and mean() call, without their Python wrappers
             p -= np.add.reduce(p) / n
             w -= np.add.reduce(w) / n
-            quad1 = n * (0.75 * float(p @ p) + 0.25 * float(w @ w))
+            # ndarray.dot calls the same BLAS ddot as ``@`` without the matmul ufunc's dispatch
+            quad1 = n * (0.75 * float(p.dot(p)) + 0.25 * float(w.dot(w)))
             return np.array([(dt / 3.0) * quad1 + bridge])
         ones = self._ones
         p = x0 + x1
@@ -452,7 +456,7 @@ class CompleteGraph(Topology[Starts]):
 
     def restart_noise(self, e: np.ndarray, starts: Starts) -> None:
         """Restart ``e`` (``(R, N)``, in place) of the agents that heard a start: all of a copy with one."""
-        e[starts.heard] = 0.0
+        np.copyto(e, 0.0, where=starts.heard[:, None])  # cheaper than a boolean-mask assignment
 
     def packet_losses(self, starts: Starts, lost: np.ndarray | None) -> np.ndarray | None:
         """The channel's ``(R, N)`` packet losses themselves."""
@@ -469,7 +473,8 @@ class CompleteGraph(Topology[Starts]):
         :return: ``(C, N)`` the new states
         """
         # a row reduction, not a BLAS product: its rounding must not depend on the number of copies
-        consensus = (snap * delivered).sum(axis=1) / n_delivered
+        # (np.add.reduce is what ndarray.sum calls, without its Python wrapper)
+        consensus = np.add.reduce(snap * delivered, axis=1) / n_delivered
         return consensus[:, None] + noise_since_start
 
     def arrive(self, starts: Starts, sent: np.ndarray, n_due: np.ndarray, fates: tuple[np.ndarray | None, ...],
@@ -479,7 +484,7 @@ class CompleteGraph(Topology[Starts]):
         fate at the start or, for the whole copy, by ``spoiled`` (``(R,)`` bool); every loss of a channel that
         :attr:`~cnet_env.sim.channels.Channel.collides` is a collision; receptions are N − 1 per packet."""
         lost_at_start = fates[0]
-        lost = sent & lost_at_start if lost_at_start is not None else np.zeros_like(sent)
+        lost = sent & lost_at_start if lost_at_start is not None else np.zeros(sent.shape, dtype=bool)
         if spoiled is not None:
             lost |= sent & spoiled[:, None]
         if np.count_nonzero(lost):

@@ -258,6 +258,41 @@ def test_step_counts_up_to_the_limit_are_accepted() -> None:
     assert ConsensusConfig(mac="aloha", n_agents=11, tau=0.1, dt=1e-6).tau_steps == 100_000
 
 
+def test_parallel_step_dicts_are_fresh_every_step() -> None:
+    """The step dicts are built from prebuilt ones (speed): each step hands out new dicts, so a caller that changes
+    its own (RLlib adds ``"__all__"``) changes nothing the env hands out later; the last step truncates everyone."""
+    env = cnet_env.parallel_env(max_cycles=3)
+    env.reset(seed=0)
+    seen: list[Any] = []
+    for _ in range(3):
+        out = env.step(dict.fromkeys(env.agents, 0))
+        assert all(list(d) == env.possible_agents for d in out)
+        assert all(d is not earlier for d in out for step in seen for earlier in step)
+        for d in out[1:4]:
+            d["__all__"] = True  # what RLlib's ParallelPettingZooEnv does to terminations and truncations
+        seen.append(out)
+    assert [list(step[3].values())[:-1] for step in seen] == [[False] * 3, [False] * 3, [True] * 3]
+    assert not any(v for step in seen for v in list(step[2].values())[:-1])  # never a termination
+
+
+def test_group_info_spells_out_the_group_keys_in_order() -> None:
+    """``group_info`` lists its keys by hand (cheaper than a loop): they are ``cost`` and GROUP_INFO_KEYS in order,
+    each the StepResult array's entry of that copy as a Python number."""
+    from cnet_env.envs.pettingzoo_env import GROUP_INFO_KEYS, group_info
+
+    core = cnet_env.ConsensusCore(ConsensusConfig(n_agents=4, mac="aloha"), n_copies=3)
+    core.reset(seed=1)
+    results = [core.step(np.random.default_rng(k).random((3, 4)) < 0.5) for k in range(30)]
+    for result in results:
+        for copy_index in range(3):
+            info = group_info(result, copy_index)
+            assert list(info) == ["cost", *GROUP_INFO_KEYS]
+            for key, value in info.items():
+                assert type(value) is type(getattr(result, key)[copy_index].item())
+                assert value == getattr(result, key)[copy_index]
+    assert sum(group_info(r, 0)["starts"] + group_info(r, 0)["losses"] for r in results) > 0
+
+
 # ---------------------------------------------------------------------------------------------- 5. reset infos
 @pytest.mark.parametrize("mac", MAC_NAMES)
 def test_parallel_reset_infos_have_the_step_keys(mac: str) -> None:

@@ -140,6 +140,33 @@ def test_copy_does_not_depend_on_the_stream_block_length() -> None:
     assert_same_copies(single, many, 1)
 
 
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_copied_stream_goes_on_alike_across_a_refill(how: str) -> None:
+    """A BlockStream hands out per-step views of its buffer, made at each refill; a copy taken mid-block draws what
+    the original draws, through its next refill, and neither one's refill changes the other's draws. The views are
+    not pickled (they would double the pickle and no longer alias the copy's buffer)."""
+    import copy
+    import pickle
+
+    from cnet_env.sim.streams import BlockStream
+
+    def make() -> BlockStream:
+        return BlockStream([np.random.default_rng(s) for s in (3, 4)], 5, "normal", scale=0.1)
+
+    stream, reference = make(), make()
+    block = stream._block
+    for _ in range(block // 2):
+        stream.draw()
+        reference.draw()
+    twin = pickle.loads(pickle.dumps(stream)) if how == "pickle" else copy.deepcopy(stream)
+    expected = [reference.draw().copy() for _ in range(block + 3)]  # crosses the next refill
+    got_twin = [twin.draw().copy() for _ in range(block + 3)]
+    got_original = [stream.draw().copy() for _ in range(block + 3)]
+    assert all(np.array_equal(a, b) for a, b in zip(expected, got_twin, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(expected, got_original, strict=True))
+    assert len(pickle.dumps(stream)) < 1.2 * stream._buffer.nbytes
+
+
 @pytest.mark.parametrize("mac", MAC_NAMES)
 def test_returned_arrays_are_not_aliased(mac: str) -> None:
     """What step() returned stays as it was after later steps and after the caller reuses its action buffer."""
