@@ -9,7 +9,7 @@ The module is not called ``env``: the function :func:`cnet_env.env` would hide i
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -92,7 +92,24 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
 
 _INTEGER_TYPES = (int, bool, np.int64, np.int32, np.bool_, np.uint8, np.int8)
 _INTEGER_TYPE_SET = frozenset(_INTEGER_TYPES)
-_BINARY = frozenset((0, 1))
+
+
+def _binary_row(values: Iterable[Any]) -> np.ndarray | None:
+    """The actions as a read-only ``(1, N)`` bool row if each is an integer or bool of :data:`_INTEGER_TYPES` equal
+    to 0 or 1; ``None`` otherwise (then :func:`parse_action` checks them one by one, with a clear error).
+
+    ``bytes`` turns the integers into one byte each in C (``ValueError`` outside 0..255, ``TypeError`` for
+    ``np.bool_``, which has no ``__index__``); deleting the bytes 0 and 1 leaves nothing iff all are 0 or 1.
+    """
+    if not _INTEGER_TYPE_SET.issuperset(map(type, values)):
+        return None
+    try:
+        codes = bytes(values)
+    except (TypeError, ValueError):
+        return None
+    if codes.translate(None, b"\x00\x01"):
+        return None
+    return np.frombuffer(codes, dtype=bool)[None]
 
 
 def parse_action(agent: str, action: Any) -> bool:
@@ -255,8 +272,9 @@ class ConsensusParallelEnv(ParallelEnv):
         agents = self.agents
         if not agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        values: Iterable[Any]
         if list(actions) == agents:  # the usual dict, keyed in agent order: its values are in index order
-            values = list(actions.values())
+            values = actions.values()
         else:
             if actions.keys() != self._live_keys:
                 unknown = set(actions) - set(agents)
@@ -265,9 +283,8 @@ class ConsensusParallelEnv(ParallelEnv):
                 missing = [a for a in agents if a not in actions]
                 raise KeyError(f"actions missing for agent(s) {missing}")
             values = [actions[a] for a in self.possible_agents]
-        if _INTEGER_TYPE_SET.issuperset(map(type, values)) and _BINARY.issuperset(values):
-            want = np.array([values], dtype=bool)
-        else:  # unusual action types or invalid values: per-agent checks with clear errors
+        want = _binary_row(values)
+        if want is None:  # unusual action types or invalid values: per-agent checks with clear errors
             want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values, strict=True)]])
         result = self.core.step(want)
         reward = result.reward.item(0)

@@ -137,9 +137,22 @@ def test_bad_seed(seed: Any, error: type[Exception]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- actions
+class _IndexOne:
+    """Not a number, but ``operator.index`` gives 1 (``bytes([x])`` would take it: the env's fast path must not)."""
+
+    def __index__(self) -> int:
+        return 1
+
+    def __repr__(self) -> str:
+        return "_IndexOne()"
+
+
 BAD_ACTIONS: list[tuple[Any, type[Exception]]] = [
     (2, ValueError),
     (-1, ValueError),
+    (256, ValueError),  # one byte would wrap it or fail: the fast path leaves it to the per-agent check
+    (np.uint8(2), ValueError),
+    (_IndexOne(), TypeError),
     (0.5, ValueError),
     (math.nan, ValueError),
     ("1", TypeError),
@@ -170,7 +183,8 @@ def test_aec_bad_action(action: Any, error: type[Exception]) -> None:
         env.step(0)
 
 
-@pytest.mark.parametrize("action", [True, False, 1, 0, np.int32(1), np.int64(0), np.array(1), np.bool_(True)])
+@pytest.mark.parametrize("action", [True, False, 1, 0, np.int32(1), np.int64(0), np.array(1), np.bool_(True),
+                                    np.uint8(1), np.int8(0)])
 def test_parallel_good_action_forms(action: Any) -> None:
     env = cnet_env.parallel_env(mac="ideal")
     env.reset(seed=0)
