@@ -9,7 +9,7 @@ The module is not called ``env``: the function :func:`cnet_env.env` would hide i
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -54,11 +54,13 @@ def reset_infos(agents: list[str]) -> dict[str, dict[str, Any]]:
 
 def group_info(result: StepResult, copy: int) -> dict[str, Any]:
     """The unpenalised ``cost`` and the group counts of :data:`GROUP_INFO_KEYS` of one copy of a batched step."""
-    # ndarray.item(i) hands back the Python number without building a numpy scalar first
-    info: dict[str, Any] = {"cost": result.cost.item(copy)}
-    for key in GROUP_INFO_KEYS:
-        info[key] = getattr(result, key).item(copy)
-    return info
+    # ndarray.item(i) hands back the Python number without building a numpy scalar first; the keys are spelt out
+    # (a third cheaper than a loop over GROUP_INFO_KEYS; tests/envs/test_faces_edge_cases.py checks they are those)
+    r, c = result, copy
+    return {"cost": r.cost.item(c), "attempts": r.attempts.item(c), "starts": r.starts.item(c),
+            "deliveries": r.deliveries.item(c), "losses": r.losses.item(c), "collisions": r.collisions.item(c),
+            "refusals": r.refusals.item(c), "deferrals": r.deferrals.item(c), "receptions": r.receptions.item(c),
+            "missed_receptions": r.missed_receptions.item(c)}
 
 
 #: each agent flag of :data:`AGENT_FLAG_KEYS` and the group count that says whether any agent has it
@@ -90,7 +92,24 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
 
 _INTEGER_TYPES = (int, bool, np.int64, np.int32, np.bool_, np.uint8, np.int8)
 _INTEGER_TYPE_SET = frozenset(_INTEGER_TYPES)
-_BINARY = frozenset((0, 1))
+
+
+def _binary_row(values: Iterable[Any]) -> np.ndarray | None:
+    """The actions as a read-only ``(1, N)`` bool row if each is an integer or bool of :data:`_INTEGER_TYPES` equal
+    to 0 or 1; ``None`` otherwise (then :func:`parse_action` checks them one by one, with a clear error).
+
+    ``bytes`` turns the integers into one byte each in C (``ValueError`` outside 0..255, ``TypeError`` for
+    ``np.bool_``, which has no ``__index__``); deleting the bytes 0 and 1 leaves nothing iff all are 0 or 1.
+    """
+    if not _INTEGER_TYPE_SET.issuperset(map(type, values)):
+        return None
+    try:
+        codes = bytes(values)
+    except (TypeError, ValueError):
+        return None
+    if codes.translate(None, b"\x00\x01"):
+        return None
+    return np.frombuffer(codes, dtype=bool)[None]
 
 
 def parse_action(agent: str, action: Any) -> bool:
@@ -213,6 +232,8 @@ class ConsensusParallelEnv(ParallelEnv):
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
         self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._all_false = dict.fromkeys(self.possible_agents, False)
+        self._all_true = dict.fromkeys(self.possible_agents, True)
 
     def observation_space(self, agent: str) -> spaces.Box:
         """The (cached, always the same object) observation space of ``agent``."""
@@ -251,8 +272,9 @@ class ConsensusParallelEnv(ParallelEnv):
         agents = self.agents
         if not agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        values: Iterable[Any]
         if list(actions) == agents:  # the usual dict, keyed in agent order: its values are in index order
-            values = list(actions.values())
+            values = actions.values()
         else:
             if actions.keys() != self._live_keys:
                 unknown = set(actions) - set(agents)
@@ -261,9 +283,8 @@ class ConsensusParallelEnv(ParallelEnv):
                 missing = [a for a in agents if a not in actions]
                 raise KeyError(f"actions missing for agent(s) {missing}")
             values = [actions[a] for a in self.possible_agents]
-        if _INTEGER_TYPE_SET.issuperset(map(type, values)) and _BINARY.issuperset(values):
-            want = np.array([values], dtype=bool)
-        else:  # unusual action types or invalid values: per-agent checks with clear errors
+        want = _binary_row(values)
+        if want is None:  # unusual action types or invalid values: per-agent checks with clear errors
             want = np.array([[parse_action(a, v) for a, v in zip(self.possible_agents, values, strict=True)]])
         result = self.core.step(want)
         reward = result.reward.item(0)
@@ -271,8 +292,10 @@ class ConsensusParallelEnv(ParallelEnv):
         # iterating the (N, OBS_DIM) array yields the same row views as indexing it, at less cost per agent
         observations = dict(zip(agents, self.core.observe()[0], strict=True))
         rewards = dict.fromkeys(agents, reward)
-        terminations = dict.fromkeys(agents, False)
-        truncations = dict.fromkeys(agents, truncated)
+        # copies of prebuilt dicts (a fresh dict every step: callers may change theirs, RLlib adds "__all__"); while
+        # the episode runs agents is possible_agents, so the prebuilt ones have the right keys
+        terminations = self._all_false.copy()
+        truncations = (self._all_true if truncated else self._all_false).copy()
         infos = step_infos(result, 0, agents)
         self._renderer.record(result)
         if truncated:
