@@ -39,8 +39,10 @@ class ChannelParams:
 
     The configuration builds the block of its channel (``config.params``): the fields that share a name with a
     top-level keyword of :class:`~cnet_env.sim.config.ConsensusConfig` (``loss_prob``, ``backoff``, ``slot``,
-    ``tdma_reuse``, the user API of the package's channels, validated there) take its value, the others come
-    from ``ConsensusConfig(mac_params={...})``. This base block, the ``ideal`` channel's, has none.
+    ``tdma_reuse``: :data:`~cnet_env.sim.config.SHARED_PARAMS`, the user API of the package's channels) take its
+    value, the others come from ``ConsensusConfig(mac_params={...})``. The block that declares a shared keyword
+    checks it for every configuration, whatever its channel; what needs the time grid (whole steps of ``dt``,
+    ``slot >= tau``) the configuration checks. This base block, the ``ideal`` channel's, has none.
     """
 
 

@@ -39,6 +39,7 @@ import numpy as np
 from cnet_env.sim import registry
 from cnet_env.sim.channel_interface import Admission, Channel, ChannelParams, check_declarations
 from cnet_env.sim.topology import Topology
+from cnet_env.theory.checks import check_real
 
 if TYPE_CHECKING:  # the channels price themselves with cnet_env.theory.pricing, imported (scipy) on first use
     from cnet_env.sim.config import ConsensusConfig
@@ -51,12 +52,20 @@ class LossParams(ChannelParams):
 
     loss_prob: float = 0.1
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "loss_prob", check_real("loss_prob", self.loss_prob, low=0.0, high=1.0,
+                                                         high_open=True))
+
 
 @dataclass(frozen=True)
 class BackoffParams(ChannelParams):
     """``csma``'s parameter: the backoff window W·dt (``ConsensusConfig(backoff=...)``; ``None``: τ)."""
 
     backoff: float | None = None
+
+    def __post_init__(self) -> None:
+        # its range is a whole number of steps of dt, which the configuration checks (the block has no dt)
+        object.__setattr__(self, "backoff", check_real("backoff", self.backoff, optional=True))
 
 
 @dataclass(frozen=True)
@@ -66,6 +75,13 @@ class ScheduleParams(ChannelParams):
 
     slot: float | None = None
     tdma_reuse: bool = False
+
+    def __post_init__(self) -> None:
+        # the slot's range (>= τ, a whole number of steps of dt) is the configuration's: the block has no grid
+        object.__setattr__(self, "slot", check_real("slot", self.slot, optional=True))
+        if not isinstance(self.tdma_reuse, (bool, np.bool_)):
+            raise TypeError(f"tdma_reuse must be a bool, got {type(self.tdma_reuse).__name__} {self.tdma_reuse!r}")
+        object.__setattr__(self, "tdma_reuse", bool(self.tdma_reuse))
 
 
 class IdealChannel(Channel):

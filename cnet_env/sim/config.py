@@ -11,8 +11,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-import numpy as np
-
 from cnet_env.sim.graphs import EDGES_PREFIX, FAMILIES, Edges, distance2_coloring, normalize_graph
 from cnet_env.sim.registry import CHANNELS
 from cnet_env.sim.topology import COST_GRAPHS, Topology, make_topology
@@ -67,6 +65,25 @@ def whole_steps(name: str, duration: float, dt: float) -> int:
             f"{WHOLE_STEPS_RTOL:g}), got {name}={duration!r} ({ratio!r} steps)"
         )
     return steps
+
+
+#: The keywords of :class:`ConsensusConfig` that are fields of a channel's parameter block (the user API of the
+#: package's channels); each is checked by the block that declares it, whatever the configuration's channel.
+SHARED_PARAMS: tuple[str, ...] = ("loss_prob", "backoff", "slot", "tdma_reuse")
+
+
+def _check_shared(values: dict[str, Any]) -> dict[str, Any]:
+    """The shared keywords ``values`` (:data:`SHARED_PARAMS`), each checked by the first registered parameter block
+    that declares it (``loss_prob`` by ``bernoulli``'s, ``slot`` by ``tdma``'s, ...), so its range is stated once,
+    in the channel it belongs to, and a value out of it is refused on every channel as before.
+
+    :return: the values as the blocks normalised them
+    """
+    checked = {}
+    for name, value in values.items():
+        block = next(cls.Params for cls in CHANNELS.values() if name in {f.name for f in fields(cls.Params)})
+        checked[name] = getattr(block(**{name: value}), name)
+    return checked
 
 
 def _channel_params(channel: Any, mac: str, given: Any, shared: dict[str, Any]) -> Any:
@@ -168,10 +185,11 @@ class ConsensusConfig:
         dt = check_real("dt", self.dt, low=0.0, low_open=True)
         tau = check_real("tau", self.tau, low=0.0, low_open=True)
         tau_steps = whole_steps("tau", tau, dt)
-        if self.slot is None:
+        shared = _check_shared({name: getattr(self, name) for name in SHARED_PARAMS})
+        if shared["slot"] is None:
             slot, slot_steps = tau, tau_steps
         else:
-            slot = check_real("slot", self.slot)  # its range: whole_steps below
+            slot = shared["slot"]  # its range: whole_steps below
             slot_steps = whole_steps("slot", slot, dt)
             if slot_steps < tau_steps:
                 raise ValueError(f"slot must be >= tau={tau!r} (TDMA slot holds one packet), got slot={slot!r}")
@@ -179,9 +197,7 @@ class ConsensusConfig:
         mixing = check_real("mixing", self.mixing, low=0.0, high=1.0, low_open=True)
         if not isinstance(self.cost_graph, str) or self.cost_graph not in COST_GRAPHS:
             raise ValueError(f"cost_graph must be one of {COST_GRAPHS}, got {self.cost_graph!r}")
-        if not isinstance(self.tdma_reuse, (bool, np.bool_)):
-            raise TypeError(f"tdma_reuse must be a bool, got {type(self.tdma_reuse).__name__} {self.tdma_reuse!r}")
-        tdma_reuse = bool(self.tdma_reuse)
+        tdma_reuse = shared["tdma_reuse"]
         # like radius on another family: a setting that would change nothing is refused, not ignored
         if tdma_reuse and not scheduled:
             owners = " or ".join(f"mac={name!r}" for name, cls in CHANNELS.items() if cls.scheduled)
@@ -204,9 +220,8 @@ class ConsensusConfig:
                 "shorter slot or fewer agents"
             )
         # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
-        backoff = check_real("backoff", self.backoff, optional=True)  # its range: whole_steps
+        backoff, loss_prob = shared["backoff"], shared["loss_prob"]  # backoff's range: whole_steps
         backoff_steps = tau_steps if backoff is None else whole_steps("backoff", backoff, dt)
-        loss_prob = check_real("loss_prob", self.loss_prob, low=0.0, high=1.0, high_open=True)
         comm_cost = check_real("comm_cost", self.comm_cost, low=0.0)
         max_cycles = check_integer("max_cycles", self.max_cycles, low=1)
         params = _channel_params(channel, self.mac, self.mac_params,

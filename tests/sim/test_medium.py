@@ -151,6 +151,24 @@ def test_the_config_carries_its_channel_and_its_parameter_block() -> None:
         ConsensusConfig(mac="bernoulli", mac_params={"loss_prob": 0.2})  # a keyword of the configuration
 
 
+@pytest.mark.parametrize("block, name, value, error, message", [
+    (LossParams, "loss_prob", 1.5, ValueError, r"loss_prob must be in \[0, 1\), got 1.5"),
+    (BackoffParams, "backoff", "0.1", TypeError, r"backoff must be a real number or None, got str '0.1'"),
+    (ScheduleParams, "slot", True, TypeError, r"slot must be a real number or None, got bool True"),
+    (ScheduleParams, "tdma_reuse", 1, TypeError, r"tdma_reuse must be a bool, got int 1"),
+])
+def test_each_shared_keyword_is_checked_by_the_block_that_declares_it(
+        block: type, name: str, value: object, error: type[Exception], message: str) -> None:
+    """The block refuses its own parameter out of range, and the configuration refuses it through that block with
+    the same words on every channel (``loss_prob`` on ``aloha`` too), as it did when it held the checks."""
+    with pytest.raises(error, match=message):
+        block(**{name: value})
+    for mac in ("aloha", "tdma"):
+        with pytest.raises(error, match=message):
+            ConsensusConfig(mac=mac, **{name: value})
+    assert ScheduleParams(slot=1, tdma_reuse=np.bool_(True)) == ScheduleParams(slot=1.0, tdma_reuse=True)
+
+
 PATTERN = re.compile(r"graph is None|graph is not None|isinstance\([^)]*GraphTopology|shared_medium|complete_graph"
                      r"|isinstance\(starts, GraphStarts\)")
 
