@@ -40,7 +40,7 @@ from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
-from cnet_env.experiments.references import references_at_load
+from cnet_env.experiments.references import EvalOptions, references_at_load
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike
 from training.checkpoints import check_trust
@@ -216,15 +216,9 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     """
     args = cli.parse(EvaluateArgs, argv, prog=prog, description=description or EvaluateArgs.__doc__)
     cli.one_line_warnings(prog)
-    if args.n_copies < 2:
-        cli.error(prog, f"--n-copies must be an integer >= 2, got {args.n_copies}")
-    if not args.rel_stderr > 0:
-        cli.error(prog, f"--rel-stderr must be > 0, got {args.rel_stderr}")
-    if args.max_steps < 1:
-        cli.error(prog, f"--max-steps must be an integer >= 1, got {args.max_steps}")
-    if args.torch_threads < 1:
-        cli.error(prog, f"--torch-threads must be an integer >= 1, got {args.torch_threads}")
-    cli.check_option(prog, "--seed", args.seed, low=0, integer=True)
+    options = cli.build_or_exit(prog, EvalOptions, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+                                max_steps=args.max_steps, seed=args.seed, progress=args.progress, prog=prog)
+    cli.check_option(prog, "--torch-threads", args.torch_threads, low=1, integer=True)
     if args.json not in (None, "-"):  # before the evaluation, not after it
         cli.output_file(prog, "--json", args.json)
     torch.set_num_threads(args.torch_threads)
@@ -252,8 +246,7 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
     output: dict[str, Any] = record
     if args.compare:
         output = {"learned": record, "baselines": compare_at_load(record, learned=learned_contender(
-            run, record, not args.stochastic), n_copies=args.n_copies, rel_stderr=args.rel_stderr, seed=args.seed,
-            max_steps=args.max_steps, progress=args.progress, prog=prog)}
+            run, record, not args.stochastic), options=options)}
     if args.json == "-":
         print(files.dumps(output))
     else:
@@ -299,14 +292,14 @@ def learned_contender(run: TrainedRun, record: dict[str, Any], deterministic: bo
 
 
 def compare_at_load(record: dict[str, Any], *, learned: Contender | None = None,
-                    **run: Any) -> dict[str, dict[str, Any] | None]:
+                    options: EvalOptions | None = None) -> dict[str, dict[str, Any] | None]:
     """The references at a learned record's achieved load on its system
     (:func:`cnet_env.experiments.references.references_at_load`); none if no reference reaches that load.
 
     :param record: a record of :func:`evaluate_run`
     :param learned: the record's policy (:func:`learned_contender`): each reference is then also compared with it
         on common random numbers (its record's ``paired_difference``, ``paired_stderr``, ``z_paired``)
-    :param run: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``, ``progress``, ``prog``
+    :param options: how every reference is evaluated (``None``: :class:`EvalOptions`' defaults)
     :return: the references' records, JSON-ready
     """
     config = ConsensusConfig.from_kwargs(**record["config"])
@@ -314,7 +307,7 @@ def compare_at_load(record: dict[str, Any], *, learned: Contender | None = None,
     if not (load is not None and 0.0 < load < config.tau / config.dt):
         return {}
     paired = None if learned is None else (learned, (record["warmup_steps"], record["steps"]))
-    return files.jsonable(references_at_load(config, load, paired_with=paired, **run))
+    return files.jsonable(references_at_load(config, load, paired_with=paired, options=options or EvalOptions()))
 
 
 def format_references(references: dict[str, dict[str, Any] | None], learned: dict[str, Any] | None = None) -> str:

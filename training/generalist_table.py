@@ -39,7 +39,7 @@ from typing import Annotated, Any
 import tyro
 
 from cnet_env.experiments import backends, cli, files
-from cnet_env.experiments.references import et_cs_tuned_at_load, pair_with_references
+from cnet_env.experiments.references import EvalOptions, et_cs_tuned_at_load, pair_with_references
 from training import manifest
 from training.evaluate import evaluate_run, learned_contender
 from training.generalist import PLACEMENT_COPIES, load_generalist_run
@@ -71,14 +71,8 @@ class CellTask:
     """N."""
     target_load: float
     """L."""
-    n_copies: int
-    """Copies of every evaluation."""
-    rel_stderr: float
-    """Target relative standard error."""
-    seed: int
-    """The evaluations' seed."""
-    max_steps: int
-    """Cap on steps per copy."""
+    evaluation: EvalOptions
+    """How every evaluation of the cell runs (its copies, target error, seed and step cap; no progress bars)."""
     save_to: str | None = None
     """Write the cell here as JSON once scored (with ``settings``), so that a rerun reuses it."""
     settings: dict[str, Any] | None = None
@@ -92,15 +86,14 @@ def score_cell(task: CellTask) -> dict[str, Any]:
 
 
     tick = time.perf_counter()
-    placed = load_generalist_run(task.model).at(task.n_agents, task.target_load, seed=task.seed)
-    record = evaluate_run(task.model, n_copies=task.n_copies, rel_stderr=task.rel_stderr, seed=task.seed,
-                          max_steps=task.max_steps, overrides={"n_agents": task.n_agents}, run=placed)
-    reference = et_cs_tuned_at_load(placed.env_config, record["load"], n_copies=task.n_copies,
-                                    rel_stderr=task.rel_stderr, seed=task.seed, max_steps=task.max_steps,
-                                    progress=False)
+    options = task.evaluation
+    assert isinstance(options.seed, int)  # the table's --seed
+    placed = load_generalist_run(task.model).at(task.n_agents, task.target_load, seed=options.seed)
+    record = evaluate_run(task.model, n_copies=options.n_copies, rel_stderr=options.rel_stderr, seed=options.seed,
+                          max_steps=options.max_steps, overrides={"n_agents": task.n_agents}, run=placed)
+    reference = et_cs_tuned_at_load(placed.env_config, record["load"], options=options)
     pair_with_references(placed.env_config, {"et_cs": reference}, learned_contender(placed, record),
-                         (placed.env_config.dt, record["warmup_steps"], record["steps"]), n_copies=task.n_copies,
-                         seed=task.seed, max_steps=task.max_steps)
+                         (placed.env_config.dt, record["warmup_steps"], record["steps"]), options=options)
     calibration = placed.calibration or {}
     cell = {"n_agents": task.n_agents, "target_load": task.target_load, "load": record["load"],
             "cost": record["normalized_cost"], "stderr": record["stderr"],
@@ -213,10 +206,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         if not 0.0 < load <= 1.0:
             cli.error(PROG, f"--loads must lie in (0, 1], got {load}")
     # here, not in the cells: a cell that fails is retried (run_tasks), each try after its calibration's runs
-    cli.check_option(PROG, "--n-copies", args.n_copies, low=2, integer=True)
-    cli.check_option(PROG, "--rel-stderr", args.rel_stderr, low=0.0, low_open=True)
-    cli.check_option(PROG, "--seed", args.seed, low=0, integer=True)
-    cli.check_option(PROG, "--max-steps", args.max_steps, low=1, integer=True)
+    evaluation = cli.build_or_exit(PROG, EvalOptions, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+                                   seed=args.seed, max_steps=args.max_steps, progress=False)
     cli.check_option(PROG, "--workers", args.workers, low=1, integer=True)
     if args.cells_dir:
         cli.output_folder(PROG, "--cells-dir", args.cells_dir)
@@ -234,7 +225,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     settings = {"model": model, "n_copies": args.n_copies, "rel_stderr": args.rel_stderr, "seed": args.seed,
                 "max_steps": args.max_steps}
     cells = [(n, load) for n in args.n_agents for load in args.loads]
-    tasks = [CellTask(i, model, n, load, args.n_copies, args.rel_stderr, args.seed, args.max_steps,
+    tasks = [CellTask(i, model, n, load, evaluation,
                       None if cells_dir is None else str(cells_dir / f"n{n}_load{load:g}.json"), settings)
              for i, (n, load) in enumerate(cells)]
     done: dict[int, dict[str, Any]] = {}

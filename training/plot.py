@@ -35,7 +35,8 @@ from cnet_env import theory
 from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import cli, files
 from cnet_env.experiments.plots import plot_cost_vs_load
-from cnet_env.experiments.sweeps import build_point, run_point
+from cnet_env.experiments.references import EvalOptions
+from cnet_env.experiments.sweeps import build_point
 from cnet_env.sim.config import ConsensusConfig
 
 PROG = "python -m training.plot"
@@ -44,18 +45,13 @@ DEFAULT_LOADS: tuple[float, ...] = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8
 SCORER = "cnet_env.sweeps.run_point"  # its path before the layers (cnet_env.experiments.sweeps): caches stay valid
 
 
-def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float, ...], *, n_copies: int,
-                       rel_stderr: float, seed: int, max_steps: int = 1_000_000, progress: bool = False
+def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float, ...], options: EvalOptions
                        ) -> list[dict[str, Any]]:
     """Build and score TT/TDMA, ET/ALOHA and ET with carrier sense (on ALOHA) at each nominal load.
 
     :param config: the system (N, τ, dt; the channel is set per baseline)
     :param loads: nominal loads ρ (TDMA only for ρ <= 1; ET only where τ/ρ > dt)
-    :param n_copies: copies per evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: evaluation seed
-    :param max_steps: cap on the steps per copy
-    :param progress: draw a bar over the baselines on stderr
+    :param options: how each baseline is scored (its ``progress``: also a bar over the baselines on stderr)
     :return: one :func:`~cnet_env.experiments.sweeps.run_point` record per (policy, nominal load), with ``policy`` the
         label (``TT/TDMA``, ``ET/ALOHA``, ``ET-CS/ALOHA``) and ``nominal_load``
     """
@@ -66,28 +62,23 @@ def simulate_baselines(config: ConsensusConfig, loads: list[float] | tuple[float
         if config.tau / rho > config.dt:
             jobs += [("ET/ALOHA", "et", "aloha", rho), ("ET-CS/ALOHA", "et_cs", "aloha", rho)]
     records = []
-    points = ProgressBar(len(jobs), "baselines", unit="pt", delay=0.0, disable=not progress)
+    points = ProgressBar(len(jobs), "baselines", unit="pt", delay=0.0, disable=not options.progress)
     for label, policy, mac, rho in jobs:
         # the learned policy lives on its grid: the baselines are scored on the same grid
         point = build_point(policy, mac, config.n_agents, rho, tau=config.tau, dt=config.dt, grid=True)
-        with ProgressBar(max_steps, f"{label} at {rho:g}", disable=not progress) as bar:
-            record = run_point(point, seed=seed, target_rel_stderr=rel_stderr, n_copies=n_copies,
-                               max_steps=max_steps, **cli.progress_kwargs(run_point, bar))
-        cli.warn_if_imprecise(PROG, f"{label} at nominal load {rho:g}", record["normalized_cost"], record["stderr"],
-                              rel_stderr)
+        record = options.score(point, f"{label} at nominal load {rho:g}")
         records.append(files.jsonable({**record, "policy": label, "nominal_load": rho}))
         points.update()
     points.close()
     return records
 
 
-def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | tuple[float, ...], *, n_copies: int,
-                     rel_stderr: float, seed: int, max_steps: int = 1_000_000, progress: bool = False
-                     ) -> list[dict[str, Any]]:
+def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | tuple[float, ...],
+                     options: EvalOptions) -> list[dict[str, Any]]:
     """:func:`simulate_baselines`, reusing ``path`` when it holds the same settings."""
     key = files.jsonable({"n_agents": config.n_agents, "tau": config.tau, "dt": config.dt, "loads": list(loads),
-                        "n_copies": n_copies, "rel_stderr": rel_stderr, "seed": seed, "max_steps": max_steps,
-                        "scorer": SCORER})
+                          "n_copies": options.n_copies, "rel_stderr": options.rel_stderr, "seed": options.seed,
+                          "max_steps": options.max_steps, "scorer": SCORER})
     if path.exists():
         try:
             cached = files.read_json(path, keys=("key", "records"))
@@ -96,8 +87,7 @@ def cached_baselines(path: Path, config: ConsensusConfig, loads: list[float] | t
         else:
             if cached["key"] == key:
                 return cached["records"]
-    records = simulate_baselines(config, loads, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                 max_steps=max_steps, progress=progress)
+    records = simulate_baselines(config, loads, options)
     files.write_json(path, {"key": key, "records": records})
     return records
 
@@ -236,10 +226,8 @@ def main(argv: list[str] | None = None) -> Path:
     """
     args = cli.parse(PlotArgs, argv, prog=PROG, description=PlotArgs.__doc__)
     cli.one_line_warnings(PROG)
-    if args.n_copies < 2:
-        cli.error(PROG, f"--n-copies must be an integer >= 2, got {args.n_copies}")
-    if not args.rel_stderr > 0:
-        cli.error(PROG, f"--rel-stderr must be > 0, got {args.rel_stderr}")
+    options = cli.build_or_exit(PROG, EvalOptions, n_copies=args.n_copies, rel_stderr=args.rel_stderr,
+                                seed=args.seed, max_steps=args.max_steps, progress=args.progress, prog=PROG)
     if not args.loads or any(not rho > 0 for rho in args.loads):
         cli.error(PROG, f"--loads must be one or more loads > 0, got {list(args.loads)}")
     sweeps = [Path(folder) for folder in args.sweep]
@@ -261,9 +249,7 @@ def main(argv: list[str] | None = None) -> Path:
     if len(systems) > 1:
         cli.error(PROG, f"the sweeps are of different systems (N, τ, dt): {sorted(systems)}")
     output = cli.output_file(PROG, "--output", args.output if args.output else sweeps[0] / "cost_vs_load.png")
-    baselines = cached_baselines(output.with_name("baselines.json"), config, args.loads, n_copies=args.n_copies,
-                                 rel_stderr=args.rel_stderr, seed=args.seed, max_steps=args.max_steps,
-                                 progress=args.progress)
+    baselines = cached_baselines(output.with_name("baselines.json"), config, args.loads, options)
     plot_plane(output, config, learned, baselines, args.ymax)
     write_points(output.with_suffix(""), learned, baselines)
     print(f"wrote {output} and {output.with_suffix('.csv')}")

@@ -58,7 +58,7 @@ from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.files import DamagedFileError
-from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, et_cs_tuned_at_load, match_load
+from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, EvalOptions, et_cs_tuned_at_load, match_load
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
@@ -387,8 +387,8 @@ def window_check(config: ConsensusConfig, rules: np.ndarray, extra_window: float
 def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
     """Tuned ET-CS at the budget: its window, Δ, cost and load (the warm start)."""
     assert cfg.target_load is not None
-    record = et_cs_tuned_at_load(system, cfg.target_load, n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr,
-                                 seed=cfg.seed + 3, progress=cfg.progress_bar)
+    record = et_cs_tuned_at_load(system, cfg.target_load, options=EvalOptions(
+        n_copies=cfg.eval_copies, rel_stderr=cfg.eval_rel_stderr, seed=cfg.seed + 3, progress=cfg.progress_bar))
     return {key: record[key] for key in ("backoff", "delta", "normalized_cost", "stderr", "load")}
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import math
 import os
 import sys
 from collections.abc import Iterator
@@ -51,7 +50,7 @@ import torch
 from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.cli import Flat
-from cnet_env.experiments.references import references_at_load
+from cnet_env.experiments.references import EvalOptions, references_at_load
 from cnet_env.sim.config import ConsensusConfig
 from training.checkpoints import latest_checkpoint
 from training.evaluate import evaluate_run, learned_contender
@@ -159,16 +158,12 @@ def train_one(base: TrainConfig, value: float, sweep_dir: Path, swept: str = "co
     return run_dir
 
 
-def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, seed: int,
-                   max_steps: int = 1_000_000, progress: bool = True, sampled: bool = True) -> list[dict[str, Any]]:
+def evaluate_sweep(run_dirs: list[Path], options: EvalOptions, *, sampled: bool = True) -> list[dict[str, Any]]:
     """Evaluate every run, with deterministic and (unless ``sampled`` is False) with sampled actions.
 
     :param run_dirs: run folders
-    :param n_copies: copies per evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: evaluation seed (the same for every run: common random numbers across λ)
-    :param max_steps: cap on the steps per copy
-    :param progress: draw a progress bar for an evaluation that takes more than a few seconds
+    :param options: copies, target relative standard error, seed (the same for every run: common random numbers
+        across λ), step cap and progress bar of every evaluation
     :param sampled: also evaluate with sampled actions (where the run's policy has a sampled form:
         ``samples_actions``; a search's rule has none)
     :return: one record per run and action mode (see :func:`training.evaluate.evaluate_run`)
@@ -179,46 +174,38 @@ def evaluate_sweep(run_dirs: list[Path], *, n_copies: int, rel_stderr: float, se
         run = load_trained(run_dir, "final")
         for deterministic in (True, False) if sampled and run.samples_actions else (True,):
             mode = "deterministic" if deterministic else "sampled"
-            with ProgressBar(max_steps, f"{run_dir.name} {mode}", disable=not progress) as bar:
-                record = evaluate_run(run_dir, "final", n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                                      deterministic=deterministic, max_steps=max_steps, progress=bar, run=run)
+            with ProgressBar(options.max_steps, f"{run_dir.name} {mode}", disable=not options.progress) as bar:
+                record = evaluate_run(run_dir, "final", n_copies=options.n_copies, rel_stderr=options.rel_stderr,
+                                      seed=options.seed, deterministic=deterministic, max_steps=options.max_steps,
+                                      progress=bar, run=run)
             cli.warn_if_imprecise(PROG, f"{run_dir.name}, {mode} actions", record["normalized_cost"],
-                                  record["stderr"], rel_stderr)
+                                  record["stderr"], options.rel_stderr)
             record["train_wall_s"] = summary.get("wall_s_total")
             record["env_share_of_learn"] = files.jsonable(summary.get("env_share_of_learn"))
             records.append(record)
     return records
 
 
-def compare(records: list[dict[str, Any]], *, n_copies: int, rel_stderr: float, seed: int,
-            max_steps: int = 1_000_000, progress: bool = True) -> list[dict[str, Any]]:
+def compare(records: list[dict[str, Any]], options: EvalOptions) -> list[dict[str, Any]]:
     """For each learned record, the baselines at its achieved load (one flat row per record).
 
     :param records: learned-policy records from :func:`evaluate_sweep`
-    :param n_copies: copies per baseline evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: evaluation seed
-    :param max_steps: cap on the steps per copy
-    :param progress: draw a progress bar for an evaluation that takes more than a few seconds
+    :param options: how every baseline is evaluated
     :return: rows with the learned figures and ``et_*``, ``et_cs_*``, ``tt_tdma_*`` columns
     """
-    return [compare_record(record, n_copies=n_copies, rel_stderr=rel_stderr, seed=seed, max_steps=max_steps,
-                           progress=progress) for record in records]
+    return [compare_record(record, options) for record in records]
 
 
-def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, seed: int,
-                   max_steps: int = 1_000_000, progress: bool = True) -> dict[str, Any]:
+def compare_record(record: dict[str, Any], options: EvalOptions | None = None, **fields: Any) -> dict[str, Any]:
     """One row of :func:`compare`: a learned record and the references at its achieved load
     (:func:`cnet_env.experiments.references.references_at_load`).
 
     :param record: a learned-policy record from :func:`evaluate_sweep`
-    :param n_copies: copies per baseline evaluation
-    :param rel_stderr: target relative standard error
-    :param seed: evaluation seed
-    :param max_steps: cap on the steps per copy
-    :param progress: draw a progress bar for an evaluation that takes more than a few seconds
+    :param options: how every baseline is evaluated
+    :param fields: instead of ``options``, its fields (``n_copies=…, rel_stderr=…``), as before it existed
     :return: the row (the learned figures alone where no baseline has this load)
     """
+    options = EvalOptions(**{"prog": PROG, **fields}) if options is None else options
     config = ConsensusConfig.from_kwargs(**record["config"])
     learned = {"comm_cost": record["comm_cost"], "target_load": record.get("target_load"),
                "features": record.get("features"), "deterministic": record["deterministic"], "load": record["load"],
@@ -229,8 +216,7 @@ def compare_record(record: dict[str, Any], *, n_copies: int, rel_stderr: float, 
         return learned
     # the learned policy is scored again beside each reference on common random numbers (z_<reference>_paired)
     contender = learned_contender(load_trained(record["run_dir"], "final"), record, record["deterministic"])
-    refs = references_at_load(config, record["load"], n_copies=n_copies, rel_stderr=rel_stderr, seed=seed,
-                              max_steps=max_steps, progress=progress, prog=PROG,
+    refs = references_at_load(config, record["load"], options=options,
                               paired_with=(contender, (record["warmup_steps"], record["steps"])))
     return files.jsonable({**learned, **flatten_references(refs, config)})
 
@@ -332,8 +318,8 @@ class LambdaTask:
     """The sweep folder, as given."""
     cwd: str
     """The calling process's working directory."""
-    evaluation: dict[str, Any]
-    """Keywords of :func:`evaluate_sweep`: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``."""
+    evaluation: EvalOptions
+    """How the run is evaluated (without progress bars)."""
     swept: str = "comm_cost"
     """What ``comm_cost`` holds: λ, or a load budget (``target_load``)."""
     sampled: bool = True
@@ -352,7 +338,7 @@ def run_lambda(task: LambdaTask) -> dict[str, Any]:
             run_dir = train_one(task.base, task.comm_cost, Path(task.sweep_dir), task.swept)
         except SweepInterrupted as stop:
             return {"interrupted": stop.summary}
-        return {"records": evaluate_sweep([run_dir], progress=False, sampled=task.sampled, **task.evaluation)}
+        return {"records": evaluate_sweep([run_dir], task.evaluation, sampled=task.sampled)}
 
 
 @dataclass(frozen=True)
@@ -363,13 +349,13 @@ class CompareTask:
     """Its position among the records."""
     record: dict[str, Any]
     """The learned record (from :func:`evaluate_sweep`)."""
-    evaluation: dict[str, Any]
-    """Keywords of :func:`compare_record`: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``."""
+    evaluation: EvalOptions
+    """How its baselines are evaluated (without progress bars)."""
 
 
 def compare_task(task: CompareTask) -> dict[str, Any]:
     """:func:`compare_record` of one record, without progress bars: the body of one parallel task."""
-    return compare_record(task.record, progress=False, **task.evaluation)
+    return compare_record(task.record, task.evaluation)
 
 
 def _parallel(args: SweepArgs) -> bool:
@@ -406,14 +392,12 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
     """
     args = cli.parse(SweepArgs, argv, prog=PROG, description=__doc__.split("\n\n")[0])
     cli.one_line_warnings(PROG)
-    if args.sweep_eval_copies < 2:
-        cli.error(PROG, f"--sweep-eval-copies must be an integer >= 2, got {args.sweep_eval_copies}")
-    if not (math.isfinite(args.sweep_rel_stderr) and args.sweep_rel_stderr > 0):
-        cli.error(PROG, f"--sweep-rel-stderr must be a finite number > 0, got {args.sweep_rel_stderr}")
-    if args.sweep_seed < 0:
-        cli.error(PROG, f"--sweep-seed must be an integer >= 0, got {args.sweep_seed}")
-    if args.sweep_max_steps < 1:
-        cli.error(PROG, f"--sweep-max-steps must be an integer >= 1, got {args.sweep_max_steps}")
+    # the parallel tasks' evaluations draw no bars (they would interleave); those in this process may
+    evaluation = cli.build_or_exit(
+        PROG, EvalOptions, {"n_copies": "--sweep-eval-copies", "rel_stderr": "--sweep-rel-stderr",
+                            "seed": "--sweep-seed", "max_steps": "--sweep-max-steps"},
+        n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr, seed=args.sweep_seed,
+        max_steps=args.sweep_max_steps, progress=False, prog=PROG)
     if args.workers is not None and args.workers < 1:
         cli.error(PROG, f"--workers must be an integer >= 1, got {args.workers}")
     if args.ray_address is not None and args.backend != "ray":
@@ -435,8 +419,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         sweep_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # a file of that name, a file on the way, no permission
         cli.error(PROG, f"--output-dir {base.output_dir}: cannot create the sweep folder ({exc})", usage=False)
-    evaluation: dict[str, Any] = dict(n_copies=args.sweep_eval_copies, rel_stderr=args.sweep_rel_stderr,
-                                      seed=args.sweep_seed, max_steps=args.sweep_max_steps)
+    shown = dataclasses.replace(evaluation, progress=base.progress_bar)
 
     if _parallel(args):
         # the runs' own bars would interleave: one bar over the runs instead
@@ -458,7 +441,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
             return {"records": [], "exit_status": stop.summary["exit_status"]}
         except (RunFolderError, files.DamagedFileError, FileNotFoundError) as exc:
             cli.error(PROG, str(exc), usage=False)
-        records = evaluate_sweep(run_dirs, progress=base.progress_bar, sampled=args.sweep_sampled, **evaluation)
+        records = evaluate_sweep(run_dirs, shown, sampled=args.sweep_sampled)
     write_table(sweep_dir / "sweep", records)
     for r in records:
         swept_label = f"λ={r['comm_cost']:<8g}" if swept == "comm_cost" else f"target={r['target_load']:<6g}"
@@ -470,7 +453,7 @@ def run_command(argv: list[str] | None = None) -> dict[str, Any]:
         rows = _run_tasks(args, compare_task, [CompareTask(i, record, evaluation) for i, record in enumerate(records)],
                           "compare", base.progress_bar)
     elif args.compare:
-        rows = compare(records, progress=base.progress_bar, **evaluation)
+        rows = compare(records, shown)
     if args.compare:
         write_table(sweep_dir / "comparison", rows)
         print(format_comparison(rows))

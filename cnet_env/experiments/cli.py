@@ -24,7 +24,7 @@ import os
 import sys
 import tempfile
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -225,6 +225,29 @@ def check_option(prog: str, flag: str, value: Any, *, low: float, high: float | 
                        high_open=high_open)
     except (TypeError, ValueError) as exc:
         error(prog, str(exc))
+
+
+def build_or_exit(prog: str, build: Callable[..., T], flags: Mapping[str, str] | None = None, /, **values: Any
+                  ) -> T:
+    """``build(**values)`` (an options object that checks its fields), with its ``ValueError``/``TypeError`` turned
+    into a usage error (:func:`error`) that names the option instead of the field, before any work.
+
+    :param prog: the command
+    :param build: the class (or function) that checks the values, naming the field first in its message
+    :param flags: each field's option where it is not ``--`` + the field with dashes (``{"n_copies":
+        "--sweep-eval-copies"}``)
+    :param values: the fields, by name (``prog`` among them too: the first three parameters are positional)
+    :return: what ``build`` returned
+    :raises UsageError: ``build`` refused a value
+    """
+    try:
+        return build(**values)
+    except (TypeError, ValueError) as exc:
+        message = str(exc)
+        field = next((name for name in values if message.startswith(f"{name} ")), None)
+        if field is not None:
+            message = (flags or {}).get(field, "--" + field.replace("_", "-")) + message[len(field):]
+        error(prog, message)
 
 
 def output_folder(prog: str, option: str, path: str | os.PathLike[str]) -> Path:

@@ -31,6 +31,8 @@ import warnings
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import numpy as np
+
 from cnet_env import theory
 from cnet_env.evaluation.grid import EvaluationResult
 from cnet_env.evaluation.paired import Contender, common_window, evaluate_paired, paired_difference
@@ -40,11 +42,13 @@ from cnet_env.experiments.sweeps import Point, build_point, make_point, run_poin
 from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import seed_sequence
+from cnet_env.theory.checks import check_integer, check_real
 from cnet_env.theory.pricing import Prediction
 
 T = TypeVar("T")
 
 __all__ = [
+    "EvalOptions",
     "LOAD_MATCH_RTOL",
     "PAIRED_SLOPE_STEP",
     "match_load",
@@ -77,17 +81,39 @@ SELECTION_MARGIN = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
-class _Run:
-    """How every reference run is scored (:func:`cnet_env.experiments.sweeps.run_point`)."""
+class EvalOptions:
+    """How every reference run is scored (:func:`cnet_env.experiments.sweeps.run_point`): the one set of evaluation
+    options that the references, the trainers' comparisons and their command lines pass on, checked here."""
 
     n_copies: int = 128
+    """Copies of each run (an integer >= 2)."""
     rel_stderr: float = 0.005
-    seed: int = 0
+    """Each run's target relative standard error of the normalised cost (> 0): it stops there or at
+    :attr:`max_steps`."""
+    seed: int | np.random.SeedSequence = 0
+    """The runs' seed (an integer >= 0 or a ``numpy.random.SeedSequence``); the selection runs of a tuned
+    reference use seeds spawned from it."""
     max_steps: int = 1_000_000
+    """Cap on the steps per copy of each run after its warm-up (an integer >= 1)."""
     progress: bool = True
+    """Draw a progress bar per run on stderr."""
     prog: str = "cnet_env.experiments.references"
+    """The program named in the warnings of a run that missed its error target."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "n_copies", check_integer("n_copies", self.n_copies, low=2))
+        object.__setattr__(self, "rel_stderr", check_real("rel_stderr", self.rel_stderr, low=0.0, low_open=True))
+        if not isinstance(self.seed, np.random.SeedSequence):
+            object.__setattr__(self, "seed", check_integer("seed", self.seed, low=0))
+        object.__setattr__(self, "max_steps", check_integer("max_steps", self.max_steps, low=1))
+        if not isinstance(self.progress, (bool, np.bool_)):
+            raise TypeError(f"progress must be a bool, got {type(self.progress).__name__} {self.progress!r}")
+        if not isinstance(self.prog, str):
+            raise TypeError(f"prog must be a str, got {type(self.prog).__name__} {self.prog!r}")
 
     def score(self, point: Point, what: str, seed: Any = None, rel_stderr: float | None = None) -> dict[str, Any]:
+        """The :func:`~cnet_env.experiments.sweeps.run_point` record of ``point`` (labelled ``what``) with these
+        options, ``seed`` and ``rel_stderr`` in place of the options' where given; warns if it missed its target."""
         rel = self.rel_stderr if rel_stderr is None else rel_stderr
         with ProgressBar(self.max_steps, what, disable=not self.progress) as bar:
             record = run_point(point, seed=self.seed if seed is None else seed, target_rel_stderr=rel,
@@ -95,10 +121,6 @@ class _Run:
                                **cli.progress_kwargs(run_point, bar))
         cli.warn_if_imprecise(self.prog, what, record["normalized_cost"], record["stderr"], rel)
         return record
-
-    def selection_seed(self) -> Any:
-        """A seed independent of :attr:`seed`, for the runs that choose a setting."""
-        return seed_sequence(self.seed).spawn(1)[0]
 
 
 def _channel_kwargs(config: ConsensusConfig) -> dict[str, Any]:
@@ -128,7 +150,8 @@ def _check_load(config: ConsensusConfig, load: float) -> float:
     return float(load)
 
 
-def tt_tdma_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any] | None:
+def tt_tdma_at_load(config: ConsensusConfig, load: float, options: EvalOptions = EvalOptions()
+                    ) -> dict[str, Any] | None:
     """TT on TDMA at ``load`` (slot τ/load), or ``None`` above load 1.
 
     TT's events fall on its grid and its step cost is exact in expectation for any dt, so its answer does not
@@ -138,7 +161,7 @@ def tt_tdma_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[st
 
     :param config: the learned system (N, τ)
     :param load: the load to match
-    :param run: ``n_copies``, ``rel_stderr``, ``seed``, ``max_steps``, ``progress``, ``prog``
+    :param options: how the run is scored (:class:`EvalOptions`)
     :return: the :func:`~cnet_env.experiments.sweeps.run_point` record, with ``theory`` (Theorem 3 at its own load) and
         ``theory_at_load`` (at ``load``)
     """
@@ -146,21 +169,21 @@ def tt_tdma_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[st
     if load > 1.0:
         return None
     point = _tt_tdma_point(config, load)
-    record = _Run(**run).score(point, f"TT/TDMA at load {load:.4g}")
+    record = options.score(point, f"TT/TDMA at load {load:.4g}")
     record["theory_at_load"] = float(theory.tt_tdma_cost(load))
     return record
 
 
-def et_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any]:
+def et_at_load(config: ConsensusConfig, load: float, options: EvalOptions = EvalOptions()) -> dict[str, Any]:
     """The paper's ET on ``config``'s channel with Δ for ``load`` (on the grid: the discrete trigger's load).
 
     :param config: the learned system
     :param load: the load to match
-    :param run: as in :func:`tt_tdma_at_load`
+    :param options: how each run is scored (:class:`EvalOptions`)
     :return: the record (``theory``: the paper's formula for that channel, where there is one)
     """
     load = _check_load(config, load)
-    return _Run(**run).score(_et_point(config, load), f"ET at load {load:.4g}")
+    return options.score(_et_point(config, load), f"ET at load {load:.4g}")
 
 
 def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load: float, initial: float, *,
@@ -218,7 +241,7 @@ def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load
     return result, parameter, within(achieved)
 
 
-def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, what: str, *, seed: Any = None,
+def _matched(point_for: Callable[[float], Point], load: float, runner: EvalOptions, what: str, *, seed: Any = None,
              rel_stderr: float | None = None, iterations: int = 4, initial: float | None = None,
              exponent: float = 1.0) -> tuple[dict[str, Any], float]:
     """:func:`match_load` of ``runner.score(point_for(parameter))`` runs (each to the run settings' error target).
@@ -236,7 +259,7 @@ def _matched(point_for: Callable[[float], Point], load: float, runner: _Run, wha
 
 
 def et_cs_at_load(config: ConsensusConfig, load: float, backoff: float | None = None, *, match_seed: Any = None,
-                  match_rel_stderr: float | None = None, **run: Any) -> dict[str, Any]:
+                  match_rel_stderr: float | None = None, options: EvalOptions = EvalOptions()) -> dict[str, Any]:
     """ET with carrier sense whose achieved load matches ``load``: ``build_point("et_cs", …)`` at an adjusted ρ.
 
     Carrier sense defers and cancels triggers, so its achieved load is below the nominal ρ that sets its Δ; the
@@ -247,11 +270,11 @@ def et_cs_at_load(config: ConsensusConfig, load: float, backoff: float | None = 
     :param backoff: the backoff window (time, a whole number of steps; ``None``: τ)
     :param match_seed: the runs' seed (default: the run settings' ``seed``)
     :param match_rel_stderr: their target relative standard error (default: the run settings' ``rel_stderr``)
-    :param run: as in :func:`tt_tdma_at_load`
+    :param options: how each run is scored (:class:`EvalOptions`)
     :return: the record of the last run, with ``target_load``
     """
     load = _check_load(config, load)
-    runner = _Run(**run)
+    runner = options
 
     def make(rho: float) -> Point:
         return _et_cs_point(config, rho, backoff)
@@ -262,7 +285,7 @@ def et_cs_at_load(config: ConsensusConfig, load: float, backoff: float | None = 
 
 
 def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple[float, ...] = ET_CS_WINDOWS_TAU,
-                        **run: Any) -> dict[str, Any]:
+                        options: EvalOptions = EvalOptions()) -> dict[str, Any]:
     """ET with carrier sense at ``load`` with the backoff window that minimises its cost there.
 
     The selection has two rounds, so that the chosen window is not the noise of one run:
@@ -278,20 +301,21 @@ def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple
     :param config: the learned system
     :param load: the load to match
     :param windows_tau: the windows searched, in units of τ
-    :param run: as in :func:`tt_tdma_at_load`
+    :param options: how each run is scored (:class:`EvalOptions`)
     :return: the record, with ``backoff`` (the chosen window), ``backoff_steps`` and ``window_search``
         (``[{"backoff", "load", "normalized_cost", "stderr", "round"}, ...]`` of the selection runs)
     """
     load = _check_load(config, load)
-    runner = _Run(**run)
+    runner = options
     steps = sorted({max(0, round(w * config.tau / config.dt)) for w in windows_tau})
     if not steps:
         raise ValueError("windows_tau must hold at least one window")
 
     def select(window: int, round_: int, rel_stderr: float) -> dict[str, Any]:
-        # a fresh seed object per run (a SeedSequence that runs spawn from changes); round 1's is selection_seed()
+        # a fresh seed object per run (a SeedSequence that runs spawn from changes), one child of the seed per round
         seed = seed_sequence(runner.seed).spawn(2)[round_ - 1]
-        rec = et_cs_at_load(config, load, window * config.dt, match_seed=seed, match_rel_stderr=rel_stderr, **run)
+        rec = et_cs_at_load(config, load, window * config.dt, match_seed=seed, match_rel_stderr=rel_stderr,
+                            options=options)
         return {"backoff": window * config.dt, "backoff_steps": window, "load": rec["load"],
                 "normalized_cost": rec["normalized_cost"], "stderr": rec["stderr"], "round": round_}
 
@@ -304,7 +328,7 @@ def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple
         finals = [select(row["backoff_steps"], 2, runner.rel_stderr) for row in close]
         search += finals
         best = min(finals, key=lambda row: row["normalized_cost"])
-    record = et_cs_at_load(config, load, best["backoff"], **run)
+    record = et_cs_at_load(config, load, best["backoff"], options=options)
     record.update(backoff_steps=best["backoff_steps"], window_search=search)
     return record
 
@@ -320,7 +344,8 @@ def centralized_point(config: ConsensusConfig, threshold: float, load: float) ->
                       grid=True)
 
 
-def centralized_at_load(config: ConsensusConfig, load: float, **run: Any) -> dict[str, Any]:
+def centralized_at_load(config: ConsensusConfig, load: float, options: EvalOptions = EvalOptions()
+                        ) -> dict[str, Any]:
     """:class:`~cnet_env.policies.CentralizedScheduler` with its threshold θ tuned until its load matches.
 
     The threshold starts at :func:`~cnet_env.policies.centralized_threshold_guess` and is moved as
@@ -328,11 +353,11 @@ def centralized_at_load(config: ConsensusConfig, load: float, **run: Any) -> dic
 
     :param config: the learned system (complete graph; a channel that starts requests at once)
     :param load: the load to match, in (0, 1)
-    :param run: as in :func:`tt_tdma_at_load`
+    :param options: how each run is scored (:class:`EvalOptions`)
     :return: the record, with ``threshold`` and ``target_load``
     """
     load = _check_load(config, load)
-    runner = _Run(**run)
+    runner = options
     system = dataclasses.replace(config, comm_cost=0.0)
     record, threshold = _matched(lambda theta: centralized_point(system, theta, load), load, runner,
                                  f"centralised at load {load:.4g}", iterations=6,
@@ -344,7 +369,7 @@ def centralized_at_load(config: ConsensusConfig, load: float, **run: Any) -> dic
 
 def references_at_load(config: ConsensusConfig, load: float, *,
                        paired_with: tuple[Contender, tuple[int, int]] | None = None,
-                       **run: Any) -> dict[str, dict[str, Any] | None]:
+                       options: EvalOptions = EvalOptions()) -> dict[str, dict[str, Any] | None]:
     """Every reference at ``load`` on the learned system: ``{"tt_tdma", "et_<mac>", "et_cs", "centralized"}``.
 
     ``tt_tdma`` is ``None`` above load 1 and ``centralized`` at load 1 or more (one packet at a time carries
@@ -354,17 +379,17 @@ def references_at_load(config: ConsensusConfig, load: float, *,
     :param load: the learned policy's achieved load
     :param paired_with: the learned policy and its own run's ``(warmup_steps, steps)`` on ``config``'s dt: then
         every reference is also compared with it on common random numbers (:func:`pair_with_references`)
-    :param run: as in :func:`tt_tdma_at_load`
+    :param options: how each run is scored (:class:`EvalOptions`)
     :return: the records
     """
-    out: dict[str, dict[str, Any] | None] = {"tt_tdma": tt_tdma_at_load(config, load, **run)}
-    out[f"et_{config.mac}"] = et_at_load(config, load, **run)
-    out["et_cs"] = et_cs_tuned_at_load(config, load, **run)
+    out: dict[str, dict[str, Any] | None] = {"tt_tdma": tt_tdma_at_load(config, load, options=options)}
+    out[f"et_{config.mac}"] = et_at_load(config, load, options=options)
+    out["et_cs"] = et_cs_tuned_at_load(config, load, options=options)
     central_ok = load < 1.0 and config.topology.group_reset and config.channel.admits_immediately
-    out["centralized"] = centralized_at_load(config, load, **run) if central_ok else None
+    out["centralized"] = centralized_at_load(config, load, options=options) if central_ok else None
     if paired_with is not None:
         learned, (warmup_steps, steps) = paired_with
-        pair_with_references(config, out, learned, (config.dt, warmup_steps, steps), **run)
+        pair_with_references(config, out, learned, (config.dt, warmup_steps, steps), options=options)
     return out
 
 
@@ -390,22 +415,9 @@ def reference_point(config: ConsensusConfig, name: str, record: dict[str, Any]) 
     raise ValueError(f"name must be tt_tdma, et_{config.mac}, et_cs or centralized, got {name!r}")
 
 
-def _tunable(config: ConsensusConfig, name: str, record: dict[str, Any]
-             ) -> tuple[float, Callable[[float], Point], float] | None:
-    """The continuous parameter a reference's load follows: ``(its value in record, the point at a value, the sign
-    of d load / d parameter)``, or ``None`` for TT on TDMA (its load is set exactly by its slot)."""
-    if name in (f"et_{config.mac}", "et_cs"):
-        backoff = record.get("backoff")
-        return (float(record["rho"]), (lambda rho: _et_point(config, rho)) if name != "et_cs" else
-                (lambda rho: _et_cs_point(config, rho, backoff)), 1.0)
-    if name == "centralized":
-        system = dataclasses.replace(config, comm_cost=0.0)
-        return float(record["threshold"]), lambda theta: centralized_point(system, theta, record["target_load"]), -1.0
-    return None
-
-
 def pair_with_references(config: ConsensusConfig, references: dict[str, dict[str, Any] | None], learned: Contender,
-                         learned_run: tuple[float, int, int], **run: Any) -> dict[str, Any]:
+                         learned_run: tuple[float, int, int], options: EvalOptions = EvalOptions()
+                         ) -> dict[str, Any]:
     """Score ``learned`` and every reference of ``references`` again on common random numbers, and add to each
     reference's record the paired difference reference − learned, at the learned policy's load.
 
@@ -430,12 +442,12 @@ def pair_with_references(config: ConsensusConfig, references: dict[str, dict[str
         ``paired_warmup_time``/``paired_measure_time`` (the window)
     :param learned: the learned policy
     :param learned_run: ``(dt, warmup_steps, steps)`` of its own evaluation
-    :param run: ``n_copies``, ``seed``, ``max_steps`` (as in :func:`tt_tdma_at_load`; ``rel_stderr``,
-        ``progress`` and ``prog`` are not used: the window fixes each run's length)
+    :param options: its ``n_copies`` and ``seed`` (``rel_stderr``, ``max_steps``, ``progress`` and ``prog`` are
+        not used: the window fixes each run's length)
     :return: ``{"seed", "n_copies", "warmup_time", "measure_time", "learned_cost", "learned_stderr",
         "learned_load"}``: the paired runs' settings and the learned policy's figures on them
     """
-    settings = _Run(**run)
+    settings = options
     chosen = {name: record for name, record in references.items() if record is not None}
     window = common_window([learned_run] + [(record["dt"], record["warmup_steps"], record["steps"])
                                             for record in chosen.values()])

@@ -115,12 +115,12 @@ def test_bad_input_is_refused_before_any_run():
 def test_references_are_paired_with_the_learned_rule():
     """pair_with_references scores the learned rule and each chosen reference on one window and seed, and each
     reference's record gains the paired figures, consistent with its paired run."""
-    quick = dict(n_copies=16, rel_stderr=0.05, seed=3, max_steps=4000, progress=False)
+    quick = references.EvalOptions(n_copies=16, rel_stderr=0.05, seed=3, max_steps=4000, progress=False)
     learned = _et("learned", 0.5)
     mine = evaluate_on_grid(learned.make_policy(), CONFIG, n_copies=16, seed=3, target_rel_stderr=0.05,
                             max_steps=4000)
     refs = references.references_at_load(CONFIG, mine.load, paired_with=(learned, (mine.warmup_steps, mine.steps)),
-                                         **quick)
+                                         options=quick)
     for name, record in refs.items():
         assert record is not None, name
         assert record["paired_unmoved_difference"] == pytest.approx(

@@ -18,7 +18,7 @@ from cnet_env.policies import CentralizedScheduler, centralized_threshold_guess
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_BUSY, ConsensusCore
 
-QUICK = dict(n_copies=32, rel_stderr=0.03, seed=3, max_steps=20_000, progress=False)
+QUICK = references.EvalOptions(n_copies=32, rel_stderr=0.03, seed=3, max_steps=20_000, progress=False)
 
 
 def _disagreement(x: np.ndarray) -> np.ndarray:
@@ -83,19 +83,19 @@ def test_scheduler_refuses_what_it_is_not_defined_for():
 
 def test_centralized_and_tt_meet_the_load():
     config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
-    central = references.centralized_at_load(config, 0.5, **QUICK)
+    central = references.centralized_at_load(config, 0.5, options=QUICK)
     assert abs(central["load"] / 0.5 - 1) < references.LOAD_MATCH_RTOL
     assert central["threshold"] > 0 and central["collision_rate"] == 0
-    tt = references.tt_tdma_at_load(config, 0.6, **QUICK)
+    tt = references.tt_tdma_at_load(config, 0.6, options=QUICK)
     assert tt["load"] == pytest.approx(0.6, rel=1e-9)  # on a grid of its own: slot τ/0.6 exactly
-    assert references.tt_tdma_at_load(config, 1.5, **QUICK) is None
+    assert references.tt_tdma_at_load(config, 1.5, options=QUICK) is None
 
 
 def test_et_cs_tuning_picks_the_cheapest_window_and_rescores_it():
     """Round 1 scores every window once; the windows within SELECTION_MARGIN combined standard errors of the
     cheapest are scored again on another seed (round 2), and the cheapest there is re-scored on the run's seed."""
     config = ConsensusConfig(n_agents=3, mac="aloha", tau=0.1, dt=0.01)
-    record = references.et_cs_tuned_at_load(config, 0.5, windows_tau=(0.0, 0.25, 1.0, 1.02), **QUICK)
+    record = references.et_cs_tuned_at_load(config, 0.5, windows_tau=(0.0, 0.25, 1.0, 1.02), options=QUICK)
     search = record["window_search"]
     first = [row for row in search if row["round"] == 1]
     second = [row for row in search if row["round"] == 2]
@@ -119,14 +119,14 @@ def test_et_cs_tuning_picks_the_cheapest_window_and_rescores_it():
 @pytest.mark.slow  # end to end: every reference tuned at two loads (each one's tuning: the tests above)
 def test_references_at_load_names_every_scheme():
     config = ConsensusConfig(n_agents=2, mac="aloha", tau=0.1, dt=0.01)
-    refs = references.references_at_load(config, 0.4, **QUICK)
+    refs = references.references_at_load(config, 0.4, options=QUICK)
     assert set(refs) == {"tt_tdma", "et_aloha", "et_cs", "centralized"}
     for name, record in refs.items():
         assert record is not None, name
         assert record["normalized_cost"] > 0 and record["stderr"] > 0, name
         assert abs(record["load"] / 0.4 - 1) < 0.05, name  # ET's Δ is designed for the load, the rest matched
     with pytest.raises(ValueError, match="load"):
-        references.references_at_load(config, 0.0, **QUICK)
-    high = references.references_at_load(config, 1.2, **QUICK)
+        references.references_at_load(config, 0.0, options=QUICK)
+    high = references.references_at_load(config, 1.2, options=QUICK)
     assert high["tt_tdma"] is None and high["centralized"] is None
     assert high["et_cs"]["load_matched"] is False  # carrier sense saturates below 1.2 at N = 2: said, not hidden

@@ -474,7 +474,7 @@ def test_sweep_and_plot(tmp_path, monkeypatch):
     sweep.train_one(read_run_config(out / "lambda_0.05"), 0.05, out)
     assert (out / "lambda_0.05" / "final" / "model.zip").stat().st_mtime == mtime
 
-    monkeypatch.setattr(plot, "run_point", spy)
+    # the plot scores its baselines with EvalOptions.score: references.run_point, spied above
     scored.clear()
     png = plot.main(["--sweep", str(out), "--loads", "0.3", "0.6", "--n-copies", "2", "--rel-stderr", "0.5",
                      "--max-steps", "4000", "--no-progress"])
