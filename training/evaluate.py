@@ -228,8 +228,8 @@ def run_cli(argv: list[str] | None, prog: str, description: str | None = None, r
         cli.error(prog, f"{args.run_dir}: not a run of training.rllib (no config.json with an 'rllib' entry); "
                         "score SB3 runs with python -m training.evaluate", usage=False)
     overrides = {key: value for key, value in (("mac", args.mac), ("n_agents", args.n_agents)) if value is not None}
-    if args.n_agents is not None and args.n_agents < 2:
-        cli.error(prog, f"--n-agents must be an integer >= 2, got {args.n_agents}")
+    if args.n_agents is not None:
+        cli.check_option(prog, "--n-agents", args.n_agents, low=2, integer=True)
     try:
         run = load_trained(args.run_dir, args.which)
         run = _place(run, args, prog)

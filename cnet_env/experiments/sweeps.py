@@ -508,6 +508,11 @@ def run_point(
         progress=progress,
         **kwargs,
     )
+
+    def z_of(theory: float | None) -> float | None:
+        """The answer's distance to ``theory`` in standard errors (``None``: no theory, or no error)."""
+        return (result.normalized_cost - theory) / result.stderr if theory is not None and result.stderr > 0 else None
+
     record: dict[str, Any] = {
         "policy": point.policy_name,
         "mac": config.mac,
@@ -525,17 +530,11 @@ def run_point(
         "ci95_rel": 1.96 * result.stderr / result.normalized_cost if result.normalized_cost else math.nan,
         "theory": point.theory,
         "theory_name": point.theory_name,
-        "z_theory": (result.normalized_cost - point.theory) / result.stderr
-        if point.theory is not None and result.stderr > 0
-        else None,
+        "z_theory": z_of(point.theory),
         "theory_discrete": point.theory_discrete,
-        "z_theory_discrete": (result.normalized_cost - point.theory_discrete) / result.stderr
-        if point.theory_discrete is not None and result.stderr > 0
-        else None,
+        "z_theory_discrete": z_of(point.theory_discrete),
         "theory_exact": point.theory_exact,
-        "z_theory_exact": (result.normalized_cost - point.theory_exact) / result.stderr
-        if point.theory_exact is not None and result.stderr > 0
-        else None,
+        "z_theory_exact": z_of(point.theory_exact),
         "load": result.load,
         "attempt_load": result.attempt_load,
         "loss_rate": result.loss_rate,
