@@ -27,6 +27,7 @@ from cnet_env.sim.core import OBS_DIM
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from training.checkpoints import find_snapshot
 from training.memory import check_memory
+from training.trained_run import logit_actions
 
 #: The snapshot's network file and its progress record.
 POLICY_FILE = "policy.npz"
@@ -109,11 +110,7 @@ class BenchmarlBatchedPolicy(BatchedPolicy):
 
     def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """Actions ``(R, N)`` bool for observations ``(R, N, OBS_DIM)``."""
-        logits = self.logits(obs)
-        margin = logits[..., 1] - logits[..., 0]
-        if self.deterministic:
-            return margin > 0
-        return self.rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
+        return logit_actions(self.logits(obs), self.deterministic, self.rng)
 
 
 @dataclass

@@ -34,7 +34,7 @@ from training.rllib_config import (
     observation_transform,
     read_run_config,
 )
-from training.trained_run import LoadedRunBase
+from training.trained_run import LoadedRunBase, logit_actions
 
 
 class RLlibBatchedPolicy(BatchedPolicy):
@@ -87,11 +87,7 @@ class RLlibBatchedPolicy(BatchedPolicy):
     def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """Actions ``(R, N)`` bool for observations ``(R, N, OBS_DIM)`` (``state`` is never given: a learned trigger
         acts on its own observation)."""
-        logits = self.logits(obs)
-        margin = logits[..., 1] - logits[..., 0]
-        if self.deterministic:
-            return margin > 0
-        return self.rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
+        return logit_actions(self.logits(obs), self.deterministic, self.rng)
 
 
 def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:

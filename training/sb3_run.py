@@ -46,7 +46,7 @@ from training.checkpoints import (
 from training.critic import STATE_COLUMNS, VecCriticState
 from training.memory import check_memory
 from training.train_config import TrainConfig, read_run_config
-from training.trained_run import LoadedRunBase
+from training.trained_run import LoadedRunBase, logit_actions
 
 #: A snapshot's calibrated decision offset (:func:`calibrate_decision`).
 DECISION_FILE = "decision.json"
@@ -157,12 +157,7 @@ class SB3BatchedPolicy(BatchedPolicy):
     def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """Actions ``(R, N)`` bool for observations ``(R, N, OBS_DIM)`` (``state`` is never given: a learned trigger
         acts on its own observation)."""
-        logits = self.logits(obs)
-        margin = logits[..., 1] - logits[..., 0]
-        if self.deterministic:
-            # argmax at offset 0 (a tie goes to 0, as torch.argmax picks the first maximum)
-            return margin > self.decision_offset
-        return self.rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
+        return logit_actions(self.logits(obs), self.deterministic, self.rng, self.decision_offset)
 
 
 @dataclasses.dataclass

@@ -8,9 +8,22 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
+import numpy as np
+
 from cnet_env.evaluation.protocol import BatchedPolicy
 from cnet_env.sim.config import ConsensusConfig
 from training.memory import check_memory
+
+
+def logit_actions(logits: np.ndarray, deterministic: bool, rng: np.random.Generator, offset: float = 0.0
+                  ) -> np.ndarray:
+    """Transmit where the margin of a two-action head's logits ``(..., 2)`` exceeds ``offset`` (deterministic; at 0
+    the argmax, a tie going to 0 as ``torch.argmax`` does), or with probability sigmoid(margin) (sampled by
+    ``rng``): the learned policies' one decision rule. Returns bool actions, the logits' shape less its last axis."""
+    margin = logits[..., 1] - logits[..., 0]
+    if deterministic:
+        return margin > offset
+    return rng.random(margin.shape) < 1.0 / (1.0 + np.exp(-margin))
 
 
 class TrainedRun(Protocol):
