@@ -39,10 +39,10 @@ load, ``rho_design`` the load the parameters are designed for, ``load`` the meas
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import tyro
@@ -62,7 +62,7 @@ MacName = Literal[MAC_NAMES]  # type: ignore[valid-type]
 VarianceReduction = Literal[VARIANCE_REDUCTION]  # type: ignore[valid-type]
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
     """Simulate one baseline policy on one channel at one network load and compare it with the paper's formula."""
 
@@ -75,6 +75,10 @@ class Args:
     rho: tuple[float, ...]
     """Nominal network load ρ > 0 (transmissions started per unit time × τ); <= 1 for TT on TDMA. Several values
     make a grid of points."""
+    graph: str = "complete"
+    """Communication graph (docs/model.md, general communication graphs): complete, ring, line, star, grid (the
+    most nearly square), random_geometric, or edges:0-1,1-2,…. On any other than complete the paper's formulas do
+    not apply (no theory is printed) and the policy's parameters are still designed from the complete graph's."""
     seed: int = 0
     """Seed of the run (simulator and policy)."""
     json: bool = False
@@ -220,9 +224,15 @@ def _too_rare_to_simulate(point: Any, exc: DrainBudgetError) -> str:
 
 def make_point(args: Args, rho: float) -> Any:
     """The point of ``args`` at load ``rho`` (:func:`cnet_env.experiments.sweeps.build_point`)."""
-    return build_point(args.policy, args.mac, args.n_agents, rho, tau=args.tau, dt=args.dt, loss_prob=args.loss_prob,
-                       steps_per_event=args.steps_per_event, bridge_correction=not args.no_bridge,
-                       backoff=args.backoff, grid=args.grid)
+    point = build_point(args.policy, args.mac, args.n_agents, rho, tau=args.tau, dt=args.dt,
+                        loss_prob=args.loss_prob, steps_per_event=args.steps_per_event,
+                        bridge_correction=not args.no_bridge, backoff=args.backoff, grid=args.grid)
+    if args.graph == "complete":
+        return point
+    # the complete graph's formulas say nothing of another graph: the point keeps its parameters, not its theory
+    return dataclasses.replace(point, config=dataclasses.replace(point.config, graph=args.graph), theory=None,
+                               theory_name=None, p_theory=None, theory_discrete=None, theory_exact=None,
+                               p_discrete=None)
 
 
 def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]:
@@ -233,6 +243,8 @@ def score(task: tuple[Args, float, Any], progress: Any = None) -> dict[str, Any]
     kwargs = {} if progress is None else {"progress": progress}
     record = run_point(point, seed=seed, target_rel_stderr=args.target_rel_stderr, n_copies=args.n_copies,
                        max_steps=args.max_steps, variance_reduction=args.variance_reduction, **kwargs)
+    if args.graph != "complete":
+        return {**record, "graph": args.graph}
     return with_carrier_sense_exact(record)
 
 

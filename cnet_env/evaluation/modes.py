@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.evaluation import continuous, continuous_cs, continuous_csma, continuous_slotted
+from cnet_env.evaluation import continuous, continuous_cs, continuous_csma, continuous_graph, continuous_slotted
 from cnet_env.evaluation.grid import (
     MISSED_TARGET,
     NEVER_SENDS,
@@ -104,7 +104,8 @@ def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str
         return "grid"
     if declared == "event":
         supported = (continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
-                     or continuous_cs.supports(policy, config) or continuous_csma.supports(policy, config))
+                     or continuous_cs.supports(policy, config) or continuous_csma.supports(policy, config)
+                     or continuous_graph.supports(policy, config))
         return "event" if supported else "extrapolated"
     if declared == "exact" and not config.channel.grid_timing:
         return "exact"
@@ -278,7 +279,12 @@ def _evaluate_event(
     law = continuous.gap_law_of(policy)
     assert law is not None  # continuous_mode checked it
     rng = np.random.default_rng(seed_sequence(seed))
-    if isinstance(law, continuous_cs.CarrierSenseExit):
+    if continuous_graph.supports(policy, config):
+        assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))  # supports checked it
+        run = continuous_graph.simulate(
+            law, config.topology, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
+            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
+    elif isinstance(law, continuous_cs.CarrierSenseExit):
         # continuous_cs.supports checked the channel and the window
         run = continuous_cs.simulate(
             law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),

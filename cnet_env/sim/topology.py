@@ -294,6 +294,9 @@ class Topology(ABC, Generic[S]):
     #: whether an arrival resets every agent of its copy to the sender's state (the paper's group reset, which
     #: the reduced estimators and the event-by-event simulators are derived for)
     group_reset: ClassVar[bool] = False
+    #: whether each reception has a fate of its own and a start restarts ``e`` of its hearers only, so that the
+    #: continuous-time system is simulated per receiver (:mod:`cnet_env.evaluation.continuous_graph`)
+    receiver_event_form: ClassVar[bool] = False
     n_agents: int
     """N."""
     laplacian_trace: float
@@ -549,6 +552,7 @@ class GraphTopology(Topology[GraphStarts]):
     """
 
     name = "graph"
+    receiver_event_form = True
 
     def __init__(self, n_agents: int, edges: Edges, mixing: float = 1.0, cost_graph: str = "complete",
                  family: str = "edges") -> None:

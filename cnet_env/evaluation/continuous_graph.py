@@ -1,0 +1,361 @@
+"""ET and random sending on a general communication graph in continuous time, event by event: no grid.
+
+**The grid system** (docs/model.md, general communication graphs): a start by j is heard at once by j and its
+neighbours, which restart their noise since the last start heard, eᵢ (the local side channel); each neighbour
+k of j receives the packet τ later unless another transmission audible at k (k's own, half duplex, or another
+neighbour's, hidden terminals included) overlaps it in time (pure ALOHA's ``reception_loss = "interference"``).
+A delivered reception sets x_k ← (1 − γ)·x_k + γ·(x_j(s) + w_k), w_k the noise k collected since the start s.
+The cost is xᵀLx with L the cost graph's Laplacian (the complete graph's by default), normalised by τ·tr L.
+
+**Its limit dt → 0**, which is what is simulated. Triggers never coincide, so the tie-break has nothing to do; a
+reception (j → k) of a packet started at s is lost by interference iff another start audible at k lies in
+(s − τ, s + τ). Write each state as xᵢ = cᵢ + eᵢ: at a start heard by i, cᵢ ← cᵢ + eᵢ(s) and eᵢ restarts
+(x is continuous); a delivered reception by k needs no other start heard by k since s, so w_k = e_k and
+c_k ← (1 − γ)·c_k + γ·x_j(s) while e_k runs on. So c is piecewise constant and linear in the *segment values*
+v (each agent's eᵢ at the end of each of its segments between restarts), and e is Brownian inside segments.
+
+**What is integrated exactly.** Given the event history H (the start times, their senders, the verdicts), the
+segments are independent, each a Brownian motion from 0 that either survived its length a (ended by a
+neighbour's start; for the threshold conditioned on staying in (−Δ, Δ)) or exited at its end (the agent's own
+trigger): the trigger reads |eᵢ| only, so every segment's sign is symmetric and independent of H and of the
+others. Hence E[v] = 0 and the segment values are uncorrelated given H, with variances Δ²·m₂(a)/S(a) (a
+survivor of the threshold, killed moments at a/Δ²), Δ² (a sender's exit), a (random sending, which never looks
+at e). So c given H has mean 0 and a covariance Σ that the events move by linear maps, and
+E[xᵀLx | H] = tr(L·Σ_cc) + Σᵢ L_ii·E[eᵢ²] (the cross terms vanish by the same signs). The simulation carries
+Σ over (c, the packet in flight of each sender), a (2N × 2N) matrix per copy:
+
+* a start by j: Σ_kk += Var v_k for every hearer k (j and its neighbours), then the packet's row and column are
+  copied from c_j's (it carries x_j(s) = c_j after the restart);
+* a delivered reception j → k: row and column k ← (1 − γ)·(row k) + γ·(the packet's row) (Σ ↦ AΣAᵀ);
+
+and integrates tr(L·Σ_cc), constant between events, exactly. The e part: ∫ eᵢ² dt over a segment has the mean
+of eᵢ(end)⁴/6 (Itô: d(e⁴) = 4e³de + 6e²dt; each end is a stopping time of eᵢ's own motion, which the other
+agents' starts do not look at), taken in conditional mean given H (Δ⁴·m₄(a)/S(a), Δ⁴, 3a²); a segment cut by
+the edge of the measured window contributes its e⁴/6 there with the opposite sign at the window's start and the
+same at its end. Everything replaced by a conditional mean given H is unbiased (Rao–Blackwell); nothing but the
+event times, the senders and the coins is drawn.
+
+**Event times.** The threshold: each agent's next trigger is its restart plus Δ²·u, u a single Brownian motion's
+first exit from (−1, 1) (:func:`cnet_env.evaluation.continuous.exit_time_law` with one agent), drawn at every
+restart (a restart before it discards it: its segment then only survived, which is what the variance above
+conditions on). Random sending: independent Poisson starts of ``rate`` per agent. Several transmissions of one
+sender never coexist usefully: a sender that starts again within τ is heard by all its neighbours, which loses
+both packets, so one slot per sender holds its packet in flight (an overwritten one is counted lost).
+
+**The run.** Copies start in consensus (x = 0, nothing in flight); where the graph is sparse the disagreement
+relaxes slowly (receptions copy stale states), so the measured window opens after a warm-up of
+:data:`WARMUP_RELAXATIONS` relaxation times 1/(γ·ν·λ₂), ν the delivered receptions per arc and unit time
+measured over a pilot of :data:`PILOT_RECEPTIONS` receptions per arc, λ₂ the communication graph's algebraic
+connectivity (the slowest mode of the mean dynamics dc/dt = −γν·L_comm·c; pair disagreements relax at least as
+fast). The answer is the pooled time average over the copies' common window, its standard error between copies;
+the window grows until the target is met or ``max_time``. The loop runs over events, vectorised over copies.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cnet_env.evaluation import continuous
+from cnet_env.evaluation.continuous_cs import stay_table
+from cnet_env.sim.channels import CHANNELS, Channel
+from cnet_env.sim.config import ConsensusConfig
+from cnet_env.sim.topology import GraphTopology, Topology
+
+#: Relaxation times 1/(γ·ν·λ₂) simulated before the measured window opens (e^−12 ≈ 6e-6 of the start left).
+WARMUP_RELAXATIONS = 12.0
+#: Delivered receptions per arc (mean over copies) of the pilot that measures ν.
+PILOT_RECEPTIONS = 16.0
+#: Ages beyond which a survivor's moments are held constant (S(40) = e^−49: the trigger fires first).
+_MAX_AGE = 40.0
+#: Events between exact recomputations of tr(L·Σ) (the running sum's rounding stays near 1e-13 relative).
+_RESYNC = 256
+
+
+def graph_channels() -> tuple[str, ...]:
+    """The registered channels :func:`simulate` runs on: an event form (every request starts at once) and
+    receptions lost by interference only (``aloha``). On ``ideal`` and ``bernoulli`` one sender's packets may
+    overlap in flight and all arrive, which the one packet slot per sender here does not hold."""
+    return tuple(name for name, cls in CHANNELS.items() if _runs_on(cls))
+
+
+def _runs_on(channel: type[Channel]) -> bool:
+    return channel.has_event_form() and channel.reception_loss == "interference"
+
+
+def supports(policy: object, config: ConsensusConfig) -> bool:
+    """Whether :func:`simulate` answers for ``policy`` on ``config``: a rule whose own class declares
+    ``time_model = "event"`` with the threshold's or random sending's gap law, on a channel of
+    :func:`graph_channels`, on a topology whose receptions have fates of their own and that restarts eᵢ locally
+    (:attr:`cnet_env.sim.topology.Topology.receiver_event_form`: a general graph, any mixing γ and cost graph)."""
+    law = continuous.gap_law_of(policy)
+    return (isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
+            and _runs_on(config.channel) and config.topology.receiver_event_form)
+
+
+@dataclass
+class _Counts:
+    """The measured window's counters, per copy."""
+
+    starts: np.ndarray
+    packets: np.ndarray
+    lost: np.ndarray
+
+
+class _Copies:
+    """R copies of the event-driven system on one graph (see the module docstring)."""
+
+    def __init__(self, n_copies: int, topology: GraphTopology, tau: float, law: continuous.ThresholdExit |
+                 continuous.PoissonStarts, rng: np.random.Generator) -> None:
+        n = topology.n_agents
+        self.r, self.n, self.tau, self.rng, self.law = n_copies, n, float(tau), rng, law
+        self.gamma = topology.mixing
+        self.degree = topology.degree
+        self.dmax = int(self.degree.max())
+        self.neighbours = np.zeros((n, self.dmax), dtype=np.int64)
+        for agent in range(n):
+            nb = topology.neighbours(agent)
+            self.neighbours[agent, :nb.size] = nb
+        self.lap = topology.laplacian().astype(float)
+        self.lap_diag = np.diag(self.lap).copy()
+        self.threshold = isinstance(law, continuous.ThresholdExit)
+        self.d2 = float(law.delta) ** 2 if isinstance(law, continuous.ThresholdExit) else 1.0
+        if self.threshold:
+            with np.errstate(divide="ignore"):  # the table's first knot is u = 0 (S = 1, the moments 0)
+                self.table = stay_table(0.0, _MAX_AGE)
+        r = n_copies
+        self.rows = np.arange(r)
+        self.t = np.zeros(r)
+        self.sigma = np.zeros((r, 2 * n, 2 * n))
+        self.rate = np.zeros(r)  # tr(L·Σ_cc)
+        self.restart = np.zeros((r, n))
+        self.heard = np.full((r, n), -np.inf)  # the last start each agent heard
+        self.times = np.full((r, 2 * n), np.inf)  # next trigger of each agent, then arrival of each sender's packet
+        self.sent_at = np.zeros((r, n))
+        self.clean = np.zeros((r, n, max(self.dmax, 1)), dtype=bool)  # each reception unspoilt at its start
+        self.times[:, :n] = self.t[:, None] + self._next_gaps((r, n))
+        self.events = 0
+        self.received = np.zeros(r)  # delivered receptions, from the run's start
+
+    def _next_gaps(self, shape: tuple[int, ...]) -> np.ndarray:
+        """Times to the next own start (the threshold: the exit of a fresh motion; random: exponential)."""
+        if isinstance(self.law, continuous.ThresholdExit):
+            u = continuous.exit_time_law().draw(self.rng, shape, 1)[0]
+            return self.d2 * u
+        return self.rng.standard_exponential(shape) / self.law.rate
+
+    def segment_moments(self, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(E[v²], E[v⁴]) of segments that survived to ``age`` (not ended by their own trigger)."""
+        if self.threshold:
+            f, g = self.table.interpolate(np.minimum(age / self.d2, _MAX_AGE))
+            return self.d2 * f, self.d2 * self.d2 * g
+        return age, 3.0 * age * age
+
+    def open_quartic(self, rows: np.ndarray, at: np.ndarray) -> np.ndarray:
+        """Σᵢ L_ii·E[eᵢ(at)⁴]/6 of the segments in progress at ``at`` (per row)."""
+        _, q = self.segment_moments(at[:, None] - self.restart[rows])
+        return (q * self.lap_diag).sum(axis=1) / 6.0
+
+    def step(self, window_start: float, counts: _Counts, active: np.ndarray | None = None) -> np.ndarray:
+        """Process the next event of each ``active`` copy (default all; the others stand still); return the cost
+        it adds to the window that opens at ``window_start`` (tr(L·Σ) over the time since the previous event inside
+        the window, and the quartic terms of the segments that end, where the event lies in it)."""
+        n = self.n
+        index = self.times.argmin(axis=1)
+        t_new = self.times[self.rows, index]
+        if active is not None:
+            t_new = np.where(active, t_new, self.t)
+        cost = self.rate * np.maximum(t_new - np.maximum(self.t, window_start), 0.0)
+        self.t = t_new
+        in_window = t_new >= window_start
+        starting = index < n
+        moving = np.ones(self.r, dtype=bool) if active is None else active
+        s = np.flatnonzero(starting & moving)
+        if s.size:
+            cost[s] += self._start(s, index[s], in_window, counts)
+        a = np.flatnonzero(~starting & moving)
+        if a.size:
+            self._arrive(a, index[a] - n, in_window, counts)
+        self.events += 1
+        if self.events % _RESYNC == 0:
+            self.rate = np.einsum("ab,rab->r", self.lap, self.sigma[:, :n, :n])
+        return cost
+
+    def boundary(self, at: float) -> np.ndarray:
+        """The copies whose next event lies at or beyond ``at`` while they are still before it (call before
+        :meth:`step`: the state is then the one in force at ``at``)."""
+        return np.flatnonzero((self.t < at) & (self.times.min(axis=1) >= at))
+
+    def _start(self, s: np.ndarray, j: np.ndarray, in_window: np.ndarray, counts: _Counts) -> np.ndarray:
+        """Starts by ``j`` in copies ``s``: restarts of every hearer, the packet's slot; returns the quartic cost."""
+        n, t = self.n, self.t[s]
+        quartic = np.zeros(s.size)
+        measured = in_window[s]
+        for d in range(self.dmax + 1):
+            if d == 0:
+                rows, k, at = s, j, t
+                if self.threshold:
+                    var, q = np.full(s.size, self.d2), np.full(s.size, self.d2 * self.d2)
+                else:
+                    var, q = self.segment_moments(t - self.restart[s, j])
+            else:
+                has = self.degree[j] >= d
+                rows, k, at = s[has], self.neighbours[j[has], d - 1], t[has]
+                var, q = self.segment_moments(at - self.restart[rows, k])
+                # spoilt at its start by another start heard there less than τ before
+                self.clean[rows, j[has], d - 1] = at - self.heard[rows, k] >= self.tau
+            part = self.lap_diag[k] * q / 6.0
+            if d == 0:
+                quartic += part
+            else:
+                np.add.at(quartic, np.flatnonzero(has), part)
+            self.sigma[rows, k, k] += var
+            self.rate[rows] += self.lap_diag[k] * var
+            self.restart[rows, k] = at
+            self.heard[rows, k] = at
+            if self.threshold or d == 0:
+                self.times[rows, k] = at + self._next_gaps((rows.size,))
+        # the packet: an earlier one of the same sender still in flight is lost (its neighbours heard this start)
+        old = np.isfinite(self.times[s, n + j]) & measured
+        counts.lost[s[old]] += 1
+        counts.packets[s[old]] += 1
+        self.sigma[s, n + j, :] = self.sigma[s, j, :]
+        self.sigma[s, :, n + j] = self.sigma[s, :, j]
+        self.sent_at[s, j] = t
+        self.times[s, n + j] = t + self.tau
+        counts.starts[s[measured]] += 1
+        return np.where(measured, quartic, 0.0)
+
+    def _arrive(self, a: np.ndarray, j: np.ndarray, in_window: np.ndarray, counts: _Counts) -> None:
+        """Arrivals of the packets of ``j`` in copies ``a``: each neighbour's verdict and reception."""
+        n, gamma = self.n, self.gamma
+        sent = self.sent_at[a, j]
+        lost = np.zeros(a.size, dtype=bool)
+        for d in range(self.dmax):
+            has = self.degree[j] > d
+            rows, sender = a[has], j[has]
+            k = self.neighbours[sender, d]
+            # unspoilt at its start, and no later start heard at k while it flew
+            ok = self.clean[rows, sender, d] & (self.heard[rows, k] == sent[has])
+            lost[np.flatnonzero(has)[~ok]] = True
+            rows, k, sender = rows[ok], k[ok], sender[ok]
+            self.received[rows] += 1
+            if not rows.size:
+                continue
+            old = self.sigma[rows, k, :]
+            packet = self.sigma[rows, n + sender, :]
+            new = packet.copy() if gamma == 1.0 else (1.0 - gamma) * old + gamma * packet
+            picked = np.arange(rows.size)
+            new_kk = (1.0 - gamma) * new[picked, k] + gamma * new[picked, n + sender]
+            new[picked, k] = new_kk
+            change = new[:, :n] - old[:, :n]
+            self.rate[rows] += 2.0 * np.einsum("ab,ab->a", self.lap[k], change) - self.lap_diag[k] * change[picked, k]
+            self.sigma[rows, k, :] = new
+            self.sigma[rows, :, k] = new
+        self.times[a, n + j] = np.inf
+        measured = in_window[a]
+        counts.packets[a[measured]] += 1
+        counts.lost[a[measured & lost]] += 1
+
+
+def relaxation_time(topology: GraphTopology, receptions_per_arc_time: float) -> float:
+    """1/(γ·ν·λ₂): the slowest relaxation of the mean disagreement at ν delivered receptions per arc and unit time
+    (λ₂ the communication graph's algebraic connectivity)."""
+    lam2 = float(np.linalg.eigvalsh(topology.communication_laplacian())[1])
+    return 1.0 / (topology.mixing * receptions_per_arc_time * lam2)
+
+
+def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology: Topology[Any], tau: float,
+             mac: str | type[Channel] = "aloha", *, n_copies: int = 128, rng: np.random.Generator,
+             target_rel_stderr: float = 0.005, max_time: float = math.inf, min_window: float | None = None,
+             warmup_time: float | None = None) -> continuous.EventRun:
+    """Simulate ``law`` on the graph ``topology`` event by event until the cost is known to ``target_rel_stderr``
+    (module docstring).
+
+    :param law: :class:`~cnet_env.evaluation.continuous.ThresholdExit` or
+        :class:`~cnet_env.evaluation.continuous.PoissonStarts`
+    :param topology: a general graph's topology (``config.topology``: a
+        :class:`~cnet_env.sim.topology.GraphTopology`, its graph, γ and cost graph)
+    :param tau: the transmission time τ
+    :param mac: a channel of :func:`graph_channels` (its name or registered class)
+    :param n_copies: independent copies (>= 2)
+    :param rng: the generator every draw comes from
+    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
+    :param max_time: simulated time per copy, warm-up included (the run stops there)
+    :param min_window: measure at least this long (default: the warm-up's length)
+    :param warmup_time: the warm-up (default: :data:`WARMUP_RELAXATIONS` relaxation times, measured)
+    :return: the run's estimates (``gaps``: measured starts per copy)
+    :raises ValueError: for an argument out of range, or where the pilot sees no reception delivered
+    """
+    channel = continuous.channel_with_form(mac, _runs_on, graph_channels(), "the event-by-event simulation on a "
+                                           "graph (an event form, receptions lost by interference)")
+    if not isinstance(topology, GraphTopology):
+        raise TypeError(f"topology must be a GraphTopology (config.topology of a general graph), got {topology!r}")
+    continuous.check_run_arguments(topology.n_agents, tau, n_copies, max_time, 0.0)
+    started = time.perf_counter()
+    copies = _Copies(n_copies, topology, tau, law, rng)
+    r = n_copies
+    counts = _Counts(np.zeros(r), np.zeros(r), np.zeros(r))
+    if warmup_time is None:
+        # the pilot: delivered receptions per arc and unit time, for the relaxation time
+        while (copies.received.sum() < PILOT_RECEPTIONS * topology.n_arcs * r
+               and float(copies.t.min()) < max_time):
+            for _ in range(64):
+                copies.step(math.inf, counts)
+        if copies.received.sum() <= 0.0:
+            raise ValueError(f"no reception was delivered in {float(copies.t.min()):.3g} of simulated time on "
+                             f"{channel.name}: lower the load or pass warmup_time")
+        nu = float(copies.received.sum()) / (topology.n_arcs * float(copies.t.sum()))
+        # beyond every copy's pilot, so that each crosses the window's start
+        warmup_time = max(1.01 * float(copies.t.max()), WARMUP_RELAXATIONS * relaxation_time(topology, nu))
+    elif not warmup_time > 0.0:
+        raise ValueError(f"warmup_time must be > 0, got {warmup_time!r}")
+    window_start = float(warmup_time)
+    min_window = window_start if min_window is None else float(min_window)
+    if not min_window > 0.0:
+        raise ValueError(f"min_window must be > 0, got {min_window!r}")
+    # the window's start: the segments open there enter with −e⁴/6 (their end brings +e⁴/6)
+    acc = np.zeros(r)
+    opened = np.zeros(r, dtype=bool)
+    while not opened.all():
+        rows = copies.boundary(window_start)
+        acc[rows] -= copies.open_quartic(rows, np.full(rows.size, window_start))
+        opened[rows] = True
+        acc += copies.step(window_start, counts, ~opened)
+    check = min(max_time, window_start + min_window)
+    norm = topology.cost_normalization(tau)
+    while True:
+        # every copy's window closed at the check time: the open segments enter with +e⁴/6 there
+        snapshot = np.zeros(r)
+        closed = np.zeros(r, dtype=bool)  # every copy stands still at its last event before the check time
+        while not closed.all():
+            rows = copies.boundary(check)
+            snapshot[rows] = (acc[rows] + copies.rate[rows] * (check - np.maximum(copies.t[rows], window_start))
+                              + copies.open_quartic(rows, np.full(rows.size, check)))
+            closed[rows] = True
+            acc += copies.step(window_start, counts, ~closed)
+        length = check - window_start
+        value = float(snapshot.mean() / (norm * length))
+        stderr = float(snapshot.std(ddof=1) / (math.sqrt(r) * norm * length))
+        if stderr <= target_rel_stderr * value or check >= max_time:
+            break
+        # grow the window by what the standard error asks for (∝ 1/√length), at least by a quarter
+        want = length * (stderr / (target_rel_stderr * value)) ** 2
+        check = min(max_time, window_start + max(1.25 * length, 1.1 * want))
+    packets = float(counts.packets.sum())
+    time_total = r * (check - window_start)  # the counts hold the events in [window start, check)
+    return continuous.EventRun(
+        normalized_cost=value,
+        stderr=stderr,
+        load=float(counts.starts.sum() * tau / time_total),
+        loss_rate=float(counts.lost.sum() / packets) if packets else math.nan,
+        n_copies=r,
+        gaps=int(counts.starts.sum() // r),
+        sim_time=check - window_start,
+        target_reached=bool(stderr <= target_rel_stderr * value),
+        wall_time=time.perf_counter() - started,
+    )
