@@ -68,10 +68,14 @@ from cnet_env.sim.topology import GraphTopology, Topology
 
 #: Relaxation times 1/(γ·ν·λ₂) simulated before the measured window opens (e^−12 ≈ 6e-6 of the start left).
 WARMUP_RELAXATIONS = 12.0
+#: Starts per copy in the shortest measured window (by default; see :func:`simulate`'s ``min_window``).
+MIN_STARTS = 512
 #: Delivered receptions per arc (mean over copies) of the pilot that measures ν.
 PILOT_RECEPTIONS = 16.0
 #: Ages beyond which a survivor's moments are held constant (S(40) = e^−49: the trigger fires first).
 _MAX_AGE = 40.0
+#: Exit times drawn at once (:meth:`_Copies._next_gaps`).
+_POOL = 1 << 16
 #: Events between exact recomputations of tr(L·Σ) (the running sum's rounding stays near 1e-13 relative).
 _RESYNC = 256
 
@@ -120,6 +124,10 @@ class _Copies:
         for agent in range(n):
             nb = topology.neighbours(agent)
             self.neighbours[agent, :nb.size] = nb
+        # the hearers of each sender's start: itself (column 0), then its neighbours
+        self.hearers = np.concatenate([np.arange(n)[:, None], self.neighbours], axis=1)
+        self.hearer_valid = np.concatenate([np.ones((n, 1), dtype=bool),
+                                            np.arange(self.dmax)[None, :] < self.degree[:, None]], axis=1)
         self.lap = topology.laplacian().astype(float)
         self.lap_diag = np.diag(self.lap).copy()
         self.threshold = isinstance(law, continuous.ThresholdExit)
@@ -137,16 +145,24 @@ class _Copies:
         self.times = np.full((r, 2 * n), np.inf)  # next trigger of each agent, then arrival of each sender's packet
         self.sent_at = np.zeros((r, n))
         self.clean = np.zeros((r, n, max(self.dmax, 1)), dtype=bool)  # each reception unspoilt at its start
-        self.times[:, :n] = self.t[:, None] + self._next_gaps((r, n))
+        self._pool, self._used = np.zeros(0), 0
+        self.times[:, :n] = self._next_gaps(r * n).reshape(r, n)
         self.events = 0
         self.received = np.zeros(r)  # delivered receptions, from the run's start
+        self.started = np.zeros(r)  # starts, from the run's start
 
-    def _next_gaps(self, shape: tuple[int, ...]) -> np.ndarray:
-        """Times to the next own start (the threshold: the exit of a fresh motion; random: exponential)."""
-        if isinstance(self.law, continuous.ThresholdExit):
-            u = continuous.exit_time_law().draw(self.rng, shape, 1)[0]
-            return self.d2 * u
-        return self.rng.standard_exponential(shape) / self.law.rate
+    def _next_gaps(self, size: int) -> np.ndarray:
+        """``size`` times to the next own start (the threshold: the exit of a fresh motion; random: exponential),
+        taken in order from a pool drawn in bulk (the per-call cost of the table dominated otherwise)."""
+        if self._used + size > self._pool.size:
+            if isinstance(self.law, continuous.ThresholdExit):
+                fresh = self.d2 * continuous.exit_time_law().draw(self.rng, (_POOL,), 1)[0]
+            else:
+                fresh = self.rng.standard_exponential(_POOL) / self.law.rate
+            self._pool, self._used = np.concatenate([self._pool[self._used:], fresh]), 0
+        out = self._pool[self._used:self._used + size]
+        self._used += size
+        return out
 
     def segment_moments(self, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(E[v²], E[v⁴]) of segments that survived to ``age`` (not ended by their own trigger)."""
@@ -157,6 +173,8 @@ class _Copies:
 
     def open_quartic(self, rows: np.ndarray, at: np.ndarray) -> np.ndarray:
         """Σᵢ L_ii·E[eᵢ(at)⁴]/6 of the segments in progress at ``at`` (per row)."""
+        if not rows.size:
+            return np.zeros(0)
         _, q = self.segment_moments(at[:, None] - self.restart[rows])
         return (q * self.lap_diag).sum(axis=1) / 6.0
 
@@ -193,32 +211,28 @@ class _Copies:
     def _start(self, s: np.ndarray, j: np.ndarray, in_window: np.ndarray, counts: _Counts) -> np.ndarray:
         """Starts by ``j`` in copies ``s``: restarts of every hearer, the packet's slot; returns the quartic cost."""
         n, t = self.n, self.t[s]
-        quartic = np.zeros(s.size)
         measured = in_window[s]
-        for d in range(self.dmax + 1):
-            if d == 0:
-                rows, k, at = s, j, t
-                if self.threshold:
-                    var, q = np.full(s.size, self.d2), np.full(s.size, self.d2 * self.d2)
-                else:
-                    var, q = self.segment_moments(t - self.restart[s, j])
-            else:
-                has = self.degree[j] >= d
-                rows, k, at = s[has], self.neighbours[j[has], d - 1], t[has]
-                var, q = self.segment_moments(at - self.restart[rows, k])
-                # spoilt at its start by another start heard there less than τ before
-                self.clean[rows, j[has], d - 1] = at - self.heard[rows, k] >= self.tau
-            part = self.lap_diag[k] * q / 6.0
-            if d == 0:
-                quartic += part
-            else:
-                np.add.at(quartic, np.flatnonzero(has), part)
-            self.sigma[rows, k, k] += var
-            self.rate[rows] += self.lap_diag[k] * var
-            self.restart[rows, k] = at
-            self.heard[rows, k] = at
-            if self.threshold or d == 0:
-                self.times[rows, k] = at + self._next_gaps((rows.size,))
+        # every hearer (the sender in column 0, then its neighbours) as one flat list of (copy, agent) pairs
+        valid = self.hearer_valid[j]
+        which, column = np.nonzero(valid)
+        rows, k, at = s[which], self.hearers[j[which], column], t[which]
+        sender = column == 0
+        var, q = self.segment_moments(at - self.restart[rows, k])
+        if self.threshold:  # the sender's own segment ended at its exit, at ±Δ
+            var[sender], q[sender] = self.d2, self.d2 * self.d2
+        heard_at = ~sender
+        # a reception is spoilt at its start by another start heard there less than τ before
+        self.clean[rows[heard_at], j[which[heard_at]], column[heard_at] - 1] = (
+            at[heard_at] - self.heard[rows[heard_at], k[heard_at]] >= self.tau)
+        quartic = np.bincount(which, weights=self.lap_diag[k] * q, minlength=s.size) / 6.0
+        self.sigma[rows, k, k] += var
+        self.rate += np.bincount(rows, weights=self.lap_diag[k] * var, minlength=self.r)
+        self.restart[rows, k] = at
+        self.heard[rows, k] = at
+        if self.threshold:
+            self.times[rows, k] = at + self._next_gaps(rows.size)
+        else:
+            self.times[s, j] = t + self._next_gaps(s.size)
         # the packet: an earlier one of the same sender still in flight is lost (its neighbours heard this start)
         old = np.isfinite(self.times[s, n + j]) & measured
         counts.lost[s[old]] += 1
@@ -227,6 +241,7 @@ class _Copies:
         self.sigma[s, :, n + j] = self.sigma[s, :, j]
         self.sent_at[s, j] = t
         self.times[s, n + j] = t + self.tau
+        self.started[s] += 1
         counts.starts[s[measured]] += 1
         return np.where(measured, quartic, 0.0)
 
@@ -286,7 +301,10 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
     :param rng: the generator every draw comes from
     :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
     :param max_time: simulated time per copy, warm-up included (the run stops there)
-    :param min_window: measure at least this long (default: the warm-up's length)
+    :param min_window: measure at least this long (default: the warm-up's length, and at least
+        :data:`MIN_STARTS` starts per copy at the pilot's rate, or 2¹⁹ starts in all: a stopping rule that looks
+        at the estimate early stops more often where a copy has not met its rare long excursions yet, which
+        biased a run of about 100 starts per copy low by 4 %)
     :param warmup_time: the warm-up (default: :data:`WARMUP_RELAXATIONS` relaxation times, measured)
     :return: the run's estimates (``gaps``: measured starts per copy)
     :raises ValueError: for an argument out of range, or where the pilot sees no reception delivered
@@ -310,12 +328,18 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
             raise ValueError(f"no reception was delivered in {float(copies.t.min()):.3g} of simulated time on "
                              f"{channel.name}: lower the load or pass warmup_time")
         nu = float(copies.received.sum()) / (topology.n_arcs * float(copies.t.sum()))
+        start_rate = float(copies.started.sum()) / float(copies.t.sum())
         # beyond every copy's pilot, so that each crosses the window's start
         warmup_time = max(1.01 * float(copies.t.max()), WARMUP_RELAXATIONS * relaxation_time(topology, nu))
     elif not warmup_time > 0.0:
         raise ValueError(f"warmup_time must be > 0, got {warmup_time!r}")
+    else:
+        start_rate = 0.0
     window_start = float(warmup_time)
-    min_window = window_start if min_window is None else float(min_window)
+    if min_window is None:
+        starts = max(MIN_STARTS, (1 << 19) // r)
+        min_window = max(window_start, starts / start_rate if start_rate > 0.0 else 0.0)
+    min_window = float(min_window)
     if not min_window > 0.0:
         raise ValueError(f"min_window must be > 0, got {min_window!r}")
     # the window's start: the segments open there enter with −e⁴/6 (their end brings +e⁴/6)
@@ -323,6 +347,7 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
     opened = np.zeros(r, dtype=bool)
     while not opened.all():
         rows = copies.boundary(window_start)
+        rows = rows[~opened[rows]]  # a copy standing at the boundary is found again: count it once
         acc[rows] -= copies.open_quartic(rows, np.full(rows.size, window_start))
         opened[rows] = True
         acc += copies.step(window_start, counts, ~opened)
@@ -334,6 +359,7 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
         closed = np.zeros(r, dtype=bool)  # every copy stands still at its last event before the check time
         while not closed.all():
             rows = copies.boundary(check)
+            rows = rows[~closed[rows]]
             snapshot[rows] = (acc[rows] + copies.rate[rows] * (check - np.maximum(copies.t[rows], window_start))
                               + copies.open_quartic(rows, np.full(rows.size, check)))
             closed[rows] = True
