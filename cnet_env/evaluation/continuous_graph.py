@@ -64,7 +64,7 @@ from cnet_env.evaluation import continuous
 from cnet_env.evaluation.continuous_cs import stay_table
 from cnet_env.sim.channels import CHANNELS, Channel
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.topology import GraphTopology, Topology
+from cnet_env.sim.topology import EventGraph, Topology
 
 #: Relaxation times 1/(γ·ν·λ₂) simulated before the measured window opens (e^−12 ≈ 6e-6 of the start left).
 WARMUP_RELAXATIONS = 12.0
@@ -113,22 +113,19 @@ class _Counts:
 class _Copies:
     """R copies of the event-driven system on one graph (see the module docstring)."""
 
-    def __init__(self, n_copies: int, topology: GraphTopology, tau: float, law: continuous.ThresholdExit |
+    def __init__(self, n_copies: int, graph: EventGraph, tau: float, law: continuous.ThresholdExit |
                  continuous.PoissonStarts, rng: np.random.Generator) -> None:
-        n = topology.n_agents
+        n = graph.degree.size
         self.r, self.n, self.tau, self.rng, self.law = n_copies, n, float(tau), rng, law
-        self.gamma = topology.mixing
-        self.degree = topology.degree
+        self.gamma = graph.mixing
+        self.degree = graph.degree
         self.dmax = int(self.degree.max())
-        self.neighbours = np.zeros((n, self.dmax), dtype=np.int64)
-        for agent in range(n):
-            nb = topology.neighbours(agent)
-            self.neighbours[agent, :nb.size] = nb
+        self.neighbours = graph.neighbours
         # the hearers of each sender's start: itself (column 0), then its neighbours
         self.hearers = np.concatenate([np.arange(n)[:, None], self.neighbours], axis=1)
         self.hearer_valid = np.concatenate([np.ones((n, 1), dtype=bool),
                                             np.arange(self.dmax)[None, :] < self.degree[:, None]], axis=1)
-        self.lap = topology.laplacian().astype(float)
+        self.lap = graph.laplacian.astype(float)
         self.lap_diag = np.diag(self.lap).copy()
         self.threshold = isinstance(law, continuous.ThresholdExit)
         self.d2 = float(law.delta) ** 2 if isinstance(law, continuous.ThresholdExit) else 1.0
@@ -277,11 +274,10 @@ class _Copies:
         counts.lost[a[measured & lost]] += 1
 
 
-def relaxation_time(topology: GraphTopology, receptions_per_arc_time: float) -> float:
+def relaxation_time(graph: EventGraph, receptions_per_arc_time: float) -> float:
     """1/(γ·ν·λ₂): the slowest relaxation of the mean disagreement at ν delivered receptions per arc and unit time
     (λ₂ the communication graph's algebraic connectivity)."""
-    lam2 = float(np.linalg.eigvalsh(topology.communication_laplacian())[1])
-    return 1.0 / (topology.mixing * receptions_per_arc_time * lam2)
+    return 1.0 / (graph.mixing * receptions_per_arc_time * graph.connectivity)
 
 
 def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology: Topology[Any], tau: float,
@@ -293,8 +289,8 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
 
     :param law: :class:`~cnet_env.evaluation.continuous.ThresholdExit` or
         :class:`~cnet_env.evaluation.continuous.PoissonStarts`
-    :param topology: a general graph's topology (``config.topology``: a
-        :class:`~cnet_env.sim.topology.GraphTopology`, its graph, γ and cost graph)
+    :param topology: a general graph's topology (``config.topology``, whose
+        :meth:`~cnet_env.sim.topology.Topology.event_graph` gives its graph, γ and cost Laplacian)
     :param tau: the transmission time τ
     :param mac: a channel of :func:`graph_channels` (its name or registered class)
     :param n_copies: independent copies (>= 2)
@@ -311,26 +307,28 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
     """
     channel = continuous.channel_with_form(mac, _runs_on, graph_channels(), "the event-by-event simulation on a "
                                            "graph (an event form, receptions lost by interference)")
-    if not isinstance(topology, GraphTopology):
-        raise TypeError(f"topology must be a GraphTopology (config.topology of a general graph), got {topology!r}")
+    if not topology.receiver_event_form:
+        raise TypeError(f"topology must be a general graph's (receiver_event_form: each reception its own fate), "
+                        f"got {topology!r}")
+    graph = topology.event_graph()
     continuous.check_run_arguments(topology.n_agents, tau, n_copies, max_time, 0.0)
     started = time.perf_counter()
-    copies = _Copies(n_copies, topology, tau, law, rng)
+    copies = _Copies(n_copies, graph, tau, law, rng)
     r = n_copies
     counts = _Counts(np.zeros(r), np.zeros(r), np.zeros(r))
     if warmup_time is None:
         # the pilot: delivered receptions per arc and unit time, for the relaxation time
-        while (copies.received.sum() < PILOT_RECEPTIONS * topology.n_arcs * r
+        while (copies.received.sum() < PILOT_RECEPTIONS * graph.n_arcs * r
                and float(copies.t.min()) < max_time):
             for _ in range(64):
                 copies.step(math.inf, counts)
         if copies.received.sum() <= 0.0:
             raise ValueError(f"no reception was delivered in {float(copies.t.min()):.3g} of simulated time on "
                              f"{channel.name}: lower the load or pass warmup_time")
-        nu = float(copies.received.sum()) / (topology.n_arcs * float(copies.t.sum()))
+        nu = float(copies.received.sum()) / (graph.n_arcs * float(copies.t.sum()))
         start_rate = float(copies.started.sum()) / float(copies.t.sum())
         # beyond every copy's pilot, so that each crosses the window's start
-        warmup_time = max(1.01 * float(copies.t.max()), WARMUP_RELAXATIONS * relaxation_time(topology, nu))
+        warmup_time = max(1.01 * float(copies.t.max()), WARMUP_RELAXATIONS * relaxation_time(graph, nu))
     elif not warmup_time > 0.0:
         raise ValueError(f"warmup_time must be > 0, got {warmup_time!r}")
     else:

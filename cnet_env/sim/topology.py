@@ -89,6 +89,21 @@ class GraphStarts(Starts):
         return self.packet_sender[self.pair_packet]
 
 
+@dataclass(frozen=True)
+class EventGraph:
+    """What the per-receiver event simulation (:mod:`cnet_env.evaluation.continuous_graph`) needs of a graph."""
+
+    neighbours: np.ndarray
+    """``(N, d_max)`` each agent's neighbours, padded (entries at and beyond its degree are meaningless)."""
+    degree: np.ndarray
+    mixing: float
+    laplacian: np.ndarray
+    """The cost's ``(N, N)`` Laplacian."""
+    connectivity: float
+    """λ₂ of the communication graph's Laplacian (its slowest mode of agreement)."""
+    n_arcs: int
+
+
 @dataclass(slots=True)
 class Arrivals:
     """What the packets that came due at one step did (the core's step result takes the counters from it)."""
@@ -295,7 +310,8 @@ class Topology(ABC, Generic[S]):
     #: the reduced estimators and the event-by-event simulators are derived for)
     group_reset: ClassVar[bool] = False
     #: whether each reception has a fate of its own and a start restarts ``e`` of its hearers only, so that the
-    #: continuous-time system is simulated per receiver (:mod:`cnet_env.evaluation.continuous_graph`)
+    #: continuous-time system is simulated per receiver (:mod:`cnet_env.evaluation.continuous_graph`, which asks
+    #: :meth:`event_graph` for the graph)
     receiver_event_form: ClassVar[bool] = False
     n_agents: int
     """N."""
@@ -369,6 +385,10 @@ class Topology(ABC, Generic[S]):
         :param step: the step now ending (the clock's new value)
         :return: the masks and counters, and the copies whose states changed
         """
+
+    def event_graph(self) -> EventGraph:
+        """The graph as the per-receiver event simulation reads it; only where :attr:`receiver_event_form`."""
+        raise NotImplementedError(f"{type(self).__name__} has no per-receiver event form (receiver_event_form)")
 
     @abstractmethod
     def keep_apart(self, send: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -587,6 +607,14 @@ class GraphTopology(Topology[GraphStarts]):
                ) -> ReceiverMedium:
         """The per-receiver medium, ruled by ``reception_loss``."""
         return ReceiverMedium(self.n_agents, reception_loss, loss_prob, tau_steps)
+
+    def event_graph(self) -> EventGraph:
+        """The graph as the per-receiver event simulation reads it (:attr:`receiver_event_form`)."""
+        neighbours = np.zeros((self.n_agents, int(self.degree.max())), dtype=np.int64)
+        for agent in range(self.n_agents):
+            neighbours[agent, :self.degree[agent]] = self.neighbours(agent)
+        connectivity = float(np.linalg.eigvalsh(self.communication_laplacian())[1])
+        return EventGraph(neighbours, self.degree, self.mixing, self.laplacian(), connectivity, self.n_arcs)
 
     def neighbours(self, agent: int) -> np.ndarray:
         """The neighbours of ``agent``, sorted."""

@@ -546,6 +546,18 @@ def test_evaluate_cli_json():
     assert record["theory"] == pytest.approx(theory.et_cost_normalized(0.2, 3, record["loss_prob"]))
 
 
+def test_evaluate_cli_answers_a_ring_event_by_event():
+    """``--graph ring``: ET on pure ALOHA on a ring is answered event by event (no steps), with no theory (the
+    complete graph's formulas do not apply) and the graph in the record."""
+    done = run_cli("--policy", "et", "--mac", "aloha", "--graph", "ring", "--n-agents", "4", "--rho", "0.5", "--json",
+                   "--target-rel-stderr", "0.05", "--n-copies", "1024")
+    assert done.returncode == 0, done.stderr
+    record = json.loads(done.stdout)
+    assert record["time_model"] == "event" and record["steps"] == 0 and record["graph"] == "ring"
+    assert record["theory"] is None and record["theory_exact"] is None
+    assert record["stderr"] <= 0.05 * record["normalized_cost"]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -556,6 +568,7 @@ def test_evaluate_cli_json():
          "--loss-prob"),
         (("--policy", "xx", "--mac", "aloha", "--n-agents", "3", "--rho", "0.2"), "--policy"),
         (("--policy", "et", "--mac", "aloha", "--n-agents", "3", "--rho", "0.2", "--backoff", "1"), "--backoff"),
+        (("--policy", "et", "--mac", "aloha", "--n-agents", "4", "--rho", "0.5", "--graph", "hexagon"), "graph"),
     ],
 )
 def test_evaluate_cli_rejects_bad_values(args, message, capsys):

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -205,7 +206,7 @@ def test_random_sending_event_by_event_matches_its_renewal_formula(mac: str, rho
 
 def test_which_rules_are_simulated_event_by_event() -> None:
     """The threshold trigger and random sending themselves on aloha, bernoulli, ideal on the complete graph; a
-    subclass (ET-CS), other channels, a general graph or a mixing < 1 fall back to the extrapolation over grids."""
+    subclass (ET-CS), other channels, or a general graph off pure ALOHA fall back to the extrapolation over grids."""
     from cnet_env.policies import RandomTrigger
 
     et = EventTriggered(1.0)
@@ -222,10 +223,14 @@ def test_which_rules_are_simulated_event_by_event() -> None:
     assert continuous_mode(et, ConsensusConfig(n_agents=3, mac="csma", tau=0.04, dt=0.01)) == "event"
     # slotted ALOHA has its own slot-by-slot form: tests/evaluation/test_event_slotted.py
     assert continuous_mode(et, ConsensusConfig(n_agents=3, mac="slotted_aloha", tau=0.04, dt=0.01)) == "event"
+    # a general graph (or mixing < 1) on pure ALOHA has its own per-receiver event form
+    # (tests/evaluation/test_event_graph.py); on bernoulli it is extrapolated
     ring = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, graph="ring")
-    assert continuous_mode(et, ring) == "extrapolated"
+    assert continuous_mode(et, ring) == "event" and not ct.supports(et, ring)
     mixed = ConsensusConfig(n_agents=4, mac="aloha", tau=0.04, dt=0.01, mixing=0.5)
-    assert continuous_mode(et, mixed) == "extrapolated"
+    assert continuous_mode(et, mixed) == "event" and not ct.supports(et, mixed)
+    lossy_ring = dataclasses.replace(ring, mac="bernoulli", loss_prob=0.1)
+    assert continuous_mode(et, lossy_ring) == "extrapolated"
     # carrier sense has its own event form with a backoff window > 0 (tests/evaluation/test_event_carrier_sense.py)
     cs = EventTriggeredCarrierSense(1.0, backoff=0.04)
     assert continuous_mode(cs, ConsensusConfig(n_agents=3, mac="aloha", tau=0.04, dt=0.01)) == "event"

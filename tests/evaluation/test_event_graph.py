@@ -65,7 +65,7 @@ def test_the_covariance_bookkeeping_stays_consistent_on_a_grid() -> None:
     within τ was delivered (its neighbours heard that start)."""
     n = 9
     topology = GraphTopology(n, family_edges("grid", n, (3, 3)), mixing=0.5, cost_graph="communication")
-    copies = cg._Copies(64, topology, 1.0, ct.ThresholdExit(1.2), np.random.default_rng(6))
+    copies = cg._Copies(64, topology.event_graph(), 1.0, ct.ThresholdExit(1.2), np.random.default_rng(6))
     counts = cg._Counts(np.zeros(64), np.zeros(64), np.zeros(64))
     for _ in range(cg._RESYNC - 1):  # stop before the resync so that the running sum is checked
         copies.step(0.0, counts)
