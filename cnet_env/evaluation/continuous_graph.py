@@ -61,7 +61,7 @@ from typing import Any
 import numpy as np
 
 from cnet_env.evaluation import continuous
-from cnet_env.evaluation.continuous_cs import stay_table
+from cnet_env.evaluation.continuous_cs import StayTable, stay_table
 from cnet_env.sim.channels import CHANNELS, Channel
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.topology import EventGraph, Topology
@@ -72,12 +72,22 @@ WARMUP_RELAXATIONS = 12.0
 MIN_STARTS = 512
 #: Delivered receptions per arc (mean over copies) of the pilot that measures ν.
 PILOT_RECEPTIONS = 16.0
-#: Ages beyond which a survivor's moments are held constant (S(40) = e^−49: the trigger fires first).
-_MAX_AGE = 40.0
+#: Ages (in Δ²) beyond which a survivor's moments are held constant (S(40) = e^−49: the trigger fires first), and
+#: the end of the finer table of the young ones (:func:`survivor_tables`).
+_MAX_AGE, _YOUNG = 40.0, 1.0
 #: Exit times drawn at once (:meth:`_Copies._next_gaps`).
 _POOL = 1 << 16
 #: Events between exact recomputations of tr(L·Σ) (the running sum's rounding stays near 1e-13 relative).
 _RESYNC = 256
+
+
+def survivor_tables() -> tuple[StayTable, StayTable]:
+    """m₂/S and m₄/S of a survivor (Δ = 1) on two :class:`~cnet_env.evaluation.continuous_cs.StayTable`: ages in
+    [0, :data:`_YOUNG`] (where the exit hazard turns on and one table over all ages erred by 3e-4) and up to
+    :data:`_MAX_AGE`; both within :data:`~cnet_env.evaluation.continuous.TABLE_RTOL` at every midpoint (tests)."""
+    with np.errstate(divide="ignore"):  # the first knot is u = 0 (S = 1, the moments 0)
+        young = stay_table(0.0, _YOUNG)
+    return young, stay_table(_YOUNG, _MAX_AGE - _YOUNG)
 
 
 def graph_channels() -> tuple[str, ...]:
@@ -130,8 +140,7 @@ class _Copies:
         self.threshold = isinstance(law, continuous.ThresholdExit)
         self.d2 = float(law.delta) ** 2 if isinstance(law, continuous.ThresholdExit) else 1.0
         if self.threshold:
-            with np.errstate(divide="ignore"):  # the table's first knot is u = 0 (S = 1, the moments 0)
-                self.table = stay_table(0.0, _MAX_AGE)
+            self.tables = survivor_tables()
         r = n_copies
         self.rows = np.arange(r)
         self.t = np.zeros(r)
@@ -164,7 +173,12 @@ class _Copies:
     def segment_moments(self, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(E[v²], E[v⁴]) of segments that survived to ``age`` (not ended by their own trigger)."""
         if self.threshold:
-            f, g = self.table.interpolate(np.minimum(age / self.d2, _MAX_AGE))
+            u = age / self.d2
+            young, old = self.tables
+            f, g = young.interpolate(u)
+            late = u > _YOUNG
+            if late.any():
+                f[late], g[late] = old.interpolate(u[late])  # clipped at _MAX_AGE
             return self.d2 * f, self.d2 * self.d2 * g
         return age, 3.0 * age * age
 

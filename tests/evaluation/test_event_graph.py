@@ -59,6 +59,17 @@ def test_random_sending_on_the_complete_graph_written_as_a_graph_meets_the_group
     assert graph.load == pytest.approx(n * rate, rel=0.05)
 
 
+def test_the_survivor_tables_meet_the_killed_moments_at_every_midpoint() -> None:
+    """m₂/S and m₄/S of a survivor, interpolated, within TABLE_RTOL of the killed moments at every midpoint between
+    knots (where a cubic Hermite table errs most), on both tables (young ages and the rest)."""
+    for table in cg.survivor_tables():
+        u = table.u0 + table.step * (np.arange(table.values.shape[1] - 1) + 0.5)
+        s, m2, m4 = ct.killed_moments(u)
+        f, g = table.interpolate(u)
+        np.testing.assert_allclose(f, m2 / s, rtol=ct.TABLE_RTOL, atol=0.0)
+        np.testing.assert_allclose(g, m4 / s, rtol=ct.TABLE_RTOL, atol=0.0)
+
+
 def test_the_covariance_bookkeeping_stays_consistent_on_a_grid() -> None:
     """After many events on a 3×3 grid (γ = 0.5, the communication graph's cost): the running tr(L·Σ_cc) equals its
     recomputation, Σ stays symmetric positive semi-definite, and no reception of a packet whose sender started again
