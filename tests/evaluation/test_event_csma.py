@@ -12,21 +12,18 @@ import warnings
 
 import numpy as np
 import pytest
-from grid_checks import against_grids
+from grid_checks import GRID_TARGET, RICHARDSON_TARGET, SLOW_STEPS_PER_EVENT, against_grids, grid_answers
 
 from cnet_env import theory
 from cnet_env.evaluation import continuous as ct
 from cnet_env.evaluation import continuous_csma as cm
 from cnet_env.evaluation import evaluate
 from cnet_env.evaluation.modes import continuous_mode
-from cnet_env.experiments.sweeps import build_point, run_point
+from cnet_env.experiments.sweeps import build_point, run_point, schedule_hint
 from cnet_env.policies import EventTriggered, RandomTrigger, et_delta_for_load
 from cnet_env.sim.config import ConsensusConfig
 
 Z_TOL = 4.5
-#: the slow cross-checks' grids: a coarse base dt (about 24 steps per mean gap; τ a multiple of 4 steps) keeps the
-#: three grids and the grids at dt/4 and dt/8 to a few CPU-minutes in all; their error bars carry their own bias
-SLOW_STEPS_PER_EVENT = 24
 
 
 def test_gaps_keep_the_channel_rules_and_the_state_means_obey_optional_stopping() -> None:
@@ -101,28 +98,23 @@ class _EtOnTheGrids(EventTriggered):
     estimator_contract = EventTriggered.estimator_contract
 
 
-@pytest.mark.slow  # 1–3.5 CPU-minutes a point: `pytest -m "not slow"` leaves it out
+@pytest.mark.slow  # about 10 CPU-seconds a point: `pytest -m "not slow"` leaves it out
 @pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.3), (2, 0.9), (3, 0.6), (6, 0.5), (12, 0.7), (72, 0.4)])
 def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agents: int, rho: float) -> None:
     """The default answer (event by event) against (a) the Richardson extrapolation over dt, 2dt, 4dt (dt of about
     SLOW_STEPS_PER_EVENT steps per mean gap) and (b) an independent grid answer at dt/8 whose error includes its own
     first-order discretisation error (the distance to a grid answer at dt/4), within 3 combined standard errors; the
     grid trigger is the package's for this channel (``build_point("et", "csma", …)``: no same-step tie-break), with the
-    same estimators."""
-    from cnet_env.evaluation.modes import evaluate_extrapolated
-
+    same estimators and the point's warm-up (grid_checks.grid_answers). Power: see RICHARDSON_TARGET and
+    GRID_TARGET (a bias of about 2–5 % of the cost fails the Richardson check, of about 6 % the dt/8 one)."""
     point = build_point("et", "csma", n_agents, rho, steps_per_event=SLOW_STEPS_PER_EVENT)
     config, delta = point.config, point.params["delta"]
     default = evaluate(point.make_policy(), config, n_copies=256, seed=1, target_rel_stderr=0.003)
     assert default.time_model == "event"
     grid_policy = _EtOnTheGrids(delta, one_sender_per_step=point.params["one_sender_per_step"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed its target
-        richardson = evaluate_extrapolated(grid_policy, config, n_copies=256, seed=2, target_rel_stderr=0.02,
-                                            max_steps=60_000)
-        fine, finer = (evaluate(grid_policy, dataclasses.replace(config, dt=config.dt / k), grid=True, n_copies=256,
-                                seed=k, target_rel_stderr=0.015, max_steps=k * 15_000) for k in (4, 8))
-    assert richardson.time_model == "extrapolated"
+    richardson, fine, finer = grid_answers(grid_policy, config, schedule_hint(point),
+                                           richardson_target=RICHARDSON_TARGET, grid_target=GRID_TARGET,
+                                           richardson_max_steps=60_000, grid_max_steps=15_000)
     value, error = default.normalized_cost, default.stderr
     z_richardson, z_finer, finer_error = against_grids(default, richardson, fine, finer)
     print(f"ET/CSMA N={n_agents} rho={rho} (dt={config.dt:.4g}): event {value:.4f}±{error:.4f}, Richardson "

@@ -24,11 +24,12 @@ import warnings
 
 import numpy as np
 import pytest
+from grid_checks import against_grids, grid_answers
 from scipy import integrate, stats
 
 from cnet_env import theory
+from cnet_env.evaluation import ScheduleHint, continuous_mode, continuous_slotted, evaluate
 from cnet_env.evaluation import continuous as ct
-from cnet_env.evaluation import continuous_mode, continuous_slotted, evaluate
 from cnet_env.policies import EventTriggered, RandomTrigger
 from cnet_env.sim.channels import CHANNELS, SlottedAlohaChannel
 from cnet_env.sim.config import ConsensusConfig
@@ -330,7 +331,7 @@ def _rules(rule: str, n_agents: int, rho: float) -> tuple[object, object, float]
     return RandomTrigger(rate), _RandomOnTheGrids(rate), (2.0 - g) / (2.0 * g) + 1.0 + p / ((1.0 - p) * g)
 
 
-@pytest.mark.slow  # about 10 CPU-minutes in all: `pytest -m "not slow"` leaves it out
+@pytest.mark.slow  # about a CPU-minute in all: `pytest -m "not slow"` leaves it out
 @pytest.mark.parametrize("rule", ["et", "random"])
 @pytest.mark.parametrize(("n_agents", "rho"), [(2, 0.1), (2, 0.9), (3, 0.5), (6, 0.25), (12, 0.7), (72, 0.3)])
 def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(rule: str, n_agents: int,
@@ -339,26 +340,18 @@ def test_slot_answer_agrees_with_richardson_and_a_grid_eight_times_finer(rule: s
     independent grid answer at dt/8 whose error includes its own first-order discretisation error (the distance
     to an independent grid answer at dt/4), within 3 combined standard errors; dt carries 4 steps per τ. The
     grid trigger is the package's for this channel (``build_point``: no same-step tie-break, which would drop
-    real collisions here, docs/theory-notes.md), with the same estimators."""
-    from cnet_env.evaluation.modes import evaluate_extrapolated
-
+    real collisions here, docs/theory-notes.md), with the same estimators and the warm-up of a point with this
+    mean gap, τ/ρ (grid_checks.grid_answers). Power: the Richardson answer's target of 1.2 % and the grids' of
+    0.8 % let a bias of about 4–5 % of the cost fail."""
     dt = 0.25
     config = ConsensusConfig(n_agents=n_agents, mac="slotted_aloha", tau=1.0, dt=dt)
     policy, grid_policy, exact = _rules(rule, n_agents, rho)
     default = evaluate(policy, config, n_copies=256, seed=1, target_rel_stderr=0.003)
     assert default.time_model == "event"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # the extrapolated error may exceed its target
-        richardson = evaluate_extrapolated(grid_policy, config, n_copies=256, seed=2, target_rel_stderr=0.012)
-        fine, finer = (evaluate(grid_policy, ConsensusConfig(n_agents=n_agents, mac="slotted_aloha", tau=1.0,
-                                                             dt=dt / k), grid=True, n_copies=128, seed=k,
-                                target_rel_stderr=0.008) for k in (4, 8))
-    assert richardson.time_model == "extrapolated"
+    richardson, fine, finer = grid_answers(grid_policy, config, ScheduleHint(mean_gap=config.tau / rho),
+                                           richardson_target=0.012, grid_target=0.008, grid_copies=128)
     value, error = default.normalized_cost, default.stderr
-    grid_bias = abs(finer.normalized_cost - fine.normalized_cost)
-    finer_error = math.hypot(finer.stderr, grid_bias)
-    z_richardson = (richardson.normalized_cost - value) / math.hypot(richardson.stderr, error)
-    z_finer = (finer.normalized_cost - value) / math.hypot(finer_error, error)
+    z_richardson, z_finer, finer_error = against_grids(default, richardson, fine, finer)
     print(f"{rule} N={n_agents} rho={rho}: slot by slot {value:.4f}±{error:.4f} (exact {exact:.4f}), Richardson "
           f"{richardson.normalized_cost:.4f}±{richardson.stderr:.4f} (z={z_richardson:+.2f}), dt/8 "
           f"{finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
