@@ -17,7 +17,7 @@ from cnet_env.sim.config import ConsensusConfig
 SLOW_STEPS_PER_EVENT = 24
 #: their relative error targets. The Richardson answer's (statistical and discretisation; 0.6 % is 0.27 % a grid)
 #: gives the power: its error of 0.6–1.7 % (the discretisation estimate included) lets a bias of about 2–5 % of the
-#: cost fail. The grids' at dt/4 and dt/8 stays above their first-order bias: on CSMA the grid at dt/8 is 0.7–1.8 %
+#: cost fail. The grids' at dt/4 and dt/8 stays above their first-order bias: on CSMA the grid at dt/8 is 0.5–1.8 %
 #: above the limit ((J(2dt) − J(dt))/8), and at a much smaller error the distance to dt/4, noisy, can miss it
 #: (a z of +2.8 at N = 12 with 0.5 %), so the dt/8 check, an independent one, detects a bias of about 6 %
 RICHARDSON_TARGET, GRID_TARGET = 0.006, 0.015

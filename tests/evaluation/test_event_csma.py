@@ -117,9 +117,11 @@ def test_event_answer_agrees_with_richardson_and_a_grid_eight_times_finer(n_agen
                                            richardson_max_steps=60_000, grid_max_steps=15_000)
     value, error = default.normalized_cost, default.stderr
     z_richardson, z_finer, finer_error = against_grids(default, richardson, fine, finer)
+    levels = [level["normalized_cost"] for level in richardson.levels or []]
     print(f"ET/CSMA N={n_agents} rho={rho} (dt={config.dt:.4g}): event {value:.4f}±{error:.4f}, Richardson "
           f"{richardson.normalized_cost:.4f}±{richardson.stderr:.4f} (z={z_richardson:+.2f}), dt/8 "
-          f"{finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f})")
+          f"{finer.normalized_cost:.4f}±{finer_error:.4f} (z={z_finer:+.2f}; its first-order bias from the "
+          f"Richardson levels, (J(2dt) - J(dt))/8, {(levels[1] - levels[0]) / 8 / richardson.normalized_cost:+.2%})")
     assert abs(z_richardson) < 3.0, (richardson.normalized_cost, richardson.stderr, value, error)
     assert abs(z_finer) < 3.0, (finer.normalized_cost, finer_error, value, error)
 
