@@ -98,13 +98,13 @@ def test_train_extra_asks_for_a_torch_floor_and_the_readme_installs_the_tested_c
 
 def test_ci_runs_the_readme_test_command_then_the_slow_set() -> None:
     """The README's test command leaves the slow tests out; ``.ci/run`` runs that very command and then the slow
-    set in its first venv, so that no test is dropped (the slow set's options only schedule and report: whole
-    files to a worker, the slowest durations)."""
+    set in its first venv, so that no test is dropped (the slow set's one option only reports: the slowest
+    durations)."""
     command = README.split("```bash\n", 1)[1].splitlines()[1]
     assert command == 'python -m pytest -n 2 -m "not slow" tests'
     ci = (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
     at = ci.index(command)
-    assert re.fullmatch(r"python -m pytest -n 2 (--dist loadfile |--durations=[0-9]+ )*-m slow tests", ci[at + 1])
+    assert re.fullmatch(r"python -m pytest -n 2 (--durations=[0-9]+ )?-m slow tests", ci[at + 1])
     # in the first venv: the last activation before the command is its own, with no deactivate between
     last = max(i for i, line in enumerate(ci[:at]) if line.startswith(". ") and line.endswith("/bin/activate"))
     assert ci[last] == ". .ci-venv/bin/activate" and "deactivate" not in ci[last:at]
