@@ -288,6 +288,7 @@ class BatchedPPO:
         core_seed, policy_seed, torch_seed = root.spawn(3)
         self.knots = knots_for_budget(target_load)
         vector = start_vector(config, target_load, self.knots)
+        self.start = vector.copy()  # the final check's alternative (training.ppo_run.final_check)
         self.scale = math.exp(vector[0])
         self.core = ConsensusCore(config, options.copies)
         self.obs = self.core.reset(seed=core_seed)

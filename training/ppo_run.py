@@ -2,10 +2,11 @@
 
 A run folder holds ``config.json``, ``checkpoints/ppo/`` (``state.pt``: the rule's parameters, the critic, both
 optimisers and the load's price, plain tensors read with ``torch.load(weights_only=True)``; ``progress.json``),
-``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, at the backoff window the search's
-final check picks (:func:`final_check`), calibrated to the load budget by :func:`training.search.calibrate_rule`;
-``progress.json``; ``decision.json``) and ``summary.json`` (with ``final_check``, one record per window). The finished
-run is a searched rule's kind: ``training.evaluate RUN``, ``--compare``, ``training.models export`` and the sweeps
+``final/`` (``trigger.json``: the deterministic rule, the relaxation's limit T → 0, or its flat start where that is
+not clearly worse, at the backoff window the search's final check picks (:func:`final_check`), calibrated to the load
+budget by :func:`training.search.calibrate_rule`; ``progress.json``; ``decision.json``) and ``summary.json`` (with
+``final_check``: the rule kept and one record per finalist and window). The finished run is a searched rule's
+kind: ``training.evaluate RUN``, ``--compare``, ``training.models export`` and the sweeps
 read it as they read a search (:class:`LoadedPPORun`).
 
 SIGINT/SIGTERM during the rollouts finish the rollout and update in progress, save a checkpoint and exit with
@@ -33,7 +34,15 @@ from cnet_env.policies.shaped import ShapedThreshold
 from training import search_state
 from training.batched_ppo import BatchedPPO, LearnerOptions
 from training.checkpoints import replaced_folder
-from training.search import RULE_FILE, LoadedSearchRun, calibrate_rule, load_search_run, measure_steps, window_check
+from training.search import (
+    RULE_FILE,
+    LoadedSearchRun,
+    calibrate_rule,
+    choose_finalist,
+    load_search_run,
+    measure_steps,
+    window_check,
+)
 from training.train_config import TrainConfig
 
 __all__ = ["CHECKPOINT_DIR", "STATE_FILE", "ppo_checkpoint", "learner_options", "train_batched_ppo",
@@ -193,6 +202,7 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
         "temperature": learner.policy.temperature,
         "last_iteration": stats,
         "trained_log_delta": trained_log_delta,
+        "trained_vector": learner.vector().tolist(),  # before the final check (which may keep the start instead)
         "backoff": backoff,
         "interrupted": False,
     }
@@ -207,31 +217,40 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     return summary
 
 
-def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarray, list[dict[str, Any]]]:
-    """The search's final check (:func:`training.search.window_check`) on the trained rule: scored at every backoff
-    window of the references and at ``ppo_backoff``, calibrated to the budget, with one seed (common random
-    numbers), J moved to the budget at the learner's price of load; on 4 × ``copies_per_candidate`` copies (the
-    search's check has 8 ×, for two finalists), which keeps its time within the search's.
+def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarray, dict[str, Any]]:
+    """The search's final check on the trained rule and its start (:func:`training.search.window_check` and
+    :func:`training.search.choose_finalist`): both are scored at every backoff window of the references and at
+    ``ppo_backoff``, calibrated to the budget, with one seed (common random numbers), J moved to the budget at the
+    learner's price of load, each at its best window; the flat start there is tuned ET-CS, and it is kept unless the
+    trained rule is lower by :data:`training.search.FINAL_CHECK_Z` standard errors of the paired difference, so a
+    run that the noise led astray ends at tuned ET-CS, not above it. On 4 × ``copies_per_candidate`` copies (the
+    search's check has 8 ×), which keeps its time within the search's.
 
-    :return: ``(the window of least fitness, the rule with the log Δ calibrated there, one record per window)``
+    :return: ``(the window, the kept rule with the log Δ calibrated there, the record: kept, the paired
+        difference's standard error, one row per finalist and window)``
     """
     assert cfg.target_load is not None
     distribution = {"shards": cfg.shards, "backend": cfg.search_backend, "workers": cfg.search_workers,
                     "ray_address": cfg.search_ray_address}
-    checks = window_check(cfg.env, learner.vector()[None, :], cfg.ppo_backoff, budget=cfg.target_load,
+    finalists = np.stack([learner.vector(), learner.start])
+    checks = window_check(cfg.env, finalists, cfg.ppo_backoff, budget=cfg.target_load,
                           slope=-learner.price, penalty=cfg.search_penalty, distribution=distribution,
                           copies=4 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
                           measure_steps=measure_steps(cfg), seed=np.random.SeedSequence([cfg.seed, 4]),
                           knots_tau=learner.knots)
-    records = [{"backoff": window, "cost": float(result.cost[0]), "stderr": float(result.stderr[0]),
-                "load": float(result.load[0]), "log_delta": float(result.log_delta[0]), "fitness": float(fitness[0])}
-               for window, result, fitness in checks]
-    best = min(range(len(checks)), key=lambda i: records[i]["fitness"])
-    vector = learner.vector()
-    vector[0] = records[best]["log_delta"]
-    print("final check: " + ", ".join(f"window {r['backoff']:g} {r['fitness']:.4f}" for r in records)
-          + f" (J moved to the budget): keeping window {records[best]['backoff']:g}", file=sys.stderr)
-    return records[best]["backoff"], vector, records
+    chosen, best, paired, fitness, stderr = choose_finalist(checks, -learner.price, cfg.target_load)
+    names = ("trained", "start")
+    rows = [{"which": which, "backoff": window, "cost": float(result.cost[k]), "stderr": float(result.stderr[k]),
+             "load": float(result.load[k]), "log_delta": float(result.log_delta[k]), "fitness": float(fit[k])}
+            for window, result, fit in checks for k, which in enumerate(names)]
+    vector = finalists[chosen].copy()
+    vector[0] = paired.log_delta[chosen]
+    window = checks[best[chosen]][0]
+    print(f"final check: trained {fitness[0]:.4f} (window {checks[best[0]][0]:g}), start (flat: tuned ET-CS) "
+          f"{fitness[1]:.4f} (window {checks[best[1]][0]:g}) (J moved to the budget; paired difference "
+          f"{fitness[0] - fitness[1]:+.4f} ± {stderr:.4f}): keeping the {names[chosen]} rule at window {window:g}",
+          file=sys.stderr)
+    return window, vector, {"kept": names[chosen], "difference_stderr": stderr, "records": rows}
 
 
 @dataclass

@@ -70,7 +70,7 @@ from training.train_config import TrainConfig, read_run_config
 from training.trained_run import LoadedRunBase
 
 __all__ = ["RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard", "sharded_scores",
-           "keep_search_mean", "window_check", "calibrate_rule", "train_search",
+           "keep_search_mean", "choose_finalist", "window_check", "calibrate_rule", "train_search",
            "SearchedRuleProgress", "LoadedSearchRun", "load_search_run"]
 
 #: The calibrated rule of a finished search, under ``final/``.
@@ -370,6 +370,23 @@ def keep_search_mean(scores: Scores, fitness: np.ndarray, slope: float, budget: 
     return (0 if fitness[0] - fitness[1] < -FINAL_CHECK_Z * stderr else 1), stderr
 
 
+def choose_finalist(checks: list[tuple[float, Scores, np.ndarray]], slope: float, budget: float
+                    ) -> tuple[int, list[int], Scores, np.ndarray, float]:
+    """The final check's choice between the finalists ``[trained, start]`` scored by :func:`window_check`: each at
+    its window of least fitness, then :func:`keep_search_mean` on that pair (the start is kept unless the trained
+    rule is lower by :data:`FINAL_CHECK_Z` paired standard errors).
+
+    :return: ``(the finalist kept, each finalist's index into checks, the pair's scores, their fitness, the standard
+        error of their difference)``
+    """
+    best = [min(range(len(checks)), key=lambda i: checks[i][2][row]) for row in (0, 1)]
+    paired = Scores(*(np.stack([getattr(checks[best[row]][1], field)[row] for row in (0, 1)])
+                      for field in Scores._fields))
+    paired_fitness = np.array([checks[best[row]][2][row] for row in (0, 1)])
+    chosen, stderr = keep_search_mean(paired, paired_fitness, slope, budget)
+    return chosen, best, paired, paired_fitness, stderr
+
+
 def window_check(config: ConsensusConfig, rules: np.ndarray, extra_window: float, *, budget: float, slope: float,
                  penalty: float, distribution: dict[str, Any], **score: Any) -> list[tuple[float, Scores, np.ndarray]]:
     """The final check: ``rules`` (column 0: log Δ's first guess) at every backoff window of the references
@@ -595,11 +612,7 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
                           penalty=cfg.search_penalty, distribution=distribution, copies=8 * cfg.copies_per_candidate,
                           warmup_steps=cfg.search_warmup_steps, measure_steps=measure, seed=_seed(cfg.seed, 4),
                           knots_tau=knots)
-    best = [min(range(len(checks)), key=lambda i: checks[i][2][row]) for row in (0, 1)]  # per finalist
-    paired = Scores(*(np.stack([getattr(checks[best[row]][1], field)[row] for row in (0, 1)])
-                      for field in Scores._fields))
-    paired_fitness = np.array([checks[best[row]][2][row] for row in (0, 1)])
-    chosen, difference_stderr = keep_search_mean(paired, paired_fitness, state["slope"], budget)
+    chosen, best, paired, paired_fitness, difference_stderr = choose_finalist(checks, state["slope"], budget)
     chosen_backoff = checks[best[chosen]][0]
     finals = [{"which": which, "backoff": window, "cost": float(result.cost[k]), "stderr": float(result.stderr[k]),
                "load": float(result.load[k]), "log_delta": float(result.log_delta[k]), "fitness": float(fitness[k])}
