@@ -196,7 +196,7 @@ class CarrierSenseGaps:
         one packet starts at each gap's end; :meth:`draw_starts` for any window)."""
         if self.backoff == 0.0:
             raise ValueError("a window of 0 starts several packets at once: draw them with draw_starts")
-        gaps, _, piece, quartic = self.draw_starts(rng, shape, n_agents)
+        gaps, _, _, piece, quartic = self._draw(rng, shape, n_agents)
         return gaps, piece, quartic
 
     def draw_starts(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
@@ -204,6 +204,14 @@ class CarrierSenseGaps:
         """``(T, C, E[Σeᵢ(T)² | M, G, sender], E[Σeᵢ(T)⁴ | M, G, sender]/6)`` of ``shape`` i.i.d. gaps, C the
         packets that start together at each gap's end (1 with a window > 0; M, or 1 for a fresh trigger, with a
         window of 0: module docstring)."""
+        gaps, fresh, pending, piece, quartic = self._draw(rng, shape, n_agents)
+        starts = np.where(fresh, 1, pending) if self.backoff == 0.0 else np.ones(shape, dtype=np.int64)
+        return gaps, starts, piece, quartic
+
+    def _draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(T, whether a fresh trigger ended the gap, M, E[P | …], E[Q | …]/6)``: the draws of :meth:`draw` and
+        :meth:`draw_starts`."""
         d2 = self.delta * self.delta
         tau, window = self.tau / d2, self.backoff / d2
         neg_log_tau, a2, a4 = _busy_period(tau)
@@ -234,8 +242,7 @@ class CarrierSenseGaps:
         inside = stay - sender
         piece = pending * (a2 + g) + inside * f_end + sender
         quartic = pending * (a4 + 6.0 * a2 * g + 3.0 * g * g) + inside * g_end + sender
-        starts = np.where(fresh, 1, pending) if window == 0.0 else np.ones(shape, dtype=np.int64)
-        return d2 * (tau + g), starts, d2 * piece, d2 * d2 * quartic / 6.0
+        return d2 * (tau + g), fresh, pending, d2 * piece, d2 * d2 * quartic / 6.0
 
     def mean_gap(self, n_agents: int) -> float:
         """E[T] (:func:`cost_exact`'s quadrature)."""
