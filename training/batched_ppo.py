@@ -250,18 +250,28 @@ def start_vector(config: ConsensusConfig, target_load: float | None, knots: tupl
 
 def measured_price(config: ConsensusConfig, vector: np.ndarray, backoff: float, knots: tuple[float, ...],
                    target_load: float, seed: np.random.SeedSequence, copies: int = 128) -> float:
-    """μ = −dJ/dload of the deterministic rule ``vector`` near ``target_load``: two runs at Δ and Δ·e^0.1, each
-    calibrated to about the budget first (:func:`training.search.population_scores`, common random numbers);
-    where noise gives a slope >= 0, J/load (the slope of J ∝ 1/load)."""
+    """μ = −dJ/dload of the deterministic rule ``vector`` at ``target_load``, the multiplier of the budget.
+
+    The rule's log Δ is first calibrated to the budget (:func:`training.search.population_scores` with
+    ``target_load``: ET's Δ for the load is off by 2–4 % of the load on ALOHA); then J and the load are measured at
+    Δ·e^−0.05 and Δ·e^0.05 around the calibrated Δ, with common random numbers, and μ is their central difference.
+    The budget caps the load, so μ >= 0: where J rises with the load there (flat ET-CS on ALOHA at loads of 0.6–0.8,
+    whose collisions cost more than the extra packets give), the price is 0. The earlier measurement, one-sided
+    from the uncalibrated Δ and with J/load in place of a non-negative slope, gave 2.4 at loads of 0.8, where the
+    searched frontier's slope is 0.3–0.6: a shape trained at that price traded cost for load that the calibration
+    then gave back (docs/learned-triggers.md, the RL plane)."""
+    calibration_seed, pair_seed = seed.spawn(2)
+    calibrated = population_scores(config, vector[None], backoff, copies=copies, warmup_steps=2000, measure_steps=1,
+                                   seed=calibration_seed, knots_tau=knots, target_load=target_load)
     pair = np.stack([vector, vector])
-    pair[1, 0] += 0.1
+    pair[:, 0] = calibrated.log_delta[0] + np.array([-0.05, 0.05])
     scores = population_scores(config, pair, backoff, copies=copies, warmup_steps=2000, measure_steps=3000,
-                               seed=seed, knots_tau=knots)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        slope = float((scores.cost[1] - scores.cost[0]) / (scores.load[1] - scores.load[0]))
-    if not math.isfinite(slope) or slope >= 0:
-        slope = -float(scores.cost.mean() / scores.load.mean())
-    return -slope
+                               seed=pair_seed, knots_tau=knots)
+    load_change = float(scores.load[1] - scores.load[0])
+    if not load_change < 0:  # a larger Δ sends less; a silent or saturated rule gives no slope
+        raise FloatingPointError(f"the price of load at {target_load:g}: the loads {scores.load.tolist()} at Δ·e^∓0.05 "
+                                 "do not fall with Δ; pass --ppo-price")
+    return max(0.0, -float(scores.cost[1] - scores.cost[0]) / load_change)
 
 
 class BatchedPPO:

@@ -178,9 +178,12 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     stop.phase = "the calibration"
     decision = None
     if cfg.target_load is not None and cfg.calibrate_decision:
+        # a tolerance of 1 % of the budget, at most the search's 0.005: at L = 0.2 the price of load is 6-9, so
+        # 0.005 of load is worth 3 standard errors of J there
         vector, decision = calibrate_rule(cfg.env, vector, backoff, cfg.target_load, knots_tau=learner.knots,
                                           seed=cfg.seed, n_copies=cfg.eval_copies,
-                                          max_steps=min(cfg.eval_max_steps, 20_000))
+                                          max_steps=min(cfg.eval_max_steps, 20_000),
+                                          tolerance=min(0.005, 0.01 * cfg.target_load))
     rule = ShapedThreshold.from_vector(vector, backoff, learner.knots)
     stop.phase = "the writing of final/"
     final_progress = progress_now()
