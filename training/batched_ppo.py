@@ -98,8 +98,12 @@ class LearnerOptions:
     final_temperature: float = 0.02
     """T at the end of the budget (geometric in between)."""
     price: float | None = None
-    """The price μ of load (normalised cost per unit of load); None: measured at the start, the slope −dJ/dload of
-    the deterministic start rule (as :mod:`training.search` prices load)."""
+    """The price μ of load (normalised cost per unit of load); None: measured at the start, −dJ/dload of the
+    deterministic start rule calibrated to the budget, never negative (:func:`measured_price`)."""
+    price_updates: int = 2
+    """Where μ is measured (``price`` None): how many times it is measured again, on the rule being trained, at
+    evenly spaced rollouts of the budget. The budget's multiplier is the price at the constrained optimum, not at
+    the start: at N = 12, L = 0.6 flat ET-CS prices load at 0.9, the searched rule's neighbourhood at about 1.4."""
     backoff: float = 0.0
     """ET-CS's backoff window of the rule (time, a whole number of steps)."""
     hidden: tuple[int, ...] = (32, 32)
@@ -325,6 +329,11 @@ class BatchedPPO:
             self.price = price if price is not None else options.price if options.price is not None else measured_price(
                 config, vector, options.backoff, self.knots, target_load, seed=root.spawn(1)[0])
         self._torch_gen = torch.Generator().manual_seed(int(torch_seed.generate_state(2)[1]))
+        # the price's later measurements: their rollouts, and a seed per rollout that a resumed run derives alike
+        self._price_entropy = int(root.generate_state(1)[0])
+        updates = options.price_updates if target_load is not None and options.price is None else 0
+        self.price_iterations = frozenset(round(k * self.total_iterations / (updates + 1))
+                                          for k in range(1, updates + 1)) - {0}
         self._set_temperature()
 
     def restart(self, seed: SeedLike) -> None:
@@ -464,7 +473,8 @@ class BatchedPPO:
         return stats
 
     def iterate(self) -> dict[str, float]:
-        """One rollout and one update; the dual step on μ; the temperature of the next rollout."""
+        """One rollout and one update; the Newton step on log Δ; the temperature of the next rollout; μ measured
+        again on the rule where this rollout is one of :attr:`price_iterations`."""
         batch = self.rollout()
         stats = self.update(batch)
         if self.target_load is not None:
@@ -477,5 +487,9 @@ class BatchedPPO:
         self.policy.set_vector(self.vector())
         self.iteration += 1
         self._set_temperature()
+        if self.iteration in self.price_iterations:
+            assert self.target_load is not None
+            self.price = measured_price(self.config, self.vector(), self.options.backoff, self.knots,
+                                        self.target_load, np.random.SeedSequence([self._price_entropy, self.iteration]))
         return {**stats, "load": float(batch["load"]), "price": self.price, "temperature": self.policy.temperature,
                 "cost": float(-batch["reward"].mean() / (1.0 - self.options.gamma)) - self.price * float(batch["load"])}

@@ -210,13 +210,18 @@ class BatchedPPOSettings:
     :func:`training.search.window_check`); False: deploy ppo_backoff."""
     ppo_price: float | None = None
     """PPO: the price μ of load in the reward (normalised cost per unit of load) with target_load; None: measured
-    at the start, −dJ/dload of the start rule near the budget (as the search prices load). The budget itself is
+    at the start, −dJ/dload of the start rule calibrated to the budget, never negative
+    (:func:`training.batched_ppo.measured_price`). The budget itself is
     held by log Δ, which follows the load error after every rollout."""
+    ppo_price_updates: int = 2
+    """PPO with a measured price: how many times μ is measured again on the rule being trained, at evenly spaced
+    rollouts (0: the start's price throughout)."""
 
     def check_batched_ppo(self) -> None:
         """Validate the fields (called by the config's ``__post_init__``)."""
         for name in ("ppo_copies", "ppo_steps", "ppo_epochs", "ppo_minibatch"):
             check_integer(name, getattr(self, name), low=1)
+        check_integer("ppo_price_updates", self.ppo_price_updates, low=0)
         for name in ("ppo_learning_rate", "ppo_critic_learning_rate", "ppo_temperature", "ppo_final_temperature"):
             check_real(name, getattr(self, name), low=0.0, low_open=True)
         check_real("ppo_price", self.ppo_price, optional=True)

@@ -68,7 +68,7 @@ def learner_options(cfg: TrainConfig) -> LearnerOptions:
                           gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
                           max_grad_norm=cfg.max_grad_norm, temperature=cfg.ppo_temperature,
                           final_temperature=cfg.ppo_final_temperature, backoff=cfg.ppo_backoff,
-                          price=cfg.ppo_price)
+                          price=cfg.ppo_price, price_updates=cfg.ppo_price_updates)
 
 
 def _save(run_dir: Path, learner: BatchedPPO, progress: dict[str, Any]) -> Path:
@@ -226,8 +226,9 @@ def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarra
     ``ppo_backoff``, calibrated to the budget, with one seed (common random numbers), J moved to the budget at the
     learner's price of load, each at its best window; the flat start there is tuned ET-CS, and it is kept unless the
     trained rule is lower by :data:`training.search.FINAL_CHECK_Z` standard errors of the paired difference, so a
-    run that the noise led astray ends at tuned ET-CS, not above it. On 4 × ``copies_per_candidate`` copies (the
-    search's check has 8 ×), which keeps its time within the search's.
+    run that the noise led astray ends at tuned ET-CS, not above it. On 8 × ``copies_per_candidate`` copies, as
+    the search's check (with 4 ×, the trained rule lost to the start at N = 12, L = 0.6 by 1.96 paired standard
+    errors of a difference that was in its favour).
 
     :return: ``(the window, the kept rule with the log Δ calibrated there, the record: kept, the paired
         difference's standard error, one row per finalist and window)``
@@ -238,7 +239,7 @@ def final_check(cfg: TrainConfig, learner: BatchedPPO) -> tuple[float, np.ndarra
     finalists = np.stack([learner.vector(), learner.start])
     checks = window_check(cfg.env, finalists, cfg.ppo_backoff, budget=cfg.target_load,
                           slope=-learner.price, penalty=cfg.search_penalty, distribution=distribution,
-                          copies=4 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
+                          copies=8 * cfg.copies_per_candidate, warmup_steps=cfg.search_warmup_steps,
                           measure_steps=measure_steps(cfg), seed=np.random.SeedSequence([cfg.seed, 4]),
                           knots_tau=learner.knots)
     chosen, best, paired, fitness, stderr = choose_finalist(checks, -learner.price, cfg.target_load)

@@ -204,3 +204,49 @@ def test_sb3_ppo_stays_available_and_old_runs_read_as_it():
     shipped = REPO / "models" / "ppo_n2_aloha_load0.6"
     assert read_run_config(shipped).method == "sb3_ppo"
     assert load_trained(shipped).trainer == "sb3"
+
+
+def _fake_scores(cost: list[float], load: list[float], log_delta: list[float]):
+    from training.search import Scores
+
+    arrays = [np.asarray(v, dtype=np.float64) for v in (cost, load, [0.01] * len(cost), log_delta)]
+    return Scores(*arrays, copy_cost=arrays[0][:, None], copy_load=arrays[1][:, None])
+
+
+@pytest.mark.parametrize(("pair_cost", "pair_load", "price"), [
+    ([2.0, 2.1], [0.62, 0.58], 2.5),    # J falls as the load rises: μ = −ΔJ/Δload
+    ([1.50, 1.48], [0.82, 0.78], 0.0),  # J rises with the load (ALOHA at 0.8): a budget's price is never negative
+])
+def test_the_price_of_load_is_the_central_difference_at_the_calibrated_threshold(pair_cost, pair_load, price,
+                                                                                 monkeypatch):
+    import training.batched_ppo as ppo
+
+    calls: list[dict] = []
+
+    def scores(config, params, backoff, **kwargs):
+        calls.append({"params": np.array(params), **kwargs})
+        if kwargs.get("target_load") is not None:  # the calibration: it moves log Δ to 0.3
+            return _fake_scores([1.0], [0.6], [0.3])
+        return _fake_scores(pair_cost, pair_load, list(np.asarray(params)[:, 0]))
+
+    monkeypatch.setattr(ppo, "population_scores", scores)
+    vector = np.array([0.1, 0.2, 0.3])
+    got = ppo.measured_price(ConsensusConfig(**SYSTEM), vector, 0.0, (0.0,), 0.6, seed=np.random.SeedSequence(0))
+    assert got == pytest.approx(price, rel=1e-12, abs=1e-12)
+    assert calls[0]["target_load"] == 0.6
+    pair = calls[1]["params"]
+    np.testing.assert_allclose(pair[:, 0], [0.25, 0.35], rtol=0, atol=1e-15)  # ∓0.05 around the calibrated log Δ
+    np.testing.assert_array_equal(pair[:, 1:], [vector[1:], vector[1:]])  # the shape is the rule's own
+
+
+def test_a_price_without_a_slope_is_refused(monkeypatch):
+    import training.batched_ppo as ppo
+
+    def scores(config, params, backoff, **kwargs):
+        if kwargs.get("target_load") is not None:
+            return _fake_scores([1.0], [0.0], [0.3])
+        return _fake_scores([1.0, 1.0], [0.0, 0.0], [0.25, 0.35])  # a rule that never sends
+
+    monkeypatch.setattr(ppo, "population_scores", scores)
+    with pytest.raises(FloatingPointError, match="--ppo-price"):
+        ppo.measured_price(ConsensusConfig(**SYSTEM), np.zeros(3), 0.0, (0.0,), 0.6, seed=np.random.SeedSequence(0))
