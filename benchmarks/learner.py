@@ -58,9 +58,10 @@ def run(settings: Settings) -> Section:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # training.train's default --torch-threads
     try:
-        # the price is given: its measurement (two short runs) is a start-up cost, not the learner's rate
-        learner = BatchedPPO(config, LearnerOptions(copies=bench.copies, steps=bench.steps), 0.6, 0, 10_000,
-                             price=1.0)
+        # the price is given: its measurements (a calibration and two short runs, at the start and twice more)
+        # are a fixed cost per run, not the learner's rate
+        learner = BatchedPPO(config, LearnerOptions(copies=bench.copies, steps=bench.steps, price=1.0), 0.6, 0,
+                             10_000)
         learner.iterate()  # warm-up
         agent_steps = learner.agent_steps_per_iteration
 

@@ -4,6 +4,7 @@ training.evaluate, and bad arguments are refused; SB3's PPO stays available as s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -84,8 +85,8 @@ def test_the_load_follows_the_budget():
     budget (a rollout's load, about 85 starts, has a standard error of about 0.055; the mean of the last 10 about
     0.02: the bound is 4 of those)."""
     config = ConsensusConfig(**SYSTEM)
-    learner = BatchedPPO(config, LearnerOptions(copies=16, steps=32, epochs=1, minibatch=4096), 0.5, 0, 20,
-                         price=1.0)
+    learner = BatchedPPO(config, LearnerOptions(copies=16, steps=32, epochs=1, minibatch=4096, price=1.0), 0.5, 0,
+                         20)
     loads = [learner.iterate()["load"] for _ in range(20)]
     assert abs(np.mean(loads[-10:]) - 0.5) < 0.08
 
@@ -250,3 +251,33 @@ def test_a_price_without_a_slope_is_refused(monkeypatch):
     monkeypatch.setattr(ppo, "population_scores", scores)
     with pytest.raises(FloatingPointError, match="--ppo-price"):
         ppo.measured_price(ConsensusConfig(**SYSTEM), np.zeros(3), 0.0, (0.0,), 0.6, seed=np.random.SeedSequence(0))
+
+
+def test_the_price_is_measured_again_on_the_rule_being_trained(monkeypatch):
+    """With a measured price, μ is measured at the start and again, on the current rule, at the rollouts that split
+    the budget evenly (2 updates of 6 rollouts: after rollouts 2 and 4); a given price is never measured."""
+    import training.batched_ppo as ppo
+
+    calls: list[tuple[np.ndarray, tuple]] = []
+
+    def price(config, vector, backoff, knots, target_load, seed):
+        calls.append((np.array(vector), tuple(seed.entropy) if isinstance(seed.entropy, list) else (seed.entropy,)))
+        return float(len(calls))
+
+    monkeypatch.setattr(ppo, "measured_price", price)
+    config = ConsensusConfig(**SYSTEM)
+    learner = BatchedPPO(config, dataclasses.replace(OPTIONS, price_updates=2), 0.5, 0, 6)
+    assert learner.price == 1.0 and len(calls) == 1
+    seen = []
+    for _ in range(6):
+        learner.iterate()
+        seen.append(learner.price)
+        if learner.iteration in (2, 4):
+            np.testing.assert_array_equal(calls[-1][0], learner.vector())
+    assert seen == [1.0, 2.0, 2.0, 3.0, 3.0, 3.0]
+    assert len({entropy for _, entropy in calls}) == 3  # a seed of its own for each measurement
+
+    fixed = BatchedPPO(config, dataclasses.replace(OPTIONS, price=0.7, price_updates=2), 0.5, 0, 6)
+    for _ in range(6):
+        fixed.iterate()
+    assert fixed.price == 0.7 and len(calls) == 3
