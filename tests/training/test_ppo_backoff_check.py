@@ -26,7 +26,7 @@ from training.train_config import TrainConfig  # noqa: E402
 
 SYSTEM = dict(n_agents=2, mac="aloha", tau=0.03, dt=0.01, max_cycles=100)
 ROLLOUT = 8 * 16 * 2
-# the check's core: 4 × 2 copies, 200 + 300 steps per window (small: what is tested is which rule is deployed)
+# the check's core: 8 × 2 copies, 200 + 300 steps per window (small: what is tested is which rule is deployed)
 CHECK = dict(copies_per_candidate=2, search_warmup_steps=200, search_measure_steps=300)
 
 
@@ -60,7 +60,7 @@ def test_the_deployed_rule_has_the_window_of_least_fitness(tmp_path: Path):
     row = ("trained", "start").index(kept)
     np.testing.assert_array_equal(ShapedThreshold.from_json(rule).vector()[1:], pair[row, 1:])
     for record in (checks[0], best):
-        scores = population_scores(cfg.env, pair, record["backoff"], copies=4 * 2, warmup_steps=200,
+        scores = population_scores(cfg.env, pair, record["backoff"], copies=8 * 2, warmup_steps=200,
                                    measure_steps=300, seed=np.random.SeedSequence([cfg.seed, 4]),
                                    knots_tau=knots, target_load=0.5)
         fitness = _fitness(scores.cost, scores.load, 0.5, -summary["load_price"], cfg.search_penalty)
@@ -72,7 +72,7 @@ def test_the_check_keeps_the_start_unless_the_trained_rule_is_clearly_better(tmp
     """The guard (training.search.choose_finalist, as the search's): a trained rule worse than the flat start (a
     threshold e^3 times higher after a lost packet) is not deployed, the start is, and with the roles swapped the
     better rule is kept, each at its own best window and calibrated log Δ (one seed: a deterministic outcome; the
-    gap is some 4 paired standard errors on these 8 copies)."""
+    gap is some 7 paired standard errors on these 16 copies)."""
     cfg = tiny(tmp_path)
     knots = knots_for_budget(0.5)
     flat = start_vector(cfg.env, 0.5, knots)
