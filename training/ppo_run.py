@@ -178,7 +178,7 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     stop.phase = "the calibration"
     decision = None
     if cfg.target_load is not None and cfg.calibrate_decision:
-        # a tolerance of 1 % of the budget, at most the search's 0.005: at L = 0.2 the price of load is 6-9, so
+        # a tolerance of 1 % of the budget, at most the search's 0.005: at L = 0.2 the price of load is 5-12, so
         # 0.005 of load is worth 3 standard errors of J there
         vector, decision = calibrate_rule(cfg.env, vector, backoff, cfg.target_load, knots_tau=learner.knots,
                                           seed=cfg.seed, n_copies=cfg.eval_copies,
