@@ -179,6 +179,7 @@ def test_a_signal_saves_a_checkpoint_and_exits_128_plus_its_number(signum, statu
     (["--ppo-temperature", "0.1", "--ppo-final-temperature", "0.2"], "ppo_final_temperature"),
     (["--ppo-copies", "0"], "ppo_copies"),
     (["--ppo-backoff", "-1"], "ppo_backoff"),
+    (["--ppo-price-updates", "-1"], "ppo_price_updates"),
     (["--total-timesteps", "0"], "total_timesteps"),
     (["--target-load", "1.5"], "target_load"),  # the rule family's range (carrier sense: one packet at a time)
 ])
