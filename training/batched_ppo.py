@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from cnet_env.evaluation import cost_normalization
+from cnet_env.experiments.references import et_log_delta_step
 from cnet_env.policies.rules import et_delta_for_load
 from cnet_env.policies.shaped import ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
@@ -478,10 +479,9 @@ class BatchedPPO:
         batch = self.rollout()
         stats = self.update(batch)
         if self.target_load is not None:
-            # the load budget: log Δ follows the load error by a damped Newton step (d log load / d log Δ is
-            # about −2·(1 − L), as in the search's calibration); its policy gradient is not used
-            elasticity = 2.0 * max(1.0 - self.target_load, 0.2)
-            step = np.clip(math.log(max(batch["load"], 1e-3) / self.target_load) / elasticity, -0.2, 0.2)
+            # the load budget: log Δ follows the load error by a damped Newton step (the search's calibration's);
+            # its policy gradient is not used
+            step = et_log_delta_step(math.log(max(batch["load"], 1e-3) / self.target_load), self.target_load, 0.2)
             with torch.no_grad():
                 self.actor.vector[0] += 0.5 * float(step)
         self.policy.set_vector(self.vector())

@@ -30,6 +30,7 @@ from cnet_env.evaluation import evaluate
 from cnet_env.evaluation.protocol import BatchedPolicy
 from cnet_env.experiments.cli import config_kwargs
 from cnet_env.experiments.files import DamagedFileError, read_json
+from cnet_env.experiments.references import match_load
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import OBS_DIM
 from cnet_env.sim.streams import SeedLike, seed_sequence
@@ -304,11 +305,11 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
     load ``target_load`` when evaluated.
 
     The dual ascent of :attr:`training.train.TrainConfig.target_load` holds the *sampled* policy that PPO trains
-    at the budget; its argmax transmits at another rate. The load falls as b grows (fewer margins exceed it):
-    b is bracketed from 0 with steps doubling from 0.25, then found by regula falsi (Illinois) on
-    log load(b) − log target, with a bisection step where the interpolated point falls in the outer tenth of
-    the bracket (the load can jump by an order of magnitude where the policy starts to flood the channel).
-    Every evaluation uses the same seed (common random numbers), which keeps load(b) monotone in practice.
+    at the budget; its argmax transmits at another rate. The load falls as b grows (fewer margins exceed it): an
+    agent's chance to send a step is about σ(margin − b), so near a small load log load ≈ const − b. b is found by
+    :func:`cnet_env.experiments.references.match_load` on the factor e^b (a secant on log load against b, from
+    b = 0 with slope −1). Every evaluation uses the same seed (common random numbers), which keeps load(b)
+    monotone in practice.
 
     :param run: the loaded run (its current offset is ignored)
     :param target_load: the load to meet
@@ -319,11 +320,12 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
         20 000 steps of 64 copies count thousands of starts even at load 0.1)
     :param tolerance: stop when |load − target| is below this
     :param max_evaluations: give up (keeping the best offset found) after this many evaluations
-    :return: ``{"logit_offset", "target_load", "load", "evaluations": [[b, load], ...]}``
+    :return: ``{"logit_offset", "target_load", "load", "tolerance", "evaluations": [[b, load], ...]}``
     """
     history: list[list[float]] = []
 
-    def load_at(offset: float) -> float:
+    def load_at(factor: float) -> float:
+        offset = math.log(factor)
         calibrated = dataclasses.replace(run, decision={"logit_offset": offset})
         policy = SB3BatchedPolicy.from_run(calibrated)
         with warnings.catch_warnings():  # the cost's error target may be missed: only the load is needed
@@ -331,34 +333,12 @@ def calibrate_decision(run: LoadedRun, target_load: float, *, n_copies: int = 64
             result = evaluate(policy, run.env_config, n_copies=n_copies, seed=seed, target_rel_stderr=rel_stderr,
                               max_steps=max_steps)
         history.append([offset, result.load])
-        # on the log scale: the load of a policy that floods the channel is many times the target
-        return math.log(max(result.load, 1e-9)) - math.log(target_load)
+        return result.load
 
-    def done() -> bool:
-        return abs(history[-1][1] - target_load) <= tolerance or len(history) >= max_evaluations
-
-    low, f_low = 0.0, load_at(0.0)
-    if not done():
-        # bracket: a larger offset lowers the load
-        step = 0.25 if f_low > 0 else -0.25
-        high, f_high = low + step, load_at(low + step)
-        while f_high * f_low > 0 and not done():
-            low, f_low = high, f_high
-            step *= 2.0
-            high, f_high = high + step, load_at(high + step)
-        while f_high * f_low < 0 and not done():
-            mid = (low * f_high - high * f_low) / (f_high - f_low)
-            width = abs(high - low)
-            if min(abs(mid - low), abs(mid - high)) < 0.1 * width:
-                mid = 0.5 * (low + high)  # safeguard: the load can jump (a policy that floods the channel)
-            f_mid = load_at(mid)
-            if f_mid * f_high < 0:
-                low, f_low = high, f_high
-            else:
-                f_low /= 2.0  # Illinois: the retained end's value is halved so that it does not stall
-            high, f_high = mid, f_mid
-    best = min(history, key=lambda pair: abs(pair[1] - target_load))
-    return {"logit_offset": best[0], "target_load": target_load, "load": best[1], "tolerance": tolerance,
+    # a silent policy counts as a tiny load (a big step down in b), as in the search's calibration
+    load, factor, _ = match_load(load_at, lambda load: max(load, 1e-6), target_load, 1.0,
+                                 iterations=max_evaluations, exponent=-1.0, atol=tolerance)
+    return {"logit_offset": math.log(factor), "target_load": target_load, "load": load, "tolerance": tolerance,
             "evaluations": history}
 
 

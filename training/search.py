@@ -58,7 +58,13 @@ from cnet_env.evaluation import cost_normalization, evaluate
 from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.files import DamagedFileError
-from cnet_env.experiments.references import ET_CS_WINDOWS_TAU, EvalOptions, et_cs_tuned_at_load, match_load
+from cnet_env.experiments.references import (
+    ET_CS_WINDOWS_TAU,
+    EvalOptions,
+    et_cs_tuned_at_load,
+    et_log_delta_step,
+    match_load,
+)
 from cnet_env.policies.shaped import DEFAULT_KNOTS_TAU, ShapedThreshold, knots_for_budget
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
@@ -153,7 +159,6 @@ def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: floa
     part = warmup_steps // (calibration_rounds + 2) if target_load is not None else 0
     # the steps after which a calibration round ends: round k covers parts k + 1 (part 0 is the start from x = 0)
     round_ends = {part * (k + 2): k for k in range(calibration_rounds)} if part > 0 else {}
-    elasticity = 2.0 * max(1.0 - (target_load or 0.0), 0.2)
     cost = np.zeros(core.n_copies)
     starts = np.zeros(core.n_copies)
     for step in range(warmup_steps + measure_steps):
@@ -175,7 +180,7 @@ def population_scores(config: ConsensusConfig, params: np.ndarray, backoff: floa
                 # half a start's worth keeps a silent part finite: its step is then bounded, not infinite
                 ratio = np.maximum(part_load, 0.5 * config.tau / (part * config.dt * copies)) / target_load
                 gain = 1.0 if k < 2 else 2.0 / (k + 1)
-                log_delta += gain * np.clip(np.log(ratio) / elasticity, -1.0, 1.0)
+                log_delta += gain * et_log_delta_step(np.log(ratio), target_load, 1.0)
                 policy.set_log_delta(log_delta)
                 starts[:] = 0.0
     duration = measure_steps * config.dt

@@ -52,6 +52,7 @@ __all__ = [
     "LOAD_MATCH_RTOL",
     "PAIRED_SLOPE_STEP",
     "match_load",
+    "et_log_delta_step",
     "ET_CS_WINDOWS_TAU",
     "SELECTION_MARGIN",
     "tt_tdma_at_load",
@@ -193,7 +194,8 @@ def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load
     ``atol`` (absolute) where that is given.
 
     The one load matcher of the package: the references' tuning, the search's calibration of a rule
-    (:func:`training.search.calibrate_rule`) and the topology study's ET Δ all call it.
+    (:func:`training.search.calibrate_rule`), SB3's decision offset (:func:`training.sb3_run.calibrate_decision`)
+    and the topology study's ET Δ all call it; :func:`et_log_delta_step` is its one-step form inside a run.
 
     The load is taken as ∝ parameter^exponent near the answer (a secant in log–log once two runs exist, keeping
     the known sign of the dependence). A parameter that ``run_at`` refuses (``ValueError``) ends the search with
@@ -239,6 +241,23 @@ def match_load(run_at: Callable[[float], T], load_of: Callable[[T], float], load
         parameter *= (load / achieved) ** (1.0 / exponent)
     result, parameter, achieved = min(runs, key=lambda run: abs(run[2] / load - 1.0))
     return result, parameter, within(achieved)
+
+
+def et_log_delta_step(log_load_ratio: Any, target_load: float, limit: float) -> Any:
+    """The Newton step on ET's log Δ that moves its load toward ``target_load``, clipped to ±``limit``: the in-run
+    form of :func:`match_load` (one step a measurement, where the run cannot stop to re-evaluate), used by the
+    search's calibration of its candidates in their warm-up (:func:`training.search.population_scores`) and by
+    batched PPO's load budget.
+
+    ET's load falls about as Δ^-2(1-L) near a load L (a first exit time grows as Δ², and the channel's losses
+    flatten the dependence as the load rises), so d log load / d log Δ is taken as -2·max(1 - L, 0.2).
+
+    :param log_load_ratio: log(load / target) of the measured load (a number or an array)
+    :param target_load: the load to reach
+    :param limit: the largest step (> 0), against a noisy measurement
+    :return: the step to add to log Δ (the type of ``log_load_ratio``)
+    """
+    return np.clip(log_load_ratio / (2.0 * max(1.0 - target_load, 0.2)), -limit, limit)
 
 
 def _matched(point_for: Callable[[float], Point], load: float, runner: EvalOptions, what: str, *, seed: Any = None,

@@ -130,3 +130,12 @@ def test_references_at_load_names_every_scheme():
     high = references.references_at_load(config, 1.2, options=QUICK)
     assert high["tt_tdma"] is None and high["centralized"] is None
     assert high["et_cs"]["load_matched"] is False  # carrier sense saturates below 1.2 at N = 2: said, not hidden
+
+
+def test_et_log_delta_step_raises_delta_when_the_load_is_high_and_is_clipped():
+    """The in-run step's elasticity is 2·max(1 − L, 0.2): a load e^0.3 × the target at L = 0.5 moves log Δ up by
+    0.3, at L = 0.9 (elasticity floored at 0.4) by 0.75; the limit clips either way, element by element."""
+    assert math.isclose(references.et_log_delta_step(0.3, 0.5, 1.0), 0.3, rel_tol=1e-15)
+    assert math.isclose(references.et_log_delta_step(0.3, 0.9, 1.0), 0.75, rel_tol=1e-15)
+    steps = references.et_log_delta_step(np.array([-3.0, -0.1, 0.1, 3.0]), 0.5, 0.2)
+    np.testing.assert_array_equal(steps, [-0.2, -0.1, 0.1, 0.2])
