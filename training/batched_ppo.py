@@ -1,33 +1,12 @@
 """PPO on the batched core (``training.train --algo ppo``): a relaxed searched-rule family, learned by policy gradient.
 
-The rollout runs on :class:`cnet_env.sim.core.ConsensusCore` itself: R copies × N agents step together in numpy,
-every agent of every copy acts with the same parameters (parameter sharing), and the learner sees torch tensors
-made from the core's arrays, one rollout at a time, with no per-copy or per-agent Python loop.
-
-**The policy** is a stochastic relaxation of the deployed rule :class:`cnet_env.policies.shaped.ShapedThreshold`
-(ET with carrier sense whose threshold Δ(s, lost) is shaped by the time since the last start and a lost-packet
-flag, docs/learned-triggers.md): where the deterministic rule fires when ``|e_i + β·c_i| >= Δ(s, lost)``, the
-relaxed one fires with probability ``σ((log|e_i + β·c_i| − log Δ(s, lost)) / T)``, and everything else (carrier
-sense, pending requests, the backoff, the same-step tie-break) is the rule's own. The temperature ``T`` anneals
-geometrically from :attr:`~training.hyperparameters.BatchedPPOSettings.ppo_temperature` to
-:attr:`~training.hyperparameters.BatchedPPOSettings.ppo_final_temperature`; as ``T → 0`` the relaxation is the
-deterministic threshold, and the run deploys that rule (``final/trigger.json``, at the backoff window the
-search's final check picks, :func:`training.ppo_run.final_check`, calibrated to the load budget as a search's is,
-:func:`training.search.calibrate_rule`). Only the decisions that matter enter the loss: an agent
-whose request is already pending cannot change anything by firing again.
-
-**The critic** is centralised (training only; the deployed rule stays decentralised): one value per copy from the
-copy's state (the normalised disagreement xᵀLx, the channel's flags and clocks, the agents' sorted |e|), since the
-team shares one reward. The reward of a step is ``−(1 − γ)·(cost rate/(τ·tr L) + μ·load rate)``: its long-run
-mean is ``−(1 − γ)·(J + μ·load)``, the Lagrangian of the budget, and μ follows the load error by dual ascent after
-every rollout.
-
-**The pieces of TorchRL** (:mod:`torchrl.objectives`): the clipped surrogate is
-:class:`torchrl.objectives.ClipPPOLoss` on a :class:`torchrl.modules.ProbabilisticActor` with a Bernoulli
-distribution, the advantages are :func:`torchrl.objectives.value.functional.vec_generalized_advantage_estimate`
-(vectorised over copies and time). The critic is fitted with a plain MSE on its own per-copy batch: ClipPPOLoss's
-critic term would see the actor's per-agent rows, which repeat every copy N times and are filtered to decisions
-that matter.
+The rollout runs on :class:`cnet_env.sim.core.ConsensusCore` itself (R copies × N agents, parameter sharing, no
+per-copy or per-agent Python loop); the policy is a stochastic relaxation of
+:class:`cnet_env.policies.shaped.ShapedThreshold` at a temperature annealed towards 0 (:func:`relaxed_logit`),
+whose limit the run deploys, calibrated to the budget (:func:`training.ppo_run.final_check`,
+:func:`training.search.calibrate_rule`); the critic is centralised (one value per copy); the loss is TorchRL's
+``ClipPPOLoss``, the advantages its ``vec_generalized_advantage_estimate``. docs/learned-triggers.md ("PPO on the
+deployed rule's relaxation") describes the policy, the critic, the budget's price and the results.
 """
 
 from __future__ import annotations

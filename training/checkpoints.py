@@ -7,11 +7,8 @@ is written into a temporary sibling ``.tmp-<name>-…`` and renamed when complet
 half-written snapshot under a final name, only a temporary folder that :func:`remove_partial_snapshots` clears
 at the next start.
 
-A snapshot's VecNormalize statistics are JSON (``vecnormalize.json``, :func:`save_vec_normalize`), which loading
-cannot turn into code; snapshots of earlier versions have a pickle (``vecnormalize.pkl``), still read where no
-JSON is beside it. SB3's ``model.zip`` is unpickled (cloudpickle) on load whatever is done here, so
-:func:`check_trust` verifies the files of a shipped trigger against ``models/SHA256SUMS`` and warns once about any
-other folder this process did not write itself.
+VecNormalize statistics are JSON (:func:`save_vec_normalize`; a ``vecnormalize.pkl`` of an earlier version is still
+read), and :func:`check_trust` guards what loading unpickles (docs/reliability.md, "Loading a model runs code").
 """
 
 from __future__ import annotations
@@ -54,6 +51,9 @@ LEGACY_VEC_NORMALIZE_FILE = "vecnormalize.pkl"
 SNAPSHOT_FILES: tuple[str, ...] = ("model.zip", VEC_NORMALIZE_FILE, "progress.json")
 #: The version of :data:`VEC_NORMALIZE_FILE`'s layout.
 _VEC_NORMALIZE_FORMAT = 1
+#: Its flags and its positive numbers (VecNormalize's settings of those names).
+_VEC_NORMALIZE_FLAGS = ("norm_obs", "norm_reward", "training")
+_VEC_NORMALIZE_REALS = ("clip_obs", "clip_reward", "gamma", "epsilon")
 #: Snapshot folders this process wrote (resolved): loading them back needs no warning.
 _WRITTEN_HERE: set[Path] = set()
 #: Run folders outside ``models/`` already warned about in this process.
@@ -199,10 +199,7 @@ def replaced_folder(folder: Path) -> Iterator[Path]:
 
 
 def save_snapshot(folder: Path, model: BaseAlgorithm, vec_normalize: VecNormalize, progress: dict[str, Any]) -> Path:
-    """Save model, VecNormalize statistics and a progress JSON into ``folder``, atomically.
-
-    Everything is written into a temporary sibling folder which is then renamed, so an interruption never
-    leaves a half-written snapshot under the final name.
+    """Save model, VecNormalize statistics and a progress JSON into ``folder``, atomically (:func:`replaced_folder`).
 
     :param folder: destination
     :param model: the SB3 model
@@ -333,11 +330,7 @@ def obs_statistics(vec_normalize: VecNormalize) -> RunningMeanStd:
 
 
 def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
-    """Write VecNormalize's statistics and settings as JSON (:data:`VEC_NORMALIZE_FILE`): the running mean,
-    variance and count of the observations and of the returns, the clipping bounds, γ and ε, the flags.
-
-    Floats are written as the shortest text that reads back to the same double, so :func:`load_vec_normalize`
-    restores them exactly.
+    """Write VecNormalize's statistics and settings as JSON (:data:`VEC_NORMALIZE_FILE`); the floats read back exactly.
 
     :param vec_normalize: the wrapper
     :param path: the file
@@ -347,19 +340,11 @@ def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
         return {"mean": np.asarray(stats.mean, dtype=np.float64).tolist(),
                 "var": np.asarray(stats.var, dtype=np.float64).tolist(), "count": float(stats.count)}
 
-    record: dict[str, Any] = {
-        "format": _VEC_NORMALIZE_FORMAT,
-        "num_envs": int(vec_normalize.num_envs),
-        "obs_shape": list(space_shape(vec_normalize.observation_space)),
-        "norm_obs": bool(vec_normalize.norm_obs),
-        "norm_reward": bool(vec_normalize.norm_reward),
-        "training": bool(vec_normalize.training),
-        "clip_obs": float(vec_normalize.clip_obs),
-        "clip_reward": float(vec_normalize.clip_reward),
-        "gamma": float(vec_normalize.gamma),
-        "epsilon": float(vec_normalize.epsilon),
-        "ret_rms": rms(vec_normalize.ret_rms),
-    }
+    record: dict[str, Any] = {"format": _VEC_NORMALIZE_FORMAT, "num_envs": int(vec_normalize.num_envs),
+                              "obs_shape": list(space_shape(vec_normalize.observation_space)),
+                              **{key: bool(getattr(vec_normalize, key)) for key in _VEC_NORMALIZE_FLAGS},
+                              **{key: float(getattr(vec_normalize, key)) for key in _VEC_NORMALIZE_REALS},
+                              "ret_rms": rms(vec_normalize.ret_rms)}
     if vec_normalize.norm_obs:  # SB3 keeps observation statistics only then
         record["obs_rms"] = rms(obs_statistics(vec_normalize))
     return write_json(path, record)
@@ -367,14 +352,14 @@ def save_vec_normalize(vec_normalize: VecNormalize, path: Path) -> Path:
 
 def _read_vec_normalize_json(path: Path) -> dict[str, Any]:
     """The settings and statistics of a :data:`VEC_NORMALIZE_FILE`, checked (types, shapes, finite values)."""
-    data = read_json(path, keys=("format", "num_envs", "obs_shape", "norm_obs", "norm_reward", "training",
-                                 "clip_obs", "clip_reward", "gamma", "epsilon", "ret_rms"))
+    data = read_json(path, keys=("format", "num_envs", "obs_shape", *_VEC_NORMALIZE_FLAGS, *_VEC_NORMALIZE_REALS,
+                                 "ret_rms"))
     if data["format"] != _VEC_NORMALIZE_FORMAT:
         raise DamagedFileError(path, f"format must be {_VEC_NORMALIZE_FORMAT}, got {data['format']!r}")
-    for key in ("norm_obs", "norm_reward", "training"):
+    for key in _VEC_NORMALIZE_FLAGS:
         if not isinstance(data[key], bool):
             raise DamagedFileError(path, f"{key} must be true or false, got {data[key]!r}")
-    for key in ("clip_obs", "clip_reward", "gamma", "epsilon"):
+    for key in _VEC_NORMALIZE_REALS:
         value = data[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
             raise DamagedFileError(path, f"{key} must be a finite number > 0, got {value!r}")
@@ -413,8 +398,7 @@ def _vec_normalize_from_json(path: Path, venv: VecEnv | None) -> VecNormalize:
     """A VecNormalize with the statistics of a :data:`VEC_NORMALIZE_FILE` (attached to ``venv``, or detached
     as ``pickle.load`` leaves one: statistics and settings only, until ``set_venv``)."""
     data = _read_vec_normalize_json(path)
-    settings = {key: data[key] for key in ("training", "norm_obs", "norm_reward", "clip_obs", "clip_reward", "gamma",
-                                           "epsilon")}
+    settings = {key: data[key] for key in _VEC_NORMALIZE_FLAGS + _VEC_NORMALIZE_REALS}
     stats: dict[str, Any] = {key: data[key] for key in ("obs_rms", "ret_rms") if key in data}
     if venv is not None:
         if data["norm_obs"] and space_shape(venv.observation_space) != tuple(data["obs_shape"]):

@@ -3,28 +3,16 @@
 
 The learner is the search of :mod:`training.search` (it beat PPO at every point of the plane), lifted from one
 rule to a family: a candidate is a weight matrix W mapping the conditioning features φ(N, L) to the rule's
-shape. It reads top to bottom (:func:`train_generalist`):
+shape. It reads top to bottom (:func:`train_generalist`): the start (:func:`warm_start`), each generation's points
+(:func:`draw_points`, one core of P·C copies each, :func:`training.search.population_scores`, candidates calibrated
+to the point's L in the warm-up), the fitness (:func:`point_fitness`, averaged over the points), the final check
+(:func:`final_check`) and the refit of the log-threshold weights (:func:`_fit_log_delta`); the family is written to
+``final/generalist.json`` (plain JSON). The checkpoint ``checkpoints/generalist.json`` holds every generation's
+points and fitness; ``--resume`` (the default) checks it, replays CMA-ES on it and goes on. SIGINT/SIGTERM finish
+the generation in progress and save it; in the final check or the writing of ``final/`` they stop at once (exit
+status 128 + the signal's number). docs/learned-triggers.md ("One trigger for any team size and load budget")
+describes the method and its result.
 
-1. **Start.** W fitted (ridge regression) to the shapes of the per-point specialists in ``models/``
-   (``--warm-start models``), or W = 0, ET-CS at every point (``--warm-start flat``); the log-threshold guess w
-   fitted to the specialists' calibrated thresholds (it only starts each calibration).
-2. **A generation.** K points (N, L) are drawn from the generation's seed: N log-uniform on the integers of
-   ``--n-agents-range``, L uniform on ``--load-range``. Every point is one core of P·C copies
-   (:func:`training.search.population_scores`), cores of different N side by side (one task each, on
-   ``--workers`` processes or Ray): candidate k drives copies k·C … k·C + C − 1, every candidate is
-   calibrated to the point's L inside its warm-up and then measured at it, with common random numbers.
-3. **Fitness**: the mean over the K points of log J, moved to the budget along J ∝ 1/load (``log J + log(ℓ/L)``)
-   plus a pull towards it: relative costs, so that no point's scale dominates the others.
-4. **Final check** (:func:`final_check`): the search's mean and its start on a fixed grid of 16 points with 4×
-   the copies, paired; the start is kept only where better by :data:`training.search.FINAL_CHECK_Z` paired
-   standard errors of the mean relative cost.
-5. **Finish.** w is refitted to the calibrated log Δ of the kept map over the second half of the generations,
-   and the family is written to ``final/generalist.json`` (plain JSON, runs no code).
-
-The checkpoint ``checkpoints/generalist.json`` holds every generation's points and fitness; ``--resume`` (the
-default) checks it (entry by entry, its settings against the run's, its digest), replays CMA-ES on it and goes on.
-SIGINT/SIGTERM finish the generation in progress and save it; in the final check or the writing of ``final/`` they
-stop at once, and the next run redoes that step (exit status 128 + the signal's number, with a message, in both).
 Use it with ``training.evaluate RUN --n-agents N --target-load L`` (which calibrates its log Δ at that point and
 reports it) or ``training.models.load_trigger(name, n_agents=N, target_load=L)``::
 
@@ -211,7 +199,8 @@ def _specialists(models_dir: Path, mac: str) -> list[tuple[int, float, dict[str,
 
 
 def warm_start(cfg: GeneralistConfig, models_dir: Path | None = None) -> ConditionedThreshold:
-    """The start of the search (step 1 of the module docstring).
+    """The start of the search: W fitted (ridge regression) to the specialists' shapes, or W = 0 (ET-CS at every
+    point, ``warm_start="flat"``); the log-threshold weights w fitted to their calibrated thresholds.
 
     The specialists are the searched rules ``n<N>_<mac>_load<L>`` of the system's channel. Without them a flat
     start guesses log Δ from load ∝ Δ⁻² alone (the calibration in every warm-up corrects it).

@@ -16,14 +16,11 @@ and from Python::
     policy, config = load_trigger("n2_aloha_load0.6")
     cnet_env.evaluation.evaluate(policy, config)
 
-Loading a model runs code from its files (SB3's ``model.zip`` holds cloudpickled objects, and runs of older
-versions keep their normalisation statistics as a pickle, ``vecnormalize.pkl``). So :data:`MANIFEST_FILE` in
-``models/`` lists the SHA-256 sum of every file of every shipped trigger: a trigger in ``models/`` whose files are
-not listed or differ from their sums is refused before anything is read (:func:`verify_files`), and
-``python -m training.models verify`` checks the whole folder; a symbolic link inside ``models/`` is refused too.
-``export`` writes the sums of what it exports: a run whose files are not listed yet is named in a warning, and a
-pickle among them (a network's ``model.zip``) is exported only with ``--trust-pickle``. ``list`` names a folder it
-cannot read on stderr, after listing the others, and exits with status 1.
+Loading a model runs code from its files, so :data:`MANIFEST_FILE` lists the SHA-256 sum of every file of every
+shipped trigger and a file of ``models/`` that is not listed or differs is refused before anything is read
+(:func:`verify_files`; ``verify`` checks the whole folder, ``export`` writes the sums and exports a pickle only with
+``--trust-pickle``): docs/reliability.md, "Loading a model runs code". ``list`` names a folder it cannot read on
+stderr, after listing the others, and exits with status 1.
 """
 
 from __future__ import annotations
@@ -119,15 +116,9 @@ def export_run(run_dir: str | Path, name: str, models_dir: str | Path | None = N
     """Copy the files of :data:`SHIPPED_FILES` of a finished run into ``models_dir/name`` and list their sums in
     its :data:`MANIFEST_FILE`.
 
-    Listing a file's sum makes it trusted: from then on it loads without a warning. So a run whose files are not
-    already listed (in :data:`MODELS_DIR`'s manifest or ``models_dir``'s: a run that was never shipped) gets an
-    :class:`~training.checkpoints.UntrustedModelWarning` naming them, and a pickle among them (SB3's ``model.zip``,
-    a ``vecnormalize.pkl`` to convert) is exported only with ``trust_pickle`` (``--trust-pickle``): plain JSON
-    (a searched rule, a conditioned family) runs no code and needs no flag.
-
-    The statistics are written as ``final/vecnormalize.json``: a run of an earlier version that has only
-    ``vecnormalize.pkl`` has it converted (which unpickles it: export only runs you trust). The files are copied
-    into a temporary folder beside the target and renamed into place, so an interruption leaves no half trigger.
+    A run not listed yet gets an :class:`~training.checkpoints.UntrustedModelWarning`, and a pickle among its files is
+    exported only with ``trust_pickle``; ``vecnormalize.pkl`` is converted to JSON; the folder appears whole or not
+    at all (docs/reliability.md, "Loading a model runs code").
 
     :param run_dir: a finished run of :mod:`training.train` (a network with its statistics, or a search's rule)
     :param name: the trigger's name: a plain folder name (letters, digits, ``._+-``, not starting with a dot)

@@ -1,56 +1,14 @@
 """Train one shared triggering policy with RLlib's PPO (new API stack), multi-agent, on one machine or a cluster.
 
-Every agent is an RLlib agent, and all of them map to ONE RLModule (``"shared"``): parameter sharing, as in the
-SB3 path (:mod:`training.train`). What the network sees and how it learns follows that path where it matters:
+Every agent maps to ONE RLModule (``"shared"``), with the SB3 path's feature map, shared observation statistics
+(:class:`SharedObsFilter`), networks, PPO settings and a fixed reward scale: the table of docs/distributed.md
+("Training with RLlib"), which also gives the usage, the run folder and the exit statuses. ``--env-runner
+batched`` (default) steps one :class:`BatchedConsensusEnv` over one core; ``pettingzoo`` is RLlib's PettingZoo
+route through the adapter :class:`CnetParallelPettingZooEnv` (what it fixes: docs/distributed.md).
 
-* observations: the run's feature map (:func:`cnet_env.envs.vec_env.feature_map`, default ``bounded``), then a
-  running mean/std normalisation clipped at ±10 (:class:`SharedObsFilter`: one statistic shared by every agent,
-  as VecNormalize keeps one for every sub-environment; RLlib's own ``MeanStdFilter`` keeps one per agent id);
-* networks: separate policy and value MLPs, ``--net-arch`` hidden sizes, tanh; the policy's initial transmit
-  probability ``--init-transmit-prob`` (1 %) set through the action layer's bias;
-* PPO: γ, GAE λ, clip range, entropy and value coefficients, global gradient-norm clipping, Adam at
-  ``--learning-rate``; no KL penalty and no value clipping (SB3's defaults);
-* rewards: the team reward times ``--reward-scale`` (default (1 − γ)/(τN(N−1)dt), so a return is about the
-  normalised cost). SB3's VecNormalize also divides rewards by a running return deviation; RLlib has no such
-  normaliser, and the fixed scale puts returns in the same O(1) range.
-
-Two ways to step the system (``--env-runner``):
-
-* ``batched`` (default): :class:`BatchedConsensusEnv`, a MultiAgentEnv over ONE
-  :class:`~cnet_env.sim.core.ConsensusCore` with ``--n-copies`` copies: one ``step`` call advances every copy; its
-  agents are ``c<copy>_agent_<i>``;
-* ``pettingzoo``: RLlib's route for a PettingZoo env, ``ParallelPettingZooEnv`` around
-  :func:`cnet_env.parallel_env` (one copy per env, ``--n-copies`` envs per runner, stepped one after the other by
-  RLlib's ``SyncVectorMultiAgentEnv``), with the thin adapter :class:`CnetParallelPettingZooEnv` where RLlib's
-  wrapper trips: it orders agents from a ``set`` (a different order in every process), its ``render()`` passes
-  ``self.render_mode`` on (None), and RLlib resets every env with seed 42 (its env checker) before sampling and
-  seeds copies ``seed + i`` (the same streams on different runners). The adapter keeps PettingZoo's agent order,
-  renders in the env's own mode, and seeds every episode from (the run's seed, the seed RLlib passes, the
-  runner's index, the env's index in the runner).
-
-``python -m benchmarks.rllib_env_runner`` measures both (docs/distributed.md).
-
-Usage::
-
-    python -m training.rllib --n-agents 6 --mac aloha --iterations 200 --output-dir runs/rllib_n6
-    python -m training.rllib --output-dir runs/rllib_n6 --iterations 400 --resume      # continue to 400
-    python -m training.rllib_evaluate runs/rllib_n6 --json -                         # score it again
-    python -m training.rllib ... --num-env-runners 4 --ray-address auto              # sample on a cluster
-
-A run folder holds ``config.json``, ``progress.jsonl`` (one line per iteration: agent-steps, the training
-system's normalised cost and load, PPO's losses), ``checkpoints/iter_<n>/`` (RLlib's ``save_to_path`` plus
-``cnet.json``: the iteration, the agent-steps and the observation statistics) with ``latest.json`` naming the
-newest complete one, ``final/`` (the same at the end) with ``evaluation.json``, and ``summary.json``. The final
-policy is scored by :func:`cnet_env.evaluation.evaluate`, the one evaluation of the package's baselines and SB3
-policies, so the numbers compare directly.
-
-The code is split by role: :mod:`training.rllib_config` (the config and the run folder, no Ray),
-:mod:`training.rllib_env` (what RLlib sees: envs, connector, module, metrics), :mod:`training.rllib_scorer`
-(the trained module as a batched policy, scored by :func:`training.evaluate.evaluate_run`) and this module (the
-algorithm, checkpoints, the training loop and the command line), which re-exports the others' names.
-
-Exit status: 0 when complete; 2 for a usage error; after SIGINT/SIGTERM the current iteration finishes, a
-checkpoint is saved and the status is 130/143 (``--resume`` continues).
+This module holds the algorithm, checkpoints, the training loop and the command line, and re-exports the names of
+:mod:`training.rllib_config` (config, run folder), :mod:`training.rllib_env` (what RLlib sees) and
+:mod:`training.rllib_scorer` (the trained module as a batched policy).
 """
 from __future__ import annotations
 

@@ -1,41 +1,12 @@
 """Search on the deployed trigger (``training.train --algo search``): CMA-ES over a structured rule, scored on
 the objective it is judged by.
 
-PPO optimises a sampled policy while a thresholded argmax is deployed, and its network cannot express the
-continuous-time tie-break that the ET family gets (docs/learned-triggers.md). The search optimises the deployed,
-deterministic rule itself: :class:`cnet_env.policies.shaped.ShapedThreshold`, ET with carrier sense whose threshold is a
-function of the time since the last start and of a lost-packet flag, on the normalised cost J at the load
-budget L. It reads top to bottom (:func:`train_search`):
-
-1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`,
-   at the evaluation's target error: the backoff window that costs least there, load-matched). Its Δ and window
-   start the search, and the flat shape (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first
-   population. The knots reach beyond the mean gap τ/L at low budgets
-   (:func:`cnet_env.policies.shaped.knots_for_budget`).
-2. **The local price of load.** Two runs of the start at Δ and Δ·e^0.1 give the slope s = dJ/dload of the
-   cost–load curve near L (where noise gives a slope >= 0, s = −J/load, the slope of J ∝ 1/load).
-3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``) on the shape: ``g``
-   at the knots, the lost factor and the carry. Each generation scores its whole population on *one*
-   :class:`cnet_env.sim.core.ConsensusCore` of P·C copies, candidate ``k`` driving copies ``k·C … k·C + C − 1``
-   (:meth:`~cnet_env.policies.shaped.ShapedThreshold.population`): a generation costs one core run. Inside
-   that run's warm-up every candidate's log Δ is calibrated to L (:func:`population_scores`), so candidates are
-   compared at the budget's load; the residual load error is priced, ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``. The
-   generation's seed is derived from (seed, generation).
-4. **Final check.** The search's mean and its start are scored again, calibrated, on 8× the copies (common random
-   numbers), at every backoff window of the references
-   (:data:`cnet_env.experiments.references.ET_CS_WINDOWS_TAU`): the best flat rule is tuned ET-CS, selected by a
-   paired comparison rather than the start's noisier one; the best mean replaces it only where better by
-   :data:`FINAL_CHECK_Z` standard errors of the paired difference, so a search that noise led astray ends at
-   tuned ET-CS, not above it.
-5. **Calibration.** The kept rule's log Δ is moved (secant steps on the evaluated load) until its load is
-   within 0.005 of L; ``final/trigger.json`` holds the calibrated rule, and ``training.evaluate`` reads the run.
-
-The checkpoint (``checkpoints/search.json``, :mod:`training.search_state`) holds plain data: the reference, the slope
-and every generation's fitness values. ``--resume`` replays CMA-ES's ask/tell on them (no simulation; milliseconds),
-which rebuilds its state exactly, checks that the replayed candidates are the recorded ones, and goes on; the checkpoint
-is checked on load entry by entry, against the run's settings and its digest, so that a changed seed or an edited file
-is named as such. SIGINT/SIGTERM finish the generation in progress, save it, and exit with 128 + the signal's number; in
-any other phase they stop at once (128 + the signal's number, and a message), and ``--resume`` redoes it.
+The rule is :class:`cnet_env.policies.shaped.ShapedThreshold`, started at tuned ET-CS; each generation scores its
+population on one core, every candidate calibrated to the load budget in its warm-up (:func:`population_scores`);
+a paired final check keeps the mean only where it beats the start by :data:`FINAL_CHECK_Z` standard errors, and
+:func:`calibrate_rule` brings the kept rule to the budget. It reads top to bottom (:func:`train_search`); the
+method, the checkpoint (:mod:`training.search_state`), ``--resume`` and the signals are described in
+docs/learned-triggers.md ("The search on the deployed trigger").
 """
 
 from __future__ import annotations

@@ -25,12 +25,9 @@ Parallel runs (:mod:`cnet_env.experiments.backends`)::
     python -m training.sweep --comm-costs 0.1 0.04 --output-dir runs/sweep --workers 2 --torch-threads 1
     python -m training.sweep --comm-costs 0.1 0.04 --output-dir runs/sweep --backend ray --ray-address auto
 
-By default the runs go one after the other in this process. With ``--workers`` > 1 or ``--backend ray``, each λ
-is one task (training, then its two evaluations), and with ``--compare`` each learned record's baselines are one
-more task; every task has the seeds it would have in this process (the run's ``--seed``, the evaluations'
-``--sweep-seed``), so the tables are the same whichever backend and however many workers. A failed task is
-retried, then reported (exit status 1), never left out. On a cluster, ``--output-dir`` must be a folder every
-node sees at the same path (a shared file system): each run is written by the node that trains it.
+Without ``--workers`` > 1 or ``--backend ray`` the runs go one after the other in this process; the tables are the
+same on every backend (docs/distributed.md, "Sweeps on Ray", with retries and the shared ``--output-dir`` a
+cluster needs).
 """
 
 from __future__ import annotations
