@@ -14,6 +14,7 @@ read), and :func:`check_trust` guards what loading unpickles (docs/reliability.m
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import fcntl
 import math
@@ -21,13 +22,14 @@ import os
 import pickle
 import re
 import shutil
+import signal
 import sys
 import tempfile
 import warnings
 import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from gymnasium import spaces
@@ -35,7 +37,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from cnet_env.experiments import files
+from cnet_env.experiments import cli, files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError, read_json, write_json
 from training import manifest
 
@@ -68,6 +71,8 @@ _OLD_TMP_NAME = re.compile(r"(step_\d{12}|final)\.[A-Za-z0-9_]+")
 LOCK_FILE = ".lock"
 #: The run folders this process has locked (resolved) and the open lock files that hold the locks.
 _LOCKS: dict[Path, Any] = {}
+#: A trainer's config (:func:`parse_resumable`).
+Config = TypeVar("Config")
 
 
 class UntrustedModelWarning(UserWarning):
@@ -83,18 +88,19 @@ def checkpoint_name(num_timesteps: int) -> str:
     return f"step_{int(num_timesteps):012d}"
 
 
-def run_artefacts(run_dir: Path) -> list[str]:
-    """The entries of :data:`RUN_ARTEFACTS` present in ``run_dir``."""
-    return [name for name in RUN_ARTEFACTS if (run_dir / name).exists()]
+def run_artefacts(run_dir: Path, names: Sequence[str] = RUN_ARTEFACTS) -> list[str]:
+    """The entries of ``names`` (a trainer's artefacts, default :data:`RUN_ARTEFACTS`) present in ``run_dir``."""
+    return [name for name in names if (run_dir / name).exists()]
 
 
-def remove_run(run_dir: Path) -> list[str]:
-    """Delete a run's artefacts (:data:`RUN_ARTEFACTS`) from ``run_dir``, leaving anything else there.
+def remove_run(run_dir: Path, names: Sequence[str] = RUN_ARTEFACTS) -> list[str]:
+    """Delete a run's artefacts (``names``, default :data:`RUN_ARTEFACTS`) from ``run_dir``, leaving anything else.
 
     :param run_dir: the run folder
+    :param names: the trainer's artefacts
     :return: the names removed
     """
-    removed = run_artefacts(run_dir)
+    removed = run_artefacts(run_dir, names)
     for name in removed:
         path = run_dir / name
         if path.is_dir():
@@ -130,6 +136,67 @@ def remove_partial_snapshots(run_dir: Path) -> list[Path]:
 class RunFolderError(Exception):
     """The output folder does not fit the request: it holds a run (and neither ``--resume`` nor ``--overwrite``
     was given), or ``--resume`` finds no run, no checkpoint, or a config that differs in a fixed field."""
+
+
+def check_resumed_config(cfg: Any, saved: Any, resumable: frozenset[str], config_path: Path) -> None:
+    """Refuse a resumed run whose config (a dataclass with an ``env`` system) differs from the saved one in a field
+    outside ``resumable`` or in its system.
+
+    :raises RunFolderError: naming the fields that differ
+    """
+    changed = sorted(f.name for f in dataclasses.fields(cfg)
+                     if f.name not in resumable | {"env"} and getattr(cfg, f.name) != getattr(saved, f.name))
+    old_env, new_env = config_kwargs(saved.env), config_kwargs(cfg.env)
+    changed += sorted(k for k in new_env if k not in HIDDEN_CONFIG_FIELDS and old_env.get(k) != new_env[k])
+    if changed:
+        raise RunFolderError(f"--resume: {changed} differ from the saved run's config ({config_path}); only "
+                             f"{sorted(resumable)} may change")
+
+
+def parse_resumable(config_class: type[Config], argv: list[str] | None, prog: str, description: str,
+                    read_config: Callable[[Path], Config]) -> Config:
+    """Parse a trainer's command line into ``config_class``; with ``--resume``, the saved config's values
+    (``read_config(output_dir)``) are the defaults.
+
+    :param config_class: the trainer's config dataclass
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :param prog: the command's name
+    :param description: its ``--help`` text
+    :param read_config: reads the saved config of a run folder
+    :raises RunFolderError: ``--resume`` without a saved ``config.json``
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cfg: Any = cli.parse(config_class, argv, prog=prog, description=description)
+    if not cfg.resume:
+        return cfg
+    config_path = Path(cfg.output_dir) / "config.json"
+    if not config_path.exists():
+        raise RunFolderError(f"--resume: {config_path} does not exist, so {cfg.output_dir} holds no run to continue")
+    return cli.parse(config_class, argv, prog=prog, description=description, default=read_config(Path(cfg.output_dir)))
+
+
+@contextlib.contextmanager
+def stop_on_signal() -> Iterator[list[int]]:
+    """Inside: SIGINT/SIGTERM are recorded (the trainer stops at its next step and saves a checkpoint); a second one
+    ends the process at once, without a checkpoint. The handlers are restored on exit.
+
+    :yield: the signals received (empty until one arrives)
+    """
+    stop: list[int] = []
+
+    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        if stop:  # a second signal: stop now, without a checkpoint
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        stop.append(signum)
+
+    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 class RunFolderLockedError(RunFolderError):

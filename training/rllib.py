@@ -12,7 +12,6 @@ This module holds the algorithm, checkpoints, the training loop and the command 
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -30,9 +29,14 @@ from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
 from training.checkpoints import (
     RunFolderError,
+    check_resumed_config,
     check_trust,
     open_run_folder,
+    parse_resumable,
     print_summary,
+    remove_run,
+    run_artefacts,
+    stop_on_signal,
 )
 from training.evaluate import evaluate_run
 from training.rllib_config import (
@@ -55,10 +59,9 @@ from training.rllib_env import (
     make_env,
 )
 from training.rllib_runner import BatchedEnvRunner
+from training.search_state import SIGNAL_EXIT_BASE
 
 PROG = "python -m training.rllib"
-#: Exit status of a run stopped by a signal: 128 + the signal's number.
-SIGNAL_EXIT_BASE = 128
 
 
 # ======================================================================================== the algorithm
@@ -173,22 +176,13 @@ def save_checkpoint(algo: Any, run_dir: Path, meta: dict[str, Any], keep: int) -
 def _prepare_run_dir(cfg: RLlibConfig, run_dir: Path) -> None:
     """Check the folder against the request; clear it for --overwrite; check a resumed config's fixed fields."""
     if cfg.resume:
-        saved = read_run_config(run_dir)
-        changed = sorted(f.name for f in dataclasses.fields(RLlibConfig)
-                         if f.name not in RESUMABLE_FIELDS | {"env"} and getattr(cfg, f.name) != getattr(saved, f.name))
-        old_env, new_env = config_kwargs(saved.env), config_kwargs(cfg.env)
-        changed += sorted(k for k in new_env if k not in HIDDEN_CONFIG_FIELDS and old_env.get(k) != new_env[k])
-        if changed:
-            raise RunFolderError(f"--resume: {changed} differ from the saved run's config ({run_dir / MARKER}); only "
-                                 f"{sorted(RESUMABLE_FIELDS)} may change")
+        check_resumed_config(cfg, read_run_config(run_dir), RESUMABLE_FIELDS, run_dir / MARKER)
         return
-    present = [name for name in RUN_ARTEFACTS if (run_dir / name).exists()]
+    present = run_artefacts(run_dir, RUN_ARTEFACTS)
     if present and not cfg.overwrite:
         raise RunFolderError(f"{run_dir} already holds a run ({', '.join(present)}); pass --resume to continue it, "
                              "--overwrite to replace it, or choose another --output-dir")
-    for name in present:
-        path = run_dir / name
-        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    remove_run(run_dir, RUN_ARTEFACTS)
 
 
 # ======================================================================================== training
@@ -260,16 +254,6 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
     # would make the folder "hold a run" and refuse the next try
     write_config()
 
-    stop: list[int] = []
-
-    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if stop:  # a second signal: stop now, without a checkpoint
-            signal.signal(signum, signal.SIG_DFL)
-            os.kill(os.getpid(), signum)
-            return
-        stop.append(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     bar = ProgressBar(cfg.iterations, "rllib", unit="it", initial=start_iteration, disable=not cfg.progress_bar)
     started = time.perf_counter()
     iteration = start_iteration
@@ -281,36 +265,36 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
                 - started, "seed": cfg.seed, "session_seed": seed, "obs_filter": filter_statistics(algo)}
 
     try:
-        with open(run_dir / "progress.jsonl", "a", encoding="utf-8") as log:
-            while iteration < cfg.iterations and not stop:
-                result = algo.train()
-                iteration += 1
-                agent_steps += sampled_agent_steps(result, cfg)
-                timers = result.get("timers", {})
-                sample_s += float(timers.get("env_runner_sampling_timer", 0.0) or 0.0)
-                learn_s += float(timers.get("learner_update_timer", 0.0) or 0.0)
-                last = _iteration_line(result, iteration, agent_steps, previous_wall + time.perf_counter() - started)
-                log.write(json.dumps(last, allow_nan=False) + "\n")
-                log.flush()
-                bar.update(1, f"cost={last['normalized_cost']}, load={last['load']}")
-                if cfg.checkpoint_every and iteration % cfg.checkpoint_every == 0 and iteration < cfg.iterations:
-                    save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
-        bar.close()
-        if stop:
-            folder = save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
-            name = signal.Signals(stop[0]).name
-            print(f"interrupted by {name}: checkpoint {folder} after {iteration} iterations; rerun with --resume "
-                  "to continue", file=sys.stderr)
-            return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
-                    "iterations": iteration, "checkpoint": str(folder)}
-        meta = snapshot_meta()
-        _save(algo, run_dir / "final", meta)
-        latest = latest_checkpoint(run_dir)
-        if latest is None or files.read_json(latest / "cnet.json")["iteration"] != iteration:
-            save_checkpoint(algo, run_dir, meta, cfg.keep_checkpoints)
+        with stop_on_signal() as stop:
+            with open(run_dir / "progress.jsonl", "a", encoding="utf-8") as log:
+                while iteration < cfg.iterations and not stop:
+                    result = algo.train()
+                    iteration += 1
+                    agent_steps += sampled_agent_steps(result, cfg)
+                    timers = result.get("timers", {})
+                    sample_s += float(timers.get("env_runner_sampling_timer", 0.0) or 0.0)
+                    learn_s += float(timers.get("learner_update_timer", 0.0) or 0.0)
+                    last = _iteration_line(result, iteration, agent_steps,
+                                           previous_wall + time.perf_counter() - started)
+                    log.write(json.dumps(last, allow_nan=False) + "\n")
+                    log.flush()
+                    bar.update(1, f"cost={last['normalized_cost']}, load={last['load']}")
+                    if cfg.checkpoint_every and iteration % cfg.checkpoint_every == 0 and iteration < cfg.iterations:
+                        save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
+            bar.close()
+            if stop:
+                folder = save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
+                name = signal.Signals(stop[0]).name
+                print(f"interrupted by {name}: checkpoint {folder} after {iteration} iterations; rerun with --resume "
+                      "to continue", file=sys.stderr)
+                return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
+                        "iterations": iteration, "checkpoint": str(folder)}
+            meta = snapshot_meta()
+            _save(algo, run_dir / "final", meta)
+            latest = latest_checkpoint(run_dir)
+            if latest is None or files.read_json(latest / "cnet.json")["iteration"] != iteration:
+                save_checkpoint(algo, run_dir, meta, cfg.keep_checkpoints)
     finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
         algo.stop()
     wall = time.perf_counter() - started
     summary: dict[str, Any] = {
@@ -346,16 +330,7 @@ def parse_config(argv: list[str] | None = None) -> RLlibConfig:
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the config
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    description = __doc__.split("\n\n")[0]
-    cfg = cli.parse(RLlibConfig, argv, prog=PROG, description=description)
-    if not cfg.resume:
-        return cfg
-    if not (Path(cfg.output_dir) / MARKER).exists():
-        raise RunFolderError(f"--resume: {Path(cfg.output_dir) / MARKER} does not exist, so {cfg.output_dir} holds "
-                             "no run to continue")
-    saved = read_run_config(Path(cfg.output_dir))
-    return cli.parse(RLlibConfig, argv, prog=PROG, description=description, default=saved)
+    return parse_resumable(RLlibConfig, argv, PROG, __doc__.split("\n\n")[0], read_run_config)
 
 
 def run_command(argv: list[str] | None = None) -> dict[str, Any]:

@@ -31,9 +31,7 @@ one (``--resume`` continues it). A second signal stops at once, without a checkp
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import os
 import signal
 import sys
 import time
@@ -60,19 +58,21 @@ from cnet_env.evaluation import cost_normalization
 from cnet_env.evaluation.progress import ProgressBar
 from cnet_env.experiments import backends, cli, files
 from cnet_env.experiments.backends import BackendUnavailableError
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
+from cnet_env.experiments.cli import config_kwargs
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.core import OBS_DIM
 from training import evaluate as scoring
 from training import sb3_run
 from training.checkpoints import (
     RunFolderError,
+    check_resumed_config,
     check_trust,
     is_intact,
     latest_checkpoint,
     load_model,
     load_vec_normalize,
     open_run_folder,
+    parse_resumable,
     print_summary,
     read_progress,
     remove_partial_snapshots,
@@ -80,6 +80,7 @@ from training.checkpoints import (
     run_artefacts,
     save_checkpoint,
     save_snapshot,
+    stop_on_signal,
     vec_normalize_path,
 )
 from training.critic import LocalActorPolicy, VecCriticState
@@ -87,7 +88,7 @@ from training.imitation import imitate
 from training.memory import check_memory
 from training.ppo_run import ppo_checkpoint, train_batched_ppo
 from training.search import train_search
-from training.search_state import deferred_stop, interrupted_summary, search_checkpoint
+from training.search_state import SIGNAL_EXIT_BASE, deferred_stop, interrupted_summary, search_checkpoint
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "parse_config", "run_command", "main",
@@ -95,9 +96,6 @@ __all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "p
            "read_run_config", "default_system", "RESUMABLE_FIELDS", "ALGOS"]
 
 PROG = "python -m training.train"
-
-#: Exit status of a run stopped by a signal: 128 + the signal's number (130 for SIGINT, 143 for SIGTERM).
-SIGNAL_EXIT_BASE = 128
 
 
 def planned_timesteps(start: int, total: int, rollout: int) -> int:
@@ -121,16 +119,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
     :raises RunFolderError: ``--resume`` without a saved ``config.json``
     :raises DamagedFileError: if that file is damaged
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    description = __doc__.split("\n\n")[0]
-    cfg = cli.parse(TrainConfig, argv, prog=PROG, description=description)
-    if not cfg.resume:
-        return cfg
-    config_path = Path(cfg.output_dir) / "config.json"
-    if not config_path.exists():
-        raise RunFolderError(f"--resume: {config_path} does not exist, so {cfg.output_dir} holds no run to continue")
-    saved = read_run_config(Path(cfg.output_dir))
-    return cli.parse(TrainConfig, argv, prog=PROG, description=description, default=saved)
+    return parse_resumable(TrainConfig, argv, PROG, __doc__.split("\n\n")[0], read_run_config)
 
 
 # ======================================================================================== environment
@@ -273,8 +262,8 @@ class TrainingMonitor(BaseCallback):
         self.cfg, self.run_dir, self.raw_env, self.vec_normalize = cfg, run_dir, raw_env, vec_normalize
         self.previous_wall_s = previous_wall_s
         self.started = time.perf_counter()
-        #: the signal that asked training to stop (None: none came)
-        self.stop_signal: int | None = None
+        #: the signals that asked training to stop (:func:`~training.checkpoints.stop_on_signal`; empty: none came)
+        self.stop: list[int] = []
         #: whether training did stop early on that request (False if it came after the last step)
         self.stopped = False
         self.steps_at_rollout_start = 0
@@ -284,18 +273,6 @@ class TrainingMonitor(BaseCallback):
         self._mark = 0.0
         #: the load budget's price wrapper (None without target_load)
         self.load_price: VecLoadPrice | None = unwrap_vec_wrapper(vec_normalize, VecLoadPrice)
-
-    @property
-    def stop_requested(self) -> bool:
-        """Whether a stop was requested (a signal came)."""
-        return self.stop_signal is not None
-
-    def request_stop(self, signum: int) -> None:
-        """Ask training to stop at the next step (called by the signal handler).
-
-        :param signum: the signal's number
-        """
-        self.stop_signal = signum
 
     def _on_training_start(self) -> None:
         self.steps_at_rollout_start = self.last_checkpoint = self.model.num_timesteps
@@ -327,7 +304,7 @@ class TrainingMonitor(BaseCallback):
             self.logger.record("time/rollout_share", self.rollout_s / total)
 
     def _on_step(self) -> bool:
-        if self.stop_signal is not None:
+        if self.stop:
             self.stopped = True
             return False
         return True
@@ -396,14 +373,7 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> TrainConfig | None:
             raise RunFolderError(f"--resume: {run_dir / 'config.json'} does not exist, so {run_dir} holds no run "
                                  "to continue")
         saved = read_run_config(run_dir)
-        changed = sorted(f.name for f in dataclasses.fields(TrainConfig)
-                         if f.name not in RESUMABLE_FIELDS | {"env"} and getattr(cfg, f.name) != getattr(saved, f.name))
-        old_env, new_env = config_kwargs(saved.env), config_kwargs(cfg.env)
-        changed += sorted(name for name in new_env if name not in HIDDEN_CONFIG_FIELDS
-                          and old_env.get(name) != new_env[name])
-        if changed:
-            raise RunFolderError(f"--resume: {changed} differ from the saved run's config ({run_dir / 'config.json'});"
-                                 f" only {sorted(RESUMABLE_FIELDS)} may change")
+        check_resumed_config(cfg, saved, RESUMABLE_FIELDS, run_dir / "config.json")
     else:
         present = run_artefacts(run_dir)
         if present and not cfg.overwrite:
@@ -663,24 +633,13 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
     end_steps = planned_timesteps(start_steps, cfg.timesteps, cfg.rollout_timesteps)
     callbacks: list[BaseCallback] = [monitor, TqdmProgress(end_steps)] if cfg.progress_bar else [monitor]
 
-    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if monitor.stop_requested:  # a second signal: stop now, without a checkpoint
-            signal.signal(signum, signal.SIG_DFL)
-            os.kill(os.getpid(), signum)
-            return
-        monitor.request_stop(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     started = time.perf_counter()
-    try:
+    with stop_on_signal() as monitor.stop:
         model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=checkpoint is None,
                     tb_log_name="run")
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
     wall = time.perf_counter() - started
-    exit_status = 0 if monitor.stop_signal is None else SIGNAL_EXIT_BASE + monitor.stop_signal
-    signal_name = "" if monitor.stop_signal is None else signal.Signals(monitor.stop_signal).name
+    exit_status = SIGNAL_EXIT_BASE + monitor.stop[0] if monitor.stop else 0
+    signal_name = signal.Signals(monitor.stop[0]).name if monitor.stop else ""
 
     if monitor.stopped:
         # the weights have learned only from the steps before the interrupted rollout
@@ -717,13 +676,13 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
         "env_stack_share_of_learn": timer.seconds / learn_s if learn_s else None,
         "agent_steps_per_s": (model.num_timesteps - start_steps) / wall if wall else None,
         "torch_threads": cfg.torch_threads,
-        "interrupted": monitor.stop_requested,
+        "interrupted": bool(monitor.stop),
     }
     if monitor.load_price is not None:
         summary["load_price"] = monitor.load_price.price
     if decision is not None:
         summary["decision"] = decision
-    if monitor.stop_requested:
+    if monitor.stop:
         # the signal came during the last update: training is complete and saved, the evaluation is skipped
         name = signal_name
         print(f"{name} during the last update: training finished and was saved; the final evaluation was skipped "
