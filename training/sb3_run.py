@@ -54,16 +54,9 @@ DECISION_FILE = "decision.json"
 
 class SB3BatchedPolicy(BatchedPolicy):
     """A trained SB3 policy as a :class:`~cnet_env.evaluation.protocol.BatchedPolicy` (parameter sharing: one network,
-    applied to every agent's own observation).
-
-    It declares nothing (every default of the protocol): a learned policy is defined on the grid it was trained
-    on (``time_model`` ``None``: the answer is the grid system's), has no estimator contract (plain averaging)
-    and sees only each agent's own observation (``observes_state`` False). With ``frame_stack`` > 1 it keeps a
-    history per copy and agent (``stateful``).
-
-    Observations go through what training put between the env and the network: the run's feature map
-    (:func:`~cnet_env.envs.vec_env.feature_map`), then VecNormalize's ``clip((obs − mean)/√(var + ε))`` with the
-    statistics frozen at save time.
+    applied to every agent's own observation). It declares nothing (a grid policy, plainly averaged, on each agent's
+    own observation; ``stateful`` with ``frame_stack`` > 1); observations go through the run's feature map, then
+    VecNormalize's ``clip((obs − mean)/√(var + ε))`` with the statistics frozen at save time.
 
     :param model: a trained PPO/A2C model with a discrete (0/1) action
     :param obs_mean: VecNormalize's running mean (``None``: no normalisation)
@@ -223,10 +216,8 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
 
 
 def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
-    """Read a run's model, VecNormalize statistics and config, and check that they belong together.
-
-    The files are first passed to :func:`~training.checkpoints.check_trust` (a shipped trigger's must match
-    ``models/SHA256SUMS``; another folder gets a warning once), since loading the model runs code from them.
+    """Read a run's model, VecNormalize statistics and config (after :func:`~training.checkpoints.check_trust`), and
+    check that they belong together.
 
     :param run_dir: the run folder written by :mod:`training.train`
     :param which: ``final``, ``latest`` or the path of a snapshot folder
@@ -280,11 +271,8 @@ def _check_network_input(config_path: Path, config: TrainConfig, model: BaseAlgo
 
 
 def check_evaluation_memory(n_agents: int, n_copies: int, run: LoadedRun) -> None:
-    """Refuse an evaluation whose arrays cannot fit in the memory available, before any is allocated.
-
-    The estimate is a lower bound per copy and agent: the core's state (positions, errors, observations, the
-    noise block) and its ring of packets in flight over one τ (of the training system's step), the policy's frame
-    history and network input and the activations of its largest layer.
+    """Refuse an evaluation whose arrays cannot fit in the memory available, before any is allocated
+    (:func:`~training.memory.check_memory` with the network's frame history, input and largest layer).
 
     :param n_agents: the evaluated N
     :param n_copies: its copies

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import shutil
 import signal
 import sys
 import time
@@ -35,7 +34,7 @@ from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from training import manifest, search_state
-from training.checkpoints import replaced_folder
+from training.checkpoints import remove_run, replaced_folder, run_artefacts
 from training.hyperparameters import CALIBRATION_ROUNDS
 from training.train_config import TrainConfig, read_run_config
 from training.trained_run import LoadedRunBase
@@ -193,11 +192,8 @@ def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float |
                    backend: str = "local", workers: int = 1, ray_address: str | None = None,
                    **score: Any) -> Scores:
     """:func:`population_scores` of ``params`` cut into ``shards`` contiguous slices, each one core run on its own
-    worker (:func:`cnet_env.experiments.backends.run_tasks`).
-
-    Every slice gets the same seed, so copy ``c`` of every candidate still sees the same noise (common random
-    numbers across slices). The answer depends on ``shards`` only: the same on one process, on local workers and
-    on Ray; with ``shards = 1`` it is :func:`population_scores` itself.
+    worker (:func:`cnet_env.experiments.backends.run_tasks`), every slice with the same seed: the answer depends on
+    ``shards`` only, not on the backend or the workers.
 
     :param config: the system
     :param params: ``(P, n_params)`` candidate rules
@@ -267,12 +263,10 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
 
 @contextlib.contextmanager
 def _injection_expected() -> Iterator[None]:
-    """Silence cma's "orphanated injected solution" InjectionWarning, for the body only. At small populations cma
-    injects a selective mirror (the reflection of the last generation's worst candidate, option ``CMA_mirrors``)
-    as row 0 of the population, and :meth:`_Strategy.ask` replaces row 0 by the distribution's mean, which is
-    always scored; cma then takes the mean as an ordinary sample and warns, every generation, about the mirror it
-    no longer finds. Expected, and harmless: one mirrored sample fewer; the update is CMA-ES's own on the
-    candidates scored (and keeping row 0 as it is would change every recorded search's replay)."""
+    """Silence cma's "orphanated injected solution" InjectionWarning, for the body only: :meth:`_Strategy.ask`
+    replaces row 0, where cma injects a selective mirror at small populations, by the mean (always scored), so cma
+    misses the mirror every generation. Harmless: one mirrored sample fewer (and changing it would change every
+    recorded search's replay)."""
     import cma
 
     with warnings.catch_warnings():
@@ -306,11 +300,9 @@ class _Strategy:
             self.es.tell(list(candidates), [float(f) for f in fitness])
 
     def replay(self, generations: list[dict[str, Any]], path: Path, cma_version: str | None = None) -> None:
-        """Ask and tell the recorded generations again (no simulation), checking the candidates against the record.
-
-        Call it on a checkpoint whose inputs and digest are checked (:func:`check_state_inputs`,
-        :func:`check_state_digest`): a difference is then another version of cma (``cma_version``: the one that
-        wrote it, where recorded) or of this trainer.
+        """Ask and tell the recorded generations again (no simulation), checking the candidates against the record
+        (of a checkpoint whose inputs and digest are checked: a difference is then cma's ``cma_version`` or this
+        trainer's).
 
         :raises DamagedFileError: naming ``path``, where a replayed generation's candidates differ from its record
         """
@@ -381,12 +373,8 @@ def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
 
 
 def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str, Any]:
-    """Run (or resume) the search of the module docstring in ``run_dir``; return its summary.
-
-    SIGINT/SIGTERM stop every phase with 128 + the signal's number and a message: a generation in progress is
-    finished and saved first; the reference, the final check, the calibration and the writing of ``final/`` are
-    redone on ``--resume`` (``final/`` is written whole or not at all, and one made from fewer generations than the
-    checkpoint holds is removed).
+    """Run (or resume) the search of the module docstring in ``run_dir``; return its summary. SIGINT/SIGTERM: a
+    generation in progress is finished and saved, any other phase redone on ``--resume`` (docs/learned-triggers.md).
 
     :param cfg: the run's config (``algo == "search"``, a ``target_load``)
     :param run_dir: the prepared run folder
@@ -502,18 +490,14 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
               "a larger --generations to search on", file=sys.stderr)
         return {"algo": "search", "generations": done, "num_timesteps": state["num_timesteps"],
                 "nothing_to_train": True, "interrupted": False}
-    stale = [path for path in (final, run_dir / "summary.json") if path.exists()]
+    stale = run_artefacts(run_dir, ("final", "summary.json"))
     if stale:
         # made from fewer generations than the checkpoint holds (a resume interrupted after its generations), or
         # incomplete: redone below, and not left behind meanwhile as if it were this search's result
-        print(f"removing {', '.join(map(str, stale))}: made from "
+        print(f"removing {', '.join(str(run_dir / name) for name in stale)}: made from "
               + (f"{made_from} generations" if made_from is not None else "an unfinished final step")
               + f", the search has {done} and goes on to {max(done, cfg.generations)}", file=sys.stderr)
-        for path in stale:
-            if path.is_dir():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+        remove_run(run_dir, stale)
     agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (cfg.search_warmup_steps + measure)
 
     def full_rules(shapes: np.ndarray, anchor: tuple[float, np.ndarray]) -> np.ndarray:
