@@ -27,7 +27,7 @@ from cnet_env.sim.core import OBS_DIM
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from training.checkpoints import find_snapshot
 from training.memory import check_memory
-from training.trained_run import logit_actions
+from training.trained_run import TrainedRun, logit_actions
 
 #: The snapshot's network file and its progress record.
 POLICY_FILE = "policy.npz"
@@ -114,7 +114,7 @@ class BenchmarlBatchedPolicy(BatchedPolicy):
 
 
 @dataclass
-class LoadedBenchmarlRun:
+class LoadedBenchmarlRun(TrainedRun):
     """A trained run of :mod:`training.benchmarl` read back from disk (a :class:`training.trained_run.TrainedRun`)."""
 
     trainer: ClassVar[str] = "benchmarl"
@@ -129,8 +129,13 @@ class LoadedBenchmarlRun:
     progress: dict[str, Any]
     """The snapshot's ``progress.json``."""
     snapshot: Path
-    env_config: ConsensusConfig
+    system: ConsensusConfig
     """The training system."""
+
+    @property
+    def env_config(self) -> ConsensusConfig:
+        """The training system."""
+        return self.system
 
     @property
     def features(self) -> str:
@@ -142,11 +147,6 @@ class LoadedBenchmarlRun:
         """The load budget trained to (``None``: the price λ = ``comm_cost``)."""
         value = self.train_config["benchmarl"].get("target_load")
         return None if value is None else float(value)
-
-    @property
-    def decision_offset(self) -> float:
-        """0: the deterministic policy is the argmax (BenchMARL's)."""
-        return 0.0
 
     @property
     def num_timesteps(self) -> int:

@@ -39,11 +39,8 @@ except ImportError as _exc:  # pragma: no cover - exercised where ray is missing
 
 
 class _RLlibOwnDeprecation(logging.Filter):
-    """Drops the one deprecation message that RLlib 2.61 logs about its own code: ``RLModule.__init__`` builds the
-    deprecated ``RLModuleConfig`` for older custom modules (``rl_module.py``) whatever the caller passes, so every
-    process that builds a module printed "`RLModule(config=[RLModuleConfig object])` has been deprecated" although
-    the modules here are built with the new keywords (``RLModuleSpec``: spaces and ``model_config``). Any other
-    message of that logger is kept."""
+    """Drops the one deprecation message that RLlib 2.61 logs about its own code (``RLModule.__init__`` builds the
+    deprecated ``RLModuleConfig`` whatever the caller passes); any other message of that logger is kept."""
 
     MESSAGE = "RLModule(config=[RLModuleConfig object])"
 
@@ -131,14 +128,9 @@ class _Tally:
 class CnetParallelPettingZooEnv(MultiAgentEnv):
     """RLlib's ``ParallelPettingZooEnv`` for :func:`cnet_env.parallel_env`, where RLlib's wrapper trips.
 
-    The same as ``ray.rllib.env.wrappers.pettingzoo_env.ParallelPettingZooEnv`` (a MultiAgentEnv whose
-    ``step`` adds ``"__all__"`` to the terminations and truncations), except:
-
-    * agent order: PettingZoo's ``possible_agents`` (RLlib's wrapper lists ``set(env.agents)``, whose order
-      changes with the process's hash seed);
-    * ``render()``: in the env's own ``render_mode`` (RLlib's wrapper passes ``self.render_mode``, None);
-    * seeding: see :class:`EpisodeSeeding`; no seedless reset at construction;
-    * ``reward_scale`` multiplies the team reward (the raw per-step rewards are of order τN(N−1)dt, tiny).
+    RLlib's wrapper but for PettingZoo's agent order, the env's own ``render_mode``, :class:`EpisodeSeeding` (no
+    seedless reset at construction) and ``reward_scale`` on the team reward (docs/distributed.md, "RLlib's
+    ParallelPettingZooEnv").
 
     :param env: a :class:`cnet_env.envs.pettingzoo_env.ConsensusParallelEnv`
     :param seed: the run's seed (``None``: fresh OS entropy)

@@ -34,7 +34,7 @@ from training.rllib_config import (
     observation_transform,
     read_run_config,
 )
-from training.trained_run import LoadedRunBase, logit_actions
+from training.trained_run import TrainedRun, logit_actions
 
 
 class RLlibBatchedPolicy(BatchedPolicy):
@@ -100,7 +100,7 @@ def resolve_snapshot(run_dir: Path, which: str = "final") -> Path:
 
 
 @dataclass
-class LoadedRLlibRun(LoadedRunBase):
+class LoadedRLlibRun(TrainedRun):
     """A trained RLlib run read back from disk: a :class:`training.trained_run.TrainedRun`, so
     :func:`training.evaluate.evaluate_run` scores it as it scores SB3's runs (the same record)."""
 

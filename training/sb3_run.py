@@ -46,7 +46,7 @@ from training.checkpoints import (
 from training.critic import STATE_COLUMNS, VecCriticState
 from training.memory import check_memory
 from training.train_config import TrainConfig, read_run_config
-from training.trained_run import LoadedRunBase, logit_actions
+from training.trained_run import TrainedRun, logit_actions
 
 #: A snapshot's calibrated decision offset (:func:`calibrate_decision`).
 DECISION_FILE = "decision.json"
@@ -154,7 +154,7 @@ class SB3BatchedPolicy(BatchedPolicy):
 
 
 @dataclasses.dataclass
-class LoadedRun(LoadedRunBase):
+class LoadedRun(TrainedRun):
     """A trained SB3 run read back from disk (a :class:`TrainedRun`)."""
 
     trainer: ClassVar[str] = "sb3"

@@ -37,7 +37,7 @@ from training import manifest, search_state
 from training.checkpoints import remove_run, replaced_folder, run_artefacts
 from training.hyperparameters import CALIBRATION_ROUNDS
 from training.train_config import TrainConfig, read_run_config
-from training.trained_run import LoadedRunBase
+from training.trained_run import TrainedRun
 
 __all__ = ["RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard", "sharded_scores",
            "keep_search_mean", "choose_finalist", "window_check", "calibrate_rule", "train_search",
@@ -617,7 +617,7 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     return summary
 
 
-class SearchedRuleProgress(LoadedRunBase):
+class SearchedRuleProgress(TrainedRun):
     """What a searched rule's run reports besides its rule (a base of the loaded runs of :mod:`training.search` and
     :mod:`training.generalist`): the progress of ``final/progress.json``."""
 
