@@ -1,16 +1,9 @@
 """The generalist's table: one conditioned trigger at every (N, L) of a grid, beside tuned ET-CS at its load and
 the per-point specialist of the learned plane where one exists.
 
-For each cell the trigger of :mod:`training.generalist` is placed at (N, L) (its shape conditioned on them, its
-log Δ calibrated to L by a few short evaluations: :meth:`training.generalist.LoadedGeneralistRun.at`) and scored
-with the plane's protocol (:func:`training.evaluate.evaluate_run`: 128 copies, 0.35 % target error, seed 12345);
-tuned ET-CS (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`) is load-matched to the load the
-trigger reached, on the same copies, error target and seed, and the two are then scored again side by side on
-common random numbers (:func:`cnet_env.experiments.references.pair_with_references`: ``z_et_cs_paired``, the
-difference ET-CS − generalist over its paired standard error); the specialist is the shipped
-``models/n<N>_aloha_load<L>`` with its stored evaluation (the same protocol). Every cell is one task
-(:func:`cnet_env.experiments.backends.run_tasks`, ``--workers``) and is saved as it finishes under
-``--cells-dir``, so an interrupted table goes on where it stopped.
+Each cell (:func:`score_cell`, one task of :func:`cnet_env.experiments.backends.run_tasks`, saved under
+``--cells-dir`` as it finishes) places the trigger at (N, L) and scores it beside tuned ET-CS at the load it
+reached, paired; the protocol is docs/learned-triggers.md's ("The table").
 
 The verdicts printed at the end are those the generalist is judged by:
 
@@ -83,7 +76,6 @@ def score_cell(task: CellTask) -> dict[str, Any]:
     """The generalist placed at the cell, and tuned ET-CS at the load it reached (module level: a worker imports
     it by name)."""
     import time
-
 
     tick = time.perf_counter()
     options = task.evaluation

@@ -4,9 +4,13 @@ share: one declaration, so the two read the same flags the same way. Their range
 
 from __future__ import annotations
 
+import dataclasses
 import numbers
 from dataclasses import dataclass
+from typing import Any
 
+from cnet_env.experiments import files
+from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.sweeps import MAX_STEPS_PER_EVENT
 from cnet_env.policies.shaped import MAX_BUDGET
 from cnet_env.sim.config import ConsensusConfig
@@ -121,6 +125,13 @@ class RunSettings:
         if self.resume and self.overwrite:
             raise ValueError("resume and overwrite exclude each other: --resume continues the run in output_dir, "
                              "--overwrite deletes it")
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict of the config's fields (``env``, the system it holds: its constructor keywords)."""
+        env = self.env  # type: ignore[attr-defined]  # every trainer's config holds its system
+        out: dict[str, Any] = {"env": config_kwargs(env, exclude=tuple(HIDDEN_CONFIG_FIELDS))}
+        out.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "env")
+        return files.jsonable(out)
 
 
 @dataclass

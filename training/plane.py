@@ -69,6 +69,11 @@ def _z(row: dict[str, Any], prefix: str) -> float | None:
     return (cost - row["learned_cost"]) / math.hypot(se, row["learned_stderr"])
 
 
+def _columns(row: dict[str, Any], prefix: str, columns: tuple[str, ...]) -> dict[str, Any]:
+    """The columns ``<prefix>_<column>`` that ``row`` has, in the order of ``columns``."""
+    return {f"{prefix}_{c}": row[f"{prefix}_{c}"] for c in columns if f"{prefix}_{c}" in row}
+
+
 def _stored_run(folder: Path) -> dict[str, Any]:
     """A run folder's stored evaluation as a sweep's record (``run_dir`` the folder, ``train_wall_s`` from its
     summary)."""
@@ -160,25 +165,19 @@ def plane_rows(sweeps: list[Path], workers: int = 1, cache_dir: Path | None = No
                "train_wall_s": record.get("train_wall_s"), "env_share_of_learn": record.get("env_share_of_learn"),
                "run_dir": record["run_dir"]}
         for prefix, _ in REFERENCES:
-            for column in ("load", "cost", "stderr", "backoff", "threshold", "slot"):
-                if f"{prefix}_{column}" in row:
-                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out.update(_columns(row, prefix, ("load", "cost", "stderr", "backoff", "threshold", "slot")))
             out[f"z_{prefix}"] = _z({**row, **out}, prefix)
         central = row.get("centralized_cost")
         out["gap_to_centralized"] = row["learned_cost"] / central - 1.0 if central else None
         out["method"] = record.get("trainer")  # search, sb3 (PPO/A2C) or rllib
         # added after the columns above (a file of an earlier version keeps its columns): the paired margins
         for prefix, _ in REFERENCES:
-            for column in ("paired_difference", "paired_stderr"):
-                if f"{prefix}_{column}" in row:
-                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out.update(_columns(row, prefix, ("paired_difference", "paired_stderr")))
             out[f"z_{prefix}_paired"] = row.get(f"z_{prefix}_paired")
         # and after those: the paired difference before the reference was moved to the learned load, and the
         # slope that moved it (cnet_env.experiments.references.pair_with_references)
         for prefix, _ in REFERENCES:
-            for column in ("paired_unmoved_difference", "paired_load_slope"):
-                if f"{prefix}_{column}" in row:
-                    out[f"{prefix}_{column}"] = row[f"{prefix}_{column}"]
+            out.update(_columns(row, prefix, ("paired_unmoved_difference", "paired_load_slope")))
         rows.append(out)
     return sorted(rows, key=lambda r: (r["n_agents"], r["target_load"]))
 

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 
 from cnet_env.experiments import files
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, Flat, config_kwargs
+from cnet_env.experiments.cli import Flat
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.theory.checks import check_integer, check_real
@@ -123,12 +123,6 @@ class RLlibConfig(RunSettings, LearnerSettings):
         n = self.env.n_agents
         return (1.0 - self.gamma) / (self.env.tau * n * (n - 1) * self.env.dt) if self.gamma < 1 else \
             1.0 / (self.env.tau * n * (n - 1) * self.env.dt)
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict of the fields (``env``: the system's constructor keywords)."""
-        out: dict[str, Any] = {"env": config_kwargs(self.env, exclude=tuple(HIDDEN_CONFIG_FIELDS))}
-        out.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "env")
-        return files.jsonable(out)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> RLlibConfig:

@@ -14,7 +14,7 @@ from typing import Annotated, Any
 
 from cnet_env.evaluation import cost_normalization
 from cnet_env.experiments import files
-from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, Flat, config_kwargs
+from cnet_env.experiments.cli import Flat, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.theory.checks import check_integer, check_real
@@ -209,12 +209,6 @@ class TrainConfig(RunSettings, LearnerSettings, SearchSettings, BatchedPPOSettin
     def replace_env(self, **changes: Any) -> TrainConfig:
         """A copy with some fields of the system changed, e.g. ``cfg.replace_env(comm_cost=0.04)``."""
         return dataclasses.replace(self, env=ConsensusConfig(**{**config_kwargs(self.env), **changes}))
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict of the fields; ``env`` is the system's constructor keywords."""
-        out: dict[str, Any] = {"env": config_kwargs(self.env, exclude=tuple(HIDDEN_CONFIG_FIELDS))}
-        out.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "env")
-        return files.jsonable(out)
 
     @classmethod
     def from_flat(cls, **kwargs: Any) -> TrainConfig:
