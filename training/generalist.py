@@ -563,10 +563,8 @@ class LoadedGeneralistRun(SearchedRuleProgress):
         load, :func:`training.search.calibrate_rule`; at most 8 evaluations of ``n_copies`` copies, each until its
         cost is known to ``rel_stderr`` or for ``max_steps`` steps, until the load is within ``tolerance``).
 
-        The effort is bounded: an evaluation runs at most 20 000 steps (the load is what is needed, as in the
-        search's own calibration) and :data:`CALIBRATION_AGENT_STEPS` agent-steps (fewer steps at a large N, at
-        least 1 000). ``calibration["calibrated"]`` says whether the load reached lies within ``tolerance`` of
-        the budget; where it does not (a plateau of the load, or the steps ran out) a warning says so.
+        An evaluation runs at most 20 000 steps and :data:`CALIBRATION_AGENT_STEPS` agent-steps (at least 1 000
+        steps); ``calibration["calibrated"]`` says whether the load reached ``tolerance`` (else a warning).
 
         :param calibrate: False: keep the conditioning's guess of log Δ
         :param system: place it on this system (its N must be ``n_agents``; e.g. a graph, another τ or channel)

@@ -1,13 +1,9 @@
 """The env runner of ``--env-runner batched``: RLlib's ``MultiAgentEnvRunner`` with a sampling loop over arrays.
 
-RLlib's own loop spends tens of µs per agent-step on bookkeeping (an ``add_env_step`` per agent's episode, per-agent
-metrics, connectors that walk every agent's episode), whatever the env costs. :class:`BatchedEnvRunner` drives the
-:class:`~training.rllib_env.BatchedConsensusEnv` of its runner directly: per step, ONE observation filter call on
-the ``(R·N, OBS_DIM)`` array (:meth:`~training.rllib_env.SharedObsFilter.filter_rows`, the connector's own
-statistics), ONE forward pass of the shared module, ONE action draw from its distribution and ONE batched core
-step. The ``MultiAgentEpisode`` chunks RLlib's learner reads are built once per ``sample()`` call from the
-collected arrays (RLlib's own constructor), with the ids, step offsets and metrics RLlib's loop would give them.
-Everything else (weights, connector states, callbacks, ``get_metrics``) is RLlib's.
+:class:`BatchedEnvRunner` drives the :class:`~training.rllib_env.BatchedConsensusEnv` of its runner directly: per
+step ONE observation filter call, ONE forward pass of the shared module, ONE action draw and ONE core step; the
+``MultiAgentEpisode`` chunks are built once per ``sample()`` call (docs/distributed.md, "The batched core under
+RLlib"). Weights, connector states, callbacks and ``get_metrics`` are RLlib's.
 
 Every other case (no batched env, episode-count sampling, random actions) is RLlib's own ``_sample``.
 """
