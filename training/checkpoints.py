@@ -22,7 +22,6 @@ import os
 import pickle
 import re
 import shutil
-import signal
 import sys
 import tempfile
 import warnings
@@ -173,30 +172,6 @@ def parse_resumable(config_class: type[Config], argv: list[str] | None, prog: st
     if not config_path.exists():
         raise RunFolderError(f"--resume: {config_path} does not exist, so {cfg.output_dir} holds no run to continue")
     return cli.parse(config_class, argv, prog=prog, description=description, default=read_config(Path(cfg.output_dir)))
-
-
-@contextlib.contextmanager
-def stop_on_signal() -> Iterator[list[int]]:
-    """Inside: SIGINT/SIGTERM are recorded (the trainer stops at its next step and saves a checkpoint); a second one
-    ends the process at once, without a checkpoint. The handlers are restored on exit.
-
-    :yield: the signals received (empty until one arrives)
-    """
-    stop: list[int] = []
-
-    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if stop:  # a second signal: stop now, without a checkpoint
-            signal.signal(signum, signal.SIG_DFL)
-            os.kill(os.getpid(), signum)
-            return
-        stop.append(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
 
 
 class RunFolderLockedError(RunFolderError):

@@ -36,7 +36,6 @@ from training.checkpoints import (
     print_summary,
     remove_run,
     run_artefacts,
-    stop_on_signal,
 )
 from training.evaluate import evaluate_run
 from training.rllib_config import (
@@ -59,7 +58,7 @@ from training.rllib_env import (
     make_env,
 )
 from training.rllib_runner import BatchedEnvRunner
-from training.search_state import SIGNAL_EXIT_BASE
+from training.search_state import SIGNAL_EXIT_BASE, stop_on_signal
 
 PROG = "python -m training.rllib"
 

@@ -10,13 +10,15 @@ or an edited file is named as such; a replay that still differs is put down to c
 (:func:`replay_culprit`). Inside :func:`deferred_stop`, a signal is recorded, so that the generation in progress
 finishes and is saved first; in a phase that ``--resume`` redoes, and for a second signal, it stops the trainer at
 once (:class:`Interrupted`). Either way the trainer exits with 128 + the signal's number (:data:`SIGNAL_EXIT_BASE`,
-:func:`interrupted_summary`).
+:func:`interrupted_summary`). :func:`stop_on_signal` is the SB3 and RLlib trainers' stop (a second signal ends the
+process).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import sys
 from collections.abc import Iterator, Sequence
@@ -31,8 +33,8 @@ from cnet_env.theory.checks import check_reals
 from training.hyperparameters import check_integer, check_real
 
 __all__ = ["STATE_FILE", "STATE_FORMAT", "SIGNAL_EXIT_BASE", "CHECKPOINT_BOUND", "Interrupted", "StopRequests",
-           "deferred_stop", "interrupted_summary", "search_checkpoint", "checked_real", "checked_integer",
-           "checked_array", "checked_record", "state_digest", "write_state", "check_state_inputs",
+           "deferred_stop", "stop_on_signal", "interrupted_summary", "search_checkpoint", "checked_real",
+           "checked_integer", "checked_array", "checked_record", "state_digest", "write_state", "check_state_inputs",
            "check_state_digest", "read_state", "replay_culprit", "check_fitness"]
 
 #: The search's checkpoint, under ``checkpoints/``.
@@ -91,12 +93,39 @@ def deferred_stop(immediate: bool = False) -> Iterator[StopRequests]:
             raise Interrupted(signum)
         stop.append(signum)
 
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with _handling_signals(request_stop):
         yield stop
+
+
+@contextlib.contextmanager
+def stop_on_signal() -> Iterator[list[int]]:
+    """Inside: SIGINT/SIGTERM are recorded (the trainer stops at its next step and saves a checkpoint); a second one
+    ends the process at once, without a checkpoint. The handlers are restored on exit.
+
+    :yield: the signals received (empty until one arrives)
+    """
+    stop: list[int] = []
+
+    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        if stop:  # a second signal: stop now, without a checkpoint
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        stop.append(signum)
+
+    with _handling_signals(request_stop):
+        yield stop
+
+
+@contextlib.contextmanager
+def _handling_signals(handler: Any) -> Iterator[None]:
+    """``handler`` for SIGINT and SIGTERM inside, the previous handlers restored on exit."""
+    handlers = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
     finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+        for sig, previous in handlers.items():
+            signal.signal(sig, previous)
 
 
 def interrupted_summary(exc: KeyboardInterrupt, stop: StopRequests, saved: str) -> dict[str, Any]:

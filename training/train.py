@@ -80,7 +80,6 @@ from training.checkpoints import (
     run_artefacts,
     save_checkpoint,
     save_snapshot,
-    stop_on_signal,
     vec_normalize_path,
 )
 from training.critic import LocalActorPolicy, VecCriticState
@@ -88,7 +87,13 @@ from training.imitation import imitate
 from training.memory import check_memory
 from training.ppo_run import ppo_checkpoint, train_batched_ppo
 from training.search import train_search
-from training.search_state import SIGNAL_EXIT_BASE, deferred_stop, interrupted_summary, search_checkpoint
+from training.search_state import (
+    SIGNAL_EXIT_BASE,
+    deferred_stop,
+    interrupted_summary,
+    search_checkpoint,
+    stop_on_signal,
+)
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
 __all__ = ["TrainConfig", "RunFolderError", "train", "check_training_memory", "parse_config", "run_command", "main",
