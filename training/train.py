@@ -480,13 +480,8 @@ def train(cfg: TrainConfig, *, evaluate_if_nothing_trained: bool = False) -> dic
 
 def check_training_memory(cfg: TrainConfig) -> None:
     """Refuse a run whose arrays cannot fit in the memory available, before the run folder or any array is made
-    (:func:`training.memory.check_memory`, a lower bound per copy and agent).
-
-    ppo: the core's own arrays and the rollout's records. SB3's PPO and A2C: the evaluation's arrays for the
-    network, and SB3's rollout buffer, ``n_steps`` rows of the network input and of 8 scalars (float32) per
-    sub-environment. The search: the core's own arrays on its largest run, a
-    generation's P·C copies, the 16·C of the slope's and the final check's two rules, or the reference's
-    ``eval_copies``.
+    (:func:`training.memory.check_memory`, a lower bound per copy and agent: the core's arrays on the largest run,
+    with ppo's rollout records or SB3's network and rollout buffer).
 
     :param cfg: the run's config
     :raises ValueError: naming the team size and the copies
