@@ -12,9 +12,8 @@ def check_memory(n_agents: int, n_copies: int, *, tau_steps: int, frame_stack: i
                  extra_per_agent: int = 0, what: str = "the evaluation's arrays",
                  lower: str = "--n-agents or --n-copies") -> None:
     """The memory check of an evaluation (:func:`training.sb3_run.check_evaluation_memory` for SB3's networks), for any
-    trained network: ``frame_stack`` frames of features, an input of
-    ``width`` columns, a largest layer of ``hidden`` units, on a system of τ/dt = ``tau_steps``. A rule without
-    a network (a searched trigger) passes 0 for all three: the core's own arrays remain.
+    trained network: ``frame_stack`` frames of features, an input of ``width`` columns, a largest layer of ``hidden``
+    units, on a system of τ/dt = ``tau_steps``. A rule without a network (a searched trigger) passes 0 for all three.
 
     :param extra_per_agent: bytes per copy and agent beyond those (e.g. a trainer's rollout buffer)
     :param what: what the arrays are for, named in the message
@@ -51,10 +50,7 @@ def _available_memory() -> int | None:
             physical = int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
         except (AttributeError, OSError, ValueError):
             pass
-    address_space = _address_space_left()
-    if physical is None or address_space is None:
-        return physical if address_space is None else address_space
-    return min(physical, address_space)
+    return min((m for m in (physical, _address_space_left()) if m is not None), default=None)
 
 
 def _address_space_left() -> int | None:
