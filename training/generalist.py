@@ -26,7 +26,6 @@ import dataclasses
 import json
 import math
 import shutil
-import signal
 import sys
 import time
 import warnings
@@ -62,7 +61,6 @@ from training.search import (
     score_shard,
 )
 from training.search_state import (
-    SIGNAL_EXIT_BASE,
     StopRequests,
     check_fitness,
     check_state_digest,
@@ -73,6 +71,7 @@ from training.search_state import (
     checked_record,
     deferred_stop,
     interrupted_summary,
+    stopped_by_signal,
     write_state,
 )
 
@@ -479,11 +478,8 @@ def _train(cfg: GeneralistConfig, run_dir: Path, stop: StopRequests) -> dict[str
               + ", ".join(f"N={n} L={load:.2f}" for n, load in points)
               + f"; sigma {strategy.es.sigma:.3f}; {time.perf_counter() - tick:.0f} s", file=sys.stderr)
     if stop:
-        name = signal.Signals(stop[0]).name
-        print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun to "
-              "continue", file=sys.stderr)
-        return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
-                "generations": len(state["generations"])}
+        return stopped_by_signal(stop[0], f"{len(state['generations'])} generations saved in {state_path}; rerun to "
+                                 "continue", generations=len(state["generations"]))
     stop.immediate = True  # from here on, a signal stops at once: all that follows is redone on resume
 
     stop.phase = "the final check"

@@ -160,11 +160,9 @@ def _train(cfg: TrainConfig, run_dir: Path, checkpoint: Path | None, write_confi
     stop.immediate = True
     if stop:
         folder = _save(run_dir, learner, progress_now())
-        name = __import__("signal").Signals(stop[0]).name
-        print(f"interrupted by {name}: checkpoint {folder} at {learner.iteration * per_iteration} agent-steps; rerun "
-              "with --resume to continue", file=sys.stderr)
-        return {"interrupted": True, "signal": name, "exit_status": search_state.SIGNAL_EXIT_BASE + stop[0],
-                "num_timesteps": learner.iteration * per_iteration, "checkpoint": str(folder)}
+        return search_state.stopped_by_signal(
+            stop[0], f"checkpoint {folder} at {learner.iteration * per_iteration} agent-steps; rerun with --resume to "
+            "continue", num_timesteps=learner.iteration * per_iteration, checkpoint=str(folder))
     if learner.iteration != last_saved or ppo_checkpoint(run_dir) is None:
         _save(run_dir, learner, progress_now())  # so that a larger --total-timesteps continues from here
 

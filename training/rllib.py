@@ -58,7 +58,7 @@ from training.rllib_env import (
     make_env,
 )
 from training.rllib_runner import BatchedEnvRunner
-from training.search_state import SIGNAL_EXIT_BASE, stop_on_signal
+from training.search_state import SIGNAL_EXIT_BASE, stop_on_signal, stopped_by_signal
 
 PROG = "python -m training.rllib"
 
@@ -283,11 +283,8 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
             bar.close()
             if stop:
                 folder = save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
-                name = signal.Signals(stop[0]).name
-                print(f"interrupted by {name}: checkpoint {folder} after {iteration} iterations; rerun with --resume "
-                      "to continue", file=sys.stderr)
-                return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
-                        "iterations": iteration, "checkpoint": str(folder)}
+                return stopped_by_signal(stop[0], f"checkpoint {folder} after {iteration} iterations; rerun with "
+                                         "--resume to continue", iterations=iteration, checkpoint=str(folder))
             meta = snapshot_meta()
             _save(algo, run_dir / "final", meta)
             latest = latest_checkpoint(run_dir)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import signal
 import sys
 import time
 import warnings
@@ -549,11 +548,9 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     finally:
         bar.close()
     if stop:
-        name = signal.Signals(stop[0]).name
-        print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "
-              "--resume to continue", file=sys.stderr)
-        return {"interrupted": True, "signal": name, "exit_status": search_state.SIGNAL_EXIT_BASE + stop[0],
-                "generations": len(state["generations"]), "checkpoint": str(state_path)}
+        return search_state.stopped_by_signal(
+            stop[0], f"{len(state['generations'])} generations saved in {state_path}; rerun with --resume to continue",
+            generations=len(state["generations"]), checkpoint=str(state_path))
     stop.immediate = True  # from here on, a signal stops at once: all that follows is redone on resume
 
     # ---- 4. the final check: the search's mean and its start (flat: ET-CS), both calibrated, at every backoff

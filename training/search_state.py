@@ -33,9 +33,9 @@ from cnet_env.theory.checks import check_reals
 from training.hyperparameters import check_integer, check_real
 
 __all__ = ["STATE_FILE", "STATE_FORMAT", "SIGNAL_EXIT_BASE", "CHECKPOINT_BOUND", "Interrupted", "StopRequests",
-           "deferred_stop", "stop_on_signal", "interrupted_summary", "search_checkpoint", "checked_real",
-           "checked_integer", "checked_array", "checked_record", "state_digest", "write_state", "check_state_inputs",
-           "check_state_digest", "read_state", "replay_culprit", "check_fitness"]
+           "deferred_stop", "stop_on_signal", "interrupted_summary", "stopped_by_signal", "search_checkpoint",
+           "checked_real", "checked_integer", "checked_array", "checked_record", "state_digest", "write_state",
+           "check_state_inputs", "check_state_digest", "read_state", "replay_culprit", "check_fitness"]
 
 #: The search's checkpoint, under ``checkpoints/``.
 STATE_FILE = "search.json"
@@ -140,6 +140,16 @@ def interrupted_summary(exc: KeyboardInterrupt, stop: StopRequests, saved: str) 
     name = signal.Signals(signum).name
     print(f"interrupted by {name} during {stop.phase}: {saved}", file=sys.stderr)
     return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + signum, "phase": stop.phase}
+
+
+def stopped_by_signal(signum: int, saved: str, **summary: Any) -> dict[str, Any]:
+    """Print that a signal stopped the trainer once it had saved its work (``saved``: what, where, how to go on).
+
+    :return: ``{"interrupted": True, "signal", "exit_status": 128 + the signal's number, **summary}``
+    """
+    name = signal.Signals(signum).name
+    print(f"interrupted by {name}: {saved}", file=sys.stderr)
+    return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + signum, **summary}
 
 
 #: The largest magnitude a checkpoint's numbers may have (a cost, a fitness, a slope, a parameter): far beyond any

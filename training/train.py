@@ -93,6 +93,7 @@ from training.search_state import (
     interrupted_summary,
     search_checkpoint,
     stop_on_signal,
+    stopped_by_signal,
 )
 from training.train_config import ALGOS, RESUMABLE_FIELDS, TrainConfig, default_system, read_run_config
 
@@ -639,17 +640,14 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
                     tb_log_name="run")
     wall = time.perf_counter() - started
     exit_status = SIGNAL_EXIT_BASE + monitor.stop[0] if monitor.stop else 0
-    signal_name = signal.Signals(monitor.stop[0]).name if monitor.stop else ""
 
     if monitor.stopped:
         # the weights have learned only from the steps before the interrupted rollout
         model.num_timesteps = monitor.steps_at_rollout_start
         folder = monitor.save(monitor.steps_at_rollout_start)
-        name = signal_name
-        print(f"interrupted by {name}: checkpoint {folder} at {model.num_timesteps} agent-steps; rerun with --resume "
-              "to continue", file=sys.stderr)
-        return {"interrupted": True, "signal": name, "exit_status": exit_status,
-                "num_timesteps": int(model.num_timesteps), "checkpoint": str(folder)}
+        return stopped_by_signal(monitor.stop[0], f"checkpoint {folder} at {model.num_timesteps} agent-steps; rerun "
+                                 "with --resume to continue", num_timesteps=int(model.num_timesteps),
+                                 checkpoint=str(folder))
 
     # ---- final model, summary, evaluation
     progress = {"num_timesteps": int(model.num_timesteps), "total_timesteps": cfg.timesteps,
@@ -684,7 +682,7 @@ def train_sb3(cfg: TrainConfig, evaluate_if_nothing_trained: bool = False) -> di
         summary["decision"] = decision
     if monitor.stop:
         # the signal came during the last update: training is complete and saved, the evaluation is skipped
-        name = signal_name
+        name = signal.Signals(monitor.stop[0]).name
         print(f"{name} during the last update: training finished and was saved; the final evaluation was skipped "
               "(rerun with --resume --eval-after to evaluate)", file=sys.stderr)
         summary["signal"] = name
