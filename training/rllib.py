@@ -1,60 +1,17 @@
 """Train one shared triggering policy with RLlib's PPO (new API stack), multi-agent, on one machine or a cluster.
 
-Every agent is an RLlib agent, and all of them map to ONE RLModule (``"shared"``): parameter sharing, as in the
-SB3 path (:mod:`training.train`). What the network sees and how it learns follows that path where it matters:
+Every agent maps to ONE RLModule (``"shared"``), with the SB3 path's feature map, shared observation statistics
+(:class:`SharedObsFilter`), networks, PPO settings and a fixed reward scale: the table of docs/distributed.md
+("Training with RLlib"), which also gives the usage, the run folder and the exit statuses. ``--env-runner
+batched`` (default) steps one :class:`BatchedConsensusEnv` over one core; ``pettingzoo`` is RLlib's PettingZoo
+route through the adapter :class:`CnetParallelPettingZooEnv` (what it fixes: docs/distributed.md).
 
-* observations: the run's feature map (:func:`cnet_env.envs.vec_env.feature_map`, default ``bounded``), then a
-  running mean/std normalisation clipped at ±10 (:class:`SharedObsFilter`: one statistic shared by every agent,
-  as VecNormalize keeps one for every sub-environment; RLlib's own ``MeanStdFilter`` keeps one per agent id);
-* networks: separate policy and value MLPs, ``--net-arch`` hidden sizes, tanh; the policy's initial transmit
-  probability ``--init-transmit-prob`` (1 %) set through the action layer's bias;
-* PPO: γ, GAE λ, clip range, entropy and value coefficients, global gradient-norm clipping, Adam at
-  ``--learning-rate``; no KL penalty and no value clipping (SB3's defaults);
-* rewards: the team reward times ``--reward-scale`` (default (1 − γ)/(τN(N−1)dt), so a return is about the
-  normalised cost). SB3's VecNormalize also divides rewards by a running return deviation; RLlib has no such
-  normaliser, and the fixed scale puts returns in the same O(1) range.
-
-Two ways to step the system (``--env-runner``):
-
-* ``batched`` (default): :class:`BatchedConsensusEnv`, a MultiAgentEnv over ONE
-  :class:`~cnet_env.sim.core.ConsensusCore` with ``--n-copies`` copies: one ``step`` call advances every copy; its
-  agents are ``c<copy>_agent_<i>``;
-* ``pettingzoo``: RLlib's route for a PettingZoo env, ``ParallelPettingZooEnv`` around
-  :func:`cnet_env.parallel_env` (one copy per env, ``--n-copies`` envs per runner, stepped one after the other by
-  RLlib's ``SyncVectorMultiAgentEnv``), with the thin adapter :class:`CnetParallelPettingZooEnv` where RLlib's
-  wrapper trips: it orders agents from a ``set`` (a different order in every process), its ``render()`` passes
-  ``self.render_mode`` on (None), and RLlib resets every env with seed 42 (its env checker) before sampling and
-  seeds copies ``seed + i`` (the same streams on different runners). The adapter keeps PettingZoo's agent order,
-  renders in the env's own mode, and seeds every episode from (the run's seed, the seed RLlib passes, the
-  runner's index, the env's index in the runner).
-
-``python -m benchmarks.rllib_env_runner`` measures both (docs/distributed.md).
-
-Usage::
-
-    python -m training.rllib --n-agents 6 --mac aloha --iterations 200 --output-dir runs/rllib_n6
-    python -m training.rllib --output-dir runs/rllib_n6 --iterations 400 --resume      # continue to 400
-    python -m training.rllib_evaluate runs/rllib_n6 --json -                         # score it again
-    python -m training.rllib ... --num-env-runners 4 --ray-address auto              # sample on a cluster
-
-A run folder holds ``config.json``, ``progress.jsonl`` (one line per iteration: agent-steps, the training
-system's normalised cost and load, PPO's losses), ``checkpoints/iter_<n>/`` (RLlib's ``save_to_path`` plus
-``cnet.json``: the iteration, the agent-steps and the observation statistics) with ``latest.json`` naming the
-newest complete one, ``final/`` (the same at the end) with ``evaluation.json``, and ``summary.json``. The final
-policy is scored by :func:`cnet_env.evaluation.evaluate`, the one evaluation of the package's baselines and SB3
-policies, so the numbers compare directly.
-
-The code is split by role: :mod:`training.rllib_config` (the config and the run folder, no Ray),
-:mod:`training.rllib_env` (what RLlib sees: envs, connector, module, metrics), :mod:`training.rllib_scorer`
-(the trained module as a batched policy, scored by :func:`training.evaluate.evaluate_run`) and this module (the
-algorithm, checkpoints, the training loop and the command line), which re-exports the others' names.
-
-Exit status: 0 when complete; 2 for a usage error; after SIGINT/SIGTERM the current iteration finishes, a
-checkpoint is saved and the status is 130/143 (``--resume`` continues).
+This module holds the algorithm, checkpoints, the training loop and the command line, and re-exports the names of
+:mod:`training.rllib_config` (config, run folder), :mod:`training.rllib_env` (what RLlib sees) and
+:mod:`training.rllib_scorer` (the trained module as a batched policy).
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -72,9 +29,13 @@ from cnet_env.experiments.cli import HIDDEN_CONFIG_FIELDS, config_kwargs
 from cnet_env.experiments.files import DamagedFileError
 from training.checkpoints import (
     RunFolderError,
+    check_resumed_config,
     check_trust,
     open_run_folder,
+    parse_resumable,
     print_summary,
+    remove_run,
+    run_artefacts,
 )
 from training.evaluate import evaluate_run
 from training.rllib_config import (
@@ -97,10 +58,9 @@ from training.rllib_env import (
     make_env,
 )
 from training.rllib_runner import BatchedEnvRunner
+from training.search_state import SIGNAL_EXIT_BASE, stop_on_signal, stopped_by_signal
 
 PROG = "python -m training.rllib"
-#: Exit status of a run stopped by a signal: 128 + the signal's number.
-SIGNAL_EXIT_BASE = 128
 
 
 # ======================================================================================== the algorithm
@@ -215,22 +175,13 @@ def save_checkpoint(algo: Any, run_dir: Path, meta: dict[str, Any], keep: int) -
 def _prepare_run_dir(cfg: RLlibConfig, run_dir: Path) -> None:
     """Check the folder against the request; clear it for --overwrite; check a resumed config's fixed fields."""
     if cfg.resume:
-        saved = read_run_config(run_dir)
-        changed = sorted(f.name for f in dataclasses.fields(RLlibConfig)
-                         if f.name not in RESUMABLE_FIELDS | {"env"} and getattr(cfg, f.name) != getattr(saved, f.name))
-        old_env, new_env = config_kwargs(saved.env), config_kwargs(cfg.env)
-        changed += sorted(k for k in new_env if k not in HIDDEN_CONFIG_FIELDS and old_env.get(k) != new_env[k])
-        if changed:
-            raise RunFolderError(f"--resume: {changed} differ from the saved run's config ({run_dir / MARKER}); only "
-                                 f"{sorted(RESUMABLE_FIELDS)} may change")
+        check_resumed_config(cfg, read_run_config(run_dir), RESUMABLE_FIELDS, run_dir / MARKER)
         return
-    present = [name for name in RUN_ARTEFACTS if (run_dir / name).exists()]
+    present = run_artefacts(run_dir, RUN_ARTEFACTS)
     if present and not cfg.overwrite:
         raise RunFolderError(f"{run_dir} already holds a run ({', '.join(present)}); pass --resume to continue it, "
                              "--overwrite to replace it, or choose another --output-dir")
-    for name in present:
-        path = run_dir / name
-        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    remove_run(run_dir, RUN_ARTEFACTS)
 
 
 # ======================================================================================== training
@@ -302,16 +253,6 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
     # would make the folder "hold a run" and refuse the next try
     write_config()
 
-    stop: list[int] = []
-
-    def request_stop(signum: int, frame: Any) -> None:  # noqa: ARG001
-        if stop:  # a second signal: stop now, without a checkpoint
-            signal.signal(signum, signal.SIG_DFL)
-            os.kill(os.getpid(), signum)
-            return
-        stop.append(signum)
-
-    handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     bar = ProgressBar(cfg.iterations, "rllib", unit="it", initial=start_iteration, disable=not cfg.progress_bar)
     started = time.perf_counter()
     iteration = start_iteration
@@ -323,36 +264,33 @@ def train(cfg: RLlibConfig) -> dict[str, Any]:
                 - started, "seed": cfg.seed, "session_seed": seed, "obs_filter": filter_statistics(algo)}
 
     try:
-        with open(run_dir / "progress.jsonl", "a", encoding="utf-8") as log:
-            while iteration < cfg.iterations and not stop:
-                result = algo.train()
-                iteration += 1
-                agent_steps += sampled_agent_steps(result, cfg)
-                timers = result.get("timers", {})
-                sample_s += float(timers.get("env_runner_sampling_timer", 0.0) or 0.0)
-                learn_s += float(timers.get("learner_update_timer", 0.0) or 0.0)
-                last = _iteration_line(result, iteration, agent_steps, previous_wall + time.perf_counter() - started)
-                log.write(json.dumps(last, allow_nan=False) + "\n")
-                log.flush()
-                bar.update(1, f"cost={last['normalized_cost']}, load={last['load']}")
-                if cfg.checkpoint_every and iteration % cfg.checkpoint_every == 0 and iteration < cfg.iterations:
-                    save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
-        bar.close()
-        if stop:
-            folder = save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
-            name = signal.Signals(stop[0]).name
-            print(f"interrupted by {name}: checkpoint {folder} after {iteration} iterations; rerun with --resume "
-                  "to continue", file=sys.stderr)
-            return {"interrupted": True, "signal": name, "exit_status": SIGNAL_EXIT_BASE + stop[0],
-                    "iterations": iteration, "checkpoint": str(folder)}
-        meta = snapshot_meta()
-        _save(algo, run_dir / "final", meta)
-        latest = latest_checkpoint(run_dir)
-        if latest is None or files.read_json(latest / "cnet.json")["iteration"] != iteration:
-            save_checkpoint(algo, run_dir, meta, cfg.keep_checkpoints)
+        with stop_on_signal() as stop:
+            with open(run_dir / "progress.jsonl", "a", encoding="utf-8") as log:
+                while iteration < cfg.iterations and not stop:
+                    result = algo.train()
+                    iteration += 1
+                    agent_steps += sampled_agent_steps(result, cfg)
+                    timers = result.get("timers", {})
+                    sample_s += float(timers.get("env_runner_sampling_timer", 0.0) or 0.0)
+                    learn_s += float(timers.get("learner_update_timer", 0.0) or 0.0)
+                    last = _iteration_line(result, iteration, agent_steps,
+                                           previous_wall + time.perf_counter() - started)
+                    log.write(json.dumps(last, allow_nan=False) + "\n")
+                    log.flush()
+                    bar.update(1, f"cost={last['normalized_cost']}, load={last['load']}")
+                    if cfg.checkpoint_every and iteration % cfg.checkpoint_every == 0 and iteration < cfg.iterations:
+                        save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
+            bar.close()
+            if stop:
+                folder = save_checkpoint(algo, run_dir, snapshot_meta(), cfg.keep_checkpoints)
+                return stopped_by_signal(stop[0], f"checkpoint {folder} after {iteration} iterations; rerun with "
+                                         "--resume to continue", iterations=iteration, checkpoint=str(folder))
+            meta = snapshot_meta()
+            _save(algo, run_dir / "final", meta)
+            latest = latest_checkpoint(run_dir)
+            if latest is None or files.read_json(latest / "cnet.json")["iteration"] != iteration:
+                save_checkpoint(algo, run_dir, meta, cfg.keep_checkpoints)
     finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
         algo.stop()
     wall = time.perf_counter() - started
     summary: dict[str, Any] = {
@@ -388,16 +326,7 @@ def parse_config(argv: list[str] | None = None) -> RLlibConfig:
     :param argv: arguments (default ``sys.argv[1:]``)
     :return: the config
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    description = __doc__.split("\n\n")[0]
-    cfg = cli.parse(RLlibConfig, argv, prog=PROG, description=description)
-    if not cfg.resume:
-        return cfg
-    if not (Path(cfg.output_dir) / MARKER).exists():
-        raise RunFolderError(f"--resume: {Path(cfg.output_dir) / MARKER} does not exist, so {cfg.output_dir} holds "
-                             "no run to continue")
-    saved = read_run_config(Path(cfg.output_dir))
-    return cli.parse(RLlibConfig, argv, prog=PROG, description=description, default=saved)
+    return parse_resumable(RLlibConfig, argv, PROG, __doc__.split("\n\n")[0], read_run_config)
 
 
 def run_command(argv: list[str] | None = None) -> dict[str, Any]:

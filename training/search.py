@@ -1,49 +1,18 @@
 """Search on the deployed trigger (``training.train --algo search``): CMA-ES over a structured rule, scored on
 the objective it is judged by.
 
-PPO optimises a sampled policy while a thresholded argmax is deployed, and its network cannot express the
-continuous-time tie-break that the ET family gets (docs/learned-triggers.md). The search optimises the deployed,
-deterministic rule itself: :class:`cnet_env.policies.shaped.ShapedThreshold`, ET with carrier sense whose threshold is a
-function of the time since the last start and of a lost-packet flag, on the normalised cost J at the load
-budget L. It reads top to bottom (:func:`train_search`):
-
-1. **Reference and warm start.** Tuned ET-CS at L (:func:`cnet_env.experiments.references.et_cs_tuned_at_load`,
-   at the evaluation's target error: the backoff window that costs least there, load-matched). Its Δ and window
-   start the search, and the flat shape (``g ≡ 0``) *is* that ET-CS, decision for decision; it is in the first
-   population. The knots reach beyond the mean gap τ/L at low budgets
-   (:func:`cnet_env.policies.shaped.knots_for_budget`).
-2. **The local price of load.** Two runs of the start at Δ and Δ·e^0.1 give the slope s = dJ/dload of the
-   cost–load curve near L (where noise gives a slope >= 0, s = −J/load, the slope of J ∝ 1/load).
-3. **CMA-ES** (the ``cma`` package, its normal draws from a seeded ``np.random.Generator``) on the shape: ``g``
-   at the knots, the lost factor and the carry. Each generation scores its whole population on *one*
-   :class:`cnet_env.sim.core.ConsensusCore` of P·C copies, candidate ``k`` driving copies ``k·C … k·C + C − 1``
-   (:meth:`~cnet_env.policies.shaped.ShapedThreshold.population`): a generation costs one core run. Inside
-   that run's warm-up every candidate's log Δ is calibrated to L (:func:`population_scores`), so candidates are
-   compared at the budget's load; the residual load error is priced, ``J + s·(L − ℓ) + penalty·(ℓ − L)²/L``. The
-   generation's seed is derived from (seed, generation).
-4. **Final check.** The search's mean and its start are scored again, calibrated, on 8× the copies (common random
-   numbers), at every backoff window of the references
-   (:data:`cnet_env.experiments.references.ET_CS_WINDOWS_TAU`): the best flat rule is tuned ET-CS, selected by a
-   paired comparison rather than the start's noisier one; the best mean replaces it only where better by
-   :data:`FINAL_CHECK_Z` standard errors of the paired difference, so a search that noise led astray ends at
-   tuned ET-CS, not above it.
-5. **Calibration.** The kept rule's log Δ is moved (secant steps on the evaluated load) until its load is
-   within 0.005 of L; ``final/trigger.json`` holds the calibrated rule, and ``training.evaluate`` reads the run.
-
-The checkpoint (``checkpoints/search.json``, :mod:`training.search_state`) holds plain data: the reference, the slope
-and every generation's fitness values. ``--resume`` replays CMA-ES's ask/tell on them (no simulation; milliseconds),
-which rebuilds its state exactly, checks that the replayed candidates are the recorded ones, and goes on; the checkpoint
-is checked on load entry by entry, against the run's settings and its digest, so that a changed seed or an edited file
-is named as such. SIGINT/SIGTERM finish the generation in progress, save it, and exit with 128 + the signal's number; in
-any other phase they stop at once (128 + the signal's number, and a message), and ``--resume`` redoes it.
+The rule is :class:`cnet_env.policies.shaped.ShapedThreshold`, started at tuned ET-CS; each generation scores its
+population on one core, every candidate calibrated to the load budget in its warm-up (:func:`population_scores`);
+a paired final check keeps the mean only where it beats the start by :data:`FINAL_CHECK_Z` standard errors, and
+:func:`calibrate_rule` brings the kept rule to the budget. It reads top to bottom (:func:`train_search`); the
+method, the checkpoint (:mod:`training.search_state`), ``--resume`` and the signals are described in
+docs/learned-triggers.md ("The search on the deployed trigger").
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-import shutil
-import signal
 import sys
 import time
 import warnings
@@ -70,10 +39,10 @@ from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from training import manifest, search_state
-from training.checkpoints import replaced_folder
+from training.checkpoints import remove_run, replaced_folder, run_artefacts
 from training.hyperparameters import CALIBRATION_ROUNDS
 from training.train_config import TrainConfig, read_run_config
-from training.trained_run import LoadedRunBase
+from training.trained_run import TrainedRun
 
 __all__ = ["RULE_FILE", "FINAL_CHECK_Z", "Scores", "ShardTask", "population_scores", "score_shard", "sharded_scores",
            "keep_search_mean", "choose_finalist", "window_check", "calibrate_rule", "train_search",
@@ -227,11 +196,8 @@ def sharded_scores(config: ConsensusConfig, params: np.ndarray, backoff: float |
                    backend: str = "local", workers: int = 1, ray_address: str | None = None,
                    **score: Any) -> Scores:
     """:func:`population_scores` of ``params`` cut into ``shards`` contiguous slices, each one core run on its own
-    worker (:func:`cnet_env.experiments.backends.run_tasks`).
-
-    Every slice gets the same seed, so copy ``c`` of every candidate still sees the same noise (common random
-    numbers across slices). The answer depends on ``shards`` only: the same on one process, on local workers and
-    on Ray; with ``shards = 1`` it is :func:`population_scores` itself.
+    worker (:func:`cnet_env.experiments.backends.run_tasks`), every slice with the same seed: the answer depends on
+    ``shards`` only, not on the backend or the workers.
 
     :param config: the system
     :param params: ``(P, n_params)`` candidate rules
@@ -301,12 +267,10 @@ def calibrate_rule(config: ConsensusConfig, vector: np.ndarray, backoff: float |
 
 @contextlib.contextmanager
 def _injection_expected() -> Iterator[None]:
-    """Silence cma's "orphanated injected solution" InjectionWarning, for the body only. At small populations cma
-    injects a selective mirror (the reflection of the last generation's worst candidate, option ``CMA_mirrors``)
-    as row 0 of the population, and :meth:`_Strategy.ask` replaces row 0 by the distribution's mean, which is
-    always scored; cma then takes the mean as an ordinary sample and warns, every generation, about the mirror it
-    no longer finds. Expected, and harmless: one mirrored sample fewer; the update is CMA-ES's own on the
-    candidates scored (and keeping row 0 as it is would change every recorded search's replay)."""
+    """Silence cma's "orphanated injected solution" InjectionWarning, for the body only: :meth:`_Strategy.ask`
+    replaces row 0, where cma injects a selective mirror at small populations, by the mean (always scored), so cma
+    misses the mirror every generation. Harmless: one mirrored sample fewer (and changing it would change every
+    recorded search's replay)."""
     import cma
 
     with warnings.catch_warnings():
@@ -340,11 +304,9 @@ class _Strategy:
             self.es.tell(list(candidates), [float(f) for f in fitness])
 
     def replay(self, generations: list[dict[str, Any]], path: Path, cma_version: str | None = None) -> None:
-        """Ask and tell the recorded generations again (no simulation), checking the candidates against the record.
-
-        Call it on a checkpoint whose inputs and digest are checked (:func:`check_state_inputs`,
-        :func:`check_state_digest`): a difference is then another version of cma (``cma_version``: the one that
-        wrote it, where recorded) or of this trainer.
+        """Ask and tell the recorded generations again (no simulation), checking the candidates against the record
+        (of a checkpoint whose inputs and digest are checked: a difference is then cma's ``cma_version`` or this
+        trainer's).
 
         :raises DamagedFileError: naming ``path``, where a replayed generation's candidates differ from its record
         """
@@ -415,12 +377,8 @@ def _reference(cfg: TrainConfig, system: ConsensusConfig) -> dict[str, Any]:
 
 
 def train_search(cfg: TrainConfig, run_dir: Path, write_config: Any) -> dict[str, Any]:
-    """Run (or resume) the search of the module docstring in ``run_dir``; return its summary.
-
-    SIGINT/SIGTERM stop every phase with 128 + the signal's number and a message: a generation in progress is
-    finished and saved first; the reference, the final check, the calibration and the writing of ``final/`` are
-    redone on ``--resume`` (``final/`` is written whole or not at all, and one made from fewer generations than the
-    checkpoint holds is removed).
+    """Run (or resume) the search of the module docstring in ``run_dir``; return its summary. SIGINT/SIGTERM: a
+    generation in progress is finished and saved, any other phase redone on ``--resume`` (docs/learned-triggers.md).
 
     :param cfg: the run's config (``algo == "search"``, a ``target_load``)
     :param run_dir: the prepared run folder
@@ -536,18 +494,14 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
               "a larger --generations to search on", file=sys.stderr)
         return {"algo": "search", "generations": done, "num_timesteps": state["num_timesteps"],
                 "nothing_to_train": True, "interrupted": False}
-    stale = [path for path in (final, run_dir / "summary.json") if path.exists()]
+    stale = run_artefacts(run_dir, ("final", "summary.json"))
     if stale:
         # made from fewer generations than the checkpoint holds (a resume interrupted after its generations), or
         # incomplete: redone below, and not left behind meanwhile as if it were this search's result
-        print(f"removing {', '.join(map(str, stale))}: made from "
+        print(f"removing {', '.join(str(run_dir / name) for name in stale)}: made from "
               + (f"{made_from} generations" if made_from is not None else "an unfinished final step")
               + f", the search has {done} and goes on to {max(done, cfg.generations)}", file=sys.stderr)
-        for path in stale:
-            if path.is_dir():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+        remove_run(run_dir, stale)
     agent_steps = cfg.population * cfg.copies_per_candidate * system.n_agents * (cfg.search_warmup_steps + measure)
 
     def full_rules(shapes: np.ndarray, anchor: tuple[float, np.ndarray]) -> np.ndarray:
@@ -599,11 +553,9 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     finally:
         bar.close()
     if stop:
-        name = signal.Signals(stop[0]).name
-        print(f"interrupted by {name}: {len(state['generations'])} generations saved in {state_path}; rerun with "
-              "--resume to continue", file=sys.stderr)
-        return {"interrupted": True, "signal": name, "exit_status": search_state.SIGNAL_EXIT_BASE + stop[0],
-                "generations": len(state["generations"]), "checkpoint": str(state_path)}
+        return search_state.stopped_by_signal(
+            stop[0], f"{len(state['generations'])} generations saved in {state_path}; rerun with --resume to continue",
+            generations=len(state["generations"]), checkpoint=str(state_path))
     stop.immediate = True  # from here on, a signal stops at once: all that follows is redone on resume
 
     # ---- 4. the final check: the search's mean and its start (flat: ET-CS), both calibrated, at every backoff
@@ -667,7 +619,7 @@ def _search(cfg: TrainConfig, run_dir: Path, write_config: Any, stop: search_sta
     return summary
 
 
-class SearchedRuleProgress(LoadedRunBase):
+class SearchedRuleProgress(TrainedRun):
     """What a searched rule's run reports besides its rule (a base of the loaded runs of :mod:`training.search` and
     :mod:`training.generalist`): the progress of ``final/progress.json``."""
 
