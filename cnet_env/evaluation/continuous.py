@@ -1,61 +1,17 @@
 """The paper's continuous-time system, simulated event by event: no decision grid, no extrapolation.
 
-Where it applies (:func:`supports`): a rule whose starts renew the system, i.e. whose decisions depend only on the
-noise since the last start and fresh randomness, and which gives its continuous-time law of the gaps
-(``continuous_gap_law()``, a :class:`~cnet_env.evaluation.protocol.GapLaw`), on a channel that starts every request
-at once and decides a packet's fate from the start times or an independent coin (its class has an event form,
-:meth:`cnet_env.sim.channels.Channel.has_event_form`: ``aloha``, ``bernoulli``, ``ideal``), on the complete
-graph with the reset rule (mixing 1). There every start restarts all e (Assumption 4), so the gaps T_k between
-starts are i.i.d. Two laws ship:
+Where it applies (:func:`supports`): a renewing rule that gives its continuous-time law of the gaps
+(``continuous_gap_law()``, a :class:`~cnet_env.evaluation.protocol.GapLaw`: :class:`ThresholdExit` for the trigger
+|eᵢ| ≥ Δ, :class:`PoissonStarts` for random sending) on a channel with an event form
+(:meth:`cnet_env.sim.channels.Channel.has_event_form`: ``aloha``, ``bernoulli``, ``ideal``), on the complete graph
+with the reset rule. The method (exact gaps, the channel's verdict on the start times, the state between events
+integrated given them, the estimate and its drain) is docs/continuous-time.md, "Event by event"; the grid trigger's
+options (``bridge_correction``, ``one_sender_per_step``) have no continuous-time counterpart. The only numerical
+approximation is :class:`ExitTimeLaw`'s table, whose error is below :data:`TABLE_RTOL` (``discretization_error``).
 
-* :class:`ThresholdExit`, the paper's trigger |eᵢ| ≥ Δ (:class:`cnet_env.policies.EventTriggered`): T is the first
-  exit of N independent standard Brownian motions from (−Δ, Δ), P(T > t) = S(t)^N (Lemma 3's series). The
-  trigger's options for the decision grid (``bridge_correction``, ``one_sender_per_step``) have no
-  continuous-time counterpart: with or without them the grid trigger converges to this system as dt → 0.
-* :class:`PoissonStarts`, independent sending at a rate per agent (:class:`cnet_env.policies.RandomTrigger`, whose
-  per-step Bernoulli draws become Poisson processes as dt → 0): T exponential with rate N·rate, and the noise at
-  its end unconditioned, eᵢ(T) ~ N(0, T).
-
-**What is drawn.** Per copy, the sequence of gaps, exactly (for the threshold: T = Δ²·u with S(u)^N = U, U
-uniform, i.e. −log S(u) = E/N with E standard exponential, inverted on a table, :class:`ExitTimeLaw`); and the
-channel's verdict on every packet, which the simulation asks of the channel class
-(:meth:`~cnet_env.sim.channels.Channel.event_coins`, :meth:`~cnet_env.sim.channels.Channel.event_delivered`): on pure
-ALOHA packet j is lost iff the gap before or after its start is shorter than τ (occupancies [s, s + τ) overlap),
-on ``bernoulli`` by an independent coin, on ``ideal`` never.
-
-**What is integrated exactly.** After the arrival of a packet started at s every difference xᵢ − xⱼ is the noise
-collected since s (docs/model.md), so the disagreement is a sum of noise pieces, one per agent and gap since the
-last delivered packet's start; the trigger sees |e| only, so the cross terms average out (sign symmetry,
-:mod:`cnet_env.evaluation.estimators`) and the cost rate is (N − 1)·(B + |e|²), B the backlog of completed squared
-pieces. So the cost of gap k, charged to it in full, is
-
-    (N − 1)·(P_k·D_k + Q_k/6),
-
-with P_k = Σᵢ eᵢ(T_k)² the gap's piece, D_k the time from the gap's end to the arrival of the first delivered
-packet started at or after it (how long the piece stays in the backlog), and Q_k = Σᵢ eᵢ(T_k)⁴, because
-∫₀^T eᵢ² dt = eᵢ(T)⁴/6 − a martingale increment (Itô: d(e⁴) = 4e³de + 6e²dt; the increments average out over
-the i.i.d. gaps). The law gives E[P_k | T_k] and E[Q_k | T_k]: for the threshold one agent sits at ±Δ and the
-others are Brownian motions conditioned to stay inside, so E[P_k | t] = Δ²·(1 + (N − 1)·m₂(u)/S(u)) and
-E[Q_k | t] = Δ⁴·(1 + (N − 1)·m₄(u)/S(u)) with m_j(u) = E[W_u^j; no exit] (killed moments of the
-eigen-expansion, u = t/Δ²); for Poisson starts N·t and 3N·t². D_k depends on gap k only through its length (on
-ALOHA through 1{T_k ≥ τ}) and on later, independent gaps and coins, so these conditional means replace P_k and
-Q_k without bias (Rao–Blackwell): the simulation draws the event times and the channel, and integrates the
-Brownian state between events exactly given them.
-
-**The estimate.** Σ_k (P_k·D_k + Q_k/6) / (τ·N·Σ_k T_k) over the measured gaps of all copies (the time average
-over whole gaps, normalised by τN(N − 1)), its standard error from the spread of the per-copy sums (delta
-method). No warm-up: the run starts like a start, and the law of (T_k, 1{T_k ≥ τ}, D_k) is the same for every
-k ≥ 0. Every measured piece is followed to its full D_k (gaps after the measured ones are drawn until each is
-known: the *drain*, bounded in memory and time, see :func:`simulate`). Nothing here depends on a step dt; the
-only numerical approximation is the table, whose interpolation error is below :data:`TABLE_RTOL` (relative;
-checked by the tests), reported as ``discretization_error``.
-
-The closed forms this simulation can be compared with are :func:`cnet_env.theory.et_aloha_cost_exact` (ET on pure
-ALOHA) and Theorem 4's structure with a given p (ET on ``bernoulli``, ``ideal``); the simulation uses neither.
-
-ET on slotted ALOHA, whose requests wait for the slot boundary, is simulated slot by slot by
-:mod:`cnet_env.evaluation.continuous_slotted` on this module's bookkeeping (:func:`advance`) and run loop
-(:func:`run_and_drain`).
+The other event forms (:mod:`cnet_env.evaluation.continuous_slotted`, ``continuous_cs``, ``continuous_csma``,
+``continuous_graph``) share this module's settings (:class:`RunSettings`), bookkeeping (:func:`advance`) and run
+loop (:func:`run_and_drain`).
 """
 
 from __future__ import annotations
@@ -66,6 +22,7 @@ import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import special
@@ -198,6 +155,17 @@ def exit_time_for(w: np.ndarray) -> np.ndarray:
     return u
 
 
+def hermite(values: np.ndarray, slopes: np.ndarray, t: np.ndarray, i: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The cubic Hermite interpolants of the rows of ``values`` (``slopes``: their derivatives times the knot step)
+    at ``t`` knot steps from the first knot, in the interval that starts at knot ``i``."""
+    s = t - i
+    s2 = s * s
+    s3 = s2 * s
+    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, 3 * s2 - 2 * s3, s3 - s2
+    v, d = values, slopes
+    return tuple(h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1] for j in range(v.shape[0]))
+
+
 class ExitTimeLaw:
     """Exact draws of the ET gap and the conditional moments of the state at its end (Δ = 1; scale by Δ²).
 
@@ -225,14 +193,9 @@ class ExitTimeLaw:
     def interpolate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(u, m₂/S, m₄/S)`` at x = log(−log S(u)) (cubic Hermite)."""
         t = (np.asarray(x, dtype=float) - self.x0) / self.step
-        i = np.clip(t.astype(np.int64), 0, self.values.shape[1] - 2)
-        s = t - i
-        s2 = s * s
-        s3 = s2 * s
-        h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, 3 * s2 - 2 * s3, s3 - s2
-        v, d = self.values, self.slopes
-        return tuple(h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1]
-                     for j in range(3))
+        u, f_ratio, g_ratio = hermite(self.values, self.slopes, t,
+                                      np.clip(t.astype(np.int64), 0, self.values.shape[1] - 2))
+        return u, f_ratio, g_ratio
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -498,71 +461,55 @@ def _drain_error(law: GapLaw, n_agents: int, tau: float, mac: str, state: CopySu
         "(n_copies: the drain's work grows with them), or raise drain_seconds")
 
 
-def simulate(
-    law: GapLaw,
-    n_agents: int,
-    tau: float,
-    mac: str | type[Channel],
-    *,
-    loss_prob: float = 0.0,
-    n_copies: int = 128,
-    rng: np.random.Generator,
-    target_rel_stderr: float = 0.005,
-    max_time: float = math.inf,
-    chunk_gaps: int | None = None,
-    min_gaps: int | None = None,
-    drain_seconds: float = DRAIN_SECONDS,
-) -> EventRun:
-    """Simulate the renewing rule of ``law`` on ``mac`` event by event until the cost is known to
-    ``target_rel_stderr``.
+@dataclass(frozen=True)
+class RunSettings:
+    """The settings every event-by-event simulation takes as keywords (``simulate(..., **options)`` of each event
+    form), checked at construction.
 
-    After the measured gaps, the *drain* draws further gaps until every measured piece has met its delivery.
-    Where packets are rarely delivered (high load on ALOHA, p near 1 on ``bernoulli``) that takes about 1/f gaps
-    per copy at a delivered fraction f, so it is bounded: in memory, by drawing at most :data:`DRAIN_ELEMENTS`
-    copies × gaps at once (after the first rounds, only for the copies still waiting); in time, by
-    ``drain_seconds`` of wall time. The run stops with a :class:`DrainBudgetError` naming what to change once
-    the budget is spent, or as soon as the delivered fraction measured so far (at a 5σ upper bound) predicts
-    that the drain cannot fit it at the run's own speed, also during the measured gaps.
+    After the measured gaps the *drain* draws further gaps until every measured piece has met its delivery. Where
+    packets are rarely delivered (high load on ALOHA, p near 1 on ``bernoulli``) that takes about 1/f gaps per copy
+    at a delivered fraction f, so it is bounded: in memory, by drawing at most :data:`DRAIN_ELEMENTS` copies × gaps
+    at once (after the first rounds, only for the copies still waiting); in time, by ``drain_seconds`` of wall
+    time. The run stops with a :class:`DrainBudgetError` naming what to change once the budget is spent, or as soon
+    as the delivered fraction measured so far (at a 5σ upper bound) predicts that the drain cannot fit it at the
+    run's own speed, also during the measured gaps.
 
-    :param law: the gaps' law (:class:`ThresholdExit`, :class:`PoissonStarts`)
-    :param n_agents: N >= 2
-    :param tau: the transmission time τ in :data:`TAU_RANGE`
-    :param mac: a channel with an event form (:func:`event_channels`; its name or registered class)
-    :param loss_prob: the p in [0, 1) of a channel whose parameter it is (``bernoulli``; ignored elsewhere)
-    :param n_copies: independent copies (the standard error is estimated between them)
     :param rng: the generator every draw comes from
+    :param n_copies: independent copies (>= 2: the standard error is estimated between them)
     :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
     :param max_time: the simulated time per copy: a copy's measured gaps are those that start before it, so it
-        stops with the gap in progress at ``max_time`` (whole gaps keep the estimate unbiased; the run then
-        stops, ``target_reached`` says whether the target was met)
-    :param chunk_gaps: gaps per copy between checks of the stopping rule (default: about 2¹⁸ gaps in all per
-        check, at least 64 per copy, so that the arrays stay small whatever ``n_copies``)
-    :param min_gaps: measure at least this many gaps per copy (default: about 2¹⁹ in all, at least 512 per copy)
-    :param drain_seconds: the drain's wall-time budget (>= 0; see above)
-    :return: the run's estimates
-    :raises ValueError: for an argument out of range
-    :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
+        stops with the gap in progress at ``max_time`` (whole gaps keep the estimate unbiased; the run then stops,
+        ``target_reached`` says whether the target was met)
+    :param chunk_gaps: gaps per copy between checks of the stopping rule (``None``: the form's default; here about
+        2¹⁸ gaps in all per check, at least 64 per copy, so that the arrays stay small whatever ``n_copies``)
+    :param min_gaps: measure at least this many gaps per copy (``None``: the form's default; here about 2¹⁹ in
+        all, at least 512 per copy)
+    :param drain_seconds: the drain's wall-time budget (>= 0)
     """
-    channel = channel_with_form(mac, lambda cls: cls.has_event_form(), event_channels(),
-                                "the event-by-event simulation (a channel with an event form)")
-    name = channel.name
-    check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
-    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
-        raise ValueError(f"loss_prob must be in [0, 1) on {name}, got {loss_prob!r}")
-    started = time.perf_counter()
-    law.draw(np.random.default_rng(0), (1, 1), n_agents)  # builds the law's tables before the clock below runs
-    state = CopySums(n_copies, max_time)
 
-    def chunk(target: CopySums, rows: int, m: int, measured: bool) -> None:
-        gaps, piece, quartic = law.draw(rng, (rows, m), n_agents)
-        coin = channel.event_coins(rng, (rows, m), loss_prob)
-        process_chunk(target, gaps, piece, quartic, coin, tau, channel, measured)
+    rng: np.random.Generator
+    n_copies: int = 128
+    target_rel_stderr: float = 0.005
+    max_time: float = math.inf
+    chunk_gaps: int | None = None
+    min_gaps: int | None = None
+    drain_seconds: float = DRAIN_SECONDS
 
-    value, stderr = run_and_drain(state, chunk, law, n_agents, tau, name, target_rel_stderr=target_rel_stderr,
-                                  chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
-    starts = float(state.gaps * n_copies if not state.closed.any() else state.measured.sum())
-    loss_rate = float(state.lost.sum() / state.packets.sum()) if state.packets.sum() else math.nan
-    return event_run(state, value, stderr, tau * starts, loss_rate, target_rel_stderr, started)
+    def __post_init__(self) -> None:
+        if isinstance(self.n_copies, bool) or not isinstance(self.n_copies, int) or self.n_copies < 2:
+            raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {self.n_copies!r}")
+        if not self.max_time > 0:
+            raise ValueError(f"max_time must be > 0, got {self.max_time!r}")
+        check_real("drain_seconds", self.drain_seconds, low=0.0)
+        for name in ("min_gaps", "chunk_gaps"):
+            if getattr(self, name) is not None:
+                check_integer(name, getattr(self, name), low=1)
+
+
+def check_system(n_agents: int, tau: float) -> None:
+    """Validate N >= 2 and τ in :data:`TAU_RANGE` (:mod:`cnet_env.theory.checks`: ``ValueError``, ``TypeError``)."""
+    check_integer("n_agents", n_agents, low=2)
+    check_real("tau", tau, low=TAU_RANGE[0], high=TAU_RANGE[1])  # only dt/tau matters: use tau = 1
 
 
 def channel_with_form(mac: str | type[Channel], has_form: Callable[[type[Channel]], bool], names: tuple[str, ...],
@@ -578,6 +525,52 @@ def channel_with_form(mac: str | type[Channel], has_form: Callable[[type[Channel
     if channel is None or not has_form(channel):
         raise ValueError(f"mac must be one of {names} for {what}, got {mac!r}")
     return channel
+
+
+def event_channel(mac: str | type[Channel], loss_prob: float) -> type[Channel]:
+    """The channel class of ``mac`` for an event-by-event run (one of :func:`event_channels`), with ``loss_prob`` in
+    [0, 1) where it is the channel's parameter.
+
+    :raises ValueError: naming the argument out of range
+    """
+    channel = channel_with_form(mac, lambda cls: cls.has_event_form(), event_channels(),
+                                "the event-by-event simulation (a channel with an event form)")
+    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
+        raise ValueError(f"loss_prob must be in [0, 1) on {channel.name}, got {loss_prob!r}")
+    return channel
+
+
+def simulate(law: GapLaw, n_agents: int, tau: float, mac: str | type[Channel], *, loss_prob: float = 0.0,
+             **options: Any) -> EventRun:
+    """Simulate the renewing rule of ``law`` on ``mac`` event by event until the cost is known to
+    ``target_rel_stderr`` (the drain and its bounds: :class:`RunSettings`).
+
+    :param law: the gaps' law (:class:`ThresholdExit`, :class:`PoissonStarts`)
+    :param n_agents: N >= 2
+    :param tau: the transmission time τ in :data:`TAU_RANGE`
+    :param mac: a channel with an event form (:func:`event_channels`; its name or registered class)
+    :param loss_prob: the p in [0, 1) of a channel whose parameter it is (``bernoulli``; ignored elsewhere)
+    :param options: :class:`RunSettings`' fields (``rng`` required, ``n_copies``, ``target_rel_stderr``, …)
+    :return: the run's estimates
+    :raises ValueError: for an argument out of range
+    :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
+    """
+    channel = event_channel(mac, loss_prob)
+    run = RunSettings(**options)
+    check_system(n_agents, tau)
+    started = time.perf_counter()
+    law.draw(np.random.default_rng(0), (1, 1), n_agents)  # builds the law's tables before the clock below runs
+    state = CopySums(run.n_copies, run.max_time)
+
+    def chunk(target: CopySums, rows: int, m: int, measured: bool) -> None:
+        gaps, piece, quartic = law.draw(run.rng, (rows, m), n_agents)
+        coin = channel.event_coins(run.rng, (rows, m), loss_prob)
+        process_chunk(target, gaps, piece, quartic, coin, tau, channel, measured)
+
+    value, stderr = run_and_drain(state, chunk, law, n_agents, tau, channel.name, run)
+    starts = float(state.gaps * run.n_copies if not state.closed.any() else state.measured.sum())
+    loss_rate = float(state.lost.sum() / state.packets.sum()) if state.packets.sum() else math.nan
+    return event_run(state, value, stderr, tau * starts, loss_rate, run.target_rel_stderr, started)
 
 
 def event_run(state: CopySums, value: float, stderr: float, packets_tau: float, loss_rate: float,
@@ -605,24 +598,8 @@ def event_run(state: CopySums, value: float, stderr: float, packets_tau: float, 
     )
 
 
-def check_run_arguments(n_agents: int, tau: float, n_copies: int, max_time: float, drain_seconds: float) -> None:
-    """Validate the arguments every event-by-event run shares (:func:`simulate`'s).
-
-    :raises ValueError: naming the first one out of range (:mod:`cnet_env.theory.checks`)
-    :raises TypeError: naming the first one that is not a number
-    """
-    if isinstance(n_copies, bool) or not isinstance(n_copies, int) or n_copies < 2:
-        raise ValueError(f"n_copies must be an integer >= 2 to estimate a standard error, got {n_copies!r}")
-    check_integer("n_agents", n_agents, low=2)
-    check_real("tau", tau, low=TAU_RANGE[0], high=TAU_RANGE[1])  # only dt/tau matters: use tau = 1
-    if not max_time > 0:
-        raise ValueError(f"max_time must be > 0, got {max_time!r}")
-    check_real("drain_seconds", drain_seconds, low=0.0)
-
-
 def run_and_drain(state: CopySums, chunk: Callable[[CopySums, int, int, bool], None], law: GapLaw, n_agents: int,
-                  tau: float, name: str, *, target_rel_stderr: float, chunk_gaps: int | None, min_gaps: int | None,
-                  drain_seconds: float) -> tuple[float, float]:
+                  tau: float, name: str, run: RunSettings) -> tuple[float, float]:
     """Measure gaps until the target or ``state.max_time``, then drain (:func:`simulate`'s loop and its bounds).
 
     :param state: the copies (updated)
@@ -632,16 +609,13 @@ def run_and_drain(state: CopySums, chunk: Callable[[CopySums, int, int, bool], N
     :param n_agents: N
     :param tau: τ
     :param name: the channel's name (for the error)
-    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
-    :param chunk_gaps: gaps per copy between checks (``None``: :func:`simulate`'s default)
-    :param min_gaps: measure at least this many gaps per copy (``None``: :func:`simulate`'s default)
-    :param drain_seconds: the drain's wall-time budget
+    :param run: the settings (``chunk_gaps``, ``min_gaps``: ``None`` for :func:`simulate`'s defaults)
     :return: ``(normalised cost, standard error)``
     :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
     """
-    n_copies = state.cost.size
-    chunk_gaps = max(64, (1 << 18) // n_copies) if chunk_gaps is None else chunk_gaps
-    min_gaps = max(512, (1 << 19) // n_copies) if min_gaps is None else min_gaps
+    n_copies, drain_seconds = state.cost.size, run.drain_seconds
+    chunk_gaps = max(64, (1 << 18) // n_copies) if run.chunk_gaps is None else run.chunk_gaps
+    min_gaps = max(512, (1 << 19) // n_copies) if run.min_gaps is None else run.min_gaps
     norm = tau * n_agents
 
     def check_outlook(seconds_per_gap: float, elapsed: float = 0.0) -> None:
@@ -658,7 +632,7 @@ def run_and_drain(state: CopySums, chunk: Callable[[CopySums, int, int, bool], N
     while True:
         chunk(state, n_copies, chunk_gaps, True)
         value, stderr = _estimate(state, norm)
-        if state.gaps >= min_gaps and stderr <= target_rel_stderr * value:
+        if state.gaps >= min_gaps and stderr <= run.target_rel_stderr * value:
             break
         if state.closed.all():
             break
@@ -696,13 +670,11 @@ def run_and_drain(state: CopySums, chunk: Callable[[CopySums, int, int, bool], N
 
 def run_counting_packets(state: CopySums, chunk: Callable[[CopySums, int, int, bool], None], law: GapLaw,
                          n_agents: int, tau: float, name: str, packets: np.ndarray, lost: np.ndarray,
-                         started: float, *, target_rel_stderr: float, chunk_gaps: int | None, min_gaps: int | None,
-                         drain_seconds: float) -> EventRun:
+                         started: float, run: RunSettings) -> EventRun:
     """:func:`run_and_drain`, then the :class:`EventRun` of a simulation whose ``chunk`` counts the packets itself
     (several may start at once: :mod:`cnet_env.evaluation.continuous_slotted`, a carrier-sense window of 0):
     ``load`` from ``packets`` (per copy, filled by ``chunk``), ``loss_rate`` from ``lost``."""
-    value, stderr = run_and_drain(state, chunk, law, n_agents, tau, name, target_rel_stderr=target_rel_stderr,
-                                  chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
+    value, stderr = run_and_drain(state, chunk, law, n_agents, tau, name, run)
     total_packets = float(packets.sum())
     loss_rate = float(lost.sum() / total_packets) if total_packets else math.nan
-    return event_run(state, value, stderr, tau * total_packets, loss_rate, target_rel_stderr, started)
+    return event_run(state, value, stderr, tau * total_packets, loss_rate, run.target_rel_stderr, started)

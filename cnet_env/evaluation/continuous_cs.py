@@ -1,61 +1,17 @@
 """ET with carrier sense (:class:`cnet_env.policies.EventTriggeredCarrierSense`) in continuous time, simulated
 event by event: no decision grid, no extrapolation.
 
-**The grid rule and its limit dt → 0.** On its grid the rule senses the channel's busy bit every step
-(docs/model.md, ``channel_busy``): an agent whose trigger |eᵢ| ≥ Δ fires while the channel is free sends at once;
-one whose trigger fires while it is busy becomes *pending*; at the first free step every pending agent draws a
-backoff uniform on {0, 1, …, W/dt} steps, counted down only while the channel is free, and sends when it runs
-out; any start cancels every pending request (it restarts all e, Assumption 4). Nobody starts on a busy channel,
-so collisions come only from starts in one step (two backoffs ending together, a backoff and a fresh trigger),
-with probability O(dt) per packet. As dt → 0 (W fixed, > 0) that is the system simulated here:
-
-* a start at s restarts every e and occupies the channel on [s, s + τ); no start happens inside it;
-* an agent whose |eᵢ| reaches Δ in (s, s + τ) is pending: each does so independently with probability
-  q = 1 − S(τ) (S the survival of one Brownian motion in (−Δ, Δ), Lemma 3), M ~ Binomial(N, q) of them;
-* at s + τ the channel frees and the packet arrives (nothing overlapped it); the pending agents draw backoffs
-  uniform on [0, W] (the first ends after B, the least of M uniforms), the N − M others go on from their state
-  at s + τ, killed Brownian motions that have survived to τ (their first exit after τ has
-  P(V > v) = (S(τ + v)/S(τ))^(N − M));
-* the next start comes at s + τ + G, G = min(B, V): a backoff winner or a fresh trigger, never both
-  (probability 0), so every packet is alone on the channel.
-
-Every start restarts all e and cancels every request, so the gaps T = τ + G between starts are i.i.d. (renewal at
-every start, as for ET on pure ALOHA: :mod:`cnet_env.evaluation.continuous`). Per gap the simulation draws M
-(binomial), V (−log S(τ + V) = −log S(τ) + E/(N − M), E standard exponential, on
-:class:`~cnet_env.evaluation.continuous.ExitTimeLaw`'s table) and B, and takes the state at the gap's end in
-conditional mean given (M, G, who sent) (Δ = 1; optional stopping):
-
-* a pending agent exited in (0, τ) and has diffused freely since: E[e²] = a₂ + G, E[e⁴] = a₄ + 6a₂G + 3G², with
-  a₂, a₄ the moments at τ of an agent that exited before τ (slot 1 of
-  :class:`cnet_env.evaluation.continuous_slotted.SlotTable`);
-* an agent that neither was pending nor sent has survived to τ + G: E[eʲ] = mⱼ(τ + G)/S(τ + G) (killed moments);
-* a fresh sender sits at ±Δ: e² = e⁴ = 1.
-
-The rest is :func:`cnet_env.evaluation.continuous.simulate`'s, unchanged: the channel's verdict on the continuous
-start times (:meth:`~cnet_env.sim.channels.Channel.event_delivered`; on pure ALOHA every gap is at least τ, so
-every packet is delivered; ``bernoulli`` draws its coin), the pieces, the drain, the stopping rule and the
-standard error. The verdict depends on a gap only through T ≥ τ and independent coins, so the conditional means
-replace the pieces without bias (Rao–Blackwell).
-
-**A window of 0** (every pending agent starts the instant the channel frees). The grid rule's pending agents all
-start at the first free step, so in the limit the M pending agents start together at s + τ: the gap is T = τ (no
-wait) when M >= 1, and T = τ + V (a fresh trigger, one sender) when M = 0. The M packets that start together are
-one event for the renewal (every e restarts) and M packets for the channel, whose verdict on them is its own
-(:func:`together_delivered`: on pure ALOHA starts at one instant overlap, so two or more are all lost; on
-``bernoulli`` each has its coin and the group is reset when one arrives, docs/model.md; on ``ideal`` all arrive).
-The state at the gap's end is that of the W > 0 case at G = 0 (or the fresh trigger's), and a piece now waits
-past a lost start, which depends on the gap's own M: the conditional means given (M, G) still replace P and Q
-without bias, since the verdict depends on the gap only through M (:func:`simulate`, with the starts counted
-per packet as :mod:`cnet_env.evaluation.continuous_slotted` counts a slot's).
-
-**The exact cost** (:func:`cost_exact`, docs/theory-notes.md): by the renewal-reward theorem
-J/(τN(N − 1)) = E[P·D]/(τ·N·E[T]) + E[∫₀ᵀ|e|² dt]/(τ·N·E[T]), D the time from a gap's end to the arrival of the
-first delivered packet started there or later. A start is delivered with probability π(M) given its gap's M, so
-with π = E[π(M)], E[P·D] = τ·E[P] + E[P·(1 − π(M))]·E[T]/π (a lost start passes the piece on to the next gap and
-the first delivered start after it; E[Σeᵢ(T)²] = N·E[T] by optional stopping). With W > 0 every packet is alone
-(π = 1 − p, p = 0 on ``aloha`` and ``ideal``), which gives E[D]/τ = 1 + p·E[T]/((1 − p)τ). E[T], E[∫|e|²] and
-E[P | M] are one-dimensional integrals over the time since the channel freed, summed over M. The simulation does
-not use it.
+The grid rule, its limit dt → 0 and the method are docs/continuous-time.md, "ET with carrier sense, event by event".
+In short: a start at s restarts every e and holds the channel on [s, s + τ); the agents whose |eᵢ| reaches Δ
+inside it are pending (M ~ Binomial(N, 1 − S(τ))); when the channel frees they draw backoffs uniform on [0, W],
+and the next start is the first backoff's end or the first exit of the others, never two at once, so the gaps
+T = τ + G are i.i.d. (:class:`CarrierSenseGaps`: M by inversion, the exit after τ on
+:class:`~cnet_env.evaluation.continuous.ExitTimeLaw`'s table, the state at the gap's end in conditional mean
+given (M, G, who sent), on :class:`StayTable` where a backoff ends it). The rest is
+:func:`cnet_env.evaluation.continuous.simulate`'s. With a window of 0 the M pending agents start together
+(:func:`together_delivered` gives the channel's verdict on the group; ``load`` and ``loss_rate`` count packets).
+:func:`cost_exact` is the exact cost by the renewal-reward theorem (docs/theory-notes.md); the simulation does not
+use it.
 """
 
 from __future__ import annotations
@@ -157,13 +113,7 @@ class StayTable:
     def interpolate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(m₂/S, m₄/S)`` at ``u`` in [τ, τ + W] (clipped to the table's range)."""
         t = np.clip((np.asarray(u, dtype=float) - self.u0) / self.step, 0.0, self.values.shape[1] - 1.0)
-        i = np.minimum(t.astype(np.int64), self.values.shape[1] - 2)
-        x = t - i
-        x2 = x * x
-        x3 = x2 * x
-        h00, h10, h01, h11 = 2 * x3 - 3 * x2 + 1, x3 - 2 * x2 + x, 3 * x2 - 2 * x3, x3 - x2
-        v, d = self.values, self.slopes
-        f, g = (h00 * v[j, i] + h10 * d[j, i] + h01 * v[j, i + 1] + h11 * d[j, i + 1] for j in range(2))
+        f, g = continuous.hermite(self.values, self.slopes, t, np.minimum(t.astype(np.int64), self.values.shape[1] - 2))
         return f, g
 
 
@@ -281,60 +231,48 @@ def together_delivered(channel: type[Channel], counts: np.ndarray, tau: float, c
     return channel.event_delivered(before, np.full(counts.shape, np.inf), tau, coins)
 
 
-def simulate(law: CarrierSenseExit, n_agents: int, tau: float, mac: str | type[Channel] = "aloha",
-             **kwargs: Any) -> continuous.EventRun:
+def simulate(law: CarrierSenseExit, n_agents: int, tau: float, mac: str | type[Channel] = "aloha", *,
+             loss_prob: float = 0.0, **options: Any) -> continuous.EventRun:
     """Simulate ET with carrier sense (``law``) on ``mac`` event by event:
     :func:`cnet_env.evaluation.continuous.simulate` with the gaps of :meth:`CarrierSenseExit.gaps` (module
-    docstring).
+    docstring). With a window of 0 several packets may start at a gap's end, so the channel's verdict is on each
+    start's group (:func:`together_delivered`), and ``load`` and ``loss_rate`` count packets, as
+    :func:`cnet_env.evaluation.continuous_slotted.simulate` counts a slot's.
 
-    :param law: Δ and the backoff window (> 0)
+    :param law: Δ and the backoff window
     :param n_agents: N >= 2
     :param tau: τ in :data:`~cnet_env.evaluation.continuous.TAU_RANGE`
     :param mac: a channel with an event form (its name or registered class)
-    :param kwargs: as :func:`cnet_env.evaluation.continuous.simulate` (``rng`` required; ``loss_prob``,
-        ``n_copies``, ``target_rel_stderr``, ``max_time``, …)
+    :param loss_prob: as :func:`cnet_env.evaluation.continuous.simulate`'s
+    :param options: :class:`~cnet_env.evaluation.continuous.RunSettings`' fields (``rng`` required)
     :return: the run's estimates
-    :raises ValueError: for an argument out of range (a window of 0 among them)
+    :raises ValueError: for an argument out of range
     """
     if not isinstance(law, CarrierSenseExit):
         raise ValueError(f"law must be a CarrierSenseExit, got {law!r}")
-    continuous.check_run_arguments(n_agents, tau, 2, math.inf, 0.0)
+    continuous.check_system(n_agents, tau)
     gaps = law.gaps(tau)
     if gaps.backoff > 0.0:
-        return continuous.simulate(gaps, n_agents, tau, mac, **kwargs)
-    return _simulate_together(gaps, n_agents, tau, mac, **kwargs)
-
-
-def _simulate_together(law: CarrierSenseGaps, n_agents: int, tau: float, mac: str | type[Channel], *,
-                       loss_prob: float = 0.0, n_copies: int = 128, rng: np.random.Generator,
-                       target_rel_stderr: float = 0.005, max_time: float = math.inf, chunk_gaps: int | None = None,
-                       min_gaps: int | None = None, drain_seconds: float = continuous.DRAIN_SECONDS
-                       ) -> continuous.EventRun:
-    """:func:`simulate` with a window of 0: several packets may start at a gap's end (module docstring), so the
-    channel's verdict is on each start's group (:func:`together_delivered`), and ``load`` and ``loss_rate`` count
-    packets, as :func:`cnet_env.evaluation.continuous_slotted.simulate` counts a slot's."""
-    channel = continuous.channel_with_form(mac, lambda cls: cls.has_event_form(), continuous.event_channels(),
-                                           "the event-by-event simulation (a channel with an event form)")
-    continuous.check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
-    if channel.uses_loss_prob and not 0.0 <= loss_prob < 1.0:
-        raise ValueError(f"loss_prob must be in [0, 1) on {channel.name}, got {loss_prob!r}")
+        return continuous.simulate(gaps, n_agents, tau, mac, loss_prob=loss_prob, **options)
+    channel = continuous.event_channel(mac, loss_prob)
+    run = continuous.RunSettings(**options)
     started = time.perf_counter()
-    law.draw_starts(np.random.default_rng(0), (1, 1), n_agents)  # builds the tables before the clock below runs
+    gaps.draw_starts(np.random.default_rng(0), (1, 1), n_agents)  # builds the tables before the clock below runs
     has_coins = _has_coins(channel, loss_prob)
     survive = 1.0 - channel.independent_loss(loss_prob)
-    state = continuous.CopySums(n_copies, max_time)
-    packets = np.zeros(n_copies)
-    lost = np.zeros(n_copies)
+    state = continuous.CopySums(run.n_copies, run.max_time)
+    packets = np.zeros(run.n_copies)
+    lost = np.zeros(run.n_copies)
 
     def chunk(target: continuous.CopySums, rows: int, m: int, measured: bool) -> None:
-        gaps, counts, piece, quartic = law.draw_starts(rng, (rows, m), n_agents)
+        lengths, counts, piece, quartic = gaps.draw_starts(run.rng, (rows, m), n_agents)
         # the packets that open each gap: those that closed the one before (the run's own start: one packet)
         opening = np.concatenate([target.previous_count[:, None], counts[:, :-1]], axis=1)
         target.previous_count = counts[:, -1].copy()
-        arrived = rng.binomial(opening, survive) if has_coins else opening  # each packet's own coin
+        arrived = run.rng.binomial(opening, survive) if has_coins else opening  # each packet's own coin
         delivered = together_delivered(channel, opening, tau, arrived > 0 if has_coins else None)
         skip = 0 if target.first_start_seen else 1  # the run's own start is not a packet (as advance counts)
-        inside = continuous.advance(target, gaps, piece, quartic, delivered, tau, measured)
+        inside = continuous.advance(target, lengths, piece, quartic, delivered, tau, measured)
         if measured:
             lost_here = np.where(delivered, opening - arrived, opening)
             if inside is not None:
@@ -342,9 +280,8 @@ def _simulate_together(law: CarrierSenseGaps, n_agents: int, tau: float, mac: st
             packets[:] += opening[:, skip:].sum(axis=1)
             lost[:] += lost_here[:, skip:].sum(axis=1)
 
-    return continuous.run_counting_packets(
-        state, chunk, law, n_agents, tau, channel.name, packets, lost, started, target_rel_stderr=target_rel_stderr,
-        chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
+    return continuous.run_counting_packets(state, chunk, gaps, n_agents, tau, channel.name, packets, lost, started,
+                                           run)
 
 
 @functools.lru_cache(maxsize=256)
@@ -429,7 +366,7 @@ def cost_exact(delta: float, n_agents: int, tau: float = 1.0, backoff: float | N
     :raises ValueError: for an argument out of range
     """
     law = CarrierSenseExit(delta, backoff).gaps(tau)  # validates Δ, W and τ/Δ²
-    continuous.check_run_arguments(n_agents, tau, 2, math.inf, 0.0)
+    continuous.check_system(n_agents, tau)
     if isinstance(loss_prob, bool) or not (isinstance(loss_prob, numbers.Real) and 0.0 <= loss_prob < 1.0):
         raise ValueError(f"loss_prob must be in [0, 1), got {loss_prob!r}")
     channel = continuous.channel_with_form(mac, lambda cls: cls.has_event_form(), continuous.event_channels(),

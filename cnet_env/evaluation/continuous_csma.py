@@ -1,37 +1,21 @@
 """ET on non-persistent CSMA in continuous time, simulated event by event: no decision grid, no extrapolation.
 
-**The grid channel and its limit dt → 0.** ``csma`` (:class:`cnet_env.sim.channels.CsmaChannel`, docs/model.md): a
-request that senses the channel busy (a transmission started less than τ ago) is deferred, retries after a backoff
-uniform on 1…W/dt steps, and again after a new one while the channel stays busy; the request stays pending until
-it starts (the agent's later triggers are the same request), and starts in one step are all lost. As dt → 0 (τ, Δ
-and W > 0 fixed) the backoffs become uniform on (0, W] and two starts never coincide, so no packet is lost; what
-remains, and is simulated here:
-
-* a start at s restarts every e (Assumption 4) and holds the channel on [s, s + τ); the pending requests are
-  *not* cancelled (the MAC holds them), so the state at a start is the set of pending agents and their retry
-  times, a Markov chain rather than a renewal;
-* during the busy period each agent not pending exits (−Δ, Δ) with probability q = 1 − S(τ), at a time t drawn
-  from the first-passage law given t < τ, and retries after t + U(0, W]; every retry inside the busy period is
-  drawn again from there;
-* after τ the next start is the first of the agents' retries (one of them starts) and the first exit of the
-  agents still inside, which start at once (the channel is idle).
-
-Per gap the state at its end is taken in conditional mean given what was drawn (Δ = 1, T the gap): an agent
-pending since before the gap's start has diffused freely since it (its trigger is not looked at): E[e²] = T,
-E[e⁴] = 3T²; one that exited at t inside the busy period: 1 + (T − t) and 1 + 6(T − t) + 3(T − t)²; one still
-inside: mⱼ(T)/S(T) (killed moments, on :class:`~cnet_env.evaluation.continuous.ExitTimeLaw`'s table where its exit
-ends the gap, on :class:`~cnet_env.evaluation.continuous_cs.StayTable` where a retry does); a fresh sender sits at
-±Δ. Every packet is delivered (no two starts coincide), so each piece stays τ and the cost is
-:func:`cnet_env.evaluation.continuous.advance`'s Σ(P·τ + Q/6)/(τN·ΣT) (unbiased with the conditional means: the
-pieces' stay does not depend on them). The run starts with nobody pending and discards :data:`WARMUP_GAPS` gaps
-per copy before it measures (the chain forgets its start within a few gaps); the rest (stopping rule, standard error
-between copies, time cap) is :func:`cnet_env.evaluation.continuous.run_and_drain`'s.
+The grid channel (:class:`cnet_env.sim.channels.CsmaChannel`), its limit dt → 0 and the method are
+docs/continuous-time.md, "ET on non-persistent CSMA, event by event". A start does not cancel the MAC's pending
+requests, so the state at a start is the set of pending agents and their retry times, a Markov chain rather than a
+renewal: :class:`_Csma` steps it gap by gap, vectorised over the copies, and takes the state at each gap's end in
+conditional mean (a request pending since before the gap: E[e²] = T, E[e⁴] = 3T²; one that exited at t in the busy
+period: 1 + (T − t), 1 + 6(T − t) + 3(T − t)²; an agent still inside: the killed moments at T; a fresh sender:
+±Δ). No two starts coincide, so every packet is delivered and each piece stays τ. The run discards
+:data:`WARMUP_GAPS` gaps per copy first; the rest is :func:`cnet_env.evaluation.continuous.run_and_drain`'s.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -123,19 +107,8 @@ class _Csma:
         return end, piece, quartic
 
 
-def simulate(
-    law: continuous.ThresholdExit,
-    n_agents: int,
-    tau: float,
-    backoff: float | None = None,
-    *,
-    n_copies: int = 128,
-    rng: np.random.Generator,
-    target_rel_stderr: float = 0.005,
-    max_time: float = math.inf,
-    chunk_gaps: int | None = None,
-    min_gaps: int | None = None,
-) -> continuous.EventRun:
+def simulate(law: continuous.ThresholdExit, n_agents: int, tau: float, backoff: float | None = None,
+             **options: Any) -> continuous.EventRun:
     """Simulate ET (the threshold of ``law``) on non-persistent CSMA with backoff window ``backoff`` (``None``: τ)
     event by event until the cost is known to ``target_rel_stderr`` (module docstring). Every packet is delivered, so
     ``loss_rate`` is 0 and the drain ends at once.
@@ -144,27 +117,25 @@ def simulate(
     :param n_agents: N >= 2
     :param tau: τ in :data:`~cnet_env.evaluation.continuous.TAU_RANGE`
     :param backoff: the window W > 0 (``None``: τ, the channel's default)
-    :param n_copies: independent copies (>= 2)
-    :param rng: the generator every draw comes from
-    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
-    :param max_time: the simulated time per copy (a copy stops with the gap in progress then)
-    :param chunk_gaps: gaps per copy between checks of the stopping rule (``None``: 64)
-    :param min_gaps: measure at least this many gaps per copy (``None``: about 2¹⁷ in all, at least 256 per copy)
+    :param options: :class:`~cnet_env.evaluation.continuous.RunSettings`' fields (``rng`` required; defaults here:
+        ``chunk_gaps`` 64, ``min_gaps`` about 2¹⁷ in all, at least 256 per copy)
     :return: the run's estimates
     :raises ValueError: for an argument out of range
     """
     if not isinstance(law, continuous.ThresholdExit):
         raise ValueError(f"law must be a ThresholdExit (the threshold trigger), got {law!r}")
-    continuous.check_run_arguments(n_agents, tau, n_copies, max_time, 0.0)
+    run = continuous.RunSettings(**options)
+    continuous.check_system(n_agents, tau)
     window = float(tau if backoff is None else backoff)
     if not 0.0 < window < math.inf:
         raise ValueError(f"backoff must be a finite number > 0 (or None: tau), got {backoff!r}")
     started = time.perf_counter()
+    n_copies, rng = run.n_copies, run.rng
     copies = _Csma(n_copies, n_agents, float(law.delta), float(tau), window)
     for _ in range(WARMUP_GAPS):
         copies.gap(rng)
     d2 = copies.d2
-    state = continuous.CopySums(n_copies, max_time)
+    state = continuous.CopySums(n_copies, run.max_time)
 
     def chunk(target: continuous.CopySums, rows: int, m: int, measured: bool) -> None:
         if rows != n_copies:  # the drain's subsets: never needed, every packet is delivered at once
@@ -176,10 +147,8 @@ def simulate(
         continuous.advance(target, d2 * gaps, d2 * piece, d2 * d2 * quartic / 6.0, delivered, tau, measured)
 
     # each gap is one vectorised step over the copies: few gaps of many copies, not the renewal simulators' defaults
-    chunk_gaps = 64 if chunk_gaps is None else chunk_gaps
-    min_gaps = max(256, (1 << 17) // n_copies) if min_gaps is None else min_gaps
-    value, stderr = continuous.run_and_drain(
-        state, chunk, law, n_agents, tau, "csma", target_rel_stderr=target_rel_stderr, chunk_gaps=chunk_gaps,
-        min_gaps=min_gaps, drain_seconds=continuous.DRAIN_SECONDS)
+    run = dataclasses.replace(run, chunk_gaps=64 if run.chunk_gaps is None else run.chunk_gaps,
+                              min_gaps=max(256, (1 << 17) // n_copies) if run.min_gaps is None else run.min_gaps)
+    value, stderr = continuous.run_and_drain(state, chunk, law, n_agents, tau, "csma", run)
     packets = float(state.measured.sum())
-    return continuous.event_run(state, value, stderr, tau * packets, 0.0, target_rel_stderr, started)
+    return continuous.event_run(state, value, stderr, tau * packets, 0.0, run.target_rel_stderr, started)

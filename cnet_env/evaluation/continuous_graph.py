@@ -1,54 +1,21 @@
 """ET and random sending on a general communication graph in continuous time, event by event: no grid.
 
-**The grid system** (docs/model.md, general communication graphs): a start by j is heard at once by j and its
-neighbours, which restart their noise since the last start heard, eᵢ (the local side channel); each neighbour
-k of j receives the packet τ later unless another transmission audible at k (k's own, half duplex, or another
-neighbour's, hidden terminals included) overlaps it in time (pure ALOHA's ``reception_loss = "interference"``).
-A delivered reception sets x_k ← (1 − γ)·x_k + γ·(x_j(s) + w_k), w_k the noise k collected since the start s.
-The cost is xᵀLx with L the cost graph's Laplacian (the complete graph's by default), normalised by τ·tr L.
+The grid system (docs/model.md, general communication graphs), its limit dt → 0 and the method are
+docs/continuous-time.md, "On a general graph, event by event". In short: with xᵢ = cᵢ + eᵢ (c piecewise constant,
+e Brownian between restarts) the segments' signs are symmetric and independent of the event history H (start
+times, senders, verdicts), so c given H has mean 0 and a covariance Σ that every event moves by a linear map, and
+E[xᵀLx | H] = tr(L·Σ_cc) + Σᵢ L_ii·E[eᵢ²]. :class:`_Copies` carries Σ over (c, each sender's packet in flight), a
+(2N × 2N) matrix per copy: a start by j adds each hearer's segment variance (Δ²·m₂(a)/S(a) for a survivor of the
+threshold, Δ² for the sender, a for random sending) and copies c_j's row to the packet's; a delivered reception
+j → k replaces row and column k by (1 − γ)·(row k) + γ·(the packet's row). tr(L·Σ_cc) is integrated exactly
+between events, ∫eᵢ² over a segment in conditional mean of eᵢ(end)⁴/6 (Itô); a segment cut by the edge of the
+measured window enters with its e⁴/6, subtracted at the window's start and added at its end. Only the event times,
+senders and coins are drawn; one slot per sender holds its packet in flight (a sender that starts again within τ
+loses both, so an overwritten packet is counted lost).
 
-**Its limit dt → 0**, which is what is simulated. Triggers never coincide, so the tie-break has nothing to do; a
-reception (j → k) of a packet started at s is lost by interference iff another start audible at k lies in
-(s − τ, s + τ). Write each state as xᵢ = cᵢ + eᵢ: at a start heard by i, cᵢ ← cᵢ + eᵢ(s) and eᵢ restarts
-(x is continuous); a delivered reception by k needs no other start heard by k since s, so w_k = e_k and
-c_k ← (1 − γ)·c_k + γ·x_j(s) while e_k runs on. So c is piecewise constant and linear in the *segment values*
-v (each agent's eᵢ at the end of each of its segments between restarts), and e is Brownian inside segments.
-
-**What is integrated exactly.** Given the event history H (the start times, their senders, the verdicts), the
-segments are independent, each a Brownian motion from 0 that either survived its length a (ended by a
-neighbour's start; for the threshold conditioned on staying in (−Δ, Δ)) or exited at its end (the agent's own
-trigger): the trigger reads |eᵢ| only, so every segment's sign is symmetric and independent of H and of the
-others. Hence E[v] = 0 and the segment values are uncorrelated given H, with variances Δ²·m₂(a)/S(a) (a
-survivor of the threshold, killed moments at a/Δ²), Δ² (a sender's exit), a (random sending, which never looks
-at e). So c given H has mean 0 and a covariance Σ that the events move by linear maps, and
-E[xᵀLx | H] = tr(L·Σ_cc) + Σᵢ L_ii·E[eᵢ²] (the cross terms vanish by the same signs). The simulation carries
-Σ over (c, the packet in flight of each sender), a (2N × 2N) matrix per copy:
-
-* a start by j: Σ_kk += Var v_k for every hearer k (j and its neighbours), then the packet's row and column are
-  copied from c_j's (it carries x_j(s) = c_j after the restart);
-* a delivered reception j → k: row and column k ← (1 − γ)·(row k) + γ·(the packet's row) (Σ ↦ AΣAᵀ);
-
-and integrates tr(L·Σ_cc), constant between events, exactly. The e part: ∫ eᵢ² dt over a segment has the mean
-of eᵢ(end)⁴/6 (Itô: d(e⁴) = 4e³de + 6e²dt; each end is a stopping time of eᵢ's own motion, which the other
-agents' starts do not look at), taken in conditional mean given H (Δ⁴·m₄(a)/S(a), Δ⁴, 3a²); a segment cut by
-the edge of the measured window contributes its e⁴/6 there with the opposite sign at the window's start and the
-same at its end. Everything replaced by a conditional mean given H is unbiased (Rao–Blackwell); nothing but the
-event times, the senders and the coins is drawn.
-
-**Event times.** The threshold: each agent's next trigger is its restart plus Δ²·u, u a single Brownian motion's
-first exit from (−1, 1) (:func:`cnet_env.evaluation.continuous.exit_time_law` with one agent), drawn at every
-restart (a restart before it discards it: its segment then only survived, which is what the variance above
-conditions on). Random sending: independent Poisson starts of ``rate`` per agent. Several transmissions of one
-sender never coexist usefully: a sender that starts again within τ is heard by all its neighbours, which loses
-both packets, so one slot per sender holds its packet in flight (an overwritten one is counted lost).
-
-**The run.** Copies start in consensus (x = 0, nothing in flight); where the graph is sparse the disagreement
-relaxes slowly (receptions copy stale states), so the measured window opens after a warm-up of
-:data:`WARMUP_RELAXATIONS` relaxation times 1/(γ·ν·λ₂), ν the delivered receptions per arc and unit time
-measured over a pilot of :data:`PILOT_RECEPTIONS` receptions per arc, λ₂ the communication graph's algebraic
-connectivity (the slowest mode of the mean dynamics dc/dt = −γν·L_comm·c; pair disagreements relax at least as
-fast). The answer is the pooled time average over the copies' common window, its standard error between copies;
-the window grows until the target is met or ``max_time``. The loop runs over events, vectorised over copies.
+The run: copies start in consensus; the measured window opens after :data:`WARMUP_RELAXATIONS` relaxation times
+1/(γ·ν·λ₂), ν measured over a pilot of :data:`PILOT_RECEPTIONS` receptions per arc, and grows until the target or
+``max_time``; the standard error is between copies.
 """
 
 from __future__ import annotations
@@ -295,9 +262,8 @@ def relaxation_time(graph: EventGraph, receptions_per_arc_time: float) -> float:
 
 
 def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology: Topology[Any], tau: float,
-             mac: str | type[Channel] = "aloha", *, n_copies: int = 128, rng: np.random.Generator,
-             target_rel_stderr: float = 0.005, max_time: float = math.inf, min_window: float | None = None,
-             warmup_time: float | None = None) -> continuous.EventRun:
+             mac: str | type[Channel] = "aloha", *, min_window: float | None = None,
+             warmup_time: float | None = None, **options: Any) -> continuous.EventRun:
     """Simulate ``law`` on the graph ``topology`` event by event until the cost is known to ``target_rel_stderr``
     (module docstring).
 
@@ -307,15 +273,13 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
         :meth:`~cnet_env.sim.topology.Topology.event_graph` gives its graph, γ and cost Laplacian)
     :param tau: the transmission time τ
     :param mac: a channel of :func:`graph_channels` (its name or registered class)
-    :param n_copies: independent copies (>= 2)
-    :param rng: the generator every draw comes from
-    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
-    :param max_time: simulated time per copy, warm-up included (the run stops there)
     :param min_window: measure at least this long (default: the warm-up's length, and at least
         :data:`MIN_STARTS` starts per copy at the pilot's rate, or 2¹⁹ starts in all: a stopping rule that looks
         at the estimate early stops more often where a copy has not met its rare long excursions yet, which
         biased a run of about 100 starts per copy low by 4 %)
     :param warmup_time: the warm-up (default: :data:`WARMUP_RELAXATIONS` relaxation times, measured)
+    :param options: :class:`~cnet_env.evaluation.continuous.RunSettings`' fields (``rng`` required; ``max_time``
+        includes the warm-up; ``min_gaps`` and ``chunk_gaps`` count a renewal's gaps and are refused)
     :return: the run's estimates (``gaps``: measured starts per copy)
     :raises ValueError: for an argument out of range, or where the pilot sees no reception delivered
     """
@@ -325,7 +289,13 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
         raise TypeError(f"topology must be a general graph's (receiver_event_form: each reception its own fate), "
                         f"got {topology!r}")
     graph = topology.event_graph()
-    continuous.check_run_arguments(topology.n_agents, tau, n_copies, max_time, 0.0)
+    run = continuous.RunSettings(**options)
+    continuous.check_system(topology.n_agents, tau)
+    given = [key for key in ("min_gaps", "chunk_gaps") if getattr(run, key) is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)} count the gaps of a renewal simulation; a general graph's "
+                         "event-by-event run measures a window of starts instead: leave them out")
+    n_copies, rng, target_rel_stderr, max_time = run.n_copies, run.rng, run.target_rel_stderr, run.max_time
     started = time.perf_counter()
     copies = _Copies(n_copies, graph, tau, law, rng)
     r = n_copies

@@ -1,60 +1,24 @@
 """ET (and random sending) on slotted ALOHA in continuous time, simulated slot by slot: no decision grid, no
 extrapolation.
 
-The system (docs/model.md, ``slotted_aloha``): starts only at the slot boundaries k·τ; a request made between
-them waits for the next boundary (repeated requests are one request); two or more starts at one boundary are all
-lost, one alone is delivered τ later, at the next boundary. The trigger is the paper's |eᵢ| ≥ Δ
-(:class:`cnet_env.policies.EventTriggered`), continuously monitored. What the grid system does as dt → 0, and
-what this module therefore simulates:
-
-* an agent whose |eᵢ| reaches Δ mid-slot is *pending* until the next boundary and starts there whatever its eᵢ
-  does meanwhile (the MAC holds the request; its eᵢ keeps running, since nobody has started, and the packet
-  carries its state at the boundary);
-* every other agent whose |eᵢ| reaches Δ before that boundary joins it; no start happens between boundaries, so
-  nothing restarts anyone's e before the boundary;
-* at the boundary every start restarts all e (Assumption 4), lost or not.
-
-So with T_i the first exits of N independent Brownian motions from (−Δ, Δ) and T = minᵢ T_i, the gap between
-two starts is G = τ·K with K = ⌈T/τ⌉, and M = #{i : T_i ≤ K·τ} agents start at its end; the gaps are i.i.d.
-(renewal at every start). Per gap the simulation draws:
-
-* **K exactly**: P(K > k) = S(kτ)ᴺ, i.e. K is the first k with −log S(kτ) > E/N, E standard exponential
-  (``E/N = −log S(T)`` is the minimum's own survival, so T itself is never needed);
-* **M exactly**: given T, the other N − 1 agents are independent and have survived to T, so each has exited by
-  Kτ with probability 1 − S(Kτ)/S(T) = −expm1(E/N + log S(Kτ)); M − 1 is binomial with that probability;
-* **the state at the boundary, in conditional mean given (K, M)**: given K = k and M = m the agents are
-  independent, m of them exited in ((k − 1)τ, kτ] and the others survived to kτ, so (Δ = 1; optional stopping:
-  an exited agent's e keeps diffusing from ±1 until the boundary)
-
-    E[e² | exit in slot k] = (m₂((k−1)τ) + τ·S((k−1)τ) − m₂(kτ)) / (S((k−1)τ) − S(kτ)),
-    E[e⁴ | exit in slot k] = (m₄((k−1)τ) + 6τ·m₂((k−1)τ) + 3τ²·S((k−1)τ) − m₄(kτ)) / (S((k−1)τ) − S(kτ)),
-    E[eʲ | survive to kτ] = mⱼ(kτ)/S(kτ)
-
-  (killed moments, :func:`cnet_env.evaluation.continuous.killed_moments`), which give the gap's piece
-  E[P | K, M] = Σᵢ E[eᵢ(G)²] and E[Q | K, M]/6 = Σᵢ E[eᵢ(G)⁴]/6, the gap's own ∫|e|² dt in mean (Itô);
-* **the verdict** of the channel class on the boundary's M starts
-  (:meth:`~cnet_env.sim.channels.Channel.event_slot_delivered`: delivered iff M = 1).
-
-The rest is :mod:`cnet_env.evaluation.continuous`'s, unchanged: a gap's piece stays in the disagreement until the
-first delivered packet started at or after the gap's end arrives (τ later), the cost of gap k is
-(N − 1)·(P_k·D_k + Q_k/6), D_k depends on gap k only through M_k (its own start's verdict) and on later gaps, so
-the conditional means given (K_k, M_k) replace P_k and Q_k without bias (Rao–Blackwell); the drain, its memory
-and time bounds, the stopping rule and the standard error (:func:`cnet_env.evaluation.continuous.run_and_drain`).
-
-Random sending (:class:`~cnet_env.evaluation.continuous.PoissonStarts`) has the same form with exponential
-requests and the noise unconditioned (:func:`poisson_slots`).
-
-The slot-boundary quantities S(kτ), m₂(kτ), m₄(kτ) are computed directly (no interpolation table) for the k
-drawn so far (:class:`SlotTable`); the only approximation is the killed moments' own accuracy (eigen-expansion
-and Gauss–Legendre quadrature, far below :data:`cnet_env.evaluation.continuous.TABLE_RTOL`). The closed form this
-can be compared with, :func:`cnet_env.theory.et_slotted_aloha_cost_exact`, is derived by a different route (sums
-over the slot index) and is not used.
+The system and the method are docs/continuous-time.md, "Slot by slot": starts only at the slot boundaries k·τ, a
+request between them waits for the next one, two or more starts at one boundary are all lost. With T = minᵢ Tᵢ
+the first of N exits from (−Δ, Δ), a gap is G = τ·K, K = ⌈T/τ⌉, closed by the M = #{i : Tᵢ ≤ Kτ} agents that
+start there; the gaps are i.i.d. Per gap the simulation draws K and M exactly (:meth:`SlotTable.draw`,
+:func:`binomial_by_first_success`), takes the state at the boundary in conditional mean given (K, M) from the
+killed moments at the slot boundaries (:class:`SlotTable`, computed directly, no interpolation), asks the channel
+class for the verdict (:meth:`~cnet_env.sim.channels.Channel.event_slot_delivered`: delivered iff M = 1), and runs
+on :mod:`cnet_env.evaluation.continuous`'s bookkeeping (:func:`~cnet_env.evaluation.continuous.advance`) and loop
+(:func:`~cnet_env.evaluation.continuous.run_and_drain`). Random sending has the same form with exponential
+requests and the noise unconditioned (:func:`poisson_slots`). The closed form
+:func:`cnet_env.theory.et_slotted_aloha_cost_exact` (derived by another route) is the check, not used here.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -225,38 +189,19 @@ def process_slots(state: continuous.CopySums, slots: np.ndarray, counts: np.ndar
     return counts.sum(axis=1), lost.sum(axis=1)
 
 
-def simulate(
-    law: continuous.ThresholdExit | continuous.PoissonStarts,
-    n_agents: int,
-    tau: float,
-    mac: str | type[Channel] = "slotted_aloha",
-    *,
-    n_copies: int = 128,
-    rng: np.random.Generator,
-    target_rel_stderr: float = 0.005,
-    max_time: float = math.inf,
-    chunk_gaps: int | None = None,
-    min_gaps: int | None = None,
-    drain_seconds: float = continuous.DRAIN_SECONDS,
-) -> continuous.EventRun:
+def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, n_agents: int, tau: float,
+             mac: str | type[Channel] = "slotted_aloha", **options: Any) -> continuous.EventRun:
     """Simulate ET (the threshold of ``law``) or random sending (its Poisson requests, :func:`poisson_slots`) on a
-    slotted channel (slot τ) slot by slot until the cost is known to
-    ``target_rel_stderr``: :func:`cnet_env.evaluation.continuous.simulate`'s run, with the gaps of the module
-    docstring. ``load`` is the packets started per unit time × τ (several per slot where they collide), and
-    ``loss_rate`` the fraction of them lost.
+    slotted channel (slot τ) slot by slot until the cost is known to ``target_rel_stderr``:
+    :func:`cnet_env.evaluation.continuous.simulate`'s run, with the gaps of the module docstring. ``load`` is the
+    packets started per unit time × τ (several per slot where they collide), and ``loss_rate`` the fraction of
+    them lost.
 
     :param law: the rule's gap law, one of :data:`SLOT_LAWS`
     :param n_agents: N >= 2
     :param tau: τ in :data:`~cnet_env.evaluation.continuous.TAU_RANGE`, the slot
     :param mac: a channel with a slot event form (:func:`slot_channels`; its name or registered class)
-    :param n_copies: independent copies (>= 2)
-    :param rng: the generator every draw comes from
-    :param target_rel_stderr: stop once the standard error is below this fraction of the estimate
-    :param max_time: the simulated time per copy (a copy stops with the gap in progress then)
-    :param chunk_gaps: gaps per copy between checks of the stopping rule (``None``: as
-        :func:`~cnet_env.evaluation.continuous.simulate`)
-    :param min_gaps: measure at least this many gaps per copy (``None``: as there)
-    :param drain_seconds: the drain's wall-time budget (>= 0)
+    :param options: :class:`~cnet_env.evaluation.continuous.RunSettings`' fields (``rng`` required)
     :return: the run's estimates
     :raises ValueError: for an argument out of range
     :raises DrainBudgetError: where the drain does not fit ``drain_seconds``
@@ -265,7 +210,9 @@ def simulate(
                                            "the slot-by-slot simulation (a channel with a slot event form)")
     if not isinstance(law, SLOT_LAWS):
         raise ValueError(f"law must be one of {[cls.__name__ for cls in SLOT_LAWS]} on {channel.name}, got {law!r}")
-    continuous.check_run_arguments(n_agents, tau, n_copies, max_time, drain_seconds)
+    run = continuous.RunSettings(**options)
+    continuous.check_system(n_agents, tau)
+    rng = run.rng
     started = time.perf_counter()
     if isinstance(law, continuous.ThresholdExit):
         d2 = law.delta * law.delta
@@ -282,9 +229,9 @@ def simulate(
 
         def draw(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
             return poisson_slots(rng, shape, n_agents, rate, tau)
-    state = continuous.CopySums(n_copies, max_time)
-    packets = np.zeros(n_copies)
-    lost = np.zeros(n_copies)
+    state = continuous.CopySums(run.n_copies, run.max_time)
+    packets = np.zeros(run.n_copies)
+    lost = np.zeros(run.n_copies)
 
     def chunk(target: continuous.CopySums, rows: int, m: int, measured: bool) -> None:
         k, count, piece, quartic = draw((rows, m))
@@ -293,6 +240,5 @@ def simulate(
             packets[:] += counted[0]
             lost[:] += counted[1]
 
-    return continuous.run_counting_packets(
-        state, chunk, law, n_agents, tau, channel.name, packets, lost, started, target_rel_stderr=target_rel_stderr,
-        chunk_gaps=chunk_gaps, min_gaps=min_gaps, drain_seconds=drain_seconds)
+    return continuous.run_counting_packets(state, chunk, law, n_agents, tau, channel.name, packets, lost, started,
+                                           run)

@@ -30,7 +30,6 @@ from cnet_env.evaluation.protocol import BatchedPolicy, as_policy
 from cnet_env.evaluation.schedule import ScheduleHint, cost_normalization
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.streams import SeedLike, seed_sequence
-from cnet_env.theory.checks import check_integer
 
 
 def evaluate(
@@ -42,34 +41,17 @@ def evaluate(
 ) -> EvaluationResult:
     """Score ``policy`` on ``config``: the paper's continuous-time answer by default, or the grid system's.
 
-    * ``grid=True``, or a policy without a continuous-time meaning (one that declares no ``time_model``, e.g. a
-      learned policy, which *is* defined on its grid): the time average on the decision grid ``config.dt``
-      (:func:`evaluate_on_grid`); ``discretization_error`` is 0 by definition.
-    * A rule whose every event falls on the grid (``time_model == "exact"``, e.g. time-triggered sending on a
-      channel without random backoff): the grid answer *is* the continuous-time one.
-    * A renewing rule (``time_model == "event"``: the threshold trigger :class:`cnet_env.policies.EventTriggered`,
-      random sending :class:`cnet_env.policies.RandomTrigger`) on ``aloha``, ``bernoulli`` or ``ideal`` on the
-      complete graph: the continuous-time system simulated event by event
-      (:func:`cnet_env.evaluation.continuous.simulate`: exact gaps, the channel on continuous start times, the state
-      between events integrated given them); the same rules on ``slotted_aloha`` likewise, slot by slot
-      (:func:`cnet_env.evaluation.continuous_slotted.simulate`); ET with carrier sense
-      (:class:`cnet_env.policies.EventTriggeredCarrierSense`, a backoff window > 0) on the same channels as ET, with
-      its busy periods, deferrals and backoffs in continuous time (:func:`cnet_env.evaluation.continuous_cs.simulate`);
-      the threshold trigger on non-persistent ``csma`` likewise (:func:`cnet_env.evaluation.continuous_csma.simulate`:
-      the MAC's pending requests and retries);
-      ``config.dt`` plays no part. ``max_steps`` caps the simulated
-      time per copy at ``max_steps·dt``: each copy stops with the gap in progress then (whole gaps keep the
-      estimate unbiased);
-      ``discretization_error`` is the bound on the tables' interpolation error
-      (:data:`cnet_env.evaluation.continuous.TABLE_RTOL`). Where packets are almost never delivered the run stops with a
-      :class:`cnet_env.evaluation.continuous.DrainBudgetError` naming what to change (see
-      :func:`~cnet_env.evaluation.continuous.simulate`).
-    * Otherwise (``time_model == "extrapolate"``, or ``"event"`` where no event form applies: ET-CS with a window
-      of 0 or off those channels; ET and random sending on the other channels or on a
-      general graph; or any rule on a channel whose own timing is drawn in steps): the limit dt → 0 with τ and the
-      policy's parameters fixed, by Richardson extrapolation over independent runs on grids h, 2h, 4h
-      (:func:`level_configs`, :func:`extrapolate_levels`). ``stderr`` then covers the Monte Carlo error and the
-      estimated remaining discretisation error.
+    Which answer (:func:`continuous_mode`; the table of docs/continuous-time.md, "Which method answers which
+    rule"): with ``grid=True``, or for a policy that declares no ``time_model`` (a learned one), the time average
+    on the decision grid (:func:`evaluate_on_grid`, ``discretization_error`` 0); for ``time_model == "exact"`` on
+    a channel without grid timing the same grid answer, which is the continuous one; for a renewing rule
+    (``"event"``) where one of :data:`EVENT_FORMS` applies, the continuous-time system simulated event by event
+    (:mod:`cnet_env.evaluation.continuous` and its siblings; ``config.dt`` plays no part, ``max_steps`` caps the
+    simulated time per copy at ``max_steps·dt``, ``discretization_error`` is the tables' bound
+    :data:`cnet_env.evaluation.continuous.TABLE_RTOL`, and where packets are almost never delivered the run stops
+    with a :class:`cnet_env.evaluation.continuous.DrainBudgetError`); otherwise the limit dt → 0 by Richardson
+    extrapolation over independent runs on grids h, 2h, 4h (:func:`level_configs`, :func:`extrapolate_levels`),
+    ``stderr`` covering the Monte Carlo error and the estimated remaining discretisation error.
 
     :param policy: the triggering policy
     :param config: the system; its ``max_cycles`` is ignored (the evaluation is one long run)
@@ -89,25 +71,35 @@ def evaluate(
     return evaluate_extrapolated(policy, config, **kwargs)
 
 
+#: The event forms, in the order :func:`evaluate` tries them: ``(supports(policy, config), run(law, config,
+#: options))``, ``options`` the :class:`~cnet_env.evaluation.continuous.RunSettings` of the call.
+EVENT_FORMS: tuple[tuple[Callable[[object, ConsensusConfig], bool],
+                         Callable[[Any, ConsensusConfig, dict[str, Any]], continuous.EventRun]], ...] = (
+    (continuous_graph.supports,
+     lambda law, c, options: continuous_graph.simulate(law, c.topology, c.tau, c.mac, **options)),
+    (continuous_cs.supports, lambda law, c, options: continuous_cs.simulate(law, c.n_agents, c.tau, c.mac,
+                                                                           loss_prob=c.loss_prob, **options)),
+    (continuous_csma.supports,
+     lambda law, c, options: continuous_csma.simulate(law, c.n_agents, c.tau, c.backoff, **options)),
+    (continuous_slotted.supports,
+     lambda law, c, options: continuous_slotted.simulate(law, c.n_agents, c.tau, c.mac, **options)),
+    (continuous.supports, lambda law, c, options: continuous.simulate(law, c.n_agents, c.tau, c.mac,
+                                                                     loss_prob=c.loss_prob, **options)),
+)
+
+
 def continuous_mode(policy: BatchedPolicy | Any, config: ConsensusConfig) -> str:
     """How :func:`evaluate` answers for ``policy`` on ``config`` by default: ``"grid"``, ``"exact"``, ``"event"``
     or ``"extrapolated"`` (see :func:`evaluate`). A policy states its ``time_model`` (``"exact"``, ``"event"`` or
     ``"extrapolate"``); the channel's ``grid_timing`` (its own delays drawn in steps) makes ``"exact"``
-    extrapolated; ``"event"`` holds where :func:`cnet_env.evaluation.continuous.supports` says so (declared in the
-    policy's own class, with a gap law, on a channel of :func:`cnet_env.evaluation.continuous.event_channels` on the
-    complete graph) or :func:`cnet_env.evaluation.continuous_slotted.supports` does (the same on a channel with a slot
-    event form) or :func:`cnet_env.evaluation.continuous_cs.supports` does (carrier sense) or
-    :func:`cnet_env.evaluation.continuous_csma.supports` does (the threshold on non-persistent CSMA), and is
+    extrapolated; ``"event"`` holds where the ``supports`` of one of :data:`EVENT_FORMS` says so, and is
     extrapolated elsewhere."""
     policy = as_policy(policy)
     declared = policy.time_model
     if declared is None:
         return "grid"
     if declared == "event":
-        supported = (continuous.supports(policy, config) or continuous_slotted.supports(policy, config)
-                     or continuous_cs.supports(policy, config) or continuous_csma.supports(policy, config)
-                     or continuous_graph.supports(policy, config))
-        return "event" if supported else "extrapolated"
+        return "event" if any(supports(policy, config) for supports, _ in EVENT_FORMS) else "extrapolated"
     if declared == "exact" and not config.channel.grid_timing:
         return "exact"
     return "extrapolated"
@@ -281,40 +273,11 @@ def _evaluate_event(
             f"variance_reduction={variance_reduction!r} chooses a grid estimator; the event-by-event answer has "
             "its own (cnet_env.evaluation.continuous): pass grid=True to average a grid run that way")
     check_grid_arguments(config, n_copies, max_steps, target_rel_stderr)
-    law = continuous.gap_law_of(policy)
-    assert law is not None  # continuous_mode checked it
-    rng = np.random.default_rng(seed_sequence(seed))
-    gaps = {key: check_integer(key, value, low=1)
-            for key, value in (("min_gaps", min_gaps), ("chunk_gaps", chunk_gaps)) if value is not None}
-    if continuous_graph.supports(policy, config):
-        assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))  # supports checked it
-        if gaps:
-            raise ValueError(f"{', '.join(gaps)} count the gaps of a renewal simulation; a general graph's "
-                             "event-by-event run measures a window of starts instead: leave them out")
-        run = continuous_graph.simulate(
-            law, config.topology, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
-            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt)
-    elif isinstance(law, continuous_cs.CarrierSenseExit):
-        # continuous_cs.supports checked the channel and the window
-        run = continuous_cs.simulate(
-            law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
-            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps)
-    elif continuous_csma.supports(policy, config):
-        assert isinstance(law, continuous.ThresholdExit)  # continuous_csma.supports checked it
-        run = continuous_csma.simulate(
-            law, config.n_agents, config.tau, config.backoff, n_copies=int(n_copies), rng=rng,
-            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps)
-    elif config.channel.has_slot_event_form():
-        # continuous_slotted.supports checked the law
-        assert isinstance(law, (continuous.ThresholdExit, continuous.PoissonStarts))
-        run = continuous_slotted.simulate(
-            law, config.n_agents, config.tau, config.mac, n_copies=int(n_copies), rng=rng,
-            target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps)
-    else:
-        run = continuous.simulate(
-            law, config.n_agents, config.tau, config.mac, loss_prob=config.loss_prob, n_copies=int(n_copies),
-            rng=rng, target_rel_stderr=target_rel_stderr, max_time=max_steps * config.dt, **gaps,
-        )
+    options = {"rng": np.random.default_rng(seed_sequence(seed)), "n_copies": int(n_copies),
+               "target_rel_stderr": target_rel_stderr, "max_time": max_steps * config.dt, "min_gaps": min_gaps,
+               "chunk_gaps": chunk_gaps}
+    run = next(form for supports, form in EVENT_FORMS if supports(policy, config))(
+        continuous.gap_law_of(policy), config, options)
     table = continuous.TABLE_RTOL * run.normalized_cost
     total = math.hypot(run.stderr, table)
     if not total <= target_rel_stderr * run.normalized_cost:

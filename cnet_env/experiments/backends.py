@@ -1,36 +1,15 @@
 """Run a list of independent, picklable tasks on local processes or on a Ray cluster, with retries.
 
 Every sweep of the package (Fig. 1's points in :mod:`baselines.reproduce`, one training run per λ in
-:mod:`training.sweep`, a grid of loads) is a list of tasks whose results do not depend on where they run: each
-task carries its own seed (a :class:`numpy.random.SeedSequence` child of the run's seed, or the run's seed and the
-task's index), so the results, and every CSV written from them, are the same whichever backend runs them and
-however many workers there are. :func:`run_tasks` runs them:
-
-* ``backend="local"``: ``workers`` processes on this machine (``fork`` on Linux), or the calling process itself
-  for ``workers=1``;
-* ``backend="ray"``: one Ray task per item (``num_cpus=1``), at most ``workers`` in flight. ``ray_address=None``
-  starts a local Ray with ``workers`` CPUs (shut down at exit); an address (``"auto"``, ``"ray://host:10001"``,
-  ``"host:6379"``) joins an existing cluster (``ray start --head`` on one machine, ``ray start
-  --address=HOST:6379`` on the others), and then the client's own copy of ``cnet_env``, ``baselines`` and
-  ``training`` is shipped to the cluster (Ray's ``runtime_env`` ``py_modules``), so the nodes run exactly the
-  client's code; they need the package's dependencies installed (``pip install "cnet_env[ray]"``). An address
-  that does not answer as Ray does is refused within :data:`RAY_CONNECT_TIMEOUT_S` seconds
-  (:func:`check_ray_address`; Ray alone retries it for about 12 minutes). SIGINT leaves Ray first, so the process
-  ends by SIGINT (status 130) as on the local backend.
-
-Every task runs with ONE BLAS thread (:func:`blas_threads`), on every backend: a multi-threaded OpenBLAS splits
-its sums by thread count, which moves results in their last digits (measured: a Fig. 1 point's normalised cost
-differed by one unit in the 16th digit between 2-thread fork workers and Ray's 1-thread workers). With one
-thread, the numbers do not depend on the backend, the worker count or the machine's cores.
-
-Failures are never dropped. A task that raises (or whose worker dies) is run again, up to ``retries`` more times,
-with the same arguments (the same seed: a retry gives the result the first try would have given). A task that
-still fails is reported: the others finish, then :class:`TaskFailedError` is raised naming every failed task,
-its attempts and its last error (with the worker's traceback). Ray's own retries are off, so every attempt is
-counted here.
-
-Needs ``ray`` only for ``backend="ray"`` (the optional extra ``pip install "cnet_env[ray]"``); a clear error says
-so when it is missing.
+:mod:`training.sweep`, a grid of loads) is a list of tasks that each carry their own seed, so the results do not
+depend on where they run. :func:`run_tasks` runs them with ``backend="local"`` (``workers`` processes, ``fork`` on
+Linux, or the calling process for ``workers=1``) or ``backend="ray"`` (one Ray task per item, at most ``workers``
+in flight; ``ray_address=None`` starts a local Ray, an address joins a cluster and ships the client's packages to
+it, :func:`ensure_ray`). Every task runs with one BLAS thread (:func:`blas_threads`: a multi-threaded OpenBLAS
+moved results in their 16th digit). A task that raises, or whose worker dies, is run again with the same
+arguments up to ``retries`` more times; one that still fails is named in a :class:`TaskFailedError` after the
+others finished (Ray's own retries are off, so every attempt is counted here). The user's view, with the cluster
+set-up, is docs/distributed.md. ``ray`` is needed only for ``backend="ray"`` (``pip install "cnet_env[ray]"``).
 """
 
 from __future__ import annotations
@@ -265,9 +244,14 @@ def _one_thread_call(fn: Callable[[T], R], task: T) -> R:
         return fn(task)
 
 
-def _retry_message(state: _Attempt, error: str) -> str:
-    return (f"task {state.position} ({state.label}) failed on attempt {state.attempts}/{state.max_attempts} "
-            f"({_last_line(error)}); retrying")
+def _failed(state: _Attempt, error: str, bar: ProgressBar) -> bool:
+    """Record a failed attempt of ``state``'s task and say so on ``bar``; return whether it is tried again."""
+    what = f"{bar.desc}: task {state.position} ({state.label}) failed on"
+    if state.failed(error):
+        bar.write(f"{what} attempt {state.attempts}/{state.max_attempts} ({_last_line(error)}); retrying")
+        return True
+    bar.write(f"{what} every attempt ({state.attempts})")
+    return False
 
 
 # ======================================================================================== entry point
@@ -354,11 +338,8 @@ def _run_inline(fn: Callable[[T], R], tasks: list[T], positions: list[int], stat
             except (KeyboardInterrupt, SystemExit):
                 raise
             except BaseException as exc:  # noqa: BLE001 (every failure is reported)
-                error = _describe(exc)
-                if state.failed(error):
-                    bar.write(f"{bar.desc}: {_retry_message(state, error)}")
+                if _failed(state, _describe(exc), bar):
                     continue
-                bar.write(f"{bar.desc}: task {i} ({state.label}) failed on every attempt ({state.attempts})")
             else:
                 bar.update()
             break
@@ -408,11 +389,8 @@ def _run_processes(fn: Callable[[T], R], tasks: list[T], positions: list[int], s
                     if ok:
                         results[i] = value
                         bar.update()
-                    elif state.failed(value):
-                        bar.write(f"{bar.desc}: {_retry_message(state, value)}")
+                    elif _failed(state, value, bar):
                         queue.insert(0, i)
-                    else:
-                        bar.write(f"{bar.desc}: task {i} ({state.label}) failed on every attempt ({state.attempts})")
                 if broken:
                     for i in running.values():  # lost with the pool: count the attempt, try again
                         state = states[i]
@@ -567,7 +545,7 @@ def ensure_ray(ray_address: str | None = None, workers: int | None = None,
                 ray.init(num_cpus=workers or default_local_workers(), include_dashboard=False, log_to_driver=True,
                          configure_logging=False)
                 _RAY_STARTED_HERE = True
-                atexit.register(_shutdown_ray)
+                atexit.register(shutdown_ray)
         else:
             check_ray_address(ray_address, connect_timeout)
             with _environment(RAY_gcs_server_port_wait_time_s="1"), _sigint_deferred():
@@ -619,18 +597,14 @@ def _environment(**defaults: str) -> Iterator[None]:
             os.environ.pop(name, None)
 
 
-def _shutdown_ray() -> None:
+def shutdown_ray() -> None:
+    """Shut down the local Ray that :func:`ensure_ray` started (nothing if it joined a cluster or started none)."""
     global _RAY_STARTED_HERE
     if _RAY_STARTED_HERE:
         import ray
 
         ray.shutdown()
         _RAY_STARTED_HERE = False
-
-
-def shutdown_ray() -> None:
-    """Shut down the local Ray that :func:`ensure_ray` started (nothing if it joined a cluster or started none)."""
-    _shutdown_ray()
 
 
 def _ray_call(fn: Callable[[T], R], task: T) -> R:
@@ -690,38 +664,26 @@ def _run_ray_tasks(fn: Callable[[T], R], tasks: list[T], positions: list[int], s
             except (KeyboardInterrupt, SystemExit):
                 raise
             except BaseException as exc:  # noqa: BLE001 (RayTaskError, WorkerCrashedError, ...)
-                error = _describe(exc)
-                if state.failed(error):
-                    bar.write(f"{bar.desc}: {_retry_message(state, error)}")
+                if _failed(state, _describe(exc), bar):
                     queue.insert(0, i)
-                else:
-                    bar.write(f"{bar.desc}: task {i} ({state.label}) failed on every attempt ({state.attempts})")
             else:
                 bar.update()
         submit()
     return results
 
 
-def run_points(fn: Callable[[T], R], tasks: Sequence[T], *, backend: str = "local", ray_address: str | None = None,
-               workers: int | None = None, progress: bool = True, description: str = "points",
-               retries: int = DEFAULT_RETRIES) -> list[R]:
-    """:func:`run_tasks` for a grid of points (e.g. ``baselines.evaluate`` with several loads): one task per point.
+def run_points(fn: Callable[[T], R], tasks: Sequence[T], **options: Any) -> list[R]:
+    """:func:`run_tasks` for a grid of points (e.g. ``baselines.evaluate`` with several loads): one task per point,
+    labelled ``"points"`` unless ``description`` says otherwise.
 
-    Each task must carry its own seed (e.g. ``np.random.SeedSequence(seed, spawn_key=(index,))``) so that the
-    results are the same on every backend.
+    Each task must carry its own seed (:func:`point_seed`) so that the results are the same on every backend.
 
     :param fn: a module-level function of one task
     :param tasks: one per point
-    :param backend: ``"local"`` or ``"ray"``
-    :param ray_address: the Ray cluster (``None``: a local Ray)
-    :param workers: processes or tasks in flight
-    :param progress: draw a progress bar
-    :param description: the bar's label
-    :param retries: extra attempts of a failing point
+    :param options: :func:`run_tasks`' keywords (``backend``, ``ray_address``, ``workers``, ``progress``, …)
     :return: the results, in the order of ``tasks``
     """
-    return run_tasks(fn, tasks, backend=backend, ray_address=ray_address, workers=workers, progress=progress,
-                     description=description, retries=retries)
+    return run_tasks(fn, tasks, **{"description": "points", **options})
 
 
 def point_seed(seed: int, index: int) -> Any:
