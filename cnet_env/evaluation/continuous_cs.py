@@ -201,15 +201,10 @@ class CarrierSenseGaps:
 
 def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config``: a rule whose own class declares
-    ``time_model = "event"`` with a :class:`CarrierSenseExit` (ET with carrier sense) whose window is > 0, on a
-    channel with an event form (:func:`cnet_env.evaluation.continuous.event_channels`), on the complete graph with
-    the reset rule (mixing 1)."""
-    law = continuous.gap_law_of(policy)
-    return (
-        isinstance(law, CarrierSenseExit)
-        and config.channel.has_event_form()
-        and config.topology.group_reset
-    )
+    ``time_model = "event"`` with a :class:`CarrierSenseExit`, on a channel with an event form, on the complete
+    graph with the reset rule."""
+    return (isinstance(continuous.gap_law_of(policy), CarrierSenseExit) and config.channel.has_event_form()
+            and config.topology.group_reset)
 
 
 def together_delivered(channel: type[Channel], counts: np.ndarray, tau: float, coins: np.ndarray | None

@@ -29,18 +29,15 @@ WARMUP_GAPS = 64
 
 
 def supports(policy: object, config: ConsensusConfig) -> bool:
-    """Whether :func:`simulate` answers for ``policy`` on ``config``: the threshold trigger (a rule whose own class
-    declares ``time_model = "event"`` with a :class:`~cnet_env.evaluation.continuous.ThresholdExit`) on non-persistent
-    CSMA (:class:`~cnet_env.sim.channels.CsmaChannel` or a subclass that keeps its rule) with a backoff window > 0,
-    on the complete graph with the reset rule (mixing 1)."""
+    """Whether :func:`simulate` answers for ``policy`` on ``config``: the threshold trigger (declared in the rule's
+    own class, a :class:`~cnet_env.evaluation.continuous.ThresholdExit`) on non-persistent CSMA
+    (:class:`~cnet_env.sim.channels.CsmaChannel` or a subclass that keeps its rule) with a backoff window > 0, on
+    the complete graph with the reset rule."""
     window = config.tau if config.backoff is None else config.backoff
-    return (
-        isinstance(continuous.gap_law_of(policy), continuous.ThresholdExit)
-        and issubclass(config.channel, CsmaChannel)
-        and config.channel.admit is CsmaChannel.admit  # a subclass with its own admission (p-persistent) is not
-        and window > 0.0
-        and config.topology.group_reset
-    )
+    return (isinstance(continuous.gap_law_of(policy), continuous.ThresholdExit)
+            and issubclass(config.channel, CsmaChannel)
+            and config.channel.admit is CsmaChannel.admit  # a subclass with its own admission (p-persistent) is not
+            and window > 0.0 and config.topology.group_reset)
 
 
 class _Csma:

@@ -43,14 +43,10 @@ SLOT_LAWS: tuple[type, ...] = (continuous.ThresholdExit, continuous.PoissonStart
 
 def supports(policy: object, config: ConsensusConfig) -> bool:
     """Whether :func:`simulate` answers for ``policy`` on ``config``: a rule whose own class declares
-    ``time_model = "event"`` with a gap law of :data:`SLOT_LAWS` (:func:`cnet_env.evaluation.continuous.gap_law_of`:
-    the threshold trigger, random sending) on a channel with a slot event form, on the complete graph with the
-    reset rule (mixing 1)."""
-    return (
-        isinstance(continuous.gap_law_of(policy), SLOT_LAWS)
-        and config.channel.has_slot_event_form()
-        and config.topology.group_reset
-    )
+    ``time_model = "event"`` with a gap law of :data:`SLOT_LAWS`, on a channel with a slot event form, on the
+    complete graph with the reset rule."""
+    return (isinstance(continuous.gap_law_of(policy), SLOT_LAWS) and config.channel.has_slot_event_form()
+            and config.topology.group_reset)
 
 
 class SlotTable:

@@ -2,36 +2,14 @@
 
 A policy acts on all copies × agents at once: ``reset(config, n_copies, seed)`` before an episode, then
 ``act(obs, state=None)`` every step. Everything else the evaluation needs to know about it is a declaration of
-:class:`BatchedPolicy`, with a default that is always safe (a policy defined on its decision grid, averaged
-plainly, that sees only its agents' observations):
-
-========================  ==============  =================================================================
-declaration               default         what it changes in the answer
-========================  ==============  =================================================================
-``time_model``            ``None``        which answer :func:`~cnet_env.evaluation.evaluate` gives by
-                                          default (see :data:`TIME_MODELS`)
-``estimator_contract``    ``None``        which estimators may average the run
-                                          (:class:`EstimatorContract`)
-``observes_state``        ``False``       whether ``act`` gets the true states ``x`` (a centralised
-                                          reference, not a decentralised trigger)
-``stateful``              ``False``       whether the rule keeps memory per copy (then SB3's ``predict``
-                                          needs whole copies)
-``continuous_gap_law()``  ``None``        an ``"event"`` rule's continuous-time law of the gaps between
-                                          starts (:class:`GapLaw`)
-``gap_survival(config)``  ``None``        the exact law of the steps between starts on the grid, for the
-                                          renewal control variates
-========================  ==============  =================================================================
-
-``time_model`` and ``estimator_contract`` are promises about the rule's decisions, so they are **never
-inherited**: a subclass that does not state them in its own body gets ``estimator_contract = None`` (plain
-averaging), and an inherited ``time_model = "event"`` becomes ``"extrapolate"`` (the grid answers' limit
-dt → 0, valid for any rule whose parameters are times), since the parent's gap law need not hold for it. The
-other declarations are inherited as usual.
-
-A policy is a subclass of :class:`BatchedPolicy`. An object that is not one but has ``reset`` and ``act(obs)``
-(a policy written before this protocol, a quick test double) is accepted by :func:`as_policy` as a grid policy
-that declares nothing; one that carries any of the declarations without subclassing is refused, since they
-would be ignored.
+:class:`BatchedPolicy` (``time_model``, ``estimator_contract``, ``observes_state``, ``stateful``,
+``continuous_gap_law()``, ``gap_survival(config)``), with a default that is always safe: a policy defined on its
+decision grid, averaged plainly, that sees only its agents' observations. What each changes in the answer, and why
+``time_model`` and ``estimator_contract`` are never inherited (a subclass that does not state them in its own body
+is averaged plainly, and an inherited ``"event"`` becomes ``"extrapolate"``), is docs/extending.md, "The
+declarations, and what they change in the answer". An object that is not a :class:`BatchedPolicy` but has
+``reset`` and ``act(obs)`` is accepted by :func:`as_policy` as a grid policy that declares nothing; one that
+carries any of the declarations without subclassing is refused.
 
 This module imports nothing heavy (numpy for the type hints only), so any module can import it.
 """

@@ -274,13 +274,9 @@ def et_cs_at_load(config: ConsensusConfig, load: float, backoff: float | None = 
     :return: the record of the last run, with ``target_load``
     """
     load = _check_load(config, load)
-    runner = options
-
-    def make(rho: float) -> Point:
-        return _et_cs_point(config, rho, backoff)
-
     label = f"ET-CS (window {config.tau if backoff is None else backoff:g}) at load {load:.4g}"
-    record, _ = _matched(make, load, runner, label, seed=match_seed, rel_stderr=match_rel_stderr)
+    record, _ = _matched(lambda rho: _et_cs_point(config, rho, backoff), load, options, label, seed=match_seed,
+                         rel_stderr=match_rel_stderr)
     return record
 
 
@@ -306,26 +302,25 @@ def et_cs_tuned_at_load(config: ConsensusConfig, load: float, windows_tau: tuple
         (``[{"backoff", "load", "normalized_cost", "stderr", "round"}, ...]`` of the selection runs)
     """
     load = _check_load(config, load)
-    runner = options
     steps = sorted({max(0, round(w * config.tau / config.dt)) for w in windows_tau})
     if not steps:
         raise ValueError("windows_tau must hold at least one window")
 
     def select(window: int, round_: int, rel_stderr: float) -> dict[str, Any]:
         # a fresh seed object per run (a SeedSequence that runs spawn from changes), one child of the seed per round
-        seed = seed_sequence(runner.seed).spawn(2)[round_ - 1]
+        seed = seed_sequence(options.seed).spawn(2)[round_ - 1]
         rec = et_cs_at_load(config, load, window * config.dt, match_seed=seed, match_rel_stderr=rel_stderr,
                             options=options)
         return {"backoff": window * config.dt, "backoff_steps": window, "load": rec["load"],
                 "normalized_cost": rec["normalized_cost"], "stderr": rec["stderr"], "round": round_}
 
-    search = [select(window, 1, 2 * runner.rel_stderr) for window in steps]
+    search = [select(window, 1, 2 * options.rel_stderr) for window in steps]
     best = min(search, key=lambda row: row["normalized_cost"])
     close = [row for row in search
              if row["normalized_cost"] - best["normalized_cost"] <= SELECTION_MARGIN * math.hypot(row["stderr"],
                                                                                                    best["stderr"])]
     if len(close) > 1:
-        finals = [select(row["backoff_steps"], 2, runner.rel_stderr) for row in close]
+        finals = [select(row["backoff_steps"], 2, options.rel_stderr) for row in close]
         search += finals
         best = min(finals, key=lambda row: row["normalized_cost"])
     record = et_cs_at_load(config, load, best["backoff"], options=options)
@@ -357,9 +352,8 @@ def centralized_at_load(config: ConsensusConfig, load: float, options: EvalOptio
     :return: the record, with ``threshold`` and ``target_load``
     """
     load = _check_load(config, load)
-    runner = options
     system = dataclasses.replace(config, comm_cost=0.0)
-    record, threshold = _matched(lambda theta: centralized_point(system, theta, load), load, runner,
+    record, threshold = _matched(lambda theta: centralized_point(system, theta, load), load, options,
                                  f"centralised at load {load:.4g}", iterations=6,
                                  initial=centralized_threshold_guess(load, config.n_agents, config.tau),
                                  exponent=-1.0)
@@ -447,17 +441,16 @@ def pair_with_references(config: ConsensusConfig, references: dict[str, dict[str
     :return: ``{"seed", "n_copies", "warmup_time", "measure_time", "learned_cost", "learned_stderr",
         "learned_load"}``: the paired runs' settings and the learned policy's figures on them
     """
-    settings = options
     chosen = {name: record for name, record in references.items() if record is not None}
     window = common_window([learned_run] + [(record["dt"], record["warmup_steps"], record["steps"])
                                             for record in chosen.values()])
 
     def paired_run(name: str, point: Point) -> EvaluationResult:
         contender = Contender(name, point.make_policy, point.config, schedule_hint(point))
-        return evaluate_paired([contender], n_copies=settings.n_copies, seed=settings.seed,
+        return evaluate_paired([contender], n_copies=options.n_copies, seed=options.seed,
                                window=window)[0][name]
 
-    results, _ = evaluate_paired([learned], n_copies=settings.n_copies, seed=settings.seed, window=window)
+    results, _ = evaluate_paired([learned], n_copies=options.n_copies, seed=options.seed, window=window)
     base = results[learned.name]
     for name, record in chosen.items():
         result = paired_run(name, reference_point(config, name, record))
@@ -469,7 +462,7 @@ def pair_with_references(config: ConsensusConfig, references: dict[str, dict[str
                       paired_cost_stderr=result.stderr, paired_load=result.load, paired_load_slope=slope,
                       paired_learned_cost=base.normalized_cost, paired_learned_stderr=base.stderr,
                       paired_learned_load=base.load, paired_warmup_time=window[0], paired_measure_time=window[1])
-    return {"seed": settings.seed if isinstance(settings.seed, int) else None, "n_copies": settings.n_copies,
+    return {"seed": options.seed if isinstance(options.seed, int) else None, "n_copies": options.n_copies,
             "warmup_time": window[0], "measure_time": window[1], "learned_cost": base.normalized_cost,
             "learned_stderr": base.stderr, "learned_load": base.load}
 
@@ -481,17 +474,13 @@ def _load_slope(config: ConsensusConfig, name: str, record: dict[str, Any],
     channel's best load, positive above it (ET on ALOHA at N = 2 and load 0.65: +6.5). Two runs at one load (a
     saturated channel) give no slope: ``None`` too, with a warning naming both runs (the difference is then the one
     at the loads the two ran at)."""
-    if name in (f"et_{config.mac}", "et_cs"):
-        def point_at(factor: float) -> Point:
-            rho = record["rho"] * factor
-            return _et_point(config, rho) if name != "et_cs" else _et_cs_point(config, rho, record["backoff"])
-    elif name == "centralized":
-        system = dataclasses.replace(config, comm_cost=0.0)
-
-        def point_at(factor: float) -> Point:
-            return centralized_point(system, record["threshold"] * factor, record["target_load"])
-    else:
+    parameter = {f"et_{config.mac}": "rho", "et_cs": "rho", "centralized": "threshold"}.get(name)
+    if parameter is None:
         return None
+
+    def point_at(factor: float) -> Point:
+        return reference_point(config, name, {**record, parameter: record[parameter] * factor})
+
     low, high = run(point_at(1.0 - PAIRED_SLOPE_STEP)), run(point_at(1.0 + PAIRED_SLOPE_STEP))
     slope = (high.normalized_cost - low.normalized_cost) / (high.load - low.load) if high.load != low.load else math.nan
     if not math.isfinite(slope):

@@ -29,6 +29,7 @@ genuine disagreement between the simulated system and the paper's formula (``sim
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -182,22 +183,9 @@ def make_point(
     :param grid: whether the point is the system on its grid (see :attr:`Point.grid`)
     :return: the point
     """
-    return Point(
-        policy_name=policy_name,
-        config=config,
-        make_policy=make_policy,
-        rho=rho,
-        rho_design=rho if rho_design is None else rho_design,
-        params=params,
-        theory=prediction.theory,
-        theory_name=prediction.theory_name,
-        p_theory=prediction.p_theory,
-        theory_discrete=prediction.theory_discrete,
-        theory_exact=prediction.theory_exact,
-        p_discrete=prediction.p_discrete,
-        mean_interevent_design=mean_interevent_design,
-        grid=grid,
-    )
+    return Point(policy_name=policy_name, config=config, make_policy=make_policy, rho=rho,
+                 rho_design=rho if rho_design is None else rho_design, params=params,
+                 mean_interevent_design=mean_interevent_design, grid=grid, **dataclasses.asdict(prediction))
 
 
 @dataclass(frozen=True)
@@ -530,57 +518,29 @@ def run_point(
         """The answer's distance to ``theory`` in standard errors (``None``: no theory, or no error)."""
         return (result.normalized_cost - theory) / result.stderr if theory is not None and result.stderr > 0 else None
 
-    record: dict[str, Any] = {
-        "policy": point.policy_name,
-        "mac": config.mac,
-        "n_agents": n,
-        "rho": point.rho,
-        "rho_design": point.rho_design,
-        "normalized_cost": result.normalized_cost,
-        "stderr": result.stderr,
-        "stderr_statistical": result.stderr_statistical,
-        "discretization_error": result.discretization_error,
-        "time_model": result.time_model,
-        "estimator": result.estimator,
-        "normalized_cost_plain": result.normalized_cost_plain,
-        "stderr_plain": result.stderr_plain,
+    def of_result(*names: str) -> dict[str, Any]:
+        return {name: getattr(result, name) for name in names}
+
+    return {
+        "policy": point.policy_name, "mac": config.mac, "n_agents": n, "rho": point.rho, "rho_design": point.rho_design,
+        **of_result("normalized_cost", "stderr", "stderr_statistical", "discretization_error", "time_model",
+                    "estimator", "normalized_cost_plain", "stderr_plain"),
         "ci95_rel": 1.96 * result.stderr / result.normalized_cost if result.normalized_cost else math.nan,
-        "theory": point.theory,
-        "theory_name": point.theory_name,
-        "z_theory": z_of(point.theory),
-        "theory_discrete": point.theory_discrete,
-        "z_theory_discrete": z_of(point.theory_discrete),
-        "theory_exact": point.theory_exact,
-        "z_theory_exact": z_of(point.theory_exact),
-        "load": result.load,
-        "attempt_load": result.attempt_load,
-        "loss_rate": result.loss_rate,
-        "collision_rate": result.collision_rate,
-        "p_theory": point.p_theory,
-        "p_discrete": point.p_discrete,
-        "tau": config.tau,
-        "dt": config.dt,
-        "tau_steps": config.tau_steps,
+        "theory": point.theory, "theory_name": point.theory_name, "z_theory": z_of(point.theory),
+        "theory_discrete": point.theory_discrete, "z_theory_discrete": z_of(point.theory_discrete),
+        "theory_exact": point.theory_exact, "z_theory_exact": z_of(point.theory_exact),
+        **of_result("load", "attempt_load", "loss_rate", "collision_rate"),
+        "p_theory": point.p_theory, "p_discrete": point.p_discrete,
+        "tau": config.tau, "dt": config.dt, "tau_steps": config.tau_steps,
         "slot": config.slot if channel.scheduled else None,
         "loss_prob": config.loss_prob if channel.uses_loss_prob else None,
-        "delta": point.params.get("delta"),
-        "period": point.params.get("period"),
-        "rate": point.params.get("rate"),
-        "backoff": point.params.get("backoff"),
-        "threshold": point.params.get("threshold"),
-        "bridge_correction": point.params.get("bridge_correction"),
+        **{key: point.params.get(key) for key in ("delta", "period", "rate", "backoff", "threshold",
+                                                   "bridge_correction")},
         "mean_interevent_design": point.mean_interevent_design,
-        "n_copies": result.n_copies,
-        "steps": result.steps,
-        "events": result.events,
-        "warmup_steps": result.warmup_steps,  # measured where the loss probability is unknown (schedule_hint)
-        "sim_time": result.sim_time,
+        # warmup_steps: measured where the loss probability is unknown (schedule_hint)
+        **of_result("n_copies", "steps", "events", "warmup_steps", "sim_time"),
         "target_rel_stderr": target_rel_stderr,
         "target_reached": bool(result.stderr <= target_rel_stderr * result.normalized_cost),
-        "wall_time": result.wall_time,
-        # the drift check between the halves of the measured window (cnet_env.evaluation.drift_statistic)
-        "drift": result.drift,
-        "drift_z": result.drift_z,
-        "drift_detected": result.drift_detected,
+        # drift*: the drift check between the halves of the measured window (cnet_env.evaluation.drift_statistic)
+        **of_result("wall_time", "drift", "drift_z", "drift_detected"),
     }
-    return record
