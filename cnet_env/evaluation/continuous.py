@@ -466,13 +466,10 @@ class RunSettings:
     """The settings every event-by-event simulation takes as keywords (``simulate(..., **options)`` of each event
     form), checked at construction.
 
-    After the measured gaps the *drain* draws further gaps until every measured piece has met its delivery. Where
-    packets are rarely delivered (high load on ALOHA, p near 1 on ``bernoulli``) that takes about 1/f gaps per copy
-    at a delivered fraction f, so it is bounded: in memory, by drawing at most :data:`DRAIN_ELEMENTS` copies × gaps
-    at once (after the first rounds, only for the copies still waiting); in time, by ``drain_seconds`` of wall
-    time. The run stops with a :class:`DrainBudgetError` naming what to change once the budget is spent, or as soon
-    as the delivered fraction measured so far (at a 5σ upper bound) predicts that the drain cannot fit it at the
-    run's own speed, also during the measured gaps.
+    After the measured gaps the *drain* draws further gaps until every measured piece has met its delivery (about
+    1/f gaps per copy at a delivered fraction f), at most :data:`DRAIN_ELEMENTS` copies × gaps at once and within
+    ``drain_seconds`` of wall time: else a :class:`DrainBudgetError` names what to change, as soon as the delivered
+    fraction seen so far (at a 5σ upper bound) predicts that it cannot fit (docs/reliability.md).
 
     :param rng: the generator every draw comes from
     :param n_copies: independent copies (>= 2: the standard error is estimated between them)

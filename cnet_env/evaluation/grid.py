@@ -54,7 +54,6 @@ NEVER_SENDS = "(almost) never sends"
 PROGRESS_AFTER_SECONDS = 3.0
 
 
-
 def _decider(policy: BatchedPolicy, core: ConsensusCore) -> Callable[[np.ndarray], np.ndarray]:
     """``policy.act`` as :func:`evaluate` calls it: ``act(obs, state)`` with ``state`` the true states ``x``
     ``(R, N)`` of every copy for a policy that declares ``observes_state`` (a centralised reference such as

@@ -39,7 +39,6 @@ DRIFT_MIN_COPIES = 16
 _DRIFT_BLOCKS = 64
 
 
-
 def cost_normalization(config: ConsensusConfig) -> float:
     """τ·tr L (τ·N(N − 1) for the cost on the complete graph): what the normalised cost J/(τ·tr L) divides by."""
     return config.topology.cost_normalization(config.tau)
@@ -229,7 +228,6 @@ def quiet_window(n_copies: int, max_steps: int) -> int:
     :return: the window in steps
     """
     return int(min(max_steps, max(1, math.ceil(_QUIET_FACTOR * max_steps / n_copies))))
-
 
 
 def drift_message(checked: Drift, mean: float, steps: int) -> str:
