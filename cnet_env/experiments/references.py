@@ -14,12 +14,9 @@ baselines.evaluate``) on the decision grid, where the learned policy lives (``gr
 Tuning runs are selected on one seed and the chosen setting is then scored on another, so the reported value
 carries no winner's-curse bias from the selection.
 
-With ``paired_with`` (the learned policy as a :class:`~cnet_env.evaluation.paired.Contender` and its own run's
-window), :func:`references_at_load` then scores the learned policy and every chosen reference once more on common
-random numbers (:func:`pair_with_references`: the run settings' seed and copies, one warm-up and one measured
-window in time, :func:`cnet_env.evaluation.paired.evaluate_paired`) and adds to each reference's record the
-paired difference reference − learned, its standard error and z (``paired_difference``, ``paired_stderr``,
-``z_paired``): the noise the two share cancels out of the difference.
+With ``paired_with`` (the learned policy and its own run's window), :func:`references_at_load` then scores the
+learned policy and every chosen reference once more on common random numbers and adds the paired difference
+reference − learned to each reference's record (:func:`pair_with_references`).
 """
 
 from __future__ import annotations
