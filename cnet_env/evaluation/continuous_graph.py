@@ -318,6 +318,9 @@ def simulate(law: continuous.ThresholdExit | continuous.PoissonStarts, topology:
     else:
         start_rate = 0.0
     window_start = float(warmup_time)
+    if not max_time > window_start:  # no window to measure: every copy is already past its end
+        raise ValueError(f"max_time must exceed the warm-up, {window_start:.4g} of simulated time here, got "
+                         f"max_time={max_time:g} (evaluate's max_steps·dt): raise it, or pass a shorter warmup_time")
     if min_window is None:
         starts = max(MIN_STARTS, (1 << 19) // r)
         min_window = max(window_start, starts / start_rate if start_rate > 0.0 else 0.0)

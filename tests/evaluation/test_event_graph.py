@@ -128,6 +128,19 @@ def test_bad_arguments_are_refused() -> None:
         cg.simulate(law, _complete_as_graph(4), 1.0, "aloha", n_copies=1, rng=np.random.default_rng(0))
 
 
+def test_a_max_time_within_the_warm_up_is_refused_not_a_hang() -> None:
+    """A window that would close before it opens (max_time at or under the warm-up) is refused by name, with the
+    given warm-up and with the pilot's (which stops at max_time, so its warm-up lies beyond it); before, the window's
+    closing loop waited for copies already past its end."""
+    law = ct.ThresholdExit(1.0)
+    with pytest.raises(ValueError, match="max_time must exceed the warm-up"):
+        cg.simulate(law, _complete_as_graph(4), 1.0, "aloha", rng=np.random.default_rng(0), warmup_time=5.0,
+                    max_time=5.0)
+    config = ConsensusConfig(n_agents=5, mac="aloha", graph="ring", tau=1.0, dt=0.125)
+    with pytest.raises(ValueError, match="max_steps"):
+        evaluate(EventTriggered(et_delta_for_load(0.5, 5, 1.0)), config, n_copies=16, seed=0, max_steps=8)
+
+
 # --------------------------------------------------------------------------- against the grids (slow)
 class _EtOnTheGrids(EventTriggered):
     """The same trigger, answered by the extrapolation over three grids (the answer before)."""
