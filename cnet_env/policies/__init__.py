@@ -1,7 +1,8 @@
 """The triggering policies: the baselines and the shaped, searchable trigger.
 
-This package is the public entry point of the policies: ``cnet_env.policies.X`` works for every name of
-:mod:`cnet_env.policies.rules` (the baselines, and the helpers that turn a network load into their parameters).
+This package is the public entry point of the policies: ``cnet_env.policies.X`` works for every name of the
+``__all__`` of :mod:`cnet_env.policies.rules` (the baselines, and the helpers that turn a network load into their
+parameters).
 
 * :mod:`cnet_env.policies.rules`: time-triggered, event-triggered (with and without carrier sense), random, the
   centralised scheduler, and the load-to-parameter helpers;
@@ -17,32 +18,7 @@ and :mod:`cnet_env.theory`; below :mod:`cnet_env.experiments`.
 
 from __future__ import annotations
 
-from cnet_env.policies.rules import (
-    BaselinePolicy,
-    CentralizedScheduler,
-    EventTriggered,
-    EventTriggeredCarrierSense,
-    RandomTrigger,
-    TimeTriggered,
-    bridge_exit_prob_small_step,
-    centralized_threshold_guess,
-    et_delta_for_load,
-    random_rate_for_load,
-    tdma_slot_for_load,
-    tt_period_for_load,
-)
+from cnet_env.policies import rules
+from cnet_env.policies.rules import *  # noqa: F403
 
-__all__ = [
-    "BaselinePolicy",
-    "TimeTriggered",
-    "EventTriggered",
-    "EventTriggeredCarrierSense",
-    "RandomTrigger",
-    "CentralizedScheduler",
-    "centralized_threshold_guess",
-    "et_delta_for_load",
-    "tdma_slot_for_load",
-    "tt_period_for_load",
-    "random_rate_for_load",
-    "bridge_exit_prob_small_step",
-]
+__all__ = rules.__all__

@@ -27,7 +27,6 @@ Helpers turn a network load ρ into policy parameters: :func:`et_delta_for_load`
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Any, ClassVar
 
 import numpy as np
@@ -40,7 +39,7 @@ from cnet_env.sim.config import ConsensusConfig, whole_steps
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from cnet_env.sim.topology import Topology, make_topology
-from cnet_env.theory.checks import check_real
+from cnet_env.theory.checks import check_integer, check_n_agents, check_real
 
 __all__ = [
     "BaselinePolicy",
@@ -68,6 +67,11 @@ _EXP_FLOOR = -40.0
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
     """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.theory.checks.check_real`."""
     return check_real(name, value, low=0.0, low_open=not allow_zero)
+
+
+def _n_agents(n_agents: Any) -> int:
+    """An integer N >= 2, by :func:`cnet_env.theory.checks.check_n_agents`."""
+    return check_n_agents(n_agents, minimum=2)
 
 
 def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float | np.ndarray, h: float) -> np.ndarray:
@@ -140,9 +144,7 @@ def add_bridge_crossings(fired: np.ndarray, obs: np.ndarray, delta: float | np.n
         flat_fired[near[rng.random(near.size) < exit_prob]] = True
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# parameters from a network load
-# ---------------------------------------------------------------------------------------------------------------
+# -------- parameters from a network load ---------------------------------------------------------------------------
 def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = None) -> float:
     """Threshold Δ of the event trigger that produces network load ``rho`` (transmission starts × τ per time).
 
@@ -164,8 +166,7 @@ def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = 
     """
     rho = _positive_real("rho", rho)
     tau = _positive_real("tau", tau)
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    n_agents = _n_agents(n_agents)
     mean_target = tau / rho
     if dt is not None:
         dt = _positive_real("dt", dt)
@@ -175,7 +176,7 @@ def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = 
                 "trigger fires at most once per step: use a smaller dt or a smaller rho"
             )
         mean_target -= 0.5 * dt
-    return math.sqrt(mean_target / theory.et_interevent_mean(int(n_agents)))
+    return math.sqrt(mean_target / theory.et_interevent_mean(n_agents))
 
 
 def tdma_slot_for_load(rho: float, tau: float, dt: float) -> float:
@@ -217,14 +218,10 @@ def random_rate_for_load(rho: float, n_agents: int, tau: float) -> float:
     :param tau: transmission time τ > 0
     :return: the rate per agent per unit time
     """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
-    return _positive_real("rho", rho) / (int(n_agents) * _positive_real("tau", tau))
+    return _positive_real("rho", rho) / (_n_agents(n_agents) * _positive_real("tau", tau))
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# the shared machinery: reset/act checks and SB3's predict
-# ---------------------------------------------------------------------------------------------------------------
+# -------- the shared machinery: reset/act checks and SB3's predict -------------------------------------------------
 class BaselinePolicy(BatchedPolicy):
     """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
 
@@ -252,10 +249,8 @@ class BaselinePolicy(BatchedPolicy):
         """
         if not isinstance(config, ConsensusConfig):
             raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
-        if isinstance(n_copies, bool) or not isinstance(n_copies, numbers.Integral) or n_copies < 1:
-            raise ValueError(f"n_copies must be an integer >= 1, got {n_copies!r}")
+        self.n_copies = check_integer("n_copies", n_copies, low=1)
         self.config = config
-        self.n_copies = int(n_copies)
         self.n_agents = config.n_agents
         self.rng = np.random.default_rng(seed_sequence(seed))
         self._configure(config)
@@ -334,9 +329,7 @@ class BaselinePolicy(BatchedPolicy):
             )
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# time-triggered
-# ---------------------------------------------------------------------------------------------------------------
+# -------- time-triggered -------------------------------------------------------------------------------------------
 class TimeTriggered(BaselinePolicy):
     """Time-triggered (TT) consensus: one event per period, the sending agent rotating round-robin.
 
@@ -392,9 +385,7 @@ class TimeTriggered(BaselinePolicy):
         return send
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# event-triggered
-# ---------------------------------------------------------------------------------------------------------------
+# -------- event-triggered ------------------------------------------------------------------------------------------
 class EventTriggered(BaselinePolicy):
     """Event-triggered (ET) consensus, the paper's rule |x_i(t) − x_i(t_k̂)| >= Δ: agent i sends when |e_i| >= Δ.
 
@@ -418,16 +409,8 @@ class EventTriggered(BaselinePolicy):
     the cost or the timing (every arrival resets the differences whoever sent), so a uniform pick is exact.
     Turn it off for the literal per-agent rule.
 
-    On a general graph the side channel is local (``e_i`` restarts only at starts that ``i`` hears), so the
-    tie-break is per neighbourhood: the agents that triggered in one step are taken in a uniformly random order
-    (the order of their crossings within the step) and each sends unless a neighbour taken before it sends,
-    whose start it would have heard first. Agents out of each other's range may send together (and collide at
-    a common neighbour: hidden terminals).
-
-    On TDMA (a channel that :attr:`~cnet_env.sim.channels.Channel.refuses` what cannot start now) only the
-    requests that can start (``can_start``: the slot owners at their slot start) take part in the tie-break; the
-    others are refused by the MAC, start nothing and silence nobody, so they pass unchanged and never displace
-    an owner.
+    On a general graph and on TDMA the tie-break is as :meth:`_one_sender` says (``docs/model.md``, "General
+    communication graphs").
 
     :param delta: threshold Δ > 0
     :param bridge_correction: add the Brownian-bridge crossing test (continuous monitoring)
@@ -610,9 +593,7 @@ class EventTriggeredCarrierSense(EventTriggered):
         return send | expired
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# random reference
-# ---------------------------------------------------------------------------------------------------------------
+# -------- random reference -----------------------------------------------------------------------------------------
 class RandomTrigger(BaselinePolicy):
     """Each agent sends independently with probability ``rate·dt`` per step.
 
@@ -661,9 +642,7 @@ class RandomTrigger(BaselinePolicy):
         return self.rng.random(obs.shape[:2]) < self.prob
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# centralised reference
-# ---------------------------------------------------------------------------------------------------------------
+# -------- centralised reference ------------------------------------------------------------------------------------
 def centralized_threshold_guess(rho: float, n_agents: int, tau: float) -> float:
     """A first threshold θ for :class:`CentralizedScheduler` at load ρ (to be tuned by simulation).
 
@@ -680,8 +659,7 @@ def centralized_threshold_guess(rho: float, n_agents: int, tau: float) -> float:
     rho = _positive_real("rho", rho)
     if rho >= 1.0:
         raise ValueError(f"rho must be in (0, 1) for one packet at a time (a start every tau is load 1), got {rho!r}")
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    n_agents = _n_agents(n_agents)
     return n_agents * (n_agents - 1) * _positive_real("tau", tau) / rho
 
 

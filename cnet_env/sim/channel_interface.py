@@ -284,9 +284,7 @@ class Channel:
         return None
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# what a channel declares and returns, checked (for channels from outside the package)
-# ---------------------------------------------------------------------------------------------------------------
+# -------- what a channel declares and returns, checked (for channels from outside the package) ---------------------
 def check_declarations(cls: type[Channel]) -> None:
     """Check a channel class's declarations: every attribute of :data:`CLOSED_DECLARATIONS` one of its values,
     every one of :data:`FLAG_DECLARATIONS` a bool (a misspelt ``reception_loss`` would otherwise silently mean

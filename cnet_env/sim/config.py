@@ -228,30 +228,12 @@ class ConsensusConfig:
                                  {"loss_prob": loss_prob, "backoff": backoff, "slot": slot, "tdma_reuse": tdma_reuse})
         if self.render_mode is not None and self.render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {self.render_mode!r}")
-        for name, value in (
-            ("n_agents", n),
-            ("dt", dt),
-            ("tau", tau),
-            ("slot", slot),
-            ("loss_prob", loss_prob),
-            ("comm_cost", comm_cost),
-            ("max_cycles", max_cycles),
-            ("tau_steps", tau_steps),
-            ("slot_steps", slot_steps),
-            ("backoff", backoff),
-            ("backoff_steps", backoff_steps),
-            ("graph", graph),
-            ("graph_shape", graph_shape),
-            ("radius", radius),
-            ("graph_seed", graph_seed),
-            ("graph_edges", edges),
-            ("mixing", mixing),
-            ("tdma_reuse", tdma_reuse),
-            ("tdma_colors", colors),
-            ("tdma_slots", tdma_slots),
-            ("params", params),
-            ("channel", channel),
-        ):
+        resolved = dict(n_agents=n, dt=dt, tau=tau, slot=slot, loss_prob=loss_prob, comm_cost=comm_cost,
+                        max_cycles=max_cycles, tau_steps=tau_steps, slot_steps=slot_steps, backoff=backoff,
+                        backoff_steps=backoff_steps, graph=graph, graph_shape=graph_shape, radius=radius,
+                        graph_seed=graph_seed, graph_edges=edges, mixing=mixing, tdma_reuse=tdma_reuse,
+                        tdma_colors=colors, tdma_slots=tdma_slots, params=params, channel=channel)
+        for name, value in resolved.items():
             object.__setattr__(self, name, value)
 
     def _check_graph(self, n: int) -> tuple[str, tuple[int, int] | None, float | None, int, Edges | None]:

@@ -7,26 +7,8 @@ gives the step cost, who restarts ``e`` at a start and what an arrival does, and
 occupancy and decides the packets' fates by the channel's loss rule.
 Estimators that need more than the physics attach a :class:`CoreRecorder` (:mod:`cnet_env.evaluation.estimators`).
 
-Time line of one step ``k`` (decision instants are ``k·dt``):
-
-1. the observation of step ``k`` is what each agent knows at ``k·dt``, after the packets due at ``k·dt`` have
-   arrived;
-2. agents choose actions; the channel admits starts (TDMA refuses, slotted ALOHA defers) and decides their
-   loss; a started packet carries the sender's state at ``k·dt`` (after that instant's arrivals);
-3. every transmission start is known to all agents at once (Assumption 4), so each agent's noise-since-
-   the-last-start ``e`` restarts from 0 in every copy where something started (on a general graph, the side
-   channel is local: only the senders and their neighbours restart ``e``);
-4. the noise over ``[k·dt, (k+1)·dt)`` is drawn exactly (Gaussian increments of variance ``dt``) and the
-   step cost ∫ xᵀLx dt is the Brownian-bridge expectation given the step's end points (unbiased for any dt);
-5. at ``(k+1)·dt`` the packets started at step ``s = k + 1 − τ/dt`` arrive, unless lost. An arrival resets
-   the group to consensus with stale information: every agent ``i`` (sender included) takes the value
-   ``x_j(s) + w_i``, where ``x_j(s)`` is the state the sender broadcast and ``w_i`` the noise ``i`` collected
-   since ``s``. When no other packet arrived during ``(s, s + τ)`` this is exactly the paper's eq. (3), a jump of
-   ``x_j(s) − x_i(s)`` for every ``i ≠ j`` and none for the sender; it also keeps MODEL.md's defining property
-   (right after an arrival every difference ``x_i − x_k`` is the noise ``i`` and ``k`` collected since ``s``) when
-   packets overlap, which only the ``ideal`` and ``bernoulli`` channels deliver: there, literal superposition of
-   eq. (3)'s jumps would subtract stale differences twice and drive the states unstable. Packets started at the
-   same step arrive together; the group then takes the mean of their senders' broadcast states.
+The time line of one step and the arrival rule (the group reset with stale information, its mean over the
+packets of one step) are ``docs/model.md``'s "Time line of one step" and "The arrival rule".
 
 The graph enters through one protocol, :class:`~cnet_env.sim.topology.Topology`, on one path: at a start the
 topology records the transmissions (:meth:`~cnet_env.sim.topology.Topology.expand_starts`), the channel's medium
@@ -54,29 +36,11 @@ from cnet_env.sim.streams import BlockStream, CopySeeds, spawn_generators
 from cnet_env.sim.topology import Medium, Starts, Topology, _count_rows
 
 #: Names of the per-agent observation entries, in order (see :data:`OBS_DOC` for meaning and bounds).
-OBS_NAMES: tuple[str, ...] = (
-    "noise_since_start",
-    "noise_at_step_start",
-    "time_since_start",
-    "channel_busy",
-    "time_since_arrival",
-    "own_in_flight",
-    "access_wait",
-    "can_start",
-    "pending",
-)
+OBS_NAMES: tuple[str, ...] = ("noise_since_start", "noise_at_step_start", "time_since_start", "channel_busy",
+                              "time_since_arrival", "own_in_flight", "access_wait", "can_start", "pending")
 OBS_DIM = len(OBS_NAMES)
-(
-    OBS_E,
-    OBS_E_STEP_START,
-    OBS_TIME_SINCE_START,
-    OBS_BUSY,
-    OBS_TIME_SINCE_ARRIVAL,
-    OBS_OWN_IN_FLIGHT,
-    OBS_ACCESS_WAIT,
-    OBS_CAN_START,
-    OBS_PENDING,
-) = range(OBS_DIM)
+(OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START, OBS_BUSY, OBS_TIME_SINCE_ARRIVAL, OBS_OWN_IN_FLIGHT, OBS_ACCESS_WAIT,
+ OBS_CAN_START, OBS_PENDING) = range(OBS_DIM)
 
 #: Meaning of each observation entry (index: name, meaning, bounds).
 OBS_DOC: dict[str, str] = {

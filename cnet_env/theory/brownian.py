@@ -37,9 +37,7 @@ _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# single Brownian motion in (-Delta, Delta): vectorised series in u = t / Delta^2 (Delta = 1)
-# ----------------------------------------------------------------------------------------------------------------
+# -------- single Brownian motion in (-Delta, Delta): vectorised series in u = t / Delta^2 (Delta = 1) --------------
 _N_EIG_IDX = np.arange(_N_EIGEN, dtype=np.float64)
 _K_EIG = 2.0 * _N_EIG_IDX + 1.0  # 2n+1
 _SIGN_EIG = (-1.0) ** _N_EIG_IDX
@@ -235,9 +233,7 @@ def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArra
     return as_output(d * d * m2_unit(arr / (d * d)), scalar)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Brownian bridge exit probability
-# ----------------------------------------------------------------------------------------------------------------
+# -------- Brownian bridge exit probability -------------------------------------------------------------------------
 def _exp_inplace(x: NDArray[np.float64]) -> NDArray[np.float64]:
     """``exp(x)`` in place for ``x <= 0`` with ``x`` floored at -700 (``e^-700 ~ 1e-304``).
 

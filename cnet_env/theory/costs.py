@@ -32,9 +32,7 @@ __all__ = [
 ]
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# MAC: pure ALOHA (Lemma 3) and TDMA (Theorem 3); normalised costs (Theorems 3 and 4)
-# ----------------------------------------------------------------------------------------------------------------
+# -------- MAC: pure ALOHA (Lemma 3) and TDMA (Theorem 3); normalised costs (Theorems 3 and 4) ----------------------
 def _aloha_success(rho: NDArray[np.float64], n: int) -> NDArray[np.float64]:
     """``P(T_ET > tau)^2`` with ``tau = rho E[T_ET|Delta=1]`` (Delta = 1 wlog)."""
     return surv_unit(rho * et_mean_unit(n)) ** (2 * n)
@@ -245,9 +243,7 @@ def et_aloha_tt_crossover_load_exact(n_agents: int) -> float:
     return math.inf
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Lemma 1, Lemma 2, Theorem 2 (unnormalised)
-# ----------------------------------------------------------------------------------------------------------------
+# -------- Lemma 1, Lemma 2, Theorem 2 (unnormalised) ---------------------------------------------------------------
 def cost_with_delay(cost_no_delay: ArrayLike, mean_delay: ArrayLike, n_agents: int) -> FloatOrArray:
     """Lemma 1 (``lem:delay_cost``): ``J = J̄ + N (N - 1) E[d]``.
 
@@ -318,9 +314,7 @@ def tt_ideal_cost(period: ArrayLike, n_agents: int) -> FloatOrArray:
     return as_output(0.5 * n * (n - 1) * t, s)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Lemma 4: ET vs TT without network effects
-# ----------------------------------------------------------------------------------------------------------------
+# -------- Lemma 4: ET vs TT without network effects ----------------------------------------------------------------
 def et_tt_ideal_cost_ratio(n_agents: int) -> float:
     """Ratio ``J̄̄_ET / J̄̄_TT(T_TT = E[T_ET])`` without network effects (Lemma 4, ``lem:cost_ET``).
 

@@ -26,9 +26,7 @@ __all__ = [
 ]
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# ET inter-event time and ideal cost
-# ----------------------------------------------------------------------------------------------------------------
+# -------- ET inter-event time and ideal cost -----------------------------------------------------------------------
 def et_interevent_survival(t: ArrayLike, n_agents: int, delta: float = 1.0) -> FloatOrArray:
     """Survival function ``P(T_ET > t) = S(t)^N`` of the ET inter-event time.
 

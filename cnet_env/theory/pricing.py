@@ -82,9 +82,7 @@ class EtDesign:
     """Whether the trigger is bridge-corrected (only then is its step-grid answer known exactly)."""
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# exact theory of the discretely (bridge-) monitored trigger
-# ---------------------------------------------------------------------------------------------------------------
+# -------- exact theory of the discretely (bridge-) monitored trigger -----------------------------------------------
 def et_discrete_moments(n_agents: int, delta: float, dt: float) -> tuple[float, float]:
     """Mean inter-event time and per-agent state integral of the bridge-corrected trigger checked every ``dt``.
 
@@ -135,9 +133,7 @@ def et_discrete_cost_normalized(
     return state_integral / (mean * tau) + loss_prob * mean / ((1.0 - loss_prob) * tau) + 1.0
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# the theorems a channel points at
-# ---------------------------------------------------------------------------------------------------------------
+# -------- the theorems a channel points at -------------------------------------------------------------------------
 def et_with_independent_loss(design: EtDesign, loss_prob: float, p_theory: float | None) -> Prediction:
     """ET where each packet is lost by its own coin ``loss_prob`` (0: never), whatever its timing: Theorem 4's
     structure (Lemma 2 with a given p), exact for the model; at the grid its exact discrete counterpart.

@@ -24,9 +24,7 @@ __all__ = [
 ]
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# ET on slotted ALOHA (slot = tau): analogues of Lemma 3 and Theorem 4 (the paper's future work)
-# ----------------------------------------------------------------------------------------------------------------
+# -------- ET on slotted ALOHA (slot = tau): analogues of Lemma 3 and Theorem 4 (the paper's future work) -----------
 # Setting (MODEL.md, ``slotted_aloha``): starts only at t in tau*Z; a trigger waits for the next slot boundary; two or
 # more starts in one slot are all lost; a packet started at a boundary arrives at the next one. Every start (lost
 # or not) restarts every agent's e (Assumption 4), so with Delta = 1 and K = ceil(T/tau), T = min_i T_i (T_i the
