@@ -7,6 +7,5 @@
 * :mod:`cnet_env.envs.torchrl_env`: one batched core as a TorchRL ``EnvBase`` (needs the ``[torchrl]`` extra);
 * :mod:`cnet_env.envs.render`: text and matplotlib rendering of one copy.
 
-Layer: above :mod:`cnet_env.sim` (and :mod:`cnet_env.theory`); it imports nothing of :mod:`cnet_env.evaluation`,
-:mod:`cnet_env.policies` or :mod:`cnet_env.experiments`.
+Layer 3 of :mod:`cnet_env`.
 """

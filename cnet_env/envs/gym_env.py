@@ -18,10 +18,7 @@ from cnet_env.sim.streams import EpisodeSeeds
 class ConsensusGymEnv(gymnasium.Env):
     """Centralised single-agent view of the consensus system (``cnet_env/Consensus-v0``).
 
-    Make it with ``gymnasium.make("cnet_env:cnet_env/Consensus-v0", **kwargs)``: the ``cnet_env:`` prefix
-    imports the package (which registers the id) first, so this works in a fresh process too, e.g. in the
-    workers of SB3's ``make_vec_env(..., vec_env_cls=SubprocVecEnv)`` under any start method. Gymnasium 1.x
-    loads no plugin entry points, so the bare id ``"cnet_env/Consensus-v0"`` needs a prior ``import cnet_env``.
+    Make it with ``gymnasium.make("cnet_env:cnet_env/Consensus-v0", **kwargs)`` (why the prefix: :mod:`cnet_env`).
 
     The physics, channel, reward and episode end are those of
     :class:`~cnet_env.envs.pettingzoo_env.ConsensusParallelEnv` (same core, one copy); only the interface differs:

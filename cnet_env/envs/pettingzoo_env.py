@@ -182,24 +182,17 @@ class ConsensusParallelEnv(ParallelEnv):
     Truncation after ``max_cycles`` steps; never termination (the task is continuing).
 
     ## Arguments
-    ``n_agents`` (int ≥ 2, default 3), ``mac`` (default ``"aloha"``), ``tau`` (> 0, whole steps, default 0.1),
-    ``dt`` (> 0, default 0.01), ``slot`` (TDMA slot ≥ τ, whole steps, default τ), ``loss_prob`` (bernoulli,
-    [0, 1), default 0.1), ``backoff`` (csma backoff window, whole steps, default τ), ``comm_cost`` (λ ≥ 0,
-    default 0), ``max_cycles`` (≥ 1, default 1000), ``render_mode`` (``None``, ``"human"``, ``"ansi"``,
-    ``"rgb_array"``), ``graph`` (``"complete"`` default, ``"ring"``, ``"line"``, ``"star"``, ``"grid"``,
-    ``"random_geometric"``, ``"edges:0-1,…"``, an adjacency matrix or a ``networkx.Graph``), ``graph_shape``
-    (grid), ``radius`` and ``graph_seed`` (random geometric), ``mixing`` (γ ∈ (0, 1], default 1),
-    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole
-    steps" allows a relative deviation of ``cnet_env.sim.config.WHOLE_STEPS_RTOL`` = 1e-6 (float32 values pass); each
-    time and the TDMA frame N·slot may span at most ``cnet_env.sim.config.MAX_STEPS`` = 10⁶ steps of ``dt``. An unknown
-    keyword raises ``TypeError`` ("got an unexpected keyword argument").
+    The keywords of ``ConsensusConfig`` (``docs/model.md``, "Configuration"): ``n_agents`` (≥ 2, default 3), ``mac``
+    (default ``"aloha"``), ``tau`` (> 0, whole steps of ``dt``, default 0.1), ``dt`` (default 0.01), ``slot`` (TDMA,
+    default τ), ``loss_prob`` (bernoulli, default 0.1), ``backoff`` (csma, default τ), ``comm_cost`` (λ ≥ 0, default
+    0), ``max_cycles`` (default 1000), ``render_mode`` (``None``, ``"human"``, ``"ansi"``, ``"rgb_array"``),
+    ``graph`` (default ``"complete"``; ``graph_shape``, ``radius``, ``graph_seed`` for its families), ``mixing``
+    (γ ∈ (0, 1], default 1), ``cost_graph`` and ``tdma_reuse``. An unknown keyword raises ``TypeError``.
 
     ## Making it
-    ``cnet_env.parallel_env(**kwargs)`` (this class), ``cnet_env.env(**kwargs)`` (AEC, order-enforcing),
-    ``cnet_env.raw_env(**kwargs)`` (AEC, unwrapped); with PettingZoo >= 1.27 also
-    ``pettingzoo.make("parallel", "cnet_env/Consensus-v0")``. The centralised Gymnasium view:
-    ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")`` (the ``cnet_env:`` prefix imports the package
-    first, so it works in a fresh process, e.g. a ``SubprocVecEnv`` worker; Gymnasium 1.x loads no plugins).
+    ``cnet_env.parallel_env(**kwargs)`` (this class), ``cnet_env.env(**kwargs)`` / ``cnet_env.raw_env(**kwargs)``
+    (AEC, order-enforcing / unwrapped), ``pettingzoo.make("parallel", "cnet_env/Consensus-v0")`` (PettingZoo >=
+    1.27); the centralised Gymnasium view: ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")`` (:mod:`cnet_env`).
 
     ## Version history
     * v0 (0.1.0): initial release: TDMA, ALOHA, slotted ALOHA, Bernoulli loss, ideal channel.

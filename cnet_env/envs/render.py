@@ -123,20 +123,17 @@ class CopyRenderer:
         t_start, t_end = (k - 1) * core.dt, k * core.dt
         events: list[tuple[float, int, str]] = []
         symbols = []
+        # at the step's start and at its end, the first flag an agent has of each pair (the later symbol wins)
+        marks = (((result.started, t_start, "send", "S"), (result.refused, t_start, "refuse", "R")),
+                 ((result.delivered, t_end, "deliver", "+"), (result.lost, t_end, "lose", "x")))
         for i in range(core.n_agents):
             symbol = "."
-            if result.started[c, i]:
-                events.append((t_start, i, "send"))
-                symbol = "S"
-            elif result.refused[c, i]:
-                events.append((t_start, i, "refuse"))
-                symbol = "R"
-            if result.delivered[c, i]:
-                events.append((t_end, i, "deliver"))
-                symbol = "+"
-            elif result.lost[c, i]:
-                events.append((t_end, i, "lose"))
-                symbol = "x"
+            for pair in marks:
+                for mask, time, kind, mark in pair:
+                    if mask[c, i]:
+                        events.append((time, i, kind))
+                        symbol = mark
+                        break
             symbols.append(symbol)
         self.history.record(t_end, core.x[c], events)
         busy = bool(core.in_flight[c] > 0)

@@ -2,46 +2,12 @@
 
 :class:`ConsensusTorchRLEnv` steps ``R`` copies of the N-agent system in ONE
 :class:`~cnet_env.sim.core.ConsensusCore` (no per-copy Python loop): ``batch_size = [R]`` and one agent group,
-``"agents"``, of N agents. Per step (``td["next"]`` after :meth:`~torchrl.envs.EnvBase.step`):
-
-======================================  ===========  =========  ==================================================
-key                                     shape        dtype      meaning
-======================================  ===========  =========  ==================================================
-``("agents", "observation")``           (R, N, 9)    float32    each agent's local observation
-                                                                (:data:`~cnet_env.sim.core.OBS_NAMES`, bounds of
-                                                                :meth:`~cnet_env.sim.core.ConsensusCore.obs_bounds`)
-``("agents", "action")``                (R, N)       int64      0 silent, 1 transmit (``categorical_actions``;
-                                                                one-hot: (R, N, 2))
-``("agents", "reward")``                (R, N, 1)    ``dtype``  the copy's team reward, −cost − λ·starts
-``("agents", "info", "cost")``          (R, N)       ``dtype``  the copy's unpenalised step cost ∫ xᵀLx dt
-``("agents", "info", <counter>)``       (R, N)       int64      the copy's counts of
-                                                                :data:`~cnet_env.sim.core.COUNTER_KEYS`
-``("agents", "info", <flag>)``          (R, N)       bool       what the agent did: ``started``, ``refused``,
-                                                                ``delivered``, ``lost``
-``"done"``, ``"terminated"``,           (R, 1)       bool       the episode's end (truncation at ``max_cycles``,
-``"truncated"`` (also under                                     never termination: the task is continuing); the
-``"agents"``, (R, N, 1))                                        group's entries repeat the copy's
-``"state"`` (``state=True`` only)       (R, 10·N)    ``dtype``  :meth:`~cnet_env.sim.core.ConsensusCore.state`,
-                                                                for a centralised critic
-======================================  ===========  =========  ==================================================
-
-The info entries sit in the observation spec, as ``VmasEnv`` puts its infos, so collectors carry them; a reset
-gives zero counts, cost 0 and False flags (the keys of :func:`cnet_env.envs.pettingzoo_env.reset_infos`).
-
-**Episodes.** All copies share the episode clock: every copy is done at the same step, after ``max_cycles``
-steps, and a reset restarts every copy (a ``"_reset"`` mask that selects only some copies is refused: the core
-has one clock). Collectors and :meth:`~torchrl.envs.EnvBase.rollout` reset automatically at the horizon.
-
-**Seeding** follows :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`: :meth:`~torchrl.envs.EnvBase.set_seed`
-(or ``reset(seed=...)``) stores a seed that the next reset uses; later episodes continue that seed's sequence
-(:class:`~cnet_env.sim.streams.EpisodeSeeds`). The first episode after ``set_seed(s)`` is therefore exactly
-``ConsensusCore(config, R).reset(seed=EpisodeSeeds().next(s))``: copy 0 is the episode that
-``cnet_env.parallel_env(**config)`` shows after ``reset(seed=s)``.
-
-**Device and dtype.** The simulation runs in numpy (float64) on the CPU; the tensors it returns are put on
-``device`` (actions may come from any device). ``dtype`` (float32 or float64) is that of the reward, the cost and
-the state; the observation is the core's float32. Install with ``pip install "cnet_env[torchrl]"`` (torchrl and
-tensordict pinned; ``import cnet_env`` never imports them). See docs/torchrl.md.
+``"agents"``, of N agents. Its keys and their shapes, episodes (one clock for all copies: a ``"_reset"`` mask that
+selects only some is refused), seeding (that of :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`), device and dtype
+are docs/torchrl.md's "Use" and "Keys". The info entries sit in the observation spec, as ``VmasEnv`` puts its
+infos; a reset gives zero counts, cost 0 and False flags (the keys of
+:func:`cnet_env.envs.pettingzoo_env.reset_infos`). Install with ``pip install "cnet_env[torchrl]"`` (``import
+cnet_env`` never imports torch or torchrl).
 """
 
 from __future__ import annotations

@@ -64,6 +64,9 @@ from cnet_env.sim.streams import EpisodeSeeds, seed_sequence
 MUTABLE_CONFIG_FIELDS: tuple[str, ...] = ("comm_cost", "max_cycles")
 
 
+#: The sub-environments' attributes that :meth:`ConsensusVecEnv.get_attr` reads from the shared config or core.
+_SHARED_ATTRS: frozenset[str] = frozenset({f.name for f in dataclasses.fields(ConsensusConfig)}
+                                          | {"config", "copy_index", "agent_index"})
 # StepResult counters tallied for pop_stats (row 0 of the tally is the cost)
 _COUNTED_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "receptions",
                                   "missed_receptions")
@@ -85,8 +88,7 @@ class ConsensusVecEnv(VecEnv):
     def __init__(self, n_copies: int = 16, *, step_infos: bool = True, **config: Any) -> None:
         if not isinstance(step_infos, bool):
             raise TypeError(f"step_infos must be a bool, got {type(step_infos).__name__} {step_infos!r}")
-        #: whether step infos carry the copy's cost and counts (False: only ``TimeLimit.truncated`` and, at the
-        #: horizon, ``terminal_observation``, which is all SB3 reads; the counts stay in :meth:`pop_stats`)
+        #: whether step infos carry the copy's cost and counts (the class's ``step_infos``)
         self.step_infos = step_infos
         self.config = ConsensusConfig.from_kwargs(**config)
         self.core = ConsensusCore(self.config, n_copies=n_copies)  # validates n_copies
@@ -282,7 +284,7 @@ class ConsensusVecEnv(VecEnv):
             return i // self.n_agents
         if attr_name == "agent_index":
             return i % self.n_agents
-        if attr_name in {f.name for f in dataclasses.fields(ConsensusConfig)}:
+        if attr_name in _SHARED_ATTRS:
             return getattr(self.config, attr_name)
         raise AttributeError(
             f"sub-environments have no attribute {attr_name!r}; available: the ConsensusConfig fields, 'config', "
@@ -312,8 +314,7 @@ class ConsensusVecEnv(VecEnv):
         :param indices: sub-environments (``None``: all)
         """
         targets = self._indices(indices)
-        config_fields = {f.name for f in dataclasses.fields(ConsensusConfig)} | {"config", "copy_index", "agent_index"}
-        if attr_name in config_fields:
+        if attr_name in _SHARED_ATTRS:
             if attr_name not in MUTABLE_CONFIG_FIELDS:
                 raise ValueError(
                     f"{attr_name!r} cannot be changed on a running ConsensusVecEnv (only {MUTABLE_CONFIG_FIELDS}); "

@@ -11,9 +11,8 @@ parameters).
 * :mod:`cnet_env.policies.generalist`: :class:`~cnet_env.policies.generalist.ConditionedThreshold`, a family of
   those rules whose shape is a function of the team size and the load budget (one trigger for any N and L).
 
-Layer: above :mod:`cnet_env.evaluation` (a policy declares what the evaluation reads,
-:class:`cnet_env.evaluation.protocol.BatchedPolicy`, and gives its continuous-time gap law), :mod:`cnet_env.sim`
-and :mod:`cnet_env.theory`; below :mod:`cnet_env.experiments`.
+Layer 4 of :mod:`cnet_env` (a policy declares what the evaluation reads,
+:class:`cnet_env.evaluation.protocol.BatchedPolicy`, and gives its continuous-time gap law).
 """
 
 from __future__ import annotations

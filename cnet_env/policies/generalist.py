@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold
+from cnet_env.policies.shaped import FIRST_KNOTS_TAU, ShapedThreshold, check_rule_json
 from cnet_env.theory.checks import check_integer, check_real, check_reals
 
 __all__ = ["CONDITIONING_FEATURES", "LOG_DELTA_FEATURES", "conditioning_features", "log_delta_features",
@@ -181,16 +181,12 @@ class ConditionedThreshold:
         :raises ValueError: another rule, features other than this version's, a missing field, or a value out of
             range (named)
         """
-        if not isinstance(data, dict):
-            raise TypeError(f"a conditioned_threshold rule is a JSON object, got {type(data).__name__}")
-        if data.get("rule") != "conditioned_threshold":
-            raise ValueError(f"not a conditioned_threshold rule: rule = {data.get('rule')!r}")
+        check_rule_json(data, "conditioned_threshold", ())
         if (tuple(data.get("conditioning_features", ())) != CONDITIONING_FEATURES
                 or tuple(data.get("log_delta_features", ())) != LOG_DELTA_FEATURES):
             raise ValueError(f"the rule's features {data.get('conditioning_features')!r} / "
                              f"{data.get('log_delta_features')!r} are not this version's {CONDITIONING_FEATURES!r} / "
                              f"{LOG_DELTA_FEATURES!r}")
-        missing = [key for key in ("shape_weights", "log_delta_weights", "knots_tau", "backoff_tau") if key not in data]
-        if missing:
-            raise ValueError(f"the rule lacks {', '.join(missing)}")
+        check_rule_json(data, "conditioned_threshold",
+                        ("shape_weights", "log_delta_weights", "knots_tau", "backoff_tau"))
         return cls(data["shape_weights"], data["log_delta_weights"], data["knots_tau"], data["backoff_tau"])

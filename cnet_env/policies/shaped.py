@@ -18,10 +18,7 @@ triggers, and the pending requests with their random backoff on a busy channel.
 With ``g ≡ 0``, ``lost_log_factor = 0`` and ``carry = 0`` the rule *is* ET-CS with Δ = exp(log_delta), decision for
 decision and draw for draw (tested), so a search started there can only improve on ET-CS at equal load.
 
-Why the shape helps: every arrival resets the whole group to consensus with stale information, so the cost
-depends only on *when* starts happen and whether they arrive, not on who sends. The group's disagreement
-grows with the time since the last start, which every agent observes; a threshold that falls with ``s``
-makes the agents send at the times a full-state scheduler would, from local information only.
+Why the shape helps, and how it is searched: ``docs/learned-triggers.md``, "The rule".
 
 The parameters can differ per copy (:meth:`ShapedThreshold.population`): one core then evaluates a whole
 population of candidate rules at once, copies ``k·C … k·C + C − 1`` belonging to candidate ``k``.
@@ -42,7 +39,7 @@ from cnet_env.sim.core import OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, O
 from cnet_env.theory.checks import check_real, check_reals
 
 __all__ = ["DEFAULT_KNOTS_TAU", "FIRST_KNOTS_TAU", "LOG_DELTA_LIMIT", "MAX_BUDGET", "RULE_KEYS", "ShapedThreshold",
-           "knots_for_budget"]
+           "check_rule_json", "knots_for_budget"]
 
 #: The bound on ``log_delta``: Δ = exp(log_delta) is a positive finite double well inside it.
 LOG_DELTA_LIMIT = 700.0
@@ -76,6 +73,17 @@ def knots_for_budget(target_load: float | None) -> tuple[float, ...]:
         raise ValueError(f"target_load must lie in (0, {MAX_BUDGET:g}], got {target_load!r}")
     extra = tuple(round(m / target_load, 6) for m in (1.5, 2.5) if m / target_load > 1.25 * DEFAULT_KNOTS_TAU[-1])
     return DEFAULT_KNOTS_TAU + extra
+
+
+def check_rule_json(data: Any, rule: str, keys: Sequence[str]) -> None:
+    """Refuse ``data`` (TypeError, ValueError) unless it is a dict of ``"rule": rule`` with every key of ``keys``."""
+    if not isinstance(data, dict):
+        raise TypeError(f"a {rule} rule is a JSON object, got {type(data).__name__}")
+    if data.get("rule") != rule:
+        raise ValueError(f"not a {rule} rule: rule = {data.get('rule')!r}")
+    missing = [key for key in keys if key not in data]
+    if missing:
+        raise ValueError(f"the rule lacks {', '.join(missing)}")
 
 
 class _UnlessCarried:
@@ -208,13 +216,7 @@ class ShapedThreshold(EventTriggeredCarrierSense):
         :raises TypeError: ``data`` not a dict, or a field of the wrong type (named)
         :raises ValueError: another rule, a missing field, or a value out of range (named)
         """
-        if not isinstance(data, dict):
-            raise TypeError(f"a shaped_threshold rule is a JSON object, got {type(data).__name__}")
-        if data.get("rule") != "shaped_threshold":
-            raise ValueError(f"not a shaped_threshold rule: rule = {data.get('rule')!r}")
-        missing = [key for key in RULE_KEYS if key not in data]
-        if missing:
-            raise ValueError(f"the rule lacks {', '.join(missing)}")
+        check_rule_json(data, "shaped_threshold", RULE_KEYS)
         return cls(data["log_delta"], data["log_factors"], data["lost_log_factor"], data["carry"], data["backoff"],
                    data["knots_tau"])
 

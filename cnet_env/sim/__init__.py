@@ -9,9 +9,7 @@
 * :mod:`cnet_env.sim.topology`, :mod:`cnet_env.sim.graphs`: who hears whom and the channel's medium, the graphs;
 * :mod:`cnet_env.sim.streams`: the per-copy random streams (the range checks are :mod:`cnet_env.theory.checks`).
 
-Layer: above :mod:`cnet_env.theory` only (the channels price themselves with :mod:`cnet_env.theory.pricing`); it
-imports nothing of :mod:`cnet_env.envs`, :mod:`cnet_env.evaluation`, :mod:`cnet_env.policies` or
-:mod:`cnet_env.experiments`. Importing any module of it first imports :mod:`cnet_env.sim.channels` (below), so the
+Layer 2 of :mod:`cnet_env`. Importing any module of it first imports :mod:`cnet_env.sim.channels` (below), so the
 registry holds the package's own channels before a configuration is validated.
 """
 

@@ -1,27 +1,10 @@
 """Channel models (medium access control) behind one interface, and their registry.
 
-A channel states its admission and its loss rule: which requests start now, which are refused or put off
-(:meth:`Channel.admit`), what each agent knows about its own access (:meth:`Channel.access`, per copy, and its bound
-:meth:`Channel.access_wait_bound`), the requests waiting inside the MAC (:meth:`Channel.pending`), and how packets are
-lost (:attr:`Channel.loss_model` where a packet has one fate, :attr:`Channel.reception_loss` where each reception
-has its own). The topology builds the medium that applies that rule and owns the occupancy and busy sensing
-(:class:`cnet_env.sim.topology.Medium`: the complete graph's :class:`~cnet_env.sim.topology.SharedMedium`, a general
-graph's :class:`~cnet_env.sim.topology.ReceiverMedium`); a channel reads it (:attr:`Channel.medium`) where its access
-depends on it (CSMA's carrier sense) and never asks which graph it is on. The simulator core
-(:mod:`cnet_env.sim.core`) keeps the packets themselves (who sent what, when it arrives), so it holds no branch on the
-channel's name.
-
-A channel class is also the whole description the rest of the package asks for, so that nothing else branches
-on its name: its verdict on continuous start times for the event-by-event simulator of
-:mod:`cnet_env.evaluation.continuous` (:meth:`Channel.event_delivered`, where :meth:`Channel.has_event_form`), how it
-loses packets and the theorem that prices that (:attr:`Channel.uses_loss_prob`, :meth:`Channel.independent_loss`,
-:meth:`Channel.et_prediction`, :meth:`Channel.tt_prediction`, pointing at :mod:`cnet_env.theory.pricing`, whose formulas
-are :mod:`cnet_env.theory`'s), and whether its losses are collisions (:attr:`Channel.collides`). A configuration
-resolves its ``mac`` to the class once (``config.channel``).
-
-Adding a channel to the package is one subclass and one line in :data:`CHANNELS`; from a file of one's own it is
-one subclass and :func:`register_channel` (see ``docs/extending.md``). The tests parametrised over
-:data:`cnet_env.sim.config.MAC_NAMES` pick up the package's own.
+A channel states its admission and its loss rule (:class:`~cnet_env.sim.channel_interface.Channel`: every hook and
+declaration); the topology builds the medium that applies the rule (:class:`cnet_env.sim.topology.Medium`), and
+the core keeps the packets themselves, so nothing outside this module branches on a channel's name
+(``docs/extending.md``, which also shows how to add one: one subclass and one line in :data:`CHANNELS`, or
+:func:`register_channel` from a file of one's own).
 
 All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` counts. Time is the integer
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on

@@ -1,20 +1,15 @@
 """Who hears whom and what disagreement costs: the communication topology the core consults, and its medium.
 
-A topology is one protocol, :class:`Topology`: the core (:mod:`cnet_env.sim.core`) asks it for everything that depends
-on the graph (the step cost ∫ xᵀLx dt and its normalisation, the record of a step's transmissions, which agents
-restart their noise-since-the-last-start ``e``, what the packets that come due do to the states and counters,
-the shape of what agents know of starts and arrivals); it builds the channel's :class:`Medium`, which owns the
-occupancy, busy sensing and the packets' fates by the loss rule the channel declares; the policies ask it which
-senders would disturb each other, the faces how collisions are counted. Two implementations:
+One protocol, :class:`Topology` (what the core, the channels, the policies and the faces ask of a graph), which
+builds the channel's :class:`Medium` (occupancy, busy sensing and the packets' fates by the channel's loss rule).
+Two implementations:
 
 * :class:`CompleteGraph`, the paper's all-to-all graph with its group reset (the fast path, ``graph="complete"``
   with ``mixing=1``): its :class:`SharedMedium` gives a packet one fate, an arrival resets everyone;
-* :class:`GraphTopology`, any undirected connected graph: a broadcast reaches each neighbour separately, its
-  :class:`ReceiverMedium` gives each reception its own fate and a local busy bit, and a reception mixes the
-  sender's stale state into the receiver's (``mixing`` γ).
+* :class:`GraphTopology`, any undirected connected graph: its :class:`ReceiverMedium` gives each reception its own
+  fate and a local busy bit, and a reception mixes the sender's stale state into the receiver's (``mixing`` γ).
 
-:func:`make_topology` (also ``config.topology``) picks one; the graph families, their validation
-(:func:`cnet_env.sim.graphs.normalize_graph`) and the colouring live in :mod:`cnet_env.sim.graphs`.
+:func:`make_topology` (also ``config.topology``) picks one; the graph families live in :mod:`cnet_env.sim.graphs`.
 """
 
 from __future__ import annotations
@@ -404,16 +399,11 @@ class Topology(ABC, Generic[S]):
 
 
 class CompleteGraph(Topology[Starts]):
-    """All-to-all communication, cost on the complete graph's Laplacian L = N·I − 11ᵀ.
+    """All-to-all communication, cost on the complete graph's Laplacian L = N·I − 11ᵀ (tr L = N(N − 1)).
 
-    * every agent hears every start (the paper's one-bit side channel, Assumption 4), so a start restarts every
-      agent's ``e`` in its copy, and the medium is shared: a packet has one fate;
-    * a delivered packet reaches everyone: the group resets to consensus with stale information, each agent
-      ``i`` taking the sender's broadcast state plus the noise ``i`` collected since the packet's start (the
-      mean of the senders' states when several packets of one step arrive together);
-    * tr L = N(N − 1), so the paper's normalised cost is J / (τ·N(N − 1)).
-
-    Everything runs on ``(R, N)`` rows (the fast path): no per-reception record is built.
+    Every start restarts every agent's ``e`` in its copy (Assumption 4), a packet has one fate, and an arrival is
+    the group reset of ``docs/model.md``'s "The arrival rule". Everything runs on ``(R, N)`` rows (the fast path):
+    no per-reception record is built.
 
     :param n_agents: N >= 2
     """
@@ -557,17 +547,10 @@ class CompleteGraph(Topology[Starts]):
 
 
 class GraphTopology(Topology[GraphStarts]):
-    """An undirected connected communication graph with per-receiver receptions and a local side channel.
-
-    * a broadcast by ``j`` reaches each neighbour of ``j`` separately (the channel decides each reception's
-      fate); the sender does not move;
-    * a reception by ``i`` of ``j``'s packet started at ``s`` sets ``x_i ← (1 − γ)·x_i + γ·(x_j(s) + w_i)``, with
-      ``w_i`` the noise ``i`` collected since ``s`` and γ = ``mixing``; several packets received together (one
-      step) enter through the mean of their senders' states;
-    * a start is heard at once by its sender and the sender's neighbours (the local side channel), which restart
-      their ``e``;
-    * the cost is xᵀLx with L the complete graph's Laplacian (``cost_graph="complete"``, as the paper: the team
-      wants global agreement) or the communication graph's (``"communication"``); the normalisation is τ·tr L.
+    """An undirected connected communication graph with per-receiver receptions and a local side channel
+    (``docs/model.md``, "General communication graphs"): each reception has its own fate and moves its receiver by
+    :meth:`reception_states` (several packets of one step through the mean of their senders' states), a start is
+    heard by the sender and its neighbours, and the cost's Laplacian is ``cost_graph``'s (normalised by τ·tr L).
 
     :param n_agents: N >= 2
     :param edges: the edges ``(i, j)``, ``i < j`` (connected, validated by :func:`normalize_graph`)
