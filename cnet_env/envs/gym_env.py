@@ -48,9 +48,8 @@ class ConsensusGymEnv(gymnasium.Env):
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode; the same ``seed`` gives the same episode.
 
         :param seed: a non-negative int, or ``None`` (continue the seed sequence)

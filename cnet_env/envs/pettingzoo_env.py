@@ -202,12 +202,8 @@ class ConsensusParallelEnv(ParallelEnv):
       trajectories of ``tests/sim/test_golden.py`` pin them from here on). A change there would be v1.
     """
 
-    metadata = {
-        "name": "cnet_consensus_v0",
-        "render_modes": ["human", "ansi", "rgb_array"],
-        "render_fps": 10,
-        "is_parallelizable": True,
-    }
+    metadata = {"name": "cnet_consensus_v0", "render_modes": ["human", "ansi", "rgb_array"], "render_fps": 10,
+                "is_parallelizable": True}
 
     def __init__(self, **config: Any) -> None:
         self.config = ConsensusConfig.from_kwargs(**config)
@@ -224,7 +220,6 @@ class ConsensusParallelEnv(ParallelEnv):
         self.state_space = spaces.Box(s_low, s_high, s_low.shape, np.float32)
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
-        self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self._all_false = dict.fromkeys(self.possible_agents, False)
         self._all_true = dict.fromkeys(self.possible_agents, True)
 
@@ -236,9 +231,8 @@ class ConsensusParallelEnv(ParallelEnv):
         """The (cached, always the same object) action space of ``agent``."""
         return self._action_spaces[agent]
 
-    def reset(
-        self, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.sim.streams.EpisodeSeeds`)."""
         obs = self.core.reset(seed=self._seeds.next(seed))[0]
         self.agents = self.possible_agents[:]
@@ -247,11 +241,8 @@ class ConsensusParallelEnv(ParallelEnv):
         self._renderer.start()
         return dict(zip(self.agents, obs, strict=True)), reset_infos(self.agents)
 
-    def step(
-        self, actions: dict[str, Any]
-    ) -> tuple[
-        dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    def step(self, actions: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, float], dict[str, bool],
+                                                     dict[str, bool], dict[str, dict[str, Any]]]:
         """Advance one decision period; ``actions`` must name every live agent exactly once.
 
         :param actions: a dict ``{agent: 0 or 1}`` with one entry per live agent
@@ -260,8 +251,7 @@ class ConsensusParallelEnv(ParallelEnv):
         if type(actions) is not dict and not isinstance(actions, Mapping):
             raise TypeError(
                 f"actions must be a dict keyed by agent name ({self.possible_agents}), mapping each to 0 or 1; "
-                f"got {type(actions).__name__} {actions!r}"
-            )
+                f"got {type(actions).__name__} {actions!r}")
         agents = self.agents
         if not agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
@@ -305,8 +295,7 @@ class ConsensusParallelEnv(ParallelEnv):
         if mode is not None and mode != self.render_mode:
             raise ValueError(
                 f"render mode must be None or the render_mode given at construction ({self.render_mode!r}), "
-                f"got {mode!r}; create the env with render_mode={mode!r} instead"
-            )
+                f"got {mode!r}; create the env with render_mode={mode!r} instead")
         if self.render_mode is None:
             import gymnasium
 
@@ -349,13 +338,9 @@ def env(**config: Any) -> AECEnv:
 
 
 parallel_env.__doc__ = _with_card(
-    "Create the PettingZoo parallel environment, a :class:`ConsensusParallelEnv`; keywords under Arguments."
-)
+    "Create the PettingZoo parallel environment, a :class:`ConsensusParallelEnv`; keywords under Arguments.")
 raw_env.__doc__ = _with_card(
     "Create the unwrapped AEC form (PettingZoo's ``parallel_to_aec_wrapper`` of :func:`parallel_env`), "
-    "PettingZoo's ``raw_env`` convention; keywords under Arguments."
-)
-env.__doc__ = _with_card(
-    "Create the AEC form: PettingZoo's ``OrderEnforcingWrapper`` over :func:`raw_env` (what "
-    "``pettingzoo.utils.conversions.parallel_to_aec`` returns); keywords under Arguments."
-)
+    "PettingZoo's ``raw_env`` convention; keywords under Arguments.")
+env.__doc__ = _with_card("Create the AEC form: PettingZoo's ``OrderEnforcingWrapper`` over :func:`raw_env` (what "
+                         "``pettingzoo.utils.conversions.parallel_to_aec`` returns); keywords under Arguments.")

@@ -165,14 +165,12 @@ class ConsensusVecEnv(VecEnv):
         if actions is None or isinstance(actions, (str, bytes, dict)):
             raise TypeError(
                 f"actions must be an array of {self.num_envs} entries (R·N: one 0/1 per sub-environment), got "
-                f"{type(actions).__name__} {actions!r}"
-            )
+                f"{type(actions).__name__} {actions!r}")
         array = np.asarray(actions)
         if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool):
             raise TypeError(
                 f"actions must be an array of {self.num_envs} numbers or bools (R·N: one 0/1 per sub-environment), "
-                f"got {type(actions).__name__} of dtype {array.dtype}"
-            )
+                f"got {type(actions).__name__} of dtype {array.dtype}")
         if array.size != self.num_envs:
             raise ValueError(f"actions must have {self.num_envs} entries (R·N), got shape {array.shape}")
         self._actions = array
@@ -288,8 +286,7 @@ class ConsensusVecEnv(VecEnv):
             return getattr(self.config, attr_name)
         raise AttributeError(
             f"sub-environments have no attribute {attr_name!r}; available: the ConsensusConfig fields, 'config', "
-            f"'copy_index', 'agent_index', and attributes set with set_attr"
-        )
+            f"'copy_index', 'agent_index', and attributes set with set_attr")
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Attribute of each addressed sub-environment: a config field (e.g. ``"n_agents"``, ``"mac"``),
@@ -318,8 +315,7 @@ class ConsensusVecEnv(VecEnv):
             if attr_name not in MUTABLE_CONFIG_FIELDS:
                 raise ValueError(
                     f"{attr_name!r} cannot be changed on a running ConsensusVecEnv (only {MUTABLE_CONFIG_FIELDS}); "
-                    "create a new ConsensusVecEnv instead"
-                )
+                    "create a new ConsensusVecEnv instead")
             if sorted(targets) != list(range(self.num_envs)):
                 raise ValueError(f"{attr_name!r} is shared by all copies; set it for all sub-environments "
                                  "(indices=None)")

@@ -3,15 +3,11 @@
 Every policy here speaks two protocols at once:
 
 * :class:`cnet_env.evaluation.protocol.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs, state=None)``
-  with ``obs`` of shape ``(R, N, OBS_DIM)`` (copies × agents × observation entries) returning ``(R, N)``
-  bools; this is what :func:`cnet_env.evaluation.evaluate` drives, vectorised over all copies and agents, and
-  each class states there what the evaluation may assume (``time_model``, ``estimator_contract``, …);
-* Stable-Baselines3's ``predict(observation, state=None, episode_start=None, deterministic=True)``, with the
-  observations of :class:`cnet_env.envs.vec_env.ConsensusVecEnv`: ``(R·N, OBS_DIM)`` rows in sub-environment order
-  ``copy·N + agent``; so ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works. Call
-  ``policy.reset(vec_env.config, vec_env.n_copies, seed)`` first: a policy needs the config (``dt``, ``N``,
-  ``tau``) to act. ``episode_start`` (True where a sub-environment starts a new episode) clears the memory of
-  the copies concerned.
+  on ``(R, N, OBS_DIM)`` observations, what :func:`cnet_env.evaluation.evaluate` drives (each class states there
+  what the evaluation may assume: ``time_model``, ``estimator_contract``, …);
+* Stable-Baselines3's ``predict`` on the rows of :class:`cnet_env.envs.vec_env.ConsensusVecEnv`, so
+  ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works after
+  ``policy.reset(vec_env.config, vec_env.n_copies, seed)`` (:meth:`BaselinePolicy.predict`).
 
 Each policy acts only on what an agent knows locally (its own observation row); the one exception, documented
 where it is used, is the tie-break :attr:`EventTriggered.one_sender_per_step`, which emulates the
@@ -41,21 +37,9 @@ from cnet_env.sim.streams import SeedLike, seed_sequence
 from cnet_env.sim.topology import Topology, make_topology
 from cnet_env.theory.checks import check_integer, check_n_agents, check_real
 
-__all__ = [
-    "BaselinePolicy",
-    "TimeTriggered",
-    "EventTriggered",
-    "EventTriggeredCarrierSense",
-    "RandomTrigger",
-    "CentralizedScheduler",
-    "centralized_threshold_guess",
-    "et_delta_for_load",
-    "tdma_slot_for_load",
-    "tt_period_for_load",
-    "random_rate_for_load",
-    "bridge_exit_prob_small_step",
-    "add_bridge_crossings",
-]
+__all__ = ["BaselinePolicy", "TimeTriggered", "EventTriggered", "EventTriggeredCarrierSense", "RandomTrigger",
+           "CentralizedScheduler", "centralized_threshold_guess", "et_delta_for_load", "tdma_slot_for_load",
+           "tt_period_for_load", "random_rate_for_load", "bridge_exit_prob_small_step", "add_bridge_crossings"]
 
 # A Brownian bridge over h from a to b with (Δ−|a|)(Δ−|b|) >= this·h leaves (−Δ, Δ) with probability
 # <= 2·exp(−2·18) ≈ 5e-16 (the largest term of theory.bridge_exit_prob's series), so those agent-steps need
@@ -173,8 +157,7 @@ def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = 
         if mean_target <= dt:
             raise ValueError(
                 f"rho={rho!r} asks for a mean inter-event time tau/rho={mean_target!r} <= dt={dt!r}; a step-based "
-                "trigger fires at most once per step: use a smaller dt or a smaller rho"
-            )
+                "trigger fires at most once per step: use a smaller dt or a smaller rho")
         mean_target -= 0.5 * dt
     return math.sqrt(mean_target / theory.et_interevent_mean(n_agents))
 
@@ -271,13 +254,9 @@ class BaselinePolicy(BatchedPolicy):
         return self._decide(obs)
 
     # -- Stable-Baselines3 --------------------------------------------------------------------------------
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+    def predict(self, observation: np.ndarray, state: tuple[np.ndarray, ...] | None = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """SB3-style prediction for the rows of :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`.
 
         :param observation: ``(R·N, OBS_DIM)`` rows in sub-environment order ``copy·N + agent``, or a single
@@ -292,15 +271,12 @@ class BaselinePolicy(BatchedPolicy):
         if obs.shape == (OBS_DIM,):
             if self.stateful:
                 raise ValueError(
-                    f"{type(self).__name__} keeps memory per copy: pass all (n_copies·N, {OBS_DIM}) rows, not one"
-                )
+                    f"{type(self).__name__} keeps memory per copy: pass all (n_copies·N, {OBS_DIM}) rows, not one")
             return self._decide(obs.reshape(1, 1, OBS_DIM)).reshape(()).astype(np.int64), state
         rows = self.n_copies * self.n_agents
         if obs.ndim != 2 or obs.shape != (rows, OBS_DIM):
-            raise ValueError(
-                f"observation must have shape (n_copies·N, OBS_DIM) = ({rows}, {OBS_DIM}) (as reset with "
-                f"n_copies={self.n_copies}, N={self.n_agents}) or ({OBS_DIM},), got {obs.shape}"
-            )
+            raise ValueError(f"observation must have shape (n_copies·N, OBS_DIM) = ({rows}, {OBS_DIM}) (as reset with "
+                             f"n_copies={self.n_copies}, N={self.n_agents}) or ({OBS_DIM},), got {obs.shape}")
         if episode_start is not None:
             starts = np.asarray(episode_start, dtype=bool).reshape(-1)
             if starts.shape != (rows,):
@@ -325,8 +301,7 @@ class BaselinePolicy(BatchedPolicy):
         if self.config is None:
             raise RuntimeError(
                 f"{type(self).__name__}.reset(config, n_copies, seed) must be called before act()/predict() "
-                "(the policy needs dt, tau and N; for a ConsensusVecEnv pass vec_env.config and vec_env.n_copies)"
-            )
+                "(the policy needs dt, tau and N; for a ConsensusVecEnv pass vec_env.config and vec_env.n_copies)")
 
 
 # -------- time-triggered -------------------------------------------------------------------------------------------
@@ -366,8 +341,7 @@ class TimeTriggered(BaselinePolicy):
         self._follows_schedule = config.channel.scheduled
         if self._follows_schedule and self.period_steps != config.slot_steps:
             raise ValueError(
-                f"on {config.mac} the period is the slot: period={self.period!r} differs from slot={config.slot!r}"
-            )
+                f"on {config.mac} the period is the slot: period={self.period!r} differs from slot={config.slot!r}")
         self._step = np.zeros(self.n_copies, dtype=np.int64)
 
     def _reset_copies(self, copies: np.ndarray) -> None:
@@ -512,9 +486,7 @@ class EventTriggeredCarrierSense(EventTriggered):
     backoffs remain. That system is simulated event by event (:mod:`cnet_env.evaluation.continuous_cs`, which also
     gives its exact cost).
 
-    On a general graph every input is local: an agent senses busy while itself or a neighbour transmits, and
-    only a start it heard cancels its pending request. Agents two hops apart do not sense each other, so their
-    packets can still overlap at a common neighbour (hidden terminals).
+    On a general graph every input is local (busy, the starts that cancel a request): hidden terminals remain.
 
     :param delta: threshold Δ > 0
     :param backoff: backoff window W·dt >= 0 (a whole number of steps); ``None``: τ
@@ -529,13 +501,8 @@ class EventTriggeredCarrierSense(EventTriggered):
     # agents start together): simulated event by event (cnet_env.evaluation.continuous_cs); elsewhere extrapolated
     time_model: ClassVar[TimeModel | None] = "event"
 
-    def __init__(
-        self,
-        delta: float,
-        backoff: float | None = None,
-        bridge_correction: bool = True,
-        one_sender_per_step: bool = True,
-    ) -> None:
+    def __init__(self, delta: float, backoff: float | None = None, bridge_correction: bool = True,
+                 one_sender_per_step: bool = True) -> None:
         super().__init__(delta, bridge_correction, one_sender_per_step)
         self.backoff = None if backoff is None else _positive_real("backoff", backoff, allow_zero=True)
         self.window_steps = 0
@@ -618,8 +585,7 @@ class RandomTrigger(BaselinePolicy):
         self.prob = self.rate * config.dt
         if self.prob > 1.0:
             raise ValueError(
-                f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}"
-            )
+                f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}")
 
     def continuous_gap_law(self) -> PoissonStarts | None:
         """The continuous-time law of the gaps (:mod:`cnet_env.evaluation.continuous`): exponential with rate N·rate

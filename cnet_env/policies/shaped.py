@@ -125,15 +125,9 @@ class ShapedThreshold(EventTriggeredCarrierSense):
     # reference beside it, cnet_env.experiments.references) is: evaluate() keeps the grid answer
     time_model: ClassVar[TimeModel | None] = None
 
-    def __init__(
-        self,
-        log_delta: float,
-        log_factors: Sequence[float] | np.ndarray | None = None,
-        lost_log_factor: float = 0.0,
-        carry: float = 0.0,
-        backoff: float | None = None,
-        knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU,
-    ) -> None:
+    def __init__(self, log_delta: float, log_factors: Sequence[float] | np.ndarray | None = None,
+                 lost_log_factor: float = 0.0, carry: float = 0.0, backoff: float | None = None,
+                 knots_tau: Sequence[float] = DEFAULT_KNOTS_TAU) -> None:
         knots = np.asarray(check_reals("knots_tau", knots_tau), dtype=np.float64)
         if knots.size < 2 or knots[0] != 0.0 or not np.all(np.diff(knots) > 0):
             raise ValueError(f"knots_tau must be increasing, start at 0 and hold at least 2 knots, got {knots_tau!r}")

@@ -72,10 +72,7 @@ class Channel:
     name: ClassVar[str] = "ideal"
     #: the block of the channel's own parameters (:class:`ChannelParams`); an instance is ``config.params``
     Params: ClassVar[type[ChannelParams]] = ChannelParams
-    #: how packets are lost where a packet has one fate (:class:`~cnet_env.sim.topology.SharedMedium` applies it):
-    #: ``"none"``; ``"independent"`` (each packet by its own coin of :attr:`independent_loss_prob`);
-    #: ``"overlap"`` (any two packets overlapping in time are both lost: pure ALOHA); ``"same_slot"`` (two or
-    #: more starts in one slot are lost: slotted ALOHA); ``"same_step"`` (two or more starts in one step: CSMA)
+    #: how packets are lost where a packet has one fate: a rule of :class:`~cnet_env.sim.topology.SharedMedium`
     loss_model: ClassVar[str] = "none"
     #: whether the losses are caused by overlapping packets (counted as collisions) rather than drawn at random
     collides: ClassVar[bool] = False
@@ -90,32 +87,23 @@ class Channel:
     #: whether the MAC owns a round-robin schedule that gives each agent its turn (TDMA): a time-triggered
     #: rule then follows the schedule (``can_start``) instead of a period of its own
     scheduled: ClassVar[bool] = False
-    #: whether a request that cannot start at the step it is made (``can_start`` 0) is refused, dropped with
-    #: nothing sent, rather than kept for a later start (TDMA outside the owner's slot start). Such a request
-    #: starts nothing and silences nobody, so the policies' same-step tie-break
-    #: (:meth:`cnet_env.sim.topology.Topology.keep_apart`) chooses only among the requests that can start
+    #: whether a request that cannot start now (``can_start`` 0) is refused, dropped with nothing sent (TDMA
+    #: outside the owner's slot start), rather than kept for later: the policies' tie-break then skips it
     refuses: ClassVar[bool] = False
     #: whether the MAC draws delays of its own in whole steps (CSMA's backoff): then even a rule whose events
     #: fall on the grid has a grid-dependent answer, and the continuous-time answer is extrapolated
     grid_timing: ClassVar[bool] = False
-    #: how a reception (packet, receiver) is lost where each has its own fate
-    #: (:class:`~cnet_env.sim.topology.ReceiverMedium` applies it): ``"none"``; ``"independent"`` (each
-    #: reception by its own coin of :attr:`independent_loss_prob`); ``"interference"`` (another transmission
-    #: audible at the receiver overlaps the packet in time: the receiver's own, half duplex, or another
-    #: neighbour's, hidden terminals included)
+    #: how a reception (packet, receiver) is lost where each has its own fate: a rule of
+    #: :class:`~cnet_env.sim.topology.ReceiverMedium`
     reception_loss: ClassVar[str] = "none"
     #: whether the system's ``loss_prob`` is this channel's parameter (its packets are lost by independent coins
     #: of that probability: ``bernoulli``); the command lines accept ``--loss-prob`` only there
     uses_loss_prob: ClassVar[bool] = False
-    #: whether the event-by-event simulator (:mod:`cnet_env.evaluation.continuous`) may ask this class for its verdict
-    #: on continuous start times (:meth:`event_delivered`). Read from the class's own body only, never inherited
-    #: (:meth:`has_event_form`): a subclass that changes admission or losses must declare it again
+    #: whether :mod:`cnet_env.evaluation.continuous` may ask this class for its verdict on continuous start times
+    #: (:meth:`event_delivered`); read from the class's own body only (:meth:`has_event_form`)
     event_form: ClassVar[bool] = True
-    #: whether the slotted event-by-event simulator (:mod:`cnet_env.evaluation.continuous_slotted`) may ask this class
-    #: for its verdict on the packets that start together at one slot boundary (:meth:`event_slot_delivered`):
-    #: starts only at multiples of τ, a request between them waits for the next one (and is one request however
-    #: often it is repeated), and a slot's packets' fate follows from how many start in it. Read from the class's
-    #: own body only, never inherited (:meth:`has_slot_event_form`), as :attr:`event_form`
+    #: the same for the slot-by-slot simulator :mod:`cnet_env.evaluation.continuous_slotted`
+    #: (:meth:`event_slot_delivered`, :meth:`has_slot_event_form`)
     slot_event_form: ClassVar[bool] = False
 
     def __init__(self, config: ConsensusConfig, topology: Topology[Any] | None = None) -> None:
@@ -188,8 +176,9 @@ class Channel:
 
     @classmethod
     def has_slot_event_form(cls) -> bool:
-        """Whether :mod:`cnet_env.evaluation.continuous_slotted` may simulate this channel slot by slot: its own class
-        body declares :attr:`slot_event_form`."""
+        """Whether :mod:`cnet_env.evaluation.continuous_slotted` may simulate this channel slot by slot (starts only at
+        multiples of τ, a request waiting for the next, a slot's fate set by how many start in it): its own class
+        body declares :attr:`slot_event_form`, never inherited."""
         return bool(vars(cls).get("slot_event_form", False))
 
     @classmethod

@@ -373,10 +373,8 @@ class CsmaChannel(Channel):
 #: The channel registry: every channel class by its name. The package's own come first, in the order of
 #: :data:`cnet_env.sim.config.MAC_NAMES`; :func:`register_channel` adds others.
 CHANNELS: dict[str, type[Channel]] = registry.CHANNELS  # the same dict: the configuration reads it there
-CHANNELS.update(
-    (cls.name, cls)
-    for cls in (TdmaChannel, AlohaChannel, SlottedAlohaChannel, BernoulliChannel, IdealChannel, CsmaChannel)
-)
+CHANNELS.update((cls.name, cls) for cls in (TdmaChannel, AlohaChannel, SlottedAlohaChannel, BernoulliChannel,
+                                             IdealChannel, CsmaChannel))
 
 #: The names of the package's own channels (never replaced nor removed by :func:`register_channel`).
 BUILTIN_CHANNELS: tuple[str, ...] = tuple(CHANNELS)

@@ -53,17 +53,13 @@ def whole_steps(name: str, duration: float, dt: float) -> int:
     """
     ratio = duration / dt
     if not ratio <= MAX_STEPS:  # also inf and nan
-        raise ValueError(
-            f"{name}/dt must be at most MAX_STEPS={MAX_STEPS} steps, got {name}={duration!r}, dt={dt!r} "
-            f"({ratio:.6g} steps); use a larger dt or a smaller {name}"
-        )
+        raise ValueError(f"{name}/dt must be at most MAX_STEPS={MAX_STEPS} steps, got {name}={duration!r}, dt={dt!r} "
+                         f"({ratio:.6g} steps); use a larger dt or a smaller {name}")
     steps = round(ratio)
     tolerance = min(WHOLE_STEPS_RTOL * max(1.0, ratio), WHOLE_STEPS_MAX_DEVIATION)
     if steps < 1 or abs(ratio - steps) > tolerance:
-        raise ValueError(
-            f"{name} must be a positive whole number of steps of dt={dt!r} (within a relative "
-            f"{WHOLE_STEPS_RTOL:g}), got {name}={duration!r} ({ratio!r} steps)"
-        )
+        raise ValueError(f"{name} must be a positive whole number of steps of dt={dt!r} (within a relative "
+                         f"{WHOLE_STEPS_RTOL:g}), got {name}={duration!r} ({ratio!r} steps)")
     return steps
 
 
@@ -217,8 +213,7 @@ class ConsensusConfig:
             raise ValueError(
                 f"the TDMA frame {frame} must be at most MAX_STEPS={MAX_STEPS} steps, got "
                 f"n_agents={n}, slot={slot!r}, dt={dt!r} ({tdma_slots * slot_steps} steps); use a larger dt, a "
-                "shorter slot or fewer agents"
-            )
+                "shorter slot or fewer agents")
         # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
         backoff, loss_prob = shared["backoff"], shared["loss_prob"]  # backoff's range: whole_steps
         backoff_steps = tau_steps if backoff is None else whole_steps("backoff", backoff, dt)

@@ -315,24 +315,13 @@ class ConsensusCore:
             total_refused = np.count_nonzero(refused)
             if total_refused:
                 refusals = self._count_rows(refused, total_refused)
-        return StepResult(
-            cost=cost,
-            reward=reward,
-            attempts=self._count_rows(want, total_wanted) if total_wanted else self._no_copies,
-            starts=n_started,
-            refusals=refusals,
-            deferrals=(self._no_copies if deferred is None
-                       else self._count_rows(deferred, np.count_nonzero(deferred))),
-            deliveries=n_delivered,
-            losses=n_lost,
-            collisions=collisions,
-            started=started,
-            refused=self._no_agents if refused is None else refused,
-            delivered=delivered,
-            lost=lost,
-            receptions=receptions,
-            missed_receptions=missed,
-        )
+        deferrals = self._no_copies if deferred is None else self._count_rows(deferred, np.count_nonzero(deferred))
+        return StepResult(cost=cost, reward=reward,
+                          attempts=self._count_rows(want, total_wanted) if total_wanted else self._no_copies,
+                          starts=n_started, refusals=refusals, deferrals=deferrals, deliveries=n_delivered,
+                          losses=n_lost, collisions=collisions, started=started,
+                          refused=self._no_agents if refused is None else refused, delivered=delivered, lost=lost,
+                          receptions=receptions, missed_receptions=missed)
 
     def _count_rows(self, mask: np.ndarray, total: int | np.integer) -> np.ndarray:
         # (R, N) bool -> (R,) int64, given the mask's total count (known to the caller from its any-test)

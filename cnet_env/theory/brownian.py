@@ -15,12 +15,7 @@ from scipy import special
 
 from cnet_env.theory.checks import FloatOrArray, as_output, as_real_array, check_delta, real_in
 
-__all__ = [
-    "single_survival",
-    "single_exit_density",
-    "single_killed_second_moment",
-    "bridge_exit_prob",
-]
+__all__ = ["single_survival", "single_exit_density", "single_killed_second_moment", "bridge_exit_prob"]
 
 
 #: Switch point in ``u = t / Delta^2`` between the image (small-time) and eigenfunction (large-time) series.
@@ -263,15 +258,8 @@ def _bridge_levels(r_min: float) -> tuple[int, int]:
     return n_pos, n_neg
 
 
-def _bridge_core(
-    a: NDArray[np.float64],
-    b: NDArray[np.float64],
-    d: Any,
-    m2h: Any,
-    n_pos: int,
-    n_neg: int,
-    out: NDArray[np.float64],
-) -> None:
+def _bridge_core(a: NDArray[np.float64], b: NDArray[np.float64], d: Any, m2h: Any, n_pos: int, n_neg: int,
+                 out: NDArray[np.float64]) -> None:
     """Evaluate the truncated image series of :func:`bridge_exit_prob` on one 1-d chunk into ``out``."""
     ap = d - a  # distances to the barriers, products formed directly (no cancellation near a barrier)
     bp = d - b

@@ -168,18 +168,11 @@ def as_real_array(x: Any, name: str) -> tuple[NDArray[np.float64], bool]:
         if all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in flat):
             return arr.astype(np.float64), arr.ndim == 0
     raise TypeError(
-        f"{name} must be a real number or an array of real numbers, got {type(x).__name__} with dtype {arr.dtype}"
-    )
+        f"{name} must be a real number or an array of real numbers, got {type(x).__name__} with dtype {arr.dtype}")
 
 
-def check_interval(
-    arr: NDArray[np.float64],
-    name: str,
-    low: float,
-    high: float,
-    low_open: bool,
-    high_open: bool,
-) -> None:
+def check_interval(arr: NDArray[np.float64], name: str, low: float, high: float, low_open: bool,
+                   high_open: bool) -> None:
     """Raise ``ValueError`` unless every entry of ``arr`` lies in the given interval (NaN always fails).
 
     :param arr: values to check.
@@ -198,14 +191,8 @@ def check_interval(
         raise ValueError(f"{name} must be {allowed}, got {float(np.ravel(bad)[0])!r}")
 
 
-def real_in(
-    x: Any,
-    name: str,
-    low: float = -math.inf,
-    high: float = math.inf,
-    low_open: bool = True,
-    high_open: bool = True,
-) -> tuple[NDArray[np.float64], bool]:
+def real_in(x: Any, name: str, low: float = -math.inf, high: float = math.inf, low_open: bool = True,
+            high_open: bool = True) -> tuple[NDArray[np.float64], bool]:
     """Convert and range-check a real (array) argument.
 
     :param x: the argument.

@@ -13,23 +13,10 @@ from cnet_env.theory.brownian import LAMBDA0, U_SWITCH, m2_unit_scalar, surv_uni
 from cnet_env.theory.checks import FloatOrArray, as_output, check_n_agents, real_in
 from cnet_env.theory.et import et_ideal_cost_normalized, et_mean_unit
 
-__all__ = [
-    "aloha_loss_prob",
-    "aloha_load_for_loss_prob",
-    "tt_tdma_cost",
-    "tt_cost_normalized",
-    "et_cost_normalized",
-    "et_aloha_cost",
-    "et_aloha_cost_exact",
-    "et_aloha_tt_crossover_load_exact",
-    "et_aloha_tt_crossover_load",
-    "cost_with_delay",
-    "cost_with_loss_and_delay",
-    "tt_cost",
-    "tt_ideal_cost",
-    "et_tt_ideal_cost_ratio",
-    "et_loses_to_tt_from",
-]
+__all__ = ["aloha_loss_prob", "aloha_load_for_loss_prob", "tt_tdma_cost", "tt_cost_normalized", "et_cost_normalized",
+           "et_aloha_cost", "et_aloha_cost_exact", "et_aloha_tt_crossover_load_exact", "et_aloha_tt_crossover_load",
+           "cost_with_delay", "cost_with_loss_and_delay", "tt_cost", "tt_ideal_cost", "et_tt_ideal_cost_ratio",
+           "et_loses_to_tt_from"]
 
 
 # -------- MAC: pure ALOHA (Lemma 3) and TDMA (Theorem 3); normalised costs (Theorems 3 and 4) ----------------------
@@ -157,12 +144,10 @@ def _et_aloha_exact_unit(rho: float, n: int) -> float:
     )
     gap_short = capped - tau * p_long  # E[T; T < tau]
     piece_short = capped - m2_unit_scalar(tau) * s ** (n - 1)  # E[e_1(T)^2; T < tau] (optional stopping)
-    return (
-        et_ideal_cost_normalized(n) / rho
-        + 1.0
-        + (gap_short + piece_short) / (p_long * tau)
-        + (1.0 - p_long) / (p_long * p_long * rho)
-    )
+    return (et_ideal_cost_normalized(n) / rho
+            + 1.0
+            + (gap_short + piece_short) / (p_long * tau)
+            + (1.0 - p_long) / (p_long * p_long * rho))
 
 
 def et_aloha_cost_exact(rho: ArrayLike, n_agents: int) -> FloatOrArray:
@@ -260,13 +245,8 @@ def cost_with_delay(cost_no_delay: ArrayLike, mean_delay: ArrayLike, n_agents: i
     return as_output(j + n * (n - 1) * d, s1 and s2)
 
 
-def cost_with_loss_and_delay(
-    cost_ideal: ArrayLike,
-    loss_prob: ArrayLike,
-    mean_interevent: ArrayLike,
-    mean_delay: ArrayLike,
-    n_agents: int,
-) -> FloatOrArray:
+def cost_with_loss_and_delay(cost_ideal: ArrayLike, loss_prob: ArrayLike, mean_interevent: ArrayLike,
+                             mean_delay: ArrayLike, n_agents: int) -> FloatOrArray:
     """Lemma 2 (``lem:loss_cost``): ``J = J̄̄ + N (N - 1) (p E[T]/(1 - p) + E[d])``.
 
     Assumes i.i.d. inter-event times and losses independent of them with probability ``p``.

@@ -13,17 +13,9 @@ from scipy import integrate, optimize
 from cnet_env.theory.brownian import LAMBDA0, U_SWITCH, m2_unit_scalar, surv_unit, surv_unit_scalar
 from cnet_env.theory.checks import FloatOrArray, as_output, check_delta, check_n_agents, real_in
 
-__all__ = [
-    "et_interevent_survival",
-    "et_interevent_mean",
-    "et_interevent_median",
-    "et_interevent_prob_above_mean",
-    "et_ideal_state_integral",
-    "et_ideal_cost",
-    "et_ideal_cost_per_pair",
-    "et_ideal_cost_normalized",
-    "trigger_step_grid",
-]
+__all__ = ["et_interevent_survival", "et_interevent_mean", "et_interevent_median", "et_interevent_prob_above_mean",
+           "et_ideal_state_integral", "et_ideal_cost", "et_ideal_cost_per_pair", "et_ideal_cost_normalized",
+           "trigger_step_grid"]
 
 
 # -------- ET inter-event time and ideal cost -----------------------------------------------------------------------

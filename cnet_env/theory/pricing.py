@@ -21,19 +21,9 @@ import numpy as np
 
 from cnet_env import theory
 
-__all__ = [
-    "NO_PREDICTION",
-    "EtDesign",
-    "Prediction",
-    "et_discrete_aloha_loss_prob",
-    "et_discrete_cost_normalized",
-    "et_discrete_moments",
-    "et_on_aloha",
-    "et_on_slotted_aloha",
-    "et_with_independent_loss",
-    "tt_periodic",
-    "tt_scheduled",
-]
+__all__ = ["NO_PREDICTION", "EtDesign", "Prediction", "et_discrete_aloha_loss_prob", "et_discrete_cost_normalized",
+           "et_discrete_moments", "et_on_aloha", "et_on_slotted_aloha", "et_with_independent_loss", "tt_periodic",
+           "tt_scheduled"]
 
 
 @dataclass(frozen=True)

@@ -13,15 +13,9 @@ from cnet_env.theory.brownian import LAMBDA0, m2_unit, surv_unit
 from cnet_env.theory.checks import FloatOrArray, as_output, check_n_agents, real_in
 from cnet_env.theory.et import et_mean_unit
 
-__all__ = [
-    "slotted_aloha_loss_prob",
-    "slotted_aloha_packet_loss_prob",
-    "slotted_aloha_busy_slot_fraction",
-    "slotted_aloha_achieved_load",
-    "et_slotted_ideal_cost_normalized",
-    "et_slotted_aloha_cost",
-    "et_slotted_aloha_cost_exact",
-]
+__all__ = ["slotted_aloha_loss_prob", "slotted_aloha_packet_loss_prob", "slotted_aloha_busy_slot_fraction",
+           "slotted_aloha_achieved_load", "et_slotted_ideal_cost_normalized", "et_slotted_aloha_cost",
+           "et_slotted_aloha_cost_exact"]
 
 
 # -------- ET on slotted ALOHA (slot = tau): analogues of Lemma 3 and Theorem 4 (the paper's future work) -----------
@@ -211,10 +205,8 @@ def et_slotted_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     :return: the normalised cost.
     """
     # infinite where no slot is ever delivered (p_SA rounds to 1 far above load 1: the cost is unbounded)
-    return _slotted(
-        rho, n_agents, lambda tau, g, ideal, pf, ps, mm, lost, qf:
-        ideal / (tau * tau * g) + pf / (1.0 - pf) * g + 1.0 if pf < 1.0 else math.inf
-    )
+    return _slotted(rho, n_agents, lambda tau, g, ideal, pf, ps, mm, lost, qf:
+                    ideal / (tau * tau * g) + pf / (1.0 - pf) * g + 1.0 if pf < 1.0 else math.inf)
 
 
 def et_slotted_aloha_cost_exact(rho: ArrayLike, n_agents: int) -> FloatOrArray:
@@ -239,10 +231,6 @@ def et_slotted_aloha_cost_exact(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     :param n_agents: number of agents ``N >= 1``.
     :return: the normalised cost.
     """
-    return _slotted(
-        rho,
-        n_agents,
-        # infinite where no slot is ever delivered, as et_slotted_aloha_cost
-        lambda tau, g, ideal, pf, ps, mm, lost, qf:
-        ideal / (tau * tau * g) + qf / ((1.0 - pf) * tau) + 1.0 if pf < 1.0 else math.inf,
-    )
+    # infinite where no slot is ever delivered, as et_slotted_aloha_cost
+    return _slotted(rho, n_agents, lambda tau, g, ideal, pf, ps, mm, lost, qf:
+                    ideal / (tau * tau * g) + qf / ((1.0 - pf) * tau) + 1.0 if pf < 1.0 else math.inf)
