@@ -413,11 +413,8 @@ def bounded_features(obs: np.ndarray, config: ConsensusConfig, time_cap: float) 
       (``time_since_start >= τ`` and the last arrival is older than that packet's due time). Which is what a
       policy can usefully learn from it (after a loss the group disagrees by more than ``e`` shows), but bounded.
 
-    Why: a network extrapolates arbitrarily on inputs far outside its training data. With the raw clock, a run of
-    collisions makes ``time_since_arrival`` grow without bound, the network leaves its training range, and a
-    learned policy was seen to start sending at every step, busy channel or not: every packet collides, the
-    clock keeps growing, and the copy never recovers (an absorbing failure that long evaluations always find).
-    With bounded features every input stays in the range seen in training.
+    Why: with the raw clock a run of collisions drives ``time_since_arrival`` out of the training range, where a
+    learned policy was seen to send at every step and never recover; bounded inputs stay in that range.
 
     :param obs: observations ``(..., OBS_DIM)``
     :param config: the system (for τ and dt)

@@ -7,18 +7,10 @@ to a first guess of its log-threshold::
 
     shape(N, L) = φ(N, L) · W,         log Δ(N, L, τ) = ½·log τ + ψ(N, L) · w − mean of g at the knots,
 
-so ``rule(N, L, tau, dt)`` is an ordinary :class:`ShapedThreshold`: the agent still reads only its own
-observation (|e_i|, the time since the last start, the lost flag), and the team size and the budget are
-constants of the deployment, known to every agent, like τ. The shape's knots are in units of τ, Δ in units of
-√τ (Brownian disagreement over a time τ), so the map carries over to other τ at the same dt/τ.
-
-The features are bounded over every team size: the team size enters as 2/N (1 at N = 2, → 0 as N grows), never
-as N or log N, so a team of 72 is a small step beyond the 16 trained on rather than a linear extrapolation
-in log N. The budget enters centred and scaled, ℓ = (L − ½)/0.3 (−1.33 … 1.33 over L ∈ [0.1, 0.9]).
-
-The log-threshold guess ψ·w is only where a calibration starts: the load a threshold gives depends on the
-channel's details, so every consumer (the trainer's warm-up, ``training.evaluate``'s calibration) moves
-``log_delta`` to the asked load and reports what it did.
+so ``rule(N, L, tau, dt)`` is an ordinary :class:`ShapedThreshold` (N and L are constants of the deployment, like
+τ). The knots are in units of τ, Δ in units of √τ, so the map carries over to other τ at the same dt/τ; why the
+features are bounded (2/N, ℓ = (L − ½)/0.3): ``docs/learned-triggers.md``, "One trigger for any team size and load
+budget". The guess ψ·w is only where a calibration starts: every consumer moves ``log_delta`` to the asked load.
 """
 
 from __future__ import annotations

@@ -134,9 +134,7 @@ class AlohaChannel(Channel):
     Two starts at the same step overlap; a start while any packet (even an already collided one) still occupies
     the channel loses the new packet and every packet in flight. The sender is not told.
 
-    On a general graph interference is per receiver: neighbour ``i`` misses ``j``'s packet if another
-    transmission audible at ``i`` (its own, half duplex, or another neighbour's, hidden terminals included)
-    overlaps it in time; other neighbours of ``j`` may still receive it.
+    On a general graph interference is per receiver (:class:`~cnet_env.sim.topology.ReceiverMedium`).
     """
 
     name = "aloha"
@@ -304,9 +302,7 @@ class CsmaChannel(Channel):
     later); ``access_wait`` is the time until the agent's next start opportunity: its retry when pending, else
     the channel's remaining occupancy. One uniform per copy × agent is drawn every step for the backoffs.
 
-    On a general graph sensing is local: agent ``i`` senses busy only while itself or a neighbour is
-    transmitting. Two agents out of each other's range may then transmit together, and a common neighbour
-    misses both (hidden terminals): receptions are lost by the interference rule of pure ALOHA.
+    On a general graph sensing is local, so hidden terminals collide by pure ALOHA's interference rule.
     """
 
     name = "csma"
