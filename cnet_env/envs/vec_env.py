@@ -12,19 +12,15 @@ work for this package. Measured with SuperSuit 3.11.0 (each point is checked whe
 
 :class:`ConsensusVecEnv` replaces it.
 
-Layout: ``R`` copies of the N-agent system are stepped together in ONE :class:`~cnet_env.sim.core.ConsensusCore`;
-sub-environment ``i = copy·N + agent`` is one agent of one copy, so ``num_envs = R·N`` and a single policy
-acts for every agent on its own local observation (parameter sharing). Every sub-environment of a copy gets
-that copy's team reward. All copies share the episode horizon ``max_cycles``: when it is reached, every
-sub-environment is done at the same step, each info carries its ``terminal_observation`` and
-``TimeLimit.truncated = True``, the core starts the next episode in all copies, and the returned observation
-is the first of the new episode (SB3's same-step autoreset, as in ``DummyVecEnv``).
+Layout (``docs/learned-triggers.md``): ``R`` copies stepped together in ONE
+:class:`~cnet_env.sim.core.ConsensusCore`; sub-environment ``i = copy·N + agent`` is one agent of one copy
+(parameter sharing), with its copy's team reward. All copies share the horizon ``max_cycles``: every
+sub-environment is then done at once, with ``terminal_observation`` and ``TimeLimit.truncated = True``, and the
+returned observation starts the next episode (SB3's same-step autoreset, as in ``DummyVecEnv``).
 
-Seeding follows ``DummyVecEnv``: :meth:`ConsensusVecEnv.seed` stores a seed that the next :meth:`reset` uses
-once; later episodes (autoresets, resets without a new seed) continue that seed's sequence, so a run is
-reproducible from its seed and no two episodes repeat. From each episode seed the core spawns one
-independent stream per copy, so copies differ, and copy 0 sees exactly the episode that the PettingZoo env
-``parallel_env(**config)`` shows after ``reset(seed=seed)``.
+Seeding follows ``DummyVecEnv``: :meth:`ConsensusVecEnv.seed` stores a seed that the next :meth:`reset` uses once;
+later episodes continue its sequence (:class:`~cnet_env.sim.streams.EpisodeSeeds`), and copy 0 sees exactly the
+episode that ``parallel_env(**config)`` shows after ``reset(seed=seed)``.
 """
 
 from __future__ import annotations

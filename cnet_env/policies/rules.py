@@ -366,21 +366,17 @@ class EventTriggered(BaselinePolicy):
     ``e_i`` (observation ``noise_since_start``) is the agent's noise since the last transmission start by anyone,
     which is what the paper's trigger measures (control jumps excluded).
 
-    With decisions every ``dt`` a check at step ends misses the excursions of the path inside a step, delaying
-    every event (by O(√dt) in the threshold). ``bridge_correction=True`` removes that: if ``|e_i| < Δ`` at the
-    step end, the agent still triggers with the probability that the Brownian bridge between the step's end
-    points (``noise_at_step_start`` → ``noise_since_start`` over ``dt``) left (−Δ, Δ)
-    (:func:`cnet_env.theory.bridge_exit_prob`). Given the end points the steps' bridges are independent, so the
-    event then falls exactly at the end of the step that contains the continuous trigger's event: the
-    inter-event time is ``dt·⌈T_ET/dt⌉``, with mean E[T_ET] + dt/2 (see :func:`et_delta_for_load`), and the
-    statistics converge to the paper's continuous trigger as dt → 0 with an O(dt) error instead of O(√dt).
+    A check at step ends misses the path's excursions inside a step (an O(√dt) delay). ``bridge_correction=True``
+    removes that: if ``|e_i| < Δ`` at the step end, the agent still triggers with the probability that the
+    Brownian bridge between the step's end points (``noise_at_step_start`` → ``noise_since_start``) left (−Δ, Δ)
+    (:func:`cnet_env.theory.bridge_exit_prob`), so the event falls exactly at the end of the step that holds the
+    continuous trigger's: the inter-event time is ``dt·⌈T_ET/dt⌉``, mean E[T_ET] + dt/2 (:func:`et_delta_for_load`).
 
     ``one_sender_per_step=True``: if several agents of a copy trigger in the same step, one of them (uniformly
-    at random) sends. In continuous time two agents never trigger at the same instant: the first crossing's
-    start is broadcast at once (Assumption 4) and restarts every other agent's ``e`` before it reaches Δ. Within
-    one step the discrete rule cannot see which came first, so without the tie-break a coarse ``dt`` would add
-    same-step collisions on ALOHA that the continuous system does not have. Which agent sends does not change
-    the cost or the timing (every arrival resets the differences whoever sent), so a uniform pick is exact.
+    at random) sends. In continuous time the first crossing's start is broadcast at once (Assumption 4) and
+    restarts every other ``e`` before it reaches Δ; within a step the rule cannot see which came first, so without
+    the tie-break a coarse ``dt`` would add same-step collisions the continuous system does not have. Who sends
+    does not change the cost or the timing (every arrival resets the differences), so a uniform pick is exact.
     Turn it off for the literal per-agent rule.
 
     On a general graph and on TDMA the tie-break is as :meth:`_one_sender` says (``docs/model.md``, "General

@@ -301,11 +301,8 @@ def check_admission(channel: Channel, admission: object, want: np.ndarray, waiti
                     step: int) -> None:
     """Check what a channel's :meth:`Channel.admit` returned against the requests it was given.
 
-    A start, refusal or deferral must be of an agent that asked to transmit at this step (``want``) or whose
-    earlier request waits inside the MAC (``waiting``, what :meth:`Channel.pending` said before the call); no
-    agent is both started and refused or deferred; every mask is an ``(R, N)`` numpy bool array (or ``None``
-    where :class:`Admission` allows it). One vectorised subset test per mask given: the core runs it at every
-    step of a channel from outside the package (:func:`cnet_env.sim.channels.register_channel`).
+    A start, refusal or deferral must be of an agent that asked now (``want``) or whose earlier request waits in
+    the MAC (``waiting``); the core runs this at every step of a channel from outside the package.
 
     :param channel: the channel that answered
     :param admission: what its :meth:`Channel.admit` returned

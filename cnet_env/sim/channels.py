@@ -395,9 +395,8 @@ def register_channel(cls: type[Channel], *, replace: bool = False) -> type[Chann
     process: with a process backend (``backend="process"``, Ray) the module that registers must be imported by
     the workers as well.
 
-    What it declares is checked here (:func:`check_declarations`: ``loss_model`` and ``reception_loss`` among
-    their values, the flags bools), and what its :meth:`~Channel.admit` returns is checked by the core at every
-    step (:func:`check_admission`: only requests start, are refused or deferred; ``(R, N)`` bool masks).
+    What it declares is checked here (:func:`check_declarations`), what its :meth:`~Channel.admit` returns by the
+    core at every step (:func:`check_admission`).
 
     :param cls: a subclass of :class:`Channel` whose own class body sets ``name``
     :param replace: allow replacing another class registered earlier under the same name by this function (the

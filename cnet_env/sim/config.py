@@ -16,20 +16,15 @@ from cnet_env.sim.registry import CHANNELS
 from cnet_env.sim.topology import COST_GRAPHS, Topology, make_topology
 from cnet_env.theory.checks import check_integer, check_real
 
-#: The package's own channel models (medium access control protocols): the names of the channel registry
-#: :data:`cnet_env.sim.registry.CHANNELS` (filled by :mod:`cnet_env.sim.channels`, which :mod:`cnet_env.sim` imports
-#: first), in its order. ``ConsensusConfig(mac=...)`` accepts every name registered
-#: at construction time, those of :func:`cnet_env.sim.channels.register_channel` included.
+#: The package's own channel models (medium access control protocols), in the order of the channel registry
+#: :data:`cnet_env.sim.registry.CHANNELS`; ``ConsensusConfig(mac=...)`` accepts every name registered by then.
 MAC_NAMES: tuple[str, ...] = tuple(CHANNELS)
 
 #: Render modes of the PettingZoo and Gymnasium faces.
 RENDER_MODES: tuple[str, ...] = ("human", "ansi", "rgb_array")
 
-#: Relative tolerance of :func:`whole_steps`: a time that should be a whole number of steps of ``dt`` may differ
-#: from one by this fraction of the step count. Float64 round-off (``0.3 / 0.1 = 2.9999999999999996``) is
-#: ~1e-16; a float32 value (``np.float32(0.1)``) is off by up to 2⁻²⁴ ≈ 6e-8 of itself, so a float32 τ over a
-#: float32 dt is off by up to ~1.2e-7: 1e-6 accepts both with margin and still refuses any fraction of a step
-#: that a person would write (10.5 steps, 10.01 steps).
+#: Relative tolerance of :func:`whole_steps`: float64 round-off (``0.3 / 0.1``, ~1e-16) and a float32 τ over a
+#: float32 dt (~1.2e-7) pass; any fraction of a step a person would write (10.5 steps, 10.01 steps) does not.
 WHOLE_STEPS_RTOL = 1e-6
 #: Cap of that tolerance in steps, whatever the count: a quarter step is never taken for a whole one.
 WHOLE_STEPS_MAX_DEVIATION = 0.25
