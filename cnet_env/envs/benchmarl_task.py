@@ -1,25 +1,14 @@
 """BenchMARL face: the batched TorchRL env (:class:`~cnet_env.envs.torchrl_env.ConsensusTorchRLEnv`) as a task.
 
-BenchMARL's algorithms (MAPPO, IPPO, …) train on a :class:`benchmarl.environments.TaskClass`. This module
-follows BenchMARL's own pattern for a new environment (its ``examples/extending/task`` and the VMAS tasks): an
-enum :class:`CnetTask` of tasks and their class :class:`CnetTaskClass`, whose ``get_env_fun`` builds one
-:class:`~cnet_env.envs.torchrl_env.ConsensusTorchRLEnv` of ``num_envs`` copies (already vectorised: BenchMARL
-then wraps no ``SerialEnv`` around it). The task's config is that of the system (every keyword of
-:class:`~cnet_env.sim.config.ConsensusConfig`: ``n_agents``, ``mac``, ``tau``, ``dt``, ``comm_cost``,
-``max_cycles``, …) plus ``target_load``, a load budget (see :class:`LoadPrice`). Since it lives outside
-BenchMARL's package it is not in BenchMARL's hydra registry: build it in Python,
+BenchMARL's own pattern for a new environment (its ``examples/extending/task`` and the VMAS tasks): an enum
+:class:`CnetTask` of tasks and their class :class:`CnetTaskClass`, whose ``get_env_fun`` builds one
+:class:`~cnet_env.envs.torchrl_env.ConsensusTorchRLEnv` of ``num_envs`` copies. The task's config is the system's
+(every :class:`~cnet_env.sim.config.ConsensusConfig` keyword) plus :data:`TASK_KEYS` (``target_load``, a load
+budget: :class:`LoadPrice`). It is not in BenchMARL's hydra registry: build it in Python,
 ``CnetTask.CONSENSUS.get_task(config={"n_agents": 6, "mac": "aloha"})``, and hand it to
-``benchmarl.experiment.Experiment`` (``python -m training.benchmarl`` does, docs/torchrl.md).
-
-What the networks see and are rewarded with (the env's transforms, :meth:`CnetTaskClass.get_env_transforms`):
-
-* observations are :func:`policy_features` of the env's: the ``bounded`` feature map of SB3's training
-  (:func:`cnet_env.envs.vec_env.bounded_features`) with its clocks in units of τ, so every input is O(1);
-* rewards are scaled by :func:`reward_scale` (the step's cost in units of the normalised cost rate);
-* with a ``target_load``, every start is charged a price μ that :class:`LoadPrice` moves by dual ascent.
-
-Install with ``pip install "cnet_env[benchmarl]"`` (its own pins: BenchMARL 1.5.2 needs torchrl < 0.12, the
-``[torchrl]`` extra pins 0.15; docs/torchrl.md). ``import cnet_env`` never imports this module.
+``benchmarl.experiment.Experiment`` (``python -m training.benchmarl`` does). What the networks see and are
+rewarded with (:meth:`CnetTaskClass.get_env_transforms`), and the ``[benchmarl]`` extra's pins: docs/torchrl.md,
+"BenchMARL". ``import cnet_env`` never imports this module.
 """
 
 from __future__ import annotations

@@ -26,10 +26,8 @@ class ConsensusGymEnv(gymnasium.Env):
     * action: ``MultiBinary(N)``, entry i = 1 asks agent i to transmit;
     * observation: the global state, ``Box(N + 9N,)`` float32 (states centred on their mean, then every
       agent's local observation);
-    * reward: the team reward; ``info`` has the unpenalised ``cost``, the group counts (``attempts``,
-      ``starts``, ``deliveries``, ``losses``, ``collisions``, ``refusals``, ``deferrals``) and the per-agent
-      ``(N,)`` bool arrays ``started``, ``refused``, ``delivered``, ``lost``; the reset info has the same keys
-      (cost 0.0, counts 0, all-False arrays);
+    * reward: the team reward; ``info`` has the unpenalised ``cost``, the group counts of ``GROUP_INFO_KEYS`` and
+      ``(N,)`` bool arrays of ``AGENT_FLAG_KEYS`` (:mod:`cnet_env.envs.pettingzoo_env`), zeros at the reset;
     * ``terminated`` is always False, ``truncated`` becomes True after ``max_cycles`` steps.
 
     Keyword arguments as for the PettingZoo env.
