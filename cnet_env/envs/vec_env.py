@@ -496,13 +496,3 @@ class VecObsTransform(VecEnvWrapper):
                 if "terminal_observation" in info:
                     info["terminal_observation"] = self.transform(info["terminal_observation"])
         return self.transform(cast(np.ndarray, obs)), rewards, dones, infos
-
-
-class VecFoldSign(VecObsTransform):
-    """Apply :func:`fold_sign` to every observation, terminal observations included.
-
-    :param venv: the VecEnv to wrap
-    """
-
-    def __init__(self, venv: VecEnv) -> None:
-        super().__init__(venv, fold_sign)

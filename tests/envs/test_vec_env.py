@@ -19,7 +19,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 import cnet_env
-from cnet_env.envs.vec_env import ConsensusVecEnv, VecFoldSign, feature_map, fold_sign
+from cnet_env.envs.vec_env import ConsensusVecEnv, VecObsTransform, feature_map, fold_sign
 from cnet_env.policies import EventTriggered
 from cnet_env.sim.core import OBS_BUSY, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_ARRIVAL, OBS_TIME_SINCE_START
 
@@ -395,7 +395,7 @@ def test_render_modes():
 
 def test_fold_sign_and_wrapper():
     """fold_sign picks one representative per (e, e_step_start) ↔ (−e, −e_step_start) pair, leaves the rest alone,
-    and VecFoldSign applies it to observations and terminal observations."""
+    and VecObsTransform(venv, fold_sign) applies it to observations and terminal observations."""
     rng = np.random.default_rng(11)
     obs = rng.normal(size=(50, OBS_DIM)).astype(np.float32)
     flipped = obs.copy()
@@ -408,7 +408,7 @@ def test_fold_sign_and_wrapper():
     np.testing.assert_array_equal(folded[:, others], obs[:, others])
     np.testing.assert_array_equal(fold_sign(folded), folded)
 
-    raw, wrapped = make_env(), VecFoldSign(make_env())
+    raw, wrapped = make_env(), VecObsTransform(make_env(), fold_sign)
     raw.seed(12)
     wrapped.seed(12)
     raw.reset()
