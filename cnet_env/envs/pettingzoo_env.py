@@ -133,11 +133,10 @@ class ConsensusParallelEnv(ParallelEnv):
     arrives, every other agent jumps by xⱼ(s) − xᵢ(s). The channel (``mac``) decides what starts and what is
     lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss), ``ideal`` or ``csma``
     (non-persistent carrier sensing; see ``cnet_env.MAC_NAMES``). Every agent learns at once that a transmission started
-    (the paper's one-bit side channel), but not whether it collided. On another communication graph (``graph``) a
-    broadcast reaches each neighbour of the sender separately, interference is per receiver (half duplex and hidden
-    terminals), a reception moves only its receiver (``mixing`` γ), and the side channel is local: an agent hears its
-    own and its neighbours' starts only. See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time-
-    versus Event-Triggered Consensus of a Single-Integrator Multi-Agent System".
+    (the paper's one-bit side channel), but not whether it collided. On another communication graph (``graph``)
+    receptions, interference and the side channel are per receiver. See ``docs/model.md`` and Meister, Dürr,
+    Allgöwer, "Shared Network Effects in Time- versus Event-Triggered Consensus of a Single-Integrator Multi-Agent
+    System".
 
     ## Agents
     ``agent_0 … agent_{N-1}``, all alive for the whole episode.

@@ -628,13 +628,10 @@ def centralized_threshold_guess(rho: float, n_agents: int, tau: float) -> float:
 class CentralizedScheduler(BaselinePolicy):
     """A reference with full information: one start at a time, when the group's disagreement reaches θ.
 
-    Not a trigger an agent could run: it sees every state. At each decision, in every copy where the channel
-    is free (no packet in flight) and ``xᵀLx >= θ`` (L the complete graph's Laplacian, so
-    ``xᵀLx = N·Σx_i² − (Σx_i)²``), one agent, chosen uniformly at random, starts. On the complete graph the
-    sender's identity does not change what arrives (every arrival resets the differences whoever sent), and
-    with one packet at a time nothing ever collides, on any channel that starts a request at once (``aloha``,
-    ``bernoulli`` (whose independent losses remain), ``ideal``). θ sets the load (tune it by simulation from
-    :func:`centralized_threshold_guess`).
+    Not a trigger an agent could run: it sees every state. At each decision, in every copy where the channel is
+    free and ``xᵀLx = N·Σx_i² − (Σx_i)² >= θ``, one agent, chosen uniformly at random, starts (on the complete
+    graph who sends does not change what arrives). With one packet at a time nothing collides on a channel that
+    starts a request at once. θ sets the load (tune it by simulation from :func:`centralized_threshold_guess`).
 
     It shows what coordination achieves at a load among schemes that send one packet at a time on a threshold
     of the current disagreement; it is not a proven optimum (a rule could, for example, wait for a packet in

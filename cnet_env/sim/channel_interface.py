@@ -37,12 +37,9 @@ class ChannelParams:
     """A channel's own parameters: one frozen block per channel class (:attr:`Channel.Params`), which checks its
     values in ``__post_init__`` (a ``ValueError`` naming the parameter and its range).
 
-    The configuration builds the block of its channel (``config.params``): the fields that share a name with a
-    top-level keyword of :class:`~cnet_env.sim.config.ConsensusConfig` (``loss_prob``, ``backoff``, ``slot``,
-    ``tdma_reuse``: :data:`~cnet_env.sim.config.SHARED_PARAMS`, the user API of the package's channels) take its
-    value, the others come from ``ConsensusConfig(mac_params={...})``. The block that declares a shared keyword
-    checks it for every configuration, whatever its channel; what needs the time grid (whole steps of ``dt``,
-    ``slot >= tau``) the configuration checks. This base block, the ``ideal`` channel's, has none.
+    The configuration builds it (``config.params``): the fields named in
+    :data:`~cnet_env.sim.config.SHARED_PARAMS` from its own keywords (each checked by the block that declares it,
+    on every channel), the others from ``mac_params`` (``docs/extending.md``). This base block, ``ideal``'s, has none.
     """
 
 
@@ -62,11 +59,8 @@ class Channel:
     """Base channel: everyone may start at any step, nothing is ever lost (the ``ideal`` channel).
 
     A channel states its admission (:meth:`admit`, :meth:`access`, :meth:`pending`) and its loss rule
-    (:attr:`loss_model` where a packet has one fate, :attr:`reception_loss` where each reception has its own); the
-    topology builds the :attr:`medium` that applies the rule and owns the occupancy and busy sensing
-    (:class:`cnet_env.sim.topology.Medium`). Subclasses override what differs; the class attributes describe the
-    channel to the rest of the package (estimators, parameter choices, theory) so that nothing else needs to know
-    it by name.
+    (:attr:`loss_model`, :attr:`reception_loss`), which the :attr:`medium` applies. Subclasses override what
+    differs; the class attributes describe the channel to the rest of the package (``docs/extending.md``).
     """
 
     name: ClassVar[str] = "ideal"

@@ -289,17 +289,10 @@ class ReceiverMedium(Medium[GraphStarts]):
 class Topology(ABC, Generic[S]):
     """What the core, the channels, the policies and the faces ask of a communication topology.
 
-    A topology holds no run state (one object may serve many cores): it answers with the arrays it is given.
-    The core asks it, at every step, for
-
-    * the step cost (:meth:`step_cost`) and its normalisation (:meth:`cost_normalization`);
-    * the record of the transmissions that start (:meth:`expand_starts`), which its :class:`Medium` (built once
-      per channel, :meth:`medium`) reads to decide their fates, and who restarts ``e`` then (:meth:`restart_noise`);
-    * what the packets that come due do to the states and the counters (:meth:`arrive`);
-    * the shape of what each agent knows of starts and arrivals (:meth:`agent_clock`).
-
-    The policies ask it which simultaneous senders would disturb each other (:meth:`keep_apart`), the faces how
-    to turn collisions into a rate (:meth:`collision_rate`). See ``docs/extending.md`` for a new kind of topology.
+    A topology holds no run state (one object may serve many cores): it answers with the arrays it is given. The
+    core asks it at every step for the methods below up to :meth:`arrive`; the policies ask it which simultaneous
+    senders would disturb each other (:meth:`keep_apart`), the faces how to turn collisions into a rate
+    (:meth:`collision_rate`). See ``docs/extending.md`` for a new kind of topology.
     """
 
     #: short name (display, tests)
