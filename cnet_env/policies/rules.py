@@ -16,8 +16,7 @@ where it is used, is the tie-break :attr:`EventTriggered.one_sender_per_step`, w
 All randomness comes from one ``np.random.Generator`` per policy, made from the seed given to :meth:`reset`
 (one stream for all copies, so a copy's draws depend on the number of copies, unlike the simulator's noise).
 
-Helpers turn a network load ρ into policy parameters: :func:`et_delta_for_load`, :func:`tdma_slot_for_load`,
-:func:`tt_period_for_load`, :func:`random_rate_for_load`.
+Helpers (``*_for_load``) turn a network load ρ into policy parameters.
 """
 
 from __future__ import annotations

@@ -20,8 +20,7 @@ decision and draw for draw (tested), so a search started there can only improve 
 
 Why the shape helps, and how it is searched: ``docs/learned-triggers.md``, "The rule".
 
-The parameters can differ per copy (:meth:`ShapedThreshold.population`): one core then evaluates a whole
-population of candidate rules at once, copies ``k·C … k·C + C − 1`` belonging to candidate ``k``.
+The parameters can differ per copy (:meth:`ShapedThreshold.population`: one core evaluates a population).
 """
 
 from __future__ import annotations

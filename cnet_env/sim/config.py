@@ -125,11 +125,9 @@ class ConsensusConfig:
     render_mode: str | None = None
     """``None``, ``"human"`` (prints a text line per step), ``"ansi"`` or ``"rgb_array"``."""
     graph: str = "complete"
-    """Communication graph (undirected, connected, no self-loops): ``complete`` (the paper's), ``ring``, ``line``,
-    ``star`` (hub 0), ``grid`` (shape ``graph_shape``), ``random_geometric`` (``radius``, ``graph_seed``), any family
-    registered with :func:`cnet_env.sim.graphs.graph_family`, or an explicit graph: ``"edges:0-1,1-2,…"``, a symmetric
-    0/1 adjacency matrix or a ``networkx.Graph`` on the nodes 0 … N−1 (stored as the ``"edges:…"`` string). Any
-    graph holding every pair is stored as ``complete``."""
+    """Communication graph (undirected, connected): a family of :data:`cnet_env.sim.graphs.FAMILIES` (``complete``,
+    the paper's, ``ring``, ``line``, ``star``, ``grid``, ``random_geometric``, …), ``"edges:0-1,1-2,…"``, an
+    adjacency matrix or a ``networkx.Graph`` (``docs/model.md``, "General communication graphs")."""
     graph_shape: tuple[int, int] | None = None
     """``grid`` only: ``(rows, cols)`` with rows·cols = N (``None``: the most nearly square factorisation)."""
     radius: float | None = None
