@@ -74,8 +74,7 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     :param result: the batched step
     :param copy: which copy
     :param agents: agent names, in index order
-    :return: ``{agent: info}``; each info has the unpenalised ``cost``, the group counts of
-        :data:`GROUP_INFO_KEYS`, and what the agent itself did (``started``, ``refused``, ``delivered``, ``lost``)
+    :return: ``{agent: info}``: :func:`group_info` and the agent's own flags of :data:`AGENT_FLAG_KEYS`
     """
     info = group_info(result, copy)
     info.update(started=False, refused=False, delivered=False, lost=False)

@@ -297,10 +297,9 @@ class ConsensusVecEnv(VecEnv):
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         """Set an attribute of the addressed sub-environments.
 
-        The copies share one core and one config, so a config field can only change for all sub-environments
-        together, and only those of :data:`MUTABLE_CONFIG_FIELDS` (``comm_cost``, ``max_cycles``), validated as
-        at construction. Any other name is stored per sub-environment (readable with :meth:`get_attr`), as
-        ``DummyVecEnv`` would set it on each env object.
+        A config field can change only for all sub-environments together (they share one core), and only those of
+        :data:`MUTABLE_CONFIG_FIELDS`, validated as at construction; any other name is stored per sub-environment,
+        as ``DummyVecEnv`` would set it on each env object.
 
         :param attr_name: the attribute
         :param value: its new value
