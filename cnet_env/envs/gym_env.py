@@ -18,10 +18,7 @@ from cnet_env.sim.streams import EpisodeSeeds
 class ConsensusGymEnv(gymnasium.Env):
     """Centralised single-agent view of the consensus system (``cnet_env/Consensus-v0``).
 
-    Make it with ``gymnasium.make("cnet_env:cnet_env/Consensus-v0", **kwargs)``: the ``cnet_env:`` prefix
-    imports the package (which registers the id) first, so this works in a fresh process too, e.g. in the
-    workers of SB3's ``make_vec_env(..., vec_env_cls=SubprocVecEnv)`` under any start method. Gymnasium 1.x
-    loads no plugin entry points, so the bare id ``"cnet_env/Consensus-v0"`` needs a prior ``import cnet_env``.
+    Make it with ``gymnasium.make("cnet_env:cnet_env/Consensus-v0", **kwargs)`` (why the prefix: :mod:`cnet_env`).
 
     The physics, channel, reward and episode end are those of
     :class:`~cnet_env.envs.pettingzoo_env.ConsensusParallelEnv` (same core, one copy); only the interface differs:
@@ -29,10 +26,8 @@ class ConsensusGymEnv(gymnasium.Env):
     * action: ``MultiBinary(N)``, entry i = 1 asks agent i to transmit;
     * observation: the global state, ``Box(N + 9N,)`` float32 (states centred on their mean, then every
       agent's local observation);
-    * reward: the team reward; ``info`` has the unpenalised ``cost``, the group counts (``attempts``,
-      ``starts``, ``deliveries``, ``losses``, ``collisions``, ``refusals``, ``deferrals``) and the per-agent
-      ``(N,)`` bool arrays ``started``, ``refused``, ``delivered``, ``lost``; the reset info has the same keys
-      (cost 0.0, counts 0, all-False arrays);
+    * reward: the team reward; ``info`` has the unpenalised ``cost``, the group counts of ``GROUP_INFO_KEYS`` and
+      ``(N,)`` bool arrays of ``AGENT_FLAG_KEYS`` (:mod:`cnet_env.envs.pettingzoo_env`), zeros at the reset;
     * ``terminated`` is always False, ``truncated`` becomes True after ``max_cycles`` steps.
 
     Keyword arguments as for the PettingZoo env.
@@ -51,9 +46,8 @@ class ConsensusGymEnv(gymnasium.Env):
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode; the same ``seed`` gives the same episode.
 
         :param seed: a non-negative int, or ``None`` (continue the seed sequence)

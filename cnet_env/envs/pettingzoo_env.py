@@ -74,8 +74,7 @@ def step_infos(result: StepResult, copy: int, agents: list[str]) -> dict[str, di
     :param result: the batched step
     :param copy: which copy
     :param agents: agent names, in index order
-    :return: ``{agent: info}``; each info has the unpenalised ``cost``, the group counts of
-        :data:`GROUP_INFO_KEYS`, and what the agent itself did (``started``, ``refused``, ``delivered``, ``lost``)
+    :return: ``{agent: info}``: :func:`group_info` and the agent's own flags of :data:`AGENT_FLAG_KEYS`
     """
     info = group_info(result, copy)
     info.update(started=False, refused=False, delivered=False, lost=False)
@@ -133,11 +132,10 @@ class ConsensusParallelEnv(ParallelEnv):
     arrives, every other agent jumps by xⱼ(s) − xᵢ(s). The channel (``mac``) decides what starts and what is
     lost: ``tdma``, pure ``aloha``, ``slotted_aloha``, ``bernoulli`` (iid loss), ``ideal`` or ``csma``
     (non-persistent carrier sensing; see ``cnet_env.MAC_NAMES``). Every agent learns at once that a transmission started
-    (the paper's one-bit side channel), but not whether it collided. On another communication graph (``graph``) a
-    broadcast reaches each neighbour of the sender separately, interference is per receiver (half duplex and hidden
-    terminals), a reception moves only its receiver (``mixing`` γ), and the side channel is local: an agent hears its
-    own and its neighbours' starts only. See ``MODEL.md`` and Meister, Dürr, Allgöwer, "Shared Network Effects in Time-
-    versus Event-Triggered Consensus of a Single-Integrator Multi-Agent System".
+    (the paper's one-bit side channel), but not whether it collided. On another communication graph (``graph``)
+    receptions, interference and the side channel are per receiver. See ``docs/model.md`` and Meister, Dürr,
+    Allgöwer, "Shared Network Effects in Time- versus Event-Triggered Consensus of a Single-Integrator Multi-Agent
+    System".
 
     ## Agents
     ``agent_0 … agent_{N-1}``, all alive for the whole episode.
@@ -182,24 +180,17 @@ class ConsensusParallelEnv(ParallelEnv):
     Truncation after ``max_cycles`` steps; never termination (the task is continuing).
 
     ## Arguments
-    ``n_agents`` (int ≥ 2, default 3), ``mac`` (default ``"aloha"``), ``tau`` (> 0, whole steps, default 0.1),
-    ``dt`` (> 0, default 0.01), ``slot`` (TDMA slot ≥ τ, whole steps, default τ), ``loss_prob`` (bernoulli,
-    [0, 1), default 0.1), ``backoff`` (csma backoff window, whole steps, default τ), ``comm_cost`` (λ ≥ 0,
-    default 0), ``max_cycles`` (≥ 1, default 1000), ``render_mode`` (``None``, ``"human"``, ``"ansi"``,
-    ``"rgb_array"``), ``graph`` (``"complete"`` default, ``"ring"``, ``"line"``, ``"star"``, ``"grid"``,
-    ``"random_geometric"``, ``"edges:0-1,…"``, an adjacency matrix or a ``networkx.Graph``), ``graph_shape``
-    (grid), ``radius`` and ``graph_seed`` (random geometric), ``mixing`` (γ ∈ (0, 1], default 1),
-    ``cost_graph`` (``"complete"`` or ``"communication"``), ``tdma_reuse`` (distance-2 colouring schedule). "Whole
-    steps" allows a relative deviation of ``cnet_env.sim.config.WHOLE_STEPS_RTOL`` = 1e-6 (float32 values pass); each
-    time and the TDMA frame N·slot may span at most ``cnet_env.sim.config.MAX_STEPS`` = 10⁶ steps of ``dt``. An unknown
-    keyword raises ``TypeError`` ("got an unexpected keyword argument").
+    The keywords of ``ConsensusConfig`` (``docs/model.md``, "Configuration"): ``n_agents`` (≥ 2, default 3), ``mac``
+    (default ``"aloha"``), ``tau`` (> 0, whole steps of ``dt``, default 0.1), ``dt`` (default 0.01), ``slot`` (TDMA,
+    default τ), ``loss_prob`` (bernoulli, default 0.1), ``backoff`` (csma, default τ), ``comm_cost`` (λ ≥ 0, default
+    0), ``max_cycles`` (default 1000), ``render_mode`` (``None``, ``"human"``, ``"ansi"``, ``"rgb_array"``),
+    ``graph`` (default ``"complete"``; ``graph_shape``, ``radius``, ``graph_seed`` for its families), ``mixing``
+    (γ ∈ (0, 1], default 1), ``cost_graph`` and ``tdma_reuse``. An unknown keyword raises ``TypeError``.
 
     ## Making it
-    ``cnet_env.parallel_env(**kwargs)`` (this class), ``cnet_env.env(**kwargs)`` (AEC, order-enforcing),
-    ``cnet_env.raw_env(**kwargs)`` (AEC, unwrapped); with PettingZoo >= 1.27 also
-    ``pettingzoo.make("parallel", "cnet_env/Consensus-v0")``. The centralised Gymnasium view:
-    ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")`` (the ``cnet_env:`` prefix imports the package
-    first, so it works in a fresh process, e.g. a ``SubprocVecEnv`` worker; Gymnasium 1.x loads no plugins).
+    ``cnet_env.parallel_env(**kwargs)`` (this class), ``cnet_env.env(**kwargs)`` / ``cnet_env.raw_env(**kwargs)``
+    (AEC, order-enforcing / unwrapped), ``pettingzoo.make("parallel", "cnet_env/Consensus-v0")`` (PettingZoo >=
+    1.27); the centralised Gymnasium view: ``gymnasium.make("cnet_env:cnet_env/Consensus-v0")`` (:mod:`cnet_env`).
 
     ## Version history
     * v0 (0.1.0): initial release: TDMA, ALOHA, slotted ALOHA, Bernoulli loss, ideal channel.
@@ -209,12 +200,8 @@ class ConsensusParallelEnv(ParallelEnv):
       trajectories of ``tests/sim/test_golden.py`` pin them from here on). A change there would be v1.
     """
 
-    metadata = {
-        "name": "cnet_consensus_v0",
-        "render_modes": ["human", "ansi", "rgb_array"],
-        "render_fps": 10,
-        "is_parallelizable": True,
-    }
+    metadata = {"name": "cnet_consensus_v0", "render_modes": ["human", "ansi", "rgb_array"], "render_fps": 10,
+                "is_parallelizable": True}
 
     def __init__(self, **config: Any) -> None:
         self.config = ConsensusConfig.from_kwargs(**config)
@@ -231,7 +218,6 @@ class ConsensusParallelEnv(ParallelEnv):
         self.state_space = spaces.Box(s_low, s_high, s_low.shape, np.float32)
         self._seeds = EpisodeSeeds()
         self._renderer = CopyRenderer(self.core, self.render_mode)
-        self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self._all_false = dict.fromkeys(self.possible_agents, False)
         self._all_true = dict.fromkeys(self.possible_agents, True)
 
@@ -243,9 +229,8 @@ class ConsensusParallelEnv(ParallelEnv):
         """The (cached, always the same object) action space of ``agent``."""
         return self._action_spaces[agent]
 
-    def reset(
-        self, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         """Start an episode; ``seed`` makes it reproducible (see :class:`~cnet_env.sim.streams.EpisodeSeeds`)."""
         obs = self.core.reset(seed=self._seeds.next(seed))[0]
         self.agents = self.possible_agents[:]
@@ -254,11 +239,8 @@ class ConsensusParallelEnv(ParallelEnv):
         self._renderer.start()
         return dict(zip(self.agents, obs, strict=True)), reset_infos(self.agents)
 
-    def step(
-        self, actions: dict[str, Any]
-    ) -> tuple[
-        dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    def step(self, actions: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, float], dict[str, bool],
+                                                     dict[str, bool], dict[str, dict[str, Any]]]:
         """Advance one decision period; ``actions`` must name every live agent exactly once.
 
         :param actions: a dict ``{agent: 0 or 1}`` with one entry per live agent
@@ -267,8 +249,7 @@ class ConsensusParallelEnv(ParallelEnv):
         if type(actions) is not dict and not isinstance(actions, Mapping):
             raise TypeError(
                 f"actions must be a dict keyed by agent name ({self.possible_agents}), mapping each to 0 or 1; "
-                f"got {type(actions).__name__} {actions!r}"
-            )
+                f"got {type(actions).__name__} {actions!r}")
         agents = self.agents
         if not agents:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
@@ -312,8 +293,7 @@ class ConsensusParallelEnv(ParallelEnv):
         if mode is not None and mode != self.render_mode:
             raise ValueError(
                 f"render mode must be None or the render_mode given at construction ({self.render_mode!r}), "
-                f"got {mode!r}; create the env with render_mode={mode!r} instead"
-            )
+                f"got {mode!r}; create the env with render_mode={mode!r} instead")
         if self.render_mode is None:
             import gymnasium
 
@@ -356,13 +336,9 @@ def env(**config: Any) -> AECEnv:
 
 
 parallel_env.__doc__ = _with_card(
-    "Create the PettingZoo parallel environment, a :class:`ConsensusParallelEnv`; keywords under Arguments."
-)
+    "Create the PettingZoo parallel environment, a :class:`ConsensusParallelEnv`; keywords under Arguments.")
 raw_env.__doc__ = _with_card(
     "Create the unwrapped AEC form (PettingZoo's ``parallel_to_aec_wrapper`` of :func:`parallel_env`), "
-    "PettingZoo's ``raw_env`` convention; keywords under Arguments."
-)
-env.__doc__ = _with_card(
-    "Create the AEC form: PettingZoo's ``OrderEnforcingWrapper`` over :func:`raw_env` (what "
-    "``pettingzoo.utils.conversions.parallel_to_aec`` returns); keywords under Arguments."
-)
+    "PettingZoo's ``raw_env`` convention; keywords under Arguments.")
+env.__doc__ = _with_card("Create the AEC form: PettingZoo's ``OrderEnforcingWrapper`` over :func:`raw_env` (what "
+                         "``pettingzoo.utils.conversions.parallel_to_aec`` returns); keywords under Arguments.")

@@ -12,19 +12,15 @@ work for this package. Measured with SuperSuit 3.11.0 (each point is checked whe
 
 :class:`ConsensusVecEnv` replaces it.
 
-Layout: ``R`` copies of the N-agent system are stepped together in ONE :class:`~cnet_env.sim.core.ConsensusCore`;
-sub-environment ``i = copy·N + agent`` is one agent of one copy, so ``num_envs = R·N`` and a single policy
-acts for every agent on its own local observation (parameter sharing). Every sub-environment of a copy gets
-that copy's team reward. All copies share the episode horizon ``max_cycles``: when it is reached, every
-sub-environment is done at the same step, each info carries its ``terminal_observation`` and
-``TimeLimit.truncated = True``, the core starts the next episode in all copies, and the returned observation
-is the first of the new episode (SB3's same-step autoreset, as in ``DummyVecEnv``).
+Layout (``docs/learned-triggers.md``): ``R`` copies stepped together in ONE
+:class:`~cnet_env.sim.core.ConsensusCore`; sub-environment ``i = copy·N + agent`` is one agent of one copy
+(parameter sharing), with its copy's team reward. All copies share the horizon ``max_cycles``: every
+sub-environment is then done at once, with ``terminal_observation`` and ``TimeLimit.truncated = True``, and the
+returned observation starts the next episode (SB3's same-step autoreset, as in ``DummyVecEnv``).
 
-Seeding follows ``DummyVecEnv``: :meth:`ConsensusVecEnv.seed` stores a seed that the next :meth:`reset` uses
-once; later episodes (autoresets, resets without a new seed) continue that seed's sequence, so a run is
-reproducible from its seed and no two episodes repeat. From each episode seed the core spawns one
-independent stream per copy, so copies differ, and copy 0 sees exactly the episode that the PettingZoo env
-``parallel_env(**config)`` shows after ``reset(seed=seed)``.
+Seeding follows ``DummyVecEnv``: :meth:`ConsensusVecEnv.seed` stores a seed that the next :meth:`reset` uses once;
+later episodes continue its sequence (:class:`~cnet_env.sim.streams.EpisodeSeeds`), and copy 0 sees exactly the
+episode that ``parallel_env(**config)`` shows after ``reset(seed=seed)``.
 """
 
 from __future__ import annotations
@@ -64,6 +60,9 @@ from cnet_env.sim.streams import EpisodeSeeds, seed_sequence
 MUTABLE_CONFIG_FIELDS: tuple[str, ...] = ("comm_cost", "max_cycles")
 
 
+#: The sub-environments' attributes that :meth:`ConsensusVecEnv.get_attr` reads from the shared config or core.
+_SHARED_ATTRS: frozenset[str] = frozenset({f.name for f in dataclasses.fields(ConsensusConfig)}
+                                          | {"config", "copy_index", "agent_index"})
 # StepResult counters tallied for pop_stats (row 0 of the tally is the cost)
 _COUNTED_KEYS: tuple[str, ...] = ("attempts", "starts", "deliveries", "losses", "collisions", "receptions",
                                   "missed_receptions")
@@ -85,8 +84,7 @@ class ConsensusVecEnv(VecEnv):
     def __init__(self, n_copies: int = 16, *, step_infos: bool = True, **config: Any) -> None:
         if not isinstance(step_infos, bool):
             raise TypeError(f"step_infos must be a bool, got {type(step_infos).__name__} {step_infos!r}")
-        #: whether step infos carry the copy's cost and counts (False: only ``TimeLimit.truncated`` and, at the
-        #: horizon, ``terminal_observation``, which is all SB3 reads; the counts stay in :meth:`pop_stats`)
+        #: whether step infos carry the copy's cost and counts (the class's ``step_infos``)
         self.step_infos = step_infos
         self.config = ConsensusConfig.from_kwargs(**config)
         self.core = ConsensusCore(self.config, n_copies=n_copies)  # validates n_copies
@@ -163,14 +161,12 @@ class ConsensusVecEnv(VecEnv):
         if actions is None or isinstance(actions, (str, bytes, dict)):
             raise TypeError(
                 f"actions must be an array of {self.num_envs} entries (R·N: one 0/1 per sub-environment), got "
-                f"{type(actions).__name__} {actions!r}"
-            )
+                f"{type(actions).__name__} {actions!r}")
         array = np.asarray(actions)
         if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool):
             raise TypeError(
                 f"actions must be an array of {self.num_envs} numbers or bools (R·N: one 0/1 per sub-environment), "
-                f"got {type(actions).__name__} of dtype {array.dtype}"
-            )
+                f"got {type(actions).__name__} of dtype {array.dtype}")
         if array.size != self.num_envs:
             raise ValueError(f"actions must have {self.num_envs} entries (R·N), got shape {array.shape}")
         self._actions = array
@@ -282,12 +278,11 @@ class ConsensusVecEnv(VecEnv):
             return i // self.n_agents
         if attr_name == "agent_index":
             return i % self.n_agents
-        if attr_name in {f.name for f in dataclasses.fields(ConsensusConfig)}:
+        if attr_name in _SHARED_ATTRS:
             return getattr(self.config, attr_name)
         raise AttributeError(
             f"sub-environments have no attribute {attr_name!r}; available: the ConsensusConfig fields, 'config', "
-            f"'copy_index', 'agent_index', and attributes set with set_attr"
-        )
+            f"'copy_index', 'agent_index', and attributes set with set_attr")
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Attribute of each addressed sub-environment: a config field (e.g. ``"n_agents"``, ``"mac"``),
@@ -302,23 +297,20 @@ class ConsensusVecEnv(VecEnv):
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         """Set an attribute of the addressed sub-environments.
 
-        The copies share one core and one config, so a config field can only change for all sub-environments
-        together, and only those of :data:`MUTABLE_CONFIG_FIELDS` (``comm_cost``, ``max_cycles``), validated as
-        at construction. Any other name is stored per sub-environment (readable with :meth:`get_attr`), as
-        ``DummyVecEnv`` would set it on each env object.
+        A config field can change only for all sub-environments together (they share one core), and only those of
+        :data:`MUTABLE_CONFIG_FIELDS`, validated as at construction; any other name is stored per sub-environment,
+        as ``DummyVecEnv`` would set it on each env object.
 
         :param attr_name: the attribute
         :param value: its new value
         :param indices: sub-environments (``None``: all)
         """
         targets = self._indices(indices)
-        config_fields = {f.name for f in dataclasses.fields(ConsensusConfig)} | {"config", "copy_index", "agent_index"}
-        if attr_name in config_fields:
+        if attr_name in _SHARED_ATTRS:
             if attr_name not in MUTABLE_CONFIG_FIELDS:
                 raise ValueError(
                     f"{attr_name!r} cannot be changed on a running ConsensusVecEnv (only {MUTABLE_CONFIG_FIELDS}); "
-                    "create a new ConsensusVecEnv instead"
-                )
+                    "create a new ConsensusVecEnv instead")
             if sorted(targets) != list(range(self.num_envs)):
                 raise ValueError(f"{attr_name!r} is shared by all copies; set it for all sub-environments "
                                  "(indices=None)")
@@ -416,11 +408,8 @@ def bounded_features(obs: np.ndarray, config: ConsensusConfig, time_cap: float) 
       (``time_since_start >= τ`` and the last arrival is older than that packet's due time). Which is what a
       policy can usefully learn from it (after a loss the group disagrees by more than ``e`` shows), but bounded.
 
-    Why: a network extrapolates arbitrarily on inputs far outside its training data. With the raw clock, a run of
-    collisions makes ``time_since_arrival`` grow without bound, the network leaves its training range, and a
-    learned policy was seen to start sending at every step, busy channel or not: every packet collides, the
-    clock keeps growing, and the copy never recovers (an absorbing failure that long evaluations always find).
-    With bounded features every input stays in the range seen in training.
+    Why: with the raw clock a run of collisions drives ``time_since_arrival`` out of the training range, where a
+    learned policy was seen to send at every step and never recover; bounded inputs stay in that range.
 
     :param obs: observations ``(..., OBS_DIM)``
     :param config: the system (for τ and dt)
@@ -506,13 +495,3 @@ class VecObsTransform(VecEnvWrapper):
                 if "terminal_observation" in info:
                     info["terminal_observation"] = self.transform(info["terminal_observation"])
         return self.transform(cast(np.ndarray, obs)), rewards, dones, infos
-
-
-class VecFoldSign(VecObsTransform):
-    """Apply :func:`fold_sign` to every observation, terminal observations included.
-
-    :param venv: the VecEnv to wrap
-    """
-
-    def __init__(self, venv: VecEnv) -> None:
-        super().__init__(venv, fold_sign)

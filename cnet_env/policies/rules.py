@@ -3,15 +3,11 @@
 Every policy here speaks two protocols at once:
 
 * :class:`cnet_env.evaluation.protocol.BatchedPolicy`: ``reset(config, n_copies, seed)`` then ``act(obs, state=None)``
-  with ``obs`` of shape ``(R, N, OBS_DIM)`` (copies × agents × observation entries) returning ``(R, N)``
-  bools; this is what :func:`cnet_env.evaluation.evaluate` drives, vectorised over all copies and agents, and
-  each class states there what the evaluation may assume (``time_model``, ``estimator_contract``, …);
-* Stable-Baselines3's ``predict(observation, state=None, episode_start=None, deterministic=True)``, with the
-  observations of :class:`cnet_env.envs.vec_env.ConsensusVecEnv`: ``(R·N, OBS_DIM)`` rows in sub-environment order
-  ``copy·N + agent``; so ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works. Call
-  ``policy.reset(vec_env.config, vec_env.n_copies, seed)`` first: a policy needs the config (``dt``, ``N``,
-  ``tau``) to act. ``episode_start`` (True where a sub-environment starts a new episode) clears the memory of
-  the copies concerned.
+  on ``(R, N, OBS_DIM)`` observations, what :func:`cnet_env.evaluation.evaluate` drives (each class states there
+  what the evaluation may assume: ``time_model``, ``estimator_contract``, …);
+* Stable-Baselines3's ``predict`` on the rows of :class:`cnet_env.envs.vec_env.ConsensusVecEnv`, so
+  ``stable_baselines3.common.evaluation.evaluate_policy(policy, vec_env)`` works after
+  ``policy.reset(vec_env.config, vec_env.n_copies, seed)`` (:meth:`BaselinePolicy.predict`).
 
 Each policy acts only on what an agent knows locally (its own observation row); the one exception, documented
 where it is used, is the tie-break :attr:`EventTriggered.one_sender_per_step`, which emulates the
@@ -20,14 +16,12 @@ where it is used, is the tie-break :attr:`EventTriggered.one_sender_per_step`, w
 All randomness comes from one ``np.random.Generator`` per policy, made from the seed given to :meth:`reset`
 (one stream for all copies, so a copy's draws depend on the number of copies, unlike the simulator's noise).
 
-Helpers turn a network load ρ into policy parameters: :func:`et_delta_for_load`, :func:`tdma_slot_for_load`,
-:func:`tt_period_for_load`, :func:`random_rate_for_load`.
+Helpers (``*_for_load``) turn a network load ρ into policy parameters.
 """
 
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Any, ClassVar
 
 import numpy as np
@@ -40,23 +34,11 @@ from cnet_env.sim.config import ConsensusConfig, whole_steps
 from cnet_env.sim.core import OBS_BUSY, OBS_CAN_START, OBS_DIM, OBS_E, OBS_E_STEP_START, OBS_TIME_SINCE_START
 from cnet_env.sim.streams import SeedLike, seed_sequence
 from cnet_env.sim.topology import Topology, make_topology
-from cnet_env.theory.checks import check_real
+from cnet_env.theory.checks import check_integer, check_n_agents, check_real
 
-__all__ = [
-    "BaselinePolicy",
-    "TimeTriggered",
-    "EventTriggered",
-    "EventTriggeredCarrierSense",
-    "RandomTrigger",
-    "CentralizedScheduler",
-    "centralized_threshold_guess",
-    "et_delta_for_load",
-    "tdma_slot_for_load",
-    "tt_period_for_load",
-    "random_rate_for_load",
-    "bridge_exit_prob_small_step",
-    "add_bridge_crossings",
-]
+__all__ = ["BaselinePolicy", "TimeTriggered", "EventTriggered", "EventTriggeredCarrierSense", "RandomTrigger",
+           "CentralizedScheduler", "centralized_threshold_guess", "et_delta_for_load", "tdma_slot_for_load",
+           "tt_period_for_load", "random_rate_for_load", "bridge_exit_prob_small_step", "add_bridge_crossings"]
 
 # A Brownian bridge over h from a to b with (Δ−|a|)(Δ−|b|) >= this·h leaves (−Δ, Δ) with probability
 # <= 2·exp(−2·18) ≈ 5e-16 (the largest term of theory.bridge_exit_prob's series), so those agent-steps need
@@ -68,6 +50,11 @@ _EXP_FLOOR = -40.0
 def _positive_real(name: str, value: Any, allow_zero: bool = False) -> float:
     """A finite number > 0 (>= 0 with ``allow_zero``), by :func:`cnet_env.theory.checks.check_real`."""
     return check_real(name, value, low=0.0, low_open=not allow_zero)
+
+
+def _n_agents(n_agents: Any) -> int:
+    """An integer N >= 2, by :func:`cnet_env.theory.checks.check_n_agents`."""
+    return check_n_agents(n_agents, minimum=2)
 
 
 def bridge_exit_prob_small_step(a: np.ndarray, b: np.ndarray, delta: float | np.ndarray, h: float) -> np.ndarray:
@@ -140,9 +127,7 @@ def add_bridge_crossings(fired: np.ndarray, obs: np.ndarray, delta: float | np.n
         flat_fired[near[rng.random(near.size) < exit_prob]] = True
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# parameters from a network load
-# ---------------------------------------------------------------------------------------------------------------
+# -------- parameters from a network load ---------------------------------------------------------------------------
 def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = None) -> float:
     """Threshold Δ of the event trigger that produces network load ``rho`` (transmission starts × τ per time).
 
@@ -164,18 +149,16 @@ def et_delta_for_load(rho: float, n_agents: int, tau: float, dt: float | None = 
     """
     rho = _positive_real("rho", rho)
     tau = _positive_real("tau", tau)
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    n_agents = _n_agents(n_agents)
     mean_target = tau / rho
     if dt is not None:
         dt = _positive_real("dt", dt)
         if mean_target <= dt:
             raise ValueError(
                 f"rho={rho!r} asks for a mean inter-event time tau/rho={mean_target!r} <= dt={dt!r}; a step-based "
-                "trigger fires at most once per step: use a smaller dt or a smaller rho"
-            )
+                "trigger fires at most once per step: use a smaller dt or a smaller rho")
         mean_target -= 0.5 * dt
-    return math.sqrt(mean_target / theory.et_interevent_mean(int(n_agents)))
+    return math.sqrt(mean_target / theory.et_interevent_mean(n_agents))
 
 
 def tdma_slot_for_load(rho: float, tau: float, dt: float) -> float:
@@ -217,14 +200,10 @@ def random_rate_for_load(rho: float, n_agents: int, tau: float) -> float:
     :param tau: transmission time τ > 0
     :return: the rate per agent per unit time
     """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
-    return _positive_real("rho", rho) / (int(n_agents) * _positive_real("tau", tau))
+    return _positive_real("rho", rho) / (_n_agents(n_agents) * _positive_real("tau", tau))
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# the shared machinery: reset/act checks and SB3's predict
-# ---------------------------------------------------------------------------------------------------------------
+# -------- the shared machinery: reset/act checks and SB3's predict -------------------------------------------------
 class BaselinePolicy(BatchedPolicy):
     """Base class: batched ``reset``/``act`` plus SB3's ``predict`` on per-agent rows.
 
@@ -252,10 +231,8 @@ class BaselinePolicy(BatchedPolicy):
         """
         if not isinstance(config, ConsensusConfig):
             raise TypeError(f"config must be a ConsensusConfig, got {type(config).__name__}")
-        if isinstance(n_copies, bool) or not isinstance(n_copies, numbers.Integral) or n_copies < 1:
-            raise ValueError(f"n_copies must be an integer >= 1, got {n_copies!r}")
+        self.n_copies = check_integer("n_copies", n_copies, low=1)
         self.config = config
-        self.n_copies = int(n_copies)
         self.n_agents = config.n_agents
         self.rng = np.random.default_rng(seed_sequence(seed))
         self._configure(config)
@@ -276,13 +253,9 @@ class BaselinePolicy(BatchedPolicy):
         return self._decide(obs)
 
     # -- Stable-Baselines3 --------------------------------------------------------------------------------
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+    def predict(self, observation: np.ndarray, state: tuple[np.ndarray, ...] | None = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """SB3-style prediction for the rows of :class:`~cnet_env.envs.vec_env.ConsensusVecEnv`.
 
         :param observation: ``(R·N, OBS_DIM)`` rows in sub-environment order ``copy·N + agent``, or a single
@@ -297,15 +270,12 @@ class BaselinePolicy(BatchedPolicy):
         if obs.shape == (OBS_DIM,):
             if self.stateful:
                 raise ValueError(
-                    f"{type(self).__name__} keeps memory per copy: pass all (n_copies·N, {OBS_DIM}) rows, not one"
-                )
+                    f"{type(self).__name__} keeps memory per copy: pass all (n_copies·N, {OBS_DIM}) rows, not one")
             return self._decide(obs.reshape(1, 1, OBS_DIM)).reshape(()).astype(np.int64), state
         rows = self.n_copies * self.n_agents
         if obs.ndim != 2 or obs.shape != (rows, OBS_DIM):
-            raise ValueError(
-                f"observation must have shape (n_copies·N, OBS_DIM) = ({rows}, {OBS_DIM}) (as reset with "
-                f"n_copies={self.n_copies}, N={self.n_agents}) or ({OBS_DIM},), got {obs.shape}"
-            )
+            raise ValueError(f"observation must have shape (n_copies·N, OBS_DIM) = ({rows}, {OBS_DIM}) (as reset with "
+                             f"n_copies={self.n_copies}, N={self.n_agents}) or ({OBS_DIM},), got {obs.shape}")
         if episode_start is not None:
             starts = np.asarray(episode_start, dtype=bool).reshape(-1)
             if starts.shape != (rows,):
@@ -330,13 +300,10 @@ class BaselinePolicy(BatchedPolicy):
         if self.config is None:
             raise RuntimeError(
                 f"{type(self).__name__}.reset(config, n_copies, seed) must be called before act()/predict() "
-                "(the policy needs dt, tau and N; for a ConsensusVecEnv pass vec_env.config and vec_env.n_copies)"
-            )
+                "(the policy needs dt, tau and N; for a ConsensusVecEnv pass vec_env.config and vec_env.n_copies)")
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# time-triggered
-# ---------------------------------------------------------------------------------------------------------------
+# -------- time-triggered -------------------------------------------------------------------------------------------
 class TimeTriggered(BaselinePolicy):
     """Time-triggered (TT) consensus: one event per period, the sending agent rotating round-robin.
 
@@ -373,8 +340,7 @@ class TimeTriggered(BaselinePolicy):
         self._follows_schedule = config.channel.scheduled
         if self._follows_schedule and self.period_steps != config.slot_steps:
             raise ValueError(
-                f"on {config.mac} the period is the slot: period={self.period!r} differs from slot={config.slot!r}"
-            )
+                f"on {config.mac} the period is the slot: period={self.period!r} differs from slot={config.slot!r}")
         self._step = np.zeros(self.n_copies, dtype=np.int64)
 
     def _reset_copies(self, copies: np.ndarray) -> None:
@@ -392,42 +358,28 @@ class TimeTriggered(BaselinePolicy):
         return send
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# event-triggered
-# ---------------------------------------------------------------------------------------------------------------
+# -------- event-triggered ------------------------------------------------------------------------------------------
 class EventTriggered(BaselinePolicy):
     """Event-triggered (ET) consensus, the paper's rule |x_i(t) − x_i(t_k̂)| >= Δ: agent i sends when |e_i| >= Δ.
 
     ``e_i`` (observation ``noise_since_start``) is the agent's noise since the last transmission start by anyone,
     which is what the paper's trigger measures (control jumps excluded).
 
-    With decisions every ``dt`` a check at step ends misses the excursions of the path inside a step, delaying
-    every event (by O(√dt) in the threshold). ``bridge_correction=True`` removes that: if ``|e_i| < Δ`` at the
-    step end, the agent still triggers with the probability that the Brownian bridge between the step's end
-    points (``noise_at_step_start`` → ``noise_since_start`` over ``dt``) left (−Δ, Δ)
-    (:func:`cnet_env.theory.bridge_exit_prob`). Given the end points the steps' bridges are independent, so the
-    event then falls exactly at the end of the step that contains the continuous trigger's event: the
-    inter-event time is ``dt·⌈T_ET/dt⌉``, with mean E[T_ET] + dt/2 (see :func:`et_delta_for_load`), and the
-    statistics converge to the paper's continuous trigger as dt → 0 with an O(dt) error instead of O(√dt).
+    A check at step ends misses the path's excursions inside a step (an O(√dt) delay). ``bridge_correction=True``
+    removes that: if ``|e_i| < Δ`` at the step end, the agent still triggers with the probability that the
+    Brownian bridge between the step's end points (``noise_at_step_start`` → ``noise_since_start``) left (−Δ, Δ)
+    (:func:`cnet_env.theory.bridge_exit_prob`), so the event falls exactly at the end of the step that holds the
+    continuous trigger's: the inter-event time is ``dt·⌈T_ET/dt⌉``, mean E[T_ET] + dt/2 (:func:`et_delta_for_load`).
 
     ``one_sender_per_step=True``: if several agents of a copy trigger in the same step, one of them (uniformly
-    at random) sends. In continuous time two agents never trigger at the same instant: the first crossing's
-    start is broadcast at once (Assumption 4) and restarts every other agent's ``e`` before it reaches Δ. Within
-    one step the discrete rule cannot see which came first, so without the tie-break a coarse ``dt`` would add
-    same-step collisions on ALOHA that the continuous system does not have. Which agent sends does not change
-    the cost or the timing (every arrival resets the differences whoever sent), so a uniform pick is exact.
+    at random) sends. In continuous time the first crossing's start is broadcast at once (Assumption 4) and
+    restarts every other ``e`` before it reaches Δ; within a step the rule cannot see which came first, so without
+    the tie-break a coarse ``dt`` would add same-step collisions the continuous system does not have. Who sends
+    does not change the cost or the timing (every arrival resets the differences), so a uniform pick is exact.
     Turn it off for the literal per-agent rule.
 
-    On a general graph the side channel is local (``e_i`` restarts only at starts that ``i`` hears), so the
-    tie-break is per neighbourhood: the agents that triggered in one step are taken in a uniformly random order
-    (the order of their crossings within the step) and each sends unless a neighbour taken before it sends,
-    whose start it would have heard first. Agents out of each other's range may send together (and collide at
-    a common neighbour: hidden terminals).
-
-    On TDMA (a channel that :attr:`~cnet_env.sim.channels.Channel.refuses` what cannot start now) only the
-    requests that can start (``can_start``: the slot owners at their slot start) take part in the tie-break; the
-    others are refused by the MAC, start nothing and silence nobody, so they pass unchanged and never displace
-    an owner.
+    On a general graph and on TDMA the tie-break is as :meth:`_one_sender` says (``docs/model.md``, "General
+    communication graphs").
 
     :param delta: threshold Δ > 0
     :param bridge_correction: add the Brownian-bridge crossing test (continuous monitoring)
@@ -529,9 +481,7 @@ class EventTriggeredCarrierSense(EventTriggered):
     backoffs remain. That system is simulated event by event (:mod:`cnet_env.evaluation.continuous_cs`, which also
     gives its exact cost).
 
-    On a general graph every input is local: an agent senses busy while itself or a neighbour transmits, and
-    only a start it heard cancels its pending request. Agents two hops apart do not sense each other, so their
-    packets can still overlap at a common neighbour (hidden terminals).
+    On a general graph every input is local (busy, the starts that cancel a request): hidden terminals remain.
 
     :param delta: threshold Δ > 0
     :param backoff: backoff window W·dt >= 0 (a whole number of steps); ``None``: τ
@@ -546,13 +496,8 @@ class EventTriggeredCarrierSense(EventTriggered):
     # agents start together): simulated event by event (cnet_env.evaluation.continuous_cs); elsewhere extrapolated
     time_model: ClassVar[TimeModel | None] = "event"
 
-    def __init__(
-        self,
-        delta: float,
-        backoff: float | None = None,
-        bridge_correction: bool = True,
-        one_sender_per_step: bool = True,
-    ) -> None:
+    def __init__(self, delta: float, backoff: float | None = None, bridge_correction: bool = True,
+                 one_sender_per_step: bool = True) -> None:
         super().__init__(delta, bridge_correction, one_sender_per_step)
         self.backoff = None if backoff is None else _positive_real("backoff", backoff, allow_zero=True)
         self.window_steps = 0
@@ -610,9 +555,7 @@ class EventTriggeredCarrierSense(EventTriggered):
         return send | expired
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# random reference
-# ---------------------------------------------------------------------------------------------------------------
+# -------- random reference -----------------------------------------------------------------------------------------
 class RandomTrigger(BaselinePolicy):
     """Each agent sends independently with probability ``rate·dt`` per step.
 
@@ -637,8 +580,7 @@ class RandomTrigger(BaselinePolicy):
         self.prob = self.rate * config.dt
         if self.prob > 1.0:
             raise ValueError(
-                f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}"
-            )
+                f"rate·dt must be <= 1 (one send per step at most), got rate={self.rate!r}, dt={config.dt!r}")
 
     def continuous_gap_law(self) -> PoissonStarts | None:
         """The continuous-time law of the gaps (:mod:`cnet_env.evaluation.continuous`): exponential with rate N·rate
@@ -661,9 +603,7 @@ class RandomTrigger(BaselinePolicy):
         return self.rng.random(obs.shape[:2]) < self.prob
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# centralised reference
-# ---------------------------------------------------------------------------------------------------------------
+# -------- centralised reference ------------------------------------------------------------------------------------
 def centralized_threshold_guess(rho: float, n_agents: int, tau: float) -> float:
     """A first threshold θ for :class:`CentralizedScheduler` at load ρ (to be tuned by simulation).
 
@@ -680,21 +620,17 @@ def centralized_threshold_guess(rho: float, n_agents: int, tau: float) -> float:
     rho = _positive_real("rho", rho)
     if rho >= 1.0:
         raise ValueError(f"rho must be in (0, 1) for one packet at a time (a start every tau is load 1), got {rho!r}")
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 2:
-        raise ValueError(f"n_agents must be an integer >= 2, got {n_agents!r}")
+    n_agents = _n_agents(n_agents)
     return n_agents * (n_agents - 1) * _positive_real("tau", tau) / rho
 
 
 class CentralizedScheduler(BaselinePolicy):
     """A reference with full information: one start at a time, when the group's disagreement reaches θ.
 
-    Not a trigger an agent could run: it sees every state. At each decision, in every copy where the channel
-    is free (no packet in flight) and ``xᵀLx >= θ`` (L the complete graph's Laplacian, so
-    ``xᵀLx = N·Σx_i² − (Σx_i)²``), one agent, chosen uniformly at random, starts. On the complete graph the
-    sender's identity does not change what arrives (every arrival resets the differences whoever sent), and
-    with one packet at a time nothing ever collides, on any channel that starts a request at once (``aloha``,
-    ``bernoulli`` (whose independent losses remain), ``ideal``). θ sets the load (tune it by simulation from
-    :func:`centralized_threshold_guess`).
+    Not a trigger an agent could run: it sees every state. At each decision, in every copy where the channel is
+    free and ``xᵀLx = N·Σx_i² − (Σx_i)² >= θ``, one agent, chosen uniformly at random, starts (on the complete
+    graph who sends does not change what arrives). With one packet at a time nothing collides on a channel that
+    starts a request at once. θ sets the load (tune it by simulation from :func:`centralized_threshold_guess`).
 
     It shows what coordination achieves at a load among schemes that send one packet at a time on a threshold
     of the current disagreement; it is not a proven optimum (a rule could, for example, wait for a packet in

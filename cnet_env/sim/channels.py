@@ -1,27 +1,10 @@
 """Channel models (medium access control) behind one interface, and their registry.
 
-A channel states its admission and its loss rule: which requests start now, which are refused or put off
-(:meth:`Channel.admit`), what each agent knows about its own access (:meth:`Channel.access`, per copy, and its bound
-:meth:`Channel.access_wait_bound`), the requests waiting inside the MAC (:meth:`Channel.pending`), and how packets are
-lost (:attr:`Channel.loss_model` where a packet has one fate, :attr:`Channel.reception_loss` where each reception
-has its own). The topology builds the medium that applies that rule and owns the occupancy and busy sensing
-(:class:`cnet_env.sim.topology.Medium`: the complete graph's :class:`~cnet_env.sim.topology.SharedMedium`, a general
-graph's :class:`~cnet_env.sim.topology.ReceiverMedium`); a channel reads it (:attr:`Channel.medium`) where its access
-depends on it (CSMA's carrier sense) and never asks which graph it is on. The simulator core
-(:mod:`cnet_env.sim.core`) keeps the packets themselves (who sent what, when it arrives), so it holds no branch on the
-channel's name.
-
-A channel class is also the whole description the rest of the package asks for, so that nothing else branches
-on its name: its verdict on continuous start times for the event-by-event simulator of
-:mod:`cnet_env.evaluation.continuous` (:meth:`Channel.event_delivered`, where :meth:`Channel.has_event_form`), how it
-loses packets and the theorem that prices that (:attr:`Channel.uses_loss_prob`, :meth:`Channel.independent_loss`,
-:meth:`Channel.et_prediction`, :meth:`Channel.tt_prediction`, pointing at :mod:`cnet_env.theory.pricing`, whose formulas
-are :mod:`cnet_env.theory`'s), and whether its losses are collisions (:attr:`Channel.collides`). A configuration
-resolves its ``mac`` to the class once (``config.channel``).
-
-Adding a channel to the package is one subclass and one line in :data:`CHANNELS`; from a file of one's own it is
-one subclass and :func:`register_channel` (see ``docs/extending.md``). The tests parametrised over
-:data:`cnet_env.sim.config.MAC_NAMES` pick up the package's own.
+A channel states its admission and its loss rule (:class:`~cnet_env.sim.channel_interface.Channel`: every hook and
+declaration); the topology builds the medium that applies the rule (:class:`cnet_env.sim.topology.Medium`), and
+the core keeps the packets themselves, so nothing outside this module branches on a channel's name
+(``docs/extending.md``, which also shows how to add one: one subclass and one line in :data:`CHANNELS`, or
+:func:`register_channel` from a file of one's own).
 
 All arrays are batched: ``(n_copies, n_agents)`` boolean masks, ``(n_copies,)`` counts. Time is the integer
 step ``k`` shared by all copies; a transmission started at step ``k`` occupies the channel on
@@ -151,9 +134,7 @@ class AlohaChannel(Channel):
     Two starts at the same step overlap; a start while any packet (even an already collided one) still occupies
     the channel loses the new packet and every packet in flight. The sender is not told.
 
-    On a general graph interference is per receiver: neighbour ``i`` misses ``j``'s packet if another
-    transmission audible at ``i`` (its own, half duplex, or another neighbour's, hidden terminals included)
-    overlaps it in time; other neighbours of ``j`` may still receive it.
+    On a general graph interference is per receiver (:class:`~cnet_env.sim.topology.ReceiverMedium`).
     """
 
     name = "aloha"
@@ -321,9 +302,7 @@ class CsmaChannel(Channel):
     later); ``access_wait`` is the time until the agent's next start opportunity: its retry when pending, else
     the channel's remaining occupancy. One uniform per copy × agent is drawn every step for the backoffs.
 
-    On a general graph sensing is local: agent ``i`` senses busy only while itself or a neighbour is
-    transmitting. Two agents out of each other's range may then transmit together, and a common neighbour
-    misses both (hidden terminals): receptions are lost by the interference rule of pure ALOHA.
+    On a general graph sensing is local, so hidden terminals collide by pure ALOHA's interference rule.
     """
 
     name = "csma"
@@ -390,10 +369,8 @@ class CsmaChannel(Channel):
 #: The channel registry: every channel class by its name. The package's own come first, in the order of
 #: :data:`cnet_env.sim.config.MAC_NAMES`; :func:`register_channel` adds others.
 CHANNELS: dict[str, type[Channel]] = registry.CHANNELS  # the same dict: the configuration reads it there
-CHANNELS.update(
-    (cls.name, cls)
-    for cls in (TdmaChannel, AlohaChannel, SlottedAlohaChannel, BernoulliChannel, IdealChannel, CsmaChannel)
-)
+CHANNELS.update((cls.name, cls) for cls in (TdmaChannel, AlohaChannel, SlottedAlohaChannel, BernoulliChannel,
+                                             IdealChannel, CsmaChannel))
 
 #: The names of the package's own channels (never replaced nor removed by :func:`register_channel`).
 BUILTIN_CHANNELS: tuple[str, ...] = tuple(CHANNELS)
@@ -418,9 +395,8 @@ def register_channel(cls: type[Channel], *, replace: bool = False) -> type[Chann
     process: with a process backend (``backend="process"``, Ray) the module that registers must be imported by
     the workers as well.
 
-    What it declares is checked here (:func:`check_declarations`: ``loss_model`` and ``reception_loss`` among
-    their values, the flags bools), and what its :meth:`~Channel.admit` returns is checked by the core at every
-    step (:func:`check_admission`: only requests start, are refused or deferred; ``(R, N)`` bool masks).
+    What it declares is checked here (:func:`check_declarations`), what its :meth:`~Channel.admit` returns by the
+    core at every step (:func:`check_admission`).
 
     :param cls: a subclass of :class:`Channel` whose own class body sets ``name``
     :param replace: allow replacing another class registered earlier under the same name by this function (the

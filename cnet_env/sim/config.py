@@ -16,20 +16,15 @@ from cnet_env.sim.registry import CHANNELS
 from cnet_env.sim.topology import COST_GRAPHS, Topology, make_topology
 from cnet_env.theory.checks import check_integer, check_real
 
-#: The package's own channel models (medium access control protocols): the names of the channel registry
-#: :data:`cnet_env.sim.registry.CHANNELS` (filled by :mod:`cnet_env.sim.channels`, which :mod:`cnet_env.sim` imports
-#: first), in its order. ``ConsensusConfig(mac=...)`` accepts every name registered
-#: at construction time, those of :func:`cnet_env.sim.channels.register_channel` included.
+#: The package's own channel models (medium access control protocols), in the order of the channel registry
+#: :data:`cnet_env.sim.registry.CHANNELS`; ``ConsensusConfig(mac=...)`` accepts every name registered by then.
 MAC_NAMES: tuple[str, ...] = tuple(CHANNELS)
 
 #: Render modes of the PettingZoo and Gymnasium faces.
 RENDER_MODES: tuple[str, ...] = ("human", "ansi", "rgb_array")
 
-#: Relative tolerance of :func:`whole_steps`: a time that should be a whole number of steps of ``dt`` may differ
-#: from one by this fraction of the step count. Float64 round-off (``0.3 / 0.1 = 2.9999999999999996``) is
-#: ~1e-16; a float32 value (``np.float32(0.1)``) is off by up to 2⁻²⁴ ≈ 6e-8 of itself, so a float32 τ over a
-#: float32 dt is off by up to ~1.2e-7: 1e-6 accepts both with margin and still refuses any fraction of a step
-#: that a person would write (10.5 steps, 10.01 steps).
+#: Relative tolerance of :func:`whole_steps`: float64 round-off (``0.3 / 0.1``, ~1e-16) and a float32 τ over a
+#: float32 dt (~1.2e-7) pass; any fraction of a step a person would write (10.5 steps, 10.01 steps) does not.
 WHOLE_STEPS_RTOL = 1e-6
 #: Cap of that tolerance in steps, whatever the count: a quarter step is never taken for a whole one.
 WHOLE_STEPS_MAX_DEVIATION = 0.25
@@ -53,17 +48,13 @@ def whole_steps(name: str, duration: float, dt: float) -> int:
     """
     ratio = duration / dt
     if not ratio <= MAX_STEPS:  # also inf and nan
-        raise ValueError(
-            f"{name}/dt must be at most MAX_STEPS={MAX_STEPS} steps, got {name}={duration!r}, dt={dt!r} "
-            f"({ratio:.6g} steps); use a larger dt or a smaller {name}"
-        )
+        raise ValueError(f"{name}/dt must be at most MAX_STEPS={MAX_STEPS} steps, got {name}={duration!r}, dt={dt!r} "
+                         f"({ratio:.6g} steps); use a larger dt or a smaller {name}")
     steps = round(ratio)
     tolerance = min(WHOLE_STEPS_RTOL * max(1.0, ratio), WHOLE_STEPS_MAX_DEVIATION)
     if steps < 1 or abs(ratio - steps) > tolerance:
-        raise ValueError(
-            f"{name} must be a positive whole number of steps of dt={dt!r} (within a relative "
-            f"{WHOLE_STEPS_RTOL:g}), got {name}={duration!r} ({ratio!r} steps)"
-        )
+        raise ValueError(f"{name} must be a positive whole number of steps of dt={dt!r} (within a relative "
+                         f"{WHOLE_STEPS_RTOL:g}), got {name}={duration!r} ({ratio!r} steps)")
     return steps
 
 
@@ -134,11 +125,9 @@ class ConsensusConfig:
     render_mode: str | None = None
     """``None``, ``"human"`` (prints a text line per step), ``"ansi"`` or ``"rgb_array"``."""
     graph: str = "complete"
-    """Communication graph (undirected, connected, no self-loops): ``complete`` (the paper's), ``ring``, ``line``,
-    ``star`` (hub 0), ``grid`` (shape ``graph_shape``), ``random_geometric`` (``radius``, ``graph_seed``), any family
-    registered with :func:`cnet_env.sim.graphs.graph_family`, or an explicit graph: ``"edges:0-1,1-2,…"``, a symmetric
-    0/1 adjacency matrix or a ``networkx.Graph`` on the nodes 0 … N−1 (stored as the ``"edges:…"`` string). Any
-    graph holding every pair is stored as ``complete``."""
+    """Communication graph (undirected, connected): a family of :data:`cnet_env.sim.graphs.FAMILIES` (``complete``,
+    the paper's, ``ring``, ``line``, ``star``, ``grid``, ``random_geometric``, …), ``"edges:0-1,1-2,…"``, an
+    adjacency matrix or a ``networkx.Graph`` (``docs/model.md``, "General communication graphs")."""
     graph_shape: tuple[int, int] | None = None
     """``grid`` only: ``(rows, cols)`` with rows·cols = N (``None``: the most nearly square factorisation)."""
     radius: float | None = None
@@ -217,8 +206,7 @@ class ConsensusConfig:
             raise ValueError(
                 f"the TDMA frame {frame} must be at most MAX_STEPS={MAX_STEPS} steps, got "
                 f"n_agents={n}, slot={slot!r}, dt={dt!r} ({tdma_slots * slot_steps} steps); use a larger dt, a "
-                "shorter slot or fewer agents"
-            )
+                "shorter slot or fewer agents")
         # unlike slot, backoff stays None when not given, so dataclasses.replace(config, tau=...) keeps "= τ"
         backoff, loss_prob = shared["backoff"], shared["loss_prob"]  # backoff's range: whole_steps
         backoff_steps = tau_steps if backoff is None else whole_steps("backoff", backoff, dt)
@@ -228,30 +216,12 @@ class ConsensusConfig:
                                  {"loss_prob": loss_prob, "backoff": backoff, "slot": slot, "tdma_reuse": tdma_reuse})
         if self.render_mode is not None and self.render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {self.render_mode!r}")
-        for name, value in (
-            ("n_agents", n),
-            ("dt", dt),
-            ("tau", tau),
-            ("slot", slot),
-            ("loss_prob", loss_prob),
-            ("comm_cost", comm_cost),
-            ("max_cycles", max_cycles),
-            ("tau_steps", tau_steps),
-            ("slot_steps", slot_steps),
-            ("backoff", backoff),
-            ("backoff_steps", backoff_steps),
-            ("graph", graph),
-            ("graph_shape", graph_shape),
-            ("radius", radius),
-            ("graph_seed", graph_seed),
-            ("graph_edges", edges),
-            ("mixing", mixing),
-            ("tdma_reuse", tdma_reuse),
-            ("tdma_colors", colors),
-            ("tdma_slots", tdma_slots),
-            ("params", params),
-            ("channel", channel),
-        ):
+        resolved = dict(n_agents=n, dt=dt, tau=tau, slot=slot, loss_prob=loss_prob, comm_cost=comm_cost,
+                        max_cycles=max_cycles, tau_steps=tau_steps, slot_steps=slot_steps, backoff=backoff,
+                        backoff_steps=backoff_steps, graph=graph, graph_shape=graph_shape, radius=radius,
+                        graph_seed=graph_seed, graph_edges=edges, mixing=mixing, tdma_reuse=tdma_reuse,
+                        tdma_colors=colors, tdma_slots=tdma_slots, params=params, channel=channel)
+        for name, value in resolved.items():
             object.__setattr__(self, name, value)
 
     def _check_graph(self, n: int) -> tuple[str, tuple[int, int] | None, float | None, int, Edges | None]:

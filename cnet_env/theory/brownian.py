@@ -15,12 +15,7 @@ from scipy import special
 
 from cnet_env.theory.checks import FloatOrArray, as_output, as_real_array, check_delta, real_in
 
-__all__ = [
-    "single_survival",
-    "single_exit_density",
-    "single_killed_second_moment",
-    "bridge_exit_prob",
-]
+__all__ = ["single_survival", "single_exit_density", "single_killed_second_moment", "bridge_exit_prob"]
 
 
 #: Switch point in ``u = t / Delta^2`` between the image (small-time) and eigenfunction (large-time) series.
@@ -37,9 +32,7 @@ _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# single Brownian motion in (-Delta, Delta): vectorised series in u = t / Delta^2 (Delta = 1)
-# ----------------------------------------------------------------------------------------------------------------
+# -------- single Brownian motion in (-Delta, Delta): vectorised series in u = t / Delta^2 (Delta = 1) --------------
 _N_EIG_IDX = np.arange(_N_EIGEN, dtype=np.float64)
 _K_EIG = 2.0 * _N_EIG_IDX + 1.0  # 2n+1
 _SIGN_EIG = (-1.0) ** _N_EIG_IDX
@@ -235,9 +228,7 @@ def single_killed_second_moment(t: ArrayLike, delta: float = 1.0) -> FloatOrArra
     return as_output(d * d * m2_unit(arr / (d * d)), scalar)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Brownian bridge exit probability
-# ----------------------------------------------------------------------------------------------------------------
+# -------- Brownian bridge exit probability -------------------------------------------------------------------------
 def _exp_inplace(x: NDArray[np.float64]) -> NDArray[np.float64]:
     """``exp(x)`` in place for ``x <= 0`` with ``x`` floored at -700 (``e^-700 ~ 1e-304``).
 
@@ -267,15 +258,8 @@ def _bridge_levels(r_min: float) -> tuple[int, int]:
     return n_pos, n_neg
 
 
-def _bridge_core(
-    a: NDArray[np.float64],
-    b: NDArray[np.float64],
-    d: Any,
-    m2h: Any,
-    n_pos: int,
-    n_neg: int,
-    out: NDArray[np.float64],
-) -> None:
+def _bridge_core(a: NDArray[np.float64], b: NDArray[np.float64], d: Any, m2h: Any, n_pos: int, n_neg: int,
+                 out: NDArray[np.float64]) -> None:
     """Evaluate the truncated image series of :func:`bridge_exit_prob` on one 1-d chunk into ``out``."""
     ap = d - a  # distances to the barriers, products formed directly (no cancellation near a barrier)
     bp = d - b
