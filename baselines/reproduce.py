@@ -11,19 +11,11 @@ Writes ``fig1.png``, ``fig1.pdf``, ``fig1_points.csv`` (every simulated point), 
 analytic curves) and ``fig1_summary.json`` (total wall time, widest 95 % confidence interval, settings).
 Timings and precision of the default and ``--slotted`` runs: ``docs/reproduction.md``.
 
-What is computed:
-
-* analytic curves (:mod:`cnet_env.theory`, no Monte Carlo): Theorem 3 (TT/TDMA, 1/(2ρ) + 1, the same for
-  every N), Theorem 4 (ET/pure ALOHA) and ET's exact cost on pure ALOHA (dashed; without Lemma 2's
-  independence assumption, :func:`cnet_env.theory.et_aloha_cost_exact`) for N ∈ {2, 3, 6, 12, 72};
-* simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
-  Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
-  (:func:`cnet_env.experiments.sweeps.build_point` chooses Δ, the slot and dt;
-  :func:`cnet_env.experiments.sweeps.run_point` runs :func:`cnet_env.evaluation.evaluate`). By default every point is
-  the paper's continuous-time system: each ET point is simulated event by event (exact gaps, the channel on
-  continuous start times, no grid: :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events
-  fall on the grid, so its grid answer is exact. (With ``--slotted``, ET on slotted ALOHA is simulated slot by slot,
-  :mod:`cnet_env.evaluation.continuous_slotted`, and ET-CS event by event, :mod:`cnet_env.evaluation.continuous_cs`.)
+What is computed (``docs/reproduction.md``): the analytic curves of :mod:`cnet_env.theory` (Theorems 3 and 4, ET's
+exact cost on pure ALOHA) for N ∈ {2, 3, 6, 12, 72}, and simulated points with 95 % confidence intervals for TT/TDMA,
+ET/ALOHA and ET on a Bernoulli channel with p = p_PA(ρ), on a log grid of ρ per N
+(:func:`cnet_env.experiments.sweeps.build_point`, :func:`cnet_env.experiments.sweeps.run_point`). By default each ET
+point is the continuous-time system simulated event by event (``docs/continuous-time.md``).
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`: sign symmetrisation for every scheme,
@@ -54,7 +46,7 @@ import sys
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -282,33 +274,22 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
                     assert point.mean_interevent_design is not None, "an event-by-event point has its design gap"
                     r = et_copies(n)
                     gaps = max(4096, int(seconds_each / (r * gap_seconds(channel, policy))))
-                    tasks.append(
-                        Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
-                             r, event_max_steps(point.mean_interevent_design, point.config.dt, gaps),
-                             steps_per_event, seconds_each, args.grid)
-                    )
-                    continue
-                warmup, chunk = point_schedule(point)
-                # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
-                grids = n_grids(point)
-                if policy == "tt" and grids == 1:
-                    # the first run stops at its target, chunk by chunk: few copies, so that it stops near it
-                    r = tt_copies(n)
-                    sps = step_seconds(r, n, policy)
-                    steps = max(chunk, int((seconds_each / sps - warmup) // chunk) * chunk)
-                    seconds = (warmup + steps) * sps
-                elif policy == "tt":
-                    r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
+                    steps, seconds = event_max_steps(point.mean_interevent_design, point.config.dt, gaps), seconds_each
                 else:
-                    r = et_copies(n)
-                    per_grid = seconds_each / grids
-                    steps = max(chunk, int((per_grid / step_seconds(r, n, policy) - warmup) // chunk) * chunk)
-                    seconds = (warmup + steps) * step_seconds(r, n, policy)
-                seconds *= grids
-                tasks.append(
-                    Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
-                         r, steps, steps_per_event, seconds, args.grid)
-                )
+                    warmup, chunk = point_schedule(point)
+                    # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
+                    grids = n_grids(point)
+                    if policy == "tt" and grids > 1:
+                        r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
+                    else:
+                        # TT's first run stops at its target, chunk by chunk: few copies, so that it stops near it
+                        r = tt_copies(n) if policy == "tt" else et_copies(n)
+                        sps = step_seconds(r, n, policy)
+                        steps = max(chunk, int((seconds_each / grids / sps - warmup) // chunk) * chunk)
+                        seconds = (warmup + steps) * sps
+                    seconds *= grids
+                tasks.append(Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0],
+                                  target_rel_stderr, r, steps, steps_per_event, seconds, args.grid))
     return tasks
 
 
@@ -418,11 +399,8 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
                 lo, hi = (lo, mid) if seconds_for(mid) <= left else (mid, hi)
             level = hi
         funded += [(item, p) for item in rest if (p := plan(item, level)) is not None]
-    return [
-        Task(item[0].index, item[0].scheme, item[0].policy, item[0].mac, item[0].n_agents, item[0].rho,
-             root.spawn(1)[0], target_rel_stderr, r, steps, item[0].steps_per_event, seconds, item[0].grid)
-        for item, (r, steps, seconds) in funded
-    ]
+    return [replace(item[0], seed=root.spawn(1)[0], target_rel_stderr=target_rel_stderr, n_copies=r, max_steps=steps,
+                    planned_seconds=seconds) for item, (r, steps, seconds) in funded]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -668,16 +646,6 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
     return paths
 
 
-def write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.files.write_json`: with the permissions
-    the other output files get from ``open()``).
-
-    :param path: the file
-    :param summary: what to write
-    """
-    files.write_json(path, summary)
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------------------------
@@ -695,16 +663,6 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if args.n_rho is not None and args.n_rho < 2:
         cli.error(PROG, f"--n-rho must be an integer >= 2, got {args.n_rho}")
     return args
-
-
-def prepare_output(out: Path) -> None:
-    """Create the output folder and check that files can be written there, before any simulation runs
-    (:func:`cnet_env.experiments.cli.output_folder`).
-
-    :param out: the folder
-    :raises SystemExit: status 2 with one line naming the path if it cannot be created or written
-    """
-    cli.output_folder(PROG, "--out", out)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -738,7 +696,7 @@ def reproduce(args: Args) -> int:
     budget = args.budget or (16.0 if args.quick else 190.0) * (5 / 3 if args.slotted else 1.0)
     steps_per_event = 30 if args.quick else None
     total_seconds = budget
-    prepare_output(args.out)
+    cli.output_folder(PROG, "--out", args.out)
     backends.keep_freed_memory()  # before the workers fork: they inherit it
     if not args.grid:  # ET's gap tables, built once here rather than once per worker (forked workers inherit them)
         continuous.exit_time_law()
@@ -778,7 +736,7 @@ def reproduce(args: Args) -> int:
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
         "files": [str(p) for p in [args.out / "fig1_points.csv", args.out / "fig1_curves.csv", *figures]],
     }
-    write_summary(args.out / "fig1_summary.json", summary)
+    files.write_json(args.out / "fig1_summary.json", summary)
     print(f"wrote {', '.join(summary['files'])} and {args.out / 'fig1_summary.json'}")
     print(f"total wall time {wall:.1f} s; widest 95% CI +-{100 * widest['ci95_rel']:.2f}% "
           f"({widest['scheme']}, N={widest['n_agents']}, rho={widest['rho']}); "

@@ -10,7 +10,6 @@ Examples::
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 import traceback
@@ -35,7 +34,7 @@ from benchmarks import (
     training,
     variance,
 )
-from benchmarks.common import REPO_ROOT, Section, Settings, machine_info
+from benchmarks.common import REPO_ROOT, Goal, Section, Settings, load_average, machine_info
 from cnet_env.experiments import cli, files
 
 #: the sections, in the order they run
@@ -75,12 +74,10 @@ def parse_sections(values: Sequence[str] | None, flag: str) -> list[str]:
 
 def run_section(run: Callable[[Settings], Section], settings: Settings) -> Section:
     """Run one section, timing it and noting the machine's load before and after."""
-    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    start = time.perf_counter()
+    load_before, start = load_average(), time.perf_counter()
     section = run(settings)
     section.wall_s = time.perf_counter() - start
-    load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    section.load_average = (load_before, load_after)
+    section.load_average = (load_before, load_average())
     return section
 
 
@@ -98,9 +95,7 @@ def print_section(section: Section, judge: bool = True) -> None:
             print("\n".join(figure.lines(judge)))
     for note in section.notes:
         print(note if note.startswith("  ") else f"  {note}")
-    load = ""
-    if section.load_average is not None:
-        load = f", load average {section.load_average[0]:.1f} -> {section.load_average[1]:.1f}"
+    load = "" if section.load_average is None else ", load average {:.1f} -> {:.1f}".format(*section.load_average)
     print(f"  ({section.wall_s:.1f} s{load})")
     sys.stdout.flush()
 
@@ -119,15 +114,12 @@ def print_goals(results: dict[str, dict], judge: bool = True) -> None:
     lines = []
     for name, section in results.items():
         for figure in section["figures"]:
-            goal = figure.get("goal")
-            if goal is None:
+            if (goal := figure.get("goal")) is None:
                 continue
-            if goal["kind"] == "ratio_at_least":
-                measured, target = f"{figure['ratio']:.3f}x", f">= {goal['value']:.2f}x"
-            else:
-                measured, target = f"{figure['subject']['median']:.4g}", f"<= {goal['value']:g}"
+            ratio = goal["kind"] == "ratio_at_least"
+            measured = f"{figure['ratio']:.3f}x" if ratio else f"{figure['subject']['median']:.4g}"
             verdict = "MET" if goal["met"] else "MISSED"
-            lines.append(f"  {verdict:<6} {name}: {figure['name']}: {measured} (goal {target})")
+            lines.append(f"  {verdict:<6} {name}: {figure['name']}: {measured} (goal {Goal(**goal).target()})")
     if lines:
         print("\n== goals")
         print("\n".join(lines))

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare
+from benchmarks.common import Figure, Section, Settings, Workload, compare
+from cnet_env.policies import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
 from cnet_env.sim.core import ConsensusCore
 
@@ -83,6 +84,23 @@ def floor_workload(n_copies: int, n_agents: int, dt: float = 0.01, seed: int = 0
     return Workload(f"floor: normals + xᵀLx ({n_copies}x{n_agents})", float(n_copies * n_agents), run)
 
 
+def et_cs_workload(label: str, config: ConsensusConfig, n_copies: int, steps: int, backoff: float) -> Workload:
+    """One iteration = a fresh core of ``n_copies`` copies stepped ``steps`` times with ET-CS (Δ = 0.75) deciding,
+    seeded by the iteration's index: the cheapest threshold rule's cost on the core (``search``, ``learner``)."""
+
+    def run(iterations: int) -> None:
+        for i in range(iterations):
+            policy = EventTriggeredCarrierSense(0.75, backoff)
+            core = ConsensusCore(config, n_copies)
+            obs = core.reset(seed=i)
+            policy.reset(config, n_copies, i)
+            for _ in range(steps):
+                core.step(policy.act(obs))
+                obs = core.observe()
+
+    return Workload(label, n_copies * config.n_agents * steps, run)
+
+
 def run(settings: Settings) -> Section:
     """Measure the core against the floor at each shape of :data:`SHAPES`."""
     section = Section(NAME, TITLE)
@@ -90,8 +108,7 @@ def run(settings: Settings) -> Section:
         subject, reference = compare(
             core_workload(n_copies, n_agents), floor_workload(n_copies, n_agents), "agent-steps/s", settings
         )
-        figure = Figure(f"core, copies = {n_copies}, N = {n_agents}", subject, reference)
-        figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)  # type: ignore[operator]
+        figure = Figure(f"core, copies = {n_copies}, N = {n_agents}", subject, reference).ratio_goal(GOAL_RATIO)
         us_per_step = 1e6 * n_copies * n_agents / subject.median
         figure.extra.update(n_copies=n_copies, n_agents=n_agents, us_per_step=us_per_step)
         section.figures.append(figure)

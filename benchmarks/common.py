@@ -17,7 +17,8 @@ import platform
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -137,6 +138,16 @@ class Figure:
         if self.reference is None:
             return None
         return self.subject.median / self.reference.median
+
+    def ratio_goal(self, value: float) -> Figure:
+        """Give the figure the goal ``ratio >= value`` (it needs a reference).
+
+        :param value: the least ratio
+        :return: the figure itself
+        """
+        assert self.ratio is not None, "a ratio goal needs a reference"
+        self.goal = Goal("ratio_at_least", value, self.ratio >= value)
+        return self
 
     @property
     def pair_ratio_range(self) -> tuple[float, float] | None:
@@ -321,6 +332,24 @@ def si(value: float) -> str:
         if abs(value) >= threshold:
             return f"{value / threshold:.3g}{suffix}"
     return f"{value:.3g}"
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """``torch.set_num_threads(threads)`` inside the block, the old number restored after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def load_average() -> float:
+    """The 1-minute load average (NaN where the platform has none)."""
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
 
 
 def module_available(name: str) -> bool:

@@ -14,11 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare, module_available
+from benchmarks.batched_core import et_cs_workload
+from benchmarks.common import Figure, Section, Settings, Workload, compare, module_available, torch_threads
 from cnet_env.experiments.cli import config_kwargs
-from cnet_env.policies import EventTriggeredCarrierSense
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.core import ConsensusCore
 
 NAME = "learner"
 TITLE = "Learner: batched PPO's agent-steps/s (updates included) vs the core and vs SB3 PPO"
@@ -49,74 +48,52 @@ def run(settings: Settings) -> Section:
     if not (module_available("torchrl") and module_available("tensordict") and module_available("cma")):
         section.status = "skipped: torchrl, tensordict or cma is not installed (pip install -e '.[train]')"
         return section
-    import torch
-
     from training.batched_ppo import BatchedPPO, LearnerOptions
 
     bench = LearnerBenchConfig(copies=16, steps=8) if settings.quick else LearnerBenchConfig()
     config = ConsensusConfig(n_agents=bench.n_agents, mac="aloha")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # training.train's default --torch-threads
-    try:
+    repeats = 1 if settings.quick else 3
+    with torch_threads(1):  # training.train's default --torch-threads
         # the price is given: its measurements (a calibration and two short runs, at the start and twice more)
         # are a fixed cost per run, not the learner's rate
         learner = BatchedPPO(config, LearnerOptions(copies=bench.copies, steps=bench.steps, price=1.0), 0.6, 0,
                              10_000)
         learner.iterate()  # warm-up
-        agent_steps = learner.agent_steps_per_iteration
 
         def learn(iterations: int) -> None:
             for _ in range(iterations):
                 learner.iterate()
 
-        def core_under_et_cs(iterations: int) -> None:
-            for i in range(iterations):
-                policy = EventTriggeredCarrierSense(0.75, 0.0)
-                core = ConsensusCore(config, bench.copies)
-                obs = core.reset(seed=i)
-                policy.reset(config, bench.copies, i)
-                for _ in range(bench.steps):
-                    core.step(policy.act(obs))
-                    obs = core.observe()
-
-        subject, core = compare(Workload("batched PPO (rollout + update)", agent_steps, learn),
-                                Workload("same core and copies, ET-CS deciding", agent_steps, core_under_et_cs),
-                                "agent-steps/s", settings, repeats=3 if not settings.quick else 1)
-    finally:
-        torch.set_num_threads(threads)
+        ppo = Workload("batched PPO (rollout + update)", learner.agent_steps_per_iteration, learn)
+        core = et_cs_workload("same core and copies, ET-CS deciding", config, bench.copies, bench.steps, 0.0)
+        subject, core_timing = compare(ppo, core, "agent-steps/s", settings, repeats=repeats)
     shape = f"N={bench.n_agents}, {bench.copies} copies x {bench.steps} steps"
-    figure = Figure(f"batched PPO vs the core ({shape})", subject, core)
-    assert figure.ratio is not None
-    figure.goal = Goal("ratio_at_least", GOAL_CORE, figure.ratio >= GOAL_CORE)
-    section.figures.append(figure)
+    section.figures.append(Figure(f"batched PPO vs the core ({shape})", subject, core_timing).ratio_goal(GOAL_CORE))
     if module_available("stable_baselines3"):
-        sb3 = _sb3_workload(config, bench, settings)
-        torch.set_num_threads(1)
-        try:
-            subject2, sb3_timing = compare(Workload("batched PPO (rollout + update)", agent_steps, learn), sb3,
-                                           "agent-steps/s", settings, repeats=3 if not settings.quick else 1)
-        finally:
-            torch.set_num_threads(threads)
-        assert sb3_timing is not None
-        versus = Figure(f"batched PPO vs SB3 PPO (N={bench.n_agents}, {bench.ppo_copies} copies for SB3)", subject2,
-                        sb3_timing)
-        assert versus.ratio is not None
-        versus.goal = Goal("ratio_at_least", GOAL_SB3, versus.ratio >= GOAL_SB3)
-        section.figures.append(versus)
+        sb3 = sb3_ppo_workload(config, bench.ppo_copies, settings.quick)
+        with torch_threads(1):
+            subject2, sb3_timing = compare(ppo, sb3, "agent-steps/s", settings, repeats=repeats)
+        name = f"batched PPO vs SB3 PPO (N={bench.n_agents}, {bench.ppo_copies} copies for SB3)"
+        section.figures.append(Figure(name, subject2, sb3_timing).ratio_goal(GOAL_SB3))
     return section
 
 
-def _sb3_workload(config: object, bench: LearnerBenchConfig, settings: Settings) -> Workload:
+def sb3_ppo_workload(config: ConsensusConfig, copies: int, quick: bool) -> Workload:
     """SB3 PPO on ConsensusVecEnv with training.train's --algo sb3_ppo defaults: one rollout and update per
-    iteration (timed alternately with the learner, so that both see the same load on the machine)."""
+    iteration, after a warm-up one (timed alternately with the learner, so that both see the same load).
+
+    :param config: the system
+    :param copies: the VecEnv's copies (4 when quick)
+    :param quick: tiny sizes
+    """
     from stable_baselines3 import PPO
 
     from cnet_env.envs.vec_env import ConsensusVecEnv
 
-    env = ConsensusVecEnv(bench.ppo_copies if not settings.quick else 4, **config_kwargs(config))  # type: ignore[arg-type]
-    n_steps = 64 if not settings.quick else 8
-    model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=2048 if not settings.quick else 64, n_epochs=4,
-                device="cpu", seed=0, verbose=0)
+    env = ConsensusVecEnv(4 if quick else copies, **config_kwargs(config))
+    n_steps = 8 if quick else 64
+    model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=64 if quick else 2048, n_epochs=4, device="cpu", seed=0,
+                verbose=0)
     rollout = n_steps * env.num_envs
     model.learn(rollout)  # warm-up
 

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 import cnet_env
-from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare
+from benchmarks.common import Figure, Section, Settings, Workload, compare
 
 NAME = "pettingzoo"
 TITLE = "PettingZoo face: parallel steps/s of cnet_env.parallel_env vs a minimal ParallelEnv"
@@ -141,7 +141,7 @@ def run(settings: Settings) -> Section:
         )
         figure = Figure(f"parallel env, N = {n_agents}", subject, reference)
         if n_agents in GOAL_AGENT_COUNTS:
-            figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)  # type: ignore[operator]
+            figure.ratio_goal(GOAL_RATIO)
         figure.extra["n_agents"] = n_agents
         figure.extra["agent_steps_per_s"] = subject.median * n_agents
         section.figures.append(figure)

@@ -22,12 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from benchmarks.common import Figure, Goal, Section, Settings, Timing, Workload, compare, module_available
-from cnet_env.experiments.cli import config_kwargs
-from cnet_env.policies import EventTriggeredCarrierSense
+from benchmarks.batched_core import et_cs_workload
+from benchmarks.common import Figure, Section, Settings, Timing, Workload, compare, module_available, torch_threads
 from cnet_env.policies.shaped import ShapedThreshold
 from cnet_env.sim.config import ConsensusConfig
-from cnet_env.sim.core import ConsensusCore
 
 NAME = "search"
 TITLE = "Search: population scoring agent-steps/s vs the core under ET-CS; PPO's learning rate beside it"
@@ -66,31 +64,19 @@ def run(settings: Settings) -> Section:
     params = rng.normal(scale=0.1, size=(bench.population, ShapedThreshold(0.0).n_params))
     params[:, 0] += math.log(0.75)
     agent_steps = n_copies * bench.n_agents * bench.steps
+    repeats = 1 if settings.quick else 3
 
     def search_generation(iterations: int) -> None:
         for i in range(iterations):
             population_scores(config, params, 0.02, copies=bench.copies_per_candidate, warmup_steps=0,
                               measure_steps=bench.steps, seed=i)
 
-    def core_under_et_cs(iterations: int) -> None:
-        for i in range(iterations):
-            policy = EventTriggeredCarrierSense(0.75, 0.02)
-            core = ConsensusCore(config, n_copies)
-            obs = core.reset(seed=i)
-            policy.reset(config, n_copies, i)
-            for _ in range(bench.steps):
-                core.step(policy.act(obs))
-                obs = core.observe()
-
     subject, reference = compare(Workload("search generation (ShapedThreshold population)", agent_steps,
                                           search_generation),
-                                 Workload("same core, ET-CS deciding", agent_steps, core_under_et_cs),
-                                 "agent-steps/s", settings, repeats=3 if not settings.quick else 1)
+                                 et_cs_workload("same core, ET-CS deciding", config, n_copies, bench.steps, 0.02),
+                                 "agent-steps/s", settings, repeats=repeats)
     shape = f"N={bench.n_agents}, {bench.population}x{bench.copies_per_candidate} copies"
-    figure = Figure(f"search scoring vs the core ({shape})", subject, reference)
-    assert figure.ratio is not None
-    figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)
-    section.figures.append(figure)
+    section.figures.append(Figure(f"search scoring vs the core ({shape})", subject, reference).ratio_goal(GOAL_RATIO))
 
     # the population in 2 slices on 2 local worker processes against the same 2 slices in this process: what
     # --search-workers 2 buys (the same answer; tests/experiments/test_ray_backends.py)
@@ -104,40 +90,18 @@ def run(settings: Settings) -> Section:
         return Workload(f"search generation, 2 slices, {workers} worker process{'es' if workers > 1 else ''}",
                         4 * agent_steps, body)
 
-    two, one = compare(sliced(2), sliced(1), "agent-steps/s", settings, repeats=3 if not settings.quick else 1)
+    two, one = compare(sliced(2), sliced(1), "agent-steps/s", settings, repeats=repeats)
     section.figures.append(Figure("search on 2 local workers vs 1 (--search-workers)", two, one))
 
     if module_available("stable_baselines3") and module_available("torch"):
-        ppo = _ppo_rate(config, bench, settings)
+        from benchmarks.common import time_once
+        from benchmarks.learner import sb3_ppo_workload
+
+        with torch_threads(1):
+            sb3 = sb3_ppo_workload(config, bench.ppo_copies, settings.quick)
+            rates = [time_once(sb3, 1)[0] for _ in range(repeats)]
+        ppo = Timing("SB3 PPO on ConsensusVecEnv", "agent-steps/s", rates, 1)
         section.figures.append(Figure(f"PPO learning (N={bench.n_agents}, {bench.ppo_copies} copies, rollout + update)",
                                       ppo))
         section.notes.append(f"search / PPO agent-steps/s: {subject.median / ppo.median:.1f}x")
     return section
-
-
-def _ppo_rate(config: object, bench: SearchBenchConfig, settings: Settings) -> Timing:
-    """SB3 PPO's agent-steps/s on ConsensusVecEnv with training.train's defaults (one torch thread)."""
-    import time
-
-    import torch
-    from stable_baselines3 import PPO
-
-    from cnet_env.envs.vec_env import ConsensusVecEnv
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        env = ConsensusVecEnv(bench.ppo_copies if not settings.quick else 4, **config_kwargs(config))  # type: ignore[arg-type]
-        n_steps = 64 if not settings.quick else 8
-        model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=2048 if not settings.quick else 64, n_epochs=4,
-                    device="cpu", seed=0, verbose=0)
-        rollout = n_steps * env.num_envs
-        model.learn(rollout)  # warm-up
-        rates = []
-        for _ in range(3 if not settings.quick else 1):
-            start = time.perf_counter()
-            model.learn(rollout, reset_num_timesteps=False)
-            rates.append(rollout / (time.perf_counter() - start))
-        return Timing("SB3 PPO on ConsensusVecEnv", "agent-steps/s", rates, 1)
-    finally:
-        torch.set_num_threads(threads)

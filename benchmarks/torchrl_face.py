@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.batched_core import core_workload, predrawn_actions
-from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare, module_available
+from benchmarks.common import Figure, Section, Settings, Workload, compare, module_available
 
 NAME = "torchrl"
 TITLE = "TorchRL face: agent-steps/s of ConsensusTorchRLEnv (step_and_maybe_reset) vs the core's own"
@@ -65,7 +65,7 @@ def run(settings: Settings) -> Section:
                                      "agent-steps/s", settings)
         figure = Figure(f"torchrl env vs core, copies = {n_copies}, N = {n_agents}", subject, reference)
         if (n_copies, n_agents) == GOAL_SHAPE:
-            figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)  # type: ignore[operator]
+            figure.ratio_goal(GOAL_RATIO)
         figure.extra.update(n_copies=n_copies, n_agents=n_agents,
                             us_per_step=1e6 * n_copies * n_agents / subject.median,
                             core_us_per_step=1e6 * n_copies * n_agents / reference.median)  # type: ignore[union-attr]

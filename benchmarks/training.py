@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 import cnet_env  # noqa: F401 (registers cnet_env/Consensus-v0)
-from benchmarks.common import Figure, Goal, Section, Settings, Timing, module_available
+from benchmarks.common import Figure, Goal, Section, Settings, Timing, module_available, torch_threads
 
 NAME = "training"
 TITLE = "Training: SB3 PPO agent-steps/s on ConsensusVecEnv vs DummyVecEnv of the Gymnasium view; env share"
@@ -77,22 +77,20 @@ def _make_timing_classes() -> tuple[type, type]:
             super().__init__(venv)
             self.env_seconds = 0.0
 
-        def reset(self) -> Any:
+        def _timed(self, call: Any, *args: Any) -> Any:
             start = time.perf_counter()
-            obs = self.venv.reset()
-            self.env_seconds += time.perf_counter() - start
-            return obs
-
-        def step_async(self, actions: np.ndarray) -> None:
-            start = time.perf_counter()
-            self.venv.step_async(actions)
-            self.env_seconds += time.perf_counter() - start
-
-        def step_wait(self) -> Any:
-            start = time.perf_counter()
-            out = self.venv.step_wait()
+            out = call(*args)
             self.env_seconds += time.perf_counter() - start
             return out
+
+        def reset(self) -> Any:
+            return self._timed(self.venv.reset)
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._timed(self.venv.step_async, actions)
+
+        def step_wait(self) -> Any:
+            return self._timed(self.venv.step_wait)
 
     class PhaseClock(BaseCallback):
         """Wall time of rollout collection (env + policy forward + buffer) vs PPO update (the rest of learn)."""
@@ -123,7 +121,8 @@ class _Learner:
     timesteps_per_repeat: int
 
 
-def _build_learners(config: TrainingBenchConfig) -> tuple[_Learner, _Learner]:
+def _build_learners(config: TrainingBenchConfig) -> tuple[_Learner, ...]:
+    """PPO with parameter sharing on ConsensusVecEnv, and the centralised reference on a DummyVecEnv."""
     import gymnasium
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -132,42 +131,28 @@ def _build_learners(config: TrainingBenchConfig) -> tuple[_Learner, _Learner]:
 
     TimedVecEnv, _ = _make_timing_classes()
     system: dict[str, Any] = {"n_agents": config.n_agents, "mac": config.mac}
-    ppo: dict[str, Any] = {
-        "n_steps": config.n_steps,
-        "batch_size": config.batch_size,
-        "n_epochs": config.n_epochs,
-        "seed": config.seed,
-        "device": "cpu",
-        "verbose": 0,
-    }
-
-    shared_env = TimedVecEnv(ConsensusVecEnv(config.n_copies, **system))
-    shared = _Learner(
-        f"PPO shared, ConsensusVecEnv({config.n_copies}x{config.n_agents})",
-        PPO("MlpPolicy", shared_env, **ppo),
-        shared_env,
-        agents_per_timestep=1,
-        timesteps_per_repeat=config.rollouts * config.n_steps * shared_env.num_envs,
-    )
+    ppo: dict[str, Any] = dict(n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
+                               seed=config.seed, device="cpu", verbose=0)
 
     def make_gym_env() -> gymnasium.Env:
         return gymnasium.make(cnet_env.ENV_ID, **system)
 
-    central_env = TimedVecEnv(DummyVecEnv([make_gym_env] * config.n_copies))
-    central = _Learner(
-        f"PPO centralised, DummyVecEnv({config.n_copies}) of gym view",
-        PPO("MlpPolicy", central_env, **ppo),
-        central_env,
-        agents_per_timestep=config.n_agents,
-        timesteps_per_repeat=config.rollouts * config.n_steps * central_env.num_envs,
-    )
-    return shared, central
+    learners = []
+    for label, venv, agents_per_timestep in (
+        (f"PPO shared, ConsensusVecEnv({config.n_copies}x{config.n_agents})",
+         ConsensusVecEnv(config.n_copies, **system), 1),
+        (f"PPO centralised, DummyVecEnv({config.n_copies}) of gym view",
+         DummyVecEnv([make_gym_env] * config.n_copies), config.n_agents),
+    ):
+        env = TimedVecEnv(venv)
+        learners.append(_Learner(label, PPO("MlpPolicy", env, **ppo), env, agents_per_timestep,
+                                 config.rollouts * config.n_steps * env.num_envs))
+    return tuple(learners)
 
 
-def _time_learner(learner: _Learner) -> tuple[float, float, float, float]:
+def _time_learner(learner: _Learner, phase_clock: type) -> tuple[float, float, float, float]:
     """One timed ``learn``: (agent-steps/s, env share of wall time, rollout share, agent-steps per env-second)."""
-    _, PhaseClock = _make_timing_classes()
-    clock = PhaseClock()
+    clock = phase_clock()
     learner.timer.env_seconds = 0.0
     start = time.perf_counter()
     learner.model.learn(learner.timesteps_per_repeat, callback=clock, reset_num_timesteps=False)
@@ -184,21 +169,16 @@ def run(settings: Settings) -> Section:
     if missing:
         section.status = f"skipped: module not available ({', '.join(missing)})"
         return section
-    import torch
-
     config = QUICK_CONFIG if settings.quick else TrainingBenchConfig()
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)
-    try:
+    _, phase_clock = _make_timing_classes()
+    with torch_threads(config.torch_threads):
         shared, central = _build_learners(config)
         for learner in (shared, central):  # warm-up: first rollout allocates buffers, torch picks its kernels
             learner.model.learn(learner.timesteps_per_repeat // config.rollouts, reset_num_timesteps=False)
         measured: dict[str, list[tuple[float, float, float, float]]] = {shared.label: [], central.label: []}
         for _ in range(config.repeats):
             for learner in (shared, central):
-                measured[learner.label].append(_time_learner(learner))
-    finally:
-        torch.set_num_threads(threads_before)
+                measured[learner.label].append(_time_learner(learner, phase_clock))
 
     def timing(learner: _Learner, column: int, unit: str) -> Timing:
         values = [row[column] for row in measured[learner.label]]
@@ -217,8 +197,9 @@ def run(settings: Settings) -> Section:
         notes="time inside the VecEnv only (step_async + step_wait + reset), policy and update excluded",
     )
     shape = f"{config.n_copies}x{config.n_agents}"
-    share = Figure(f"env share of PPO wall time (shared, {shape})", timing(shared, 1, "share"))
-    share.goal = Goal("at_most", GOAL_ENV_SHARE, share.subject.median <= GOAL_ENV_SHARE)
+    share_timing = timing(shared, 1, "share")
+    share = Figure(f"env share of PPO wall time (shared, {shape})", share_timing,
+                   goal=Goal("at_most", GOAL_ENV_SHARE, share_timing.median <= GOAL_ENV_SHARE))
     central_share = Figure("env share of PPO wall time (centralised reference)", timing(central, 1, "share"))
     rollout_share = Figure("rollout share of PPO wall time (shared; rest = update)", timing(shared, 2, "share"))
     section.figures.extend([speed, env_speed, share, central_share, rollout_share])
