@@ -46,7 +46,6 @@ MEMORY_LIMIT_BYTES = 2 * 2**30
 #: memory than they touch); lowered to the hard limit where the calling shell set a lower one
 ADDRESS_SPACE_BYTES = 4 * MEMORY_LIMIT_BYTES
 SHIPPED_MODEL = REPO_ROOT / "models" / "ppo_n2_aloha_load0.6"
-EVALUATE = [sys.executable, "-m", "baselines.evaluate", "--json", "--no-progress"]
 
 ANSWER, CLEAR, TRACEBACK, HANG, OOM = "answer", "clear error", "traceback", "hang", "out of memory"
 
@@ -78,37 +77,35 @@ class Outcome:
 
 
 def _evaluate(*args: str) -> Callable[[Path], list[str]]:
-    return lambda scratch: [*EVALUATE, *args]
+    return _module("baselines.evaluate", "--json", "--no-progress", *args)
+
+
+def _et(*args: str) -> Callable[[Path], list[str]]:
+    """``baselines.evaluate`` of ET on pure ALOHA, N = 2, ρ = 0.5, with ``args`` added."""
+    return _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", *args)
 
 
 def _train(*args: str) -> Callable[[Path], list[str]]:
-    def build(scratch: Path) -> list[str]:
-        return [sys.executable, "-m", "training.train", "--total-timesteps", "2048", "--torch-threads", "1",
-                "--output-dir", str(scratch / "run"), *args]
-    return build
+    return _module("training.train", "--total-timesteps", "2048", "--torch-threads", "1", "--output-dir",
+                   "{scratch}/run", *args)
 
 
 def _rllib(*args: str) -> Callable[[Path], list[str]]:
-    def build(scratch: Path) -> list[str]:
-        return [sys.executable, "-m", "training.rllib", "--output-dir", str(scratch / "run"), *args]
-    return build
+    return _module("training.rllib", "--output-dir", "{scratch}/run", *args)
 
 
 def _output_dir_is_a_file(trainer: str) -> Callable[[Path], list[str]]:
-    def build(scratch: Path) -> list[str]:
-        (scratch / "file").write_text("not a folder\n")
-        return [sys.executable, "-m", trainer, "--output-dir", str(scratch / "file")]
-    return build
+    return _module(trainer, "--output-dir", "{scratch}/file")
 
 
-def _broken_model(mutate: Callable[[Path], None], name: str | None = None) -> Callable[[Path], list[str]]:
-    """``training.evaluate`` on a copy of a shipped model (``name``, default the PPO one), broken by ``mutate``
+def _broken_model(mutate: Callable[[Path], None], name: str | None = None, *args: str) -> Callable[[Path], list[str]]:
+    """``training.evaluate ARGS`` on a copy of a shipped model (``name``, default the PPO one), broken by ``mutate``
     (given the copy's ``final/``)."""
     def build(scratch: Path) -> list[str]:
         copy = scratch / "model"
         shutil.copytree(SHIPPED_MODEL if name is None else SHIPPED_MODEL.parent / name, copy)
         mutate(copy / "final")
-        return [sys.executable, "-m", "training.evaluate", str(copy), "--json", "-", "--max-steps", "2000"]
+        return [sys.executable, "-m", "training.evaluate", str(copy), "--json", "-", "--max-steps", "2000", *args]
     return build
 
 
@@ -119,21 +116,15 @@ def _remove(name: str) -> Callable[[Path], None]:
     return mutate
 
 
-def _decision(value: object) -> Callable[[Path], None]:
+def _edit_json(name: str, edit: Callable[[dict], Any]) -> Callable[[Path], None]:
+    """A mutation of a model's ``final/`` that edits its JSON file ``name`` (``../config.json``: the run's)."""
     def mutate(final: Path) -> None:
-        path = final / "decision.json"
-        decision = json.loads(path.read_text())
-        decision["logit_offset"] = value
+        path = final / name
+        data = json.loads(path.read_text())
+        edit(data)
         # json.dumps writes NaN for float("nan"), the way a careless writer would
-        path.write_text(json.dumps(decision))
+        path.write_text(json.dumps(data))
     return mutate
-
-
-def _frame_stack_one(final: Path) -> None:
-    path = final.parent / "config.json"
-    config = json.loads(path.read_text())
-    config["train"]["frame_stack"] = 1
-    path.write_text(json.dumps(config))
 
 
 def _truncate_model(final: Path) -> None:
@@ -264,15 +255,7 @@ def _broken_rule(name: str, mutate: Callable[[dict], None], rule_file: str = "tr
                  *args: str) -> Callable[[Path], list[str]]:
     """``training.evaluate`` on a copy of the shipped searched trigger ``name`` whose ``final/RULE_FILE`` was
     edited by ``mutate`` (given the parsed JSON)."""
-    def build(scratch: Path) -> list[str]:
-        copy = scratch / "model"
-        shutil.copytree(SHIPPED_MODEL.parent / name, copy)
-        path = copy / "final" / rule_file
-        data = json.loads(path.read_text())
-        mutate(data)
-        path.write_text(json.dumps(data))
-        return [sys.executable, "-m", "training.evaluate", str(copy), "--json", "-", "--max-steps", "2000", *args]
-    return build
+    return _broken_model(_edit_json(rule_file, mutate), name, *args)
 
 
 def _set(key: str, value: Callable[[Any], Any]) -> Callable[[dict], None]:
@@ -369,10 +352,8 @@ CASES: tuple[Case, ...] = (
                                   ("random", "aloha", "2", "5"), ("et", "aloha", "2", "50"),
                                   ("et", "bernoulli", "2", "50"), ("et", "aloha", "200", "5"),
                                   ("et", "aloha", "200", "50"))),
-    Case("evaluate", "tau=1e-300", _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5",
-                                             "--tau", "1e-300")),
-    Case("evaluate", "tau=1e300", _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5",
-                                            "--tau", "1e300")),
+    Case("evaluate", "tau=1e-300", _et("--tau", "1e-300")),
+    Case("evaluate", "tau=1e300", _et("--tau", "1e300")),
     Case("evaluate", "rho=nan", _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "nan")),
     Case("evaluate", "n-agents=1", _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "1", "--rho", "0.5")),
     Case("evaluate", "tt/tdma rho=1.5", _evaluate("--policy", "tt", "--mac", "tdma", "--n-agents", "2",
@@ -386,16 +367,16 @@ CASES: tuple[Case, ...] = (
     Case("train", "rllib --output-dir FILE", _output_dir_is_a_file("training.rllib"), needs="ray"),
     # model folders
     Case("models", "export RUN .. --overwrite", _export_to_parent, needs="torch"),
-    Case("models", "no vecnormalize statistics", _broken_model(_remove("vecnormalize*")), needs="torch"),
-    Case("models", "no decision.json", _broken_model(_remove("decision.json")), needs="torch"),
-    Case("models", "logit_offset NaN", _broken_model(_decision(float("nan"))), needs="torch"),
-    Case("models", 'logit_offset "abc"', _broken_model(_decision("abc")), needs="torch"),
-    Case("models", "frame_stack 1 for a model trained with 8", _broken_model(_frame_stack_one), needs="torch"),
-    Case("models", "truncated model.zip, no older checkpoint", _broken_model(_truncate_model), needs="torch"),
+    *(Case("models", name, _broken_model(mutate), needs="torch") for name, mutate in (
+        ("no vecnormalize statistics", _remove("vecnormalize*")), ("no decision.json", _remove("decision.json")),
+        ("logit_offset NaN", _edit_json("decision.json", _set_entry("logit_offset", float("nan")))),
+        ('logit_offset "abc"', _edit_json("decision.json", _set_entry("logit_offset", "abc"))),
+        ("frame_stack 1 for a model trained with 8",
+         _edit_json("../config.json", lambda config: config["train"].update(frame_stack=1))),
+        ("truncated model.zip, no older checkpoint", _truncate_model))),
     # Ray addresses that do not answer
-    Case("ray", "evaluate --ray-address 127.0.0.1:1",
-         _evaluate("--policy", "et", "--mac", "aloha", "--n-agents", "2", "--rho", "0.5", "0.6",
-                   "--backend", "ray", "--ray-address", "127.0.0.1:1"), needs="ray"),
+    Case("ray", "evaluate --ray-address 127.0.0.1:1", _et("0.6", "--backend", "ray", "--ray-address", "127.0.0.1:1"),
+         needs="ray"),
     Case("ray", "rllib --ray-address 127.0.0.1:1", _rllib("--ray-address", "127.0.0.1:1"), needs="ray"),
     # cli: issue 31 items 9, 10, 11, 16 (inputs and output paths refused up front, sizes that cannot fit)
     Case("train", "search --target-load 1.5", _train("--target-load", "1.5"), needs="torch"),
@@ -428,49 +409,34 @@ CASES: tuple[Case, ...] = (
     Case("study", "generalist_table --cells-dir FILE", _table("--cells-dir", "{scratch}/file"), needs="torch"),
     Case("study", "plane with no folders", _module("training.plane")),
     # channels: issue 31 items 15, 22, 23 (the new --generalist-tt-only refuses a CSV it cannot redo, before any work)
-    Case("topologies", "--generalist-tt-only, no such CSV",
-         lambda scratch: [sys.executable, "-m", "baselines.topologies", "--generalist", "models/generalist_aloha",
-                          "--generalist-tt-only", "--generalist-out", str(scratch / "none.csv")]),
-    Case("topologies", "--generalist-tt-only, the CSV is a folder",
-         lambda scratch: [sys.executable, "-m", "baselines.topologies", "--generalist", "models/generalist_aloha",
-                          "--generalist-tt-only", "--generalist-out", str(scratch)]),
+    *(Case("topologies", f"--generalist-tt-only, {what}", _module(
+        "baselines.topologies", "--generalist", "models/generalist_aloha", "--generalist-tt-only", "--generalist-out",
+        out)) for what, out in (("no such CSV", "{scratch}/none.csv"), ("the CSV is a folder", "{scratch}"))),
     # models: issue 31 items 1, 2, 7, 8 (links in models/, export of a run never shipped, rule files, list)
     Case("models", "final/model.zip a link to a crafted zip", _linked_model("model.zip"), needs="torch"),
     Case("models", "trigger folder a link to a crafted copy", _linked_model("folder"), needs="torch"),
     Case("models", "rescore, model.zip a link to a crafted zip", _linked_model("model.zip", "rescore"),
          needs="torch"),
     Case("models", "untrusted run: export without --trust-pickle", _export_untrusted, needs="torch"),
-    Case("models", "trigger.json log_factors one short", _broken_rule("n2_aloha_load0.6",
-                                                                      _set("log_factors", lambda v: v[:-1]))),
-    Case("models", "trigger.json log_factors one long", _broken_rule("n2_aloha_load0.6",
-                                                                     _set("log_factors", lambda v: [*v, 0.5]))),
-    Case("models", "trigger.json knots_tau one short", _broken_rule("n2_aloha_load0.6",
-                                                                    _set("knots_tau", lambda v: v[:-1]))),
-    Case("models", "trigger.json log_delta 1e6", _broken_rule("n2_aloha_load0.6", _set("log_delta", lambda v: 1e6))),
-    Case("models", "trigger.json log_delta true", _broken_rule("n2_aloha_load0.6",
-                                                               _set("log_delta", lambda v: True))),
-    Case("models", "trigger.json carry NaN", _broken_rule("n2_aloha_load0.6", _set("carry", lambda v: float("nan")))),
+    *(Case("models", f"trigger.json {key} {what}", _broken_rule("n2_aloha_load0.6", _set(key, value)))
+      for key, what, value in (("log_factors", "one short", lambda v: v[:-1]),
+                               ("log_factors", "one long", lambda v: [*v, 0.5]),
+                               ("knots_tau", "one short", lambda v: v[:-1]), ("log_delta", "1e6", lambda v: 1e6),
+                               ("log_delta", "true", lambda v: True), ("carry", "NaN", lambda v: float("nan")))),
     Case("models", "generalist.json a weight true",
          _broken_rule("generalist_aloha", _set("log_delta_weights", lambda v: [True, *v[1:]]), "generalist.json",
                       "--n-agents", "4", "--target-load", "0.5")),
     Case("models", "searched rule without config.json", _broken_model(_remove_config, "n2_aloha_load0.6")),
-    Case("models", "run folder missing", lambda scratch: [sys.executable, "-m", "training.evaluate",
-                                                          str(scratch / "nowhere"), "--json", "-"]),
+    Case("models", "run folder missing", _module("training.evaluate", "{scratch}/nowhere", "--json", "-")),
     Case("models", "list with a damaged config.json", _list_with_a_broken_folder),
     # trainers: issue 31 items 4-6, 12 (damaged and foreign checkpoints, resumes with other settings, dead Ray
     # addresses)
-    Case("train", "search --resume: NaN slope", _search_checkpoint(_set_entry("slope", float("nan"))),
-         needs="cma"),
-    Case("train", "search --resume: slope -1e308", _search_checkpoint(_set_entry("slope", -1e308)), needs="cma"),
-    Case("train", "search --resume: slope a string", _search_checkpoint(_set_entry("slope", "steep")), needs="cma"),
-    Case("train", "search --resume: num_timesteps -1", _search_checkpoint(_set_entry("num_timesteps", -1)),
-         needs="cma"),
-    Case("train", "search --resume: generations an object", _search_checkpoint(_set_entry("generations", {})),
-         needs="cma"),
-    Case("train", "search --resume: no reference", _search_checkpoint(lambda state: state.pop("reference")),
-         needs="cma"),
-    Case("train", "search --resume: an edited number", _search_checkpoint(_set_entry("start_log_delta", -0.7)),
-         needs="cma"),
+    *(Case("train", f"search --resume: {what}", _search_checkpoint(edit), needs="cma") for what, edit in (
+        ("NaN slope", _set_entry("slope", float("nan"))), ("slope -1e308", _set_entry("slope", -1e308)),
+        ("slope a string", _set_entry("slope", "steep")), ("num_timesteps -1", _set_entry("num_timesteps", -1)),
+        ("generations an object", _set_entry("generations", {})),
+        ("no reference", lambda state: state.pop("reference")),
+        ("an edited number", _set_entry("start_log_delta", -0.7)))),
     Case("train", "search --resume with config.json's seed changed",
          _search_checkpoint(lambda state: None, seed=8), needs="cma"),
     Case("train", "generalist resume with another --n-agents-range",
@@ -479,14 +445,13 @@ CASES: tuple[Case, ...] = (
     Case("train", "generalist resume: num_timesteps -1", _generalist_checkpoint(_set_entry("num_timesteps", -1)),
          needs="cma"),
     Case("train", "generalist --ray-address without --backend ray",
-         lambda scratch: [sys.executable, "-m", "training.generalist", "--output-dir", str(scratch / "run"),
-                          "--ray-address", "127.0.0.1:1"], needs="cma"),
+         _module("training.generalist", "--output-dir", "{scratch}/run", "--ray-address", "127.0.0.1:1"), needs="cma"),
     Case("ray", "search --search-ray-address 127.0.0.1:1",
-         lambda scratch: [sys.executable, "-m", "training.train", "--output-dir", str(scratch / "run"), *_SEARCH_FLAGS,
-                          "--search-backend", "ray", "--search-ray-address", "127.0.0.1:1"], needs="ray"),
+         _module("training.train", "--output-dir", "{scratch}/run", *_SEARCH_FLAGS, "--search-backend", "ray",
+                 "--search-ray-address", "127.0.0.1:1"), needs="ray"),
     Case("ray", "generalist --ray-address 127.0.0.1:1",
-         lambda scratch: [sys.executable, "-m", "training.generalist", "--output-dir", str(scratch / "run"),
-                          "--backend", "ray", "--ray-address", "127.0.0.1:1"], needs="ray"),
+         _module("training.generalist", "--output-dir", "{scratch}/run", "--backend", "ray", "--ray-address",
+                 "127.0.0.1:1"), needs="ray"),
     # paired: issue 31 items 18c, 20 (training.plane compares run folders, --workers at a time)
     Case("plane", "plane RUN --workers 0",
          lambda scratch: [sys.executable, "-m", "training.plane", str(SHIPPED_MODEL), "--workers", "0"],
