@@ -6,38 +6,12 @@ Usage::
     python -m baselines.topologies --plot-only              # redraw the figures from the saved CSV
     python -m baselines.topologies --quick --out /tmp/t.csv --figure-dir /tmp   # smoke run (seconds)
 
-N = 16 agents on the complete graph (the reference), a ring, a 4×4 grid, a star (hub 0) and one fixed random
-geometric graph (radius 0.35, graph seed 3: 27 edges), τ = 1, dt = τ/5, on the decision grid (the system the
-environment simulates; no extrapolation to dt → 0). Schemes:
-
-* ``tt_tdma``: time-triggered on round-robin TDMA (every agent sends at its slot start), slots of 5, 7, 10, 15,
-  25 steps: load τ/T_slot;
-* ``tt_tdma_reuse``: the same on the spatial-reuse schedule (``tdma_reuse=True``: a distance-2 colouring, one
-  slot per colour): load (N/C)·τ/T_slot; on the complete graph and the star C = N, so it is ``tt_tdma`` and is
-  not run again;
-* ``tt_tdma_g05``, ``tt_tdma_reuse_g05``: the two TDMA schemes with receptions that average (``mixing`` γ = 0.5)
-  instead of copy, on the sparse graphs;
-* ``et_aloha``: the event trigger with local e on pure ALOHA; ``et_cs_aloha``: ET with carrier sense (local busy
-  bit) on pure ALOHA; ``et_csma``: ET on non-persistent CSMA (local sensing). Δ is aimed at the loads 0.3, 0.5,
-  0.8, 1.2, 2, 3 from a short pilot run (load ∝ 1/Δ²); the measured load is what is reported;
-* ``et_tdma``, ``et_tdma_reuse``: slot-aware ET, the event trigger on the two TDMA schedules with slots of τ: an
-  agent sends at its own slot start if its trigger fired (its request is refused elsewhere), Δ of
-  :data:`ET_TDMA_DELTAS`.
-
-Every trigger is compared with TT on round robin *at its own load* (:func:`equal_load_table`, printed after a run
-and by ``--plot-only``): TT's cost there is interpolated, linearly in log cost against log load, between the two
-measured slots that bracket that load (a whole-step slot runs only at the loads τ/T_slot). The generalist's
-comparison (``--generalist``) does the same with TT runs at the two whole-step slots that bracket its load.
-
-Each point runs ``--n-copies`` independent copies for ``--warmup-steps`` then ``--steps`` steps (long: on a
-sparse graph with γ = 1 a reception *copies* a neighbour's stale state, and the disagreement between distant
-agents relaxes slowly, over hundreds of τ on the ring). The normalised cost J/(τN(N−1)) is the time average
-per copy, its error the standard error between copies. ``reception_loss`` is the fraction of receptions
-missed, ``collision_share`` the fraction missed by interference, ``drift`` the cost of the second half of the
-window over the first (evaluate's drift check; NaN, unchecked, under 16 copies): a point above 1.25 is not
-stationary (the disagreement grows without bound) and is left out of the cost plot. Every point is scored by
-:func:`cnet_env.evaluation.evaluate` on the decision grid with plain averages over a fixed window. Points
-already in the CSV are kept (the run resumes); ``--fresh`` starts over.
+N = 16 agents on the complete graph, a ring, a 4×4 grid, a star and one random geometric graph, τ = 1, dt = τ/5, on
+the decision grid, scored by :func:`cnet_env.evaluation.evaluate` with plain averages over a fixed window. The
+schemes (:data:`SCHEMES`), the protocol, the drift check that leaves non-stationary points out of the plot and the
+comparison of every trigger with TT on round robin at its own load (:func:`equal_load_table`) are those of
+``docs/topologies.md`` ("The setting", "Reading"). Points already in the CSV are kept (the run resumes); ``--fresh``
+starts over.
 """
 
 from __future__ import annotations
@@ -46,7 +20,8 @@ import csv
 import math
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -373,16 +348,35 @@ def graph_name(config: ConsensusConfig) -> str:
     raise ValueError(f"the run's graph {config.graph!r} is none of the study's graphs {list(GRAPHS)}")
 
 
+@contextmanager
+def appending(path: Path) -> Iterator[Callable[[dict[str, Any]], None]]:
+    """Write rows of :data:`FIELDS` at the end of the CSV ``path`` (header first in a new file), each flushed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new_file = not path.exists()
+    with path.open("a", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new_file:
+            writer.writeheader()
+
+        def write(row: dict[str, Any]) -> None:
+            writer.writerow(row)
+            handle.flush()
+
+        yield write
+
+
+def sizes(options: Options) -> tuple[int, int, int]:
+    """Copies, warm-up and measured steps of a point (tiny with ``--quick``)."""
+    if options.quick:
+        return 4, 50, 200
+    return options.n_copies, options.warmup_steps, options.steps
+
+
 def run_learned(options: Options) -> None:
     """Score trained runs with :func:`measure` (deterministic actions) and append them as scheme ``learned``."""
     from training.sb3_run import SB3BatchedPolicy, load_run
 
-    options.out.parent.mkdir(parents=True, exist_ok=True)
-    new_file = not options.out.exists()
-    with options.out.open("a", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS)
-        if new_file:
-            writer.writeheader()
+    with appending(options.out) as write:
         for index, folder in enumerate(options.learned):
             loaded = load_run(folder)
             config = loaded.env_config
@@ -393,9 +387,7 @@ def run_learned(options: Options) -> None:
             policy = SB3BatchedPolicy.from_run(loaded, deterministic=not options.stochastic)
             result = measure(policy, config, options.n_copies, options.warmup_steps, options.steps, seed)
             scheme = f"learned_{config.mac}" + ("_stochastic" if options.stochastic else "")
-            writer.writerow({"graph": graph_name(config), "scheme": scheme,
-                             "parameter": config.comm_cost, **result})
-            handle.flush()
+            write({"graph": graph_name(config), "scheme": scheme, "parameter": config.comm_cost, **result})
             print(f"{folder} ({scheme}, λ = {config.comm_cost:g}): {graph_name(config)}, load {result['load']:.3f}  "
                   f"cost {result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
                   f"{result['reception_loss']:.3f}", flush=True)
@@ -527,9 +519,7 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
 
     assert options.generalist is not None
     family = load_generalist_run(model_path(options.generalist))
-    n_copies = 4 if options.quick else options.n_copies
-    warmup = 50 if options.quick else options.warmup_steps
-    steps = 200 if options.quick else options.steps
+    n_copies, warmup, steps = sizes(options)
     root = seed_sequence(options.seed)
     rows: list[dict[str, Any]] = []
     kept = _generalist_rows(options.generalist_out) if options.generalist_tt_only else []
@@ -587,16 +577,9 @@ def run(options: Options) -> None:
     if options.fresh and options.out.exists():
         options.out.unlink()
     done = {(r["graph"], r["scheme"], r["parameter"]) for r in read_rows(options.out)}
-    options.out.parent.mkdir(parents=True, exist_ok=True)
-    new_file = not options.out.exists()
-    n_copies = 4 if options.quick else options.n_copies
-    warmup = 50 if options.quick else options.warmup_steps
-    steps = 200 if options.quick else options.steps
+    n_copies, warmup, steps = sizes(options)
     root = seed_sequence(options.seed)
-    with options.out.open("a", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS)
-        if new_file:
-            writer.writeheader()
+    with appending(options.out) as write:
         for g_index, graph in enumerate(GRAPHS):
             if graph not in options.graphs:
                 continue
@@ -610,8 +593,7 @@ def run(options: Options) -> None:
                         continue
                     result = measure(policy_for(scheme, parameter), config_for(graph, scheme, parameter), n_copies,
                                      warmup, steps, point_seeds[p_index])
-                    writer.writerow({"graph": graph, "scheme": scheme, "parameter": parameter, **result})
-                    handle.flush()
+                    write({"graph": graph, "scheme": scheme, "parameter": parameter, **result})
                     print(f"{graph:>16} {scheme:>13} {parameter:7.3f}: load {result['load']:.3f}  cost "
                           f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
                           f"{result['reception_loss']:.3f}  ({result['wall_s']:.0f} s)", flush=True)
@@ -687,16 +669,13 @@ def plot(options: Options) -> list[Path]:
         ax.set_xticklabels(["0.2", "0.5", "1", "2", "4"])
         ax.minorticks_off()
         ax.set_title(graph.replace("_", " "))
-    handles, labels = [], []
+    legend: dict[str, Any] = {}
     for ax in axes[:len(graphs)]:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            if lab not in labels:
-                handles.append(h)
-                labels.append(lab)
-    legend_ax = axes[len(graphs)] if len(graphs) < len(axes) else None
-    if legend_ax is not None:
-        legend_ax.axis("off")
-        legend_ax.legend(handles, labels, loc="center", fontsize=8, frameon=False)
+            legend.setdefault(lab, h)
+    if len(graphs) < len(axes):
+        axes[len(graphs)].axis("off")
+        axes[len(graphs)].legend(list(legend.values()), list(legend), loc="center", fontsize=8, frameon=False)
     fig.suptitle(f"N = {N_AGENTS}, τ = {TAU:g}, dt = τ/{round(TAU / DT)}, mixing γ = 1 unless marked, cost on the "
                  "complete graph; 95 % intervals", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
