@@ -82,13 +82,11 @@ def main(argv: list[str] | None = None) -> None:
                 if not math.isclose(simulated, rho, rel_tol=NEAREST_RTOL):  # not silently another load
                     shown += f" (nearest to {rho:g})"
                     nearest.setdefault(rho, set()).add(simulated)
-                print(
-                    f"| {n} | {shown} | {scheme} "
-                    f"| {float(row['normalized_cost']):.4g} ± {float(row['stderr']):.2g} "
-                    f"| {_fmt(row['theory'])} | {_fmt(row['z_theory'], 2)} "
-                    f"| {_fmt(row.get('theory_exact', ''))} | {_fmt(row.get('z_theory_exact', ''), 2)} "
-                    f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} |"
-                )
+                print(f"| {n} | {shown} | {scheme} "
+                      f"| {float(row['normalized_cost']):.4g} ± {float(row['stderr']):.2g} "
+                      f"| {_fmt(row['theory'])} | {_fmt(row['z_theory'], 2)} "
+                      f"| {_fmt(row.get('theory_exact', ''))} | {_fmt(row.get('z_theory_exact', ''), 2)} "
+                      f"| {_fmt(row['loss_rate'], 3)} | {_fmt(row['p_theory'], 3)} |")
     for rho, loads in nearest.items():
         cli.warn(PROG, f"ρ = {rho:g} was not simulated in {args.csv}: its rows show the nearest simulated load, "
                        f"{', '.join(f'{value:.4g}' for value in sorted(loads))}")

@@ -52,12 +52,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from baselines.fig1_plan import (
-    EVENT_STAT_SHARE,
-    TT_CHUNK_MIN_STEPS,
-    event_gaps_per_copy,
-    tt_copies,
-)
+from baselines.fig1_plan import EVENT_STAT_SHARE, TT_CHUNK_MIN_STEPS, event_gaps_per_copy, tt_copies
 from cnet_env import theory
 from cnet_env.evaluation import LEVEL_RATIOS, continuous, continuous_mode
 from cnet_env.experiments import backends, cli, files
@@ -72,17 +67,12 @@ PROG = "python -m baselines.reproduce"
 N_AGENTS_PAPER: tuple[int, ...] = (2, 3, 6, 12, 72)
 
 #: The simulated schemes: (label, policy, channel).
-SCHEMES: tuple[tuple[str, str, str], ...] = (
-    ("TT/TDMA", "tt", "tdma"),
-    ("ET/ALOHA", "et", "aloha"),
-    ("ET/Bernoulli(p_PA)", "et", "bernoulli"),
-)
+SCHEMES: tuple[tuple[str, str, str], ...] = (("TT/TDMA", "tt", "tdma"), ("ET/ALOHA", "et", "aloha"),
+                                             ("ET/Bernoulli(p_PA)", "et", "bernoulli"))
 #: The schemes ``--slotted`` adds: the paper's future work (ET on slotted ALOHA, docs/theory-notes.md) and
 #: ET with carrier sense, in a third panel.
-SLOTTED_SCHEMES: tuple[tuple[str, str, str], ...] = (
-    ("ET/slotted ALOHA", "et", "slotted_aloha"),
-    ("ET-CS/ALOHA", "et_cs", "aloha"),
-)
+SLOTTED_SCHEMES: tuple[tuple[str, str, str], ...] = (("ET/slotted ALOHA", "et", "slotted_aloha"),
+                                                     ("ET-CS/ALOHA", "et_cs", "aloha"))
 
 # Cost model of one simulated step, CPU seconds: a + R·(b + c·N) for ET (ConsensusCore with the symmetrised
 # cost + evaluate's control variates + the trigger), TT about 0.75 of that; fitted on a 2-core machine like
@@ -420,16 +410,10 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
-        record = run_point(
-            point,
-            seed=task.seed,
-            target_rel_stderr=share * task.target_rel_stderr,
-            n_copies=task.n_copies,
-            max_steps=task.max_steps,
-            min_gaps=per_copy,
-            chunk_gaps=per_copy,
-            chunk_steps=point_schedule(point)[1] if point.policy_name == "tt" and n_grids(point) == 1 else None,
-        )
+        record = run_point(point, seed=task.seed, target_rel_stderr=share * task.target_rel_stderr,
+                           n_copies=task.n_copies, max_steps=task.max_steps, min_gaps=per_copy, chunk_gaps=per_copy,
+                           chunk_steps=point_schedule(point)[1] if point.policy_name == "tt" and n_grids(point) == 1
+                           else None)
     # judged against the point's own target, with the discretisation error in
     record["target_rel_stderr"] = task.target_rel_stderr
     record["target_reached"] = bool(record["stderr"] <= task.target_rel_stderr * record["normalized_cost"])

@@ -38,19 +38,15 @@ def main(argv: list[str] | None = None) -> None:
           "| ET/ALOHA worse than TT/TDMA from ρ = (Theorem 4) | (exact) |")
     print("|---|---|---|---|---|---|---|---|")
     for n in args.n_agents:
-        print(
-            f"| {n} | {theory.et_interevent_mean(n):.9f} | {theory.et_ideal_cost_per_pair(n):.9f} "
-            f"| {theory.et_ideal_cost_normalized(n):.9f} | {theory.et_interevent_prob_above_mean(n):.6f} "
-            f"| {float(theory.aloha_loss_prob(1.0, n)):.6f} | {theory.et_aloha_tt_crossover_load(n):.4f} "
-            f"| {theory.et_aloha_tt_crossover_load_exact(n):.4f} |"
-        )
+        print(f"| {n} | {theory.et_interevent_mean(n):.9f} | {theory.et_ideal_cost_per_pair(n):.9f} "
+              f"| {theory.et_ideal_cost_normalized(n):.9f} | {theory.et_interevent_prob_above_mean(n):.6f} "
+              f"| {float(theory.aloha_loss_prob(1.0, n)):.6f} | {theory.et_aloha_tt_crossover_load(n):.4f} "
+              f"| {theory.et_aloha_tt_crossover_load_exact(n):.4f} |")
     n0 = theory.et_loses_to_tt_from()
     assert n0 is not None, "Lemma 4: there is one below the scan's default end, N = 200"
-    print(
-        f"\nN0 = {n0}: ideal ET costs more than TT at the same mean rate for every N >= N0 "
-        f"(ratio {theory.et_tt_ideal_cost_ratio(n0 - 1):.7f} at N = {n0 - 1}, "
-        f"{theory.et_tt_ideal_cost_ratio(n0):.7f} at N = {n0})"
-    )
+    print(f"\nN0 = {n0}: ideal ET costs more than TT at the same mean rate for every N >= N0 "
+          f"(ratio {theory.et_tt_ideal_cost_ratio(n0 - 1):.7f} at N = {n0 - 1}, "
+          f"{theory.et_tt_ideal_cost_ratio(n0):.7f} at N = {n0})")
 
 
 if __name__ == "__main__":

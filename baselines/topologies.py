@@ -162,20 +162,13 @@ def measure(policy: Any, config: ConsensusConfig, n_copies: int, warmup_steps: i
         warnings.filterwarnings("ignore", message="evaluate: not stationary", category=RuntimeWarning)
         result = evaluate(policy, config, grid=True, n_copies=n_copies, seed=seed, warmup_steps=warmup_steps,
                           min_steps=steps, max_steps=steps, target_rel_stderr=math.inf, variance_reduction="plain")
-    return {
-        "load": result.load,
-        "normalized_cost": result.normalized_cost,
-        "stderr": result.stderr,
-        "reception_loss": result.reception_loss_rate,
-        "collision_share": result.collision_rate,  # per reception: on the complete graph, per packet is the same
-        "packet_loss": result.loss_rate,
-        # second half of the window over the first (about 1 when stationary; growing disagreement shows here):
-        # evaluate's drift check (NaN under its DRIFT_MIN_COPIES copies)
-        "drift": math.nan if result.drift is None else result.drift,
-        "n_copies": n_copies,
-        "steps": result.steps,
-        "wall_s": result.wall_time,
-    }
+    # collision_share is per reception (on the complete graph, per packet is the same); drift is the second half of
+    # the window over the first (about 1 when stationary; growing disagreement shows here): evaluate's drift check
+    # (NaN under its DRIFT_MIN_COPIES copies)
+    return {"load": result.load, "normalized_cost": result.normalized_cost, "stderr": result.stderr,
+            "reception_loss": result.reception_loss_rate, "collision_share": result.collision_rate,
+            "packet_loss": result.loss_rate, "drift": math.nan if result.drift is None else result.drift,
+            "n_copies": n_copies, "steps": result.steps, "wall_s": result.wall_time}
 
 
 def et_deltas(graph: str, scheme: str, options: Options, seed: np.random.SeedSequence) -> list[float]:

@@ -136,12 +136,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     skip = set(parse_sections(args.skip, "--skip"))
     settings = Settings.make(args.quick, args.repeats)
     info = machine_info()
-    print(
-        f"machine: {info['cpu_model']}, {info['usable_cores']} usable cores, python {info['python']}, "
-        f"numpy {info['numpy']}, torch {info['torch']} ({info.get('torch_threads')} threads), "
-        f"load {info['load_average_1m']:.2f}"
-        + ("  [QUICK: tiny sizes, figures are not meaningful]" if settings.quick else "")
-    )
+    quick = "  [QUICK: tiny sizes, figures are not meaningful]" if settings.quick else ""
+    print(f"machine: {info['cpu_model']}, {info['usable_cores']} usable cores, python {info['python']}, "
+          f"numpy {info['numpy']}, torch {info['torch']} ({info.get('torch_threads')} threads), "
+          f"load {info['load_average_1m']:.2f}{quick}")
 
     failed = False
     results: dict[str, dict] = {}
@@ -158,12 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         results[name] = section.to_json()
 
     print_goals(results, judge=not settings.quick)
-    output = {
-        "machine": info,
-        "settings": {"quick": settings.quick, "repeats": settings.repeats, "target_s": settings.target_s},
-        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "sections": results,
-    }
+    output = {"machine": info, "settings": {"quick": settings.quick, "repeats": settings.repeats,
+                                            "target_s": settings.target_s},
+              "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "sections": results}
     try:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         files.write_json(args.json, output)

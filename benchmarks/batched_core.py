@@ -105,9 +105,8 @@ def run(settings: Settings) -> Section:
     """Measure the core against the floor at each shape of :data:`SHAPES`."""
     section = Section(NAME, TITLE)
     for n_copies, n_agents in QUICK_SHAPES if settings.quick else SHAPES:
-        subject, reference = compare(
-            core_workload(n_copies, n_agents), floor_workload(n_copies, n_agents), "agent-steps/s", settings
-        )
+        subject, reference = compare(core_workload(n_copies, n_agents), floor_workload(n_copies, n_agents),
+                                     "agent-steps/s", settings)
         figure = Figure(f"core, copies = {n_copies}, N = {n_agents}", subject, reference).ratio_goal(GOAL_RATIO)
         us_per_step = 1e6 * n_copies * n_agents / subject.median
         figure.extra.update(n_copies=n_copies, n_agents=n_agents, us_per_step=us_per_step)

@@ -78,18 +78,9 @@ class Timing:
 
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form (median, min, max and every repetition)."""
-        return {
-            "label": self.label,
-            "unit": self.unit,
-            "median": self.median,
-            "min": self.min,
-            "max": self.max,
-            "repeats": len(self.rates),
-            "iterations_per_repeat": self.iterations_per_repeat,
-            "rates": self.rates,
-            "cpu_rates": self.cpu_rates,
-            "wall_over_cpu": self.busy_factor,
-        }
+        return {"label": self.label, "unit": self.unit, "median": self.median, "min": self.min, "max": self.max,
+                "repeats": len(self.rates), "iterations_per_repeat": self.iterations_per_repeat, "rates": self.rates,
+                "cpu_rates": self.cpu_rates, "wall_over_cpu": self.busy_factor}
 
 
 @dataclass
@@ -215,15 +206,9 @@ class Section:
 
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form of the section."""
-        return {
-            "title": self.title,
-            "status": self.status,
-            "wall_s": self.wall_s,
-            "load_average_before_after": self.load_average,
-            "figures": [f.to_json() for f in self.figures],
-            "tables": self.tables,
-            "notes": self.notes,
-        }
+        return {"title": self.title, "status": self.status, "wall_s": self.wall_s,
+                "load_average_before_after": self.load_average, "figures": [f.to_json() for f in self.figures],
+                "tables": self.tables, "notes": self.notes}
 
 
 @dataclass(frozen=True)
@@ -287,14 +272,8 @@ def time_once(workload: Workload, iterations: int) -> tuple[float, float]:
     return units / elapsed, (units / cpu_elapsed if cpu_elapsed > 0 else float("nan"))
 
 
-def compare(
-    subject: Workload,
-    reference: Workload | None,
-    unit: str,
-    settings: Settings,
-    repeats: int | None = None,
-    max_iterations: int = 1 << 24,
-) -> tuple[Timing, Timing | None]:
+def compare(subject: Workload, reference: Workload | None, unit: str, settings: Settings, repeats: int | None = None,
+            max_iterations: int = 1 << 24) -> tuple[Timing, Timing | None]:
     """Time ``subject`` and ``reference`` alternately, ``repeats`` repetitions each.
 
     :param subject: the package's workload
@@ -305,20 +284,14 @@ def compare(
     :param max_iterations: cap on iterations per repetition
     :return: the two timings
     """
-    repeats = repeats or settings.repeats
-    n_subject = calibrate(subject, settings.target_s, max_iterations)
-    n_reference = calibrate(reference, settings.target_s, max_iterations) if reference is not None else 0
-    subject_timing = Timing(subject.label, unit, [], n_subject)
-    reference_timing = Timing(reference.label, unit, [], n_reference) if reference is not None else None
-    for _ in range(repeats):
-        pairs = ((subject, subject_timing, n_subject), (reference, reference_timing, n_reference))
-        for workload, timing, iterations in pairs:
-            if workload is None or timing is None:
-                continue
-            wall_rate, cpu_rate = time_once(workload, iterations)
+    timed = [(workload, Timing(workload.label, unit, [], calibrate(workload, settings.target_s, max_iterations)))
+             for workload in (subject, reference) if workload is not None]
+    for _ in range(repeats or settings.repeats):
+        for workload, timing in timed:
+            wall_rate, cpu_rate = time_once(workload, timing.iterations_per_repeat)
             timing.rates.append(wall_rate)
             timing.cpu_rates.append(cpu_rate)
-    return subject_timing, reference_timing
+    return timed[0][1], timed[1][1] if reference is not None else None
 
 
 def format_rate(timing: Timing) -> str:
@@ -374,9 +347,7 @@ def cpu_model() -> str:
 
 def _git(*args: str) -> str | None:
     try:
-        done = subprocess.run(
-            ["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10, check=True
-        )
+        done = subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10, check=True)
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout.strip()

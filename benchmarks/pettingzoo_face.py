@@ -133,12 +133,9 @@ def run(settings: Settings) -> Section:
         ours = cnet_env.parallel_env(n_agents=n_agents, mac="aloha", max_cycles=MAX_CYCLES)
         minimal = MinimalParallelEnv(n_agents, max_cycles=MAX_CYCLES)
         actions = predrawn_actions(ours.possible_agents, N_PREDRAWN, seed=n_agents)
-        subject, reference = compare(
-            stepping_workload(ours, f"cnet_env.parallel_env(N={n_agents}, aloha)", actions),
-            stepping_workload(minimal, f"minimal ParallelEnv(N={n_agents})", actions),
-            "steps/s",
-            settings,
-        )
+        subject, reference = compare(stepping_workload(ours, f"cnet_env.parallel_env(N={n_agents}, aloha)", actions),
+                                     stepping_workload(minimal, f"minimal ParallelEnv(N={n_agents})", actions),
+                                     "steps/s", settings)
         figure = Figure(f"parallel env, N = {n_agents}", subject, reference)
         if n_agents in GOAL_AGENT_COUNTS:
             figure.ratio_goal(GOAL_RATIO)

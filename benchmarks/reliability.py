@@ -83,18 +83,10 @@ def measure(settings: Settings) -> list[tuple[int, int, Figure, Figure]]:
     out = []
     for n_copies, n_agents in SHAPES:
         shape = f"R={n_copies} N={n_agents}"
-        steps = compare(
-            step_workload(ConsensusVecEnv, n_copies, n_agents, f"own dicts (now), {shape}"),
-            step_workload(SharedInfosVecEnv, n_copies, n_agents, f"shared dicts (before), {shape}"),
-            "sub-env steps/s",
-            settings,
-        )
-        infos = compare(
-            infos_workload(ConsensusVecEnv, n_copies, n_agents, f"own dicts (now), {shape}"),
-            infos_workload(SharedInfosVecEnv, n_copies, n_agents, f"shared dicts (before), {shape}"),
-            "_infos calls/s",
-            settings,
-        )
+        steps, infos = (compare(workload(ConsensusVecEnv, n_copies, n_agents, f"own dicts (now), {shape}"),
+                                workload(SharedInfosVecEnv, n_copies, n_agents, f"shared dicts (before), {shape}"),
+                                unit, settings)
+                        for workload, unit in ((step_workload, "sub-env steps/s"), (infos_workload, "_infos calls/s")))
         out.append((n_copies, n_agents, Figure(f"step {shape}", *steps), Figure(f"_infos {shape}", *infos)))
     return out
 
@@ -116,10 +108,8 @@ def markdown(rows: list[tuple[int, int, Figure, Figure]], settings: Settings) ->
         assert steps.reference is not None and infos.reference is not None
         before_us, now_us = 1e6 / infos.reference.median, 1e6 / infos.subject.median
         per_env = (now_us - before_us) / (n_copies * n_agents)
-        lines.append(
-            f"| {n_copies} × {n_agents} | {steps.reference.median:,.0f} | {steps.subject.median:,.0f} | "
-            f"{steps.ratio:.3f} | {before_us:.1f} | {now_us:.1f} | {per_env:.3f} |"
-        )
+        lines.append(f"| {n_copies} × {n_agents} | {steps.reference.median:,.0f} | {steps.subject.median:,.0f} | "
+                     f"{steps.ratio:.3f} | {before_us:.1f} | {now_us:.1f} | {per_env:.3f} |")
     return "\n".join(lines)
 
 

@@ -47,20 +47,16 @@ def run(settings: Settings) -> Section:
             raise RuntimeError(f"{' '.join(command[1:])} exited with {done.returncode}: {done.stderr[-2000:]}")
         summary = json.loads((Path(folder) / "fig1_summary.json").read_text(encoding="utf-8"))
     widest = float(summary["widest_ci95_rel"])
-    wall_figure = Figure(
-        "full reproduction, wall time of the process",
-        Timing("python -m baselines.reproduce", "s", [wall], 1),
-        goal=Goal("at_most", GOAL_WALL_S, wall <= GOAL_WALL_S),
-        notes=f"its own measure: {summary['wall_time_s']:.1f} s; {summary['workers']} workers, "
-        f"budget {summary['budget_s']:g} s of simulation in all; one repetition",
-    )
-    ci_figure = Figure(
-        "widest 95 % CI (relative half-width) over all simulated points",
-        Timing("python -m baselines.reproduce", "relative", [widest], 1),
-        goal=Goal("at_most", GOAL_CI_REL, widest <= GOAL_CI_REL),
-        notes=f"at {summary['widest_ci95_at']}; {summary['points_within_target']}/{summary['points']} points "
-        f"within ±{100 * summary['target_ci95_rel']:g} %",
-    )
+    wall_figure = Figure("full reproduction, wall time of the process",
+                         Timing("python -m baselines.reproduce", "s", [wall], 1),
+                         goal=Goal("at_most", GOAL_WALL_S, wall <= GOAL_WALL_S),
+                         notes=f"its own measure: {summary['wall_time_s']:.1f} s; {summary['workers']} workers, "
+                         f"budget {summary['budget_s']:g} s of simulation in all; one repetition")
+    ci_figure = Figure("widest 95 % CI (relative half-width) over all simulated points",
+                       Timing("python -m baselines.reproduce", "relative", [widest], 1),
+                       goal=Goal("at_most", GOAL_CI_REL, widest <= GOAL_CI_REL),
+                       notes=f"at {summary['widest_ci95_at']}; {summary['points_within_target']}/{summary['points']} "
+                       f"points within ±{100 * summary['target_ci95_rel']:g} %")
     section.figures.extend([wall_figure, ci_figure])
     section.tables["summary"] = summary
     section.notes.append(done.stdout.strip().splitlines()[-1] if done.stdout.strip() else "(no output)")

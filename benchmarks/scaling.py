@@ -46,28 +46,17 @@ def run(settings: Settings) -> Section:
     table: list[dict[str, float]] = []
     for n_agents in agent_counts:
         for n_copies in copy_counts:
-            subject, reference = compare(
-                core_workload(n_copies, n_agents),
-                floor_workload(n_copies, n_agents),
-                "agent-steps/s",
-                cell_settings,
-                repeats=min(CELL_REPEATS, settings.repeats),
-            )
+            subject, reference = compare(core_workload(n_copies, n_agents), floor_workload(n_copies, n_agents),
+                                         "agent-steps/s", cell_settings, repeats=min(CELL_REPEATS, settings.repeats))
             figure = Figure(f"core, copies = {n_copies}, N = {n_agents}", subject, reference)
             figure.extra.update(n_copies=n_copies, n_agents=n_agents)
             section.figures.append(figure)
             rates[(n_agents, n_copies)] = si(subject.median)
             ratios[(n_agents, n_copies)] = f"{figure.ratio:.3f}"
-            table.append(
-                {
-                    "n_agents": n_agents,
-                    "n_copies": n_copies,
-                    "core_agent_steps_per_s": subject.median,
-                    "floor_agent_steps_per_s": reference.median,  # type: ignore[union-attr]
-                    "ratio": figure.ratio,  # type: ignore[dict-item]
-                    "us_per_step": 1e6 * n_copies * n_agents / subject.median,
-                }
-            )
+            table.append({"n_agents": n_agents, "n_copies": n_copies, "core_agent_steps_per_s": subject.median,
+                          "floor_agent_steps_per_s": reference.median,  # type: ignore[union-attr]
+                          "ratio": figure.ratio,  # type: ignore[dict-item]
+                          "us_per_step": 1e6 * n_copies * n_agents / subject.median})
     section.tables["grid"] = table
     section.notes.extend(
         format_table("core agent-steps/s (median)", list(agent_counts), list(copy_counts), rates)

@@ -184,18 +184,12 @@ def run(settings: Settings) -> Section:
         values = [row[column] for row in measured[learner.label]]
         return Timing(learner.label, unit, values, learner.timesteps_per_repeat)
 
-    speed = Figure(
-        f"PPO throughput, N = {config.n_agents}, copies = {config.n_copies}",
-        timing(shared, 0, "agent-steps/s"),
-        timing(central, 0, "agent-steps/s"),
-        notes="reference is a centralised policy (joint MultiBinary action): compared per agent-step",
-    )
-    env_speed = Figure(
-        "environment alone inside PPO (agent-steps per second of env time)",
-        timing(shared, 3, "agent-steps/s"),
-        timing(central, 3, "agent-steps/s"),
-        notes="time inside the VecEnv only (step_async + step_wait + reset), policy and update excluded",
-    )
+    speed = Figure(f"PPO throughput, N = {config.n_agents}, copies = {config.n_copies}",
+                   timing(shared, 0, "agent-steps/s"), timing(central, 0, "agent-steps/s"),
+                   notes="reference is a centralised policy (joint MultiBinary action): compared per agent-step")
+    env_speed = Figure("environment alone inside PPO (agent-steps per second of env time)",
+                       timing(shared, 3, "agent-steps/s"), timing(central, 3, "agent-steps/s"),
+                       notes="time inside the VecEnv only (step_async + step_wait + reset), policy and update excluded")
     shape = f"{config.n_copies}x{config.n_agents}"
     share_timing = timing(shared, 1, "share")
     share = Figure(f"env share of PPO wall time (shared, {shape})", share_timing,
