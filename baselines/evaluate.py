@@ -143,12 +143,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         cli.error(PROG, "--ray-address only applies to --backend ray")
     _check_number("seed", args.seed, 0, integer=True)
     _check_number("loss_prob", args.loss_prob, 0.0, 1.0, high_open=True)
-    _check_number("dt", args.dt, 0.0, low_open=True)
-    _check_number("tau", args.tau, 0.0, low_open=True)
-    _check_number("target_rel_stderr", args.target_rel_stderr, 0.0, low_open=True)
-    _check_number("n_copies", args.n_copies, 2, integer=True)
-    _check_number("max_steps", args.max_steps, 1, integer=True)
-    _check_number("steps_per_event", args.steps_per_event, 1, integer=True)
+    for name in ("dt", "tau", "target_rel_stderr"):
+        _check_number(name, getattr(args, name), 0.0, low_open=True)
+    for name, low in (("n_copies", 2), ("max_steps", 1), ("steps_per_event", 1)):
+        _check_number(name, getattr(args, name), low, integer=True)
     _check_number("backoff", args.backoff, 0.0)
     channel = channel_class(args.mac)
     if args.policy == "tt" and channel.scheduled and max(args.rho) > 1.0:

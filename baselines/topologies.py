@@ -489,10 +489,16 @@ def _redo_tt_rows(rows: Sequence[dict[str, Any]], graph: str, target: float, n_c
             exact, tt = redone[row["scheme"]]
             row.update(parameter=exact, **tt, z=(tt["normalized_cost"] - learned["normalized_cost"]) / math.hypot(
                 tt["stderr"], learned["stderr"]))
-            print(f"{graph:>5} L={target:g} {row['scheme']:>13} {exact:8.4g}: load {tt['load']:.3f}  cost "
-                  f"{tt['normalized_cost']:.4g} ± {tt['stderr']:.2g}  z {row['z']:+.1f}  ({tt['tt_at_load']})",
-                  flush=True)
+            _print_row(row)
     return point
+
+
+def _print_row(row: dict[str, Any]) -> None:
+    """One point of the generalist's comparison, as it is measured."""
+    print(f"{row['graph']:>5} L={row['target_load']:g} {row['scheme']:>13} {row['parameter']:8.4g}: load "
+          f"{row['load']:.3f}  cost {row['normalized_cost']:.4g} ± {row['stderr']:.2g}"
+          + (f"  z {row['z']:+.1f}" if "z" in row else "")
+          + (f"  ({row['tt_at_load']})" if "tt_at_load" in row else ""), flush=True)
 
 
 def _schedule_load(config: ConsensusConfig) -> float:
@@ -548,10 +554,7 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
                     row["z"] = (result["normalized_cost"] - learned["normalized_cost"]) / math.hypot(
                         result["stderr"], learned["stderr"])
                 rows.append(row)
-                print(f"{graph:>5} L={target:g} {scheme:>13} {parameter:8.4g}: load {result['load']:.3f}  cost "
-                      f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}"
-                      + (f"  z {row['z']:+.1f}" if "z" in row else "")
-                      + (f"  ({row['tt_at_load']})" if "tt_at_load" in row else ""), flush=True)
+                _print_row(row)
     options.generalist_out.parent.mkdir(parents=True, exist_ok=True)
     with options.generalist_out.open("w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
