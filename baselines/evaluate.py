@@ -13,15 +13,12 @@ Several loads make a grid of points, one task each (:mod:`cnet_env.experiments.b
 i seeded with ``SeedSequence(seed, spawn_key=(i,))``, so the records are the same on every backend and for any
 number of workers; ``--json`` then prints a JSON array.
 
-The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
-parameter comes from ρ through the theory (:func:`cnet_env.experiments.sweeps.build_point`): the TDMA slot τ/ρ for TT,
-the threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
-grid (its answer is exact there), ET and random sending on aloha, bernoulli and ideal are simulated event by
-event in continuous time (:mod:`cnet_env.evaluation.continuous`: no grid; ``discretization_error`` is the bound on its
-tables' error, ~1e-8 relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the
-Monte Carlo error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``).
-``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ (E[T_d] the bridge-corrected
-trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
+The answer is the paper's continuous-time one (the limit dt → 0), the policy's parameter designed from ρ by
+:func:`cnet_env.experiments.sweeps.build_point`; which rule is simulated event by event, exactly on its grid or
+extrapolated over grids h, 2h, 4h is the table of ``docs/continuous-time.md``. ``stderr`` covers the Monte Carlo
+error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``).
+``--grid`` instead answers for the system on its decision grid (Δ designed for the discrete trigger, one run, Monte
+Carlo error only).
 
 The run stops once the standard error of the normalised cost J/(τN(N−1)) is below ``--target-rel-stderr`` of
 it. ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with period >= τ: Theorem 2;

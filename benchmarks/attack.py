@@ -1,18 +1,10 @@
 """Attack the command-line tools from outside: bad inputs, extreme loads, broken model folders, dead Ray addresses.
 
-Each case runs one command in a fresh process, with a wall-clock limit (60 s), a memory limit (2 GiB of peak RSS)
-and an address-space cap (8 GiB, or the hard ``RLIMIT_AS`` where lower), and is classified by what a user sees:
-
-* ``clear error``: exit code not 0, a message on stderr and no Python traceback;
-* ``answer``: exit code 0 (with ``--json``: a JSON object on stdout);
-* ``traceback``: a raw Python traceback (exit 1 or any other code): a bug;
-* ``hang``: still running at the wall-clock limit (killed): a bug;
-* ``out of memory``: killed at the memory limit: a bug;
-* ``ran crafted code``: a crafted pickle the case planted was executed (it left :data:`CODE_RAN_MARKER`): a bug.
-
-Each case says which outcomes it accepts (an extreme load may answer or refuse; a NaN learning rate must refuse).
-The table printed at the end is the one of ``docs/reliability.md`` ("The attack, rerun"), with the peak memory
-(RSS) and the wall time of each case.
+Each case runs one command in a fresh process under the limits of ``docs/reliability.md`` ("The attack, rerun", whose
+table this prints) and is classified by what a user sees (:func:`run_case`): a ``clear error`` (exit code not 0, a
+message, no traceback), an ``answer`` (exit code 0), or a bug: a ``traceback``, a ``hang``, ``out of memory``, or
+``ran crafted code`` (a crafted pickle the case planted left :data:`CODE_RAN_MARKER`). Each case says which outcomes
+it accepts (an extreme load may answer or refuse; a NaN learning rate must refuse).
 
 Run ``python -m benchmarks.attack`` (a few minutes on 2 cores), ``--only evaluate`` for one group, ``--markdown``
 for the table only. Cases that need an extra that is not installed (Ray) are listed as skipped.

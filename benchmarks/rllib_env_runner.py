@@ -1,16 +1,10 @@
 """Sampling throughput of RLlib's env runner on this package: the batched core against single-copy PettingZoo envs.
 
-Three ways to feed RLlib's ``MultiAgentEnvRunner`` (new API stack, PPO's default module, the
-:class:`training.rllib_env.SharedObsFilter` connector, one local runner, no remote actors) with R copies × N agents:
-
-* ``rllib_pettingzoo``: RLlib's own ``ParallelPettingZooEnv`` around :func:`cnet_env.parallel_env`, R envs of one
-  copy each in RLlib's ``SyncVectorMultiAgentEnv`` (what a new user writes);
-* ``pettingzoo``: the same through :class:`training.rllib_env.CnetParallelPettingZooEnv` (the thin adapter);
-* ``batched``: :class:`training.rllib_env.BatchedConsensusEnv`, ONE env whose ``step`` advances all R copies, sampled
-  by :class:`training.rllib_runner.BatchedEnvRunner` (its loop on arrays; what ``--env-runner batched`` runs).
-
-Each is timed on ``EnvRunner.sample()`` (policy inference, connectors, env steps, episode bookkeeping) after a
-warm-up; the figure is agent-steps sampled per second, best of ``--repeats``. Usage::
+The three ways (:data:`MODES`) to feed RLlib's ``MultiAgentEnvRunner`` (one local runner, PPO's default module)
+with R copies × N agents: RLlib's own ``ParallelPettingZooEnv`` over R single-copy envs, the thin adapter
+(:class:`training.rllib_env.CnetParallelPettingZooEnv`) and the batched env sampled by
+:class:`training.rllib_runner.BatchedEnvRunner` (``docs/distributed.md``, "The batched core under RLlib"). Each is
+timed on ``EnvRunner.sample()`` after a warm-up: agent-steps sampled per second, best of ``--repeats``. Usage::
 
     python -m benchmarks.rllib_env_runner                       # N = 6, R in (16, 64)
     python -m benchmarks.rllib_env_runner --copies 4 --repeats 1 --json /tmp/b.json   # quick
@@ -56,7 +50,6 @@ def _make_env_rllib_pettingzoo(env_config: Any) -> Any:
     """RLlib's unmodified ``ParallelPettingZooEnv`` around :func:`cnet_env.parallel_env` (the reference)."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
-
     return ParallelPettingZooEnv(cnet_env.parallel_env(**dict(env_config)["env"]))
 
 
@@ -88,17 +81,15 @@ def measure(mode: str, n_agents: int, copies: int, n_steps: int, repeats: int, m
     try:
         runner = algo.env_runner
         runner.sample()  # warm-up: first resets, connector set-up
-        best = None
+        timed = []
         for _ in range(repeats):
             started = time.perf_counter()
             episodes = runner.sample()
             seconds = time.perf_counter() - started
-            steps = sum(episode.agent_steps() for episode in episodes)
-            if best is None or steps / seconds > best[0] / best[1]:
-                best = (steps, seconds)
+            timed.append((sum(episode.agent_steps() for episode in episodes), seconds))
     finally:
         algo.stop()
-    assert best is not None
+    best = max(timed, key=lambda run: run[0] / run[1])
     return {"mode": mode, "n_agents": n_agents, "copies": copies, "agent_steps": best[0], "seconds": best[1],
             "agent_steps_per_s": best[0] / best[1]}
 
