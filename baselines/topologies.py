@@ -618,8 +618,12 @@ def plot(options: Options) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def save(fig: Any, name: str) -> Path:
+        fig.savefig(options.figure_dir / name, dpi=110)
+        plt.close(fig)
+        return options.figure_dir / name
+
     rows = read_rows(options.out)
-    written = []
     graphs = [g for g in GRAPHS if any(r["graph"] == g for r in rows)]
     fig, grid_axes = plt.subplots(2, 3, figsize=(13.5, 8.2), sharex=True, sharey=True)
     axes = grid_axes.ravel()
@@ -675,10 +679,7 @@ def plot(options: Options) -> list[Path]:
     fig.suptitle(f"N = {N_AGENTS}, τ = {TAU:g}, dt = τ/{round(TAU / DT)}, mixing γ = 1 unless marked, cost on the "
                  "complete graph; 95 % intervals", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    path = options.figure_dir / "topologies_cost_vs_load.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
+    written = [save(fig, "topologies_cost_vs_load.png")]
 
     # the graphs and their distance-2 colourings (the reuse schedule's slots)
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
@@ -708,11 +709,7 @@ def plot(options: Options) -> list[Path]:
     fig.suptitle("N = 16: agent indices (the round robin's order) and distance-2 colours (the reuse slots)",
                  fontsize=10)
     fig.tight_layout()
-    path = options.figure_dir / "topologies_graphs.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
-    return written
+    return [*written, save(fig, "topologies_graphs.png")]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

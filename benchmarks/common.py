@@ -204,6 +204,18 @@ class Section:
     print_figures: bool = True
     """False: print only the notes (e.g. a table summarising many figures); the JSON has every figure."""
 
+    def skipped_without(self, *modules: str, extra: str | None = None) -> bool:
+        """Mark the section skipped, and say so, unless every module of ``modules`` can be imported.
+
+        :param modules: the modules the section needs
+        :param extra: the package's extra that installs them (named in the status)
+        """
+        missing = [name for name in modules if not module_available(name)]
+        if missing:
+            hint = f" (pip install -e '.[{extra}]')" if extra else ""
+            self.status = f"skipped: not installed: {', '.join(missing)}{hint}"
+        return bool(missing)
+
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form of the section."""
         return {"title": self.title, "status": self.status, "wall_s": self.wall_s,

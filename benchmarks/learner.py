@@ -45,8 +45,7 @@ class LearnerBenchConfig:
 def run(settings: Settings) -> Section:
     """Measure the section (see the module docstring)."""
     section = Section(NAME, TITLE)
-    if not (module_available("torchrl") and module_available("tensordict") and module_available("cma")):
-        section.status = "skipped: torchrl, tensordict or cma is not installed (pip install -e '.[train]')"
+    if section.skipped_without("torchrl", "tensordict", "cma", extra="train"):
         return section
     from training.batched_ppo import BatchedPPO, LearnerOptions
 

@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import REPO_ROOT, Figure, Goal, Section, Settings, Timing, module_available
+from benchmarks.common import REPO_ROOT, Figure, Goal, Section, Settings, Timing
 
 NAME = "reproduce"
 TITLE = "The paper's reproduction: wall time and widest 95 % CI of python -m baselines.reproduce"
@@ -32,8 +32,7 @@ TIMEOUT_S = 900.0
 def run(settings: Settings) -> Section:
     """Run the full reproduction once and read its summary."""
     section = Section(NAME, TITLE)
-    if not module_available("baselines.reproduce"):
-        section.status = "skipped: module not available (baselines.reproduce)"
+    if section.skipped_without("baselines.reproduce"):
         return section
     if settings.quick:
         section.status = "skipped: --quick (the full reproduction takes minutes; run --only reproduce)"

@@ -52,8 +52,7 @@ class SearchBenchConfig:
 def run(settings: Settings) -> Section:
     """Measure the section (see the module docstring)."""
     section = Section(NAME, TITLE)
-    if not module_available("cma"):
-        section.status = "skipped: cma is not installed (pip install -e '.[train]')"
+    if section.skipped_without("cma", extra="train"):
         return section
     from training.search import population_scores
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.batched_core import core_workload, predrawn_actions
-from benchmarks.common import Figure, Section, Settings, Workload, compare, module_available
+from benchmarks.common import Figure, Section, Settings, Workload, compare
 
 NAME = "torchrl"
 TITLE = "TorchRL face: agent-steps/s of ConsensusTorchRLEnv (step_and_maybe_reset) vs the core's own"
@@ -57,8 +57,7 @@ def torchrl_workload(n_copies: int, n_agents: int, mac: str = "aloha", seed: int
 def run(settings: Settings) -> Section:
     """Measure the env against the core at each shape of :data:`SHAPES`."""
     section = Section(NAME, TITLE)
-    if not module_available("torchrl"):
-        section.status = "skipped: torchrl is not installed (pip install -e '.[torchrl]')"
+    if section.skipped_without("torchrl", extra="torchrl"):
         return section
     for n_copies, n_agents in QUICK_SHAPES if settings.quick else SHAPES:
         subject, reference = compare(torchrl_workload(n_copies, n_agents), core_workload(n_copies, n_agents),

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 import cnet_env  # noqa: F401 (registers cnet_env/Consensus-v0)
-from benchmarks.common import Figure, Goal, Section, Settings, Timing, module_available, torch_threads
+from benchmarks.common import Figure, Goal, Section, Settings, Timing, torch_threads
 
 NAME = "training"
 TITLE = "Training: SB3 PPO agent-steps/s on ConsensusVecEnv vs DummyVecEnv of the Gymnasium view; env share"
@@ -165,9 +165,7 @@ def _time_learner(learner: _Learner, phase_clock: type) -> tuple[float, float, f
 def run(settings: Settings) -> Section:
     """Warm both learners up with one rollout, then time them alternately."""
     section = Section(NAME, TITLE)
-    missing = [m for m in ("cnet_env.envs.vec_env", "stable_baselines3", "torch") if not module_available(m)]
-    if missing:
-        section.status = f"skipped: module not available ({', '.join(missing)})"
+    if section.skipped_without("cnet_env.envs.vec_env", "stable_baselines3", "torch", extra="train"):
         return section
     config = QUICK_CONFIG if settings.quick else TrainingBenchConfig()
     _, phase_clock = _make_timing_classes()
