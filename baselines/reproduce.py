@@ -610,26 +610,6 @@ def figure(records: list[dict[str, Any]], curves: dict[str, np.ndarray], n_agent
     return fig
 
 
-def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.ndarray],
-         n_agents_list: Sequence[int]) -> list[Path]:
-    """Draw :func:`figure` and save it as ``path_stem`` ``.png`` and ``.pdf``.
-
-    :param path_stem: the files' path without suffix
-    :param records: as :func:`figure`
-    :param curves: as :func:`figure`
-    :param n_agents_list: as :func:`figure`
-    :return: the two paths
-    """
-    import matplotlib.pyplot as plt
-
-    fig = figure(records, curves, n_agents_list)
-    paths = [path_stem.with_suffix(".png"), path_stem.with_suffix(".pdf")]
-    fig.savefig(paths[0], dpi=150)
-    fig.savefig(paths[1])
-    plt.close(fig)
-    return paths
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------------------------
@@ -670,7 +650,6 @@ def reproduce(args: Args) -> int:
     :return: exit status
     """
     started = time.perf_counter()
-
     n_agents_list = (2, 6) if args.quick else N_AGENTS_PAPER
     n_rho = args.n_rho or (4 if args.quick else 16)
     rhos = rho_grid(n_rho)
@@ -701,7 +680,13 @@ def reproduce(args: Args) -> int:
     write_csv(args.out / "fig1_points.csv", records)
     write_csv(args.out / "fig1_curves.csv",
               [{key: float(values[i]) for key, values in curves.items()} for i in range(len(curves["rho"]))])
-    figures = plot(args.out / "fig1", records, curves, n_agents_list)
+    fig = figure(records, curves, n_agents_list)
+    import matplotlib.pyplot as plt  # figure() chose the backend
+
+    figures = [args.out / "fig1.png", args.out / "fig1.pdf"]
+    fig.savefig(figures[0], dpi=150)
+    fig.savefig(figures[1])
+    plt.close(fig)
 
     wall = time.perf_counter() - started
     widest = max(records, key=lambda r: r["ci95_rel"])
