@@ -267,9 +267,19 @@ def _list_with_a_broken_folder(scratch: Path) -> list[str]:
     return _with_models(root, "training.models", "list")
 # trainers: issue 31 items 5, 6, 12: what the cases at the end of CASES build
 #: The tiny search the checkpoint cases resume (its checkpoint is written by hand: no search runs in the build).
-_SEARCH_FLAGS = ("--n-agents", "2", "--target-load", "0.5", "--population", "4", "--copies-per-candidate", "4",
-                 "--search-warmup-steps", "50", "--search-measure-steps", "300", "--generations", "2",
-                 "--no-progress-bar", "--no-eval-after")
+_SEARCH = dict(n_agents=2, target_load=0.5, population=4, copies_per_candidate=4, search_warmup_steps=50,
+               search_measure_steps=300, generations=2)
+#: The tiny generalist run the checkpoint cases resume.
+_GENERALIST = dict(points_per_generation=2, population=4, copies_per_candidate=4, warmup_steps=40, measure_steps=200,
+                   generations=2, warm_start="flat")
+
+
+def _as_flags(values: dict[str, Any]) -> list[str]:
+    """``{"n_agents": 2}`` -> ``["--n-agents", "2"]``."""
+    return [text for key, value in values.items() for text in (f"--{key.replace('_', '-')}", str(value))]
+
+
+_SEARCH_FLAGS = (*_as_flags(_SEARCH), "--no-progress-bar", "--no-eval-after")
 
 
 def _search_checkpoint(edit: Callable[[dict], None], seed: int = 7) -> Callable[[Path], list[str]]:
@@ -282,8 +292,7 @@ def _search_checkpoint(edit: Callable[[dict], None], seed: int = 7) -> Callable[
 
         run = scratch / "run"
         (run / "checkpoints").mkdir(parents=True)
-        flags = dict(n_agents=2, target_load=0.5, population=4, copies_per_candidate=4, search_warmup_steps=50,
-                     search_measure_steps=300, generations=2, output_dir=str(run))
+        flags = dict(**_SEARCH, output_dir=str(run))
         state = {"format": 2, "settings": search_settings(TrainConfig.from_flat(**flags, seed=7)),
                  "reference": {"backoff": 0.02, "delta": 0.55, "normalized_cost": 1.42, "stderr": 0.07, "load": 0.5},
                  "knots_tau": [0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.5, 7.0], "start_log_delta": -0.6, "slope": -1.6,
@@ -312,8 +321,7 @@ def _generalist_checkpoint(edit: Callable[[dict], None], *flags: str) -> Callabl
 
         run = scratch / "run"
         (run / "checkpoints").mkdir(parents=True)
-        cfg = GeneralistConfig(output_dir=str(run), points_per_generation=2, population=4, copies_per_candidate=4,
-                               warmup_steps=40, measure_steps=200, generations=2, warm_start="flat")
+        cfg = GeneralistConfig(output_dir=str(run), **_GENERALIST)  # type: ignore[arg-type]
         start = ConditionedThreshold.flat([0.0, -0.5, 0.0, 0.0])
         record = {"points": [list(p) for p in draw_points(cfg, 0)],
                   "candidates": [[0.0] * start.shape_weights.size] * 4, "fitness": [0.4, 0.5, 0.6, 0.7],
@@ -326,9 +334,7 @@ def _generalist_checkpoint(edit: Callable[[dict], None], *flags: str) -> Callabl
         (run / "checkpoints" / "generalist.json").write_text(json.dumps(state))
         settings = {f: getattr(cfg, f) for f in ("n_agents_range", "load_range", "seed")}
         (run / "config.json").write_text(json.dumps({"method": "generalist", "train": settings}))
-        return [sys.executable, "-m", "training.generalist", "--output-dir", str(run), "--points-per-generation", "2",
-                "--population", "4", "--copies-per-candidate", "4", "--warmup-steps", "40", "--measure-steps", "200",
-                "--generations", "2", "--warm-start", "flat", *flags]
+        return [sys.executable, "-m", "training.generalist", "--output-dir", str(run), *_as_flags(_GENERALIST), *flags]
     return build
 
 
