@@ -461,36 +461,34 @@ def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *
 
 def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_rel_stderr: float) -> dict[str, Any]:
     """Pool two independent runs of one point, weighted by simulated copy-time (see the module docstring)."""
-    if second is None:
-        record = dict(first)
-        record["runs"] = 1
-        record["copy_time"] = first["n_copies"] * first["sim_time"]
-        return record
     w1 = first["n_copies"] * first["sim_time"]
+    if second is None:
+        return {**first, "runs": 1, "copy_time": w1}
     w2 = second["n_copies"] * second["sim_time"]
     total = w1 + w2
-    record = dict(first)
-    record["runs"] = 2
-    record["copy_time"] = total
-    mean = (w1 * first["normalized_cost"] + w2 * second["normalized_cost"]) / total
-    # the Monte Carlo errors of independent runs shrink when pooled; an extrapolation's discretisation error
-    # (both runs on the same grids) does not: it is averaged, then added
-    statistical = math.sqrt((w1 * first["stderr_statistical"]) ** 2 + (w2 * second["stderr_statistical"]) ** 2) / total
-    discretization = (w1 * first["discretization_error"] + w2 * second["discretization_error"]) / total
+    record = {**first, "runs": 2, "copy_time": total}
+
+    def pooled(key: str) -> float:
+        return (w1 * first[key] + w2 * second[key]) / total
+
+    def pooled_error(key: str) -> float:  # the Monte Carlo errors of independent runs shrink when pooled
+        return math.sqrt((w1 * first[key]) ** 2 + (w2 * second[key]) ** 2) / total
+
+    mean = pooled("normalized_cost")
+    # an extrapolation's discretisation error (both runs on the same grids) does not shrink: averaged, then added
+    statistical, discretization = pooled_error("stderr_statistical"), pooled("discretization_error")
     stderr = math.hypot(statistical, discretization)
     record["stderr_statistical"], record["discretization_error"] = statistical, discretization
     if "normalized_cost_plain" in first and "normalized_cost_plain" in second:
-        record["normalized_cost_plain"] = (
-            w1 * first["normalized_cost_plain"] + w2 * second["normalized_cost_plain"]) / total
-        record["stderr_plain"] = math.sqrt(
-            (w1 * first["stderr_plain"]) ** 2 + (w2 * second["stderr_plain"]) ** 2) / total
+        record["normalized_cost_plain"] = pooled("normalized_cost_plain")
+        record["stderr_plain"] = pooled_error("stderr_plain")
         if first.get("estimator") != second.get("estimator"):
             record["estimator"] = f"{first.get('estimator')} + {second.get('estimator')}"
     record["normalized_cost"] = mean
     record["stderr"] = stderr
     record["ci95_rel"] = 1.96 * stderr / mean
     for key in ("load", "attempt_load"):
-        record[key] = (w1 * first[key] + w2 * second[key]) / total
+        record[key] = pooled(key)
     for key in ("loss_rate", "collision_rate"):
         p1, p2 = first[key], second[key]
         packets1, packets2 = w1 * first["load"], w2 * second["load"]
@@ -610,6 +608,26 @@ def figure(records: list[dict[str, Any]], curves: dict[str, np.ndarray], n_agent
     return fig
 
 
+def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.ndarray],
+         n_agents_list: Sequence[int]) -> list[Path]:
+    """Draw :func:`figure` and save it as ``path_stem`` ``.png`` and ``.pdf``.
+
+    :param path_stem: the files' path without suffix
+    :param records: as :func:`figure`
+    :param curves: as :func:`figure`
+    :param n_agents_list: as :func:`figure`
+    :return: the two paths
+    """
+    import matplotlib.pyplot as plt
+
+    fig = figure(records, curves, n_agents_list)
+    paths = [path_stem.with_suffix(".png"), path_stem.with_suffix(".pdf")]
+    fig.savefig(paths[0], dpi=150)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------------------------
@@ -680,13 +698,7 @@ def reproduce(args: Args) -> int:
     write_csv(args.out / "fig1_points.csv", records)
     write_csv(args.out / "fig1_curves.csv",
               [{key: float(values[i]) for key, values in curves.items()} for i in range(len(curves["rho"]))])
-    fig = figure(records, curves, n_agents_list)
-    import matplotlib.pyplot as plt  # figure() chose the backend
-
-    figures = [args.out / "fig1.png", args.out / "fig1.pdf"]
-    fig.savefig(figures[0], dpi=150)
-    fig.savefig(figures[1])
-    plt.close(fig)
+    figures = plot(args.out / "fig1", records, curves, n_agents_list)
 
     wall = time.perf_counter() - started
     widest = max(records, key=lambda r: r["ci95_rel"])

@@ -12,6 +12,7 @@ for the table only. Cases that need an extra that is not installed (Ray) are lis
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -471,9 +472,8 @@ def _limit_memory() -> None:  # pragma: no cover - runs in the child
 def run_case(case: Case) -> Outcome:
     """Run ``case`` in a scratch folder and classify what a user would see.
 
-    The child's address space is capped at :func:`address_space_cap` (8 GiB, 4× the memory limit: numpy and torch
-    reserve far more virtual memory than they touch), so a runaway allocation ends as a ``MemoryError`` instead of
-    taking the machine; the memory limit itself (2 GiB) is judged on the child's peak RSS (``wait4``).
+    The child's address space is capped at :func:`address_space_cap`, so a runaway allocation ends as a
+    ``MemoryError`` instead of taking the machine; the memory limit itself is judged on the child's peak RSS.
     """
     if case.needs is not None and importlib.util.find_spec(case.needs) is None:
         return Outcome(case, f"skipped ({case.needs} not installed)", None, 0.0, float("nan"), "")
@@ -499,10 +499,8 @@ def run_case(case: Case) -> Outcome:
                 time.sleep(0.05)
             wall = time.perf_counter() - start
             process.returncode = os.waitstatus_to_exitcode(status)
-        try:  # the process group: Ray or worker processes a failed child left behind
+        with contextlib.suppress(ProcessLookupError):  # the process group: what a failed child left behind (Ray)
             os.killpg(process.pid, 9)
-        except ProcessLookupError:
-            pass
         text = (logs / "stderr").read_text(errors="replace")
         stdout = (logs / "stdout").read_text(errors="replace")
         bystander_lost = case.name.startswith("export") and not (scratch / "bystander.txt").exists()
@@ -524,8 +522,7 @@ def run_case(case: Case) -> Outcome:
         verdict = f"killed by signal {-process.returncode}"
     else:
         verdict = CLEAR if text.strip() else "silent failure"
-    lines = [line.strip(" │╭╰─") for line in text.splitlines()]
-    lines = [line for line in lines if line]
+    lines = [stripped for line in text.splitlines() if (stripped := line.strip(" │╭╰─"))]
     message = next((line for line in reversed(lines) if "error" in line.lower() or "warning" in line.lower()),
                    lines[-1] if lines else stdout.strip()[:160])
     if verdict == ANSWER and stdout.lstrip().startswith("{"):
