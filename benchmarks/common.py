@@ -41,6 +41,15 @@ class Workload:
     units_per_iteration: float
     run: Callable[[int], None]
 
+    def timing(self, unit: str, repeats: int, label: str | None = None) -> Timing:
+        """``repeats`` repetitions of one iteration each, not calibrated (for an iteration that takes seconds).
+
+        :param unit: unit of the rates
+        :param repeats: repetitions
+        :param label: the timing's label (default the workload's)
+        """
+        return Timing(label or self.label, unit, [time_once(self, 1)[0] for _ in range(repeats)], 1)
+
 
 @dataclass
 class Timing:

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from benchmarks.batched_core import et_cs_workload
-from benchmarks.common import Figure, Section, Settings, Timing, Workload, compare, module_available, torch_threads
+from benchmarks.common import Figure, Section, Settings, Workload, compare, module_available, torch_threads
+from benchmarks.learner import sb3_ppo_workload
 from cnet_env.policies.shaped import ShapedThreshold
 from cnet_env.sim.config import ConsensusConfig
 
@@ -93,13 +94,9 @@ def run(settings: Settings) -> Section:
     section.figures.append(Figure("search on 2 local workers vs 1 (--search-workers)", two, one))
 
     if module_available("stable_baselines3") and module_available("torch"):
-        from benchmarks.common import time_once
-        from benchmarks.learner import sb3_ppo_workload
-
         with torch_threads(1):
-            sb3 = sb3_ppo_workload(config, bench.ppo_copies, settings.quick)
-            rates = [time_once(sb3, 1)[0] for _ in range(repeats)]
-        ppo = Timing("SB3 PPO on ConsensusVecEnv", "agent-steps/s", rates, 1)
+            ppo = sb3_ppo_workload(config, bench.ppo_copies, settings.quick).timing("agent-steps/s", repeats,
+                                                                                    "SB3 PPO on ConsensusVecEnv")
         section.figures.append(Figure(f"PPO learning (N={bench.n_agents}, {bench.ppo_copies} copies, rollout + update)",
                                       ppo))
         section.notes.append(f"search / PPO agent-steps/s: {subject.median / ppo.median:.1f}x")
