@@ -163,11 +163,7 @@ def format_text(record: dict[str, Any]) -> str:
     """Human-readable summary of a :func:`cnet_env.experiments.sweeps.run_point` record."""
 
     def fmt(value: Any) -> str:
-        if value is None:
-            return "-"
-        if isinstance(value, float):
-            return f"{value:.6g}"
-        return str(value)
+        return "-" if value is None else f"{value:.6g}" if isinstance(value, float) else str(value)
 
     lines = [
         f"{record['policy']} on {record['mac']}, N={record['n_agents']}, rho={fmt(record['rho'])} "

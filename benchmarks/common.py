@@ -10,6 +10,7 @@ min and max over the repetitions, and the ratio of medians together with the ran
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import importlib.util
 import os
@@ -18,7 +19,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -328,7 +328,7 @@ def si(value: float) -> str:
     return f"{value:.3g}"
 
 
-@contextmanager
+@contextlib.contextmanager
 def torch_threads(threads: int) -> Iterator[None]:
     """``torch.set_num_threads(threads)`` inside the block, the old number restored after it."""
     import torch
@@ -356,13 +356,10 @@ def module_available(name: str) -> bool:
 
 def cpu_model() -> str:
     """CPU model name from ``/proc/cpuinfo`` (``platform.processor()`` elsewhere)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
-            for line in cpuinfo:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+        for line in cpuinfo:
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
     return platform.processor() or "unknown"
 
 
