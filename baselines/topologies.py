@@ -719,10 +719,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         cli.error(PROG, f"unknown graph(s)/scheme(s) {unknown}; graphs are {list(GRAPHS)}, schemes {list(SCHEMES)}")
     # every value and output path before the first point runs (a study takes minutes to hours)
-    cli.check_option(PROG, "--seed", options.seed, low=0, integer=True)
-    cli.check_option(PROG, "--n-copies", options.n_copies, low=2, integer=True)
-    cli.check_option(PROG, "--warmup-steps", options.warmup_steps, low=0, integer=True)
-    cli.check_option(PROG, "--steps", options.steps, low=1, integer=True)
+    for flag, low in (("--seed", 0), ("--n-copies", 2), ("--warmup-steps", 0), ("--steps", 1)):
+        cli.check_option(PROG, flag, getattr(options, flag[2:].replace("-", "_")), low=low, integer=True)
     if options.generalist is not None:
         cli.output_file(PROG, "--generalist-out", options.generalist_out)
     else:
