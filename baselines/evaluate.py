@@ -149,9 +149,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if args.policy == "tt" and channel.scheduled and max(args.rho) > 1.0:
         cli.error(PROG, f"--rho must be in (0, 1] for --policy tt on --mac {args.mac} (a slot holds one packet), "
                         f"got {max(args.rho)}")
-    takes_loss_prob = tuple(name for name in MAC_NAMES if CHANNELS[name].uses_loss_prob)
     if args.loss_prob is not None and not channel.uses_loss_prob:
-        cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(takes_loss_prob)}, got --mac {args.mac}")
+        takes_loss_prob = " or ".join(name for name in MAC_NAMES if CHANNELS[name].uses_loss_prob)
+        cli.error(PROG, f"--loss-prob only applies to --mac {takes_loss_prob}, got --mac {args.mac}")
     if args.backoff is not None and args.policy != "et_cs":
         cli.error(PROG, "--backoff only applies to --policy et_cs")
     if args.no_bridge and args.policy not in ("et", "et_cs"):

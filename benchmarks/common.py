@@ -250,9 +250,7 @@ class Settings:
         """Default settings for a full or a quick run; ``repeats`` overrides the number of repetitions."""
         if repeats is not None and repeats < 1:
             raise ValueError(f"repeats must be >= 1, got {repeats}")
-        if quick:
-            return cls(quick=True, repeats=repeats or 5, target_s=0.005)
-        return cls(quick=False, repeats=repeats or 7, target_s=0.25)
+        return cls(quick=quick, repeats=repeats or (5 if quick else 7), target_s=0.005 if quick else 0.25)
 
 
 def calibrate(workload: Workload, target_s: float, max_iterations: int = 1 << 24) -> int:
