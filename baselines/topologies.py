@@ -435,7 +435,8 @@ def _tt_points(graph: str, load: float, n_copies: int, warmup: int, steps: int,
                seeds: Sequence[np.random.SeedSequence]) -> list[tuple[str, float, dict[str, Any]]]:
     """TT on round robin and on the reuse schedule at ``load`` (:func:`tt_at_load`): ``(scheme, slot, result)``."""
     points = []
-    for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / _reuse_colours(graph)))):
+    colours = config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_slots
+    for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / colours))):
         exact = per_slot * TAU / (max(load, 1e-6) * DT)  # the slot, in steps, that runs at the load
         points.append((scheme, exact, tt_at_load(graph, scheme, load, exact, n_copies, warmup, steps,
                                                  seeds[2 * k:2 * k + 2])))
@@ -505,10 +506,6 @@ def _schedule_load(config: ConsensusConfig) -> float:
     """The load of a TDMA config's schedule (every TT point's channel has one)."""
     assert config.load is not None, "a scheduled channel"
     return config.load
-
-
-def _reuse_colours(graph: str) -> int:
-    return config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_slots
 
 
 def run_generalist(options: Options) -> list[dict[str, Any]]:
