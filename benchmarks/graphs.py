@@ -67,10 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the section alone and print its figures (``--quick``, ``--json PATH``)."""
     args = cli.parse(GraphsArgs, argv, prog="python -m benchmarks.graphs", description=__doc__.splitlines()[0])
     section = run(Settings.make(args.quick, args.repeats))
-    print(TITLE)
-    for figure in section.figures:
-        for line in figure.lines(judge=not args.quick):
-            print(line)
+    print("\n".join([TITLE, *(line for figure in section.figures for line in figure.lines(judge=not args.quick))]))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as handle:
             json.dump({"machine": machine_info(), "section": section.to_json()}, handle, indent=2)
