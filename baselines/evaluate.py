@@ -290,7 +290,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if len(args.rho) == 1 and args.backend == "local":
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
-        seeds: list[Any] = [args.seed]
         with ProgressBar(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
             try:
                 records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
@@ -299,8 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         # a grid: point i gets the i-th child of the run's seed, whichever backend runs it; one load on Ray is one
         # task with the run's own seed, so that it gives the record a local run gives
-        seeds = ([args.seed] if len(args.rho) == 1 else
-                 [backends.point_seed(args.seed, i) for i in range(len(args.rho))])
+        seeds: list[Any] = ([args.seed] if len(args.rho) == 1 else
+                            [backends.point_seed(args.seed, i) for i in range(len(args.rho))])
         try:
             tasks = [(args, rho, seed) for rho, seed in zip(args.rho, seeds, strict=True)]
             records = backends.run_points(score_or_refusal, tasks, backend=args.backend, ray_address=args.ray_address,
