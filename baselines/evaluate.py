@@ -13,15 +13,12 @@ Several loads make a grid of points, one task each (:mod:`cnet_env.experiments.b
 i seeded with ``SeedSequence(seed, spawn_key=(i,))``, so the records are the same on every backend and for any
 number of workers; ``--json`` then prints a JSON array.
 
-The answer is the paper's continuous-time one (the limit dt → 0, see ``docs/continuous-time.md``): the policy's
-parameter comes from ρ through the theory (:func:`cnet_env.experiments.sweeps.build_point`): the TDMA slot τ/ρ for TT,
-the threshold Δ with τ/E[T_ET] = ρ for ET, a per-agent rate ρ/(Nτ) for the random trigger; TT's events fall on the
-grid (its answer is exact there), ET and random sending on aloha, bernoulli and ideal are simulated event by
-event in continuous time (:mod:`cnet_env.evaluation.continuous`: no grid; ``discretization_error`` is the bound on its
-tables' error, ~1e-8 relative), the other rules are simulated on grids h, 2h, 4h and extrapolated. ``stderr`` covers the
-Monte Carlo error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``).
-``--grid`` instead answers for the system on its decision grid: Δ with τ/E[T_d] = ρ (E[T_d] the bridge-corrected
-trigger's exact mean inter-event time at that dt), one run, Monte Carlo error only.
+The answer is the paper's continuous-time one (the limit dt → 0), the policy's parameter designed from ρ by
+:func:`cnet_env.experiments.sweeps.build_point`; which rule is simulated event by event, exactly on its grid or
+extrapolated over grids h, 2h, 4h is the table of ``docs/continuous-time.md``. ``stderr`` covers the Monte Carlo
+error (``stderr_statistical``) and the estimated remaining discretisation error (``discretization_error``).
+``--grid`` instead answers for the system on its decision grid (Δ designed for the discrete trigger, one run, Monte
+Carlo error only).
 
 The run stops once the standard error of the normalised cost J/(τN(N−1)) is below ``--target-rel-stderr`` of
 it. ``theory`` is the matching formula (TT/TDMA: Theorem 3; TT elsewhere with period >= τ: Theorem 2;
@@ -143,20 +140,18 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         cli.error(PROG, "--ray-address only applies to --backend ray")
     _check_number("seed", args.seed, 0, integer=True)
     _check_number("loss_prob", args.loss_prob, 0.0, 1.0, high_open=True)
-    _check_number("dt", args.dt, 0.0, low_open=True)
-    _check_number("tau", args.tau, 0.0, low_open=True)
-    _check_number("target_rel_stderr", args.target_rel_stderr, 0.0, low_open=True)
-    _check_number("n_copies", args.n_copies, 2, integer=True)
-    _check_number("max_steps", args.max_steps, 1, integer=True)
-    _check_number("steps_per_event", args.steps_per_event, 1, integer=True)
+    for name in ("dt", "tau", "target_rel_stderr"):
+        _check_number(name, getattr(args, name), 0.0, low_open=True)
+    for name, low in (("n_copies", 2), ("max_steps", 1), ("steps_per_event", 1)):
+        _check_number(name, getattr(args, name), low, integer=True)
     _check_number("backoff", args.backoff, 0.0)
     channel = channel_class(args.mac)
     if args.policy == "tt" and channel.scheduled and max(args.rho) > 1.0:
         cli.error(PROG, f"--rho must be in (0, 1] for --policy tt on --mac {args.mac} (a slot holds one packet), "
                         f"got {max(args.rho)}")
-    takes_loss_prob = tuple(name for name in MAC_NAMES if CHANNELS[name].uses_loss_prob)
     if args.loss_prob is not None and not channel.uses_loss_prob:
-        cli.error(PROG, f"--loss-prob only applies to --mac {' or '.join(takes_loss_prob)}, got --mac {args.mac}")
+        takes_loss_prob = " or ".join(name for name in MAC_NAMES if CHANNELS[name].uses_loss_prob)
+        cli.error(PROG, f"--loss-prob only applies to --mac {takes_loss_prob}, got --mac {args.mac}")
     if args.backoff is not None and args.policy != "et_cs":
         cli.error(PROG, "--backoff only applies to --policy et_cs")
     if args.no_bridge and args.policy not in ("et", "et_cs"):
@@ -168,11 +163,7 @@ def format_text(record: dict[str, Any]) -> str:
     """Human-readable summary of a :func:`cnet_env.experiments.sweeps.run_point` record."""
 
     def fmt(value: Any) -> str:
-        if value is None:
-            return "-"
-        if isinstance(value, float):
-            return f"{value:.6g}"
-        return str(value)
+        return "-" if value is None else f"{value:.6g}" if isinstance(value, float) else str(value)
 
     lines = [
         f"{record['policy']} on {record['mac']}, N={record['n_agents']}, rho={fmt(record['rho'])} "
@@ -299,7 +290,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if len(args.rho) == 1 and args.backend == "local":
         # seeding: one seed for the whole run; evaluate() spawns independent children for simulator and policy
-        seeds: list[Any] = [args.seed]
         with ProgressBar(args.max_steps or 1_000_000, "evaluate", disable=not args.progress) as bar:
             try:
                 records = [score((args, args.rho[0], args.seed), **cli.progress_kwargs(run_point, bar))]
@@ -308,8 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         # a grid: point i gets the i-th child of the run's seed, whichever backend runs it; one load on Ray is one
         # task with the run's own seed, so that it gives the record a local run gives
-        seeds = ([args.seed] if len(args.rho) == 1 else
-                 [backends.point_seed(args.seed, i) for i in range(len(args.rho))])
+        seeds: list[Any] = ([args.seed] if len(args.rho) == 1 else
+                            [backends.point_seed(args.seed, i) for i in range(len(args.rho))])
         try:
             tasks = [(args, rho, seed) for rho, seed in zip(args.rho, seeds, strict=True)]
             records = backends.run_points(score_or_refusal, tasks, backend=args.backend, ray_address=args.ray_address,

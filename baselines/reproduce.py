@@ -11,19 +11,11 @@ Writes ``fig1.png``, ``fig1.pdf``, ``fig1_points.csv`` (every simulated point), 
 analytic curves) and ``fig1_summary.json`` (total wall time, widest 95 % confidence interval, settings).
 Timings and precision of the default and ``--slotted`` runs: ``docs/reproduction.md``.
 
-What is computed:
-
-* analytic curves (:mod:`cnet_env.theory`, no Monte Carlo): Theorem 3 (TT/TDMA, 1/(2ρ) + 1, the same for
-  every N), Theorem 4 (ET/pure ALOHA) and ET's exact cost on pure ALOHA (dashed; without Lemma 2's
-  independence assumption, :func:`cnet_env.theory.et_aloha_cost_exact`) for N ∈ {2, 3, 6, 12, 72};
-* simulated points with 95 % confidence intervals for TT/TDMA, ET/ALOHA (real collisions) and ET on a
-  Bernoulli channel with p = p_PA(ρ) (the loss model of Lemma 2), each on a log grid of ρ per N
-  (:func:`cnet_env.experiments.sweeps.build_point` chooses Δ, the slot and dt;
-  :func:`cnet_env.experiments.sweeps.run_point` runs :func:`cnet_env.evaluation.evaluate`). By default every point is
-  the paper's continuous-time system: each ET point is simulated event by event (exact gaps, the channel on
-  continuous start times, no grid: :mod:`cnet_env.evaluation.continuous`, ``docs/continuous-time.md``); TT's events
-  fall on the grid, so its grid answer is exact. (With ``--slotted``, ET on slotted ALOHA is simulated slot by slot,
-  :mod:`cnet_env.evaluation.continuous_slotted`, and ET-CS event by event, :mod:`cnet_env.evaluation.continuous_cs`.)
+What is computed (``docs/reproduction.md``): the analytic curves of :mod:`cnet_env.theory` (Theorems 3 and 4, ET's
+exact cost on pure ALOHA) for N ∈ {2, 3, 6, 12, 72}, and simulated points with 95 % confidence intervals for TT/TDMA,
+ET/ALOHA and ET on a Bernoulli channel with p = p_PA(ρ), on a log grid of ρ per N
+(:func:`cnet_env.experiments.sweeps.build_point`, :func:`cnet_env.experiments.sweeps.run_point`). By default each ET
+point is the continuous-time system simulated event by event (``docs/continuous-time.md``).
 
 Time budget. Every point's run stops once its 95 % CI is within ±``--ci`` (default 1 %) of its value. The
 simulator's variance-reduced estimators (:mod:`cnet_env.evaluation.estimators`: sign symmetrisation for every scheme,
@@ -54,18 +46,13 @@ import sys
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from baselines.fig1_plan import (
-    EVENT_STAT_SHARE,
-    TT_CHUNK_MIN_STEPS,
-    event_gaps_per_copy,
-    tt_copies,
-)
+from baselines.fig1_plan import EVENT_STAT_SHARE, TT_CHUNK_MIN_STEPS, event_gaps_per_copy, tt_copies
 from cnet_env import theory
 from cnet_env.evaluation import LEVEL_RATIOS, continuous, continuous_mode
 from cnet_env.experiments import backends, cli, files
@@ -80,17 +67,12 @@ PROG = "python -m baselines.reproduce"
 N_AGENTS_PAPER: tuple[int, ...] = (2, 3, 6, 12, 72)
 
 #: The simulated schemes: (label, policy, channel).
-SCHEMES: tuple[tuple[str, str, str], ...] = (
-    ("TT/TDMA", "tt", "tdma"),
-    ("ET/ALOHA", "et", "aloha"),
-    ("ET/Bernoulli(p_PA)", "et", "bernoulli"),
-)
+SCHEMES: tuple[tuple[str, str, str], ...] = (("TT/TDMA", "tt", "tdma"), ("ET/ALOHA", "et", "aloha"),
+                                             ("ET/Bernoulli(p_PA)", "et", "bernoulli"))
 #: The schemes ``--slotted`` adds: the paper's future work (ET on slotted ALOHA, docs/theory-notes.md) and
 #: ET with carrier sense, in a third panel.
-SLOTTED_SCHEMES: tuple[tuple[str, str, str], ...] = (
-    ("ET/slotted ALOHA", "et", "slotted_aloha"),
-    ("ET-CS/ALOHA", "et_cs", "aloha"),
-)
+SLOTTED_SCHEMES: tuple[tuple[str, str, str], ...] = (("ET/slotted ALOHA", "et", "slotted_aloha"),
+                                                     ("ET-CS/ALOHA", "et_cs", "aloha"))
 
 # Cost model of one simulated step, CPU seconds: a + R·(b + c·N) for ET (ConsensusCore with the symmetrised
 # cost + evaluate's control variates + the trigger), TT about 0.75 of that; fitted on a 2-core machine like
@@ -282,33 +264,22 @@ def make_tasks(args: Args, n_agents_list: Sequence[int], rhos: Sequence[float] |
                     assert point.mean_interevent_design is not None, "an event-by-event point has its design gap"
                     r = et_copies(n)
                     gaps = max(4096, int(seconds_each / (r * gap_seconds(channel, policy))))
-                    tasks.append(
-                        Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
-                             r, event_max_steps(point.mean_interevent_design, point.config.dt, gaps),
-                             steps_per_event, seconds_each, args.grid)
-                    )
-                    continue
-                warmup, chunk = point_schedule(point)
-                # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
-                grids = n_grids(point)
-                if policy == "tt" and grids == 1:
-                    # the first run stops at its target, chunk by chunk: few copies, so that it stops near it
-                    r = tt_copies(n)
-                    sps = step_seconds(r, n, policy)
-                    steps = max(chunk, int((seconds_each / sps - warmup) // chunk) * chunk)
-                    seconds = (warmup + steps) * sps
-                elif policy == "tt":
-                    r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
+                    steps, seconds = event_max_steps(point.mean_interevent_design, point.config.dt, gaps), seconds_each
                 else:
-                    r = et_copies(n)
-                    per_grid = seconds_each / grids
-                    steps = max(chunk, int((per_grid / step_seconds(r, n, policy) - warmup) // chunk) * chunk)
-                    seconds = (warmup + steps) * step_seconds(r, n, policy)
-                seconds *= grids
-                tasks.append(
-                    Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0], target_rel_stderr,
-                         r, steps, steps_per_event, seconds, args.grid)
-                )
+                    warmup, chunk = point_schedule(point)
+                    # an extrapolated answer runs three grids, each up to the task's steps: plan a third per grid
+                    grids = n_grids(point)
+                    if policy == "tt" and grids > 1:
+                        r, steps, seconds = plan_for_seconds(n, warmup, chunk, seconds_each / grids, policy)
+                    else:
+                        # TT's first run stops at its target, chunk by chunk: few copies, so that it stops near it
+                        r = tt_copies(n) if policy == "tt" else et_copies(n)
+                        sps = step_seconds(r, n, policy)
+                        steps = max(chunk, int((seconds_each / grids / sps - warmup) // chunk) * chunk)
+                        seconds = (warmup + steps) * sps
+                    seconds *= grids
+                tasks.append(Task(len(tasks), label, policy, channel, n, float(rho), root.spawn(1)[0],
+                                  target_rel_stderr, r, steps, steps_per_event, seconds, args.grid))
     return tasks
 
 
@@ -418,11 +389,8 @@ def plan_second_phase(records: list[dict[str, Any]], tasks: list[Task], seconds_
                 lo, hi = (lo, mid) if seconds_for(mid) <= left else (mid, hi)
             level = hi
         funded += [(item, p) for item in rest if (p := plan(item, level)) is not None]
-    return [
-        Task(item[0].index, item[0].scheme, item[0].policy, item[0].mac, item[0].n_agents, item[0].rho,
-             root.spawn(1)[0], target_rel_stderr, r, steps, item[0].steps_per_event, seconds, item[0].grid)
-        for item, (r, steps, seconds) in funded
-    ]
+    return [replace(item[0], seed=root.spawn(1)[0], target_rel_stderr=target_rel_stderr, n_copies=r, max_steps=steps,
+                    planned_seconds=seconds) for item, (r, steps, seconds) in funded]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -442,16 +410,10 @@ def run_task(task: Task) -> tuple[int, dict[str, Any]]:
     with warnings.catch_warnings():
         # a point that misses its target says so in its record (target_reached) and in the summary
         warnings.simplefilter("ignore", RuntimeWarning)
-        record = run_point(
-            point,
-            seed=task.seed,
-            target_rel_stderr=share * task.target_rel_stderr,
-            n_copies=task.n_copies,
-            max_steps=task.max_steps,
-            min_gaps=per_copy,
-            chunk_gaps=per_copy,
-            chunk_steps=point_schedule(point)[1] if point.policy_name == "tt" and n_grids(point) == 1 else None,
-        )
+        record = run_point(point, seed=task.seed, target_rel_stderr=share * task.target_rel_stderr,
+                           n_copies=task.n_copies, max_steps=task.max_steps, min_gaps=per_copy, chunk_gaps=per_copy,
+                           chunk_steps=point_schedule(point)[1] if point.policy_name == "tt" and n_grids(point) == 1
+                           else None)
     # judged against the point's own target, with the discretisation error in
     record["target_rel_stderr"] = task.target_rel_stderr
     record["target_reached"] = bool(record["stderr"] <= task.target_rel_stderr * record["normalized_cost"])
@@ -499,36 +461,34 @@ def run_all(tasks: list[Task], workers: int, progress: bool, description: str, *
 
 def pool_records(first: dict[str, Any], second: dict[str, Any] | None, target_rel_stderr: float) -> dict[str, Any]:
     """Pool two independent runs of one point, weighted by simulated copy-time (see the module docstring)."""
-    if second is None:
-        record = dict(first)
-        record["runs"] = 1
-        record["copy_time"] = first["n_copies"] * first["sim_time"]
-        return record
     w1 = first["n_copies"] * first["sim_time"]
+    if second is None:
+        return {**first, "runs": 1, "copy_time": w1}
     w2 = second["n_copies"] * second["sim_time"]
     total = w1 + w2
-    record = dict(first)
-    record["runs"] = 2
-    record["copy_time"] = total
-    mean = (w1 * first["normalized_cost"] + w2 * second["normalized_cost"]) / total
-    # the Monte Carlo errors of independent runs shrink when pooled; an extrapolation's discretisation error
-    # (both runs on the same grids) does not: it is averaged, then added
-    statistical = math.sqrt((w1 * first["stderr_statistical"]) ** 2 + (w2 * second["stderr_statistical"]) ** 2) / total
-    discretization = (w1 * first["discretization_error"] + w2 * second["discretization_error"]) / total
+    record = {**first, "runs": 2, "copy_time": total}
+
+    def pooled(key: str) -> float:
+        return (w1 * first[key] + w2 * second[key]) / total
+
+    def pooled_error(key: str) -> float:  # the Monte Carlo errors of independent runs shrink when pooled
+        return math.sqrt((w1 * first[key]) ** 2 + (w2 * second[key]) ** 2) / total
+
+    mean = pooled("normalized_cost")
+    # an extrapolation's discretisation error (both runs on the same grids) does not shrink: averaged, then added
+    statistical, discretization = pooled_error("stderr_statistical"), pooled("discretization_error")
     stderr = math.hypot(statistical, discretization)
     record["stderr_statistical"], record["discretization_error"] = statistical, discretization
     if "normalized_cost_plain" in first and "normalized_cost_plain" in second:
-        record["normalized_cost_plain"] = (
-            w1 * first["normalized_cost_plain"] + w2 * second["normalized_cost_plain"]) / total
-        record["stderr_plain"] = math.sqrt(
-            (w1 * first["stderr_plain"]) ** 2 + (w2 * second["stderr_plain"]) ** 2) / total
+        record["normalized_cost_plain"] = pooled("normalized_cost_plain")
+        record["stderr_plain"] = pooled_error("stderr_plain")
         if first.get("estimator") != second.get("estimator"):
             record["estimator"] = f"{first.get('estimator')} + {second.get('estimator')}"
     record["normalized_cost"] = mean
     record["stderr"] = stderr
     record["ci95_rel"] = 1.96 * stderr / mean
     for key in ("load", "attempt_load"):
-        record[key] = (w1 * first[key] + w2 * second[key]) / total
+        record[key] = pooled(key)
     for key in ("loss_rate", "collision_rate"):
         p1, p2 = first[key], second[key]
         packets1, packets2 = w1 * first["load"], w2 * second["load"]
@@ -668,16 +628,6 @@ def plot(path_stem: Path, records: list[dict[str, Any]], curves: dict[str, np.nd
     return paths
 
 
-def write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """Write the run's summary as JSON, atomically (:func:`cnet_env.experiments.files.write_json`: with the permissions
-    the other output files get from ``open()``).
-
-    :param path: the file
-    :param summary: what to write
-    """
-    files.write_json(path, summary)
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------------------------
@@ -695,16 +645,6 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if args.n_rho is not None and args.n_rho < 2:
         cli.error(PROG, f"--n-rho must be an integer >= 2, got {args.n_rho}")
     return args
-
-
-def prepare_output(out: Path) -> None:
-    """Create the output folder and check that files can be written there, before any simulation runs
-    (:func:`cnet_env.experiments.cli.output_folder`).
-
-    :param out: the folder
-    :raises SystemExit: status 2 with one line naming the path if it cannot be created or written
-    """
-    cli.output_folder(PROG, "--out", out)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -728,7 +668,6 @@ def reproduce(args: Args) -> int:
     :return: exit status
     """
     started = time.perf_counter()
-
     n_agents_list = (2, 6) if args.quick else N_AGENTS_PAPER
     n_rho = args.n_rho or (4 if args.quick else 16)
     rhos = rho_grid(n_rho)
@@ -738,7 +677,7 @@ def reproduce(args: Args) -> int:
     budget = args.budget or (16.0 if args.quick else 190.0) * (5 / 3 if args.slotted else 1.0)
     steps_per_event = 30 if args.quick else None
     total_seconds = budget
-    prepare_output(args.out)
+    cli.output_folder(PROG, "--out", args.out)
     backends.keep_freed_memory()  # before the workers fork: they inherit it
     if not args.grid:  # ET's gap tables, built once here rather than once per worker (forked workers inherit them)
         continuous.exit_time_law()
@@ -778,7 +717,7 @@ def reproduce(args: Args) -> int:
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
         "files": [str(p) for p in [args.out / "fig1_points.csv", args.out / "fig1_curves.csv", *figures]],
     }
-    write_summary(args.out / "fig1_summary.json", summary)
+    files.write_json(args.out / "fig1_summary.json", summary)
     print(f"wrote {', '.join(summary['files'])} and {args.out / 'fig1_summary.json'}")
     print(f"total wall time {wall:.1f} s; widest 95% CI +-{100 * widest['ci95_rel']:.2f}% "
           f"({widest['scheme']}, N={widest['n_agents']}, rho={widest['rho']}); "

@@ -6,38 +6,12 @@ Usage::
     python -m baselines.topologies --plot-only              # redraw the figures from the saved CSV
     python -m baselines.topologies --quick --out /tmp/t.csv --figure-dir /tmp   # smoke run (seconds)
 
-N = 16 agents on the complete graph (the reference), a ring, a 4×4 grid, a star (hub 0) and one fixed random
-geometric graph (radius 0.35, graph seed 3: 27 edges), τ = 1, dt = τ/5, on the decision grid (the system the
-environment simulates; no extrapolation to dt → 0). Schemes:
-
-* ``tt_tdma``: time-triggered on round-robin TDMA (every agent sends at its slot start), slots of 5, 7, 10, 15,
-  25 steps: load τ/T_slot;
-* ``tt_tdma_reuse``: the same on the spatial-reuse schedule (``tdma_reuse=True``: a distance-2 colouring, one
-  slot per colour): load (N/C)·τ/T_slot; on the complete graph and the star C = N, so it is ``tt_tdma`` and is
-  not run again;
-* ``tt_tdma_g05``, ``tt_tdma_reuse_g05``: the two TDMA schemes with receptions that average (``mixing`` γ = 0.5)
-  instead of copy, on the sparse graphs;
-* ``et_aloha``: the event trigger with local e on pure ALOHA; ``et_cs_aloha``: ET with carrier sense (local busy
-  bit) on pure ALOHA; ``et_csma``: ET on non-persistent CSMA (local sensing). Δ is aimed at the loads 0.3, 0.5,
-  0.8, 1.2, 2, 3 from a short pilot run (load ∝ 1/Δ²); the measured load is what is reported;
-* ``et_tdma``, ``et_tdma_reuse``: slot-aware ET, the event trigger on the two TDMA schedules with slots of τ: an
-  agent sends at its own slot start if its trigger fired (its request is refused elsewhere), Δ of
-  :data:`ET_TDMA_DELTAS`.
-
-Every trigger is compared with TT on round robin *at its own load* (:func:`equal_load_table`, printed after a run
-and by ``--plot-only``): TT's cost there is interpolated, linearly in log cost against log load, between the two
-measured slots that bracket that load (a whole-step slot runs only at the loads τ/T_slot). The generalist's
-comparison (``--generalist``) does the same with TT runs at the two whole-step slots that bracket its load.
-
-Each point runs ``--n-copies`` independent copies for ``--warmup-steps`` then ``--steps`` steps (long: on a
-sparse graph with γ = 1 a reception *copies* a neighbour's stale state, and the disagreement between distant
-agents relaxes slowly, over hundreds of τ on the ring). The normalised cost J/(τN(N−1)) is the time average
-per copy, its error the standard error between copies. ``reception_loss`` is the fraction of receptions
-missed, ``collision_share`` the fraction missed by interference, ``drift`` the cost of the second half of the
-window over the first (evaluate's drift check; NaN, unchecked, under 16 copies): a point above 1.25 is not
-stationary (the disagreement grows without bound) and is left out of the cost plot. Every point is scored by
-:func:`cnet_env.evaluation.evaluate` on the decision grid with plain averages over a fixed window. Points
-already in the CSV are kept (the run resumes); ``--fresh`` starts over.
+N = 16 agents on the complete graph, a ring, a 4×4 grid, a star and one random geometric graph, τ = 1, dt = τ/5, on
+the decision grid, scored by :func:`cnet_env.evaluation.evaluate` with plain averages over a fixed window. The
+schemes (:data:`SCHEMES`), the protocol, the drift check that leaves non-stationary points out of the plot and the
+comparison of every trigger with TT on round robin at its own load (:func:`equal_load_table`) are those of
+``docs/topologies.md`` ("The setting", "Reading"). Points already in the CSV are kept (the run resumes); ``--fresh``
+starts over.
 """
 
 from __future__ import annotations
@@ -46,7 +20,8 @@ import csv
 import math
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,20 +162,13 @@ def measure(policy: Any, config: ConsensusConfig, n_copies: int, warmup_steps: i
         warnings.filterwarnings("ignore", message="evaluate: not stationary", category=RuntimeWarning)
         result = evaluate(policy, config, grid=True, n_copies=n_copies, seed=seed, warmup_steps=warmup_steps,
                           min_steps=steps, max_steps=steps, target_rel_stderr=math.inf, variance_reduction="plain")
-    return {
-        "load": result.load,
-        "normalized_cost": result.normalized_cost,
-        "stderr": result.stderr,
-        "reception_loss": result.reception_loss_rate,
-        "collision_share": result.collision_rate,  # per reception: on the complete graph, per packet is the same
-        "packet_loss": result.loss_rate,
-        # second half of the window over the first (about 1 when stationary; growing disagreement shows here):
-        # evaluate's drift check (NaN under its DRIFT_MIN_COPIES copies)
-        "drift": math.nan if result.drift is None else result.drift,
-        "n_copies": n_copies,
-        "steps": result.steps,
-        "wall_s": result.wall_time,
-    }
+    # collision_share is per reception (on the complete graph, per packet is the same); drift is the second half of
+    # the window over the first (about 1 when stationary; growing disagreement shows here): evaluate's drift check
+    # (NaN under its DRIFT_MIN_COPIES copies)
+    return {"load": result.load, "normalized_cost": result.normalized_cost, "stderr": result.stderr,
+            "reception_loss": result.reception_loss_rate, "collision_share": result.collision_rate,
+            "packet_loss": result.loss_rate, "drift": math.nan if result.drift is None else result.drift,
+            "n_copies": n_copies, "steps": result.steps, "wall_s": result.wall_time}
 
 
 def et_deltas(graph: str, scheme: str, options: Options, seed: np.random.SeedSequence) -> list[float]:
@@ -373,16 +341,35 @@ def graph_name(config: ConsensusConfig) -> str:
     raise ValueError(f"the run's graph {config.graph!r} is none of the study's graphs {list(GRAPHS)}")
 
 
+@contextmanager
+def appending(path: Path) -> Iterator[Callable[[dict[str, Any]], None]]:
+    """Write rows of :data:`FIELDS` at the end of the CSV ``path`` (header first in a new file), each flushed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new_file = not path.exists()
+    with path.open("a", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new_file:
+            writer.writeheader()
+
+        def write(row: dict[str, Any]) -> None:
+            writer.writerow(row)
+            handle.flush()
+
+        yield write
+
+
+def sizes(options: Options) -> tuple[int, int, int]:
+    """Copies, warm-up and measured steps of a point (tiny with ``--quick``)."""
+    if options.quick:
+        return 4, 50, 200
+    return options.n_copies, options.warmup_steps, options.steps
+
+
 def run_learned(options: Options) -> None:
     """Score trained runs with :func:`measure` (deterministic actions) and append them as scheme ``learned``."""
     from training.sb3_run import SB3BatchedPolicy, load_run
 
-    options.out.parent.mkdir(parents=True, exist_ok=True)
-    new_file = not options.out.exists()
-    with options.out.open("a", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS)
-        if new_file:
-            writer.writeheader()
+    with appending(options.out) as write:
         for index, folder in enumerate(options.learned):
             loaded = load_run(folder)
             config = loaded.env_config
@@ -393,9 +380,7 @@ def run_learned(options: Options) -> None:
             policy = SB3BatchedPolicy.from_run(loaded, deterministic=not options.stochastic)
             result = measure(policy, config, options.n_copies, options.warmup_steps, options.steps, seed)
             scheme = f"learned_{config.mac}" + ("_stochastic" if options.stochastic else "")
-            writer.writerow({"graph": graph_name(config), "scheme": scheme,
-                             "parameter": config.comm_cost, **result})
-            handle.flush()
+            write({"graph": graph_name(config), "scheme": scheme, "parameter": config.comm_cost, **result})
             print(f"{folder} ({scheme}, λ = {config.comm_cost:g}): {graph_name(config)}, load {result['load']:.3f}  "
                   f"cost {result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
                   f"{result['reception_loss']:.3f}", flush=True)
@@ -450,7 +435,8 @@ def _tt_points(graph: str, load: float, n_copies: int, warmup: int, steps: int,
                seeds: Sequence[np.random.SeedSequence]) -> list[tuple[str, float, dict[str, Any]]]:
     """TT on round robin and on the reuse schedule at ``load`` (:func:`tt_at_load`): ``(scheme, slot, result)``."""
     points = []
-    for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / _reuse_colours(graph)))):
+    colours = config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_slots
+    for k, (scheme, per_slot) in enumerate((("tt_tdma", 1.0), ("tt_tdma_reuse", N_AGENTS / colours))):
         exact = per_slot * TAU / (max(load, 1e-6) * DT)  # the slot, in steps, that runs at the load
         points.append((scheme, exact, tt_at_load(graph, scheme, load, exact, n_copies, warmup, steps,
                                                  seeds[2 * k:2 * k + 2])))
@@ -504,20 +490,22 @@ def _redo_tt_rows(rows: Sequence[dict[str, Any]], graph: str, target: float, n_c
             exact, tt = redone[row["scheme"]]
             row.update(parameter=exact, **tt, z=(tt["normalized_cost"] - learned["normalized_cost"]) / math.hypot(
                 tt["stderr"], learned["stderr"]))
-            print(f"{graph:>5} L={target:g} {row['scheme']:>13} {exact:8.4g}: load {tt['load']:.3f}  cost "
-                  f"{tt['normalized_cost']:.4g} ± {tt['stderr']:.2g}  z {row['z']:+.1f}  ({tt['tt_at_load']})",
-                  flush=True)
+            _print_row(row)
     return point
+
+
+def _print_row(row: dict[str, Any]) -> None:
+    """One point of the generalist's comparison, as it is measured."""
+    print(f"{row['graph']:>5} L={row['target_load']:g} {row['scheme']:>13} {row['parameter']:8.4g}: load "
+          f"{row['load']:.3f}  cost {row['normalized_cost']:.4g} ± {row['stderr']:.2g}"
+          + (f"  z {row['z']:+.1f}" if "z" in row else "")
+          + (f"  ({row['tt_at_load']})" if "tt_at_load" in row else ""), flush=True)
 
 
 def _schedule_load(config: ConsensusConfig) -> float:
     """The load of a TDMA config's schedule (every TT point's channel has one)."""
     assert config.load is not None, "a scheduled channel"
     return config.load
-
-
-def _reuse_colours(graph: str) -> int:
-    return config_for(graph, "tt_tdma_reuse", SLOT_STEPS[0]).tdma_slots
 
 
 def run_generalist(options: Options) -> list[dict[str, Any]]:
@@ -527,9 +515,7 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
 
     assert options.generalist is not None
     family = load_generalist_run(model_path(options.generalist))
-    n_copies = 4 if options.quick else options.n_copies
-    warmup = 50 if options.quick else options.warmup_steps
-    steps = 200 if options.quick else options.steps
+    n_copies, warmup, steps = sizes(options)
     root = seed_sequence(options.seed)
     rows: list[dict[str, Any]] = []
     kept = _generalist_rows(options.generalist_out) if options.generalist_tt_only else []
@@ -565,10 +551,7 @@ def run_generalist(options: Options) -> list[dict[str, Any]]:
                     row["z"] = (result["normalized_cost"] - learned["normalized_cost"]) / math.hypot(
                         result["stderr"], learned["stderr"])
                 rows.append(row)
-                print(f"{graph:>5} L={target:g} {scheme:>13} {parameter:8.4g}: load {result['load']:.3f}  cost "
-                      f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}"
-                      + (f"  z {row['z']:+.1f}" if "z" in row else "")
-                      + (f"  ({row['tt_at_load']})" if "tt_at_load" in row else ""), flush=True)
+                _print_row(row)
     options.generalist_out.parent.mkdir(parents=True, exist_ok=True)
     with options.generalist_out.open("w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
@@ -587,16 +570,9 @@ def run(options: Options) -> None:
     if options.fresh and options.out.exists():
         options.out.unlink()
     done = {(r["graph"], r["scheme"], r["parameter"]) for r in read_rows(options.out)}
-    options.out.parent.mkdir(parents=True, exist_ok=True)
-    new_file = not options.out.exists()
-    n_copies = 4 if options.quick else options.n_copies
-    warmup = 50 if options.quick else options.warmup_steps
-    steps = 200 if options.quick else options.steps
+    n_copies, warmup, steps = sizes(options)
     root = seed_sequence(options.seed)
-    with options.out.open("a", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=FIELDS)
-        if new_file:
-            writer.writeheader()
+    with appending(options.out) as write:
         for g_index, graph in enumerate(GRAPHS):
             if graph not in options.graphs:
                 continue
@@ -610,8 +586,7 @@ def run(options: Options) -> None:
                         continue
                     result = measure(policy_for(scheme, parameter), config_for(graph, scheme, parameter), n_copies,
                                      warmup, steps, point_seeds[p_index])
-                    writer.writerow({"graph": graph, "scheme": scheme, "parameter": parameter, **result})
-                    handle.flush()
+                    write({"graph": graph, "scheme": scheme, "parameter": parameter, **result})
                     print(f"{graph:>16} {scheme:>13} {parameter:7.3f}: load {result['load']:.3f}  cost "
                           f"{result['normalized_cost']:.4g} ± {result['stderr']:.2g}  reception loss "
                           f"{result['reception_loss']:.3f}  ({result['wall_s']:.0f} s)", flush=True)
@@ -640,8 +615,12 @@ def plot(options: Options) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def save(fig: Any, name: str) -> Path:
+        fig.savefig(options.figure_dir / name, dpi=110)
+        plt.close(fig)
+        return options.figure_dir / name
+
     rows = read_rows(options.out)
-    written = []
     graphs = [g for g in GRAPHS if any(r["graph"] == g for r in rows)]
     fig, grid_axes = plt.subplots(2, 3, figsize=(13.5, 8.2), sharex=True, sharey=True)
     axes = grid_axes.ravel()
@@ -687,23 +666,17 @@ def plot(options: Options) -> list[Path]:
         ax.set_xticklabels(["0.2", "0.5", "1", "2", "4"])
         ax.minorticks_off()
         ax.set_title(graph.replace("_", " "))
-    handles, labels = [], []
+    legend: dict[str, Any] = {}
     for ax in axes[:len(graphs)]:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            if lab not in labels:
-                handles.append(h)
-                labels.append(lab)
-    legend_ax = axes[len(graphs)] if len(graphs) < len(axes) else None
-    if legend_ax is not None:
-        legend_ax.axis("off")
-        legend_ax.legend(handles, labels, loc="center", fontsize=8, frameon=False)
+            legend.setdefault(lab, h)
+    if len(graphs) < len(axes):
+        axes[len(graphs)].axis("off")
+        axes[len(graphs)].legend(list(legend.values()), list(legend), loc="center", fontsize=8, frameon=False)
     fig.suptitle(f"N = {N_AGENTS}, τ = {TAU:g}, dt = τ/{round(TAU / DT)}, mixing γ = 1 unless marked, cost on the "
                  "complete graph; 95 % intervals", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    path = options.figure_dir / "topologies_cost_vs_load.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
+    written = [save(fig, "topologies_cost_vs_load.png")]
 
     # the graphs and their distance-2 colourings (the reuse schedule's slots)
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
@@ -733,11 +706,7 @@ def plot(options: Options) -> list[Path]:
     fig.suptitle("N = 16: agent indices (the round robin's order) and distance-2 colours (the reuse slots)",
                  fontsize=10)
     fig.tight_layout()
-    path = options.figure_dir / "topologies_graphs.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
-    return written
+    return [*written, save(fig, "topologies_graphs.png")]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -747,10 +716,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         cli.error(PROG, f"unknown graph(s)/scheme(s) {unknown}; graphs are {list(GRAPHS)}, schemes {list(SCHEMES)}")
     # every value and output path before the first point runs (a study takes minutes to hours)
-    cli.check_option(PROG, "--seed", options.seed, low=0, integer=True)
-    cli.check_option(PROG, "--n-copies", options.n_copies, low=2, integer=True)
-    cli.check_option(PROG, "--warmup-steps", options.warmup_steps, low=0, integer=True)
-    cli.check_option(PROG, "--steps", options.steps, low=1, integer=True)
+    for flag, low in (("--seed", 0), ("--n-copies", 2), ("--warmup-steps", 0), ("--steps", 1)):
+        cli.check_option(PROG, flag, getattr(options, flag[2:].replace("-", "_")), low=low, integer=True)
     if options.generalist is not None:
         cli.output_file(PROG, "--generalist-out", options.generalist_out)
     else:

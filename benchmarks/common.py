@@ -10,6 +10,7 @@ min and max over the repetitions, and the ratio of medians together with the ran
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import importlib.util
 import os
@@ -17,7 +18,7 @@ import platform
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,15 @@ class Workload:
     label: str
     units_per_iteration: float
     run: Callable[[int], None]
+
+    def timing(self, unit: str, repeats: int, label: str | None = None) -> Timing:
+        """``repeats`` repetitions of one iteration each, not calibrated (for an iteration that takes seconds).
+
+        :param unit: unit of the rates
+        :param repeats: repetitions
+        :param label: the timing's label (default the workload's)
+        """
+        return Timing(label or self.label, unit, [time_once(self, 1)[0] for _ in range(repeats)], 1)
 
 
 @dataclass
@@ -77,18 +87,9 @@ class Timing:
 
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form (median, min, max and every repetition)."""
-        return {
-            "label": self.label,
-            "unit": self.unit,
-            "median": self.median,
-            "min": self.min,
-            "max": self.max,
-            "repeats": len(self.rates),
-            "iterations_per_repeat": self.iterations_per_repeat,
-            "rates": self.rates,
-            "cpu_rates": self.cpu_rates,
-            "wall_over_cpu": self.busy_factor,
-        }
+        return {"label": self.label, "unit": self.unit, "median": self.median, "min": self.min, "max": self.max,
+                "repeats": len(self.rates), "iterations_per_repeat": self.iterations_per_repeat, "rates": self.rates,
+                "cpu_rates": self.cpu_rates, "wall_over_cpu": self.busy_factor}
 
 
 @dataclass
@@ -137,6 +138,16 @@ class Figure:
         if self.reference is None:
             return None
         return self.subject.median / self.reference.median
+
+    def ratio_goal(self, value: float) -> Figure:
+        """Give the figure the goal ``ratio >= value`` (it needs a reference).
+
+        :param value: the least ratio
+        :return: the figure itself
+        """
+        assert self.ratio is not None, "a ratio goal needs a reference"
+        self.goal = Goal("ratio_at_least", value, self.ratio >= value)
+        return self
 
     @property
     def pair_ratio_range(self) -> tuple[float, float] | None:
@@ -202,17 +213,23 @@ class Section:
     print_figures: bool = True
     """False: print only the notes (e.g. a table summarising many figures); the JSON has every figure."""
 
+    def skipped_without(self, *modules: str, extra: str | None = None) -> bool:
+        """Mark the section skipped, and say so, unless every module of ``modules`` can be imported.
+
+        :param modules: the modules the section needs
+        :param extra: the package's extra that installs them (named in the status)
+        """
+        missing = [name for name in modules if not module_available(name)]
+        if missing:
+            hint = f" (pip install -e '.[{extra}]')" if extra else ""
+            self.status = f"skipped: not installed: {', '.join(missing)}{hint}"
+        return bool(missing)
+
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form of the section."""
-        return {
-            "title": self.title,
-            "status": self.status,
-            "wall_s": self.wall_s,
-            "load_average_before_after": self.load_average,
-            "figures": [f.to_json() for f in self.figures],
-            "tables": self.tables,
-            "notes": self.notes,
-        }
+        return {"title": self.title, "status": self.status, "wall_s": self.wall_s,
+                "load_average_before_after": self.load_average, "figures": [f.to_json() for f in self.figures],
+                "tables": self.tables, "notes": self.notes}
 
 
 @dataclass(frozen=True)
@@ -233,9 +250,7 @@ class Settings:
         """Default settings for a full or a quick run; ``repeats`` overrides the number of repetitions."""
         if repeats is not None and repeats < 1:
             raise ValueError(f"repeats must be >= 1, got {repeats}")
-        if quick:
-            return cls(quick=True, repeats=repeats or 5, target_s=0.005)
-        return cls(quick=False, repeats=repeats or 7, target_s=0.25)
+        return cls(quick=quick, repeats=repeats or (5 if quick else 7), target_s=0.005 if quick else 0.25)
 
 
 def calibrate(workload: Workload, target_s: float, max_iterations: int = 1 << 24) -> int:
@@ -276,14 +291,8 @@ def time_once(workload: Workload, iterations: int) -> tuple[float, float]:
     return units / elapsed, (units / cpu_elapsed if cpu_elapsed > 0 else float("nan"))
 
 
-def compare(
-    subject: Workload,
-    reference: Workload | None,
-    unit: str,
-    settings: Settings,
-    repeats: int | None = None,
-    max_iterations: int = 1 << 24,
-) -> tuple[Timing, Timing | None]:
+def compare(subject: Workload, reference: Workload | None, unit: str, settings: Settings, repeats: int | None = None,
+            max_iterations: int = 1 << 24) -> tuple[Timing, Timing | None]:
     """Time ``subject`` and ``reference`` alternately, ``repeats`` repetitions each.
 
     :param subject: the package's workload
@@ -294,20 +303,14 @@ def compare(
     :param max_iterations: cap on iterations per repetition
     :return: the two timings
     """
-    repeats = repeats or settings.repeats
-    n_subject = calibrate(subject, settings.target_s, max_iterations)
-    n_reference = calibrate(reference, settings.target_s, max_iterations) if reference is not None else 0
-    subject_timing = Timing(subject.label, unit, [], n_subject)
-    reference_timing = Timing(reference.label, unit, [], n_reference) if reference is not None else None
-    for _ in range(repeats):
-        pairs = ((subject, subject_timing, n_subject), (reference, reference_timing, n_reference))
-        for workload, timing, iterations in pairs:
-            if workload is None or timing is None:
-                continue
-            wall_rate, cpu_rate = time_once(workload, iterations)
+    timed = [(workload, Timing(workload.label, unit, [], calibrate(workload, settings.target_s, max_iterations)))
+             for workload in (subject, reference) if workload is not None]
+    for _ in range(repeats or settings.repeats):
+        for workload, timing in timed:
+            wall_rate, cpu_rate = time_once(workload, timing.iterations_per_repeat)
             timing.rates.append(wall_rate)
             timing.cpu_rates.append(cpu_rate)
-    return subject_timing, reference_timing
+    return timed[0][1], timed[1][1] if reference is not None else None
 
 
 def format_rate(timing: Timing) -> str:
@@ -323,6 +326,24 @@ def si(value: float) -> str:
     return f"{value:.3g}"
 
 
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """``torch.set_num_threads(threads)`` inside the block, the old number restored after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def load_average() -> float:
+    """The 1-minute load average (NaN where the platform has none)."""
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+
+
 def module_available(name: str) -> bool:
     """Whether ``import name`` would find the module (without importing it)."""
     try:
@@ -333,21 +354,16 @@ def module_available(name: str) -> bool:
 
 def cpu_model() -> str:
     """CPU model name from ``/proc/cpuinfo`` (``platform.processor()`` elsewhere)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
-            for line in cpuinfo:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+        for line in cpuinfo:
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
     return platform.processor() or "unknown"
 
 
 def _git(*args: str) -> str | None:
     try:
-        done = subprocess.run(
-            ["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10, check=True
-        )
+        done = subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10, check=True)
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout.strip()

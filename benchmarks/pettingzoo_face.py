@@ -20,7 +20,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 import cnet_env
-from benchmarks.common import Figure, Goal, Section, Settings, Workload, compare
+from benchmarks.common import Figure, Section, Settings, Workload, compare
 
 NAME = "pettingzoo"
 TITLE = "PettingZoo face: parallel steps/s of cnet_env.parallel_env vs a minimal ParallelEnv"
@@ -133,15 +133,12 @@ def run(settings: Settings) -> Section:
         ours = cnet_env.parallel_env(n_agents=n_agents, mac="aloha", max_cycles=MAX_CYCLES)
         minimal = MinimalParallelEnv(n_agents, max_cycles=MAX_CYCLES)
         actions = predrawn_actions(ours.possible_agents, N_PREDRAWN, seed=n_agents)
-        subject, reference = compare(
-            stepping_workload(ours, f"cnet_env.parallel_env(N={n_agents}, aloha)", actions),
-            stepping_workload(minimal, f"minimal ParallelEnv(N={n_agents})", actions),
-            "steps/s",
-            settings,
-        )
+        subject, reference = compare(stepping_workload(ours, f"cnet_env.parallel_env(N={n_agents}, aloha)", actions),
+                                     stepping_workload(minimal, f"minimal ParallelEnv(N={n_agents})", actions),
+                                     "steps/s", settings)
         figure = Figure(f"parallel env, N = {n_agents}", subject, reference)
         if n_agents in GOAL_AGENT_COUNTS:
-            figure.goal = Goal("ratio_at_least", GOAL_RATIO, figure.ratio >= GOAL_RATIO)  # type: ignore[operator]
+            figure.ratio_goal(GOAL_RATIO)
         figure.extra["n_agents"] = n_agents
         figure.extra["agent_steps_per_s"] = subject.median * n_agents
         section.figures.append(figure)
