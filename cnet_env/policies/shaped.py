@@ -18,7 +18,11 @@ triggers, and the pending requests with their random backoff on a busy channel.
 With ``g ≡ 0``, ``lost_log_factor = 0`` and ``carry = 0`` the rule *is* ET-CS with Δ = exp(log_delta), decision for
 decision and draw for draw (tested), so a search started there can only improve on ET-CS at equal load.
 
-Why the shape helps, and how it is searched: ``docs/learned-triggers.md``, "The rule".
+Why the shape helps: every arrival resets the whole group to consensus with stale information, so the cost
+depends only on *when* starts happen and whether they arrive, not on who sends. The group's disagreement
+grows with the time since the last start, which every agent observes; a threshold that falls with ``s``
+makes the agents send at the times a full-state scheduler would, from local information only. How it is searched:
+``docs/learned-triggers.md``, "The search on the deployed trigger".
 
 The parameters can differ per copy (:meth:`ShapedThreshold.population`: one core evaluates a population).
 """
