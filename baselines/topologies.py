@@ -7,7 +7,9 @@ Usage::
     python -m baselines.topologies --quick --out /tmp/t.csv --figure-dir /tmp   # smoke run (seconds)
 
 N = 16 agents on the complete graph, a ring, a 4×4 grid, a star and one random geometric graph, τ = 1, dt = τ/5, on
-the decision grid, scored by :func:`cnet_env.evaluation.evaluate` with plain averages over a fixed window. The
+the decision grid, scored by :func:`cnet_env.evaluation.evaluate` with plain averages over a fixed window (long: on
+a sparse graph with γ = 1 a reception copies a neighbour's stale state, and the disagreement between distant agents
+relaxes slowly, over hundreds of τ on the ring). The
 schemes (:data:`SCHEMES`), the protocol, the drift check that leaves non-stationary points out of the plot and the
 comparison of every trigger with TT on round robin at its own load (:func:`equal_load_table`) are those of
 ``docs/topologies.md`` ("The setting", "Reading"). Points already in the CSV are kept (the run resumes); ``--fresh``

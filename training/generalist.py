@@ -233,7 +233,8 @@ def warm_start(cfg: GeneralistConfig, models_dir: Path | None = None) -> Conditi
 
 
 def point_fitness(scores: Scores, target_load: float, penalty: float = 5.0) -> np.ndarray:
-    """Each candidate's score at one point: log J moved to the budget along J ∝ 1/load, plus a pull towards it.
+    """Each candidate's score at one point: log J moved to the budget along J ∝ 1/load, plus a pull towards it
+    (log J: relative costs, so that no point's scale dominates the mean over the generation's points).
 
     The move is trusted only near the budget (relative loads 0.8 … 1.25, where the calibration puts every
     candidate): beyond, it is clipped, so that a candidate the calibration could not bring to the budget (one that

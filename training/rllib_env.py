@@ -302,9 +302,11 @@ def push_batch(stat: Any, x: np.ndarray) -> None:
 class SharedObsFilter(MeanStdFilter):
     """The feature map, then ONE running mean/std normalisation for every agent (an env-to-module connector).
 
-    RLlib's ``MeanStdFilter`` keeps one per agent id; with parameter sharing one over all agents is the right one (as
-    VecNormalize's). The state, and its merging across env runners, is ``MeanStdFilter``'s under the single key
-    :data:`MODULE_ID`. Output: ``clip((features − mean) / (std + 1e-8), ±10)`` as float32.
+    RLlib's ``MeanStdFilter`` keeps one per agent id (or fails on multi-agent episodes); with parameter sharing one
+    over all agents is the right one (as VecNormalize's), and the only one a policy evaluated on other copies can
+    use; it is updated for all agents of a step at once. The state, and its merging across env runners, is
+    ``MeanStdFilter``'s under the single key :data:`MODULE_ID`. Output: ``clip((features − mean) / (std + 1e-8),
+    ±10)`` as float32.
 
     :param features: the feature map's name
     :param env: the system's keywords (for the feature map)

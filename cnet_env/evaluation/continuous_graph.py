@@ -8,14 +8,17 @@ E[xᵀLx | H] = tr(L·Σ_cc) + Σᵢ L_ii·E[eᵢ²]. :class:`_Copies` carries �
 (2N × 2N) matrix per copy: a start by j adds each hearer's segment variance (Δ²·m₂(a)/S(a) for a survivor of the
 threshold, Δ² for the sender, a for random sending) and copies c_j's row to the packet's; a delivered reception
 j → k replaces row and column k by (1 − γ)·(row k) + γ·(the packet's row). tr(L·Σ_cc) is integrated exactly
-between events, ∫eᵢ² over a segment in conditional mean of eᵢ(end)⁴/6 (Itô); a segment cut by the edge of the
-measured window enters with its e⁴/6, subtracted at the window's start and added at its end. Only the event times,
-senders and coins are drawn; one slot per sender holds its packet in flight (a sender that starts again within τ
-loses both, so an overwritten packet is counted lost).
+between events, ∫eᵢ² over a segment in conditional mean of eᵢ(end)⁴/6 (Itô: each end is a stopping time of eᵢ's
+own motion, which the other agents' starts do not look at); a segment cut by the edge of the measured window enters
+with its e⁴/6, subtracted at the window's start and added at its end. Only the event times, senders and coins are
+drawn (an agent's next exit is drawn at every restart; a restart before it discards it, the segment then only
+survived, which is what its variance conditions on); one slot per sender holds its packet in flight (a sender
+that starts again within τ loses both, so an overwritten packet is counted lost).
 
 The run: copies start in consensus; the measured window opens after :data:`WARMUP_RELAXATIONS` relaxation times
-1/(γ·ν·λ₂), ν measured over a pilot of :data:`PILOT_RECEPTIONS` receptions per arc, and grows until the target or
-``max_time``; the standard error is between copies.
+1/(γ·ν·λ₂), ν measured over a pilot of :data:`PILOT_RECEPTIONS` receptions per arc (λ₂'s mode is the slowest of
+the mean dynamics; pair disagreements relax at least as fast), and grows until the target or ``max_time``; the
+answer is the pooled time average over the copies' common window, its standard error between copies.
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ request between them waits for the next one, two or more starts at one boundary 
 the first of N exits from (−Δ, Δ), a gap is G = τ·K, K = ⌈T/τ⌉, closed by the M = #{i : Tᵢ ≤ Kτ} agents that
 start there; the gaps are i.i.d. Per gap the simulation draws K and M exactly (:meth:`SlotTable.draw`,
 :func:`binomial_by_first_success`), takes the state at the boundary in conditional mean given (K, M) from the
-killed moments at the slot boundaries (:class:`SlotTable`, computed directly, no interpolation), asks the channel
+killed moments at the slot boundaries (:class:`SlotTable`, computed directly, no interpolation: the only
+approximation is the killed moments' own accuracy, far below :data:`cnet_env.evaluation.continuous.TABLE_RTOL`,
+the bound reported as ``discretization_error``), asks the channel
 class for the verdict (:meth:`~cnet_env.sim.channels.Channel.event_slot_delivered`: delivered iff M = 1), and runs
 on :mod:`cnet_env.evaluation.continuous`'s bookkeeping (:func:`~cnet_env.evaluation.continuous.advance`) and loop
 (:func:`~cnet_env.evaluation.continuous.run_and_drain`). Random sending has the same form with exponential

@@ -10,7 +10,8 @@ to a first guess of its log-threshold::
 so ``rule(N, L, tau, dt)`` is an ordinary :class:`ShapedThreshold` (N and L are constants of the deployment, like
 τ). The knots are in units of τ, Δ in units of √τ, so the map carries over to other τ at the same dt/τ; why the
 features are bounded (2/N, ℓ = (L − ½)/0.3): ``docs/learned-triggers.md``, "One trigger for any team size and load
-budget". The guess ψ·w is only where a calibration starts: every consumer moves ``log_delta`` to the asked load.
+budget". The guess ψ·w is only where a calibration starts (the load a threshold gives depends on the channel's
+details): every consumer moves ``log_delta`` to the asked load and reports what it did.
 """
 
 from __future__ import annotations

@@ -630,7 +630,8 @@ class CentralizedScheduler(BaselinePolicy):
     Not a trigger an agent could run: it sees every state. At each decision, in every copy where the channel is
     free and ``xᵀLx = N·Σx_i² − (Σx_i)² >= θ``, one agent, chosen uniformly at random, starts (on the complete
     graph who sends does not change what arrives). With one packet at a time nothing collides on a channel that
-    starts a request at once. θ sets the load (tune it by simulation from :func:`centralized_threshold_guess`).
+    starts a request at once (``aloha``, ``bernoulli``, whose independent losses remain, ``ideal``). θ sets the
+    load (tune it by simulation from :func:`centralized_threshold_guess`).
 
     It shows what coordination achieves at a load among schemes that send one packet at a time on a threshold
     of the current disagreement; it is not a proven optimum (a rule could, for example, wait for a packet in

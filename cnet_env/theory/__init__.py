@@ -2,10 +2,13 @@
 
 The analytic side of Meister, Dürr, Allgöwer, *"Shared Network Effects in Time- versus Event-Triggered Consensus
 of a Single-Integrator Multi-Agent System"* (``paper/shared_network_effects_tt_vs_et.tex``) on the setting of
-``docs/model.md`` ("Agents and cost", "The channels"). Everything here is deterministic numerics (series, special
-functions, adaptive quadrature, root finding); there is no Monte Carlo anywhere in this module.
+``docs/model.md`` ("Agents and cost", "The channels") with the two rules of ``docs/reproduction.md`` ("The
+baselines"): ET fires when ``|x_i(t) − x_i(t_k)| >= Δ``, so (the noise increments restart at every event)
+``T_ET = min_i inf{t > 0 : |v_i(t)| = Δ}``; TT has a constant ``T_TT``; the load is ``ρ = τ/E[T]``. Everything
+here is deterministic numerics (series, special functions, adaptive quadrature, root finding); there is no Monte
+Carlo anywhere in this module.
 
-Numbering of results: this module uses the numbering of ``MODEL.md`` (Lemma 1: delay, Lemma 2: loss, Theorem 2: TT
+Numbering of results: this module uses the numbering of ``docs/model.md`` (Lemma 1: delay, Lemma 2: loss, Theorem 2: TT
 cost, Lemma 3: pure-ALOHA loss probability, Theorem 3: TT/TDMA, Theorem 4: ET/pure ALOHA, Lemma 4: ET vs. TT
 without network effects); the LaTeX labels are given as well (``lem:delay_cost``, ``lem:loss_cost``,
 ``thm:cost_TT``, ``lem:p_PA``, ``thm:ttc_tdma``, ``thm:etc_pa``, ``lem:cost_ET``).

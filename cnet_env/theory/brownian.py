@@ -302,8 +302,8 @@ def bridge_exit_prob(a: ArrayLike, b: ArrayLike, delta: ArrayLike, h: ArrayLike)
     """Probability that a Brownian bridge from ``a`` (time 0) to ``b`` (time ``h``) leaves ``(-delta, delta)``.
 
     Variance rate 1. Used to make a discretely monitored ET trigger equivalent to the paper's continuous one
-    (MODEL.md, "The two baselines"). Exact image series (both barriers, method of images for the killed density
-    divided by the free Gaussian kernel), with ``A+ = delta - a``, ``A- = delta + a``, ``B+ = delta - b``,
+    (``docs/reproduction.md``, "The baselines"). Exact image series (both barriers, method of images for the killed
+    density divided by the free Gaussian kernel), with ``A+ = delta - a``, ``A- = delta + a``, ``B+ = delta - b``,
     ``B- = delta + b``, ``W = 2 delta``:
 
     ``P(exit) = sum_{j>=0} [exp(-2 (A+ + 2j delta)(B+ + 2j delta)/h) + exp(-2 (A- + 2j delta)(B- + 2j delta)/h)]

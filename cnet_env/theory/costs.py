@@ -115,7 +115,7 @@ def et_aloha_cost(rho: ArrayLike, n_agents: int) -> FloatOrArray:
     ``J~_ET,PA = J̄̄_ET(1)/(N (N-1) E[T_ET|1]) / rho + p_PA/(1 - p_PA) / rho + 1`` with ``p_PA`` from Lemma 3.
     ``p/(1-p)`` is evaluated as ``1/P(T > tau)^2 - 1`` (no cancellation); it overflows to ``inf`` at extreme
     loads. Inherits Lemma 2's assumption that losses are independent of the inter-event times, which pure ALOHA
-    does not satisfy (see MODEL.md).
+    does not satisfy (``docs/theory-notes.md``, "Claims of the paper's text checked against its own formulas").
 
     :param rho: network load ``tau / E[T_ET]`` in ``(0, inf)`` (float or array).
     :param n_agents: number of agents ``N >= 1``.

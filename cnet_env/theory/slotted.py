@@ -19,11 +19,12 @@ __all__ = ["slotted_aloha_loss_prob", "slotted_aloha_packet_loss_prob", "slotted
 
 
 # -------- ET on slotted ALOHA (slot = tau): analogues of Lemma 3 and Theorem 4 (the paper's future work) -----------
-# Setting (MODEL.md, ``slotted_aloha``): starts only at t in tau*Z; a trigger waits for the next slot boundary; two or
-# more starts in one slot are all lost; a packet started at a boundary arrives at the next one. Every start (lost
-# or not) restarts every agent's e (Assumption 4), so with Delta = 1 and K = ceil(T/tau), T = min_i T_i (T_i the
-# exit times of N independent BMs from (-1, 1)), the gap between two starts is G = tau*K and the agents that start
-# in that slot are M = #{i : T_i <= tau*K}. With s_k = S(k tau), d_k = s_{k-1} - s_k (k >= 1):
+# Setting (docs/model.md, "The channels": ``slotted_aloha``): starts only at t in tau*Z; a trigger waits for the
+# next slot boundary; two or more starts in one slot are all lost; a packet started at a boundary arrives at the
+# next one. Every start (lost or not) restarts every agent's e (Assumption 4), so with Delta = 1 and
+# K = ceil(T/tau), T = min_i T_i (T_i the exit times of N independent BMs from (-1, 1)), the gap between two starts
+# is G = tau*K and the agents that start in that slot are M = #{i : T_i <= tau*K}. With s_k = S(k tau),
+# d_k = s_{k-1} - s_k (k >= 1):
 #   P(K > k) = s_k^N,  P(K = k, M = m) = C(N, m) d_k^m s_k^(N-m).
 # The sums below are the exact consequences; they run over k = 0..J with s_(J-1)^N < 1e-20 (O(1/rho) terms).
 
