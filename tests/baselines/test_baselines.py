@@ -367,8 +367,8 @@ def test_et_aloha_exceeds_theorem_4_at_high_load():
     channel a packet is lost exactly when a neighbouring gap is short, and runs of short gaps make runs of losses
     longer than geometric. At ρ = 0.77 (N = 12, p = 0.51) the simulated cost is about 9 % above even the exact
     step-grid value of Theorem 4's formula (z ≈ 8 at a 1 % standard error), while the loss fraction itself is
-    Lemma 3's (test_et_aloha_loss_rate_is_lemma_3_at_any_load). This is the discrepancy MODEL.md anticipates; the
-    test pins it so that a change of the collision model shows up."""
+    Lemma 3's (test_et_aloha_loss_rate_is_lemma_3_at_any_load). This is docs/theory-notes.md, "Where the formulas
+    meet a faithful channel"; the test pins it so that a change of the collision model shows up."""
     point = build_point("et", "aloha", 12, 0.77, steps_per_event=40)
     record = run_point(point, seed=33, target_rel_stderr=0.01)
     assert z_of(record, "theory_discrete") > 5.0, record

@@ -1,6 +1,6 @@
 """Hand-built channel scenarios with exact expected outcomes, driven through :class:`ConsensusCore`.
 
-Each scenario schedules chosen transmission requests and checks, step by step, what MODEL.md promises: which
+Each scenario schedules chosen transmission requests and checks, step by step, what docs/model.md promises: which
 requests start, are refused or deferred; which packets collide or get lost; that a packet arrives exactly τ
 after it started; what the arrival does to the states; what every agent observes. Most scenarios use
 ``dt = 1`` and ``τ = 3`` steps so the step numbers in the assertions read directly as times.
@@ -339,7 +339,7 @@ OVERLAP_CHANNELS = [{"mac": "ideal"}, {"mac": "bernoulli", "loss_prob": 0.0}]
 @pytest.mark.parametrize("channel", OVERLAP_CHANNELS, ids=["ideal", "bernoulli"])
 @pytest.mark.parametrize("schedule", [{W: [0, 2]}, {W: [0], W + 1: [2]}], ids=["same_step", "overlapping"])
 def test_every_arrival_resets_to_stale_consensus(channel: dict, schedule: dict[int, list[int]]) -> None:
-    """MODEL.md: right after an arrival every difference x_i − x_k equals the noise i and k collected since the
+    """docs/model.md: right after an arrival every difference x_i − x_k equals the noise i and k collected since the
     packet's start s, also when another packet started at s or arrived in between (on channels that let
     packets overlap). Checked after every arrival."""
     n_agents, tau_steps = 4, 3
@@ -359,7 +359,7 @@ def test_every_arrival_resets_to_stale_consensus(channel: dict, schedule: dict[i
 def test_frequent_overlapping_packets_keep_the_states_bounded(channel: dict) -> None:
     """With frequent traffic the agents hear from each other all the time, so they must stay close: over 10 time
     units the spread max_i x_i − min_i x_i stays below 20 (without any communication its sd is ≈ 3; with the
-    MODEL.md reset it is the noise since a recent start, well below 1)."""
+    docs/model.md reset it is the noise since a recent start, well below 1)."""
     n_agents, n_steps = 3, 1000
     rng = np.random.default_rng(0)
     core = make_core(n_agents=n_agents, tau=0.05, dt=0.01, **channel)
