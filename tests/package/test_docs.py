@@ -126,3 +126,14 @@ def test_page_blocks_run(page: str) -> None:
 @pytest.mark.parametrize("block", [b for b in RUN if b.slow], ids=lambda b: b.label)
 def test_long_running_block_runs(block: Block) -> None:
     run_blocks([block], timeout=1800)
+
+
+def test_the_model_is_cited_as_docs_model_md_only():
+    """The repository carries its model as docs/model.md: no module, test or doc cites a ``MODEL.md`` (a file of the
+    product's workspace that a clone does not have)."""
+    folders = ("cnet_env", "training", "baselines", "benchmarks", "tests", "docs")
+    files = [REPO / "README.md", REPO / "CHANGELOG.md"]
+    files += [path for folder in folders for suffix in ("*.py", "*.md") for path in (REPO / folder).rglob(suffix)]
+    citing = [str(path.relative_to(REPO)) for path in files if path != Path(__file__).resolve()
+              and re.search(r"(?<![\w/])MODEL\.md", path.read_text(encoding="utf-8"))]
+    assert len(files) > 100 and citing == []
